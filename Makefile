@@ -1,0 +1,40 @@
+# Two commands set everything up on a fresh machine with only Python: `make run` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: run test install install-dev lint-imports bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(VENV)/.runtime: $(BIN)/python pyproject.toml
+	$(BIN)/pip install -q -e .
+	touch $@
+
+# torch first, pinned to the CPU wheel, so that nothing later resolves a CUDA build.
+$(VENV)/.dev: $(VENV)/.runtime
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[train,dev]'
+	touch $@
+
+install: $(VENV)/.runtime
+install-dev: $(VENV)/.dev
+
+run: install
+	$(BIN)/barkid serve --host $(HOST) --port $(PORT) --demo-if-empty
+
+test: install-dev
+	$(BIN)/lint-imports
+	$(BIN)/pytest -q
+
+bench: install-dev
+	$(BIN)/python benchmarks/matching.py
+	$(BIN)/python benchmarks/descriptors.py
+	$(BIN)/python benchmarks/identify.py
+
+clean:
+	rm -rf $(VENV) data .pytest_cache

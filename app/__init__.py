@@ -1,0 +1,1 @@
+"""HTTP layer of barkid: FastAPI routes, settings and the `barkid` command line."""

@@ -1,0 +1,40 @@
+"""The `barkid` command line: one sub-command per pipeline step.
+
+Each step module owns its own argument parser (`cli(argv) -> int`), so this table is the only
+place that names them, and a step's heavy imports (torch, FAISS) happen only when it runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("indexer.synth", "render synthetic bark photographed in the marker frame"),
+    "align": ("indexer.align", "crop frame photos and cut Bark-Aligned patch tuples"),
+    "train": ("models.train", "train DeepBark / SqueezeBark on Bark-Aligned patches"),
+    "export": ("models.export", "export a checkpoint to ONNX fp32 and int8"),
+    "index": ("indexer.enroll", "build a vocabulary, enroll photos, re-index"),
+    "eval": ("indexer.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
+    "calibrate": ("indexer.calibrate", "compute the novel-surface threshold"),
+    "keys": ("app.keys", "create and list API keys"),
+    "serve": ("app.serve", "run the HTTP service"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in {"-h", "--help"} or argv[0] not in COMMANDS:
+        print("usage: barkid COMMAND [options]\n\ncommands:")
+        for name, (_, help_text) in COMMANDS.items():
+            print(f"  {name:<10} {help_text}")
+        if argv and argv[0] not in {"-h", "--help"}:
+            print(f"\nbarkid: unknown command {argv[0]!r}", file=sys.stderr)
+            return 2
+        return 0
+    module = importlib.import_module(COMMANDS[argv[0]][0])
+    return int(module.cli(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

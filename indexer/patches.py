@@ -1,0 +1,140 @@
+"""Cutting 64×64 patches around keypoints: the one implementation shared by training data
+(Bark-Aligned), enrollment, queries and evaluation, so that patches look the same everywhere.
+
+A keypoint is a row (x, y, size, angle) in OpenCV's convention: pixel coordinates, `size` the
+diameter of the detected blob, `angle` in degrees with the orientation vector (cos a, -sin a)
+in image coordinates (y down).
+
+Two modes:
+- ``oriented`` (default): the patch is normalised by the keypoint's scale and orientation: its side
+  is ``magnify * size`` pixels (clipped to [min_side, max_side]) and its x axis is the keypoint's
+  orientation. A rotated or zoomed photo gives the same patch, up to the detector's own error.
+- ``thesis``: the thesis's patch, axis-aligned and a fixed ``patch_size`` pixels of the (already
+  downsized) image, whatever the keypoint's scale and orientation.
+
+All patches of one call are sampled with a single `cv2.remap`, optionally through a homography
+from the keypoints' frame to the image (Bark-Aligned cuts a point of R in each photo this way).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+PATCH_SIZE = 64
+PATCH_MODES = ("oriented", "thesis")
+
+
+@dataclass(frozen=True)
+class PatchConf:
+    mode: str = "oriented"
+    patch_size: int = PATCH_SIZE
+    magnify: float = 6.0
+    min_side: float = 24.0
+    max_side: float = 160.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in PATCH_MODES:
+            raise ValueError(f"unknown patch mode {self.mode!r}; expected one of {PATCH_MODES}")
+
+
+def patch_sides(keypoints: np.ndarray, conf: PatchConf) -> np.ndarray:
+    """Side in pixels of each keypoint's patch. keypoints (N, 4) -> (N,) float32."""
+    if conf.mode == "thesis":
+        return np.full(len(keypoints), float(conf.patch_size), np.float32)
+    return np.clip(conf.magnify * keypoints[:, 2], conf.min_side, conf.max_side).astype(np.float32)
+
+
+def sampling_grid(keypoints: np.ndarray, conf: PatchConf) -> np.ndarray:
+    """Sample positions of every patch pixel in the keypoints' frame.
+
+    keypoints (N, 4) -> (N, P, P, 2) float32 (x, y), P = conf.patch_size.
+    """
+    n, p = len(keypoints), conf.patch_size
+    offsets = (np.arange(p, dtype=np.float32) - p / 2.0) / p  # units of the side; centre at pixel p/2
+    dx, dy = np.meshgrid(offsets, offsets)  # (P, P): column offset, row offset
+    side = patch_sides(keypoints, conf)[:, None, None]
+    if conf.mode == "thesis":
+        cos = np.ones((n, 1, 1), np.float32)
+        sin = np.zeros((n, 1, 1), np.float32)
+    else:
+        angle = np.deg2rad(keypoints[:, 3]).astype(np.float32)[:, None, None]
+        cos, sin = np.cos(angle), np.sin(angle)
+    # patch x axis u = (cos, -sin), patch y axis v = (sin, cos), both in y-down image coordinates.
+    x = keypoints[:, 0, None, None] + side * (dx * cos + dy * sin)
+    y = keypoints[:, 1, None, None] + side * (-dx * sin + dy * cos)
+    return np.stack([x, y], axis=-1).astype(np.float32)
+
+
+def apply_homography(points: np.ndarray, homography: np.ndarray) -> np.ndarray:
+    """Map points (..., 2) through a 3×3 homography -> (..., 2) float32."""
+    flat = points.reshape(-1, 2).astype(np.float64)
+    mapped = np.c_[flat, np.ones(len(flat))] @ np.asarray(homography, np.float64).T
+    return (mapped[:, :2] / mapped[:, 2:3]).reshape(points.shape).astype(np.float32)
+
+
+def extract_patches(
+    image: np.ndarray,
+    keypoints: np.ndarray,
+    conf: PatchConf = PatchConf(),
+    homography: np.ndarray | None = None,
+    border_value: int = 0,
+) -> np.ndarray:
+    """Cut one patch per keypoint.
+
+    image (H, W) uint8 grey; keypoints (N, 4) float32 in the image's frame, or in another frame
+    when `homography` (3×3, that frame -> image) is given. Returns (N, P, P) uint8.
+    """
+    if image.ndim != 2:
+        raise ValueError(f"extract_patches wants a grey image (H, W), got shape {image.shape}")
+    p = conf.patch_size
+    if len(keypoints) == 0:
+        return np.zeros((0, p, p), np.uint8)
+    grid = sampling_grid(np.asarray(keypoints, np.float32), conf)
+    if homography is not None:
+        grid = apply_homography(grid, homography)
+    # Downscaling a patch by more than 2× needs a low-pass first, or it aliases.
+    side = patch_sides(np.asarray(keypoints, np.float32), conf)
+    source = image
+    ratio = float(np.median(side)) / p
+    if ratio > 2.0:
+        source = cv2.GaussianBlur(image, (0, 0), sigmaX=0.5 * ratio)
+    maps = grid.reshape(-1, p, 2)  # (N*P, P, 2)
+    patches = cv2.remap(
+        source, maps[..., 0], maps[..., 1], interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT, borderValue=border_value,
+    )
+    return patches.reshape(len(keypoints), p, p)
+
+
+def transfer_keypoints(keypoints: np.ndarray, homography: np.ndarray) -> np.ndarray:
+    """Carry keypoints (N, 4) through a homography: position mapped, size scaled and angle rotated
+    by the homography's local Jacobian at each point. Returns (N, 4) float32 in the target frame.
+    """
+    kp = np.asarray(keypoints, np.float32)
+    if len(kp) == 0:
+        return kp.reshape(0, 4)
+    centre = apply_homography(kp[:, :2], homography)
+    angle = np.deg2rad(kp[:, 3])
+    step = np.maximum(kp[:, 2], 1.0)[:, None] * 0.5
+    along = kp[:, :2] + step * np.stack([np.cos(angle), -np.sin(angle)], axis=1)
+    across = kp[:, :2] + step * np.stack([np.sin(angle), np.cos(angle)], axis=1)
+    u = apply_homography(along, homography) - centre
+    v = apply_homography(across, homography) - centre
+    scale = np.sqrt(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])) / step[:, 0]
+    new_angle = np.rad2deg(np.arctan2(-u[:, 1], u[:, 0])) % 360.0
+    return np.c_[centre, kp[:, 2] * scale, new_angle].astype(np.float32)
+
+
+def keypoints_to_array(keypoints: list[cv2.KeyPoint]) -> np.ndarray:
+    """OpenCV keypoints -> (N, 4) float32 (x, y, size, angle)."""
+    if not keypoints:
+        return np.zeros((0, 4), np.float32)
+    return np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], np.float32)
+
+
+def array_to_keypoints(keypoints: np.ndarray) -> list[cv2.KeyPoint]:
+    """(N, 4) float32 -> OpenCV keypoints (for SIFT's compute)."""
+    return [cv2.KeyPoint(float(x), float(y), float(s), float(a)) for x, y, s, a in keypoints]
