@@ -1,0 +1,81 @@
+"""One JSON shape for every error answer: `{"error": "<code>", "message": "<what went wrong>"}`.
+
+Clients branch on `error`, people read `message`; validation errors add `details` (pydantic's list).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("barkid.app")
+
+ERROR_CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "too_large",
+    415: "unsupported_media_type",
+    422: "invalid_request",
+    500: "internal_error",
+    503: "unavailable",
+}
+
+
+class ErrorResponse(BaseModel):
+    """The body of every 4xx/5xx answer."""
+
+    error: str
+    message: str
+    details: list[dict[str, Any]] | None = None
+
+
+def error_body(status: int, message: str, details: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The JSON error document for `status`."""
+    body: dict[str, Any] = {"error": ERROR_CODES.get(status, "error"), "message": message}
+    if details is not None:
+        body["details"] = details
+    return body
+
+
+def not_found(kind: str, ident: object) -> HTTPException:
+    """404 for an unknown tree / surface / image / job."""
+    return HTTPException(404, f"{kind} {ident!r} does not exist")
+
+
+def install_error_handlers(app: FastAPI, on_error=None) -> None:
+    """Answer HTTP errors, validation errors, bad images and crashes with the JSON error shape.
+
+    `on_error(status)` is called for every error answer (metrics).
+    """
+
+    def answer(status: int, message: str, details=None, headers=None) -> JSONResponse:
+        if on_error is not None:
+            on_error(status)
+        return JSONResponse(error_body(status, message, details), status_code=status, headers=headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return answer(exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()
+        ]
+        summary = "; ".join(f"{'.'.join(str(p) for p in e['loc'][1:]) or 'request'}: {e['msg']}" for e in errors)
+        return answer(422, f"invalid request: {summary}", errors)
+
+    @app.exception_handler(Exception)
+    async def crash(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return answer(500, f"internal error ({type(exc).__name__}); see the server log")

@@ -1,0 +1,64 @@
+"""Prometheus metrics of one service instance (text exposition format at GET /metrics).
+
+Each app gets its own registry, so several apps in one process (tests) do not share counters.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+IDENTIFY_STAGES = ("signature", "prefilter", "rerank", "total")
+# Seconds; identify is expected in the 50 ms - 2 s range, enrollment of one photo similar.
+LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4, 12.8)
+
+
+class Metrics:
+    """The counters and histograms the routes and the enrollment worker update."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.identify_seconds = Histogram(
+            "barkid_identify_stage_seconds",
+            "Time per identify stage (signature, BoW prefilter, GV rerank, total).",
+            ["stage"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.identifications = Counter(
+            "barkid_identifications", "Identify queries answered, by outcome.", ["outcome"], registry=self.registry
+        )
+        self.enrolled_images = Counter(
+            "barkid_enrolled_images", "Photos enrolled, by path (api or bulk job).", ["source"], registry=self.registry
+        )
+        self.enroll_seconds = Histogram(
+            "barkid_enroll_image_seconds", "Time to enroll one photo.", buckets=LATENCY_BUCKETS, registry=self.registry
+        )
+        self.enroll_failures = Counter(
+            "barkid_enroll_failures", "Photos that could not be enrolled, by path.", ["source"], registry=self.registry
+        )
+        self.http_errors = Counter(
+            "barkid_http_errors", "Error responses, by status code.", ["status"], registry=self.registry
+        )
+        self.jobs_active = Gauge(
+            "barkid_enrollment_jobs_active", "Bulk enrollment jobs queued or running.", registry=self.registry
+        )
+        for stage in IDENTIFY_STAGES:  # expose all series from the start, at zero
+            self.identify_seconds.labels(stage=stage)
+        for outcome in ("known", "novel"):
+            self.identifications.labels(outcome=outcome)
+        for source in ("api", "bulk"):
+            self.enrolled_images.labels(source=source)
+            self.enroll_failures.labels(source=source)
+
+    def observe_identify(self, timings_ms: dict[str, float], novel: bool) -> None:
+        """Record one identify answer: its per-stage times (milliseconds) and its outcome."""
+        for stage in IDENTIFY_STAGES:
+            if stage in timings_ms:
+                self.identify_seconds.labels(stage=stage).observe(timings_ms[stage] / 1000.0)
+        self.identifications.labels(outcome="novel" if novel else "known").inc()
+
+    def render(self) -> bytes:
+        """The registry in Prometheus text format."""
+        return generate_latest(self.registry)

@@ -1,0 +1,69 @@
+"""Service settings: one `Settings` object, read from flags, `BARKID_*` environment variables or defaults.
+
+Everything the HTTP layer can be configured with lives here so that `create_app(settings)` is the
+only entry point; tests build a `Settings` for a temporary data directory and a free port.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, computed_field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MEGABYTE = 1024 * 1024
+
+Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark"]
+Precision = Literal["int8", "fp32"]
+
+
+class Settings(BaseSettings):
+    """Configuration of one barkid service (environment prefix `BARKID_`, e.g. `BARKID_DATA_DIR`)."""
+
+    model_config = SettingsConfigDict(env_prefix="BARKID_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(Path("data"), description="Directory for the database, the FAISS index and uploads.")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL; default sqlite:///<data_dir>/barkid.sqlite (WAL). PostgreSQL works too."
+    )
+    descriptor: Descriptor = Field(
+        "auto", description="Descriptor backend; 'auto' = the shipped DeepBark ONNX model when present, else SIFT."
+    )
+    precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
+    candidates: int = Field(200, ge=1, le=10_000, description="BoW candidates handed to geometric verification.")
+    top_k: int = Field(5, ge=1, le=100, description="Trees returned by /v1/identify unless the query says otherwise.")
+    radius_km: float = Field(5.0, gt=0, description="With lat/lon, trees farther than this are not searched.")
+    threshold: float | None = Field(
+        None, description="Novel-surface GV-score threshold; overrides the calibrated one when set."
+    )
+    max_upload_bytes: int = Field(20 * MEGABYTE, ge=1, description="Largest photo accepted (bytes).")
+    max_pixels: int = Field(40_000_000, ge=1, description="Largest photo accepted (pixels).")
+    max_photos_per_request: int = Field(24, ge=1, description="Photos in one surface / image upload.")
+    max_bulk_bytes: int = Field(512 * MEGABYTE, ge=1, description="Largest bulk enrollment request (bytes).")
+    max_bulk_files: int = Field(2000, ge=1, description="Photos in one bulk enrollment (files or zip members).")
+    demo_if_empty: bool = Field(False, description="Enroll a small synthetic demo forest when the database is empty.")
+    job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def resolved_database_url(self) -> str:
+        """The database URL in use: the setting, or the SQLite file under the data directory."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'barkid.sqlite').resolve()}"
+
+    @property
+    def uploads_dir(self) -> Path:
+        """Where bulk-enrollment photos are stored before the 202 (one folder per job)."""
+        return self.data_dir / "uploads"
+
+    @property
+    def max_request_bytes(self) -> int:
+        """Largest multipart body for a several-photo upload (the photos plus form overhead)."""
+        return self.max_upload_bytes * self.max_photos_per_request + MEGABYTE
+
+    @property
+    def max_single_photo_request_bytes(self) -> int:
+        """Largest multipart body for a one-photo upload (identify): the photo plus form overhead."""
+        return self.max_upload_bytes + 64 * 1024

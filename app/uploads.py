@@ -1,0 +1,204 @@
+"""Upload limits and checks for untrusted request bodies: size caps while streaming, and safe zips.
+
+The body cap is enforced by an ASGI middleware before any route runs: a `Content-Length` over the
+cap is answered 413 without reading a byte, and a body that streams past the cap (chunked, or a
+lying header) is cut off as soon as it does. Per-photo limits (bytes, pixels, decodability) are
+checked by the routes once the multipart form is parsed (Starlette spools big parts to disk).
+"""
+
+from __future__ import annotations
+
+import re
+import stat
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+from fastapi import HTTPException, UploadFile
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.errors import error_body
+
+PHOTO_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"})
+_SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+class BodyTooLarge(HTTPException):
+    """The request body is over the cap of its route (answered 413)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"request body is larger than the {human_bytes(limit)} allowed for this endpoint")
+
+
+def human_bytes(n: int) -> str:
+    """`20 MB`, `512 MB`, `900 kB` (binary units, rounded)."""
+    if n >= 1024 * 1024:
+        return f"{n / (1024 * 1024):.0f} MB"
+    return f"{n / 1024:.0f} kB"
+
+
+class BodyLimitMiddleware:
+    """Reject request bodies over `limit_for(path)` bytes while they stream in (413, nothing read after)."""
+
+    def __init__(self, app: ASGIApp, limit_for: Callable[[str], int | None]) -> None:
+        self.app = app
+        self.limit_for = limit_for
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] in {"GET", "HEAD", "OPTIONS", "DELETE"}:
+            await self.app(scope, receive, send)
+            return
+        limit = self.limit_for(scope["path"])
+        if limit is None:
+            await self.app(scope, receive, send)
+            return
+        declared = _content_length(scope)
+        if declared is not None and declared > limit:
+            await _send_json(send, 413, BodyTooLarge(limit).detail)
+            return
+        received = 0
+        response_started = False
+
+        async def limited_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise BodyTooLarge(limit)
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal response_started
+            if message["type"] == "http.response.start":
+                response_started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except BodyTooLarge as exc:  # raised outside FastAPI's handlers (e.g. by a raw stream read)
+            if response_started:
+                raise
+            await _send_json(send, 413, exc.detail)
+
+
+def _content_length(scope: Scope) -> int | None:
+    for name, value in scope.get("headers", []):
+        if name == b"content-length":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
+
+
+async def _send_json(send: Send, status: int, message: str) -> None:
+    import json
+
+    body = json.dumps(error_body(status, message)).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                (b"connection", b"close"),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+async def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
+    """The bytes of one uploaded photo; 413 when over `max_bytes`, 400 when empty.
+
+    Decodability and the pixel cap are checked by `indexer.imageio.decode_image`.
+    """
+    name = upload.filename or "photo"
+    if upload.size is not None and upload.size > max_bytes:
+        raise HTTPException(413, f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo")
+    data = await upload.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise HTTPException(413, f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo")
+    if not data:
+        raise HTTPException(400, f"{name}: file is empty")
+    return data
+
+
+def safe_file_name(name: str) -> str:
+    """A file name that cannot leave its folder: the last path part, odd characters replaced."""
+    base = PurePosixPath(name.replace("\\", "/")).name
+    cleaned = _SAFE_NAME.sub("_", base).lstrip(".")
+    return cleaned or "photo"
+
+
+@dataclass(frozen=True)
+class ZipMember:
+    """One photo inside a Bark-Id-layout zip: `<surface_id>/<file>` (surface_id = `<tree>_<frame>`)."""
+
+    name: str  # path inside the zip
+    surface_label: str  # the folder, e.g. EL-tree-3_frame-1
+    file_name: str
+
+
+def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, max_total_bytes: int) -> list[ZipMember]:
+    """The photos of a Bark-Id-layout zip, after checking it is safe to extract; ValueError otherwise.
+
+    Refused: not a zip, encrypted members, links, absolute paths or `..`, photos not exactly one
+    folder deep, more than `max_members` photos, a member over `max_member_bytes` or all members over
+    `max_total_bytes` uncompressed (zip bombs), a compression ratio over 200. Non-photo files and
+    `__MACOSX/` are skipped.
+    """
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"not a readable zip file ({exc})") from None
+    members: list[ZipMember] = []
+    total = 0
+    with archive:
+        for info in archive.infolist():
+            name = info.filename
+            if info.is_dir():
+                continue
+            parts = PurePosixPath(name.replace("\\", "/")).parts
+            if name.startswith(("/", "\\")) or ".." in parts or (parts and ":" in parts[0]):
+                raise ValueError(f"zip member {name!r} has an unsafe path")
+            mode = info.external_attr >> 16
+            if stat.S_ISLNK(mode):
+                raise ValueError(f"zip member {name!r} is a link")
+            if info.flag_bits & 0x1:
+                raise ValueError(f"zip member {name!r} is encrypted")
+            if parts and parts[0] == "__MACOSX" or PurePosixPath(name).name.startswith("."):
+                continue
+            if PurePosixPath(name).suffix.lower() not in PHOTO_SUFFIXES:
+                continue
+            if len(parts) != 2:
+                raise ValueError(
+                    f"zip member {name!r} is not in the Bark-Id layout <tree>_<frame>/<photo> (one folder deep)"
+                )
+            if info.file_size > max_member_bytes:
+                raise ValueError(f"zip member {name!r} is larger than {human_bytes(max_member_bytes)}")
+            if info.compress_size and info.file_size / info.compress_size > 200:
+                raise ValueError(f"zip member {name!r} has a suspicious compression ratio")
+            total += info.file_size
+            if total > max_total_bytes:
+                raise ValueError(f"zip content is larger than {human_bytes(max_total_bytes)} uncompressed")
+            members.append(ZipMember(name=name, surface_label=parts[0], file_name=parts[1]))
+            if len(members) > max_members:
+                raise ValueError(f"zip holds more than {max_members} photos")
+    if not members:
+        raise ValueError("zip holds no photos in the Bark-Id layout <tree>_<frame>/<photo>")
+    return members
+
+
+def extract_member(path: Path, member: ZipMember, target: Path, max_bytes: int) -> None:
+    """Copy one checked member out of the zip to `target`, never writing more than `max_bytes`."""
+    with zipfile.ZipFile(path) as archive, archive.open(member.name) as source, open(target, "wb") as sink:
+        written = 0
+        while chunk := source.read(1024 * 1024):
+            written += len(chunk)
+            if written > max_bytes:
+                raise ValueError(f"zip member {member.name!r} is larger than its header says")
+            sink.write(chunk)
