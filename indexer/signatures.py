@@ -1,0 +1,502 @@
+"""Bark visual signatures s = (K, V, b) (thesis §2.8) — the one implementation used by the service,
+the indexer and the evaluation.
+
+Pipeline of `compute_signature` (thesis §3.2):
+1. grey, then downsize by φ (``conf.phi``) with area interpolation;
+2. Gaussian blur σ (``conf.sigma``) before keypoint detection;
+3. SIFT DoG keypoints on the blurred image, kept only on bark: the bark mask is downsized too and a
+   keypoint survives when its distance to the nearest non-bark pixel (or image edge) is at least
+   ``conf.border + conf.size_margin * size`` pixels, so that its patch / SIFT support lies on bark
+   and not on the painted surround of a crop, whose outline is the same in every crop;
+4. the γ strongest responses are kept (``conf.max_keypoints`` = 500);
+5. descriptors: SIFT / RootSIFT read the *blurred* image (their keypoints were found there), the
+   learned descriptors (DeepBark, SqueezeBark) the *unblurred* downsized image, through 64×64
+   patches from `indexer.patches.extract_patches`;
+6. keypoints are returned in the INPUT image's pixel frame (scaled back by φ), so that the service
+   can draw matches on the photo the user sent;
+7. the TF-IDF BoW b, when a vocabulary is given.
+
+Everything here is deterministic: the detector's output is put in a canonical order before the cap.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from indexer.patches import PATCH_MODES, PatchConf, extract_patches
+
+if TYPE_CHECKING:  # pragma: no cover
+    from indexer.vocabulary import Vocabulary
+
+DESCRIPTORS = ("sift", "rootsift", "deepbark", "squeezebark")
+LEARNED_DESCRIPTORS = ("deepbark", "squeezebark")
+PRECISIONS = ("int8", "fp32")
+DESCRIPTOR_DIM = 128
+SIGNATURE_CACHE_FORMAT = "barkid-signature/1"
+
+
+class BackendUnavailable(RuntimeError):
+    """A descriptor backend cannot run here (its ONNX weights or runtime are missing)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Signature and configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Signature:
+    """s = (K, V, b).
+
+    keypoints (N, 4) float32 (x, y, size, angle) in the input image's pixel frame;
+    descriptors (N, D) float32; bow (k,) float32 TF-IDF l2-normalised, or None without vocabulary;
+    descriptor_model: the backend's model id (a vocabulary only accepts its own model's descriptors).
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    bow: np.ndarray | None
+    descriptor_model: str
+
+    def __len__(self) -> int:
+        return int(len(self.keypoints))
+
+
+@dataclass(frozen=True)
+class SignatureConf:
+    """Settings of the signature pipeline.
+
+    phi: downsize factor φ of the input image (≥ 1); sigma: Gaussian σ (downsized pixels) before
+    detection, 0 = none; max_keypoints: γ; patch_mode: patch cutting for learned descriptors
+    ("oriented" | "thesis", see `indexer.patches`); border: margin in downsized pixels from the
+    image edge and from non-bark pixels; size_margin: extra margin in multiples of the keypoint's
+    size (diameter).
+    """
+
+    descriptor: str = "sift"
+    phi: float = 1.5
+    sigma: float = 3.0
+    max_keypoints: int = 500
+    patch_mode: str = "oriented"
+    border: float = 16.0
+    size_margin: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.descriptor not in DESCRIPTORS:
+            raise ValueError(f"unknown descriptor {self.descriptor!r}; expected one of {DESCRIPTORS}")
+        if not (np.isfinite(self.phi) and self.phi >= 1.0):
+            raise ValueError(f"phi (downsize factor) must be a number >= 1, got {self.phi!r}")
+        if not (np.isfinite(self.sigma) and self.sigma >= 0.0):
+            raise ValueError(f"sigma (blur) must be a number >= 0, got {self.sigma!r}")
+        if int(self.max_keypoints) != self.max_keypoints or self.max_keypoints < 1:
+            raise ValueError(f"max_keypoints must be a positive integer, got {self.max_keypoints!r}")
+        if self.patch_mode not in PATCH_MODES:
+            raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
+        if self.border < 0 or self.size_margin < 0:
+            raise ValueError("border and size_margin must be >= 0")
+
+    def key(self) -> str:
+        """Short stable hash of every setting (part of the signature cache key)."""
+        text = json.dumps(asdict(self), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A descriptor's default SignatureConf and where its values come from."""
+
+    conf: SignatureConf
+    source: str
+
+
+# Defaults per descriptor. Update a value here (with its source) when our own grid search
+# (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) says otherwise. The thesis's photos
+# were 4160 px wide; ours are 1600 px, so the same φ means a much coarser image here.
+_PRESETS: dict[str, Preset] = {
+    "deepbark": Preset(SignatureConf("deepbark", phi=2.0, sigma=0.0),
+                       "thesis Table 3.2 (φ=2, σ=0), on 4160-px photos; not yet re-tuned here"),
+    "squeezebark": Preset(SignatureConf("squeezebark", phi=2.0, sigma=0.0),
+                          "thesis Table 3.2 (φ=2, σ=0), on 4160-px photos; not yet re-tuned here"),
+    "sift": Preset(SignatureConf("sift", phi=1.5, sigma=3.0),
+                   "thesis Table 3.2 (φ=1.5, σ=3), on 4160-px photos; not yet re-tuned here"),
+    "rootsift": Preset(SignatureConf("rootsift", phi=1.5, sigma=3.0),
+                       "SIFT's values (thesis Table 3.2); RootSIFT is not in the thesis"),
+}
+PRESET_SOURCES: dict[str, str] = {name: p.source for name, p in _PRESETS.items()}
+SIGNATURE_PRESETS: dict[str, SignatureConf] = {name: p.conf for name, p in _PRESETS.items()}
+
+
+def preset(descriptor: str, **overrides) -> SignatureConf:
+    """The preset SignatureConf of a descriptor, with some fields replaced (None = keep)."""
+    if descriptor not in SIGNATURE_PRESETS:
+        raise ValueError(f"unknown descriptor {descriptor!r}; expected one of {DESCRIPTORS}")
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    return replace(SIGNATURE_PRESETS[descriptor], **changes)
+
+
+# --------------------------------------------------------------------------------------------
+# Descriptor backends
+# --------------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class DescriptorBackend(Protocol):
+    """Turns keypoints of a grey image into descriptors.
+
+    `describe(grey (H, W) u8, keypoints (N, 4) f32, patch_mode=None) -> (N, 128) f32`, keypoints in
+    grey's frame. `reads_blurred`: whether it wants the blurred image (SIFT) or the unblurred one.
+    """
+
+    name: str
+    model_id: str
+    reads_blurred: bool
+
+    def describe(self, grey: np.ndarray, keypoints: np.ndarray,
+                 patch_mode: str | None = None) -> np.ndarray: ...
+
+
+def _sift(**kwargs) -> cv2.SIFT:
+    return cv2.SIFT_create(**kwargs)
+
+
+def sift_octave_codes(sizes: np.ndarray, n_octave_layers: int = 3, sigma: float = 1.6) -> np.ndarray:
+    """OpenCV's packed `KeyPoint.octave` (octave | layer << 8 | xi << 16) recovered from keypoint
+    sizes (N,) -> (N,) int32, so that SIFT describes an (x, y, size, angle) row on the same pyramid
+    level its detector found it on (size = 2σ·2^(o + (layer + xi)/L), o ≥ -1 with the upsampled base).
+    """
+    sizes = np.maximum(np.asarray(sizes, np.float64), 1e-3)
+    t = n_octave_layers * np.log2(sizes / (2.0 * sigma))
+    octave = np.floor((t - 0.5) / n_octave_layers).astype(np.int64)
+    octave = np.maximum(octave, -1)
+    rest = t - n_octave_layers * octave
+    layer = np.clip(np.round(rest), 1, n_octave_layers).astype(np.int64)
+    xi = np.clip(rest - layer, -0.5, 0.5)
+    code = (octave & 255) | (layer << 8) | (np.round((xi + 0.5) * 255).astype(np.int64) << 16)
+    return code.astype(np.int32)
+
+
+class SiftBackend:
+    """OpenCV SIFT descriptors (raw, as OpenCV returns them: float32, l2 ≈ 512)."""
+
+    name = "sift"
+    reads_blurred = True
+
+    def __init__(self) -> None:
+        self.model_id = f"sift:opencv-{cv2.__version__}"
+        self._sift = _sift()
+
+    def _raw(self, grey: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        if grey.ndim != 2 or grey.dtype != np.uint8:
+            raise ValueError(f"describe wants a grey uint8 image (H, W), got {grey.dtype} {grey.shape}")
+        kp = np.asarray(keypoints, np.float32).reshape(-1, 4)
+        if len(kp) == 0:
+            return np.zeros((0, DESCRIPTOR_DIM), np.float32)
+        codes = sift_octave_codes(kp[:, 2])
+        cv_kps = [cv2.KeyPoint(float(x), float(y), float(s), float(a), 0.0, int(c))
+                  for (x, y, s, a), c in zip(kp, codes)]
+        out_kps, desc = self._sift.compute(grey, cv_kps)
+        if desc is None or len(out_kps) != len(kp):
+            raise RuntimeError(f"SIFT described {0 if desc is None else len(out_kps)} of {len(kp)} keypoints")
+        return np.ascontiguousarray(desc, np.float32)
+
+    def describe(self, grey: np.ndarray, keypoints: np.ndarray, patch_mode: str | None = None) -> np.ndarray:
+        """grey (H, W) u8, keypoints (N, 4) -> (N, 128) f32. patch_mode is ignored (SIFT's own
+        support region follows the keypoint's scale and orientation)."""
+        return self._raw(grey, keypoints)
+
+
+def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """RootSIFT (Arandjelović & Zisserman 2012): l1-normalise, square root, l2-normalise.
+    (N, D) -> (N, D) float32 with unit l2 norm (zero rows stay zero)."""
+    d = np.maximum(np.asarray(descriptors, np.float32), 0.0)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), eps)
+    d = np.sqrt(d)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), eps)
+    return d.astype(np.float32)
+
+
+class RootSiftBackend(SiftBackend):
+    name = "rootsift"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.model_id = f"rootsift:opencv-{cv2.__version__}"
+
+    def describe(self, grey: np.ndarray, keypoints: np.ndarray, patch_mode: str | None = None) -> np.ndarray:
+        """grey (H, W) u8, keypoints (N, 4) -> (N, 128) f32, unit l2 rows."""
+        return root_sift(self._raw(grey, keypoints))
+
+
+class OnnxBackend:
+    """DeepBark / SqueezeBark: 64×64 patches around the keypoints, described by the ONNX model."""
+
+    reads_blurred = False
+
+    def __init__(self, name: str, descriptor, patch_mode: str = "oriented") -> None:
+        self.name = name
+        self._descriptor = descriptor
+        self.model_id = str(descriptor.model_id)
+        self.patch_mode = patch_mode
+
+    def describe(self, grey: np.ndarray, keypoints: np.ndarray, patch_mode: str | None = None) -> np.ndarray:
+        """grey (H, W) u8, keypoints (N, 4) -> (N, 128) f32 (l2-normalised by the graph)."""
+        if grey.ndim != 2 or grey.dtype != np.uint8:
+            raise ValueError(f"describe wants a grey uint8 image (H, W), got {grey.dtype} {grey.shape}")
+        kp = np.asarray(keypoints, np.float32).reshape(-1, 4)
+        if len(kp) == 0:
+            return np.zeros((0, DESCRIPTOR_DIM), np.float32)
+        patches = extract_patches(grey, kp, PatchConf(mode=patch_mode or self.patch_mode))
+        return np.ascontiguousarray(self._descriptor.describe(patches), np.float32)
+
+
+def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | None = None,
+                 patch_mode: str = "oriented") -> DescriptorBackend:
+    """A descriptor backend by name ("sift" | "rootsift" | "deepbark" | "squeezebark").
+
+    The learned ones load `<name>` at `precision` ("int8" | "fp32") from `weights_dir`
+    (default: the shipped `models/weights/`) through `models.runtime.OnnxDescriptor`, and raise
+    `BackendUnavailable` with what to do when the weights or the runtime are missing.
+    """
+    if name not in DESCRIPTORS:
+        raise ValueError(f"unknown descriptor {name!r}; expected one of {DESCRIPTORS}")
+    if name == "sift":
+        return SiftBackend()
+    if name == "rootsift":
+        return RootSiftBackend()
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
+    try:
+        from models import runtime
+    except ImportError as error:
+        raise BackendUnavailable(
+            f"the {name} descriptor needs models.runtime (ONNX runtime), which is not available: {error}"
+        ) from error
+    shipped = runtime.shipped_model_path(name, precision)
+    path = Path(weights_dir) / Path(shipped).name if weights_dir is not None else Path(shipped)
+    if not path.is_file():
+        raise BackendUnavailable(
+            f"the {name} {precision} weights are missing: no file {path}. Train and export them "
+            f"(`barkid train`, `barkid export`) or pass a folder holding {Path(shipped).name}."
+        )
+    return OnnxBackend(name, runtime.OnnxDescriptor(path), patch_mode=patch_mode)
+
+
+# --------------------------------------------------------------------------------------------
+# The pipeline
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Prepared:
+    """The preprocessed images of one photo (downsized frame). small, blurred (h, w) u8;
+    allowed (h, w) f32: distance in pixels to the nearest non-bark pixel or image edge;
+    scale (sx, sy): input pixels per downsized pixel."""
+
+    small: np.ndarray
+    blurred: np.ndarray
+    allowed: np.ndarray
+    scale: tuple[float, float]
+    extra: dict = field(default_factory=dict)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return image[:, :, 0]
+    raise ValueError(f"image must be (H, W) grey or (H, W, 3) BGR, got shape {image.shape}")
+
+
+def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> Prepared:
+    """Grey, downsize by φ, blur by σ, and the bark-distance map of the downsized frame.
+
+    image (H, W) or (H, W, 3) u8; mask (H, W) u8 (non-zero = bark) or None = all bark.
+    """
+    grey = _grey(image)
+    h, w = grey.shape
+    if min(h, w) < 16:
+        raise ValueError(f"image too small for a signature: {w}×{h} px")
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.ndim == 3:
+            mask = mask[:, :, 0]
+        if mask.shape != grey.shape:
+            raise ValueError(f"mask shape {mask.shape} differs from the image's {grey.shape}")
+    size = (max(1, int(round(w / conf.phi))), max(1, int(round(h / conf.phi))))
+    small = grey if size == (w, h) else cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    blurred = cv2.GaussianBlur(small, (0, 0), sigmaX=conf.sigma) if conf.sigma > 0 else small
+    if mask is None:
+        bark = np.full(small.shape, 255, np.uint8)
+    else:
+        bark = (mask > 0).astype(np.uint8) * 255
+        if size != (w, h):
+            bark = cv2.resize(bark, size, interpolation=cv2.INTER_AREA)
+        bark = np.where(bark >= 128, 255, 0).astype(np.uint8)
+    bark[0, :] = bark[-1, :] = 0
+    bark[:, 0] = bark[:, -1] = 0
+    allowed = cv2.distanceTransform(bark, cv2.DIST_L2, 5)
+    return Prepared(small, blurred, allowed, (w / size[0], h / size[1]))
+
+
+_DETECTOR = None
+
+
+def _detector() -> cv2.SIFT:
+    global _DETECTOR
+    if _DETECTOR is None:
+        _DETECTOR = _sift()
+    return _DETECTOR
+
+
+def detect_keypoints(prepared: Prepared, conf: SignatureConf) -> np.ndarray:
+    """SIFT DoG keypoints of the blurred downsized image, on bark, the γ strongest.
+
+    Returns (N, 4) float32 (x, y, size, angle) in the downsized frame, N ≤ conf.max_keypoints, in
+    order of decreasing response (ties broken by position, size, angle: deterministic).
+    """
+    cv_kps = _detector().detect(prepared.blurred, None)
+    if not cv_kps:
+        return np.zeros((0, 4), np.float32)
+    rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in cv_kps], np.float64)
+    h, w = prepared.allowed.shape
+    col = np.clip(np.round(rows[:, 0]).astype(int), 0, w - 1)
+    row = np.clip(np.round(rows[:, 1]).astype(int), 0, h - 1)
+    needed = conf.border + conf.size_margin * rows[:, 2]
+    rows = rows[prepared.allowed[row, col] >= needed]
+    if len(rows) == 0:
+        return np.zeros((0, 4), np.float32)
+    rounded = np.round(rows[:, :4], 3)
+    order = np.lexsort((rounded[:, 3], rounded[:, 2], rounded[:, 1], rounded[:, 0], -rows[:, 4]))
+    return rows[order[: conf.max_keypoints], :4].astype(np.float32)
+
+
+def to_input_frame(keypoints: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """Keypoints (N, 4) of the downsized frame -> the input image's frame (pixel centres kept)."""
+    kp = np.array(keypoints, np.float32).reshape(-1, 4)
+    sx, sy = scale
+    kp[:, 0] = (kp[:, 0] + 0.5) * sx - 0.5
+    kp[:, 1] = (kp[:, 1] + 0.5) * sy - 0.5
+    kp[:, 2] = kp[:, 2] * float(np.sqrt(sx * sy))
+    return kp
+
+
+def compute_signature(image: np.ndarray, mask: np.ndarray | None, backend: DescriptorBackend,
+                      conf: SignatureConf, vocabulary: Vocabulary | None = None) -> Signature:
+    """The signature of one photo. image (H, W) or (H, W, 3) u8 BGR; mask (H, W) u8 or None.
+
+    Returns keypoints (N, 4) f32 in the input frame, descriptors (N, 128) f32, N ≤ γ, and the
+    TF-IDF BoW (k,) when `vocabulary` is given (its descriptor model must be the backend's).
+    """
+    if conf.descriptor != backend.name:
+        raise ValueError(f"conf is for {conf.descriptor!r} but the backend is {backend.name!r}")
+    if vocabulary is not None and vocabulary.descriptor_model != backend.model_id:
+        raise ValueError(
+            f"vocabulary {vocabulary.version} was built for {vocabulary.descriptor_model!r}, "
+            f"not for {backend.model_id!r}"
+        )
+    prepared = prepare(image, mask, conf)
+    keypoints = detect_keypoints(prepared, conf)
+    source = prepared.blurred if backend.reads_blurred else prepared.small
+    descriptors = backend.describe(source, keypoints, patch_mode=conf.patch_mode)
+    if descriptors.shape[0] != len(keypoints):
+        raise RuntimeError(f"{backend.name} returned {descriptors.shape[0]} descriptors for "
+                           f"{len(keypoints)} keypoints")
+    signature = Signature(to_input_frame(keypoints, prepared.scale),
+                          np.ascontiguousarray(descriptors, np.float32), None, backend.model_id)
+    if vocabulary is not None:
+        signature.bow = vocabulary.bow(signature.descriptors, descriptor_model=backend.model_id)
+    return signature
+
+
+# --------------------------------------------------------------------------------------------
+# Many photos, with an on-disk cache
+# --------------------------------------------------------------------------------------------
+
+
+def _file_digest(path: Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def signature_cache_path(cache_dir: Path, image_path: Path, mask_path: Path | None,
+                         backend: DescriptorBackend, conf: SignatureConf) -> Path:
+    """Where the signature of (image content, mask content, descriptor model, conf) is cached."""
+    content = _file_digest(image_path) + ":" + (_file_digest(mask_path) if mask_path else "-")
+    key = hashlib.sha256(content.encode()).hexdigest()[:24]
+    model = "".join(c if c.isalnum() or c in "-_." else "_" for c in backend.model_id)
+    return Path(cache_dir) / model / conf.key() / key[:2] / f"{key}.npz"
+
+
+def save_signature(path: Path, signature: Signature) -> None:
+    """Write keypoints, descriptors and the model id (not the BoW, which depends on a vocabulary),
+    atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as handle:
+        np.savez(handle, format=SIGNATURE_CACHE_FORMAT, keypoints=signature.keypoints,
+                 descriptors=signature.descriptors, descriptor_model=signature.descriptor_model)
+    os.replace(tmp, path)
+
+
+def load_signature(path: Path) -> Signature:
+    with np.load(path, allow_pickle=False) as data:
+        if str(data["format"]) != SIGNATURE_CACHE_FORMAT:
+            raise ValueError(f"{path} is not a {SIGNATURE_CACHE_FORMAT} file")
+        return Signature(data["keypoints"].astype(np.float32), data["descriptors"].astype(np.float32),
+                         None, str(data["descriptor_model"]))
+
+
+def compute_signatures(items: Sequence[tuple[str | Path, str | Path | None]], backend: DescriptorBackend,
+                       conf: SignatureConf, vocabulary: Vocabulary | None = None,
+                       cache_dir: str | Path | None = None, progress: bool = True,
+                       desc: str | None = None) -> list[Signature]:
+    """Signatures of many photos given as (image path, mask path or None), with a tqdm bar.
+
+    With `cache_dir`, each signature is stored per (image, mask, descriptor model, conf) and reused
+    on the next run; the BoW is recomputed from the cached descriptors (it is cheap).
+    """
+    from tqdm import tqdm
+
+    from indexer.imageio import read_image, read_mask
+
+    signatures: list[Signature] = []
+    bar = tqdm(items, desc=desc or f"signatures {backend.name}", unit="photo", disable=not progress)
+    for image_path, mask_path in bar:
+        image_path = Path(image_path)
+        mask_path = Path(mask_path) if mask_path else None
+        cached = (signature_cache_path(Path(cache_dir), image_path, mask_path, backend, conf)
+                  if cache_dir is not None else None)
+        signature = None
+        if cached is not None and cached.is_file():
+            try:
+                signature = load_signature(cached)
+            except (OSError, ValueError, KeyError):
+                signature = None  # a damaged cache entry is recomputed
+            if signature is not None and signature.descriptor_model != backend.model_id:
+                signature = None
+        if signature is None:
+            mask = read_mask(mask_path) if mask_path else None
+            signature = compute_signature(read_image(image_path), mask, backend, conf)
+            if cached is not None:
+                save_signature(cached, signature)
+        if vocabulary is not None:
+            signature.bow = vocabulary.bow(signature.descriptors, descriptor_model=backend.model_id)
+        signatures.append(signature)
+    return signatures
