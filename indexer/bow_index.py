@@ -1,0 +1,357 @@
+"""The FAISS index of enrolled images' BoW vectors: the first, cheap stage of identification.
+
+BoW vectors are l2-normalised, so inner product = cosine similarity and ranking by it equals
+the thesis's ranking by l2² distance (l2² = 2 − 2·ip). FAISS ids are image ids.
+
+- Small collections (n < ``ivf_threshold``): exact search, ``IndexIDMap2(IndexFlatIP)``.
+- Large ones: ``IndexIVFFlat`` (inner product, nlist ≈ √n, trained on the enrolled vectors),
+  searched with ``nprobe`` lists. The kind is chosen automatically at each (re)build.
+
+Admissible ids (e.g. trees within a radius) are applied *inside* the search through a faiss
+``IDSelectorBatch`` passed in ``SearchParameters``, so the k results are the k best admissible ones.
+
+The index is derived data: the database holds every BoW vector. The file ``<name>.faiss`` is
+written atomically (temp file, fsync, os.replace, fsync of the folder) with a JSON sidecar
+``<name>.faiss.json`` holding its generation and kind. The database's settings table holds the
+authoritative generation (``index_generation``), bumped in the same transaction as every change
+of the enrolled set; `ensure_consistent` rebuilds the index from the database when the file is
+missing or unreadable, or its generation or id set differs from the database's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import faiss
+import numpy as np
+from sqlalchemy import select
+
+from indexer.store import SignatureRecord, Store, decode_bow, fsync_dir
+
+DEFAULT_IVF_THRESHOLD = 50_000
+DEFAULT_NPROBE = 16
+INDEX_FORMAT = "barkid-bow-index/1"
+
+
+class IndexCorrupt(RuntimeError):
+    """The index file or its sidecar cannot be read or does not fit together."""
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Best-first BoW candidates: ids (m,) int64 image ids, similarities (m,) float32 cosine."""
+
+    ids: np.ndarray
+    similarities: np.ndarray
+
+
+def l2_normalise(vectors: np.ndarray) -> np.ndarray:
+    """(n, k) or (k,) -> float32 rows of unit l2 norm (zero rows stay zero)."""
+    v = np.array(vectors, dtype=np.float32, copy=True)
+    flat = v.reshape(-1, v.shape[-1])
+    norms = np.linalg.norm(flat, axis=1, keepdims=True)
+    np.divide(flat, norms, out=flat, where=norms > 0)
+    return flat.reshape(v.shape)
+
+
+class BowIndex:
+    """A FAISS inner-product index of BoW vectors keyed by image id, with its generation.
+
+    Thread-safe: every call holds one lock (searches are milliseconds; adds are rare).
+    """
+
+    def __init__(self, dim: int, path: Path | str | None = None, *,
+                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE) -> None:
+        if dim <= 0:
+            raise ValueError(f"index dimension must be positive, got {dim}")
+        self.dim = int(dim)
+        self.path = Path(path) if path is not None else None
+        self.ivf_threshold = int(ivf_threshold)
+        self.nprobe = int(nprobe)
+        self.generation = 0
+        self._lock = threading.RLock()
+        self._index: faiss.Index = self._flat()
+        self._ids: set[int] = set()
+
+    # ------------------------------------------------------------------ construction
+    def _flat(self) -> faiss.Index:
+        return faiss.IndexIDMap2(faiss.IndexFlatIP(self.dim))
+
+    @property
+    def kind(self) -> str:
+        """``flat`` (exact) or ``ivf``."""
+        return "ivf" if isinstance(self._index, faiss.IndexIVF) else "flat"
+
+    @property
+    def ntotal(self) -> int:
+        return int(self._index.ntotal)
+
+    def __len__(self) -> int:
+        return self.ntotal
+
+    def ids(self) -> set[int]:
+        """The image ids in the index."""
+        with self._lock:
+            return set(self._ids)
+
+    def rebuild(self, ids: np.ndarray, vectors: np.ndarray, generation: int | None = None) -> None:
+        """Replace the content by `vectors` (n, dim) with `ids` (n,); the kind follows n.
+
+        IVF when n ≥ ivf_threshold: nlist = round(√n), trained on the vectors themselves.
+        """
+        ids = np.asarray(ids, dtype=np.int64).ravel()
+        vectors = l2_normalise(np.asarray(vectors, dtype=np.float32).reshape(len(ids), -1)) if len(ids) else \
+            np.zeros((0, self.dim), np.float32)
+        if vectors.shape[1] != self.dim:
+            raise ValueError(f"vectors have dimension {vectors.shape[1]}, index has {self.dim}")
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError("duplicate ids in rebuild")
+        n = len(ids)
+        if n >= max(self.ivf_threshold, 1):
+            nlist = max(1, int(round(math.sqrt(n))))
+            quantizer = faiss.IndexFlatIP(self.dim)
+            index: faiss.Index = faiss.IndexIVFFlat(quantizer, self.dim, nlist, faiss.METRIC_INNER_PRODUCT)
+            index.train(vectors)
+            index.nprobe = min(self.nprobe, nlist)
+            index.own_fields = True
+            # keep the quantizer alive with the index
+            index._barkid_quantizer = quantizer  # type: ignore[attr-defined]
+        else:
+            index = self._flat()
+        if n:
+            index.add_with_ids(vectors, ids)
+        with self._lock:
+            self._index = index
+            self._ids = set(int(i) for i in ids)
+            if generation is not None:
+                self.generation = int(generation)
+
+    # ------------------------------------------------------------------ changes
+    def add(self, ids: np.ndarray | list[int], vectors: np.ndarray) -> None:
+        """Add `vectors` (n, dim) under `ids` (n,); an id already present is replaced."""
+        ids = np.asarray(ids, dtype=np.int64).ravel()
+        vectors = l2_normalise(np.asarray(vectors, dtype=np.float32).reshape(len(ids), -1))
+        if vectors.shape[1] != self.dim:
+            raise ValueError(f"vectors have dimension {vectors.shape[1]}, index has {self.dim}")
+        with self._lock:
+            present = [int(i) for i in ids if int(i) in self._ids]
+            if present:
+                self._index.remove_ids(faiss.IDSelectorBatch(np.asarray(present, np.int64)))
+            self._index.add_with_ids(vectors, ids)
+            self._ids.update(int(i) for i in ids)
+
+    def remove(self, ids: np.ndarray | list[int]) -> int:
+        """Remove `ids`; returns how many were present."""
+        ids = np.asarray(list(ids), dtype=np.int64).ravel()
+        if not len(ids):
+            return 0
+        with self._lock:
+            removed = int(self._index.remove_ids(faiss.IDSelectorBatch(ids)))
+            self._ids.difference_update(int(i) for i in ids)
+            return removed
+
+    # ------------------------------------------------------------------ search
+    def search(self, bow: np.ndarray, k: int = 200, allowed_ids: np.ndarray | list[int] | None = None
+               ) -> SearchResult:
+        """The k enrolled images most similar to `bow` (dim,), best first.
+
+        With `allowed_ids`, only those ids are considered, inside the FAISS search (ID selector),
+        so the result has min(k, |allowed ∩ index|) entries (fewer only for IVF lists not probed).
+        """
+        query = l2_normalise(np.asarray(bow, dtype=np.float32).reshape(1, -1))
+        if query.shape[1] != self.dim:
+            raise ValueError(f"query has dimension {query.shape[1]}, index has {self.dim}")
+        with self._lock:
+            n = self.ntotal
+            if n == 0 or k <= 0:
+                return SearchResult(np.zeros(0, np.int64), np.zeros(0, np.float32))
+            params = None
+            selector = None
+            if allowed_ids is not None:
+                allowed = np.unique(np.asarray(list(allowed_ids) if not isinstance(allowed_ids, np.ndarray)
+                                               else allowed_ids, dtype=np.int64))
+                if not len(allowed):
+                    return SearchResult(np.zeros(0, np.int64), np.zeros(0, np.float32))
+                selector = faiss.IDSelectorBatch(allowed)
+                n = min(n, len(allowed))
+            kk = int(min(k, n))
+            if self.kind == "ivf":
+                params = faiss.SearchParametersIVF(nprobe=self._index.nprobe)
+                if selector is not None:
+                    params.sel = selector
+            elif selector is not None:
+                params = faiss.SearchParameters(sel=selector)
+            sims, ids = self._index.search(query, kk, params=params)
+        keep = ids[0] >= 0
+        return SearchResult(ids[0][keep].astype(np.int64), sims[0][keep].astype(np.float32))
+
+    # ------------------------------------------------------------------ disk
+    def sidecar_path(self, path: Path | None = None) -> Path:
+        path = Path(path or self.path or "")
+        return path.with_name(path.name + ".json")
+
+    def save(self, path: Path | str | None = None) -> Path:
+        """Write the index and its sidecar atomically (temp file, fsync, os.replace, fsync dir)."""
+        target = Path(path) if path is not None else self.path
+        if target is None:
+            raise ValueError("no path to save the index to")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with self._lock:
+            data = faiss.serialize_index(self._index)
+            meta = {"format": INDEX_FORMAT, "generation": self.generation, "kind": self.kind,
+                    "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold}
+        # The sidecar is written last: a crash in between leaves a sidecar whose generation no
+        # longer matches, and ensure_consistent then rebuilds.
+        _atomic_write(target, np.asarray(data).tobytes())
+        _atomic_write(self.sidecar_path(target), json.dumps(meta).encode())
+        self.path = target
+        return target
+
+    @classmethod
+    def load(cls, path: Path | str, *, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
+             nprobe: int = DEFAULT_NPROBE) -> BowIndex:
+        """Read an index saved by `save`; raises FileNotFoundError or IndexCorrupt."""
+        path = Path(path)
+        sidecar = path.with_name(path.name + ".json")
+        if not path.exists() or not sidecar.exists():
+            raise FileNotFoundError(f"no BoW index at {path}")
+        try:
+            meta = json.loads(sidecar.read_text())
+            if meta.get("format") != INDEX_FORMAT:
+                raise IndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
+            raw = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+            index = faiss.deserialize_index(raw)
+        except IndexCorrupt:
+            raise
+        except Exception as exc:  # faiss raises RuntimeError, json ValueError
+            raise IndexCorrupt(f"cannot read BoW index {path}: {exc}") from exc
+        if index.d != int(meta["dim"]) or index.ntotal != int(meta["ntotal"]):
+            raise IndexCorrupt(f"{path}: content does not match its sidecar")
+        self = cls(int(meta["dim"]), path, ivf_threshold=ivf_threshold, nprobe=nprobe)
+        if isinstance(index, faiss.IndexIVF):
+            index.nprobe = min(nprobe, index.nlist)
+            self._ids = set(int(i) for i in _ivf_ids(index))
+        elif isinstance(index, faiss.IndexIDMap2):
+            self._ids = set(int(i) for i in faiss.vector_to_array(index.id_map))
+        else:
+            raise IndexCorrupt(f"{path}: unexpected index type {type(index).__name__}")
+        self._index = index
+        self.generation = int(meta["generation"])
+        return self
+
+
+def _ivf_ids(index: faiss.IndexIVF) -> np.ndarray:
+    invlists = index.invlists
+    out = []
+    for list_no in range(index.nlist):
+        size = invlists.list_size(list_no)
+        if size:
+            out.append(faiss.rev_swig_ptr(invlists.get_ids(list_no), size).copy())
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+# ---------------------------------------------------------------------------------- database
+
+
+def database_bows(store: Store, descriptor_model: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """All BoW vectors in the database: ids (n,) int64 image ids, vectors (n, k) float32.
+
+    Only signatures of `descriptor_model` (all when None) that have a BoW.
+    """
+    query = select(SignatureRecord.image_id, SignatureRecord.bow).where(SignatureRecord.bow.is_not(None))
+    if descriptor_model is not None:
+        query = query.where(SignatureRecord.descriptor_model == descriptor_model)
+    with store.sessionmaker() as session:
+        rows = session.execute(query.order_by(SignatureRecord.image_id)).all()
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
+    ids = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
+    vectors = np.stack([decode_bow(r[1]) for r in rows])
+    return ids, vectors
+
+
+def database_ids(store: Store, descriptor_model: str | None = None) -> set[int]:
+    query = select(SignatureRecord.image_id).where(SignatureRecord.bow.is_not(None))
+    if descriptor_model is not None:
+        query = query.where(SignatureRecord.descriptor_model == descriptor_model)
+    with store.sessionmaker() as session:
+        return set(session.scalars(query).all())
+
+
+def rebuild_from_database(store: Store, dim: int, path: Path | str | None = None, *,
+                          descriptor_model: str | None = None,
+                          ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
+                          nprobe: int = DEFAULT_NPROBE, save: bool = True) -> BowIndex:
+    """A fresh index of every BoW in the database, at the database's generation; saved to `path`."""
+    path = Path(path) if path is not None else store.index_path
+    # Read the generation before the vectors: a change committed in between makes the saved
+    # generation stale, so the next check rebuilds again rather than trusting a wrong file.
+    generation = store.index_generation()
+    ids, vectors = database_bows(store, descriptor_model)
+    index = BowIndex(dim, path, ivf_threshold=ivf_threshold, nprobe=nprobe)
+    if len(ids) and vectors.shape[1] != dim:
+        raise ValueError(f"database BoW vectors have dimension {vectors.shape[1]}, expected {dim}")
+    index.rebuild(ids, vectors, generation)
+    if save:
+        index.save(path)
+    return index
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """What `ensure_consistent` found: ``ok`` or why it rebuilt."""
+
+    rebuilt: bool
+    reason: str
+
+
+def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
+                      descriptor_model: str | None = None,
+                      ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE
+                      ) -> tuple[BowIndex, Consistency]:
+    """Load the index at `path` (default: beside the database) and check it against the database.
+
+    Rebuilds (and saves) from the database when the file is missing or corrupt, its dimension
+    differs from `dim`, its generation differs from the database's, or its id set differs.
+    Returns the index to use and what was done.
+    """
+    path = Path(path) if path is not None else store.index_path
+    try:
+        index = BowIndex.load(path, ivf_threshold=ivf_threshold, nprobe=nprobe)
+    except FileNotFoundError:
+        reason = "index file missing"
+    except IndexCorrupt as exc:
+        reason = f"index file unreadable: {exc}"
+    else:
+        db_generation = store.index_generation()
+        if index.dim != dim:
+            reason = f"index dimension {index.dim} != vocabulary size {dim}"
+        elif index.generation != db_generation:
+            reason = f"index generation {index.generation} != database generation {db_generation}"
+        elif index.ids() != database_ids(store, descriptor_model):
+            reason = "index ids differ from the database"
+        else:
+            return index, Consistency(False, "ok")
+    index = rebuild_from_database(store, dim, path, descriptor_model=descriptor_model,
+                                  ivf_threshold=ivf_threshold, nprobe=nprobe)
+    return index, Consistency(True, reason)
