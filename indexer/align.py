@@ -1,0 +1,839 @@
+"""Alignment (thesis §2.4–2.6): photos of bark inside the marker frame -> cropped bark images
+(the published "CropDataset" layout, with bark masks) and Bark-Aligned patch tuples for training.
+
+Per photo (`align_photo`):
+1. the four ArUco markers (DICT_4X4_50, ids 0–3) are found, each reduced to the mean of its
+   corners; when fewer than four are found the thesis's fixes are tried in order (subtract 65,
+   subtract 100, contrast normalisation, a blend with a sharpened copy), keeping every marker any
+   try found. A photo that still misses one is reported by name with the reason and skipped.
+2. H_i (reference frame R -> photo) by `cv2.findHomography` on the four marker centres;
+3. the inset bark quad (the marker rectangle of R shrunk by a margin) is carried into the photo,
+   the photo is cropped to the quad's bounding box, optionally downsized by φ (the homography is
+   rescaled with it, markers are detected at full resolution), and every pixel outside the quad
+   is painted one colour; the mask says which pixels are bark.
+
+Per surface (`bark_aligned`): SIFT keypoints of every aligned photo (on bark, at least 50 px from
+its border) are carried to R, thinned greedily by response to points at least 32 px apart, and
+each point's 64×64 patch is cut in every photo around H_i(p). Points whose patch leaves the bark
+of any photo are dropped. The alignment itself comes only from detected markers: a synthetic
+manifest is read for the frame's geometry, tree / family ids and distractors, never for poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from indexer.imageio import ImageError, read_image, write_jpeg, write_png
+from indexer.patches import (
+    PATCH_MODES,
+    PATCH_SIZE,
+    PatchConf,
+    apply_homography,
+    extract_patches,
+    patch_sides,
+    transfer_keypoints,
+)
+
+log = logging.getLogger(__name__)
+
+ALIGNMENT_FORMAT = "barkid-align/1"
+MARKER_IDS = (0, 1, 2, 3)
+FAMILIES = {"EL": "elm", "RP": "redpine"}
+DISTRACTOR_DIR = "distractors"
+HIDDEN_PREFIXES = (".", "~", "_")
+# Default frame for real photos without a manifest: the thesis's frame (a 15 cm × 50.5 cm bark
+# window, markers centred 3 cm outside its corners), ids 0..3 = top-left, top-right,
+# bottom-right, bottom-left of the window, R at 20 px/cm.
+DEFAULT_PX_PER_CM = 20.0
+DEFAULT_WINDOW_CM = (15.0, 50.5)
+DEFAULT_MARKER_OFFSET_CM = 3.0
+# The default margin puts the crop this far inside the bark window (frame edges, shadows).
+WINDOW_INSET_CM = 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration and the reference frame
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AlignConf:
+    """Settings of `barkid align`.
+
+    downsize: φ ≥ 1, each crop is divided by it (thesis §2.5, step 2);
+    margin_cm: inset of the bark quad from the marker centres, in cm of the frame; None = the
+      manifest's bark window (or the default frame's) shrunk by WINDOW_INSET_CM;
+    patch_mode: "oriented" (pose-normalised by the detector's own size / angle) or "thesis"
+      (axis-aligned 64 px); seed, split: the train / validation / test split by tree;
+    border_px: keypoints closer than this to the bark border are dropped (crop pixels);
+    min_distance: minimum spacing of the Bark-Aligned points in R (R pixels);
+    match_radius, size_ratio: how a photo's own SIFT keypoint is accepted for a point (oriented);
+    paint_bgr: the colour outside the bark quad.
+    """
+
+    downsize: float = 1.0
+    margin_cm: float | None = None
+    patch_mode: str = "oriented"
+    seed: int = 0
+    split: tuple[float, float, float] = (0.6, 0.15, 0.25)
+    border_px: float = 50.0
+    min_distance: float = 32.0
+    match_radius: float = 2.0
+    size_ratio: tuple[float, float] = (0.7, 1.4)
+    paint_bgr: tuple[int, int, int] = (0, 0, 0)
+    jpeg_quality: int = 95
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.downsize) and self.downsize >= 1.0):
+            raise ValueError(f"downsize φ must be a number >= 1, got {self.downsize!r}")
+        if self.margin_cm is not None and not (np.isfinite(self.margin_cm) and self.margin_cm >= 0):
+            raise ValueError(f"margin must be a number of cm >= 0, got {self.margin_cm!r}")
+        if self.patch_mode not in PATCH_MODES:
+            raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
+        split = tuple(float(s) for s in self.split)
+        if len(split) != 3 or min(split) < 0 or abs(sum(split) - 1.0) > 1e-6:
+            raise ValueError(f"split must be three fractions >= 0 that sum to 1, got {self.split!r}")
+
+
+@dataclass(frozen=True)
+class ReferenceFrame:
+    """The frame's rectangle R. marker_centres (4, 2) in R pixels for ids 0..3; bark_window
+    (4, 2) or None; px_per_cm: R pixels per cm of the frame."""
+
+    width: float
+    height: float
+    px_per_cm: float
+    marker_centres: np.ndarray
+    bark_window: np.ndarray | None = None
+
+    @classmethod
+    def default(cls) -> "ReferenceFrame":
+        k = DEFAULT_PX_PER_CM
+        w, h = DEFAULT_WINDOW_CM
+        o = DEFAULT_MARKER_OFFSET_CM
+        window = np.array([[o, o], [o + w, o], [o + w, o + h], [o, o + h]]) * k
+        markers = np.array([[0, 0], [w + 2 * o, 0], [w + 2 * o, h + 2 * o], [0, h + 2 * o]]) * k
+        return cls((w + 2 * o) * k, (h + 2 * o) * k, k, markers.astype(np.float64), window)
+
+    @classmethod
+    def from_manifest(cls, frame: dict) -> "ReferenceFrame":
+        ids = list(frame.get("marker_ids", MARKER_IDS))
+        if sorted(ids) != list(MARKER_IDS):
+            raise ValueError(f"manifest reference_frame.marker_ids must be 0..3, got {ids}")
+        centres = np.asarray(frame["marker_centres"], np.float64)[np.argsort(ids)]
+        window = frame.get("bark_window")
+        return cls(float(frame["width"]), float(frame["height"]), float(frame["px_per_cm"]),
+                   centres, None if window is None else np.asarray(window, np.float64))
+
+    def margin_for(self, margin_cm: float | None) -> float:
+        """The margin (cm) actually used: the given one, or the one that reaches WINDOW_INSET_CM
+        inside the bark window."""
+        if margin_cm is not None:
+            return float(margin_cm)
+        if self.bark_window is None:
+            return 2 * WINDOW_INSET_CM
+        (mx0, my0), (mx1, my1) = self.marker_centres.min(0), self.marker_centres.max(0)
+        (wx0, wy0), (wx1, wy1) = self.bark_window.min(0), self.bark_window.max(0)
+        gap = max(wx0 - mx0, wy0 - my0, mx1 - wx1, my1 - wy1, 0.0)
+        return gap / self.px_per_cm + WINDOW_INSET_CM
+
+    def inset_quad(self, margin_cm: float) -> np.ndarray:
+        """The bark quad in R: the marker rectangle shrunk by margin_cm. -> (4, 2) float64,
+        clockwise from the top-left (y down)."""
+        (x0, y0), (x1, y1) = self.marker_centres.min(0), self.marker_centres.max(0)
+        m = margin_cm * self.px_per_cm
+        if x1 - x0 <= 2 * m or y1 - y0 <= 2 * m:
+            raise ValueError(f"margin {margin_cm} cm leaves no bark inside the markers")
+        return np.array([[x0 + m, y0 + m], [x1 - m, y0 + m], [x1 - m, y1 - m], [x0 + m, y1 - m]])
+
+    def to_json(self) -> dict:
+        return {"width": self.width, "height": self.height, "px_per_cm": self.px_per_cm,
+                "marker_ids": list(MARKER_IDS), "marker_centres": self.marker_centres.tolist(),
+                "bark_window": None if self.bark_window is None else self.bark_window.tolist()}
+
+
+# --------------------------------------------------------------------------------------------
+# Markers
+# --------------------------------------------------------------------------------------------
+
+
+def _sharpen_blend(grey: np.ndarray) -> np.ndarray:
+    kernel = np.array([[0, -1, 0], [-1, 5, -1], [0, -1, 0]], np.float32)
+    return cv2.addWeighted(grey, 0.5, cv2.filter2D(grey, -1, kernel), 0.5, 0)
+
+
+# The thesis's fixes (§2.5), tried in this order after the plain photo.
+MARKER_FIXES = (
+    ("subtract-65", lambda g: cv2.subtract(g, 65)),
+    ("subtract-100", lambda g: cv2.subtract(g, 100)),
+    ("clahe", lambda g: cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g)),
+    ("normalize", lambda g: cv2.normalize(g, None, 0, 255, cv2.NORM_MINMAX)),
+    ("equalize", cv2.equalizeHist),
+    ("sharpen-blend", _sharpen_blend),
+)
+
+_DETECTOR: cv2.aruco.ArucoDetector | None = None
+
+
+def _detector() -> cv2.aruco.ArucoDetector:
+    global _DETECTOR
+    if _DETECTOR is None:
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+        _DETECTOR = cv2.aruco.ArucoDetector(dictionary, params)
+    return _DETECTOR
+
+
+@dataclass
+class MarkerResult:
+    """centres: marker id -> (x, y) in the photo (mean of its corners); tries: the fixes run;
+    found_by: marker id -> the try that found it."""
+
+    centres: dict[int, np.ndarray] = field(default_factory=dict)
+    tries: list[str] = field(default_factory=list)
+    found_by: dict[int, str] = field(default_factory=dict)
+
+    @property
+    def missing(self) -> list[int]:
+        return [i for i in MARKER_IDS if i not in self.centres]
+
+
+def _detect_once(grey: np.ndarray) -> dict[int, tuple[float, np.ndarray]]:
+    """id -> (perimeter, centre) for ids 0..3; a repeated id keeps its largest detection."""
+    corners, ids, _ = _detector().detectMarkers(grey)
+    found: dict[int, tuple[float, np.ndarray]] = {}
+    if ids is None:
+        return found
+    for quad, marker_id in zip(corners, ids.ravel().tolist()):
+        if marker_id not in MARKER_IDS:
+            continue
+        quad = quad.reshape(4, 2).astype(np.float64)
+        perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
+        if marker_id not in found or perimeter > found[marker_id][0]:
+            found[marker_id] = (perimeter, quad.mean(axis=0))
+    return found
+
+
+def detect_markers(grey: np.ndarray) -> MarkerResult:
+    """Find markers 0..3 in a grey photo (H, W) uint8, with the thesis's retries."""
+    result = MarkerResult()
+    for name, fix in (("plain", None), *MARKER_FIXES):
+        result.tries.append(name)
+        image = grey if fix is None else fix(grey)
+        for marker_id, (_, centre) in sorted(_detect_once(image).items()):
+            if marker_id not in result.centres:
+                result.centres[marker_id] = centre
+                result.found_by[marker_id] = name
+        if not result.missing:
+            break
+    return result
+
+
+def _is_convex_like(quad: np.ndarray, reference: np.ndarray) -> bool:
+    """Whether quad (4, 2) is convex with the same turning direction as reference (4, 2)."""
+    def turns(q: np.ndarray) -> np.ndarray:
+        e = np.roll(q, -1, axis=0) - q
+        return e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    t, r = turns(quad), turns(reference)
+    return bool(np.all(np.sign(t) == np.sign(r[0])) and np.all(np.abs(t) > 1e-6))
+
+
+# --------------------------------------------------------------------------------------------
+# One photo: markers -> homography -> crop, paint, mask
+# --------------------------------------------------------------------------------------------
+
+
+class AlignError(ValueError):
+    """A photo cannot be aligned (markers missing, inconsistent layout, bark outside the photo)."""
+
+
+@dataclass
+class AlignedPhoto:
+    """crop (h, w, 3) uint8 BGR painted outside the bark; mask (h, w) uint8 255 = bark;
+    H_R_to_photo, H_R_to_crop (3, 3); crop_box (x0, y0, x1, y1) in the photo."""
+
+    crop: np.ndarray
+    mask: np.ndarray
+    H_R_to_photo: np.ndarray
+    H_R_to_crop: np.ndarray
+    crop_box: tuple[int, int, int, int]
+    markers: MarkerResult
+
+
+def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
+                name: str = "photo") -> AlignedPhoto:
+    """Align one photo (H, W, 3) uint8 BGR. Raises AlignError with the reason."""
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    markers = detect_markers(grey)
+    if markers.missing:
+        found = sorted(markers.centres)
+        raise AlignError(
+            f"{name}: marker(s) {', '.join(map(str, markers.missing))} not found "
+            f"(found {found if found else 'none'}) after tries: {', '.join(markers.tries)}"
+        )
+    photo_centres = np.array([markers.centres[i] for i in MARKER_IDS], np.float64)
+    order = _clockwise_order(frame.marker_centres)
+    if not _is_convex_like(photo_centres[order], frame.marker_centres[order]):
+        raise AlignError(f"{name}: the four markers do not form the frame's quadrilateral "
+                         f"(mirrored or crossed: {np.round(photo_centres, 1).tolist()})")
+    H, _ = cv2.findHomography(frame.marker_centres, photo_centres, 0)
+    if H is None or not np.all(np.isfinite(H)):
+        raise AlignError(f"{name}: no homography from the marker centres")
+    height, width = grey.shape
+    quad = apply_homography(quad_R, H).astype(np.float64)
+    x0, y0 = np.floor(quad.min(0)).astype(int)
+    x1, y1 = np.ceil(quad.max(0)).astype(int) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        raise AlignError(f"{name}: the bark quad lies outside the photo")
+    crop = image[y0:y1, x0:x1]
+    to_crop = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+    if conf.downsize != 1.0:
+        h, w = crop.shape[:2]
+        new_w, new_h = max(1, round(w / conf.downsize)), max(1, round(h / conf.downsize))
+        crop = cv2.resize(crop, (new_w, new_h), interpolation=cv2.INTER_AREA)
+        sx, sy = new_w / w, new_h / h  # cv2.resize maps pixel centres: x' = (x + .5) s - .5
+        to_crop = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ to_crop
+    else:
+        crop = crop.copy()
+    H_crop = to_crop @ H
+    H_crop /= H_crop[2, 2]
+    mask = np.zeros(crop.shape[:2], np.uint8)
+    poly = np.round(apply_homography(quad_R, H_crop).astype(np.float64) * 16).astype(np.int32)
+    cv2.fillConvexPoly(mask, poly, 255, lineType=cv2.LINE_8, shift=4)
+    if not mask.any():
+        raise AlignError(f"{name}: the bark quad lies outside the photo")
+    crop[mask == 0] = conf.paint_bgr
+    return AlignedPhoto(crop, mask, H / H[2, 2], H_crop, (int(x0), int(y0), int(x1), int(y1)), markers)
+
+
+def _clockwise_order(points: np.ndarray) -> np.ndarray:
+    """Indices that put 4 points in angular order around their mean."""
+    d = points - points.mean(0)
+    return np.argsort(np.arctan2(d[:, 1], d[:, 0]), kind="stable")
+
+
+# --------------------------------------------------------------------------------------------
+# Bark-Aligned
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Detections:
+    """One photo's SIFT keypoints on bark: kp (m, 4) float32 (x, y, size, angle) in the crop,
+    response (m,) float32, border_distance (m,) float32 (pixels to the bark border)."""
+
+    kp: np.ndarray
+    response: np.ndarray
+    border_distance: np.ndarray
+
+
+def detect_keypoints(grey: np.ndarray, mask: np.ndarray) -> Detections:
+    """SIFT keypoints of a crop (h, w) u8 inside its bark mask (h, w) u8."""
+    keypoints = cv2.SIFT_create().detect(grey, mask)
+    if not keypoints:
+        empty = np.zeros(0, np.float32)
+        return Detections(np.zeros((0, 4), np.float32), empty, empty)
+    # The one per-keypoint step: OpenCV hands back a list of KeyPoint objects.
+    rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in keypoints], np.float32)
+    # Distance to the nearest painted pixel or image edge (the mask is padded with non-bark).
+    padded = cv2.copyMakeBorder(mask, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    distance = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    xi = np.clip(np.round(rows[:, 0]).astype(int), 0, mask.shape[1] - 1)
+    yi = np.clip(np.round(rows[:, 1]).astype(int), 0, mask.shape[0] - 1)
+    return Detections(rows[:, :4].copy(), rows[:, 4].copy(), distance[yi, xi])
+
+
+def greedy_spacing(xy: np.ndarray, order: np.ndarray, min_distance: float) -> np.ndarray:
+    """Greedy thinning: walk points in `order` (best first), keep one unless a kept point lies
+    within min_distance. xy (N, 2) -> kept indices (K,) int64, in walk order.
+
+    The sequential walk reads an occupancy raster (1 px cells, each kept point paints a disk of
+    radius min_distance + 1/√2 around it), so every step is one byte lookup; kept points are at
+    least min_distance apart (a candidate up to ~1.4 px further out may also be dropped).
+    """
+    if len(xy) == 0:
+        return np.zeros(0, np.int64)
+    radius = int(np.ceil(min_distance + 0.7072))
+    origin = np.floor(xy.min(0)) - radius
+    cells = np.round(xy - origin).astype(np.int64)
+    width, height = int(cells[:, 0].max()) + radius + 2, int(cells[:, 1].max()) + radius + 2
+    buffer = bytearray(width * height)
+    occupied = np.frombuffer(buffer, np.uint8).reshape(height, width)
+    yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    disk = ((xx**2 + yy**2) <= (min_distance + 0.7072) ** 2).astype(np.uint8)
+    flat = (cells[:, 1] * width + cells[:, 0]).tolist()
+    cx, cy = cells[:, 0].tolist(), cells[:, 1].tolist()
+    kept = []
+    for i in order.tolist():
+        if buffer[flat[i]]:
+            continue
+        kept.append(i)
+        window = occupied[cy[i] - radius:cy[i] + radius + 1, cx[i] - radius:cx[i] + radius + 1]
+        np.bitwise_or(window, disk, out=window)
+    return np.asarray(kept, np.int64)
+
+
+def match_detections(queries: np.ndarray, detections: np.ndarray, radius: float,
+                     size_ratio: tuple[float, float]) -> np.ndarray:
+    """For each query keypoint (n, 4), the index of the nearest detection (m, 4) within `radius`
+    px whose size / query size lies in size_ratio, else -1. -> (n,) int64."""
+    n, m = len(queries), len(detections)
+    best = np.full(n, -1, np.int64)
+    if n == 0 or m == 0:
+        return best
+    by_x = np.argsort(detections[:, 0], kind="stable")
+    xs = detections[by_x, 0]
+    lo = np.searchsorted(xs, queries[:, 0] - radius, side="left")
+    hi = np.searchsorted(xs, queries[:, 0] + radius, side="right")
+    counts = hi - lo
+    if counts.sum() == 0:
+        return best
+    q = np.repeat(np.arange(n), counts)
+    starts = np.repeat(lo - np.r_[0, np.cumsum(counts)[:-1]], counts)
+    d = by_x[starts + np.arange(len(q))]
+    dist2 = ((detections[d, :2] - queries[q, :2]) ** 2).sum(1)
+    ratio = detections[d, 2] / np.maximum(queries[q, 2], 1e-6)
+    ok = (dist2 <= radius**2) & (ratio >= size_ratio[0]) & (ratio <= size_ratio[1])
+    q, d, dist2 = q[ok], d[ok], dist2[ok]
+    pick = np.lexsort((d, dist2, q))  # per query: nearest, then lowest index
+    q, d = q[pick], d[pick]
+    first = np.r_[True, q[1:] != q[:-1]]
+    best[q[first]] = d[first]
+    return best
+
+
+def patch_corners(kp: np.ndarray, pconf: PatchConf) -> np.ndarray:
+    """Corners of each keypoint's patch square in its image. kp (N, 4) -> (N, 4, 2) float32."""
+    half = 0.5 * patch_sides(kp, pconf)[:, None]
+    if pconf.mode == "thesis":
+        u = np.tile([[1.0, 0.0]], (len(kp), 1))
+    else:
+        a = np.deg2rad(kp[:, 3])
+        u = np.stack([np.cos(a), -np.sin(a)], 1)
+    v = np.stack([-u[:, 1], u[:, 0]], 1)  # (sin, cos): the patch's y axis
+    signs = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float32)
+    offsets = half[:, None, :] * (signs[None, :, 0, None] * u[:, None, :] + signs[None, :, 1, None] * v[:, None, :])
+    return (kp[:, None, :2] + offsets).astype(np.float32)
+
+
+def _inside(mask: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Whether each point (N, C, 2) lies on bark; -> (N,) bool (all C points inside)."""
+    xi, yi = np.round(points[..., 0]).astype(np.int64), np.round(points[..., 1]).astype(np.int64)
+    h, w = mask.shape
+    inb = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    ok = np.zeros(xi.shape, bool)
+    ok[inb] = mask[yi[inb], xi[inb]] > 0
+    return ok.all(axis=-1)
+
+
+@dataclass
+class BarkAligned:
+    """patches (n, k, 64, 64) uint8; points (n, 4) float32 in R; frames (n, k, 4) float32: the
+    keypoint each patch was cut around, in its crop; stats for the report."""
+
+    patches: np.ndarray
+    points: np.ndarray
+    frames: np.ndarray
+    stats: dict
+
+
+def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies: list[np.ndarray],
+                 conf: AlignConf) -> BarkAligned:
+    """Cut the Bark-Aligned tuples of one surface.
+
+    greys: k crops (h_i, w_i) uint8; masks: k bark masks (h_i, w_i) uint8; homographies: k
+    3×3 H_R_to_crop. Returns patches (n, k, 64, 64) uint8 in the given photo order.
+    """
+    k = len(greys)
+    pconf = PatchConf(mode=conf.patch_mode)
+    detections = [detect_keypoints(g, m) for g, m in zip(greys, masks)]
+    inner = [d.border_distance >= conf.border_px for d in detections]
+    in_R = [transfer_keypoints(d.kp[keep], np.linalg.inv(H))
+            for d, keep, H in zip(detections, inner, homographies)]
+    candidates = np.concatenate(in_R) if k else np.zeros((0, 4), np.float32)
+    response = np.concatenate([d.response[keep] for d, keep in zip(detections, inner)])
+    order = np.lexsort((np.arange(len(response)), -response))  # best response first, stable
+    kept = greedy_spacing(candidates[:, :2].astype(np.float64), order, conf.min_distance)
+    points = candidates[kept]
+    # Each point's keypoint in every photo, and whether its patch stays on bark there.
+    eroded = [cv2.erode(m, np.ones((3, 3), np.uint8)) for m in masks]
+    per_photo, on_bark, own = [], np.ones(len(points), bool), np.zeros(len(points), np.int64)
+    for i in range(k):
+        kp = transfer_keypoints(points, homographies[i])
+        if conf.patch_mode == "oriented":
+            match = match_detections(kp, detections[i].kp, conf.match_radius, conf.size_ratio)
+            found = match >= 0
+            kp[found, 2:] = detections[i].kp[match[found], 2:]
+            own += found
+        per_photo.append(kp)
+        on_bark &= _inside(eroded[i], patch_corners(kp, pconf))
+    patches = np.zeros((int(on_bark.sum()), k, PATCH_SIZE, PATCH_SIZE), np.uint8)
+    for i in range(k):
+        patches[:, i] = extract_patches(greys[i], per_photo[i][on_bark], pconf)
+    stats = {
+        "keypoints_detected": int(sum(len(d.kp) for d in detections)),
+        "keypoints_inner": int(len(candidates)),
+        "points_spaced": int(len(points)),
+        "points": int(on_bark.sum()),
+        "own_keypoint_fraction": (float(own[on_bark].mean() / k) if conf.patch_mode == "oriented"
+                                  and on_bark.any() else None),
+    }
+    frames = np.stack(per_photo, axis=1)[on_bark] if k else np.zeros((0, 0, 4), np.float32)
+    return BarkAligned(patches, points[on_bark].astype(np.float32), frames.astype(np.float32), stats)
+
+
+# --------------------------------------------------------------------------------------------
+# Dataset discovery, splits
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Surface:
+    surface_id: str
+    tree_id: str
+    family: str
+    folder: Path
+    files: list[Path]
+
+
+def surface_family(surface_id: str) -> str:
+    """Family from the Bark-Id prefix: EL -> elm, RP -> redpine, else unknown."""
+    return FAMILIES.get(surface_id.split("-", 1)[0].upper(), "unknown")
+
+
+def surface_tree(surface_id: str) -> str:
+    """Tree id of a surface: the name before `_frame-N` (two surfaces per tree)."""
+    match = re.match(r"^(.*?)_frame-?\d+$", surface_id)
+    return match.group(1) if match else surface_id
+
+
+def _visible_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith(HIDDEN_PREFIXES))
+
+
+def discover(inputs: Path) -> tuple[list[Surface], list[Path], dict, ReferenceFrame]:
+    """Surfaces, distractor files, the manifest (or {}) and R of an input folder."""
+    if not inputs.is_dir():
+        raise ValueError(f"{inputs}: not a folder")
+    manifest: dict = {}
+    manifest_path = inputs / "manifest.json"
+    ids: dict[str, tuple[str, str]] = {}
+    if manifest_path.exists():
+        try:
+            manifest = json.loads(manifest_path.read_text())
+            frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
+            ids = {s["surface_id"]: (s["tree_id"], s["family"]) for s in manifest.get("surfaces", [])}
+        except (ValueError, KeyError, TypeError) as error:
+            raise ValueError(f"{manifest_path}: not a usable manifest ({error})") from None
+    else:
+        frame = ReferenceFrame.default()
+    surfaces = []
+    for folder in sorted(p for p in inputs.iterdir() if p.is_dir()):
+        if folder.name == DISTRACTOR_DIR or folder.name.startswith(HIDDEN_PREFIXES):
+            continue
+        files = _visible_files(folder)
+        if not files:
+            continue
+        tree_id, family = ids.get(folder.name, (surface_tree(folder.name), surface_family(folder.name)))
+        surfaces.append(Surface(folder.name, tree_id, family, folder, files))
+    if manifest and manifest.get("distractors"):
+        distractors = [inputs / d["file"] for d in manifest["distractors"]]
+    elif (inputs / DISTRACTOR_DIR).is_dir():
+        distractors = _visible_files(inputs / DISTRACTOR_DIR)
+    else:
+        distractors = []
+    return surfaces, distractors, manifest, frame
+
+
+def make_splits(surfaces: list[tuple[str, str, str]], fractions: tuple[float, float, float],
+                seed: int) -> dict:
+    """Split (surface_id, tree_id, family) rows by tree into train / validation / test.
+
+    Trees are shuffled with `seed` within each family and each family is cut by `fractions`
+    (largest remainder), so both surfaces of a tree share a split and each split keeps the
+    family mix. Also "by_family": family -> surface ids.
+    """
+    rng = np.random.default_rng(seed)
+    names = ("train", "validation", "test")
+    splits: dict = {name: [] for name in names}
+    by_family: dict[str, list[str]] = {}
+    trees: dict[str, dict[str, list[str]]] = {}
+    for surface_id, tree_id, family in surfaces:
+        trees.setdefault(family, {}).setdefault(tree_id, []).append(surface_id)
+        by_family.setdefault(family, []).append(surface_id)
+    for family in sorted(trees):
+        tree_ids = sorted(trees[family])
+        tree_ids = [tree_ids[i] for i in rng.permutation(len(tree_ids))]
+        raw = np.asarray(fractions, np.float64) * len(tree_ids)
+        counts = np.floor(raw).astype(int)
+        for j in np.argsort(-(raw - counts), kind="stable")[: len(tree_ids) - counts.sum()]:
+            counts[j] += 1
+        bounds = np.r_[0, np.cumsum(counts)]
+        for name, a, b in zip(names, bounds[:-1], bounds[1:]):
+            for tree_id in tree_ids[a:b]:
+                splits[name].extend(trees[family][tree_id])
+    for name in names:
+        splits[name].sort()
+    splits["by_family"] = {f: sorted(s) for f, s in sorted(by_family.items())}
+    splits["seed"] = int(seed)
+    splits["fractions"] = [float(f) for f in fractions]
+    return splits
+
+
+# --------------------------------------------------------------------------------------------
+# The step
+# --------------------------------------------------------------------------------------------
+
+
+def _example_figure(path: Path, surface_id: str, patches: np.ndarray, point: np.ndarray,
+                    frames: np.ndarray, homographies: list[np.ndarray], stems: list[str],
+                    mode: str) -> None:
+    """Thesis figure 2.6: one point's patch in every photo (k, 64, 64); the red arrow is the
+    frame's "up" (R's -y) seen in each patch, i.e. how the photo was turned. frames (k, 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = patches.shape[0]
+    cols = min(6, k)
+    rows = (k + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(2.0 * cols, 2.2 * rows + 0.5), squeeze=False)
+    centre = np.array(point[:2], np.float64)
+    for i, ax in enumerate(axes.ravel()):
+        ax.axis("off")
+        if i >= k:
+            continue
+        ax.imshow(patches[i], cmap="gray", vmin=0, vmax=255)
+        ends = apply_homography(np.array([centre, centre - [0.0, 10.0]]), homographies[i])
+        up = (ends[1] - ends[0]).astype(np.float64)
+        up /= max(float(np.linalg.norm(up)), 1e-9)
+        if mode == "oriented":  # express it in the patch's axes u = (cos, -sin), v = (sin, cos)
+            a = np.deg2rad(frames[i, 3])
+            up = np.array([up @ [np.cos(a), -np.sin(a)], up @ [np.sin(a), np.cos(a)]])
+        c = PATCH_SIZE / 2
+        ax.annotate("", xy=(c + 20 * up[0], c + 20 * up[1]), xytext=(c, c),
+                    arrowprops={"color": "red", "width": 1.0, "headwidth": 5, "headlength": 5})
+        ax.set_title(stems[i][-24:], fontsize=6)
+    fig.suptitle(f"{surface_id}: one point at ({point[0]:.0f}, {point[1]:.0f}) in R, "
+                 f"its {mode} patch in {k} photos (red: the frame's up)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
+    """Align every photo under `inputs`, write CropDataset, BarkAligned, alignment.json,
+    splits.json and aligned_example.png under `out`. Returns `out`."""
+    inputs, out = Path(inputs), Path(out)
+    surfaces, distractors, manifest, frame = discover(inputs)
+    if not surfaces:
+        raise ValueError(f"{inputs}: no surface folders with photos (expected IN/<surface_id>/*.jpg)")
+    if out.resolve() == inputs.resolve() or inputs.resolve() in out.resolve().parents:
+        raise ValueError(f"{out}: the output folder must not be the input folder or inside it")
+    margin_cm = frame.margin_for(conf.margin_cm)
+    quad_R = frame.inset_quad(margin_cm)
+    crop_root, aligned_root = out / "CropDataset", out / "BarkAligned"
+    (aligned_root / "points").mkdir(parents=True, exist_ok=True)
+    crop_root.mkdir(parents=True, exist_ok=True)
+
+    photos_json: list[dict] = []
+    surfaces_json: dict[str, dict] = {}
+    failures: list[str] = []
+    example: tuple | None = None
+    total = sum(len(s.files) for s in surfaces)
+    started = time.perf_counter()
+    with tqdm(total=total, desc="align", unit="photo", disable=not conf.progress) as bar:
+        for surface in surfaces:
+            t0 = time.perf_counter()
+            bar.set_postfix_str(surface.surface_id)
+            folder = crop_root / surface.surface_id
+            folder.mkdir(exist_ok=True)
+            greys, masks, homs, stems = [], [], [], []
+            seen_stems: set[str] = set()
+            for path in surface.files:
+                rel = f"{surface.surface_id}/{path.name}"
+                entry: dict = {"surface_id": surface.surface_id, "file": rel, "status": "ok", "reason": None}
+                try:
+                    if path.stem in seen_stems:
+                        raise AlignError(f"{rel}: another photo of this folder has the same stem {path.stem!r}")
+                    image = read_image(path)
+                    aligned = align_photo(image, frame, quad_R, conf, name=rel)
+                except ImageError as error:
+                    entry.update(status="error", reason=str(error))
+                except AlignError as error:
+                    entry.update(status="failed", reason=str(error))
+                else:
+                    seen_stems.add(path.stem)
+                    write_jpeg(folder / f"{path.stem}.jpg", aligned.crop, conf.jpeg_quality)
+                    write_png(folder / f"{path.stem}_mask.png", aligned.mask)
+                    entry.update(
+                        crop=f"CropDataset/{surface.surface_id}/{path.stem}.jpg",
+                        mask=f"CropDataset/{surface.surface_id}/{path.stem}_mask.png",
+                        H_R_to_photo=aligned.H_R_to_photo.tolist(),
+                        H_R_to_crop=aligned.H_R_to_crop.tolist(),
+                        crop_box=list(aligned.crop_box), crop_size=[aligned.crop.shape[1], aligned.crop.shape[0]],
+                        markers_found_by={str(i): n for i, n in sorted(aligned.markers.found_by.items())},
+                    )
+                    greys.append(cv2.cvtColor(aligned.crop, cv2.COLOR_BGR2GRAY))
+                    masks.append(aligned.mask)
+                    homs.append(aligned.H_R_to_crop)
+                    stems.append(path.stem)
+                if entry["status"] != "ok":
+                    log.warning("%s", entry["reason"])
+                    failures.append(entry["reason"])
+                photos_json.append(entry)
+                bar.update(1)
+            info: dict = {"tree_id": surface.tree_id, "family": surface.family, "photos": stems,
+                          "n_points": 0, "bark_aligned": None}
+            target = aligned_root / f"{surface.surface_id}.npy"
+            points_target = aligned_root / "points" / f"{surface.surface_id}.npy"
+            if len(greys) >= 2:
+                result = bark_aligned(greys, masks, homs, conf)
+                np.save(target, result.patches)
+                np.save(points_target, result.points)
+                info.update(n_points=len(result.points), bark_aligned=f"BarkAligned/{surface.surface_id}.npy",
+                            stats=result.stats)
+                if example is None and len(result.points):
+                    example = (surface.surface_id, result.patches[0], result.points[0],
+                                   result.frames[0], homs, stems)
+            else:
+                info["reason"] = f"only {len(greys)} photo(s) aligned; Bark-Aligned needs at least 2"
+                target.unlink(missing_ok=True)
+                points_target.unlink(missing_ok=True)
+                log.warning("%s: %s", surface.surface_id, info["reason"])
+            info["seconds"] = round(time.perf_counter() - t0, 3)
+            surfaces_json[surface.surface_id] = info
+
+    distractors_json = _copy_distractors(distractors, inputs, crop_root / DISTRACTOR_DIR, manifest, failures)
+    usable = [(sid, i["tree_id"], i["family"]) for sid, i in surfaces_json.items() if i["n_points"] > 0]
+    splits = make_splits(usable, conf.split, conf.seed)
+    (out / "splits.json").write_text(json.dumps(splits, indent=1))
+    if example is not None:
+        _example_figure(out / "aligned_example.png", *example, mode=conf.patch_mode)
+
+    ok = sum(p["status"] == "ok" for p in photos_json)
+    points = [i["n_points"] for i in surfaces_json.values()]
+    summary = {
+        "photos": len(photos_json), "photos_ok": ok, "photos_failed": len(photos_json) - ok,
+        "surfaces": len(surfaces_json), "surfaces_with_points": len(usable),
+        "points_per_surface": {sid: i["n_points"] for sid, i in surfaces_json.items()},
+        "points_min": min(points), "points_median": float(np.median(points)), "points_max": max(points),
+        "distractors": sum(d["status"] == "ok" for d in distractors_json),
+        "seconds": round(time.perf_counter() - started, 2),
+        "failures": failures,
+    }
+    alignment = {
+        "format": ALIGNMENT_FORMAT, "input": str(inputs),
+        "conf": {**asdict(conf), "margin_cm_used": margin_cm},
+        "reference_frame": {**frame.to_json(), "inset_quad": quad_R.tolist()},
+        "patch_size": PATCH_SIZE, "photos": photos_json, "surfaces": surfaces_json,
+        "distractors": distractors_json, "summary": summary,
+    }
+    (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
+    return out
+
+
+def _copy_distractors(files: list[Path], inputs: Path, target: Path, manifest: dict,
+                      failures: list[str]) -> list[dict]:
+    """Copy distractor photos through (they are already cropped) with full bark masks."""
+    entries = []
+    if files:
+        target.mkdir(parents=True, exist_ok=True)
+    families = {str(inputs / d["file"]): d.get("family") for d in manifest.get("distractors", [])}
+    for path in files:
+        rel = f"{DISTRACTOR_DIR}/{path.name}"
+        entry = {"file": rel, "family": families.get(str(path)), "status": "ok", "reason": None}
+        try:
+            image = read_image(path)
+        except ImageError as error:
+            entry.update(status="error", reason=str(error))
+            log.warning("%s", error)
+            failures.append(str(error))
+        else:
+            shutil.copyfile(path, target / path.name)
+            write_png(target / f"{path.stem}_mask.png", np.full(image.shape[:2], 255, np.uint8))
+            entry["crop"] = f"CropDataset/{rel}"
+        entries.append(entry)
+    return entries
+
+
+def summary_line(out: Path) -> str:
+    """One line for the command's output, from OUT/alignment.json."""
+    s = json.loads((Path(out) / "alignment.json").read_text())["summary"]
+    return (f"aligned {s['photos_ok']}/{s['photos']} photos ({s['photos_failed']} failed), "
+            f"{s['surfaces_with_points']}/{s['surfaces']} surfaces with points "
+            f"(min {s['points_min']}, median {s['points_median']:.0f}, max {s['points_max']} per surface), "
+            f"{s['distractors']} distractors, {s['seconds']:.1f} s")
+
+
+def _split_arg(text: str) -> tuple[float, float, float]:
+    try:
+        parts = tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three fractions like 0.6,0.15,0.25, got {text!r}") from None
+    if len(parts) != 3 or min(parts) < 0 or abs(sum(parts) - 1.0) > 1e-6:
+        raise argparse.ArgumentTypeError(f"expected three fractions >= 0 that sum to 1, got {text!r}")
+    return parts  # type: ignore[return-value]
+
+
+def _positive(text: str, low: float, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+    if not (np.isfinite(value) and value >= low):
+        raise argparse.ArgumentTypeError(f"{what} must be >= {low:g}, got {text!r}")
+    return value
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="barkid align",
+        description="Crop frame photos to bark (CropDataset) and cut Bark-Aligned patch tuples.",
+    )
+    parser.add_argument("inputs", metavar="IN", type=Path,
+                        help="IN/<surface_id>/*.jpg (Bark-Id layout) or a `barkid synth` folder")
+    parser.add_argument("out", metavar="OUT", type=Path, help="output folder")
+    parser.add_argument("--downsize", metavar="PHI", type=lambda t: _positive(t, 1.0, "--downsize"),
+                        default=1.0, help="divide each crop by PHI >= 1 (default 1)")
+    parser.add_argument("--margin", metavar="CM", type=lambda t: _positive(t, 0.0, "--margin"),
+                        default=None, help="inset of the crop from the marker centres, cm "
+                        "(default: just inside the frame's bark window)")
+    parser.add_argument("--patch-mode", choices=PATCH_MODES, default="oriented")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
+    parser.add_argument("--split", type=_split_arg, default=(0.6, 0.15, 0.25),
+                        help="train,validation,test fractions by tree (default 0.6,0.15,0.25)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, patch_mode=args.patch_mode,
+                         seed=args.seed, split=args.split, progress=not args.quiet)
+        out = main(conf, args.inputs, args.out)
+    except ValueError as error:
+        print(f"barkid align: {error}", file=sys.stderr)
+        return 2
+    print(summary_line(out))
+    failures = json.loads((out / "alignment.json").read_text())["summary"]["failures"]
+    for reason in failures:
+        print(f"  not aligned: {reason}")
+    return 0 if json.loads((out / "alignment.json").read_text())["summary"]["surfaces_with_points"] else 1
