@@ -1,0 +1,450 @@
+"""Scoring two signatures (thesis §2.9): BoW distance, Lowe ratio (LR) and geometric
+verification (GV). Used alike by the service, the indexer and the evaluation.
+
+Everything is vectorised over matches (numpy). Descriptor nearest neighbours come from one
+float32 GEMM per image pair (``q @ db.T``) turned in place into squared l2 distances, then
+row / column ``argmin``: for 500 × 500 × 128 this measured ≈ 0.6 ms single-threaded against
+≈ 2.2 ms for ``faiss.knn`` / ``IndexFlatL2`` (k=2), and it gives the reverse neighbours needed by
+the mutual check from the same matrix, so numpy is used (see benchmarks/matching.py).
+
+Conventions
+-----------
+- Distances are squared l2 (``dist2``) throughout; ties go to the lowest index (``argmin``).
+- Lowe ratio: Lowe (2004) and OpenCV's usual ``m.distance < 0.8 * n.distance`` compare plain
+  (not squared) l2 distances; the thesis uses ratio 0.8 without saying more, so the test is
+  ``d1 / d2 < ratio`` on plain distances, computed as ``d1² < ratio² · d2²``.
+- GV (figure 2.8): the putative set M gives each query descriptor its nearest database descriptor.
+  A match (i, j) ∈ M is accepted when at least ``ceil(rho * alpha)`` (5 for 0.33 · 15) of the
+  ``alpha`` spatial nearest neighbours of keypoint i in the query image are matched, in M, to one
+  of the ``alpha`` spatial nearest neighbours of keypoint j in the database image. Neighbours
+  exclude the keypoint itself and use (x, y) only.
+- ``one_to_one=True`` (default, our deviation from the thesis): M keeps only *mutual* nearest
+  neighbours. The thesis's many-to-one M lets a database photo with few keypoints absorb every
+  query descriptor: with 25 keypoints, the 15 spatial neighbours of any of them are 60 % of that
+  image, so random matches pass the ρ test and the photo scores ≈ |V_q| against every query
+  (measured: P@1 from 1.00 to 0.05 on 20 surfaces). With mutual matches such a photo can score at
+  most its own keypoint count. ``one_to_one=False`` reproduces the thesis.
+- Images with ≤ alpha keypoints: neighbour lists are truncated to the keypoints that exist, but
+  the acceptance count stays ``ceil(rho * alpha)``, so a small image is never made easier to
+  match; an image with ≤ ``ceil(rho * alpha)`` keypoints cannot have an accepted match.
+- Lowe ratio with fewer than 2 database descriptors is undefined (no second neighbour): no match.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Rows of the pairwise spatial distance matrix handled at once (bounds memory for large N).
+_SPATIAL_BLOCK_ELEMENTS = 1 << 22
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class MatchSet:
+    """Matches between a query and a database image.
+
+    pairs (M, 2) int32: [query keypoint index, database keypoint index], sorted by query index.
+    score: the number of matches (the thesis's score g for LR and GV).
+    """
+
+    pairs: np.ndarray
+    score: int = field(default=-1)
+
+    def __post_init__(self) -> None:
+        pairs = np.asarray(self.pairs)
+        if pairs.size == 0:
+            pairs = np.zeros((0, 2), np.int32)
+        if pairs.ndim != 2 or pairs.shape[1] != 2:
+            raise ValueError(f"MatchSet pairs must be (M, 2); got shape {pairs.shape}")
+        if not np.issubdtype(pairs.dtype, np.integer):
+            raise ValueError(f"MatchSet pairs must be integers; got {pairs.dtype}")
+        if len(pairs) and pairs.min() < 0:
+            raise ValueError("MatchSet pairs must be non-negative indices")
+        pairs = np.ascontiguousarray(pairs, dtype=np.int32)
+        pairs.setflags(write=False)
+        object.__setattr__(self, "pairs", pairs)
+        if self.score == -1:
+            object.__setattr__(self, "score", len(pairs))
+        elif int(self.score) != len(pairs):
+            raise ValueError(f"MatchSet score {self.score} differs from its {len(pairs)} pairs")
+        object.__setattr__(self, "score", int(self.score))
+
+    @classmethod
+    def empty(cls) -> MatchSet:
+        return cls(np.zeros((0, 2), np.int32))
+
+    def __len__(self) -> int:
+        return self.score
+
+    @property
+    def query_indices(self) -> np.ndarray:
+        """(M,) int32 query keypoint indices."""
+        return self.pairs[:, 0]
+
+    @property
+    def database_indices(self) -> np.ndarray:
+        """(M,) int32 database keypoint indices."""
+        return self.pairs[:, 1]
+
+    def to_lists(self) -> list[list[int]]:
+        """Pairs as plain [[query, database], ...] for JSON."""
+        return self.pairs.tolist()
+
+    def to_json(self) -> dict:
+        return {"pairs": self.to_lists(), "score": self.score}
+
+    @classmethod
+    def from_json(cls, data: dict) -> MatchSet:
+        pairs = np.asarray(data.get("pairs", []), dtype=np.int64).reshape(-1, 2)
+        return cls(pairs, int(data.get("score", len(pairs))))
+
+
+@dataclass(frozen=True)
+class MatchTable:
+    """Descriptor nearest neighbours between one query and one database image (one GEMM).
+
+    index (Nq, 2) int32: nearest and second-nearest database descriptor (-1 where absent).
+    dist2 (Nq, 2) float32: their squared l2 distances (inf where absent).
+    reverse (Ndb,) int32: nearest query descriptor of each database descriptor.
+    """
+
+    index: np.ndarray
+    dist2: np.ndarray
+    reverse: np.ndarray
+
+    @property
+    def n_query(self) -> int:
+        return len(self.index)
+
+    @property
+    def n_database(self) -> int:
+        return len(self.reverse)
+
+    def mutual(self) -> np.ndarray:
+        """(Nq,) bool: query descriptor and its nearest database descriptor choose each other."""
+        nearest = self.index[:, 0]
+        ok = nearest >= 0
+        out = np.zeros(self.n_query, bool)
+        out[ok] = self.reverse[nearest[ok]] == np.flatnonzero(ok)
+        return out
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _descriptors(name: str, desc: np.ndarray) -> np.ndarray:
+    arr = np.asarray(desc)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be (N, D); got shape {arr.shape}")
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return arr
+
+
+def _pair(desc_q: np.ndarray, desc_db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q = _descriptors("desc_q", desc_q)
+    db = _descriptors("desc_db", desc_db)
+    if q.shape[1] != db.shape[1]:
+        raise ValueError(f"descriptor widths differ: query {q.shape[1]}, database {db.shape[1]}")
+    return q, db
+
+
+def _keypoints(name: str, kp: np.ndarray, n: int | None = None) -> np.ndarray:
+    arr = np.asarray(kp)
+    if arr.ndim != 2 or arr.shape[1] < 2:
+        raise ValueError(f"{name} must be (N, 4) (or at least (N, 2)); got shape {arr.shape}")
+    if n is not None and len(arr) != n:
+        raise ValueError(f"{name} has {len(arr)} keypoints but its descriptors have {n} rows")
+    xy = np.asarray(arr[:, :2], dtype=np.float64)
+    if not np.isfinite(xy).all():
+        raise ValueError(f"{name} contains NaN or infinite coordinates")
+    return xy
+
+
+def _check_table(table: MatchTable, n_query: int, n_database: int) -> None:
+    if table.n_query != n_query or table.n_database != n_database:
+        raise ValueError(
+            f"precomputed table is for {table.n_query}×{table.n_database} descriptors, "
+            f"not {n_query}×{n_database}"
+        )
+
+
+def _gv_parameters(alpha: int, rho: float) -> int:
+    if isinstance(alpha, bool) or int(alpha) != alpha or alpha < 1:
+        raise ValueError(f"alpha must be a positive integer; got {alpha!r}")
+    if not (0.0 < float(rho) <= 1.0):
+        raise ValueError(f"rho must be in (0, 1]; got {rho!r}")
+    return max(1, math.ceil(float(rho) * int(alpha) - 1e-9))
+
+
+# --------------------------------------------------------------------------- BoW
+
+
+def bow_distance(bow_q: np.ndarray, bows_db: np.ndarray) -> np.ndarray:
+    """Squared l2 distance between one BoW and many (thesis §2.8: l2-normalised TF-IDF BoWs).
+
+    bow_q (k,), bows_db (n, k) -> (n,) float32, lower = more similar. For unit BoWs this is
+    2 - 2·cos, so the ranking equals the cosine ranking.
+    """
+    q = np.asarray(bow_q, dtype=np.float32)
+    db = np.asarray(bows_db, dtype=np.float32)
+    if q.ndim != 1:
+        raise ValueError(f"bow_q must be (k,); got shape {q.shape}")
+    if db.ndim != 2 or db.shape[1] != q.shape[0]:
+        raise ValueError(f"bows_db must be (n, {q.shape[0]}); got shape {db.shape}")
+    if not (np.isfinite(q).all() and np.isfinite(db).all()):
+        raise ValueError("BoW vectors contain NaN or infinite values")
+    dist = np.einsum("ij,ij->i", db, db)
+    dist += np.float32(q @ q)
+    dist -= 2.0 * (db @ q)
+    np.maximum(dist, 0.0, out=dist)
+    return dist.astype(np.float32, copy=False)
+
+
+# --------------------------------------------------------------------------- descriptor NN
+
+
+def _row_shifted_distances(q: np.ndarray, db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared l2 distances minus each row's constant |q_i|², from one GEMM.
+
+    q (Nq, D), db (Ndb, D) -> (d (Nq, Ndb) float32 = |db_j|² − 2 q_i·db_j, |q_i|² (Nq,) float32).
+    The row-wise argmin is that of the true distances; add |q_i|² to the values picked.
+    """
+    d = (q * np.float32(-2.0)) @ db.T
+    d += np.einsum("ij,ij->i", db, db)[None, :]
+    return d, np.einsum("ij,ij->i", q, q)
+
+
+def _column_argmin(d: np.ndarray, q_norms: np.ndarray) -> np.ndarray:
+    """Nearest query row of every column of the true distance matrix d + |q_i|² (in place)."""
+    spread = float(q_norms.max() - q_norms.min())
+    if spread > 1e-6 * max(float(q_norms.max()), 1e-30):  # unit descriptors skip this pass
+        d += q_norms[:, None]
+        reverse = d.argmin(axis=0)
+        d -= q_norms[:, None]
+        return reverse
+    return d.argmin(axis=0)
+
+
+def _picked(d: np.ndarray, rows: np.ndarray, cols: np.ndarray, q_norms: np.ndarray) -> np.ndarray:
+    return np.maximum(d[rows, cols] + q_norms, np.float32(0.0))
+
+
+def nearest_neighbours(desc_q: np.ndarray, desc_db: np.ndarray, k: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """k nearest database descriptors of every query descriptor (exact, squared l2).
+
+    desc_q (Nq, D), desc_db (Ndb, D) -> (dist2 (Nq, k) float32 ascending, index (Nq, k) int32);
+    columns beyond Ndb are inf / -1. Ties go to the lowest database index.
+    """
+    if isinstance(k, bool) or int(k) != k or k < 1:
+        raise ValueError(f"k must be a positive integer; got {k!r}")
+    q, db = _pair(desc_q, desc_db)
+    nq, ndb = len(q), len(db)
+    dist2 = np.full((nq, k), np.inf, np.float32)
+    index = np.full((nq, k), -1, np.int32)
+    if nq == 0 or ndb == 0:
+        return dist2, index
+    d, q_norms = _row_shifted_distances(q, db)
+    rows = np.arange(nq)
+    kk = min(k, ndb)
+    if kk <= 4:  # repeated argmin beats a partition for the small k of LR / GV
+        for col in range(kk):
+            j = d.argmin(axis=1)
+            index[:, col] = j
+            dist2[:, col] = _picked(d, rows, j, q_norms)
+            d[rows, j] = np.inf
+    else:
+        part = np.argpartition(d, kk - 1, axis=1)[:, :kk]
+        vals = np.take_along_axis(d, part, axis=1)
+        order = np.lexsort((part, vals), axis=1)
+        index[:, :kk] = np.take_along_axis(part, order, axis=1)
+        dist2[:, :kk] = np.maximum(np.take_along_axis(vals, order, axis=1) + q_norms[:, None], 0.0)
+    return dist2, index
+
+
+def match_table(desc_q: np.ndarray, desc_db: np.ndarray) -> MatchTable:
+    """Forward top-2 and reverse top-1 neighbours from a single distance matrix.
+
+    Compute it once per (query, candidate) and pass it as ``table=`` to `lowe_ratio`,
+    `putative_matches` and `geometric_verification` to score LR and GV with one GEMM.
+    """
+    q, db = _pair(desc_q, desc_db)
+    nq, ndb = len(q), len(db)
+    index = np.full((nq, 2), -1, np.int32)
+    dist2 = np.full((nq, 2), np.inf, np.float32)
+    if nq == 0 or ndb == 0:
+        return MatchTable(index, dist2, np.full(ndb, -1, np.int32))
+    d, q_norms = _row_shifted_distances(q, db)
+    rows = np.arange(nq)
+    reverse = _column_argmin(d, q_norms).astype(np.int32)
+    j1 = d.argmin(axis=1)
+    index[:, 0] = j1
+    dist2[:, 0] = _picked(d, rows, j1, q_norms)
+    if ndb >= 2:
+        d[rows, j1] = np.inf
+        j2 = d.argmin(axis=1)
+        index[:, 1] = j2
+        dist2[:, 1] = _picked(d, rows, j2, q_norms)
+    return MatchTable(index, dist2, reverse)
+
+
+def _table_for(desc_q, desc_db, table: MatchTable | None) -> MatchTable:
+    if table is None:
+        return match_table(desc_q, desc_db)
+    q, db = _pair(desc_q, desc_db)
+    _check_table(table, len(q), len(db))
+    return table
+
+
+def _putative_pairs(table: MatchTable, one_to_one: bool) -> np.ndarray:
+    nearest = table.index[:, 0]
+    keep = table.mutual() if one_to_one else nearest >= 0
+    qi = np.flatnonzero(keep).astype(np.int32)
+    return np.stack([qi, nearest[qi]], axis=1)
+
+
+def putative_matches(
+    desc_q: np.ndarray,
+    desc_db: np.ndarray,
+    one_to_one: bool = True,
+    *,
+    table: MatchTable | None = None,
+) -> MatchSet:
+    """The set M before filtering: each query descriptor with its nearest database descriptor.
+
+    one_to_one=True keeps mutual nearest neighbours only; False is the thesis's many-to-one M
+    (|M| = |V_q|). desc_q (Nq, D), desc_db (Ndb, D).
+    """
+    table = _table_for(desc_q, desc_db, table)
+    return MatchSet(_putative_pairs(table, one_to_one))
+
+
+def lowe_ratio(
+    desc_q: np.ndarray,
+    desc_db: np.ndarray,
+    ratio: float = 0.8,
+    *,
+    one_to_one: bool = False,
+    table: MatchTable | None = None,
+) -> MatchSet:
+    """Lowe ratio test: keep (i, nn1(i)) when d1 / d2 < ratio on plain l2 distances.
+
+    desc_q (Nq, D), desc_db (Ndb, D). The thesis's LR is many-to-one (default);
+    one_to_one=True additionally requires the match to be mutual. Fewer than 2 database
+    descriptors: no second neighbour, so no match.
+    """
+    if not (0.0 < float(ratio) <= 1.0):
+        raise ValueError(f"ratio must be in (0, 1]; got {ratio!r}")
+    table = _table_for(desc_q, desc_db, table)
+    if table.n_database < 2 or table.n_query == 0:
+        return MatchSet.empty()
+    d1, d2 = table.dist2[:, 0], table.dist2[:, 1]
+    keep = d1 < np.float32(float(ratio) ** 2) * d2
+    if one_to_one:
+        keep &= table.mutual()
+    qi = np.flatnonzero(keep).astype(np.int32)
+    return MatchSet(np.stack([qi, table.index[qi, 0]], axis=1))
+
+
+# --------------------------------------------------------------------------- GV
+
+
+def spatial_neighbours(keypoints: np.ndarray, alpha: int = 15) -> np.ndarray:
+    """The alpha nearest other keypoints of every keypoint, by (x, y) distance.
+
+    keypoints (N, 4) (or (N, 2)) -> (N, min(alpha, N - 1)) int32, each row sorted by index (a
+    set). Exact: distances in float64; ties at the alpha-th distance go to the lowest indices.
+    Depends on one image only, so it can be computed once per image and passed to
+    `geometric_verification` (neighbours_q= / neighbours_db=).
+    """
+    if isinstance(alpha, bool) or int(alpha) != alpha or alpha < 1:
+        raise ValueError(f"alpha must be a positive integer; got {alpha!r}")
+    xy = _keypoints("keypoints", keypoints)
+    n = len(xy)
+    a = min(int(alpha), n - 1)
+    if a <= 0:
+        return np.zeros((n, 0), np.int32)
+    if a == n - 1:  # everyone else is a neighbour
+        others = ~np.eye(n, dtype=bool)
+        return np.nonzero(others)[1].reshape(n, a).astype(np.int32)
+    out = np.empty((n, a), np.int32)
+    block = max(1, _SPATIAL_BLOCK_ELEMENTS // n)
+    for start in range(0, n, block):  # blocks of rows, to bound memory; not a loop over matches
+        stop = min(n, start + block)
+        d = np.subtract.outer(xy[start:stop, 0], xy[:, 0])
+        d *= d
+        dy = np.subtract.outer(xy[start:stop, 1], xy[:, 1])
+        dy *= dy
+        d += dy
+        d[np.arange(stop - start), np.arange(start, stop)] = np.inf
+        kth = np.partition(d, a - 1, axis=1)[:, a - 1 : a]
+        mask = d <= kth
+        excess = np.flatnonzero(mask.sum(axis=1) > a)  # rows with ties at the alpha-th distance
+        if len(excess):
+            sub = d[excess]
+            below = sub < kth[excess]
+            tied = sub == kth[excess]
+            short = a - below.sum(axis=1)
+            mask[excess] = below | (tied & (np.cumsum(tied, axis=1) <= short[:, None]))
+        out[start:stop] = np.nonzero(mask)[1].reshape(stop - start, a)
+    return out
+
+
+def _neighbours_for(name: str, given: np.ndarray | None, kp_xy: np.ndarray, alpha: int) -> np.ndarray:
+    expected = (len(kp_xy), max(0, min(int(alpha), len(kp_xy) - 1)))
+    if given is None:
+        return spatial_neighbours(kp_xy, alpha)
+    arr = np.asarray(given)
+    if arr.shape != expected or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must be integer {expected} (spatial_neighbours(kp, alpha)); got {arr.dtype} {arr.shape}")
+    if arr.size and (arr.min() < 0 or arr.max() >= len(kp_xy)):
+        raise ValueError(f"{name} holds indices outside 0..{len(kp_xy) - 1}")
+    return arr
+
+
+def geometric_verification(
+    kp_q: np.ndarray,
+    desc_q: np.ndarray,
+    kp_db: np.ndarray,
+    desc_db: np.ndarray,
+    alpha: int = 15,
+    rho: float = 0.33,
+    one_to_one: bool = True,
+    *,
+    table: MatchTable | None = None,
+    neighbours_q: np.ndarray | None = None,
+    neighbours_db: np.ndarray | None = None,
+) -> MatchSet:
+    """Neighbourhood-consistency check of the putative matches (thesis §2.9, figure 2.8).
+
+    kp_q (Nq, 4), desc_q (Nq, D), kp_db (Ndb, 4), desc_db (Ndb, D) -> accepted MatchSet.
+    A putative match (i, j) is kept when at least ceil(rho·alpha) of the alpha spatial
+    neighbours of i (query) are matched in M to one of the alpha spatial neighbours of j
+    (database). Precomputed ``table`` (`match_table`) and ``neighbours_q`` / ``neighbours_db``
+    (`spatial_neighbours`) skip their computation. See the module notes for one_to_one.
+    """
+    need = _gv_parameters(alpha, rho)
+    q, db = _pair(desc_q, desc_db)
+    xy_q = _keypoints("kp_q", kp_q, len(q))
+    xy_db = _keypoints("kp_db", kp_db, len(db))
+    nb_q = _neighbours_for("neighbours_q", neighbours_q, xy_q, alpha)
+    nb_db = _neighbours_for("neighbours_db", neighbours_db, xy_db, alpha)
+    table = _table_for(q, db, table)
+    if need > nb_q.shape[1] or need > nb_db.shape[1]:
+        return MatchSet.empty()  # too few keypoints for any match to reach ceil(rho·alpha)
+    pairs = _putative_pairs(table, one_to_one)
+    if len(pairs) == 0:
+        return MatchSet.empty()
+    matched_to = np.full(len(q), -1, np.int32)  # query keypoint -> its database match in M
+    matched_to[pairs[:, 0]] = pairs[:, 1]
+    mapped = matched_to[nb_q[pairs[:, 0]]]  # (M, aq): where each query neighbour went; -1 = unmatched
+    db_neighbourhood = nb_db[pairs[:, 1]]  # (M, ad)
+    inside = (mapped[:, :, None] == db_neighbourhood[:, None, :]).any(axis=2)  # -1 never inside
+    support = inside.sum(axis=1)
+    return MatchSet(pairs[support >= need])
