@@ -75,6 +75,7 @@ class BowIndex:
         self.ivf_threshold = int(ivf_threshold)
         self.nprobe = int(nprobe)
         self.generation = 0
+        self.tag = ""  # what the vectors are: "<descriptor model>|<vocabulary version>"
         self._lock = threading.RLock()
         self._index: faiss.Index = self._flat()
         self._ids: set[int] = set()
@@ -205,6 +206,7 @@ class BowIndex:
         with self._lock:
             data = faiss.serialize_index(self._index)
             meta = {"format": INDEX_FORMAT, "generation": self.generation, "kind": self.kind,
+                    "tag": self.tag,
                     "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold}
         # The sidecar is written last: a crash in between leaves a sidecar whose generation no
         # longer matches, and ensure_consistent then rebuilds.
@@ -243,6 +245,7 @@ class BowIndex:
             raise IndexCorrupt(f"{path}: unexpected index type {type(index).__name__}")
         self._index = index
         self.generation = int(meta["generation"])
+        self.tag = str(meta.get("tag", ""))
         return self
 
 
@@ -273,14 +276,27 @@ def _atomic_write(path: Path, data: bytes) -> None:
 # ---------------------------------------------------------------------------------- database
 
 
-def database_bows(store: Store, descriptor_model: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """All BoW vectors in the database: ids (n,) int64 image ids, vectors (n, k) float32.
-
-    Only signatures of `descriptor_model` (all when None) that have a BoW.
-    """
-    query = select(SignatureRecord.image_id, SignatureRecord.bow).where(SignatureRecord.bow.is_not(None))
+def _signature_filter(query, descriptor_model: str | None, vocabulary_version: str | None):
+    query = query.where(SignatureRecord.bow.is_not(None))
     if descriptor_model is not None:
         query = query.where(SignatureRecord.descriptor_model == descriptor_model)
+    if vocabulary_version is not None:
+        query = query.where(SignatureRecord.vocabulary_version == vocabulary_version)
+    return query
+
+
+def index_tag(descriptor_model: str | None, vocabulary_version: str | None) -> str:
+    return f"{descriptor_model or '*'}|{vocabulary_version or '*'}"
+
+
+def database_bows(store: Store, descriptor_model: str | None = None,
+                  vocabulary_version: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """All BoW vectors in the database: ids (n,) int64 image ids, vectors (n, k) float32.
+
+    Only signatures of `descriptor_model` and `vocabulary_version` (any when None) with a BoW.
+    """
+    query = _signature_filter(select(SignatureRecord.image_id, SignatureRecord.bow),
+                              descriptor_model, vocabulary_version)
     with store.sessionmaker() as session:
         rows = session.execute(query.order_by(SignatureRecord.image_id)).all()
     if not rows:
@@ -290,16 +306,16 @@ def database_bows(store: Store, descriptor_model: str | None = None) -> tuple[np
     return ids, vectors
 
 
-def database_ids(store: Store, descriptor_model: str | None = None) -> set[int]:
-    query = select(SignatureRecord.image_id).where(SignatureRecord.bow.is_not(None))
-    if descriptor_model is not None:
-        query = query.where(SignatureRecord.descriptor_model == descriptor_model)
+def database_ids(store: Store, descriptor_model: str | None = None,
+                 vocabulary_version: str | None = None) -> set[int]:
+    """Image ids whose signature of that model / vocabulary has a BoW (what the index must hold)."""
+    query = _signature_filter(select(SignatureRecord.image_id), descriptor_model, vocabulary_version)
     with store.sessionmaker() as session:
         return set(session.scalars(query).all())
 
 
 def rebuild_from_database(store: Store, dim: int, path: Path | str | None = None, *,
-                          descriptor_model: str | None = None,
+                          descriptor_model: str | None = None, vocabulary_version: str | None = None,
                           ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
                           nprobe: int = DEFAULT_NPROBE, save: bool = True) -> BowIndex:
     """A fresh index of every BoW in the database, at the database's generation; saved to `path`."""
@@ -307,8 +323,9 @@ def rebuild_from_database(store: Store, dim: int, path: Path | str | None = None
     # Read the generation before the vectors: a change committed in between makes the saved
     # generation stale, so the next check rebuilds again rather than trusting a wrong file.
     generation = store.index_generation()
-    ids, vectors = database_bows(store, descriptor_model)
+    ids, vectors = database_bows(store, descriptor_model, vocabulary_version)
     index = BowIndex(dim, path, ivf_threshold=ivf_threshold, nprobe=nprobe)
+    index.tag = index_tag(descriptor_model, vocabulary_version)
     if len(ids) and vectors.shape[1] != dim:
         raise ValueError(f"database BoW vectors have dimension {vectors.shape[1]}, expected {dim}")
     index.rebuild(ids, vectors, generation)
@@ -326,13 +343,14 @@ class Consistency:
 
 
 def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
-                      descriptor_model: str | None = None,
+                      descriptor_model: str | None = None, vocabulary_version: str | None = None,
                       ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE
                       ) -> tuple[BowIndex, Consistency]:
     """Load the index at `path` (default: beside the database) and check it against the database.
 
     Rebuilds (and saves) from the database when the file is missing or corrupt, its dimension
-    differs from `dim`, its generation differs from the database's, or its id set differs.
+    differs from `dim`, its tag (descriptor model | vocabulary) differs, its generation differs
+    from the database's, or its id set differs.
     Returns the index to use and what was done.
     """
     path = Path(path) if path is not None else store.index_path
@@ -344,14 +362,17 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
         reason = f"index file unreadable: {exc}"
     else:
         db_generation = store.index_generation()
+        tag = index_tag(descriptor_model, vocabulary_version)
         if index.dim != dim:
             reason = f"index dimension {index.dim} != vocabulary size {dim}"
+        elif index.tag != tag:
+            reason = f"index holds {index.tag!r}, expected {tag!r}"
         elif index.generation != db_generation:
             reason = f"index generation {index.generation} != database generation {db_generation}"
-        elif index.ids() != database_ids(store, descriptor_model):
+        elif index.ids() != database_ids(store, descriptor_model, vocabulary_version):
             reason = "index ids differ from the database"
         else:
             return index, Consistency(False, "ok")
     index = rebuild_from_database(store, dim, path, descriptor_model=descriptor_model,
-                                  ivf_threshold=ivf_threshold, nprobe=nprobe)
+                                  vocabulary_version=vocabulary_version, ivf_threshold=ivf_threshold, nprobe=nprobe)
     return index, Consistency(True, reason)

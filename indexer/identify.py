@@ -26,9 +26,9 @@ is rebuilt from the database. No path leaves a row that the index silently lacks
 
 from __future__ import annotations
 
-import io
 import json
 import math
+import os
 import tempfile
 import threading
 import time
@@ -83,8 +83,16 @@ class IdentifyError(ValueError):
     """Bad input to enrollment / identification (the service answers 4xx); nothing was written."""
 
 
-class UnknownSurface(LookupError):
+class NotFound(LookupError):
+    """A tree / surface / image id that does not exist (the service answers 404)."""
+
+
+class UnknownSurface(NotFound):
     """The surface id does not exist."""
+
+
+class UnknownTree(NotFound):
+    """The tree id does not exist."""
 
 
 class DuplicateImage(ValueError):
@@ -279,30 +287,141 @@ def load_vocabulary(store: Store, descriptor_model: str, version: str | None = N
         return Vocabulary.load(file)
 
 
-# ------------------------------------------------------------------------------------ identifier
+# ------------------------------------------------------------------------------------ photos on disk
+
+IMAGES_DIR = "images"
+
+
+def _extension(data: bytes) -> str:
+    if data[:3] == b"\xff\xd8\xff":
+        return ".jpg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return ".png"
+    if data[:2] == b"BM":
+        return ".bmp"
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return ".tif"
+    if data[:4] == b"RIFF":
+        return ".webp"
+    return ".img"
+
+
+def _write_durable(path: Path, data: bytes) -> None:
+    """Write `data` to `path` (temp file, fsync, rename, fsync folder); skipped if it exists."""
+    from indexer.store import fsync_dir
+
+    if path.exists() and path.stat().st_size == len(data):
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{threading.get_ident()}.tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+# ------------------------------------------------------------------------------------ matching
 
 
 @dataclass
-class _Catalogue:
-    """image id -> (surface id, tree id) for every indexed image, at one index generation."""
+class _DatabaseSignature:
+    """What GV needs of one enrolled image (decoded from its signature row)."""
 
-    generation: int
-    image_ids: np.ndarray  # (n,) int64, sorted
-    surface_ids: np.ndarray  # (n,) int64
-    tree_ids: np.ndarray  # (n,) int64
+    image_id: int
+    surface_id: int
+    surface_label: str
+    tree_id: int
+    tree_ref: str
+    keypoints: np.ndarray  # (n, 4) float32
+    descriptors: np.ndarray  # (n, D) float32
+    neighbours: np.ndarray | None  # (n, a) int32, a = min(alpha, n - 1), or None
+
+
+def mutual_nearest_tables(desc_q: np.ndarray, databases: list[np.ndarray], chunk: int = 16) -> list[Any]:
+    """`matching.MatchTable`s of one query against many images, from a few batched GEMMs.
+
+    desc_q (Nq, D), databases: (Ndb_i, D) arrays. Each table holds the nearest database
+    descriptor of every query descriptor (squared l2, ties to the lowest index) and a reverse map
+    that is right for every *mutual* pair (reverse[j] = i when i ↔ j are mutual nearest
+    neighbours, else -1): exactly what GV with one_to_one=True reads. No second neighbour is
+    computed (LR is not used here), so ``index[:, 1]`` is -1 and ``dist2`` holds only the first.
+    """
+    from indexer.matching import MatchTable
+
+    q = np.ascontiguousarray(desc_q, np.float32)
+    nq = len(q)
+    half_qn = 0.5 * np.einsum("ij,ij->i", q, q)
+    tables: list[Any] = []
+    for start in range(0, len(databases), chunk):
+        group = databases[start:start + chunk]
+        sizes = [len(d) for d in group]
+        if nq == 0 or sum(sizes) == 0:
+            for n in sizes:
+                tables.append(MatchTable(np.full((nq, 2), -1, np.int32),
+                                         np.full((nq, 2), np.inf, np.float32), np.full(n, -1, np.int32)))
+            continue
+        stacked = np.ascontiguousarray(np.concatenate(group), np.float32)
+        half_dn = 0.5 * np.einsum("ij,ij->i", stacked, stacked)
+        # score[i, j] = q_i·d_j − |d_j|²/2: argmax over j (one image's columns) = nearest d of q_i.
+        score = q @ stacked.T
+        score -= half_dn[None, :]
+        offset = 0
+        fwd_parts = []
+        for n in sizes:
+            if n:
+                block = score[:, offset:offset + n]
+                j = block.argmax(axis=1)
+                fwd_parts.append((j, block[np.arange(nq), j]))
+            else:
+                fwd_parts.append((None, None))
+            offset += n
+        # score[i, j] + |d_j|²/2 − |q_i|²/2 = q_i·d_j − |q_i|²/2: max over i = nearest q of d_j.
+        score += half_dn[None, :]
+        score -= half_qn[:, None]
+        column_best = score.max(axis=0)
+        offset = 0
+        for n, (j, _) in zip(sizes, fwd_parts):
+            index = np.full((nq, 2), -1, np.int32)
+            dist2 = np.full((nq, 2), np.inf, np.float32)
+            reverse = np.full(n, -1, np.int32)
+            if n:
+                block = score[:, offset:offset + n]
+                best = block[np.arange(nq), j]
+                mutual = best >= column_best[offset + j]
+                index[:, 0] = j
+                d2 = 2.0 * (half_qn + half_dn[offset + j]) - 2.0 * (best + half_qn)
+                dist2[:, 0] = np.maximum(d2, 0.0)
+                # the first query row reaching a column's best wins ties (lowest index)
+                rows = np.flatnonzero(mutual)[::-1]
+                reverse[j[rows]] = rows
+            tables.append(MatchTable(index, dist2, reverse))
+            offset += n
+    return tables
+
+
+# ------------------------------------------------------------------------------------ identifier
 
 
 class Identifier:
     """Enrolls photos and identifies query photos against one database + BoW index.
 
-    Thread-safe: enrollments are serialised by a lock; identifications run concurrently with
-    each other (the index has its own lock for the microseconds it is touched).
+    Thread-safe: writes (enrollment, deletion, index refresh) are serialised by a lock;
+    identifications run concurrently with each other and only take that lock when the database
+    generation moved (another process enrolled) and the index must be refreshed.
     """
 
     def __init__(self, store: Store, backend: Any, signature_conf: Any, vocabulary: Any,
                  index: BowIndex, *, candidates: int = DEFAULT_CANDIDATES,
                  threshold: float | None = None, radius_km: float = DEFAULT_RADIUS_KM,
-                 gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO) -> None:
+                 gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
+                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD) -> None:
+        if vocabulary.descriptor_model != backend.model_id:
+            raise ValueError(f"vocabulary {vocabulary.version} is for {vocabulary.descriptor_model!r}, "
+                             f"not for the backend's {backend.model_id!r}")
+        if candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {candidates}")
         self.store = store
         self.backend = backend
         self.signature_conf = signature_conf
@@ -311,16 +430,21 @@ class Identifier:
         self.candidates = int(candidates)
         self.threshold_override = threshold
         self.radius_km = float(radius_km)
-        self.gv_alpha = gv_alpha
-        self.gv_rho = gv_rho
+        self.gv_alpha = int(gv_alpha)
+        self.gv_rho = float(gv_rho)
+        self.ivf_threshold = int(ivf_threshold)
+        self.last_consistency: Consistency | None = None
         self._write_lock = threading.RLock()
         self._batch_depth = 0
         self._dirty = False
-        self._catalogue: _Catalogue | None = None
 
     @property
     def descriptor_model(self) -> str:
         return str(self.backend.model_id)
+
+    @property
+    def vocabulary_version(self) -> str:
+        return str(self.vocabulary.version)
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -330,33 +454,113 @@ class Identifier:
              backend: Any = None, signature_conf: Any = None) -> Identifier:
         """The identifier of a service: backend + preset, the active vocabulary, a consistent index.
 
-        Raises NotReady when the database has no vocabulary for the backend's model.
-        Runs `ensure_consistent` (the index is rebuilt from the database when needed).
+        Raises NotReady when the database has no vocabulary for the backend's model, and
+        `signatures.BackendUnavailable` when a learned model's weights are missing.
+        Runs `ensure_consistent` (the index is rebuilt from the database when needed); what it
+        found is in `last_consistency`.
         """
-        raise NotImplementedError
+        from indexer.signatures import SIGNATURE_PRESETS, make_backend
+
+        backend = backend if backend is not None else make_backend(descriptor, precision, weights_dir)
+        conf = signature_conf if signature_conf is not None else SIGNATURE_PRESETS[backend.name]
+        vocabulary = load_vocabulary(store, backend.model_id)
+        path = Path(index_path) if index_path is not None else store.index_path
+        index, consistency = ensure_consistent(
+            store, vocabulary.k, path, descriptor_model=backend.model_id,
+            vocabulary_version=vocabulary.version, ivf_threshold=ivf_threshold)
+        identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
+                         threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold)
+        identifier.last_consistency = consistency
+        return identifier
 
     # ---------------------------------------------------------------- thresholds
     def current_threshold(self) -> tuple[float, str]:
-        """(threshold, source): the constructor override, else the calibrated one, else the default."""
-        raise NotImplementedError
+        """(threshold, source): the constructor override ("setting"), else the calibrated one
+        ("calibrated", from the settings table), else DEFAULT_THRESHOLD ("default")."""
+        if self.threshold_override is not None:
+            return float(self.threshold_override), "setting"
+        stored = self.store.get_setting(SETTING_THRESHOLD)
+        if stored is not None:
+            try:
+                return float(json.loads(stored)), "calibrated"
+            except (ValueError, TypeError):
+                pass
+        return DEFAULT_THRESHOLD, "default"
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
         """Check the index against the database; rebuild it from the database when they differ."""
-        raise NotImplementedError
+        with self._write_lock:
+            if self._dirty:
+                self.flush()
+            index, consistency = ensure_consistent(
+                self.store, self.vocabulary.k, self.index.path or self.store.index_path,
+                descriptor_model=self.descriptor_model, vocabulary_version=self.vocabulary_version,
+                ivf_threshold=self.ivf_threshold, nprobe=self.index.nprobe)
+            self.index = index
+            self.last_consistency = consistency
+            return consistency
+
+    def rebuild_index(self) -> None:
+        """Rebuild the index from the database now (and save it)."""
+        from indexer.bow_index import rebuild_from_database
+
+        with self._write_lock:
+            self.index = rebuild_from_database(
+                self.store, self.vocabulary.k, self.index.path or self.store.index_path,
+                descriptor_model=self.descriptor_model, vocabulary_version=self.vocabulary_version,
+                ivf_threshold=self.ivf_threshold, nprobe=self.index.nprobe)
+            self._dirty = False
+
+    def _refresh_if_stale(self) -> None:
+        """Another process changed the enrolled set: bring the index up to the database."""
+        if self.store.index_generation() == self.index.generation:
+            return
+        with self._write_lock:
+            if self.store.index_generation() != self.index.generation:
+                self.ensure_consistent()
 
     @contextmanager
     def batch(self) -> Iterator[None]:
         """Defer index saves to the end of the block (bulk enrollment); the database still commits
-        every image on its own, so a crash inside the block loses nothing acknowledged."""
-        raise NotImplementedError
-        yield
+        every image on its own, so a crash inside the block loses nothing acknowledged (the
+        index is rebuilt from the database on the next start)."""
+        with self._write_lock:
+            self._batch_depth += 1
+        try:
+            yield
+        finally:
+            with self._write_lock:
+                self._batch_depth -= 1
+                if self._batch_depth == 0:
+                    self.flush()
 
     def flush(self) -> None:
         """Save the index if it has unsaved changes."""
-        raise NotImplementedError
+        with self._write_lock:
+            if self._dirty:
+                self.index.save(self.index.path or self.store.index_path)
+                self._dirty = False
+
+    def _index_changed(self) -> None:
+        if self._batch_depth:
+            self._dirty = True
+        else:
+            self.index.save(self.index.path or self.store.index_path)
+            self._dirty = False
 
     # ---------------------------------------------------------------- enrollment
+    def signature_of(self, image: np.ndarray, mask: np.ndarray | None = None) -> Any:
+        """The signature (with BoW) of a decoded photo (H, W, 3) uint8 BGR; mask (H, W) or None."""
+        from indexer.signatures import compute_signature
+
+        return compute_signature(image, mask, self.backend, self.signature_conf, self.vocabulary)
+
+    def _neighbours(self, keypoints: np.ndarray) -> np.ndarray:
+        from indexer.matching import spatial_neighbours
+
+        return spatial_neighbours(keypoints, self.gv_alpha)
+
     def enroll_image(self, surface_id: int, image_bytes: bytes, name: str = "upload", *,
                      image: np.ndarray | None = None, mask: np.ndarray | None = None,
                      enrollment_item_id: int | None = None) -> int:
@@ -364,45 +568,374 @@ class Identifier:
 
         `image` (H, W, 3) uint8 BGR when the caller already decoded `image_bytes`; `mask` (H, W)
         uint8 255 = bark. With `enrollment_item_id`, that item is marked done with the image id
-        in the same transaction. Raises ImageError (bad bytes), UnknownSurface, DuplicateImage.
+        in the same transaction. Raises ImageError (bad bytes), UnknownSurface, DuplicateImage;
+        on any error nothing is left in the database or the index.
         """
-        raise NotImplementedError
+        from indexer.imageio import decode_image
+        from indexer.store import encode_neighbours, sha256_bytes as _sha
+
+        if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
+            raise IdentifyError("image_bytes must be bytes")
+        image_bytes = bytes(image_bytes)
+        if image is None:
+            image = decode_image(image_bytes, name=name)
+        digest = _sha(image_bytes)
+        with self.store.sessionmaker() as session:  # fail fast, before the costly signature
+            self._check_surface(session, surface_id, digest)
+        signature = self.signature_of(image, mask)
+        neighbours = self._neighbours(signature.keypoints)
+        rows, cols, dtype, blob = encode_descriptors(signature.descriptors)
+        relative = Path(IMAGES_DIR) / digest[:2] / (digest + _extension(image_bytes))
+        _write_durable(self.store.data_dir / relative, image_bytes)
+        mask_relative = None
+        if mask is not None:
+            import cv2
+
+            ok, png = cv2.imencode(".png", np.asarray(mask, np.uint8))
+            if ok:
+                mask_relative = Path(IMAGES_DIR) / digest[:2] / (digest + "_mask.png")
+                _write_durable(self.store.data_dir / mask_relative, png.tobytes())
+        with self._write_lock:
+            try:
+                with self.store.session() as session:
+                    self._check_surface(session, surface_id, digest)
+                    record = ImageRecord(surface_id=surface_id, sha256=digest, file_name=name[:500],
+                                         path=relative.as_posix(),
+                                         mask_path=mask_relative.as_posix() if mask_relative else None,
+                                         width=int(image.shape[1]), height=int(image.shape[0]),
+                                         bytes=len(image_bytes))
+                    session.add(record)
+                    session.flush()
+                    session.add(SignatureRecord(
+                        image_id=record.id, descriptor_model=self.descriptor_model,
+                        vocabulary_version=self.vocabulary_version, n=len(signature.keypoints),
+                        keypoints=encode_keypoints(signature.keypoints), descriptor_rows=rows,
+                        descriptor_cols=cols, descriptor_dtype=dtype, descriptors=blob,
+                        bow=encode_bow(signature.bow), neighbours_alpha=self.gv_alpha,
+                        neighbours=encode_neighbours(neighbours)))
+                    if enrollment_item_id is not None:
+                        item = session.get(EnrollmentItem, enrollment_item_id)
+                        if item is None:
+                            raise IdentifyError(f"no enrollment item {enrollment_item_id}")
+                        item.status = "done"
+                        item.error = None
+                        item.image_id = record.id
+                        item.surface_id = surface_id
+                    generation = self.store.bump_index_generation(session)
+                    image_id = int(record.id)
+            except IntegrityError as error:
+                with self.store.sessionmaker() as session:
+                    self._check_surface(session, surface_id, digest)
+                raise IdentifyError(f"could not enroll {name}: {error.orig}") from error
+            # Committed. Now the index; on failure undo the database (or rebuild the index).
+            try:
+                self.index.add([image_id], signature.bow[None, :])
+                self.index.generation = generation
+                self._index_changed()
+            except BaseException:
+                self._undo_enrollment(image_id)
+                raise
+        return image_id
+
+    def _check_surface(self, session: Session, surface_id: int, digest: str) -> None:
+        if session.get(Surface, surface_id) is None:
+            raise UnknownSurface(f"no surface {surface_id}")
+        existing = session.scalars(select(ImageRecord.id).where(
+            ImageRecord.surface_id == surface_id, ImageRecord.sha256 == digest)).first()
+        if existing is not None:
+            raise DuplicateImage(int(existing), surface_id)
+
+    def _undo_enrollment(self, image_id: int) -> None:
+        """The index write failed after the commit: delete the image again, else rebuild."""
+        try:
+            self.index.remove([image_id])
+            with self.store.session() as session:
+                session.execute(delete(ImageRecord).where(ImageRecord.id == image_id))
+                self.index.generation = self.store.bump_index_generation(session)
+            self.index.save(self.index.path or self.store.index_path)
+        except Exception:
+            try:
+                self.rebuild_index()
+            except Exception:
+                pass  # the next ensure_consistent (generation mismatch) rebuilds
+
+    def _delete_where(self, image_ids_query: Any, delete_statement: Any) -> int:
+        with self._write_lock:
+            with self.store.session() as session:
+                ids = [int(i) for i in session.scalars(image_ids_query).all()]
+                result = session.execute(delete_statement)
+                generation = self.store.bump_index_generation(session)
+                if result.rowcount == 0:
+                    return -1
+            self.index.remove(ids)
+            self.index.generation = generation
+            self._index_changed()
+            return len(ids)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
         """Delete images (rows, signatures) and their index entries; returns how many existed."""
-        raise NotImplementedError
+        ids = [int(i) for i in image_ids]
+        if not ids:
+            return 0
+        removed = self._delete_where(select(ImageRecord.id).where(ImageRecord.id.in_(ids)),
+                                     delete(ImageRecord).where(ImageRecord.id.in_(ids)))
+        return max(removed, 0)
 
     def delete_surface(self, surface_id: int) -> int:
-        """Delete a surface with its images; returns the number of images removed."""
-        raise NotImplementedError
+        """Delete a surface with its images; returns the number of images removed.
+        Raises UnknownSurface when it does not exist."""
+        removed = self._delete_where(select(ImageRecord.id).where(ImageRecord.surface_id == surface_id),
+                                     delete(Surface).where(Surface.id == surface_id))
+        if removed < 0:
+            raise UnknownSurface(f"no surface {surface_id}")
+        return removed
 
     def delete_tree(self, tree_id: int) -> int:
-        """Delete a tree with its surfaces and images; returns the number of images removed."""
-        raise NotImplementedError
+        """Delete a tree with its surfaces and images; returns the number of images removed.
+        Raises UnknownTree when it does not exist."""
+        removed = self._delete_where(
+            select(ImageRecord.id).join(Surface).where(Surface.tree_id == tree_id),
+            delete(Tree).where(Tree.id == tree_id))
+        if removed < 0:
+            raise UnknownTree(f"no tree {tree_id}")
+        return removed
 
-    def reindex(self, *, progress: bool = True) -> int:
-        """Recompute every image's signature with the current backend and vocabulary.
+    def reindex(self, *, progress: bool = True) -> dict[str, int]:
+        """Recompute every image's signature for the current backend and vocabulary.
 
-        Needs the photos: uses `image_loader(image_id) -> bytes` ... (see enroll.reindex).
+        Same descriptor model: only the BoW is recomputed from the stored descriptors (fast).
+        Another model: the stored photo (and mask) is read again and the signature recomputed;
+        images whose photo is missing are counted as ``missing`` and keep their old signature.
+        Returns counts {"bow": ..., "recomputed": ..., "missing": ..., "current": ...}.
         """
-        raise NotImplementedError
+        from tqdm import tqdm
+
+        from indexer.imageio import read_image, read_mask
+        from indexer.store import encode_neighbours
+
+        counts = {"current": 0, "bow": 0, "recomputed": 0, "missing": 0}
+        with self.store.sessionmaker() as session:
+            image_ids = [int(i) for i in session.scalars(select(ImageRecord.id).order_by(ImageRecord.id))]
+        with self._write_lock:
+            for image_id in tqdm(image_ids, desc="reindex", unit="photo", disable=not progress):
+                with self.store.session() as session:
+                    record = session.get(ImageRecord, image_id)
+                    if record is None:
+                        continue
+                    rows = {s.descriptor_model: s for s in record.signatures}
+                    current = rows.get(self.descriptor_model)
+                    if current is not None and current.vocabulary_version == self.vocabulary_version \
+                            and current.neighbours_alpha == self.gv_alpha and current.bow is not None:
+                        counts["current"] += 1
+                        continue
+                    if current is not None:
+                        descriptors = decode_descriptors(current.descriptor_rows, current.descriptor_cols,
+                                                         current.descriptor_dtype, current.descriptors)
+                        keypoints = decode_keypoints(current.keypoints, current.n)
+                        current.bow = encode_bow(self.vocabulary.bow(descriptors, self.descriptor_model))
+                        current.vocabulary_version = self.vocabulary_version
+                        current.neighbours = encode_neighbours(self._neighbours(keypoints))
+                        current.neighbours_alpha = self.gv_alpha
+                        counts["bow"] += 1
+                        continue
+                    photo = self.store.data_dir / record.path if record.path else None
+                    if photo is None or not photo.exists():
+                        counts["missing"] += 1
+                        continue
+                    mask = read_mask(self.store.data_dir / record.mask_path) if record.mask_path else None
+                    signature = self.signature_of(read_image(photo), mask)
+                    rows_, cols, dtype, blob = encode_descriptors(signature.descriptors)
+                    for old in record.signatures:
+                        session.delete(old)
+                    session.flush()
+                    session.add(SignatureRecord(
+                        image_id=image_id, descriptor_model=self.descriptor_model,
+                        vocabulary_version=self.vocabulary_version, n=len(signature.keypoints),
+                        keypoints=encode_keypoints(signature.keypoints), descriptor_rows=rows_,
+                        descriptor_cols=cols, descriptor_dtype=dtype, descriptors=blob,
+                        bow=encode_bow(signature.bow), neighbours_alpha=self.gv_alpha,
+                        neighbours=encode_neighbours(self._neighbours(signature.keypoints))))
+                    counts["recomputed"] += 1
+            with self.store.session() as session:
+                self.store.bump_index_generation(session)
+            self.rebuild_index()
+        return counts
 
     # ---------------------------------------------------------------- identification
-    def identify(self, image_bytes: bytes, *, top_k: int = DEFAULT_TOP_K, lat: float | None = None,
-                 lon: float | None = None, radius_km: float | None = None,
-                 image: np.ndarray | None = None, key_id: int | None = None, log: bool = True,
+    def admissible_image_ids(self, lat: float, lon: float, radius_km: float) -> np.ndarray:
+        """Ids (n,) int64 of indexed images whose tree is within radius_km of (lat, lon) or has
+        no location. A bounding box in SQL (portable), then the exact haversine in numpy."""
+        dlat = math.degrees(radius_km / EARTH_RADIUS_KM)
+        coslat = max(math.cos(math.radians(lat)), 1e-6)
+        dlon = min(180.0, math.degrees(radius_km / (EARTH_RADIUS_KM * coslat)))
+        lat_lo, lat_hi = lat - dlat, lat + dlat
+        query = (select(ImageRecord.id, Tree.latitude, Tree.longitude)
+                 .join(Surface, ImageRecord.surface_id == Surface.id)
+                 .join(Tree, Surface.tree_id == Tree.id)
+                 .join(SignatureRecord, SignatureRecord.image_id == ImageRecord.id)
+                 .where(SignatureRecord.descriptor_model == self.descriptor_model,
+                        SignatureRecord.vocabulary_version == self.vocabulary_version))
+        near = Tree.latitude.between(lat_lo, lat_hi)
+        if dlon < 180.0 and lat_hi < 90.0 and lat_lo > -90.0:
+            lon_lo, lon_hi = lon - dlon, lon + dlon
+            if lon_lo < -180.0:
+                lon_box = (Tree.longitude >= lon_lo + 360.0) | (Tree.longitude <= lon_hi)
+            elif lon_hi > 180.0:
+                lon_box = (Tree.longitude >= lon_lo) | (Tree.longitude <= lon_hi - 360.0)
+            else:
+                lon_box = Tree.longitude.between(lon_lo, lon_hi)
+            near = near & lon_box
+        query = query.where(Tree.latitude.is_(None) | Tree.longitude.is_(None) | near)
+        with self.store.sessionmaker() as session:
+            rows = session.execute(query).all()
+        if not rows:
+            return np.zeros(0, np.int64)
+        ids = np.fromiter((r[0] for r in rows), np.int64, len(rows))
+        lats = np.array([np.nan if r[1] is None else r[1] for r in rows], np.float64)
+        lons = np.array([np.nan if r[2] is None else r[2] for r in rows], np.float64)
+        located = ~(np.isnan(lats) | np.isnan(lons))
+        keep = ~located
+        if located.any():
+            keep[located] = haversine_km(lat, lon, lats[located], lons[located]) <= radius_km
+        return ids[keep]
+
+    def _load_candidates(self, image_ids: np.ndarray) -> dict[int, _DatabaseSignature]:
+        from indexer.store import decode_neighbours
+
+        if not len(image_ids):
+            return {}
+        query = (select(SignatureRecord.image_id, SignatureRecord.n, SignatureRecord.keypoints,
+                        SignatureRecord.descriptor_rows, SignatureRecord.descriptor_cols,
+                        SignatureRecord.descriptor_dtype, SignatureRecord.descriptors,
+                        SignatureRecord.neighbours_alpha, SignatureRecord.neighbours,
+                        ImageRecord.surface_id, Surface.label, Surface.tree_id, Tree.external_ref)
+                 .join(ImageRecord, SignatureRecord.image_id == ImageRecord.id)
+                 .join(Surface, ImageRecord.surface_id == Surface.id)
+                 .join(Tree, Surface.tree_id == Tree.id)
+                 .where(SignatureRecord.descriptor_model == self.descriptor_model,
+                        SignatureRecord.image_id.in_([int(i) for i in image_ids])))
+        with self.store.sessionmaker() as session:
+            rows = session.execute(query).all()
+        out: dict[int, _DatabaseSignature] = {}
+        for r in rows:
+            neighbours = None
+            if r.neighbours is not None and r.neighbours_alpha == self.gv_alpha:
+                neighbours = decode_neighbours(r.neighbours, r.n)
+            out[int(r.image_id)] = _DatabaseSignature(
+                int(r.image_id), int(r.surface_id), r.label, int(r.tree_id), r.external_ref,
+                decode_keypoints(r.keypoints, r.n),
+                decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors),
+                neighbours)
+        return out
+
+    def identify(self, image_bytes: bytes | None, *, top_k: int = DEFAULT_TOP_K,
+                 lat: float | None = None, lon: float | None = None,
+                 radius_km: float | None = None, image: np.ndarray | None = None,
+                 mask: np.ndarray | None = None, key_id: int | None = None, log: bool = True,
                  name: str = "upload") -> IdentifyResult:
         """Identify one photo (see the module docstring for the stages).
 
         lat/lon in degrees: only trees within `radius_km` (default: the identifier's) or without a
         location are searched. With `log`, the query is written to the identification log with
-        `key_id`. Raises ImageError for bad bytes, IdentifyError for bad arguments.
+        `key_id`. `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
+        IdentifyError for bad arguments.
         """
-        raise NotImplementedError
+        from indexer.imageio import decode_image
+        from indexer.matching import geometric_verification, spatial_neighbours
+
+        if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
+            raise IdentifyError(f"top_k must be a positive integer, got {top_k!r}")
+        validate_location(lat, lon)
+        radius = self.radius_km if radius_km is None else float(radius_km)
+        if not (radius > 0 and math.isfinite(radius)):
+            raise IdentifyError(f"radius_km must be a positive number, got {radius_km!r}")
+        timings: dict[str, float] = {}
+        t0 = tick = time.perf_counter()
+
+        def lap(stage: str) -> None:
+            nonlocal tick
+            now = time.perf_counter()
+            timings[stage] = (now - tick) * 1e3
+            tick = now
+
+        if image is None:
+            if image_bytes is None:
+                raise IdentifyError("no photo given")
+            image = decode_image(bytes(image_bytes), name=name)
+        lap("decode")
+        signature = self.signature_of(image, mask)
+        nb_q = spatial_neighbours(signature.keypoints, self.gv_alpha)
+        lap("signature")
+        self._refresh_if_stale()
+        admissible = None
+        if lat is not None and lon is not None:
+            admissible = self.admissible_image_ids(lat, lon, radius)
+        lap("geo_filter")
+        found = self.index.search(signature.bow, self.candidates, admissible)
+        lap("bow_search")
+        loaded = self._load_candidates(found.ids)
+        lap("load")
+        order = [int(i) for i in found.ids if int(i) in loaded]
+        sims = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
+        databases = [loaded[i] for i in order]
+        tables = mutual_nearest_tables(signature.descriptors, [d.descriptors for d in databases])
+        scored: list[tuple[_DatabaseSignature, Any]] = []
+        for db, table in zip(databases, tables):
+            nb_db = db.neighbours if db.neighbours is not None else spatial_neighbours(db.keypoints, self.gv_alpha)
+            matches = geometric_verification(signature.keypoints, signature.descriptors, db.keypoints,
+                                             db.descriptors, self.gv_alpha, self.gv_rho, True,
+                                             table=table, neighbours_q=nb_q, neighbours_db=nb_db)
+            scored.append((db, matches))
+        lap("gv")
+        best_per_tree: dict[int, tuple[int, float, _DatabaseSignature, Any]] = {}
+        for db, matches in scored:
+            key = (matches.score, sims[db.image_id])
+            current = best_per_tree.get(db.tree_id)
+            if current is None or key > (current[0], current[1]):
+                best_per_tree[db.tree_id] = (matches.score, sims[db.image_id], db, matches)
+        ranked = sorted(best_per_tree.values(), key=lambda t: (-t[0], -t[1], t[2].tree_id))[: int(top_k)]
+        candidates = []
+        for rank, (score, sim, db, matches) in enumerate(ranked, start=1):
+            pairs = matches.pairs
+            coords = np.concatenate([signature.keypoints[pairs[:, 0], :2], db.keypoints[pairs[:, 1], :2]],
+                                    axis=1).astype(np.float32) if len(pairs) else np.zeros((0, 4), np.float32)
+            candidates.append(Candidate(rank, db.tree_id, db.tree_ref, db.surface_id, db.surface_label,
+                                        db.image_id, int(score), sim, coords))
+        threshold, source = self.current_threshold()
+        novel = not candidates or candidates[0].score < threshold
+        lap("aggregate")
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        result = IdentifyResult(
+            novel=novel, threshold=threshold, threshold_source=source, candidates=candidates,
+            timings_ms=timings, query_keypoints=len(signature.keypoints),
+            query_size=(int(image.shape[1]), int(image.shape[0])), searched=len(databases),
+            admissible_images=None if admissible is None else int(len(admissible)),
+            descriptor_model=self.descriptor_model)
+        if log:
+            with self.store.session() as session:
+                session.add(IdentificationLog(key_id=key_id, result=result.to_dict(include_matches=False),
+                                              novel=novel, latency_ms=timings["total"]))
+        return result
 
     def status(self) -> dict[str, Any]:
         """For /readyz and /metrics: enrolled images, index kind/size/generation, threshold, model."""
-        raise NotImplementedError
+        with self.store.sessionmaker() as session:
+            images = session.scalar(select(func.count()).select_from(ImageRecord)) or 0
+            trees = session.scalar(select(func.count()).select_from(Tree)) or 0
+            surfaces = session.scalar(select(func.count()).select_from(Surface)) or 0
+            current = session.scalar(select(func.count()).select_from(SignatureRecord).where(
+                SignatureRecord.descriptor_model == self.descriptor_model,
+                SignatureRecord.vocabulary_version == self.vocabulary_version)) or 0
+        threshold, source = self.current_threshold()
+        return {
+            "trees": int(trees), "surfaces": int(surfaces), "images": int(images),
+            "indexed_images": self.index.ntotal, "stale_images": int(images) - int(current),
+            "index_kind": self.index.kind, "index_generation": self.index.generation,
+            "database_generation": self.store.index_generation(),
+            "descriptor_model": self.descriptor_model, "vocabulary_version": self.vocabulary_version,
+            "threshold": threshold, "threshold_source": source, "candidates": self.candidates,
+            "radius_km": self.radius_km,
+        }
 
 
 def draw_matches(image_a: np.ndarray, image_b: np.ndarray, matches: np.ndarray, *,
@@ -412,4 +945,36 @@ def draw_matches(image_a: np.ndarray, image_b: np.ndarray, matches: np.ndarray, 
     image_a, image_b (H, W, 3) or (H, W) uint8; matches (M, 4) rows (xa, ya, xb, yb) in each
     photo's own pixels (as `Candidate.matches`). Each photo is scaled to at most max_side pixels.
     """
-    raise NotImplementedError
+    import cv2
+
+    def prepared(img: np.ndarray) -> tuple[np.ndarray, float]:
+        img = np.asarray(img)
+        if img.dtype != np.uint8 or img.ndim not in (2, 3):
+            raise ValueError(f"images must be (H, W) or (H, W, 3) uint8, got {img.dtype} {img.shape}")
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        scale = min(1.0, max_side / max(img.shape[:2]))
+        if scale < 1.0:
+            img = cv2.resize(img, (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale))),
+                             interpolation=cv2.INTER_AREA)
+        return img, scale
+
+    a, sa = prepared(image_a)
+    b, sb = prepared(image_b)
+    height = max(a.shape[0], b.shape[0])
+    canvas = np.zeros((height, a.shape[1] + b.shape[1], 3), np.uint8)
+    canvas[: a.shape[0], : a.shape[1]] = a
+    canvas[: b.shape[0], a.shape[1]:] = b
+    m = np.asarray(matches, np.float64).reshape(-1, 4)
+    rng = np.random.default_rng(0)
+    for xa, ya, xb, yb in m:
+        colour = tuple(int(c) for c in rng.integers(64, 256, 3))
+        pa = (int(round(xa * sa)), int(round(ya * sa)))
+        pb = (int(round(xb * sb)) + a.shape[1], int(round(yb * sb)))
+        cv2.line(canvas, pa, pb, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, pa, 3, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, pb, 3, colour, 1, cv2.LINE_AA)
+    ok, png = cv2.imencode(".png", canvas)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return png.tobytes()

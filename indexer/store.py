@@ -9,11 +9,14 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``surfaces``: one framed bark area of a tree (``label`` e.g. ``EL-tree-5_frame-1``).
 - ``images``: one photo of a surface. ``sha256`` of the uploaded bytes, unique per surface;
   ``width`` / ``height`` in pixels, ``bytes`` the upload size.
+  ``path`` / ``mask_path``: the stored photo (and bark mask) under the data dir, content-addressed.
 - ``signatures``: the visual signature of an image for one descriptor model:
   ``keypoints`` float32 (n, 4) rows (x, y, size, angle) in the photo's pixel frame, ``n`` rows;
   ``descriptors`` a (``descriptor_rows``, ``descriptor_cols``) array of ``descriptor_dtype``
   (``uint8`` for SIFT, whose values are integers 0..255, ``float16`` for learned l2-normalised
   descriptors); ``bow`` float32 (k,) TF-IDF l2-normalised vector of ``vocabulary_version``.
+  ``neighbours``: int16 (n, a) the a = min(alpha, n − 1) spatial nearest keypoints of each keypoint
+  (GV's neighbourhoods, computed once at enrollment), ``neighbours_alpha`` the alpha used.
   One row per (image, descriptor model).
 - ``vocabularies``: a BoW vocabulary (``version``, ``descriptor_model``, ``k``) stored as the bytes
   of its ``Vocabulary.save`` file (``blob``); ``path`` where it was loaded from, informational.
@@ -121,6 +124,10 @@ class ImageRecord(Base):
     surface_id: Mapped[int] = mapped_column(ForeignKey("surfaces.id", ondelete="CASCADE"), index=True)
     sha256: Mapped[str] = mapped_column(String(64), index=True)
     file_name: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    # The uploaded bytes and the optional bark mask, relative to the data dir (for re-indexing
+    # after a model change and for drawing matches); content-addressed by sha256.
+    path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    mask_path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
     width: Mapped[int] = mapped_column(Integer)
     height: Mapped[int] = mapped_column(Integer)
     bytes: Mapped[int] = mapped_column(Integer)
@@ -149,6 +156,11 @@ class SignatureRecord(Base):
     descriptor_dtype: Mapped[str] = mapped_column(String(16))
     descriptors: Mapped[bytes] = mapped_column(LargeBinary)
     bow: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # GV's spatial neighbours, precomputed once: int16 (n, neighbours_alpha') blob, the
+    # `neighbours_alpha` nearest other keypoints of each keypoint (derived data, recomputed when
+    # GV's alpha differs).
+    neighbours_alpha: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    neighbours: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     image: Mapped[ImageRecord] = relationship(back_populates="signatures")
@@ -480,3 +492,18 @@ def fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def encode_neighbours(neighbours: np.ndarray) -> bytes:
+    """(N, a) int -> int16 little-endian bytes (keypoint indices < 32768)."""
+    nb = np.asarray(neighbours)
+    if nb.size and int(nb.max()) > np.iinfo(np.int16).max:
+        raise ValueError("too many keypoints for int16 neighbour indices")
+    return np.ascontiguousarray(nb.astype("<i2")).tobytes()
+
+
+def decode_neighbours(blob: bytes, n: int) -> np.ndarray:
+    """bytes -> (n, a) int32."""
+    flat = np.frombuffer(blob, dtype="<i2")
+    a = flat.size // n if n else 0
+    return flat.reshape(n, a).astype(np.int32)
