@@ -1,0 +1,409 @@
+"""`barkid synth`: render a Bark-Id-like dataset of lit bark photographed in the marker frame.
+
+Per tree two distinct surfaces, per surface 12 photos = 3 lamp placements (front, left, right)
+× 4 hand-held camera poses; plus framed-less, already cropped distractor photos. The physics is
+in `relief` (height field, albedo) and `scene` (frame, lamp, shadows, camera, sensor).
+
+Every surface and distractor draws from its own `SeedSequence(seed, spawn_key=...)`, so the
+output is byte-identical for a seed whatever the number of workers or their order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from indexer import MAX_IMAGE_PIXELS
+from indexer.imageio import encode_jpeg, read_image, write_png
+from indexer.synth.relief import FAMILIES, FAMILY_CODES, make_surface, sample_params
+from indexer.synth.scene import (
+    MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Lamp, Layout, build_reference,
+    foliage, lens_blur, photo_scale, project, sample_pose, sensor, shade, trunk_canvas,
+)
+
+FORMAT = "barkid-synth/1"
+LIGHTS = ("front", "left", "right")
+LIGHT_AZIMUTH_DEG = {"front": 0.0, "left": -35.0, "right": 35.0}
+POSES_PER_LIGHT = 4
+SURFACES_PER_TREE = 2
+MIN_SIZE = (320, 240)
+
+
+@dataclass(frozen=True)
+class SynthConf:
+    """What to render. size = (width, height) of the framed photos in pixels."""
+
+    trees: int = 10
+    seed: int = 0
+    distractors: int = 0
+    size: tuple[int, int] = (1600, 1200)
+    families: tuple[str, ...] = FAMILIES
+    workers: int = 1
+    preview: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "size", tuple(int(v) for v in self.size))
+        object.__setattr__(self, "families", tuple(self.families))
+        if self.trees < 1:
+            raise ValueError(f"--trees must be at least 1 (got {self.trees})")
+        if self.distractors < 0:
+            raise ValueError(f"--distractors must be 0 or more (got {self.distractors})")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be 0 or more (got {self.seed})")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be at least 1 (got {self.workers})")
+        if len(self.size) != 2 or self.size[0] < MIN_SIZE[0] or self.size[1] < MIN_SIZE[1]:
+            raise ValueError(f"--size must be at least {MIN_SIZE[0]}x{MIN_SIZE[1]} (got {self.size})")
+        if self.size[0] * self.size[1] > MAX_IMAGE_PIXELS:
+            raise ValueError(f"--size {self.size[0]}x{self.size[1]} has more than {MAX_IMAGE_PIXELS:,} pixels")
+        if not self.families:
+            raise ValueError("--families must name at least one family")
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if unknown:
+            raise ValueError(f"unknown bark family {unknown[0]!r}; expected some of {', '.join(FAMILIES)}")
+        if len(set(self.families)) != len(self.families):
+            raise ValueError(f"--families lists a family twice: {','.join(self.families)}")
+
+    @property
+    def px_per_cm(self) -> float:
+        """Resolution of R: 20 px/cm at 1600 × 1200 (a bit above the photo at scale 1.4)."""
+        return float(max(4, round(R_PX_PER_CM * photo_scale(self.size))))
+
+
+@dataclass(frozen=True)
+class SurfaceTask:
+    conf: SynthConf
+    index: int  # global surface number, seeds the surface
+    tree_index: int  # global tree number, seeds what both sides of a tree share
+    surface_id: str
+    tree_id: str
+    family: str
+    out: Path
+
+
+@dataclass(frozen=True)
+class DistractorTask:
+    conf: SynthConf
+    index: int
+    out: Path
+
+
+@dataclass
+class Plan:
+    surfaces: list[SurfaceTask] = field(default_factory=list)
+    distractors: list[DistractorTask] = field(default_factory=list)
+
+
+def make_plan(conf: SynthConf, out: Path) -> Plan:
+    """Name every tree and surface: trees take the families in turn, numbered per family from 1."""
+    plan = Plan()
+    counters = {family: 0 for family in conf.families}
+    for tree_index in range(conf.trees):
+        family = conf.families[tree_index % len(conf.families)]
+        counters[family] += 1
+        tree_id = f"{FAMILY_CODES[family]}-tree-{counters[family]}"
+        for frame in range(1, SURFACES_PER_TREE + 1):
+            plan.surfaces.append(SurfaceTask(conf, len(plan.surfaces), tree_index, f"{tree_id}_frame-{frame}",
+                                             tree_id, family, out))
+    plan.distractors = [DistractorTask(conf, i, out) for i in range(conf.distractors)]
+    return plan
+
+
+def _rng(seed: int, *key: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
+
+
+def _rounded(value):
+    """Round floats for the manifest so that it reads well and stays byte-stable."""
+    if isinstance(value, float):
+        return round(value, 6)
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_rounded(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _rounded(value.tolist())
+    if isinstance(value, np.generic):
+        return _rounded(value.item())
+    return value
+
+
+def surface_params(task: SurfaceTask) -> tuple[dict, dict]:
+    """Relief parameters of a surface (its tree's, each value jittered) and tree-level scene
+    parameters (trunk radius, frame thickness, lamp colour)."""
+    tree_rng = _rng(task.conf.seed, 1, task.tree_index)
+    tree = sample_params(task.family, tree_rng)
+    scene = {
+        "trunk_radius_cm": float(tree_rng.uniform(18.0, 40.0)),
+        "frame_top_cm": float(tree_rng.uniform(1.0, 1.6)),
+        "lamp_colour": [float(v) for v in np.exp(tree_rng.normal(0, 0.04, 3)) * [1.02, 1.0, 0.97]],
+        "lamp_distance_cm": float(tree_rng.uniform(70.0, 110.0)),
+    }
+    rng = _rng(task.conf.seed, 0, task.index, 0)
+    jitter = {key: float(value * math.exp(rng.normal(0, 0.12))) if key not in ("tint",) else float(value + rng.normal(0, 0.2))
+              for key, value in tree.items()}
+    jitter["lichen"] = min(jitter["lichen"], 0.4)
+    jitter["moss"] = min(jitter["moss"], 0.35)
+    jitter["wet"] = min(jitter["wet"], 0.45)
+    return jitter, scene
+
+
+def sample_lamps(task_rng: np.random.Generator, scene: dict) -> list[Lamp]:
+    """The three tripod placements of one surface: azimuth ≈ 0 / -35 / +35°, elevation 25–40°."""
+    lamps = []
+    for name in LIGHTS:
+        lamps.append(Lamp(
+            name=name,
+            azimuth_deg=float(LIGHT_AZIMUTH_DEG[name] + task_rng.normal(0, 3.0)),
+            elevation_deg=float(task_rng.uniform(25.0, 40.0)),
+            distance_cm=float(scene["lamp_distance_cm"] * math.exp(task_rng.normal(0, 0.08))),
+            power=1.0,
+            colour=tuple(scene["lamp_colour"]),
+        ))
+    return lamps
+
+
+def auto_exposure(radiance: np.ndarray, bark: np.ndarray) -> float:
+    """Exposure that puts the median bark at mid-grey without clipping the white fabric much.
+    radiance (H, W, 3) of R, bark (h, w, 3) its bark window."""
+    median_bark = float(np.median(bark[::3, ::3, 1]))
+    bright = float(np.quantile(radiance[::3, ::3, 1], 0.995))
+    return min(0.14 / max(median_bark, 1e-4), 0.97 / max(bright, 1e-4))
+
+
+def render_surface(task: SurfaceTask) -> dict:
+    """Render and write the 12 photos of one surface. Returns its manifest entry."""
+    cv2.setNumThreads(1)
+    conf = task.conf
+    params, scene = surface_params(task)
+    rng = _rng(conf.seed, 0, task.index, 1)
+    layout = Layout(conf.px_per_cm)
+    k = layout.px_per_cm
+    rows, cols = layout.window_slices()
+    surface = make_surface(task.family, params, (rows.stop - rows.start, cols.stop - cols.start), k, rng)
+    height, albedo, gloss = build_reference(layout, surface, scene["trunk_radius_cm"], scene["frame_top_cm"], rng)
+    ones = np.ones(height.shape, np.float32)
+    folder = task.out / task.surface_id
+    folder.mkdir(parents=True, exist_ok=True)
+    images = []
+    albedo_mean = surface.albedo.reshape(-1, 3).mean(axis=0)
+    centres_r = layout.marker_centres()
+    size = conf.size
+    for lamp in sample_lamps(rng, scene):
+        radiance = shade(height, albedo, gloss, k, lamp)
+        exposure = auto_exposure(radiance, radiance[rows, cols])
+        trunk, trunk_to_r = trunk_canvas(layout, albedo_mean, scene["trunk_radius_cm"], lamp, rng)
+        trunk_ones = np.ones(trunk.shape[:2], np.float32)
+        for pose_index in range(POSES_PER_LIGHT):
+            pose, homography = sample_pose(layout, size, rng)
+            # Low-pass R before the warp when the photo samples it more coarsely than R's pixels.
+            ratio = k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
+            source = radiance
+            if ratio > 1.05:
+                source = cv2.GaussianBlur(radiance, (0, 0), 0.5 * math.sqrt(ratio * ratio - 1.0))
+            bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            alpha = cv2.warpPerspective(ones, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            to_photo = homography @ trunk_to_r
+            trunk_photo = cv2.warpPerspective(trunk, to_photo, size, flags=cv2.INTER_LINEAR)
+            trunk_alpha = cv2.warpPerspective(trunk_ones, to_photo, size, flags=cv2.INTER_LINEAR)
+            photo = foliage(size, rng)
+            photo += trunk_alpha[..., None] * (trunk_photo - photo)
+            photo += alpha[..., None] * (bark - photo)
+            photo, blur = lens_blur(photo, rng, photo_scale(size))
+            pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
+            quality = int(rng.integers(86, 96))
+            name = f"{task.surface_id}_{lamp.name}_{pose_index}.jpg"
+            (folder / name).write_bytes(encode_jpeg(pixels, quality))
+            images.append({
+                "file": f"{task.surface_id}/{name}",
+                "light": lamp.name,
+                "light_azimuth_deg": lamp.azimuth_deg,
+                "light_elevation_deg": lamp.elevation_deg,
+                "pose": pose_index,
+                "H_R_to_image": homography,
+                "marker_centres": project(centres_r, homography),
+            })
+    return _rounded({
+        "surface_id": task.surface_id,
+        "tree_id": task.tree_id,
+        "family": task.family,
+        "params": {**params, **scene},
+        "images": images,
+    })
+
+
+def render_distractor(task: DistractorTask) -> dict:
+    """Render and write one distractor: bark without frame, already cropped to about the size of
+    a bark-window crop, under one of the three lamp placements."""
+    cv2.setNumThreads(1)
+    conf = task.conf
+    rng = _rng(conf.seed, 2, task.index)
+    family = conf.families[int(rng.integers(len(conf.families)))]
+    params = sample_params(family, rng)
+    k = conf.px_per_cm
+    margin_x, margin_y = 3.0, 5.0
+    shape = (int(round((WINDOW_CM[1] + 2 * margin_y) * k)), int(round((WINDOW_CM[0] + 2 * margin_x) * k)))
+    surface = make_surface(family, params, shape, k, rng)
+    scene = {"trunk_radius_cm": 30.0, "lamp_distance_cm": float(rng.uniform(70, 110)),
+             "lamp_colour": [1.02, 1.0, 0.97]}
+    lamp = sample_lamps(rng, scene)[task.index % len(LIGHTS)]
+    y_cm = (np.arange(shape[0], dtype=np.float32) + 0.5) / k - shape[0] / k / 2
+    sag = scene["trunk_radius_cm"] - np.sqrt(scene["trunk_radius_cm"] ** 2 - y_cm**2)
+    height = surface.height - (sag * k)[:, None]
+    radiance = shade(height.astype(np.float32), surface.albedo, surface.gloss, k, lamp)
+    exposure = auto_exposure(radiance, radiance)
+    scale = NOMINAL_PHOTO_PX_PER_CM * photo_scale(conf.size) * float(rng.uniform(0.8, 1.25)) / k
+    out_size = (int(round(WINDOW_CM[0] * k * scale)), int(round(WINDOW_CM[1] * k * scale)))
+    angle = float(rng.uniform(-6, 6))
+    affine = cv2.getRotationMatrix2D(((shape[1] - 1) / 2, (shape[0] - 1) / 2), angle, scale)
+    affine[:, 2] += np.array([(out_size[0] - 1) / 2, (out_size[1] - 1) / 2]) - np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2])
+    source = cv2.GaussianBlur(radiance, (0, 0), 0.5 * math.sqrt(max(1 / scale**2 - 1, 0.01)))
+    photo = cv2.warpAffine(source, affine, out_size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    photo, _ = lens_blur(photo, rng, photo_scale(conf.size))
+    pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
+    name = f"distractor_{task.index:04d}.jpg"
+    folder = task.out / "distractors"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / name).write_bytes(encode_jpeg(pixels, int(rng.integers(86, 96))))
+    return {"file": f"distractors/{name}", "family": family}
+
+
+def _run(task: SurfaceTask | DistractorTask) -> tuple[str, int, dict]:
+    if isinstance(task, SurfaceTask):
+        return "surface", task.index, render_surface(task)
+    return "distractor", task.index, render_distractor(task)
+
+
+def contact_sheet(dataset: Path, surface: dict, thumb_width: int = 400) -> np.ndarray:
+    """One surface's 12 photos as a grid: rows = lights, columns = poses. -> (H, W, 3) uint8."""
+    images = sorted(surface["images"], key=lambda im: (LIGHTS.index(im["light"]), im["pose"]))
+    thumbs = []
+    for image in images:
+        photo = read_image(dataset / image["file"])
+        h = int(round(photo.shape[0] * thumb_width / photo.shape[1]))
+        thumb = cv2.resize(photo, (thumb_width, h), interpolation=cv2.INTER_AREA)
+        label = f"{image['light']} {image['pose']}"
+        cv2.putText(thumb, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+        thumbs.append(cv2.copyMakeBorder(thumb, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=(40, 40, 40)))
+    rows = [np.hstack(thumbs[i:i + POSES_PER_LIGHT]) for i in range(0, len(thumbs), POSES_PER_LIGHT)]
+    sheet = np.vstack(rows)
+    title = np.full((40, sheet.shape[1], 3), 30, np.uint8)
+    cv2.putText(title, f"{surface['surface_id']} ({surface['family']}): 3 lights x 4 poses", (10, 28),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.8, (230, 230, 230), 2, cv2.LINE_AA)
+    return np.vstack([title, sheet])
+
+
+def reference_frame_entry(conf: SynthConf) -> dict:
+    layout = Layout(conf.px_per_cm)
+    return {
+        "width": layout.width, "height": layout.height, "px_per_cm": layout.px_per_cm,
+        "marker_ids": list(MARKER_IDS),
+        "marker_centres": layout.marker_centres(),
+        "bark_window": layout.window_corners(),
+    }
+
+
+def check_output(out: Path) -> None:
+    """Refuse an OUT that cannot be created or already holds something; creates nothing."""
+    if out.exists():
+        if not out.is_dir():
+            raise ValueError(f"OUT {out} exists and is not a directory")
+        if any(out.iterdir()):
+            raise ValueError(f"OUT {out} already exists and is not empty; choose a new directory")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise ValueError(f"OUT {out} is not writable")
+        return
+    parent = out.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"cannot create OUT {out}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot create OUT {out}: {parent} is not writable")
+
+
+def main(conf: SynthConf, out: Path) -> Path:
+    """Render the dataset into `out` (created; must not exist or be empty). Returns `out`."""
+    out = Path(out)
+    check_output(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ValueError(f"cannot create OUT {out}: {error.strerror}") from None
+    plan = make_plan(conf, out)
+    tasks: list[SurfaceTask | DistractorTask] = [*plan.surfaces, *plan.distractors]
+    surfaces: list[dict | None] = [None] * len(plan.surfaces)
+    distractors: list[dict | None] = [None] * len(plan.distractors)
+    total = len(plan.surfaces) * len(LIGHTS) * POSES_PER_LIGHT + len(plan.distractors)
+    with tqdm(total=total, unit="photo", desc="synth", disable=not conf.progress) as bar:
+        def collect(result: tuple[str, int, dict]) -> None:
+            kind, index, entry = result
+            if kind == "surface":
+                surfaces[index] = entry
+                bar.update(len(entry["images"]))
+            else:
+                distractors[index] = entry
+                bar.update(1)
+
+        if conf.workers == 1 or len(tasks) == 1:
+            for task in tasks:
+                collect(_run(task))
+        else:
+            with multiprocessing.get_context("fork").Pool(min(conf.workers, len(tasks))) as pool:
+                for result in pool.imap_unordered(_run, tasks):
+                    collect(result)
+    manifest = {
+        "format": FORMAT,
+        "seed": conf.seed,
+        "image_size": list(conf.size),
+        "reference_frame": _rounded(reference_frame_entry(conf)),
+        "surfaces": surfaces,
+        "distractors": distractors,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    if conf.preview:
+        write_png(out / "preview.png", contact_sheet(out, surfaces[0]))
+    return out
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size must look like 1600x1200 (got {text!r})") from None
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="barkid synth", description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path, help="output directory (must not exist, or be empty)")
+    parser.add_argument("--trees", type=int, required=True, help="number of trees (2 surfaces each, 12 photos per surface)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--distractors", type=int, default=0, help="number of unframed, cropped distractor photos")
+    parser.add_argument("--size", type=parse_size, default=(1600, 1200), help="photo size WxH (default 1600x1200)")
+    parser.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated bark families ({', '.join(FAMILIES)})")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet of one surface")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    try:
+        conf = SynthConf(trees=args.trees, seed=args.seed, distractors=args.distractors, size=args.size,
+                         families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
+                         workers=args.workers, preview=args.preview, progress=not args.quiet)
+        out = main(conf, args.out)
+    except ValueError as error:
+        print(f"barkid synth: error: {error}", file=sys.stderr)
+        return 2
+    print(f"wrote {out / 'manifest.json'}")
+    return 0
