@@ -155,7 +155,7 @@ class PatchDescriptor(nn.Module):
 
     def features(self, patches: torch.Tensor) -> torch.Tensor:
         """(N, 1, 64, 64) raw → the trunk's final map (N, 512, 2, 2)."""
-        if patches.dim() != 4 or tuple(patches.shape[1:]) != (1, PATCH_SIZE, PATCH_SIZE):
+        if not torch.jit.is_tracing() and (patches.dim() != 4 or tuple(patches.shape[1:]) != (1, PATCH_SIZE, PATCH_SIZE)):
             raise ValueError(f"expected patches of shape (N, 1, {PATCH_SIZE}, {PATCH_SIZE}), "
                              f"got {tuple(patches.shape)}")
         return self.trunk(self.prepare(patches))

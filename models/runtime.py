@@ -1,0 +1,109 @@
+"""Serving-time patch descriptors: the exported DeepBark / SqueezeBark ONNX graphs under onnxruntime.
+
+Needs numpy and onnxruntime only — never torch — so the service stays small (checked by
+import-linter and by tests/models/test_runtime.py).
+
+File names: `<name>.onnx` is fp32, `<name>.int8.onnx` the int8 quantisation (`barkid export`).
+The graph takes "patches" (N, 1, 64, 64) float32 raw 0–255 grey and returns "descriptors"
+(N, 128) l2-normalised; scaling and channel repeat happen inside the graph.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+PRECISIONS = ("int8", "fp32")
+PATCH_SIZE = 64
+INPUT_NAME = "patches"
+OUTPUT_NAME = "descriptors"
+
+
+def model_file_name(name: str, precision: str = "int8") -> str:
+    """`deepbark`, `int8` → `deepbark.int8.onnx`; `fp32` → `deepbark.onnx`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise ValueError(f"bad model name {name!r}")
+    return f"{name}.int8.onnx" if precision == "int8" else f"{name}.onnx"
+
+
+def shipped_model_path(name: str = "deepbark", precision: str = "int8", must_exist: bool = False) -> Path:
+    """Path of a shipped model in models/weights/. With must_exist, a missing file raises
+    FileNotFoundError saying how to produce it (callers that report availability themselves,
+    like `indexer.signatures.make_backend`, check the path instead)."""
+    path = WEIGHTS_DIR / model_file_name(name, precision)
+    if must_exist and not path.is_file():
+        raise FileNotFoundError(_missing_message(path))
+    return path
+
+
+def _missing_message(path: Path) -> str:
+    return (f"ONNX descriptor model {path} not found. Train and export it: `barkid train DATA RUN "
+            f"--arch deepbark`, then `barkid export RUN/best.pt {path.parent} --name deepbark`.")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class OnnxDescriptor:
+    """128-d descriptors of 64×64 grey patches from an exported ONNX model.
+
+    threads: onnxruntime intra-op threads (None: onnxruntime's default, all cores).
+    chunk: patches per inference call, bounding memory for large inputs.
+    model_id: "<name>-<precision>:<sha256[:12]>" of the file, stored with every signature.
+    """
+
+    def __init__(self, path: str | Path, threads: int | None = None, chunk: int = 512) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(_missing_message(path))
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be at least 1, got {threads}")
+        if chunk < 1:
+            raise ValueError(f"chunk must be at least 1, got {chunk}")
+        self.path = path
+        self.precision = "int8" if path.name.endswith(".int8.onnx") else "fp32"
+        self.name = path.name.removesuffix(".onnx").removesuffix(".int8")
+        self.sha256 = _sha256(path)
+        self.model_id = f"{self.name}-{self.precision}:{self.sha256[:12]}"
+        self.chunk = chunk
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.inter_op_num_threads = 1
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as error:  # onnxruntime raises its own exception types for a bad file
+            raise ValueError(f"{path} is not a loadable ONNX model: {error}") from error
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if [i.name for i in inputs] != [INPUT_NAME] or OUTPUT_NAME not in [o.name for o in outputs]:
+            raise ValueError(f"{path} is not a barkid descriptor model: inputs {[i.name for i in inputs]}, "
+                             f"outputs {[o.name for o in outputs]} (expected {INPUT_NAME!r} → {OUTPUT_NAME!r})")
+        dim = next(o for o in outputs if o.name == OUTPUT_NAME).shape[-1]
+        self.dim = int(dim) if isinstance(dim, int) else 128
+
+    def describe(self, patches: np.ndarray) -> np.ndarray:
+        """patches (N, 64, 64) uint8 grey → descriptors (N, dim) float32, l2-normalised rows."""
+        patches = np.asarray(patches)
+        if patches.dtype != np.uint8 or patches.ndim != 3 or patches.shape[1:] != (PATCH_SIZE, PATCH_SIZE):
+            raise ValueError(f"describe wants uint8 patches (N, {PATCH_SIZE}, {PATCH_SIZE}), "
+                             f"got {patches.dtype} {patches.shape}")
+        out = np.empty((len(patches), self.dim), np.float32)
+        for start in range(0, len(patches), self.chunk):
+            batch = patches[start:start + self.chunk, None].astype(np.float32)
+            out[start:start + len(batch)] = self.session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0]
+        return out
+
+    def __repr__(self) -> str:
+        return f"OnnxDescriptor({self.model_id}, {self.path})"
