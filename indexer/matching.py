@@ -443,8 +443,25 @@ def geometric_verification(
         return MatchSet.empty()
     matched_to = np.full(len(q), -1, np.int32)  # query keypoint -> its database match in M
     matched_to[pairs[:, 0]] = pairs[:, 1]
-    mapped = matched_to[nb_q[pairs[:, 0]]]  # (M, aq): where each query neighbour went; -1 = unmatched
-    db_neighbourhood = nb_db[pairs[:, 1]]  # (M, ad)
-    inside = (mapped[:, :, None] == db_neighbourhood[:, None, :]).any(axis=2)  # -1 never inside
-    support = inside.sum(axis=1)
+    support = _support(pairs, matched_to, nb_q, nb_db, len(db))
     return MatchSet(pairs[support >= need])
+
+
+def _support(pairs: np.ndarray, matched_to: np.ndarray, nb_q: np.ndarray, nb_db: np.ndarray, n_db: int) -> np.ndarray:
+    """For each match (i, j): how many spatial neighbours of i are matched to a neighbour of j.
+
+    pairs (M, 2), matched_to (Nq,) (-1 = unmatched), nb_q (Nq, aq), nb_db (Ndb, ad) -> (M,) int.
+    Membership goes through a boolean row "is a neighbour of j" per match, built in blocks of
+    matches so that memory stays bounded (block · Ndb booleans).
+    """
+    support = np.empty(len(pairs), np.int64)
+    block = max(1, _SPATIAL_BLOCK_ELEMENTS // max(n_db, 1))
+    for start in range(0, len(pairs), block):  # blocks of matches (one block for 500 keypoints)
+        chunk = pairs[start : start + block]
+        rows = np.arange(len(chunk))
+        neighbour_of_j = np.zeros((len(chunk), n_db), bool)
+        neighbour_of_j[rows[:, None], nb_db[chunk[:, 1]]] = True
+        mapped = matched_to[nb_q[chunk[:, 0]]]  # (m, aq): where each query neighbour went
+        inside = neighbour_of_j[rows[:, None], np.maximum(mapped, 0)] & (mapped >= 0)
+        support[start : start + len(chunk)] = inside.sum(axis=1)
+    return support
