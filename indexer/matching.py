@@ -345,7 +345,7 @@ def lowe_ratio(
     if table.n_database < 2 or table.n_query == 0:
         return MatchSet.empty()
     d1, d2 = table.dist2[:, 0], table.dist2[:, 1]
-    keep = d1 < np.float32(float(ratio) ** 2) * d2
+    keep = (d1 < np.float32(float(ratio) ** 2) * d2) & (table.index[:, 1] >= 0)  # no 2nd neighbour: no test
     if one_to_one:
         keep &= table.mutual()
     qi = np.flatnonzero(keep).astype(np.int32)

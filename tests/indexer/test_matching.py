@@ -8,6 +8,7 @@ import pytest
 
 from indexer.matching import (
     MatchSet,
+    MatchTable,
     bow_distance,
     geometric_verification,
     lowe_ratio,
@@ -136,6 +137,11 @@ def test_lowe_ratio_compares_plain_not_squared_distances():
     assert lowe_ratio(q, db, ratio=0.8, one_to_one=True).to_lists() == [[0, 0], [4, 1]]
     # A single database descriptor has no second neighbour: the test is undefined, no match.
     assert lowe_ratio(q, db[:1]).score == 0
+    # Nor from a precomputed table without second neighbours (as a GV-only batched table is).
+    table = match_table(q, db)
+    first_only = MatchTable(table.index * np.array([1, 0]) - np.array([0, 1]),
+                            np.column_stack([table.dist2[:, 0], np.full(len(q), np.inf, np.float32)]), table.reverse)
+    assert lowe_ratio(q, db, table=first_only).score == 0
     with pytest.raises(ValueError, match="ratio"):
         lowe_ratio(q, db, ratio=1.5)
 
