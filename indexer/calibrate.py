@@ -3,14 +3,23 @@
 A query is called *known* when its best tree's GV score (verified matches) is ≥ threshold.
 Given the best scores of known positives (held-out photos of enrolled surfaces) and of known
 negatives (photos of never-enrolled surfaces, distractors), the threshold is the smallest score
-that keeps the false-accept rate (negatives called known) at or below the target (default 1 %);
-it is stored in the settings table (`threshold`) with the rates it achieves
-(`threshold_calibration`), and every identification reports which threshold it used.
+that keeps the false-accept rate (negatives called known) at or below the target (default 1 %),
+`indexer.metrics.choose_threshold`; GV scores are integers, so it is rounded up to one. It is
+stored in the settings table (``threshold``) with the rates it achieves
+(``threshold_calibration``), and every identification reports which threshold it used.
+
+    barkid calibrate --positives DIR [DIR ...] --negatives DIR [DIR ...] [--target-far 0.01]
+                     [--database-url URL] [--data-dir DIR] [--descriptor auto|sift|...] [--dry-run]
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import math
+import sys
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -39,14 +48,47 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
                           target_far: float = DEFAULT_TARGET_FAR) -> Calibration:
     """The smallest threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
 
-    positive_scores (p,), negative_scores (n,): best GV score of each calibration query.
+    positive_scores (p,), negative_scores (n,): best GV score of each calibration query. Integer
+    scores give an integer threshold. Raises ValueError on empty sets, NaN or a rate outside [0, 1].
     """
-    raise NotImplementedError
+    from indexer.metrics import choose_threshold
+
+    pos = np.asarray(positive_scores, np.float64).ravel()
+    neg = np.asarray(negative_scores, np.float64).ravel()
+    choice = choose_threshold(pos, neg, target_far)
+    threshold = float(choice.threshold)
+    if np.all(pos == np.round(pos)) and np.all(neg == np.round(neg)):
+        threshold = float(math.ceil(threshold - 1e-9))
+    return Calibration(threshold=threshold, target_false_accept_rate=float(target_far),
+                       false_accept_rate=float(np.mean(neg >= threshold)),
+                       true_accept_rate=float(np.mean(pos >= threshold)),
+                       positives=int(len(pos)), negatives=int(len(neg)))
 
 
 def store_calibration(store: Any, calibration: Calibration) -> None:
-    """Write the threshold and its rates to the settings table."""
-    raise NotImplementedError
+    """Write the threshold and its rates to the settings table (one transaction)."""
+    from indexer.store import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
+
+    info = calibration.to_dict() | {"time": datetime.now(UTC).isoformat(timespec="seconds")}
+    with store.session() as session:
+        store.set_setting(SETTING_THRESHOLD, json.dumps(calibration.threshold), session)
+        store.set_setting(SETTING_THRESHOLD_INFO, json.dumps(info), session)
+
+
+def best_scores(identifier: Any, photos: list[Path], *, progress: bool = True,
+                desc: str = "calibrate") -> np.ndarray:
+    """Best tree GV score of each photo (n,) float64 (0 when nothing is enrolled)."""
+    from tqdm import tqdm
+
+    from indexer.imageio import read_image, read_mask
+
+    scores = []
+    for photo in tqdm(photos, desc=desc, unit="photo", disable=not progress):
+        mask_file = photo.with_name(photo.stem + "_mask.png")
+        mask = read_mask(mask_file) if mask_file.exists() else None
+        result = identifier.identify(None, image=read_image(photo), mask=mask, log=False, top_k=1)
+        scores.append(result.candidates[0].score if result.candidates else 0)
+    return np.asarray(scores, np.float64)
 
 
 def calibrate(identifier: Any, positives: list[Path], negatives: list[Path],
@@ -55,13 +97,100 @@ def calibrate(identifier: Any, positives: list[Path], negatives: list[Path],
     """Identify each photo (no log, no geographic filter), take its best score, pick the threshold.
 
     positives: held-out photos of enrolled surfaces; negatives: photos of surfaces never enrolled.
+    With `store`, the threshold is written to the identifier's database.
     """
-    raise NotImplementedError
+    if not positives or not negatives:
+        raise ValueError(f"calibration needs positives and negatives, got {len(positives)} and {len(negatives)}")
+    pos = best_scores(identifier, positives, progress=progress, desc="positives")
+    neg = best_scores(identifier, negatives, progress=progress, desc="negatives")
+    calibration = threshold_from_scores(pos, neg, target_far)
+    calibration = Calibration(**(calibration.to_dict() | {"descriptor_model": identifier.descriptor_model}))
+    if store:
+        store_calibration(identifier.store, calibration)
+    return calibration
+
+
+def photo_files(paths: list[Path]) -> list[Path]:
+    """Photos under `paths` (files, or folders searched recursively), masks left out, sorted."""
+    suffixes = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+    out: list[Path] = []
+    for path in paths:
+        path = Path(path)
+        if path.is_file():
+            out.append(path)
+        elif path.is_dir():
+            out.extend(p for p in sorted(path.rglob("*"))
+                       if p.is_file() and p.suffix.lower() in suffixes and not p.stem.endswith("_mask"))
+        else:
+            raise FileNotFoundError(f"no such file or folder: {path}")
+    return out
 
 
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
-    raise NotImplementedError
+    """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir},
+    inputs {"positives": path, "negatives": path}; writes and returns out/calibration.json."""
+    from indexer.enroll import open_store
+    from indexer.identify import open_identifier
+
+    store = open_store(conf.get("database_url"), conf.get("data_dir"))
+    try:
+        identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
+                                     conf.get("weights_dir"))
+        calibration = calibrate(identifier, photo_files([Path(inputs["positives"])]),
+                                photo_files([Path(inputs["negatives"])]),
+                                float(conf.get("target_far", DEFAULT_TARGET_FAR)),
+                                store=not conf.get("dry_run", False))
+    finally:
+        store.dispose()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    target = out / "calibration.json"
+    target.write_text(json.dumps(calibration.to_dict(), indent=2))
+    return target
 
 
 def cli(argv: list[str]) -> int:
-    raise NotImplementedError
+    from indexer.enroll import add_common_arguments, open_store
+    from indexer.identify import NotReady, open_identifier
+
+    parser = argparse.ArgumentParser(prog="barkid calibrate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--positives", nargs="+", type=Path, required=True,
+                        help="held-out photos (files or folders) of surfaces that are enrolled")
+    parser.add_argument("--negatives", nargs="+", type=Path, required=True,
+                        help="photos (files or folders) of surfaces that are not enrolled")
+    parser.add_argument("--target-far", type=float, default=DEFAULT_TARGET_FAR,
+                        help="largest share of negatives called known (default 0.01)")
+    parser.add_argument("--dry-run", action="store_true", help="print the threshold, do not store it")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_common_arguments(parser)
+    args = parser.parse_args(argv)
+    if not 0.0 <= args.target_far <= 1.0:
+        parser.error(f"--target-far must be in [0, 1], got {args.target_far}")
+    try:
+        positives, negatives = photo_files(args.positives), photo_files(args.negatives)
+    except FileNotFoundError as error:
+        parser.error(str(error))
+    if not positives or not negatives:
+        parser.error(f"found {len(positives)} positive and {len(negatives)} negative photos; need both")
+    store = open_store(args.database_url, args.data_dir)
+    try:
+        identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir)
+        calibration = calibrate(identifier, positives, negatives, args.target_far, store=not args.dry_run)
+    except NotReady as error:
+        print(f"barkid calibrate: {error}", file=sys.stderr)
+        return 1
+    finally:
+        store.dispose()
+    if args.json:
+        print(json.dumps(calibration.to_dict(), indent=2))
+    else:
+        print(f"threshold {calibration.threshold:g} (GV score): false-accept rate "
+              f"{calibration.false_accept_rate:.2%} on {calibration.negatives} negatives "
+              f"(target {calibration.target_false_accept_rate:.2%}), true-accept rate "
+              f"{calibration.true_accept_rate:.2%} on {calibration.positives} positives"
+              + ("" if args.dry_run else "; stored"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli(sys.argv[1:]))

@@ -237,12 +237,33 @@ def vocabulary_setting_key(descriptor_model: str) -> str:
     return f"{SETTING_VOCABULARY}:{descriptor_model}"
 
 
+def signature_conf_key(descriptor_model: str) -> str:
+    return f"signature_conf:{descriptor_model}"
+
+
+def save_signature_conf(store: Store, descriptor_model: str, conf: Any, session: Session | None = None) -> None:
+    """Remember the SignatureConf the enrolled signatures of `descriptor_model` were computed with,
+    so that queries use the same one (settings table, JSON)."""
+    from dataclasses import asdict
+
+    store.set_setting(signature_conf_key(descriptor_model), json.dumps(asdict(conf), sort_keys=True), session)
+
+
+def load_signature_conf(store: Store, descriptor_model: str) -> Any | None:
+    """The stored SignatureConf of `descriptor_model`, or None."""
+    from indexer.signatures import SignatureConf
+
+    text = store.get_setting(signature_conf_key(descriptor_model))
+    return None if text is None else SignatureConf(**json.loads(text))
+
+
 def save_vocabulary(store: Store, vocabulary: Any, *, activate: bool = True,
-                    path: Path | None = None) -> VocabularyRecord:
+                    path: Path | None = None, signature_conf: Any = None) -> VocabularyRecord:
     """Store `vocabulary` (an `indexer.vocabulary.Vocabulary`) in the vocabularies table.
 
     The blob is the bytes of its `save` file; with `activate` it becomes the active vocabulary of
-    its descriptor model. Re-storing the same version replaces the row.
+    its descriptor model, and `signature_conf` (the conf its training signatures used) becomes
+    the conf of that model's enrollments and queries. Re-storing the same version replaces the row.
     """
     with tempfile.TemporaryDirectory() as tmp:
         file = Path(tmp) / "vocabulary.npz"
@@ -262,6 +283,8 @@ def save_vocabulary(store: Store, vocabulary: Any, *, activate: bool = True,
         session.flush()
         if activate:
             store.set_setting(vocabulary_setting_key(vocabulary.descriptor_model), vocabulary.version, session)
+            if signature_conf is not None:
+                save_signature_conf(store, vocabulary.descriptor_model, signature_conf, session)
     return row
 
 
@@ -285,6 +308,26 @@ def load_vocabulary(store: Store, descriptor_model: str, version: str | None = N
         file = Path(tmp) / "vocabulary.npz"
         file.write_bytes(row.blob)
         return Vocabulary.load(file)
+
+
+def resolve_backend(descriptor: str = "auto", precision: str = "int8", weights_dir: Path | None = None) -> Any:
+    """A descriptor backend by name; ``auto`` = the shipped DeepBark model when its weights are
+    there, else SIFT (until the DeepBark model ships)."""
+    from indexer.signatures import BackendUnavailable, make_backend
+
+    if descriptor == "auto":
+        try:
+            return make_backend("deepbark", precision, weights_dir)
+        except BackendUnavailable:
+            return make_backend("sift")
+    return make_backend(descriptor, precision, weights_dir)
+
+
+def open_identifier(store: Store, descriptor: str = "auto", precision: str = "int8",
+                    weights_dir: Path | None = None, **kwargs: Any) -> Identifier:
+    """`Identifier.open` with the backend of `resolve_backend` (kwargs go to `Identifier.open`)."""
+    backend = resolve_backend(descriptor, precision, weights_dir)
+    return Identifier.open(store, backend=backend, **kwargs)
 
 
 # ------------------------------------------------------------------------------------ photos on disk
@@ -452,7 +495,10 @@ class Identifier:
              candidates: int = DEFAULT_CANDIDATES, threshold: float | None = None,
              radius_km: float = DEFAULT_RADIUS_KM, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
              backend: Any = None, signature_conf: Any = None) -> Identifier:
-        """The identifier of a service: backend + preset, the active vocabulary, a consistent index.
+        """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
+
+        The signature conf is, in order: `signature_conf`, the one stored with the active
+        vocabulary (`save_vocabulary(signature_conf=...)`), the backend's preset.
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -462,7 +508,9 @@ class Identifier:
         from indexer.signatures import SIGNATURE_PRESETS, make_backend
 
         backend = backend if backend is not None else make_backend(descriptor, precision, weights_dir)
-        conf = signature_conf if signature_conf is not None else SIGNATURE_PRESETS[backend.name]
+        conf = signature_conf if signature_conf is not None else load_signature_conf(store, backend.model_id)
+        if conf is None:
+            conf = SIGNATURE_PRESETS[backend.name]
         vocabulary = load_vocabulary(store, backend.model_id)
         path = Path(index_path) if index_path is not None else store.index_path
         index, consistency = ensure_consistent(
