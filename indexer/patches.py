@@ -9,6 +9,12 @@ Two modes:
 - ``oriented`` (default): the patch is normalised by the keypoint's scale and orientation: its side
   is ``magnify * size`` pixels (clipped to [min_side, max_side]) and its x axis is the keypoint's
   orientation. A rotated or zoomed photo gives the same patch, up to the detector's own error.
+  With ``orientation="structure"`` (default) the orientation is not SIFT's: SIFT takes the peak of
+  a histogram of signed gradients, and on bark those gradients flip sign when the lamp moves from
+  the left to the right, so SIFT's angle jumps by up to 180° between lights. The axis of the
+  patch's structure tensor (the dominant gradient axis, furrows and plate edges) does not depend
+  on the sign, so it stays put across lights; it is defined modulo 180°, and the descriptor is
+  trained to be invariant to that half turn. ``orientation="keypoint"`` keeps the keypoint's angle.
 - ``thesis``: the thesis's patch, axis-aligned and a fixed ``patch_size`` pixels of the (already
   downsized) image, whatever the keypoint's scale and orientation.
 
@@ -25,6 +31,7 @@ import numpy as np
 
 PATCH_SIZE = 64
 PATCH_MODES = ("oriented", "thesis")
+ORIENTATIONS = ("structure", "keypoint")
 
 
 @dataclass(frozen=True)
@@ -34,10 +41,15 @@ class PatchConf:
     magnify: float = 6.0
     min_side: float = 24.0
     max_side: float = 160.0
+    orientation: str = "structure"
 
     def __post_init__(self) -> None:
         if self.mode not in PATCH_MODES:
             raise ValueError(f"unknown patch mode {self.mode!r}; expected one of {PATCH_MODES}")
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(
+                f"unknown orientation {self.orientation!r}; expected one of {ORIENTATIONS}"
+            )
 
 
 def patch_sides(keypoints: np.ndarray, conf: PatchConf) -> np.ndarray:
@@ -89,6 +101,48 @@ def extract_patches(
     """
     if image.ndim != 2:
         raise ValueError(f"extract_patches wants a grey image (H, W), got shape {image.shape}")
+    keypoints = np.asarray(keypoints, np.float32)
+    if conf.mode == "oriented" and conf.orientation == "structure" and len(keypoints):
+        keypoints = structure_oriented(image, keypoints, conf, homography, border_value)
+    return _cut(image, keypoints, conf, homography, border_value)
+
+
+def structure_oriented(
+    image: np.ndarray,
+    keypoints: np.ndarray,
+    conf: PatchConf,
+    homography: np.ndarray | None = None,
+    border_value: int = 0,
+) -> np.ndarray:
+    """Replace each keypoint's angle by the axis of its patch's structure tensor.
+
+    A first cut in the keypoint's own frame gives the gradients; the Gaussian-weighted tensor
+    J = Σ w [gx², gx·gy; gx·gy, gy²] has its dominant axis at θ = ½·atan2(2Jxy, Jxx − Jyy) in
+    patch coordinates, i.e. at angle a − θ in OpenCV's keypoint convention. keypoints (N, 4) ->
+    (N, 4) float32, same positions and sizes, angle in [0, 180).
+    """
+    first = _cut(image, keypoints, conf, homography, border_value).astype(np.float32)
+    gy, gx = np.gradient(first, axis=(1, 2))
+    p = conf.patch_size
+    r = (np.arange(p, dtype=np.float32) - p / 2.0) / (p / 4.0)
+    weight = np.exp(-0.5 * (r[:, None] ** 2 + r[None, :] ** 2))
+    jxx = (weight * gx * gx).sum(axis=(1, 2))
+    jyy = (weight * gy * gy).sum(axis=(1, 2))
+    jxy = (weight * gx * gy).sum(axis=(1, 2))
+    theta = 0.5 * np.degrees(np.arctan2(2.0 * jxy, jxx - jyy))
+    oriented = keypoints.copy()
+    oriented[:, 3] = (keypoints[:, 3] - theta) % 180.0
+    return oriented
+
+
+def _cut(
+    image: np.ndarray,
+    keypoints: np.ndarray,
+    conf: PatchConf,
+    homography: np.ndarray | None,
+    border_value: int,
+) -> np.ndarray:
+    """Sample the patches of `keypoints` as they are (no re-orientation). -> (N, P, P) uint8."""
     p = conf.patch_size
     if len(keypoints) == 0:
         return np.zeros((0, p, p), np.uint8)

@@ -19,8 +19,9 @@ def test_oriented_patches_are_invariant_to_rotation_and_scale_of_the_photo():
     homography = np.vstack([affine, [0, 0, 1]])
     kp_warped = transfer_keypoints(kp, homography)
     assert np.allclose(kp_warped[:, 2], kp[:, 2] * 1.3, rtol=1e-3)
-    original = extract_patches(image, kp).astype(np.float32)
-    moved = extract_patches(warped, kp_warped).astype(np.float32)
+    conf = PatchConf(orientation="keypoint")
+    original = extract_patches(image, kp, conf).astype(np.float32)
+    moved = extract_patches(warped, kp_warped, conf).astype(np.float32)
     error = np.abs(original - moved)[:, 8:-8, 8:-8].mean()
     print("mean abs difference after rotation+zoom:", error)
     assert error < 4.0
@@ -34,6 +35,8 @@ def test_cutting_through_a_homography_equals_cutting_the_warped_photo():
     through = extract_patches(warped, kp, homography=homography).astype(np.float32)
     assert through.shape == (1, 64, 64)
     reference = extract_patches(image, kp).astype(np.float32)
+    if np.abs(through - reference)[:, 8:-8, 8:-8].mean() > np.abs(through - reference[:, ::-1, ::-1])[:, 8:-8, 8:-8].mean():
+        reference = reference[:, ::-1, ::-1]  # the structure axis is defined modulo a half turn
     assert np.abs(through - reference)[:, 8:-8, 8:-8].mean() < 6.0
 
 
@@ -44,3 +47,46 @@ def test_thesis_patches_are_axis_aligned_and_fixed_size():
     b = extract_patches(image, np.array([[200, 200, 30.0, 90.0]], np.float32), conf)
     assert np.array_equal(a, b)
     assert np.array_equal(a[0], image[168:232, 168:232])
+
+
+def _oriented_texture(seed: int = 3) -> np.ndarray:
+    """Furrow-like texture: strongly anisotropic, like elm bark."""
+    rng = np.random.default_rng(seed)
+    noise = rng.random((400, 400)).astype(np.float32)
+    streaks = cv2.GaussianBlur(noise, (0, 0), sigmaX=12, sigmaY=2)
+    return cv2.normalize(streaks, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def test_structure_orientation_follows_a_rotation_of_the_photo_modulo_a_half_turn():
+    image = _oriented_texture()
+    kp = np.array([[200, 200, 10.0, 0.0], [190, 215, 8.0, 77.0]], np.float32)
+    affine = cv2.getRotationMatrix2D((200, 200), 35, 1.0)
+    rotated = cv2.warpAffine(image, affine, (400, 400), flags=cv2.INTER_LINEAR)
+    kp_rotated = transfer_keypoints(kp, np.vstack([affine, [0, 0, 1]]))
+    kp_rotated[:, 3] = 123.0  # a detector's angle that is wrong: the structure axis must not care
+    a = extract_patches(image, kp).astype(np.float32)
+    b = extract_patches(rotated, kp_rotated).astype(np.float32)
+    same = np.abs(a - b)[:, 12:-12, 12:-12].mean(axis=(1, 2))
+    flipped = np.abs(a - b[:, ::-1, ::-1])[:, 12:-12, 12:-12].mean(axis=(1, 2))
+    assert np.all(np.minimum(same, flipped) < 6.0), (same, flipped)
+
+
+def test_structure_orientation_does_not_change_when_gradients_flip_sign():
+    # A lamp moved from the left to the right flips the sign of shading gradients.
+    image = _oriented_texture(4)
+    kp = np.array([[200, 200, 9.0, 0.0]], np.float32)
+    conf = PatchConf()
+    from indexer.patches import structure_oriented
+
+    a = structure_oriented(image, kp, conf)[0, 3]
+    b = structure_oriented(255 - image, kp, conf)[0, 3]
+    assert abs(((a - b) + 90) % 180 - 90) < 1.0
+
+
+def test_keypoint_orientation_mode_keeps_the_detector_angle():
+    image = _oriented_texture(5)
+    kp = np.array([[200, 200, 9.0, 40.0]], np.float32)
+    conf = PatchConf(orientation="keypoint")
+    rotated_kp = kp.copy()
+    rotated_kp[0, 3] = 130.0
+    assert not np.array_equal(extract_patches(image, kp, conf), extract_patches(image, rotated_kp, conf))
