@@ -289,6 +289,9 @@ class PairSampler:
 @dataclass(frozen=True)
 class Jitter:
     rotation_deg: float = 10.0
+    # Oriented patches take the structure-tensor axis, defined modulo 180°: a random half turn
+    # teaches the descriptor that ambiguity (indexer.patches.structure_oriented).
+    half_turn_probability: float = 0.5
     zoom: float = 0.1            # scale in [1 − zoom, 1 + zoom]
     blur_probability: float = 0.5
     blur_sigma: tuple[float, float] = (0.3, 1.5)
@@ -310,6 +313,7 @@ def augment_patches(x: torch.Tensor, gen: torch.Generator, jitter: Jitter = Jitt
         return (low + (high - low) * torch.rand(shape or (b,), generator=gen)).to(device)
 
     angle = uniform(-jitter.rotation_deg, jitter.rotation_deg) * math.pi / 180
+    angle = angle + math.pi * (uniform(0, 1) < jitter.half_turn_probability).float()
     zoom = uniform(1 - jitter.zoom, 1 + jitter.zoom)
     cos, sin = torch.cos(angle) / zoom, torch.sin(angle) / zoom
     zeros = torch.zeros_like(cos)
