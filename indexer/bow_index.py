@@ -120,9 +120,6 @@ class BowIndex:
             index: faiss.Index = faiss.IndexIVFFlat(quantizer, self.dim, nlist, faiss.METRIC_INNER_PRODUCT)
             index.train(vectors)
             index.nprobe = min(self.nprobe, nlist)
-            index.own_fields = True
-            # keep the quantizer alive with the index
-            index._barkid_quantizer = quantizer  # type: ignore[attr-defined]
         else:
             index = self._flat()
         if n:
