@@ -14,6 +14,9 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from indexer.identify import DuplicateImage, IdentifyError, NotFound, NotReady
+from indexer.imageio import ImageError
+
 log = logging.getLogger("barkid.app")
 
 ERROR_CODES = {
@@ -52,6 +55,12 @@ def not_found(kind: str, ident: object) -> HTTPException:
     return HTTPException(404, f"{kind} {ident!r} does not exist")
 
 
+def image_error_status(exc: ImageError) -> int:
+    """413 for a photo with too many pixels, 400 for empty / non-image / truncated bytes."""
+    # Thin adapter: indexer.imageio has one ImageError class; the pixel cap is told by its message.
+    return 413 if "too many pixels" in str(exc) else 400
+
+
 def install_error_handlers(app: FastAPI, on_error=None) -> None:
     """Answer HTTP errors, validation errors, bad images and crashes with the JSON error shape.
 
@@ -74,6 +83,26 @@ def install_error_handlers(app: FastAPI, on_error=None) -> None:
         ]
         summary = "; ".join(f"{'.'.join(str(p) for p in e['loc'][1:]) or 'request'}: {e['msg']}" for e in errors)
         return answer(422, f"invalid request: {summary}", errors)
+
+    @app.exception_handler(ImageError)
+    async def bad_image(request: Request, exc: ImageError) -> JSONResponse:
+        return answer(image_error_status(exc), str(exc))
+
+    @app.exception_handler(IdentifyError)
+    async def bad_argument(request: Request, exc: IdentifyError) -> JSONResponse:
+        return answer(400, str(exc))
+
+    @app.exception_handler(NotFound)
+    async def unknown(request: Request, exc: NotFound) -> JSONResponse:
+        return answer(404, str(exc).strip("'\""))
+
+    @app.exception_handler(DuplicateImage)
+    async def duplicate(request: Request, exc: DuplicateImage) -> JSONResponse:
+        return answer(409, str(exc))
+
+    @app.exception_handler(NotReady)
+    async def not_ready(request: Request, exc: NotReady) -> JSONResponse:
+        return answer(503, str(exc))
 
     @app.exception_handler(Exception)
     async def crash(request: Request, exc: Exception) -> JSONResponse:

@@ -44,6 +44,12 @@ class Metrics:
         self.jobs_active = Gauge(
             "barkid_enrollment_jobs_active", "Bulk enrollment jobs queued or running.", registry=self.registry
         )
+        self.catalogue = Gauge(
+            "barkid_catalogue", "Enrolled trees, surfaces, images, indexed images.", ["kind"], registry=self.registry
+        )
+        self.index_generation = Gauge(
+            "barkid_index_generation", "Generation of the in-memory BoW index.", registry=self.registry
+        )
         for stage in IDENTIFY_STAGES:  # expose all series from the start, at zero
             self.identify_seconds.labels(stage=stage)
         for outcome in ("known", "novel"):
@@ -58,6 +64,14 @@ class Metrics:
             if stage in timings_ms:
                 self.identify_seconds.labels(stage=stage).observe(timings_ms[stage] / 1000.0)
         self.identifications.labels(outcome="novel" if novel else "known").inc()
+
+    def set_catalogue(self, status: dict) -> None:
+        """Copy `Identifier.status()` counts into the gauges."""
+        for kind in ("trees", "surfaces", "images", "indexed_images"):
+            if kind in status:
+                self.catalogue.labels(kind=kind).set(status[kind])
+        if "index_generation" in status:
+            self.index_generation.set(status["index_generation"])
 
     def render(self) -> bytes:
         """The registry in Prometheus text format."""

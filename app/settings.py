@@ -12,6 +12,8 @@ from typing import Literal
 from pydantic import Field, computed_field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from indexer import MAX_IMAGE_PIXELS
+
 MEGABYTE = 1024 * 1024
 
 Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark"]
@@ -38,11 +40,14 @@ class Settings(BaseSettings):
         None, description="Novel-surface GV-score threshold; overrides the calibrated one when set."
     )
     max_upload_bytes: int = Field(20 * MEGABYTE, ge=1, description="Largest photo accepted (bytes).")
-    max_pixels: int = Field(40_000_000, ge=1, description="Largest photo accepted (pixels).")
+    max_pixels: int = Field(
+        MAX_IMAGE_PIXELS, ge=1, le=MAX_IMAGE_PIXELS, description="Largest photo accepted (pixels; at most 40 MP)."
+    )
     max_photos_per_request: int = Field(24, ge=1, description="Photos in one surface / image upload.")
     max_bulk_bytes: int = Field(512 * MEGABYTE, ge=1, description="Largest bulk enrollment request (bytes).")
     max_bulk_files: int = Field(2000, ge=1, description="Photos in one bulk enrollment (files or zip members).")
     demo_if_empty: bool = Field(False, description="Enroll a small synthetic demo forest when the database is empty.")
+    public_url: str = Field("http://127.0.0.1:8000", description="Base URL the service is reached at (printed curl).")
     job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
 
     @computed_field  # type: ignore[prop-decorator]

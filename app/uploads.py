@@ -15,10 +15,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
+import numpy as np
 from fastapi import HTTPException, UploadFile
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import error_body
+from indexer.imageio import ImageError, decode_image
 
 PHOTO_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"})
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
@@ -111,7 +113,7 @@ async def _send_json(send: Send, status: int, message: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-async def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
+def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
     """The bytes of one uploaded photo; 413 when over `max_bytes`, 400 when empty.
 
     Decodability and the pixel cap are checked by `indexer.imageio.decode_image`.
@@ -119,12 +121,26 @@ async def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
     name = upload.filename or "photo"
     if upload.size is not None and upload.size > max_bytes:
         raise HTTPException(413, f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo")
-    data = await upload.read(max_bytes + 1)
+    upload.file.seek(0)
+    data = upload.file.read(max_bytes + 1)
     if len(data) > max_bytes:
         raise HTTPException(413, f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo")
     if not data:
-        raise HTTPException(400, f"{name}: file is empty")
+        raise HTTPException(400, f"{name}: empty file (0 bytes)")
     return data
+
+
+def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
+    """Decode an uploaded photo (H, W, 3) uint8 BGR; ImageError for bad bytes or too many pixels.
+
+    `indexer.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
+    `max_pixels` setting is checked here, after decoding.
+    """
+    image = decode_image(data, name=name)
+    height, width = image.shape[:2]
+    if width * height > max_pixels:
+        raise ImageError(f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})")
+    return image
 
 
 def safe_file_name(name: str) -> str:

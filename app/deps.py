@@ -1,0 +1,90 @@
+"""Typed FastAPI dependencies: the service, its settings, a database session, the identifier, keys.
+
+Routes declare what they need as annotated parameters, e.g. `caller: EnrollKey` (401/403 unless the
+`X-API-Key` header carries a key of role enroll or admin) or `identifier: IdentifierDep` (503 while
+no model is loaded).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import APIKeyHeader
+from sqlalchemy.orm import Session
+
+from app.metrics import Metrics
+from app.security import API_KEY_HEADER, Caller, Role, authenticate
+from app.service import Service, ServiceUnavailable
+from app.settings import Settings
+from indexer.identify import Identifier
+from indexer.store import Store
+
+api_key_header = APIKeyHeader(
+    name=API_KEY_HEADER,
+    auto_error=False,
+    description="API key (`barkid keys create --role identify|enroll|admin`).",
+)
+
+
+def get_service(request: Request) -> Service:
+    return request.app.state.service
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]
+
+
+def get_settings(service: ServiceDep) -> Settings:
+    return service.settings
+
+
+def get_metrics(service: ServiceDep) -> Metrics:
+    return service.metrics
+
+
+def get_store(service: ServiceDep) -> Store:
+    if service.store is None:
+        raise HTTPException(503, "the database is not open yet")
+    return service.store
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+StoreDep = Annotated[Store, Depends(get_store)]
+
+
+def get_session(store: StoreDep) -> Iterator[Session]:
+    """A read session (no transaction kept open). Writes open their own `store.session()` so that
+    the answer is sent only after their commit."""
+    with store.sessionmaker() as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_identifier(service: ServiceDep) -> Identifier:
+    try:
+        return service.identifier()
+    except ServiceUnavailable as exc:
+        raise HTTPException(503, str(exc)) from None
+
+
+IdentifierDep = Annotated[Identifier, Depends(get_identifier)]
+
+
+def require(role: Role):
+    """A dependency that authenticates the request's key and checks it has at least `role`."""
+
+    def check(store: StoreDep, key: Annotated[str | None, Security(api_key_header)]) -> Caller:
+        with store.sessionmaker() as session:
+            return authenticate(session, key, role)
+
+    check.__name__ = f"require_{role.name}_key"
+    return check
+
+
+IdentifyKey = Annotated[Caller, Depends(require(Role.identify))]
+EnrollKey = Annotated[Caller, Depends(require(Role.enroll))]
+AdminKey = Annotated[Caller, Depends(require(Role.admin))]

@@ -1,0 +1,125 @@
+"""`create_app(settings)`: the barkid FastAPI application (OpenAPI at /docs).
+
+Start-up (lifespan), in order: `alembic upgrade head` on the database; with `demo_if_empty` and no
+enrolled photo, the synthetic demo forest is enrolled; the identifier is opened (its BoW index is
+checked against the database and rebuilt when they differ); bulk enrollment jobs interrupted by a
+crash are resumed or failed with the reason; the enrollment worker starts. Shut-down stops the
+worker after its current photo and saves the index.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shlex
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from sqlalchemy import func, select
+
+from app.errors import install_error_handlers
+from app.jobs import EnrollmentWorker
+from app.routes import catalogue, enrollments, health, identify
+from app.service import Service
+from app.settings import Settings
+from app.uploads import BodyLimitMiddleware
+
+log = logging.getLogger("barkid.app")
+
+DESCRIPTION = """Re-identify trees from photos of their bark (DeepBark signatures, BoW + geometric verification).
+
+Every `/v1` endpoint needs an API key in the `X-API-Key` header (`barkid keys create --role ROLE`):
+`identify` for field apps (identify, read), `enroll` for operators (create trees, surfaces, photos,
+bulk enrollments), `admin` for deletes. Errors are JSON: `{"error": code, "message": text}`.
+"""
+
+
+def body_limits(settings: Settings):
+    """Request-body cap per path: one photo for identify, many for surfaces / images, the bulk cap
+    for enrollments, 1 MB for JSON bodies."""
+
+    def limit_for(path: str) -> int | None:
+        if path == "/v1/identify":
+            return settings.max_single_photo_request_bytes
+        if path == "/v1/enrollments":
+            return settings.max_bulk_bytes
+        if path.startswith("/v1/trees/") and path.endswith("/surfaces") or path.startswith("/v1/surfaces/"):
+            return settings.max_request_bytes
+        return 1024 * 1024
+
+    return limit_for
+
+
+def database_is_empty(service: Service) -> bool:
+    from indexer.store import ImageRecord
+
+    with service.store.sessionmaker() as session:
+        return not session.scalar(select(func.count()).select_from(ImageRecord))
+
+
+def demo_curl(service: Service, key: str, photo: Path) -> str:
+    """The command line that identifies `photo` with the demo key."""
+    url = service.settings.public_url.rstrip("/") + "/v1/identify"
+    return f"curl -s -H {shlex.quote('X-API-Key: ' + key)} -F {shlex.quote('photo=@' + str(photo))} {url}"
+
+
+def enroll_demo(service: Service) -> str | None:
+    """Enroll the demo forest into an empty database; returns the curl line (saved for later starts)."""
+    from indexer.enroll import enroll_demo_forest
+    from indexer.store import create_api_key
+
+    demo_dir = service.settings.data_dir / "demo"
+    curl_file = demo_dir / "curl.txt"
+    if not database_is_empty(service):
+        return curl_file.read_text().strip() if curl_file.exists() else None
+    log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", service.descriptor)
+    forest = enroll_demo_forest(service.store, descriptor=service.descriptor, precision=service.settings.precision,
+                                root=demo_dir, progress=True)
+    with service.store.session() as session:
+        key, _ = create_api_key(session, "identify", "demo")
+    tree, photos = next((t, p) for t, p in sorted(forest.held_out.items()) if p)
+    line = demo_curl(service, key, Path(photos[0]).resolve())
+    demo_dir.mkdir(parents=True, exist_ok=True)
+    curl_file.write_text(f"{line}\n# expected: candidates[0].external_ref == {tree!r}, novel == false\n")
+    os.chmod(curl_file, 0o600)
+    log.info("demo forest: %d trees, %d photos enrolled", len(forest.trees), forest.enrolled_images)
+    return line
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The application for `settings` (default: from the environment)."""
+    settings = settings or Settings()
+    service = Service(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service.open_store()
+        curl = enroll_demo(service) if settings.demo_if_empty else None
+        if service.try_identifier() is None:
+            log.warning("not ready: %s", service.identifier_error)
+        service.worker = EnrollmentWorker(service)
+        service.startup_notes.extend(service.worker.recover())
+        service.worker.start()
+        if curl:
+            print(f"\nbarkid demo ready. Identify a held-out photo with:\n\n  {curl}\n", flush=True)
+        try:
+            yield
+        finally:
+            service.worker.stop()
+            service.close()
+
+    app = FastAPI(
+        title="barkid",
+        version="0.1.0",
+        summary="Tree re-identification from bark photos",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.service = service
+    app.add_middleware(BodyLimitMiddleware, limit_for=body_limits(settings))
+    install_error_handlers(app, on_error=lambda status: service.metrics.http_errors.labels(status=str(status)).inc())
+    for router in (identify.router, catalogue.router, enrollments.router, health.router):
+        app.include_router(router)
+    return app

@@ -1,0 +1,1 @@
+"""The API's routers: identify, catalogue (trees, surfaces, images), bulk enrollments, health."""

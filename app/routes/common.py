@@ -1,0 +1,139 @@
+"""Shared pieces of the catalogue routes: checked photo uploads, all-or-nothing enrollment, row views."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi import HTTPException, UploadFile
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.metrics import Metrics
+from app.schemas import ImageOut, SurfaceOut, TreeOut
+from app.settings import Settings
+from app.uploads import decode_photo, read_photo_bytes
+from indexer.identify import Identifier
+from indexer.store import ImageRecord, Surface, Tree
+
+# Keep decoded photos of one request in memory up to this many pixels (else decode them again).
+KEEP_DECODED_PIXELS = 100_000_000
+
+
+@dataclass
+class CheckedPhoto:
+    """An uploaded photo that decoded fine: its bytes, name and (when kept) pixels (H, W, 3) BGR."""
+
+    name: str
+    data: bytes
+    image: np.ndarray | None
+
+
+def check_photos(uploads: list[UploadFile], settings: Settings) -> list[CheckedPhoto]:
+    """Read and decode every photo of a request before anything is written.
+
+    413 / 400 for the first photo over the limits, empty, truncated or not an image; 400 when the
+    same photo is sent twice.
+    """
+    if not uploads:
+        raise HTTPException(400, "no photos: send one or more files in the `photos` field")
+    if len(uploads) > settings.max_photos_per_request:
+        raise HTTPException(413, f"at most {settings.max_photos_per_request} photos per request")
+    checked: list[CheckedPhoto] = []
+    seen: dict[str, str] = {}
+    kept_pixels = 0
+    for upload in uploads:
+        name = upload.filename or f"photo-{len(checked) + 1}"
+        data = read_photo_bytes(upload, settings.max_upload_bytes)
+        digest = hashlib.sha256(data).hexdigest()
+        if digest in seen:
+            raise HTTPException(400, f"{name}: same photo as {seen[digest]} in this request")
+        seen[digest] = name
+        image = decode_photo(data, name, settings.max_pixels)
+        kept_pixels += image.shape[0] * image.shape[1]
+        checked.append(CheckedPhoto(name, data, image if kept_pixels <= KEEP_DECODED_PIXELS else None))
+    return checked
+
+
+def enroll_all(
+    identifier: Identifier, surface_id: int, photos: list[CheckedPhoto], metrics: Metrics, *, source: str = "api"
+) -> list[int]:
+    """Enroll every photo on `surface_id`, or none: on any failure the ones already enrolled are
+    deleted again and the error is raised. Returns the new image ids in upload order."""
+    enrolled: list[int] = []
+    try:
+        with identifier.batch():
+            for photo in photos:
+                with metrics.enroll_seconds.time():
+                    enrolled.append(identifier.enroll_image(surface_id, photo.data, photo.name, image=photo.image))
+    except BaseException:
+        metrics.enroll_failures.labels(source=source).inc()
+        if enrolled:
+            identifier.delete_images(enrolled)
+        raise
+    metrics.enrolled_images.labels(source=source).inc(len(enrolled))
+    return enrolled
+
+
+def image_out(row: ImageRecord) -> ImageOut:
+    return ImageOut(
+        id=row.id,
+        surface_id=row.surface_id,
+        sha256=row.sha256,
+        file_name=row.file_name,
+        width=row.width,
+        height=row.height,
+        bytes=row.bytes,
+        created=row.created,
+    )
+
+
+def surface_counts(session: Session, surface_ids: list[int]) -> dict[int, int]:
+    """surface id -> number of images."""
+    if not surface_ids:
+        return {}
+    rows = session.execute(
+        select(ImageRecord.surface_id, func.count())
+        .where(ImageRecord.surface_id.in_(surface_ids))
+        .group_by(ImageRecord.surface_id)
+    ).all()
+    return {int(s): int(n) for s, n in rows}
+
+
+def surface_out(row: Surface, image_count: int) -> SurfaceOut:
+    return SurfaceOut(id=row.id, tree_id=row.tree_id, label=row.label, created=row.created, image_count=image_count)
+
+
+def tree_counts(session: Session, tree_ids: list[int]) -> dict[int, tuple[int, int]]:
+    """tree id -> (surfaces, images)."""
+    if not tree_ids:
+        return {}
+    surfaces = dict(
+        session.execute(
+            select(Surface.tree_id, func.count()).where(Surface.tree_id.in_(tree_ids)).group_by(Surface.tree_id)
+        ).all()
+    )
+    images = dict(
+        session.execute(
+            select(Surface.tree_id, func.count(ImageRecord.id))
+            .join(ImageRecord, ImageRecord.surface_id == Surface.id)
+            .where(Surface.tree_id.in_(tree_ids))
+            .group_by(Surface.tree_id)
+        ).all()
+    )
+    return {t: (int(surfaces.get(t, 0)), int(images.get(t, 0))) for t in tree_ids}
+
+
+def tree_out(row: Tree, counts: tuple[int, int]) -> TreeOut:
+    return TreeOut(
+        id=row.id,
+        external_ref=row.external_ref,
+        species=row.species,
+        latitude=row.latitude,
+        longitude=row.longitude,
+        metadata=row.metadata_ or {},
+        created=row.created,
+        surface_count=counts[0],
+        image_count=counts[1],
+    )

@@ -1,0 +1,155 @@
+"""Bulk enrollment: POST many photos or a Bark-Id zip, get a job; poll the job for progress."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import PurePosixPath
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+
+from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
+from app.errors import ErrorResponse, not_found
+from app.jobs import StagedPhoto, job_counts, new_staging_dir, stage_job, write_durable
+from app.schemas import EnrollmentItemOut, EnrollmentJobOut
+from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
+from indexer.enroll import surface_to_tree_ref
+from indexer.store import EnrollmentItem, EnrollmentJob, Surface
+
+router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
+
+ERRORS = {
+    400: {"model": ErrorResponse, "description": "No photos, a bad zip, or no way to tell where photos go"},
+    401: {"model": ErrorResponse, "description": "Missing or unknown API key"},
+    403: {"model": ErrorResponse, "description": "The key's role is too low"},
+    404: {"model": ErrorResponse, "description": "Unknown surface"},
+    413: {"model": ErrorResponse, "description": "Request, a photo or the zip content too large"},
+    503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet"},
+}
+
+
+def job_out(session, job: EnrollmentJob, with_items: bool) -> EnrollmentJobOut:
+    counts = job_counts(session, job.id)
+    done, failed = counts.get("done", 0), counts.get("failed", 0)
+    items = None
+    if with_items:
+        rows = session.scalars(select(EnrollmentItem).where(EnrollmentItem.job_id == job.id)
+                               .order_by(EnrollmentItem.id)).all()
+        items = [EnrollmentItemOut(id=i.id, file_name=i.file_name, status=i.status, error=i.error,
+                                   tree_ref=i.tree_ref, surface_label=i.surface_label, surface_id=i.surface_id,
+                                   image_id=i.image_id) for i in rows]
+    total = job.total or sum(counts.values())
+    return EnrollmentJobOut(id=job.id, status=job.status, total=total, done=done, failed=failed,
+                            pending=total - done - failed, progress=round((done + failed) / total, 4) if total else 1.0,
+                            error=job.error, created=job.created, updated=job.updated, items=items)
+
+
+def _target_of(file_name: str, surface_id: int | None, tree: str | None, surface: str | None
+               ) -> tuple[str | None, str | None, int | None]:
+    """(tree_ref, surface_label, surface_id) of one photo: the form fields, else its folder."""
+    if surface_id is not None:
+        return None, None, surface_id
+    if surface is not None:
+        return tree or surface_to_tree_ref(surface), surface, None
+    parts = PurePosixPath(file_name.replace("\\", "/")).parts
+    if len(parts) >= 2:
+        label = parts[-2]
+        return tree or surface_to_tree_ref(label), label, None
+    raise HTTPException(400, f"{file_name}: cannot tell which surface it belongs to; send `surface_id`, or "
+                             "`surface` (and `tree`), or file names <tree>_<frame>/<photo>, or a zip in that layout")
+
+
+@router.post("/enrollments", status_code=202, response_model=EnrollmentJobOut, responses=ERRORS)
+def create_enrollment(
+    caller: EnrollKey,
+    service: ServiceDep,
+    identifier: IdentifierDep,
+    photos: Annotated[list[UploadFile] | None, File(description="Photos to enroll")] = None,
+    archive: Annotated[UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")] = None,
+    surface_id: Annotated[int | None, Form(description="Enroll every photo on this existing surface")] = None,
+    tree: Annotated[str | None, Form(max_length=200, description="external_ref of the tree (created if new)")] = None,
+    surface: Annotated[str | None, Form(max_length=200, description="Surface label (created if new)")] = None,
+) -> JSONResponse:
+    """Queue a bulk enrollment and answer 202 with the job; poll `GET /v1/enrollments/{id}`.
+
+    Send photos (`photos`, several files) and/or a zip (`archive`) in the Bark-Id layout: one
+    folder per surface named `<tree>_<frame>` (e.g. `EL-tree-5_frame-1/`), the tree being the part
+    before the last `_`. Loose photos go to `surface_id`, or to `surface` (and `tree`), or to the
+    folder in their file name. Trees and surfaces are created as needed.
+
+    Every photo is stored on disk and the job committed before the 202, so a restart never loses an
+    accepted photo: the job is resumed (or failed with the reason). Photos that cannot be enrolled
+    (not an image, truncated, duplicates) are reported per file in the job's items.
+    """
+    settings = service.settings
+    uploads = [p for p in (photos or []) if p.filename or p.size]
+    if not uploads and archive is None:
+        raise HTTPException(400, "no photos: send files in `photos` or a zip in `archive`")
+    if surface_id is not None:
+        with service.store.sessionmaker() as session:
+            if session.get(Surface, surface_id) is None:
+                raise not_found("surface", surface_id)
+    staging = new_staging_dir(settings.uploads_dir)
+    try:
+        staged: list[StagedPhoto] = []
+
+        def next_path(name: str):
+            return staging / f"{len(staged):05d}_{safe_file_name(name)}"
+
+        for upload in uploads:
+            name = upload.filename or f"photo-{len(staged) + 1}.jpg"
+            if upload.size is not None and upload.size > settings.max_upload_bytes:
+                raise HTTPException(413, f"{name}: file is larger than the {human_bytes(settings.max_upload_bytes)} "
+                                         "allowed per photo")
+            if upload.size == 0:
+                raise HTTPException(400, f"{name}: empty file (0 bytes)")
+            tree_ref, label, target_surface = _target_of(name, surface_id, tree, surface)
+            path = next_path(name)
+            upload.file.seek(0)
+            write_durable(path, upload.file)
+            staged.append(StagedPhoto(name, path, tree_ref, label, target_surface))
+        if archive is not None:
+            zip_path = staging / "upload.zip"
+            archive.file.seek(0)
+            write_durable(zip_path, archive.file)
+            try:
+                members = check_bark_id_zip(zip_path, max_members=settings.max_bulk_files - len(staged),
+                                            max_member_bytes=settings.max_upload_bytes,
+                                            max_total_bytes=settings.max_bulk_bytes * 4)
+                for member in members:
+                    tree_ref, label, target_surface = _target_of(member.name, surface_id, tree, None)
+                    path = next_path(member.file_name)
+                    extract_member(zip_path, member, path, settings.max_upload_bytes)
+                    staged.append(StagedPhoto(member.name, path, tree_ref, label, target_surface))
+            except ValueError as exc:
+                raise HTTPException(400, f"{archive.filename or 'archive'}: {exc}") from None
+            zip_path.unlink()
+        if len(staged) > settings.max_bulk_files:
+            raise HTTPException(413, f"at most {settings.max_bulk_files} photos per bulk enrollment")
+        if not staged:
+            raise HTTPException(400, "no photos to enroll")
+        params = {"descriptor_model": identifier.descriptor_model}
+        job = stage_job(service, staging, staged, key_id=caller.key_id, params=params)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    with service.store.sessionmaker() as session:
+        body = job_out(session, session.get(EnrollmentJob, job.id), with_items=False)
+    return JSONResponse(body.model_dump(mode="json"), status_code=202,
+                        headers={"Location": f"/v1/enrollments/{job.id}"})
+
+
+@router.get("/enrollments/{job_id}", response_model=EnrollmentJobOut, responses=ERRORS)
+def get_enrollment(
+    job_id: int,
+    caller: EnrollKey,
+    session: SessionDep,
+    items: Annotated[bool, Query(description="Include every file's status and error")] = True,
+) -> EnrollmentJobOut:
+    """A bulk enrollment's status (queued, running, done, failed), progress and per-file errors."""
+    job = session.get(EnrollmentJob, job_id)
+    if job is None:
+        raise not_found("enrollment job", job_id)
+    return job_out(session, job, with_items=items)

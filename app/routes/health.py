@@ -1,0 +1,69 @@
+"""Liveness, readiness and Prometheus metrics (no API key: meant for the orchestrator and scraper)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from fastapi.responses import JSONResponse
+from sqlalchemy import text
+
+from app.deps import ServiceDep
+from app.schemas import Health, Readiness
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/healthz", response_model=Health)
+def healthz() -> Health:
+    """Liveness: the process answers HTTP."""
+    return Health(status="ok")
+
+
+@router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
+def readyz(service: ServiceDep) -> JSONResponse:
+    """Readiness: the database answers, the descriptor model and vocabulary are loaded, the BoW
+    index matches the database (same generation and size), the enrollment worker runs. 503 otherwise."""
+    checks = {"database": False, "model": False, "index": False, "worker": False}
+    reasons: list[str] = []
+    status = None
+    try:
+        with service.store.sessionmaker() as session:
+            session.execute(text("SELECT 1"))
+        checks["database"] = True
+    except Exception as exc:
+        reasons.append(f"database unreachable: {type(exc).__name__}: {exc}")
+    identifier = service.try_identifier() if checks["database"] else None
+    if identifier is not None:
+        checks["model"] = True
+        try:
+            status = identifier.status()
+            if status["index_generation"] != status["database_generation"]:
+                identifier.ensure_consistent()  # another process enrolled or deleted: catch up
+                status = identifier.status()
+            consistent = (status["index_generation"] == status["database_generation"]
+                          and status["indexed_images"] == status["images"] - status["stale_images"])
+            checks["index"] = consistent
+            if not consistent:
+                reasons.append(f"BoW index out of step with the database: {status}")
+        except Exception as exc:
+            reasons.append(f"index check failed: {type(exc).__name__}: {exc}")
+    elif checks["database"]:
+        reasons.append(f"model not loaded: {service.identifier_error}")
+    checks["worker"] = service.worker is not None and service.worker.alive
+    if not checks["worker"]:
+        reasons.append("the enrollment worker is not running")
+    ready = all(checks.values())
+    body = Readiness(ready=ready, checks=checks, reasons=reasons, status=status)
+    return JSONResponse(body.model_dump(mode="json"), status_code=200 if ready else 503)
+
+
+@router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+def metrics(service: ServiceDep) -> Response:
+    """Prometheus text format: identify latency per stage, identifications by outcome, photos
+    enrolled and failed, error answers by status, active bulk jobs, enrolled counts."""
+    metrics = service.metrics
+    identifier = service.try_identifier()
+    if identifier is not None:
+        status = identifier.status()
+        metrics.set_catalogue(status)
+    metrics.jobs_active.set(service.active_jobs())
+    return Response(metrics.render(), media_type=metrics.content_type)

@@ -1,0 +1,74 @@
+"""`barkid serve --host H --port P [--data-dir D] [--database-url U] [--demo-if-empty]`: run the service.
+
+Flags override `BARKID_*` environment variables, which override the defaults of `app.settings`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from app.settings import Settings
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="barkid serve", description="Run the barkid HTTP service (uvicorn).")
+    parser.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
+    parser.add_argument("--data-dir", type=Path, help="data directory (database, index, uploads)")
+    parser.add_argument("--database-url", help="SQLAlchemy database URL (default: SQLite in the data dir)")
+    parser.add_argument("--descriptor", help="descriptor backend: auto | sift | rootsift | deepbark | squeezebark")
+    parser.add_argument(
+        "--demo-if-empty", action="store_true", help="enroll a small synthetic demo forest when the database is empty"
+    )
+    parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    return parser
+
+
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    """Environment settings with the given flags on top."""
+    overrides: dict[str, object] = {}
+    if args.data_dir is not None:
+        overrides["data_dir"] = args.data_dir
+    if args.database_url is not None:
+        overrides["database_url"] = args.database_url
+    if args.descriptor is not None:
+        overrides["descriptor"] = args.descriptor
+    if args.demo_if_empty:
+        overrides["demo_if_empty"] = True
+    overrides["public_url"] = f"http://{_url_host(args.host)}:{args.port}"
+    return Settings(**overrides)
+
+
+def _url_host(host: str) -> str:
+    if host in {"0.0.0.0", ""}:
+        return "127.0.0.1"
+    return f"[{host}]" if ":" in host else host
+
+
+def cli(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    if not 0 < args.port < 65536:
+        print(f"barkid serve: --port must be 1..65535, got {args.port}", file=sys.stderr)
+        return 2
+    try:
+        settings = settings_from_args(args)
+    except ValidationError as exc:
+        print(f"barkid serve: bad setting: {exc}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    from app.main import create_app
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(settings)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli(sys.argv[1:]))

@@ -1,0 +1,119 @@
+"""The running service's state: settings, store, metrics, the identifier and the enrollment worker.
+
+One `Service` per app (kept on `app.state.service`); the routes reach it through `app.deps`. The
+identifier is opened at start and, while the database has no vocabulary yet, again on each use, so a
+vocabulary built later (`barkid index vocab`) is picked up without a restart.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import TYPE_CHECKING
+
+from app.metrics import Metrics
+from app.settings import Settings
+from indexer.identify import Identifier, NotReady
+from indexer.signatures import BackendUnavailable
+from indexer.store import Store
+
+if TYPE_CHECKING:
+    from app.jobs import EnrollmentWorker
+
+log = logging.getLogger("barkid.app")
+
+
+class ServiceUnavailable(RuntimeError):
+    """The identifier cannot be opened (no vocabulary yet, model weights missing): answered 503."""
+
+
+def resolve_descriptor(settings: Settings) -> str:
+    """The descriptor backend to run: the setting, or for `auto` DeepBark when its shipped ONNX
+    model exists at the configured precision, else SIFT."""
+    if settings.descriptor != "auto":
+        return settings.descriptor
+    from models.runtime import shipped_model_path
+
+    return "deepbark" if shipped_model_path("deepbark", settings.precision).is_file() else "sift"
+
+
+class Service:
+    """Everything one running app owns; created by `create_app`, started by its lifespan."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.descriptor = resolve_descriptor(settings)
+        self.metrics = Metrics()
+        self.store: Store | None = None
+        self.worker: EnrollmentWorker | None = None
+        self.startup_notes: list[str] = []
+        self._identifier: Identifier | None = None
+        self._identifier_error: str | None = "not started"
+        self._open_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ life cycle
+    def open_store(self) -> Store:
+        """Create the data dir, run `alembic upgrade head`, connect."""
+        self.settings.data_dir.mkdir(parents=True, exist_ok=True)
+        self.store = Store(self.settings.resolved_database_url, self.settings.data_dir, upgrade=True)
+        return self.store
+
+    def close(self) -> None:
+        if self._identifier is not None:
+            try:
+                self._identifier.flush()
+            except Exception:  # the index is derived data: the next start rebuilds it
+                log.exception("could not save the BoW index on shutdown")
+        if self.store is not None:
+            self.store.dispose()
+
+    def active_jobs(self) -> int:
+        """Bulk enrollment jobs queued or running."""
+        from sqlalchemy import func, select
+
+        from indexer.store import EnrollmentJob
+
+        if self.store is None:
+            return 0
+        with self.store.sessionmaker() as session:
+            return int(session.scalar(select(func.count()).select_from(EnrollmentJob)
+                                      .where(EnrollmentJob.status.in_(("queued", "running")))) or 0)
+
+    # ------------------------------------------------------------------ identifier
+    @property
+    def identifier_error(self) -> str | None:
+        """Why there is no identifier (None once it is open)."""
+        return self._identifier_error
+
+    def try_identifier(self) -> Identifier | None:
+        """The identifier, opening it if needed; None (and `identifier_error` set) when it cannot open."""
+        if self._identifier is not None:
+            return self._identifier
+        with self._open_lock:
+            if self._identifier is None and self.store is not None:
+                try:
+                    self._identifier = Identifier.open(
+                        self.store,
+                        descriptor=self.descriptor,
+                        precision=self.settings.precision,
+                        candidates=self.settings.candidates,
+                        threshold=self.settings.threshold,
+                        radius_km=self.settings.radius_km,
+                    )
+                except (NotReady, BackendUnavailable) as exc:
+                    self._identifier_error = str(exc)
+                    return None
+                self._identifier_error = None
+                consistency = getattr(self._identifier, "last_consistency", None)
+                if consistency is not None:
+                    note = "index rebuilt: " + consistency.reason if consistency.rebuilt else "index consistent"
+                    self.startup_notes.append(note)
+                    log.info("BoW index: %s", note)
+        return self._identifier
+
+    def identifier(self) -> Identifier:
+        """The identifier; ServiceUnavailable with the reason when it cannot be opened."""
+        identifier = self.try_identifier()
+        if identifier is None:
+            raise ServiceUnavailable(f"the identification model is not ready: {self._identifier_error}")
+        return identifier
