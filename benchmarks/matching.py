@@ -85,15 +85,17 @@ def candidates(rng, kp_q, desc_q, n: int, n_kp: int, shared_true: float, planted
     return out
 
 
-def per_comparison_ms(fn, items, repeats: int) -> float:
+def per_comparison_ms(fn, items, repeats: int) -> tuple[float, float]:
+    """Median over repeats of the wall and the thread CPU time per item, in ms."""
     fn(items[0])  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         for item in items:
             fn(item)
-        times.append((time.perf_counter() - start) / len(items))
-    return float(np.median(times) * 1e3)
+        wall.append((time.perf_counter() - start) / len(items))
+        cpu.append((time.thread_time() - start_cpu) / len(items))
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -141,26 +143,25 @@ def main(argv: list[str] | None = None) -> int:
     ]
     results = []
     for name, fn, thesis in rows:
-        if fn is None:  # BoW: one call for all candidates
-            times = []
-            for _ in range(args.repeats * 20):
-                start = time.perf_counter()
-                bow_distance(bows[0], bows)
-                times.append((time.perf_counter() - start) / args.candidates)
-            ms = float(np.median(times) * 1e3)
+        if fn is None:  # BoW: one call scores all candidates
+            bow_items = [None] * 20
+            wall, cpu = per_comparison_ms(lambda _: bow_distance(bows[0], bows), bow_items, args.repeats)
+            wall, cpu = wall / args.candidates, cpu / args.candidates
         else:
-            ms = per_comparison_ms(fn, items, args.repeats)
-        results.append((name, ms, thesis))
+            wall, cpu = per_comparison_ms(fn, items, args.repeats)
+        results.append((name, wall, cpu, thesis))
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"One query vs {args.candidates} candidates of {args.keypoints} keypoints, single thread, "
           f"median of {args.repeats} repeats; {platform.processor() or platform.machine()}, "
-          f"numpy {np.__version__}, faiss {faiss.__version__}")
-    print(f"{'comparison':<52} {'ms / candidate':>14} {'thesis ms':>10} {'speed-up':>9}")
-    for name, ms, thesis in results:
+          f"{os.cpu_count()} cores, load average {load:.1f}; numpy {np.__version__}, faiss {faiss.__version__}")
+    print("CPU = this thread's CPU time (robust to other processes on a shared machine); wall = elapsed.")
+    print(f"{'comparison':<52} {'CPU ms':>8} {'wall ms':>8} {'thesis ms':>10} {'speed-up (CPU)':>15}")
+    for name, wall, cpu, thesis in results:
         ref = THESIS_MS.get(thesis) if thesis else None
         ref_text = f"{ref:>10.3f}" if ref else f"{'':>10}"
-        gain = f"{ref / ms:>8.0f}x" if ref else f"{'':>9}"
-        print(f"{name:<52} {ms:>14.3f} {ref_text} {gain}")
+        gain = f"{ref / cpu:>14.0f}x" if ref and cpu > 0 else f"{'':>15}"
+        print(f"{name:<52} {cpu:>8.3f} {wall:>8.3f} {ref_text} {gain}")
     print(f"true candidate: LR score {lr_scores[0]} (best other {max(lr_scores[1:], default=0)}), "
           f"GV score {gv_scores[0]} (best other {max(gv_scores[1:], default=0)})")
     return 0

@@ -2,10 +2,11 @@
 verification (GV). Used alike by the service, the indexer and the evaluation.
 
 Everything is vectorised over matches (numpy). Descriptor nearest neighbours come from one
-float32 GEMM per image pair (``q @ db.T``) turned in place into squared l2 distances, then
-row / column ``argmin``: for 500 × 500 × 128 this measured ≈ 0.6 ms single-threaded against
-≈ 2.2 ms for ``faiss.knn`` / ``IndexFlatL2`` (k=2), and it gives the reverse neighbours needed by
-the mutual check from the same matrix, so numpy is used (see benchmarks/matching.py).
+float32 GEMM per image pair (the database side augmented with |db_j|², so the GEMM gives squared
+l2 distances up to a row constant), a row ``argmin`` and a column ``min`` (for the mutual check).
+For 500 × 500 × 128 on the 2-core dev VM, single thread, this measured ≈ 0.9 ms of CPU against
+≈ 2.2 ms for ``faiss.knn`` / ``IndexFlatL2`` with k=2 (≈ 4.2 ms with the reverse search the
+mutual check needs), so numpy is used (benchmarks/matching.py prints the comparison).
 
 Conventions
 -----------
@@ -110,7 +111,10 @@ class MatchTable:
 
     index (Nq, 2) int32: nearest and second-nearest database descriptor (-1 where absent).
     dist2 (Nq, 2) float32: their squared l2 distances (inf where absent).
-    reverse (Ndb,) int32: nearest query descriptor of each database descriptor.
+    reverse (Ndb,) int32: for a database descriptor j, the query descriptor i with which it is a
+    *mutual* nearest pair (d[i, j] the minimum of its row and of its column; one i per j, the
+    lowest), -1 where j has none. That is all the mutual check reads, and is cheaper than a full
+    reverse search (a column min instead of a column argmin).
     """
 
     index: np.ndarray
@@ -210,30 +214,21 @@ def bow_distance(bow_q: np.ndarray, bows_db: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- descriptor NN
 
 
-def _row_shifted_distances(q: np.ndarray, db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Squared l2 distances minus each row's constant |q_i|², from one GEMM.
+def _distance_matrix(q: np.ndarray, db: np.ndarray) -> np.ndarray:
+    """(Nq, Ndb) float32 squared l2 distances from one GEMM.
 
-    q (Nq, D), db (Ndb, D) -> (d (Nq, Ndb) float32 = |db_j|² − 2 q_i·db_j, |q_i|² (Nq,) float32).
-    The row-wise argmin is that of the true distances; add |q_i|² to the values picked.
+    The database side is augmented with |db_j|² (and the query side with a 1) so the GEMM itself
+    gives |db_j|² − 2 q_i·db_j (129 columns cost the same as 128); one pass adds |q_i|².
     """
-    d = (q * np.float32(-2.0)) @ db.T
-    d += np.einsum("ij,ij->i", db, db)[None, :]
-    return d, np.einsum("ij,ij->i", q, q)
-
-
-def _column_argmin(d: np.ndarray, q_norms: np.ndarray) -> np.ndarray:
-    """Nearest query row of every column of the true distance matrix d + |q_i|² (in place)."""
-    spread = float(q_norms.max() - q_norms.min())
-    if spread > 1e-6 * max(float(q_norms.max()), 1e-30):  # unit descriptors skip this pass
-        d += q_norms[:, None]
-        reverse = d.argmin(axis=0)
-        d -= q_norms[:, None]
-        return reverse
-    return d.argmin(axis=0)
-
-
-def _picked(d: np.ndarray, rows: np.ndarray, cols: np.ndarray, q_norms: np.ndarray) -> np.ndarray:
-    return np.maximum(d[rows, cols] + q_norms, np.float32(0.0))
+    q_aug = np.empty((len(q), q.shape[1] + 1), np.float32)
+    np.multiply(q, np.float32(-2.0), out=q_aug[:, :-1])
+    q_aug[:, -1] = 1.0
+    db_aug = np.empty((len(db), db.shape[1] + 1), np.float32)
+    db_aug[:, :-1] = db
+    db_aug[:, -1] = np.einsum("ij,ij->i", db, db)
+    d = q_aug @ db_aug.T
+    d += np.einsum("ij,ij->i", q, q)[:, None]
+    return d
 
 
 def nearest_neighbours(desc_q: np.ndarray, desc_db: np.ndarray, k: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -250,29 +245,30 @@ def nearest_neighbours(desc_q: np.ndarray, desc_db: np.ndarray, k: int = 2) -> t
     index = np.full((nq, k), -1, np.int32)
     if nq == 0 or ndb == 0:
         return dist2, index
-    d, q_norms = _row_shifted_distances(q, db)
+    d = _distance_matrix(q, db)
     rows = np.arange(nq)
     kk = min(k, ndb)
     if kk <= 4:  # repeated argmin beats a partition for the small k of LR / GV
         for col in range(kk):
             j = d.argmin(axis=1)
             index[:, col] = j
-            dist2[:, col] = _picked(d, rows, j, q_norms)
+            dist2[:, col] = np.maximum(d[rows, j], 0.0)
             d[rows, j] = np.inf
     else:
         part = np.argpartition(d, kk - 1, axis=1)[:, :kk]
         vals = np.take_along_axis(d, part, axis=1)
         order = np.lexsort((part, vals), axis=1)
         index[:, :kk] = np.take_along_axis(part, order, axis=1)
-        dist2[:, :kk] = np.maximum(np.take_along_axis(vals, order, axis=1) + q_norms[:, None], 0.0)
+        dist2[:, :kk] = np.maximum(np.take_along_axis(vals, order, axis=1), 0.0)
     return dist2, index
 
 
-def match_table(desc_q: np.ndarray, desc_db: np.ndarray) -> MatchTable:
-    """Forward top-2 and reverse top-1 neighbours from a single distance matrix.
+def match_table(desc_q: np.ndarray, desc_db: np.ndarray, *, second: bool = True) -> MatchTable:
+    """Nearest and second-nearest neighbours, and mutual pairs, from a single distance matrix.
 
     Compute it once per (query, candidate) and pass it as ``table=`` to `lowe_ratio`,
     `putative_matches` and `geometric_verification` to score LR and GV with one GEMM.
+    second=False skips the second neighbour (only LR reads it; ``index[:, 1]`` is then -1).
     """
     q, db = _pair(desc_q, desc_db)
     nq, ndb = len(q), len(db)
@@ -280,23 +276,28 @@ def match_table(desc_q: np.ndarray, desc_db: np.ndarray) -> MatchTable:
     dist2 = np.full((nq, 2), np.inf, np.float32)
     if nq == 0 or ndb == 0:
         return MatchTable(index, dist2, np.full(ndb, -1, np.int32))
-    d, q_norms = _row_shifted_distances(q, db)
+    d = _distance_matrix(q, db)
     rows = np.arange(nq)
-    reverse = _column_argmin(d, q_norms).astype(np.int32)
     j1 = d.argmin(axis=1)
+    best = d[rows, j1]
+    column_min = d.min(axis=0)  # vectorises well, unlike argmin(axis=0)
+    mutual_rows = np.flatnonzero(best <= column_min[j1])  # ascending: the lowest i wins a column
+    columns, first = np.unique(j1[mutual_rows], return_index=True)
+    reverse = np.full(ndb, -1, np.int32)
+    reverse[columns] = mutual_rows[first]
     index[:, 0] = j1
-    dist2[:, 0] = _picked(d, rows, j1, q_norms)
-    if ndb >= 2:
+    dist2[:, 0] = np.maximum(best, 0.0)
+    if second and ndb >= 2:
         d[rows, j1] = np.inf
         j2 = d.argmin(axis=1)
         index[:, 1] = j2
-        dist2[:, 1] = _picked(d, rows, j2, q_norms)
+        dist2[:, 1] = np.maximum(d[rows, j2], 0.0)
     return MatchTable(index, dist2, reverse)
 
 
-def _table_for(desc_q, desc_db, table: MatchTable | None) -> MatchTable:
+def _table_for(desc_q, desc_db, table: MatchTable | None, second: bool = True) -> MatchTable:
     if table is None:
-        return match_table(desc_q, desc_db)
+        return match_table(desc_q, desc_db, second=second)
     q, db = _pair(desc_q, desc_db)
     _check_table(table, len(q), len(db))
     return table
@@ -321,7 +322,7 @@ def putative_matches(
     one_to_one=True keeps mutual nearest neighbours only; False is the thesis's many-to-one M
     (|M| = |V_q|). desc_q (Nq, D), desc_db (Ndb, D).
     """
-    table = _table_for(desc_q, desc_db, table)
+    table = _table_for(desc_q, desc_db, table, second=False)
     return MatchSet(_putative_pairs(table, one_to_one))
 
 
@@ -435,9 +436,11 @@ def geometric_verification(
     xy_db = _keypoints("kp_db", kp_db, len(db))
     nb_q = _neighbours_for("neighbours_q", neighbours_q, xy_q, alpha)
     nb_db = _neighbours_for("neighbours_db", neighbours_db, xy_db, alpha)
-    table = _table_for(q, db, table)
     if need > nb_q.shape[1] or need > nb_db.shape[1]:
+        if table is not None:
+            _check_table(table, len(q), len(db))
         return MatchSet.empty()  # too few keypoints for any match to reach ceil(rho·alpha)
+    table = _table_for(q, db, table, second=False)
     pairs = _putative_pairs(table, one_to_one)
     if len(pairs) == 0:
         return MatchSet.empty()

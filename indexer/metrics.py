@@ -201,17 +201,25 @@ def confusion_counts(scores, relevant, thresholds=None) -> Confusion:
     scores (n,), relevant (n,) bool, thresholds (T,) or None (= the distinct scores, decreasing).
     """
     s, r = _scores_and_labels(scores, relevant)
-    if thresholds is None:
-        t = np.unique(s)[::-1]
+    n_pos = int(r.sum())
+    n_neg = len(r) - n_pos
+    if thresholds is None:  # one sort; counts at the last rank of each distinct score
+        order = np.argsort(-s)  # the order inside a group of equal scores does not matter here
+        ranked_s, ranked_r = s[order], r[order]
+        last = np.flatnonzero(np.diff(ranked_s) != 0)
+        last = np.append(last, len(s) - 1) if len(s) else last
+        tp = np.cumsum(ranked_r)[last]
+        fp = (last + 1) - tp
+        t = ranked_s[last]
     else:
         t = np.asarray(thresholds, dtype=np.float64).reshape(-1)
         if np.isnan(t).any():
             raise ValueError("thresholds contain NaN")
-    pos = np.sort(s[r])
-    neg = np.sort(s[~r])
-    tp = len(pos) - np.searchsorted(pos, t, side="left")
-    fp = len(neg) - np.searchsorted(neg, t, side="left")
-    return Confusion(t, tp, fp, len(pos) - tp, len(neg) - fp)
+        pos = np.sort(s[r])
+        neg = np.sort(s[~r])
+        tp = n_pos - np.searchsorted(pos, t, side="left")
+        fp = n_neg - np.searchsorted(neg, t, side="left")
+    return Confusion(t, tp, fp, n_pos - tp, n_neg - fp)
 
 
 def us_pr_curve(scores, relevant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -221,14 +229,19 @@ def us_pr_curve(scores, relevant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return c.recall, c.precision, c.thresholds
 
 
+def _roc_from(c: Confusion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if c.tp[-1] + c.fn[-1] == 0 or c.fp[-1] + c.tn[-1] == 0:
+        raise ValueError("ROC needs both relevant and non-relevant scores")
+    return (np.concatenate([[0.0], c.fpr]), np.concatenate([[0.0], c.tpr]),
+            np.concatenate([[np.inf], c.thresholds]))
+
+
 def roc_curve(scores, relevant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ROC: (FPR (T+1,), TPR (T+1,), thresholds (T+1,)) from (0, 0) at +inf to (1, 1)."""
     s, r = _scores_and_labels(scores, relevant)
-    if r.all() or not r.any():
+    if len(s) == 0:
         raise ValueError("ROC needs both relevant and non-relevant scores")
-    t = np.concatenate([[np.inf], np.unique(s)[::-1]])
-    c = confusion_counts(s, r, t)
-    return c.fpr, c.tpr, t
+    return _roc_from(confusion_counts(s, r))
 
 
 def auc(fpr, tpr) -> float:
@@ -259,7 +272,10 @@ class BestF1:
 
 def best_f1(scores, relevant) -> BestF1:
     """Highest F1 over the distinct-score thresholds; among equal F1 the highest threshold."""
-    c = confusion_counts(scores, relevant)
+    return _best_f1_from(confusion_counts(scores, relevant))
+
+
+def _best_f1_from(c: Confusion) -> BestF1:
     f1 = c.f1
     best = int(np.argmax(f1))  # first = highest threshold
     return BestF1(float(f1[best]), float(c.thresholds[best]), float(c.precision[best]), float(c.recall[best]))
@@ -357,7 +373,8 @@ def summarise(per_query_scores: Sequence, per_query_relevance: Sequence, ties: s
     per_query = per_query_metrics(per_query_scores, per_query_relevance, ties)
     pooled_scores = np.concatenate([np.asarray(s, dtype=np.float64).reshape(-1) for s in per_query_scores])
     pooled_relevant = np.concatenate([np.asarray(r).reshape(-1).astype(bool) for r in per_query_relevance])
-    f1 = best_f1(pooled_scores, pooled_relevant)
+    pooled = confusion_counts(pooled_scores, pooled_relevant)  # one sort serves AUC and F1
+    f1 = _best_f1_from(pooled)
     summary: dict = {
         "n_queries": len(per_query_scores),
         "n_scores": int(len(pooled_scores)),
@@ -369,7 +386,7 @@ def summarise(per_query_scores: Sequence, per_query_relevance: Sequence, ties: s
         "r_precision_std": float(per_query["r_precision"].std()),
         "map": float(per_query["average_precision"].mean()),
         "map_std": float(per_query["average_precision"].std()),
-        "auc": roc_auc(pooled_scores, pooled_relevant) if not pooled_relevant.all() else float("nan"),
+        "auc": auc(*_roc_from(pooled)[:2]) if not pooled_relevant.all() else float("nan"),
         "best_f1": f1.f1,
         "best_f1_threshold": f1.threshold,
         "best_f1_precision": f1.precision,

@@ -98,9 +98,16 @@ def test_match_table_reverse_neighbours_agree_with_a_search_the_other_way():
     q, db = _unit(rng, 200), _unit(rng, 150)
     q[:150] = db + 0.01 * _unit(rng, 150)  # 150 true pairs, plus 50 unpaired query descriptors
     table = match_table(q, db)
-    _, reverse = faiss.knn(db, q, 1)
-    np.testing.assert_array_equal(table.reverse, reverse[:, 0])
-    np.testing.assert_array_equal(table.index[:, 0], faiss.knn(q, db, 1)[1][:, 0])
+    forward = faiss.knn(q, db, 1)[1][:, 0]
+    backward = faiss.knn(db, q, 1)[1][:, 0]
+    np.testing.assert_array_equal(table.index[:, 0], forward)
+    # reverse names, for each database descriptor, its mutual partner (or -1).
+    expected_reverse = np.where(forward[backward] == np.arange(len(db)), backward, -1)
+    np.testing.assert_array_equal(table.reverse, expected_reverse)
+    np.testing.assert_array_equal(table.mutual(), backward[forward] == np.arange(len(q)))
+    # A duplicated query descriptor: both rows reach the column minimum; the lower one is kept.
+    twins = match_table(np.vstack([q[:1], q[:1]]), db)
+    assert twins.mutual().tolist() == [True, False] and twins.reverse[0] == 0
     mutual = putative_matches(q, db, one_to_one=True)
     assert mutual.to_lists() == [[i, i] for i in range(150)]
     assert putative_matches(q, db, one_to_one=False).score == 200  # |M| = |V_q| in the thesis
