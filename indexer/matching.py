@@ -235,7 +235,8 @@ def nearest_neighbours(desc_q: np.ndarray, desc_db: np.ndarray, k: int = 2) -> t
     """k nearest database descriptors of every query descriptor (exact, squared l2).
 
     desc_q (Nq, D), desc_db (Ndb, D) -> (dist2 (Nq, k) float32 ascending, index (Nq, k) int32);
-    columns beyond Ndb are inf / -1. Ties go to the lowest database index.
+    columns beyond Ndb are inf / -1. Ties go to the lowest database index (for k > 4, a tie at
+    the k-th distance itself may go either way).
     """
     if isinstance(k, bool) or int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer; got {k!r}")
