@@ -17,13 +17,16 @@ writes nothing when it does not hold.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import io
 import json
 import os
 import re
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +40,7 @@ from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, 
 from models.train import BarkAlignedPoints, fixed_validation_pairs, pair_p1
 
 EXPORT_FORMAT = "barkid-descriptor/1"
-OPSET = 17
+OPSET = 18
 PARITY_PATCHES = 256
 PARITY_TOLERANCE = 1e-4
 NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
@@ -136,13 +139,35 @@ def sha256_of(path: Path) -> str:
     return digest.hexdigest()
 
 
-def export_fp32(net: PatchDescriptor, path: Path) -> None:
-    """ONNX fp32 with a dynamic batch (legacy TorchScript exporter: BN folds into the convs)."""
+def export_fp32(net: PatchDescriptor, path: Path, exporter: str = "dynamo") -> str:
+    """ONNX fp32 with a dynamic batch dimension "N"; batch norm is folded into the convolutions.
+
+    exporter "dynamo" (torch.export, the default of torch ≥ 2.9) or "legacy" (TorchScript);
+    "dynamo" falls back to "legacy" if it fails. Returns the exporter that wrote the file.
+    """
+    if exporter not in ("dynamo", "legacy"):
+        raise ValueError(f"unknown exporter {exporter!r}; expected 'dynamo' or 'legacy'")
     net = net.eval().cpu()
     dummy = torch.full((2, 1, PATCH_SIZE, PATCH_SIZE), 127.0)
-    torch.onnx.export(net, (dummy,), str(path), input_names=["patches"], output_names=["descriptors"],
-                      dynamic_axes={"patches": {0: "N"}, "descriptors": {0: "N"}},
-                      opset_version=OPSET, do_constant_folding=True, dynamo=False)
+    if exporter == "dynamo":
+        try:
+            # Its progress lines would mix with ours; torch's own FutureWarnings are not ours to fix.
+            with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)
+                torch.onnx.export(net, (dummy,), str(path), input_names=["patches"],
+                                  output_names=["descriptors"],
+                                  dynamic_shapes={"patches": {0: torch.export.Dim("N", min=1)}},
+                                  opset_version=OPSET, dynamo=True, external_data=False)
+            return "dynamo"
+        except Exception as error:  # any failure of the new exporter: use the proven one
+            print(f"dynamo ONNX export failed ({type(error).__name__}: {error}); using the legacy exporter",
+                  file=sys.stderr)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(net, (dummy,), str(path), input_names=["patches"], output_names=["descriptors"],
+                          dynamic_axes={"patches": {0: "N"}, "descriptors": {0: "N"}},
+                          opset_version=OPSET, do_constant_folding=True, dynamo=False)
+    return "legacy"
 
 
 def quantize_int8(fp32_path: Path, int8_path: Path, calibration: np.ndarray, work: Path) -> dict:
@@ -154,7 +179,9 @@ def quantize_int8(fp32_path: Path, int8_path: Path, calibration: np.ndarray, wor
     scaling, the channel repeat and the final l2 norm stay float. Returns the settings used.
     """
     prepared = work / "prepared.onnx"
-    quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=False)
+    # ONNX's own shape inference suffices for this static conv graph; onnxruntime's symbolic one
+    # cannot follow opset-18 ReduceL2 (axes as an input) and fails.
+    quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
     settings = {"format": "QDQ", "weights": "int8 symmetric per channel", "activations": "uint8 asymmetric",
                 "calibration_method": "MinMax", "calibration_patches": int(len(calibration)),
                 "op_types": ["Conv", "Gemm", "MaxPool", "Relu", "Add", "Concat"]}
@@ -168,7 +195,8 @@ def quantize_int8(fp32_path: Path, int8_path: Path, calibration: np.ndarray, wor
 
 def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
                    calibration_data: Path | np.ndarray | None = None, calibration_patches: int = 512,
-                   training: dict | None = None, threads: int = 2, seed: int = 0) -> dict:
+                   training: dict | None = None, threads: int = 2, seed: int = 0,
+                   exporter: str = "dynamo") -> dict:
     """Export `net` to OUT_DIR/<name>.onnx, <name>.int8.onnx and <name>.json; returns the report.
 
     calibration_data: a Bark-Aligned folder (real patches for calibration and checks; its
@@ -206,7 +234,7 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
     with tempfile.TemporaryDirectory(prefix=".export-", dir=out_dir) as tmp:
         work = Path(tmp)
         fp32_path, int8_path, json_path = work / f"{name}.onnx", work / f"{name}.int8.onnx", work / f"{name}.json"
-        export_fp32(net, fp32_path)
+        exporter = export_fp32(net, fp32_path, exporter)
         fp32_session = _session(fp32_path, threads)
         with torch.no_grad():
             reference = net(torch.from_numpy(check[:, None].astype(np.float32))).numpy()
@@ -238,7 +266,7 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
                       "values": "raw grey 0-255; the graph scales (x - 127.5) / 128 and repeats to 3 channels"},
             "output": {"name": "descriptors", "shape": ["N", DESCRIPTOR_DIM], "dtype": "float32",
                        "l2_normalised": True},
-            "opset": OPSET, "parameters": parameter_count(net),
+            "opset": OPSET, "exporter": exporter, "parameters": parameter_count(net),
             "parity_fp32": {"patches": int(len(check)), "max_abs_diff": parity, "limit": PARITY_TOLERANCE},
             "int8": {**quantisation, "calibration_source": source, "agreement": agreement},
             "training": training,
@@ -301,7 +329,8 @@ def main(conf: argparse.Namespace, inputs: Path, out: Path) -> Path:
     name = conf.name or checkpoint["arch"]
     report = export_network(net, out, name=name, calibration_data=Path(calibration),
                             calibration_patches=conf.calibration_patches,
-                            training=training_summary(checkpoint, inputs), threads=conf.threads)
+                            training=training_summary(checkpoint, inputs), threads=conf.threads,
+                            exporter=conf.exporter)
     return Path(out) / f"{report['name']}.json"
 
 
@@ -314,6 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Bark-Aligned DATA folder for int8 calibration (default: the training data)")
     parser.add_argument("--calibration-patches", type=int, default=512)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo",
+                        help="torch ONNX exporter (dynamo falls back to legacy on failure)")
     return parser
 
 

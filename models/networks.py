@@ -161,8 +161,10 @@ class PatchDescriptor(nn.Module):
         return self.trunk(self.prepare(patches))
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
-        flat = torch.flatten(self.features(patches), 1)
-        return F.normalize(self.fc(flat), p=2.0, dim=1, eps=1e-12)
+        v = self.fc(torch.flatten(self.features(patches), 1))
+        # v / max(‖v‖, eps), written out: F.normalize exports with an Expand node that
+        # onnxruntime's symbolic shape inference (quantisation pre-processing) cannot follow.
+        return v / v.norm(p=2, dim=1, keepdim=True).clamp_min(1e-12)
 
 
 class DeepBark(PatchDescriptor):

@@ -1,0 +1,100 @@
+"""ONNX export: torch parity, dynamic batch, int8 quantisation and agreement, the report, the CLI."""
+
+import hashlib
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from models.export import cli, export_network, sample_patches
+from models.networks import build_network
+from models.train import cli as train_cli
+
+
+def _session(path):
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def test_fp32_export_matches_torch_and_takes_any_batch(squeezebark_export, bark_aligned):
+    out, report = squeezebark_export
+    assert report["exporter"] == "dynamo"
+    assert report["parity_fp32"]["patches"] == 256 and report["parity_fp32"]["max_abs_diff"] < 1e-4
+    session = _session(out / "squeezebark.onnx")
+    assert [i.name for i in session.get_inputs()] == ["patches"]
+    assert [o.name for o in session.get_outputs()] == ["descriptors"]
+    patches = sample_patches(bark_aligned, 7, seed=9)
+    for batch in (1, 7):
+        x = patches[:batch, None].astype(np.float32)
+        (descriptors,) = session.run(["descriptors"], {"patches": x})
+        assert descriptors.shape == (batch, 128)
+        assert np.allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
+
+
+def test_int8_model_is_quantised_runs_and_agrees_with_fp32(squeezebark_export, bark_aligned):
+    out, report = squeezebark_export
+    ops = {node.op_type for node in onnx.load(str(out / "squeezebark.int8.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert (out / "squeezebark.int8.onnx").stat().st_size < 0.4 * (out / "squeezebark.onnx").stat().st_size
+    patches = sample_patches(bark_aligned, 32, seed=11)[:, None].astype(np.float32)
+    fp32 = _session(out / "squeezebark.onnx").run(["descriptors"], {"patches": patches})[0]
+    int8 = _session(out / "squeezebark.int8.onnx").run(["descriptors"], {"patches": patches})[0]
+    cosine = np.sum(fp32 * int8, axis=1)
+    assert cosine.min() > 0.9
+    agreement = report["int8"]["agreement"]
+    assert agreement["cosine_mean"] > 0.9 and agreement["patches"] == 256
+    assert 0.0 <= agreement["validation_p1_int8"] <= 1.0
+
+
+def test_report_records_hashes_and_the_io_spec(squeezebark_export):
+    out, report = squeezebark_export
+    on_disk = json.loads((out / "squeezebark.json").read_text())
+    assert on_disk == report
+    for precision, entry in report["files"].items():
+        digest = hashlib.sha256((out / entry["file"]).read_bytes()).hexdigest()
+        assert entry["sha256"] == digest
+        assert report["model_ids"][precision] == f"squeezebark-{precision}:{digest[:12]}"
+    assert report["input"]["shape"] == ["N", 1, 64, 64] and report["output"]["shape"] == ["N", 128]
+    assert not list(out.glob(".export-*"))  # the scratch folder is gone
+
+
+def test_cli_exports_a_trained_deepbark_checkpoint_with_its_training_summary(bark_aligned, tmp_path, capsys):
+    run, out = tmp_path / "run", tmp_path / "weights"
+    assert train_cli([str(bark_aligned), str(run), "--arch", "deepbark", "--steps", "1", "--batch", "8",
+                      "--threads", "2"]) == 0
+    # No --calibration: the training data recorded in the checkpoint is used.
+    assert cli([str(run / "best.pt"), str(out), "--calibration-patches", "32"]) == 0
+    report = json.loads((out / "deepbark.json").read_text())
+    assert report["arch"] == "deepbark" and report["parity_fp32"]["max_abs_diff"] < 1e-4
+    assert report["training"]["checkpoint_step"] == 1 and report["training"]["status"] == "step-budget"
+    assert report["int8"]["calibration_patches"] == 32
+    assert report["int8"]["agreement"]["cosine_mean"] > 0.9
+    # The exported graph holds the checkpoint's weights.
+    checkpoint = torch.load(run / "best.pt", weights_only=False)
+    net = build_network("deepbark")
+    net.load_state_dict(checkpoint["model"])
+    patches = sample_patches(bark_aligned, 4, seed=5)
+    with torch.no_grad():
+        expected = net.eval()(torch.from_numpy(patches[:, None].astype(np.float32))).numpy()
+    got = _session(out / "deepbark.onnx").run(["descriptors"], {"patches": patches[:, None].astype(np.float32)})[0]
+    assert np.abs(got - expected).max() < 1e-4
+    assert "parity" in capsys.readouterr().out
+
+
+def test_cli_refuses_a_file_that_is_not_a_checkpoint_and_writes_nothing(tmp_path, capsys):
+    bogus = tmp_path / "best.pt"
+    bogus.write_bytes(b"not a checkpoint")
+    assert cli([str(bogus), str(tmp_path / "weights")]) == 2
+    assert "checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "weights").exists()
+
+
+def test_legacy_exporter_also_gives_parity(bark_aligned, tmp_path):
+    torch.manual_seed(2)
+    report = export_network(build_network("squeezebark"), tmp_path, calibration_data=bark_aligned,
+                            calibration_patches=16, exporter="legacy")
+    assert report["exporter"] == "legacy" and report["parity_fp32"]["max_abs_diff"] < 1e-4
+    assert report["int8"]["agreement"]["cosine_mean"] > 0.9
