@@ -145,13 +145,18 @@ class Vocabulary:
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as data:
-                if str(data["format"]) != VOCABULARY_FORMAT:
-                    raise ValueError(f"{path} is not a {VOCABULARY_FORMAT} file")
-                vocabulary = cls.from_centroids(data["centroids"], data["idf"], str(data["descriptor_model"]),
-                                                json.loads(str(data["params"])))
-                stored = str(data["version"])
-        except (OSError, KeyError, json.JSONDecodeError) as error:
+                fmt = str(data["format"])
+                fields = {name: data[name] for name in ("centroids", "idf", "version", "descriptor_model", "params")}
+        except (OSError, KeyError, ValueError, EOFError) as error:
             raise ValueError(f"cannot read vocabulary {path}: {error}") from error
+        if fmt != VOCABULARY_FORMAT:
+            raise ValueError(f"{path} is not a {VOCABULARY_FORMAT} file (format {fmt!r})")
+        try:
+            params = json.loads(str(fields["params"]))
+        except json.JSONDecodeError as error:
+            raise ValueError(f"cannot read vocabulary {path}: bad params: {error}") from error
+        vocabulary = cls.from_centroids(fields["centroids"], fields["idf"], str(fields["descriptor_model"]), params)
+        stored = str(fields["version"])
         if vocabulary.version != stored:
             raise ValueError(f"vocabulary {path} is damaged: content hash {vocabulary.version} "
                              f"differs from its version id {stored}")
@@ -160,11 +165,12 @@ class Vocabulary:
 
 def train_vocabulary(descriptor_sets: Sequence[np.ndarray], k: int = 1000, seed: int = 0,
                      descriptor_model: str = "", max_descriptors: int = 200_000,
-                     niter: int = 20) -> Vocabulary:
+                     niter: int = 20, nredo: int = 1) -> Vocabulary:
     """k-means vocabulary from the descriptors of training photos, with TF-IDF weights.
 
     descriptor_sets: one (N_i, D) float32 array per training photo. At most `max_descriptors`
-    rows (drawn with `seed`) feed the clustering; all of them feed the IDF.
+    rows (drawn with `seed`) feed the clustering; all of them feed the IDF. `nredo` > 1 keeps
+    the best of that many k-means runs (lowest objective).
     """
     if not descriptor_model:
         raise ValueError("train_vocabulary needs the descriptor_model id of the descriptors")
@@ -182,12 +188,12 @@ def train_vocabulary(descriptor_sets: Sequence[np.ndarray], k: int = 1000, seed:
     sample = stacked
     if len(stacked) > max_descriptors:
         sample = stacked[np.sort(rng.choice(len(stacked), max_descriptors, replace=False))]
-    kmeans = faiss.Kmeans(dim, k, niter=niter, seed=seed, verbose=False,
+    kmeans = faiss.Kmeans(dim, k, niter=niter, nredo=nredo, seed=seed, verbose=False,
                           max_points_per_centroid=max(256, -(-len(sample) // k)))
     kmeans.train(np.ascontiguousarray(sample, np.float32))
     centroids = np.ascontiguousarray(kmeans.centroids, np.float32)
     index = _index(centroids)
     idf = inverse_document_frequency([assign_words(index, d) for d in sets], k)
-    params = {"k": k, "seed": seed, "niter": niter, "n_photos": len(sets),
+    params = {"k": k, "seed": seed, "niter": niter, "nredo": nredo, "n_photos": len(sets),
               "n_descriptors": int(len(stacked)), "n_clustered": int(len(sample))}
     return Vocabulary.from_centroids(centroids, idf, descriptor_model, params)
