@@ -1,0 +1,326 @@
+"""Enrollment and identification end to end: real SQLite file, real FAISS, SIFT signatures of the
+`synth_small` crops (cropped with the manifest's homographies).
+
+The forest: trees EL-tree-1 and RP-tree-1 (4 surfaces) are enrolled with 6 photos per surface;
+two other photos per surface are held out as queries. EL-tree-2 (rendered, never enrolled) and the
+distractors are the novel photos. A nearly flat crop (a handful of keypoints) is enrolled as a
+third tree, FLAT-tree-1, to check that such a photo does not win queries.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from indexer.enroll import crop_synth_dataset, demo_signature_conf, discover_photos
+from indexer.identify import (
+    DuplicateImage,
+    IdentifyError,
+    Identifier,
+    UnknownSurface,
+    draw_matches,
+    get_or_create_surface,
+    get_or_create_tree,
+    save_vocabulary,
+)
+from indexer.imageio import ImageError, read_image, read_mask
+from indexer.signatures import compute_signature, make_backend
+from indexer.store import IdentificationLog, ImageRecord, SignatureRecord, Store
+from indexer.vocabulary import train_vocabulary
+
+ENROLLED_POSES = ("front_0", "front_1", "front_2", "left_0", "left_1", "right_0")
+QUERY_POSES = ("left_3", "right_3")
+NOVEL_TREE = "EL-tree-2"
+LOCATIONS = {"EL-tree-1": (46.8000, -71.2200), "RP-tree-1": (46.9000, -71.2200),  # 11 km apart
+             "FLAT-tree-1": (46.8001, -71.2201)}
+
+
+@dataclass
+class Forest:
+    store: Store
+    identifier: Identifier
+    crops: Path
+    queries: list  # PhotoItem of held-out photos of enrolled surfaces
+    novel: list[Path]  # never-enrolled surface photos and distractors
+    spare: list  # PhotoItems of enrolled surfaces neither enrolled nor queried
+    surface_ids: dict[str, int]
+    flat_image_id: int
+
+
+def pose_of(item) -> str:
+    return item.path.stem.split("_", 2)[-1]
+
+
+def flat_crop(shape=(399, 944)) -> tuple[bytes, np.ndarray]:
+    """A nearly flat grey photo (faint smooth noise): SIFT finds only a few keypoints on it."""
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.normal(0, 1.5, shape).astype(np.float32), (0, 0), 12)
+    grey = np.clip(128 + noise, 0, 255).astype(np.uint8)
+    image = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    return cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(), image
+
+
+@pytest.fixture(scope="module")
+def forest(synth_small, tmp_path_factory) -> Forest:
+    root = tmp_path_factory.mktemp("forest")
+    crops = crop_synth_dataset(synth_small, root / "crops", progress=False)
+    items = discover_photos(crops, progress=False)
+    known = [i for i in items if i.tree_ref != NOVEL_TREE]
+    enrolled = [i for i in known if pose_of(i) in ENROLLED_POSES]
+    queries = [i for i in known if pose_of(i) in QUERY_POSES]
+    spare = [i for i in known if pose_of(i) not in ENROLLED_POSES + QUERY_POSES]
+    novel = [i.path for i in items if i.tree_ref == NOVEL_TREE and pose_of(i) in QUERY_POSES]
+    novel += sorted((crops / "distractors").glob("*.jpg"))[:2]
+
+    store = Store(f"sqlite:///{root / 'data' / 'barkid.sqlite'}", root / "data")
+    backend = make_backend("sift")
+    conf = demo_signature_conf("sift")
+    loaded = [(i, read_image(i.path), read_mask(i.mask_path)) for i in enrolled]
+    descriptors = [compute_signature(image, mask, backend, conf).descriptors for _, image, mask in loaded]
+    vocabulary = train_vocabulary(descriptors, k=128, seed=0, descriptor_model=backend.model_id)
+    save_vocabulary(store, vocabulary, signature_conf=conf)
+    identifier = Identifier.open(store, backend=backend)
+    assert identifier.signature_conf == conf  # stored with the vocabulary
+    surface_ids: dict[str, int] = {}
+    with store.session() as session:
+        for item in enrolled:
+            tree = get_or_create_tree(session, item.tree_ref, species=item.species,
+                                      latitude=LOCATIONS[item.tree_ref][0], longitude=LOCATIONS[item.tree_ref][1])
+            surface_ids[item.surface_label] = get_or_create_surface(session, tree, item.surface_label).id
+        flat_tree = get_or_create_tree(session, "FLAT-tree-1", latitude=LOCATIONS["FLAT-tree-1"][0],
+                                       longitude=LOCATIONS["FLAT-tree-1"][1])
+        surface_ids["FLAT-tree-1_frame-1"] = get_or_create_surface(session, flat_tree, "FLAT-tree-1_frame-1").id
+    with identifier.batch():
+        for item, image, mask in loaded:
+            identifier.enroll_image(surface_ids[item.surface_label], item.path.read_bytes(), item.path.name,
+                                    image=image, mask=mask)
+        flat_bytes, _ = flat_crop()
+        flat_image_id = identifier.enroll_image(surface_ids["FLAT-tree-1_frame-1"], flat_bytes, "flat.jpg")
+    yield Forest(store, identifier, crops, queries, novel, spare, surface_ids, flat_image_id)
+    store.dispose()
+
+
+def count(store: Store, model) -> int:
+    with store.sessionmaker() as session:
+        return int(session.scalar(select(func.count()).select_from(model)))
+
+
+def test_the_flat_photo_has_very_few_keypoints(forest):
+    with forest.store.sessionmaker() as session:
+        n = session.scalars(select(SignatureRecord.n).where(SignatureRecord.image_id == forest.flat_image_id)).one()
+        typical = session.scalars(select(func.min(SignatureRecord.n)).where(
+            SignatureRecord.image_id != forest.flat_image_id)).one()
+    assert n < 40 <= typical
+
+
+def test_held_out_photos_identify_their_tree_at_rank_1(forest):
+    assert len(forest.queries) == 8
+    for item in forest.queries:
+        image = read_image(item.path)
+        result = forest.identifier.identify(item.path.read_bytes(), top_k=3)  # no mask: as the service
+        best = result.best
+        assert best is not None and best.tree_ref == item.tree_ref, (item.path.name, result.to_dict(False))
+        assert best.surface_label == item.surface_label
+        assert not result.novel and best.score >= result.threshold
+        assert best.tree_ref != "FLAT-tree-1"
+        assert [c.rank for c in result.candidates] == list(range(1, len(result.candidates) + 1))
+        assert len({c.tree_id for c in result.candidates}) == len(result.candidates)  # one entry per tree
+        assert best.matches.shape == (best.score, 4)
+        assert np.all(best.matches[:, 0] < image.shape[1]) and np.all(best.matches[:, 1] < image.shape[0])
+        assert set(result.timings_ms) >= {"decode", "signature", "bow_search", "gv", "aggregate", "total"}
+        assert result.searched == 25  # everything enrolled (24 + flat) is within the 200 candidates
+
+
+def test_never_enrolled_surfaces_are_novel(forest):
+    for path in forest.novel:
+        result = forest.identifier.identify(path.read_bytes(), log=False)
+        assert result.novel, (path.name, result.to_dict(False))
+        assert result.threshold_source == "default"
+
+
+def test_the_nearly_flat_photo_does_not_win_queries(forest):
+    for path in [q.path for q in forest.queries] + forest.novel:
+        result = forest.identifier.identify(path.read_bytes(), log=False, top_k=5)
+        flat = [c for c in result.candidates if c.image_id == forest.flat_image_id]
+        assert result.best.image_id != forest.flat_image_id or result.best.score == 0
+        assert all(c.score < 5 for c in flat)
+    flat_bytes, _ = flat_crop()  # the flat photo itself is not a strong match for anything either
+    assert forest.identifier.identify(flat_bytes, log=False).best.score < 5
+
+
+def test_geographic_filter_excludes_far_trees_inside_the_search(forest):
+    rp_query = next(q for q in forest.queries if q.tree_ref == "RP-tree-1")
+    lat, lon = LOCATIONS["EL-tree-1"]
+    with forest.store.sessionmaker() as session:
+        n_near = session.scalar(select(func.count()).select_from(ImageRecord).where(
+            ImageRecord.surface_id.in_([forest.surface_ids[s] for s in forest.surface_ids
+                                        if not s.startswith("RP-")])))
+    result = forest.identifier.identify(rp_query.path.read_bytes(), lat=lat, lon=lon, radius_km=2.0, log=False)
+    assert result.admissible_images == n_near == 13  # 2 EL surfaces × 6 + the flat photo
+    assert result.searched == min(forest.identifier.candidates, n_near)
+    assert {c.tree_ref for c in result.candidates} <= {"EL-tree-1", "FLAT-tree-1"}
+    assert result.novel  # its own tree is 11 km away
+    # a small candidate budget is filled with admissible images only
+    forest.identifier.candidates = 5
+    try:
+        small = forest.identifier.identify(rp_query.path.read_bytes(), lat=lat, lon=lon, radius_km=2.0, log=False)
+    finally:
+        forest.identifier.candidates = 200
+    assert small.searched == 5 and {c.tree_ref for c in small.candidates} <= {"EL-tree-1", "FLAT-tree-1"}
+    wide = forest.identifier.identify(rp_query.path.read_bytes(), lat=lat, lon=lon, radius_km=20.0, log=False)
+    assert wide.admissible_images == 25 and wide.best.tree_ref == "RP-tree-1"
+
+
+def test_identifications_are_logged_with_their_result(forest):
+    before = count(forest.store, IdentificationLog)
+    forest.identifier.identify(forest.queries[0].path.read_bytes(), key_id=None)
+    assert count(forest.store, IdentificationLog) == before + 1
+    with forest.store.sessionmaker() as session:
+        row = session.scalars(select(IdentificationLog).order_by(IdentificationLog.id.desc())).first()
+    assert row.novel is False and row.latency_ms > 0
+    assert row.result["candidates"][0]["tree_ref"] == forest.queries[0].tree_ref
+    assert "matches" not in row.result["candidates"][0]
+
+
+def test_bad_input_is_refused_and_changes_nothing(forest):
+    images, generation = count(forest.store, ImageRecord), forest.store.index_generation()
+    some_surface = forest.surface_ids["EL-tree-1_frame-1"]
+    enrolled_photo = next(forest.crops.glob(f"EL-tree-1_frame-1/*_{ENROLLED_POSES[0]}.jpg"))
+    with pytest.raises(ImageError):
+        forest.identifier.enroll_image(some_surface, b"definitely not a photo", "x.jpg")
+    with pytest.raises(ImageError):
+        forest.identifier.enroll_image(some_surface, enrolled_photo.read_bytes()[:2000], "truncated.jpg")
+    with pytest.raises(UnknownSurface):
+        forest.identifier.enroll_image(999_999, enrolled_photo.read_bytes(), "x.jpg")
+    with pytest.raises(DuplicateImage) as duplicate:
+        forest.identifier.enroll_image(some_surface, enrolled_photo.read_bytes(), "again.jpg")
+    assert duplicate.value.image_id > 0
+    with pytest.raises(ImageError):
+        forest.identifier.identify(b"")
+    with pytest.raises(IdentifyError):
+        forest.identifier.identify(enrolled_photo.read_bytes(), lat=46.8)
+    with pytest.raises(IdentifyError):
+        forest.identifier.identify(enrolled_photo.read_bytes(), lat=123.0, lon=0.0)
+    with pytest.raises(IdentifyError):
+        forest.identifier.identify(enrolled_photo.read_bytes(), top_k=0)
+    assert (count(forest.store, ImageRecord), forest.store.index_generation()) == (images, generation)
+
+
+def test_a_crash_between_commit_and_index_save_is_repaired_on_start(forest):
+    """Committed in the database, index file not yet saved (as after a SIGKILL): the next
+    start sees the generation behind and rebuilds, so the photo is searchable."""
+    spare = forest.spare[0]
+    with forest.identifier.batch():  # the index save is deferred to the end of the block
+        image_id = forest.identifier.enroll_image(forest.surface_ids[spare.surface_label], spare.path.read_bytes(),
+                                                  spare.path.name, mask=read_mask(spare.mask_path))
+        on_disk = json.loads(forest.store.index_path.with_name(forest.store.index_path.name + ".json").read_text())
+        assert on_disk["generation"] < forest.store.index_generation()
+        restarted = Identifier.open(forest.store, backend=forest.identifier.backend)
+        assert restarted.last_consistency.rebuilt and "generation" in restarted.last_consistency.reason
+        assert image_id in restarted.index.ids()
+    assert Identifier.open(forest.store, backend=forest.identifier.backend).last_consistency.reason == "ok"
+
+
+def test_an_index_write_failure_rolls_the_database_back(forest, tmp_path):
+    spare = forest.spare[1]
+    images = count(forest.store, ImageRecord)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    broken = Identifier.open(forest.store, backend=forest.identifier.backend, index_path=tmp_path / "bow.faiss")
+    broken.index.path = blocker / "bow.faiss"  # saving there fails: its "folder" is a file
+    ids_before = broken.index.ids()
+    with pytest.raises(OSError):
+        broken.enroll_image(forest.surface_ids[spare.surface_label], spare.path.read_bytes(), spare.path.name)
+    assert count(forest.store, ImageRecord) == images
+    assert broken.index.ids() == ids_before
+    # the service's own index sees the generation move and re-checks: still consistent content
+    result = forest.identifier.identify(spare.path.read_bytes(), log=False)
+    assert result.best.tree_ref == spare.tree_ref
+
+
+def test_the_index_is_rebuilt_after_its_file_is_deleted(forest):
+    query = forest.queries[0]
+    forest.store.index_path.unlink()
+    reopened = Identifier.open(forest.store, backend=forest.identifier.backend)
+    assert reopened.last_consistency.rebuilt and "missing" in reopened.last_consistency.reason
+    assert forest.store.index_path.exists()
+    assert reopened.identify(query.path.read_bytes(), log=False).best.tree_ref == query.tree_ref
+
+
+def test_deleting_a_tree_removes_it_from_search(forest):
+    novel = forest.novel[0]
+    with forest.store.session() as session:
+        tree = get_or_create_tree(session, "TMP-tree-1")
+        surface = get_or_create_surface(session, tree, "TMP-tree-1_frame-1")
+        tree_id, surface_id = tree.id, surface.id
+    forest.identifier.enroll_image(surface_id, novel.read_bytes(), novel.name)
+    assert forest.identifier.identify(novel.read_bytes(), log=False).best.tree_ref == "TMP-tree-1"
+    assert forest.identifier.delete_tree(tree_id) == 1
+    after = forest.identifier.identify(novel.read_bytes(), log=False)
+    assert after.novel and all(c.tree_ref != "TMP-tree-1" for c in after.candidates)
+
+
+def test_draw_matches_makes_a_png_of_both_photos(forest):
+    query = forest.queries[0]
+    result = forest.identifier.identify(query.path.read_bytes(), log=False)
+    with forest.store.sessionmaker() as session:
+        enrolled_path = forest.store.data_dir / session.get(ImageRecord, result.best.image_id).path
+    a, b = read_image(query.path), read_image(enrolled_path)
+    png = draw_matches(a, b, result.best.matches, max_side=600)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    drawn = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    scaled = [(round(i.shape[0] * min(1, 600 / max(i.shape[:2]))), round(i.shape[1] * min(1, 600 / max(i.shape[:2]))))
+              for i in (a, b)]
+    assert drawn.shape[:2] == (max(scaled[0][0], scaled[1][0]), scaled[0][1] + scaled[1][1])
+
+
+def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
+    from indexer.calibrate import cli
+    from indexer.store import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
+
+    positives = [q.path for q in forest.queries[:4]]
+    args = ["--positives", *map(str, positives), "--negatives", *map(str, forest.novel),
+            "--database-url", forest.store.url, "--data-dir", str(forest.store.data_dir),
+            "--descriptor", "sift", "--json"]
+    try:
+        assert cli(args) == 0
+        printed = json.loads(capsys.readouterr().out)
+        info = forest.store.get_json_setting(SETTING_THRESHOLD_INFO)
+        assert printed["threshold"] == info["threshold"] == forest.store.get_json_setting(SETTING_THRESHOLD)
+        assert printed["false_accept_rate"] <= 0.01 and printed["true_accept_rate"] == 1.0
+        threshold, source = forest.identifier.current_threshold()
+        assert (threshold, source) == (printed["threshold"], "calibrated")
+        result = forest.identifier.identify(forest.queries[5].path.read_bytes(), log=False)
+        assert result.threshold_source == "calibrated" and not result.novel
+    finally:
+        with forest.store.session() as session:
+            from indexer.store import Setting
+
+            session.execute(Setting.__table__.delete().where(Setting.key.in_([SETTING_THRESHOLD,
+                                                                                SETTING_THRESHOLD_INFO])))
+
+
+def test_reindex_after_a_vocabulary_change_restores_search(forest):
+    """A new vocabulary makes every BoW stale (nothing searchable); reindex recomputes them from
+    the stored descriptors and search works again."""
+    with forest.store.sessionmaker() as session:
+        rows = session.scalars(select(SignatureRecord)).all()
+    from indexer.store import decode_descriptors
+
+    descriptors = [decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors)
+                   for r in rows if r.n > 40]
+    vocabulary = train_vocabulary(descriptors, k=64, seed=1, descriptor_model=forest.identifier.descriptor_model)
+    save_vocabulary(forest.store, vocabulary, signature_conf=forest.identifier.signature_conf)
+    stale = Identifier.open(forest.store, backend=forest.identifier.backend)
+    assert stale.index.ntotal == 0 and stale.status()["stale_images"] == count(forest.store, ImageRecord)
+    counts = stale.reindex(progress=False)
+    assert counts["bow"] == count(forest.store, ImageRecord) and counts["recomputed"] == 0
+    assert stale.index.ntotal == count(forest.store, ImageRecord)
+    query = forest.queries[1]
+    assert stale.identify(query.path.read_bytes(), log=False).best.tree_ref == query.tree_ref
