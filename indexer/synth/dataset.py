@@ -28,7 +28,7 @@ from indexer.imageio import encode_jpeg, read_image, write_png
 from indexer.synth.relief import FAMILIES, FAMILY_CODES, make_surface, sample_params
 from indexer.synth.scene import (
     MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Lamp, Layout, build_reference,
-    foliage, lens_blur, photo_scale, project, sample_pose, sensor, shade, trunk_canvas,
+    light_background, make_background, optics_in_r, photo_scale, project, sample_pose, sensor, shade,
 )
 
 FORMAT = "barkid-synth/1"
@@ -125,9 +125,9 @@ def _rng(seed: int, *key: int) -> np.random.Generator:
 
 
 def _rounded(value):
-    """Round floats for the manifest so that it reads well and stays byte-stable."""
+    """Floats to 10 significant digits (homography entries span 1e-5..1e3) for a readable manifest."""
     if isinstance(value, float):
-        return round(value, 6)
+        return float(f"{value:.10g}")
     if isinstance(value, dict):
         return {k: _rounded(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -200,27 +200,20 @@ def render_surface(task: SurfaceTask) -> dict:
     albedo_mean = surface.albedo.reshape(-1, 3).mean(axis=0)
     centres_r = layout.marker_centres()
     size = conf.size
+    background = make_background(layout, albedo_mean, scene["trunk_radius_cm"], rng)
     for lamp in sample_lamps(rng, scene):
         radiance = shade(height, albedo, gloss, k, lamp)
         exposure = auto_exposure(radiance, radiance[rows, cols])
-        trunk, trunk_to_r = trunk_canvas(layout, albedo_mean, scene["trunk_radius_cm"], lamp, rng)
-        trunk_ones = np.ones(trunk.shape[:2], np.float32)
+        behind_r = light_background(background, lamp)
         for pose_index in range(POSES_PER_LIGHT):
             pose, homography = sample_pose(layout, size, rng)
-            # Low-pass R before the warp when the photo samples it more coarsely than R's pixels.
             ratio = k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
-            source = radiance
-            if ratio > 1.05:
-                source = cv2.GaussianBlur(radiance, (0, 0), 0.5 * math.sqrt(ratio * ratio - 1.0))
-            bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            source, blur = optics_in_r(radiance, ratio, photo_scale(size), rng)
+            bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             alpha = cv2.warpPerspective(ones, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            to_photo = homography @ trunk_to_r
-            trunk_photo = cv2.warpPerspective(trunk, to_photo, size, flags=cv2.INTER_LINEAR)
-            trunk_alpha = cv2.warpPerspective(trunk_ones, to_photo, size, flags=cv2.INTER_LINEAR)
-            photo = foliage(size, rng)
-            photo += trunk_alpha[..., None] * (trunk_photo - photo)
-            photo += alpha[..., None] * (bark - photo)
-            photo, blur = lens_blur(photo, rng, photo_scale(size))
+            behind = cv2.warpPerspective(behind_r, homography @ background.to_r, size, flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REFLECT_101)
+            photo = cv2.blendLinear(bark, behind, alpha, cv2.subtract(1.0, alpha))
             pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
             quality = int(rng.integers(86, 96))
             name = f"{task.surface_id}_{lamp.name}_{pose_index}.jpg"
@@ -268,9 +261,8 @@ def render_distractor(task: DistractorTask) -> dict:
     angle = float(rng.uniform(-6, 6))
     affine = cv2.getRotationMatrix2D(((shape[1] - 1) / 2, (shape[0] - 1) / 2), angle, scale)
     affine[:, 2] += np.array([(out_size[0] - 1) / 2, (out_size[1] - 1) / 2]) - np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2])
-    source = cv2.GaussianBlur(radiance, (0, 0), 0.5 * math.sqrt(max(1 / scale**2 - 1, 0.01)))
+    source, _ = optics_in_r(radiance, 1 / scale, photo_scale(conf.size), rng)
     photo = cv2.warpAffine(source, affine, out_size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    photo, _ = lens_blur(photo, rng, photo_scale(conf.size))
     pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
     name = f"distractor_{task.index:04d}.jpg"
     folder = task.out / "distractors"

@@ -134,7 +134,7 @@ def sample_params(family: str, rng: np.random.Generator) -> dict:
     if family == "elm":
         return {
             "ridge_spacing_cm": u(1.6, 3.0), "ridge_length_cm": u(7.0, 16.0),
-            "furrow_width": u(0.28, 0.45), "depth_cm": u(1.0, 1.9), "interlace": u(0.35, 0.75),
+            "furrow_width": u(0.55, 0.9), "depth_cm": u(1.0, 1.9), "interlace": u(0.35, 0.75),
             "warp_cm": u(0.3, 1.0), "cork": u(0.08, 0.2), "cross_cracks": u(0.15, 0.45),
             **_cover_params(rng),
         }
@@ -149,7 +149,7 @@ def sample_params(family: str, rng: np.random.Generator) -> dict:
 
 
 def _cover_params(rng: np.random.Generator) -> dict:
-    return {"lichen": rng.uniform(0.0, 0.22), "moss": rng.uniform(0.0, 0.18), "wet": rng.uniform(0.0, 0.3),
+    return {"lichen": rng.uniform(0.0, 0.22), "moss": rng.uniform(0.0, 0.12), "wet": rng.uniform(0.0, 0.3),
             "tint": rng.uniform(-1.0, 1.0), "brightness": rng.uniform(0.8, 1.2)}
 
 
@@ -168,8 +168,8 @@ def _elm(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict) ->
     height = depth * (ridge - 1.0)
     # Ridge tops: cork roughness and cracks across the ridges.
     height += depth * p["cork"] * fractal(rng, shape, 0.7 * k, 0.5 * k, 3) * ridge
-    cross = np.abs(value_noise(rng, shape, 0.45 * k, 2.5 * k))
-    height -= depth * p["cross_cracks"] * (1.0 - smoothstep(cross / 0.15)) * ridge
+    cross = np.abs(value_noise(rng, shape, 1.2 * k, 2.5 * k))
+    height -= depth * p["cross_cracks"] * (1.0 - smoothstep(cross / 0.1)) * ridge
     height += 0.04 * depth * value_noise(rng, shape, 1.5 * k, 0.12 * k)  # fibres along the trunk
     height += 0.05 * depth * value_noise(rng, shape, 0.25 * k, 0.25 * k)
     # Colour: weathered grey-brown ridges, darker brown furrows.
@@ -236,7 +236,7 @@ def make_surface(family: str, params: dict, shape: tuple[int, int], px_per_cm: f
     albedo += lichen[..., None] * (lichen_colour - albedo)
     moss_field = fractal(rng, shape, 4 * k, 2.5 * k, 3) + 1.2 * (1.0 - high)
     moss = coverage_mask(moss_field, params["moss"])
-    moss_colour = np.array([0.03, 0.13, 0.07], np.float32)
+    moss_colour = np.array([0.04, 0.10, 0.07], np.float32)
     albedo += moss[..., None] * (moss_colour * (0.7 + 0.6 * high[..., None]) - albedo)
     wet = coverage_mask(fractal(rng, shape, 8 * k, 5 * k, 2), params["wet"], softness=0.8)
     albedo *= (1.0 - 0.45 * wet)[..., None]

@@ -29,12 +29,12 @@ import numpy as np
 from indexer.synth.relief import Surface, fractal, value_noise
 
 WINDOW_CM = (50.5, 15.0)  # inner bark window of the thesis's frame (width along the trunk, height)
-BORDER_CM = 7.0  # width of the wood around the window
-MARKER_CM = 4.8  # black ArUco square (6 × 6 cells of 0.8 cm, with its 1-cell black border)
-FABRIC_CM = 6.0  # white fabric square the marker is printed on
+BORDER_CM = 8.5  # width of the wood around the window
+MARKER_CM = 6.0  # black ArUco square (6 × 6 cells of 1 cm, with its 1-cell black border)
+FABRIC_CM = 7.2  # white fabric square the marker is printed on
 ARUCO_DICT = cv2.aruco.DICT_4X4_50
 MARKER_IDS = (0, 1, 2, 3)
-NOMINAL_PHOTO_PX_PER_CM = 14.0  # at scale 1.0 in a 1600-pixel-wide photo
+NOMINAL_PHOTO_PX_PER_CM = 15.0  # at scale 1.0 in a 1600-pixel-wide photo
 R_PX_PER_CM = 20.0  # reference frame resolution for a 1600-pixel-wide photo (≥ photo at scale 1.4)
 
 
@@ -245,54 +245,74 @@ def shade(height: np.ndarray, albedo: np.ndarray, gloss: np.ndarray, px_per_cm: 
 
 # ------------------------------------------------------------------------------------ background
 
-TRUNK_MARGIN_CM = 120.0  # how far the trunk canvas extends beyond R along the trunk
+BACKGROUND_MARGIN_CM = 130.0  # how far the background canvas extends beyond R on each side
+BACKGROUND_DOWNSCALE = 8.0  # the background canvas has px_per_cm / 8 pixels per cm
 
 
-def trunk_canvas(layout: Layout, surface_albedo_mean: np.ndarray, trunk_radius_cm: float, lamp: Lamp,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The rest of the trunk around the frame, coarse (px_per_cm / 4), lit by the same lamp.
+@dataclass
+class Background:
+    """What the photo shows beyond the frame, in the frame's plane and coarse (blurry once
+    warped): the rest of the trunk (a cylinder along R's x axis with coarse furrows) and, beyond
+    its sides, dark night foliage far behind. Arrays (Hb, Wb[, 3]) float32; positions in cm
+    from R's centre; `to_r` (3, 3) maps canvas pixels to R pixels."""
 
-    -> radiance (Hb, Wb, 3) float32 and the 3×3 map from canvas pixels to R pixels.
-    """
-    k, kb = layout.px_per_cm, layout.px_per_cm / 4
-    x0 = -TRUNK_MARGIN_CM
-    y_centre = layout.height / k / 2
-    y0 = y_centre - trunk_radius_cm
-    width = int((layout.width / k + 2 * TRUNK_MARGIN_CM) * kb)
-    height = max(int(2 * trunk_radius_cm * kb), 4)
+    x_cm: np.ndarray
+    y_cm: np.ndarray
+    normal: tuple[np.ndarray, np.ndarray, np.ndarray]
+    bulge_cm: np.ndarray
+    albedo: np.ndarray
+    foliage: np.ndarray
+    trunk_weight: np.ndarray
+    to_r: np.ndarray
+
+
+def make_background(layout: Layout, surface_albedo_mean: np.ndarray, trunk_radius_cm: float,
+                    rng: np.random.Generator) -> Background:
+    k = layout.px_per_cm
+    kb = k / BACKGROUND_DOWNSCALE
+    x0 = y0 = -BACKGROUND_MARGIN_CM
+    width = int((layout.width / k + 2 * BACKGROUND_MARGIN_CM) * kb)
+    height = int((layout.height / k + 2 * BACKGROUND_MARGIN_CM) * kb)
     shape = (height, width)
-    y_cm = (np.arange(height, dtype=np.float32) + 0.5) / kb + y0 - y_centre
-    across = np.clip(y_cm / trunk_radius_cm, -0.999, 0.999)[:, None]
+    x_cm = ((np.arange(width) + 0.5) / kb + x0 - layout.width / k / 2).astype(np.float32)[None, :]
+    y_cm = ((np.arange(height) + 0.5) / kb + y0 - layout.height / k / 2).astype(np.float32)[:, None]
+    radius = trunk_radius_cm * (1.0 + 0.03 * np.sin(x_cm / 37.0 + rng.uniform(0, 6)))
+    across = y_cm / radius
+    on_trunk = (np.abs(across) < 1.0).astype(np.float32)
+    across = np.clip(across, -0.995, 0.995)
     relief = fractal(rng, shape, 10 * kb, 2 * kb, 3)
-    ny = across + 0.15 * np.gradient(relief, axis=0)
-    nx = 0.15 * np.gradient(relief, axis=1)
-    nz = np.sqrt(np.maximum(1 - across**2, 1e-3))
-    direction = light_vector(lamp.azimuth_deg, lamp.elevation_deg)
-    x_cm = (np.arange(width, dtype=np.float32) + 0.5) / kb + x0 - layout.width / k / 2
-    lamp_pos = direction * lamp.distance_cm
-    dx = lamp_pos[0] - x_cm[None, :]
-    dy = lamp_pos[1] - y_cm[:, None]
-    dz = lamp_pos[2] - (nz - 1) * trunk_radius_cm
-    dist = np.sqrt(dx**2 + dy**2 + dz**2)
-    lambert = np.maximum((nx * dx + ny * dy + nz * dz) / dist / np.sqrt(nx**2 + ny**2 + nz**2), 0)
-    falloff = lamp.distance_cm**2 / dist**2
-    albedo = surface_albedo_mean * np.exp(0.35 * fractal(rng, shape, 3 * kb, 1.5 * kb, 3))[..., None]
+    ny = across + 0.3 * np.gradient(relief, axis=0)
+    nx = 0.3 * np.gradient(relief, axis=1)
+    nz = np.sqrt(1 - across**2)
+    norm = np.sqrt(nx**2 + ny**2 + nz**2)
+    albedo = 0.6 * surface_albedo_mean.astype(np.float32) * np.exp(0.35 * fractal(rng, shape, 3 * kb, 1.5 * kb, 3))[..., None]
     albedo *= (0.6 + 0.4 * (relief > -0.3))[..., None]
-    radiance = albedo * (lamp.power * falloff * lambert + 0.03)[..., None] * np.array(lamp.colour)
+    leaves = np.clip(fractal(rng, shape, 9 * kb, 9 * kb, 3), -2, 3)
+    leaf_colour = (np.array([0.006, 0.012, 0.009]) + 0.006 * rng.random(3)).astype(np.float32)
     to_r = np.array([[k / kb, 0, (0.5 / kb + x0) * k - 0.5],
                      [0, k / kb, (0.5 / kb + y0) * k - 0.5],
                      [0, 0, 1]])
-    return radiance.astype(np.float32), to_r
+    return Background(
+        x_cm=x_cm, y_cm=y_cm, normal=(nx / norm, ny / norm, nz / norm),
+        bulge_cm=((nz - 1) * trunk_radius_cm).astype(np.float32), albedo=albedo.astype(np.float32),
+        foliage=(leaf_colour * np.exp(0.7 * leaves)[..., None]).astype(np.float32),
+        trunk_weight=cv2.GaussianBlur(on_trunk, (0, 0), 0.6)[..., None], to_r=to_r,
+    )
 
 
-def foliage(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
-    """Dark, defocused night foliage far behind the tree. -> (H, W, 3) float32 linear BGR."""
-    w, h = size
-    small = (max(h // 24, 4), max(w // 24, 4))
-    leaves = np.clip(fractal(rng, small, 3, 3, 3), -2, 3)
-    colour = np.array([0.006, 0.012, 0.009], np.float32) + 0.006 * rng.random(3, dtype=np.float32)
-    layer = colour * np.exp(0.7 * leaves)[..., None]
-    return cv2.resize(layer.astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+def light_background(background: Background, lamp: Lamp) -> np.ndarray:
+    """The background under one lamp (Lambert, 1/r² fall-off; foliage unlit). -> (Hb, Wb, 3)."""
+    lamp_pos = (light_vector(lamp.azimuth_deg, lamp.elevation_deg) * lamp.distance_cm).astype(np.float32)
+    dx = lamp_pos[0] - background.x_cm
+    dy = lamp_pos[1] - background.y_cm
+    dz = lamp_pos[2] - background.bulge_cm
+    dist2 = dx * dx + dy * dy + dz * dz
+    nx, ny, nz = background.normal
+    lambert = np.maximum((nx * dx + ny * dy + nz * dz) / np.sqrt(dist2), 0)
+    falloff = np.float32(lamp.distance_cm**2) / dist2
+    trunk = background.albedo * (np.float32(lamp.power) * falloff * lambert + np.float32(0.03))[..., None]
+    w = background.trunk_weight
+    return ((w * trunk + (1 - w) * background.foliage) * np.array(lamp.colour, np.float32)).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------- camera
@@ -370,53 +390,66 @@ def sample_pose(layout: Layout, size: tuple[int, int], rng: np.random.Generator)
 
 @lru_cache(maxsize=4)
 def vignetting(size: tuple[int, int]) -> np.ndarray:
-    """Lens fall-off towards the corners. -> (H, W, 1) float32 in (0, 1]."""
+    """Lens fall-off towards the corners. -> (H, W, 3) float32 in (0, 1]."""
     w, h = size
     xs = (np.arange(w, dtype=np.float32) - w / 2) / (0.5 * math.hypot(w, h))
     ys = (np.arange(h, dtype=np.float32) - h / 2) / (0.5 * math.hypot(w, h))
     r2 = xs[None, :] ** 2 + ys[:, None] ** 2
-    return (1.0 - 0.28 * r2)[..., None].astype(np.float32)
+    return cv2.merge([(1.0 - 0.28 * r2).astype(np.float32)] * 3)
 
 
-@lru_cache(maxsize=1)
-def gamma_table() -> np.ndarray:
-    """sRGB-like encoding of linear values 0..1 in 4096 steps. -> (4096,) uint8."""
-    x = np.linspace(0, 1, 4096)
-    encoded = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.clip(np.round(encoded * 255), 0, 255).astype(np.uint8)
+def optics_in_r(radiance: np.ndarray, ratio: float, scale: float, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """Low-pass R for the photo's sampling, defocus (Gaussian) and sometimes hand-shake motion
+    blur, applied in R before the warp (ratio = R pixels per photo pixel), which is much cheaper
+    than blurring the full photo and the same up to the homography's small local distortion.
 
-
-def lens_blur(image: np.ndarray, rng: np.random.Generator, scale: float) -> tuple[np.ndarray, dict]:
-    """Defocus (Gaussian) and, sometimes, hand-shake motion blur. image (H, W, 3) -> same."""
-    sigma = float(rng.uniform(0.35, 1.0)) * max(scale, 0.3)
-    out = cv2.GaussianBlur(image, (0, 0), sigma)
-    info = {"defocus_sigma_px": round(sigma, 3), "motion_px": 0.0}
+    radiance (H, W, C) float32 -> same shape; info with the blur sizes in photo pixels.
+    """
+    defocus = float(rng.uniform(0.35, 1.0)) * max(scale, 0.3)
+    anti_alias = 0.5 * math.sqrt(max(ratio * ratio - 1.0, 0.0))
+    sigma = math.sqrt(anti_alias**2 + (defocus * ratio) ** 2)
+    out = cv2.GaussianBlur(radiance, (0, 0), sigma)
+    info = {"defocus_sigma_px": round(defocus, 3), "motion_px": 0.0}
     if rng.random() < 0.3:
-        length = float(rng.uniform(2.0, 5.0)) * max(scale, 0.3)
-        angle = float(rng.uniform(0, 180))
-        size = int(math.ceil(length)) | 1
-        kernel = np.zeros((size * 2 + 1, size * 2 + 1), np.float32)
-        c = size
-        d = np.array([math.cos(math.radians(angle)), math.sin(math.radians(angle))]) * length / 2
-        cv2.line(kernel, (int(round(c * 16 - d[0] * 16)), int(round(c * 16 - d[1] * 16))),
-                 (int(round(c * 16 + d[0] * 16)), int(round(c * 16 + d[1] * 16))), 1.0, 1, cv2.LINE_AA, shift=4)
+        length_photo = float(rng.uniform(1.5, 3.5)) * max(scale, 0.3)
+        length = length_photo * ratio
+        angle = math.radians(float(rng.uniform(0, 180)))
+        half = int(math.ceil(length / 2)) + 1
+        kernel = np.zeros((2 * half + 1, 2 * half + 1), np.float32)
+        d = np.array([math.cos(angle), math.sin(angle)]) * length / 2
+        start = np.round((half - d) * 16).astype(int)
+        end = np.round((half + d) * 16).astype(int)
+        cv2.line(kernel, tuple(int(v) for v in start), tuple(int(v) for v in end), 1.0, 1, cv2.LINE_AA, shift=4)
         kernel /= kernel.sum()
         out = cv2.filter2D(out, -1, kernel)
-        info["motion_px"] = round(length, 2)
+        info["motion_px"] = round(length_photo, 2)
     return out, info
 
 
-def sensor(radiance: np.ndarray, exposure: float, rng: np.random.Generator) -> np.ndarray:
-    """Camera: exposure, white-balance error, vignetting, shot + read noise, sRGB gamma.
+@lru_cache(maxsize=2)
+def noise_bank(size: tuple[int, int]) -> np.ndarray:
+    """Unit Gaussian noise a little larger than a photo, made once per process from a fixed seed;
+    each photo takes its own random crop of it. -> (H + 64, W + 64, 3) float32."""
+    w, h = size
+    rng = np.random.default_rng(np.random.SeedSequence(20_240_501))
+    return rng.standard_normal((h + 64, w + 64, 3), dtype=np.float32)
 
-    radiance (H, W, 3) float32 linear BGR -> (H, W, 3) uint8 BGR.
+
+def sensor(radiance: np.ndarray, exposure: float, rng: np.random.Generator) -> np.ndarray:
+    """Camera: exposure, white-balance error, vignetting, gamma 1/2 with sensor noise.
+
+    Shot noise (variance ∝ signal) becomes of constant size after a square-root encoding
+    (Anscombe), so the noise is added after the gamma, plus a little more in the darks for the
+    read noise. radiance (H, W, 3) float32 linear BGR -> (H, W, 3) uint8 BGR.
     """
     h, w = radiance.shape[:2]
-    balance = np.exp(rng.normal(0, 0.05, 3)).astype(np.float32)
+    balance = np.exp(rng.normal(0, 0.05, 3))
     balance[1] = 1.0
-    signal = radiance * (np.float32(exposure) * balance) * vignetting((w, h))
-    shot, read = np.float32(rng.uniform(0.0004, 0.0012)), np.float32(rng.uniform(0.002, 0.005))
-    noise = rng.standard_normal(signal.shape, dtype=np.float32)
-    signal += noise * np.sqrt(np.maximum(signal, 0) * shot + read * read)
-    index = np.clip(signal * 4095.0, 0, 4095).astype(np.uint16)
-    return gamma_table()[index]
+    gains = np.diag(balance * float(exposure)).astype(np.float32)
+    signal = cv2.multiply(cv2.transform(radiance, gains), vignetting((w, h)))
+    encoded = cv2.sqrt(cv2.max(signal, 0.0))
+    sigma = 0.5 * math.sqrt(float(rng.uniform(0.0004, 0.0012))) + float(rng.uniform(0.002, 0.005))
+    ox, oy = (int(v) for v in rng.integers(0, 64, 2))
+    noise = noise_bank((w, h))[oy:oy + h, ox:ox + w]
+    encoded = cv2.scaleAdd(noise, sigma, encoded)
+    return cv2.convertScaleAbs(encoded, alpha=255.0)

@@ -1,0 +1,169 @@
+"""The synthetic Bark-Id generator: determinism, marker detection, the effect of light, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from indexer.imageio import read_image
+from indexer.synth import LIGHTS, SynthConf, cli, main
+
+SMALL = (400, 300)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _manifest(root: Path) -> dict:
+    return json.loads((root / "manifest.json").read_text())
+
+
+def test_same_seed_gives_byte_identical_output_whatever_the_workers(tmp_path):
+    conf = dict(trees=2, seed=3, distractors=2, size=SMALL, progress=False)
+    one = main(SynthConf(**conf, workers=1), tmp_path / "one")
+    two = main(SynthConf(**conf, workers=2), tmp_path / "two")
+    files_one, files_two = _files(one), _files(two)
+    assert len(files_one) == 1 + 4 * 12 + 2
+    assert files_one.keys() == files_two.keys()
+    assert all(files_one[name] == files_two[name] for name in files_one)
+
+
+def test_different_seeds_give_different_surfaces(tmp_path):
+    a = main(SynthConf(trees=1, seed=1, size=SMALL, progress=False), tmp_path / "a")
+    b = main(SynthConf(trees=1, seed=2, size=SMALL, progress=False), tmp_path / "b")
+    params_a = [s["params"] for s in _manifest(a)["surfaces"]]
+    params_b = [s["params"] for s in _manifest(b)["surfaces"]]
+    assert params_a != params_b
+    # The two sides of one tree are distinct surfaces too.
+    assert params_a[0] != params_a[1]
+    name = "EL-tree-1_frame-1/EL-tree-1_frame-1_front_0.jpg"
+    pixels_a, pixels_b = read_image(a / name), read_image(b / name)
+    assert np.abs(pixels_a.astype(int) - pixels_b.astype(int)).mean() > 5
+
+
+def test_manifest_follows_the_contract(synth_small):
+    manifest = _manifest(synth_small)
+    assert manifest["format"] == "barkid-synth/1" and manifest["seed"] == 7
+    assert manifest["image_size"] == [1600, 1200]
+    frame = manifest["reference_frame"]
+    assert frame["marker_ids"] == [0, 1, 2, 3] and len(frame["marker_centres"]) == 4
+    window = np.array(frame["bark_window"])
+    k = frame["px_per_cm"]
+    assert np.allclose(window[1, 0] - window[0, 0], 50.5 * k) and np.allclose(window[3, 1] - window[0, 1], 15 * k)
+    assert len(manifest["surfaces"]) == 6 and len(manifest["distractors"]) == 6
+    assert {s["family"] for s in manifest["surfaces"]} == {"elm", "redpine"}
+    for surface in manifest["surfaces"]:
+        assert surface["surface_id"].startswith(surface["tree_id"] + "_frame-")
+        assert len(surface["images"]) == 12
+        assert sorted((im["light"], im["pose"]) for im in surface["images"]) == sorted(
+            (light, pose) for light in LIGHTS for pose in range(4))
+        for image in surface["images"]:
+            assert (synth_small / image["file"]).is_file()
+            homography = np.array(image["H_R_to_image"])
+            mapped = cv2.perspectiveTransform(np.array([frame["marker_centres"]], np.float64), homography)[0]
+            assert np.allclose(mapped, image["marker_centres"], atol=1e-3)
+    for distractor in manifest["distractors"]:
+        photo = read_image(synth_small / distractor["file"])
+        assert distractor["family"] in {"elm", "redpine"}
+        assert 400 < photo.shape[1] < 1100 and 100 < photo.shape[0] < 400
+
+
+def test_aruco_detector_finds_the_markers_where_the_manifest_says(synth_small, tmp_path):
+    """≥ 99 % of 216 photos at 1600x1200 (the session's 72 and 144 more) with all four markers;
+    detected centres (mean of the four corners, as in the thesis) within 1.5 px median."""
+    more = main(SynthConf(trees=6, seed=101, size=(1600, 1200), workers=2, progress=False), tmp_path / "more")
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                       cv2.aruco.DetectorParameters())
+    found, total, errors, failures = 0, 0, [], []
+    for root in (synth_small, more):
+        for surface in _manifest(root)["surfaces"]:
+            for image in surface["images"]:
+                total += 1
+                corners, ids, _ = detector.detectMarkers(read_image(root / image["file"]))
+                ids = [] if ids is None else ids.ravel().tolist()
+                if sorted(ids) != [0, 1, 2, 3]:
+                    failures.append((image["file"], ids))
+                    continue
+                found += 1
+                for quad, marker_id in zip(corners, ids):
+                    errors.append(np.linalg.norm(quad[0].mean(axis=0) - image["marker_centres"][marker_id]))
+    rate, median = found / total, float(np.median(errors))
+    print(f"all four markers found in {found}/{total} photos ({rate:.1%}); "
+          f"median centre error {median:.3f} px, 95th percentile {np.quantile(errors, 0.95):.3f} px; failures {failures}")
+    assert total >= 200
+    assert rate >= 0.99
+    assert median < 1.5
+
+
+def _registered_bark(root: Path, image: dict, frame: dict) -> np.ndarray:
+    """Warp a photo back into R and cut the bark window, 1 cm inset. -> (h, w) float32 grey."""
+    photo = cv2.cvtColor(read_image(root / image["file"]), cv2.COLOR_BGR2GRAY)
+    to_r = np.linalg.inv(np.array(image["H_R_to_image"]))
+    registered = cv2.warpPerspective(photo, to_r, (frame["width"], frame["height"]), flags=cv2.INTER_AREA)
+    window = np.array(frame["bark_window"])
+    inset = frame["px_per_cm"]
+    (x0, y0), (x1, y1) = window[0] + inset, window[2] - inset
+    return registered[int(y0):int(y1), int(x0):int(x1)].astype(np.float32)
+
+
+def test_light_direction_changes_appearance_much_more_than_pose(synth_small):
+    manifest = _manifest(synth_small)
+    frame = manifest["reference_frame"]
+    light_diffs, pose_diffs = [], []
+    for surface in manifest["surfaces"]:
+        by_key = {(im["light"], im["pose"]): im for im in surface["images"]}
+        crops = {key: _registered_bark(synth_small, im, frame) for key, im in by_key.items() if key[1] in (0, 1)}
+        for pose in (0, 1):
+            light_diffs.append(np.abs(crops[("front", pose)] - crops[("left", pose)]).mean())
+            light_diffs.append(np.abs(crops[("left", pose)] - crops[("right", pose)]).mean())
+        for light in LIGHTS:
+            pose_diffs.append(np.abs(crops[(light, 0)] - crops[(light, 1)]).mean())
+    light_diff, pose_diff = float(np.mean(light_diffs)), float(np.mean(pose_diffs))
+    print(f"mean abs grey difference on registered bark: between lights {light_diff:.2f}, "
+          f"between poses under one light {pose_diff:.2f} (ratio {light_diff / pose_diff:.2f})")
+    assert light_diff > 2.0 * pose_diff
+
+
+def test_preview_writes_a_contact_sheet_of_one_surface(tmp_path):
+    out = main(SynthConf(trees=1, seed=5, size=SMALL, preview=True, progress=False), tmp_path / "p")
+    sheet = read_image(out / "preview.png")
+    assert sheet.shape[1] == 4 * (400 + 4) and sheet.shape[0] > 3 * (300 + 4)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--trees", "0"], "--trees must be at least 1"),
+    (["--trees", "1", "--families", "elm,oak"], "unknown bark family 'oak'"),
+    (["--trees", "1", "--size", "12x"], "--size must look like"),
+])
+def test_bad_arguments_end_with_a_clear_message_and_write_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    assert _exit_code([str(out), *args, "--quiet"]) != 0
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_unwritable_or_occupied_out_is_refused_and_left_alone(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    assert cli([str(blocker / "dataset"), "--trees", "1", "--quiet"]) != 0
+    assert "not a directory" in capsys.readouterr().err
+    assert blocker.read_text() == "not a directory"
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    (occupied / "keep.txt").write_text("x")
+    assert cli([str(occupied), "--trees", "1", "--quiet"]) != 0
+    assert "not empty" in capsys.readouterr().err
+    assert [p.name for p in occupied.iterdir()] == ["keep.txt"]
+
+
+def _exit_code(argv: list[str]) -> int:
+    """cli's return code, or argparse's exit code for arguments it rejects itself."""
+    try:
+        return cli(argv)
+    except SystemExit as error:
+        return int(error.code or 0)
