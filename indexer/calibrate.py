@@ -46,10 +46,12 @@ class Calibration:
 
 def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarray,
                           target_far: float = DEFAULT_TARGET_FAR) -> Calibration:
-    """The smallest threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
+    """A threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
 
-    positive_scores (p,), negative_scores (n,): best GV score of each calibration query. Integer
-    scores give an integer threshold. Raises ValueError on empty sets, NaN or a rate outside [0, 1].
+    `indexer.metrics.choose_threshold`: the smallest observed score above the highest negative
+    that must be rejected (any lower observed score breaks the rate). positive_scores (p,),
+    negative_scores (n,): best GV score of each calibration query. Integer scores give an
+    integer threshold. Raises ValueError on empty sets, NaN or a rate outside [0, 1].
     """
     from indexer.metrics import choose_threshold
 
@@ -58,7 +60,7 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
     choice = choose_threshold(pos, neg, target_far)
     threshold = float(choice.threshold)
     if np.all(pos == np.round(pos)) and np.all(neg == np.round(neg)):
-        threshold = float(math.ceil(threshold - 1e-9))
+        threshold = float(math.ceil(threshold))
     return Calibration(threshold=threshold, target_false_accept_rate=float(target_far),
                        false_accept_rate=float(np.mean(neg >= threshold)),
                        true_accept_rate=float(np.mean(pos >= threshold)),

@@ -411,21 +411,16 @@ def mutual_nearest_tables(desc_q: np.ndarray, databases: list[np.ndarray], chunk
         score = q @ stacked.T
         score -= half_dn[None, :]
         offset = 0
-        fwd_parts = []
+        nearest: list[np.ndarray | None] = []
         for n in sizes:
-            if n:
-                block = score[:, offset:offset + n]
-                j = block.argmax(axis=1)
-                fwd_parts.append((j, block[np.arange(nq), j]))
-            else:
-                fwd_parts.append((None, None))
+            nearest.append(score[:, offset:offset + n].argmax(axis=1) if n else None)
             offset += n
         # score[i, j] + |d_j|²/2 − |q_i|²/2 = q_i·d_j − |q_i|²/2: max over i = nearest q of d_j.
         score += half_dn[None, :]
         score -= half_qn[:, None]
         column_best = score.max(axis=0)
         offset = 0
-        for n, (j, _) in zip(sizes, fwd_parts):
+        for n, j in zip(sizes, nearest):
             index = np.full((nq, 2), -1, np.int32)
             dist2 = np.full((nq, 2), np.inf, np.float32)
             reverse = np.full(n, -1, np.int32)
@@ -620,14 +615,14 @@ class Identifier:
         on any error nothing is left in the database or the index.
         """
         from indexer.imageio import decode_image
-        from indexer.store import encode_neighbours, sha256_bytes as _sha
+        from indexer.store import encode_neighbours
 
         if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
             raise IdentifyError("image_bytes must be bytes")
         image_bytes = bytes(image_bytes)
         if image is None:
             image = decode_image(image_bytes, name=name)
-        digest = _sha(image_bytes)
+        digest = sha256_bytes(image_bytes)
         with self.store.sessionmaker() as session:  # fail fast, before the costly signature
             self._check_surface(session, surface_id, digest)
         signature = self.signature_of(image, mask)

@@ -1,0 +1,89 @@
+"""The novel-surface threshold: chosen from scores for a target false-accept rate, stored in the
+settings table, and then used (and reported) by identifications."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from indexer.bow_index import BowIndex
+from indexer.calibrate import Calibration, store_calibration, threshold_from_scores
+from indexer.identify import DEFAULT_THRESHOLD, Identifier
+from indexer.signatures import SIGNATURE_PRESETS, make_backend
+from indexer.store import SETTING_THRESHOLD_INFO, Store
+from indexer.vocabulary import train_vocabulary
+
+
+def test_threshold_meets_the_target_rate_on_given_scores():
+    negatives = np.arange(100)  # 0..99: at most 1 of 100 may reach the threshold
+    positives = np.arange(50, 300)
+    calibration = threshold_from_scores(positives, negatives, 0.01)
+    assert calibration.threshold == 99
+    assert calibration.false_accept_rate == pytest.approx(0.01)
+    assert calibration.true_accept_rate == pytest.approx(np.mean(positives >= 99))
+    assert (calibration.positives, calibration.negatives) == (250, 100)
+
+
+def test_threshold_is_the_lowest_observed_score_that_meets_the_rate():
+    rng = np.random.default_rng(0)
+    negatives = rng.poisson(4, 500)  # GV scores of unrelated surfaces: small integers
+    positives = rng.poisson(40, 200)
+    for target in (0.0, 0.01, 0.05, 0.2):
+        calibration = threshold_from_scores(positives, negatives, target)
+        t = calibration.threshold
+        assert t == int(t)  # integer GV scores give an integer threshold
+        assert np.mean(negatives >= t) <= target
+        observed = np.concatenate([positives, negatives])
+        lower = observed[observed < t].max()
+        assert np.mean(negatives >= lower) > target  # the next lower observed score breaks the rate
+        assert calibration.false_accept_rate == pytest.approx(np.mean(negatives >= t))
+
+
+def test_zero_rate_rejects_every_negative():
+    calibration = threshold_from_scores([30, 40, 50], [0, 3, 12, 12], 0.0)
+    assert calibration.threshold == 30 and calibration.false_accept_rate == 0.0
+    assert calibration.true_accept_rate == 1.0
+    # no positive above the highest negative: still strictly above it
+    assert threshold_from_scores([5], [7, 2], 0.0).threshold == 8
+
+
+def test_bad_scores_are_refused():
+    with pytest.raises(ValueError):
+        threshold_from_scores([], [1, 2], 0.01)
+    with pytest.raises(ValueError):
+        threshold_from_scores([1], [1, 2], 1.5)
+    with pytest.raises(ValueError):
+        threshold_from_scores([1, float("nan")], [1, 2], 0.01)
+
+
+@pytest.fixture
+def identifier(tmp_path) -> Identifier:
+    """A real store and SIFT identifier with a tiny vocabulary (nothing enrolled)."""
+    store = Store(f"sqlite:///{tmp_path / 'barkid.sqlite'}", tmp_path)
+    backend = make_backend("sift")
+    rng = np.random.default_rng(0)
+    vocabulary = train_vocabulary([rng.integers(0, 256, (300, 128)).astype(np.float32)], k=16,
+                                  descriptor_model=backend.model_id)
+    yield Identifier(store, backend, SIGNATURE_PRESETS["sift"], vocabulary, BowIndex(16, store.index_path))
+    store.dispose()
+
+
+def test_stored_threshold_is_used_by_identification(identifier):
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
+    store_calibration(identifier.store, calibration)
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    info = identifier.store.get_json_setting(SETTING_THRESHOLD_INFO)
+    assert Calibration(**{k: v for k, v in info.items() if k != "time"}) == calibration
+    identifier.threshold_override = 3.0  # an explicit setting wins over the calibration
+    assert identifier.current_threshold() == (3.0, "setting")
+
+
+def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
+    import cv2
+
+    rng = np.random.default_rng(1)
+    photo = cv2.GaussianBlur(rng.integers(0, 256, (300, 400), dtype=np.uint8), (0, 0), 2)
+    result = identifier.identify(cv2.imencode(".png", photo)[1].tobytes(), log=False)
+    assert result.novel and result.candidates == []
+    assert (result.threshold, result.threshold_source) == (DEFAULT_THRESHOLD, "default")
