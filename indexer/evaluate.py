@@ -86,6 +86,7 @@ class EvalConf:
     grid_phis: tuple[float, ...] = GRID_PHIS
     grid_sigmas: tuple[float, ...] = GRID_SIGMAS
     grid_queries: int = 36
+    grid_split: str = "validation"
     generalisation: bool = False
     max_surfaces: int | None = None
     precision: str = "int8"
@@ -429,9 +430,9 @@ def run_grid(runner: Runner, name: str) -> dict:
     """Table 3.1: mAP (and P@1) of GV and LR over φ × σ, on random validation queries."""
     conf = runner.conf
     dataset = runner.dataset
-    val_surfaces = dataset.split("validation")
+    val_surfaces = dataset.split(conf.grid_split)
     items = dataset.photos_of(val_surfaces)
-    _check_queries(items, "grid search (validation split)")
+    _check_queries(items, f"grid search ({conf.grid_split} split)")
     rng = np.random.default_rng(conf.seed)
     n_queries = min(conf.grid_queries, len(items))
     query_rows = np.sort(rng.choice(len(items), n_queries, replace=False))
@@ -452,7 +453,7 @@ def run_grid(runner: Runner, name: str) -> dict:
             cells.append(cell)
     best_scoring = max(scorings, key=lambda s: max(c[s]["map"] for c in cells))
     best = max(cells, key=lambda c: (c[best_scoring]["map"], c[best_scoring]["p_at_1"], -c["phi"], -c["sigma"]))
-    return {"descriptor": name, "n_queries": n_queries, "n_database": len(items),
+    return {"descriptor": name, "n_queries": n_queries, "n_database": len(items), "split": conf.grid_split,
             "validation_surfaces": len(val_surfaces), "cells": cells, "best_scoring": best_scoring,
             "chosen": {"phi": best["phi"], "sigma": best["sigma"], "map": best[best_scoring]["map"]}}
 
@@ -541,8 +542,8 @@ def write_markdown(report: dict, path: Path) -> Path:
         lines.append("")
     for grid in report.get("grid", []):
         lines += [f"## Grid search φ × σ, {_label(grid['descriptor'])} (Table 3.1 layout)", "",
-                  f"mAP of {grid['n_queries']} random validation queries against {grid['n_database']} "
-                  f"validation photos ({grid['validation_surfaces']} surfaces).", ""]
+                  f"mAP of {grid['n_queries']} random `{grid['split']}` queries against the {grid['n_database']} "
+                  f"photos of that split ({grid['validation_surfaces']} surfaces).", ""]
         sigmas = sorted({c["sigma"] for c in grid["cells"]})
         lines += ["| φ | " + " | ".join(f"GV σ={s:g}" for s in sigmas) + " | "
                   + " | ".join(f"LR σ={s:g}" for s in sigmas) + " |",
@@ -586,18 +587,34 @@ def _prepare_data(inputs: Path, out: Path, conf: EvalConf) -> Path:
     return inputs
 
 
+def _check_splits(dataset: EvalDataset, conf: EvalConf) -> None:
+    """The splits the experiments need exist and are disjoint (raises ValueError)."""
+    test, train = set(dataset.split(conf.split)), set(dataset.split(conf.train_split))
+    if test & train:
+        raise ValueError(f"splits {conf.split!r} and {conf.train_split!r} share surfaces")
+    if not test:
+        raise ValueError(f"split {conf.split!r} has no surfaces")
+    if "bow" in conf.scorings and not train and conf.vocabulary is None:
+        raise ValueError(f"split {conf.train_split!r} has no surfaces to train the BoW vocabulary on")
+    if conf.grid_search:
+        dataset.split(conf.grid_split)
+
+
 def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
     """Run the experiments of `conf` on the dataset at `inputs`; writes OUT/report.json,
     OUT/report.md and OUT/figures/*.png. Returns the path of report.json."""
     started = time.perf_counter()
     out = Path(out)
+    for name in conf.descriptors:  # raises BackendUnavailable before anything is written
+        make_backend(name, conf.precision, conf.weights_dir)
+    if not is_synth_manifest(Path(inputs)):  # check the dataset before anything is written
+        _check_splits(load_dataset(inputs, seed=conf.seed), conf)
     out.mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(_prepare_data(Path(inputs), out, conf), seed=conf.seed)
+    _check_splits(dataset, conf)
     runner = Runner(dataset, conf, out)
     test_surfaces = _limit_surfaces(dataset, dataset.split(conf.split), conf.max_surfaces, conf.seed)
     train_surfaces = dataset.split(conf.train_split)
-    if set(test_surfaces) & set(train_surfaces):
-        raise ValueError(f"splits {conf.split!r} and {conf.train_split!r} share surfaces")
     train_items = dataset.photos_of(train_surfaces)
     figures_dir = out / "figures"
     report: dict = {
@@ -759,6 +776,7 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--grid-phi", default=",".join(map(str, GRID_PHIS)), type=_numbers)
     parser.add_argument("--grid-sigma", default=",".join(map(str, GRID_SIGMAS)), type=_numbers)
     parser.add_argument("--grid-queries", type=int, default=36)
+    parser.add_argument("--grid-split", default="validation", help="split of the grid search (default validation)")
     parser.add_argument("--generalisation", action="store_true", help="also the per-family experiment (Table 3.5)")
     parser.add_argument("--max-surfaces", type=int, default=None, help="use at most this many query surfaces")
     parser.add_argument("--precision", choices=("int8", "fp32"), default="int8")
@@ -777,6 +795,7 @@ def cli(argv: list[str]) -> int:
             sweep_budget_s=args.sweep_budget, vocabulary=args.vocabulary, k=args.k, phi=args.phi,
             sigma=args.sigma, patch_mode=args.patch_mode, grid_search=args.grid_search,
             grid_phis=args.grid_phi, grid_sigmas=args.grid_sigma, grid_queries=args.grid_queries,
+            grid_split=args.grid_split,
             generalisation=args.generalisation, max_surfaces=args.max_surfaces, precision=args.precision,
             weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
             seed=args.seed, progress=not args.quiet)
