@@ -55,12 +55,16 @@ MARKER_IDS = (0, 1, 2, 3)
 FAMILIES = {"EL": "elm", "RP": "redpine"}
 DISTRACTOR_DIR = "distractors"
 HIDDEN_PREFIXES = (".", "~", "_")
-# Default frame for real photos without a manifest: the thesis's frame (a 15 cm × 50.5 cm bark
-# window, markers centred 3 cm outside its corners), ids 0..3 = top-left, top-right,
-# bottom-right, bottom-left of the window, R at 20 px/cm.
-DEFAULT_PX_PER_CM = 20.0
-DEFAULT_WINDOW_CM = (15.0, 50.5)
-DEFAULT_MARKER_OFFSET_CM = 3.0
+# Default frame for real photos without a manifest: the thesis's frame, laid out as `barkid synth`
+# draws it: a 50.5 cm × 15 cm bark window (long side = trunk axis = R's x), 8.5 cm of wood around
+# it, the markers centred in the wood at the corners, ids 0..3 = top-left, top-right,
+# bottom-right, bottom-left. Which way round the ids really go on a frame does not matter: a
+# mirrored layout is recognised per surface (see `main`).
+DEFAULT_WINDOW_CM = (50.5, 15.0)
+DEFAULT_BORDER_CM = 8.5
+# R's resolution for real photos: about what a 4160 × 3120 phone photo of the frame shows, divided
+# by φ, so that R's pixels are about the crops' pixels (the 32 px spacing is meant in patch pixels).
+DEFAULT_PHOTO_PX_PER_CM = 36.0
 # The default margin puts the crop this far inside the bark window (frame edges, shadows).
 WINDOW_INSET_CM = 0.5
 
@@ -77,6 +81,7 @@ class AlignConf:
     downsize: φ ≥ 1, each crop is divided by it (thesis §2.5, step 2);
     margin_cm: inset of the bark quad from the marker centres, in cm of the frame; None = the
       manifest's bark window (or the default frame's) shrunk by WINDOW_INSET_CM;
+    px_per_cm: resolution of R; None = the manifest's, else DEFAULT_PHOTO_PX_PER_CM / φ;
     patch_mode: "oriented" (pose-normalised by the detector's own size / angle) or "thesis"
       (axis-aligned 64 px); seed, split: the train / validation / test split by tree;
     border_px: keypoints closer than this to the bark border are dropped (crop pixels);
@@ -87,6 +92,7 @@ class AlignConf:
 
     downsize: float = 1.0
     margin_cm: float | None = None
+    px_per_cm: float | None = None
     patch_mode: str = "oriented"
     seed: int = 0
     split: tuple[float, float, float] = (0.6, 0.15, 0.25)
@@ -103,6 +109,8 @@ class AlignConf:
             raise ValueError(f"downsize φ must be a number >= 1, got {self.downsize!r}")
         if self.margin_cm is not None and not (np.isfinite(self.margin_cm) and self.margin_cm >= 0):
             raise ValueError(f"margin must be a number of cm >= 0, got {self.margin_cm!r}")
+        if self.px_per_cm is not None and not (np.isfinite(self.px_per_cm) and self.px_per_cm > 0):
+            raise ValueError(f"px_per_cm must be a number > 0, got {self.px_per_cm!r}")
         if self.patch_mode not in PATCH_MODES:
             raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
         split = tuple(float(s) for s in self.split)
@@ -122,13 +130,20 @@ class ReferenceFrame:
     bark_window: np.ndarray | None = None
 
     @classmethod
-    def default(cls) -> "ReferenceFrame":
-        k = DEFAULT_PX_PER_CM
-        w, h = DEFAULT_WINDOW_CM
-        o = DEFAULT_MARKER_OFFSET_CM
-        window = np.array([[o, o], [o + w, o], [o + w, o + h], [o, o + h]]) * k
-        markers = np.array([[0, 0], [w + 2 * o, 0], [w + 2 * o, h + 2 * o], [0, h + 2 * o]]) * k
-        return cls((w + 2 * o) * k, (h + 2 * o) * k, k, markers.astype(np.float64), window)
+    def default(cls, px_per_cm: float) -> "ReferenceFrame":
+        """The thesis's frame (DEFAULT_WINDOW_CM, DEFAULT_BORDER_CM) at px_per_cm."""
+        k, b, (w, h) = float(px_per_cm), DEFAULT_BORDER_CM, DEFAULT_WINDOW_CM
+        window = np.array([[b, b], [b + w, b], [b + w, b + h], [b, b + h]]) * k - 0.5
+        markers = np.array([[b / 2, b / 2], [b + w + b / 2, b / 2], [b + w + b / 2, b + h + b / 2],
+                            [b / 2, b + h + b / 2]]) * k - 0.5
+        return cls((w + 2 * b) * k, (h + 2 * b) * k, k, markers, window)
+
+    def rescaled(self, px_per_cm: float) -> "ReferenceFrame":
+        """The same frame at another resolution."""
+        f = float(px_per_cm) / self.px_per_cm
+        scale = lambda pts: (pts + 0.5) * f - 0.5  # noqa: E731  (pixel centres at c * k - 0.5)
+        return ReferenceFrame(self.width * f, self.height * f, float(px_per_cm), scale(self.marker_centres),
+                              None if self.bark_window is None else scale(self.bark_window))
 
     @classmethod
     def from_manifest(cls, frame: dict) -> "ReferenceFrame":
@@ -245,13 +260,21 @@ def detect_markers(grey: np.ndarray) -> MarkerResult:
     return result
 
 
-def _is_convex_like(quad: np.ndarray, reference: np.ndarray) -> bool:
-    """Whether quad (4, 2) is convex with the same turning direction as reference (4, 2)."""
-    def turns(q: np.ndarray) -> np.ndarray:
-        e = np.roll(q, -1, axis=0) - q
-        return e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
-    t, r = turns(quad), turns(reference)
-    return bool(np.all(np.sign(t) == np.sign(r[0])) and np.all(np.abs(t) > 1e-6))
+def _turns(quad: np.ndarray) -> np.ndarray:
+    """Cross products of consecutive edges of a closed polygon (4, 2) -> (4,)."""
+    e = np.roll(quad, -1, axis=0) - quad
+    f = np.roll(e, -1, axis=0)
+    return e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]
+
+
+def quad_orientation(quad: np.ndarray) -> int:
+    """+1 / -1 for a convex quad (4, 2) turning one way or the other, 0 when it is not convex."""
+    t = _turns(quad)
+    if np.all(t > 1e-6):
+        return 1
+    if np.all(t < -1e-6):
+        return -1
+    return 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -266,7 +289,9 @@ class AlignError(ValueError):
 @dataclass
 class AlignedPhoto:
     """crop (h, w, 3) uint8 BGR painted outside the bark; mask (h, w) uint8 255 = bark;
-    H_R_to_photo, H_R_to_crop (3, 3); crop_box (x0, y0, x1, y1) in the photo."""
+    H_R_to_photo, H_R_to_crop (3, 3); crop_box (x0, y0, x1, y1) in the photo; mirrored: the
+    markers turn the other way round than in R; crop_px_per_cm: the crop's resolution at the
+    centre of the bark."""
 
     crop: np.ndarray
     mask: np.ndarray
@@ -274,6 +299,8 @@ class AlignedPhoto:
     H_R_to_crop: np.ndarray
     crop_box: tuple[int, int, int, int]
     markers: MarkerResult
+    mirrored: bool = False
+    crop_px_per_cm: float = 0.0
 
 
 def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
@@ -288,10 +315,12 @@ def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, co
             f"(found {found if found else 'none'}) after tries: {', '.join(markers.tries)}"
         )
     photo_centres = np.array([markers.centres[i] for i in MARKER_IDS], np.float64)
-    order = _clockwise_order(frame.marker_centres)
-    if not _is_convex_like(photo_centres[order], frame.marker_centres[order]):
-        raise AlignError(f"{name}: the four markers do not form the frame's quadrilateral "
-                         f"(mirrored or crossed: {np.round(photo_centres, 1).tolist()})")
+    order = _clockwise_order(frame.marker_centres)  # the frame's corners in turning order
+    turn = quad_orientation(photo_centres[order])
+    if turn == 0:
+        raise AlignError(f"{name}: the four markers do not form a convex quadrilateral "
+                         f"(ids 0..3 at {np.round(photo_centres, 1).tolist()})")
+    mirrored = turn != quad_orientation(frame.marker_centres[order])
     H, _ = cv2.findHomography(frame.marker_centres, photo_centres, 0)
     if H is None or not np.all(np.isfinite(H)):
         raise AlignError(f"{name}: no homography from the marker centres")
@@ -320,7 +349,16 @@ def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, co
     if not mask.any():
         raise AlignError(f"{name}: the bark quad lies outside the photo")
     crop[mask == 0] = conf.paint_bgr
-    return AlignedPhoto(crop, mask, H / H[2, 2], H_crop, (int(x0), int(y0), int(x1), int(y1)), markers)
+    return AlignedPhoto(crop, mask, H / H[2, 2], H_crop, (int(x0), int(y0), int(x1), int(y1)), markers,
+                        mirrored, frame.px_per_cm * local_scale(H_crop, quad_R.mean(0)))
+
+
+def local_scale(homography: np.ndarray, point: np.ndarray) -> float:
+    """How many target pixels one source pixel spans at `point` (2,): sqrt |det J|."""
+    p = np.asarray(point, np.float64)
+    ends = apply_homography(np.array([p, p + [1.0, 0.0], p + [0.0, 1.0]]), homography).astype(np.float64)
+    u, v = ends[1] - ends[0], ends[2] - ends[0]
+    return float(np.sqrt(abs(u[0] * v[1] - u[1] * v[0])))
 
 
 def _clockwise_order(points: np.ndarray) -> np.ndarray:
@@ -361,32 +399,50 @@ def detect_keypoints(grey: np.ndarray, mask: np.ndarray) -> Detections:
 
 
 def greedy_spacing(xy: np.ndarray, order: np.ndarray, min_distance: float) -> np.ndarray:
-    """Greedy thinning: walk points in `order` (best first), keep one unless a kept point lies
-    within min_distance. xy (N, 2) -> kept indices (K,) int64, in walk order.
+    """Greedy thinning: walk points in `order` (best first) and keep one unless a kept point lies
+    closer than min_distance. xy (N, 2) -> kept indices (K,) int64, in walk order.
 
-    The sequential walk reads an occupancy raster (1 px cells, each kept point paints a disk of
-    radius min_distance + 1/√2 around it), so every step is one byte lookup; kept points are at
-    least min_distance apart (a candidate up to ~1.4 px further out may also be dropped).
+    The walk is sequential by nature, so each step is made O(1): every kept point paints two
+    disks into 1-px rasters, an inner one (radius d - √2: surely too close) and an outer one
+    (d + √2: maybe too close). A candidate is dropped on the inner disk, kept off the outer
+    one, and only on the thin rim between them measured exactly against the kept points of the
+    neighbouring grid cells. The result is exactly the greedy one.
     """
     if len(xy) == 0:
         return np.zeros(0, np.int64)
-    radius = int(np.ceil(min_distance + 0.7072))
-    origin = np.floor(xy.min(0)) - radius
+    xy = np.asarray(xy, np.float64)
+    rim = 1.4143  # both the kept point and the candidate are rounded to their pixel
+    radius = int(np.ceil(min_distance + rim))
+    origin = np.floor(xy.min(0)) - radius - 1
     cells = np.round(xy - origin).astype(np.int64)
     width, height = int(cells[:, 0].max()) + radius + 2, int(cells[:, 1].max()) + radius + 2
-    buffer = bytearray(width * height)
-    occupied = np.frombuffer(buffer, np.uint8).reshape(height, width)
+    inner_buf, outer_buf = bytearray(width * height), bytearray(width * height)
+    inner = np.frombuffer(inner_buf, np.uint8).reshape(height, width)
+    outer = np.frombuffer(outer_buf, np.uint8).reshape(height, width)
     yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
-    disk = ((xx**2 + yy**2) <= (min_distance + 0.7072) ** 2).astype(np.uint8)
+    r2 = xx**2 + yy**2
+    inner_disk = (r2 <= max(min_distance - rim, 0.0) ** 2).astype(np.uint8)
+    outer_disk = (r2 <= (min_distance + rim) ** 2).astype(np.uint8)
     flat = (cells[:, 1] * width + cells[:, 0]).tolist()
     cx, cy = cells[:, 0].tolist(), cells[:, 1].tolist()
-    kept = []
+    px, py = xy[:, 0].tolist(), xy[:, 1].tolist()
+    grid: dict[tuple[int, int], list[int]] = {}
+    d2 = min_distance * min_distance
+    kept: list[int] = []
     for i in order.tolist():
-        if buffer[flat[i]]:
+        k = flat[i]
+        if inner_buf[k]:
+            continue
+        gx, gy = int(px[i] // min_distance), int(py[i] // min_distance)
+        if outer_buf[k] and any((px[i] - px[j]) ** 2 + (py[i] - py[j]) ** 2 < d2
+                                for ox in (-1, 0, 1) for oy in (-1, 0, 1)
+                                for j in grid.get((gx + ox, gy + oy), ())):
             continue
         kept.append(i)
-        window = occupied[cy[i] - radius:cy[i] + radius + 1, cx[i] - radius:cx[i] + radius + 1]
-        np.bitwise_or(window, disk, out=window)
+        grid.setdefault((gx, gy), []).append(i)
+        rows, cols = slice(cy[i] - radius, cy[i] + radius + 1), slice(cx[i] - radius, cx[i] + radius + 1)
+        np.bitwise_or(inner[rows, cols], inner_disk, out=inner[rows, cols])
+        np.bitwise_or(outer[rows, cols], outer_disk, out=outer[rows, cols])
     return np.asarray(kept, np.int64)
 
 
@@ -528,11 +584,12 @@ def _visible_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith(HIDDEN_PREFIXES))
 
 
-def discover(inputs: Path) -> tuple[list[Surface], list[Path], dict, ReferenceFrame]:
-    """Surfaces, distractor files, the manifest (or {}) and R of an input folder."""
+def discover(inputs: Path) -> tuple[list[Surface], list[Path], dict, ReferenceFrame | None]:
+    """Surfaces, distractor files, the manifest (or {}) and the manifest's R (or None)."""
     if not inputs.is_dir():
         raise ValueError(f"{inputs}: not a folder")
     manifest: dict = {}
+    frame: ReferenceFrame | None = None
     manifest_path = inputs / "manifest.json"
     ids: dict[str, tuple[str, str]] = {}
     if manifest_path.exists():
@@ -542,8 +599,6 @@ def discover(inputs: Path) -> tuple[list[Surface], list[Path], dict, ReferenceFr
             ids = {s["surface_id"]: (s["tree_id"], s["family"]) for s in manifest.get("surfaces", [])}
         except (ValueError, KeyError, TypeError) as error:
             raise ValueError(f"{manifest_path}: not a usable manifest ({error})") from None
-    else:
-        frame = ReferenceFrame.default()
     surfaces = []
     for folder in sorted(p for p in inputs.iterdir() if p.is_dir()):
         if folder.name == DISTRACTOR_DIR or folder.name.startswith(HIDDEN_PREFIXES):
@@ -553,7 +608,7 @@ def discover(inputs: Path) -> tuple[list[Surface], list[Path], dict, ReferenceFr
             continue
         tree_id, family = ids.get(folder.name, (surface_tree(folder.name), surface_family(folder.name)))
         surfaces.append(Surface(folder.name, tree_id, family, folder, files))
-    if manifest and manifest.get("distractors"):
+    if manifest.get("distractors"):
         distractors = [inputs / d["file"] for d in manifest["distractors"]]
     elif (inputs / DISTRACTOR_DIR).is_dir():
         distractors = _visible_files(inputs / DISTRACTOR_DIR)
@@ -648,6 +703,10 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         raise ValueError(f"{inputs}: no surface folders with photos (expected IN/<surface_id>/*.jpg)")
     if out.resolve() == inputs.resolve() or inputs.resolve() in out.resolve().parents:
         raise ValueError(f"{out}: the output folder must not be the input folder or inside it")
+    if frame is None:
+        frame = ReferenceFrame.default(conf.px_per_cm or DEFAULT_PHOTO_PX_PER_CM / conf.downsize)
+    elif conf.px_per_cm is not None:
+        frame = frame.rescaled(conf.px_per_cm)
     margin_cm = frame.margin_for(conf.margin_cm)
     quad_R = frame.inset_quad(margin_cm)
     crop_root, aligned_root = out / "CropDataset", out / "BarkAligned"
@@ -658,49 +717,30 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     surfaces_json: dict[str, dict] = {}
     failures: list[str] = []
     example: tuple | None = None
-    total = sum(len(s.files) for s in surfaces)
     started = time.perf_counter()
-    with tqdm(total=total, desc="align", unit="photo", disable=not conf.progress) as bar:
+    with tqdm(total=sum(len(s.files) for s in surfaces), desc="align", unit="photo",
+              disable=not conf.progress) as bar:
         for surface in surfaces:
-            t0 = time.perf_counter()
             bar.set_postfix_str(surface.surface_id)
+            t0 = time.perf_counter()
+            entries, aligned = _align_surface(surface, frame, quad_R, conf, strict_chirality=bool(manifest),
+                                              progress=bar.update)
             folder = crop_root / surface.surface_id
             folder.mkdir(exist_ok=True)
             greys, masks, homs, stems = [], [], [], []
-            seen_stems: set[str] = set()
-            for path in surface.files:
-                rel = f"{surface.surface_id}/{path.name}"
-                entry: dict = {"surface_id": surface.surface_id, "file": rel, "status": "ok", "reason": None}
-                try:
-                    if path.stem in seen_stems:
-                        raise AlignError(f"{rel}: another photo of this folder has the same stem {path.stem!r}")
-                    image = read_image(path)
-                    aligned = align_photo(image, frame, quad_R, conf, name=rel)
-                except ImageError as error:
-                    entry.update(status="error", reason=str(error))
-                except AlignError as error:
-                    entry.update(status="failed", reason=str(error))
-                else:
-                    seen_stems.add(path.stem)
-                    write_jpeg(folder / f"{path.stem}.jpg", aligned.crop, conf.jpeg_quality)
-                    write_png(folder / f"{path.stem}_mask.png", aligned.mask)
-                    entry.update(
-                        crop=f"CropDataset/{surface.surface_id}/{path.stem}.jpg",
-                        mask=f"CropDataset/{surface.surface_id}/{path.stem}_mask.png",
-                        H_R_to_photo=aligned.H_R_to_photo.tolist(),
-                        H_R_to_crop=aligned.H_R_to_crop.tolist(),
-                        crop_box=list(aligned.crop_box), crop_size=[aligned.crop.shape[1], aligned.crop.shape[0]],
-                        markers_found_by={str(i): n for i, n in sorted(aligned.markers.found_by.items())},
-                    )
-                    greys.append(cv2.cvtColor(aligned.crop, cv2.COLOR_BGR2GRAY))
-                    masks.append(aligned.mask)
-                    homs.append(aligned.H_R_to_crop)
-                    stems.append(path.stem)
-                if entry["status"] != "ok":
+            for entry, photo in zip(entries, aligned):
+                if photo is None:
                     log.warning("%s", entry["reason"])
                     failures.append(entry["reason"])
-                photos_json.append(entry)
-                bar.update(1)
+                    continue
+                stem = Path(entry["file"]).stem
+                write_jpeg(folder / f"{stem}.jpg", photo.crop, conf.jpeg_quality)
+                write_png(folder / f"{stem}_mask.png", photo.mask)
+                greys.append(cv2.cvtColor(photo.crop, cv2.COLOR_BGR2GRAY))
+                masks.append(photo.mask)
+                homs.append(photo.H_R_to_crop)
+                stems.append(stem)
+            photos_json.extend(entries)
             info: dict = {"tree_id": surface.tree_id, "family": surface.family, "photos": stems,
                           "n_points": 0, "bark_aligned": None}
             target = aligned_root / f"{surface.surface_id}.npy"
@@ -713,7 +753,7 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
                             stats=result.stats)
                 if example is None and len(result.points):
                     example = (surface.surface_id, result.patches[0], result.points[0],
-                                   result.frames[0], homs, stems)
+                               result.frames[0], homs, stems)
             else:
                 info["reason"] = f"only {len(greys)} photo(s) aligned; Bark-Aligned needs at least 2"
                 target.unlink(missing_ok=True)
@@ -731,13 +771,17 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
 
     ok = sum(p["status"] == "ok" for p in photos_json)
     points = [i["n_points"] for i in surfaces_json.values()]
+    scales = [p["crop_px_per_cm"] for p in photos_json if p["status"] == "ok"]
     summary = {
         "photos": len(photos_json), "photos_ok": ok, "photos_failed": len(photos_json) - ok,
         "surfaces": len(surfaces_json), "surfaces_with_points": len(usable),
         "points_per_surface": {sid: i["n_points"] for sid, i in surfaces_json.items()},
         "points_min": min(points), "points_median": float(np.median(points)), "points_max": max(points),
+        "crop_px_per_cm_median": round(float(np.median(scales)), 2) if scales else None,
+        "R_px_per_cm": frame.px_per_cm,
         "distractors": sum(d["status"] == "ok" for d in distractors_json),
         "seconds": round(time.perf_counter() - started, 2),
+        "seconds_per_surface": round(float(np.median([i["seconds"] for i in surfaces_json.values()])), 2),
         "failures": failures,
     }
     alignment = {
@@ -749,6 +793,54 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     }
     (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
     return out
+
+
+def _align_surface(surface: Surface, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
+                   strict_chirality: bool, progress=lambda n: None) -> tuple[list[dict], list[AlignedPhoto | None]]:
+    """Align the photos of one surface (in memory). -> one alignment.json entry per file and the
+    aligned photo (or None). The markers of every photo must turn the same way as R's
+    (`strict_chirality`, known frame) or as most photos of the surface (unknown real frame)."""
+    entries: list[dict] = []
+    aligned: list[AlignedPhoto | None] = []
+    seen_stems: set[str] = set()
+    for path in surface.files:
+        rel = f"{surface.surface_id}/{path.name}"
+        entry: dict = {"surface_id": surface.surface_id, "file": rel, "status": "ok", "reason": None}
+        photo = None
+        try:
+            if path.stem in seen_stems:
+                raise AlignError(f"{rel}: another photo of this folder has the same stem {path.stem!r}")
+            photo = align_photo(read_image(path), frame, quad_R, conf, name=rel)
+            seen_stems.add(path.stem)
+        except ImageError as error:
+            entry.update(status="error", reason=str(error))
+        except AlignError as error:
+            entry.update(status="failed", reason=str(error))
+        entries.append(entry)
+        aligned.append(photo)
+        progress(1)
+    flags = [p.mirrored for p in aligned if p is not None]
+    expected = False if strict_chirality or not flags else sum(flags) > len(flags) / 2
+    for i, (entry, photo) in enumerate(zip(entries, aligned)):
+        if photo is None:
+            continue
+        if photo.mirrored != expected:
+            entry.update(status="failed", reason=(
+                f"{entry['file']}: markers 0..3 go round the other way than "
+                f"{'in the frame' if strict_chirality else 'in the other photos of the surface'} "
+                f"(a misread marker id?)"))
+            aligned[i] = None
+            continue
+        stem = Path(entry["file"]).stem
+        entry.update(
+            crop=f"CropDataset/{surface.surface_id}/{stem}.jpg",
+            mask=f"CropDataset/{surface.surface_id}/{stem}_mask.png",
+            H_R_to_photo=photo.H_R_to_photo.tolist(), H_R_to_crop=photo.H_R_to_crop.tolist(),
+            crop_box=list(photo.crop_box), crop_size=[photo.crop.shape[1], photo.crop.shape[0]],
+            crop_px_per_cm=round(photo.crop_px_per_cm, 3),
+            markers_found_by={str(k): n for k, n in sorted(photo.markers.found_by.items())},
+        )
+    return entries, aligned
 
 
 def _copy_distractors(files: list[Path], inputs: Path, target: Path, manifest: dict,
@@ -817,7 +909,11 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--margin", metavar="CM", type=lambda t: _positive(t, 0.0, "--margin"),
                         default=None, help="inset of the crop from the marker centres, cm "
                         "(default: just inside the frame's bark window)")
-    parser.add_argument("--patch-mode", choices=PATCH_MODES, default="oriented")
+    parser.add_argument("--px-per-cm", metavar="K", type=lambda t: _positive(t, 1e-3, "--px-per-cm"),
+                        default=None, help="resolution of the reference frame R (default: the "
+                        f"manifest's, else {DEFAULT_PHOTO_PX_PER_CM:g}/PHI)")
+    parser.add_argument("--patch-mode", choices=PATCH_MODES, default="oriented",
+                        help="oriented: pose-normalised by the detector (default); thesis: fixed 64 px")
     parser.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     parser.add_argument("--split", type=_split_arg, default=(0.6, 0.15, 0.25),
                         help="train,validation,test fractions by tree (default 0.6,0.15,0.25)")
@@ -826,7 +922,8 @@ def cli(argv: list[str]) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, patch_mode=args.patch_mode,
+        conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
+                         patch_mode=args.patch_mode,
                          seed=args.seed, split=args.split, progress=not args.quiet)
         out = main(conf, args.inputs, args.out)
     except ValueError as error:

@@ -1,0 +1,338 @@
+"""`barkid align`: markers -> homographies -> crops and Bark-Aligned tuples, on synthetic photos
+whose true poses are known from the manifest (which the alignment itself never reads)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from indexer.align import (
+    AlignConf,
+    align_photo,
+    bark_aligned,
+    cli,
+    detect_markers,
+    greedy_spacing,
+    main,
+    make_splits,
+    match_detections,
+    ReferenceFrame,
+)
+from indexer.imageio import read_image, read_mask
+from indexer.patches import apply_homography
+
+COVERED_ID = 2
+
+
+def _manifest(root: Path) -> dict:
+    return json.loads((root / "manifest.json").read_text())
+
+
+def _marker_quad(grey: np.ndarray, marker_id: int) -> np.ndarray:
+    """Corners (4, 2) of one marker, found with OpenCV directly (independent of indexer.align)."""
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    corners, ids, _ = detector.detectMarkers(grey)
+    assert ids is not None and marker_id in ids.ravel()
+    return corners[list(ids.ravel()).index(marker_id)].reshape(4, 2)
+
+
+def _over_marker(image: np.ndarray, marker_id: int, grow: float, paint) -> np.ndarray:
+    """A copy of the photo with `paint(values)` applied to the marker's square grown by `grow`."""
+    quad = _marker_quad(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), marker_id)
+    centre = quad.mean(0)
+    region = np.zeros(image.shape[:2], np.uint8)
+    cv2.fillConvexPoly(region, np.round((quad - centre) * grow + centre).astype(np.int32), 255)
+    out = image.astype(np.float32)
+    out[region > 0] = paint(out[region > 0])
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _link_surface(src: Path, dst: Path) -> None:
+    dst.mkdir(parents=True)
+    for path in sorted(src.iterdir()):
+        os.symlink(path, dst / path.name)
+
+
+def _true_homography(frame: dict, image: dict) -> np.ndarray:
+    """R -> photo from the manifest at full precision: the manifest's marker centres are the exact
+    projections of R's marker centres (its H_R_to_image is rounded to 6 decimals, which moves
+    points by up to ~1.4 px at the far side of R)."""
+    H, _ = cv2.findHomography(np.asarray(frame["marker_centres"], np.float64),
+                              np.asarray(image["marker_centres"], np.float64), 0)
+    return H
+
+
+@pytest.fixture(scope="module")
+def aligned(synth_small: Path, tmp_path_factory) -> SimpleNamespace:
+    """One alignment run over 2 trees (4 surfaces) of synth_small; one surface holds a photo
+    with a marker painted over, a truncated JPEG and a text file."""
+    manifest = _manifest(synth_small)
+    by_tree: dict[str, list[str]] = {}
+    for s in manifest["surfaces"]:
+        by_tree.setdefault(s["tree_id"], []).append(s["surface_id"])
+    trees = [next(t for t in sorted(by_tree) if t.startswith(p)) for p in ("EL", "RP")]
+    surface_ids = sorted(sid for t in trees for sid in by_tree[t])
+    defective = by_tree[trees[1]][0]
+    root = tmp_path_factory.mktemp("align")
+    inputs = root / "in"
+    inputs.mkdir()
+    shutil.copy(synth_small / "manifest.json", inputs / "manifest.json")
+    os.symlink(synth_small / "distractors", inputs / "distractors")
+    for sid in surface_ids:
+        _link_surface(synth_small / sid, inputs / sid)
+    photos = sorted((inputs / defective).glob("*.jpg"))
+    covered = photos[0]
+    image = read_image(covered)
+    covered.unlink()
+    cv2.imwrite(str(covered), _over_marker(image, COVERED_ID, 1.3, lambda v: 128.0))
+    truncated = inputs / defective / f"{defective}_zz_truncated.jpg"
+    truncated.write_bytes(photos[1].read_bytes()[:20000])
+    text = inputs / defective / "notes.jpg"
+    text.write_text("not a photo\n")
+    out = main(AlignConf(progress=False), inputs, root / "out")
+    return SimpleNamespace(
+        inputs=inputs, out=out, manifest=manifest, surface_ids=surface_ids, defective=defective,
+        intact=[s for s in surface_ids if s != defective], covered=covered, truncated=truncated,
+        text=text, alignment=json.loads((out / "alignment.json").read_text()),
+    )
+
+
+def test_patch_centres_of_a_point_map_to_the_same_point_of_R_under_the_true_poses(aligned):
+    frame = aligned.manifest["reference_frame"]
+    images = {im["file"]: im for s in aligned.manifest["surfaces"] for im in s["images"]}
+    worst = []
+    for entry in aligned.alignment["photos"]:
+        if entry["surface_id"] not in aligned.intact:
+            continue
+        assert entry["status"] == "ok", entry["reason"]
+        points = np.load(aligned.out / "BarkAligned" / "points" / f"{entry['surface_id']}.npy")[:, :2]
+        centres = apply_homography(points, np.asarray(entry["H_R_to_crop"])).astype(np.float64)
+        in_photo = centres + entry["crop_box"][:2]  # downsize 1: the crop is a plain window
+        truth = _true_homography(frame, images[entry["file"]])
+        back = apply_homography(in_photo, np.linalg.inv(truth)).astype(np.float64)
+        worst.append(float(np.abs(back - points).max()))
+        # The manifest's own (rounded) H_R_to_image is the same pose, to its rounding.
+        rounded = apply_homography(points, np.asarray(images[entry["file"]]["H_R_to_image"]))
+        assert np.abs(rounded - apply_homography(points, truth)).max() < 3.0
+    print(f"patch centres vs truth, R px: median of per-photo max {np.median(worst):.2f}, worst {max(worst):.2f}")
+    assert len(worst) == 12 * len(aligned.intact)
+    assert max(worst) < 1.5
+
+
+def test_the_patches_of_a_point_show_the_same_bark(aligned):
+    patches = np.load(aligned.out / "BarkAligned" / f"{aligned.intact[0]}.npy").astype(np.float32)
+    centre = patches[:, :, 16:48, 16:48].reshape(len(patches), 12, -1)
+    centre = (centre - centre.mean(-1, keepdims=True)) / (centre.std(-1, keepdims=True) + 1e-6)
+    same = np.einsum("npd,nqd->npq", centre, centre) / centre.shape[-1]  # (n, 12, 12) correlations
+    off_diagonal = ~np.eye(12, dtype=bool)
+    same_point = float(same[:, off_diagonal].mean())
+    other = np.roll(centre, 1, axis=0)  # each point against the next point
+    other_point = float((np.einsum("npd,nqd->npq", centre, other) / centre.shape[-1])[:, off_diagonal].mean())
+    print(f"mean correlation of patch centres: same point {same_point:.3f}, other point {other_point:.3f}")
+    assert same_point > other_point + 0.25
+
+
+def test_output_has_the_published_format(aligned):
+    out = aligned.out
+    written = sorted(p.stem for p in (out / "BarkAligned").glob("*.npy"))
+    assert written == aligned.surface_ids  # one file per surface folder, named like it
+    for sid in aligned.surface_ids:
+        patches = np.load(out / "BarkAligned" / f"{sid}.npy")
+        points = np.load(out / "BarkAligned" / "points" / f"{sid}.npy")
+        k = 11 if sid == aligned.defective else 12
+        assert patches.dtype == np.uint8 and patches.ndim == 4 and patches.shape[1:] == (k, 64, 64)
+        assert len(patches) > 20
+        assert points.dtype == np.float32 and points.shape == (len(patches), 4)
+        info = aligned.alignment["surfaces"][sid]
+        assert info["n_points"] == len(patches)
+        photos = sorted(p.stem for p in (aligned.inputs / sid).glob("*.jpg")
+                        if p not in (aligned.covered, aligned.truncated, aligned.text))
+        assert info["photos"] == photos  # patch order = sorted file names
+        for stem in photos:
+            crop = read_image(out / "CropDataset" / sid / f"{stem}.jpg")
+            mask = read_mask(out / "CropDataset" / sid / f"{stem}_mask.png")
+            assert mask.shape == crop.shape[:2] and set(np.unique(mask)) == {0, 255}
+            far_outside = cv2.dilate(mask, np.ones((9, 9), np.uint8)) == 0
+            assert crop[far_outside].max() < 12  # painted one colour (black), up to JPEG ringing
+    for entry in aligned.alignment["photos"]:
+        if entry["status"] == "ok":
+            assert np.asarray(entry["H_R_to_crop"]).shape == (3, 3) and entry["reason"] is None
+    for d in aligned.manifest["distractors"]:
+        name = Path(d["file"]).name
+        copied = out / "CropDataset" / "distractors" / name
+        assert copied.read_bytes() == (aligned.inputs / d["file"]).read_bytes()
+        mask = read_mask(copied.with_name(f"{copied.stem}_mask.png"))
+        assert mask.shape == read_image(copied).shape[:2] and mask.min() == 255
+    assert (out / "aligned_example.png").stat().st_size > 10_000
+
+
+def test_a_covered_marker_is_retried_then_reported_by_name_with_the_reason(aligned):
+    result = detect_markers(cv2.cvtColor(read_image(aligned.covered), cv2.COLOR_BGR2GRAY))
+    assert result.missing == [COVERED_ID]
+    assert result.tries == ["plain", "subtract-65", "subtract-100", "clahe", "normalize", "equalize", "sharpen-blend"]
+    name = f"{aligned.defective}/{aligned.covered.name}"
+    entry = next(p for p in aligned.alignment["photos"] if p["file"] == name)
+    assert entry["status"] == "failed"
+    assert name in entry["reason"] and f"marker(s) {COVERED_ID} not found" in entry["reason"]
+    assert "subtract-65, subtract-100" in entry["reason"]
+    assert entry["reason"] in aligned.alignment["summary"]["failures"]
+    assert not (aligned.out / "CropDataset" / aligned.defective / f"{aligned.covered.stem}.jpg").exists()
+
+
+def test_a_washed_out_marker_is_recovered_by_a_retry(synth_small):
+    image = read_image(synth_small / _manifest(synth_small)["surfaces"][0]["images"][0]["file"])
+    washed = _over_marker(image, COVERED_ID, 2.2, lambda v: 230.0 + 0.1 * v)  # glare: 25 grey levels left
+    result = detect_markers(cv2.cvtColor(washed, cv2.COLOR_BGR2GRAY))
+    assert not result.missing
+    assert result.tries[:3] == ["plain", "subtract-65", "subtract-100"]
+    assert result.found_by[COVERED_ID] not in ("plain",) and result.found_by[0] == "plain"
+
+
+def test_unreadable_files_are_reported_by_name_and_the_rest_is_processed(aligned):
+    entries = {p["file"]: p for p in aligned.alignment["photos"]}
+    truncated = entries[f"{aligned.defective}/{aligned.truncated.name}"]
+    text = entries[f"{aligned.defective}/{aligned.text.name}"]
+    assert truncated["status"] == "error" and aligned.truncated.name in truncated["reason"]
+    assert "truncated" in truncated["reason"]
+    assert text["status"] == "error" and aligned.text.name in text["reason"] and "not an image" in text["reason"]
+    summary = aligned.alignment["summary"]
+    assert summary["photos"] == 12 * len(aligned.surface_ids) + 2
+    assert summary["photos_ok"] == 12 * len(aligned.surface_ids) - 1
+    assert summary["surfaces_with_points"] == len(aligned.surface_ids)
+
+
+def test_splits_keep_trees_whole_and_list_families(aligned):
+    splits = json.loads((aligned.out / "splits.json").read_text())
+    listed = splits["train"] + splits["validation"] + splits["test"]
+    assert sorted(listed) == aligned.surface_ids
+    tree_of = {s["surface_id"]: s["tree_id"] for s in aligned.manifest["surfaces"]}
+    for name in ("train", "validation", "test"):
+        others = [s for other in ("train", "validation", "test") if other != name for s in splits[other]]
+        assert not {tree_of[s] for s in splits[name]} & {tree_of[s] for s in others}
+    assert splits["by_family"] == {
+        "elm": [s for s in aligned.surface_ids if s.startswith("EL")],
+        "redpine": [s for s in aligned.surface_ids if s.startswith("RP")],
+    }
+
+
+def test_make_splits_cuts_by_tree_per_family_with_the_fractions():
+    rows = [(f"{c}-tree-{t}_frame-{f}", f"{c}-tree-{t}", fam)
+            for c, fam in (("EL", "elm"), ("RP", "redpine")) for t in range(20) for f in (1, 2)]
+    splits = make_splits(rows, (0.6, 0.15, 0.25), seed=3)
+    assert splits == make_splits(rows, (0.6, 0.15, 0.25), seed=3)
+    assert splits["train"] != make_splits(rows, (0.6, 0.15, 0.25), seed=4)["train"]
+    assert [len(splits[n]) for n in ("train", "validation", "test")] == [48, 12, 20]  # 2 × (12, 3, 5) trees × 2
+    for name in ("train", "validation", "test"):
+        trees = {s.split("_")[0] for s in splits[name]}
+        assert all(f"{t}_frame-1" in splits[name] and f"{t}_frame-2" in splits[name] for t in trees)
+
+
+def test_greedy_spacing_equals_the_brute_force_greedy():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 400, (3000, 2))
+    order = np.argsort(-rng.random(3000), kind="stable")
+    kept = greedy_spacing(xy, order, 32.0)
+    d = np.linalg.norm(xy[kept][:, None] - xy[kept][None], axis=-1)
+    assert d[~np.eye(len(kept), dtype=bool)].min() >= 32.0
+    brute = []  # a candidate is dropped exactly when an earlier kept point is closer than 32 px
+    for i in order:
+        if all(np.linalg.norm(xy[i] - xy[j]) >= 32.0 for j in brute):
+            brute.append(i)
+    assert kept.tolist() == brute and len(kept) > 50
+
+
+def test_match_detections_picks_the_nearest_detection_of_a_similar_size():
+    rng = np.random.default_rng(1)
+    detections = np.c_[rng.uniform(0, 300, (2000, 2)), rng.uniform(2, 20, 2000), rng.uniform(0, 360, 2000)]
+    queries = np.c_[rng.uniform(0, 300, (500, 2)), rng.uniform(2, 20, 500), np.zeros(500)]
+    got = match_detections(queries, detections, 2.0, (0.7, 1.4))
+    for q, g in zip(queries, got):
+        dist = np.linalg.norm(detections[:, :2] - q[:2], axis=1)
+        ratio = detections[:, 2] / q[2]
+        ok = (dist <= 2.0) & (ratio >= 0.7) & (ratio <= 1.4)
+        expected = int(np.flatnonzero(ok)[np.argmin(dist[ok])]) if ok.any() else -1
+        assert g == expected
+    assert (got >= 0).sum() > 10
+
+
+def test_downsize_rescales_the_crop_and_its_homography(synth_small):
+    manifest = _manifest(synth_small)
+    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
+    quad = frame.inset_quad(frame.margin_for(None))
+    image = read_image(synth_small / manifest["surfaces"][0]["images"][0]["file"])
+    full = align_photo(image, frame, quad, AlignConf())
+    half = align_photo(image, frame, quad, AlignConf(downsize=2.0))
+    assert abs(half.crop.shape[1] - full.crop.shape[1] / 2) <= 1 and abs(half.crop.shape[0] - full.crop.shape[0] / 2) <= 1
+    points = quad.mean(0) + np.array([[0, 0], [200, 50], [-300, -60]], np.float64)
+    in_full = apply_homography(points, full.H_R_to_crop).astype(np.float64)
+    in_half = apply_homography(points, half.H_R_to_crop).astype(np.float64)
+    scale = np.array([half.crop.shape[1] / full.crop.shape[1], half.crop.shape[0] / full.crop.shape[0]])
+    assert np.allclose(scale, 0.5, atol=0.002)
+    assert np.abs((in_full + 0.5) * scale - 0.5 - in_half).max() < 0.01  # pixel centres, as cv2.resize
+    assert abs(half.mask.mean() * 1.0 - full.mask.mean()) < 3.0
+    assert half.crop_px_per_cm == pytest.approx(full.crop_px_per_cm / 2, rel=0.01)
+
+
+def test_bark_aligned_is_deterministic_and_both_patch_modes_cut_the_same_points(synth_small):
+    manifest = _manifest(synth_small)
+    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
+    quad = frame.inset_quad(frame.margin_for(None))
+    photos = [align_photo(read_image(synth_small / im["file"]), frame, quad, AlignConf())
+              for im in manifest["surfaces"][1]["images"][:3]]
+    args = ([cv2.cvtColor(p.crop, cv2.COLOR_BGR2GRAY) for p in photos], [p.mask for p in photos],
+            [p.H_R_to_crop for p in photos])
+    one, two = bark_aligned(*args, AlignConf()), bark_aligned(*args, AlignConf())
+    assert np.array_equal(one.patches, two.patches) and np.array_equal(one.points, two.points)
+    thesis = bark_aligned(*args, AlignConf(patch_mode="thesis"))
+    assert thesis.patches.shape[1:] == (3, 64, 64) and len(thesis.points) > 0 and len(one.points) > 0
+    shared = {tuple(p) for p in one.points.tolist()} & {tuple(p) for p in thesis.points.tolist()}
+    assert len(shared) >= 0.5 * min(len(one.points), len(thesis.points))  # same candidates, other cut
+    assert np.isfinite(thesis.frames).all() and np.all(thesis.frames[..., 2] > 0)
+    # points are at least 32 px apart in R
+    d = np.linalg.norm(one.points[:, None, :2] - one.points[None, :, :2], axis=-1)
+    assert d[~np.eye(len(d), dtype=bool)].min() >= 32.0
+
+
+def test_cli_without_manifest_reports_failures_and_prints_a_summary(synth_small, tmp_path, capsys, caplog):
+    surface = _manifest(synth_small)["surfaces"][0]
+    sid = surface["surface_id"]
+    folder = tmp_path / "in" / sid
+    folder.mkdir(parents=True)
+    for im in surface["images"][:3]:
+        os.symlink(synth_small / im["file"], folder / Path(im["file"]).name)
+    covered = folder / Path(surface["images"][3]["file"]).name
+    cv2.imwrite(str(covered), _over_marker(read_image(synth_small / surface["images"][3]["file"]), 1, 1.3,
+                                          lambda v: 128.0))
+    with caplog.at_level(logging.WARNING, logger="indexer.align"):
+        rc = cli([str(tmp_path / "in"), str(tmp_path / "out"), "--quiet", "--downsize", "1.5"])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert "aligned 3/4 photos (1 failed)" in printed
+    assert f"{sid}/{covered.name}: marker(s) 1 not found" in printed
+    assert covered.name in caplog.text
+    alignment = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert alignment["reference_frame"]["px_per_cm"] == pytest.approx(36.0 / 1.5)  # the default frame
+    assert np.load(tmp_path / "out" / "BarkAligned" / f"{sid}.npy").shape[1:] == (3, 64, 64)
+    splits = json.loads((tmp_path / "out" / "splits.json").read_text())
+    assert splits["by_family"] == {"elm" if sid.startswith("EL") else "redpine": [sid]}
+
+
+def test_cli_rejects_bad_arguments_and_writes_nothing(tmp_path, capsys):
+    assert cli([str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert cli([str(tmp_path / "empty"), str(tmp_path / "out")]) == 2
+    assert "no surface folders" in capsys.readouterr().err
+    for bad in (["--split", "0.5,0.5,0.5"], ["--downsize", "0.5"], ["--patch-mode", "square"], ["--margin", "-1"]):
+        with pytest.raises(SystemExit) as exit_info:
+            cli([str(tmp_path / "empty"), str(tmp_path / "out"), *bad])
+        assert exit_info.value.code == 2
+    assert not (tmp_path / "out").exists()
