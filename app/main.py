@@ -74,9 +74,9 @@ def enroll_demo(service: Service) -> str | None:
     curl_file = demo_dir / "curl.txt"
     if not database_is_empty(service):
         return curl_file.read_text().strip() if curl_file.exists() else None
-    log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", service.descriptor)
-    forest = enroll_demo_forest(service.store, descriptor=service.descriptor, precision=service.settings.precision,
-                                root=demo_dir, progress=True)
+    log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", service.settings.descriptor)
+    forest = enroll_demo_forest(service.store, descriptor=service.settings.descriptor,
+                                precision=service.settings.precision, root=demo_dir, progress=True)
     with service.store.session() as session:
         key, _ = create_api_key(session, "identify", "demo")
     tree, photos = next((t, p) for t, p in sorted(forest.held_out.items()) if p)

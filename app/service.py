@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 from app.metrics import Metrics
 from app.settings import Settings
-from indexer.identify import Identifier, NotReady
+from indexer.identify import Identifier, NotReady, resolve_backend
 from indexer.signatures import BackendUnavailable
 from indexer.store import Store
 
@@ -27,22 +27,12 @@ class ServiceUnavailable(RuntimeError):
     """The identifier cannot be opened (no vocabulary yet, model weights missing): answered 503."""
 
 
-def resolve_descriptor(settings: Settings) -> str:
-    """The descriptor backend to run: the setting, or for `auto` DeepBark when its shipped ONNX
-    model exists at the configured precision, else SIFT."""
-    if settings.descriptor != "auto":
-        return settings.descriptor
-    from models.runtime import shipped_model_path
-
-    return "deepbark" if shipped_model_path("deepbark", settings.precision).is_file() else "sift"
-
-
 class Service:
     """Everything one running app owns; created by `create_app`, started by its lifespan."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.descriptor = resolve_descriptor(settings)
+        self._backend = None  # resolved once (loading an ONNX model is not free)
         self.metrics = Metrics()
         self.store: Store | None = None
         self.worker: EnrollmentWorker | None = None
@@ -92,10 +82,11 @@ class Service:
         with self._open_lock:
             if self._identifier is None and self.store is not None:
                 try:
+                    if self._backend is None:
+                        self._backend = resolve_backend(self.settings.descriptor, self.settings.precision)
                     self._identifier = Identifier.open(
                         self.store,
-                        descriptor=self.descriptor,
-                        precision=self.settings.precision,
+                        backend=self._backend,
                         candidates=self.settings.candidates,
                         threshold=self.settings.threshold,
                         radius_km=self.settings.radius_km,

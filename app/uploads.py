@@ -30,7 +30,9 @@ class BodyTooLarge(HTTPException):
     """The request body is over the cap of its route (answered 413)."""
 
     def __init__(self, limit: int) -> None:
-        super().__init__(413, f"request body is larger than the {human_bytes(limit)} allowed for this endpoint")
+        # Connection: close makes uvicorn drop the connection instead of reading the rest of the body.
+        super().__init__(413, f"request body is larger than the {human_bytes(limit)} allowed for this endpoint",
+                         headers={"Connection": "close"})
 
 
 def human_bytes(n: int) -> str:
