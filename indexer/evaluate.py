@@ -640,7 +640,7 @@ def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
             report["grid"].append(grid)
             if conf.phi is None and conf.sigma is None:
                 phi, sigma = grid["chosen"]["phi"], grid["chosen"]["sigma"]
-                source = f"grid search on the validation split (mAP {grid['best_scoring'].upper()})"
+                source = f"grid search on the {conf.grid_split} split (mAP {grid['best_scoring'].upper()})"
         setup = _setup(name, conf, phi, sigma, source)
         levels = list(conf.sweep_levels) if conf.sweep else [conf.distractors]
         result = run_retrieval(runner, setup, test_surfaces, train_items, levels, conf.split)
