@@ -1,0 +1,91 @@
+"""Settings, the keys command, roles and the zip checks, without a server."""
+
+from __future__ import annotations
+
+import sqlite3
+import zipfile
+
+import pytest
+
+from app import keys as keys_cli
+from app import serve
+from app.security import Role
+from app.settings import Settings
+from app.uploads import check_bark_id_zip, safe_file_name
+
+
+def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
+    monkeypatch.setenv("BARKID_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("BARKID_CANDIDATES", "50")
+    monkeypatch.setenv("BARKID_THRESHOLD", "9.5")
+    settings = Settings()
+    assert settings.data_dir == tmp_path
+    assert settings.candidates == 50 and settings.threshold == 9.5
+    assert settings.resolved_database_url == f"sqlite:///{tmp_path.resolve()}/barkid.sqlite"
+    assert settings.max_upload_bytes == 20 * 1024 * 1024 and settings.max_pixels == 40_000_000
+    with pytest.raises(ValueError):
+        Settings(max_pixels=50_000_000)  # above what the decoder is allowed to allocate
+
+
+def test_roles_are_a_ladder():
+    assert Role.identify < Role.enroll < Role.admin
+    with pytest.raises(ValueError, match="valid roles"):
+        Role.parse("root")
+
+
+def test_keys_create_prints_the_key_once_and_stores_only_its_hash(tmp_path, capsys):
+    assert keys_cli.cli(["create", "--role", "enroll", "--label", "operator", "--data-dir", str(tmp_path)]) == 0
+    key = capsys.readouterr().out.strip()
+    assert key.startswith("bk_") and len(key) > 40
+    assert keys_cli.cli(["list", "--data-dir", str(tmp_path)]) == 0
+    listing = capsys.readouterr().out
+    assert "enroll" in listing and "operator" in listing and key not in listing
+    with sqlite3.connect(tmp_path / "barkid.sqlite") as db:
+        stored = db.execute("SELECT key_hash FROM api_keys").fetchall()
+    assert len(stored) == 1 and key not in stored[0][0]
+    with pytest.raises(SystemExit) as exit_info:
+        keys_cli.cli(["create", "--role", "root", "--data-dir", str(tmp_path)])
+    assert exit_info.value.code == 2
+
+
+def test_serve_refuses_a_bad_port(capsys):
+    assert serve.cli(["--port", "70000"]) == 2
+    assert "--port" in capsys.readouterr().err
+
+
+def _zip(tmp_path, entries: dict[str, bytes], compression=zipfile.ZIP_STORED):
+    path = tmp_path / "upload.zip"
+    with zipfile.ZipFile(path, "w", compression) as z:
+        for name, data in entries.items():
+            z.writestr(name, data)
+    return path
+
+
+def test_zip_in_bark_id_layout_lists_its_photos_and_skips_other_files(tmp_path):
+    path = _zip(tmp_path, {"EL-tree-1_frame-1/a.jpg": b"x", "EL-tree-1_frame-1/notes.txt": b"y",
+                           "__MACOSX/EL-tree-1_frame-1/._a.jpg": b"z", "RP-tree-2_frame-3/b.PNG": b"w"})
+    members = check_bark_id_zip(path, max_members=10, max_member_bytes=100, max_total_bytes=1000)
+    assert [(m.surface_label, m.file_name) for m in members] == [("EL-tree-1_frame-1", "a.jpg"),
+                                                                 ("RP-tree-2_frame-3", "b.PNG")]
+
+
+@pytest.mark.parametrize("entries, limits, message", [
+    ({"../x/a.jpg": b"x"}, {}, "unsafe path"),
+    ({"/abs/a.jpg": b"x"}, {}, "unsafe path"),
+    ({"s_f/a.jpg": b"x" * 200}, {}, "larger than"),
+    ({"s_f/a.jpg": b"x", "s_f/b.jpg": b"y"}, {"max_members": 1}, "more than 1"),
+    ({"s_f/a.jpg": b"\0" * 90_000}, {"max_member_bytes": 100_000, "max_total_bytes": 1_000_000}, "compression"),
+    ({"a.jpg": b"x"}, {}, "Bark-Id layout"),
+    ({"s_f/readme.txt": b"x"}, {}, "no photos"),
+])
+def test_unsafe_zips_are_refused_with_the_reason(tmp_path, entries, limits, message):
+    path = _zip(tmp_path, entries, zipfile.ZIP_DEFLATED)
+    bounds = {"max_members": 10, "max_member_bytes": 100, "max_total_bytes": 1000, **limits}
+    with pytest.raises(ValueError, match=message):
+        check_bark_id_zip(path, **bounds)
+
+
+def test_uploaded_file_names_cannot_leave_their_folder():
+    assert safe_file_name("../../etc/passwd") == "passwd"
+    assert safe_file_name("C:\\x\\..\\photo 1.jpg") == "photo_1.jpg"
+    assert safe_file_name("...") == "photo"
