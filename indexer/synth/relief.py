@@ -133,8 +133,8 @@ def sample_params(family: str, rng: np.random.Generator) -> dict:
     u = rng.uniform
     if family == "elm":
         return {
-            "ridge_spacing_cm": u(1.6, 3.0), "ridge_length_cm": u(7.0, 16.0),
-            "furrow_width": u(0.55, 0.9), "depth_cm": u(1.0, 1.9), "interlace": u(0.35, 0.75),
+            "ridge_spacing_cm": u(1.2, 2.3), "ridge_length_cm": u(7.0, 16.0),
+            "furrow_width": u(0.4, 0.65), "depth_cm": u(1.0, 1.9), "interlace": u(0.35, 0.75),
             "warp_cm": u(0.3, 1.0), "cork": u(0.08, 0.2), "cross_cracks": u(0.15, 0.45),
             **_cover_params(rng),
         }
@@ -142,7 +142,7 @@ def sample_params(family: str, rng: np.random.Generator) -> dict:
         return {
             "plate_length_cm": u(5.0, 11.0), "plate_width_cm": u(2.5, 5.0), "crack_depth_cm": u(0.9, 1.7),
             "crack_width_cm": u(0.3, 0.65), "plate_relief_cm": u(0.1, 0.35), "flake_cm": u(0.9, 1.8),
-            "flake_step_cm": u(0.05, 0.14), "jag_cm": u(0.15, 0.45), "lip_cm": u(0.05, 0.2),
+            "flake_step_cm": u(0.1, 0.25), "jag_cm": u(0.15, 0.45), "lip_cm": u(0.05, 0.2),
             **_cover_params(rng),
         }
     raise ValueError(f"unknown bark family {family!r}; expected one of {FAMILIES}")
@@ -160,22 +160,26 @@ def _elm(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict) ->
     wy = p["warp_cm"] * k * value_noise(rng, shape, 6 * k, 3 * k)
     n1 = warp(fractal(rng, shape, length, spacing, 3, 0.45), wx, wy)
     n2 = warp(fractal(rng, shape, 0.6 * length, 1.7 * spacing, 2, 0.4), wx, wy)
-    fw = p["furrow_width"]
-    ridge1 = smoothstep(np.abs(n1) / fw) ** 0.8
-    ridge2 = smoothstep(np.abs(n2) / (0.7 * fw))
+    # Furrows follow the zero-sets of n1 (long, along the trunk, meandering) and, shallower and
+    # shorter, of n2 (the cross-links that make the ridges interlace); flat ridge tops, steep walls.
+    fw, wall = p["furrow_width"], 0.3
+    ridge1 = smoothstep((np.abs(n1) - fw) / wall + 0.5)
+    ridge2 = smoothstep((np.abs(n2) - 0.5 * fw) / wall + 0.5)
     ridge = np.minimum(ridge1, 1.0 - p["interlace"] * (1.0 - ridge2))
     depth = p["depth_cm"]
-    height = depth * (ridge - 1.0)
+    trough = np.clip(1.0 - np.abs(n1) / fw, 0.0, 1.0)  # deepest along the furrow's middle
+    height = depth * (ridge - 1.0) - 0.3 * depth * trough * (1.0 - ridge)
     # Ridge tops: cork roughness and cracks across the ridges.
     height += depth * p["cork"] * fractal(rng, shape, 0.7 * k, 0.5 * k, 3) * ridge
-    cross = np.abs(value_noise(rng, shape, 1.2 * k, 2.5 * k))
-    height -= depth * p["cross_cracks"] * (1.0 - smoothstep(cross / 0.1)) * ridge
+    cross = np.abs(value_noise(rng, shape, 0.8 * k, 4.0 * k))  # zero-sets run across the trunk
+    patches = smoothstep(value_noise(rng, shape, 3.0 * k, 2.0 * k) + 0.3)
+    height -= depth * p["cross_cracks"] * (1.0 - smoothstep(cross / 0.09)) * ridge * patches
     height += 0.04 * depth * value_noise(rng, shape, 1.5 * k, 0.12 * k)  # fibres along the trunk
-    height += 0.05 * depth * value_noise(rng, shape, 0.25 * k, 0.25 * k)
+    height += 0.025 * depth * value_noise(rng, shape, 0.25 * k, 0.25 * k)
     # Colour: weathered grey-brown ridges, darker brown furrows.
     ridge_colour = np.array([0.16, 0.18, 0.20], np.float32)
     top_colour = np.array([0.22, 0.23, 0.24], np.float32)
-    furrow_colour = np.array([0.05, 0.07, 0.10], np.float32)
+    furrow_colour = np.array([0.035, 0.05, 0.075], np.float32)
     weather = smoothstep(0.5 + 0.5 * fractal(rng, shape, 2 * k, 1.2 * k, 2))[..., None]
     r = ridge[..., None]
     albedo = furrow_colour + r * ((1 - weather) * ridge_colour + weather * top_colour - furrow_colour)
@@ -196,10 +200,12 @@ def _redpine(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict
     lip = np.exp(-((crack_dist - cw) / (0.5 * cw)) ** 2)
     height += p["lip_cm"] * lip * (0.5 + 0.5 * value_noise(rng, shape, 0.6 * k, 0.6 * k))
     # Flakes: thin scales on each plate with small steps at their edges.
-    flakes, m = voronoi_labels(rng, shape, 1.4 * p["flake_cm"] * k, p["flake_cm"] * k, 0.25 * k, 0.4 * k)
+    flakes, m = voronoi_labels(rng, shape, 1.7 * p["flake_cm"] * k, p["flake_cm"] * k, 0.3 * k, 0.3 * k)
     flake_level = rng.uniform(0.0, 1.0, m).astype(np.float32)
-    height += p["flake_step_cm"] * flake_level[flakes] * plate
-    height += 0.03 * value_noise(rng, shape, 0.2 * k, 0.2 * k)
+    flake_edge = distance_to(cell_edges(flakes)) / k
+    curl = np.exp(-flake_edge / 0.12) * (flake_level[flakes] > 0.4)  # some flake edges curl up
+    height += (p["flake_step_cm"] * (flake_level[flakes] + 0.6 * curl)) * plate
+    height += 0.012 * value_noise(rng, shape, 0.2 * k, 0.2 * k)
     # Colour: orange-red fresh flakes, grey weathered flakes, near-black cracks.
     fresh = np.array([0.07, 0.13, 0.27], np.float32)
     grey = np.array([0.13, 0.14, 0.16], np.float32)
