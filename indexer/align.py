@@ -54,7 +54,7 @@ ALIGNMENT_FORMAT = "barkid-align/1"
 MARKER_IDS = (0, 1, 2, 3)
 FAMILIES = {"EL": "elm", "RP": "redpine"}
 DISTRACTOR_DIR = "distractors"
-HIDDEN_PREFIXES = (".", "~", "_")
+HIDDEN_PREFIXES = (".", "__")  # .DS_Store, .git, __MACOSX: not photos, not surfaces
 # Default frame for real photos without a manifest: the thesis's frame, laid out as `barkid synth`
 # draws it: a 50.5 cm × 15 cm bark window (long side = trunk axis = R's x), 8.5 cm of wood around
 # it, the markers centred in the wood at the corners, ids 0..3 = top-left, top-right,
@@ -623,16 +623,19 @@ def make_splits(surfaces: list[tuple[str, str, str]], fractions: tuple[float, fl
 
     Trees are shuffled with `seed` within each family and each family is cut by `fractions`
     (largest remainder), so both surfaces of a tree share a split and each split keeps the
-    family mix. Also "by_family": family -> surface ids.
+    family mix. With 3 trees or more, no split with a fraction > 0 is left empty (a tree moves
+    from the largest split), so that small datasets can still train and validate.
+    Also "by_family": family -> surface ids.
     """
     rng = np.random.default_rng(seed)
     names = ("train", "validation", "test")
-    splits: dict = {name: [] for name in names}
-    by_family: dict[str, list[str]] = {}
     trees: dict[str, dict[str, list[str]]] = {}
+    by_family: dict[str, list[str]] = {}
     for surface_id, tree_id, family in surfaces:
         trees.setdefault(family, {}).setdefault(tree_id, []).append(surface_id)
         by_family.setdefault(family, []).append(surface_id)
+    # assigned[name][family] = tree ids, in shuffled order
+    assigned: dict[str, dict[str, list[str]]] = {name: {} for name in names}
     for family in sorted(trees):
         tree_ids = sorted(trees[family])
         tree_ids = [tree_ids[i] for i in rng.permutation(len(tree_ids))]
@@ -641,15 +644,26 @@ def make_splits(surfaces: list[tuple[str, str, str]], fractions: tuple[float, fl
         for j in np.argsort(-(raw - counts), kind="stable")[: len(tree_ids) - counts.sum()]:
             counts[j] += 1
         bounds = np.r_[0, np.cumsum(counts)]
-        for name, a, b in zip(names, bounds[:-1], bounds[1:]):
-            for tree_id in tree_ids[a:b]:
-                splits[name].extend(trees[family][tree_id])
-    for name in names:
-        splits[name].sort()
+        for name, lo, hi in zip(names, bounds[:-1], bounds[1:]):
+            assigned[name][family] = tree_ids[lo:hi]
+    size = lambda name: sum(len(t) for t in assigned[name].values())  # noqa: E731
+    if sum(size(n) for n in names) >= 3:
+        for name, fraction in zip(names, fractions):
+            if fraction > 0 and size(name) == 0:
+                donor = max((n for n in names if n != name), key=lambda n: (size(n), -names.index(n)))
+                family = max(sorted(assigned[donor]), key=lambda f: len(assigned[donor][f]))
+                assigned[name].setdefault(family, []).append(assigned[donor][family].pop())
+    splits: dict = {name: sorted(sid for family in assigned[name].values() for tree in family
+                                 for sid in trees_of(trees, tree)) for name in names}
     splits["by_family"] = {f: sorted(s) for f, s in sorted(by_family.items())}
     splits["seed"] = int(seed)
     splits["fractions"] = [float(f) for f in fractions]
     return splits
+
+
+def trees_of(trees: dict[str, dict[str, list[str]]], tree_id: str) -> list[str]:
+    """Surface ids of one tree (trees: family -> tree -> surfaces)."""
+    return next(t[tree_id] for t in trees.values() if tree_id in t)
 
 
 # --------------------------------------------------------------------------------------------
@@ -729,11 +743,14 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
             folder.mkdir(exist_ok=True)
             greys, masks, homs, stems = [], [], [], []
             for entry, photo in zip(entries, aligned):
+                stem = Path(entry["file"]).stem
                 if photo is None:
                     log.warning("%s", entry["reason"])
                     failures.append(entry["reason"])
+                    if not any(e["status"] == "ok" and Path(e["file"]).stem == stem for e in entries):
+                        for stale in (folder / f"{stem}.jpg", folder / f"{stem}_mask.png"):
+                            stale.unlink(missing_ok=True)  # left by an earlier run
                     continue
-                stem = Path(entry["file"]).stem
                 write_jpeg(folder / f"{stem}.jpg", photo.crop, conf.jpeg_quality)
                 write_png(folder / f"{stem}_mask.png", photo.mask)
                 greys.append(cv2.cvtColor(photo.crop, cv2.COLOR_BGR2GRAY))

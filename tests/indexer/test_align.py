@@ -95,7 +95,7 @@ def aligned(synth_small: Path, tmp_path_factory) -> SimpleNamespace:
     cv2.imwrite(str(covered), _over_marker(image, COVERED_ID, 1.3, lambda v: 128.0))
     truncated = inputs / defective / f"{defective}_zz_truncated.jpg"
     truncated.write_bytes(photos[1].read_bytes()[:20000])
-    text = inputs / defective / "notes.jpg"
+    text = inputs / defective / "notes.txt"
     text.write_text("not a photo\n")
     out = main(AlignConf(progress=False), inputs, root / "out")
     return SimpleNamespace(
@@ -233,6 +233,10 @@ def test_make_splits_cuts_by_tree_per_family_with_the_fractions():
     for name in ("train", "validation", "test"):
         trees = {s.split("_")[0] for s in splits[name]}
         assert all(f"{t}_frame-1" in splits[name] and f"{t}_frame-2" in splits[name] for t in trees)
+    small = make_splits([r for r in rows if r[1] in ("EL-tree-0", "EL-tree-1", "RP-tree-0")], (0.6, 0.15, 0.25), 0)
+    assert all(small[n] for n in ("train", "validation", "test"))  # 3 trees: nothing left empty
+    assert sorted(small["train"] + small["validation"] + small["test"]) == sorted(
+        s for s, t, _ in rows if t in ("EL-tree-0", "EL-tree-1", "RP-tree-0"))
 
 
 def test_greedy_spacing_equals_the_brute_force_greedy():
