@@ -161,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         ref = THESIS_MS.get(thesis) if thesis else None
         ref_text = f"{ref:>10.3f}" if ref else f"{'':>10}"
         gain = f"{ref / cpu:>14.0f}x" if ref and cpu > 0 else f"{'':>15}"
-        print(f"{name:<52} {cpu:>8.3f} {wall:>8.3f} {ref_text} {gain}")
+        digits = 4 if cpu < 0.01 else 3
+        print(f"{name:<52} {cpu:>8.{digits}f} {wall:>8.{digits}f} {ref_text} {gain}")
     print(f"true candidate: LR score {lr_scores[0]} (best other {max(lr_scores[1:], default=0)}), "
           f"GV score {gv_scores[0]} (best other {max(gv_scores[1:], default=0)})")
     return 0
