@@ -378,65 +378,112 @@ class _DatabaseSignature:
     tree_id: int
     tree_ref: str
     keypoints: np.ndarray  # (n, 4) float32
-    descriptors: np.ndarray  # (n, D) float32
+    descriptors: np.ndarray  # (n, D) as stored (uint8 / float16 / float32)
     neighbours: np.ndarray | None  # (n, a) int32, a = min(alpha, n - 1), or None
 
 
-def mutual_nearest_tables(desc_q: np.ndarray, databases: list[np.ndarray], chunk: int = 16) -> list[Any]:
-    """`matching.MatchTable`s of one query against many images, from a few batched GEMMs.
+def _mutual_pairs_chunk(q_aug: np.ndarray, half_qn: np.ndarray, group: list[np.ndarray]) -> list[np.ndarray]:
+    """Mutual nearest-neighbour pairs of one query against a few images (one GEMM).
 
-    desc_q (Nq, D), databases: (Ndb_i, D) arrays. Each table holds the nearest database
-    descriptor of every query descriptor (squared l2, ties to the lowest index) and a reverse map
-    that is right for every *mutual* pair (reverse[j] = i when i ↔ j are mutual nearest
-    neighbours, else -1): exactly what GV with one_to_one=True reads. No second neighbour is
-    computed (LR is not used here), so ``index[:, 1]`` is -1 and ``dist2`` holds only the first.
+    q_aug (Nq, D + 1) = [q, -1]; group: (Ndb_c, D) arrays (any real dtype, cast to float32 while
+    stacked). Returns per image (M_c, 2)
+    int32 (query index, database index), query indices ascending.
     """
-    from indexer.matching import MatchTable
+    nq = len(q_aug)
+    sizes = [len(d) for d in group]
+    total = sum(sizes)
+    if nq == 0 or total == 0:
+        return [np.zeros((0, 2), np.int32) for _ in group]
+    stacked = np.empty((total, q_aug.shape[1]), np.float32)
+    np.concatenate(group, axis=0, out=stacked[:, :-1])
+    stacked[:, -1] = 0.5 * np.einsum("ij,ij->i", stacked[:, :-1], stacked[:, :-1])
+    # score[i, j] = q_i·d_j − |d_j|²/2 = −(|q_i − d_j|² − |q_i|²)/2: per row, argmax = nearest d_j.
+    score = q_aug @ stacked.T
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    nearest = []
+    for start, n in zip(starts, sizes):
+        nearest.append(score[:, start:start + n].argmax(axis=1) + start if n else None)
+    # score[i, j] − |q_i|²/2 (+ the column constant |d_j|²/2) = −|q_i − d_j|²/2: per column, max = nearest q_i.
+    score -= half_qn[:, None]
+    column_best = score.max(axis=0)
+    rows = np.arange(nq)
+    out = []
+    for start, n, j in zip(starts, sizes, nearest):
+        if not n:
+            out.append(np.zeros((0, 2), np.int32))
+            continue
+        mutual = np.flatnonzero(score[rows, j] >= column_best[j])
+        columns = j[mutual]
+        # several query rows tied at a column's best: the lowest row is its reverse neighbour
+        _, first = np.unique(columns, return_index=True)
+        keep = np.sort(mutual[first])
+        out.append(np.stack([keep, j[keep] - start], axis=1).astype(np.int32))
+    return out
 
+
+def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbours_q: np.ndarray,
+                                   databases: list[tuple[np.ndarray, np.ndarray]], alpha: int = GV_ALPHA,
+                                   rho: float = GV_RHO, max_columns: int = 8192) -> list[np.ndarray]:
+    """GV (one-to-one) of one query against many images, vectorised over all of them.
+
+    The same decision as `indexer.matching.geometric_verification(..., one_to_one=True)` (mutual
+    nearest neighbours in squared l2, ties to the lowest index; a match is kept when at least
+    ceil(ρ·α) of the query keypoint's α spatial neighbours are matched to one of the database
+    keypoint's α spatial neighbours), computed with one GEMM per group of images (≈ max_columns
+    database descriptors) and one support check over every putative match of every image;
+    test_identify checks the two agree.
+
+    kp_q (Nq, 4), desc_q (Nq, D), neighbours_q (Nq, a) from `matching.spatial_neighbours`;
+    databases: per image (descriptors (Ndb, D), neighbours (Ndb, a_db)). Returns per image the
+    accepted pairs (M, 2) int32 (query index, database index).
+    """
+    need = max(1, math.ceil(float(rho) * int(alpha) - 1e-9))
     q = np.ascontiguousarray(desc_q, np.float32)
     nq = len(q)
+    results: list[np.ndarray] = [np.zeros((0, 2), np.int32) for _ in databases]
+    if nq == 0 or not databases or neighbours_q.shape[1] < need:
+        return results
+    q_aug = np.empty((nq, q.shape[1] + 1), np.float32)
+    q_aug[:, :-1] = q
+    q_aug[:, -1] = -1.0
     half_qn = 0.5 * np.einsum("ij,ij->i", q, q)
-    tables: list[Any] = []
-    for start in range(0, len(databases), chunk):
-        group = databases[start:start + chunk]
-        sizes = [len(d) for d in group]
-        if nq == 0 or sum(sizes) == 0:
-            for n in sizes:
-                tables.append(MatchTable(np.full((nq, 2), -1, np.int32),
-                                         np.full((nq, 2), np.inf, np.float32), np.full(n, -1, np.int32)))
-            continue
-        stacked = np.ascontiguousarray(np.concatenate(group), np.float32)
-        half_dn = 0.5 * np.einsum("ij,ij->i", stacked, stacked)
-        # score[i, j] = q_i·d_j − |d_j|²/2: argmax over j (one image's columns) = nearest d of q_i.
-        score = q @ stacked.T
-        score -= half_dn[None, :]
-        offset = 0
-        nearest: list[np.ndarray | None] = []
-        for n in sizes:
-            nearest.append(score[:, offset:offset + n].argmax(axis=1) if n else None)
-            offset += n
-        # score[i, j] + |d_j|²/2 − |q_i|²/2 = q_i·d_j − |q_i|²/2: max over i = nearest q of d_j.
-        score += half_dn[None, :]
-        score -= half_qn[:, None]
-        column_best = score.max(axis=0)
-        offset = 0
-        for n, j in zip(sizes, nearest):
-            index = np.full((nq, 2), -1, np.int32)
-            dist2 = np.full((nq, 2), np.inf, np.float32)
-            reverse = np.full(n, -1, np.int32)
-            if n:
-                block = score[:, offset:offset + n]
-                best = block[np.arange(nq), j]
-                mutual = best >= column_best[offset + j]
-                index[:, 0] = j
-                d2 = 2.0 * (half_qn + half_dn[offset + j]) - 2.0 * (best + half_qn)
-                dist2[:, 0] = np.maximum(d2, 0.0)
-                # the first query row reaching a column's best wins ties (lowest index)
-                rows = np.flatnonzero(mutual)[::-1]
-                reverse[j[rows]] = rows
-            tables.append(MatchTable(index, dist2, reverse))
-            offset += n
-    return tables
+    eligible = [c for c, (d, nb) in enumerate(databases) if len(d) and nb.shape[1] >= need]
+    pairs: list[np.ndarray] = [np.zeros((0, 2), np.int32)] * len(databases)
+    group: list[int] = []
+    columns = 0
+    for position, c in enumerate(eligible):
+        group.append(c)
+        columns += len(databases[c][0])
+        if columns >= max_columns or position == len(eligible) - 1:
+            found = _mutual_pairs_chunk(q_aug, half_qn, [databases[g][0] for g in group])
+            for g, p in zip(group, found):
+                pairs[g] = p
+            group, columns = [], 0
+    # One support check over every putative match of every image.
+    counts = np.array([len(p) for p in pairs], np.int64)
+    if counts.sum() == 0:
+        return results
+    width = max(nb.shape[1] for _, nb in databases)
+    owner = np.repeat(np.arange(len(databases)), counts)
+    all_pairs = np.concatenate(pairs)
+    # matched_to[c, i]: database keypoint that query keypoint i matches in image c (-1: none)
+    matched_to = np.full((len(databases), nq), -1, np.int32)
+    matched_to[owner, all_pairs[:, 0]] = all_pairs[:, 1]
+    offsets = np.concatenate([[0], np.cumsum([len(d) for d, _ in databases])[:-1]])
+    db_neighbours = np.full((sum(len(d) for d, _ in databases), width), -2, np.int32)  # -2: no neighbour
+    for c, (d, nb) in enumerate(databases):
+        if counts[c]:
+            db_neighbours[offsets[c]:offsets[c] + len(d), :nb.shape[1]] = nb
+    mapped = matched_to[owner[:, None], neighbours_q[all_pairs[:, 0]]]  # (P, a): -1 = unmatched
+    around = db_neighbours[offsets[owner] + all_pairs[:, 1]]  # (P, width)
+    support = (mapped[:, :, None] == around[:, None, :]).any(axis=2).sum(axis=1)
+    accepted = support >= need
+    ends = np.cumsum(counts)
+    for c in range(len(databases)):
+        if counts[c]:
+            lo, hi = ends[c] - counts[c], ends[c]
+            results[c] = all_pairs[lo:hi][accepted[lo:hi]]
+    return results
 
 
 # ------------------------------------------------------------------------------------ identifier
@@ -867,7 +914,9 @@ class Identifier:
             out[int(r.image_id)] = _DatabaseSignature(
                 int(r.image_id), int(r.surface_id), r.label, int(r.tree_id), r.external_ref,
                 decode_keypoints(r.keypoints, r.n),
-                decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors),
+                # stored dtype (uint8 / float16): cast to float32 once, inside the GEMM's buffer
+                np.frombuffer(r.descriptors, np.dtype(r.descriptor_dtype).newbyteorder("<")).reshape(
+                    r.descriptor_rows, r.descriptor_cols),
                 neighbours)
         return out
 
@@ -884,7 +933,7 @@ class Identifier:
         IdentifyError for bad arguments.
         """
         from indexer.imageio import decode_image
-        from indexer.matching import geometric_verification, spatial_neighbours
+        from indexer.matching import spatial_neighbours
 
         if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
             raise IdentifyError(f"top_k must be a positive integer, got {top_k!r}")
@@ -921,25 +970,21 @@ class Identifier:
         order = [int(i) for i in found.ids if int(i) in loaded]
         sims = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
         databases = [loaded[i] for i in order]
-        tables = mutual_nearest_tables(signature.descriptors, [d.descriptors for d in databases])
-        scored: list[tuple[_DatabaseSignature, Any]] = []
-        for db, table in zip(databases, tables):
-            nb_db = db.neighbours if db.neighbours is not None else spatial_neighbours(db.keypoints, self.gv_alpha)
-            matches = geometric_verification(signature.keypoints, signature.descriptors, db.keypoints,
-                                             db.descriptors, self.gv_alpha, self.gv_rho, True,
-                                             table=table, neighbours_q=nb_q, neighbours_db=nb_db)
-            scored.append((db, matches))
+        inputs = [(db.descriptors, db.neighbours if db.neighbours is not None
+                   else spatial_neighbours(db.keypoints, self.gv_alpha)) for db in databases]
+        verified = batched_geometric_verification(signature.keypoints, signature.descriptors, nb_q, inputs,
+                                                  self.gv_alpha, self.gv_rho)
+        scored = list(zip(databases, verified))
         lap("gv")
-        best_per_tree: dict[int, tuple[int, float, _DatabaseSignature, Any]] = {}
-        for db, matches in scored:
-            key = (matches.score, sims[db.image_id])
+        best_per_tree: dict[int, tuple[int, float, _DatabaseSignature, np.ndarray]] = {}
+        for db, pairs in scored:
+            key = (len(pairs), sims[db.image_id])
             current = best_per_tree.get(db.tree_id)
             if current is None or key > (current[0], current[1]):
-                best_per_tree[db.tree_id] = (matches.score, sims[db.image_id], db, matches)
+                best_per_tree[db.tree_id] = (len(pairs), sims[db.image_id], db, pairs)
         ranked = sorted(best_per_tree.values(), key=lambda t: (-t[0], -t[1], t[2].tree_id))[: int(top_k)]
         candidates = []
-        for rank, (score, sim, db, matches) in enumerate(ranked, start=1):
-            pairs = matches.pairs
+        for rank, (score, sim, db, pairs) in enumerate(ranked, start=1):
             coords = np.concatenate([signature.keypoints[pairs[:, 0], :2], db.keypoints[pairs[:, 1], :2]],
                                     axis=1).astype(np.float32) if len(pairs) else np.zeros((0, 4), np.float32)
             candidates.append(Candidate(rank, db.tree_id, db.tree_ref, db.surface_id, db.surface_label,

@@ -324,3 +324,31 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
     assert stale.index.ntotal == count(forest.store, ImageRecord)
     query = forest.queries[1]
     assert stale.identify(query.path.read_bytes(), log=False).best.tree_ref == query.tree_ref
+
+
+def test_batched_gv_agrees_with_matching_geometric_verification():
+    """The service's vectorised GV over many candidates = matching.geometric_verification one by one."""
+    from indexer.identify import batched_geometric_verification
+    from indexer.matching import geometric_verification, spatial_neighbours
+
+    rng = np.random.default_rng(5)
+    kp_q = np.c_[rng.uniform(0, 900, (400, 2)), rng.uniform(2, 12, 400), rng.uniform(0, 360, 400)].astype(np.float32)
+    desc_q = rng.integers(0, 120, (400, 128)).astype(np.float32)  # SIFT-like integers
+    databases, inputs = [], []
+    for c, n in enumerate([400, 250, 12, 3, 0, 500, 400]):
+        kp = np.c_[rng.uniform(0, 900, (n, 2)), rng.uniform(2, 12, n), rng.uniform(0, 360, n)].astype(np.float32)
+        desc = rng.integers(0, 120, (n, 128)).astype(np.float32)
+        if c in (0, 1, 6) and n:  # a transformed, noisy view of part of the query: real matches
+            take = rng.choice(400, n if c != 1 else 250, replace=False)
+            kp[:, :2] = kp_q[take, :2] * 0.9 + 40 + rng.normal(0, 1.5, (n, 2))
+            desc = np.clip(desc_q[take] + rng.integers(-8, 9, (n, 128)), 0, 255).astype(np.float32)
+            if c == 6:
+                desc[0:300:3] = desc[1:300:3]  # duplicated rows: ties in the nearest neighbours
+        databases.append((kp, desc))
+        inputs.append((desc, spatial_neighbours(kp, 15) if n else np.zeros((0, 0), np.int32)))
+    batched = batched_geometric_verification(kp_q, desc_q, spatial_neighbours(kp_q, 15), inputs, 15, 0.33,
+                                             max_columns=600)
+    for (kp, desc), pairs in zip(databases, batched):
+        expected = geometric_verification(kp_q, desc_q, kp, desc, 15, 0.33, True).pairs if len(kp) else np.zeros((0, 2))
+        assert np.array_equal(pairs, expected)
+    assert len(batched[0]) > 100 and len(batched[2]) == len(batched[3]) == len(batched[4]) == 0
