@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -230,7 +231,22 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
         check, calibration = pool, pool
     net = net.eval().cpu()
     started = time.perf_counter()
+    created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        return _export_into(net, out_dir, name, check, calibration, pairs, source, training, threads,
+                            exporter, started)
+    except BaseException:
+        if created and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
+
+
+def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarray, calibration: np.ndarray,
+                 pairs: np.ndarray | None, source: str, training: dict | None, threads: int, exporter: str,
+                 started: float) -> dict:
+    """The body of `export_network`: everything is written in a scratch folder inside OUT_DIR and
+    moved into place only once every check has passed."""
     with tempfile.TemporaryDirectory(prefix=".export-", dir=out_dir) as tmp:
         work = Path(tmp)
         fp32_path, int8_path, json_path = work / f"{name}.onnx", work / f"{name}.int8.onnx", work / f"{name}.json"
@@ -315,7 +331,16 @@ def training_summary(checkpoint: dict, checkpoint_path: Path) -> dict:
     return summary
 
 
-def main(conf: argparse.Namespace, inputs: Path, out: Path) -> Path:
+@dataclass
+class ExportConf:
+    name: str | None = None              # file stem (default: the checkpoint's arch)
+    calibration: Path | None = None      # Bark-Aligned DATA (default: the training data)
+    calibration_patches: int = 512
+    threads: int = 2
+    exporter: str = "dynamo"
+
+
+def main(conf: ExportConf, inputs: Path, out: Path) -> Path:
     """Export the checkpoint `inputs` into the folder `out`; returns OUT/<name>.json."""
     net, checkpoint = load_checkpoint(inputs)
     calibration = conf.calibration
@@ -350,8 +375,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    conf = ExportConf(name=args.name, calibration=args.calibration, calibration_patches=args.calibration_patches,
+                      threads=args.threads, exporter=args.exporter)
     try:
-        path = main(args, args.checkpoint, args.out_dir)
+        path = main(conf, args.checkpoint, args.out_dir)
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         print(f"barkid export: error: {error}", file=sys.stderr)
         return 2

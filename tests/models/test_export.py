@@ -98,3 +98,15 @@ def test_legacy_exporter_also_gives_parity(bark_aligned, tmp_path):
                             calibration_patches=16, exporter="legacy")
     assert report["exporter"] == "legacy" and report["parity_fp32"]["max_abs_diff"] < 1e-4
     assert report["int8"]["agreement"]["cosine_mean"] > 0.9
+
+
+def test_a_failed_parity_check_writes_nothing(bark_aligned, tmp_path, monkeypatch):
+    import pytest
+
+    import models.export
+
+    monkeypatch.setattr(models.export, "PARITY_TOLERANCE", -1.0)  # no export can pass this
+    out = tmp_path / "weights"
+    with pytest.raises(RuntimeError, match="nothing written"):
+        export_network(build_network("squeezebark"), out, calibration_data=bark_aligned, calibration_patches=8)
+    assert not out.exists()
