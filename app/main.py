@@ -9,8 +9,8 @@ worker after its current photo and saves the index.
 
 from __future__ import annotations
 
+import json
 import logging
-import os
 import shlex
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -66,26 +66,32 @@ def demo_curl(service: Service, key: str, photo: Path) -> str:
 
 
 def enroll_demo(service: Service) -> str | None:
-    """Enroll the demo forest into an empty database; returns the curl line (saved for later starts)."""
+    """Enroll the demo forest into an empty database and create an identify key for it; returns the
+    curl line that identifies a held-out photo. The key is kept (mode 0600) in <data>/demo/demo_key.json
+    so that later starts with `--demo-if-empty` print the line again."""
     from indexer.enroll import enroll_demo_forest
     from indexer.store import create_api_key
 
     demo_dir = service.settings.data_dir / "demo"
-    curl_file = demo_dir / "curl.txt"
+    key_file = demo_dir / "demo_key.json"
     if not database_is_empty(service):
-        return curl_file.read_text().strip() if curl_file.exists() else None
+        if not key_file.exists():
+            return None
+        saved = json.loads(key_file.read_text())
+        return demo_curl(service, saved["key"], Path(saved["photo"]))
     log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", service.settings.descriptor)
     forest = enroll_demo_forest(service.store, descriptor=service.settings.descriptor,
-                                precision=service.settings.precision, root=demo_dir, progress=True)
+                                precision=service.settings.precision, root=demo_dir,
+                                trees=service.settings.demo_trees, progress=True)
     with service.store.session() as session:
         key, _ = create_api_key(session, "identify", "demo")
     tree, photos = next((t, p) for t, p in sorted(forest.held_out.items()) if p)
-    line = demo_curl(service, key, Path(photos[0]).resolve())
+    photo = Path(photos[0]).resolve()
     demo_dir.mkdir(parents=True, exist_ok=True)
-    curl_file.write_text(f"{line}\n# expected: candidates[0].external_ref == {tree!r}, novel == false\n")
-    os.chmod(curl_file, 0o600)
+    key_file.touch(mode=0o600)
+    key_file.write_text(json.dumps({"key": key, "photo": str(photo), "expected_tree": tree}))
     log.info("demo forest: %d trees, %d photos enrolled", len(forest.trees), forest.enrolled_images)
-    return line
+    return demo_curl(service, key, photo)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

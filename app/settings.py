@@ -47,6 +47,7 @@ class Settings(BaseSettings):
     max_bulk_bytes: int = Field(512 * MEGABYTE, ge=1, description="Largest bulk enrollment request (bytes).")
     max_bulk_files: int = Field(2000, ge=1, description="Photos in one bulk enrollment (files or zip members).")
     demo_if_empty: bool = Field(False, description="Enroll a small synthetic demo forest when the database is empty.")
+    demo_trees: int = Field(4, ge=1, le=50, description="Trees in the demo forest (2 surfaces each).")
     public_url: str = Field("http://127.0.0.1:8000", description="Base URL the service is reached at (printed curl).")
     job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
 
