@@ -184,7 +184,6 @@ def auto_exposure(radiance: np.ndarray, bark: np.ndarray) -> float:
 
 def render_surface(task: SurfaceTask) -> dict:
     """Render and write the 12 photos of one surface. Returns its manifest entry."""
-    cv2.setNumThreads(1)
     conf = task.conf
     params, scene = surface_params(task)
     rng = _rng(conf.seed, 0, task.index, 1)
@@ -208,7 +207,7 @@ def render_surface(task: SurfaceTask) -> dict:
         for pose_index in range(POSES_PER_LIGHT):
             pose, homography = sample_pose(layout, size, rng)
             ratio = k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
-            source, blur = optics_in_r(radiance, ratio, photo_scale(size), rng)
+            source, _ = optics_in_r(radiance, ratio, photo_scale(size), rng)
             bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             alpha = cv2.warpPerspective(ones, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             behind = cv2.warpPerspective(behind_r, homography @ background.to_r, size, flags=cv2.INTER_LINEAR,
@@ -239,7 +238,6 @@ def render_surface(task: SurfaceTask) -> dict:
 def render_distractor(task: DistractorTask) -> dict:
     """Render and write one distractor: bark without frame, already cropped to about the size of
     a bark-window crop, under one of the three lamp placements."""
-    cv2.setNumThreads(1)
     conf = task.conf
     rng = _rng(conf.seed, 2, task.index)
     family = conf.families[int(rng.integers(len(conf.families)))]
@@ -349,10 +347,16 @@ def main(conf: SynthConf, out: Path) -> Path:
                 bar.update(1)
 
         if conf.workers == 1 or len(tasks) == 1:
-            for task in tasks:
-                collect(_run(task))
+            threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)  # one core per worker, here too; the caller's setting comes back
+            try:
+                for task in tasks:
+                    collect(_run(task))
+            finally:
+                cv2.setNumThreads(threads)
         else:
-            with multiprocessing.get_context("fork").Pool(min(conf.workers, len(tasks))) as pool:
+            with multiprocessing.get_context("fork").Pool(min(conf.workers, len(tasks)), initializer=cv2.setNumThreads,
+                                                          initargs=(1,)) as pool:
                 for result in pool.imap_unordered(_run, tasks):
                     collect(result)
     manifest = {
