@@ -10,12 +10,14 @@ of real-looking layouts, random uint8 descriptors, random sparse l2-normalised B
 that BoW search, candidate loading and GV cost what they would with that many photos. Queries
 are held-out real photos of enrolled surfaces, run through `Identifier.identify` as the service
 does (decode → signature → BoW top-200 → GV → aggregation); each query is checked to find its
-tree at rank 1. Reported: p50 / p95 per stage (ms), and the thesis's time per query (35.896 s:
-GV on 200 BoW candidates, thesis §3.7) divided by our p50.
+tree at rank 1. Reported: p50 / p95 per stage (wall ms), the CPU time per query (all threads of
+the process: on an idle machine the wall time is at most this with one thread), and the thesis's
+time per query (35.896 s: GV on 200 BoW candidates, thesis §3.7) divided by our p50.
 
 The target is p50 ≤ 400 ms at 10k with the int8 DeepBark model (`--descriptor auto` uses it
 when its weights are shipped, else SIFT). The machine's load average is printed with the
-results: on a shared machine the figures include waiting for the CPU.
+results: on a shared machine the wall figures include waiting for the CPU (run with
+OPENBLAS_NUM_THREADS=1 there: multi-threaded GEMMs wait for each other's busy core).
 """
 
 from __future__ import annotations
@@ -185,12 +187,14 @@ def run(args: argparse.Namespace) -> dict:
     vocabulary = train_vocabulary_from(enrolled, backend, conf, k=args.k, seed=0, progress=True)
     queries = queries[: args.queries]
     results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                           "load_average_start": os.getloadavg()},
+                           "load_average_start": os.getloadavg(),
+                           "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "")},
                "descriptor_model": backend.model_id, "signature_conf": asdict(conf),
                "vocabulary_k": vocabulary.k, "queries": len(queries), "repeats": args.repeats, "sizes": {}}
     for size in args.sizes:
         store, identifier = build_database(work, size, enrolled, backend, conf, vocabulary, args.rebuild)
         samples: dict[str, list[float]] = {s: [] for s in STAGES}
+        cpu_ms: list[float] = []
         geo_totals: list[float] = []
         correct = 0
         payloads = [q.path.read_bytes() for q in queries]
@@ -198,7 +202,9 @@ def run(args: argparse.Namespace) -> dict:
             identifier.identify(payload, log=False)
         for repeat in range(args.repeats):
             for query, payload in zip(queries, payloads):
+                cpu = time.process_time()
                 result = identifier.identify(payload, log=False)
+                cpu_ms.append((time.process_time() - cpu) * 1e3)
                 for stage in STAGES:
                     samples[stage].append(result.timings_ms.get(stage, 0.0))
                 if repeat == 0:
@@ -212,6 +218,7 @@ def run(args: argparse.Namespace) -> dict:
             "enrolled_images": identifier.index.ntotal, "index_kind": identifier.index.kind,
             "candidates": identifier.candidates, "stages": stages,
             "rank1_correct": f"{correct}/{len(queries)}",
+            "cpu_per_query_ms": dict(zip(("p50_ms", "p95_ms"), percentiles(cpu_ms))),
             "geo_total_p50_ms": percentiles(geo_totals)[0],
             "speed_up_vs_thesis": THESIS_SECONDS_PER_QUERY * 1000.0 / p50,
             "load_average_after": os.getloadavg(),
@@ -233,6 +240,8 @@ def print_table(results: dict) -> None:
         print(f"| {stage} | " + " | ".join(cells) + " |")
     for s in sizes:
         r = results["sizes"][s]
+        print(f"{s}: CPU time per query (all threads) p50 {r['cpu_per_query_ms']['p50_ms']:.1f} ms, "
+              f"p95 {r['cpu_per_query_ms']['p95_ms']:.1f} ms")
         print(f"{s}: index {r['index_kind']} of {r['enrolled_images']}, rank-1 {r['rank1_correct']}, "
               f"with lat/lon (30 km) p50 {r['geo_total_p50_ms']:.1f} ms, thesis 35.9 s / p50 = "
               f"{r['speed_up_vs_thesis']:.0f}×, load average after {r['load_average_after'][0]:.1f}")

@@ -130,6 +130,15 @@ class BowIndex:
             if generation is not None:
                 self.generation = int(generation)
 
+    def needs_rebuild(self) -> bool:
+        """Whether the kind no longer fits the size: flat at ≥ ivf_threshold vectors, or IVF whose
+        lists were trained for a size √n is now more than twice away from (or n < threshold / 2)."""
+        n = self.ntotal
+        if self.kind == "flat":
+            return n >= self.ivf_threshold
+        nlist = int(self._index.nlist)
+        return n < self.ivf_threshold // 2 or not (nlist / 2 <= math.sqrt(max(n, 1)) <= nlist * 2)
+
     # ------------------------------------------------------------------ changes
     def add(self, ids: np.ndarray | list[int], vectors: np.ndarray) -> None:
         """Add `vectors` (n, dim) under `ids` (n,); an id already present is replaced."""

@@ -116,7 +116,9 @@ class Candidate:
     """One ranked tree: its best-scoring image and the verified matches with that image.
 
     matches (M, 4) float32 rows (x_query, y_query, x_image, y_image): pixel coordinates of each
-    verified match in the query photo and in the enrolled photo (their own pixel frames).
+    verified match in the query photo and in the enrolled photo (their own pixel frames);
+    pairs (M, 2) int32: the matched keypoints' indices (query signature, enrolled signature).
+    score = M, the number of verified matches (the thesis's GV score g).
     """
 
     rank: int
@@ -128,6 +130,7 @@ class Candidate:
     score: int
     bow_similarity: float
     matches: np.ndarray = field(repr=False)
+    pairs: np.ndarray | None = field(default=None, repr=False)  # (M, 2) int32 keypoint indices
 
     def to_dict(self, include_matches: bool = True) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -138,10 +141,12 @@ class Candidate:
             "verified_matches": int(len(self.matches)),
         }
         if include_matches:
+            pairs = self.pairs if self.pairs is not None else np.full((len(self.matches), 2), -1)
             out["matches"] = [
                 {"query": [round(float(r[0]), 2), round(float(r[1]), 2)],
-                 "image": [round(float(r[2]), 2), round(float(r[3]), 2)]}
-                for r in self.matches
+                 "image": [round(float(r[2]), 2), round(float(r[3]), 2)],
+                 "query_keypoint": int(p[0]), "image_keypoint": int(p[1])}
+                for r, p in zip(self.matches, pairs)
             ]
         return out
 
@@ -536,7 +541,8 @@ class Identifier:
              weights_dir: Path | None = None, index_path: Path | None = None,
              candidates: int = DEFAULT_CANDIDATES, threshold: float | None = None,
              radius_km: float = DEFAULT_RADIUS_KM, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
-             backend: Any = None, signature_conf: Any = None) -> Identifier:
+             backend: Any = None, signature_conf: Any = None,
+             faiss_threads: int | None = 1) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The signature conf is, in order: `signature_conf`, the one stored with the active
@@ -545,8 +551,14 @@ class Identifier:
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
         Runs `ensure_consistent` (the index is rebuilt from the database when needed); what it
-        found is in `last_consistency`.
+        found is in `last_consistency`. `faiss_threads` sets FAISS's OpenMP threads for the
+        process (None: leave them): a one-query search gains nothing from them and, on a shared
+        CPU, loses a lot (10k BoW search measured 72 ms with 2 threads vs 11 ms with 1 under load).
         """
+        if faiss_threads is not None:
+            import faiss
+
+            faiss.omp_set_num_threads(int(faiss_threads))
         from indexer.signatures import SIGNATURE_PRESETS, make_backend
 
         backend = backend if backend is not None else make_backend(descriptor, precision, weights_dir)
@@ -626,18 +638,38 @@ class Identifier:
                     self.flush()
 
     def flush(self) -> None:
-        """Save the index if it has unsaved changes."""
+        """Save the index if it has unsaved changes (rebuilding it when its kind no longer fits)."""
         with self._write_lock:
             if self._dirty:
-                self.index.save(self.index.path or self.store.index_path)
+                if self.index.needs_rebuild():
+                    self.rebuild_index()
+                else:
+                    self.index.save(self.index.path or self.store.index_path)
                 self._dirty = False
 
     def _index_changed(self) -> None:
         if self._batch_depth:
             self._dirty = True
+            return
+        if self.index.needs_rebuild():
+            self.rebuild_index()  # flat grew past the IVF threshold, or IVF lists no longer fit n
         else:
             self.index.save(self.index.path or self.store.index_path)
+        self._dirty = False
+
+    def _apply_to_index(self, previous: int, generation: int, change: Any) -> None:
+        """After a committed change that moved the database generation previous -> generation:
+        apply `change` to the in-memory index. If the database was at another generation than
+        the index (another process changed the enrolled set meanwhile), re-check the whole index
+        against the database instead, so its changes are not hidden behind a matching number."""
+        in_step = previous == self.index.generation
+        change()
+        self.index.generation = generation
+        if in_step:
+            self._index_changed()
+        else:
             self._dirty = False
+            self.ensure_consistent()
 
     # ---------------------------------------------------------------- enrollment
     def signature_of(self, image: np.ndarray, mask: np.ndarray | None = None) -> Any:
@@ -711,6 +743,7 @@ class Identifier:
                         item.error = None
                         item.image_id = record.id
                         item.surface_id = surface_id
+                    previous = self.store.index_generation(session)
                     generation = self.store.bump_index_generation(session)
                     image_id = int(record.id)
             except IntegrityError as error:
@@ -719,9 +752,8 @@ class Identifier:
                 raise IdentifyError(f"could not enroll {name}: {error.orig}") from error
             # Committed. Now the index; on failure undo the database (or rebuild the index).
             try:
-                self.index.add([image_id], signature.bow[None, :])
-                self.index.generation = generation
-                self._index_changed()
+                self._apply_to_index(previous, generation,
+                                     lambda: self.index.add([image_id], signature.bow[None, :]))
             except BaseException:
                 self._undo_enrollment(image_id)
                 raise
@@ -750,16 +782,17 @@ class Identifier:
                 pass  # the next ensure_consistent (generation mismatch) rebuilds
 
     def _delete_where(self, image_ids_query: Any, delete_statement: Any) -> int:
+        """Run `delete_statement` (cascading to images) and drop the images from the index;
+        -1 when it deleted nothing (nothing is changed then)."""
         with self._write_lock:
             with self.store.session() as session:
                 ids = [int(i) for i in session.scalars(image_ids_query).all()]
-                result = session.execute(delete_statement)
-                generation = self.store.bump_index_generation(session)
-                if result.rowcount == 0:
+                if session.execute(delete_statement).rowcount == 0:
+                    session.rollback()
                     return -1
-            self.index.remove(ids)
-            self.index.generation = generation
-            self._index_changed()
+                previous = self.store.index_generation(session)
+                generation = self.store.bump_index_generation(session)
+            self._apply_to_index(previous, generation, lambda: self.index.remove(ids))
             return len(ids)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
@@ -988,7 +1021,7 @@ class Identifier:
             coords = np.concatenate([signature.keypoints[pairs[:, 0], :2], db.keypoints[pairs[:, 1], :2]],
                                     axis=1).astype(np.float32) if len(pairs) else np.zeros((0, 4), np.float32)
             candidates.append(Candidate(rank, db.tree_id, db.tree_ref, db.surface_id, db.surface_label,
-                                        db.image_id, int(score), sim, coords))
+                                        db.image_id, int(score), sim, coords, np.asarray(pairs, np.int32)))
         threshold, source = self.current_threshold()
         novel = not candidates or candidates[0].score < threshold
         lap("aggregate")

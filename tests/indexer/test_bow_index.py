@@ -181,3 +181,16 @@ def test_rebuild_from_database_searches_like_the_vectors(store_with_bows):
     index = rebuild_from_database(store, DIM, descriptor_model="m", vocabulary_version="v", save=False)
     found = index.search(bows[9], k=3)
     assert found.ids[0] == 10  # image ids start at 1
+
+
+def test_kind_follows_the_size_when_rebuilt():
+    bows = random_bows(400, seed=7)
+    index = BowIndex(DIM, ivf_threshold=300)
+    index.add(np.arange(250), bows[:250])
+    assert index.kind == "flat" and not index.needs_rebuild()
+    index.add(np.arange(250, 400), bows[250:])
+    assert index.needs_rebuild()  # flat past the threshold
+    index.rebuild(np.arange(400), bows)
+    assert index.kind == "ivf" and not index.needs_rebuild()
+    index.remove(np.arange(300))
+    assert index.needs_rebuild()  # 100 vectors: exact search again

@@ -244,6 +244,39 @@ def test_an_index_write_failure_rolls_the_database_back(forest, tmp_path):
     assert result.best.tree_ref == spare.tree_ref
 
 
+def test_two_writers_on_one_database_see_each_others_photos(forest):
+    """The service and a `barkid index enroll` process both enroll: neither index may miss the
+    other's photo, although each bump makes the generations look in step."""
+    other = Identifier.open(forest.store, backend=forest.identifier.backend)
+    first, second = forest.spare[2], forest.spare[3]
+    first_id = other.enroll_image(forest.surface_ids[first.surface_label], first.path.read_bytes(), first.path.name)
+    second_id = forest.identifier.enroll_image(forest.surface_ids[second.surface_label], second.path.read_bytes(),
+                                               second.path.name)
+    assert {first_id, second_id} <= forest.identifier.index.ids()
+    assert forest.identifier.index.generation == forest.store.index_generation()
+    result = other.identify(second.path.read_bytes(), log=False)  # sees the move, re-checks
+    assert second_id in other.index.ids() and result.best.image_id == second_id
+
+
+def test_index_cli_trains_a_vocabulary_enrolls_and_reports(forest, tmp_path, capsys):
+    from indexer.enroll import cli
+
+    surface = forest.crops / "RP-tree-1_frame-2"
+    common = ["--data-dir", str(tmp_path / "data"), "--descriptor", "sift", "--no-progress"]
+    assert cli(["vocab", str(surface), "--k", "32", "--phi", "1", "--sigma", "1.6", *common]) == 0
+    assert cli(["enroll", str(surface), "--hold-out", "2", *common]) == 0
+    out = capsys.readouterr().out
+    assert "enrolled 10 photos of 1 surfaces on 1 trees" in out and out.count("_right_") >= 2
+    assert cli(["enroll", str(surface), *common]) == 0  # again: the 10 are duplicates, 2 new
+    assert "enrolled 2 photos" in capsys.readouterr().out
+    assert cli(["status", *common]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert status["images"] == status["indexed_images"] == 12 and status["trees"] == 1
+    with pytest.raises(SystemExit) as refused:  # argparse: clear message, exit code 2
+        cli(["enroll", str(tmp_path / "nowhere"), *common])
+    assert refused.value.code == 2 and "no such file or folder" in capsys.readouterr().err
+
+
 def test_the_index_is_rebuilt_after_its_file_is_deleted(forest):
     query = forest.queries[0]
     forest.store.index_path.unlink()
