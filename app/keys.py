@@ -26,7 +26,8 @@ def _parser() -> argparse.ArgumentParser:
     create = commands.add_parser("create", parents=[where], help="create a key and print it (once)")
     create.add_argument("--role", required=True, choices=[r.name for r in Role], help="what the key may do")
     create.add_argument("--label", help="who or what the key is for")
-    commands.add_parser("list", parents=[where], help="list keys (id, role, label, created, revoked); never the keys themselves")
+    commands.add_parser("list", parents=[where],
+                        help="list keys (id, role, label, created, revoked); never the keys themselves")
     return parser
 
 

@@ -124,8 +124,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.service = service
-    app.add_middleware(BodyLimitMiddleware, limit_for=body_limits(settings))
-    install_error_handlers(app, on_error=lambda status: service.metrics.http_errors.labels(status=str(status)).inc())
+    def count_error(status: int) -> None:
+        service.metrics.http_errors.labels(status=str(status)).inc()
+
+    app.add_middleware(BodyLimitMiddleware, limit_for=body_limits(settings), on_reject=count_error)
+    install_error_handlers(app, on_error=count_error)
     for router in (identify.router, catalogue.router, enrollments.router, health.router):
         app.include_router(router)
     return app

@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Any
+from datetime import UTC, datetime
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+
+def _as_utc(value: datetime) -> datetime:
+    """Times are stored in UTC; SQLite hands them back without a zone, so say it is UTC."""
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+UtcDateTime = Annotated[datetime, AfterValidator(_as_utc)]
 
 
 class TreeCreate(BaseModel):
@@ -28,21 +36,23 @@ class ImageOut(BaseModel):
     width: int
     height: int
     bytes: int
-    created: datetime
+    created: UtcDateTime
 
 
 class ImageDetail(ImageOut):
     tree_id: int
     external_ref: str
     surface_label: str
-    signatures: list[dict[str, Any]] = Field(description="Descriptor model, vocabulary and keypoint count per signature")
+    signatures: list[dict[str, Any]] = Field(
+        description="Descriptor model, vocabulary and keypoint count per signature"
+    )
 
 
 class SurfaceOut(BaseModel):
     id: int
     tree_id: int
     label: str
-    created: datetime
+    created: UtcDateTime
     image_count: int
 
 
@@ -58,7 +68,7 @@ class TreeOut(BaseModel):
     latitude: float | None
     longitude: float | None
     metadata: dict[str, Any]
-    created: datetime
+    created: UtcDateTime
     surface_count: int
     image_count: int
 
@@ -144,8 +154,8 @@ class EnrollmentJobOut(BaseModel):
     pending: int
     progress: float = Field(description="Processed items / total, 0..1")
     error: str | None = Field(description="Why the job failed as a whole (per-file errors are in items)")
-    created: datetime
-    updated: datetime
+    created: UtcDateTime
+    updated: UtcDateTime
     items: list[EnrollmentItemOut] | None = None
 
 

@@ -54,5 +54,7 @@ def authenticate(session: Session, key: str | None, needed: Role) -> Caller:
         raise HTTPException(401, "unknown or revoked API key", headers=challenge)
     role = Role.parse(row.role)
     if role < needed:
-        raise HTTPException(403, f"this endpoint needs a key with role {needed.name} or higher; this key is {role.name}")
+        raise HTTPException(
+            403, f"this endpoint needs a key with role {needed.name} or higher; this key is {role.name}"
+        )
     return Caller(key_id=row.id, role=role, label=row.label)

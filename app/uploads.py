@@ -45,9 +45,11 @@ def human_bytes(n: int) -> str:
 class BodyLimitMiddleware:
     """Reject request bodies over `limit_for(path)` bytes while they stream in (413, nothing read after)."""
 
-    def __init__(self, app: ASGIApp, limit_for: Callable[[str], int | None]) -> None:
+    def __init__(self, app: ASGIApp, limit_for: Callable[[str], int | None],
+                 on_reject: Callable[[int], None] | None = None) -> None:
         self.app = app
         self.limit_for = limit_for
+        self.on_reject = on_reject
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] in {"GET", "HEAD", "OPTIONS", "DELETE"}:
@@ -59,6 +61,8 @@ class BodyLimitMiddleware:
             return
         declared = _content_length(scope)
         if declared is not None and declared > limit:
+            if self.on_reject is not None:
+                self.on_reject(413)
             await _send_json(send, 413, BodyTooLarge(limit).detail)
             return
         received = 0
@@ -84,6 +88,8 @@ class BodyLimitMiddleware:
         except BodyTooLarge as exc:  # raised outside FastAPI's handlers (e.g. by a raw stream read)
             if response_started:
                 raise
+            if self.on_reject is not None:
+                self.on_reject(413)
             await _send_json(send, 413, exc.detail)
 
 
@@ -141,7 +147,9 @@ def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
     image = decode_image(data, name=name)
     height, width = image.shape[:2]
     if width * height > max_pixels:
-        raise ImageError(f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})")
+        raise ImageError(
+            f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})"
+        )
     return image
 
 

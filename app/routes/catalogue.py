@@ -136,7 +136,8 @@ def create_surface(
     settings: SettingsDep,
     metrics: MetricsDep,
     label: Annotated[
-        str | None, Form(max_length=200, description="Name of the surface, e.g. EL-tree-5_frame-2 (default: next frame)")
+        str | None,
+        Form(max_length=200, description="Name of the surface, e.g. EL-tree-5_frame-2 (default: next frame)"),
     ] = None,
 ) -> SurfaceCreated:
     """Add a surface to a tree, enrolled from one or more photos.

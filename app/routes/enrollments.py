@@ -67,7 +67,9 @@ def create_enrollment(
     service: ServiceDep,
     identifier: IdentifierDep,
     photos: Annotated[list[UploadFile] | None, File(description="Photos to enroll")] = None,
-    archive: Annotated[UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")] = None,
+    archive: Annotated[
+        UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")
+    ] = None,
     surface_id: Annotated[int | None, Form(description="Enroll every photo on this existing surface")] = None,
     tree: Annotated[str | None, Form(max_length=200, description="external_ref of the tree (created if new)")] = None,
     surface: Annotated[str | None, Form(max_length=200, description="Surface label (created if new)")] = None,

@@ -184,7 +184,8 @@ def test_bulk_zip_enrollment_reports_progress_and_per_file_errors(server, keys, 
             z.write(p, f"{BULK_SURFACE}/{p.name}")
         z.writestr(f"{BULK_SURFACE}/broken.jpg", photos[0].read_bytes()[:5000])  # truncated
     with server.client(keys.enroll) as client:
-        accepted = client.post("/v1/enrollments", files={"archive": ("bulk.zip", archive.getvalue(), "application/zip")})
+        accepted = client.post("/v1/enrollments",
+                               files={"archive": ("bulk.zip", archive.getvalue(), "application/zip")})
         assert accepted.status_code == 202, accepted.text
         job_id = accepted.json()["id"]
         assert accepted.headers["location"] == f"/v1/enrollments/{job_id}"
@@ -363,7 +364,7 @@ def test_health_readiness_metrics_and_docs(server, keys, enrolled):
         metrics = client.get("/metrics").text
         assert 'barkid_identify_stage_seconds_count{stage="rerank"}' in metrics
         assert 'barkid_enrolled_images_total{source="api"}' in metrics
-        assert 'barkid_http_errors_total{status="401"}' in metrics or "barkid_http_errors" in metrics
+        assert 'barkid_http_errors_total{status="401"}' in metrics and '{status="413"}' in metrics
         spec = client.get("/openapi.json").json()
-        assert "/v1/identify" in spec["paths"] and "Identify the tree" in spec["paths"]["/v1/identify"]["post"]["description"]
+        assert "Identify the tree" in spec["paths"]["/v1/identify"]["post"]["description"]
         assert client.get("/docs").status_code == 200
