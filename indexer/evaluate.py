@@ -87,8 +87,10 @@ class EvalConf:
     grid_sigmas: tuple[float, ...] = GRID_SIGMAS
     grid_queries: int = 36
     grid_split: str = "validation"
+    grid_only: bool = False
     generalisation: bool = False
     max_surfaces: int | None = None
+    generalisation_max_surfaces: int | None = None
     precision: str = "int8"
     weights_dir: Path | None = None
     cache_dir: Path | None = None
@@ -121,8 +123,12 @@ class EvalConf:
             raise ValueError(f"--k must be >= 2, got {self.k}")
         if self.vocabulary is not None and len(self.descriptors) != 1:
             raise ValueError("--vocabulary goes with exactly one --descriptor (a vocabulary belongs to one model)")
-        if self.max_surfaces is not None and self.max_surfaces < 2:
-            raise ValueError(f"--max-surfaces must be >= 2, got {self.max_surfaces}")
+        for name, value in (("--max-surfaces", self.max_surfaces),
+                            ("--generalisation-max-surfaces", self.generalisation_max_surfaces)):
+            if value is not None and value < 2:
+                raise ValueError(f"{name} must be >= 2, got {value}")
+        if self.grid_only and not self.grid_search:
+            raise ValueError("--grid-only needs --grid-search")
         if self.grid_queries < 1:
             raise ValueError(f"--grid-queries must be >= 1, got {self.grid_queries}")
         if self.sweep_budget_s is not None and self.sweep_budget_s < 0:
@@ -641,6 +647,8 @@ def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
             if conf.phi is None and conf.sigma is None:
                 phi, sigma = grid["chosen"]["phi"], grid["chosen"]["sigma"]
                 source = f"grid search on the {conf.grid_split} split (mAP {grid['best_scoring'].upper()})"
+        if conf.grid_only:
+            continue
         setup = _setup(name, conf, phi, sigma, source)
         levels = list(conf.sweep_levels) if conf.sweep else [conf.distractors]
         result = run_retrieval(runner, setup, test_surfaces, train_items, levels, conf.split)
@@ -688,7 +696,8 @@ def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
                     if source_family == target_family:
                         continue
                     direction = f"{source_family}→{target_family}"
-                    targets = _limit_surfaces(dataset, dataset.by_family[target_family], conf.max_surfaces, conf.seed)
+                    limit = conf.generalisation_max_surfaces or conf.max_surfaces
+                    targets = _limit_surfaces(dataset, dataset.by_family[target_family], limit, conf.seed)
                     gen = run_retrieval(runner, setup, targets, dataset.photos_of(dataset.by_family[source_family]),
                                         [0], direction)
                     for scoring, (summary, curves) in gen["levels"][0].items():
@@ -777,8 +786,11 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--grid-sigma", default=",".join(map(str, GRID_SIGMAS)), type=_numbers)
     parser.add_argument("--grid-queries", type=int, default=36)
     parser.add_argument("--grid-split", default="validation", help="split of the grid search (default validation)")
+    parser.add_argument("--grid-only", action="store_true", help="only the grid search (with --grid-search)")
     parser.add_argument("--generalisation", action="store_true", help="also the per-family experiment (Table 3.5)")
     parser.add_argument("--max-surfaces", type=int, default=None, help="use at most this many query surfaces")
+    parser.add_argument("--generalisation-max-surfaces", type=int, default=None,
+                        help="query surfaces per direction of --generalisation (default: --max-surfaces)")
     parser.add_argument("--precision", choices=("int8", "fp32"), default="int8")
     parser.add_argument("--weights-dir", type=Path, default=None, help="folder of the ONNX descriptor weights")
     parser.add_argument("--cache", type=Path, default=None, help="signature cache folder (default OUT/cache)")
@@ -796,7 +808,8 @@ def cli(argv: list[str]) -> int:
             sigma=args.sigma, patch_mode=args.patch_mode, grid_search=args.grid_search,
             grid_phis=args.grid_phi, grid_sigmas=args.grid_sigma, grid_queries=args.grid_queries,
             grid_split=args.grid_split,
-            generalisation=args.generalisation, max_surfaces=args.max_surfaces, precision=args.precision,
+            grid_only=args.grid_only, generalisation=args.generalisation, max_surfaces=args.max_surfaces,
+            generalisation_max_surfaces=args.generalisation_max_surfaces, precision=args.precision,
             weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
             seed=args.seed, progress=not args.quiet)
         if args.phi is not None or args.sigma is not None:
