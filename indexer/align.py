@@ -2,10 +2,12 @@
 (the published "CropDataset" layout, with bark masks) and Bark-Aligned patch tuples for training.
 
 Per photo (`align_photo`):
-1. the four ArUco markers (DICT_4X4_50, ids 0–3) are found, each reduced to the mean of its
-   corners; when fewer than four are found the thesis's fixes are tried in order (subtract 65,
-   subtract 100, contrast normalisation, a blend with a sharpened copy), keeping every marker any
-   try found. A photo that still misses one is reported by name with the reason and skipped.
+1. the four ArUco markers (DICT_4X4_50, ids 0–3) are found (on a reduced copy of a large photo,
+   corners refined at full resolution), each reduced to one centre: the intersection of its
+   diagonals by default (exact under perspective), or the thesis's mean of its corners. When
+   fewer than four are found the thesis's fixes are tried in order (subtract 65, subtract 100,
+   contrast normalisation, a blend with a sharpened copy), keeping every marker any try found.
+   A photo that still misses one is reported by name with the reason and skipped.
 2. H_i (reference frame R -> photo) by `cv2.findHomography` on the four marker centres;
 3. the inset bark quad (the marker rectangle of R shrunk by a margin) is carried into the photo,
    the photo is cropped to the quad's bounding box, optionally downsized by φ (the homography is
@@ -14,9 +16,12 @@ Per photo (`align_photo`):
 
 Per surface (`bark_aligned`): SIFT keypoints of every aligned photo (on bark, at least 50 px from
 its border) are carried to R, thinned greedily by response to points at least 32 px apart, and
-each point's 64×64 patch is cut in every photo around H_i(p). Points whose patch leaves the bark
-of any photo are dropped. The alignment itself comes only from detected markers: a synthetic
-manifest is read for the frame's geometry, tree / family ids and distractors, never for poses.
+each point's 64×64 patch is cut in every photo around H_i(p) with `indexer.patches` (mode
+"oriented": the photo's own SIFT keypoint there when it found one — within 2 px, size ratio
+0.7–1.4 — else the point's frame carried through H_i; mode "thesis": axis-aligned 64 px).
+Points whose patch leaves the bark of any photo are dropped. The alignment itself comes only from
+detected markers: a synthetic manifest is read for the frame's geometry (R), tree / family ids
+and distractors, never for poses.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import re
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
@@ -45,6 +50,7 @@ from indexer.patches import (
     apply_homography,
     extract_patches,
     patch_sides,
+    structure_oriented,
     transfer_keypoints,
 )
 
@@ -54,6 +60,9 @@ ALIGNMENT_FORMAT = "barkid-align/1"
 MARKER_IDS = (0, 1, 2, 3)
 FAMILIES = {"EL": "elm", "RP": "redpine"}
 DISTRACTOR_DIR = "distractors"
+DETECT_SIDE = 2000  # markers are first searched on a copy of at most this long side
+MARKER_CENTRES = ("mean", "diagonals")
+CUT_CHUNK = 500  # patches per cv2.remap call (its maps must stay under 32767 rows)
 HIDDEN_PREFIXES = (".", "__")  # .DS_Store, .git, __MACOSX: not photos, not surfaces
 # Default frame for real photos without a manifest: the thesis's frame, laid out as `barkid synth`
 # draws it: a 50.5 cm × 15 cm bark window (long side = trunk axis = R's x), 8.5 cm of wood around
@@ -82,6 +91,8 @@ class AlignConf:
     margin_cm: inset of the bark quad from the marker centres, in cm of the frame; None = the
       manifest's bark window (or the default frame's) shrunk by WINDOW_INSET_CM;
     px_per_cm: resolution of R; None = the manifest's, else DEFAULT_PHOTO_PX_PER_CM / φ;
+    marker_centre: intersection of the marker's "diagonals" (exact under perspective: on 13 MP
+      synthetic photos 0.11 px median error against 0.68 px) or the "mean" of its corners (thesis);
     patch_mode: "oriented" (pose-normalised by the detector's own size / angle) or "thesis"
       (axis-aligned 64 px); seed, split: the train / validation / test split by tree;
     border_px: keypoints closer than this to the bark border are dropped (crop pixels);
@@ -93,6 +104,7 @@ class AlignConf:
     downsize: float = 1.0
     margin_cm: float | None = None
     px_per_cm: float | None = None
+    marker_centre: str = "diagonals"
     patch_mode: str = "oriented"
     seed: int = 0
     split: tuple[float, float, float] = (0.6, 0.15, 0.25)
@@ -111,6 +123,8 @@ class AlignConf:
             raise ValueError(f"margin must be a number of cm >= 0, got {self.margin_cm!r}")
         if self.px_per_cm is not None and not (np.isfinite(self.px_per_cm) and self.px_per_cm > 0):
             raise ValueError(f"px_per_cm must be a number > 0, got {self.px_per_cm!r}")
+        if self.marker_centre not in MARKER_CENTRES:
+            raise ValueError(f"unknown marker centre {self.marker_centre!r}; expected one of {MARKER_CENTRES}")
         if self.patch_mode not in PATCH_MODES:
             raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
         split = tuple(float(s) for s in self.split)
@@ -229,34 +243,69 @@ class MarkerResult:
         return [i for i in MARKER_IDS if i not in self.centres]
 
 
-def _detect_once(grey: np.ndarray) -> dict[int, tuple[float, np.ndarray]]:
-    """id -> (perimeter, centre) for ids 0..3; a repeated id keeps its largest detection."""
-    corners, ids, _ = _detector().detectMarkers(grey)
-    found: dict[int, tuple[float, np.ndarray]] = {}
+def marker_centre(quad: np.ndarray, method: str = "diagonals") -> np.ndarray:
+    """Centre (2,) of a marker from its corners (4, 2): "mean" of the corners (the thesis), or the
+    intersection of the "diagonals" (the exact image of the square's centre under perspective)."""
+    if method == "mean":
+        return quad.mean(axis=0)
+    p0, p1, p2, p3 = quad
+    a = np.array([p2 - p0, p1 - p3]).T
+    if abs(np.linalg.det(a)) < 1e-9:
+        return quad.mean(axis=0)
+    t = np.linalg.solve(a, p1 - p0)
+    return p0 + t[0] * (p2 - p0)
+
+
+def _marker_quads(grey: np.ndarray, reduce_to: int | None) -> list[tuple[int, np.ndarray]]:
+    """(id, corners (4, 2)) of every detected marker. With reduce_to, detection runs on a copy
+    whose long side is reduce_to pixels and the corners are refined on `grey` itself."""
+    image, factor = grey, 1.0
+    if reduce_to is not None and max(grey.shape) > reduce_to:
+        factor = reduce_to / max(grey.shape)
+        image = cv2.resize(grey, None, fx=factor, fy=factor, interpolation=cv2.INTER_AREA)
+    corners, ids, _ = _detector().detectMarkers(image)
     if ids is None:
-        return found
-    for quad, marker_id in zip(corners, ids.ravel().tolist()):
+        return []
+    quads = np.concatenate([c.reshape(4, 2) for c in corners]).astype(np.float32)
+    if factor != 1.0:
+        quads = (quads + 0.5) / factor - 0.5  # pixel centres
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
+        quads = cv2.cornerSubPix(grey, quads.reshape(-1, 1, 2), (5, 5), (-1, -1), criteria)
+    return list(zip(ids.ravel().tolist(), quads.reshape(-1, 4, 2).astype(np.float64)))
+
+
+def _detect_once(grey: np.ndarray, reduce_to: int | None = None,
+                 centre: str = "diagonals") -> dict[int, tuple[float, np.ndarray]]:
+    """id -> (perimeter, centre) for ids 0..3; a repeated id keeps its largest detection."""
+    found: dict[int, tuple[float, np.ndarray]] = {}
+    for marker_id, quad in _marker_quads(grey, reduce_to):
         if marker_id not in MARKER_IDS:
             continue
-        quad = quad.reshape(4, 2).astype(np.float64)
         perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
         if marker_id not in found or perimeter > found[marker_id][0]:
-            found[marker_id] = (perimeter, quad.mean(axis=0))
+            found[marker_id] = (perimeter, marker_centre(quad, centre))
     return found
 
 
-def detect_markers(grey: np.ndarray) -> MarkerResult:
-    """Find markers 0..3 in a grey photo (H, W) uint8, with the thesis's retries."""
+def detect_markers(grey: np.ndarray, centre: str = "diagonals") -> MarkerResult:
+    """Find markers 0..3 in a grey photo (H, W) uint8, with the thesis's retries.
+
+    A photo larger than DETECT_SIDE is searched on a reduced copy first (corners refined at full
+    resolution: 3x faster on 13 MP, as accurate); whatever is still missing after every try there
+    is searched at full resolution ("…@full" tries)."""
     result = MarkerResult()
-    for name, fix in (("plain", None), *MARKER_FIXES):
-        result.tries.append(name)
-        image = grey if fix is None else fix(grey)
-        for marker_id, (_, centre) in sorted(_detect_once(image).items()):
-            if marker_id not in result.centres:
-                result.centres[marker_id] = centre
-                result.found_by[marker_id] = name
-        if not result.missing:
-            break
+    stages = [None] if max(grey.shape) <= DETECT_SIDE else [DETECT_SIDE, None]
+    for reduce_to in stages:
+        suffix = "@full" if len(stages) > 1 and reduce_to is None else ""
+        for name, fix in (("plain", None), *MARKER_FIXES):
+            result.tries.append(name + suffix)
+            image = grey if fix is None else fix(grey)
+            for marker_id, (_, found) in sorted(_detect_once(image, reduce_to, centre).items()):
+                if marker_id not in result.centres:
+                    result.centres[marker_id] = found
+                    result.found_by[marker_id] = name + suffix
+            if not result.missing:
+                return result
     return result
 
 
@@ -307,7 +356,7 @@ def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, co
                 name: str = "photo") -> AlignedPhoto:
     """Align one photo (H, W, 3) uint8 BGR. Raises AlignError with the reason."""
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    markers = detect_markers(grey)
+    markers = detect_markers(grey, conf.marker_centre)
     if markers.missing:
         found = sorted(markers.centres)
         raise AlignError(
@@ -382,20 +431,33 @@ class Detections:
     border_distance: np.ndarray
 
 
-def detect_keypoints(grey: np.ndarray, mask: np.ndarray) -> Detections:
-    """SIFT keypoints of a crop (h, w) u8 inside its bark mask (h, w) u8."""
+def bark_distance(mask: np.ndarray) -> np.ndarray:
+    """Distance of every pixel to the nearest non-bark pixel or the image edge (exact Euclidean).
+    mask (h, w) uint8 -> (h, w) float32, 0 off bark."""
+    padded = cv2.copyMakeBorder(mask, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
+def _sample(distance: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """distance (h, w) at the nearest pixel of each point (N, 2); 0 outside the image. -> (N,)."""
+    xi, yi = np.round(xy[:, 0]).astype(np.int64), np.round(xy[:, 1]).astype(np.int64)
+    h, w = distance.shape
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    out = np.zeros(len(xy), np.float32)
+    out[inside] = distance[yi[inside], xi[inside]]
+    return out
+
+
+def detect_keypoints(grey: np.ndarray, mask: np.ndarray, distance: np.ndarray) -> Detections:
+    """SIFT keypoints of a crop (h, w) u8 inside its bark mask (h, w) u8; distance = its
+    `bark_distance`."""
     keypoints = cv2.SIFT_create().detect(grey, mask)
     if not keypoints:
         empty = np.zeros(0, np.float32)
         return Detections(np.zeros((0, 4), np.float32), empty, empty)
     # The one per-keypoint step: OpenCV hands back a list of KeyPoint objects.
     rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in keypoints], np.float32)
-    # Distance to the nearest painted pixel or image edge (the mask is padded with non-bark).
-    padded = cv2.copyMakeBorder(mask, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    distance = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
-    xi = np.clip(np.round(rows[:, 0]).astype(int), 0, mask.shape[1] - 1)
-    yi = np.clip(np.round(rows[:, 1]).astype(int), 0, mask.shape[0] - 1)
-    return Detections(rows[:, :4].copy(), rows[:, 4].copy(), distance[yi, xi])
+    return Detections(rows[:, :4].copy(), rows[:, 4].copy(), _sample(distance, rows[:, :2]))
 
 
 def greedy_spacing(xy: np.ndarray, order: np.ndarray, min_distance: float) -> np.ndarray:
@@ -475,34 +537,27 @@ def match_detections(queries: np.ndarray, detections: np.ndarray, radius: float,
     return best
 
 
-def patch_corners(kp: np.ndarray, pconf: PatchConf) -> np.ndarray:
-    """Corners of each keypoint's patch square in its image. kp (N, 4) -> (N, 4, 2) float32."""
-    half = 0.5 * patch_sides(kp, pconf)[:, None]
-    if pconf.mode == "thesis":
-        u = np.tile([[1.0, 0.0]], (len(kp), 1))
-    else:
-        a = np.deg2rad(kp[:, 3])
-        u = np.stack([np.cos(a), -np.sin(a)], 1)
-    v = np.stack([-u[:, 1], u[:, 0]], 1)  # (sin, cos): the patch's y axis
-    signs = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float32)
-    offsets = half[:, None, :] * (signs[None, :, 0, None] * u[:, None, :] + signs[None, :, 1, None] * v[:, None, :])
-    return (kp[:, None, :2] + offsets).astype(np.float32)
-
-
-def _inside(mask: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Whether each point (N, C, 2) lies on bark; -> (N,) bool (all C points inside)."""
-    xi, yi = np.round(points[..., 0]).astype(np.int64), np.round(points[..., 1]).astype(np.int64)
-    h, w = mask.shape
-    inb = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    ok = np.zeros(xi.shape, bool)
-    ok[inb] = mask[yi[inb], xi[inb]] > 0
-    return ok.all(axis=-1)
+def cut_patches(grey: np.ndarray, keypoints: np.ndarray, pconf: PatchConf) -> tuple[np.ndarray, np.ndarray]:
+    """`extract_patches` in chunks (one cv2.remap holds at most 511 patches of 64 rows), with the
+    structure-tensor orientation made explicit so the frames actually cut are known.
+    grey (h, w) u8, keypoints (N, 4) -> patches (N, 64, 64) u8, frames (N, 4) f32."""
+    keypoints = np.asarray(keypoints, np.float32)
+    patches = np.zeros((len(keypoints), pconf.patch_size, pconf.patch_size), np.uint8)
+    frames = keypoints.copy()
+    plain = replace(pconf, orientation="keypoint")
+    for lo in range(0, len(keypoints), CUT_CHUNK):
+        chunk = keypoints[lo:lo + CUT_CHUNK]
+        if pconf.mode == "oriented" and pconf.orientation == "structure":
+            chunk = structure_oriented(grey, chunk, pconf)
+        frames[lo:lo + CUT_CHUNK] = chunk
+        patches[lo:lo + CUT_CHUNK] = extract_patches(grey, chunk, plain)
+    return patches, frames
 
 
 @dataclass
 class BarkAligned:
     """patches (n, k, 64, 64) uint8; points (n, 4) float32 in R; frames (n, k, 4) float32: the
-    keypoint each patch was cut around, in its crop; stats for the report."""
+    keypoint each patch was cut around in its crop (angle after re-orientation); stats."""
 
     patches: np.ndarray
     points: np.ndarray
@@ -519,7 +574,8 @@ def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies:
     """
     k = len(greys)
     pconf = PatchConf(mode=conf.patch_mode)
-    detections = [detect_keypoints(g, m) for g, m in zip(greys, masks)]
+    distances = [bark_distance(m) for m in masks]
+    detections = [detect_keypoints(g, m, d) for g, m, d in zip(greys, masks, distances)]
     inner = [d.border_distance >= conf.border_px for d in detections]
     in_R = [transfer_keypoints(d.kp[keep], np.linalg.inv(H))
             for d, keep, H in zip(detections, inner, homographies)]
@@ -528,8 +584,9 @@ def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies:
     order = np.lexsort((np.arange(len(response)), -response))  # best response first, stable
     kept = greedy_spacing(candidates[:, :2].astype(np.float64), order, conf.min_distance)
     points = candidates[kept]
-    # Each point's keypoint in every photo, and whether its patch stays on bark there.
-    eroded = [cv2.erode(m, np.ones((3, 3), np.uint8)) for m in masks]
+    # Each point's keypoint in every photo, and whether its patch stays on bark there: the patch,
+    # whatever its final orientation, lies in the circle of radius side/√2 (+1 px of rounding
+    # and interpolation) around its centre.
     per_photo, on_bark, own = [], np.ones(len(points), bool), np.zeros(len(points), np.int64)
     for i in range(k):
         kp = transfer_keypoints(points, homographies[i])
@@ -539,10 +596,11 @@ def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies:
             kp[found, 2:] = detections[i].kp[match[found], 2:]
             own += found
         per_photo.append(kp)
-        on_bark &= _inside(eroded[i], patch_corners(kp, pconf))
+        on_bark &= _sample(distances[i], kp[:, :2]) >= patch_sides(kp, pconf) * np.sqrt(0.5) + 1.0
     patches = np.zeros((int(on_bark.sum()), k, PATCH_SIZE, PATCH_SIZE), np.uint8)
+    frames = np.zeros((int(on_bark.sum()), k, 4), np.float32)
     for i in range(k):
-        patches[:, i] = extract_patches(greys[i], per_photo[i][on_bark], pconf)
+        patches[:, i], frames[:, i] = cut_patches(greys[i], per_photo[i][on_bark], pconf)
     stats = {
         "keypoints_detected": int(sum(len(d.kp) for d in detections)),
         "keypoints_inner": int(len(candidates)),
@@ -551,8 +609,7 @@ def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies:
         "own_keypoint_fraction": (float(own[on_bark].mean() / k) if conf.patch_mode == "oriented"
                                   and on_bark.any() else None),
     }
-    frames = np.stack(per_photo, axis=1)[on_bark] if k else np.zeros((0, 0, 4), np.float32)
-    return BarkAligned(patches, points[on_bark].astype(np.float32), frames.astype(np.float32), stats)
+    return BarkAligned(patches, points[on_bark].astype(np.float32), frames, stats)
 
 
 # --------------------------------------------------------------------------------------------
@@ -929,6 +986,9 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--px-per-cm", metavar="K", type=lambda t: _positive(t, 1e-3, "--px-per-cm"),
                         default=None, help="resolution of the reference frame R (default: the "
                         f"manifest's, else {DEFAULT_PHOTO_PX_PER_CM:g}/PHI)")
+    parser.add_argument("--marker-centre", choices=MARKER_CENTRES, default="diagonals",
+                        help="intersection of the marker's diagonals (default, exact under "
+                        "perspective) or the mean of its corners (the thesis)")
     parser.add_argument("--patch-mode", choices=PATCH_MODES, default="oriented",
                         help="oriented: pose-normalised by the detector (default); thesis: fixed 64 px")
     parser.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
@@ -940,7 +1000,7 @@ def cli(argv: list[str]) -> int:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
-                         patch_mode=args.patch_mode,
+                         marker_centre=args.marker_centre, patch_mode=args.patch_mode,
                          seed=args.seed, split=args.split, progress=not args.quiet)
         out = main(conf, args.inputs, args.out)
     except ValueError as error:
