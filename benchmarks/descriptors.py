@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import tempfile
@@ -57,15 +58,17 @@ def model_files(arch: str, scratch: Path, data: Path | None) -> tuple[dict[str, 
 def patches_per_second(descriptor: OnnxDescriptor, patches: np.ndarray, seconds: float) -> dict:
     """Median and best throughput over repeated describe() calls of one batch, after a warm-up."""
     descriptor.describe(patches)
-    times = []
+    times, cpu = [], []
     started = time.perf_counter()
     while time.perf_counter() - started < seconds or len(times) < 3:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         descriptor.describe(patches)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     median = float(np.median(times))
+    # CPU seconds per batch do not grow when other jobs share the cores (wall time does).
     return {"patches_per_s": len(patches) / median, "best_patches_per_s": len(patches) / min(times),
-            "ms_per_batch": 1000 * median, "batches": len(times)}
+            "ms_per_batch": 1000 * median, "cpu_s_per_batch": float(np.median(cpu)), "batches": len(times)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,10 +92,13 @@ def main(argv: list[str] | None = None) -> int:
                        **patches_per_second(descriptor, patches, args.seconds)}
                 results.append(row)
                 print(f"{arch:<12} {precision:<5} {row['patches_per_s']:8.0f} patches/s "
-                      f"({row['ms_per_batch']:.0f} ms per {args.batch}, {row['size_mb']} MB) [{origin}]",
+                      f"(best {row['best_patches_per_s']:.0f}; {row['ms_per_batch']:.0f} ms and "
+                      f"{row['cpu_s_per_batch']:.2f} CPU-s per {args.batch}; {row['size_mb']} MB) [{origin}]",
                       flush=True)
     report = {"benchmark": "descriptors", "threads": args.threads, "batch": args.batch,
-              "machine": platform.processor() or platform.machine(), "results": results}
+              "machine": platform.processor() or platform.machine(),
+              "load_average_1min": os.getloadavg()[0], "results": results}
+    print(f"load average {report['load_average_1min']:.1f} on {os.cpu_count()} cores")
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=1))
     return 0

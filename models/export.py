@@ -21,6 +21,7 @@ import contextlib
 import hashlib
 import io
 import json
+import logging
 import os
 import re
 import sys
@@ -151,6 +152,8 @@ def export_fp32(net: PatchDescriptor, path: Path, exporter: str = "dynamo") -> s
     net = net.eval().cpu()
     dummy = torch.full((2, 1, PATCH_SIZE, PATCH_SIZE), 127.0)
     if exporter == "dynamo":
+        # It warns about every torchvision operator it cannot register; this project has none.
+        logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
         try:
             # Its progress lines would mix with ours; torch's own FutureWarnings are not ours to fix.
             with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():

@@ -360,6 +360,7 @@ class Progress:
     lr: float = 1e-4
     train_seconds: float = 0.0   # wall time of the run, validations included
     step_seconds: float = 0.0    # time inside training steps only
+    step_cpu_seconds: float = 0.0  # CPU time of the steps (all threads; unaffected by other jobs)
     status: str = "running"
     history: list[dict] = field(default_factory=list)
 
@@ -511,7 +512,7 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
 
     try:
         while progress.step < conf.steps and progress.status == "running":
-            step_started = time.perf_counter()
+            step_started, step_cpu_started = time.perf_counter(), time.process_time()
             points, photos = sampler.next()
             pairs = torch.from_numpy(train_points.gather(points, photos)).float().to(device)  # (B, 2, 64, 64)
             x = pairs.reshape(-1, 1, PATCH_SIZE, PATCH_SIZE)
@@ -525,6 +526,7 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
             progress.step += 1
             losses.append(float(loss.detach()))
             progress.step_seconds += time.perf_counter() - step_started
+            progress.step_cpu_seconds += time.process_time() - step_cpu_started
             bar.update(1)
             bar.set_postfix(loss=f"{losses[-1]:.3f}", best_p1=f"{max(progress.best_p1, 0):.3f}", lr=f"{progress.lr:.1e}")
             if progress.step % conf.val_every and progress.step < conf.steps:
@@ -552,6 +554,7 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
                 "step": progress.step, "epoch": sampler.epoch, "train_loss": float(np.mean(losses)),
                 "val_p1": p1, "lr": progress.lr, "train_seconds": round(progress.train_seconds, 2),
                 "seconds_per_step": round(progress.step_seconds / progress.step, 4),
+                "cpu_seconds_per_step": round(progress.step_cpu_seconds / progress.step, 4),
             })
             losses = []
             save_and_log()
