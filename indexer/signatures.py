@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -164,8 +165,16 @@ class DescriptorBackend(Protocol):
                  patch_mode: str | None = None) -> np.ndarray: ...
 
 
-def _sift(**kwargs) -> cv2.SIFT:
-    return cv2.SIFT_create(**kwargs)
+_LOCAL = threading.local()
+
+
+def _sift() -> cv2.SIFT:
+    """This thread's OpenCV SIFT (one per thread: the service describes photos concurrently and
+    OpenCV does not promise that one Feature2D object may be used from several threads)."""
+    sift = getattr(_LOCAL, "sift", None)
+    if sift is None:
+        sift = _LOCAL.sift = cv2.SIFT_create()
+    return sift
 
 
 def sift_octave_codes(sizes: np.ndarray, n_octave_layers: int = 3, sigma: float = 1.6) -> np.ndarray:
@@ -192,7 +201,6 @@ class SiftBackend:
 
     def __init__(self) -> None:
         self.model_id = f"sift:opencv-{cv2.__version__}"
-        self._sift = _sift()
 
     def _raw(self, grey: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
         if grey.ndim != 2 or grey.dtype != np.uint8:
@@ -203,7 +211,7 @@ class SiftBackend:
         codes = sift_octave_codes(kp[:, 2])
         cv_kps = [cv2.KeyPoint(float(x), float(y), float(s), float(a), 0.0, int(c))
                   for (x, y, s, a), c in zip(kp, codes)]
-        out_kps, desc = self._sift.compute(grey, cv_kps)
+        out_kps, desc = _sift().compute(grey, cv_kps)
         if desc is None or len(out_kps) != len(kp):
             raise RuntimeError(f"SIFT described {0 if desc is None else len(out_kps)} of {len(kp)} keypoints")
         return np.ascontiguousarray(desc, np.float32)
@@ -352,23 +360,13 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> 
     return Prepared(small, blurred, allowed, (w / size[0], h / size[1]))
 
 
-_DETECTOR = None
-
-
-def _detector() -> cv2.SIFT:
-    global _DETECTOR
-    if _DETECTOR is None:
-        _DETECTOR = _sift()
-    return _DETECTOR
-
-
 def detect_keypoints(prepared: Prepared, conf: SignatureConf) -> np.ndarray:
     """SIFT DoG keypoints of the blurred downsized image, on bark, the γ strongest.
 
     Returns (N, 4) float32 (x, y, size, angle) in the downsized frame, N ≤ conf.max_keypoints, in
     order of decreasing response (ties broken by position, size, angle: deterministic).
     """
-    cv_kps = _detector().detect(prepared.blurred, None)
+    cv_kps = _sift().detect(prepared.blurred, None)
     if not cv_kps:
         return np.zeros((0, 4), np.float32)
     rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in cv_kps], np.float64)

@@ -203,3 +203,18 @@ def test_bulk_signatures_are_cached_per_image_model_and_settings(photo, tmp_path
     files[0].write_bytes(b"damaged")
     third = compute_signatures([(path, None)], backend, conf, cache_dir=tmp_path, progress=False)
     assert np.array_equal(first[0].descriptors, third[0].descriptors)
+
+
+def test_signatures_from_several_threads_equal_the_sequential_ones(photo):
+    """The service describes photos from concurrent requests: each thread has its own SIFT."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    image, mask, _ = photo
+    crops = [(image[y:y + 500, x:x + 700], mask[y:y + 500, x:x + 700]) for y, x in ((300, 300), (400, 600), (350, 450))]
+    backend, conf = make_backend("rootsift"), SignatureConf("rootsift", phi=1.0, sigma=1.0)
+    sequential = [compute_signature(c, m, backend, conf) for c, m in crops]
+    with ThreadPoolExecutor(3) as pool:
+        concurrent = list(pool.map(lambda cm: compute_signature(cm[0], cm[1], backend, conf), crops * 3))
+    for number, signature in enumerate(concurrent):
+        assert np.array_equal(signature.descriptors, sequential[number % 3].descriptors)
+        assert np.array_equal(signature.keypoints, sequential[number % 3].keypoints)
