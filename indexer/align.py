@@ -33,7 +33,9 @@ import re
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
@@ -98,7 +100,7 @@ class AlignConf:
     border_px: keypoints closer than this to the bark border are dropped (crop pixels);
     min_distance: minimum spacing of the Bark-Aligned points in R (R pixels);
     match_radius, size_ratio: how a photo's own SIFT keypoint is accepted for a point (oriented);
-    paint_bgr: the colour outside the bark quad.
+    paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 
     downsize: float = 1.0
@@ -114,6 +116,7 @@ class AlignConf:
     size_ratio: tuple[float, float] = (0.7, 1.4)
     paint_bgr: tuple[int, int, int] = (0, 0, 0)
     jpeg_quality: int = 95
+    workers: int = 1
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -127,6 +130,8 @@ class AlignConf:
             raise ValueError(f"unknown marker centre {self.marker_centre!r}; expected one of {MARKER_CENTRES}")
         if self.patch_mode not in PATCH_MODES:
             raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
+        if not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
         split = tuple(float(s) for s in self.split)
         if len(split) != 3 or min(split) < 0 or abs(sum(split) - 1.0) > 1e-6:
             raise ValueError(f"split must be three fractions >= 0 that sum to 1, got {self.split!r}")
@@ -757,7 +762,8 @@ def _example_figure(path: Path, surface_id: str, patches: np.ndarray, point: np.
         c = PATCH_SIZE / 2
         ax.annotate("", xy=(c + 20 * up[0], c + 20 * up[1]), xytext=(c, c),
                     arrowprops={"color": "red", "width": 1.0, "headwidth": 5, "headlength": 5})
-        ax.set_title(stems[i][-24:], fontsize=6)
+        label = stems[i][len(surface_id):].lstrip("_-") if stems[i].startswith(surface_id) else stems[i]
+        ax.set_title(label[-28:] or stems[i][-28:], fontsize=7)
     fig.suptitle(f"{surface_id}: one point at ({point[0]:.0f}, {point[1]:.0f}) in R, "
                  f"its {mode} patch in {k} photos (red: the frame's up)", fontsize=8)
     fig.tight_layout()
@@ -789,52 +795,33 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     failures: list[str] = []
     example: tuple | None = None
     started = time.perf_counter()
+    job = partial(process_surface, frame=frame, quad_R=quad_R, conf=conf, strict_chirality=bool(manifest),
+                  crop_root=crop_root, aligned_root=aligned_root)
     with tqdm(total=sum(len(s.files) for s in surfaces), desc="align", unit="photo",
               disable=not conf.progress) as bar:
-        for surface in surfaces:
-            bar.set_postfix_str(surface.surface_id)
-            t0 = time.perf_counter()
-            entries, aligned = _align_surface(surface, frame, quad_R, conf, strict_chirality=bool(manifest),
-                                              progress=bar.update)
-            folder = crop_root / surface.surface_id
-            folder.mkdir(exist_ok=True)
-            greys, masks, homs, stems = [], [], [], []
-            for entry, photo in zip(entries, aligned):
-                stem = Path(entry["file"]).stem
-                if photo is None:
-                    log.warning("%s", entry["reason"])
-                    failures.append(entry["reason"])
-                    if not any(e["status"] == "ok" and Path(e["file"]).stem == stem for e in entries):
-                        for stale in (folder / f"{stem}.jpg", folder / f"{stem}_mask.png"):
-                            stale.unlink(missing_ok=True)  # left by an earlier run
-                    continue
-                write_jpeg(folder / f"{stem}.jpg", photo.crop, conf.jpeg_quality)
-                write_png(folder / f"{stem}_mask.png", photo.mask)
-                greys.append(cv2.cvtColor(photo.crop, cv2.COLOR_BGR2GRAY))
-                masks.append(photo.mask)
-                homs.append(photo.H_R_to_crop)
-                stems.append(stem)
-            photos_json.extend(entries)
-            info: dict = {"tree_id": surface.tree_id, "family": surface.family, "photos": stems,
-                          "n_points": 0, "bark_aligned": None}
-            target = aligned_root / f"{surface.surface_id}.npy"
-            points_target = aligned_root / "points" / f"{surface.surface_id}.npy"
-            if len(greys) >= 2:
-                result = bark_aligned(greys, masks, homs, conf)
-                np.save(target, result.patches)
-                np.save(points_target, result.points)
-                info.update(n_points=len(result.points), bark_aligned=f"BarkAligned/{surface.surface_id}.npy",
-                            stats=result.stats)
-                if example is None and len(result.points):
-                    example = (surface.surface_id, result.patches[0], result.points[0],
-                               result.frames[0], homs, stems)
-            else:
-                info["reason"] = f"only {len(greys)} photo(s) aligned; Bark-Aligned needs at least 2"
-                target.unlink(missing_ok=True)
-                points_target.unlink(missing_ok=True)
-                log.warning("%s: %s", surface.surface_id, info["reason"])
-            info["seconds"] = round(time.perf_counter() - t0, 3)
-            surfaces_json[surface.surface_id] = info
+        if conf.workers == 1:
+            results = (job(surface, progress=bar.update) for surface in surfaces)
+        else:
+            pool = ProcessPoolExecutor(max_workers=conf.workers, initializer=cv2.setNumThreads, initargs=(1,))
+            results = pool.map(job, surfaces)
+        try:
+            for surface, (entries, info, surface_example) in zip(surfaces, results):
+                if conf.workers != 1:
+                    bar.update(len(surface.files))
+                bar.set_postfix_str(surface.surface_id)
+                for entry in entries:
+                    if entry["status"] != "ok":
+                        log.warning("%s", entry["reason"])
+                        failures.append(entry["reason"])
+                if "reason" in info:
+                    log.warning("%s: %s", surface.surface_id, info["reason"])
+                photos_json.extend(entries)
+                surfaces_json[surface.surface_id] = info
+                if example is None and surface_example is not None:
+                    example = surface_example
+        finally:
+            if conf.workers != 1:
+                pool.shutdown(cancel_futures=True)
 
     distractors_json = _copy_distractors(distractors, inputs, crop_root / DISTRACTOR_DIR, manifest, failures)
     usable = [(sid, i["tree_id"], i["family"]) for sid, i in surfaces_json.items() if i["n_points"] > 0]
@@ -856,6 +843,7 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         "distractors": sum(d["status"] == "ok" for d in distractors_json),
         "seconds": round(time.perf_counter() - started, 2),
         "seconds_per_surface": round(float(np.median([i["seconds"] for i in surfaces_json.values()])), 2),
+        "cpu_seconds_per_surface": round(float(np.median([i["cpu_seconds"] for i in surfaces_json.values()])), 2),
         "failures": failures,
     }
     alignment = {
@@ -867,6 +855,52 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     }
     (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
     return out
+
+
+def process_surface(surface: Surface, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
+                    strict_chirality: bool, crop_root: Path, aligned_root: Path,
+                    progress=lambda n: None) -> tuple[list[dict], dict, tuple | None]:
+    """Align one surface and write its crops, masks and Bark-Aligned files.
+    -> (alignment.json entry per file, the surface's entry, the example figure's data or None)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    entries, aligned = _align_surface(surface, frame, quad_R, conf, strict_chirality, progress)
+    folder = crop_root / surface.surface_id
+    folder.mkdir(exist_ok=True)
+    greys, masks, homs, stems = [], [], [], []
+    for entry, photo in zip(entries, aligned):
+        stem = Path(entry["file"]).stem
+        if photo is None:
+            if not any(e["status"] == "ok" and Path(e["file"]).stem == stem for e in entries):
+                for stale in (folder / f"{stem}.jpg", folder / f"{stem}_mask.png"):
+                    stale.unlink(missing_ok=True)  # left by an earlier run
+            continue
+        write_jpeg(folder / f"{stem}.jpg", photo.crop, conf.jpeg_quality)
+        write_png(folder / f"{stem}_mask.png", photo.mask)
+        greys.append(cv2.cvtColor(photo.crop, cv2.COLOR_BGR2GRAY))
+        masks.append(photo.mask)
+        homs.append(photo.H_R_to_crop)
+        stems.append(stem)
+    del aligned
+    info: dict = {"tree_id": surface.tree_id, "family": surface.family, "photos": stems,
+                  "n_points": 0, "bark_aligned": None}
+    target = aligned_root / f"{surface.surface_id}.npy"
+    points_target = aligned_root / "points" / f"{surface.surface_id}.npy"
+    example = None
+    if len(greys) >= 2:
+        result = bark_aligned(greys, masks, homs, conf)
+        np.save(target, result.patches)
+        np.save(points_target, result.points)
+        info.update(n_points=len(result.points), bark_aligned=f"BarkAligned/{surface.surface_id}.npy",
+                    stats=result.stats)
+        if len(result.points):
+            example = (surface.surface_id, result.patches[0], result.points[0], result.frames[0], homs, stems)
+    else:
+        info["reason"] = f"only {len(greys)} photo(s) aligned; Bark-Aligned needs at least 2"
+        target.unlink(missing_ok=True)
+        points_target.unlink(missing_ok=True)
+    info["seconds"] = round(time.perf_counter() - t0, 3)
+    info["cpu_seconds"] = round(time.process_time() - c0, 3)  # all threads of this process
+    return entries, info, example
 
 
 def _align_surface(surface: Surface, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
@@ -947,7 +981,8 @@ def summary_line(out: Path) -> str:
     return (f"aligned {s['photos_ok']}/{s['photos']} photos ({s['photos_failed']} failed), "
             f"{s['surfaces_with_points']}/{s['surfaces']} surfaces with points "
             f"(min {s['points_min']}, median {s['points_median']:.0f}, max {s['points_max']} per surface), "
-            f"{s['distractors']} distractors, {s['seconds']:.1f} s")
+            f"{s['distractors']} distractors, {s['seconds']:.1f} s "
+            f"({s['seconds_per_surface']:.1f} s, {s['cpu_seconds_per_surface']:.1f} CPU s per surface)")
 
 
 def _split_arg(text: str) -> tuple[float, float, float]:
@@ -994,6 +1029,8 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     parser.add_argument("--split", type=_split_arg, default=(0.6, 0.15, 0.25),
                         help="train,validation,test fractions by tree (default 0.6,0.15,0.25)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="surfaces aligned in parallel processes (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if not logging.getLogger().handlers:
@@ -1001,7 +1038,7 @@ def cli(argv: list[str]) -> int:
     try:
         conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
                          marker_centre=args.marker_centre, patch_mode=args.patch_mode,
-                         seed=args.seed, split=args.split, progress=not args.quiet)
+                         seed=args.seed, split=args.split, workers=args.workers, progress=not args.quiet)
         out = main(conf, args.inputs, args.out)
     except ValueError as error:
         print(f"barkid align: {error}", file=sys.stderr)

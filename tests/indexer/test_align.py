@@ -340,3 +340,19 @@ def test_cli_rejects_bad_arguments_and_writes_nothing(tmp_path, capsys):
             cli([str(tmp_path / "empty"), str(tmp_path / "out"), *bad])
         assert exit_info.value.code == 2
     assert not (tmp_path / "out").exists()
+
+
+def test_parallel_workers_write_the_same_files(synth_small, tmp_path):
+    manifest = _manifest(synth_small)
+    for surface in manifest["surfaces"][:2]:
+        folder = tmp_path / "in" / surface["surface_id"]
+        folder.mkdir(parents=True)
+        for im in surface["images"][:2]:
+            os.symlink(synth_small / im["file"], folder / Path(im["file"]).name)
+    one = main(AlignConf(progress=False), tmp_path / "in", tmp_path / "one")
+    two = main(AlignConf(progress=False, workers=2), tmp_path / "in", tmp_path / "two")
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file() and p.suffix in (".npy", ".jpg", ".png"))
+    assert len(files) == 2 * (1 + 1) + 2 * 2 * 2 + 1  # patches + points, crops + masks, example
+    for rel in files:
+        if rel.name != "aligned_example.png":
+            assert (one / rel).read_bytes() == (two / rel).read_bytes(), rel
