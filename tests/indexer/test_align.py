@@ -16,6 +16,8 @@ import pytest
 
 from indexer.align import (
     AlignConf,
+    Surface,
+    _align_surface,
     align_photo,
     bark_aligned,
     cli,
@@ -356,3 +358,21 @@ def test_parallel_workers_write_the_same_files(synth_small, tmp_path):
     for rel in files:
         if rel.name != "aligned_example.png":
             assert (one / rel).read_bytes() == (two / rel).read_bytes(), rel
+
+
+def test_a_frame_whose_ids_go_the_other_way_round_is_recognised_per_surface(synth_small):
+    manifest = _manifest(synth_small)
+    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
+    # The same frame with its ids read mirrored (0<->1, 2<->3): what a real frame built the
+    # other way round looks like against the default layout.
+    mirrored = ReferenceFrame(frame.width, frame.height, frame.px_per_cm, frame.marker_centres[[1, 0, 3, 2]],
+                              frame.bark_window)
+    quad = mirrored.inset_quad(mirrored.margin_for(None))
+    s = manifest["surfaces"][0]
+    surface = Surface(s["surface_id"], s["tree_id"], s["family"], synth_small / s["surface_id"],
+                      [synth_small / im["file"] for im in s["images"][:3]])
+    entries, photos = _align_surface(surface, mirrored, quad, AlignConf(), strict_chirality=False)
+    assert [e["status"] for e in entries] == ["ok"] * 3 and all(p.mirrored for p in photos)
+    entries, photos = _align_surface(surface, mirrored, quad, AlignConf(), strict_chirality=True)
+    assert [e["status"] for e in entries] == ["failed"] * 3 and photos == [None] * 3
+    assert "go round the other way" in entries[0]["reason"] and Path(s["images"][0]["file"]).name in entries[0]["reason"]
