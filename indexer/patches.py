@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 PATCH_SIZE = 64
+_REMAP_CHUNK = 500  # cv2.remap maps are limited to SHRT_MAX rows: 500 patches of 64 rows
 PATCH_MODES = ("oriented", "thesis")
 ORIENTATIONS = ("structure", "keypoint")
 
@@ -146,21 +147,27 @@ def _cut(
     p = conf.patch_size
     if len(keypoints) == 0:
         return np.zeros((0, p, p), np.uint8)
-    grid = sampling_grid(np.asarray(keypoints, np.float32), conf)
+    keypoints = np.asarray(keypoints, np.float32)
+    grid = sampling_grid(keypoints, conf)
     if homography is not None:
         grid = apply_homography(grid, homography)
-    # Downscaling a patch by more than 2× needs a low-pass first, or it aliases.
-    side = patch_sides(np.asarray(keypoints, np.float32), conf)
-    source = image
-    ratio = float(np.median(side)) / p
-    if ratio > 2.0:
-        source = cv2.GaussianBlur(image, (0, 0), sigmaX=0.5 * ratio)
-    maps = grid.reshape(-1, p, 2)  # (N*P, P, 2)
-    patches = cv2.remap(
-        source, maps[..., 0], maps[..., 1], interpolation=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT, borderValue=border_value,
-    )
-    return patches.reshape(len(keypoints), p, p)
+    # Downscaling a patch by more than 2× needs a low-pass first, or it aliases. The blur is
+    # chosen per patch (by octave of its side / P), so a patch never depends on its neighbours
+    # in the call.
+    ratio = patch_sides(keypoints, conf) / p
+    octave = np.where(ratio > 2.0, np.ceil(np.log2(np.maximum(ratio, 1e-6))), 0).astype(int)
+    patches = np.empty((len(keypoints), p, p), np.uint8)
+    for level in np.unique(octave):
+        source = image if level == 0 else cv2.GaussianBlur(image, (0, 0), sigmaX=0.5 * 2.0**level)
+        chosen = np.flatnonzero(octave == level)
+        for start in range(0, len(chosen), _REMAP_CHUNK):
+            rows = chosen[start : start + _REMAP_CHUNK]
+            maps = grid[rows].reshape(-1, p, 2)  # (n*P, P, 2)
+            patches[rows] = cv2.remap(
+                source, maps[..., 0], maps[..., 1], interpolation=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=border_value,
+            ).reshape(len(rows), p, p)
+    return patches
 
 
 def transfer_keypoints(keypoints: np.ndarray, homography: np.ndarray) -> np.ndarray:

@@ -90,3 +90,13 @@ def test_keypoint_orientation_mode_keeps_the_detector_angle():
     rotated_kp = kp.copy()
     rotated_kp[0, 3] = 130.0
     assert not np.array_equal(extract_patches(image, kp, conf), extract_patches(image, rotated_kp, conf))
+
+
+def test_many_keypoints_in_one_call_and_a_patch_does_not_depend_on_its_neighbours():
+    image = _texture(6)
+    rng = np.random.default_rng(0)
+    kp = np.c_[rng.uniform(60, 340, (1200, 2)), rng.uniform(2, 30, 1200), rng.uniform(0, 360, 1200)].astype(np.float32)
+    together = extract_patches(image, kp)
+    assert together.shape == (1200, 64, 64)
+    alone = np.stack([extract_patches(image, kp[i : i + 1])[0] for i in (0, 17, 1199)])
+    assert np.array_equal(together[[0, 17, 1199]], alone)
