@@ -2,10 +2,10 @@
 
 A query is called *known* when its best tree's GV score (verified matches) is ≥ threshold.
 Given the best scores of known positives (held-out photos of enrolled surfaces) and of known
-negatives (photos of never-enrolled surfaces, distractors), the threshold is the smallest score
-that keeps the false-accept rate (negatives called known) at or below the target (default 1 %),
-`indexer.metrics.choose_threshold`; GV scores are integers, so it is rounded up to one. It is
-stored in the settings table (``threshold``) with the rates it achieves
+negatives (photos of never-enrolled surfaces, distractors), the threshold is the lowest score
+that keeps the false-accept rate (negatives called known) at or below the target (default 1 %).
+With few negatives the rate is only known coarsely (1 % needs ≥ 100 negatives to mean more than
+"none seen"): the counts are stored and printed with it. It is stored in the settings table (``threshold``) with the rates it achieves
 (``threshold_calibration``), and every identification reports which threshold it used.
 
     barkid calibrate --positives DIR [DIR ...] --negatives DIR [DIR ...] [--target-far 0.01]
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -46,21 +45,28 @@ class Calibration:
 
 def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarray,
                           target_far: float = DEFAULT_TARGET_FAR) -> Calibration:
-    """A threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
+    """The lowest threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
 
-    `indexer.metrics.choose_threshold`: the smallest observed score above the highest negative
-    that must be rejected (any lower observed score breaks the rate). positive_scores (p,),
-    negative_scores (n,): best GV score of each calibration query. Integer scores give an
-    integer threshold. Raises ValueError on empty sets, NaN or a rate outside [0, 1].
+    With a = ⌊target·n⌋ negatives allowed at or above it, the (a+1)-th highest negative must be
+    rejected: the threshold is the next score above it (+1 for integer GV scores). Every
+    threshold in that interval meets the rate on the calibration negatives; the lowest keeps the
+    most positives (`indexer.metrics.choose_threshold` returns the highest observed one of the
+    interval instead, which with well separated scores is the lowest positive score: no margin
+    left for a new photo of a known surface). positive_scores (p,), negative_scores (n,): best
+    GV score of each calibration query. Raises ValueError on empty sets, NaN or a rate outside [0, 1].
     """
     from indexer.metrics import choose_threshold
 
     pos = np.asarray(positive_scores, np.float64).ravel()
     neg = np.asarray(negative_scores, np.float64).ravel()
-    choice = choose_threshold(pos, neg, target_far)
-    threshold = float(choice.threshold)
-    if np.all(pos == np.round(pos)) and np.all(neg == np.round(neg)):
-        threshold = float(math.ceil(threshold))
+    choose_threshold(pos, neg, target_far)  # the shared argument checks (empty, NaN, rate)
+    allowed = int(np.floor(float(target_far) * len(neg) + 1e-9))
+    integer = bool(np.all(pos == np.round(pos)) and np.all(neg == np.round(neg)))
+    if allowed >= len(neg):
+        threshold = float(min(pos.min(), neg.min()))
+    else:
+        rejected = float(np.sort(neg)[::-1][allowed])  # the highest negative that must be rejected
+        threshold = rejected + 1.0 if integer else float(np.nextafter(rejected, np.inf))
     return Calibration(threshold=threshold, target_false_accept_rate=float(target_far),
                        false_accept_rate=float(np.mean(neg >= threshold)),
                        true_accept_rate=float(np.mean(pos >= threshold)),
@@ -79,16 +85,14 @@ def store_calibration(store: Any, calibration: Calibration) -> None:
 
 def best_scores(identifier: Any, photos: list[Path], *, progress: bool = True,
                 desc: str = "calibrate") -> np.ndarray:
-    """Best tree GV score of each photo (n,) float64 (0 when nothing is enrolled)."""
-    from tqdm import tqdm
+    """Best tree GV score of each photo (n,) float64 (0 when nothing is enrolled).
 
-    from indexer.imageio import read_image, read_mask
+    The photo alone, as the service receives it (no bark mask, no location)."""
+    from tqdm import tqdm
 
     scores = []
     for photo in tqdm(photos, desc=desc, unit="photo", disable=not progress):
-        mask_file = photo.with_name(photo.stem + "_mask.png")
-        mask = read_mask(mask_file) if mask_file.exists() else None
-        result = identifier.identify(None, image=read_image(photo), mask=mask, log=False, top_k=1)
+        result = identifier.identify(Path(photo).read_bytes(), name=Path(photo).name, log=False, top_k=1)
         scores.append(result.candidates[0].score if result.candidates else 0)
     return np.asarray(scores, np.float64)
 
