@@ -335,6 +335,26 @@ def open_identifier(store: Store, descriptor: str = "auto", precision: str = "in
     return Identifier.open(store, backend=backend, **kwargs)
 
 
+def register_model(store: Store, backend: Any) -> None:
+    """Record the backend's descriptor model in the models table (once per name/precision/hash).
+
+    Learned models (`OnnxBackend`): the ONNX file's sha256, precision and path; hand-crafted ones:
+    precision "none" and the model id's version part in place of a hash."""
+    from indexer.store import ModelRecord
+
+    descriptor = getattr(backend, "_descriptor", None)
+    sha = getattr(descriptor, "sha256", None) or str(backend.model_id).split(":", 1)[-1]
+    precision = getattr(descriptor, "precision", None) or "none"
+    path = getattr(descriptor, "path", None)
+    with store.session() as session:
+        exists = session.scalars(select(ModelRecord.id).where(
+            ModelRecord.name == backend.name, ModelRecord.precision == str(precision),
+            ModelRecord.sha256 == str(sha)[:64])).first()
+        if exists is None:
+            session.add(ModelRecord(name=backend.name, precision=str(precision), sha256=str(sha)[:64],
+                                    path=str(path) if path is not None else None))
+
+
 # ------------------------------------------------------------------------------------ photos on disk
 
 IMAGES_DIR = "images"
@@ -506,7 +526,7 @@ class Identifier:
                  index: BowIndex, *, candidates: int = DEFAULT_CANDIDATES,
                  threshold: float | None = None, radius_km: float = DEFAULT_RADIUS_KM,
                  gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
-                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD) -> None:
+                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1) -> None:
         if vocabulary.descriptor_model != backend.model_id:
             raise ValueError(f"vocabulary {vocabulary.version} is for {vocabulary.descriptor_model!r}, "
                              f"not for the backend's {backend.model_id!r}")
@@ -523,6 +543,8 @@ class Identifier:
         self.gv_alpha = int(gv_alpha)
         self.gv_rho = float(gv_rho)
         self.ivf_threshold = int(ivf_threshold)
+        self.blas_threads = blas_threads
+        self._blas_controller: Any = None
         self.last_consistency: Consistency | None = None
         self._write_lock = threading.RLock()
         self._batch_depth = 0
@@ -531,6 +553,25 @@ class Identifier:
     @property
     def descriptor_model(self) -> str:
         return str(self.backend.model_id)
+
+    def _blas_limit(self) -> Any:
+        """Context that caps BLAS threads at `blas_threads` while a query runs (threadpoolctl).
+
+        GV's GEMMs are many medium ones; on this 2-core machine, shared, two OpenBLAS threads
+        made them 2.7× slower than one (200 candidates: 418 ms vs 152 ms wall). None, or
+        threadpoolctl missing: BLAS is left as configured (OPENBLAS_NUM_THREADS)."""
+        from contextlib import nullcontext
+
+        if self.blas_threads is None:
+            return nullcontext()
+        if self._blas_controller is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+            except ImportError:
+                self.blas_threads = None
+                return nullcontext()
+            self._blas_controller = ThreadpoolController()
+        return self._blas_controller.limit(limits=int(self.blas_threads), user_api="blas")
 
     @property
     def vocabulary_version(self) -> str:
@@ -542,7 +583,7 @@ class Identifier:
              candidates: int = DEFAULT_CANDIDATES, threshold: float | None = None,
              radius_km: float = DEFAULT_RADIUS_KM, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
              backend: Any = None, signature_conf: Any = None,
-             faiss_threads: int | None = 1) -> Identifier:
+             faiss_threads: int | None = 1, blas_threads: int | None = 1) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The signature conf is, in order: `signature_conf`, the one stored with the active
@@ -566,12 +607,14 @@ class Identifier:
         if conf is None:
             conf = SIGNATURE_PRESETS[backend.name]
         vocabulary = load_vocabulary(store, backend.model_id)
+        register_model(store, backend)
         path = Path(index_path) if index_path is not None else store.index_path
         index, consistency = ensure_consistent(
             store, vocabulary.k, path, descriptor_model=backend.model_id,
             vocabulary_version=vocabulary.version, ivf_threshold=ivf_threshold)
         identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
-                         threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold)
+                         threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
+                         blas_threads=blas_threads)
         identifier.last_consistency = consistency
         return identifier
 
@@ -963,8 +1006,15 @@ class Identifier:
         lat/lon in degrees: only trees within `radius_km` (default: the identifier's) or without a
         location are searched. With `log`, the query is written to the identification log with
         `key_id`. `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
-        IdentifyError for bad arguments.
+        IdentifyError for bad arguments. BLAS threads are capped at `blas_threads` meanwhile.
         """
+        with self._blas_limit():
+            return self._identify(image_bytes, top_k=top_k, lat=lat, lon=lon, radius_km=radius_km,
+                                  image=image, mask=mask, key_id=key_id, log=log, name=name)
+
+    def _identify(self, image_bytes: bytes | None, *, top_k: int, lat: float | None, lon: float | None,
+                  radius_km: float | None, image: np.ndarray | None, mask: np.ndarray | None,
+                  key_id: int | None, log: bool, name: str) -> IdentifyResult:
         from indexer.imageio import decode_image
         from indexer.matching import spatial_neighbours
 

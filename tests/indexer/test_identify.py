@@ -111,6 +111,15 @@ def count(store: Store, model) -> int:
         return int(session.scalar(select(func.count()).select_from(model)))
 
 
+def test_the_descriptor_model_is_registered(forest):
+    from indexer.store import ModelRecord
+
+    with forest.store.sessionmaker() as session:
+        rows = session.scalars(select(ModelRecord)).all()
+    assert [(r.name, r.precision) for r in rows] == [("sift", "none")]
+    assert rows[0].sha256 == forest.identifier.descriptor_model.split(":", 1)[1]
+
+
 def test_the_flat_photo_has_very_few_keypoints(forest):
     with forest.store.sessionmaker() as session:
         n = session.scalars(select(SignatureRecord.n).where(SignatureRecord.image_id == forest.flat_image_id)).one()
