@@ -308,6 +308,18 @@ def test_deleting_a_tree_removes_it_from_search(forest):
     assert after.novel and all(c.tree_ref != "TMP-tree-1" for c in after.candidates)
 
 
+def test_deleting_what_does_not_exist_changes_nothing(forest):
+    from indexer.identify import UnknownTree
+
+    generation, ids = forest.store.index_generation(), forest.identifier.index.ids()
+    with pytest.raises(UnknownTree):
+        forest.identifier.delete_tree(999_999)
+    with pytest.raises(UnknownSurface):
+        forest.identifier.delete_surface(999_999)
+    assert forest.identifier.delete_images([999_998, 999_999]) == 0
+    assert (forest.store.index_generation(), forest.identifier.index.ids()) == (generation, ids)
+
+
 def test_draw_matches_makes_a_png_of_both_photos(forest):
     query = forest.queries[0]
     result = forest.identifier.identify(query.path.read_bytes(), log=False)
