@@ -2,8 +2,9 @@
 
 A query is called *known* when its best tree's GV score (verified matches) is ≥ threshold.
 Given the best scores of known positives (held-out photos of enrolled surfaces) and of known
-negatives (photos of never-enrolled surfaces, distractors), the threshold is the lowest score
-that keeps the false-accept rate (negatives called known) at or below the target (default 1 %).
+negatives (photos of never-enrolled surfaces, distractors), the threshold keeps the false-accept
+rate (negatives called known) at or below the target (default 1 %), in the middle of the gap
+that the target leaves (see `threshold_from_scores`).
 With few negatives the rate is only known coarsely (1 % needs ≥ 100 negatives to mean more than
 "none seen"): the counts are stored and printed with it. It is stored in the settings table (``threshold``) with the rates it achieves
 (``threshold_calibration``), and every identification reports which threshold it used.
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -45,15 +47,19 @@ class Calibration:
 
 def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarray,
                           target_far: float = DEFAULT_TARGET_FAR) -> Calibration:
-    """The lowest threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
+    """A threshold whose false-accept rate on `negative_scores` (n,) is ≤ target_far.
 
-    With a = ⌊target·n⌋ negatives allowed at or above it, the (a+1)-th highest negative must be
-    rejected: the threshold is the next score above it (+1 for integer GV scores). Every
-    threshold in that interval meets the rate on the calibration negatives; the lowest keeps the
-    most positives (`indexer.metrics.choose_threshold` returns the highest observed one of the
-    interval instead, which with well separated scores is the lowest positive score: no margin
-    left for a new photo of a known surface). positive_scores (p,), negative_scores (n,): best
-    GV score of each calibration query. Raises ValueError on empty sets, NaN or a rate outside [0, 1].
+    With a = ⌊target·n⌋ negatives allowed at or above it, the (a+1)-th highest negative r must be
+    rejected; every threshold in (r, p] accepts the same calibration photos, p being the lowest
+    positive above r. The one returned is their geometric middle, ⌈√((r + 1)·p)⌉ for integer GV
+    scores (√(r·p) for real ones), clamped into (r, p]: GV scores of unrelated photos are small
+    counts with a light tail while those of known surfaces spread over a wide range, so the
+    geometric middle leaves a margin on both sides; calibration sets are small, and the lowest
+    threshold (r + 1) would put a new negative just above the highest one seen straight into
+    "known", the highest (p, `indexer.metrics.choose_threshold`) a new photo of a known surface
+    just below the weakest one seen into "novel". No positive above r: r + 1 (just above r).
+    positive_scores (p,), negative_scores (n,): best GV score of each calibration query. Raises
+    ValueError on empty sets, NaN or a rate outside [0, 1].
     """
     from indexer.metrics import choose_threshold
 
@@ -66,7 +72,15 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
         threshold = float(min(pos.min(), neg.min()))
     else:
         rejected = float(np.sort(neg)[::-1][allowed])  # the highest negative that must be rejected
-        threshold = rejected + 1.0 if integer else float(np.nextafter(rejected, np.inf))
+        lowest = rejected + 1.0 if integer else float(np.nextafter(rejected, np.inf))
+        above = pos[pos > rejected]
+        if len(above) == 0:
+            threshold = lowest
+        else:
+            p = float(above.min())
+            middle = math.sqrt(max(lowest, 0.0) * p) if integer else math.sqrt(max(rejected, 0.0) * p)
+            threshold = float(math.ceil(middle)) if integer else middle
+            threshold = min(max(threshold, lowest), p)
     return Calibration(threshold=threshold, target_false_accept_rate=float(target_far),
                        false_accept_rate=float(np.mean(neg >= threshold)),
                        true_accept_rate=float(np.mean(pos >= threshold)),

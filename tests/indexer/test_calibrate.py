@@ -24,7 +24,7 @@ def test_threshold_meets_the_target_rate_on_given_scores():
     assert (calibration.positives, calibration.negatives) == (250, 100)
 
 
-def test_threshold_is_the_lowest_that_meets_the_rate():
+def test_threshold_meets_the_rate_inside_the_gap_it_leaves():
     rng = np.random.default_rng(0)
     negatives = rng.poisson(4, 500)  # GV scores of unrelated surfaces: small integers
     positives = rng.poisson(40, 200)
@@ -33,17 +33,22 @@ def test_threshold_is_the_lowest_that_meets_the_rate():
         t = calibration.threshold
         assert t == int(t)  # integer GV scores give an integer threshold
         assert np.mean(negatives >= t) <= target
-        assert np.mean(negatives >= t - 1) > target  # one less would break the rate
+        allowed = int(np.floor(target * len(negatives)))
+        rejected = np.sort(negatives)[::-1][allowed]  # must be rejected for the rate
+        assert rejected < t <= positives[positives > rejected].min()
+        assert calibration.true_accept_rate == pytest.approx(np.mean(positives > rejected))
         assert calibration.false_accept_rate == pytest.approx(np.mean(negatives >= t))
 
 
 def test_zero_rate_rejects_every_negative():
     calibration = threshold_from_scores([30, 40, 50], [0, 3, 12, 12], 0.0)
-    assert calibration.threshold == 13 and calibration.false_accept_rate == 0.0
+    assert calibration.threshold == 20  # ceil(sqrt(13 * 30)): margin on both sides of the gap
+    assert calibration.false_accept_rate == 0.0
     assert calibration.true_accept_rate == 1.0
     assert threshold_from_scores([5], [7, 2], 0.0).threshold == 8  # even with no positive above
     assert threshold_from_scores([0.5], [0.25, 0.75], 0.0).threshold == pytest.approx(0.75)  # real scores
     assert threshold_from_scores([0.5], [0.25, 0.75], 0.0).false_accept_rate == 0.0
+    assert threshold_from_scores([0.8], [0.2, 0.1], 0.0).threshold == pytest.approx(0.4)  # sqrt(0.2 * 0.8)
 
 
 def test_bad_scores_are_refused():
