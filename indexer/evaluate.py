@@ -29,6 +29,7 @@ pessimistically (`indexer.metrics`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import sys
@@ -140,6 +141,17 @@ class EvalConf:
 # --------------------------------------------------------------------------------------------
 
 
+def _one_blas_thread():
+    """Single-threaded BLAS for the many small per-pair GEMMs: on a shared machine OpenBLAS threads
+    spin against each other (measured under load: 3.0 ms per LR+GV comparison with one thread,
+    31.6 ms with two). A no-op without threadpoolctl."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def score_block(queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
                 conf: EvalConf, self_columns: np.ndarray | None = None,
                 neighbours: dict[int, np.ndarray] | None = None, progress: bool = True,
@@ -169,7 +181,8 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
                 cache[key] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
             return cache[key]
 
-        with tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress, mininterval=1.0) as bar:
+        with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
+                                      mininterval=1.0) as bar:
             for row, q in enumerate(queries):
                 skip = -1 if self_columns is None else int(self_columns[row])
                 nb_q = nb(q) if "gv" in pairwise else None
