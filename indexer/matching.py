@@ -469,3 +469,111 @@ def _support(pairs: np.ndarray, matched_to: np.ndarray, nb_q: np.ndarray, nb_db:
         inside = neighbour_of_j[rows[:, None], np.maximum(mapped, 0)] & (mapped >= 0)
         support[start : start + len(chunk)] = inside.sum(axis=1)
     return support
+
+
+# ------------------------------------------------------------- one query against many images
+
+
+def _mutual_pairs_chunk(q_aug: np.ndarray, half_qn: np.ndarray, group: list[np.ndarray]) -> list[np.ndarray]:
+    """Mutual nearest-neighbour pairs of one query against a few images (one GEMM).
+
+    q_aug (Nq, D + 1) = [q, -1]; group: (Ndb_c, D) arrays (any real dtype, cast to float32 while
+    stacked). Returns per image (M_c, 2)
+    int32 (query index, database index), query indices ascending.
+    """
+    nq = len(q_aug)
+    sizes = [len(d) for d in group]
+    total = sum(sizes)
+    if nq == 0 or total == 0:
+        return [np.zeros((0, 2), np.int32) for _ in group]
+    stacked = np.empty((total, q_aug.shape[1]), np.float32)
+    np.concatenate(group, axis=0, out=stacked[:, :-1])
+    stacked[:, -1] = 0.5 * np.einsum("ij,ij->i", stacked[:, :-1], stacked[:, :-1])
+    # score[i, j] = q_i·d_j − |d_j|²/2 = −(|q_i − d_j|² − |q_i|²)/2: per row, argmax = nearest d_j.
+    score = q_aug @ stacked.T
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    nearest = []
+    for start, n in zip(starts, sizes):
+        nearest.append(score[:, start:start + n].argmax(axis=1) + start if n else None)
+    # score[i, j] − |q_i|²/2 (+ the column constant |d_j|²/2) = −|q_i − d_j|²/2: per column, max = nearest q_i.
+    score -= half_qn[:, None]
+    column_best = score.max(axis=0)
+    rows = np.arange(nq)
+    out = []
+    for start, n, j in zip(starts, sizes, nearest):
+        if not n:
+            out.append(np.zeros((0, 2), np.int32))
+            continue
+        mutual = np.flatnonzero(score[rows, j] >= column_best[j])
+        columns = j[mutual]
+        # several query rows tied at a column's best: the lowest row is its reverse neighbour
+        _, first = np.unique(columns, return_index=True)
+        keep = np.sort(mutual[first])
+        out.append(np.stack([keep, j[keep] - start], axis=1).astype(np.int32))
+    return out
+
+
+def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbours_q: np.ndarray,
+                                   databases: list[tuple[np.ndarray, np.ndarray]], alpha: int = 15,
+                                   rho: float = 0.33, max_columns: int = 8192) -> list[np.ndarray]:
+    """GV (one-to-one) of one query against many images, vectorised over all of them.
+
+    The same decision as `indexer.matching.geometric_verification(..., one_to_one=True)` (mutual
+    nearest neighbours in squared l2, ties to the lowest index; a match is kept when at least
+    ceil(ρ·α) of the query keypoint's α spatial neighbours are matched to one of the database
+    keypoint's α spatial neighbours), computed with one GEMM per group of images (≈ max_columns
+    database descriptors) and one support check over every putative match of every image;
+    tests/indexer/test_identify.py checks the two agree. Used by the
+    service's rerank over the 200 BoW candidates.
+
+    kp_q (Nq, 4), desc_q (Nq, D), neighbours_q (Nq, a) from `matching.spatial_neighbours`;
+    databases: per image (descriptors (Ndb, D), neighbours (Ndb, a_db)). Returns per image the
+    accepted pairs (M, 2) int32 (query index, database index).
+    """
+    need = max(1, math.ceil(float(rho) * int(alpha) - 1e-9))
+    q = np.ascontiguousarray(desc_q, np.float32)
+    nq = len(q)
+    results: list[np.ndarray] = [np.zeros((0, 2), np.int32) for _ in databases]
+    if nq == 0 or not databases or neighbours_q.shape[1] < need:
+        return results
+    q_aug = np.empty((nq, q.shape[1] + 1), np.float32)
+    q_aug[:, :-1] = q
+    q_aug[:, -1] = -1.0
+    half_qn = 0.5 * np.einsum("ij,ij->i", q, q)
+    eligible = [c for c, (d, nb) in enumerate(databases) if len(d) and nb.shape[1] >= need]
+    pairs: list[np.ndarray] = [np.zeros((0, 2), np.int32)] * len(databases)
+    group: list[int] = []
+    columns = 0
+    for position, c in enumerate(eligible):
+        group.append(c)
+        columns += len(databases[c][0])
+        if columns >= max_columns or position == len(eligible) - 1:
+            found = _mutual_pairs_chunk(q_aug, half_qn, [databases[g][0] for g in group])
+            for g, p in zip(group, found):
+                pairs[g] = p
+            group, columns = [], 0
+    # One support check over every putative match of every image.
+    counts = np.array([len(p) for p in pairs], np.int64)
+    if counts.sum() == 0:
+        return results
+    width = max(nb.shape[1] for _, nb in databases)
+    owner = np.repeat(np.arange(len(databases)), counts)
+    all_pairs = np.concatenate(pairs)
+    # matched_to[c, i]: database keypoint that query keypoint i matches in image c (-1: none)
+    matched_to = np.full((len(databases), nq), -1, np.int32)
+    matched_to[owner, all_pairs[:, 0]] = all_pairs[:, 1]
+    offsets = np.concatenate([[0], np.cumsum([len(d) for d, _ in databases])[:-1]])
+    db_neighbours = np.full((sum(len(d) for d, _ in databases), width), -2, np.int32)  # -2: no neighbour
+    for c, (d, nb) in enumerate(databases):
+        if counts[c]:
+            db_neighbours[offsets[c]:offsets[c] + len(d), :nb.shape[1]] = nb
+    mapped = matched_to[owner[:, None], neighbours_q[all_pairs[:, 0]]]  # (P, a): -1 = unmatched
+    around = db_neighbours[offsets[owner] + all_pairs[:, 1]]  # (P, width)
+    support = (mapped[:, :, None] == around[:, None, :]).any(axis=2).sum(axis=1)
+    accepted = support >= need
+    ends = np.cumsum(counts)
+    for c in range(len(databases)):
+        if counts[c]:
+            lo, hi = ends[c] - counts[c], ends[c]
+            results[c] = all_pairs[lo:hi][accepted[lo:hi]]
+    return results

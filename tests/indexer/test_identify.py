@@ -382,7 +382,7 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
 
 def test_batched_gv_agrees_with_matching_geometric_verification():
     """The service's vectorised GV over many candidates = matching.geometric_verification one by one."""
-    from indexer.identify import batched_geometric_verification
+    from indexer.matching import batched_geometric_verification
     from indexer.matching import geometric_verification, spatial_neighbours
 
     rng = np.random.default_rng(5)
