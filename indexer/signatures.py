@@ -127,10 +127,16 @@ _PRESETS: dict[str, Preset] = {
                        "thesis Table 3.2 (φ=2, σ=0), on 4160-px photos; not yet re-tuned here"),
     "squeezebark": Preset(SignatureConf("squeezebark", phi=2.0, sigma=0.0),
                           "thesis Table 3.2 (φ=2, σ=0), on 4160-px photos; not yet re-tuned here"),
-    "sift": Preset(SignatureConf("sift", phi=1.5, sigma=3.0),
-                   "thesis Table 3.2 (φ=1.5, σ=3), on 4160-px photos; not yet re-tuned here"),
-    "rootsift": Preset(SignatureConf("rootsift", phi=1.5, sigma=3.0),
-                       "SIFT's values (thesis Table 3.2); RootSIFT is not in the thesis"),
+    # Grid φ ∈ {1, 1.5, 2} × σ ∈ {0, 1, 2, 3}, 36 random validation queries against the 144
+    # photos of 12 validation surfaces of `barkid synth --trees 50 --seed 1` aligned at φ_align = 1
+    # (crops ≈ 500–900 px wide): `barkid eval DATA --descriptor sift,rootsift --scoring lr,gv
+    # --grid-search --grid-only`. Best LR mAP at φ = 1, σ = 3 for both (SIFT 0.981, RootSIFT
+    # 0.989; GV 0.903 / 0.942), at the edge of the grid; the thesis (Table 3.2) had φ = 1.5, σ = 3.
+    "sift": Preset(SignatureConf("sift", phi=1.0, sigma=3.0),
+                   "barkid grid search (Table 3.1 protocol) on synthetic validation surfaces: LR mAP 0.981; "
+                   "thesis Table 3.2: φ=1.5, σ=3 on 4160-px photos"),
+    "rootsift": Preset(SignatureConf("rootsift", phi=1.0, sigma=3.0),
+                       "barkid grid search (Table 3.1 protocol) on synthetic validation surfaces: LR mAP 0.989"),
 }
 PRESET_SOURCES: dict[str, str] = {name: p.source for name, p in _PRESETS.items()}
 SIGNATURE_PRESETS: dict[str, SignatureConf] = {name: p.conf for name, p in _PRESETS.items()}
