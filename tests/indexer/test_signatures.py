@@ -45,9 +45,10 @@ def photo(synth_small):
 
 
 @pytest.mark.parametrize("name", ["sift", "rootsift"])
-def test_signature_invariants_on_a_frame_photo(photo, name):
+@pytest.mark.parametrize("phi, sigma", [(None, None), (2.0, 1.0)])
+def test_signature_invariants_on_a_frame_photo(photo, name, phi, sigma):
     image, mask, _ = photo
-    conf = SIGNATURE_PRESETS[name]
+    conf = preset(name, phi=phi, sigma=sigma)  # the preset, and a downsized variant
     backend = make_backend(name)
     signature = compute_signature(image, mask, backend, conf)
     again = compute_signature(image, mask, backend, conf)
@@ -67,7 +68,8 @@ def test_signature_invariants_on_a_frame_photo(photo, name):
     assert (mask[y, x] == 255).all()
     assert inside[y, x].min() >= conf.border * conf.phi - 2 * conf.phi
     # Keypoints are in the input frame: they spread over the bark window, not over W/phi.
-    assert x.max() > image.shape[1] / conf.phi or y.max() > image.shape[0] / conf.phi
+    if conf.phi > 1:
+        assert x.max() > image.shape[1] / conf.phi or y.max() > image.shape[0] / conf.phi
 
 
 def test_the_keypoint_cap_keeps_the_strongest_responses(photo):
