@@ -53,7 +53,7 @@ def test_end_to_end_figures_are_in_range_and_beat_chance(eval_run):
     relevant_per_query = main_rows["gv"]["n_relevant"] / n_queries
     chance = relevant_per_query / (main_rows["gv"]["n_scores"] / n_queries)
     print({s: round(m["p_at_1"], 3) for s, m in main_rows.items()}, "chance", round(chance, 3))
-    assert n_queries == 48 and relevant_per_query == 11
+    assert n_queries == 12 * report["dataset"]["test_surfaces"] and relevant_per_query == 11
     for scoring in ("bow", "lr", "gv"):
         assert main_rows[scoring]["p_at_1"] > chance
         assert main_rows[scoring]["auc"] > 0.5
