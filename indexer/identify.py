@@ -70,6 +70,7 @@ from indexer.store import (
 )
 
 DEFAULT_CANDIDATES = 200
+AUTO_DESCRIPTOR = "sift"  # see resolve_backend
 DEFAULT_TOP_K = 5
 DEFAULT_RADIUS_KM = 5.0
 # Used until `barkid calibrate` stores one: a GV score (verified matches) that random pairs of
@@ -317,16 +318,13 @@ def load_vocabulary(store: Store, descriptor_model: str, version: str | None = N
 
 
 def resolve_backend(descriptor: str = "auto", precision: str = "int8", weights_dir: Path | None = None) -> Any:
-    """A descriptor backend by name; ``auto`` = the shipped DeepBark model when its weights are
-    there, else SIFT (until the DeepBark model ships)."""
-    from indexer.signatures import BackendUnavailable, make_backend
+    """A descriptor backend by name. ``auto`` = the descriptor the evaluation ranks first for
+    serving, `AUTO_DESCRIPTOR`: SIFT for now, because the shipped DeepBark model (trained for
+    ~500 CPU steps) scores below SIFT + GV on held-out synthetic surfaces (models/weights/
+    MODEL_CARD.md). Name ``deepbark`` (BARKID_DESCRIPTOR=deepbark) to serve the ONNX model."""
+    from indexer.signatures import make_backend
 
-    if descriptor == "auto":
-        try:
-            return make_backend("deepbark", precision, weights_dir)
-        except BackendUnavailable:
-            return make_backend("sift")
-    return make_backend(descriptor, precision, weights_dir)
+    return make_backend(AUTO_DESCRIPTOR if descriptor == "auto" else descriptor, precision, weights_dir)
 
 
 def open_identifier(store: Store, descriptor: str = "auto", precision: str = "int8",

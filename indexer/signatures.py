@@ -123,10 +123,14 @@ class Preset:
 # (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) says otherwise. The thesis's photos
 # were 4160 px wide; ours are 1600 px, so the same φ means a much coarser image here.
 _PRESETS: dict[str, Preset] = {
-    "deepbark": Preset(SignatureConf("deepbark", phi=2.0, sigma=0.0),
-                       "thesis Table 3.2 (φ=2, σ=0), on 4160-px photos; not yet re-tuned here"),
-    "squeezebark": Preset(SignatureConf("squeezebark", phi=2.0, sigma=0.0),
-                          "thesis Table 3.2 (φ=2, σ=0), on 4160-px photos; not yet re-tuned here"),
+    # The learned descriptors read what they were trained on: Bark-Aligned patches cut by
+    # `barkid align` at φ_align = 1 from 1600-px photos, around SIFT keypoints of the unblurred
+    # image. The thesis's φ = 2 was for 4160-px photos (≈ the same bark resolution as φ ≈ 0.8 here).
+    "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=0.0),
+                       "resolution of the shipped model's training patches (align φ=1); thesis Table 3.2: "
+                       "φ=2, σ=0 on 4160-px photos"),
+    "squeezebark": Preset(SignatureConf("squeezebark", phi=1.0, sigma=0.0),
+                          "as DeepBark; thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
     # Grid φ ∈ {1, 1.5, 2} × σ ∈ {0, 1, 2, 3}, 36 random validation queries against the 144
     # photos of 12 validation surfaces of `barkid synth --trees 50 --seed 1` aligned at φ_align = 1
     # (crops ≈ 500–900 px wide): `barkid eval DATA --descriptor sift,rootsift --scoring lr,gv
