@@ -316,14 +316,47 @@ class Runner:
         vocabulary.save(path)
         return vocabulary
 
+    def _scores_path(self, queries: list[Signature], database: list[Signature], pairwise: tuple[str, ...],
+                     self_columns: np.ndarray | None) -> Path:
+        """Cache file of LR / GV scores: keyed by the signatures' content and the scoring settings."""
+        conf = self.conf
+        digest = hashlib.sha256(json.dumps([pairwise, conf.lr_ratio, conf.gv_alpha, conf.gv_rho,
+                                            conf.gv_one_to_one]).encode())
+        digest.update(b"none" if self_columns is None else np.asarray(self_columns, np.int64).tobytes())
+        for group in (queries, database):
+            digest.update(f"|{len(group)}|".encode())
+            for sig in group:
+                digest.update(sig.descriptor_model.encode())
+                digest.update(np.ascontiguousarray(sig.keypoints).tobytes())
+                digest.update(np.ascontiguousarray(sig.descriptors).tobytes())
+        return self.cache / "scores" / f"{digest.hexdigest()[:24]}.npz"
+
     def score(self, queries, database, scorings, self_columns=None, neighbours=None, desc="scoring"):
+        """`score_block`, with the LR / GV matrices cached on disk (they are the slow part), so a
+        rerun, or a run stopped half-way, does not score the same pairs again."""
         started = time.perf_counter()
-        result = score_block(queries, database, scorings, self.conf, self_columns, neighbours,
-                             self.conf.progress, desc)
+        pairwise = tuple(s for s in scorings if s != "bow")
+        cached: dict[str, np.ndarray] = {}
+        path = self._scores_path(queries, database, pairwise, self_columns) if pairwise else None
+        if path is not None and path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as data:
+                    cached = {s: data[s] for s in pairwise}
+            except (OSError, KeyError, ValueError):
+                cached = {}
+        todo = tuple(s for s in scorings if s not in cached)
+        result = score_block(queries, database, todo, self.conf, self_columns, neighbours,
+                             self.conf.progress, desc) if todo else {}
         elapsed = time.perf_counter() - started
-        if any(s in scorings for s in ("lr", "gv")):
+        if path is not None and not cached:
             self.pairs += len(queries) * len(database) - (0 if self_columns is None else len(queries))
             self.pair_seconds += elapsed
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.tmp")
+            with open(tmp, "wb") as handle:
+                np.savez(handle, **{s: result[s] for s in pairwise})
+            tmp.replace(path)
+        result.update(cached)
         self._tick("scoring", elapsed)
         return result
 
@@ -575,8 +608,9 @@ def write_markdown(report: dict, path: Path) -> Path:
         lines += ["", f"Chosen: φ = {ch['phi']:g}, σ = {ch['sigma']:g} (best {grid['best_scoring'].upper()} "
                   f"mAP {ch['map']:.3f}).", ""]
     t = report["timing"]
-    lines += ["## Timing", "", f"- LR + GV: {t.get('ms_per_pair', float('nan')):.2f} ms per comparison "
-              f"({t.get('pairs', 0)} comparisons)", f"- total {t.get('total_s', 0):.0f} s", ""]
+    timing = (f"- LR + GV: {t['ms_per_pair']:.2f} ms per comparison ({t['pairs']} comparisons scored in this run, "
+              f"one thread)" if t.get("pairs") else "- LR + GV: every score came from the cache")
+    lines += ["## Timing", "", timing, f"- total {t.get('total_s', 0):.0f} s", ""]
     if report.get("figures"):
         lines += ["## Figures", ""] + [f"- `{f}`" for f in report["figures"]] + [""]
     lines += ["Command:", "", "```", report["command"], "```", ""]
