@@ -82,13 +82,14 @@ def test_sweep_generalisation_and_grid_are_reported(eval_run):
     assert used["source"].startswith("grid search")
 
 
-def test_a_rerun_reuses_cached_signatures_and_gives_the_same_numbers(eval_run, tmp_path):
+def test_a_rerun_reuses_cached_signatures_and_scores_and_gives_the_same_numbers(eval_run, tmp_path):
     first = json.loads((eval_run / "report.json").read_text())
     conf = EvalConf(descriptors=("sift",), k=100, phi=first["descriptors"][0]["signature_conf"]["phi"],
                     sigma=first["descriptors"][0]["signature_conf"]["sigma"],
                     cache_dir=eval_run / "cache", progress=False)
     again = json.loads(main(conf, eval_run / "aligned", tmp_path / "again").read_text())
     assert again["timing"]["signatures_sift"] < 5.0  # every signature came from the cache
+    assert again["timing"]["pairs"] == 0  # and every LR / GV score
     before = {r["scoring"]: r["summary"]["map"] for r in first["main"]}
     after = {r["scoring"]: r["summary"]["map"] for r in again["main"]}
     assert before == pytest.approx(after)
