@@ -33,6 +33,7 @@ import re
 import shutil
 import sys
 import time
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
@@ -802,7 +803,10 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         if conf.workers == 1:
             results = (job(surface, progress=bar.update) for surface in surfaces)
         else:
-            pool = ProcessPoolExecutor(max_workers=conf.workers, initializer=cv2.setNumThreads, initargs=(1,))
+            # spawn, not fork: a forked child inherits locks held by the parent's other threads
+            # (BLAS, onnxruntime, a server's threads) and can hang forever (seen in the test run).
+            pool = ProcessPoolExecutor(max_workers=conf.workers, initializer=cv2.setNumThreads, initargs=(1,),
+                                       mp_context=multiprocessing.get_context("spawn"))
             results = pool.map(job, surfaces)
         try:
             for surface, (entries, info, surface_example) in zip(surfaces, results):

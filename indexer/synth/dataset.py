@@ -355,7 +355,7 @@ def main(conf: SynthConf, out: Path) -> Path:
             finally:
                 cv2.setNumThreads(threads)
         else:
-            with multiprocessing.get_context("fork").Pool(min(conf.workers, len(tasks)), initializer=cv2.setNumThreads,
+            with multiprocessing.get_context("spawn").Pool(min(conf.workers, len(tasks)), initializer=cv2.setNumThreads,
                                                           initargs=(1,)) as pool:
                 for result in pool.imap_unordered(_run, tasks):
                     collect(result)
