@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
 import io
 import json
 import logging
@@ -39,6 +38,7 @@ from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, 
 from tqdm import tqdm
 
 from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, build_network, parameter_count
+from models.runtime import OnnxDescriptor, sha256_of
 from models.train import BarkAlignedPoints, fixed_validation_pairs, pair_p1
 
 EXPORT_FORMAT = "barkid-descriptor/1"
@@ -117,28 +117,6 @@ class PatchReader(CalibrationDataReader):
 
 # ---------------------------------------------------------------------------------------------
 # Export
-
-
-def _session(path: Path, threads: int) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-
-
-def _run(session: ort.InferenceSession, patches: np.ndarray, chunk: int = 256) -> np.ndarray:
-    """patches (N, 64, 64) u8 → (N, 128) f32 through an ONNX session."""
-    out = [session.run(["descriptors"], {"patches": patches[s:s + chunk, None].astype(np.float32)})[0]
-           for s in range(0, len(patches), chunk)]
-    return np.concatenate(out) if out else np.zeros((0, DESCRIPTOR_DIM), np.float32)
-
-
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def export_fp32(net: PatchDescriptor, path: Path, exporter: str = "dynamo") -> str:
@@ -254,25 +232,25 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
         work = Path(tmp)
         fp32_path, int8_path, json_path = work / f"{name}.onnx", work / f"{name}.int8.onnx", work / f"{name}.json"
         exporter = export_fp32(net, fp32_path, exporter)
-        fp32_session = _session(fp32_path, threads)
+        fp32_model = OnnxDescriptor(fp32_path, threads)
         with torch.no_grad():
             reference = net(torch.from_numpy(check[:, None].astype(np.float32))).numpy()
-        onnx_fp32 = _run(fp32_session, check)
+        onnx_fp32 = fp32_model.describe(check)
         parity = float(np.abs(onnx_fp32 - reference).max())
         if not parity < PARITY_TOLERANCE:
             raise RuntimeError(f"ONNX fp32 differs from torch by {parity:.3g} (limit {PARITY_TOLERANCE}) "
                                f"on {len(check)} patches; nothing written")
         quantisation = quantize_int8(fp32_path, int8_path, calibration, work)
-        int8_session = _session(int8_path, threads)
-        onnx_int8 = _run(int8_session, check)
+        int8_model = OnnxDescriptor(int8_path, threads)
+        onnx_int8 = int8_model.describe(check)
         cosine = np.sum(onnx_fp32 * onnx_int8, axis=1) / np.maximum(
             np.linalg.norm(onnx_fp32, axis=1) * np.linalg.norm(onnx_int8, axis=1), 1e-12)
         agreement = {"patches": int(len(check)), "cosine_mean": float(cosine.mean()),
                      "cosine_min": float(cosine.min()), "cosine_p01": float(np.percentile(cosine, 1))}
         if pairs is not None:
             flat = pairs.reshape(-1, PATCH_SIZE, PATCH_SIZE)
-            for precision, session in (("fp32", fp32_session), ("int8", int8_session)):
-                desc = _run(session, flat).reshape(len(pairs), 2, -1)
+            for precision, model in (("fp32", fp32_model), ("int8", int8_model)):
+                desc = model.describe(flat).reshape(len(pairs), 2, -1)
                 groups = [pair_p1(desc[s:s + 50]) for s in range(0, max(len(pairs) - 49, 1), 50)]
                 agreement[f"validation_p1_{precision}"] = float(np.mean(groups))
             agreement["validation_pairs"] = int(len(pairs))

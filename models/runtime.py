@@ -47,7 +47,8 @@ def _missing_message(path: Path) -> str:
             f"--arch deepbark`, then `barkid export RUN/best.pt {path.parent} --name deepbark`.")
 
 
-def _sha256(path: Path) -> str:
+def sha256_of(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks (model ids, export reports)."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
@@ -74,7 +75,7 @@ class OnnxDescriptor:
         self.path = path
         self.precision = "int8" if path.name.endswith(".int8.onnx") else "fp32"
         self.name = path.name.removesuffix(".onnx").removesuffix(".int8")
-        self.sha256 = _sha256(path)
+        self.sha256 = sha256_of(path)
         self.model_id = f"{self.name}-{self.precision}:{self.sha256[:12]}"
         self.chunk = chunk
         options = ort.SessionOptions()
