@@ -15,8 +15,11 @@ Experiments (all through the same `indexer.signatures` / `indexer.matching` code
   (Table 3.8), OS-PR / US-PR / ROC curves and score histograms as PNG.
 - distractor sweep (Table 3.6, figures 3.11–3.13): 0, 600, 1600, 3300, 6700 added negatives, as far
   as there are distractors and as `--sweep-budget` allows; the report says how far it got.
-- per-family generalisation (Table 3.5): the vocabulary (and, for learned descriptors, the model
-  passed with --weights-dir) comes from one family, the queries from the other.
+- per-family generalisation (Table 3.5): the vocabulary comes from the training-split photos of one
+  family and the queries from the other family; a learned descriptor takes, per source family, the
+  model trained on that family alone (`--family-weights elm=DIR redpine=DIR`, each DIR holding the
+  export of `barkid train --family F`) — without one that direction is skipped for it, since the
+  all-family model has seen both families. `--generalisation-only` skips the main experiment.
 - grid search of φ × σ (Table 3.1): 36 random validation queries against the validation photos,
   mAP for GV and LR; the chosen values are used for the main experiment and printed as presets.
 
@@ -44,6 +47,7 @@ from indexer import matching, metrics, plots
 from indexer.datasets import DatasetError, EvalDataset, EvalItem, is_synth_manifest, load_dataset
 from indexer.signatures import (
     DESCRIPTORS,
+    LEARNED_DESCRIPTORS,
     PRESET_SOURCES,
     BackendUnavailable,
     DescriptorBackend,
@@ -90,6 +94,8 @@ class EvalConf:
     grid_split: str = "validation"
     grid_only: bool = False
     generalisation: bool = False
+    generalisation_only: bool = False
+    family_weights: dict[str, Path] | None = None  # family → weights dir of a model trained on it alone
     max_surfaces: int | None = None
     generalisation_max_surfaces: int | None = None
     precision: str = "int8"
@@ -128,6 +134,10 @@ class EvalConf:
                             ("--generalisation-max-surfaces", self.generalisation_max_surfaces)):
             if value is not None and value < 2:
                 raise ValueError(f"{name} must be >= 2, got {value}")
+        if self.generalisation_only and not self.generalisation:
+            raise ValueError("--generalisation-only needs --generalisation")
+        if self.family_weights and not self.generalisation:
+            raise ValueError("--family-weights goes with --generalisation")
         if self.grid_only and not self.grid_search:
             raise ValueError("--grid-only needs --grid-search")
         if self.grid_queries < 1:
@@ -254,8 +264,9 @@ class DescriptorSetup:
 
 
 def _setup(name: str, conf: EvalConf, phi: float | None = None, sigma: float | None = None,
-           source: str | None = None) -> DescriptorSetup:
-    backend = make_backend(name, conf.precision, conf.weights_dir, patch_mode=conf.patch_mode or "oriented")
+           source: str | None = None, weights_dir: Path | None = None) -> DescriptorSetup:
+    backend = make_backend(name, conf.precision, weights_dir or conf.weights_dir,
+                           patch_mode=conf.patch_mode or "oriented")
     sconf = preset(name, phi=phi if phi is not None else conf.phi,
                    sigma=sigma if sigma is not None else conf.sigma, patch_mode=conf.patch_mode)
     if source is None:
@@ -550,9 +561,11 @@ def write_markdown(report: dict, path: Path) -> Path:
               "| Descriptor | model | φ | σ | γ | patch mode | keypoints/photo | source |", "|---|---|---|---|---|---|---|---|"]
     for entry in report["descriptors"]:
         c = entry["signature_conf"]
-        lines.append(f"| {_label(entry['descriptor'])} | `{entry['model_id']}` | {c['phi']:g} | {c['sigma']:g} | "
-                     f"{c['max_keypoints']} | {c['patch_mode']} | {entry['keypoints_mean']:.1f} ±{entry['keypoints_std']:.1f} "
-                     f"| {entry['source']} |")
+        label = _label(entry["descriptor"]) + (f" ({entry['family']} model)" if entry.get("family") else "")
+        keypoints = (f"{entry['keypoints_mean']:.1f} ±{entry['keypoints_std']:.1f}" if "keypoints_mean" in entry
+                     else "–")
+        lines.append(f"| {label} | `{entry['model_id']}` | {c['phi']:g} | {c['sigma']:g} | "
+                     f"{c['max_keypoints']} | {c['patch_mode']} | {keypoints} | {entry['source']} |")
     lines.append("")
     main = report.get("main", [])
     if main:
@@ -587,8 +600,8 @@ def write_markdown(report: dict, path: Path) -> Path:
     gen = report.get("generalisation", [])
     if gen:
         lines += ["## Generalisation across families (Table 3.5 layout)", "",
-                  "Vocabulary (and, for learned descriptors, the model given) from the first family, "
-                  "queries from the second.", ""]
+                  "Vocabulary from the training-split photos of the first family and, for a learned "
+                  "descriptor, the model trained on that family alone; queries from the second family.", ""]
         lines += _retrieval_table([(f"{_label(r['descriptor'])} ({r['direction']})", r["scoring"], r["summary"])
                                    for r in gen])
         lines.append("")
@@ -653,13 +666,103 @@ def _check_splits(dataset: EvalDataset, conf: EvalConf) -> None:
         dataset.split(conf.grid_split)
 
 
+def _main_experiment(runner: Runner, report: dict, setup: DescriptorSetup, test_surfaces: list[str],
+                     train_items: list[EvalItem], main_curves: dict, figures_dir: Path, figure) -> None:
+    """Table 3.4 (and, with --distractors sweep, Table 3.6) for one descriptor, into `report`."""
+    conf, name = runner.conf, setup.name
+    levels = list(conf.sweep_levels) if conf.sweep else [conf.distractors]
+    result = run_retrieval(runner, setup, test_surfaces, train_items, levels, conf.split)
+    report["descriptors"].append({
+        "descriptor": name, "model_id": setup.backend.model_id, "signature_conf": asdict(setup.conf),
+        "source": setup.source, "vocabulary": result["vocabulary"],
+        "keypoints_mean": result["keypoints_mean"], "keypoints_std": result["keypoints_std"]})
+    first = min(result["levels"])
+    for scoring, (summary, curves) in result["levels"][first].items():
+        report["main"].append({"descriptor": name, "scoring": scoring, "distractors": first,
+                               "summary": summary, "curves": {k: curves[k] for k in ("os_pr", "us_pr", "roc")}})
+        label = _curve_label(name, scoring)
+        for kind in main_curves:
+            main_curves[kind][label] = curves[kind]
+        path = plots.plot_score_histograms(
+            curves["relevant_scores"], curves["non_relevant_scores"],
+            figures_dir / f"histogram_{name}_{scoring}.png",
+            title=f"{label}: scores of relevant / non-relevant pairs",
+            xlabel="-BoW l2² distance" if scoring == "bow" else "accepted matches")
+        figure(path)
+    if conf.sweep:
+        rows = []
+        sweep_curves: dict[str, dict] = {"os_pr": {}, "us_pr": {}, "roc": {}}
+        for scoring in conf.scorings:
+            levels_done = {str(n): result["levels"][n][scoring][0] for n in sorted(result["levels"])
+                           if scoring in result["levels"][n]}
+            rows.append({"scoring": scoring, "levels": levels_done})
+            for n in sorted(result["levels"]):
+                if scoring in result["levels"][n]:
+                    curves = result["levels"][n][scoring][1]
+                    for kind in sweep_curves:
+                        sweep_curves[kind][f"{scoring.upper()} {n}"] = curves[kind]
+        report["sweep"].append({"descriptor": name, "asked": list(conf.sweep_levels),
+                                "available": result["n_distractors_available"],
+                                "reached": result["reached"], "rows": rows, "notes": result["notes"]})
+        for kind, fn in (("os_pr", plots.plot_os_pr), ("us_pr", plots.plot_us_pr), ("roc", plots.plot_roc)):
+            figure(fn(sweep_curves[kind], figures_dir / f"sweep_{name}_{kind}.png",
+                      title=f"{_label(name)}: {kind.upper().replace('_', '-')} with added negatives"))
+
+
+def _generalisation(runner: Runner, report: dict, name: str, gen_curves: dict,
+                    phi: float | None, sigma: float | None, source: str | None) -> None:
+    """Table 3.5 for one descriptor: vocabulary (and learned model) from one family, queries from
+    the other; every ordered pair of families, into `report`."""
+    conf, dataset = runner.conf, runner.dataset
+    families = sorted(f for f, ids in dataset.by_family.items() if len(ids) >= 2)
+    if len(families) < 2:
+        report["dataset"]["notes"].append("generalisation skipped: fewer than two families with surfaces")
+        return
+    train_split = set(dataset.split(conf.train_split))
+    for source_family in families:
+        if name not in LEARNED_DESCRIPTORS:
+            family_setup = _setup(name, conf, phi, sigma, source)
+        else:
+            folder = (conf.family_weights or {}).get(source_family)
+            if folder is None:
+                report["dataset"]["notes"].append(
+                    f"generalisation {source_family}→…: skipped for {name}, no model trained on "
+                    f"{source_family} alone (--family-weights {source_family}=DIR)")
+                continue
+            family_setup = _setup(name, conf, phi, sigma, source, weights_dir=folder)
+            if conf.generalisation_only:
+                report["descriptors"].append({"descriptor": name, "family": source_family,
+                                              "model_id": family_setup.backend.model_id,
+                                              "signature_conf": asdict(family_setup.conf),
+                                              "source": family_setup.source})
+        source_surfaces = [s for s in dataset.by_family[source_family] if s in train_split]
+        vocabulary_items = dataset.photos_of(source_surfaces or dataset.by_family[source_family])
+        for target_family in families:
+            if source_family == target_family:
+                continue
+            direction = f"{source_family}→{target_family}"
+            limit = conf.generalisation_max_surfaces or conf.max_surfaces
+            targets = _limit_surfaces(dataset, dataset.by_family[target_family], limit, conf.seed)
+            gen = run_retrieval(runner, family_setup, targets, vocabulary_items, [0], direction)
+            for scoring, (summary, curves) in gen["levels"][0].items():
+                report["generalisation"].append({"descriptor": name, "direction": direction, "scoring": scoring,
+                                                 "model_id": family_setup.backend.model_id,
+                                                 "query_surfaces": len(targets), "summary": summary})
+                for kind in gen_curves:
+                    gen_curves[kind][_curve_label(name, scoring, f" ({direction})")] = curves[kind]
+
+
 def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
     """Run the experiments of `conf` on the dataset at `inputs`; writes OUT/report.json,
     OUT/report.md and OUT/figures/*.png. Returns the path of report.json."""
     started = time.perf_counter()
     out = Path(out)
     for name in conf.descriptors:  # raises BackendUnavailable before anything is written
-        make_backend(name, conf.precision, conf.weights_dir)
+        if not (conf.generalisation_only and name in LEARNED_DESCRIPTORS):
+            make_backend(name, conf.precision, conf.weights_dir)
+        if name in LEARNED_DESCRIPTORS:
+            for folder in (conf.family_weights or {}).values():
+                make_backend(name, conf.precision, folder)
     if not is_synth_manifest(Path(inputs)):  # check the dataset before anything is written
         _check_splits(load_dataset(inputs, seed=conf.seed), conf)
     out.mkdir(parents=True, exist_ok=True)
@@ -696,62 +799,11 @@ def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
                 source = f"grid search on the {conf.grid_split} split (mAP {grid['best_scoring'].upper()})"
         if conf.grid_only:
             continue
-        setup = _setup(name, conf, phi, sigma, source)
-        levels = list(conf.sweep_levels) if conf.sweep else [conf.distractors]
-        result = run_retrieval(runner, setup, test_surfaces, train_items, levels, conf.split)
-        report["descriptors"].append({
-            "descriptor": name, "model_id": setup.backend.model_id, "signature_conf": asdict(setup.conf),
-            "source": setup.source, "vocabulary": result["vocabulary"],
-            "keypoints_mean": result["keypoints_mean"], "keypoints_std": result["keypoints_std"]})
-        first = min(result["levels"])
-        for scoring, (summary, curves) in result["levels"][first].items():
-            report["main"].append({"descriptor": name, "scoring": scoring, "distractors": first,
-                                   "summary": summary, "curves": {k: curves[k] for k in ("os_pr", "us_pr", "roc")}})
-            label = _curve_label(name, scoring)
-            for kind in main_curves:
-                main_curves[kind][label] = curves[kind]
-            path = plots.plot_score_histograms(
-                curves["relevant_scores"], curves["non_relevant_scores"],
-                figures_dir / f"histogram_{name}_{scoring}.png",
-                title=f"{label}: scores of relevant / non-relevant pairs",
-                xlabel="-BoW l2² distance" if scoring == "bow" else "accepted matches")
-            figure(path)
-        if conf.sweep:
-            rows = []
-            sweep_curves: dict[str, dict] = {"os_pr": {}, "us_pr": {}, "roc": {}}
-            for scoring in conf.scorings:
-                levels_done = {str(n): result["levels"][n][scoring][0] for n in sorted(result["levels"])
-                               if scoring in result["levels"][n]}
-                rows.append({"scoring": scoring, "levels": levels_done})
-                for n in sorted(result["levels"]):
-                    if scoring in result["levels"][n]:
-                        curves = result["levels"][n][scoring][1]
-                        for kind in sweep_curves:
-                            sweep_curves[kind][f"{scoring.upper()} {n}"] = curves[kind]
-            report["sweep"].append({"descriptor": name, "asked": list(conf.sweep_levels),
-                                    "available": result["n_distractors_available"],
-                                    "reached": result["reached"], "rows": rows, "notes": result["notes"]})
-            for kind, fn in (("os_pr", plots.plot_os_pr), ("us_pr", plots.plot_us_pr), ("roc", plots.plot_roc)):
-                figure(fn(sweep_curves[kind], figures_dir / f"sweep_{name}_{kind}.png",
-                          title=f"{_label(name)}: {kind.upper().replace('_', '-')} with added negatives"))
+        if not conf.generalisation_only:
+            setup = _setup(name, conf, phi, sigma, source)
+            _main_experiment(runner, report, setup, test_surfaces, train_items, main_curves, figures_dir, figure)
         if conf.generalisation:
-            families = sorted(f for f, ids in dataset.by_family.items() if len(ids) >= 2)
-            if len(families) < 2:
-                report["dataset"]["notes"].append("generalisation skipped: fewer than two families with surfaces")
-            for source_family in families:
-                for target_family in families:
-                    if source_family == target_family:
-                        continue
-                    direction = f"{source_family}→{target_family}"
-                    limit = conf.generalisation_max_surfaces or conf.max_surfaces
-                    targets = _limit_surfaces(dataset, dataset.by_family[target_family], limit, conf.seed)
-                    gen = run_retrieval(runner, setup, targets, dataset.photos_of(dataset.by_family[source_family]),
-                                        [0], direction)
-                    for scoring, (summary, curves) in gen["levels"][0].items():
-                        report["generalisation"].append({"descriptor": name, "direction": direction,
-                                                         "scoring": scoring, "summary": summary})
-                        for kind in gen_curves:
-                            gen_curves[kind][_curve_label(name, scoring, f" ({direction})")] = curves[kind]
+            _generalisation(runner, report, name, gen_curves, phi, sigma, source)
 
     for kind, fn in (("os_pr", plots.plot_os_pr), ("us_pr", plots.plot_us_pr), ("roc", plots.plot_roc)):
         if main_curves[kind]:
@@ -775,6 +827,8 @@ def _json_default(value):
         return value.tolist()
     if isinstance(value, (np.floating, np.integer)):
         return value.item()
+    if isinstance(value, Path):
+        return str(value)
     raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
 
 
@@ -791,6 +845,13 @@ def _numbers(text: str, kind=float) -> tuple:
         return tuple(kind(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a comma list of numbers, got {text!r}") from None
+
+
+def _family_weights(text: str) -> tuple[str, Path]:
+    family, sep, folder = text.partition("=")
+    if not sep or not family or not folder:
+        raise argparse.ArgumentTypeError(f"expected FAMILY=DIR, got {text!r}")
+    return family, Path(folder)
 
 
 def _distractors_arg(text: str) -> int | str:
@@ -835,6 +896,11 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--grid-split", default="validation", help="split of the grid search (default validation)")
     parser.add_argument("--grid-only", action="store_true", help="only the grid search (with --grid-search)")
     parser.add_argument("--generalisation", action="store_true", help="also the per-family experiment (Table 3.5)")
+    parser.add_argument("--generalisation-only", action="store_true",
+                        help="only the per-family experiment (with --generalisation)")
+    parser.add_argument("--family-weights", nargs="+", default=None, metavar="FAMILY=DIR", type=_family_weights,
+                        help="for --generalisation of a learned descriptor: the export of a model trained "
+                             "on FAMILY alone, per source family")
     parser.add_argument("--max-surfaces", type=int, default=None, help="use at most this many query surfaces")
     parser.add_argument("--generalisation-max-surfaces", type=int, default=None,
                         help="query surfaces per direction of --generalisation (default: --max-surfaces)")
@@ -855,7 +921,10 @@ def cli(argv: list[str]) -> int:
             sigma=args.sigma, patch_mode=args.patch_mode, grid_search=args.grid_search,
             grid_phis=args.grid_phi, grid_sigmas=args.grid_sigma, grid_queries=args.grid_queries,
             grid_split=args.grid_split,
-            grid_only=args.grid_only, generalisation=args.generalisation, max_surfaces=args.max_surfaces,
+            grid_only=args.grid_only, generalisation=args.generalisation,
+            generalisation_only=args.generalisation_only,
+            family_weights=dict(args.family_weights) if args.family_weights else None,
+            max_surfaces=args.max_surfaces,
             generalisation_max_surfaces=args.generalisation_max_surfaces, precision=args.precision,
             weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
             seed=args.seed, progress=not args.quiet)

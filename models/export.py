@@ -7,8 +7,10 @@ Writes, all or nothing:
 - OUT_DIR/<name>.int8.onnx  static int8 QDQ quantisation (onnxruntime.quantization), calibrated on
                             real patches of DATA's Bark-Aligned files;
 - OUT_DIR/<name>.json       sha256 and size of both, input / output spec, torch ↔ ONNX parity,
-                            fp32 ↔ int8 agreement (descriptor cosine, and validation P@1 of both
-                            when DATA has a validation split), training summary.
+                            fp32 ↔ int8 agreement (descriptor cosine; validation P@1 of both
+                            when DATA has a validation split; patch-retrieval mAP of both on
+                            whole tuples of held-out test points when it has a test split),
+                            training summary.
 
 Parity (max |torch − onnxruntime| < 1e-4 on 256 real patches) is asserted: the export fails and
 writes nothing when it does not hold.
@@ -79,6 +81,52 @@ def sample_patches(data: Path, count: int, seed: int = 0, split: str = "train") 
     chosen = np.searchsorted(ends, cells, side="right")
     photos = (cells - (ends[chosen] - points.patches_per_point[chosen]))[:, None]
     return points.gather(chosen, photos)[:, 0]
+
+
+def held_out_tuples(data: Path, limit: int = 200, seed: int = 0) -> np.ndarray | None:
+    """Whole Bark-Aligned tuples of up to `limit` test-split points (never trained on).
+
+    → (P, 12, 64, 64) u8 (points with fewer photos are left out so that every point has the same
+    number of relevant patches), or None when DATA has no test split.
+    """
+    splits_path = Path(data) / "splits.json"
+    if not splits_path.is_file():
+        return None
+    surfaces = json.loads(splits_path.read_text()).get("test") or []
+    surfaces = [s for s in surfaces if (Path(data) / "BarkAligned" / f"{s}.npy").is_file()]
+    if not surfaces:
+        return None
+    points = BarkAlignedPoints(Path(data), surfaces)
+    full = np.flatnonzero(points.patches_per_point == points.patches_per_point.max())
+    if len(full) < 2:
+        return None
+    rng = np.random.default_rng([seed, 104729])
+    chosen = np.sort(rng.choice(full, size=min(limit, len(full)), replace=False))
+    views = int(points.patches_per_point.max())
+    return points.gather(chosen, np.tile(np.arange(views), (len(chosen), 1)))
+
+
+def patch_retrieval_map(descriptors: np.ndarray) -> float:
+    """Mean average precision of patch retrieval: every patch queries all the others and the
+    other views of its own point are the relevant ones (the descriptor-level counterpart of the
+    image mAP of `barkid eval`, cheap enough to compare fp32 and int8 on every export).
+
+    descriptors (P, V, D) unit vectors of P points seen V times → mAP over the P·V queries.
+    """
+    points, views = descriptors.shape[:2]
+    flat = descriptors.reshape(points * views, -1).astype(np.float32)
+    labels = np.repeat(np.arange(points), views)
+    precisions = []
+    for start in range(0, len(flat), 512):
+        sims = flat[start:start + 512] @ flat.T
+        rows = np.arange(len(sims))
+        sims[rows, start + rows] = -np.inf  # a patch is not its own answer
+        order = np.argsort(-sims, axis=1, kind="stable")[:, :-1]
+        hits = labels[order] == labels[start:start + 512, None]
+        ranks = np.cumsum(hits, axis=1)
+        precision_at_hit = np.where(hits, ranks / np.arange(1, hits.shape[1] + 1), 0.0)
+        precisions.append(precision_at_hit.sum(axis=1) / (views - 1))
+    return float(np.concatenate(precisions).mean())
 
 
 def validation_pairs(data: Path, limit: int = 1000, seed: int = 0) -> np.ndarray | None:
@@ -195,7 +243,7 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
         raise ValueError(f"calibration_patches must be at least 1, got {calibration_patches}")
     torch.set_num_threads(threads)
     out_dir = Path(out_dir)
-    pairs = None
+    pairs = tuples = None
     if isinstance(calibration_data, np.ndarray):
         pool = np.asarray(calibration_data)
         if pool.dtype != np.uint8 or pool.ndim != 3 or pool.shape[1:] != (PATCH_SIZE, PATCH_SIZE):
@@ -204,6 +252,7 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
     else:
         pool = sample_patches(calibration_data, calibration_patches + PARITY_PATCHES, seed)
         pairs = validation_pairs(calibration_data, seed=seed)
+        tuples = held_out_tuples(calibration_data, seed=seed)
         source = str(Path(calibration_data).resolve())
     # Disjoint patches: the calibration ones, then the check ones (parity and int8 agreement).
     if len(pool) > PARITY_PATCHES:
@@ -215,8 +264,8 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
     created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
-        return _export_into(net, out_dir, name, check, calibration, pairs, source, training, threads,
-                            exporter, started)
+        return _export_into(net, out_dir, name, check, calibration, pairs, tuples, source, training,
+                            threads, exporter, started)
     except BaseException:
         if created and not any(out_dir.iterdir()):
             out_dir.rmdir()
@@ -224,8 +273,8 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
 
 
 def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarray, calibration: np.ndarray,
-                 pairs: np.ndarray | None, source: str, training: dict | None, threads: int, exporter: str,
-                 started: float) -> dict:
+                 pairs: np.ndarray | None, tuples: np.ndarray | None, source: str, training: dict | None,
+                 threads: int, exporter: str, started: float) -> dict:
     """The body of `export_network`: everything is written in a scratch folder inside OUT_DIR and
     moved into place only once every check has passed."""
     with tempfile.TemporaryDirectory(prefix=".export-", dir=out_dir) as tmp:
@@ -254,6 +303,14 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
                 groups = [pair_p1(desc[s:s + 50]) for s in range(0, max(len(pairs) - 49, 1), 50)]
                 agreement[f"validation_p1_{precision}"] = float(np.mean(groups))
             agreement["validation_pairs"] = int(len(pairs))
+        if tuples is not None:
+            flat = tuples.reshape(-1, PATCH_SIZE, PATCH_SIZE)
+            for precision, model in (("fp32", fp32_model), ("int8", int8_model)):
+                desc = model.describe(flat).reshape(*tuples.shape[:2], -1)
+                agreement[f"test_patch_map_{precision}"] = patch_retrieval_map(desc)
+            agreement["test_patch_map_drop"] = agreement["test_patch_map_fp32"] - agreement["test_patch_map_int8"]
+            agreement["test_points"] = int(len(tuples))
+            agreement["test_views"] = int(tuples.shape[1])
         files = {precision: {"file": path.name, "sha256": sha256_of(path), "bytes": path.stat().st_size}
                  for precision, path in (("fp32", fp32_path), ("int8", int8_path))}
         report = {
@@ -367,6 +424,10 @@ def cli(argv: list[str]) -> int:
     agreement = report["int8"]["agreement"]
     print(f"{report['name']}: parity {report['parity_fp32']['max_abs_diff']:.2e}, int8 cosine mean "
           f"{agreement['cosine_mean']:.4f} (min {agreement['cosine_min']:.4f}) -> {path.parent}")
+    if "test_patch_map_fp32" in agreement:
+        print(f"  held-out patch mAP ({agreement['test_points']} points x {agreement['test_views']} views): "
+              f"fp32 {agreement['test_patch_map_fp32']:.4f}, int8 {agreement['test_patch_map_int8']:.4f} "
+              f"(drop {agreement['test_patch_map_drop']:+.4f})")
     for precision, entry in report["files"].items():
         print(f"  {precision}: {entry['file']} {entry['bytes'] / 1e6:.1f} MB sha256 {entry['sha256'][:12]}")
     return 0

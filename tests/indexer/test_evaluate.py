@@ -156,3 +156,45 @@ def test_bad_arguments_end_with_a_message_and_write_nothing(tmp_path, capsys, ev
                 "--out", str(out)]) == 3
     assert "weights are missing" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_learned_generalisation_takes_each_source_familys_own_model_and_skips_without_one(eval_run, tmp_path):
+    """Table 3.5 for a learned descriptor: the model of the source family (here two different
+    untrained SqueezeBark exports, one per family), never the all-family one."""
+    import torch
+
+    from models.export import export_network
+    from models.networks import build_network
+
+    folders = {}
+    for seed, family in enumerate(("elm", "redpine")):
+        torch.manual_seed(seed)
+        folders[family] = tmp_path / family
+        export_network(build_network("squeezebark"), folders[family], name="squeezebark",
+                       calibration_data=eval_run / "aligned", calibration_patches=32)
+    ids = {f: json.loads((folders[f] / "squeezebark.json").read_text())["model_ids"]["int8"] for f in folders}
+    assert ids["elm"] != ids["redpine"]
+    out = tmp_path / "gen"
+    argv = [str(eval_run / "aligned"), "--descriptor", "squeezebark", "--scoring", "lr,gv", "--generalisation",
+            "--generalisation-only", "--generalisation-max-surfaces", "2", "--family-weights",
+            f"elm={folders['elm']}", f"redpine={folders['redpine']}", "--out", str(out), "--quiet"]
+    assert cli(argv) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["main"] == []
+    rows = {(r["direction"], r["scoring"]): r for r in report["generalisation"]}
+    assert set(rows) == {(d, s) for d in ("elm→redpine", "redpine→elm") for s in ("lr", "gv")}
+    assert rows[("elm→redpine", "gv")]["model_id"] == ids["elm"]
+    assert rows[("redpine→elm", "gv")]["model_id"] == ids["redpine"]
+    assert all(r["query_surfaces"] == 2 for r in rows.values())
+    # Only one family's model: the other direction is skipped and the report says why.
+    out = tmp_path / "half"
+    assert cli(argv[:-5] + [f"elm={folders['elm']}", "--out", str(out), "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert {r["direction"] for r in report["generalisation"]} == {"elm→redpine"}
+    assert any("redpine alone" in note for note in report["dataset"]["notes"])
+    # --family-weights without --generalisation, and a malformed pair, are refused.
+    assert cli([str(eval_run / "aligned"), "--family-weights", f"elm={folders['elm']}", "--out",
+                str(tmp_path / "x")]) == 2
+    with pytest.raises(SystemExit):
+        cli([str(eval_run / "aligned"), "--generalisation", "--family-weights", "elm", "--out", str(tmp_path / "y")])
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

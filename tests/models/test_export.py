@@ -8,7 +8,7 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from models.export import cli, export_network, sample_patches
+from models.export import cli, export_network, patch_retrieval_map, sample_patches
 from models.networks import build_network
 from models.train import cli as train_cli
 
@@ -47,6 +47,11 @@ def test_int8_model_is_quantised_runs_and_agrees_with_fp32(squeezebark_export, b
     agreement = report["int8"]["agreement"]
     assert agreement["cosine_mean"] > 0.9 and agreement["patches"] == 256
     assert 0.0 <= agreement["validation_p1_int8"] <= 1.0
+    # the held-out test point (one surface of 12 points, all 12 views) gives fp32 and int8 mAP
+    assert agreement["test_points"] == 12 and agreement["test_views"] == 12
+    for precision in ("fp32", "int8"):
+        assert 0.0 < agreement[f"test_patch_map_{precision}"] <= 1.0
+    assert agreement["test_patch_map_drop"] == agreement["test_patch_map_fp32"] - agreement["test_patch_map_int8"]
 
 
 def test_report_records_hashes_and_the_io_spec(squeezebark_export):
@@ -110,3 +115,16 @@ def test_a_failed_parity_check_writes_nothing(bark_aligned, tmp_path, monkeypatc
     with pytest.raises(RuntimeError, match="nothing written"):
         export_network(build_network("squeezebark"), out, calibration_data=bark_aligned, calibration_patches=8)
     assert not out.exists()
+
+
+def test_patch_retrieval_map_is_one_for_separated_points_and_halves_a_query_beaten_by_a_negative():
+    rng = np.random.default_rng(0)
+    centres = np.linalg.qr(rng.normal(size=(16, 16)))[0][:4]  # 4 orthonormal point directions
+    views = centres[:, None, :] + 0.01 * rng.normal(size=(4, 3, 16))
+    views /= np.linalg.norm(views, axis=2, keepdims=True)
+    assert patch_retrieval_map(views) == 1.0
+    # Two points, two views each, on the unit circle: a1 = (1, 0), a2 = (.8, .6), b1 = (.6, .8),
+    # b2 = (0, 1). a2's nearest is b1 (0.96 > 0.8), so its relevant a1 comes second: AP 1/2; the
+    # same for b1; a1 and b2 find their own view first: AP 1. mAP = 0.75.
+    circle = np.array([[[1.0, 0.0], [0.8, 0.6]], [[0.6, 0.8], [0.0, 1.0]]], np.float32)
+    assert abs(patch_retrieval_map(circle) - 0.75) < 1e-6
