@@ -83,20 +83,25 @@ def sample_patches(data: Path, count: int, seed: int = 0, split: str = "train") 
     return points.gather(chosen, photos)[:, 0]
 
 
+def _split_points(data: Path, split: str) -> BarkAlignedPoints | None:
+    """The points of the `split` surfaces listed in DATA/splits.json, or None without them."""
+    splits_path = Path(data) / "splits.json"
+    if not splits_path.is_file():
+        return None
+    surfaces = json.loads(splits_path.read_text()).get(split) or []
+    surfaces = [s for s in surfaces if (Path(data) / "BarkAligned" / f"{s}.npy").is_file()]
+    return BarkAlignedPoints(Path(data), surfaces) if surfaces else None
+
+
 def held_out_tuples(data: Path, limit: int = 200, seed: int = 0) -> np.ndarray | None:
     """Whole Bark-Aligned tuples of up to `limit` test-split points (never trained on).
 
     → (P, 12, 64, 64) u8 (points with fewer photos are left out so that every point has the same
     number of relevant patches), or None when DATA has no test split.
     """
-    splits_path = Path(data) / "splits.json"
-    if not splits_path.is_file():
+    points = _split_points(data, "test")
+    if points is None:
         return None
-    surfaces = json.loads(splits_path.read_text()).get("test") or []
-    surfaces = [s for s in surfaces if (Path(data) / "BarkAligned" / f"{s}.npy").is_file()]
-    if not surfaces:
-        return None
-    points = BarkAlignedPoints(Path(data), surfaces)
     full = np.flatnonzero(points.patches_per_point == points.patches_per_point.max())
     if len(full) < 2:
         return None
@@ -131,15 +136,8 @@ def patch_retrieval_map(descriptors: np.ndarray) -> float:
 
 def validation_pairs(data: Path, limit: int = 1000, seed: int = 0) -> np.ndarray | None:
     """Up to `limit` fixed validation pairs (V, 2, 64, 64) u8 of DATA, or None without a split."""
-    splits_path = Path(data) / "splits.json"
-    if not splits_path.is_file():
-        return None
-    surfaces = json.loads(splits_path.read_text()).get("validation") or []
-    surfaces = [s for s in surfaces if (Path(data) / "BarkAligned" / f"{s}.npy").is_file()]
-    if not surfaces:
-        return None
-    points = BarkAlignedPoints(Path(data), surfaces)
-    return fixed_validation_pairs(points, seed, limit) if len(points) >= 2 else None
+    points = _split_points(data, "validation")
+    return fixed_validation_pairs(points, seed, limit) if points is not None and len(points) >= 2 else None
 
 
 class PatchReader(CalibrationDataReader):

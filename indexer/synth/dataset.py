@@ -33,7 +33,26 @@ from indexer.synth.scene import (
 
 FORMAT = "barkid-synth/1"
 LIGHTS = ("front", "left", "right")
-LIGHT_AZIMUTH_DEG = {"front": 0.0, "left": -35.0, "right": 35.0}
+
+
+
+@dataclass(frozen=True)
+class LightSetup:
+    """Where the three tripod placements of a surface go: azimuth around the trunk per light
+    (± 3° jitter) and elevation along the trunk drawn uniformly in a range (degrees)."""
+
+    azimuth_deg: dict
+    elevation_deg: tuple[float, float]
+
+
+# "standard": the lamp moved by ±35° around the trunk and raised 25–40°: strong but moderate
+# changes (SIFT + LR keeps mAP ≈ 0.9 on it). "harsh": side light at ±65° and 10–25°, near
+# grazing, so that ridges cast long shadows that swap sides between "left" and "right" — the
+# regime where the thesis found hand-crafted descriptors failing (Table 3.4: SIFT + GV mAP 0.27).
+LIGHT_SETUPS = {
+    "standard": LightSetup({"front": 0.0, "left": -35.0, "right": 35.0}, (25.0, 40.0)),
+    "harsh": LightSetup({"front": 0.0, "left": -65.0, "right": 65.0}, (10.0, 25.0)),
+}
 POSES_PER_LIGHT = 4
 SURFACES_PER_TREE = 2
 MIN_SIZE = (320, 240)
@@ -51,6 +70,7 @@ class SynthConf:
     workers: int = 1
     preview: bool = False
     progress: bool = True
+    light: str = "standard"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -67,6 +87,8 @@ class SynthConf:
             raise ValueError(f"--size must be at least {MIN_SIZE[0]}x{MIN_SIZE[1]} (got {self.size})")
         if self.size[0] * self.size[1] > MAX_IMAGE_PIXELS:
             raise ValueError(f"--size {self.size[0]}x{self.size[1]} has more than {MAX_IMAGE_PIXELS:,} pixels")
+        if self.light not in LIGHT_SETUPS:
+            raise ValueError(f"unknown --light {self.light!r}; expected one of {', '.join(LIGHT_SETUPS)}")
         if not self.families:
             raise ValueError("--families must name at least one family")
         unknown = [f for f in self.families if f not in FAMILIES]
@@ -159,14 +181,16 @@ def surface_params(task: SurfaceTask) -> tuple[dict, dict]:
     return jitter, scene
 
 
-def sample_lamps(task_rng: np.random.Generator, scene: dict) -> list[Lamp]:
-    """The three tripod placements of one surface: azimuth ≈ 0 / -35 / +35°, elevation 25–40°."""
+def sample_lamps(task_rng: np.random.Generator, scene: dict, light: str = "standard") -> list[Lamp]:
+    """The three tripod placements of one surface under LIGHT_SETUPS[light] (standard: azimuth
+    ≈ 0 / -35 / +35°, elevation 25–40°)."""
+    setup = LIGHT_SETUPS[light]
     lamps = []
     for name in LIGHTS:
         lamps.append(Lamp(
             name=name,
-            azimuth_deg=float(LIGHT_AZIMUTH_DEG[name] + task_rng.normal(0, 3.0)),
-            elevation_deg=float(task_rng.uniform(25.0, 40.0)),
+            azimuth_deg=float(setup.azimuth_deg[name] + task_rng.normal(0, 3.0)),
+            elevation_deg=float(task_rng.uniform(*setup.elevation_deg)),
             distance_cm=float(scene["lamp_distance_cm"] * math.exp(task_rng.normal(0, 0.08))),
             power=1.0,
             colour=tuple(scene["lamp_colour"]),
@@ -200,7 +224,7 @@ def render_surface(task: SurfaceTask) -> dict:
     centres_r = layout.marker_centres()
     size = conf.size
     background = make_background(layout, albedo_mean, scene["trunk_radius_cm"], rng)
-    for lamp in sample_lamps(rng, scene):
+    for lamp in sample_lamps(rng, scene, conf.light):
         radiance = shade(height, albedo, gloss, k, lamp)
         exposure = auto_exposure(radiance, radiance[rows, cols])
         behind_r = light_background(background, lamp)
@@ -248,7 +272,7 @@ def render_distractor(task: DistractorTask) -> dict:
     surface = make_surface(family, params, shape, k, rng)
     scene = {"trunk_radius_cm": 30.0, "lamp_distance_cm": float(rng.uniform(70, 110)),
              "lamp_colour": [1.02, 1.0, 0.97]}
-    lamp = sample_lamps(rng, scene)[task.index % len(LIGHTS)]
+    lamp = sample_lamps(rng, scene, conf.light)[task.index % len(LIGHTS)]
     y_cm = (np.arange(shape[0], dtype=np.float32) + 0.5) / k - shape[0] / k / 2
     sag = scene["trunk_radius_cm"] - np.sqrt(scene["trunk_radius_cm"] ** 2 - y_cm**2)
     height = surface.height - (sag * k)[:, None]
@@ -362,6 +386,7 @@ def main(conf: SynthConf, out: Path) -> Path:
     manifest = {
         "format": FORMAT,
         "seed": conf.seed,
+        "light": conf.light,
         "image_size": list(conf.size),
         "reference_frame": _rounded(reference_frame_entry(conf)),
         "surfaces": surfaces,
@@ -390,13 +415,15 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--size", type=parse_size, default=(1600, 1200), help="photo size WxH (default 1600x1200)")
     parser.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated bark families ({', '.join(FAMILIES)})")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--light", choices=tuple(LIGHT_SETUPS), default="standard",
+                        help="lamp placements: standard (±35°, raised 25–40°) or harsh (±65°, 10–25°, near grazing)")
     parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet of one surface")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
         conf = SynthConf(trees=args.trees, seed=args.seed, distractors=args.distractors, size=args.size,
                          families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
-                         workers=args.workers, preview=args.preview, progress=not args.quiet)
+                         workers=args.workers, preview=args.preview, progress=not args.quiet, light=args.light)
         out = main(conf, args.out)
     except ValueError as error:
         print(f"barkid synth: error: {error}", file=sys.stderr)

@@ -111,22 +111,41 @@ def _registered_bark(root: Path, image: dict, frame: dict) -> np.ndarray:
     return registered[int(y0):int(y1), int(x0):int(x1)].astype(np.float32)
 
 
-def test_light_direction_changes_appearance_much_more_than_pose(synth_small):
-    manifest = _manifest(synth_small)
+def _light_and_pose_differences(root: Path) -> tuple[float, float]:
+    """Mean abs grey difference of registered bark between lights (same pose) and between
+    poses (same light), over every surface of a synth folder."""
+    manifest = _manifest(root)
     frame = manifest["reference_frame"]
     light_diffs, pose_diffs = [], []
     for surface in manifest["surfaces"]:
         by_key = {(im["light"], im["pose"]): im for im in surface["images"]}
-        crops = {key: _registered_bark(synth_small, im, frame) for key, im in by_key.items() if key[1] in (0, 1)}
+        crops = {key: _registered_bark(root, im, frame) for key, im in by_key.items() if key[1] in (0, 1)}
         for pose in (0, 1):
             light_diffs.append(np.abs(crops[("front", pose)] - crops[("left", pose)]).mean())
             light_diffs.append(np.abs(crops[("left", pose)] - crops[("right", pose)]).mean())
         for light in LIGHTS:
             pose_diffs.append(np.abs(crops[(light, 0)] - crops[(light, 1)]).mean())
-    light_diff, pose_diff = float(np.mean(light_diffs)), float(np.mean(pose_diffs))
+    return float(np.mean(light_diffs)), float(np.mean(pose_diffs))
+
+
+def test_light_direction_changes_appearance_much_more_than_pose(synth_small):
+    light_diff, pose_diff = _light_and_pose_differences(synth_small)
     print(f"mean abs grey difference on registered bark: between lights {light_diff:.2f}, "
           f"between poses under one light {pose_diff:.2f} (ratio {light_diff / pose_diff:.2f})")
     assert light_diff > 2.0 * pose_diff
+
+
+def test_harsh_light_changes_the_same_bark_more_than_standard_light(tmp_path):
+    """Same seed, same bark and camera poses; only the lamp placements differ."""
+    differences = {}
+    for light in ("standard", "harsh"):
+        root = main(SynthConf(trees=1, seed=7, light=light, workers=2, progress=False), tmp_path / light)
+        assert _manifest(root)["light"] == light
+        differences[light] = _light_and_pose_differences(root)
+    print({light: [round(v, 2) for v in d] for light, d in differences.items()})
+    (standard_light, standard_pose), (harsh_light, harsh_pose) = differences["standard"], differences["harsh"]
+    assert harsh_light > 1.3 * standard_light
+    assert harsh_light / harsh_pose > standard_light / standard_pose
 
 
 def test_preview_writes_a_contact_sheet_of_one_surface(tmp_path):
@@ -139,6 +158,7 @@ def test_preview_writes_a_contact_sheet_of_one_surface(tmp_path):
     (["--trees", "0"], "--trees must be at least 1"),
     (["--trees", "1", "--families", "elm,oak"], "unknown bark family 'oak'"),
     (["--trees", "1", "--size", "12x"], "--size must look like"),
+    (["--trees", "1", "--light", "disco"], "invalid choice: 'disco'"),
 ])
 def test_bad_arguments_end_with_a_clear_message_and_write_nothing(tmp_path, capsys, args, message):
     out = tmp_path / "out"
