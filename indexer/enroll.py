@@ -40,13 +40,12 @@ DEMO_VOCABULARY_K = 256
 
 
 def demo_signature_conf(descriptor: str) -> Any:
-    """The signature conf of the demo: full resolution (φ = 1) and, for SIFT, σ = 1.6. The synthetic
-    crops are ~950 × 400 px, where the thesis presets (φ = 1.5–2 for 4160-px photos, σ = 3 for
-    SIFT) leave only tens of keypoints per photo (measured: 4–74 with the SIFT preset against
-    176–500 with this one)."""
+    """The signature conf of the demo: φ = 1 and σ = 1.6 for every descriptor. The demo's synthetic
+    crops are small (~950 × 400 px); σ = 3 (the presets) leaves few keypoints on the smallest of
+    them, and a photo with few keypoints is exactly what the one-to-one GV guards against."""
     from indexer.signatures import preset
 
-    return preset(descriptor, phi=1.0, sigma=1.6 if descriptor in ("sift", "rootsift") else None)
+    return preset(descriptor, phi=1.0, sigma=1.6)
 
 
 # ------------------------------------------------------------------------------------ store

@@ -123,14 +123,20 @@ class Preset:
 # (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) says otherwise. The thesis's photos
 # were 4160 px wide; ours are 1600 px, so the same φ means a much coarser image here.
 _PRESETS: dict[str, Preset] = {
-    # The learned descriptors read what they were trained on: Bark-Aligned patches cut by
-    # `barkid align` at φ_align = 1 from 1600-px photos, around SIFT keypoints of the unblurred
-    # image. The thesis's φ = 2 was for 4160-px photos (≈ the same bark resolution as φ ≈ 0.8 here).
-    "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=0.0),
-                       "resolution of the shipped model's training patches (align φ=1); thesis Table 3.2: "
-                       "φ=2, σ=0 on 4160-px photos"),
-    "squeezebark": Preset(SignatureConf("squeezebark", phi=1.0, sigma=0.0),
-                          "as DeepBark; thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
+    # The learned descriptors read patches at the resolution they were trained on: Bark-Aligned
+    # patches cut by `barkid align` at φ_align = 1 from 1600-px photos (the thesis's φ = 2 was for
+    # 4160-px photos, ≈ φ 0.8 here). σ only moves the detector (patches are cut from the unblurred
+    # image): σ ∈ {0, 1.6, 3} at φ = 1 for DeepBark (the step-650 model), 120 validation queries
+    # of 10 surfaces against each other, `barkid eval /work/data/aligned --descriptor deepbark
+    # --scoring lr,gv --split validation --train-split test --max-surfaces 10 --sigma S`:
+    # GV mAP 0.402 / 0.471 / 0.483, LR 0.507 / 0.529 / 0.486, keypoints 488 / 324 / 141 a photo.
+    # σ = 3 wins GV (the product's scoring) at a third of the matching cost. SqueezeBark is set
+    # alike without its own probe.
+    "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=3.0),
+                       "barkid σ probe on synthetic validation surfaces (GV mAP 0.483 at σ=3 against 0.402 at "
+                       "σ=0); φ=1 = the training patches' resolution; thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
+    "squeezebark": Preset(SignatureConf("squeezebark", phi=1.0, sigma=3.0),
+                          "as DeepBark (not probed on its own); thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
     # Grid φ ∈ {1, 1.5, 2} × σ ∈ {0, 1, 2, 3}, 36 random validation queries against the 144
     # photos of 12 validation surfaces of `barkid synth --trees 50 --seed 1` aligned at φ_align = 1
     # (crops ≈ 500–900 px wide): `barkid eval DATA --descriptor sift,rootsift --scoring lr,gv
