@@ -6,9 +6,9 @@
 #   run(command="bash scripts/device_train.sh deepbark 9000 200", timeout_s=590)
 #
 # ARCH: deepbark | squeezebark; STEPS: step budget (128 pairs a step); TREES: synthetic trees
-# (2 surfaces each, 12 photos a surface). The data stays on the device (it is over the 64 MiB a
+# (2 surfaces each, 12 photos a surface); BUDGET_S: training seconds; LIGHT: standard | harsh. The data stays on the device (it is over the 64 MiB a
 # call may carry); the same seeds rebuild the same data here for export and `barkid eval`:
-#   barkid synth /work/data/forest --trees TREES --seed 2026 --distractors 0
+#   barkid synth /work/data/forest --trees TREES --seed 2026 --distractors 0 --light LIGHT
 #   barkid align /work/data/forest /work/data/aligned --split 0.55,0.1,0.35 --seed 0
 # What comes back under $OUT (at most 16 MB a file, 8 files): best.pt in 15 MB parts
 # (`cat best.pt.part-* > best.pt`), log.json, curve.png, device.log.
@@ -20,6 +20,7 @@ arch=${1:-deepbark}
 steps=${2:-9000}
 trees=${3:-200}
 budget_s=${4:-420}   # training wall-clock budget: leaves time to synthesise before and copy after
+light=${5:-standard} # lamp placements of `barkid synth --light` (standard | harsh)
 : "${OUT:?run this through the device tool, which sets OUT}"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD
 work=/tmp/barkid
@@ -29,7 +30,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 workers=$(nproc)
 started=$(date +%s)
 python3 -c "import sys; from indexer.synth import cli; sys.exit(cli(sys.argv[1:]))" \
-    "$work/forest" --trees "$trees" --seed 2026 --distractors 0 --workers "$workers" --quiet
+    "$work/forest" --trees "$trees" --seed 2026 --distractors 0 --light "$light" --workers "$workers" --quiet
 python3 -c "import sys; from indexer.align import cli; sys.exit(cli(sys.argv[1:]))" \
     "$work/forest" "$work/aligned" --split 0.55,0.1,0.35 --seed 0 --workers "$workers"
 echo "data ready after $(( $(date +%s) - started )) s"
