@@ -6,13 +6,15 @@
 #   run(command="bash scripts/device_train.sh deepbark 9000 200", timeout_s=590)
 #
 # ARCH: deepbark | squeezebark; STEPS: step budget (128 pairs a step); TREES: synthetic trees
-# (2 surfaces each, 12 photos a surface); BUDGET_S: training seconds; LIGHT: standard | harsh. The data stays on the device (it is over the 64 MiB a
-# call may carry); the same seeds rebuild the same data here for export and `barkid eval`:
+# (2 surfaces each, 12 photos a surface); BUDGET_S: training seconds; LIGHT: standard | harsh.
+# The data stays on the device (it is over the 64 MiB a call may carry); the same seeds rebuild
+# the same data here for export and `barkid eval`:
 #   barkid synth /work/data/forest --trees TREES --seed 2026 --distractors 0 --light LIGHT
 #   barkid align /work/data/forest /work/data/aligned --split 0.55,0.1,0.35 --seed 0
 # What comes back under $OUT (at most 16 MB a file, 8 files): best.pt in 15 MB parts
 # (`cat best.pt.part-* > best.pt`), log.json, curve.png, device.log.
-# BARKID_TRAIN_DEVICE=cpu runs the same script here (a dry run: `OUT=/tmp/o bash scripts/device_train.sh squeezebark 2 1 60`).
+# BARKID_TRAIN_DEVICE=cpu runs the same script here, as a dry run:
+#   OUT=/tmp/o BARKID_TRAIN_DEVICE=cpu bash scripts/device_train.sh squeezebark 2 5 120
 # The device image has torch, numpy, opencv, tqdm and matplotlib, which is all that
 # synth / align / train import; nothing is installed there.
 set -euo pipefail
