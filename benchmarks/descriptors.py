@@ -6,6 +6,7 @@ both files of a model are there; otherwise exports an untrained network of the s
 into a temporary folder (same graph, same speed, meaningless descriptors) and says so.
 
     python benchmarks/descriptors.py [--threads 2] [--batch 500] [--seconds 5] [--json OUT.json]
+                                     [--weights-dir DIR]
 """
 
 from __future__ import annotations
@@ -37,8 +38,14 @@ def textures(count: int, seed: int = 0) -> np.ndarray:
     return np.clip((fine + noise) * 255, 0, 255).astype(np.uint8)
 
 
-def model_files(arch: str, scratch: Path, data: Path | None) -> tuple[dict[str, Path], str]:
-    """{precision: path} of the shipped model, or of an untrained export made in `scratch`."""
+def model_files(arch: str, scratch: Path, data: Path | None,
+                weights_dir: Path | None = None) -> tuple[dict[str, Path], str]:
+    """{precision: path} of the model in `weights_dir`, else of the shipped one when both files
+    are there, else of an untrained export made in `scratch`."""
+    if weights_dir is not None:
+        given = {p: Path(weights_dir) / shipped_model_path(arch, p).name for p in ("fp32", "int8")}
+        if all(path.is_file() for path in given.values()):
+            return given, f"trained ({weights_dir})"
     shipped = {p: shipped_model_path(arch, p) for p in ("fp32", "int8")}
     if all(path.is_file() for path in shipped.values()):
         return shipped, "trained (models/weights)"
@@ -79,12 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, default=None, help="Bark-Aligned folder for calibrating untrained exports")
     parser.add_argument("--archs", nargs="+", default=list(ARCHS), choices=ARCHS)
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--weights-dir", type=Path, default=None,
+                        help="a folder holding <arch>.onnx and <arch>.int8.onnx (an export not shipped in full)")
     args = parser.parse_args(argv)
     patches = textures(args.batch)
     results = []
     with tempfile.TemporaryDirectory(prefix="barkid-bench-") as scratch:
         for arch in args.archs:
-            files, origin = model_files(arch, Path(scratch), args.data)
+            files, origin = model_files(arch, Path(scratch), args.data, args.weights_dir)
             for precision in ("fp32", "int8"):
                 descriptor = OnnxDescriptor(files[precision], threads=args.threads)
                 row = {"model": arch, "precision": precision, "model_id": descriptor.model_id,
