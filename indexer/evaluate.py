@@ -719,6 +719,10 @@ def _generalisation(runner: Runner, report: dict, name: str, gen_curves: dict,
         report["dataset"]["notes"].append("generalisation skipped: fewer than two families with surfaces")
         return
     train_split = set(dataset.split(conf.train_split))
+    if conf.generalisation_only and name not in LEARNED_DESCRIPTORS:
+        record = _setup(name, conf, phi, sigma, source)
+        report["descriptors"].append({"descriptor": name, "model_id": record.backend.model_id,
+                                      "signature_conf": asdict(record.conf), "source": record.source})
     for source_family in families:
         if name not in LEARNED_DESCRIPTORS:
             family_setup = _setup(name, conf, phi, sigma, source)

@@ -319,9 +319,9 @@ def load_vocabulary(store: Store, descriptor_model: str, version: str | None = N
 
 def resolve_backend(descriptor: str = "auto", precision: str = "int8", weights_dir: Path | None = None) -> Any:
     """A descriptor backend by name. ``auto`` = the descriptor the evaluation ranks first for
-    serving, `AUTO_DESCRIPTOR`: SIFT for now, because the shipped DeepBark model (trained for
-    ~500 CPU steps) scores below SIFT + GV on held-out synthetic surfaces (models/weights/
-    MODEL_CARD.md). Name ``deepbark`` (BARKID_DESCRIPTOR=deepbark) to serve the ONNX model."""
+    serving, `AUTO_DESCRIPTOR`: SIFT for now, because the shipped, under-trained DeepBark and
+    SqueezeBark models score below SIFT + GV on held-out synthetic surfaces (models/weights/
+    MODEL_CARD.md). Name ``deepbark`` or ``squeezebark`` (BARKID_DESCRIPTOR) to serve an ONNX model."""
     from indexer.signatures import make_backend
 
     return make_backend(AUTO_DESCRIPTOR if descriptor == "auto" else descriptor, precision, weights_dir)
