@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from indexer.imageio import ImageError, read_image, write_jpeg, write_png
 from indexer.patches import (
+    ORIENTATIONS,
     PATCH_MODES,
     PATCH_SIZE,
     PatchConf,
@@ -101,6 +102,13 @@ class AlignConf:
     border_px: keypoints closer than this to the bark border are dropped (crop pixels);
     min_distance: minimum spacing of the Bark-Aligned points in R (R pixels);
     match_radius, size_ratio: how a photo's own SIFT keypoint is accepted for a point (oriented);
+      of several detections there (SIFT repeats a keypoint once per orientation peak) the one
+      whose angle is nearest the point's carried angle is taken;
+    orientation: of oriented patches, "keypoint" (SIFT's angle, default) or "structure" (the
+      session-2 structure-tensor axis, see `indexer.patches`);
+    detect_sigma: Gaussian σ (crop pixels) before SIFT detection, as `indexer.signatures` blurs
+      before detecting at query time (the learned presets' σ = 3): the training patches are then
+      cut around keypoints of the scales and angles the service will see. 0 = no blur (session 2).
     paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 
@@ -115,6 +123,8 @@ class AlignConf:
     min_distance: float = 32.0
     match_radius: float = 2.0
     size_ratio: tuple[float, float] = (0.7, 1.4)
+    orientation: str = "keypoint"
+    detect_sigma: float = 3.0
     paint_bgr: tuple[int, int, int] = (0, 0, 0)
     jpeg_quality: int = 95
     workers: int = 1
@@ -131,6 +141,10 @@ class AlignConf:
             raise ValueError(f"unknown marker centre {self.marker_centre!r}; expected one of {MARKER_CENTRES}")
         if self.patch_mode not in PATCH_MODES:
             raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(f"unknown orientation {self.orientation!r}; expected one of {ORIENTATIONS}")
+        if not (np.isfinite(self.detect_sigma) and self.detect_sigma >= 0):
+            raise ValueError(f"detect_sigma must be a number >= 0, got {self.detect_sigma!r}")
         if not (isinstance(self.workers, int) and self.workers >= 1):
             raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
         split = tuple(float(s) for s in self.split)
@@ -454,10 +468,12 @@ def _sample(distance: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def detect_keypoints(grey: np.ndarray, mask: np.ndarray, distance: np.ndarray) -> Detections:
-    """SIFT keypoints of a crop (h, w) u8 inside its bark mask (h, w) u8; distance = its
-    `bark_distance`."""
-    keypoints = cv2.SIFT_create().detect(grey, mask)
+def detect_keypoints(grey: np.ndarray, mask: np.ndarray, distance: np.ndarray,
+                     sigma: float = 0.0) -> Detections:
+    """SIFT keypoints of a crop (h, w) u8 inside its bark mask (h, w) u8, detected after a
+    Gaussian blur σ (0 = none); distance = its `bark_distance`."""
+    source = cv2.GaussianBlur(grey, (0, 0), sigmaX=sigma) if sigma > 0 else grey
+    keypoints = cv2.SIFT_create().detect(source, mask)
     if not keypoints:
         empty = np.zeros(0, np.float32)
         return Detections(np.zeros((0, 4), np.float32), empty, empty)
@@ -517,7 +533,9 @@ def greedy_spacing(xy: np.ndarray, order: np.ndarray, min_distance: float) -> np
 def match_detections(queries: np.ndarray, detections: np.ndarray, radius: float,
                      size_ratio: tuple[float, float]) -> np.ndarray:
     """For each query keypoint (n, 4), the index of the nearest detection (m, 4) within `radius`
-    px whose size / query size lies in size_ratio, else -1. -> (n,) int64."""
+    px whose size / query size lies in size_ratio, else -1; among equally near detections (SIFT
+    repeats a keypoint at one place for each orientation peak) the one with the nearest angle,
+    then the lowest index. -> (n,) int64."""
     n, m = len(queries), len(detections)
     best = np.full(n, -1, np.int64)
     if n == 0 or m == 0:
@@ -535,8 +553,11 @@ def match_detections(queries: np.ndarray, detections: np.ndarray, radius: float,
     dist2 = ((detections[d, :2] - queries[q, :2]) ** 2).sum(1)
     ratio = detections[d, 2] / np.maximum(queries[q, 2], 1e-6)
     ok = (dist2 <= radius**2) & (ratio >= size_ratio[0]) & (ratio <= size_ratio[1])
+    if not ok.any():
+        return best
     q, d, dist2 = q[ok], d[ok], dist2[ok]
-    pick = np.lexsort((d, dist2, q))  # per query: nearest, then lowest index
+    turn = np.abs((detections[d, 3] - queries[q, 3] + 180.0) % 360.0 - 180.0)
+    pick = np.lexsort((d, turn, dist2, q))  # per query: nearest, nearest angle, lowest index
     q, d = q[pick], d[pick]
     first = np.r_[True, q[1:] != q[:-1]]
     best[q[first]] = d[first]
@@ -579,9 +600,9 @@ def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies:
     3×3 H_R_to_crop. Returns patches (n, k, 64, 64) uint8 in the given photo order.
     """
     k = len(greys)
-    pconf = PatchConf(mode=conf.patch_mode)
+    pconf = PatchConf(mode=conf.patch_mode, orientation=conf.orientation)
     distances = [bark_distance(m) for m in masks]
-    detections = [detect_keypoints(g, m, d) for g, m, d in zip(greys, masks, distances)]
+    detections = [detect_keypoints(g, m, d, conf.detect_sigma) for g, m, d in zip(greys, masks, distances)]
     inner = [d.border_distance >= conf.border_px for d in detections]
     in_R = [transfer_keypoints(d.kp[keep], np.linalg.inv(H))
             for d, keep, H in zip(detections, inner, homographies)]
@@ -1030,6 +1051,14 @@ def cli(argv: list[str]) -> int:
                         "perspective) or the mean of its corners (the thesis)")
     parser.add_argument("--patch-mode", choices=PATCH_MODES, default="oriented",
                         help="oriented: pose-normalised by the detector (default); thesis: fixed 64 px")
+    parser.add_argument("--orientation", choices=ORIENTATIONS, default="keypoint",
+                        help="oriented patches: SIFT's angle (default) or the structure-tensor axis")
+    parser.add_argument("--detect-sigma", metavar="SIGMA", type=lambda t: _positive(t, 0.0, "--detect-sigma"),
+                        default=3.0, help="Gaussian blur before SIFT detection, crop pixels "
+                        "(default 3 = the learned descriptors' query-time σ; 0 = none)")
+    parser.add_argument("--min-distance", metavar="PX", type=lambda t: _positive(t, 1.0, "--min-distance"),
+                        default=AlignConf.min_distance, help="minimum spacing of the points in R, "
+                        f"pixels (default {AlignConf.min_distance:g})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     parser.add_argument("--split", type=_split_arg, default=(0.6, 0.15, 0.25),
                         help="train,validation,test fractions by tree (default 0.6,0.15,0.25)")
@@ -1042,7 +1071,9 @@ def cli(argv: list[str]) -> int:
     try:
         conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
                          marker_centre=args.marker_centre, patch_mode=args.patch_mode,
-                         seed=args.seed, split=args.split, workers=args.workers, progress=not args.quiet)
+                         orientation=args.orientation, detect_sigma=args.detect_sigma, seed=args.seed,
+                         min_distance=args.min_distance, split=args.split, workers=args.workers,
+                         progress=not args.quiet)
         out = main(conf, args.inputs, args.out)
     except ValueError as error:
         print(f"barkid align: {error}", file=sys.stderr)

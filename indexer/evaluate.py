@@ -913,6 +913,10 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--cache", type=Path, default=None, help="signature cache folder (default OUT/cache)")
     parser.add_argument("--gv-many-to-one", action="store_true",
                         help="GV on the thesis's many-to-one putative matches (default: mutual matches)")
+    parser.add_argument("--gv-alpha", type=int, default=EvalConf.gv_alpha,
+                        help=f"GV spatial neighbours α (default {EvalConf.gv_alpha}, the thesis)")
+    parser.add_argument("--gv-rho", type=float, default=EvalConf.gv_rho,
+                        help=f"GV share of consistent neighbours ρ (default {EvalConf.gv_rho}, the thesis)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
@@ -931,6 +935,7 @@ def cli(argv: list[str]) -> int:
             max_surfaces=args.max_surfaces,
             generalisation_max_surfaces=args.generalisation_max_surfaces, precision=args.precision,
             weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
+            gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
             seed=args.seed, progress=not args.quiet)
         if args.phi is not None or args.sigma is not None:
             for name in conf.descriptors:  # fail before any work on a bad value

@@ -2,19 +2,24 @@
 (Bark-Aligned), enrollment, queries and evaluation, so that patches look the same everywhere.
 
 A keypoint is a row (x, y, size, angle) in OpenCV's convention: pixel coordinates, `size` the
-diameter of the detected blob, `angle` in degrees with the orientation vector (cos a, -sin a)
-in image coordinates (y down).
+diameter of the detected blob, `angle` in degrees measured clockwise on screen, i.e. the
+orientation vector is (cos a, sin a) in image coordinates (y down) — what `cv2.SIFT` returns
+(it stores 360° minus its counter-clockwise histogram peak). Sessions 1–2 read the angle the
+other way round, (cos a, −sin a); SIFT-on-our-patches then matched 0.24 of the repeatable
+keypoints between two photos against 0.61 with the right sign (0.66 for OpenCV's own SIFT;
+`tests/indexer/test_patches.py` pins the convention against cv2.SIFT on a rotated photo).
 
 Two modes:
 - ``oriented`` (default): the patch is normalised by the keypoint's scale and orientation: its side
   is ``magnify * size`` pixels (clipped to [min_side, max_side]) and its x axis is the keypoint's
   orientation. A rotated or zoomed photo gives the same patch, up to the detector's own error.
-  With ``orientation="structure"`` (default) the orientation is not SIFT's: SIFT takes the peak of
-  a histogram of signed gradients, and on bark those gradients flip sign when the lamp moves from
-  the left to the right, so SIFT's angle jumps by up to 180° between lights. The axis of the
-  patch's structure tensor (the dominant gradient axis, furrows and plate edges) does not depend
-  on the sign, so it stays put across lights; it is defined modulo 180°, and the descriptor is
-  trained to be invariant to that half turn. ``orientation="keypoint"`` keeps the keypoint's angle.
+  ``orientation="keypoint"`` (default) takes the detector's angle. ``orientation="structure"``
+  (the shipped session-2 models were trained on it; kept so that they still get their own
+  patches, bit for bit) takes the axis of the patch's structure tensor instead, defined modulo
+  180° and therefore invariant to a sign flip of the gradients; it was chosen in session 1 when
+  SIFT's angle looked unstable across lights, which was the sign error above: with the right
+  sign, SIFT's own angle gives the better patches (0.61 against 0.44 of the repeatable
+  keypoints matched by SIFT-on-patches, 3 test surfaces, `docs/eval/session3.md`).
 - ``thesis``: the thesis's patch, axis-aligned and a fixed ``patch_size`` pixels of the (already
   downsized) image, whatever the keypoint's scale and orientation.
 
@@ -42,7 +47,7 @@ class PatchConf:
     magnify: float = 6.0
     min_side: float = 24.0
     max_side: float = 160.0
-    orientation: str = "structure"
+    orientation: str = "keypoint"
 
     def __post_init__(self) -> None:
         if self.mode not in PATCH_MODES:
@@ -75,9 +80,9 @@ def sampling_grid(keypoints: np.ndarray, conf: PatchConf) -> np.ndarray:
     else:
         angle = np.deg2rad(keypoints[:, 3]).astype(np.float32)[:, None, None]
         cos, sin = np.cos(angle), np.sin(angle)
-    # patch x axis u = (cos, -sin), patch y axis v = (sin, cos), both in y-down image coordinates.
-    x = keypoints[:, 0, None, None] + side * (dx * cos + dy * sin)
-    y = keypoints[:, 1, None, None] + side * (-dx * sin + dy * cos)
+    # patch x axis u = (cos, sin), patch y axis v = (-sin, cos), both in y-down image coordinates.
+    x = keypoints[:, 0, None, None] + side * (dx * cos - dy * sin)
+    y = keypoints[:, 1, None, None] + side * (dx * sin + dy * cos)
     return np.stack([x, y], axis=-1).astype(np.float32)
 
 
@@ -117,12 +122,16 @@ def structure_oriented(
 ) -> np.ndarray:
     """Replace each keypoint's angle by the axis of its patch's structure tensor.
 
-    A first cut in the keypoint's own frame gives the gradients; the Gaussian-weighted tensor
-    J = Σ w [gx², gx·gy; gx·gy, gy²] has its dominant axis at θ = ½·atan2(2Jxy, Jxx − Jyy) in
-    patch coordinates, i.e. at angle a − θ in OpenCV's keypoint convention. keypoints (N, 4) ->
-    (N, 4) float32, same positions and sizes, angle in [0, 180).
+    A first cut gives the gradients; the Gaussian-weighted tensor J = Σ w [gx², gx·gy; gx·gy, gy²]
+    has its dominant axis at θ = ½·atan2(2Jxy, Jxx − Jyy) in patch coordinates. This reproduces
+    the session-2 patches exactly (the shipped models were trained on them): the first cut is
+    rotated by −a, as the old angle convention did, and of the axis's two directions the one
+    pointing up the image is kept. keypoints (N, 4) -> (N, 4) float32, same positions and
+    sizes, angle in [180, 360) ∪ {0}.
     """
-    first = _cut(image, keypoints, conf, homography, border_value).astype(np.float32)
+    legacy = keypoints.copy()
+    legacy[:, 3] = (360.0 - keypoints[:, 3]) % 360.0  # the old first cut
+    first = _cut(image, legacy, conf, homography, border_value).astype(np.float32)
     gy, gx = np.gradient(first, axis=(1, 2))
     p = conf.patch_size
     r = (np.arange(p, dtype=np.float32) - p / 2.0) / (p / 4.0)
@@ -132,7 +141,8 @@ def structure_oriented(
     jxy = (weight * gx * gy).sum(axis=(1, 2))
     theta = 0.5 * np.degrees(np.arctan2(2.0 * jxy, jxx - jyy))
     oriented = keypoints.copy()
-    oriented[:, 3] = (keypoints[:, 3] - theta) % 180.0
+    # old convention: axis angle (a_old − θ) mod 180 counter-clockwise = its negative clockwise.
+    oriented[:, 3] = (360.0 - (keypoints[:, 3] - theta) % 180.0) % 360.0
     return oriented
 
 
@@ -180,12 +190,12 @@ def transfer_keypoints(keypoints: np.ndarray, homography: np.ndarray) -> np.ndar
     centre = apply_homography(kp[:, :2], homography)
     angle = np.deg2rad(kp[:, 3])
     step = np.maximum(kp[:, 2], 1.0)[:, None] * 0.5
-    along = kp[:, :2] + step * np.stack([np.cos(angle), -np.sin(angle)], axis=1)
-    across = kp[:, :2] + step * np.stack([np.sin(angle), np.cos(angle)], axis=1)
+    along = kp[:, :2] + step * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    across = kp[:, :2] + step * np.stack([-np.sin(angle), np.cos(angle)], axis=1)
     u = apply_homography(along, homography) - centre
     v = apply_homography(across, homography) - centre
     scale = np.sqrt(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])) / step[:, 0]
-    new_angle = np.rad2deg(np.arctan2(-u[:, 1], u[:, 0])) % 360.0
+    new_angle = np.rad2deg(np.arctan2(u[:, 1], u[:, 0])) % 360.0
     return np.c_[centre, kp[:, 2] * scale, new_angle].astype(np.float32)
 
 

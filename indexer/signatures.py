@@ -270,6 +270,8 @@ class OnnxBackend:
         self._descriptor = descriptor
         self.model_id = str(descriptor.model_id)
         self.patch_mode = patch_mode
+        # The orientation the model was trained with (its export report), never a caller's choice.
+        self.orientation = getattr(descriptor, "patches", {}).get("orientation", "keypoint")
 
     def describe(self, grey: np.ndarray, keypoints: np.ndarray, patch_mode: str | None = None) -> np.ndarray:
         """grey (H, W) u8, keypoints (N, 4) -> (N, 128) f32 (l2-normalised by the graph)."""
@@ -278,7 +280,8 @@ class OnnxBackend:
         kp = np.asarray(keypoints, np.float32).reshape(-1, 4)
         if len(kp) == 0:
             return np.zeros((0, DESCRIPTOR_DIM), np.float32)
-        patches = extract_patches(grey, kp, PatchConf(mode=patch_mode or self.patch_mode))
+        patches = extract_patches(grey, kp, PatchConf(mode=patch_mode or self.patch_mode,
+                                                      orientation=self.orientation))
         return np.ascontiguousarray(self._descriptor.describe(patches), np.float32)
 
 

@@ -40,7 +40,7 @@ from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, 
 from tqdm import tqdm
 
 from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, build_network, parameter_count
-from models.runtime import OnnxDescriptor, sha256_of
+from models.runtime import LEGACY_PATCHES, OnnxDescriptor, sha256_of
 from models.train import BarkAlignedPoints, fixed_validation_pairs, pair_p1
 
 EXPORT_FORMAT = "barkid-descriptor/1"
@@ -321,6 +321,7 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
             "opset": OPSET, "exporter": exporter, "parameters": parameter_count(net),
             "parity_fp32": {"patches": int(len(check)), "max_abs_diff": parity, "limit": PARITY_TOLERANCE},
             "int8": {**quantisation, "calibration_source": source, "agreement": agreement},
+            "patches": dict((training or {}).get("patches") or LEGACY_PATCHES),
             "training": training,
             "versions": {"torch": torch.__version__, "onnxruntime": ort.__version__},
             "export_seconds": round(time.perf_counter() - started, 2),
@@ -357,7 +358,8 @@ def training_summary(checkpoint: dict, checkpoint_path: Path) -> dict:
     data.pop("train_surface_ids", None)
     data.pop("train_points_per_surface", None)
     summary = {"checkpoint": str(Path(checkpoint_path).resolve()), "checkpoint_step": checkpoint.get("step"),
-               "validation_p1": checkpoint.get("val_p1"), "conf": checkpoint.get("conf"), "data": data}
+               "validation_p1": checkpoint.get("val_p1"), "conf": checkpoint.get("conf"), "data": data,
+               "patches": data.get("patches") or LEGACY_PATCHES}
     log_path = Path(checkpoint_path).parent / "log.json"
     if log_path.is_file():
         log = json.loads(log_path.read_text())

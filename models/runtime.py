@@ -6,11 +6,17 @@ import-linter and by tests/models/test_runtime.py).
 File names: `<name>.onnx` is fp32, `<name>.int8.onnx` the int8 quantisation (`barkid export`).
 The graph takes "patches" (N, 1, 64, 64) float32 raw 0–255 grey and returns "descriptors"
 (N, 128) l2-normalised; scaling and channel repeat happen inside the graph.
+
+How the patches must be cut is a property of the model (it was trained on such patches): the
+export report `<name>.json` beside the file says so under "patches" ({"mode", "orientation",
+"detect_sigma"}); models exported before that key existed were trained on structure-oriented
+patches (`LEGACY_PATCHES`).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +27,8 @@ PRECISIONS = ("int8", "fp32")
 PATCH_SIZE = 64
 INPUT_NAME = "patches"
 OUTPUT_NAME = "descriptors"
+# The patches of models exported before the export report recorded them (sessions 1–2).
+LEGACY_PATCHES = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0}
 
 
 def model_file_name(name: str, precision: str = "int8") -> str:
@@ -62,6 +70,8 @@ class OnnxDescriptor:
     threads: onnxruntime intra-op threads (None: onnxruntime's default, all cores).
     chunk: patches per inference call, bounding memory for large inputs.
     model_id: "<name>-<precision>:<sha256[:12]>" of the file, stored with every signature.
+    patches: how its input patches are cut, from the export report beside the file
+    (`patch_settings`).
     """
 
     def __init__(self, path: str | Path, threads: int | None = None, chunk: int = 512) -> None:
@@ -78,6 +88,7 @@ class OnnxDescriptor:
         self.sha256 = sha256_of(path)
         self.model_id = f"{self.name}-{self.precision}:{self.sha256[:12]}"
         self.chunk = chunk
+        self.patches = patch_settings(path)
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.inter_op_num_threads = 1
@@ -108,3 +119,19 @@ class OnnxDescriptor:
 
     def __repr__(self) -> str:
         return f"OnnxDescriptor({self.model_id}, {self.path})"
+
+
+def patch_settings(model_path: str | Path) -> dict:
+    """{"mode", "orientation", "detect_sigma"} of the patches a model file was trained on, read
+    from the export report `<name>.json` beside it; `LEGACY_PATCHES` when the report predates
+    the key or is missing."""
+    path = Path(model_path)
+    stem = path.name.removesuffix(".onnx").removesuffix(".int8")
+    report = path.with_name(f"{stem}.json")
+    recorded = None
+    if report.is_file():
+        try:
+            recorded = json.loads(report.read_text()).get("patches")
+        except (ValueError, AttributeError) as error:
+            raise ValueError(f"{report} is not a readable export report: {error}") from error
+    return {**LEGACY_PATCHES, **(recorded or {})}

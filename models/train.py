@@ -12,7 +12,12 @@ Training, as in the thesis:
   (`npair_mc_loss`);
 - online jitter of each patch independently: small rotation and zoom, gaussian blur, gamma,
   contrast, brightness and sensor noise (`augment_patches`) — the "colour" of the thesis is
-  brightness / contrast / gamma here since the patches are grey;
+  brightness / contrast / gamma here since the patches are grey; a random half turn only when
+  the data's patches are structure-oriented (an axis without a direction);
+- the data's patch settings (DATA/alignment.json: mode, orientation, detection σ) travel with
+  the checkpoint into the export report, so that the service cuts the patches the model knows;
+- `--init CHECKPOINT` starts from another run's weights (fine-tuning; fresh optimizer, sampler
+  and schedule), e.g. after the patches of the data changed;
 - Adam, lr 1e-4, halved after `patience_lr` (20) validations without gain, stopped after
   `patience_stop` (40) or at the step budget;
 - validation on a fixed set: two patches per validation point chosen once with the seed; mean
@@ -46,7 +51,9 @@ LOG_FORMAT = "barkid-train-log/1"
 # Options that define the run: `--resume` refuses to continue with different values, because the
 # sampler state, the validation set or the loss would no longer be the ones that were saved.
 RESUME_FIXED = ("arch", "batch", "family", "train_surfaces", "lr", "scale", "seed", "val_points",
-                "val_batch", "augment", "patience_lr", "patience_stop")
+                "val_batch", "augment", "patience_lr", "patience_stop", "init")
+# What `barkid align` wrote before alignment.json recorded the orientation and detection σ.
+LEGACY_DATA_PATCHES = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0}
 
 
 @dataclass
@@ -75,6 +82,7 @@ class TrainConf:
     patience_lr: int = 20
     patience_stop: int = 40
     device: str = "cpu"
+    init: str | None = None      # checkpoint whose weights start the run (fine-tuning)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -301,6 +309,26 @@ class Jitter:
     noise_sigma: float = 6.0     # gaussian noise sigma in [0, noise_sigma] grey levels
 
 
+def data_patches(data: Path) -> dict:
+    """{"mode", "orientation", "detect_sigma"} of the Bark-Aligned patches in DATA, from the
+    `barkid align` manifest DATA/alignment.json (`LEGACY_DATA_PATCHES` for an older manifest's
+    missing keys; the current defaults when there is no manifest, e.g. hand-made arrays)."""
+    manifest = Path(data) / "alignment.json"
+    if not manifest.is_file():
+        return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None}
+    conf = json.loads(manifest.read_text()).get("conf") or {}
+    return {"mode": conf.get("patch_mode", LEGACY_DATA_PATCHES["mode"]),
+            "orientation": conf.get("orientation", LEGACY_DATA_PATCHES["orientation"]),
+            "detect_sigma": conf.get("detect_sigma", LEGACY_DATA_PATCHES["detect_sigma"])}
+
+
+def jitter_for(patches: dict) -> Jitter:
+    """The jitter for the data's patches: a half turn only for structure-oriented ones."""
+    if patches.get("mode") == "oriented" and patches.get("orientation") == "structure":
+        return Jitter()
+    return Jitter(half_turn_probability=0.0)
+
+
 def augment_patches(x: torch.Tensor, gen: torch.Generator, jitter: Jitter = Jitter()) -> torch.Tensor:
     """Independent random jitter of each patch. x (B, 1, 64, 64) float 0–255 → same shape, 0–255.
 
@@ -460,7 +488,16 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
         "train_surfaces": len(train_ids), "train_points": len(train_points),
         "validation_surfaces": len(validation_ids), "validation_points": len(validation_points),
         "train_surface_ids": train_ids, "train_points_per_surface": train_points.counts.tolist(),
+        "patches": data_patches(inputs),
     }
+    jitter = jitter_for(data_summary["patches"])
+    initial = None
+    if conf.init is not None and checkpoint is None:
+        if not Path(conf.init).is_file():
+            raise FileNotFoundError(f"--init: checkpoint {conf.init} not found")
+        initial = torch.load(conf.init, map_location="cpu", weights_only=False)
+        if not isinstance(initial, dict) or initial.get("arch") != conf.arch or "model" not in initial:
+            raise ValueError(f"--init: {conf.init} is not a `barkid train` checkpoint of {conf.arch}")
     if checkpoint is not None:
         saved_data = checkpoint["data"]
         if (saved_data["train_surface_ids"] != train_ids
@@ -475,6 +512,8 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
     optimizer = torch.optim.Adam(net.parameters(), lr=conf.lr)
     gen = torch.Generator().manual_seed(conf.seed)
     progress = Progress(lr=conf.lr)
+    if initial is not None:
+        net.load_state_dict(initial["model"])
     if checkpoint is not None:
         net.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
@@ -517,7 +556,7 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
             pairs = torch.from_numpy(train_points.gather(points, photos)).float().to(device)  # (B, 2, 64, 64)
             x = pairs.reshape(-1, 1, PATCH_SIZE, PATCH_SIZE)
             if conf.augment:
-                x = augment_patches(x, gen)
+                x = augment_patches(x, gen, jitter)
             descriptors = net(x).reshape(len(points), 2, -1)
             loss = npair_mc_loss(descriptors[:, 0], descriptors[:, 1], conf.scale)
             optimizer.zero_grad(set_to_none=True)
@@ -586,6 +625,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patience-lr", type=int, default=TrainConf.patience_lr)
     parser.add_argument("--patience-stop", type=int, default=TrainConf.patience_stop)
     parser.add_argument("--device", default=TrainConf.device, help="cpu, cuda or auto")
+    parser.add_argument("--init", default=None, metavar="CHECKPOINT",
+                        help="start from this checkpoint's weights (fine-tuning; not with --resume)")
     return parser
 
 
@@ -595,7 +636,8 @@ def cli(argv: list[str]) -> int:
                      threads=args.threads, resume=args.resume, family=args.family,
                      train_surfaces=args.train_surfaces, lr=args.lr, scale=args.scale, seed=args.seed,
                      val_points=args.val_points, augment=args.augment, patience_lr=args.patience_lr,
-                     patience_stop=args.patience_stop, device=args.device)
+                     patience_stop=args.patience_stop, device=args.device,
+                     init=str(args.init) if args.init else None)
     try:
         best = main(conf, args.data, args.out)
     except (ValueError, FileNotFoundError, FileExistsError) as error:

@@ -20,8 +20,10 @@ from indexer.align import (
     _align_surface,
     align_photo,
     bark_aligned,
+    bark_distance,
     cli,
     detect_markers,
+    detect_keypoints,
     greedy_spacing,
     main,
     make_splits,
@@ -267,6 +269,34 @@ def test_match_detections_picks_the_nearest_detection_of_a_similar_size():
         expected = int(np.flatnonzero(ok)[np.argmin(dist[ok])]) if ok.any() else -1
         assert g == expected
     assert (got >= 0).sum() > 10
+
+
+def test_match_detections_takes_the_nearest_angle_among_repeated_keypoints_and_copes_with_none():
+    # SIFT repeats a keypoint at one place once per orientation peak: the angle decides.
+    detections = np.array([[10, 10, 5, 30], [10, 10, 5, 200], [10, 10, 5, 95], [50, 50, 5, 0]], np.float32)
+    queries = np.array([[10.5, 10, 5, 190], [10, 10, 5, 100], [30, 30, 5, 0], [50, 50, 50, 0]], np.float32)
+    assert match_detections(queries, detections, 2.0, (0.7, 1.4)).tolist() == [1, 2, -1, -1]
+    # detections within the radius but none of a similar size: no match, no error
+    assert match_detections(queries[3:], detections, 2.0, (0.7, 1.4)).tolist() == [-1]
+
+
+def test_the_manifest_records_how_the_patches_were_cut(aligned):
+    conf = json.loads((aligned.out / "alignment.json").read_text())["conf"]
+    assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
+    assert conf["detect_sigma"] == 3.0  # the learned descriptors' query-time blur
+
+
+def test_detection_blur_finds_fewer_and_larger_keypoints(synth_small):
+    manifest = _manifest(synth_small)
+    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
+    photo = align_photo(read_image(synth_small / manifest["surfaces"][0]["images"][0]["file"]), frame,
+                        frame.inset_quad(frame.margin_for(None)), AlignConf())
+    grey = cv2.cvtColor(photo.crop, cv2.COLOR_BGR2GRAY)
+    distance = bark_distance(photo.mask)
+    sharp = detect_keypoints(grey, photo.mask, distance, 0.0)
+    blurred = detect_keypoints(grey, photo.mask, distance, 3.0)
+    assert 0 < len(blurred.kp) < len(sharp.kp)
+    assert np.median(blurred.kp[:, 2]) > np.median(sharp.kp[:, 2])
 
 
 def test_downsize_rescales_the_crop_and_its_homography(synth_small):

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import cv2
 import numpy as np
 
@@ -64,8 +66,9 @@ def test_structure_orientation_follows_a_rotation_of_the_photo_modulo_a_half_tur
     rotated = cv2.warpAffine(image, affine, (400, 400), flags=cv2.INTER_LINEAR)
     kp_rotated = transfer_keypoints(kp, np.vstack([affine, [0, 0, 1]]))
     kp_rotated[:, 3] = 123.0  # a detector's angle that is wrong: the structure axis must not care
-    a = extract_patches(image, kp).astype(np.float32)
-    b = extract_patches(rotated, kp_rotated).astype(np.float32)
+    conf = PatchConf(orientation="structure")
+    a = extract_patches(image, kp, conf).astype(np.float32)
+    b = extract_patches(rotated, kp_rotated, conf).astype(np.float32)
     same = np.abs(a - b)[:, 12:-12, 12:-12].mean(axis=(1, 2))
     flipped = np.abs(a - b[:, ::-1, ::-1])[:, 12:-12, 12:-12].mean(axis=(1, 2))
     assert np.all(np.minimum(same, flipped) < 6.0), (same, flipped)
@@ -100,3 +103,44 @@ def test_many_keypoints_in_one_call_and_a_patch_does_not_depend_on_its_neighbour
     assert together.shape == (1200, 64, 64)
     alone = np.stack([extract_patches(image, kp[i : i + 1])[0] for i in (0, 17, 1199)])
     assert np.array_equal(together[[0, 17, 1199]], alone)
+
+
+def test_keypoint_angles_follow_opencv_sift_on_a_rotated_photo():
+    # cv2.SIFT's angle is clockwise on screen: carried through a rotation by our convention, the
+    # keypoints of the photo must land on the rotated photo's own keypoints with their angles,
+    # and the patches cut with those angles must be the same. With the angle read the other way
+    # round (sessions 1–2) the angles disagree by twice the rotation.
+    image = _texture(7)
+    affine = cv2.getRotationMatrix2D((200, 200), 30, 1.0)
+    rotated = cv2.warpAffine(image, affine, (400, 400), flags=cv2.INTER_LINEAR)
+    sift = cv2.SIFT_create()
+    to_array = lambda kps: np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float32)
+    kp_a, kp_b = to_array(sift.detect(image, None)), to_array(sift.detect(rotated, None))
+    carried = transfer_keypoints(kp_a, np.vstack([affine, [0, 0, 1]]))
+    inside = np.all((carried[:, :2] > 100) & (carried[:, :2] < 300), axis=1)
+    carried, kp_a = carried[inside], kp_a[inside]
+    distance = np.linalg.norm(carried[:, None, :2] - kp_b[None, :, :2], axis=2)
+    turn = np.abs((carried[:, None, 3] - kp_b[None, :, 3] + 180) % 360 - 180)
+    # the same place and scale; of SIFT's repeated keypoints there, the one with the nearest angle
+    candidates = (distance < 1.5) & (np.abs(np.log(kp_b[None, :, 2] / carried[:, None, 2])) < 0.2)
+    found = candidates.any(axis=1)
+    assert found.sum() >= 20
+    best = np.where(candidates, turn, np.inf).argmin(axis=1)[found]
+    angle_error = turn[np.flatnonzero(found), best]
+    assert np.median(angle_error) < 5.0, np.median(angle_error)
+    conf = PatchConf(orientation="keypoint")
+    a = extract_patches(image, kp_a[found], conf).astype(np.float32)
+    b = extract_patches(rotated, kp_b[best], conf).astype(np.float32)
+    same = np.abs(a - b)[:, 8:-8, 8:-8].mean(axis=(1, 2))
+    assert np.median(same) < 6.0, np.median(same)
+
+
+def test_structure_orientation_still_cuts_the_patches_the_shipped_models_were_trained_on():
+    # The session-2 models were trained on structure-oriented patches cut under the old angle
+    # convention; the fixture holds patches cut by that code (git 72f9563) from this texture.
+    image = _oriented_texture(3)
+    kp = np.array([[200, 200, 10.0, 0.0], [150, 230, 8.0, 77.0], [260, 180, 4.0, 200.0],
+                   [120, 140, 20.0, 315.0]], np.float32)
+    legacy = np.load(Path(__file__).parent / "data" / "structure_patches_session2.npy")
+    now = extract_patches(image, kp, PatchConf(orientation="structure"))
+    assert np.abs(now.astype(int) - legacy.astype(int)).max() <= 1  # interpolation rounding only

@@ -72,3 +72,22 @@ def test_shipped_paths_and_missing_files_give_clear_errors(tmp_path):
     not_onnx.write_bytes(b"\x00garbage")
     with pytest.raises(ValueError, match="not a loadable ONNX model"):
         OnnxDescriptor(not_onnx)
+
+
+def test_patch_settings_come_from_the_export_report_beside_the_model(squeezebark_export, tmp_path):
+    import json
+    import shutil
+
+    from models.runtime import LEGACY_PATCHES, OnnxDescriptor, patch_settings
+
+    out, report = squeezebark_export
+    assert report["patches"] == LEGACY_PATCHES  # no training record: the pre-session-3 patches
+    alone = tmp_path / "squeezebark.int8.onnx"
+    shutil.copy(out / "squeezebark.int8.onnx", alone)
+    assert patch_settings(alone) == LEGACY_PATCHES  # no report beside it
+    recorded = {"mode": "oriented", "orientation": "keypoint", "detect_sigma": 3.0}
+    (tmp_path / "squeezebark.json").write_text(json.dumps({"patches": recorded}))
+    assert OnnxDescriptor(alone).patches == recorded
+    (tmp_path / "squeezebark.json").write_text("{not json")
+    with pytest.raises(ValueError, match="export report"):
+        patch_settings(alone)

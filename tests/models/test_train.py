@@ -122,3 +122,38 @@ def test_jitter_keeps_range_and_shape_and_is_reproducible():
     assert a.shape == x.shape and torch.equal(a, b)
     assert float(a.min()) >= 0 and float(a.max()) <= 255
     assert float((a - x).abs().mean()) > 1.0
+
+
+def test_the_data_patch_settings_travel_with_the_checkpoint_and_set_the_jitter(bark_aligned, tmp_path):
+    from models.train import data_patches, jitter_for
+
+    # no manifest (hand-made arrays): today's defaults
+    assert data_patches(bark_aligned)["orientation"] == "keypoint"
+    legacy = tmp_path / "legacy"
+    shutil.copytree(bark_aligned, legacy)
+    (legacy / "alignment.json").write_text(json.dumps({"conf": {"patch_mode": "oriented"}}))
+    assert data_patches(legacy) == {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0}
+    assert jitter_for(data_patches(legacy)).half_turn_probability == 0.5  # an axis has no direction
+    assert jitter_for(data_patches(bark_aligned)).half_turn_probability == 0.0
+    run = tmp_path / "run"
+    assert _train(legacy, run, "--steps", "1", "--val-every", "1") == 0
+    best = torch.load(run / "best.pt", weights_only=False)
+    assert best["data"]["patches"]["orientation"] == "structure"
+
+
+def test_init_starts_from_another_runs_weights(bark_aligned, tmp_path, capsys):
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert _train(bark_aligned, first, "--steps", "2", "--val-every", "2") == 0
+    # lr 0: the weights cannot move, so the second run's are exactly those it started from
+    assert _train(bark_aligned, second, "--steps", "1", "--val-every", "1", "--lr", "0",
+                  "--init", str(first / "best.pt")) == 0
+    a = torch.load(first / "best.pt", weights_only=False)["model"]
+    b = torch.load(second / "last.pt", weights_only=False)
+    assert b["conf"]["init"] == str(first / "best.pt")
+    for key, value in a.items():
+        if value.is_floating_point() and "running" not in key:
+            assert torch.equal(value, b["model"][key]), key
+    assert cli([str(bark_aligned), str(tmp_path / "third"), "--arch", "deepbark", "--batch", "8",
+                "--threads", "1", "--steps", "1", "--init", str(first / "best.pt")]) == 2
+    assert "--init" in capsys.readouterr().err
+    assert not (tmp_path / "third").exists()
