@@ -164,6 +164,23 @@ def test_learned_backend_runs_an_onnx_model_on_patches(photo, tmp_path):
         assert np.allclose(np.linalg.norm(signature.descriptors, axis=1), 1.0, atol=1e-4)
 
 
+def test_learned_backend_cuts_the_patches_its_model_was_trained_on(photo, tmp_path):
+    # The export report beside the model says how its patches are cut; without the key (models
+    # exported before session 3) they are structure-oriented.
+    _tiny_descriptor_onnx(tmp_path / "deepbark.onnx")
+    image, mask, _ = photo
+    conf = preset("deepbark")
+    legacy = make_backend("deepbark", precision="fp32", weights_dir=tmp_path)
+    assert legacy.orientation == "structure"
+    (tmp_path / "deepbark.json").write_text(json.dumps({"patches": {"mode": "oriented", "orientation": "keypoint"}}))
+    current = make_backend("deepbark", precision="fp32", weights_dir=tmp_path)
+    assert current.orientation == "keypoint" and current.model_id == legacy.model_id
+    a = compute_signature(image, mask, legacy, conf)
+    b = compute_signature(image, mask, current, conf)
+    assert np.array_equal(a.keypoints, b.keypoints)
+    assert not np.allclose(a.descriptors, b.descriptors, atol=1e-3)  # other patches, other vectors
+
+
 def test_learned_backends_without_weights_say_what_to_do(tmp_path):
     for name in ("deepbark", "squeezebark"):
         with pytest.raises(BackendUnavailable, match=f"{name}.*missing.*barkid export"):

@@ -43,6 +43,9 @@ def test_shipped_models_were_trained_exported_checked_and_describe_unit_vectors(
     assert agreement["cosine_mean"] > 0.99
     assert agreement["test_patch_map_drop"] <= 0.01  # issue 5: int8 may lose at most 0.01 mAP
     assert report["training"]["checkpoint_step"] > 0 and report["training"]["validation_p1"] > 0.2
+    # the service cuts a model's patches as its report says (models.runtime.patch_settings)
+    assert report["patches"]["mode"] == "oriented"
+    assert report["patches"]["orientation"] in ("keypoint", "structure")
     model = OnnxDescriptor(WEIGHTS_DIR / report["files"]["int8"]["file"], threads=1)
     patches = np.random.default_rng(0).integers(0, 256, (5, 64, 64), dtype=np.uint8)
     descriptors = model.describe(patches)

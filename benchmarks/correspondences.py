@@ -1,0 +1,132 @@
+"""Detector against descriptor: how many keypoints two photos of one surface share, and how many
+of those each descriptor matches correctly.
+
+For every pair of photos of a surface of a `barkid align` output, the true correspondence comes
+from the two photos' homographies (alignment.json H_R_to_crop): a keypoint of photo a is
+*repeatable* when photo b has a keypoint within 3 px of its true position, and a mutual
+nearest-neighbour match is *correct* when it lands within 3 px. correct / repeatable is what a
+descriptor does with what the detector gave it; repeatable / keypoints is the detector's share.
+GV counts the matches geometric verification keeps (and how many of those are correct).
+
+`--sift-on-patches` also describes the learned descriptors' 64×64 patches with SIFT (a keypoint
+at the patch centre spanning the patch): SIFT on our patches against OpenCV's own SIFT shows
+what the patch framing costs, apart from any network (it found the angle-sign error of session 3:
+docs/eval/session3.md).
+
+    python benchmarks/correspondences.py DATA [--split test] [--surfaces 4]
+        [--descriptor sift,deepbark] [--weights-dir DIR] [--sigma 3] [--sift-on-patches]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
+
+import cv2  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from indexer.imageio import read_image, read_mask  # noqa: E402
+from indexer.matching import geometric_verification, putative_matches  # noqa: E402
+from indexer.patches import PatchConf, extract_patches  # noqa: E402
+from indexer.signatures import detect_keypoints, make_backend, prepare, preset  # noqa: E402
+
+RADIUS_PX = 3.0
+
+
+def _sift_of_patches(patches: np.ndarray) -> np.ndarray:
+    """(N, 64, 64) u8 -> (N, 128) unit SIFT descriptors of a keypoint spanning each patch."""
+    sift, out = cv2.SIFT_create(), np.zeros((len(patches), 128), np.float32)
+    centre = [cv2.KeyPoint(31.5, 31.5, 64.0 / 6.0, 0.0)]  # SIFT's window = 6 × size
+    for i, patch in enumerate(patches):
+        _, d = sift.compute(patch, centre)
+        out[i] = d[0] / (np.linalg.norm(d[0]) + 1e-12)
+    return out
+
+
+def describe_photo(crop: np.ndarray, mask: np.ndarray, descriptors: list[str], backends: dict, sigma: float | None,
+                   sift_on_patches: bool) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One photo's keypoints (N, 4) — SIFT's detector, the first descriptor's preset — and each
+    variant's descriptors (N, 128)."""
+    conf = preset(descriptors[0], sigma=sigma)
+    prepared = prepare(crop, mask, conf)
+    keypoints = detect_keypoints(prepared, conf)
+    out = {}
+    for name in descriptors:
+        backend = backends[name]
+        out[name] = backend.describe(prepared.blurred if backend.reads_blurred else prepared.small, keypoints)
+    if sift_on_patches:
+        for orientation in ("keypoint", "structure"):
+            patches = extract_patches(prepared.small, keypoints, PatchConf(orientation=orientation))
+            out[f"sift-on-patches ({orientation})"] = _sift_of_patches(patches)
+    return keypoints, out
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("data", type=Path, help="a `barkid align` output")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--surfaces", type=int, default=4)
+    parser.add_argument("--descriptor", default="sift,deepbark")
+    parser.add_argument("--weights-dir", type=Path, default=None)
+    parser.add_argument("--precision", default="int8", choices=("int8", "fp32"))
+    parser.add_argument("--sigma", type=float, default=None, help="blur before detection (default: preset)")
+    parser.add_argument("--sift-on-patches", action="store_true")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = parser.parse_args(argv)
+    manifest = json.loads((args.data / "alignment.json").read_text())
+    surfaces = json.loads((args.data / "splits.json").read_text())[args.split][:args.surfaces]
+    photos: dict[str, list[dict]] = {}
+    for photo in manifest["photos"]:
+        if photo["status"] == "ok" and photo["surface_id"] in surfaces:
+            photos.setdefault(photo["surface_id"], []).append(photo)
+    descriptors = args.descriptor.split(",")
+    backends = {name: make_backend(name, args.precision, args.weights_dir) for name in descriptors}
+    totals: dict[str, np.ndarray] = {}
+    keypoint_counts, started = [], time.perf_counter()
+    for surface in tqdm(surfaces, desc="surfaces", unit="surface"):
+        described = [describe_photo(read_image(args.data / p["crop"]), read_mask(args.data / p["mask"]), descriptors,
+                                    backends, args.sigma, args.sift_on_patches) for p in photos[surface]]
+        homographies = [np.asarray(p["H_R_to_crop"], np.float64) for p in photos[surface]]
+        keypoint_counts += [len(kp) for kp, _ in described]
+        for a, b in itertools.combinations(range(len(described)), 2):
+            (kp_a, desc_a), (kp_b, desc_b) = described[a], described[b]
+            if not len(kp_a) or not len(kp_b):
+                continue
+            a_to_b = homographies[b] @ np.linalg.inv(homographies[a])
+            true_xy = cv2.perspectiveTransform(kp_a[None, :, :2].astype(np.float64), a_to_b)[0]
+            distance = np.linalg.norm(true_xy[:, None] - kp_b[None, :, :2], axis=2)
+            repeatable = int((distance.min(axis=1) < RADIUS_PX).sum())
+            for name in desc_a:
+                mutual = putative_matches(desc_a[name], desc_b[name]).pairs
+                gv = geometric_verification(kp_a, desc_a[name], kp_b, desc_b[name]).pairs
+                row = np.array([repeatable, len(mutual), (distance[mutual[:, 0], mutual[:, 1]] < RADIUS_PX).sum(),
+                                len(gv), (distance[gv[:, 0], gv[:, 1]] < RADIUS_PX).sum() if len(gv) else 0, 1], float)
+                totals[name] = totals.get(name, 0) + row
+    figures = {"data": str(args.data), "split": args.split, "surfaces": surfaces,
+               "keypoints_per_photo": float(np.mean(keypoint_counts)), "seconds": round(time.perf_counter() - started, 1),
+               "descriptors": {}}
+    print(f"{len(surfaces)} surfaces, {figures['keypoints_per_photo']:.0f} keypoints a photo; per pair of photos:")
+    print(f"{'descriptor':32s} repeatable  mutual  correct  correct/repeatable  GV kept  GV correct")
+    for name, (rep, mutual, correct, gv, gv_correct, pairs) in totals.items():
+        figures["descriptors"][name] = {"repeatable": rep / pairs, "mutual": mutual / pairs, "correct": correct / pairs,
+                                        "correct_of_repeatable": correct / max(rep, 1), "gv": gv / pairs,
+                                        "gv_correct": gv_correct / pairs, "pairs": int(pairs)}
+        print(f"{name:32s} {rep / pairs:10.1f} {mutual / pairs:7.1f} {correct / pairs:8.1f} "
+              f"{correct / max(rep, 1):19.3f} {gv / pairs:8.1f} {gv_correct / pairs:11.1f}")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
