@@ -30,7 +30,7 @@ class Settings(BaseSettings):
         None, description="SQLAlchemy URL; default sqlite:///<data_dir>/barkid.sqlite (WAL). PostgreSQL works too."
     )
     descriptor: Descriptor = Field(
-        "auto", description="Descriptor backend; 'auto' = the one the evaluation ranks first (SIFT today; see models/weights/MODEL_CARD.md)."
+        "auto", description="Descriptor backend; 'auto' = the one the evaluation ranks first (DeepBark int8 since session 3; see models/weights/MODEL_CARD.md)."
     )
     precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
     candidates: int = Field(200, ge=1, le=10_000, description="BoW candidates handed to geometric verification.")

@@ -67,7 +67,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", type=Path, help="data directory (default: BARKID_DATA_DIR or ./data)")
     parser.add_argument("--descriptor", default=os.environ.get("BARKID_DESCRIPTOR", "auto"),
                         choices=["auto", "sift", "rootsift", "deepbark", "squeezebark"],
-                        help="descriptor backend; auto = shipped DeepBark when present, else SIFT")
+                        help="descriptor backend; auto = the one the evaluation ranks first (DeepBark int8)")
     parser.add_argument("--precision", default=os.environ.get("BARKID_PRECISION", "int8"),
                         choices=["int8", "fp32"], help="ONNX model precision (learned descriptors)")
     parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights (default: shipped)")

@@ -70,7 +70,7 @@ from indexer.store import (
 )
 
 DEFAULT_CANDIDATES = 200
-AUTO_DESCRIPTOR = "sift"  # see resolve_backend
+AUTO_DESCRIPTOR = "deepbark"  # see resolve_backend
 DEFAULT_TOP_K = 5
 DEFAULT_RADIUS_KM = 5.0
 # Used until `barkid calibrate` stores one: a GV score (verified matches) that random pairs of
@@ -319,9 +319,9 @@ def load_vocabulary(store: Store, descriptor_model: str, version: str | None = N
 
 def resolve_backend(descriptor: str = "auto", precision: str = "int8", weights_dir: Path | None = None) -> Any:
     """A descriptor backend by name. ``auto`` = the descriptor the evaluation ranks first for
-    serving, `AUTO_DESCRIPTOR`: SIFT for now, because the shipped, under-trained DeepBark and
-    SqueezeBark models score below SIFT + GV on held-out synthetic surfaces (models/weights/
-    MODEL_CARD.md). Name ``deepbark`` or ``squeezebark`` (BARKID_DESCRIPTOR) to serve an ONNX model."""
+    serving, `AUTO_DESCRIPTOR`: DeepBark (int8) since session 3 — on 50 held-out synthetic test
+    surfaces it beats SIFT with every scoring (GV mAP 0.792 against 0.761, LR 0.897 against
+    0.880; models/weights/MODEL_CARD.md). Name ``sift`` (BARKID_DESCRIPTOR) to serve SIFT."""
     from indexer.signatures import make_backend
 
     return make_backend(AUTO_DESCRIPTOR if descriptor == "auto" else descriptor, precision, weights_dir)

@@ -131,7 +131,9 @@ _PRESETS: dict[str, Preset] = {
     # --scoring lr,gv --split validation --train-split test --max-surfaces 10 --sigma S`:
     # GV mAP 0.402 / 0.471 / 0.483, LR 0.507 / 0.529 / 0.486, keypoints 488 / 324 / 141 a photo.
     # σ = 3 wins GV (the product's scoring) at a third of the matching cost. SqueezeBark is set
-    # alike without its own probe.
+    # alike without its own probe. Since session 3 `barkid align` also detects the training
+    # points at σ = 3 (AlignConf.detect_sigma; each model's export report records it), so the
+    # models are trained on the keypoints they are queried with.
     "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=3.0),
                        "barkid σ probe on synthetic validation surfaces (GV mAP 0.483 at σ=3 against 0.402 at "
                        "σ=0); φ=1 = the training patches' resolution; thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
