@@ -36,7 +36,7 @@ import cv2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from indexer.imageio import read_image, read_mask  # noqa: E402
-from indexer.matching import geometric_verification, putative_matches  # noqa: E402
+from indexer.matching import geometric_verification, match_table, putative_matches  # noqa: E402
 from indexer.patches import PatchConf, extract_patches  # noqa: E402
 from indexer.signatures import detect_keypoints, make_backend, prepare, preset  # noqa: E402
 
@@ -107,8 +107,9 @@ def main(argv: list[str]) -> int:
             distance = np.linalg.norm(true_xy[:, None] - kp_b[None, :, :2], axis=2)
             repeatable = int((distance.min(axis=1) < RADIUS_PX).sum())
             for name in desc_a:
-                mutual = putative_matches(desc_a[name], desc_b[name]).pairs
-                gv = geometric_verification(kp_a, desc_a[name], kp_b, desc_b[name]).pairs
+                table = match_table(desc_a[name], desc_b[name], second=False)
+                mutual = putative_matches(desc_a[name], desc_b[name], table=table).pairs
+                gv = geometric_verification(kp_a, desc_a[name], kp_b, desc_b[name], table=table).pairs
                 row = np.array([repeatable, len(mutual), (distance[mutual[:, 0], mutual[:, 1]] < RADIUS_PX).sum(),
                                 len(gv), (distance[gv[:, 0], gv[:, 1]] < RADIUS_PX).sum() if len(gv) else 0, 1], float)
                 totals[name] = totals.get(name, 0) + row

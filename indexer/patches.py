@@ -6,20 +6,21 @@ diameter of the detected blob, `angle` in degrees measured clockwise on screen, 
 orientation vector is (cos a, sin a) in image coordinates (y down) — what `cv2.SIFT` returns
 (it stores 360° minus its counter-clockwise histogram peak). Sessions 1–2 read the angle the
 other way round, (cos a, −sin a); SIFT-on-our-patches then matched 0.24 of the repeatable
-keypoints between two photos against 0.61 with the right sign (0.66 for OpenCV's own SIFT;
-`tests/indexer/test_patches.py` pins the convention against cv2.SIFT on a rotated photo).
+keypoints between two photos (3 test surfaces, measured before the fix: docs/eval/session3.md);
+`tests/indexer/test_patches.py` pins the convention against cv2.SIFT on a rotated photo.
 
 Two modes:
 - ``oriented`` (default): the patch is normalised by the keypoint's scale and orientation: its side
   is ``magnify * size`` pixels (clipped to [min_side, max_side]) and its x axis is the keypoint's
   orientation. A rotated or zoomed photo gives the same patch, up to the detector's own error.
   ``orientation="keypoint"`` (default) takes the detector's angle. ``orientation="structure"``
-  (the shipped session-2 models were trained on it; kept so that they still get their own
+  (models exported before session 3 were trained on it; kept so that they still get their own
   patches, bit for bit) takes the axis of the patch's structure tensor instead, defined modulo
   180° and therefore invariant to a sign flip of the gradients; it was chosen in session 1 when
   SIFT's angle looked unstable across lights, which was the sign error above: with the right
-  sign, SIFT's own angle gives the better patches (0.61 against 0.44 of the repeatable
-  keypoints matched by SIFT-on-patches, 3 test surfaces, `docs/eval/session3.md`).
+  sign, SIFT's own angle gives the better patches (0.63 against 0.47 of the repeatable
+  keypoints matched by SIFT-on-patches, OpenCV's SIFT 0.68, 8 test surfaces:
+  `python benchmarks/correspondences.py DATA --surfaces 8 --sift-on-patches`).
 - ``thesis``: the thesis's patch, axis-aligned and a fixed ``patch_size`` pixels of the (already
   downsized) image, whatever the keypoint's scale and orientation.
 

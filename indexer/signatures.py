@@ -273,7 +273,7 @@ class OnnxBackend:
         self.model_id = str(descriptor.model_id)
         self.patch_mode = patch_mode
         # The orientation the model was trained with (its export report), never a caller's choice.
-        self.orientation = getattr(descriptor, "patches", {}).get("orientation", "keypoint")
+        self.orientation = descriptor.patches["orientation"]
 
     def describe(self, grey: np.ndarray, keypoints: np.ndarray, patch_mode: str | None = None) -> np.ndarray:
         """grey (H, W) u8, keypoints (N, 4) -> (N, 128) f32 (l2-normalised by the graph)."""

@@ -321,7 +321,7 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
             "opset": OPSET, "exporter": exporter, "parameters": parameter_count(net),
             "parity_fp32": {"patches": int(len(check)), "max_abs_diff": parity, "limit": PARITY_TOLERANCE},
             "int8": {**quantisation, "calibration_source": source, "agreement": agreement},
-            "patches": dict((training or {}).get("patches") or LEGACY_PATCHES),
+            "patches": dict((training or {}).get("patches", LEGACY_PATCHES)),
             "training": training,
             "versions": {"torch": torch.__version__, "onnxruntime": ort.__version__},
             "export_seconds": round(time.perf_counter() - started, 2),

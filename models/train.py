@@ -44,6 +44,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from models.networks import ARCHS, PATCH_SIZE, build_network, parameter_count
+from models.runtime import LEGACY_PATCHES
 
 CHECKPOINT_FORMAT = "barkid-checkpoint/1"
 LOG_FORMAT = "barkid-train-log/1"
@@ -52,8 +53,6 @@ LOG_FORMAT = "barkid-train-log/1"
 # sampler state, the validation set or the loss would no longer be the ones that were saved.
 RESUME_FIXED = ("arch", "batch", "family", "train_surfaces", "lr", "scale", "seed", "val_points",
                 "val_batch", "augment", "patience_lr", "patience_stop", "init")
-# What `barkid align` wrote before alignment.json recorded the orientation and detection σ.
-LEGACY_DATA_PATCHES = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0}
 
 
 @dataclass
@@ -312,15 +311,16 @@ class Jitter:
 
 def data_patches(data: Path) -> dict:
     """{"mode", "orientation", "detect_sigma"} of the Bark-Aligned patches in DATA, from the
-    `barkid align` manifest DATA/alignment.json (`LEGACY_DATA_PATCHES` for an older manifest's
-    missing keys; the current defaults when there is no manifest, e.g. hand-made arrays)."""
+    `barkid align` manifest DATA/alignment.json (`models.runtime.LEGACY_PATCHES` for an older
+    manifest's missing keys; the current defaults when there is no manifest, e.g. hand-made
+    arrays)."""
     manifest = Path(data) / "alignment.json"
     if not manifest.is_file():
         return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None}
     conf = json.loads(manifest.read_text()).get("conf") or {}
-    return {"mode": conf.get("patch_mode", LEGACY_DATA_PATCHES["mode"]),
-            "orientation": conf.get("orientation", LEGACY_DATA_PATCHES["orientation"]),
-            "detect_sigma": conf.get("detect_sigma", LEGACY_DATA_PATCHES["detect_sigma"])}
+    return {"mode": conf.get("patch_mode", LEGACY_PATCHES["mode"]),
+            "orientation": conf.get("orientation", LEGACY_PATCHES["orientation"]),
+            "detect_sigma": conf.get("detect_sigma", LEGACY_PATCHES["detect_sigma"])}
 
 
 def jitter_for(patches: dict) -> Jitter:
@@ -627,7 +627,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patience-stop", type=int, default=TrainConf.patience_stop)
     parser.add_argument("--device", default=TrainConf.device, help="cpu, cuda or auto")
     parser.add_argument("--init", default=None, metavar="CHECKPOINT",
-                        help="start from this checkpoint's weights (fine-tuning; not with --resume)")
+                        help="start from this checkpoint's weights (fine-tuning); with --resume it must be "
+                        "the run's own --init and the run's last.pt weights continue")
     return parser
 
 
