@@ -82,7 +82,8 @@ def enroll_demo(service: Service) -> str | None:
     log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", service.settings.descriptor)
     forest = enroll_demo_forest(service.store, descriptor=service.settings.descriptor,
                                 precision=service.settings.precision, root=demo_dir,
-                                trees=service.settings.demo_trees, progress=True)
+                                trees=service.settings.demo_trees, gv_alpha=service.settings.gv_alpha,
+                                gv_rho=service.settings.gv_rho, progress=True)
     with service.store.session() as session:
         key, _ = create_api_key(session, "identify", "demo")
     tree, photos = next((t, p) for t, p in sorted(forest.held_out.items()) if p)

@@ -90,6 +90,8 @@ class Service:
                         candidates=self.settings.candidates,
                         threshold=self.settings.threshold,
                         radius_km=self.settings.radius_km,
+                        gv_alpha=self.settings.gv_alpha,
+                        gv_rho=self.settings.gv_rho,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

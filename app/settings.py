@@ -13,6 +13,7 @@ from pydantic import Field, computed_field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from indexer import MAX_IMAGE_PIXELS
+from indexer.identify import GV_ALPHA, GV_RHO
 
 MEGABYTE = 1024 * 1024
 
@@ -38,6 +39,11 @@ class Settings(BaseSettings):
     radius_km: float = Field(5.0, gt=0, description="With lat/lon, trees farther than this are not searched.")
     threshold: float | None = Field(
         None, description="Novel-surface GV-score threshold; overrides the calibrated one when set."
+    )
+    gv_alpha: int = Field(GV_ALPHA, ge=1, le=100, description="Geometric verification: spatial neighbours α.")
+    gv_rho: float = Field(
+        GV_RHO, gt=0, le=1, description="Geometric verification: share ρ of the α neighbours that must agree. "
+        "A calibrated threshold applies only to the α and ρ it was calibrated with."
     )
     max_upload_bytes: int = Field(20 * MEGABYTE, ge=1, description="Largest photo accepted (bytes).")
     max_pixels: int = Field(

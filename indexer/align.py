@@ -109,6 +109,8 @@ class AlignConf:
     detect_sigma: Gaussian σ (crop pixels) before SIFT detection, as `indexer.signatures` blurs
       before detecting at query time (the learned presets' σ = 3): the training patches are then
       cut around keypoints of the scales and angles the service will see. 0 = no blur (session 2).
+    detect_contrast: SIFT's DoG contrast threshold for those detections, as
+      `SignatureConf.contrast_threshold` at query time (OpenCV's default 0.04).
     paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 
@@ -125,6 +127,7 @@ class AlignConf:
     size_ratio: tuple[float, float] = (0.7, 1.4)
     orientation: str = "keypoint"
     detect_sigma: float = 3.0
+    detect_contrast: float = 0.04
     paint_bgr: tuple[int, int, int] = (0, 0, 0)
     jpeg_quality: int = 95
     workers: int = 1
@@ -145,6 +148,8 @@ class AlignConf:
             raise ValueError(f"unknown orientation {self.orientation!r}; expected one of {ORIENTATIONS}")
         if not (np.isfinite(self.detect_sigma) and self.detect_sigma >= 0):
             raise ValueError(f"detect_sigma must be a number >= 0, got {self.detect_sigma!r}")
+        if not (np.isfinite(self.detect_contrast) and 0.0 < self.detect_contrast < 1.0):
+            raise ValueError(f"detect_contrast must be in (0, 1), got {self.detect_contrast!r}")
         if not (isinstance(self.workers, int) and self.workers >= 1):
             raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
         split = tuple(float(s) for s in self.split)
@@ -469,11 +474,11 @@ def _sample(distance: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def detect_keypoints(grey: np.ndarray, mask: np.ndarray, distance: np.ndarray,
-                     sigma: float = 0.0) -> Detections:
+                     sigma: float = 0.0, contrast_threshold: float = 0.04) -> Detections:
     """SIFT keypoints of a crop (h, w) u8 inside its bark mask (h, w) u8, detected after a
-    Gaussian blur σ (0 = none); distance = its `bark_distance`."""
+    Gaussian blur σ (0 = none) at a DoG contrast threshold; distance = its `bark_distance`."""
     source = cv2.GaussianBlur(grey, (0, 0), sigmaX=sigma) if sigma > 0 else grey
-    keypoints = cv2.SIFT_create().detect(source, mask)
+    keypoints = cv2.SIFT_create(contrastThreshold=contrast_threshold).detect(source, mask)
     if not keypoints:
         empty = np.zeros(0, np.float32)
         return Detections(np.zeros((0, 4), np.float32), empty, empty)
@@ -602,7 +607,7 @@ def bark_aligned(greys: list[np.ndarray], masks: list[np.ndarray], homographies:
     k = len(greys)
     pconf = PatchConf(mode=conf.patch_mode, orientation=conf.orientation)
     distances = [bark_distance(m) for m in masks]
-    detections = [detect_keypoints(g, m, d, conf.detect_sigma) for g, m, d in zip(greys, masks, distances)]
+    detections = [detect_keypoints(g, m, d, conf.detect_sigma, conf.detect_contrast) for g, m, d in zip(greys, masks, distances)]
     inner = [d.border_distance >= conf.border_px for d in detections]
     in_R = [transfer_keypoints(d.kp[keep], np.linalg.inv(H))
             for d, keep, H in zip(detections, inner, homographies)]
@@ -1056,6 +1061,9 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--detect-sigma", metavar="SIGMA", type=lambda t: _positive(t, 0.0, "--detect-sigma"),
                         default=3.0, help="Gaussian blur before SIFT detection, crop pixels "
                         "(default 3 = the learned descriptors' query-time σ; 0 = none)")
+    parser.add_argument("--detect-contrast", metavar="T", type=float, default=AlignConf.detect_contrast,
+                        help="SIFT's DoG contrast threshold of those detections (default "
+                        f"{AlignConf.detect_contrast:g}, OpenCV's; match the service's contrast_threshold)")
     parser.add_argument("--min-distance", metavar="PX", type=lambda t: _positive(t, 1.0, "--min-distance"),
                         default=AlignConf.min_distance, help="minimum spacing of the points in R, "
                         f"pixels (default {AlignConf.min_distance:g})")
@@ -1071,7 +1079,8 @@ def cli(argv: list[str]) -> int:
     try:
         conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
                          marker_centre=args.marker_centre, patch_mode=args.patch_mode,
-                         orientation=args.orientation, detect_sigma=args.detect_sigma, seed=args.seed,
+                         orientation=args.orientation, detect_sigma=args.detect_sigma,
+                         detect_contrast=args.detect_contrast, seed=args.seed,
                          min_distance=args.min_distance, split=args.split, workers=args.workers,
                          progress=not args.quiet)
         out = main(conf, args.inputs, args.out)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -40,6 +41,8 @@ class Calibration:
     positives: int
     negatives: int
     descriptor_model: str | None = None
+    gv_alpha: int | None = None  # the GV settings the scores were made with
+    gv_rho: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,7 +127,9 @@ def calibrate(identifier: Any, positives: list[Path], negatives: list[Path],
     pos = best_scores(identifier, positives, progress=progress, desc="positives")
     neg = best_scores(identifier, negatives, progress=progress, desc="negatives")
     calibration = threshold_from_scores(pos, neg, target_far)
-    calibration = Calibration(**(calibration.to_dict() | {"descriptor_model": identifier.descriptor_model}))
+    calibration = Calibration(**(calibration.to_dict() | {"descriptor_model": identifier.descriptor_model,
+                                                          "gv_alpha": identifier.gv_alpha,
+                                                          "gv_rho": identifier.gv_rho}))
     if store:
         store_calibration(identifier.store, calibration)
     return calibration
@@ -147,15 +152,17 @@ def photo_files(paths: list[Path]) -> list[Path]:
 
 
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
-    """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir},
-    inputs {"positives": path, "negatives": path}; writes and returns out/calibration.json."""
+    """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir,
+    gv_alpha, gv_rho}, inputs {"positives": path, "negatives": path}; writes and returns
+    out/calibration.json."""
     from indexer.enroll import open_store
-    from indexer.identify import open_identifier
+    from indexer.identify import GV_ALPHA, GV_RHO, open_identifier
 
     store = open_store(conf.get("database_url"), conf.get("data_dir"))
     try:
         identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
-                                     conf.get("weights_dir"))
+                                     conf.get("weights_dir"), gv_alpha=int(conf.get("gv_alpha", GV_ALPHA)),
+                                     gv_rho=float(conf.get("gv_rho", GV_RHO)))
         calibration = calibrate(identifier, photo_files([Path(inputs["positives"])]),
                                 photo_files([Path(inputs["negatives"])]),
                                 float(conf.get("target_far", DEFAULT_TARGET_FAR)),
@@ -171,7 +178,7 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
 
 def cli(argv: list[str]) -> int:
     from indexer.enroll import add_common_arguments, open_store
-    from indexer.identify import NotReady, open_identifier
+    from indexer.identify import GV_ALPHA, GV_RHO, NotReady, open_identifier
 
     parser = argparse.ArgumentParser(prog="barkid calibrate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--positives", nargs="+", type=Path, required=True,
@@ -182,6 +189,10 @@ def cli(argv: list[str]) -> int:
                         help="largest share of negatives called known (default 0.01)")
     parser.add_argument("--dry-run", action="store_true", help="print the threshold, do not store it")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--gv-alpha", type=int, default=int(os.environ.get("BARKID_GV_ALPHA", GV_ALPHA)),
+                        help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
+    parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
+                        help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")
     add_common_arguments(parser)
     args = parser.parse_args(argv)
     if not 0.0 <= args.target_far <= 1.0:
@@ -194,7 +205,8 @@ def cli(argv: list[str]) -> int:
         parser.error(f"found {len(positives)} positive and {len(negatives)} negative photos; need both")
     store = open_store(args.database_url, args.data_dir)
     try:
-        identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir)
+        identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
+                                     gv_alpha=args.gv_alpha, gv_rho=args.gv_rho)
         calibration = calibrate(identifier, positives, negatives, args.target_far, store=not args.dry_run)
     except NotReady as error:
         print(f"barkid calibrate: {error}", file=sys.stderr)

@@ -339,16 +339,18 @@ DEMO_ORIGIN = (46.8030, -71.2245)
 def enroll_demo_forest(store: Any, *, descriptor: str = "auto", precision: str = "int8",
                        weights_dir: Path | None = None, root: Path | None = None,
                        trees: int = 4, held_out_per_surface: int = 2, seed: int = 0,
-                       size: tuple[int, int] = (1024, 768), progress: bool = True) -> DemoForest:
+                       size: tuple[int, int] = (1024, 768), gv_alpha: int | None = None,
+                       gv_rho: float | None = None, progress: bool = True) -> DemoForest:
     """Synthesise a small forest, crop it, train a vocabulary, enroll all but the held-out photos.
 
     `trees` trees are enrolled (2 surfaces each, 12 photos per surface, `held_out_per_surface`
     of them kept out); one more tree and two distractors are rendered but never enrolled (novel
     photos). `root` (default <data dir>/demo) keeps the photos, and demo.json lists the held-out
-    and novel ones (for the README's curl). The threshold is calibrated on them (1 % target).
+    and novel ones (for the README's curl). The threshold is calibrated on them (1 % target),
+    with the GV α and ρ the service runs (None: `indexer.identify`'s defaults).
     """
     from indexer.calibrate import calibrate
-    from indexer.identify import Identifier, resolve_backend, save_vocabulary
+    from indexer.identify import GV_ALPHA, GV_RHO, Identifier, resolve_backend, save_vocabulary
     from indexer.synth import SynthConf
     from indexer.synth import main as synth_main
 
@@ -367,7 +369,9 @@ def enroll_demo_forest(store: Any, *, descriptor: str = "auto", precision: str =
     conf = demo_signature_conf(backend.name)
     vocabulary = train_vocabulary_from(kept, backend, conf, k=DEMO_VOCABULARY_K, seed=seed, progress=progress)
     save_vocabulary(store, vocabulary, signature_conf=conf)
-    identifier = Identifier.open(store, backend=backend, signature_conf=conf)
+    identifier = Identifier.open(store, backend=backend, signature_conf=conf,
+                                 gv_alpha=GV_ALPHA if gv_alpha is None else gv_alpha,
+                                 gv_rho=GV_RHO if gv_rho is None else gv_rho)
     locations = {ref: (DEMO_ORIGIN[0] + 0.0009 * n, DEMO_ORIGIN[1] + 0.0004 * n)
                  for n, ref in enumerate(render_order)}
     report = enroll_items(identifier, kept, progress=progress, locations=locations)

@@ -86,6 +86,7 @@ class EvalConf:
     max_clustered: int = 200_000
     phi: float | None = None
     sigma: float | None = None
+    contrast_threshold: float | None = None
     patch_mode: str | None = None
     grid_search: bool = False
     grid_phis: tuple[float, ...] = GRID_PHIS
@@ -268,10 +269,11 @@ def _setup(name: str, conf: EvalConf, phi: float | None = None, sigma: float | N
     backend = make_backend(name, conf.precision, weights_dir or conf.weights_dir,
                            patch_mode=conf.patch_mode or "oriented")
     sconf = preset(name, phi=phi if phi is not None else conf.phi,
-                   sigma=sigma if sigma is not None else conf.sigma, patch_mode=conf.patch_mode)
+                   sigma=sigma if sigma is not None else conf.sigma, patch_mode=conf.patch_mode,
+                   contrast_threshold=conf.contrast_threshold)
     if source is None:
-        overridden = conf.phi is not None or conf.sigma is not None
-        source = "command line --phi/--sigma" if overridden else PRESET_SOURCES[name]
+        overridden = conf.phi is not None or conf.sigma is not None or conf.contrast_threshold is not None
+        source = "command line --phi/--sigma/--contrast-threshold" if overridden else PRESET_SOURCES[name]
     return DescriptorSetup(name, backend, sconf, source)
 
 
@@ -892,6 +894,8 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--out", type=Path, default=Path("eval-report"), help="output folder (default eval-report)")
     parser.add_argument("--phi", type=float, default=None, help="downsize factor φ for every descriptor")
     parser.add_argument("--sigma", type=float, default=None, help="blur σ before detection for every descriptor")
+    parser.add_argument("--contrast-threshold", type=float, default=None,
+                        help="SIFT's DoG contrast threshold for every descriptor (default: preset)")
     parser.add_argument("--patch-mode", choices=("oriented", "thesis"), default=None)
     parser.add_argument("--grid-search", action="store_true", help="choose φ, σ on the validation split first")
     parser.add_argument("--grid-phi", default=",".join(map(str, GRID_PHIS)), type=_numbers)
@@ -926,7 +930,7 @@ def cli(argv: list[str]) -> int:
             descriptors=args.descriptor, scorings=args.scoring, split=args.split, train_split=args.train_split,
             distractors=0 if sweep else args.distractors, sweep=sweep, sweep_levels=args.sweep_levels,
             sweep_budget_s=args.sweep_budget, vocabulary=args.vocabulary, k=args.k, phi=args.phi,
-            sigma=args.sigma, patch_mode=args.patch_mode, grid_search=args.grid_search,
+            sigma=args.sigma, contrast_threshold=args.contrast_threshold, patch_mode=args.patch_mode, grid_search=args.grid_search,
             grid_phis=args.grid_phi, grid_sigmas=args.grid_sigma, grid_queries=args.grid_queries,
             grid_split=args.grid_split,
             grid_only=args.grid_only, generalisation=args.generalisation,
@@ -937,9 +941,9 @@ def cli(argv: list[str]) -> int:
             weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
             gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
             seed=args.seed, progress=not args.quiet)
-        if args.phi is not None or args.sigma is not None:
+        if args.phi is not None or args.sigma is not None or args.contrast_threshold is not None:
             for name in conf.descriptors:  # fail before any work on a bad value
-                preset(name, phi=args.phi, sigma=args.sigma)
+                preset(name, phi=args.phi, sigma=args.sigma, contrast_threshold=args.contrast_threshold)
         if not args.data.exists():
             raise ValueError(f"{args.data} does not exist")
         command = "barkid eval " + " ".join(argv)

@@ -27,6 +27,7 @@ is rebuilt from the database. No path leaves a row that the index silently lacks
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import tempfile
@@ -52,6 +53,7 @@ from indexer.bow_index import (
 from indexer.matching import batched_geometric_verification
 from indexer.store import (
     SETTING_THRESHOLD,
+    SETTING_THRESHOLD_INFO,
     SETTING_VOCABULARY,
     EnrollmentItem,
     IdentificationLog,
@@ -69,6 +71,8 @@ from indexer.store import (
     sha256_bytes,
 )
 
+log = logging.getLogger(__name__)
+
 DEFAULT_CANDIDATES = 200
 AUTO_DESCRIPTOR = "deepbark"  # see resolve_backend
 DEFAULT_TOP_K = 5
@@ -76,8 +80,10 @@ DEFAULT_RADIUS_KM = 5.0
 # Used until `barkid calibrate` stores one: a GV score (verified matches) that random pairs of
 # different bark surfaces rarely reach with SIFT on the synthetic data.
 DEFAULT_THRESHOLD = 12.0
-GV_ALPHA = 15
-GV_RHO = 0.33
+THESIS_GV_ALPHA = 15  # thesis §3.1: α = 15 neighbours, ρ = 0.33, "not adjusted"
+THESIS_GV_RHO = 0.33
+GV_ALPHA = THESIS_GV_ALPHA
+GV_RHO = THESIS_GV_RHO
 EARTH_RADIUS_KM = 6371.0088
 
 
@@ -444,6 +450,7 @@ class Identifier:
         self._write_lock = threading.RLock()
         self._batch_depth = 0
         self._dirty = False
+        self._warned_calibration = False
 
     @property
     def descriptor_model(self) -> str:
@@ -477,8 +484,9 @@ class Identifier:
              weights_dir: Path | None = None, index_path: Path | None = None,
              candidates: int = DEFAULT_CANDIDATES, threshold: float | None = None,
              radius_km: float = DEFAULT_RADIUS_KM, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
-             backend: Any = None, signature_conf: Any = None,
-             faiss_threads: int | None = 1, blas_threads: int | None = 1) -> Identifier:
+             backend: Any = None, signature_conf: Any = None, gv_alpha: int = GV_ALPHA,
+             gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
+             blas_threads: int | None = 1) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The signature conf is, in order: `signature_conf`, the one stored with the active
@@ -509,17 +517,37 @@ class Identifier:
             vocabulary_version=vocabulary.version, ivf_threshold=ivf_threshold)
         identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
-                         blas_threads=blas_threads)
+                         gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads)
         identifier.last_consistency = consistency
         return identifier
 
     # ---------------------------------------------------------------- thresholds
+    def calibration_applies(self) -> bool:
+        """Whether the stored calibration was made with this identifier's GV α, ρ and descriptor
+        model. A calibration that predates the record of one of them counts as made with the
+        thesis's α = 15, ρ = 0.33 (the only GV of those versions) and with any model."""
+        info = self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}
+        alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
+        return (int(THESIS_GV_ALPHA if alpha is None else alpha) == self.gv_alpha
+                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), self.gv_rho)
+                and (model is None or model == self.descriptor_model))
+
     def current_threshold(self) -> tuple[float, str]:
         """(threshold, source): the constructor override ("setting"), else the calibrated one
-        ("calibrated", from the settings table), else DEFAULT_THRESHOLD ("default")."""
+        ("calibrated", from the settings table), else DEFAULT_THRESHOLD ("default").
+
+        A GV score counts different things under other GV settings or another descriptor model,
+        so a calibration made for others is not used (`calibration_applies`)."""
         if self.threshold_override is not None:
             return float(self.threshold_override), "setting"
         stored = self.store.get_setting(SETTING_THRESHOLD)
+        if stored is not None and not self.calibration_applies():
+            if not self._warned_calibration:
+                log.warning("the stored threshold was calibrated for other GV settings or another model "
+                            "(%s); using the default %g until `barkid calibrate` runs again",
+                            self.store.get_json_setting(SETTING_THRESHOLD_INFO), DEFAULT_THRESHOLD)
+                self._warned_calibration = True
+            stored = None
         if stored is not None:
             try:
                 return float(json.loads(stored)), "calibrated"

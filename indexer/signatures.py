@@ -72,6 +72,9 @@ class Signature:
         return int(len(self.keypoints))
 
 
+_ADDED_LATER = {"contrast_threshold": 0.04}  # setting -> the value every older signature was made with
+
+
 @dataclass(frozen=True)
 class SignatureConf:
     """Settings of the signature pipeline.
@@ -80,7 +83,9 @@ class SignatureConf:
     detection, 0 = none; max_keypoints: γ; patch_mode: patch cutting for learned descriptors
     ("oriented" | "thesis", see `indexer.patches`); border: margin in downsized pixels from the
     image edge and from non-bark pixels; size_margin: extra margin in multiples of the keypoint's
-    size (diameter).
+    size (diameter); contrast_threshold: SIFT's DoG contrast threshold (OpenCV's default 0.04). The
+    σ blur lowers every DoG response, so a blurred image keeps fewer keypoints at the same
+    threshold (see the presets for the value we measured).
     """
 
     descriptor: str = "sift"
@@ -90,6 +95,7 @@ class SignatureConf:
     patch_mode: str = "oriented"
     border: float = 16.0
     size_margin: float = 1.0
+    contrast_threshold: float = 0.04
 
     def __post_init__(self) -> None:
         if self.descriptor not in DESCRIPTORS:
@@ -104,10 +110,17 @@ class SignatureConf:
             raise ValueError(f"unknown patch mode {self.patch_mode!r}; expected one of {PATCH_MODES}")
         if self.border < 0 or self.size_margin < 0:
             raise ValueError("border and size_margin must be >= 0")
+        if not (np.isfinite(self.contrast_threshold) and 0.0 < self.contrast_threshold < 1.0):
+            raise ValueError(f"contrast_threshold must be in (0, 1), got {self.contrast_threshold!r}")
 
     def key(self) -> str:
-        """Short stable hash of every setting (part of the signature cache key)."""
-        text = json.dumps(asdict(self), sort_keys=True)
+        """Short stable hash of every setting (part of the signature cache key). A setting added
+        later is left out while at its default, so that older caches keep their keys."""
+        settings = asdict(self)
+        for name, default in _ADDED_LATER.items():
+            if settings[name] == default:
+                del settings[name]
+        text = json.dumps(settings, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
@@ -122,6 +135,16 @@ class Preset:
 # Defaults per descriptor. Update a value here (with its source) when our own grid search
 # (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) says otherwise. The thesis's photos
 # were 4160 px wide; ours are 1600 px, so the same φ means a much coarser image here.
+# SIFT's DoG contrast threshold after the σ = 3 blur, every descriptor (session 4): OpenCV's 0.04
+# keeps ≈ 140 keypoints a photo, of which two photos of a surface share ≈ 25 %; 0.02 keeps ≈ 265
+# and raises the share to ≈ 33 %. 10 validation surfaces (120 queries) against each other,
+# `barkid eval /work/data/aligned --descriptor sift,deepbark --scoring lr,gv --split validation
+# --train-split test --max-surfaces 10 --contrast-threshold T` for T = 0.04 / 0.03 / 0.02 / 0.015
+# / 0.01: GV mAP SIFT 0.821 / 0.865 / 0.886 / 0.881 / 0.865, DeepBark 0.842 / 0.876 / 0.889 /
+# 0.892 / 0.883 (LR at 0.04 / 0.02: SIFT 0.925 / 0.941, DeepBark 0.954 / 0.965). RootSIFT and
+# SqueezeBark take the same value without a probe of their own.
+CONTRAST_THRESHOLD = 0.02
+
 _PRESETS: dict[str, Preset] = {
     # The learned descriptors read patches at the resolution they were trained on: Bark-Aligned
     # patches cut by `barkid align` at φ_align = 1 from 1600-px photos (the thesis's φ = 2 was for
@@ -134,20 +157,20 @@ _PRESETS: dict[str, Preset] = {
     # alike without its own probe. Since session 3 `barkid align` also detects the training
     # points at σ = 3 (AlignConf.detect_sigma; each model's export report records it), so the
     # models are trained on the keypoints they are queried with.
-    "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=3.0),
+    "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
                        "barkid σ probe on synthetic validation surfaces (GV mAP 0.483 at σ=3 against 0.402 at "
                        "σ=0); φ=1 = the training patches' resolution; thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
-    "squeezebark": Preset(SignatureConf("squeezebark", phi=1.0, sigma=3.0),
+    "squeezebark": Preset(SignatureConf("squeezebark", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
                           "as DeepBark (not probed on its own); thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
     # Grid φ ∈ {1, 1.5, 2} × σ ∈ {0, 1, 2, 3}, 36 random validation queries against the 144
     # photos of 12 validation surfaces of `barkid synth --trees 50 --seed 1` aligned at φ_align = 1
     # (crops ≈ 500–900 px wide): `barkid eval DATA --descriptor sift,rootsift --scoring lr,gv
     # --grid-search --grid-only`. Best LR mAP at φ = 1, σ = 3 for both (SIFT 0.981, RootSIFT
     # 0.989; GV 0.903 / 0.942), at the edge of the grid; the thesis (Table 3.2) had φ = 1.5, σ = 3.
-    "sift": Preset(SignatureConf("sift", phi=1.0, sigma=3.0),
+    "sift": Preset(SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
                    "barkid grid search (Table 3.1 protocol) on synthetic validation surfaces: LR mAP 0.981; "
                    "thesis Table 3.2: φ=1.5, σ=3 on 4160-px photos"),
-    "rootsift": Preset(SignatureConf("rootsift", phi=1.0, sigma=3.0),
+    "rootsift": Preset(SignatureConf("rootsift", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
                        "barkid grid search (Table 3.1 protocol) on synthetic validation surfaces: LR mAP 0.989"),
 }
 PRESET_SOURCES: dict[str, str] = {name: p.source for name, p in _PRESETS.items()}
@@ -186,12 +209,16 @@ class DescriptorBackend(Protocol):
 _LOCAL = threading.local()
 
 
-def _sift() -> cv2.SIFT:
-    """This thread's OpenCV SIFT (one per thread: the service describes photos concurrently and
-    OpenCV does not promise that one Feature2D object may be used from several threads)."""
-    sift = getattr(_LOCAL, "sift", None)
+def _sift(contrast_threshold: float = 0.04) -> cv2.SIFT:
+    """This thread's OpenCV SIFT for a contrast threshold (one per thread: the service describes
+    photos concurrently and OpenCV does not promise that one Feature2D object may be used from
+    several threads). The threshold only moves detection; `compute` is the same for every one."""
+    cache = getattr(_LOCAL, "sift", None)
+    if cache is None:
+        cache = _LOCAL.sift = {}
+    sift = cache.get(contrast_threshold)
     if sift is None:
-        sift = _LOCAL.sift = cv2.SIFT_create()
+        sift = cache[contrast_threshold] = cv2.SIFT_create(contrastThreshold=contrast_threshold)
     return sift
 
 
@@ -387,7 +414,7 @@ def detect_keypoints(prepared: Prepared, conf: SignatureConf) -> np.ndarray:
     Returns (N, 4) float32 (x, y, size, angle) in the downsized frame, N ≤ conf.max_keypoints, in
     order of decreasing response (ties broken by position, size, angle: deterministic).
     """
-    cv_kps = _sift().detect(prepared.blurred, None)
+    cv_kps = _sift(conf.contrast_threshold).detect(prepared.blurred, None)
     if not cv_kps:
         return np.zeros((0, 4), np.float32)
     rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in cv_kps], np.float64)

@@ -9,8 +9,9 @@ The graph takes "patches" (N, 1, 64, 64) float32 raw 0–255 grey and returns "d
 
 How the patches must be cut is a property of the model (it was trained on such patches): the
 export report `<name>.json` beside the file says so under "patches" ({"mode", "orientation",
-"detect_sigma"}); models exported before that key existed were trained on structure-oriented
-patches (`LEGACY_PATCHES`).
+"detect_sigma", "detect_contrast"}); models exported before that key existed were trained on
+structure-oriented patches (`LEGACY_PATCHES`), and every model before "detect_contrast" on
+OpenCV's default SIFT contrast threshold 0.04.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ PATCH_SIZE = 64
 INPUT_NAME = "patches"
 OUTPUT_NAME = "descriptors"
 # The patches of models exported before the export report recorded them (sessions 1–2).
-LEGACY_PATCHES = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0}
+LEGACY_PATCHES = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0, "detect_contrast": 0.04}
 
 
 def model_file_name(name: str, precision: str = "int8") -> str:
@@ -122,7 +123,7 @@ class OnnxDescriptor:
 
 
 def patch_settings(model_path: str | Path) -> dict:
-    """{"mode", "orientation", "detect_sigma"} of the patches a model file was trained on, read
+    """{"mode", "orientation", "detect_sigma", "detect_contrast"} of the patches a model file was trained on, read
     from the export report `<name>.json` beside it; `LEGACY_PATCHES` when the report predates
     the key or is missing."""
     path = Path(model_path)

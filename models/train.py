@@ -310,17 +310,18 @@ class Jitter:
 
 
 def data_patches(data: Path) -> dict:
-    """{"mode", "orientation", "detect_sigma"} of the Bark-Aligned patches in DATA, from the
+    """{"mode", "orientation", "detect_sigma", "detect_contrast"} of the Bark-Aligned patches in DATA, from the
     `barkid align` manifest DATA/alignment.json (`models.runtime.LEGACY_PATCHES` for an older
     manifest's missing keys; the current defaults when there is no manifest, e.g. hand-made
     arrays)."""
     manifest = Path(data) / "alignment.json"
     if not manifest.is_file():
-        return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None}
+        return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None, "detect_contrast": None}
     conf = json.loads(manifest.read_text()).get("conf") or {}
     return {"mode": conf.get("patch_mode", LEGACY_PATCHES["mode"]),
             "orientation": conf.get("orientation", LEGACY_PATCHES["orientation"]),
-            "detect_sigma": conf.get("detect_sigma", LEGACY_PATCHES["detect_sigma"])}
+            "detect_sigma": conf.get("detect_sigma", LEGACY_PATCHES["detect_sigma"]),
+            "detect_contrast": conf.get("detect_contrast", LEGACY_PATCHES["detect_contrast"])}
 
 
 def jitter_for(patches: dict) -> Jitter:

@@ -284,6 +284,7 @@ def test_the_manifest_records_how_the_patches_were_cut(aligned):
     conf = json.loads((aligned.out / "alignment.json").read_text())["conf"]
     assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
     assert conf["detect_sigma"] == 3.0  # the learned descriptors' query-time blur
+    assert conf["detect_contrast"] == 0.04  # OpenCV's default unless asked
 
 
 def test_detection_blur_finds_fewer_and_larger_keypoints(synth_small):
@@ -297,6 +298,10 @@ def test_detection_blur_finds_fewer_and_larger_keypoints(synth_small):
     blurred = detect_keypoints(grey, photo.mask, distance, 3.0)
     assert 0 < len(blurred.kp) < len(sharp.kp)
     assert np.median(blurred.kp[:, 2]) > np.median(sharp.kp[:, 2])
+    # the blur lowers every DoG response; a lower contrast threshold finds the weaker ones again
+    lower = detect_keypoints(grey, photo.mask, distance, 3.0, contrast_threshold=0.02)
+    assert len(lower.kp) > len(blurred.kp)
+    assert lower.response.min() < blurred.response.min()
 
 
 def test_downsize_rescales_the_crop_and_its_homography(synth_small):

@@ -91,3 +91,23 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
     result = identifier.identify(cv2.imencode(".png", photo)[1].tobytes(), log=False)
     assert result.novel and result.candidates == []
     assert (result.threshold, result.threshold_source) == (DEFAULT_THRESHOLD, "default")
+
+
+def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
+    from dataclasses import replace
+
+    from indexer.identify import THESIS_GV_RHO
+
+    calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
+    # a calibration that predates the GV record: made with the thesis's GV, the only one then
+    store_calibration(identifier.store, calibration)
+    identifier.gv_rho = THESIS_GV_RHO
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    identifier.gv_rho = 0.2  # fewer agreeing neighbours: GV scores of another scale
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    store_calibration(identifier.store, replace(calibration, gv_alpha=identifier.gv_alpha, gv_rho=0.2,
+                                                descriptor_model=identifier.descriptor_model))
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    store_calibration(identifier.store, replace(calibration, gv_alpha=identifier.gv_alpha, gv_rho=0.2,
+                                                descriptor_model="deepbark-int8:0123456789ab"))
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")

@@ -348,6 +348,9 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         info = forest.store.get_json_setting(SETTING_THRESHOLD_INFO)
         assert printed["threshold"] == info["threshold"] == forest.store.get_json_setting(SETTING_THRESHOLD)
         assert printed["false_accept_rate"] <= 0.01 and printed["true_accept_rate"] == 1.0
+        from indexer.identify import GV_ALPHA, GV_RHO
+
+        assert (info["gv_alpha"], info["gv_rho"]) == (GV_ALPHA, GV_RHO)  # the scores' GV, recorded
         threshold, source = forest.identifier.current_threshold()
         assert (threshold, source) == (printed["threshold"], "calibrated")
         result = forest.identifier.identify(forest.queries[5].path.read_bytes(), log=False)

@@ -237,3 +237,23 @@ def test_signatures_from_several_threads_equal_the_sequential_ones(photo):
     for number, signature in enumerate(concurrent):
         assert np.array_equal(signature.descriptors, sequential[number % 3].descriptors)
         assert np.array_equal(signature.keypoints, sequential[number % 3].keypoints)
+
+
+def test_a_lower_contrast_threshold_keeps_the_default_keypoints_and_finds_more(photo):
+    image, mask, _ = photo
+    backend = make_backend("sift")
+    default = compute_signature(image, mask, backend, SignatureConf("sift", phi=1.0, sigma=3.0, max_keypoints=2000))
+    lower = compute_signature(image, mask, backend,
+                              SignatureConf("sift", phi=1.0, sigma=3.0, max_keypoints=2000, contrast_threshold=0.02))
+    assert len(lower) > len(default) > 0
+    # A lower threshold only adds weaker responses: every default keypoint is still found.
+    found = {tuple(np.round(k, 2)) for k in lower.keypoints}
+    assert all(tuple(np.round(k, 2)) in found for k in default.keypoints)
+    with pytest.raises(ValueError, match="contrast_threshold"):
+        SignatureConf("sift", contrast_threshold=0.0)
+
+
+def test_a_setting_added_later_keeps_older_cache_keys_while_at_its_default():
+    conf = SignatureConf("sift", phi=1.0, sigma=3.0)
+    assert conf.key() == SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.04).key()
+    assert conf.key() != SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.02).key()

@@ -87,7 +87,8 @@ def test_patch_settings_come_from_the_export_report_beside_the_model(squeezebark
     assert patch_settings(alone) == LEGACY_PATCHES  # no report beside it
     recorded = {"mode": "oriented", "orientation": "keypoint", "detect_sigma": 3.0}
     (tmp_path / "squeezebark.json").write_text(json.dumps({"patches": recorded}))
-    assert OnnxDescriptor(alone).patches == recorded
+    # a report from before "detect_contrast" existed: OpenCV's default threshold, as then
+    assert OnnxDescriptor(alone).patches == {**recorded, "detect_contrast": 0.04}
     (tmp_path / "squeezebark.json").write_text("{not json")
     with pytest.raises(ValueError, match="export report"):
         patch_settings(alone)

@@ -132,7 +132,8 @@ def test_the_data_patch_settings_travel_with_the_checkpoint_and_set_the_jitter(b
     legacy = tmp_path / "legacy"
     shutil.copytree(bark_aligned, legacy)
     (legacy / "alignment.json").write_text(json.dumps({"conf": {"patch_mode": "oriented"}}))
-    assert data_patches(legacy) == {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0}
+    assert data_patches(legacy) == {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0,
+                                    "detect_contrast": 0.04}
     assert jitter_for(data_patches(legacy)).half_turn_probability == 0.5  # an axis has no direction
     assert jitter_for(data_patches(bark_aligned)).half_turn_probability == 0.0
     run = tmp_path / "run"
