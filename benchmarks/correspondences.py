@@ -14,7 +14,8 @@ what the patch framing costs, apart from any network (it found the angle-sign er
 docs/eval/session3.md).
 
     python benchmarks/correspondences.py DATA [--split test] [--surfaces 4]
-        [--descriptor sift,deepbark] [--weights-dir DIR] [--sigma 3] [--sift-on-patches]
+        [--descriptor sift,deepbark] [--weights-dir DIR] [--sigma 3] [--contrast-threshold T]
+        [--sift-on-patches]
 """
 
 from __future__ import annotations
@@ -54,10 +55,10 @@ def _sift_of_patches(patches: np.ndarray) -> np.ndarray:
 
 
 def describe_photo(crop: np.ndarray, mask: np.ndarray, descriptors: list[str], backends: dict, sigma: float | None,
-                   sift_on_patches: bool) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                   sift_on_patches: bool, contrast_threshold: float | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """One photo's keypoints (N, 4) — SIFT's detector, the first descriptor's preset — and each
     variant's descriptors (N, 128)."""
-    conf = preset(descriptors[0], sigma=sigma)
+    conf = preset(descriptors[0], sigma=sigma, contrast_threshold=contrast_threshold)
     prepared = prepare(crop, mask, conf)
     keypoints = detect_keypoints(prepared, conf)
     out = {}
@@ -80,6 +81,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--weights-dir", type=Path, default=None)
     parser.add_argument("--precision", default="int8", choices=("int8", "fp32"))
     parser.add_argument("--sigma", type=float, default=None, help="blur before detection (default: preset)")
+    parser.add_argument("--contrast-threshold", type=float, default=None,
+                        help="SIFT's DoG contrast threshold (default: preset)")
     parser.add_argument("--sift-on-patches", action="store_true")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
@@ -95,7 +98,8 @@ def main(argv: list[str]) -> int:
     keypoint_counts, started = [], time.perf_counter()
     for surface in tqdm(surfaces, desc="surfaces", unit="surface"):
         described = [describe_photo(read_image(args.data / p["crop"]), read_mask(args.data / p["mask"]), descriptors,
-                                    backends, args.sigma, args.sift_on_patches) for p in photos[surface]]
+                                    backends, args.sigma, args.sift_on_patches, args.contrast_threshold)
+                     for p in photos[surface]]
         homographies = [np.asarray(p["H_R_to_crop"], np.float64) for p in photos[surface]]
         keypoint_counts += [len(kp) for kp, _ in described]
         for a, b in itertools.combinations(range(len(described)), 2):

@@ -40,12 +40,13 @@ DEMO_VOCABULARY_K = 256
 
 
 def demo_signature_conf(descriptor: str) -> Any:
-    """The signature conf of the demo: φ = 1 and σ = 1.6 for every descriptor. The demo's synthetic
-    crops are small (~950 × 400 px) and a stronger blur finds fewer keypoints on them; the demo
-    keeps the finer detector (not tuned on the demo itself)."""
+    """The signature conf of the demo: the descriptor's preset (φ = 1, σ = 3, contrast threshold
+    0.02). The demo's crops (~950 × 400 px) are like those the presets were chosen on (≈ 700 ×
+    370), and the learned models were trained on keypoints detected so. Until session 3 the demo
+    used σ = 1.6 at OpenCV's threshold, which found more keypoints than σ = 3 did then."""
     from indexer.signatures import preset
 
-    return preset(descriptor, phi=1.0, sigma=1.6)
+    return preset(descriptor, phi=1.0)
 
 
 # ------------------------------------------------------------------------------------ store

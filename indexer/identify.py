@@ -77,13 +77,22 @@ DEFAULT_CANDIDATES = 200
 AUTO_DESCRIPTOR = "deepbark"  # see resolve_backend
 DEFAULT_TOP_K = 5
 DEFAULT_RADIUS_KM = 5.0
-# Used until `barkid calibrate` stores one: a GV score (verified matches) that random pairs of
-# different bark surfaces rarely reach with SIFT on the synthetic data.
-DEFAULT_THRESHOLD = 12.0
 THESIS_GV_ALPHA = 15  # thesis §3.1: α = 15 neighbours, ρ = 0.33, "not adjusted"
 THESIS_GV_RHO = 0.33
-GV_ALPHA = THESIS_GV_ALPHA
-GV_RHO = THESIS_GV_RHO
+# The service's GV (session 4): a match needs ⌈ρα⌉ = 2 of its 10 spatial neighbours matched into
+# its partner's neighbourhood. Two photos of a surface share only ≈ 1/3 of their keypoints, so the
+# thesis's 5 of 15 drops most true matches. Chosen on 10 validation surfaces (α ∈ {10, 15, 20,
+# 25} × ρ ∈ {0.2, 0.3, 0.33}, contrast threshold 0.02: best GV mAP for SIFT and DeepBark) and
+# confirmed on the 50 test surfaces (600 queries): GV mAP DeepBark 0.874 → 0.931, SIFT 0.847 →
+# 0.897 against the thesis's GV (`barkid eval /work/data/aligned --descriptor sift,deepbark
+# --scoring gv --max-surfaces 50 --train-split validation --gv-alpha 10 --gv-rho 0.2`).
+GV_ALPHA = 10
+GV_RHO = 0.2
+# Used until `barkid calibrate` stores one: a GV score (α, ρ above) between the best score of a
+# photo against 49 other surfaces (≤ 19 for all 600 test queries, SIFT and DeepBark) and against
+# its own surface (≥ 59): ⌈√(20 · 59)⌉, the rule of `calibrate.threshold_from_scores`
+# (`python benchmarks/impostor_scores.py /work/data/aligned --cache EVAL_CACHE --descriptor sift`).
+DEFAULT_THRESHOLD = 35.0
 EARTH_RADIUS_KM = 6371.0088
 
 

@@ -18,13 +18,18 @@ def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
     monkeypatch.setenv("BARKID_DATA_DIR", str(tmp_path))
     monkeypatch.setenv("BARKID_CANDIDATES", "50")
     monkeypatch.setenv("BARKID_THRESHOLD", "9.5")
+    monkeypatch.setenv("BARKID_GV_ALPHA", "15")
+    monkeypatch.setenv("BARKID_GV_RHO", "0.33")
     settings = Settings()
     assert settings.data_dir == tmp_path
     assert settings.candidates == 50 and settings.threshold == 9.5
+    assert (settings.gv_alpha, settings.gv_rho) == (15, 0.33)  # the thesis's GV, on request
     assert settings.resolved_database_url == f"sqlite:///{tmp_path.resolve()}/barkid.sqlite"
     assert settings.max_upload_bytes == 20 * 1024 * 1024 and settings.max_pixels == 40_000_000
     with pytest.raises(ValueError):
         Settings(max_pixels=50_000_000)  # above what the decoder is allowed to allocate
+    with pytest.raises(ValueError):
+        Settings(gv_rho=0.0)  # no neighbour would need to agree
 
 
 def test_roles_are_a_ladder():

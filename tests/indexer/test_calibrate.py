@@ -74,7 +74,10 @@ def identifier(tmp_path) -> Identifier:
 
 def test_stored_threshold_is_used_by_identification(identifier):
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
-    calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
+    from dataclasses import replace
+
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model)
     store_calibration(identifier.store, calibration)
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     info = identifier.store.get_json_setting(SETTING_THRESHOLD_INFO)
@@ -96,18 +99,21 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
     from dataclasses import replace
 
-    from indexer.identify import THESIS_GV_RHO
+    from indexer.identify import THESIS_GV_ALPHA, THESIS_GV_RHO
 
     calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
     # a calibration that predates the GV record: made with the thesis's GV, the only one then
     store_calibration(identifier.store, calibration)
-    identifier.gv_rho = THESIS_GV_RHO
+    identifier.gv_alpha, identifier.gv_rho = THESIS_GV_ALPHA, THESIS_GV_RHO
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
-    identifier.gv_rho = 0.2  # fewer agreeing neighbours: GV scores of another scale
+    identifier.gv_alpha, identifier.gv_rho = 10, 0.2  # fewer agreeing neighbours: another score scale
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
-    store_calibration(identifier.store, replace(calibration, gv_alpha=identifier.gv_alpha, gv_rho=0.2,
+    store_calibration(identifier.store, replace(calibration, gv_alpha=10, gv_rho=0.2,
                                                 descriptor_model=identifier.descriptor_model))
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
-    store_calibration(identifier.store, replace(calibration, gv_alpha=identifier.gv_alpha, gv_rho=0.2,
+    identifier.gv_rho = 0.3
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    identifier.gv_rho = 0.2
+    store_calibration(identifier.store, replace(calibration, gv_alpha=10, gv_rho=0.2,
                                                 descriptor_model="deepbark-int8:0123456789ab"))
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
