@@ -109,8 +109,10 @@ class AlignConf:
     detect_sigma: Gaussian σ (crop pixels) before SIFT detection, as `indexer.signatures` blurs
       before detecting at query time (the learned presets' σ = 3): the training patches are then
       cut around keypoints of the scales and angles the service will see. 0 = no blur (session 2).
-    detect_contrast: SIFT's DoG contrast threshold for those detections, as
-      `SignatureConf.contrast_threshold` at query time (OpenCV's default 0.04).
+    detect_contrast: SIFT's DoG contrast threshold for those detections (OpenCV's default 0.04;
+      the service's `SignatureConf.contrast_threshold` is 0.02: the shipped models, trained on
+      points found at 0.04, describe the weaker keypoints as well — a fine-tune on points found
+      at 0.02 gave the same validation retrieval, session 4).
     paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 
@@ -1063,7 +1065,8 @@ def cli(argv: list[str]) -> int:
                         "(default 3 = the learned descriptors' query-time σ; 0 = none)")
     parser.add_argument("--detect-contrast", metavar="T", type=float, default=AlignConf.detect_contrast,
                         help="SIFT's DoG contrast threshold of those detections (default "
-                        f"{AlignConf.detect_contrast:g}, OpenCV's; match the service's contrast_threshold)")
+                        f"{AlignConf.detect_contrast:g}, OpenCV's, as the shipped models were trained; the "
+                        "service detects at 0.02, and a fine-tune on points found at 0.02 did not retrieve better)")
     parser.add_argument("--min-distance", metavar="PX", type=lambda t: _positive(t, 1.0, "--min-distance"),
                         default=AlignConf.min_distance, help="minimum spacing of the points in R, "
                         f"pixels (default {AlignConf.min_distance:g})")
