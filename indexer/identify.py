@@ -1037,7 +1037,7 @@ class Identifier:
             "database_generation": self.store.index_generation(),
             "descriptor_model": self.descriptor_model, "vocabulary_version": self.vocabulary_version,
             "threshold": threshold, "threshold_source": source, "candidates": self.candidates,
-            "radius_km": self.radius_km,
+            "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
         }
 
 

@@ -361,6 +361,10 @@ def test_health_readiness_metrics_and_docs(server, keys, enrolled):
         ready = client.get("/readyz")
         assert ready.status_code == 200 and ready.json()["ready"] is True, ready.text
         assert all(ready.json()["checks"].values())
+        from indexer.identify import GV_ALPHA, GV_RHO
+
+        status = ready.json()["status"]  # the GV the scores and the threshold are made with
+        assert (status["gv_alpha"], status["gv_rho"]) == (GV_ALPHA, GV_RHO)
         metrics = client.get("/metrics").text
         assert 'barkid_identify_stage_seconds_count{stage="rerank"}' in metrics
         assert 'barkid_enrolled_images_total{source="api"}' in metrics
