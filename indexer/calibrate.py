@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -178,7 +177,7 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
 
 def cli(argv: list[str]) -> int:
     from indexer.enroll import add_common_arguments, open_store
-    from indexer.identify import GV_ALPHA, GV_RHO, NotReady, open_identifier
+    from indexer.identify import NotReady, open_identifier
 
     parser = argparse.ArgumentParser(prog="barkid calibrate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--positives", nargs="+", type=Path, required=True,
@@ -189,11 +188,7 @@ def cli(argv: list[str]) -> int:
                         help="largest share of negatives called known (default 0.01)")
     parser.add_argument("--dry-run", action="store_true", help="print the threshold, do not store it")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.add_argument("--gv-alpha", type=int, default=int(os.environ.get("BARKID_GV_ALPHA", GV_ALPHA)),
-                        help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
-    parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
-                        help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")
-    add_common_arguments(parser)
+    add_common_arguments(parser)  # with --gv-alpha / --gv-rho
     args = parser.parse_args(argv)
     if not 0.0 <= args.target_far <= 1.0:
         parser.error(f"--target-far must be in [0, 1], got {args.target_far}")

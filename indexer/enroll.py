@@ -73,6 +73,12 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         choices=["int8", "fp32"], help="ONNX model precision (learned descriptors)")
     parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights (default: shipped)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from indexer.identify import GV_ALPHA, GV_RHO
+
+    parser.add_argument("--gv-alpha", type=int, default=int(os.environ.get("BARKID_GV_ALPHA", GV_ALPHA)),
+                        help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
+    parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
+                        help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")
 
 
 # ------------------------------------------------------------------------------------ photos
@@ -468,10 +474,12 @@ def cli(argv: list[str]) -> int:
             return 0
         if args.command == "demo":
             demo = enroll_demo_forest(store, descriptor=args.descriptor, precision=args.precision,
-                                      weights_dir=args.weights_dir, trees=args.trees, progress=progress)
+                                      weights_dir=args.weights_dir, trees=args.trees, gv_alpha=args.gv_alpha,
+                                      gv_rho=args.gv_rho, progress=progress)
             print(json.dumps(demo.to_json(), indent=2))
             return 0
-        identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir)
+        identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
+                                     gv_alpha=args.gv_alpha, gv_rho=args.gv_rho)
         if args.command == "enroll":
             report = enroll_path(identifier, args.path, progress=progress, hold_out_per_surface=args.hold_out,
                                  surface=args.surface, tree=args.tree)
