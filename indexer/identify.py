@@ -512,12 +512,14 @@ class Identifier:
             import faiss
 
             faiss.omp_set_num_threads(int(faiss_threads))
-        from indexer.signatures import SIGNATURE_PRESETS, make_backend
+        from indexer.signatures import SIGNATURE_PRESETS, make_backend, patch_mismatches
 
         backend = backend if backend is not None else make_backend(descriptor, precision, weights_dir)
         conf = signature_conf if signature_conf is not None else load_signature_conf(store, backend.model_id)
         if conf is None:
             conf = SIGNATURE_PRESETS[backend.name]
+        for mismatch in patch_mismatches(conf, backend):
+            log.warning("%s: signature settings differ from the model's training: %s", backend.model_id, mismatch)
         vocabulary = load_vocabulary(store, backend.model_id)
         register_model(store, backend)
         path = Path(index_path) if index_path is not None else store.index_path

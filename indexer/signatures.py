@@ -314,6 +314,25 @@ class OnnxBackend:
         return np.ascontiguousarray(self._descriptor.describe(patches), np.float32)
 
 
+def patch_mismatches(conf: SignatureConf, backend: DescriptorBackend) -> list[str]:
+    """How `conf` cuts patches or detects keypoints differently from what a learned backend's model
+    was trained on (its export report's "patches"); [] for SIFT / RootSIFT or when they agree.
+
+    The orientation is never a mismatch (the backend always cuts its model's). The contrast
+    threshold is left out on purpose: the presets detect at 0.02 while the shipped models were
+    trained on points found at 0.04, measured to retrieve as well (docs/eval/session4.md §4)."""
+    patches = getattr(getattr(backend, "_descriptor", None), "patches", None)
+    if not patches:
+        return []
+    found = []
+    if patches.get("mode") and conf.patch_mode != patches["mode"]:
+        found.append(f"patch mode {conf.patch_mode!r}, model trained on {patches['mode']!r} patches")
+    sigma = patches.get("detect_sigma")
+    if sigma is not None and not np.isclose(conf.sigma, float(sigma)):
+        found.append(f"detection blur σ = {conf.sigma:g}, model trained on keypoints found at σ = {float(sigma):g}")
+    return found
+
+
 def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | None = None,
                  patch_mode: str = "oriented") -> DescriptorBackend:
     """A descriptor backend by name ("sift" | "rootsift" | "deepbark" | "squeezebark").

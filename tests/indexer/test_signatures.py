@@ -257,3 +257,13 @@ def test_a_setting_added_later_keeps_older_cache_keys_while_at_its_default():
     conf = SignatureConf("sift", phi=1.0, sigma=3.0)
     assert conf.key() == SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.04).key()
     assert conf.key() != SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.02).key()
+
+
+def test_signature_settings_that_differ_from_the_models_training_are_named():
+    from indexer.signatures import patch_mismatches
+
+    backend = make_backend("deepbark")  # the shipped model: oriented patches, keypoints found at σ = 3
+    assert patch_mismatches(preset("deepbark"), backend) == []
+    found = patch_mismatches(preset("deepbark", sigma=1.6, patch_mode="thesis"), backend)
+    assert len(found) == 2 and "σ = 1.6" in found[1] and "'thesis'" in found[0]
+    assert patch_mismatches(preset("sift", sigma=1.6), make_backend("sift")) == []  # nothing to match
