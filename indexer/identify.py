@@ -81,8 +81,8 @@ THESIS_GV_ALPHA = 15  # thesis §3.1: α = 15 neighbours, ρ = 0.33, "not adjust
 THESIS_GV_RHO = 0.33
 # The service's GV (session 4): a match needs ⌈ρα⌉ = 2 of its 10 spatial neighbours matched into
 # its partner's neighbourhood. Two photos of a surface share only ≈ 1/3 of their keypoints, so the
-# thesis's 5 of 15 drops most true matches. Chosen on 10 validation surfaces (α ∈ {10, 15, 20,
-# 25} × ρ ∈ {0.2, 0.3, 0.33}, contrast threshold 0.02: best GV mAP for SIFT and DeepBark) and
+# thesis's 5 of 15 drops most true matches. Chosen on 10 validation surfaces (the α, ρ probed are
+# in docs/eval/session4.md §2; contrast threshold 0.02: best GV mAP for SIFT and DeepBark) and
 # confirmed on the 50 test surfaces (600 queries): GV mAP DeepBark 0.874 → 0.931, SIFT 0.847 →
 # 0.897 against the thesis's GV (`barkid eval /work/data/aligned --descriptor sift,deepbark
 # --scoring gv --max-surfaces 50 --train-split validation --gv-alpha 10 --gv-rho 0.2`).

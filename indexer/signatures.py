@@ -136,8 +136,9 @@ class Preset:
 # (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) says otherwise. The thesis's photos
 # were 4160 px wide; ours are 1600 px, so the same φ means a much coarser image here.
 # SIFT's DoG contrast threshold after the σ = 3 blur, every descriptor (session 4): OpenCV's 0.04
-# keeps ≈ 140 keypoints a photo, of which two photos of a surface share ≈ 25 %; 0.02 keeps ≈ 265
-# and raises the share to ≈ 33 %. 10 validation surfaces (120 queries) against each other,
+# keeps 141 keypoints a photo on the validation surfaces, 0.02 keeps 266, and the share two photos
+# of a surface have in common rises from 25 % to 33 % (4 of them; docs/eval/session4.md §1).
+# 10 validation surfaces (120 queries) against each other,
 # `barkid eval /work/data/aligned --descriptor sift,deepbark --scoring lr,gv --split validation
 # --train-split test --max-surfaces 10 --contrast-threshold T` for T = 0.04 / 0.03 / 0.02 / 0.015
 # / 0.01: GV mAP SIFT 0.821 / 0.865 / 0.886 / 0.881 / 0.865, DeepBark 0.842 / 0.876 / 0.889 /
