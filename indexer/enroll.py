@@ -46,7 +46,7 @@ def demo_signature_conf(descriptor: str) -> Any:
     used σ = 1.6 at OpenCV's threshold, which found more keypoints than σ = 3 did then."""
     from indexer.signatures import preset
 
-    return preset(descriptor, phi=1.0)
+    return preset(descriptor)
 
 
 # ------------------------------------------------------------------------------------ store

@@ -533,11 +533,13 @@ class Identifier:
         return identifier
 
     # ---------------------------------------------------------------- thresholds
-    def calibration_applies(self) -> bool:
-        """Whether the stored calibration was made with this identifier's GV α, ρ and descriptor
-        model. A calibration that predates the record of one of them counts as made with the
-        thesis's α = 15, ρ = 0.33 (the only GV of those versions) and with any model."""
-        info = self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}
+    def calibration_applies(self, info: dict | None = None) -> bool:
+        """Whether the stored calibration (`info`, default: read from the settings table) was made
+        with this identifier's GV α, ρ and descriptor model. A calibration that predates the record
+        of one of them counts as made with the thesis's α = 15, ρ = 0.33 (the only GV of those
+        versions) and with any model."""
+        if info is None:
+            info = self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}
         alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
         return (int(THESIS_GV_ALPHA if alpha is None else alpha) == self.gv_alpha
                 and math.isclose(float(THESIS_GV_RHO if rho is None else rho), self.gv_rho)
@@ -552,11 +554,12 @@ class Identifier:
         if self.threshold_override is not None:
             return float(self.threshold_override), "setting"
         stored = self.store.get_setting(SETTING_THRESHOLD)
-        if stored is not None and not self.calibration_applies():
+        info = (self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}) if stored is not None else {}
+        if stored is not None and not self.calibration_applies(info):
             if not self._warned_calibration:
                 log.warning("the stored threshold was calibrated for other GV settings or another model "
                             "(%s); using the default %g until `barkid calibrate` runs again",
-                            self.store.get_json_setting(SETTING_THRESHOLD_INFO), DEFAULT_THRESHOLD)
+                            info, DEFAULT_THRESHOLD)
                 self._warned_calibration = True
             stored = None
         if stored is not None:

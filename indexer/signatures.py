@@ -72,7 +72,8 @@ class Signature:
         return int(len(self.keypoints))
 
 
-_ADDED_LATER = {"contrast_threshold": 0.04}  # setting -> the value every older signature was made with
+OPENCV_CONTRAST_THRESHOLD = 0.04  # cv2.SIFT_create's default
+_ADDED_LATER = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD}  # setting -> what every older signature used
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ class SignatureConf:
     patch_mode: str = "oriented"
     border: float = 16.0
     size_margin: float = 1.0
-    contrast_threshold: float = 0.04
+    contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD
 
     def __post_init__(self) -> None:
         if self.descriptor not in DESCRIPTORS:
@@ -210,7 +211,7 @@ class DescriptorBackend(Protocol):
 _LOCAL = threading.local()
 
 
-def _sift(contrast_threshold: float = 0.04) -> cv2.SIFT:
+def _sift(contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD) -> cv2.SIFT:
     """This thread's OpenCV SIFT for a contrast threshold (one per thread: the service describes
     photos concurrently and OpenCV does not promise that one Feature2D object may be used from
     several threads). The threshold only moves detection; `compute` is the same for every one."""
@@ -321,7 +322,8 @@ def patch_mismatches(conf: SignatureConf, backend: DescriptorBackend) -> list[st
 
     The orientation is never a mismatch (the backend always cuts its model's). The contrast
     threshold is left out on purpose: the presets detect at 0.02 while the shipped models were
-    trained on points found at 0.04, measured to retrieve as well (docs/eval/session4.md §4)."""
+    trained on points found at 0.04; they retrieve better at 0.02, and a fine-tune on points found
+    at 0.02 retrieved no better (docs/eval/session4.md §3–4)."""
     patches = getattr(getattr(backend, "_descriptor", None), "patches", None)
     if not patches:
         return []
