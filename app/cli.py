@@ -11,12 +11,12 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("indexer.synth", "render synthetic bark photographed in the marker frame"),
-    "align": ("indexer.align", "crop frame photos and cut Bark-Aligned patch tuples"),
+    "align": ("indexer.pipeline.align", "crop frame photos and cut Bark-Aligned patch tuples"),
     "train": ("models.train", "train DeepBark / SqueezeBark on Bark-Aligned patches"),
     "export": ("models.export", "export a checkpoint to ONNX fp32 and int8"),
-    "index": ("indexer.enroll", "build a vocabulary, enroll photos, re-index"),
-    "eval": ("indexer.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
-    "calibrate": ("indexer.calibrate", "compute the novel-surface threshold"),
+    "index": ("indexer.pipeline.index", "build a vocabulary, enroll photos, re-index"),
+    "eval": ("indexer.pipeline.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
+    "calibrate": ("indexer.pipeline.calibrate", "compute the novel-surface threshold"),
     "keys": ("app.keys", "create and list API keys"),
     "serve": ("app.serve", "run the HTTP service"),
 }

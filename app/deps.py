@@ -18,8 +18,8 @@ from app.metrics import Metrics
 from app.security import API_KEY_HEADER, Caller, Role, authenticate
 from app.service import Service, ServiceUnavailable
 from app.settings import Settings
-from indexer.identify import Identifier
-from indexer.store import Store
+from indexer.serving.identifier import Identifier
+from indexer.store.database import Store
 
 api_key_header = APIKeyHeader(
     name=API_KEY_HEADER,

@@ -14,8 +14,8 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from indexer.identify import DuplicateImage, IdentifyError, NotFound, NotReady
-from indexer.imageio import ImageError
+from indexer.serving.identifier import DuplicateImage, IdentifyError, NotFound, NotReady
+from indexer.core.imageio import ImageError
 
 log = logging.getLogger("barkid.app")
 
@@ -57,7 +57,7 @@ def not_found(kind: str, ident: object) -> HTTPException:
 
 def image_error_status(exc: ImageError) -> int:
     """413 for a photo with too many pixels, 400 for empty / non-image / truncated bytes."""
-    # Thin adapter: indexer.imageio has one ImageError class; the pixel cap is told by its message.
+    # Thin adapter: indexer.core.imageio has one ImageError class; the pixel cap is told by its message.
     return 413 if "too many pixels" in str(exc) else 400
 
 

@@ -29,10 +29,10 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import func, select
 
-from indexer.enroll import surface_to_tree_ref
-from indexer.identify import DuplicateImage, IdentifyError, NotFound, get_or_create_surface, get_or_create_tree
-from indexer.imageio import ImageError
-from indexer.store import EnrollmentItem, EnrollmentJob, Surface, fsync_dir, utcnow
+from indexer.pipeline.index import surface_to_tree_ref
+from indexer.serving.identifier import DuplicateImage, IdentifyError, NotFound, get_or_create_surface, get_or_create_tree
+from indexer.core.imageio import ImageError
+from indexer.store.database import EnrollmentItem, EnrollmentJob, Surface, fsync_dir, utcnow
 
 if TYPE_CHECKING:
     from app.service import Service
@@ -234,7 +234,7 @@ class EnrollmentWorker:
 
     def _enroll_item(self, identifier, item_id: int) -> None:
         """Enroll one staged photo; its item ends done (with the image id) or failed (with why)."""
-        from indexer.imageio import decode_image
+        from indexer.core.imageio import decode_image
 
         service = self.service
         store = service.store

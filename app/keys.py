@@ -14,7 +14,7 @@ from sqlalchemy import select
 
 from app.security import Role
 from app.settings import Settings
-from indexer.store import ApiKey, Store, create_api_key
+from indexer.store.database import ApiKey, Store, create_api_key
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -53,7 +53,7 @@ def body_limits(settings: Settings):
 
 
 def database_is_empty(service: Service) -> bool:
-    from indexer.store import ImageRecord
+    from indexer.store.database import ImageRecord
 
     with service.store.sessionmaker() as session:
         return not session.scalar(select(func.count()).select_from(ImageRecord))
@@ -69,8 +69,8 @@ def enroll_demo(service: Service) -> str | None:
     """Enroll the demo forest into an empty database and create an identify key for it; returns the
     curl line that identifies a held-out photo. The key is kept (mode 0600) in <data>/demo/demo_key.json
     so that later starts with `--demo-if-empty` print the line again."""
-    from indexer.enroll import enroll_demo_forest
-    from indexer.store import create_api_key
+    from indexer.pipeline.index import enroll_demo_forest
+    from indexer.store.database import create_api_key
 
     demo_dir = service.settings.data_dir / "demo"
     key_file = demo_dir / "demo_key.json"

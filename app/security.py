@@ -1,6 +1,6 @@
 """API keys in the `X-API-Key` header, and the role ladder identify < enroll < admin.
 
-Keys are generated and stored (SHA-256 only) by `indexer.store.create_api_key`; this module decides
+Keys are generated and stored (SHA-256 only) by `indexer.store.database.create_api_key`; this module decides
 who may do what: a missing or unknown key is 401, a known key with too low a role is 403.
 """
 
@@ -12,7 +12,7 @@ from enum import IntEnum
 from fastapi import HTTPException
 from sqlalchemy.orm import Session
 
-from indexer.store import ApiKey, create_api_key, find_api_key, hash_api_key
+from indexer.store.database import ApiKey, create_api_key, find_api_key, hash_api_key
 
 API_KEY_HEADER = "X-API-Key"
 

@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING
 
 from app.metrics import Metrics
 from app.settings import Settings
-from indexer.identify import Identifier, NotReady, resolve_backend
-from indexer.signatures import BackendUnavailable
-from indexer.store import Store
+from indexer.serving.identifier import Identifier, NotReady, resolve_backend
+from indexer.core.signatures import BackendUnavailable
+from indexer.store.database import Store
 
 if TYPE_CHECKING:
     from app.jobs import EnrollmentWorker
@@ -61,7 +61,7 @@ class Service:
         """Bulk enrollment jobs queued or running."""
         from sqlalchemy import func, select
 
-        from indexer.store import EnrollmentJob
+        from indexer.store.database import EnrollmentJob
 
         if self.store is None:
             return 0

@@ -13,7 +13,7 @@ from pydantic import Field, computed_field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from indexer import MAX_IMAGE_PIXELS
-from indexer.identify import GV_ALPHA, GV_RHO
+from indexer.serving.identifier import GV_ALPHA, GV_RHO
 
 MEGABYTE = 1024 * 1024
 

@@ -20,7 +20,7 @@ from fastapi import HTTPException, UploadFile
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import error_body
-from indexer.imageio import ImageError, decode_image
+from indexer.core.imageio import ImageError, decode_image
 
 PHOTO_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"})
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
@@ -124,7 +124,7 @@ async def _send_json(send: Send, status: int, message: str) -> None:
 def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
     """The bytes of one uploaded photo; 413 when over `max_bytes`, 400 when empty.
 
-    Decodability and the pixel cap are checked by `indexer.imageio.decode_image`.
+    Decodability and the pixel cap are checked by `indexer.core.imageio.decode_image`.
     """
     name = upload.filename or "photo"
     if upload.size is not None and upload.size > max_bytes:
@@ -141,7 +141,7 @@ def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
 def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
     """Decode an uploaded photo (H, W, 3) uint8 BGR; ImageError for bad bytes or too many pixels.
 
-    `indexer.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
+    `indexer.core.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
     `max_pixels` setting is checked here, after decoding.
     """
     image = decode_image(data, name=name)

@@ -36,10 +36,10 @@ from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv
 import cv2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from indexer.imageio import read_image, read_mask  # noqa: E402
-from indexer.matching import geometric_verification, match_table, putative_matches  # noqa: E402
-from indexer.patches import PatchConf, extract_patches  # noqa: E402
-from indexer.signatures import detect_keypoints, make_backend, prepare, preset  # noqa: E402
+from indexer.core.imageio import read_image, read_mask  # noqa: E402
+from indexer.core.matching import geometric_verification, match_table, putative_matches  # noqa: E402
+from indexer.core.patches import PatchConf, extract_patches  # noqa: E402
+from indexer.core.signatures import detect_keypoints, make_backend, prepare, preset  # noqa: E402
 
 RADIUS_PX = 3.0
 

@@ -50,7 +50,7 @@ def pose_of(path: Path) -> str:
 
 def prepare_photos(work: Path, trees: int, seed: int) -> tuple[list, list]:
     """Synthetic forest photos, cropped: (enrolled PhotoItems, held-out query PhotoItems)."""
-    from indexer.enroll import crop_synth_dataset, discover_photos
+    from indexer.pipeline.index import crop_synth_dataset, discover_photos
     from indexer.synth import SynthConf
     from indexer.synth import main as synth_main
 
@@ -77,8 +77,8 @@ def synthetic_bows(rng: np.random.Generator, n: int, k: int, words: int = 300) -
 
 def add_filler(store, identifier, n_filler: int, layouts: list[np.ndarray], seed: int) -> None:
     """Insert `n_filler` synthesised images (10 per surface, 2 surfaces per tree) in bulk."""
-    from indexer.matching import spatial_neighbours
-    from indexer.store import (
+    from indexer.core.matching import spatial_neighbours
+    from indexer.store.database import (
         ImageRecord,
         SignatureRecord,
         Surface,
@@ -134,9 +134,9 @@ def build_database(work: Path, size: int, enrolled: list, backend, conf, vocabul
     """A store with the real photos and filler up to `size` images; returns (store, identifier)."""
     from sqlalchemy import func, select
 
-    from indexer.enroll import enroll_items
-    from indexer.identify import Identifier, save_vocabulary
-    from indexer.store import ImageRecord, SignatureRecord, Store, decode_keypoints
+    from indexer.pipeline.index import enroll_items
+    from indexer.serving.identifier import Identifier, save_vocabulary
+    from indexer.store.database import ImageRecord, SignatureRecord, Store, decode_keypoints
 
     folder = work / f"db-{size}-{backend.name}"
     if rebuild:
@@ -176,8 +176,8 @@ def percentiles(values: list[float]) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from indexer.enroll import demo_signature_conf, train_vocabulary_from
-    from indexer.identify import resolve_backend
+    from indexer.pipeline.index import demo_signature_conf, train_vocabulary_from
+    from indexer.serving.identifier import resolve_backend
 
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)

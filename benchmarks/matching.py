@@ -30,7 +30,7 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from indexer.matching import (  # noqa: E402
+from indexer.core.matching import (  # noqa: E402
     bow_distance,
     geometric_verification,
     lowe_ratio,

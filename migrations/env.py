@@ -1,12 +1,12 @@
 """Alembic environment of barkid: the models' metadata, batch mode for SQLite, the store's engine
 (so the SQLite pragmas apply during migrations too). The URL comes from the config's
-``sqlalchemy.url`` set by `indexer.store.alembic_config`."""
+``sqlalchemy.url`` set by `indexer.store.database.alembic_config`."""
 
 from __future__ import annotations
 
 from alembic import context
 
-from indexer.store import Base, make_engine
+from indexer.store.database import Base, make_engine
 
 config = context.config
 target_metadata = Base.metadata

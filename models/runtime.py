@@ -44,7 +44,7 @@ def model_file_name(name: str, precision: str = "int8") -> str:
 def shipped_model_path(name: str = "deepbark", precision: str = "int8", must_exist: bool = False) -> Path:
     """Path of a shipped model in models/weights/. With must_exist, a missing file raises
     FileNotFoundError saying how to produce it (callers that report availability themselves,
-    like `indexer.signatures.make_backend`, check the path instead)."""
+    like `indexer.core.signatures.make_backend`, check the path instead)."""
     path = WEIGHTS_DIR / model_file_name(name, precision)
     if must_exist and not path.is_file():
         raise FileNotFoundError(_missing_message(path))

@@ -297,7 +297,7 @@ class PairSampler:
 class Jitter:
     rotation_deg: float = 10.0
     # Structure-oriented patches take an axis, defined modulo 180°: a random half turn teaches the
-    # descriptor that ambiguity (indexer.patches.structure_oriented). `jitter_for` sets it to 0 for
+    # descriptor that ambiguity (indexer.core.patches.structure_oriented). `jitter_for` sets it to 0 for
     # keypoint-oriented patches, whose angle has a direction.
     half_turn_probability: float = 0.5
     zoom: float = 0.1            # scale in [1 − zoom, 1 + zoom]

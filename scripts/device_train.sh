@@ -33,7 +33,7 @@ workers=$(nproc)
 started=$(date +%s)
 python3 -c "import sys; from indexer.synth import cli; sys.exit(cli(sys.argv[1:]))" \
     "$work/forest" --trees "$trees" --seed 2026 --distractors 0 --light "$light" --workers "$workers" --quiet
-python3 -c "import sys; from indexer.align import cli; sys.exit(cli(sys.argv[1:]))" \
+python3 -c "import sys; from indexer.pipeline.align import cli; sys.exit(cli(sys.argv[1:]))" \
     "$work/forest" "$work/aligned" --split 0.55,0.1,0.35 --seed 0 --workers "$workers"
 echo "data ready after $(( $(date +%s) - started )) s"
 # The step budget is a ceiling; `timeout` ends training at the wall-clock budget and the best

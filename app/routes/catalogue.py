@@ -36,10 +36,10 @@ from app.schemas import (
     TreeList,
     TreeOut,
 )
-from indexer.identify import draw_matches, validate_location
-from indexer.imageio import read_image
-from indexer.matching import geometric_verification
-from indexer.store import ImageRecord, SignatureRecord, Surface, Tree, decode_descriptors, decode_keypoints
+from indexer.serving.identifier import draw_matches, validate_location
+from indexer.core.imageio import read_image
+from indexer.core.matching import geometric_verification
+from indexer.store.database import ImageRecord, SignatureRecord, Surface, Tree, decode_descriptors, decode_keypoints
 
 router = APIRouter(prefix="/v1", tags=["catalogue"])
 

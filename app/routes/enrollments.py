@@ -15,8 +15,8 @@ from app.errors import ErrorResponse, not_found
 from app.jobs import StagedPhoto, job_counts, new_staging_dir, stage_job, write_durable
 from app.schemas import EnrollmentItemOut, EnrollmentJobOut
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
-from indexer.enroll import surface_to_tree_ref
-from indexer.store import EnrollmentItem, EnrollmentJob, Surface
+from indexer.pipeline.index import surface_to_tree_ref
+from indexer.store.database import EnrollmentItem, EnrollmentJob, Surface
 
 router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
 

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from indexer import MAX_IMAGE_PIXELS
-from indexer.imageio import encode_jpeg, read_image, write_png
+from indexer.core.imageio import encode_jpeg, read_image, write_png
 from indexer.synth.relief import FAMILIES, FAMILY_CODES, make_surface, sample_params
 from indexer.synth.scene import (
     MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Lamp, Layout, build_reference,

@@ -28,7 +28,7 @@ VOCABULARY_K = 128
 @pytest.fixture(scope="session")
 def synth_crops(synth_small: Path, tmp_path_factory) -> Path:
     """The photos of `synth_small` cropped to their bark window: <dir>/<surface_id>/<stem>.jpg (+ masks)."""
-    from indexer.enroll import crop_synth_dataset
+    from indexer.pipeline.index import crop_synth_dataset
 
     return crop_synth_dataset(synth_small, tmp_path_factory.mktemp("crops") / "crops", progress=False)
 
@@ -64,9 +64,9 @@ def vocabulary_template(synth_crops: Path, tmp_path_factory) -> Prepared:
     Tests copy it, so the costly vocabulary is trained once per session."""
     from app.keys import create_key
     from app.settings import Settings
-    from indexer.enroll import demo_signature_conf, discover_photos, train_vocabulary_from
-    from indexer.identify import resolve_backend, save_vocabulary
-    from indexer.store import Store
+    from indexer.pipeline.index import demo_signature_conf, discover_photos, train_vocabulary_from
+    from indexer.serving.identifier import resolve_backend, save_vocabulary
+    from indexer.store.database import Store
 
     data_dir = tmp_path_factory.mktemp("template") / "data"
     settings = Settings(data_dir=data_dir)

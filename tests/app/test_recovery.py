@@ -11,7 +11,7 @@ import zipfile
 
 import pytest
 
-from indexer.bow_index import BowIndex
+from indexer.store.bow_index import BowIndex
 from tests.app.conftest import Server, database_snapshot, files_under, split
 
 SURFACES = ("EL-tree-1_frame-1", "EL-tree-1_frame-2", "EL-tree-2_frame-1", "EL-tree-2_frame-2",

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from indexer import metrics
+from indexer.pipeline import metrics
 
 # (score, relevant), ranked: 31 R, 27 N, 25 R, 22 R, 20 R, 18 N, 17 N, 15 N, 14 N, 13 N, then 6 N below 12.
 EXAMPLE = [(22, True), (11, False), (27, False), (15, False), (31, True), (4, False), (18, False), (13, False),

@@ -1,4 +1,4 @@
-"""`barkid eval` end to end on synth_small (aligned by `indexer.align`), the dataset layouts it
+"""`barkid eval` end to end on synth_small (aligned by `indexer.pipeline.align`), the dataset layouts it
 reads, and its refusal of bad arguments."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from indexer.datasets import DatasetError, load_dataset, make_splits, parse_surface_id
-from indexer.evaluate import EvalConf, cli, main, score_block
-from indexer.signatures import Signature
+from indexer.pipeline.datasets import DatasetError, load_dataset, make_splits, parse_surface_id
+from indexer.pipeline.evaluate import EvalConf, cli, main, score_block
+from indexer.core.signatures import Signature
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TABLE_KEYS = ("p_at_1", "r_precision", "map", "auc", "best_f1", "recall_at_25", "recall_at_200")

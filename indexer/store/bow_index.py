@@ -32,7 +32,7 @@ import faiss
 import numpy as np
 from sqlalchemy import select
 
-from indexer.store import SignatureRecord, Store, decode_bow, fsync_dir
+from indexer.store.database import SignatureRecord, Store, decode_bow, fsync_dir
 
 DEFAULT_IVF_THRESHOLD = 50_000
 DEFAULT_NPROBE = 16

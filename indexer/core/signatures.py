@@ -11,7 +11,7 @@ Pipeline of `compute_signature` (thesis §3.2):
 4. the γ strongest responses are kept (``conf.max_keypoints`` = 500);
 5. descriptors: SIFT / RootSIFT read the *blurred* image (their keypoints were found there), the
    learned descriptors (DeepBark, SqueezeBark) the *unblurred* downsized image, through 64×64
-   patches from `indexer.patches.extract_patches`;
+   patches from `indexer.core.patches.extract_patches`;
 6. keypoints are returned in the INPUT image's pixel frame (scaled back by φ), so that the service
    can draw matches on the photo the user sent;
 7. the TF-IDF BoW b, when a vocabulary is given.
@@ -33,10 +33,10 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from indexer.patches import PATCH_MODES, PatchConf, extract_patches
+from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
 
 if TYPE_CHECKING:  # pragma: no cover
-    from indexer.vocabulary import Vocabulary
+    from indexer.core.vocabulary import Vocabulary
 
 DESCRIPTORS = ("sift", "rootsift", "deepbark", "squeezebark")
 LEARNED_DESCRIPTORS = ("deepbark", "squeezebark")
@@ -82,7 +82,7 @@ class SignatureConf:
 
     phi: downsize factor φ of the input image (≥ 1); sigma: Gaussian σ (downsized pixels) before
     detection, 0 = none; max_keypoints: γ; patch_mode: patch cutting for learned descriptors
-    ("oriented" | "thesis", see `indexer.patches`); border: margin in downsized pixels from the
+    ("oriented" | "thesis", see `indexer.core.patches`); border: margin in downsized pixels from the
     image edge and from non-bark pixels; size_margin: extra margin in multiples of the keypoint's
     size (diameter); contrast_threshold: SIFT's DoG contrast threshold (OpenCV's default 0.04). The
     σ blur lowers every DoG response, so a blurred image keeps fewer keypoints at the same
@@ -542,7 +542,7 @@ def compute_signatures(items: Sequence[tuple[str | Path, str | Path | None]], ba
     """
     from tqdm import tqdm
 
-    from indexer.imageio import read_image, read_mask
+    from indexer.core.imageio import read_image, read_mask
 
     signatures: list[Signature] = []
     bar = tqdm(items, desc=desc or f"signatures {backend.name}", unit="photo", disable=not progress)

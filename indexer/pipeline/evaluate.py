@@ -8,7 +8,7 @@ DATA is a crop folder tree ``<surface_id>/*.jpg`` (the published CropDataset lay
 ``<stem>_mask.png`` and ``distractors/``), the output of `barkid align` (with its splits.json), or a
 `barkid synth` folder, which is aligned first into ``OUT/aligned`` (split 40/10/50 % as thesis §3.4).
 
-Experiments (all through the same `indexer.signatures` / `indexer.matching` code as the service):
+Experiments (all through the same `indexer.core.signatures` / `indexer.core.matching` code as the service):
 - main (Table 3.4, figures 3.7, 3.8, 3.16): every photo of a test surface is a query against every
   other test photo (its surface's other photos are the relevant ones, 11 with 12 photos a surface)
   plus N distractors. P@1, R-Precision, mAP (± std over queries), AUC, best F1, R@25/50/100/200
@@ -26,7 +26,7 @@ Experiments (all through the same `indexer.signatures` / `indexer.matching` code
 The BoW vocabulary is trained on the training split's photos (never the test photos). Signatures
 are cached on disk per (image, descriptor model, settings), so a rerun skips finished work.
 Scores: BoW = -||b_q - b_i||², LR and GV = number of accepted matches; ranking ties are broken
-pessimistically (`indexer.metrics`).
+pessimistically (`indexer.pipeline.metrics`).
 """
 
 from __future__ import annotations
@@ -43,9 +43,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from indexer import matching, metrics, plots
-from indexer.datasets import DatasetError, EvalDataset, EvalItem, is_synth_manifest, load_dataset
-from indexer.signatures import (
+from indexer.core import matching
+
+from indexer.pipeline import metrics
+
+from indexer.pipeline import plots
+from indexer.pipeline.datasets import DatasetError, EvalDataset, EvalItem, is_synth_manifest, load_dataset
+from indexer.core.signatures import (
     DESCRIPTORS,
     LEARNED_DESCRIPTORS,
     PRESET_SOURCES,
@@ -57,7 +61,7 @@ from indexer.signatures import (
     make_backend,
     preset,
 )
-from indexer.vocabulary import Vocabulary, train_vocabulary
+from indexer.core.vocabulary import Vocabulary, train_vocabulary
 
 SCORINGS = ("bow", "lr", "gv")
 SWEEP_LEVELS = (0, 600, 1600, 3300, 6700)
@@ -228,7 +232,7 @@ def summarise_scores(scores: np.ndarray, relevant: np.ndarray) -> tuple[dict, di
     """Metrics and curves of one experiment.
 
     scores (Q, n) float64 with NaN where a pair is not scored (the query itself); relevant (Q, n)
-    bool. Returns (summary of `indexer.metrics.summarise`, curves {os_pr, us_pr, roc} as lists).
+    bool. Returns (summary of `indexer.pipeline.metrics.summarise`, curves {os_pr, us_pr, roc} as lists).
     """
     valid = np.isfinite(scores)
     per_scores = [scores[q][valid[q]] for q in range(len(scores))]
@@ -647,7 +651,7 @@ def _prepare_data(inputs: Path, out: Path, conf: EvalConf) -> Path:
     if is_synth_manifest(inputs) and not (inputs / "CropDataset").is_dir():
         aligned = out / "aligned"
         if not (aligned / "alignment.json").is_file():
-            from indexer import align
+            from indexer.pipeline import align
 
             align.main(align.AlignConf(split=conf.align_split, seed=conf.seed, progress=conf.progress),
                        inputs, aligned)

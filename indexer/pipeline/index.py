@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from indexer.datasets import MASK_SUFFIX, parse_surface_id
+from indexer.pipeline.datasets import MASK_SUFFIX, parse_surface_id
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 DISTRACTOR_DIR = "distractors"
@@ -44,7 +44,7 @@ def demo_signature_conf(descriptor: str) -> Any:
     0.02). The demo's crops (~950 × 400 px) are like those the presets were chosen on (≈ 700 ×
     370), and the learned models were trained on keypoints detected so. Until session 3 the demo
     used σ = 1.6 at OpenCV's threshold, which found more keypoints than σ = 3 did then."""
-    from indexer.signatures import preset
+    from indexer.core.signatures import preset
 
     return preset(descriptor)
 
@@ -55,7 +55,7 @@ def demo_signature_conf(descriptor: str) -> Any:
 def open_store(database_url: str | None = None, data_dir: Path | str | None = None) -> Any:
     """The Store of the flags / environment: BARKID_DATABASE_URL, BARKID_DATA_DIR, else ./data
     and sqlite:///<data dir>/barkid.sqlite (the same defaults as the service). Migrates it."""
-    from indexer.store import Store
+    from indexer.store.database import Store
 
     data = Path(data_dir or os.environ.get("BARKID_DATA_DIR") or "data")
     url = database_url or os.environ.get("BARKID_DATABASE_URL") or f"sqlite:///{(data / 'barkid.sqlite').resolve()}"
@@ -73,7 +73,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         choices=["int8", "fp32"], help="ONNX model precision (learned descriptors)")
     parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights (default: shipped)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    from indexer.identify import GV_ALPHA, GV_RHO
+    from indexer.serving.identifier import GV_ALPHA, GV_RHO
 
     parser.add_argument("--gv-alpha", type=int, default=int(os.environ.get("BARKID_GV_ALPHA", GV_ALPHA)),
                         help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
@@ -143,7 +143,7 @@ def crop_from_manifest(image: np.ndarray, homography_R_to_image: np.ndarray, qua
     """
     import cv2
 
-    from indexer.patches import apply_homography
+    from indexer.core.patches import apply_homography
 
     quad = apply_homography(np.asarray(quad_R, np.float32), np.asarray(homography_R_to_image, np.float64))
     h, w = image.shape[:2]
@@ -164,8 +164,8 @@ def crop_synth_dataset(root: Path, out: Path, *, progress: bool = True) -> Path:
     distractors are copied to out/distractors/. Skips photos already cropped. Returns out."""
     from tqdm import tqdm
 
-    from indexer.align import ReferenceFrame
-    from indexer.imageio import read_image, write_jpeg, write_png
+    from indexer.pipeline.align import ReferenceFrame
+    from indexer.core.imageio import read_image, write_jpeg, write_png
 
     manifest = json.loads((root / "manifest.json").read_text())
     frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
@@ -194,7 +194,7 @@ def discover_photos(path: Path, *, data_dir: Path | None = None, surface: str | 
     A synth dataset is cropped first into <data_dir>/crops/<name>/. Distractors are never returned.
     Raises ValueError when `path` holds no photos.
     """
-    from indexer.datasets import is_synth_manifest
+    from indexer.pipeline.datasets import is_synth_manifest
 
     path = Path(path)
     if not path.exists():
@@ -252,8 +252,8 @@ def enroll_items(identifier: Any, items: list[PhotoItem], *, progress: bool = Tr
     """
     from tqdm import tqdm
 
-    from indexer.identify import DuplicateImage, get_or_create_surface, get_or_create_tree
-    from indexer.imageio import ImageError, decode_image, read_mask
+    from indexer.serving.identifier import DuplicateImage, get_or_create_surface, get_or_create_tree
+    from indexer.core.imageio import ImageError, decode_image, read_mask
 
     report = EnrollReport()
     surfaces: dict[str, int] = {}
@@ -302,9 +302,9 @@ def train_vocabulary_from(items: list[PhotoItem], backend: Any, conf: Any, *, k:
     """A vocabulary of `k` words from the descriptors of the photos (their masks applied)."""
     from tqdm import tqdm
 
-    from indexer.imageio import read_image, read_mask
-    from indexer.signatures import compute_signature
-    from indexer.vocabulary import train_vocabulary
+    from indexer.core.imageio import read_image, read_mask
+    from indexer.core.signatures import compute_signature
+    from indexer.core.vocabulary import train_vocabulary
 
     sets = []
     for item in tqdm(items, desc="vocabulary signatures", unit="photo", disable=not progress):
@@ -354,10 +354,10 @@ def enroll_demo_forest(store: Any, *, descriptor: str = "auto", precision: str =
     of them kept out); one more tree and two distractors are rendered but never enrolled (novel
     photos). `root` (default <data dir>/demo) keeps the photos, and demo.json lists the held-out
     and novel ones (for the README's curl). The threshold is calibrated on them (1 % target),
-    with the GV α and ρ the service runs (None: `indexer.identify`'s defaults).
+    with the GV α and ρ the service runs (None: `indexer.serving.identifier`'s defaults).
     """
-    from indexer.calibrate import calibrate
-    from indexer.identify import GV_ALPHA, GV_RHO, Identifier, resolve_backend, save_vocabulary
+    from indexer.pipeline.calibrate import calibrate
+    from indexer.serving.identifier import GV_ALPHA, GV_RHO, Identifier, resolve_backend, save_vocabulary
     from indexer.synth import SynthConf
     from indexer.synth import main as synth_main
 
@@ -403,7 +403,7 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     weights_dir, hold_out}, inputs {"photos": path}; writes out/enroll_report.json."""
     store = open_store(conf.get("database_url"), conf.get("data_dir"))
     try:
-        from indexer.identify import open_identifier
+        from indexer.serving.identifier import open_identifier
 
         identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
                                      conf.get("weights_dir"))
@@ -446,8 +446,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cli(argv: list[str]) -> int:
-    from indexer.identify import NotReady, open_identifier, resolve_backend, save_vocabulary
-    from indexer.signatures import BackendUnavailable, preset
+    from indexer.serving.identifier import NotReady, open_identifier, resolve_backend, save_vocabulary
+    from indexer.core.signatures import BackendUnavailable, preset
 
     parser = _parser()
     args = parser.parse_args(argv)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.imageio import read_image
+from indexer.core.imageio import read_image
 from indexer.synth import LIGHTS, SynthConf, cli, main
 
 SMALL = (400, 300)

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.imageio import read_image
-from indexer.patches import apply_homography
-from indexer.signatures import (
+from indexer.core.imageio import read_image
+from indexer.core.patches import apply_homography
+from indexer.core.signatures import (
     SIGNATURE_PRESETS,
     BackendUnavailable,
     Signature,
@@ -24,7 +24,7 @@ from indexer.signatures import (
     root_sift,
     sift_octave_codes,
 )
-from indexer.vocabulary import Vocabulary
+from indexer.core.vocabulary import Vocabulary
 
 
 def _photo_with_bark_mask(dataset: Path, index: int = 0) -> tuple[np.ndarray, np.ndarray, Path]:
@@ -260,7 +260,7 @@ def test_a_setting_added_later_keeps_older_cache_keys_while_at_its_default():
 
 
 def test_signature_settings_that_differ_from_the_models_training_are_named():
-    from indexer.signatures import patch_mismatches
+    from indexer.core.signatures import patch_mismatches
 
     backend = make_backend("deepbark")  # the shipped model: oriented patches, keypoints found at σ = 3
     assert patch_mismatches(preset("deepbark"), backend) == []

@@ -16,7 +16,7 @@ Per photo (`align_photo`):
 
 Per surface (`bark_aligned`): SIFT keypoints of every aligned photo (on bark, at least 50 px from
 its border) are carried to R, thinned greedily by response to points at least 32 px apart, and
-each point's 64×64 patch is cut in every photo around H_i(p) with `indexer.patches` (mode
+each point's 64×64 patch is cut in every photo around H_i(p) with `indexer.core.patches` (mode
 "oriented": the photo's own SIFT keypoint there when it found one — within 2 px, size ratio
 0.7–1.4 — else the point's frame carried through H_i; mode "thesis": axis-aligned 64 px).
 Points whose patch leaves the bark of any photo are dropped. The alignment itself comes only from
@@ -45,8 +45,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from indexer.imageio import ImageError, read_image, write_jpeg, write_png
-from indexer.patches import (
+from indexer.core.imageio import ImageError, read_image, write_jpeg, write_png
+from indexer.core.patches import (
     ORIENTATIONS,
     PATCH_MODES,
     PATCH_SIZE,
@@ -105,8 +105,8 @@ class AlignConf:
       of several detections there (SIFT repeats a keypoint once per orientation peak) the one
       whose angle is nearest the point's carried angle is taken;
     orientation: of oriented patches, "keypoint" (SIFT's angle, default) or "structure" (the
-      session-2 structure-tensor axis, see `indexer.patches`);
-    detect_sigma: Gaussian σ (crop pixels) before SIFT detection, as `indexer.signatures` blurs
+      session-2 structure-tensor axis, see `indexer.core.patches`);
+    detect_sigma: Gaussian σ (crop pixels) before SIFT detection, as `indexer.core.signatures` blurs
       before detecting at query time (the learned presets' σ = 3): the training patches are then
       cut around keypoints of the scales and angles the service will see. 0 = no blur (session 2).
     detect_contrast: SIFT's DoG contrast threshold for those detections (OpenCV's default 0.04;

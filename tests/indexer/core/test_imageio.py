@@ -1,4 +1,4 @@
-"""indexer.imageio: every way an upload can be unusable ends in an ImageError that says why."""
+"""indexer.core.imageio: every way an upload can be unusable ends in an ImageError that says why."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from indexer import MAX_IMAGE_PIXELS
-from indexer.imageio import ImageError, decode_image, encode_jpeg, read_image, read_mask, write_jpeg, write_png
+from indexer.core.imageio import ImageError, decode_image, encode_jpeg, read_image, read_mask, write_jpeg, write_png
 
 
 def _photo(seed: int = 0, shape=(120, 160, 3)) -> np.ndarray:

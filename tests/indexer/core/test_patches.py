@@ -3,7 +3,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from indexer.patches import PatchConf, extract_patches, transfer_keypoints
+from indexer.core.patches import PatchConf, extract_patches, transfer_keypoints
 
 
 def _texture(seed: int = 0) -> np.ndarray:
@@ -79,7 +79,7 @@ def test_structure_orientation_does_not_change_when_gradients_flip_sign():
     image = _oriented_texture(4)
     kp = np.array([[200, 200, 9.0, 0.0]], np.float32)
     conf = PatchConf()
-    from indexer.patches import structure_oriented
+    from indexer.core.patches import structure_oriented
 
     a = structure_oriented(image, kp, conf)[0, 3]
     b = structure_oriented(255 - image, kp, conf)[0, 3]

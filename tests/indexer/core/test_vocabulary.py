@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from indexer.vocabulary import Vocabulary, inverse_document_frequency, term_frequency, train_vocabulary
+from indexer.core.vocabulary import Vocabulary, inverse_document_frequency, term_frequency, train_vocabulary
 
 CENTROIDS = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]], np.float32)
 

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from indexer.enroll import crop_synth_dataset, demo_signature_conf, discover_photos
-from indexer.identify import (
+from indexer.pipeline.index import crop_synth_dataset, demo_signature_conf, discover_photos
+from indexer.serving.identifier import (
     DuplicateImage,
     IdentifyError,
     Identifier,
@@ -29,10 +29,10 @@ from indexer.identify import (
     get_or_create_tree,
     save_vocabulary,
 )
-from indexer.imageio import ImageError, read_image, read_mask
-from indexer.signatures import compute_signature, make_backend
-from indexer.store import IdentificationLog, ImageRecord, SignatureRecord, Store
-from indexer.vocabulary import train_vocabulary
+from indexer.core.imageio import ImageError, read_image, read_mask
+from indexer.core.signatures import compute_signature, make_backend
+from indexer.store.database import IdentificationLog, ImageRecord, SignatureRecord, Store
+from indexer.core.vocabulary import train_vocabulary
 
 ENROLLED_POSES = ("front_0", "front_1", "front_2", "left_0", "left_1", "right_0")
 QUERY_POSES = ("left_3", "right_3")
@@ -112,7 +112,7 @@ def count(store: Store, model) -> int:
 
 
 def test_the_descriptor_model_is_registered(forest):
-    from indexer.store import ModelRecord
+    from indexer.store.database import ModelRecord
 
     with forest.store.sessionmaker() as session:
         rows = session.scalars(select(ModelRecord)).all()
@@ -268,7 +268,7 @@ def test_two_writers_on_one_database_see_each_others_photos(forest):
 
 
 def test_index_cli_trains_a_vocabulary_enrolls_and_reports(forest, tmp_path, capsys):
-    from indexer.enroll import cli
+    from indexer.pipeline.index import cli
 
     surface = forest.crops / "RP-tree-1_frame-2"
     common = ["--data-dir", str(tmp_path / "data"), "--descriptor", "sift", "--no-progress"]
@@ -309,7 +309,7 @@ def test_deleting_a_tree_removes_it_from_search(forest):
 
 
 def test_deleting_what_does_not_exist_changes_nothing(forest):
-    from indexer.identify import UnknownTree
+    from indexer.serving.identifier import UnknownTree
 
     generation, ids = forest.store.index_generation(), forest.identifier.index.ids()
     with pytest.raises(UnknownTree):
@@ -335,8 +335,8 @@ def test_draw_matches_makes_a_png_of_both_photos(forest):
 
 
 def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
-    from indexer.calibrate import cli
-    from indexer.store import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
+    from indexer.pipeline.calibrate import cli
+    from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
 
     positives = [q.path for q in forest.queries[:4]]
     args = ["--positives", *map(str, positives), "--negatives", *map(str, forest.novel),
@@ -348,7 +348,7 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         info = forest.store.get_json_setting(SETTING_THRESHOLD_INFO)
         assert printed["threshold"] == info["threshold"] == forest.store.get_json_setting(SETTING_THRESHOLD)
         assert printed["false_accept_rate"] <= 0.01 and printed["true_accept_rate"] == 1.0
-        from indexer.identify import GV_ALPHA, GV_RHO
+        from indexer.serving.identifier import GV_ALPHA, GV_RHO
 
         assert (info["gv_alpha"], info["gv_rho"]) == (GV_ALPHA, GV_RHO)  # the scores' GV, recorded
         threshold, source = forest.identifier.current_threshold()
@@ -357,7 +357,7 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         assert result.threshold_source == "calibrated" and not result.novel
     finally:
         with forest.store.session() as session:
-            from indexer.store import Setting
+            from indexer.store.database import Setting
 
             session.execute(Setting.__table__.delete().where(Setting.key.in_([SETTING_THRESHOLD,
                                                                                 SETTING_THRESHOLD_INFO])))
@@ -368,7 +368,7 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
     the stored descriptors and search works again."""
     with forest.store.sessionmaker() as session:
         rows = session.scalars(select(SignatureRecord)).all()
-    from indexer.store import decode_descriptors
+    from indexer.store.database import decode_descriptors
 
     descriptors = [decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors)
                    for r in rows if r.n > 40]
@@ -385,8 +385,8 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
 
 def test_batched_gv_agrees_with_matching_geometric_verification():
     """The service's vectorised GV over many candidates = matching.geometric_verification one by one."""
-    from indexer.matching import batched_geometric_verification
-    from indexer.matching import geometric_verification, spatial_neighbours
+    from indexer.core.matching import batched_geometric_verification
+    from indexer.core.matching import geometric_verification, spatial_neighbours
 
     rng = np.random.default_rng(5)
     kp_q = np.c_[rng.uniform(0, 900, (400, 2)), rng.uniform(2, 12, 400), rng.uniform(0, 360, 400)].astype(np.float32)

@@ -44,14 +44,14 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from indexer.bow_index import (
+from indexer.store.bow_index import (
     DEFAULT_IVF_THRESHOLD,
     BowIndex,
     Consistency,
     ensure_consistent,
 )
-from indexer.matching import batched_geometric_verification
-from indexer.store import (
+from indexer.core.matching import batched_geometric_verification
+from indexer.store.database import (
     SETTING_THRESHOLD,
     SETTING_THRESHOLD_INFO,
     SETTING_VOCABULARY,
@@ -273,7 +273,7 @@ def save_signature_conf(store: Store, descriptor_model: str, conf: Any, session:
 
 def load_signature_conf(store: Store, descriptor_model: str) -> Any | None:
     """The stored SignatureConf of `descriptor_model`, or None."""
-    from indexer.signatures import SignatureConf
+    from indexer.core.signatures import SignatureConf
 
     text = store.get_setting(signature_conf_key(descriptor_model))
     return None if text is None else SignatureConf(**json.loads(text))
@@ -281,7 +281,7 @@ def load_signature_conf(store: Store, descriptor_model: str) -> Any | None:
 
 def save_vocabulary(store: Store, vocabulary: Any, *, activate: bool = True,
                     path: Path | None = None, signature_conf: Any = None) -> VocabularyRecord:
-    """Store `vocabulary` (an `indexer.vocabulary.Vocabulary`) in the vocabularies table.
+    """Store `vocabulary` (an `indexer.core.vocabulary.Vocabulary`) in the vocabularies table.
 
     The blob is the bytes of its `save` file; with `activate` it becomes the active vocabulary of
     its descriptor model, and `signature_conf` (the conf its training signatures used) becomes
@@ -312,7 +312,7 @@ def save_vocabulary(store: Store, vocabulary: Any, *, activate: bool = True,
 
 def load_vocabulary(store: Store, descriptor_model: str, version: str | None = None) -> Any:
     """The active (or given) vocabulary of `descriptor_model`; raises NotReady when there is none."""
-    from indexer.vocabulary import Vocabulary
+    from indexer.core.vocabulary import Vocabulary
 
     with store.sessionmaker() as session:
         version = version or store.get_setting(vocabulary_setting_key(descriptor_model), None, session)
@@ -337,7 +337,7 @@ def resolve_backend(descriptor: str = "auto", precision: str = "int8", weights_d
     serving, `AUTO_DESCRIPTOR`: DeepBark (int8) since session 3 — on 50 held-out synthetic test
     surfaces it beats SIFT with every scoring (GV mAP 0.792 against 0.761, LR 0.897 against
     0.880; models/weights/MODEL_CARD.md). Name ``sift`` (BARKID_DESCRIPTOR) to serve SIFT."""
-    from indexer.signatures import make_backend
+    from indexer.core.signatures import make_backend
 
     return make_backend(AUTO_DESCRIPTOR if descriptor == "auto" else descriptor, precision, weights_dir)
 
@@ -354,7 +354,7 @@ def register_model(store: Store, backend: Any) -> None:
 
     Learned models (`OnnxBackend`): the ONNX file's sha256, precision and path; hand-crafted ones:
     precision "none" and the model id's version part in place of a hash."""
-    from indexer.store import ModelRecord
+    from indexer.store.database import ModelRecord
 
     descriptor = getattr(backend, "_descriptor", None)
     sha = getattr(descriptor, "sha256", None) or str(backend.model_id).split(":", 1)[-1]
@@ -390,7 +390,7 @@ def _extension(data: bytes) -> str:
 
 def _write_durable(path: Path, data: bytes) -> None:
     """Write `data` to `path` (temp file, fsync, rename, fsync folder); skipped if it exists."""
-    from indexer.store import fsync_dir
+    from indexer.store.database import fsync_dir
 
     if path.exists() and path.stat().st_size == len(data):
         return
@@ -512,7 +512,7 @@ class Identifier:
             import faiss
 
             faiss.omp_set_num_threads(int(faiss_threads))
-        from indexer.signatures import SIGNATURE_PRESETS, make_backend, patch_mismatches
+        from indexer.core.signatures import SIGNATURE_PRESETS, make_backend, patch_mismatches
 
         backend = backend if backend is not None else make_backend(descriptor, precision, weights_dir)
         conf = signature_conf if signature_conf is not None else load_signature_conf(store, backend.model_id)
@@ -585,7 +585,7 @@ class Identifier:
 
     def rebuild_index(self) -> None:
         """Rebuild the index from the database now (and save it)."""
-        from indexer.bow_index import rebuild_from_database
+        from indexer.store.bow_index import rebuild_from_database
 
         with self._write_lock:
             self.index = rebuild_from_database(
@@ -654,12 +654,12 @@ class Identifier:
     # ---------------------------------------------------------------- enrollment
     def signature_of(self, image: np.ndarray, mask: np.ndarray | None = None) -> Any:
         """The signature (with BoW) of a decoded photo (H, W, 3) uint8 BGR; mask (H, W) or None."""
-        from indexer.signatures import compute_signature
+        from indexer.core.signatures import compute_signature
 
         return compute_signature(image, mask, self.backend, self.signature_conf, self.vocabulary)
 
     def _neighbours(self, keypoints: np.ndarray) -> np.ndarray:
-        from indexer.matching import spatial_neighbours
+        from indexer.core.matching import spatial_neighbours
 
         return spatial_neighbours(keypoints, self.gv_alpha)
 
@@ -673,8 +673,8 @@ class Identifier:
         in the same transaction. Raises ImageError (bad bytes), UnknownSurface, DuplicateImage;
         on any error nothing is left in the database or the index.
         """
-        from indexer.imageio import decode_image
-        from indexer.store import encode_neighbours
+        from indexer.core.imageio import decode_image
+        from indexer.store.database import encode_neighbours
 
         if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
             raise IdentifyError("image_bytes must be bytes")
@@ -813,8 +813,8 @@ class Identifier:
         """
         from tqdm import tqdm
 
-        from indexer.imageio import read_image, read_mask
-        from indexer.store import encode_neighbours
+        from indexer.core.imageio import read_image, read_mask
+        from indexer.store.database import encode_neighbours
 
         counts = {"current": 0, "bow": 0, "recomputed": 0, "missing": 0}
         with self.store.sessionmaker() as session:
@@ -903,7 +903,7 @@ class Identifier:
         return ids[keep]
 
     def _load_candidates(self, image_ids: np.ndarray) -> dict[int, _DatabaseSignature]:
-        from indexer.store import decode_neighbours
+        from indexer.store.database import decode_neighbours
 
         if not len(image_ids):
             return {}
@@ -952,8 +952,8 @@ class Identifier:
     def _identify(self, image_bytes: bytes | None, *, top_k: int, lat: float | None, lon: float | None,
                   radius_km: float | None, image: np.ndarray | None, mask: np.ndarray | None,
                   key_id: int | None, log: bool, name: str) -> IdentifyResult:
-        from indexer.imageio import decode_image
-        from indexer.matching import spatial_neighbours
+        from indexer.core.imageio import decode_image
+        from indexer.core.matching import spatial_neighbours
 
         if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
             raise IdentifyError(f"top_k must be a positive integer, got {top_k!r}")

@@ -8,7 +8,7 @@ import pytest
 from sqlalchemy import inspect, select, text
 from sqlalchemy.exc import IntegrityError
 
-from indexer.store import (
+from indexer.store.database import (
     ApiKey,
     Base,
     ImageRecord,

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from indexer.bow_index import BowIndex, ensure_consistent, l2_normalise, rebuild_from_database
-from indexer.store import ImageRecord, SignatureRecord, Store, Surface, Tree, encode_bow
+from indexer.store.bow_index import BowIndex, ensure_consistent, l2_normalise, rebuild_from_database
+from indexer.store.database import ImageRecord, SignatureRecord, Store, Surface, Tree, encode_bow
 
 DIM = 64
 

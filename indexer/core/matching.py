@@ -518,7 +518,7 @@ def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbo
                                    rho: float = 0.33, max_columns: int = 8192) -> list[np.ndarray]:
     """GV (one-to-one) of one query against many images, vectorised over all of them.
 
-    The same decision as `indexer.matching.geometric_verification(..., one_to_one=True)` (mutual
+    The same decision as `indexer.core.matching.geometric_verification(..., one_to_one=True)` (mutual
     nearest neighbours in squared l2, ties to the lowest index; a match is kept when at least
     ceil(ρ·α) of the query keypoint's α spatial neighbours are matched to one of the database
     keypoint's α spatial neighbours), computed with one GEMM per group of images (≈ max_columns

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.align import (
+from indexer.pipeline.align import (
     AlignConf,
     Surface,
     _align_surface,
@@ -30,8 +30,8 @@ from indexer.align import (
     match_detections,
     ReferenceFrame,
 )
-from indexer.imageio import read_image, read_mask
-from indexer.patches import apply_homography
+from indexer.core.imageio import read_image, read_mask
+from indexer.core.patches import apply_homography
 
 COVERED_ID = 2
 
@@ -41,7 +41,7 @@ def _manifest(root: Path) -> dict:
 
 
 def _marker_quad(grey: np.ndarray, marker_id: int) -> np.ndarray:
-    """Corners (4, 2) of one marker, found with OpenCV directly (independent of indexer.align)."""
+    """Corners (4, 2) of one marker, found with OpenCV directly (independent of indexer.pipeline.align)."""
     detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
     corners, ids, _ = detector.detectMarkers(grey)
     assert ids is not None and marker_id in ids.ravel()
@@ -352,7 +352,7 @@ def test_cli_without_manifest_reports_failures_and_prints_a_summary(synth_small,
     covered = folder / Path(surface["images"][3]["file"]).name
     cv2.imwrite(str(covered), _over_marker(read_image(synth_small / surface["images"][3]["file"]), 1, 1.3,
                                           lambda v: 128.0))
-    with caplog.at_level(logging.WARNING, logger="indexer.align"):
+    with caplog.at_level(logging.WARNING, logger="indexer.pipeline.align"):
         rc = cli([str(tmp_path / "in"), str(tmp_path / "out"), "--quiet", "--downsize", "1.5"])
     printed = capsys.readouterr().out
     assert rc == 0

@@ -58,12 +58,12 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
     counts with a light tail while those of known surfaces spread over a wide range, so the
     geometric middle leaves a margin on both sides; calibration sets are small, and the lowest
     threshold (r + 1) would put a new negative just above the highest one seen straight into
-    "known", the highest (p, `indexer.metrics.choose_threshold`) a new photo of a known surface
+    "known", the highest (p, `indexer.pipeline.metrics.choose_threshold`) a new photo of a known surface
     just below the weakest one seen into "novel". No positive above r: r + 1 (just above r).
     positive_scores (p,), negative_scores (n,): best GV score of each calibration query. Raises
     ValueError on empty sets, NaN or a rate outside [0, 1].
     """
-    from indexer.metrics import choose_threshold
+    from indexer.pipeline.metrics import choose_threshold
 
     pos = np.asarray(positive_scores, np.float64).ravel()
     neg = np.asarray(negative_scores, np.float64).ravel()
@@ -91,7 +91,7 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
 
 def store_calibration(store: Any, calibration: Calibration) -> None:
     """Write the threshold and its rates to the settings table (one transaction)."""
-    from indexer.store import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
+    from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
 
     info = calibration.to_dict() | {"time": datetime.now(UTC).isoformat(timespec="seconds")}
     with store.session() as session:
@@ -154,8 +154,8 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir,
     gv_alpha, gv_rho}, inputs {"positives": path, "negatives": path}; writes and returns
     out/calibration.json."""
-    from indexer.enroll import open_store
-    from indexer.identify import GV_ALPHA, GV_RHO, open_identifier
+    from indexer.pipeline.index import open_store
+    from indexer.serving.identifier import GV_ALPHA, GV_RHO, open_identifier
 
     store = open_store(conf.get("database_url"), conf.get("data_dir"))
     try:
@@ -176,8 +176,8 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
 
 
 def cli(argv: list[str]) -> int:
-    from indexer.enroll import add_common_arguments, open_store
-    from indexer.identify import NotReady, open_identifier
+    from indexer.pipeline.index import add_common_arguments, open_store
+    from indexer.serving.identifier import NotReady, open_identifier
 
     parser = argparse.ArgumentParser(prog="barkid calibrate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--positives", nargs="+", type=Path, required=True,
