@@ -19,7 +19,6 @@ Life of a job:
 from __future__ import annotations
 
 import logging
-import os
 import secrets
 import shutil
 import threading
@@ -32,7 +31,8 @@ from sqlalchemy import func, select
 from indexer.pipeline.index import surface_to_tree_ref
 from indexer.serving.identifier import DuplicateImage, IdentifyError, NotFound, get_or_create_surface, get_or_create_tree
 from indexer.core.imageio import ImageError
-from indexer.store.database import EnrollmentItem, EnrollmentJob, Surface, fsync_dir, utcnow
+from indexer.core.files import fsync_dir
+from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface, utcnow
 
 if TYPE_CHECKING:
     from app.service import Service
@@ -59,18 +59,6 @@ def new_staging_dir(uploads_dir: Path) -> Path:
     path = uploads_dir / f"job-{secrets.token_hex(8)}"
     path.mkdir()
     return path
-
-
-def write_durable(path: Path, source) -> int:
-    """Copy the file object `source` to `path`, fsync it; returns the bytes written."""
-    written = 0
-    with open(path, "wb") as sink:
-        while chunk := source.read(1024 * 1024):
-            sink.write(chunk)
-            written += len(chunk)
-        sink.flush()
-        os.fsync(sink.fileno())
-    return written
 
 
 def stage_job(service: Service, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,

@@ -14,7 +14,9 @@ from sqlalchemy import select
 
 from app.security import Role
 from app.settings import Settings
-from indexer.store.database import ApiKey, Store, create_api_key
+from indexer.store.database import Store
+from indexer.store.keys import create_api_key
+from indexer.store.schema import ApiKey
 
 
 def _parser() -> argparse.ArgumentParser:

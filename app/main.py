@@ -53,7 +53,7 @@ def body_limits(settings: Settings):
 
 
 def database_is_empty(service: Service) -> bool:
-    from indexer.store.database import ImageRecord
+    from indexer.store.schema import ImageRecord
 
     with service.store.sessionmaker() as session:
         return not session.scalar(select(func.count()).select_from(ImageRecord))
@@ -70,7 +70,7 @@ def enroll_demo(service: Service) -> str | None:
     curl line that identifies a held-out photo. The key is kept (mode 0600) in <data>/demo/demo_key.json
     so that later starts with `--demo-if-empty` print the line again."""
     from indexer.pipeline.index import enroll_demo_forest
-    from indexer.store.database import create_api_key
+    from indexer.store.keys import create_api_key
 
     demo_dir = service.settings.data_dir / "demo"
     key_file = demo_dir / "demo_key.json"

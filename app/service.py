@@ -61,7 +61,7 @@ class Service:
         """Bulk enrollment jobs queued or running."""
         from sqlalchemy import func, select
 
-        from indexer.store.database import EnrollmentJob
+        from indexer.store.schema import EnrollmentJob
 
         if self.store is None:
             return 0

@@ -14,6 +14,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from indexer import MAX_IMAGE_PIXELS
 from indexer.serving.identifier import GV_ALPHA, GV_RHO
+from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
 
@@ -61,9 +62,7 @@ class Settings(BaseSettings):
     @property
     def resolved_database_url(self) -> str:
         """The database URL in use: the setting, or the SQLite file under the data directory."""
-        if self.database_url:
-            return self.database_url
-        return f"sqlite:///{(self.data_dir / 'barkid.sqlite').resolve()}"
+        return self.database_url or default_database_url(self.data_dir)
 
     @property
     def uploads_dir(self) -> Path:

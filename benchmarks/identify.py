@@ -78,15 +78,8 @@ def synthetic_bows(rng: np.random.Generator, n: int, k: int, words: int = 300) -
 def add_filler(store, identifier, n_filler: int, layouts: list[np.ndarray], seed: int) -> None:
     """Insert `n_filler` synthesised images (10 per surface, 2 surfaces per tree) in bulk."""
     from indexer.core.matching import spatial_neighbours
-    from indexer.store.database import (
-        ImageRecord,
-        SignatureRecord,
-        Surface,
-        Tree,
-        encode_bow,
-        encode_keypoints,
-        encode_neighbours,
-    )
+    from indexer.store.blobs import encode_bow, encode_keypoints, encode_neighbours
+    from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
     rng = np.random.default_rng(seed)
     neighbour_pool = [encode_neighbours(spatial_neighbours(kp, identifier.gv_alpha)) for kp in layouts]
@@ -136,7 +129,9 @@ def build_database(work: Path, size: int, enrolled: list, backend, conf, vocabul
 
     from indexer.pipeline.index import enroll_items
     from indexer.serving.identifier import Identifier, save_vocabulary
-    from indexer.store.database import ImageRecord, SignatureRecord, Store, decode_keypoints
+    from indexer.store.blobs import decode_keypoints
+    from indexer.store.database import Store
+    from indexer.store.schema import ImageRecord, SignatureRecord
 
     folder = work / f"db-{size}-{backend.name}"
     if rebuild:

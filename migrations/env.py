@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from alembic import context
 
-from indexer.store.database import Base, make_engine
+from indexer.store.database import make_engine
+
+from indexer.store.schema import Base
 
 config = context.config
 target_metadata = Base.metadata

@@ -39,7 +39,8 @@ from app.schemas import (
 from indexer.serving.identifier import draw_matches, validate_location
 from indexer.core.imageio import read_image
 from indexer.core.matching import geometric_verification
-from indexer.store.database import ImageRecord, SignatureRecord, Surface, Tree, decode_descriptors, decode_keypoints
+from indexer.store.blobs import decode_descriptors, decode_keypoints
+from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
 router = APIRouter(prefix="/v1", tags=["catalogue"])
 

@@ -15,7 +15,7 @@ from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.serving.identifier import Identifier
-from indexer.store.database import ImageRecord, Surface, Tree
+from indexer.store.schema import ImageRecord, Surface, Tree
 
 # Keep decoded photos of one request in memory up to this many pixels (else decode them again).
 KEEP_DECODED_PIXELS = 100_000_000

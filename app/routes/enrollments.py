@@ -12,11 +12,12 @@ from sqlalchemy import select
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
 from app.errors import ErrorResponse, not_found
-from app.jobs import StagedPhoto, job_counts, new_staging_dir, stage_job, write_durable
+from app.jobs import StagedPhoto, job_counts, new_staging_dir, stage_job
+from indexer.core.files import write_durable
 from app.schemas import EnrollmentItemOut, EnrollmentJobOut
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
 from indexer.pipeline.index import surface_to_tree_ref
-from indexer.store.database import EnrollmentItem, EnrollmentJob, Surface
+from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface
 
 router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
 

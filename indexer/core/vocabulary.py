@@ -12,14 +12,16 @@ descriptors. Its version id hashes its centroids, IDF, parameters and model id.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import faiss
 import numpy as np
+
+from indexer.core.files import write_durable
 
 VOCABULARY_FORMAT = "barkid-vocabulary/1"
 
@@ -130,13 +132,11 @@ class Vocabulary:
     def save(self, path: str | Path) -> Path:
         """Write a .npz (atomically) holding centroids, idf, version, model id and params."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as handle:
-            np.savez(handle, format=VOCABULARY_FORMAT, centroids=self.centroids, idf=self.idf,
-                     version=self.version, descriptor_model=self.descriptor_model,
-                     params=json.dumps(self.params, sort_keys=True))
-        os.replace(tmp, path)
+        buffer = io.BytesIO()
+        np.savez(buffer, format=VOCABULARY_FORMAT, centroids=self.centroids, idf=self.idf,
+                 version=self.version, descriptor_model=self.descriptor_model,
+                 params=json.dumps(self.params, sort_keys=True))
+        write_durable(path, buffer.getvalue())
         return path
 
     @classmethod

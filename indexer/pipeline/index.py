@@ -58,8 +58,7 @@ def open_store(database_url: str | None = None, data_dir: Path | str | None = No
     from indexer.store.database import Store
 
     data = Path(data_dir or os.environ.get("BARKID_DATA_DIR") or "data")
-    url = database_url or os.environ.get("BARKID_DATABASE_URL") or f"sqlite:///{(data / 'barkid.sqlite').resolve()}"
-    return Store(url, data)
+    return Store(database_url or os.environ.get("BARKID_DATABASE_URL"), data)
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:

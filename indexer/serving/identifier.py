@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import tempfile
 import threading
 import time
@@ -51,24 +50,23 @@ from indexer.store.bow_index import (
     ensure_consistent,
 )
 from indexer.core.matching import batched_geometric_verification
-from indexer.store.database import (
-    SETTING_THRESHOLD,
-    SETTING_THRESHOLD_INFO,
-    SETTING_VOCABULARY,
-    EnrollmentItem,
-    IdentificationLog,
-    ImageRecord,
-    SignatureRecord,
-    Store,
-    Surface,
-    Tree,
-    VocabularyRecord,
+from indexer.core.files import sha256_bytes, write_durable
+from indexer.store.blobs import (
     decode_descriptors,
     decode_keypoints,
     encode_bow,
     encode_descriptors,
     encode_keypoints,
-    sha256_bytes,
+)
+from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, SETTING_VOCABULARY, Store
+from indexer.store.schema import (
+    EnrollmentItem,
+    IdentificationLog,
+    ImageRecord,
+    SignatureRecord,
+    Surface,
+    Tree,
+    VocabularyRecord,
 )
 
 log = logging.getLogger(__name__)
@@ -354,7 +352,7 @@ def register_model(store: Store, backend: Any) -> None:
 
     Learned models (`OnnxBackend`): the ONNX file's sha256, precision and path; hand-crafted ones:
     precision "none" and the model id's version part in place of a hash."""
-    from indexer.store.database import ModelRecord
+    from indexer.store.schema import ModelRecord
 
     descriptor = getattr(backend, "_descriptor", None)
     sha = getattr(descriptor, "sha256", None) or str(backend.model_id).split(":", 1)[-1]
@@ -388,20 +386,11 @@ def _extension(data: bytes) -> str:
     return ".img"
 
 
-def _write_durable(path: Path, data: bytes) -> None:
-    """Write `data` to `path` (temp file, fsync, rename, fsync folder); skipped if it exists."""
-    from indexer.store.database import fsync_dir
-
+def _write_photo(path: Path, data: bytes) -> None:
+    """Store a content-addressed photo durably; skipped when it is already there."""
     if path.exists() and path.stat().st_size == len(data):
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{threading.get_ident()}.tmp")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    write_durable(path, data)
 
 
 # ------------------------------------------------------------------------------------ candidates
@@ -674,7 +663,7 @@ class Identifier:
         on any error nothing is left in the database or the index.
         """
         from indexer.core.imageio import decode_image
-        from indexer.store.database import encode_neighbours
+        from indexer.store.blobs import encode_neighbours
 
         if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
             raise IdentifyError("image_bytes must be bytes")
@@ -688,7 +677,7 @@ class Identifier:
         neighbours = self._neighbours(signature.keypoints)
         rows, cols, dtype, blob = encode_descriptors(signature.descriptors)
         relative = Path(IMAGES_DIR) / digest[:2] / (digest + _extension(image_bytes))
-        _write_durable(self.store.data_dir / relative, image_bytes)
+        _write_photo(self.store.data_dir / relative, image_bytes)
         mask_relative = None
         if mask is not None:
             import cv2
@@ -696,7 +685,7 @@ class Identifier:
             ok, png = cv2.imencode(".png", np.asarray(mask, np.uint8))
             if ok:
                 mask_relative = Path(IMAGES_DIR) / digest[:2] / (digest + "_mask.png")
-                _write_durable(self.store.data_dir / mask_relative, png.tobytes())
+                _write_photo(self.store.data_dir / mask_relative, png.tobytes())
         with self._write_lock:
             try:
                 with self.store.session() as session:
@@ -814,7 +803,7 @@ class Identifier:
         from tqdm import tqdm
 
         from indexer.core.imageio import read_image, read_mask
-        from indexer.store.database import encode_neighbours
+        from indexer.store.blobs import encode_neighbours
 
         counts = {"current": 0, "bow": 0, "recomputed": 0, "missing": 0}
         with self.store.sessionmaker() as session:
@@ -903,7 +892,7 @@ class Identifier:
         return ids[keep]
 
     def _load_candidates(self, image_ids: np.ndarray) -> dict[int, _DatabaseSignature]:
-        from indexer.store.database import decode_neighbours
+        from indexer.store.blobs import decode_neighbours
 
         if not len(image_ids):
             return {}
@@ -928,8 +917,8 @@ class Identifier:
                 int(r.image_id), int(r.surface_id), r.label, int(r.tree_id), r.external_ref,
                 decode_keypoints(r.keypoints, r.n),
                 # stored dtype (uint8 / float16): cast to float32 once, inside the GEMM's buffer
-                np.frombuffer(r.descriptors, np.dtype(r.descriptor_dtype).newbyteorder("<")).reshape(
-                    r.descriptor_rows, r.descriptor_cols),
+                decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors,
+                                   as_stored=True),
                 neighbours)
         return out
 

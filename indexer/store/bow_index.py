@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +30,13 @@ import faiss
 import numpy as np
 from sqlalchemy import select
 
-from indexer.store.database import SignatureRecord, Store, decode_bow, fsync_dir
+from indexer.core.files import write_durable
+
+from indexer.store.blobs import decode_bow
+
+from indexer.store.database import Store
+
+from indexer.store.schema import SignatureRecord
 
 DEFAULT_IVF_THRESHOLD = 50_000
 DEFAULT_NPROBE = 16
@@ -216,8 +220,8 @@ class BowIndex:
                     "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold}
         # The sidecar is written last: a crash in between leaves a sidecar whose generation no
         # longer matches, and ensure_consistent then rebuilds.
-        _atomic_write(target, np.asarray(data).tobytes())
-        _atomic_write(self.sidecar_path(target), json.dumps(meta).encode())
+        write_durable(target, np.asarray(data).tobytes())
+        write_durable(self.sidecar_path(target), json.dumps(meta).encode())
         self.path = target
         return target
 
@@ -263,20 +267,6 @@ def _ivf_ids(index: faiss.IndexIVF) -> np.ndarray:
         if size:
             out.append(faiss.rev_swig_ptr(invlists.get_ids(list_no), size).copy())
     return np.concatenate(out) if out else np.zeros(0, np.int64)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
 
 
 # ---------------------------------------------------------------------------------- database

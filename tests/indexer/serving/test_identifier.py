@@ -31,7 +31,8 @@ from indexer.serving.identifier import (
 )
 from indexer.core.imageio import ImageError, read_image, read_mask
 from indexer.core.signatures import compute_signature, make_backend
-from indexer.store.database import IdentificationLog, ImageRecord, SignatureRecord, Store
+from indexer.store.database import Store
+from indexer.store.schema import IdentificationLog, ImageRecord, SignatureRecord
 from indexer.core.vocabulary import train_vocabulary
 
 ENROLLED_POSES = ("front_0", "front_1", "front_2", "left_0", "left_1", "right_0")
@@ -112,7 +113,7 @@ def count(store: Store, model) -> int:
 
 
 def test_the_descriptor_model_is_registered(forest):
-    from indexer.store.database import ModelRecord
+    from indexer.store.schema import ModelRecord
 
     with forest.store.sessionmaker() as session:
         rows = session.scalars(select(ModelRecord)).all()
@@ -357,7 +358,7 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         assert result.threshold_source == "calibrated" and not result.novel
     finally:
         with forest.store.session() as session:
-            from indexer.store.database import Setting
+            from indexer.store.schema import Setting
 
             session.execute(Setting.__table__.delete().where(Setting.key.in_([SETTING_THRESHOLD,
                                                                                 SETTING_THRESHOLD_INFO])))
@@ -368,7 +369,7 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
     the stored descriptors and search works again."""
     with forest.store.sessionmaker() as session:
         rows = session.scalars(select(SignatureRecord)).all()
-    from indexer.store.database import decode_descriptors
+    from indexer.store.blobs import decode_descriptors
 
     descriptors = [decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors)
                    for r in rows if r.n > 40]

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from indexer.store.bow_index import BowIndex, ensure_consistent, l2_normalise, rebuild_from_database
-from indexer.store.database import ImageRecord, SignatureRecord, Store, Surface, Tree, encode_bow
+from indexer.store.blobs import encode_bow
+from indexer.store.database import Store
+from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
 DIM = 64
 

@@ -8,27 +8,31 @@ import pytest
 from sqlalchemy import inspect, select, text
 from sqlalchemy.exc import IntegrityError
 
-from indexer.store.database import (
-    ApiKey,
-    Base,
-    ImageRecord,
-    SignatureRecord,
-    Store,
-    Surface,
-    Tree,
-    create_api_key,
+from indexer.store.blobs import (
+
     decode_bow,
+
     decode_descriptors,
+
     decode_keypoints,
+
     decode_neighbours,
-    default_index_path,
+
     encode_bow,
+
     encode_descriptors,
+
     encode_keypoints,
+
     encode_neighbours,
-    find_api_key,
-    upgrade_database,
+
 )
+
+from indexer.store.database import Store, default_index_path, upgrade_database
+
+from indexer.store.keys import create_api_key, find_api_key
+
+from indexer.store.schema import ApiKey, Base, ImageRecord, SignatureRecord, Surface, Tree
 
 EXPECTED_TABLES = {
     "trees", "surfaces", "images", "signatures", "vocabularies", "models", "api_keys",

@@ -1,0 +1,247 @@
+"""The barkid database: trees, surfaces, photos and their signatures, plus the service's own
+bookkeeping (API keys, enrollment jobs, identification log, settings).
+
+Layout (one row per thing, like COLMAP's ``database.db``: arrays are stored as raw little-endian
+blobs next to their shape, so any language can read them back without pickle):
+
+- ``trees``: a physical tree. ``external_ref`` is the caller's id (e.g. ``EL-tree-5``), unique.
+  ``latitude`` / ``longitude`` in degrees (WGS84) or NULL; ``metadata`` free JSON.
+- ``surfaces``: one framed bark area of a tree (``label`` e.g. ``EL-tree-5_frame-1``).
+- ``images``: one photo of a surface. ``sha256`` of the uploaded bytes, unique per surface;
+  ``width`` / ``height`` in pixels, ``bytes`` the upload size.
+  ``path`` / ``mask_path``: the stored photo (and bark mask) under the data dir, content-addressed.
+- ``signatures``: the visual signature of an image for one descriptor model:
+  ``keypoints`` float32 (n, 4) rows (x, y, size, angle) in the photo's pixel frame, ``n`` rows;
+  ``descriptors`` a (``descriptor_rows``, ``descriptor_cols``) array of ``descriptor_dtype``
+  (``uint8`` for SIFT, whose values are integers 0..255, ``float16`` for learned l2-normalised
+  descriptors); ``bow`` float32 (k,) TF-IDF l2-normalised vector of ``vocabulary_version``.
+  ``neighbours``: int16 (n, a) the a = min(alpha, n − 1) spatial nearest keypoints of each keypoint
+  (GV's neighbourhoods, computed once at enrollment), ``neighbours_alpha`` the alpha used.
+  One row per (image, descriptor model).
+- ``vocabularies``: a BoW vocabulary (``version``, ``descriptor_model``, ``k``) stored as the bytes
+  of its ``Vocabulary.save`` file (``blob``); ``path`` where it was loaded from, informational.
+- ``models``: descriptor networks known to the service (``name``, ``precision``, ``sha256``, ``path``).
+- ``api_keys``: only the sha256 of a key is stored; ``role`` is identify | enroll | admin.
+- ``enrollment_jobs`` / ``enrollment_items``: bulk enrollments, one item per uploaded file; an
+  item's ``image_id`` is set in the same transaction that inserts the image (see identify.py).
+- ``identification_log``: every query: time, key, result JSON, novel flag, latency.
+- ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
+
+SQLite is the default (``<data dir>/barkid.sqlite``, `indexer.store.database.default_database_url`) with foreign keys ON, WAL journal and
+``synchronous=FULL`` set on every connection; nothing here is SQLite-only, so a PostgreSQL URL works
+by configuration. The schema is created by Alembic (``upgrade_database``), never by ``create_all``
+in the service.
+"""
+
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+ROLES = ("identify", "enroll", "admin")
+JOB_STATUSES = ("queued", "running", "done", "failed")
+ITEM_STATUSES = ("queued", "running", "done", "failed")
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Tree(Base):
+    __tablename__ = "trees"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    external_ref: Mapped[str] = mapped_column(String(200), unique=True)
+    species: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    latitude: Mapped[float | None] = mapped_column(Float, nullable=True)
+    longitude: Mapped[float | None] = mapped_column(Float, nullable=True)
+    metadata_: Mapped[dict[str, Any]] = mapped_column("metadata", JSON, default=dict)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    surfaces: Mapped[list[Surface]] = relationship(
+        back_populates="tree", cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class Surface(Base):
+    __tablename__ = "surfaces"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tree_id: Mapped[int] = mapped_column(ForeignKey("trees.id", ondelete="CASCADE"), index=True)
+    label: Mapped[str] = mapped_column(String(200))
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    tree: Mapped[Tree] = relationship(back_populates="surfaces")
+    images: Mapped[list[ImageRecord]] = relationship(
+        back_populates="surface", cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class ImageRecord(Base):
+    __tablename__ = "images"
+    __table_args__ = (UniqueConstraint("surface_id", "sha256", name="uq_images_surface_sha256"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    surface_id: Mapped[int] = mapped_column(ForeignKey("surfaces.id", ondelete="CASCADE"), index=True)
+    sha256: Mapped[str] = mapped_column(String(64), index=True)
+    file_name: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    # The uploaded bytes and the optional bark mask, relative to the data dir (for re-indexing
+    # after a model change and for drawing matches); content-addressed by sha256.
+    path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    mask_path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    bytes: Mapped[int] = mapped_column(Integer)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    surface: Mapped[Surface] = relationship(back_populates="images")
+    signatures: Mapped[list[SignatureRecord]] = relationship(
+        back_populates="image", cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class SignatureRecord(Base):
+    __tablename__ = "signatures"
+    __table_args__ = (
+        UniqueConstraint("image_id", "descriptor_model", name="uq_signatures_image_model"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    image_id: Mapped[int] = mapped_column(ForeignKey("images.id", ondelete="CASCADE"), index=True)
+    descriptor_model: Mapped[str] = mapped_column(String(200))
+    vocabulary_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    n: Mapped[int] = mapped_column(Integer)
+    keypoints: Mapped[bytes] = mapped_column(LargeBinary)
+    descriptor_rows: Mapped[int] = mapped_column(Integer)
+    descriptor_cols: Mapped[int] = mapped_column(Integer)
+    descriptor_dtype: Mapped[str] = mapped_column(String(16))
+    descriptors: Mapped[bytes] = mapped_column(LargeBinary)
+    bow: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # GV's spatial neighbours, precomputed once: int16 (n, neighbours_alpha') blob, the
+    # `neighbours_alpha` nearest other keypoints of each keypoint (derived data, recomputed when
+    # GV's alpha differs).
+    neighbours_alpha: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    neighbours: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    image: Mapped[ImageRecord] = relationship(back_populates="signatures")
+
+
+class VocabularyRecord(Base):
+    __tablename__ = "vocabularies"
+    __table_args__ = (UniqueConstraint("version", name="uq_vocabularies_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    version: Mapped[str] = mapped_column(String(200))
+    descriptor_model: Mapped[str] = mapped_column(String(200))
+    k: Mapped[int] = mapped_column(Integer)
+    blob: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ModelRecord(Base):
+    __tablename__ = "models"
+    __table_args__ = (UniqueConstraint("name", "precision", "sha256", name="uq_models_identity"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    precision: Mapped[str] = mapped_column(String(16))
+    sha256: Mapped[str] = mapped_column(String(64))
+    path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ApiKey(Base):
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    role: Mapped[str] = mapped_column(String(16))
+    label: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class EnrollmentJob(Base):
+    __tablename__ = "enrollment_jobs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    key_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True
+    )
+    total: Mapped[int] = mapped_column(Integer, default=0)
+    done: Mapped[int] = mapped_column(Integer, default=0)
+    failed: Mapped[int] = mapped_column(Integer, default=0)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+
+    items: Mapped[list[EnrollmentItem]] = relationship(
+        back_populates="job", cascade="all, delete-orphan", passive_deletes=True,
+        order_by="EnrollmentItem.id",
+    )
+
+
+class EnrollmentItem(Base):
+    __tablename__ = "enrollment_items"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("enrollment_jobs.id", ondelete="CASCADE"), index=True)
+    file_name: Mapped[str] = mapped_column(String(1000))
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # Where the uploaded bytes wait until processed (relative to the data dir), and their target.
+    staged_path: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    tree_ref: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    surface_label: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    surface_id: Mapped[int | None] = mapped_column(
+        ForeignKey("surfaces.id", ondelete="SET NULL"), nullable=True
+    )
+    image_id: Mapped[int | None] = mapped_column(
+        ForeignKey("images.id", ondelete="SET NULL"), nullable=True
+    )
+    updated: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+
+    job: Mapped[EnrollmentJob] = relationship(back_populates="items")
+
+
+class IdentificationLog(Base):
+    __tablename__ = "identification_log"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    time: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
+    key_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True
+    )
+    result: Mapped[dict[str, Any]] = mapped_column(JSON)
+    novel: Mapped[bool] = mapped_column(Boolean)
+    latency_ms: Mapped[float] = mapped_column(Float)
+
+
+class Setting(Base):
+    __tablename__ = "settings"
+
+    key: Mapped[str] = mapped_column(String(200), primary_key=True)
+    value: Mapped[str] = mapped_column(Text)
+    updated: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
