@@ -13,7 +13,6 @@ from fastapi import HTTPException
 from sqlalchemy.orm import Session
 
 from indexer.store.keys import create_api_key, find_api_key, hash_api_key
-
 from indexer.store.schema import ApiKey
 
 API_KEY_HEADER = "X-API-Key"

@@ -7,7 +7,6 @@ from __future__ import annotations
 from alembic import context
 
 from indexer.store.database import make_engine
-
 from indexer.store.schema import Base
 
 config = context.config

@@ -31,11 +31,8 @@ import numpy as np
 from sqlalchemy import select
 
 from indexer.core.files import write_durable
-
 from indexer.store.blobs import decode_bow
-
 from indexer.store.database import Store
-
 from indexer.store.schema import SignatureRecord
 
 DEFAULT_IVF_THRESHOLD = 50_000

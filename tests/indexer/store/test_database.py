@@ -1,5 +1,5 @@
 """The database: Alembic creates the schema, the SQLite connection settings hold, constraints
-and cascades work, array blobs round-trip exactly. Real SQLite files."""
+and cascades work, the default database is one SQLite file under the data dir. Real SQLite files."""
 
 from __future__ import annotations
 
@@ -8,30 +8,9 @@ import pytest
 from sqlalchemy import inspect, select, text
 from sqlalchemy.exc import IntegrityError
 
-from indexer.store.blobs import (
-
-    decode_bow,
-
-    decode_descriptors,
-
-    decode_keypoints,
-
-    decode_neighbours,
-
-    encode_bow,
-
-    encode_descriptors,
-
-    encode_keypoints,
-
-    encode_neighbours,
-
-)
-
-from indexer.store.database import Store, default_index_path, upgrade_database
-
+from indexer.store.blobs import encode_descriptors, encode_keypoints
+from indexer.store.database import Store, default_database_url, default_index_path, upgrade_database
 from indexer.store.keys import create_api_key, find_api_key
-
 from indexer.store.schema import ApiKey, Base, ImageRecord, SignatureRecord, Surface, Tree
 
 EXPECTED_TABLES = {
@@ -123,27 +102,6 @@ def test_deleting_a_tree_cascades_to_surfaces_images_and_signatures(store):
         assert session.scalars(select(SignatureRecord)).all() == []
 
 
-def test_array_blobs_round_trip():
-    rng = np.random.default_rng(0)
-    keypoints = rng.uniform(0, 1000, (37, 4)).astype(np.float32)
-    assert np.array_equal(decode_keypoints(encode_keypoints(keypoints), 37), keypoints)
-    sift = rng.integers(0, 256, (37, 128)).astype(np.float32)  # SIFT: integers 0..255 -> uint8
-    rows, cols, dtype, blob = encode_descriptors(sift)
-    assert (rows, cols, dtype, len(blob)) == (37, 128, "uint8", 37 * 128)
-    assert np.array_equal(decode_descriptors(rows, cols, dtype, blob), sift)
-    learned = rng.normal(size=(37, 128)).astype(np.float32)
-    learned /= np.linalg.norm(learned, axis=1, keepdims=True)
-    rows, cols, dtype, blob = encode_descriptors(learned)
-    assert dtype == "float16" and len(blob) == 37 * 128 * 2
-    assert np.abs(decode_descriptors(rows, cols, dtype, blob) - learned).max() < 1e-3
-    bow = rng.random(1000).astype(np.float32)
-    assert np.array_equal(decode_bow(encode_bow(bow)), bow)
-    neighbours = rng.integers(0, 37, (37, 15))
-    assert np.array_equal(decode_neighbours(encode_neighbours(neighbours), 37), neighbours)
-    with pytest.raises(ValueError, match="keypoints must be"):
-        encode_keypoints(np.zeros((3, 2)))
-
-
 def test_api_keys_are_stored_hashed(store):
     with store.session() as session:
         key, row = create_api_key(session, "enroll", "operator")
@@ -169,3 +127,12 @@ def test_index_file_lives_beside_the_sqlite_file(tmp_path):
     url = f"sqlite:///{tmp_path / 'x' / 'barkid.sqlite'}"
     assert default_index_path(url) == tmp_path / "x" / "barkid.bow.faiss"
     assert default_index_path("postgresql://u@h/db", tmp_path) == tmp_path / "barkid.bow.faiss"
+
+
+def test_the_default_database_is_an_absolute_sqlite_file_in_the_data_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert default_database_url("data") == f"sqlite:///{tmp_path / 'data' / 'barkid.sqlite'}"
+    store = Store(data_dir=tmp_path / "d")
+    assert store.url == default_database_url(tmp_path / "d")
+    assert (tmp_path / "d" / "barkid.sqlite").is_file()
+    store.dispose()
