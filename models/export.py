@@ -23,7 +23,6 @@ import contextlib
 import io
 import json
 import logging
-import os
 import re
 import sys
 import tempfile
@@ -40,8 +39,10 @@ from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, 
 from tqdm import tqdm
 
 from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, build_network, parameter_count
-from models.runtime import LEGACY_PATCHES, OnnxDescriptor, sha256_of
-from models.train import BarkAlignedPoints, fixed_validation_pairs, pair_p1
+from models.data import BarkAlignedPoints, fixed_validation_pairs, split_surfaces
+from models.files import write_durable
+from models.runtime import PATCHES_WHEN_UNRECORDED, OnnxDescriptor, sha256_of
+from models.validation import batched_pair_p1, patch_retrieval_map
 
 EXPORT_FORMAT = "barkid-descriptor/1"
 OPSET = 18
@@ -64,11 +65,7 @@ def sample_patches(data: Path, count: int, seed: int = 0, split: str = "train") 
     folder = data / "BarkAligned"
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder} not found: calibration needs the output of `barkid align`")
-    surfaces = sorted(p.stem for p in folder.glob("*.npy"))
-    splits_path = data / "splits.json"
-    if splits_path.is_file():
-        listed = json.loads(splits_path.read_text()).get(split) or []
-        surfaces = [s for s in listed if (folder / f"{s}.npy").is_file()] or surfaces
+    surfaces = split_surfaces(data, split) or sorted(p.stem for p in folder.glob("*.npy"))
     if not surfaces:
         raise ValueError(f"{folder} holds no <surface>.npy patch files")
     points = BarkAlignedPoints(data, surfaces)
@@ -85,11 +82,7 @@ def sample_patches(data: Path, count: int, seed: int = 0, split: str = "train") 
 
 def _split_points(data: Path, split: str) -> BarkAlignedPoints | None:
     """The points of the `split` surfaces listed in DATA/splits.json, or None without them."""
-    splits_path = Path(data) / "splits.json"
-    if not splits_path.is_file():
-        return None
-    surfaces = json.loads(splits_path.read_text()).get(split) or []
-    surfaces = [s for s in surfaces if (Path(data) / "BarkAligned" / f"{s}.npy").is_file()]
+    surfaces = split_surfaces(data, split)
     return BarkAlignedPoints(Path(data), surfaces) if surfaces else None
 
 
@@ -109,29 +102,6 @@ def held_out_tuples(data: Path, limit: int = 200, seed: int = 0) -> np.ndarray |
     chosen = np.sort(rng.choice(full, size=min(limit, len(full)), replace=False))
     views = int(points.patches_per_point.max())
     return points.gather(chosen, np.tile(np.arange(views), (len(chosen), 1)))
-
-
-def patch_retrieval_map(descriptors: np.ndarray) -> float:
-    """Mean average precision of patch retrieval: every patch queries all the others and the
-    other views of its own point are the relevant ones (the descriptor-level counterpart of the
-    image mAP of `barkid eval`, cheap enough to compare fp32 and int8 on every export).
-
-    descriptors (P, V, D) unit vectors of P points seen V times → mAP over the P·V queries.
-    """
-    points, views = descriptors.shape[:2]
-    flat = descriptors.reshape(points * views, -1).astype(np.float32)
-    labels = np.repeat(np.arange(points), views)
-    precisions = []
-    for start in range(0, len(flat), 512):
-        sims = flat[start:start + 512] @ flat.T
-        rows = np.arange(len(sims))
-        sims[rows, start + rows] = -np.inf  # a patch is not its own answer
-        order = np.argsort(-sims, axis=1, kind="stable")[:, :-1]
-        hits = labels[order] == labels[start:start + 512, None]
-        ranks = np.cumsum(hits, axis=1)
-        precision_at_hit = np.where(hits, ranks / np.arange(1, hits.shape[1] + 1), 0.0)
-        precisions.append(precision_at_hit.sum(axis=1) / (views - 1))
-    return float(np.concatenate(precisions).mean())
 
 
 def validation_pairs(data: Path, limit: int = 1000, seed: int = 0) -> np.ndarray | None:
@@ -273,11 +243,11 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
 def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarray, calibration: np.ndarray,
                  pairs: np.ndarray | None, tuples: np.ndarray | None, source: str, training: dict | None,
                  threads: int, exporter: str, started: float) -> dict:
-    """The body of `export_network`: everything is written in a scratch folder inside OUT_DIR and
-    moved into place only once every check has passed."""
+    """The body of `export_network`: the ONNX files are made in a scratch folder inside OUT_DIR and
+    written into place (`write_durable`, the report last) only once every check has passed."""
     with tempfile.TemporaryDirectory(prefix=".export-", dir=out_dir) as tmp:
         work = Path(tmp)
-        fp32_path, int8_path, json_path = work / f"{name}.onnx", work / f"{name}.int8.onnx", work / f"{name}.json"
+        fp32_path, int8_path = work / f"{name}.onnx", work / f"{name}.int8.onnx"
         exporter = export_fp32(net, fp32_path, exporter)
         fp32_model = OnnxDescriptor(fp32_path, threads)
         with torch.no_grad():
@@ -298,8 +268,7 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
             flat = pairs.reshape(-1, PATCH_SIZE, PATCH_SIZE)
             for precision, model in (("fp32", fp32_model), ("int8", int8_model)):
                 desc = model.describe(flat).reshape(len(pairs), 2, -1)
-                groups = [pair_p1(desc[s:s + 50]) for s in range(0, max(len(pairs) - 49, 1), 50)]
-                agreement[f"validation_p1_{precision}"] = float(np.mean(groups))
+                agreement[f"validation_p1_{precision}"] = batched_pair_p1(desc, batch_points=50)
             agreement["validation_pairs"] = int(len(pairs))
         if tuples is not None:
             flat = tuples.reshape(-1, PATCH_SIZE, PATCH_SIZE)
@@ -321,14 +290,14 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
             "opset": OPSET, "exporter": exporter, "parameters": parameter_count(net),
             "parity_fp32": {"patches": int(len(check)), "max_abs_diff": parity, "limit": PARITY_TOLERANCE},
             "int8": {**quantisation, "calibration_source": source, "agreement": agreement},
-            "patches": dict((training or {}).get("patches", LEGACY_PATCHES)),
+            "patches": dict((training or {}).get("patches", PATCHES_WHEN_UNRECORDED)),
             "training": training,
             "versions": {"torch": torch.__version__, "onnxruntime": ort.__version__},
             "export_seconds": round(time.perf_counter() - started, 2),
         }
-        json_path.write_text(json.dumps(report, indent=1))
-        for path in (fp32_path, int8_path, json_path):
-            os.replace(path, out_dir / path.name)
+        for path in (fp32_path, int8_path):
+            write_durable(out_dir / path.name, path.read_bytes())
+        write_durable(out_dir / f"{name}.json", json.dumps(report, indent=1).encode())
     return report
 
 
@@ -359,7 +328,7 @@ def training_summary(checkpoint: dict, checkpoint_path: Path) -> dict:
     data.pop("train_points_per_surface", None)
     summary = {"checkpoint": str(Path(checkpoint_path).resolve()), "checkpoint_step": checkpoint.get("step"),
                "validation_p1": checkpoint.get("val_p1"), "conf": checkpoint.get("conf"), "data": data,
-               "patches": data.get("patches") or LEGACY_PATCHES}
+               "patches": data.get("patches") or PATCHES_WHEN_UNRECORDED}
     log_path = Path(checkpoint_path).parent / "log.json"
     if log_path.is_file():
         log = json.loads(log_path.read_text())

@@ -9,9 +9,9 @@ The graph takes "patches" (N, 1, 64, 64) float32 raw 0–255 grey and returns "d
 
 How the patches must be cut is a property of the model (it was trained on such patches): the
 export report `<name>.json` beside the file says so under "patches" ({"mode", "orientation",
-"detect_sigma", "detect_contrast"}); models exported before that key existed were trained on
-structure-oriented patches (`LEGACY_PATCHES`), and every model before "detect_contrast" on
-OpenCV's default SIFT contrast threshold 0.04.
+"detect_sigma", "detect_contrast"}). A report without "patches", or without some of its keys,
+stands for `PATCHES_WHEN_UNRECORDED`: structure-oriented patches of SIFT keypoints found without
+blur at OpenCV's default contrast threshold 0.04.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ PRECISIONS = ("int8", "fp32")
 PATCH_SIZE = 64
 INPUT_NAME = "patches"
 OUTPUT_NAME = "descriptors"
-# The patches of models exported before the export report recorded them (sessions 1–2).
-LEGACY_PATCHES = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0, "detect_contrast": 0.04}
+# The patches of a model whose export report does not record them (no "patches", or some keys missing).
+PATCHES_WHEN_UNRECORDED = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0, "detect_contrast": 0.04}
 
 
 def model_file_name(name: str, precision: str = "int8") -> str:
@@ -124,8 +124,8 @@ class OnnxDescriptor:
 
 def patch_settings(model_path: str | Path) -> dict:
     """{"mode", "orientation", "detect_sigma", "detect_contrast"} of the patches a model file was trained on, read
-    from the export report `<name>.json` beside it; `LEGACY_PATCHES` when the report predates
-    the key or is missing."""
+    from the export report `<name>.json` beside it; `PATCHES_WHEN_UNRECORDED` for the keys the
+    report lacks, or all of them without a report."""
     path = Path(model_path)
     stem = path.name.removesuffix(".onnx").removesuffix(".int8")
     report = path.with_name(f"{stem}.json")
@@ -135,4 +135,4 @@ def patch_settings(model_path: str | Path) -> dict:
             recorded = json.loads(report.read_text()).get("patches")
         except (ValueError, AttributeError) as error:
             raise ValueError(f"{report} is not a readable export report: {error}") from error
-    return {**LEGACY_PATCHES, **(recorded or {})}
+    return {**PATCHES_WHEN_UNRECORDED, **(recorded or {})}

@@ -30,9 +30,8 @@ continues exactly as if never stopped), OUT/log.json and OUT/curve.png (loss and
 from __future__ import annotations
 
 import argparse
+import io
 import json
-import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -40,11 +39,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 from tqdm import tqdm
 
+from models.augment import augment_patches, jitter_for
+from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs, select_surfaces
+from models.files import write_durable
+from models.loss import npair_mc_loss
 from models.networks import ARCHS, PATCH_SIZE, build_network, parameter_count
-from models.runtime import LEGACY_PATCHES
+from models.validation import validation_p1
 
 CHECKPOINT_FORMAT = "barkid-checkpoint/1"
 LOG_FORMAT = "barkid-train-log/1"
@@ -57,6 +59,8 @@ RESUME_FIXED = ("arch", "batch", "family", "train_surfaces", "lr", "scale", "see
 
 @dataclass
 class TrainConf:
+    """Settings of `barkid train` (see the module docstring and `build_parser`)."""
+
     arch: str = "deepbark"
     steps: int = 10_000          # step budget (total, across resumes)
     batch: int = 128             # points per step = pairs per step
@@ -84,301 +88,6 @@ class TrainConf:
     init: str | None = None      # checkpoint whose weights start the run (fine-tuning)
 
 
-# ---------------------------------------------------------------------------------------------
-# Loss and validation metric
-
-
-def npair_mc_loss(anchors: torch.Tensor, positives: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
-    """N-pair-mc loss (Sohn 2016), without its l2 regulariser.
-
-    anchors, positives (N, D): row i of both is the same point. Loss
-    (1/N) Σ_i log(1 + Σ_{j≠i} exp(s·a_i·p_j − s·a_i·p_i)), which equals the cross-entropy of
-    the logits s·A·Pᵀ against the diagonal.
-    """
-    if anchors.shape != positives.shape or anchors.dim() != 2:
-        raise ValueError(f"anchors and positives must both be (N, D), got {tuple(anchors.shape)} "
-                         f"and {tuple(positives.shape)}")
-    logits = scale * anchors @ positives.T
-    return F.cross_entropy(logits, torch.arange(len(anchors), device=anchors.device))
-
-
-def pair_p1(descriptors: np.ndarray | torch.Tensor) -> float:
-    """P@1 of a retrieval among 2·B patches of B points.
-
-    descriptors (B, 2, D): each patch queries the 2B − 1 others (nearest by l2, i.e. by dot
-    product for unit vectors); a hit is its own point's other patch.
-    """
-    d = torch.as_tensor(descriptors, dtype=torch.float32)
-    b = d.shape[0]
-    flat = d.reshape(2 * b, -1)
-    sims = flat @ flat.T
-    sims.fill_diagonal_(-math.inf)
-    nearest = sims.argmax(dim=1)
-    labels = torch.arange(2 * b) // 2
-    return float((labels[nearest] == labels).float().mean())
-
-
-@torch.no_grad()
-def describe(net: torch.nn.Module, patches: np.ndarray, device: str = "cpu", chunk: int = 256) -> np.ndarray:
-    """Descriptors of uint8 patches (N, 64, 64) → (N, 128) float32, in eval mode."""
-    was_training = net.training
-    net.eval()
-    out = []
-    for start in range(0, len(patches), chunk):
-        x = torch.from_numpy(np.ascontiguousarray(patches[start:start + chunk])).float()
-        out.append(net(x[:, None].to(device)).cpu())
-    net.train(was_training)
-    return torch.cat(out).numpy() if out else np.zeros((0, 128), np.float32)
-
-
-def validation_p1(net: torch.nn.Module, pairs: np.ndarray, batch_points: int = 50, device: str = "cpu") -> float:
-    """Mean P@1 over consecutive batches of `batch_points` points of the fixed validation set.
-
-    pairs (V, 2, 64, 64) uint8. The remainder after the last full batch is left out (kept when
-    V < batch_points, as a single batch).
-    """
-    v = len(pairs)
-    desc = describe(net, pairs.reshape(2 * v, PATCH_SIZE, PATCH_SIZE), device).reshape(v, 2, -1)
-    if v < batch_points:
-        return pair_p1(desc)
-    scores = [pair_p1(desc[s:s + batch_points]) for s in range(0, v - batch_points + 1, batch_points)]
-    return float(np.mean(scores))
-
-
-# ---------------------------------------------------------------------------------------------
-# Data
-
-
-class BarkAlignedPoints:
-    """The points of some surfaces, read lazily from the memory-mapped Bark-Aligned arrays.
-
-    Point k is (surface_index[k], point_index[k]); patches_per_point[k] is its number of photos.
-    """
-
-    def __init__(self, root: Path, surfaces: list[str]) -> None:
-        self.surfaces = list(surfaces)
-        self.arrays = [load_surface(root, s) for s in self.surfaces]
-        counts = np.array([a.shape[0] for a in self.arrays], np.int64)
-        self.counts = counts
-        self.surface_index = np.repeat(np.arange(len(counts)), counts)
-        self.point_index = np.concatenate([np.arange(c) for c in counts]) if len(counts) else np.zeros(0, np.int64)
-        self.patches_per_point = np.repeat([a.shape[1] for a in self.arrays], counts).astype(np.int64)
-
-    def __len__(self) -> int:
-        return int(self.counts.sum())
-
-    def gather(self, points: np.ndarray, photos: np.ndarray) -> np.ndarray:
-        """points (B,) global point ids, photos (B, k) photo indices → (B, k, 64, 64) uint8."""
-        out = np.empty((len(points), photos.shape[1], PATCH_SIZE, PATCH_SIZE), np.uint8)
-        for row, (k, which) in enumerate(zip(points, photos)):
-            array = self.arrays[self.surface_index[k]]
-            out[row] = array[self.point_index[k]][which]
-        return out
-
-
-def load_surface(root: Path, surface: str) -> np.ndarray:
-    """DATA/BarkAligned/<surface>.npy memory-mapped, checked to be (n, m≥2, 64, 64) uint8."""
-    path = root / "BarkAligned" / f"{surface}.npy"
-    if not path.is_file():
-        raise FileNotFoundError(f"missing Bark-Aligned patches for surface {surface!r}: {path}")
-    try:
-        array = np.load(path, mmap_mode="r")
-    except (ValueError, OSError) as error:
-        raise ValueError(f"{path} is not a readable .npy array: {error}") from error
-    if array.dtype != np.uint8 or array.ndim != 4 or array.shape[2:] != (PATCH_SIZE, PATCH_SIZE) or array.shape[1] < 2:
-        raise ValueError(f"{path}: expected (n, 12, {PATCH_SIZE}, {PATCH_SIZE}) uint8 patches, "
-                         f"got {array.shape} {array.dtype}")
-    return array
-
-
-def select_surfaces(root: Path, conf: TrainConf) -> tuple[list[str], list[str]]:
-    """Training and validation surface ids from DATA/splits.json, `--family` and `--train-surfaces`."""
-    splits_path = root / "splits.json"
-    if not splits_path.is_file():
-        raise FileNotFoundError(f"{splits_path} not found: DATA must be the output of `barkid align`")
-    try:
-        splits = json.loads(splits_path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{splits_path} is not valid JSON: {error}") from error
-    for key in ("train", "validation"):
-        if not isinstance(splits.get(key), list):
-            raise ValueError(f"{splits_path} has no {key!r} list of surface ids")
-    held_out = set(splits["validation"]) | set(splits.get("test", []))
-    if conf.train_surfaces:
-        leaked = sorted(set(conf.train_surfaces) & held_out)
-        if leaked:
-            raise ValueError(f"--train-surfaces include validation/test surfaces: {leaked[:5]}")
-        train = list(dict.fromkeys(conf.train_surfaces))
-    else:
-        train = list(splits["train"])
-    validation = list(splits["validation"])
-    if conf.family is not None:
-        families = splits.get("by_family") or {}
-        if conf.family not in families:
-            raise ValueError(f"unknown family {conf.family!r}; splits.json has {sorted(families)}")
-        keep = set(families[conf.family])
-        train = [s for s in train if s in keep]
-        validation = [s for s in validation if s in keep]
-    if not train:
-        raise ValueError("no training surfaces left after the split / family selection")
-    if not validation:
-        raise ValueError("no validation surfaces left after the split / family selection")
-    return train, validation
-
-
-def fixed_validation_pairs(points: BarkAlignedPoints, seed: int, limit: int | None) -> np.ndarray:
-    """Two distinct photos of every validation point (or of `limit` points), chosen once.
-
-    → (V, 2, 64, 64) uint8, the same for a given data set and seed.
-    """
-    rng = np.random.default_rng([seed, 7919])
-    chosen = np.arange(len(points))
-    if limit is not None and limit < len(points):
-        chosen = np.sort(rng.choice(len(points), size=limit, replace=False))
-    photos = distinct_pairs(rng, points.patches_per_point[chosen])
-    return points.gather(chosen, photos)
-
-
-def distinct_pairs(rng: np.random.Generator, photos_per_point: np.ndarray) -> np.ndarray:
-    """For each point, two different photo indices drawn uniformly. (B,) → (B, 2) int64."""
-    first = rng.integers(0, photos_per_point)
-    second = rng.integers(0, photos_per_point - 1)
-    second = second + (second >= first)
-    return np.stack([first, second], axis=1)
-
-
-class PairSampler:
-    """Batches of `batch` distinct points, each with a random pair of its photos.
-
-    The point order is a fresh permutation every epoch; an epoch's tail shorter than a batch is
-    skipped so that no batch repeats a point (a repeated point would be its own negative).
-    The whole state (rng, permutation, cursor) goes into the checkpoint.
-    """
-
-    def __init__(self, photos_per_point: np.ndarray, batch: int, seed: int) -> None:
-        if batch < 2:
-            raise ValueError(f"batch must be at least 2, got {batch}")
-        if len(photos_per_point) < batch:
-            raise ValueError(f"batch {batch} needs at least {batch} training points, "
-                             f"the training surfaces have {len(photos_per_point)}")
-        self.photos_per_point = photos_per_point
-        self.batch = batch
-        self.rng = np.random.default_rng([seed, 104729])
-        self.epoch = 0
-        self.permutation = self.rng.permutation(len(photos_per_point))
-        self.cursor = 0
-
-    def next(self) -> tuple[np.ndarray, np.ndarray]:
-        """→ points (B,), photos (B, 2)."""
-        if self.cursor + self.batch > len(self.permutation):
-            self.epoch += 1
-            self.permutation = self.rng.permutation(len(self.photos_per_point))
-            self.cursor = 0
-        points = self.permutation[self.cursor:self.cursor + self.batch]
-        self.cursor += self.batch
-        return points, distinct_pairs(self.rng, self.photos_per_point[points])
-
-    def state(self) -> dict:
-        return {"rng": self.rng.bit_generator.state, "epoch": self.epoch,
-                "permutation": self.permutation.copy(), "cursor": self.cursor}
-
-    def load_state(self, state: dict) -> None:
-        self.rng.bit_generator.state = state["rng"]
-        self.epoch = int(state["epoch"])
-        self.permutation = np.asarray(state["permutation"])
-        self.cursor = int(state["cursor"])
-
-
-# ---------------------------------------------------------------------------------------------
-# Augmentation
-
-
-@dataclass(frozen=True)
-class Jitter:
-    rotation_deg: float = 10.0
-    # Structure-oriented patches take an axis, defined modulo 180°: a random half turn teaches the
-    # descriptor that ambiguity (indexer.core.patches.structure_oriented). `jitter_for` sets it to 0 for
-    # keypoint-oriented patches, whose angle has a direction.
-    half_turn_probability: float = 0.5
-    zoom: float = 0.1            # scale in [1 − zoom, 1 + zoom]
-    blur_probability: float = 0.5
-    blur_sigma: tuple[float, float] = (0.3, 1.5)
-    gamma: float = 1.5           # gamma in [1/gamma, gamma], log-uniform
-    contrast: tuple[float, float] = (0.6, 1.4)
-    brightness: float = 40.0     # added in [−b, b] grey levels
-    noise_sigma: float = 6.0     # gaussian noise sigma in [0, noise_sigma] grey levels
-
-
-def data_patches(data: Path) -> dict:
-    """{"mode", "orientation", "detect_sigma", "detect_contrast"} of the Bark-Aligned patches in DATA, from the
-    `barkid align` manifest DATA/alignment.json (`models.runtime.LEGACY_PATCHES` for an older
-    manifest's missing keys; the current defaults when there is no manifest, e.g. hand-made
-    arrays)."""
-    manifest = Path(data) / "alignment.json"
-    if not manifest.is_file():
-        return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None, "detect_contrast": None}
-    conf = json.loads(manifest.read_text()).get("conf") or {}
-    return {"mode": conf.get("patch_mode", LEGACY_PATCHES["mode"]),
-            "orientation": conf.get("orientation", LEGACY_PATCHES["orientation"]),
-            "detect_sigma": conf.get("detect_sigma", LEGACY_PATCHES["detect_sigma"]),
-            "detect_contrast": conf.get("detect_contrast", LEGACY_PATCHES["detect_contrast"])}
-
-
-def jitter_for(patches: dict) -> Jitter:
-    """The jitter for the data's patches: a half turn only for structure-oriented ones."""
-    if patches.get("mode") == "oriented" and patches.get("orientation") == "structure":
-        return Jitter()
-    return Jitter(half_turn_probability=0.0)
-
-
-def augment_patches(x: torch.Tensor, gen: torch.Generator, jitter: Jitter = Jitter()) -> torch.Tensor:
-    """Independent random jitter of each patch. x (B, 1, 64, 64) float 0–255 → same shape, 0–255.
-
-    All random numbers come from `gen` (a CPU generator) so that a run is reproducible and
-    resumable whatever the device.
-    """
-    b, device = x.shape[0], x.device
-
-    def uniform(low: float, high: float, *shape: int) -> torch.Tensor:
-        return (low + (high - low) * torch.rand(shape or (b,), generator=gen)).to(device)
-
-    angle = uniform(-jitter.rotation_deg, jitter.rotation_deg) * math.pi / 180
-    angle = angle + math.pi * (uniform(0, 1) < jitter.half_turn_probability).float()
-    zoom = uniform(1 - jitter.zoom, 1 + jitter.zoom)
-    cos, sin = torch.cos(angle) / zoom, torch.sin(angle) / zoom
-    zeros = torch.zeros_like(cos)
-    theta = torch.stack([torch.stack([cos, -sin, zeros], 1), torch.stack([sin, cos, zeros], 1)], 1)
-    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
-
-    blurred = uniform(0, 1) < jitter.blur_probability
-    sigma = uniform(*jitter.blur_sigma).clamp_min(1e-3)
-    radius = 3
-    taps = torch.arange(-radius, radius + 1, dtype=torch.float32, device=device)
-    kernel = torch.exp(-0.5 * (taps[None] / sigma[:, None]) ** 2)
-    kernel = kernel / kernel.sum(1, keepdim=True)
-    identity = (taps == 0).float()[None].expand(b, -1)
-    kernel = torch.where(blurred[:, None], kernel, identity)  # (B, 7)
-    padded = F.pad(x.transpose(0, 1), (radius, radius, radius, radius), mode="reflect")  # (1, B, H+6, W+6)
-    x = F.conv2d(padded, kernel[:, None, None, :], groups=b)
-    x = F.conv2d(x, kernel[:, None, :, None], groups=b).transpose(0, 1)
-
-    log_gamma = math.log(jitter.gamma)
-    gamma = torch.exp(uniform(-log_gamma, log_gamma))[:, None, None, None]
-    x = 255.0 * (x.clamp(0, 255) / 255.0) ** gamma
-    contrast = uniform(*jitter.contrast)[:, None, None, None]
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = mean + (x - mean) * contrast
-    x = x + uniform(-jitter.brightness, jitter.brightness)[:, None, None, None]
-    noise = uniform(0, jitter.noise_sigma)[:, None, None, None]
-    x = x + noise * torch.randn(x.shape, generator=gen).to(device)
-    return x.clamp(0, 255)
-
-
-# ---------------------------------------------------------------------------------------------
-# Training loop
-
-
 @dataclass
 class Progress:
     """Everything besides weights that a resumed run needs to continue exactly."""
@@ -395,20 +104,18 @@ class Progress:
     history: list[dict] = field(default_factory=list)
 
 
-def _atomic_save(obj: object, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _atomic_write_text(text: str, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def save_checkpoint(checkpoint: dict, path: Path) -> None:
+    """torch.save of `checkpoint` through `write_durable`: a crash leaves the previous file whole,
+    so that `--resume` always finds a readable last.pt."""
+    buffer = io.BytesIO()
+    torch.save(checkpoint, buffer)
+    write_durable(path, buffer.getvalue())
 
 
 def plot_curves(history: list[dict], path: Path, title: str) -> None:
     """Training loss and validation P@1 by step, as a PNG."""
+    # Imported here, when a curve is drawn, so that importing models.train does not choose the
+    # Agg backend for the whole process.
     import matplotlib
 
     matplotlib.use("Agg")
@@ -432,10 +139,10 @@ def plot_curves(history: list[dict], path: Path, title: str) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    image = io.BytesIO()
+    fig.savefig(image, format="png", dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)
+    write_durable(path, image.getvalue())
 
 
 def _resolve_device(name: str) -> str:
@@ -479,7 +186,7 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
     elif last_path.exists() or best_path.exists():
         raise FileExistsError(f"{out} already holds a training run; use --resume or another OUT")
 
-    train_ids, validation_ids = select_surfaces(inputs, conf)
+    train_ids, validation_ids = select_surfaces(inputs, conf.train_surfaces, conf.family)
     train_points = BarkAlignedPoints(inputs, train_ids)
     validation_points = BarkAlignedPoints(inputs, validation_ids)
     if len(validation_points) < 2:
@@ -540,15 +247,15 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
                  "step": progress.step, "val_p1": progress.history[-1]["val_p1"],
                  "conf": stored_conf, "data": data_summary, "torch": torch.__version__}
         if progress.best_step == progress.step:
-            _atomic_save({**state, "best_p1": progress.best_p1}, best_path)
-        _atomic_save({**state, "optimizer": optimizer.state_dict(), "sampler": sampler.state(),
+            save_checkpoint({**state, "best_p1": progress.best_p1}, best_path)
+        save_checkpoint({**state, "optimizer": optimizer.state_dict(), "sampler": sampler.state(),
                       "rng": {"augment": gen.get_state(), "torch": torch.get_rng_state()},
                       "progress": asdict(progress)}, last_path)
         log = {"format": LOG_FORMAT, "arch": conf.arch, "conf": stored_conf, "data": data_summary,
                "parameters": parameter_count(net), "status": progress.status,
                "step": progress.step, "best": {"step": progress.best_step, "val_p1": progress.best_p1},
                "train_seconds": progress.train_seconds, "history": progress.history}
-        _atomic_write_text(json.dumps(log, indent=1), out / "log.json")
+        write_durable(out / "log.json", json.dumps(log, indent=1).encode())
         plot_curves(progress.history, out / "curve.png", title)
 
     try:

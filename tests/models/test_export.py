@@ -6,11 +6,14 @@ import json
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
 
-from models.export import cli, export_network, patch_retrieval_map, sample_patches
+import models.export
+from models.export import cli, export_network, sample_patches
 from models.networks import build_network
 from models.train import cli as train_cli
+from models.validation import patch_retrieval_map
 
 
 def _session(path):
@@ -97,7 +100,7 @@ def test_cli_refuses_a_file_that_is_not_a_checkpoint_and_writes_nothing(tmp_path
     assert not (tmp_path / "weights").exists()
 
 
-def test_legacy_exporter_also_gives_parity(bark_aligned, tmp_path):
+def test_torchscript_exporter_also_gives_parity(bark_aligned, tmp_path):
     torch.manual_seed(2)
     report = export_network(build_network("squeezebark"), tmp_path, calibration_data=bark_aligned,
                             calibration_patches=16, exporter="legacy")
@@ -106,10 +109,6 @@ def test_legacy_exporter_also_gives_parity(bark_aligned, tmp_path):
 
 
 def test_a_failed_parity_check_writes_nothing(bark_aligned, tmp_path, monkeypatch):
-    import pytest
-
-    import models.export
-
     monkeypatch.setattr(models.export, "PARITY_TOLERANCE", -1.0)  # no export can pass this
     out = tmp_path / "weights"
     with pytest.raises(RuntimeError, match="nothing written"):

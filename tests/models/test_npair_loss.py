@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.train import npair_mc_loss, pair_p1
+from models.loss import npair_mc_loss
+from models.validation import pair_p1
 
 
 def test_perfectly_separated_embeddings_give_a_low_loss_and_confused_ones_a_high_one():

@@ -2,6 +2,7 @@
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 from models.export import sample_patches
-from models.runtime import WEIGHTS_DIR, OnnxDescriptor, shipped_model_path
+from models.runtime import (PATCHES_WHEN_UNRECORDED, WEIGHTS_DIR, OnnxDescriptor, patch_settings,
+                            shipped_model_path)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -75,19 +77,15 @@ def test_shipped_paths_and_missing_files_give_clear_errors(tmp_path):
 
 
 def test_patch_settings_come_from_the_export_report_beside_the_model(squeezebark_export, tmp_path):
-    import json
-    import shutil
-
-    from models.runtime import LEGACY_PATCHES, OnnxDescriptor, patch_settings
-
     out, report = squeezebark_export
-    assert report["patches"] == LEGACY_PATCHES  # no training record: the pre-session-3 patches
+    # no training record: the patches a report without "patches" stands for
+    assert report["patches"] == PATCHES_WHEN_UNRECORDED
     alone = tmp_path / "squeezebark.int8.onnx"
     shutil.copy(out / "squeezebark.int8.onnx", alone)
-    assert patch_settings(alone) == LEGACY_PATCHES  # no report beside it
+    assert patch_settings(alone) == PATCHES_WHEN_UNRECORDED  # no report beside it
     recorded = {"mode": "oriented", "orientation": "keypoint", "detect_sigma": 3.0}
     (tmp_path / "squeezebark.json").write_text(json.dumps({"patches": recorded}))
-    # a report from before "detect_contrast" existed: OpenCV's default threshold, as then
+    # a report without "detect_contrast": OpenCV's default threshold
     assert OnnxDescriptor(alone).patches == {**recorded, "detect_contrast": 0.04}
     (tmp_path / "squeezebark.json").write_text("{not json")
     with pytest.raises(ValueError, match="export report"):

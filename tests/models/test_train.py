@@ -4,11 +4,11 @@ import json
 import shutil
 
 import numpy as np
-import pytest
 import torch
 
-from models.train import (BarkAlignedPoints, PairSampler, augment_patches, cli,
-                          fixed_validation_pairs)
+from models.augment import augment_patches, jitter_for
+from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs
+from models.train import cli
 
 from .conftest import SURFACES
 
@@ -125,19 +125,17 @@ def test_jitter_keeps_range_and_shape_and_is_reproducible():
 
 
 def test_the_data_patch_settings_travel_with_the_checkpoint_and_set_the_jitter(bark_aligned, tmp_path):
-    from models.train import data_patches, jitter_for
-
-    # no manifest (hand-made arrays): today's defaults
+    # no manifest (hand-made arrays): the current defaults
     assert data_patches(bark_aligned)["orientation"] == "keypoint"
-    legacy = tmp_path / "legacy"
-    shutil.copytree(bark_aligned, legacy)
-    (legacy / "alignment.json").write_text(json.dumps({"conf": {"patch_mode": "oriented"}}))
-    assert data_patches(legacy) == {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0,
-                                    "detect_contrast": 0.04}
-    assert jitter_for(data_patches(legacy)).half_turn_probability == 0.5  # an axis has no direction
+    unrecorded = tmp_path / "manifest_without_orientation"
+    shutil.copytree(bark_aligned, unrecorded)
+    (unrecorded / "alignment.json").write_text(json.dumps({"conf": {"patch_mode": "oriented"}}))
+    assert data_patches(unrecorded) == {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0,
+                                        "detect_contrast": 0.04}
+    assert jitter_for(data_patches(unrecorded)).half_turn_probability == 0.5  # an axis has no direction
     assert jitter_for(data_patches(bark_aligned)).half_turn_probability == 0.0
     run = tmp_path / "run"
-    assert _train(legacy, run, "--steps", "1", "--val-every", "1") == 0
+    assert _train(unrecorded, run, "--steps", "1", "--val-every", "1") == 0
     best = torch.load(run / "best.pt", weights_only=False)
     assert best["data"]["patches"]["orientation"] == "structure"
 
