@@ -10,8 +10,8 @@ GV counts the matches geometric verification keeps (and how many of those are co
 
 `--sift-on-patches` also describes the learned descriptors' 64×64 patches with SIFT (a keypoint
 at the patch centre spanning the patch): SIFT on our patches against OpenCV's own SIFT shows
-what the patch framing costs, apart from any network (it found the angle-sign error of session 3:
-docs/eval/session3.md).
+what the patch framing costs, apart from any network (it is how the sense of SIFT's keypoint angle
+was settled: docs/eval/patch_orientation.md).
 
     python benchmarks/correspondences.py DATA [--split test] [--surfaces 4]
         [--descriptor sift,deepbark] [--weights-dir DIR] [--sigma 3] [--contrast-threshold T]

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from indexer.pipeline.datasets import DatasetError, load_dataset, make_splits, parse_surface_id
-from indexer.pipeline.evaluate import EvalConf, cli, main, score_block
+from indexer.pipeline.eval_conf import EvalConf
+from indexer.pipeline.eval_retrieval import score_block
+from indexer.pipeline.evaluate import cli, main
 from indexer.core.signatures import Signature
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -161,6 +163,7 @@ def test_bad_arguments_end_with_a_message_and_write_nothing(tmp_path, capsys, ev
 def test_learned_generalisation_takes_each_source_familys_own_model_and_skips_without_one(eval_run, tmp_path):
     """Table 3.5 for a learned descriptor: the model of the source family (here two different
     untrained SqueezeBark exports, one per family), never the all-family one."""
+    # torch and the export only here, so that the other evaluation tests run without loading torch
     import torch
 
     from models.export import export_network

@@ -1,0 +1,402 @@
+"""The retrieval runs of `barkid eval`: signatures, vocabularies and LR / GV scores (cached on
+disk), and the experiments built from them — queries against a database with distractors
+(Tables 3.4, 3.6, 3.5) and the φ × σ grid search (Table 3.1).
+
+Everything goes through the same `indexer.core.signatures` / `indexer.core.matching` code as the
+service. Scores: BoW = -||b_q - b_i||², LR and GV = number of accepted matches.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+from indexer.core import matching
+from indexer.core.signatures import (
+    PRESET_SOURCES,
+    DescriptorBackend,
+    Signature,
+    SignatureConf,
+    compute_signatures,
+    make_backend,
+    preset,
+)
+from indexer.core.vocabulary import Vocabulary, train_vocabulary
+from indexer.pipeline import metrics
+from indexer.pipeline.datasets import EvalDataset, EvalItem
+from indexer.pipeline.eval_conf import EvalConf
+
+CURVE_POINTS = 101  # US-PR / ROC points kept in the JSON report
+
+
+def _one_blas_thread() -> threadpool_limits:
+    """Single-threaded BLAS for the many small per-pair GEMMs: on a shared machine OpenBLAS threads
+    spin against each other (measured under load: 3.0 ms per LR+GV comparison with one thread,
+    31.6 ms with two)."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def score_block(queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
+                conf: EvalConf, self_columns: np.ndarray | None = None,
+                neighbours: dict[int, np.ndarray] | None = None, progress: bool = True,
+                desc: str = "scoring") -> dict[str, np.ndarray]:
+    """Scores of every query against every database signature, per scoring.
+
+    Returns {scoring: (Q, n) float64}, higher = more similar (BoW: -l2²; LR, GV: match counts).
+    self_columns (Q,): the database column of each query itself (-1 = none); it gets NaN.
+    One descriptor distance table (`matching.match_table`) per pair serves both LR and GV, and
+    the spatial neighbours of each photo are computed once (`neighbours`, keyed by id()).
+    """
+    nq, ndb = len(queries), len(database)
+    out = {s: np.zeros((nq, ndb), np.float64) for s in scorings}
+    if "bow" in scorings and nq and ndb:
+        if any(s.bow is None for s in queries + database):
+            raise ValueError("BoW scoring needs signatures with a BoW (no vocabulary given?)")
+        bows = np.stack([s.bow for s in database])
+        for row, q in enumerate(queries):
+            out["bow"][row] = -matching.bow_distance(q.bow, bows)
+    pairwise = [s for s in scorings if s in ("lr", "gv")]
+    if pairwise and nq and ndb:
+        cache = neighbours if neighbours is not None else {}
+
+        def nb(sig: Signature) -> np.ndarray:
+            key = id(sig)
+            if key not in cache:
+                cache[key] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
+            return cache[key]
+
+        with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
+                                      mininterval=1.0) as bar:
+            for row, q in enumerate(queries):
+                skip = -1 if self_columns is None else int(self_columns[row])
+                nb_q = nb(q) if "gv" in pairwise else None
+                for col, d in enumerate(database):
+                    if col == skip:
+                        continue
+                    table = matching.match_table(q.descriptors, d.descriptors)
+                    if "lr" in pairwise:
+                        out["lr"][row, col] = matching.lowe_ratio(
+                            q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
+                    if "gv" in pairwise:
+                        out["gv"][row, col] = matching.geometric_verification(
+                            q.keypoints, q.descriptors, d.keypoints, d.descriptors, conf.gv_alpha,
+                            conf.gv_rho, conf.gv_one_to_one, table=table, neighbours_q=nb_q,
+                            neighbours_db=nb(d)).score
+                bar.update(ndb)
+    if self_columns is not None:
+        rows = np.flatnonzero(np.asarray(self_columns) >= 0)
+        for matrix in out.values():
+            matrix[rows, np.asarray(self_columns)[rows]] = np.nan
+    return out
+
+
+def _thin(x: np.ndarray, y: np.ndarray, n: int = CURVE_POINTS) -> tuple[list, list]:
+    if len(x) > n:
+        keep = np.unique(np.linspace(0, len(x) - 1, n).round().astype(int))
+        x, y = x[keep], y[keep]
+    return [round(float(v), 5) for v in x], [None if not np.isfinite(v) else round(float(v), 5) for v in y]
+
+
+def summarise_scores(scores: np.ndarray, relevant: np.ndarray) -> tuple[dict, dict]:
+    """Metrics and curves of one experiment.
+
+    scores (Q, n) float64 with NaN where a pair is not scored (the query itself); relevant (Q, n)
+    bool. Returns (summary of `indexer.pipeline.metrics.summarise`, curves {os_pr, us_pr, roc} as lists).
+    """
+    valid = np.isfinite(scores)
+    per_scores = [scores[q][valid[q]] for q in range(len(scores))]
+    per_relevant = [relevant[q][valid[q]] for q in range(len(scores))]
+    summary = metrics.summarise(per_scores, per_relevant)
+    sizes = {int(r.sum()) for r in per_relevant}
+    levels = None if len(sizes) == 1 else np.linspace(0.1, 1.0, 10)
+    recall, precision = metrics.mean_os_pr_curve(per_scores, per_relevant, recall_levels=levels)
+    pooled_s = np.concatenate(per_scores)
+    pooled_r = np.concatenate(per_relevant)
+    us_recall, us_precision, _ = metrics.us_pr_curve(pooled_s, pooled_r)
+    fpr, tpr, _ = metrics.roc_curve(pooled_s, pooled_r)
+    curves = {
+        "os_pr": ([round(float(v), 5) for v in recall], [round(float(v), 5) for v in precision]),
+        "us_pr": _thin(us_recall, us_precision),
+        "roc": _thin(fpr, tpr),
+        "relevant_scores": pooled_s[pooled_r],
+        "non_relevant_scores": pooled_s[~pooled_r],
+    }
+    return summary, curves
+
+
+@dataclass
+class DescriptorSetup:
+    """One descriptor as an experiment runs it: its backend, signature settings, and where those
+    settings came from (preset, command line or grid search) for the report."""
+
+    name: str
+    backend: DescriptorBackend
+    conf: SignatureConf
+    source: str
+
+
+def setup_descriptor(name: str, conf: EvalConf, phi: float | None = None, sigma: float | None = None,
+                     source: str | None = None, weights_dir: Path | None = None) -> DescriptorSetup:
+    """The backend and preset of descriptor `name`; φ / σ given here win over --phi / --sigma,
+    which win over the preset; weights_dir (a per-family model) over --weights-dir."""
+    backend = make_backend(name, conf.precision, weights_dir or conf.weights_dir,
+                           patch_mode=conf.patch_mode or "oriented")
+    sconf = preset(name, phi=phi if phi is not None else conf.phi,
+                   sigma=sigma if sigma is not None else conf.sigma, patch_mode=conf.patch_mode,
+                   contrast_threshold=conf.contrast_threshold)
+    if source is None:
+        overridden = conf.phi is not None or conf.sigma is not None or conf.contrast_threshold is not None
+        source = "command line --phi/--sigma/--contrast-threshold" if overridden else PRESET_SOURCES[name]
+    return DescriptorSetup(name, backend, sconf, source)
+
+
+class Runner:
+    """Holds the dataset, the cache folders and the per-photo signatures of one `barkid eval`."""
+
+    def __init__(self, dataset: EvalDataset, conf: EvalConf, out: Path) -> None:
+        self.dataset = dataset
+        self.conf = conf
+        self.out = out
+        self.cache = Path(conf.cache_dir) if conf.cache_dir else out / "cache"
+        self.timing: dict[str, float] = {}
+        self.pairs = 0
+        self.pair_seconds = 0.0
+
+    def _tick(self, key: str, seconds: float) -> None:
+        self.timing[key] = round(self.timing.get(key, 0.0) + seconds, 3)
+
+    def signatures(self, setup: DescriptorSetup, items: list[EvalItem], label: str) -> list[Signature]:
+        """The signatures of `items` (cached per image and settings), timed per descriptor."""
+        started = time.perf_counter()
+        sigs = compute_signatures([(i.path, i.mask_path) for i in items], setup.backend, setup.conf,
+                                  cache_dir=self.cache / "signatures", progress=self.conf.progress,
+                                  desc=f"signatures {setup.name} {label}")
+        self._tick(f"signatures_{setup.name}", time.perf_counter() - started)
+        return sigs
+
+    def vocabulary(self, setup: DescriptorSetup, train_items: list[EvalItem], label: str) -> Vocabulary:
+        """The vocabulary of `setup` trained on `train_items` (cached), or --vocabulary."""
+        conf = self.conf
+        if conf.vocabulary is not None:
+            vocabulary = Vocabulary.load(conf.vocabulary)
+            if vocabulary.descriptor_model != setup.backend.model_id:
+                raise ValueError(f"--vocabulary {conf.vocabulary} was built for {vocabulary.descriptor_model!r}, "
+                                 f"not for {setup.backend.model_id!r}")
+            return vocabulary
+        if not train_items:
+            raise ValueError(f"no training photos for the {setup.name} vocabulary ({label})")
+        names = "\n".join(f"{i.path}:{i.path.stat().st_size}" for i in train_items)
+        key = hashlib.sha256(f"{setup.backend.model_id}|{setup.conf.key()}|{conf.k}|{conf.seed}|"
+                             f"{conf.max_clustered}|{names}".encode()).hexdigest()[:16]
+        path = self.cache / "vocabularies" / f"{setup.name}-{key}.npz"
+        if path.is_file():
+            try:
+                return Vocabulary.load(path)
+            except ValueError:
+                path.unlink()
+        sigs = self.signatures(setup, train_items, f"train ({label})")
+        started = time.perf_counter()
+        vocabulary = train_vocabulary([s.descriptors for s in sigs], k=conf.k, seed=conf.seed,
+                                      descriptor_model=setup.backend.model_id,
+                                      max_descriptors=conf.max_clustered)
+        self._tick(f"vocabulary_{setup.name}", time.perf_counter() - started)
+        vocabulary.save(path)
+        return vocabulary
+
+    def _scores_path(self, queries: list[Signature], database: list[Signature], pairwise: tuple[str, ...],
+                     self_columns: np.ndarray | None) -> Path:
+        """Cache file of LR / GV scores: keyed by the signatures' content and the scoring settings."""
+        conf = self.conf
+        digest = hashlib.sha256(json.dumps([pairwise, conf.lr_ratio, conf.gv_alpha, conf.gv_rho,
+                                            conf.gv_one_to_one]).encode())
+        digest.update(b"none" if self_columns is None else np.asarray(self_columns, np.int64).tobytes())
+        for group in (queries, database):
+            digest.update(f"|{len(group)}|".encode())
+            for sig in group:
+                digest.update(sig.descriptor_model.encode())
+                digest.update(np.ascontiguousarray(sig.keypoints).tobytes())
+                digest.update(np.ascontiguousarray(sig.descriptors).tobytes())
+        return self.cache / "scores" / f"{digest.hexdigest()[:24]}.npz"
+
+    def score(self, queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
+              self_columns: np.ndarray | None = None, neighbours: dict[int, np.ndarray] | None = None,
+              desc: str = "scoring") -> dict[str, np.ndarray]:
+        """`score_block`, with the LR / GV matrices cached on disk (they are the slow part), so a
+        rerun, or a run stopped half-way, does not score the same pairs again."""
+        started = time.perf_counter()
+        pairwise = tuple(s for s in scorings if s != "bow")
+        cached: dict[str, np.ndarray] = {}
+        path = self._scores_path(queries, database, pairwise, self_columns) if pairwise else None
+        if path is not None and path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as data:
+                    cached = {s: data[s] for s in pairwise}
+            except (OSError, KeyError, ValueError):
+                cached = {}
+        todo = tuple(s for s in scorings if s not in cached)
+        result = score_block(queries, database, todo, self.conf, self_columns, neighbours,
+                             self.conf.progress, desc) if todo else {}
+        elapsed = time.perf_counter() - started
+        if path is not None and not cached:
+            self.pairs += len(queries) * len(database) - (0 if self_columns is None else len(queries))
+            self.pair_seconds += elapsed
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.tmp")
+            with open(tmp, "wb") as handle:
+                np.savez(handle, **{s: result[s] for s in pairwise})
+            tmp.replace(path)
+        result.update(cached)
+        self._tick("scoring", elapsed)
+        return result
+
+
+def _with_bow(sigs: list[Signature], vocabulary: Vocabulary | None) -> list[Signature]:
+    if vocabulary is not None:
+        for s in sigs:
+            s.bow = vocabulary.bow(s.descriptors, descriptor_model=s.descriptor_model)
+    return sigs
+
+
+def limit_surfaces(dataset: EvalDataset, surfaces: list[str], limit: int | None, seed: int) -> list[str]:
+    """At most `limit` surfaces, families interleaved so both stay represented (deterministic)."""
+    if limit is None or len(surfaces) <= limit:
+        return sorted(surfaces)
+    by_family: dict[str, list[str]] = {}
+    for s in sorted(surfaces):
+        by_family.setdefault(dataset.family_of(s), []).append(s)
+    rng = np.random.default_rng(seed)
+    queues = [[ids[i] for i in rng.permutation(len(ids))] for _, ids in sorted(by_family.items())]
+    chosen: list[str] = []
+    while len(chosen) < limit:
+        for queue in queues:
+            if queue and len(chosen) < limit:
+                chosen.append(queue.pop(0))
+    return sorted(chosen)
+
+
+def _relevance(query_items: list[EvalItem], db_items: list[EvalItem]) -> np.ndarray:
+    q = np.array([i.surface_id for i in query_items], object)
+    d = np.array([i.surface_id if not i.is_distractor else "\0distractor" for i in db_items], object)
+    return q[:, None] == d[None, :]
+
+
+def _check_queries(query_items: list[EvalItem], what: str) -> None:
+    counts: dict[str, int] = {}
+    for item in query_items:
+        counts[item.surface_id] = counts.get(item.surface_id, 0) + 1
+    lonely = [s for s, n in counts.items() if n < 2]
+    if lonely:
+        raise ValueError(f"{what}: surfaces with a single photo have no relevant photo to find: {lonely[:5]}")
+    if len(counts) < 2:
+        raise ValueError(f"{what}: needs at least two surfaces, got {len(counts)}")
+
+
+
+def run_retrieval(runner: Runner, setup: DescriptorSetup, test_surfaces: list[str],
+                  train_items: list[EvalItem], levels: list[int], label: str) -> dict:
+    """Queries = photos of `test_surfaces` against each other plus the first N distractors for N
+    in `levels` (distractors drawn once in a seeded order, so each level adds to the previous).
+
+    LR / GV levels stop when the predicted time of the next one would pass --sweep-budget; BoW
+    goes as far as there are distractors. Returns {"levels": {N: {scoring: (summary, curves)}},
+    "reached": {scoring: N}, "notes", "n_queries", ...}.
+    """
+    conf = runner.conf
+    scorings = conf.scorings
+    query_items = runner.dataset.photos_of(test_surfaces)
+    _check_queries(query_items, label)
+    vocabulary = runner.vocabulary(setup, train_items, label) if "bow" in scorings else None
+    query_sigs = _with_bow(runner.signatures(setup, query_items, label), vocabulary)
+    nq = len(query_sigs)
+    pool = runner.dataset.distractors
+    notes: list[str] = []
+    wanted_levels = sorted(set(levels))
+    effective = sorted({min(level, len(pool)) for level in wanted_levels})
+    if wanted_levels[-1] > len(pool):
+        notes.append(f"asked for up to {wanted_levels[-1]} distractors; the dataset has {len(pool)}")
+    order = np.random.default_rng(conf.seed).permutation(len(pool))
+    distractor_items = [pool[i] for i in order[: effective[-1]]]
+    relevant = _relevance(query_items, query_items + distractor_items)
+    neighbours: dict[int, np.ndarray] = {}
+    t0 = time.perf_counter()
+    first = runner.score(query_sigs, query_sigs, scorings, np.arange(nq), neighbours,
+                         desc=f"{setup.name} {label} queries")
+    seconds_per_pair = (time.perf_counter() - t0) / max(nq * (nq - 1), 1)
+    blocks = {s: [first[s]] for s in scorings}
+    columns = {s: 0 for s in scorings}  # distractor columns scored so far
+    stopped: set[str] = set()
+    distractor_sigs: list[Signature] = []
+    sweep_started = time.perf_counter()
+    results: dict[int, dict] = {}
+    for level in effective:
+        if level > len(distractor_sigs):
+            new_items = distractor_items[len(distractor_sigs):level]
+            distractor_sigs += _with_bow(runner.signatures(
+                setup, new_items, f"distractors {len(distractor_sigs)}-{level}"), vocabulary)
+        todo = [s for s in scorings if s not in stopped and columns[s] < level]
+        pairwise = [s for s in todo if s != "bow"]
+        if pairwise and conf.sweep_budget_s is not None:
+            predicted = nq * (level - columns[pairwise[0]]) * seconds_per_pair
+            if time.perf_counter() - sweep_started + predicted > conf.sweep_budget_s:
+                stopped.update(pairwise)
+                notes.append(f"{'/'.join(s.upper() for s in pairwise)} stopped before {level} distractors: "
+                             f"predicted {predicted:.0f} s would pass the {conf.sweep_budget_s:.0f} s budget")
+                todo = [s for s in todo if s == "bow"]
+        if todo:
+            start = min(columns[s] for s in todo)
+            block = runner.score(query_sigs, distractor_sigs[start:level], tuple(todo), None, neighbours,
+                                 desc=f"{setup.name} {label} distractors {start}-{level}")
+            for s in todo:
+                blocks[s].append(block[s])
+                columns[s] = level
+        results[level] = {}
+        for s in scorings:
+            if s in stopped:
+                continue
+            scores = np.concatenate(blocks[s], axis=1)
+            results[level][s] = summarise_scores(scores, relevant[:, : nq + level])
+    reached = {s: max(n for n, r in results.items() if s in r) for s in scorings}
+    keypoints = np.array([len(s) for s in query_sigs], float)
+    return {"levels": results, "reached": reached, "notes": notes, "n_queries": nq,
+            "n_distractors_available": len(pool),
+            "vocabulary": None if vocabulary is None else {"version": vocabulary.version, **vocabulary.params},
+            "keypoints_mean": float(keypoints.mean()), "keypoints_std": float(keypoints.std())}
+
+
+def run_grid(runner: Runner, name: str) -> dict:
+    """Table 3.1: mAP (and P@1) of GV and LR over φ × σ, on random validation queries."""
+    conf = runner.conf
+    dataset = runner.dataset
+    val_surfaces = dataset.split(conf.grid_split)
+    items = dataset.photos_of(val_surfaces)
+    _check_queries(items, f"grid search ({conf.grid_split} split)")
+    rng = np.random.default_rng(conf.seed)
+    n_queries = min(conf.grid_queries, len(items))
+    query_rows = np.sort(rng.choice(len(items), n_queries, replace=False))
+    query_items = [items[i] for i in query_rows]
+    relevant = _relevance(query_items, items)
+    scorings = ("gv", "lr")
+    cells = []
+    for phi in conf.grid_phis:
+        for sigma in conf.grid_sigmas:
+            setup = setup_descriptor(name, conf, phi=phi, sigma=sigma, source="grid search")
+            sigs = runner.signatures(setup, items, f"grid φ={phi:g} σ={sigma:g}")
+            scores = runner.score([sigs[i] for i in query_rows], sigs, scorings, query_rows,
+                                  desc=f"grid {name} φ={phi:g} σ={sigma:g}")
+            cell = {"phi": phi, "sigma": sigma, "keypoints_mean": float(np.mean([len(s) for s in sigs]))}
+            for s in scorings:
+                summary, _ = summarise_scores(scores[s], relevant)
+                cell[s] = {k: summary[k] for k in ("map", "p_at_1", "r_precision", "auc", "best_f1")}
+            cells.append(cell)
+    best_scoring = max(scorings, key=lambda s: max(c[s]["map"] for c in cells))
+    best = max(cells, key=lambda c: (c[best_scoring]["map"], c[best_scoring]["p_at_1"], -c["phi"], -c["sigma"]))
+    return {"descriptor": name, "n_queries": n_queries, "n_database": len(items), "split": conf.grid_split,
+            "validation_surfaces": len(val_surfaces), "cells": cells, "best_scoring": best_scoring,
+            "chosen": {"phi": best["phi"], "sigma": best["sigma"], "map": best[best_scoring]["map"]}}
