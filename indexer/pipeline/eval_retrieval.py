@@ -9,6 +9,7 @@ service. Scores: BoW = -||b_q - b_i||², LR and GV = number of accepted matches.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import time
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from indexer.core import matching
+from indexer.core.files import write_durable
 from indexer.core.signatures import (
     PRESET_SOURCES,
     DescriptorBackend,
@@ -247,11 +249,9 @@ class Runner:
         if path is not None and not cached:
             self.pairs += len(queries) * len(database) - (0 if self_columns is None else len(queries))
             self.pair_seconds += elapsed
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp")
-            with open(tmp, "wb") as handle:
-                np.savez(handle, **{s: result[s] for s in pairwise})
-            tmp.replace(path)
+            scores_file = io.BytesIO()
+            np.savez(scores_file, **{s: result[s] for s in pairwise})
+            write_durable(path, scores_file.getvalue())  # creates the folder
         result.update(cached)
         self._tick("scoring", elapsed)
         return result
