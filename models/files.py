@@ -1,7 +1,9 @@
-"""Durable file writes for training and export outputs (checkpoints, logs, curves, ONNX files).
+"""The one durable-write helper of barkid: after a crash a file is either the old one or the
+whole new one, never torn, and no temporary file is left.
 
-A crash or power cut mid-write must leave either the previous file or the new one, never a torn
-one: `--resume` reads last.pt, and the service loads what `barkid export` wrote.
+It lives in `models`, the bottom layer, so that training and export (checkpoints, logs, ONNX
+files) and the service (stored photos, the FAISS index and its sidecar, vocabularies, cached
+signatures, staged uploads — through `indexer.core.files`) all write through it.
 """
 
 from __future__ import annotations
@@ -9,39 +11,52 @@ from __future__ import annotations
 import os
 import secrets
 from pathlib import Path
+from typing import BinaryIO
+
+COPY_CHUNK = 1 << 20  # bytes per read when `data` is a file object
 
 
-def write_durable(path: Path, data: bytes) -> None:
-    """Replace `path` with `data` atomically and durably.
+def write_durable(path: str | Path, data: bytes | BinaryIO) -> int:
+    """Replace `path` with `data` (bytes, or a readable binary file copied in 1 MiB chunks)
+    atomically and durably; returns the number of bytes written.
 
     The bytes go to a temporary file in the same folder (so that the rename stays on one file
-    system), are flushed and fsynced, renamed over `path`, and the folder is fsynced so that the
-    rename itself survives a crash. The temporary file is removed when anything fails. The file
-    gets the permissions of any new file (0o666 less the umask).
+    system; the folder is created), are flushed and fsynced, renamed over `path`, and the folder
+    is fsynced so that the rename itself survives a crash. The temporary file is removed when
+    anything fails. The file gets the permissions of any new file (0o666 less the umask).
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
     handle = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    written = 0
     try:
         with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
+            if isinstance(data, (bytes, bytearray, memoryview)):
+                written = stream.write(data)
+            else:
+                while chunk := data.read(COPY_CHUNK):
+                    written += stream.write(chunk)
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
-    _fsync_folder(path.parent)
+    fsync_dir(path.parent)
+    return written
 
 
-def _fsync_folder(folder: Path) -> None:
-    """fsync of a folder, which makes a rename inside it durable (POSIX; a no-op where folders
-    cannot be opened, as on Windows)."""
+def fsync_dir(folder: Path) -> None:
+    """fsync of a folder, which makes a rename or a new file inside it durable (POSIX; a no-op
+    where folders cannot be opened or synced)."""
     try:
         descriptor = os.open(folder, os.O_RDONLY)
     except OSError:
         return
     try:
         os.fsync(descriptor)
+    except OSError:
+        pass
     finally:
         os.close(descriptor)
