@@ -1,5 +1,5 @@
 """Networks (DeepBark, SqueezeBark), training, ONNX export and the shipped weights.
 
-`models.runtime` is the only module the service uses, and it needs onnxruntime alone: torch is
-imported by training and export only.
+The service uses `models.runtime` (onnxruntime alone) and `models.files` (the durable-write
+helper); torch is imported by training and export only.
 """
