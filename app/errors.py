@@ -6,6 +6,7 @@ Clients branch on `error`, people read `message`; validation errors add `details
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
@@ -14,8 +15,15 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from indexer.serving.identifier import DuplicateImage, IdentifyError, NotFound, NotReady
 from indexer.core.imageio import ImageError
+from indexer.serving.errors import (
+    AlreadyExists,
+    DuplicateImage,
+    IdentifyError,
+    MissingSignature,
+    NotFound,
+    NotReady,
+)
 
 log = logging.getLogger("barkid.app")
 
@@ -42,6 +50,13 @@ class ErrorResponse(BaseModel):
     details: list[dict[str, Any]] | None = None
 
 
+# The OpenAPI answers of the API-key check (`app.security.authenticate`), shared by every /v1 router.
+AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorResponse, "description": "Missing or unknown API key"},
+    403: {"model": ErrorResponse, "description": "The key's role is too low"},
+}
+
+
 def error_body(status: int, message: str, details: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """The JSON error document for `status`."""
     body: dict[str, Any] = {"error": ERROR_CODES.get(status, "error"), "message": message}
@@ -61,13 +76,14 @@ def image_error_status(exc: ImageError) -> int:
     return 413 if "too many pixels" in str(exc) else 400
 
 
-def install_error_handlers(app: FastAPI, on_error=None) -> None:
+def install_error_handlers(app: FastAPI, on_error: Callable[[int], None] | None = None) -> None:
     """Answer HTTP errors, validation errors, bad images and crashes with the JSON error shape.
 
     `on_error(status)` is called for every error answer (metrics).
     """
 
-    def answer(status: int, message: str, details=None, headers=None) -> JSONResponse:
+    def answer(status: int, message: str, details: list[dict[str, Any]] | None = None,
+               headers: Mapping[str, str] | None = None) -> JSONResponse:
         if on_error is not None:
             on_error(status)
         return JSONResponse(error_body(status, message, details), status_code=status, headers=headers)
@@ -98,6 +114,14 @@ def install_error_handlers(app: FastAPI, on_error=None) -> None:
 
     @app.exception_handler(DuplicateImage)
     async def duplicate(request: Request, exc: DuplicateImage) -> JSONResponse:
+        return answer(409, str(exc))
+
+    @app.exception_handler(AlreadyExists)
+    async def taken(request: Request, exc: AlreadyExists) -> JSONResponse:
+        return answer(409, str(exc))
+
+    @app.exception_handler(MissingSignature)
+    async def no_signature(request: Request, exc: MissingSignature) -> JSONResponse:
         return answer(409, str(exc))
 
     @app.exception_handler(NotReady)

@@ -24,22 +24,33 @@ import shutil
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
-from sqlalchemy import func, select
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
-from indexer.pipeline.index import surface_to_tree_ref
-from indexer.serving.identifier import DuplicateImage, IdentifyError, NotFound, get_or_create_surface, get_or_create_tree
-from indexer.core.imageio import ImageError
+from app.metrics import Metrics
+from app.settings import Settings
+from indexer.core.naming import surface_to_tree_ref
 from indexer.core.files import fsync_dir
+from indexer.core.imageio import ImageError, decode_image
+from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.enrollment_jobs import PENDING
+from indexer.serving.errors import DuplicateImage, IdentifyError, NotFound
+from indexer.serving.identifier import Identifier
+from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface, utcnow
-
-if TYPE_CHECKING:
-    from app.service import Service
 
 log = logging.getLogger("barkid.jobs")
 
-PENDING = ("queued", "running")
+
+class IdentifierSource(Protocol):
+    """Where the worker gets the identifier: opened when it can be, else None and the reason."""
+
+    @property
+    def identifier_error(self) -> str | None: ...
+
+    def try_identifier(self) -> Identifier | None: ...
 
 
 @dataclass(frozen=True)
@@ -61,14 +72,14 @@ def new_staging_dir(uploads_dir: Path) -> Path:
     return path
 
 
-def stage_job(service: Service, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,
-              params: dict) -> EnrollmentJob:
-    """Commit a queued job with one item per staged photo (after fsyncing the staging folder)."""
+def stage_job(store: Store, data_dir: Path, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,
+              params: dict[str, object]) -> EnrollmentJob:
+    """Commit a queued job with one item per staged photo (after fsyncing the staging folder);
+    paths are stored relative to `data_dir`."""
     fsync_dir(staging)
     fsync_dir(staging.parent)
-    data_dir = service.settings.data_dir.resolve()
-    assert service.store is not None
-    with service.store.session() as session:
+    data_dir = data_dir.resolve()
+    with store.session() as session:
         job = EnrollmentJob(status="queued", key_id=key_id, total=len(photos), params={**params,
                             "staging": staging.resolve().relative_to(data_dir).as_posix()})
         session.add(job)
@@ -78,23 +89,17 @@ def stage_job(service: Service, staging: Path, photos: list[StagedPhoto], *, key
                 job_id=job.id, file_name=photo.file_name[:1000], status="queued",
                 staged_path=photo.path.resolve().relative_to(data_dir).as_posix(),
                 tree_ref=photo.tree_ref, surface_label=photo.surface_label, surface_id=photo.surface_id))
-    if service.worker is not None:
-        service.worker.wake()
     return job
-
-
-def job_counts(session, job_id: int) -> dict[str, int]:
-    """Items of a job by status."""
-    rows = session.execute(select(EnrollmentItem.status, func.count()).where(EnrollmentItem.job_id == job_id)
-                           .group_by(EnrollmentItem.status)).all()
-    return {status: int(n) for status, n in rows}
 
 
 class EnrollmentWorker:
     """One background thread that enrolls the photos of queued jobs, oldest job first."""
 
-    def __init__(self, service: Service) -> None:
-        self.service = service
+    def __init__(self, source: IdentifierSource, store: Store, settings: Settings, metrics: Metrics) -> None:
+        self.source = source
+        self.store = store
+        self.settings = settings
+        self.metrics = metrics
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -124,11 +129,9 @@ class EnrollmentWorker:
 
         Returns one line per job touched (for the start-up log).
         """
-        store = self.service.store
-        assert store is not None
         notes: list[str] = []
-        identifier = self.service.try_identifier()
-        with store.session() as session:
+        identifier = self.source.try_identifier()
+        with self.store.session() as session:
             jobs = session.scalars(select(EnrollmentJob).where(EnrollmentJob.status.in_(PENDING))
                                    .order_by(EnrollmentJob.id)).all()
             for job in jobs:
@@ -136,14 +139,14 @@ class EnrollmentWorker:
                 for item in pending:
                     if item.image_id is not None:  # enrolled just before the crash
                         item.status = "done"
-                    elif item.staged_path is None or not (self.service.settings.data_dir / item.staged_path).exists():
+                    elif item.staged_path is None or not (self.settings.data_dir / item.staged_path).exists():
                         item.status = "failed"
                         item.error = "the uploaded file was lost before it was enrolled (missing after restart)"
                     else:
                         item.status = "queued"
                 left = sum(1 for i in pending if i.status == "queued")
                 if identifier is None:
-                    reason = f"cannot resume after restart: {self.service.identifier_error}"
+                    reason = f"cannot resume after restart: {self.source.identifier_error}"
                     for item in pending:
                         if item.status == "queued":
                             item.status, item.error = "failed", reason
@@ -158,9 +161,9 @@ class EnrollmentWorker:
                     notes.append(f"enrollment job {job.id} finished on restart")
             live = {(j.params or {}).get("staging") for j in session.scalars(
                 select(EnrollmentJob).where(EnrollmentJob.status.in_(PENDING))).all()}
-        uploads = self.service.settings.uploads_dir
+        uploads = self.settings.uploads_dir
         if uploads.exists():
-            data_dir = self.service.settings.data_dir.resolve()
+            data_dir = self.settings.data_dir.resolve()
             for folder in uploads.iterdir():
                 if folder.is_dir() and folder.resolve().relative_to(data_dir).as_posix() not in live:
                     shutil.rmtree(folder, ignore_errors=True)  # a request that never got its 202, or a finished job
@@ -170,7 +173,7 @@ class EnrollmentWorker:
 
     # ------------------------------------------------------------------ processing
     def _run(self) -> None:
-        poll = self.service.settings.job_poll_seconds
+        poll = self.settings.job_poll_seconds
         while not self._stop.is_set():
             try:
                 job_id = self._next_job()
@@ -184,18 +187,15 @@ class EnrollmentWorker:
                 self._stop.wait(poll)
 
     def _next_job(self) -> int | None:
-        store = self.service.store
-        assert store is not None
-        with store.sessionmaker() as session:
+        with self.store.sessionmaker() as session:
             return session.scalars(select(EnrollmentJob.id).where(EnrollmentJob.status.in_(PENDING))
                                    .order_by(EnrollmentJob.id).limit(1)).first()
 
     def _process(self, job_id: int) -> None:
-        store = self.service.store
-        assert store is not None
-        identifier = self.service.try_identifier()
+        store = self.store
+        identifier = self.source.try_identifier()
         if identifier is None:  # wait for a model; the job stays queued
-            self._stop.wait(self.service.settings.job_poll_seconds * 4)
+            self._stop.wait(self.settings.job_poll_seconds * 4)
             return
         with store.session() as session:
             job = session.get(EnrollmentJob, job_id)
@@ -220,29 +220,25 @@ class EnrollmentWorker:
         with store.session() as session:
             self._finish(session, session.get(EnrollmentJob, job_id))
 
-    def _enroll_item(self, identifier, item_id: int) -> None:
+    def _enroll_item(self, identifier: Identifier, item_id: int) -> None:
         """Enroll one staged photo; its item ends done (with the image id) or failed (with why)."""
-        from indexer.core.imageio import decode_image
-
-        service = self.service
-        store = service.store
-        metrics = service.metrics
+        store, settings, metrics = self.store, self.settings, self.metrics
         with store.sessionmaker() as session:
             item = session.get(EnrollmentItem, item_id)
             if item is None or item.status not in PENDING:
                 return
-            staged = service.settings.data_dir / item.staged_path if item.staged_path else None
+            staged = settings.data_dir / item.staged_path if item.staged_path else None
             name, tree_ref, label, surface_id = item.file_name, item.tree_ref, item.surface_label, item.surface_id
         error: str | None = None
         try:
             if staged is None or not staged.exists():
                 raise IdentifyError("the uploaded file is missing")
             data = staged.read_bytes()
-            if len(data) > service.settings.max_upload_bytes:
-                raise IdentifyError(f"file is larger than the {service.settings.max_upload_bytes} bytes allowed")
+            if len(data) > settings.max_upload_bytes:
+                raise IdentifyError(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
             image = decode_image(data, name=name)
             height, width = image.shape[:2]
-            if width * height > service.settings.max_pixels:
+            if width * height > settings.max_pixels:
                 raise ImageError(f"{name}: too many pixels ({width}x{height})")
             if surface_id is None:
                 with store.session() as session:
@@ -273,7 +269,7 @@ class EnrollmentWorker:
         if staged is not None:
             staged.unlink(missing_ok=True)
 
-    def _finish(self, session, job: EnrollmentJob, reason: str | None = None) -> None:
+    def _finish(self, session: Session, job: EnrollmentJob, reason: str | None = None) -> None:
         """Close a job: counts from its items; failed with `reason`, or when every photo failed."""
         counts: dict[str, int] = {}
         for item in job.items:
@@ -288,4 +284,4 @@ class EnrollmentWorker:
         job.updated = utcnow()
         staging = (job.params or {}).get("staging")
         if staging:
-            shutil.rmtree(self.service.settings.data_dir / staging, ignore_errors=True)
+            shutil.rmtree(self.settings.data_dir / staging, ignore_errors=True)

@@ -9,16 +9,18 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import TYPE_CHECKING
+from pathlib import Path
 
+from app.jobs import EnrollmentWorker, StagedPhoto, stage_job
 from app.metrics import Metrics
 from app.settings import Settings
-from indexer.serving.identifier import Identifier, NotReady, resolve_backend
-from indexer.core.signatures import BackendUnavailable
+from indexer.core.signatures import BackendUnavailable, DescriptorBackend
+from indexer.serving.backends import resolve_backend
+from indexer.serving.enrollment_jobs import active_job_count
+from indexer.serving.errors import NotReady
+from indexer.serving.identifier import Identifier
 from indexer.store.database import Store
-
-if TYPE_CHECKING:
-    from app.jobs import EnrollmentWorker
+from indexer.store.schema import EnrollmentJob
 
 log = logging.getLogger("barkid.app")
 
@@ -32,7 +34,7 @@ class Service:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self._backend = None  # resolved once (loading an ONNX model is not free)
+        self._backend: DescriptorBackend | None = None  # resolved once (loading an ONNX model is not free)
         self.metrics = Metrics()
         self.store: Store | None = None
         self.worker: EnrollmentWorker | None = None
@@ -48,6 +50,23 @@ class Service:
         self.store = Store(self.settings.resolved_database_url, self.settings.data_dir, upgrade=True)
         return self.store
 
+    def start_worker(self) -> None:
+        """Resume or fail the bulk jobs a previous process left (notes in `startup_notes`), then
+        start the enrollment worker."""
+        assert self.store is not None, "open_store first"
+        self.worker = EnrollmentWorker(self, self.store, self.settings, self.metrics)
+        self.startup_notes.extend(self.worker.recover())
+        self.worker.start()
+
+    def stage_enrollment(self, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,
+                         params: dict[str, object]) -> EnrollmentJob:
+        """Commit a bulk job of the photos staged under `staging` and wake the worker for it."""
+        assert self.store is not None, "open_store first"
+        job = stage_job(self.store, self.settings.data_dir, staging, photos, key_id=key_id, params=params)
+        if self.worker is not None:
+            self.worker.wake()
+        return job
+
     def close(self) -> None:
         if self._identifier is not None:
             try:
@@ -59,15 +78,7 @@ class Service:
 
     def active_jobs(self) -> int:
         """Bulk enrollment jobs queued or running."""
-        from sqlalchemy import func, select
-
-        from indexer.store.schema import EnrollmentJob
-
-        if self.store is None:
-            return 0
-        with self.store.sessionmaker() as session:
-            return int(session.scalar(select(func.count()).select_from(EnrollmentJob)
-                                      .where(EnrollmentJob.status.in_(("queued", "running")))) or 0)
+        return 0 if self.store is None else active_job_count(self.store)
 
     # ------------------------------------------------------------------ identifier
     @property
@@ -97,7 +108,7 @@ class Service:
                     self._identifier_error = str(exc)
                     return None
                 self._identifier_error = None
-                consistency = getattr(self._identifier, "last_consistency", None)
+                consistency = self._identifier.last_consistency
                 if consistency is not None:
                     note = "index rebuilt: " + consistency.reason if consistency.rebuilt else "index consistent"
                     self.startup_notes.append(note)

@@ -13,7 +13,13 @@ from pydantic import Field, computed_field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from indexer import MAX_IMAGE_PIXELS
-from indexer.serving.identifier import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import (
+    DEFAULT_CANDIDATES,
+    DEFAULT_RADIUS_KM,
+    DEFAULT_TOP_K,
+    GV_ALPHA,
+    GV_RHO,
+)
 from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
@@ -32,16 +38,26 @@ class Settings(BaseSettings):
         None, description="SQLAlchemy URL; default sqlite:///<data_dir>/barkid.sqlite (WAL). PostgreSQL works too."
     )
     descriptor: Descriptor = Field(
-        "auto", description="Descriptor backend; 'auto' = the one the evaluation ranks first (DeepBark int8 since session 3; see models/weights/MODEL_CARD.md)."
+        "auto", description="Descriptor backend; 'auto' = the one the evaluation ranks first for serving, "
+        "DeepBark int8 (it beats SIFT on held-out surfaces with every scoring; models/weights/MODEL_CARD.md)."
     )
     precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
-    candidates: int = Field(200, ge=1, le=10_000, description="BoW candidates handed to geometric verification.")
-    top_k: int = Field(5, ge=1, le=100, description="Trees returned by /v1/identify unless the query says otherwise.")
-    radius_km: float = Field(5.0, gt=0, description="With lat/lon, trees farther than this are not searched.")
+    candidates: int = Field(
+        DEFAULT_CANDIDATES, ge=1, le=10_000, description="BoW candidates handed to geometric verification."
+    )
+    top_k: int = Field(
+        DEFAULT_TOP_K, ge=1, le=100, description="Trees returned by /v1/identify unless the query says otherwise."
+    )
+    radius_km: float = Field(
+        DEFAULT_RADIUS_KM, gt=0, description="With lat/lon, trees farther than this are not searched."
+    )
     threshold: float | None = Field(
         None, description="Novel-surface GV-score threshold; overrides the calibrated one when set."
     )
-    gv_alpha: int = Field(GV_ALPHA, ge=1, le=100, description="Geometric verification: spatial neighbours α.")
+    gv_alpha: int = Field(
+        GV_ALPHA, ge=1, le=100, description="Geometric verification: spatial neighbours α (default chosen on "
+        "validation surfaces; docs/eval/detector_contrast_and_gv.md)."
+    )
     gv_rho: float = Field(
         GV_RHO, gt=0, le=1, description="Geometric verification: share ρ of the α neighbours that must agree. "
         "A calibrated threshold applies only to the α and ρ it was calibrated with."

@@ -50,7 +50,7 @@ def pose_of(path: Path) -> str:
 
 def prepare_photos(work: Path, trees: int, seed: int) -> tuple[list, list]:
     """Synthetic forest photos, cropped: (enrolled PhotoItems, held-out query PhotoItems)."""
-    from indexer.pipeline.index import crop_synth_dataset, discover_photos
+    from indexer.pipeline.photos import crop_synth_dataset, discover_photos
     from indexer.synth import SynthConf
     from indexer.synth import main as synth_main
 
@@ -127,8 +127,9 @@ def build_database(work: Path, size: int, enrolled: list, backend, conf, vocabul
     """A store with the real photos and filler up to `size` images; returns (store, identifier)."""
     from sqlalchemy import func, select
 
-    from indexer.pipeline.index import enroll_items
-    from indexer.serving.identifier import Identifier, save_vocabulary
+    from indexer.pipeline.enroll import enroll_items
+    from indexer.serving.identifier import Identifier
+    from indexer.serving.vocabularies import save_vocabulary
     from indexer.store.blobs import decode_keypoints
     from indexer.store.database import Store
     from indexer.store.schema import ImageRecord, SignatureRecord
@@ -171,8 +172,9 @@ def percentiles(values: list[float]) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from indexer.pipeline.index import demo_signature_conf, train_vocabulary_from
-    from indexer.serving.identifier import resolve_backend
+    from indexer.pipeline.demo import demo_signature_conf
+    from indexer.pipeline.enroll import train_vocabulary_from
+    from indexer.serving.backends import resolve_backend
 
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 of *other* surfaces (what a photo of a never-enrolled surface scores against a database) and
 against the other photos of its own surface.
 
-The default threshold of the service (`indexer.serving.identifier.DEFAULT_THRESHOLD`, used until `barkid
+The default threshold of the service (`indexer.serving.defaults.DEFAULT_THRESHOLD`, used until `barkid
 calibrate` runs) sits between the two. Reads the signatures `barkid eval` cached (same presets).
 
     python benchmarks/impostor_scores.py DATA --cache EVAL_CACHE [--descriptor deepbark]
@@ -26,7 +26,7 @@ from tqdm import tqdm  # noqa: E402
 
 from indexer.pipeline.datasets import load_dataset  # noqa: E402
 from indexer.pipeline.eval_retrieval import limit_surfaces as _limit_surfaces  # noqa: E402
-from indexer.serving.identifier import GV_ALPHA, GV_RHO  # noqa: E402
+from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 from indexer.core.matching import batched_geometric_verification, spatial_neighbours  # noqa: E402
 from indexer.core.signatures import compute_signatures, make_backend, preset  # noqa: E402
 

@@ -9,22 +9,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import numpy as np
-from fastapi import APIRouter, File, Form, HTTPException, Query, Response, UploadFile
-from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 
 from app.deps import AdminKey, EnrollKey, IdentifierDep, IdentifyKey, MetricsDep, SessionDep, SettingsDep, StoreDep
-from app.errors import ErrorResponse, not_found
-from app.routes.common import (
-    check_photos,
-    enroll_all,
-    image_out,
-    surface_counts,
-    surface_out,
-    tree_counts,
-    tree_out,
-)
+from app.errors import AUTH_ERRORS, ErrorResponse, not_found
+from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.schemas import (
     Deleted,
     ImageDetail,
@@ -36,18 +25,25 @@ from app.schemas import (
     TreeList,
     TreeOut,
 )
-from indexer.serving.identifier import draw_matches, validate_location
-from indexer.core.imageio import read_image
-from indexer.core.matching import geometric_verification
-from indexer.store.blobs import decode_descriptors, decode_keypoints
-from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+from indexer.serving.catalogue import create_surface as create_surface_row
+from indexer.serving.catalogue import create_tree as create_tree_row
+from indexer.serving.catalogue import new_surface_label
+from indexer.serving.catalogue_queries import (
+    find_image,
+    find_surface,
+    find_tree,
+    image_signatures,
+    images_by_id,
+    images_of,
+    list_trees as list_tree_rows,
+    surface_counts,
+    surface_labels,
+    surfaces_of,
+    tree_counts,
+)
 
 router = APIRouter(prefix="/v1", tags=["catalogue"])
 
-AUTH = {
-    401: {"model": ErrorResponse, "description": "Missing or unknown API key"},
-    403: {"model": ErrorResponse, "description": "The key's role is too low"},
-}
 NOT_FOUND = {404: {"model": ErrorResponse, "description": "Unknown id"}}
 PHOTO_ERRORS = {
     400: {"model": ErrorResponse, "description": "Empty, truncated, non-image or repeated photo"},
@@ -60,29 +56,16 @@ PHOTOS = File(description="One or more bark photos of this surface (JPEG or PNG,
 # ---------------------------------------------------------------------------------------- trees
 
 
-@router.post("/trees", status_code=201, response_model=TreeOut, responses={**AUTH, 409: {"model": ErrorResponse}})
+@router.post("/trees", status_code=201, response_model=TreeOut,
+             responses={**AUTH_ERRORS, 409: {"model": ErrorResponse}})
 def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep) -> TreeOut:
     """Create a tree. `external_ref` must be new; give both latitude and longitude or neither."""
-    validate_location(body.latitude, body.longitude)
-    try:
-        with store.session() as session:
-            if session.scalars(select(Tree.id).where(Tree.external_ref == body.external_ref)).first() is not None:
-                raise HTTPException(409, f"a tree with external_ref {body.external_ref!r} already exists")
-            tree = Tree(
-                external_ref=body.external_ref,
-                species=body.species,
-                latitude=body.latitude,
-                longitude=body.longitude,
-                metadata_=body.metadata,
-            )
-            session.add(tree)
-            session.flush()
-    except IntegrityError:  # created concurrently
-        raise HTTPException(409, f"a tree with external_ref {body.external_ref!r} already exists") from None
+    tree = create_tree_row(store, body.external_ref, species=body.species, latitude=body.latitude,
+                           longitude=body.longitude, metadata=body.metadata)
     return tree_out(tree, (0, 0))
 
 
-@router.get("/trees", response_model=TreeList, responses=AUTH)
+@router.get("/trees", response_model=TreeList, responses=AUTH_ERRORS)
 def list_trees(
     caller: IdentifyKey,
     session: SessionDep,
@@ -91,28 +74,24 @@ def list_trees(
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> TreeList:
     """List trees, oldest first, with their surface and photo counts."""
-    query = select(Tree)
-    if external_ref is not None:
-        query = query.where(Tree.external_ref == external_ref)
-    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    trees = session.scalars(query.order_by(Tree.id).offset(offset).limit(limit)).all()
+    total, trees = list_tree_rows(session, external_ref=external_ref, offset=offset, limit=limit)
     counts = tree_counts(session, [t.id for t in trees])
-    return TreeList(total=int(total), trees=[tree_out(t, counts[t.id]) for t in trees])
+    return TreeList(total=total, trees=[tree_out(t, counts[t.id]) for t in trees])
 
 
-@router.get("/trees/{tree_id}", response_model=TreeDetail, responses={**AUTH, **NOT_FOUND})
+@router.get("/trees/{tree_id}", response_model=TreeDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
 def get_tree(tree_id: int, caller: IdentifyKey, session: SessionDep) -> TreeDetail:
     """One tree with its surfaces."""
-    tree = session.get(Tree, tree_id)
+    tree = find_tree(session, tree_id)
     if tree is None:
         raise not_found("tree", tree_id)
-    surfaces = session.scalars(select(Surface).where(Surface.tree_id == tree_id).order_by(Surface.id)).all()
+    surfaces = surfaces_of(session, tree_id)
     per_surface = surface_counts(session, [s.id for s in surfaces])
     base = tree_out(tree, (len(surfaces), sum(per_surface.values())))
     return TreeDetail(**base.model_dump(), surfaces=[surface_out(s, per_surface.get(s.id, 0)) for s in surfaces])
 
 
-@router.delete("/trees/{tree_id}", response_model=Deleted, responses={**AUTH, **NOT_FOUND})
+@router.delete("/trees/{tree_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
 def delete_tree(tree_id: int, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete a tree with all its surfaces and photos (database and index). Needs an admin key."""
     removed = identifier.delete_tree(tree_id)
@@ -126,7 +105,7 @@ def delete_tree(tree_id: int, caller: AdminKey, identifier: IdentifierDep) -> De
     "/trees/{tree_id}/surfaces",
     status_code=201,
     response_model=SurfaceCreated,
-    responses={**AUTH, **NOT_FOUND, **PHOTO_ERRORS},
+    responses={**AUTH_ERRORS, **NOT_FOUND, **PHOTO_ERRORS},
 )
 def create_surface(
     tree_id: int,
@@ -147,44 +126,31 @@ def create_surface(
     surface and the photos already enrolled are removed again.
     """
     with store.sessionmaker() as session:
-        tree = session.get(Tree, tree_id)
+        tree = find_tree(session, tree_id)
         if tree is None:
             raise not_found("tree", tree_id)
-        existing = set(session.scalars(select(Surface.label).where(Surface.tree_id == tree_id)).all())
-    if label is not None and label in existing:
-        raise HTTPException(409, f"tree {tree_id} already has a surface labelled {label!r}")
+        label = new_surface_label(tree, label, surface_labels(session, tree_id))
     checked = check_photos(photos, settings)
-    if label is None:
-        number = len(existing) + 1
-        while f"{tree.external_ref}_frame-{number}" in existing:
-            number += 1
-        label = f"{tree.external_ref}_frame-{number}"
-    with store.session() as session:
-        surface = Surface(tree_id=tree_id, label=label)
-        session.add(surface)
-        session.flush()
+    surface = create_surface_row(store, tree_id, label)
     try:
         image_ids = enroll_all(identifier, surface.id, checked, metrics)
     except BaseException:
         identifier.delete_surface(surface.id)
         raise
     with store.sessionmaker() as session:
-        images = session.scalars(select(ImageRecord).where(ImageRecord.id.in_(image_ids)).order_by(ImageRecord.id))
-        image_rows = [image_out(i) for i in images]
+        image_rows = [image_out(i) for i in images_by_id(session, image_ids)]
     return SurfaceCreated(
         **surface_out(surface, len(image_rows)).model_dump(), external_ref=tree.external_ref, images=image_rows
     )
 
 
-@router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, responses={**AUTH, **NOT_FOUND})
+@router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
 def get_surface(surface_id: int, caller: IdentifyKey, session: SessionDep) -> SurfaceDetail:
     """One surface with its photos."""
-    surface = session.get(Surface, surface_id)
+    surface = find_surface(session, surface_id)
     if surface is None:
         raise not_found("surface", surface_id)
-    images = session.scalars(
-        select(ImageRecord).where(ImageRecord.surface_id == surface_id).order_by(ImageRecord.id)
-    ).all()
+    images = images_of(session, surface_id)
     return SurfaceDetail(
         **surface_out(surface, len(images)).model_dump(),
         external_ref=surface.tree.external_ref,
@@ -196,7 +162,7 @@ def get_surface(surface_id: int, caller: IdentifyKey, session: SessionDep) -> Su
     "/surfaces/{surface_id}/images",
     status_code=201,
     response_model=ImagesAdded,
-    responses={**AUTH, **NOT_FOUND, **PHOTO_ERRORS},
+    responses={**AUTH_ERRORS, **NOT_FOUND, **PHOTO_ERRORS},
 )
 def add_images(
     surface_id: int,
@@ -209,16 +175,15 @@ def add_images(
 ) -> ImagesAdded:
     """Add photos to a known surface (e.g. new photos as its bark ages). All or nothing."""
     with store.sessionmaker() as session:
-        if session.get(Surface, surface_id) is None:
+        if find_surface(session, surface_id) is None:
             raise not_found("surface", surface_id)
     checked = check_photos(photos, settings)
     image_ids = enroll_all(identifier, surface_id, checked, metrics)
     with store.sessionmaker() as session:
-        images = session.scalars(select(ImageRecord).where(ImageRecord.id.in_(image_ids)).order_by(ImageRecord.id))
-        return ImagesAdded(surface_id=surface_id, images=[image_out(i) for i in images])
+        return ImagesAdded(surface_id=surface_id, images=[image_out(i) for i in images_by_id(session, image_ids)])
 
 
-@router.delete("/surfaces/{surface_id}", response_model=Deleted, responses={**AUTH, **NOT_FOUND})
+@router.delete("/surfaces/{surface_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
 def delete_surface(surface_id: int, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete a surface with its photos (database and index). Needs an admin key."""
     removed = identifier.delete_surface(surface_id)
@@ -228,33 +193,26 @@ def delete_surface(surface_id: int, caller: AdminKey, identifier: IdentifierDep)
 # ---------------------------------------------------------------------------------------- images
 
 
-@router.get("/images/{image_id}", response_model=ImageDetail, responses={**AUTH, **NOT_FOUND})
+@router.get("/images/{image_id}", response_model=ImageDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
 def get_image(image_id: int, caller: IdentifyKey, session: SessionDep) -> ImageDetail:
     """One enrolled photo: size, hash, where it belongs and its signatures."""
-    image = session.get(ImageRecord, image_id)
+    image = find_image(session, image_id)
     if image is None:
         raise not_found("image", image_id)
-    signatures = session.execute(
-        select(SignatureRecord.descriptor_model, SignatureRecord.vocabulary_version, SignatureRecord.n).where(
-            SignatureRecord.image_id == image_id
-        )
-    ).all()
     surface = image.surface
     return ImageDetail(
         **image_out(image).model_dump(),
         tree_id=surface.tree_id,
         external_ref=surface.tree.external_ref,
         surface_label=surface.label,
-        signatures=[{"descriptor_model": m, "vocabulary_version": v, "keypoints": n} for m, v, n in signatures],
+        signatures=[{"descriptor_model": m, "vocabulary_version": v, "keypoints": n}
+                    for m, v, n in image_signatures(session, image_id)],
     )
 
 
-@router.delete("/images/{image_id}", response_model=Deleted, responses={**AUTH, **NOT_FOUND})
-def delete_image(image_id: int, caller: AdminKey, identifier: IdentifierDep, session: SessionDep) -> Deleted:
+@router.delete("/images/{image_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
+def delete_image(image_id: int, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete one photo (database and index). Needs an admin key."""
-    if session.get(ImageRecord, image_id) is None:
-        raise not_found("image", image_id)
-    session.rollback()  # end the read transaction before the write
     removed = identifier.delete_images([image_id])
     if removed == 0:
         raise not_found("image", image_id)
@@ -264,41 +222,18 @@ def delete_image(image_id: int, caller: AdminKey, identifier: IdentifierDep, ses
 @router.get(
     "/images/{image_id}/matches",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}, "description": "The two photos side by side"}, **AUTH, **NOT_FOUND},
+    responses={200: {"content": {"image/png": {}}, "description": "The two photos side by side"},
+               **AUTH_ERRORS, **NOT_FOUND},
 )
 def image_matches(
     image_id: int,
     against: Annotated[int, Query(description="The other enrolled image")],
     caller: IdentifyKey,
     identifier: IdentifierDep,
-    session: SessionDep,
 ) -> Response:
     """A PNG of the geometrically verified matches between two enrolled photos (lines between them).
 
     The number of matches is in the `X-Barkid-Matches` header.
     """
-    records = {}
-    for ident in (image_id, against):
-        record = session.get(ImageRecord, ident)
-        if record is None:
-            raise not_found("image", ident)
-        signature = session.scalars(
-            select(SignatureRecord).where(
-                SignatureRecord.image_id == ident, SignatureRecord.descriptor_model == identifier.descriptor_model
-            )
-        ).first()
-        if signature is None or not record.path:
-            raise HTTPException(409, f"image {ident} has no signature for {identifier.descriptor_model} or no photo")
-        records[ident] = (record, signature)
-    (rec_a, sig_a), (rec_b, sig_b) = records[image_id], records[against]
-    # Thin adapter until the indexer offers matches between two enrolled images.
-    kp_a, kp_b = decode_keypoints(sig_a.keypoints, sig_a.n), decode_keypoints(sig_b.keypoints, sig_b.n)
-    desc_a = decode_descriptors(sig_a.descriptor_rows, sig_a.descriptor_cols, sig_a.descriptor_dtype, sig_a.descriptors)
-    desc_b = decode_descriptors(sig_b.descriptor_rows, sig_b.descriptor_cols, sig_b.descriptor_dtype, sig_b.descriptors)
-    found = geometric_verification(kp_a, desc_a, kp_b, desc_b, identifier.gv_alpha, identifier.gv_rho, True)
-    pairs = found.pairs
-    coords = np.concatenate([kp_a[pairs[:, 0], :2], kp_b[pairs[:, 1], :2]], axis=1) if len(pairs) else np.zeros((0, 4))
-    photo_a = read_image(identifier.store.data_dir / rec_a.path)
-    photo_b = read_image(identifier.store.data_dir / rec_b.path)
-    png = draw_matches(photo_a, photo_b, coords)
-    return Response(png, media_type="image/png", headers={"X-Barkid-Matches": str(len(pairs))})
+    matches = identifier.image_matches(image_id, against)
+    return Response(matches.png, media_type="image/png", headers={"X-Barkid-Matches": str(matches.count)})

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 from fastapi import HTTPException, UploadFile
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session
 
 from app.metrics import Metrics
 from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
+from indexer.core.files import sha256_bytes
 from indexer.serving.identifier import Identifier
 from indexer.store.schema import ImageRecord, Surface, Tree
 
@@ -46,7 +44,7 @@ def check_photos(uploads: list[UploadFile], settings: Settings) -> list[CheckedP
     for upload in uploads:
         name = upload.filename or f"photo-{len(checked) + 1}"
         data = read_photo_bytes(upload, settings.max_upload_bytes)
-        digest = hashlib.sha256(data).hexdigest()
+        digest = sha256_bytes(data)
         if digest in seen:
             raise HTTPException(400, f"{name}: same photo as {seen[digest]} in this request")
         seen[digest] = name
@@ -89,40 +87,8 @@ def image_out(row: ImageRecord) -> ImageOut:
     )
 
 
-def surface_counts(session: Session, surface_ids: list[int]) -> dict[int, int]:
-    """surface id -> number of images."""
-    if not surface_ids:
-        return {}
-    rows = session.execute(
-        select(ImageRecord.surface_id, func.count())
-        .where(ImageRecord.surface_id.in_(surface_ids))
-        .group_by(ImageRecord.surface_id)
-    ).all()
-    return {int(s): int(n) for s, n in rows}
-
-
 def surface_out(row: Surface, image_count: int) -> SurfaceOut:
     return SurfaceOut(id=row.id, tree_id=row.tree_id, label=row.label, created=row.created, image_count=image_count)
-
-
-def tree_counts(session: Session, tree_ids: list[int]) -> dict[int, tuple[int, int]]:
-    """tree id -> (surfaces, images)."""
-    if not tree_ids:
-        return {}
-    surfaces = dict(
-        session.execute(
-            select(Surface.tree_id, func.count()).where(Surface.tree_id.in_(tree_ids)).group_by(Surface.tree_id)
-        ).all()
-    )
-    images = dict(
-        session.execute(
-            select(Surface.tree_id, func.count(ImageRecord.id))
-            .join(ImageRecord, ImageRecord.surface_id == Surface.id)
-            .where(Surface.tree_id.in_(tree_ids))
-            .group_by(Surface.tree_id)
-        ).all()
-    )
-    return {t: (int(surfaces.get(t, 0)), int(images.get(t, 0))) for t in tree_ids}
 
 
 def tree_out(row: Tree, counts: tuple[int, int]) -> TreeOut:

@@ -3,44 +3,44 @@
 from __future__ import annotations
 
 import shutil
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
-from app.errors import ErrorResponse, not_found
-from app.jobs import StagedPhoto, job_counts, new_staging_dir, stage_job
-from indexer.core.files import write_durable
+from app.errors import AUTH_ERRORS, ErrorResponse, not_found
+from app.jobs import StagedPhoto, new_staging_dir
 from app.schemas import EnrollmentItemOut, EnrollmentJobOut
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
-from indexer.pipeline.index import surface_to_tree_ref
-from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface
+from indexer.core.files import write_durable
+from indexer.core.naming import surface_to_tree_ref
+from indexer.serving.catalogue_queries import find_surface
+from indexer.serving.enrollment_jobs import find_job, job_counts, job_items
+from indexer.store.schema import EnrollmentJob
 
 router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
 
 ERRORS = {
     400: {"model": ErrorResponse, "description": "No photos, a bad zip, or no way to tell where photos go"},
-    401: {"model": ErrorResponse, "description": "Missing or unknown API key"},
-    403: {"model": ErrorResponse, "description": "The key's role is too low"},
+    **AUTH_ERRORS,
     404: {"model": ErrorResponse, "description": "Unknown surface"},
     413: {"model": ErrorResponse, "description": "Request, a photo or the zip content too large"},
     503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet"},
 }
 
 
-def job_out(session, job: EnrollmentJob, with_items: bool) -> EnrollmentJobOut:
+def job_out(session: Session, job: EnrollmentJob, with_items: bool) -> EnrollmentJobOut:
+    """A job with its counts by status, progress and (with `with_items`) every file's outcome."""
     counts = job_counts(session, job.id)
     done, failed = counts.get("done", 0), counts.get("failed", 0)
     items = None
     if with_items:
-        rows = session.scalars(select(EnrollmentItem).where(EnrollmentItem.job_id == job.id)
-                               .order_by(EnrollmentItem.id)).all()
         items = [EnrollmentItemOut(id=i.id, file_name=i.file_name, status=i.status, error=i.error,
                                    tree_ref=i.tree_ref, surface_label=i.surface_label, surface_id=i.surface_id,
-                                   image_id=i.image_id) for i in rows]
+                                   image_id=i.image_id) for i in job_items(session, job.id)]
     total = job.total or sum(counts.values())
     return EnrollmentJobOut(id=job.id, status=job.status, total=total, done=done, failed=failed,
                             pending=total - done - failed, progress=round((done + failed) / total, 4) if total else 1.0,
@@ -92,13 +92,13 @@ def create_enrollment(
         raise HTTPException(400, "no photos: send files in `photos` or a zip in `archive`")
     if surface_id is not None:
         with service.store.sessionmaker() as session:
-            if session.get(Surface, surface_id) is None:
+            if find_surface(session, surface_id) is None:
                 raise not_found("surface", surface_id)
     staging = new_staging_dir(settings.uploads_dir)
     try:
         staged: list[StagedPhoto] = []
 
-        def next_path(name: str):
+        def next_path(name: str) -> Path:
             return staging / f"{len(staged):05d}_{safe_file_name(name)}"
 
         for upload in uploads:
@@ -134,12 +134,12 @@ def create_enrollment(
         if not staged:
             raise HTTPException(400, "no photos to enroll")
         params = {"descriptor_model": identifier.descriptor_model}
-        job = stage_job(service, staging, staged, key_id=caller.key_id, params=params)
+        job = service.stage_enrollment(staging, staged, key_id=caller.key_id, params=params)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     with service.store.sessionmaker() as session:
-        body = job_out(session, session.get(EnrollmentJob, job.id), with_items=False)
+        body = job_out(session, find_job(session, job.id), with_items=False)
     return JSONResponse(body.model_dump(mode="json"), status_code=202,
                         headers={"Location": f"/v1/enrollments/{job.id}"})
 
@@ -152,7 +152,7 @@ def get_enrollment(
     items: Annotated[bool, Query(description="Include every file's status and error")] = True,
 ) -> EnrollmentJobOut:
     """A bulk enrollment's status (queued, running, done, failed), progress and per-file errors."""
-    job = session.get(EnrollmentJob, job_id)
+    job = find_job(session, job_id)
     if job is None:
         raise not_found("enrollment job", job_id)
     return job_out(session, job, with_items=items)

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
-from sqlalchemy import text
-
 from app.deps import ServiceDep
 from app.schemas import Health, Readiness
+from indexer.serving.status import check_database
 
 router = APIRouter(tags=["operations"])
 
@@ -26,8 +25,7 @@ def readyz(service: ServiceDep) -> JSONResponse:
     reasons: list[str] = []
     status = None
     try:
-        with service.store.sessionmaker() as session:
-            session.execute(text("SELECT 1"))
+        check_database(service.store)
         checks["database"] = True
     except Exception as exc:
         reasons.append(f"database unreachable: {type(exc).__name__}: {exc}")

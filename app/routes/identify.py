@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, UploadFile
 
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
-from app.errors import ErrorResponse
+from app.errors import AUTH_ERRORS, ErrorResponse
 from app.schemas import IdentifyResponse
 from app.uploads import decode_photo, read_photo_bytes
 
@@ -16,7 +16,7 @@ router = APIRouter(prefix="/v1", tags=["identify"])
 
 ERRORS = {
     400: {"model": ErrorResponse, "description": "Empty, truncated or non-image photo; bad lat/lon"},
-    401: {"model": ErrorResponse, "description": "Missing or unknown API key"},
+    401: AUTH_ERRORS[401],  # every key may identify: no 403
     413: {"model": ErrorResponse, "description": "Photo over 20 MB or 40 megapixels"},
     422: {"model": ErrorResponse, "description": "Malformed form fields"},
     503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet"},

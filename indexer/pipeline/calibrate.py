@@ -25,6 +25,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
+
+from indexer.core.naming import is_photo
+from indexer.pipeline.cli_common import add_common_arguments, open_store
+from indexer.pipeline.metrics import choose_threshold
+from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.errors import NotReady
+from indexer.serving.identifier import Identifier, open_identifier
+from indexer.serving.thresholds import save_threshold
+from indexer.store.database import Store
 
 DEFAULT_TARGET_FAR = 0.01
 
@@ -63,8 +73,6 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
     positive_scores (p,), negative_scores (n,): best GV score of each calibration query. Raises
     ValueError on empty sets, NaN or a rate outside [0, 1].
     """
-    from indexer.pipeline.metrics import choose_threshold
-
     pos = np.asarray(positive_scores, np.float64).ravel()
     neg = np.asarray(negative_scores, np.float64).ravel()
     choose_threshold(pos, neg, target_far)  # the shared argument checks (empty, NaN, rate)
@@ -89,23 +97,18 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
                        positives=int(len(pos)), negatives=int(len(neg)))
 
 
-def store_calibration(store: Any, calibration: Calibration) -> None:
-    """Write the threshold and its rates to the settings table (one transaction)."""
-    from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
-
-    info = calibration.to_dict() | {"time": datetime.now(UTC).isoformat(timespec="seconds")}
-    with store.session() as session:
-        store.set_setting(SETTING_THRESHOLD, json.dumps(calibration.threshold), session)
-        store.set_setting(SETTING_THRESHOLD_INFO, json.dumps(info), session)
+def store_calibration(store: Store, calibration: Calibration) -> None:
+    """Write the threshold and its rates to the settings table (one transaction), where
+    `serving.thresholds` reads them."""
+    save_threshold(store, calibration.threshold,
+                   calibration.to_dict() | {"time": datetime.now(UTC).isoformat(timespec="seconds")})
 
 
-def best_scores(identifier: Any, photos: list[Path], *, progress: bool = True,
+def best_scores(identifier: Identifier, photos: list[Path], *, progress: bool = True,
                 desc: str = "calibrate") -> np.ndarray:
     """Best tree GV score of each photo (n,) float64 (0 when nothing is enrolled).
 
     The photo alone, as the service receives it (no bark mask, no location)."""
-    from tqdm import tqdm
-
     scores = []
     for photo in tqdm(photos, desc=desc, unit="photo", disable=not progress):
         result = identifier.identify(Path(photo).read_bytes(), name=Path(photo).name, log=False, top_k=1)
@@ -113,7 +116,7 @@ def best_scores(identifier: Any, photos: list[Path], *, progress: bool = True,
     return np.asarray(scores, np.float64)
 
 
-def calibrate(identifier: Any, positives: list[Path], negatives: list[Path],
+def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Path],
               target_far: float = DEFAULT_TARGET_FAR, *, store: bool = True,
               progress: bool = True) -> Calibration:
     """Identify each photo (no log, no geographic filter), take its best score, pick the threshold.
@@ -135,16 +138,15 @@ def calibrate(identifier: Any, positives: list[Path], negatives: list[Path],
 
 
 def photo_files(paths: list[Path]) -> list[Path]:
-    """Photos under `paths` (files, or folders searched recursively), masks left out, sorted."""
-    suffixes = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+    """Photos under `paths` (files, or folders searched recursively), masks and hidden files left
+    out, sorted."""
     out: list[Path] = []
     for path in paths:
         path = Path(path)
         if path.is_file():
             out.append(path)
         elif path.is_dir():
-            out.extend(p for p in sorted(path.rglob("*"))
-                       if p.is_file() and p.suffix.lower() in suffixes and not p.stem.endswith("_mask"))
+            out.extend(p for p in sorted(path.rglob("*")) if p.is_file() and is_photo(p))
         else:
             raise FileNotFoundError(f"no such file or folder: {path}")
     return out
@@ -154,9 +156,6 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir,
     gv_alpha, gv_rho}, inputs {"positives": path, "negatives": path}; writes and returns
     out/calibration.json."""
-    from indexer.pipeline.index import open_store
-    from indexer.serving.identifier import GV_ALPHA, GV_RHO, open_identifier
-
     store = open_store(conf.get("database_url"), conf.get("data_dir"))
     try:
         identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
@@ -176,9 +175,6 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
 
 
 def cli(argv: list[str]) -> int:
-    from indexer.pipeline.index import add_common_arguments, open_store
-    from indexer.serving.identifier import NotReady, open_identifier
-
     parser = argparse.ArgumentParser(prog="barkid calibrate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--positives", nargs="+", type=Path, required=True,
                         help="held-out photos (files or folders) of surfaces that are enrolled")

@@ -28,7 +28,7 @@ VOCABULARY_K = 128
 @pytest.fixture(scope="session")
 def synth_crops(synth_small: Path, tmp_path_factory) -> Path:
     """The photos of `synth_small` cropped to their bark window: <dir>/<surface_id>/<stem>.jpg (+ masks)."""
-    from indexer.pipeline.index import crop_synth_dataset
+    from indexer.pipeline.photos import crop_synth_dataset
 
     return crop_synth_dataset(synth_small, tmp_path_factory.mktemp("crops") / "crops", progress=False)
 
@@ -64,8 +64,11 @@ def vocabulary_template(synth_crops: Path, tmp_path_factory) -> Prepared:
     Tests copy it, so the costly vocabulary is trained once per session."""
     from app.keys import create_key
     from app.settings import Settings
-    from indexer.pipeline.index import demo_signature_conf, discover_photos, train_vocabulary_from
-    from indexer.serving.identifier import resolve_backend, save_vocabulary
+    from indexer.pipeline.demo import demo_signature_conf
+    from indexer.pipeline.enroll import train_vocabulary_from
+    from indexer.pipeline.photos import discover_photos
+    from indexer.serving.backends import resolve_backend
+    from indexer.serving.vocabularies import save_vocabulary
     from indexer.store.database import Store
 
     data_dir = tmp_path_factory.mktemp("template") / "data"

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from indexer.serving.defaults import GV_ALPHA, GV_RHO
 from tests.app.conftest import (
     ENROLLED,
     NEVER_ENROLLED,
@@ -361,8 +362,6 @@ def test_health_readiness_metrics_and_docs(server, keys, enrolled):
         ready = client.get("/readyz")
         assert ready.status_code == 200 and ready.json()["ready"] is True, ready.text
         assert all(ready.json()["checks"].values())
-        from indexer.serving.identifier import GV_ALPHA, GV_RHO
-
         status = ready.json()["status"]  # the GV the scores and the threshold are made with
         assert (status["gv_alpha"], status["gv_rho"]) == (GV_ALPHA, GV_RHO)
         metrics = client.get("/metrics").text

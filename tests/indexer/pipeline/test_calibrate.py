@@ -8,7 +8,8 @@ import pytest
 
 from indexer.store.bow_index import BowIndex
 from indexer.pipeline.calibrate import Calibration, store_calibration, threshold_from_scores
-from indexer.serving.identifier import DEFAULT_THRESHOLD, Identifier
+from indexer.serving.defaults import DEFAULT_THRESHOLD, THESIS_GV_ALPHA, THESIS_GV_RHO
+from indexer.serving.identifier import Identifier
 from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.store.database import SETTING_THRESHOLD_INFO, Store
 from indexer.core.vocabulary import train_vocabulary
@@ -99,7 +100,6 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
     from dataclasses import replace
 
-    from indexer.serving.identifier import THESIS_GV_ALPHA, THESIS_GV_RHO
 
     calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
     # a calibration that predates the GV record: made with the thesis's GV, the only one then

@@ -18,17 +18,14 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from indexer.pipeline.index import crop_synth_dataset, demo_signature_conf, discover_photos
-from indexer.serving.identifier import (
-    DuplicateImage,
-    IdentifyError,
-    Identifier,
-    UnknownSurface,
-    draw_matches,
-    get_or_create_surface,
-    get_or_create_tree,
-    save_vocabulary,
-)
+from indexer.pipeline.demo import demo_signature_conf
+from indexer.pipeline.photos import crop_synth_dataset, discover_photos
+from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.errors import DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
+from indexer.serving.identifier import Identifier
+from indexer.serving.match_image import draw_matches
+from indexer.serving.vocabularies import save_vocabulary
 from indexer.core.imageio import ImageError, read_image, read_mask
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.store.database import Store
@@ -310,8 +307,6 @@ def test_deleting_a_tree_removes_it_from_search(forest):
 
 
 def test_deleting_what_does_not_exist_changes_nothing(forest):
-    from indexer.serving.identifier import UnknownTree
-
     generation, ids = forest.store.index_generation(), forest.identifier.index.ids()
     with pytest.raises(UnknownTree):
         forest.identifier.delete_tree(999_999)
@@ -349,8 +344,6 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         info = forest.store.get_json_setting(SETTING_THRESHOLD_INFO)
         assert printed["threshold"] == info["threshold"] == forest.store.get_json_setting(SETTING_THRESHOLD)
         assert printed["false_accept_rate"] <= 0.01 and printed["true_accept_rate"] == 1.0
-        from indexer.serving.identifier import GV_ALPHA, GV_RHO
-
         assert (info["gv_alpha"], info["gv_rho"]) == (GV_ALPHA, GV_RHO)  # the scores' GV, recorded
         threshold, source = forest.identifier.current_threshold()
         assert (threshold, source) == (printed["threshold"], "calibrated")

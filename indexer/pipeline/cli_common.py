@@ -1,0 +1,39 @@
+"""What every `barkid` step on a service database shares: the store of the flags / environment,
+and the flags that pick it, the descriptor backend and the GV the service runs."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.store.database import Store
+
+DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark"]
+
+
+def open_store(database_url: str | None = None, data_dir: Path | str | None = None) -> Store:
+    """The Store of the flags / environment: BARKID_DATABASE_URL, BARKID_DATA_DIR, else ./data
+    and sqlite:///<data dir>/barkid.sqlite (the same defaults as the service). Migrates it."""
+    data = Path(data_dir or os.environ.get("BARKID_DATA_DIR") or "data")
+    return Store(database_url or os.environ.get("BARKID_DATABASE_URL"), data)
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """--database-url, --data-dir, --descriptor, --precision, --weights-dir, --no-progress,
+    --gv-alpha, --gv-rho (defaults from the BARKID_* environment, as the service reads it)."""
+    parser.add_argument("--database-url", help="SQLAlchemy URL (default: BARKID_DATABASE_URL or "
+                                               "sqlite:///<data dir>/barkid.sqlite)")
+    parser.add_argument("--data-dir", type=Path, help="data directory (default: BARKID_DATA_DIR or ./data)")
+    parser.add_argument("--descriptor", default=os.environ.get("BARKID_DESCRIPTOR", "auto"),
+                        choices=DESCRIPTOR_CHOICES,
+                        help="descriptor backend; auto = the one the evaluation ranks first (DeepBark int8)")
+    parser.add_argument("--precision", default=os.environ.get("BARKID_PRECISION", "int8"),
+                        choices=["int8", "fp32"], help="ONNX model precision (learned descriptors)")
+    parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights (default: shipped)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--gv-alpha", type=int, default=int(os.environ.get("BARKID_GV_ALPHA", GV_ALPHA)),
+                        help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
+    parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
+                        help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")

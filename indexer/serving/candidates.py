@@ -1,0 +1,61 @@
+"""The enrolled signatures of a query's BoW candidates, as geometric verification needs them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import select
+
+from indexer.store.blobs import decode_descriptors, decode_keypoints, decode_neighbours
+from indexer.store.database import Store
+from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+
+
+@dataclass
+class CandidateSignature:
+    """What GV needs of one enrolled image (decoded from its signature row), and where it belongs."""
+
+    image_id: int
+    surface_id: int
+    surface_label: str
+    tree_id: int
+    tree_ref: str
+    keypoints: np.ndarray  # (n, 4) float32
+    descriptors: np.ndarray  # (n, D) as stored (uint8 / float16 / float32)
+    neighbours: np.ndarray | None  # (n, a) int32, a = min(alpha, n - 1), or None
+
+
+def load_candidates(store: Store, image_ids: np.ndarray, *, descriptor_model: str,
+                    gv_alpha: int) -> dict[int, CandidateSignature]:
+    """image id -> its signature of `descriptor_model`, for the ids (n,) found by the BoW search.
+
+    Only the columns GV reads are selected (one query). The descriptors keep their stored dtype
+    so that GV casts them to float32 once, inside its GEMM buffer; stored neighbours are used
+    when they were computed for `gv_alpha` (else None: GV computes them)."""
+    if not len(image_ids):
+        return {}
+    query = (select(SignatureRecord.image_id, SignatureRecord.n, SignatureRecord.keypoints,
+                    SignatureRecord.descriptor_rows, SignatureRecord.descriptor_cols,
+                    SignatureRecord.descriptor_dtype, SignatureRecord.descriptors,
+                    SignatureRecord.neighbours_alpha, SignatureRecord.neighbours,
+                    ImageRecord.surface_id, Surface.label, Surface.tree_id, Tree.external_ref)
+             .join(ImageRecord, SignatureRecord.image_id == ImageRecord.id)
+             .join(Surface, ImageRecord.surface_id == Surface.id)
+             .join(Tree, Surface.tree_id == Tree.id)
+             .where(SignatureRecord.descriptor_model == descriptor_model,
+                    SignatureRecord.image_id.in_([int(i) for i in image_ids])))
+    with store.sessionmaker() as session:
+        rows = session.execute(query).all()
+    out: dict[int, CandidateSignature] = {}
+    for r in rows:
+        neighbours = None
+        if r.neighbours is not None and r.neighbours_alpha == gv_alpha:
+            neighbours = decode_neighbours(r.neighbours, r.n)
+        out[int(r.image_id)] = CandidateSignature(
+            int(r.image_id), int(r.surface_id), r.label, int(r.tree_id), r.external_ref,
+            decode_keypoints(r.keypoints, r.n),
+            decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors,
+                               as_stored=True),
+            neighbours)
+    return out

@@ -1,0 +1,118 @@
+"""The FAISS BoW index of one identifier, kept in step with the database.
+
+The database is the source of truth; every committed change of the enrolled set bumps its
+``index_generation``. The in-memory index then takes the change and the new generation and is
+saved atomically (temp file, fsync, rename); in a ``batch()`` the save happens once at the end.
+A stale index file (a crash between commit and save, another process enrolling) shows as a
+generation behind the database, and `ensure_consistent` rebuilds the index from the database.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from indexer.store.bow_index import BowIndex, Consistency, ensure_consistent, rebuild_from_database
+from indexer.store.database import Store
+
+IndexChange = Callable[[BowIndex], object]
+
+
+class IndexSync:
+    """The index of one (descriptor model, vocabulary) and the lock that serialises its writers.
+
+    Writers (enrollment, deletion, reindex) hold `lock` around their commit and the index change;
+    readers only take it when the database generation moved and the index must be refreshed.
+    """
+
+    def __init__(self, store: Store, index: BowIndex, *, dim: int, descriptor_model: str,
+                 vocabulary_version: str, ivf_threshold: int) -> None:
+        self.store = store
+        self.index = index
+        self.dim = int(dim)  # the vocabulary's k
+        self.descriptor_model = descriptor_model
+        self.vocabulary_version = vocabulary_version
+        self.ivf_threshold = int(ivf_threshold)
+        self.last_consistency: Consistency | None = None
+        self.lock = threading.RLock()
+        self._batch_depth = 0
+        self._dirty = False
+
+    @property
+    def path(self) -> Path:
+        """Where the index is saved (its own path, else the store's default beside the database)."""
+        return self.index.path or self.store.index_path
+
+    def ensure_consistent(self) -> Consistency:
+        """Check the index against the database; rebuild it from the database when they differ."""
+        with self.lock:
+            if self._dirty:
+                self.flush()
+            self.index, self.last_consistency = ensure_consistent(
+                self.store, self.dim, self.path, descriptor_model=self.descriptor_model,
+                vocabulary_version=self.vocabulary_version, ivf_threshold=self.ivf_threshold,
+                nprobe=self.index.nprobe)
+            return self.last_consistency
+
+    def rebuild(self) -> None:
+        """Rebuild the index from the database now (and save it)."""
+        with self.lock:
+            self.index = rebuild_from_database(
+                self.store, self.dim, self.path, descriptor_model=self.descriptor_model,
+                vocabulary_version=self.vocabulary_version, ivf_threshold=self.ivf_threshold,
+                nprobe=self.index.nprobe)
+            self._dirty = False
+
+    def refresh_if_stale(self) -> None:
+        """Another process changed the enrolled set: bring the index up to the database."""
+        if self.store.index_generation() == self.index.generation:
+            return
+        with self.lock:
+            if self.store.index_generation() != self.index.generation:
+                self.ensure_consistent()
+
+    @contextmanager
+    def batch(self) -> Iterator[None]:
+        """Defer index saves to the end of the block (bulk enrollment); the database still commits
+        every image on its own, so a crash inside the block loses nothing acknowledged (the
+        index is rebuilt from the database on the next start)."""
+        with self.lock:
+            self._batch_depth += 1
+        try:
+            yield
+        finally:
+            with self.lock:
+                self._batch_depth -= 1
+                if self._batch_depth == 0:
+                    self.flush()
+
+    def flush(self) -> None:
+        """Save the index if it has unsaved changes (rebuilding it when its kind no longer fits)."""
+        with self.lock:
+            if self._dirty:
+                self._save_or_rebuild()
+
+    def apply(self, previous: int, generation: int, change: IndexChange) -> None:
+        """After a committed change that moved the database generation previous -> generation:
+        apply `change` to the in-memory index. If the database was at another generation than
+        the index (another process changed the enrolled set meanwhile), re-check the whole index
+        against the database instead, so its changes are not hidden behind a matching number."""
+        in_step = previous == self.index.generation
+        change(self.index)
+        self.index.generation = generation
+        if not in_step:
+            self._dirty = False
+            self.ensure_consistent()
+        elif self._batch_depth:
+            self._dirty = True
+        else:
+            self._save_or_rebuild()
+
+    def _save_or_rebuild(self) -> None:
+        if self.index.needs_rebuild():
+            self.rebuild()  # flat grew past the IVF threshold, or IVF lists no longer fit n
+        else:
+            self.index.save(self.path)
+        self._dirty = False

@@ -1,0 +1,60 @@
+"""Re-indexing: every image's signature brought up to the identifier's model, vocabulary and GV α."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from tqdm import tqdm
+
+from indexer.core.imageio import read_image, read_mask
+from indexer.serving.index_sync import IndexSync
+from indexer.serving.signature_maker import SignatureMaker
+from indexer.serving.signature_rows import refresh_bow, signature_record
+from indexer.store.schema import ImageRecord, SignatureRecord
+
+
+def _is_current(row: SignatureRecord | None, maker: SignatureMaker, gv_alpha: int) -> bool:
+    return (row is not None and row.vocabulary_version == maker.vocabulary_version
+            and row.neighbours_alpha == gv_alpha and row.bow is not None)
+
+
+def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: bool = True) -> dict[str, int]:
+    """Recompute every image's signature for `maker`'s backend and vocabulary, then rebuild the index.
+
+    Same descriptor model: only the BoW (and the GV neighbours) is recomputed from the stored
+    descriptors (fast). Another model: the stored photo (and mask) is read again and the
+    signature recomputed; images whose photo is missing are counted as ``missing`` and keep
+    their old signature. Returns counts {"current": ..., "bow": ..., "recomputed": ..., "missing": ...}.
+    """
+    store = sync.store
+    counts = {"current": 0, "bow": 0, "recomputed": 0, "missing": 0}
+    with store.sessionmaker() as session:
+        image_ids = [int(i) for i in session.scalars(select(ImageRecord.id).order_by(ImageRecord.id))]
+    with sync.lock:
+        for image_id in tqdm(image_ids, desc="reindex", unit="photo", disable=not progress):
+            with store.session() as session:
+                record = session.get(ImageRecord, image_id)
+                if record is None:
+                    continue
+                current = {s.descriptor_model: s for s in record.signatures}.get(maker.descriptor_model)
+                if _is_current(current, maker, gv_alpha):
+                    counts["current"] += 1
+                    continue
+                if current is not None:
+                    refresh_bow(current, maker, gv_alpha)
+                    counts["bow"] += 1
+                    continue
+                photo = store.data_dir / record.path if record.path else None
+                if photo is None or not photo.exists():
+                    counts["missing"] += 1
+                    continue
+                mask = read_mask(store.data_dir / record.mask_path) if record.mask_path else None
+                signature = maker.signature(read_image(photo), mask)
+                for old in record.signatures:
+                    session.delete(old)
+                session.flush()
+                session.add(signature_record(signature, maker, gv_alpha, image_id))
+                counts["recomputed"] += 1
+        with store.session() as session:
+            store.bump_index_generation(session)
+        sync.rebuild()
+    return counts

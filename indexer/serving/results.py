@@ -1,0 +1,91 @@
+"""What an identification answers: the ranked trees (`Candidate`) and the whole `IdentifyResult`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Candidate:
+    """One ranked tree: its best-scoring image and the verified matches with that image.
+
+    matches (M, 4) float32 rows (x_query, y_query, x_image, y_image): pixel coordinates of each
+    verified match in the query photo and in the enrolled photo (their own pixel frames);
+    pairs (M, 2) int32: the matched keypoints' indices (query signature, enrolled signature).
+    score = M, the number of verified matches (the thesis's GV score g).
+    """
+
+    rank: int
+    tree_id: int
+    tree_ref: str
+    surface_id: int
+    surface_label: str
+    image_id: int
+    score: int
+    bow_similarity: float
+    matches: np.ndarray = field(repr=False)
+    pairs: np.ndarray | None = field(default=None, repr=False)  # (M, 2) int32 keypoint indices
+
+    def to_dict(self, include_matches: bool = True) -> dict[str, Any]:
+        """The JSON form (the API's candidate, the identification log's without matches)."""
+        out: dict[str, Any] = {
+            "rank": self.rank, "tree_id": self.tree_id, "tree_ref": self.tree_ref,
+            "surface_id": self.surface_id, "surface_label": self.surface_label,
+            "image_id": self.image_id, "score": int(self.score),
+            "bow_similarity": round(float(self.bow_similarity), 6),
+            "verified_matches": int(len(self.matches)),
+        }
+        if include_matches:
+            pairs = self.pairs if self.pairs is not None else np.full((len(self.matches), 2), -1)
+            out["matches"] = [
+                {"query": [round(float(r[0]), 2), round(float(r[1]), 2)],
+                 "image": [round(float(r[2]), 2), round(float(r[3]), 2)],
+                 "query_keypoint": int(p[0]), "image_keypoint": int(p[1])}
+                for r, p in zip(self.matches, pairs)
+            ]
+        return out
+
+
+@dataclass
+class IdentifyResult:
+    """The answer to one query.
+
+    novel: the best tree's GV score is below `threshold` (or there is no candidate at all).
+    candidates: up to top_k trees, best first. timings_ms: milliseconds per stage
+    (decode, signature, geo_filter, bow_search, load, gv, aggregate, total).
+    admissible_images: images the geographic filter allowed (None without lat/lon).
+    searched: BoW candidates verified. query_keypoints: keypoints found in the query.
+    """
+
+    novel: bool
+    threshold: float
+    threshold_source: str
+    candidates: list[Candidate]
+    timings_ms: dict[str, float]
+    query_keypoints: int
+    query_size: tuple[int, int]
+    searched: int
+    admissible_images: int | None
+    descriptor_model: str
+
+    @property
+    def best(self) -> Candidate | None:
+        return self.candidates[0] if self.candidates else None
+
+    def to_dict(self, include_matches: bool = True) -> dict[str, Any]:
+        """The JSON form (the API's answer; without matches, the identification log's record)."""
+        return {
+            "novel": self.novel,
+            "threshold": self.threshold,
+            "threshold_source": self.threshold_source,
+            "descriptor_model": self.descriptor_model,
+            "query": {"keypoints": self.query_keypoints, "width": self.query_size[0],
+                      "height": self.query_size[1]},
+            "searched": self.searched,
+            "admissible_images": self.admissible_images,
+            "candidates": [c.to_dict(include_matches) for c in self.candidates],
+            "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
+        }

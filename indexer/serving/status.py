@@ -1,0 +1,70 @@
+"""What readiness and metrics report: the identifier's status, catalogue counts, whether the database answers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TypedDict
+
+from sqlalchemy import func, select, text
+
+from indexer.store.database import Store
+from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+
+
+class IdentifierStatus(TypedDict):
+    """`Identifier.status()`: what /readyz shows and /metrics exports."""
+
+    trees: int
+    surfaces: int
+    images: int
+    indexed_images: int
+    stale_images: int
+    index_kind: str
+    index_generation: int
+    database_generation: int
+    descriptor_model: str
+    vocabulary_version: str
+    threshold: float
+    threshold_source: str
+    candidates: int
+    radius_km: float
+    gv_alpha: int
+    gv_rho: float
+
+
+@dataclass(frozen=True)
+class CatalogueCounts:
+    """Rows enrolled, and the images whose signature is of the served model and vocabulary."""
+
+    trees: int
+    surfaces: int
+    images: int
+    current_images: int
+
+    @property
+    def stale_images(self) -> int:
+        """Images the index cannot hold until `barkid index reindex` (another model or vocabulary)."""
+        return self.images - self.current_images
+
+
+def catalogue_counts(store: Store, *, descriptor_model: str, vocabulary_version: str) -> CatalogueCounts:
+    with store.sessionmaker() as session:
+        images = session.scalar(select(func.count()).select_from(ImageRecord)) or 0
+        trees = session.scalar(select(func.count()).select_from(Tree)) or 0
+        surfaces = session.scalar(select(func.count()).select_from(Surface)) or 0
+        current = session.scalar(select(func.count()).select_from(SignatureRecord).where(
+            SignatureRecord.descriptor_model == descriptor_model,
+            SignatureRecord.vocabulary_version == vocabulary_version)) or 0
+    return CatalogueCounts(int(trees), int(surfaces), int(images), int(current))
+
+
+def check_database(store: Store) -> None:
+    """Raise (the driver's error) unless the database answers a trivial query."""
+    with store.sessionmaker() as session:
+        session.execute(text("SELECT 1"))
+
+
+def image_count(store: Store) -> int:
+    """Enrolled images, of any model."""
+    with store.sessionmaker() as session:
+        return int(session.scalar(select(func.count()).select_from(ImageRecord)) or 0)
