@@ -8,6 +8,7 @@ checked by the routes once the multipart form is parsed (Starlette spools big pa
 
 from __future__ import annotations
 
+import json
 import re
 import stat
 import zipfile
@@ -21,8 +22,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import error_body
 from indexer.core.imageio import ImageError, decode_image
+from indexer.core.naming import PHOTO_SUFFIXES
 
-PHOTO_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"})
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -104,8 +105,6 @@ def _content_length(scope: Scope) -> int | None:
 
 
 async def _send_json(send: Send, status: int, message: str) -> None:
-    import json
-
     body = json.dumps(error_body(status, message)).encode()
     await send(
         {

@@ -25,7 +25,8 @@ from tqdm import tqdm
 
 from indexer import MAX_IMAGE_PIXELS
 from indexer.core.imageio import encode_jpeg, read_image, write_png
-from indexer.synth.relief import FAMILIES, FAMILY_CODES, make_surface, sample_params
+from indexer.core.naming import FAMILIES, surface_name, tree_name
+from indexer.synth.relief import make_relief, sample_params
 from indexer.synth.scene import (
     MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Lamp, Layout, build_reference,
     light_background, make_background, optics_in_r, photo_scale, project, sample_pose, sensor, shade,
@@ -134,9 +135,9 @@ def make_plan(conf: SynthConf, out: Path) -> Plan:
     for tree_index in range(conf.trees):
         family = conf.families[tree_index % len(conf.families)]
         counters[family] += 1
-        tree_id = f"{FAMILY_CODES[family]}-tree-{counters[family]}"
+        tree_id = tree_name(family, counters[family])
         for frame in range(1, SURFACES_PER_TREE + 1):
-            plan.surfaces.append(SurfaceTask(conf, len(plan.surfaces), tree_index, f"{tree_id}_frame-{frame}",
+            plan.surfaces.append(SurfaceTask(conf, len(plan.surfaces), tree_index, surface_name(tree_id, frame),
                                              tree_id, family, out))
     plan.distractors = [DistractorTask(conf, i, out) for i in range(conf.distractors)]
     return plan
@@ -214,13 +215,13 @@ def render_surface(task: SurfaceTask) -> dict:
     layout = Layout(conf.px_per_cm)
     k = layout.px_per_cm
     rows, cols = layout.window_slices()
-    surface = make_surface(task.family, params, (rows.stop - rows.start, cols.stop - cols.start), k, rng)
-    height, albedo, gloss = build_reference(layout, surface, scene["trunk_radius_cm"], scene["frame_top_cm"], rng)
+    relief = make_relief(task.family, params, (rows.stop - rows.start, cols.stop - cols.start), k, rng)
+    height, albedo, gloss = build_reference(layout, relief, scene["trunk_radius_cm"], scene["frame_top_cm"], rng)
     ones = np.ones(height.shape, np.float32)
     folder = task.out / task.surface_id
     folder.mkdir(parents=True, exist_ok=True)
     images = []
-    albedo_mean = surface.albedo.reshape(-1, 3).mean(axis=0)
+    albedo_mean = relief.albedo.reshape(-1, 3).mean(axis=0)
     centres_r = layout.marker_centres()
     size = conf.size
     background = make_background(layout, albedo_mean, scene["trunk_radius_cm"], rng)
@@ -269,14 +270,14 @@ def render_distractor(task: DistractorTask) -> dict:
     k = conf.px_per_cm
     margin_x, margin_y = 3.0, 5.0
     shape = (int(round((WINDOW_CM[1] + 2 * margin_y) * k)), int(round((WINDOW_CM[0] + 2 * margin_x) * k)))
-    surface = make_surface(family, params, shape, k, rng)
+    relief = make_relief(family, params, shape, k, rng)
     scene = {"trunk_radius_cm": 30.0, "lamp_distance_cm": float(rng.uniform(70, 110)),
              "lamp_colour": [1.02, 1.0, 0.97]}
     lamp = sample_lamps(rng, scene, conf.light)[task.index % len(LIGHTS)]
     y_cm = (np.arange(shape[0], dtype=np.float32) + 0.5) / k - shape[0] / k / 2
     sag = scene["trunk_radius_cm"] - np.sqrt(scene["trunk_radius_cm"] ** 2 - y_cm**2)
-    height = surface.height - (sag * k)[:, None]
-    radiance = shade(height.astype(np.float32), surface.albedo, surface.gloss, k, lamp)
+    height = relief.height - (sag * k)[:, None]
+    radiance = shade(height.astype(np.float32), relief.albedo, relief.gloss, k, lamp)
     exposure = auto_exposure(radiance, radiance)
     scale = NOMINAL_PHOTO_PX_PER_CM * photo_scale(conf.size) * float(rng.uniform(0.8, 1.25)) / k
     out_size = (int(round(WINDOW_CM[0] * k * scale)), int(round(WINDOW_CM[1] * k * scale)))

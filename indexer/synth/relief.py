@@ -21,13 +21,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-FAMILIES = ("elm", "redpine")
-FAMILY_CODES = {"elm": "EL", "redpine": "RP"}
+from indexer.core.naming import FAMILIES
 
 
 @dataclass
-class Surface:
-    """A bark surface on an (H, W) grid of R pixels.
+class BarkRelief:
+    """The relief and reflectance of one bark surface on an (H, W) grid of R pixels.
 
     height: (H, W) float32 in R pixels (ridge tops ≈ 0, furrows negative).
     albedo: (H, W, 3) float32 linear BGR reflectance.
@@ -218,8 +217,8 @@ def _redpine(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict
     return height, plate, albedo
 
 
-def make_surface(family: str, params: dict, shape: tuple[int, int], px_per_cm: float,
-                 rng: np.random.Generator) -> Surface:
+def make_relief(family: str, params: dict, shape: tuple[int, int], px_per_cm: float,
+                 rng: np.random.Generator) -> BarkRelief:
     """Render the relief and albedo of one surface on an (H, W) grid of R pixels."""
     k = float(px_per_cm)
     if family == "elm":
@@ -247,5 +246,5 @@ def make_surface(family: str, params: dict, shape: tuple[int, int], px_per_cm: f
     wet = coverage_mask(fractal(rng, shape, 8 * k, 5 * k, 2), params["wet"], softness=0.8)
     albedo *= (1.0 - 0.45 * wet)[..., None]
     gloss += 0.25 * wet
-    return Surface(height=(height * k).astype(np.float32), albedo=albedo.astype(np.float32),
+    return BarkRelief(height=(height * k).astype(np.float32), albedo=albedo.astype(np.float32),
                    gloss=gloss, high=high.astype(np.float32))

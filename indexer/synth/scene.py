@@ -26,7 +26,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from indexer.synth.relief import Surface, fractal, value_noise
+from indexer.synth.relief import BarkRelief, fractal, value_noise
 
 WINDOW_CM = (50.5, 15.0)  # inner bark window of the thesis's frame (width along the trunk, height)
 BORDER_CM = 8.5  # width of the wood around the window
@@ -125,7 +125,7 @@ def paint_markers(layout: Layout, albedo: np.ndarray, height: np.ndarray, gloss:
         gloss[region] = (1 - fabric_cover) * gloss[region] + fabric_cover * 0.03
 
 
-def build_reference(layout: Layout, surface: Surface, trunk_radius_cm: float, frame_top_cm: float,
+def build_reference(layout: Layout, relief: BarkRelief, trunk_radius_cm: float, frame_top_cm: float,
                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Assemble R: wooden frame, markers and the bark window (on the curved trunk).
 
@@ -149,9 +149,9 @@ def build_reference(layout: Layout, surface: Surface, trunk_radius_cm: float, fr
     # underside), so the frame stands above the bark and casts shadows on it under side light.
     y_cm = (np.arange(rows.start, rows.stop, dtype=np.float32) + 0.5) / k - layout.height / k / 2
     sag = trunk_radius_cm - np.sqrt(np.maximum(trunk_radius_cm**2 - y_cm**2, 1.0))
-    height[rows, cols] = surface.height - (sag * k)[:, None]
-    albedo[rows, cols] = surface.albedo
-    gloss[rows, cols] = surface.gloss
+    height[rows, cols] = relief.height - (sag * k)[:, None]
+    albedo[rows, cols] = relief.albedo
+    gloss[rows, cols] = relief.gloss
     return height, albedo.astype(np.float32), gloss
 
 
