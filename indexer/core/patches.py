@@ -4,23 +4,22 @@
 A keypoint is a row (x, y, size, angle) in OpenCV's convention: pixel coordinates, `size` the
 diameter of the detected blob, `angle` in degrees measured clockwise on screen, i.e. the
 orientation vector is (cos a, sin a) in image coordinates (y down) — what `cv2.SIFT` returns
-(it stores 360° minus its counter-clockwise histogram peak). Sessions 1–2 read the angle the
-other way round, (cos a, −sin a); SIFT-on-our-patches then matched 0.24 of the repeatable
-keypoints between two photos (3 test surfaces, measured before the fix: docs/eval/session3.md);
-`tests/indexer/test_patches.py` pins the convention against cv2.SIFT on a rotated photo.
+(it stores 360° minus its counter-clockwise histogram peak). Read the other way round,
+(cos a, −sin a), SIFT-on-our-patches matches only 0.24 of the repeatable keypoints between two
+photos (docs/decisions/oriented-patches.md); `tests/indexer/core/test_patches.py` pins the
+convention against cv2.SIFT on a rotated photo.
 
 Two modes:
 - ``oriented`` (default): the patch is normalised by the keypoint's scale and orientation: its side
   is ``magnify * size`` pixels (clipped to [min_side, max_side]) and its x axis is the keypoint's
   orientation. A rotated or zoomed photo gives the same patch, up to the detector's own error.
   ``orientation="keypoint"`` (default) takes the detector's angle. ``orientation="structure"``
-  (models exported before session 3 were trained on it; kept so that they still get their own
-  patches, bit for bit) takes the axis of the patch's structure tensor instead, defined modulo
-  180° and therefore invariant to a sign flip of the gradients; it was chosen in session 1 when
-  SIFT's angle looked unstable across lights, which was the sign error above: with the right
-  sign, SIFT's own angle gives the better patches (0.63 against 0.47 of the repeatable
-  keypoints matched by SIFT-on-patches, OpenCV's SIFT 0.68, 8 test surfaces:
-  `python benchmarks/correspondences.py DATA --surfaces 8 --sift-on-patches`).
+  takes the axis of the patch's structure tensor instead, defined modulo 180° and therefore
+  invariant to a sign flip of the gradients; it is kept for the models trained on it (their
+  export report says so), which get their own patches bit for bit. SIFT's own angle gives the
+  better patches (0.63 against 0.47 of the repeatable keypoints matched by SIFT-on-patches,
+  OpenCV's SIFT 0.68, 8 test surfaces: `python benchmarks/correspondences.py DATA --surfaces 8
+  --sift-on-patches`; docs/decisions/oriented-patches.md).
 - ``thesis``: the thesis's patch, axis-aligned and a fixed ``patch_size`` pixels of the (already
   downsized) image, whatever the keypoint's scale and orientation.
 
@@ -125,14 +124,14 @@ def structure_oriented(
 
     A first cut gives the gradients; the Gaussian-weighted tensor J = Σ w [gx², gx·gy; gx·gy, gy²]
     has its dominant axis at θ = ½·atan2(2Jxy, Jxx − Jyy) in patch coordinates. This reproduces
-    the session-2 patches exactly (the shipped models were trained on them): the first cut is
-    rotated by −a, as the old angle convention did, and of the axis's two directions the one
-    pointing up the image is kept. keypoints (N, 4) -> (N, 4) float32, same positions and
+    exactly the structure-oriented patches the models trained on them were trained on: the first
+    cut is rotated by −a (the angle read counter-clockwise), and of the axis's two directions the
+    one pointing up the image is kept. keypoints (N, 4) -> (N, 4) float32, same positions and
     sizes, angle in [180, 360) ∪ {0}.
     """
-    legacy = keypoints.copy()
-    legacy[:, 3] = (360.0 - keypoints[:, 3]) % 360.0  # the old first cut
-    first = _cut(image, legacy, conf, homography, border_value).astype(np.float32)
+    counter_clockwise = keypoints.copy()
+    counter_clockwise[:, 3] = (360.0 - keypoints[:, 3]) % 360.0  # the first cut reads a counter-clockwise
+    first = _cut(image, counter_clockwise, conf, homography, border_value).astype(np.float32)
     gy, gx = np.gradient(first, axis=(1, 2))
     p = conf.patch_size
     r = (np.arange(p, dtype=np.float32) - p / 2.0) / (p / 4.0)
@@ -142,7 +141,7 @@ def structure_oriented(
     jxy = (weight * gx * gy).sum(axis=(1, 2))
     theta = 0.5 * np.degrees(np.arctan2(2.0 * jxy, jxx - jyy))
     oriented = keypoints.copy()
-    # old convention: axis angle (a_old − θ) mod 180 counter-clockwise = its negative clockwise.
+    # the axis at (a_ccw − θ) mod 180 counter-clockwise is its negative read clockwise.
     oriented[:, 3] = (360.0 - (keypoints[:, 3] - theta) % 180.0) % 360.0
     return oriented
 

@@ -9,6 +9,7 @@ Pipeline of `compute_signature` (thesis §3.2):
    ``conf.border + conf.size_margin * size`` pixels, so that its patch / SIFT support lies on bark
    and not on the painted surround of a crop, whose outline is the same in every crop;
 4. the γ strongest responses are kept (``conf.max_keypoints`` = 500);
+   steps 1–4 are `indexer.core.keypoints`, the detector `barkid align` finds training points with;
 5. descriptors: SIFT / RootSIFT read the *blurred* image (their keypoints were found there), the
    learned descriptors (DeepBark, SqueezeBark) the *unblurred* downsized image, through 64×64
    patches from `indexer.core.patches.extract_patches`;
@@ -24,15 +25,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import threading
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
+from indexer.core import keypoints as detector
+from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift
 from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -72,8 +74,10 @@ class Signature:
         return int(len(self.keypoints))
 
 
-OPENCV_CONTRAST_THRESHOLD = 0.04  # cv2.SIFT_create's default
-_ADDED_LATER = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD}  # setting -> what every older signature used
+# Settings that the signature settings and caches of format barkid-signature/1 do not record, with
+# the value every one of them was made with: a stored conf without the field means this value (the
+# field's default), and `SignatureConf.key` leaves the field out while at it.
+FORMAT_1_IMPLICIT_SETTINGS = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD}
 
 
 @dataclass(frozen=True)
@@ -115,10 +119,11 @@ class SignatureConf:
             raise ValueError(f"contrast_threshold must be in (0, 1), got {self.contrast_threshold!r}")
 
     def key(self) -> str:
-        """Short stable hash of every setting (part of the signature cache key). A setting added
-        later is left out while at its default, so that older caches keep their keys."""
+        """Short stable hash of every setting (part of the signature cache key). A setting of
+        FORMAT_1_IMPLICIT_SETTINGS is left out while at its format-1 value, so that format-1
+        caches keep their keys."""
         settings = asdict(self)
-        for name, default in _ADDED_LATER.items():
+        for name, default in FORMAT_1_IMPLICIT_SETTINGS.items():
             if settings[name] == default:
                 del settings[name]
         text = json.dumps(settings, sort_keys=True)
@@ -133,47 +138,25 @@ class Preset:
     source: str
 
 
-# Defaults per descriptor. Update a value here (with its source) when our own grid search
-# (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) says otherwise. The thesis's photos
-# were 4160 px wide; ours are 1600 px, so the same φ means a much coarser image here.
-# SIFT's DoG contrast threshold after the σ = 3 blur, every descriptor (session 4): OpenCV's 0.04
-# keeps 141 keypoints a photo on the validation surfaces, 0.02 keeps 266, and the share two photos
-# of a surface have in common rises from 25 % to 33 % (4 of them; docs/eval/session4.md §1).
-# 10 validation surfaces (120 queries) against each other,
-# `barkid eval /work/data/aligned --descriptor sift,deepbark --scoring lr,gv --split validation
-# --train-split test --max-surfaces 10 --contrast-threshold T` for T = 0.04 / 0.03 / 0.02 / 0.015
-# / 0.01: GV mAP SIFT 0.821 / 0.865 / 0.886 / 0.881 / 0.865, DeepBark 0.842 / 0.876 / 0.889 /
-# 0.892 / 0.883 (LR at 0.04 / 0.02: SIFT 0.925 / 0.941, DeepBark 0.954 / 0.965). RootSIFT and
-# SqueezeBark take the same value without a probe of their own.
+# Defaults per descriptor: φ = 1, σ = 3, γ = 500, and SIFT's DoG contrast threshold after that
+# blur, each with the decision file that holds its evidence. Change a value only with a new
+# measurement (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) and its source.
 CONTRAST_THRESHOLD = 0.02
 
+
+def _preset_conf(descriptor: str) -> SignatureConf:
+    return SignatureConf(descriptor, phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD)
+
+
 _PRESETS: dict[str, Preset] = {
-    # The learned descriptors read patches at the resolution they were trained on: Bark-Aligned
-    # patches cut by `barkid align` at φ_align = 1 from 1600-px photos (the thesis's φ = 2 was for
-    # 4160-px photos, ≈ φ 0.8 here). σ only moves the detector (patches are cut from the unblurred
-    # image): σ ∈ {0, 1.6, 3} at φ = 1 for DeepBark (the step-650 model), 120 validation queries
-    # of 10 surfaces against each other, `barkid eval /work/data/aligned --descriptor deepbark
-    # --scoring lr,gv --split validation --train-split test --max-surfaces 10 --sigma S`:
-    # GV mAP 0.402 / 0.471 / 0.483, LR 0.507 / 0.529 / 0.486, keypoints 488 / 324 / 141 a photo.
-    # σ = 3 wins GV (the product's scoring) at a third of the matching cost. SqueezeBark is set
-    # alike without its own probe. Since session 3 `barkid align` also detects the training
-    # points at σ = 3 (AlignConf.detect_sigma; each model's export report records it), so the
-    # models are trained on the keypoints they are queried with.
-    "deepbark": Preset(SignatureConf("deepbark", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
-                       "barkid σ probe on synthetic validation surfaces (GV mAP 0.483 at σ=3 against 0.402 at "
-                       "σ=0); φ=1 = the training patches' resolution; thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
-    "squeezebark": Preset(SignatureConf("squeezebark", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
-                          "as DeepBark (not probed on its own); thesis Table 3.2: φ=2, σ=0 on 4160-px photos"),
-    # Grid φ ∈ {1, 1.5, 2} × σ ∈ {0, 1, 2, 3}, 36 random validation queries against the 144
-    # photos of 12 validation surfaces of `barkid synth --trees 50 --seed 1` aligned at φ_align = 1
-    # (crops ≈ 500–900 px wide): `barkid eval DATA --descriptor sift,rootsift --scoring lr,gv
-    # --grid-search --grid-only`. Best LR mAP at φ = 1, σ = 3 for both (SIFT 0.981, RootSIFT
-    # 0.989; GV 0.903 / 0.942), at the edge of the grid; the thesis (Table 3.2) had φ = 1.5, σ = 3.
-    "sift": Preset(SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
-                   "barkid grid search (Table 3.1 protocol) on synthetic validation surfaces: LR mAP 0.981; "
-                   "thesis Table 3.2: φ=1.5, σ=3 on 4160-px photos"),
-    "rootsift": Preset(SignatureConf("rootsift", phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD),
-                       "barkid grid search (Table 3.1 protocol) on synthetic validation surfaces: LR mAP 0.989"),
+    "deepbark": Preset(_preset_conf("deepbark"), "σ probe, φ of the training patches: "
+                       "docs/decisions/signature-presets.md; docs/decisions/contrast-threshold.md"),
+    "squeezebark": Preset(_preset_conf("squeezebark"), "as DeepBark, not probed on its own: "
+                          "docs/decisions/signature-presets.md; docs/decisions/contrast-threshold.md"),
+    "sift": Preset(_preset_conf("sift"), "φ × σ grid search: docs/decisions/signature-presets.md; "
+                   "docs/decisions/contrast-threshold.md"),
+    "rootsift": Preset(_preset_conf("rootsift"), "φ × σ grid search: docs/decisions/signature-presets.md; "
+                       "docs/decisions/contrast-threshold.md"),
 }
 PRESET_SOURCES: dict[str, str] = {name: p.source for name, p in _PRESETS.items()}
 SIGNATURE_PRESETS: dict[str, SignatureConf] = {name: p.conf for name, p in _PRESETS.items()}
@@ -206,22 +189,6 @@ class DescriptorBackend(Protocol):
 
     def describe(self, grey: np.ndarray, keypoints: np.ndarray,
                  patch_mode: str | None = None) -> np.ndarray: ...
-
-
-_LOCAL = threading.local()
-
-
-def _sift(contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD) -> cv2.SIFT:
-    """This thread's OpenCV SIFT for a contrast threshold (one per thread: the service describes
-    photos concurrently and OpenCV does not promise that one Feature2D object may be used from
-    several threads). The threshold only moves detection; `compute` is the same for every one."""
-    cache = getattr(_LOCAL, "sift", None)
-    if cache is None:
-        cache = _LOCAL.sift = {}
-    sift = cache.get(contrast_threshold)
-    if sift is None:
-        sift = cache[contrast_threshold] = cv2.SIFT_create(contrastThreshold=contrast_threshold)
-    return sift
 
 
 def sift_octave_codes(sizes: np.ndarray, n_octave_layers: int = 3, sigma: float = 1.6) -> np.ndarray:
@@ -258,7 +225,7 @@ class SiftBackend:
         codes = sift_octave_codes(kp[:, 2])
         cv_kps = [cv2.KeyPoint(float(x), float(y), float(s), float(a), 0.0, int(c))
                   for (x, y, s, a), c in zip(kp, codes)]
-        out_kps, desc = _sift().compute(grey, cv_kps)
+        out_kps, desc = sift().compute(grey, cv_kps)
         if desc is None or len(out_kps) != len(kp):
             raise RuntimeError(f"SIFT described {0 if desc is None else len(out_kps)} of {len(kp)} keypoints")
         return np.ascontiguousarray(desc, np.float32)
@@ -323,7 +290,7 @@ def patch_mismatches(conf: SignatureConf, backend: DescriptorBackend) -> list[st
     The orientation is never a mismatch (the backend always cuts its model's). The contrast
     threshold is left out on purpose: the presets detect at 0.02 while the shipped models were
     trained on points found at 0.04; they retrieve better at 0.02, and a fine-tune on points found
-    at 0.02 retrieved no better (docs/eval/session4.md §3–4)."""
+    at 0.02 retrieved no better (docs/decisions/contrast-threshold.md)."""
     patches = getattr(getattr(backend, "_descriptor", None), "patches", None)
     if not patches:
         return []
@@ -373,19 +340,6 @@ def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | N
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass
-class Prepared:
-    """The preprocessed images of one photo (downsized frame). small, blurred (h, w) u8;
-    allowed (h, w) f32: distance in pixels to the nearest non-bark pixel or image edge;
-    scale (sx, sy): input pixels per downsized pixel."""
-
-    small: np.ndarray
-    blurred: np.ndarray
-    allowed: np.ndarray
-    scale: tuple[float, float]
-    extra: dict = field(default_factory=dict)
-
-
 def _grey(image: np.ndarray) -> np.ndarray:
     image = np.asarray(image)
     if image.dtype != np.uint8:
@@ -399,8 +353,10 @@ def _grey(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"image must be (H, W) grey or (H, W, 3) BGR, got shape {image.shape}")
 
 
-def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> Prepared:
-    """Grey, downsize by φ, blur by σ, and the bark-distance map of the downsized frame.
+def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> PreparedImage:
+    """Grey, downsize by φ, blur by σ, and the bark-distance map of the downsized frame: the
+    detector's input at the signature's settings (`indexer.core.keypoints.prepare`, with the
+    approximate distance map every stored signature was made with).
 
     image (H, W) or (H, W, 3) u8; mask (H, W) u8 (non-zero = bark) or None = all bark.
     """
@@ -408,48 +364,19 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> 
     h, w = grey.shape
     if min(h, w) < 16:
         raise ValueError(f"image too small for a signature: {w}×{h} px")
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.ndim == 3:
-            mask = mask[:, :, 0]
-        if mask.shape != grey.shape:
-            raise ValueError(f"mask shape {mask.shape} differs from the image's {grey.shape}")
-    size = (max(1, int(round(w / conf.phi))), max(1, int(round(h / conf.phi))))
-    small = grey if size == (w, h) else cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
-    blurred = cv2.GaussianBlur(small, (0, 0), sigmaX=conf.sigma) if conf.sigma > 0 else small
-    if mask is None:
-        bark = np.full(small.shape, 255, np.uint8)
-    else:
-        bark = (mask > 0).astype(np.uint8) * 255
-        if size != (w, h):
-            bark = cv2.resize(bark, size, interpolation=cv2.INTER_AREA)
-        bark = np.where(bark >= 128, 255, 0).astype(np.uint8)
-    bark[0, :] = bark[-1, :] = 0
-    bark[:, 0] = bark[:, -1] = 0
-    allowed = cv2.distanceTransform(bark, cv2.DIST_L2, 5)
-    return Prepared(small, blurred, allowed, (w / size[0], h / size[1]))
+    return detector.prepare(grey, mask, phi=conf.phi, sigma=conf.sigma, exact_distance=False)
 
 
-def detect_keypoints(prepared: Prepared, conf: SignatureConf) -> np.ndarray:
-    """SIFT DoG keypoints of the blurred downsized image, on bark, the γ strongest.
+def detect_keypoints(prepared: PreparedImage, conf: SignatureConf) -> np.ndarray:
+    """The signature's keypoints: SIFT keypoints of the blurred downsized image at least
+    ``border + size_margin * size`` pixels inside the bark, the γ strongest
+    (`indexer.core.keypoints.detect_keypoints`).
 
     Returns (N, 4) float32 (x, y, size, angle) in the downsized frame, N ≤ conf.max_keypoints, in
     order of decreasing response (ties broken by position, size, angle: deterministic).
     """
-    cv_kps = _sift(conf.contrast_threshold).detect(prepared.blurred, None)
-    if not cv_kps:
-        return np.zeros((0, 4), np.float32)
-    rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in cv_kps], np.float64)
-    h, w = prepared.allowed.shape
-    col = np.clip(np.round(rows[:, 0]).astype(int), 0, w - 1)
-    row = np.clip(np.round(rows[:, 1]).astype(int), 0, h - 1)
-    needed = conf.border + conf.size_margin * rows[:, 2]
-    rows = rows[prepared.allowed[row, col] >= needed]
-    if len(rows) == 0:
-        return np.zeros((0, 4), np.float32)
-    rounded = np.round(rows[:, :4], 3)
-    order = np.lexsort((rounded[:, 3], rounded[:, 2], rounded[:, 1], rounded[:, 0], -rows[:, 4]))
-    return rows[order[: conf.max_keypoints], :4].astype(np.float32)
+    return detector.detect_keypoints(prepared, contrast_threshold=conf.contrast_threshold, border=conf.border,
+                                     size_margin=conf.size_margin, max_keypoints=conf.max_keypoints).keypoints
 
 
 def to_input_frame(keypoints: np.ndarray, scale: tuple[float, float]) -> np.ndarray:

@@ -9,30 +9,34 @@ Two layouts are read:
 
 (b) the output folder of `barkid align` (``OUT/CropDataset/`` as in (a), plus ``OUT/splits.json``).
 
-A surface id ``{EL|RP}-tree-{t}_frame-{f}`` gives the tree (``{EL|RP}-tree-{t}``) and the family
-(EL = ``elm``, RP = ``redpine``); other names count as their own tree, of family ``unknown``
-(or the prefix before the first ``-`` when there is one). Without a splits.json, surfaces are
-split train / validation / test = 40 / 10 / 50 % per family (thesis §3.4: 80 / 20 / 100 of 200
-surfaces), deterministically for a seed. Photos are never split from their surface.
+Surface ids give the tree and the family by the Bark-Id rules of `indexer.core.naming`
+(``EL-tree-5_frame-2``: tree ``EL-tree-5``, family ``elm``). Without a splits.json, surfaces are
+split train / validation / test = 40 / 10 / 50 % by tree within each family (thesis §3.4: 80 / 20 /
+100 of 200 surfaces), deterministically for a seed: both surfaces of a tree share a split, and
+photos are never split from their surface.
 """
 
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-MASK_SUFFIX = "_mask"
-DISTRACTORS = "distractors"
+from indexer.core.naming import (
+    DISTRACTOR_DIR,
+    PHOTO_SUFFIXES,
+    UNKNOWN_FAMILY,
+    is_hidden,
+    is_photo,
+    mask_path,
+    parse_surface_id,
+)
+
 SPLIT_NAMES = ("train", "validation", "test")
 DEFAULT_FRACTIONS = (0.4, 0.1, 0.5)
-FAMILY_CODES = {"EL": "elm", "RP": "redpine"}
-_SURFACE_RE = re.compile(r"^(?P<code>[A-Za-z]+)-tree-(?P<tree>[^_]+)_frame-(?P<frame>.+)$")
 
 
 class DatasetError(ValueError):
@@ -94,60 +98,62 @@ class EvalDataset:
         raise DatasetError(f"unknown surface {surface_id!r}")
 
 
-def parse_surface_id(surface_id: str) -> tuple[str, str]:
-    """surface id -> (tree id, family)."""
-    match = _SURFACE_RE.match(surface_id)
-    if match:
-        code = match["code"]
-        return f"{code}-tree-{match['tree']}", FAMILY_CODES.get(code.upper(), code.lower())
-    if "_frame" in surface_id:
-        tree = surface_id.split("_frame", 1)[0]
-    else:
-        tree = surface_id
-    family = surface_id.split("-", 1)[0].lower() if "-" in surface_id else "unknown"
-    return tree, family
-
-
 def _images(folder: Path, recursive: bool = False) -> list[Path]:
     pattern = folder.rglob("*") if recursive else folder.iterdir()
-    return sorted(p for p in pattern if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-                  and not p.stem.endswith(MASK_SUFFIX) and not p.name.startswith("."))
+    return sorted(p for p in pattern if p.is_file() and is_photo(p))
 
 
 def _mask_of(photo: Path) -> Path | None:
-    mask = photo.with_name(f"{photo.stem}{MASK_SUFFIX}.png")
+    mask = mask_path(photo)
     return mask if mask.is_file() else None
 
 
-def make_splits(surfaces: dict[str, str], fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
-                seed: int = 0) -> dict[str, list[str]]:
-    """Split surfaces (id -> family) into train / validation / test per family, deterministically.
+def make_splits(surfaces: Iterable[tuple[str, str, str]],
+                fractions: tuple[float, float, float] = DEFAULT_FRACTIONS, seed: int = 0) -> dict:
+    """Split (surface_id, tree_id, family) rows by tree into train / validation / test: the
+    splits.json of `barkid align`, and the evaluation's splits when a dataset has none.
 
-    Each family keeps the same proportions; every split gets at least one surface of a family
-    that has three or more, the test split first.
+    Trees are shuffled with `seed` within each family and each family is cut by `fractions`
+    (largest remainder), so both surfaces of a tree share a split and each split keeps the
+    family mix. With 3 trees or more, no split with a fraction > 0 is left empty (a tree moves
+    from the largest split), so that small datasets can still train and validate. A dataset
+    without tree ids gives each surface as its own tree.
+    -> {"train" | "validation" | "test": sorted surface ids, "by_family": family -> surface ids,
+    "seed", "fractions"}.
     """
     if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
         raise ValueError(f"split fractions must be three non-negative numbers summing to 1, got {fractions}")
-    splits: dict[str, list[str]] = {name: [] for name in SPLIT_NAMES}
-    families = sorted(set(surfaces.values()))
-    for number, family in enumerate(families):
-        ids = sorted(s for s, f in surfaces.items() if f == family)
-        order = np.random.default_rng([seed, number]).permutation(len(ids))
-        ids = [ids[i] for i in order]
-        n = len(ids)
-        n_test = int(round(fractions[2] * n))
-        n_val = int(round(fractions[1] * n))
-        if n >= 3:
-            n_test = max(1, n_test) if fractions[2] > 0 else 0
-            n_val = max(1, n_val) if fractions[1] > 0 else 0
-            if fractions[0] > 0 and n_test + n_val >= n:
-                n_val = max(0, n - n_test - 1)
-        n_test = min(n_test, n)
-        n_val = min(n_val, n - n_test)
-        splits["test"] += ids[:n_test]
-        splits["validation"] += ids[n_test:n_test + n_val]
-        splits["train"] += ids[n_test + n_val:]
-    return {name: sorted(ids) for name, ids in splits.items()}
+    rng = np.random.default_rng(seed)
+    trees: dict[str, dict[str, list[str]]] = {}
+    by_family: dict[str, list[str]] = {}
+    for surface_id, tree_id, family in surfaces:
+        trees.setdefault(family, {}).setdefault(tree_id, []).append(surface_id)
+        by_family.setdefault(family, []).append(surface_id)
+    # assigned[name][family] = tree ids, in shuffled order
+    assigned: dict[str, dict[str, list[str]]] = {name: {} for name in SPLIT_NAMES}
+    for family in sorted(trees):
+        tree_ids = sorted(trees[family])
+        tree_ids = [tree_ids[i] for i in rng.permutation(len(tree_ids))]
+        raw = np.asarray(fractions, np.float64) * len(tree_ids)
+        counts = np.floor(raw).astype(int)
+        for j in np.argsort(-(raw - counts), kind="stable")[: len(tree_ids) - counts.sum()]:
+            counts[j] += 1
+        bounds = np.r_[0, np.cumsum(counts)]
+        for name, lo, hi in zip(SPLIT_NAMES, bounds[:-1], bounds[1:]):
+            assigned[name][family] = tree_ids[lo:hi]
+    size = lambda name: sum(len(t) for t in assigned[name].values())  # noqa: E731
+    if sum(size(n) for n in SPLIT_NAMES) >= 3:
+        for name, fraction in zip(SPLIT_NAMES, fractions):
+            if fraction > 0 and size(name) == 0:
+                donor = max((n for n in SPLIT_NAMES if n != name), key=lambda n: (size(n), -SPLIT_NAMES.index(n)))
+                family = max(sorted(assigned[donor]), key=lambda f: len(assigned[donor][f]))
+                assigned[name].setdefault(family, []).append(assigned[donor][family].pop())
+    splits: dict = {name: sorted(sid for family, tree_ids in assigned[name].items() for tree in tree_ids
+                                 for sid in trees[family][tree]) for name in SPLIT_NAMES}
+    splits["by_family"] = {f: sorted(s) for f, s in sorted(by_family.items())}
+    splits["seed"] = int(seed)
+    splits["fractions"] = [float(f) for f in fractions]
+    return splits
 
 
 def _read_splits(path: Path, known: set[str]) -> tuple[dict[str, list[str]], dict[str, list[str]] | None]:
@@ -188,23 +194,22 @@ def load_dataset(path: str | Path, seed: int = 0,
             f"`barkid align {root} OUT`, then evaluate OUT"
         )
     items: list[EvalItem] = []
-    surfaces: dict[str, str] = {}
-    for folder in sorted(p for p in crops.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        if folder.name == DISTRACTORS:
+    surfaces: dict[str, tuple[str, str]] = {}  # surface id -> (tree id, family)
+    for folder in sorted(p for p in crops.iterdir() if p.is_dir() and not is_hidden(p.name)):
+        if folder.name == DISTRACTOR_DIR:
             continue
         photos = _images(folder)
         if not photos:
             continue
-        tree, family = parse_surface_id(folder.name)
-        surfaces[folder.name] = family
+        tree, family = surfaces[folder.name] = parse_surface_id(folder.name)
         items += [EvalItem(p, folder.name, tree, family, False, _mask_of(p)) for p in photos]
     if not surfaces:
-        raise DatasetError(f"{crops} holds no <surface_id>/ folders of photos ({', '.join(IMAGE_SUFFIXES)})")
+        raise DatasetError(f"{crops} holds no <surface_id>/ folders of photos ({', '.join(PHOTO_SUFFIXES)})")
     notes: list[str] = []
     families = _distractor_families(root)
-    if (crops / DISTRACTORS).is_dir():
-        for photo in _images(crops / DISTRACTORS, recursive=True):
-            family = families.get(photo.name, "unknown")
+    if (crops / DISTRACTOR_DIR).is_dir():
+        for photo in _images(crops / DISTRACTOR_DIR, recursive=True):
+            family = families.get(photo.name, UNKNOWN_FAMILY)
             items.append(EvalItem(photo, "", "", family, True, _mask_of(photo)))
     counts = {s: sum(1 for i in items if i.surface_id == s) for s in surfaces}
     if len(set(counts.values())) > 1:
@@ -214,11 +219,12 @@ def load_dataset(path: str | Path, seed: int = 0,
         splits, by_family = _read_splits(splits_path, set(surfaces))
         notes.append(f"splits from {splits_path.name}")
     else:
-        splits = make_splits(surfaces, fractions, seed)
-        notes.append(f"splits made here: {fractions} per family, seed {seed}")
+        made = make_splits([(s, tree, family) for s, (tree, family) in surfaces.items()], fractions, seed)
+        splits = {name: made[name] for name in SPLIT_NAMES}
+        notes.append(f"splits made here: {fractions} by tree per family, seed {seed}")
     if not by_family:
         by_family = {}
-        for s, f in sorted(surfaces.items()):
+        for s, (_, f) in sorted(surfaces.items()):
             by_family.setdefault(f, []).append(s)
     return EvalDataset(root, items, splits, by_family, layout, notes)
 
@@ -238,7 +244,7 @@ def _distractor_families(root: Path) -> dict[str, str]:
         if manifest.is_file():
             try:
                 data = json.loads(manifest.read_text())
-                return {Path(d["file"]).name: d.get("family", "unknown") for d in data.get("distractors", [])}
+                return {Path(d["file"]).name: d.get("family", UNKNOWN_FAMILY) for d in data.get("distractors", [])}
             except (OSError, json.JSONDecodeError, KeyError, TypeError):
                 return {}
     return {}

@@ -109,7 +109,7 @@ def test_keypoint_angles_follow_opencv_sift_on_a_rotated_photo():
     # cv2.SIFT's angle is clockwise on screen: carried through a rotation by our convention, the
     # keypoints of the photo must land on the rotated photo's own keypoints with their angles,
     # and the patches cut with those angles must be the same. With the angle read the other way
-    # round (sessions 1–2) the angles disagree by twice the rotation.
+    # round, (cos a, −sin a), the angles disagree by twice the rotation.
     image = _texture(7)
     affine = cv2.getRotationMatrix2D((200, 200), 30, 1.0)
     rotated = cv2.warpAffine(image, affine, (400, 400), flags=cv2.INTER_LINEAR)
@@ -136,11 +136,12 @@ def test_keypoint_angles_follow_opencv_sift_on_a_rotated_photo():
 
 
 def test_structure_orientation_still_cuts_the_patches_the_shipped_models_were_trained_on():
-    # The session-2 models were trained on structure-oriented patches cut under the old angle
-    # convention; the fixture holds patches cut by that code (git 72f9563) from this texture.
+    # Models whose export report says orientation "structure" were trained on structure-oriented
+    # patches whose first cut reads the angle counter-clockwise; the fixture holds patches cut by
+    # that code (git 72f9563) from this texture.
     image = _oriented_texture(3)
     kp = np.array([[200, 200, 10.0, 0.0], [150, 230, 8.0, 77.0], [260, 180, 4.0, 200.0],
                    [120, 140, 20.0, 315.0]], np.float32)
-    legacy = np.load(Path(__file__).parent / "data" / "structure_patches_session2.npy")
+    recorded = np.load(Path(__file__).parent / "data" / "structure_oriented_patches_v1.npy")
     now = extract_patches(image, kp, PatchConf(orientation="structure"))
-    assert np.abs(now.astype(int) - legacy.astype(int)).max() <= 1  # interpolation rounding only
+    assert np.abs(now.astype(int) - recorded.astype(int)).max() <= 1  # interpolation rounding only

@@ -165,18 +165,18 @@ def test_learned_backend_runs_an_onnx_model_on_patches(photo, tmp_path):
 
 
 def test_learned_backend_cuts_the_patches_its_model_was_trained_on(photo, tmp_path):
-    # The export report beside the model says how its patches are cut; without the key (models
-    # exported before session 3) they are structure-oriented.
+    # The export report beside the model says how its patches are cut; a report without the key
+    # means structure-oriented patches.
     _tiny_descriptor_onnx(tmp_path / "deepbark.onnx")
     image, mask, _ = photo
     conf = preset("deepbark")
-    legacy = make_backend("deepbark", precision="fp32", weights_dir=tmp_path)
-    assert legacy.orientation == "structure"
+    unrecorded = make_backend("deepbark", precision="fp32", weights_dir=tmp_path)
+    assert unrecorded.orientation == "structure"
     (tmp_path / "deepbark.json").write_text(json.dumps({"patches": {"mode": "oriented", "orientation": "keypoint"}}))
-    current = make_backend("deepbark", precision="fp32", weights_dir=tmp_path)
-    assert current.orientation == "keypoint" and current.model_id == legacy.model_id
-    a = compute_signature(image, mask, legacy, conf)
-    b = compute_signature(image, mask, current, conf)
+    recorded = make_backend("deepbark", precision="fp32", weights_dir=tmp_path)
+    assert recorded.orientation == "keypoint" and recorded.model_id == unrecorded.model_id
+    a = compute_signature(image, mask, unrecorded, conf)
+    b = compute_signature(image, mask, recorded, conf)
     assert np.array_equal(a.keypoints, b.keypoints)
     assert not np.allclose(a.descriptors, b.descriptors, atol=1e-3)  # other patches, other vectors
 
@@ -253,10 +253,11 @@ def test_a_lower_contrast_threshold_keeps_the_default_keypoints_and_finds_more(p
         SignatureConf("sift", contrast_threshold=0.0)
 
 
-def test_a_setting_added_later_keeps_older_cache_keys_while_at_its_default():
+def test_a_setting_at_its_format_1_value_keeps_the_format_1_cache_key():
     conf = SignatureConf("sift", phi=1.0, sigma=3.0)
     assert conf.key() == SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.04).key()
     assert conf.key() != SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.02).key()
+    assert SignatureConf("sift").key() == "182da5aed420"  # the key format-1 caches are stored under
 
 
 def test_signature_settings_that_differ_from_the_models_training_are_named():

@@ -14,49 +14,13 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.pipeline.align import (
-    AlignConf,
-    Surface,
-    _align_surface,
-    align_photo,
-    bark_aligned,
-    bark_distance,
-    cli,
-    detect_markers,
-    detect_keypoints,
-    greedy_spacing,
-    main,
-    make_splits,
-    match_detections,
-    ReferenceFrame,
-)
 from indexer.core.imageio import read_image, read_mask
 from indexer.core.patches import apply_homography
+from indexer.pipeline.align import AlignConf, SurfacePhotos, _align_surface, align_photo, cli, main
+from indexer.pipeline.markers import ReferenceFrame, detect_markers
+from tests.indexer.pipeline.conftest import manifest_of, over_marker
 
 COVERED_ID = 2
-
-
-def _manifest(root: Path) -> dict:
-    return json.loads((root / "manifest.json").read_text())
-
-
-def _marker_quad(grey: np.ndarray, marker_id: int) -> np.ndarray:
-    """Corners (4, 2) of one marker, found with OpenCV directly (independent of indexer.pipeline.align)."""
-    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
-    corners, ids, _ = detector.detectMarkers(grey)
-    assert ids is not None and marker_id in ids.ravel()
-    return corners[list(ids.ravel()).index(marker_id)].reshape(4, 2)
-
-
-def _over_marker(image: np.ndarray, marker_id: int, grow: float, paint) -> np.ndarray:
-    """A copy of the photo with `paint(values)` applied to the marker's square grown by `grow`."""
-    quad = _marker_quad(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), marker_id)
-    centre = quad.mean(0)
-    region = np.zeros(image.shape[:2], np.uint8)
-    cv2.fillConvexPoly(region, np.round((quad - centre) * grow + centre).astype(np.int32), 255)
-    out = image.astype(np.float32)
-    out[region > 0] = paint(out[region > 0])
-    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 def _link_surface(src: Path, dst: Path) -> None:
@@ -78,7 +42,7 @@ def _true_homography(frame: dict, image: dict) -> np.ndarray:
 def aligned(synth_small: Path, tmp_path_factory) -> SimpleNamespace:
     """One alignment run over 2 trees (4 surfaces) of synth_small; one surface holds a photo
     with a marker painted over, a truncated JPEG and a text file."""
-    manifest = _manifest(synth_small)
+    manifest = manifest_of(synth_small)
     by_tree: dict[str, list[str]] = {}
     for s in manifest["surfaces"]:
         by_tree.setdefault(s["tree_id"], []).append(s["surface_id"])
@@ -96,7 +60,7 @@ def aligned(synth_small: Path, tmp_path_factory) -> SimpleNamespace:
     covered = photos[0]
     image = read_image(covered)
     covered.unlink()
-    cv2.imwrite(str(covered), _over_marker(image, COVERED_ID, 1.3, lambda v: 128.0))
+    cv2.imwrite(str(covered), over_marker(image, COVERED_ID, 1.3, lambda v: 128.0))
     truncated = inputs / defective / f"{defective}_zz_truncated.jpg"
     truncated.write_bytes(photos[1].read_bytes()[:20000])
     text = inputs / defective / "notes.txt"
@@ -191,15 +155,6 @@ def test_a_covered_marker_is_retried_then_reported_by_name_with_the_reason(align
     assert not (aligned.out / "CropDataset" / aligned.defective / f"{aligned.covered.stem}.jpg").exists()
 
 
-def test_a_washed_out_marker_is_recovered_by_a_retry(synth_small):
-    image = read_image(synth_small / _manifest(synth_small)["surfaces"][0]["images"][0]["file"])
-    washed = _over_marker(image, COVERED_ID, 2.2, lambda v: 230.0 + 0.1 * v)  # glare: 25 grey levels left
-    result = detect_markers(cv2.cvtColor(washed, cv2.COLOR_BGR2GRAY))
-    assert not result.missing
-    assert result.tries[:3] == ["plain", "subtract-65", "subtract-100"]
-    assert result.found_by[COVERED_ID] not in ("plain",) and result.found_by[0] == "plain"
-
-
 def test_unreadable_files_are_reported_by_name_and_the_rest_is_processed(aligned):
     entries = {p["file"]: p for p in aligned.alignment["photos"]}
     truncated = entries[f"{aligned.defective}/{aligned.truncated.name}"]
@@ -227,59 +182,6 @@ def test_splits_keep_trees_whole_and_list_families(aligned):
     }
 
 
-def test_make_splits_cuts_by_tree_per_family_with_the_fractions():
-    rows = [(f"{c}-tree-{t}_frame-{f}", f"{c}-tree-{t}", fam)
-            for c, fam in (("EL", "elm"), ("RP", "redpine")) for t in range(20) for f in (1, 2)]
-    splits = make_splits(rows, (0.6, 0.15, 0.25), seed=3)
-    assert splits == make_splits(rows, (0.6, 0.15, 0.25), seed=3)
-    assert splits["train"] != make_splits(rows, (0.6, 0.15, 0.25), seed=4)["train"]
-    assert [len(splits[n]) for n in ("train", "validation", "test")] == [48, 12, 20]  # 2 × (12, 3, 5) trees × 2
-    for name in ("train", "validation", "test"):
-        trees = {s.split("_")[0] for s in splits[name]}
-        assert all(f"{t}_frame-1" in splits[name] and f"{t}_frame-2" in splits[name] for t in trees)
-    small = make_splits([r for r in rows if r[1] in ("EL-tree-0", "EL-tree-1", "RP-tree-0")], (0.6, 0.15, 0.25), 0)
-    assert all(small[n] for n in ("train", "validation", "test"))  # 3 trees: nothing left empty
-    assert sorted(small["train"] + small["validation"] + small["test"]) == sorted(
-        s for s, t, _ in rows if t in ("EL-tree-0", "EL-tree-1", "RP-tree-0"))
-
-
-def test_greedy_spacing_equals_the_brute_force_greedy():
-    rng = np.random.default_rng(0)
-    xy = rng.uniform(0, 400, (3000, 2))
-    order = np.argsort(-rng.random(3000), kind="stable")
-    kept = greedy_spacing(xy, order, 32.0)
-    d = np.linalg.norm(xy[kept][:, None] - xy[kept][None], axis=-1)
-    assert d[~np.eye(len(kept), dtype=bool)].min() >= 32.0
-    brute = []  # a candidate is dropped exactly when an earlier kept point is closer than 32 px
-    for i in order:
-        if all(np.linalg.norm(xy[i] - xy[j]) >= 32.0 for j in brute):
-            brute.append(i)
-    assert kept.tolist() == brute and len(kept) > 50
-
-
-def test_match_detections_picks_the_nearest_detection_of_a_similar_size():
-    rng = np.random.default_rng(1)
-    detections = np.c_[rng.uniform(0, 300, (2000, 2)), rng.uniform(2, 20, 2000), rng.uniform(0, 360, 2000)]
-    queries = np.c_[rng.uniform(0, 300, (500, 2)), rng.uniform(2, 20, 500), np.zeros(500)]
-    got = match_detections(queries, detections, 2.0, (0.7, 1.4))
-    for q, g in zip(queries, got):
-        dist = np.linalg.norm(detections[:, :2] - q[:2], axis=1)
-        ratio = detections[:, 2] / q[2]
-        ok = (dist <= 2.0) & (ratio >= 0.7) & (ratio <= 1.4)
-        expected = int(np.flatnonzero(ok)[np.argmin(dist[ok])]) if ok.any() else -1
-        assert g == expected
-    assert (got >= 0).sum() > 10
-
-
-def test_match_detections_takes_the_nearest_angle_among_repeated_keypoints_and_copes_with_none():
-    # SIFT repeats a keypoint at one place once per orientation peak: the angle decides.
-    detections = np.array([[10, 10, 5, 30], [10, 10, 5, 200], [10, 10, 5, 95], [50, 50, 5, 0]], np.float32)
-    queries = np.array([[10.5, 10, 5, 190], [10, 10, 5, 100], [30, 30, 5, 0], [50, 50, 50, 0]], np.float32)
-    assert match_detections(queries, detections, 2.0, (0.7, 1.4)).tolist() == [1, 2, -1, -1]
-    # detections within the radius but none of a similar size: no match, no error
-    assert match_detections(queries[3:], detections, 2.0, (0.7, 1.4)).tolist() == [-1]
-
-
 def test_the_manifest_records_how_the_patches_were_cut(aligned):
     conf = json.loads((aligned.out / "alignment.json").read_text())["conf"]
     assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
@@ -287,25 +189,8 @@ def test_the_manifest_records_how_the_patches_were_cut(aligned):
     assert conf["detect_contrast"] == 0.04  # OpenCV's default unless asked
 
 
-def test_detection_blur_finds_fewer_and_larger_keypoints(synth_small):
-    manifest = _manifest(synth_small)
-    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
-    photo = align_photo(read_image(synth_small / manifest["surfaces"][0]["images"][0]["file"]), frame,
-                        frame.inset_quad(frame.margin_for(None)), AlignConf())
-    grey = cv2.cvtColor(photo.crop, cv2.COLOR_BGR2GRAY)
-    distance = bark_distance(photo.mask)
-    sharp = detect_keypoints(grey, photo.mask, distance, 0.0)
-    blurred = detect_keypoints(grey, photo.mask, distance, 3.0)
-    assert 0 < len(blurred.kp) < len(sharp.kp)
-    assert np.median(blurred.kp[:, 2]) > np.median(sharp.kp[:, 2])
-    # the blur lowers every DoG response; a lower contrast threshold finds the weaker ones again
-    lower = detect_keypoints(grey, photo.mask, distance, 3.0, contrast_threshold=0.02)
-    assert len(lower.kp) > len(blurred.kp)
-    assert lower.response.min() < blurred.response.min()
-
-
 def test_downsize_rescales_the_crop_and_its_homography(synth_small):
-    manifest = _manifest(synth_small)
+    manifest = manifest_of(synth_small)
     frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
     quad = frame.inset_quad(frame.margin_for(None))
     image = read_image(synth_small / manifest["surfaces"][0]["images"][0]["file"])
@@ -322,35 +207,15 @@ def test_downsize_rescales_the_crop_and_its_homography(synth_small):
     assert half.crop_px_per_cm == pytest.approx(full.crop_px_per_cm / 2, rel=0.01)
 
 
-def test_bark_aligned_is_deterministic_and_both_patch_modes_cut_the_same_points(synth_small):
-    manifest = _manifest(synth_small)
-    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
-    quad = frame.inset_quad(frame.margin_for(None))
-    photos = [align_photo(read_image(synth_small / im["file"]), frame, quad, AlignConf())
-              for im in manifest["surfaces"][1]["images"][:3]]
-    args = ([cv2.cvtColor(p.crop, cv2.COLOR_BGR2GRAY) for p in photos], [p.mask for p in photos],
-            [p.H_R_to_crop for p in photos])
-    one, two = bark_aligned(*args, AlignConf()), bark_aligned(*args, AlignConf())
-    assert np.array_equal(one.patches, two.patches) and np.array_equal(one.points, two.points)
-    thesis = bark_aligned(*args, AlignConf(patch_mode="thesis"))
-    assert thesis.patches.shape[1:] == (3, 64, 64) and len(thesis.points) > 0 and len(one.points) > 0
-    shared = {tuple(p) for p in one.points.tolist()} & {tuple(p) for p in thesis.points.tolist()}
-    assert len(shared) >= 0.5 * min(len(one.points), len(thesis.points))  # same candidates, other cut
-    assert np.isfinite(thesis.frames).all() and np.all(thesis.frames[..., 2] > 0)
-    # points are at least 32 px apart in R
-    d = np.linalg.norm(one.points[:, None, :2] - one.points[None, :, :2], axis=-1)
-    assert d[~np.eye(len(d), dtype=bool)].min() >= 32.0
-
-
 def test_cli_without_manifest_reports_failures_and_prints_a_summary(synth_small, tmp_path, capsys, caplog):
-    surface = _manifest(synth_small)["surfaces"][0]
+    surface = manifest_of(synth_small)["surfaces"][0]
     sid = surface["surface_id"]
     folder = tmp_path / "in" / sid
     folder.mkdir(parents=True)
     for im in surface["images"][:3]:
         os.symlink(synth_small / im["file"], folder / Path(im["file"]).name)
     covered = folder / Path(surface["images"][3]["file"]).name
-    cv2.imwrite(str(covered), _over_marker(read_image(synth_small / surface["images"][3]["file"]), 1, 1.3,
+    cv2.imwrite(str(covered), over_marker(read_image(synth_small / surface["images"][3]["file"]), 1, 1.3,
                                           lambda v: 128.0))
     with caplog.at_level(logging.WARNING, logger="indexer.pipeline.align"):
         rc = cli([str(tmp_path / "in"), str(tmp_path / "out"), "--quiet", "--downsize", "1.5"])
@@ -380,7 +245,7 @@ def test_cli_rejects_bad_arguments_and_writes_nothing(tmp_path, capsys):
 
 
 def test_parallel_workers_write_the_same_files(synth_small, tmp_path):
-    manifest = _manifest(synth_small)
+    manifest = manifest_of(synth_small)
     for surface in manifest["surfaces"][:2]:
         folder = tmp_path / "in" / surface["surface_id"]
         folder.mkdir(parents=True)
@@ -396,7 +261,7 @@ def test_parallel_workers_write_the_same_files(synth_small, tmp_path):
 
 
 def test_a_frame_whose_ids_go_the_other_way_round_is_recognised_per_surface(synth_small):
-    manifest = _manifest(synth_small)
+    manifest = manifest_of(synth_small)
     frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
     # The same frame with its ids read mirrored (0<->1, 2<->3): what a real frame built the
     # other way round looks like against the default layout.
@@ -404,7 +269,7 @@ def test_a_frame_whose_ids_go_the_other_way_round_is_recognised_per_surface(synt
                               frame.bark_window)
     quad = mirrored.inset_quad(mirrored.margin_for(None))
     s = manifest["surfaces"][0]
-    surface = Surface(s["surface_id"], s["tree_id"], s["family"], synth_small / s["surface_id"],
+    surface = SurfacePhotos(s["surface_id"], s["tree_id"], s["family"], synth_small / s["surface_id"],
                       [synth_small / im["file"] for im in s["images"][:3]])
     entries, photos = _align_surface(surface, mirrored, quad, AlignConf(), strict_chirality=False)
     assert [e["status"] for e in entries] == ["ok"] * 3 and all(p.mirrored for p in photos)

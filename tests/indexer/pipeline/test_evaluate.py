@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from indexer.pipeline.datasets import DatasetError, load_dataset, make_splits, parse_surface_id
+from indexer.pipeline.datasets import DatasetError, load_dataset
 from indexer.pipeline.eval_conf import EvalConf
 from indexer.pipeline.eval_retrieval import score_block
 from indexer.pipeline.evaluate import cli, main
@@ -119,18 +119,6 @@ def test_datasets_read_both_layouts(eval_run, tmp_path):
 def test_a_raw_synth_folder_is_not_read_as_crops(synth_small):
     with pytest.raises(DatasetError, match="barkid align"):
         load_dataset(synth_small)
-
-
-def test_splits_and_surface_names():
-    surfaces = {f"{code}-tree-{t}_frame-{f}": fam for code, fam in (("EL", "elm"), ("RP", "redpine"))
-                for t in range(10) for f in (1, 2)}
-    splits = make_splits(surfaces, seed=3)
-    assert [len(splits[s]) for s in ("train", "validation", "test")] == [16, 4, 20]
-    assert sum(s.startswith("EL") for s in splits["test"]) == 10  # each family cut alike
-    assert make_splits(surfaces, seed=3) == splits and make_splits(surfaces, seed=4) != splits
-    assert parse_surface_id("EL-tree-5_frame-2") == ("EL-tree-5", "elm")
-    assert parse_surface_id("RP-tree-12_frame-1") == ("RP-tree-12", "redpine")
-    assert parse_surface_id("oak-7") == ("oak-7", "oak")
 
 
 def test_score_block_leaves_the_query_itself_out():

@@ -1,0 +1,82 @@
+"""The one SIFT detector: the training points `barkid align` cuts Bark-Aligned patches around and the
+query points a signature describes are the same keypoints for the same photo and settings."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from indexer.core import signatures
+from indexer.core.imageio import read_image
+from indexer.core.keypoints import bark_distance, detect_keypoints, prepare
+from indexer.pipeline.align import AlignConf, align_photo
+from indexer.pipeline.bark_aligned import photo_keypoints, training_keypoints
+from indexer.pipeline.markers import ReferenceFrame
+from tests.indexer.pipeline.conftest import manifest_of
+
+
+@pytest.fixture(scope="module")
+def crop(synth_small) -> tuple[np.ndarray, np.ndarray]:
+    """An aligned crop (h, w, 3) u8 of a synthetic frame photo and its bark mask (h, w) u8."""
+    manifest = manifest_of(synth_small)
+    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
+    photo = align_photo(read_image(synth_small / manifest["surfaces"][1]["images"][4]["file"]), frame,
+                        frame.inset_quad(frame.margin_for(None)), AlignConf())
+    return photo.crop, photo.mask
+
+
+def _rows(keypoints: np.ndarray) -> set[tuple[float, ...]]:
+    return {tuple(k) for k in keypoints.tolist()}
+
+
+def test_training_points_and_query_points_are_the_same_keypoints(crop):
+    image, mask = crop
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    align_conf = AlignConf(detect_sigma=3.0, detect_contrast=signatures.CONTRAST_THRESHOLD)
+    # The signature at the same settings: the crop's own resolution (φ = 1, as `barkid align
+    # --downsize 1` and the presets), the same blur, threshold and border, no cap.
+    query_conf = signatures.preset("sift", sigma=align_conf.detect_sigma, border=align_conf.border_px,
+                                   size_margin=0.0, max_keypoints=100_000)
+    assert query_conf.phi == 1.0 and query_conf.contrast_threshold == align_conf.detect_contrast
+    _, found = photo_keypoints(grey, mask, align_conf)
+    training = _rows(training_keypoints(found, align_conf).keypoints)
+    query = _rows(signatures.detect_keypoints(signatures.prepare(image, mask, query_conf), query_conf))
+    assert len(training & query) > 50
+    # Bit for bit the same keypoints; the only ones on one side alone lie where the two sides'
+    # bark-distance maps (exact for training points, OpenCV's 5×5 approximation for the stored
+    # signatures: `indexer.core.keypoints`) fall on opposite sides of the border.
+    exact, approximate = bark_distance(mask, exact=True), bark_distance(mask, exact=False)
+    for x, y, *_ in training ^ query:
+        col, row = int(np.round(x)), int(np.round(y))
+        assert (exact[row, col] >= align_conf.border_px) != (approximate[row, col] >= align_conf.border_px)
+    assert len(training ^ query) <= 0.03 * len(training | query)
+    # Every detection, border or not: the training side keeps those on bark, the query side (its
+    # settings at border 0) every one, on bark or not.
+    everywhere_conf = signatures.preset("sift", sigma=3.0, border=0.0, size_margin=0.0, max_keypoints=100_000)
+    everywhere = _rows(signatures.detect_keypoints(signatures.prepare(image, mask, everywhere_conf), everywhere_conf))
+    on_bark = _rows(found.keypoints)
+    assert on_bark <= everywhere
+    assert all(mask[int(np.round(y)), int(np.round(x))] == 0 for x, y, *_ in everywhere - on_bark)
+
+
+def test_the_bark_distance_maps_differ_at_the_image_edge_and_agree_on_straight_borders():
+    bark = np.full((40, 60), 255, np.uint8)
+    bark[:, 45:] = 0
+    exact, approximate = bark_distance(bark, exact=True), bark_distance(bark, exact=False)
+    assert exact[20, 0] == 1.0 and approximate[20, 0] == 0.0  # past the edge / the edge pixel itself
+    assert exact[20, 30] == approximate[20, 30] == 15.0  # to the non-bark column 45
+    assert exact[20, 50] == approximate[20, 50] == 0.0
+
+
+def test_the_cap_keeps_the_strongest_in_a_canonical_order_and_no_cap_keeps_the_detectors_order(crop):
+    image, mask = crop
+    prepared = prepare(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), mask, sigma=1.0, exact_distance=False)
+    every = detect_keypoints(prepared, contrast_threshold=0.04, border=16.0, size_margin=1.0)
+    capped = detect_keypoints(prepared, contrast_threshold=0.04, border=16.0, size_margin=1.0, max_keypoints=100)
+    assert len(capped) == 100 < len(every)
+    assert np.all(np.diff(capped.response) <= 0)  # strongest first
+    assert capped.response.min() >= np.sort(every.response)[-100]
+    # OpenCV's own order: by x, then y (its duplicate removal sorts them)
+    assert np.all(np.diff(every.keypoints[:, 0]) >= 0)
+    assert np.all(every.border_distance >= 16.0 + every.keypoints[:, 2])
