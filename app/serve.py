@@ -10,8 +10,10 @@ import logging
 import sys
 from pathlib import Path
 
+import uvicorn
 from pydantic import ValidationError
 
+from app.main import create_app
 from app.settings import Settings
 
 
@@ -60,10 +62,6 @@ def cli(argv: list[str]) -> int:
     except ValidationError as exc:
         print(f"barkid serve: bad setting: {exc}", file=sys.stderr)
         return 2
-    import uvicorn
-
-    from app.main import create_app
-
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10)

@@ -12,7 +12,7 @@ class BlasLimit:
     configured (OPENBLAS_NUM_THREADS).
 
     GV's GEMMs are many medium ones; on a shared 2-core machine, two OpenBLAS threads made them
-    2.7× slower than one (200 candidates: 418 ms vs 152 ms wall)."""
+    2.7× slower than one (200 candidates: 418 ms vs 152 ms wall; docs/decisions/blas-threads.md)."""
 
     def __init__(self, threads: int | None = 1) -> None:
         self.threads = threads

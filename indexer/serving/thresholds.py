@@ -2,7 +2,8 @@
 or `DEFAULT_THRESHOLD` — and whether a stored calibration fits the GV that scores the queries.
 
 The calibration lives in the settings table: ``threshold`` (a JSON number) and
-``threshold_calibration`` (JSON: rates, counts, target, GV α/ρ, descriptor model, time).
+``threshold_calibration`` (JSON: rates, counts, target, GV α/ρ, descriptor model, time);
+docs/decisions/calibration-records.md.
 """
 
 from __future__ import annotations

@@ -17,6 +17,15 @@ from pathlib import Path
 import httpx
 import pytest
 
+from app.keys import create_key
+from app.settings import Settings
+from indexer.pipeline.demo import demo_signature_conf
+from indexer.pipeline.enroll import train_vocabulary_from
+from indexer.pipeline.photos import crop_synth_dataset, discover_photos
+from indexer.serving.backends import resolve_backend
+from indexer.serving.vocabularies import save_vocabulary
+from indexer.store.database import Store
+
 REPO = Path(__file__).resolve().parents[2]
 # Surfaces enrolled by the tests (one per tree); the frame-2 surfaces are never enrolled (novel).
 ENROLLED = ("EL-tree-1_frame-1", "EL-tree-2_frame-1", "RP-tree-1_frame-1")
@@ -28,8 +37,6 @@ VOCABULARY_K = 128
 @pytest.fixture(scope="session")
 def synth_crops(synth_small: Path, tmp_path_factory) -> Path:
     """The photos of `synth_small` cropped to their bark window: <dir>/<surface_id>/<stem>.jpg (+ masks)."""
-    from indexer.pipeline.photos import crop_synth_dataset
-
     return crop_synth_dataset(synth_small, tmp_path_factory.mktemp("crops") / "crops", progress=False)
 
 
@@ -61,16 +68,7 @@ class Prepared:
 def vocabulary_template(synth_crops: Path, tmp_path_factory) -> Prepared:
     """A data directory whose database holds a vocabulary (trained on the never-enrolled surfaces
     and the distractors, so enrolled photos are not in its training set) and three API keys.
-    Tests copy it, so the costly vocabulary is trained once per session."""
-    from app.keys import create_key
-    from app.settings import Settings
-    from indexer.pipeline.demo import demo_signature_conf
-    from indexer.pipeline.enroll import train_vocabulary_from
-    from indexer.pipeline.photos import discover_photos
-    from indexer.serving.backends import resolve_backend
-    from indexer.serving.vocabularies import save_vocabulary
-    from indexer.store.database import Store
-
+    Tests copy it, so the costly vocabulary is trained once per test run."""
     data_dir = tmp_path_factory.mktemp("template") / "data"
     settings = Settings(data_dir=data_dir)
     store = Store(settings.resolved_database_url, data_dir)

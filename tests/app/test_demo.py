@@ -9,6 +9,7 @@ import shlex
 import shutil
 import subprocess
 
+import httpx
 import pytest
 
 from tests.app.conftest import Server
@@ -27,8 +28,6 @@ def test_demo_if_empty_enrolls_a_forest_and_prints_a_working_curl(tmp_path):
         if shutil.which("curl"):
             body = json.loads(subprocess.run(command, capture_output=True, check=True, timeout=60).stdout)
         else:  # same request without the curl binary
-            import httpx
-
             key = command[command.index("-H") + 1].split(": ", 1)[1]
             photo = command[command.index("-F") + 1].split("@", 1)[1]
             with open(photo, "rb") as handle:

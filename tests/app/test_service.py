@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import select
 import socket
+import sqlite3
 import time
 import zipfile
 from pathlib import Path
@@ -104,8 +105,6 @@ def test_every_identification_is_logged_with_its_key(server, keys, enrolled):
     before = database_snapshot(server.database)["identification_log"]
     with server.client(keys.identify) as client:
         assert identify(client, photo).status_code == 200
-    import sqlite3
-
     with sqlite3.connect(f"file:{server.database}?mode=ro", uri=True) as db:
         count, key_id, novel = db.execute(
             "SELECT count(*), max(key_id), max(novel) FROM identification_log").fetchone()

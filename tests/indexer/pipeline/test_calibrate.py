@@ -3,16 +3,19 @@ settings table, and then used (and reported) by identifications."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import cv2
 import numpy as np
 import pytest
 
-from indexer.store.bow_index import BowIndex
+from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
+from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.calibrate import Calibration, store_calibration, threshold_from_scores
 from indexer.serving.defaults import DEFAULT_THRESHOLD, THESIS_GV_ALPHA, THESIS_GV_RHO
 from indexer.serving.identifier import Identifier
-from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
+from indexer.store.bow_index import BowIndex
 from indexer.store.database import SETTING_THRESHOLD_INFO, Store
-from indexer.core.vocabulary import train_vocabulary
 
 
 def test_threshold_meets_the_target_rate_on_given_scores():
@@ -75,8 +78,6 @@ def identifier(tmp_path) -> Identifier:
 
 def test_stored_threshold_is_used_by_identification(identifier):
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
-    from dataclasses import replace
-
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model)
     store_calibration(identifier.store, calibration)
@@ -88,8 +89,6 @@ def test_stored_threshold_is_used_by_identification(identifier):
 
 
 def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
-    import cv2
-
     rng = np.random.default_rng(1)
     photo = cv2.GaussianBlur(rng.integers(0, 256, (300, 400), dtype=np.uint8), (0, 0), 2)
     result = identifier.identify(cv2.imencode(".png", photo)[1].tobytes(), log=False)
@@ -98,11 +97,8 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 
 
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
-    from dataclasses import replace
-
-
     calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
-    # a calibration that predates the GV record: made with the thesis's GV, the only one then
+    # a record without GV settings counts as made with the thesis's GV
     store_calibration(identifier.store, calibration)
     identifier.gv_alpha, identifier.gv_rho = THESIS_GV_ALPHA, THESIS_GV_RHO
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")

@@ -18,7 +18,13 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
+from indexer.core.imageio import ImageError, read_image, read_mask
+from indexer.core.matching import batched_geometric_verification, geometric_verification, spatial_neighbours
+from indexer.core.signatures import compute_signature, make_backend
+from indexer.core.vocabulary import train_vocabulary
+from indexer.pipeline.calibrate import cli as calibrate_cli
 from indexer.pipeline.demo import demo_signature_conf
+from indexer.pipeline.index import cli as index_cli
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
 from indexer.serving.defaults import GV_ALPHA, GV_RHO
@@ -26,11 +32,9 @@ from indexer.serving.errors import DuplicateImage, IdentifyError, UnknownSurface
 from indexer.serving.identifier import Identifier
 from indexer.serving.match_image import draw_matches
 from indexer.serving.vocabularies import save_vocabulary
-from indexer.core.imageio import ImageError, read_image, read_mask
-from indexer.core.signatures import compute_signature, make_backend
-from indexer.store.database import Store
-from indexer.store.schema import IdentificationLog, ImageRecord, SignatureRecord
-from indexer.core.vocabulary import train_vocabulary
+from indexer.store.blobs import signature_descriptors
+from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store
+from indexer.store.schema import IdentificationLog, ImageRecord, ModelRecord, Setting, SignatureRecord
 
 ENROLLED_POSES = ("front_0", "front_1", "front_2", "left_0", "left_1", "right_0")
 QUERY_POSES = ("left_3", "right_3")
@@ -110,8 +114,6 @@ def count(store: Store, model) -> int:
 
 
 def test_the_descriptor_model_is_registered(forest):
-    from indexer.store.schema import ModelRecord
-
     with forest.store.sessionmaker() as session:
         rows = session.scalars(select(ModelRecord)).all()
     assert [(r.name, r.precision) for r in rows] == [("sift", "none")]
@@ -266,21 +268,19 @@ def test_two_writers_on_one_database_see_each_others_photos(forest):
 
 
 def test_index_cli_trains_a_vocabulary_enrolls_and_reports(forest, tmp_path, capsys):
-    from indexer.pipeline.index import cli
-
     surface = forest.crops / "RP-tree-1_frame-2"
     common = ["--data-dir", str(tmp_path / "data"), "--descriptor", "sift", "--no-progress"]
-    assert cli(["vocab", str(surface), "--k", "32", "--phi", "1", "--sigma", "1.6", *common]) == 0
-    assert cli(["enroll", str(surface), "--hold-out", "2", *common]) == 0
+    assert index_cli(["vocab", str(surface), "--k", "32", "--phi", "1", "--sigma", "1.6", *common]) == 0
+    assert index_cli(["enroll", str(surface), "--hold-out", "2", *common]) == 0
     out = capsys.readouterr().out
     assert "enrolled 10 photos of 1 surfaces on 1 trees" in out and out.count("_right_") >= 2
-    assert cli(["enroll", str(surface), *common]) == 0  # again: the 10 are duplicates, 2 new
+    assert index_cli(["enroll", str(surface), *common]) == 0  # again: the 10 are duplicates, 2 new
     assert "enrolled 2 photos" in capsys.readouterr().out
-    assert cli(["status", *common]) == 0
+    assert index_cli(["status", *common]) == 0
     status = json.loads(capsys.readouterr().out)
     assert status["images"] == status["indexed_images"] == 12 and status["trees"] == 1
     with pytest.raises(SystemExit) as refused:  # argparse: clear message, exit code 2
-        cli(["enroll", str(tmp_path / "nowhere"), *common])
+        index_cli(["enroll", str(tmp_path / "nowhere"), *common])
     assert refused.value.code == 2 and "no such file or folder" in capsys.readouterr().err
 
 
@@ -331,15 +331,12 @@ def test_draw_matches_makes_a_png_of_both_photos(forest):
 
 
 def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
-    from indexer.pipeline.calibrate import cli
-    from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO
-
     positives = [q.path for q in forest.queries[:4]]
     args = ["--positives", *map(str, positives), "--negatives", *map(str, forest.novel),
             "--database-url", forest.store.url, "--data-dir", str(forest.store.data_dir),
             "--descriptor", "sift", "--json"]
     try:
-        assert cli(args) == 0
+        assert calibrate_cli(args) == 0
         printed = json.loads(capsys.readouterr().out)
         info = forest.store.get_json_setting(SETTING_THRESHOLD_INFO)
         assert printed["threshold"] == info["threshold"] == forest.store.get_json_setting(SETTING_THRESHOLD)
@@ -351,8 +348,6 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         assert result.threshold_source == "calibrated" and not result.novel
     finally:
         with forest.store.session() as session:
-            from indexer.store.schema import Setting
-
             session.execute(Setting.__table__.delete().where(Setting.key.in_([SETTING_THRESHOLD,
                                                                                 SETTING_THRESHOLD_INFO])))
 
@@ -362,10 +357,7 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
     the stored descriptors and search works again."""
     with forest.store.sessionmaker() as session:
         rows = session.scalars(select(SignatureRecord)).all()
-    from indexer.store.blobs import decode_descriptors
-
-    descriptors = [decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors)
-                   for r in rows if r.n > 40]
+    descriptors = [signature_descriptors(r) for r in rows if r.n > 40]
     vocabulary = train_vocabulary(descriptors, k=64, seed=1, descriptor_model=forest.identifier.descriptor_model)
     save_vocabulary(forest.store, vocabulary, signature_conf=forest.identifier.signature_conf)
     stale = Identifier.open(forest.store, backend=forest.identifier.backend)
@@ -379,9 +371,6 @@ def test_reindex_after_a_vocabulary_change_restores_search(forest):
 
 def test_batched_gv_agrees_with_matching_geometric_verification():
     """The service's vectorised GV over many candidates = matching.geometric_verification one by one."""
-    from indexer.core.matching import batched_geometric_verification
-    from indexer.core.matching import geometric_verification, spatial_neighbours
-
     rng = np.random.default_rng(5)
     kp_q = np.c_[rng.uniform(0, 900, (400, 2)), rng.uniform(2, 12, 400), rng.uniform(0, 360, 400)].astype(np.float32)
     desc_q = rng.integers(0, 120, (400, 128)).astype(np.float32)  # SIFT-like integers
