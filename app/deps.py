@@ -7,7 +7,7 @@ no model is loaded).
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, Security
@@ -74,7 +74,7 @@ def get_identifier(service: ServiceDep) -> Identifier:
 IdentifierDep = Annotated[Identifier, Depends(get_identifier)]
 
 
-def require(role: Role):
+def require(role: Role) -> Callable[[Store, str | None], Caller]:
     """A dependency that authenticates the request's key and checks it has at least `role`."""
 
     def check(store: StoreDep, key: Annotated[str | None, Security(api_key_header)]) -> Caller:

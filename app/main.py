@@ -81,6 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.service = service
+
     def count_error(status: int) -> None:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
