@@ -23,8 +23,8 @@ Everything here is deterministic: the detector's output is put in a canonical or
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from indexer.core import keypoints as detector
+from indexer.core.files import write_durable
 from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift
 from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
 
@@ -442,12 +443,10 @@ def signature_cache_path(cache_dir: Path, image_path: Path, mask_path: Path | No
 def save_signature(path: Path, signature: Signature) -> None:
     """Write keypoints, descriptors and the model id (not the BoW, which depends on a vocabulary),
     atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as handle:
-        np.savez(handle, format=SIGNATURE_CACHE_FORMAT, keypoints=signature.keypoints,
-                 descriptors=signature.descriptors, descriptor_model=signature.descriptor_model)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    np.savez(buffer, format=SIGNATURE_CACHE_FORMAT, keypoints=signature.keypoints,
+             descriptors=signature.descriptors, descriptor_model=signature.descriptor_model)
+    write_durable(path, buffer.getvalue())
 
 
 def load_signature(path: Path) -> Signature:
