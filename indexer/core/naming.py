@@ -1,15 +1,17 @@
 """Bark-Id names and the file layout of photo folders: the one place that says what a surface,
 a tree, a family, a photo, a mask and a distractor are called.
 
-A surface id is ``{EL|RP}-tree-{t}_frame-{f}`` (the Bark-Id dataset; `barkid synth` names its
-surfaces so). Every other name is read by the same two rules, so that the service's tree refs,
-the evaluation's trees and the alignment's splits never disagree:
+A surface id is ``{CODE}-tree-{t}_frame-{f}`` (the Bark-Id dataset uses EL and RP; `barkid
+synth` names its surfaces so, with a code per bark family it renders). Every other name is read
+by the same two rules, so that the service's tree refs, the evaluation's trees and the
+alignment's splits never disagree:
 
 - the tree is the part before the first ``_frame`` (``EL-tree-5_frame-2`` -> ``EL-tree-5``), or
   the whole name when it has none (``oak-7`` -> ``oak-7``);
-- the family is read from the tree's code, the part before its first ``-``: EL = ``elm``,
-  RP = ``redpine`` (either case); any other code is its own family, lower-cased (``oak-7`` ->
-  ``oak``), and a tree without ``-`` is of family ``unknown`` (which has no species).
+- the family is read from the tree's code, the part before its first ``-``, by `FAMILY_CODES`
+  (either case): EL = ``elm``, RP = ``redpine`` (Bark-Id's two), LT = ``lenticel``, BI =
+  ``birch``, BK = ``blocky`` (synthetic only); any other code is its own family, lower-cased
+  (``oak-7`` -> ``oak``), and a tree without ``-`` is of family ``unknown`` (no species).
 
 A photo folder holds photos (`PHOTO_SUFFIXES`), each with an optional bark mask
 ``<stem>_mask.png`` (255 = bark); ``distractors/`` holds photos of no surface; names starting
@@ -20,7 +22,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-FAMILY_CODES = {"EL": "elm", "RP": "redpine"}
+# Two capital letters per bark family. EL and RP are Bark-Id's (elm, red pine); the others are
+# families only `barkid synth` renders: smooth bark with lenticels (beech, cherry), peeling papery
+# strips (birch), deep blocky ridges (oak, hickory).
+FAMILY_CODES = {"EL": "elm", "RP": "redpine", "LT": "lenticel", "BI": "birch", "BK": "blocky"}
 FAMILIES = tuple(FAMILY_CODES.values())
 UNKNOWN_FAMILY = "unknown"
 # The photo types `indexer.core.imageio.decode_image` reads: JPEG and PNG with a container check,
@@ -51,8 +56,8 @@ def surface_to_tree_ref(surface_id: str) -> str:
 
 
 def surface_family(surface_id: str) -> str:
-    """The family a surface id names by its tree's code: EL -> elm, RP -> redpine, another code
-    lower-cased, no code (no ``-`` in the tree) -> ``unknown``."""
+    """The family a surface id names by its tree's code (`FAMILY_CODES`: EL -> elm, RP -> redpine,
+    ...), another code lower-cased, no code (no ``-`` in the tree) -> ``unknown``."""
     code, dash, _ = surface_to_tree_ref(surface_id).partition("-")
     if not dash:
         return UNKNOWN_FAMILY

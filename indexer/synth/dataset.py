@@ -54,6 +54,8 @@ LIGHT_SETUPS = {
     "standard": LightSetup({"front": 0.0, "left": -35.0, "right": 35.0}, (25.0, 40.0)),
     "harsh": LightSetup({"front": 0.0, "left": -65.0, "right": 65.0}, (10.0, 25.0)),
 }
+# The families `barkid synth` renders unless --families says otherwise: Bark-Id's two.
+DEFAULT_FAMILIES = ("elm", "redpine")
 POSES_PER_LIGHT = 4
 SURFACES_PER_TREE = 2
 MIN_SIZE = (320, 240)
@@ -67,7 +69,7 @@ class SynthConf:
     seed: int = 0
     distractors: int = 0
     size: tuple[int, int] = (1600, 1200)
-    families: tuple[str, ...] = FAMILIES
+    families: tuple[str, ...] = DEFAULT_FAMILIES
     workers: int = 1
     preview: bool = False
     progress: bool = True
@@ -414,7 +416,9 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--distractors", type=int, default=0, help="number of unframed, cropped distractor photos")
     parser.add_argument("--size", type=parse_size, default=(1600, 1200), help="photo size WxH (default 1600x1200)")
-    parser.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated bark families ({', '.join(FAMILIES)})")
+    parser.add_argument("--families", default=",".join(DEFAULT_FAMILIES),
+                        help=f"comma-separated bark families, of {', '.join(FAMILIES)} "
+                        f"(default {','.join(DEFAULT_FAMILIES)})")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--light", choices=tuple(LIGHT_SETUPS), default="standard",
                         help="lamp placements: standard (±35°, raised 25–40°) or harsh (±65°, 10–25°, near grazing)")

@@ -11,11 +11,23 @@ Families:
   warped edges), each plate at its own level, made of thin flakes with small steps between them
   and raised, flaky plate edges.
 
-On top of both: lichen on the high parts, moss in the low parts, wet (dark, glossy) patches.
+- ``lenticel``: smooth bark (beech, cherry): low undulations, fine creases across the trunk,
+  colour bands, and lenticels — short raised dashes across the trunk with a dark slit.
+- ``birch``: papery strips around the trunk (anisotropic Voronoi cells, long across the trunk);
+  some peel back from their edges into curled rolls over darker inner bark; thin dark lenticel
+  dashes, hairline tears between strips and black fissured patches.
+- ``blocky``: deep V-shaped furrows around rectangular blocks (oak, hickory), each block tilted
+  and domed, with rough tops split by fine fissures along the trunk.
+
+The last three also draw a `relief_scale` (0.7–1.4): every length and depth of the surface is
+multiplied by it, so that their bark comes at many sizes for one set of shape parameters.
+
+On top of all: lichen on the high parts, moss in the low parts, wet (dark, glossy) patches.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -122,9 +134,43 @@ def cell_edges(labels: np.ndarray) -> np.ndarray:
     return edge
 
 
+def label_centres_x(labels: np.ndarray, n: int) -> np.ndarray:
+    """Mean column of each label's pixels. labels (H, W) int in [0, n) -> (n,) float32."""
+    xs = np.broadcast_to(np.arange(labels.shape[1], dtype=np.float64)[None, :], labels.shape)
+    counts = np.maximum(np.bincount(labels.ravel(), minlength=n), 1)
+    return (np.bincount(labels.ravel(), weights=xs.ravel(), minlength=n) / counts).astype(np.float32)
+
+
 def distance_to(mask: np.ndarray) -> np.ndarray:
     """Euclidean distance (pixels) of every pixel to the nearest True pixel of mask (H, W)."""
     return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def dashes(rng: np.random.Generator, shape: tuple[int, int], k: float, per_cm2: float, length_cm: float,
+           width_cm: float, inner: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
+    """Short dashes across the trunk (along R's y axis), as antialiased filled ellipses: about
+    `per_cm2` per square centimetre, lengths and widths log-normal around the given sizes, each
+    turned a few degrees. -> (outline, core) (H, W) float32 in [0, 1]: the dash and its inner
+    `inner` fraction (a lenticel's slit)."""
+    h, w = shape
+    count = int(rng.poisson(per_cm2 * h * w / (k * k)))
+    outline = np.zeros(shape, np.uint8)
+    core = np.zeros(shape, np.uint8)
+    sub = 16  # cv2's shift=4 sub-pixel units
+    xs, ys = rng.uniform(0, w, count), rng.uniform(0, h, count)
+    half_lengths = 0.5 * length_cm * k * np.exp(rng.normal(0, 0.35, count))
+    half_widths = np.maximum(0.5 * width_cm * k * np.exp(rng.normal(0, 0.25, count)), 0.5)
+    angles = 90.0 + rng.normal(0, 6.0, count)
+    for x, y, a, b, angle in zip(xs, ys, half_lengths, half_widths, angles):
+        centre = (int(x * sub), int(y * sub))
+        cv2.ellipse(outline, centre, (int(a * sub), int(b * sub)), float(angle), 0, 360, 255, -1, cv2.LINE_AA, 4)
+        cv2.ellipse(core, centre, (int(inner * a * sub), int(max(inner * b, 0.35) * sub)), float(angle), 0, 360, 255,
+                    -1, cv2.LINE_AA, 4)
+    return outline.astype(np.float32) / 255.0, core.astype(np.float32) / 255.0
+
+
+def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:
+    return float(math.exp(rng.uniform(math.log(low), math.log(high))))
 
 
 def sample_params(family: str, rng: np.random.Generator) -> dict:
@@ -143,6 +189,28 @@ def sample_params(family: str, rng: np.random.Generator) -> dict:
             "crack_width_cm": u(0.3, 0.65), "plate_relief_cm": u(0.1, 0.35), "flake_cm": u(0.9, 1.8),
             "flake_step_cm": u(0.1, 0.25), "jag_cm": u(0.15, 0.45), "lip_cm": u(0.05, 0.2),
             **_cover_params(rng),
+        }
+    if family == "lenticel":
+        return {
+            "relief_scale": _log_uniform(rng, 0.7, 1.4), "undulation_cm": u(0.1, 0.4),
+            "crease_cm": u(0.02, 0.08), "lenticels_per_cm2": u(0.15, 0.8), "lenticel_length_cm": u(0.6, 2.2),
+            "lenticel_width_cm": u(0.1, 0.25), "lenticel_height_cm": u(0.04, 0.12), "cherry": u(0.0, 1.0),
+            "banding": u(0.0, 1.0), **_cover_params(rng),
+        }
+    if family == "birch":
+        return {
+            "relief_scale": _log_uniform(rng, 0.7, 1.4), "strip_width_cm": u(1.0, 3.0),
+            "strip_length_cm": u(4.0, 12.0), "peel": u(0.15, 0.5), "curl_cm": u(0.1, 0.3),
+            "curl_height_cm": u(0.15, 0.5), "jag_cm": u(0.1, 0.4), "lenticels_per_cm2": u(0.08, 0.4),
+            "lenticel_length_cm": u(0.5, 2.5), "dark_patches": u(0.0, 0.1), "cream": u(0.0, 1.0),
+            **_cover_params(rng),
+        }
+    if family == "blocky":
+        return {
+            "relief_scale": _log_uniform(rng, 0.7, 1.4), "block_length_cm": u(3.0, 8.0),
+            "block_width_cm": u(1.2, 3.0), "furrow_depth_cm": u(1.4, 2.8), "furrow_width_cm": u(0.4, 1.0),
+            "dome_cm": u(0.1, 0.4), "tilt_cm": u(0.1, 0.4), "fissures": u(0.2, 0.6), "jag_cm": u(0.2, 0.6),
+            "roughness": u(0.06, 0.15), **_cover_params(rng),
         }
     raise ValueError(f"unknown bark family {family!r}; expected one of {FAMILIES}")
 
@@ -217,16 +285,122 @@ def _redpine(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict
     return height, plate, albedo
 
 
+def _lenticel(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smooth bark with lenticels. -> height (H, W) cm, high mask (H, W) in [0, 1], albedo (H, W, 3)."""
+    undulation = fractal(rng, shape, 8 * k, 5 * k, 2)
+    height = p["undulation_cm"] * undulation
+    # Creases across the trunk (zero-sets of a field that changes fast along it), in patches.
+    across = np.abs(value_noise(rng, shape, 0.6 * k, 4.0 * k))
+    patches = smoothstep(value_noise(rng, shape, 4.0 * k, 3.0 * k) + 0.2)
+    height -= p["crease_cm"] * (1.0 - smoothstep(across / 0.12)) * patches
+    height += 0.012 * value_noise(rng, shape, 0.15 * k, 0.15 * k)
+    outline, slit = dashes(rng, shape, k, p["lenticels_per_cm2"], p["lenticel_length_cm"], p["lenticel_width_cm"])
+    rim = cv2.GaussianBlur(outline, (0, 0), max(0.06 * k, 0.5))
+    height += p["lenticel_height_cm"] * (rim - 1.3 * slit)
+    high = smoothstep(0.5 + 0.35 * undulation)
+    # Colour: beech grey to cherry red-brown, bands across the trunk, pale lenticels, dark slits.
+    beech = np.array([0.30, 0.31, 0.32], np.float32)
+    cherry = np.array([0.10, 0.12, 0.22], np.float32)
+    cherry_share = min(p["cherry"], 1.0)
+    base = beech + cherry_share * (cherry - beech)
+    bands = 1.0 + 0.25 * min(p["banding"], 1.0) * value_noise(rng, shape, 1.2 * k, 40.0 * k)
+    mottle = np.exp(0.12 * fractal(rng, shape, 1.5 * k, 1.0 * k, 3))
+    albedo = base * (bands * mottle)[..., None]
+    lenticel_colour = np.array([0.16, 0.24, 0.33], np.float32) * (0.6 + 0.4 * cherry_share)
+    slit_colour = np.array([0.03, 0.035, 0.045], np.float32)
+    albedo += outline[..., None] * (lenticel_colour - albedo)
+    albedo += slit[..., None] * (slit_colour - albedo)
+    return height, high, albedo
+
+
+def _birch(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Peeling papery birch bark. -> height (H, W) cm, paper mask (H, W) in [0, 1], albedo (H, W, 3)."""
+    labels, n = voronoi_labels(rng, shape, p["strip_width_cm"] * k, p["strip_length_cm"] * k, p["jag_cm"] * k, 0.5 * k)
+    edge_cm = distance_to(cell_edges(labels)) / k
+    peeled = (rng.uniform(0, 1, n) < p["peel"])[labels]
+    # A peeled strip has torn along one of its long sides (across the trunk) and its paper has
+    # rolled back from there to a front line: inner bark between the tear and the front, a roll of
+    # radius curl_cm on the front, paper beyond. toward_tear: cm from the strip's middle line
+    # towards its torn side.
+    xs = np.broadcast_to(np.arange(shape[1], dtype=np.float32)[None, :], shape)
+    side = rng.choice(np.array([-1.0, 1.0], np.float32), n)[labels]
+    toward_tear = side * (xs - label_centres_x(labels, n)[labels]) / k
+    half = 0.5 * p["strip_width_cm"]
+    front = half * (1.0 - (rng.uniform(0.25, 1.2, n).astype(np.float32))[labels])
+    front = front + 0.25 * half * value_noise(rng, shape, 1.0 * k, 1.5 * k)
+    curl = p["curl_cm"] * (1.0 + 0.3 * value_noise(rng, shape, 2 * k, 2 * k))
+    t = (toward_tear - front) / np.maximum(curl, 0.03)
+    roll = np.sqrt(np.clip(1.0 - t * t, 0.0, 1.0)) * peeled * smoothstep(edge_cm / 0.1)
+    exposed = (peeled & (t > 0.0)).astype(np.float32)
+    paper = 1.0 - exposed
+    height = 0.05 * fractal(rng, shape, 4 * k, 3 * k, 2) - 0.04 * exposed + p["curl_height_cm"] * roll
+    height -= 0.03 * (edge_cm < 0.05) * (1.0 - exposed)  # hairline tears between intact strips
+    height += 0.008 * value_noise(rng, shape, 0.12 * k, 0.12 * k)
+    outline, _ = dashes(rng, shape, k, p["lenticels_per_cm2"], p["lenticel_length_cm"], 0.07)
+    height -= 0.02 * outline * paper
+    dark = coverage_mask(fractal(rng, shape, 1.2 * k, 2.5 * k, 3), p["dark_patches"], softness=0.25)
+    height += 0.25 * dark * fractal(rng, shape, 0.4 * k, 0.3 * k, 2)
+    # Colour: white to cream paper, orange-brown inner bark, paler roll, dark dashes and patches.
+    white = np.array([0.56, 0.59, 0.60], np.float32)
+    cream = np.array([0.42, 0.52, 0.58], np.float32)
+    paper_colour = (white + min(p["cream"], 1.0) * (cream - white)) * np.exp(0.08 * fractal(rng, shape, 2 * k, 1.5 * k, 3))[..., None]
+    inner_colour = np.array([0.10, 0.22, 0.40], np.float32) * np.exp(0.15 * value_noise(rng, shape, 1.0 * k, 1.0 * k))[..., None]
+    roll_colour = np.array([0.33, 0.40, 0.48], np.float32)
+    albedo = exposed[..., None] * inner_colour + paper[..., None] * paper_colour
+    albedo += np.clip(roll * 1.5, 0, 1)[..., None] * (roll_colour - albedo)
+    albedo += (outline * paper)[..., None] * (np.array([0.04, 0.04, 0.05], np.float32) - albedo)
+    albedo += dark[..., None] * (np.array([0.03, 0.035, 0.04], np.float32) - albedo)
+    return height, paper * (1.0 - dark), albedo
+
+
+def _blocky(rng: np.random.Generator, shape: tuple[int, int], k: float, p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Deep blocky ridges. -> height (H, W) cm, block-top mask (H, W) in [0, 1], albedo (H, W, 3)."""
+    labels, n = voronoi_labels(rng, shape, p["block_length_cm"] * k, p["block_width_cm"] * k, p["jag_cm"] * k, 1.0 * k)
+    edge_cm = distance_to(cell_edges(labels)) / k
+    width = p["furrow_width_cm"] * (1.0 + 0.3 * value_noise(rng, shape, 3 * k, 3 * k))
+    furrow = np.clip(1.0 - edge_cm / np.maximum(width, 0.1), 0.0, 1.0)  # 1 at the furrow bottom, V-shaped
+    depth = p["furrow_depth_cm"]
+    top = 1.0 - furrow
+    height = -depth * furrow ** 0.9
+    height += p["dome_cm"] * smoothstep(edge_cm / (0.5 * p["block_width_cm"]))
+    # Each block at its own level and tilted along the trunk about its centre.
+    xs = np.broadcast_to(np.arange(shape[1], dtype=np.float32)[None, :], shape)
+    centre_x = label_centres_x(labels, n)
+    level = rng.uniform(-1, 1, n).astype(np.float32)[labels]
+    slope = rng.uniform(-1, 1, n).astype(np.float32)[labels]
+    along = np.clip((xs - centre_x[labels]) / (0.5 * p["block_length_cm"] * k), -1.5, 1.5)
+    height += p["tilt_cm"] * (level + slope * along) * top
+    height += p["roughness"] * depth * fractal(rng, shape, 0.5 * k, 0.4 * k, 3) * top
+    fissure = 1.0 - smoothstep(np.abs(value_noise(rng, shape, 3.0 * k, 0.35 * k)) / 0.08)
+    height -= 0.4 * p["fissures"] * fissure * top
+    height += 0.05 * depth * value_noise(rng, shape, 1.5 * k, 0.15 * k) * furrow
+    # Colour: weathered grey block tops, brown walls, reddish inner bark at the furrow bottoms.
+    top_colour = np.array([0.15, 0.17, 0.19], np.float32)
+    wall_colour = np.array([0.06, 0.09, 0.13], np.float32)
+    bottom_colour = np.array([0.05, 0.08, 0.16], np.float32)
+    weather = smoothstep(0.5 + 0.5 * fractal(rng, shape, 2 * k, 1.5 * k, 2))[..., None]
+    f = furrow[..., None]
+    albedo = (1 - f) * (top_colour * (0.8 + 0.4 * weather)) + f * (wall_colour + f * (bottom_colour - wall_colour))
+    albedo *= (1.0 - 0.5 * (fissure * top))[..., None]
+    return height, top, albedo
+
+
+# The relief of each family: (rng, shape, px per cm, params) -> height (H, W) cm, high mask, albedo.
+RELIEFS = {"elm": _elm, "redpine": _redpine, "lenticel": _lenticel, "birch": _birch, "blocky": _blocky}
+
+
 def make_relief(family: str, params: dict, shape: tuple[int, int], px_per_cm: float,
                  rng: np.random.Generator) -> BarkRelief:
     """Render the relief and albedo of one surface on an (H, W) grid of R pixels."""
     k = float(px_per_cm)
-    if family == "elm":
-        height, high, albedo = _elm(rng, shape, k, params)
-    elif family == "redpine":
-        height, high, albedo = _redpine(rng, shape, k, params)
-    else:
+    if family not in RELIEFS:
         raise ValueError(f"unknown bark family {family!r}; expected one of {FAMILIES}")
+    if "relief_scale" in params:  # lengths and depths of the whole relief scaled together
+        scale = float(params["relief_scale"])
+        height, high, albedo = RELIEFS[family](rng, shape, k * scale, params)
+        height = height * scale
+    else:
+        height, high, albedo = RELIEFS[family](rng, shape, k, params)
     # Large-scale albedo variation, tint and brightness of this surface.
     albedo = albedo * np.exp(0.22 * fractal(rng, shape, 5 * k, 5 * k, 3))[..., None]
     albedo *= np.exp(0.08 * value_noise(rng, shape, 0.3 * k, 0.3 * k))[..., None]

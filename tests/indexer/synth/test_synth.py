@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from indexer.core.imageio import read_image
+from indexer.core.naming import FAMILIES, surface_family, tree_name
 from indexer.synth import LIGHTS, SynthConf, cli, main
+from indexer.synth.dataset import DEFAULT_FAMILIES
 
 SMALL = (400, 300)
 
@@ -152,6 +154,29 @@ def test_preview_writes_a_contact_sheet_of_one_surface(tmp_path):
     out = main(SynthConf(trees=1, seed=5, size=SMALL, preview=True, progress=False), tmp_path / "p")
     sheet = read_image(out / "preview.png")
     assert sheet.shape[1] == 4 * (400 + 4) and sheet.shape[0] > 3 * (300 + 4)
+
+
+def test_every_family_renders_under_its_own_bark_id_code(tmp_path):
+    """Each family of the naming module renders, its surfaces named by its code and read back as
+    that family; the three synthetic-only families draw their own relief scale."""
+    families = ("elm", "redpine", "lenticel", "birch", "blocky")
+    assert set(FAMILIES) == set(families)
+    root = main(SynthConf(trees=5, seed=4, families=families, size=SMALL, progress=False), tmp_path / "all")
+    surfaces = _manifest(root)["surfaces"]
+    assert sorted({s["family"] for s in surfaces}) == sorted(families)
+    for surface in surfaces:
+        assert surface_family(surface["surface_id"]) == surface["family"]
+        assert surface["tree_id"] == tree_name(surface["family"], 1)
+        assert ("relief_scale" in surface["params"]) == (surface["family"] not in DEFAULT_FAMILIES)
+        photo = read_image(root / surface["images"][0]["file"])
+        assert photo.shape == (SMALL[1], SMALL[0], 3) and photo.std() > 5
+
+
+def test_default_families_are_elm_and_redpine(tmp_path, capsys):
+    out = tmp_path / "default"
+    assert cli([str(out), "--trees", "2", "--size", "400x300", "--quiet"]) == 0
+    assert [s["family"] for s in _manifest(out)["surfaces"]] == ["elm", "elm", "redpine", "redpine"]
+    assert "wrote" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("args, message", [
