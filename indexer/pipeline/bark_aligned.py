@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from indexer.core.keypoints import Keypoints, PreparedImage, detect_keypoints, on_bark, prepare
+from indexer.pipeline.align_conf import AlignConf
 from indexer.core.patches import (
     PATCH_SIZE,
     PatchConf,
@@ -29,8 +29,6 @@ from indexer.core.patches import (
     transfer_keypoints,
 )
 
-if TYPE_CHECKING:  # pragma: no cover
-    from indexer.pipeline.align import AlignConf
 
 CUT_CHUNK = 500  # patches per cv2.remap call (its maps must stay under 32767 rows)
 

@@ -10,7 +10,8 @@ import pytest
 from indexer.core import signatures
 from indexer.core.imageio import read_image
 from indexer.core.keypoints import bark_distance, detect_keypoints, prepare
-from indexer.pipeline.align import AlignConf, align_photo
+from indexer.pipeline.align_conf import AlignConf
+from indexer.pipeline.align import align_photo
 from indexer.pipeline.bark_aligned import photo_keypoints, training_keypoints
 from indexer.pipeline.markers import ReferenceFrame
 from tests.indexer.pipeline.conftest import manifest_of
