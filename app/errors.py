@@ -27,6 +27,16 @@ from indexer.serving.errors import (
 
 log = logging.getLogger("barkid.app")
 
+# The serving layer's errors and the status each answers with (a subclass takes its own entry).
+SERVING_ERROR_STATUS: dict[type[Exception], int] = {
+    IdentifyError: 400,
+    NotFound: 404,
+    DuplicateImage: 409,
+    AlreadyExists: 409,
+    MissingSignature: 409,
+    NotReady: 503,
+}
+
 ERROR_CODES = {
     400: "bad_request",
     401: "unauthorized",
@@ -104,29 +114,12 @@ def install_error_handlers(app: FastAPI, on_error: Callable[[int], None] | None 
     async def bad_image(request: Request, exc: ImageError) -> JSONResponse:
         return answer(image_error_status(exc), str(exc))
 
-    @app.exception_handler(IdentifyError)
-    async def bad_argument(request: Request, exc: IdentifyError) -> JSONResponse:
-        return answer(400, str(exc))
+    async def serving_error(request: Request, exc: Exception) -> JSONResponse:
+        status = SERVING_ERROR_STATUS[next(k for k in type(exc).__mro__ if k in SERVING_ERROR_STATUS)]
+        return answer(status, str(exc).strip("'\"") if isinstance(exc, NotFound) else str(exc))
 
-    @app.exception_handler(NotFound)
-    async def unknown(request: Request, exc: NotFound) -> JSONResponse:
-        return answer(404, str(exc).strip("'\""))
-
-    @app.exception_handler(DuplicateImage)
-    async def duplicate(request: Request, exc: DuplicateImage) -> JSONResponse:
-        return answer(409, str(exc))
-
-    @app.exception_handler(AlreadyExists)
-    async def taken(request: Request, exc: AlreadyExists) -> JSONResponse:
-        return answer(409, str(exc))
-
-    @app.exception_handler(MissingSignature)
-    async def no_signature(request: Request, exc: MissingSignature) -> JSONResponse:
-        return answer(409, str(exc))
-
-    @app.exception_handler(NotReady)
-    async def not_ready(request: Request, exc: NotReady) -> JSONResponse:
-        return answer(503, str(exc))
+    for error_class in SERVING_ERROR_STATUS:
+        app.add_exception_handler(error_class, serving_error)
 
     @app.exception_handler(Exception)
     async def crash(request: Request, exc: Exception) -> JSONResponse:
