@@ -28,18 +28,19 @@ import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from indexer.core import keypoints as detector
 from indexer.core.files import write_durable
+from indexer.core.imageio import read_image, read_mask
 from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift
 from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
+from indexer.core.vocabulary import Vocabulary
 
-if TYPE_CHECKING:  # pragma: no cover
-    from indexer.core.vocabulary import Vocabulary
 
 DESCRIPTORS = ("sift", "rootsift", "deepbark", "squeezebark")
 LEARNED_DESCRIPTORS = ("deepbark", "squeezebark")
@@ -320,7 +321,7 @@ def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | N
         return RootSiftBackend()
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
-    try:
+    try:  # onnxruntime is loaded only when a learned descriptor is asked for
         from models import runtime
     except ImportError as error:
         raise BackendUnavailable(
@@ -466,10 +467,6 @@ def compute_signatures(items: Sequence[tuple[str | Path, str | Path | None]], ba
     With `cache_dir`, each signature is stored per (image, mask, descriptor model, conf) and reused
     on the next run; the BoW is recomputed from the cached descriptors (it is cheap).
     """
-    from tqdm import tqdm
-
-    from indexer.core.imageio import read_image, read_mask
-
     signatures: list[Signature] = []
     bar = tqdm(items, desc=desc or f"signatures {backend.name}", unit="photo", disable=not progress)
     for image_path, mask_path in bar:
