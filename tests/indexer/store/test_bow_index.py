@@ -11,7 +11,8 @@ import pytest
 from indexer.store.bow_index import BowIndex, ensure_consistent, l2_normalise, rebuild_from_database
 from indexer.store.blobs import encode_bow
 from indexer.store.database import Store
-from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+from tests.indexer.store.conftest import add_tree_surface
+from indexer.store.schema import ImageRecord, SignatureRecord
 
 DIM = 64
 
@@ -103,12 +104,7 @@ def store_with_bows(tmp_path):
     store = Store(f"sqlite:///{tmp_path / 'barkid.sqlite'}", tmp_path)
     bows = random_bows(40, seed=6)
     with store.session() as session:
-        tree = Tree(external_ref="EL-tree-1")
-        session.add(tree)
-        session.flush()
-        surface = Surface(tree_id=tree.id, label="EL-tree-1_frame-1")
-        session.add(surface)
-        session.flush()
+        _, surface = add_tree_surface(session, "EL-tree-1", "EL-tree-1_frame-1")
         for i, bow in enumerate(bows):
             image = ImageRecord(surface_id=surface.id, sha256=f"{i:064x}", width=1, height=1, bytes=1)
             session.add(image)

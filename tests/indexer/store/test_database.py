@@ -11,6 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from indexer.store.blobs import encode_descriptors, encode_keypoints
 from indexer.store.database import Store, default_database_url, default_index_path, upgrade_database
 from indexer.store.keys import create_api_key, find_api_key
+from tests.indexer.store.conftest import add_tree_surface
 from indexer.store.schema import ApiKey, Base, ImageRecord, SignatureRecord, Surface, Tree
 
 EXPECTED_TABLES = {
@@ -65,12 +66,7 @@ def test_foreign_keys_are_enforced(store):
 
 def test_unique_photo_per_surface_and_unique_external_ref(store):
     with store.session() as session:
-        tree = Tree(external_ref="EL-tree-1")
-        session.add(tree)
-        session.flush()
-        surface = Surface(tree_id=tree.id, label="EL-tree-1_frame-1")
-        session.add(surface)
-        session.flush()
+        tree, surface = add_tree_surface(session, "EL-tree-1", "EL-tree-1_frame-1")
         session.add(ImageRecord(surface_id=surface.id, sha256="a" * 64, width=1, height=1, bytes=1))
     with pytest.raises(IntegrityError), store.session() as session:
         session.add(ImageRecord(surface_id=surface.id, sha256="a" * 64, width=1, height=1, bytes=1))
@@ -80,12 +76,8 @@ def test_unique_photo_per_surface_and_unique_external_ref(store):
 
 def test_deleting_a_tree_cascades_to_surfaces_images_and_signatures(store):
     with store.session() as session:
-        tree = Tree(external_ref="RP-tree-2", latitude=46.8, longitude=-71.2, metadata_={"dbh_cm": 31})
-        session.add(tree)
-        session.flush()
-        surface = Surface(tree_id=tree.id, label="RP-tree-2_frame-1")
-        session.add(surface)
-        session.flush()
+        tree, surface = add_tree_surface(session, "RP-tree-2", "RP-tree-2_frame-1",
+                                         latitude=46.8, longitude=-71.2, metadata_={"dbh_cm": 31})
         image = ImageRecord(surface_id=surface.id, sha256="b" * 64, width=10, height=10, bytes=100)
         session.add(image)
         session.flush()
