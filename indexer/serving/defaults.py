@@ -17,18 +17,10 @@ THESIS_GV_RHO = 0.33
 
 # The service's GV: a match needs ⌈ρα⌉ = 2 of its 10 spatial neighbours matched into its partner's
 # neighbourhood. Two photos of a surface share only ≈ 1/3 of their keypoints, so the thesis's 5 of
-# 15 drops most true matches. Chosen on 10 validation surfaces (the α, ρ probed are in
-# docs/eval/detector_contrast_and_gv.md §2; contrast threshold 0.02: best GV mAP for SIFT and
-# DeepBark) and confirmed on the 50 test surfaces (600 queries): GV mAP DeepBark 0.874 → 0.931,
-# SIFT 0.847 → 0.897 against the thesis's GV (`barkid eval /work/data/aligned --descriptor
-# sift,deepbark --scoring gv --max-surfaces 50 --train-split validation --gv-alpha 10 --gv-rho 0.2`;
-# docs/decisions/service-gv.md).
+# 15 drops most true matches (source: docs/decisions/service-gv.md).
 GV_ALPHA = 10
 GV_RHO = 0.2
 
-# The threshold until `barkid calibrate` stores one: a GV score (α, ρ above) between the best score
-# of a photo against 49 other surfaces (≤ 19 for all 600 test queries, SIFT and DeepBark) and
-# against its own surface (≥ 59): ⌈√(20 · 59)⌉, the rule of `calibrate.threshold_from_scores`
-# (`python benchmarks/impostor_scores.py /work/data/aligned --cache EVAL_CACHE --descriptor sift`;
-# docs/decisions/default-threshold.md).
+# The threshold until `barkid calibrate` stores one: a GV score between what a photo reaches
+# against other surfaces and against its own (source: docs/decisions/default-threshold.md).
 DEFAULT_THRESHOLD = 35.0
