@@ -10,10 +10,8 @@ from indexer.core.signatures import DescriptorBackend, OnnxBackend, make_backend
 from indexer.store.database import Store
 from indexer.store.schema import ModelRecord
 
-# The descriptor the evaluation ranks first for serving: DeepBark (int8). On 50 held-out synthetic
-# test surfaces it beats SIFT with every scoring (GV mAP 0.792 against 0.761, LR 0.897 against
-# 0.880; models/weights/MODEL_CARD.md, docs/decisions/auto-descriptor.md). Name ``sift``
-# (BARKID_DESCRIPTOR) to serve SIFT.
+# What `auto` serves: DeepBark int8, the descriptor the held-out evaluation ranks first
+# (source: docs/decisions/auto-descriptor.md). Name ``sift`` (BARKID_DESCRIPTOR) to serve SIFT.
 AUTO_DESCRIPTOR = "deepbark"
 
 
