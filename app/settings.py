@@ -69,6 +69,10 @@ class Settings(BaseSettings):
     max_photos_per_request: int = Field(24, ge=1, description="Photos in one surface / image upload.")
     max_bulk_bytes: int = Field(512 * MEGABYTE, ge=1, description="Largest bulk enrollment request (bytes).")
     max_bulk_files: int = Field(2000, ge=1, description="Photos in one bulk enrollment (files or zip members).")
+    max_zip_bytes: int = Field(1024 * MEGABYTE, ge=1, description="Largest bulk zip content, all entries "
+                               "uncompressed (bytes); it is checked before anything is unpacked.")
+    max_zip_entries: int = Field(10_000, ge=1, description="Entries in one bulk zip (photos, folders and "
+                                 "skipped files alike).")
     demo_if_empty: bool = Field(False, description="Enroll a small synthetic demo forest when the database is empty.")
     demo_trees: int = Field(4, ge=1, le=50, description="Trees in the demo forest (2 surfaces each).")
     public_url: str = Field("http://127.0.0.1:8000", description="Base URL the service is reached at (printed curl).")

@@ -12,6 +12,7 @@ import json
 import re
 import stat
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -25,6 +26,13 @@ from indexer.core.imageio import ImageError, decode_image
 from indexer.core.naming import PHOTO_SUFFIXES
 
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+# Stored upload names stay far below the 255-byte name limit of common file systems (with the
+# staging prefix `00042_`).
+MAX_FILE_NAME_BYTES = 128
+MAX_SUFFIX_BYTES = 16
+# Photos (JPEG, PNG) barely compress: a higher ratio means a zip bomb, not a photo.
+MAX_MEMBER_RATIO = 200
+MAX_TOTAL_RATIO = 20
 
 
 class BodyTooLarge(HTTPException):
@@ -153,10 +161,16 @@ def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
 
 
 def safe_file_name(name: str) -> str:
-    """A file name that cannot leave its folder: the last path part, odd characters replaced."""
+    """A file name that cannot leave its folder: the last path part, odd characters replaced, at most
+    `MAX_FILE_NAME_BYTES` bytes (the stem is shortened, a short suffix is kept)."""
     base = PurePosixPath(name.replace("\\", "/")).name
-    cleaned = _SAFE_NAME.sub("_", base).lstrip(".")
-    return cleaned or "photo"
+    cleaned = _SAFE_NAME.sub("_", base).lstrip(".") or "photo"
+    if len(cleaned) <= MAX_FILE_NAME_BYTES:  # ASCII only after the substitution: characters are bytes
+        return cleaned
+    suffix = PurePosixPath(cleaned).suffix
+    if len(suffix) > MAX_SUFFIX_BYTES:
+        suffix = ""
+    return cleaned[: MAX_FILE_NAME_BYTES - len(suffix)] + suffix
 
 
 @dataclass(frozen=True)
@@ -166,24 +180,36 @@ class ZipMember:
     name: str  # path inside the zip
     surface_label: str  # the folder, e.g. EL-tree-3_frame-1
     file_name: str
+    size: int  # uncompressed bytes, as the zip declares them
 
 
-def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, max_total_bytes: int) -> list[ZipMember]:
+def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, max_total_bytes: int,
+                      max_entries: int) -> list[ZipMember]:
     """The photos of a Bark-Id-layout zip, after checking it is safe to extract; ValueError otherwise.
 
-    Refused: not a zip, encrypted members, links, absolute paths or `..`, photos not exactly one
-    folder deep, more than `max_members` photos, a member over `max_member_bytes` or all members over
-    `max_total_bytes` uncompressed (zip bombs), a compression ratio over 200. Non-photo files and
-    `__MACOSX/` are skipped.
+    Refused: not a zip, more than `max_entries` entries of any kind (folders and skipped files
+    count), encrypted members, links, absolute paths or `..`, photos not exactly one folder deep,
+    more than `max_members` photos, a member over `max_member_bytes`, all entries together over
+    `max_total_bytes` uncompressed, a compression ratio over `MAX_MEMBER_RATIO` for one member or
+    over `MAX_TOTAL_RATIO` for all of them (zip bombs). Non-photo files and `__MACOSX/` are skipped.
     """
     try:
         archive = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
         raise ValueError(f"not a readable zip file ({exc})") from None
     members: list[ZipMember] = []
-    total = 0
     with archive:
-        for info in archive.infolist():
+        infos = archive.infolist()
+        if len(infos) > max_entries:
+            raise ValueError(f"zip holds {len(infos):,} entries; at most {max_entries:,} are accepted")
+        total = sum(info.file_size for info in infos)
+        if total > max_total_bytes:
+            raise ValueError(f"zip content is larger than {human_bytes(max_total_bytes)} uncompressed")
+        compressed = sum(info.compress_size for info in infos)
+        if total > MAX_TOTAL_RATIO * max(compressed, 1):
+            raise ValueError(f"zip has a suspicious compression ratio ({total / max(compressed, 1):.0f}:1 "
+                             f"over all entries; photos compress less than {MAX_TOTAL_RATIO}:1)")
+        for info in infos:
             name = info.filename
             if info.is_dir():
                 continue
@@ -205,12 +231,9 @@ def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, ma
                 )
             if info.file_size > max_member_bytes:
                 raise ValueError(f"zip member {name!r} is larger than {human_bytes(max_member_bytes)}")
-            if info.compress_size and info.file_size / info.compress_size > 200:
+            if info.compress_size and info.file_size / info.compress_size > MAX_MEMBER_RATIO:
                 raise ValueError(f"zip member {name!r} has a suspicious compression ratio")
-            total += info.file_size
-            if total > max_total_bytes:
-                raise ValueError(f"zip content is larger than {human_bytes(max_total_bytes)} uncompressed")
-            members.append(ZipMember(name=name, surface_label=parts[0], file_name=parts[1]))
+            members.append(ZipMember(name=name, surface_label=parts[0], file_name=parts[1], size=info.file_size))
             if len(members) > max_members:
                 raise ValueError(f"zip holds more than {max_members} photos")
     if not members:
@@ -219,11 +242,16 @@ def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, ma
 
 
 def extract_member(path: Path, member: ZipMember, target: Path, max_bytes: int) -> None:
-    """Copy one checked member out of the zip to `target`, never writing more than `max_bytes`."""
-    with zipfile.ZipFile(path) as archive, archive.open(member.name) as source, open(target, "wb") as sink:
-        written = 0
-        while chunk := source.read(1024 * 1024):
-            written += len(chunk)
-            if written > max_bytes:
-                raise ValueError(f"zip member {member.name!r} is larger than its header says")
-            sink.write(chunk)
+    """Stream one checked member out of the zip to `target`: never more than its declared size nor
+    `max_bytes`; ValueError when its data is longer, corrupt or fails its CRC."""
+    limit = min(member.size, max_bytes)
+    written = 0
+    try:
+        with zipfile.ZipFile(path) as archive, archive.open(member.name) as source, open(target, "wb") as sink:
+            while chunk := source.read(min(1024 * 1024, limit - written + 1)):
+                written += len(chunk)
+                if written > limit:
+                    raise ValueError(f"zip member {member.name!r} is larger than its header says")
+                sink.write(chunk)
+    except (zipfile.BadZipFile, EOFError, zlib.error) as exc:
+        raise ValueError(f"zip member {member.name!r} is corrupt ({exc})") from None

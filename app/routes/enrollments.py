@@ -120,7 +120,8 @@ def create_enrollment(
             try:
                 members = check_bark_id_zip(zip_path, max_members=settings.max_bulk_files - len(staged),
                                             max_member_bytes=settings.max_upload_bytes,
-                                            max_total_bytes=settings.max_bulk_bytes * 4)
+                                            max_total_bytes=settings.max_zip_bytes,
+                                            max_entries=settings.max_zip_entries)
                 for member in members:
                     tree_ref, label, target_surface = _target_of(member.name, surface_id, tree, None)
                     path = next_path(member.file_name)

@@ -11,7 +11,7 @@ from app import keys as keys_cli
 from app import serve
 from app.security import Role
 from app.settings import Settings
-from app.uploads import check_bark_id_zip, safe_file_name
+from app.uploads import MAX_FILE_NAME_BYTES, ZipMember, check_bark_id_zip, extract_member, safe_file_name
 
 
 def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
@@ -69,7 +69,8 @@ def _zip(tmp_path, entries: dict[str, bytes], compression=zipfile.ZIP_STORED):
 def test_zip_in_bark_id_layout_lists_its_photos_and_skips_other_files(tmp_path):
     path = _zip(tmp_path, {"EL-tree-1_frame-1/a.jpg": b"x", "EL-tree-1_frame-1/notes.txt": b"y",
                            "__MACOSX/EL-tree-1_frame-1/._a.jpg": b"z", "RP-tree-2_frame-3/b.PNG": b"w"})
-    members = check_bark_id_zip(path, max_members=10, max_member_bytes=100, max_total_bytes=1000)
+    members = check_bark_id_zip(path, max_members=10, max_member_bytes=100, max_total_bytes=1000,
+                                max_entries=10)
     assert [(m.surface_label, m.file_name) for m in members] == [("EL-tree-1_frame-1", "a.jpg"),
                                                                  ("RP-tree-2_frame-3", "b.PNG")]
 
@@ -77,7 +78,7 @@ def test_zip_in_bark_id_layout_lists_its_photos_and_skips_other_files(tmp_path):
 @pytest.mark.parametrize("entries, limits, message", [
     ({"../x/a.jpg": b"x"}, {}, "unsafe path"),
     ({"/abs/a.jpg": b"x"}, {}, "unsafe path"),
-    ({"s_f/a.jpg": b"x" * 200}, {}, "larger than"),
+    ({"s_f/a.jpg": bytes(range(200))}, {}, "larger than"),
     ({"s_f/a.jpg": b"x", "s_f/b.jpg": b"y"}, {"max_members": 1}, "more than 1"),
     ({"s_f/a.jpg": b"\0" * 90_000}, {"max_member_bytes": 100_000, "max_total_bytes": 1_000_000}, "compression"),
     ({"a.jpg": b"x"}, {}, "Bark-Id layout"),
@@ -85,7 +86,7 @@ def test_zip_in_bark_id_layout_lists_its_photos_and_skips_other_files(tmp_path):
 ])
 def test_unsafe_zips_are_refused_with_the_reason(tmp_path, entries, limits, message):
     path = _zip(tmp_path, entries, zipfile.ZIP_DEFLATED)
-    bounds = {"max_members": 10, "max_member_bytes": 100, "max_total_bytes": 1000, **limits}
+    bounds = {"max_members": 10, "max_member_bytes": 100, "max_total_bytes": 1000, "max_entries": 10, **limits}
     with pytest.raises(ValueError, match=message):
         check_bark_id_zip(path, **bounds)
 
@@ -94,3 +95,55 @@ def test_uploaded_file_names_cannot_leave_their_folder():
     assert safe_file_name("../../etc/passwd") == "passwd"
     assert safe_file_name("C:\\x\\..\\photo 1.jpg") == "photo_1.jpg"
     assert safe_file_name("...") == "photo"
+
+
+def test_long_upload_file_names_are_cut_to_the_byte_cap_and_keep_their_suffix():
+    name = safe_file_name("bark é " + "a" * 300 + ".jpeg")
+    assert len(name.encode()) == MAX_FILE_NAME_BYTES and name.endswith(".jpeg")
+    assert len(safe_file_name("a" * 300 + "." + "b" * 100).encode()) == MAX_FILE_NAME_BYTES
+
+
+def _zip_limits(settings: Settings, max_members: int = 10) -> dict[str, int]:
+    return {"max_members": max_members, "max_member_bytes": settings.max_upload_bytes,
+            "max_total_bytes": settings.max_zip_bytes, "max_entries": settings.max_zip_entries}
+
+
+def test_every_zip_entry_counts_toward_the_entry_limit(tmp_path, monkeypatch):
+    monkeypatch.setenv("BARKID_MAX_ZIP_ENTRIES", "5")
+    entries = {"s_f/a.jpg": b"x", **{f"s_f/notes-{i}.txt": b"y" for i in range(5)}}
+    with pytest.raises(ValueError, match="6 entries; at most 5"):
+        check_bark_id_zip(_zip(tmp_path, entries), **_zip_limits(Settings(data_dir=tmp_path)))
+
+
+def test_zip_content_is_capped_on_the_sum_of_its_entries(tmp_path, monkeypatch):
+    monkeypatch.setenv("BARKID_MAX_ZIP_BYTES", "2500")
+    monkeypatch.setenv("BARKID_MAX_UPLOAD_BYTES", "1000")
+    entries = {f"s_f/{i}.jpg": bytes(range(256)) * 3 for i in range(4)}  # 768 bytes each, 3,072 in all
+    with pytest.raises(ValueError, match="uncompressed"):
+        check_bark_id_zip(_zip(tmp_path, entries), **_zip_limits(Settings(data_dir=tmp_path)))
+
+
+def test_zip_whose_members_pass_the_member_ratio_is_refused_on_the_total_ratio(tmp_path):
+    # Ten members each compressed about 150:1 (under the per-member check), like ten 19 MB
+    # members in a 1 MB zip.
+    member = bytes(range(256)) + b"\0" * 19_000
+    entries = {f"s_f/{i}.jpg": member[:-i] for i in range(1, 11)}
+    path = _zip(tmp_path, entries, zipfile.ZIP_DEFLATED)
+    assert all(19_000 / i.compress_size < 200 for i in zipfile.ZipFile(path).infolist())
+    with pytest.raises(ValueError, match="compression ratio .* over all entries"):
+        check_bark_id_zip(path, **_zip_limits(Settings(data_dir=tmp_path)))
+
+
+def test_zip_member_that_understates_its_size_is_cut_off_at_the_declared_size(tmp_path):
+    path = _zip(tmp_path, {"s_f/a.jpg": b"x" * 5000})
+    raw = bytearray(path.read_bytes())
+    for signature, offset in ((b"PK\x03\x04", 22), (b"PK\x01\x02", 24)):  # local and central headers
+        at = raw.index(signature) + offset
+        raw[at:at + 4] = (100).to_bytes(4, "little")  # uncompressed size: 100 instead of 5,000
+    path.write_bytes(bytes(raw))
+    [member] = check_bark_id_zip(path, max_members=10, max_member_bytes=1000, max_total_bytes=1000, max_entries=10)
+    assert member == ZipMember("s_f/a.jpg", "s_f", "a.jpg", size=100)
+    target = tmp_path / "a.jpg"
+    with pytest.raises(ValueError, match="s_f/a.jpg"):
+        extract_member(path, member, target, max_bytes=1000)
+    assert target.stat().st_size <= 100
