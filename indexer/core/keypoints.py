@@ -74,11 +74,21 @@ class PreparedImage:
     scale: tuple[float, float]
 
 
+def working_factor(width: int, height: int, phi: float = 1.0, max_side: int | None = None) -> float:
+    """The downsize factor from a (width, height) photo to the detector's frame: φ, or more where
+    the long side would still exceed `max_side` (None = no limit), so that SIFT's cost and memory
+    stay bounded whatever the photo's size."""
+    if max_side is not None and max(width, height) / phi > max_side:
+        return max(width, height) / max_side
+    return phi
+
+
 def prepare(grey: np.ndarray, mask: np.ndarray | None, *, phi: float = 1.0, sigma: float = 0.0,
-            exact_distance: bool) -> PreparedImage:
-    """Downsize by φ (area interpolation; φ = 1 keeps the image), blur by σ (0 = none) and map the
-    distance to non-bark. grey (H, W) u8; mask (H, W) or (H, W, 1+) u8, non-zero = bark, or None
-    = all bark (downsized with the image and cut at half)."""
+            exact_distance: bool, max_side: int | None = None) -> PreparedImage:
+    """Downsize by φ, or further to a long side of `max_side` (`working_factor`; area
+    interpolation; a factor of 1 keeps the image), blur by σ (0 = none) and map the distance to
+    non-bark. grey (H, W) u8; mask (H, W) or (H, W, 1+) u8, non-zero = bark, or None = all bark
+    (downsized with the image and cut at half)."""
     h, w = grey.shape
     if mask is not None:
         mask = np.asarray(mask)
@@ -86,7 +96,8 @@ def prepare(grey: np.ndarray, mask: np.ndarray | None, *, phi: float = 1.0, sigm
             mask = mask[:, :, 0]
         if mask.shape != grey.shape:
             raise ValueError(f"mask shape {mask.shape} differs from the image's {grey.shape}")
-    size = (max(1, int(round(w / phi))), max(1, int(round(h / phi))))
+    factor = working_factor(w, h, phi, max_side)
+    size = (max(1, int(round(w / factor))), max(1, int(round(h / factor))))
     small = grey if size == (w, h) else cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
     blurred = cv2.GaussianBlur(small, (0, 0), sigmaX=sigma) if sigma > 0 else small
     if mask is None:

@@ -2,7 +2,9 @@
 the indexer and the evaluation.
 
 Pipeline of `compute_signature` (thesis §3.2):
-1. grey, then downsize by φ (``conf.phi``) with area interpolation;
+1. grey, then downsize by φ (``conf.phi``) with area interpolation, or further so that the long
+   side is at most ``conf.max_side`` pixels (the working size: SIFT's time and memory grow with the
+   pixel count, and a 40 MP photo would otherwise take seconds and gigabytes);
 2. Gaussian blur σ (``conf.sigma``) before keypoint detection;
 3. SIFT DoG keypoints on the blurred image, kept only on bark: the bark mask is downsized too and a
    keypoint survives when its distance to the nearest non-bark pixel (or image edge) is at least
@@ -13,7 +15,7 @@ Pipeline of `compute_signature` (thesis §3.2):
 5. descriptors: SIFT / RootSIFT read the *blurred* image (their keypoints were found there), the
    learned descriptors (DeepBark, SqueezeBark) the *unblurred* downsized image, through 64×64
    patches from `indexer.core.patches.extract_patches`;
-6. keypoints are returned in the INPUT image's pixel frame (scaled back by φ), so that the service
+6. keypoints are returned in the INPUT image's pixel frame (scaled back by the downsize factor), so that the service
    can draw matches on the photo the user sent;
 7. the TF-IDF BoW b, when a vocabulary is given.
 
@@ -79,7 +81,7 @@ class Signature:
 # Settings that the signature settings and caches of format barkid-signature/1 do not record, with
 # the value every one of them was made with: a stored conf without the field means this value (the
 # field's default), and `SignatureConf.key` leaves the field out while at it.
-FORMAT_1_IMPLICIT_SETTINGS = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD}
+FORMAT_1_IMPLICIT_SETTINGS = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD, "max_side": None}
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,9 @@ class SignatureConf:
     image edge and from non-bark pixels; size_margin: extra margin in multiples of the keypoint's
     size (diameter); contrast_threshold: SIFT's DoG contrast threshold (OpenCV's default 0.04). The
     σ blur lowers every DoG response, so a blurred image keeps fewer keypoints at the same
-    threshold (see the presets for the value we measured).
+    threshold (see the presets for the value we measured). max_side: the working size, the
+    longest side in pixels of the image the detector runs on (a larger photo is downsized further
+    than φ), None = no limit.
     """
 
     descriptor: str = "sift"
@@ -103,6 +107,7 @@ class SignatureConf:
     border: float = 16.0
     size_margin: float = 1.0
     contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD
+    max_side: int | None = None
 
     def __post_init__(self) -> None:
         if self.descriptor not in DESCRIPTORS:
@@ -119,6 +124,9 @@ class SignatureConf:
             raise ValueError("border and size_margin must be >= 0")
         if not (np.isfinite(self.contrast_threshold) and 0.0 < self.contrast_threshold < 1.0):
             raise ValueError(f"contrast_threshold must be in (0, 1), got {self.contrast_threshold!r}")
+        if self.max_side is not None and (isinstance(self.max_side, bool) or int(self.max_side) != self.max_side
+                                          or self.max_side < 64):
+            raise ValueError(f"max_side must be an integer >= 64 or None, got {self.max_side!r}")
 
     def key(self) -> str:
         """Short stable hash of every setting (part of the signature cache key). A setting of
@@ -144,10 +152,15 @@ class Preset:
 # blur, each with the decision file that holds its evidence. Change a value only with a new
 # measurement (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) and its source.
 CONTRAST_THRESHOLD = 0.02
+# The working size: photos with a longer side are detected at this long side. Above every
+# evaluation photo (1600×1200 crops), so that the figures hold; a 12 MP phone photo is detected at
+# 2000×1500 (benchmarks/working_resolution.py: docs/eval/working_resolution.md).
+WORKING_MAX_SIDE = 2000
 
 
 def _preset_conf(descriptor: str) -> SignatureConf:
-    return SignatureConf(descriptor, phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD)
+    return SignatureConf(descriptor, phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD,
+                         max_side=WORKING_MAX_SIDE)
 
 
 _PRESETS: dict[str, Preset] = {
@@ -356,9 +369,10 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 
 def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> PreparedImage:
-    """Grey, downsize by φ, blur by σ, and the bark-distance map of the downsized frame: the
-    detector's input at the signature's settings (`indexer.core.keypoints.prepare`, with the
-    approximate distance map every stored signature was made with).
+    """Grey, downsize by φ (or to the working size), blur by σ, and the bark-distance map of the
+    downsized frame: the detector's input at the signature's settings
+    (`indexer.core.keypoints.prepare`, with the approximate distance map every stored signature
+    was made with).
 
     image (H, W) or (H, W, 3) u8; mask (H, W) u8 (non-zero = bark) or None = all bark.
     """
@@ -366,7 +380,8 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> 
     h, w = grey.shape
     if min(h, w) < 16:
         raise ValueError(f"image too small for a signature: {w}×{h} px")
-    return detector.prepare(grey, mask, phi=conf.phi, sigma=conf.sigma, exact_distance=False)
+    return detector.prepare(grey, mask, phi=conf.phi, sigma=conf.sigma, exact_distance=False,
+                            max_side=conf.max_side)
 
 
 def detect_keypoints(prepared: PreparedImage, conf: SignatureConf) -> np.ndarray:

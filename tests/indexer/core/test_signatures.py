@@ -4,6 +4,7 @@ homography), the frame of returned keypoints, RootSIFT, the ONNX backend path, t
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -258,6 +259,47 @@ def test_a_setting_at_its_format_1_value_keeps_the_format_1_cache_key():
     assert conf.key() == SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.04).key()
     assert conf.key() != SignatureConf("sift", phi=1.0, sigma=3.0, contrast_threshold=0.02).key()
     assert SignatureConf("sift").key() == "182da5aed420"  # the key format-1 caches are stored under
+
+
+def test_a_stored_conf_without_a_working_size_means_no_limit_and_keeps_its_key():
+    stored = {"descriptor": "sift", "phi": 1.0, "sigma": 3.0, "max_keypoints": 500, "patch_mode": "oriented",
+              "border": 16.0, "size_margin": 1.0, "contrast_threshold": 0.02}
+    conf = SignatureConf(**stored)
+    assert conf.max_side is None
+    assert conf.key() == SignatureConf(**stored, max_side=None).key()
+    assert conf.key() != SignatureConf(**stored, max_side=2000).key()
+    assert all(p.max_side == 2000 for p in SIGNATURE_PRESETS.values())  # new presets get the limit
+    with pytest.raises(ValueError, match="max_side"):
+        SignatureConf("sift", max_side=0)
+
+
+@pytest.mark.parametrize("name", ["sift", "deepbark"])
+def test_a_photo_within_the_working_size_gives_the_signature_it_gives_without_a_limit(photo, name):
+    image, mask, _ = photo  # 1600×1200, the size of every evaluation and demo photo
+    backend = make_backend(name)
+    limited = compute_signature(image, mask, backend, preset(name))
+    unlimited = compute_signature(image, mask, backend, replace(preset(name), max_side=None))
+    assert preset(name).max_side >= max(image.shape[:2])
+    assert np.array_equal(limited.keypoints, unlimited.keypoints)
+    assert np.array_equal(limited.descriptors, unlimited.descriptors)
+
+
+@pytest.mark.parametrize("name", ["sift", "deepbark"])
+def test_a_photo_over_the_working_size_is_detected_at_it_with_keypoints_in_its_own_frame(photo, name):
+    image, mask, _ = photo
+    big = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)  # 3200×2400
+    big_mask = cv2.resize(mask, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    backend = make_backend(name)
+    conf = replace(preset(name), max_side=1600)
+    at_working_size = compute_signature(big, big_mask, backend, conf)
+    original = compute_signature(image, mask, backend, conf)
+    # Area-downsizing a 2× nearest upscale gives the original back: the same keypoints, scaled by 2.
+    assert len(original) > 50
+    assert np.array_equal(at_working_size.descriptors, original.descriptors)
+    expected = original.keypoints.copy()
+    expected[:, :2] = (expected[:, :2] + 0.5) * 2 - 0.5
+    expected[:, 2] *= 2
+    assert np.allclose(at_working_size.keypoints, expected, atol=1e-4)
 
 
 def test_signature_settings_that_differ_from_the_models_training_are_named():
