@@ -16,7 +16,7 @@ import math
 import multiprocessing
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -26,37 +26,22 @@ from tqdm import tqdm
 from indexer import MAX_IMAGE_PIXELS
 from indexer.core.imageio import encode_jpeg, read_image, write_png
 from indexer.core.naming import FAMILIES, surface_name, tree_name
+from indexer.synth.lights import (
+    LIGHT_MODES, LIGHT_SETUPS, LIGHTS, MIXED_SLOTS, RANDOM_LIGHT, RANDOM_POOL, RandomPhotoLight, flash_lamp,
+    lamp_entry, light_entry, sample_lamps, sample_photo_light, sample_placements,
+)
 from indexer.synth.relief import make_relief, sample_params
 from indexer.synth.scene import (
-    MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Lamp, Layout, build_reference,
-    light_background, make_background, optics_in_r, photo_scale, project, sample_pose, sensor, shade,
+    MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Background, Lamp, LampLight, Layout, Pose,
+    SurfaceShape, build_reference, camera_position, lamp_light, light_background, make_background, optics_in_r,
+    photo_scale, project, sample_pose, sensor, shade, shade_lamps, surface_shape, temperature_tint,
 )
 
 FORMAT = "barkid-synth/1"
-LIGHTS = ("front", "left", "right")
-
-
-
-@dataclass(frozen=True)
-class LightSetup:
-    """Where the three tripod placements of a surface go: azimuth around the trunk per light
-    (± 3° jitter) and elevation along the trunk drawn uniformly in a range (degrees)."""
-
-    azimuth_deg: dict
-    elevation_deg: tuple[float, float]
-
-
-# "standard": the lamp moved by ±35° around the trunk and raised 25–40°: strong but moderate
-# changes (SIFT + LR keeps mAP ≈ 0.9 on it). "harsh": side light at ±65° and 10–25°, near
-# grazing, so that ridges cast long shadows that swap sides between "left" and "right" — the
-# regime where the thesis found hand-crafted descriptors failing (Table 3.4: SIFT + GV mAP 0.27).
-LIGHT_SETUPS = {
-    "standard": LightSetup({"front": 0.0, "left": -35.0, "right": 35.0}, (25.0, 40.0)),
-    "harsh": LightSetup({"front": 0.0, "left": -65.0, "right": 65.0}, (10.0, 25.0)),
-}
 # The families `barkid synth` renders unless --families says otherwise: Bark-Id's two.
 DEFAULT_FAMILIES = ("elm", "redpine")
 POSES_PER_LIGHT = 4
+PHOTOS_PER_SURFACE = len(LIGHTS) * POSES_PER_LIGHT
 SURFACES_PER_TREE = 2
 MIN_SIZE = (320, 240)
 
@@ -90,8 +75,8 @@ class SynthConf:
             raise ValueError(f"--size must be at least {MIN_SIZE[0]}x{MIN_SIZE[1]} (got {self.size})")
         if self.size[0] * self.size[1] > MAX_IMAGE_PIXELS:
             raise ValueError(f"--size {self.size[0]}x{self.size[1]} has more than {MAX_IMAGE_PIXELS:,} pixels")
-        if self.light not in LIGHT_SETUPS:
-            raise ValueError(f"unknown --light {self.light!r}; expected one of {', '.join(LIGHT_SETUPS)}")
+        if self.light not in LIGHT_MODES:
+            raise ValueError(f"unknown --light {self.light!r}; expected one of {', '.join(LIGHT_MODES)}")
         if not self.families:
             raise ValueError("--families must name at least one family")
         unknown = [f for f in self.families if f not in FAMILIES]
@@ -184,29 +169,63 @@ def surface_params(task: SurfaceTask) -> tuple[dict, dict]:
     return jitter, scene
 
 
-def sample_lamps(task_rng: np.random.Generator, scene: dict, light: str = "standard") -> list[Lamp]:
-    """The three tripod placements of one surface under LIGHT_SETUPS[light] (standard: azimuth
-    ≈ 0 / -35 / +35°, elevation 25–40°)."""
-    setup = LIGHT_SETUPS[light]
-    lamps = []
-    for name in LIGHTS:
-        lamps.append(Lamp(
-            name=name,
-            azimuth_deg=float(setup.azimuth_deg[name] + task_rng.normal(0, 3.0)),
-            elevation_deg=float(task_rng.uniform(*setup.elevation_deg)),
-            distance_cm=float(scene["lamp_distance_cm"] * math.exp(task_rng.normal(0, 0.08))),
-            power=1.0,
-            colour=tuple(scene["lamp_colour"]),
-        ))
-    return lamps
-
-
 def auto_exposure(radiance: np.ndarray, bark: np.ndarray) -> float:
     """Exposure that puts the median bark at mid-grey without clipping the white fabric much.
     radiance (H, W, 3) of R, bark (h, w, 3) its bark window."""
     median_bark = float(np.median(bark[::3, ::3, 1]))
     bright = float(np.quantile(radiance[::3, ::3, 1], 0.995))
     return min(0.14 / max(median_bark, 1e-4), 0.97 / max(bright, 1e-4))
+
+
+@dataclass
+class PooledLamps:
+    """The tripod placements that one surface's random-light photos share (unit power, white),
+    each with its light on R (`LampLight`) and on the background (Hb, Wb, 3), computed once."""
+
+    placements: list[Lamp]
+    lights: list[LampLight]
+    backgrounds: list[np.ndarray | None]
+
+
+def pool_lamps(rng: np.random.Generator, shape: SurfaceShape, px_per_cm: float, count: int,
+               background: Background | None = None) -> PooledLamps:
+    placements = sample_placements(rng, count)
+    return PooledLamps(placements=placements, lights=[lamp_light(shape, px_per_cm, lamp) for lamp in placements],
+                       backgrounds=[None if background is None else light_background(background, lamp)
+                                    for lamp in placements])
+
+
+def random_light_radiance(light: RandomPhotoLight, pool: PooledLamps, shape: SurfaceShape, albedo: np.ndarray,
+                          gloss: np.ndarray, px_per_cm: float, wet_region: tuple[slice, slice],
+                          camera_cm: np.ndarray | None = None, background: Background | None = None,
+                          ) -> tuple[np.ndarray, np.ndarray | None, list[dict]]:
+    """Radiance of R (H, W, 3) under one random-light photo's lamps (pooled placements scaled by
+    power and colour temperature, the flash at `camera_cm` shaded here), its background (Hb, Wb,
+    3) or None, and the manifest entries of its lamps. Wet bark darkens and glosses `wet_region`."""
+    lights, entries, behind = [], [], None
+    for lamp in light.lamps:
+        colour = temperature_tint(lamp.temperature_k)
+        if lamp.pool_index is None:
+            placed = flash_lamp(camera_cm, lamp.power, colour, light.flash_beam)
+            lights.append((lamp_light(shape, px_per_cm, placed), np.ones(3, np.float32)))
+            lamp_behind = None if background is None else light_background(background, placed)
+            entries.append(lamp_entry(placed, "flash", lamp.temperature_k))
+        else:
+            placed = replace(pool.placements[lamp.pool_index], power=lamp.power, colour=colour)
+            weight = np.float32(lamp.power) * np.asarray(colour, np.float32)
+            lights.append((pool.lights[lamp.pool_index], weight))
+            pooled = pool.backgrounds[lamp.pool_index]
+            lamp_behind = None if pooled is None else cv2.multiply(pooled, tuple(float(w) for w in weight) + (0.0,))
+            entries.append(lamp_entry(placed, "tripod", lamp.temperature_k))
+        if lamp_behind is not None:
+            behind = lamp_behind if behind is None else cv2.add(behind, lamp_behind)
+    if light.wet is not None:
+        factor, added_gloss, _ = light.wet
+        albedo, gloss = albedo.copy(), gloss.copy()
+        albedo[wet_region] *= np.float32(factor)
+        gloss[wet_region] += np.float32(added_gloss)
+    radiance = shade_lamps(shape, albedo, gloss, lights, light.ambient(), light.specular_exponent())
+    return radiance, behind, entries
 
 
 def render_surface(task: SurfaceTask) -> dict:
@@ -227,32 +246,66 @@ def render_surface(task: SurfaceTask) -> dict:
     centres_r = layout.marker_centres()
     size = conf.size
     background = make_background(layout, albedo_mean, scene["trunk_radius_cm"], rng)
-    for lamp in sample_lamps(rng, scene, conf.light):
+
+    def photograph(radiance: np.ndarray, behind_r: np.ndarray, exposure: float, pose: Pose, homography: np.ndarray,
+                   light_name: str, pose_index: int, first_lamp: dict, light_fields: dict) -> dict:
+        """Optics, warp into the photo, background, sensor, JPEG; -> the photo's manifest entry."""
+        ratio = k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
+        source, _ = optics_in_r(radiance, ratio, photo_scale(size), rng)
+        bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        alpha = cv2.warpPerspective(ones, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        behind = cv2.warpPerspective(behind_r, homography @ background.to_r, size, flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REFLECT_101)
+        photo = cv2.blendLinear(bark, behind, alpha, cv2.subtract(1.0, alpha))
+        pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
+        quality = int(rng.integers(86, 96))
+        name = f"{task.surface_id}_{light_name}_{pose_index}.jpg"
+        (folder / name).write_bytes(encode_jpeg(pixels, quality))
+        return {
+            "file": f"{task.surface_id}/{name}",
+            "light": light_name,
+            "light_azimuth_deg": first_lamp["azimuth_deg"],
+            "light_elevation_deg": first_lamp["elevation_deg"],
+            "pose": pose_index,
+            "H_R_to_image": homography,
+            "marker_centres": project(centres_r, homography),
+            **light_fields,
+        }
+
+    def tripod_photos(lamp: Lamp, condition: str, light_name: str, count: int) -> None:
+        """`count` poses under one tripod placement of a standard or harsh set-up."""
         radiance = shade(height, albedo, gloss, k, lamp)
         exposure = auto_exposure(radiance, radiance[rows, cols])
         behind_r = light_background(background, lamp)
-        for pose_index in range(POSES_PER_LIGHT):
+        entry = lamp_entry(lamp, "tripod")
+        fields = light_entry(condition, [entry])
+        for pose_index in range(count):
             pose, homography = sample_pose(layout, size, rng)
-            ratio = k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
-            source, _ = optics_in_r(radiance, ratio, photo_scale(size), rng)
-            bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            alpha = cv2.warpPerspective(ones, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            behind = cv2.warpPerspective(behind_r, homography @ background.to_r, size, flags=cv2.INTER_LINEAR,
-                                         borderMode=cv2.BORDER_REFLECT_101)
-            photo = cv2.blendLinear(bark, behind, alpha, cv2.subtract(1.0, alpha))
-            pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
-            quality = int(rng.integers(86, 96))
-            name = f"{task.surface_id}_{lamp.name}_{pose_index}.jpg"
-            (folder / name).write_bytes(encode_jpeg(pixels, quality))
-            images.append({
-                "file": f"{task.surface_id}/{name}",
-                "light": lamp.name,
-                "light_azimuth_deg": lamp.azimuth_deg,
-                "light_elevation_deg": lamp.elevation_deg,
-                "pose": pose_index,
-                "H_R_to_image": homography,
-                "marker_centres": project(centres_r, homography),
-            })
+            images.append(photograph(radiance, behind_r, exposure, pose, homography, light_name, pose_index,
+                                     entry, fields))
+
+    if conf.light in LIGHT_SETUPS:
+        for lamp in sample_lamps(rng, scene, conf.light):
+            tripod_photos(lamp, conf.light, lamp.name, POSES_PER_LIGHT)
+    else:
+        shape = surface_shape(height, k)
+        pool = pool_lamps(rng, shape, k, RANDOM_POOL[conf.light], background)
+        slots = [("random", PHOTOS_PER_SURFACE)] if conf.light == "random" else [
+            (slot, POSES_PER_LIGHT) for slot in MIXED_SLOTS]
+        for condition, count in slots:
+            if condition in LIGHT_SETUPS:
+                placements = sample_lamps(rng, scene, condition)
+                tripod_photos(placements[int(rng.integers(len(placements)))], condition, condition, count)
+                continue
+            for pose_index in range(count):
+                pose, homography = sample_pose(layout, size, rng)
+                light = sample_photo_light(rng, len(pool.placements))
+                radiance, behind_r, lamps = random_light_radiance(
+                    light, pool, shape, albedo, gloss, k, (rows, cols), camera_position(layout, pose, size), background)
+                exposure = auto_exposure(radiance, radiance[rows, cols])
+                fields = light_entry("random", lamps, light.ambient_fill, light.wet)
+                images.append(photograph(radiance, behind_r, exposure, pose, homography, condition, pose_index,
+                                         lamps[0], fields))
     return _rounded({
         "surface_id": task.surface_id,
         "tree_id": task.tree_id,
@@ -275,11 +328,22 @@ def render_distractor(task: DistractorTask) -> dict:
     relief = make_relief(family, params, shape, k, rng)
     scene = {"trunk_radius_cm": 30.0, "lamp_distance_cm": float(rng.uniform(70, 110)),
              "lamp_colour": [1.02, 1.0, 0.97]}
-    lamp = sample_lamps(rng, scene, conf.light)[task.index % len(LIGHTS)]
+    condition = conf.light
+    if conf.light == "mixed":
+        condition = MIXED_SLOTS[task.index % len(MIXED_SLOTS)]
     y_cm = (np.arange(shape[0], dtype=np.float32) + 0.5) / k - shape[0] / k / 2
     sag = scene["trunk_radius_cm"] - np.sqrt(scene["trunk_radius_cm"] ** 2 - y_cm**2)
-    height = relief.height - (sag * k)[:, None]
-    radiance = shade(height.astype(np.float32), relief.albedo, relief.gloss, k, lamp)
+    if condition in LIGHT_SETUPS:
+        lamp = sample_lamps(rng, scene, condition)[task.index % len(LIGHTS)]
+        height = relief.height - (sag * k)[:, None]
+        radiance = shade(height.astype(np.float32), relief.albedo, relief.gloss, k, lamp)
+    else:  # random light without a camera frame to put a flash on
+        height = (relief.height - (sag * k)[:, None]).astype(np.float32)
+        shape_r = surface_shape(height, k)
+        pool = pool_lamps(rng, shape_r, k, RANDOM_LIGHT.lamps[1])
+        light = sample_photo_light(rng, len(pool.placements), flash_possible=False)
+        whole = (slice(None), slice(None))
+        radiance, _, _ = random_light_radiance(light, pool, shape_r, relief.albedo, relief.gloss, k, whole)
     exposure = auto_exposure(radiance, radiance)
     scale = NOMINAL_PHOTO_PX_PER_CM * photo_scale(conf.size) * float(rng.uniform(0.8, 1.25)) / k
     out_size = (int(round(WINDOW_CM[0] * k * scale)), int(round(WINDOW_CM[1] * k * scale)))
@@ -293,7 +357,7 @@ def render_distractor(task: DistractorTask) -> dict:
     folder = task.out / "distractors"
     folder.mkdir(parents=True, exist_ok=True)
     (folder / name).write_bytes(encode_jpeg(pixels, int(rng.integers(86, 96))))
-    return {"file": f"distractors/{name}", "family": family}
+    return {"file": f"distractors/{name}", "family": family, "light_condition": condition}
 
 
 def _run(task: SurfaceTask | DistractorTask) -> tuple[str, int, dict]:
@@ -303,8 +367,9 @@ def _run(task: SurfaceTask | DistractorTask) -> tuple[str, int, dict]:
 
 
 def contact_sheet(dataset: Path, surface: dict, thumb_width: int = 400) -> np.ndarray:
-    """One surface's 12 photos as a grid: rows = lights, columns = poses. -> (H, W, 3) uint8."""
-    images = sorted(surface["images"], key=lambda im: (LIGHTS.index(im["light"]), im["pose"]))
+    """One surface's 12 photos as a grid in the order they were taken, four a row (standard and
+    harsh: rows = lamp placements, columns = poses). -> (H, W, 3) uint8."""
+    images = surface["images"]
     thumbs = []
     for image in images:
         photo = read_image(dataset / image["file"])
@@ -316,7 +381,9 @@ def contact_sheet(dataset: Path, surface: dict, thumb_width: int = 400) -> np.nd
     rows = [np.hstack(thumbs[i:i + POSES_PER_LIGHT]) for i in range(0, len(thumbs), POSES_PER_LIGHT)]
     sheet = np.vstack(rows)
     title = np.full((40, sheet.shape[1], 3), 30, np.uint8)
-    cv2.putText(title, f"{surface['surface_id']} ({surface['family']}): 3 lights x 4 poses", (10, 28),
+    conditions = "/".join(dict.fromkeys(im.get("light_condition", "standard") for im in images))
+    cv2.putText(title, f"{surface['surface_id']} ({surface['family']}, {conditions} light): "
+                f"{len(rows)} lights x {POSES_PER_LIGHT} poses", (10, 28),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.8, (230, 230, 230), 2, cv2.LINE_AA)
     return np.vstack([title, sheet])
 
@@ -362,7 +429,7 @@ def main(conf: SynthConf, out: Path) -> Path:
     tasks: list[SurfaceTask | DistractorTask] = [*plan.surfaces, *plan.distractors]
     surfaces: list[dict | None] = [None] * len(plan.surfaces)
     distractors: list[dict | None] = [None] * len(plan.distractors)
-    total = len(plan.surfaces) * len(LIGHTS) * POSES_PER_LIGHT + len(plan.distractors)
+    total = len(plan.surfaces) * PHOTOS_PER_SURFACE + len(plan.distractors)
     with tqdm(total=total, unit="photo", desc="synth", disable=not conf.progress) as bar:
         def collect(result: tuple[str, int, dict]) -> None:
             kind, index, entry = result
@@ -420,8 +487,10 @@ def cli(argv: list[str]) -> int:
                         help=f"comma-separated bark families, of {', '.join(FAMILIES)} "
                         f"(default {','.join(DEFAULT_FAMILIES)})")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    parser.add_argument("--light", choices=tuple(LIGHT_SETUPS), default="standard",
-                        help="lamp placements: standard (±35°, raised 25–40°) or harsh (±65°, 10–25°, near grazing)")
+    parser.add_argument("--light", choices=LIGHT_MODES, default="standard",
+                        help="standard (lamp at ±35°, raised 25–40°), harsh (±65°, 10–25°, near grazing), "
+                        "random (per photo 1–3 lamps 5–60° above the frame, 2700–6500 K, ambient fill, "
+                        "sometimes a flash or wet bark) or mixed (per surface 4 standard, 4 harsh, 4 random)")
     parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet of one surface")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)

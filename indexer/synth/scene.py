@@ -197,7 +197,8 @@ def cast_shadows(height: np.ndarray, light: np.ndarray, softness: float = 0.7,
 @dataclass(frozen=True)
 class Lamp:
     """One lamp placement: direction (azimuth, elevation), distance from the frame's centre (cm),
-    power and colour (BGR multipliers)."""
+    power and colour (BGR multipliers). beam > 0 narrows its light to a cone: irradiance × cos^beam
+    of the angle off the lamp's axis (which points at the frame's centre), as a flash's."""
 
     name: str
     azimuth_deg: float
@@ -205,21 +206,47 @@ class Lamp:
     distance_cm: float
     power: float
     colour: tuple[float, float, float]
+    beam: float = 0.0
 
 
-def shade(height: np.ndarray, albedo: np.ndarray, gloss: np.ndarray, px_per_cm: float, lamp: Lamp,
-          ambient: float = 0.035) -> np.ndarray:
-    """Radiance of R under a lamp: Lambert with a point lamp's direction and 1/r² fall-off per
-    pixel, a little Blinn-Phong specular, cast shadows and a cavity term for the ambient light.
+@dataclass
+class SurfaceShape:
+    """What shading needs of a height field whatever the lamps: unit normals and the ambient
+    occlusion of cavities. height, normal components and occlusion (H, W) float32."""
 
-    height (H, W) px, albedo (H, W, 3), gloss (H, W) -> (H, W, 3) float32 linear BGR.
-    """
+    height: np.ndarray
+    normal: tuple[np.ndarray, np.ndarray, np.ndarray]
+    occlusion: np.ndarray
+
+
+@dataclass
+class LampLight:
+    """One lamp's light on a height field: irradiance (power, 1/r² fall-off, beam, cast shadows),
+    the Lambert cosine, and n·h with the half vector towards a distant camera (specular). (H, W)
+    float32 each."""
+
+    irradiance: np.ndarray
+    lambert: np.ndarray
+    n_dot_h: np.ndarray
+
+
+def surface_shape(height: np.ndarray, px_per_cm: float) -> SurfaceShape:
+    """Normals and cavity occlusion of a height field (H, W) float32 in pixels."""
     k = px_per_cm
-    h, w = height.shape
     gx = cv2.Sobel(height, cv2.CV_32F, 1, 0, ksize=3) * np.float32(0.125)
     gy = cv2.Sobel(height, cv2.CV_32F, 0, 1, ksize=3) * np.float32(0.125)
     inv_norm = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
-    nx, ny, nz = -gx * inv_norm, -gy * inv_norm, inv_norm
+    cavity = np.maximum(cv2.GaussianBlur(height, (0, 0), 0.8 * k) - height, 0.0)
+    return SurfaceShape(height=height, normal=(-gx * inv_norm, -gy * inv_norm, inv_norm),
+                        occlusion=np.exp(-cavity / np.float32(0.9 * k)))
+
+
+def lamp_light(surface: SurfaceShape, px_per_cm: float, lamp: Lamp) -> LampLight:
+    """A point lamp on a height field: per-pixel direction and 1/r² fall-off, cast shadows."""
+    k = px_per_cm
+    height = surface.height
+    h, w = height.shape
+    nx, ny, nz = surface.normal
     direction = light_vector(lamp.azimuth_deg, lamp.elevation_deg)
     lamp_pos = np.array([w / 2, h / 2, 0.0]) + direction * lamp.distance_cm * k
     xs = np.arange(w, dtype=np.float32)[None, :]
@@ -233,14 +260,80 @@ def shade(height: np.ndarray, albedo: np.ndarray, gloss: np.ndarray, px_per_cm: 
     hx, hy, hz = lx, ly, lz + 1.0
     hn = 1.0 / np.sqrt(hx * hx + hy * hy + hz * hz)
     n_dot_h = np.maximum((nx * hx + ny * hy + nz * hz) * hn, 0.0)
-    specular = gloss * n_dot_h**40
     visible = cast_shadows(height, direction)
-    cavity = np.maximum(cv2.GaussianBlur(height, (0, 0), 0.8 * k) - height, 0.0)
-    occlusion = np.exp(-cavity / np.float32(0.9 * k))
     irradiance = np.float32(lamp.power) * falloff * visible
-    radiance = albedo * (irradiance * lambert + np.float32(ambient) * occlusion)[..., None]
-    radiance += (irradiance * specular)[..., None]
+    if lamp.beam > 0:  # cosine of the angle between the lamp's axis and the ray to the pixel
+        on_axis = np.maximum(lx * np.float32(direction[0]) + ly * np.float32(direction[1]) + lz * np.float32(direction[2]), 0.0)
+        irradiance = irradiance * on_axis ** np.float32(lamp.beam)
+    return LampLight(irradiance=irradiance, lambert=lambert, n_dot_h=n_dot_h)
+
+
+def shade(height: np.ndarray, albedo: np.ndarray, gloss: np.ndarray, px_per_cm: float, lamp: Lamp,
+          ambient: float = 0.035) -> np.ndarray:
+    """Radiance of R under a lamp: Lambert with a point lamp's direction and 1/r² fall-off per
+    pixel, a little Blinn-Phong specular, cast shadows and a cavity term for the ambient light.
+
+    height (H, W) px, albedo (H, W, 3), gloss (H, W) -> (H, W, 3) float32 linear BGR.
+    """
+    surface = surface_shape(height, px_per_cm)
+    light = lamp_light(surface, px_per_cm, lamp)
+    specular = gloss * light.n_dot_h**40
+    radiance = albedo * (light.irradiance * light.lambert + np.float32(ambient) * surface.occlusion)[..., None]
+    radiance += (light.irradiance * specular)[..., None]
     return (radiance * np.array(lamp.colour, np.float32)).astype(np.float32)
+
+
+def shade_lamps(surface: SurfaceShape, albedo: np.ndarray, gloss: np.ndarray,
+                lights: list[tuple[LampLight, np.ndarray]], ambient: float, specular_exponent: float = 40.0) -> np.ndarray:
+    """Radiance under several lamps at once, each (its light, its BGR colour × power (3,)), plus a
+    white ambient term shaded by cavity occlusion; Blinn-Phong specular of `specular_exponent`.
+    Summed per colour plane with OpenCV (a third of the time of numpy's broadcasting here).
+
+    albedo (H, W, 3), gloss (H, W) -> (H, W, 3) float32 linear BGR.
+    """
+    ambient_plane = surface.occlusion * np.float32(ambient)
+    diffuse = [ambient_plane.copy() for _ in range(3)]
+    specular = [np.zeros_like(ambient_plane) for _ in range(3)]
+    for light, colour in lights:
+        lit = cv2.multiply(light.irradiance, light.lambert)
+        shine = cv2.multiply(light.irradiance, cv2.pow(light.n_dot_h, float(specular_exponent)))
+        for channel in range(3):
+            weight = float(colour[channel])
+            cv2.scaleAdd(lit, weight, diffuse[channel], dst=diffuse[channel])
+            cv2.scaleAdd(shine, weight, specular[channel], dst=specular[channel])
+    shine = cv2.multiply(cv2.merge([np.ascontiguousarray(gloss, np.float32)] * 3), cv2.merge(specular))
+    return cv2.add(cv2.multiply(np.ascontiguousarray(albedo, np.float32), cv2.merge(diffuse)), shine)
+
+
+def above_plane_deg(azimuth_deg: float, elevation_deg: float) -> float:
+    """Angle of a lamp direction above the frame plane (90 = straight in front, 0 = grazing)."""
+    return math.degrees(math.asin(float(np.clip(light_vector(azimuth_deg, elevation_deg)[2], -1.0, 1.0))))
+
+
+def direction_angles(vector: np.ndarray) -> tuple[float, float]:
+    """(azimuth, elevation) in degrees of a direction (3,) in R's axes (inverse of light_vector)."""
+    x, y, z = (float(v) for v in np.asarray(vector, np.float64) / np.linalg.norm(vector))
+    return math.degrees(math.atan2(y, z)), math.degrees(math.asin(float(np.clip(-x, -1.0, 1.0))))
+
+
+# Camera spectral sensitivities (peak nm, width nm) of the B, G, R channels, Gaussian.
+_CHANNEL_RESPONSE = ((460.0, 30.0), (540.0, 40.0), (600.0, 40.0))
+WHITE_BALANCE_K = 5500.0  # the camera's white balance: a lamp of this temperature is neutral
+
+
+def _black_body_bgr(kelvin: float) -> np.ndarray:
+    wavelengths = np.arange(380.0, 781.0, 5.0)
+    planck = wavelengths**-5.0 / np.expm1(1.4388e7 / (wavelengths * kelvin))  # second radiation constant, nm K
+    return np.array([np.sum(planck * np.exp(-0.5 * ((wavelengths - peak) / width) ** 2))
+                     for peak, width in _CHANNEL_RESPONSE])
+
+
+def temperature_tint(kelvin: float) -> tuple[float, float, float]:
+    """BGR multipliers of a black-body lamp at `kelvin` seen by a camera balanced for
+    WHITE_BALANCE_K (green = 1): Planck's law through Gaussian channel sensitivities. 2700 K (a
+    tungsten bulb) comes out orange, 6500 K a little blue."""
+    bgr = _black_body_bgr(kelvin) / _black_body_bgr(WHITE_BALANCE_K)
+    return tuple(float(v) for v in bgr / bgr[1])
 
 
 # ------------------------------------------------------------------------------------ background
@@ -301,8 +394,10 @@ def make_background(layout: Layout, surface_albedo_mean: np.ndarray, trunk_radiu
 
 
 def light_background(background: Background, lamp: Lamp) -> np.ndarray:
-    """The background under one lamp (Lambert, 1/r² fall-off; foliage unlit). -> (Hb, Wb, 3)."""
-    lamp_pos = (light_vector(lamp.azimuth_deg, lamp.elevation_deg) * lamp.distance_cm).astype(np.float32)
+    """The background under one lamp (Lambert, 1/r² fall-off, the lamp's beam; foliage unlit).
+    -> (Hb, Wb, 3)."""
+    direction = light_vector(lamp.azimuth_deg, lamp.elevation_deg)
+    lamp_pos = (direction * lamp.distance_cm).astype(np.float32)
     dx = lamp_pos[0] - background.x_cm
     dy = lamp_pos[1] - background.y_cm
     dz = lamp_pos[2] - background.bulge_cm
@@ -310,6 +405,10 @@ def light_background(background: Background, lamp: Lamp) -> np.ndarray:
     nx, ny, nz = background.normal
     lambert = np.maximum((nx * dx + ny * dy + nz * dz) / np.sqrt(dist2), 0)
     falloff = np.float32(lamp.distance_cm**2) / dist2
+    if lamp.beam > 0:
+        u = direction.astype(np.float32)
+        on_axis = np.maximum((dx * u[0] + dy * u[1] + dz * u[2]) / np.sqrt(dist2), 0.0)
+        falloff = falloff * on_axis ** np.float32(lamp.beam)
     trunk = background.albedo * (np.float32(lamp.power) * falloff * lambert + np.float32(0.03))[..., None]
     w = background.trunk_weight
     return ((w * trunk + (1 - w) * background.foliage) * np.array(lamp.colour, np.float32)).astype(np.float32)
@@ -350,6 +449,18 @@ def pose_homography(layout: Layout, pose: Pose, size: tuple[int, int]) -> np.nda
     image = focal * points[:, :2] / points[:, 2:3] + np.array([w / 2 + pose.shift_px[0], h / 2 + pose.shift_px[1]])
     homography = cv2.getPerspectiveTransform(corners_r.astype(np.float32), image.astype(np.float32))
     return homography / homography[2, 2]
+
+
+def camera_position(layout: Layout, pose: Pose, size: tuple[int, int]) -> np.ndarray:
+    """Where the camera of `pose` is, in cm from the frame's centre in R's axes (x, y, z towards
+    the camera) -> (3,): the pinhole of `pose_homography` (its principal-point shift left out)."""
+    focal = 1.1 * size[0]
+    distance = focal / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
+    rotation = rotation_matrix(pose.tilt_x_deg, pose.tilt_y_deg, pose.rotation_deg)
+    # frame point p -> camera rotation @ p + (0, 0, distance); the pinhole is at camera 0, and
+    # R's z axis points the other way from the camera's viewing axis.
+    pinhole = -distance * rotation[2]
+    return np.array([pinhole[0], pinhole[1], -pinhole[2]])
 
 
 def project(points: np.ndarray, homography: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from indexer.core.imageio import read_image
 from indexer.core.naming import FAMILIES, surface_family, tree_name
 from indexer.synth import LIGHTS, SynthConf, cli, main
 from indexer.synth.dataset import DEFAULT_FAMILIES
+from indexer.synth.lights import RANDOM_LIGHT, RANDOM_POOL
 
 SMALL = (400, 300)
 
@@ -148,6 +150,110 @@ def test_harsh_light_changes_the_same_bark_more_than_standard_light(tmp_path):
     (standard_light, standard_pose), (harsh_light, harsh_pose) = differences["standard"], differences["harsh"]
     assert harsh_light > 1.3 * standard_light
     assert harsh_light / harsh_pose > standard_light / standard_pose
+
+
+# sha256 of the photos (relative name + JPEG bytes, sorted) and of the per-photo manifest fields
+# below, for trees=2, seed=11, distractors=1 at 400x300, taken from the renderer as it was before
+# random and mixed light existed (with this project's OpenCV and numpy; a version change that
+# moves them needs the published figures checked before the values are taken again).
+UNCHANGED_LIGHTS = {
+    "standard": ("bba9a86f96c90a43cee7c49ffbee6f5ae910bfad9068d26072ea975465eeafa1", "7495e633b46ab4d1"),
+    "harsh": ("8d7491cf41e1902a314ecd3c9e4f1cca55835229eedf37dad29cb47181d4aebf", "21aaad40bd946759"),
+}
+PINNED_FIELDS = ("file", "light", "light_azimuth_deg", "light_elevation_deg", "pose", "H_R_to_image")
+
+
+def _photo_digest(root: Path) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.jpg")):
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("light", sorted(UNCHANGED_LIGHTS))
+def test_standard_and_harsh_light_render_the_same_bytes_for_a_seed(tmp_path, light):
+    root = main(SynthConf(trees=2, seed=11, distractors=1, size=SMALL, light=light, progress=False), tmp_path / light)
+    surfaces = _manifest(root)["surfaces"]
+    fields = [[{key: image[key] for key in PINNED_FIELDS} for image in surface["images"]] for surface in surfaces]
+    photos, manifest = UNCHANGED_LIGHTS[light]
+    assert _photo_digest(root) == photos
+    assert hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:16] == manifest
+    for surface in surfaces:  # one lamp per photo, recorded like random light's
+        for image in surface["images"]:
+            assert image["light_condition"] == light and not image["wet"] and image["ambient_fill"] == 0
+            [lamp] = image["lamps"]
+            assert lamp["kind"] == "tripod" and lamp["name"] == image["light"]
+            assert lamp["azimuth_deg"] == image["light_azimuth_deg"]
+
+
+def test_random_light_gives_every_photo_its_own_lamps_and_records_them(tmp_path):
+    root = main(SynthConf(trees=2, seed=2, distractors=2, size=SMALL, light="random", preview=True, progress=False),
+                tmp_path / "random")
+    manifest = _manifest(root)
+    assert manifest["light"] == "random"
+    images = [image for surface in manifest["surfaces"] for image in surface["images"]]
+    assert len(images) == 4 * 12
+    r = RANDOM_LIGHT
+    for image in images:
+        assert (root / image["file"]).is_file() and image["light"] == "random"
+        assert image["light_condition"] == "random"
+        assert 1 <= len(image["lamps"]) <= 3
+        assert r.ambient_fill[0] <= image["ambient_fill"] <= r.ambient_fill[1]
+        for lamp in image["lamps"]:
+            low, high = r.temperature_k if lamp["kind"] == "tripod" else r.flash_temperature_k
+            assert low <= lamp["temperature_k"] <= high
+            assert lamp["colour"][1] == pytest.approx(1.0)
+            if lamp["kind"] == "tripod":
+                assert r.above_plane_deg[0] - 1e-6 <= lamp["above_plane_deg"] <= r.above_plane_deg[1] + 1e-6
+                assert lamp["beam"] == 0
+            else:  # at the camera, which looks at the frame within 22° of square on
+                assert lamp["above_plane_deg"] > 60 and lamp["beam"] >= r.flash_beam[0]
+        if image["wet"]:
+            assert image["wet_bark"]["specular_exponent"] >= r.wet_specular_exponent[0]
+    lights = {json.dumps([(lamp["name"], lamp["power"]) for lamp in image["lamps"]]) for image in images}
+    assert len(lights) == len(images)
+    assert any(lamp["kind"] == "flash" for image in images for lamp in image["lamps"])
+    assert any(image["wet"] for image in images) and not all(image["wet"] for image in images)
+    for surface in manifest["surfaces"]:  # a surface's tripod lamps come from its pool of placements
+        placements = {(lamp["name"], lamp["azimuth_deg"], lamp["elevation_deg"], lamp["distance_cm"])
+                      for image in surface["images"] for lamp in image["lamps"] if lamp["kind"] == "tripod"}
+        names = {placement[0] for placement in placements}
+        assert len(placements) == len(names) and 3 <= len(names) <= RANDOM_POOL["random"]
+    assert {d["light_condition"] for d in manifest["distractors"]} == {"random"}
+    sheet = read_image(root / "preview.png")
+    assert sheet.shape[1] == 4 * (400 + 4) and sheet.shape[0] > 3 * (300 + 4)
+
+
+def test_mixed_light_gives_each_surface_standard_harsh_and_random_photos(tmp_path):
+    root = main(SynthConf(trees=1, seed=3, distractors=3, size=SMALL, light="mixed", progress=False), tmp_path / "mixed")
+    manifest = _manifest(root)
+    for surface in manifest["surfaces"]:
+        by_condition: dict[str, list[dict]] = {}
+        for image in surface["images"]:
+            by_condition.setdefault(image["light_condition"], []).append(image)
+            assert image["light"] == image["light_condition"] and (root / image["file"]).is_file()
+        assert {c: len(ims) for c, ims in by_condition.items()} == {"standard": 4, "harsh": 4, "random": 4}
+        for condition in ("standard", "harsh"):  # one tripod placement of that set-up, four poses
+            placements = {json.dumps(image["lamps"]) for image in by_condition[condition]}
+            assert len(placements) == 1
+            assert json.loads(placements.pop())[0]["name"] in LIGHTS
+        assert sorted(image["pose"] for image in by_condition["random"]) == [0, 1, 2, 3]
+    assert [d["light_condition"] for d in manifest["distractors"]] == ["standard", "harsh", "random"]
+
+
+def test_random_light_photos_show_all_four_markers(tmp_path):
+    """Grazing lamps, flash hot spots and wet glints at 1600x1200 still leave the markers readable."""
+    root = main(SynthConf(trees=1, seed=31, light="random", size=(1600, 1200), workers=2, progress=False),
+                tmp_path / "random")
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                       cv2.aruco.DetectorParameters())
+    found = 0
+    for surface in _manifest(root)["surfaces"]:
+        for image in surface["images"]:
+            _, ids, _ = detector.detectMarkers(read_image(root / image["file"]))
+            found += ids is not None and sorted(ids.ravel().tolist()) == [0, 1, 2, 3]
+    assert found >= 23  # of 24
 
 
 def test_preview_writes_a_contact_sheet_of_one_surface(tmp_path):
