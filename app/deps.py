@@ -7,12 +7,16 @@ no model is loaded).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator, Sequence
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, Security
+from fastapi.dependencies.models import Dependant
+from fastapi.routing import APIRoute
 from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session
+from starlette.routing import BaseRoute, Match
+from starlette.types import Scope
 
 from app.metrics import Metrics
 from app.security import API_KEY_HEADER, Caller, Role, authenticate
@@ -74,15 +78,35 @@ def get_identifier(service: ServiceDep) -> Identifier:
 IdentifierDep = Annotated[Identifier, Depends(get_identifier)]
 
 
-def require(role: Role) -> Callable[[Store, str | None], Caller]:
+class RequireKey:
     """A dependency that authenticates the request's key and checks it has at least `role`."""
 
-    def check(store: StoreDep, key: Annotated[str | None, Security(api_key_header)]) -> Caller:
-        with store.sessionmaker() as session:
-            return authenticate(session, key, role)
+    def __init__(self, role: Role) -> None:
+        self.role = role
 
-    check.__name__ = f"require_{role.name}_key"
-    return check
+    def __call__(self, store: StoreDep, key: Annotated[str | None, Security(api_key_header)]) -> Caller:
+        with store.sessionmaker() as session:
+            return authenticate(session, key, self.role)
+
+
+def require(role: Role) -> RequireKey:
+    """The key dependency of `role` (its role is what `route_role` reads)."""
+    return RequireKey(role)
+
+
+def _dependant_role(dependant: Dependant) -> Role | None:
+    roles = [d.call.role for d in dependant.dependencies if isinstance(d.call, RequireKey)]
+    roles += [r for d in dependant.dependencies if (r := _dependant_role(d)) is not None]
+    return max(roles, default=None)
+
+
+def route_role(routes: Sequence[BaseRoute], scope: Scope) -> Role | None:
+    """The role the route for `scope` (path and method) needs, read from its key dependency; None
+    when no route matches or the route needs no key."""
+    for route in routes:
+        if isinstance(route, APIRoute) and route.matches(scope)[0] is Match.FULL:
+            return _dependant_role(route.dependant)
+    return None
 
 
 IdentifyKey = Annotated[Caller, Depends(require(Role.identify))]

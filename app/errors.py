@@ -6,7 +6,7 @@ Clients branch on `error`, people read `message`; validation errors add `details
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
@@ -14,6 +14,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match, Route
+from starlette.types import Scope
 
 from indexer.core.imageio import ImageError
 from indexer.serving.errors import (
@@ -26,6 +28,9 @@ from indexer.serving.errors import (
 )
 
 log = logging.getLogger("barkid.app")
+
+# What FastAPI answers (400) when a JSON body cannot be decoded at all; answered 422 like other invalid bodies.
+FASTAPI_BODY_PARSE_ERROR = "There was an error parsing the body"
 
 # The serving layer's errors and the status each answers with (a subclass takes its own entry).
 SERVING_ERROR_STATUS: dict[type[Exception], int] = {
@@ -67,6 +72,15 @@ AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
+def allowed_methods(routes: Sequence[BaseRoute], scope: Scope) -> list[str]:
+    """Every method of every route whose path matches `scope` (the `Allow` header of a 405)."""
+    methods: set[str] = set()
+    for route in routes:
+        if isinstance(route, Route) and route.methods and route.matches(scope)[0] is not Match.NONE:
+            methods |= route.methods
+    return sorted(methods)
+
+
 def error_body(status: int, message: str, details: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """The JSON error document for `status`."""
     body: dict[str, Any] = {"error": ERROR_CODES.get(status, "error"), "message": message}
@@ -86,10 +100,12 @@ def image_error_status(exc: ImageError) -> int:
     return 413 if "too many pixels" in str(exc) else 400
 
 
-def install_error_handlers(app: FastAPI, on_error: Callable[[int], None] | None = None) -> None:
+def install_error_handlers(app: FastAPI, routes: Sequence[BaseRoute],
+                           on_error: Callable[[int], None] | None = None) -> None:
     """Answer HTTP errors, validation errors, bad images and crashes with the JSON error shape.
 
-    `on_error(status)` is called for every error answer (metrics).
+    A 405's `Allow` lists every method `routes` serve on the path. `on_error(status)` is called for
+    every error answer (metrics).
     """
 
     def answer(status: int, message: str, details: list[dict[str, Any]] | None = None,
@@ -100,6 +116,15 @@ def install_error_handlers(app: FastAPI, on_error: Callable[[int], None] | None 
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.detail == FASTAPI_BODY_PARSE_ERROR and exc.__cause__ is not None:
+            # A JSON body FastAPI could not decode (bad UTF-8, nesting too deep): invalid like any other.
+            details = [{"loc": ["body"], "msg": f"not valid JSON ({type(exc.__cause__).__name__})",
+                        "type": "json_invalid"}]
+            return answer(422, f"invalid request: body: {details[0]['msg']}", details)
+        if exc.status_code == 405:
+            allowed = ", ".join(allowed_methods(routes, request.scope))
+            return answer(405, f"method {request.method} is not allowed here; allowed: {allowed}",
+                          headers={"Allow": allowed})
         return answer(exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None))
 
     @app.exception_handler(RequestValidationError)

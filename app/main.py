@@ -15,11 +15,13 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from app.deps import route_role
 from app.errors import install_error_handlers
 from app.routes import catalogue, enrollments, health, identify
+from app.security import Role, authenticate
 from app.service import Service
 from app.settings import Settings
-from app.uploads import BodyLimitMiddleware
+from app.uploads import BodyLimitMiddleware, KeyBeforeBodyMiddleware
 from indexer.pipeline.demo import DemoAccess, demo_access_if_empty
 
 log = logging.getLogger("barkid.app")
@@ -46,6 +48,19 @@ def body_limits(settings: Settings) -> Callable[[str], int | None]:
         return 1024 * 1024
 
     return limit_for
+
+
+def key_check(service: Service) -> Callable[[str | None, Role], object]:
+    """Authenticate a key for `KeyBeforeBodyMiddleware` (401 / 403); before the database is open
+    the request goes on, and the route's own dependency answers 503."""
+
+    def check(key: str | None, needed: Role) -> object:
+        if service.store is None:
+            return None
+        with service.store.sessionmaker() as session:
+            return authenticate(session, key, needed)
+
+    return check
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -85,8 +100,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def count_error(status: int) -> None:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
-    app.add_middleware(BodyLimitMiddleware, limit_for=body_limits(settings), on_reject=count_error)
-    install_error_handlers(app, on_error=count_error)
-    for router in (identify.router, catalogue.router, enrollments.router, health.router):
+    routers = (identify.router, catalogue.router, enrollments.router, health.router)
+    for router in routers:
         app.include_router(router)
+    # Every route with its full path (the app's own, /docs and /openapi.json, and the routers').
+    routes = [*app.routes, *(route for router in routers for route in router.routes)]
+    app.add_middleware(BodyLimitMiddleware, limit_for=body_limits(settings), on_reject=count_error)
+    # Added last, so it runs first: no body is read, nor its size checked, before the key is.
+    app.add_middleware(KeyBeforeBodyMiddleware, role_for=lambda scope: route_role(routes, scope),
+                       check_key=key_check(service), on_reject=count_error)
+    install_error_handlers(app, routes, on_error=count_error)
     return app

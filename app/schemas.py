@@ -15,6 +15,11 @@ def _as_utc(value: datetime) -> datetime:
 
 UtcDateTime = Annotated[datetime, AfterValidator(_as_utc)]
 
+# Row ids are 64-bit signed integers in the database (SQLite INTEGER, PostgreSQL BIGINT): a larger
+# id is a 422, never an overflow inside the query.
+MAX_ROW_ID = 2**63 - 1
+RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
+
 
 class TreeCreate(BaseModel):
     """A new tree. `external_ref` is your own id for it (unique), e.g. a tag number or `EL-tree-5`."""

@@ -1,6 +1,8 @@
-"""Upload limits and checks for untrusted request bodies: size caps while streaming, and safe zips.
+"""Upload limits and checks for untrusted request bodies: the key before the body, size caps while
+streaming, and safe zips.
 
-The body cap is enforced by an ASGI middleware before any route runs: a `Content-Length` over the
+The key is checked by an ASGI middleware before any byte of the body is received (401 / 403). The
+body cap is enforced by another before any route runs: a `Content-Length` over the
 cap is answered 413 without reading a byte, and a body that streams past the cap (chunked, or a
 lying header) is cut off as soon as it does. Per-photo limits (bytes, pixels, decodability) are
 checked by the routes once the multipart form is parsed (Starlette spools big parts to disk).
@@ -13,17 +15,21 @@ import re
 import stat
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
 from fastapi import HTTPException, UploadFile
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import error_body
+from app.security import API_KEY_HEADER, Role
 from indexer.core.imageio import ImageError, decode_image
 from indexer.core.naming import PHOTO_SUFFIXES
+from indexer.core.signatures import MIN_IMAGE_SIDE
 
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 # Stored upload names stay far below the 255-byte name limit of common file systems (with the
@@ -102,6 +108,37 @@ class BodyLimitMiddleware:
             await _send_json(send, 413, exc.detail)
 
 
+class KeyBeforeBodyMiddleware:
+    """Check the `X-API-Key` header before a byte of the body is received: a request without a
+    valid key, or with a role too low for its route, is answered 401 / 403 and its body never read.
+
+    `role_for(scope)` is the role the route needs (None: no key needed, or no such route);
+    `check_key(key, role)` raises the 401 / 403 HTTPException (it runs in a worker thread: it
+    queries the database). The routes' own key dependencies still run after this.
+    """
+
+    def __init__(self, app: ASGIApp, role_for: Callable[[Scope], Role | None],
+                 check_key: Callable[[str | None, Role], object],
+                 on_reject: Callable[[int], None] | None = None) -> None:
+        self.app = app
+        self.role_for = role_for
+        self.check_key = check_key
+        self.on_reject = on_reject
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        needed = self.role_for(scope) if scope["type"] == "http" else None
+        if needed is not None:
+            key = Headers(scope=scope).get(API_KEY_HEADER)
+            try:
+                await run_in_threadpool(self.check_key, key, needed)
+            except HTTPException as exc:
+                if self.on_reject is not None:
+                    self.on_reject(exc.status_code)
+                await _send_json(send, exc.status_code, str(exc.detail), exc.headers)
+                return
+        await self.app(scope, receive, send)
+
+
 def _content_length(scope: Scope) -> int | None:
     for name, value in scope.get("headers", []):
         if name == b"content-length":
@@ -112,7 +149,7 @@ def _content_length(scope: Scope) -> int | None:
     return None
 
 
-async def _send_json(send: Send, status: int, message: str) -> None:
+async def _send_json(send: Send, status: int, message: str, headers: Mapping[str, str] | None = None) -> None:
     body = json.dumps(error_body(status, message)).encode()
     await send(
         {
@@ -122,6 +159,7 @@ async def _send_json(send: Send, status: int, message: str) -> None:
                 (b"content-type", b"application/json"),
                 (b"content-length", str(len(body)).encode()),
                 (b"connection", b"close"),
+                *((k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()),
             ],
         }
     )
@@ -149,7 +187,7 @@ def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
     """Decode an uploaded photo (H, W, 3) uint8 BGR; ImageError for bad bytes or too many pixels.
 
     `indexer.core.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
-    `max_pixels` setting is checked here, after decoding.
+    `max_pixels` setting, and the smallest side a signature needs, are checked here, after decoding.
     """
     image = decode_image(data, name=name)
     height, width = image.shape[:2]
@@ -157,6 +195,9 @@ def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
         raise ImageError(
             f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})"
         )
+    if min(width, height) < MIN_IMAGE_SIDE:
+        raise ImageError(f"{name}: image too small for a signature ({width}x{height}; "
+                         f"at least {MIN_IMAGE_SIDE} px on each side)")
     return image
 
 

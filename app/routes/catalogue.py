@@ -15,9 +15,11 @@ from app.deps import AdminKey, EnrollKey, IdentifierDep, IdentifyKey, MetricsDep
 from app.errors import AUTH_ERRORS, ErrorResponse, not_found
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.schemas import (
+    MAX_ROW_ID,
     Deleted,
     ImageDetail,
     ImagesAdded,
+    RowId,
     SurfaceCreated,
     SurfaceDetail,
     TreeCreate,
@@ -70,7 +72,7 @@ def list_trees(
     caller: IdentifyKey,
     session: SessionDep,
     external_ref: Annotated[str | None, Query(description="Only the tree with this external_ref")] = None,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> TreeList:
     """List trees, oldest first, with their surface and photo counts."""
@@ -80,7 +82,7 @@ def list_trees(
 
 
 @router.get("/trees/{tree_id}", response_model=TreeDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
-def get_tree(tree_id: int, caller: IdentifyKey, session: SessionDep) -> TreeDetail:
+def get_tree(tree_id: RowId, caller: IdentifyKey, session: SessionDep) -> TreeDetail:
     """One tree with its surfaces."""
     tree = find_tree(session, tree_id)
     if tree is None:
@@ -92,7 +94,7 @@ def get_tree(tree_id: int, caller: IdentifyKey, session: SessionDep) -> TreeDeta
 
 
 @router.delete("/trees/{tree_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
-def delete_tree(tree_id: int, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
+def delete_tree(tree_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete a tree with all its surfaces and photos (database and index). Needs an admin key."""
     removed = identifier.delete_tree(tree_id)
     return Deleted(deleted=f"tree {tree_id}", images_removed=removed)
@@ -108,7 +110,7 @@ def delete_tree(tree_id: int, caller: AdminKey, identifier: IdentifierDep) -> De
     responses={**AUTH_ERRORS, **NOT_FOUND, **PHOTO_ERRORS},
 )
 def create_surface(
-    tree_id: int,
+    tree_id: RowId,
     photos: Annotated[list[UploadFile], PHOTOS],
     caller: EnrollKey,
     identifier: IdentifierDep,
@@ -145,7 +147,7 @@ def create_surface(
 
 
 @router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
-def get_surface(surface_id: int, caller: IdentifyKey, session: SessionDep) -> SurfaceDetail:
+def get_surface(surface_id: RowId, caller: IdentifyKey, session: SessionDep) -> SurfaceDetail:
     """One surface with its photos."""
     surface = find_surface(session, surface_id)
     if surface is None:
@@ -165,7 +167,7 @@ def get_surface(surface_id: int, caller: IdentifyKey, session: SessionDep) -> Su
     responses={**AUTH_ERRORS, **NOT_FOUND, **PHOTO_ERRORS},
 )
 def add_images(
-    surface_id: int,
+    surface_id: RowId,
     photos: Annotated[list[UploadFile], PHOTOS],
     caller: EnrollKey,
     identifier: IdentifierDep,
@@ -184,7 +186,7 @@ def add_images(
 
 
 @router.delete("/surfaces/{surface_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
-def delete_surface(surface_id: int, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
+def delete_surface(surface_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete a surface with its photos (database and index). Needs an admin key."""
     removed = identifier.delete_surface(surface_id)
     return Deleted(deleted=f"surface {surface_id}", images_removed=removed)
@@ -194,7 +196,7 @@ def delete_surface(surface_id: int, caller: AdminKey, identifier: IdentifierDep)
 
 
 @router.get("/images/{image_id}", response_model=ImageDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
-def get_image(image_id: int, caller: IdentifyKey, session: SessionDep) -> ImageDetail:
+def get_image(image_id: RowId, caller: IdentifyKey, session: SessionDep) -> ImageDetail:
     """One enrolled photo: size, hash, where it belongs and its signatures."""
     image = find_image(session, image_id)
     if image is None:
@@ -211,7 +213,7 @@ def get_image(image_id: int, caller: IdentifyKey, session: SessionDep) -> ImageD
 
 
 @router.delete("/images/{image_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
-def delete_image(image_id: int, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
+def delete_image(image_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete one photo (database and index). Needs an admin key."""
     removed = identifier.delete_images([image_id])
     if removed == 0:
@@ -226,8 +228,8 @@ def delete_image(image_id: int, caller: AdminKey, identifier: IdentifierDep) -> 
                **AUTH_ERRORS, **NOT_FOUND},
 )
 def image_matches(
-    image_id: int,
-    against: Annotated[int, Query(description="The other enrolled image")],
+    image_id: RowId,
+    against: Annotated[RowId, Query(description="The other enrolled image")],
     caller: IdentifyKey,
     identifier: IdentifierDep,
 ) -> Response:

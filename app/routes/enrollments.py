@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
 from app.errors import AUTH_ERRORS, ErrorResponse, not_found
 from app.jobs import StagedPhoto, new_staging_dir
-from app.schemas import EnrollmentItemOut, EnrollmentJobOut
+from app.schemas import EnrollmentItemOut, EnrollmentJobOut, RowId
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
 from indexer.core.files import write_durable
 from indexer.core.naming import surface_to_tree_ref
@@ -71,7 +71,7 @@ def create_enrollment(
     archive: Annotated[
         UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")
     ] = None,
-    surface_id: Annotated[int | None, Form(description="Enroll every photo on this existing surface")] = None,
+    surface_id: Annotated[RowId | None, Form(description="Enroll every photo on this existing surface")] = None,
     tree: Annotated[str | None, Form(max_length=200, description="external_ref of the tree (created if new)")] = None,
     surface: Annotated[str | None, Form(max_length=200, description="Surface label (created if new)")] = None,
 ) -> JSONResponse:
@@ -147,7 +147,7 @@ def create_enrollment(
 
 @router.get("/enrollments/{job_id}", response_model=EnrollmentJobOut, responses=ERRORS)
 def get_enrollment(
-    job_id: int,
+    job_id: RowId,
     caller: EnrollKey,
     session: SessionDep,
     items: Annotated[bool, Query(description="Include every file's status and error")] = True,

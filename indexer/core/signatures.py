@@ -49,6 +49,8 @@ LEARNED_DESCRIPTORS = ("deepbark", "squeezebark")
 PRECISIONS = ("int8", "fp32")
 DESCRIPTOR_DIM = 128
 SIGNATURE_CACHE_FORMAT = "barkid-signature/1"
+# Photos with a shorter side cannot hold a signature (services refuse them before any work).
+MIN_IMAGE_SIDE = 16
 
 
 class BackendUnavailable(RuntimeError):
@@ -378,7 +380,7 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> 
     """
     grey = _grey(image)
     h, w = grey.shape
-    if min(h, w) < 16:
+    if min(h, w) < MIN_IMAGE_SIDE:
         raise ValueError(f"image too small for a signature: {w}×{h} px")
     return detector.prepare(grey, mask, phi=conf.phi, sigma=conf.sigma, exact_distance=False,
                             max_side=conf.max_side)
