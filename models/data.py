@@ -4,6 +4,7 @@ DATA is the output of `barkid align`: DATA/BarkAligned/<surface_id>.npy, each (n
 uint8 — n physical points of one bark surface, seen in its 12 photos — read memory-mapped;
 DATA/splits.json with the "train" / "validation" / "test" lists of surface ids (and
 "by_family"); DATA/alignment.json, the manifest, with the settings the patches were cut with.
+Training may merge several DATA folders (`select_sources`), e.g. renders under different light.
 """
 
 from __future__ import annotations
@@ -38,12 +39,17 @@ def load_surface(root: Path, surface: str) -> np.ndarray:
 class BarkAlignedPoints:
     """The points of some surfaces, read lazily from the memory-mapped Bark-Aligned arrays.
 
+    root is the Bark-Aligned folder of every surface, or a list with each surface's own folder
+    (surfaces of several `barkid align` outputs, whose ids may repeat across folders).
     Point k is (surface_index[k], point_index[k]); patches_per_point[k] is its number of photos.
     """
 
-    def __init__(self, root: Path, surfaces: list[str]) -> None:
+    def __init__(self, root: Path | list[Path], surfaces: list[str]) -> None:
         self.surfaces = list(surfaces)
-        self.arrays = [load_surface(root, s) for s in self.surfaces]
+        roots = list(root) if isinstance(root, (list, tuple)) else [root] * len(self.surfaces)
+        if len(roots) != len(self.surfaces):
+            raise ValueError(f"{len(roots)} folders for {len(self.surfaces)} surfaces")
+        self.arrays = [load_surface(Path(folder), s) for folder, s in zip(roots, self.surfaces)]
         counts = np.array([a.shape[0] for a in self.arrays], np.int64)
         self.counts = counts
         self.surface_index = np.repeat(np.arange(len(counts)), counts)
@@ -62,14 +68,9 @@ class BarkAlignedPoints:
         return out
 
 
-def select_surfaces(root: Path, train_surfaces: list[str] | None = None,
-                    family: str | None = None) -> tuple[list[str], list[str]]:
-    """Training and validation surface ids from DATA/splits.json, `--family` and `--train-surfaces`.
-
-    train_surfaces replaces the "train" list (it may not name a validation or test surface);
-    family keeps only the surfaces of that family in both lists.
-    """
-    splits_path = root / "splits.json"
+def read_splits(root: Path) -> dict:
+    """DATA/splits.json, checked to have "train" and "validation" lists of surface ids."""
+    splits_path = Path(root) / "splits.json"
     if not splits_path.is_file():
         raise FileNotFoundError(f"{splits_path} not found: DATA must be the output of `barkid align`")
     try:
@@ -79,6 +80,17 @@ def select_surfaces(root: Path, train_surfaces: list[str] | None = None,
     for key in ("train", "validation"):
         if not isinstance(splits.get(key), list):
             raise ValueError(f"{splits_path} has no {key!r} list of surface ids")
+    return splits
+
+
+def select_surfaces(root: Path, train_surfaces: list[str] | None = None,
+                    family: str | None = None) -> tuple[list[str], list[str]]:
+    """Training and validation surface ids from DATA/splits.json, `--family` and `--train-surfaces`.
+
+    train_surfaces replaces the "train" list (it may not name a validation or test surface);
+    family keeps only the surfaces of that family in both lists.
+    """
+    splits = read_splits(root)
     held_out = set(splits["validation"]) | set(splits.get("test", []))
     if train_surfaces:
         leaked = sorted(set(train_surfaces) & held_out)
@@ -95,6 +107,49 @@ def select_surfaces(root: Path, train_surfaces: list[str] | None = None,
         keep = set(families[family])
         train = [s for s in train if s in keep]
         validation = [s for s in validation if s in keep]
+    if not train:
+        raise ValueError("no training surfaces left after the split / family selection")
+    if not validation:
+        raise ValueError("no validation surfaces left after the split / family selection")
+    return train, validation
+
+
+def select_sources(roots: list[Path], train_surfaces: list[str] | None = None,
+                   family: str | None = None) -> tuple[list[tuple[Path, str]], list[tuple[Path, str]]]:
+    """Training and validation surfaces of one or several DATA folders, as (folder, surface id),
+    in folder order: each folder's own "train" and "validation" splits (splits are by tree
+    within a folder), merged.
+
+    One folder: `select_surfaces`. Several: `train_surfaces` is refused (it names surfaces of one
+    folder), and `family` keeps that family's surfaces of the folders that have it (an error only
+    when none has).
+    """
+    roots = [Path(root) for root in roots]
+    if not roots:
+        raise ValueError("no DATA folder given")
+    if len(roots) == 1:
+        train, validation = select_surfaces(roots[0], train_surfaces, family)
+        return [(roots[0], s) for s in train], [(roots[0], s) for s in validation]
+    if train_surfaces:
+        raise ValueError("--train-surfaces names the surfaces of one DATA folder; give a single DATA with it")
+    if len({root.resolve() for root in roots}) != len(roots):
+        raise ValueError(f"a DATA folder is given twice: {', '.join(map(str, roots))}")
+    train: list[tuple[Path, str]] = []
+    validation: list[tuple[Path, str]] = []
+    families: set[str] = set()
+    for root in roots:
+        splits = read_splits(root)
+        keep = None
+        if family is not None:
+            by_family = splits.get("by_family") or {}
+            families.update(by_family)
+            if family not in by_family:
+                continue
+            keep = set(by_family[family])
+        train += [(root, s) for s in splits["train"] if keep is None or s in keep]
+        validation += [(root, s) for s in splits["validation"] if keep is None or s in keep]
+    if family is not None and family not in families:
+        raise ValueError(f"unknown family {family!r}; the splits.json files have {sorted(families)}")
     if not train:
         raise ValueError("no training surfaces left after the split / family selection")
     if not validation:

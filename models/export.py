@@ -326,6 +326,7 @@ def training_summary(checkpoint: dict, checkpoint_path: Path) -> dict:
     data = dict(checkpoint.get("data") or {})
     data.pop("train_surface_ids", None)
     data.pop("train_points_per_surface", None)
+    data.pop("train_surface_folders", None)
     summary = {"checkpoint": str(Path(checkpoint_path).resolve()), "checkpoint_step": checkpoint.get("step"),
                "validation_p1": checkpoint.get("val_p1"), "conf": checkpoint.get("conf"), "data": data,
                "patches": data.get("patches") or PATCHES_WHEN_UNRECORDED}

@@ -1,8 +1,11 @@
-"""`barkid train DATA OUT --arch deepbark|squeezebark`: metric learning on Bark-Aligned patches (§2.7).
+"""`barkid train DATA [DATA ...] OUT --arch deepbark|squeezebark`: metric learning on Bark-Aligned patches (§2.7).
 
 Data: DATA/BarkAligned/<surface_id>.npy, each (n, 12, 64, 64) uint8 — n physical points of one
 bark surface, seen in its 12 photos — read memory-mapped, and DATA/splits.json with the
-"train" / "validation" / "test" lists of surface ids (and "by_family" for `--family`).
+"train" / "validation" / "test" lists of surface ids (and "by_family" for `--family`). Several
+DATA folders (e.g. `barkid align` outputs of renders under standard, harsh and mixed light) train
+one model on all their surfaces: each folder's own train and validation splits, merged; their
+patches must have been cut with the same settings.
 
 Training, as in the thesis:
 - one step = one pair of patches drawn at random from the 12 of each of `batch` points (two
@@ -42,7 +45,7 @@ import torch
 from tqdm import tqdm
 
 from models.augment import augment_patches, jitter_for
-from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs, select_surfaces
+from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs, select_sources
 from models.files import write_durable
 from models.loss import npair_mc_loss
 from models.networks import ARCHS, PATCH_SIZE, build_network, parameter_count
@@ -155,12 +158,24 @@ def _resolve_device(name: str) -> str:
     return name
 
 
-def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
-    """Train on the Bark-Aligned folder `inputs`; write checkpoints, log and curve into `out`.
+def data_folders_patches(folders: list[Path]) -> dict:
+    """The patch settings (`data_patches`) the DATA folders share; an error when they differ, since
+    one model learns one way of cutting patches."""
+    settings = [data_patches(folder) for folder in folders]
+    for folder, patches in zip(folders[1:], settings[1:]):
+        if patches != settings[0]:
+            raise ValueError(f"the DATA folders cut their patches differently: {folders[0]} {settings[0]}, "
+                             f"{folder} {patches}")
+    return settings[0]
+
+
+def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
+    """Train on the Bark-Aligned folder(s) `inputs`; write checkpoints, log and curve into `out`.
 
     Returns OUT/best.pt. Everything about the inputs is checked before OUT is touched.
     """
-    inputs, out = Path(inputs), Path(out)
+    folders = [Path(folder) for folder in inputs] if isinstance(inputs, (list, tuple)) else [Path(inputs)]
+    out = Path(out)
     if conf.arch not in ARCHS:
         raise ValueError(f"unknown architecture {conf.arch!r}; expected one of {ARCHS}")
     for name in ("steps", "batch", "val_every", "threads", "val_batch", "patience_lr", "patience_stop"):
@@ -168,8 +183,9 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
             raise ValueError(f"{name} must be at least 1, got {getattr(conf, name)}")
     if conf.val_points is not None and conf.val_points < 2:
         raise ValueError(f"val_points must be at least 2, got {conf.val_points}")
-    if not inputs.is_dir():
-        raise FileNotFoundError(f"data folder {inputs} not found")
+    for folder in folders:
+        if not folder.is_dir():
+            raise FileNotFoundError(f"data folder {folder} not found")
     device = _resolve_device(conf.device)
     checkpoint: dict | None = None
     last_path, best_path = out / "last.pt", out / "best.pt"
@@ -186,18 +202,24 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
     elif last_path.exists() or best_path.exists():
         raise FileExistsError(f"{out} already holds a training run; use --resume or another OUT")
 
-    train_ids, validation_ids = select_surfaces(inputs, conf.train_surfaces, conf.family)
-    train_points = BarkAlignedPoints(inputs, train_ids)
-    validation_points = BarkAlignedPoints(inputs, validation_ids)
+    train_sources, validation_sources = select_sources(folders, conf.train_surfaces, conf.family)
+    patches = data_folders_patches(folders)
+    train_ids = [surface for _, surface in train_sources]
+    train_folders = [folders.index(folder) for folder, _ in train_sources]
+    train_points = BarkAlignedPoints([folder for folder, _ in train_sources], train_ids)
+    validation_points = BarkAlignedPoints([folder for folder, _ in validation_sources],
+                                          [surface for _, surface in validation_sources])
     if len(validation_points) < 2:
         raise ValueError(f"validation needs at least 2 points, the validation surfaces have {len(validation_points)}")
     sampler = PairSampler(train_points.patches_per_point, conf.batch, conf.seed)
     data_summary = {
-        "data": str(inputs.resolve()), "family": conf.family,
+        "data": str(folders[0].resolve()), "data_folders": [str(folder.resolve()) for folder in folders],
+        "family": conf.family,
         "train_surfaces": len(train_ids), "train_points": len(train_points),
-        "validation_surfaces": len(validation_ids), "validation_points": len(validation_points),
-        "train_surface_ids": train_ids, "train_points_per_surface": train_points.counts.tolist(),
-        "patches": data_patches(inputs),
+        "validation_surfaces": len(validation_sources), "validation_points": len(validation_points),
+        "train_surface_ids": train_ids, "train_surface_folders": train_folders,
+        "train_points_per_surface": train_points.counts.tolist(),
+        "patches": patches,
     }
     jitter = jitter_for(data_summary["patches"])
     initial = None
@@ -210,8 +232,14 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
     if checkpoint is not None:
         saved_data = checkpoint["data"]
         if (saved_data["train_surface_ids"] != train_ids
+                or saved_data.get("train_surface_folders", [0] * len(saved_data["train_surface_ids"])) != train_folders
                 or saved_data["train_points_per_surface"] != data_summary["train_points_per_surface"]):
-            raise ValueError("--resume: the training surfaces or their point counts differ from the saved run")
+            raise ValueError("--resume: the training surfaces, their DATA folders or their point counts differ "
+                             "from the saved run")
+        saved_folders = saved_data.get("data_folders", [saved_data["data"]])
+        if len(folders) > 1 and saved_folders != data_summary["data_folders"]:
+            raise ValueError("--resume: several DATA folders must be the saved run's, in its order: "
+                             + " ".join(saved_folders))
 
     torch.set_num_threads(conf.threads)
     torch.manual_seed(conf.seed)
@@ -315,7 +343,8 @@ def main(conf: TrainConf, inputs: Path, out: Path) -> Path:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="barkid train", description=__doc__.split("\n")[0])
-    parser.add_argument("data", type=Path, help="Bark-Aligned folder (BarkAligned/*.npy, splits.json)")
+    parser.add_argument("data", type=Path, nargs="+",
+                        help="Bark-Aligned folder(s) (BarkAligned/*.npy, splits.json); several are merged")
     parser.add_argument("out", type=Path, help="run folder: best.pt, last.pt, log.json, curve.png")
     parser.add_argument("--arch", required=True, choices=ARCHS)
     parser.add_argument("--steps", type=int, default=TrainConf.steps, help="step budget (total)")

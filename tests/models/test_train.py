@@ -10,7 +10,7 @@ from models.augment import augment_patches, jitter_for
 from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs
 from models.train import cli
 
-from .conftest import SURFACES
+from .conftest import SURFACES, write_bark_aligned
 
 TINY = ["--arch", "squeezebark", "--batch", "8", "--threads", "1"]
 
@@ -156,3 +156,46 @@ def test_init_starts_from_another_runs_weights(bark_aligned, tmp_path, capsys):
                 "--threads", "1", "--steps", "1", "--init", str(first / "best.pt")]) == 2
     assert "--init" in capsys.readouterr().err
     assert not (tmp_path / "third").exists()
+
+
+def test_several_data_folders_train_on_all_their_surfaces_and_resume(bark_aligned, tmp_path, capsys):
+    other = write_bark_aligned(tmp_path / "other", seed=1)  # the same surface ids, other patches
+    run = tmp_path / "run"
+    assert cli([str(bark_aligned), str(other), str(run), *TINY, "--steps", "2", "--val-every", "2"]) == 0
+    data = json.loads((run / "log.json").read_text())["data"]
+    assert data["data_folders"] == [str(bark_aligned.resolve()), str(other.resolve())]
+    assert data["train_surfaces"] == 6 and data["validation_surfaces"] == 4
+    assert data["train_surface_ids"] == SURFACES["train"] * 2
+    assert data["train_surface_folders"] == [0, 0, 0, 1, 1, 1]
+    assert data["train_points"] == 6 * 12 and data["validation_points"] == 4 * 12
+
+    assert cli([str(bark_aligned), str(other), str(run), *TINY, "--steps", "3", "--val-every", "2", "--resume"]) == 0
+    assert json.loads((run / "log.json").read_text())["step"] == 3
+    # the same folders in another order are another run: its sampler state would not fit
+    assert cli([str(other), str(bark_aligned), str(run), *TINY, "--steps", "4", "--resume"]) == 2
+    assert "DATA folders" in capsys.readouterr().err
+    assert torch.load(run / "last.pt", weights_only=False)["step"] == 3
+
+
+def test_several_data_folders_keep_one_family_where_they_have_it(bark_aligned, tmp_path):
+    elm_only = write_bark_aligned(tmp_path / "elm_only", seed=2)
+    splits = json.loads((elm_only / "splits.json").read_text())
+    del splits["by_family"]["redpine"]
+    (elm_only / "splits.json").write_text(json.dumps(splits))
+    run = tmp_path / "redpine"
+    assert cli([str(bark_aligned), str(elm_only), str(run), *TINY, "--steps", "1", "--family", "redpine"]) == 0
+    data = json.loads((run / "log.json").read_text())["data"]
+    assert data["train_surface_ids"] == ["RP-tree-1_frame-1"] and data["train_surface_folders"] == [0]
+
+
+def test_several_data_folders_refuse_mixed_patch_settings_and_surface_lists(bark_aligned, tmp_path, capsys):
+    thesis = write_bark_aligned(tmp_path / "thesis", seed=3)
+    (thesis / "alignment.json").write_text(json.dumps({"conf": {"patch_mode": "thesis", "orientation": "keypoint"}}))
+    assert cli([str(bark_aligned), str(thesis), str(tmp_path / "out1"), *TINY, "--steps", "1"]) == 2
+    assert "cut their patches differently" in capsys.readouterr().err
+    assert cli([str(bark_aligned), str(thesis), str(tmp_path / "out2"), *TINY, "--steps", "1",
+                "--train-surfaces", SURFACES["train"][0]]) == 2
+    assert "single DATA" in capsys.readouterr().err
+    assert cli([str(bark_aligned), str(bark_aligned), str(tmp_path / "out3"), *TINY, "--steps", "1"]) == 2
+    assert "given twice" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in ("out1", "out2", "out3"))
