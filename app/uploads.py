@@ -39,6 +39,11 @@ MAX_SUFFIX_BYTES = 16
 # Photos (JPEG, PNG) barely compress: a higher ratio means a zip bomb, not a photo.
 MAX_MEMBER_RATIO = 200
 MAX_TOTAL_RATIO = 20
+# Central-directory bytes per entry: a 46-byte header, a name, a few extra fields (honest entries
+# take 100-200). A larger directory is refused before it is parsed, so its size bounds the work.
+MAX_DIRECTORY_BYTES_PER_ENTRY = 256
+_END_OF_DIRECTORY = b"PK\x05\x06"
+_ZIP64_END_OF_DIRECTORY = b"PK\x06\x06"
 
 
 class BodyTooLarge(HTTPException):
@@ -224,16 +229,46 @@ class ZipMember:
     size: int  # uncompressed bytes, as the zip declares them
 
 
+def zip_directory_size(path: Path) -> tuple[int, int] | None:
+    """(entries, central-directory bytes) as the zip's end record declares them, read from its
+    last 64 kB without parsing the directory; None when there is no end record."""
+    with open(path, "rb") as file:
+        file.seek(0, 2)
+        length = file.tell()
+        file.seek(max(0, length - 65_536 - 22))
+        tail = file.read()
+        at = tail.rfind(_END_OF_DIRECTORY)
+        if at < 0 or int.from_bytes(tail[at + 20:at + 22], "little") != len(tail) - at - 22:
+            return None  # no end record, or the signature is inside the zip's comment
+        entries = int.from_bytes(tail[at + 10:at + 12], "little")
+        size = int.from_bytes(tail[at + 12:at + 16], "little")
+        if (entries == 0xFFFF or size == 0xFFFFFFFF) and at >= 20:  # zip64: the locator sits before the record
+            offset = int.from_bytes(tail[at - 12:at - 4], "little")
+            file.seek(min(offset, length))
+            record = file.read(56)
+            if len(record) == 56 and record.startswith(_ZIP64_END_OF_DIRECTORY):
+                entries = int.from_bytes(record[32:40], "little")
+                size = int.from_bytes(record[40:48], "little")
+    return entries, size
+
+
 def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, max_total_bytes: int,
                       max_entries: int) -> list[ZipMember]:
     """The photos of a Bark-Id-layout zip, after checking it is safe to extract; ValueError otherwise.
 
     Refused: not a zip, more than `max_entries` entries of any kind (folders and skipped files
-    count), encrypted members, links, absolute paths or `..`, photos not exactly one folder deep,
+    count; the end record's count and directory size are checked before the directory is parsed), encrypted members, links, absolute paths or `..`, photos not exactly one folder deep,
     more than `max_members` photos, a member over `max_member_bytes`, all entries together over
     `max_total_bytes` uncompressed, a compression ratio over `MAX_MEMBER_RATIO` for one member or
     over `MAX_TOTAL_RATIO` for all of them (zip bombs). Non-photo files and `__MACOSX/` are skipped.
     """
+    directory = zip_directory_size(path)
+    if directory is not None:
+        entries, size = directory
+        if entries > max_entries:
+            raise ValueError(f"zip holds {entries:,} entries; at most {max_entries:,} are accepted")
+        if size > MAX_DIRECTORY_BYTES_PER_ENTRY * max(entries, 1):
+            raise ValueError(f"zip directory of {human_bytes(size)} is too large for its {entries:,} entries")
     try:
         archive = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:

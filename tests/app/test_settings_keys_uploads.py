@@ -147,3 +147,29 @@ def test_zip_member_that_understates_its_size_is_cut_off_at_the_declared_size(tm
     with pytest.raises(ValueError, match="s_f/a.jpg"):
         extract_member(path, member, target, max_bytes=1000)
     assert target.stat().st_size <= 100
+
+
+def _refuse_parsing(monkeypatch):
+    def parse(*args, **kwargs):
+        raise AssertionError("the zip directory was parsed")
+
+    monkeypatch.setattr(zipfile, "ZipFile", parse)
+
+
+def test_a_zip_declaring_too_many_entries_is_refused_before_its_directory_is_parsed(tmp_path, monkeypatch):
+    path = _zip(tmp_path, {f"s_f/{i}.jpg": b"x" for i in range(6)})
+    _refuse_parsing(monkeypatch)
+    with pytest.raises(ValueError, match="6 entries; at most 5"):
+        check_bark_id_zip(path, max_members=10, max_member_bytes=100, max_total_bytes=1000, max_entries=5)
+
+
+def test_a_zip_whose_end_record_understates_its_entries_is_refused_before_its_directory_is_parsed(
+        tmp_path, monkeypatch):
+    path = _zip(tmp_path, {f"s_f/{i}.jpg": b"x" for i in range(6)})
+    raw = bytearray(path.read_bytes())
+    at = raw.rindex(b"PK\x05\x06")
+    raw[at + 8:at + 12] = (1).to_bytes(2, "little") * 2  # entries on this disk, and in all: 1 instead of 6
+    path.write_bytes(bytes(raw))
+    _refuse_parsing(monkeypatch)
+    with pytest.raises(ValueError, match="too large for its 1 entries"):
+        check_bark_id_zip(path, max_members=10, max_member_bytes=100, max_total_bytes=1000, max_entries=5)
