@@ -34,6 +34,7 @@ from app.settings import Settings
 from indexer.core.naming import surface_to_tree_ref
 from indexer.core.files import fsync_dir
 from indexer.core.imageio import ImageError, decode_image
+from indexer.serving.admission import SignatureSlots
 from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
 from indexer.serving.enrollment_jobs import PENDING
 from indexer.serving.errors import DuplicateImage, IdentifyError, NotFound
@@ -51,6 +52,9 @@ class IdentifierSource(Protocol):
     def identifier_error(self) -> str | None: ...
 
     def try_identifier(self) -> Identifier | None: ...
+
+    @property
+    def signature_slots(self) -> SignatureSlots: ...
 
 
 @dataclass(frozen=True)
@@ -248,7 +252,7 @@ class EnrollmentWorker:
             with store.sessionmaker() as session:
                 if session.get(Surface, surface_id) is None:
                     raise NotFound(f"surface {surface_id} no longer exists")
-            with metrics.enroll_seconds.time():
+            with self.source.signature_slots.hold_waiting(), metrics.enroll_seconds.time():
                 identifier.enroll_image(surface_id, data, name, image=image, enrollment_item_id=item_id)
             metrics.enrolled_images.labels(source="bulk").inc()
         except DuplicateImage as exc:

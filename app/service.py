@@ -15,6 +15,7 @@ from app.jobs import EnrollmentWorker, StagedPhoto, stage_job
 from app.metrics import Metrics
 from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable, DescriptorBackend
+from indexer.serving.admission import SignatureSlots
 from indexer.serving.backends import resolve_backend
 from indexer.serving.enrollment_jobs import active_job_count
 from indexer.serving.errors import NotReady
@@ -36,6 +37,8 @@ class Service:
         self.settings = settings
         self._backend: DescriptorBackend | None = None  # resolved once (loading an ONNX model is not free)
         self.metrics = Metrics()
+        self.signature_slots = SignatureSlots(settings.signature_slots, settings.signature_queue,
+                                              settings.busy_retry_after_s)
         self.store: Store | None = None
         self.worker: EnrollmentWorker | None = None
         self.startup_notes: list[str] = []

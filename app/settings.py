@@ -6,6 +6,7 @@ only entry point; tests build a `Settings` for a temporary data directory and a 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -77,6 +78,14 @@ class Settings(BaseSettings):
     demo_trees: int = Field(4, ge=1, le=50, description="Trees in the demo forest (2 surfaces each).")
     public_url: str = Field("http://127.0.0.1:8000", description="Base URL the service is reached at (printed curl).")
     job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
+    signature_slots: int = Field(
+        default_factory=lambda: os.cpu_count() or 1, ge=1,
+        description="Identify and enrollment requests computing signatures at once (default: the number of cores).",
+    )
+    signature_queue: int = Field(
+        2, ge=0, description="Requests that wait for a signature slot; beyond them the answer is 503 with Retry-After."
+    )
+    busy_retry_after_s: int = Field(1, ge=1, description="The Retry-After (seconds) of that 503.")
 
     @computed_field  # type: ignore[prop-decorator]
     @property

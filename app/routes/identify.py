@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile
 
+from app.admission import SignatureSlot
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
 from app.errors import AUTH_ERRORS, ErrorResponse
 from app.schemas import IdentifyResponse
@@ -19,7 +20,7 @@ ERRORS = {
     401: AUTH_ERRORS[401],  # every key may identify: no 403
     413: {"model": ErrorResponse, "description": "Photo over 20 MB or 40 megapixels"},
     422: {"model": ErrorResponse, "description": "Malformed form fields"},
-    503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet"},
+    503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet; or busy (Retry-After)"},
 }
 
 
@@ -40,6 +41,7 @@ def identify(
     photo: Annotated[UploadFile, File(description="The bark photo (JPEG or PNG, at most 20 MB and 40 MP)")],
     caller: IdentifyKey,
     identifier: IdentifierDep,
+    slot: SignatureSlot,
     settings: SettingsDep,
     metrics: MetricsDep,
     top_k: Annotated[int | None, Form(ge=1, le=100, description="How many trees to return")] = None,

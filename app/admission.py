@@ -1,0 +1,32 @@
+"""`SignatureSlot`: the route dependency that holds one of the service's signature slots.
+
+Identify and enrollment routes declare it; while every slot is taken and the short queue is full,
+the request is answered 503 with Retry-After before any photo is decoded
+(`indexer.serving.admission.SignatureSlots`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException
+
+from app.deps import ServiceDep
+from indexer.serving.admission import Busy
+
+
+def signature_slot(service: ServiceDep) -> Iterator[None]:
+    """Hold a signature slot while the route runs; 503 + Retry-After when none can be had."""
+    slots = service.signature_slots
+    try:
+        slots.acquire()
+    except Busy as busy:
+        raise HTTPException(503, str(busy), headers={"Retry-After": str(busy.retry_after_s)}) from None
+    try:
+        yield
+    finally:
+        slots.release()
+
+
+SignatureSlot = Annotated[None, Depends(signature_slot, scope="function")]
