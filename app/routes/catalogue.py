@@ -11,6 +11,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 
+from app.admission import SignatureSlot
 from app.deps import AdminKey, EnrollKey, IdentifierDep, IdentifyKey, MetricsDep, SessionDep, SettingsDep, StoreDep
 from app.errors import AUTH_ERRORS, ErrorResponse, not_found
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
@@ -51,6 +52,7 @@ PHOTO_ERRORS = {
     400: {"model": ErrorResponse, "description": "Empty, truncated, non-image or repeated photo"},
     409: {"model": ErrorResponse, "description": "The photo or label already exists"},
     413: {"model": ErrorResponse, "description": "A photo over 20 MB or 40 megapixels, or too many photos"},
+    503: {"model": ErrorResponse, "description": "Busy: every signature slot taken (Retry-After)"},
 }
 PHOTOS = File(description="One or more bark photos of this surface (JPEG or PNG, each ≤ 20 MB and 40 MP)")
 
@@ -114,6 +116,7 @@ def create_surface(
     photos: Annotated[list[UploadFile], PHOTOS],
     caller: EnrollKey,
     identifier: IdentifierDep,
+    slot: SignatureSlot,
     store: StoreDep,
     settings: SettingsDep,
     metrics: MetricsDep,
@@ -171,6 +174,7 @@ def add_images(
     photos: Annotated[list[UploadFile], PHOTOS],
     caller: EnrollKey,
     identifier: IdentifierDep,
+    slot: SignatureSlot,
     store: StoreDep,
     settings: SettingsDep,
     metrics: MetricsDep,
