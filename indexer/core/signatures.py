@@ -154,10 +154,11 @@ class Preset:
 # blur, each with the decision file that holds its evidence. Change a value only with a new
 # measurement (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) and its source.
 CONTRAST_THRESHOLD = 0.02
-# The working size: photos with a longer side are detected at this long side. Above every
-# evaluation photo (1600×1200 crops), so that the figures hold; a 12 MP phone photo is detected at
-# 2000×1500 (benchmarks/working_resolution.py: docs/eval/working_resolution.md).
-WORKING_MAX_SIDE = 2000
+# The working size: photos with a longer side are detected at this long side. It is the long side
+# of every evaluation and demo photo (1600×1200 crops), which it leaves as they are, so that the
+# figures hold; a 12 MP phone photo is detected at 1600×1200, in about a quarter of the memory
+# SIFT needs at 2000 px and more (benchmarks/working_resolution.py: docs/eval/working_resolution.md).
+WORKING_MAX_SIDE = 1600
 
 
 def _preset_conf(descriptor: str) -> SignatureConf:

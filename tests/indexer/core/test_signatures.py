@@ -268,7 +268,7 @@ def test_a_stored_conf_without_a_working_size_means_no_limit_and_keeps_its_key()
     assert conf.max_side is None
     assert conf.key() == SignatureConf(**stored, max_side=None).key()
     assert conf.key() != SignatureConf(**stored, max_side=2000).key()
-    assert all(p.max_side == 2000 for p in SIGNATURE_PRESETS.values())  # new presets get the limit
+    assert all(p.max_side == 1600 for p in SIGNATURE_PRESETS.values())  # new presets get the limit
     with pytest.raises(ValueError, match="max_side"):
         SignatureConf("sift", max_side=0)
 
@@ -290,7 +290,8 @@ def test_a_photo_over_the_working_size_is_detected_at_it_with_keypoints_in_its_o
     big = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)  # 3200×2400
     big_mask = cv2.resize(mask, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
     backend = make_backend(name)
-    conf = replace(preset(name), max_side=1600)
+    conf = preset(name)
+    assert conf.max_side == max(image.shape[:2])
     at_working_size = compute_signature(big, big_mask, backend, conf)
     original = compute_signature(image, mask, backend, conf)
     # Area-downsizing a 2× nearest upscale gives the original back: the same keypoints, scaled by 2.
