@@ -303,8 +303,11 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
             losses.append(float(loss.detach()))
             progress.step_seconds += time.perf_counter() - step_started
             progress.step_cpu_seconds += time.process_time() - step_cpu_started
+            # refresh=False: the bar redraws at its own pace (tqdm's mininterval, TQDM_MININTERVAL),
+            # so that a log file of a long run gets a line a minute, not one a step
+            bar.set_postfix(loss=f"{losses[-1]:.3f}", best_p1=f"{max(progress.best_p1, 0):.3f}", lr=f"{progress.lr:.1e}",
+                            refresh=False)
             bar.update(1)
-            bar.set_postfix(loss=f"{losses[-1]:.3f}", best_p1=f"{max(progress.best_p1, 0):.3f}", lr=f"{progress.lr:.1e}")
             if progress.step % conf.val_every and progress.step < conf.steps:
                 continue
             p1 = validation_p1(net, validation_pairs, conf.val_batch, device)

@@ -1,0 +1,117 @@
+#!/usr/bin/env bash
+# A long training run on light that is hard for SIFT, to be started with nohup and left running:
+#
+#   nohup scripts/train_mixed.sh DATA_ROOT RUN_DIR ARCH STEPS > /dev/null 2>&1 &
+#   tail -f RUN_DIR/train.log
+#
+# 1. renders DATA_ROOT/forest-mixed: TREES trees under `--light mixed` (per surface 4 standard,
+#    4 harsh, 4 random-light photos) of the families FAMILIES, and DATA_ROOT/forest-harsh:
+#    HARSH_TREES trees under `--light harsh`;
+# 2. aligns both into DATA_ROOT/aligned-mixed and DATA_ROOT/aligned-harsh (the shipped models'
+#    patch settings: defaults and --min-distance 20);
+# 3. trains ARCH (deepbark | squeezebark) on both aligned folders into RUN_DIR for a budget of
+#    STEPS steps in all, resuming RUN_DIR/last.pt when it is there, else starting from the
+#    `barkid train` checkpoint $INIT when given (an ONNX file cannot start a run), else from
+#    scratch.
+#
+# Every step is skipped when its output is complete (a forest has its manifest.json, an aligned
+# folder an alignment.json newer than its forest's manifest), so the script can be stopped at any
+# point and started again with the same arguments; a forest left without its manifest by a stop
+# is rendered again (and then aligned again). Everything
+# is logged to RUN_DIR/train.log (progress bars at most once a minute).
+#
+# Environment (defaults): TREES (40), HARSH_TREES (40), FAMILIES (elm,redpine,lenticel,birch,blocky),
+# HARSH_FAMILIES (FAMILIES), MIXED_SEED (5150), HARSH_SEED (5151) — not the evaluation forests'
+# 2026 and 4242, so that their test trees stay unseen —, SIZE (1600x1200), SPLIT (0.7,0.1,0.2),
+# WORKERS (all cores), DEVICE (auto: cuda when torch sees one), THREADS (all cores), LR (3e-4),
+# BATCH (128), VAL_EVERY (250), PATIENCE_STOP (40), INIT (none), BARKID (the barkid command: .venv/bin/barkid
+# when there is one, else barkid on PATH).
+set -euo pipefail
+
+if [ "$#" -ne 4 ]; then
+    echo "usage: $0 DATA_ROOT RUN_DIR ARCH STEPS" >&2
+    exit 2
+fi
+data_root=$1
+run_dir=$2
+arch=$3
+steps=$4
+trees=${TREES:-40}
+harsh_trees=${HARSH_TREES:-40}
+families=${FAMILIES:-elm,redpine,lenticel,birch,blocky}
+harsh_families=${HARSH_FAMILIES:-$families}
+mixed_seed=${MIXED_SEED:-5150}
+harsh_seed=${HARSH_SEED:-5151}
+size=${SIZE:-1600x1200}
+split=${SPLIT:-0.7,0.1,0.2}
+cores=$(nproc)
+workers=${WORKERS:-$cores}
+threads=${THREADS:-$cores}
+device=${DEVICE:-auto}
+lr=${LR:-3e-4}
+batch=${BATCH:-128}
+val_every=${VAL_EVERY:-250}
+patience_stop=${PATIENCE_STOP:-40}
+here=$(cd "$(dirname "$0")/.." && pwd)
+if [ -n "${BARKID:-}" ]; then
+    barkid=$BARKID
+elif [ -x "$here/.venv/bin/barkid" ]; then
+    barkid=$here/.venv/bin/barkid
+else
+    barkid=barkid
+fi
+case "$arch" in deepbark|squeezebark) ;; *) echo "ARCH must be deepbark or squeezebark, got $arch" >&2; exit 2 ;; esac
+
+mkdir -p "$data_root" "$run_dir"
+exec >> "$run_dir/train.log" 2>&1
+export PYTHONUNBUFFERED=1 TQDM_MININTERVAL=60
+stamp() { echo "[$(date '+%F %T')] $*"; }
+stamp "train_mixed.sh $data_root $run_dir $arch $steps (trees $trees mixed / $harsh_trees harsh, $families)"
+
+render() {  # render OUT LIGHT TREES SEED FAMILIES
+    local out=$1 light=$2 count=$3 seed=$4 kinds=$5
+    if [ -f "$out/manifest.json" ]; then
+        stamp "$out: rendered already"
+        return
+    fi
+    if [ -d "$out" ]; then
+        stamp "$out: no manifest.json (a stopped render), rendering it again"
+        rm -rf -- "$out"
+    fi
+    stamp "rendering $out: $count trees, --light $light, seed $seed"
+    "$barkid" synth "$out" --trees "$count" --seed "$seed" --light "$light" --families "$kinds" \
+        --size "$size" --workers "$workers" --quiet
+}
+
+align() {  # align IN OUT
+    local in=$1 out=$2
+    if [ -f "$out/alignment.json" ] && [ "$out/alignment.json" -nt "$in/manifest.json" ]; then
+        stamp "$out: aligned already"
+        return
+    fi
+    stamp "aligning $in -> $out"
+    "$barkid" align "$in" "$out" --split "$split" --seed 0 --min-distance 20 --workers "$workers" --quiet
+}
+
+render "$data_root/forest-mixed" mixed "$trees" "$mixed_seed" "$families"
+render "$data_root/forest-harsh" harsh "$harsh_trees" "$harsh_seed" "$harsh_families"
+align "$data_root/forest-mixed" "$data_root/aligned-mixed"
+align "$data_root/forest-harsh" "$data_root/aligned-harsh"
+
+start=()
+if [ -f "$run_dir/last.pt" ]; then
+    start=(--resume)
+    stamp "resuming $run_dir/last.pt"
+elif [ -n "${INIT:-}" ]; then
+    start=(--init "$INIT")
+    stamp "starting from $INIT"
+fi
+# --init stays on the command line of a resumed run that began with it (`barkid train` checks it).
+if [ "${start[0]:-}" = "--resume" ] && [ -n "${INIT:-}" ]; then
+    start+=(--init "$INIT")
+fi
+stamp "training $arch for $steps steps"
+"$barkid" train "$data_root/aligned-mixed" "$data_root/aligned-harsh" "$run_dir" --arch "$arch" \
+    --steps "$steps" --batch "$batch" --val-every "$val_every" --lr "$lr" --patience-stop "$patience_stop" \
+    --device "$device" --threads "$threads" "${start[@]}"
+stamp "done: $(python3 -c 'import json, sys; log = json.load(open(sys.argv[1])); print(log["status"], "at step", log["step"], "best P@1", round(log["best"]["val_p1"], 4), "at step", log["best"]["step"])' "$run_dir/log.json" 2>/dev/null || echo "see $run_dir/log.json")"
