@@ -1,8 +1,10 @@
 """`barkid synth`: render a Bark-Id-like dataset of lit bark photographed in the marker frame.
 
-Per tree two distinct surfaces, per surface 12 photos = 3 lamp placements (front, left, right)
-× 4 hand-held camera poses; plus framed-less, already cropped distractor photos. The physics is
-in `relief` (height field, albedo) and `scene` (frame, lamp, shadows, camera, sensor).
+Per tree two distinct surfaces, per surface 12 photos: under standard or harsh light 3 lamp
+placements (front, left, right) × 4 hand-held camera poses, under random light 12 photos each lit
+its own way, under mixed light 4 standard, 4 harsh and 4 random (`lights`); plus framed-less,
+already cropped distractor photos. The physics is in `relief` (height field, albedo) and `scene`
+(frame, lamps, shadows, camera, sensor).
 
 Every surface and distractor draws from its own `SeedSequence(seed, spawn_key=...)`, so the
 output is byte-identical for a seed whatever the number of workers or their order.

@@ -153,9 +153,9 @@ def test_harsh_light_changes_the_same_bark_more_than_standard_light(tmp_path):
 
 
 # sha256 of the photos (relative name + JPEG bytes, sorted) and of the per-photo manifest fields
-# below, for trees=2, seed=11, distractors=1 at 400x300, taken from the renderer as it was before
-# random and mixed light existed (with this project's OpenCV and numpy; a version change that
-# moves them needs the published figures checked before the values are taken again).
+# below, for trees=2, seed=11, distractors=1 at 400x300: the bytes standard and harsh light make,
+# which the published figures and the tests' data come from (with this project's OpenCV and
+# numpy; a version change that moves them needs the figures checked before other values are pinned).
 UNCHANGED_LIGHTS = {
     "standard": ("bba9a86f96c90a43cee7c49ffbee6f5ae910bfad9068d26072ea975465eeafa1", "7495e633b46ab4d1"),
     "harsh": ("8d7491cf41e1902a314ecd3c9e4f1cca55835229eedf37dad29cb47181d4aebf", "21aaad40bd946759"),
