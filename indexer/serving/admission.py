@@ -17,8 +17,8 @@ class Busy(RuntimeError):
     """Every signature slot and every queue place is taken; try again after `retry_after_s`."""
 
     def __init__(self, slots: int, queue: int, retry_after_s: int) -> None:
-        super().__init__(f"the service is busy ({slots} signature computations running, {queue} waiting); "
-                         f"try again in {retry_after_s} s")
+        super().__init__(f"the service is busy: all {slots} signature slots are taken and {queue} requests "
+                         f"wait for one; try again in {retry_after_s} s")
         self.retry_after_s = retry_after_s
 
 
