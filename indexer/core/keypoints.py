@@ -2,8 +2,8 @@
 
 Query and enrolled photos (`indexer.core.signatures`) and the training points of the Bark-Aligned
 tuples (`indexer.pipeline.bark_aligned`) are found by `detect_keypoints` on an image made by
-`prepare`: the grey image downsized by φ (area interpolation), blurred by σ, and OpenCV's SIFT at
-a DoG contrast threshold. The same photo at the same settings therefore gives the same keypoints
+`prepare`: the grey image downsized by φ or to the working size (area interpolation), blurred by
+σ, and OpenCV's SIFT at a DoG contrast threshold. The same photo at the same settings therefore gives the same keypoints
 (x, y, size, angle) bit for bit on both sides, which is what lets the models be trained on patches
 cut around the keypoints a query will have (tests/indexer/core/test_keypoints.py).
 
