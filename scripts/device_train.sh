@@ -6,7 +6,8 @@
 #   run(command="bash scripts/device_train.sh deepbark 9000 200", timeout_s=590)
 #
 # ARCH: deepbark | squeezebark; STEPS: step budget (128 pairs a step); TREES: synthetic trees
-# (2 surfaces each, 12 photos a surface); BUDGET_S: training seconds; LIGHT: standard | harsh.
+# (2 surfaces each, 12 photos a surface); BUDGET_S: training seconds; LIGHT: standard | harsh |
+# random | mixed.
 # The data stays on the device (it is over the 64 MiB a call may carry); the same seeds rebuild
 # the same data here for export and `barkid eval`:
 #   barkid synth /work/data/forest --trees TREES --seed 2026 --distractors 0 --light LIGHT
@@ -22,7 +23,7 @@ arch=${1:-deepbark}
 steps=${2:-9000}
 trees=${3:-200}
 budget_s=${4:-420}   # training wall-clock budget: leaves time to synthesise before and copy after
-light=${5:-standard} # lamp placements of `barkid synth --light` (standard | harsh)
+light=${5:-standard} # `barkid synth --light`: standard | harsh | random | mixed
 : "${OUT:?run this through the device tool, which sets OUT}"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD
 work=/tmp/barkid
