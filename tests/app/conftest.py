@@ -169,3 +169,18 @@ def files_under(folder: Path) -> set[str]:
 def prepared(vocabulary_template: Prepared, tmp_path_factory) -> Prepared:
     """A fresh copy of the template data directory for one test module."""
     return copy_prepared(vocabulary_template, tmp_path_factory.mktemp("service") / "data")
+
+
+@pytest.fixture(scope="module")
+def server(prepared: Prepared):
+    """A started `barkid serve` on the module's data directory (modules that need other settings
+    define their own)."""
+    server = Server(prepared.data_dir).start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def keys(prepared: Prepared):
+    """The module's API keys, one per role."""
+    return prepared.keys

@@ -11,21 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.app.conftest import NEVER_ENROLLED, Server, database_snapshot, files_under, photos_of
+from tests.app.conftest import NEVER_ENROLLED, database_snapshot, files_under, photos_of
 
 TOO_BIG_ID = 2**63  # one past SQLite's largest INTEGER
-
-
-@pytest.fixture(scope="module")
-def server(prepared):
-    server = Server(prepared.data_dir).start()
-    yield server
-    server.stop()
-
-
-@pytest.fixture(scope="module")
-def keys(prepared):
-    return prepared.keys
 
 
 @pytest.fixture(scope="module")

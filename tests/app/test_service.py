@@ -19,7 +19,6 @@ from indexer.serving.defaults import GV_ALPHA, GV_RHO
 from tests.app.conftest import (
     ENROLLED,
     NEVER_ENROLLED,
-    Server,
     database_snapshot,
     files_under,
     photos_of,
@@ -28,18 +27,6 @@ from tests.app.conftest import (
 
 BULK_SURFACE = "EL-tree-2_frame-2"  # enrolled through a bulk zip
 LOCATED_TREE = ("EL-tree-1", 46.80, -71.22)  # the one tree with a location
-
-
-@pytest.fixture(scope="module")
-def server(prepared):
-    server = Server(prepared.data_dir).start()
-    yield server
-    server.stop()
-
-
-@pytest.fixture(scope="module")
-def keys(prepared):
-    return prepared.keys
 
 
 @pytest.fixture(scope="module")
