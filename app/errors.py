@@ -17,7 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match, Route
 from starlette.types import Scope
 
-from indexer.core.imageio import ImageError
+from indexer.core.imageio import ImageError, TooManyPixels, UnsupportedFormat
 from indexer.serving.errors import (
     AlreadyExists,
     DuplicateImage,
@@ -96,8 +96,9 @@ def not_found(kind: str, ident: object) -> HTTPException:
 
 def image_error_status(exc: ImageError) -> int:
     """413 for a photo with too many pixels, 400 for empty / non-image / truncated bytes."""
-    # Thin adapter: indexer.core.imageio has one ImageError class; the pixel cap is told by its message.
-    return 413 if "too many pixels" in str(exc) else 400
+    if isinstance(exc, TooManyPixels):
+        return 413
+    return 415 if isinstance(exc, UnsupportedFormat) else 400
 
 
 def install_error_handlers(app: FastAPI, routes: Sequence[BaseRoute],

@@ -33,7 +33,7 @@ from app.metrics import Metrics
 from app.settings import Settings
 from indexer.core.naming import surface_to_tree_ref
 from indexer.core.files import fsync_dir
-from indexer.core.imageio import ImageError, decode_image
+from indexer.core.imageio import ImageError, TooManyPixels, decode_image
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
 from indexer.serving.enrollment_jobs import PENDING
@@ -243,7 +243,7 @@ class EnrollmentWorker:
             image = decode_image(data, name=name)
             height, width = image.shape[:2]
             if width * height > settings.max_pixels:
-                raise ImageError(f"{name}: too many pixels ({width}x{height})")
+                raise TooManyPixels(f"{name}: too many pixels ({width}x{height})")
             if surface_id is None:
                 with store.session() as session:
                     tree = get_or_create_tree(session, tree_ref or surface_to_tree_ref(label))

@@ -27,7 +27,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import error_body
 from app.security import API_KEY_HEADER, Role
-from indexer.core.imageio import ImageError, decode_image
+from indexer.core.imageio import ImageError, TooManyPixels, decode_image
 from indexer.core.naming import PHOTO_SUFFIXES
 from indexer.core.signatures import MIN_IMAGE_SIDE
 
@@ -197,7 +197,7 @@ def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
     image = decode_image(data, name=name)
     height, width = image.shape[:2]
     if width * height > max_pixels:
-        raise ImageError(
+        raise TooManyPixels(
             f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})"
         )
     if min(width, height) < MIN_IMAGE_SIDE:

@@ -31,6 +31,14 @@ class ImageError(ValueError):
     """The bytes are not a usable image (empty, not an image, truncated, too many pixels)."""
 
 
+class TooManyPixels(ImageError):
+    """The image's header declares more pixels than the limit (refused before decoding)."""
+
+
+class UnsupportedFormat(ImageError):
+    """The bytes are an image, but not in a format the service accepts."""
+
+
 def _jpeg_structure(data: bytes, name: str) -> tuple[int, int] | None:
     """Walk the JPEG segments up to EOI. Returns (width, height) from the frame header, or None
     when the file has no frame header; raises ImageError when the file ends before EOI."""
@@ -94,7 +102,7 @@ def _png_structure(data: bytes, name: str) -> tuple[int, int]:
 
 def _check_pixels(width: int, height: int, name: str) -> None:
     if width * height > MAX_IMAGE_PIXELS:
-        raise ImageError(
+        raise TooManyPixels(
             f"{name}: too many pixels ({width}x{height} = {width * height:,}; "
             f"the limit is {MAX_IMAGE_PIXELS:,})"
         )

@@ -42,3 +42,7 @@ class DuplicateImage(ValueError):
 
 class NotReady(RuntimeError):
     """No vocabulary for the descriptor model yet (run `barkid index vocab` or the demo; 503)."""
+
+
+class StorageFull(OSError):
+    """The data directory's disk is full (ENOSPC/EDQUOT): nothing was saved (the service answers 507)."""
