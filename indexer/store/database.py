@@ -9,7 +9,10 @@ is SQLite-only, so a PostgreSQL URL works by configuration. The schema is create
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
+import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,11 +20,14 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import create_engine, event
+from sqlalchemy import Integer, Text, cast, create_engine, event, select, update
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm.util import identity_key
 
-from indexer.store.schema import Setting
+from indexer.store.schema import Setting, utcnow
 
 DEFAULT_DATA_DIR = Path("data")
 DATABASE_FILE = "barkid.sqlite"
@@ -60,11 +66,39 @@ def sqlite_path(url: str) -> Path | None:
     return Path(parsed.database)
 
 
+PRIVATE_FILE = 0o600  # the database, its -wal / -shm and the index files: the owner alone
+PRIVATE_DIR = 0o700  # the data directory
+SQLITE_COMPANIONS = ("", "-wal", "-shm", "-journal")
+MIGRATE_LOCK_SUFFIX = ".migrate-lock"  # beside a SQLite file: serialises migrating processes
+
+
+def restrict_permissions(paths: list[Path], mode: int) -> list[Path]:
+    """chmod each existing path of `paths` whose permission bits are wider than `mode` (they
+    may only lose bits); returns the paths changed."""
+    changed = []
+    for path in paths:
+        try:
+            current = stat.S_IMODE(path.stat().st_mode)
+        except FileNotFoundError:
+            continue
+        if current & ~mode:
+            os.chmod(path, current & mode)
+            changed.append(path)
+    return changed
+
+
+def sqlite_files(url: str) -> list[Path]:
+    """The files of a SQLite database (the file, -wal, -shm, -journal); [] for other databases.
+    SQLite gives its -wal / -shm the database file's permissions."""
+    path = sqlite_path(url)
+    return [] if path is None else [path.with_name(path.name + suffix) for suffix in SQLITE_COMPANIONS]
+
+
 def make_engine(url: str, **kwargs: Any) -> Engine:
     """An engine for `url`; for SQLite the file's folder is created and the pragmas are set."""
     path = sqlite_path(url)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path.parent.mkdir(mode=PRIVATE_DIR, parents=True, exist_ok=True)
         kwargs.setdefault("connect_args", {"check_same_thread": False, "timeout": 30})
     engine = create_engine(url, **kwargs)
     if engine.dialect.name == "sqlite":
@@ -84,11 +118,23 @@ def alembic_config(url: str) -> Config:
 
 
 def upgrade_database(url: str, revision: str = "head") -> None:
-    """Run ``alembic upgrade head`` on `url` programmatically (the service does this on start)."""
+    """Run ``alembic upgrade head`` on `url` programmatically (the service does this on start).
+
+    Processes starting together migrate one after the other: PostgreSQL through an advisory
+    lock (migrations/env.py), SQLite — whose DDL runs outside a transaction — through an
+    exclusive ``flock`` on ``<database>.migrate-lock`` beside the file."""
     path = sqlite_path(url)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    command.upgrade(alembic_config(url), revision)
+    if path is None:
+        command.upgrade(alembic_config(url), revision)
+        return
+    path.parent.mkdir(mode=PRIVATE_DIR, parents=True, exist_ok=True)
+    path.touch(mode=PRIVATE_FILE, exist_ok=True)  # created private, before SQLite opens it
+    lock = os.open(path.with_name(path.name + MIGRATE_LOCK_SUFFIX), os.O_RDWR | os.O_CREAT, PRIVATE_FILE)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        command.upgrade(alembic_config(url), revision)
+    finally:
+        os.close(lock)  # closing releases the lock
 
 
 def default_index_path(url: str, data_dir: Path | None = None) -> Path:
@@ -118,6 +164,13 @@ class Store:
     def index_path(self) -> Path:
         return default_index_path(self.url, self.data_dir)
 
+    def restrict_permissions(self) -> list[Path]:
+        """Make the data dir 0700 and the SQLite files and index files 0600 where they are wider
+        (a data dir from an older version); returns the paths changed."""
+        index = self.index_path
+        files = [*sqlite_files(self.url), index, index.with_name(index.name + ".json")]
+        return restrict_permissions([self.data_dir], PRIVATE_DIR) + restrict_permissions(files, PRIVATE_FILE)
+
     @contextmanager
     def session(self) -> Iterator[Session]:
         """A session in one transaction: committed on success, rolled back on any exception."""
@@ -133,31 +186,89 @@ class Store:
             return row.value if row is not None else default
 
     def set_setting(self, key: str, value: Any, session: Session | None = None) -> None:
-        """Store `value` (str as is, anything else as JSON) under `key`."""
+        """Store `value` (str as is, anything else as JSON) under `key`: one upsert, so two
+        processes setting a new key at once do not collide on the primary key."""
         text = value if isinstance(value, str) else json.dumps(value)
         if session is None:
             with self.session() as own:
                 self.set_setting(key, text, own)
             return
-        row = session.get(Setting, key)
-        if row is None:
-            session.add(Setting(key=key, value=text))
-        else:
-            row.value = text
-        session.flush()
+        _upsert_setting(session, key, text, text)
 
     def get_json_setting(self, key: str, default: Any = None, session: Session | None = None) -> Any:
         text = self.get_setting(key, None, session)
         return default if text is None else json.loads(text)
 
     def index_generation(self, session: Session | None = None) -> int:
-        return int(self.get_setting(SETTING_INDEX_GENERATION, "0", session) or 0)
+        """The generation of the enrolled set. With `session` — a writer's transaction (enrollment,
+        deletion) — the row is read ``FOR UPDATE`` and stays locked until that transaction ends:
+        writers of other processes queue on it, so the number read is the last one committed and
+        `bump_index_generation` in the same transaction makes it exactly one more (PostgreSQL's
+        READ COMMITTED; SQLite has one writer at a time anyway). Without a session: a plain read."""
+        if session is None:
+            return int(self.get_setting(SETTING_INDEX_GENERATION, "0") or 0)
+        # The insert creates the row on the first write ever (a concurrent creator wins quietly);
+        # on SQLite, being a write, it also takes the database's write lock before the read.
+        _insert_setting_if_absent(session, SETTING_INDEX_GENERATION, "0")
+        locked = select(Setting.value).where(Setting.key == SETTING_INDEX_GENERATION).with_for_update()
+        return int(session.scalars(locked).one())
 
     def bump_index_generation(self, session: Session) -> int:
-        """Increment the index generation inside `session`'s transaction; returns the new value."""
-        generation = self.index_generation(session) + 1
-        self.set_setting(SETTING_INDEX_GENERATION, str(generation), session)
-        return generation
+        """Increment the index generation inside `session`'s transaction, atomically in the
+        database (``value = value + 1``: concurrent writers each get their own number, none is
+        lost); returns the new value."""
+        incremented = cast(cast(Setting.value, Integer) + 1, Text)
+        return int(_upsert_setting(session, SETTING_INDEX_GENERATION, "1", incremented))
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+def _dialect_insert(session: Session):
+    """The insert construct with ON CONFLICT of the session's dialect, or None."""
+    name = session.get_bind().dialect.name
+    if name == "postgresql":
+        return postgresql_insert
+    if name == "sqlite":
+        return sqlite_insert
+    return None
+
+
+def _forget_setting(session: Session, key: str) -> None:
+    """Drop the session's cached row of `key` after a Core statement changed it."""
+    cached = session.identity_map.get(identity_key(Setting, key))
+    if cached is not None:
+        session.expire(cached)
+
+
+def _upsert_setting(session: Session, key: str, inserted: str, updated: Any) -> str:
+    """INSERT `inserted` under `key`, or, when the key exists, SET value = `updated` (a string or
+    a SQL expression of the current value); returns the value stored. One statement, so the row
+    lock of PostgreSQL serialises concurrent writers and the primary key never collides."""
+    insert = _dialect_insert(session)
+    now = utcnow()
+    if insert is None:  # other databases: lock, then update or add
+        row = session.scalars(select(Setting).where(Setting.key == key).with_for_update()).first()
+        if row is None:
+            session.add(Setting(key=key, value=inserted, updated=now))
+        else:
+            session.execute(update(Setting).where(Setting.key == key).values(value=updated, updated=now))
+        session.flush()
+        _forget_setting(session, key)
+        return session.scalars(select(Setting.value).where(Setting.key == key)).one()
+    statement = insert(Setting).values(key=key, value=inserted, updated=now).on_conflict_do_update(
+        index_elements=[Setting.key], set_={"value": updated, "updated": now}).returning(Setting.value)
+    value = session.execute(statement).scalar_one()
+    _forget_setting(session, key)
+    return value
+
+
+def _insert_setting_if_absent(session: Session, key: str, value: str) -> None:
+    insert = _dialect_insert(session)
+    if insert is None:
+        session.add(Setting(key=key, value=value, updated=utcnow()))
+        session.flush()
+        return
+    session.execute(insert(Setting).values(key=key, value=value, updated=utcnow())
+                    .on_conflict_do_nothing(index_elements=[Setting.key]))
+

@@ -99,9 +99,10 @@ def test_save_and_load_round_trip_atomically(tmp_path, ivf_threshold):
 
 
 @pytest.fixture
-def store_with_bows(tmp_path):
-    """A real SQLite store holding 40 images with BoW signatures; generation = 40."""
-    store = Store(f"sqlite:///{tmp_path / 'barkid.sqlite'}", tmp_path)
+def store_with_bows(database_url, tmp_path):
+    """A real store (SQLite file or PostgreSQL database) holding 40 images with BoW signatures;
+    generation = 40."""
+    store = Store(database_url, tmp_path)
     bows = random_bows(40, seed=6)
     with store.session() as session:
         _, surface = add_tree_surface(session, "EL-tree-1", "EL-tree-1_frame-1")

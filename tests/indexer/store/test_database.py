@@ -1,18 +1,26 @@
 """The database: Alembic creates the schema, the SQLite connection settings hold, constraints
-and cascades work, the default database is one SQLite file under the data dir. Real SQLite files."""
+and cascades work, the default database is one SQLite file under the data dir. Every test taking
+`store` runs on a real SQLite file and on a real PostgreSQL database (`-k postgres`)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from alembic.script import ScriptDirectory
 from sqlalchemy import inspect, select, text
 from sqlalchemy.exc import IntegrityError
 
 from indexer.store.blobs import encode_descriptors, encode_keypoints
-from indexer.store.database import Store, default_database_url, default_index_path, upgrade_database
+from indexer.store.database import (
+    Store,
+    alembic_config,
+    default_database_url,
+    default_index_path,
+    upgrade_database,
+)
 from indexer.store.keys import create_api_key, find_api_key
 from tests.indexer.store.conftest import add_tree_surface
-from indexer.store.schema import ApiKey, Base, ImageRecord, SignatureRecord, Surface, Tree
+from indexer.store.schema import ApiKey, Base, IdentificationLog, ImageRecord, SignatureRecord, Surface, Tree
 
 EXPECTED_TABLES = {
     "trees", "surfaces", "images", "signatures", "vocabularies", "models", "api_keys",
@@ -21,7 +29,14 @@ EXPECTED_TABLES = {
 
 
 @pytest.fixture
-def store(tmp_path) -> Store:
+def store(database_url, tmp_path) -> Store:
+    s = Store(database_url, tmp_path)
+    yield s
+    s.dispose()
+
+
+@pytest.fixture
+def sqlite_store(tmp_path) -> Store:
     s = Store(f"sqlite:///{tmp_path / 'db' / 'barkid.sqlite'}", tmp_path)
     yield s
     s.dispose()
@@ -31,8 +46,8 @@ def test_migrations_create_every_table_at_head(store):
     tables = set(inspect(store.engine).get_table_names())
     assert EXPECTED_TABLES <= tables
     with store.engine.connect() as connection:
-        version = connection.execute(text("SELECT version_num FROM alembic_version")).scalar_one()
-    assert version == "0001"
+        versions = set(connection.execute(text("SELECT version_num FROM alembic_version")).scalars())
+    assert versions == set(ScriptDirectory.from_config(alembic_config(store.url)).get_heads())
 
 
 def test_migrated_schema_matches_the_models(store):
@@ -49,8 +64,8 @@ def test_upgrade_twice_is_harmless(store):
     assert EXPECTED_TABLES <= set(inspect(store.engine).get_table_names())
 
 
-def test_sqlite_connections_have_wal_full_sync_and_foreign_keys(store):
-    with store.engine.connect() as connection:
+def test_sqlite_connections_have_wal_full_sync_and_foreign_keys(sqlite_store):
+    with sqlite_store.engine.connect() as connection:
         assert connection.execute(text("PRAGMA journal_mode")).scalar_one() == "wal"
         assert connection.execute(text("PRAGMA synchronous")).scalar_one() == 2  # FULL
         assert connection.execute(text("PRAGMA foreign_keys")).scalar_one() == 1
@@ -128,3 +143,62 @@ def test_the_default_database_is_an_absolute_sqlite_file_in_the_data_dir(tmp_pat
     assert store.url == default_database_url(tmp_path / "d")
     assert (tmp_path / "d" / "barkid.sqlite").is_file()
     store.dispose()
+
+
+def test_concurrent_writers_each_read_the_last_generation_and_bump_it_by_one(database_url, tmp_path):
+    """Writers in parallel (threads, each its own connection, as processes would be): the locked
+    read of a writer's transaction is the generation the previous writer committed."""
+    import threading
+
+    writers = 8
+    stores = [Store(database_url, tmp_path, upgrade=i == 0) for i in range(writers)]
+    seen: list[tuple[int, int]] = []
+    start = threading.Barrier(writers)
+
+    def write(store: Store) -> None:
+        start.wait()
+        with store.session() as session:
+            previous = store.index_generation(session)
+            generation = store.bump_index_generation(session)
+        seen.append((previous, generation))
+
+    threads = [threading.Thread(target=write, args=(s,)) for s in stores]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    for s in stores:
+        s.dispose()
+    assert sorted(seen) == [(i, i + 1) for i in range(writers)]
+
+
+def test_settings_are_upserted_and_read_back_in_the_same_transaction(store):
+    with store.session() as session:
+        store.set_setting("threshold", 12.5, session)
+        store.set_setting("threshold", 13.5, session)
+        assert store.get_json_setting("threshold", session=session) == 13.5
+        assert store.bump_index_generation(session) == 1
+        assert store.index_generation(session) == 1
+    assert store.get_json_setting("threshold") == 13.5
+
+
+def test_binary_json_boolean_and_time_columns_round_trip(store):
+    blob = bytes(range(256)) * 3  # every byte value, NUL included (bytea / BLOB)
+    with store.session() as session:
+        tree, surface = add_tree_surface(session, "EL-tree-7", "EL-tree-7_frame-1",
+                                         metadata_={"dbh_cm": 31, "notes": ["ø", None]})
+        image = ImageRecord(surface_id=surface.id, sha256="c" * 64, width=1, height=1, bytes=1)
+        session.add(image)
+        session.flush()
+        session.add(SignatureRecord(image_id=image.id, descriptor_model="m", n=0, keypoints=blob,
+                                    descriptor_rows=0, descriptor_cols=0, descriptor_dtype="uint8",
+                                    descriptors=b"", bow=None))
+        session.add(IdentificationLog(result={"novel": True}, novel=True, latency_ms=1.5))
+        ids = (tree.id, surface.id, image.id)
+    with store.session() as session:
+        signature = session.scalars(select(SignatureRecord)).one()
+        assert bytes(signature.keypoints) == blob and signature.descriptors == b"" and signature.bow is None
+        assert session.get(Tree, ids[0]).metadata_ == {"dbh_cm": 31, "notes": ["ø", None]}
+        log = session.scalars(select(IdentificationLog)).one()
+        assert log.novel is True and log.result == {"novel": True}
+        assert ids == tuple(sorted(ids)) and min(ids) >= 1  # autoincrement ids from 1
