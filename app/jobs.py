@@ -33,11 +33,11 @@ from app.metrics import Metrics
 from app.settings import Settings
 from indexer.core.naming import surface_to_tree_ref
 from indexer.core.files import fsync_dir
-from indexer.core.imageio import ImageError, TooManyPixels, decode_image
+from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
 from indexer.serving.admission import SignatureSlots
-from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.enrollment import NewSurface
 from indexer.serving.enrollment_jobs import PENDING
-from indexer.serving.errors import DuplicateImage, IdentifyError, NotFound
+from indexer.serving.errors import DuplicateImage, IdentifyError, NotFound, StorageFull
 from indexer.serving.identifier import Identifier
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface, utcnow
@@ -211,6 +211,12 @@ class EnrollmentWorker:
                     if self._stop.is_set():
                         return  # resumed at the next start
                     self._enroll_item(identifier, item_id)
+        except StorageFull as exc:  # nothing of the photo was kept; retried once space is freed
+            log.warning("enrollment job %s paused: %s", job_id, exc)
+            with store.session() as session:
+                session.get(EnrollmentJob, job_id).status = "queued"
+            self._stop.wait(self.settings.job_poll_seconds * 4)
+            return
         except Exception as exc:
             log.exception("enrollment job %s failed", job_id)
             with store.session() as session:
@@ -240,21 +246,22 @@ class EnrollmentWorker:
             data = staged.read_bytes()
             if len(data) > settings.max_upload_bytes:
                 raise IdentifyError(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
-            image = decode_image(data, name=name)
-            height, width = image.shape[:2]
+            image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side)
+            width, height = photo_size(image)
             if width * height > settings.max_pixels:
                 raise TooManyPixels(f"{name}: too many pixels ({width}x{height})")
-            if surface_id is None:
-                with store.session() as session:
-                    tree = get_or_create_tree(session, tree_ref or surface_to_tree_ref(label))
-                    surface_id = get_or_create_surface(session, tree, label).id
-                    session.get(EnrollmentItem, item_id).surface_id = surface_id
-            with store.sessionmaker() as session:
-                if session.get(Surface, surface_id) is None:
-                    raise NotFound(f"surface {surface_id} no longer exists")
+            # A new surface (and tree) is created in the transaction of its first photo.
+            target = surface_id if surface_id is not None else NewSurface(
+                label, tree_ref=tree_ref or surface_to_tree_ref(label), existing_ok=True)
+            if surface_id is not None:
+                with store.sessionmaker() as session:
+                    if session.get(Surface, surface_id) is None:
+                        raise NotFound(f"surface {surface_id} no longer exists")
             with self.source.signature_slots.hold_waiting(), metrics.enroll_seconds.time():
-                identifier.enroll_image(surface_id, data, name, image=image, enrollment_item_id=item_id)
+                identifier.enroll_image(target, data, name, image=image, enrollment_item_id=item_id)
             metrics.enrolled_images.labels(source="bulk").inc()
+        except StorageFull:
+            raise  # the item stays queued with its staged file; the job is retried (`_process`)
         except DuplicateImage as exc:
             with store.session() as session:
                 item = session.get(EnrollmentItem, item_id)

@@ -8,6 +8,7 @@ vocabulary built later (`barkid index vocab`) is picked up without a restart.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from pathlib import Path
 
@@ -19,11 +20,15 @@ from indexer.serving.admission import SignatureSlots
 from indexer.serving.backends import resolve_backend
 from indexer.serving.enrollment_jobs import active_job_count
 from indexer.serving.errors import NotReady
+from indexer.serving.housekeeping import sweep
 from indexer.serving.identifier import Identifier
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentJob
 
 log = logging.getLogger("barkid.app")
+
+# Every file and folder the service creates is its owner's alone (database, index, photos: 0600 / 0700).
+SERVICE_UMASK = 0o077
 
 
 class ServiceUnavailable(RuntimeError):
@@ -48,17 +53,21 @@ class Service:
 
     # ------------------------------------------------------------------ life cycle
     def open_store(self) -> Store:
-        """Create the data dir, run `alembic upgrade head`, connect."""
-        self.settings.data_dir.mkdir(parents=True, exist_ok=True)
+        """Set the umask (files 0600, folders 0700), create the data dir, run `alembic upgrade
+        head`, connect."""
+        os.umask(SERVICE_UMASK)
+        self.settings.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         self.store = Store(self.settings.resolved_database_url, self.settings.data_dir, upgrade=True)
         return self.store
 
     def start_worker(self) -> None:
-        """Resume or fail the bulk jobs a previous process left (notes in `startup_notes`), then
-        start the enrollment worker."""
+        """Resume or fail the bulk jobs a previous process left (notes in `startup_notes`), sweep
+        what a crash left behind (`housekeeping.sweep`), then start the enrollment worker."""
         assert self.store is not None, "open_store first"
         self.worker = EnrollmentWorker(self, self.store, self.settings, self.metrics)
         self.startup_notes.extend(self.worker.recover())
+        counts = sweep(self.store)
+        self.startup_notes.append("start-up sweep: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         self.worker.start()
 
     def stage_enrollment(self, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,

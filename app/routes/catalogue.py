@@ -13,7 +13,7 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 
 from app.admission import SignatureSlot
 from app.deps import AdminKey, EnrollKey, IdentifierDep, IdentifyKey, MetricsDep, SessionDep, SettingsDep, StoreDep
-from app.errors import AUTH_ERRORS, ErrorResponse, not_found
+from app.errors import not_found, problems
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.schemas import (
     MAX_ROW_ID,
@@ -28,9 +28,9 @@ from app.schemas import (
     TreeList,
     TreeOut,
 )
-from indexer.serving.catalogue import create_surface as create_surface_row
 from indexer.serving.catalogue import create_tree as create_tree_row
 from indexer.serving.catalogue import new_surface_label
+from indexer.serving.enrollment import NewSurface
 from indexer.serving.catalogue_queries import (
     find_image,
     find_surface,
@@ -47,12 +47,25 @@ from indexer.serving.catalogue_queries import (
 
 router = APIRouter(prefix="/v1", tags=["catalogue"])
 
-NOT_FOUND = {404: {"model": ErrorResponse, "description": "Unknown id"}}
-PHOTO_ERRORS = {
-    400: {"model": ErrorResponse, "description": "Empty, truncated, non-image or repeated photo"},
-    409: {"model": ErrorResponse, "description": "The photo or label already exists"},
-    413: {"model": ErrorResponse, "description": "A photo over 20 MB or 40 megapixels, or too many photos"},
-    503: {"model": ErrorResponse, "description": "Busy: every signature slot taken (Retry-After)"},
+READ_ERRORS = problems(401, 404, 422, 503)  # every key may read: no 403
+DELETE_ERRORS = problems(401, 403, 404, 422, 503)
+PHOTO_ERRORS = problems(400, 401, 403, 404, 409, 413, 415, 422, 503, 507, notes={
+    409: "duplicate-image (with `existing_image_id`) or already-exists (the label)",
+})
+# OpenAPI links: where the id of a created resource can be used next (stateful clients and tests).
+TREE_LINKS = {
+    "getTree": {"operationId": "getTree", "parameters": {"tree_id": "$response.body#/id"}},
+    "createSurface": {"operationId": "createSurface", "parameters": {"tree_id": "$response.body#/id"}},
+    "deleteTree": {"operationId": "deleteTree", "parameters": {"tree_id": "$response.body#/id"}},
+}
+SURFACE_LINKS = {
+    "getSurface": {"operationId": "getSurface", "parameters": {"surface_id": "$response.body#/id"}},
+    "addImages": {"operationId": "addImages", "parameters": {"surface_id": "$response.body#/id"}},
+    "deleteSurface": {"operationId": "deleteSurface", "parameters": {"surface_id": "$response.body#/id"}},
+}
+IMAGE_LINKS = {
+    "getImage": {"operationId": "getImage", "parameters": {"image_id": "$response.body#/images/0/id"}},
+    "deleteImage": {"operationId": "deleteImage", "parameters": {"image_id": "$response.body#/images/0/id"}},
 }
 PHOTOS = File(description="One or more bark photos of this surface (JPEG or PNG, each ≤ 20 MB and 40 MP)")
 
@@ -60,8 +73,9 @@ PHOTOS = File(description="One or more bark photos of this surface (JPEG or PNG,
 # ---------------------------------------------------------------------------------------- trees
 
 
-@router.post("/trees", status_code=201, response_model=TreeOut,
-             responses={**AUTH_ERRORS, 409: {"model": ErrorResponse}})
+@router.post("/trees", status_code=201, response_model=TreeOut, operation_id="createTree",
+             responses={201: {"links": TREE_LINKS}, **problems(400, 401, 403, 409, 413, 422, 503, notes={
+                 400: "bad-request: only one of latitude and longitude", 409: "already-exists: the external_ref"})})
 def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep) -> TreeOut:
     """Create a tree. `external_ref` must be new; give both latitude and longitude or neither."""
     tree = create_tree_row(store, body.external_ref, species=body.species, latitude=body.latitude,
@@ -69,7 +83,7 @@ def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep) -> TreeOut
     return tree_out(tree, (0, 0))
 
 
-@router.get("/trees", response_model=TreeList, responses=AUTH_ERRORS)
+@router.get("/trees", response_model=TreeList, operation_id="listTrees", responses=problems(401, 422, 503))
 def list_trees(
     caller: IdentifyKey,
     session: SessionDep,
@@ -83,7 +97,7 @@ def list_trees(
     return TreeList(total=total, trees=[tree_out(t, counts[t.id]) for t in trees])
 
 
-@router.get("/trees/{tree_id}", response_model=TreeDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
+@router.get("/trees/{tree_id}", response_model=TreeDetail, operation_id="getTree", responses=READ_ERRORS)
 def get_tree(tree_id: RowId, caller: IdentifyKey, session: SessionDep) -> TreeDetail:
     """One tree with its surfaces."""
     tree = find_tree(session, tree_id)
@@ -95,7 +109,7 @@ def get_tree(tree_id: RowId, caller: IdentifyKey, session: SessionDep) -> TreeDe
     return TreeDetail(**base.model_dump(), surfaces=[surface_out(s, per_surface.get(s.id, 0)) for s in surfaces])
 
 
-@router.delete("/trees/{tree_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
+@router.delete("/trees/{tree_id}", response_model=Deleted, operation_id="deleteTree", responses=DELETE_ERRORS)
 def delete_tree(tree_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete a tree with all its surfaces and photos (database and index). Needs an admin key."""
     removed = identifier.delete_tree(tree_id)
@@ -109,7 +123,8 @@ def delete_tree(tree_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> 
     "/trees/{tree_id}/surfaces",
     status_code=201,
     response_model=SurfaceCreated,
-    responses={**AUTH_ERRORS, **NOT_FOUND, **PHOTO_ERRORS},
+    operation_id="createSurface",
+    responses={201: {"links": SURFACE_LINKS}, **PHOTO_ERRORS},
 )
 def create_surface(
     tree_id: RowId,
@@ -135,21 +150,19 @@ def create_surface(
         if tree is None:
             raise not_found("tree", tree_id)
         label = new_surface_label(tree, label, surface_labels(session, tree_id))
-    checked = check_photos(photos, settings)
-    surface = create_surface_row(store, tree_id, label)
-    try:
-        image_ids = enroll_all(identifier, surface.id, checked, metrics)
-    except BaseException:
-        identifier.delete_surface(surface.id)
-        raise
+    checked = check_photos(photos, settings, identifier.maker.conf.max_side)
+    # The surface is committed with its first photo: no crash leaves it without photos.
+    image_ids = enroll_all(identifier, NewSurface(label, tree_id=tree_id), checked, metrics)
     with store.sessionmaker() as session:
         image_rows = [image_out(i) for i in images_by_id(session, image_ids)]
+        surface = find_surface(session, image_rows[0].surface_id)
     return SurfaceCreated(
         **surface_out(surface, len(image_rows)).model_dump(), external_ref=tree.external_ref, images=image_rows
     )
 
 
-@router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
+@router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, operation_id="getSurface",
+            responses=READ_ERRORS)
 def get_surface(surface_id: RowId, caller: IdentifyKey, session: SessionDep) -> SurfaceDetail:
     """One surface with its photos."""
     surface = find_surface(session, surface_id)
@@ -167,7 +180,8 @@ def get_surface(surface_id: RowId, caller: IdentifyKey, session: SessionDep) -> 
     "/surfaces/{surface_id}/images",
     status_code=201,
     response_model=ImagesAdded,
-    responses={**AUTH_ERRORS, **NOT_FOUND, **PHOTO_ERRORS},
+    operation_id="addImages",
+    responses={201: {"links": IMAGE_LINKS}, **PHOTO_ERRORS},
 )
 def add_images(
     surface_id: RowId,
@@ -183,13 +197,14 @@ def add_images(
     with store.sessionmaker() as session:
         if find_surface(session, surface_id) is None:
             raise not_found("surface", surface_id)
-    checked = check_photos(photos, settings)
+    checked = check_photos(photos, settings, identifier.maker.conf.max_side)
     image_ids = enroll_all(identifier, surface_id, checked, metrics)
     with store.sessionmaker() as session:
         return ImagesAdded(surface_id=surface_id, images=[image_out(i) for i in images_by_id(session, image_ids)])
 
 
-@router.delete("/surfaces/{surface_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
+@router.delete("/surfaces/{surface_id}", response_model=Deleted, operation_id="deleteSurface",
+               responses=DELETE_ERRORS)
 def delete_surface(surface_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete a surface with its photos (database and index). Needs an admin key."""
     removed = identifier.delete_surface(surface_id)
@@ -199,7 +214,7 @@ def delete_surface(surface_id: RowId, caller: AdminKey, identifier: IdentifierDe
 # ---------------------------------------------------------------------------------------- images
 
 
-@router.get("/images/{image_id}", response_model=ImageDetail, responses={**AUTH_ERRORS, **NOT_FOUND})
+@router.get("/images/{image_id}", response_model=ImageDetail, operation_id="getImage", responses=READ_ERRORS)
 def get_image(image_id: RowId, caller: IdentifyKey, session: SessionDep) -> ImageDetail:
     """One enrolled photo: size, hash, where it belongs and its signatures."""
     image = find_image(session, image_id)
@@ -216,7 +231,7 @@ def get_image(image_id: RowId, caller: IdentifyKey, session: SessionDep) -> Imag
     )
 
 
-@router.delete("/images/{image_id}", response_model=Deleted, responses={**AUTH_ERRORS, **NOT_FOUND})
+@router.delete("/images/{image_id}", response_model=Deleted, operation_id="deleteImage", responses=DELETE_ERRORS)
 def delete_image(image_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> Deleted:
     """Delete one photo (database and index). Needs an admin key."""
     removed = identifier.delete_images([image_id])
@@ -228,8 +243,10 @@ def delete_image(image_id: RowId, caller: AdminKey, identifier: IdentifierDep) -
 @router.get(
     "/images/{image_id}/matches",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}, "description": "The two photos side by side"},
-               **AUTH_ERRORS, **NOT_FOUND},
+    operation_id="getImageMatches",
+    responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+                     "description": "The two photos side by side"},
+               **problems(401, 404, 409, 422, 503, notes={409: "missing-signature: no signature or no stored photo"})},
 )
 def image_matches(
     image_id: RowId,

@@ -5,13 +5,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import HTTPException, UploadFile
+from fastapi import UploadFile
 
+from app.errors import BadRequest, RepeatedPhoto, TooManyPhotos
 from app.metrics import Metrics
 from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.files import sha256_bytes
+from indexer.serving.enrollment import NewSurface
 from indexer.serving.identifier import Identifier
 from indexer.store.schema import ImageRecord, Surface, Tree
 
@@ -28,16 +30,17 @@ class CheckedPhoto:
     image: np.ndarray | None
 
 
-def check_photos(uploads: list[UploadFile], settings: Settings) -> list[CheckedPhoto]:
+def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | None = None) -> list[CheckedPhoto]:
     """Read and decode every photo of a request before anything is written.
 
-    413 / 400 for the first photo over the limits, empty, truncated or not an image; 400 when the
-    same photo is sent twice.
+    413 / 415 / 400 for the first photo over the limits, in a refused format, empty, truncated or not
+    an image; 400 repeated-photo when the same photo is sent twice.
     """
     if not uploads:
-        raise HTTPException(400, "no photos: send one or more files in the `photos` field")
+        raise BadRequest("no photos: send one or more files in the `photos` field")
     if len(uploads) > settings.max_photos_per_request:
-        raise HTTPException(413, f"at most {settings.max_photos_per_request} photos per request")
+        raise TooManyPhotos(f"at most {settings.max_photos_per_request} photos per request",
+                            max_photos=settings.max_photos_per_request)
     checked: list[CheckedPhoto] = []
     seen: dict[str, str] = {}
     kept_pixels = 0
@@ -46,28 +49,36 @@ def check_photos(uploads: list[UploadFile], settings: Settings) -> list[CheckedP
         data = read_photo_bytes(upload, settings.max_upload_bytes)
         digest = sha256_bytes(data)
         if digest in seen:
-            raise HTTPException(400, f"{name}: same photo as {seen[digest]} in this request")
+            raise RepeatedPhoto(f"{name}: same photo as {seen[digest]} in this request")
         seen[digest] = name
-        image = decode_photo(data, name, settings.max_pixels)
+        image = decode_photo(data, name, settings.max_pixels, max_side)
         kept_pixels += image.shape[0] * image.shape[1]
         checked.append(CheckedPhoto(name, data, image if kept_pixels <= KEEP_DECODED_PIXELS else None))
     return checked
 
 
 def enroll_all(
-    identifier: Identifier, surface_id: int, photos: list[CheckedPhoto], metrics: Metrics, *, source: str = "api"
+    identifier: Identifier, surface: int | NewSurface, photos: list[CheckedPhoto], metrics: Metrics, *,
+    source: str = "api"
 ) -> list[int]:
-    """Enroll every photo on `surface_id`, or none: on any failure the ones already enrolled are
+    """Enroll every photo on the surface `surface` (an id, or a `NewSurface` created with the
+    first photo), or none: on any failure the ones already enrolled (and a new surface) are
     deleted again and the error is raised. Returns the new image ids in upload order."""
     enrolled: list[int] = []
+    target = surface
     try:
         with identifier.batch():
             for photo in photos:
                 with metrics.enroll_seconds.time():
-                    enrolled.append(identifier.enroll_image(surface_id, photo.data, photo.name, image=photo.image))
+                    enrolled.append(identifier.enroll_image(target, photo.data, photo.name, image=photo.image))
+                if isinstance(target, NewSurface):
+                    with identifier.store.sessionmaker() as session:
+                        target = session.get(ImageRecord, enrolled[0]).surface_id
     except BaseException:
         metrics.enroll_failures.labels(source=source).inc()
-        if enrolled:
+        if isinstance(surface, NewSurface) and not isinstance(target, NewSurface):
+            identifier.delete_surface(target)
+        elif enrolled:
             identifier.delete_images(enrolled)
         raise
     metrics.enrolled_images.labels(source=source).inc(len(enrolled))

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import hashlib
 
-from models.files import fsync_dir, write_durable
+from models.files import fsync_dir, stray_temporaries, write_durable
 
-__all__ = ["fsync_dir", "sha256_bytes", "write_durable"]
+__all__ = ["fsync_dir", "sha256_bytes", "stray_temporaries", "write_durable"]
 
 
 def sha256_bytes(data: bytes) -> str:

@@ -3,18 +3,26 @@ signature + index entry) or absent:
 
 1. decode and compute the signature, outside any transaction (nothing written yet); the photo
    (and mask) is stored content-addressed and durably (`photo_files`);
-2. one database transaction inserts the image and its signature, bumps ``index_generation`` and,
-   for a bulk job, marks its enrollment item done with the image id; commit (fsync, WAL);
+2. one database transaction inserts the image and its signature — and, for the first photo of a
+   new surface (`NewSurface`), the surface (and its tree) too, so no crash leaves a surface
+   without photos —, bumps ``index_generation`` and, for a bulk job, marks its enrollment item
+   done with the image id; commit (fsync, WAL);
 3. the in-memory index gets the vector and the new generation, and is saved (`IndexSync.apply`).
 
 A crash after 2 and before 3 leaves an index file whose generation is behind the database; the
 next `IndexSync.ensure_consistent` rebuilds it. If step 3 fails in the running process (disk
 full, ...), the image is deleted again in a compensating transaction and the error is raised; if
 even that fails, the index is rebuilt from the database. No path leaves a row that the index
-silently lacks.
+silently lacks. A photo file written for an enrollment that did not commit is removed again
+unless another row references it. A full disk at any write (photo, commit, index save) raises
+`StorageFull` after that clean-up.
 """
 
 from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from sqlalchemy import delete, select
@@ -22,19 +30,38 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from indexer.core.files import sha256_bytes
-from indexer.core.imageio import decode_image
-from indexer.serving.errors import DuplicateImage, IdentifyError, UnknownSurface
+from indexer.core.imageio import decode_image, photo_size
+from indexer.serving.catalogue import get_or_create_tree
+from indexer.serving.disk_full import storage_full_guard
+from indexer.serving.errors import AlreadyExists, DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
-from indexer.serving.photo_files import store_mask, store_photo
+from indexer.serving.photo_files import remove_unreferenced, store_mask, store_photo
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.signature_rows import signature_record
-from indexer.store.schema import EnrollmentItem, ImageRecord, Surface
+from indexer.store.schema import EnrollmentItem, ImageRecord, Surface, Tree
+
+log = logging.getLogger("barkid.enrollment")
 
 
-def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: int, image_bytes: bytes,
+@dataclass(frozen=True)
+class NewSurface:
+    """A surface created in the transaction of its first photo: `label`, on tree `tree_id`, or
+    on the tree `tree_ref` (created when absent). With `existing_ok` the photo goes to that
+    tree's surface of that label when there is one (bulk jobs); else that is AlreadyExists."""
+
+    label: str
+    tree_id: int | None = None
+    tree_ref: str | None = None
+    existing_ok: bool = False
+
+
+SurfaceTarget = int | NewSurface
+
+
+def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget, image_bytes: bytes,
                  name: str = "upload", *, gv_alpha: int, image: np.ndarray | None = None,
                  mask: np.ndarray | None = None, enrollment_item_id: int | None = None) -> int:
-    """Enroll one photo on an existing surface; returns the new image id.
+    """Enroll one photo on an existing surface (an id) or a `NewSurface`; returns the new image id.
 
     `image` (H, W, 3) uint8 BGR when the caller already decoded `image_bytes`; `mask` (H, W)
     uint8 255 = bark. With `enrollment_item_id`, that item is marked done with the image id
@@ -46,51 +73,121 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: int, image_
     store = sync.store
     image_bytes = bytes(image_bytes)
     if image is None:
-        image = decode_image(image_bytes, name=name)
+        image = decode_image(image_bytes, name=name, max_side=maker.conf.max_side)
     digest = sha256_bytes(image_bytes)
     with store.sessionmaker() as session:  # fail fast, before the costly signature
         _check_surface(session, surface_id, digest)
     signature = maker.signature(image, mask)
     signature_row = signature_record(signature, maker, gv_alpha)
-    photo = store_photo(store.data_dir, digest, image_bytes)
-    mask_file = store_mask(store.data_dir, digest, mask) if mask is not None else None
+    written: list[Path] = []
+    try:
+        with storage_full_guard(f"the photo {name}"):
+            written.append(store_photo(store.data_dir, digest, image_bytes))
+            if mask is not None:
+                written.append(store_mask(store.data_dir, digest, mask))
+    except BaseException:
+        with sync.lock:
+            _remove_files(sync, written)
+        raise
+    photo = written[0]
+    mask_file = written[1] if len(written) > 1 else None
     with sync.lock:
         try:
-            with store.session() as session:
-                _check_surface(session, surface_id, digest)
-                record = ImageRecord(surface_id=surface_id, sha256=digest, file_name=name[:500],
+            with storage_full_guard(f"the photo {name}"), store.session() as session:
+                target = _check_surface(session, surface_id, digest)
+                if isinstance(target, NewSurface):
+                    target = _create_surface(session, target)
+                record = ImageRecord(surface_id=target, sha256=digest, file_name=name[:500],
                                      path=photo.as_posix(), mask_path=mask_file.as_posix() if mask_file else None,
-                                     width=int(image.shape[1]), height=int(image.shape[0]),
+                                     width=photo_size(image)[0], height=photo_size(image)[1],
                                      bytes=len(image_bytes))
                 session.add(record)
                 session.flush()
                 signature_row.image_id = record.id
                 session.add(signature_row)
                 if enrollment_item_id is not None:
-                    _mark_item_done(session, enrollment_item_id, record.id, surface_id)
+                    _mark_item_done(session, enrollment_item_id, record.id, target)
                 previous = store.index_generation(session)
                 generation = store.bump_index_generation(session)
                 image_id = int(record.id)
         except IntegrityError as error:
+            _remove_files(sync, written)
             with store.sessionmaker() as session:
                 _check_surface(session, surface_id, digest)
             raise IdentifyError(f"could not enroll {name}: {error.orig}") from error
-        # Committed. Now the index; on failure undo the database (or rebuild the index).
+        except BaseException:
+            _remove_files(sync, written)
+            raise
+        # Committed. A delete of the last other row with these bytes may have unlinked the file
+        # between its write and this commit: write it again (both hold the lock around the commit).
+        _restore_files(sync, written, digest, image_bytes, mask)
+        # Now the index; on failure undo the database (or rebuild the index).
         try:
             sync.apply(previous, generation, lambda index: index.add([image_id], signature.bow[None, :]))
         except BaseException:
-            _undo_enrollment(sync, image_id)
+            _undo_enrollment(sync, image_id, written)
             raise
     return image_id
 
 
-def _check_surface(session: Session, surface_id: int, digest: str) -> None:
-    if session.get(Surface, surface_id) is None:
-        raise UnknownSurface(f"no surface {surface_id}")
+def _check_surface(session: Session, target: SurfaceTarget, digest: str) -> SurfaceTarget:
+    """Raise unless a photo with `digest` may go to `target`; returns the surface id (an
+    existing surface) or the `NewSurface` still to create."""
+    if isinstance(target, NewSurface):
+        if target.tree_id is not None:
+            tree = session.get(Tree, target.tree_id)
+            if tree is None:
+                raise UnknownTree(f"no tree {target.tree_id}")
+        else:
+            tree = session.scalars(select(Tree).where(Tree.external_ref == target.tree_ref)).first()
+        existing_surface = None if tree is None else session.scalars(select(Surface.id).where(
+            Surface.tree_id == tree.id, Surface.label == target.label)).first()
+        if existing_surface is None:
+            return target
+        if not target.existing_ok:
+            raise AlreadyExists(f"tree {tree.id} already has a surface labelled {target.label!r}")
+        surface_id = int(existing_surface)
+    else:
+        surface_id = int(target)
+        if session.get(Surface, surface_id) is None:
+            raise UnknownSurface(f"no surface {surface_id}")
     existing = session.scalars(select(ImageRecord.id).where(
         ImageRecord.surface_id == surface_id, ImageRecord.sha256 == digest)).first()
     if existing is not None:
         raise DuplicateImage(int(existing), surface_id)
+    return surface_id
+
+
+def _create_surface(session: Session, new: NewSurface) -> int:
+    """Insert the surface (and the tree of `tree_ref` when absent) in `session`; its id."""
+    tree_id = new.tree_id
+    if tree_id is None:
+        if not new.tree_ref:
+            raise IdentifyError(f"no tree given for the new surface {new.label!r}")
+        tree_id = get_or_create_tree(session, new.tree_ref).id
+    surface = Surface(tree_id=tree_id, label=new.label)
+    session.add(surface)
+    session.flush()
+    return int(surface.id)
+
+
+def _remove_files(sync: IndexSync, written: list[Path]) -> None:
+    """Remove the photo files written for an enrollment that did not commit, unless another row
+    references them (caller holds `sync.lock`, or the files were not committed anywhere)."""
+    with sync.lock:
+        try:
+            remove_unreferenced(sync.store, [p.as_posix() for p in written])
+        except Exception:  # an orphan is swept on the next start
+            log.exception("could not remove the photo files of a failed enrollment")
+
+
+def _restore_files(sync: IndexSync, written: list[Path], digest: str, image_bytes: bytes,
+                   mask: np.ndarray | None) -> None:
+    data_dir = sync.store.data_dir
+    if written and not (data_dir / written[0]).exists():
+        store_photo(data_dir, digest, image_bytes)
+    if len(written) > 1 and not (data_dir / written[1]).exists() and mask is not None:
+        store_mask(data_dir, digest, mask)
 
 
 def _mark_item_done(session: Session, item_id: int, image_id: int, surface_id: int) -> None:
@@ -103,17 +200,25 @@ def _mark_item_done(session: Session, item_id: int, image_id: int, surface_id: i
     item.surface_id = surface_id
 
 
-def _undo_enrollment(sync: IndexSync, image_id: int) -> None:
-    """The index write failed after the commit: delete the image again, else rebuild."""
+def _undo_enrollment(sync: IndexSync, image_id: int, written: list[Path]) -> None:
+    """The index write failed after the commit: delete the image again (and its files), else
+    rebuild the index in memory from the database (its file is then caught up later)."""
     store = sync.store
     try:
-        sync.index.remove([image_id])
         with store.session() as session:
             session.execute(delete(ImageRecord).where(ImageRecord.id == image_id))
-            sync.index.generation = store.bump_index_generation(session)
-        sync.index.save(sync.path)
-    except Exception:
+            generation = store.bump_index_generation(session)
+    except Exception:  # the row stays (e.g. the database's disk is full too): index it
+        log.warning("could not undo the enrollment of image %s; it stays enrolled", image_id)
         try:
             sync.rebuild()
         except Exception:
-            pass  # the next ensure_consistent (generation mismatch) rebuilds
+            pass  # served from memory; the file is rebuilt on the next start
+        return
+    sync.index.remove([image_id])
+    sync.index.generation = generation
+    _remove_files(sync, written)
+    try:
+        sync.flush()
+    except Exception:
+        pass  # the previous file stays; its generation is behind, so the next start rebuilds

@@ -5,17 +5,26 @@ The database is the source of truth; every committed change of the enrolled set 
 saved atomically (temp file, fsync, rename); in a ``batch()`` the save happens once at the end.
 A stale index file (a crash between commit and save, another process enrolling) shows as a
 generation behind the database, and `ensure_consistent` rebuilds the index from the database.
+
+A save that meets a full disk leaves the previous file intact (the durable write removes its
+temporary file) and raises `StorageFull` from `apply` / `flush` / `rebuild`; the index in memory
+stays current and is marked unsaved, so a later save (or the next start) catches the file up.
+`ensure_consistent` never raises for a full disk: it serves the index rebuilt in memory.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from indexer.serving.disk_full import is_storage_full, storage_full_guard
 from indexer.store.bow_index import BowIndex, Consistency, ensure_consistent, rebuild_from_database
 from indexer.store.database import Store
+
+log = logging.getLogger("barkid.index")
 
 IndexChange = Callable[[BowIndex], object]
 
@@ -48,22 +57,35 @@ class IndexSync:
     def ensure_consistent(self) -> Consistency:
         """Check the index against the database; rebuild it from the database when they differ."""
         with self.lock:
-            if self._dirty:
-                self.flush()
-            self.index, self.last_consistency = ensure_consistent(
-                self.store, self.dim, self.path, descriptor_model=self.descriptor_model,
-                vocabulary_version=self.vocabulary_version, ivf_threshold=self.ivf_threshold,
-                nprobe=self.index.nprobe)
+            try:
+                if self._dirty:
+                    self.flush()
+                self.index, self.last_consistency = ensure_consistent(
+                    self.store, self.dim, self.path, descriptor_model=self.descriptor_model,
+                    vocabulary_version=self.vocabulary_version, ivf_threshold=self.ivf_threshold,
+                    nprobe=self.index.nprobe)
+            except Exception as error:
+                if not is_storage_full(error):
+                    raise
+                log.warning("the index file cannot be saved (disk full); serving the index rebuilt in memory")
+                self.index = self._rebuilt_in_memory()
+                self._dirty = True
+                self.last_consistency = Consistency(True, "rebuilt in memory: the disk is full, file not saved")
             return self.last_consistency
 
+    def _rebuilt_in_memory(self) -> BowIndex:
+        return rebuild_from_database(
+            self.store, self.dim, self.path, descriptor_model=self.descriptor_model,
+            vocabulary_version=self.vocabulary_version, ivf_threshold=self.ivf_threshold,
+            nprobe=self.index.nprobe, save=False)
+
     def rebuild(self) -> None:
-        """Rebuild the index from the database now (and save it)."""
+        """Rebuild the index from the database now and save it (StorageFull when the disk is
+        full: the rebuilt index is then used unsaved)."""
         with self.lock:
-            self.index = rebuild_from_database(
-                self.store, self.dim, self.path, descriptor_model=self.descriptor_model,
-                vocabulary_version=self.vocabulary_version, ivf_threshold=self.ivf_threshold,
-                nprobe=self.index.nprobe)
-            self._dirty = False
+            self.index = self._rebuilt_in_memory()
+            self._dirty = True
+            self._save()
 
     def refresh_if_stale(self) -> None:
         """Another process changed the enrolled set: bring the index up to the database."""
@@ -114,5 +136,10 @@ class IndexSync:
         if self.index.needs_rebuild():
             self.rebuild()  # flat grew past the IVF threshold, or IVF lists no longer fit n
         else:
+            self._dirty = True
+            self._save()
+
+    def _save(self) -> None:
+        with storage_full_guard("the BoW index"):
             self.index.save(self.path)
         self._dirty = False

@@ -1,13 +1,26 @@
-"""Enrolled photos on disk: content-addressed files under ``<data dir>/images/<sha[:2]>/``."""
+"""Enrolled photos on disk: content-addressed files under ``<data dir>/images/<sha[:2]>/``.
+
+One file may back the image rows of several surfaces (same bytes), so a file is removed only
+after the commit that deleted its last row, and only when no row references it any more
+(`remove_unreferenced`). A crash between that commit and the unlink leaves an orphan file;
+`sweep_orphans` removes those (and stray temporary files of interrupted writes) on start.
+"""
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Iterable
 from pathlib import Path
 
 import cv2
 import numpy as np
+from sqlalchemy import or_, select
 
-from indexer.core.files import write_durable
+from indexer.core.files import stray_temporaries, write_durable
+from indexer.store.database import Store
+from indexer.store.schema import ImageRecord
+
+log = logging.getLogger("barkid.photos")
 
 IMAGES_DIR = "images"
 MAGIC_EXTENSIONS = (
@@ -22,6 +35,8 @@ MAGIC_EXTENSIONS = (
 
 def photo_extension(data: bytes) -> str:
     """The file extension of a photo's bytes, told by their magic number (".img" when unknown)."""
+    if data[4:8] == b"ftyp":  # ISO-BMFF: the only such photos decode_image accepts are HEIC/HEIF
+        return ".heic"
     return next((extension for magic, extension in MAGIC_EXTENSIONS if data.startswith(magic)), ".img")
 
 
@@ -48,3 +63,57 @@ def store_mask(data_dir: Path, digest: str, mask: np.ndarray) -> Path | None:
     relative = Path(IMAGES_DIR) / digest[:2] / (digest + "_mask.png")
     _write_once(data_dir / relative, png.tobytes())
     return relative
+
+
+def referenced_paths(store: Store, paths: Iterable[str] | None = None) -> set[str]:
+    """The photo / mask paths (relative to the data dir) that image rows reference; only among
+    `paths` when given (None: all of them)."""
+    query = select(ImageRecord.path, ImageRecord.mask_path)
+    if paths is not None:
+        paths = sorted(set(paths))
+        if not paths:
+            return set()
+        query = query.where(or_(ImageRecord.path.in_(paths), ImageRecord.mask_path.in_(paths)))
+    with store.sessionmaker() as session:
+        rows = session.execute(query).all()
+    return {p for row in rows for p in row if p is not None}
+
+
+def remove_unreferenced(store: Store, paths: Iterable[str | None]) -> int:
+    """Unlink those of `paths` (relative to the data dir) that no image row references; call it
+    after the commit that removed their rows. Returns how many files were removed."""
+    candidates = {p for p in paths if p}
+    if not candidates:
+        return 0
+    removed = 0
+    for relative in candidates - referenced_paths(store, candidates):
+        path = store.data_dir / relative
+        try:
+            path.unlink()
+            removed += 1
+        except FileNotFoundError:
+            pass
+    return removed
+
+
+def sweep_orphans(store: Store) -> dict[str, int]:
+    """Remove photo files no image row references and stray temporary files of interrupted
+    writes (under the data dir and beside the index); returns the counts removed."""
+    images = store.data_dir / IMAGES_DIR
+    referenced = referenced_paths(store)
+    orphans = 0
+    if images.is_dir():
+        for path in images.rglob("*"):
+            if path.is_file() and not path.name.startswith("."):
+                relative = path.relative_to(store.data_dir).as_posix()
+                if relative not in referenced:
+                    path.unlink(missing_ok=True)
+                    orphans += 1
+    folders = {store.data_dir.resolve(), store.index_path.parent.resolve()}
+    stray = {p for folder in folders for p in stray_temporaries(folder)}
+    for path in stray:
+        path.unlink(missing_ok=True)
+    counts = {"orphan_photo_files": orphans, "temporary_files": len(stray)}
+    if orphans or stray:
+        log.info("removed %d orphan photo files and %d temporary files", orphans, len(stray))
+    return counts

@@ -12,7 +12,8 @@ Admissible ids (e.g. trees within a radius) are applied *inside* the search thro
 
 The index is derived data: the database holds every BoW vector. The file ``<name>.faiss`` is
 written atomically (temp file, fsync, os.replace, fsync of the folder) with a JSON sidecar
-``<name>.faiss.json`` holding its generation and kind. The database's settings table holds the
+``<name>.faiss.json`` holding its generation, kind and the SHA-256 of the index bytes (a truncated
+or bit-flipped file fails that check on load and is rebuilt). The database's settings table holds the
 authoritative generation (``index_generation``), bumped in the same transaction as every change
 of the enrolled set; `ensure_consistent` rebuilds the index from the database when the file is
 missing or unreadable, or its generation or id set differs from the database's.
@@ -20,6 +21,7 @@ missing or unreadable, or its generation or id set differs from the database's.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import threading
@@ -211,13 +213,13 @@ class BowIndex:
             raise ValueError("no path to save the index to")
         target.parent.mkdir(parents=True, exist_ok=True)
         with self._lock:
-            data = faiss.serialize_index(self._index)
+            data = np.asarray(faiss.serialize_index(self._index)).tobytes()
             meta = {"format": INDEX_FORMAT, "generation": self.generation, "kind": self.kind,
-                    "tag": self.tag,
+                    "tag": self.tag, "sha256": hashlib.sha256(data).hexdigest(),
                     "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold}
-        # The sidecar is written last: a crash in between leaves a sidecar whose generation no
-        # longer matches, and ensure_consistent then rebuilds.
-        write_durable(target, np.asarray(data).tobytes())
+        # The sidecar is written last: a crash in between leaves a sidecar whose checksum no
+        # longer matches the file, and ensure_consistent then rebuilds.
+        write_durable(target, data)
         write_durable(self.sidecar_path(target), json.dumps(meta).encode())
         self.path = target
         return target
@@ -234,8 +236,11 @@ class BowIndex:
             meta = json.loads(sidecar.read_text())
             if meta.get("format") != INDEX_FORMAT:
                 raise IndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
-            raw = np.frombuffer(path.read_bytes(), dtype=np.uint8)
-            index = faiss.deserialize_index(raw)
+            data = path.read_bytes()
+            if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
+                raise IndexCorrupt(f"{path}: its bytes do not match the checksum in {sidecar.name} "
+                                   "(truncated or damaged)")
+            index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
         except IndexCorrupt:
             raise
         except Exception as exc:  # faiss raises RuntimeError, json ValueError

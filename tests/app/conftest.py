@@ -3,30 +3,17 @@ with a vocabulary and API keys), and a real `barkid serve` subprocess on a free 
 
 from __future__ import annotations
 
-import os
-import shutil
-import signal
-import socket
-import sqlite3
-import subprocess
-import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import pytest
 
-from app.keys import create_key
-from app.settings import Settings
-from indexer.pipeline.demo import demo_signature_conf
-from indexer.pipeline.enroll import train_vocabulary_from
-from indexer.pipeline.photos import crop_synth_dataset, discover_photos
-from indexer.serving.backends import resolve_backend
-from indexer.serving.vocabularies import save_vocabulary
-from indexer.store.database import Store
+from indexer.pipeline.photos import crop_synth_dataset
+from indexer.store.database import DATABASE_FILE, default_database_url
+from tests.support.databases import BACKENDS, copy_database, database_snapshot, query_rows  # noqa: F401
+from tests.support.forest import Keys, Prepared, copy_prepared, prepare_data_dir  # noqa: F401
+from tests.support.server import REPO, Server, free_port  # noqa: F401  (shared by the app tests)
 
-REPO = Path(__file__).resolve().parents[2]
 # Surfaces enrolled by the tests (one per tree); the frame-2 surfaces are never enrolled (novel).
 ENROLLED = ("EL-tree-1_frame-1", "EL-tree-2_frame-1", "RP-tree-1_frame-1")
 NEVER_ENROLLED = ("EL-tree-1_frame-2", "RP-tree-1_frame-2")
@@ -51,114 +38,32 @@ def split(crops: Path, surface_id: str) -> tuple[list[Path], list[Path]]:
     return photos[:-HELD_OUT_PER_SURFACE], photos[-HELD_OUT_PER_SURFACE:]
 
 
-@dataclass
-class Keys:
-    identify: str
-    enroll: str
-    admin: str
-
-
-@dataclass
-class Prepared:
-    data_dir: Path
-    keys: Keys
-
-
 @pytest.fixture(scope="session")
 def vocabulary_template(synth_crops: Path, tmp_path_factory) -> Prepared:
     """A data directory whose database holds a vocabulary (trained on the never-enrolled surfaces
     and the distractors, so enrolled photos are not in its training set) and three API keys.
     Tests copy it, so the costly vocabulary is trained once per test run."""
     data_dir = tmp_path_factory.mktemp("template") / "data"
-    settings = Settings(data_dir=data_dir)
-    store = Store(settings.resolved_database_url, data_dir)
-    backend = resolve_backend("auto")
-    conf = demo_signature_conf(backend.name)
-    items = [i for s in NEVER_ENROLLED for i in discover_photos(synth_crops / s, progress=False)]
-    vocabulary = train_vocabulary_from(items, backend, conf, k=VOCABULARY_K, progress=False)
-    save_vocabulary(store, vocabulary, signature_conf=conf)
-    store.dispose()
-    keys = Keys(*(create_key(settings, role, f"test {role}") for role in ("identify", "enroll", "admin")))
-    return Prepared(data_dir, keys)
+    return prepare_data_dir(data_dir, [synth_crops / s for s in NEVER_ENROLLED], VOCABULARY_K)
 
 
-def copy_prepared(template: Prepared, target: Path) -> Prepared:
-    shutil.copytree(template.data_dir, target)
-    return Prepared(target, template.keys)
+PROBLEM_BASE = "https://barkid.dev/problems/"
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class Server:
-    """`barkid serve` in a subprocess (real uvicorn), with its log in <data_dir>/../server-N.log."""
-
-    def __init__(self, data_dir: Path, extra_env: dict[str, str] | None = None,
-                 extra_args: tuple[str, ...] = ()) -> None:
-        self.data_dir = data_dir
-        self.extra_args = extra_args
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.env = {**os.environ, **(extra_env or {})}
-        self.process: subprocess.Popen | None = None
-        self.starts = 0
-
-    @property
-    def database(self) -> Path:
-        return self.data_dir / "barkid.sqlite"
-
-    def start(self, timeout: float = 60.0) -> Server:
-        self.starts += 1
-        self.log_path = self.data_dir.parent / f"server-{self.port}-{self.starts}.log"
-        log = open(self.log_path, "wb")
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--data-dir", str(self.data_dir), "--log-level", "warning", *self.extra_args],
-            cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f"server exited with {self.process.returncode}:\n{self.log()}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        self.kill()
-        raise RuntimeError(f"server did not start in {timeout} s:\n{self.log()}")
-
-    def log(self, tail: int = 4000) -> str:
-        return self.log_path.read_text(errors="replace")[-tail:]
-
-    def kill(self) -> None:
-        """SIGKILL: no shutdown code runs (a crash)."""
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGKILL)
-            self.process.wait(10)
-
-    def stop(self) -> None:
-        """SIGTERM: graceful shutdown (the worker stops, the index is saved)."""
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(30)
-            except subprocess.TimeoutExpired:
-                self.kill()
-
-    def client(self, key: str | None = None, timeout: float = 60.0) -> httpx.Client:
-        headers = {"X-API-Key": key} if key else {}
-        return httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
-
-
-def database_snapshot(database: Path) -> dict[str, int]:
-    """Row counts of every table, read-only (what "nothing written" is checked against)."""
-    with sqlite3.connect(f"file:{database}?mode=ro", uri=True) as connection:
-        tables = [r[0] for r in connection.execute("SELECT name FROM sqlite_master WHERE type='table'")]
-        return {t: connection.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+def assert_problem(answer: httpx.Response, status: int, *words: str, type: str | None = None) -> dict:
+    """The RFC 9457 problem document of an error answer: its status, content type and the five
+    standard members; `words` must be in `detail`, `type` is the problem type's name."""
+    assert answer.status_code == status, answer.text
+    assert answer.headers["content-type"] == "application/problem+json", answer.headers
+    body = answer.json()
+    assert set(body) >= {"type", "title", "status", "detail", "instance"}, body
+    assert body["status"] == status and body["instance"] == answer.request.url.path, body
+    assert body["type"].startswith(PROBLEM_BASE), body
+    if type is not None:
+        assert body["type"] == PROBLEM_BASE + type, body
+    for word in words:
+        assert word in body["detail"], body["detail"]
+    return body
 
 
 def files_under(folder: Path) -> set[str]:
@@ -166,16 +71,56 @@ def files_under(folder: Path) -> set[str]:
 
 
 @pytest.fixture(scope="module")
-def prepared(vocabulary_template: Prepared, tmp_path_factory) -> Prepared:
-    """A fresh copy of the template data directory for one test module."""
-    return copy_prepared(vocabulary_template, tmp_path_factory.mktemp("service") / "data")
+def database_backend(request) -> str:
+    """The module's database: "sqlite" (a file in the data dir, the default), or "postgres" in
+    modules parametrized with ``pytest.mark.parametrize("database_backend", BACKENDS,
+    indirect=True, scope="module")`` (a database of the throwaway cluster, `-k postgres`)."""
+    return getattr(request, "param", "sqlite")
+
+
+@pytest.fixture(scope="session")
+def postgres_template(postgres, vocabulary_template: Prepared) -> str:
+    """A PostgreSQL database holding the rows of the SQLite template (vocabulary, the same API
+    keys); modules get copies of it (CREATE DATABASE ... TEMPLATE). Returns its name."""
+    name = "barkid_service_template"
+    copy_database(default_database_url(vocabulary_template.data_dir), postgres.create_database(name))
+    return name
 
 
 @pytest.fixture(scope="module")
-def server(prepared: Prepared):
-    """A started `barkid serve` on the module's data directory (modules that need other settings
-    define their own)."""
-    server = Server(prepared.data_dir).start()
+def prepared(vocabulary_template: Prepared, database_backend: str, tmp_path_factory) -> Prepared:
+    """A fresh copy of the template data directory for one test module (without the SQLite file
+    when the module runs on PostgreSQL: `service_database_url` is then its database)."""
+    copy = copy_prepared(vocabulary_template, tmp_path_factory.mktemp("service") / "data")
+    if database_backend == "postgres":
+        for file in copy.data_dir.glob(DATABASE_FILE + "*"):
+            file.unlink()
+    return copy
+
+
+@pytest.fixture(scope="module")
+def service_database_url(prepared: Prepared, database_backend: str, request) -> str | None:
+    """The database URL the module's server is given: None (the data dir's SQLite file), or a
+    new PostgreSQL database copied from `postgres_template`, dropped after the module."""
+    if database_backend == "sqlite":
+        yield None
+        return
+    postgres = request.getfixturevalue("postgres")
+    url = postgres.create_database(template=request.getfixturevalue("postgres_template"))
+    yield url
+    postgres.drop_database(url)
+
+
+def database_env(url: str | None) -> dict[str, str]:
+    """The environment that points a server at `url` (nothing for the data dir's SQLite file)."""
+    return {"BARKID_DATABASE_URL": url} if url else {}
+
+
+@pytest.fixture(scope="module")
+def server(prepared: Prepared, service_database_url: str | None):
+    """A started `barkid serve` on the module's data directory and database (modules that need
+    other settings define their own)."""
+    server = Server(prepared.data_dir, extra_env=database_env(service_database_url)).start()
     yield server
     server.stop()
 

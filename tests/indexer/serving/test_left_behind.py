@@ -1,0 +1,307 @@
+"""Nothing left behind and a full disk answered honestly, on a real SQLite file, real FAISS and
+real files: photo files go with their last row, a new surface is committed with its first photo,
+the start-up sweep removes orphans, empty surfaces and stray temporary files, and a full tmpfs
+refuses a write without leaving any part of it."""
+
+from __future__ import annotations
+
+import errno
+import os
+import sqlite3
+import stat
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.exc import OperationalError
+
+from indexer.core.imageio import ImageError
+from indexer.core.signatures import compute_signature, make_backend
+from indexer.core.vocabulary import train_vocabulary
+from indexer.core.imageio import read_image
+from indexer.pipeline.demo import demo_signature_conf
+from indexer.pipeline.photos import crop_synth_dataset
+from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree, new_surface_label
+from indexer.serving.disk_full import is_storage_full
+from indexer.serving.enrollment import NewSurface
+from indexer.serving.errors import AlreadyExists, StorageFull
+from indexer.serving.housekeeping import remove_empty_surfaces, sweep
+from indexer.serving.identifier import Identifier
+from indexer.serving.vocabularies import save_vocabulary
+from indexer.store.database import Store
+from indexer.store.schema import EnrollmentItem, EnrollmentJob, ImageRecord, Surface, Tree
+from tests.support.tmpfs import mounted_tmpfs
+
+
+@dataclass
+class Bench:
+    root: Path
+    photos: list[Path]
+    vocabulary: object
+    conf: object
+    backend: object
+
+
+@pytest.fixture(scope="module")
+def bench(synth_small, tmp_path_factory) -> Bench:
+    """SIFT crops of two surfaces and a small vocabulary trained on them."""
+    root = tmp_path_factory.mktemp("left-behind")
+    crops = crop_synth_dataset(synth_small, root / "crops", progress=False)
+    photos = sorted((crops / "EL-tree-1_frame-1").glob("*.jpg"))[:4] + sorted((crops / "RP-tree-1_frame-1").glob("*.jpg"))[:3]
+    backend = make_backend("sift")
+    conf = demo_signature_conf("sift")
+    descriptors = [compute_signature(read_image(p), None, backend, conf).descriptors for p in photos[:3]]
+    vocabulary = train_vocabulary(descriptors, k=64, seed=0, descriptor_model=backend.model_id)
+    return Bench(root, photos, vocabulary, conf, backend)
+
+
+def open_identifier(bench: Bench, data_dir: Path, index_path: Path | None = None) -> Identifier:
+    store = Store(f"sqlite:///{data_dir / 'barkid.sqlite'}", data_dir)
+    save_vocabulary(store, bench.vocabulary, signature_conf=bench.conf)
+    return Identifier.open(store, backend=bench.backend, index_path=index_path)
+
+
+@pytest.fixture
+def identifier(bench, tmp_path):
+    identifier = open_identifier(bench, tmp_path / "data")
+    yield identifier
+    identifier.store.dispose()
+
+
+def new_surface(store: Store, tree_ref: str, label: str) -> int:
+    with store.session() as session:
+        return get_or_create_surface(session, get_or_create_tree(session, tree_ref), label).id
+
+
+def count(store: Store, model) -> int:
+    with store.sessionmaker() as session:
+        return int(session.scalar(select(func.count()).select_from(model)))
+
+
+def photo_files(data_dir: Path) -> set[str]:
+    folder = data_dir / "images"
+    return {p.relative_to(data_dir).as_posix() for p in folder.rglob("*") if p.is_file()} if folder.exists() else set()
+
+
+def dead_pid() -> int:
+    """The pid of a process that has exited."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+# ---------------------------------------------------------------------------------- deletes
+
+
+def test_deleting_an_image_removes_its_photo_file(identifier, bench):
+    store = identifier.store
+    surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+    kept = identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+    gone = identifier.enroll_image(surface, bench.photos[1].read_bytes(), bench.photos[1].name)
+    with store.sessionmaker() as session:
+        kept_path, gone_path = (session.get(ImageRecord, i).path for i in (kept, gone))
+    assert photo_files(store.data_dir) == {kept_path, gone_path}
+
+    assert identifier.delete_images([gone]) == 1
+    assert photo_files(store.data_dir) == {kept_path}
+    assert identifier.delete_surface(surface) == 1
+    assert photo_files(store.data_dir) == set()
+    assert identifier.sync.index.ids() == set()
+
+
+def test_a_photo_file_shared_by_two_surfaces_stays_until_its_last_row_is_deleted(identifier, bench):
+    store = identifier.store
+    first = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+    second = new_surface(store, "RP-tree-1", "RP-tree-1_frame-1")
+    data = bench.photos[2].read_bytes()
+    a = identifier.enroll_image(first, data, "a.jpg")
+    b = identifier.enroll_image(second, data, "b.jpg")
+    with store.sessionmaker() as session:
+        paths = {session.get(ImageRecord, i).path for i in (a, b)}
+    assert len(paths) == 1 and photo_files(store.data_dir) == paths  # one content-addressed file
+
+    with store.sessionmaker() as session:
+        tree_of_first = session.get(Surface, first).tree_id
+    assert identifier.delete_tree(tree_of_first) == 1
+    assert photo_files(store.data_dir) == paths  # still referenced by the second surface's image
+    assert identifier.delete_images([b]) == 1
+    assert photo_files(store.data_dir) == set()
+
+
+# ---------------------------------------------------------------------------------- new surfaces
+
+
+def test_a_new_surface_is_committed_with_its_first_photo(identifier, bench):
+    store = identifier.store
+    with store.session() as session:
+        tree_id = get_or_create_tree(session, "EL-tree-1").id
+    with pytest.raises(ImageError):
+        identifier.enroll_image(NewSurface("EL-tree-1_frame-1", tree_id=tree_id), b"not a photo", "bad.jpg")
+    assert count(store, Surface) == 0 and count(store, ImageRecord) == 0
+
+    image_id = identifier.enroll_image(NewSurface("EL-tree-1_frame-1", tree_id=tree_id),
+                                       bench.photos[0].read_bytes(), bench.photos[0].name)
+    with store.sessionmaker() as session:
+        surface = session.get(Surface, session.get(ImageRecord, image_id).surface_id)
+        assert (surface.label, surface.tree_id) == ("EL-tree-1_frame-1", tree_id)
+    with pytest.raises(AlreadyExists):
+        identifier.enroll_image(NewSurface("EL-tree-1_frame-1", tree_id=tree_id),
+                                bench.photos[1].read_bytes(), bench.photos[1].name)
+    # A bulk item names its tree by reference: tree and surface are created with the photo.
+    bulk = identifier.enroll_image(NewSurface("RP-tree-9_frame-1", tree_ref="RP-tree-9", existing_ok=True),
+                                   bench.photos[1].read_bytes(), bench.photos[1].name)
+    again = identifier.enroll_image(NewSurface("RP-tree-9_frame-1", tree_ref="RP-tree-9", existing_ok=True),
+                                    bench.photos[2].read_bytes(), bench.photos[2].name)
+    with store.sessionmaker() as session:
+        assert session.get(ImageRecord, bulk).surface_id == session.get(ImageRecord, again).surface_id
+    assert count(store, Surface) == 2 and count(store, Tree) == 2
+
+
+# ---------------------------------------------------------------------------------- start-up sweep
+
+
+def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifier, bench):
+    store = identifier.store
+    surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+    image_id = identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+    with store.sessionmaker() as session:
+        referenced = session.get(ImageRecord, image_id).path
+    orphan = store.data_dir / "images" / "ab" / ("ab" * 32 + ".jpg")  # a crash between commit and unlink
+    orphan.parent.mkdir(parents=True)
+    orphan.write_bytes(b"\xff\xd8\xff orphan")
+    stray = store.data_dir / "images" / "ab" / f".{orphan.name}.{dead_pid()}-0badc0de.tmp"
+    stray.write_bytes(b"half a photo")
+    stray_index = store.index_path.with_name(f".{store.index_path.name}.{dead_pid()}-12345678.tmp")
+    stray_index.write_bytes(b"half an index")
+    in_progress = store.data_dir / "images" / "ab" / f".{orphan.name}.{os.getpid()}-feedf00d.tmp"
+    in_progress.write_bytes(b"a write of a live process")
+
+    counts = sweep(store)
+    assert counts["orphan_photo_files"] == 1 and counts["temporary_files"] == 2
+    assert not orphan.exists() and not stray.exists() and not stray_index.exists()
+    assert in_progress.exists()  # its writer is alive
+    assert (store.data_dir / referenced).exists()
+    assert identifier.sync.index.ids() == {image_id}
+
+
+def test_an_empty_surface_left_by_a_crash_is_removed_and_its_label_reused(identifier, bench):
+    store = identifier.store
+    with store.session() as session:  # what a crash between two transactions left
+        tree = get_or_create_tree(session, "EL-tree-1")
+        session.add(Surface(tree_id=tree.id, label="EL-tree-1_frame-1"))
+        waiting = Surface(tree_id=tree.id, label="EL-tree-1_frame-7")  # a queued bulk item's target
+        session.add(waiting)
+        session.flush()
+        job = EnrollmentJob(status="queued", total=1, params={})
+        session.add(job)
+        session.flush()
+        session.add(EnrollmentItem(job_id=job.id, file_name="x.jpg", status="queued", surface_id=waiting.id))
+        tree_id = tree.id
+
+    assert remove_empty_surfaces(store) == ["EL-tree-1_frame-1"]
+    with store.sessionmaker() as session:
+        tree = session.get(Tree, tree_id)
+        taken = set(session.scalars(select(Surface.label).where(Surface.tree_id == tree_id)).all())
+        assert taken == {"EL-tree-1_frame-7"}
+        assert new_surface_label(tree, None, taken) == "EL-tree-1_frame-2"  # one surface left: next is 2
+    # Without the surface that waits for its bulk item, the swept label is the next one again.
+    with store.session() as session:
+        session.get(EnrollmentItem, 1).status = "failed"
+    assert remove_empty_surfaces(store) == ["EL-tree-1_frame-7"]
+    with store.sessionmaker() as session:
+        assert new_surface_label(session.get(Tree, tree_id), None, set()) == "EL-tree-1_frame-1"
+
+
+def test_the_sweep_makes_the_database_and_index_files_private(identifier, bench):
+    store = identifier.store
+    surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+    identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+    wide = [store.data_dir / "barkid.sqlite", store.index_path, store.index_path.with_name(store.index_path.name + ".json")]
+    for path in wide:
+        os.chmod(path, 0o644)
+    os.chmod(store.data_dir, 0o755)
+
+    assert sweep(store)["permissions_fixed"] >= len(wide) + 1
+    assert stat.S_IMODE(store.data_dir.stat().st_mode) == 0o700
+    for path in wide + [p for p in (store.data_dir / "barkid.sqlite-wal", store.data_dir / "barkid.sqlite-shm")
+                        if p.exists()]:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+
+
+# ---------------------------------------------------------------------------------- full disk
+
+
+def test_full_disk_errors_are_told_apart_from_other_errors():
+    assert is_storage_full(OSError(errno.ENOSPC, "No space left on device"))
+    assert is_storage_full(OSError(errno.EDQUOT, "Disk quota exceeded"))
+    wrapped = OperationalError("INSERT", {}, sqlite3.OperationalError("database or disk is full"))
+    assert is_storage_full(wrapped)
+    assert not is_storage_full(OperationalError("INSERT", {}, sqlite3.OperationalError("database is locked")))
+    assert not is_storage_full(OSError(errno.EACCES, "Permission denied"))
+    assert not is_storage_full(ValueError("no"))
+
+
+def fill(folder: Path) -> Path:
+    """A file that takes every free byte of `folder`'s file system."""
+    filler = folder / "filler.bin"
+    with open(filler, "wb", buffering=0) as stream:
+        for size in (1 << 16, 4096, 1):
+            try:
+                while True:
+                    stream.write(b"\0" * size)
+            except OSError:
+                pass
+    return filler
+
+
+def test_a_full_disk_refuses_a_photo_and_leaves_nothing(bench, tmp_path):
+    with mounted_tmpfs(tmp_path / "full", "8m") as root:
+        identifier = open_identifier(bench, root / "data")
+        store = identifier.store
+        try:
+            surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+            identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+            rows, files = count(store, ImageRecord), photo_files(store.data_dir)
+            index_bytes = store.index_path.read_bytes()
+            filler = fill(root)
+
+            with pytest.raises(StorageFull, match="not saved"):
+                identifier.enroll_image(surface, bench.photos[1].read_bytes(), bench.photos[1].name)
+            assert count(store, ImageRecord) == rows and photo_files(store.data_dir) == files
+            assert not list(root.rglob(".*.tmp"))
+            assert store.index_path.read_bytes() == index_bytes
+
+            filler.unlink()
+            image_id = identifier.enroll_image(surface, bench.photos[1].read_bytes(), bench.photos[1].name)
+            assert count(store, ImageRecord) == rows + 1 and image_id in identifier.sync.index.ids()
+        finally:
+            store.dispose()
+
+
+def test_an_index_save_on_a_full_disk_undoes_the_photo_and_keeps_the_previous_index(bench, tmp_path):
+    with mounted_tmpfs(tmp_path / "full-index", "4m") as root:
+        index_path = root / "bow.faiss"  # only the index on the small disk
+        identifier = open_identifier(bench, tmp_path / "data", index_path=index_path)
+        store = identifier.store
+        try:
+            surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+            first = identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+            index_bytes = index_path.read_bytes()
+            rows, files = count(store, ImageRecord), photo_files(store.data_dir)
+            filler = fill(root)
+
+            with pytest.raises(StorageFull, match="BoW index"):
+                identifier.enroll_image(surface, bench.photos[1].read_bytes(), bench.photos[1].name)
+            assert count(store, ImageRecord) == rows and photo_files(store.data_dir) == files
+            assert index_path.read_bytes() == index_bytes and not list(root.glob(".*.tmp"))
+            assert identifier.sync.index.ids() == {first}
+
+            filler.unlink()
+            second = identifier.enroll_image(surface, bench.photos[1].read_bytes(), bench.photos[1].name)
+            assert identifier.sync.index.ids() == {first, second}
+            assert identifier.sync.ensure_consistent().reason == "ok"  # the saved file matches the database
+        finally:
+            store.dispose()
