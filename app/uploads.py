@@ -27,7 +27,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import error_body
 from app.security import API_KEY_HEADER, Role
-from indexer.core.imageio import ImageError, TooManyPixels, decode_image
+from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
 from indexer.core.naming import PHOTO_SUFFIXES
 from indexer.core.signatures import MIN_IMAGE_SIDE
 
@@ -188,14 +188,16 @@ def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
     return data
 
 
-def decode_photo(data: bytes, name: str, max_pixels: int) -> np.ndarray:
+def decode_photo(data: bytes, name: str, max_pixels: int, max_side: int | None = None) -> np.ndarray:
     """Decode an uploaded photo (H, W, 3) uint8 BGR; ImageError for bad bytes or too many pixels.
 
     `indexer.core.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
-    `max_pixels` setting, and the smallest side a signature needs, are checked here, after decoding.
+    `max_pixels` setting, and the smallest side a signature needs, are checked here, after decoding,
+    on the photo's full size. `max_side`: the signature settings' working size, to decode a large
+    JPEG reduced (`decode_image`); None = full size.
     """
-    image = decode_image(data, name=name)
-    height, width = image.shape[:2]
+    image = decode_image(data, name=name, max_side=max_side)
+    width, height = photo_size(image)
     if width * height > max_pixels:
         raise TooManyPixels(
             f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})"

@@ -64,7 +64,7 @@ def identify(
     name = photo.filename or "photo"
     data = read_photo_bytes(photo, settings.max_upload_bytes)
     started = time.perf_counter()
-    image = decode_photo(data, name, settings.max_pixels)
+    image = decode_photo(data, name, settings.max_pixels, identifier.maker.conf.max_side)
     decode_ms = (time.perf_counter() - started) * 1e3
     result = identifier.identify(
         data, image=image, top_k=top_k or settings.top_k, lat=lat, lon=lon, key_id=caller.key_id, name=name

@@ -28,9 +28,9 @@ from pathlib import Path
 FAMILY_CODES = {"EL": "elm", "RP": "redpine", "LT": "lenticel", "BI": "birch", "BK": "blocky"}
 FAMILIES = tuple(FAMILY_CODES.values())
 UNKNOWN_FAMILY = "unknown"
-# The photo types `indexer.core.imageio.decode_image` reads: JPEG and PNG with a container check,
-# TIFF, BMP and WebP as OpenCV decodes them.
-PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+# The photo types `indexer.core.imageio.decode_image` accepts (JPEG, PNG, WebP, HEIC/HEIF), and
+# TIFF and BMP, which it refuses with a clear UnsupportedFormat rather than being left out unseen.
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".heic", ".heif", ".tif", ".tiff", ".bmp")
 MASK_SUFFIX = "_mask"
 DISTRACTOR_DIR = "distractors"
 HIDDEN_PREFIXES = (".", "__")

@@ -16,7 +16,9 @@ Pipeline of `compute_signature` (thesis §3.2):
    learned descriptors (DeepBark, SqueezeBark) the *unblurred* downsized image, through 64×64
    patches from `indexer.core.patches.extract_patches`;
 6. keypoints are returned in the INPUT image's pixel frame (scaled back by the downsize factor), so that the service
-   can draw matches on the photo the user sent;
+   can draw matches on the photo the user sent; for a photo decoded reduced
+   (`indexer.core.imageio.ReducedImage`) that frame is the full photo's (`photo_size`), and the
+   working size is computed from the full size too, so the detector sees the same size either way;
 7. the TF-IDF BoW b, when a vocabulary is given.
 
 Everything here is deterministic: the detector's output is put in a canonical order before the cap.
@@ -38,7 +40,7 @@ from tqdm import tqdm
 
 from indexer.core import keypoints as detector
 from indexer.core.files import write_durable
-from indexer.core.imageio import read_image, read_mask
+from indexer.core.imageio import photo_size, read_image, read_mask
 from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift
 from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
 from indexer.core.vocabulary import Vocabulary
@@ -377,14 +379,34 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> 
     (`indexer.core.keypoints.prepare`, with the approximate distance map every stored signature
     was made with).
 
-    image (H, W) or (H, W, 3) u8; mask (H, W) u8 (non-zero = bark) or None = all bark.
+    image (H, W) or (H, W, 3) u8, or a reduced decode (h, w, 3) of a (W, H) photo
+    (`photo_size`): then the downsized size is the one the full photo would get, and `scale`
+    maps to the full photo's pixels. mask (H, W) (or (h, w) for a reduced decode) u8, non-zero =
+    bark, or None = all bark.
     """
+    frame = photo_size(image)
     grey = _grey(image)
     h, w = grey.shape
-    if min(h, w) < MIN_IMAGE_SIDE:
-        raise ValueError(f"image too small for a signature: {w}×{h} px")
-    return detector.prepare(grey, mask, phi=conf.phi, sigma=conf.sigma, exact_distance=False,
-                            max_side=conf.max_side)
+    if min(frame) < MIN_IMAGE_SIDE:
+        raise ValueError(f"image too small for a signature: {frame[0]}×{frame[1]} px")
+    if frame == (w, h):
+        return detector.prepare(grey, mask, phi=conf.phi, sigma=conf.sigma, exact_distance=False,
+                                max_side=conf.max_side)
+    factor = detector.working_factor(*frame, conf.phi, conf.max_side)
+    size = (max(1, int(round(frame[0] / factor))), max(1, int(round(frame[1] / factor))))
+    if (w, h) != size:
+        grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    if mask is not None:  # as `indexer.core.keypoints.prepare` downsizes it: area, cut at half
+        mask = np.asarray(mask)
+        mask = mask[:, :, 0] if mask.ndim == 3 else mask
+        if mask.shape not in ((frame[1], frame[0]), (h, w)):
+            raise ValueError(f"mask shape {mask.shape} differs from the image's {(frame[1], frame[0])}")
+        bark = (mask > 0).astype(np.uint8) * 255
+        if bark.shape != (size[1], size[0]):
+            bark = cv2.resize(bark, size, interpolation=cv2.INTER_AREA)
+        mask = np.where(bark >= 128, 255, 0).astype(np.uint8)
+    prepared = detector.prepare(grey, mask, phi=1.0, sigma=conf.sigma, exact_distance=False, max_side=None)
+    return replace(prepared, scale=(frame[0] / size[0], frame[1] / size[1]))
 
 
 def detect_keypoints(prepared: PreparedImage, conf: SignatureConf) -> np.ndarray:
@@ -411,9 +433,10 @@ def to_input_frame(keypoints: np.ndarray, scale: tuple[float, float]) -> np.ndar
 
 def compute_signature(image: np.ndarray, mask: np.ndarray | None, backend: DescriptorBackend,
                       conf: SignatureConf, vocabulary: Vocabulary | None = None) -> Signature:
-    """The signature of one photo. image (H, W) or (H, W, 3) u8 BGR; mask (H, W) u8 or None.
+    """The signature of one photo. image (H, W) or (H, W, 3) u8 BGR, or a reduced decode of it;
+    mask (H, W) u8 or None.
 
-    Returns keypoints (N, 4) f32 in the input frame, descriptors (N, 128) f32, N ≤ γ, and the
+    Returns keypoints (N, 4) f32 in the photo's frame (the full photo's for a reduced decode), descriptors (N, 128) f32, N ≤ γ, and the
     TF-IDF BoW (k,) when `vocabulary` is given (its descriptor model must be the backend's).
     """
     if conf.descriptor != backend.name:
@@ -502,7 +525,8 @@ def compute_signatures(items: Sequence[tuple[str | Path, str | Path | None]], ba
                 signature = None
         if signature is None:
             mask = read_mask(mask_path) if mask_path else None
-            signature = compute_signature(read_image(image_path), mask, backend, conf)
+            image = read_image(image_path, max_side=conf.max_side)
+            signature = compute_signature(image, mask, backend, conf)
             if cached is not None:
                 save_signature(cached, signature)
         if vocabulary is not None:

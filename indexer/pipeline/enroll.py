@@ -57,7 +57,7 @@ def enroll_items(identifier: Identifier, items: list[PhotoItem], *, progress: bo
         for item in tqdm(items, desc="enroll", unit="photo", disable=not progress):
             try:
                 data = item.path.read_bytes()
-                image = decode_image(data, name=item.path.name)
+                image = decode_image(data, name=item.path.name, max_side=identifier.maker.conf.max_side)
                 mask = read_mask(item.mask_path) if item.mask_path is not None else None
                 image_id = identifier.enroll_image(surfaces[item.surface_label], data, item.path.name,
                                                    image=image, mask=mask)
@@ -89,7 +89,7 @@ def train_vocabulary_from(items: list[PhotoItem], backend: DescriptorBackend, co
     sets = []
     for item in tqdm(items, desc="vocabulary signatures", unit="photo", disable=not progress):
         mask = read_mask(item.mask_path) if item.mask_path is not None else None
-        sets.append(compute_signature(read_image(item.path), mask, backend, conf).descriptors)
+        sets.append(compute_signature(read_image(item.path, max_side=conf.max_side), mask, backend, conf).descriptors)
     total = sum(len(s) for s in sets)
     if total < k:
         raise ValueError(f"{total} descriptors from {len(items)} photos are too few for k={k} words; "

@@ -24,7 +24,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from indexer.core.imageio import decode_image
+from indexer.core.imageio import decode_image, photo_size
 from indexer.core.matching import batched_geometric_verification, spatial_neighbours
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
@@ -265,7 +265,7 @@ class Identifier:
         if image is None:
             if image_bytes is None:
                 raise IdentifyError("no photo given")
-            image = decode_image(bytes(image_bytes), name=name)
+            image = decode_image(bytes(image_bytes), name=name, max_side=self.maker.conf.max_side)
         timer.lap("decode")
         signature = self.maker.signature(image, mask)
         query_neighbours = spatial_neighbours(signature.keypoints, self.gv_alpha)
@@ -296,7 +296,7 @@ class Identifier:
         return IdentifyResult(
             novel=novel, threshold=threshold, threshold_source=source, candidates=candidates,
             timings_ms=timer.timings, query_keypoints=len(signature.keypoints),
-            query_size=(int(image.shape[1]), int(image.shape[0])), searched=len(enrolled),
+            query_size=photo_size(image), searched=len(enrolled),
             admissible_images=None if admissible is None else int(len(admissible)),
             descriptor_model=self.descriptor_model)
 

@@ -48,7 +48,7 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
                     counts["missing"] += 1
                     continue
                 mask = read_mask(store.data_dir / record.mask_path) if record.mask_path else None
-                signature = maker.signature(read_image(photo), mask)
+                signature = maker.signature(read_image(photo, max_side=maker.conf.max_side), mask)
                 for old in record.signatures:
                     session.delete(old)
                 session.flush()
