@@ -10,19 +10,15 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, HTTPException
+from fastapi import Depends
 
 from app.deps import ServiceDep
-from indexer.serving.admission import Busy
 
 
 def signature_slot(service: ServiceDep) -> Iterator[None]:
-    """Hold a signature slot while the route runs; 503 + Retry-After when none can be had."""
+    """Hold a signature slot while the route runs; `Busy` (503 + Retry-After) when none can be had."""
     slots = service.signature_slots
-    try:
-        slots.acquire()
-    except Busy as busy:
-        raise HTTPException(503, str(busy), headers={"Retry-After": str(busy.retry_after_s)}) from None
+    slots.acquire()  # Busy is answered 503 busy with Retry-After (app.errors)
     try:
         yield
     finally:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, Security
+from fastapi import Depends, Request, Security
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import APIKeyHeader
@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from starlette.routing import BaseRoute, Match
 from starlette.types import Scope
 
+from app.errors import NOT_READY_RETRY_AFTER_S, ModelNotReady, ServiceStarting
 from app.metrics import Metrics
 from app.security import API_KEY_HEADER, Caller, Role, authenticate
 from app.service import Service, ServiceUnavailable
@@ -28,7 +29,7 @@ from indexer.store.database import Store
 api_key_header = APIKeyHeader(
     name=API_KEY_HEADER,
     auto_error=False,
-    description="API key (`barkid keys create --role identify|enroll|admin`).",
+    description="API key (`barkid keys create --role lookup|identify|enroll|admin`).",
 )
 
 
@@ -49,7 +50,7 @@ def get_metrics(service: ServiceDep) -> Metrics:
 
 def get_store(service: ServiceDep) -> Store:
     if service.store is None:
-        raise HTTPException(503, "the database is not open yet")
+        raise ServiceStarting("the database is not open yet", retry_after_s=1)
     return service.store
 
 
@@ -72,7 +73,7 @@ def get_identifier(service: ServiceDep) -> Identifier:
     try:
         return service.identifier()
     except ServiceUnavailable as exc:
-        raise HTTPException(503, str(exc)) from None
+        raise ModelNotReady(str(exc), retry_after_s=NOT_READY_RETRY_AFTER_S) from None
 
 
 IdentifierDep = Annotated[Identifier, Depends(get_identifier)]
@@ -109,6 +110,7 @@ def route_role(routes: Sequence[BaseRoute], scope: Scope) -> Role | None:
     return None
 
 
+LookupKey = Annotated[Caller, Depends(require(Role.lookup))]
 IdentifyKey = Annotated[Caller, Depends(require(Role.identify))]
 EnrollKey = Annotated[Caller, Depends(require(Role.enroll))]
 AdminKey = Annotated[Caller, Depends(require(Role.admin))]

@@ -13,11 +13,15 @@ import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
+from typing import Any
+
 from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 
 from app.deps import route_role
-from app.errors import install_error_handlers
+from app.errors import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.routes import catalogue, enrollments, health, identify
+from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service
 from app.settings import Settings
@@ -30,7 +34,10 @@ DESCRIPTION = """Re-identify trees from photos of their bark (DeepBark signature
 
 Every `/v1` endpoint needs an API key in the `X-API-Key` header (`barkid keys create --role ROLE`):
 `identify` for field apps (identify, read), `enroll` for operators (create trees, surfaces, photos,
-bulk enrollments), `admin` for deletes. Errors are JSON: `{"error": code, "message": text}`.
+bulk enrollments), `admin` for deletes. Every error answer is an RFC 9457 problem document
+(`application/problem+json`): `type` (a stable URI, `https://barkid.dev/problems/<name>`), `title`,
+`status`, `detail`, `instance` (the request path), and members of its type such as
+`existing_image_id` (duplicate-image) or `retry_after_s` (busy).
 """
 
 
@@ -61,6 +68,63 @@ def key_check(service: Service) -> Callable[[str | None, Role], object]:
             return authenticate(session, key, needed)
 
     return check
+
+
+def _integral_bounds(node: Any) -> None:
+    """Bounds FastAPI wrote as floats (2**63 - 1 comes out as 9.223372036854776e18, past the
+    database range) back to the integers they were declared as."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if key in ("minimum", "maximum") and isinstance(value, float) and value.is_integer():
+                node[key] = MAX_ROW_ID if value == float(MAX_ROW_ID) else int(value)
+            else:
+                _integral_bounds(value)
+    elif isinstance(node, list):
+        for item in node:
+            _integral_bounds(item)
+
+
+def _form_fields(schema: dict[str, Any], max_files: int) -> None:
+    """A multipart form field is sent or left out, never null: `anyOf [X, null]` becomes X. A list
+    of files holds 1 to `max_files`."""
+    for name, prop in schema.get("properties", {}).items():
+        branches = [b for b in prop.get("anyOf", ()) if b.get("type") != "null"]
+        if len(branches) == 1 and len(prop["anyOf"]) == 2:
+            del prop["anyOf"]
+            prop.update(branches[0])
+        if prop.get("type") == "array" and prop.get("items", {}).get("format") == "binary":
+            prop.update(minItems=1, maxItems=max_files)
+
+
+def api_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]]:
+    """The app's OpenAPI document: every error answer as `application/problem+json`, no FastAPI
+    validation-error schemas (never sent: validation errors are problem documents too), form
+    fields as they can be sent, and the photo-count limits of `settings`."""
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, summary=app.summary,
+                             description=app.description, routes=app.routes)
+        _integral_bounds(schema)
+        for path, path_item in schema.get("paths", {}).items():
+            for operation in path_item.values():
+                for status, response in operation.get("responses", {}).items():
+                    content = response.get("content", {})
+                    json_body = content.get("application/json", {}).get("schema", {})
+                    if status[0] in "45" and json_body.get("$ref") == "#/components/schemas/Problem":
+                        content[PROBLEM_MEDIA_TYPE] = content.pop("application/json")
+        schemas = schema.get("components", {}).get("schemas", {})
+        for name in ("HTTPValidationError", "ValidationError"):
+            schemas.pop(name, None)
+        for name, body in schemas.items():
+            if name.startswith("Body_"):
+                bulk = name == "Body_createEnrollment"
+                _form_fields(body, settings.max_bulk_files if bulk else settings.max_photos_per_request)
+        app.openapi_schema = schema
+        return schema
+
+    return openapi
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -110,4 +174,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(KeyBeforeBodyMiddleware, role_for=lambda scope: route_role(routes, scope),
                        check_key=key_check(service), on_reject=count_error)
     install_error_handlers(app, routes, on_error=count_error)
+    app.openapi = api_openapi(app, settings)  # type: ignore[method-assign]
     return app

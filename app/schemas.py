@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
 
 def _as_utc(value: datetime) -> datetime:
@@ -21,16 +21,34 @@ MAX_ROW_ID = 2**63 - 1
 RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
 
 
+# Latitude and longitude come together or not at all; null is accepted as "not given", and the
+# schema lists them as plain numbers so that it can say the pairing (`dependentRequired`).
+Latitude = Annotated[Annotated[float, Field(ge=-90, le=90)] | None,
+                     WithJsonSchema({"type": "number", "minimum": -90, "maximum": 90})]
+Longitude = Annotated[Annotated[float, Field(ge=-180, le=180)] | None,
+                      WithJsonSchema({"type": "number", "minimum": -180, "maximum": 180})]
+
+
 class TreeCreate(BaseModel):
     """A new tree. `external_ref` is your own id for it (unique), e.g. a tag number or `EL-tree-5`."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "dependentRequired": {"latitude": ["longitude"], "longitude": ["latitude"]},
+        "examples": [{"external_ref": "EL-tree-5", "species": "Ulmus americana", "latitude": 46.8,
+                      "longitude": -71.22, "metadata": {"planted": 1998}}],
+    })
 
     external_ref: str = Field(min_length=1, max_length=200, examples=["EL-tree-5"])
     species: str | None = Field(None, max_length=200, examples=["Ulmus americana"])
-    latitude: float | None = Field(None, ge=-90, le=90, description="WGS84 degrees")
-    longitude: float | None = Field(None, ge=-180, le=180, description="WGS84 degrees")
+    latitude: Latitude = Field(None, description="WGS84 degrees (with longitude)")
+    longitude: Longitude = Field(None, description="WGS84 degrees (with latitude)")
     metadata: dict[str, Any] = Field(default_factory=dict, description="Free JSON kept with the tree")
+
+    @model_validator(mode="after")
+    def _both_or_neither(self) -> TreeCreate:
+        if (self.latitude is None) != (self.longitude is None):
+            raise ValueError("give both latitude and longitude, or neither")
+        return self
 
 
 class ImageOut(BaseModel):
@@ -128,6 +146,10 @@ class Timings(BaseModel):
 
 class IdentifyResponse(BaseModel):
     novel: bool = Field(description="True when the best tree's score is below the threshold: an unknown surface")
+    ambiguous: bool = Field(False, description="Not novel, but the second-best tree is less than `min_margin` behind "
+                            "the best: no single tree is the answer; `candidates` lists both")
+    margin: float | None = Field(None, description="Best tree's score minus the second-best other tree's (null without candidates)")
+    min_margin: float | None = Field(None, description="Least margin that names one tree (calibrated or default)")
     threshold: float
     threshold_source: str = Field(description="setting | calibrated | default")
     descriptor_model: str
@@ -173,3 +195,52 @@ class Readiness(BaseModel):
     checks: dict[str, bool]
     reasons: list[str]
     status: dict[str, Any] | None = None
+
+
+# ---------------------------------------------------------------------------------------- examples
+# One example per model, shown in the OpenAPI document (`examples`) and used by clients' generators.
+_CREATED = "2026-05-04T09:30:00Z"
+_IMAGE = {"id": 17, "surface_id": 3, "sha256": "9f2c" + "0" * 60, "file_name": "EL-tree-5_frame-1_left_1.jpg",
+          "width": 1600, "height": 1200, "bytes": 412_345, "created": _CREATED}
+_SURFACE = {"id": 3, "tree_id": 5, "label": "EL-tree-5_frame-1", "created": _CREATED, "image_count": 1}
+_TREE = {"id": 5, "external_ref": "EL-tree-5", "species": "Ulmus americana", "latitude": 46.8, "longitude": -71.22,
+         "metadata": {"planted": 1998}, "created": _CREATED, "surface_count": 1, "image_count": 1}
+_MATCH = {"query": [812.5, 430.0], "image": [790.25, 455.5]}
+_CANDIDATE = {"rank": 1, "tree_id": 5, "external_ref": "EL-tree-5", "surface_id": 3,
+              "surface_label": "EL-tree-5_frame-1", "image_id": 17, "score": 84, "bow_similarity": 0.41,
+              "verified_matches": 84, "matches": [_MATCH]}
+_TIMINGS = {"signature": 310.2, "prefilter": 1.8, "rerank": 95.4, "total": 407.4}
+_ITEM = {"id": 1, "file_name": "EL-tree-5_frame-2/left_1.jpg", "status": "done", "error": None,
+         "tree_ref": "EL-tree-5", "surface_label": "EL-tree-5_frame-2", "surface_id": 4, "image_id": 18}
+_JOB = {"id": 2, "status": "running", "total": 12, "done": 5, "failed": 1, "pending": 6, "progress": 0.5,
+        "error": None, "created": _CREATED, "updated": _CREATED}
+EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
+    ImageOut: _IMAGE,
+    ImageDetail: {**_IMAGE, "tree_id": 5, "external_ref": "EL-tree-5", "surface_label": "EL-tree-5_frame-1",
+                  "signatures": [{"descriptor_model": "deepbark-int8:cbbbfd364ad9", "vocabulary_version": 1,
+                                  "keypoints": 2048}]},
+    SurfaceOut: _SURFACE,
+    SurfaceDetail: {**_SURFACE, "external_ref": "EL-tree-5", "images": [_IMAGE]},
+    SurfaceCreated: {**_SURFACE, "external_ref": "EL-tree-5", "images": [_IMAGE]},
+    TreeOut: _TREE,
+    TreeDetail: {**_TREE, "surfaces": [_SURFACE]},
+    TreeList: {"total": 1, "trees": [_TREE]},
+    ImagesAdded: {"surface_id": 3, "images": [_IMAGE]},
+    Deleted: {"deleted": "tree 5", "images_removed": 4},
+    Match: _MATCH,
+    CandidateOut: _CANDIDATE,
+    Timings: _TIMINGS,
+    IdentifyResponse: {"novel": False, "threshold": 35.0, "threshold_source": "calibrated",
+                       "descriptor_model": "deepbark-int8:cbbbfd364ad9", "candidates": [_CANDIDATE],
+                       "searched": 200, "admissible_images": None, "query": {"keypoints": 2048},
+                       "timings_ms": _TIMINGS, "stages_ms": {"decode": 20.1, "signature": 290.1, "gv": 90.2}},
+    EnrollmentItemOut: _ITEM,
+    EnrollmentJobOut: {**_JOB, "items": [_ITEM]},
+    Health: {"status": "ok"},
+    Readiness: {"ready": False, "checks": {"database": True, "model": False, "index": False, "worker": True},
+                "reasons": ["model not loaded: no vocabulary for descriptor model 'deepbark-int8:cbbbfd364ad9'"],
+                "status": None},
+}
+for _model, _example in EXAMPLES.items():
+    _model.model_config["json_schema_extra"] = {"examples": [_example]}
+    _model.model_rebuild(force=True)

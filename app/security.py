@@ -1,7 +1,9 @@
-"""API keys in the `X-API-Key` header, and the role ladder identify < enroll < admin.
+"""API keys in the `X-API-Key` header, and the role ladder lookup < identify < enroll < admin.
 
-Keys are generated and stored (SHA-256 only) by `indexer.store.database.create_api_key`; this module decides
-who may do what: a missing or unknown key is 401, a known key with too low a role is 403.
+Keys are generated and stored (SHA-256 only) by `indexer.store.keys.create_api_key`; this module decides
+who may do what: a missing, unknown, revoked or expired key is 401, a valid key with too low a role
+is 403. The key's row is read on every request (a revoke holds from the next one on); its last use
+is written at most once a minute (`indexer.store.keys.touch_api_key`).
 """
 
 from __future__ import annotations
@@ -9,10 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-from fastapi import HTTPException
 from sqlalchemy.orm import Session
 
-from indexer.store.keys import create_api_key, find_api_key, hash_api_key
+from app.errors import Forbidden, Unauthorized
+from indexer.store.keys import create_api_key, hash_api_key, inactive_reason, lookup_api_key, touch_api_key
 from indexer.store.schema import ApiKey
 
 API_KEY_HEADER = "X-API-Key"
@@ -23,9 +25,10 @@ __all__ = ["API_KEY_HEADER", "Caller", "Role", "authenticate", "create_api_key",
 class Role(IntEnum):
     """What a key may do; a higher role may do everything a lower one may."""
 
-    identify = 1  # field apps: identify photos, read trees, surfaces and images
-    enroll = 2  # operators: create trees, surfaces, images and bulk enrollments
-    admin = 3  # deletes, and everything else
+    lookup = 1  # dashboards, audits: read trees, surfaces, images and matches (GET routes only)
+    identify = 2  # field apps: identify photos, and what lookup may
+    enroll = 3  # operators: create trees, surfaces, images and bulk enrollments
+    admin = 4  # deletes, and everything else
 
     @classmethod
     def parse(cls, name: str) -> Role:
@@ -46,16 +49,21 @@ class Caller:
 
 
 def authenticate(session: Session, key: str | None, needed: Role) -> Caller:
-    """The caller of `key` if its role is at least `needed`; HTTPException 401 / 403 otherwise."""
+    """The caller of `key` if its role is at least `needed`; `Unauthorized` (401) / `Forbidden` (403) otherwise."""
     challenge = {"WWW-Authenticate": API_KEY_HEADER}
     if not key:
-        raise HTTPException(401, f"missing API key: send it in the {API_KEY_HEADER} header", headers=challenge)
-    row: ApiKey | None = find_api_key(session, key)
+        raise Unauthorized(f"missing API key: send it in the {API_KEY_HEADER} header", headers=challenge)
+    row: ApiKey | None = lookup_api_key(session, key)
     if row is None:
-        raise HTTPException(401, "unknown or revoked API key", headers=challenge)
+        raise Unauthorized("unknown or revoked API key", headers=challenge)
+    reason = inactive_reason(row)
+    if reason is not None:
+        raise Unauthorized(f"API key {row.id} was {reason}; ask for a new one", headers=challenge)
     role = Role.parse(row.role)
     if role < needed:
-        raise HTTPException(
-            403, f"this endpoint needs a key with role {needed.name} or higher; this key is {role.name}"
+        raise Forbidden(
+            f"this endpoint needs a key with role {needed.name} or higher; this key is {role.name}"
         )
-    return Caller(key_id=row.id, role=role, label=row.label)
+    caller = Caller(key_id=row.id, role=role, label=row.label)
+    touch_api_key(session, row)
+    return caller

@@ -15,17 +15,27 @@ import re
 import stat
 import zipfile
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from fastapi import HTTPException, UploadFile
+from fastapi import UploadFile
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import error_body
+from app.errors import (
+    PROBLEM_MEDIA_TYPE,
+    PROBLEMS,
+    ApiError,
+    PhotoTooLarge,
+    PhotoTooSmall,
+    RequestTooLarge,
+    problem_body,
+    problem_headers,
+    problem_of,
+)
 from app.security import API_KEY_HEADER, Role
 from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
 from indexer.core.naming import PHOTO_SUFFIXES
@@ -46,13 +56,11 @@ _END_OF_DIRECTORY = b"PK\x05\x06"
 _ZIP64_END_OF_DIRECTORY = b"PK\x06\x06"
 
 
-class BodyTooLarge(HTTPException):
-    """The request body is over the cap of its route (answered 413)."""
+class BodyTooLarge(RequestTooLarge):
+    """The request body is over the cap of its route (answered 413 request-too-large)."""
 
     def __init__(self, limit: int) -> None:
-        # Connection: close makes uvicorn drop the connection instead of reading the rest of the body.
-        super().__init__(413, f"request body is larger than the {human_bytes(limit)} allowed for this endpoint",
-                         headers={"Connection": "close"})
+        super().__init__(limit, f"request body is larger than the {human_bytes(limit)} allowed for this endpoint")
 
 
 def human_bytes(n: int) -> str:
@@ -83,7 +91,7 @@ class BodyLimitMiddleware:
         if declared is not None and declared > limit:
             if self.on_reject is not None:
                 self.on_reject(413)
-            await _send_json(send, 413, BodyTooLarge(limit).detail)
+            await _send_problem(send, scope, BodyTooLarge(limit))
             return
         received = 0
         response_started = False
@@ -110,7 +118,7 @@ class BodyLimitMiddleware:
                 raise
             if self.on_reject is not None:
                 self.on_reject(413)
-            await _send_json(send, 413, exc.detail)
+            await _send_problem(send, scope, exc)
 
 
 class KeyBeforeBodyMiddleware:
@@ -118,7 +126,7 @@ class KeyBeforeBodyMiddleware:
     valid key, or with a role too low for its route, is answered 401 / 403 and its body never read.
 
     `role_for(scope)` is the role the route needs (None: no key needed, or no such route);
-    `check_key(key, role)` raises the 401 / 403 HTTPException (it runs in a worker thread: it
+    `check_key(key, role)` raises `Unauthorized` / `Forbidden` (it runs in a worker thread: it
     queries the database). The routes' own key dependencies still run after this.
     """
 
@@ -136,10 +144,10 @@ class KeyBeforeBodyMiddleware:
             key = Headers(scope=scope).get(API_KEY_HEADER)
             try:
                 await run_in_threadpool(self.check_key, key, needed)
-            except HTTPException as exc:
+            except ApiError as exc:
                 if self.on_reject is not None:
-                    self.on_reject(exc.status_code)
-                await _send_json(send, exc.status_code, str(exc.detail), exc.headers)
+                    self.on_reject(PROBLEMS[type(exc)].status)
+                await _send_problem(send, scope, exc)
                 return
         await self.app(scope, receive, send)
 
@@ -154,17 +162,21 @@ def _content_length(scope: Scope) -> int | None:
     return None
 
 
-async def _send_json(send: Send, status: int, message: str, headers: Mapping[str, str] | None = None) -> None:
-    body = json.dumps(error_body(status, message)).encode()
+async def _send_problem(send: Send, scope: Scope, exc: ApiError | BodyTooLarge) -> None:
+    """Answer `exc` as a problem document from a middleware (before any route, nothing read) and close."""
+    kind, detail, extensions = problem_of(exc)
+    body = json.dumps(problem_body(kind, detail, scope["path"], **extensions)).encode()
+    headers = problem_headers(extensions, exc.headers)
+    headers.pop("Connection", None)
     await send(
         {
             "type": "http.response.start",
-            "status": status,
+            "status": kind.status,
             "headers": [
-                (b"content-type", b"application/json"),
+                (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
                 (b"content-length", str(len(body)).encode()),
                 (b"connection", b"close"),
-                *((k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()),
+                *((k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()),
             ],
         }
     )
@@ -172,19 +184,20 @@ async def _send_json(send: Send, status: int, message: str, headers: Mapping[str
 
 
 def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
-    """The bytes of one uploaded photo; 413 when over `max_bytes`, 400 when empty.
+    """The bytes of one uploaded photo; `PhotoTooLarge` when over `max_bytes`, `ImageError` when empty.
 
     Decodability and the pixel cap are checked by `indexer.core.imageio.decode_image`.
     """
     name = upload.filename or "photo"
+    too_large = f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo"
     if upload.size is not None and upload.size > max_bytes:
-        raise HTTPException(413, f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo")
+        raise PhotoTooLarge(too_large, max_bytes=max_bytes)
     upload.file.seek(0)
     data = upload.file.read(max_bytes + 1)
     if len(data) > max_bytes:
-        raise HTTPException(413, f"{name}: file is larger than the {human_bytes(max_bytes)} allowed per photo")
+        raise PhotoTooLarge(too_large, max_bytes=max_bytes)
     if not data:
-        raise HTTPException(400, f"{name}: empty file (0 bytes)")
+        raise ImageError(f"{name}: empty file (0 bytes)")
     return data
 
 
@@ -203,7 +216,7 @@ def decode_photo(data: bytes, name: str, max_pixels: int, max_side: int | None =
             f"{name}: too many pixels ({width}x{height} = {width * height:,}; the limit is {max_pixels:,})"
         )
     if min(width, height) < MIN_IMAGE_SIDE:
-        raise ImageError(f"{name}: image too small for a signature ({width}x{height}; "
+        raise PhotoTooSmall(f"{name}: image too small for a signature ({width}x{height}; "
                          f"at least {MIN_IMAGE_SIDE} px on each side)")
     return image
 

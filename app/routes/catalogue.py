@@ -12,7 +12,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 
 from app.admission import SignatureSlot
-from app.deps import AdminKey, EnrollKey, IdentifierDep, IdentifyKey, MetricsDep, SessionDep, SettingsDep, StoreDep
+from app.deps import AdminKey, EnrollKey, IdentifierDep, LookupKey, MetricsDep, SessionDep, SettingsDep, StoreDep
 from app.errors import not_found, problems
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.schemas import (
@@ -28,6 +28,7 @@ from app.schemas import (
     TreeList,
     TreeOut,
 )
+from indexer.core.imageio import ACCEPTED_FORMATS
 from indexer.serving.catalogue import create_tree as create_tree_row
 from indexer.serving.catalogue import new_surface_label
 from indexer.serving.enrollment import NewSurface
@@ -67,7 +68,7 @@ IMAGE_LINKS = {
     "getImage": {"operationId": "getImage", "parameters": {"image_id": "$response.body#/images/0/id"}},
     "deleteImage": {"operationId": "deleteImage", "parameters": {"image_id": "$response.body#/images/0/id"}},
 }
-PHOTOS = File(description="One or more bark photos of this surface (JPEG or PNG, each ≤ 20 MB and 40 MP)")
+PHOTOS = File(description=f"One or more bark photos of this surface ({ACCEPTED_FORMATS}; each ≤ 20 MB and 40 MP)")
 
 
 # ---------------------------------------------------------------------------------------- trees
@@ -85,7 +86,7 @@ def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep) -> TreeOut
 
 @router.get("/trees", response_model=TreeList, operation_id="listTrees", responses=problems(401, 422, 503))
 def list_trees(
-    caller: IdentifyKey,
+    caller: LookupKey,
     session: SessionDep,
     external_ref: Annotated[str | None, Query(description="Only the tree with this external_ref")] = None,
     offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0,
@@ -98,7 +99,7 @@ def list_trees(
 
 
 @router.get("/trees/{tree_id}", response_model=TreeDetail, operation_id="getTree", responses=READ_ERRORS)
-def get_tree(tree_id: RowId, caller: IdentifyKey, session: SessionDep) -> TreeDetail:
+def get_tree(tree_id: RowId, caller: LookupKey, session: SessionDep) -> TreeDetail:
     """One tree with its surfaces."""
     tree = find_tree(session, tree_id)
     if tree is None:
@@ -137,7 +138,8 @@ def create_surface(
     metrics: MetricsDep,
     label: Annotated[
         str | None,
-        Form(max_length=200, description="Name of the surface, e.g. EL-tree-5_frame-2 (default: next frame)"),
+        Form(max_length=200, description="Name of the surface (default: the next frame)",
+             examples=["EL-tree-5_frame-2"]),
     ] = None,
 ) -> SurfaceCreated:
     """Add a surface to a tree, enrolled from one or more photos.
@@ -163,7 +165,7 @@ def create_surface(
 
 @router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, operation_id="getSurface",
             responses=READ_ERRORS)
-def get_surface(surface_id: RowId, caller: IdentifyKey, session: SessionDep) -> SurfaceDetail:
+def get_surface(surface_id: RowId, caller: LookupKey, session: SessionDep) -> SurfaceDetail:
     """One surface with its photos."""
     surface = find_surface(session, surface_id)
     if surface is None:
@@ -215,7 +217,7 @@ def delete_surface(surface_id: RowId, caller: AdminKey, identifier: IdentifierDe
 
 
 @router.get("/images/{image_id}", response_model=ImageDetail, operation_id="getImage", responses=READ_ERRORS)
-def get_image(image_id: RowId, caller: IdentifyKey, session: SessionDep) -> ImageDetail:
+def get_image(image_id: RowId, caller: LookupKey, session: SessionDep) -> ImageDetail:
     """One enrolled photo: size, hash, where it belongs and its signatures."""
     image = find_image(session, image_id)
     if image is None:
@@ -251,7 +253,7 @@ def delete_image(image_id: RowId, caller: AdminKey, identifier: IdentifierDep) -
 def image_matches(
     image_id: RowId,
     against: Annotated[RowId, Query(description="The other enrolled image")],
-    caller: IdentifyKey,
+    caller: LookupKey,
     identifier: IdentifierDep,
 ) -> Response:
     """A PNG of the geometrically verified matches between two enrolled photos (lines between them).

@@ -6,16 +6,17 @@ import shutil
 from pathlib import Path, PurePosixPath
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile
+from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
-from app.errors import AUTH_ERRORS, ErrorResponse, not_found
+from app.errors import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
 from app.jobs import StagedPhoto, new_staging_dir
 from app.schemas import EnrollmentItemOut, EnrollmentJobOut, RowId
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
 from indexer.core.files import write_durable
+from indexer.core.imageio import ImageError
 from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.catalogue_queries import find_surface
 from indexer.serving.enrollment_jobs import find_job, job_counts, job_items
@@ -23,13 +24,12 @@ from indexer.store.schema import EnrollmentJob
 
 router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
 
-ERRORS = {
-    400: {"model": ErrorResponse, "description": "No photos, a bad zip, or no way to tell where photos go"},
-    **AUTH_ERRORS,
-    404: {"model": ErrorResponse, "description": "Unknown surface"},
-    413: {"model": ErrorResponse, "description": "Request, a photo or the zip content too large"},
-    503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet"},
-}
+CREATE_ERRORS = problems(400, 401, 403, 404, 413, 422, 503, 507, notes={
+    400: "bad-request (no photos, no way to tell where a photo goes), bad-photo (empty) or bad-archive",
+    404: "not-found: unknown surface_id",
+    413: "request-too-large, photo-too-large or too-many-photos",
+})
+JOB_LINKS = {"getEnrollment": {"operationId": "getEnrollment", "parameters": {"job_id": "$response.body#/id"}}}
 
 
 def job_out(session: Session, job: EnrollmentJob, with_items: bool) -> EnrollmentJobOut:
@@ -58,11 +58,12 @@ def _target_of(file_name: str, surface_id: int | None, tree: str | None, surface
     if len(parts) >= 2:
         label = parts[-2]
         return tree or surface_to_tree_ref(label), label, None
-    raise HTTPException(400, f"{file_name}: cannot tell which surface it belongs to; send `surface_id`, or "
-                             "`surface` (and `tree`), or file names <tree>_<frame>/<photo>, or a zip in that layout")
+    raise BadRequest(f"{file_name}: cannot tell which surface it belongs to; send `surface_id`, or "
+                     "`surface` (and `tree`), or file names <tree>_<frame>/<photo>, or a zip in that layout")
 
 
-@router.post("/enrollments", status_code=202, response_model=EnrollmentJobOut, responses=ERRORS)
+@router.post("/enrollments", status_code=202, response_model=EnrollmentJobOut, operation_id="createEnrollment",
+             responses={202: {"links": JOB_LINKS}, **CREATE_ERRORS})
 def create_enrollment(
     caller: EnrollKey,
     service: ServiceDep,
@@ -71,9 +72,11 @@ def create_enrollment(
     archive: Annotated[
         UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")
     ] = None,
-    surface_id: Annotated[RowId | None, Form(description="Enroll every photo on this existing surface")] = None,
-    tree: Annotated[str | None, Form(max_length=200, description="external_ref of the tree (created if new)")] = None,
-    surface: Annotated[str | None, Form(max_length=200, description="Surface label (created if new)")] = None,
+    surface_id: Annotated[RowId | None, Form(description="Enroll every photo on this existing surface", examples=[3])] = None,
+    tree: Annotated[str | None, Form(max_length=200, description="external_ref of the tree (created if new)",
+                                                examples=["EL-tree-5"])] = None,
+    surface: Annotated[str | None, Form(max_length=200, description="Surface label (created if new)",
+                                                   examples=["EL-tree-5_frame-2"])] = None,
 ) -> JSONResponse:
     """Queue a bulk enrollment and answer 202 with the job; poll `GET /v1/enrollments/{id}`.
 
@@ -89,7 +92,7 @@ def create_enrollment(
     settings = service.settings
     uploads = [p for p in (photos or []) if p.filename or p.size]
     if not uploads and archive is None:
-        raise HTTPException(400, "no photos: send files in `photos` or a zip in `archive`")
+        raise BadRequest("no photos: send files in `photos` or a zip in `archive`")
     if surface_id is not None:
         with service.store.sessionmaker() as session:
             if find_surface(session, surface_id) is None:
@@ -104,10 +107,10 @@ def create_enrollment(
         for upload in uploads:
             name = upload.filename or f"photo-{len(staged) + 1}.jpg"
             if upload.size is not None and upload.size > settings.max_upload_bytes:
-                raise HTTPException(413, f"{name}: file is larger than the {human_bytes(settings.max_upload_bytes)} "
-                                         "allowed per photo")
+                raise PhotoTooLarge(f"{name}: file is larger than the {human_bytes(settings.max_upload_bytes)} "
+                                    "allowed per photo", max_bytes=settings.max_upload_bytes)
             if upload.size == 0:
-                raise HTTPException(400, f"{name}: empty file (0 bytes)")
+                raise ImageError(f"{name}: empty file (0 bytes)")
             tree_ref, label, target_surface = _target_of(name, surface_id, tree, surface)
             path = next_path(name)
             upload.file.seek(0)
@@ -128,12 +131,13 @@ def create_enrollment(
                     extract_member(zip_path, member, path, settings.max_upload_bytes)
                     staged.append(StagedPhoto(member.name, path, tree_ref, label, target_surface))
             except ValueError as exc:
-                raise HTTPException(400, f"{archive.filename or 'archive'}: {exc}") from None
+                raise BadArchive(f"{archive.filename or 'archive'}: {exc}") from None
             zip_path.unlink()
         if len(staged) > settings.max_bulk_files:
-            raise HTTPException(413, f"at most {settings.max_bulk_files} photos per bulk enrollment")
+            raise TooManyPhotos(f"at most {settings.max_bulk_files} photos per bulk enrollment",
+                                max_photos=settings.max_bulk_files)
         if not staged:
-            raise HTTPException(400, "no photos to enroll")
+            raise BadRequest("no photos to enroll")
         params = {"descriptor_model": identifier.descriptor_model}
         job = service.stage_enrollment(staging, staged, key_id=caller.key_id, params=params)
     except BaseException:
@@ -145,7 +149,8 @@ def create_enrollment(
                         headers={"Location": f"/v1/enrollments/{job.id}"})
 
 
-@router.get("/enrollments/{job_id}", response_model=EnrollmentJobOut, responses=ERRORS)
+@router.get("/enrollments/{job_id}", response_model=EnrollmentJobOut, operation_id="getEnrollment",
+            responses=problems(401, 403, 404, 422, 503))
 def get_enrollment(
     job_id: RowId,
     caller: EnrollKey,

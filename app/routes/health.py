@@ -6,21 +6,24 @@ from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from app.deps import ServiceDep
 from app.schemas import Health, Readiness
+from indexer.serving.backends import served_selection
 from indexer.serving.status import check_database
 
 router = APIRouter(tags=["operations"])
 
 
-@router.get("/healthz", response_model=Health)
+@router.get("/healthz", response_model=Health, operation_id="getHealth")
 def healthz() -> Health:
     """Liveness: the process answers HTTP."""
     return Health(status="ok")
 
 
-@router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
+@router.get("/readyz", response_model=Readiness, operation_id="getReadiness",
+            responses={503: {"model": Readiness, "description": "Not ready: `reasons` says why (not a problem document)"}})
 def readyz(service: ServiceDep) -> JSONResponse:
     """Readiness: the database answers, the descriptor model and vocabulary are loaded, the BoW
-    index matches the database (same generation and size), the enrollment worker runs. 503 otherwise."""
+    index matches the database (same generation and size), the enrollment worker runs. 503 otherwise.
+    `status` names the served `descriptor` and, in `selection`, why it is served."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
     status = None
@@ -37,6 +40,7 @@ def readyz(service: ServiceDep) -> JSONResponse:
             if status["index_generation"] != status["database_generation"]:
                 identifier.ensure_consistent()  # another process enrolled or deleted: catch up
                 status = identifier.status()
+            status["selection"] = served_selection(service.settings.descriptor, status["descriptor_model"])
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])
             checks["index"] = consistent
@@ -54,7 +58,8 @@ def readyz(service: ServiceDep) -> JSONResponse:
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if ready else 503)
 
 
-@router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+@router.get("/metrics", response_class=Response, operation_id="getMetrics",
+            responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}})
 def metrics(service: ServiceDep) -> Response:
     """Prometheus text format: identify latency per stage, identifications by outcome, photos
     enrolled and failed, error answers by status, active bulk jobs, enrolled counts."""

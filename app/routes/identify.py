@@ -9,19 +9,19 @@ from fastapi import APIRouter, File, Form, UploadFile
 
 from app.admission import SignatureSlot
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
-from app.errors import AUTH_ERRORS, ErrorResponse
+from app.errors import problems
 from app.schemas import IdentifyResponse
 from app.uploads import decode_photo, read_photo_bytes
+from indexer.core.imageio import ACCEPTED_FORMATS
 
 router = APIRouter(prefix="/v1", tags=["identify"])
 
-ERRORS = {
-    400: {"model": ErrorResponse, "description": "Empty, truncated or non-image photo; bad lat/lon"},
-    401: AUTH_ERRORS[401],  # every key may identify: no 403
-    413: {"model": ErrorResponse, "description": "Photo over 20 MB or 40 megapixels"},
-    422: {"model": ErrorResponse, "description": "Malformed form fields"},
-    503: {"model": ErrorResponse, "description": "No model or vocabulary loaded yet; or busy (Retry-After)"},
-}
+# Every key may identify: no 403.
+ERRORS = problems(400, 401, 413, 415, 422, 503, notes={
+    400: "bad-photo (empty, truncated, not an image) or photo-too-small",
+    413: "request-too-large, photo-too-large or photo-too-many-pixels",
+    503: "busy (every signature slot taken) or model-not-ready; send it again after Retry-After",
+})
 
 
 def timings_summary(stages: dict[str, float]) -> dict[str, float]:
@@ -36,17 +36,19 @@ def timings_summary(stages: dict[str, float]) -> dict[str, float]:
     return out
 
 
-@router.post("/identify", response_model=IdentifyResponse, responses=ERRORS)
+@router.post("/identify", response_model=IdentifyResponse, operation_id="identify", responses=ERRORS)
 def identify(
-    photo: Annotated[UploadFile, File(description="The bark photo (JPEG or PNG, at most 20 MB and 40 MP)")],
+    photo: Annotated[UploadFile, File(description=f"The bark photo ({ACCEPTED_FORMATS}; at most 20 MB and 40 MP)")],
     caller: IdentifyKey,
     identifier: IdentifierDep,
     slot: SignatureSlot,
     settings: SettingsDep,
     metrics: MetricsDep,
-    top_k: Annotated[int | None, Form(ge=1, le=100, description="How many trees to return")] = None,
-    lat: Annotated[float | None, Form(ge=-90, le=90, description="Where the photo was taken (WGS84)")] = None,
-    lon: Annotated[float | None, Form(ge=-180, le=180, description="Where the photo was taken (WGS84)")] = None,
+    top_k: Annotated[int | None, Form(ge=1, le=100, description="How many trees to return", examples=[5])] = None,
+    lat: Annotated[float | None, Form(ge=-90, le=90, description="Where the photo was taken (WGS84)",
+                                       examples=[46.8])] = None,
+    lon: Annotated[float | None, Form(ge=-180, le=180, description="Where the photo was taken (WGS84)",
+                                       examples=[-71.22])] = None,
 ) -> IdentifyResponse:
     """Identify the tree in a bark photo.
 
@@ -57,7 +59,9 @@ def identify(
     With `lat` and `lon`, only trees within `radius_km` (5 km) of that point, or without a
     location, are searched (the filter is applied inside the index search).
 
-    `novel` is true when no enrolled tree reaches the threshold; `threshold_source` says whether
+    `novel` is true when no enrolled tree reaches the threshold; `ambiguous` when one does but the
+    second-best other tree is less than `min_margin` behind it (both are listed, neither is the
+    answer); `threshold_source` says whether
     the threshold is a setting, calibrated (`barkid calibrate`) or the default. Every query is
     written to the identification log with the calling key. Needs a key of role identify or higher.
     """

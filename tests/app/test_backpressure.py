@@ -1,5 +1,5 @@
 """Backpressure: a real `barkid serve` with one signature slot and no queue refuses what it cannot
-start with 503 + Retry-After in the error shape, and answers the rest."""
+start with 503 busy + Retry-After as a problem document, and answers the rest."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from tests.app.conftest import NEVER_ENROLLED, Server, photos_of
+from tests.app.conftest import NEVER_ENROLLED, Server, assert_problem, photos_of
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_concurrent_identifies_beyond_the_slots_are_refused_with_retry_after(ser
     for answer in answers:
         if answer.status_code == 503:
             assert answer.headers["Retry-After"] == "2"
-            body = answer.json()
-            assert body["error"] == "unavailable" and "busy" in body["message"]
+            body = assert_problem(answer, 503, "busy", type="busy")
+            assert body["retry_after_s"] == 2
         else:
             assert "novel" in answer.json()

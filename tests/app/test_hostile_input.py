@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.app.conftest import NEVER_ENROLLED, database_snapshot, files_under, photos_of
+from tests.app.conftest import NEVER_ENROLLED, assert_problem, database_snapshot, files_under, photos_of
 
 TOO_BIG_ID = 2**63  # one past SQLite's largest INTEGER
 
@@ -24,13 +24,8 @@ def tree_id(server, keys) -> int:
     return answer.json()["id"]
 
 
-def _error(answer, status: int, *words: str) -> dict:
-    assert answer.status_code == status, answer.text
-    body = answer.json()
-    assert set(body) >= {"error", "message"}
-    for word in words:
-        assert word in body["message"], body["message"]
-    return body
+def _error(answer, status: int, *words: str, type: str | None = None) -> dict:
+    return assert_problem(answer, status, *words, type=type)
 
 
 def _png(width: int, height: int) -> bytes:
@@ -102,7 +97,9 @@ def test_ids_beyond_the_database_integer_range_are_422_on_every_route(server, ke
     before = database_snapshot(server.database)
     with server.client(keys.admin) as client:
         for method, path, body in calls:
-            _error(client.request(method, path, **body), 422, "less than or equal to 9223372036854775807")
+            problem = _error(client.request(method, path, **body), 422, "less than or equal to 9223372036854775807",
+                             type="validation-error")
+            assert problem["errors"][0]["type"] == "less_than_equal", problem
         _error(client.get(f"/v1/trees/{TOO_BIG_ID - 1}"), 404, "does not exist")
     assert database_snapshot(server.database) == before
 
@@ -113,9 +110,9 @@ def test_photos_too_small_for_a_signature_are_400_with_the_minimum_side(server, 
     before = database_snapshot(server.database)
     with server.client(keys.enroll) as client:
         _error(client.post("/v1/identify", files={"photo": ("p.png", photo, "image/png")}), 400,
-               "too small", "at least 16 px")
+               "too small", "at least 16 px", type="photo-too-small")
         _error(client.post(f"/v1/trees/{tree_id}/surfaces", files=[("photos", ("p.png", photo, "image/png"))]),
-               400, "too small", f"{width}x{height}")
+               400, "too small", f"{width}x{height}", type="photo-too-small")
     assert database_snapshot(server.database) == before
 
 
@@ -123,8 +120,8 @@ def test_photos_too_small_for_a_signature_are_400_with_the_minimum_side(server, 
 def test_a_tree_body_that_is_not_json_is_422(server, keys, body):
     with server.client(keys.enroll) as client:
         answer = client.post("/v1/trees", content=body, headers={"Content-Type": "application/json"})
-    error = _error(answer, 422, "invalid request")
-    assert error["details"][0]["type"] == "json_invalid"
+    error = _error(answer, 422, "invalid request", type="validation-error")
+    assert error["errors"][0]["type"] == "json_invalid"
 
 
 @pytest.mark.parametrize("method, path, allowed", [
@@ -137,8 +134,9 @@ def test_a_tree_body_that_is_not_json_is_422(server, keys, body):
 def test_a_method_the_path_does_not_serve_is_405_listing_every_method_it_does(server, method, path, allowed):
     with server.client() as client:
         answer = client.request(method, path)
-    _error(answer, 405, method)
+    problem = _error(answer, 405, method, type="method-not-allowed")
     assert answer.headers["Allow"] == allowed
+    assert problem["allowed"] == allowed.split(", ")
 
 
 def test_a_bulk_photo_with_a_very_long_name_is_accepted_and_enrolled(server, keys, synth_crops):

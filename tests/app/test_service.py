@@ -1,12 +1,12 @@
 """End-to-end tests of the HTTP service: one real `barkid serve` (uvicorn) for the module, a real
-SQLite file, the real descriptor backend (SIFT unless the shipped DeepBark model exists)."""
+database — the module runs twice, on a SQLite file and on a PostgreSQL database (`-k postgres`) —
+and the real descriptor backend (SIFT unless the shipped DeepBark model exists)."""
 
 from __future__ import annotations
 
 import io
 import select
 import socket
-import sqlite3
 import time
 import zipfile
 from pathlib import Path
@@ -17,13 +17,18 @@ import pytest
 
 from indexer.serving.defaults import GV_ALPHA, GV_RHO
 from tests.app.conftest import (
+    BACKENDS,
     ENROLLED,
     NEVER_ENROLLED,
+    assert_problem,
     database_snapshot,
     files_under,
     photos_of,
+    query_rows,
     split,
 )
+
+pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
 
 BULK_SURFACE = "EL-tree-2_frame-2"  # enrolled through a bulk zip
 LOCATED_TREE = ("EL-tree-1", 46.80, -71.22)  # the one tree with a location
@@ -92,10 +97,8 @@ def test_every_identification_is_logged_with_its_key(server, keys, enrolled):
     before = database_snapshot(server.database)["identification_log"]
     with server.client(keys.identify) as client:
         assert identify(client, photo).status_code == 200
-    with sqlite3.connect(f"file:{server.database}?mode=ro", uri=True) as db:
-        count, key_id, novel = db.execute(
-            "SELECT count(*), max(key_id), max(novel) FROM identification_log").fetchone()
-        label = db.execute("SELECT label FROM api_keys WHERE id = ?", (key_id,)).fetchone()[0]
+    [(count, key_id)] = query_rows(server.database, "SELECT count(*), max(key_id) FROM identification_log")
+    [(label,)] = query_rows(server.database, "SELECT label FROM api_keys WHERE id = :id", id=key_id)
     assert count == before + 1
     assert label == "test identify"
 
@@ -127,7 +130,8 @@ def test_photos_added_to_a_surface_are_listed_and_an_admin_can_delete_one(server
         image_id = added.json()["images"][0]["id"]
         again = client.post(f"/v1/surfaces/{surface_id}/images",
                             files=[("photos", (photo.name, photo.read_bytes(), "image/jpeg"))])
-        assert again.status_code == 409 and "already enrolled" in again.json()["message"]
+        duplicate = assert_problem(again, 409, "already enrolled", type="duplicate-image")
+        assert (duplicate["existing_image_id"], duplicate["surface_id"]) == (image_id, surface_id)
         surface = client.get(f"/v1/surfaces/{surface_id}").json()
         assert image_id in [i["id"] for i in surface["images"]]
         tree = client.get(f"/v1/trees/{entry['tree']['id']}").json()
@@ -204,24 +208,19 @@ def unchanged(server):
     assert after == before
 
 
-def _error(answer, status: int, *words: str) -> dict:
-    assert answer.status_code == status, answer.text
-    body = answer.json()
-    assert set(body) >= {"error", "message"}
-    for word in words:
-        assert word in body["message"], body["message"]
-    return body
+def _error(answer, status: int, *words: str, type: str | None = None) -> dict:
+    return assert_problem(answer, status, *words, type=type)
 
 
 def test_keys_are_checked_before_anything_is_written(server, keys, enrolled, unchanged):
     tree = {"external_ref": "intruder"}
     with server.client() as anonymous:
-        _error(anonymous.post("/v1/trees", json=tree), 401, "missing API key")
+        _error(anonymous.post("/v1/trees", json=tree), 401, "missing API key", type="unauthorized")
         _error(anonymous.get("/v1/trees"), 401)
     with server.client("bk_not-a-real-key") as stranger:
         _error(stranger.post("/v1/trees", json=tree), 401, "unknown")
     with server.client(keys.identify) as field_app:
-        _error(field_app.post("/v1/trees", json=tree), 403, "enroll")
+        _error(field_app.post("/v1/trees", json=tree), 403, "enroll", type="forbidden")
         _error(field_app.post("/v1/enrollments", files={"photos": ("a.jpg", b"x", "image/jpeg")}), 403)
     with server.client(keys.enroll) as operator:
         _error(operator.delete(f"/v1/trees/{enrolled[ENROLLED[0]]['tree']['id']}"), 403, "admin")
@@ -283,21 +282,27 @@ def test_oversized_chunked_upload_is_cut_off_while_streaming(server, keys, uncha
 @pytest.mark.parametrize("case", ["non-image", "truncated", "empty", "too many pixels", "over 20 MB"])
 def test_bad_photos_are_refused_with_a_clear_message(server, keys, enrolled, case, unchanged):
     good = enrolled[ENROLLED[0]]["held_out"][0].read_bytes()
-    data, status, words = {
-        "non-image": (b"%PDF-1.4 not a photo", 400, ("not an image",)),
-        "truncated": (good[: len(good) // 2], 400, ("truncated",)),
-        "empty": (b"", 400, ("empty",)),
-        "too many pixels": (_big_png(40_000_001), 413, ("too many pixels",)),
-        "over 20 MB": (good + b"\0" * (20 * 1024 * 1024), 413, ("larger than",)),
+    data, status, words, kind = {
+        "non-image": (b"%PDF-1.4 not a photo", 400, ("not an image",), "bad-photo"),
+        "truncated": (good[: len(good) // 2], 400, ("truncated",), "bad-photo"),
+        "empty": (b"", 400, ("empty",), "bad-photo"),
+        "too many pixels": (_big_png(40_000_001), 413, ("too many pixels",), "photo-too-many-pixels"),
+        "over 20 MB": (good + b"\0" * (20 * 1024 * 1024), 413, ("larger than",), "photo-too-large"),
     }[case]
     tree_id = enrolled[ENROLLED[0]]["tree"]["id"]
     surface_id = enrolled[ENROLLED[0]]["surface"]["id"]
     with server.client(keys.admin) as client:
-        _error(client.post("/v1/identify", files={"photo": ("p.jpg", data, "image/jpeg")}), status, *words)
+        answers = [client.post("/v1/identify", files={"photo": ("p.jpg", data, "image/jpeg")})]
         # One good and one bad photo: neither is enrolled, no surface is created.
         files = [("photos", ("good.jpg", good, "image/jpeg")), ("photos", ("bad.jpg", data, "image/jpeg"))]
-        _error(client.post(f"/v1/trees/{tree_id}/surfaces", files=files, data={"label": "new"}), status, *words)
-        _error(client.post(f"/v1/surfaces/{surface_id}/images", files=files), status, *words)
+        answers.append(client.post(f"/v1/trees/{tree_id}/surfaces", files=files, data={"label": "new"}))
+        answers.append(client.post(f"/v1/surfaces/{surface_id}/images", files=files))
+    for answer in answers:
+        problem = _error(answer, status, *words, type=kind)
+        if kind == "photo-too-many-pixels":
+            assert problem["max_pixels"] == 40_000_000
+        if kind == "photo-too-large":
+            assert problem["max_bytes"] == 20 * 1024 * 1024
 
 
 def test_unknown_ids_are_404_and_write_nothing(server, keys, enrolled, unchanged):
@@ -311,9 +316,12 @@ def test_unknown_ids_are_404_and_write_nothing(server, keys, enrolled, unchanged
             _error(client.get(path), 404)
         for path in ("/v1/trees/999999", "/v1/surfaces/999999", "/v1/images/999999"):
             _error(client.delete(path), 404)
-        _error(client.post("/v1/trees", json={"external_ref": enrolled[ENROLLED[0]]["tree"]["external_ref"]}), 409)
-        _error(client.post("/v1/trees", json={"external_ref": "x", "latitude": 10.0}), 400, "lat")
-        _error(client.post("/v1/identify", files={"photo": ("p.jpg", photo.read_bytes())}, data={"top_k": "0"}), 422)
+        _error(client.post("/v1/trees", json={"external_ref": enrolled[ENROLLED[0]]["tree"]["external_ref"]}), 409,
+               "already exists", type="already-exists")
+        _error(client.post("/v1/trees", json={"external_ref": "x", "latitude": 10.0}), 422, "latitude and longitude",
+               type="validation-error")
+        _error(client.post("/v1/identify", files={"photo": ("p.jpg", photo.read_bytes())}, data={"top_k": "0"}), 422,
+               type="validation-error")
 
 
 @pytest.mark.parametrize("case", ["path traversal", "not a zip", "wrong layout", "link"])
@@ -335,7 +343,7 @@ def test_unsafe_or_malformed_zips_are_refused(server, keys, enrolled, case, unch
                 z.writestr(info, "/etc/passwd")
     with server.client(keys.enroll) as client:
         answer = client.post("/v1/enrollments", files={"archive": ("x.zip", buffer.getvalue(), "application/zip")})
-    _error(answer, 400)
+    _error(answer, 400, type="bad-archive")
     assert not (server.data_dir.parent / "evil.jpg").exists()
 
 

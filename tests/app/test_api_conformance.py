@@ -1,0 +1,95 @@
+"""The API against its own OpenAPI document: schemathesis (`st run`) drives a real `barkid serve` on a
+throwaway copy of the prepared data directory, with an admin key, and must report no failure.
+
+Checks: not_a_server_error, status_code_conformance, content_type_conformance,
+response_schema_conformance, positive_data_acceptance, allow_header_conformance; phases: examples,
+coverage, fuzzing and stateful (the OpenAPI links from created trees, surfaces, images and jobs).
+
+One exclusion, configured below and pinned by `test_photo_routes_refuse_schema_valid_bytes_that_are_no_photo`:
+on the photo routes (identify, createSurface, addImages, createEnrollment) positive_data_acceptance
+also accepts 400 (bad-photo, photo-too-small, bad-archive, bad-request) and 415
+(unsupported-media-type). A photo field is `format: binary`: any bytes are schema-valid, and random
+bytes are not a photo a signature can be made of (nor a zip); where a loose bulk photo goes is told
+by the folder in its file name, which a schema cannot say.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import xml.etree.ElementTree as ElementTree
+from pathlib import Path
+
+import pytest
+
+from tests.app.conftest import assert_problem
+
+CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
+          "response_schema_conformance", "positive_data_acceptance", "allow_header_conformance")
+PHOTO_OPERATIONS = ("identify", "createSurface", "addImages", "createEnrollment")
+# Examples per operation and phase, and the whole run's budget: the module stays within 3 minutes on
+# two cores (the first photo routes compute real signatures).
+MAX_EXAMPLES = 12
+MAX_TIME_S = 120
+SEED = 20260101
+
+CONFIG = f"""
+[checks.positive_data_acceptance]
+expected-statuses = ["2xx", "401", "403", "404", "409"]
+
+[[operations]]
+include-operation-id = {list(PHOTO_OPERATIONS)!r}
+checks.positive_data_acceptance.expected-statuses = ["2xx", "400", "401", "403", "404", "409", "415"]
+"""
+
+
+def _failures(junit: Path) -> list[str]:
+    """Every failed or errored test case of a schemathesis JUnit report, with its message."""
+    root = ElementTree.parse(junit).getroot()
+    out = []
+    for case in root.iter("testcase"):
+        for outcome in (*case.findall("failure"), *case.findall("error")):
+            out.append(f"{case.get('name')}: {(outcome.get('message') or '')[:200]} {(outcome.text or '')[:1500]}")
+    return out
+
+
+def test_the_api_conforms_to_its_openapi_document(server, keys, tmp_path):
+    config = tmp_path / "schemathesis.toml"
+    config.write_text(CONFIG)
+    junit = tmp_path / "junit.xml"
+    st = Path(sys.executable).with_name("st")
+    command = [
+        str(st), "--config-file", str(config), "run", f"{server.url}/openapi.json",
+        "--header", f"X-API-Key: {keys.admin}", "--checks", ",".join(CHECKS),
+        "--phases", "examples,coverage,fuzzing,stateful", "--max-examples", str(MAX_EXAMPLES),
+        "--seed", str(SEED), "--workers", "1", "--max-time", str(MAX_TIME_S), "--request-timeout", "60",
+        "--no-shrink", "--report", "junit", "--report-junit-path", str(junit), "--output-truncate", "true",
+    ]
+    run = subprocess.run(command, capture_output=True, text=True, timeout=MAX_TIME_S + 60, cwd=tmp_path)
+    assert junit.exists(), run.stdout[-4000:] + run.stderr[-4000:]
+    failures = _failures(junit)
+    assert not failures, "\n\n".join(failures)[:20000]
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
+    tested = {case.get("name") for case in ElementTree.parse(junit).getroot().iter("testcase")}
+    assert len(tested) >= 15, tested  # every operation was exercised
+
+
+@pytest.mark.parametrize("operation, status, kind", [
+    ("identify", 400, "bad-photo"),
+    ("createSurface", 400, "bad-photo"),
+    ("createEnrollment", 400, "bad-request"),
+])
+def test_photo_routes_refuse_schema_valid_bytes_that_are_no_photo(server, keys, operation, status, kind):
+    """Why positive_data_acceptance allows 400 on the photo routes: any bytes match `format: binary`,
+    and where a loose bulk photo goes is told by its file name, which a schema cannot say."""
+    junk = b"\x00\x01 schema-valid bytes, no photo"
+    with server.client(keys.admin) as client:
+        if operation == "identify":
+            answer = client.post("/v1/identify", files={"photo": ("p.jpg", junk, "image/jpeg")})
+        elif operation == "createSurface":
+            tree = client.post("/v1/trees", json={"external_ref": "conformance-junk-photo"})
+            assert tree.status_code == 201, tree.text
+            answer = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=[("photos", ("p.jpg", junk))])
+        else:
+            answer = client.post("/v1/enrollments", files=[("photos", ("p.jpg", junk))])
+    assert_problem(answer, status, type=kind)
