@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from indexer.synth import SynthConf, main
+from tests.support.databases import BACKENDS
 from tests.support.postgres import PostgresServer, PostgresUnavailable, start_postgres
 
 
@@ -18,9 +19,6 @@ def synth_small(tmp_path_factory) -> Path:
 
 
 # ------------------------------------------------------------------------------ databases
-
-BACKENDS = ("sqlite", "postgres")  # test ids: `-k postgres` selects the PostgreSQL half
-
 
 @pytest.fixture(scope="session")
 def postgres() -> PostgresServer:

@@ -134,12 +134,15 @@ def _check_surface(session: Session, target: SurfaceTarget, digest: str) -> Surf
     """Raise unless a photo with `digest` may go to `target`; returns the surface id (an
     existing surface) or the `NewSurface` still to create."""
     if isinstance(target, NewSurface):
+        # The tree row is locked (FOR NO KEY UPDATE; SQLite: its one writer) until the transaction
+        # ends: a second process creating a surface on the same tree waits, then sees this label.
         if target.tree_id is not None:
-            tree = session.get(Tree, target.tree_id)
+            tree = session.get(Tree, target.tree_id, with_for_update={"key_share": True})
             if tree is None:
                 raise UnknownTree(f"no tree {target.tree_id}")
         else:
-            tree = session.scalars(select(Tree).where(Tree.external_ref == target.tree_ref)).first()
+            tree = session.scalars(select(Tree).where(Tree.external_ref == target.tree_ref)
+                                   .with_for_update(key_share=True)).first()
         existing_surface = None if tree is None else session.scalars(select(Surface.id).where(
             Surface.tree_id == tree.id, Surface.label == target.label)).first()
         if existing_surface is None:
