@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: run test install install-dev lint-imports bench clean
+.PHONY: run test install install-dev lint-imports bench clean system-deps soak
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +27,11 @@ install-dev: $(VENV)/.dev
 run: install
 	$(BIN)/barkid serve --host $(HOST) --port $(PORT) --demo-if-empty
 
-test: install-dev
+# The PostgreSQL server for the PostgreSQL half of the tests (apt, as root, when missing; never fails).
+system-deps:
+	@.ci/system_deps.sh
+
+test: system-deps install-dev
 	$(BIN)/lint-imports
 	$(BIN)/pytest -q
 
@@ -38,3 +42,7 @@ bench: install-dev
 
 clean:
 	rm -rf $(VENV) data .pytest_cache
+
+# The fault suite in full: 200 SIGKILLs under mixed load, a full disk, a damaged index (docs/eval/fault_tolerance.md).
+soak: install-dev
+	$(BIN)/python benchmarks/faults.py --kills 200
