@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "index": ("indexer.pipeline.index", "build a vocabulary, enroll photos, re-index"),
     "eval": ("indexer.pipeline.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
     "calibrate": ("indexer.pipeline.calibrate", "compute the novel-surface threshold"),
-    "keys": ("app.keys", "create and list API keys"),
+    "keys": ("app.keys", "create, list and revoke API keys"),
     "serve": ("app.serve", "run the HTTP service"),
 }
 

@@ -53,7 +53,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-ROLES = ("identify", "enroll", "admin")
+# Lowest first: a key may do what its role and every lower role may (`app.security.Role`).
+ROLES = ("lookup", "identify", "enroll", "admin")
 JOB_STATUSES = ("queued", "running", "done", "failed")
 ITEM_STATUSES = ("queued", "running", "done", "failed")
 
@@ -179,6 +180,10 @@ class ApiKey(Base):
     label: Mapped[str | None] = mapped_column(String(200), nullable=True)
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    # None = never expires; refused from this instant on.
+    expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    # When the key was last accepted, to the minute (`indexer.store.keys.LAST_USED_RESOLUTION`).
+    last_used_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
 
 class EnrollmentJob(Base):
