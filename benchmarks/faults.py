@@ -136,8 +136,9 @@ class Ledger:
 class Load:
     """Client threads sending a random mix of writes, reads and deletes until stopped."""
 
-    WEIGHTS = {"surface": 0.22, "add_image": 0.13, "bulk": 0.1, "identify": 0.3,
-               "delete_image": 0.1, "delete_surface": 0.08, "delete_tree": 0.07}
+    WEIGHTS = {"surface": 0.3, "add_image": 0.2, "bulk": 0.1, "identify": 0.25,
+               "delete_image": 0.06, "delete_surface": 0.05, "delete_tree": 0.04}
+    KEEP = 8  # deletes only while at least this many acknowledged photos are left
 
     def __init__(self, server: Server, prepared: Prepared, photos: list[Path], ledger: Ledger,
                  rng: random.Random, tag: str, threads: int = 3) -> None:
@@ -179,6 +180,9 @@ class Load:
                     status, detail = getattr(self, "_" + op)(rng, enroll, admin)
                 except httpx.TransportError:
                     continue  # killed meanwhile: the write may or may not have happened
+                if status == 0:  # nothing to act on yet
+                    time.sleep(0.02)
+                    continue
                 with self.ledger.lock:
                     self.requests += 1
                     self.statuses[status] = self.statuses.get(status, 0) + 1
@@ -246,7 +250,7 @@ class Load:
 
     def _delete_image(self, rng, enroll, admin):
         with self.ledger.lock:
-            if not self.ledger.images:
+            if not self.ledger.images or len(self.ledger.images) < self.KEEP:
                 return 0, ""
             image_id = rng.choice(sorted(self.ledger.images))
         return self._delete(admin, f"/v1/images/{image_id}",
@@ -254,14 +258,14 @@ class Load:
 
     def _delete_surface(self, rng, enroll, admin):
         with self.ledger.lock:
-            if not self.ledger.surfaces:
+            if not self.ledger.surfaces or len(self.ledger.images) < self.KEEP:
                 return 0, ""
             surface_id = rng.choice(sorted(self.ledger.surfaces))
         return self._delete(admin, f"/v1/surfaces/{surface_id}", lambda: self.ledger.forget_surface(surface_id))
 
     def _delete_tree(self, rng, enroll, admin):
         with self.ledger.lock:
-            if not self.ledger.trees:
+            if not self.ledger.trees or len(self.ledger.images) < self.KEEP:
                 return 0, ""
             tree_id = rng.choice(sorted(self.ledger.trees))
 
@@ -355,7 +359,7 @@ def restart_and_check(server: Server, prepared: Prepared, ledger: Ledger, report
 
 
 def run_kills(server: Server, prepared: Prepared, photos: list[Path], kills: int, *, seed: int = 0,
-              max_seconds: float = float("inf"), load_seconds: tuple[float, float] = (0.5, 4.0),
+              max_seconds: float = float("inf"), load_seconds: tuple[float, float] = (1.0, 6.0),
               progress=print) -> KillReport:
     """`kills` SIGKILLs of the service at random moments of a mixed load, each followed by a
     restart and the checks (stops early after `max_seconds`)."""
@@ -379,7 +383,8 @@ def run_kills(server: Server, prepared: Prepared, photos: list[Path], kills: int
             state = f"{len(ledger.images)} photos, {len(ledger.trees)} trees, {len(ledger.jobs)} jobs acknowledged"
         verdict = "ok" if len(report.problems) == problems_before else "; ".join(report.problems[problems_before:])
         progress(f"kill {report.kills}/{kills} after {pause:.1f} s of load, ready in "
-                 f"{ready_times[-1] if ready_times else float('nan'):.1f} s, {load.requests} answers, {state}: {verdict}")
+                 f"{ready_times[-1] if ready_times else float('nan'):.1f} s, {load.requests} answers, "
+                 f"{state}: {verdict}")
     # Let the bulk jobs finish, then a last look.
     with server.client(prepared.keys.enroll, timeout=30) as client:
         deadline = time.monotonic() + 300
@@ -447,7 +452,8 @@ class DiskFullReport:
 def data_state(data_dir: Path) -> dict:
     """What a refused write must not change: row counts, stored photo files, the index file."""
     database = data_dir / "barkid.sqlite"
-    counts = {t: query(database, f"SELECT count(*) FROM {t}")[0][0] for t in ("trees", "surfaces", "images", "signatures")}
+    counts = {t: query(database, f"SELECT count(*) FROM {t}")[0][0]
+              for t in ("trees", "surfaces", "images", "signatures")}
     files = sorted(p.relative_to(data_dir).as_posix() for p in (data_dir / "images").rglob("*") if p.is_file()) \
         if (data_dir / "images").exists() else []
     return {"rows": counts, "files": files, "index": file_digest(data_dir / INDEX_FILE),
@@ -537,6 +543,8 @@ def _disk_full_cases(server: Server, prepared: Prepared, photos: list[Path], rep
             report.after_freeing[name] = upload(client, path, photo).status_code
             if report.after_freeing[name] != 201:
                 report.problems.append(f"after freeing space, {name} answered {report.after_freeing[name]}")
+        if report.identify_while_full not in (200, DISK_FULL_STATUS):
+            report.problems.append(f"identify on a full disk answered {report.identify_while_full}")
         ready = client.get("/readyz")
         report.index_consistent_after = ready.status_code == 200 and ready.json()["checks"]["index"]
     server.stop()
@@ -551,7 +559,8 @@ def _index_matches(data_dir: Path) -> bool:
     except (FileNotFoundError, IndexCorrupt):
         return False
     ids = {r[0] for r in query(data_dir / "barkid.sqlite", "SELECT image_id FROM signatures")}
-    generation = int(query(data_dir / "barkid.sqlite", "SELECT value FROM settings WHERE key = 'index_generation'")[0][0])
+    generation = int(query(data_dir / "barkid.sqlite",
+                           "SELECT value FROM settings WHERE key = 'index_generation'")[0][0])
     return index.ids() == ids and index.generation == generation
 
 

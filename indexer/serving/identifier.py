@@ -4,8 +4,10 @@ Identify (``Identifier.identify``): decode → signature (keypoints, descriptors
 search for the top ``candidates`` (200) images, restricted *inside* the search to the images of
 trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a location stay
 admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
-→ per tree, the best GV score over its images → the best tree's score against the novel-surface
-threshold (`thresholds`). Every stage is timed (milliseconds).
+→ per tree, the best GV score over its images → the decision (`thresholds.decide`): the best
+tree's score below the novel-surface threshold → novel; above it but less than the calibrated
+tree margin ahead of the second-best other tree → ambiguous; else that tree. Every stage is
+timed (milliseconds).
 
 Everything else `Identifier` offers delegates: enrollment (`enrollment`), deletion (`deletion`),
 re-indexing (`reindex`), the index kept in step with the database (`index_sync`), the match
@@ -34,6 +36,7 @@ from indexer.serving.candidates import CandidateSignature, load_candidates
 from indexer.serving.catalogue import validate_location
 from indexer.serving.defaults import DEFAULT_CANDIDATES, DEFAULT_RADIUS_KM, DEFAULT_TOP_K, GV_ALPHA, GV_RHO
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
+from indexer.serving.disk_full import storage_full_guard
 from indexer.serving.enrollment import enroll_image
 from indexer.serving.errors import IdentifyError
 from indexer.serving.geo import admissible_image_ids
@@ -43,7 +46,7 @@ from indexer.serving.reindex import reindex
 from indexer.serving.results import Candidate, IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.status import IdentifierStatus, catalogue_counts
-from indexer.serving.thresholds import ThresholdLookup
+from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent
 from indexer.store.database import Store
@@ -190,8 +193,13 @@ class Identifier:
 
     def current_threshold(self) -> tuple[float, str]:
         """(threshold, source): "setting", "calibrated" or "default" (`ThresholdLookup.current`)."""
-        return self.thresholds.current(override=self.threshold_override, gv_alpha=self.gv_alpha,
-                                       gv_rho=self.gv_rho, descriptor_model=self.descriptor_model)
+        settings = self.decision_settings()
+        return settings.threshold, settings.threshold_source
+
+    def decision_settings(self) -> DecisionSettings:
+        """Threshold and minimum tree margin with their sources (`ThresholdLookup.settings`)."""
+        return self.thresholds.settings(override=self.threshold_override, gv_alpha=self.gv_alpha,
+                                        gv_rho=self.gv_rho, descriptor_model=self.descriptor_model)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -253,8 +261,8 @@ class Identifier:
             raise IdentifyError(f"radius_km must be a positive number, got {radius_km!r}")
         with self.blas.limit():
             result = self._search(image_bytes, image, mask, name, int(top_k), lat, lon, radius)
-        if log:
-            with self.store.session() as session:
+        if log:  # an identification is answered only once it is logged (507 on a full disk)
+            with storage_full_guard("the identification log"), self.store.session() as session:
                 session.add(IdentificationLog(key_id=key_id, result=result.to_dict(include_matches=False),
                                               novel=result.novel, latency_ms=result.timings_ms["total"]))
         return result
@@ -288,13 +296,16 @@ class Identifier:
                                                   inputs, self.gv_alpha, self.gv_rho)
         timer.lap("gv")
         similarities = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
-        candidates = rank_trees(signature, enrolled, verified, similarities, top_k)
-        threshold, source = self.current_threshold()
-        novel = not candidates or candidates[0].score < threshold
+        ranked = rank_trees(signature, enrolled, verified, similarities, max(top_k, 2))
+        settings = self.decision_settings()
+        decision = decide([c.score for c in ranked], settings.threshold, settings.min_margin)
+        candidates = ranked if decision.ambiguous else ranked[:top_k]  # ambiguous: both trees
         timer.lap("aggregate")
         timer.total()
         return IdentifyResult(
-            novel=novel, threshold=threshold, threshold_source=source, candidates=candidates,
+            novel=decision.novel, ambiguous=decision.ambiguous, margin=decision.margin,
+            min_margin=settings.min_margin, threshold=settings.threshold,
+            threshold_source=settings.threshold_source, candidates=candidates,
             timings_ms=timer.timings, query_keypoints=len(signature.keypoints),
             query_size=photo_size(image), searched=len(enrolled),
             admissible_images=None if admissible is None else int(len(admissible)),
@@ -304,15 +315,18 @@ class Identifier:
         """For /readyz and /metrics: enrolled images, index kind/size/generation, threshold, model."""
         counts = catalogue_counts(self.store, descriptor_model=self.descriptor_model,
                                   vocabulary_version=self.vocabulary_version)
-        threshold, source = self.current_threshold()
+        settings = self.decision_settings()
         index = self.sync.index
         return {
             "trees": counts.trees, "surfaces": counts.surfaces, "images": counts.images,
             "indexed_images": index.ntotal, "stale_images": counts.stale_images,
             "index_kind": index.kind, "index_generation": index.generation,
             "database_generation": self.store.index_generation(),
+            "descriptor": self.backend.name,
             "descriptor_model": self.descriptor_model, "vocabulary_version": self.vocabulary_version,
-            "threshold": threshold, "threshold_source": source, "candidates": self.candidates,
+            "threshold": settings.threshold, "threshold_source": settings.threshold_source,
+            "min_margin": settings.min_margin, "margin_source": settings.margin_source,
+            "candidates": self.candidates,
             "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
         }
 

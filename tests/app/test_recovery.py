@@ -12,7 +12,8 @@ import zipfile
 import pytest
 
 from indexer.store.bow_index import BowIndex
-from tests.app.conftest import Server, database_snapshot, files_under, split
+from tests.app.conftest import database_snapshot, files_under, split
+from tests.support.server import Server
 
 SURFACES = ("EL-tree-1_frame-1", "EL-tree-1_frame-2", "EL-tree-2_frame-1", "EL-tree-2_frame-2",
             "RP-tree-1_frame-1", "RP-tree-1_frame-2")

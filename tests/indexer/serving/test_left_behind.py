@@ -18,10 +18,9 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.exc import OperationalError
 
-from indexer.core.imageio import ImageError
+from indexer.core.imageio import ImageError, read_image
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.core.vocabulary import train_vocabulary
-from indexer.core.imageio import read_image
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree, new_surface_label
@@ -50,7 +49,8 @@ def bench(synth_small, tmp_path_factory) -> Bench:
     """SIFT crops of two surfaces and a small vocabulary trained on them."""
     root = tmp_path_factory.mktemp("left-behind")
     crops = crop_synth_dataset(synth_small, root / "crops", progress=False)
-    photos = sorted((crops / "EL-tree-1_frame-1").glob("*.jpg"))[:4] + sorted((crops / "RP-tree-1_frame-1").glob("*.jpg"))[:3]
+    photos = (sorted((crops / "EL-tree-1_frame-1").glob("*.jpg"))[:4]
+              + sorted((crops / "RP-tree-1_frame-1").glob("*.jpg"))[:3])
     backend = make_backend("sift")
     conf = demo_signature_conf("sift")
     descriptors = [compute_signature(read_image(p), None, backend, conf).descriptors for p in photos[:3]]
@@ -219,7 +219,8 @@ def test_the_sweep_makes_the_database_and_index_files_private(identifier, bench)
     store = identifier.store
     surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
     identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
-    wide = [store.data_dir / "barkid.sqlite", store.index_path, store.index_path.with_name(store.index_path.name + ".json")]
+    index = store.index_path
+    wide = [store.data_dir / "barkid.sqlite", index, index.with_name(index.name + ".json")]
     for path in wide:
         os.chmod(path, 0o644)
     os.chmod(store.data_dir, 0o755)
