@@ -41,6 +41,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -58,6 +59,12 @@ ROLES = ("lookup", "identify", "enroll", "admin")
 JOB_STATUSES = ("queued", "running", "done", "failed")
 ITEM_STATUSES = ("queued", "running", "done", "failed")
 
+# Row ids span 64 bits on both databases, as the API's ids do (1 .. 2**63 - 1): SQLite's INTEGER
+# PRIMARY KEY is 64-bit already (and must be spelled INTEGER to be the rowid), PostgreSQL's INTEGER
+# is 32-bit, so there ids and the foreign keys to them are BIGINT (migration 0003).
+RowIdType = Integer().with_variant(BigInteger(), "postgresql")
+
+
 def utcnow() -> datetime:
     return datetime.now(UTC)
 
@@ -69,7 +76,7 @@ class Base(DeclarativeBase):
 class Tree(Base):
     __tablename__ = "trees"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     external_ref: Mapped[str] = mapped_column(String(200), unique=True)
     species: Mapped[str | None] = mapped_column(String(200), nullable=True)
     latitude: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -85,8 +92,8 @@ class Tree(Base):
 class Surface(Base):
     __tablename__ = "surfaces"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    tree_id: Mapped[int] = mapped_column(ForeignKey("trees.id", ondelete="CASCADE"), index=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    tree_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("trees.id", ondelete="CASCADE"), index=True)
     label: Mapped[str] = mapped_column(String(200))
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
@@ -100,8 +107,8 @@ class ImageRecord(Base):
     __tablename__ = "images"
     __table_args__ = (UniqueConstraint("surface_id", "sha256", name="uq_images_surface_sha256"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    surface_id: Mapped[int] = mapped_column(ForeignKey("surfaces.id", ondelete="CASCADE"), index=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    surface_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("surfaces.id", ondelete="CASCADE"), index=True)
     sha256: Mapped[str] = mapped_column(String(64), index=True)
     file_name: Mapped[str | None] = mapped_column(String(500), nullable=True)
     # The uploaded bytes and the optional bark mask, relative to the data dir (for re-indexing
@@ -125,8 +132,8 @@ class SignatureRecord(Base):
         UniqueConstraint("image_id", "descriptor_model", name="uq_signatures_image_model"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    image_id: Mapped[int] = mapped_column(ForeignKey("images.id", ondelete="CASCADE"), index=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    image_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("images.id", ondelete="CASCADE"), index=True)
     descriptor_model: Mapped[str] = mapped_column(String(200))
     vocabulary_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
     n: Mapped[int] = mapped_column(Integer)
@@ -150,7 +157,7 @@ class VocabularyRecord(Base):
     __tablename__ = "vocabularies"
     __table_args__ = (UniqueConstraint("version", name="uq_vocabularies_version"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     version: Mapped[str] = mapped_column(String(200))
     descriptor_model: Mapped[str] = mapped_column(String(200))
     k: Mapped[int] = mapped_column(Integer)
@@ -163,7 +170,7 @@ class ModelRecord(Base):
     __tablename__ = "models"
     __table_args__ = (UniqueConstraint("name", "precision", "sha256", name="uq_models_identity"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     precision: Mapped[str] = mapped_column(String(16))
     sha256: Mapped[str] = mapped_column(String(64))
@@ -174,7 +181,7 @@ class ModelRecord(Base):
 class ApiKey(Base):
     __tablename__ = "api_keys"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     role: Mapped[str] = mapped_column(String(16))
     label: Mapped[str | None] = mapped_column(String(200), nullable=True)
@@ -189,10 +196,10 @@ class ApiKey(Base):
 class EnrollmentJob(Base):
     __tablename__ = "enrollment_jobs"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
     key_id: Mapped[int | None] = mapped_column(
-        ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True
+        RowIdType, ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True
     )
     total: Mapped[int] = mapped_column(Integer, default=0)
     done: Mapped[int] = mapped_column(Integer, default=0)
@@ -211,8 +218,8 @@ class EnrollmentJob(Base):
 class EnrollmentItem(Base):
     __tablename__ = "enrollment_items"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    job_id: Mapped[int] = mapped_column(ForeignKey("enrollment_jobs.id", ondelete="CASCADE"), index=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    job_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("enrollment_jobs.id", ondelete="CASCADE"), index=True)
     file_name: Mapped[str] = mapped_column(String(1000))
     status: Mapped[str] = mapped_column(String(16), default="queued")
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
@@ -221,10 +228,10 @@ class EnrollmentItem(Base):
     tree_ref: Mapped[str | None] = mapped_column(String(200), nullable=True)
     surface_label: Mapped[str | None] = mapped_column(String(200), nullable=True)
     surface_id: Mapped[int | None] = mapped_column(
-        ForeignKey("surfaces.id", ondelete="SET NULL"), nullable=True
+        RowIdType, ForeignKey("surfaces.id", ondelete="SET NULL"), nullable=True
     )
     image_id: Mapped[int | None] = mapped_column(
-        ForeignKey("images.id", ondelete="SET NULL"), nullable=True
+        RowIdType, ForeignKey("images.id", ondelete="SET NULL"), nullable=True
     )
     updated: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
 
@@ -234,10 +241,10 @@ class EnrollmentItem(Base):
 class IdentificationLog(Base):
     __tablename__ = "identification_log"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     time: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
     key_id: Mapped[int | None] = mapped_column(
-        ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True
+        RowIdType, ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True
     )
     result: Mapped[dict[str, Any]] = mapped_column(JSON)
     novel: Mapped[bool] = mapped_column(Boolean)

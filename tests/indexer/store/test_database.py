@@ -202,3 +202,17 @@ def test_binary_json_boolean_and_time_columns_round_trip(store):
         log = session.scalars(select(IdentificationLog)).one()
         assert log.novel is True and log.result == {"novel": True}
         assert ids == tuple(sorted(ids)) and min(ids) >= 1  # autoincrement ids from 1
+
+
+def test_ids_span_64_bits_as_the_api_ids_do(store):
+    """The API takes ids up to 2**63 - 1: a lookup past 32 bits finds nothing rather than failing,
+    and rows with such ids are stored (PostgreSQL's ids are BIGINT)."""
+    big = 2**40
+    with store.session() as session:
+        session.add(Tree(id=big, external_ref="EL-tree-big"))
+        session.flush()
+        session.add(Surface(id=big + 1, tree_id=big, label="EL-tree-big_frame-1"))
+    with store.session() as session:
+        assert session.get(Tree, 2**63 - 1) is None
+        assert session.get(Surface, big + 1).tree_id == big
+        assert session.scalars(select(Surface).where(Surface.tree_id == 2**63 - 1)).all() == []
