@@ -43,6 +43,7 @@ import threading
 import time
 import zipfile
 from dataclasses import asdict, dataclass, field
+from datetime import datetime
 from pathlib import Path
 
 import httpx
@@ -99,6 +100,11 @@ def left_behind(data_dir: Path, since: float) -> tuple[int, int]:
     return orphans, temporaries
 
 
+def row_identity(sha256: str, created: str) -> tuple[str, str]:
+    """What tells an image row from a later one that got its id: its hash and creation time."""
+    return sha256, datetime.fromisoformat(str(created)).replace(tzinfo=None).isoformat()
+
+
 def file_digest(path: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
 
@@ -113,10 +119,18 @@ class Ledger:
     trees: set[int] = field(default_factory=set)
     surfaces: dict[int, int] = field(default_factory=dict)  # surface -> tree
     images: dict[int, int] = field(default_factory=dict)  # image -> surface
+    # image -> (sha256, created): ids of deleted rows are reused by SQLite, so a row is told by these
+    identity: dict[int, tuple[str, str]] = field(default_factory=dict)
     jobs: set[int] = field(default_factory=set)
     deleted_images: set[int] = field(default_factory=set)
     deleted_trees: set[int] = field(default_factory=set)
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def record(self, images: list[dict]) -> None:
+        """Note the identity of acknowledged new image rows (an id may be one a deleted row had)."""
+        for image in images:
+            self.identity[image["id"]] = row_identity(image["sha256"], image["created"])
+            self.deleted_images.discard(image["id"])
 
     def forget_surface(self, surface_id: int) -> set[int]:
         images = {i for i, s in self.images.items() if s == surface_id}
@@ -206,6 +220,7 @@ class Load:
                 if tree_id in self.ledger.trees:
                     self.ledger.surfaces[body["id"]] = tree_id
                     self.ledger.images.update({i["id"]: body["id"] for i in body["images"]})
+                    self.ledger.record(body["images"])
         return answer.status_code, answer.text
 
     def _add_image(self, rng, enroll, admin):
@@ -217,7 +232,9 @@ class Load:
         if answer.status_code == 201:
             with self.ledger.lock:
                 if surface_id in self.ledger.surfaces:
-                    self.ledger.images.update({i["id"]: surface_id for i in answer.json()["images"]})
+                    images = answer.json()["images"]
+                    self.ledger.images.update({i["id"]: surface_id for i in images})
+                    self.ledger.record(images)
         return answer.status_code, answer.text
 
     def _bulk(self, rng, enroll, admin):
@@ -329,22 +346,23 @@ def restart_and_check(server: Server, prepared: Prepared, ledger: Ledger, report
     if not integrity_ok(database):
         report.integrity_failures += 1
         report.problems.append(f"kill {report.kills}: integrity_check failed")
-    images = {r[0] for r in query(database, "SELECT id FROM images")}
+    images = {r[0]: row_identity(r[1], r[2]) for r in query(database, "SELECT id, sha256, created FROM images")}
     trees = {r[0] for r in query(database, "SELECT id FROM trees")}
     jobs = {r[0] for r in query(database, "SELECT id FROM enrollment_jobs")}
     done_lost = query(database, "SELECT count(*) FROM enrollment_items e WHERE e.status = 'done' AND "
                                 "NOT EXISTS (SELECT 1 FROM images i WHERE i.id = e.image_id)")[0][0]
     with ledger.lock:
-        missing = (len(set(ledger.images) - images) + len(ledger.trees - trees) + len(ledger.jobs - jobs)
-                   + done_lost)
-        resurrected = len(ledger.deleted_images & images)
+        lost = sorted(i for i in ledger.images if images.get(i) != ledger.identity[i])
+        missing = len(lost) + len(ledger.trees - trees) + len(ledger.jobs - jobs) + done_lost
+        undone = sorted(i for i in ledger.deleted_images if images.get(i) == ledger.identity.get(i))
+        resurrected = len(undone)
     if missing:
         report.problems.append(f"kill {report.kills}: {missing} acknowledged writes missing "
-                               f"(images {sorted(set(ledger.images) - images)[:10]}, "
+                               f"(images {lost[:10]}, "
                                f"trees {sorted(ledger.trees - trees)[:10]}, jobs {sorted(ledger.jobs - jobs)[:10]}, "
                                f"done items without image {done_lost})")
     if resurrected:
-        report.problems.append(f"kill {report.kills}: {resurrected} acknowledged deletes undone")
+        report.problems.append(f"kill {report.kills}: {resurrected} acknowledged deletes undone: images {undone[:10]}")
     report.acknowledged_missing += missing
     report.deleted_but_present += resurrected
     empty = empty_surfaces(database)
