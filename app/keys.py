@@ -63,7 +63,8 @@ def _parser() -> argparse.ArgumentParser:
     expiry.add_argument("--expires-in", type=parse_duration, metavar="DURATION",
                         help="refuse the key after this long: 90d, 12h, 30m, 2w (default: never)")
     expiry.add_argument("--expires-at", type=parse_instant, metavar="ISO",
-                        help="refuse the key from this instant: 2027-03-31 or 2027-03-31T12:00+02:00 (UTC when no offset)")
+                        help="refuse the key from this instant: 2027-03-31 or 2027-03-31T12:00+02:00 "
+                             "(UTC when no offset)")
     commands.add_parser("list", parents=[where],
                         help="list keys (id, role, state, created, expires, last used, revoked, label); "
                              "never the keys themselves")
