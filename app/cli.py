@@ -16,7 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("models.export", "export a checkpoint to ONNX fp32 and int8"),
     "index": ("indexer.pipeline.index", "build a vocabulary, enroll photos, re-index"),
     "eval": ("indexer.pipeline.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
-    "calibrate": ("indexer.pipeline.calibrate", "compute the novel-surface threshold"),
+    "calibrate": ("indexer.pipeline.calibrate", "compute the novel-surface threshold and the tree margin"),
+    "select": ("indexer.pipeline.selection", "record which descriptor `auto` serves, from eval reports"),
     "keys": ("app.keys", "create, list and revoke API keys"),
     "serve": ("app.serve", "run the HTTP service"),
 }

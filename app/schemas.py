@@ -18,6 +18,9 @@ UtcDateTime = Annotated[datetime, AfterValidator(_as_utc)]
 # Row ids are 64-bit signed integers in the database (SQLite INTEGER, PostgreSQL BIGINT): a larger
 # id is a 422, never an overflow inside the query.
 MAX_ROW_ID = 2**63 - 1
+# Names and labels may hold any character but NUL, which PostgreSQL's text cannot store: it is a
+# 422 on every backend, never a database error.
+NO_NUL = r"^[^\x00]*$"
 RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
 
 
@@ -38,8 +41,8 @@ class TreeCreate(BaseModel):
                       "longitude": -71.22, "metadata": {"planted": 1998}}],
     })
 
-    external_ref: str = Field(min_length=1, max_length=200, examples=["EL-tree-5"])
-    species: str | None = Field(None, max_length=200, examples=["Ulmus americana"])
+    external_ref: str = Field(min_length=1, max_length=200, pattern=NO_NUL, examples=["EL-tree-5"])
+    species: str | None = Field(None, max_length=200, pattern=NO_NUL, examples=["Ulmus americana"])
     latitude: Latitude = Field(None, description="WGS84 degrees (with longitude)")
     longitude: Longitude = Field(None, description="WGS84 degrees (with latitude)")
     metadata: dict[str, Any] = Field(default_factory=dict, description="Free JSON kept with the tree")
@@ -148,7 +151,8 @@ class IdentifyResponse(BaseModel):
     novel: bool = Field(description="True when the best tree's score is below the threshold: an unknown surface")
     ambiguous: bool = Field(False, description="Not novel, but the second-best tree is less than `min_margin` behind "
                             "the best: no single tree is the answer; `candidates` lists both")
-    margin: float | None = Field(None, description="Best tree's score minus the second-best other tree's (null without candidates)")
+    margin: float | None = Field(None, description="Best tree's score minus the second-best other tree's "
+                                 "(null without candidates)")
     min_margin: float | None = Field(None, description="Least margin that names one tree (calibrated or default)")
     threshold: float
     threshold_source: str = Field(description="setting | calibrated | default")

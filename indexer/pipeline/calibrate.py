@@ -1,4 +1,4 @@
-"""`barkid calibrate`: the novel-surface threshold on the GV score.
+"""`barkid calibrate`: the novel-surface threshold on the GV score, and the tree margin.
 
 A query is called *known* when its best tree's GV score (verified matches) is ≥ threshold.
 Given the best scores of known positives (held-out photos of enrolled surfaces) and of known
@@ -8,6 +8,12 @@ that the target leaves (see `threshold_from_scores`).
 With few negatives the rate is only known coarsely (1 % needs ≥ 100 negatives to mean more than
 "none seen"): the counts are stored and printed with it. It is stored in the settings table (``threshold``) with the rates it achieves
 (``threshold_calibration``), and every identification reports which threshold it used.
+
+A known query names one tree only when the best tree leads the second-best other tree by at
+least the minimum margin (`margin_from_scores`): the lead of a genuine match over an unrelated
+tree (the positives) against the gap that chance leaves between two unrelated trees (the
+negatives), fitted like the threshold at the same target rate and stored in the same record
+(``min_margin``). Below it the answer is ambiguous (docs/method.md, the decision).
 
     barkid calibrate --positives DIR [DIR ...] --negatives DIR [DIR ...] [--target-far 0.01]
                      [--database-url URL] [--data-dir DIR] [--descriptor auto|sift|...] [--dry-run]
@@ -52,6 +58,12 @@ class Calibration:
     descriptor_model: str | None = None
     gv_alpha: int | None = None  # the GV settings the scores were made with
     gv_rho: float | None = None
+    # The tree margin (best − second-best other tree's score) that names one tree, and its rates:
+    # accepted positives whose margin reaches it / accepted positives; negatives whose gap does.
+    min_margin: float | None = None
+    margin_decided_rate: float | None = None
+    margin_false_decided_rate: float | None = None
+    margin_positives: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -97,6 +109,27 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
                        positives=int(len(pos)), negatives=int(len(neg)))
 
 
+def margin_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarray, threshold: float,
+                       target_rate: float = DEFAULT_TARGET_FAR) -> dict[str, Any]:
+    """The minimum tree margin, from the two best tree scores of each calibration query:
+    positive_scores, negative_scores (n, 2) float64 (best, second-best other tree; 0 when there is
+    none).
+
+    The margins of accepted positives (best ≥ `threshold`; all positives when none is) are the
+    leads of genuine matches; the negatives' best-minus-second gaps are what two unrelated trees
+    differ by. `threshold_from_scores` places the margin between them so that at most
+    `target_rate` of the negative gaps reach it. Returns the `Calibration` margin fields."""
+    pos = np.asarray(positive_scores, np.float64).reshape(-1, 2)
+    neg = np.asarray(negative_scores, np.float64).reshape(-1, 2)
+    accepted = pos[pos[:, 0] >= threshold]
+    genuine = (accepted if len(accepted) else pos)
+    genuine_margins = genuine[:, 0] - genuine[:, 1]
+    chance_gaps = neg[:, 0] - neg[:, 1]
+    fit = threshold_from_scores(genuine_margins, chance_gaps, target_rate)
+    return {"min_margin": fit.threshold, "margin_decided_rate": fit.true_accept_rate,
+            "margin_false_decided_rate": fit.false_accept_rate, "margin_positives": int(len(genuine))}
+
+
 def store_calibration(store: Store, calibration: Calibration) -> None:
     """Write the threshold and its rates to the settings table (one transaction), where
     `serving.thresholds` reads them."""
@@ -106,20 +139,23 @@ def store_calibration(store: Store, calibration: Calibration) -> None:
 
 def best_scores(identifier: Identifier, photos: list[Path], *, progress: bool = True,
                 desc: str = "calibrate") -> np.ndarray:
-    """Best tree GV score of each photo (n,) float64 (0 when nothing is enrolled).
+    """GV scores of each photo's best tree and second-best other tree (n, 2) float64 (0 where
+    there is no such tree).
 
     The photo alone, as the service receives it (no bark mask, no location)."""
     scores = []
     for photo in tqdm(photos, desc=desc, unit="photo", disable=not progress):
-        result = identifier.identify(Path(photo).read_bytes(), name=Path(photo).name, log=False, top_k=1)
-        scores.append(result.candidates[0].score if result.candidates else 0)
-    return np.asarray(scores, np.float64)
+        result = identifier.identify(Path(photo).read_bytes(), name=Path(photo).name, log=False, top_k=2)
+        top = [c.score for c in result.candidates[:2]]
+        scores.append(top + [0] * (2 - len(top)))
+    return np.asarray(scores, np.float64).reshape(-1, 2)
 
 
 def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Path],
               target_far: float = DEFAULT_TARGET_FAR, *, store: bool = True,
               progress: bool = True) -> Calibration:
-    """Identify each photo (no log, no geographic filter), take its best score, pick the threshold.
+    """Identify each photo (no log, no geographic filter), take its two best trees' scores, pick
+    the threshold and the minimum tree margin.
 
     positives: held-out photos of enrolled surfaces; negatives: photos of surfaces never enrolled.
     With `store`, the threshold is written to the identifier's database.
@@ -128,10 +164,11 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
         raise ValueError(f"calibration needs positives and negatives, got {len(positives)} and {len(negatives)}")
     pos = best_scores(identifier, positives, progress=progress, desc="positives")
     neg = best_scores(identifier, negatives, progress=progress, desc="negatives")
-    calibration = threshold_from_scores(pos, neg, target_far)
-    calibration = Calibration(**(calibration.to_dict() | {"descriptor_model": identifier.descriptor_model,
-                                                          "gv_alpha": identifier.gv_alpha,
-                                                          "gv_rho": identifier.gv_rho}))
+    calibration = threshold_from_scores(pos[:, 0], neg[:, 0], target_far)
+    margin = margin_from_scores(pos, neg, calibration.threshold, target_far)
+    calibration = Calibration(**(calibration.to_dict() | margin | {"descriptor_model": identifier.descriptor_model,
+                                                                   "gv_alpha": identifier.gv_alpha,
+                                                                   "gv_rho": identifier.gv_rho}))
     if store:
         store_calibration(identifier.store, calibration)
     return calibration
@@ -210,7 +247,10 @@ def cli(argv: list[str]) -> int:
         print(f"threshold {calibration.threshold:g} (GV score): false-accept rate "
               f"{calibration.false_accept_rate:.2%} on {calibration.negatives} negatives "
               f"(target {calibration.target_false_accept_rate:.2%}), true-accept rate "
-              f"{calibration.true_accept_rate:.2%} on {calibration.positives} positives"
+              f"{calibration.true_accept_rate:.2%} on {calibration.positives} positives; "
+              f"tree margin {calibration.min_margin:g}: {calibration.margin_decided_rate:.2%} of "
+              f"{calibration.margin_positives} accepted positives name one tree, "
+              f"{calibration.margin_false_decided_rate:.2%} of the negatives' gaps reach it"
               + ("" if args.dry_run else "; stored"))
     return 0
 

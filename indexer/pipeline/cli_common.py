@@ -28,7 +28,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", type=Path, help="data directory (default: BARKID_DATA_DIR or ./data)")
     parser.add_argument("--descriptor", default=os.environ.get("BARKID_DESCRIPTOR", "auto"),
                         choices=DESCRIPTOR_CHOICES,
-                        help="descriptor backend; auto = the one the evaluation ranks first (DeepBark int8)")
+                        help="descriptor backend; auto = the choice of the selection record beside the "
+                             "weights (SIFT unless a learned one leads it everywhere)")
     parser.add_argument("--precision", default=os.environ.get("BARKID_PRECISION", "int8"),
                         choices=["int8", "fp32"], help="ONNX model precision (learned descriptors)")
     parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights (default: shipped)")

@@ -1,26 +1,138 @@
-"""The descriptor backend a service runs (`resolve_backend`) and its row in the models table."""
+"""The descriptor backend a service runs (`resolve_backend`), how ``auto`` picks it
+(`auto_choice`, from the evaluation record `models/weights/selection.json`), and its row in the
+models table."""
 
 from __future__ import annotations
 
+import json
+import logging
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import select
 
+import models
 from indexer.core.signatures import DescriptorBackend, OnnxBackend, make_backend
 from indexer.store.database import Store
 from indexer.store.schema import ModelRecord
 
-# What `auto` serves: DeepBark int8, the descriptor the held-out evaluation ranks first
-# (source: docs/decisions/auto-descriptor.md). Name ``sift`` (BARKID_DESCRIPTOR) to serve SIFT.
-AUTO_DESCRIPTOR = "deepbark"
+log = logging.getLogger(__name__)
+
+# What `auto` falls back to, and what every candidate must beat (docs/decisions/auto-selection.md).
+BASELINE_DESCRIPTOR = "sift"
+# The held-out test conditions a learned descriptor must lead SIFT under, all of them.
+SELECTION_CONDITIONS = ("standard", "harsh", "held_out_family")
+CONDITION_WORDS = {"standard": "on standard light", "harsh": "under harsh light",
+                   "held_out_family": "on a bark family held out of training"}
+SELECTION_FILE = "selection.json"
+SHIPPED_WEIGHTS_DIR = Path(models.__file__).resolve().parent / "weights"
+
+
+@dataclass(frozen=True)
+class DescriptorChoice:
+    """The descriptor a setting resolves to and why (what /readyz shows)."""
+
+    descriptor: str
+    reason: str
+    model_id: str | None = None  # the learned model the evidence is for (None for SIFT)
+
+
+def _condition_words(name: str, entry: dict[str, Any]) -> str:
+    words = CONDITION_WORDS.get(name, f"under {name}")
+    family = entry.get("family")
+    return f"on the held-out {family} family" if name == "held_out_family" and family else words
+
+
+def auto_choice(record: dict[str, Any] | None) -> DescriptorChoice:
+    """The rule of ``auto``: a learned descriptor is served only when its GV mAP leads SIFT's
+    (measured in the same run) under every one of `SELECTION_CONDITIONS`; of several such, the
+    one with the best worst-condition lead. Otherwise SIFT — also when there is no record, or a
+    condition, a figure or SIFT's figure is missing from it.
+
+    record: the selection record (`indexer.pipeline.selection` writes it):
+    {"candidates": {name: {"model_id": str, "conditions": {condition: {"map": float,
+    "sift_map": float, ...}}}}}."""
+    if not record:
+        return DescriptorChoice(BASELINE_DESCRIPTOR, f"no selection record: {BASELINE_DESCRIPTOR} by default")
+    candidates = record.get("candidates")
+    if not isinstance(candidates, dict) or not candidates:
+        return DescriptorChoice(BASELINE_DESCRIPTOR, f"the selection record lists no candidate: {BASELINE_DESCRIPTOR}")
+    leaders: list[tuple[float, str, str | None]] = []
+    failures: list[str] = []
+    for name in sorted(candidates):
+        entry = candidates[name] if isinstance(candidates[name], dict) else {}
+        conditions = entry.get("conditions") if isinstance(entry.get("conditions"), dict) else {}
+        leads: list[float] = []
+        for condition in SELECTION_CONDITIONS:
+            measured = conditions.get(condition)
+            if not isinstance(measured, dict):
+                failures.append(f"{name} was not measured {CONDITION_WORDS[condition]}")
+                break
+            ours, theirs = measured.get("map"), measured.get("sift_map")
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (ours, theirs)):
+                failures.append(f"{name} has no GV mAP beside sift's {CONDITION_WORDS[condition]}")
+                break
+            if not ours > theirs:
+                failures.append(f"{name} does not lead sift {_condition_words(condition, measured)} "
+                                f"({ours:.3f} vs {theirs:.3f})")
+                break
+            leads.append(float(ours) - float(theirs))
+        else:
+            leaders.append((min(leads), name, entry.get("model_id")))
+    if not leaders:
+        return DescriptorChoice(BASELINE_DESCRIPTOR, "; ".join(failures))
+    lead, name, model_id = max(leaders, key=lambda t: (t[0], t[1]))
+    return DescriptorChoice(name, f"{name} leads sift under every selection condition "
+                                  f"(smallest lead {lead:.3f} GV mAP)", model_id)
+
+
+def load_selection(weights_dir: Path | None = None) -> dict[str, Any] | None:
+    """The selection record of `weights_dir` (default: the shipped weights), None when it is
+    missing or not a JSON object (logged)."""
+    path = Path(weights_dir if weights_dir is not None else SHIPPED_WEIGHTS_DIR) / SELECTION_FILE
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        log.warning("%s is unreadable (%s): auto serves %s", path, error, BASELINE_DESCRIPTOR)
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def choose_descriptor(descriptor: str = "auto", weights_dir: Path | None = None) -> DescriptorChoice:
+    """What the ``descriptor`` setting serves and why: ``auto`` by `auto_choice` on the selection
+    record, any other name as named."""
+    if descriptor != "auto":
+        return DescriptorChoice(descriptor, f"{descriptor} named by the descriptor setting")
+    return auto_choice(load_selection(weights_dir))
 
 
 def resolve_backend(descriptor: str = "auto", precision: str = "int8",
                     weights_dir: Path | None = None) -> DescriptorBackend:
-    """A descriptor backend by name; ``auto`` is `AUTO_DESCRIPTOR`.
+    """A descriptor backend by name; ``auto`` as `choose_descriptor` says. When ``auto`` picks a
+    learned model whose id is not the one the record measured (other weights or precision), the
+    evidence is not about it: SIFT.
 
     Raises `signatures.BackendUnavailable` when a learned model's weights are missing."""
-    return make_backend(AUTO_DESCRIPTOR if descriptor == "auto" else descriptor, precision, weights_dir)
+    choice = choose_descriptor(descriptor, weights_dir)
+    backend = make_backend(choice.descriptor, precision, weights_dir)
+    if descriptor == "auto" and choice.model_id is not None and backend.model_id != choice.model_id:
+        log.warning("the selection record measured %s, not %s: auto serves %s",
+                    choice.model_id, backend.model_id, BASELINE_DESCRIPTOR)
+        return make_backend(BASELINE_DESCRIPTOR, precision, weights_dir)
+    return backend
+
+
+def served_selection(descriptor: str, served_model_id: str, weights_dir: Path | None = None) -> str:
+    """Why the setting `descriptor` serves `served_model_id` (as `resolve_backend` chose it), in
+    words for /readyz."""
+    choice = choose_descriptor(descriptor, weights_dir)
+    if descriptor == "auto" and choice.model_id is not None and choice.model_id != served_model_id:
+        return (f"the selection record measured {choice.model_id}, not the {choice.descriptor} "
+                f"weights present: {BASELINE_DESCRIPTOR}")
+    return choice.reason
 
 
 def register_model(store: Store, backend: DescriptorBackend) -> None:

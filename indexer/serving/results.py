@@ -54,7 +54,9 @@ class IdentifyResult:
     """The answer to one query.
 
     novel: the best tree's GV score is below `threshold` (or there is no candidate at all).
-    candidates: up to top_k trees, best first. timings_ms: milliseconds per stage
+    ambiguous: not novel, but the second-best other tree is less than `min_margin` behind the
+    best (margin = best − second, None without candidates): no single tree is the answer.
+    candidates: up to top_k trees, best first (both top trees when ambiguous). timings_ms: milliseconds per stage
     (decode, signature, geo_filter, bow_search, load, gv, aggregate, total).
     admissible_images: images the geographic filter allowed (None without lat/lon).
     searched: BoW candidates verified. query_keypoints: keypoints found in the query.
@@ -70,6 +72,9 @@ class IdentifyResult:
     searched: int
     admissible_images: int | None
     descriptor_model: str
+    ambiguous: bool = False
+    margin: float | None = None
+    min_margin: float | None = None
 
     @property
     def best(self) -> Candidate | None:
@@ -79,6 +84,9 @@ class IdentifyResult:
         """The JSON form (the API's answer; without matches, the identification log's record)."""
         return {
             "novel": self.novel,
+            "ambiguous": self.ambiguous,
+            "margin": self.margin,
+            "min_margin": self.min_margin,
             "threshold": self.threshold,
             "threshold_source": self.threshold_source,
             "descriptor_model": self.descriptor_model,

@@ -22,10 +22,13 @@ class IdentifierStatus(TypedDict):
     index_kind: str
     index_generation: int
     database_generation: int
+    descriptor: str  # the backend's name (sift, deepbark, ...)
     descriptor_model: str
     vocabulary_version: str
     threshold: float
     threshold_source: str
+    min_margin: float  # least lead of the best tree over the second-best other tree
+    margin_source: str
     candidates: int
     radius_km: float
     gv_alpha: int

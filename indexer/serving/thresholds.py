@@ -1,9 +1,11 @@
-"""The novel-surface threshold: an explicit setting, the calibration stored by `barkid calibrate`,
-or `DEFAULT_THRESHOLD` — and whether a stored calibration fits the GV that scores the queries.
+"""The decision on the best trees of a query (`decide`) and what it is made with: the
+novel-surface threshold (an explicit setting, the calibration stored by `barkid calibrate`, or
+`DEFAULT_THRESHOLD`), the tree margin (calibrated with it, or `DEFAULT_MIN_MARGIN`), and whether a
+stored calibration fits the GV that scores the queries.
 
 The calibration lives in the settings table: ``threshold`` (a JSON number) and
-``threshold_calibration`` (JSON: rates, counts, target, GV α/ρ, descriptor model, time);
-docs/decisions/calibration-records.md.
+``threshold_calibration`` (JSON: rates, counts, target, ``min_margin`` and its rates, GV α/ρ,
+descriptor model, time); docs/decisions/calibration-records.md, docs/method.md (the decision).
 """
 
 from __future__ import annotations
@@ -11,12 +13,49 @@ from __future__ import annotations
 import json
 import logging
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 from indexer.serving.defaults import DEFAULT_THRESHOLD, THESIS_GV_ALPHA, THESIS_GV_RHO
 from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store
 
 log = logging.getLogger(__name__)
+
+# The least lead, in verified matches, of the best tree over the second-best other tree when no
+# calibration gives one (docs/decisions/tree-margin.md).
+DEFAULT_MIN_MARGIN = 29.0
+
+
+class Decision(NamedTuple):
+    """What the best two trees' GV scores decide: novel (best below the threshold), ambiguous
+    (above it, but the second-best other tree within `min_margin` of it), else the best tree.
+    margin = best − second (second 0 with one tree), None without candidates."""
+
+    novel: bool
+    ambiguous: bool
+    margin: float | None
+
+
+def decide(scores: list[float], threshold: float, min_margin: float) -> Decision:
+    """The decision on the GV scores of the ranked trees (best first, one per tree): below
+    `threshold` → novel; else a lead over the second tree below `min_margin` → ambiguous (not
+    novel, no single tree); else the best tree."""
+    if not scores:
+        return Decision(novel=True, ambiguous=False, margin=None)
+    best = float(scores[0])
+    margin = best - (float(scores[1]) if len(scores) > 1 else 0.0)
+    if best < threshold:
+        return Decision(novel=True, ambiguous=False, margin=margin)
+    return Decision(novel=False, ambiguous=margin < min_margin, margin=margin)
+
+
+class DecisionSettings(NamedTuple):
+    """The threshold and tree margin one query is decided with, and where each came from
+    ("setting" | "calibrated" | "default")."""
+
+    threshold: float
+    threshold_source: str
+    min_margin: float
+    margin_source: str
 
 
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str) -> bool:
@@ -48,24 +87,38 @@ class ThresholdLookup:
     def current(self, *, override: float | None, gv_alpha: int, gv_rho: float,
                 descriptor_model: str) -> tuple[float, str]:
         """(threshold, source): `override` ("setting"), else the calibrated one ("calibrated"),
-        else DEFAULT_THRESHOLD ("default").
+        else DEFAULT_THRESHOLD ("default")."""
+        settings = self.settings(override=override, gv_alpha=gv_alpha, gv_rho=gv_rho,
+                                 descriptor_model=descriptor_model)
+        return settings.threshold, settings.threshold_source
+
+    def settings(self, *, override: float | None, gv_alpha: int, gv_rho: float,
+                 descriptor_model: str) -> DecisionSettings:
+        """The threshold — `override` ("setting"), else the calibrated one ("calibrated"), else
+        DEFAULT_THRESHOLD ("default") — and the minimum tree margin: the calibrated one, else
+        DEFAULT_MIN_MARGIN.
 
         A GV score counts different things under other GV settings or another descriptor model,
         so a calibration made for others is not used (`calibration_applies`)."""
-        if override is not None:
-            return float(override), "setting"
         stored = self.store.get_setting(SETTING_THRESHOLD)
-        if stored is None:
-            return DEFAULT_THRESHOLD, "default"
-        info = self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}
-        if not calibration_applies(info, gv_alpha=gv_alpha, gv_rho=gv_rho, descriptor_model=descriptor_model):
-            if not self._warned:
-                log.warning("the stored threshold was calibrated for other GV settings or another model "
-                            "(%s); using the default %g until `barkid calibrate` runs again",
-                            info, DEFAULT_THRESHOLD)
-                self._warned = True
-            return DEFAULT_THRESHOLD, "default"
-        try:
-            return float(json.loads(stored)), "calibrated"
-        except (ValueError, TypeError):
-            return DEFAULT_THRESHOLD, "default"
+        info = (self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}) if stored is not None else {}
+        applies = stored is not None and calibration_applies(info, gv_alpha=gv_alpha, gv_rho=gv_rho,
+                                                             descriptor_model=descriptor_model)
+        if stored is not None and not applies and not self._warned:
+            log.warning("the stored threshold was calibrated for other GV settings or another model "
+                        "(%s); using the defaults %g (threshold), %g (tree margin) until `barkid "
+                        "calibrate` runs again", info, DEFAULT_THRESHOLD, DEFAULT_MIN_MARGIN)
+            self._warned = True
+        threshold, source = DEFAULT_THRESHOLD, "default"
+        if override is not None:
+            threshold, source = float(override), "setting"
+        elif applies:
+            try:
+                threshold, source = float(json.loads(stored)), "calibrated"
+            except (ValueError, TypeError):
+                pass
+        margin, margin_source = DEFAULT_MIN_MARGIN, "default"
+        calibrated_margin = info.get("min_margin") if applies else None
+        if isinstance(calibrated_margin, (int, float)) and math.isfinite(calibrated_margin):
+            margin, margin_source = float(calibrated_margin), "calibrated"
+        return DecisionSettings(threshold, source, margin, margin_source)

@@ -1,0 +1,162 @@
+"""`barkid select`: the selection record `auto` reads — which descriptor leads SIFT where.
+
+    barkid select --standard REPORT --harsh REPORT --held-out-family REPORT --family NAME
+                  [--out models/weights/selection.json]
+
+Each REPORT is the report.json of one `barkid eval DATA --descriptor sift,deepbark,...
+--scoring gv --gv-alpha 10 --gv-rho 0.2` run (the service's GV) on held-out test surfaces of
+one condition: standard light, harsh light, and a bark family the learned models never saw
+(`--family` names it). The record keeps, per candidate descriptor and condition, its GV mAP and
+SIFT's from the same run, with the run's command, data and counts, and the choice that
+`indexer.serving.backends.auto_choice` makes from it (docs/decisions/auto-selection.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from indexer.serving.backends import BASELINE_DESCRIPTOR, SELECTION_CONDITIONS, SHIPPED_WEIGHTS_DIR, auto_choice
+from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from models.files import write_durable
+
+SELECTION_FORMAT = "barkid-selection/1"
+DEFAULT_OUT = SHIPPED_WEIGHTS_DIR / "selection.json"
+
+
+class SelectionError(ValueError):
+    """A report that cannot enter the record (unreadable, wrong GV, no SIFT run, no GV scoring)."""
+
+
+def _gv_maps(report: dict[str, Any], path: Path) -> dict[str, float]:
+    """{descriptor: GV mAP} of a report's main experiment without distractors."""
+    maps = {row["descriptor"]: float(row["summary"]["map"]) for row in report.get("main", [])
+            if row.get("scoring") == "gv" and int(row.get("distractors", 0)) == 0}
+    if BASELINE_DESCRIPTOR not in maps:
+        raise SelectionError(f"{path}: no {BASELINE_DESCRIPTOR} GV result; run barkid eval with "
+                             f"--descriptor {BASELINE_DESCRIPTOR},... --scoring gv")
+    return maps
+
+
+def _synth_source(dataset_root: str) -> dict[str, Any] | None:
+    """What rendered the data (seed, light, families) when it is a `barkid align` output of a
+    `barkid synth` folder; None otherwise."""
+    try:
+        alignment = json.loads((Path(dataset_root) / "alignment.json").read_text())
+        source = Path(alignment.get("input") or alignment.get("source") or "")
+        manifest = json.loads((source / "manifest.json").read_text())
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+    families = sorted({s.get("family") for s in manifest.get("surfaces", []) if s.get("family")})
+    return {"path": str(source), "seed": manifest.get("seed"), "light": manifest.get("light"),
+            "families": families}
+
+
+def read_condition(path: Path) -> dict[str, Any]:
+    """One condition's run: its GV mAPs, model ids, command, data and counts (raises
+    SelectionError when it is not a service-GV `barkid eval` report)."""
+    try:
+        report = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as error:
+        raise SelectionError(f"{path}: not a readable report.json ({error})") from error
+    if not isinstance(report, dict) or not str(report.get("format", "")).startswith("barkid-eval/"):
+        raise SelectionError(f"{path}: not a barkid eval report")
+    conf = report.get("conf", {})
+    alpha, rho = conf.get("gv_alpha"), conf.get("gv_rho")
+    if alpha != GV_ALPHA or rho is None or abs(float(rho) - GV_RHO) > 1e-9:
+        raise SelectionError(f"{path}: measured with GV α={alpha}, ρ={rho}; the service scores with "
+                             f"α={GV_ALPHA}, ρ={GV_RHO} (--gv-alpha {GV_ALPHA} --gv-rho {GV_RHO})")
+    dataset = report.get("dataset", {})
+    run = {"report": str(Path(path).resolve()), "command": report.get("command"),
+           "data": dataset.get("root"), "test_surfaces": dataset.get("test_surfaces"),
+           "precision": conf.get("precision"), "gv_alpha": alpha, "gv_rho": rho,
+           "maps": _gv_maps(report, Path(path)),
+           "model_ids": {d["descriptor"]: d.get("model_id") for d in report.get("descriptors", [])}}
+    synth = _synth_source(str(dataset.get("root", "")))
+    if synth is not None:
+        run["rendered"] = synth
+    return run
+
+
+def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: str) -> dict[str, Any]:
+    """The record from the runs of each condition ({condition: `read_condition`})."""
+    names = sorted({d for run in runs.values() for d in run["maps"]} - {BASELINE_DESCRIPTOR})
+    candidates: dict[str, Any] = {}
+    for name in names:
+        model_ids = {run["model_ids"].get(name) for run in runs.values() if name in run["maps"]}
+        conditions = {}
+        for condition, run in runs.items():
+            if name not in run["maps"]:
+                continue
+            conditions[condition] = {"map": round(run["maps"][name], 4),
+                                     "sift_map": round(run["maps"][BASELINE_DESCRIPTOR], 4),
+                                     "test_surfaces": run["test_surfaces"]}
+            if condition == "held_out_family" and family:
+                conditions[condition]["family"] = family
+        candidates[name] = {"model_id": model_ids.pop() if len(model_ids) == 1 else None,
+                            "conditions": conditions}
+    record: dict[str, Any] = {
+        "format": SELECTION_FORMAT,
+        "rule": (f"auto serves a learned descriptor only when its GV mAP leads {BASELINE_DESCRIPTOR}'s "
+                 f"from the same run under every condition of {list(SELECTION_CONDITIONS)}; "
+                 f"otherwise {BASELINE_DESCRIPTOR}"),
+        "scoring": {"kind": "gv", "gv_alpha": GV_ALPHA, "gv_rho": GV_RHO},
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "command": command,
+        "runs": {c: {k: v for k, v in run.items() if k not in ("maps", "model_ids")} for c, run in runs.items()},
+        "candidates": candidates,
+    }
+    choice = auto_choice(record)
+    record["chosen"] = {"descriptor": choice.descriptor, "reason": choice.reason}
+    return record
+
+
+def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
+    """Step form: conf {family, command}, inputs {condition: report.json} for every condition of
+    `SELECTION_CONDITIONS` present; writes the record to `out` (a .json path, or a folder to hold
+    selection.json) and returns its path."""
+    unknown = set(inputs) - set(SELECTION_CONDITIONS)
+    if unknown:
+        raise SelectionError(f"unknown conditions {sorted(unknown)}; expected {list(SELECTION_CONDITIONS)}")
+    runs = {c: read_condition(Path(inputs[c])) for c in SELECTION_CONDITIONS if c in inputs}
+    record = build_record(runs, conf.get("family"), conf.get("command", "barkid select (API)"))
+    out = Path(out)
+    target = out if out.suffix == ".json" else out / "selection.json"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_durable(target, (json.dumps(record, indent=1) + "\n").encode())
+    return target
+
+
+def cli(argv: list[str]) -> int:
+    """`barkid select`: exit status 0, 2 for a report that cannot enter the record."""
+    parser = argparse.ArgumentParser(prog="barkid select", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--standard", type=Path, help="report.json of held-out surfaces under standard light")
+    parser.add_argument("--harsh", type=Path, help="report.json of held-out surfaces under harsh light")
+    parser.add_argument("--held-out-family", type=Path,
+                        help="report.json of a bark family the learned models were not trained on")
+    parser.add_argument("--family", help="the held-out family's name (e.g. lenticel)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"record path (default {DEFAULT_OUT})")
+    args = parser.parse_args(argv)
+    inputs = {c: getattr(args, c) for c in SELECTION_CONDITIONS if getattr(args, c) is not None}
+    if not inputs:
+        parser.error("name at least one report: --standard, --harsh, --held-out-family")
+    try:
+        path = main({"family": args.family, "command": "barkid select " + " ".join(argv)}, inputs, args.out)
+    except SelectionError as error:
+        print(f"barkid select: {error}", file=sys.stderr)
+        return 2
+    record = json.loads(path.read_text())
+    for name, entry in record["candidates"].items():
+        for condition, row in entry["conditions"].items():
+            print(f"{name:<12} {condition:<16} GV mAP {row['map']:.3f}  sift {row['sift_map']:.3f}")
+    print(f"auto serves {record['chosen']['descriptor']}: {record['chosen']['reason']}")
+    print(f"record: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli(sys.argv[1:]))

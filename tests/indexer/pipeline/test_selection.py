@@ -1,0 +1,65 @@
+"""`barkid select`: the selection record written from real `barkid eval` reports, and read back
+by `auto`'s rule."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from indexer.pipeline.evaluate import cli as eval_cli
+from indexer.pipeline.selection import cli as select_cli
+from indexer.serving.backends import SELECTION_CONDITIONS, auto_choice, choose_descriptor
+
+
+@pytest.fixture(scope="module")
+def service_gv_report(synth_small, tmp_path_factory) -> Path:
+    """A real service-GV evaluation of SIFT and SqueezeBark on synth_small."""
+    out = tmp_path_factory.mktemp("select") / "eval"
+    argv = [str(synth_small), "--descriptor", "sift,squeezebark", "--scoring", "gv", "--gv-alpha", "10",
+            "--gv-rho", "0.2", "--k", "100", "--max-surfaces", "4", "--out", str(out), "--quiet"]
+    assert eval_cli(argv) == 0
+    return out / "report.json"
+
+
+def test_the_record_holds_each_condition_s_gv_maps_beside_sift_s_and_the_rule_s_choice(service_gv_report, synth_small,
+                                                                                     tmp_path):
+    target = tmp_path / "weights" / "selection.json"
+    assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
+                       "--held-out-family", str(service_gv_report), "--family", "lenticel",
+                       "--out", str(target)]) == 0
+    record = json.loads(target.read_text())
+    report = json.loads(service_gv_report.read_text())
+    maps = {r["descriptor"]: r["summary"]["map"] for r in report["main"] if r["scoring"] == "gv"}
+    entry = record["candidates"]["squeezebark"]
+    assert set(entry["conditions"]) == set(SELECTION_CONDITIONS)
+    for row in entry["conditions"].values():
+        assert row["map"] == pytest.approx(maps["squeezebark"], abs=1e-4)
+        assert row["sift_map"] == pytest.approx(maps["sift"], abs=1e-4)
+    assert entry["conditions"]["held_out_family"]["family"] == "lenticel"
+    assert entry["model_id"] == next(d["model_id"] for d in report["descriptors"] if d["descriptor"] == "squeezebark")
+    assert record["runs"]["harsh"]["command"] == report["command"]
+    rendered = json.loads((synth_small / "manifest.json").read_text())
+    assert record["runs"]["standard"]["rendered"]["seed"] == rendered["seed"]
+    choice = auto_choice(record)
+    assert record["chosen"] == {"descriptor": choice.descriptor, "reason": choice.reason}
+    assert choose_descriptor("auto", target.parent) == choice
+
+
+def test_a_report_not_scored_with_the_service_gv_is_refused(service_gv_report, tmp_path, capsys):
+    report = json.loads(service_gv_report.read_text())
+    report["conf"]["gv_alpha"], report["conf"]["gv_rho"] = 15, 0.33
+    thesis = tmp_path / "thesis.json"
+    thesis.write_text(json.dumps(report))
+    target = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(thesis), "--out", str(target)]) == 2
+    assert "the service scores with" in capsys.readouterr().err
+    assert not target.exists()
+
+
+def test_a_file_that_is_not_an_eval_report_is_refused(tmp_path, capsys):
+    bogus = tmp_path / "report.json"
+    bogus.write_text("[1, 2]")
+    assert select_cli(["--harsh", str(bogus), "--out", str(tmp_path / "selection.json")]) == 2
+    assert "not a barkid eval report" in capsys.readouterr().err

@@ -1,0 +1,110 @@
+"""What `auto` serves: the selection rule on the evaluation record shipped beside the weights."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from indexer.serving.backends import (
+    SELECTION_CONDITIONS,
+    SHIPPED_WEIGHTS_DIR,
+    auto_choice,
+    choose_descriptor,
+    load_selection,
+    resolve_backend,
+    served_selection,
+)
+
+
+def record_of(maps: dict[str, dict[str, tuple[float, float]]], model_ids: dict[str, str] | None = None) -> dict:
+    """A selection record: {candidate: {condition: (candidate GV mAP, sift GV mAP)}}."""
+    return {"candidates": {name: {"model_id": (model_ids or {}).get(name),
+                                  "conditions": {c: {"map": ours, "sift_map": sift}
+                                                 for c, (ours, sift) in rows.items()}}
+                           for name, rows in maps.items()}}
+
+
+LEADS_EVERYWHERE = {"standard": (0.93, 0.90), "harsh": (0.80, 0.72), "held_out_family": (0.70, 0.67)}
+
+
+def test_a_descriptor_leading_sift_under_every_condition_is_served():
+    choice = auto_choice(record_of({"deepbark": LEADS_EVERYWHERE}))
+    assert choice.descriptor == "deepbark"
+    assert "leads sift under every selection condition" in choice.reason
+
+
+def test_losing_to_sift_under_one_condition_serves_sift_and_says_where():
+    maps = dict(LEADS_EVERYWHERE, harsh=(0.662, 0.717))
+    choice = auto_choice(record_of({"deepbark": maps}))
+    assert choice.descriptor == "sift"
+    assert choice.reason == "deepbark does not lead sift under harsh light (0.662 vs 0.717)"
+
+
+def test_a_tie_with_sift_is_not_a_lead():
+    choice = auto_choice(record_of({"deepbark": dict(LEADS_EVERYWHERE, standard=(0.9, 0.9))}))
+    assert choice.descriptor == "sift"
+
+
+@pytest.mark.parametrize("missing", SELECTION_CONDITIONS)
+def test_a_condition_missing_from_the_record_serves_sift(missing):
+    maps = {c: v for c, v in LEADS_EVERYWHERE.items() if c != missing}
+    choice = auto_choice(record_of({"deepbark": maps}))
+    assert choice.descriptor == "sift"
+    assert "was not measured" in choice.reason
+
+
+NO_SIFT_FIGURE = {"candidates": {"deepbark": {"conditions": {c: {"map": 0.9} for c in SELECTION_CONDITIONS}}}}
+
+
+@pytest.mark.parametrize("record", [None, {}, {"candidates": {}}, {"candidates": "deepbark"}, NO_SIFT_FIGURE])
+def test_no_record_or_an_incomplete_one_serves_sift(record):
+    assert auto_choice(record).descriptor == "sift"
+
+
+def test_of_several_leaders_the_one_with_the_largest_smallest_lead_is_served():
+    narrow = {"standard": (0.99, 0.90), "harsh": (0.73, 0.72), "held_out_family": (0.90, 0.67)}
+    choice = auto_choice(record_of({"deepbark": narrow, "squeezebark": LEADS_EVERYWHERE}))
+    assert choice.descriptor == "squeezebark"
+
+
+def test_the_shipped_record_is_read_by_the_rule():
+    record = load_selection()
+    assert record is not None, "models/weights/selection.json is shipped"
+    assert set(SELECTION_CONDITIONS) <= {c for e in record["candidates"].values() for c in e["conditions"]}
+    choice = choose_descriptor("auto")
+    assert choice == auto_choice(record)
+    assert record["chosen"]["descriptor"] == choice.descriptor
+    assert resolve_backend("auto").name == choice.descriptor
+
+
+def test_a_named_descriptor_is_served_as_named(tmp_path):
+    assert choose_descriptor("deepbark", tmp_path).descriptor == "deepbark"
+    assert resolve_backend("sift", weights_dir=tmp_path).name == "sift"
+
+
+def test_auto_serves_the_leader_of_a_record_beside_other_weights(tmp_path):
+    for name in ("deepbark.int8.onnx", "deepbark.json"):
+        shutil.copy(SHIPPED_WEIGHTS_DIR / name, tmp_path / name)
+    model_id = resolve_backend("deepbark", weights_dir=tmp_path).model_id
+    (tmp_path / "selection.json").write_text(json.dumps(record_of({"deepbark": LEADS_EVERYWHERE},
+                                                                  {"deepbark": model_id})))
+    backend = resolve_backend("auto", weights_dir=tmp_path)
+    assert backend.model_id == model_id
+    assert served_selection("auto", backend.model_id, tmp_path).startswith("deepbark leads sift")
+
+
+def test_a_record_of_other_weights_is_not_evidence_for_these(tmp_path):
+    shutil.copy(SHIPPED_WEIGHTS_DIR / "deepbark.int8.onnx", tmp_path / "deepbark.int8.onnx")
+    (tmp_path / "selection.json").write_text(json.dumps(record_of({"deepbark": LEADS_EVERYWHERE},
+                                                                  {"deepbark": "deepbark-int8:000000000000"})))
+    backend = resolve_backend("auto", weights_dir=tmp_path)
+    assert backend.name == "sift"
+    assert "not the deepbark weights present" in served_selection("auto", backend.model_id, tmp_path)
+
+
+def test_an_unreadable_record_serves_sift(tmp_path):
+    (tmp_path / "selection.json").write_text("{not json")
+    assert load_selection(tmp_path) is None
+    assert choose_descriptor("auto", tmp_path).descriptor == "sift"
