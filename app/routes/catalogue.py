@@ -17,6 +17,7 @@ from app.errors import not_found, problems
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.schemas import (
     MAX_ROW_ID,
+    NO_NUL,
     Deleted,
     ImageDetail,
     ImagesAdded,
@@ -88,7 +89,7 @@ def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep) -> TreeOut
 def list_trees(
     caller: LookupKey,
     session: SessionDep,
-    external_ref: Annotated[str | None, Query(description="Only the tree with this external_ref")] = None,
+    external_ref: Annotated[str | None, Query(pattern=NO_NUL, description="Only the tree with this external_ref")] = None,
     offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> TreeList:
@@ -138,7 +139,7 @@ def create_surface(
     metrics: MetricsDep,
     label: Annotated[
         str | None,
-        Form(max_length=200, description="Name of the surface (default: the next frame)",
+        Form(max_length=200, pattern=NO_NUL, description="Name of the surface (default: the next frame)",
              examples=["EL-tree-5_frame-2"]),
     ] = None,
 ) -> SurfaceCreated:

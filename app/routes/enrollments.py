@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
 from app.errors import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
 from app.jobs import StagedPhoto, new_staging_dir
-from app.schemas import EnrollmentItemOut, EnrollmentJobOut, RowId
+from app.schemas import NO_NUL, EnrollmentItemOut, EnrollmentJobOut, RowId
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
 from indexer.core.files import write_durable
 from indexer.core.imageio import ImageError
@@ -73,9 +73,9 @@ def create_enrollment(
         UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")
     ] = None,
     surface_id: Annotated[RowId | None, Form(description="Enroll every photo on this existing surface", examples=[3])] = None,
-    tree: Annotated[str | None, Form(max_length=200, description="external_ref of the tree (created if new)",
+    tree: Annotated[str | None, Form(max_length=200, pattern=NO_NUL, description="external_ref of the tree (created if new)",
                                                 examples=["EL-tree-5"])] = None,
-    surface: Annotated[str | None, Form(max_length=200, description="Surface label (created if new)",
+    surface: Annotated[str | None, Form(max_length=200, pattern=NO_NUL, description="Surface label (created if new)",
                                                    examples=["EL-tree-5_frame-2"])] = None,
 ) -> JSONResponse:
     """Queue a bulk enrollment and answer 202 with the job; poll `GET /v1/enrollments/{id}`.
