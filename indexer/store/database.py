@@ -2,8 +2,10 @@
 and `Store` — a session factory with the settings-table helpers. The tables are in `schema`.
 
 SQLite is the default (``<data dir>/barkid.sqlite``) with foreign keys ON, WAL journal and
-``synchronous=FULL`` on every connection, so an acknowledged write survives a crash; nothing here
-is SQLite-only, so a PostgreSQL URL works by configuration. The schema is created by Alembic
+``synchronous=FULL`` on every connection, so an acknowledged write survives a crash. PostgreSQL
+(``postgresql+psycopg://...``, the ``postgres`` extra) is tested alike; the writes several
+processes may race on (settings, ``index_generation``) are single upserts and locked reads, so
+they hold under its READ COMMITTED. The schema is created by Alembic
 (`upgrade_database`), never by ``create_all`` in the service.
 """
 

@@ -28,8 +28,8 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
 
 SQLite is the default (``<data dir>/barkid.sqlite``, `indexer.store.database.default_database_url`) with foreign keys ON, WAL journal and
-``synchronous=FULL`` set on every connection; nothing here is SQLite-only, so a PostgreSQL URL works
-by configuration. The schema is created by Alembic (``upgrade_database``), never by ``create_all``
+``synchronous=FULL`` set on every connection; PostgreSQL works as well (tested alike: ids are
+BIGINT there, blobs ``bytea``; docs/operations.md#postgresql). The schema is created by Alembic (``upgrade_database``), never by ``create_all``
 in the service.
 """
 
