@@ -6,7 +6,9 @@ blobs next to their shape, so any language can read them back without pickle):
 
 - ``trees``: a physical tree. ``external_ref`` is the caller's id (e.g. ``EL-tree-5``), unique.
   ``latitude`` / ``longitude`` in degrees (WGS84) or NULL; ``metadata`` free JSON.
-- ``surfaces``: one framed bark area of a tree (``label`` e.g. ``EL-tree-5_frame-1``).
+  ``version`` counts the edits of these fields (the API's ETag), ``updated_at`` the last one.
+- ``surfaces``: one framed bark area of a tree (``label`` e.g. ``EL-tree-5_frame-1``), the label
+  unique per tree.
 - ``images``: one photo of a surface. ``sha256`` of the uploaded bytes, unique per surface;
   ``width`` / ``height`` in pixels, ``bytes`` the upload size.
   ``path`` / ``mask_path``: the stored photo (and bark mask) under the data dir, content-addressed.
@@ -25,6 +27,8 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``enrollment_jobs`` / ``enrollment_items``: bulk enrollments, one item per uploaded file; an
   item's ``image_id`` is set in the same transaction that inserts the image (see identify.py).
 - ``identification_log``: every query: time, key, result JSON, novel flag, latency.
+- ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
+  request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
 - ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
 
 SQLite is the default (``<data dir>/barkid.sqlite``, `indexer.store.database.default_database_url`) with foreign keys ON, WAL journal and
@@ -46,6 +50,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     LargeBinary,
     String,
@@ -83,6 +88,9 @@ class Tree(Base):
     longitude: Mapped[float | None] = mapped_column(Float, nullable=True)
     metadata_: Mapped[dict[str, Any]] = mapped_column("metadata", JSON, default=dict)
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Bumped by every edit of the fields above (`catalogue.update_tree`): the API's ETag.
+    version: Mapped[int] = mapped_column(Integer, default=1)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
 
     surfaces: Mapped[list[Surface]] = relationship(
         back_populates="tree", cascade="all, delete-orphan", passive_deletes=True
@@ -91,6 +99,8 @@ class Tree(Base):
 
 class Surface(Base):
     __tablename__ = "surfaces"
+    # A unique index (not a constraint) so that SQLite adds it without rebuilding the table.
+    __table_args__ = (Index("uq_surfaces_tree_label", "tree_id", "label", unique=True),)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     tree_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("trees.id", ondelete="CASCADE"), index=True)
@@ -208,6 +218,11 @@ class EnrollmentJob(Base):
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     updated: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+    # The job whose failed or cancelled items this job enrolls again (POST .../retry).
+    retry_of: Mapped[int | None] = mapped_column(RowIdType, nullable=True)
+    # POSTed the job summary once the job ends; `callback` is the delivery record (state, attempts, last answer).
+    callback_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
+    callback: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
     items: Mapped[list[EnrollmentItem]] = relationship(
         back_populates="job", cascade="all, delete-orphan", passive_deletes=True,
@@ -217,6 +232,8 @@ class EnrollmentJob(Base):
 
 class EnrollmentItem(Base):
     __tablename__ = "enrollment_items"
+    # The items of one job by status, in upload order (GET /v1/enrollments/{id}/items?status=...).
+    __table_args__ = (Index("ix_enrollment_items_job_status", "job_id", "status", "id"),)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     job_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("enrollment_jobs.id", ondelete="CASCADE"), index=True)
@@ -249,6 +266,28 @@ class IdentificationLog(Base):
     result: Mapped[dict[str, Any]] = mapped_column(JSON)
     novel: Mapped[bool] = mapped_column(Boolean)
     latency_ms: Mapped[float] = mapped_column(Float)
+
+
+class IdempotencyRecord(Base):
+    """One `Idempotency-Key` of one API key: the fingerprint (sha256 hex of method, path and
+    query, body and key id) of the request that used it, and once answered its status, headers
+    and body, replayed to a retry until `expires_at`."""
+
+    __tablename__ = "idempotency_keys"
+    __table_args__ = (UniqueConstraint("key_id", "idempotency_key", name="uq_idempotency_keys_key"),)
+
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    key_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("api_keys.id", ondelete="CASCADE"))
+    idempotency_key: Mapped[str] = mapped_column(String(255))
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    # in_flight: the first request runs (until `locked_until`; later it is taken as abandoned); done.
+    state: Mapped[str] = mapped_column(String(16))
+    status: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    headers: Mapped[dict[str, str] | None] = mapped_column(JSON, nullable=True)
+    body: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    locked_until: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), index=True)
 
 
 class Setting(Base):
