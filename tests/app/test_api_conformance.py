@@ -27,10 +27,11 @@ from tests.app.conftest import assert_problem
 CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
           "response_schema_conformance", "positive_data_acceptance", "allow_header_conformance")
 PHOTO_OPERATIONS = ("identify", "createSurface", "addImages", "createEnrollment")
-# Examples per operation and phase, and the whole run's budget: the module stays within 3 minutes on
-# two cores (the first photo routes compute real signatures).
-MAX_EXAMPLES = 12
-MAX_TIME_S = 120
+# Test cases per operation and phase: one pass of every phase, about 1,400 requests in 40 s on two
+# busy cores, so the module stays within 3 minutes (`--max-time` would repeat the fuzzing and
+# stateful phases until it is spent: a floor, not a ceiling). RUN_TIMEOUT_S is the hard bound.
+MAX_EXAMPLES = 60
+RUN_TIMEOUT_S = 170
 SEED = 20260101
 
 CONFIG = f"""
@@ -62,10 +63,10 @@ def test_the_api_conforms_to_its_openapi_document(server, keys, tmp_path):
         str(st), "--config-file", str(config), "run", f"{server.url}/openapi.json",
         "--header", f"X-API-Key: {keys.admin}", "--checks", ",".join(CHECKS),
         "--phases", "examples,coverage,fuzzing,stateful", "--max-examples", str(MAX_EXAMPLES),
-        "--seed", str(SEED), "--workers", "1", "--max-time", str(MAX_TIME_S), "--request-timeout", "60",
+        "--seed", str(SEED), "--workers", "1", "--request-timeout", "60",
         "--no-shrink", "--report", "junit", "--report-junit-path", str(junit), "--output-truncate", "true",
     ]
-    run = subprocess.run(command, capture_output=True, text=True, timeout=MAX_TIME_S + 60, cwd=tmp_path)
+    run = subprocess.run(command, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=tmp_path)
     assert junit.exists(), run.stdout[-4000:] + run.stderr[-4000:]
     failures = _failures(junit)
     assert not failures, "\n\n".join(failures)[:20000]
