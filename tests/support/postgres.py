@@ -106,7 +106,7 @@ class PostgresServer:
         return f"postgresql+psycopg://{SUPERUSER}@127.0.0.1:{self.port}/{database}"
 
     def _admin(self, sql: str) -> None:
-        import psycopg
+        import psycopg  # optional (the postgres extra): imported only once a cluster runs
 
         with psycopg.connect(host="127.0.0.1", port=self.port, user=SUPERUSER, dbname="postgres",
                              autocommit=True, connect_timeout=10) as connection:
@@ -129,7 +129,7 @@ class PostgresServer:
     def run(self, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
         """A server tool of `bindir`, as the server's user."""
         user = {} if self.owner is None else {"user": self.owner[0], "group": self.owner[1], "extra_groups": []}
-        env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "LC_ALL": "C", "PGTZ": "UTC"}
+        env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "LC_ALL": "C", "TZ": "UTC"}
         return subprocess.run([str(self.bindir / args[0]), *args[1:]], capture_output=True, text=True,
                               timeout=timeout, env=env, cwd=self.root, **user)
 
