@@ -9,6 +9,12 @@ signature + index entry) or absent:
    done with the image id; commit (fsync, WAL);
 3. the in-memory index gets the vector and the new generation, and is saved (`IndexSync.apply`).
 
+A new surface without a label gets the tree's next free frame name inside that transaction, with
+the tree row locked; (tree, label) is unique in the schema, so should two writers still pick one
+name, the second transaction fails and is run again with the next name (`LABEL_ATTEMPTS`). Unless
+`allow_duplicate`, a photo whose bytes are enrolled on any surface is refused (`DuplicateImage`
+naming it); on its own surface it is refused always.
+
 A crash after 2 and before 3 leaves an index file whose generation is behind the database; the
 next `IndexSync.ensure_consistent` rebuilds it. If step 3 fails in the running process (disk
 full, ...), the image is deleted again in a compensating transaction and the error is raised; if
@@ -21,7 +27,7 @@ unless another row references it. A full disk at any write (photo, commit, index
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +37,7 @@ from sqlalchemy.orm import Session
 
 from indexer.core.files import sha256_bytes
 from indexer.core.imageio import decode_image, photo_size
-from indexer.serving.catalogue import get_or_create_tree
+from indexer.serving.catalogue import get_or_create_tree, new_surface_label
 from indexer.serving.disk_full import storage_full_guard
 from indexer.serving.errors import AlreadyExists, DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
@@ -42,14 +48,18 @@ from indexer.store.schema import EnrollmentItem, ImageRecord, Surface, Tree
 
 log = logging.getLogger("barkid.enrollment")
 
+# Transactions tried for a surface whose label is chosen here (each losing a race takes the next).
+LABEL_ATTEMPTS = 5
+
 
 @dataclass(frozen=True)
 class NewSurface:
-    """A surface created in the transaction of its first photo: `label`, on tree `tree_id`, or
-    on the tree `tree_ref` (created when absent). With `existing_ok` the photo goes to that
-    tree's surface of that label when there is one (bulk jobs); else that is AlreadyExists."""
+    """A surface created in the transaction of its first photo: `label` (None: the tree's next
+    free frame name), on tree `tree_id`, or on the tree `tree_ref` (created when absent). With
+    `existing_ok` the photo goes to that tree's surface of that label when there is one (bulk
+    jobs); else that is AlreadyExists."""
 
-    label: str
+    label: str | None
     tree_id: int | None = None
     tree_ref: str | None = None
     existing_ok: bool = False
@@ -60,13 +70,15 @@ SurfaceTarget = int | NewSurface
 
 def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget, image_bytes: bytes,
                  name: str = "upload", *, gv_alpha: int, image: np.ndarray | None = None,
-                 mask: np.ndarray | None = None, enrollment_item_id: int | None = None) -> int:
+                 mask: np.ndarray | None = None, enrollment_item_id: int | None = None,
+                 allow_duplicate: bool = True) -> int:
     """Enroll one photo on an existing surface (an id) or a `NewSurface`; returns the new image id.
 
     `image` (H, W, 3) uint8 BGR when the caller already decoded `image_bytes`; `mask` (H, W)
     uint8 255 = bark. With `enrollment_item_id`, that item is marked done with the image id
-    in the same transaction. Raises ImageError (bad bytes), UnknownSurface, DuplicateImage;
-    on any error nothing is left in the database or the index.
+    in the same transaction. Without `allow_duplicate`, bytes enrolled on another surface are
+    refused too. Raises ImageError (bad bytes), UnknownSurface, DuplicateImage; on any error
+    nothing is left in the database or the index.
     """
     if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
         raise IdentifyError("image_bytes must be bytes")
@@ -76,7 +88,7 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
         image = decode_image(image_bytes, name=name, max_side=maker.conf.max_side)
     digest = sha256_bytes(image_bytes)
     with store.sessionmaker() as session:  # fail fast, before the costly signature
-        _check_surface(session, surface_id, digest)
+        _check_surface(session, surface_id, digest, allow_duplicate)
     signature = maker.signature(image, mask)
     signature_row = signature_record(signature, maker, gv_alpha)
     written: list[Path] = []
@@ -93,27 +105,21 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
     mask_file = written[1] if len(written) > 1 else None
     with sync.lock:
         try:
-            with storage_full_guard(f"the photo {name}"), store.session() as session:
-                target = _check_surface(session, surface_id, digest)
-                if isinstance(target, NewSurface):
-                    target = _create_surface(session, target)
-                record = ImageRecord(surface_id=target, sha256=digest, file_name=name[:500],
-                                     path=photo.as_posix(), mask_path=mask_file.as_posix() if mask_file else None,
-                                     width=photo_size(image)[0], height=photo_size(image)[1],
-                                     bytes=len(image_bytes))
-                session.add(record)
-                session.flush()
-                signature_row.image_id = record.id
-                session.add(signature_row)
-                if enrollment_item_id is not None:
-                    _mark_item_done(session, enrollment_item_id, record.id, target)
-                previous = store.index_generation(session)
-                generation = store.bump_index_generation(session)
-                image_id = int(record.id)
+            for attempt in range(LABEL_ATTEMPTS):
+                try:
+                    previous, generation, image_id = _commit_image(
+                        store, surface_id, digest, allow_duplicate, name, image, image_bytes, photo, mask_file,
+                        signature_row, enrollment_item_id)
+                    break
+                except IntegrityError:
+                    chosen_here = isinstance(surface_id, NewSurface) and surface_id.label is None
+                    if not chosen_here or attempt == LABEL_ATTEMPTS - 1:
+                        raise
+                    signature_row = signature_record(signature, maker, gv_alpha)  # a fresh, unsaved row
         except IntegrityError as error:
             _remove_files(sync, written)
             with store.sessionmaker() as session:
-                _check_surface(session, surface_id, digest)
+                _check_surface(session, surface_id, digest, allow_duplicate)
             raise IdentifyError(f"could not enroll {name}: {error.orig}") from error
         except BaseException:
             _remove_files(sync, written)
@@ -130,9 +136,35 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
     return image_id
 
 
-def _check_surface(session: Session, target: SurfaceTarget, digest: str) -> SurfaceTarget:
+def _commit_image(store, surface_id: SurfaceTarget, digest: str, allow_duplicate: bool, name: str,
+                  image: np.ndarray, image_bytes: bytes, photo: Path, mask_file: Path | None, signature_row,
+                  enrollment_item_id: int | None) -> tuple[int, int, int]:
+    """The enrollment's one transaction (see the module); (previous generation, new generation,
+    image id) once committed."""
+    with storage_full_guard(f"the photo {name}"), store.session() as session:
+        target = _check_surface(session, surface_id, digest, allow_duplicate)
+        if isinstance(target, NewSurface):
+            target = _create_surface(session, target)
+        record = ImageRecord(surface_id=target, sha256=digest, file_name=name[:500],
+                             path=photo.as_posix(), mask_path=mask_file.as_posix() if mask_file else None,
+                             width=photo_size(image)[0], height=photo_size(image)[1],
+                             bytes=len(image_bytes))
+        session.add(record)
+        session.flush()
+        signature_row.image_id = record.id
+        session.add(signature_row)
+        if enrollment_item_id is not None:
+            _mark_item_done(session, enrollment_item_id, record.id, target)
+        previous = store.index_generation(session)
+        generation = store.bump_index_generation(session)
+        image_id = int(record.id)
+    return previous, generation, image_id
+
+
+def _check_surface(session: Session, target: SurfaceTarget, digest: str,
+                   allow_duplicate: bool = True) -> SurfaceTarget:
     """Raise unless a photo with `digest` may go to `target`; returns the surface id (an
-    existing surface) or the `NewSurface` still to create."""
+    existing surface) or the `NewSurface` still to create (its label chosen when it had none)."""
     if isinstance(target, NewSurface):
         # The tree row is locked (FOR NO KEY UPDATE; SQLite: its one writer) until the transaction
         # ends: a second process creating a surface on the same tree waits, then sees this label.
@@ -143,9 +175,15 @@ def _check_surface(session: Session, target: SurfaceTarget, digest: str) -> Surf
         else:
             tree = session.scalars(select(Tree).where(Tree.external_ref == target.tree_ref)
                                    .with_for_update(key_share=True)).first()
+        if target.label is None:
+            if tree is None:
+                raise IdentifyError("a surface without a label needs a known tree")
+            labels = set(session.scalars(select(Surface.label).where(Surface.tree_id == tree.id)).all())
+            target = replace(target, label=new_surface_label(tree, None, labels))
         existing_surface = None if tree is None else session.scalars(select(Surface.id).where(
             Surface.tree_id == tree.id, Surface.label == target.label)).first()
         if existing_surface is None:
+            _check_duplicate(session, None, digest, allow_duplicate)
             return target
         if not target.existing_ok:
             raise AlreadyExists(f"tree {tree.id} already has a surface labelled {target.label!r}")
@@ -154,11 +192,21 @@ def _check_surface(session: Session, target: SurfaceTarget, digest: str) -> Surf
         surface_id = int(target)
         if session.get(Surface, surface_id) is None:
             raise UnknownSurface(f"no surface {surface_id}")
-    existing = session.scalars(select(ImageRecord.id).where(
-        ImageRecord.surface_id == surface_id, ImageRecord.sha256 == digest)).first()
-    if existing is not None:
-        raise DuplicateImage(int(existing), surface_id)
+    _check_duplicate(session, surface_id, digest, allow_duplicate)
     return surface_id
+
+
+def _check_duplicate(session: Session, surface_id: int | None, digest: str, allow_duplicate: bool) -> None:
+    """DuplicateImage when `digest` is enrolled on `surface_id` (None: a new surface), or, unless
+    `allow_duplicate`, on any surface (the oldest such image is named)."""
+    query = select(ImageRecord.id, ImageRecord.surface_id).where(ImageRecord.sha256 == digest)
+    if allow_duplicate:
+        if surface_id is None:
+            return
+        query = query.where(ImageRecord.surface_id == surface_id)
+    existing = session.execute(query.order_by(ImageRecord.id).limit(1)).first()
+    if existing is not None:
+        raise DuplicateImage(int(existing[0]), int(existing[1]))
 
 
 def _create_surface(session: Session, new: NewSurface) -> int:
@@ -187,10 +235,13 @@ def _remove_files(sync: IndexSync, written: list[Path]) -> None:
 def _restore_files(sync: IndexSync, written: list[Path], digest: str, image_bytes: bytes,
                    mask: np.ndarray | None) -> None:
     data_dir = sync.store.data_dir
-    if written and not (data_dir / written[0]).exists():
-        store_photo(data_dir, digest, image_bytes)
-    if len(written) > 1 and not (data_dir / written[1]).exists() and mask is not None:
-        store_mask(data_dir, digest, mask)
+    try:
+        if written and not (data_dir / written[0]).exists():
+            store_photo(data_dir, digest, image_bytes)
+        if len(written) > 1 and not (data_dir / written[1]).exists() and mask is not None:
+            store_mask(data_dir, digest, mask)
+    except OSError:  # the enrollment stands (committed); only `barkid index reindex` needs the file
+        log.exception("could not write the photo file %s again", written[0])
 
 
 def _mark_item_done(session: Session, item_id: int, image_id: int, surface_id: int) -> None:
