@@ -11,6 +11,7 @@ status in `FRAMEWORK_PROBLEMS`.
 from __future__ import annotations
 
 import logging
+from http import HTTPStatus
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +24,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match, Route
 from starlette.types import Scope
 
+from app.request_context import REQUEST_ID_HEADER, current_request_id
 from indexer import MAX_IMAGE_PIXELS
 from indexer.core.imageio import ImageError, TooManyPixels, UnsupportedFormat
 from indexer.serving.admission import Busy
@@ -34,6 +36,7 @@ from indexer.serving.errors import (
     NotFound,
     NotReady,
     StorageFull,
+    VersionMismatch,
 )
 
 log = logging.getLogger("barkid.app")
@@ -41,8 +44,6 @@ log = logging.getLogger("barkid.app")
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 # Problem types are absolute URIs under this prefix; each is described in docs/api.md ("Problem types").
 PROBLEM_BASE = "https://barkid.dev/problems/"
-# What FastAPI answers (400) when a JSON body cannot be decoded at all; answered 422 like other invalid bodies.
-FASTAPI_BODY_PARSE_ERROR = "There was an error parsing the body"
 # The Retry-After of a 503 while no model or vocabulary is loaded (an operator has to act: not soon).
 NOT_READY_RETRY_AFTER_S = 30
 
@@ -119,6 +120,42 @@ class UnknownResource(ApiError):
     """A tree / surface / image / job id that does not exist."""
 
 
+class IdempotencyKeyReused(ApiError):
+    """An `Idempotency-Key` sent again with another request (method, path, body)."""
+
+
+class IdempotencyKeyInFlight(ApiError):
+    """The first request with this `Idempotency-Key` has not been answered yet."""
+
+
+class PreconditionFailed(ApiError):
+    """An `If-Match` that names no longer the current version of the resource."""
+
+
+class PreconditionRequired(ApiError):
+    """A conditional write sent without `If-Match`."""
+
+
+class InvalidCursor(ApiError):
+    """A pagination cursor this service did not hand out (or for other filters)."""
+
+
+class JobEnded(ApiError):
+    """A cancel of a bulk job that has already ended (done, failed or cancelled)."""
+
+
+class JobNotEnded(ApiError):
+    """A retry of a bulk job that is still queued or running."""
+
+
+class NothingToRetry(ApiError):
+    """A retry of a bulk job without a failed or cancelled item whose photo is still kept."""
+
+
+class CorsRefused(ApiError):
+    """A CORS preflight from an origin, or asking for a method or headers, that is not allowed."""
+
+
 class ServiceStarting(ApiError):
     """The database is not open yet."""
 
@@ -146,6 +183,18 @@ PROBLEMS: dict[type[BaseException], ProblemType] = {
     NotFound: ProblemType("not-found", 404, "No such resource"),
     DuplicateImage: ProblemType("duplicate-image", 409, "The photo is already enrolled"),
     AlreadyExists: ProblemType("already-exists", 409, "The name is already taken"),
+    IdempotencyKeyReused: ProblemType("idempotency-key-reused", 422,
+                                      "The Idempotency-Key was used for another request"),
+    IdempotencyKeyInFlight: ProblemType("idempotency-key-in-flight", 409,
+                                        "The first request with this Idempotency-Key is still running"),
+    PreconditionFailed: ProblemType("precondition-failed", 412, "The resource changed since it was read"),
+    VersionMismatch: ProblemType("precondition-failed", 412, "The resource changed since it was read"),
+    PreconditionRequired: ProblemType("precondition-required", 428, "The request must be conditional"),
+    InvalidCursor: ProblemType("invalid-cursor", 422, "The cursor is not valid"),
+    JobEnded: ProblemType("job-ended", 409, "The job has already ended"),
+    JobNotEnded: ProblemType("job-not-ended", 409, "The job has not ended yet"),
+    NothingToRetry: ProblemType("nothing-to-retry", 409, "The job has nothing to retry"),
+    CorsRefused: ProblemType("cors-refused", 400, "The cross-origin request is not allowed"),
     MissingSignature: ProblemType("missing-signature", 409, "The image has no signature of the served model"),
     Busy: ProblemType("busy", 503, "Every signature slot is taken"),
     ServiceStarting: ProblemType("service-starting", 503, "The service is starting"),
@@ -210,8 +259,12 @@ class Problem(BaseModel):
     max_bytes: int | None = Field(None, description="photo-too-large, request-too-large: the limit")
     max_pixels: int | None = Field(None, description="photo-too-many-pixels: the limit")
     max_photos: int | None = Field(None, description="too-many-photos: the limit")
-    retry_after_s: int | None = Field(None, description="busy, model-not-ready: also the Retry-After header")
+    retry_after_s: int | None = Field(None, description="busy, model-not-ready, idempotency-key-in-flight: also the "
+                                      "Retry-After header")
     allowed: list[str] | None = Field(None, description="method-not-allowed: also the Allow header")
+    job_status: str | None = Field(None, description="job-ended, job-not-ended, nothing-to-retry: the job's status")
+    request_id: str | None = Field(None, description="The request's id, also its X-Request-ID header and in the "
+                                   "server's log lines")
 
 
 # What each status of a Problem answer can mean (the OpenAPI description of the status).
@@ -220,10 +273,13 @@ STATUS_PROBLEMS: dict[int, str] = {
     401: "unauthorized: missing or unknown API key",
     403: "forbidden: the key's role is too low",
     404: "not-found: unknown id",
-    409: "duplicate-image, already-exists or missing-signature",
+    409: "duplicate-image, already-exists, missing-signature or idempotency-key-in-flight",
+    412: "precondition-failed: If-Match names an older version; read the resource again",
     413: "request-too-large, photo-too-large, photo-too-many-pixels or too-many-photos",
     415: "unsupported-media-type: a photo format that is not accepted",
-    422: "validation-error: a parameter or field is missing, malformed or out of range",
+    422: "validation-error (a parameter or field is missing, malformed or out of range), "
+         "idempotency-key-reused or invalid-cursor",
+    428: "precondition-required: send If-Match with the resource's ETag",
     503: "busy, model-not-ready or service-starting; send it again after Retry-After",
     507: "insufficient-storage: the disk is full; nothing was saved",
 }
@@ -241,14 +297,19 @@ AUTH_ERRORS = problems(401, 403)
 
 
 def problem_body(kind: ProblemType, detail: str, instance: str, **extensions: Any) -> dict[str, Any]:
-    """The problem document of one answer."""
-    return {"type": kind.uri, "title": kind.title, "status": kind.status, "detail": detail,
+    """The problem document of one answer; `request_id` is the id of the request being answered."""
+    body = {"type": kind.uri, "title": kind.title, "status": kind.status, "detail": detail,
             "instance": instance, **extensions}
+    if (request_id := current_request_id()) is not None:
+        body.setdefault("request_id", request_id)
+    return body
 
 
 def problem_headers(extensions: Mapping[str, Any], headers: Mapping[str, str] | None = None) -> dict[str, str]:
     """`headers`, plus Retry-After and Allow where the extension members say them."""
     out = dict(headers or {})
+    if (request_id := current_request_id()) is not None:
+        out.setdefault(REQUEST_ID_HEADER, request_id)
     if "retry_after_s" in extensions:
         out["Retry-After"] = str(extensions["retry_after_s"])
     if "allowed" in extensions:
@@ -327,10 +388,14 @@ def install_error_handlers(app: FastAPI, routes: Sequence[BaseRoute],
         if (kind := problem_type_of(exc)) is not None:  # an HTTPException subclass of our own
             _, detail, extensions = problem_of(exc)
             return answer(request, kind, str(exc.detail), extensions, exc.headers)
-        if exc.status_code == 400 and exc.detail == FASTAPI_BODY_PARSE_ERROR and exc.__cause__ is not None:
-            # A JSON body FastAPI could not decode (bad UTF-8, nesting too deep): invalid like any other.
-            errors = [{"loc": ["body"], "msg": f"not valid JSON ({type(exc.__cause__).__name__})",
-                       "type": "json_invalid"}]
+        if exc.status_code == 400:
+            # A body the framework could not decode (JSON with bad UTF-8 or nested too deep, a
+            # broken multipart form): invalid like any other.
+            cause = type(exc.__cause__).__name__ if exc.__cause__ is not None else str(exc.detail)
+            if "json" in request.headers.get("content-type", ""):
+                errors = [{"loc": ["body"], "msg": f"not valid JSON ({cause})", "type": "json_invalid"}]
+            else:
+                errors = [{"loc": ["body"], "msg": f"not a readable form ({cause})", "type": "form_invalid"}]
             return answer(request, PROBLEMS[RequestValidationError], f"invalid request: body: {errors[0]['msg']}",
                           {"errors": errors})
         if exc.status_code == 405:
@@ -340,7 +405,7 @@ def install_error_handlers(app: FastAPI, routes: Sequence[BaseRoute],
                           {"allowed": allowed})
         kind = FRAMEWORK_PROBLEMS.get(exc.status_code)
         if kind is None:  # no type of its own: RFC 9457's about:blank, titled with the status phrase
-            kind = ProblemType("", exc.status_code, str(exc.detail))
+            kind = ProblemType("", exc.status_code, HTTPStatus(exc.status_code).phrase)
             body = problem_body(kind, str(exc.detail), request.url.path) | {"type": "about:blank"}
             if on_error is not None:
                 on_error(exc.status_code)

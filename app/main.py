@@ -3,8 +3,12 @@
 Start-up (lifespan), in order: `alembic upgrade head` on the database; with `demo_if_empty` and no
 enrolled photo, the synthetic demo forest is enrolled; the identifier is opened (its BoW index is
 checked against the database and rebuilt when they differ); bulk enrollment jobs interrupted by a
-crash are resumed or failed with the reason; the enrollment worker starts. Shut-down stops the
-worker after its current photo and saves the index.
+crash are resumed or failed with the reason; the enrollment worker (and its callback sender) starts.
+Shut-down stops the worker after its current photo and saves the index.
+
+Middlewares, outermost first: request id, access log and per-route metrics
+(`app.request_context`); CORS when `cors_origins` is set (`app.cors`); the API-key check before
+any body is read; the body cap per route.
 """
 
 from __future__ import annotations
@@ -18,9 +22,12 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
 from app.errors import PROBLEM_MEDIA_TYPE, install_error_handlers
+from app.idempotency import IdempotencyMiddleware, document_idempotency
 from app.routes import catalogue, enrollments, health, identify
+from app.request_context import RequestContextMiddleware
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service
@@ -121,6 +128,7 @@ def api_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]
             if name.startswith("Body_"):
                 bulk = name == "Body_createEnrollment"
                 _form_fields(body, settings.max_bulk_files if bulk else settings.max_photos_per_request)
+        document_idempotency(schema)
         app.openapi_schema = schema
         return schema
 
@@ -169,10 +177,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     # Every route with its full path (the app's own, /docs and /openapi.json, and the routers').
     routes = [*app.routes, *(route for router in routers for route in router.routes)]
+    app.add_middleware(IdempotencyMiddleware, store_of=lambda: service.store, ttl_s=settings.idempotency_ttl_s,
+                       lease_s=settings.idempotency_lease_s, on_reject=count_error)
     app.add_middleware(BodyLimitMiddleware, limit_for=body_limits(settings), on_reject=count_error)
-    # Added last, so it runs first: no body is read, nor its size checked, before the key is.
+    # Added after the body cap, so it runs before it: no body is read, nor its size checked, before the key is.
     app.add_middleware(KeyBeforeBodyMiddleware, role_for=lambda scope: route_role(routes, scope),
                        check_key=key_check(service), on_reject=count_error)
+    if settings.cors_origin_list:  # preflights carry no key: answered before the key check
+        app.add_middleware(ProblemCORSMiddleware, origins=settings.cors_origin_list)
+    # Outermost: every answer (middleware refusals included) has a request id, a log line and metrics.
+    app.add_middleware(RequestContextMiddleware, routes=lambda: routes, observe=service.metrics.observe_request)
     install_error_handlers(app, routes, on_error=count_error)
     app.openapi = api_openapi(app, settings)  # type: ignore[method-assign]
     return app

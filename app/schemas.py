@@ -54,6 +54,40 @@ class TreeCreate(BaseModel):
         return self
 
 
+class TreePatch(BaseModel):
+    """A JSON merge patch (RFC 7396) of a tree's editable fields: a member sent replaces the field,
+    `null` clears it (species, the location, a metadata member), a member left out keeps it;
+    `metadata` is merged member by member. The location changes as a pair: send both latitude and
+    longitude (numbers, or both null to clear it)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "dependentRequired": {"latitude": ["longitude"], "longitude": ["latitude"]},
+        "anyOf": [{"properties": {"latitude": {"type": "number"}, "longitude": {"type": "number"}}},
+                  {"properties": {"latitude": {"type": "null"}, "longitude": {"type": "null"}}}],
+        "examples": [{"species": "Ulmus rubra", "metadata": {"planted": None, "girth_cm": 212}}],
+    })
+
+    external_ref: str = Field(None, min_length=1, max_length=200, pattern=NO_NUL, examples=["EL-tree-5"])
+    species: str | None = Field(None, max_length=200, pattern=NO_NUL)
+    latitude: Annotated[float, Field(ge=-90, le=90)] | None = Field(None, description="WGS84 degrees (with longitude)")
+    longitude: Annotated[float, Field(ge=-180, le=180)] | None = Field(None,
+                                                                      description="WGS84 degrees (with latitude)")
+    metadata: dict[str, Any] | None = Field(None, description="Merged into the tree's metadata; null clears it")
+
+    @model_validator(mode="after")
+    def _location_as_a_pair(self) -> TreePatch:
+        sent = {"latitude", "longitude"} & self.model_fields_set
+        if len(sent) == 1 or (sent and (self.latitude is None) != (self.longitude is None)):
+            raise ValueError("send latitude and longitude together: both numbers, or both null")
+        if "external_ref" in self.model_fields_set and self.external_ref is None:
+            raise ValueError("external_ref cannot be null")
+        return self
+
+    def merge_patch(self) -> dict[str, Any]:
+        """The members sent, as they were sent (null included)."""
+        return {name: getattr(self, name) for name in self.model_fields_set}
+
+
 class ImageOut(BaseModel):
     id: int
     surface_id: int
@@ -95,6 +129,8 @@ class TreeOut(BaseModel):
     longitude: float | None
     metadata: dict[str, Any]
     created: UtcDateTime
+    updated_at: UtcDateTime = Field(description="When the tree's own fields last changed (its creation at first)")
+    version: int = Field(description="Counts the edits of the tree's fields; the ETag names it")
     surface_count: int
     image_count: int
 
@@ -104,8 +140,15 @@ class TreeDetail(TreeOut):
 
 
 class TreeList(BaseModel):
-    total: int
+    total: int = Field(description="Trees matching the filters, on every page")
     trees: list[TreeOut]
+    next_cursor: str | None = Field(None, description="Send as `cursor` for the next page (null: the last page)")
+
+
+class ImageList(BaseModel):
+    surface_id: int
+    images: list[ImageOut]
+    next_cursor: str | None = Field(None, description="Send as `cursor` for the next page (null: the last page)")
 
 
 class SurfaceCreated(SurfaceDetail):
@@ -168,7 +211,7 @@ class IdentifyResponse(BaseModel):
 class EnrollmentItemOut(BaseModel):
     id: int
     file_name: str
-    status: str
+    status: str = Field(description="queued | done | failed | cancelled")
     error: str | None
     tree_ref: str | None
     surface_label: str | None
@@ -176,18 +219,48 @@ class EnrollmentItemOut(BaseModel):
     image_id: int | None
 
 
+class CallbackDelivery(BaseModel):
+    """The delivery record of a job's end-of-job callback."""
+
+    state: str = Field(description="pending (not tried yet, or to be tried again) | delivered | failed (gave up)")
+    attempts: int = Field(description="POSTs tried so far")
+    last_status: int | None = Field(description="HTTP status of the last try (null: no answer)")
+    last_error: str | None = Field(description="Why the last try did not count as delivered")
+    delivered_at: UtcDateTime | None = Field(description="When a 2xx answered it")
+
+
 class EnrollmentJobOut(BaseModel):
     id: int
-    status: str = Field(description="queued | running | done | failed")
+    status: str = Field(description="queued | running | done | failed | cancelled")
     total: int
     done: int
     failed: int
+    cancelled: int = Field(0, description="Items not enrolled because the job was cancelled")
     pending: int
-    progress: float = Field(description="Processed items / total, 0..1")
+    progress: float = Field(description="Processed items (done, failed or cancelled) / total, 0..1")
     error: str | None = Field(description="Why the job failed as a whole (per-file errors are in items)")
     created: UtcDateTime
     updated: UtcDateTime
+    retry_of: int | None = Field(None, description="The job whose failed and cancelled items this one retries")
+    callback_url: str | None = Field(None, description="POSTed this job's summary when it ended")
+    callback: CallbackDelivery | None = Field(None, description="The callback's delivery record")
     items: list[EnrollmentItemOut] | None = None
+
+
+class EnrollmentJobList(BaseModel):
+    """One page of bulk jobs, newest first; `next_cursor` (also the `Link: rel="next"` header) is
+    null on the last page."""
+
+    jobs: list[EnrollmentJobOut]
+    next_cursor: str | None
+
+
+class EnrollmentItemList(BaseModel):
+    """One page of a job's items in upload order; `next_cursor` is null on the last page."""
+
+    job_id: int
+    items: list[EnrollmentItemOut]
+    next_cursor: str | None
 
 
 class Health(BaseModel):
@@ -208,7 +281,8 @@ _IMAGE = {"id": 17, "surface_id": 3, "sha256": "9f2c" + "0" * 60, "file_name": "
           "width": 1600, "height": 1200, "bytes": 412_345, "created": _CREATED}
 _SURFACE = {"id": 3, "tree_id": 5, "label": "EL-tree-5_frame-1", "created": _CREATED, "image_count": 1}
 _TREE = {"id": 5, "external_ref": "EL-tree-5", "species": "Ulmus americana", "latitude": 46.8, "longitude": -71.22,
-         "metadata": {"planted": 1998}, "created": _CREATED, "surface_count": 1, "image_count": 1}
+         "metadata": {"planted": 1998}, "created": _CREATED, "updated_at": _CREATED, "version": 1,
+         "surface_count": 1, "image_count": 1}
 _MATCH = {"query": [812.5, 430.0], "image": [790.25, 455.5]}
 _CANDIDATE = {"rank": 1, "tree_id": 5, "external_ref": "EL-tree-5", "surface_id": 3,
               "surface_label": "EL-tree-5_frame-1", "image_id": 17, "score": 84, "bow_similarity": 0.41,
@@ -216,8 +290,9 @@ _CANDIDATE = {"rank": 1, "tree_id": 5, "external_ref": "EL-tree-5", "surface_id"
 _TIMINGS = {"signature": 310.2, "prefilter": 1.8, "rerank": 95.4, "total": 407.4}
 _ITEM = {"id": 1, "file_name": "EL-tree-5_frame-2/left_1.jpg", "status": "done", "error": None,
          "tree_ref": "EL-tree-5", "surface_label": "EL-tree-5_frame-2", "surface_id": 4, "image_id": 18}
-_JOB = {"id": 2, "status": "running", "total": 12, "done": 5, "failed": 1, "pending": 6, "progress": 0.5,
-        "error": None, "created": _CREATED, "updated": _CREATED}
+_JOB = {"id": 2, "status": "running", "total": 12, "done": 5, "failed": 1, "cancelled": 0, "pending": 6,
+        "progress": 0.5, "error": None, "created": _CREATED, "updated": _CREATED, "retry_of": None,
+        "callback_url": None, "callback": None}
 EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     ImageOut: _IMAGE,
     ImageDetail: {**_IMAGE, "tree_id": 5, "external_ref": "EL-tree-5", "surface_label": "EL-tree-5_frame-1",
@@ -228,7 +303,8 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     SurfaceCreated: {**_SURFACE, "external_ref": "EL-tree-5", "images": [_IMAGE]},
     TreeOut: _TREE,
     TreeDetail: {**_TREE, "surfaces": [_SURFACE]},
-    TreeList: {"total": 1, "trees": [_TREE]},
+    TreeList: {"total": 1, "trees": [_TREE], "next_cursor": None},
+    ImageList: {"surface_id": 3, "images": [_IMAGE], "next_cursor": None},
     ImagesAdded: {"surface_id": 3, "images": [_IMAGE]},
     Deleted: {"deleted": "tree 5", "images_removed": 4},
     Match: _MATCH,
@@ -240,6 +316,10 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
                        "timings_ms": _TIMINGS, "stages_ms": {"decode": 20.1, "signature": 290.1, "gv": 90.2}},
     EnrollmentItemOut: _ITEM,
     EnrollmentJobOut: {**_JOB, "items": [_ITEM]},
+    CallbackDelivery: {"state": "delivered", "attempts": 1, "last_status": 204, "last_error": None,
+                       "delivered_at": _CREATED},
+    EnrollmentJobList: {"jobs": [_JOB], "next_cursor": "eyJwIjp7ImlkIjoyfSwicyI6ImVucm9sbG1lbnRzOiJ9"},
+    EnrollmentItemList: {"job_id": 2, "items": [_ITEM], "next_cursor": None},
     Health: {"status": "ok"},
     Readiness: {"ready": False, "checks": {"database": True, "model": False, "index": False, "worker": True},
                 "reasons": ["model not loaded: no vocabulary for descriptor model 'deepbark-int8:cbbbfd364ad9'"],

@@ -86,12 +86,41 @@ class Settings(BaseSettings):
         2, ge=0, description="Requests that wait for a signature slot; beyond them the answer is 503 with Retry-After."
     )
     busy_retry_after_s: int = Field(1, ge=1, description="The Retry-After (seconds) of that 503.")
+    idempotency_ttl_s: int = Field(
+        24 * 3600, ge=24 * 3600, description="How long the answer of a POST sent with an Idempotency-Key is kept "
+        "for its retries (seconds; at least 24 h)."
+    )
+    idempotency_lease_s: int = Field(
+        600, ge=1, description="How long an unanswered first request blocks its Idempotency-Key (409 to a retry); "
+        "after it the key is taken as abandoned (its process died) and a retry is carried out."
+    )
+    keep_failed_photos_hours: float = Field(
+        168, ge=0, description="How long the photos of failed or cancelled bulk items are kept for a retry "
+        "(POST /v1/enrollments/{id}/retry) after their job ended."
+    )
+    callback_attempts: int = Field(4, ge=1, le=20, description="Tries of a bulk job's end-of-job callback POST.")
+    callback_backoff_s: float = Field(
+        2.0, gt=0, le=3600, description="Wait before the second callback try; doubled before each further one."
+    )
+    callback_timeout_s: float = Field(5.0, gt=0, le=120, description="Timeout of one callback POST (seconds).")
+    cors_origins: str = Field(
+        "", description="Comma-separated origins a browser may call the API from (e.g. "
+        "`https://field.example.org`); `*` for any; empty: no CORS headers."
+    )
+    log_format: Literal["text", "json"] = Field(
+        "text", description="Log lines as text, or one JSON object per line (for log collectors)."
+    )
 
     @computed_field  # type: ignore[prop-decorator]
     @property
     def resolved_database_url(self) -> str:
         """The database URL in use: the setting, or the SQLite file under the data directory."""
         return self.database_url or default_database_url(self.data_dir)
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        """`cors_origins` split at commas, blanks dropped."""
+        return [origin.strip() for origin in self.cors_origins.split(",") if origin.strip()]
 
     @property
     def uploads_dir(self) -> Path:

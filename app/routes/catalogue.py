@@ -1,25 +1,37 @@
-"""Trees, their surfaces and the surfaces' photos: create, read, delete.
+"""Trees, their surfaces and the surfaces' photos: create, read, edit, delete.
 
 A tree has surfaces (framed bark areas); a surface has photos (images), each enrolled with its
 signature. Writes need an `enroll` key, deletes an `admin` key, reads any key. Every write is
 answered 2xx only after its transaction committed; a request with one bad photo writes nothing.
+A tree's answers carry its `ETag`; an edit (PATCH, a JSON merge patch) needs it in `If-Match`.
+Lists are paged by an opaque cursor (`next_cursor`, and a `Link: rel="next"` header).
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+import base64
+import binascii
+import hashlib
+import json
+import mimetypes
+from datetime import UTC, datetime
+from typing import Annotated, Any
+from urllib.parse import urlencode
 
-from fastapi import APIRouter, File, Form, Query, Response, UploadFile
+from fastapi import APIRouter, Body, File, Form, Header, Query, Request, Response, UploadFile
+from fastapi.responses import FileResponse
 
 from app.admission import SignatureSlot
 from app.deps import AdminKey, EnrollKey, IdentifierDep, LookupKey, MetricsDep, SessionDep, SettingsDep, StoreDep
-from app.errors import not_found, problems
+from app.errors import InvalidCursor, PreconditionRequired, not_found, problems
+from indexer.serving.errors import AlreadyExists
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.schemas import (
     MAX_ROW_ID,
     NO_NUL,
     Deleted,
     ImageDetail,
+    ImageList,
     ImagesAdded,
     RowId,
     SurfaceCreated,
@@ -28,33 +40,42 @@ from app.schemas import (
     TreeDetail,
     TreeList,
     TreeOut,
+    TreePatch,
 )
 from indexer.core.imageio import ACCEPTED_FORMATS
 from indexer.serving.catalogue import create_tree as create_tree_row
-from indexer.serving.catalogue import new_surface_label
+from indexer.serving.catalogue import update_tree as update_tree_row
 from indexer.serving.enrollment import NewSurface
 from indexer.serving.catalogue_queries import (
     find_image,
     find_surface,
+    TreeFilter,
     find_tree,
     image_signatures,
     images_by_id,
     images_of,
+    images_page,
     list_trees as list_tree_rows,
     surface_counts,
-    surface_labels,
     surfaces_of,
     tree_counts,
 )
+from indexer.store.schema import Tree
 
 router = APIRouter(prefix="/v1", tags=["catalogue"])
 
 READ_ERRORS = problems(401, 404, 422, 503)  # every key may read: no 403
 DELETE_ERRORS = problems(401, 403, 404, 422, 503)
 PHOTO_ERRORS = problems(400, 401, 403, 404, 409, 413, 415, 422, 503, 507, notes={
-    409: "duplicate-image (with `existing_image_id`) or already-exists (the label)",
+    409: "duplicate-image (with `existing_image_id` and `surface_id`: the photo is enrolled on this surface, or on "
+         "another one without allow_duplicate), already-exists (the label) or idempotency-key-in-flight",
 })
+ETAG_HEADER = {"ETag": {"description": "The tree's version, for If-Match", "schema": {"type": "string"}}}
 # OpenAPI links: where the id of a created resource can be used next (stateful clients and tests).
+TREE_EDIT_LINKS = {
+    "updateTree": {"operationId": "updateTree", "parameters": {"tree_id": "$response.body#/id",
+                                                               "header.If-Match": "$response.header.ETag"}},
+}
 TREE_LINKS = {
     "getTree": {"operationId": "getTree", "parameters": {"tree_id": "$response.body#/id"}},
     "createSurface": {"operationId": "createSurface", "parameters": {"tree_id": "$response.body#/id"}},
@@ -69,6 +90,17 @@ IMAGE_LINKS = {
     "getImage": {"operationId": "getImage", "parameters": {"image_id": "$response.body#/images/0/id"}},
     "deleteImage": {"operationId": "deleteImage", "parameters": {"image_id": "$response.body#/images/0/id"}},
 }
+# `near`: latitude (-90 .. 90), longitude (-180 .. 180) and a radius in km, comma-separated.
+_LATITUDE = r"-?(90(\.0+)?|[1-8]?[0-9](\.[0-9]+)?)"
+_LONGITUDE = r"-?(180(\.0+)?|(1[0-7][0-9]|[1-9]?[0-9])(\.[0-9]+)?)"
+NEAR_PATTERN = rf"^{_LATITUDE},{_LONGITUDE},[0-9]{{1,5}}(\.[0-9]+)?$"
+MAX_PAGE = 1000
+PHOTO_TYPES = ("image/jpeg", "image/png", "image/webp", "image/heic", "image/heif")
+CURSOR = Query(max_length=200, pattern=r"^[A-Za-z0-9_-]+$",
+               description="`next_cursor` of the previous page (opaque); the first page without it")
+LIMIT = Query(ge=1, le=MAX_PAGE, description="Items per page")
+ALLOW_DUPLICATE = ("Accept photos whose bytes are already enrolled on another surface (else 409 duplicate-image); "
+                   "as a form field or a query parameter")
 PHOTOS = File(description=f"One or more bark photos of this surface ({ACCEPTED_FORMATS}; each ≤ 20 MB and 40 MP)")
 
 
@@ -78,37 +110,95 @@ PHOTOS = File(description=f"One or more bark photos of this surface ({ACCEPTED_F
 @router.post("/trees", status_code=201, response_model=TreeOut, operation_id="createTree",
              responses={201: {"links": TREE_LINKS}, **problems(400, 401, 403, 409, 413, 422, 503, notes={
                  400: "bad-request: only one of latitude and longitude", 409: "already-exists: the external_ref"})})
-def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep) -> TreeOut:
+def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep, response: Response) -> TreeOut:
     """Create a tree. `external_ref` must be new; give both latitude and longitude or neither."""
     tree = create_tree_row(store, body.external_ref, species=body.species, latitude=body.latitude,
                            longitude=body.longitude, metadata=body.metadata)
+    response.headers["ETag"] = etag_of(tree)
+    response.headers["Location"] = f"/v1/trees/{tree.id}"
     return tree_out(tree, (0, 0))
 
 
-@router.get("/trees", response_model=TreeList, operation_id="listTrees", responses=problems(401, 422, 503))
+LINK_HEADER = {"Link": {"description": 'The next page: `<URL>; rel="next"` (absent on the last page)',
+                        "schema": {"type": "string"}}}
+
+
+@router.get("/trees", response_model=TreeList, operation_id="listTrees",
+            responses={200: {"headers": LINK_HEADER}, **problems(401, 422, 503, notes={
+                422: "validation-error (a malformed filter) or invalid-cursor"})})
 def list_trees(
     caller: LookupKey,
     session: SessionDep,
+    request: Request,
+    response: Response,
     external_ref: Annotated[str | None, Query(pattern=NO_NUL, description="Only the tree with this external_ref")] = None,
-    offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    species: Annotated[str | None, Query(max_length=200, pattern=NO_NUL, description="Only trees of this species "
+                                         "(exact)")] = None,
+    near: Annotated[str | None, Query(pattern=NEAR_PATTERN, description="`lat,lon,km`: only located trees within "
+                                      "km of (lat, lon), WGS84 degrees", examples=["46.8,-71.22,5"])] = None,
+    updated_since: Annotated[datetime | None, Query(description="ISO 8601; only trees whose fields changed at or "
+                                                    "after it (UTC when it has no offset)")] = None,
+    cursor: Annotated[str | None, CURSOR] = None,
+    limit: Annotated[int, LIMIT] = 100,
+    offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID, deprecated=True,
+                                 description="Deprecated: page with `cursor`. Trees skipped (after the cursor)")] = 0,
 ) -> TreeList:
-    """List trees, oldest first, with their surface and photo counts."""
-    total, trees = list_tree_rows(session, external_ref=external_ref, offset=offset, limit=limit)
+    """List trees, oldest first, with their surface and photo counts, a page at a time."""
+    filters = TreeFilter(external_ref=external_ref, species=species, near=_near(near),
+                         updated_since=None if updated_since is None else _as_utc(updated_since))
+    scope = _cursor_scope("trees", external_ref, species, near, updated_since and _as_utc(updated_since).isoformat())
+    after = _read_cursor(cursor, scope)
+    total, trees, more = list_tree_rows(session, filters, after_id=after, offset=offset, limit=limit)
     counts = tree_counts(session, [t.id for t in trees])
-    return TreeList(total=total, trees=[tree_out(t, counts[t.id]) for t in trees])
+    next_cursor = _next_page(request, response, scope, trees[-1].id) if more else None
+    return TreeList(total=total, trees=[tree_out(t, counts[t.id]) for t in trees], next_cursor=next_cursor)
 
 
-@router.get("/trees/{tree_id}", response_model=TreeDetail, operation_id="getTree", responses=READ_ERRORS)
-def get_tree(tree_id: RowId, caller: LookupKey, session: SessionDep) -> TreeDetail:
-    """One tree with its surfaces."""
+@router.get("/trees/{tree_id}", response_model=TreeDetail, operation_id="getTree",
+            responses={200: {"headers": ETAG_HEADER, "links": TREE_EDIT_LINKS}, **READ_ERRORS})
+def get_tree(tree_id: RowId, caller: LookupKey, session: SessionDep, response: Response) -> TreeDetail:
+    """One tree with its surfaces; its `ETag` names the version of the tree's own fields."""
     tree = find_tree(session, tree_id)
     if tree is None:
         raise not_found("tree", tree_id)
+    response.headers["ETag"] = etag_of(tree)
     surfaces = surfaces_of(session, tree_id)
     per_surface = surface_counts(session, [s.id for s in surfaces])
     base = tree_out(tree, (len(surfaces), sum(per_surface.values())))
     return TreeDetail(**base.model_dump(), surfaces=[surface_out(s, per_surface.get(s.id, 0)) for s in surfaces])
+
+
+@router.patch(
+    "/trees/{tree_id}", response_model=TreeOut, operation_id="updateTree",
+    responses={200: {"headers": ETAG_HEADER}, **problems(400, 401, 403, 404, 409, 412, 413, 422, 428, 503, notes={
+        400: "bad-request: a field that cannot be changed", 409: "already-exists: the external_ref",
+        412: "precondition-failed: If-Match is not the tree's current ETag (read the tree again)",
+        428: "precondition-required: no If-Match"})},
+    openapi_extra={"parameters": [{
+        "name": "If-Match", "in": "header", "required": True, "schema": {"type": "string", "maxLength": 200},
+        "description": "The tree's ETag (from GET, POST or a previous PATCH), or `*`", "example": '"tree-5-v1"'}]},
+)
+def update_tree(
+    tree_id: RowId,
+    body: Annotated[TreePatch, Body(media_type="application/merge-patch+json")],
+    caller: EnrollKey,
+    store: StoreDep,
+    response: Response,
+    if_match: Annotated[str | None, Header(alias="If-Match", include_in_schema=False)] = None,
+) -> TreeOut:
+    """Edit a tree's fields with a JSON merge patch (RFC 7396; `application/merge-patch+json` or
+    `application/json`), only if it is still the version the client read: `If-Match` with its
+    ETag (412 when it changed since, 428 without If-Match). The answer carries the new ETag."""
+    if if_match is None:
+        raise PreconditionRequired("send If-Match with the tree's ETag (GET /v1/trees/{id} answers it)")
+    tags = [t.strip() for t in if_match.split(",")]
+    tree = update_tree_row(store, tree_id, body.merge_patch(),
+                           if_version=lambda row: "*" in tags or etag_of(row) in tags)
+    with store.sessionmaker() as session:
+        surfaces = surfaces_of(session, tree_id)
+        counts = (len(surfaces), sum(surface_counts(session, [s.id for s in surfaces]).values()))
+    response.headers["ETag"] = etag_of(tree)
+    return tree_out(tree, counts)
 
 
 @router.delete("/trees/{tree_id}", response_model=Deleted, operation_id="deleteTree", responses=DELETE_ERRORS)
@@ -142,20 +232,25 @@ def create_surface(
         Form(max_length=200, pattern=NO_NUL, description="Name of the surface (default: the next frame)",
              examples=["EL-tree-5_frame-2"]),
     ] = None,
+    allow_duplicate: Annotated[bool, Form(description=ALLOW_DUPLICATE)] = False,
+    allow_duplicate_query: Annotated[bool, Query(alias="allow_duplicate", description=ALLOW_DUPLICATE)] = False,
 ) -> SurfaceCreated:
     """Add a surface to a tree, enrolled from one or more photos.
 
     All photos are checked first; if any is bad nothing is written. If enrolling one fails, the
-    surface and the photos already enrolled are removed again.
+    surface and the photos already enrolled are removed again. Without `label` the surface is
+    named `<external_ref>_frame-<n>`, the next free n, chosen in the transaction that creates it.
     """
     with store.sessionmaker() as session:
         tree = find_tree(session, tree_id)
         if tree is None:
             raise not_found("tree", tree_id)
-        label = new_surface_label(tree, label, surface_labels(session, tree_id))
+        if label is not None and label in {s.label for s in surfaces_of(session, tree_id)}:
+            raise AlreadyExists(f"tree {tree_id} already has a surface labelled {label!r}")
     checked = check_photos(photos, settings, identifier.maker.conf.max_side)
     # The surface is committed with its first photo: no crash leaves it without photos.
-    image_ids = enroll_all(identifier, NewSurface(label, tree_id=tree_id), checked, metrics)
+    image_ids = enroll_all(identifier, NewSurface(label, tree_id=tree_id), checked, metrics,
+                           allow_duplicate=allow_duplicate or allow_duplicate_query)
     with store.sessionmaker() as session:
         image_rows = [image_out(i) for i in images_by_id(session, image_ids)]
         surface = find_surface(session, image_rows[0].surface_id)
@@ -195,15 +290,39 @@ def add_images(
     store: StoreDep,
     settings: SettingsDep,
     metrics: MetricsDep,
+    allow_duplicate: Annotated[bool, Form(description=ALLOW_DUPLICATE)] = False,
+    allow_duplicate_query: Annotated[bool, Query(alias="allow_duplicate", description=ALLOW_DUPLICATE)] = False,
 ) -> ImagesAdded:
     """Add photos to a known surface (e.g. new photos as its bark ages). All or nothing."""
     with store.sessionmaker() as session:
         if find_surface(session, surface_id) is None:
             raise not_found("surface", surface_id)
     checked = check_photos(photos, settings, identifier.maker.conf.max_side)
-    image_ids = enroll_all(identifier, surface_id, checked, metrics)
+    image_ids = enroll_all(identifier, surface_id, checked, metrics,
+                           allow_duplicate=allow_duplicate or allow_duplicate_query)
     with store.sessionmaker() as session:
         return ImagesAdded(surface_id=surface_id, images=[image_out(i) for i in images_by_id(session, image_ids)])
+
+
+@router.get("/surfaces/{surface_id}/images", response_model=ImageList, operation_id="listImages",
+            responses={200: {"headers": LINK_HEADER}, **problems(401, 404, 422, 503, notes={
+                422: "validation-error or invalid-cursor"})})
+def list_images(
+    surface_id: RowId,
+    caller: LookupKey,
+    session: SessionDep,
+    request: Request,
+    response: Response,
+    cursor: Annotated[str | None, CURSOR] = None,
+    limit: Annotated[int, LIMIT] = 100,
+) -> ImageList:
+    """A surface's photos, oldest first, a page at a time."""
+    if find_surface(session, surface_id) is None:
+        raise not_found("surface", surface_id)
+    scope = _cursor_scope("images", surface_id)
+    images, more = images_page(session, surface_id, after_id=_read_cursor(cursor, scope), limit=limit)
+    next_cursor = _next_page(request, response, scope, images[-1].id) if more else None
+    return ImageList(surface_id=surface_id, images=[image_out(i) for i in images], next_cursor=next_cursor)
 
 
 @router.delete("/surfaces/{surface_id}", response_model=Deleted, operation_id="deleteSurface",
@@ -232,6 +351,23 @@ def get_image(image_id: RowId, caller: LookupKey, session: SessionDep) -> ImageD
         signatures=[{"descriptor_model": m, "vocabulary_version": v, "keypoints": n}
                     for m, v, n in image_signatures(session, image_id)],
     )
+
+
+@router.get(
+    "/images/{image_id}/photo", response_class=FileResponse, operation_id="getImagePhoto",
+    responses={200: {"content": {t: {"schema": {"type": "string", "format": "binary"}} for t in PHOTO_TYPES},
+                     "description": "The enrolled photo's bytes as uploaded"},
+               **problems(401, 404, 422, 503, notes={404: "not-found: unknown image, or its stored photo is gone"})},
+)
+def get_image_photo(image_id: RowId, caller: LookupKey, session: SessionDep, store: StoreDep) -> FileResponse:
+    """The stored bytes of an enrolled photo, with their content type."""
+    image = find_image(session, image_id)
+    if image is None:
+        raise not_found("image", image_id)
+    path = store.data_dir / image.path if image.path else None
+    if path is None or not path.is_file():
+        raise not_found("stored photo of image", image_id)
+    return FileResponse(path, media_type=_photo_type(path.name))
 
 
 @router.delete("/images/{image_id}", response_model=Deleted, operation_id="deleteImage", responses=DELETE_ERRORS)
@@ -263,3 +399,65 @@ def image_matches(
     """
     matches = identifier.image_matches(image_id, against)
     return Response(matches.png, media_type="image/png", headers={"X-Barkid-Matches": str(matches.count)})
+
+
+# ---------------------------------------------------------------------------------------- helpers
+
+
+def _photo_type(name: str) -> str:
+    """The content type of a stored photo by its extension (the store names files by their format)."""
+    suffix = name.rsplit(".", 1)[-1].lower()
+    if suffix in ("heic", "heif"):
+        return f"image/{suffix}"
+    return mimetypes.guess_type(name)[0] or "application/octet-stream"
+
+
+def etag_of(tree: Tree) -> str:
+    """The strong ETag of a tree's fields: its id and version."""
+    return f'"tree-{tree.id}-v{tree.version or 1}"'
+
+
+def _as_utc(moment: datetime) -> datetime:
+    return moment.replace(tzinfo=UTC) if moment.tzinfo is None else moment.astimezone(UTC)
+
+
+def _near(near: str | None) -> tuple[float, float, float] | None:
+    if near is None:
+        return None
+    lat, lon, km = (float(part) for part in near.split(","))
+    return lat, lon, km
+
+
+def _cursor_scope(*parts: Any) -> str:
+    """What a cursor is valid for: its list and filters (a cursor sent with other filters is refused)."""
+    return hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()[:16]
+
+
+def _write_cursor(scope: str, after_id: int) -> str:
+    raw = json.dumps({"s": scope, "after": after_id}, separators=(",", ":")).encode()
+    return base64.urlsafe_b64encode(raw).rstrip(b"=").decode()
+
+
+def _read_cursor(cursor: str | None, scope: str) -> int:
+    """The id a page starts after (0: the first page); InvalidCursor for a cursor not handed out
+    by this list with these filters."""
+    if cursor is None:
+        return 0
+    try:
+        data = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
+        after = data["after"]
+        valid = data["s"] == scope and isinstance(after, int) and 0 <= after <= MAX_ROW_ID
+    except (binascii.Error, ValueError, TypeError, KeyError):
+        valid = False
+    if not valid:
+        raise InvalidCursor("the cursor was not handed out by this list with these filters; "
+                            "start again without it")
+    return int(after)
+
+
+def _next_page(request: Request, response: Response, scope: str, last_id: int) -> str:
+    """The cursor after `last_id`, also set as the answer's `Link: <...>; rel="next"`."""
+    cursor = _write_cursor(scope, last_id)
+    params = [(k, v) for k, v in request.query_params.multi_items() if k not in ("cursor", "offset")]
+    response.headers["Link"] = f'<{request.url.path}?{urlencode([*params, ("cursor", cursor)])}>; rel="next"'
+    return cursor

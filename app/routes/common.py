@@ -59,18 +59,20 @@ def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | 
 
 def enroll_all(
     identifier: Identifier, surface: int | NewSurface, photos: list[CheckedPhoto], metrics: Metrics, *,
-    source: str = "api"
+    source: str = "api", allow_duplicate: bool = True
 ) -> list[int]:
     """Enroll every photo on the surface `surface` (an id, or a `NewSurface` created with the
     first photo), or none: on any failure the ones already enrolled (and a new surface) are
-    deleted again and the error is raised. Returns the new image ids in upload order."""
+    deleted again and the error is raised. Returns the new image ids in upload order.
+    `allow_duplicate`: photos already enrolled on another surface are accepted."""
     enrolled: list[int] = []
     target = surface
     try:
         with identifier.batch():
             for photo in photos:
                 with metrics.enroll_seconds.time():
-                    enrolled.append(identifier.enroll_image(target, photo.data, photo.name, image=photo.image))
+                    enrolled.append(identifier.enroll_image(target, photo.data, photo.name, image=photo.image,
+                                                            allow_duplicate=allow_duplicate))
                 if isinstance(target, NewSurface):
                     with identifier.store.sessionmaker() as session:
                         target = session.get(ImageRecord, enrolled[0]).surface_id
@@ -111,6 +113,8 @@ def tree_out(row: Tree, counts: tuple[int, int]) -> TreeOut:
         longitude=row.longitude,
         metadata=row.metadata_ or {},
         created=row.created,
+        updated_at=row.updated_at or row.created,
+        version=row.version or 1,
         surface_count=counts[0],
         image_count=counts[1],
     )

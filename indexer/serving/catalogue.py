@@ -4,15 +4,16 @@ with the location and label rules they must meet."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from indexer.serving.errors import AlreadyExists, IdentifyError
+from indexer.serving.errors import AlreadyExists, IdentifyError, UnknownTree, VersionMismatch
 from indexer.store.database import Store
-from indexer.store.schema import Surface, Tree
+from indexer.store.schema import Surface, Tree, utcnow
 
 
 def validate_location(latitude: float | None, longitude: float | None) -> None:
@@ -89,3 +90,60 @@ def create_surface(store: Store, tree_id: int, label: str) -> Surface:
         session.add(surface)
         session.flush()
     return surface
+
+
+# The fields of a tree an edit may change (`update_tree`).
+EDITABLE_TREE_FIELDS = ("external_ref", "species", "latitude", "longitude", "metadata")
+
+
+def merge_patch(target: Any, patch: Any) -> Any:
+    """`patch` applied to `target` as an RFC 7396 JSON merge patch (objects merged member by
+    member, null removes a member, anything else replaces)."""
+    if not isinstance(patch, dict):
+        return patch
+    result = dict(target) if isinstance(target, dict) else {}
+    for name, value in patch.items():
+        if value is None:
+            result.pop(name, None)
+        else:
+            result[name] = merge_patch(result.get(name), value)
+    return result
+
+
+def update_tree(store: Store, tree_id: int, patch: dict[str, Any], *,
+                if_version: Callable[[Tree], bool]) -> Tree:
+    """Apply a merge patch of `EDITABLE_TREE_FIELDS` to tree `tree_id` and commit, with its
+    `version` bumped and `updated_at` set, provided `if_version(tree)` holds for the tree as it is
+    (the row is locked meanwhile). UnknownTree; VersionMismatch when `if_version` fails (nothing
+    changed); AlreadyExists for a taken external_ref; IdentifyError for a half or bad location.
+    A patch that changes nothing changes neither the version nor `updated_at`."""
+    unknown = set(patch) - set(EDITABLE_TREE_FIELDS)
+    if unknown:
+        raise IdentifyError(f"fields that cannot be changed: {', '.join(sorted(unknown))}")
+    try:
+        with store.session() as session:
+            tree = session.get(Tree, tree_id, with_for_update=True)
+            if tree is None:
+                raise UnknownTree(f"no tree {tree_id}")
+            if not if_version(tree):
+                raise VersionMismatch(int(tree.version))
+            current = {"external_ref": tree.external_ref, "species": tree.species, "latitude": tree.latitude,
+                       "longitude": tree.longitude, "metadata": tree.metadata_ or {}}
+            merged = merge_patch(current, patch)
+            merged["metadata"] = merged.get("metadata") or {}
+            if merged.get("external_ref") is None:
+                raise IdentifyError("external_ref cannot be removed")
+            validate_location(merged.get("latitude"), merged.get("longitude"))
+            if merged["external_ref"] != tree.external_ref and session.scalars(
+                    select(Tree.id).where(Tree.external_ref == merged["external_ref"])).first() is not None:
+                raise AlreadyExists(f"a tree with external_ref {merged['external_ref']!r} already exists")
+            if merged != current:
+                tree.external_ref, tree.species = merged["external_ref"], merged.get("species")
+                tree.latitude, tree.longitude = merged.get("latitude"), merged.get("longitude")
+                tree.metadata_ = merged["metadata"]
+                tree.version = int(tree.version) + 1
+                tree.updated_at = utcnow()
+            session.flush()
+    except IntegrityError:
+        raise AlreadyExists(f"a tree with external_ref {patch.get('external_ref')!r} already exists") from None
+    return tree

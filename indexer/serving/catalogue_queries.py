@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from datetime import UTC, datetime
+
+import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
+
+from indexer.serving.geo import haversine_km, near_box
 
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
@@ -20,14 +26,46 @@ def find_image(session: Session, image_id: int) -> ImageRecord | None:
     return session.get(ImageRecord, image_id)
 
 
-def list_trees(session: Session, *, external_ref: str | None, offset: int, limit: int) -> tuple[int, list[Tree]]:
-    """(how many trees match, the page of them oldest first); `external_ref` picks one tree."""
-    query = select(Tree)
-    if external_ref is not None:
-        query = query.where(Tree.external_ref == external_ref)
-    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    trees = session.scalars(query.order_by(Tree.id).offset(offset).limit(limit)).all()
-    return int(total), list(trees)
+@dataclass(frozen=True)
+class TreeFilter:
+    """Which trees a listing shows: `external_ref` (one tree), `species` (exact), `near` (lat, lon,
+    km: located trees within km of (lat, lon)), `updated_since` (an aware datetime: trees whose
+    fields changed then or later)."""
+
+    external_ref: str | None = None
+    species: str | None = None
+    near: tuple[float, float, float] | None = None
+    updated_since: datetime | None = None
+
+
+def list_trees(session: Session, filters: TreeFilter, *, after_id: int = 0, offset: int = 0,
+               limit: int) -> tuple[int, list[Tree], bool]:
+    """(how many trees match, the page of them by id after `after_id` and `offset`, whether more
+    follow). `near` is a bounding box in SQL, then the exact haversine distance."""
+    query = select(Tree.id)
+    if filters.external_ref is not None:
+        query = query.where(Tree.external_ref == filters.external_ref)
+    if filters.species is not None:
+        query = query.where(Tree.species == filters.species)
+    if filters.updated_since is not None:
+        query = query.where(Tree.updated_at >= filters.updated_since.astimezone(UTC))
+    if filters.near is not None:
+        lat, lon, km = filters.near
+        rows = session.execute(query.add_columns(Tree.latitude, Tree.longitude).where(
+            Tree.latitude.is_not(None), Tree.longitude.is_not(None), near_box(lat, lon, km)).order_by(Tree.id)).all()
+        within = haversine_km(lat, lon, np.array([r[1] for r in rows]), np.array([r[2] for r in rows])) <= km \
+            if rows else np.zeros(0, bool)
+        ids = [int(r[0]) for r, keep in zip(rows, within, strict=True) if keep]
+        total = len(ids)
+        page = [i for i in ids if i > after_id][offset:offset + limit + 1]
+    else:
+        total = int(session.scalar(select(func.count()).select_from(query.subquery())) or 0)
+        page = [int(i) for i in session.scalars(query.where(Tree.id > after_id).order_by(Tree.id)
+                                                .offset(offset).limit(limit + 1)).all()]
+    more = len(page) > limit
+    page = page[:limit]
+    trees = list(session.scalars(select(Tree).where(Tree.id.in_(page)).order_by(Tree.id)).all()) if page else []
+    return total, trees, more
 
 
 def surfaces_of(session: Session, tree_id: int) -> list[Surface]:
@@ -44,6 +82,14 @@ def images_of(session: Session, surface_id: int) -> list[ImageRecord]:
     """The photos of a surface, oldest first."""
     return list(session.scalars(
         select(ImageRecord).where(ImageRecord.surface_id == surface_id).order_by(ImageRecord.id)).all())
+
+
+def images_page(session: Session, surface_id: int, *, after_id: int, limit: int) -> tuple[list[ImageRecord], bool]:
+    """A page of a surface's photos by id after `after_id`, and whether more follow."""
+    rows = list(session.scalars(select(ImageRecord).where(ImageRecord.surface_id == surface_id,
+                                                          ImageRecord.id > after_id)
+                                .order_by(ImageRecord.id).limit(limit + 1)).all())
+    return rows[:limit], len(rows) > limit
 
 
 def images_by_id(session: Session, image_ids: list[int]) -> list[ImageRecord]:

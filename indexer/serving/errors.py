@@ -32,12 +32,21 @@ class MissingSignature(LookupError):
 
 
 class DuplicateImage(ValueError):
-    """These exact bytes are already enrolled on this surface; `image_id` is the existing image (409)."""
+    """These exact bytes are already enrolled on `surface_id` (this surface, or another one when
+    duplicates are not allowed); `image_id` is the existing image (409)."""
 
     def __init__(self, image_id: int, surface_id: int) -> None:
         super().__init__(f"this photo is already enrolled on surface {surface_id} as image {image_id}")
         self.image_id = image_id
         self.surface_id = surface_id
+
+
+class VersionMismatch(ValueError):
+    """A conditional edit whose expected version is not the resource's `version` (412); nothing changed."""
+
+    def __init__(self, version: int) -> None:
+        super().__init__(f"the current version is {version}")
+        self.version = version
 
 
 class NotReady(RuntimeError):

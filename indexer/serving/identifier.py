@@ -217,10 +217,11 @@ class Identifier:
     # ---------------------------------------------------------------- catalogue writes
     def enroll_image(self, surface_id: int, image_bytes: bytes, name: str = "upload", *,
                      image: np.ndarray | None = None, mask: np.ndarray | None = None,
-                     enrollment_item_id: int | None = None) -> int:
+                     enrollment_item_id: int | None = None, allow_duplicate: bool = True) -> int:
         """Enroll one photo on an existing surface; returns the new image id (`enrollment.enroll_image`)."""
         return enroll_image(self.sync, self.maker, surface_id, image_bytes, name, gv_alpha=self.gv_alpha,
-                            image=image, mask=mask, enrollment_item_id=enrollment_item_id)
+                            image=image, mask=mask, enrollment_item_id=enrollment_item_id,
+                            allow_duplicate=allow_duplicate)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
         return delete_images(self.sync, image_ids)
