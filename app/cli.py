@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "select": ("indexer.pipeline.selection", "record which descriptor `auto` serves, from eval reports"),
     "keys": ("app.keys", "create, list and revoke API keys"),
     "serve": ("app.serve", "run the HTTP service"),
+    "client": ("app.client", "talk to a running service: identify, enroll a folder, list jobs"),
 }
 
 
