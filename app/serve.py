@@ -6,13 +6,13 @@ Flags override `BARKID_*` environment variables, which override the defaults of 
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
 import uvicorn
 from pydantic import ValidationError
 
+from app.logs import configure_logging
 from app.main import create_app
 from app.settings import Settings
 
@@ -62,9 +62,11 @@ def cli(argv: list[str]) -> int:
     except ValidationError as exc:
         print(f"barkid serve: bad setting: {exc}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings.log_format, args.log_level)
     app = create_app(settings)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10)
+    # uvicorn logs through the root handler (log_config=None); barkid.access writes the access lines.
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10,
+                log_config=None, access_log=False)
     return 0
 
 

@@ -12,7 +12,7 @@ import os
 import threading
 from pathlib import Path
 
-from app.jobs import EnrollmentWorker, StagedPhoto, stage_job
+from app.jobs import EnrollmentWorker, StagedPhoto, stage_job, stage_retry
 from app.metrics import Metrics
 from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable, DescriptorBackend
@@ -71,10 +71,24 @@ class Service:
         self.worker.start()
 
     def stage_enrollment(self, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,
-                         params: dict[str, object]) -> EnrollmentJob:
+                         params: dict[str, object], callback_url: str | None = None) -> EnrollmentJob:
         """Commit a bulk job of the photos staged under `staging` and wake the worker for it."""
         assert self.store is not None, "open_store first"
-        job = stage_job(self.store, self.settings.data_dir, staging, photos, key_id=key_id, params=params)
+        job = stage_job(self.store, self.settings.data_dir, staging, photos, key_id=key_id, params=params,
+                        callback_url=callback_url)
+        if self.worker is not None:
+            self.worker.wake()
+        return job
+
+    def cancel_enrollment(self, job_id: int) -> None:
+        """Cancel a queued or running bulk job (the worker finishes the photo in hand)."""
+        assert self.worker is not None, "start_worker first"
+        self.worker.cancel(job_id)
+
+    def retry_enrollment(self, job_id: int, *, key_id: int | None) -> EnrollmentJob:
+        """A new bulk job over an ended job's failed and cancelled items, and wake the worker for it."""
+        assert self.store is not None, "open_store first"
+        job = stage_retry(self.store, self.settings, job_id, key_id=key_id)
         if self.worker is not None:
             self.worker.wake()
         return job

@@ -4,23 +4,40 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path, PurePosixPath
-from typing import Annotated
+from typing import Annotated, Literal
+from urllib.parse import urlencode
 
-from fastapi import APIRouter, File, Form, Query, UploadFile
+from fastapi import APIRouter, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
-from app.errors import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
-from app.jobs import StagedPhoto, new_staging_dir
-from app.schemas import NO_NUL, EnrollmentItemOut, EnrollmentJobOut, RowId
+from app.errors import BadArchive, BadRequest, InvalidCursor, PhotoTooLarge, TooManyPhotos, not_found, problems
+from app.jobs import (
+    CALLBACK_URL_PATTERN,
+    MAX_CALLBACK_URL,
+    StagedPhoto,
+    checked_callback_url,
+    job_summary,
+    new_staging_dir,
+)
+from app.schemas import MAX_ROW_ID, NO_NUL, EnrollmentItemList, EnrollmentItemOut, EnrollmentJobList, EnrollmentJobOut, RowId
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
 from indexer.core.files import write_durable
 from indexer.core.imageio import ImageError
 from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.catalogue_queries import find_surface
-from indexer.serving.enrollment_jobs import find_job, job_counts, job_items
-from indexer.store.schema import EnrollmentJob
+from indexer.serving.cursors import MAX_CURSOR_CHARS, BadCursor, encode_cursor, id_after
+from indexer.serving.enrollment_jobs import (
+    ITEM_STATUSES,
+    JOB_STATUSES,
+    find_job,
+    job_items,
+    list_items,
+    list_jobs,
+)
+from indexer.store.schema import EnrollmentItem, EnrollmentJob
 
 router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
 
@@ -29,22 +46,32 @@ CREATE_ERRORS = problems(400, 401, 403, 404, 413, 422, 503, 507, notes={
     404: "not-found: unknown surface_id",
     413: "request-too-large, photo-too-large or too-many-photos",
 })
-JOB_LINKS = {"getEnrollment": {"operationId": "getEnrollment", "parameters": {"job_id": "$response.body#/id"}}}
+JOB_LINKS = {name: {"operationId": name, "parameters": {"job_id": "$response.body#/id"}}
+             for name in ("getEnrollment", "listEnrollmentItems", "cancelEnrollment", "retryEnrollment")}
+JOB_ERRORS = problems(401, 403, 404, 422, 503)
+CANCEL_ERRORS = problems(401, 403, 404, 409, 422, 503, notes={409: "job-ended: the job has already ended"})
+RETRY_ERRORS = problems(401, 403, 404, 409, 422, 503, 507, notes={
+    409: "job-not-ended (still queued or running) or nothing-to-retry (no failed or cancelled item whose "
+         "photo is still kept)"})
+LIST_ERRORS = problems(401, 403, 404, 422, 503, notes={
+    422: "validation-error, or invalid-cursor: a cursor this listing did not hand out (or for other filters)"})
+PAGE_LIMIT = 50
+MAX_PAGE_LIMIT = 200
+CURSOR = Query(max_length=MAX_CURSOR_CHARS, pattern=r"^[A-Za-z0-9_-]+$",
+               description="`next_cursor` of the previous page (opaque)")
+LIMIT = Query(ge=1, le=MAX_PAGE_LIMIT, description="Most rows in the page")
+
+
+def item_out(item: EnrollmentItem) -> EnrollmentItemOut:
+    return EnrollmentItemOut(id=item.id, file_name=item.file_name, status=item.status, error=item.error,
+                             tree_ref=item.tree_ref, surface_label=item.surface_label, surface_id=item.surface_id,
+                             image_id=item.image_id)
 
 
 def job_out(session: Session, job: EnrollmentJob, with_items: bool) -> EnrollmentJobOut:
     """A job with its counts by status, progress and (with `with_items`) every file's outcome."""
-    counts = job_counts(session, job.id)
-    done, failed = counts.get("done", 0), counts.get("failed", 0)
-    items = None
-    if with_items:
-        items = [EnrollmentItemOut(id=i.id, file_name=i.file_name, status=i.status, error=i.error,
-                                   tree_ref=i.tree_ref, surface_label=i.surface_label, surface_id=i.surface_id,
-                                   image_id=i.image_id) for i in job_items(session, job.id)]
-    total = job.total or sum(counts.values())
-    return EnrollmentJobOut(id=job.id, status=job.status, total=total, done=done, failed=failed,
-                            pending=total - done - failed, progress=round((done + failed) / total, 4) if total else 1.0,
-                            error=job.error, created=job.created, updated=job.updated, items=items)
+    items = [item_out(i) for i in job_items(session, job.id)] if with_items else None
+    return job_summary(session, job, items)
 
 
 def _target_of(file_name: str, surface_id: int | None, tree: str | None, surface: str | None
@@ -77,6 +104,10 @@ def create_enrollment(
                                                 examples=["EL-tree-5"])] = None,
     surface: Annotated[str | None, Form(max_length=200, pattern=NO_NUL, description="Surface label (created if new)",
                                                    examples=["EL-tree-5_frame-2"])] = None,
+    callback_url: Annotated[str | None, Form(
+        max_length=MAX_CALLBACK_URL, pattern=CALLBACK_URL_PATTERN,
+        description="http(s) URL POSTed the job summary (JSON) once the job ends",
+        examples=["https://ops.example.org/barkid-jobs"])] = None,
 ) -> JSONResponse:
     """Queue a bulk enrollment and answer 202 with the job; poll `GET /v1/enrollments/{id}`.
 
@@ -88,8 +119,12 @@ def create_enrollment(
     Every photo is stored on disk and the job committed before the 202, so a restart never loses an
     accepted photo: the job is resumed (or failed with the reason). Photos that cannot be enrolled
     (not an image, truncated, duplicates) are reported per file in the job's items.
+
+    With `callback_url` (http or https), the job's summary is POSTed there as JSON once it ends
+    (done, failed or cancelled), retried with backoff; the job's `callback` records the delivery.
     """
     settings = service.settings
+    callback_url = checked_callback_url(callback_url)
     uploads = [p for p in (photos or []) if p.filename or p.size]
     if not uploads and archive is None:
         raise BadRequest("no photos: send files in `photos` or a zip in `archive`")
@@ -139,7 +174,8 @@ def create_enrollment(
         if not staged:
             raise BadRequest("no photos to enroll")
         params = {"descriptor_model": identifier.descriptor_model}
-        job = service.stage_enrollment(staging, staged, key_id=caller.key_id, params=params)
+        job = service.stage_enrollment(staging, staged, key_id=caller.key_id, params=params,
+                                       callback_url=callback_url)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -162,3 +198,92 @@ def get_enrollment(
     if job is None:
         raise not_found("enrollment job", job_id)
     return job_out(session, job, with_items=items)
+
+
+JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
+ItemStatus = Literal[ITEM_STATUSES]  # type: ignore[valid-type]
+
+
+def _after(cursor: str | None, scope: str) -> int | None:
+    try:
+        return id_after(cursor, scope, MAX_ROW_ID)
+    except BadCursor as exc:
+        raise InvalidCursor(str(exc)) from None
+
+
+def _page_answer(request: Request, body: BaseModel, next_cursor: str | None) -> JSONResponse:
+    """The page as JSON, with `Link: <same query, next cursor>; rel="next"` when there is more."""
+    headers = {}
+    if next_cursor is not None:
+        query = urlencode({**dict(request.query_params), "cursor": next_cursor})
+        headers["Link"] = f'<{request.url.path}?{query}>; rel="next"'
+    return JSONResponse(body.model_dump(mode="json"), headers=headers)
+
+
+@router.get("/enrollments", response_model=EnrollmentJobList, operation_id="listEnrollments",
+            responses={200: {"headers": {"Link": {"description": 'The next page: `<url>; rel="next"`',
+                                                  "schema": {"type": "string"}}}}, **LIST_ERRORS})
+def list_enrollments(
+    request: Request,
+    caller: EnrollKey,
+    session: SessionDep,
+    status: Annotated[JobStatus | None, Query(description="Only jobs in this status")] = None,
+    cursor: Annotated[str | None, CURSOR] = None,
+    limit: Annotated[int, LIMIT] = PAGE_LIMIT,
+) -> JSONResponse:
+    """Bulk enrollment jobs, newest first, without their items; page on with `next_cursor` (or the
+    `Link` header) until it is null. A cursor is bound to its `status` filter."""
+    scope = f"enrollments:{status or ''}"
+    jobs = list_jobs(session, status=status, before_id=_after(cursor, scope), limit=limit + 1)
+    page = jobs[:limit]
+    next_cursor = encode_cursor(scope, {"id": page[-1].id}) if len(jobs) > limit else None
+    body = EnrollmentJobList(jobs=[job_out(session, job, with_items=False) for job in page], next_cursor=next_cursor)
+    return _page_answer(request, body, next_cursor)
+
+
+@router.get("/enrollments/{job_id}/items", response_model=EnrollmentItemList, operation_id="listEnrollmentItems",
+            responses={200: {"headers": {"Link": {"description": 'The next page: `<url>; rel="next"`',
+                                                  "schema": {"type": "string"}}}}, **LIST_ERRORS})
+def list_enrollment_items(
+    job_id: RowId,
+    request: Request,
+    caller: EnrollKey,
+    session: SessionDep,
+    status: Annotated[ItemStatus | None, Query(description="Only items in this status, e.g. failed")] = None,
+    cursor: Annotated[str | None, CURSOR] = None,
+    limit: Annotated[int, LIMIT] = PAGE_LIMIT,
+) -> JSONResponse:
+    """A job's items (each photo's status, error and image) in upload order, one page at a time."""
+    if find_job(session, job_id) is None:
+        raise not_found("enrollment job", job_id)
+    scope = f"enrollment-items:{job_id}:{status or ''}"
+    items = list_items(session, job_id, status=status, after_id=_after(cursor, scope), limit=limit + 1)
+    page = items[:limit]
+    next_cursor = encode_cursor(scope, {"id": page[-1].id}) if len(items) > limit else None
+    body = EnrollmentItemList(job_id=job_id, items=[item_out(i) for i in page], next_cursor=next_cursor)
+    return _page_answer(request, body, next_cursor)
+
+
+@router.post("/enrollments/{job_id}/cancel", response_model=EnrollmentJobOut, operation_id="cancelEnrollment",
+             responses=CANCEL_ERRORS)
+def cancel_enrollment(job_id: RowId, caller: EnrollKey, service: ServiceDep) -> EnrollmentJobOut:
+    """Cancel a queued or running bulk job: the photo being enrolled is finished, the others are
+    marked `cancelled` (their photos are kept for a retry). The job stays cancelled across a restart;
+    a job that has ended is 409 `job-ended`."""
+    service.cancel_enrollment(job_id)
+    with service.store.sessionmaker() as session:
+        return job_out(session, find_job(session, job_id), with_items=False)
+
+
+@router.post("/enrollments/{job_id}/retry", status_code=202, response_model=EnrollmentJobOut,
+             operation_id="retryEnrollment", responses={202: {"links": JOB_LINKS}, **RETRY_ERRORS})
+def retry_enrollment(job_id: RowId, caller: EnrollKey, service: ServiceDep) -> JSONResponse:
+    """Enroll an ended job's failed and cancelled items again, as a new job (202, `retry_of` = this
+    job, the same targets and callback). Their photos are kept `keep_failed_photos_hours` after the
+    job ended, and move to the new job: each item is retried once. 409 `job-not-ended` while the job
+    is queued or running, 409 `nothing-to-retry` without such an item."""
+    job = service.retry_enrollment(job_id, key_id=caller.key_id)
+    with service.store.sessionmaker() as session:
+        body = job_out(session, find_job(session, job.id), with_items=False)
+    return JSONResponse(body.model_dump(mode="json"), status_code=202,
+                        headers={"Location": f"/v1/enrollments/{job.id}"})
