@@ -38,7 +38,7 @@ from app.errors import (
 )
 from app.security import API_KEY_HEADER, Role
 from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
-from indexer.core.naming import PHOTO_SUFFIXES
+from indexer.core.naming import is_photo
 from indexer.core.signatures import MIN_IMAGE_SIDE
 
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
@@ -314,7 +314,7 @@ def check_bark_id_zip(path: Path, *, max_members: int, max_member_bytes: int, ma
                 raise ValueError(f"zip member {name!r} is encrypted")
             if parts and parts[0] == "__MACOSX" or PurePosixPath(name).name.startswith("."):
                 continue
-            if PurePosixPath(name).suffix.lower() not in PHOTO_SUFFIXES:
+            if not is_photo(PurePosixPath(name)):  # masks (<stem>_mask.png) are no photos
                 continue
             if len(parts) != 2:
                 raise ValueError(

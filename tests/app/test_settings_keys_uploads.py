@@ -68,6 +68,7 @@ def _zip(tmp_path, entries: dict[str, bytes], compression=zipfile.ZIP_STORED):
 
 def test_zip_in_bark_id_layout_lists_its_photos_and_skips_other_files(tmp_path):
     path = _zip(tmp_path, {"EL-tree-1_frame-1/a.jpg": b"x", "EL-tree-1_frame-1/notes.txt": b"y",
+                           "EL-tree-1_frame-1/a_mask.png": b"m",
                            "__MACOSX/EL-tree-1_frame-1/._a.jpg": b"z", "RP-tree-2_frame-3/b.PNG": b"w"})
     members = check_bark_id_zip(path, max_members=10, max_member_bytes=100, max_total_bytes=1000,
                                 max_entries=10)
