@@ -189,3 +189,13 @@ def test_the_openapi_lists_problems_per_route_and_no_fastapi_validation_schemas(
     models = [name for name in schemas if not name.startswith("Body_")]
     assert [name for name in models if "examples" not in schemas[name]] == []
     assert spec["paths"]["/v1/trees"]["post"]["responses"]["201"]["links"]["getTree"]["operationId"] == "getTree"
+
+
+def test_a_multipart_body_that_cannot_be_parsed_is_422_form_invalid(server, keys):
+    broken = b'--zz\r\nContent-Disposition: form-data; name="photo"; filename="a.jpg"\r\nno end of the part headers'
+    with server.client(keys.identify) as client:
+        answer = client.post("/v1/identify", content=broken,
+                             headers={"Content-Type": "multipart/form-data; boundary=zz"})
+    problem = assert_problem(answer, 422, "not a readable form", type="validation-error")
+    assert problem["errors"] == [{"loc": ["body"], "msg": "not a readable form (Invalid multipart data.)",
+                                  "type": "form_invalid"}]
