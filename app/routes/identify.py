@@ -10,6 +10,7 @@ from fastapi import APIRouter, File, Form, UploadFile
 from app.admission import SignatureSlot
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
 from app.errors import problems
+from app.request_context import current_request_id
 from app.schemas import IdentifyResponse
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.imageio import ACCEPTED_FORMATS
@@ -71,7 +72,8 @@ def identify(
     image = decode_photo(data, name, settings.max_pixels, identifier.maker.conf.max_side)
     decode_ms = (time.perf_counter() - started) * 1e3
     result = identifier.identify(
-        data, image=image, top_k=top_k or settings.top_k, lat=lat, lon=lon, key_id=caller.key_id, name=name
+        data, image=image, top_k=top_k or settings.top_k, lat=lat, lon=lon, key_id=caller.key_id, name=name,
+        request_id=current_request_id(),
     )
     body = result.to_dict(include_matches=True)
     stages = body.pop("timings_ms")

@@ -246,12 +246,12 @@ class Identifier:
                  lat: float | None = None, lon: float | None = None,
                  radius_km: float | None = None, image: np.ndarray | None = None,
                  mask: np.ndarray | None = None, key_id: int | None = None, log: bool = True,
-                 name: str = "upload") -> IdentifyResult:
+                 name: str = "upload", request_id: str | None = None) -> IdentifyResult:
         """Identify one photo (see the module docstring for the stages).
 
         lat/lon in degrees: only trees within `radius_km` (default: the identifier's) or without a
         location are searched. With `log`, the query is written to the identification log with
-        `key_id`. `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
+        `key_id` (and `request_id`, the HTTP request's id). `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
         IdentifyError for bad arguments. BLAS threads are capped (`BlasLimit`) meanwhile.
         """
         if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
@@ -264,7 +264,10 @@ class Identifier:
             result = self._search(image_bytes, image, mask, name, int(top_k), lat, lon, radius)
         if log:  # an identification is answered only once it is logged (507 on a full disk)
             with storage_full_guard("the identification log"), self.store.session() as session:
-                session.add(IdentificationLog(key_id=key_id, result=result.to_dict(include_matches=False),
+                logged = result.to_dict(include_matches=False)
+                if request_id is not None:
+                    logged["request_id"] = request_id
+                session.add(IdentificationLog(key_id=key_id, result=logged,
                                               novel=result.novel, latency_ms=result.timings_ms["total"]))
         return result
 
