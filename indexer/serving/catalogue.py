@@ -129,8 +129,9 @@ def update_tree(store: Store, tree_id: int, patch: dict[str, Any], *,
                 raise VersionMismatch(int(tree.version))
             current = {"external_ref": tree.external_ref, "species": tree.species, "latitude": tree.latitude,
                        "longitude": tree.longitude, "metadata": tree.metadata_ or {}}
-            merged = merge_patch(current, patch)
-            merged["metadata"] = merged.get("metadata") or {}
+            merged = merge_patch(current, patch)  # a field set to null is removed: read back as None
+            merged = {name: merged.get(name) for name in EDITABLE_TREE_FIELDS} | {
+                "metadata": merged.get("metadata") or {}}
             if merged.get("external_ref") is None:
                 raise IdentifyError("external_ref cannot be removed")
             validate_location(merged.get("latitude"), merged.get("longitude"))
