@@ -95,7 +95,10 @@ def test_trees_created_on_both_processes_at_once_exist_once_each(servers, keys):
     refs = [f"CC-tree-{i}" for i in range(6)]
 
     def create(ref):
-        return lambda server: server.client(keys.enroll).post("/v1/trees", json={"external_ref": ref})
+        def call(server):
+            with server.client(keys.enroll) as client:
+                return client.post("/v1/trees", json={"external_ref": ref})
+        return call
 
     answers = interleaved(servers, [(i % 2, create(ref)) for i, ref in enumerate(refs)])
     assert [a.status_code for a in answers] == [201] * len(refs)
