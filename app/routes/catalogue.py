@@ -9,8 +9,6 @@ Lists are paged by an opaque cursor (`next_cursor`, and a `Link: rel="next"` hea
 
 from __future__ import annotations
 
-import base64
-import binascii
 import hashlib
 import json
 import mimetypes
@@ -44,6 +42,7 @@ from app.schemas import (
 )
 from indexer.core.imageio import ACCEPTED_FORMATS
 from indexer.serving.catalogue import create_tree as create_tree_row
+from indexer.serving.cursors import BadCursor, encode_cursor, id_after
 from indexer.serving.catalogue import update_tree as update_tree_row
 from indexer.serving.enrollment import NewSurface
 from indexer.serving.catalogue_queries import (
@@ -434,25 +433,18 @@ def _cursor_scope(*parts: Any) -> str:
 
 
 def _write_cursor(scope: str, after_id: int) -> str:
-    raw = json.dumps({"s": scope, "after": after_id}, separators=(",", ":")).encode()
-    return base64.urlsafe_b64encode(raw).rstrip(b"=").decode()
+    return encode_cursor(scope, {"id": after_id})
 
 
 def _read_cursor(cursor: str | None, scope: str) -> int:
     """The id a page starts after (0: the first page); InvalidCursor for a cursor not handed out
-    by this list with these filters."""
-    if cursor is None:
-        return 0
+    by this list with these filters (the codec is `indexer.serving.cursors`, shared by every list)."""
     try:
-        data = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
-        after = data["after"]
-        valid = data["s"] == scope and isinstance(after, int) and 0 <= after <= MAX_ROW_ID
-    except (binascii.Error, ValueError, TypeError, KeyError):
-        valid = False
-    if not valid:
+        after = id_after(cursor, scope, MAX_ROW_ID)
+    except BadCursor:
         raise InvalidCursor("the cursor was not handed out by this list with these filters; "
-                            "start again without it")
-    return int(after)
+                            "start again without it") from None
+    return after or 0
 
 
 def _next_page(request: Request, response: Response, scope: str, last_id: int) -> str:
