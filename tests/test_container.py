@@ -8,11 +8,14 @@ from __future__ import annotations
 import json
 import re
 import shlex
+import subprocess
+import sys
 import tomllib
 
+import httpx
 import pytest
 
-from tests.support.server import REPO
+from tests.support.server import REPO, Server
 
 yaml = pytest.importorskip("yaml")
 
@@ -102,3 +105,24 @@ def test_the_documented_first_admin_key_command_names_the_compose_service():
     assert "barkid" in compose()["services"]
     for doc in ("README.md", "docs/operations.md"):
         assert command in (REPO / doc).read_text(), doc
+
+
+def test_the_health_probe_passes_on_a_fresh_empty_service_that_is_not_ready(tmp_path):
+    """What the image runs on a new volume: no demo, no key; alive (the probe passes) but not
+    ready (no vocabulary), the data dir 0700."""
+    probe = exec_form(last("HEALTHCHECK").split(" CMD ", 1)[1])
+    assert probe[0] == "python"
+    server = Server(tmp_path / "data").start()
+    try:
+        command = [sys.executable, *(arg.replace("127.0.0.1:8000", f"127.0.0.1:{server.port}") for arg in probe[1:])]
+        assert subprocess.run(command, timeout=30).returncode == 0
+        ready = httpx.get(server.url + "/readyz", timeout=30)
+        assert ready.status_code == 503 and any("model not loaded" in r for r in ready.json()["reasons"])
+        assert not (server.data_dir / "demo").exists()
+        keys = subprocess.run([sys.executable, "-m", "app.cli", "keys", "list", "--data-dir", str(server.data_dir)],
+                              cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert keys.returncode == 0 and keys.stdout.split()[:2] == ["id", "role"] and len(keys.stdout.splitlines()) == 1
+        assert (server.data_dir.stat().st_mode & 0o777) == 0o700
+    finally:
+        server.stop()
+    assert subprocess.run(command, timeout=30, capture_output=True).returncode != 0
