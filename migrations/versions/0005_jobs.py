@@ -1,7 +1,7 @@
 """bulk jobs a client manages: retries, end-of-job callbacks, items by status
 
 Revision ID: 0005
-Revises: 0003
+Revises: 0004
 Create Date: 2026-12-16 20:00:00
 
 enrollment_jobs gains `retry_of` (the job a retry job enrolls again), `callback_url` and
@@ -17,7 +17,7 @@ from alembic import op
 
 
 revision = '0005'
-down_revision = '0003'
+down_revision = '0004'
 branch_labels = None
 depends_on = None
 
