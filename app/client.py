@@ -78,8 +78,11 @@ class Client:
     def request(self, method: str, path: str, *, write: bool = False,
                 files: Callable[[ExitStack], Any] | None = None, **kwargs: Any) -> Any:
         """The JSON body of a 2xx answer. `write` adds one Idempotency-Key for every attempt;
-        `files(stack)` opens the upload anew for each attempt (a retry re-sends it from the start)."""
+        `files(stack)` opens the upload anew for each attempt (a retry re-sends it from the start),
+        with one multipart boundary for all of them: the service tells a retry by its key and body."""
         headers = {"Idempotency-Key": str(uuid.uuid4())} if write else {}
+        if files is not None:
+            headers["Content-Type"] = f"multipart/form-data; boundary={uuid.uuid4().hex}"
         attempt = 0
         while True:
             last = attempt >= self.retries

@@ -189,3 +189,26 @@ def test_the_client_retries_until_the_service_is_back(server, keys, synth_crops,
             waiting.kill()
     assert waiting.returncode == 0, out + err
     assert out.startswith("EL-tree-1 ")
+
+
+def test_a_write_whose_answer_is_lost_is_replayed_not_repeated(server, keys, synth_crops):
+    """The service commits the job, the answer never arrives; the retry (same key, same body)
+    gets the same job back, and no second job exists."""
+    answers: list[httpx.Response] = []
+
+    def lose_first_answer(response: httpx.Response) -> None:
+        if response.request.method == "POST":
+            answers.append(response)
+            if len(answers) == 1:
+                raise httpx.ReadError("connection lost before the answer was read", request=response.request)
+
+    http = httpx.Client(base_url=server.url, timeout=60, event_hooks={"response": [lose_first_answer]})
+    photos = split(synth_crops, "EL-tree-2_frame-1")[0][2:4]
+    with Client(server.url, keys.enroll, retries=2, http=http) as client:
+        before = {job["id"] for job in client.jobs(None, 100, every_page=True)}
+        job = client.enroll("LT-tree-8", "LT-tree-8_frame-1", photos)
+        after = {job["id"] for job in client.jobs(None, 100, every_page=True)}
+    assert [a.status_code for a in answers] == [202, 202]
+    assert answers[1].headers.get("Idempotent-Replayed") == "true"
+    assert answers[0].request.headers["Idempotency-Key"] == answers[1].request.headers["Idempotency-Key"]
+    assert after - before == {job["id"]}
