@@ -141,15 +141,12 @@ def test_job_and_jobs_show_the_enrollment(server, keys, enrolled):
     job_id = int(enrolled[0].stdout.split(": job ", 1)[1].split()[0])
     shown = run_client(server, keys.enroll, "job", str(job_id))
     assert shown.returncode == 0 and shown.stdout.startswith(f"job {job_id} done: ")
-    listed = run_client(server, keys.enroll, "jobs", "--all")
+    listed = run_client(server, keys.enroll, "jobs", "--all", "--limit", "1")  # one job a page: the cursor is followed
+    assert listed.returncode == 0, listed.stderr
+    rows = [line.split() for line in listed.stdout.splitlines()[1:]]
+    assert [job_id, "done"] in [[int(row[0]), row[1]] for row in rows]
     with server.client(keys.enroll) as http:
-        lists_jobs = http.get("/v1/enrollments").status_code == 200
-    if lists_jobs:
-        assert listed.returncode == 0, listed.stderr
-        rows = [line.split() for line in listed.stdout.splitlines()[1:]]
-        assert [job_id, "done"] in [[int(row[0]), row[1]] for row in rows]
-    else:  # a service without GET /v1/enrollments: a clear message, not a traceback
-        assert listed.returncode == 1 and "does not list jobs" in listed.stderr
+        assert len(rows) == len({job["id"] for job in http.get("/v1/enrollments", params={"limit": 100}).json()["jobs"]})
 
 
 def test_a_retried_write_sends_the_same_idempotency_key(server, keys, synth_crops, tmp_path):
