@@ -13,6 +13,7 @@ any body is read; the body cap per route.
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -21,6 +22,7 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
@@ -91,6 +93,12 @@ def _integral_bounds(node: Any) -> None:
             _integral_bounds(item)
 
 
+# Files the multipart parser takes in one request (Starlette's `Request.form(max_files=...)`
+# default, which FastAPI keeps): more are 422 whatever the settings. A bulk request's loose photos
+# are one fewer (the zip is a file too); more go in a zip.
+MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].default
+
+
 def _form_fields(schema: dict[str, Any], max_files: int) -> None:
     """A multipart form field is sent or left out, never null: `anyOf [X, null]` becomes X. A list
     of files holds 1 to `max_files`."""
@@ -127,7 +135,8 @@ def api_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]
         for name, body in schemas.items():
             if name.startswith("Body_"):
                 bulk = name == "Body_createEnrollment"
-                _form_fields(body, settings.max_bulk_files if bulk else settings.max_photos_per_request)
+                _form_fields(body, min(settings.max_bulk_files, MAX_FORM_FILES - 1) if bulk
+                             else min(settings.max_photos_per_request, MAX_FORM_FILES))
         document_idempotency(schema)
         app.openapi_schema = schema
         return schema

@@ -5,16 +5,26 @@ Checks: not_a_server_error, status_code_conformance, content_type_conformance,
 response_schema_conformance, positive_data_acceptance, allow_header_conformance; phases: examples,
 coverage, fuzzing and stateful (the OpenAPI links from created trees, surfaces, images and jobs).
 
-One exclusion, configured below and pinned by `test_photo_routes_refuse_schema_valid_bytes_that_are_no_photo`:
+Each request gets a fresh `Idempotency-Key` where it sends one (`schemathesis_hooks.py`): a key
+names one request, and a generator reuses the example key for different bodies (422
+idempotency-key-reused, as the contract says).
+
+Two exclusions. An edit's If-Match must be the tree's current ETag, which a schema cannot know:
+on updateTree positive_data_acceptance also accepts 412 (the stateful phase follows the link from
+getTree with the real ETag). And one configured below and pinned by `test_photo_routes_refuse_schema_valid_bytes_that_are_no_photo`:
 on the photo routes (identify, createSurface, addImages, createEnrollment) positive_data_acceptance
 also accepts 400 (bad-photo, photo-too-small, bad-archive, bad-request) and 415
 (unsupported-media-type). A photo field is `format: binary`: any bytes are schema-valid, and random
 bytes are not a photo a signature can be made of (nor a zip); where a loose bulk photo goes is told
-by the folder in its file name, which a schema cannot say.
+by the folder in its file name, which a schema cannot say. On the paged lists (listTrees,
+listImages, listEnrollments, listEnrollmentItems) it also accepts 422: a cursor is opaque, any
+string of its pattern is schema-valid, and only one the list handed out (for the same filters) is
+accepted; `test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out` pins that.
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import xml.etree.ElementTree as ElementTree
@@ -22,11 +32,14 @@ from pathlib import Path
 
 import pytest
 
-from tests.app.conftest import assert_problem
+from tests.app.conftest import REPO, assert_problem
 
 CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
           "response_schema_conformance", "positive_data_acceptance", "allow_header_conformance")
 PHOTO_OPERATIONS = ("identify", "createSurface", "addImages", "createEnrollment")
+# Paged lists: a cursor is opaque, so any string of its pattern is schema-valid, and only the ones a
+# list handed out are accepted (422 invalid-cursor otherwise).
+CURSOR_OPERATIONS = ("listTrees", "listImages", "listEnrollments", "listEnrollmentItems")
 # Test cases per operation and phase: one pass of every phase, about 1,400 requests in 40 s on two
 # busy cores, so the module stays within 3 minutes (`--max-time` would repeat the fuzzing and
 # stateful phases until it is spent: a floor, not a ceiling). RUN_TIMEOUT_S is the hard bound.
@@ -41,6 +54,14 @@ expected-statuses = ["2xx", "401", "403", "404", "409"]
 [[operations]]
 include-operation-id = {list(PHOTO_OPERATIONS)!r}
 checks.positive_data_acceptance.expected-statuses = ["2xx", "400", "401", "403", "404", "409", "415"]
+
+[[operations]]
+include-operation-id = {list(CURSOR_OPERATIONS)!r}
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "422"]
+
+[[operations]]
+include-operation-id = ["updateTree"]
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "412"]
 """
 
 
@@ -66,7 +87,10 @@ def test_the_api_conforms_to_its_openapi_document(server, keys, tmp_path):
         "--seed", str(SEED), "--workers", "1", "--request-timeout", "60",
         "--no-shrink", "--report", "junit", "--report-junit-path", str(junit), "--output-truncate", "true",
     ]
-    run = subprocess.run(command, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=tmp_path)
+    # A fresh Idempotency-Key per request, as a client sends (tests/app/schemathesis_hooks.py).
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": "tests.app.schemathesis_hooks",
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
+    run = subprocess.run(command, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=tmp_path, env=env)
     assert junit.exists(), run.stdout[-4000:] + run.stderr[-4000:]
     failures = _failures(junit)
     assert not failures, "\n\n".join(failures)[:20000]
@@ -94,3 +118,11 @@ def test_photo_routes_refuse_schema_valid_bytes_that_are_no_photo(server, keys, 
         else:
             answer = client.post("/v1/enrollments", files=[("photos", ("p.jpg", junk))])
     assert_problem(answer, status, type=kind)
+
+
+@pytest.mark.parametrize("path", ["/v1/trees", "/v1/enrollments"])
+def test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out(server, keys, path):
+    """Why positive_data_acceptance allows 422 on the paged lists: `cursor=0` matches the cursor's
+    pattern, but no list hands it out."""
+    with server.client(keys.admin) as client:
+        assert_problem(client.get(path, params={"cursor": "0"}), 422, type="invalid-cursor")

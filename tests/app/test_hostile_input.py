@@ -124,19 +124,21 @@ def test_a_tree_body_that_is_not_json_is_422(server, keys, body):
     assert error["errors"][0]["type"] == "json_invalid"
 
 
-@pytest.mark.parametrize("method, path, allowed", [
-    ("OPTIONS", "/v1/trees", "GET, POST"),
-    ("PUT", "/v1/trees", "GET, POST"),
-    ("OPTIONS", "/v1/trees/1", "DELETE, GET"),
-    ("PATCH", "/v1/surfaces/1", "DELETE, GET"),
-    ("OPTIONS", "/v1/identify", "POST"),
+@pytest.mark.parametrize("method, path, template", [
+    ("OPTIONS", "/v1/trees", "/v1/trees"),
+    ("PUT", "/v1/trees", "/v1/trees"),
+    ("OPTIONS", "/v1/trees/1", "/v1/trees/{tree_id}"),
+    ("PUT", "/v1/surfaces/1", "/v1/surfaces/{surface_id}"),
+    ("OPTIONS", "/v1/identify", "/v1/identify"),
 ])
-def test_a_method_the_path_does_not_serve_is_405_listing_every_method_it_does(server, method, path, allowed):
+def test_a_method_the_path_does_not_serve_is_405_listing_every_method_it_does(server, method, path, template):
     with server.client() as client:
+        served = sorted(m.upper() for m in client.get("/openapi.json").json()["paths"][template])
         answer = client.request(method, path)
+    assert method not in served
     problem = _error(answer, 405, method, type="method-not-allowed")
-    assert answer.headers["Allow"] == allowed
-    assert problem["allowed"] == allowed.split(", ")
+    assert answer.headers["Allow"] == ", ".join(served)
+    assert problem["allowed"] == served
 
 
 def test_a_bulk_photo_with_a_very_long_name_is_accepted_and_enrolled(server, keys, synth_crops):
