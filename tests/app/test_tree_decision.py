@@ -22,12 +22,12 @@ def identify(client, photo: Path, **form):
     return client.post("/v1/identify", files={"photo": (photo.name, photo.read_bytes(), "image/jpeg")}, data=form)
 
 
-def enroll(client, ref: str, label: str, photos: list[Path]) -> int:
-    """Create tree `ref` with one surface of `photos`; returns the tree id."""
+def enroll(client, ref: str, label: str, photos: list[Path], **form: str) -> int:
+    """Create tree `ref` with one surface of `photos` (`form`: more form fields); returns the tree id."""
     tree = client.post("/v1/trees", json={"external_ref": ref})
     assert tree.status_code == 201, tree.text
     files = [("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos]
-    surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label})
+    surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label, **form})
     assert surface.status_code == 201, surface.text
     return tree.json()["id"]
 
@@ -83,7 +83,8 @@ def test_calibrate_stores_a_tree_margin_that_identify_then_uses(server, keys, tr
 def test_the_same_photos_on_two_trees_are_ambiguous_with_both_trees(server, keys, trees, synth_crops):
     enrolled, held_out = split(synth_crops, TWIN_SURFACE)
     with server.client(keys.enroll) as client:
-        twin = enroll(client, "TWIN-tree-1", "TWIN-tree-1_frame-1", enrolled)
+        # the same photos on a second tree: refused (409 duplicate-image) unless allowed
+        twin = enroll(client, "TWIN-tree-1", "TWIN-tree-1_frame-1", enrolled, allow_duplicate="true")
     with server.client(keys.identify) as client:
         for photo, top_k in ((held_out[0], "1"), (enrolled[0], "3")):
             answer = identify(client, photo, top_k=top_k)
