@@ -11,7 +11,8 @@ one `Idempotency-Key`, the same on every retry, so that a retried write is appli
 
 Exit codes: 0 done; 1 the service answered an error; 2 a usage error (bad flag, no key, no
 photos); 3 the service could not be reached; 4 answered but not a success (identify: novel or
-ambiguous; enroll/job --wait: the job failed, was cancelled or has failed photos).
+ambiguous; enroll/job --wait: the job failed, was cancelled or has failed photos); 130
+interrupted (Ctrl-C; a queued job goes on in the service).
 """
 
 from __future__ import annotations
@@ -21,8 +22,10 @@ import json
 import mimetypes
 import os
 import sys
+import tempfile
 import time
 import uuid
+import zipfile
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Callable
@@ -34,6 +37,7 @@ from indexer.core.naming import is_photo, surface_name
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 EXIT_OK, EXIT_ANSWERED_ERROR, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_SUCCESS = 0, 1, 2, 3, 4
+EXIT_INTERRUPTED = 130  # Ctrl-C, as shells report SIGINT
 RETRY_STATUSES = {429, 502, 503, 504}
 IN_FLIGHT = "idempotency-key-in-flight"  # 409: the same write is still being carried out
 RUNNING_JOB = {"queued", "running"}
@@ -132,9 +136,18 @@ class Client:
         return surface_name(tree["external_ref"], number)
 
     def enroll(self, tree_ref: str, label: str, photos: list[Path]) -> dict:
-        """One bulk job enrolling `photos` on surface `label` of tree `tree_ref` (202: the job)."""
-        return self.request("POST", "/v1/enrollments", write=True, data={"tree": tree_ref, "surface": label},
-                            files=lambda stack: [("photos", _upload(stack, p)) for p in photos])
+        """One bulk job enrolling `photos` on surface `label` of tree `tree_ref` (202: the job).
+
+        The photos travel as one zip in the Bark-Id layout `<label>/<photo>` (stored, not
+        compressed: photos are compressed already), written once so that every attempt sends the
+        same bytes through one open file, however many photos the folder holds."""
+        with tempfile.TemporaryDirectory(prefix="barkid-client-") as folder:
+            archive = Path(folder) / "photos.zip"
+            with zipfile.ZipFile(archive, "w", zipfile.ZIP_STORED) as zipped:
+                for photo in photos:
+                    zipped.write(photo, f"{label}/{photo.name}")
+            return self.request("POST", "/v1/enrollments", write=True, data={"tree": tree_ref},
+                                files=lambda stack: {"archive": _upload(stack, archive)})
 
     def job(self, job_id: int, items: bool = False) -> dict:
         return self.request("GET", f"/v1/enrollments/{job_id}", params={"items": str(items).lower()})
@@ -323,6 +336,12 @@ def cli(argv: list[str]) -> int:
         return _usage("set BARKID_API_KEY to an API key (barkid keys create --role identify|enroll)")
     if args.retries < 0 or args.timeout <= 0:
         return _usage("--retries must be ≥ 0 and --timeout > 0")
+    try:
+        url = httpx.URL(args.url)
+    except httpx.InvalidURL as exc:
+        return _usage(f"--url {args.url!r}: {exc}")
+    if url.scheme not in {"http", "https"} or not url.host:
+        return _usage(f"--url {args.url!r}: not an http:// or https:// URL")
     client = Client(args.url, key, retries=args.retries, timeout=args.timeout)
     try:
         return COMMANDS[args.command](client, args)
@@ -332,8 +351,9 @@ def cli(argv: list[str]) -> int:
     except Unreachable as exc:
         print(f"barkid client: the service does not answer: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
-    except httpx.InvalidURL as exc:
-        return _usage(f"--url: {exc}")
+    except KeyboardInterrupt:
+        print("\nbarkid client: interrupted (a queued job goes on: `barkid client job ID --wait`)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         client.http.close()
 

@@ -123,6 +123,8 @@ def test_usage_errors_exit_2_before_any_request(server, keys, tmp_path):
     assert no_key.returncode == 2 and "BARKID_API_KEY" in no_key.stderr
     one_coordinate = run_client(server, keys.identify, "identify", str(tmp_path / "x.jpg"), "--lat", "1")
     assert one_coordinate.returncode == 2 and "--lon" in one_coordinate.stderr
+    not_http = run_client(server, keys.identify, "identify", __file__, "--url", "ftp://127.0.0.1/")
+    assert not_http.returncode == 2 and "http://" in not_http.stderr
     (tmp_path / "empty").mkdir()
     no_photos = run_client(server, keys.enroll, "enroll", "EL-tree-9", str(tmp_path / "empty"))
     assert no_photos.returncode == 2 and "no photos" in no_photos.stderr
