@@ -257,7 +257,8 @@ def _job(client: Client, args: argparse.Namespace) -> int:
 
 def _report(job: dict) -> int:
     """Print a job's outcome and its failed photos with their reasons; its exit code."""
-    print(f"job {job['id']} {job['status']}: {job['done']} enrolled, {job['failed']} failed, "
+    cancelled = f", {job['cancelled']} cancelled" if job.get("cancelled") else ""
+    print(f"job {job['id']} {job['status']}: {job['done']} enrolled, {job['failed']} failed{cancelled}, "
           f"{job['pending']} pending of {job['total']}" + (f" ({job['error']})" if job.get("error") else ""))
     for item in job.get("items") or []:
         if item["status"] == "failed":
