@@ -107,9 +107,10 @@ def test_the_documented_first_admin_key_command_names_the_compose_service():
         assert command in (REPO / doc).read_text(), doc
 
 
-def test_the_health_probe_passes_on_a_fresh_empty_service_that_is_not_ready(tmp_path):
+def test_a_fresh_empty_service_is_alive_not_ready_until_a_vocabulary_is_stored(tmp_path, synth_small):
     """What the image runs on a new volume: no demo, no key; alive (the probe passes) but not
-    ready (no vocabulary), the data dir 0700."""
+    ready (no vocabulary), the data dir 0700; `barkid index vocab`, run beside it as the
+    deployment docs say, makes it ready without a restart."""
     probe = exec_form(last("HEALTHCHECK").split(" CMD ", 1)[1])
     assert probe[0] == "python"
     server = Server(tmp_path / "data").start()
@@ -122,6 +123,11 @@ def test_the_health_probe_passes_on_a_fresh_empty_service_that_is_not_ready(tmp_
         keys = subprocess.run([sys.executable, "-m", "app.cli", "keys", "list", "--data-dir", str(server.data_dir)],
                               cwd=REPO, capture_output=True, text=True, timeout=60)
         assert keys.returncode == 0 and keys.stdout.split()[:2] == ["id", "role"] and len(keys.stdout.splitlines()) == 1
+        vocab = subprocess.run([sys.executable, "-m", "app.cli", "index", "vocab", str(synth_small / "EL-tree-1_frame-1"),
+                                "--k", "64", "--data-dir", str(server.data_dir)], cwd=REPO, capture_output=True, timeout=300)
+        assert vocab.returncode == 0, vocab.stderr[-2000:]
+        ready = httpx.get(server.url + "/readyz", timeout=60)
+        assert ready.status_code == 200, ready.text
         assert (server.data_dir.stat().st_mode & 0o777) == 0o700
     finally:
         server.stop()
