@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from alembic import command
 from alembic.config import Config
@@ -65,7 +66,11 @@ def sqlite_path(url: str) -> Path | None:
     parsed = make_url(url)
     if not parsed.drivername.startswith("sqlite") or not parsed.database or parsed.database == ":memory:":
         return None
-    return Path(parsed.database)
+    database = parsed.database
+    if str(parsed.query.get("uri", "")).lower() in ("true", "1") and database.startswith("file:"):
+        # An SQLite URI filename (`sqlite:///file:/path?mode=ro&uri=true`): the path after `file:`.
+        database = urlsplit(database).path
+    return Path(database)
 
 
 PRIVATE_FILE = 0o600  # the database, its -wal / -shm and the index files: the owner alone

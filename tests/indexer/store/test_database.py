@@ -16,6 +16,7 @@ from indexer.store.database import (
     alembic_config,
     default_database_url,
     default_index_path,
+    sqlite_path,
     upgrade_database,
 )
 from indexer.store.keys import create_api_key, find_api_key
@@ -216,3 +217,10 @@ def test_ids_span_64_bits_as_the_api_ids_do(store):
         assert session.get(Tree, 2**63 - 1) is None
         assert session.get(Surface, big + 1).tree_id == big
         assert session.scalars(select(Surface).where(Surface.tree_id == 2**63 - 1)).all() == []
+
+
+def test_an_sqlite_uri_filename_names_the_file_after_file_colon(tmp_path):
+    database = tmp_path / "barkid.sqlite"
+    assert sqlite_path(f"sqlite:///file:{database}?mode=ro&uri=true") == database
+    assert sqlite_path(f"sqlite:///{database}") == database
+    assert sqlite_path("sqlite://") is None
