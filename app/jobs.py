@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import httpx
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from app.errors import BadRequest, JobEnded, JobNotEnded, NothingToRetry, not_found
@@ -600,6 +600,10 @@ class EnrollmentWorker:
     def _finish(self, session: Session, job: EnrollmentJob, reason: str | None = None) -> None:
         """Close a job: counts from its items; cancelled stays cancelled; failed with `reason`, or
         when every photo failed; else done. Its upload folder goes once no photo is kept in it."""
+        # Write the row before reading its state (SQLite's write lock, PostgreSQL's row lock), so a
+        # cancel committed meanwhile is seen here and kept, and none lands until this commits.
+        session.execute(update(EnrollmentJob).where(EnrollmentJob.id == job.id).values(updated=utcnow()))
+        session.refresh(job)
         counts: dict[str, int] = {}
         for item in job.items:
             counts[item.status] = counts.get(item.status, 0) + 1

@@ -124,7 +124,9 @@ def test_a_job_that_cannot_resume_is_failed_with_the_reason(server, prepared, sy
     assert sum(i["status"] == "done" for i in job["items"]) == images_before - sum(
         len(split(synth_crops, s)[0]) for s in SURFACES)
     assert ready.status_code == 503 and not ready.json()["checks"]["model"]
-    assert not files_under(server.data_dir / "uploads")
+    # The failed photos are kept for a retry once the model is back (keep_failed_photos_hours).
+    failed = [i for i in job["items"] if i["status"] == "failed"]
+    assert len(files_under(server.data_dir / "uploads")) == len(failed)
 
 
 def test_index_is_rebuilt_after_its_file_is_deleted(server, prepared, synth_crops):
