@@ -1,6 +1,6 @@
 """End-to-end tests of the HTTP service: one real `barkid serve` (uvicorn) for the module, a real
 database — the module runs twice, on a SQLite file and on a PostgreSQL database (`-k postgres`) —
-and the real descriptor backend (SIFT unless the shipped DeepBark model exists)."""
+and the real descriptor backend (the one `auto` serves: `models/weights/selection.json`)."""
 
 from __future__ import annotations
 
@@ -191,7 +191,9 @@ def test_bulk_zip_enrollment_reports_progress_and_per_file_errors(server, keys, 
     with server.client(keys.identify) as client:
         best = identify(client, held_out[0]).json()["candidates"][0]
     assert best["surface_label"] == BULK_SURFACE and best["external_ref"] == "EL-tree-2"
-    assert not files_under(server.data_dir / "uploads")  # staged files removed once done
+    # Staged files are removed once enrolled; the failed photo's is kept for a retry.
+    left = files_under(server.data_dir / "uploads")
+    assert len(left) == 1 and next(iter(left)).endswith("broken.jpg"), left
 
 
 # ------------------------------------------------------------------------------------ security, bad input
