@@ -28,12 +28,13 @@ from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
 from app.errors import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.idempotency import IdempotencyMiddleware, document_idempotency
-from app.routes import catalogue, enrollments, health, identify
+from app.routes import catalogue, enrollments, health, identify, keys
 from app.request_context import RequestContextMiddleware
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service
 from app.settings import Settings
+from app.ui import install_ui
 from app.uploads import BodyLimitMiddleware, KeyBeforeBodyMiddleware
 from indexer.pipeline.demo import DemoAccess, demo_access_if_empty
 
@@ -181,9 +182,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def count_error(status: int) -> None:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
-    routers = (identify.router, catalogue.router, enrollments.router, health.router)
+    routers = (identify.router, catalogue.router, enrollments.router, health.router, keys.router)
     for router in routers:
         app.include_router(router)
+    install_ui(app)  # /ui: the browser page over the /v1 API
     # Every route with its full path (the app's own, /docs and /openapi.json, and the routers').
     routes = [*app.routes, *(route for router in routers for route in router.routes)]
     app.add_middleware(IdempotencyMiddleware, store_of=lambda: service.store, ttl_s=settings.idempotency_ttl_s,
