@@ -32,6 +32,7 @@ from app.errors import (
     ApiError,
     IdempotencyKeyInFlight,
     IdempotencyKeyReused,
+    ProblemType,
     problem_body,
     problem_headers,
 )
@@ -109,8 +110,10 @@ class IdempotencyMiddleware:
             body_sha256 = await _spool_body(receive, spool)
             if body_sha256 is None:  # the client went away before the body was complete
                 return
-            print_ = fingerprint(scope["method"], scope["path"], scope.get("query_string", b""), key_id, body_sha256)
-            outcome = await run_in_threadpool(claim, store, key_id, key, print_, ttl=self.ttl, lease=self.lease)
+            request_print = fingerprint(scope["method"], scope["path"], scope.get("query_string", b""), key_id,
+                                        body_sha256)
+            outcome = await run_in_threadpool(claim, store, key_id, key, request_print, ttl=self.ttl,
+                                              lease=self.lease)
             if isinstance(outcome, Reused):
                 await self._error(send, scope, IdempotencyKeyReused(
                     f"the {HEADER} {key!r} was used for another request (method, path or body); "
@@ -163,7 +166,8 @@ class IdempotencyMiddleware:
         kind = PROBLEMS[type(exc)]
         await self._problem(send, scope, kind, exc.detail, exc.extensions)
 
-    async def _problem(self, send: Send, scope: Scope, kind: Any, detail: str, extensions: dict[str, Any]) -> None:
+    async def _problem(self, send: Send, scope: Scope, kind: ProblemType, detail: str,
+                       extensions: dict[str, Any]) -> None:
         if self.on_reject is not None:
             self.on_reject(kind.status)
         content = json.dumps(problem_body(kind, detail, scope["path"], **extensions)).encode()

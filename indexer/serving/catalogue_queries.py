@@ -73,11 +73,6 @@ def surfaces_of(session: Session, tree_id: int) -> list[Surface]:
     return list(session.scalars(select(Surface).where(Surface.tree_id == tree_id).order_by(Surface.id)).all())
 
 
-def surface_labels(session: Session, tree_id: int) -> set[str]:
-    """The labels a tree's surfaces already use."""
-    return set(session.scalars(select(Surface.label).where(Surface.tree_id == tree_id)).all())
-
-
 def images_of(session: Session, surface_id: int) -> list[ImageRecord]:
     """The photos of a surface, oldest first."""
     return list(session.scalars(

@@ -26,6 +26,8 @@ IN_FLIGHT = "in_flight"
 DONE = "done"
 # Expired records deleted per claim: the purge never makes one request slow.
 PURGE_BATCH = 100
+# The Retry-After of a key in flight: a write takes seconds, not the whole lease.
+IN_FLIGHT_RETRY_AFTER_S = 2
 
 
 @dataclass(frozen=True)
@@ -98,7 +100,8 @@ def claim(store: Store, key_id: int, key: str, fingerprint: str, *, ttl: timedel
                     return Replay(int(record.status or 0), dict(record.headers or {}), bytes(record.body or b""))
                 locked_until = as_utc(record.locked_until)
                 if locked_until > now:
-                    return InFlight(max(1, int((locked_until - now).total_seconds() + 0.999)))
+                    remaining = int((locked_until - now).total_seconds() + 0.999)
+                    return InFlight(max(1, min(remaining, IN_FLIGHT_RETRY_AFTER_S)))
                 record.locked_until = now + lease  # abandoned by a process that died: take it over
                 record.expires_at = now + ttl
                 return Claimed()

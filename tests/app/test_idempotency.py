@@ -1,6 +1,7 @@
 """Idempotency-Key against the real service: a write whose answer was lost is answered again from
 the first attempt (also after a restart), never carried out twice; another request with the same
-key is 422, the same one while the first runs is 409 or a replay; keys belong to one API key."""
+key is 422, the same one while the first runs is 409 or a replay; keys belong to one API key. On
+SQLite and PostgreSQL (`-k postgres`)."""
 
 from __future__ import annotations
 
@@ -11,10 +12,13 @@ import time
 import uuid
 
 import httpx
+import pytest
 
-from tests.app.conftest import Server, assert_problem, photos_of
+from tests.app.conftest import BACKENDS, Server, assert_problem, photos_of
 
 SURFACE = "EL-tree-1_frame-1"
+
+pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
 
 
 def multipart(photos, boundary: str = "barkid-test-boundary") -> tuple[bytes, str]:

@@ -1,6 +1,7 @@
 """Sync against the real service: tree edits guarded by ETag / If-Match, cursor pages with a
 Link header, tree filters (species, near, updated_since), a surface's photos paged and a photo's
-stored bytes, one label per tree's surface, and duplicate photos across surfaces."""
+stored bytes, one label per tree's surface, and duplicate photos across surfaces; on SQLite and
+PostgreSQL (`-k postgres`)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,13 @@ import time
 from datetime import UTC, datetime, timedelta
 
 import httpx
+import pytest
 
-from tests.app.conftest import assert_problem, photos_of
+from tests.app.conftest import BACKENDS, assert_problem, photos_of
 
 MERGE_PATCH = "application/merge-patch+json"
+
+pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
 
 
 def new_tree(client: httpx.Client, ref: str, **fields) -> dict:
