@@ -191,6 +191,8 @@ class Timings(BaseModel):
 
 
 class IdentifyResponse(BaseModel):
+    identification_id: int | None = Field(None, description="The kept identification "
+                                          "(GET /v1/identifications/{id}; its match drawings while the photo is kept)")
     novel: bool = Field(description="True when the best tree's score is below the threshold: an unknown surface")
     ambiguous: bool = Field(False, description="Not novel, but the second-best tree is less than `min_margin` behind "
                             "the best: no single tree is the answer; `candidates` lists both")
