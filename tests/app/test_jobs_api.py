@@ -21,7 +21,7 @@ REAL_SURFACE = "EL-tree-1_frame-1"
 class CallbackReceiver:
     """A tiny HTTP server in a thread: records every POST body; answers `statuses` in turn (then 204)."""
 
-    def __init__(self, statuses: tuple[int, ...] = ()) -> None:
+    def __init__(self, statuses: tuple[int, ...] = (), port: int = 0) -> None:
         self.bodies: list[dict] = []
         self.statuses = list(statuses)
         receiver = self
@@ -38,7 +38,7 @@ class CallbackReceiver:
             def log_message(self, *args) -> None:
                 pass
 
-        self.http = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.http = ThreadingHTTPServer(("127.0.0.1", port), Handler)
         self.url = f"http://127.0.0.1:{self.http.server_address[1]}/jobs-ended"
         self.thread = threading.Thread(target=self.http.serve_forever, daemon=True)
         self.thread.start()
@@ -241,6 +241,29 @@ def test_a_callback_nobody_answers_is_given_up_and_the_service_carries_on(server
         assert "Connect" in job["callback"]["last_error"]
         assert client.get("/healthz").status_code == 200
         assert wait_for(client, junk_job(client, 1))["status"] == "failed"  # the worker carries on
+
+
+def test_a_callback_still_pending_at_a_restart_is_delivered_after_it(server, keys, prepared):
+    port = free_port()
+    url = f"http://127.0.0.1:{port}/after-restart"
+    server.stop()
+    slow = Server(prepared.data_dir, extra_env={"BARKID_CALLBACK_BACKOFF_S": "600"}).start()
+    try:
+        with slow.client(keys.enroll) as client:  # nobody listens yet: the first try fails, the next is in 10 min
+            job_id = junk_job(client, 1, callback_url=url)
+            job = wait_for(client, job_id, until=lambda job: (job["callback"] or {}).get("attempts") == 1, timeout=30)
+            assert job["callback"]["state"] == "pending" and job["callback"]["last_status"] is None
+    finally:
+        slow.stop()
+    receiver = CallbackReceiver(port=port)
+    try:
+        server.start()
+        with server.client(keys.enroll) as client:
+            job = wait_for(client, job_id, until=lambda job: job["callback"]["state"] != "pending", timeout=30)
+        assert (job["callback"]["state"], job["callback"]["attempts"]) == ("delivered", 2)
+        assert [body["id"] for body in receiver.bodies] == [job_id]
+    finally:
+        receiver.close()
 
 
 @pytest.mark.parametrize("url", ["ftp://example.org/x", "http://", "https://exa mple.org/", "file:///etc/passwd",
