@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime, timedelta
 
 import httpx
 import pytest
 
-from tests.app.conftest import BACKENDS, assert_problem, photos_of
+from tests.app.conftest import BACKENDS, Server, assert_problem, database_env, photos_of
 
 MERGE_PATCH = "application/merge-patch+json"
 
@@ -184,3 +185,35 @@ def test_two_surfaces_created_at_once_on_one_tree_get_different_frame_labels(ser
         again = client.post(f"/v1/trees/{tree['id']}/surfaces", data={"label": "sync-labels_frame-2"},
                             files=[("photos", (photos[6].name, photos[6].read_bytes(), "image/jpeg"))])
     assert_problem(again, 409, type="already-exists")
+
+
+def test_two_processes_on_one_postgresql_database_give_one_tree_different_labels_and_share_keys(
+        server, keys, synth_crops, prepared, service_database_url, database_backend):
+    """Across processes only the database orders writers: the tree row lock and the unique label
+    (a losing transaction takes the next frame), and the idempotency table."""
+    if database_backend != "postgres":
+        pytest.skip("two service processes share a database on PostgreSQL")
+    other = Server(prepared.data_dir, extra_env=database_env(service_database_url)).start(timeout=120)
+    try:
+        photos = photos_of(synth_crops, "RP-tree-1_frame-1")
+        with server.client(keys.enroll) as client:
+            tree = new_tree(client, "sync-two-processes")
+
+        def create(pair) -> httpx.Response:
+            target, photo = pair
+            with target.client(keys.enroll) as client:
+                return client.post(f"/v1/trees/{tree['id']}/surfaces", params={"allow_duplicate": "true"},
+                                   files=[("photos", (photo.name, photo.read_bytes(), "image/jpeg"))])
+
+        with ThreadPoolExecutor(2) as pool:
+            answers = list(pool.map(create, [(server, photos[0]), (other, photos[1])]))
+        key = {"Idempotency-Key": "sync-two-processes-key"}
+        with server.client(keys.enroll) as first, other.client(keys.enroll) as second:
+            made = first.post("/v1/trees", json={"external_ref": "sync-two-processes-2"}, headers=key)
+            replayed = second.post("/v1/trees", json={"external_ref": "sync-two-processes-2"}, headers=key)
+    finally:
+        other.stop()
+    assert [a.status_code for a in answers] == [201, 201], [a.text for a in answers]
+    assert sorted(a.json()["label"] for a in answers) == ["sync-two-processes_frame-1", "sync-two-processes_frame-2"]
+    assert made.status_code == replayed.status_code == 201
+    assert replayed.headers["Idempotent-Replayed"] == "true" and replayed.json() == made.json()
