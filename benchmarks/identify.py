@@ -129,13 +129,14 @@ def synthetic_bows(rng: np.random.Generator, n: int, k: int, words: int = 300) -
 
 
 def synthetic_descriptors(rng: np.random.Generator, count: int, n: int, cols: int, dtype: str) -> np.ndarray:
-    """(count, n, cols) descriptors in the stored dtype: uint8 like SIFT, or l2-normalised float16
-    like the learned models."""
+    """(count, n, cols) descriptors in the stored dtype: uint8 like SIFT, or float16 like the
+    learned models (random bytes through a table of 256 values spread around 0 with about unit
+    row norm: GV's cost depends on the shape and dtype, not on the values)."""
+    codes = rng.integers(0, 256, (count, n, cols), dtype=np.uint8)
     if dtype == "uint8":
-        return rng.integers(0, 256, (count, n, cols), dtype=np.uint8)
-    d = rng.standard_normal((count, n, cols), dtype=np.float32)
-    d /= np.linalg.norm(d, axis=2, keepdims=True)
-    return d.astype(np.dtype(dtype).newbyteorder("<"))
+        return codes
+    table = ((np.arange(256, dtype=np.float32) - 127.5) / (73.9 * np.sqrt(cols))).astype(np.dtype(dtype).newbyteorder("<"))
+    return table[codes]
 
 
 def _next_id(session, model) -> int:
