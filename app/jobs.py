@@ -36,6 +36,7 @@ import secrets
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -256,7 +257,7 @@ class CallbackSender:
     says the worker is still on that job (its summary would not be final yet).
     """
 
-    def __init__(self, store: Store, settings: Settings, busy: Any) -> None:
+    def __init__(self, store: Store, settings: Settings, busy: Callable[[int], bool]) -> None:
         self.store = store
         self.settings = settings
         self.busy = busy
