@@ -58,6 +58,8 @@ READY_LIMIT_S = 10.0
 DISK_FULL_STATUS = 507
 INDEX_FILE = "barkid.bow.faiss"
 SERVER_ENV = {"BARKID_JOB_POLL_SECONDS": "0.2"}
+# The load draws from a few dozen photos, so the same bytes go to several surfaces (one shared file).
+SAME_BYTES_ELSEWHERE = {"allow_duplicate": "true"}
 
 
 # ---------------------------------------------------------------------------------- database
@@ -213,7 +215,8 @@ class Load:
         tree_id = answer.json()["id"]
         with self.ledger.lock:
             self.ledger.trees.add(tree_id)
-        answer = enroll.post(f"/v1/trees/{tree_id}/surfaces", files=self._files(rng, rng.randint(1, 2)))
+        answer = enroll.post(f"/v1/trees/{tree_id}/surfaces", files=self._files(rng, rng.randint(1, 2)),
+                             params=SAME_BYTES_ELSEWHERE)
         if answer.status_code == 201:
             body = answer.json()
             with self.ledger.lock:
@@ -228,7 +231,8 @@ class Load:
             if not self.ledger.surfaces:
                 return 0, ""
             surface_id = rng.choice(sorted(self.ledger.surfaces))
-        answer = enroll.post(f"/v1/surfaces/{surface_id}/images", files=self._files(rng, 1))
+        answer = enroll.post(f"/v1/surfaces/{surface_id}/images", files=self._files(rng, 1),
+                             params=SAME_BYTES_ELSEWHERE)
         if answer.status_code == 201:
             with self.ledger.lock:
                 if surface_id in self.ledger.surfaces:
@@ -504,7 +508,8 @@ def _disk_full_cases(server: Server, prepared: Prepared, photos: list[Path], rep
     first, second, new_photo, spare = photos[0], photos[1], photos[2], photos[3]
 
     def upload(client, path: str, *files: Path) -> httpx.Response:
-        return client.post(path, files=[("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in files])
+        return client.post(path, files=[("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in files],
+                           params=SAME_BYTES_ELSEWHERE)
 
     with server.client(prepared.keys.enroll, timeout=60) as client:
         tree = client.post("/v1/trees", json={"external_ref": "FULL-tree-1"}).json()["id"]

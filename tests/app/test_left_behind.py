@@ -25,7 +25,8 @@ def server(prepared):
 
 
 def upload(client, path: str, *photos):
-    return client.post(path, files=[("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos])
+    return client.post(path, files=[("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos],
+                       params={"allow_duplicate": "true"})
 
 
 def stored_files(server: Server) -> set[str]:
