@@ -4,7 +4,10 @@ answer, `Idempotent-Replayed: true`, instead of a second write.
 
 An ASGI middleware, inside the key and body-size checks: the body is received once, hashed while it
 is spooled (`SPOOL_IN_MEMORY` in memory, the rest on disk), and handed to the route from the spool.
-The fingerprint is sha256(method, path and query, API key id, sha256 of the body). Then
+The fingerprint is sha256(method, path and query, API key id, the body's digest). A multipart body's
+digest is that of its parts (each part's name, file name and sha256 of its bytes, in order), read by
+python-multipart's streaming parser as the bytes arrive: a client that builds the retry again gets
+another random boundary, and it is still the same request. Then
 `indexer.store.idempotency.claim` says whether to carry the request out (recorded in flight), to
 replay the stored answer, or to refuse: 422 `idempotency-key-reused` (same key, other request) or
 409 `idempotency-key-in-flight` with Retry-After (the first is still running). The answer of a
@@ -23,6 +26,7 @@ from typing import Any
 
 from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
+from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -107,7 +111,7 @@ class IdempotencyMiddleware:
             await self.app(scope, receive, send)
             return
         with tempfile.SpooledTemporaryFile(max_size=SPOOL_IN_MEMORY) as spool:
-            body_sha256 = await _spool_body(receive, spool)
+            body_sha256 = await _spool_body(receive, spool, headers.get("content-type", ""))
             if body_sha256 is None:  # the client went away before the body was complete
                 return
             request_print = fingerprint(scope["method"], scope["path"], scope.get("query_string", b""), key_id,
@@ -186,9 +190,70 @@ def _key_id(store: Store, api_key: str | None) -> int | None:
         return None if row is None else int(row.id)
 
 
-async def _spool_body(receive: Receive, spool: Any) -> bytes | None:
-    """Receive the whole body into `spool`, hashing it on the way; its sha256 (None: disconnected)."""
+class _PartsDigest:
+    """The digest of a multipart body by its parts, fed chunk by chunk: sha256 over each part's
+    Content-Disposition parameters (name, file name) and the sha256 of its bytes. None after a
+    body the parser refuses (then the raw bytes count)."""
+
+    def __init__(self, boundary: bytes) -> None:
+        self.digest = hashlib.sha256()
+        self.failed = False
+        self._field = b""
+        self._value = b""
+        self._disposition = b""
+        self._part = hashlib.sha256()
+        self.parser = MultipartParser(boundary, {
+            "on_part_begin": self._begin, "on_part_data": self._data, "on_part_end": self._end,
+            "on_header_field": self._header_field, "on_header_value": self._header_value,
+            "on_header_end": self._header_end,
+        })
+
+    def _begin(self) -> None:
+        self._part, self._disposition = hashlib.sha256(), b""
+
+    def _data(self, data: bytes, start: int, end: int) -> None:
+        self._part.update(data[start:end])
+
+    def _header_field(self, data: bytes, start: int, end: int) -> None:
+        self._field += data[start:end]
+
+    def _header_value(self, data: bytes, start: int, end: int) -> None:
+        self._value += data[start:end]
+
+    def _header_end(self) -> None:
+        if self._field.lower() == b"content-disposition":
+            self._disposition = self._value
+        self._field, self._value = b"", b""
+
+    def _end(self) -> None:
+        _, options = parse_options_header(self._disposition)
+        for name in (b"name", b"filename"):
+            value = options.get(name, b"")
+            self.digest.update(len(value).to_bytes(8, "big") + value)
+        self.digest.update(self._part.digest())
+
+    def feed(self, chunk: bytes) -> None:
+        if not self.failed:
+            try:
+                self.parser.write(chunk)
+            except Exception:  # not a readable form: its route answers that; the raw bytes count
+                self.failed = True
+
+    def result(self) -> bytes | None:
+        return None if self.failed else b"multipart:" + self.digest.digest()
+
+
+def _parts_digest(content_type: str) -> _PartsDigest | None:
+    media_type, options = parse_options_header(content_type)
+    boundary = options.get(b"boundary")
+    return _PartsDigest(boundary) if media_type == b"multipart/form-data" and boundary else None
+
+
+async def _spool_body(receive: Receive, spool: Any, content_type: str) -> bytes | None:
+    """Receive the whole body into `spool`, hashing it on the way; its digest (that of its parts
+    for a multipart body), None when the client went away first."""
     digest = hashlib.sha256()
+    parts = _parts_digest(content_type)
     while True:
         message = await receive()
         if message["type"] == "http.disconnect":
@@ -196,9 +261,12 @@ async def _spool_body(receive: Receive, spool: Any) -> bytes | None:
         chunk = message.get("body", b"")
         if chunk:
             digest.update(chunk)
+            if parts is not None:
+                parts.feed(chunk)
             spool.write(chunk)
         if not message.get("more_body", False):
-            return digest.digest()
+            by_parts = parts.result() if parts is not None else None
+            return by_parts or b"raw:" + digest.digest()
 
 
 def _replaying(spool: Any, receive: Receive) -> Receive:

@@ -179,3 +179,22 @@ def test_an_error_answer_is_replayed_too(server, keys):
     assert_problem(taken, 409, type="already-exists")
     assert_problem(again, 409, type="already-exists")
     assert again.headers["Idempotent-Replayed"] == "true"
+
+
+def test_a_retry_built_again_with_another_multipart_boundary_is_the_same_request(server, keys, synth_crops):
+    photos = photos_of(synth_crops, "RP-tree-1_frame-1")[:2]
+    key = {"Idempotency-Key": str(uuid.uuid4())}
+    with server.client(keys.enroll) as client:
+        tree_id = new_tree(client, "idem-boundary")
+
+        def upload(paths):  # httpx draws a new random boundary for every request
+            return client.post(f"/v1/trees/{tree_id}/surfaces", headers=key,
+                               files=[("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in paths])
+
+        first, retry, other = upload(photos), upload(photos), upload(photos[:1])
+        tree = client.get(f"/v1/trees/{tree_id}").json()
+    assert first.request.headers["content-type"] != retry.request.headers["content-type"]
+    assert first.status_code == retry.status_code == 201, retry.text
+    assert retry.headers["Idempotent-Replayed"] == "true" and retry.json() == first.json()
+    assert_problem(other, 422, type="idempotency-key-reused")
+    assert tree["surface_count"] == 1 and tree["image_count"] == 2
