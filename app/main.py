@@ -28,7 +28,7 @@ from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
 from app.errors import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.idempotency import IdempotencyMiddleware, document_idempotency
-from app.routes import catalogue, enrollments, health, identify, keys
+from app.routes import catalogue, enrollments, health, identifications, identify, keys
 from app.request_context import RequestContextMiddleware
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
@@ -182,7 +182,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def count_error(status: int) -> None:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
-    routers = (identify.router, catalogue.router, enrollments.router, health.router, keys.router)
+    routers = (identify.router, catalogue.router, enrollments.router, health.router, keys.router,
+               identifications.router)
     for router in routers:
         app.include_router(router)
     install_ui(app)  # /ui: the browser page over the /v1 API

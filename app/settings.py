@@ -55,6 +55,10 @@ class Settings(BaseSettings):
     threshold: float | None = Field(
         None, description="Novel-surface GV-score threshold; overrides the calibrated one when set."
     )
+    identification_retention_days: float = Field(
+        30, ge=0, le=3650, description="Days an identification's query photo is kept, so its matches can be "
+        "drawn (GET /v1/identifications/{id}/matches/{image_id}.png); 0: photos are not kept."
+    )
     gv_alpha: int = Field(
         GV_ALPHA, ge=1, le=100, description="Geometric verification: spatial neighbours α (default chosen on "
         "validation surfaces; docs/eval/detector_contrast_and_gv.md)."

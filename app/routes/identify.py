@@ -73,7 +73,7 @@ def identify(
     decode_ms = (time.perf_counter() - started) * 1e3
     result = identifier.identify(
         data, image=image, top_k=top_k or settings.top_k, lat=lat, lon=lon, key_id=caller.key_id, name=name,
-        request_id=current_request_id(),
+        request_id=current_request_id(), keep_photo_days=settings.identification_retention_days,
     )
     body = result.to_dict(include_matches=True)
     stages = body.pop("timings_ms")
@@ -83,4 +83,4 @@ def identify(
         candidate["external_ref"] = candidate.pop("tree_ref")
     summary = timings_summary(stages)
     metrics.observe_identify(summary, result.novel)
-    return IdentifyResponse(**body, timings_ms=summary, stages_ms=stages)
+    return IdentifyResponse(**body, timings_ms=summary, stages_ms=stages, identification_id=result.identification_id)

@@ -40,6 +40,7 @@ from indexer.serving.disk_full import storage_full_guard
 from indexer.serving.enrollment import enroll_image
 from indexer.serving.errors import IdentifyError
 from indexer.serving.geo import admissible_image_ids
+from indexer.serving.identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.reindex import reindex
@@ -246,12 +247,15 @@ class Identifier:
                  lat: float | None = None, lon: float | None = None,
                  radius_km: float | None = None, image: np.ndarray | None = None,
                  mask: np.ndarray | None = None, key_id: int | None = None, log: bool = True,
-                 name: str = "upload", request_id: str | None = None) -> IdentifyResult:
+                 name: str = "upload", request_id: str | None = None,
+                 keep_photo_days: float = 0) -> IdentifyResult:
         """Identify one photo (see the module docstring for the stages).
 
         lat/lon in degrees: only trees within `radius_km` (default: the identifier's) or without a
         location are searched. With `log`, the query is written to the identification log with
-        `key_id` (and `request_id`, the HTTP request's id). `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
+        `key_id` (and `request_id`, the HTTP request's id); with `keep_photo_days` > 0 the query photo
+        and each candidate's matches are kept that long (`identifications`), and the result's
+        `identification_id` names the log row. `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
         IdentifyError for bad arguments. BLAS threads are capped (`BlasLimit`) meanwhile.
         """
         if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
@@ -263,12 +267,23 @@ class Identifier:
         with self.blas.limit():
             result = self._search(image_bytes, image, mask, name, int(top_k), lat, lon, radius)
         if log:  # an identification is answered only once it is logged (507 on a full disk)
-            with storage_full_guard("the identification log"), self.store.session() as session:
-                logged = result.to_dict(include_matches=False)
-                if request_id is not None:
-                    logged["request_id"] = request_id
-                session.add(IdentificationLog(key_id=key_id, result=logged,
-                                              novel=result.novel, latency_ms=result.timings_ms["total"]))
+            keep = keep_photo_days > 0 and image_bytes is not None
+            with storage_full_guard("the identification log"):
+                photo_path = keep_query_photo(self.store, bytes(image_bytes), name) if keep else None
+                with self.store.session() as session:
+                    logged = result.to_dict(include_matches=False)
+                    if keep:  # rows (x_query, y_query, x_enrolled, y_enrolled), for drawing them later
+                        for out, candidate in zip(logged["candidates"], result.candidates):
+                            out["matches"] = np.round(np.asarray(candidate.matches, np.float64), 2).tolist()
+                    if request_id is not None:
+                        logged["request_id"] = request_id
+                    row = IdentificationLog(key_id=key_id, result=logged, novel=result.novel,
+                                            latency_ms=result.timings_ms["total"], photo_path=photo_path,
+                                            photo_expires_at=expiry(keep_photo_days) if keep else None)
+                    session.add(row)
+                    session.flush()
+                    result.identification_id = row.id
+            purge_expired_photos(self.store)
         return result
 
     def _search(self, image_bytes: bytes | None, image: np.ndarray | None, mask: np.ndarray | None, name: str,

@@ -75,6 +75,7 @@ class IdentifyResult:
     ambiguous: bool = False
     margin: float | None = None
     min_margin: float | None = None
+    identification_id: int | None = None  # the identification log row, once logged
 
     @property
     def best(self) -> Candidate | None:

@@ -26,7 +26,7 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``api_keys``: only the sha256 of a key is stored; ``role`` is identify | enroll | admin.
 - ``enrollment_jobs`` / ``enrollment_items``: bulk enrollments, one item per uploaded file; an
   item's ``image_id`` is set in the same transaction that inserts the image (see identify.py).
-- ``identification_log``: every query: time, key, result JSON, novel flag, latency.
+- ``identification_log``: every query: time, key, result JSON, novel flag, latency, the kept query photo.
 - ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
   request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
 - ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
@@ -266,6 +266,9 @@ class IdentificationLog(Base):
     result: Mapped[dict[str, Any]] = mapped_column(JSON)
     novel: Mapped[bool] = mapped_column(Boolean)
     latency_ms: Mapped[float] = mapped_column(Float)
+    # The query photo (under the data dir) while kept, for drawing its matches; null when not kept.
+    photo_path: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    photo_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True, index=True)
 
 
 class IdempotencyRecord(Base):

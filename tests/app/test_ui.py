@@ -117,6 +117,9 @@ def test_identify_page_names_the_tree_of_a_held_out_photo(browser, server, keys,
     best = page.locator("#identify-result .candidate").first
     assert best.get_attribute("data-tree") == "EL-tree-1"
     assert best.locator(".bar .fill.pass").count() == 1 and best.locator(".bar .threshold").count() == 1
+    # The kept query photo beside the enrolled one, matches drawn, for the best candidates.
+    page.wait_for_function("(() => { const d = [...document.querySelectorAll('#identify-result figure.matches img')];"
+                           " return d.length > 0 && d.every(i => i.naturalWidth > 0); })()")
     snap(page, "identify")
     assert page.errors == []
 

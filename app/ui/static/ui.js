@@ -173,10 +173,20 @@ $("identify-form").addEventListener("submit", async (event) => {
            el("span", {class: "muted"}, ` ${c.surface_label}`), el("b", {class: "score"}, `${c.score}`)),
         scoreBar(c.score, result.threshold, scale)));
     }
+    const drawings = [];
+    if (result.identification_id) {
+      for (const c of result.candidates.slice(0, 2)) {
+        const figure = el("figure", {class: "matches", "data-image": String(c.image_id)},
+          el("figcaption", {}, `Your photo (left) and ${c.external_ref} · ${c.surface_label} (right): ${c.score} verified matches`));
+        figure.prepend(await blobImage(`/v1/identifications/${result.identification_id}/matches/${c.image_id}.png`,
+                                       `matches with ${c.external_ref}`));
+        drawings.push(figure);
+      }
+    }
     out.replaceChildren(verdict(result),
       el("p", {class: "muted"}, `Threshold ${result.threshold} verified matches (${result.threshold_source}); ` +
          `${result.searched} photos verified in ${Math.round(result.timings_ms.total)} ms.`),
-      result.candidates.length ? list : el("p", {}, "No candidate tree."));
+      result.candidates.length ? list : el("p", {}, "No candidate tree."), ...drawings);
   } catch (err) {
     out.replaceChildren();
     say(`Identify failed: ${err.message}`);
@@ -212,11 +222,11 @@ async function searchTrees(cursor = null) {
 $("tree-search").addEventListener("submit", (event) => { event.preventDefault(); searchTrees(); });
 $("tree-more").addEventListener("click", () => searchTrees(treeCursor));
 
-async function thumbnail(imageId, name) {
-  // The photo route needs the key header, so it is fetched and shown from a blob (scaled by CSS).
-  const img = el("img", {class: "thumb", alt: name, loading: "lazy"});
+async function blobImage(path, name, className = "drawing") {
+  // /v1 routes need the key header, so images are fetched and shown from a blob (scaled by CSS).
+  const img = el("img", {class: className, alt: name});
   try {
-    const blob = await (await api(`/v1/images/${imageId}/photo`)).blob();
+    const blob = await (await api(path)).blob();
     const url = URL.createObjectURL(blob);
     objectUrls.push(url);
     img.src = url;
@@ -242,7 +252,7 @@ async function loadTree(id) {
       block.append(strip);
       $("tree-surfaces").append(block);
       const page = await getJson(`/v1/surfaces/${s.id}/images?limit=12`);
-      for (const image of page.images) strip.append(await thumbnail(image.id, image.file_name));
+      for (const image of page.images) strip.append(await blobImage(`/v1/images/${image.id}/photo`, image.file_name, "thumb"));
     }
     if (!tree.surfaces.length) $("tree-surfaces").append(el("p", {}, "No surface enrolled yet."));
   } catch (err) {

@@ -1,0 +1,74 @@
+"""Kept identifications: the query photo of an identification is kept for a while (the retention
+setting) so that its matches with an enrolled photo can be drawn afterwards.
+
+The verified matches themselves are in the identification's logged result (per candidate, rows
+(x_query, y_query, x_enrolled, y_enrolled) in each photo's own pixels); drawing needs only the two
+photos, with `match_image.draw_matches`.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import select
+
+from indexer.core.files import sha256_bytes, write_durable
+from indexer.core.imageio import read_image
+from indexer.serving.errors import MissingSignature, UnknownImage
+from indexer.serving.match_image import draw_matches
+from indexer.store.database import Store
+from indexer.store.schema import IdentificationLog
+
+PHOTO_DIR = "identifications"
+# Expired photos removed per identification, so a backlog never holds one request up for long.
+PURGE_BATCH = 50
+
+
+def keep_query_photo(store: Store, data: bytes, name: str) -> str:
+    """Write the query photo under <data_dir>/identifications/ (durably; named by its SHA-256, so
+    the same photo sent twice is one file). Returns its path relative to the data dir."""
+    suffix = Path(name).suffix.lower()[:8] if Path(name).suffix else ""
+    relative = Path(PHOTO_DIR) / f"{sha256_bytes(data)}{suffix if suffix.isascii() else ''}"
+    write_durable(store.data_dir / relative, data)
+    return relative.as_posix()
+
+
+def expiry(retention_days: float, now: datetime | None = None) -> datetime:
+    return (now or datetime.now(timezone.utc)) + timedelta(days=retention_days)
+
+
+def purge_expired_photos(store: Store, now: datetime | None = None, batch: int = PURGE_BATCH) -> int:
+    """Forget and remove up to `batch` query photos whose retention ended; a file still named by
+    a row that is kept longer (the same photo sent again) stays. Returns the rows cleared."""
+    now = now or datetime.now(timezone.utc)
+    with store.session() as session:
+        rows = session.scalars(select(IdentificationLog).where(IdentificationLog.photo_expires_at <= now)
+                               .order_by(IdentificationLog.photo_expires_at).limit(batch)).all()
+        paths = {row.photo_path for row in rows if row.photo_path}
+        for row in rows:
+            row.photo_path = None
+            row.photo_expires_at = None
+    for path in paths:
+        with store.sessionmaker() as session:
+            still_used = session.scalars(select(IdentificationLog.id).where(IdentificationLog.photo_path == path)
+                                         .limit(1)).first()
+        if still_used is None:
+            (store.data_dir / path).unlink(missing_ok=True)
+    return len(rows)
+
+
+def identification_matches_png(store: Store, row: IdentificationLog, image_id: int, enrolled_photo: Path,
+                               max_side: int = 800) -> bytes:
+    """The kept query photo beside the enrolled photo `image_id` (one of the identification's
+    candidates) with the verified matches drawn. UnknownImage when `image_id` is not a candidate;
+    MissingSignature when the query photo is no longer kept."""
+    candidates = [c for c in row.result.get("candidates", []) if c.get("image_id") == image_id]
+    if not candidates:
+        raise UnknownImage(f"image {image_id} is not a candidate of identification {row.id}")
+    if not row.photo_path or not (store.data_dir / row.photo_path).is_file():
+        raise MissingSignature(f"the query photo of identification {row.id} is not kept")
+    matches = np.asarray(candidates[0].get("matches", []), np.float64).reshape(-1, 4)
+    return draw_matches(read_image(store.data_dir / row.photo_path), read_image(enrolled_photo), matches,
+                        max_side=max_side)
