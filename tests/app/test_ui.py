@@ -192,4 +192,5 @@ def test_identify_key_cannot_see_the_enroll_page(browser, server, keys):
     page.goto(server.url + "/ui#enroll")
     page.locator("#enroll-refused").wait_for()
     assert page.locator("#enroll-forms").is_hidden()
+    snap(page, "enroll-refused")
     assert page.errors == []
