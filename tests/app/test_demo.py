@@ -34,5 +34,6 @@ def test_demo_if_empty_enrolls_a_forest_and_prints_a_working_curl(tmp_path):
                 body = httpx.post(command[-1], headers={"X-API-Key": key}, files={"photo": handle}, timeout=60).json()
         assert body["candidates"][0]["external_ref"] == expected
         assert body["novel"] is False and body["threshold_source"] == "calibrated"
+        assert body["ambiguous"] is False and body["margin"] >= body["min_margin"]
     finally:
         server.stop()
