@@ -40,16 +40,19 @@ def expiry(retention_days: float, now: datetime | None = None) -> datetime:
 
 
 def purge_expired_photos(store: Store, now: datetime | None = None, batch: int = PURGE_BATCH) -> int:
-    """Forget and remove up to `batch` query photos whose retention ended; a file still named by
-    a row that is kept longer (the same photo sent again) stays. Returns the rows cleared."""
+    """Forget and remove up to `batch` query photos whose retention ended (and their rows' match
+    lists); a file still named by a row that is kept longer (the same photo sent again) stays.
+    Returns the rows cleared."""
     now = now or datetime.now(timezone.utc)
     with store.session() as session:
         rows = session.scalars(select(IdentificationLog).where(IdentificationLog.photo_expires_at <= now)
                                .order_by(IdentificationLog.photo_expires_at).limit(batch)).all()
         paths = {row.photo_path for row in rows if row.photo_path}
-        for row in rows:
+        for row in rows:  # the match lists go with the photo: they only serve its drawings
             row.photo_path = None
             row.photo_expires_at = None
+            row.result = {**row.result, "candidates": [{k: v for k, v in c.items() if k != "matches"}
+                                                       for c in row.result.get("candidates", [])]}
     for path in paths:
         with store.sessionmaker() as session:
             still_used = session.scalars(select(IdentificationLog.id).where(IdentificationLog.photo_path == path)

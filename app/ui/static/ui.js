@@ -107,10 +107,10 @@ function route() {
   while (objectUrls.length) URL.revokeObjectURL(objectUrls.pop());
   say("");
   if (me === null) { show("key"); return; }
-  const [view, id] = (location.hash.slice(1) || "identify").split("/");
+  const [view, id] = (location.hash.slice(1) || (roleAtLeast("identify") ? "identify" : "trees")).split("/");
   const name = VIEWS.includes(view) && view !== "key" ? view : "identify";
-  show(name);
   const allowed = roleAtLeast(NEEDS[name]);
+  show(allowed || name === "enroll" ? name : null);
   if (name === "enroll") {
     $("enroll-refused").hidden = allowed;
     $("enroll-forms").hidden = !allowed;

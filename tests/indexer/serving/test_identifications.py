@@ -21,7 +21,8 @@ def store(tmp_path):
 
 def _row(store: Store, path: str, expires: datetime) -> int:
     with store.session() as session:
-        row = IdentificationLog(key_id=None, result={"candidates": []}, novel=True, latency_ms=1.0,
+        row = IdentificationLog(key_id=None, result={"candidates": [{"image_id": 1, "matches": [[1, 2, 3, 4]]}]},
+                                novel=True, latency_ms=1.0,
                                 photo_path=path, photo_expires_at=expires)
         session.add(row)
         session.flush()
@@ -40,6 +41,8 @@ def test_expired_query_photos_are_removed_and_a_shared_file_kept_longer_stays(st
     assert not (store.data_dir / old).exists() and (store.data_dir / shared).read_bytes() == b"shared photo bytes"
     with store.sessionmaker() as session:
         assert session.get(IdentificationLog, expired).photo_path is None
+        assert session.get(IdentificationLog, expired).result == {"candidates": [{"image_id": 1}]}
+        assert session.get(IdentificationLog, shared_kept).result["candidates"][0]["matches"] == [[1, 2, 3, 4]]
         assert session.get(IdentificationLog, shared_expired).photo_expires_at is None
         assert session.get(IdentificationLog, shared_kept).photo_path == shared
     assert purge_expired_photos(store, now=now) == 0
