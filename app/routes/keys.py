@@ -21,7 +21,7 @@ class KeyOut(BaseModel):
     label: str | None = Field(description="Who or what the key is for, as given at `barkid keys create --label`")
 
 
-@router.get("/keys/me", response_model=KeyOut, operation_id="getCurrentKey", responses=problems(401))
+@router.get("/keys/me", response_model=KeyOut, operation_id="getCurrentKey", responses=problems(401, 422))
 def current_key(caller: LookupKey) -> KeyOut:
     """The role and label of the key in `X-API-Key`. Any valid key may ask (role lookup or higher)."""
     return KeyOut(id=caller.key_id, role=caller.role.name, label=caller.label)
