@@ -99,6 +99,15 @@ class BowIndex:
     def __len__(self) -> int:
         return self.ntotal
 
+    def parameters(self) -> dict[str, int]:
+        """The search parameters of the current kind (written to the sidecar): IVF's nlist and
+        nprobe; none for flat. IVF's recall of the exact top 200 at 100k photos:
+        docs/eval/identify_at_scale.md."""
+        with self._lock:
+            if isinstance(self._index, faiss.IndexIVF):
+                return {"nlist": int(self._index.nlist), "nprobe": int(self._index.nprobe)}
+            return {}
+
     def ids(self) -> set[int]:
         """The image ids in the index."""
         with self._lock:
@@ -216,7 +225,8 @@ class BowIndex:
             data = np.asarray(faiss.serialize_index(self._index)).tobytes()
             meta = {"format": INDEX_FORMAT, "generation": self.generation, "kind": self.kind,
                     "tag": self.tag, "sha256": hashlib.sha256(data).hexdigest(),
-                    "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold}
+                    "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold,
+                    **self.parameters()}
         # The sidecar is written last: a crash in between leaves a sidecar whose checksum no
         # longer matches the file, and ensure_consistent then rebuilds.
         write_durable(target, data)
