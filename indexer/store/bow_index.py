@@ -37,7 +37,7 @@ from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
 from indexer.store.schema import SignatureRecord
 
-DEFAULT_IVF_THRESHOLD = 50_000
+DEFAULT_IVF_THRESHOLD = 200_000  # docs/decisions/ivf-threshold.md: IVF lost true matches at 100k
 DEFAULT_NPROBE = 16
 INDEX_FORMAT = "barkid-bow-index/1"
 
