@@ -9,7 +9,8 @@ import pytest
 from models.runtime import WEIGHTS_DIR, OnnxDescriptor, sha256_of
 
 SIZE_BUDGET_BYTES = 60_000_000  # issue 5: the shipped ONNX files together
-REPORTS = sorted(WEIGHTS_DIR.glob("*.json"))
+SELECTION_RECORD = "selection.json"  # the evaluation record `auto` chooses by (tests/indexer/serving/test_backends.py)
+REPORTS = sorted(p for p in WEIGHTS_DIR.glob("*.json") if p.name != SELECTION_RECORD)
 
 
 def test_every_shipped_model_has_its_export_report_and_matches_its_hash():

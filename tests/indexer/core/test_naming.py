@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.core.imageio import decode_image
+from indexer.core.imageio import UnsupportedFormat, decode_image
 from indexer.core.naming import (
     FAMILIES,
     PHOTO_SUFFIXES,
@@ -49,12 +49,19 @@ def test_bark_id_names_are_made_and_read_back():
         tree_name("oak", 1)
 
 
-def test_every_photo_type_is_one_the_decoder_reads():
+def test_every_photo_type_is_decoded_or_refused_as_an_unsupported_format():
+    """Folders list TIFF and BMP as photos so that such a file fails with a clear 415-style
+    message instead of being skipped; HEIC is covered by test_imageio (OpenCV cannot write it)."""
     image = np.random.default_rng(0).integers(0, 256, (24, 32, 3), dtype=np.uint8)
-    for suffix in PHOTO_SUFFIXES:
+    refused = {".tif", ".tiff", ".bmp"}
+    for suffix in set(PHOTO_SUFFIXES) - {".heic", ".heif"}:
         ok, data = cv2.imencode(suffix, image)
         assert ok, suffix
-        assert decode_image(data.tobytes(), name=f"photo{suffix}").shape == image.shape, suffix
+        if suffix in refused:
+            with pytest.raises(UnsupportedFormat, match="JPEG"):
+                decode_image(data.tobytes(), name=f"photo{suffix}")
+        else:
+            assert decode_image(data.tobytes(), name=f"photo{suffix}").shape == image.shape, suffix
 
 
 def test_photos_masks_and_hidden_names_of_a_folder():
