@@ -5,14 +5,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import httpx
 import pytest
 
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.store.database import DATABASE_FILE, default_database_url
 from tests.support.databases import BACKENDS, copy_database, database_snapshot, query_rows  # noqa: F401
 from tests.support.forest import Keys, Prepared, copy_prepared, prepare_data_dir  # noqa: F401
-from tests.support.server import REPO, Server, free_port  # noqa: F401  (shared by the app tests)
+from tests.support.server import PROBLEM_BASE, REPO, Server, assert_problem, free_port  # noqa: F401  (shared by the app tests)
 
 # Surfaces enrolled by the tests (one per tree); the frame-2 surfaces are never enrolled (novel).
 ENROLLED = ("EL-tree-1_frame-1", "EL-tree-2_frame-1", "RP-tree-1_frame-1")
@@ -45,25 +44,6 @@ def vocabulary_template(synth_crops: Path, tmp_path_factory) -> Prepared:
     Tests copy it, so the costly vocabulary is trained once per test run."""
     data_dir = tmp_path_factory.mktemp("template") / "data"
     return prepare_data_dir(data_dir, [synth_crops / s for s in NEVER_ENROLLED], VOCABULARY_K)
-
-
-PROBLEM_BASE = "https://barkid.dev/problems/"
-
-
-def assert_problem(answer: httpx.Response, status: int, *words: str, type: str | None = None) -> dict:
-    """The RFC 9457 problem document of an error answer: its status, content type and the five
-    standard members; `words` must be in `detail`, `type` is the problem type's name."""
-    assert answer.status_code == status, answer.text
-    assert answer.headers["content-type"] == "application/problem+json", answer.headers
-    body = answer.json()
-    assert set(body) >= {"type", "title", "status", "detail", "instance"}, body
-    assert body["status"] == status and body["instance"] == answer.request.url.path, body
-    assert body["type"].startswith(PROBLEM_BASE), body
-    if type is not None:
-        assert body["type"] == PROBLEM_BASE + type, body
-    for word in words:
-        assert word in body["detail"], body["detail"]
-    return body
 
 
 def files_under(folder: Path) -> set[str]:
