@@ -10,7 +10,7 @@ With few negatives the rate is only known coarsely (1 % needs ≥ 100 negatives 
 (``threshold_calibration``), and every identification reports which threshold it used.
 
 A known query names one tree only when the best tree leads the second-best other tree by at
-least the minimum margin (`margin_from_scores`): the lead of a genuine match over an unrelated
+least the minimum margin (`margin_from_scores`): how far a genuine match leads over an unrelated
 tree (the positives) against the gap that chance leaves between two unrelated trees (the
 negatives), fitted like the threshold at the same target rate and stored in the same record
 (``min_margin``). Below it the answer is ambiguous (docs/method.md, the decision).
