@@ -8,7 +8,7 @@ import pytest
 
 from models.runtime import WEIGHTS_DIR, OnnxDescriptor, sha256_of
 
-SIZE_BUDGET_BYTES = 60_000_000  # issue 5: the shipped ONNX files together
+SIZE_BUDGET_BYTES = 60_000_000  # the shipped ONNX files together (docs/training.md)
 SELECTION_RECORD = "selection.json"  # the evaluation record `auto` chooses by (tests/indexer/serving/test_backends.py)
 REPORTS = sorted(p for p in WEIGHTS_DIR.glob("*.json") if p.name != SELECTION_RECORD)
 
@@ -42,7 +42,7 @@ def test_shipped_models_were_trained_exported_checked_and_describe_unit_vectors(
     assert report["parity_fp32"]["max_abs_diff"] < report["parity_fp32"]["limit"]
     agreement = report["int8"]["agreement"]
     assert agreement["cosine_mean"] > 0.99
-    assert agreement["test_patch_map_drop"] <= 0.01  # issue 5: int8 may lose at most 0.01 mAP
+    assert agreement["test_patch_map_drop"] <= 0.01  # int8 may lose at most 0.01 mAP
     assert report["training"]["checkpoint_step"] > 0 and report["training"]["validation_p1"] > 0.2
     # the service cuts a model's patches as its report says (models.runtime.patch_settings)
     assert report["patches"]["mode"] == "oriented"
