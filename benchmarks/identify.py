@@ -405,15 +405,17 @@ def compare_indexes(store, identifier, query_bows: np.ndarray, nprobes=(16, 32, 
 
 
 def cold_and_warm_load(store, identifier, query_bows: np.ndarray) -> dict:
-    """The `load` stage (candidate signatures of the top 200) with the database files evicted
-    from the page cache before each query, then again warm."""
+    """The `load` stage (candidate signatures of the top 200) warm (read once before), then with
+    the database files evicted from the page cache before each query."""
     from indexer.serving.candidates import load_candidates
     from indexer.store.database import sqlite_files
 
     found = [identifier.index.search(q, identifier.candidates).ids for q in query_bows]
     files = [Path(p) for p in sqlite_files(store.url)]
+    for ids in found:  # warm first: a later eviction would drop the pages of the earlier queries
+        load_candidates(store, ids, descriptor_model=identifier.descriptor_model, gv_alpha=identifier.gv_alpha)
     out = {}
-    for mode in ("cold", "warm"):
+    for mode in ("warm", "cold"):
         ms = []
         for ids in found:
             if mode == "cold":
