@@ -330,3 +330,22 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
 for _model, _example in EXAMPLES.items():
     _model.model_config["json_schema_extra"] = {"examples": [_example]}
     _model.model_rebuild(force=True)
+
+
+class TreeSighting(BaseModel):
+    """One kept identification in which the tree reached the threshold."""
+
+    identification_id: int
+    time: UtcDateTime
+    score: int = Field(description="The tree's verified matches in that identification")
+    answer: bool = Field(description="The identification named this tree (ranked first, not novel, not ambiguous)")
+    ambiguous: bool = Field(description="The identification was ambiguous (this tree and another were too close)")
+    image_id: int = Field(description="The tree's enrolled photo that matched best")
+    photo_kept: bool = Field(description="The query photo is still kept: its match drawing can be fetched")
+
+
+class TreeSightingList(BaseModel):
+    tree_id: int
+    sightings: list[TreeSighting] = Field(description="Newest first; a page may hold fewer than `limit` "
+                                          "(the log is read a bounded stretch per page) and still have a next one")
+    next_cursor: str | None = Field(None, description="Send as `cursor` for the next page (null: the last page)")

@@ -16,6 +16,8 @@ from datetime import UTC, datetime
 from typing import Annotated, Any
 from urllib.parse import urlencode
 
+import cv2
+import numpy as np
 from fastapi import APIRouter, Body, File, Form, Header, Query, Request, Response, UploadFile
 from fastapi.responses import FileResponse
 
@@ -40,7 +42,7 @@ from app.schemas import (
     TreeOut,
     TreePatch,
 )
-from indexer.core.imageio import ACCEPTED_FORMATS
+from indexer.core.imageio import ACCEPTED_FORMATS, ImageError, decode_image, encode_jpeg
 from indexer.serving.catalogue import create_tree as create_tree_row
 from indexer.serving.cursors import BadCursor, encode_cursor, id_after
 from indexer.serving.catalogue import update_tree as update_tree_row
@@ -352,21 +354,59 @@ def get_image(image_id: RowId, caller: LookupKey, session: SessionDep) -> ImageD
     )
 
 
+THUMBNAIL_SIDES = (32, 2048)
+THUMBNAIL_MAX_AGE = 86400  # s; a photo's bytes never change under its id (content-addressed)
+
+
 @router.get(
     "/images/{image_id}/photo", response_class=FileResponse, operation_id="getImagePhoto",
     responses={200: {"content": {t: {"schema": {"type": "string", "format": "binary"}} for t in PHOTO_TYPES},
-                     "description": "The enrolled photo's bytes as uploaded"},
-               **problems(401, 404, 422, 503, notes={404: "not-found: unknown image, or its stored photo is gone"})},
+                     "description": "The enrolled photo's bytes as uploaded; with `max_side` a JPEG whose "
+                                    "long side is at most that",
+                     "headers": {"ETag": {"description": "The photo's sha256 (with the size when reduced)",
+                                          "schema": {"type": "string"}},
+                                 "Cache-Control": {"description": "private, max-age", "schema": {"type": "string"}}}},
+               304: {"description": "Not modified: If-None-Match names the current ETag"},
+               **problems(401, 404, 422, 503, notes={404: "not-found: unknown image, or its stored photo is gone",
+                                                     422: "validation-error: `max_side` out of range"})},
 )
-def get_image_photo(image_id: RowId, caller: LookupKey, session: SessionDep, store: StoreDep) -> FileResponse:
-    """The stored bytes of an enrolled photo, with their content type."""
+def get_image_photo(
+    image_id: RowId, caller: LookupKey, session: SessionDep, store: StoreDep,
+    max_side: Annotated[int | None, Query(ge=THUMBNAIL_SIDES[0], le=THUMBNAIL_SIDES[1],
+                                          description="Answer a JPEG thumbnail whose long side is at most "
+                                                      "this (pixels); without it the stored bytes")] = None,
+    if_none_match: Annotated[str | None, Header(max_length=200, include_in_schema=False)] = None,
+) -> Response:
+    """The stored bytes of an enrolled photo, with their content type, or a reduced JPEG of it
+    (`max_side`) for lists and previews: a reduced decode keeps a thumbnail of a large photo cheap."""
     image = find_image(session, image_id)
     if image is None:
         raise not_found("image", image_id)
     path = store.data_dir / image.path if image.path else None
     if path is None or not path.is_file():
         raise not_found("stored photo of image", image_id)
-    return FileResponse(path, media_type=_photo_type(path.name))
+    etag = f'"{image.sha256}"' if max_side is None else f'"{image.sha256}-{max_side}"'
+    headers = {"ETag": etag, "Cache-Control": f"private, max-age={THUMBNAIL_MAX_AGE}"}
+    if if_none_match is not None and etag in {tag.strip() for tag in if_none_match.split(",")}:
+        return Response(status_code=304, headers=headers)
+    if max_side is None:
+        return FileResponse(path, media_type=_photo_type(path.name), headers=headers)
+    try:
+        thumbnail = encode_jpeg(fit_long_side(decode_image(path.read_bytes(), name=path.name, max_side=max_side),
+                                              max_side), quality=85)
+    except ImageError:
+        raise not_found("decodable stored photo of image", image_id) from None
+    return Response(thumbnail, media_type="image/jpeg", headers=headers)
+
+
+def fit_long_side(image: np.ndarray, max_side: int) -> np.ndarray:
+    """(H, W, 3) -> the same picture scaled down so that max(H, W) <= max_side (never up)."""
+    height, width = image.shape[:2]
+    scale = max_side / max(height, width)
+    if scale >= 1:
+        return np.asarray(image)
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    return cv2.resize(np.asarray(image), size, interpolation=cv2.INTER_AREA)
 
 
 @router.delete("/images/{image_id}", response_model=Deleted, operation_id="deleteImage", responses=DELETE_ERRORS)

@@ -1,6 +1,7 @@
 """Kept identifications: GET /v1/identifications/{id} (the answer as it was given) and
 GET /v1/identifications/{id}/matches/{image_id}.png (the query photo beside a candidate's enrolled
-photo, the verified matches drawn) while the query photo is kept (`identification_retention_days`).
+photo, the verified matches drawn) while the query photo is kept (`identification_retention_days`),
+and GET /v1/trees/{id}/identifications (the identifications in which a tree reached the threshold).
 
 A key sees the identifications it asked for; an admin key sees all (another key's is 404, so ids
 tell nothing)."""
@@ -10,15 +11,19 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from fastapi import APIRouter, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.deps import IdentifyKey, SessionDep, StoreDep
-from app.errors import UnknownResource, problems
-from app.schemas import RowId, UtcDateTime
+from app.deps import IdentifyKey, LookupKey, SessionDep, StoreDep
+from app.errors import UnknownResource, not_found, problems
+from app.routes.catalogue import CURSOR, LINK_HEADER, _cursor_scope, _next_page, _read_cursor
+from app.schemas import RowId, TreeSighting, TreeSightingList, UtcDateTime
 from app.security import Caller, Role
 from indexer.serving.errors import MissingSignature
-from indexer.serving.identifications import identification_matches_png
+from indexer.serving.catalogue_queries import find_tree
+from indexer.serving.identifications import identification_matches_png, sightings_of
 from indexer.store.schema import IdentificationLog, ImageRecord
 
 router = APIRouter(prefix="/v1", tags=["identify"])
@@ -86,3 +91,26 @@ def identification_matches(identification_id: RowId, image_id: RowId, caller: Id
     png = identification_matches_png(store, row, image_id, store.data_dir / image.path)
     count = len(candidate.get("matches", []))
     return Response(png, media_type="image/png", headers={"X-Barkid-Matches": str(count)})
+
+
+@router.get("/trees/{tree_id}/identifications", response_model=TreeSightingList,
+            operation_id="listTreeIdentifications",
+            responses={200: {"headers": LINK_HEADER}, **problems(401, 404, 422, 503)})
+def list_tree_identifications(
+    tree_id: RowId, caller: LookupKey, session: SessionDep, request: Request, response: Response,
+    cursor: Annotated[str | None, CURSOR] = None,
+    limit: Annotated[int, Query(ge=1, le=200, description="Sightings per page")] = 50,
+) -> TreeSightingList:
+    """The tree's sightings, newest first: kept identifications in which it reached the threshold,
+    whether each named it, and whether it was ambiguous. A key sees the identifications it asked
+    for; an admin key sees all."""
+    if find_tree(session, tree_id) is None:
+        raise not_found("tree", tree_id)
+    scope = _cursor_scope("tree-identifications", tree_id)
+    before = _read_cursor(cursor, scope) or None
+    key_id = None if caller.role >= Role.admin else caller.key_id
+    found, more_before = sightings_of(session, tree_id, key_id, before, limit)
+    next_cursor = _next_page(request, response, scope, more_before) if more_before is not None else None
+    return TreeSightingList(tree_id=tree_id, next_cursor=next_cursor, sightings=[
+        TreeSighting(identification_id=s.identification_id, time=s.time, score=s.score, answer=s.answer,
+                     ambiguous=s.ambiguous, image_id=s.image_id, photo_kept=s.photo_kept) for s in found])

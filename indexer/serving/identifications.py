@@ -8,11 +8,13 @@ photos, with `match_image.draw_matches`.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 import numpy as np
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from indexer.core.files import sha256_bytes, write_durable
 from indexer.core.imageio import read_image
@@ -75,3 +77,65 @@ def identification_matches_png(store: Store, row: IdentificationLog, image_id: i
     matches = np.asarray(candidates[0].get("matches", []), np.float64).reshape(-1, 4)
     return draw_matches(read_image(store.data_dir / row.photo_path), read_image(enrolled_photo), matches,
                         max_side=max_side)
+
+
+# Log rows read per batch, and at most per page, while looking for a tree's sightings: the tree is
+# inside each row's result JSON, so a page reads rows newest first until it is full or this many
+# were read (then it ends early, with a cursor to go on from).
+SIGHTING_BATCH = 200
+SIGHTING_SCAN = 2000
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """One logged identification in which a tree reached the threshold."""
+
+    identification_id: int
+    time: datetime
+    score: int
+    answer: bool  # the identification named this tree (not novel, not ambiguous, ranked first)
+    ambiguous: bool
+    photo_kept: bool
+    image_id: int  # the tree's enrolled photo that matched best (its match drawing)
+
+
+def sighting_in(row: IdentificationLog, tree_id: int) -> Sighting | None:
+    """The sighting of `tree_id` in one logged identification, or None when the tree is not among
+    its candidates at or above the threshold."""
+    result = row.result or {}
+    threshold = result.get("threshold", 0)
+    candidates = result.get("candidates") or []
+    mine = next((c for c in candidates if c.get("tree_id") == tree_id), None)
+    if mine is None or mine.get("score", 0) < threshold:
+        return None
+    answer = not result.get("novel") and not result.get("ambiguous") and candidates[0] is mine
+    return Sighting(row.id, row.time, int(mine["score"]), bool(answer), bool(result.get("ambiguous")),
+                    row.photo_path is not None, int(mine.get("image_id", 0)))
+
+
+def sightings_of(session: Session, tree_id: int, key_id: int | None, before_id: int | None, limit: int,
+                 scan: int = SIGHTING_SCAN) -> tuple[list[Sighting], int | None]:
+    """Sightings of `tree_id`, newest first, in identifications older than `before_id` (None: from
+    the newest), asked for by `key_id` (None: by any key). Returns up to `limit` of them and the id
+    to go on before (None when the log is read to its end)."""
+    found: list[Sighting] = []
+    read = 0
+    while True:
+        query = select(IdentificationLog).order_by(IdentificationLog.id.desc()).limit(SIGHTING_BATCH)
+        if before_id is not None:
+            query = query.where(IdentificationLog.id < before_id)
+        if key_id is not None:
+            query = query.where(IdentificationLog.key_id == key_id)
+        rows = session.scalars(query).all()
+        for row in rows:
+            before_id = row.id
+            read += 1
+            sighting = sighting_in(row, tree_id)
+            if sighting is not None:
+                found.append(sighting)
+                if len(found) == limit:
+                    return found, before_id
+            if read >= scan:
+                return found, before_id
+        if len(rows) < SIGHTING_BATCH:
+            return found, None
