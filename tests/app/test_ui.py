@@ -156,6 +156,14 @@ def test_enrolling_a_surface_shows_it_with_its_photos_on_the_tree_page(browser, 
     page.wait_for_function("document.querySelectorAll('#tree-surfaces img.thumb').length === 3 && "
                            "[...document.querySelectorAll('#tree-surfaces img.thumb')].every(i => i.naturalWidth > 0)")
     assert "3 photos" in surface.inner_text()
+    # The strip shows 256 px thumbnails; a tap opens the photo as enrolled.
+    sides = page.eval_on_selector_all("#tree-surfaces img.thumb", "ims => ims.map(i => Math.max(i.naturalWidth, i.naturalHeight))")
+    assert all(0 < side <= 256 for side in sides), sides
+    page.locator("#tree-surfaces img.thumb").first.click()
+    page.wait_for_function("document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
+    full = page.locator("#photo-full").evaluate("i => Math.max(i.naturalWidth, i.naturalHeight)")
+    assert full >= max(sides)
+    page.locator("#photo-dialog button").click()
     snap(page, "tree")
     page.goto(server.url + "/ui#trees")
     playwright_sync.expect(page.locator("#tree-list")).to_contain_text("EL-tree-2", timeout=TIMEOUT_MS)
@@ -193,4 +201,26 @@ def test_identify_key_cannot_see_the_enroll_page(browser, server, keys):
     page.locator("#enroll-refused").wait_for()
     assert page.locator("#enroll-forms").is_hidden()
     snap(page, "enroll-refused")
+    assert page.errors == []
+
+
+def test_a_tree_page_lists_the_identification_that_named_it_with_its_match_drawing(browser, server, keys,
+                                                                                  enrolled_tree):
+    page = open_ui(browser, server, keys.identify)
+    page.locator("#identify-photo").set_input_files(str(enrolled_tree["held_out"][-1]))
+    with page.expect_response(lambda r: r.url.endswith("/v1/identify")) as identified:
+        page.locator("#identify-form button").click()
+    answer = identified.value.json()
+    page.locator("#identify-result .verdict a").click()
+    page.wait_for_url(f"**#tree/{enrolled_tree['tree']['id']}")
+    sighting = page.locator(f'#tree-sightings .sighting[data-identification="{answer["identification_id"]}"]')
+    sighting.wait_for()
+    assert sighting.get_attribute("data-answer") == "true" and sighting.get_attribute("data-ambiguous") == "false"
+    assert "named this tree" in sighting.inner_text()
+    assert str(answer["candidates"][0]["score"]) in sighting.locator(".score").inner_text()
+    newest = page.locator("#tree-sightings .sighting").first.get_attribute("data-identification")
+    assert int(newest) == answer["identification_id"]
+    sighting.locator(".drawing-link").click()
+    page.wait_for_function("document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
+    snap(page, "tree-sightings")
     assert page.errors == []

@@ -240,8 +240,11 @@ async function loadTree(id) {
   $("tree-title").textContent = "Tree";
   $("tree-facts").textContent = "";
   $("tree-surfaces").replaceChildren();
+  $("tree-sightings").replaceChildren();
+  $("sightings-more").hidden = true;
   try {
     const tree = await getJson(`/v1/trees/${encodeURIComponent(id)}`);
+    loadSightings(tree.id);
     $("tree-title").textContent = tree.external_ref;
     const where = tree.latitude === null ? "no location" : `${tree.latitude.toFixed(5)}, ${tree.longitude.toFixed(5)}`;
     $("tree-facts").textContent = `${tree.species || "species not given"} · ${where} · ${tree.surface_count} surfaces · ${tree.image_count} photos`;
@@ -252,7 +255,13 @@ async function loadTree(id) {
       block.append(strip);
       $("tree-surfaces").append(block);
       const page = await getJson(`/v1/surfaces/${s.id}/images?limit=12`);
-      for (const image of page.images) strip.append(await blobImage(`/v1/images/${image.id}/photo`, image.file_name, "thumb"));
+      for (const image of page.images) {
+        // A 256 px thumbnail in the strip; the photo as enrolled on a tap.
+        const thumb = await blobImage(`/v1/images/${image.id}/photo?max_side=256`, image.file_name, "thumb");
+        thumb.dataset.image = String(image.id);
+        thumb.addEventListener("click", () => showLarge(`/v1/images/${image.id}/photo`, image.file_name || `photo ${image.id}`));
+        strip.append(thumb);
+      }
     }
     if (!tree.surfaces.length) $("tree-surfaces").append(el("p", {}, "No surface enrolled yet."));
   } catch (err) {
@@ -261,6 +270,56 @@ async function loadTree(id) {
 }
 
 // ---- enroll -------------------------------------------------------------------------------
+async function showLarge(path, caption) {
+  // The full photo or a match drawing in a dialog, fetched with the key like every /v1 image.
+  const dialog = $("photo-dialog");
+  $("photo-caption").textContent = caption;
+  $("photo-full").replaceWith(Object.assign(await blobImage(path, caption, "full"), {id: "photo-full"}));
+  if (!dialog.open) dialog.showModal();
+}
+
+let sightingsCursor = null;
+let sightingsTree = null;
+
+function sightingText(s) {
+  if (s.answer) return "named this tree";
+  if (s.ambiguous) return "ambiguous: this tree and another one were too close";
+  return "a candidate, not the answer";
+}
+
+async function loadSightings(treeId, cursor = null) {
+  sightingsTree = treeId;
+  const params = new URLSearchParams({limit: "20"});
+  if (cursor) params.set("cursor", cursor);
+  try {
+    const page = await getJson(`/v1/trees/${treeId}/identifications?${params}`);
+    if (sightingsTree !== treeId) return;  // another tree was opened meanwhile
+    for (const s of page.sightings) {
+      const when = new Date(s.time).toLocaleString();
+      const item = el("li", {class: "sighting", "data-identification": String(s.identification_id),
+                             "data-answer": String(s.answer), "data-ambiguous": String(s.ambiguous)},
+        el("div", {class: "row"}, el("span", {}, when), el("span", {class: "muted"}, ` ${sightingText(s)}`),
+           el("b", {class: "score"}, `${s.score}`)));
+      if (s.photo_kept) {
+        const link = el("button", {type: "button", class: "drawing-link"}, "Show the matches");
+        link.addEventListener("click", () => showLarge(
+          `/v1/identifications/${s.identification_id}/matches/${s.image_id}.png`,
+          `Identification ${s.identification_id}: the query photo (left) and this tree's photo (right)`));
+        item.append(link);
+      }
+      $("tree-sightings").append(item);
+    }
+    sightingsCursor = page.next_cursor;
+    $("sightings-more").hidden = !sightingsCursor;
+    if (!cursor && !page.sightings.length && !sightingsCursor)
+      $("tree-sightings").append(el("li", {class: "row muted"}, "No sighting yet."));
+  } catch (err) {
+    say(`Could not list the sightings: ${err.message}`);
+  }
+}
+
+$("sightings-more").addEventListener("click", () => loadSightings(sightingsTree, sightingsCursor));
+
 async function treeByRef(ref) {
   const page = await getJson(`/v1/trees?${new URLSearchParams({external_ref: ref, limit: "1"})}`);
   if (!page.trees.length) throw new Error(`no tree with reference ${ref}: create it first`);
