@@ -24,6 +24,7 @@ PHONE = {"width": 390, "height": 844}
 DESKTOP = {"width": 1280, "height": 900}
 TIMEOUT_MS = 120_000  # signatures on a busy 2-core machine
 ENROLLED_LABEL = "EL-tree-1_frame-1"
+TWIN_LABEL = "EL-tree-2_frame-2"  # enrolled on two trees at once: no other test enrolls it
 
 
 def find_chromium() -> str | None:
@@ -223,4 +224,30 @@ def test_a_tree_page_lists_the_identification_that_named_it_with_its_match_drawi
     sighting.locator(".drawing-link").click()
     page.wait_for_function("document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
     snap(page, "tree-sightings")
+    assert page.errors == []
+
+
+def test_identify_page_shows_an_ambiguous_answer_with_both_trees(browser, server, keys, synth_crops):
+    """The same photos enrolled on two trees: neither is ahead, so the answer is ambiguous."""
+    photos, held_out = split(synth_crops, TWIN_LABEL)
+    twins = []
+    with server.client(keys.enroll) as client:
+        for ref in ("TWIN-a", "TWIN-b"):
+            tree = client.post("/v1/trees", json={"external_ref": ref})
+            assert tree.status_code == 201, tree.text
+            files = [("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos]
+            surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files,
+                                  data={"label": TWIN_LABEL, "allow_duplicate": "true"})
+            assert surface.status_code == 201, surface.text
+            twins.append(ref)
+    page = open_ui(browser, server, keys.identify)
+    page.locator("#identify-photo").set_input_files(str(held_out[0]))
+    page.locator("#identify-form button").click()
+    verdict = page.locator("#identify-result .verdict")
+    verdict.wait_for()
+    assert "ambiguous" in verdict.get_attribute("class"), verdict.inner_text()
+    assert "Ambiguous" in verdict.inner_text() and "Neither is the answer" in verdict.inner_text()
+    shown = page.eval_on_selector_all("#identify-result .candidate", "cs => cs.map(c => c.dataset.tree)")
+    assert set(twins) <= set(shown[:2]), shown
+    snap(page, "identify-ambiguous")
     assert page.errors == []
