@@ -332,8 +332,14 @@ for _model, _example in EXAMPLES.items():
     _model.model_rebuild(force=True)
 
 
+SIGHTING_EXAMPLE = {"identification_id": 12, "time": "2026-12-16T20:31:00Z", "score": 120, "answer": True,
+                    "ambiguous": False, "image_id": 7, "photo_kept": True}
+
+
 class TreeSighting(BaseModel):
     """One kept identification in which the tree reached the threshold."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [SIGHTING_EXAMPLE]})
 
     identification_id: int
     time: UtcDateTime
@@ -345,6 +351,9 @@ class TreeSighting(BaseModel):
 
 
 class TreeSightingList(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"tree_id": 1, "sightings": [SIGHTING_EXAMPLE],
+                                                               "next_cursor": None}]})
+
     tree_id: int
     sightings: list[TreeSighting] = Field(description="Newest first; a page may hold fewer than `limit` "
                                           "(the log is read a bounded stretch per page) and still have a next one")
