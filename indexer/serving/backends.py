@@ -10,12 +10,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select
-
 import models
 from indexer.core.signatures import DescriptorBackend, OnnxBackend, make_backend
-from indexer.store.database import Store
-from indexer.store.schema import ModelRecord
+from indexer.store.database import Store, insert_if_absent
+from indexer.store.schema import ModelRecord, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -145,9 +143,7 @@ def register_model(store: Store, backend: DescriptorBackend) -> None:
     precision = getattr(descriptor, "precision", None) or "none"
     path = getattr(descriptor, "path", None)
     with store.session() as session:
-        exists = session.scalars(select(ModelRecord.id).where(
-            ModelRecord.name == backend.name, ModelRecord.precision == str(precision),
-            ModelRecord.sha256 == str(sha)[:64])).first()
-        if exists is None:
-            session.add(ModelRecord(name=backend.name, precision=str(precision), sha256=str(sha)[:64],
-                                    path=str(path) if path is not None else None))
+        insert_if_absent(session, ModelRecord,
+                         [ModelRecord.name, ModelRecord.precision, ModelRecord.sha256],
+                         name=backend.name, precision=str(precision), sha256=str(sha)[:64],
+                         path=str(path) if path is not None else None, created=utcnow())

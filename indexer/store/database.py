@@ -30,7 +30,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.util import identity_key
 
-from indexer.store.schema import Setting, utcnow
+from indexer.store.schema import Base, Setting, utcnow
 
 DEFAULT_DATA_DIR = Path("data")
 DATABASE_FILE = "barkid.sqlite"
@@ -270,12 +270,18 @@ def _upsert_setting(session: Session, key: str, inserted: str, updated: Any) -> 
     return value
 
 
-def _insert_setting_if_absent(session: Session, key: str, value: str) -> None:
+def insert_if_absent(session: Session, table: type[Base], unique: list[Any], **values: Any) -> None:
+    """INSERT a row of `table` unless one with the same `unique` columns exists: one
+    ON CONFLICT DO NOTHING statement, so processes inserting the same row at once (two servers
+    starting on one database) do not fail on the unique constraint."""
     insert = _dialect_insert(session)
-    if insert is None:
-        session.add(Setting(key=key, value=value, updated=utcnow()))
+    if insert is None:  # other databases: add and flush (a concurrent duplicate fails loudly)
+        session.add(table(**values))
         session.flush()
         return
-    session.execute(insert(Setting).values(key=key, value=value, updated=utcnow())
-                    .on_conflict_do_nothing(index_elements=[Setting.key]))
+    session.execute(insert(table).values(**values).on_conflict_do_nothing(index_elements=unique))
+
+
+def _insert_setting_if_absent(session: Session, key: str, value: str) -> None:
+    insert_if_absent(session, Setting, [Setting.key], key=key, value=value, updated=utcnow())
 

@@ -4,6 +4,8 @@ and cascades work, the default database is one SQLite file under the data dir. E
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 from alembic.script import ScriptDirectory
@@ -16,12 +18,22 @@ from indexer.store.database import (
     alembic_config,
     default_database_url,
     default_index_path,
+    insert_if_absent,
     sqlite_path,
     upgrade_database,
 )
 from indexer.store.keys import create_api_key, find_api_key
 from tests.indexer.store.conftest import add_tree_surface
-from indexer.store.schema import ApiKey, Base, IdentificationLog, ImageRecord, SignatureRecord, Surface, Tree
+from indexer.store.schema import (
+    ApiKey,
+    Base,
+    IdentificationLog,
+    ImageRecord,
+    ModelRecord,
+    SignatureRecord,
+    Surface,
+    Tree,
+)
 
 EXPECTED_TABLES = {
     "trees", "surfaces", "images", "signatures", "vocabularies", "models", "api_keys",
@@ -171,6 +183,20 @@ def test_concurrent_writers_each_read_the_last_generation_and_bump_it_by_one(dat
     for s in stores:
         s.dispose()
     assert sorted(seen) == [(i, i + 1) for i in range(writers)]
+
+
+def test_a_row_inserted_if_absent_by_several_writers_at_once_exists_once(store):
+    """Two servers starting on one database both register their descriptor model."""
+    unique = [ModelRecord.name, ModelRecord.precision, ModelRecord.sha256]
+
+    def register() -> None:
+        with store.session() as session:
+            insert_if_absent(session, ModelRecord, unique, name="sift", precision="none", sha256="opencv-x")
+
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda _: register(), range(8)))
+    with store.session() as session:
+        assert len(session.scalars(select(ModelRecord.id).where(ModelRecord.name == "sift")).all()) == 1
 
 
 def test_settings_are_upserted_and_read_back_in_the_same_transaction(store):
