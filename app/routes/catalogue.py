@@ -9,12 +9,9 @@ Lists are paged by an opaque cursor (`next_cursor`, and a `Link: rel="next"` hea
 
 from __future__ import annotations
 
-import hashlib
-import json
 import mimetypes
 from datetime import UTC, datetime
-from typing import Annotated, Any
-from urllib.parse import urlencode
+from typing import Annotated
 
 import cv2
 import numpy as np
@@ -23,9 +20,10 @@ from fastapi.responses import FileResponse
 
 from app.admission import SignatureSlot
 from app.deps import AdminKey, EnrollKey, IdentifierDep, LookupKey, MetricsDep, SessionDep, SettingsDep, StoreDep
-from app.errors import InvalidCursor, PreconditionRequired, not_found, problems
+from app.errors import PreconditionRequired, not_found, problems
 from indexer.serving.errors import AlreadyExists
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
+from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
 from app.schemas import (
     MAX_ROW_ID,
     NO_NUL,
@@ -44,7 +42,6 @@ from app.schemas import (
 )
 from indexer.core.imageio import ACCEPTED_FORMATS, ImageError, decode_image, encode_jpeg
 from indexer.serving.catalogue import create_tree as create_tree_row
-from indexer.serving.cursors import BadCursor, encode_cursor, id_after
 from indexer.serving.catalogue import update_tree as update_tree_row
 from indexer.serving.enrollment import NewSurface
 from indexer.serving.catalogue_queries import (
@@ -97,8 +94,6 @@ _LONGITUDE = r"-?(180(\.0+)?|(1[0-7][0-9]|[1-9]?[0-9])(\.[0-9]+)?)"
 NEAR_PATTERN = rf"^{_LATITUDE},{_LONGITUDE},[0-9]{{1,5}}(\.[0-9]+)?$"
 MAX_PAGE = 1000
 PHOTO_TYPES = ("image/jpeg", "image/png", "image/webp", "image/heic", "image/heif")
-CURSOR = Query(max_length=200, pattern=r"^[A-Za-z0-9_-]+$",
-               description="`next_cursor` of the previous page (opaque); the first page without it")
 LIMIT = Query(ge=1, le=MAX_PAGE, description="Items per page")
 ALLOW_DUPLICATE = ("Accept photos whose bytes are already enrolled on another surface (else 409 duplicate-image); "
                    "as a form field or a query parameter")
@@ -118,10 +113,6 @@ def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep, response: 
     response.headers["ETag"] = etag_of(tree)
     response.headers["Location"] = f"/v1/trees/{tree.id}"
     return tree_out(tree, (0, 0))
-
-
-LINK_HEADER = {"Link": {"description": 'The next page: `<URL>; rel="next"` (absent on the last page)',
-                        "schema": {"type": "string"}}}
 
 
 @router.get("/trees", response_model=TreeList, operation_id="listTrees",
@@ -147,11 +138,11 @@ def list_trees(
     """List trees, oldest first, with their surface and photo counts, a page at a time."""
     filters = TreeFilter(external_ref=external_ref, species=species, near=_near(near),
                          updated_since=None if updated_since is None else _as_utc(updated_since))
-    scope = _cursor_scope("trees", external_ref, species, near, updated_since and _as_utc(updated_since).isoformat())
-    after = _read_cursor(cursor, scope)
+    scope = cursor_scope("trees", external_ref, species, near, updated_since and _as_utc(updated_since).isoformat())
+    after = read_cursor(cursor, scope) or 0
     total, trees, more = list_tree_rows(session, filters, after_id=after, offset=offset, limit=limit)
     counts = tree_counts(session, [t.id for t in trees])
-    next_cursor = _next_page(request, response, scope, trees[-1].id) if more else None
+    next_cursor = next_page(request, response, scope, trees[-1].id) if more else None
     return TreeList(total=total, trees=[tree_out(t, counts[t.id]) for t in trees], next_cursor=next_cursor)
 
 
@@ -320,9 +311,9 @@ def list_images(
     """A surface's photos, oldest first, a page at a time."""
     if find_surface(session, surface_id) is None:
         raise not_found("surface", surface_id)
-    scope = _cursor_scope("images", surface_id)
-    images, more = images_page(session, surface_id, after_id=_read_cursor(cursor, scope), limit=limit)
-    next_cursor = _next_page(request, response, scope, images[-1].id) if more else None
+    scope = cursor_scope("images", surface_id)
+    images, more = images_page(session, surface_id, after_id=read_cursor(cursor, scope) or 0, limit=limit)
+    next_cursor = next_page(request, response, scope, images[-1].id) if more else None
     return ImageList(surface_id=surface_id, images=[image_out(i) for i in images], next_cursor=next_cursor)
 
 
@@ -465,31 +456,3 @@ def _near(near: str | None) -> tuple[float, float, float] | None:
         return None
     lat, lon, km = (float(part) for part in near.split(","))
     return lat, lon, km
-
-
-def _cursor_scope(*parts: Any) -> str:
-    """What a cursor is valid for: its list and filters (a cursor sent with other filters is refused)."""
-    return hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()[:16]
-
-
-def _write_cursor(scope: str, after_id: int) -> str:
-    return encode_cursor(scope, {"id": after_id})
-
-
-def _read_cursor(cursor: str | None, scope: str) -> int:
-    """The id a page starts after (0: the first page); InvalidCursor for a cursor not handed out
-    by this list with these filters (the codec is `indexer.serving.cursors`, shared by every list)."""
-    try:
-        after = id_after(cursor, scope, MAX_ROW_ID)
-    except BadCursor:
-        raise InvalidCursor("the cursor was not handed out by this list with these filters; "
-                            "start again without it") from None
-    return after or 0
-
-
-def _next_page(request: Request, response: Response, scope: str, last_id: int) -> str:
-    """The cursor after `last_id`, also set as the answer's `Link: <...>; rel="next"`."""
-    cursor = _write_cursor(scope, last_id)
-    params = [(k, v) for k, v in request.query_params.multi_items() if k not in ("cursor", "offset")]
-    response.headers["Link"] = f'<{request.url.path}?{urlencode([*params, ("cursor", cursor)])}>; rel="next"'
-    return cursor

@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
-from urllib.parse import urlencode
 
 from fastapi import APIRouter, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse
@@ -13,7 +12,7 @@ from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
-from app.errors import BadArchive, BadRequest, InvalidCursor, PhotoTooLarge, TooManyPhotos, not_found, problems
+from app.errors import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
 from app.jobs import (
     CALLBACK_URL_PATTERN,
     MAX_CALLBACK_URL,
@@ -22,13 +21,13 @@ from app.jobs import (
     job_summary,
     new_staging_dir,
 )
-from app.schemas import MAX_ROW_ID, NO_NUL, EnrollmentItemList, EnrollmentItemOut, EnrollmentJobList, EnrollmentJobOut, RowId
+from app.routes.pages import CURSOR, cursor_after, next_link, read_cursor
+from app.schemas import NO_NUL, EnrollmentItemList, EnrollmentItemOut, EnrollmentJobList, EnrollmentJobOut, RowId
 from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
 from indexer.core.files import write_durable
 from indexer.core.imageio import ImageError
 from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.catalogue_queries import find_surface
-from indexer.serving.cursors import MAX_CURSOR_CHARS, BadCursor, encode_cursor, id_after
 from indexer.serving.enrollment_jobs import (
     ITEM_STATUSES,
     JOB_STATUSES,
@@ -57,8 +56,6 @@ LIST_ERRORS = problems(401, 403, 404, 422, 503, notes={
     422: "validation-error, or invalid-cursor: a cursor this listing did not hand out (or for other filters)"})
 PAGE_LIMIT = 50
 MAX_PAGE_LIMIT = 200
-CURSOR = Query(max_length=MAX_CURSOR_CHARS, pattern=r"^[A-Za-z0-9_-]+$",
-               description="`next_cursor` of the previous page (opaque)")
 LIMIT = Query(ge=1, le=MAX_PAGE_LIMIT, description="Most rows in the page")
 
 
@@ -204,19 +201,11 @@ JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
 ItemStatus = Literal[ITEM_STATUSES]  # type: ignore[valid-type]
 
 
-def _after(cursor: str | None, scope: str) -> int | None:
-    try:
-        return id_after(cursor, scope, MAX_ROW_ID)
-    except BadCursor as exc:
-        raise InvalidCursor(str(exc)) from None
-
-
 def _page_answer(request: Request, body: BaseModel, next_cursor: str | None) -> JSONResponse:
     """The page as JSON, with `Link: <same query, next cursor>; rel="next"` when there is more."""
     headers = {}
     if next_cursor is not None:
-        query = urlencode({**dict(request.query_params), "cursor": next_cursor})
-        headers["Link"] = f'<{request.url.path}?{query}>; rel="next"'
+        headers["Link"] = next_link(request, next_cursor)
     return JSONResponse(body.model_dump(mode="json"), headers=headers)
 
 
@@ -234,9 +223,9 @@ def list_enrollments(
     """Bulk enrollment jobs, newest first, without their items; page on with `next_cursor` (or the
     `Link` header) until it is null. A cursor is bound to its `status` filter."""
     scope = f"enrollments:{status or ''}"
-    jobs = list_jobs(session, status=status, before_id=_after(cursor, scope), limit=limit + 1)
+    jobs = list_jobs(session, status=status, before_id=read_cursor(cursor, scope), limit=limit + 1)
     page = jobs[:limit]
-    next_cursor = encode_cursor(scope, {"id": page[-1].id}) if len(jobs) > limit else None
+    next_cursor = cursor_after(scope, page[-1].id) if len(jobs) > limit else None
     body = EnrollmentJobList(jobs=[job_out(session, job, with_items=False) for job in page], next_cursor=next_cursor)
     return _page_answer(request, body, next_cursor)
 
@@ -257,9 +246,9 @@ def list_enrollment_items(
     if find_job(session, job_id) is None:
         raise not_found("enrollment job", job_id)
     scope = f"enrollment-items:{job_id}:{status or ''}"
-    items = list_items(session, job_id, status=status, after_id=_after(cursor, scope), limit=limit + 1)
+    items = list_items(session, job_id, status=status, after_id=read_cursor(cursor, scope), limit=limit + 1)
     page = items[:limit]
-    next_cursor = encode_cursor(scope, {"id": page[-1].id}) if len(items) > limit else None
+    next_cursor = cursor_after(scope, page[-1].id) if len(items) > limit else None
     body = EnrollmentItemList(job_id=job_id, items=[item_out(i) for i in page], next_cursor=next_cursor)
     return _page_answer(request, body, next_cursor)
 

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import IdentifyKey, LookupKey, SessionDep, StoreDep
 from app.errors import UnknownResource, not_found, problems
-from app.routes.catalogue import CURSOR, LINK_HEADER, _cursor_scope, _next_page, _read_cursor
+from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
 from app.schemas import RowId, TreeSighting, TreeSightingList, UtcDateTime
 from app.security import Caller, Role
 from indexer.serving.errors import MissingSignature
@@ -106,11 +106,11 @@ def list_tree_identifications(
     for; an admin key sees all."""
     if find_tree(session, tree_id) is None:
         raise not_found("tree", tree_id)
-    scope = _cursor_scope("tree-identifications", tree_id)
-    before = _read_cursor(cursor, scope) or None
+    scope = cursor_scope("tree-identifications", tree_id)
+    before = read_cursor(cursor, scope)
     key_id = None if caller.role >= Role.admin else caller.key_id
     found, more_before = sightings_of(session, tree_id, key_id, before, limit)
-    next_cursor = _next_page(request, response, scope, more_before) if more_before is not None else None
+    next_cursor = next_page(request, response, scope, more_before) if more_before is not None else None
     return TreeSightingList(tree_id=tree_id, next_cursor=next_cursor, sightings=[
         TreeSighting(identification_id=s.identification_id, time=s.time, score=s.score, answer=s.answer,
                      ambiguous=s.ambiguous, image_id=s.image_id, photo_kept=s.photo_kept) for s in found])
