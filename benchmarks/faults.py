@@ -52,7 +52,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tests.support.forest import Prepared, copy_prepared, prepare_data_dir  # noqa: E402
 from tests.support.server import Server  # noqa: E402
-from tests.support.tmpfs import MountRefused, tmpfs  # noqa: E402
+from tests.support.tmpfs import MountRefused, fill, tmpfs  # noqa: E402
 
 READY_LIMIT_S = 10.0
 DISK_FULL_STATUS = 507
@@ -428,25 +428,6 @@ def run_kills(server: Server, prepared: Prepared, photos: list[Path], kills: int
 
 
 # ---------------------------------------------------------------------------------- (b) disk full
-
-
-def fill(folder: Path) -> Path:
-    """Write a filler file until the file system has no byte left; returns it."""
-    filler = folder / "filler.bin"
-    chunk = b"\0" * (1 << 16)
-    with open(filler, "wb", buffering=0) as stream:
-        try:
-            while True:
-                stream.write(chunk)
-        except OSError:
-            pass
-        for size in (4096, 512, 1):
-            try:
-                while True:
-                    stream.write(b"\0" * size)
-            except OSError:
-                pass
-    return filler
 
 
 def checkpoint_wal(database: Path) -> None:

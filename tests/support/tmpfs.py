@@ -58,3 +58,17 @@ def mounted_tmpfs(path: Path, size: str) -> Iterator[Path]:
         yield path
     finally:
         unmount(path)
+
+
+def fill(folder: Path) -> Path:
+    """A file that takes every free byte of `folder`'s file system (written in ever smaller
+    pieces down to one byte); returns it, so that freeing the space is deleting it."""
+    filler = folder / "filler.bin"
+    with open(filler, "wb", buffering=0) as stream:
+        for size in (1 << 16, 4096, 512, 1):
+            try:
+                while True:
+                    stream.write(b"\0" * size)
+            except OSError:
+                pass
+    return filler

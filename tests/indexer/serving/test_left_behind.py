@@ -32,7 +32,7 @@ from indexer.serving.identifier import Identifier
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, ImageRecord, Surface, Tree
-from tests.support.tmpfs import mounted_tmpfs
+from tests.support.tmpfs import fill, mounted_tmpfs
 
 
 @dataclass
@@ -243,19 +243,6 @@ def test_full_disk_errors_are_told_apart_from_other_errors():
     assert not is_storage_full(OperationalError("INSERT", {}, sqlite3.OperationalError("database is locked")))
     assert not is_storage_full(OSError(errno.EACCES, "Permission denied"))
     assert not is_storage_full(ValueError("no"))
-
-
-def fill(folder: Path) -> Path:
-    """A file that takes every free byte of `folder`'s file system."""
-    filler = folder / "filler.bin"
-    with open(filler, "wb", buffering=0) as stream:
-        for size in (1 << 16, 4096, 1):
-            try:
-                while True:
-                    stream.write(b"\0" * size)
-            except OSError:
-                pass
-    return filler
 
 
 def test_a_full_disk_refuses_a_photo_and_leaves_nothing(bench, tmp_path):
