@@ -1,0 +1,96 @@
+"""The pure parts of `benchmarks/service_bars.py`: which photos of a synth manifest are front-lit
+(enrolled) and side-lit (queried), and how identify answers are counted."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from benchmarks.service_bars import (
+    NOVEL_OUTCOMES,
+    TEST_OUTCOMES,
+    outcome_of,
+    percentiles_ms,
+    placement,
+    spread,
+    surfaces_of,
+    tally,
+)
+
+
+def photo(surface: str, light: str, pose: int, *, with_light_field: bool = True) -> dict:
+    entry = {"file": f"{surface}/{surface}_{light}_{pose}.jpg", "pose": pose,
+             "lamps": [{"kind": "tripod", "name": light, "azimuth_deg": {"front": 0, "left": -65, "right": 65}[light]}]}
+    if with_light_field:
+        entry["light"] = light
+    return entry
+
+
+def manifest(*surfaces: str) -> dict:
+    return {"surfaces": [{"surface_id": s, "tree_id": s.split("_frame")[0],
+                          "images": [photo(s, light, pose) for light in ("right", "front", "left") for pose in range(4)]}
+                         for s in surfaces]}
+
+
+def answer(novel: bool = False, ambiguous: bool = False, *trees: str) -> dict:
+    return {"novel": novel, "ambiguous": ambiguous,
+            "candidates": [{"external_ref": t, "score": 50 - i} for i, t in enumerate(trees)]}
+
+
+def test_front_lit_photos_are_enrolled_and_the_left_and_right_ones_queried():
+    surfaces = surfaces_of(manifest("EL-tree-1_frame-1", "EL-tree-1_frame-2"))
+    one = surfaces["EL-tree-1_frame-2"]
+    assert one.tree_id == "EL-tree-1"
+    assert one.front == tuple(f"EL-tree-1_frame-2_front_{i}.jpg" for i in range(4))
+    assert len(one.side) == 8 and all("_left_" in n or "_right_" in n for n in one.side)
+    assert not set(one.front) & set(one.side)
+
+
+def test_placement_falls_back_to_the_one_tripod_lamp_when_the_light_field_is_missing():
+    assert placement(photo("EL-tree-1_frame-1", "left", 2, with_light_field=False)) == "left"
+    with pytest.raises(ValueError, match="one tripod"):
+        placement({"file": "x.jpg", "lamps": [{"kind": "flash", "name": "flash"}]})
+
+
+def test_a_manifest_under_random_light_is_refused():
+    broken = manifest("EL-tree-1_frame-1")
+    broken["surfaces"][0]["images"][0]["light"] = "random"
+    with pytest.raises(ValueError, match="neither front nor side"):
+        surfaces_of(broken)
+
+
+def test_only_an_unambiguous_answer_naming_the_tree_first_counts_as_right():
+    assert outcome_of(answer(False, False, "EL-tree-1", "EL-tree-2"), "EL-tree-1") == "right"
+    assert outcome_of(answer(False, False, "EL-tree-2", "EL-tree-1"), "EL-tree-1") == "wrong"
+    assert outcome_of(answer(False, True, "EL-tree-1", "EL-tree-2"), "EL-tree-1") == "ambiguous"
+    assert outcome_of(answer(True, False, "EL-tree-1"), "EL-tree-1") == "novel"
+    assert outcome_of(answer(True, False), "EL-tree-1") == "novel"
+
+
+def test_a_never_enrolled_photo_is_novel_named_or_ambiguous():
+    assert outcome_of(answer(True, False, "EL-tree-3"), None) == "novel"
+    assert outcome_of(answer(False, False, "EL-tree-3"), None) == "named"
+    assert outcome_of(answer(False, True, "EL-tree-3", "EL-tree-4"), None) == "ambiguous"
+
+
+def test_tally_gives_every_outcome_a_count_and_a_rate_and_refuses_unknown_ones():
+    counted = tally(["right", "right", "novel", "wrong"], TEST_OUTCOMES)
+    assert counted["count"] == {"right": 2, "wrong": 1, "novel": 1, "ambiguous": 0}
+    assert counted["rate"]["right"] == 0.5 and counted["rate"]["ambiguous"] == 0.0
+    assert math.isnan(tally([], NOVEL_OUTCOMES)["rate"]["novel"])
+    with pytest.raises(ValueError, match="named"):
+        tally(["named"], TEST_OUTCOMES)
+
+
+def test_spread_keeps_both_ends_of_the_sorted_list_and_all_without_a_limit():
+    items = [f"EL-tree-{i}" for i in range(10)] + [f"RP-tree-{i}" for i in range(10)]
+    picked = spread(items, 4)
+    assert len(picked) == 4 and picked[0] == "EL-tree-0" and picked[-1] == "RP-tree-9"
+    assert spread(items, None) == sorted(items) and spread(items, 50) == sorted(items)
+
+
+def test_percentiles_are_in_milliseconds():
+    times = percentiles_ms([0.1, 0.2, 0.3, 0.4, 1.0])
+    assert times["p50"] == pytest.approx(300.0) and times["max"] == pytest.approx(1000.0)
+    assert times["p95"] == pytest.approx(880.0)
