@@ -16,6 +16,11 @@ of the two photos) and, per descriptor, how often a repeatable point is still ma
 (correct / repeatable) — how hard each light is for SIFT, and what a learned descriptor gets
 back. Photos without a manifest entry are of condition "unknown".
 
+`--normalise SPEC` detects on the illumination-normalised image (`SignatureConf.normalise`, e.g.
+clahe:2:8, divide:32); the descriptors read the original image, or with `--describe-normalised`
+SIFT / RootSIFT read the blurred normalised image too (the learned descriptors always read the
+original). `--max-keypoints` replaces γ.
+
 `--sift-on-patches` also describes the learned descriptors' 64×64 patches with SIFT (a keypoint
 at the patch centre spanning the patch): SIFT on our patches against OpenCV's own SIFT shows
 what the patch framing costs, apart from any network (it is how the sense of SIFT's keypoint angle
@@ -23,7 +28,7 @@ was settled: docs/eval/patch_orientation.md).
 
     python benchmarks/correspondences.py DATA [--split test] [--surfaces 4]
         [--descriptor sift,deepbark] [--weights-dir DIR] [--sigma 3] [--contrast-threshold T]
-        [--sift-on-patches] [--manifest SYNTH/manifest.json] [--json FILE]
+        [--normalise SPEC] [--describe-normalised] [--max-keypoints N] [--sift-on-patches] [--manifest SYNTH/manifest.json] [--json FILE]
 """
 
 from __future__ import annotations
@@ -63,16 +68,20 @@ def _sift_of_patches(patches: np.ndarray) -> np.ndarray:
 
 
 def describe_photo(crop: np.ndarray, mask: np.ndarray, descriptors: list[str], backends: dict, sigma: float | None,
-                   sift_on_patches: bool, contrast_threshold: float | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                   sift_on_patches: bool, contrast_threshold: float | None = None, normalise: str | None = None,
+                   max_keypoints: int | None = None,
+                   describe_normalised: bool = False) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """One photo's keypoints (N, 4) — SIFT's detector, the first descriptor's preset — and each
-    variant's descriptors (N, 128)."""
-    conf = preset(descriptors[0], sigma=sigma, contrast_threshold=contrast_threshold)
+    variant's descriptors (N, 128). describe_normalised: SIFT reads the detection image."""
+    conf = preset(descriptors[0], sigma=sigma, contrast_threshold=contrast_threshold, normalise=normalise,
+                  max_keypoints=max_keypoints)
     prepared = prepare(crop, mask, conf)
     keypoints = detect_keypoints(prepared, conf)
     out = {}
     for name in descriptors:
         backend = backends[name]
-        out[name] = backend.describe(prepared.blurred if backend.reads_blurred else prepared.small, keypoints)
+        blurred = prepared.detector_input if describe_normalised else prepared.blurred
+        out[name] = backend.describe(blurred if backend.reads_blurred else prepared.small, keypoints)
     if sift_on_patches:
         for orientation in ("keypoint", "structure"):
             patches = extract_patches(prepared.small, keypoints, PatchConf(orientation=orientation))
@@ -144,6 +153,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--sigma", type=float, default=None, help="blur before detection (default: preset)")
     parser.add_argument("--contrast-threshold", type=float, default=None,
                         help="SIFT's DoG contrast threshold (default: preset)")
+    parser.add_argument("--normalise", default=None,
+                        help="illumination normalisation before detection, e.g. clahe:2:8, divide:32 (default: preset)")
+    parser.add_argument("--describe-normalised", action="store_true",
+                        help="SIFT / RootSIFT describe the normalised image too")
+    parser.add_argument("--max-keypoints", type=int, default=None, help="γ (default: preset)")
     parser.add_argument("--sift-on-patches", action="store_true")
     parser.add_argument("--manifest", type=Path, default=None,
                         help="the photos' `barkid synth` manifest.json (default: alignment.json's input folder)")
@@ -164,7 +178,8 @@ def main(argv: list[str]) -> int:
     keypoint_counts, started = [], time.perf_counter()
     for surface in tqdm(surfaces, desc="surfaces", unit="surface"):
         described = [describe_photo(read_image(args.data / p["crop"]), read_mask(args.data / p["mask"]), descriptors,
-                                    backends, args.sigma, args.sift_on_patches, args.contrast_threshold)
+                                    backends, args.sigma, args.sift_on_patches, args.contrast_threshold,
+                                    args.normalise, args.max_keypoints, args.describe_normalised)
                      for p in photos[surface]]
         homographies = [np.asarray(p["H_R_to_crop"], np.float64) for p in photos[surface]]
         keypoint_counts += [len(kp) for kp, _ in described]
@@ -187,6 +202,9 @@ def main(argv: list[str]) -> int:
                 for group in groups:
                     totals.setdefault(group, {})[name] = totals.get(group, {}).get(name, 0) + row
     figures = {"data": str(args.data), "split": args.split, "surfaces": surfaces,
+               "settings": {"sigma": args.sigma, "contrast_threshold": args.contrast_threshold,
+                            "normalise": args.normalise, "max_keypoints": args.max_keypoints,
+                            "describe_normalised": args.describe_normalised},
                "keypoints_per_photo": float(np.mean(keypoint_counts)), "seconds": round(time.perf_counter() - started, 1),
                "descriptors": {}}
     print(f"{len(surfaces)} surfaces, {figures['keypoints_per_photo']:.0f} keypoints a photo; per pair of photos:")

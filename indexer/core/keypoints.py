@@ -19,6 +19,11 @@ differently, because what they have stored depends on it, the choice is a parame
   map alone;
 - ``max_keypoints``: the γ strongest, in a canonical order (signatures), or None: every keypoint
   in the detector's own order (training points, which `barkid align` thins by response itself).
+
+``normalise`` (`normalise_illumination`) evens out the light of the downsized grey image before
+the blur, for detection only: the DoG runs on the blurred normalised image (`PreparedImage.detection`),
+while `small` and `blurred`, which the descriptors read, stay the original image's. "none" (the
+default) leaves detection exactly as it always was.
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ import cv2
 import numpy as np
 
 OPENCV_CONTRAST_THRESHOLD = 0.04  # cv2.SIFT_create's default
+# Illumination normalisations of `normalise_illumination` and their parameters (spec "name:p1:p2").
+NORMALISATIONS = {"none": (), "clahe": ("clip limit", "tiles"), "divide": ("scale",),
+                  "standardise": ("scale",), "log": ()}
 
 _LOCAL = threading.local()
 
@@ -63,15 +71,78 @@ def bark_distance(bark: np.ndarray, *, exact: bool) -> np.ndarray:
     return cv2.distanceTransform(ringed, cv2.DIST_L2, 5)
 
 
+def parse_normalisation(spec: str) -> tuple[str, tuple[float, ...]]:
+    """A normalisation spec -> (name, parameters); ValueError for anything else.
+
+    "none"; "clahe:C:T" (OpenCV's CLAHE, clip limit C > 0, T × T tiles); "divide:S" (the image
+    over its bark-masked Gaussian mean of σ = S downsized pixels: a lamp's slow falloff cancels);
+    "standardise:S" (minus that mean, over the local standard deviation at the same scale);
+    "log" (log intensity: a lamp's gain becomes an offset, which the DoG ignores)."""
+    if not isinstance(spec, str):
+        raise ValueError(f"normalise must be a string, got {spec!r}")
+    name, *raw = spec.split(":")
+    if name not in NORMALISATIONS or len(raw) != len(NORMALISATIONS[name]):
+        forms = ", ".join(":".join([n, *(p.replace(" ", "_").upper() for p in ps)]) for n, ps in NORMALISATIONS.items())
+        raise ValueError(f"unknown normalisation {spec!r}; expected one of {forms}")
+    try:
+        values = tuple(float(v) for v in raw)
+    except ValueError:
+        raise ValueError(f"normalisation {spec!r}: parameters must be numbers") from None
+    if not all(np.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"normalisation {spec!r}: parameters must be > 0")
+    if name == "clahe" and (values[1] != int(values[1]) or values[1] > 64):
+        raise ValueError(f"normalisation {spec!r}: tiles must be an integer in 1..64")
+    return name, values
+
+
+def _masked_mean(image: np.ndarray, weight: np.ndarray, scale: float) -> np.ndarray:
+    """Gaussian mean of image over the weight (normalised convolution), so that the painted
+    surround of a crop does not leak into the bark's mean. (h, w) f32 each -> (h, w) f32."""
+    num = cv2.GaussianBlur(image * weight, (0, 0), sigmaX=scale, borderType=cv2.BORDER_REFLECT)
+    den = cv2.GaussianBlur(weight, (0, 0), sigmaX=scale, borderType=cv2.BORDER_REFLECT)
+    return num / np.maximum(den, 1e-3)
+
+
+def normalise_illumination(grey: np.ndarray, bark: np.ndarray, spec: str) -> np.ndarray:
+    """The grey image with its light evened out by `spec` (`parse_normalisation`). grey (h, w)
+    u8; bark (h, w) u8, non-zero = bark -> (h, w) u8, on a fixed scale (not stretched per image),
+    so that the contrast threshold means the same in every photo: divide maps the local mean to
+    128, standardise maps it to 128 and one local standard deviation to 32 grey levels."""
+    name, values = parse_normalisation(spec)
+    if name == "none":
+        return grey
+    if name == "clahe":
+        return cv2.createCLAHE(clipLimit=values[0], tileGridSize=(int(values[1]),) * 2).apply(grey)
+    if name == "log":
+        return np.round(np.log1p(grey.astype(np.float32)) * (255.0 / np.log(256.0))).astype(np.uint8)
+    image = grey.astype(np.float32)
+    weight = (bark > 0).astype(np.float32)
+    mean = _masked_mean(image, weight, values[0])
+    if name == "divide":
+        out = 128.0 * image / np.maximum(mean, 1.0)
+    else:
+        variance = _masked_mean(image * image, weight, values[0]) - mean * mean
+        out = 128.0 + 32.0 * (image - mean) / np.maximum(np.sqrt(np.maximum(variance, 0.0)), 2.0)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
 @dataclass
 class PreparedImage:
-    """The detector's input for one photo, in the downsized frame. small, blurred (h, w) u8;
-    allowed (h, w) f32: its bark-distance map; scale (sx, sy): input pixels per downsized pixel."""
+    """The detector's input for one photo, in the downsized frame. small, blurred (h, w) u8: the
+    image the descriptors read; allowed (h, w) f32: its bark-distance map; scale (sx, sy): input
+    pixels per downsized pixel; detection (h, w) u8: the image the DoG runs on, None = blurred
+    (no normalisation)."""
 
     small: np.ndarray
     blurred: np.ndarray
     allowed: np.ndarray
     scale: tuple[float, float]
+    detection: np.ndarray | None = None
+
+    @property
+    def detector_input(self) -> np.ndarray:
+        """The image SIFT's detector runs on: the blurred normalised image, or `blurred`."""
+        return self.blurred if self.detection is None else self.detection
 
 
 def working_factor(width: int, height: int, phi: float = 1.0, max_side: int | None = None) -> float:
@@ -84,11 +155,13 @@ def working_factor(width: int, height: int, phi: float = 1.0, max_side: int | No
 
 
 def prepare(grey: np.ndarray, mask: np.ndarray | None, *, phi: float = 1.0, sigma: float = 0.0,
-            exact_distance: bool, max_side: int | None = None) -> PreparedImage:
+            exact_distance: bool, max_side: int | None = None, normalise: str = "none") -> PreparedImage:
     """Downsize by φ, or further to a long side of `max_side` (`working_factor`; area
     interpolation; a factor of 1 keeps the image), blur by σ (0 = none) and map the distance to
     non-bark. grey (H, W) u8; mask (H, W) or (H, W, 1+) u8, non-zero = bark, or None = all bark
-    (downsized with the image and cut at half)."""
+    (downsized with the image and cut at half). normalise: `normalise_illumination`'s spec for
+    the detection image ("none": detection reads `blurred`)."""
+    parse_normalisation(normalise)
     h, w = grey.shape
     if mask is not None:
         mask = np.asarray(mask)
@@ -108,7 +181,11 @@ def prepare(grey: np.ndarray, mask: np.ndarray | None, *, phi: float = 1.0, sigm
             bark = cv2.resize(bark, size, interpolation=cv2.INTER_AREA)
             bark = np.where(bark >= 128, 255, 0).astype(np.uint8)
     allowed = bark_distance(bark, exact=exact_distance)
-    return PreparedImage(small, blurred, allowed, (w / size[0], h / size[1]))
+    detection = None
+    if normalise != "none":
+        even = normalise_illumination(small, bark, normalise)
+        detection = cv2.GaussianBlur(even, (0, 0), sigmaX=sigma) if sigma > 0 else even
+    return PreparedImage(small, blurred, allowed, (w / size[0], h / size[1]), detection)
 
 
 @dataclass
@@ -138,14 +215,15 @@ def on_bark(found: Keypoints, border: float, size_margin: float = 0.0) -> np.nda
 def detect_keypoints(prepared: PreparedImage, *, contrast_threshold: float, border: float = 0.0,
                      size_margin: float = 0.0, max_keypoints: int | None = None,
                      detector_mask: bool = False) -> Keypoints:
-    """SIFT keypoints of the blurred image that lie on bark (`on_bark`).
+    """SIFT keypoints of the detection image (`PreparedImage.detector_input`) that lie on bark
+    (`on_bark`).
 
     With max_keypoints, the that many strongest in order of decreasing response, ties broken by
     position, size and angle (deterministic whatever order OpenCV found them in); with None,
     every one in OpenCV's order. detector_mask: OpenCV is also given the bark mask (see the
     module notes)."""
     mask = (prepared.allowed > 0).astype(np.uint8) if detector_mask else None
-    cv_kps = sift(contrast_threshold).detect(prepared.blurred, mask)
+    cv_kps = sift(contrast_threshold).detect(prepared.detector_input, mask)
     if not cv_kps:
         empty = np.zeros(0, np.float32)
         return Keypoints(np.zeros((0, 4), np.float32), empty, empty)
