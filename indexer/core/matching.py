@@ -471,6 +471,57 @@ def _support(pairs: np.ndarray, matched_to: np.ndarray, nb_q: np.ndarray, nb_db:
     return support
 
 
+def verify_match_union(
+    kp_q: np.ndarray,
+    kp_db: np.ndarray,
+    pair_sets: list[np.ndarray],
+    alpha: int = 15,
+    rho: float = 0.33,
+    *,
+    neighbours_q: np.ndarray | None = None,
+    neighbours_db: np.ndarray | None = None,
+) -> MatchSet:
+    """GV's neighbourhood check on the union of several putative sets on the same keypoints.
+
+    For two descriptors of one detection (SIFT and DeepBark of the same keypoints): each gives its
+    mutual matches (`putative_matches(...).pairs`), and the union M is verified at once, so a match
+    found by one descriptor can be supported by matches found by the other. kp_q (Nq, 4),
+    kp_db (Ndb, 4); pair_sets: (M_k, 2) int arrays (query keypoint, database keypoint); a pair in
+    several sets counts once. A query keypoint may have more than one database match in M; a match
+    (i, j) is kept when at least ceil(rho·alpha) of the alpha spatial neighbours of i have a match
+    in M to one of the alpha spatial neighbours of j. With one set this is `geometric_verification`
+    on that set; every match a single set accepts the union accepts too (M only grows).
+    Returns the accepted MatchSet, pairs sorted by (query, database).
+    """
+    need = _gv_parameters(alpha, rho)
+    xy_q = _keypoints("kp_q", kp_q)
+    xy_db = _keypoints("kp_db", kp_db)
+    nb_q = _neighbours_for("neighbours_q", neighbours_q, xy_q, alpha)
+    nb_db = _neighbours_for("neighbours_db", neighbours_db, xy_db, alpha)
+    arrays = [np.asarray(p, dtype=np.int64).reshape(-1, 2) for p in pair_sets]
+    pairs = np.unique(np.concatenate(arrays), axis=0) if arrays else np.zeros((0, 2), np.int64)
+    if len(pairs) and (pairs.min() < 0 or pairs[:, 0].max() >= len(xy_q) or pairs[:, 1].max() >= len(xy_db)):
+        raise ValueError("pair_sets hold keypoint indices outside the images")
+    if len(pairs) == 0 or need > nb_q.shape[1] or need > nb_db.shape[1]:
+        return MatchSet.empty()
+    counts = np.bincount(pairs[:, 0], minlength=len(xy_q))
+    starts = np.cumsum(counts) - counts
+    slot = np.arange(len(pairs)) - starts[pairs[:, 0]]  # rank of a pair among its query keypoint's
+    matched_to = np.full((len(xy_q), int(counts.max())), -1, np.int64)  # (Nq, w): -1 = no match
+    matched_to[pairs[:, 0], slot] = pairs[:, 1]
+    support = np.empty(len(pairs), np.int64)
+    block = max(1, _SPATIAL_BLOCK_ELEMENTS // max(len(xy_db), 1))
+    for start in range(0, len(pairs), block):  # blocks of matches, as in `_support`
+        chunk = pairs[start : start + block]
+        rows = np.arange(len(chunk))
+        neighbour_of_j = np.zeros((len(chunk), len(xy_db)), bool)
+        neighbour_of_j[rows[:, None], nb_db[chunk[:, 1]]] = True
+        mapped = matched_to[nb_q[chunk[:, 0]]]  # (m, aq, w): where each query neighbour went
+        inside = neighbour_of_j[rows[:, None, None], np.maximum(mapped, 0)] & (mapped >= 0)
+        support[start : start + len(chunk)] = inside.any(axis=2).sum(axis=1)
+    return MatchSet(pairs[support >= need])
+
+
 # ------------------------------------------------------------- one query against many images
 
 

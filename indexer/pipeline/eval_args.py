@@ -31,6 +31,13 @@ def _family_weights(text: str) -> tuple[str, Path]:
     return family, Path(folder)
 
 
+def _fusion_arg(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip().lower() for n in text.split("+"))
+    if any(n not in DESCRIPTORS for n in names):
+        raise argparse.ArgumentTypeError(f"--fusion: expected A+B of {', '.join(DESCRIPTORS)}, got {text!r}")
+    return names
+
+
 def _distractors_arg(text: str) -> int | str:
     if text == "sweep":
         return text
@@ -81,6 +88,11 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--family-weights", nargs="+", default=None, metavar="FAMILY=DIR", type=_family_weights,
                         help="for --generalisation of a learned descriptor: the export of a model trained "
                              "on FAMILY alone, per source family")
+    parser.add_argument("--fusion", type=_fusion_arg, default=None, metavar="A+B",
+                        help="also fuse the GV of two descriptors of the same keypoints (both in --descriptor): "
+                             "union GV, sum GV, calibrated GV")
+    parser.add_argument("--calibration-split", default="validation",
+                        help="split the --fusion calibrators are fit on (default validation)")
     parser.add_argument("--max-surfaces", type=int, default=None, help="use at most this many query surfaces")
     parser.add_argument("--generalisation-max-surfaces", type=int, default=None,
                         help="query surfaces per direction of --generalisation (default: --max-surfaces)")
@@ -113,7 +125,7 @@ def conf_from_args(args: argparse.Namespace) -> EvalConf:
         grid_only=args.grid_only, generalisation=args.generalisation,
         generalisation_only=args.generalisation_only,
         family_weights=dict(args.family_weights) if args.family_weights else None,
-        max_surfaces=args.max_surfaces,
+        max_surfaces=args.max_surfaces, fusion=args.fusion, calibration_split=args.calibration_split,
         generalisation_max_surfaces=args.generalisation_max_surfaces, precision=args.precision,
         weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
         gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,

@@ -43,6 +43,8 @@ class EvalConf:
     generalisation_only: bool = False
     family_weights: dict[str, Path] | None = None  # family → weights dir of a model trained on it alone
     max_surfaces: int | None = None
+    fusion: tuple[str, str] | None = None  # two descriptors of the same keypoints, fused GV (`eval_fusion`)
+    calibration_split: str = "validation"  # the split the fused GV's calibrators are fit on
     generalisation_max_surfaces: int | None = None
     precision: str = "int8"
     weights_dir: Path | None = None
@@ -90,3 +92,23 @@ class EvalConf:
             raise ValueError(f"--grid-queries must be >= 1, got {self.grid_queries}")
         if self.sweep_budget_s is not None and self.sweep_budget_s < 0:
             raise ValueError("--sweep-budget must be >= 0 seconds")
+        if self.fusion is not None:
+            self._check_fusion()
+
+    def _check_fusion(self) -> None:
+        """--fusion A+B: two different descriptors, both run, with GV, on the main experiment
+        without distractors; calibrated on a split other than the queries'."""
+        if len(self.fusion) != 2 or self.fusion[0] == self.fusion[1]:
+            raise ValueError(f"--fusion takes two different descriptors A+B, got {'+'.join(self.fusion)!r}")
+        missing = [name for name in self.fusion if name not in self.descriptors]
+        if missing:
+            raise ValueError(f"--fusion {'+'.join(self.fusion)}: {', '.join(missing)} must also be in --descriptor")
+        if "gv" not in self.scorings:
+            raise ValueError("--fusion fuses GV scores: --scoring must include gv")
+        if self.distractors or self.sweep:
+            raise ValueError("--fusion runs without distractors (--distractors 0)")
+        if self.generalisation_only or self.grid_only:
+            raise ValueError("--fusion needs the main experiment (not --generalisation-only / --grid-only)")
+        if self.calibration_split == self.split:
+            raise ValueError(f"the fusion calibrators are fit on split {self.calibration_split!r}, "
+                             f"which must not be the query split")

@@ -13,6 +13,7 @@ from indexer.pipeline import metrics, plots
 
 REPORT_FORMAT = "barkid-eval/1"
 DESCRIPTOR_LABELS = {"sift": "SIFT", "rootsift": "RootSIFT", "deepbark": "DeepBark", "squeezebark": "SqueezeBark"}
+SCORING_LABELS = {"union_gv": "union GV", "sum_gv": "sum GV", "calibrated_gv": "calibrated GV"}  # else upper case
 CURVE_PLOTTERS = {"os_pr": plots.plot_os_pr, "us_pr": plots.plot_us_pr, "roc": plots.plot_roc}
 # (column, summary key, with the std over queries) of the retrieval tables
 TABLE_METRICS = (("P@1", "p_at_1", True), ("R-P", "r_precision", True), ("mAP", "map", True),
@@ -29,8 +30,14 @@ def _metric_cell(summary: dict, key: str, with_std: bool) -> str:
 
 
 def descriptor_label(descriptor: str) -> str:
-    """The name of a descriptor in tables and figure legends ("deepbark" → "DeepBark")."""
-    return DESCRIPTOR_LABELS[descriptor]
+    """The name of a descriptor in tables and figure legends ("deepbark" → "DeepBark"; a fusion
+    "sift+deepbark" → "SIFT+DeepBark")."""
+    return "+".join(DESCRIPTOR_LABELS[name] for name in descriptor.split("+"))
+
+
+def scoring_label(scoring: str) -> str:
+    """The name of a scoring in tables and legends ("gv" → "GV", "union_gv" → "union GV")."""
+    return SCORING_LABELS.get(scoring, scoring.upper())
 
 
 def _retrieval_table(rows: list[tuple[str, str, dict]]) -> list[str]:
@@ -38,7 +45,7 @@ def _retrieval_table(rows: list[tuple[str, str, dict]]) -> list[str]:
     lines = ["| Descriptor | Scoring | " + " | ".join(m for m, _, _ in TABLE_METRICS) + " |",
              "|---|---|" + "---|" * len(TABLE_METRICS)]
     for descriptor, scoring, summary in rows:
-        lines.append(f"| {descriptor} | {scoring.upper()} | "
+        lines.append(f"| {descriptor} | {scoring_label(scoring)} | "
                      + " | ".join(_metric_cell(summary, key, std) for _, key, std in TABLE_METRICS) + " |")
     return lines
 
@@ -79,6 +86,8 @@ def write_markdown(report: dict, path: Path) -> Path:
                 lines.append(f"| {descriptor_label(r['descriptor'])}-{r['distractors']} | "
                              + " | ".join(f"{s[f'recall_at_{k}']:.3f}" for k in metrics.RECALL_AT) + " |")
             lines.append("")
+    if report.get("fusion"):
+        lines += _fusion_section(report["fusion"])
     for sweep in report.get("sweep", []):
         levels = sorted({int(level) for r in sweep["rows"] for level in r["levels"]})
         lines += [f"## Distractor sweep, {descriptor_label(sweep['descriptor'])} (Table 3.6 layout)", "",
@@ -128,9 +137,26 @@ def write_markdown(report: dict, path: Path) -> Path:
     return path
 
 
+def _fusion_section(fusion: dict) -> list[str]:
+    """Markdown lines on the fused rows: what the calibrators saw, and both combinations."""
+    c = fusion["calibration"]
+    lines = [f"### Fusion {descriptor_label(fusion['descriptor'])}", "",
+             f"Union GV: GV on the union of both descriptors' mutual matches; sum GV: the two GV scores "
+             f"added; calibrated GV: each GV score mapped to P(same surface) by isotonic regression fit on "
+             f"the `{c['split']}` split ({c['surfaces']} surfaces, {c['photos']} photos, {c['pairs']} pairs, "
+             f"{c['same_surface_pairs']} of the same surface), combined by `{fusion['kept']}`, ties broken by "
+             f"the summed GV score.", "",
+             "| combination | mAP | P@1 | R-P | mAP without tie-break |", "|---|---|---|---|---|"]
+    for name, m in fusion["combinations"].items():
+        mark = " (row)" if name == fusion["kept"] else ""
+        lines.append(f"| {name}{mark} | {m['map']:.3f} | {m['p_at_1']:.3f} | {m['r_precision']:.3f} | "
+                     f"{m['without_tie_break']['map']:.3f} |")
+    return lines + [""]
+
+
 def curve_label(descriptor: str, scoring: str, extra: str = "") -> str:
     """The legend entry of one curve: "DeepBark GV", with `extra` appended (e.g. a direction)."""
-    return f"{descriptor_label(descriptor)} {scoring.upper()}{extra}"
+    return f"{descriptor_label(descriptor)} {scoring_label(scoring)}{extra}"
 
 
 def plot_curve_figures(curves: dict[str, dict], folder: Path, prefix: str,

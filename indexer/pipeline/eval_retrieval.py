@@ -99,6 +99,66 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
     return out
 
 
+def fused_score_block(queries: tuple[list[Signature], list[Signature]],
+                      database: tuple[list[Signature], list[Signature]],
+                      scorings: tuple[tuple[str, ...], tuple[str, ...]], conf: EvalConf,
+                      self_columns: np.ndarray | None = None, neighbours: dict[int, np.ndarray] | None = None,
+                      progress: bool = True, desc: str = "fused scoring") -> dict[str, dict[str, np.ndarray]]:
+    """`score_block` of two descriptors A, B of the same keypoints at once, plus "union GV": GV
+    (`matching.verify_match_union`, the same α, ρ) on the union of both descriptors' mutual
+    nearest-neighbour matches. One distance table per descriptor and pair serves all of them.
+
+    queries, database: (A signatures, B signatures), photo by photo with equal keypoints;
+    scorings: the LR / GV scorings still wanted of A and of B (may be empty). Returns
+    {"a": {scoring: (Q, n)}, "b": {...}, "union": {"union_gv": (Q, n)}} float64, NaN at
+    self_columns (Q,) as in `score_block`.
+    """
+    nq, ndb = len(queries[0]), len(database[0])
+    out = {side: {s: np.zeros((nq, ndb), np.float64) for s in wanted} for side, wanted in zip("ab", scorings)}
+    out["union"] = {"union_gv": np.zeros((nq, ndb), np.float64)}
+    cache = neighbours if neighbours is not None else {}
+
+    def nb(sig: Signature) -> np.ndarray:
+        if id(sig) not in cache:
+            cache[id(sig)] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
+        return cache[id(sig)]
+
+    with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
+                                  mininterval=1.0) as bar:
+        for row in range(nq):
+            skip = -1 if self_columns is None else int(self_columns[row])
+            qa = queries[0][row]
+            nb_q = nb(qa)
+            for col in range(ndb):
+                if col == skip:
+                    continue
+                da = database[0][col]
+                nb_d = nb(da)
+                putative = []
+                for side, q_sigs, d_sigs, wanted in zip("ab", queries, database, scorings):
+                    q, d = q_sigs[row], d_sigs[col]
+                    table = matching.match_table(q.descriptors, d.descriptors, second="lr" in wanted)
+                    if "lr" in wanted:
+                        out[side]["lr"][row, col] = matching.lowe_ratio(
+                            q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
+                    if "gv" in wanted:
+                        out[side]["gv"][row, col] = matching.geometric_verification(
+                            q.keypoints, q.descriptors, d.keypoints, d.descriptors, conf.gv_alpha, conf.gv_rho,
+                            conf.gv_one_to_one, table=table, neighbours_q=nb_q, neighbours_db=nb_d).score
+                    putative.append(matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one,
+                                                              table=table).pairs)
+                out["union"]["union_gv"][row, col] = matching.verify_match_union(
+                    qa.keypoints, da.keypoints, putative, conf.gv_alpha, conf.gv_rho,
+                    neighbours_q=nb_q, neighbours_db=nb_d).score
+            bar.update(ndb)
+    if self_columns is not None:
+        rows = np.flatnonzero(np.asarray(self_columns) >= 0)
+        for block in out.values():
+            for matrix in block.values():
+                matrix[rows, np.asarray(self_columns)[rows]] = np.nan
+    return out
+
+
 def _thin(x: np.ndarray, y: np.ndarray, n: int = CURVE_POINTS) -> tuple[list, list]:
     if len(x) > n:
         keep = np.unique(np.linspace(0, len(x) - 1, n).round().astype(int))
@@ -227,6 +287,27 @@ class Runner:
                 digest.update(np.ascontiguousarray(sig.descriptors).tobytes())
         return self.cache / "scores" / f"{digest.hexdigest()[:24]}.npz"
 
+    @staticmethod
+    def _load_scores(path: Path | None, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """The cached matrices `names` at `path`, or {} when absent or unreadable."""
+        if path is None or not path.is_file():
+            return {}
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                return {s: data[s] for s in names}
+        except (OSError, KeyError, ValueError):
+            return {}
+
+    @staticmethod
+    def _save_scores(path: Path, scores: dict[str, np.ndarray]) -> None:
+        scores_file = io.BytesIO()
+        np.savez(scores_file, **scores)
+        write_durable(path, scores_file.getvalue())  # creates the folder
+
+    def _count_pairs(self, n_queries: int, n_database: int, self_columns: np.ndarray | None, seconds: float) -> None:
+        self.pairs += n_queries * n_database - (0 if self_columns is None else n_queries)
+        self.pair_seconds += seconds
+
     def score(self, queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
               self_columns: np.ndarray | None = None, neighbours: dict[int, np.ndarray] | None = None,
               desc: str = "scoring") -> dict[str, np.ndarray]:
@@ -234,25 +315,46 @@ class Runner:
         rerun, or a run stopped half-way, does not score the same pairs again."""
         started = time.perf_counter()
         pairwise = tuple(s for s in scorings if s != "bow")
-        cached: dict[str, np.ndarray] = {}
         path = self._scores_path(queries, database, pairwise, self_columns) if pairwise else None
-        if path is not None and path.is_file():
-            try:
-                with np.load(path, allow_pickle=False) as data:
-                    cached = {s: data[s] for s in pairwise}
-            except (OSError, KeyError, ValueError):
-                cached = {}
+        cached = self._load_scores(path, pairwise)
         todo = tuple(s for s in scorings if s not in cached)
         result = score_block(queries, database, todo, self.conf, self_columns, neighbours,
                              self.conf.progress, desc) if todo else {}
         elapsed = time.perf_counter() - started
         if path is not None and not cached:
-            self.pairs += len(queries) * len(database) - (0 if self_columns is None else len(queries))
-            self.pair_seconds += elapsed
-            scores_file = io.BytesIO()
-            np.savez(scores_file, **{s: result[s] for s in pairwise})
-            write_durable(path, scores_file.getvalue())  # creates the folder
+            self._count_pairs(len(queries), len(database), self_columns, elapsed)
+            self._save_scores(path, {s: result[s] for s in pairwise})
         result.update(cached)
+        self._tick("scoring", elapsed)
+        return result
+
+    def fused_scores(self, queries: tuple[list[Signature], list[Signature]],
+                     database: tuple[list[Signature], list[Signature]], self_columns: np.ndarray | None = None,
+                     neighbours: dict[int, np.ndarray] | None = None,
+                     desc: str = "fused scoring") -> dict[str, dict[str, np.ndarray]]:
+        """`fused_score_block` with its caches: A's and B's LR / GV matrices go to the same files
+        `score` reads (so the per-descriptor runs after it find them), union GV to its own; only
+        what is missing is scored, in one pass. Returns {"a": {...}, "b": {...}, "union": {"union_gv"}}."""
+        started = time.perf_counter()
+        pairwise = tuple(s for s in self.conf.scorings if s != "bow")
+        paths = {"a": self._scores_path(queries[0], database[0], pairwise, self_columns),
+                 "b": self._scores_path(queries[1], database[1], pairwise, self_columns),
+                 "union": self._scores_path(queries[0] + queries[1], database[0] + database[1],
+                                            ("union_gv",), self_columns)}
+        names = {"a": pairwise, "b": pairwise, "union": ("union_gv",)}
+        cached = {side: self._load_scores(path, names[side]) for side, path in paths.items()}
+        if all(cached.values()):
+            return cached
+        wanted = tuple(() if cached[side] else pairwise for side in "ab")
+        result = fused_score_block(queries, database, wanted, self.conf, self_columns, neighbours,
+                                   self.conf.progress, desc)
+        elapsed = time.perf_counter() - started
+        self._count_pairs(len(queries[0]), len(database[0]), self_columns, elapsed)
+        for side, path in paths.items():
+            if cached[side]:
+                result[side] = cached[side]
+            else:
+                self._save_scores(path, result[side])
         self._tick("scoring", elapsed)
         return result
 
@@ -281,13 +383,15 @@ def limit_surfaces(dataset: EvalDataset, surfaces: list[str], limit: int | None,
     return sorted(chosen)
 
 
-def _relevance(query_items: list[EvalItem], db_items: list[EvalItem]) -> np.ndarray:
+def relevance(query_items: list[EvalItem], db_items: list[EvalItem]) -> np.ndarray:
+    """(Q, n) bool: query photo q and database photo i show the same surface (a distractor none)."""
     q = np.array([i.surface_id for i in query_items], object)
     d = np.array([i.surface_id if not i.is_distractor else "\0distractor" for i in db_items], object)
     return q[:, None] == d[None, :]
 
 
-def _check_queries(query_items: list[EvalItem], what: str) -> None:
+def check_queries(query_items: list[EvalItem], what: str) -> None:
+    """Every surface among `query_items` has another photo to find, and there are two surfaces."""
     counts: dict[str, int] = {}
     for item in query_items:
         counts[item.surface_id] = counts.get(item.surface_id, 0) + 1
@@ -311,7 +415,7 @@ def run_retrieval(runner: Runner, setup: DescriptorSetup, test_surfaces: list[st
     conf = runner.conf
     scorings = conf.scorings
     query_items = runner.dataset.photos_of(test_surfaces)
-    _check_queries(query_items, label)
+    check_queries(query_items, label)
     vocabulary = runner.vocabulary(setup, train_items, label) if "bow" in scorings else None
     query_sigs = _with_bow(runner.signatures(setup, query_items, label), vocabulary)
     nq = len(query_sigs)
@@ -323,7 +427,7 @@ def run_retrieval(runner: Runner, setup: DescriptorSetup, test_surfaces: list[st
         notes.append(f"asked for up to {wanted_levels[-1]} distractors; the dataset has {len(pool)}")
     order = np.random.default_rng(conf.seed).permutation(len(pool))
     distractor_items = [pool[i] for i in order[: effective[-1]]]
-    relevant = _relevance(query_items, query_items + distractor_items)
+    relevant = relevance(query_items, query_items + distractor_items)
     neighbours: dict[int, np.ndarray] = {}
     t0 = time.perf_counter()
     first = runner.score(query_sigs, query_sigs, scorings, np.arange(nq), neighbours,
@@ -376,12 +480,12 @@ def run_grid(runner: Runner, name: str) -> dict:
     dataset = runner.dataset
     val_surfaces = dataset.split(conf.grid_split)
     items = dataset.photos_of(val_surfaces)
-    _check_queries(items, f"grid search ({conf.grid_split} split)")
+    check_queries(items, f"grid search ({conf.grid_split} split)")
     rng = np.random.default_rng(conf.seed)
     n_queries = min(conf.grid_queries, len(items))
     query_rows = np.sort(rng.choice(len(items), n_queries, replace=False))
     query_items = [items[i] for i in query_rows]
-    relevant = _relevance(query_items, items)
+    relevant = relevance(query_items, items)
     scorings = ("gv", "lr")
     cells = []
     for phi in conf.grid_phis:

@@ -45,6 +45,7 @@ from indexer.pipeline import align
 from indexer.pipeline.datasets import DatasetError, EvalDataset, EvalItem, is_synth_manifest, load_dataset
 from indexer.pipeline.eval_args import build_parser, conf_from_args
 from indexer.pipeline.eval_conf import EvalConf
+from indexer.pipeline.eval_fusion import run_fusion
 from indexer.pipeline.eval_report import (
     REPORT_FORMAT,
     curve_label,
@@ -86,6 +87,12 @@ def _check_splits(dataset: EvalDataset, conf: EvalConf) -> None:
         raise ValueError(f"split {conf.train_split!r} has no surfaces to train the BoW vocabulary on")
     if conf.grid_search:
         dataset.split(conf.grid_split)
+    if conf.fusion is not None:
+        calibration = set(dataset.split(conf.calibration_split))
+        if not calibration:
+            raise ValueError(f"split {conf.calibration_split!r} has no surfaces to fit the fusion calibrators on")
+        if calibration & test:
+            raise ValueError(f"splits {conf.split!r} and {conf.calibration_split!r} share surfaces")
 
 
 def _descriptor_entry(setup: DescriptorSetup, family: str | None = None) -> dict:
@@ -134,6 +141,22 @@ def _main_experiment(runner: Runner, report: dict, setup: DescriptorSetup, test_
                                 "reached": result["reached"], "rows": rows, "notes": result["notes"]})
         figures += plot_curve_figures(sweep_curves, figures_dir, f"sweep_{name}_",
                                       lambda curve: f"{descriptor_label(name)}: {curve} with added negatives")
+    return figures
+
+
+def _fused_rows(report: dict, fused: dict, main_curves: dict, figures_dir: Path) -> list[Path]:
+    """The fused rows (`eval_fusion.run_fusion`) into report["main"] beside the descriptors', the
+    calibration and both combinations into report["fusion"]; their curves into `main_curves`.
+    Returns the histograms drawn (of the match-count rows)."""
+    figures = []
+    for scoring, (summary, curves) in fused["rows"].items():
+        report["main"].append({"descriptor": fused["descriptor"], "scoring": scoring, "distractors": 0,
+                               "summary": summary, "curves": {k: curves[k] for k in ("os_pr", "us_pr", "roc")}})
+        for kind in main_curves:
+            main_curves[kind][curve_label(fused["descriptor"], scoring)] = curves[kind]
+        if scoring != "calibrated_gv":
+            figures.append(plot_histogram_figure(curves, figures_dir, fused["descriptor"], scoring))
+    report["fusion"] = {k: fused[k] for k in ("descriptor", "calibration", "combinations", "kept")}
     return figures
 
 
@@ -213,6 +236,9 @@ def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
     main_curves: dict[str, dict] = {"os_pr": {}, "us_pr": {}, "roc": {}}
     gen_curves: dict[str, dict] = {"os_pr": {}, "us_pr": {}}
     figures: list[Path] = []
+    fused = None
+    if conf.fusion is not None:  # first: its one pass also fills both descriptors' GV caches
+        fused = run_fusion(runner, tuple(setup_descriptor(name, conf) for name in conf.fusion), test_surfaces)
     for name in conf.descriptors:
         phi, sigma, source = None, None, None
         if conf.grid_search:
@@ -229,6 +255,8 @@ def main(conf: EvalConf, inputs: Path, out: Path, command: str = "") -> Path:
         if conf.generalisation:
             _generalisation(runner, report, name, gen_curves, phi, sigma, source)
 
+    if fused is not None:
+        figures += _fused_rows(report, fused, main_curves, figures_dir)
     figures += plot_curve_figures(main_curves, figures_dir, "", lambda curve: f"{curve}, {conf.split} split")
     figures += plot_curve_figures(gen_curves, figures_dir, "generalisation_",
                                   lambda curve: f"{curve}, across families")
