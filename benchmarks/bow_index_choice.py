@@ -1,13 +1,29 @@
-"""BoW pre-filter index types on one database: CPU ms per search and recall@200 against exact.
+"""BoW pre-filter index types: CPU ms per search, recall@200 against exact, build time, bytes per vector.
 
-    .venv/bin/python benchmarks/bow_index_choice.py DB_FOLDER [--queries 60] [--k 200] [--no-hnsw]
+    .venv/bin/python benchmarks/bow_index_choice.py DB_FOLDER [--queries 60] [--k 200]
+        [--candidates flat sq8 sqfp16 pqfs ivf hnsw] [--pq-m 200 250] [--k-factor 4 8 16]
+        [--refine RFlat 'Refine(SQfp16)']
+        [--vectors N] [--out results.json]
 
 DB_FOLDER is one built by `benchmarks/identify.py` (``<work-dir>/db-<size>-<model>``). The queries
 are the BoW vectors of its real photos (not the filler); truth is the exact top k of a flat inner
-product index. Candidates: the service's `BowIndex` (flat below its IVF threshold, IVF with
-nlist = √n above), FAISS IVF at several nprobe, HNSW (inner product) at several efSearch, and
-flat on 8-bit scalar-quantised vectors. Times are CPU ms of the searching thread (one FAISS
-thread), so that a shared machine's waiting is not counted.
+product index.
+
+With ``--vectors N`` the database's vectors are not searched: the index holds N vectors, the real
+photos' vectors of DB_FOLDER plus filler generated as `benchmarks/identify.py` generates it
+(`synthetic_bows`, one generator per chunk of `FILLER_CHUNK` seeded ``[N, start]``: at N = the
+size of a database built by identify.py these are that database's filler vectors). That measures
+10⁶ vectors without a 90 GiB database.
+
+Candidates (FAISS, inner product, one thread): ``flat`` (exact, the truth), ``sq8`` / ``sqfp16``
+(`IndexScalarQuantizer` flat: every vector in 8-bit or float16), ``pqfs`` (PQ fast-scan, m
+sub-quantisers of 4 bits, with exact refinement of k·k_factor candidates: ``PQ{m}x4fs,RFlat``
+and ``PQ{m}x4fs,Refine(SQfp16)``), ``ivf`` (nlist = √n, the service's IVF, several nprobe) and
+``hnsw`` (M 32, efConstruction 80, several efSearch; its build is minutes per 10⁴ vectors on
+two cores). Times are CPU ms of the searching thread, so that a shared machine's waiting is not
+counted; build times are wall and CPU seconds; bytes per vector is the serialised index's size
+over n. Besides recall@k, ``real_recall`` is the share of the real photos in the exact top k
+that the index also returns (the candidates that can become a match).
 """
 
 from __future__ import annotations
@@ -15,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,6 +41,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import faiss  # noqa: E402
+
+from benchmarks.identify import FILLER_CHUNK, FILLER_PREFIX, synthetic_bows  # noqa: E402
+
+CANDIDATES = ("flat", "sq8", "sqfp16", "pqfs", "ivf", "hnsw")
 
 
 def cpu_ms_and_ids(index: faiss.Index, queries: np.ndarray, k: int) -> tuple[list[float], list[set[int]]]:
@@ -36,10 +57,140 @@ def cpu_ms_and_ids(index: faiss.Index, queries: np.ndarray, k: int) -> tuple[lis
     return times, found
 
 
-def summary(times: list[float], found: list[set[int]], truth: list[set[int]], build_s: float, extra: dict) -> dict:
-    recall = float(np.mean([len(f & t) / max(1, len(t)) for f, t in zip(found, truth)]))
-    return {"cpu_p50_ms": float(np.percentile(times, 50)), "cpu_p95_ms": float(np.percentile(times, 95)),
-            "recall": recall, "build_s": build_s, **extra}
+def serialised_bytes(index: faiss.Index) -> int:
+    """Size of the index as `faiss.write_index` writes it, counted without holding a copy."""
+    count = [0]
+
+    def take(chunk: bytes) -> int:
+        count[0] += len(chunk)
+        return len(chunk)
+
+    writer = faiss.PyCallbackIOWriter(take)
+    faiss.write_index(index, writer)
+    del writer
+    return count[0]
+
+
+def database_vectors(db_folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ids (n,), l2-normalised vectors (n, k), is-real (n,) bool) of a benchmark database."""
+    from sqlalchemy import select
+
+    from indexer.store.bow_index import l2_normalise
+    from indexer.store.database import Store
+    from indexer.store.schema import ImageRecord, SignatureRecord
+
+    store = Store(f"sqlite:///{db_folder / 'barkid.sqlite'}", db_folder, upgrade=False)
+    with store.sessionmaker() as session:
+        rows = session.execute(select(SignatureRecord.image_id, SignatureRecord.bow, ImageRecord.sha256)
+                               .join(ImageRecord, ImageRecord.id == SignatureRecord.image_id)
+                               .where(SignatureRecord.bow.is_not(None))).all()
+    store.dispose()
+    ids = np.fromiter((r[0] for r in rows), np.int64, len(rows))
+    vectors = l2_normalise(np.stack([np.frombuffer(r[1], "<f4") for r in rows]))
+    real = np.array([not r[2].startswith(FILLER_PREFIX) for r in rows])
+    return ids, vectors, real
+
+
+def filler_database(real_vectors: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ids, vectors (n, k), is-real) of n vectors: the real ones first, then identify.py's filler."""
+    k = real_vectors.shape[1]
+    vectors = np.empty((n, k), np.float32)
+    vectors[: len(real_vectors)] = real_vectors
+    n_filler = n - len(real_vectors)
+    started = time.perf_counter()
+    for start in range(0, n_filler, FILLER_CHUNK):
+        count = min(FILLER_CHUNK, n_filler - start)
+        rng = np.random.default_rng([n, start])
+        vectors[len(real_vectors) + start: len(real_vectors) + start + count] = synthetic_bows(rng, count, k)
+        if start and start % 100_000 == 0:
+            print(f"  filler {start} / {n_filler} ({time.perf_counter() - started:.0f} s)", flush=True)
+    real = np.zeros(n, bool)
+    real[: len(real_vectors)] = True
+    return np.arange(1, n + 1, dtype=np.int64), vectors, real
+
+
+class Bench:
+    """Builds each candidate on the same vectors and measures it against the exact top k."""
+
+    def __init__(self, ids: np.ndarray, vectors: np.ndarray, real: np.ndarray, queries: np.ndarray, k: int):
+        self.ids, self.vectors, self.queries, self.k = ids, vectors, queries, k
+        self.real_ids = set(int(i) for i in ids[real])
+        self.results: dict = {}
+        self.truth: list[set[int]] = []
+
+    def build(self, factory: str, train: bool = True, setup=None) -> tuple[faiss.Index, dict]:
+        n, dim = self.vectors.shape
+        wall, cpu = time.perf_counter(), time.process_time()
+        index = faiss.index_factory(dim, factory, faiss.METRIC_INNER_PRODUCT)
+        if setup is not None:
+            setup(index)
+        if train and not index.is_trained:
+            index.train(self.vectors)
+        mapped = faiss.IndexIDMap2(index)
+        mapped.add_with_ids(self.vectors, self.ids)
+        built = {"build_s": time.perf_counter() - wall, "build_cpu_s": time.process_time() - cpu,
+                 "bytes_per_vector": serialised_bytes(mapped) / n}
+        return mapped, built
+
+    def measure(self, name: str, index: faiss.Index, built: dict, **extra) -> None:
+        times, found = cpu_ms_and_ids(index, self.queries, self.k)
+        if not self.truth:
+            self.truth = found
+        recall = [len(f & t) / max(1, len(t)) for f, t in zip(found, self.truth)]
+        real = [(len(f & t & self.real_ids), len(t & self.real_ids)) for f, t in zip(found, self.truth)]
+        r = {"cpu_p50_ms": float(np.percentile(times, 50)), "cpu_p95_ms": float(np.percentile(times, 95)),
+             "recall": float(np.mean(recall)), "recall_min": float(np.min(recall)),
+             "real_recall": sum(a for a, _ in real) / max(1, sum(b for _, b in real)), **built, **extra}
+        self.results[name] = r
+        print(f"{name:40s} CPU p50 {r['cpu_p50_ms']:7.2f} ms  p95 {r['cpu_p95_ms']:7.2f} ms  "
+              f"recall@{self.k} {r['recall']:.3f} (min {r['recall_min']:.3f}, real {r['real_recall']:.3f})  "
+              f"build {r['build_s']:.1f} s ({r['build_cpu_s']:.1f} CPU s)  {r['bytes_per_vector']:.0f} B/vector",
+              flush=True)
+
+
+def run_candidates(bench: Bench, args: argparse.Namespace) -> None:
+    n = len(bench.ids)
+    flat, built = bench.build("Flat")
+    bench.measure("flat", flat, built)
+    del flat
+    if "sq8" in args.candidates:
+        index, built = bench.build("SQ8")
+        bench.measure("flat sq8", index, built)
+        del index
+    if "sqfp16" in args.candidates:
+        index, built = bench.build("SQfp16")
+        bench.measure("flat sqfp16", index, built)
+        del index
+    if "pqfs" in args.candidates:
+        for m in args.pq_m:
+            for refine in args.refine:
+                index, built = bench.build(f"PQ{m}x4fs,{refine}")
+                refined = faiss.downcast_index(index.index)
+                for k_factor in args.k_factor:
+                    refined.k_factor = float(k_factor)
+                    bench.measure(f"PQ{m}x4fs,{refine} k_factor={k_factor}", index, built,
+                                  pq_m=m, k_factor=k_factor, refine=refine)
+                del index, refined
+    if "ivf" in args.candidates:
+        nlist = max(1, int(round(math.sqrt(n))))
+        index, built = bench.build(f"IVF{nlist},Flat")
+        ivf = faiss.extract_index_ivf(index)
+        for nprobe in args.nprobe:
+            if nprobe <= nlist:
+                ivf.nprobe = nprobe
+                bench.measure(f"ivf nlist={nlist} nprobe={nprobe}", index, built, nlist=nlist, nprobe=nprobe)
+        del index, ivf
+    if "hnsw" in args.candidates:
+        def construction(index):
+            index.hnsw.efConstruction = args.ef_construction
+
+        index, built = bench.build(f"HNSW{args.hnsw_m},Flat", setup=construction)
+        hnsw = faiss.downcast_index(index.index)
+        for ef in args.ef_search:
+            hnsw.hnsw.efSearch = ef
+            bench.measure(f"hnsw M={args.hnsw_m} efSearch={ef}", index, built, M=args.hnsw_m, efSearch=ef,
+                          efConstruction=args.ef_construction)
+        del index, hnsw
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,76 +198,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("db_folder", type=Path)
     parser.add_argument("--queries", type=int, default=60)
     parser.add_argument("--k", type=int, default=200)
-    parser.add_argument("--no-hnsw", action="store_true", help="leave HNSW out (its build is minutes at 100k)")
+    parser.add_argument("--vectors", type=int, help="index this many vectors: the real ones plus identify.py filler")
+    parser.add_argument("--candidates", nargs="+", choices=CANDIDATES, default=["flat", "sq8", "sqfp16", "pqfs", "ivf"])
+    parser.add_argument("--pq-m", type=int, nargs="+", default=[200, 250], help="PQ sub-quantisers (divide the dimension)")
+    parser.add_argument("--k-factor", type=int, nargs="+", default=[4, 8, 16], help="refined candidates / k")
+    parser.add_argument("--refine", nargs="+", default=["RFlat", "Refine(SQfp16)"],
+                        help="FAISS refinement stages after the PQ fast-scan")
+    parser.add_argument("--nprobe", type=int, nargs="+", default=[16, 64, 128])
+    parser.add_argument("--hnsw-m", type=int, default=32)
+    parser.add_argument("--ef-construction", type=int, default=80)
+    parser.add_argument("--ef-search", type=int, nargs="+", default=[256, 512])
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
-    from sqlalchemy import select
-
-    from indexer.store.bow_index import l2_normalise
-    from indexer.store.database import Store
-    from indexer.store.schema import ImageRecord, SignatureRecord
-
     faiss.omp_set_num_threads(1)
-    store = Store(f"sqlite:///{args.db_folder / 'barkid.sqlite'}", args.db_folder, upgrade=False)
-    with store.sessionmaker() as session:
-        rows = session.execute(select(SignatureRecord.image_id, SignatureRecord.bow, ImageRecord.sha256)
-                               .join(ImageRecord, ImageRecord.id == SignatureRecord.image_id)
-                               .where(SignatureRecord.bow.is_not(None))).all()
-    ids = np.fromiter((r[0] for r in rows), np.int64, len(rows))
-    vectors = l2_normalise(np.stack([np.frombuffer(r[1], "<f4") for r in rows]))
-    real = np.array([not r[2].startswith("z") for r in rows])
-    del rows
+    ids, vectors, real = database_vectors(args.db_folder)
     queries = vectors[real][: args.queries]
+    if args.vectors:
+        ids, vectors, real = filler_database(vectors[real], args.vectors)
     n, dim = vectors.shape
-    print(f"{n} vectors of {dim}, {len(queries)} real queries, k = {args.k}", flush=True)
-    results: dict = {"n": n, "dim": dim, "queries": len(queries), "k": args.k, "indexes": {}}
-
-    flat = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
-    flat.add_with_ids(vectors, ids)
-    times, truth = cpu_ms_and_ids(flat, queries, args.k)
-    results["indexes"]["flat"] = summary(times, truth, truth, 0.0, {})
-
-    nlist = max(1, int(round(math.sqrt(n))))
-    t = time.perf_counter()
-    ivf = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT)
-    ivf.train(vectors)
-    ivf.add_with_ids(vectors, ids)
-    build = time.perf_counter() - t
-    for nprobe in (16, 32, 64, 128):
-        if nprobe > nlist:
-            continue
-        ivf.nprobe = nprobe
-        times, found = cpu_ms_and_ids(ivf, queries, args.k)
-        results["indexes"][f"ivf nlist={nlist} nprobe={nprobe}"] = summary(times, found, truth, build, {})
-    del ivf
-
-    t = time.perf_counter()
-    sq = faiss.IndexIDMap2(faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT))
-    sq.train(vectors)
-    sq.add_with_ids(vectors, ids)
-    build = time.perf_counter() - t
-    times, found = cpu_ms_and_ids(sq, queries, args.k)
-    results["indexes"]["flat sq8"] = summary(times, found, truth, build, {})
-    del sq
-
-    for ef in () if args.no_hnsw else (256, 512):
-        if ef == 256:
-            t = time.perf_counter()
-            hnsw = faiss.IndexHNSWFlat(dim, 32, faiss.METRIC_INNER_PRODUCT)
-            hnsw.hnsw.efConstruction = 80
-            mapped = faiss.IndexIDMap2(hnsw)
-            mapped.add_with_ids(vectors, ids)
-            build = time.perf_counter() - t
-        hnsw.hnsw.efSearch = ef
-        times, found = cpu_ms_and_ids(mapped, queries, args.k)
-        results["indexes"][f"hnsw M=32 efSearch={ef}"] = summary(times, found, truth, build, {})
-
-    for name, r in results["indexes"].items():
-        print(f"{name:32s} CPU p50 {r['cpu_p50_ms']:7.2f} ms  p95 {r['cpu_p95_ms']:7.2f} ms  "
-              f"recall@{args.k} {r['recall']:.3f}  build {r['build_s']:.0f} s", flush=True)
+    print(f"{n} vectors of {dim} ({int(real.sum())} real), {len(queries)} real queries, k = {args.k}, "
+          f"load average {os.getloadavg()[0]:.1f}", flush=True)
+    bench = Bench(ids, vectors, real, queries, args.k)
+    run_candidates(bench, args)
     if args.out:
-        args.out.write_text(json.dumps(results, indent=2))
-    store.dispose()
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"n": n, "dim": dim, "queries": len(queries), "k": args.k,
+                                        "vectors_only": bool(args.vectors), "faiss": faiss.__version__,
+                                        "load_average_end": os.getloadavg(), "indexes": bench.results}, indent=2))
     return 0
 
 

@@ -3,20 +3,25 @@
 BoW vectors are l2-normalised, so inner product = cosine similarity and ranking by it equals
 the thesis's ranking by l2² distance (l2² = 2 − 2·ip). FAISS ids are image ids.
 
-- Small collections (n < ``ivf_threshold``): exact search, ``IndexIDMap2(IndexFlatIP)``.
-- Large ones: ``IndexIVFFlat`` (inner product, nlist ≈ √n, trained on the enrolled vectors),
-  searched with ``nprobe`` lists. The kind is chosen automatically at each (re)build.
+- Small collections (n < ``fast_threshold``): exact search, ``IndexIDMap2(IndexFlatIP)``.
+- Larger ones: ``pqfs``, PQ fast-scan with exact refinement (FAISS ``PQ{m}x4fs,RFlat``: m =
+  dim / 2 sub-quantisers of 4 bits scanned with SIMD, then the k·k_factor best re-scored exactly
+  on the stored float32 vectors), so the similarities returned are exact cosines
+  (docs/decisions/bow-index-type.md: 5 ms instead of 32 ms at 100k, recall@200 1.00).
+- ``IndexIVFFlat`` (nlist ≈ √n, nprobe lists) only from ``ivf_threshold``, off by default: on
+  the measured collections it lost most of the exact top 200 (docs/decisions/ivf-threshold.md).
+  The kind is chosen by n at each (re)build; files of any kind load.
 
 Admissible ids (e.g. trees within a radius) are applied *inside* the search through a faiss
 ``IDSelectorBatch`` passed in ``SearchParameters``, so the k results are the k best admissible ones.
 
 The index is derived data: the database holds every BoW vector. The file ``<name>.faiss`` is
 written atomically (temp file, fsync, os.replace, fsync of the folder) with a JSON sidecar
-``<name>.faiss.json`` holding its generation, kind and the SHA-256 of the index bytes (a truncated
+``<name>.faiss.json`` holding its generation, kind, the kind's parameters and the SHA-256 of the index bytes (a truncated
 or bit-flipped file fails that check on load and is rebuilt). The database's settings table holds the
 authoritative generation (``index_generation``), bumped in the same transaction as every change
 of the enrolled set; `ensure_consistent` rebuilds the index from the database when the file is
-missing or unreadable, or its generation or id set differs from the database's.
+missing or unreadable, or its generation or id set differs from the database's, or its kind no longer fits its size.
 """
 
 from __future__ import annotations
@@ -37,7 +42,10 @@ from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
 from indexer.store.schema import SignatureRecord
 
-DEFAULT_IVF_THRESHOLD = 200_000  # docs/decisions/ivf-threshold.md: IVF lost true matches at 100k
+DEFAULT_FAST_THRESHOLD = 20_000  # docs/decisions/bow-index-type.md: PQ fast-scan + exact refinement from here
+DEFAULT_PQ_DIMS = 2  # dimensions per 4-bit sub-quantiser: m = 500 for k = 1000 words
+DEFAULT_K_FACTOR = 16  # refined candidates per result: 3,200 exact re-scores for the top 200
+DEFAULT_IVF_THRESHOLD = 2**62  # IVF only when a caller asks for it (docs/decisions/ivf-threshold.md)
 DEFAULT_NPROBE = 16
 INDEX_FORMAT = "barkid-bow-index/1"
 
@@ -70,13 +78,18 @@ class BowIndex:
     """
 
     def __init__(self, dim: int, path: Path | str | None = None, *,
-                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE) -> None:
+                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE,
+                 fast_threshold: int = DEFAULT_FAST_THRESHOLD, k_factor: int = DEFAULT_K_FACTOR) -> None:
         if dim <= 0:
             raise ValueError(f"index dimension must be positive, got {dim}")
+        if k_factor < 1:
+            raise ValueError(f"k_factor must be at least 1, got {k_factor}")
         self.dim = int(dim)
         self.path = Path(path) if path is not None else None
         self.ivf_threshold = int(ivf_threshold)
         self.nprobe = int(nprobe)
+        self.fast_threshold = int(fast_threshold)
+        self.k_factor = int(k_factor)
         self.generation = 0
         self.tag = ""  # what the vectors are: "<descriptor model>|<vocabulary version>"
         self._lock = threading.RLock()
@@ -87,10 +100,25 @@ class BowIndex:
     def _flat(self) -> faiss.Index:
         return faiss.IndexIDMap2(faiss.IndexFlatIP(self.dim))
 
+    def _pqfs(self) -> faiss.Index:
+        """An untrained ``PQ{m}x4fs,RFlat`` (m = dim / DEFAULT_PQ_DIMS, rounded to a divisor of dim)."""
+        index = faiss.index_factory(self.dim, f"PQ{pq_subquantisers(self.dim)}x4fs,RFlat", faiss.METRIC_INNER_PRODUCT)
+        faiss.downcast_index(index).k_factor = float(self.k_factor)
+        return index
+
+    def kind_for(self, n: int) -> str:
+        """The kind a rebuild of n vectors makes: ``ivf`` from ivf_threshold, else ``pqfs`` from
+        fast_threshold, else ``flat``."""
+        if n >= max(self.ivf_threshold, 1):
+            return "ivf"
+        if n >= max(self.fast_threshold, 1):
+            return "pqfs"
+        return "flat"
+
     @property
     def kind(self) -> str:
-        """``flat`` (exact) or ``ivf``."""
-        return "ivf" if isinstance(self._index, faiss.IndexIVF) else "flat"
+        """``flat`` (exact), ``pqfs`` (PQ fast-scan, exact refinement) or ``ivf``."""
+        return _kind_of(self._index)
 
     @property
     def ntotal(self) -> int:
@@ -101,11 +129,15 @@ class BowIndex:
 
     def parameters(self) -> dict[str, int]:
         """The search parameters of the current kind (written to the sidecar): IVF's nlist and
-        nprobe; none for flat. IVF's recall of the exact top 200 at 100k photos:
-        docs/eval/identify_at_scale.md."""
+        nprobe; pqfs's sub-quantisers (pq_m, of pq_nbits bits) and k_factor; none for flat.
+        Their recall of the exact top 200: docs/eval/identify_at_scale.md."""
         with self._lock:
             if isinstance(self._index, faiss.IndexIVF):
                 return {"nlist": int(self._index.nlist), "nprobe": int(self._index.nprobe)}
+            if self.kind == "pqfs":
+                refine = faiss.downcast_index(self._index.index)
+                base = faiss.downcast_index(refine.base_index)
+                return {"pq_m": int(base.pq.M), "pq_nbits": int(base.pq.nbits), "k_factor": int(refine.k_factor)}
             return {}
 
     def ids(self) -> set[int]:
@@ -114,9 +146,10 @@ class BowIndex:
             return set(self._ids)
 
     def rebuild(self, ids: np.ndarray, vectors: np.ndarray, generation: int | None = None) -> None:
-        """Replace the content by `vectors` (n, dim) with `ids` (n,); the kind follows n.
+        """Replace the content by `vectors` (n, dim) with `ids` (n,); the kind follows n (`kind_for`).
 
-        IVF when n ≥ ivf_threshold: nlist = round(√n), trained on the vectors themselves.
+        pqfs: the sub-quantisers trained on the vectors themselves (FAISS samples 4,096 of them).
+        IVF: nlist = round(√n), trained on the vectors themselves.
         """
         ids = np.asarray(ids, dtype=np.int64).ravel()
         vectors = l2_normalise(np.asarray(vectors, dtype=np.float32).reshape(len(ids), -1)) if len(ids) else \
@@ -126,12 +159,17 @@ class BowIndex:
         if len(np.unique(ids)) != len(ids):
             raise ValueError("duplicate ids in rebuild")
         n = len(ids)
-        if n >= max(self.ivf_threshold, 1):
+        kind = self.kind_for(n)
+        if kind == "ivf":
             nlist = max(1, int(round(math.sqrt(n))))
             quantizer = faiss.IndexFlatIP(self.dim)
             index: faiss.Index = faiss.IndexIVFFlat(quantizer, self.dim, nlist, faiss.METRIC_INNER_PRODUCT)
             index.train(vectors)
             index.nprobe = min(self.nprobe, nlist)
+        elif kind == "pqfs":
+            inner = self._pqfs()
+            inner.train(vectors)
+            index = faiss.IndexIDMap2(inner)
         else:
             index = self._flat()
         if n:
@@ -143,11 +181,15 @@ class BowIndex:
                 self.generation = int(generation)
 
     def needs_rebuild(self) -> bool:
-        """Whether the kind no longer fits the size: flat at ≥ ivf_threshold vectors, or IVF whose
-        lists were trained for a size √n is now more than twice away from (or n < threshold / 2)."""
+        """Whether the kind no longer fits the size: flat that reached a larger kind's threshold;
+        pqfs at ≥ ivf_threshold or below half fast_threshold; IVF whose lists were trained for a
+        size √n is now more than twice away from (or n < ivf_threshold / 2)."""
         n = self.ntotal
-        if self.kind == "flat":
-            return n >= self.ivf_threshold
+        kind = self.kind
+        if kind == "flat":
+            return self.kind_for(n) != "flat"
+        if kind == "pqfs":
+            return n >= self.ivf_threshold or n < self.fast_threshold // 2
         nlist = int(self._index.nlist)
         return n < self.ivf_threshold // 2 or not (nlist / 2 <= math.sqrt(max(n, 1)) <= nlist * 2)
 
@@ -161,9 +203,29 @@ class BowIndex:
         with self._lock:
             present = [int(i) for i in ids if int(i) in self._ids]
             if present:
-                self._index.remove_ids(faiss.IDSelectorBatch(np.asarray(present, np.int64)))
+                self._remove_present(np.asarray(present, np.int64))
             self._index.add_with_ids(vectors, ids)
             self._ids.update(int(i) for i in ids)
+
+    def _remove_present(self, ids: np.ndarray) -> int:
+        """Remove `ids` (m,) from the FAISS index (caller holds the lock). FAISS's refine index
+        has no removal: pqfs is refilled without them, its trained sub-quantisers kept (the
+        stored float32 vectors re-encoded: about a second per 10⁵ vectors)."""
+        if self.kind != "pqfs":
+            return int(self._index.remove_ids(faiss.IDSelectorBatch(ids)))
+        refine = faiss.downcast_index(self._index.index)
+        stored_ids = faiss.vector_to_array(self._index.id_map)
+        keep = ~np.isin(stored_ids, ids)
+        vectors = refine.reconstruct_n(0, len(stored_ids))[keep]
+        base = faiss.clone_index(faiss.downcast_index(refine.base_index))
+        base.reset()
+        emptied = faiss.IndexRefineFlat(base)
+        emptied.k_factor = refine.k_factor
+        index = faiss.IndexIDMap2(emptied)
+        if keep.any():
+            index.add_with_ids(vectors, stored_ids[keep])
+        self._index = index
+        return int((~keep).sum())
 
     def remove(self, ids: np.ndarray | list[int]) -> int:
         """Remove `ids`; returns how many were present."""
@@ -171,7 +233,7 @@ class BowIndex:
         if not len(ids):
             return 0
         with self._lock:
-            removed = int(self._index.remove_ids(faiss.IDSelectorBatch(ids)))
+            removed = self._remove_present(ids)
             self._ids.difference_update(int(i) for i in ids)
             return removed
 
@@ -182,6 +244,8 @@ class BowIndex:
 
         With `allowed_ids`, only those ids are considered, inside the FAISS search (ID selector),
         so the result has min(k, |allowed ∩ index|) entries (fewer only for IVF lists not probed).
+        pqfs: the selector goes to the fast-scan stage (FAISS's refine stage only re-scores what
+        that stage found), translated from image ids to the index's positions.
         """
         query = l2_normalise(np.asarray(bow, dtype=np.float32).reshape(1, -1))
         if query.shape[1] != self.dim:
@@ -200,6 +264,8 @@ class BowIndex:
                 selector = faiss.IDSelectorBatch(allowed)
                 n = min(n, len(allowed))
             kk = int(min(k, n))
+            if self.kind == "pqfs" and selector is not None:
+                return self._search_pqfs_selected(query, kk, selector)
             if self.kind == "ivf":
                 params = faiss.SearchParametersIVF(nprobe=self._index.nprobe)
                 if selector is not None:
@@ -209,6 +275,17 @@ class BowIndex:
             sims, ids = self._index.search(query, kk, params=params)
         keep = ids[0] >= 0
         return SearchResult(ids[0][keep].astype(np.int64), sims[0][keep].astype(np.float32))
+
+    def _search_pqfs_selected(self, query: np.ndarray, k: int, selector: faiss.IDSelector) -> SearchResult:
+        """pqfs search of `query` (1, dim) among the ids `selector` admits (caller holds the lock)."""
+        refine = faiss.downcast_index(self._index.index)
+        positions = faiss.IDSelectorTranslated(self._index.id_map, selector)
+        base_params = faiss.SearchParameters(sel=positions)
+        params = faiss.IndexRefineSearchParameters(k_factor=refine.k_factor, base_index_params=base_params)
+        sims, labels = refine.search(query, k, params=params)
+        keep = labels[0] >= 0
+        ids = faiss.vector_to_array(self._index.id_map)[labels[0][keep]]
+        return SearchResult(ids.astype(np.int64), sims[0][keep].astype(np.float32))
 
     # ------------------------------------------------------------------ disk
     def sidecar_path(self, path: Path | None = None) -> Path:
@@ -226,7 +303,7 @@ class BowIndex:
             meta = {"format": INDEX_FORMAT, "generation": self.generation, "kind": self.kind,
                     "tag": self.tag, "sha256": hashlib.sha256(data).hexdigest(),
                     "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold,
-                    **self.parameters()}
+                    "fast_threshold": self.fast_threshold, **self.parameters()}
         # The sidecar is written last: a crash in between leaves a sidecar whose checksum no
         # longer matches the file, and ensure_consistent then rebuilds.
         write_durable(target, data)
@@ -236,8 +313,10 @@ class BowIndex:
 
     @classmethod
     def load(cls, path: Path | str, *, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
-             nprobe: int = DEFAULT_NPROBE) -> BowIndex:
-        """Read an index saved by `save`; raises FileNotFoundError or IndexCorrupt."""
+             nprobe: int = DEFAULT_NPROBE, fast_threshold: int = DEFAULT_FAST_THRESHOLD) -> BowIndex:
+        """Read an index saved by `save` (flat, IVF or pqfs, whatever the thresholds now say: a
+        kind that no longer fits shows in `needs_rebuild`); pqfs gets back the k_factor of its
+        sidecar. Raises FileNotFoundError or IndexCorrupt."""
         path = Path(path)
         sidecar = path.with_name(path.name + ".json")
         if not path.exists() or not sidecar.exists():
@@ -257,18 +336,46 @@ class BowIndex:
             raise IndexCorrupt(f"cannot read BoW index {path}: {exc}") from exc
         if index.d != int(meta["dim"]) or index.ntotal != int(meta["ntotal"]):
             raise IndexCorrupt(f"{path}: content does not match its sidecar")
-        self = cls(int(meta["dim"]), path, ivf_threshold=ivf_threshold, nprobe=nprobe)
-        if isinstance(index, faiss.IndexIVF):
+        self = cls(int(meta["dim"]), path, ivf_threshold=ivf_threshold, nprobe=nprobe,
+                   fast_threshold=fast_threshold, k_factor=int(meta.get("k_factor", DEFAULT_K_FACTOR)))
+        kind = _kind_of(index)
+        if kind != meta.get("kind"):
+            raise IndexCorrupt(f"{path}: holds a {kind} index, its sidecar says {meta.get('kind')!r}")
+        if kind == "ivf":
             index.nprobe = min(nprobe, index.nlist)
             self._ids = set(int(i) for i in _ivf_ids(index))
-        elif isinstance(index, faiss.IndexIDMap2):
-            self._ids = set(int(i) for i in faiss.vector_to_array(index.id_map))
         else:
-            raise IndexCorrupt(f"{path}: unexpected index type {type(index).__name__}")
+            self._ids = set(int(i) for i in faiss.vector_to_array(index.id_map))
         self._index = index
+        if kind == "pqfs":
+            faiss.downcast_index(index.index).k_factor = float(self.k_factor)
+            recorded = {key: meta.get(key) for key in ("pq_m", "pq_nbits")}
+            found = {key: value for key, value in self.parameters().items() if key in recorded}
+            if recorded != found:
+                raise IndexCorrupt(f"{path}: sub-quantisers {found} differ from its sidecar's {recorded}")
         self.generation = int(meta["generation"])
         self.tag = str(meta.get("tag", ""))
         return self
+
+
+def pq_subquantisers(dim: int, dims_per_subquantiser: int = DEFAULT_PQ_DIMS) -> int:
+    """The largest divisor of `dim` that is at most dim / dims_per_subquantiser (PQ's m)."""
+    target = max(1, dim // dims_per_subquantiser)
+    return max(m for m in range(1, target + 1) if dim % m == 0)
+
+
+def _kind_of(index: faiss.Index) -> str:
+    """``ivf``, ``pqfs`` or ``flat`` for a deserialised index; IndexCorrupt for anything else."""
+    if isinstance(index, faiss.IndexIVF):
+        return "ivf"
+    if isinstance(index, faiss.IndexIDMap2):
+        inner = faiss.downcast_index(index.index)
+        if isinstance(inner, faiss.IndexFlat):
+            return "flat"
+        if isinstance(inner, faiss.IndexRefine) and isinstance(faiss.downcast_index(inner.base_index),
+                                                               faiss.IndexPQFastScan):
+            return "pqfs"
+    raise IndexCorrupt(f"unexpected index type {type(index).__name__}")
 
 
 def _ivf_ids(index: faiss.IndexIVF) -> np.ndarray:
@@ -324,15 +431,15 @@ def database_ids(store: Store, descriptor_model: str | None = None,
 
 def rebuild_from_database(store: Store, dim: int, path: Path | str | None = None, *,
                           descriptor_model: str | None = None, vocabulary_version: str | None = None,
-                          ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
-                          nprobe: int = DEFAULT_NPROBE, save: bool = True) -> BowIndex:
+                          ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE,
+                          fast_threshold: int = DEFAULT_FAST_THRESHOLD, save: bool = True) -> BowIndex:
     """A fresh index of every BoW in the database, at the database's generation; saved to `path`."""
     path = Path(path) if path is not None else store.index_path
     # Read the generation before the vectors: a change committed in between makes the saved
     # generation stale, so the next check rebuilds again rather than trusting a wrong file.
     generation = store.index_generation()
     ids, vectors = database_bows(store, descriptor_model, vocabulary_version)
-    index = BowIndex(dim, path, ivf_threshold=ivf_threshold, nprobe=nprobe)
+    index = BowIndex(dim, path, ivf_threshold=ivf_threshold, nprobe=nprobe, fast_threshold=fast_threshold)
     index.tag = index_tag(descriptor_model, vocabulary_version)
     if len(ids) and vectors.shape[1] != dim:
         raise ValueError(f"database BoW vectors have dimension {vectors.shape[1]}, expected {dim}")
@@ -352,18 +459,19 @@ class Consistency:
 
 def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
                       descriptor_model: str | None = None, vocabulary_version: str | None = None,
-                      ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE
-                      ) -> tuple[BowIndex, Consistency]:
+                      ivf_threshold: int = DEFAULT_IVF_THRESHOLD, nprobe: int = DEFAULT_NPROBE,
+                      fast_threshold: int = DEFAULT_FAST_THRESHOLD) -> tuple[BowIndex, Consistency]:
     """Load the index at `path` (default: beside the database) and check it against the database.
 
     Rebuilds (and saves) from the database when the file is missing or corrupt, its dimension
     differs from `dim`, its tag (descriptor model | vocabulary) differs, its generation differs
-    from the database's, or its id set differs.
+    from the database's, its id set differs, or its kind no longer fits its size (a flat file
+    of a collection now past fast_threshold becomes pqfs).
     Returns the index to use and what was done.
     """
     path = Path(path) if path is not None else store.index_path
     try:
-        index = BowIndex.load(path, ivf_threshold=ivf_threshold, nprobe=nprobe)
+        index = BowIndex.load(path, ivf_threshold=ivf_threshold, nprobe=nprobe, fast_threshold=fast_threshold)
     except FileNotFoundError:
         reason = "index file missing"
     except IndexCorrupt as exc:
@@ -379,8 +487,11 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
             reason = f"index generation {index.generation} != database generation {db_generation}"
         elif index.ids() != database_ids(store, descriptor_model, vocabulary_version):
             reason = "index ids differ from the database"
+        elif index.needs_rebuild():
+            reason = f"index kind {index.kind} does not fit {index.ntotal} vectors"
         else:
             return index, Consistency(False, "ok")
     index = rebuild_from_database(store, dim, path, descriptor_model=descriptor_model,
-                                  vocabulary_version=vocabulary_version, ivf_threshold=ivf_threshold, nprobe=nprobe)
+                                  vocabulary_version=vocabulary_version, ivf_threshold=ivf_threshold, nprobe=nprobe,
+                                  fast_threshold=fast_threshold)
     return index, Consistency(True, reason)
