@@ -46,6 +46,17 @@ CHOICE_FIELDS = {"contrast": ("contrast_threshold", float), "sigma": ("sigma", f
                  "gamma": ("max_keypoints", int)}
 
 
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), or what platform knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def choice_conf(descriptor: str, choice: str) -> SignatureConf:
     """The preset of `descriptor` with a choice's settings ("NORMALISE[,key=value...]")."""
     normalise, *pairs = choice.split(",")
@@ -115,7 +126,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     figures = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
-    figures.setdefault("machine", {"cpu": platform.processor() or platform.machine()})
+    figures.setdefault("machine", {"cpu": cpu_model(), "cores": os.cpu_count()})
     figures.setdefault("runs", [])
     conf = EvalConf(descriptors=tuple(args.descriptor.split(",")), scorings=("lr", "gv"), split=args.split,
                     precision=args.precision, weights_dir=args.weights_dir, cache_dir=args.cache,
@@ -123,12 +134,14 @@ def main(argv: list[str]) -> int:
     backends = {name: make_backend(name, args.precision, args.weights_dir) for name in conf.descriptors}
     print(f"{'data':10s} {'descriptor':10s} {'choice':34s} {'kp':>5s} {'GV mAP':>7s} {'P@1':>6s} "
           f"{'LR mAP':>7s} {'GV ms':>6s}")
+    data = []  # (name, folder, runner, surfaces)
     for spec in args.data:
         name, _, folder = spec.partition("=")
         dataset = load_dataset(folder)
         surfaces = limit_surfaces(dataset, dataset.split(args.split), args.max_surfaces, conf.seed)
-        runner = Runner(dataset, conf, args.cache)
-        for choice in args.choice:
+        data.append((name, folder, Runner(dataset, conf, args.cache), surfaces))
+    for choice in args.choice:  # each choice on every dataset before the next choice
+        for name, folder, runner, surfaces in data:
             for descriptor in conf.descriptors:
                 setup = DescriptorSetup(descriptor, backends[descriptor], choice_conf(descriptor, choice), choice)
                 result = run_one(runner, setup, surfaces, args.timing_queries)

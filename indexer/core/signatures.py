@@ -5,7 +5,9 @@ Pipeline of `compute_signature` (thesis §3.2):
 1. grey, then downsize by φ (``conf.phi``) with area interpolation, or further so that the long
    side is at most ``conf.max_side`` pixels (the working size: SIFT's time and memory grow with the
    pixel count, and a 40 MP photo would otherwise take seconds and gigabytes);
-2. Gaussian blur σ (``conf.sigma``) before keypoint detection;
+2. Gaussian blur σ (``conf.sigma``) before keypoint detection, of the grey image evened out by
+   ``conf.normalise`` first when that is not "none" (detection only: the descriptors below read
+   the original image);
 3. SIFT DoG keypoints on the blurred image, kept only on bark: the bark mask is downsized too and a
    keypoint survives when its distance to the nearest non-bark pixel (or image edge) is at least
    ``conf.border + conf.size_margin * size`` pixels, so that its patch / SIFT support lies on bark
