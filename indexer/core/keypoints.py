@@ -37,7 +37,7 @@ import numpy as np
 OPENCV_CONTRAST_THRESHOLD = 0.04  # cv2.SIFT_create's default
 # Illumination normalisations of `normalise_illumination` and their parameters (spec "name:p1:p2").
 NORMALISATIONS = {"none": (), "clahe": ("clip limit", "tiles"), "divide": ("scale",),
-                  "standardise": ("scale",), "log": ()}
+                  "standardise": ("scale",), "log": (), "gradient": ("scale",)}
 
 _LOCAL = threading.local()
 
@@ -77,7 +77,9 @@ def parse_normalisation(spec: str) -> tuple[str, tuple[float, ...]]:
     "none"; "clahe:C:T" (OpenCV's CLAHE, clip limit C > 0, T × T tiles); "divide:S" (the image
     over its bark-masked Gaussian mean of σ = S downsized pixels: a lamp's slow falloff cancels);
     "standardise:S" (minus that mean, over the local standard deviation at the same scale);
-    "log" (log intensity: a lamp's gain becomes an offset, which the DoG ignores)."""
+    "log" (log intensity: a lamp's gain becomes an offset, which the DoG ignores); "gradient:S"
+    (the gradient magnitude of the log image smoothed by σ = S: blind to a lamp's gain and to which
+    side of a ridge it lights)."""
     if not isinstance(spec, str):
         raise ValueError(f"normalise must be a string, got {spec!r}")
     name, *raw = spec.split(":")
@@ -107,7 +109,8 @@ def normalise_illumination(grey: np.ndarray, bark: np.ndarray, spec: str) -> np.
     """The grey image with its light evened out by `spec` (`parse_normalisation`). grey (h, w)
     u8; bark (h, w) u8, non-zero = bark -> (h, w) u8, on a fixed scale (not stretched per image),
     so that the contrast threshold means the same in every photo: divide maps the local mean to
-    128, standardise maps it to 128 and one local standard deviation to 32 grey levels."""
+    128, standardise maps it to 128 and one local standard deviation to 32 grey levels, gradient
+    maps a log-intensity step of 1/320 a pixel to one grey level."""
     name, values = parse_normalisation(spec)
     if name == "none":
         return grey
@@ -115,6 +118,11 @@ def normalise_illumination(grey: np.ndarray, bark: np.ndarray, spec: str) -> np.
         return cv2.createCLAHE(clipLimit=values[0], tileGridSize=(int(values[1]),) * 2).apply(grey)
     if name == "log":
         return np.round(np.log1p(grey.astype(np.float32)) * (255.0 / np.log(256.0))).astype(np.uint8)
+    if name == "gradient":
+        smooth = cv2.GaussianBlur(np.log1p(grey.astype(np.float32)), (0, 0), sigmaX=values[0])
+        gx, gy = (cv2.Sobel(smooth, cv2.CV_32F, dx, 1 - dx, ksize=3) / 8.0 for dx in (1, 0))
+        # 320 grey levels per unit of log intensity a pixel: the 99th percentile of bark ≈ 200
+        return np.clip(np.round(320.0 * np.sqrt(gx * gx + gy * gy)), 0, 255).astype(np.uint8)
     image = grey.astype(np.float32)
     weight = (bark > 0).astype(np.float32)
     mean = _masked_mean(image, weight, values[0])

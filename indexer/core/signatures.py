@@ -106,7 +106,8 @@ class SignatureConf:
     longest side in pixels of the image the detector runs on (a larger photo is downsized further
     than φ), None = no limit. normalise: the illumination normalisation of the grey image before
     detection (`indexer.core.keypoints.parse_normalisation`: "none", "clahe:C:T", "divide:S",
-    "standardise:S", "log"); it moves the keypoints only, the descriptors read the original image.
+    "standardise:S", "log", "gradient:S"); it moves the keypoints only, the descriptors read the
+    original image.
     """
 
     descriptor: str = "sift"

@@ -18,7 +18,7 @@ from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.markers import ReferenceFrame
 from tests.indexer.pipeline.conftest import manifest_of
 
-SPECS = ["clahe:2:8", "divide:16", "standardise:16", "log"]
+SPECS = ["clahe:2:8", "divide:16", "standardise:16", "log", "gradient:1"]
 
 
 @pytest.fixture(scope="module")
