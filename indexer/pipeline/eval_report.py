@@ -12,7 +12,8 @@ import numpy as np
 from indexer.pipeline import metrics, plots
 
 REPORT_FORMAT = "barkid-eval/1"
-DESCRIPTOR_LABELS = {"sift": "SIFT", "rootsift": "RootSIFT", "deepbark": "DeepBark", "squeezebark": "SqueezeBark"}
+DESCRIPTOR_LABELS = {"sift": "SIFT", "rootsift": "RootSIFT", "deepbark": "DeepBark", "squeezebark": "SqueezeBark",
+                     "disk": "DISK"}
 SCORING_LABELS = {"union_gv": "union GV", "sum_gv": "sum GV", "calibrated_gv": "calibrated GV"}  # else upper case
 CURVE_PLOTTERS = {"os_pr": plots.plot_os_pr, "us_pr": plots.plot_us_pr, "roc": plots.plot_roc}
 # (column, summary key, with the std over queries) of the retrieval tables
