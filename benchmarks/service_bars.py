@@ -4,6 +4,7 @@ calibrate, identify its side-lit photos and photos of never-enrolled trees over 
     .venv/bin/python benchmarks/service_bars.py run --forest harsh --descriptor sift
                      [--bars /work/data/bars] [--work /work/data/servicebars]
                      [--limit-surfaces N] [--limit-novel-surfaces N] [--k 1000]
+    .venv/bin/python benchmarks/service_bars.py table RESULT.json [RESULT.json ...]
     .venv/bin/python benchmarks/service_bars.py plot RESULT.json [RESULT.json ...] --out scores.png
 
 One run, for a forest (`standard` or `harsh`: BARS/<forest>-forest, the split of
@@ -330,6 +331,36 @@ def summary_line(result: dict) -> str:
             f"p50_ms={ms['p50']:.0f} p95_ms={ms['p95']:.0f}")
 
 
+# ------------------------------------------------------------------------------------ the table
+
+
+def family_of(photo: str) -> str:
+    """The bark family prefix of a Bark-Id photo name (EL, RP, ...)."""
+    return photo.split("-", 1)[0]
+
+
+def table_rows(results: list[Path]) -> list[str]:
+    """Markdown rows, one per result file: rates of the four test outcomes, never-enrolled answered
+    novel, right per family, the right tree first whatever the decision, wall ms and the
+    calibration."""
+    rows = []
+    for path in results:
+        r = json.loads(Path(path).read_text())
+        t, n, ms, c = r["test"], r["never_enrolled"], r["wall_ms"], r["calibration"]
+        tests = r["queries"]["test"]
+        families = sorted({family_of(q["photo"]) for q in tests})
+        per_family = ", ".join(f"{f} {np.mean([q['outcome'] == 'right' for q in tests if family_of(q['photo']) == f]):.3f}"
+                               for f in families)
+        first = np.mean([bool(q["right_first"]) for q in tests]) if tests else math.nan
+        rows.append(f"| {r['forest']} | {r['descriptor']} | **{t['rate']['right']:.3f}** ({t['count']['right']}/{t['queries']}) "
+                    f"| **{n['rate']['novel']:.3f}** ({n['count']['novel']}/{n['queries']}) "
+                    f"| {t['rate']['wrong']:.3f} | {t['rate']['novel']:.3f} "
+                    f"| {t['rate']['ambiguous']:.3f} ({t['ambiguous_right_first']} right first) "
+                    f"| {per_family} | {first:.3f} | {c['threshold']:g} / {c['min_margin']:g} "
+                    f"| {ms['p50']:.0f} / {ms['p95']:.0f} |")
+    return rows
+
+
 # ------------------------------------------------------------------------------------ the plot
 
 
@@ -347,14 +378,12 @@ def plot(results: list[Path], out: Path) -> Path:
         genuine = [r["best_score"] for r in result["queries"]["test"]]
         novel = [r["best_score"] for r in result["queries"]["never_enrolled"]]
         top = max(genuine + novel + [1])
-        bins = np.unique(np.geomspace(1, top + 2, 40).round()) - 0.5
-        bins = np.concatenate([[-0.5], bins])
+        bins = np.arange(0, top + 2 * max(1, top // 60) + 1, max(1, top // 60)) - 0.5
         ax.hist(novel, bins=bins, alpha=0.6, label=f"never enrolled ({len(novel)})", color="tab:red")
         ax.hist(genuine, bins=bins, alpha=0.6, label=f"side-lit, enrolled front-lit ({len(genuine)})",
                 color="tab:blue")
         ax.axvline(result["calibration"]["threshold"], color="k", ls="--",
                    label=f"threshold {result['calibration']['threshold']:g}")
-        ax.set_xscale("symlog", linthresh=10)
         ax.set_xlabel("best tree's GV score (verified matches)")
         ax.set_ylabel("photos")
         ax.set_title(f"{result['forest']} light, {result['descriptor']}")
@@ -379,7 +408,12 @@ def main(argv: list[str] | None = None) -> int:
     draw = commands.add_parser("plot", help="GV score histograms of result files")
     draw.add_argument("results", nargs="+", type=Path)
     draw.add_argument("--out", type=Path, required=True)
+    rows = commands.add_parser("table", help="markdown rows of result files")
+    rows.add_argument("results", nargs="+", type=Path)
     args = parser.parse_args(argv)
+    if args.command == "table":
+        print("\n".join(table_rows(args.results)))
+        return 0
     if args.command == "plot":
         print(plot(args.results, args.out))
         return 0

@@ -94,3 +94,22 @@ def test_percentiles_are_in_milliseconds():
     times = percentiles_ms([0.1, 0.2, 0.3, 0.4, 1.0])
     assert times["p50"] == pytest.approx(300.0) and times["max"] == pytest.approx(1000.0)
     assert times["p95"] == pytest.approx(880.0)
+
+
+def test_table_row_gives_the_rates_and_the_right_rate_per_bark_family(tmp_path):
+    from benchmarks.service_bars import table_rows
+
+    tests = [{"photo": "EL-tree-1_frame-1_left_0.jpg", "outcome": "right", "right_first": True},
+             {"photo": "EL-tree-1_frame-1_left_1.jpg", "outcome": "novel", "right_first": True},
+             {"photo": "RP-tree-2_frame-1_right_0.jpg", "outcome": "right", "right_first": True},
+             {"photo": "RP-tree-2_frame-1_right_1.jpg", "outcome": "wrong", "right_first": False}]
+    result = {"forest": "harsh", "descriptor": "sift",
+              "test": tally([q["outcome"] for q in tests], TEST_OUTCOMES) | {"queries": 4, "ambiguous_right_first": 0},
+              "never_enrolled": tally(["novel", "named"], NOVEL_OUTCOMES) | {"queries": 2},
+              "wall_ms": {"p50": 500.0, "p95": 900.0}, "calibration": {"threshold": 17.0, "min_margin": 8.0},
+              "queries": {"test": tests}}
+    path = tmp_path / "result.json"
+    path.write_text(__import__("json").dumps(result))
+    (row,) = table_rows([path])
+    assert "**0.500** (2/4)" in row and "**0.500** (1/2)" in row
+    assert "EL 0.500, RP 0.500" in row and "| 0.750 |" in row and "17 / 8" in row and "500 / 900" in row
