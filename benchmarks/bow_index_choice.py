@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bow_index_choice.py DB_FOLDER [--queries 60] [--k 200]
         [--candidates flat sq8 sqfp16 pqfs ivf hnsw] [--pq-m 200 250] [--k-factor 4 8 16]
         [--refine RFlat 'Refine(SQfp16)']
-        [--vectors N] [--out results.json]
+        [--vectors N] [--service] [--out results.json]
 
 DB_FOLDER is one built by `benchmarks/identify.py` (``<work-dir>/db-<size>-<model>``). The queries
 are the BoW vectors of its real photos (not the filler); truth is the exact top k of a flat inner
@@ -22,7 +22,8 @@ and ``PQ{m}x4fs,Refine(SQfp16)``), ``ivf`` (nlist = √n, the service's IVF, sev
 ``hnsw`` (M 32, efConstruction 80, several efSearch; its build is minutes per 10⁴ vectors on
 two cores). Times are CPU ms of the searching thread, so that a shared machine's waiting is not
 counted; build times are wall and CPU seconds; bytes per vector is the serialised index's size
-over n. Besides recall@k, ``real_recall`` is the share of the real photos in the exact top k
+over n. ``--service`` adds the service's own `BowIndex` (the kind its size gets), with the
+seconds of its rebuild, one removal, one add, save and load. Besides recall@k, ``real_recall`` is the share of the real photos in the exact top k
 that the index also returns (the candidates that can become a match).
 """
 
@@ -33,6 +34,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -193,6 +195,44 @@ def run_candidates(bench: Bench, args: argparse.Namespace) -> None:
         del index, hnsw
 
 
+def measure_service_index(bench: Bench, folder: Path) -> None:
+    """The service's `BowIndex` at this size (its kind by size): rebuild, search CPU ms and
+    recall, one removal, one add, save and load (the durable write, checksum on load)."""
+    from indexer.store.bow_index import BowIndex
+
+    n, dim = bench.vectors.shape
+    index = BowIndex(dim)
+    wall, cpu = time.perf_counter(), time.process_time()
+    index.rebuild(bench.ids, bench.vectors)
+    built = {"build_s": time.perf_counter() - wall, "build_cpu_s": time.process_time() - cpu}
+
+    class Searcher:  # BowIndex.search behind the faiss-like call cpu_ms_and_ids makes
+        def search(self, q, k):
+            found = index.search(q, k)
+            return found.similarities[None], found.ids[None]
+
+    ops = {}
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        t = time.perf_counter()
+        index.save(Path(tmp) / "bow.faiss")
+        ops["save_s"] = time.perf_counter() - t
+        built["bytes_per_vector"] = (Path(tmp) / "bow.faiss").stat().st_size / n
+        t = time.perf_counter()
+        BowIndex.load(Path(tmp) / "bow.faiss")
+        ops["load_s"] = time.perf_counter() - t
+    victim = int(bench.ids[-1])
+    t = time.perf_counter()
+    index.remove([victim])
+    ops["remove_one_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    index.add([victim], bench.vectors[-1:])
+    ops["add_one_s"] = time.perf_counter() - t
+    bench.measure(f"service BowIndex ({index.kind} {json.dumps(index.parameters())})", Searcher(), built,
+                  kind=index.kind, **index.parameters(), **ops)
+    print("  " + ", ".join(f"{key} {value:.2f}" for key, value in ops.items()), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("db_folder", type=Path)
@@ -208,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hnsw-m", type=int, default=32)
     parser.add_argument("--ef-construction", type=int, default=80)
     parser.add_argument("--ef-search", type=int, nargs="+", default=[256, 512])
+    parser.add_argument("--service", action="store_true",
+                        help="also the service's BowIndex: rebuild, search, one removal, one add, save, load")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     faiss.omp_set_num_threads(1)
@@ -220,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
           f"load average {os.getloadavg()[0]:.1f}", flush=True)
     bench = Bench(ids, vectors, real, queries, args.k)
     run_candidates(bench, args)
+    if args.service:
+        measure_service_index(bench, args.out.parent if args.out else Path(tempfile.gettempdir()))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"n": n, "dim": dim, "queries": len(queries), "k": args.k,

@@ -28,8 +28,8 @@ machine-readable line ``identify photos=N p50_ms=X p95_ms=Y rss_mb=Z descriptor=
 ``auto`` is the served descriptor (`resolve_backend`); when it resolves to SIFT, DeepBark int8
 is measured too (``--descriptors`` default), so that the learned model's cost is on record.
 
-Options: ``--index-compare`` times the flat index against IVF at several nprobe on the query
-BoWs and prints IVF's recall@200 against flat; ``--cold-load`` times the candidate load with the
+Options: ``--index-compare`` times the flat index against the served one (`BowIndex`'s kind
+for the size) and IVF at several nprobe on the query BoWs, with their recall@200 against flat; ``--cold-load`` times the candidate load with the
 database file evicted from the page cache (``posix_fadvise(DONTNEED)`` on its files) and warm;
 ``--patch-rate`` prints patches/s of DeepBark and SqueezeBark int8 and descriptors/s of SIFT;
 ``--query-keypoints`` / ``--query-max-side`` re-run the queries with fewer query keypoints or a
@@ -368,12 +368,12 @@ def measure_enrollment(work: Path, backend, conf, vocabulary, enrolled: list, sy
 
 
 def compare_indexes(store, identifier, query_bows: np.ndarray, nprobes=(16, 32, 64), k: int = 200) -> dict:
-    """Flat against IVF (nlist = √n, as `BowIndex.rebuild` builds it) on the same vectors: search
-    ms (one thread) and IVF's recall@k against the exact top k of flat."""
+    """Flat against the served index and IVF (nlist = √n, as `BowIndex.rebuild` builds it) on the
+    same vectors: search ms (one thread) and their recall@k against the exact top k of flat."""
     from indexer.store.bow_index import BowIndex, database_bows
 
     ids, vectors = database_bows(store, identifier.descriptor_model, identifier.vocabulary_version)
-    flat = BowIndex(vectors.shape[1], ivf_threshold=len(ids) + 1)
+    flat = BowIndex(vectors.shape[1], ivf_threshold=len(ids) + 1, fast_threshold=len(ids) + 1)
     flat.rebuild(ids, vectors)
     started = time.perf_counter()
     ivf = BowIndex(vectors.shape[1], ivf_threshold=1)
@@ -391,7 +391,14 @@ def compare_indexes(store, identifier, query_bows: np.ndarray, nprobes=(16, 32, 
         ms, found = timed(flat, q)
         flat_ms.append(ms)
         exact.append(found)
+    served_ms, served_recall = [], []
+    for q, truth in zip(query_bows, exact):
+        ms, found = timed(identifier.index, q)
+        served_ms.append(ms)
+        served_recall.append(len(found & truth) / max(1, len(truth)))
     out = {"n": len(ids), "flat": p50_p95(flat_ms), "ivf_nlist": int(ivf._index.nlist),
+           "served": {"kind": identifier.index.kind, **identifier.index.parameters(), **p50_p95(served_ms),
+                      f"recall_at_{k}": float(np.mean(served_recall))},
            "ivf_build_s": ivf_build_s, "ivf": {}}
     for nprobe in nprobes:
         ivf._index.nprobe = min(nprobe, ivf._index.nlist)
@@ -457,18 +464,22 @@ def patch_rates(photo: Path, precision: str, repeats: int = 3) -> dict:
 
 def cpu_breakdown(identifier, payloads: list[bytes]) -> dict:
     """CPU ms (p50 / p95, this process) of decode, signature, and the rest of an identification
-    (BoW search, load, GV, aggregation): what the wall times would be on an idle core."""
+    (BoW search, load, GV, aggregation): what the wall times would be on an idle core; and the
+    BoW search alone (CPU ms of the searching thread: FAISS runs one thread)."""
     from indexer.core.imageio import decode_image
 
-    out: dict[str, list[float]] = {"decode": [], "signature": [], "search": []}
+    out: dict[str, list[float]] = {"decode": [], "signature": [], "search": [], "bow_search": []}
     for payload in payloads:
         t = time.process_time()
         image = decode_image(payload, max_side=identifier.signature_conf.max_side)
         out["decode"].append((time.process_time() - t) * 1e3)
         t = time.process_time()
-        identifier.maker.signature(image)
+        signature = identifier.maker.signature(image)
         signature_ms = (time.process_time() - t) * 1e3
         out["signature"].append(signature_ms)
+        t = time.thread_time()
+        identifier.index.search(signature.bow, identifier.candidates)
+        out["bow_search"].append((time.thread_time() - t) * 1e3)
         t = time.process_time()
         identifier.identify(None, image=image, log=False)
         out["search"].append(max(0.0, (time.process_time() - t) * 1e3 - signature_ms))
@@ -510,6 +521,7 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
         "enrolled_images": identifier.index.ntotal, "index_kind": identifier.index.kind,
         "index_nlist": int(getattr(identifier.index._index, "nlist", 0)),
         "index_nprobe": int(getattr(identifier.index._index, "nprobe", 0)),
+        "index_parameters": identifier.index.parameters(),
         "candidates": identifier.candidates, "stages": stages,
         "rank1_correct": f"{correct}/{len(queries)}", "cpu_per_query_ms": p50_p95(cpu_ms),
         "cpu_per_stage_ms": cpu_stages,
@@ -651,8 +663,10 @@ def print_table(results: dict) -> None:
             c = r["cpu_per_stage_ms"]
             print(f"{s}: CPU p50 / p95 ms: decode {c['decode']['p50_ms']:.0f} / {c['decode']['p95_ms']:.0f}, "
                   f"signature {c['signature']['p50_ms']:.0f} / {c['signature']['p95_ms']:.0f}, BoW + load + GV + "
-                  f"aggregate {c['search']['p50_ms']:.0f} / {c['search']['p95_ms']:.0f}")
-            print(f"{s}: index {r['index_kind']} (nlist {r['index_nlist']}, nprobe {r['index_nprobe']}) of "
+                  f"aggregate {c['search']['p50_ms']:.0f} / {c['search']['p95_ms']:.0f}"
+                  + (f", of which BoW search {c['bow_search']['p50_ms']:.1f} / {c['bow_search']['p95_ms']:.1f}"
+                     if "bow_search" in c else ""))
+            print(f"{s}: index {r['index_kind']} ({json.dumps(r.get('index_parameters', {}))}) of "
                   f"{r['enrolled_images']}, rank-1 {r['rank1_correct']}, with lat/lon (30 km) p50 "
                   f"{r['geo_total_p50_ms']:.0f} ms, thesis 35.9 s / p50 = {r['speed_up_vs_thesis']:.0f}×, "
                   f"load average after {r['load_average_after'][0]:.1f}"
@@ -663,6 +677,9 @@ def print_table(results: dict) -> None:
                       f"warm p50 {c['warm']['p50_ms']:.1f} / p95 {c['warm']['p95_ms']:.1f} ms")
             if "index_compare" in r:
                 c = r["index_compare"]
+                v = c["served"]
+                print(f"{s}: served {v['kind']} search p50 {v['p50_ms']:.2f} / p95 {v['p95_ms']:.2f} ms, "
+                      f"recall@200 {v['recall_at_200']:.3f} against flat")
                 print(f"{s}: flat search p50 {c['flat']['p50_ms']:.2f} / p95 {c['flat']['p95_ms']:.2f} ms; "
                       f"IVF nlist {c['ivf_nlist']} (built in {c['ivf_build_s']:.1f} s): " + "; ".join(
                           f"nprobe {p} p50 {v['p50_ms']:.2f} ms recall@200 {v['recall_at_200']:.3f}"
