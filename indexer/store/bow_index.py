@@ -216,6 +216,8 @@ class BowIndex:
         refine = faiss.downcast_index(self._index.index)
         stored_ids = faiss.vector_to_array(self._index.id_map)
         keep = ~np.isin(stored_ids, ids)
+        if keep.all():
+            return 0
         vectors = refine.reconstruct_n(0, len(stored_ids))[keep]
         base = faiss.clone_index(faiss.downcast_index(refine.base_index))
         base.reset()

@@ -113,6 +113,7 @@ def test_pqfs_remove_and_replace_keep_the_kind_and_the_other_vectors():
     index = BowIndex(DIM, fast_threshold=THRESHOLD)
     index.rebuild(np.arange(2000), bows[:2000])
     assert index.remove([5, 6, 99_999]) == 2
+    assert index.remove([99_999]) == 0
     assert index.kind == "pqfs" and index.ntotal == 1998 and {5, 6} & index.ids() == set()
     assert 5 not in index.search(bows[5], k=10).ids
     assert index.search(bows[7], k=1).ids[0] == 7
