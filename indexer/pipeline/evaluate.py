@@ -2,7 +2,7 @@
 
     barkid eval DATA --descriptor sift,rootsift --scoring bow,lr,gv [--split test]
                      [--distractors N|sweep] [--vocabulary PATH] [--out DIR]
-                     [--phi F --sigma S] [--grid-search] [--generalisation]
+                     [--phi F --sigma S] [--grid-search] [--generalisation] [--fusion A+B]
 
 DATA is a crop folder tree ``<surface_id>/*.jpg`` (the published CropDataset layout, optional
 ``<stem>_mask.png`` and ``distractors/``), the output of `barkid align` (with its splits.json), or a
@@ -20,6 +20,11 @@ Experiments (all through the same `indexer.core.signatures` / `indexer.core.matc
   model trained on that family alone (`--family-weights elm=DIR redpine=DIR`, each DIR holding the
   export of `barkid train --family F`) — without one that direction is skipped for it, since the
   all-family model has seen both families. `--generalisation-only` skips the main experiment.
+- fusion (`--fusion sift+deepbark`, both also in --descriptor; `eval_fusion`): two descriptors of the
+  same keypoints, fused three ways beside each descriptor's own GV row — union GV (GV on the union of
+  both descriptors' mutual matches), sum GV (the two GV scores added), calibrated GV (each GV score
+  mapped to P(same surface) by isotonic regression fit on the --calibration-split, validation by
+  default, then combined). Main experiment only, without distractors.
 - grid search of φ × σ (Table 3.1): 36 random validation queries against the validation photos,
   mAP for GV and LR; the chosen values are used for the main experiment and printed as presets.
 
