@@ -85,7 +85,7 @@ def main(argv: list[str]) -> int:
             for group, (rep, _, _) in repeatability_by_group(json.loads(path.read_text())).items():
                 values[ci, columns.index((forest, group))] = rep
     present = [j for j in range(len(columns)) if np.isfinite(values[:, j]).any()]
-    fig, ax = plt.subplots(figsize=(max(8, 0.9 * len(present) * len(choices) / 3), 4.5))
+    fig, ax = plt.subplots(figsize=(min(14.0, 3.0 + 1.4 * len(present)), 4.8))
     width = 0.8 / len(choices)
     for ci, choice in enumerate(choices):
         ax.bar(np.arange(len(present)) + (ci - (len(choices) - 1) / 2) * width, values[ci, present], width,
@@ -95,7 +95,7 @@ def main(argv: list[str]) -> int:
     ax.set_ylabel("repeatability (3 px)")
     ax.set_ylim(0, 1)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncol=min(4, len(choices)))
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="detector choice", title_fontsize=8)
     ax.set_title("Keypoints repeated within 3 px between two photos of a surface, per light group")
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
