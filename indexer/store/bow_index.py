@@ -209,25 +209,38 @@ class BowIndex:
 
     def _remove_present(self, ids: np.ndarray) -> int:
         """Remove `ids` (m,) from the FAISS index (caller holds the lock). FAISS's refine index
-        has no removal: pqfs is refilled without them, its trained sub-quantisers kept (the
-        stored float32 vectors re-encoded: about a second per 10⁵ vectors)."""
+        has no `remove_ids`, but its two parts do, and both compact in order: pqfs removes the
+        same positions from the fast-scan codes and the stored vectors, then from the id map.
+        The fast-scan codes are packed in blocks of `bbs` = 32 vectors, and with FAISS 1.16.1 an
+        add into the last block left partly filled by a removal does not score like a fresh add
+        (its stale slots are not cleared), so the kept vectors after the last full block are
+        removed too and added back: the last block is then always filled from empty."""
         if self.kind != "pqfs":
             return int(self._index.remove_ids(faiss.IDSelectorBatch(ids)))
         refine = faiss.downcast_index(self._index.index)
+        base = faiss.downcast_index(refine.base_index)
         stored_ids = faiss.vector_to_array(self._index.id_map)
-        keep = ~np.isin(stored_ids, ids)
-        if keep.all():
+        drop = np.isin(stored_ids, ids)
+        removed = int(drop.sum())
+        if not removed:
             return 0
-        vectors = refine.reconstruct_n(0, len(stored_ids))[keep]
-        base = faiss.clone_index(faiss.downcast_index(refine.base_index))
-        base.reset()
-        emptied = faiss.IndexRefineFlat(base)
-        emptied.k_factor = refine.k_factor
-        index = faiss.IndexIDMap2(emptied)
-        if keep.any():
-            index.add_with_ids(vectors, stored_ids[keep])
-        self._index = index
-        return int((~keep).sum())
+        kept = np.flatnonzero(~drop)
+        tail = kept[len(kept) - len(kept) % int(base.bbs):]
+        tail_vectors = refine.refine_index.reconstruct_batch(tail) if len(tail) else None
+        gone = drop.copy()
+        gone[tail] = True
+        positions = faiss.IDSelectorBatch(np.flatnonzero(gone).astype(np.int64))
+        counts = {int(faiss.downcast_index(part).remove_ids(positions))
+                  for part in (refine.base_index, refine.refine_index)}
+        if counts != {int(gone.sum())}:
+            raise RuntimeError(f"pqfs removal removed {counts} of {int(gone.sum())} vectors")
+        refine.ntotal = refine.refine_index.ntotal
+        faiss.copy_array_to_vector(stored_ids[~gone], self._index.id_map)
+        self._index.ntotal = refine.ntotal
+        self._index.construct_rev_map()
+        if len(tail):
+            self._index.add_with_ids(tail_vectors, stored_ids[tail])
+        return removed
 
     def remove(self, ids: np.ndarray | list[int]) -> int:
         """Remove `ids`; returns how many were present."""

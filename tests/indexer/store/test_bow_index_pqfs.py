@@ -129,6 +129,30 @@ def test_pqfs_remove_and_replace_keep_the_kind_and_the_other_vectors():
     assert index.kind == "flat"
 
 
+def test_pqfs_after_removals_and_adds_finds_the_added_vectors_and_keeps_recall():
+    bows = clustered_bows(2300, seed=7)
+    index = BowIndex(DIM, fast_threshold=THRESHOLD)
+    index.rebuild(np.arange(2000), bows[:2000])
+    content = {i: bows[i] for i in range(2000)}
+    rng = np.random.default_rng(8)
+    for step in range(4):  # removals that leave the last block of 32 partly filled, then adds
+        drop = rng.choice(sorted(content), 37 + step, replace=False)
+        assert index.remove(drop) == len(drop)
+        for i in drop:
+            del content[int(i)]
+        added = np.arange(5000 + 10 * step, 5000 + 10 * step + 3)
+        index.add(added, bows[2000 + 3 * step: 2003 + 3 * step])
+        content.update({int(i): bows[2000 + 3 * step + j] for j, i in enumerate(added)})
+    ids = np.array(sorted(content))
+    vectors = np.stack([content[int(i)] for i in ids])
+    assert index.ids() == set(ids.tolist()) and index.ntotal == len(ids)
+    for query in clustered_bows(20, seed=9):
+        found = index.search(query, k=30)
+        assert len(set(found.ids) & set(exact_top(vectors, ids, query, 30))) >= 29
+    for i in (5000, 5011, 5032):
+        assert index.search(content[i], k=1).ids[0] == i
+
+
 # ------------------------------------------------------------------------------ against the database
 
 
