@@ -14,6 +14,7 @@ A choice is "NORMALISE[,contrast=T][,sigma=S][,gamma=N]", e.g. "none", "clahe:2:
 
     python benchmarks/detector_choice.py standard=DATA_A harsh=DATA_B --choice none --choice clahe:2:8
         [--descriptor sift[,deepbark]] [--weights-dir DIR] [--max-surfaces 10] [--cache DIR] [--json FILE]
+        [--markdown]   (no --choice: only print --json's figures)
 """
 
 from __future__ import annotations
@@ -111,10 +112,33 @@ def run_one(runner: Runner, setup: DescriptorSetup, surfaces: list[str], timing_
     return result
 
 
+TABLE_COLUMNS = {
+    "keypoints": lambda r: f"{r['keypoints_mean']:.0f}",
+    "GV mAP": lambda r: f"{r['gv']['map']:.3f}",
+    "GV P@1": lambda r: f"{r['gv']['p_at_1']:.3f}",
+    "LR mAP": lambda r: f"{r['lr']['map']:.3f}",
+    "GV ms (load average)": lambda r: f"{r['gv_ms_per_comparison']:.2f} ({r['load_average'][0]:.0f})",
+}
+
+
+def markdown_table(runs: list[dict]) -> str:
+    """One row per descriptor and choice; each cell holds the datasets' figures "a / b", in the
+    order they were given."""
+    names = list(dict.fromkeys(r["data"] for r in runs))
+    lines = [f"| descriptor | choice ({' / '.join(names)}) | " + " | ".join(TABLE_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(TABLE_COLUMNS)]
+    for descriptor, choice in dict.fromkeys((r["descriptor"], r["choice"]) for r in runs):
+        found = [next((r for r in runs if (r["data"], r["descriptor"], r["choice"]) == (n, descriptor, choice)), None)
+                 for n in names]
+        cells = [" / ".join("—" if run is None else show(run) for run in found) for show in TABLE_COLUMNS.values()]
+        lines.append(f"| {descriptor} | `{choice}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("data", nargs="+", help="NAME=FOLDER of a `barkid align` output")
-    parser.add_argument("--choice", action="append", required=True, help="detector choice (repeatable)")
+    parser.add_argument("--choice", action="append", default=[], help="detector choice (repeatable)")
     parser.add_argument("--descriptor", default="sift")
     parser.add_argument("--weights-dir", type=Path, default=None)
     parser.add_argument("--precision", default="int8", choices=("int8", "fp32"))
@@ -124,6 +148,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--cache", type=Path, default=Path("/work/data/detector/cache"))
     parser.add_argument("--json", type=Path, default=None, help="write (and extend) the figures here")
     parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--markdown", action="store_true", help="print --json's figures as a markdown table")
     args = parser.parse_args(argv)
     figures = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
     figures.setdefault("machine", {"cpu": cpu_model(), "cores": os.cpu_count()})
@@ -132,8 +157,9 @@ def main(argv: list[str]) -> int:
                     precision=args.precision, weights_dir=args.weights_dir, cache_dir=args.cache,
                     progress=not args.quiet, **SERVICE_GV)
     backends = {name: make_backend(name, args.precision, args.weights_dir) for name in conf.descriptors}
-    print(f"{'data':10s} {'descriptor':10s} {'choice':34s} {'kp':>5s} {'GV mAP':>7s} {'P@1':>6s} "
-          f"{'LR mAP':>7s} {'GV ms':>6s}")
+    if args.choice:
+        print(f"{'data':10s} {'descriptor':10s} {'choice':34s} {'kp':>5s} {'GV mAP':>7s} {'P@1':>6s} "
+              f"{'LR mAP':>7s} {'GV ms':>6s}")
     data = []  # (name, folder, runner, surfaces)
     for spec in args.data:
         name, _, folder = spec.partition("=")
@@ -155,6 +181,8 @@ def main(argv: list[str]) -> int:
                       f"{result['gv_ms_per_comparison']:6.2f}", flush=True)
                 if args.json:
                     args.json.write_text(json.dumps(figures, indent=1))
+    if args.markdown:
+        print(markdown_table(figures["runs"]))
     return 0
 
 
