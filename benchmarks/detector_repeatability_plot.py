@@ -5,7 +5,7 @@ Light groups, whatever the forest: "same light" (every "<condition>, same light"
 under one lamp placement), "lamp moved" ("standard"), "harsh", "random", and "cross-condition"
 (every "a × b" pair); a bar is the pooled repeatability (repeatable / the fewer keypoints) of a
 forest's pairs in that group. It also prints the figures as a markdown table, with SIFT's
-correct / repeatable beside each repeatability.
+correct / repeatable beside each repeatability, and a table of SIFT's correct matches a pair.
 
     python benchmarks/detector_repeatability_plot.py FOLDER --forests standard,harsh,mixed \
         --choices none,clahe-2-8 --out docs/eval/detector_repeatability.png
@@ -67,6 +67,22 @@ def markdown_table(folder: Path, forests: list[str], choices: list[str]) -> str:
     return "\n".join(lines)
 
 
+def matches_table(folder: Path, forests: list[str], choices: list[str], descriptor: str = "sift") -> str:
+    """One row per choice: per forest, over all its pairs, repeatable keypoints a pair, the
+    descriptor's correct mutual matches a pair and the correct matches GV keeps a pair."""
+    lines = ["| choice | " + " | ".join(f"{f}: repeatable / correct / GV correct" for f in forests) + " |",
+             "|---" * (1 + len(forests)) + "|"]
+    for choice in choices:
+        cells = []
+        for forest in forests:
+            path = folder / forest / f"{choice}.json"
+            entry = json.loads(path.read_text())["descriptors"][descriptor] if path.is_file() else None
+            cells.append("—" if entry is None else
+                         f"{entry['repeatable']:.1f} / {entry['correct']:.1f} / {entry['gv_correct']:.1f}")
+        lines.append(f"| {choice} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("folder", type=Path)
@@ -100,6 +116,8 @@ def main(argv: list[str]) -> int:
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     print(markdown_table(args.folder, forests, choices))
+    print()
+    print(matches_table(args.folder, forests, choices))
     return 0
 
 
