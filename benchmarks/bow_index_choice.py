@@ -19,12 +19,13 @@ Candidates (FAISS, inner product, one thread): ``flat`` (exact, the truth), ``sq
 (`IndexScalarQuantizer` flat: every vector in 8-bit or float16), ``pqfs`` (PQ fast-scan, m
 sub-quantisers of 4 bits, with exact refinement of k·k_factor candidates: ``PQ{m}x4fs,RFlat``
 and ``PQ{m}x4fs,Refine(SQfp16)``), ``ivf`` (nlist = √n, the service's IVF, several nprobe) and
-``hnsw`` (M 32, efConstruction 80, several efSearch; its build is minutes per 10⁴ vectors on
-two cores). Times are CPU ms of the searching thread, so that a shared machine's waiting is not
-counted; build times are wall and CPU seconds; bytes per vector is the serialised index's size
-over n. ``--service`` adds the service's own `BowIndex` (the kind its size gets), with the
-seconds of its rebuild, one removal, one add, save and load. Besides recall@k, ``real_recall`` is the share of the real photos in the exact top k
-that the index also returns (the candidates that can become a match).
+``hnsw`` (M 32, efConstruction 80, several efSearch; its build is 18 s per 10⁴ vectors on two
+loaded cores). Times are CPU ms of the searching thread, so that a shared machine's waiting is
+not counted; build times are wall and CPU seconds; bytes per vector is the serialised index's
+size over n. ``--service`` adds the service's own `BowIndex` (the kind its size gets), with the
+seconds of its rebuild, one removal, one add, save and load. Besides recall@k, ``real_recall``
+is the share of the real photos in the exact top k that the index also returns (the candidates
+that can become a match).
 """
 
 from __future__ import annotations
@@ -240,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--k", type=int, default=200)
     parser.add_argument("--vectors", type=int, help="index this many vectors: the real ones plus identify.py filler")
     parser.add_argument("--candidates", nargs="+", choices=CANDIDATES, default=["flat", "sq8", "sqfp16", "pqfs", "ivf"])
-    parser.add_argument("--pq-m", type=int, nargs="+", default=[200, 250], help="PQ sub-quantisers (divide the dimension)")
+    parser.add_argument("--pq-m", type=int, nargs="+", default=[200, 250],
+                        help="PQ sub-quantisers (divide the dimension)")
     parser.add_argument("--k-factor", type=int, nargs="+", default=[4, 8, 16], help="refined candidates / k")
     parser.add_argument("--refine", nargs="+", default=["RFlat", "Refine(SQfp16)"],
                         help="FAISS refinement stages after the PQ fast-scan")

@@ -7,7 +7,7 @@ the thesis's ranking by l2² distance (l2² = 2 − 2·ip). FAISS ids are image 
 - Larger ones: ``pqfs``, PQ fast-scan with exact refinement (FAISS ``PQ{m}x4fs,RFlat``: m =
   dim / 2 sub-quantisers of 4 bits scanned with SIMD, then the k·k_factor best re-scored exactly
   on the stored float32 vectors), so the similarities returned are exact cosines
-  (docs/decisions/bow-index-type.md: 5 ms instead of 32 ms at 100k, recall@200 1.00).
+  (docs/decisions/bow-index-type.md: 5.2 ms CPU instead of 31.5 ms at 100k, recall@200 1.000).
 - ``IndexIVFFlat`` (nlist ≈ √n, nprobe lists) only from ``ivf_threshold``, off by default: on
   the measured collections it lost most of the exact top 200 (docs/decisions/ivf-threshold.md).
   The kind is chosen by n at each (re)build; files of any kind load.
@@ -17,11 +17,12 @@ Admissible ids (e.g. trees within a radius) are applied *inside* the search thro
 
 The index is derived data: the database holds every BoW vector. The file ``<name>.faiss`` is
 written atomically (temp file, fsync, os.replace, fsync of the folder) with a JSON sidecar
-``<name>.faiss.json`` holding its generation, kind, the kind's parameters and the SHA-256 of the index bytes (a truncated
-or bit-flipped file fails that check on load and is rebuilt). The database's settings table holds the
-authoritative generation (``index_generation``), bumped in the same transaction as every change
-of the enrolled set; `ensure_consistent` rebuilds the index from the database when the file is
-missing or unreadable, or its generation or id set differs from the database's, or its kind no longer fits its size.
+``<name>.faiss.json`` holding its generation, kind, the kind's parameters and the SHA-256 of the
+index bytes (a truncated or bit-flipped file fails that check on load and is rebuilt). The
+database's settings table holds the authoritative generation (``index_generation``), bumped in
+the same transaction as every change of the enrolled set; `ensure_consistent` rebuilds the
+index from the database when the file is missing or unreadable, its generation or id set
+differs from the database's, or its kind no longer fits its size.
 """
 
 from __future__ import annotations
