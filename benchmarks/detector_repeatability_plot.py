@@ -103,9 +103,10 @@ def main(argv: list[str]) -> int:
     present = [j for j in range(len(columns)) if np.isfinite(values[:, j]).any()]
     fig, ax = plt.subplots(figsize=(min(14.0, 3.0 + 1.4 * len(present)), 4.8))
     width = 0.8 / len(choices)
+    colours = plt.get_cmap("tab10" if len(choices) <= 10 else "tab20")
     for ci, choice in enumerate(choices):
         ax.bar(np.arange(len(present)) + (ci - (len(choices) - 1) / 2) * width, values[ci, present], width,
-               label=choice)
+               label=choice, color=colours(ci))
     ax.set_xticks(np.arange(len(present)))
     ax.set_xticklabels([f"{columns[j][0]}\n{columns[j][1]}" for j in present], fontsize=8)
     ax.set_ylabel("repeatability (3 px)")
