@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bow_index_choice.py DB_FOLDER [--queries 60] [--k 200]
         [--candidates flat sq8 sqfp16 pqfs ivf hnsw] [--pq-m 200 250] [--k-factor 4 8 16]
         [--refine RFlat 'Refine(SQfp16)']
-        [--vectors N] [--service] [--out results.json]
+        [--vectors N] [--service [--allowed-shares 0.01 0.1 0.5 1]] [--out results.json]
 
 DB_FOLDER is one built by `benchmarks/identify.py` (``<work-dir>/db-<size>-<model>``). The queries
 are the BoW vectors of its real photos (not the filler); truth is the exact top k of a flat inner
@@ -23,7 +23,9 @@ and ``PQ{m}x4fs,Refine(SQfp16)``), ``ivf`` (nlist = √n, the service's IVF, sev
 loaded cores). Times are CPU ms of the searching thread, so that a shared machine's waiting is
 not counted; build times are wall and CPU seconds; bytes per vector is the serialised index's
 size over n. ``--service`` adds the service's own `BowIndex` (the kind its size gets), with the
-seconds of its rebuild, one removal, one add, save and load. Besides recall@k, ``real_recall``
+seconds of its rebuild, one removal, one add, save and load, and its searches restricted by
+``allowed_ids`` to a random share of the ids (``--allowed-shares``) against a flat `BowIndex`
+given the same ids. Besides recall@k, ``real_recall``
 is the share of the real photos in the exact top k that the index also returns (the candidates
 that can become a match).
 """
@@ -196,9 +198,10 @@ def run_candidates(bench: Bench, args: argparse.Namespace) -> None:
         del index, hnsw
 
 
-def measure_service_index(bench: Bench, folder: Path) -> None:
+def measure_service_index(bench: Bench, folder: Path, shares: list[float]) -> None:
     """The service's `BowIndex` at this size (its kind by size): rebuild, search CPU ms and
-    recall, one removal, one add, save and load (the durable write, checksum on load)."""
+    recall, one removal, one add, save and load (the durable write, checksum on load), and
+    searches restricted to a share of the ids (`measure_filtered`)."""
     from indexer.store.bow_index import BowIndex
 
     n, dim = bench.vectors.shape
@@ -232,6 +235,36 @@ def measure_service_index(bench: Bench, folder: Path) -> None:
     bench.measure(f"service BowIndex ({index.kind} {json.dumps(index.parameters())})", Searcher(), built,
                   kind=index.kind, **index.parameters(), **ops)
     print("  " + ", ".join(f"{key} {value:.2f}" for key, value in ops.items()), flush=True)
+    if shares:
+        exact = BowIndex(dim, fast_threshold=n + 1, ivf_threshold=n + 1)
+        exact.rebuild(bench.ids, bench.vectors)
+        measure_filtered(bench, index, exact, shares)
+
+
+def measure_filtered(bench: Bench, index, exact, shares: list[float]) -> None:
+    """`index.search` with `allowed_ids` (a geographic filter): a random `share` of the ids plus
+    the real photos, against `exact` (a flat `BowIndex`) with the same ids: CPU ms, recall@k."""
+    rng = np.random.default_rng(0)
+    real = np.array(sorted(bench.real_ids), np.int64)
+    for share in shares:
+        allowed = np.union1d(rng.choice(bench.ids, int(share * len(bench.ids)), replace=False), real)
+        rows = {}
+        for name, searched in (("exact", exact), (index.kind, index)):
+            times, found = [], []
+            for q in bench.queries:
+                t = time.thread_time()
+                result = searched.search(q, bench.k, allowed_ids=allowed)
+                times.append((time.thread_time() - t) * 1e3)
+                found.append(set(result.ids.tolist()))
+            rows[name] = (times, found)
+        truth = rows["exact"][1]
+        for name, (times, found) in rows.items():
+            recall = float(np.mean([len(f & t) / max(1, len(t)) for f, t in zip(found, truth)]))
+            r = {"cpu_p50_ms": float(np.percentile(times, 50)), "cpu_p95_ms": float(np.percentile(times, 95)),
+                 "recall": recall, "allowed": len(allowed)}
+            bench.results[f"service {name} allowed {share:g}"] = r
+            print(f"service {name:6s} allowed {len(allowed):7d} ({share:.0%}): CPU p50 {r['cpu_p50_ms']:7.2f} ms  "
+                  f"p95 {r['cpu_p95_ms']:7.2f} ms  recall@{bench.k} {recall:.3f}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -252,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ef-search", type=int, nargs="+", default=[256, 512])
     parser.add_argument("--service", action="store_true",
                         help="also the service's BowIndex: rebuild, search, one removal, one add, save, load")
+    parser.add_argument("--allowed-shares", type=float, nargs="*", default=[0.01, 0.1, 0.5, 1.0],
+                        help="with --service: searches restricted to this share of the ids (a geo filter)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     faiss.omp_set_num_threads(1)
@@ -265,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     bench = Bench(ids, vectors, real, queries, args.k)
     run_candidates(bench, args)
     if args.service:
-        measure_service_index(bench, args.out.parent if args.out else Path(tempfile.gettempdir()))
+        measure_service_index(bench, args.out.parent if args.out else Path(tempfile.gettempdir()),
+                              args.allowed_shares)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"n": n, "dim": dim, "queries": len(queries), "k": args.k,

@@ -261,7 +261,7 @@ class BowIndex:
         With `allowed_ids`, only those ids are considered, inside the FAISS search (ID selector),
         so the result has min(k, |allowed ∩ index|) entries (fewer only for IVF lists not probed).
         pqfs: the selector goes to the fast-scan stage (FAISS's refine stage only re-scores what
-        that stage found), translated from image ids to the index's positions.
+        that stage found), as a bitmap of the index positions of the allowed ids.
         """
         query = l2_normalise(np.asarray(bow, dtype=np.float32).reshape(1, -1))
         if query.shape[1] != self.dim:
@@ -273,15 +273,16 @@ class BowIndex:
             params = None
             selector = None
             if allowed_ids is not None:
-                allowed = np.unique(np.asarray(list(allowed_ids) if not isinstance(allowed_ids, np.ndarray)
-                                               else allowed_ids, dtype=np.int64))
+                allowed = np.asarray(list(allowed_ids) if not isinstance(allowed_ids, np.ndarray)
+                                     else allowed_ids, dtype=np.int64).ravel()
                 if not len(allowed):
                     return SearchResult(np.zeros(0, np.int64), np.zeros(0, np.float32))
-                selector = faiss.IDSelectorBatch(allowed)
+                if self.kind == "pqfs":  # np.isin needs no np.unique (21 ms for 10⁵ ids, 4× the search)
+                    return self._search_pqfs_selected(query, int(min(k, n, len(allowed))), allowed)
+                allowed = np.unique(allowed)
                 n = min(n, len(allowed))
+                selector = faiss.IDSelectorBatch(allowed)
             kk = int(min(k, n))
-            if self.kind == "pqfs" and selector is not None:
-                return self._search_pqfs_selected(query, kk, selector)
             if self.kind == "ivf":
                 params = faiss.SearchParametersIVF(nprobe=self._index.nprobe)
                 if selector is not None:
@@ -292,15 +293,19 @@ class BowIndex:
         keep = ids[0] >= 0
         return SearchResult(ids[0][keep].astype(np.int64), sims[0][keep].astype(np.float32))
 
-    def _search_pqfs_selected(self, query: np.ndarray, k: int, selector: faiss.IDSelector) -> SearchResult:
-        """pqfs search of `query` (1, dim) among the ids `selector` admits (caller holds the lock)."""
+    def _search_pqfs_selected(self, query: np.ndarray, k: int, allowed: np.ndarray) -> SearchResult:
+        """pqfs search of `query` (1, dim) among the image ids `allowed` (m,) (caller holds the
+        lock). The selector is a bitmap over index positions (one bit test per vector; 6.3 ms at
+        100k with half of them admissible, against 10 ms for a translated `IDSelectorBatch`)."""
         refine = faiss.downcast_index(self._index.index)
-        positions = faiss.IDSelectorTranslated(self._index.id_map, selector)
+        stored_ids = faiss.vector_to_array(self._index.id_map)
+        bits = np.packbits(np.isin(stored_ids, allowed), bitorder="little")
+        positions = faiss.IDSelectorBitmap(len(stored_ids), faiss.swig_ptr(bits))
         base_params = faiss.SearchParameters(sel=positions)
         params = faiss.IndexRefineSearchParameters(k_factor=refine.k_factor, base_index_params=base_params)
         sims, labels = refine.search(query, k, params=params)
         keep = labels[0] >= 0
-        ids = faiss.vector_to_array(self._index.id_map)[labels[0][keep]]
+        ids = stored_ids[labels[0][keep]]
         return SearchResult(ids.astype(np.int64), sims[0][keep].astype(np.float32))
 
     # ------------------------------------------------------------------ disk
