@@ -79,7 +79,8 @@ def parse_normalisation(spec: str) -> tuple[str, tuple[float, ...]]:
     "standardise:S" (minus that mean, over the local standard deviation at the same scale);
     "log" (log intensity: a lamp's gain becomes an offset, which the DoG ignores); "gradient:S"
     (the gradient magnitude of the log image smoothed by σ = S: blind to a lamp's gain and to which
-    side of a ridge it lights)."""
+    side of a ridge it lights). None of them is a preset's; what each does to repeatability and
+    retrieval: docs/eval/detector_repeatability.md."""
     if not isinstance(spec, str):
         raise ValueError(f"normalise must be a string, got {spec!r}")
     name, *raw = spec.split(":")
