@@ -17,12 +17,16 @@ import numpy as np  # noqa: E402
 
 Curve = tuple[np.ndarray, np.ndarray]
 _STYLES = {"bow": ":", "lr": "--", "gv": "-"}
+_FUSED_STYLES = {"union": "-.", "sum": "--", "calibrated": ":"}  # fused GV rows ('SIFT+DeepBark sum GV')
 
 
 def _style(label: str) -> str:
     """Line style by the scoring method named in the label ('SIFT GV' -> solid); the colour
     follows the label's first word (the descriptor), so one descriptor's scorings share it."""
     words = label.lower().replace("/", " ").split()
+    for fusion, style in _FUSED_STYLES.items():
+        if fusion in words:
+            return style
     for scoring, style in _STYLES.items():
         if scoring in words:
             return style
