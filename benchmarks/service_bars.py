@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import shutil
 import subprocess
@@ -243,7 +244,7 @@ def machine() -> dict:
     """CPU model, cores and load average (the figures' machine)."""
     model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                   if line.startswith("model name")), platform.processor())
-    return {"cpu": model, "cores": __import__("os").cpu_count(), "loadavg": list(__import__("os").getloadavg())}
+    return {"cpu": model, "cores": os.cpu_count(), "loadavg": list(os.getloadavg())}
 
 
 def run(args: argparse.Namespace) -> dict:

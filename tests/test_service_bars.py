@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -15,6 +16,7 @@ from benchmarks.service_bars import (
     placement,
     spread,
     surfaces_of,
+    table_rows,
     tally,
 )
 
@@ -97,8 +99,6 @@ def test_percentiles_are_in_milliseconds():
 
 
 def test_table_row_gives_the_rates_and_the_right_rate_per_bark_family(tmp_path):
-    from benchmarks.service_bars import table_rows
-
     tests = [{"photo": "EL-tree-1_frame-1_left_0.jpg", "outcome": "right", "right_first": True},
              {"photo": "EL-tree-1_frame-1_left_1.jpg", "outcome": "novel", "right_first": True},
              {"photo": "RP-tree-2_frame-1_right_0.jpg", "outcome": "right", "right_first": True},
@@ -109,7 +109,7 @@ def test_table_row_gives_the_rates_and_the_right_rate_per_bark_family(tmp_path):
               "wall_ms": {"p50": 500.0, "p95": 900.0}, "calibration": {"threshold": 17.0, "min_margin": 8.0},
               "queries": {"test": tests}}
     path = tmp_path / "result.json"
-    path.write_text(__import__("json").dumps(result))
+    path.write_text(json.dumps(result))
     (row,) = table_rows([path])
     assert "**0.500** (2/4)" in row and "**0.500** (1/2)" in row
     assert "EL 0.500, RP 0.500" in row and "| 0.750 |" in row and "17 / 8" in row and "500 / 900" in row
