@@ -29,7 +29,7 @@ from indexer.pipeline.eval_retrieval import DescriptorSetup, Runner, check_queri
 
 FUSED_SCORINGS = ("union_gv", "sum_gv", "calibrated_gv")
 COMBINATIONS = ("mean_probability", "sum_log_odds")
-KEPT_COMBINATION = "mean_probability"
+KEPT_COMBINATION = "sum_log_odds"  # led on all three held-out forests: docs/eval/fusion.md
 PROBABILITY_FLOOR = 1e-4  # probabilities clipped to [floor, 1 - floor] before the log-odds
 
 
