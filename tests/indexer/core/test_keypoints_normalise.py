@@ -8,27 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.core.imageio import read_image
 from indexer.core.keypoints import detect_keypoints, normalise_illumination, parse_normalisation, prepare, sift
 from indexer.core.signatures import SignatureConf, compute_signature, make_backend, preset
 from indexer.core.signatures import detect_keypoints as signature_keypoints
 from indexer.core.signatures import prepare as signature_prepare
-from indexer.pipeline.align import align_photo
-from indexer.pipeline.align_conf import AlignConf
-from indexer.pipeline.markers import ReferenceFrame
-from tests.indexer.pipeline.conftest import manifest_of
 
 SPECS = ["clahe:2:8", "divide:16", "standardise:16", "log", "gradient:1"]
-
-
-@pytest.fixture(scope="module")
-def crop(synth_small) -> tuple[np.ndarray, np.ndarray]:
-    """An aligned crop (h, w, 3) u8 of a synthetic frame photo and its bark mask (h, w) u8."""
-    manifest = manifest_of(synth_small)
-    frame = ReferenceFrame.from_manifest(manifest["reference_frame"])
-    photo = align_photo(read_image(synth_small / manifest["surfaces"][1]["images"][4]["file"]), frame,
-                        frame.inset_quad(frame.margin_for(None)), AlignConf())
-    return photo.crop, photo.mask
 
 
 def test_no_normalisation_detects_on_the_blurred_image_as_opencv_does(crop):
