@@ -454,10 +454,12 @@ def geometric_verification(
 def _support(pairs: np.ndarray, matched_to: np.ndarray, nb_q: np.ndarray, nb_db: np.ndarray, n_db: int) -> np.ndarray:
     """For each match (i, j): how many spatial neighbours of i are matched to a neighbour of j.
 
-    pairs (M, 2), matched_to (Nq,) (-1 = unmatched), nb_q (Nq, aq), nb_db (Ndb, ad) -> (M,) int.
-    Membership goes through a boolean row "is a neighbour of j" per match, built in blocks of
-    matches so that memory stays bounded (block · Ndb booleans).
+    pairs (M, 2), matched_to (Nq,) or, where a query keypoint may have several matches (the union
+    of several descriptors' matches), (Nq, w), -1 = unmatched; nb_q (Nq, aq), nb_db (Ndb, ad)
+    -> (M,) int. Membership goes through a boolean row "is a neighbour of j" per match, built in
+    blocks of matches so that memory stays bounded (block · Ndb booleans).
     """
+    wide = matched_to.ndim == 2
     support = np.empty(len(pairs), np.int64)
     block = max(1, _SPATIAL_BLOCK_ELEMENTS // max(n_db, 1))
     for start in range(0, len(pairs), block):  # blocks of matches (one block for 500 keypoints)
@@ -465,9 +467,10 @@ def _support(pairs: np.ndarray, matched_to: np.ndarray, nb_q: np.ndarray, nb_db:
         rows = np.arange(len(chunk))
         neighbour_of_j = np.zeros((len(chunk), n_db), bool)
         neighbour_of_j[rows[:, None], nb_db[chunk[:, 1]]] = True
-        mapped = matched_to[nb_q[chunk[:, 0]]]  # (m, aq): where each query neighbour went
-        inside = neighbour_of_j[rows[:, None], np.maximum(mapped, 0)] & (mapped >= 0)
-        support[start : start + len(chunk)] = inside.sum(axis=1)
+        mapped = matched_to[nb_q[chunk[:, 0]]]  # (m, aq) or (m, aq, w): where each query neighbour went
+        at = rows[:, None, None] if wide else rows[:, None]
+        inside = neighbour_of_j[at, np.maximum(mapped, 0)] & (mapped >= 0)
+        support[start : start + len(chunk)] = (inside.any(axis=2) if wide else inside).sum(axis=1)
     return support
 
 
@@ -509,16 +512,7 @@ def verify_match_union(
     slot = np.arange(len(pairs)) - starts[pairs[:, 0]]  # rank of a pair among its query keypoint's
     matched_to = np.full((len(xy_q), int(counts.max())), -1, np.int64)  # (Nq, w): -1 = no match
     matched_to[pairs[:, 0], slot] = pairs[:, 1]
-    support = np.empty(len(pairs), np.int64)
-    block = max(1, _SPATIAL_BLOCK_ELEMENTS // max(len(xy_db), 1))
-    for start in range(0, len(pairs), block):  # blocks of matches, as in `_support`
-        chunk = pairs[start : start + block]
-        rows = np.arange(len(chunk))
-        neighbour_of_j = np.zeros((len(chunk), len(xy_db)), bool)
-        neighbour_of_j[rows[:, None], nb_db[chunk[:, 1]]] = True
-        mapped = matched_to[nb_q[chunk[:, 0]]]  # (m, aq, w): where each query neighbour went
-        inside = neighbour_of_j[rows[:, None, None], np.maximum(mapped, 0)] & (mapped >= 0)
-        support[start : start + len(chunk)] = inside.any(axis=2).sum(axis=1)
+    support = _support(pairs, matched_to, nb_q, nb_db, len(xy_db))
     return MatchSet(pairs[support >= need])
 
 
