@@ -1,0 +1,404 @@
+"""Why one bark family fails under harsh side light: SIFT at the service settings, per family ×
+light × pose pair, on the test surfaces of `barkid align` outputs.
+
+The service bars (docs/eval/service_bars.md) enroll each surface from its 4 front-lit photos and
+identify its 8 side-lit ones. This measures, for the same split and the same signatures
+(`preset("sift")`, the service's GV α = 10, ρ = 0.2 from `indexer.serving.defaults`):
+
+- per photo: keypoints; the share of bark-window pixels that are near-black (grey ≤ DARK) or
+  near-white (grey ≥ BRIGHT);
+- per photo pair of one surface, by pose pair (front↔front, front↔side, left↔right): repeatable
+  keypoints and repeatability, correct mutual matches, GV-accepted and GV-correct matches (the
+  true positions from alignment.json's homographies, `correspondences.RADIUS_PX`); how much of the
+  near-black area the two photos share (Jaccard, in the second photo's frame); the correlation of
+  their σ-blurred grey images once aligned; the repeatability of the second photo's keypoints
+  that lie on a shadow edge (≥ EDGE of their disk near-black) and of the others;
+- the service_bars protocol: gallery = the front-lit photos of every test surface (both
+  families), queries = the side-lit photos; per query the GV score of its own surface and of the
+  best other surface (a surface's score = its best photo's); rank-1 = own surface strictly first.
+
+A *choice* changes the detector: `none` (the presets), a normalisation spec (`clahe:2:8`,
+`divide:16`, …: `SignatureConf.normalise`), `,contrast=T` (SIFT's threshold), `,sigma=S` (the
+blur before detection), `,shadow=F`
+(drop the keypoints whose disk is more than F near-black or near-white, then keep the γ
+strongest: a mask of shadows and highlights on the detector's output).
+
+    python benchmarks/harsh_light_family.py measure standard=DATA_S harsh=DATA_H --choice none \
+        [--choice clahe:2:8 ...] [--max-surfaces N] --cache /work/data/elm/cache --json OUT.json
+    python benchmarks/harsh_light_family.py table OUT.json [OUT.json ...]
+    python benchmarks/harsh_light_family.py figure DATA SURFACE --out PNG [--choice none] [--query left_0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
+
+import cv2  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from correspondences import RADIUS_PX  # noqa: E402
+from indexer.core import keypoints as detector  # noqa: E402
+from indexer.core.imageio import read_image, read_mask  # noqa: E402
+from indexer.core.matching import (batched_geometric_verification, geometric_verification,  # noqa: E402
+                                   match_table, putative_matches, spatial_neighbours)
+from indexer.core.signatures import (Signature, load_signature, make_backend, prepare, preset,  # noqa: E402
+                                     save_signature, to_input_frame)
+from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
+
+DARK, BRIGHT = 15, 245  # grey levels: near-black (shadow), near-white (saturated)
+EDGE = 0.2  # a keypoint whose disk is at least this share near-black sits on a shadow edge
+POSE_PAIRS = ("front-front", "front-side", "left-right")
+FAMILY_CODES = {"EL": "elm", "RP": "redpine"}
+
+
+def parse_choice(spec: str) -> dict:
+    """"clahe:2:8,contrast=0.012,shadow=0.3,sigma=5" -> {"normalise", "contrast_threshold", "shadow", "sigma"}."""
+    name, *options = spec.split(",")
+    choice = {"normalise": name, "contrast_threshold": None, "shadow": None, "sigma": None}
+    for option in options:
+        key, value = option.split("=")
+        choice[{"contrast": "contrast_threshold", "shadow": "shadow", "sigma": "sigma"}[key]] = float(value)
+    detector.parse_normalisation(choice["normalise"])
+    return choice
+
+
+def disk_shares(flags: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """Share of flagged pixels in each keypoint's disk (radius = its size / 2, at least 3 px).
+    flags (h, w) bool, keypoints (N, 4) -> (N,) float. One integral image; squares stand for disks."""
+    integral = cv2.integral(flags.astype(np.uint8)).astype(np.float64)
+    h, w = flags.shape
+    r = np.maximum(keypoints[:, 2] / 2.0, 3.0)
+    x0 = np.clip(np.round(keypoints[:, 0] - r).astype(int), 0, w)
+    x1 = np.clip(np.round(keypoints[:, 0] + r).astype(int) + 1, 0, w)
+    y0 = np.clip(np.round(keypoints[:, 1] - r).astype(int), 0, h)
+    y1 = np.clip(np.round(keypoints[:, 1] + r).astype(int) + 1, 0, h)
+    area = np.maximum((x1 - x0) * (y1 - y0), 1)
+    return (integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]) / area
+
+
+def signature_of(image: np.ndarray, mask: np.ndarray, choice: dict, backend) -> Signature:
+    """The SIFT signature of one crop at the service's preset under a detector choice. With
+    `shadow`, the detector's keypoints whose disk is more than that share near-black / near-white
+    are dropped before the γ cap."""
+    conf = preset("sift", normalise=choice["normalise"], contrast_threshold=choice["contrast_threshold"],
+                  sigma=choice["sigma"])
+    prepared = prepare(image, mask, conf)
+    found = detector.detect_keypoints(prepared, contrast_threshold=conf.contrast_threshold, border=conf.border,
+                                      size_margin=conf.size_margin, max_keypoints=10 ** 6)
+    kp = found.keypoints
+    if choice["shadow"] is not None:
+        extreme = (prepared.small <= DARK) | (prepared.small >= BRIGHT)
+        kp = kp[disk_shares(extreme, kp) <= choice["shadow"]]
+    kp = kp[:conf.max_keypoints]
+    descriptors = backend.describe(prepared.blurred, kp)
+    return Signature(to_input_frame(kp, prepared.scale), descriptors, None, backend.model_id)
+
+
+def choice_slug(spec: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in spec)
+
+
+class Photo:
+    """One crop: its signature, grey image, bark mask and homography from R."""
+
+    def __init__(self, data: Path, entry: dict, signature: Signature):
+        self.name = Path(entry["file"]).stem
+        self.surface = entry["surface_id"]
+        self.pose = self.name.rsplit("_", 2)[-2]  # front / left / right
+        self.grey = cv2.cvtColor(read_image(data / entry["crop"]), cv2.COLOR_BGR2GRAY)
+        self.bark = read_mask(data / entry["mask"]) > 0
+        if self.bark.ndim == 3:
+            self.bark = self.bark[:, :, 0]
+        self.H = np.asarray(entry["H_R_to_crop"], np.float64)
+        self.signature = signature
+        self.dark = (self.grey <= DARK) & self.bark
+        self.bright = (self.grey >= BRIGHT) & self.bark
+
+
+def load_photos(data: Path, choice_spec: str, cache: Path, max_surfaces: int | None) -> list[Photo]:
+    """Every test photo of `data` with its signature (cached per choice under `cache`)."""
+    alignment = json.loads((data / "alignment.json").read_text())
+    surfaces = json.loads((data / "splits.json").read_text())["test"]
+    if max_surfaces:
+        per_family = {code: [s for s in surfaces if s.startswith(code)] for code in FAMILY_CODES}
+        surfaces = [s for code in FAMILY_CODES for s in per_family[code][:max_surfaces]]
+    chosen = set(surfaces)
+    choice, backend = parse_choice(choice_spec), make_backend("sift")
+    photos = []
+    entries = [p for p in alignment["photos"] if p["status"] == "ok" and p["surface_id"] in chosen]
+    folder = cache / data.name / choice_slug(choice_spec)
+    for entry in tqdm(entries, desc=f"{data.name} {choice_spec}", unit="photo"):
+        path = folder / f"{Path(entry['file']).stem}.npz"
+        if path.is_file():
+            signature = load_signature(path)
+        else:
+            signature = signature_of(read_image(data / entry["crop"]), read_mask(data / entry["mask"]), choice, backend)
+            save_signature(path, signature)
+        photos.append(Photo(data, entry, signature))
+    return photos
+
+
+def pose_pair(a: Photo, b: Photo) -> str | None:
+    kinds = {a.pose, b.pose}
+    if kinds == {"front"}:
+        return "front-front"
+    if "front" in kinds:
+        return "front-side"
+    if kinds == {"left", "right"}:
+        return "left-right"
+    return None
+
+
+def pair_figures(a: Photo, b: Photo) -> dict:
+    """Correspondence figures of photo a (front where there is one) against photo b."""
+    kp_a, kp_b = a.signature.keypoints, b.signature.keypoints
+    a_to_b = b.H @ np.linalg.inv(a.H)
+    true_xy = cv2.perspectiveTransform(kp_a[None, :, :2].astype(np.float64), a_to_b)[0]
+    distance = np.linalg.norm(true_xy[:, None] - kp_b[None, :, :2], axis=2)
+    repeatable_b = distance.min(axis=0) < RADIUS_PX
+    table = match_table(a.signature.descriptors, b.signature.descriptors, second=False)
+    mutual = putative_matches(a.signature.descriptors, b.signature.descriptors, table=table).pairs
+    gv = geometric_verification(kp_a, a.signature.descriptors, kp_b, b.signature.descriptors, GV_ALPHA, GV_RHO,
+                                table=table).pairs
+    h, w = b.grey.shape
+    warped_bark = cv2.warpPerspective(a.bark.astype(np.uint8), a_to_b, (w, h), flags=cv2.INTER_NEAREST) > 0
+    common = warped_bark & b.bark
+    warped_dark = cv2.warpPerspective(a.dark.astype(np.uint8), a_to_b, (w, h), flags=cv2.INTER_NEAREST) > 0
+    union = ((warped_dark | b.dark) & common).sum()
+    blur_a = cv2.warpPerspective(cv2.GaussianBlur(a.grey, (0, 0), 3.0).astype(np.float32), a_to_b, (w, h))
+    blur_b = cv2.GaussianBlur(b.grey, (0, 0), 3.0).astype(np.float32)
+    inner = cv2.erode(common.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    on_edge = disk_shares(b.dark, kp_b) >= EDGE
+    return {
+        "keypoints_a": len(kp_a), "keypoints_b": len(kp_b),
+        "repeatable": int((distance.min(axis=1) < RADIUS_PX).sum()),
+        "fewer": min(len(kp_a), len(kp_b)),
+        "mutual": len(mutual), "correct": int((distance[mutual[:, 0], mutual[:, 1]] < RADIUS_PX).sum()),
+        "gv": len(gv), "gv_correct": int((distance[gv[:, 0], gv[:, 1]] < RADIUS_PX).sum()) if len(gv) else 0,
+        "dark_jaccard": float(((warped_dark & b.dark) & common).sum() / max(union, 1)),
+        "grey_correlation": float(np.corrcoef(blur_a[inner], blur_b[inner])[0, 1]),
+        "edge_keypoints_b": int(on_edge.sum()), "edge_repeatable_b": int((repeatable_b & on_edge).sum()),
+        "other_keypoints_b": int((~on_edge).sum()), "other_repeatable_b": int((repeatable_b & ~on_edge).sum()),
+    }
+
+
+def gallery_scores(photos: list[Photo]) -> list[dict]:
+    """service_bars protocol: front-lit gallery, side-lit queries, service GV; per query the own
+    surface's score and the best other surface's (a surface scores its best photo)."""
+    gallery = [p for p in photos if p.pose == "front"]
+    databases = [(p.signature.descriptors, spatial_neighbours(p.signature.keypoints, GV_ALPHA)) for p in gallery]
+    owners = np.array([p.surface for p in gallery])
+    out = []
+    for query in tqdm([p for p in photos if p.pose != "front"], desc="GV", unit="query"):
+        kp = query.signature.keypoints
+        accepted = batched_geometric_verification(kp, query.signature.descriptors, spatial_neighbours(kp, GV_ALPHA),
+                                                  databases, GV_ALPHA, GV_RHO)
+        scores = np.array([len(p) for p in accepted])
+        own = int(scores[owners == query.surface].max())
+        other_mask = owners != query.surface
+        best_other = int(scores[other_mask].max())
+        out.append({"query": query.name, "surface": query.surface, "own": own, "best_other": best_other,
+                    "best_other_surface": str(owners[other_mask][scores[other_mask].argmax()])})
+    return out
+
+
+def family_of(surface: str) -> str:
+    return FAMILY_CODES[surface.split("-")[0]]
+
+
+def measure(data: Path, choice: str, cache: Path, max_surfaces: int | None) -> dict:
+    photos = load_photos(data, choice, cache, max_surfaces)
+    per_photo = {}
+    for p in photos:
+        key = f"{family_of(p.surface)} {'front' if p.pose == 'front' else 'side'}"
+        row = per_photo.setdefault(key, {"photos": 0, "keypoints": 0.0, "dark": 0.0, "bright": 0.0,
+                                         "keypoint_dark_share": 0.0, "keypoints_on_edge": 0.0})
+        bark = max(int(p.bark.sum()), 1)
+        kp = p.signature.keypoints
+        shares = disk_shares(p.dark, kp) if len(kp) else np.zeros(0)
+        row["photos"] += 1
+        row["keypoints"] += len(kp)
+        row["dark"] += p.dark.sum() / bark
+        row["bright"] += p.bright.sum() / bark
+        row["keypoint_dark_share"] += float(shares.mean()) if len(kp) else 0.0
+        row["keypoints_on_edge"] += float((shares >= EDGE).mean()) if len(kp) else 0.0
+    for row in per_photo.values():
+        for key in ("keypoints", "dark", "bright", "keypoint_dark_share", "keypoints_on_edge"):
+            row[key] /= row["photos"]
+    by_surface: dict[str, list[Photo]] = {}
+    for p in photos:
+        by_surface.setdefault(p.surface, []).append(p)
+    pairs: dict[str, dict] = {}
+    for surface, group in tqdm(by_surface.items(), desc="pairs", unit="surface"):
+        group = sorted(group, key=lambda p: (p.pose != "front", p.name))
+        for a, b in itertools.combinations(group, 2):
+            kind = pose_pair(a, b)
+            if kind is None:
+                continue
+            figures = pair_figures(a, b)
+            row = pairs.setdefault(f"{family_of(surface)} {kind}", {"pairs": 0})
+            row["pairs"] += 1
+            for key, value in figures.items():
+                row[key] = row.get(key, 0.0) + value
+    scores = gallery_scores(photos)
+    return {"data": str(data), "choice": choice, "surfaces": sorted(by_surface), "photos": per_photo,
+            "pairs": pairs, "queries": scores}
+
+
+def summarise(run: dict) -> dict:
+    """Per family: pair figures as means a pair, GV score medians, rank-1 and separation."""
+    out = {"photos": run["photos"], "pairs": {}, "scores": {}}
+    for key, row in run["pairs"].items():
+        n = row["pairs"]
+        out["pairs"][key] = {
+            "pairs": n, "repeatability": row["repeatable"] / max(row["fewer"], 1),
+            **{k: row[k] / n for k in ("repeatable", "mutual", "correct", "gv", "gv_correct", "dark_jaccard",
+                                       "grey_correlation")},
+            "edge_share_b": row["edge_keypoints_b"] / max(row["edge_keypoints_b"] + row["other_keypoints_b"], 1),
+            "edge_repeat_b": row["edge_repeatable_b"] / max(row["edge_keypoints_b"], 1),
+            "other_repeat_b": row["other_repeatable_b"] / max(row["other_keypoints_b"], 1)}
+    queries = run["queries"]
+    ceiling = max(q["best_other"] for q in queries)  # no wrong surface of any query scores above it
+    for family in FAMILY_CODES.values():
+        mine = [q for q in queries if family_of(q["surface"]) == family]
+        own = np.array([q["own"] for q in mine])
+        other = np.array([q["best_other"] for q in mine])
+        out["scores"][family] = {"queries": len(mine), "own_median": float(np.median(own)),
+                                 "other_median": float(np.median(other)), "rank1": float((own > other).mean()),
+                                 "above_all_wrong": float((own > ceiling).mean()), "wrong_ceiling": ceiling}
+    return out
+
+
+def machine() -> dict:
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), "unknown")
+    return {"cpu": model, "cores": os.cpu_count(), "load_average": [round(v, 2) for v in os.getloadavg()]}
+
+
+def table(paths: list[Path]) -> None:
+    """Markdown tables of one or more JSON outputs of `measure`."""
+    runs = [json.loads(p.read_text()) for p in paths]
+    print("| choice | light | family | photos | keypoints | near-black | near-white | keypoints on a shadow edge |")
+    print("|---|---|---|---|---|---|---|---|")
+    for run in runs:
+        for light, entry in run["lights"].items():
+            for key, row in sorted(entry["summary"]["photos"].items()):
+                print(f"| `{run['choice']}` | {light} | {key} | {row['photos']} | {row['keypoints']:.0f} | "
+                      f"{row['dark']:.3f} | {row['bright']:.4f} | {row['keypoints_on_edge']:.3f} |")
+    print("\n| choice | light | family, pose pair | pairs | repeatable (repeatability) | mutual | correct | GV | "
+          "GV correct | shadow Jaccard | grey corr. | repeat. of b's edge / other keypoints |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for run in runs:
+        for light, entry in run["lights"].items():
+            for key in sorted(entry["summary"]["pairs"]):
+                r = entry["summary"]["pairs"][key]
+                print(f"| `{run['choice']}` | {light} | {key} | {r['pairs']} | {r['repeatable']:.1f} "
+                      f"({r['repeatability']:.3f}) | {r['mutual']:.1f} | {r['correct']:.1f} | {r['gv']:.1f} | "
+                      f"{r['gv_correct']:.1f} | {r['dark_jaccard']:.2f} | {r['grey_correlation']:.2f} | "
+                      f"{r['edge_repeat_b']:.3f} / {r['other_repeat_b']:.3f} |")
+    print("\n| choice | light | family | side-lit queries | own surface GV median | best other median | "
+          "rank-1 | above every wrong score (ceiling) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for run in runs:
+        for light, entry in run["lights"].items():
+            for family, s in entry["summary"]["scores"].items():
+                print(f"| `{run['choice']}` | {light} | {family} | {s['queries']} | {s['own_median']:.0f} | "
+                      f"{s['other_median']:.0f} | {s['rank1']:.3f} | {s['above_all_wrong']:.3f} "
+                      f"({s['wrong_ceiling']}) |")
+
+
+def figure(data: Path, surface: str, choice: str, query: str, cache: Path, out: Path) -> None:
+    """A front-lit and a side-lit photo of one surface side by side, their keypoints (green: a
+    keypoint of the other photo lands within 3 px; red: none) and the GV-accepted matches (yellow:
+    correct, magenta: wrong)."""
+    photos = {p.name.split(f"{surface}_")[1]: p for p in load_photos(data, choice, cache, None)
+              if p.surface == surface}
+    a, b = photos["front_0"], photos[query]
+    kp_a, kp_b = a.signature.keypoints, b.signature.keypoints
+    a_to_b = b.H @ np.linalg.inv(a.H)
+    true_xy = cv2.perspectiveTransform(kp_a[None, :, :2].astype(np.float64), a_to_b)[0]
+    distance = np.linalg.norm(true_xy[:, None] - kp_b[None, :, :2], axis=2)
+    gv = geometric_verification(kp_a, a.signature.descriptors, kp_b, b.signature.descriptors, GV_ALPHA, GV_RHO).pairs
+    canvas_h = max(a.grey.shape[0], b.grey.shape[0])
+    left = cv2.cvtColor(a.grey, cv2.COLOR_GRAY2BGR)
+    right = cv2.cvtColor(b.grey, cv2.COLOR_GRAY2BGR)
+    canvas = np.zeros((canvas_h, left.shape[1] + right.shape[1] + 10, 3), np.uint8)
+    canvas[:left.shape[0], :left.shape[1]] = left
+    offset = left.shape[1] + 10
+    canvas[:right.shape[0], offset:] = right
+    for kp, hit, dx in ((kp_a, distance.min(axis=1) < RADIUS_PX, 0), (kp_b, distance.min(axis=0) < RADIUS_PX, offset)):
+        for (x, y, size, _), ok in zip(kp, hit):
+            cv2.circle(canvas, (int(x) + dx, int(y)), max(int(size / 2), 3), (0, 200, 0) if ok else (0, 0, 230), 1,
+                       cv2.LINE_AA)
+    for i, j in gv:
+        ok = distance[i, j] < RADIUS_PX
+        cv2.line(canvas, (int(kp_a[i, 0]), int(kp_a[i, 1])), (int(kp_b[j, 0]) + offset, int(kp_b[j, 1])),
+                 (0, 230, 230) if ok else (230, 0, 230), 1, cv2.LINE_AA)
+    correct = int(sum(distance[i, j] < RADIUS_PX for i, j in gv))
+    label = (f"{surface} front_0 ({len(kp_a)} kp) | {query} ({len(kp_b)} kp): "
+             f"{int((distance.min(axis=1) < RADIUS_PX).sum())} repeatable, GV {len(gv)} ({correct} correct)")
+    band = np.zeros((28, canvas.shape[1], 3), np.uint8)
+    cv2.putText(band, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), np.vstack([band, canvas]))
+    print(label)
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    m = sub.add_parser("measure")
+    m.add_argument("data", nargs="+", help="LIGHT=DATA: a `barkid align` output per light")
+    m.add_argument("--choice", action="append", default=None)
+    m.add_argument("--max-surfaces", type=int, default=None, help="test surfaces per family (default: all)")
+    m.add_argument("--cache", type=Path, required=True)
+    m.add_argument("--json", type=Path, required=True, help="one file per choice: the name gets -<choice>")
+    t = sub.add_parser("table")
+    t.add_argument("json", nargs="+", type=Path)
+    f = sub.add_parser("figure")
+    f.add_argument("data", type=Path)
+    f.add_argument("surface")
+    f.add_argument("--choice", default="none")
+    f.add_argument("--query", default="left_0")
+    f.add_argument("--cache", type=Path, required=True)
+    f.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    if args.command == "table":
+        table(args.json)
+        return 0
+    if args.command == "figure":
+        figure(args.data, args.surface, args.choice, args.query, args.cache, args.out)
+        return 0
+    for choice in args.choice or ["none"]:
+        started, lights = time.perf_counter(), {}
+        before = machine()
+        for item in args.data:
+            light, path = item.split("=", 1)
+            run = measure(Path(path), choice, args.cache, args.max_surfaces)
+            lights[light] = {**run, "summary": summarise(run)}
+        result = {"choice": choice, "command": " ".join(sys.argv), "machine_start": before,
+                  "machine_end": machine(), "seconds": round(time.perf_counter() - started, 1),
+                  "gv": {"alpha": GV_ALPHA, "rho": GV_RHO}, "dark": DARK, "bright": BRIGHT, "edge": EDGE,
+                  "lights": lights}
+        out = args.json.with_name(f"{args.json.stem}-{choice_slug(choice)}{args.json.suffix}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1))
+        print(f"wrote {out} ({result['seconds']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
