@@ -157,7 +157,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.demo_if_empty:
             demo = demo_access_if_empty(store, descriptor=settings.descriptor, precision=settings.precision,
                                         trees=settings.demo_trees, gv_alpha=settings.gv_alpha,
-                                        gv_rho=settings.gv_rho)
+                                        gv_rho=settings.gv_rho, query_max_side=settings.query_max_side)
         if service.try_identifier() is None:
             log.warning("not ready: %s", service.identifier_error)
         service.start_worker()

@@ -129,6 +129,7 @@ class Service:
                         radius_km=self.settings.radius_km,
                         gv_alpha=self.settings.gv_alpha,
                         gv_rho=self.settings.gv_rho,
+                        query_max_side=self.settings.query_max_side,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

@@ -20,6 +20,7 @@ from indexer.serving.defaults import (
     DEFAULT_TOP_K,
     GV_ALPHA,
     GV_RHO,
+    QUERY_MAX_SIDE,
 )
 from indexer.store.database import default_database_url
 
@@ -39,12 +40,19 @@ class Settings(BaseSettings):
         None, description="SQLAlchemy URL; default sqlite:///<data_dir>/barkid.sqlite (WAL). PostgreSQL works too."
     )
     descriptor: Descriptor = Field(
-        "auto", description="Descriptor backend; 'auto' = the one the evaluation ranks first for serving, "
-        "DeepBark int8 (it beats SIFT on held-out surfaces with every scoring; models/weights/MODEL_CARD.md)."
+        "auto", description="Descriptor backend; 'auto' = a learned descriptor only when it leads SIFT on "
+        "standard light, harsh light and a held-out bark family, else SIFT (models/weights/MODEL_CARD.md; "
+        "/readyz names the choice)."
     )
     precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
     candidates: int = Field(
         DEFAULT_CANDIDATES, ge=1, le=10_000, description="BoW candidates handed to geometric verification."
+    )
+    query_max_side: int | None = Field(
+        QUERY_MAX_SIDE, ge=64, description="Longest side (px) a query photo is detected at; enrolled photos keep "
+        "the signature's working size (1600). Smaller is faster and finds a little less "
+        "(docs/decisions/query-working-size.md); null: the signature's own. A calibrated threshold applies "
+        "only to the query working size it was calibrated with."
     )
     top_k: int = Field(
         DEFAULT_TOP_K, ge=1, le=100, description="Trees returned by /v1/identify unless the query says otherwise."

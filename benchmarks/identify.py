@@ -522,7 +522,7 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
         "index_nlist": int(getattr(identifier.index._index, "nlist", 0)),
         "index_nprobe": int(getattr(identifier.index._index, "nprobe", 0)),
         "index_parameters": identifier.index.parameters(),
-        "candidates": identifier.candidates, "stages": stages,
+        "candidates": identifier.candidates, "query_max_side": identifier.query_conf.max_side, "stages": stages,
         "rank1_correct": f"{correct}/{len(queries)}", "cpu_per_query_ms": p50_p95(cpu_ms),
         "cpu_per_stage_ms": cpu_stages,
         "rss_mb": rss_mb, "peak_rss_during_queries_mb": peak_mb if reset else None,
@@ -536,18 +536,20 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
         from indexer.core.imageio import decode_image
 
         for _, payload in queries:
-            image = decode_image(payload, max_side=identifier.signature_conf.max_side)
-            query_bows.append(identifier.maker.signature(image).bow)
+            image = decode_image(payload, max_side=identifier.query_conf.max_side)
+            query_bows.append(identifier.maker.signature(image, conf=identifier.query_conf).bow)
         query_bows = np.stack(query_bows)
     if args.cold_load:
         out["load_cold_warm"] = cold_and_warm_load(store, identifier, query_bows)
     if args.index_compare:
         out["index_compare"] = compare_indexes(store, identifier, query_bows)
-    variants = [(f"{k} keypoints", {"max_keypoints": k}) for k in args.query_keypoints]
-    variants += [(f"working side {m}", {"max_side": m}) for m in args.query_max_side]
-    for label, change in variants:
+    variants = [(f"{k} keypoints", {"max_keypoints": k}, identifier.query_max_side) for k in args.query_keypoints]
+    variants += [(f"working side {m}", {}, m) for m in args.query_max_side]
+    served_side = identifier.query_max_side
+    for label, change, side in variants:
         maker = identifier.maker
         identifier.maker = SignatureMaker(maker.backend, replace(maker.conf, **change), maker.vocabulary)
+        identifier.query_max_side = side
         try:
             totals, sig_ms, gv_ms, hits = [], [], [], 0
             for item, payload in queries:
@@ -558,6 +560,7 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
                 hits += int(bool(result.candidates) and result.candidates[0].tree_ref == item.tree_ref)
         finally:
             identifier.maker = maker
+            identifier.query_max_side = served_side
         out.setdefault("query_variants", {})[label] = {
             "total": p50_p95(totals), "signature": p50_p95(sig_ms), "gv": p50_p95(gv_ms),
             "rank1_correct": f"{hits}/{len(queries)}"}
@@ -646,6 +649,8 @@ def print_table(results: dict) -> None:
         print(f"\nidentify latency, {model}, k={entry['vocabulary_k']}")
         if not sizes:
             continue
+        side = entry["sizes"][sizes[0]].get("query_max_side")
+        print(f"queries detected at a working size of {side} px (long side; enrolled photos at the preset's)")
         print("| stage | " + " | ".join(f"{s} p50 / p95 (ms)" for s in sizes) + " |")
         print("|---|" + "---|" * len(sizes))
         for stage in STAGES:

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from indexer.core.naming import is_photo
 from indexer.pipeline.cli_common import add_common_arguments, open_store
 from indexer.pipeline.metrics import choose_threshold
-from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
 from indexer.serving.thresholds import save_threshold
@@ -58,6 +58,7 @@ class Calibration:
     descriptor_model: str | None = None
     gv_alpha: int | None = None  # the GV settings the scores were made with
     gv_rho: float | None = None
+    query_max_side: int | None = None  # the working size the queries were detected at (None: no limit)
     # The tree margin (best − second-best other tree's score) that names one tree, and its rates:
     # accepted positives whose margin reaches it / accepted positives; negatives whose gap does.
     min_margin: float | None = None
@@ -168,7 +169,8 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
     margin = margin_from_scores(pos, neg, calibration.threshold, target_far)
     calibration = Calibration(**(calibration.to_dict() | margin | {"descriptor_model": identifier.descriptor_model,
                                                                    "gv_alpha": identifier.gv_alpha,
-                                                                   "gv_rho": identifier.gv_rho}))
+                                                                   "gv_rho": identifier.gv_rho,
+                                                                   "query_max_side": identifier.query_conf.max_side}))
     if store:
         store_calibration(identifier.store, calibration)
     return calibration
@@ -197,7 +199,8 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     try:
         identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
                                      conf.get("weights_dir"), gv_alpha=int(conf.get("gv_alpha", GV_ALPHA)),
-                                     gv_rho=float(conf.get("gv_rho", GV_RHO)))
+                                     gv_rho=float(conf.get("gv_rho", GV_RHO)),
+                                     query_max_side=conf.get("query_max_side", QUERY_MAX_SIDE))
         calibration = calibrate(identifier, photo_files([Path(inputs["positives"])]),
                                 photo_files([Path(inputs["negatives"])]),
                                 float(conf.get("target_far", DEFAULT_TARGET_FAR)),
@@ -221,7 +224,7 @@ def cli(argv: list[str]) -> int:
                         help="largest share of negatives called known (default 0.01)")
     parser.add_argument("--dry-run", action="store_true", help="print the threshold, do not store it")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    add_common_arguments(parser)  # with --gv-alpha / --gv-rho
+    add_common_arguments(parser)  # with --gv-alpha / --gv-rho / --query-max-side
     args = parser.parse_args(argv)
     if not 0.0 <= args.target_far <= 1.0:
         parser.error(f"--target-far must be in [0, 1], got {args.target_far}")
@@ -234,7 +237,8 @@ def cli(argv: list[str]) -> int:
     store = open_store(args.database_url, args.data_dir)
     try:
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
-                                     gv_alpha=args.gv_alpha, gv_rho=args.gv_rho)
+                                     gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
+                                     query_max_side=args.query_max_side)
         calibration = calibrate(identifier, positives, negatives, args.target_far, store=not args.dry_run)
     except NotReady as error:
         print(f"barkid calibrate: {error}", file=sys.stderr)

@@ -7,7 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
-from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from indexer.store.database import Store
 
 DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark"]
@@ -22,7 +22,8 @@ def open_store(database_url: str | None = None, data_dir: Path | str | None = No
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """--database-url, --data-dir, --descriptor, --precision, --weights-dir, --no-progress,
-    --gv-alpha, --gv-rho (defaults from the BARKID_* environment, as the service reads it)."""
+    --gv-alpha, --gv-rho, --query-max-side (defaults from the BARKID_* environment, as the
+    service reads it)."""
     parser.add_argument("--database-url", help="SQLAlchemy URL (default: BARKID_DATABASE_URL or "
                                                "sqlite:///<data dir>/barkid.sqlite)")
     parser.add_argument("--data-dir", type=Path, help="data directory (default: BARKID_DATA_DIR or ./data)")
@@ -38,3 +39,20 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
     parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
                         help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")
+    parser.add_argument("--query-max-side", type=_query_max_side,
+                        default=_query_max_side(os.environ.get("BARKID_QUERY_MAX_SIDE", str(QUERY_MAX_SIDE))),
+                        help="longest side (px) a query photo is detected at, as the service runs "
+                             f"(BARKID_QUERY_MAX_SIDE, default {QUERY_MAX_SIDE}; 'none': the signature's own)")
+
+
+def _query_max_side(text: str) -> int | None:
+    """An integer ≥ 64, or 'none' / empty for no query-specific working size."""
+    if text.strip().lower() in ("", "none", "null"):
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 64 or 'none', got {text!r}") from None
+    if value < 64:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 64 or 'none', got {text!r}")
+    return value

@@ -22,7 +22,7 @@ from indexer.pipeline.calibrate import calibrate
 from indexer.pipeline.enroll import enroll_items, train_vocabulary_from
 from indexer.pipeline.photos import DISTRACTOR_DIR, crop_synth_dataset, discover_photos, hold_out
 from indexer.serving.backends import resolve_backend
-from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from indexer.serving.identifier import Identifier
 from indexer.serving.status import image_count
 from indexer.serving.vocabularies import save_vocabulary
@@ -69,7 +69,8 @@ def enroll_demo_forest(store: Store, *, descriptor: str = "auto", precision: str
                        weights_dir: Path | None = None, root: Path | None = None,
                        trees: int = 4, held_out_per_surface: int = 2, seed: int = 0,
                        size: tuple[int, int] = (1024, 768), gv_alpha: int = GV_ALPHA,
-                       gv_rho: float = GV_RHO, progress: bool = True) -> DemoForest:
+                       gv_rho: float = GV_RHO, query_max_side: int | None = QUERY_MAX_SIDE,
+                       progress: bool = True) -> DemoForest:
     """Synthesise a small forest, crop it, train a vocabulary, enroll all but the held-out photos.
 
     `trees` trees are enrolled (2 surfaces each, 12 photos per surface, `held_out_per_surface`
@@ -93,7 +94,8 @@ def enroll_demo_forest(store: Store, *, descriptor: str = "auto", precision: str
     conf = demo_signature_conf(backend.name)
     vocabulary = train_vocabulary_from(kept, backend, conf, k=DEMO_VOCABULARY_K, seed=seed, progress=progress)
     save_vocabulary(store, vocabulary, signature_conf=conf)
-    identifier = Identifier.open(store, backend=backend, signature_conf=conf, gv_alpha=gv_alpha, gv_rho=gv_rho)
+    identifier = Identifier.open(store, backend=backend, signature_conf=conf, gv_alpha=gv_alpha, gv_rho=gv_rho,
+                                 query_max_side=query_max_side)
     locations = {ref: (DEMO_ORIGIN[0] + 0.0009 * n, DEMO_ORIGIN[1] + 0.0004 * n)
                  for n, ref in enumerate(render_order)}
     report = enroll_items(identifier, kept, progress=progress, locations=locations)
@@ -125,7 +127,8 @@ class DemoAccess:
 
 
 def demo_access_if_empty(store: Store, *, descriptor: str, precision: str, trees: int, gv_alpha: int,
-                         gv_rho: float, progress: bool = True) -> DemoAccess | None:
+                         gv_rho: float, query_max_side: int | None = QUERY_MAX_SIDE,
+                         progress: bool = True) -> DemoAccess | None:
     """Enroll the demo forest into an empty database and create an identify key for it.
 
     A database with photos is left alone: the access saved by the start that enrolled the demo
@@ -139,7 +142,7 @@ def demo_access_if_empty(store: Store, *, descriptor: str, precision: str, trees
         return DemoAccess(saved["key"], Path(saved["photo"]), saved.get("expected_tree", ""))
     log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", descriptor)
     forest = enroll_demo_forest(store, descriptor=descriptor, precision=precision, root=demo_dir, trees=trees,
-                                gv_alpha=gv_alpha, gv_rho=gv_rho, progress=progress)
+                                gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side, progress=progress)
     with store.session() as session:
         key, _ = create_api_key(session, "identify", "demo")
     tree, photos = next((t, p) for t, p in sorted(forest.held_out.items()) if p)

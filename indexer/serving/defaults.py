@@ -1,4 +1,5 @@
-"""The service's defaults: candidate budget, answer size, search radius, GV α/ρ, novel threshold.
+"""The service's defaults: candidate budget, answer size, search radius, query working size, GV α/ρ,
+novel threshold.
 
 Every default the service, the `barkid index` / `calibrate` steps and the app settings share is
 defined here once, with the evidence it was chosen on.
@@ -9,6 +10,12 @@ from __future__ import annotations
 DEFAULT_CANDIDATES = 200  # BoW candidates handed to geometric verification
 DEFAULT_TOP_K = 5  # trees in an answer
 DEFAULT_RADIUS_KM = 5.0  # with lat/lon, trees farther than this are not searched
+
+# The working size of a query photo: its longest side, in pixels, when the detector runs on it
+# (never more than the signature's own `max_side`, 1,600 px, at which photos are enrolled). A
+# 12 MP phone photo detected at 1,280 px costs about 0.6 of the SIFT time at 1,600 px
+# (source: docs/decisions/query-working-size.md).
+QUERY_MAX_SIDE = 1280
 
 # The thesis's GV (§3.1): α = 15 neighbours, ρ = 0.33, "not adjusted". A stored calibration that
 # does not record its GV settings was made with these.

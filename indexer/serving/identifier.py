@@ -34,7 +34,14 @@ from indexer.serving.backends import register_model, resolve_backend
 from indexer.serving.blas import BlasLimit
 from indexer.serving.candidates import CandidateSignature, load_candidates
 from indexer.serving.catalogue import validate_location
-from indexer.serving.defaults import DEFAULT_CANDIDATES, DEFAULT_RADIUS_KM, DEFAULT_TOP_K, GV_ALPHA, GV_RHO
+from indexer.serving.defaults import (
+    DEFAULT_CANDIDATES,
+    DEFAULT_RADIUS_KM,
+    DEFAULT_TOP_K,
+    GV_ALPHA,
+    GV_RHO,
+    QUERY_MAX_SIDE,
+)
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
 from indexer.serving.disk_full import storage_full_guard
 from indexer.serving.enrollment import enroll_image
@@ -106,9 +113,13 @@ class Identifier:
                  vocabulary: Vocabulary, index: BowIndex, *, candidates: int = DEFAULT_CANDIDATES,
                  threshold: float | None = None, radius_km: float = DEFAULT_RADIUS_KM,
                  gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
-                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1) -> None:
+                 ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
+                 query_max_side: int | None = QUERY_MAX_SIDE) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
+        if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
+                                           or query_max_side < 64):
+            raise ValueError(f"query_max_side must be an integer >= 64 or None, got {query_max_side!r}")
         self.store = store
         self.maker = SignatureMaker(backend, signature_conf, vocabulary)
         self.sync = IndexSync(store, index, dim=vocabulary.k, descriptor_model=self.maker.descriptor_model,
@@ -120,6 +131,7 @@ class Identifier:
         self.radius_km = float(radius_km)
         self.gv_alpha = int(gv_alpha)
         self.gv_rho = float(gv_rho)
+        self.query_max_side = None if query_max_side is None else int(query_max_side)
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -128,13 +140,14 @@ class Identifier:
              radius_km: float = DEFAULT_RADIUS_KM, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
              backend: DescriptorBackend | None = None, signature_conf: SignatureConf | None = None,
              gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
-             blas_threads: int | None = 1) -> Identifier:
+             blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend`, else `descriptor` at `precision` (`resolve_backend`, where
         ``auto`` is the served default). The signature conf is, in order: `signature_conf`, the
         one stored with the active vocabulary (`save_vocabulary(signature_conf=...)`), the
-        backend's preset.
+        backend's preset. Queries are detected at a working size of at most `query_max_side`
+        pixels (None: the signature conf's), enrolled photos at the conf's.
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -159,7 +172,8 @@ class Identifier:
             vocabulary_version=vocabulary.version, ivf_threshold=ivf_threshold)
         identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
-                         gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads)
+                         gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
+                         query_max_side=query_max_side)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -171,6 +185,11 @@ class Identifier:
     @property
     def signature_conf(self) -> SignatureConf:
         return self.maker.conf
+
+    @property
+    def query_conf(self) -> SignatureConf:
+        """The conf queries are detected with: the signature conf at the query working size."""
+        return self.maker.query_conf(self.query_max_side)
 
     @property
     def vocabulary(self) -> Vocabulary:
@@ -200,7 +219,9 @@ class Identifier:
     def decision_settings(self) -> DecisionSettings:
         """Threshold and minimum tree margin with their sources (`ThresholdLookup.settings`)."""
         return self.thresholds.settings(override=self.threshold_override, gv_alpha=self.gv_alpha,
-                                        gv_rho=self.gv_rho, descriptor_model=self.descriptor_model)
+                                        gv_rho=self.gv_rho, descriptor_model=self.descriptor_model,
+                                        query_max_side=self.query_conf.max_side,
+                                        signature_max_side=self.signature_conf.max_side)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -289,12 +310,13 @@ class Identifier:
     def _search(self, image_bytes: bytes | None, image: np.ndarray | None, mask: np.ndarray | None, name: str,
                 top_k: int, lat: float | None, lon: float | None, radius_km: float) -> IdentifyResult:
         timer = StageTimer()
+        conf = self.query_conf
         if image is None:
             if image_bytes is None:
                 raise IdentifyError("no photo given")
-            image = decode_image(bytes(image_bytes), name=name, max_side=self.maker.conf.max_side)
+            image = decode_image(bytes(image_bytes), name=name, max_side=conf.max_side)
         timer.lap("decode")
-        signature = self.maker.signature(image, mask)
+        signature = self.maker.signature(image, mask, conf=conf)
         query_neighbours = spatial_neighbours(signature.keypoints, self.gv_alpha)
         timer.lap("signature")
         self.sync.refresh_if_stale()
@@ -345,14 +367,16 @@ class Identifier:
             "descriptor_model": self.descriptor_model, "vocabulary_version": self.vocabulary_version,
             "threshold": settings.threshold, "threshold_source": settings.threshold_source,
             "min_margin": settings.min_margin, "margin_source": settings.margin_source,
-            "candidates": self.candidates,
+            "candidates": self.candidates, "query_max_side": self.query_conf.max_side,
             "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
         }
 
 
 def open_identifier(store: Store, descriptor: str = "auto", precision: str = "int8",
-                    weights_dir: Path | None = None, *, gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO) -> Identifier:
+                    weights_dir: Path | None = None, *, gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
+                    query_max_side: int | None = QUERY_MAX_SIDE) -> Identifier:
     """`Identifier.open` with the backend of `resolve_backend` (``auto``: the served default) and
-    the given GV α, ρ — what the `barkid index` and `barkid calibrate` steps open."""
+    the given GV α, ρ and query working size — what the `barkid index` and `barkid calibrate`
+    steps open."""
     return Identifier.open(store, backend=resolve_backend(descriptor, precision, weights_dir),
-                           gv_alpha=gv_alpha, gv_rho=gv_rho)
+                           gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,6 +32,16 @@ class SignatureMaker:
     def vocabulary_version(self) -> str:
         return str(self.vocabulary.version)
 
-    def signature(self, image: np.ndarray, mask: np.ndarray | None = None) -> Signature:
-        """The signature (with BoW) of a decoded photo (H, W, 3) uint8 BGR; mask (H, W) or None."""
-        return compute_signature(image, mask, self.backend, self.conf, self.vocabulary)
+    def query_conf(self, max_side: int | None) -> SignatureConf:
+        """The conf a query is detected with: this conf at a working size of at most `max_side`
+        pixels (None: the conf's own). Enrolled photos keep the conf's working size; a smaller
+        query shows the same bark at a smaller scale, which SIFT's scale space absorbs."""
+        if max_side is None or (self.conf.max_side is not None and self.conf.max_side <= max_side):
+            return self.conf
+        return replace(self.conf, max_side=int(max_side))
+
+    def signature(self, image: np.ndarray, mask: np.ndarray | None = None, *,
+                  conf: SignatureConf | None = None) -> Signature:
+        """The signature (with BoW) of a decoded photo (H, W, 3) uint8 BGR; mask (H, W) or None;
+        at `conf` (one of `query_conf`; default: this maker's conf)."""
+        return compute_signature(image, mask, self.backend, conf or self.conf, self.vocabulary)

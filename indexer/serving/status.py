@@ -30,6 +30,7 @@ class IdentifierStatus(TypedDict):
     min_margin: float  # least lead of the best tree over the second-best other tree
     margin_source: str
     candidates: int
+    query_max_side: int | None  # longest side (px) a query photo is detected at; None: no limit
     radius_km: float
     gv_alpha: int
     gv_rho: float

@@ -5,7 +5,7 @@ stored calibration fits the GV that scores the queries.
 
 The calibration lives in the settings table: ``threshold`` (a JSON number) and
 ``threshold_calibration`` (JSON: rates, counts, target, ``min_margin`` and its rates, GV α/ρ,
-descriptor model, time); docs/decisions/calibration-records.md, docs/method.md (the decision).
+descriptor model, query working size, time); docs/decisions/calibration-records.md, docs/method.md (the decision).
 """
 
 from __future__ import annotations
@@ -58,15 +58,28 @@ class DecisionSettings(NamedTuple):
     margin_source: str
 
 
-def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str) -> bool:
-    """Whether the calibration record `info` was made with this GV α, ρ and descriptor model.
+_UNCHECKED = object()
 
-    A record without one of them counts as made with the thesis's α = 15, ρ = 0.33 (the only GV
-    of the service that wrote such records) and with any model."""
+
+def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
+                        query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None) -> bool:
+    """Whether the calibration record `info` was made with this GV α, ρ, descriptor model and,
+    when `query_max_side` is given, query working size (a query detected at another size gets
+    other match counts).
+
+    A record without α or ρ counts as made with the thesis's α = 15, ρ = 0.33 (the only GV of
+    the service that wrote such records), without a model with any model, and without a query
+    working size (or with None) with queries detected at the signature's own working size
+    `signature_max_side` (as every query was before the service had a query working size).
+    query_max_side: the working size queries are detected at now (`Identifier.query_conf`)."""
     alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
-    return (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
-            and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
-            and (model is None or model == descriptor_model))
+    applies = (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
+               and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
+               and (model is None or model == descriptor_model))
+    if query_max_side is _UNCHECKED:
+        return applies
+    recorded = info.get("query_max_side")
+    return applies and (signature_max_side if recorded is None else int(recorded)) == query_max_side
 
 
 def save_threshold(store: Store, threshold: float, info: dict[str, Any]) -> None:
@@ -85,27 +98,29 @@ class ThresholdLookup:
         self._warned = False
 
     def current(self, *, override: float | None, gv_alpha: int, gv_rho: float,
-                descriptor_model: str) -> tuple[float, str]:
+                descriptor_model: str, **working_sizes: int | None) -> tuple[float, str]:
         """(threshold, source): `override` ("setting"), else the calibrated one ("calibrated"),
         else DEFAULT_THRESHOLD ("default")."""
         settings = self.settings(override=override, gv_alpha=gv_alpha, gv_rho=gv_rho,
-                                 descriptor_model=descriptor_model)
+                                 descriptor_model=descriptor_model, **working_sizes)
         return settings.threshold, settings.threshold_source
 
     def settings(self, *, override: float | None, gv_alpha: int, gv_rho: float,
-                 descriptor_model: str) -> DecisionSettings:
+                 descriptor_model: str, **working_sizes: int | None) -> DecisionSettings:
         """The threshold — `override` ("setting"), else the calibrated one ("calibrated"), else
         DEFAULT_THRESHOLD ("default") — and the minimum tree margin: the calibrated one, else
         DEFAULT_MIN_MARGIN.
 
-        A GV score counts different things under other GV settings or another descriptor model,
-        so a calibration made for others is not used (`calibration_applies`)."""
+        A GV score counts different things under other GV settings, another descriptor model or
+        another query working size (`working_sizes`: query_max_side, signature_max_side), so a
+        calibration made for others is not used (`calibration_applies`)."""
         stored = self.store.get_setting(SETTING_THRESHOLD)
         info = (self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}) if stored is not None else {}
         applies = stored is not None and calibration_applies(info, gv_alpha=gv_alpha, gv_rho=gv_rho,
-                                                             descriptor_model=descriptor_model)
+                                                             descriptor_model=descriptor_model, **working_sizes)
         if stored is not None and not applies and not self._warned:
-            log.warning("the stored threshold was calibrated for other GV settings or another model "
+            log.warning("the stored threshold was calibrated for other GV settings, another model or "
+                        "another query working size "
                         "(%s); using the defaults %g (threshold), %g (tree margin) until `barkid "
                         "calibrate` runs again", info, DEFAULT_THRESHOLD, DEFAULT_MIN_MARGIN)
             self._warned = True

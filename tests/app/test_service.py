@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from tests.app.conftest import (
     BACKENDS,
     ENROLLED,
@@ -360,6 +360,7 @@ def test_health_readiness_metrics_and_docs(server, keys, enrolled):
         assert all(ready.json()["checks"].values())
         status = ready.json()["status"]  # the GV the scores and the threshold are made with
         assert (status["gv_alpha"], status["gv_rho"]) == (GV_ALPHA, GV_RHO)
+        assert status["query_max_side"] == QUERY_MAX_SIDE  # the working size queries are detected at
         metrics = client.get("/metrics").text
         assert 'barkid_identify_stage_seconds_count{stage="rerank"}' in metrics
         assert 'barkid_enrolled_images_total{source="api"}' in metrics

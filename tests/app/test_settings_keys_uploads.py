@@ -11,6 +11,7 @@ from app import keys as keys_cli
 from app import serve
 from app.security import Role
 from app.settings import Settings
+from indexer.serving.defaults import QUERY_MAX_SIDE
 from app.uploads import MAX_FILE_NAME_BYTES, ZipMember, check_bark_id_zip, extract_member, safe_file_name
 
 
@@ -20,16 +21,21 @@ def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
     monkeypatch.setenv("BARKID_THRESHOLD", "9.5")
     monkeypatch.setenv("BARKID_GV_ALPHA", "15")
     monkeypatch.setenv("BARKID_GV_RHO", "0.33")
+    monkeypatch.setenv("BARKID_QUERY_MAX_SIDE", "1600")
     settings = Settings()
     assert settings.data_dir == tmp_path
     assert settings.candidates == 50 and settings.threshold == 9.5
     assert (settings.gv_alpha, settings.gv_rho) == (15, 0.33)  # the thesis's GV, on request
+    assert settings.query_max_side == 1600  # queries detected at the enrolled photos' working size
     assert settings.resolved_database_url == f"sqlite:///{tmp_path.resolve()}/barkid.sqlite"
     assert settings.max_upload_bytes == 20 * 1024 * 1024 and settings.max_pixels == 40_000_000
     with pytest.raises(ValueError):
         Settings(max_pixels=50_000_000)  # above what the decoder is allowed to allocate
     with pytest.raises(ValueError):
         Settings(gv_rho=0.0)  # no neighbour would need to agree
+    with pytest.raises(ValueError):
+        Settings(query_max_side=32)  # below the smallest photo a signature is made of
+    assert Settings.model_fields["query_max_side"].default == QUERY_MAX_SIDE
 
 
 def test_roles_are_a_ladder():

@@ -12,7 +12,7 @@ import pytest
 from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.calibrate import Calibration, store_calibration, threshold_from_scores
-from indexer.serving.defaults import DEFAULT_THRESHOLD, THESIS_GV_ALPHA, THESIS_GV_RHO
+from indexer.serving.defaults import DEFAULT_THRESHOLD, QUERY_MAX_SIDE, THESIS_GV_ALPHA, THESIS_GV_RHO
 from indexer.serving.identifier import Identifier
 from indexer.store.bow_index import BowIndex
 from indexer.store.database import SETTING_THRESHOLD_INFO, Store
@@ -79,7 +79,8 @@ def identifier(tmp_path) -> Identifier:
 def test_stored_threshold_is_used_by_identification(identifier):
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
-                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model)
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
+                          query_max_side=identifier.query_conf.max_side)
     store_calibration(identifier.store, calibration)
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     info = identifier.store.get_json_setting(SETTING_THRESHOLD_INFO)
@@ -97,7 +98,8 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 
 
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
-    calibration = threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01)
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01),
+                          query_max_side=identifier.query_conf.max_side)
     # a record without GV settings counts as made with the thesis's GV
     store_calibration(identifier.store, calibration)
     identifier.gv_alpha, identifier.gv_rho = THESIS_GV_ALPHA, THESIS_GV_RHO
@@ -113,3 +115,22 @@ def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(ident
     store_calibration(identifier.store, replace(calibration, gv_alpha=10, gv_rho=0.2,
                                                 descriptor_model="deepbark-int8:0123456789ab"))
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+
+
+def test_a_threshold_calibrated_at_another_query_working_size_is_not_used(identifier):
+    """A query detected at another working size gets other match counts; a record without a
+    query working size was made with queries at the signature's own (1,600 px)."""
+    assert identifier.signature_conf.max_side == 1600 and identifier.query_conf.max_side == QUERY_MAX_SIDE < 1600
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model)
+    store_calibration(identifier.store, calibration)  # query_max_side None: made at 1,600 px
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    identifier.query_max_side = None  # queries at the signature's working size, as the record was made
+    assert identifier.query_conf.max_side == 1600
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    identifier.query_max_side = QUERY_MAX_SIDE
+    store_calibration(identifier.store, replace(calibration, query_max_side=QUERY_MAX_SIDE))
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    identifier.query_max_side = 960
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    identifier.query_max_side = QUERY_MAX_SIDE

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from indexer.core.imageio import ImageError, read_image, read_mask
+from indexer.core.imageio import ImageError, decode_image, read_image, read_mask
 from indexer.core.matching import batched_geometric_verification, geometric_verification, spatial_neighbours
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.core.vocabulary import train_vocabulary
@@ -144,6 +144,40 @@ def test_held_out_photos_identify_their_tree_at_rank_1(forest):
         assert np.all(best.matches[:, 0] < image.shape[1]) and np.all(best.matches[:, 1] < image.shape[0])
         assert set(result.timings_ms) >= {"decode", "signature", "bow_search", "gv", "aggregate", "total"}
         assert result.searched == 25  # everything enrolled (24 + flat) is within the 200 candidates
+
+
+def test_a_large_query_photo_is_detected_at_the_query_working_size(forest):
+    """A photo larger than the query working size (1,280 px) is detected at that size, not at the
+    1,600 px its enrolled counterparts were, and still finds its tree."""
+    identifier = forest.identifier
+    assert identifier.signature_conf.max_side == 1600 and identifier.query_conf.max_side == 1280
+    item = forest.queries[0]
+    small = read_image(item.path)
+    large = cv2.resize(small, None, fx=3.0, fy=3.0, interpolation=cv2.INTER_CUBIC)  # long side > 1,600
+    payload = cv2.imencode(".jpg", large, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+    result = identifier.identify(payload, log=False)
+    assert result.best is not None and result.best.tree_ref == item.tree_ref and not result.novel
+    backend = identifier.backend
+    at_query_size = compute_signature(decode_image(payload, max_side=1280), None, backend, identifier.query_conf)
+    at_enrolled_size = compute_signature(decode_image(payload, max_side=1600), None, backend,
+                                         identifier.signature_conf)
+    assert result.query_keypoints == len(at_query_size.keypoints)
+    assert result.query_size == (large.shape[1], large.shape[0])  # matches stay in the photo's pixels
+    assert np.all(result.best.matches[:, 0] < large.shape[1]) and np.all(result.best.matches[:, 1] < large.shape[0])
+    assert not np.array_equal(at_query_size.keypoints, at_enrolled_size.keypoints)
+    assert identifier.status()["query_max_side"] == 1280
+
+
+def test_a_photo_below_the_query_working_size_is_detected_as_enrolled(forest):
+    """Photos no larger than the query working size are detected at their own size, exactly as
+    they would be enrolled: the query working size changes nothing for them."""
+    identifier = forest.identifier
+    item = forest.queries[1]
+    image = read_image(item.path)
+    assert max(image.shape[:2]) <= 1280
+    as_query = identifier.maker.signature(image, conf=identifier.query_conf)
+    as_enrolled = identifier.maker.signature(image)
+    np.testing.assert_array_equal(as_query.keypoints, as_enrolled.keypoints)
 
 
 def test_never_enrolled_surfaces_are_novel(forest):
