@@ -27,6 +27,9 @@ strongest: a mask of shadows and highlights on the detector's output).
         [--choice clahe:2:8 ...] [--max-surfaces N] --cache /work/data/elm/cache --json OUT.json
     python benchmarks/harsh_light_family.py table OUT.json [OUT.json ...]
     python benchmarks/harsh_light_family.py figure DATA SURFACE --out PNG [--choice none] [--query left_0]
+    python benchmarks/harsh_light_family.py rescore OUT.json [...] --cache DIR
+    python benchmarks/harsh_light_family.py plot OUT.json [OUT.json ...] --out PNG
+    python benchmarks/harsh_light_family.py texture [--surfaces 8] --json OUT.json
 """
 
 from __future__ import annotations
@@ -42,14 +45,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
 import cv2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from correspondences import RADIUS_PX  # noqa: E402
+from benchmarks.correspondences import RADIUS_PX  # noqa: E402
 from indexer.core import keypoints as detector  # noqa: E402
 from indexer.core.imageio import read_image, read_mask  # noqa: E402
 from indexer.core.matching import (batched_geometric_verification, geometric_verification,  # noqa: E402
@@ -197,10 +199,12 @@ def pair_figures(a: Photo, b: Photo) -> dict:
 
 def gallery_scores(photos: list[Photo]) -> list[dict]:
     """service_bars protocol: front-lit gallery, side-lit queries, service GV; per query the own
-    surface's score and the best other surface's (a surface scores its best photo)."""
+    surface's score, the best other surface's and the best surface's of another tree (a surface
+    scores its best photo; the service names trees, and a tree's other surface is not wrong)."""
     gallery = [p for p in photos if p.pose == "front"]
     databases = [(p.signature.descriptors, spatial_neighbours(p.signature.keypoints, GV_ALPHA)) for p in gallery]
     owners = np.array([p.surface for p in gallery])
+    trees = np.array([tree_of(p.surface) for p in gallery])
     out = []
     for query in tqdm([p for p in photos if p.pose != "front"], desc="GV", unit="query"):
         kp = query.signature.keypoints
@@ -209,10 +213,15 @@ def gallery_scores(photos: list[Photo]) -> list[dict]:
         scores = np.array([len(p) for p in accepted])
         own = int(scores[owners == query.surface].max())
         other_mask = owners != query.surface
-        best_other = int(scores[other_mask].max())
-        out.append({"query": query.name, "surface": query.surface, "own": own, "best_other": best_other,
+        other_tree = trees != tree_of(query.surface)
+        out.append({"query": query.name, "surface": query.surface, "own": own,
+                    "best_other": int(scores[other_mask].max()), "best_other_tree": int(scores[other_tree].max()),
                     "best_other_surface": str(owners[other_mask][scores[other_mask].argmax()])})
     return out
+
+
+def tree_of(surface: str) -> str:
+    return surface.rsplit("_frame", 1)[0]
 
 
 def family_of(surface: str) -> str:
@@ -276,8 +285,10 @@ def summarise(run: dict) -> dict:
         mine = [q for q in queries if family_of(q["surface"]) == family]
         own = np.array([q["own"] for q in mine])
         other = np.array([q["best_other"] for q in mine])
+        other_tree = np.array([q.get("best_other_tree", -1) for q in mine])
         out["scores"][family] = {"queries": len(mine), "own_median": float(np.median(own)),
                                  "other_median": float(np.median(other)), "rank1": float((own > other).mean()),
+                                 "tree_rank1": float((own > other_tree).mean()),
                                  "above_all_wrong": float((own > ceiling).mean()), "wrong_ceiling": ceiling}
     return out
 
@@ -309,15 +320,15 @@ def table(paths: list[Path]) -> None:
                       f"({r['repeatability']:.3f}) | {r['mutual']:.1f} | {r['correct']:.1f} | {r['gv']:.1f} | "
                       f"{r['gv_correct']:.1f} | {r['dark_jaccard']:.2f} | {r['grey_correlation']:.2f} | "
                       f"{r['edge_repeat_b']:.3f} / {r['other_repeat_b']:.3f} |")
-    print("\n| choice | light | family | side-lit queries | own surface GV median | best other median | "
-          "rank-1 | above every wrong score (ceiling) |")
+    print("\n| choice | light | family | side-lit queries | own surface GV median | best other surface median | "
+          "rank-1 surface / tree | above every wrong score (ceiling) |")
     print("|---|---|---|---|---|---|---|---|")
     for run in runs:
         for light, entry in run["lights"].items():
             for family, s in entry["summary"]["scores"].items():
                 print(f"| `{run['choice']}` | {light} | {family} | {s['queries']} | {s['own_median']:.0f} | "
-                      f"{s['other_median']:.0f} | {s['rank1']:.3f} | {s['above_all_wrong']:.3f} "
-                      f"({s['wrong_ceiling']}) |")
+                      f"{s['other_median']:.0f} | {s['rank1']:.3f} / {s.get('tree_rank1', float('nan')):.3f} | "
+                      f"{s['above_all_wrong']:.3f} ({s['wrong_ceiling']}) |")
 
 
 def figure(data: Path, surface: str, choice: str, query: str, cache: Path, out: Path) -> None:
@@ -357,6 +368,133 @@ def figure(data: Path, surface: str, choice: str, query: str, cache: Path, out: 
     print(label)
 
 
+def texture(surfaces: int, seed: int, px_per_cm: float) -> dict:
+    """What of each family's relief and paint survives the lamp move, rendered afresh with the
+    renderer's own relief and shading (`indexer.synth`): per surface, its bark window (no frame,
+    no trunk curvature, no camera pose, blur or noise: the photos share one pixel grid, so a true
+    correspondence is the same pixel) lit by the three tripod lamps of a light (`sample_lamps`),
+    exposed as `auto_exposure` does for the median bark, square-root gamma, downsized to the crops'
+    px_per_cm; the service's SIFT signature of each; for the front photo against each side photo:
+    repeatability, correct mutual matches and GV-correct matches (service GV). Variants: the
+    family as rendered; its albedo made flat (shading only: texture from relief); its relief made
+    flat (albedo only); elm with its cork roughness and cross-cracks off; and, for the families as
+    rendered, the harsh side lamps against the standard set-up's front lamp (raised 25–40° along
+    the trunk instead of harsh's 10–25°, which lights the front photo more frontally)."""
+    from indexer.core.signatures import compute_signature
+    from indexer.synth.lights import sample_lamps
+    from indexer.synth.relief import make_relief, sample_params
+    from indexer.synth.scene import Layout, R_PX_PER_CM, shade
+
+    layout = Layout(R_PX_PER_CM)
+    rows, cols = layout.window_slices()
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    factor = px_per_cm / R_PX_PER_CM
+    size = (int(round(shape[1] * factor)), int(round(shape[0] * factor)))
+    backend, conf = make_backend("sift"), preset("sift")
+    variants = {"elm": ("elm", {}, None), "elm, shading only": ("elm", {}, "albedo"),
+                "elm, albedo only": ("elm", {}, "height"),
+                "elm, no cork or cross-cracks": ("elm", {"cork": 0.0, "cross_cracks": 0.0}, None),
+                "redpine": ("redpine", {}, None), "redpine, shading only": ("redpine", {}, "albedo"),
+                "redpine, albedo only": ("redpine", {}, "height")}
+
+    def photo(relief, lamp) -> Signature:
+        radiance = shade(relief.height, relief.albedo, relief.gloss, R_PX_PER_CM, lamp)[:, :, 1]
+        exposure = 0.14 / max(float(np.median(radiance)), 1e-4)
+        grey = np.clip(np.sqrt(np.maximum(radiance * exposure, 0.0)) * 255.0, 0, 255)
+        small = cv2.resize(grey.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        return compute_signature(np.round(small).astype(np.uint8), None, backend, conf)
+
+    out: dict = {}
+    for name, (family, overrides, flat) in variants.items():
+        lights = ("standard", "harsh") + (("harsh, standard front",) if not overrides and flat is None else ())
+        for light in lights:
+            row = out.setdefault(f"{name} | {light}", {"pairs": 0, "keypoints_front": 0.0, "keypoints_side": 0.0,
+                                                       "repeatable": 0.0, "fewer": 0.0, "correct": 0.0,
+                                                       "gv_correct": 0.0})
+            for index in range(surfaces):
+                rng = np.random.default_rng([seed, index, 0 if family == "elm" else 1])
+                relief = make_relief(family, {**sample_params(family, rng), **overrides}, shape, R_PX_PER_CM, rng)
+                if flat == "albedo":
+                    relief.albedo = np.full_like(relief.albedo, float(np.median(relief.albedo)))
+                elif flat == "height":
+                    relief.height = np.zeros_like(relief.height)
+                scene = {"lamp_distance_cm": 90.0, "lamp_colour": [1.0, 1.0, 1.0]}
+                lamps = sample_lamps(np.random.default_rng([seed, index, 2]), scene, light.split(",")[0])
+                if light == "harsh, standard front":  # the harsh side lamps, the standard set-up's front lamp
+                    lamps[0] = sample_lamps(np.random.default_rng([seed, index, 2]), scene, "standard")[0]
+                shots = {lamp.name: photo(relief, lamp) for lamp in lamps}
+                a = shots["front"]
+                for side in ("left", "right"):
+                    b = shots[side]
+                    distance = np.linalg.norm(a.keypoints[:, None, :2] - b.keypoints[None, :, :2], axis=2)
+                    table = match_table(a.descriptors, b.descriptors, second=False)
+                    mutual = putative_matches(a.descriptors, b.descriptors, table=table).pairs
+                    gv = geometric_verification(a.keypoints, a.descriptors, b.keypoints, b.descriptors, GV_ALPHA,
+                                                GV_RHO, table=table).pairs
+                    row["pairs"] += 1
+                    row["keypoints_front"] += len(a)
+                    row["keypoints_side"] += len(b)
+                    row["repeatable"] += int((distance.min(axis=1) < RADIUS_PX).sum())
+                    row["fewer"] += min(len(a), len(b))
+                    row["correct"] += int((distance[mutual[:, 0], mutual[:, 1]] < RADIUS_PX).sum())
+                    row["gv_correct"] += int((distance[gv[:, 0], gv[:, 1]] < RADIUS_PX).sum()) if len(gv) else 0
+            n = row["pairs"]
+            row["repeatability"] = row["repeatable"] / max(row["fewer"], 1)
+            for key in ("keypoints_front", "keypoints_side", "repeatable", "correct", "gv_correct"):
+                row[key] /= n
+            print(f"{name:30s} {light:22s} keypoints {row['keypoints_front']:.0f} / {row['keypoints_side']:.0f}  "
+                  f"repeatable {row['repeatable']:.1f} ({row['repeatability']:.3f})  correct {row['correct']:.1f}  "
+                  f"GV correct {row['gv_correct']:.1f}", flush=True)
+    return out
+
+
+def plot(paths: list[Path], out: Path) -> None:
+    """Left: each side-lit query's GV score against its own surface and against the best surface
+    of another tree (the first output, both lights). Right: GV-correct matches a front↔side pair
+    per choice, family and light."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [json.loads(p.read_text()) for p in paths]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [1, 1.4]})
+    styles = {("elm", "harsh"): ("tab:red", "o"), ("redpine", "harsh"): ("tab:blue", "o"),
+              ("elm", "standard"): ("tab:red", "x"), ("redpine", "standard"): ("tab:blue", "x")}
+    top = 1
+    for light, entry in runs[0]["lights"].items():
+        for family in FAMILY_CODES.values():
+            mine = [q for q in entry["queries"] if family_of(q["surface"]) == family]
+            own = np.array([q["own"] for q in mine])
+            other = np.array([q["best_other_tree"] for q in mine])
+            colour, marker = styles[(family, light)]
+            left.scatter(other, own, s=12, c=colour, marker=marker, alpha=0.6,
+                         label=f"{family}, {light}: rank-1 {(own > other).mean():.2f}")
+            top = max(top, own.max(), other.max())
+    left.plot([0, top], [0, top], color="grey", lw=0.8)
+    left.set_xscale("symlog", linthresh=10)
+    left.set_yscale("symlog", linthresh=10)
+    left.set_xlabel("best surface of another tree (GV score)")
+    left.set_ylabel("own surface (GV score)")
+    left.set_title(f"front-lit gallery, side-lit queries, `{runs[0]['choice']}`")
+    left.legend(fontsize=8)
+    labels, width = [], 0.8 / max(len(runs), 1)
+    groups = [(light, family) for light in ("standard", "harsh") for family in FAMILY_CODES.values()]
+    for i, run in enumerate(runs):
+        values = [run["lights"][light]["summary"]["pairs"][f"{family} front-side"]["gv_correct"]
+                  if light in run["lights"] else 0.0 for light, family in groups]
+        right.bar(np.arange(len(groups)) + i * width, values, width, label=f"`{run['choice']}`")
+    labels = [f"{family}\n{light}" for light, family in groups]
+    right.set_xticks(np.arange(len(groups)) + width * (len(runs) - 1) / 2, labels)
+    right.set_ylabel("GV-correct matches a front↔side pair")
+    right.set_title("detector choices (SIFT, service GV)")
+    right.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}")
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -375,7 +513,37 @@ def main(argv: list[str]) -> int:
     f.add_argument("--query", default="left_0")
     f.add_argument("--cache", type=Path, required=True)
     f.add_argument("--out", type=Path, required=True)
+    r = sub.add_parser("rescore", help="redo the gallery scores of a measure output from its cached signatures")
+    r.add_argument("json", nargs="+", type=Path)
+    r.add_argument("--cache", type=Path, required=True)
+    g = sub.add_parser("plot")
+    g.add_argument("json", nargs="+", type=Path, help="measure outputs; the first gives the scatter")
+    g.add_argument("--out", type=Path, required=True)
+    x = sub.add_parser("texture")
+    x.add_argument("--surfaces", type=int, default=6, help="fresh surfaces per family")
+    x.add_argument("--seed", type=int, default=9191)
+    x.add_argument("--px-per-cm", type=float, default=13.6, help="the crops' median resolution")
+    x.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.command == "texture":
+        result = {"command": " ".join(sys.argv), "machine": machine(),
+                  "rows": texture(args.surfaces, args.seed, args.px_per_cm)}
+        args.json.write_text(json.dumps(result, indent=1))
+        return 0
+    if args.command == "rescore":
+        for path in args.json:
+            result = json.loads(path.read_text())
+            for entry in result["lights"].values():
+                surfaces = entry["surfaces"]
+                per_family = max(sum(s.startswith(code) for s in surfaces) for code in FAMILY_CODES)
+                photos = load_photos(Path(entry["data"]), result["choice"], args.cache, per_family)
+                entry["queries"] = gallery_scores([p for p in photos if p.surface in set(surfaces)])
+                entry["summary"] = summarise(entry)
+            path.write_text(json.dumps(result, indent=1))
+        return 0
+    if args.command == "plot":
+        plot(args.json, args.out)
+        return 0
     if args.command == "table":
         table(args.json)
         return 0
