@@ -26,7 +26,7 @@ strongest: a mask of shadows and highlights on the detector's output).
     python benchmarks/harsh_light_family.py measure standard=DATA_S harsh=DATA_H --choice none \
         [--choice clahe:2:8 ...] [--max-surfaces N] --cache /work/data/elm/cache --json OUT.json
     python benchmarks/harsh_light_family.py table OUT.json [OUT.json ...]
-    python benchmarks/harsh_light_family.py figure DATA SURFACE --out PNG [--choice none] [--query left_0]
+    python benchmarks/harsh_light_family.py figure DATA SURFACE [SURFACE ...] --out PNG [--choice none] [--query left_0]
     python benchmarks/harsh_light_family.py rescore OUT.json [...] --cache DIR
     python benchmarks/harsh_light_family.py plot OUT.json [OUT.json ...] --out PNG
     python benchmarks/harsh_light_family.py texture [--surfaces 8] --json OUT.json
@@ -331,121 +331,62 @@ def table(paths: list[Path]) -> None:
                       f"{s['above_all_wrong']:.3f} ({s['wrong_ceiling']}) |")
 
 
-def figure(data: Path, surface: str, choice: str, query: str, cache: Path, out: Path) -> None:
-    """A front-lit and a side-lit photo of one surface side by side, their keypoints (green: a
-    keypoint of the other photo lands within 3 px; red: none) and the GV-accepted matches (yellow:
-    correct, magenta: wrong)."""
-    photos = {p.name.split(f"{surface}_")[1]: p for p in load_photos(data, choice, cache, None)
-              if p.surface == surface}
-    a, b = photos["front_0"], photos[query]
+DRAWING = {"repeatable": (0, 210, 0), "not repeatable": (235, 40, 40), "GV correct": (255, 230, 0),
+           "GV wrong": (230, 0, 230)}  # RGB, palette entries 64.. of `figure`
+
+
+def pair_picture(a: Photo, b: Photo) -> tuple[np.ndarray, np.ndarray]:
+    """Photos a and b side by side, with their keypoints (a keypoint of the other photo lands within
+    3 px of its true position, or none) and the GV-accepted matches (correct or wrong) drawn on an
+    overlay, under a caption. -> grey (h, w) u8 and overlay (h, w) u8: 0 = none, else 1 + the
+    index of the `DRAWING` colour."""
     kp_a, kp_b = a.signature.keypoints, b.signature.keypoints
     a_to_b = b.H @ np.linalg.inv(a.H)
     true_xy = cv2.perspectiveTransform(kp_a[None, :, :2].astype(np.float64), a_to_b)[0]
     distance = np.linalg.norm(true_xy[:, None] - kp_b[None, :, :2], axis=2)
     gv = geometric_verification(kp_a, a.signature.descriptors, kp_b, b.signature.descriptors, GV_ALPHA, GV_RHO).pairs
-    canvas_h = max(a.grey.shape[0], b.grey.shape[0])
-    left = cv2.cvtColor(a.grey, cv2.COLOR_GRAY2BGR)
-    right = cv2.cvtColor(b.grey, cv2.COLOR_GRAY2BGR)
-    canvas = np.zeros((canvas_h, left.shape[1] + right.shape[1] + 10, 3), np.uint8)
-    canvas[:left.shape[0], :left.shape[1]] = left
-    offset = left.shape[1] + 10
-    canvas[:right.shape[0], offset:] = right
+    offset = a.grey.shape[1] + 10
+    grey = np.zeros((max(a.grey.shape[0], b.grey.shape[0]) + 28, offset + b.grey.shape[1]), np.uint8)
+    grey[28:28 + a.grey.shape[0], :a.grey.shape[1]] = a.grey
+    grey[28:28 + b.grey.shape[0], offset:] = b.grey
+    overlay = np.zeros_like(grey)
     for kp, hit, dx in ((kp_a, distance.min(axis=1) < RADIUS_PX, 0), (kp_b, distance.min(axis=0) < RADIUS_PX, offset)):
         for (x, y, size, _), ok in zip(kp, hit):
-            cv2.circle(canvas, (int(x) + dx, int(y)), max(int(size / 2), 3), (0, 200, 0) if ok else (0, 0, 230), 1,
-                       cv2.LINE_AA)
+            cv2.circle(overlay, (int(x) + dx, int(y) + 28), max(int(size / 2), 3), 1 if ok else 2, 1)
     for i, j in gv:
-        ok = distance[i, j] < RADIUS_PX
-        cv2.line(canvas, (int(kp_a[i, 0]), int(kp_a[i, 1])), (int(kp_b[j, 0]) + offset, int(kp_b[j, 1])),
-                 (0, 230, 230) if ok else (230, 0, 230), 1, cv2.LINE_AA)
+        cv2.line(overlay, (int(kp_a[i, 0]), int(kp_a[i, 1]) + 28), (int(kp_b[j, 0]) + offset, int(kp_b[j, 1]) + 28),
+                 3 if distance[i, j] < RADIUS_PX else 4, 1)
     correct = int(sum(distance[i, j] < RADIUS_PX for i, j in gv))
-    label = (f"{surface} front_0 ({len(kp_a)} kp) | {query} ({len(kp_b)} kp): "
+    label = (f"{a.name} ({len(kp_a)} keypoints) | {b.name.split(a.surface + '_')[1]} ({len(kp_b)}): "
              f"{int((distance.min(axis=1) < RADIUS_PX).sum())} repeatable, GV {len(gv)} ({correct} correct)")
-    band = np.zeros((28, canvas.shape[1], 3), np.uint8)
-    cv2.putText(band, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), np.vstack([band, canvas]))
+    cv2.putText(grey, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, 255, 1, cv2.LINE_AA)
     print(label)
+    return grey, overlay
 
 
-def texture(surfaces: int, seed: int, px_per_cm: float) -> dict:
-    """What of each family's relief and paint survives the lamp move, rendered afresh with the
-    renderer's own relief and shading (`indexer.synth`): per surface, its bark window (no frame,
-    no trunk curvature, no camera pose, blur or noise: the photos share one pixel grid, so a true
-    correspondence is the same pixel) lit by the three tripod lamps of a light (`sample_lamps`),
-    exposed as `auto_exposure` does for the median bark, square-root gamma, downsized to the crops'
-    px_per_cm; the service's SIFT signature of each; for the front photo against each side photo:
-    repeatability, correct mutual matches and GV-correct matches (service GV). Variants: the
-    family as rendered; its albedo made flat (shading only: texture from relief); its relief made
-    flat (albedo only); elm with its cork roughness and cross-cracks off; and, for the families as
-    rendered, the harsh side lamps against the standard set-up's front lamp (raised 25–40° along
-    the trunk instead of harsh's 10–25°, which lights the front photo more frontally)."""
-    from indexer.core.signatures import compute_signature
-    from indexer.synth.lights import sample_lamps
-    from indexer.synth.relief import make_relief, sample_params
-    from indexer.synth.scene import Layout, R_PX_PER_CM, shade
+def figure(data: Path, surfaces: list[str], choice: str, query: str, cache: Path, out: Path) -> None:
+    """One row per surface: its front_0 photo against its `query` photo (`pair_picture`), saved as a
+    palette PNG (64 greys and the 4 drawing colours) to keep it small, with a legend row."""
+    from PIL import Image
 
-    layout = Layout(R_PX_PER_CM)
-    rows, cols = layout.window_slices()
-    shape = (rows.stop - rows.start, cols.stop - cols.start)
-    factor = px_per_cm / R_PX_PER_CM
-    size = (int(round(shape[1] * factor)), int(round(shape[0] * factor)))
-    backend, conf = make_backend("sift"), preset("sift")
-    variants = {"elm": ("elm", {}, None), "elm, shading only": ("elm", {}, "albedo"),
-                "elm, albedo only": ("elm", {}, "height"),
-                "elm, no cork or cross-cracks": ("elm", {"cork": 0.0, "cross_cracks": 0.0}, None),
-                "redpine": ("redpine", {}, None), "redpine, shading only": ("redpine", {}, "albedo"),
-                "redpine, albedo only": ("redpine", {}, "height")}
-
-    def photo(relief, lamp) -> Signature:
-        radiance = shade(relief.height, relief.albedo, relief.gloss, R_PX_PER_CM, lamp)[:, :, 1]
-        exposure = 0.14 / max(float(np.median(radiance)), 1e-4)
-        grey = np.clip(np.sqrt(np.maximum(radiance * exposure, 0.0)) * 255.0, 0, 255)
-        small = cv2.resize(grey.astype(np.float32), size, interpolation=cv2.INTER_AREA)
-        return compute_signature(np.round(small).astype(np.uint8), None, backend, conf)
-
-    out: dict = {}
-    for name, (family, overrides, flat) in variants.items():
-        lights = ("standard", "harsh") + (("harsh, standard front",) if not overrides and flat is None else ())
-        for light in lights:
-            row = out.setdefault(f"{name} | {light}", {"pairs": 0, "keypoints_front": 0.0, "keypoints_side": 0.0,
-                                                       "repeatable": 0.0, "fewer": 0.0, "correct": 0.0,
-                                                       "gv_correct": 0.0})
-            for index in range(surfaces):
-                rng = np.random.default_rng([seed, index, 0 if family == "elm" else 1])
-                relief = make_relief(family, {**sample_params(family, rng), **overrides}, shape, R_PX_PER_CM, rng)
-                if flat == "albedo":
-                    relief.albedo = np.full_like(relief.albedo, float(np.median(relief.albedo)))
-                elif flat == "height":
-                    relief.height = np.zeros_like(relief.height)
-                scene = {"lamp_distance_cm": 90.0, "lamp_colour": [1.0, 1.0, 1.0]}
-                lamps = sample_lamps(np.random.default_rng([seed, index, 2]), scene, light.split(",")[0])
-                if light == "harsh, standard front":  # the harsh side lamps, the standard set-up's front lamp
-                    lamps[0] = sample_lamps(np.random.default_rng([seed, index, 2]), scene, "standard")[0]
-                shots = {lamp.name: photo(relief, lamp) for lamp in lamps}
-                a = shots["front"]
-                for side in ("left", "right"):
-                    b = shots[side]
-                    distance = np.linalg.norm(a.keypoints[:, None, :2] - b.keypoints[None, :, :2], axis=2)
-                    table = match_table(a.descriptors, b.descriptors, second=False)
-                    mutual = putative_matches(a.descriptors, b.descriptors, table=table).pairs
-                    gv = geometric_verification(a.keypoints, a.descriptors, b.keypoints, b.descriptors, GV_ALPHA,
-                                                GV_RHO, table=table).pairs
-                    row["pairs"] += 1
-                    row["keypoints_front"] += len(a)
-                    row["keypoints_side"] += len(b)
-                    row["repeatable"] += int((distance.min(axis=1) < RADIUS_PX).sum())
-                    row["fewer"] += min(len(a), len(b))
-                    row["correct"] += int((distance[mutual[:, 0], mutual[:, 1]] < RADIUS_PX).sum())
-                    row["gv_correct"] += int((distance[gv[:, 0], gv[:, 1]] < RADIUS_PX).sum()) if len(gv) else 0
-            n = row["pairs"]
-            row["repeatability"] = row["repeatable"] / max(row["fewer"], 1)
-            for key in ("keypoints_front", "keypoints_side", "repeatable", "correct", "gv_correct"):
-                row[key] /= n
-            print(f"{name:30s} {light:22s} keypoints {row['keypoints_front']:.0f} / {row['keypoints_side']:.0f}  "
-                  f"repeatable {row['repeatable']:.1f} ({row['repeatability']:.3f})  correct {row['correct']:.1f}  "
-                  f"GV correct {row['gv_correct']:.1f}", flush=True)
-    return out
+    photos = {p.name: p for p in load_photos(data, choice, cache, None) if p.surface in set(surfaces)}
+    rows = [pair_picture(photos[f"{s}_front_0"], photos[f"{s}_{query}"]) for s in surfaces]
+    width = max(g.shape[1] for g, _ in rows)
+    legend_grey = np.zeros((26, width), np.uint8)
+    legend_overlay = np.zeros_like(legend_grey)
+    for n, name in enumerate(DRAWING):
+        cv2.rectangle(legend_overlay, (10 + 220 * n, 6), (30 + 220 * n, 20), n + 1, -1)
+        cv2.putText(legend_grey, name, (38 + 220 * n, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, 255, 1, cv2.LINE_AA)
+    pad = [(np.pad(g, ((0, 6), (0, width - g.shape[1]))), np.pad(o, ((0, 6), (0, width - o.shape[1])))) for g, o in rows]
+    grey = np.vstack([legend_grey] + [g for g, _ in pad])
+    overlay = np.vstack([legend_overlay] + [o for _, o in pad])
+    index = np.where(overlay > 0, 63 + overlay, grey >> 2).astype(np.uint8)
+    palette = [v for level in range(64) for v in (level * 255 // 63,) * 3]
+    palette += [v for colour in DRAWING.values() for v in colour]
+    picture = Image.fromarray(index, mode="P")
+    picture.putpalette(palette)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    picture.save(out, optimize=True)
 
 
 def plot(paths: list[Path], out: Path) -> None:
@@ -508,7 +449,7 @@ def main(argv: list[str]) -> int:
     t.add_argument("json", nargs="+", type=Path)
     f = sub.add_parser("figure")
     f.add_argument("data", type=Path)
-    f.add_argument("surface")
+    f.add_argument("surface", nargs="+")
     f.add_argument("--choice", default="none")
     f.add_argument("--query", default="left_0")
     f.add_argument("--cache", type=Path, required=True)
