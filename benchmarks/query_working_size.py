@@ -33,6 +33,7 @@ For each (forest, scale, keypoints) one machine-readable line
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -83,7 +84,9 @@ def cpu_description() -> str:
 
 def scaled_signature(item: EvalItem, scale: float, backend, conf, cache: Path) -> tuple[Signature, float]:
     """The signature of one photo resized by `scale` (cached), and its wall seconds (0 when cached)."""
-    path = cache / f"{item.surface_id}-{item.path.stem}-s{scale:.3f}-{conf.key()}.npz"
+    stat = item.path.stat()  # the same surface names recur across forests: key by the file itself
+    source = hashlib.sha256(f"{item.path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode()).hexdigest()[:16]
+    path = cache / f"{item.path.stem}-{source}-s{scale:.3f}-{conf.key()}.npz"
     if path.is_file():
         return load_signature(path), 0.0
     started = time.perf_counter()
