@@ -62,7 +62,7 @@ from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 
 DARK, BRIGHT = 15, 245  # grey levels: near-black (shadow), near-white (saturated)
 EDGE = 0.2  # a keypoint whose disk is at least this share near-black sits on a shadow edge
-POSE_PAIRS = ("front-front", "front-side", "left-right")
+STEEP_DEG = 30.0
 FAMILY_CODES = {"EL": "elm", "RP": "redpine"}
 
 
@@ -387,6 +387,89 @@ def figure(data: Path, surfaces: list[str], choice: str, query: str, cache: Path
     picture.putpalette(palette)
     out.parent.mkdir(parents=True, exist_ok=True)
     picture.save(out, optimize=True)
+
+
+def texture(surfaces: int, seed: int, px_per_cm: float) -> dict:
+    """What of each family's relief and paint survives the lamp move, rendered afresh with the
+    renderer's own relief and shading (`indexer.synth`): per surface, its bark window (no frame,
+    no trunk curvature, no camera pose, blur or noise: the photos share one pixel grid, so a true
+    correspondence is the same pixel) lit by the three tripod lamps of a light (`sample_lamps`),
+    exposed as `auto_exposure` does for the median bark, square-root gamma, downsized to the crops'
+    px_per_cm; the share of the window sloped more than STEEP_DEG (walls, whose shading turns with
+    the lamp); the service's SIFT signature of each; for the front photo against each side photo:
+    repeatability, correct mutual matches and GV-correct matches (service GV). Variants: the
+    family as rendered; its albedo made flat (shading only: texture from relief); its relief made
+    flat (albedo only); elm with its cork roughness and cross-cracks off; and, for the families as
+    rendered, the harsh side lamps against the standard set-up's front lamp (raised 25–40° along
+    the trunk instead of harsh's 10–25°, which lights the front photo more frontally)."""
+    from indexer.core.signatures import compute_signature
+    from indexer.synth.lights import sample_lamps
+    from indexer.synth.relief import make_relief, sample_params
+    from indexer.synth.scene import Layout, R_PX_PER_CM, shade
+
+    layout = Layout(R_PX_PER_CM)
+    rows, cols = layout.window_slices()
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    factor = px_per_cm / R_PX_PER_CM
+    size = (int(round(shape[1] * factor)), int(round(shape[0] * factor)))
+    backend, conf = make_backend("sift"), preset("sift")
+    variants = {"elm": ("elm", {}, None), "elm, shading only": ("elm", {}, "albedo"),
+                "elm, albedo only": ("elm", {}, "height"),
+                "elm, no cork or cross-cracks": ("elm", {"cork": 0.0, "cross_cracks": 0.0}, None),
+                "redpine": ("redpine", {}, None), "redpine, shading only": ("redpine", {}, "albedo"),
+                "redpine, albedo only": ("redpine", {}, "height")}
+
+    def photo(relief, lamp) -> Signature:
+        radiance = shade(relief.height, relief.albedo, relief.gloss, R_PX_PER_CM, lamp)[:, :, 1]
+        exposure = 0.14 / max(float(np.median(radiance)), 1e-4)
+        grey = np.clip(np.sqrt(np.maximum(radiance * exposure, 0.0)) * 255.0, 0, 255)
+        small = cv2.resize(grey.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        return compute_signature(np.round(small).astype(np.uint8), None, backend, conf)
+
+    out: dict = {}
+    for name, (family, overrides, flat) in variants.items():
+        lights = ("standard", "harsh") + (("harsh, standard front",) if not overrides and flat is None else ())
+        for light in lights:
+            row = out.setdefault(f"{name} | {light}", {"pairs": 0, "keypoints_front": 0.0, "keypoints_side": 0.0,
+                                                       "repeatable": 0.0, "fewer": 0.0, "correct": 0.0,
+                                                       "gv_correct": 0.0, "steep": 0.0})
+            for index in range(surfaces):
+                rng = np.random.default_rng([seed, index, 0 if family == "elm" else 1])
+                relief = make_relief(family, {**sample_params(family, rng), **overrides}, shape, R_PX_PER_CM, rng)
+                if flat == "albedo":
+                    relief.albedo = np.full_like(relief.albedo, float(np.median(relief.albedo)))
+                elif flat == "height":
+                    relief.height = np.zeros_like(relief.height)
+                slope = np.hypot(*np.gradient(relief.height.astype(np.float64)))  # R px of height a px
+                row["steep"] += float((slope > np.tan(np.radians(STEEP_DEG))).mean()) / surfaces
+                scene = {"lamp_distance_cm": 90.0, "lamp_colour": [1.0, 1.0, 1.0]}
+                lamps = sample_lamps(np.random.default_rng([seed, index, 2]), scene, light.split(",")[0])
+                if light == "harsh, standard front":  # the harsh side lamps, the standard set-up's front lamp
+                    lamps[0] = sample_lamps(np.random.default_rng([seed, index, 2]), scene, "standard")[0]
+                shots = {lamp.name: photo(relief, lamp) for lamp in lamps}
+                a = shots["front"]
+                for side in ("left", "right"):
+                    b = shots[side]
+                    distance = np.linalg.norm(a.keypoints[:, None, :2] - b.keypoints[None, :, :2], axis=2)
+                    table = match_table(a.descriptors, b.descriptors, second=False)
+                    mutual = putative_matches(a.descriptors, b.descriptors, table=table).pairs
+                    gv = geometric_verification(a.keypoints, a.descriptors, b.keypoints, b.descriptors, GV_ALPHA,
+                                                GV_RHO, table=table).pairs
+                    row["pairs"] += 1
+                    row["keypoints_front"] += len(a)
+                    row["keypoints_side"] += len(b)
+                    row["repeatable"] += int((distance.min(axis=1) < RADIUS_PX).sum())
+                    row["fewer"] += min(len(a), len(b))
+                    row["correct"] += int((distance[mutual[:, 0], mutual[:, 1]] < RADIUS_PX).sum())
+                    row["gv_correct"] += int((distance[gv[:, 0], gv[:, 1]] < RADIUS_PX).sum()) if len(gv) else 0
+            n = row["pairs"]
+            row["repeatability"] = row["repeatable"] / max(row["fewer"], 1)
+            for key in ("keypoints_front", "keypoints_side", "repeatable", "correct", "gv_correct"):
+                row[key] /= n
+            print(f"{name:30s} {light:22s} keypoints {row['keypoints_front']:.0f} / {row['keypoints_side']:.0f}  "
+                  f"repeatable {row['repeatable']:.1f} ({row['repeatability']:.3f})  correct {row['correct']:.1f}  "
+                  f"GV correct {row['gv_correct']:.1f}  steep {row['steep']:.2f}", flush=True)
+    return out
 
 
 def plot(paths: list[Path], out: Path) -> None:
