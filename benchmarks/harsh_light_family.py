@@ -25,7 +25,7 @@ strongest: a mask of shadows and highlights on the detector's output).
 
     python benchmarks/harsh_light_family.py measure standard=DATA_S harsh=DATA_H --choice none \
         [--choice clahe:2:8 ...] [--max-surfaces N] --cache /work/data/elm/cache --json OUT.json
-    python benchmarks/harsh_light_family.py table OUT.json [OUT.json ...]
+    python benchmarks/harsh_light_family.py table OUT.json [OUT.json ...] [--compact]
     python benchmarks/harsh_light_family.py figure DATA SURFACE [SURFACE ...] --out PNG [--choice none] [--query left_0]
     python benchmarks/harsh_light_family.py rescore OUT.json [...] --cache DIR
     python benchmarks/harsh_light_family.py plot OUT.json [OUT.json ...] --out PNG
@@ -299,9 +299,43 @@ def machine() -> dict:
     return {"cpu": model, "cores": os.cpu_count(), "load_average": [round(v, 2) for v in os.getloadavg()]}
 
 
-def table(paths: list[Path]) -> None:
-    """Markdown tables of one or more JSON outputs of `measure`."""
+def compact_table(runs: list[dict]) -> None:
+    """One row per choice and light: per family the front↔side pair's repeatability and GV-correct
+    matches, the side-lit queries' rank-1 and share above every wrong score."""
+    print("| choice | light | elm: repeatability / GV correct a pair | elm: rank-1 / above every wrong | "
+          "redpine: repeatability / GV correct a pair | redpine: rank-1 / above every wrong |")
+    print("|---|---|---|---|---|---|")
+    for run in runs:
+        for light, entry in run["lights"].items():
+            cells = []
+            for family in FAMILY_CODES.values():
+                pair = entry["summary"]["pairs"][f"{family} front-side"]
+                score = entry["summary"]["scores"][family]
+                cells += [f"{pair['repeatability']:.3f} / {pair['gv_correct']:.1f}",
+                          f"{score['rank1']:.3f} / {score['above_all_wrong']:.3f}"]
+            print(f"| `{run['choice']}` | {light} | " + " | ".join(cells) + " |")
+
+
+def texture_table(result: dict) -> None:
+    """The markdown table of a `texture` output."""
+    print("| relief | light | keypoints front / side | repeatable (repeatability) | correct | GV correct | "
+          f"steeper than {STEEP_DEG:.0f}° |")
+    print("|---|---|---|---|---|---|---|")
+    for key, r in result["rows"].items():
+        name, light = key.split(" | ")
+        print(f"| {name} | {light} | {r['keypoints_front']:.0f} / {r['keypoints_side']:.0f} | {r['repeatable']:.1f} "
+              f"({r['repeatability']:.3f}) | {r['correct']:.1f} | {r['gv_correct']:.1f} | {r['steep']:.2f} |")
+
+
+def table(paths: list[Path], compact: bool = False) -> None:
+    """Markdown tables of one or more JSON outputs of `measure` (or of one `texture` output)."""
     runs = [json.loads(p.read_text()) for p in paths]
+    if "rows" in runs[0]:
+        texture_table(runs[0])
+        return
+    if compact:
+        compact_table(runs)
+        return
     print("| choice | light | family | photos | keypoints | near-black | near-white | keypoints on a shadow edge |")
     print("|---|---|---|---|---|---|---|---|")
     for run in runs:
@@ -326,8 +360,9 @@ def table(paths: list[Path]) -> None:
     for run in runs:
         for light, entry in run["lights"].items():
             for family, s in entry["summary"]["scores"].items():
+                tree = f"{s['tree_rank1']:.3f}" if "tree_rank1" in s else "—"
                 print(f"| `{run['choice']}` | {light} | {family} | {s['queries']} | {s['own_median']:.0f} | "
-                      f"{s['other_median']:.0f} | {s['rank1']:.3f} / {s.get('tree_rank1', float('nan')):.3f} | "
+                      f"{s['other_median']:.0f} | {s['rank1']:.3f} / {tree} | "
                       f"{s['above_all_wrong']:.3f} ({s['wrong_ceiling']}) |")
 
 
@@ -395,8 +430,8 @@ def texture(surfaces: int, seed: int, px_per_cm: float) -> dict:
     no trunk curvature, no camera pose, blur or noise: the photos share one pixel grid, so a true
     correspondence is the same pixel) lit by the three tripod lamps of a light (`sample_lamps`),
     exposed as `auto_exposure` does for the median bark, square-root gamma, downsized to the crops'
-    px_per_cm; the share of the window sloped more than STEEP_DEG (walls, whose shading turns with
-    the lamp); the service's SIFT signature of each; for the front photo against each side photo:
+    px_per_cm; the share of the window sloped more than STEEP_DEG, pixel by pixel of R (walls and
+    rough facets, whose shading turns with the lamp); the service's SIFT signature of each; for the front photo against each side photo:
     repeatability, correct mutual matches and GV-correct matches (service GV). Variants: the
     family as rendered; its albedo made flat (shading only: texture from relief); its relief made
     flat (albedo only); elm with its cork roughness and cross-cracks off; and, for the families as
@@ -530,6 +565,7 @@ def main(argv: list[str]) -> int:
     m.add_argument("--json", type=Path, required=True, help="one file per choice: the name gets -<choice>")
     t = sub.add_parser("table")
     t.add_argument("json", nargs="+", type=Path)
+    t.add_argument("--compact", action="store_true", help="one row per choice and light")
     f = sub.add_parser("figure")
     f.add_argument("data", type=Path)
     f.add_argument("surface", nargs="+")
@@ -569,7 +605,7 @@ def main(argv: list[str]) -> int:
         plot(args.json, args.out)
         return 0
     if args.command == "table":
-        table(args.json)
+        table(args.json, args.compact)
         return 0
     if args.command == "figure":
         figure(args.data, args.surface, args.choice, args.query, args.cache, args.out)
