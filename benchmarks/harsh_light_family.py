@@ -14,14 +14,18 @@ identify its 8 side-lit ones. This measures, for the same split and the same sig
   their σ-blurred grey images once aligned; the repeatability of the second photo's keypoints
   that lie on a shadow edge (≥ EDGE of their disk near-black) and of the others;
 - the service_bars protocol: gallery = the front-lit photos of every test surface (both
-  families), queries = the side-lit photos; per query the GV score of its own surface and of the
-  best other surface (a surface's score = its best photo's); rank-1 = own surface strictly first.
+  families), queries = the side-lit photos; per query the GV score of its own surface, of the
+  best other surface and of the best surface of another tree (a surface's score = its best
+  photo's); rank-1 = own surface strictly first.
 
 A *choice* changes the detector: `none` (the presets), a normalisation spec (`clahe:2:8`,
 `divide:16`, …: `SignatureConf.normalise`), `,contrast=T` (SIFT's threshold), `,sigma=S` (the
-blur before detection), `,shadow=F`
-(drop the keypoints whose disk is more than F near-black or near-white, then keep the γ
-strongest: a mask of shadows and highlights on the detector's output).
+blur before detection), `,shadow=F` (drop the keypoints whose disk is more than F near-black or
+near-white, then keep the γ strongest: a mask of shadows and highlights on the detector's output).
+
+`texture` renders fresh surfaces with the renderer's relief and shading and splits what SIFT
+matches across a lamp move into paint and relief (see `texture`). docs/eval/harsh_light_family.md
+has the figures.
 
     python benchmarks/harsh_light_family.py measure standard=DATA_S harsh=DATA_H --choice none \
         [--choice clahe:2:8 ...] [--max-surfaces N] --cache /work/data/elm/cache --json OUT.json
