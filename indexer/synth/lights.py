@@ -41,9 +41,10 @@ class LightSetup:
 
 
 # "standard": the lamp moved by ±35° around the trunk and raised 25–40°: strong but moderate
-# changes (SIFT + LR keeps mAP ≈ 0.9 on it). "harsh": side light at ±65° and 10–25°, near
-# grazing, so that ridges cast long shadows that swap sides between "left" and "right" — the
-# regime where the thesis found hand-crafted descriptors failing (Table 3.4: SIFT + GV mAP 0.27).
+# changes (SIFT + LR keeps mAP ≈ 0.9 on it). "harsh": side light at ±65°, and every lamp (the
+# front one too) at 10–25°, near grazing, so that ridges cast long shadows that swap sides
+# between "left" and "right" — the regime where the thesis found hand-crafted descriptors failing
+# (Table 3.4: SIFT + GV mAP 0.27).
 LIGHT_SETUPS = {
     "standard": LightSetup({"front": 0.0, "left": -35.0, "right": 35.0}, (25.0, 40.0)),
     "harsh": LightSetup({"front": 0.0, "left": -65.0, "right": 65.0}, (10.0, 25.0)),
