@@ -130,6 +130,7 @@ class Service:
                         gv_alpha=self.settings.gv_alpha,
                         gv_rho=self.settings.gv_rho,
                         query_max_side=self.settings.query_max_side,
+                        gv_threads=self.settings.gv_threads,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

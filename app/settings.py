@@ -20,6 +20,7 @@ from indexer.serving.defaults import (
     DEFAULT_TOP_K,
     GV_ALPHA,
     GV_RHO,
+    GV_THREADS,
     QUERY_MAX_SIDE,
 )
 from indexer.store.database import default_database_url
@@ -74,6 +75,10 @@ class Settings(BaseSettings):
     gv_rho: float = Field(
         GV_RHO, gt=0, le=1, description="Geometric verification: share ρ of the α neighbours that must agree. "
         "A calibrated threshold applies only to the α and ρ it was calibrated with."
+    )
+    gv_threads: int = Field(
+        GV_THREADS, ge=1, le=64, description="Threads one identification's geometric verification runs its "
+        "candidate groups on (one BLAS thread each; docs/decisions/blas-threads.md)."
     )
     max_upload_bytes: int = Field(20 * MEGABYTE, ge=1, description="Largest photo accepted (bytes).")
     max_pixels: int = Field(

@@ -522,7 +522,8 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
         "index_nlist": int(getattr(identifier.index._index, "nlist", 0)),
         "index_nprobe": int(getattr(identifier.index._index, "nprobe", 0)),
         "index_parameters": identifier.index.parameters(),
-        "candidates": identifier.candidates, "query_max_side": identifier.query_conf.max_side, "stages": stages,
+        "candidates": identifier.candidates, "query_max_side": identifier.query_conf.max_side,
+        "gv_threads": identifier.gv_threads, "stages": stages,
         "rank1_correct": f"{correct}/{len(queries)}", "cpu_per_query_ms": p50_p95(cpu_ms),
         "cpu_per_stage_ms": cpu_stages,
         "rss_mb": rss_mb, "peak_rss_during_queries_mb": peak_mb if reset else None,
@@ -545,11 +546,13 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
         out["index_compare"] = compare_indexes(store, identifier, query_bows)
     variants = [(f"{k} keypoints", {"max_keypoints": k}, identifier.query_max_side) for k in args.query_keypoints]
     variants += [(f"working side {m}", {}, m) for m in args.query_max_side]
-    served_side = identifier.query_max_side
-    for label, change, side in variants:
+    served_side, served_threads = identifier.query_max_side, identifier.gv_threads
+    variants += [(f"{t} GV threads", {}, served_side, t) for t in args.gv_threads]
+    for label, change, side, *threads in variants:
         maker = identifier.maker
         identifier.maker = SignatureMaker(maker.backend, replace(maker.conf, **change), maker.vocabulary)
         identifier.query_max_side = side
+        identifier.gv_threads = threads[0] if threads else served_threads
         try:
             totals, sig_ms, gv_ms, hits = [], [], [], 0
             for item, payload in queries:
@@ -561,6 +564,7 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
         finally:
             identifier.maker = maker
             identifier.query_max_side = served_side
+            identifier.gv_threads = served_threads
         out.setdefault("query_variants", {})[label] = {
             "total": p50_p95(totals), "signature": p50_p95(sig_ms), "gv": p50_p95(gv_ms),
             "rank1_correct": f"{hits}/{len(queries)}"}
@@ -650,7 +654,8 @@ def print_table(results: dict) -> None:
         if not sizes:
             continue
         side = entry["sizes"][sizes[0]].get("query_max_side")
-        print(f"queries detected at a working size of {side} px (long side; enrolled photos at the preset's)")
+        print(f"queries detected at a working size of {side} px (long side; enrolled photos at the preset's), "
+              f"GV on {entry['sizes'][sizes[0]].get('gv_threads')} threads")
         print("| stage | " + " | ".join(f"{s} p50 / p95 (ms)" for s in sizes) + " |")
         print("|---|" + "---|" * len(sizes))
         for stage in STAGES:
@@ -721,12 +726,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="also run the queries with this many query keypoints")
     parser.add_argument("--query-max-side", type=int, nargs="*", default=[],
                         help="also run the queries detected at this working size (enrolled ones unchanged)")
+    parser.add_argument("--gv-threads", type=int, nargs="*", default=[],
+                        help="also run the queries with GV's candidate groups on this many threads")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args(argv)
     if any(s < 1 for s in args.sizes) or args.queries < 1 or args.repeats < 1 or args.enroll_photos < 0:
         parser.error("sizes, --queries and --repeats must be positive")
-    if any(k < 1 for k in args.query_keypoints) or any(m < 64 for m in args.query_max_side):
-        parser.error("--query-keypoints must be positive and --query-max-side at least 64")
+    if any(k < 1 for k in args.query_keypoints + args.gv_threads) or any(m < 64 for m in args.query_max_side):
+        parser.error("--query-keypoints and --gv-threads must be positive and --query-max-side at least 64")
     started = time.perf_counter()
     results = run(args)
     results["wall_seconds"] = time.perf_counter() - started

@@ -34,6 +34,7 @@ Conventions
 from __future__ import annotations
 
 import math
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -560,7 +561,8 @@ def _mutual_pairs_chunk(q_aug: np.ndarray, half_qn: np.ndarray, group: list[np.n
 
 def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbours_q: np.ndarray,
                                    databases: list[tuple[np.ndarray, np.ndarray]], alpha: int = 15,
-                                   rho: float = 0.33, max_columns: int = 8192) -> list[np.ndarray]:
+                                   rho: float = 0.33, max_columns: int = 8192,
+                                   executor: Executor | None = None) -> list[np.ndarray]:
     """GV (one-to-one) of one query against many images, vectorised over all of them.
 
     The same decision as `indexer.core.matching.geometric_verification(..., one_to_one=True)` (mutual
@@ -570,6 +572,11 @@ def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbo
     database descriptors) and one support check over every putative match of every image;
     tests/indexer/test_identify.py checks the two agree. Used by the
     service's rerank over the 200 BoW candidates.
+
+    With `executor` (threads), the groups' GEMMs and nearest-neighbour passes run on it, each
+    with the BLAS threads of the caller's limit: numpy lets go of the GIL there, so a lone query
+    uses every core without OpenBLAS's own threads, which spin against each other on a shared
+    CPU (docs/decisions/blas-threads.md). The result does not depend on it.
 
     kp_q (Nq, 4), desc_q (Nq, D), neighbours_q (Nq, a) from `matching.spatial_neighbours`;
     databases: per image (descriptors (Ndb, D), neighbours (Ndb, a_db)). Returns per image the
@@ -587,16 +594,23 @@ def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbo
     half_qn = 0.5 * np.einsum("ij,ij->i", q, q)
     eligible = [c for c, (d, nb) in enumerate(databases) if len(d) and nb.shape[1] >= need]
     pairs: list[np.ndarray] = [np.zeros((0, 2), np.int32)] * len(databases)
+    groups: list[list[int]] = []
     group: list[int] = []
     columns = 0
     for position, c in enumerate(eligible):
         group.append(c)
         columns += len(databases[c][0])
         if columns >= max_columns or position == len(eligible) - 1:
-            found = _mutual_pairs_chunk(q_aug, half_qn, [databases[g][0] for g in group])
-            for g, p in zip(group, found):
-                pairs[g] = p
+            groups.append(group)
             group, columns = [], 0
+
+    def chunk(members: list[int]) -> list[np.ndarray]:
+        return _mutual_pairs_chunk(q_aug, half_qn, [databases[g][0] for g in members])
+
+    found_per_group = executor.map(chunk, groups) if executor is not None and len(groups) > 1 else map(chunk, groups)
+    for members, found in zip(groups, found_per_group):
+        for g, p in zip(members, found):
+            pairs[g] = p
     # One support check over every putative match of every image.
     counts = np.array([len(p) for p in pairs], np.int64)
     if counts.sum() == 0:

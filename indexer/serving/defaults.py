@@ -17,6 +17,10 @@ DEFAULT_RADIUS_KM = 5.0  # with lat/lon, trees farther than this are not searche
 # (source: docs/decisions/query-working-size.md).
 QUERY_MAX_SIDE = 1280
 
+# Threads GV's candidate groups run on within one query, each GEMM on the query's one BLAS thread
+# (source: docs/decisions/blas-threads.md).
+GV_THREADS = 2
+
 # The thesis's GV (§3.1): α = 15 neighbours, ρ = 0.33, "not adjusted". A stored calibration that
 # does not record its GV settings was made with these.
 THESIS_GV_ALPHA = 15

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,6 +41,7 @@ from indexer.serving.defaults import (
     DEFAULT_TOP_K,
     GV_ALPHA,
     GV_RHO,
+    GV_THREADS,
     QUERY_MAX_SIDE,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
@@ -114,7 +116,7 @@ class Identifier:
                  threshold: float | None = None, radius_km: float = DEFAULT_RADIUS_KM,
                  gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
                  ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
-                 query_max_side: int | None = QUERY_MAX_SIDE) -> None:
+                 query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -132,6 +134,8 @@ class Identifier:
         self.gv_alpha = int(gv_alpha)
         self.gv_rho = float(gv_rho)
         self.query_max_side = None if query_max_side is None else int(query_max_side)
+        self._gv_executor: ThreadPoolExecutor | None = None
+        self.gv_threads = gv_threads
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -140,14 +144,16 @@ class Identifier:
              radius_km: float = DEFAULT_RADIUS_KM, ivf_threshold: int = DEFAULT_IVF_THRESHOLD,
              backend: DescriptorBackend | None = None, signature_conf: SignatureConf | None = None,
              gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
-             blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE) -> Identifier:
+             blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
+             gv_threads: int = GV_THREADS) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend`, else `descriptor` at `precision` (`resolve_backend`, where
         ``auto`` is the served default). The signature conf is, in order: `signature_conf`, the
         one stored with the active vocabulary (`save_vocabulary(signature_conf=...)`), the
         backend's preset. Queries are detected at a working size of at most `query_max_side`
-        pixels (None: the signature conf's), enrolled photos at the conf's.
+        pixels (None: the signature conf's), enrolled photos at the conf's. GV's candidate
+        groups run on `gv_threads` threads (one BLAS thread each).
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -173,9 +179,24 @@ class Identifier:
         identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
-                         query_max_side=query_max_side)
+                         query_max_side=query_max_side, gv_threads=gv_threads)
         identifier.sync.last_consistency = consistency
         return identifier
+
+    @property
+    def gv_threads(self) -> int:
+        """Threads GV's candidate groups run on in one query (1: the query's own thread)."""
+        return self._gv_thread_count
+
+    @gv_threads.setter
+    def gv_threads(self, threads: int) -> None:
+        if isinstance(threads, bool) or int(threads) != threads or threads < 1:
+            raise ValueError(f"gv_threads must be a positive integer, got {threads!r}")
+        self._gv_thread_count = int(threads)
+        old, self._gv_executor = self._gv_executor, (
+            ThreadPoolExecutor(int(threads), thread_name_prefix="gv") if threads > 1 else None)
+        if old is not None:
+            old.shutdown(wait=True)
 
     # ---------------------------------------------------------------- what it serves
     @property
@@ -334,7 +355,7 @@ class Identifier:
         inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
                    else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
         verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
-                                                  inputs, self.gv_alpha, self.gv_rho)
+                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor)
         timer.lap("gv")
         similarities = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
         ranked = rank_trees(signature, enrolled, verified, similarities, max(top_k, 2))

@@ -10,6 +10,7 @@ third tree, FLAT-tree-1, to check that such a photo does not win queries.
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -376,6 +377,7 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
         assert printed["threshold"] == info["threshold"] == forest.store.get_json_setting(SETTING_THRESHOLD)
         assert printed["false_accept_rate"] <= 0.01 and printed["true_accept_rate"] == 1.0
         assert (info["gv_alpha"], info["gv_rho"]) == (GV_ALPHA, GV_RHO)  # the scores' GV, recorded
+        assert info["query_max_side"] == forest.identifier.query_conf.max_side == 1280  # and the query size
         threshold, source = forest.identifier.current_threshold()
         assert (threshold, source) == (printed["threshold"], "calibrated")
         result = forest.identifier.identify(forest.queries[5].path.read_bytes(), log=False)
@@ -426,3 +428,7 @@ def test_batched_gv_agrees_with_matching_geometric_verification():
         expected = geometric_verification(kp_q, desc_q, kp, desc, 15, 0.33, True).pairs if len(kp) else np.zeros((0, 2))
         assert np.array_equal(pairs, expected)
     assert len(batched[0]) > 100 and len(batched[2]) == len(batched[3]) == len(batched[4]) == 0
+    with ThreadPoolExecutor(2) as executor:  # the groups on two threads: the same pairs
+        threaded = batched_geometric_verification(kp_q, desc_q, spatial_neighbours(kp_q, 15), inputs, 15, 0.33,
+                                                  max_columns=600, executor=executor)
+    assert all(np.array_equal(a, b) for a, b in zip(batched, threaded))
