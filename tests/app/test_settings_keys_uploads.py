@@ -35,6 +35,8 @@ def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
         Settings(gv_rho=0.0)  # no neighbour would need to agree
     with pytest.raises(ValueError):
         Settings(query_max_side=32)  # below the smallest photo a signature is made of
+    with pytest.raises(ValueError):
+        Settings(gv_threads=0)
     assert Settings.model_fields["query_max_side"].default == QUERY_MAX_SIDE
 
 
