@@ -36,7 +36,6 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -47,6 +46,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.detector_choice import cpu_model  # noqa: E402
 from indexer.core import matching  # noqa: E402
 from indexer.core.imageio import read_image, read_mask  # noqa: E402
 from indexer.core.signatures import (  # noqa: E402
@@ -70,16 +70,6 @@ FRONT_POSE = "front"
 def pose_of(item: EvalItem) -> str:
     """'front', 'left' or 'right' from a synth photo name (<surface>_<pose>_<n>.jpg)."""
     return item.path.stem.rsplit("_", 2)[-2]
-
-
-def cpu_description() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def scaled_signature(item: EvalItem, scale: float, backend, conf, cache: Path) -> tuple[Signature, float]:
@@ -232,13 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     with threadpool_limits(limits=1, user_api="blas"):  # as the service: one BLAS thread per query
         results = [run_forest(args, forest) for forest in args.forests]
-    print(f"\nCPU: {cpu_description()}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.1f}; "
+    print(f"\nCPU: {cpu_model()}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.1f}; "
           f"{args.descriptor}; candidates {args.candidates}; GV α {GV_ALPHA} ρ {GV_RHO}; "
           f"{time.time() - started:.0f} s\n")
     print(table(results))
     out = args.out or args.work / "results.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"command": " ".join(sys.argv), "cpu": cpu_description(),
+    out.write_text(json.dumps({"command": " ".join(sys.argv), "cpu": cpu_model(),
                                "load_average": os.getloadavg(), "results": results}, indent=1))
     return 0
 
