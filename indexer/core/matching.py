@@ -570,7 +570,7 @@ def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbo
     ceil(ρ·α) of the query keypoint's α spatial neighbours are matched to one of the database
     keypoint's α spatial neighbours), computed with one GEMM per group of images (≈ max_columns
     database descriptors) and one support check over every putative match of every image;
-    tests/indexer/test_identify.py checks the two agree. Used by the
+    tests/indexer/serving/test_identifier.py checks the two agree (with and without an executor). Used by the
     service's rerank over the 200 BoW candidates.
 
     With `executor` (threads), the groups' GEMMs and nearest-neighbour passes run on it, each
