@@ -15,9 +15,9 @@ from pathlib import Path
 from app.jobs import EnrollmentWorker, StagedPhoto, stage_job, stage_retry
 from app.metrics import Metrics
 from app.settings import Settings
-from indexer.core.signatures import BackendUnavailable, DescriptorBackend
+from indexer.core.signatures import BackendUnavailable
 from indexer.serving.admission import SignatureSlots
-from indexer.serving.backends import resolve_backend
+from indexer.serving.backends import ServedDescriptors, resolve_descriptors
 from indexer.serving.enrollment_jobs import active_job_count
 from indexer.serving.errors import NotReady
 from indexer.serving.housekeeping import sweep
@@ -40,7 +40,7 @@ class Service:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self._backend: DescriptorBackend | None = None  # resolved once (loading an ONNX model is not free)
+        self._backends: ServedDescriptors | None = None  # resolved once (loading an ONNX model is not free)
         self.metrics = Metrics()
         self.signature_slots = SignatureSlots(settings.signature_slots, settings.signature_queue,
                                               settings.busy_retry_after_s)
@@ -119,11 +119,12 @@ class Service:
         with self._open_lock:
             if self._identifier is None and self.store is not None:
                 try:
-                    if self._backend is None:
-                        self._backend = resolve_backend(self.settings.descriptor, self.settings.precision)
+                    if self._backends is None:
+                        self._backends = resolve_descriptors(self.settings.descriptor, self.settings.precision)
                     self._identifier = Identifier.open(
                         self.store,
-                        backend=self._backend,
+                        backend=self._backends.backend,
+                        companion=self._backends.companion,
                         candidates=self.settings.candidates,
                         threshold=self.settings.threshold,
                         radius_km=self.settings.radius_km,

@@ -27,7 +27,7 @@ from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
 
-Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark"]
+Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
 Precision = Literal["int8", "fp32"]
 
 
@@ -41,9 +41,10 @@ class Settings(BaseSettings):
         None, description="SQLAlchemy URL; default sqlite:///<data_dir>/barkid.sqlite (WAL). PostgreSQL works too."
     )
     descriptor: Descriptor = Field(
-        "auto", description="Descriptor backend; 'auto' = a learned descriptor only when it leads SIFT on "
-        "standard light, harsh light and a held-out bark family, else SIFT (models/weights/MODEL_CARD.md; "
-        "/readyz names the choice)."
+        "auto", description="Descriptor backend; 'auto' = a learned descriptor (or a fusion) only when it leads "
+        "SIFT on standard light, harsh light and a held-out bark family, else SIFT (models/weights/MODEL_CARD.md; "
+        "/readyz names the choice). A fusion 'sift+deepbark' stores and verifies both descriptors of SIFT's "
+        "keypoints and scores by the sum of both GV counts (docs/decisions/served-fusion.md)."
     )
     precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
     candidates: int = Field(

@@ -40,7 +40,8 @@ def readyz(service: ServiceDep) -> JSONResponse:
             if status["index_generation"] != status["database_generation"]:
                 identifier.ensure_consistent()  # another process enrolled or deleted: catch up
                 status = identifier.status()
-            status["selection"] = served_selection(service.settings.descriptor, status["descriptor_model"])
+            status["selection"] = served_selection(service.settings.descriptor,
+                                                   status["companion_model"] or status["descriptor_model"])
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])
             checks["index"] = consistent

@@ -460,6 +460,27 @@ def compute_signature(image: np.ndarray, mask: np.ndarray | None, backend: Descr
     Returns keypoints (N, 4) f32 in the photo's frame (the full photo's for a reduced decode), descriptors (N, 128) f32, N ≤ γ, and the
     TF-IDF BoW (k,) when `vocabulary` is given (its descriptor model must be the backend's).
     """
+    return _signatures(image, mask, (backend,), conf, vocabulary)[0]
+
+
+def compute_signature_pair(image: np.ndarray, mask: np.ndarray | None, backend: DescriptorBackend,
+                           companion: DescriptorBackend, conf: SignatureConf,
+                           vocabulary: Vocabulary | None = None) -> tuple[Signature, Signature]:
+    """`backend`'s signature of one photo (as `compute_signature`) and `companion`'s descriptors
+    of the same keypoints, detected once: the companion's patches are cut at `backend`'s
+    keypoints (`conf.patch_mode`), so the two signatures share keypoints (N, 4) and their matches
+    are pairs of the same two images. The companion's signature has no BoW (bow None)."""
+    if getattr(companion, "detects_keypoints", False):
+        raise ValueError(f"{companion.name} detects its own keypoints; a companion describes another's")
+    primary, second = _signatures(image, mask, (backend, companion), conf, vocabulary)
+    return primary, second
+
+
+def _signatures(image: np.ndarray, mask: np.ndarray | None, backends: tuple[DescriptorBackend, ...],
+                conf: SignatureConf, vocabulary: Vocabulary | None) -> list[Signature]:
+    """The signatures of `backends` at one detection of `conf` (the first backend's conf); the
+    BoW of `vocabulary` for the first only."""
+    backend = backends[0]
     if conf.descriptor != backend.name:
         raise ValueError(f"conf is for {conf.descriptor!r} but the backend is {backend.name!r}")
     if vocabulary is not None and vocabulary.descriptor_model != backend.model_id:
@@ -470,18 +491,22 @@ def compute_signature(image: np.ndarray, mask: np.ndarray | None, backend: Descr
     prepared = prepare(image, mask, conf)
     if getattr(backend, "detects_keypoints", False):  # DISK: its own keypoints, the same bark rule and γ
         keypoints, descriptors = backend.detect_and_describe(prepared.small, prepared.allowed, conf)
+        described = [descriptors]
     else:
         keypoints = detect_keypoints(prepared, conf)
-        source = prepared.blurred if backend.reads_blurred else prepared.small
-        descriptors = backend.describe(source, keypoints, patch_mode=conf.patch_mode)
-    if descriptors.shape[0] != len(keypoints):
-        raise RuntimeError(f"{backend.name} returned {descriptors.shape[0]} descriptors for "
-                           f"{len(keypoints)} keypoints")
-    signature = Signature(to_input_frame(keypoints, prepared.scale),
-                          np.ascontiguousarray(descriptors, np.float32), None, backend.model_id)
+        described = [b.describe(prepared.blurred if b.reads_blurred else prepared.small, keypoints,
+                                patch_mode=conf.patch_mode) for b in backends]
+    frame_keypoints = to_input_frame(keypoints, prepared.scale)
+    out = []
+    for b, descriptors in zip(backends, described):
+        if descriptors.shape[0] != len(keypoints):
+            raise RuntimeError(f"{b.name} returned {descriptors.shape[0]} descriptors for "
+                               f"{len(keypoints)} keypoints")
+        out.append(Signature(frame_keypoints.copy() if out else frame_keypoints,
+                             np.ascontiguousarray(descriptors, np.float32), None, b.model_id))
     if vocabulary is not None:
-        signature.bow = vocabulary.bow(signature.descriptors, descriptor_model=backend.model_id)
-    return signature
+        out[0].bow = vocabulary.bow(out[0].descriptors, descriptor_model=backend.model_id)
+    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -167,7 +167,7 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
     neg = best_scores(identifier, negatives, progress=progress, desc="negatives")
     calibration = threshold_from_scores(pos[:, 0], neg[:, 0], target_far)
     margin = margin_from_scores(pos, neg, calibration.threshold, target_far)
-    calibration = Calibration(**(calibration.to_dict() | margin | {"descriptor_model": identifier.descriptor_model,
+    calibration = Calibration(**(calibration.to_dict() | margin | {"descriptor_model": identifier.scoring_model,
                                                                    "gv_alpha": identifier.gv_alpha,
                                                                    "gv_rho": identifier.gv_rho,
                                                                    "query_max_side": identifier.query_conf.max_side}))

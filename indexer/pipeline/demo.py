@@ -21,7 +21,7 @@ from indexer.core.signatures import SignatureConf, preset
 from indexer.pipeline.calibrate import calibrate
 from indexer.pipeline.enroll import enroll_items, train_vocabulary_from
 from indexer.pipeline.photos import DISTRACTOR_DIR, crop_synth_dataset, discover_photos, hold_out
-from indexer.serving.backends import resolve_backend
+from indexer.serving.backends import resolve_descriptors
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from indexer.serving.identifier import Identifier
 from indexer.serving.status import image_count
@@ -90,12 +90,12 @@ def enroll_demo_forest(store: Store, *, descriptor: str = "auto", precision: str
     novel_tree = render_order[-1]
     enrolled_items = [i for i in items if i.tree_ref != novel_tree]
     kept, held = hold_out(enrolled_items, held_out_per_surface)
-    backend = resolve_backend(descriptor, precision, weights_dir)
+    backend, companion = resolve_descriptors(descriptor, precision, weights_dir)
     conf = demo_signature_conf(backend.name)
     vocabulary = train_vocabulary_from(kept, backend, conf, k=DEMO_VOCABULARY_K, seed=seed, progress=progress)
     save_vocabulary(store, vocabulary, signature_conf=conf)
-    identifier = Identifier.open(store, backend=backend, signature_conf=conf, gv_alpha=gv_alpha, gv_rho=gv_rho,
-                                 query_max_side=query_max_side)
+    identifier = Identifier.open(store, backend=backend, companion=companion, signature_conf=conf,
+                                 gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side)
     locations = {ref: (DEMO_ORIGIN[0] + 0.0009 * n, DEMO_ORIGIN[1] + 0.0004 * n)
                  for n, ref in enumerate(render_order)}
     report = enroll_items(identifier, kept, progress=progress, locations=locations)

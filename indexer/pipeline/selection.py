@@ -4,7 +4,8 @@
                   [--out models/weights/selection.json]
 
 Each REPORT is the report.json of one `barkid eval DATA --descriptor sift,deepbark,...
---scoring gv --gv-alpha 10 --gv-rho 0.2` run (the service's GV) on held-out test surfaces of
+--scoring gv --gv-alpha 10 --gv-rho 0.2 [--fusion sift+deepbark]` run (the service's GV; a
+fusion enters as a candidate by its sum-of-GV row, the score the service serves) on held-out test surfaces of
 one condition: standard light, harsh light, and a bark family the learned models never saw
 (`--family` names it). The record keeps, per candidate descriptor and condition, its GV mAP and
 SIFT's from the same run, with the run's command, data and counts, and the choice that
@@ -20,12 +21,22 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from indexer.serving.backends import BASELINE_DESCRIPTOR, SELECTION_CONDITIONS, SHIPPED_WEIGHTS_DIR, auto_choice
+from indexer.serving.backends import (
+    BASELINE_DESCRIPTOR,
+    FUSIONS,
+    SELECTION_CONDITIONS,
+    SHIPPED_WEIGHTS_DIR,
+    auto_choice,
+    split_descriptor,
+)
 from indexer.serving.defaults import GV_ALPHA, GV_RHO
 from models.files import write_durable
 
 SELECTION_FORMAT = "barkid-selection/1"
 DEFAULT_OUT = SHIPPED_WEIGHTS_DIR / "selection.json"
+# The fused row of `barkid eval --fusion` that is what the service serves for a fusion: the sum of
+# both descriptors' GV counts (indexer.serving.identifier; docs/decisions/served-fusion.md).
+SERVED_FUSION_SCORING = "sum_gv"
 
 
 class SelectionError(ValueError):
@@ -33,13 +44,28 @@ class SelectionError(ValueError):
 
 
 def _gv_maps(report: dict[str, Any], path: Path) -> dict[str, float]:
-    """{descriptor: GV mAP} of a report's main experiment without distractors."""
+    """{descriptor: GV mAP} of a report's main experiment without distractors; a servable fusion
+    (`FUSIONS`, measured by `barkid eval --fusion`) by its `SERVED_FUSION_SCORING` row, the score
+    the service computes for it."""
     maps = {row["descriptor"]: float(row["summary"]["map"]) for row in report.get("main", [])
-            if row.get("scoring") == "gv" and int(row.get("distractors", 0)) == 0}
+            if int(row.get("distractors", 0)) == 0 and (
+                row.get("scoring") == "gv"
+                or (row.get("descriptor") in FUSIONS and row.get("scoring") == SERVED_FUSION_SCORING))}
     if BASELINE_DESCRIPTOR not in maps:
         raise SelectionError(f"{path}: no {BASELINE_DESCRIPTOR} GV result; run barkid eval with "
                              f"--descriptor {BASELINE_DESCRIPTOR},... --scoring gv")
     return maps
+
+
+def _model_ids(report: dict[str, Any]) -> dict[str, str | None]:
+    """{descriptor: model id} of a report; a fusion's is its learned companion's (what the
+    service checks the weights it loads against)."""
+    ids = {d["descriptor"]: d.get("model_id") for d in report.get("descriptors", [])}
+    for name in FUSIONS:
+        companion = split_descriptor(name)[1]
+        if companion in ids:
+            ids[name] = ids[companion]
+    return ids
 
 
 def _synth_source(dataset_root: str) -> dict[str, Any] | None:
@@ -75,7 +101,7 @@ def read_condition(path: Path) -> dict[str, Any]:
            "data": dataset.get("root"), "test_surfaces": dataset.get("test_surfaces"),
            "precision": conf.get("precision"), "gv_alpha": alpha, "gv_rho": rho,
            "maps": _gv_maps(report, Path(path)),
-           "model_ids": {d["descriptor"]: d.get("model_id") for d in report.get("descriptors", [])}}
+           "model_ids": _model_ids(report)}
     synth = _synth_source(str(dataset.get("root", "")))
     if synth is not None:
         run["rendered"] = synth
@@ -101,7 +127,7 @@ def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: s
                             "conditions": conditions}
     record: dict[str, Any] = {
         "format": SELECTION_FORMAT,
-        "rule": (f"auto serves a learned descriptor only when its GV mAP leads {BASELINE_DESCRIPTOR}'s "
+        "rule": (f"auto serves a learned descriptor (or a fusion) only when its GV mAP leads {BASELINE_DESCRIPTOR}'s "
                  f"from the same run under every condition of {list(SELECTION_CONDITIONS)}; "
                  f"otherwise {BASELINE_DESCRIPTOR}"),
         "scoring": {"kind": "gv", "gv_alpha": GV_ALPHA, "gv_rho": GV_RHO},
@@ -152,7 +178,7 @@ def cli(argv: list[str]) -> int:
     record = json.loads(path.read_text())
     for name, entry in record["candidates"].items():
         for condition, row in entry["conditions"].items():
-            print(f"{name:<12} {condition:<16} GV mAP {row['map']:.3f}  sift {row['sift_map']:.3f}")
+            print(f"{name:<16} {condition:<16} GV mAP {row['map']:.3f}  sift {row['sift_map']:.3f}")
     print(f"auto serves {record['chosen']['descriptor']}: {record['chosen']['reason']}")
     print(f"record: {path}")
     return 0

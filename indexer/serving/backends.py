@@ -1,6 +1,6 @@
-"""The descriptor backend a service runs (`resolve_backend`), how ``auto`` picks it
-(`auto_choice`, from the evaluation record `models/weights/selection.json`), and its row in the
-models table."""
+"""The descriptor backends a service runs (`resolve_descriptors`: SIFT, a learned model, or a
+fusion "sift+deepbark" of SIFT and a companion), how ``auto`` picks them (`auto_choice`, from the
+evaluation record `models/weights/selection.json`), and their rows in the models table."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import models
 from indexer.core.signatures import DescriptorBackend, OnnxBackend, make_backend
@@ -25,6 +25,9 @@ CONDITION_WORDS = {"standard": "on standard light", "harsh": "under harsh light"
                    "held_out_family": "on a bark family held out of training"}
 SELECTION_FILE = "selection.json"
 SHIPPED_WEIGHTS_DIR = Path(models.__file__).resolve().parent / "weights"
+# The fusions a service can serve: SIFT's signature (BoW, index) with a learned companion
+# described at the same keypoints, scored by the sum of both GV counts (docs/decisions/served-fusion.md).
+FUSIONS = ("sift+deepbark", "sift+squeezebark")
 
 
 @dataclass(frozen=True)
@@ -107,25 +110,58 @@ def choose_descriptor(descriptor: str = "auto", weights_dir: Path | None = None)
     return auto_choice(load_selection(weights_dir))
 
 
-def resolve_backend(descriptor: str = "auto", precision: str = "int8",
-                    weights_dir: Path | None = None) -> DescriptorBackend:
-    """A descriptor backend by name; ``auto`` as `choose_descriptor` says. When ``auto`` picks a
-    learned model whose id is not the one the record measured (other weights or precision), the
-    evidence is not about it: SIFT.
+class ServedDescriptors(NamedTuple):
+    """What an identifier serves: `backend` (its signature carries the BoW and feeds the index)
+    and `companion` (None, or a learned model described at the backend's keypoints)."""
+
+    backend: DescriptorBackend
+    companion: DescriptorBackend | None = None
+
+    @property
+    def learned(self) -> DescriptorBackend:
+        """The learned part the selection record's evidence is about (the companion of a fusion)."""
+        return self.companion if self.companion is not None else self.backend
+
+
+def split_descriptor(name: str) -> tuple[str, str | None]:
+    """"sift+deepbark" -> ("sift", "deepbark"); "deepbark" -> ("deepbark", None). Raises
+    ValueError for a fusion not in `FUSIONS`."""
+    if "+" not in name:
+        return name, None
+    if name not in FUSIONS:
+        raise ValueError(f"unknown fusion {name!r}; expected one of {FUSIONS}")
+    backend, companion = name.split("+", 1)
+    return backend, companion
+
+
+def resolve_descriptors(descriptor: str = "auto", precision: str = "int8",
+                        weights_dir: Path | None = None) -> ServedDescriptors:
+    """The backends of a descriptor setting (a name, a fusion of `FUSIONS`, or ``auto`` as
+    `choose_descriptor` says). When ``auto`` picks a learned model (or a fusion) whose learned
+    model id is not the one the record measured (other weights or precision), the evidence is not
+    about it: SIFT.
 
     Raises `signatures.BackendUnavailable` when a learned model's weights are missing."""
     choice = choose_descriptor(descriptor, weights_dir)
-    backend = make_backend(choice.descriptor, precision, weights_dir)
-    if descriptor == "auto" and choice.model_id is not None and backend.model_id != choice.model_id:
+    name, companion_name = split_descriptor(choice.descriptor)
+    served = ServedDescriptors(make_backend(name, precision, weights_dir),
+                               None if companion_name is None else make_backend(companion_name, precision, weights_dir))
+    if descriptor == "auto" and choice.model_id is not None and served.learned.model_id != choice.model_id:
         log.warning("the selection record measured %s, not %s: auto serves %s",
-                    choice.model_id, backend.model_id, BASELINE_DESCRIPTOR)
-        return make_backend(BASELINE_DESCRIPTOR, precision, weights_dir)
-    return backend
+                    choice.model_id, served.learned.model_id, BASELINE_DESCRIPTOR)
+        return ServedDescriptors(make_backend(BASELINE_DESCRIPTOR, precision, weights_dir))
+    return served
+
+
+def resolve_backend(descriptor: str = "auto", precision: str = "int8",
+                    weights_dir: Path | None = None) -> DescriptorBackend:
+    """The backend of `resolve_descriptors` (the one whose signature carries the BoW)."""
+    return resolve_descriptors(descriptor, precision, weights_dir).backend
 
 
 def served_selection(descriptor: str, served_model_id: str, weights_dir: Path | None = None) -> str:
-    """Why the setting `descriptor` serves `served_model_id` (as `resolve_backend` chose it), in
-    words for /readyz."""
+    """Why the setting `descriptor` serves `served_model_id` (the learned model of what
+    `resolve_descriptors` chose: a fusion's companion), in words for /readyz."""
     choice = choose_descriptor(descriptor, weights_dir)
     if descriptor == "auto" and choice.model_id is not None and choice.model_id != served_model_id:
         return (f"the selection record measured {choice.model_id}, not the {choice.descriptor} "

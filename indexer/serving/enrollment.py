@@ -1,9 +1,9 @@
 """Enrolling one photo so that, after a crash, it is either fully enrolled (database row +
 signature + index entry) or absent:
 
-1. decode and compute the signature, outside any transaction (nothing written yet); the photo
+1. decode and compute the signature (and the companion's, `SignatureMaker`), outside any transaction (nothing written yet); the photo
    (and mask) is stored content-addressed and durably (`photo_files`);
-2. one database transaction inserts the image and its signature — and, for the first photo of a
+2. one database transaction inserts the image and its signature rows — and, for the first photo of a
    new surface (`NewSurface`), the surface (and its tree) too, so no crash leaves a surface
    without photos —, bumps ``index_generation`` and, for a bulk job, marks its enrollment item
    done with the image id; commit (fsync, WAL);
@@ -43,7 +43,7 @@ from indexer.serving.errors import AlreadyExists, DuplicateImage, IdentifyError,
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.photo_files import remove_unreferenced, store_mask, store_photo
 from indexer.serving.signature_maker import SignatureMaker
-from indexer.serving.signature_rows import signature_record
+from indexer.serving.signature_rows import signature_records
 from indexer.store.schema import EnrollmentItem, ImageRecord, Surface, Tree
 
 log = logging.getLogger("barkid.enrollment")
@@ -89,8 +89,8 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
     digest = sha256_bytes(image_bytes)
     with store.sessionmaker() as session:  # fail fast, before the costly signature
         _check_surface(session, surface_id, digest, allow_duplicate)
-    signature = maker.signature(image, mask)
-    signature_row = signature_record(signature, maker, gv_alpha)
+    signature, companion = maker.signatures(image, mask)
+    signature_rows = signature_records(signature, companion, maker, gv_alpha)
     written: list[Path] = []
     try:
         with storage_full_guard(f"the photo {name}"):
@@ -109,13 +109,13 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
                 try:
                     previous, generation, image_id = _commit_image(
                         store, surface_id, digest, allow_duplicate, name, image, image_bytes, photo, mask_file,
-                        signature_row, enrollment_item_id)
+                        signature_rows, enrollment_item_id)
                     break
                 except IntegrityError:
                     chosen_here = isinstance(surface_id, NewSurface) and surface_id.label is None
                     if not chosen_here or attempt == LABEL_ATTEMPTS - 1:
                         raise
-                    signature_row = signature_record(signature, maker, gv_alpha)  # a fresh, unsaved row
+                    signature_rows = signature_records(signature, companion, maker, gv_alpha)  # fresh, unsaved rows
         except IntegrityError as error:
             _remove_files(sync, written)
             with store.sessionmaker() as session:
@@ -137,7 +137,7 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
 
 
 def _commit_image(store, surface_id: SurfaceTarget, digest: str, allow_duplicate: bool, name: str,
-                  image: np.ndarray, image_bytes: bytes, photo: Path, mask_file: Path | None, signature_row,
+                  image: np.ndarray, image_bytes: bytes, photo: Path, mask_file: Path | None, signature_rows,
                   enrollment_item_id: int | None) -> tuple[int, int, int]:
     """The enrollment's one transaction (see the module); (previous generation, new generation,
     image id) once committed."""
@@ -151,8 +151,9 @@ def _commit_image(store, surface_id: SurfaceTarget, digest: str, allow_duplicate
                              bytes=len(image_bytes))
         session.add(record)
         session.flush()
-        signature_row.image_id = record.id
-        session.add(signature_row)
+        for row in signature_rows:
+            row.image_id = record.id
+            session.add(row)
         if enrollment_item_id is not None:
             _mark_item_done(session, enrollment_item_id, record.id, target)
         previous = store.index_generation(session)

@@ -3,8 +3,9 @@
 Identify (``Identifier.identify``): decode → signature (keypoints, descriptors, BoW) → FAISS BoW
 search for the top ``candidates`` (200) images, restricted *inside* the search to the images of
 trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a location stay
-admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
-→ per tree, the best GV score over its images → the decision (`thresholds.decide`): the best
+admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate — with a
+companion descriptor (a fusion such as sift+deepbark), GV of both descriptors' matches and the
+image's score the sum of both counts → per tree, the best GV score over its images → the decision (`thresholds.decide`): the best
 tree's score below the novel-surface threshold → novel; above it but less than the calibrated
 tree margin ahead of the second-best other tree → ambiguous; else that tree. Every stage is
 timed (milliseconds).
@@ -22,6 +23,7 @@ import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import faiss
@@ -31,7 +33,7 @@ from indexer.core.imageio import decode_image, photo_size
 from indexer.core.matching import batched_geometric_verification, spatial_neighbours
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
-from indexer.serving.backends import register_model, resolve_backend
+from indexer.serving.backends import register_model, resolve_descriptors
 from indexer.serving.blas import BlasLimit
 from indexer.serving.candidates import CandidateSignature, load_candidates
 from indexer.serving.catalogue import validate_location
@@ -55,7 +57,7 @@ from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.reindex import reindex
 from indexer.serving.results import Candidate, IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
-from indexer.serving.status import IdentifierStatus, catalogue_counts
+from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
 from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent
@@ -83,15 +85,17 @@ class StageTimer:
 
 
 def rank_trees(query: Signature, candidates: list[CandidateSignature], verified: list[np.ndarray],
-               similarities: dict[int, float], top_k: int) -> list[Candidate]:
-    """Per tree, its best image (most verified matches, then BoW similarity); the best `top_k`
-    trees ranked. verified[i] (M, 2) int: the GV pairs of candidates[i]."""
+               similarities: dict[int, float], top_k: int, scores: list[int] | None = None) -> list[Candidate]:
+    """Per tree, its best image (highest score, then BoW similarity); the best `top_k` trees
+    ranked. verified[i] (M, 2) int: the GV pairs of candidates[i] (the matches drawn);
+    scores[i]: its score (None: len(verified[i]), the verified matches)."""
+    scores = [len(pairs) for pairs in verified] if scores is None else scores
     best_per_tree: dict[int, tuple[int, float, CandidateSignature, np.ndarray]] = {}
-    for enrolled, pairs in zip(candidates, verified):
-        key = (len(pairs), similarities[enrolled.image_id])
+    for enrolled, pairs, score in zip(candidates, verified, scores):
+        key = (int(score), similarities[enrolled.image_id])
         current = best_per_tree.get(enrolled.tree_id)
         if current is None or key > (current[0], current[1]):
-            best_per_tree[enrolled.tree_id] = (len(pairs), similarities[enrolled.image_id], enrolled, pairs)
+            best_per_tree[enrolled.tree_id] = (int(score), similarities[enrolled.image_id], enrolled, pairs)
     ranked = sorted(best_per_tree.values(), key=lambda t: (-t[0], -t[1], t[2].tree_id))[:top_k]
     out = []
     for rank, (score, similarity, enrolled, pairs) in enumerate(ranked, start=1):
@@ -116,14 +120,15 @@ class Identifier:
                  threshold: float | None = None, radius_km: float = DEFAULT_RADIUS_KM,
                  gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
                  ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
-                 query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS) -> None:
+                 query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS,
+                 companion: DescriptorBackend | None = None) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
                                            or query_max_side < 64):
             raise ValueError(f"query_max_side must be an integer >= 64 or None, got {query_max_side!r}")
         self.store = store
-        self.maker = SignatureMaker(backend, signature_conf, vocabulary)
+        self.maker = SignatureMaker(backend, signature_conf, vocabulary, companion)
         self.sync = IndexSync(store, index, dim=vocabulary.k, descriptor_model=self.maker.descriptor_model,
                               vocabulary_version=self.maker.vocabulary_version, ivf_threshold=ivf_threshold)
         self.thresholds = ThresholdLookup(store)
@@ -145,11 +150,12 @@ class Identifier:
              backend: DescriptorBackend | None = None, signature_conf: SignatureConf | None = None,
              gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
-             gv_threads: int = GV_THREADS) -> Identifier:
+             gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
-        The backend is `backend`, else `descriptor` at `precision` (`resolve_backend`, where
-        ``auto`` is the served default). The signature conf is, in order: `signature_conf`, the
+        The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
+        None), else `descriptor` at `precision` (`resolve_descriptors`, where ``auto`` is the
+        served default; a fusion such as "sift+deepbark" gives both). The signature conf is, in order: `signature_conf`, the
         one stored with the active vocabulary (`save_vocabulary(signature_conf=...)`), the
         backend's preset. Queries are detected at a working size of at most `query_max_side`
         pixels (None: the signature conf's), enrolled photos at the conf's. GV's candidate
@@ -164,14 +170,18 @@ class Identifier:
         """
         if faiss_threads is not None:
             faiss.omp_set_num_threads(int(faiss_threads))
-        backend = backend if backend is not None else resolve_backend(descriptor, precision, weights_dir)
+        if backend is None:
+            backend, companion = resolve_descriptors(descriptor, precision, weights_dir)
         conf = signature_conf if signature_conf is not None else load_signature_conf(store, backend.model_id)
         if conf is None:
             conf = SIGNATURE_PRESETS[backend.name]
-        for mismatch in patch_mismatches(conf, backend):
-            log.warning("%s: signature settings differ from the model's training: %s", backend.model_id, mismatch)
+        for described in (backend, companion):
+            if described is None:
+                continue
+            for mismatch in patch_mismatches(replace(conf, descriptor=described.name), described):
+                log.warning("%s: signature settings differ from the model's training: %s", described.model_id, mismatch)
+            register_model(store, described)
         vocabulary = load_vocabulary(store, backend.model_id)
-        register_model(store, backend)
         path = Path(index_path) if index_path is not None else store.index_path
         index, consistency = ensure_consistent(
             store, vocabulary.k, path, descriptor_model=backend.model_id,
@@ -179,7 +189,7 @@ class Identifier:
         identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
-                         query_max_side=query_max_side, gv_threads=gv_threads)
+                         query_max_side=query_max_side, gv_threads=gv_threads, companion=companion)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -217,8 +227,18 @@ class Identifier:
         return self.maker.vocabulary
 
     @property
+    def companion(self) -> DescriptorBackend | None:
+        return self.maker.companion
+
+    @property
     def descriptor_model(self) -> str:
+        """The backend's model id (the BoW and the index are its)."""
         return self.maker.descriptor_model
+
+    @property
+    def scoring_model(self) -> str:
+        """What a GV score counts the matches of (`SignatureMaker.scoring_model`)."""
+        return self.maker.scoring_model
 
     @property
     def vocabulary_version(self) -> str:
@@ -240,7 +260,7 @@ class Identifier:
     def decision_settings(self) -> DecisionSettings:
         """Threshold and minimum tree margin with their sources (`ThresholdLookup.settings`)."""
         return self.thresholds.settings(override=self.threshold_override, gv_alpha=self.gv_alpha,
-                                        gv_rho=self.gv_rho, descriptor_model=self.descriptor_model,
+                                        gv_rho=self.gv_rho, descriptor_model=self.scoring_model,
                                         query_max_side=self.query_conf.max_side,
                                         signature_max_side=self.signature_conf.max_side)
 
@@ -337,7 +357,7 @@ class Identifier:
                 raise IdentifyError("no photo given")
             image = decode_image(bytes(image_bytes), name=name, max_side=conf.max_side)
         timer.lap("decode")
-        signature = self.maker.signature(image, mask, conf=conf)
+        signature, companion = self.maker.signatures(image, mask, conf=conf)
         query_neighbours = spatial_neighbours(signature.keypoints, self.gv_alpha)
         timer.lap("signature")
         self.sync.refresh_if_stale()
@@ -356,9 +376,12 @@ class Identifier:
                    else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
         verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
                                                   inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor)
+        scores = None
+        if companion is not None:
+            verified, scores = self._companion_gv(signature, companion, query_neighbours, enrolled, inputs, verified)
         timer.lap("gv")
         similarities = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
-        ranked = rank_trees(signature, enrolled, verified, similarities, max(top_k, 2))
+        ranked = rank_trees(signature, enrolled, verified, similarities, max(top_k, 2), scores)
         settings = self.decision_settings()
         decision = decide([c.score for c in ranked], settings.threshold, settings.min_margin)
         candidates = ranked if decision.ambiguous else ranked[:top_k]  # ambiguous: both trees
@@ -371,7 +394,30 @@ class Identifier:
             timings_ms=timer.timings, query_keypoints=len(signature.keypoints),
             query_size=photo_size(image), searched=len(enrolled),
             admissible_images=None if admissible is None else int(len(admissible)),
-            descriptor_model=self.descriptor_model)
+            descriptor_model=self.scoring_model)
+
+    def _companion_gv(self, signature: Signature, companion: Signature, query_neighbours: np.ndarray,
+                      enrolled: list[CandidateSignature], inputs: list[tuple[np.ndarray, np.ndarray]],
+                      verified: list[np.ndarray]) -> tuple[list[np.ndarray], list[int]]:
+        """GV of the companion's descriptors on the same candidates (their companion rows, the
+        same keypoints and neighbours): (pairs to draw, the union of both descriptors' verified
+        pairs (M, 2); scores, the sum of both verified counts). A candidate without a companion
+        row (enrolled before the companion was served: `barkid index reindex`) scores its
+        backend's count alone."""
+        rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
+                               descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
+        present = [i for i, e in enumerate(enrolled) if e.image_id in rows
+                   and np.array_equal(rows[e.image_id].keypoints, e.keypoints)]
+        second = batched_geometric_verification(
+            signature.keypoints, companion.descriptors, query_neighbours,
+            [(rows[enrolled[i].image_id].descriptors, inputs[i][1]) for i in present],
+            self.gv_alpha, self.gv_rho, executor=self._gv_executor)
+        pairs, scores = list(verified), [len(p) for p in verified]
+        for i, extra in zip(present, second):
+            scores[i] += len(extra)
+            if len(extra):
+                pairs[i] = np.unique(np.concatenate([verified[i].reshape(-1, 2), extra.reshape(-1, 2)]), axis=0)
+        return pairs, scores
 
     def status(self) -> IdentifierStatus:
         """For /readyz and /metrics: enrolled images, index kind/size/generation, threshold, model."""
@@ -384,8 +430,11 @@ class Identifier:
             "indexed_images": index.ntotal, "stale_images": counts.stale_images,
             "index_kind": index.kind, "index_generation": index.generation,
             "database_generation": self.store.index_generation(),
-            "descriptor": self.backend.name,
-            "descriptor_model": self.descriptor_model, "vocabulary_version": self.vocabulary_version,
+            "descriptor": self.maker.descriptor_name,
+            "descriptor_model": self.descriptor_model, "companion_model": self.maker.companion_model,
+            "images_without_companion": (0 if self.maker.companion_model is None else
+                                         images_without_signature(self.store, self.maker.companion_model)),
+            "vocabulary_version": self.vocabulary_version,
             "threshold": settings.threshold, "threshold_source": settings.threshold_source,
             "min_margin": settings.min_margin, "margin_source": settings.margin_source,
             "candidates": self.candidates, "query_max_side": self.query_conf.max_side,
@@ -396,8 +445,9 @@ class Identifier:
 def open_identifier(store: Store, descriptor: str = "auto", precision: str = "int8",
                     weights_dir: Path | None = None, *, gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
                     query_max_side: int | None = QUERY_MAX_SIDE) -> Identifier:
-    """`Identifier.open` with the backend of `resolve_backend` (``auto``: the served default) and
-    the given GV α, ρ and query working size — what the `barkid index` and `barkid calibrate`
+    """`Identifier.open` with the backends of `resolve_descriptors` (``auto``: the served default)
+    and the given GV α, ρ and query working size — what the `barkid index` and `barkid calibrate`
     steps open."""
-    return Identifier.open(store, backend=resolve_backend(descriptor, precision, weights_dir),
+    backend, companion = resolve_descriptors(descriptor, precision, weights_dir)
+    return Identifier.open(store, backend=backend, companion=companion,
                            gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side)

@@ -1,4 +1,5 @@
-"""Re-indexing: every image's signature brought up to the identifier's model, vocabulary and GV α."""
+"""Re-indexing: every image's signatures brought up to the identifier's model (and companion),
+vocabulary and GV α."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from tqdm import tqdm
 from indexer.core.imageio import read_image, read_mask
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.signature_maker import SignatureMaker
-from indexer.serving.signature_rows import refresh_bow, signature_record
+from indexer.serving.signature_rows import refresh_bow, refresh_neighbours, signature_records
 from indexer.store.schema import ImageRecord, SignatureRecord
 
 
@@ -17,13 +18,18 @@ def _is_current(row: SignatureRecord | None, maker: SignatureMaker, gv_alpha: in
             and row.neighbours_alpha == gv_alpha and row.bow is not None)
 
 
+def _same_keypoints(row: SignatureRecord, other: SignatureRecord) -> bool:
+    return row.n == other.n and row.keypoints == other.keypoints
+
+
 def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: bool = True) -> dict[str, int]:
     """Recompute every image's signature for `maker`'s backend and vocabulary, then rebuild the index.
 
     Same descriptor model: only the BoW (and the GV neighbours) is recomputed from the stored
-    descriptors (fast). Another model: the stored photo (and mask) is read again and the
-    signature recomputed; images whose photo is missing are counted as ``missing`` and keep
-    their old signature. Returns counts {"current": ..., "bow": ..., "recomputed": ..., "missing": ...}.
+    descriptors (fast). Another model, or a companion (`SignatureMaker.companion`) whose row is
+    missing or was cut at other keypoints: the stored photo (and mask) is read again and the
+    signatures recomputed; images whose photo is missing are counted as ``missing`` and keep
+    their old signatures. Returns counts {"current": ..., "bow": ..., "recomputed": ..., "missing": ...}.
     """
     store = sync.store
     counts = {"current": 0, "bow": 0, "recomputed": 0, "missing": 0}
@@ -35,12 +41,22 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
                 record = session.get(ImageRecord, image_id)
                 if record is None:
                     continue
-                current = {s.descriptor_model: s for s in record.signatures}.get(maker.descriptor_model)
-                if _is_current(current, maker, gv_alpha):
-                    counts["current"] += 1
+                rows = {s.descriptor_model: s for s in record.signatures}
+                current = rows.get(maker.descriptor_model)
+                companion = rows.get(maker.companion_model) if maker.companion_model is not None else None
+                companion_ok = maker.companion_model is None or (
+                    current is not None and companion is not None and _same_keypoints(companion, current))
+                if _is_current(current, maker, gv_alpha) and companion_ok:
+                    if companion is not None and companion.neighbours_alpha != gv_alpha:
+                        refresh_neighbours(companion, gv_alpha)
+                        counts["bow"] += 1
+                    else:
+                        counts["current"] += 1
                     continue
-                if current is not None:
+                if current is not None and companion_ok:
                     refresh_bow(current, maker, gv_alpha)
+                    if companion is not None:
+                        refresh_neighbours(companion, gv_alpha)
                     counts["bow"] += 1
                     continue
                 photo = store.data_dir / record.path if record.path else None
@@ -48,11 +64,11 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
                     counts["missing"] += 1
                     continue
                 mask = read_mask(store.data_dir / record.mask_path) if record.mask_path else None
-                signature = maker.signature(read_image(photo, max_side=maker.conf.max_side), mask)
+                signature, companion_signature = maker.signatures(read_image(photo, max_side=maker.conf.max_side), mask)
                 for old in record.signatures:
                     session.delete(old)
                 session.flush()
-                session.add(signature_record(signature, maker, gv_alpha, image_id))
+                session.add_all(signature_records(signature, companion_signature, maker, gv_alpha, image_id))
                 counts["recomputed"] += 1
         with store.session() as session:
             store.bump_index_generation(session)

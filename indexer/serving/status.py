@@ -22,8 +22,10 @@ class IdentifierStatus(TypedDict):
     index_kind: str
     index_generation: int
     database_generation: int
-    descriptor: str  # the backend's name (sift, deepbark, ...)
-    descriptor_model: str
+    descriptor: str  # what is served: the backend's name (sift, deepbark, ...) or a fusion (sift+deepbark)
+    descriptor_model: str  # the backend's model id (the BoW and the index are its)
+    companion_model: str | None  # a fusion's learned model id, described at the backend's keypoints
+    images_without_companion: int  # images GV scores by the backend alone until `barkid index reindex`
     vocabulary_version: str
     threshold: float
     threshold_source: str
@@ -60,6 +62,15 @@ def catalogue_counts(store: Store, *, descriptor_model: str, vocabulary_version:
             SignatureRecord.descriptor_model == descriptor_model,
             SignatureRecord.vocabulary_version == vocabulary_version)) or 0
     return CatalogueCounts(int(trees), int(surfaces), int(images), int(current))
+
+
+def images_without_signature(store: Store, descriptor_model: str) -> int:
+    """Enrolled images that have no signature row of `descriptor_model`."""
+    with store.sessionmaker() as session:
+        images = session.scalar(select(func.count()).select_from(ImageRecord)) or 0
+        have = session.scalar(select(func.count()).select_from(SignatureRecord).where(
+            SignatureRecord.descriptor_model == descriptor_model)) or 0
+    return max(0, int(images) - int(have))
 
 
 def check_database(store: Store) -> None:

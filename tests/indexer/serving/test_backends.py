@@ -14,7 +14,9 @@ from indexer.serving.backends import (
     choose_descriptor,
     load_selection,
     resolve_backend,
+    resolve_descriptors,
     served_selection,
+    split_descriptor,
 )
 
 
@@ -108,3 +110,35 @@ def test_an_unreadable_record_serves_sift(tmp_path):
     (tmp_path / "selection.json").write_text("{not json")
     assert load_selection(tmp_path) is None
     assert choose_descriptor("auto", tmp_path).descriptor == "sift"
+
+
+def test_a_fusion_names_sift_and_its_learned_companion():
+    assert split_descriptor("sift+deepbark") == ("sift", "deepbark")
+    assert split_descriptor("deepbark") == ("deepbark", None)
+    with pytest.raises(ValueError, match="unknown fusion"):
+        split_descriptor("deepbark+sift")
+    served = resolve_descriptors("sift+deepbark")
+    assert served.backend.name == "sift" and served.companion.name == "deepbark"
+    assert served.learned is served.companion
+    assert resolve_backend("sift+deepbark").name == "sift"  # the BoW and the index are SIFT's
+
+
+def test_auto_serves_a_fusion_that_leads_sift_everywhere_with_the_weights_it_measured(tmp_path):
+    for name in ("deepbark.int8.onnx", "deepbark.json"):
+        shutil.copy(SHIPPED_WEIGHTS_DIR / name, tmp_path / name)
+    model_id = resolve_backend("deepbark", weights_dir=tmp_path).model_id
+    behind = {"standard": (0.89, 0.90), "harsh": (0.80, 0.72), "held_out_family": (0.70, 0.67)}
+    (tmp_path / "selection.json").write_text(json.dumps(record_of(
+        {"deepbark": behind, "sift+deepbark": LEADS_EVERYWHERE},
+        {"deepbark": model_id, "sift+deepbark": model_id})))
+    served = resolve_descriptors("auto", weights_dir=tmp_path)
+    assert (served.backend.name, served.companion.model_id) == ("sift", model_id)
+    assert served_selection("auto", served.companion.model_id, tmp_path).startswith("sift+deepbark leads sift")
+
+
+def test_a_fusion_record_of_other_weights_serves_sift_alone(tmp_path):
+    shutil.copy(SHIPPED_WEIGHTS_DIR / "deepbark.int8.onnx", tmp_path / "deepbark.int8.onnx")
+    (tmp_path / "selection.json").write_text(json.dumps(record_of(
+        {"sift+deepbark": LEADS_EVERYWHERE}, {"sift+deepbark": "deepbark-int8:000000000000"})))
+    served = resolve_descriptors("auto", weights_dir=tmp_path)
+    assert served.backend.name == "sift" and served.companion is None

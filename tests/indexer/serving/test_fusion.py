@@ -1,0 +1,184 @@
+"""A served fusion (sift+deepbark) end to end: real SQLite file, real FAISS, SIFT signatures and
+the shipped DeepBark int8 ONNX model described at SIFT's keypoints, on the `synth_small` crops.
+
+EL-tree-1 and RP-tree-1 (4 surfaces) are enrolled from 3 photos per surface; two other photos
+per surface are the queries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from indexer.core.imageio import decode_image, read_image, read_mask
+from indexer.core.matching import geometric_verification, spatial_neighbours
+from indexer.core.signatures import compute_signature, make_backend
+from indexer.core.vocabulary import train_vocabulary
+from indexer.pipeline.demo import demo_signature_conf
+from indexer.pipeline.photos import crop_synth_dataset, discover_photos
+from indexer.serving.backends import resolve_descriptors
+from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.identifier import Identifier
+from indexer.serving.thresholds import save_threshold
+from indexer.serving.vocabularies import save_vocabulary
+from indexer.store.blobs import decode_descriptors, decode_keypoints
+from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store
+from indexer.store.schema import Setting, SignatureRecord
+
+ENROLLED_POSES = ("front_0", "front_1", "left_0")
+QUERY_POSES = ("left_3", "right_3")
+KNOWN_TREES = ("EL-tree-1", "RP-tree-1")
+
+
+@dataclass
+class FusedForest:
+    store: Store
+    identifier: Identifier
+    queries: list  # PhotoItems of held-out photos of enrolled surfaces
+    spare: list  # PhotoItems of enrolled surfaces neither enrolled nor queried
+    surface_ids: dict[str, int]
+
+
+def pose_of(item) -> str:
+    return item.path.stem.split("_", 2)[-1]
+
+
+@pytest.fixture(scope="module")
+def fused(synth_small, tmp_path_factory) -> FusedForest:
+    root = tmp_path_factory.mktemp("fused")
+    items = discover_photos(crop_synth_dataset(synth_small, root / "crops", progress=False), progress=False)
+    known = [i for i in items if i.tree_ref in KNOWN_TREES]
+    enrolled = [i for i in known if pose_of(i) in ENROLLED_POSES]
+    queries = [i for i in known if pose_of(i) in QUERY_POSES]
+    spare = [i for i in known if pose_of(i) not in ENROLLED_POSES + QUERY_POSES]
+    store = Store(f"sqlite:///{root / 'data' / 'barkid.sqlite'}", root / "data")
+    served = resolve_descriptors("sift+deepbark")
+    conf = demo_signature_conf("sift")
+    loaded = [(i, read_image(i.path), read_mask(i.mask_path)) for i in enrolled]
+    descriptors = [compute_signature(image, mask, served.backend, conf).descriptors for _, image, mask in loaded]
+    save_vocabulary(store, train_vocabulary(descriptors, k=64, seed=0, descriptor_model=served.backend.model_id),
+                    signature_conf=conf)
+    identifier = Identifier.open(store, backend=served.backend, companion=served.companion)
+    surface_ids: dict[str, int] = {}
+    with store.session() as session:
+        for item in known:
+            tree = get_or_create_tree(session, item.tree_ref)
+            surface_ids[item.surface_label] = get_or_create_surface(session, tree, item.surface_label).id
+    with identifier.batch():
+        for item, image, mask in loaded:
+            identifier.enroll_image(surface_ids[item.surface_label], item.path.read_bytes(), item.path.name,
+                                    image=image, mask=mask)
+    yield FusedForest(store, identifier, queries, spare, surface_ids)
+    store.dispose()
+
+
+def rows_of(store: Store, image_id: int) -> dict[str, SignatureRecord]:
+    with store.sessionmaker() as session:
+        return {r.descriptor_model: r for r in session.scalars(
+            select(SignatureRecord).where(SignatureRecord.image_id == image_id))}
+
+
+def test_each_enrolled_photo_has_both_signatures_at_the_same_keypoints(fused):
+    identifier = fused.identifier
+    with fused.store.sessionmaker() as session:
+        image_ids = sorted(set(session.scalars(select(SignatureRecord.image_id))))
+    assert len(image_ids) == 12
+    for image_id in image_ids:
+        rows = rows_of(fused.store, image_id)
+        assert set(rows) == {identifier.descriptor_model, identifier.maker.companion_model}
+        sift, deep = rows[identifier.descriptor_model], rows[identifier.maker.companion_model]
+        assert sift.n == deep.n > 40 and sift.keypoints == deep.keypoints
+        assert sift.bow is not None and deep.bow is None and deep.vocabulary_version is None
+        assert (sift.descriptor_cols, deep.descriptor_cols) == (128, 128)
+
+
+def test_held_out_photos_identify_their_tree_by_the_fused_score(fused):
+    assert len(fused.queries) == 8
+    for item in fused.queries:
+        result = fused.identifier.identify(item.path.read_bytes(), top_k=2, log=False)
+        assert result.best is not None and result.best.tree_ref == item.tree_ref, result.to_dict(False)
+        assert result.descriptor_model == fused.identifier.scoring_model
+        assert "+" in result.descriptor_model
+
+
+def test_an_image_s_score_is_the_sum_of_both_descriptors_verified_matches(fused):
+    identifier = fused.identifier
+    item = fused.queries[0]
+    data = item.path.read_bytes()
+    result = identifier.identify(data, top_k=2, log=False)
+    best = result.best
+    image = decode_image(data, name=item.path.name, max_side=identifier.query_conf.max_side)
+    query, companion = identifier.maker.signatures(image, None, conf=identifier.query_conf)
+    neighbours = spatial_neighbours(query.keypoints, identifier.gv_alpha)
+    counts = []
+    for row, descriptors in ((rows_of(fused.store, best.image_id)[identifier.descriptor_model], query.descriptors),
+                             (rows_of(fused.store, best.image_id)[identifier.maker.companion_model],
+                              companion.descriptors)):
+        enrolled_keypoints = decode_keypoints(row.keypoints, row.n)
+        enrolled = decode_descriptors(row.descriptor_rows, row.descriptor_cols, row.descriptor_dtype,
+                                      row.descriptors)
+        pairs = geometric_verification(query.keypoints, descriptors, enrolled_keypoints, enrolled,
+                                       identifier.gv_alpha, identifier.gv_rho, True, neighbours_q=neighbours).pairs
+        counts.append(len(pairs))
+    assert counts[0] > 0 and counts[1] > 0
+    assert best.score == counts[0] + counts[1]
+    assert max(counts) <= len(best.matches) <= best.score  # the drawn matches: both descriptors' pairs, once each
+    sift_alone = Identifier.open(fused.store, backend=identifier.backend).identify(data, top_k=2, log=False)
+    assert sift_alone.best.image_id == best.image_id and sift_alone.best.score == counts[0]
+
+
+def test_a_calibration_made_for_sift_alone_does_not_apply_to_the_fusion(fused):
+    identifier = fused.identifier
+    settings = {"gv_alpha": identifier.gv_alpha, "gv_rho": identifier.gv_rho,
+                "query_max_side": identifier.query_conf.max_side}
+    try:
+        save_threshold(fused.store, 7.0, settings | {"descriptor_model": identifier.descriptor_model})
+        assert identifier.decision_settings().threshold_source == "default"
+        save_threshold(fused.store, 7.0, settings | {"descriptor_model": identifier.scoring_model})
+        decision = identifier.decision_settings()
+        assert (decision.threshold, decision.threshold_source) == (7.0, "calibrated")
+    finally:
+        with fused.store.session() as session:
+            for key in (SETTING_THRESHOLD, SETTING_THRESHOLD_INFO):
+                row = session.get(Setting, key)
+                if row is not None:
+                    session.delete(row)
+
+
+def test_a_photo_enrolled_without_the_companion_is_counted_and_reindex_adds_it(fused):
+    identifier = fused.identifier
+    status = identifier.status()
+    assert (status["descriptor"], status["companion_model"]) == ("sift+deepbark", identifier.maker.companion_model)
+    assert status["images_without_companion"] == 0
+    sift_alone = Identifier.open(fused.store, backend=make_backend("sift"))
+    item = fused.spare[0]
+    image_id = sift_alone.enroll_image(fused.surface_ids[item.surface_label], item.path.read_bytes(), item.path.name)
+    assert set(rows_of(fused.store, image_id)) == {identifier.descriptor_model}
+    assert identifier.status()["images_without_companion"] == 1
+    counts = identifier.reindex(progress=False)
+    assert counts["recomputed"] == 1 and counts["current"] == 12 and counts["missing"] == 0
+    rows = rows_of(fused.store, image_id)
+    assert set(rows) == {identifier.descriptor_model, identifier.maker.companion_model}
+    assert rows[identifier.descriptor_model].keypoints == rows[identifier.maker.companion_model].keypoints
+    assert identifier.status()["images_without_companion"] == 0
+    assert identifier.index.ntotal == 13
+    assert np.isfinite(identifier.identify(item.path.read_bytes(), log=False).best.score)
+
+
+def test_fusion_is_a_descriptor_setting_of_the_service():
+    from app.settings import Settings
+
+    assert Settings(descriptor="sift+deepbark").descriptor == "sift+deepbark"
+    with pytest.raises(ValueError):
+        Settings(descriptor="deepbark+sift")
+
+
+def test_a_companion_that_is_the_backend_itself_is_refused(fused):
+    from indexer.serving.signature_maker import SignatureMaker
+
+    with pytest.raises(ValueError, match="the backend itself"):
+        SignatureMaker(fused.identifier.backend, fused.identifier.signature_conf, fused.identifier.vocabulary,
+                       fused.identifier.backend)
