@@ -23,7 +23,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     parser.add_argument("--data-dir", type=Path, help="data directory (database, index, uploads)")
     parser.add_argument("--database-url", help="SQLAlchemy database URL (default: SQLite in the data dir)")
-    parser.add_argument("--descriptor", help="descriptor backend: auto | sift | rootsift | deepbark | squeezebark")
+    parser.add_argument("--descriptor", help="descriptor backend: auto | sift | rootsift | deepbark | squeezebark | "
+                                             "sift+deepbark | sift+squeezebark")
+    parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights and selection.json (default: shipped)")
     parser.add_argument(
         "--demo-if-empty", action="store_true", help="enroll a small synthetic demo forest when the database is empty"
     )
@@ -40,6 +42,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         overrides["database_url"] = args.database_url
     if args.descriptor is not None:
         overrides["descriptor"] = args.descriptor
+    if args.weights_dir is not None:
+        overrides["weights_dir"] = args.weights_dir
     if args.demo_if_empty:
         overrides["demo_if_empty"] = True
     overrides["public_url"] = f"http://{_url_host(args.host)}:{args.port}"

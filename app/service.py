@@ -120,7 +120,8 @@ class Service:
             if self._identifier is None and self.store is not None:
                 try:
                     if self._backends is None:
-                        self._backends = resolve_descriptors(self.settings.descriptor, self.settings.precision)
+                        self._backends = resolve_descriptors(self.settings.descriptor, self.settings.precision,
+                                                             self.settings.weights_dir)
                     self._identifier = Identifier.open(
                         self.store,
                         backend=self._backends.backend,

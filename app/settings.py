@@ -47,6 +47,11 @@ class Settings(BaseSettings):
         "keypoints and scores by the sum of both GV counts (docs/decisions/served-fusion.md)."
     )
     precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
+    weights_dir: Path | None = Field(
+        None, description="Folder of the learned descriptors' ONNX weights and their selection.json (what "
+        "`barkid export` and `barkid select` write); default: the shipped models/weights. `auto` reads the "
+        "selection record of this folder."
+    )
     candidates: int = Field(
         DEFAULT_CANDIDATES, ge=1, le=10_000, description="BoW candidates handed to geometric verification."
     )

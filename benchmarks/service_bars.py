@@ -3,6 +3,7 @@ calibrate, identify its side-lit photos and photos of never-enrolled trees over 
 
     .venv/bin/python benchmarks/service_bars.py run --forest harsh --descriptor sift
                      [--bars /work/data/bars] [--work /work/data/servicebars]
+                     [--weights-dir DIR --tag NAME]
                      [--limit-surfaces N] [--limit-novel-surfaces N] [--k 1000]
     .venv/bin/python benchmarks/service_bars.py table RESULT.json [RESULT.json ...]
     .venv/bin/python benchmarks/service_bars.py plot RESULT.json [RESULT.json ...] --out scores.png
@@ -254,7 +255,9 @@ def run(args: argparse.Namespace) -> dict:
     manifest = json.loads((forest / "manifest.json").read_text())
     novel_manifest = json.loads((novel_forest / "manifest.json").read_text())
     surfaces, novel_surfaces = surfaces_of(manifest), surfaces_of(novel_manifest)
-    name = f"{args.forest}-{args.descriptor}" + (f"-lim{args.limit_surfaces}" if args.limit_surfaces else "")
+    name = (f"{args.forest}-{args.descriptor}" + (f"-{args.tag}" if args.tag else "")
+            + (f"-lim{args.limit_surfaces}" if args.limit_surfaces else ""))
+    weights = ("--weights-dir", str(args.weights_dir)) if args.weights_dir else ()
     out = work / name
     if out.exists():
         shutil.rmtree(out)  # a run starts from an empty data dir
@@ -271,10 +274,10 @@ def run(args: argparse.Namespace) -> dict:
 
     print(f"[{time.strftime('%H:%M:%S')}] vocabulary (k={args.k}) from {len(train)} train surfaces", flush=True)
     barkid("index", "vocab", str(link_surfaces(crops, train, out / "train")), "--k", str(args.k),
-           "--descriptor", args.descriptor, "--data-dir", str(data_dir))
+           "--descriptor", args.descriptor, *weights, "--data-dir", str(data_dir))
     key = barkid("keys", "create", "--role", "admin", "--label", "service bars",
                  "--data-dir", str(data_dir)).strip()
-    server = Server(data_dir, extra_args=("--descriptor", args.descriptor))
+    server = Server(data_dir, extra_args=("--descriptor", args.descriptor, *weights))
     server.start(timeout=180)
     try:
         with server.client(key, timeout=300) as api:
@@ -285,7 +288,7 @@ def run(args: argparse.Namespace) -> dict:
         print(f"[{time.strftime('%H:%M:%S')}] calibrate: {len(positives)} positives, {len(negatives)} negatives",
               flush=True)
         calibration = json.loads(barkid("calibrate", "--positives", *map(str, positives),
-                                        "--negatives", *map(str, negatives), "--descriptor", args.descriptor,
+                                        "--negatives", *map(str, negatives), "--descriptor", args.descriptor, *weights,
                                         "--data-dir", str(data_dir), "--json"))
         server.start(timeout=180)
         tests = [(crops / s / n, surfaces[s].tree_id) for s in queried for n in surfaces[s].side]
@@ -300,6 +303,7 @@ def run(args: argparse.Namespace) -> dict:
     novel_tally = tally([r["outcome"] for r in novel_rows], NOVEL_OUTCOMES)
     result = {
         "forest": args.forest, "descriptor": args.descriptor, "limit_surfaces": args.limit_surfaces,
+        "weights_dir": str(args.weights_dir) if args.weights_dir else None,
         "limit_novel_surfaces": args.limit_novel_surfaces, "vocabulary_k": args.k,
         "data": {"forest": str(forest), "novel_forest": str(novel_forest), "train": len(train),
                  "enrolled_surfaces": len(enrolled), "queried_surfaces": len(queried),
@@ -406,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--limit-surfaces", type=int, help="query only N test surfaces (all stay enrolled)")
     one.add_argument("--limit-novel-surfaces", type=int, help="query only N never-enrolled surfaces")
     one.add_argument("--k", type=int, default=1000, help="visual words of the vocabulary (default 1000)")
+    one.add_argument("--weights-dir", type=Path, help="barkid serve --weights-dir: other ONNX weights than the shipped")
+    one.add_argument("--tag", help="appended to the run's folder name (e.g. the weights' name)")
     draw = commands.add_parser("plot", help="GV score histograms of result files")
     draw.add_argument("results", nargs="+", type=Path)
     draw.add_argument("--out", type=Path, required=True)

@@ -41,7 +41,8 @@ def readyz(service: ServiceDep) -> JSONResponse:
                 identifier.ensure_consistent()  # another process enrolled or deleted: catch up
                 status = identifier.status()
             status["selection"] = served_selection(service.settings.descriptor,
-                                                   status["companion_model"] or status["descriptor_model"])
+                                                   status["companion_model"] or status["descriptor_model"],
+                                                   service.settings.weights_dir)
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])
             checks["index"] = consistent

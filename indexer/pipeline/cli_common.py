@@ -10,7 +10,7 @@ from pathlib import Path
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from indexer.store.database import Store
 
-DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark"]
+DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
 
 
 def open_store(database_url: str | None = None, data_dir: Path | str | None = None) -> Store:
@@ -33,7 +33,9 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                              "weights (SIFT unless a learned one leads it everywhere)")
     parser.add_argument("--precision", default=os.environ.get("BARKID_PRECISION", "int8"),
                         choices=["int8", "fp32"], help="ONNX model precision (learned descriptors)")
-    parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights (default: shipped)")
+    parser.add_argument("--weights-dir", type=Path,
+                        default=Path(os.environ["BARKID_WEIGHTS_DIR"]) if os.environ.get("BARKID_WEIGHTS_DIR") else None,
+                        help="folder of ONNX weights and selection.json (BARKID_WEIGHTS_DIR, default: shipped)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--gv-alpha", type=int, default=int(os.environ.get("BARKID_GV_ALPHA", GV_ALPHA)),
                         help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")

@@ -15,10 +15,10 @@ from indexer.serving.backends import SELECTION_CONDITIONS, auto_choice, choose_d
 
 @pytest.fixture(scope="module")
 def service_gv_report(synth_small, tmp_path_factory) -> Path:
-    """A real service-GV evaluation of SIFT and SqueezeBark on synth_small."""
+    """A real service-GV evaluation of SIFT and SqueezeBark, and of their fusion, on synth_small."""
     out = tmp_path_factory.mktemp("select") / "eval"
-    argv = [str(synth_small), "--descriptor", "sift,squeezebark", "--scoring", "gv", "--gv-alpha", "10",
-            "--gv-rho", "0.2", "--k", "100", "--max-surfaces", "4", "--out", str(out), "--quiet"]
+    argv = [str(synth_small), "--descriptor", "sift,squeezebark", "--fusion", "sift+squeezebark", "--scoring", "gv",
+            "--gv-alpha", "10", "--gv-rho", "0.2", "--k", "100", "--max-surfaces", "4", "--out", str(out), "--quiet"]
     assert eval_cli(argv) == 0
     return out / "report.json"
 
@@ -45,6 +45,19 @@ def test_the_record_holds_each_condition_s_gv_maps_beside_sift_s_and_the_rule_s_
     choice = auto_choice(record)
     assert record["chosen"] == {"descriptor": choice.descriptor, "reason": choice.reason}
     assert choose_descriptor("auto", target.parent) == choice
+
+
+def test_a_fusion_enters_the_record_by_the_score_the_service_serves_for_it(service_gv_report, tmp_path):
+    target = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
+                       "--held-out-family", str(service_gv_report), "--out", str(target)]) == 0
+    record = json.loads(target.read_text())
+    report = json.loads(service_gv_report.read_text())
+    fused = {r["scoring"]: r["summary"]["map"] for r in report["main"] if r["descriptor"] == "sift+squeezebark"}
+    assert {"union_gv", "sum_gv", "calibrated_gv"} <= set(fused)
+    entry = record["candidates"]["sift+squeezebark"]
+    assert all(row["map"] == pytest.approx(fused["sum_gv"], abs=1e-4) for row in entry["conditions"].values())
+    assert entry["model_id"] == next(d["model_id"] for d in report["descriptors"] if d["descriptor"] == "squeezebark")
 
 
 def test_a_report_not_scored_with_the_service_gv_is_refused(service_gv_report, tmp_path, capsys):
