@@ -3,7 +3,7 @@ calibrate, identify its side-lit photos and photos of never-enrolled trees over 
 
     .venv/bin/python benchmarks/service_bars.py run --forest harsh --descriptor sift
                      [--bars /work/data/bars] [--work /work/data/servicebars]
-                     [--weights-dir DIR --tag NAME]
+                     [--weights-dir DIR] [--normalise clahe:2:8] [--tag NAME]
                      [--limit-surfaces N] [--limit-novel-surfaces N] [--k 1000]
     .venv/bin/python benchmarks/service_bars.py table RESULT.json [RESULT.json ...]
     .venv/bin/python benchmarks/service_bars.py plot RESULT.json [RESULT.json ...] --out scores.png
@@ -273,8 +273,9 @@ def run(args: argparse.Namespace) -> dict:
     novel_queried = spread(list(novel_surfaces), args.limit_novel_surfaces)
 
     print(f"[{time.strftime('%H:%M:%S')}] vocabulary (k={args.k}) from {len(train)} train surfaces", flush=True)
+    normalise = ("--normalise", args.normalise) if args.normalise else ()
     barkid("index", "vocab", str(link_surfaces(crops, train, out / "train")), "--k", str(args.k),
-           "--descriptor", args.descriptor, *weights, "--data-dir", str(data_dir))
+           "--descriptor", args.descriptor, *weights, *normalise, "--data-dir", str(data_dir))
     key = barkid("keys", "create", "--role", "admin", "--label", "service bars",
                  "--data-dir", str(data_dir)).strip()
     server = Server(data_dir, extra_args=("--descriptor", args.descriptor, *weights))
@@ -303,7 +304,7 @@ def run(args: argparse.Namespace) -> dict:
     novel_tally = tally([r["outcome"] for r in novel_rows], NOVEL_OUTCOMES)
     result = {
         "forest": args.forest, "descriptor": args.descriptor, "limit_surfaces": args.limit_surfaces,
-        "weights_dir": str(args.weights_dir) if args.weights_dir else None,
+        "weights_dir": str(args.weights_dir) if args.weights_dir else None, "normalise": args.normalise,
         "limit_novel_surfaces": args.limit_novel_surfaces, "vocabulary_k": args.k,
         "data": {"forest": str(forest), "novel_forest": str(novel_forest), "train": len(train),
                  "enrolled_surfaces": len(enrolled), "queried_surfaces": len(queried),
@@ -412,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--k", type=int, default=1000, help="visual words of the vocabulary (default 1000)")
     one.add_argument("--weights-dir", type=Path, help="barkid serve --weights-dir: other ONNX weights than the shipped")
     one.add_argument("--tag", help="appended to the run's folder name (e.g. the weights' name)")
+    one.add_argument("--normalise", help="barkid index vocab --normalise: the detector's illumination normalisation")
     draw = commands.add_parser("plot", help="GV score histograms of result files")
     draw.add_argument("results", nargs="+", type=Path)
     draw.add_argument("--out", type=Path, required=True)

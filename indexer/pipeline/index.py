@@ -72,6 +72,8 @@ def _parser() -> argparse.ArgumentParser:
     vocab.add_argument("--phi", type=float, help="downsize factor φ (default: the descriptor's preset)")
     vocab.add_argument("--sigma", type=float, help="blur σ before detection (default: preset)")
     vocab.add_argument("--max-keypoints", type=int, help="γ, keypoints per photo (default: preset, 500)")
+    vocab.add_argument("--normalise", help="illumination normalisation before detection, e.g. clahe:2:8 "
+                                           "(default: preset, none; docs/eval/harsh_light_family.md)")
     enroll = commands.add_parser("enroll", parents=[common], help="enroll photos")
     enroll.add_argument("path", type=Path, help="synth dataset, aligned dataset, Bark-Id tree, folder or photo")
     enroll.add_argument("--hold-out", type=int, default=0, metavar="N",
@@ -100,7 +102,11 @@ def cli(argv: list[str]) -> int:
     try:
         if args.command == "vocab":
             backend = resolve_backend(args.descriptor, args.precision, args.weights_dir)
-            conf = preset(backend.name, phi=args.phi, sigma=args.sigma, max_keypoints=args.max_keypoints)
+            try:
+                conf = preset(backend.name, phi=args.phi, sigma=args.sigma, max_keypoints=args.max_keypoints,
+                              normalise=args.normalise)
+            except ValueError as error:
+                parser.error(str(error))
             items = discover_photos(args.train_path, data_dir=store.data_dir, progress=progress)
             vocabulary = train_vocabulary_from(items, backend, conf, k=args.k, seed=args.seed, progress=progress)
             file = store.data_dir / "vocabularies" / f"{vocabulary.version}.npz"

@@ -319,6 +319,20 @@ def test_index_cli_trains_a_vocabulary_enrolls_and_reports(forest, tmp_path, cap
     assert refused.value.code == 2 and "no such file or folder" in capsys.readouterr().err
 
 
+def test_index_vocab_normalise_stores_the_detector_s_normalisation_with_the_vocabulary(forest, tmp_path, capsys):
+    surface = forest.crops / "RP-tree-1_frame-2"
+    common = ["--data-dir", str(tmp_path / "data"), "--descriptor", "sift", "--no-progress"]
+    assert index_cli(["vocab", str(surface), "--k", "16", "--normalise", "clahe:2:8", *common]) == 0
+    store = Store(f"sqlite:///{tmp_path / 'data' / 'barkid.sqlite'}", tmp_path / "data")
+    try:
+        assert Identifier.open(store, backend=make_backend("sift")).signature_conf.normalise == "clahe:2:8"
+    finally:
+        store.dispose()
+    with pytest.raises(SystemExit) as refused:  # a bad spec: argparse's message, nothing stored
+        index_cli(["vocab", str(surface), "--k", "16", "--normalise", "sharpen:3", *common])
+    assert refused.value.code == 2 and "sharpen" in capsys.readouterr().err
+
+
 def test_the_index_is_rebuilt_after_its_file_is_deleted(forest):
     query = forest.queries[0]
     forest.store.index_path.unlink()
