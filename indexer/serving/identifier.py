@@ -370,15 +370,20 @@ class Identifier:
         timer.lap("bow_search")
         loaded = load_candidates(self.store, found.ids, descriptor_model=self.descriptor_model,
                                  gv_alpha=self.gv_alpha)
-        timer.lap("load")
         enrolled = [loaded[int(i)] for i in found.ids if int(i) in loaded]
+        companion_rows = None
+        if companion is not None:  # the companion's rows of the same candidates
+            companion_rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
+                                             descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
+        timer.lap("load")
         inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
                    else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
         verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
                                                   inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor)
         scores = None
         if companion is not None:
-            verified, scores = self._companion_gv(signature, companion, query_neighbours, enrolled, inputs, verified)
+            verified, scores = self._companion_gv(signature, companion, query_neighbours, enrolled, companion_rows,
+                                                  inputs, verified)
         timer.lap("gv")
         similarities = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
         ranked = rank_trees(signature, enrolled, verified, similarities, max(top_k, 2), scores)
@@ -397,15 +402,14 @@ class Identifier:
             descriptor_model=self.scoring_model)
 
     def _companion_gv(self, signature: Signature, companion: Signature, query_neighbours: np.ndarray,
-                      enrolled: list[CandidateSignature], inputs: list[tuple[np.ndarray, np.ndarray]],
+                      enrolled: list[CandidateSignature], rows: dict[int, CandidateSignature],
+                      inputs: list[tuple[np.ndarray, np.ndarray]],
                       verified: list[np.ndarray]) -> tuple[list[np.ndarray], list[int]]:
-        """GV of the companion's descriptors on the same candidates (their companion rows, the
+        """GV of the companion's descriptors on the same candidates (their companion `rows`, the
         same keypoints and neighbours): (pairs to draw, the union of both descriptors' verified
         pairs (M, 2); scores, the sum of both verified counts). A candidate without a companion
         row (enrolled before the companion was served: `barkid index reindex`) scores its
         backend's count alone."""
-        rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
-                               descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
         present = [i for i, e in enumerate(enrolled) if e.image_id in rows
                    and np.array_equal(rows[e.image_id].keypoints, e.keypoints)]
         second = batched_geometric_verification(
