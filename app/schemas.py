@@ -177,9 +177,11 @@ class CandidateOut(BaseModel):
     surface_id: int
     surface_label: str
     image_id: int
-    score: int = Field(description="GV score: verified matches with the best image of this tree")
+    score: int = Field(description="GV score: verified matches with the best image of this tree (a fusion such "
+                       "as sift+deepbark: SIFT's plus the learned descriptor's, a pair both verify counted twice)")
     bow_similarity: float
-    verified_matches: int
+    verified_matches: int = Field(description="Distinct verified keypoint pairs, the length of `matches` "
+                                  "(= score, except for a fusion)")
     matches: list[Match]
 
 

@@ -15,7 +15,8 @@ class Candidate:
     matches (M, 4) float32 rows (x_query, y_query, x_image, y_image): pixel coordinates of each
     verified match in the query photo and in the enrolled photo (their own pixel frames);
     pairs (M, 2) int32: the matched keypoints' indices (query signature, enrolled signature).
-    score = M, the number of verified matches (the thesis's GV score g).
+    score = M, the number of verified matches (the thesis's GV score g); for a fusion, the sum
+    of both descriptors' verified counts, and the matches the distinct pairs of both (M ≤ score).
     """
 
     rank: int

@@ -76,7 +76,11 @@ def test_held_out_photos_are_identified_as_their_tree_at_rank_1(server, keys, en
                 print(photo.name, "->", best["external_ref"], best["score"], body["timings_ms"])
                 assert best["external_ref"] == entry["tree"]["external_ref"]
                 assert best["surface_id"] == entry["surface"]["id"]
-                assert best["score"] == len(best["matches"]) > 0
+                assert best["verified_matches"] == len(best["matches"]) > 0
+                if "+" in body["descriptor_model"]:  # a fusion: both descriptors' counts, a shared pair twice
+                    assert len(best["matches"]) <= best["score"] <= 2 * len(best["matches"])
+                else:
+                    assert best["score"] == len(best["matches"])
                 assert set(body["timings_ms"]) == {"signature", "prefilter", "rerank", "total"}
                 assert body["threshold_source"] in {"setting", "calibrated", "default"}
 

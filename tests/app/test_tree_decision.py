@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from indexer.pipeline.calibrate import cli as calibrate_cli
-from indexer.serving.backends import choose_descriptor
+from indexer.serving.backends import choose_descriptor, split_descriptor
 from indexer.store.database import SETTING_THRESHOLD_INFO, Store, default_database_url
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, photos_of, split
 
@@ -45,7 +45,7 @@ def test_readiness_names_the_served_descriptor_and_why(server):
     status = answer.json()["status"]
     choice = choose_descriptor("auto")
     assert status["descriptor"] == choice.descriptor
-    assert status["descriptor_model"].startswith(choice.descriptor)
+    assert status["descriptor_model"].startswith(split_descriptor(choice.descriptor)[0])  # a fusion's: SIFT's
     assert status["selection"] == choice.reason and status["selection"]
     assert status["min_margin"] > 0 and status["margin_source"] in {"default", "calibrated"}
 

@@ -78,7 +78,9 @@ def test_the_shipped_record_is_read_by_the_rule():
     choice = choose_descriptor("auto")
     assert choice == auto_choice(record)
     assert record["chosen"]["descriptor"] == choice.descriptor
-    assert resolve_backend("auto").name == choice.descriptor
+    served = resolve_descriptors("auto")
+    names = [served.backend.name] + ([served.companion.name] if served.companion is not None else [])
+    assert "+".join(names) == choice.descriptor
 
 
 def test_a_named_descriptor_is_served_as_named(tmp_path):
