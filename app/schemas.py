@@ -300,8 +300,10 @@ _JOB = {"id": 2, "status": "running", "total": 12, "done": 5, "failed": 1, "canc
 EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     ImageOut: _IMAGE,
     ImageDetail: {**_IMAGE, "tree_id": 5, "external_ref": "EL-tree-5", "surface_label": "EL-tree-5_frame-1",
-                  "signatures": [{"descriptor_model": "deepbark-int8:cbbbfd364ad9", "vocabulary_version": 1,
-                                  "keypoints": 2048}]},
+                  "signatures": [{"descriptor_model": "sift:opencv-5.1.0", "vocabulary_version": 1,
+                                  "keypoints": 500},
+                                 {"descriptor_model": "deepbark-int8:4c7d58cbb833", "vocabulary_version": None,
+                                  "keypoints": 500}]},
     SurfaceOut: _SURFACE,
     SurfaceDetail: {**_SURFACE, "external_ref": "EL-tree-5", "images": [_IMAGE]},
     SurfaceCreated: {**_SURFACE, "external_ref": "EL-tree-5", "images": [_IMAGE]},
@@ -315,8 +317,8 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     CandidateOut: _CANDIDATE,
     Timings: _TIMINGS,
     IdentifyResponse: {"novel": False, "threshold": 35.0, "threshold_source": "calibrated",
-                       "descriptor_model": "deepbark-int8:cbbbfd364ad9", "candidates": [_CANDIDATE],
-                       "searched": 200, "admissible_images": None, "query": {"keypoints": 2048},
+                       "descriptor_model": "sift:opencv-5.1.0+deepbark-int8:4c7d58cbb833", "candidates": [_CANDIDATE],
+                       "searched": 200, "admissible_images": None, "query": {"keypoints": 500},
                        "timings_ms": _TIMINGS, "stages_ms": {"decode": 20.1, "signature": 290.1, "gv": 90.2}},
     EnrollmentItemOut: _ITEM,
     EnrollmentJobOut: {**_JOB, "items": [_ITEM]},
@@ -326,7 +328,7 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     EnrollmentItemList: {"job_id": 2, "items": [_ITEM], "next_cursor": None},
     Health: {"status": "ok"},
     Readiness: {"ready": False, "checks": {"database": True, "model": False, "index": False, "worker": True},
-                "reasons": ["model not loaded: no vocabulary for descriptor model 'deepbark-int8:cbbbfd364ad9'"],
+                "reasons": ["model not loaded: no vocabulary for descriptor model 'sift:opencv-5.1.0'"],
                 "status": None},
 }
 for _model, _example in EXAMPLES.items():
