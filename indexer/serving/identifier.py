@@ -3,10 +3,10 @@
 Identify (``Identifier.identify``): decode → signature (keypoints, descriptors, BoW) → FAISS BoW
 search for the top ``candidates`` (200) images, restricted *inside* the search to the images of
 trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a location stay
-admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate — with a
-companion descriptor (a fusion such as sift+deepbark), GV of both descriptors' matches and the
-image's score the sum of both counts → per tree, the best GV score over its images → the decision (`thresholds.decide`): the best
-tree's score below the novel-surface threshold → novel; above it but less than the calibrated
+admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
+(with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
+the image's score the sum of both counts) → per tree, the best GV score over its images → the
+decision (`thresholds.decide`): the best tree's score below the novel-surface threshold → novel; above it but less than the calibrated
 tree margin ahead of the second-best other tree → ambiguous; else that tree. Every stage is
 timed (milliseconds).
 
@@ -155,9 +155,9 @@ class Identifier:
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
         None), else `descriptor` at `precision` (`resolve_descriptors`, where ``auto`` is the
-        served default; a fusion such as "sift+deepbark" gives both). The signature conf is, in order: `signature_conf`, the
-        one stored with the active vocabulary (`save_vocabulary(signature_conf=...)`), the
-        backend's preset. Queries are detected at a working size of at most `query_max_side`
+        served default; a fusion such as "sift+deepbark" gives both). The signature conf is, in
+        order: `signature_conf`, the one stored with the active vocabulary
+        (`save_vocabulary(signature_conf=...)`), the backend's preset. Queries are detected at a working size of at most `query_max_side`
         pixels (None: the signature conf's), enrolled photos at the conf's. GV's candidate
         groups run on `gv_threads` threads (one BLAS thread each).
 
