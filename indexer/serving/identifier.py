@@ -6,9 +6,9 @@ trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a loca
 admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
 (with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
 the image's score the sum of both counts) → per tree, the best GV score over its images → the
-decision (`thresholds.decide`): the best tree's score below the novel-surface threshold → novel; above it but less than the calibrated
-tree margin ahead of the second-best other tree → ambiguous; else that tree. Every stage is
-timed (milliseconds).
+decision (`thresholds.decide`): the best tree's score below the novel-surface threshold →
+novel; above it but less than the calibrated tree margin ahead of the second-best other tree →
+ambiguous; else that tree. Every stage is timed (milliseconds).
 
 Everything else `Identifier` offers delegates: enrollment (`enrollment`), deletion (`deletion`),
 re-indexing (`reindex`), the index kept in step with the database (`index_sync`), the match
