@@ -25,8 +25,10 @@ query (35.896 s: GV on 200 BoW candidates, thesis §3.7) divided by our p50; onc
 the enrollment rate on the real photos (crops, and their 12 MP renderings). For each size one
 machine-readable line ``identify photos=N p50_ms=X p95_ms=Y rss_mb=Z descriptor=D``.
 
-``auto`` is the served descriptor (`resolve_backend`); when it resolves to SIFT, DeepBark int8
-is measured too (``--descriptors`` default), so that the learned model's cost is on record.
+``auto`` is the served descriptor (`resolve_descriptors`); when it resolves to SIFT, DeepBark
+int8 is measured too (``--descriptors`` default), so that the learned model's cost is on record,
+else SIFT. A fusion (``sift+deepbark``) is skipped with the reason: its filler would need the
+companion's rows; `benchmarks/fusion_cost.py` measures what it adds to SIFT's time.
 
 Options: ``--index-compare`` times the flat index against the served one (`BowIndex`'s kind
 for the size) and IVF at several nprobe on the query BoWs, with their recall@200 against flat; ``--cold-load`` times the candidate load with the
@@ -574,7 +576,7 @@ def measure_size(args, work: Path, size: int, store, identifier, built_s: float 
 def run(args: argparse.Namespace) -> dict:
     from indexer.pipeline.demo import demo_signature_conf
     from indexer.pipeline.enroll import train_vocabulary_from
-    from indexer.serving.backends import choose_descriptor, resolve_backend
+    from indexer.serving.backends import choose_descriptor, resolve_descriptors
     from indexer.serving.vocabularies import load_vocabulary
 
     work = Path(args.work_dir)
@@ -595,7 +597,14 @@ def run(args: argparse.Namespace) -> dict:
     if names is None:
         names = ["auto"] + (["deepbark"] if choose_descriptor("auto").descriptor == "sift" else ["sift"])
     for name in names:
-        backend = resolve_backend(name, args.precision)
+        served = resolve_descriptors(name, args.precision)
+        if served.companion is not None:  # the filler would need the companion's rows too
+            reason = (f"{name} serves the fusion {served.backend.name}+{served.companion.name}: this benchmark "
+                      f"builds filler for one descriptor; benchmarks/fusion_cost.py measures what the fusion adds")
+            print(reason, flush=True)
+            results["skipped"].append({"descriptor": name, "reason": reason})
+            continue
+        backend = served.backend
         if backend.model_id in results["descriptors"]:
             continue
         conf = demo_signature_conf(backend.name)
