@@ -17,43 +17,37 @@ from indexer.store.blobs import (
 from indexer.store.schema import SignatureRecord
 
 
+def _row(signature: Signature, descriptor_model: str, vocabulary_version: str | None, bow: bytes | None,
+         neighbours: bytes, gv_alpha: int, image_id: int | None) -> SignatureRecord:
+    rows, cols, dtype, blob = encode_descriptors(signature.descriptors)
+    return SignatureRecord(
+        image_id=image_id, descriptor_model=descriptor_model, vocabulary_version=vocabulary_version,
+        n=len(signature.keypoints), keypoints=encode_keypoints(signature.keypoints), descriptor_rows=rows,
+        descriptor_cols=cols, descriptor_dtype=dtype, descriptors=blob, bow=bow, neighbours_alpha=gv_alpha,
+        neighbours=neighbours)
+
+
 def signature_record(signature: Signature, maker: SignatureMaker, gv_alpha: int,
                      image_id: int | None = None) -> SignatureRecord:
     """The row of `signature` (keypoints (n, 4), descriptors (n, D) stored compact, BoW (k,)) with
     its GV neighbours (n, min(α, n - 1)) precomputed for α = `gv_alpha`; `image_id` may be set
     later (before the row is added), so that the row is encoded outside the transaction."""
-    rows, cols, dtype, blob = encode_descriptors(signature.descriptors)
-    return SignatureRecord(
-        image_id=image_id, descriptor_model=maker.descriptor_model,
-        vocabulary_version=maker.vocabulary_version, n=len(signature.keypoints),
-        keypoints=encode_keypoints(signature.keypoints), descriptor_rows=rows,
-        descriptor_cols=cols, descriptor_dtype=dtype, descriptors=blob,
-        bow=encode_bow(signature.bow), neighbours_alpha=gv_alpha,
-        neighbours=encode_neighbours(spatial_neighbours(signature.keypoints, gv_alpha)))
-
-
-def companion_record(signature: Signature, maker: SignatureMaker, gv_alpha: int,
-                     image_id: int | None = None) -> SignatureRecord:
-    """The row of the companion's signature (`SignatureMaker.signatures`): its model id, its
-    descriptors (n, D) compact, the shared keypoints (n, 4) and GV neighbours; no BoW and no
-    vocabulary (the index holds the backend's BoW only)."""
-    if maker.companion_model is None or signature.descriptor_model != maker.companion_model:
-        raise ValueError(f"a companion row is for {maker.companion_model!r}, not {signature.descriptor_model!r}")
-    rows, cols, dtype, blob = encode_descriptors(signature.descriptors)
-    return SignatureRecord(
-        image_id=image_id, descriptor_model=maker.companion_model, vocabulary_version=None,
-        n=len(signature.keypoints), keypoints=encode_keypoints(signature.keypoints), descriptor_rows=rows,
-        descriptor_cols=cols, descriptor_dtype=dtype, descriptors=blob, bow=None, neighbours_alpha=gv_alpha,
-        neighbours=encode_neighbours(spatial_neighbours(signature.keypoints, gv_alpha)))
+    return signature_records(signature, None, maker, gv_alpha, image_id)[0]
 
 
 def signature_records(signature: Signature, companion: Signature | None, maker: SignatureMaker, gv_alpha: int,
                       image_id: int | None = None) -> list[SignatureRecord]:
-    """The rows of one photo: the backend's (`signature_record`) and the companion's when there
-    is one (`companion_record`)."""
-    rows = [signature_record(signature, maker, gv_alpha, image_id)]
+    """The rows of one photo: the backend's (`signature_record`) and, when there is one, the
+    companion's (`SignatureMaker.signatures`): its model id and descriptors, the shared keypoints
+    and GV neighbours (computed once for both), no BoW and no vocabulary (the index holds the
+    backend's BoW only)."""
+    neighbours = encode_neighbours(spatial_neighbours(signature.keypoints, gv_alpha))
+    rows = [_row(signature, maker.descriptor_model, maker.vocabulary_version, encode_bow(signature.bow),
+                 neighbours, gv_alpha, image_id)]
     if companion is not None:
-        rows.append(companion_record(companion, maker, gv_alpha, image_id))
+        if maker.companion_model is None or companion.descriptor_model != maker.companion_model:
+            raise ValueError(f"a companion row is for {maker.companion_model!r}, not {companion.descriptor_model!r}")
+        rows.append(_row(companion, maker.companion_model, None, None, neighbours, gv_alpha, image_id))
     return rows
 
 
@@ -62,8 +56,7 @@ def refresh_bow(record: SignatureRecord, maker: SignatureMaker, gv_alpha: int) -
     neighbours for α = `gv_alpha` (the keypoints and descriptors stay)."""
     record.bow = encode_bow(maker.vocabulary.bow(signature_descriptors(record), maker.descriptor_model))
     record.vocabulary_version = maker.vocabulary_version
-    record.neighbours = encode_neighbours(spatial_neighbours(signature_keypoints(record), gv_alpha))
-    record.neighbours_alpha = gv_alpha
+    refresh_neighbours(record, gv_alpha)
 
 
 def refresh_neighbours(record: SignatureRecord, gv_alpha: int) -> None:
