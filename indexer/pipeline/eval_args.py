@@ -75,6 +75,9 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--sigma", type=float, default=None, help="blur σ before detection for every descriptor")
     parser.add_argument("--contrast-threshold", type=float, default=None,
                         help="SIFT's DoG contrast threshold for every descriptor (default: preset)")
+    parser.add_argument("--normalise", default=None, metavar="SPEC",
+                        help="illumination normalisation before detection for every descriptor, e.g. "
+                             "clahe:2:8 (default: preset)")
     parser.add_argument("--patch-mode", choices=("oriented", "thesis"), default=None)
     parser.add_argument("--grid-search", action="store_true", help="choose φ, σ on the validation split first")
     parser.add_argument("--grid-phi", default=",".join(map(str, GRID_PHIS)), type=_numbers)
@@ -118,7 +121,8 @@ def conf_from_args(args: argparse.Namespace) -> EvalConf:
         descriptors=args.descriptor, scorings=args.scoring, split=args.split, train_split=args.train_split,
         distractors=0 if sweep else args.distractors, sweep=sweep, sweep_levels=args.sweep_levels,
         sweep_budget_s=args.sweep_budget, vocabulary=args.vocabulary, k=args.k, phi=args.phi,
-        sigma=args.sigma, contrast_threshold=args.contrast_threshold, patch_mode=args.patch_mode,
+        sigma=args.sigma, contrast_threshold=args.contrast_threshold, normalise=args.normalise,
+        patch_mode=args.patch_mode,
         grid_search=args.grid_search,
         grid_phis=args.grid_phi, grid_sigmas=args.grid_sigma, grid_queries=args.grid_queries,
         grid_split=args.grid_split,
@@ -130,7 +134,8 @@ def conf_from_args(args: argparse.Namespace) -> EvalConf:
         weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
         gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
         seed=args.seed, progress=not args.quiet)
-    if args.phi is not None or args.sigma is not None or args.contrast_threshold is not None:
+    if any(v is not None for v in (args.phi, args.sigma, args.contrast_threshold, args.normalise)):
         for name in conf.descriptors:  # fail before any work on a bad value
-            preset(name, phi=args.phi, sigma=args.sigma, contrast_threshold=args.contrast_threshold)
+            preset(name, phi=args.phi, sigma=args.sigma, contrast_threshold=args.contrast_threshold,
+                   normalise=args.normalise)
     return conf

@@ -32,6 +32,7 @@ class EvalConf:
     phi: float | None = None
     sigma: float | None = None
     contrast_threshold: float | None = None
+    normalise: str | None = None  # illumination normalisation before detection (`parse_normalisation`)
     patch_mode: str | None = None
     grid_search: bool = False
     grid_phis: tuple[float, ...] = GRID_PHIS

@@ -212,10 +212,11 @@ def setup_descriptor(name: str, conf: EvalConf, phi: float | None = None, sigma:
                            patch_mode=conf.patch_mode or "oriented")
     sconf = preset(name, phi=phi if phi is not None else conf.phi,
                    sigma=sigma if sigma is not None else conf.sigma, patch_mode=conf.patch_mode,
-                   contrast_threshold=conf.contrast_threshold)
+                   contrast_threshold=conf.contrast_threshold, normalise=conf.normalise)
     if source is None:
-        overridden = conf.phi is not None or conf.sigma is not None or conf.contrast_threshold is not None
-        source = "command line --phi/--sigma/--contrast-threshold" if overridden else PRESET_SOURCES[name]
+        overridden = any(v is not None for v in (conf.phi, conf.sigma, conf.contrast_threshold, conf.normalise))
+        source = ("command line --phi/--sigma/--contrast-threshold/--normalise" if overridden
+                  else PRESET_SOURCES[name])
     return DescriptorSetup(name, backend, sconf, source)
 
 

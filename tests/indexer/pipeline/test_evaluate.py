@@ -97,6 +97,17 @@ def test_a_rerun_reuses_cached_signatures_and_scores_and_gives_the_same_numbers(
     assert before == pytest.approx(after)
 
 
+def test_normalise_reaches_every_descriptors_detection_and_the_report(eval_run, tmp_path):
+    out = tmp_path / "clahe"
+    assert cli([str(eval_run / "aligned"), "--descriptor", "sift,rootsift", "--scoring", "bow", "--k", "50",
+                "--normalise", "clahe:2:8", "--out", str(out), "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert [d["signature_conf"]["normalise"] for d in report["descriptors"]] == ["clahe:2:8"] * 2
+    assert all("--normalise" in d["source"] for d in report["descriptors"])
+    plain = json.loads((eval_run / "report.json").read_text())["descriptors"][0]
+    assert plain["signature_conf"]["normalise"] == "none"
+
+
 def test_datasets_read_both_layouts(eval_run, tmp_path):
     aligned = load_dataset(eval_run / "aligned")
     assert aligned.layout == "aligned" and len(aligned.surfaces) == 6
@@ -142,6 +153,8 @@ def test_bad_arguments_end_with_a_message_and_write_nothing(tmp_path, capsys, ev
     assert "no split 'nope'" in capsys.readouterr().err
     assert cli([str(eval_run / "aligned"), "--phi", "0.5", "--out", str(out)]) == 2
     assert "phi" in capsys.readouterr().err
+    assert cli([str(eval_run / "aligned"), "--normalise", "clahe:0:8", "--out", str(out)]) == 2
+    assert "normalisation" in capsys.readouterr().err
     assert cli([str(eval_run / "aligned"), "--descriptor", "deepbark", "--weights-dir", str(tmp_path),
                 "--out", str(out)]) == 3
     assert "weights are missing" in capsys.readouterr().err
