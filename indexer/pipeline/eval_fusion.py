@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from indexer.core.signatures import Signature
+from indexer.pipeline.calibrate import threshold_from_scores
 from indexer.pipeline.eval_retrieval import DescriptorSetup, Runner, check_queries, relevance, summarise_scores
 
 FUSED_SCORINGS = ("union_gv", "sum_gv", "calibrated_gv")
@@ -72,6 +73,26 @@ def _with_tie_break(primary: np.ndarray, secondary: np.ndarray) -> np.ndarray:
     return out
 
 
+def score_gap(scores: np.ndarray, relevant: np.ndarray) -> dict:
+    """Where a novel-surface threshold can go on a (Q, Q) GV score matrix (NaN diagonal) of the
+    queries against each other, relevant (Q, Q) bool: per query its best score against other
+    surfaces (what a never-enrolled surface scores) and against its own. `threshold` is the rule
+    of the service's default (`threshold_from_scores` with no impostor allowed: the geometric
+    middle above the highest impostor), `known_rate` the share of queries whose best genuine
+    score reaches it."""
+    other = np.where(~relevant & np.isfinite(scores), scores, -np.inf).max(axis=1)
+    own = np.where(relevant & np.isfinite(scores), scores, -np.inf).max(axis=1)
+    keep = np.isfinite(other) & np.isfinite(own)
+    other, own = other[keep], own[keep]
+    fit = threshold_from_scores(own, other, target_far=0.0)
+    return {"queries": int(keep.sum()),
+            "impostor_best": {"max": float(other.max()), "p99": float(np.percentile(other, 99)),
+                              "median": float(np.median(other))},
+            "genuine_best": {"min": float(own.min()), "p1": float(np.percentile(own, 1)),
+                             "median": float(np.median(own))},
+            "threshold": fit.threshold, "known_rate": fit.true_accept_rate}
+
+
 def _check_same_keypoints(sigs_a: list[Signature], sigs_b: list[Signature], names: tuple[str, str]) -> None:
     for a, b in zip(sigs_a, sigs_b):
         if a.keypoints.shape != b.keypoints.shape or not np.array_equal(a.keypoints, b.keypoints):
@@ -91,7 +112,7 @@ def run_fusion(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], 
 
     Returns {"rows": {scoring: (summary, curves)} for FUSED_SCORINGS, "calibration": what the
     calibrators were fit on, with their steps, "combinations": {combination: metrics with and
-    without the tie-break}, "kept": KEPT_COMBINATION}.
+    without the tie-break}, "kept": KEPT_COMBINATION, "score_gaps": {A, B, "sum_gv": `score_gap`}}.
     """
     conf, dataset = runner.conf, runner.dataset
     calibration_surfaces = dataset.split(conf.calibration_split)
@@ -132,5 +153,7 @@ def run_fusion(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], 
                    "pairs": int(valid.sum()), "same_surface_pairs": int(cal_same[valid].sum()),
                    "steps": {setup.name: {"scores": c.X_thresholds_.tolist(), "probabilities": c.y_thresholds_.tolist()}
                              for setup, c in zip(setups, calibrators)}}
+    gaps = {setups[0].name: score_gap(gv_a, relevant), setups[1].name: score_gap(gv_b, relevant),
+            "sum_gv": score_gap(gv_sum, relevant)}
     return {"descriptor": name, "rows": rows, "calibration": calibration, "combinations": combinations,
-            "kept": KEPT_COMBINATION}
+            "kept": KEPT_COMBINATION, "score_gaps": gaps}

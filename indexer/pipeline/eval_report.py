@@ -152,6 +152,17 @@ def _fusion_section(fusion: dict) -> list[str]:
         mark = " (row)" if name == fusion["kept"] else ""
         lines.append(f"| {name}{mark} | {m['map']:.3f} | {m['p_at_1']:.3f} | {m['r_precision']:.3f} | "
                      f"{m['without_tie_break']['map']:.3f} |")
+    if fusion.get("score_gaps"):
+        lines += ["", "Where a novel-surface threshold can go (per query: best GV score against other surfaces, "
+                  "and against its own; threshold: the geometric middle above the highest impostor, as the "
+                  "service's default; known: queries whose own best reaches it):", "",
+                  "| score | queries | other surfaces max / p99 / median | own surface min / p1 / median | "
+                  "threshold | known |", "|---|---|---|---|---|---|"]
+        for name, g in fusion["score_gaps"].items():
+            i, o = g["impostor_best"], g["genuine_best"]
+            lines.append(f"| {descriptor_label(name) if name != 'sum_gv' else 'sum GV'} | {g['queries']} | "
+                         f"{i['max']:g} / {i['p99']:g} / {i['median']:g} | {o['min']:g} / {o['p1']:g} / "
+                         f"{o['median']:g} | {g['threshold']:g} | {g['known_rate']:.3f} |")
     return lines + [""]
 
 

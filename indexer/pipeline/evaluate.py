@@ -161,7 +161,7 @@ def _fused_rows(report: dict, fused: dict, main_curves: dict, figures_dir: Path)
             main_curves[kind][curve_label(fused["descriptor"], scoring)] = curves[kind]
         if scoring != "calibrated_gv":
             figures.append(plot_histogram_figure(curves, figures_dir, fused["descriptor"], scoring))
-    report["fusion"] = {k: fused[k] for k in ("descriptor", "calibration", "combinations", "kept")}
+    report["fusion"] = {k: fused[k] for k in ("descriptor", "calibration", "combinations", "kept", "score_gaps")}
     return figures
 
 

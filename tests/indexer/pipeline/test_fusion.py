@@ -14,7 +14,7 @@ from indexer.core.matching import geometric_verification, putative_matches, spat
 from indexer.pipeline import align
 from indexer.pipeline.datasets import load_dataset
 from indexer.pipeline.eval_conf import EvalConf
-from indexer.pipeline.eval_fusion import combine, fit_calibrator
+from indexer.pipeline.eval_fusion import combine, fit_calibrator, score_gap
 from indexer.pipeline.eval_retrieval import fused_score_block
 from indexer.pipeline.evaluate import cli
 from indexer.core.signatures import Signature
@@ -118,6 +118,20 @@ def tiny_aligned(synth_small, tmp_path_factory) -> Path:
     return tiny
 
 
+def test_score_gap_places_the_threshold_above_every_impostor_and_counts_the_known():
+    # 3 surfaces × 2 photos; scores: own surface 40 / 9 / 50 ..., other surfaces at most 12.
+    surface = np.repeat(np.arange(3), 2)
+    relevant = surface[:, None] == surface[None, :]
+    scores = np.full((6, 6), 5.0)
+    scores[relevant] = [0, 40, 40, 0, 0, 9, 9, 0, 0, 50, 50, 0]
+    scores[0, 4] = 12.0
+    np.fill_diagonal(scores, np.nan)
+    gap = score_gap(scores, relevant)
+    assert gap["queries"] == 6 and gap["impostor_best"]["max"] == 12.0 and gap["genuine_best"]["min"] == 9.0
+    assert gap["threshold"] == 23.0  # ⌈√(13 · 40)⌉, the lowest genuine above the impostors being 40
+    assert gap["known_rate"] == pytest.approx(4 / 6)  # the surface at 9 stays below
+
+
 def test_fusion_rows_beside_each_descriptor_with_calibrators_fit_on_validation_only(tiny_aligned, tmp_path):
     out = tmp_path / "fused"
     argv = [str(tiny_aligned), "--descriptor", "sift,deepbark", "--fusion", "sift+deepbark", "--scoring", "gv",
@@ -138,6 +152,12 @@ def test_fusion_rows_beside_each_descriptor_with_calibrators_fit_on_validation_o
         assert summary["n_queries"] == PHOTOS_PER_SURFACE * len(dataset.split("test"))
         assert 0.0 <= summary["map"] <= 1.0
     assert set(report["fusion"]["combinations"]) == {"mean_probability", "sum_log_odds"}
+    gaps = report["fusion"]["score_gaps"]
+    assert set(gaps) == {"sift", "deepbark", "sum_gv"}
+    assert gaps["sum_gv"]["queries"] == rows[("sift", "gv")]["n_queries"]
+    assert gaps["sum_gv"]["impostor_best"]["max"] <= gaps["sift"]["impostor_best"]["max"] + \
+        gaps["deepbark"]["impostor_best"]["max"]
+    assert gaps["sum_gv"]["threshold"] > gaps["sum_gv"]["impostor_best"]["max"]
     markdown = (out / "report.md").read_text()
     assert "| SIFT+DeepBark | union GV |" in markdown and "| SIFT | GV |" in markdown
     assert (out / "figures" / "os_pr.png").is_file()
