@@ -8,7 +8,6 @@ tell nothing)."""
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any
 
 from typing import Annotated
