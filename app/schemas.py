@@ -177,11 +177,15 @@ class CandidateOut(BaseModel):
     surface_id: int
     surface_label: str
     image_id: int
-    score: int = Field(description="GV score: verified matches with the best image of this tree (a fusion such "
-                       "as sift+deepbark: SIFT's plus the learned descriptor's, a pair both verify counted twice)")
+    score: float = Field(description="The tree's score, what the threshold and the tree margin compare: the mean "
+                         "image score of its best surface's best two photos (a surface with one photo: that "
+                         "photo's image score)")
+    image_score: int = Field(description="GV score of `image_id`, this tree's best photo: its verified matches (a "
+                             "fusion such as sift+deepbark: SIFT's plus the learned descriptor's, a pair both "
+                             "verify counted twice)")
     bow_similarity: float
-    verified_matches: int = Field(description="Distinct verified keypoint pairs, the length of `matches` "
-                                  "(= score, except for a fusion)")
+    verified_matches: int = Field(description="Distinct verified keypoint pairs with `image_id`, the length "
+                                  "of `matches` (= image_score, except for a fusion)")
     matches: list[Match]
 
 
@@ -289,7 +293,8 @@ _TREE = {"id": 5, "external_ref": "EL-tree-5", "species": "Ulmus americana", "la
          "surface_count": 1, "image_count": 1}
 _MATCH = {"query": [812.5, 430.0], "image": [790.25, 455.5]}
 _CANDIDATE = {"rank": 1, "tree_id": 5, "external_ref": "EL-tree-5", "surface_id": 3,
-              "surface_label": "EL-tree-5_frame-1", "image_id": 17, "score": 84, "bow_similarity": 0.41,
+              "surface_label": "EL-tree-5_frame-1", "image_id": 17, "score": 81.5, "image_score": 84,
+              "bow_similarity": 0.41,
               "verified_matches": 84, "matches": [_MATCH]}
 _TIMINGS = {"signature": 310.2, "prefilter": 1.8, "rerank": 95.4, "total": 407.4}
 _ITEM = {"id": 1, "file_name": "EL-tree-5_frame-2/left_1.jpg", "status": "done", "error": None,
@@ -347,7 +352,7 @@ class TreeSighting(BaseModel):
 
     identification_id: int
     time: UtcDateTime
-    score: int = Field(description="The tree's verified matches in that identification")
+    score: float = Field(description="The tree's score in that identification (see the identify answer's `score`)")
     answer: bool = Field(description="The identification named this tree (ranked first, not novel, not ambiguous)")
     ambiguous: bool = Field(description="The identification was ambiguous (this tree and another were too close)")
     image_id: int = Field(description="The tree's enrolled photo that matched best")

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from indexer.core.naming import is_photo
 from indexer.pipeline.cli_common import add_common_arguments, open_store
 from indexer.pipeline.metrics import choose_threshold
-from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE, SURFACE_PHOTOS
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
 from indexer.serving.thresholds import save_threshold
@@ -59,6 +59,7 @@ class Calibration:
     gv_alpha: int | None = None  # the GV settings the scores were made with
     gv_rho: float | None = None
     query_max_side: int | None = None  # the working size the queries were detected at (None: no limit)
+    surface_photos: int | None = None  # the tree score: its best surface's best that many photos (None: 1)
     # The tree margin (best − second-best other tree's score) that names one tree, and its rates:
     # accepted positives whose margin reaches it / accepted positives; negatives whose gap does.
     min_margin: float | None = None
@@ -170,7 +171,8 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
     calibration = Calibration(**(calibration.to_dict() | margin | {"descriptor_model": identifier.scoring_model,
                                                                    "gv_alpha": identifier.gv_alpha,
                                                                    "gv_rho": identifier.gv_rho,
-                                                                   "query_max_side": identifier.query_conf.max_side}))
+                                                                   "query_max_side": identifier.query_conf.max_side,
+                                                                   "surface_photos": SURFACE_PHOTOS}))
     if store:
         store_calibration(identifier.store, calibration)
     return calibration

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy import select
 
-from indexer.store.blobs import decode_descriptors, decode_keypoints, decode_neighbours
+from indexer.store.blobs import decode_bow, decode_descriptors, decode_keypoints, decode_neighbours
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
@@ -58,4 +58,38 @@ def load_candidates(store: Store, image_ids: np.ndarray, *, descriptor_model: st
             decode_descriptors(r.descriptor_rows, r.descriptor_cols, r.descriptor_dtype, r.descriptors,
                                as_stored=True),
             neighbours)
+    return out
+
+
+def other_photos(store: Store, surface_ids: list[int], known: set[int], *, descriptor_model: str,
+                 per_surface: int, admissible: np.ndarray | None = None,
+                 query_bow: np.ndarray | None = None) -> dict[int, float]:
+    """Enrolled photos of `surface_ids` with a signature of `descriptor_model` that are not in
+    `known` (the photos verified already): at most `per_surface` per surface, the earliest
+    enrolled first, and only `admissible` ones (n,) when given. Returns image id -> its BoW
+    cosine with `query_bow` (k,) (0.0 without one, or for a row without a BoW)."""
+    if not surface_ids or per_surface < 1:
+        return {}
+    query = (select(SignatureRecord.image_id, ImageRecord.surface_id, SignatureRecord.bow)
+             .join(ImageRecord, SignatureRecord.image_id == ImageRecord.id)
+             .where(SignatureRecord.descriptor_model == descriptor_model,
+                    ImageRecord.surface_id.in_([int(s) for s in surface_ids]))
+             .order_by(ImageRecord.surface_id, SignatureRecord.image_id))
+    allowed = None if admissible is None else {int(i) for i in admissible}
+    taken: dict[int, int] = {}
+    out: dict[int, float] = {}
+    with store.sessionmaker() as session:
+        for image_id, surface_id, bow in session.execute(query):
+            image_id = int(image_id)
+            if image_id in known or (allowed is not None and image_id not in allowed):
+                continue
+            if taken.get(surface_id, 0) >= per_surface:
+                continue
+            taken[surface_id] = taken.get(surface_id, 0) + 1
+            similarity = 0.0
+            if query_bow is not None and bow is not None:
+                stored = decode_bow(bow)
+                if stored.shape == np.shape(query_bow):
+                    similarity = float(np.dot(stored, query_bow))
+            out[image_id] = similarity
     return out

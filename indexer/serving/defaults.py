@@ -11,6 +11,13 @@ DEFAULT_CANDIDATES = 200  # BoW candidates handed to geometric verification
 DEFAULT_TOP_K = 5  # trees in an answer
 DEFAULT_RADIUS_KM = 5.0  # with lat/lon, trees farther than this are not searched
 
+# A surface scores the mean GV score of its best SURFACE_PHOTOS photos, a tree its best surface;
+# the COMPLETED_SURFACES best surfaces verified on fewer photos get up to COMPLETION_PHOTOS more
+# of their enrolled photos verified first (source: docs/decisions/surface-score.md).
+SURFACE_PHOTOS = 2
+COMPLETED_SURFACES = 10
+COMPLETION_PHOTOS = 3
+
 # The working size of a query photo: its longest side, in pixels, when the detector runs on it
 # (never more than the signature's own `max_side`, 1,600 px, at which photos are enrolled). A
 # 12 MP phone photo detected at 1,280 px costs about 0.6 of the SIFT time at 1,600 px

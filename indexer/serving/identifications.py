@@ -92,7 +92,7 @@ class Sighting:
 
     identification_id: int
     time: datetime
-    score: int
+    score: float
     answer: bool  # the identification named this tree (not novel, not ambiguous, ranked first)
     ambiguous: bool
     photo_kept: bool
@@ -109,7 +109,7 @@ def sighting_in(row: IdentificationLog, tree_id: int) -> Sighting | None:
     if mine is None or mine.get("score", 0) < threshold:
         return None
     answer = not result.get("novel") and not result.get("ambiguous") and candidates[0] is mine
-    return Sighting(row.id, row.time, int(mine["score"]), bool(answer), bool(result.get("ambiguous")),
+    return Sighting(row.id, row.time, float(mine["score"]), bool(answer), bool(result.get("ambiguous")),
                     row.photo_path is not None, int(mine.get("image_id", 0)))
 
 

@@ -5,7 +5,9 @@ search for the top ``candidates`` (200) images, restricted *inside* the search t
 trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a location stay
 admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
 (with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
-the image's score the sum of both counts) → per tree, the best GV score over its images → the
+the image's score the sum of both counts) → the best surfaces verified on fewer photos than
+they have get their other photos verified too → per surface, the mean score of its best two
+photos, per tree its best surface (`ranking`) → the
 decision (`thresholds.decide`): the best tree's score below the novel-surface threshold →
 novel; above it but less than the calibrated tree margin ahead of the second-best other tree →
 ambiguous; else that tree. Every stage is timed (milliseconds).
@@ -35,9 +37,11 @@ from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signat
 from indexer.core.vocabulary import Vocabulary
 from indexer.serving.backends import register_model, resolve_descriptors
 from indexer.serving.blas import BlasLimit
-from indexer.serving.candidates import CandidateSignature, load_candidates
+from indexer.serving.candidates import CandidateSignature, load_candidates, other_photos
 from indexer.serving.catalogue import validate_location
 from indexer.serving.defaults import (
+    COMPLETED_SURFACES,
+    COMPLETION_PHOTOS,
     DEFAULT_CANDIDATES,
     DEFAULT_RADIUS_KM,
     DEFAULT_TOP_K,
@@ -54,6 +58,7 @@ from indexer.serving.geo import admissible_image_ids
 from indexer.serving.identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
+from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex
 from indexer.serving.results import Candidate, IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
@@ -82,28 +87,6 @@ class StageTimer:
     def total(self) -> float:
         self.timings["total"] = (time.perf_counter() - self._start) * 1e3
         return self.timings["total"]
-
-
-def rank_trees(query: Signature, candidates: list[CandidateSignature], verified: list[np.ndarray],
-               similarities: dict[int, float], top_k: int, scores: list[int] | None = None) -> list[Candidate]:
-    """Per tree, its best image (highest score, then BoW similarity); the best `top_k` trees
-    ranked. verified[i] (M, 2) int: the GV pairs of candidates[i] (the matches drawn);
-    scores[i]: its score (None: len(verified[i]), the verified matches)."""
-    scores = [len(pairs) for pairs in verified] if scores is None else scores
-    best_per_tree: dict[int, tuple[int, float, CandidateSignature, np.ndarray]] = {}
-    for enrolled, pairs, score in zip(candidates, verified, scores):
-        key = (int(score), similarities[enrolled.image_id])
-        current = best_per_tree.get(enrolled.tree_id)
-        if current is None or key > (current[0], current[1]):
-            best_per_tree[enrolled.tree_id] = (int(score), similarities[enrolled.image_id], enrolled, pairs)
-    ranked = sorted(best_per_tree.values(), key=lambda t: (-t[0], -t[1], t[2].tree_id))[:top_k]
-    out = []
-    for rank, (score, similarity, enrolled, pairs) in enumerate(ranked, start=1):
-        coords = (np.concatenate([query.keypoints[pairs[:, 0], :2], enrolled.keypoints[pairs[:, 1], :2]],
-                                 axis=1).astype(np.float32) if len(pairs) else np.zeros((0, 4), np.float32))
-        out.append(Candidate(rank, enrolled.tree_id, enrolled.tree_ref, enrolled.surface_id, enrolled.surface_label,
-                             enrolled.image_id, int(score), similarity, coords, np.asarray(pairs, np.int32)))
-    return out
 
 
 class Identifier:
@@ -368,25 +351,16 @@ class Identifier:
         timer.lap("geo_filter")
         found = self.sync.index.search(signature.bow, self.candidates, admissible)
         timer.lap("bow_search")
-        loaded = load_candidates(self.store, found.ids, descriptor_model=self.descriptor_model,
-                                 gv_alpha=self.gv_alpha)
-        enrolled = [loaded[int(i)] for i in found.ids if int(i) in loaded]
-        companion_rows = None
-        if companion is not None:  # the companion's rows of the same candidates
-            companion_rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
-                                             descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
-        timer.lap("load")
-        inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
-                   else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
-        verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
-                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor)
-        scores = None
-        if companion is not None:
-            verified, scores = self._companion_gv(signature, companion, query_neighbours, enrolled, companion_rows,
-                                                  inputs, verified)
-        timer.lap("gv")
         similarities = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
-        ranked = rank_trees(signature, enrolled, verified, similarities, max(top_k, 2), scores)
+        photos = self._verify(signature, companion, query_neighbours, found.ids, similarities, timer)
+        searched = len(photos)
+        timer.lap("gv")
+        more = other_photos(self.store, surfaces_to_complete(photos, COMPLETED_SURFACES),
+                            {p.enrolled.image_id for p in photos}, descriptor_model=self.descriptor_model,
+                            per_surface=COMPLETION_PHOTOS, admissible=admissible, query_bow=signature.bow)
+        if more:
+            photos += self._verify(signature, companion, query_neighbours, np.array(list(more), np.int64), more)
+        ranked = rank_trees(signature, photos, max(top_k, 2))
         settings = self.decision_settings()
         decision = decide([c.score for c in ranked], settings.threshold, settings.min_margin)
         candidates = ranked if decision.ambiguous else ranked[:top_k]  # ambiguous: both trees
@@ -397,9 +371,35 @@ class Identifier:
             min_margin=settings.min_margin, threshold=settings.threshold,
             threshold_source=settings.threshold_source, candidates=candidates,
             timings_ms=timer.timings, query_keypoints=len(signature.keypoints),
-            query_size=photo_size(image), searched=len(enrolled),
+            query_size=photo_size(image), searched=searched,
             admissible_images=None if admissible is None else int(len(admissible)),
             descriptor_model=self.scoring_model)
+
+    def _verify(self, signature: Signature, companion: Signature | None, query_neighbours: np.ndarray,
+                image_ids: np.ndarray, similarities: dict[int, float],
+                timer: StageTimer | None = None) -> list[VerifiedPhoto]:
+        """GV of the query against the enrolled photos `image_ids` (n,), in that order (with a
+        companion, of both descriptors, scores summed); similarities: image id -> BoW cosine.
+        With `timer`, the loading is its "load" stage."""
+        loaded = load_candidates(self.store, image_ids, descriptor_model=self.descriptor_model,
+                                 gv_alpha=self.gv_alpha)
+        enrolled = [loaded[int(i)] for i in image_ids if int(i) in loaded]
+        rows = None
+        if companion is not None:  # the companion's rows of the same photos
+            rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
+                                   descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
+        if timer is not None:
+            timer.lap("load")
+        inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
+                   else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
+        verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
+                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor)
+        scores = [len(pairs) for pairs in verified]
+        if companion is not None and rows is not None:
+            verified, scores = self._companion_gv(signature, companion, query_neighbours, enrolled, rows,
+                                                  inputs, verified)
+        return [VerifiedPhoto(e, pairs, int(score), similarities[e.image_id])
+                for e, pairs, score in zip(enrolled, verified, scores)]
 
     def _companion_gv(self, signature: Signature, companion: Signature, query_neighbours: np.ndarray,
                       enrolled: list[CandidateSignature], rows: dict[int, CandidateSignature],

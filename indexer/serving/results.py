@@ -10,13 +10,15 @@ import numpy as np
 
 @dataclass
 class Candidate:
-    """One ranked tree: its best-scoring image and the verified matches with that image.
+    """One ranked tree: its score, its best surface's best photo and the verified matches with it.
 
     matches (M, 4) float32 rows (x_query, y_query, x_image, y_image): pixel coordinates of each
     verified match in the query photo and in the enrolled photo (their own pixel frames);
     pairs (M, 2) int32: the matched keypoints' indices (query signature, enrolled signature).
-    score = M, the number of verified matches (the thesis's GV score g); for a fusion, the sum
-    of both descriptors' verified counts, and the matches the distinct pairs of both (M ≤ score).
+    image_score: that photo's GV score, its verified matches (the thesis's GV score g; for a
+    fusion, the sum of both descriptors' verified counts, the matches the distinct pairs of both,
+    M ≤ image_score). score: the tree's, what the decision compares: the mean image score of its
+    best surface's best two photos (`indexer.serving.ranking`; one photo: its image score).
     """
 
     rank: int
@@ -25,17 +27,19 @@ class Candidate:
     surface_id: int
     surface_label: str
     image_id: int
-    score: int
+    score: float
     bow_similarity: float
     matches: np.ndarray = field(repr=False)
     pairs: np.ndarray | None = field(default=None, repr=False)  # (M, 2) int32 keypoint indices
+    image_score: int | None = None  # None: the score is the image's own (int(score))
 
     def to_dict(self, include_matches: bool = True) -> dict[str, Any]:
         """The JSON form (the API's candidate, the identification log's without matches)."""
         out: dict[str, Any] = {
             "rank": self.rank, "tree_id": self.tree_id, "tree_ref": self.tree_ref,
             "surface_id": self.surface_id, "surface_label": self.surface_label,
-            "image_id": self.image_id, "score": int(self.score),
+            "image_id": self.image_id, "score": round(float(self.score), 3),
+            "image_score": int(self.score if self.image_score is None else self.image_score),
             "bow_similarity": round(float(self.bow_similarity), 6),
             "verified_matches": int(len(self.matches)),
         }

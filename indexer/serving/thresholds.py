@@ -15,7 +15,7 @@ import logging
 import math
 from typing import Any, NamedTuple
 
-from indexer.serving.defaults import DEFAULT_THRESHOLD, THESIS_GV_ALPHA, THESIS_GV_RHO
+from indexer.serving.defaults import DEFAULT_THRESHOLD, SURFACE_PHOTOS, THESIS_GV_ALPHA, THESIS_GV_RHO
 from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store
 
 log = logging.getLogger(__name__)
@@ -63,19 +63,22 @@ _UNCHECKED = object()
 
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
                         query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None) -> bool:
-    """Whether the calibration record `info` was made with this GV α, ρ, descriptor model and,
-    when `query_max_side` is given, query working size (a query detected at another size gets
-    other match counts).
+    """Whether the calibration record `info` was made with this GV α, ρ, descriptor model, tree
+    score (`surface_photos`: a surface scored by its best that many photos) and, when
+    `query_max_side` is given, query working size (a query detected at another size gets other
+    match counts).
 
     A record without α or ρ counts as made with the thesis's α = 15, ρ = 0.33 (the only GV of
-    the service that wrote such records), without a model with any model, and without a query
+    the service that wrote such records), without `surface_photos` with trees scored by their
+    best photo (1), without a model with any model, and without a query
     working size (or with None) with queries detected at the signature's own working size
     `signature_max_side` (as every query was before the service had a query working size).
     query_max_side: the working size queries are detected at now (`Identifier.query_conf`)."""
     alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
     applies = (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
-               and (model is None or model == descriptor_model))
+               and (model is None or model == descriptor_model)
+               and int(info.get("surface_photos") or 1) == SURFACE_PHOTOS)
     if query_max_side is _UNCHECKED:
         return applies
     recorded = info.get("query_max_side")
@@ -119,8 +122,8 @@ class ThresholdLookup:
         applies = stored is not None and calibration_applies(info, gv_alpha=gv_alpha, gv_rho=gv_rho,
                                                              descriptor_model=descriptor_model, **working_sizes)
         if stored is not None and not applies and not self._warned:
-            log.warning("the stored threshold was calibrated for other GV settings, another model or "
-                        "another query working size "
+            log.warning("the stored threshold was calibrated for other GV settings, another model, "
+                        "another tree score or another query working size "
                         "(%s); using the defaults %g (threshold), %g (tree margin) until `barkid "
                         "calibrate` runs again", info, DEFAULT_THRESHOLD, DEFAULT_MIN_MARGIN)
             self._warned = True

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from indexer.serving.defaults import DEFAULT_THRESHOLD
+from indexer.serving.defaults import DEFAULT_THRESHOLD, SURFACE_PHOTOS
 from indexer.serving.thresholds import DEFAULT_MIN_MARGIN, ThresholdLookup, decide, save_threshold
 from indexer.store.database import Store
 
@@ -54,7 +54,8 @@ def test_the_margin_is_read_from_the_calibration_record(store):
     settings = lookup.settings(override=None, gv_alpha=10, gv_rho=0.2, descriptor_model=MODEL)
     assert (settings.threshold, settings.min_margin) == (DEFAULT_THRESHOLD, DEFAULT_MIN_MARGIN)
     assert (settings.threshold_source, settings.margin_source) == ("default", "default")
-    save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL, "min_margin": 17.0})
+    save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL, "min_margin": 17.0,
+                                 "surface_photos": SURFACE_PHOTOS})
     settings = lookup.settings(override=None, gv_alpha=10, gv_rho=0.2, descriptor_model=MODEL)
     assert settings == (41.0, "calibrated", 17.0, "calibrated")
     # an explicit threshold setting leaves the calibrated margin in force
@@ -64,12 +65,24 @@ def test_the_margin_is_read_from_the_calibration_record(store):
 
 def test_a_record_without_a_margin_or_for_another_model_gives_the_default_margin(store):
     lookup = ThresholdLookup(store)
-    save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL})
+    save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL,
+                                 "surface_photos": SURFACE_PHOTOS})
     settings = lookup.settings(override=None, gv_alpha=10, gv_rho=0.2, descriptor_model=MODEL)
     assert (settings.threshold_source, settings.min_margin, settings.margin_source) == (
         "calibrated", DEFAULT_MIN_MARGIN, "default")
     save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": "deepbark-int8:0123456789ab",
-                                 "min_margin": 17.0})
+                                 "min_margin": 17.0, "surface_photos": SURFACE_PHOTOS})
     settings = lookup.settings(override=None, gv_alpha=10, gv_rho=0.2, descriptor_model=MODEL)
     assert settings == (DEFAULT_THRESHOLD, "default", DEFAULT_MIN_MARGIN, "default")
     assert json.loads(store.get_setting("threshold")) == 41.0  # nothing is rewritten by reading
+
+
+def test_a_record_made_when_trees_scored_by_their_best_photo_does_not_apply(store):
+    lookup = ThresholdLookup(store)
+    save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL, "min_margin": 17.0})
+    assert lookup.settings(override=None, gv_alpha=10, gv_rho=0.2, descriptor_model=MODEL) == (
+        DEFAULT_THRESHOLD, "default", DEFAULT_MIN_MARGIN, "default")
+    save_threshold(store, 41.0, {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL, "min_margin": 17.0,
+                                 "surface_photos": SURFACE_PHOTOS})
+    assert lookup.settings(override=None, gv_alpha=10, gv_rho=0.2, descriptor_model=MODEL) == (
+        41.0, "calibrated", 17.0, "calibrated")

@@ -22,6 +22,7 @@ from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.backends import resolve_descriptors
 from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
 from indexer.serving.identifier import Identifier
+from indexer.serving.defaults import SURFACE_PHOTOS
 from indexer.serving.thresholds import save_threshold
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.blobs import decode_descriptors, decode_keypoints
@@ -124,16 +125,16 @@ def test_an_image_s_score_is_the_sum_of_both_descriptors_verified_matches(fused)
                                        identifier.gv_alpha, identifier.gv_rho, True, neighbours_q=neighbours).pairs
         counts.append(len(pairs))
     assert counts[0] > 0 and counts[1] > 0
-    assert best.score == counts[0] + counts[1]
-    assert max(counts) <= len(best.matches) <= best.score  # the drawn matches: both descriptors' pairs, once each
+    assert best.image_score == counts[0] + counts[1]
+    assert max(counts) <= len(best.matches) <= best.image_score  # the drawn matches: both descriptors' pairs, once each
     sift_alone = Identifier.open(fused.store, backend=identifier.backend).identify(data, top_k=2, log=False)
-    assert sift_alone.best.image_id == best.image_id and sift_alone.best.score == counts[0]
+    assert sift_alone.best.image_id == best.image_id and sift_alone.best.image_score == counts[0]
 
 
 def test_a_calibration_made_for_sift_alone_does_not_apply_to_the_fusion(fused):
     identifier = fused.identifier
     settings = {"gv_alpha": identifier.gv_alpha, "gv_rho": identifier.gv_rho,
-                "query_max_side": identifier.query_conf.max_side}
+                "query_max_side": identifier.query_conf.max_side, "surface_photos": SURFACE_PHOTOS}
     try:
         save_threshold(fused.store, 7.0, settings | {"descriptor_model": identifier.descriptor_model})
         assert identifier.decision_settings().threshold_source == "default"

@@ -27,6 +27,7 @@ from indexer.pipeline.calibrate import cli as calibrate_cli
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.index import cli as index_cli
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
+from indexer.serving.candidates import other_photos
 from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
 from indexer.serving.defaults import GV_ALPHA, GV_RHO
 from indexer.serving.errors import DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
@@ -141,10 +142,43 @@ def test_held_out_photos_identify_their_tree_at_rank_1(forest):
         assert best.tree_ref != "FLAT-tree-1"
         assert [c.rank for c in result.candidates] == list(range(1, len(result.candidates) + 1))
         assert len({c.tree_id for c in result.candidates}) == len(result.candidates)  # one entry per tree
-        assert best.matches.shape == (best.score, 4)
+        assert best.matches.shape == (best.image_score, 4) and best.score <= best.image_score
         assert np.all(best.matches[:, 0] < image.shape[1]) and np.all(best.matches[:, 1] < image.shape[0])
         assert set(result.timings_ms) >= {"decode", "signature", "bow_search", "gv", "aggregate", "total"}
         assert result.searched == 25  # everything enrolled (24 + flat) is within the 200 candidates
+
+
+def test_a_surface_with_one_bow_candidate_has_its_other_photos_verified(forest):
+    """With one BoW candidate, the best surface's other enrolled photos are verified too, so the
+    tree scores the mean of its two best photos, not that one photo."""
+    identifier = forest.identifier
+    try:
+        identifier.candidates = 1
+        results = [identifier.identify(item.path.read_bytes(), top_k=2, log=False) for item in forest.queries]
+    finally:
+        identifier.candidates = 200
+    for item, result in zip(forest.queries, results):
+        best = result.best
+        assert result.searched == 1 and best.tree_ref == item.tree_ref and not result.novel
+        assert best.score <= best.image_score and (2 * best.score).is_integer()
+    assert any(r.best.score < r.best.image_score for r in results)  # a second photo was verified
+
+
+def test_other_photos_skips_the_verified_caps_each_surface_and_keeps_to_the_admissible(forest):
+    identifier = forest.identifier
+    surface = forest.surface_ids["EL-tree-1_frame-1"]
+    with forest.store.sessionmaker() as session:
+        ids = sorted(session.scalars(select(ImageRecord.id).where(ImageRecord.surface_id == surface)))
+    assert len(ids) == 6
+    model = identifier.descriptor_model
+    assert list(other_photos(forest.store, [surface], {ids[0]}, descriptor_model=model, per_surface=3)) == ids[1:4]
+    assert list(other_photos(forest.store, [surface], set(), descriptor_model=model, per_surface=9,
+                             admissible=np.array(ids[2:4]))) == ids[2:4]
+    assert other_photos(forest.store, [surface], set(ids), descriptor_model=model, per_surface=3) == {}
+    query = identifier.maker.signatures(read_image(forest.queries[0].path), None)[0]
+    similarities = other_photos(forest.store, [surface], set(), descriptor_model=model, per_surface=2,
+                                query_bow=query.bow)
+    assert all(0.0 < s <= 1.0 for s in similarities.values())  # BoW cosines of l2-normalised vectors
 
 
 def test_a_large_query_photo_is_detected_at_the_query_working_size(forest):
