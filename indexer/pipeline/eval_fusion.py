@@ -100,8 +100,9 @@ def _check_same_keypoints(sigs_a: list[Signature], sigs_b: list[Signature], name
                              f"{len(b.keypoints)} {names[1]} keypoints that differ; fusion needs the same keypoints")
 
 
-def _signature_pair(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], items,
-                    label: str) -> tuple[list[Signature], list[Signature]]:
+def signature_pair(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], items,
+                   label: str) -> tuple[list[Signature], list[Signature]]:
+    """Both descriptors' signatures of `items` (cached), checked to share their keypoints."""
     sigs = tuple(runner.signatures(setup, items, label) for setup in setups)
     _check_same_keypoints(*sigs, (setups[0].name, setups[1].name))
     return sigs
@@ -121,7 +122,7 @@ def run_fusion(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], 
     calibration_items = dataset.photos_of(calibration_surfaces)
     check_queries(calibration_items, f"fusion calibration ({conf.calibration_split} split)")
     name = "+".join(s.name for s in setups)
-    cal_sigs = _signature_pair(runner, setups, calibration_items, f"calibration ({conf.calibration_split})")
+    cal_sigs = signature_pair(runner, setups, calibration_items, f"calibration ({conf.calibration_split})")
     n_cal = len(calibration_items)
     cal = runner.fused_scores(cal_sigs, cal_sigs, np.arange(n_cal), desc=f"{name} {conf.calibration_split}")
     cal_same = relevance(calibration_items, calibration_items)
@@ -129,7 +130,7 @@ def run_fusion(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], 
     calibrators = [fit_calibrator(cal[side]["gv"][valid], cal_same[valid]) for side in "ab"]
 
     query_items = dataset.photos_of(test_surfaces)
-    sigs = _signature_pair(runner, setups, query_items, conf.split)
+    sigs = signature_pair(runner, setups, query_items, conf.split)
     nq = len(query_items)
     scores = runner.fused_scores(sigs, sigs, np.arange(nq), desc=f"{name} {conf.split} queries")
     relevant = relevance(query_items, query_items)

@@ -50,10 +50,11 @@ def _by_surface(photos: Sequence[VerifiedPhoto]) -> dict[int, list[VerifiedPhoto
     return surfaces
 
 
-def surface_score(best_first: Sequence[VerifiedPhoto], surface_photos: int = SURFACE_PHOTOS) -> float:
-    """The mean score of a surface's best `surface_photos` photos (fewer: of all it has)."""
-    top = best_first[:surface_photos]
-    return float(sum(p.score for p in top)) / len(top)
+def surface_score(scores: Sequence[float], surface_photos: int = SURFACE_PHOTOS) -> float:
+    """The mean of a surface's best `surface_photos` photo scores (fewer photos: of all it has);
+    scores: the GV scores of its verified photos, in any order (at least one)."""
+    top = sorted(scores, reverse=True)[:surface_photos]
+    return float(sum(top)) / len(top)
 
 
 def surfaces_to_complete(photos: Sequence[VerifiedPhoto], count: int,
@@ -73,7 +74,7 @@ def rank_trees(query: Signature, photos: Sequence[VerifiedPhoto], top_k: int,
     of its best surface: its id, its own score (`image_score`) and its verified matches."""
     per_tree: dict[int, tuple[float, VerifiedPhoto]] = {}
     for group in _by_surface(photos).values():
-        entry = (surface_score(group, surface_photos), group[0])
+        entry = (surface_score([p.score for p in group], surface_photos), group[0])
         tree_id = group[0].enrolled.tree_id
         current = per_tree.get(tree_id)
         if current is None or (entry[0], *entry[1].key()) > (current[0], *current[1].key()):

@@ -22,10 +22,9 @@ def photo(image_id: int, surface_id: int, tree_id: int, score: int, similarity: 
 
 
 def test_a_surface_scores_the_mean_of_its_best_two_photos_and_one_photo_its_own():
-    best_first = [photo(1, 1, 1, 30), photo(2, 1, 1, 20), photo(3, 1, 1, 2)]
-    assert surface_score(best_first) == 25.0
-    assert surface_score(best_first[:1]) == 30.0
-    assert surface_score(best_first, surface_photos=1) == 30.0
+    assert surface_score([2, 30, 20]) == 25.0
+    assert surface_score([30]) == 30.0
+    assert surface_score([2, 30, 20], surface_photos=1) == 30.0
 
 
 def test_a_surface_matched_twice_outranks_one_lucky_photo():
