@@ -54,8 +54,9 @@ def identify(
     """Identify the tree in a bark photo.
 
     Pipeline: signature (keypoints, descriptors, BoW) → FAISS BoW search for the best
-    `candidates` (200) enrolled photos → geometric verification of each → per tree, the best
-    verified-match score → the best tree against the novel-surface threshold.
+    `candidates` (200) enrolled photos → geometric verification of each (and of the best
+    surfaces' other photos) → per surface, the mean verified-match score of its best two photos,
+    per tree its best surface (`score`) → the best tree against the novel-surface threshold.
 
     With `lat` and `lon`, only trees within `radius_km` (5 km) of that point, or without a
     location, are searched (the filter is applied inside the index search).

@@ -177,7 +177,7 @@ $("identify-form").addEventListener("submit", async (event) => {
     if (result.identification_id) {
       for (const c of result.candidates.slice(0, 2)) {
         const figure = el("figure", {class: "matches", "data-image": String(c.image_id)},
-          el("figcaption", {}, `Your photo (left) and ${c.external_ref} · ${c.surface_label} (right): ${c.score} verified matches`));
+          el("figcaption", {}, `Your photo (left) and ${c.external_ref} · ${c.surface_label} (right): ${c.verified_matches} verified matches`));
         figure.prepend(await blobImage(`/v1/identifications/${result.identification_id}/matches/${c.image_id}.png`,
                                        `matches with ${c.external_ref}`));
         drawings.push(figure);
