@@ -67,29 +67,33 @@ def other_photos(store: Store, surface_ids: list[int], known: set[int], *, descr
     """Enrolled photos of `surface_ids` with a signature of `descriptor_model` that are not in
     `known` (the photos verified already): at most `per_surface` per surface, the earliest
     enrolled first, and only `admissible` ones (n,) when given. Returns image id -> its BoW
-    cosine with `query_bow` (k,) (0.0 without one, or for a row without a BoW)."""
+    cosine with `query_bow` (k,) (0.0 without one, or for a row without a BoW). Two reads: the
+    ids, then the BoWs of the chosen ones only."""
     if not surface_ids or per_surface < 1:
         return {}
-    query = (select(SignatureRecord.image_id, ImageRecord.surface_id, SignatureRecord.bow)
-             .join(ImageRecord, SignatureRecord.image_id == ImageRecord.id)
-             .where(SignatureRecord.descriptor_model == descriptor_model,
-                    ImageRecord.surface_id.in_([int(s) for s in surface_ids]))
-             .order_by(ImageRecord.surface_id, SignatureRecord.image_id))
+    ids = (select(SignatureRecord.image_id, ImageRecord.surface_id)
+           .join(ImageRecord, SignatureRecord.image_id == ImageRecord.id)
+           .where(SignatureRecord.descriptor_model == descriptor_model,
+                  ImageRecord.surface_id.in_([int(s) for s in surface_ids]))
+           .order_by(ImageRecord.surface_id, SignatureRecord.image_id))
     allowed = None if admissible is None else {int(i) for i in admissible}
     taken: dict[int, int] = {}
-    out: dict[int, float] = {}
+    chosen: list[int] = []
     with store.sessionmaker() as session:
-        for image_id, surface_id, bow in session.execute(query):
+        for image_id, surface_id in session.execute(ids):
             image_id = int(image_id)
             if image_id in known or (allowed is not None and image_id not in allowed):
                 continue
-            if taken.get(surface_id, 0) >= per_surface:
-                continue
-            taken[surface_id] = taken.get(surface_id, 0) + 1
-            similarity = 0.0
-            if query_bow is not None and bow is not None:
-                stored = decode_bow(bow)
-                if stored.shape == np.shape(query_bow):
-                    similarity = float(np.dot(stored, query_bow))
-            out[image_id] = similarity
+            if taken.get(surface_id, 0) < per_surface:
+                taken[surface_id] = taken.get(surface_id, 0) + 1
+                chosen.append(image_id)
+        out = dict.fromkeys(chosen, 0.0)
+        if query_bow is not None and chosen:
+            bows = select(SignatureRecord.image_id, SignatureRecord.bow).where(
+                SignatureRecord.descriptor_model == descriptor_model, SignatureRecord.image_id.in_(chosen))
+            for image_id, bow in session.execute(bows):
+                if bow is not None:
+                    stored = decode_bow(bow)
+                    if stored.shape == np.shape(query_bow):
+                        out[int(image_id)] = float(np.dot(stored, query_bow))
     return out
