@@ -218,7 +218,7 @@ def test_a_tree_page_lists_the_identification_that_named_it_with_its_match_drawi
     sighting.wait_for()
     assert sighting.get_attribute("data-answer") == "true" and sighting.get_attribute("data-ambiguous") == "false"
     assert "named this tree" in sighting.inner_text()
-    assert str(answer["candidates"][0]["score"]) in sighting.locator(".score").inner_text()
+    assert float(sighting.locator(".score").inner_text()) == answer["candidates"][0]["score"]
     newest = page.locator("#tree-sightings .sighting").first.get_attribute("data-identification")
     assert int(newest) == answer["identification_id"]
     sighting.locator(".drawing-link").click()
