@@ -380,7 +380,7 @@ def plot(results: list[Path], out: Path) -> Path:
 
     loaded = [json.loads(Path(p).read_text()) for p in results]
     fig, axes = plt.subplots(1, len(loaded), figsize=(5.5 * len(loaded), 3.8), squeeze=False)
-    for ax, result in zip(axes[0], loaded):
+    for ax, path, result in zip(axes[0], results, loaded):
         genuine = [r["best_score"] for r in result["queries"]["test"]]
         novel = [r["best_score"] for r in result["queries"]["never_enrolled"]]
         top = max(genuine + novel + [1])
@@ -389,10 +389,10 @@ def plot(results: list[Path], out: Path) -> Path:
         ax.hist(genuine, bins=bins, alpha=0.6, label=f"side-lit, enrolled front-lit ({len(genuine)})",
                 color="tab:blue")
         ax.axvline(result["calibration"]["threshold"], color="k", ls="--",
-                   label=f"threshold {result['calibration']['threshold']:g}")
-        ax.set_xlabel("best tree's GV score (verified matches)")
+                   label=f"threshold {result['calibration']['threshold']:.1f}")
+        ax.set_xlabel("best tree's score (verified matches)")
         ax.set_ylabel("photos")
-        ax.set_title(f"{result['forest']} light, {result['descriptor']}")
+        ax.set_title(f"{result['forest']} light, {Path(path).parent.name}")
         ax.legend(fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
