@@ -5,12 +5,11 @@ search for the top ``candidates`` (200) images, restricted *inside* the search t
 trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a location stay
 admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
 (with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
-the image's score the sum of both counts) → the best surfaces verified on fewer photos than
-they have get their other photos verified too → per surface, the mean score of its best two
-photos, per tree its best surface (`ranking`) → the
-decision (`thresholds.decide`): the best tree's score below the novel-surface threshold →
-novel; above it but less than the calibrated tree margin ahead of the second-best other tree →
-ambiguous; else that tree. Every stage is timed (milliseconds).
+the image's score the sum of both counts) → the best surfaces verified on one photo get up to
+three more of their enrolled photos verified → per surface, the mean score of its best two
+photos, per tree its best surface (`ranking`) → the decision (`thresholds.decide`): the best
+tree's score below the novel-surface threshold → novel; above it but less than the calibrated
+tree margin ahead of the second-best other tree → ambiguous; else that tree. Every stage is timed (milliseconds).
 
 Everything else `Identifier` offers delegates: enrollment (`enrollment`), deletion (`deletion`),
 re-indexing (`reindex`), the index kept in step with the database (`index_sync`), the match
