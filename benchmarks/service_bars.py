@@ -413,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--k", type=int, default=1000, help="visual words of the vocabulary (default 1000)")
     one.add_argument("--weights-dir", type=Path, help="barkid serve --weights-dir: other ONNX weights than the shipped")
     one.add_argument("--tag", help="appended to the run's folder name (e.g. the weights' name)")
-    one.add_argument("--normalise", help="barkid index vocab --normalise: the detector's illumination normalisation")
+    one.add_argument("--normalise", help="barkid index vocab --normalise: the detector's illumination normalisation "
+                                         "(default: the preset's, clahe:2:8; none turns it off)")
     draw = commands.add_parser("plot", help="GV score histograms of result files")
     draw.add_argument("results", nargs="+", type=Path)
     draw.add_argument("--out", type=Path, required=True)

@@ -18,7 +18,7 @@ from models.runtime import PATCH_SIZE, PATCHES_WHEN_UNRECORDED
 
 # The patch settings of `data_patches` → their key in the `barkid align` manifest's "conf".
 MANIFEST_PATCH_KEYS = {"mode": "patch_mode", "orientation": "orientation", "detect_sigma": "detect_sigma",
-                       "detect_contrast": "detect_contrast"}
+                       "detect_contrast": "detect_contrast", "detect_normalise": "detect_normalise"}
 
 
 def load_surface(root: Path, surface: str) -> np.ndarray:
@@ -231,13 +231,14 @@ class PairSampler:
 
 
 def data_patches(data: Path) -> dict:
-    """{"mode", "orientation", "detect_sigma", "detect_contrast"} of the Bark-Aligned patches in
+    """{"mode", "orientation", "detect_sigma", "detect_contrast", "detect_normalise"} of the Bark-Aligned patches in
     DATA, from the `barkid align` manifest DATA/alignment.json (`PATCHES_WHEN_UNRECORDED` for the
     keys a manifest lacks; the current defaults when there is no manifest, e.g. hand-made
     arrays)."""
     manifest = Path(data) / "alignment.json"
     if not manifest.is_file():
-        return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None, "detect_contrast": None}
+        return {"mode": "oriented", "orientation": "keypoint", "detect_sigma": None, "detect_contrast": None,
+                "detect_normalise": None}
     conf = json.loads(manifest.read_text()).get("conf") or {}
     return {key: conf.get(manifest_key, PATCHES_WHEN_UNRECORDED[key])
             for key, manifest_key in MANIFEST_PATCH_KEYS.items()}

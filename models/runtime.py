@@ -9,9 +9,9 @@ The graph takes "patches" (N, 1, 64, 64) float32 raw 0–255 grey and returns "d
 
 How the patches must be cut is a property of the model (it was trained on such patches): the
 export report `<name>.json` beside the file says so under "patches" ({"mode", "orientation",
-"detect_sigma", "detect_contrast"}). A report without "patches", or without some of its keys,
-stands for `PATCHES_WHEN_UNRECORDED`: structure-oriented patches of SIFT keypoints found without
-blur at OpenCV's default contrast threshold 0.04.
+"detect_sigma", "detect_contrast", "detect_normalise"}). A report without "patches", or without some
+of its keys, stands for `PATCHES_WHEN_UNRECORDED`: structure-oriented patches of SIFT keypoints
+found without blur or illumination normalisation at OpenCV's default contrast threshold 0.04.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ PATCH_SIZE = 64
 INPUT_NAME = "patches"
 OUTPUT_NAME = "descriptors"
 # The patches of a model whose export report does not record them (no "patches", or some keys missing).
-PATCHES_WHEN_UNRECORDED = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0, "detect_contrast": 0.04}
+PATCHES_WHEN_UNRECORDED = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0, "detect_contrast": 0.04,
+                           "detect_normalise": "none"}
 
 
 def model_file_name(name: str, precision: str = "int8") -> str:
@@ -123,7 +124,8 @@ class OnnxDescriptor:
 
 
 def patch_settings(model_path: str | Path) -> dict:
-    """{"mode", "orientation", "detect_sigma", "detect_contrast"} of the patches a model file was trained on, read
+    """{"mode", "orientation", "detect_sigma", "detect_contrast", "detect_normalise"} of the patches a model
+    file was trained on, read
     from the export report `<name>.json` beside it; `PATCHES_WHEN_UNRECORDED` for the keys the
     report lacks, or all of them without a report."""
     path = Path(model_path)

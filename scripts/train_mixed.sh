@@ -8,7 +8,9 @@
 #    4 harsh, 4 random-light photos) of the families FAMILIES, and DATA_ROOT/forest-harsh:
 #    HARSH_TREES trees under `--light harsh`;
 # 2. aligns both into DATA_ROOT/aligned-mixed and DATA_ROOT/aligned-harsh (the shipped models'
-#    patch settings: defaults and --min-distance 20);
+#    patch settings: defaults and --min-distance 20), or, with ALIGN_NORMALISE=SPEC (e.g.
+#    clahe:2:8, the signature presets' normalisation), into aligned-mixed-SPEC and aligned-harsh-SPEC
+#    (":" written "-") with `--detect-normalise SPEC`;
 # 3. trains ARCH (deepbark | squeezebark) on both aligned folders into RUN_DIR for a budget of
 #    STEPS steps in all, resuming RUN_DIR/last.pt when it is there, else starting from the
 #    `barkid train` checkpoint $INIT when given (an ONNX file cannot start a run), else from
@@ -24,7 +26,7 @@
 # HARSH_FAMILIES (FAMILIES), MIXED_SEED (5150), HARSH_SEED (5151) — not the evaluation forests'
 # 2026 and 4242, so that their test trees stay unseen —, SIZE (1600x1200), SPLIT (0.7,0.1,0.2),
 # WORKERS (all cores), DEVICE (auto: cuda when torch sees one), THREADS (all cores), LR (3e-4),
-# BATCH (128), VAL_EVERY (250), PATIENCE_STOP (40), INIT (none), BARKID (the barkid command: .venv/bin/barkid
+# BATCH (128), VAL_EVERY (250), PATIENCE_STOP (40), INIT (none), ALIGN_NORMALISE (none), BARKID (the barkid command: .venv/bin/barkid
 # when there is one, else barkid on PATH).
 set -euo pipefail
 
@@ -52,6 +54,11 @@ lr=${LR:-3e-4}
 batch=${BATCH:-128}
 val_every=${VAL_EVERY:-250}
 patience_stop=${PATIENCE_STOP:-40}
+align_normalise=${ALIGN_NORMALISE:-none}
+aligned_suffix=""
+if [ "$align_normalise" != "none" ]; then
+    aligned_suffix="-${align_normalise//:/-}"
+fi
 here=$(cd "$(dirname "$0")/.." && pwd)
 if [ -n "${BARKID:-}" ]; then
     barkid=$BARKID
@@ -90,13 +97,14 @@ align() {  # align IN OUT
         return
     fi
     stamp "aligning $in -> $out"
-    "$barkid" align "$in" "$out" --split "$split" --seed 0 --min-distance 20 --workers "$workers" --quiet
+    "$barkid" align "$in" "$out" --split "$split" --seed 0 --min-distance 20 --detect-normalise "$align_normalise" \
+        --workers "$workers" --quiet
 }
 
 render "$data_root/forest-mixed" mixed "$trees" "$mixed_seed" "$families"
 render "$data_root/forest-harsh" harsh "$harsh_trees" "$harsh_seed" "$harsh_families"
-align "$data_root/forest-mixed" "$data_root/aligned-mixed"
-align "$data_root/forest-harsh" "$data_root/aligned-harsh"
+align "$data_root/forest-mixed" "$data_root/aligned-mixed$aligned_suffix"
+align "$data_root/forest-harsh" "$data_root/aligned-harsh$aligned_suffix"
 
 start=()
 if [ -f "$run_dir/last.pt" ]; then
@@ -111,7 +119,7 @@ if [ "${start[0]:-}" = "--resume" ] && [ -n "${INIT:-}" ]; then
     start+=(--init "$INIT")
 fi
 stamp "training $arch for $steps steps"
-"$barkid" train "$data_root/aligned-mixed" "$data_root/aligned-harsh" "$run_dir" --arch "$arch" \
+"$barkid" train "$data_root/aligned-mixed$aligned_suffix" "$data_root/aligned-harsh$aligned_suffix" "$run_dir" --arch "$arch" \
     --steps "$steps" --batch "$batch" --val-every "$val_every" --lr "$lr" --patience-stop "$patience_stop" \
     --device "$device" --threads "$threads" "${start[@]}"
 stamp "done: $(python3 -c 'import json, sys; log = json.load(open(sys.argv[1])); print(log["status"], "at step", log["step"], "best P@1", round(log["best"]["val_p1"], 4), "at step", log["best"]["step"])' "$run_dir/log.json" 2>/dev/null || echo "see $run_dir/log.json")"

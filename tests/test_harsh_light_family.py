@@ -55,7 +55,7 @@ def test_pose_pairs_are_front_front_front_side_and_left_right():
 def test_preset_choice_gives_the_services_signature_bit_for_bit():
     image, backend = _bark(), make_backend("sift")
     served = compute_signature(image, None, backend, preset("sift"))
-    measured = signature_of(image, None, parse_choice("none"), backend)
+    measured = signature_of(image, None, parse_choice(preset("sift").normalise), backend)
     assert len(served) > 20
     np.testing.assert_array_equal(served.keypoints, measured.keypoints)
     np.testing.assert_array_equal(served.descriptors, measured.descriptors)

@@ -161,8 +161,8 @@ class Preset:
     source: str
 
 
-# Defaults per descriptor: φ = 1, σ = 3, γ = 500, and SIFT's DoG contrast threshold after that
-# blur, each with the decision file that holds its evidence. Change a value only with a new
+# Defaults per descriptor: φ = 1, σ = 3, γ = 500, SIFT's DoG contrast threshold after that blur,
+# and CLAHE before detection, each with the decision file that holds its evidence. Change a value only with a new
 # measurement (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) and its source.
 CONTRAST_THRESHOLD = 0.02
 # The working size: photos with a longer side are detected at this long side. It is the long side
@@ -170,25 +170,29 @@ CONTRAST_THRESHOLD = 0.02
 # figures hold; a 12 MP phone photo is detected at 1600×1200, in about a quarter of the memory
 # SIFT needs at 2000 px and more (benchmarks/working_resolution.py: docs/eval/working_resolution.md).
 WORKING_MAX_SIDE = 1600
+# The illumination normalisation before detection: CLAHE, clip limit 2 on 8 × 8 tiles. Under
+# near-grazing light it spreads the keypoints over the shadowed bark (GV mAP of the served fusion
+# 0.801 → 0.834 on 52 harsh-light test surfaces, ties under standard light and on a held-out
+# family: docs/decisions/illumination-normalisation.md).
+NORMALISE = "clahe:2:8"
 
 
 def _preset_conf(descriptor: str) -> SignatureConf:
     return SignatureConf(descriptor, phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD,
-                         max_side=WORKING_MAX_SIDE)
+                         max_side=WORKING_MAX_SIDE, normalise=NORMALISE)
 
 
+_SOURCES = "docs/decisions/contrast-threshold.md; docs/decisions/illumination-normalisation.md"
 _PRESETS: dict[str, Preset] = {
     "deepbark": Preset(_preset_conf("deepbark"), "σ probe, φ of the training patches: "
-                       "docs/decisions/signature-presets.md; docs/decisions/contrast-threshold.md"),
+                       f"docs/decisions/signature-presets.md; {_SOURCES}"),
     "squeezebark": Preset(_preset_conf("squeezebark"), "as DeepBark, not probed on its own: "
-                          "docs/decisions/signature-presets.md; docs/decisions/contrast-threshold.md"),
-    "sift": Preset(_preset_conf("sift"), "φ × σ grid search: docs/decisions/signature-presets.md; "
-                   "docs/decisions/contrast-threshold.md"),
-    "rootsift": Preset(_preset_conf("rootsift"), "φ × σ grid search: docs/decisions/signature-presets.md; "
-                       "docs/decisions/contrast-threshold.md"),
-    # DISK's own detector on the unblurred photo at full resolution (it was trained so): no σ.
-    "disk": Preset(replace(_preset_conf("disk"), sigma=0.0), "DISK's own setting: full resolution, "
-                   "no blur (docs/eval/peers_disk.md)"),
+                          f"docs/decisions/signature-presets.md; {_SOURCES}"),
+    "sift": Preset(_preset_conf("sift"), f"φ × σ grid search: docs/decisions/signature-presets.md; {_SOURCES}"),
+    "rootsift": Preset(_preset_conf("rootsift"), f"φ × σ grid search: docs/decisions/signature-presets.md; {_SOURCES}"),
+    # DISK's own detector on the unblurred photo at full resolution (it was trained so): no σ, no CLAHE.
+    "disk": Preset(replace(_preset_conf("disk"), sigma=0.0, normalise="none"), "DISK's own setting: full "
+                   "resolution, no blur (docs/eval/peers_disk.md)"),
 }
 PRESET_SOURCES: dict[str, str] = {name: p.source for name, p in _PRESETS.items()}
 SIGNATURE_PRESETS: dict[str, SignatureConf] = {name: p.conf for name, p in _PRESETS.items()}
@@ -322,7 +326,9 @@ def patch_mismatches(conf: SignatureConf, backend: DescriptorBackend) -> list[st
     The orientation is never a mismatch (the backend always cuts its model's). The contrast
     threshold is left out on purpose: the presets detect at 0.02 while the shipped models were
     trained on points found at 0.04; they retrieve better at 0.02, and a fine-tune on points found
-    at 0.02 retrieved no better (docs/decisions/contrast-threshold.md)."""
+    at 0.02 retrieved no better (docs/decisions/contrast-threshold.md). So is the illumination
+    normalisation: the presets detect after CLAHE while the shipped models were trained on points
+    found without it, and they retrieve better with it (docs/decisions/illumination-normalisation.md)."""
     patches = getattr(getattr(backend, "_descriptor", None), "patches", None)
     if not patches:
         return []

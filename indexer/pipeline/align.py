@@ -475,6 +475,9 @@ def cli(argv: list[str]) -> int:
                         help="SIFT's DoG contrast threshold of those detections (default "
                         f"{AlignConf.detect_contrast:g}, OpenCV's, as the shipped models were trained; the "
                         "service detects at 0.02, and a fine-tune on points found at 0.02 did not retrieve better)")
+    parser.add_argument("--detect-normalise", metavar="SPEC", default=AlignConf.detect_normalise,
+                        help="illumination normalisation of the crop before that detection, as the "
+                        "signature presets' (e.g. clahe:2:8; default none, as the shipped models were trained)")
     parser.add_argument("--min-distance", metavar="PX", type=lambda t: _positive(t, 1.0, "--min-distance"),
                         default=AlignConf.min_distance, help="minimum spacing of the points in R, "
                         f"pixels (default {AlignConf.min_distance:g})")
@@ -491,7 +494,7 @@ def cli(argv: list[str]) -> int:
         conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
                          marker_centre=args.marker_centre, patch_mode=args.patch_mode,
                          orientation=args.orientation, detect_sigma=args.detect_sigma,
-                         detect_contrast=args.detect_contrast, seed=args.seed,
+                         detect_contrast=args.detect_contrast, detect_normalise=args.detect_normalise, seed=args.seed,
                          min_distance=args.min_distance, split=args.split, workers=args.workers,
                          progress=not args.quiet)
         out = main(conf, args.inputs, args.out)

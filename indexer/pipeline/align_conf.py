@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD
+from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, parse_normalisation
 from indexer.core.patches import ORIENTATIONS, PATCH_MODES
 from indexer.pipeline.markers import MARKER_CENTRES
 
@@ -39,6 +39,10 @@ class AlignConf:
       the service's `SignatureConf.contrast_threshold` is 0.02: the shipped models, trained on
       points found at 0.04, describe the weaker keypoints as well, and a fine-tune on points found
       at 0.02 retrieved no better: docs/decisions/contrast-threshold.md).
+    detect_normalise: the illumination normalisation of the crop before that detection
+      (`indexer.core.keypoints.parse_normalisation`, as `SignatureConf.normalise`): "none" (as the
+      shipped models were trained) or the presets' "clahe:2:8", so that the training points are
+      the keypoints a query detects.
     paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 
@@ -56,6 +60,7 @@ class AlignConf:
     orientation: str = "keypoint"
     detect_sigma: float = 3.0
     detect_contrast: float = OPENCV_CONTRAST_THRESHOLD
+    detect_normalise: str = "none"
     paint_bgr: tuple[int, int, int] = (0, 0, 0)
     jpeg_quality: int = 95
     workers: int = 1
@@ -78,6 +83,7 @@ class AlignConf:
             raise ValueError(f"detect_sigma must be a number >= 0, got {self.detect_sigma!r}")
         if not (np.isfinite(self.detect_contrast) and 0.0 < self.detect_contrast < 1.0):
             raise ValueError(f"detect_contrast must be in (0, 1), got {self.detect_contrast!r}")
+        parse_normalisation(self.detect_normalise)
         if not (isinstance(self.workers, int) and self.workers >= 1):
             raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
         split = tuple(float(s) for s in self.split)

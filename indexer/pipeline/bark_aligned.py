@@ -45,11 +45,11 @@ def _sample(distance: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def photo_keypoints(grey: np.ndarray, mask: np.ndarray, conf: AlignConf) -> tuple[PreparedImage, Keypoints]:
     """Every SIFT keypoint on the bark of an aligned crop (h, w) u8 with its mask (h, w) u8, found
-    by the shared detector after a blur of conf.detect_sigma at conf.detect_contrast, with the
-    exact bark-distance map and the mask given to the detector (`indexer.core.keypoints`).
+    by the shared detector after a blur of conf.detect_sigma at conf.detect_contrast (the crop
+    evened out by conf.detect_normalise first, as a query's), with the exact bark-distance map and the mask given to the detector (`indexer.core.keypoints`).
     -> the prepared crop (its `allowed` is the crop's bark-distance map) and the keypoints, in
     the detector's order."""
-    prepared = prepare(grey, mask, sigma=conf.detect_sigma, exact_distance=True)
+    prepared = prepare(grey, mask, sigma=conf.detect_sigma, exact_distance=True, normalise=conf.detect_normalise)
     return prepared, detect_keypoints(prepared, contrast_threshold=conf.detect_contrast, detector_mask=True)
 
 

@@ -73,7 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     vocab.add_argument("--sigma", type=float, help="blur σ before detection (default: preset)")
     vocab.add_argument("--max-keypoints", type=int, help="γ, keypoints per photo (default: preset, 500)")
     vocab.add_argument("--normalise", help="illumination normalisation before detection, e.g. clahe:2:8 "
-                                           "(default: preset, none; docs/eval/harsh_light_family.md)")
+                                           "(default: the preset's, clahe:2:8; none turns it off: "
+                                           "docs/decisions/illumination-normalisation.md)")
     enroll = commands.add_parser("enroll", parents=[common], help="enroll photos")
     enroll.add_argument("path", type=Path, help="synth dataset, aligned dataset, Bark-Id tree, folder or photo")
     enroll.add_argument("--hold-out", type=int, default=0, metavar="N",

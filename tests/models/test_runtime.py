@@ -86,7 +86,7 @@ def test_patch_settings_come_from_the_export_report_beside_the_model(squeezebark
     recorded = {"mode": "oriented", "orientation": "keypoint", "detect_sigma": 3.0}
     (tmp_path / "squeezebark.json").write_text(json.dumps({"patches": recorded}))
     # a report without "detect_contrast": OpenCV's default threshold
-    assert OnnxDescriptor(alone).patches == {**recorded, "detect_contrast": 0.04}
+    assert OnnxDescriptor(alone).patches == {**recorded, "detect_contrast": 0.04, "detect_normalise": "none"}
     (tmp_path / "squeezebark.json").write_text("{not json")
     with pytest.raises(ValueError, match="export report"):
         patch_settings(alone)

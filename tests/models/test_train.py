@@ -131,7 +131,7 @@ def test_the_data_patch_settings_travel_with_the_checkpoint_and_set_the_jitter(b
     shutil.copytree(bark_aligned, unrecorded)
     (unrecorded / "alignment.json").write_text(json.dumps({"conf": {"patch_mode": "oriented"}}))
     assert data_patches(unrecorded) == {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0,
-                                        "detect_contrast": 0.04}
+                                        "detect_contrast": 0.04, "detect_normalise": "none"}
     assert jitter_for(data_patches(unrecorded)).half_turn_probability == 0.5  # an axis has no direction
     assert jitter_for(data_patches(bark_aligned)).half_turn_probability == 0.0
     run = tmp_path / "run"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from indexer.core import signatures
 from indexer.core.keypoints import bark_distance, detect_keypoints, prepare
@@ -16,14 +17,15 @@ def _rows(keypoints: np.ndarray) -> set[tuple[float, ...]]:
     return {tuple(k) for k in keypoints.tolist()}
 
 
-def test_training_points_and_query_points_are_the_same_keypoints(crop):
+@pytest.mark.parametrize("normalise", ["none", "clahe:2:8"])
+def test_training_points_and_query_points_are_the_same_keypoints(crop, normalise):
     image, mask = crop
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    align_conf = AlignConf(detect_sigma=3.0, detect_contrast=signatures.CONTRAST_THRESHOLD)
+    align_conf = AlignConf(detect_sigma=3.0, detect_contrast=signatures.CONTRAST_THRESHOLD, detect_normalise=normalise)
     # The signature at the same settings: the crop's own resolution (φ = 1, as `barkid align
-    # --downsize 1` and the presets), the same blur, threshold and border, no cap.
+    # --downsize 1` and the presets), the same blur, threshold, normalisation and border, no cap.
     query_conf = signatures.preset("sift", sigma=align_conf.detect_sigma, border=align_conf.border_px,
-                                   size_margin=0.0, max_keypoints=100_000)
+                                   size_margin=0.0, max_keypoints=100_000, normalise=normalise)
     assert query_conf.phi == 1.0 and query_conf.contrast_threshold == align_conf.detect_contrast
     _, found = photo_keypoints(grey, mask, align_conf)
     training = _rows(training_keypoints(found, align_conf).keypoints)
@@ -39,7 +41,8 @@ def test_training_points_and_query_points_are_the_same_keypoints(crop):
     assert len(training ^ query) <= 0.03 * len(training | query)
     # Every detection, border or not: the training side keeps those on bark, the query side (its
     # settings at border 0) every one, on bark or not.
-    everywhere_conf = signatures.preset("sift", sigma=3.0, border=0.0, size_margin=0.0, max_keypoints=100_000)
+    everywhere_conf = signatures.preset("sift", sigma=3.0, border=0.0, size_margin=0.0, max_keypoints=100_000,
+                                        normalise=normalise)
     everywhere = _rows(signatures.detect_keypoints(signatures.prepare(image, mask, everywhere_conf), everywhere_conf))
     on_bark = _rows(found.keypoints)
     assert on_bark <= everywhere

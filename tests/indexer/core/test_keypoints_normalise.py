@@ -82,12 +82,15 @@ def test_an_unknown_or_malformed_normalisation_is_refused():
 def test_a_conf_without_the_field_keeps_its_key_and_one_with_it_gets_its_own():
     assert SignatureConf("sift").normalise == "none"
     assert SignatureConf("sift").key() == SignatureConf("sift", normalise="none").key() == "182da5aed420"
+    # A conf stored before the field: no normalisation, keyed as then (the presets now normalise).
     stored = {"descriptor": "sift", "phi": 1.0, "sigma": 3.0, "max_keypoints": 500, "patch_mode": "oriented",
               "border": 16.0, "size_margin": 1.0, "contrast_threshold": 0.02, "max_side": 1600}
-    assert SignatureConf(**stored) == preset("sift")
+    assert SignatureConf(**stored) == preset("sift", normalise="none") != preset("sift")
     assert SignatureConf(**stored).key() == preset("sift", normalise="none").key()
+    assert preset("sift").normalise == "clahe:2:8" and preset("disk").normalise == "none"
     keys = {SignatureConf(**stored, normalise=spec).key() for spec in SPECS}
-    assert len(keys) == len(SPECS) and preset("sift").key() not in keys
+    assert len(keys) == len(SPECS) and preset("sift", normalise="none").key() not in keys
+    assert preset("sift").key() in keys  # the preset's CLAHE
 
 
 def test_sift_describes_the_original_blurred_image_at_the_normalised_keypoints(crop):

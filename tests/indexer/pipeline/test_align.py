@@ -188,6 +188,7 @@ def test_the_manifest_records_how_the_patches_were_cut(aligned):
     assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
     assert conf["detect_sigma"] == 3.0  # the learned descriptors' query-time blur
     assert conf["detect_contrast"] == 0.04  # OpenCV's default unless asked
+    assert conf["detect_normalise"] == "none"  # as the shipped models were trained, unless asked
 
 
 def test_downsize_rescales_the_crop_and_its_homography(synth_small):
@@ -242,6 +243,8 @@ def test_cli_rejects_bad_arguments_and_writes_nothing(tmp_path, capsys):
         with pytest.raises(SystemExit) as exit_info:
             cli([str(tmp_path / "empty"), str(tmp_path / "out"), *bad])
         assert exit_info.value.code == 2
+    assert cli([str(tmp_path / "empty"), str(tmp_path / "out"), "--detect-normalise", "clahe:0:8"]) == 2
+    assert "clahe" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

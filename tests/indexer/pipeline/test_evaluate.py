@@ -98,14 +98,14 @@ def test_a_rerun_reuses_cached_signatures_and_scores_and_gives_the_same_numbers(
 
 
 def test_normalise_reaches_every_descriptors_detection_and_the_report(eval_run, tmp_path):
-    out = tmp_path / "clahe"
+    out = tmp_path / "plain"
     assert cli([str(eval_run / "aligned"), "--descriptor", "sift,rootsift", "--scoring", "bow", "--k", "50",
-                "--normalise", "clahe:2:8", "--out", str(out), "--quiet"]) == 0
+                "--normalise", "none", "--out", str(out), "--quiet"]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert [d["signature_conf"]["normalise"] for d in report["descriptors"]] == ["clahe:2:8"] * 2
+    assert [d["signature_conf"]["normalise"] for d in report["descriptors"]] == ["none"] * 2
     assert all("--normalise" in d["source"] for d in report["descriptors"])
-    plain = json.loads((eval_run / "report.json").read_text())["descriptors"][0]
-    assert plain["signature_conf"]["normalise"] == "none"
+    preset_run = json.loads((eval_run / "report.json").read_text())["descriptors"][0]
+    assert preset_run["signature_conf"]["normalise"] == "clahe:2:8"
 
 
 def test_datasets_read_both_layouts(eval_run, tmp_path):
