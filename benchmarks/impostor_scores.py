@@ -12,7 +12,6 @@ calibrate` runs) sits between the two. Reads the signatures `barkid eval` cached
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -25,7 +24,8 @@ from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv
 from tqdm import tqdm  # noqa: E402
 
 from indexer.pipeline.datasets import load_dataset  # noqa: E402
-from indexer.pipeline.eval_retrieval import limit_surfaces as _limit_surfaces  # noqa: E402
+from indexer.pipeline.eval_fusion import score_gap  # noqa: E402
+from indexer.pipeline.eval_retrieval import limit_surfaces as _limit_surfaces, relevance  # noqa: E402
 from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 from indexer.core.matching import batched_geometric_verification, spatial_neighbours  # noqa: E402
 from indexer.core.signatures import compute_signatures, make_backend, preset  # noqa: E402
@@ -49,22 +49,22 @@ def main(argv: list[str]) -> int:
     sigs = compute_signatures([(i.path, i.mask_path) for i in items], backend, preset(args.descriptor),
                               cache_dir=args.cache / "signatures", progress=True)
     neighbours = [spatial_neighbours(s.keypoints, args.gv_alpha) for s in sigs]
-    surface = np.array([i.surface_id for i in items])
-    impostor, genuine = np.zeros(len(sigs)), np.zeros(len(sigs))
+    scores = np.full((len(sigs), len(sigs)), np.nan)  # (Q, Q), NaN on the diagonal
     for q in tqdm(range(len(sigs)), desc="queries", unit="query"):
         others = [j for j in range(len(sigs)) if j != q]
         found = batched_geometric_verification(sigs[q].keypoints, sigs[q].descriptors, neighbours[q],
                                                [(sigs[j].descriptors, neighbours[j]) for j in others],
                                                args.gv_alpha, args.gv_rho)
-        scores, same = np.array([len(p) for p in found]), surface[others] == surface[q]
-        impostor[q], genuine[q] = scores[~same].max(), scores[same].max()
-    middle = math.ceil(math.sqrt((impostor.max() + 1) * genuine.min()))
-    print(f"{args.descriptor} α={args.gv_alpha} ρ={args.gv_rho:g}, {len(sigs)} queries of {len(surfaces)} surfaces")
-    print(f"best score against other surfaces: max {impostor.max():g}, p99 {np.percentile(impostor, 99):g}, "
-          f"median {np.median(impostor):g}")
-    print(f"best score against its own surface: min {genuine.min():g}, p1 {np.percentile(genuine, 1):g}, "
-          f"median {np.median(genuine):g}")
-    print(f"geometric middle of the gap: {middle}")
+        scores[q, others] = [len(p) for p in found]
+    gap = score_gap(scores, relevance(items, items))
+    impostor, genuine = gap["impostor_best"], gap["genuine_best"]
+    print(f"{args.descriptor} α={args.gv_alpha} ρ={args.gv_rho:g}, {gap['queries']} queries of {len(surfaces)} surfaces")
+    print(f"best score against other surfaces: max {impostor['max']:g}, p99 {impostor['p99']:g}, "
+          f"median {impostor['median']:g}")
+    print(f"best score against its own surface: min {genuine['min']:g}, p1 {genuine['p1']:g}, "
+          f"median {genuine['median']:g}")
+    print(f"the default threshold's rule (geometric middle above the highest impostor): {gap['threshold']:g}, "
+          f"reached by {gap['known_rate']:.3f} of the queries' own best")
     return 0
 
 
