@@ -327,8 +327,9 @@ def patch_mismatches(conf: SignatureConf, backend: DescriptorBackend) -> list[st
     threshold is left out on purpose: the presets detect at 0.02 while the shipped models were
     trained on points found at 0.04; they retrieve better at 0.02, and a fine-tune on points found
     at 0.02 retrieved no better (docs/decisions/contrast-threshold.md). So is the illumination
-    normalisation: the presets detect after CLAHE while the shipped models were trained on points
-    found without it, and they retrieve better with it (docs/decisions/illumination-normalisation.md)."""
+    normalisation: the presets detect after CLAHE while the shipped SqueezeBark (and DeepBark models
+    before the shipped one) were trained on points found without it, and DeepBark so trained
+    retrieves better with it (docs/decisions/illumination-normalisation.md)."""
     patches = getattr(getattr(backend, "_descriptor", None), "patches", None)
     if not patches:
         return []

@@ -40,9 +40,9 @@ class AlignConf:
       points found at 0.04, describe the weaker keypoints as well, and a fine-tune on points found
       at 0.02 retrieved no better: docs/decisions/contrast-threshold.md).
     detect_normalise: the illumination normalisation of the crop before that detection
-      (`indexer.core.keypoints.parse_normalisation`, as `SignatureConf.normalise`): "none" (as the
-      shipped models were trained) or the presets' "clahe:2:8", so that the training points are
-      the keypoints a query detects.
+      (`indexer.core.keypoints.parse_normalisation`, as `SignatureConf.normalise`): "none" (the
+      default, as the shipped SqueezeBark was trained) or the presets' "clahe:2:8" (as the shipped
+      DeepBark was), so that the training points are the keypoints a query detects.
     paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 

@@ -188,7 +188,7 @@ def test_the_manifest_records_how_the_patches_were_cut(aligned):
     assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
     assert conf["detect_sigma"] == 3.0  # the learned descriptors' query-time blur
     assert conf["detect_contrast"] == 0.04  # OpenCV's default unless asked
-    assert conf["detect_normalise"] == "none"  # as the shipped models were trained, unless asked
+    assert conf["detect_normalise"] == "none"  # unless asked (the shipped DeepBark: clahe:2:8)
 
 
 def test_downsize_rescales_the_crop_and_its_homography(synth_small):
