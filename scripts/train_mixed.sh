@@ -7,10 +7,11 @@
 # 1. renders DATA_ROOT/forest-mixed: TREES trees under `--light mixed` (per surface 4 standard,
 #    4 harsh, 4 random-light photos) of the families FAMILIES, and DATA_ROOT/forest-harsh:
 #    HARSH_TREES trees under `--light harsh`;
-# 2. aligns both into DATA_ROOT/aligned-mixed and DATA_ROOT/aligned-harsh (the shipped models'
-#    patch settings: defaults and --min-distance 20), or, with ALIGN_NORMALISE=SPEC (e.g.
-#    clahe:2:8, the signature presets' normalisation), into aligned-mixed-SPEC and aligned-harsh-SPEC
-#    (":" written "-") with `--detect-normalise SPEC`;
+# 2. aligns both into DATA_ROOT/aligned-mixed-SPEC and DATA_ROOT/aligned-harsh-SPEC (":" written
+#    "-") with `--detect-normalise SPEC`, SPEC = ALIGN_NORMALISE (default clahe:2:8, the signature
+#    presets' normalisation, as the shipped DeepBark was trained), and the shipped models' other
+#    patch settings (defaults and --min-distance 20); ALIGN_NORMALISE=none aligns into
+#    DATA_ROOT/aligned-mixed and DATA_ROOT/aligned-harsh without normalisation;
 # 3. trains ARCH (deepbark | squeezebark) on both aligned folders into RUN_DIR for a budget of
 #    STEPS steps in all, resuming RUN_DIR/last.pt when it is there, else starting from the
 #    `barkid train` checkpoint $INIT when given (an ONNX file cannot start a run), else from
@@ -26,7 +27,7 @@
 # HARSH_FAMILIES (FAMILIES), MIXED_SEED (5150), HARSH_SEED (5151) — not the evaluation forests'
 # 2026 and 4242, so that their test trees stay unseen —, SIZE (1600x1200), SPLIT (0.7,0.1,0.2),
 # WORKERS (all cores), DEVICE (auto: cuda when torch sees one), THREADS (all cores), LR (3e-4),
-# BATCH (128), VAL_EVERY (250), PATIENCE_STOP (40), INIT (none), ALIGN_NORMALISE (none), BARKID (the barkid command: .venv/bin/barkid
+# BATCH (128), VAL_EVERY (250), PATIENCE_STOP (40), INIT (none), ALIGN_NORMALISE (clahe:2:8), BARKID (the barkid command: .venv/bin/barkid
 # when there is one, else barkid on PATH).
 set -euo pipefail
 
@@ -54,7 +55,7 @@ lr=${LR:-3e-4}
 batch=${BATCH:-128}
 val_every=${VAL_EVERY:-250}
 patience_stop=${PATIENCE_STOP:-40}
-align_normalise=${ALIGN_NORMALISE:-none}
+align_normalise=${ALIGN_NORMALISE:-clahe:2:8}
 aligned_suffix=""
 if [ "$align_normalise" != "none" ]; then
     aligned_suffix="-${align_normalise//:/-}"

@@ -477,7 +477,8 @@ def cli(argv: list[str]) -> int:
                         "service detects at 0.02, and a fine-tune on points found at 0.02 did not retrieve better)")
     parser.add_argument("--detect-normalise", metavar="SPEC", default=AlignConf.detect_normalise,
                         help="illumination normalisation of the crop before that detection, as the "
-                        "signature presets' (clahe:2:8, as the shipped DeepBark was trained; default none)")
+                        f"signature presets' (default {AlignConf.detect_normalise}, as the shipped DeepBark was "
+                        "trained; none: as the shipped SqueezeBark was)")
     parser.add_argument("--min-distance", metavar="PX", type=lambda t: _positive(t, 1.0, "--min-distance"),
                         default=AlignConf.min_distance, help="minimum spacing of the points in R, "
                         f"pixels (default {AlignConf.min_distance:g})")

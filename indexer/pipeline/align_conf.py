@@ -9,6 +9,7 @@ import numpy as np
 
 from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, parse_normalisation
 from indexer.core.patches import ORIENTATIONS, PATCH_MODES
+from indexer.core.signatures import NORMALISE
 from indexer.pipeline.markers import MARKER_CENTRES
 
 
@@ -40,9 +41,9 @@ class AlignConf:
       points found at 0.04, describe the weaker keypoints as well, and a fine-tune on points found
       at 0.02 retrieved no better: docs/decisions/contrast-threshold.md).
     detect_normalise: the illumination normalisation of the crop before that detection
-      (`indexer.core.keypoints.parse_normalisation`, as `SignatureConf.normalise`): "none" (the
-      default, as the shipped SqueezeBark was trained) or the presets' "clahe:2:8" (as the shipped
-      DeepBark was), so that the training points are the keypoints a query detects.
+      (`indexer.core.keypoints.parse_normalisation`, as `SignatureConf.normalise`): by default the
+      presets' `NORMALISE` ("clahe:2:8", as the shipped DeepBark was trained), so that the training
+      points are the keypoints a query detects; "none" as the shipped SqueezeBark was trained.
     paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
     """
 
@@ -60,7 +61,7 @@ class AlignConf:
     orientation: str = "keypoint"
     detect_sigma: float = 3.0
     detect_contrast: float = OPENCV_CONTRAST_THRESHOLD
-    detect_normalise: str = "none"
+    detect_normalise: str = NORMALISE
     paint_bgr: tuple[int, int, int] = (0, 0, 0)
     jpeg_quality: int = 95
     workers: int = 1

@@ -16,6 +16,7 @@ import pytest
 
 from indexer.core.imageio import read_image, read_mask
 from indexer.core.patches import apply_homography
+from indexer.core.signatures import NORMALISE
 from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.align import SurfacePhotos, _align_surface, align_photo, cli, main
 from indexer.pipeline.markers import ReferenceFrame, detect_markers
@@ -188,7 +189,7 @@ def test_the_manifest_records_how_the_patches_were_cut(aligned):
     assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
     assert conf["detect_sigma"] == 3.0  # the learned descriptors' query-time blur
     assert conf["detect_contrast"] == 0.04  # OpenCV's default unless asked
-    assert conf["detect_normalise"] == "none"  # unless asked (the shipped DeepBark: clahe:2:8)
+    assert conf["detect_normalise"] == NORMALISE  # as the presets detect, unless asked
 
 
 def test_downsize_rescales_the_crop_and_its_homography(synth_small):
