@@ -133,6 +133,7 @@ class Service:
                         gv_rho=self.settings.gv_rho,
                         query_max_side=self.settings.query_max_side,
                         gv_threads=self.settings.gv_threads,
+                        similarity_tolerance=self.settings.similarity_tolerance,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

@@ -20,6 +20,7 @@ from indexer.serving.defaults import (
     DEFAULT_TOP_K,
     GV_ALPHA,
     GV_RHO,
+    GV_SIMILARITY_TOLERANCE,
     GV_THREADS,
     QUERY_MAX_SIDE,
 )
@@ -81,6 +82,11 @@ class Settings(BaseSettings):
     gv_rho: float = Field(
         GV_RHO, gt=0, le=1, description="Geometric verification: share ρ of the α neighbours that must agree. "
         "A calibrated threshold applies only to the α and ρ it was calibrated with."
+    )
+    similarity_tolerance: float | None = Field(
+        GV_SIMILARITY_TOLERANCE, gt=0, le=0.5, description="After GV, a photo scores the matches one similarity "
+        "transform explains within this fraction of its keypoints' extent (docs/decisions/similarity-check.md); "
+        "null: GV's count alone. A calibrated threshold applies only to the tolerance it was calibrated with."
     )
     gv_threads: int = Field(
         GV_THREADS, ge=1, le=64, description="Threads one identification's geometric verification runs its "

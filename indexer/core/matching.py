@@ -37,6 +37,7 @@ import math
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 # Rows of the pairwise spatial distance matrix handled at once (bounds memory for large N).
@@ -517,6 +518,62 @@ def verify_match_union(
     return MatchSet(pairs[support >= need])
 
 
+# ------------------------------------------------------------- one similarity over the whole photo
+
+# RANSAC draws (2 matches each) of the similarity fit; its random generator is seeded per call,
+# so that one pair of signatures always gets the same answer.
+SIMILARITY_ITERATIONS = 2000
+SIMILARITY_CONFIDENCE = 0.999
+
+
+def keypoint_extent(keypoints: np.ndarray) -> float:
+    """The longer side of the bounding box of keypoints (N, 4) or (N, 2), in their pixels (0 for
+    fewer than 2): the size a relative tolerance of `similarity_check` is measured against."""
+    xy = np.asarray(keypoints, np.float64).reshape(len(keypoints), -1)[:, :2]
+    return float(np.ptp(xy, axis=0).max()) if len(xy) >= 2 else 0.0
+
+
+def similarity_check(kp_q: np.ndarray, kp_db: np.ndarray, verified: np.ndarray, putative: np.ndarray,
+                     tolerance: float) -> MatchSet:
+    """The matches of two photos that one similarity transform (rotation, scale, translation) of
+    the query onto the database photo explains.
+
+    GV's neighbourhood check accepts clusters of matches that agree locally; two photos of one
+    bark surface agree globally as well, up to the relief's parallax. The transform is fitted by
+    RANSAC (OpenCV's `estimateAffinePartial2D`) to the GV-accepted matches `verified` (V, 2), and
+    every putative match (P, 2) it maps to within `tolerance` · the database keypoints' extent
+    (`keypoint_extent`) is kept: under a light change, a true match GV dropped for want of matched
+    neighbours is counted again, while a chance match lands that close to the transform rarely.
+    kp_q (Nq, 4), kp_db (Ndb, 4); pairs are (query index, database index), putative a superset of
+    verified (the mutual nearest neighbours of one or more descriptors of the same keypoints).
+    Returns the kept putative pairs (sorted, unique); empty when fewer than 2 matches are verified.
+    """
+    xy_q = _keypoints("kp_q", kp_q)
+    xy_db = _keypoints("kp_db", kp_db)
+    verified = np.asarray(verified, np.int64).reshape(-1, 2)
+    putative = np.asarray(putative, np.int64).reshape(-1, 2)
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a number > 0, got {tolerance!r}")
+    for name, pairs in (("verified", verified), ("putative", putative)):
+        if len(pairs) and (pairs.min() < 0 or pairs[:, 0].max() >= len(xy_q) or pairs[:, 1].max() >= len(xy_db)):
+            raise ValueError(f"{name} pairs hold keypoint indices outside the images")
+    if len(verified) < 2 or len(putative) == 0:
+        return MatchSet.empty()
+    limit = float(tolerance) * keypoint_extent(xy_db)
+    if limit <= 0:
+        return MatchSet.empty()
+    cv2.setRNGSeed(0)
+    transform, _ = cv2.estimateAffinePartial2D(
+        xy_q[verified[:, 0]].astype(np.float32), xy_db[verified[:, 1]].astype(np.float32), method=cv2.RANSAC,
+        ransacReprojThreshold=limit, maxIters=SIMILARITY_ITERATIONS, confidence=SIMILARITY_CONFIDENCE)
+    if transform is None:
+        return MatchSet.empty()
+    pairs = np.unique(putative, axis=0)
+    mapped = xy_q[pairs[:, 0]].astype(np.float64) @ transform[:, :2].T + transform[:, 2]
+    near = np.linalg.norm(mapped - xy_db[pairs[:, 1]], axis=1) <= limit
+    return MatchSet(pairs[near])
+
+
 # ------------------------------------------------------------- one query against many images
 
 
@@ -562,7 +619,8 @@ def _mutual_pairs_chunk(q_aug: np.ndarray, half_qn: np.ndarray, group: list[np.n
 def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbours_q: np.ndarray,
                                    databases: list[tuple[np.ndarray, np.ndarray]], alpha: int = 15,
                                    rho: float = 0.33, max_columns: int = 8192,
-                                   executor: Executor | None = None) -> list[np.ndarray]:
+                                   executor: Executor | None = None,
+                                   putative: list[np.ndarray] | None = None) -> list[np.ndarray]:
     """GV (one-to-one) of one query against many images, vectorised over all of them.
 
     The same decision as `indexer.core.matching.geometric_verification(..., one_to_one=True)` (mutual
@@ -580,13 +638,17 @@ def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbo
 
     kp_q (Nq, 4), desc_q (Nq, D), neighbours_q (Nq, a) from `matching.spatial_neighbours`;
     databases: per image (descriptors (Ndb, D), neighbours (Ndb, a_db)). Returns per image the
-    accepted pairs (M, 2) int32 (query index, database index).
+    accepted pairs (M, 2) int32 (query index, database index). With `putative` (an empty list),
+    each image's mutual nearest-neighbour pairs (before the check) are appended to it, in order
+    (what `similarity_check` counts).
     """
     need = max(1, math.ceil(float(rho) * int(alpha) - 1e-9))
     q = np.ascontiguousarray(desc_q, np.float32)
     nq = len(q)
     results: list[np.ndarray] = [np.zeros((0, 2), np.int32) for _ in databases]
     if nq == 0 or not databases or neighbours_q.shape[1] < need:
+        if putative is not None:
+            putative.extend(np.zeros((0, 2), np.int32) for _ in databases)
         return results
     q_aug = np.empty((nq, q.shape[1] + 1), np.float32)
     q_aug[:, :-1] = q
@@ -611,6 +673,8 @@ def batched_geometric_verification(kp_q: np.ndarray, desc_q: np.ndarray, neighbo
     for members, found in zip(groups, found_per_group):
         for g, p in zip(members, found):
             pairs[g] = p
+    if putative is not None:
+        putative.extend(pairs)
     # One support check over every putative match of every image.
     counts = np.array([len(p) for p in pairs], np.int64)
     if counts.sum() == 0:

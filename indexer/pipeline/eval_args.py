@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from indexer.core.signatures import DESCRIPTORS, preset
+from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE
 from indexer.pipeline.eval_conf import GRID_PHIS, GRID_SIGMAS, SCORINGS, SWEEP_LEVELS, EvalConf
 
 
@@ -108,6 +109,10 @@ def build_parser(description: str) -> argparse.ArgumentParser:
                         help=f"GV spatial neighbours α (default {EvalConf.gv_alpha}, the thesis)")
     parser.add_argument("--gv-rho", type=float, default=EvalConf.gv_rho,
                         help=f"GV share of consistent neighbours ρ (default {EvalConf.gv_rho}, the thesis)")
+    parser.add_argument("--similarity-tolerance", type=float, default=None, metavar="T",
+                        help="after GV, score the mutual matches one similarity transform explains within T · "
+                        f"the keypoints' extent, as the service does (its default {GV_SIMILARITY_TOLERANCE:g}); "
+                        "a fusion's union GV row is then the service's score (default: the thesis's GV count)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
@@ -132,7 +137,7 @@ def conf_from_args(args: argparse.Namespace) -> EvalConf:
         max_surfaces=args.max_surfaces, fusion=args.fusion, calibration_split=args.calibration_split,
         generalisation_max_surfaces=args.generalisation_max_surfaces, precision=args.precision,
         weights_dir=args.weights_dir, cache_dir=args.cache, gv_one_to_one=not args.gv_many_to_one,
-        gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
+        gv_alpha=args.gv_alpha, gv_rho=args.gv_rho, similarity_tolerance=args.similarity_tolerance,
         seed=args.seed, progress=not args.quiet)
     if any(v is not None for v in (args.phi, args.sigma, args.contrast_threshold, args.normalise)):
         for name in conf.descriptors:  # fail before any work on a bad value

@@ -55,6 +55,10 @@ class EvalConf:
     gv_alpha: int = 15
     gv_rho: float = 0.33
     gv_one_to_one: bool = True
+    # The service's similarity check after GV (`matching.similarity_check`; None: the thesis's GV
+    # count). With it, a fusion's union row is the service's: the check on both descriptors'
+    # GV matches and mutual matches together.
+    similarity_tolerance: float | None = None
     seed: int = 0
     progress: bool = True
 
@@ -75,6 +79,10 @@ class EvalConf:
             raise ValueError(f"--distractors must be >= 0 or 'sweep', got {self.distractors}")
         if any(level < 0 for level in self.sweep_levels) or list(self.sweep_levels) != sorted(set(self.sweep_levels)):
             raise ValueError(f"sweep levels must be increasing counts >= 0, got {self.sweep_levels}")
+        if self.similarity_tolerance is not None and not (0 < self.similarity_tolerance < 1):
+            raise ValueError(f"--similarity-tolerance must be in (0, 1), got {self.similarity_tolerance}")
+        if self.similarity_tolerance is not None and not self.gv_one_to_one:
+            raise ValueError("--similarity-tolerance counts mutual matches: it cannot go with --gv-many-to-one")
         if self.k < 2:
             raise ValueError(f"--k must be >= 2, got {self.k}")
         if self.vocabulary is not None and len(self.descriptors) != 1:

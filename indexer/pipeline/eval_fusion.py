@@ -113,7 +113,7 @@ def run_fusion(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], 
 
     Returns {"rows": {scoring: (summary, curves)} for FUSED_SCORINGS, "calibration": what the
     calibrators were fit on, with their steps, "combinations": {combination: metrics with and
-    without the tie-break}, "kept": KEPT_COMBINATION, "score_gaps": {A, B, "sum_gv": `score_gap`}}.
+    without the tie-break}, "kept": KEPT_COMBINATION, "score_gaps": {A, B, "sum_gv", "union_gv": `score_gap`}}.
     """
     conf, dataset = runner.conf, runner.dataset
     calibration_surfaces = dataset.split(conf.calibration_split)
@@ -155,6 +155,6 @@ def run_fusion(runner: Runner, setups: tuple[DescriptorSetup, DescriptorSetup], 
                    "steps": {setup.name: {"scores": c.X_thresholds_.tolist(), "probabilities": c.y_thresholds_.tolist()}
                              for setup, c in zip(setups, calibrators)}}
     gaps = {setups[0].name: score_gap(gv_a, relevant), setups[1].name: score_gap(gv_b, relevant),
-            "sum_gv": score_gap(gv_sum, relevant)}
+            "sum_gv": score_gap(gv_sum, relevant), "union_gv": score_gap(scores["union"]["union_gv"], relevant)}
     return {"descriptor": name, "rows": rows, "calibration": calibration, "combinations": combinations,
             "kept": KEPT_COMBINATION, "score_gaps": gaps}

@@ -160,7 +160,8 @@ def _fusion_section(fusion: dict) -> list[str]:
                   "threshold | known |", "|---|---|---|---|---|---|"]
         for name, g in fusion["score_gaps"].items():
             i, o = g["impostor_best"], g["genuine_best"]
-            lines.append(f"| {descriptor_label(name) if name != 'sum_gv' else 'sum GV'} | {g['queries']} | "
+            label = scoring_label(name) if name in ("sum_gv", "union_gv") else descriptor_label(name)
+            lines.append(f"| {label} | {g['queries']} | "
                          f"{i['max']:g} / {i['p99']:g} / {i['median']:g} | {o['min']:g} / {o['p1']:g} / "
                          f"{o['median']:g} | {g['threshold']:g} | {g['known_rate']:.3f} |")
     return lines + [""]

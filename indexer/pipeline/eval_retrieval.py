@@ -45,6 +45,21 @@ def _one_blas_thread() -> threadpool_limits:
     return threadpool_limits(limits=1, user_api="blas")
 
 
+def _gv(q: Signature, d: Signature, conf: EvalConf, table: matching.MatchTable, nb_q: np.ndarray,
+        nb_d: np.ndarray) -> tuple[matching.MatchSet, np.ndarray, np.ndarray]:
+    """GV of one pair as `conf` scores it: (the scored matches, GV's pairs (M, 2), the mutual
+    pairs (P, 2)); with `conf.similarity_tolerance` the scored matches are those the similarity
+    check keeps, as the service counts them."""
+    gv = matching.geometric_verification(q.keypoints, q.descriptors, d.keypoints, d.descriptors, conf.gv_alpha,
+                                         conf.gv_rho, conf.gv_one_to_one, table=table, neighbours_q=nb_q,
+                                         neighbours_db=nb_d)
+    mutual = matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one, table=table).pairs
+    if conf.similarity_tolerance is None:
+        return gv, gv.pairs, mutual
+    return (matching.similarity_check(q.keypoints, d.keypoints, gv.pairs, mutual, conf.similarity_tolerance),
+            gv.pairs, mutual)
+
+
 def score_block(queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
                 conf: EvalConf, self_columns: np.ndarray | None = None,
                 neighbours: dict[int, np.ndarray] | None = None, progress: bool = True,
@@ -87,10 +102,7 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
                         out["lr"][row, col] = matching.lowe_ratio(
                             q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
                     if "gv" in pairwise:
-                        out["gv"][row, col] = matching.geometric_verification(
-                            q.keypoints, q.descriptors, d.keypoints, d.descriptors, conf.gv_alpha,
-                            conf.gv_rho, conf.gv_one_to_one, table=table, neighbours_q=nb_q,
-                            neighbours_db=nb(d)).score
+                        out["gv"][row, col] = _gv(q, d, conf, table, nb_q, nb(d))[0].score
                 bar.update(ndb)
     if self_columns is not None:
         rows = np.flatnonzero(np.asarray(self_columns) >= 0)
@@ -134,22 +146,25 @@ def fused_score_block(queries: tuple[list[Signature], list[Signature]],
                     continue
                 da = database[0][col]
                 nb_d = nb(da)
-                putative = []
+                putative, verified = [], []
                 for side, q_sigs, d_sigs, wanted in zip("ab", queries, database, scorings):
                     q, d = q_sigs[row], d_sigs[col]
                     table = matching.match_table(q.descriptors, d.descriptors, second="lr" in wanted)
                     if "lr" in wanted:
                         out[side]["lr"][row, col] = matching.lowe_ratio(
                             q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
+                    checked, gv_pairs, mutual = _gv(q, d, conf, table, nb_q, nb_d)
                     if "gv" in wanted:
-                        out[side]["gv"][row, col] = matching.geometric_verification(
-                            q.keypoints, q.descriptors, d.keypoints, d.descriptors, conf.gv_alpha, conf.gv_rho,
-                            conf.gv_one_to_one, table=table, neighbours_q=nb_q, neighbours_db=nb_d).score
-                    putative.append(matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one,
-                                                              table=table).pairs)
-                out["union"]["union_gv"][row, col] = matching.verify_match_union(
-                    qa.keypoints, da.keypoints, putative, conf.gv_alpha, conf.gv_rho,
-                    neighbours_q=nb_q, neighbours_db=nb_d).score
+                        out[side]["gv"][row, col] = checked.score
+                    putative.append(mutual)
+                    verified.append(gv_pairs)
+                if conf.similarity_tolerance is None:
+                    union = matching.verify_match_union(qa.keypoints, da.keypoints, putative, conf.gv_alpha,
+                                                        conf.gv_rho, neighbours_q=nb_q, neighbours_db=nb_d)
+                else:  # as the service scores a fusion
+                    union = matching.similarity_check(qa.keypoints, da.keypoints, np.concatenate(verified),
+                                                      np.concatenate(putative), conf.similarity_tolerance)
+                out["union"]["union_gv"][row, col] = union.score
             bar.update(ndb)
     if self_columns is not None:
         rows = np.flatnonzero(np.asarray(self_columns) >= 0)
@@ -277,8 +292,10 @@ class Runner:
                      self_columns: np.ndarray | None) -> Path:
         """Cache file of LR / GV scores: keyed by the signatures' content and the scoring settings."""
         conf = self.conf
-        digest = hashlib.sha256(json.dumps([pairwise, conf.lr_ratio, conf.gv_alpha, conf.gv_rho,
-                                            conf.gv_one_to_one]).encode())
+        key = [pairwise, conf.lr_ratio, conf.gv_alpha, conf.gv_rho, conf.gv_one_to_one]
+        if conf.similarity_tolerance is not None:  # keys made without the check stay as they were
+            key.append(conf.similarity_tolerance)
+        digest = hashlib.sha256(json.dumps(key).encode())
         digest.update(b"none" if self_columns is None else np.asarray(self_columns, np.int64).tobytes())
         for group in (queries, database):
             digest.update(f"|{len(group)}|".encode())

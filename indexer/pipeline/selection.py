@@ -29,14 +29,17 @@ from indexer.serving.backends import (
     auto_choice,
     split_descriptor,
 )
-from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE
 from models.files import write_durable
 
 SELECTION_FORMAT = "barkid-selection/1"
 DEFAULT_OUT = SHIPPED_WEIGHTS_DIR / "selection.json"
-# The fused row of `barkid eval --fusion` that is what the service serves for a fusion: the sum of
-# both descriptors' GV counts (indexer.serving.identifier; docs/decisions/served-fusion.md).
-SERVED_FUSION_SCORING = "sum_gv"
+# The fused row of `barkid eval --fusion` that is what the service serves for a fusion: with the
+# similarity check (`--similarity-tolerance`), the check on both descriptors' matches together
+# ("union_gv", as indexer.serving.identifier scores); in a report made without it, the sum of
+# both descriptors' GV counts, what the service scored before the check (docs/decisions/served-fusion.md).
+SERVED_FUSION_SCORING = "union_gv"
+SERVED_FUSION_SCORING_WITHOUT_CHECK = "sum_gv"
 
 
 class SelectionError(ValueError):
@@ -47,10 +50,12 @@ def _gv_maps(report: dict[str, Any], path: Path) -> dict[str, float]:
     """{descriptor: GV mAP} of a report's main experiment without distractors; a servable fusion
     (`FUSIONS`, measured by `barkid eval --fusion`) by its `SERVED_FUSION_SCORING` row, the score
     the service computes for it."""
+    fused = (SERVED_FUSION_SCORING if report.get("conf", {}).get("similarity_tolerance") is not None
+             else SERVED_FUSION_SCORING_WITHOUT_CHECK)
     maps = {row["descriptor"]: float(row["summary"]["map"]) for row in report.get("main", [])
             if int(row.get("distractors", 0)) == 0 and (
                 row.get("scoring") == "gv"
-                or (row.get("descriptor") in FUSIONS and row.get("scoring") == SERVED_FUSION_SCORING))}
+                or (row.get("descriptor") in FUSIONS and row.get("scoring") == fused))}
     if BASELINE_DESCRIPTOR not in maps:
         raise SelectionError(f"{path}: no {BASELINE_DESCRIPTOR} GV result; run barkid eval with "
                              f"--descriptor {BASELINE_DESCRIPTOR},... --scoring gv")
@@ -96,16 +101,30 @@ def read_condition(path: Path) -> dict[str, Any]:
     if alpha != GV_ALPHA or rho is None or abs(float(rho) - GV_RHO) > 1e-9:
         raise SelectionError(f"{path}: measured with GV α={alpha}, ρ={rho}; the service scores with "
                              f"α={GV_ALPHA}, ρ={GV_RHO} (--gv-alpha {GV_ALPHA} --gv-rho {GV_RHO})")
+    tolerance = conf.get("similarity_tolerance")
+    if tolerance is not None and abs(float(tolerance) - GV_SIMILARITY_TOLERANCE) > 1e-9:
+        raise SelectionError(f"{path}: measured with --similarity-tolerance {tolerance}; the service checks at "
+                             f"{GV_SIMILARITY_TOLERANCE:g}")
     dataset = report.get("dataset", {})
     run = {"report": str(Path(path).resolve()), "command": report.get("command"),
            "data": dataset.get("root"), "test_surfaces": dataset.get("test_surfaces"),
            "precision": conf.get("precision"), "gv_alpha": alpha, "gv_rho": rho,
+           "similarity_tolerance": tolerance,
            "maps": _gv_maps(report, Path(path)),
            "model_ids": _model_ids(report)}
     synth = _synth_source(str(dataset.get("root", "")))
     if synth is not None:
         run["rendered"] = synth
     return run
+
+
+def _one_tolerance(runs: dict[str, dict[str, Any]]) -> float | None:
+    """The similarity tolerance every run was measured with (SelectionError when they differ:
+    one record compares one scoring)."""
+    tolerances = {run.get("similarity_tolerance") for run in runs.values()}
+    if len(tolerances) > 1:
+        raise SelectionError(f"the reports were measured with different --similarity-tolerance: {sorted(map(str, tolerances))}")
+    return tolerances.pop() if tolerances else None
 
 
 def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: str) -> dict[str, Any]:
@@ -130,7 +149,8 @@ def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: s
         "rule": (f"auto serves a learned descriptor (or a fusion) only when its GV mAP leads {BASELINE_DESCRIPTOR}'s "
                  f"from the same run under every condition of {list(SELECTION_CONDITIONS)}; "
                  f"otherwise {BASELINE_DESCRIPTOR}"),
-        "scoring": {"kind": "gv", "gv_alpha": GV_ALPHA, "gv_rho": GV_RHO},
+        "scoring": {"kind": "gv", "gv_alpha": GV_ALPHA, "gv_rho": GV_RHO,
+                    "similarity_tolerance": _one_tolerance(runs)},
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": command,
         "runs": {c: {k: v for k, v in run.items() if k not in ("maps", "model_ids")} for c, run in runs.items()},

@@ -42,3 +42,10 @@ GV_RHO = 0.2
 # The threshold until `barkid calibrate` stores one: a GV score between what a photo reaches
 # against other surfaces and against its own (source: docs/decisions/default-threshold.md).
 DEFAULT_THRESHOLD = 35.0
+
+# After GV, one similarity transform of the query onto each candidate photo is fitted to GV's
+# matches (RANSAC), and a photo scores every mutual match (of either descriptor, fused) that it
+# maps to within this fraction of the candidate's keypoint extent (≈ 16 px on a 600 px crop).
+# Chance matches rarely fit one transform; true matches GV dropped under a light change are
+# counted again (source: docs/decisions/similarity-check.md). None: GV's count alone.
+GV_SIMILARITY_TOLERANCE = 0.027

@@ -31,7 +31,7 @@ import faiss
 import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
-from indexer.core.matching import batched_geometric_verification, spatial_neighbours
+from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
 from indexer.serving.backends import register_model, resolve_descriptors
@@ -46,6 +46,7 @@ from indexer.serving.defaults import (
     DEFAULT_TOP_K,
     GV_ALPHA,
     GV_RHO,
+    GV_SIMILARITY_TOLERANCE,
     GV_THREADS,
     QUERY_MAX_SIDE,
 )
@@ -103,7 +104,8 @@ class Identifier:
                  gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
                  ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
                  query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS,
-                 companion: DescriptorBackend | None = None) -> None:
+                 companion: DescriptorBackend | None = None,
+                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -120,6 +122,9 @@ class Identifier:
         self.radius_km = float(radius_km)
         self.gv_alpha = int(gv_alpha)
         self.gv_rho = float(gv_rho)
+        if similarity_tolerance is not None and not (math.isfinite(similarity_tolerance) and similarity_tolerance > 0):
+            raise ValueError(f"similarity_tolerance must be a number > 0 or None, got {similarity_tolerance!r}")
+        self.similarity_tolerance = None if similarity_tolerance is None else float(similarity_tolerance)
         self.query_max_side = None if query_max_side is None else int(query_max_side)
         self._gv_executor: ThreadPoolExecutor | None = None
         self.gv_threads = gv_threads
@@ -132,7 +137,8 @@ class Identifier:
              backend: DescriptorBackend | None = None, signature_conf: SignatureConf | None = None,
              gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
-             gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None) -> Identifier:
+             gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
+             similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -141,7 +147,8 @@ class Identifier:
         order: `signature_conf`, the one stored with the active vocabulary
         (`save_vocabulary(signature_conf=...)`), the backend's preset. Queries are detected at a working size of at most `query_max_side`
         pixels (None: the signature conf's), enrolled photos at the conf's. GV's candidate
-        groups run on `gv_threads` threads (one BLAS thread each).
+        groups run on `gv_threads` threads (one BLAS thread each); `similarity_tolerance`: the
+        similarity check after GV (`matching.similarity_check`; None: GV's count alone).
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -171,7 +178,8 @@ class Identifier:
         identifier = cls(store, backend, conf, vocabulary, index, candidates=candidates,
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
-                         query_max_side=query_max_side, gv_threads=gv_threads, companion=companion)
+                         query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
+                         similarity_tolerance=similarity_tolerance)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -244,7 +252,8 @@ class Identifier:
         return self.thresholds.settings(override=self.threshold_override, gv_alpha=self.gv_alpha,
                                         gv_rho=self.gv_rho, descriptor_model=self.scoring_model,
                                         query_max_side=self.query_conf.max_side,
-                                        signature_max_side=self.signature_conf.max_side)
+                                        signature_max_side=self.signature_conf.max_side,
+                                        similarity_tolerance=self.similarity_tolerance)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -284,7 +293,8 @@ class Identifier:
     def image_matches(self, image_id: int, against: int) -> ImageMatches:
         """The verified matches between two enrolled photos, drawn (`match_image`)."""
         return enrolled_image_matches(self.store, image_id, against, descriptor_model=self.descriptor_model,
-                                      gv_alpha=self.gv_alpha, gv_rho=self.gv_rho)
+                                      gv_alpha=self.gv_alpha, gv_rho=self.gv_rho,
+                                      similarity_tolerance=self.similarity_tolerance)
 
     # ---------------------------------------------------------------- identification
     def identify(self, image_bytes: bytes | None, *, top_k: int = DEFAULT_TOP_K,
@@ -377,9 +387,10 @@ class Identifier:
     def _verify(self, signature: Signature, companion: Signature | None, query_neighbours: np.ndarray,
                 image_ids: np.ndarray, similarities: dict[int, float],
                 timer: StageTimer | None = None) -> list[VerifiedPhoto]:
-        """GV of the query against the enrolled photos `image_ids` (n,), in that order (with a
-        companion, of both descriptors, scores summed); similarities: image id -> BoW cosine.
-        With `timer`, the loading is its "load" stage."""
+        """GV of the query against the enrolled photos `image_ids` (n,), in that order, then the
+        similarity check (`similarity_tolerance`; with a companion, on the union of both
+        descriptors' matches): a photo scores the matches kept; similarities: image id -> BoW
+        cosine. With `timer`, the loading is its "load" stage."""
         loaded = load_candidates(self.store, image_ids, descriptor_model=self.descriptor_model,
                                  gv_alpha=self.gv_alpha)
         enrolled = [loaded[int(i)] for i in image_ids if int(i) in loaded]
@@ -391,36 +402,45 @@ class Identifier:
             timer.lap("load")
         inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
                    else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
+        putative: list[np.ndarray] = []
         verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
-                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor)
+                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor,
+                                                  putative=putative)
         scores = [len(pairs) for pairs in verified]
         if companion is not None and rows is not None:
-            verified, scores = self._companion_gv(signature, companion, query_neighbours, enrolled, rows,
-                                                  inputs, verified)
+            verified, scores, putative = self._companion_gv(signature, companion, query_neighbours, enrolled, rows,
+                                                            inputs, verified, putative)
+        if self.similarity_tolerance is not None:
+            verified = [similarity_check(signature.keypoints, e.keypoints, pairs, mutual, self.similarity_tolerance).pairs
+                        for e, pairs, mutual in zip(enrolled, verified, putative)]
+            scores = [len(pairs) for pairs in verified]
         return [VerifiedPhoto(e, pairs, int(score), similarities[e.image_id])
                 for e, pairs, score in zip(enrolled, verified, scores)]
 
     def _companion_gv(self, signature: Signature, companion: Signature, query_neighbours: np.ndarray,
                       enrolled: list[CandidateSignature], rows: dict[int, CandidateSignature],
-                      inputs: list[tuple[np.ndarray, np.ndarray]],
-                      verified: list[np.ndarray]) -> tuple[list[np.ndarray], list[int]]:
+                      inputs: list[tuple[np.ndarray, np.ndarray]], verified: list[np.ndarray],
+                      putative: list[np.ndarray]) -> tuple[list[np.ndarray], list[int], list[np.ndarray]]:
         """GV of the companion's descriptors on the same candidates (their companion `rows`, the
-        same keypoints and neighbours): (pairs to draw, the union of both descriptors' verified
-        pairs (M, 2); scores, the sum of both verified counts). A candidate without a companion
-        row (enrolled before the companion was served: `barkid index reindex`) scores its
-        backend's count alone."""
+        same keypoints and neighbours): (pairs, the union of both descriptors' verified pairs
+        (M, 2); scores, the sum of both verified counts; the union of both descriptors' mutual
+        pairs). A candidate without a companion row (enrolled before the companion was served:
+        `barkid index reindex`) keeps its backend's alone."""
         present = [i for i, e in enumerate(enrolled) if e.image_id in rows
                    and np.array_equal(rows[e.image_id].keypoints, e.keypoints)]
+        mutual: list[np.ndarray] = []
         second = batched_geometric_verification(
             signature.keypoints, companion.descriptors, query_neighbours,
             [(rows[enrolled[i].image_id].descriptors, inputs[i][1]) for i in present],
-            self.gv_alpha, self.gv_rho, executor=self._gv_executor)
-        pairs, scores = list(verified), [len(p) for p in verified]
-        for i, extra in zip(present, second):
+            self.gv_alpha, self.gv_rho, executor=self._gv_executor, putative=mutual)
+        pairs, scores, union = list(verified), [len(p) for p in verified], list(putative)
+        for i, extra, more in zip(present, second, mutual):
             scores[i] += len(extra)
             if len(extra):
                 pairs[i] = np.unique(np.concatenate([verified[i].reshape(-1, 2), extra.reshape(-1, 2)]), axis=0)
-        return pairs, scores
+            if len(more):
+                union[i] = np.unique(np.concatenate([putative[i].reshape(-1, 2), more.reshape(-1, 2)]), axis=0)
+        return pairs, scores, union
 
     def status(self) -> IdentifierStatus:
         """For /readyz and /metrics: enrolled images, index kind/size/generation, threshold, model."""
@@ -442,6 +462,7 @@ class Identifier:
             "min_margin": settings.min_margin, "margin_source": settings.margin_source,
             "candidates": self.candidates, "query_max_side": self.query_conf.max_side,
             "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
+            "similarity_tolerance": self.similarity_tolerance,
         }
 
 

@@ -10,7 +10,7 @@ import numpy as np
 from sqlalchemy import select
 
 from indexer.core.imageio import read_image
-from indexer.core.matching import geometric_verification
+from indexer.core.matching import geometric_verification, match_table, putative_matches, similarity_check
 from indexer.serving.errors import MissingSignature, UnknownImage
 from indexer.store.blobs import signature_descriptors, signature_keypoints
 from indexer.store.database import Store
@@ -81,15 +81,19 @@ def _enrolled(store: Store, image_id: int, descriptor_model: str) -> tuple[Image
 
 
 def enrolled_image_matches(store: Store, image_id: int, against: int, *, descriptor_model: str,
-                           gv_alpha: int, gv_rho: float) -> ImageMatches:
-    """GV (α, ρ as the service scores) between the stored signatures of two enrolled images, drawn
-    on their stored photos."""
+                           gv_alpha: int, gv_rho: float, similarity_tolerance: float | None = None) -> ImageMatches:
+    """GV (α, ρ as the service scores) between the stored signatures of two enrolled images, then
+    the service's similarity check (`similarity_tolerance`; None: none), drawn on their stored
+    photos."""
     record_a, signature_a = _enrolled(store, image_id, descriptor_model)
     record_b, signature_b = _enrolled(store, against, descriptor_model)
     kp_a, kp_b = signature_keypoints(signature_a), signature_keypoints(signature_b)
-    found = geometric_verification(kp_a, signature_descriptors(signature_a), kp_b,
-                                   signature_descriptors(signature_b), gv_alpha, gv_rho, True)
-    pairs = found.pairs
+    desc_a, desc_b = signature_descriptors(signature_a), signature_descriptors(signature_b)
+    table = match_table(desc_a, desc_b, second=False)
+    pairs = geometric_verification(kp_a, desc_a, kp_b, desc_b, gv_alpha, gv_rho, True, table=table).pairs
+    if similarity_tolerance is not None:
+        mutual = putative_matches(desc_a, desc_b, True, table=table).pairs
+        pairs = similarity_check(kp_a, kp_b, pairs, mutual, similarity_tolerance).pairs
     coords = (np.concatenate([kp_a[pairs[:, 0], :2], kp_b[pairs[:, 1], :2]], axis=1) if len(pairs)
               else np.zeros((0, 4)))
     png = draw_matches(read_image(store.data_dir / record_a.path), read_image(store.data_dir / record_b.path), coords)

@@ -36,6 +36,7 @@ class IdentifierStatus(TypedDict):
     radius_km: float
     gv_alpha: int
     gv_rho: float
+    similarity_tolerance: float | None  # the similarity check after GV; None: GV's count alone
 
 
 @dataclass(frozen=True)

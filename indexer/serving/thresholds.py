@@ -62,11 +62,13 @@ _UNCHECKED = object()
 
 
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
-                        query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None) -> bool:
+                        query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None,
+                        similarity_tolerance: Any = _UNCHECKED) -> bool:
     """Whether the calibration record `info` was made with this GV α, ρ, descriptor model, tree
-    score (`surface_photos`: a surface scored by its best that many photos) and, when
-    `query_max_side` is given, query working size (a query detected at another size gets other
-    match counts).
+    score (`surface_photos`: a surface scored by its best that many photos), when
+    `similarity_tolerance` is given the same similarity check after GV (a record without one was
+    made on GV's count alone: None), and, when `query_max_side` is given, query working size (a
+    query detected at another size gets other match counts).
 
     A record without α or ρ counts as made with the thesis's α = 15, ρ = 0.33 (the only GV of
     the service that wrote such records), without `surface_photos` with trees scored by their
@@ -79,6 +81,11 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
                and (model is None or model == descriptor_model)
                and int(info.get("surface_photos") or 1) == SURFACE_PHOTOS)
+    if similarity_tolerance is not _UNCHECKED:
+        recorded_tolerance = info.get("similarity_tolerance")
+        applies = applies and (recorded_tolerance is None if similarity_tolerance is None else
+                               recorded_tolerance is not None
+                               and math.isclose(float(recorded_tolerance), float(similarity_tolerance)))
     if query_max_side is _UNCHECKED:
         return applies
     recorded = info.get("query_max_side")
@@ -101,7 +108,7 @@ class ThresholdLookup:
         self._warned = False
 
     def current(self, *, override: float | None, gv_alpha: int, gv_rho: float,
-                descriptor_model: str, **working_sizes: int | None) -> tuple[float, str]:
+                descriptor_model: str, **working_sizes: Any) -> tuple[float, str]:
         """(threshold, source): `override` ("setting"), else the calibrated one ("calibrated"),
         else DEFAULT_THRESHOLD ("default")."""
         settings = self.settings(override=override, gv_alpha=gv_alpha, gv_rho=gv_rho,
@@ -109,13 +116,14 @@ class ThresholdLookup:
         return settings.threshold, settings.threshold_source
 
     def settings(self, *, override: float | None, gv_alpha: int, gv_rho: float,
-                 descriptor_model: str, **working_sizes: int | None) -> DecisionSettings:
+                 descriptor_model: str, **working_sizes: Any) -> DecisionSettings:
         """The threshold — `override` ("setting"), else the calibrated one ("calibrated"), else
         DEFAULT_THRESHOLD ("default") — and the minimum tree margin: the calibrated one, else
         DEFAULT_MIN_MARGIN.
 
         A GV score counts different things under other GV settings, another descriptor model or
-        another query working size (`working_sizes`: query_max_side, signature_max_side), so a
+        another query working size or similarity check (`working_sizes`: query_max_side,
+        signature_max_side, similarity_tolerance), so a
         calibration made for others is not used (`calibration_applies`)."""
         stored = self.store.get_setting(SETTING_THRESHOLD)
         info = (self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}) if stored is not None else {}

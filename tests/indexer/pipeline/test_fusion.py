@@ -153,7 +153,7 @@ def test_fusion_rows_beside_each_descriptor_with_calibrators_fit_on_validation_o
         assert 0.0 <= summary["map"] <= 1.0
     assert set(report["fusion"]["combinations"]) == {"mean_probability", "sum_log_odds"}
     gaps = report["fusion"]["score_gaps"]
-    assert set(gaps) == {"sift", "deepbark", "sum_gv"}
+    assert set(gaps) == {"sift", "deepbark", "sum_gv", "union_gv"}
     assert gaps["sum_gv"]["queries"] == rows[("sift", "gv")]["n_queries"]
     assert gaps["sum_gv"]["impostor_best"]["max"] <= gaps["sift"]["impostor_best"]["max"] + \
         gaps["deepbark"]["impostor_best"]["max"]
@@ -164,6 +164,24 @@ def test_fusion_rows_beside_each_descriptor_with_calibrators_fit_on_validation_o
     # Each descriptor's own GV rows came from the fused pass's cache: a rerun scores nothing.
     assert cli(argv) == 0
     assert json.loads((out / "report.json").read_text())["timing"]["pairs"] == 0
+
+
+def test_with_the_similarity_check_every_gv_row_counts_what_the_service_counts(tiny_aligned, tmp_path):
+    plain, checked = tmp_path / "plain", tmp_path / "checked"
+    argv = [str(tiny_aligned), "--descriptor", "sift,deepbark", "--fusion", "sift+deepbark", "--scoring", "gv",
+            "--gv-alpha", "10", "--gv-rho", "0.2", "--train-split", "validation", "--quiet",
+            "--cache", str(tmp_path / "cache")]
+    assert cli(argv + ["--out", str(plain)]) == 0
+    assert cli(argv + ["--out", str(checked), "--similarity-tolerance", "0.027"]) == 0
+    before, after = (json.loads((out / "report.json").read_text()) for out in (plain, checked))
+    assert after["conf"]["similarity_tolerance"] == 0.027 and before["conf"]["similarity_tolerance"] is None
+    assert after["timing"]["pairs"] > 0  # other scores: not read from the plain run's cache
+    rows = {(r["descriptor"], r["scoring"]): r["summary"] for r in after["main"]}
+    assert {("sift", "gv"), ("sift+deepbark", "union_gv")} <= set(rows)
+    gaps = after["fusion"]["score_gaps"]
+    # the check keeps a subset of the mutual matches of both descriptors: a chance match scores little
+    assert gaps["union_gv"]["impostor_best"]["max"] <= before["fusion"]["score_gaps"]["sum_gv"]["impostor_best"]["max"]
+    assert gaps["union_gv"]["known_rate"] > 0
 
 
 @pytest.mark.parametrize("fusion, descriptors, message", [

@@ -14,7 +14,7 @@ import pytest
 from sqlalchemy import select
 
 from indexer.core.imageio import decode_image, read_image, read_mask
-from indexer.core.matching import geometric_verification, spatial_neighbours
+from indexer.core.matching import geometric_verification, putative_matches, similarity_check, spatial_neighbours
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
@@ -105,36 +105,62 @@ def test_held_out_photos_identify_their_tree_by_the_fused_score(fused):
         assert "+" in result.descriptor_model
 
 
-def test_an_image_s_score_is_the_sum_of_both_descriptors_verified_matches(fused):
+def _matches_of_both(fused, data: bytes, name: str, image_id: int):
+    """Query keypoints (N, 4), the enrolled photo's keypoints, and per descriptor (SIFT, then the
+    companion) its GV-verified and its mutual pairs with enrolled photo `image_id`."""
     identifier = fused.identifier
-    item = fused.queries[0]
-    data = item.path.read_bytes()
-    result = identifier.identify(data, top_k=2, log=False)
-    best = result.best
-    image = decode_image(data, name=item.path.name, max_side=identifier.query_conf.max_side)
+    image = decode_image(data, name=name, max_side=identifier.query_conf.max_side)
     query, companion = identifier.maker.signatures(image, None, conf=identifier.query_conf)
     neighbours = spatial_neighbours(query.keypoints, identifier.gv_alpha)
-    counts = []
-    for row, descriptors in ((rows_of(fused.store, best.image_id)[identifier.descriptor_model], query.descriptors),
-                             (rows_of(fused.store, best.image_id)[identifier.maker.companion_model],
-                              companion.descriptors)):
+    verified, mutual = [], []
+    rows = rows_of(fused.store, image_id)
+    for row, descriptors in ((rows[identifier.descriptor_model], query.descriptors),
+                             (rows[identifier.maker.companion_model], companion.descriptors)):
         enrolled_keypoints = decode_keypoints(row.keypoints, row.n)
         enrolled = decode_descriptors(row.descriptor_rows, row.descriptor_cols, row.descriptor_dtype,
                                       row.descriptors)
-        pairs = geometric_verification(query.keypoints, descriptors, enrolled_keypoints, enrolled,
-                                       identifier.gv_alpha, identifier.gv_rho, True, neighbours_q=neighbours).pairs
-        counts.append(len(pairs))
-    assert counts[0] > 0 and counts[1] > 0
-    assert best.image_score == counts[0] + counts[1]
-    assert max(counts) <= len(best.matches) <= best.image_score  # the drawn matches: both descriptors' pairs, once each
+        verified.append(geometric_verification(query.keypoints, descriptors, enrolled_keypoints, enrolled,
+                                               identifier.gv_alpha, identifier.gv_rho, True,
+                                               neighbours_q=neighbours).pairs)
+        mutual.append(putative_matches(descriptors, enrolled).pairs)
+    return query.keypoints, enrolled_keypoints, verified, mutual
+
+
+def test_an_image_scores_the_matches_of_both_descriptors_one_similarity_explains(fused):
+    identifier = fused.identifier
+    item = fused.queries[0]
+    data = item.path.read_bytes()
+    best = identifier.identify(data, top_k=2, log=False).best
+    kp_q, kp_db, verified, mutual = _matches_of_both(fused, data, item.path.name, best.image_id)
+    assert len(verified[0]) > 0 and len(verified[1]) > 0
+    kept = similarity_check(kp_q, kp_db, np.concatenate(verified), np.concatenate(mutual),
+                            identifier.similarity_tolerance)
+    assert best.image_score == len(kept.pairs) == len(best.matches)  # the drawn matches are the ones counted
+    # matches only one descriptor found count too: the fused photo scores more than either alone
+    alone = [similarity_check(kp_q, kp_db, v, m, identifier.similarity_tolerance).score
+             for v, m in zip(verified, mutual)]
+    assert best.image_score > max(alone)
     sift_alone = Identifier.open(fused.store, backend=identifier.backend).identify(data, top_k=2, log=False)
-    assert sift_alone.best.image_id == best.image_id and sift_alone.best.image_score == counts[0]
+    assert sift_alone.best.image_id == best.image_id and sift_alone.best.image_score == alone[0]
+
+
+def test_without_the_similarity_check_an_image_scores_the_sum_of_both_descriptors_verified_matches(fused):
+    identifier = fused.identifier
+    item = fused.queries[0]
+    data = item.path.read_bytes()
+    plain = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion,
+                            similarity_tolerance=None)
+    best = plain.identify(data, top_k=2, log=False).best
+    _, _, verified, _ = _matches_of_both(fused, data, item.path.name, best.image_id)
+    assert best.image_score == len(verified[0]) + len(verified[1])
+    assert max(map(len, verified)) <= len(best.matches) <= best.image_score  # both descriptors' pairs, once each
 
 
 def test_a_calibration_made_for_sift_alone_does_not_apply_to_the_fusion(fused):
     identifier = fused.identifier
     settings = {"gv_alpha": identifier.gv_alpha, "gv_rho": identifier.gv_rho,
-                "query_max_side": identifier.query_conf.max_side, "surface_photos": SURFACE_PHOTOS}
+                "query_max_side": identifier.query_conf.max_side, "surface_photos": SURFACE_PHOTOS,
+                "similarity_tolerance": identifier.similarity_tolerance}
     try:
         save_threshold(fused.store, 7.0, settings | {"descriptor_model": identifier.descriptor_model})
         assert identifier.decision_settings().threshold_source == "default"
