@@ -321,7 +321,7 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     Match: _MATCH,
     CandidateOut: _CANDIDATE,
     Timings: _TIMINGS,
-    IdentifyResponse: {"novel": False, "threshold": 35.0, "threshold_source": "calibrated",
+    IdentifyResponse: {"novel": False, "threshold": 21.8, "threshold_source": "calibrated",
                        "descriptor_model": "sift:opencv-5.1.0+deepbark-int8:7176c71359a6", "candidates": [_CANDIDATE],
                        "searched": 200, "admissible_images": None, "query": {"keypoints": 500},
                        "timings_ms": _TIMINGS, "stages_ms": {"decode": 20.1, "signature": 290.1, "gv": 90.2}},

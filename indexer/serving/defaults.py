@@ -40,8 +40,9 @@ GV_ALPHA = 10
 GV_RHO = 0.2
 
 # The threshold until `barkid calibrate` stores one: a GV score between what a photo reaches
-# against other surfaces and against its own (source: docs/decisions/default-threshold.md).
-DEFAULT_THRESHOLD = 35.0
+# against other surfaces and against its own, after the similarity check (source:
+# docs/decisions/default-threshold.md, docs/decisions/similarity-check.md).
+DEFAULT_THRESHOLD = 24.0
 
 # After GV, one similarity transform of the query onto each candidate photo is fitted to GV's
 # matches (RANSAC), and a photo scores every mutual match (of either descriptor, fused) that it

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 # The least lead, in verified matches, of the best tree over the second-best other tree when no
 # calibration gives one (docs/decisions/tree-margin.md).
-DEFAULT_MIN_MARGIN = 29.0
+DEFAULT_MIN_MARGIN = 19.0
 
 
 class Decision(NamedTuple):

@@ -12,7 +12,7 @@ import pytest
 from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.calibrate import Calibration, store_calibration, threshold_from_scores
-from indexer.serving.defaults import (DEFAULT_THRESHOLD, QUERY_MAX_SIDE, SURFACE_PHOTOS, THESIS_GV_ALPHA,
+from indexer.serving.defaults import (DEFAULT_THRESHOLD, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE, SURFACE_PHOTOS, THESIS_GV_ALPHA,
                                       THESIS_GV_RHO)
 from indexer.serving.identifier import Identifier
 from indexer.store.bow_index import BowIndex
@@ -80,7 +80,7 @@ def identifier(tmp_path) -> Identifier:
 def test_stored_threshold_is_used_by_identification(identifier):
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
-                          surface_photos=SURFACE_PHOTOS,
+                          surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
                           query_max_side=identifier.query_conf.max_side)
     store_calibration(identifier.store, calibration)
@@ -101,7 +101,7 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01),
-                          surface_photos=SURFACE_PHOTOS,
+                          surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           query_max_side=identifier.query_conf.max_side)
     # a record without GV settings counts as made with the thesis's GV
     store_calibration(identifier.store, calibration)
@@ -120,12 +120,30 @@ def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(ident
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
 
 
+def test_a_threshold_calibrated_without_the_similarity_check_is_not_used_with_it(identifier):
+    """GV's count and the similarity check's count are other scales: a record without
+    `similarity_tolerance` was made on GV's count alone."""
+    assert identifier.similarity_tolerance == GV_SIMILARITY_TOLERANCE
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
+                          surface_photos=SURFACE_PHOTOS, gv_rho=identifier.gv_rho,
+                          descriptor_model=identifier.descriptor_model, query_max_side=identifier.query_conf.max_side)
+    store_calibration(identifier.store, calibration)
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    identifier.similarity_tolerance = None  # the check turned off: the record fits
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    identifier.similarity_tolerance = 0.05
+    store_calibration(identifier.store, replace(calibration, similarity_tolerance=GV_SIMILARITY_TOLERANCE))
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")  # another tolerance
+    identifier.similarity_tolerance = GV_SIMILARITY_TOLERANCE
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+
+
 def test_a_threshold_calibrated_at_another_query_working_size_is_not_used(identifier):
     """A query detected at another working size gets other match counts; a record without a
     query working size was made with queries at the signature's own (1,600 px)."""
     assert identifier.signature_conf.max_side == 1600 and identifier.query_conf.max_side == QUERY_MAX_SIDE < 1600
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
-                          surface_photos=SURFACE_PHOTOS,
+                          surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model)
     store_calibration(identifier.store, calibration)  # query_max_side None: made at 1,600 px
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
