@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, computed_field
+from pydantic import Field, computed_field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from indexer import MAX_IMAGE_PIXELS
@@ -36,6 +36,14 @@ class Settings(BaseSettings):
     """Configuration of one barkid service (environment prefix `BARKID_`, e.g. `BARKID_DATA_DIR`)."""
 
     model_config = SettingsConfigDict(env_prefix="BARKID_", extra="ignore", frozen=True)
+
+    @field_validator("similarity_tolerance", mode="before")
+    @classmethod
+    def _check_off(cls, value: object) -> object:
+        """BARKID_SIMILARITY_TOLERANCE=off (or none, null) turns the similarity check off."""
+        if isinstance(value, str) and value.strip().lower() in ("off", "none", "null"):
+            return None
+        return value
 
     data_dir: Path = Field(Path("data"), description="Directory for the database, the FAISS index and uploads.")
     database_url: str | None = Field(
@@ -86,7 +94,7 @@ class Settings(BaseSettings):
     similarity_tolerance: float | None = Field(
         GV_SIMILARITY_TOLERANCE, gt=0, le=0.5, description="After GV, a photo scores the matches one similarity "
         "transform explains within this fraction of its keypoints' extent (docs/decisions/similarity-check.md); "
-        "null: GV's count alone. A calibrated threshold applies only to the tolerance it was calibrated with."
+        "off: GV's count alone. A calibrated threshold applies only to the tolerance it was calibrated with."
     )
     gv_threads: int = Field(
         GV_THREADS, ge=1, le=64, description="Threads one identification's geometric verification runs its "

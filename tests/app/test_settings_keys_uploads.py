@@ -11,7 +11,7 @@ from app import keys as keys_cli
 from app import serve
 from app.security import Role
 from app.settings import Settings
-from indexer.serving.defaults import QUERY_MAX_SIDE
+from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
 from app.uploads import MAX_FILE_NAME_BYTES, ZipMember, check_bark_id_zip, extract_member, safe_file_name
 
 
@@ -38,6 +38,18 @@ def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
     with pytest.raises(ValueError):
         Settings(gv_threads=0)
     assert Settings.model_fields["query_max_side"].default == QUERY_MAX_SIDE
+
+
+def test_the_similarity_check_is_on_by_default_and_off_on_request(monkeypatch):
+    assert Settings().similarity_tolerance == GV_SIMILARITY_TOLERANCE
+    monkeypatch.setenv("BARKID_SIMILARITY_TOLERANCE", "0.04")
+    assert Settings().similarity_tolerance == 0.04
+    monkeypatch.setenv("BARKID_SIMILARITY_TOLERANCE", "off")
+    assert Settings().similarity_tolerance is None
+    for bad in ("0", "-0.1", "zero"):
+        monkeypatch.setenv("BARKID_SIMILARITY_TOLERANCE", bad)
+        with pytest.raises(ValueError):
+            Settings()
 
 
 def test_roles_are_a_ladder():
