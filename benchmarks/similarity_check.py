@@ -27,12 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
 from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours  # noqa: E402
-from indexer.pipeline.datasets import load_dataset  # noqa: E402
-from indexer.pipeline.eval_conf import EvalConf  # noqa: E402
-from indexer.pipeline.eval_fusion import signature_pair  # noqa: E402
-from indexer.pipeline.eval_retrieval import Runner, limit_surfaces, setup_descriptor  # noqa: E402
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE  # noqa: E402
-from surface_scores import FRONT, replay, tree_scores  # noqa: E402
+from surface_scores import FRONT, data_arguments, held_out_photos, replay, tree_scores  # noqa: E402
 
 
 def score_matrices(sigs, front: np.ndarray, tolerances: tuple[float, ...], names: tuple[str, str]) -> dict:
@@ -85,24 +81,13 @@ def bounds(matrix: np.ndarray, items: list, photos: int = 2) -> dict[str, float]
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("data", type=Path, help="a `barkid align` output of a standard- or harsh-light forest")
-    parser.add_argument("--cache", type=Path, required=True, help="a `barkid eval --cache` folder")
-    parser.add_argument("--weights-dir", type=Path, default=None)
-    parser.add_argument("--fusion", default="sift+deepbark")
+    parser = data_arguments(__doc__.split("\n")[0])
     parser.add_argument("--tolerance", default=f"{GV_SIMILARITY_TOLERANCE:g}", help="comma list (default the service's)")
     parser.add_argument("--seeds", default="0,1,2", help="seeds of the calibration half")
-    parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     names = tuple(args.fusion.split("+"))
     tolerances = tuple(float(t) for t in args.tolerance.split(","))
-    conf = EvalConf(descriptors=names, scorings=("gv",), train_split="validation", fusion=names,
-                    gv_alpha=GV_ALPHA, gv_rho=GV_RHO, weights_dir=args.weights_dir, cache_dir=args.cache,
-                    progress=False)
-    dataset = load_dataset(args.data, seed=conf.seed)
-    runner = Runner(dataset, conf, args.cache.parent)
-    items = dataset.photos_of(limit_surfaces(dataset, dataset.split(conf.split), conf.max_surfaces, conf.seed))
-    sigs = signature_pair(runner, tuple(setup_descriptor(n, conf) for n in names), items, conf.split)
+    _, items, sigs = held_out_photos(args)
     front = np.array([FRONT in i.path.name for i in items])
     matrices = score_matrices(sigs, front, tolerances, names)
     print(f"{args.data} | {len(items)} photos, {int(front.sum())} front-lit enrolled, {int((~front).sum())} side-lit "

@@ -89,18 +89,23 @@ def replay(matrix: np.ndarray, items: list, photos: int, seed: int) -> dict[str,
             "counted_queries": int(ev.sum()), "calibration_queries": int(cal.sum())}
 
 
-def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def data_arguments(description: str) -> argparse.ArgumentParser:
+    """A parser with the options every replay of fused test photos takes: DATA, --cache,
+    --weights-dir, --fusion, --normalise, --train-split, --json."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("data", type=Path, help="a `barkid align` output or crop folder tree (`barkid eval` DATA)")
     parser.add_argument("--cache", type=Path, required=True, help="the `barkid eval --cache` folder")
     parser.add_argument("--weights-dir", type=Path, default=None)
     parser.add_argument("--fusion", default="sift+deepbark")
-    parser.add_argument("--photos", default="1,2,3", help="comma list of P (photos per surface score)")
     parser.add_argument("--normalise", default=None)
     parser.add_argument("--train-split", default="validation", help="as the `barkid eval` run (default validation)")
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def held_out_photos(args: argparse.Namespace):
+    """(runner, the test photos, both descriptors' signatures of them: cached, same keypoints)
+    of the parsed `data_arguments`."""
     names = tuple(args.fusion.split("+"))
     conf = EvalConf(descriptors=names, scorings=("gv",), train_split=args.train_split, fusion=names,
                     gv_alpha=GV_ALPHA, gv_rho=GV_RHO, weights_dir=args.weights_dir, cache_dir=args.cache,
@@ -109,6 +114,16 @@ def main(argv: list[str]) -> int:
     runner = Runner(dataset, conf, args.cache.parent)
     items = dataset.photos_of(limit_surfaces(dataset, dataset.split(conf.split), conf.max_surfaces, conf.seed))
     sigs = signature_pair(runner, tuple(setup_descriptor(n, conf) for n in names), items, conf.split)
+    return runner, items, sigs
+
+
+def main(argv: list[str]) -> int:
+    parser = data_arguments(__doc__.split("\n")[0])
+    parser.add_argument("--photos", default="1,2,3", help="comma list of P (photos per surface score)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    names = tuple(args.fusion.split("+"))
+    runner, items, sigs = held_out_photos(args)
     scored = runner.fused_scores(sigs, sigs, np.arange(len(items)), desc="scores")
     if runner.pairs:
         print(f"scored {runner.pairs} pairs that were not cached", file=sys.stderr)
