@@ -131,7 +131,7 @@ class ThresholdLookup:
                                                              descriptor_model=descriptor_model, **working_sizes)
         if stored is not None and not applies and not self._warned:
             log.warning("the stored threshold was calibrated for other GV settings, another model, "
-                        "another tree score or another query working size "
+                        "another tree score, another query working size or another similarity check "
                         "(%s); using the defaults %g (threshold), %g (tree margin) until `barkid "
                         "calibrate` runs again", info, DEFAULT_THRESHOLD, DEFAULT_MIN_MARGIN)
             self._warned = True
