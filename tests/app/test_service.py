@@ -77,10 +77,10 @@ def test_held_out_photos_are_identified_as_their_tree_at_rank_1(server, keys, en
                 assert best["external_ref"] == entry["tree"]["external_ref"]
                 assert best["surface_id"] == entry["surface"]["id"]
                 assert best["verified_matches"] == len(best["matches"]) > 0
-                if "+" in body["descriptor_model"]:  # a fusion: both descriptors' counts, a shared pair twice
-                    assert len(best["matches"]) <= best["score"] <= 2 * len(best["matches"])
-                else:
-                    assert best["score"] == len(best["matches"])
+                # the photo scores the matches the similarity check keeps (of both descriptors for a
+                # fusion), and those are the ones drawn; its surface the mean of its best two photos
+                assert best["image_score"] == len(best["matches"])
+                assert best["score"] <= best["image_score"]
                 assert set(body["timings_ms"]) == {"signature", "prefilter", "rerank", "total"}
                 assert body["threshold_source"] in {"setting", "calibrated", "default"}
 
