@@ -88,7 +88,7 @@ def write_markdown(report: dict, path: Path) -> Path:
                              + " | ".join(f"{s[f'recall_at_{k}']:.3f}" for k in metrics.RECALL_AT) + " |")
             lines.append("")
     if report.get("fusion"):
-        lines += _fusion_section(report["fusion"])
+        lines += _fusion_section(report["fusion"], report["conf"].get("similarity_tolerance"))
     for sweep in report.get("sweep", []):
         levels = sorted({int(level) for r in sweep["rows"] for level in r["levels"]})
         lines += [f"## Distractor sweep, {descriptor_label(sweep['descriptor'])} (Table 3.6 layout)", "",
@@ -138,11 +138,14 @@ def write_markdown(report: dict, path: Path) -> Path:
     return path
 
 
-def _fusion_section(fusion: dict) -> list[str]:
+def _fusion_section(fusion: dict, similarity_tolerance: float | None = None) -> list[str]:
     """Markdown lines on the fused rows: what the calibrators saw, and both combinations."""
     c = fusion["calibration"]
+    union = ("GV on the union of both descriptors' mutual matches" if similarity_tolerance is None else
+             f"both descriptors' GV matches fit one similarity, and their mutual matches within "
+             f"{similarity_tolerance:g} of the keypoint extent counted (the service's score)")
     lines = [f"### Fusion {descriptor_label(fusion['descriptor'])}", "",
-             f"Union GV: GV on the union of both descriptors' mutual matches; sum GV: the two GV scores "
+             f"Union GV: {union}; sum GV: the two GV scores "
              f"added; calibrated GV: each GV score mapped to P(same surface) by isotonic regression fit on "
              f"the `{c['split']}` split ({c['surfaces']} surfaces, {c['photos']} photos, {c['pairs']} pairs, "
              f"{c['same_surface_pairs']} of the same surface), combined by `{fusion['kept']}`, ties broken by "
