@@ -46,13 +46,16 @@ def _one_blas_thread() -> threadpool_limits:
 
 
 def _gv(q: Signature, d: Signature, conf: EvalConf, table: matching.MatchTable, nb_q: np.ndarray,
-        nb_d: np.ndarray) -> tuple[matching.MatchSet, np.ndarray, np.ndarray]:
+        nb_d: np.ndarray, mutual_wanted: bool = True) -> tuple[matching.MatchSet, np.ndarray, np.ndarray | None]:
     """GV of one pair as `conf` scores it: (the scored matches, GV's pairs (M, 2), the mutual
-    pairs (P, 2)); with `conf.similarity_tolerance` the scored matches are those the similarity
-    check keeps, as the service counts them."""
+    pairs (P, 2), or None when neither the check nor `mutual_wanted` needs them); with
+    `conf.similarity_tolerance` the scored matches are those the similarity check keeps, as the
+    service counts them."""
     gv = matching.geometric_verification(q.keypoints, q.descriptors, d.keypoints, d.descriptors, conf.gv_alpha,
                                          conf.gv_rho, conf.gv_one_to_one, table=table, neighbours_q=nb_q,
                                          neighbours_db=nb_d)
+    if conf.similarity_tolerance is None and not mutual_wanted:
+        return gv, gv.pairs, None
     mutual = matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one, table=table).pairs
     if conf.similarity_tolerance is None:
         return gv, gv.pairs, mutual
@@ -102,7 +105,7 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
                         out["lr"][row, col] = matching.lowe_ratio(
                             q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
                     if "gv" in pairwise:
-                        out["gv"][row, col] = _gv(q, d, conf, table, nb_q, nb(d))[0].score
+                        out["gv"][row, col] = _gv(q, d, conf, table, nb_q, nb(d), mutual_wanted=False)[0].score
                 bar.update(ndb)
     if self_columns is not None:
         rows = np.flatnonzero(np.asarray(self_columns) >= 0)
