@@ -156,11 +156,15 @@ def fused_score_block(queries: tuple[list[Signature], list[Signature]],
                     if "lr" in wanted:
                         out[side]["lr"][row, col] = matching.lowe_ratio(
                             q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
-                    checked, gv_pairs, mutual = _gv(q, d, conf, table, nb_q, nb_d)
-                    if "gv" in wanted:
-                        out[side]["gv"][row, col] = checked.score
+                    if "gv" in wanted or conf.similarity_tolerance is not None:
+                        checked, gv_pairs, mutual = _gv(q, d, conf, table, nb_q, nb_d)
+                        if "gv" in wanted:
+                            out[side]["gv"][row, col] = checked.score
+                        verified.append(gv_pairs)
+                    else:  # the thesis's union row needs only the mutual matches
+                        mutual = matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one,
+                                                           table=table).pairs
                     putative.append(mutual)
-                    verified.append(gv_pairs)
                 if conf.similarity_tolerance is None:
                     union = matching.verify_match_union(qa.keypoints, da.keypoints, putative, conf.gv_alpha,
                                                         conf.gv_rho, neighbours_q=nb_q, neighbours_db=nb_d)
