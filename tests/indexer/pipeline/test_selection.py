@@ -11,6 +11,7 @@ import pytest
 from indexer.pipeline.evaluate import cli as eval_cli
 from indexer.pipeline.selection import cli as select_cli
 from indexer.serving.backends import SELECTION_CONDITIONS, auto_choice, choose_descriptor
+from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +69,38 @@ def test_a_report_not_scored_with_the_service_gv_is_refused(service_gv_report, t
     target = tmp_path / "selection.json"
     assert select_cli(["--standard", str(thesis), "--out", str(target)]) == 2
     assert "the service scores with" in capsys.readouterr().err
+    assert not target.exists()
+
+
+def _with_tolerance(report_path: Path, tolerance: float | None, out: Path) -> Path:
+    """A copy of the report as if it had been run with `--similarity-tolerance tolerance`."""
+    report = json.loads(report_path.read_text())
+    report["conf"]["similarity_tolerance"] = tolerance
+    out.write_text(json.dumps(report))
+    return out
+
+
+def test_a_fusion_measured_with_the_similarity_check_enters_by_its_union_row(service_gv_report, tmp_path):
+    checked = _with_tolerance(service_gv_report, GV_SIMILARITY_TOLERANCE, tmp_path / "checked.json")
+    target = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(checked), "--harsh", str(checked), "--held-out-family", str(checked),
+                       "--out", str(target)]) == 0
+    record = json.loads(target.read_text())
+    fused = {r["scoring"]: r["summary"]["map"] for r in json.loads(checked.read_text())["main"]
+             if r["descriptor"] == "sift+squeezebark"}
+    entry = record["candidates"]["sift+squeezebark"]
+    assert all(row["map"] == pytest.approx(fused["union_gv"], abs=1e-4) for row in entry["conditions"].values())
+    assert record["scoring"]["similarity_tolerance"] == GV_SIMILARITY_TOLERANCE
+
+
+def test_reports_with_another_or_mixed_similarity_tolerances_are_refused(service_gv_report, tmp_path, capsys):
+    target = tmp_path / "selection.json"
+    other = _with_tolerance(service_gv_report, 0.05, tmp_path / "other.json")
+    assert select_cli(["--standard", str(other), "--out", str(target)]) == 2
+    assert "the service checks at" in capsys.readouterr().err
+    checked = _with_tolerance(service_gv_report, GV_SIMILARITY_TOLERANCE, tmp_path / "checked.json")
+    assert select_cli(["--standard", str(checked), "--harsh", str(service_gv_report), "--out", str(target)]) == 2
+    assert "different --similarity-tolerance" in capsys.readouterr().err
     assert not target.exists()
 
 
