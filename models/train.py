@@ -20,7 +20,12 @@ Training, as in the thesis:
 - the data's patch settings (DATA/alignment.json: mode, orientation, detection σ) travel with
   the checkpoint into the export report, so that the service cuts the patches the model knows;
 - `--init CHECKPOINT` starts from another run's weights (fine-tuning; fresh optimizer, sampler
-  and schedule), e.g. after the patches of the data changed;
+  and schedule), e.g. after the patches of the data changed. CHECKPOINT is a `barkid train`
+  checkpoint or an fp32 ONNX file of `barkid export` (e.g. models/weights/deepbark.onnx; not an
+  int8 one): its folded weights are loaded (`models.onnx_import.network_from_onnx`) and the batch
+  norms recalibrated on 256 training patches, jittered as in training, drawn with the seed alone
+  (`recalibrate_batchnorm`), so that the first steps in train mode start from the model's
+  function. The run's checkpoints and log record what it started from under "init";
 - Adam, lr 1e-4, halved after `patience_lr` (20) validations without gain, stopped after
   `patience_stop` (40) or at the step budget;
 - validation on a fixed set: two patches per validation point chosen once with the seed; mean
@@ -44,15 +49,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from models.augment import augment_patches, jitter_for
+from models.augment import Jitter, augment_patches, jitter_for
 from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs, select_sources
 from models.files import write_durable
 from models.loss import npair_mc_loss
 from models.networks import ARCHS, PATCH_SIZE, build_network, parameter_count
+from models.onnx_import import network_from_onnx, recalibrate_batchnorm
+from models.runtime import sha256_of
 from models.validation import validation_p1
 
 CHECKPOINT_FORMAT = "barkid-checkpoint/1"
 LOG_FORMAT = "barkid-train-log/1"
+# Training patches that recalibrate the batch norms of a network imported from ONNX (`--init X.onnx`).
+INIT_CALIBRATION_PATCHES = 256
 
 # Options that define the run: `--resume` refuses to continue with different values, because the
 # sampler state, the validation set or the loss would no longer be the ones that were saved.
@@ -88,7 +97,7 @@ class TrainConf:
     patience_lr: int = 20
     patience_stop: int = 40
     device: str = "cpu"
-    init: str | None = None      # checkpoint whose weights start the run (fine-tuning)
+    init: str | None = None      # checkpoint or fp32 ONNX whose weights start the run (fine-tuning)
 
 
 @dataclass
@@ -169,6 +178,48 @@ def data_folders_patches(folders: list[Path]) -> dict:
     return settings[0]
 
 
+def initial_weights(path: str, arch: str) -> tuple[dict, dict]:
+    """The state dict that `--init path` starts a run of `arch` from, and what to record of it.
+
+    path: a `barkid train` checkpoint, or an fp32 `.onnx` of `barkid export` (its batch norms are
+    then the identities carrying the folded shifts, `network_from_onnx`; they still need
+    `recalibrate_batchnorm` before training). Raises ValueError / FileNotFoundError with "--init".
+    """
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"--init: {path} not found")
+    if Path(path).suffix == ".onnx":
+        try:
+            net = network_from_onnx(Path(path), arch)
+        except ValueError as error:
+            raise ValueError(f"--init: {error}") from error
+        return net.state_dict(), {"path": str(Path(path).resolve()), "format": "onnx", "sha256": sha256_of(Path(path))}
+    try:
+        initial = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # torch raises several types for a file that is not a checkpoint
+        raise ValueError(f"--init: {path} is neither a readable torch checkpoint nor an .onnx file: {error}") from error
+    if not isinstance(initial, dict) or initial.get("arch") != arch or "model" not in initial:
+        raise ValueError(f"--init: {path} is not a `barkid train` checkpoint of {arch} "
+                         "(nor an .onnx file of `barkid export`)")
+    return initial["model"], {"path": str(Path(path).resolve()), "format": initial.get("format", CHECKPOINT_FORMAT),
+                              "step": initial.get("step")}
+
+
+def calibration_patches(points: BarkAlignedPoints, count: int, seed: int, jitter: Jitter | None) -> torch.Tensor:
+    """`count` distinct training patches (random photos of random points, fewer when there are
+    fewer), jittered when `jitter` is given, for `recalibrate_batchnorm`: (count, 1, 64, 64) float
+    0–255. Drawn from generators of their own seeded with `seed`, so that the sampler's and the
+    augmentation's random streams — and so `--resume` — are those of a run without it."""
+    rng = np.random.default_rng([seed, 65537])
+    ends = np.cumsum(points.patches_per_point)
+    cells = np.sort(rng.choice(int(ends[-1]), size=min(count, int(ends[-1])), replace=False))
+    chosen = np.searchsorted(ends, cells, side="right")
+    photos = (cells - (ends[chosen] - points.patches_per_point[chosen]))[:, None]
+    x = torch.from_numpy(points.gather(chosen, photos)).float()  # (count, 1, 64, 64)
+    if jitter is not None:
+        x = augment_patches(x, torch.Generator().manual_seed(seed + 65537), jitter)
+    return x
+
+
 def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
     """Train on the Bark-Aligned folder(s) `inputs`; write checkpoints, log and curve into `out`.
 
@@ -223,12 +274,9 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
     }
     jitter = jitter_for(data_summary["patches"])
     initial = None
+    init_summary = checkpoint.get("init") if checkpoint is not None else None
     if conf.init is not None and checkpoint is None:
-        if not Path(conf.init).is_file():
-            raise FileNotFoundError(f"--init: checkpoint {conf.init} not found")
-        initial = torch.load(conf.init, map_location="cpu", weights_only=False)
-        if not isinstance(initial, dict) or initial.get("arch") != conf.arch or "model" not in initial:
-            raise ValueError(f"--init: {conf.init} is not a `barkid train` checkpoint of {conf.arch}")
+        initial, init_summary = initial_weights(conf.init, conf.arch)
     if checkpoint is not None:
         saved_data = checkpoint["data"]
         if (saved_data["train_surface_ids"] != train_ids
@@ -250,7 +298,12 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
     gen = torch.Generator().manual_seed(conf.seed)
     progress = Progress(lr=conf.lr)
     if initial is not None:
-        net.load_state_dict(initial["model"])
+        net.load_state_dict(initial)
+        if init_summary["format"] == "onnx":
+            calibration = calibration_patches(train_points, INIT_CALIBRATION_PATCHES, conf.seed,
+                                              jitter if conf.augment else None)
+            init_summary["batchnorm_layers"] = recalibrate_batchnorm(net, calibration)
+            init_summary["batchnorm_calibration_patches"] = len(calibration)
     if checkpoint is not None:
         net.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
@@ -273,13 +326,13 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
     def save_and_log() -> None:
         state = {"format": CHECKPOINT_FORMAT, "arch": conf.arch, "model": net.state_dict(),
                  "step": progress.step, "val_p1": progress.history[-1]["val_p1"],
-                 "conf": stored_conf, "data": data_summary, "torch": torch.__version__}
+                 "conf": stored_conf, "data": data_summary, "init": init_summary, "torch": torch.__version__}
         if progress.best_step == progress.step:
             save_checkpoint({**state, "best_p1": progress.best_p1}, best_path)
         save_checkpoint({**state, "optimizer": optimizer.state_dict(), "sampler": sampler.state(),
                       "rng": {"augment": gen.get_state(), "torch": torch.get_rng_state()},
                       "progress": asdict(progress)}, last_path)
-        log = {"format": LOG_FORMAT, "arch": conf.arch, "conf": stored_conf, "data": data_summary,
+        log = {"format": LOG_FORMAT, "arch": conf.arch, "conf": stored_conf, "data": data_summary, "init": init_summary,
                "parameters": parameter_count(net), "status": progress.status,
                "step": progress.step, "best": {"step": progress.best_step, "val_p1": progress.best_p1},
                "train_seconds": progress.train_seconds, "history": progress.history}
@@ -367,8 +420,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patience-stop", type=int, default=TrainConf.patience_stop)
     parser.add_argument("--device", default=TrainConf.device, help="cpu, cuda or auto")
     parser.add_argument("--init", default=None, metavar="CHECKPOINT",
-                        help="start from this checkpoint's weights (fine-tuning); with --resume it must be "
-                        "the run's own --init and the run's last.pt weights continue")
+                        help="start from these weights (fine-tuning): a `barkid train` checkpoint or an fp32 "
+                        ".onnx of `barkid export` (batch norms recalibrated on 256 training patches); with "
+                        "--resume it must be the run's own --init and the run's last.pt weights continue")
     return parser
 
 
