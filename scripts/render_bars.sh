@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Render the held-out forests of the bars (docs/eval/service_bars.md, docs/eval/fusion.md) from
+# their seeds, and crop them: standard light (7171), harsh light (7272), the held-out family
+# blocky (7373), and the never-enrolled forests (7474 standard, 7575 harsh).
+# Usage: scripts/render_bars.sh [OUT]   (default /work/data/bars; forests already there are kept)
+# ≈ 20 min of 2 cores. Each step prints its progress; a finished forest is skipped.
+set -euo pipefail
+OUT=${1:-/work/data/bars}
+BARKID=${BARKID:-.venv/bin/barkid}
+WORKERS=${WORKERS:-2}
+mkdir -p "$OUT"
+
+render() {  # name trees seed light families
+  local name=$1 trees=$2 seed=$3 light=$4 families=$5
+  if [ ! -f "$OUT/$name-forest/manifest.json" ]; then
+    rm -rf "$OUT/$name-forest"
+    echo "== synth $name ($trees trees, seed $seed, $light light, $families)"
+    "$BARKID" synth "$OUT/$name-forest" --trees "$trees" --seed "$seed" --light "$light" \
+      --families "$families" --workers "$WORKERS"
+  fi
+}
+
+crop() {  # name
+  local name=$1
+  if [ ! -f "$OUT/$name-crops/splits.json" ]; then
+    rm -rf "$OUT/$name-crops"
+    echo "== align $name"
+    "$BARKID" align "$OUT/$name-forest" "$OUT/$name-crops" --split 0.125,0.0625,0.8125 \
+      --workers "$WORKERS"
+  fi
+}
+
+render standard 32 7171 standard elm,redpine
+render harsh 32 7272 harsh elm,redpine
+render family 32 7373 standard blocky
+render novel-standard 10 7474 standard elm,redpine
+render novel-harsh 10 7575 harsh elm,redpine
+for name in standard harsh family; do crop "$name"; done
+echo "== done: $OUT"
