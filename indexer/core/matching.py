@@ -568,7 +568,9 @@ def similarity_check(kp_q: np.ndarray, kp_db: np.ndarray, verified: np.ndarray, 
         ransacReprojThreshold=limit, maxIters=SIMILARITY_ITERATIONS, confidence=SIMILARITY_CONFIDENCE)
     if transform is None:
         return MatchSet.empty()
-    pairs = np.unique(putative, axis=0)
+    n_db = len(xy_db)  # unique pairs as one int64 key each: np.unique(axis=0)'s order, far faster
+    keys = np.unique(putative[:, 0] * n_db + putative[:, 1])
+    pairs = np.stack([keys // n_db, keys % n_db], axis=1)
     mapped = xy_q[pairs[:, 0]].astype(np.float64) @ transform[:, :2].T + transform[:, 2]
     near = np.linalg.norm(mapped - xy_db[pairs[:, 1]], axis=1) <= limit
     return MatchSet(pairs[near])

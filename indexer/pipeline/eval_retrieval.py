@@ -63,6 +63,31 @@ def _gv(q: Signature, d: Signature, conf: EvalConf, table: matching.MatchTable, 
             gv.pairs, mutual)
 
 
+def _service_gv(conf: EvalConf, wanted: tuple[str, ...]) -> bool:
+    """Whether a row of GV is scored by the service's batched GV (`_gv_row`): one-to-one GV
+    without LR (LR needs each pair's second neighbour, which the batched pass does not keep)."""
+    return conf.gv_one_to_one and "lr" not in wanted
+
+
+def _gv_row(q: Signature, nb_q: np.ndarray, database: list[Signature], columns: list[int], conf: EvalConf,
+            nb) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """GV of one query against database[columns] in one vectorised pass, as the service reranks
+    its candidates (`matching.batched_geometric_verification`, one-to-one): per column GV's
+    pairs (M, 2) and the mutual nearest-neighbour pairs (P, 2) they were verified from."""
+    mutual: list[np.ndarray] = []
+    verified = matching.batched_geometric_verification(
+        q.keypoints, q.descriptors, nb_q, [(database[c].descriptors, nb(database[c])) for c in columns],
+        conf.gv_alpha, conf.gv_rho, putative=mutual)
+    return verified, mutual
+
+
+def _checked_score(q: Signature, d: Signature, verified: np.ndarray, mutual: np.ndarray, conf: EvalConf) -> int:
+    """GV's count, or with `conf.similarity_tolerance` the similarity check's, as the service scores."""
+    if conf.similarity_tolerance is None:
+        return len(verified)
+    return matching.similarity_check(q.keypoints, d.keypoints, verified, mutual, conf.similarity_tolerance).score
+
+
 def score_block(queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
                 conf: EvalConf, self_columns: np.ndarray | None = None,
                 neighbours: dict[int, np.ndarray] | None = None, progress: bool = True,
@@ -72,7 +97,8 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
     Returns {scoring: (Q, n) float64}, higher = more similar (BoW: -l2²; LR, GV: match counts).
     self_columns (Q,): the database column of each query itself (-1 = none); it gets NaN.
     One descriptor distance table (`matching.match_table`) per pair serves both LR and GV, and
-    the spatial neighbours of each photo are computed once (`neighbours`, keyed by id()).
+    the spatial neighbours of each photo are computed once (`neighbours`, keyed by id()). GV
+    without LR runs a query's whole row in one pass, the service's (`_gv_row`).
     """
     nq, ndb = len(queries), len(database)
     out = {s: np.zeros((nq, ndb), np.float64) for s in scorings}
@@ -92,11 +118,18 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
                 cache[key] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
             return cache[key]
 
+        batched = _service_gv(conf, tuple(pairwise))
         with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
                                       mininterval=1.0) as bar:
             for row, q in enumerate(queries):
                 skip = -1 if self_columns is None else int(self_columns[row])
                 nb_q = nb(q) if "gv" in pairwise else None
+                if batched:
+                    columns = [c for c in range(ndb) if c != skip]
+                    for col, verified, mutual in zip(columns, *_gv_row(q, nb_q, database, columns, conf, nb)):
+                        out["gv"][row, col] = _checked_score(q, database[col], verified, mutual, conf)
+                    bar.update(ndb)
+                    continue
                 for col, d in enumerate(database):
                     if col == skip:
                         continue
@@ -138,12 +171,17 @@ def fused_score_block(queries: tuple[list[Signature], list[Signature]],
             cache[id(sig)] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
         return cache[id(sig)]
 
+    batched = all(_service_gv(conf, wanted) for wanted in scorings)
     with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
                                   mininterval=1.0) as bar:
         for row in range(nq):
             skip = -1 if self_columns is None else int(self_columns[row])
             qa = queries[0][row]
             nb_q = nb(qa)
+            if batched:
+                _fused_row(row, skip, queries, database, scorings, conf, nb, nb_q, out)
+                bar.update(ndb)
+                continue
             for col in range(ndb):
                 if col == skip:
                     continue
@@ -179,6 +217,32 @@ def fused_score_block(queries: tuple[list[Signature], list[Signature]],
             for matrix in block.values():
                 matrix[rows, np.asarray(self_columns)[rows]] = np.nan
     return out
+
+
+def _fused_row(row: int, skip: int, queries: tuple[list[Signature], list[Signature]],
+               database: tuple[list[Signature], list[Signature]], scorings: tuple[tuple[str, ...], tuple[str, ...]],
+               conf: EvalConf, nb, nb_q: np.ndarray, out: dict[str, dict[str, np.ndarray]]) -> None:
+    """One query row of `fused_score_block` by the service's batched GV (`_gv_row`), one pass per
+    descriptor; the union row from both descriptors' pairs, as the service fuses (with the check)
+    or as the thesis does (GV on the union of the mutual matches)."""
+    columns = [c for c in range(len(database[0])) if c != skip]
+    rows = [_gv_row(q_sigs[row], nb_q, d_sigs, columns, conf, nb) for q_sigs, d_sigs in zip(queries, database)]
+    qa = queries[0][row]
+    for side, (verified, mutual), q_sigs, d_sigs, wanted in zip("ab", rows, queries, database, scorings):
+        if "gv" in wanted:
+            for col, v, m in zip(columns, verified, mutual):
+                out[side]["gv"][row, col] = _checked_score(q_sigs[row], d_sigs[col], v, m, conf)
+    for k, col in enumerate(columns):
+        da = database[0][col]
+        if conf.similarity_tolerance is None:
+            union = matching.verify_match_union(qa.keypoints, da.keypoints, [rows[0][1][k], rows[1][1][k]],
+                                                conf.gv_alpha, conf.gv_rho, neighbours_q=nb_q, neighbours_db=nb(da))
+        else:
+            union = matching.similarity_check(qa.keypoints, da.keypoints,
+                                              np.concatenate([rows[0][0][k], rows[1][0][k]]),
+                                              np.concatenate([rows[0][1][k], rows[1][1][k]]),
+                                              conf.similarity_tolerance)
+        out["union"]["union_gv"][row, col] = union.score
 
 
 def _thin(x: np.ndarray, y: np.ndarray, n: int = CURVE_POINTS) -> tuple[list, list]:

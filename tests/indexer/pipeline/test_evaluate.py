@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from indexer.core.matching import geometric_verification, putative_matches, similarity_check
 from indexer.pipeline.datasets import DatasetError, load_dataset
 from indexer.pipeline.eval_conf import EvalConf
 from indexer.pipeline.eval_retrieval import score_block
@@ -139,6 +140,36 @@ def test_score_block_leaves_the_query_itself_out():
     scores = score_block(sigs, sigs, ("lr", "gv"), EvalConf(progress=False), np.arange(3), progress=False)
     for matrix in scores.values():
         assert np.isnan(np.diag(matrix)).all() and np.isfinite(matrix[~np.eye(3, dtype=bool)]).all()
+
+
+@pytest.mark.parametrize("tolerance", [None, 0.027])
+def test_gv_alone_scores_each_row_in_one_pass_as_pair_by_pair_gv_does(tolerance):
+    """GV without LR runs the service's batched GV over a query's row: the same count as the
+    per-pair GV (or similarity check) of each pair, and the same as when LR is scored beside it."""
+    rng = np.random.default_rng(1)
+    xy = rng.random((150, 2)) * 400
+    surfaces = rng.standard_normal((2, 150, 128)).astype(np.float32)
+    sigs = []
+    for k in range(4):  # photos 0, 1 and 2, 3: two surfaces of shifted, noisy copies
+        shift, desc = (k % 2) * np.array([25.0, -12.0]), surfaces[k // 2]
+        noisy = (desc + 0.3 * rng.standard_normal((150, 128))).astype(np.float32)
+        kp = np.c_[xy + shift, np.full((150, 1), 4.0), np.zeros((150, 1))].astype(np.float32)
+        sigs.append(Signature(kp, noisy, None, "toy"))
+    conf = EvalConf(gv_alpha=10, gv_rho=0.2, similarity_tolerance=tolerance, progress=False)
+    alone = score_block(sigs, sigs, ("gv",), conf, np.arange(4), progress=False)["gv"]
+    beside_lr = score_block(sigs, sigs, ("lr", "gv"), conf, np.arange(4), progress=False)["gv"]
+    np.testing.assert_array_equal(alone, beside_lr)
+    for row in range(4):
+        for col in range(4):
+            if row == col:
+                continue
+            q, d = sigs[row], sigs[col]
+            gv = geometric_verification(q.keypoints, q.descriptors, d.keypoints, d.descriptors, 10, 0.2)
+            expected = gv.score if tolerance is None else similarity_check(
+                q.keypoints, d.keypoints, gv.pairs, putative_matches(q.descriptors, d.descriptors).pairs,
+                tolerance).score
+            assert alone[row, col] == expected, (row, col)
+    assert alone[0, 1] > 10 and alone[2, 3] > 10 and alone[0, 2] < alone[0, 1]
 
 
 def test_bad_arguments_end_with_a_message_and_write_nothing(tmp_path, capsys, eval_run):

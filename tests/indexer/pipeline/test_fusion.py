@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from indexer.core.matching import geometric_verification, putative_matches, spatial_neighbours, verify_match_union
+from indexer.core.matching import (geometric_verification, putative_matches, similarity_check, spatial_neighbours,
+                                   verify_match_union)
 from indexer.pipeline import align
 from indexer.pipeline.datasets import load_dataset
 from indexer.pipeline.eval_conf import EvalConf
@@ -84,6 +85,38 @@ def test_fused_block_gives_each_descriptors_gv_and_a_union_never_below_either():
     assert (union >= np.maximum(out["a"]["gv"], out["b"]["gv"])).all()
     assert (np.diag(union) > np.diag(np.maximum(out["a"]["gv"], out["b"]["gv"]))).all()
     assert union.shape == (3, 3)
+
+
+@pytest.mark.parametrize("tolerance", [None, 0.027])
+def test_fused_block_scores_every_pair_as_pair_by_pair_gv_and_the_check_do(tolerance):
+    """The block scores a query's row in one batched pass (the service's GV); each entry is what
+    GV, the thesis's union GV or the similarity check gives that pair alone."""
+    pairs = [_two_descriptor_pair(s) for s in range(4)]
+    sig = lambda kp, d, name: Signature(kp, d, None, name)  # noqa: E731
+    queries = ([sig(p[0], p[2]["a"][0], "a") for p in pairs], [sig(p[0], p[2]["b"][0], "b") for p in pairs])
+    database = ([sig(p[1], p[2]["a"][1], "a") for p in pairs], [sig(p[1], p[2]["b"][1], "b") for p in pairs])
+    conf = EvalConf(gv_alpha=10, gv_rho=0.2, similarity_tolerance=tolerance, progress=False)
+    out = fused_score_block(queries, database, (("gv",), ("gv",)), conf, np.array([1, -1, 0, -1]), progress=False)
+    for row in range(4):
+        for col in range(4):
+            if (row, col) in ((0, 1), (2, 0)):
+                assert np.isnan(out["union"]["union_gv"][row, col]) and np.isnan(out["a"]["gv"][row, col])
+                continue
+            kq, kd = queries[0][row].keypoints, database[0][col].keypoints
+            gv, mutual = [], []
+            for side in (0, 1):
+                q, d = queries[side][row].descriptors, database[side][col].descriptors
+                gv.append(geometric_verification(kq, q, kd, d, 10, 0.2).pairs)
+                mutual.append(putative_matches(q, d).pairs)
+            if tolerance is None:
+                single = [len(g) for g in gv]
+                union = verify_match_union(kq, kd, mutual, 10, 0.2).score
+            else:
+                single = [similarity_check(kq, kd, g, m, tolerance).score for g, m in zip(gv, mutual)]
+                union = similarity_check(kq, kd, np.concatenate(gv), np.concatenate(mutual), tolerance).score
+            assert [out["a"]["gv"][row, col], out["b"]["gv"][row, col]] == single, (row, col)
+            assert out["union"]["union_gv"][row, col] == union, (row, col)
+    assert (np.diag(out["union"]["union_gv"])[[1, 3]] > 20).all()  # the true pairs match well
 
 
 def test_isotonic_calibrator_is_monotone_and_combinations_rank_the_same_way():
