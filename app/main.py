@@ -157,7 +157,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.demo_if_empty:
             demo = demo_access_if_empty(store, descriptor=settings.descriptor, precision=settings.precision,
                                         trees=settings.demo_trees, gv_alpha=settings.gv_alpha,
-                                        gv_rho=settings.gv_rho, query_max_side=settings.query_max_side)
+                                        gv_rho=settings.gv_rho, query_max_side=settings.query_max_side,
+                                        similarity_tolerance=settings.similarity_tolerance,
+                                        weights_dir=settings.weights_dir)
         if service.try_identifier() is None:
             log.warning("not ready: %s", service.identifier_error)
         service.start_worker()

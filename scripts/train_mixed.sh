@@ -14,8 +14,9 @@
 #    DATA_ROOT/aligned-mixed and DATA_ROOT/aligned-harsh without normalisation;
 # 3. trains ARCH (deepbark | squeezebark) on both aligned folders into RUN_DIR for a budget of
 #    STEPS steps in all, resuming RUN_DIR/last.pt when it is there, else starting from the
-#    `barkid train` checkpoint $INIT when given (an ONNX file cannot start a run), else from
-#    scratch.
+#    weights $INIT when given — a `barkid train` checkpoint or an fp32 ONNX of `barkid export`,
+#    e.g. INIT=models/weights/deepbark.onnx LR=1e-4 to fine-tune the shipped DeepBark —, else
+#    from scratch.
 #
 # Every step is skipped when its output is complete (a forest has its manifest.json, an aligned
 # folder an alignment.json newer than its forest's manifest), so the script can be stopped at any

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from indexer.core.naming import is_photo
 from indexer.pipeline.cli_common import add_common_arguments, open_store
 from indexer.pipeline.metrics import choose_threshold
-from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE, SURFACE_PHOTOS
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE, SURFACE_PHOTOS
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
 from indexer.serving.thresholds import save_threshold
@@ -197,14 +197,15 @@ def photo_files(paths: list[Path]) -> list[Path]:
 
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir,
-    gv_alpha, gv_rho}, inputs {"positives": path, "negatives": path}; writes and returns
+    gv_alpha, gv_rho, similarity_tolerance (None: off)}, inputs {"positives": path, "negatives": path}; writes and returns
     out/calibration.json."""
     store = open_store(conf.get("database_url"), conf.get("data_dir"))
     try:
         identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
                                      conf.get("weights_dir"), gv_alpha=int(conf.get("gv_alpha", GV_ALPHA)),
                                      gv_rho=float(conf.get("gv_rho", GV_RHO)),
-                                     query_max_side=conf.get("query_max_side", QUERY_MAX_SIDE))
+                                     query_max_side=conf.get("query_max_side", QUERY_MAX_SIDE),
+                                     similarity_tolerance=conf.get("similarity_tolerance", GV_SIMILARITY_TOLERANCE))
         calibration = calibrate(identifier, photo_files([Path(inputs["positives"])]),
                                 photo_files([Path(inputs["negatives"])]),
                                 float(conf.get("target_far", DEFAULT_TARGET_FAR)),
@@ -228,7 +229,7 @@ def cli(argv: list[str]) -> int:
                         help="largest share of negatives called known (default 0.01)")
     parser.add_argument("--dry-run", action="store_true", help="print the threshold, do not store it")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    add_common_arguments(parser)  # with --gv-alpha / --gv-rho / --query-max-side
+    add_common_arguments(parser)  # with --gv-alpha / --gv-rho / --similarity-tolerance / --query-max-side
     args = parser.parse_args(argv)
     if not 0.0 <= args.target_far <= 1.0:
         parser.error(f"--target-far must be in [0, 1], got {args.target_far}")
@@ -242,7 +243,8 @@ def cli(argv: list[str]) -> int:
     try:
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
                                      gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
-                                     query_max_side=args.query_max_side)
+                                     query_max_side=args.query_max_side,
+                                     similarity_tolerance=args.similarity_tolerance)
         calibration = calibrate(identifier, positives, negatives, args.target_far, store=not args.dry_run)
     except NotReady as error:
         print(f"barkid calibrate: {error}", file=sys.stderr)

@@ -7,7 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
-from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
 from indexer.store.database import Store
 
 DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
@@ -22,8 +22,8 @@ def open_store(database_url: str | None = None, data_dir: Path | str | None = No
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """--database-url, --data-dir, --descriptor, --precision, --weights-dir, --no-progress,
-    --gv-alpha, --gv-rho, --query-max-side (defaults from the BARKID_* environment, as the
-    service reads it)."""
+    --gv-alpha, --gv-rho, --similarity-tolerance, --query-max-side (defaults from the BARKID_*
+    environment, as the service reads it)."""
     parser.add_argument("--database-url", help="SQLAlchemy URL (default: BARKID_DATABASE_URL or "
                                                "sqlite:///<data dir>/barkid.sqlite)")
     parser.add_argument("--data-dir", type=Path, help="data directory (default: BARKID_DATA_DIR or ./data)")
@@ -41,10 +41,28 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
     parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
                         help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")
+    parser.add_argument("--similarity-tolerance", type=similarity_tolerance_value,
+                        default=similarity_tolerance_value(os.environ.get("BARKID_SIMILARITY_TOLERANCE",
+                                                                          str(GV_SIMILARITY_TOLERANCE))),
+                        help="the similarity check after GV, as the service runs (BARKID_SIMILARITY_TOLERANCE, "
+                             f"default {GV_SIMILARITY_TOLERANCE}; 'off': GV's count alone)")
     parser.add_argument("--query-max-side", type=_query_max_side,
                         default=_query_max_side(os.environ.get("BARKID_QUERY_MAX_SIDE", str(QUERY_MAX_SIDE))),
                         help="longest side (px) a query photo is detected at, as the service runs "
                              f"(BARKID_QUERY_MAX_SIDE, default {QUERY_MAX_SIDE}; 'none': the signature's own)")
+
+
+def similarity_tolerance_value(text: str) -> float | None:
+    """A tolerance in (0, 0.5] (the service's bounds), or 'off' / 'none' for no similarity check."""
+    if text.strip().lower() in ("off", "none", "null"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 0.5] or 'off', got {text!r}") from None
+    if not 0 < value <= 0.5:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 0.5] or 'off', got {text!r}")
+    return value
 
 
 def _query_max_side(text: str) -> int | None:

@@ -22,7 +22,7 @@ from indexer.pipeline.calibrate import calibrate
 from indexer.pipeline.enroll import enroll_items, train_vocabulary_from
 from indexer.pipeline.photos import DISTRACTOR_DIR, crop_synth_dataset, discover_photos, hold_out
 from indexer.serving.backends import resolve_descriptors
-from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
 from indexer.serving.identifier import Identifier
 from indexer.serving.status import image_count
 from indexer.serving.vocabularies import save_vocabulary
@@ -70,6 +70,7 @@ def enroll_demo_forest(store: Store, *, descriptor: str = "auto", precision: str
                        trees: int = 4, held_out_per_surface: int = 2, seed: int = 0,
                        size: tuple[int, int] = (1024, 768), gv_alpha: int = GV_ALPHA,
                        gv_rho: float = GV_RHO, query_max_side: int | None = QUERY_MAX_SIDE,
+                       similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE,
                        progress: bool = True) -> DemoForest:
     """Synthesise a small forest, crop it, train a vocabulary, enroll all but the held-out photos.
 
@@ -77,7 +78,7 @@ def enroll_demo_forest(store: Store, *, descriptor: str = "auto", precision: str
     of them kept out); one more tree and two distractors are rendered but never enrolled (novel
     photos). `root` (default <data dir>/demo) keeps the photos, and demo.json lists the held-out
     and novel ones (for the README's curl). The threshold is calibrated on them (1 % target),
-    with the GV α and ρ the service runs.
+    with the GV α, ρ and similarity check the service runs (else the service would not apply it).
     """
     root = Path(root) if root is not None else Path(store.data_dir) / "demo"
     synth_dir, crops_dir = root / "synth", root / "crops"
@@ -95,7 +96,8 @@ def enroll_demo_forest(store: Store, *, descriptor: str = "auto", precision: str
     vocabulary = train_vocabulary_from(kept, backend, conf, k=DEMO_VOCABULARY_K, seed=seed, progress=progress)
     save_vocabulary(store, vocabulary, signature_conf=conf)
     identifier = Identifier.open(store, backend=backend, companion=companion, signature_conf=conf,
-                                 gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side)
+                                 gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side,
+                                 similarity_tolerance=similarity_tolerance)
     locations = {ref: (DEMO_ORIGIN[0] + 0.0009 * n, DEMO_ORIGIN[1] + 0.0004 * n)
                  for n, ref in enumerate(render_order)}
     report = enroll_items(identifier, kept, progress=progress, locations=locations)
@@ -128,7 +130,8 @@ class DemoAccess:
 
 def demo_access_if_empty(store: Store, *, descriptor: str, precision: str, trees: int, gv_alpha: int,
                          gv_rho: float, query_max_side: int | None = QUERY_MAX_SIDE,
-                         progress: bool = True) -> DemoAccess | None:
+                         similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE,
+                         weights_dir: Path | None = None, progress: bool = True) -> DemoAccess | None:
     """Enroll the demo forest into an empty database and create an identify key for it.
 
     A database with photos is left alone: the access saved by the start that enrolled the demo
@@ -141,8 +144,10 @@ def demo_access_if_empty(store: Store, *, descriptor: str, precision: str, trees
         saved = json.loads(key_file.read_text())
         return DemoAccess(saved["key"], Path(saved["photo"]), saved.get("expected_tree", ""))
     log.info("empty database: enrolling the synthetic demo forest (descriptor %s)", descriptor)
-    forest = enroll_demo_forest(store, descriptor=descriptor, precision=precision, root=demo_dir, trees=trees,
-                                gv_alpha=gv_alpha, gv_rho=gv_rho, query_max_side=query_max_side, progress=progress)
+    forest = enroll_demo_forest(store, descriptor=descriptor, precision=precision, weights_dir=weights_dir,
+                                root=demo_dir, trees=trees, gv_alpha=gv_alpha, gv_rho=gv_rho,
+                                query_max_side=query_max_side, similarity_tolerance=similarity_tolerance,
+                                progress=progress)
     with store.session() as session:
         key, _ = create_api_key(session, "identify", "demo")
     tree, photos = next((t, p) for t, p in sorted(forest.held_out.items()) if p)

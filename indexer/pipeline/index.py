@@ -119,11 +119,13 @@ def cli(argv: list[str]) -> int:
         if args.command == "demo":
             demo = enroll_demo_forest(store, descriptor=args.descriptor, precision=args.precision,
                                       weights_dir=args.weights_dir, trees=args.trees, gv_alpha=args.gv_alpha,
-                                      gv_rho=args.gv_rho, progress=progress)
+                                      gv_rho=args.gv_rho, query_max_side=args.query_max_side,
+                                      similarity_tolerance=args.similarity_tolerance, progress=progress)
             print(json.dumps(demo.to_json(), indent=2))
             return 0
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
-                                     gv_alpha=args.gv_alpha, gv_rho=args.gv_rho)
+                                     gv_alpha=args.gv_alpha, gv_rho=args.gv_rho, query_max_side=args.query_max_side,
+                                     similarity_tolerance=args.similarity_tolerance)
         if args.command == "enroll":
             report = enroll_path(identifier, args.path, progress=progress, hold_out_per_surface=args.hold_out,
                                  surface=args.surface, tree=args.tree)

@@ -16,8 +16,11 @@ from tests.app.conftest import Server
 
 
 @pytest.mark.slow
-def test_demo_if_empty_enrolls_a_forest_and_prints_a_working_curl(tmp_path):
-    server = Server(tmp_path / "data", {"BARKID_DEMO_TREES": "1"}, ("--demo-if-empty",))
+@pytest.mark.parametrize("environment", [{}, {"BARKID_SIMILARITY_TOLERANCE": "off"}], ids=["defaults", "check-off"])
+def test_demo_if_empty_enrolls_a_forest_and_prints_a_working_curl(tmp_path, environment):
+    """With the similarity check turned off as well: the demo calibrates as the service scores, so
+    the service applies its threshold."""
+    server = Server(tmp_path / "data", {"BARKID_DEMO_TREES": "1", **environment}, ("--demo-if-empty",))
     server.start(timeout=300)
     try:
         line = re.search(r"^\s+(curl .+/v1/identify)$", server.log(20000), re.M)

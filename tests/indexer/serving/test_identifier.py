@@ -436,6 +436,48 @@ def test_calibrate_cli_stores_a_threshold_meeting_the_rate(forest, capsys):
                                                                                 SETTING_THRESHOLD_INFO])))
 
 
+@pytest.mark.parametrize("flag, environment, recorded", [
+    (["--similarity-tolerance", "off"], None, None),
+    ([], "0.05", 0.05),
+])
+def test_calibrate_cli_scores_with_the_similarity_check_the_service_runs(forest, capsys, monkeypatch, flag,
+                                                                         environment, recorded):
+    """`barkid calibrate` takes the check from --similarity-tolerance or, as the service,
+    BARKID_SIMILARITY_TOLERANCE, and records it: a service run with that setting applies the
+    threshold, one run with the default does not."""
+    if environment is not None:
+        monkeypatch.setenv("BARKID_SIMILARITY_TOLERANCE", environment)
+    args = ["--positives", *map(str, [q.path for q in forest.queries[:4]]), "--negatives", *map(str, forest.novel),
+            "--database-url", forest.store.url, "--data-dir", str(forest.store.data_dir),
+            "--descriptor", "sift", "--json", *flag]
+    served = forest.identifier.similarity_tolerance
+    try:
+        assert calibrate_cli(args) == 0
+        printed = json.loads(capsys.readouterr().out)
+        assert printed["similarity_tolerance"] == recorded
+        assert forest.store.get_json_setting(SETTING_THRESHOLD_INFO)["similarity_tolerance"] == recorded
+        assert forest.identifier.current_threshold()[1] == "default"  # the service's 0.027: not this record
+        forest.identifier.similarity_tolerance = recorded
+        assert forest.identifier.current_threshold() == (printed["threshold"], "calibrated")
+    finally:
+        forest.identifier.similarity_tolerance = served
+        with forest.store.session() as session:
+            session.execute(Setting.__table__.delete().where(Setting.key.in_([SETTING_THRESHOLD,
+                                                                                SETTING_THRESHOLD_INFO])))
+
+
+@pytest.mark.parametrize("value", ["0", "0.9", "tight"])
+def test_calibrate_cli_refuses_a_similarity_tolerance_outside_the_services_bounds(forest, capsys, value):
+    args = ["--positives", str(forest.queries[0].path), "--negatives", str(forest.novel[0]),
+            "--database-url", forest.store.url, "--data-dir", str(forest.store.data_dir),
+            "--similarity-tolerance", value]
+    with pytest.raises(SystemExit) as stop:
+        calibrate_cli(args)
+    assert stop.value.code == 2
+    assert "(0, 0.5] or 'off'" in capsys.readouterr().err
+    assert forest.store.get_json_setting(SETTING_THRESHOLD_INFO) is None
+
+
 def test_reindex_after_a_vocabulary_change_restores_search(forest):
     """A new vocabulary makes every BoW stale (nothing searchable); reindex recomputes them from
     the stored descriptors and search works again."""
