@@ -5,6 +5,7 @@ calibrate, identify its side-lit photos and photos of never-enrolled trees over 
                      [--bars /work/data/bars] [--work /work/data/servicebars]
                      [--weights-dir DIR] [--normalise clahe:2:8] [--tag NAME]
                      [--limit-surfaces N] [--limit-novel-surfaces N] [--k 1000]
+                     [--tilt DEG] [--similarity-tolerance T|off]
     .venv/bin/python benchmarks/service_bars.py table RESULT.json [RESULT.json ...]
     .venv/bin/python benchmarks/service_bars.py plot RESULT.json [RESULT.json ...] --out scores.png
 
@@ -25,7 +26,13 @@ descriptor (`--descriptor` of `barkid serve`):
    enrolled), the service started again (it reads the threshold on every query; the restart
    keeps one writer on the index file while calibrate opens it);
 5. `POST /v1/identify` for every side-lit photo of the test surfaces (8 per surface) and every
-   photo of the never-enrolled forest, one at a time, timed on the client.
+   photo of the never-enrolled forest, one at a time, timed on the client. With `--tilt DEG`
+   each of those queries is first seen obliquely: the crop as a camera turned DEG about the
+   bark's vertical axis takes it (`tilt_homography`), as a field photo is taken, while the
+   enrolled photos stay square on.
+
+`--similarity-tolerance` sets BARKID_SIMILARITY_TOLERANCE for the service and `barkid calibrate`
+(`off`: GV's count alone).
 
 Counting (`outcome_of`): a test query is `right` when the answer is not novel, not ambiguous and
 names its tree first; `ambiguous` answers are never right (no single tree is named; how many had
@@ -164,9 +171,11 @@ def percentiles_ms(seconds: list[float]) -> dict[str, float]:
 # ------------------------------------------------------------------------------------ the run
 
 
-def barkid(*args: str) -> str:
-    """Run one `barkid` command from the repository; its stdout (stderr passes through)."""
-    done = subprocess.run([*BARKID, *args], cwd=REPO, stdout=subprocess.PIPE, text=True)
+def barkid(*args: str, env: dict[str, str] | None = None) -> str:
+    """Run one `barkid` command from the repository (with `env` added to the environment); its
+    stdout (stderr passes through)."""
+    done = subprocess.run([*BARKID, *args], cwd=REPO, stdout=subprocess.PIPE, text=True,
+                          env={**os.environ, **(env or {})})
     if done.returncode != 0:
         raise RuntimeError(f"barkid {' '.join(args[:2])} exited with {done.returncode}")
     return done.stdout
@@ -181,6 +190,46 @@ def cropped(forest: Path, work: Path) -> Path:
     if not done.exists():
         crop_synth_dataset(forest, out)
         done.touch()
+    return out
+
+
+def tilt_homography(width: int, height: int, degrees: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """The view of a `width` × `height` photo from a camera turned `degrees` about the vertical
+    axis through its centre (focal length = the width, ≈ 53° field of view): H = K·R·K⁻¹, moved
+    so that the largest upright rectangle inside the warped photo starts at (0, 0), and scaled
+    down where that rectangle is longer than the photo (a turned camera magnifies one side). Vertical lines
+    stay vertical under this turn; the rectangle spans the inner vertical edges and the lower of
+    the top corners to the higher of the bottom ones. Returns (H (3, 3) float64, that rectangle's
+    (width, height))."""
+    f, cx, cy = float(width), (width - 1) / 2.0, (height - 1) / 2.0
+    k = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    t = math.radians(degrees)
+    r = np.array([[math.cos(t), 0, math.sin(t)], [0, 1.0, 0], [-math.sin(t), 0, math.cos(t)]])
+    h = k @ r @ np.linalg.inv(k)
+    corners = np.array([[0, 0, 1], [width - 1, 0, 1], [width - 1, height - 1, 1], [0, height - 1, 1]], float)
+    warped = corners @ h.T
+    warped = warped[:, :2] / warped[:, 2:]
+    (tl, tr, br, bl) = warped
+    x0, x1 = max(tl[0], bl[0]), min(tr[0], br[0])
+    y0, y1 = max(tl[1], tr[1]), min(bl[1], br[1])
+    if not (x1 - x0 >= 64 and y1 - y0 >= 64):
+        raise ValueError(f"a turn of {degrees}° leaves no usable view of a {width}×{height} photo")
+    zoom = min(1.0, max(width, height) / max(x1 - x0 + 1, y1 - y0 + 1))  # no larger than the photo
+    shift = np.array([[zoom, 0, -x0 * zoom], [0, zoom, -y0 * zoom], [0, 0, 1.0]])
+    return shift @ h, (int(math.floor((x1 - x0) * zoom)) + 1, int(math.floor((y1 - y0) * zoom)) + 1)
+
+
+def tilted(photo: Path, degrees: float, folder: Path) -> Path:
+    """`photo` seen turned `degrees` (`tilt_homography`), written once as folder/<surface>/<name>."""
+    import cv2  # only when a run tilts
+
+    out = folder / photo.parent.name / photo.name
+    if not out.exists():
+        image = cv2.imread(str(photo), cv2.IMREAD_COLOR)
+        h, size = tilt_homography(image.shape[1], image.shape[0], degrees)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        view = cv2.warpPerspective(image, h, size, flags=cv2.INTER_AREA)
+        cv2.imwrite(str(out), view, [cv2.IMWRITE_JPEG_QUALITY, 95])
     return out
 
 
@@ -256,7 +305,9 @@ def run(args: argparse.Namespace) -> dict:
     novel_manifest = json.loads((novel_forest / "manifest.json").read_text())
     surfaces, novel_surfaces = surfaces_of(manifest), surfaces_of(novel_manifest)
     name = (f"{args.forest}-{args.descriptor}" + (f"-{args.tag}" if args.tag else "")
-            + (f"-lim{args.limit_surfaces}" if args.limit_surfaces else ""))
+            + (f"-lim{args.limit_surfaces}" if args.limit_surfaces else "")
+            + (f"-tilt{args.tilt:g}" if args.tilt else ""))
+    env = {"BARKID_SIMILARITY_TOLERANCE": args.similarity_tolerance} if args.similarity_tolerance else {}
     weights = ("--weights-dir", str(args.weights_dir)) if args.weights_dir else ()
     out = work / name
     if out.exists():
@@ -278,7 +329,7 @@ def run(args: argparse.Namespace) -> dict:
            "--descriptor", args.descriptor, *weights, *normalise, "--data-dir", str(data_dir))
     key = barkid("keys", "create", "--role", "admin", "--label", "service bars",
                  "--data-dir", str(data_dir)).strip()
-    server = Server(data_dir, extra_args=("--descriptor", args.descriptor, *weights))
+    server = Server(data_dir, extra_env=env, extra_args=("--descriptor", args.descriptor, *weights))
     server.start(timeout=180)
     try:
         with server.client(key, timeout=300) as api:
@@ -290,11 +341,16 @@ def run(args: argparse.Namespace) -> dict:
               flush=True)
         calibration = json.loads(barkid("calibrate", "--positives", *map(str, positives),
                                         "--negatives", *map(str, negatives), "--descriptor", args.descriptor, *weights,
-                                        "--data-dir", str(data_dir), "--json"))
+                                        "--data-dir", str(data_dir), "--json", env=env))
         server.start(timeout=180)
         tests = [(crops / s / n, surfaces[s].tree_id) for s in queried for n in surfaces[s].side]
         novels = [(novel_crops / s / n, None) for s in novel_queried
                   for n in novel_surfaces[s].front + novel_surfaces[s].side]
+        if args.tilt:
+            print(f"[{time.strftime('%H:%M:%S')}] turning {len(tests) + len(novels)} queries by {args.tilt:g}°",
+                  flush=True)
+            tests = [(tilted(p, args.tilt, out / "tilted"), t) for p, t in tests]
+            novels = [(tilted(p, args.tilt, out / "tilted-novel"), t) for p, t in novels]
         with server.client(key, timeout=300) as api:
             test_rows = identify_all(api, tests, "identify side-lit")
             novel_rows = identify_all(api, novels, "identify never-enrolled")
@@ -306,6 +362,7 @@ def run(args: argparse.Namespace) -> dict:
         "forest": args.forest, "descriptor": args.descriptor, "limit_surfaces": args.limit_surfaces,
         "weights_dir": str(args.weights_dir) if args.weights_dir else None, "normalise": args.normalise,
         "limit_novel_surfaces": args.limit_novel_surfaces, "vocabulary_k": args.k,
+        "tilt_deg": args.tilt, "similarity_tolerance": args.similarity_tolerance or "default",
         "data": {"forest": str(forest), "novel_forest": str(novel_forest), "train": len(train),
                  "enrolled_surfaces": len(enrolled), "queried_surfaces": len(queried),
                  "novel_surfaces": len(novel_queried)},
@@ -415,6 +472,11 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--tag", help="appended to the run's folder name (e.g. the weights' name)")
     one.add_argument("--normalise", help="barkid index vocab --normalise: the detector's illumination normalisation "
                                          "(default: the preset's, clahe:2:8; none turns it off)")
+    one.add_argument("--tilt", type=float, default=0.0,
+                     help="turn every query this many degrees about the vertical axis (field photos taken "
+                          "obliquely; the enrolled photos stay square on)")
+    one.add_argument("--similarity-tolerance", help="BARKID_SIMILARITY_TOLERANCE of the service and of calibrate "
+                                                    "(a number, or off)")
     draw = commands.add_parser("plot", help="GV score histograms of result files")
     draw.add_argument("results", nargs="+", type=Path)
     draw.add_argument("--out", type=Path, required=True)

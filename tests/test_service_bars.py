@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from benchmarks.service_bars import (
@@ -18,6 +19,7 @@ from benchmarks.service_bars import (
     surfaces_of,
     table_rows,
     tally,
+    tilt_homography,
 )
 
 
@@ -113,3 +115,31 @@ def test_table_row_gives_the_rates_and_the_right_rate_per_bark_family(tmp_path):
     (row,) = table_rows([path])
     assert "**0.500** (2/4)" in row and "**0.500** (1/2)" in row
     assert "EL 0.500, RP 0.500" in row and "| 0.750 |" in row and "17 / 8" in row and "500 / 900" in row
+
+
+def test_no_tilt_is_the_photo_itself():
+    h, size = tilt_homography(600, 400, 0.0)
+    np.testing.assert_allclose(h, np.eye(3), atol=1e-9)
+    assert size == (600, 400)
+
+
+@pytest.mark.parametrize("degrees", [15.0, -30.0, 45.0])
+def test_a_tilted_view_shows_only_bark_of_the_photo_and_keeps_verticals_vertical(degrees):
+    h, (w, hh) = tilt_homography(600, 400, degrees)
+    inverse = np.linalg.inv(h)
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, hh - 1, 1], [0, hh - 1, 1]], float) @ inverse.T
+    corners = corners[:, :2] / corners[:, 2:]
+    assert (corners >= -1e-6).all() and (corners[:, 0] <= 599 + 1e-6).all() and (corners[:, 1] <= 399 + 1e-6).all()
+    column = np.array([[300, y, 1] for y in (0, 200, 399)], float) @ h.T
+    xs = column[:, 0] / column[:, 2]
+    assert np.ptp(xs) < 1e-6  # a vertical line of the photo stays vertical
+    near, far = (0, 599) if degrees > 0 else (599, 0)
+    scale = [np.hypot(*np.diff((np.array([[x, 100, 1], [x, 300, 1]], float) @ h.T)[:, :2]
+                              / (np.array([[x, 100, 1], [x, 300, 1]], float) @ h.T)[:, 2:], axis=0)[0])
+             for x in (near, far)]
+    assert scale[0] != pytest.approx(scale[1], rel=0.05)  # one side nearer the camera than the other
+
+
+def test_a_turn_that_leaves_nothing_to_see_is_refused():
+    with pytest.raises(ValueError, match="no usable view"):
+        tilt_homography(600, 400, 89.0)
