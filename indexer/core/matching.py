@@ -533,6 +533,16 @@ def keypoint_extent(keypoints: np.ndarray) -> float:
     return float(np.ptp(xy, axis=0).max()) if len(xy) >= 2 else 0.0
 
 
+def unique_pairs(pairs: np.ndarray, n_db: int) -> np.ndarray:
+    """The distinct rows of `pairs` (P, 2) (query index, database index < n_db), in the order
+    `np.unique(axis=0)` gives, as (U, 2) int32; one int64 key a pair, several times faster."""
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if len(pairs) == 0:
+        return np.zeros((0, 2), np.int32)
+    keys = np.unique(pairs[:, 0] * int(n_db) + pairs[:, 1])
+    return np.stack([keys // n_db, keys % n_db], axis=1).astype(np.int32)
+
+
 def similarity_check(kp_q: np.ndarray, kp_db: np.ndarray, verified: np.ndarray, putative: np.ndarray,
                      tolerance: float) -> MatchSet:
     """The matches of two photos that one similarity transform (rotation, scale, translation) of
@@ -568,9 +578,7 @@ def similarity_check(kp_q: np.ndarray, kp_db: np.ndarray, verified: np.ndarray, 
         ransacReprojThreshold=limit, maxIters=SIMILARITY_ITERATIONS, confidence=SIMILARITY_CONFIDENCE)
     if transform is None:
         return MatchSet.empty()
-    n_db = len(xy_db)  # unique pairs as one int64 key each: np.unique(axis=0)'s order, far faster
-    keys = np.unique(putative[:, 0] * n_db + putative[:, 1])
-    pairs = np.stack([keys // n_db, keys % n_db], axis=1)
+    pairs = unique_pairs(putative, len(xy_db))
     mapped = xy_q[pairs[:, 0]].astype(np.float64) @ transform[:, :2].T + transform[:, 2]
     near = np.linalg.norm(mapped - xy_db[pairs[:, 1]], axis=1) <= limit
     return MatchSet(pairs[near])

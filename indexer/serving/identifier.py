@@ -31,7 +31,7 @@ import faiss
 import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
-from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours
+from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours, unique_pairs
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
 from indexer.serving.backends import register_model, resolve_descriptors
@@ -436,10 +436,11 @@ class Identifier:
         pairs, scores, union = list(verified), [len(p) for p in verified], list(putative)
         for i, extra, more in zip(present, second, mutual):
             scores[i] += len(extra)
+            n_db = len(enrolled[i].keypoints)
             if len(extra):
-                pairs[i] = np.unique(np.concatenate([verified[i].reshape(-1, 2), extra.reshape(-1, 2)]), axis=0)
+                pairs[i] = unique_pairs(np.concatenate([verified[i].reshape(-1, 2), extra.reshape(-1, 2)]), n_db)
             if len(more):
-                union[i] = np.unique(np.concatenate([putative[i].reshape(-1, 2), more.reshape(-1, 2)]), axis=0)
+                union[i] = unique_pairs(np.concatenate([putative[i].reshape(-1, 2), more.reshape(-1, 2)]), n_db)
         return pairs, scores, union
 
     def status(self) -> IdentifierStatus:

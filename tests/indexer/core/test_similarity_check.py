@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from indexer.core.matching import batched_geometric_verification, keypoint_extent, similarity_check, spatial_neighbours
+from indexer.core.matching import (batched_geometric_verification, keypoint_extent, similarity_check, spatial_neighbours,
+                                   unique_pairs)
 
 
 def _keypoints(xy: np.ndarray) -> np.ndarray:
@@ -101,3 +102,12 @@ def test_batched_gv_hands_back_the_mutual_pairs_it_verified_from():
     for pairs, mutual in zip(accepted, putative):
         assert len(mutual) == 80  # every descriptor's nearest neighbour is its own noisy copy
         assert set(map(tuple, pairs.tolist())) <= set(map(tuple, mutual.tolist()))
+
+
+def test_unique_pairs_are_numpys_distinct_rows_in_its_order():
+    rng = np.random.default_rng(3)
+    pairs = np.column_stack([rng.integers(0, 40, 500), rng.integers(0, 37, 500)])
+    got = unique_pairs(pairs, 37)
+    np.testing.assert_array_equal(got, np.unique(pairs, axis=0))
+    assert got.dtype == np.int32
+    assert unique_pairs(np.zeros((0, 2), np.int32), 0).shape == (0, 2)
