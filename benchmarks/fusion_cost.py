@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from identify import cpu_description, p50_p95, phone_jpeg  # noqa: E402
 
-STAGES = ("decode", "signature", "bow_search", "load", "gv", "aggregate", "total")
+STAGES = ("decode", "signature", "bow_search", "votes", "load", "gv", "aggregate", "total")
 
 
 def measure(data_dir: Path, photos: list[Path], repeats: int, weights_dir: Path | None, companion: str) -> dict:

@@ -29,7 +29,7 @@ def timings_summary(stages: dict[str, float]) -> dict[str, float]:
     """The indexer's fine stages folded into the API's four: signature, prefilter, rerank, total (ms)."""
     fold = {
         "signature": ("decode", "signature"),
-        "prefilter": ("geo_filter", "bow_search"),
+        "prefilter": ("geo_filter", "bow_search", "votes"),
         "rerank": ("load", "gv", "aggregate"),
     }
     out = {name: round(sum(stages.get(s, 0.0) for s in parts), 3) for name, parts in fold.items()}

@@ -7,7 +7,10 @@ defined here once, with the evidence it was chosen on.
 
 from __future__ import annotations
 
-DEFAULT_CANDIDATES = 200  # BoW candidates handed to geometric verification
+DEFAULT_CANDIDATES = 200  # pre-filter candidates handed to geometric verification
+# Which photos GV sees: descriptor votes ("votes") or the bag of words ("bow"); the bag of words
+# ranks by light among thousands of look-alike photos (source: docs/decisions/registry-prefilter.md).
+PREFILTER = "votes"
 DEFAULT_TOP_K = 5  # trees in an answer
 DEFAULT_RADIUS_KM = 5.0  # with lat/lon, trees farther than this are not searched
 

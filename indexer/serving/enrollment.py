@@ -71,8 +71,12 @@ SurfaceTarget = int | NewSurface
 def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget, image_bytes: bytes,
                  name: str = "upload", *, gv_alpha: int, image: np.ndarray | None = None,
                  mask: np.ndarray | None = None, enrollment_item_id: int | None = None,
-                 allow_duplicate: bool = True) -> int:
+                 allow_duplicate: bool = True, signatures: tuple | None = None) -> int:
     """Enroll one photo on an existing surface (an id) or a `NewSurface`; returns the new image id.
+
+    `signatures`: the photo's (signature, companion) when another process already made them with
+    this `maker`'s settings (`SignatureMaker.signatures`): a bulk enrollment that describes photos
+    on several cores writes them through one writer.
 
     `image` (H, W, 3) uint8 BGR when the caller already decoded `image_bytes`; `mask` (H, W)
     uint8 255 = bark. With `enrollment_item_id`, that item is marked done with the image id
@@ -89,7 +93,7 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
     digest = sha256_bytes(image_bytes)
     with store.sessionmaker() as session:  # fail fast, before the costly signature
         _check_surface(session, surface_id, digest, allow_duplicate)
-    signature, companion = maker.signatures(image, mask)
+    signature, companion = maker.signatures(image, mask) if signatures is None else signatures
     signature_rows = signature_records(signature, companion, maker, gv_alpha)
     written: list[Path] = []
     try:

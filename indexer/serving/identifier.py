@@ -32,6 +32,7 @@ import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
 from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours, unique_pairs
+from indexer.core.vote_check import vote_check
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
 from indexer.serving.backends import register_model, resolve_descriptors
@@ -48,6 +49,7 @@ from indexer.serving.defaults import (
     GV_RHO,
     GV_SIMILARITY_TOLERANCE,
     GV_THREADS,
+    PREFILTER,
     QUERY_MAX_SIDE,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
@@ -58,6 +60,7 @@ from indexer.serving.geo import admissible_image_ids
 from indexer.serving.identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
+from indexer.serving.prefilter import PREFILTERS, VotePrefilter
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex
 from indexer.serving.results import Candidate, IdentifyResult
@@ -105,7 +108,7 @@ class Identifier:
                  ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
                  query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS,
                  companion: DescriptorBackend | None = None,
-                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE) -> None:
+                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -116,6 +119,11 @@ class Identifier:
         self.sync = IndexSync(store, index, dim=vocabulary.k, descriptor_model=self.maker.descriptor_model,
                               vocabulary_version=self.maker.vocabulary_version, ivf_threshold=ivf_threshold)
         self.thresholds = ThresholdLookup(store)
+        if prefilter not in PREFILTERS:
+            raise ValueError(f"prefilter must be one of {', '.join(PREFILTERS)}, got {prefilter!r}")
+        self.prefilter = prefilter
+        self.votes = (VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim)
+                      if prefilter == "votes" else None)
         self.blas = BlasLimit(blas_threads)
         self.candidates = int(candidates)
         self.threshold_override = threshold
@@ -138,7 +146,7 @@ class Identifier:
              gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
              gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
-             similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE) -> Identifier:
+             similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -146,7 +154,8 @@ class Identifier:
         served default; a fusion such as "sift+deepbark" gives both). The signature conf is, in
         order: `signature_conf`, the one stored with the active vocabulary
         (`save_vocabulary(signature_conf=...)`), the backend's preset. Queries are detected at a working size of at most `query_max_side`
-        pixels (None: the signature conf's), enrolled photos at the conf's. GV's candidate
+        pixels (None: the signature conf's), enrolled photos at the conf's. `prefilter` picks the
+        candidates GV sees (`prefilter.PREFILTERS`: descriptor votes or the BoW search). GV's candidate
         groups run on `gv_threads` threads (one BLAS thread each); `similarity_tolerance`: the
         similarity check after GV (`matching.similarity_check`; None: GV's count alone).
 
@@ -179,7 +188,7 @@ class Identifier:
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
-                         similarity_tolerance=similarity_tolerance)
+                         similarity_tolerance=similarity_tolerance, prefilter=prefilter)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -264,6 +273,8 @@ class Identifier:
         """Index saves deferred to the end of the block (`IndexSync.batch`)."""
         with self.sync.batch():
             yield
+        if self.votes is not None:
+            self.votes.refresh()
 
     def flush(self) -> None:
         self.sync.flush()
@@ -271,11 +282,12 @@ class Identifier:
     # ---------------------------------------------------------------- catalogue writes
     def enroll_image(self, surface_id: int, image_bytes: bytes, name: str = "upload", *,
                      image: np.ndarray | None = None, mask: np.ndarray | None = None,
-                     enrollment_item_id: int | None = None, allow_duplicate: bool = True) -> int:
+                     enrollment_item_id: int | None = None, allow_duplicate: bool = True,
+                     signatures: tuple[Signature, Signature | None] | None = None) -> int:
         """Enroll one photo on an existing surface; returns the new image id (`enrollment.enroll_image`)."""
         return enroll_image(self.sync, self.maker, surface_id, image_bytes, name, gv_alpha=self.gv_alpha,
                             image=image, mask=mask, enrollment_item_id=enrollment_item_id,
-                            allow_duplicate=allow_duplicate)
+                            allow_duplicate=allow_duplicate, signatures=signatures)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
         return delete_images(self.sync, image_ids)
@@ -352,16 +364,26 @@ class Identifier:
         signature, companion = self.maker.signatures(image, mask, conf=conf)
         query_neighbours = spatial_neighbours(signature.keypoints, self.gv_alpha)
         timer.lap("signature")
+        return self.search_signature(signature, companion, query_neighbours, photo_size(image), timer, top_k=top_k,
+                                     lat=lat, lon=lon, radius_km=radius_km)
+
+    def search_signature(self, signature: Signature, companion: Signature | None, query_neighbours: np.ndarray,
+                         query_size: tuple[int, int], timer: StageTimer, *, top_k: int = DEFAULT_TOP_K,
+                         lat: float | None = None, lon: float | None = None,
+                         radius_km: float | None = None) -> IdentifyResult:
+        """The stages after the signature (pre-filter, GV, ranking, decision) for a query signature
+        made by this identifier's `maker` at `query_conf` — so that one signature can be searched
+        by several identifiers of one database (benchmarks/registry.py compares pre-filters so)."""
+        radius_km = self.radius_km if radius_km is None else radius_km
         self.sync.refresh_if_stale()
         admissible = None
         if lat is not None and lon is not None:
             admissible = admissible_image_ids(self.store, lat, lon, radius_km, descriptor_model=self.descriptor_model,
                                               vocabulary_version=self.vocabulary_version)
         timer.lap("geo_filter")
-        found = self.sync.index.search(signature.bow, self.candidates, admissible)
-        timer.lap("bow_search")
-        similarities = {int(i): float(s) for i, s in zip(found.ids, found.similarities)}
-        photos = self._verify(signature, companion, query_neighbours, found.ids, similarities, timer)
+        found_ids, similarities, vote_pairs = self._candidates(signature, admissible)
+        timer.lap("bow_search" if self.votes is None else "votes")
+        photos = self._verify(signature, companion, query_neighbours, found_ids, similarities, timer, vote_pairs)
         searched = len(photos)
         timer.lap("gv")
         more = other_photos(self.store, surfaces_to_complete(photos, COMPLETED_SURFACES),
@@ -380,17 +402,36 @@ class Identifier:
             min_margin=settings.min_margin, threshold=settings.threshold,
             threshold_source=settings.threshold_source, candidates=candidates,
             timings_ms=timer.timings, query_keypoints=len(signature.keypoints),
-            query_size=photo_size(image), searched=searched,
+            query_size=query_size, searched=searched,
             admissible_images=None if admissible is None else int(len(admissible)),
             descriptor_model=self.scoring_model)
 
+    def _candidates(self, signature: Signature, admissible: np.ndarray | None
+                    ) -> tuple[np.ndarray, dict[int, float], dict[int, np.ndarray] | None]:
+        """The photos GV sees, best first: (image ids (m,), image id -> BoW cosine, image id ->
+        vote pairs (P, 2) or None). With votes, the `candidates` photos most voted for by the
+        query's descriptors, their BoW cosines from the BoW index; else the BoW search's top
+        `candidates`."""
+        if self.votes is None:
+            found = self.sync.index.search(signature.bow, self.candidates, admissible)
+            return found.ids, {int(i): float(s) for i, s in zip(found.ids, found.similarities)}, None
+        voted = self.votes.search(signature.descriptors, self.candidates, admissible)
+        cosines = self.sync.index.search(signature.bow, len(voted.ids), voted.ids) if len(voted.ids) else None
+        similarities = {int(i): 0.0 for i in voted.ids}
+        if cosines is not None:
+            similarities.update({int(i): float(s) for i, s in zip(cosines.ids, cosines.similarities)})
+        return voted.ids, similarities, voted.pairs
+
     def _verify(self, signature: Signature, companion: Signature | None, query_neighbours: np.ndarray,
                 image_ids: np.ndarray, similarities: dict[int, float],
-                timer: StageTimer | None = None) -> list[VerifiedPhoto]:
+                timer: StageTimer | None = None, vote_pairs: dict[int, np.ndarray] | None = None
+                ) -> list[VerifiedPhoto]:
         """GV of the query against the enrolled photos `image_ids` (n,), in that order, then the
         similarity check (`similarity_tolerance`; with a companion, on the union of both
         descriptors' matches): a photo scores the matches kept; similarities: image id -> BoW
-        cosine. With `timer`, the loading is its "load" stage."""
+        cosine. With `vote_pairs` (the vote pre-filter's neighbours per photo), a photo scores the
+        larger of that and its vote check (`core.vote_check`). With `timer`, the loading is its
+        "load" stage."""
         loaded = load_candidates(self.store, image_ids, descriptor_model=self.descriptor_model,
                                  gv_alpha=self.gv_alpha)
         enrolled = [loaded[int(i)] for i in image_ids if int(i) in loaded]
@@ -414,6 +455,15 @@ class Identifier:
             verified = [similarity_check(signature.keypoints, e.keypoints, pairs, mutual, self.similarity_tolerance).pairs
                         for e, pairs, mutual in zip(enrolled, verified, putative)]
             scores = [len(pairs) for pairs in verified]
+        if vote_pairs is not None:
+            tolerance = self.similarity_tolerance or GV_SIMILARITY_TOLERANCE
+            verified = list(verified)
+            for i, e in enumerate(enrolled):
+                pairs = vote_pairs.get(e.image_id)
+                if pairs is not None and len(pairs) > scores[i]:
+                    kept = vote_check(signature.keypoints, e.keypoints, pairs, tolerance)
+                    if len(kept) > scores[i]:
+                        verified[i], scores[i] = kept, len(kept)
         return [VerifiedPhoto(e, pairs, int(score), similarities[e.image_id])
                 for e, pairs, score in zip(enrolled, verified, scores)]
 
@@ -464,6 +514,8 @@ class Identifier:
             "candidates": self.candidates, "query_max_side": self.query_conf.max_side,
             "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
             "similarity_tolerance": self.similarity_tolerance,
+            "prefilter": self.prefilter,
+            "votes": None if self.votes is None else self.votes.status(),
         }
 
 

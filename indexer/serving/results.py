@@ -62,7 +62,7 @@ class IdentifyResult:
     ambiguous: not novel, but the second-best other tree is less than `min_margin` behind the
     best (margin = best − second, None without candidates): no single tree is the answer.
     candidates: up to top_k trees, best first (both top trees when ambiguous). timings_ms: milliseconds per stage
-    (decode, signature, geo_filter, bow_search, load, gv, aggregate, total).
+    (decode, signature, geo_filter, bow_search or votes (the pre-filter), load, gv, aggregate, total).
     admissible_images: images the geographic filter allowed (None without lat/lon).
     searched: BoW candidates verified. query_keypoints: keypoints found in the query.
     """

@@ -37,6 +37,8 @@ class IdentifierStatus(TypedDict):
     gv_alpha: int
     gv_rho: float
     similarity_tolerance: float | None  # the similarity check after GV; None: GV's count alone
+    prefilter: str  # which photos GV sees: descriptor votes or the BoW search (`prefilter.PREFILTERS`)
+    votes: dict | None  # the vote index: kind, nlist, descriptors, photos, generation; None with bow
 
 
 @dataclass(frozen=True)

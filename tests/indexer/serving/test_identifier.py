@@ -144,8 +144,8 @@ def test_held_out_photos_identify_their_tree_at_rank_1(forest):
         assert len({c.tree_id for c in result.candidates}) == len(result.candidates)  # one entry per tree
         assert best.matches.shape == (best.image_score, 4) and best.score <= best.image_score
         assert np.all(best.matches[:, 0] < image.shape[1]) and np.all(best.matches[:, 1] < image.shape[0])
-        assert set(result.timings_ms) >= {"decode", "signature", "bow_search", "gv", "aggregate", "total"}
-        assert result.searched == 25  # everything enrolled (24 + flat) is within the 200 candidates
+        assert set(result.timings_ms) >= {"decode", "signature", "votes", "gv", "aggregate", "total"}
+        assert result.searched >= 24  # every bark photo enrolled got votes (the flat one may get none)
 
 
 def test_a_surface_with_one_bow_candidate_has_its_other_photos_verified(forest):
@@ -229,7 +229,8 @@ def test_the_nearly_flat_photo_does_not_win_queries(forest):
         assert result.best.image_id != forest.flat_image_id or result.best.score == 0
         assert all(c.score < 5 for c in flat)
     flat_bytes, _ = flat_crop()  # the flat photo itself is not a strong match for anything either
-    assert forest.identifier.identify(flat_bytes, log=False).best.score < 5
+    best = forest.identifier.identify(flat_bytes, log=False).best
+    assert best is None or best.score < 5
 
 
 def test_geographic_filter_excludes_far_trees_inside_the_search(forest):
@@ -241,7 +242,7 @@ def test_geographic_filter_excludes_far_trees_inside_the_search(forest):
                                         if not s.startswith("RP-")])))
     result = forest.identifier.identify(rp_query.path.read_bytes(), lat=lat, lon=lon, radius_km=2.0, log=False)
     assert result.admissible_images == n_near == 13  # 2 EL surfaces × 6 + the flat photo
-    assert result.searched == min(forest.identifier.candidates, n_near)
+    assert 12 <= result.searched <= min(forest.identifier.candidates, n_near)  # the voted admissible photos
     assert {c.tree_ref for c in result.candidates} <= {"EL-tree-1", "FLAT-tree-1"}
     assert result.novel  # its own tree is 11 km away
     # a small candidate budget is filled with admissible images only
@@ -522,3 +523,32 @@ def test_batched_gv_agrees_with_matching_geometric_verification():
         threaded = batched_geometric_verification(kp_q, desc_q, spatial_neighbours(kp_q, 15), inputs, 15, 0.33,
                                                   max_columns=600, executor=executor)
     assert all(np.array_equal(a, b) for a, b in zip(batched, threaded))
+
+
+def test_the_bow_prefilter_hands_gv_every_photo_of_a_small_gallery(forest):
+    identifier = Identifier.open(forest.store, backend=forest.identifier.backend, prefilter="bow")
+    item = forest.queries[0]
+    result = identifier.identify(item.path.read_bytes(), log=False)
+    assert identifier.votes is None and "bow_search" in result.timings_ms
+    assert result.searched == 25  # 24 + flat, all within the 200 candidates
+    assert result.best.tree_ref == item.tree_ref
+
+
+def test_votes_follow_enrollments_and_deletions_by_the_difference(forest):
+    votes = forest.identifier.votes
+    assert votes.status()["photos"] == 25 and votes.status()["generation"] == forest.store.index_generation()
+    spare = forest.spare[0]
+    image_id = forest.identifier.enroll_image(forest.surface_ids[spare.surface_label], spare.path.read_bytes(),
+                                              spare.path.name)
+    assert votes.refresh() == (1, 0)
+    forest.identifier.delete_images([image_id])
+    assert votes.refresh() == (0, 1)
+    assert image_id not in votes.index.image_ids()
+
+
+def test_a_lost_vote_index_file_is_rebuilt_from_the_database(forest):
+    from indexer.serving.prefilter import VotePrefilter
+
+    path = forest.identifier.votes.path
+    rebuilt = VotePrefilter(forest.store, forest.identifier.descriptor_model, 128, path.with_name("elsewhere.faiss"))
+    assert rebuilt.index.image_ids() == forest.identifier.votes.index.image_ids()

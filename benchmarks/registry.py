@@ -1,0 +1,368 @@
+"""Identification at the size of a registry: look-alike bark, another light, the real pre-filter.
+
+    .venv/bin/python benchmarks/registry.py run --gallery G --work W [--sizes 1000,10000]
+                     [--descriptors auto,sift] [--prefilters votes,bow] [--test-queries 240]
+                     [--novel-queries 220]
+    .venv/bin/python benchmarks/registry.py measure --gallery G --work W --size N --descriptor D --prefilter P
+    .venv/bin/python benchmarks/registry.py report W/results/*.json --out docs/eval/registry
+
+G is a gallery of `indexer.pipeline.registry_gallery` (render it first: its `render` step, the
+seed in G/manifest.json). W holds one SQLite database that grows from size to size:
+
+1. a vocabulary for the served descriptor's backend, trained on the gallery's validation surfaces
+   and its first 100 filler surfaces (never on test or novel surfaces);
+2. per size, the gallery enrolled up to N photos through the service's enrollment code
+   (`Identifier.enroll_image`, served `auto` descriptor: SIFT with its DeepBark companion rows);
+3. per (size, descriptor), in a fresh process, every pre-filter on the same query signatures
+   (each query decoded and described once, then searched by each: `Identifier.search_signature`):
+   per pre-filter its own calibration as `barkid calibrate` fits it (positives: the validation surfaces' side-lit photos;
+   negatives: the novel-validation surfaces), then every test query — a side-lit photo (standard
+   or harsh) of an enrolled test surface that was enrolled front-lit — and every never-enrolled
+   photo, each sent as a 12 MP JPEG (the crop upscaled to 12 MP: the decode is a phone photo's,
+   the detail the render's) to `Identifier.identify`, timed end to end.
+
+Counting: a test query is `right` when the answer is neither novel nor ambiguous and names its
+tree first; `recall200` is the share of test queries whose own surface had a photo among the
+pre-filter's candidates. A never-enrolled query is `novel` when answered novel. Each measure
+prints one line `registry photos=N descriptor=D prefilter=P right=X novel=Y ambiguous=Z
+recall200=R p50_ms=P p95_ms=Q rss_mb=M` and writes W/results/<N>-<D>-<P>.json; `run` skips
+results already written, so it resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from indexer.core.imageio import decode_image, encode_jpeg, photo_size  # noqa: E402
+from indexer.core.matching import spatial_neighbours  # noqa: E402
+from indexer.core.signatures import preset  # noqa: E402
+from indexer.pipeline.calibrate import DEFAULT_TARGET_FAR, margin_from_scores, threshold_from_scores  # noqa: E402
+from indexer.pipeline.enroll import train_vocabulary_from  # noqa: E402
+from indexer.pipeline.photos import PhotoItem  # noqa: E402
+from indexer.pipeline.registry_gallery import (  # noqa: E402
+    GalleryPlan, enroll, load_plan, photo_path, surface_entry, surface_name,
+)
+from indexer.serving.backends import resolve_descriptors  # noqa: E402
+from indexer.serving.errors import NotReady  # noqa: E402
+from indexer.serving.identifier import Identifier, StageTimer  # noqa: E402
+from indexer.serving.thresholds import decide  # noqa: E402
+from indexer.serving.vocabularies import load_vocabulary, save_vocabulary  # noqa: E402
+from indexer.store.database import Store  # noqa: E402
+from indexer.store.schema import ImageRecord, Surface, Tree  # noqa: E402
+
+QUERY_PIXELS = 12_000_000
+VOCABULARY_FILLER = 100
+
+
+def machine() -> dict:
+    """CPU model, cores and the ISA flags that change the speed of SIFT, FAISS and int8 ONNX."""
+    model, flags = platform.processor(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    wanted = ("avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "amx_int8")
+    return {"cpu": model, "cores": os.cpu_count(), "isa": [f for f in wanted if f in flags]}
+
+
+def twelve_mp_jpeg(path: Path) -> bytes:
+    """The crop at `path` upscaled to about 12 MP (aspect kept) as a JPEG of quality 90."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    h, w = image.shape[:2]
+    factor = (QUERY_PIXELS / (h * w)) ** 0.5
+    large = cv2.resize(image, (round(w * factor), round(h * factor)), interpolation=cv2.INTER_CUBIC)
+    return encode_jpeg(large, 90)
+
+
+def open_store(work: Path) -> Store:
+    return Store(None, work / "data")
+
+
+def queries(gallery: Path, plan: GalleryPlan, role: str, limit: int | None = None) -> list[tuple[int, Path]]:
+    """(surface index, photo) of every query photo of the role's surfaces."""
+    out = []
+    for index in plan.role_ranges()[role]:
+        entry = surface_entry(gallery, index)
+        out += [(index, photo_path(gallery, index, shot)) for shot in entry["queries"]]
+    return out[:limit] if limit else out
+
+
+def ensure_vocabulary(store: Store, gallery: Path, plan: GalleryPlan, descriptor: str) -> str:
+    """Train and activate the vocabulary of the descriptor's backend unless the store has one."""
+    backend, _ = resolve_descriptors(descriptor, "int8", None)
+    try:
+        return load_vocabulary(store, backend.model_id).version
+    except NotReady:
+        pass
+    ranges = plan.role_ranges()
+    surfaces = list(ranges["validation"]) + list(ranges["filler"])[:VOCABULARY_FILLER]
+    items = []
+    for index in surfaces:
+        entry = surface_entry(gallery, index)
+        items += [PhotoItem(photo_path(gallery, index, shot), f"{surface_name(index)}_frame-1", surface_name(index))
+                  for shot in entry["enrolled"] + entry["queries"]]
+    conf = preset(backend.name)
+    vocabulary = train_vocabulary_from(items, backend, conf, k=1000)
+    file = store.data_dir / "vocabularies" / f"{vocabulary.version}.npz"
+    vocabulary.save(file)
+    save_vocabulary(store, vocabulary, path=file, signature_conf=conf)
+    return vocabulary.version
+
+
+def grow(work: Path, gallery: Path, plan: GalleryPlan, size: int) -> int:
+    """Enroll the gallery up to `size` photos with the served descriptor (resumes)."""
+    store = open_store(work)
+    try:
+        ensure_vocabulary(store, gallery, plan, "auto")
+        identifier = Identifier.open(store, descriptor="auto", prefilter="bow")
+        return enroll(identifier, plan, gallery, size)
+    finally:
+        store.dispose()
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def file_mb(*paths: Path) -> float:
+    return round(sum(p.stat().st_size for p in paths if p.exists()) / 2**20, 1)
+
+
+@dataclass
+class Answer:
+    """One query through one pre-filter: its two best tree scores and refs, the trees among the
+    pre-filter's candidates, its milliseconds end to end."""
+
+    scores: list[float]
+    refs: list[str]
+    candidate_trees: list[str]  # the trees of the pre-filter's candidates, in its order, once each
+    ms: float
+
+
+def search_all(identifiers: dict[str, Identifier], path: Path, tree_of_image: dict[int, str]) -> dict[str, Answer]:
+    """One query photo (as a 12 MP JPEG) through every identifier: decoded and described once by
+    the first, then searched by each (`Identifier.search_signature`); each answer's time is the
+    shared decode and signature plus its own search."""
+    first = next(iter(identifiers.values()))
+    data = twelve_mp_jpeg(path)
+    timer = StageTimer()
+    image = decode_image(data, name=path.name, max_side=first.query_conf.max_side)
+    signature, companion = first.maker.signatures(image, None, conf=first.query_conf)
+    neighbours = spatial_neighbours(signature.keypoints, first.gv_alpha)
+    shared = (time.perf_counter() - timer._start) * 1e3
+    answers = {}
+    for name, identifier in identifiers.items():
+        seen: list[np.ndarray] = []
+        choose = identifier._candidates
+
+        def recording(sig, admissible, choose=choose, seen=seen):  # the pre-filter's candidates
+            found = choose(sig, admissible)
+            seen.append(found[0])
+            return found
+
+        identifier._candidates = recording
+        tick = time.perf_counter()
+        with identifier.blas.limit():
+            result = identifier.search_signature(signature, companion, neighbours, photo_size(image), StageTimer(),
+                                                 top_k=2)
+        ms = shared + (time.perf_counter() - tick) * 1e3
+        identifier._candidates = choose
+        answers[name] = Answer([c.score for c in result.candidates[:2]], [c.tree_ref for c in result.candidates[:2]],
+                               list(dict.fromkeys(tree_of_image.get(int(i), "") for i in (seen[0] if seen else []))),
+                               ms)
+    return answers
+
+
+def two_best(answers: list[Answer]) -> np.ndarray:
+    return np.array([(a.scores + [0.0, 0.0])[:2] for a in answers], np.float64).reshape(-1, 2)
+
+
+def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor: str, prefilters: list[str],
+            test_limit: int | None, novel_limit: int | None) -> list[dict]:
+    """One (size, descriptor), every pre-filter on the same query signatures: each calibrated as
+    `barkid calibrate` does (its own threshold and tree margin), then every test and
+    never-enrolled query decided with them."""
+    store = open_store(work)
+    identifiers, open_s = {}, {}
+    for prefilter in prefilters:
+        started = time.perf_counter()
+        identifiers[prefilter] = Identifier.open(store, descriptor=descriptor, prefilter=prefilter)
+        open_s[prefilter] = round(time.perf_counter() - started, 1)
+    images = next(iter(identifiers.values())).status()["images"]
+    if images < size:
+        raise SystemExit(f"the database holds {images} photos, fewer than {size}: run `grow` first")
+    with store.sessionmaker() as session:
+        rows = session.query(ImageRecord.id, Tree.external_ref).join(Surface, ImageRecord.surface_id == Surface.id) \
+            .join(Tree, Surface.tree_id == Tree.id).all()
+    tree_of_image = {int(i): ref for i, ref in rows}
+    sets = {"positives": queries(gallery, plan, "validation"), "negatives": queries(gallery, plan, "novel_validation"),
+            "test": queries(gallery, plan, "test", test_limit), "novel": queries(gallery, plan, "novel", novel_limit)}
+    answers: dict[str, dict[str, list]] = {p: {k: [] for k in sets} for p in prefilters}
+    truths = [surface_name(i) for i, _ in sets["test"]]
+    for kind, photos in sets.items():
+        for _, path in tqdm(photos, desc=f"{size} {descriptor} {kind}", unit="query", mininterval=10):
+            for prefilter, answer in search_all(identifiers, path, tree_of_image).items():
+                answers[prefilter][kind].append(answer)
+    results = []
+    for prefilter in prefilters:
+        got = answers[prefilter]
+        pos, neg = two_best(got["positives"]), two_best(got["negatives"])
+        calibration = threshold_from_scores(pos[:, 0], neg[:, 0], DEFAULT_TARGET_FAR)
+        margin = margin_from_scores(pos, neg, calibration.threshold, DEFAULT_TARGET_FAR)["min_margin"]
+        outcomes, misses = {"right": 0, "wrong": 0, "novel": 0, "ambiguous": 0}, []
+        for truth, answer, (_, path) in zip(truths, got["test"], sets["test"]):
+            decision = decide(answer.scores, calibration.threshold, margin)
+            outcome = ("novel" if decision.novel else "ambiguous" if decision.ambiguous
+                       else "right" if answer.refs[0] == truth else "wrong")
+            outcomes[outcome] += 1
+            if outcome != "right":
+                misses.append({"query": str(path.relative_to(gallery)), "outcome": outcome,
+                               "in_candidates": truth in answer.candidate_trees,
+                               "best": list(zip(answer.refs, answer.scores))})
+        novel = {"novel": 0, "named": 0, "ambiguous": 0}
+        for answer in got["novel"]:
+            decision = decide(answer.scores, calibration.threshold, margin)
+            novel["novel" if decision.novel else "ambiguous" if decision.ambiguous else "named"] += 1
+        tests, nov = max(1, len(got["test"])), max(1, len(got["novel"]))
+        latencies = [a.ms for a in got["test"] + got["novel"]]
+        identifier = identifiers[prefilter]
+        db = Path(store.url.removeprefix("sqlite:///"))
+        results.append({
+            "photos": size, "enrolled_photos": images, "descriptor": descriptor, "prefilter": prefilter,
+            "right": round(outcomes["right"] / tests, 4), "novel": round(novel["novel"] / nov, 4),
+            "ambiguous": round((outcomes["ambiguous"] + novel["ambiguous"]) / (tests + nov), 4),
+            "recall200": round(sum(t in a.candidate_trees for t, a in zip(truths, got["test"])) / tests, 4),
+            "recall_at": {k: round(sum(t in a.candidate_trees[:k] for t, a in zip(truths, got["test"])) / tests, 4)
+                          for k in (1, 10, 25, 50, 100, 200)},
+            "p50_ms": round(percentile(latencies, 50), 1), "p95_ms": round(percentile(latencies, 95), 1),
+            "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "rss_note": "peak of the process that held every pre-filter of this run",
+            "database_mb": file_mb(db, db.with_name(db.name + "-wal")),
+            "index_mb": file_mb(store.index_path) if identifier.votes is None
+            else file_mb(store.index_path, identifier.votes.path),
+            "open_s": open_s[prefilter], "test_queries": len(got["test"]), "novel_queries": len(got["novel"]),
+            "outcomes": outcomes, "novel_outcomes": novel, "threshold": calibration.threshold, "min_margin": margin,
+            "calibration": {"positives": len(pos), "negatives": len(neg),
+                            "false_accept_rate": calibration.false_accept_rate,
+                            "true_accept_rate": calibration.true_accept_rate},
+            "votes": identifier.status()["votes"], "misses": misses, "machine": machine(),
+            "gallery_seed": plan.seed, "command": " ".join(sys.argv),
+        })
+    store.dispose()
+    return results
+
+
+def line(r: dict) -> str:
+    return (f"registry photos={r['photos']} descriptor={r['descriptor']} prefilter={r['prefilter']} "
+            f"right={r['right']:.3f} novel={r['novel']:.3f} ambiguous={r['ambiguous']:.3f} "
+            f"recall200={r['recall200']:.3f} p50_ms={r['p50_ms']:.0f} p95_ms={r['p95_ms']:.0f} rss_mb={r['rss_mb']:.0f}")
+
+
+def report(results: list[Path], out: Path) -> None:
+    """A markdown table and one picture (right / novel / recall@200 against gallery size)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted((json.loads(p.read_text()) for p in results),
+                  key=lambda r: (r["descriptor"], r["prefilter"], r["photos"]))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharex=True)
+    for key, axis in zip(("right", "novel", "recall200"), axes):
+        for series in sorted({(r["descriptor"], r["prefilter"]) for r in rows}):
+            points = [(r["photos"], r[key]) for r in rows if (r["descriptor"], r["prefilter"]) == series]
+            axis.plot(*zip(*points), marker="o", label=f"{series[0]} / {series[1]}")
+        axis.set_xscale("log")
+        axis.set_ylim(0, 1.02)
+        axis.set_title({"right": "right tree (side-lit queries)", "novel": "never-enrolled: novel",
+                        "recall200": "recall@200 of the pre-filter"}[key])
+        axis.set_xlabel("enrolled photos")
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(out.with_suffix(".png"), dpi=110)
+    header = ("| photos | descriptor | pre-filter | right | novel | ambiguous | recall@200 | p50 ms | p95 ms | "
+              "RSS MB | database MB | index MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+    body = "".join(f"| {r['photos']} | {r['descriptor']} | {r['prefilter']} | {r['right']:.3f} | {r['novel']:.3f} | "
+                   f"{r['ambiguous']:.3f} | {r['recall200']:.3f} | {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | "
+                   f"{r['rss_mb']:.0f} | {r['database_mb']:.0f} | {r['index_mb']:.0f} |\n" for r in rows)
+    out.with_suffix(".table.md").write_text(header + body)
+    print(header + body)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    for name in ("run", "measure"):
+        sub = commands.add_parser(name)
+        sub.add_argument("--gallery", type=Path, required=True)
+        sub.add_argument("--work", type=Path, required=True)
+        sub.add_argument("--test-queries", type=int, default=None)
+        sub.add_argument("--novel-queries", type=int, default=None)
+    run = commands.choices["run"]
+    run.add_argument("--sizes", default="1000,10000")
+    run.add_argument("--descriptors", default="auto,sift")
+    run.add_argument("--prefilters", default="votes,bow")
+    one = commands.choices["measure"]
+    one.add_argument("--size", type=int, required=True)
+    one.add_argument("--descriptor", required=True)
+    one.add_argument("--prefilters", default="votes,bow")
+    rep = commands.add_parser("report")
+    rep.add_argument("results", type=Path, nargs="+")
+    rep.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    if args.command == "report":
+        report(args.results, args.out)
+        return 0
+    plan = load_plan(args.gallery)
+    if args.command == "measure":
+        for result in measure(args.work, args.gallery, plan, args.size, args.descriptor, args.prefilters.split(","),
+                              args.test_queries, args.novel_queries):
+            target = args.work / "results" / f"{args.size}-{args.descriptor}-{result['prefilter']}.json"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(json.dumps(result, indent=1))
+            print(line(result), flush=True)
+        return 0
+    print(json.dumps(machine()), flush=True)
+    for size in (int(s) for s in args.sizes.split(",")):
+        print(f"registry: growing the gallery to {size} photos", flush=True)
+        grow(args.work, args.gallery, plan, size)
+        for descriptor in args.descriptors.split(","):
+            prefilters = args.prefilters.split(",")
+            targets = [args.work / "results" / f"{size}-{descriptor}-{p}.json" for p in prefilters]
+            if all(t.exists() for t in targets):
+                for target in targets:
+                    print(line(json.loads(target.read_text())), flush=True)
+                continue
+            command = [sys.executable, __file__, "measure", "--gallery", str(args.gallery), "--work",
+                       str(args.work), "--size", str(size), "--descriptor", descriptor, "--prefilters", args.prefilters]
+            for flag, value in (("--test-queries", args.test_queries), ("--novel-queries", args.novel_queries)):
+                if value:
+                    command += [flag, str(value)]
+            subprocess.run(command, check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""The pre-filter of one identifier: which enrolled photos GV sees (`PREFILTERS`).
+
+- ``votes`` (the default): descriptor votes (`indexer.store.vote_index`), which find a surface
+  under another light among thousands of look-alike photos where the bag of words ranks by light
+  (docs/decisions/registry-prefilter.md);
+- ``bow``: the FAISS BoW search alone.
+
+The vote index is derived data beside the BoW index (``<db>.votes.faiss``). It follows the
+database lazily: when the database generation moved (an enrollment or deletion, here or in
+another process) the next query, or the end of a bulk batch, brings it up by the difference of
+photo sets, reading only the photos added. It is saved after a rebuild and after catch-ups that
+added at least ``SAVE_EVERY`` photos since the last save; a file left behind catches up by the
+same difference when loaded, so a crash costs time, never a photo.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from indexer.serving.disk_full import storage_full_guard
+from indexer.store.database import Store
+from indexer.store.vote_index import VoteIndex, VoteIndexCorrupt, Votes, catch_up, rebuild_from_database
+
+log = logging.getLogger("barkid.prefilter")
+
+PREFILTERS = ("votes", "bow")
+SAVE_EVERY = 500
+
+
+def votes_path(store: Store) -> Path:
+    index = store.index_path
+    return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + ".votes.faiss")
+
+
+class VotePrefilter:
+    """The vote index of one descriptor model, kept in step with the database."""
+
+    def __init__(self, store: Store, descriptor_model: str, dim: int, path: Path | None = None) -> None:
+        self.store = store
+        self.descriptor_model = descriptor_model
+        self.path = Path(path) if path is not None else votes_path(store)
+        self.lock = threading.Lock()
+        self._unsaved = 0
+        try:
+            self.index = VoteIndex.load(self.path)
+            if self.index.dim != dim:
+                raise VoteIndexCorrupt(f"dimension {self.index.dim} != {dim}")
+        except (FileNotFoundError, VoteIndexCorrupt) as error:
+            log.info("vote index %s: %s; built from the database", self.path, error)
+            self.index = VoteIndex(dim, self.path)
+            rebuild_from_database(self.index, store, descriptor_model)
+            self._unsaved = SAVE_EVERY
+        self.refresh()
+
+    def refresh(self) -> tuple[int, int]:
+        """Catch up with the database if its generation moved; returns (photos added, removed)."""
+        if self.store.index_generation() == self.index.generation and self.index.tag == self.descriptor_model:
+            if self._unsaved >= SAVE_EVERY:
+                with self.lock:
+                    self._save()
+            return 0, 0
+        with self.lock:
+            before = self.index.kind, self.index.nlist
+            added, removed = catch_up(self.index, self.store, self.descriptor_model)
+            self._unsaved += added + removed
+            if self._unsaved >= SAVE_EVERY or (self.index.kind, self.index.nlist) != before:
+                self._save()
+            return added, removed
+
+    def _save(self) -> None:
+        try:
+            with storage_full_guard("the vote index"):
+                self.index.save(self.path)
+            self._unsaved = 0
+        except Exception as error:  # the index in memory stays right; a later save catches the file up
+            log.warning("vote index not saved: %s", error)
+
+    def search(self, descriptors: np.ndarray, k: int, admissible: np.ndarray | None = None) -> Votes:
+        """The `k` photos with most votes of the query descriptors (n, d) (`VoteIndex.search`)."""
+        self.refresh()
+        return self.index.search(descriptors, k, admissible)
+
+    def status(self) -> dict:
+        return {"kind": self.index.kind, "nlist": self.index.nlist, "descriptors": self.index.ntotal,
+                "photos": len(self.index.image_ids()), "generation": self.index.generation}

@@ -1,0 +1,341 @@
+"""Descriptor votes: the pre-filter that still finds a surface under another light in a large registry.
+
+A bag of words ranks photos by how alike their word histograms are, and a side-lit photo's
+histogram is closer to other side-lit bark than to its own front-lit photos. Votes look at the
+descriptors themselves: every enrolled descriptor of the served model sits in one FAISS index
+(id = image_id << KEYPOINT_BITS | keypoint); each query descriptor takes its K + 1 nearest stored
+descriptors and each of the first K votes for its photo with the LNBNN weight d_{K+1} − d_i
+(HotSpotter's local naive-Bayes nearest neighbour: a match counts by how much nearer it is than
+the background), a photo at most once per query descriptor. Photos rank by their summed votes.
+
+Kinds: ``flat`` (exact L2, `IndexIDMap2(IndexFlatL2)`) while the index holds fewer than
+``flat_max`` vectors; ``ivfpq`` beyond (FAISS ``IVF{nlist},PQ{m}``: nlist ≈ 4·√n, m bytes a
+vector, trained on a sample of the enrolled descriptors, ``nprobe`` lists searched). The kind
+and nlist are chosen by n at each (re)build; `needs_rebuild` says when n has outgrown them.
+
+The index is derived data like the BoW index: saved atomically with a JSON sidecar (generation,
+kind, checksum) and an ``.npz`` of its photos and their descriptor counts; `catch_up` brings it to
+the database by the difference of photo sets, reading only the descriptors of photos added.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import faiss
+import numpy as np
+from sqlalchemy import select
+
+from indexer.core.files import write_durable
+from indexer.store.blobs import decode_descriptors
+from indexer.store.database import Store
+from indexer.store.schema import SignatureRecord
+
+KEYPOINT_BITS = 12  # up to 4,096 descriptors a photo
+FORMAT = "barkid-vote-index/1"
+DEFAULT_NEIGHBOURS = 5
+DEFAULT_FLAT_MAX = 100_000
+DEFAULT_PQ_M = 32
+DEFAULT_NPROBE = 16
+TRAIN_VECTORS = 200_000
+READ_CHUNK = 256  # photos whose descriptors are read and added at a time
+
+
+class VoteIndexCorrupt(RuntimeError):
+    """The vote index file or its sidecar cannot be read or does not fit together."""
+
+
+@dataclass(frozen=True)
+class Votes:
+    """Best-first photos: ids (m,) int64 image ids, votes (m,) float32 summed LNBNN weights, and
+    pairs: image id -> (P, 2) int64 (query descriptor, the photo's keypoint) of every neighbour
+    the search found in it, nearer neighbours first (what `core.vote_check` verifies)."""
+
+    ids: np.ndarray
+    votes: np.ndarray
+    pairs: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def neighbour_pairs(labels: np.ndarray, neighbours: int, image_ids: np.ndarray) -> dict[int, np.ndarray]:
+    """image id -> (P, 2) (query row, keypoint) of the first `neighbours` columns of `labels`
+    (n, ≥K) that fall in each of `image_ids`, column by column (nearest first)."""
+    found = np.ascontiguousarray(labels[:, :neighbours].T).ravel()  # column-major: rank 1 of every row first
+    rows = np.tile(np.arange(len(labels), dtype=np.int64), neighbours)
+    images = np.where(found >= 0, found >> KEYPOINT_BITS, -1)
+    keep = np.isin(images, image_ids)
+    images, rows, keypoints = images[keep], rows[keep], found[keep] & ((1 << KEYPOINT_BITS) - 1)
+    order = np.argsort(images, kind="stable")
+    images, rows, keypoints = images[order], rows[order], keypoints[order]
+    bounds = np.flatnonzero(np.diff(images)) + 1
+    return {int(group[0]): np.stack([r, k], axis=1)
+            for group, r, k in zip(np.split(images, bounds), np.split(rows, bounds), np.split(keypoints, bounds))
+            if len(group)}
+
+
+def vote_ids(image_id: int, count: int) -> np.ndarray:
+    """(count,) int64 index ids of one photo's descriptors."""
+    return (np.int64(image_id) << KEYPOINT_BITS) + np.arange(count, dtype=np.int64)
+
+
+def lnbnn_votes(distances: np.ndarray, labels: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    """Summed votes per photo from a search of K + 1 neighbours per query descriptor.
+
+    distances (n, K+1) squared L2, labels (n, K+1) index ids (-1: none) -> (image ids (m,),
+    votes (m,)), unsorted. A photo counts once per query descriptor, with its nearest descriptor.
+    """
+    if distances.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.float32)
+    root = np.sqrt(np.maximum(distances, 0.0))
+    background = root[:, neighbours:neighbours + 1]
+    weights = (background - root[:, :neighbours]).ravel()
+    found = labels[:, :neighbours].ravel()
+    rows = np.repeat(np.arange(len(labels), dtype=np.int64), neighbours)
+    keep = (found >= 0) & (labels[:, neighbours:neighbours + 1] >= 0).repeat(neighbours, axis=1).ravel() & (weights > 0)
+    images = found[keep] >> KEYPOINT_BITS
+    weights, rows = weights[keep], rows[keep]
+    _, first = np.unique(rows * (1 << 40) + images, return_index=True)  # row-major: the nearest first
+    images, weights = images[first], weights[first]
+    ids, inverse = np.unique(images, return_inverse=True)
+    return ids.astype(np.int64), np.bincount(inverse, weights=weights).astype(np.float32)
+
+
+class VoteIndex:
+    """The FAISS index of every enrolled descriptor of one model, keyed by photo and keypoint.
+
+    Thread-safe: one lock around every call (a search takes tens of milliseconds).
+    """
+
+    def __init__(self, dim: int, path: Path | str | None = None, *, neighbours: int = DEFAULT_NEIGHBOURS,
+                 flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE) -> None:
+        if neighbours < 1:
+            raise ValueError(f"neighbours must be >= 1, got {neighbours}")
+        self.dim = int(dim)
+        self.path = Path(path) if path is not None else None
+        self.neighbours = int(neighbours)
+        self.flat_max = int(flat_max)
+        self.pq_m = int(pq_m)
+        self.nprobe = int(nprobe)
+        self.generation = -1
+        self.tag = ""
+        self._counts: dict[int, int] = {}
+        self._lock = threading.RLock()
+        self._index: faiss.Index = self._flat()
+        self.kind = "flat"
+        self.nlist = 0
+
+    def _flat(self) -> faiss.Index:
+        return faiss.IndexIDMap2(faiss.IndexFlatL2(self.dim))
+
+    @property
+    def ntotal(self) -> int:
+        return int(self._index.ntotal)
+
+    def image_ids(self) -> set[int]:
+        with self._lock:
+            return set(self._counts)
+
+    def nlist_for(self, n: int) -> int:
+        """IVF lists for n vectors: 4·√n rounded to a power of two (0 below flat_max: flat)."""
+        if n < self.flat_max:
+            return 0
+        return int(2 ** round(math.log2(4 * math.sqrt(n))))
+
+    def needs_rebuild(self) -> bool:
+        """True when n has outgrown the kind (flat past flat_max) or the lists (n 4× past the
+        n they were chosen for)."""
+        wanted = self.nlist_for(self.ntotal)
+        if self.kind == "flat":
+            return wanted > 0
+        return wanted >= 4 * self.nlist or wanted == 0
+
+    def reset(self, nlist: int, training: np.ndarray | None = None) -> None:
+        """Empty the index as flat (nlist 0) or as IVF-PQ of nlist lists trained on `training` (t, d)."""
+        with self._lock:
+            self._counts = {}
+            if nlist <= 0:
+                self._index, self.kind, self.nlist = self._flat(), "flat", 0
+                return
+            quantizer = faiss.IndexFlatL2(self.dim)
+            index = faiss.IndexIVFPQ(quantizer, self.dim, int(nlist), self.pq_m, 8)
+            index.train(np.ascontiguousarray(training, np.float32))
+            index.nprobe = min(self.nprobe, int(nlist))
+            self._index, self.kind, self.nlist = index, "ivfpq", int(nlist)
+
+    def add(self, image_id: int, descriptors: np.ndarray) -> None:
+        """Add one photo's descriptors (n, d) (replacing any it had)."""
+        descriptors = np.ascontiguousarray(descriptors, np.float32)
+        if descriptors.ndim != 2 or (len(descriptors) and descriptors.shape[1] != self.dim):
+            raise ValueError(f"descriptors must be (n, {self.dim}), got {descriptors.shape}")
+        if len(descriptors) >= 1 << KEYPOINT_BITS:
+            raise ValueError(f"at most {(1 << KEYPOINT_BITS) - 1} descriptors a photo, got {len(descriptors)}")
+        with self._lock:
+            if int(image_id) in self._counts:
+                self.remove([image_id])
+            if len(descriptors):
+                self._index.add_with_ids(descriptors, vote_ids(int(image_id), len(descriptors)))
+            self._counts[int(image_id)] = len(descriptors)
+
+    def remove(self, image_ids) -> int:
+        """Remove photos; returns the descriptors removed."""
+        with self._lock:
+            present = [int(i) for i in image_ids if int(i) in self._counts]
+            if not present:
+                return 0
+            ids = np.concatenate([vote_ids(i, self._counts[i]) for i in present])
+            removed = int(self._index.remove_ids(faiss.IDSelectorBatch(len(ids), faiss.swig_ptr(ids))))
+            for i in present:
+                del self._counts[i]
+            return removed
+
+    def search(self, descriptors: np.ndarray, k: int = 200, allowed_ids: np.ndarray | None = None) -> Votes:
+        """The `k` photos with most votes from the query's descriptors (n, d); only `allowed_ids`
+        (image ids) when given."""
+        query = np.ascontiguousarray(descriptors, np.float32)
+        with self._lock:
+            if self.ntotal == 0 or len(query) == 0:
+                return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
+            distances, labels = self._index.search(query, self.neighbours + 1)
+        ids, votes = lnbnn_votes(distances, labels, self.neighbours)
+        if allowed_ids is not None:
+            keep = np.isin(ids, np.asarray(allowed_ids, np.int64))
+            ids, votes = ids[keep], votes[keep]
+        if len(ids) > k:
+            top = np.argpartition(-votes, k - 1)[:k]
+            ids, votes = ids[top], votes[top]
+        order = np.lexsort((ids, -votes))
+        return Votes(ids[order], votes[order], neighbour_pairs(labels, self.neighbours, ids))
+
+    # ------------------------------------------------------------------ disk
+    def _sidecars(self, path: Path) -> tuple[Path, Path]:
+        return path.with_name(path.name + ".json"), path.with_name(path.name + ".photos.npz")
+
+    def save(self, path: Path | str | None = None) -> Path:
+        """Index, photo list and sidecar, each written durably; the sidecar (with both checksums) last."""
+        target = Path(path) if path is not None else self.path
+        if target is None:
+            raise ValueError("no path to save the vote index to")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        sidecar, photos = self._sidecars(target)
+        with self._lock:
+            data = np.asarray(faiss.serialize_index(self._index)).tobytes()
+            ids = np.fromiter(self._counts, np.int64, len(self._counts))
+            counts = np.fromiter(self._counts.values(), np.int64, len(self._counts))
+            buffer = io.BytesIO()
+            np.savez(buffer, ids=ids, counts=counts)
+            listing = buffer.getvalue()
+            meta = {"format": FORMAT, "generation": self.generation, "tag": self.tag, "kind": self.kind,
+                    "nlist": self.nlist, "dim": self.dim, "ntotal": self.ntotal, "pq_m": self.pq_m,
+                    "sha256": hashlib.sha256(data).hexdigest(), "photos_sha256": hashlib.sha256(listing).hexdigest()}
+        write_durable(target, data)
+        write_durable(photos, listing)
+        write_durable(sidecar, json.dumps(meta).encode())
+        self.path = target
+        return target
+
+    @classmethod
+    def load(cls, path: Path | str, **settings) -> VoteIndex:
+        """Read a saved index; FileNotFoundError when absent, VoteIndexCorrupt when damaged."""
+        path = Path(path)
+        self = cls(1, path, **settings)
+        sidecar, photos = self._sidecars(path)
+        if not (path.exists() and sidecar.exists() and photos.exists()):
+            raise FileNotFoundError(f"no vote index at {path}")
+        try:
+            meta = json.loads(sidecar.read_text())
+            data, listing = path.read_bytes(), photos.read_bytes()
+            if meta.get("format") != FORMAT:
+                raise VoteIndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
+            if (hashlib.sha256(data).hexdigest() != meta.get("sha256")
+                    or hashlib.sha256(listing).hexdigest() != meta.get("photos_sha256")):
+                raise VoteIndexCorrupt(f"{path}: its bytes do not match the checksums in {sidecar.name}")
+            index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+            arrays = np.load(io.BytesIO(listing))
+            counts = dict(zip(arrays["ids"].tolist(), arrays["counts"].tolist()))
+        except VoteIndexCorrupt:
+            raise
+        except Exception as exc:  # faiss RuntimeError, json / numpy ValueError
+            raise VoteIndexCorrupt(f"cannot read vote index {path}: {exc}") from exc
+        if index.ntotal != int(meta["ntotal"]) or sum(counts.values()) != index.ntotal:
+            raise VoteIndexCorrupt(f"{path}: content does not match its sidecar")
+        self.dim, self.generation, self.tag = int(meta["dim"]), int(meta["generation"]), str(meta["tag"])
+        self.kind, self.nlist, self.pq_m = str(meta["kind"]), int(meta["nlist"]), int(meta["pq_m"])
+        if self.kind == "ivfpq":
+            faiss.extract_index_ivf(index).nprobe = min(self.nprobe, self.nlist)
+        self._index, self._counts = index, counts
+        return self
+
+
+# ---------------------------------------------------------------------------------- database
+
+
+def _rows(store: Store, descriptor_model: str, image_ids: list[int] | None = None) -> list[tuple[int, int]]:
+    """(image id, descriptor count) of every signature of the model (that has a BoW)."""
+    query = (select(SignatureRecord.image_id, SignatureRecord.descriptor_rows)
+             .where(SignatureRecord.descriptor_model == descriptor_model, SignatureRecord.bow.is_not(None)))
+    if image_ids is not None:
+        query = query.where(SignatureRecord.image_id.in_(image_ids))
+    with store.sessionmaker() as session:
+        return [(int(i), int(n)) for i, n in session.execute(query.order_by(SignatureRecord.image_id)).all()]
+
+
+def database_descriptors(store: Store, descriptor_model: str, image_ids: list[int]) -> dict[int, np.ndarray]:
+    """image id -> descriptors (n, d) float32 of the model, for the given photos."""
+    query = (select(SignatureRecord.image_id, SignatureRecord.descriptor_rows, SignatureRecord.descriptor_cols,
+                    SignatureRecord.descriptor_dtype, SignatureRecord.descriptors)
+             .where(SignatureRecord.descriptor_model == descriptor_model, SignatureRecord.image_id.in_(image_ids)))
+    with store.sessionmaker() as session:
+        return {int(i): decode_descriptors(r, c, t, b) for i, r, c, t, b in session.execute(query).all()}
+
+
+def _add_from_database(index: VoteIndex, store: Store, descriptor_model: str, image_ids: list[int]) -> None:
+    for start in range(0, len(image_ids), READ_CHUNK):
+        chunk = image_ids[start:start + READ_CHUNK]
+        for image_id, descriptors in database_descriptors(store, descriptor_model, chunk).items():
+            index.add(image_id, descriptors)
+
+
+def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str, *, seed: int = 0) -> VoteIndex:
+    """Empty `index` and fill it with every descriptor of the model, at the database's generation
+    (an IVF-PQ index is trained on TRAIN_VECTORS descriptors of photos drawn at random)."""
+    generation = store.index_generation()
+    rows = _rows(store, descriptor_model)
+    total = sum(n for _, n in rows)
+    nlist = index.nlist_for(total)
+    training = None
+    if nlist:
+        rng = np.random.default_rng(seed)
+        per_photo = max(1, total // max(len(rows), 1))
+        drawn = rng.choice(len(rows), size=min(len(rows), TRAIN_VECTORS // per_photo + 1), replace=False)
+        sample = database_descriptors(store, descriptor_model, [rows[i][0] for i in drawn])
+        training = np.concatenate(list(sample.values())).astype(np.float32)
+        nlist = min(nlist, max(1, len(training) // 39))  # FAISS wants ≥ 39 training points a list
+    index.reset(nlist, training)
+    _add_from_database(index, store, descriptor_model, [i for i, _ in rows])
+    index.generation, index.tag = generation, descriptor_model
+    return index
+
+
+def catch_up(index: VoteIndex, store: Store, descriptor_model: str) -> tuple[int, int]:
+    """Bring the index to the database by the difference of photo sets: photos added are read and
+    added, photos gone are removed; rebuilt when n outgrows its kind. Returns (added, removed)."""
+    generation = store.index_generation()
+    if generation == index.generation and index.tag == descriptor_model:
+        return 0, 0
+    if index.tag != descriptor_model:
+        rebuild_from_database(index, store, descriptor_model)
+        return index.ntotal, 0
+    wanted = {i for i, _ in _rows(store, descriptor_model)}
+    have = index.image_ids()
+    added, gone = sorted(wanted - have), sorted(have - wanted)
+    index.remove(gone)
+    _add_from_database(index, store, descriptor_model, added)
+    index.generation = generation
+    if index.needs_rebuild():
+        rebuild_from_database(index, store, descriptor_model)
+    return len(added), len(gone)

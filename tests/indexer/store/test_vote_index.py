@@ -1,0 +1,148 @@
+"""The vote index: LNBNN votes, flat and IVF-PQ kinds, durable files, catch-up with the database.
+
+Descriptors are SIFT's of real rendered bark (`indexer.synth.cropped`), not random vectors: votes
+must find a photo of the same surface under another light among other bark surfaces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from indexer.core.imageio import decode_image
+from indexer.core.signatures import compute_signature, make_backend, preset
+from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
+from indexer.store.database import Store
+from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+from indexer.store.vote_index import (
+    KEYPOINT_BITS, VoteIndex, VoteIndexCorrupt, catch_up, lnbnn_votes, rebuild_from_database, vote_ids,
+)
+from indexer.synth.cropped import Shot, render_cropped_surface
+
+SURFACES = 8
+
+
+@pytest.fixture(scope="module")
+def bark() -> dict[str, dict[int, np.ndarray]]:
+    """SIFT descriptors (n, 128) of 8 rendered surfaces: 'front' (standard, front lamp) and
+    'side' (standard, left lamp, another pose)."""
+    backend = make_backend("sift")
+    conf = preset("sift")
+    out: dict[str, dict[int, np.ndarray]] = {"front": {}, "side": {}}
+    for index in range(SURFACES):
+        _, photos = render_cropped_surface(5, index, [Shot("standard", "front", 0), Shot("standard", "left", 1)])
+        for name, data in zip(("front", "side"), photos):
+            image = decode_image(data, max_side=conf.max_side)
+            out[name][index + 1] = compute_signature(image, None, backend, conf).descriptors.astype(np.float32)
+    return out
+
+
+def test_lnbnn_votes_count_a_photo_once_per_query_descriptor_by_its_nearest_descriptor():
+    photo = 7
+    labels = np.array([[vote_ids(photo, 3)[0], vote_ids(photo, 3)[1], vote_ids(9, 1)[0]]])
+    distances = np.array([[1.0, 4.0, 16.0]])  # sqrt: 1, 2, 4 → background 4 (K + 1 = 3)
+    ids, votes = lnbnn_votes(distances, labels, neighbours=2)
+    assert ids.tolist() == [photo]
+    assert votes.tolist() == [pytest.approx(3.0)]  # 4 − 1, not 4 − 1 + 4 − 2
+
+
+def test_lnbnn_votes_skip_rows_without_a_background_neighbour():
+    labels = np.array([[vote_ids(3, 1)[0], -1]])
+    ids, votes = lnbnn_votes(np.array([[1.0, np.inf]]), labels, neighbours=1)
+    assert len(ids) == 0 and len(votes) == 0
+
+
+def test_votes_find_the_surface_under_another_light_first(bark):
+    index = VoteIndex(128)
+    for image_id, descriptors in bark["front"].items():
+        index.add(image_id, descriptors)
+    assert index.kind == "flat"
+    right = sum(index.search(bark["side"][i], 3).ids[0] == i for i in bark["side"])
+    assert right >= SURFACES - 1
+
+
+def test_ivfpq_kind_keeps_the_ranking(bark):
+    index = VoteIndex(128, flat_max=10, pq_m=16)
+    training = np.concatenate(list(bark["front"].values()))
+    index.reset(16, training)
+    for image_id, descriptors in bark["front"].items():
+        index.add(image_id, descriptors)
+    assert index.kind == "ivfpq" and index.ntotal == len(training)
+    right = sum(index.search(bark["side"][i], 3).ids[0] == i for i in bark["side"])
+    assert right >= SURFACES - 2
+
+
+def test_remove_and_replace_drop_every_descriptor_of_a_photo(bark):
+    index = VoteIndex(128)
+    index.add(1, bark["front"][1])
+    index.add(2, bark["front"][2])
+    assert index.remove([1]) == len(bark["front"][1])
+    assert index.image_ids() == {2}
+    index.add(2, bark["front"][3])
+    assert index.ntotal == len(bark["front"][3])
+    assert 1 not in index.search(bark["side"][1], 5).ids
+
+
+def test_search_keeps_only_admissible_photos(bark):
+    index = VoteIndex(128)
+    for image_id, descriptors in bark["front"].items():
+        index.add(image_id, descriptors)
+    found = index.search(bark["side"][1], 10, allowed_ids=np.array([2, 3]))
+    assert set(found.ids.tolist()) <= {2, 3}
+
+
+def test_add_refuses_more_descriptors_than_an_id_can_hold():
+    with pytest.raises(ValueError, match="at most"):
+        VoteIndex(4).add(1, np.zeros((1 << KEYPOINT_BITS, 4), np.float32))
+
+
+def test_saved_index_loads_identically_and_a_damaged_file_is_refused(bark, tmp_path):
+    index = VoteIndex(128, tmp_path / "votes.faiss")
+    for image_id, descriptors in bark["front"].items():
+        index.add(image_id, descriptors)
+    index.generation = 12
+    path = index.save()
+    loaded = VoteIndex.load(path)
+    assert loaded.generation == 12 and loaded.image_ids() == index.image_ids()
+    assert loaded.search(bark["side"][4], 5).ids.tolist() == index.search(bark["side"][4], 5).ids.tolist()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(VoteIndexCorrupt, match="checksum"):
+        VoteIndex.load(path)
+    with pytest.raises(FileNotFoundError):
+        VoteIndex.load(tmp_path / "absent.faiss")
+
+
+def _enroll(store: Store, image_id: int, descriptors: np.ndarray, model: str = "sift:test") -> None:
+    with store.session() as session:
+        if session.get(Tree, 1) is None:
+            session.add(Tree(id=1, external_ref="t"))
+            session.flush()
+            session.add(Surface(id=1, tree_id=1, label="t_frame-1"))
+            session.flush()
+        session.add(ImageRecord(id=image_id, surface_id=1, path=f"{image_id}.jpg", sha256=f"{image_id:064d}",
+                                width=10, height=10, bytes=1))
+        rows, cols, dtype, blob = encode_descriptors(descriptors)
+        session.add(SignatureRecord(image_id=image_id, descriptor_model=model, n=len(descriptors),
+                                    keypoints=encode_keypoints(np.zeros((len(descriptors), 4), np.float32)),
+                                    descriptor_rows=rows, descriptor_cols=cols, descriptor_dtype=dtype,
+                                    descriptors=blob, bow=encode_bow(np.ones(4, np.float32))))
+        store.bump_index_generation(session)
+
+
+def test_catch_up_reads_only_the_photos_added_and_drops_those_deleted(bark, tmp_path):
+    store = Store(None, tmp_path / "data")
+    for image_id in (1, 2, 3):
+        _enroll(store, image_id, bark["front"][image_id])
+    index = rebuild_from_database(VoteIndex(128), store, "sift:test")
+    assert index.image_ids() == {1, 2, 3} and index.generation == store.index_generation()
+    _enroll(store, 4, bark["front"][4])
+    with store.session() as session:
+        session.delete(session.get(ImageRecord, 2))
+        store.bump_index_generation(session)
+    assert catch_up(index, store, "sift:test") == (1, 1)
+    assert index.image_ids() == {1, 3, 4} and index.generation == store.index_generation()
+    assert index.search(bark["side"][4], 1).ids.tolist() == [4]
+    assert catch_up(index, store, "sift:test") == (0, 0)
+    store.dispose()
