@@ -16,7 +16,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from app.errors import PROBLEM_MEDIA_TYPE, CorsRefused, problem_body, problem_headers, problem_of
+from app.problems import PROBLEM_MEDIA_TYPE, CorsRefused, problem_body, problem_headers, problem_of
 
 ALLOW_HEADERS = ("X-API-Key", "Idempotency-Key", "If-Match", "X-Request-ID", "Content-Type")
 EXPOSE_HEADERS = ("ETag", "Retry-After", "Link", "Location", "X-Request-ID")

@@ -46,8 +46,8 @@ import httpx
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.errors import BadRequest, JobEnded, JobNotEnded, NothingToRetry, not_found
-from app.metrics import Metrics
+from app.problems import BadRequest, JobEnded, JobNotEnded, NothingToRetry, not_found
+from app.prometheus import Metrics
 from app.schemas import CallbackDelivery, EnrollmentJobOut
 from app.settings import Settings
 from indexer.core.files import fsync_dir, write_durable

@@ -26,9 +26,9 @@ from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
-from app.errors import PROBLEM_MEDIA_TYPE, install_error_handlers
-from app.idempotency import IdempotencyMiddleware, document_idempotency
-from app.routes import catalogue, enrollments, health, identifications, identify, keys
+from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
+from app.idempotency_middleware import IdempotencyMiddleware, document_idempotency
+from app.routes import calling_key, catalogue, enrollments, health, identifications, identify
 from app.request_context import RequestContextMiddleware
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
@@ -184,7 +184,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def count_error(status: int) -> None:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
-    routers = (identify.router, catalogue.router, enrollments.router, health.router, keys.router,
+    routers = (identify.router, catalogue.router, enrollments.router, health.router, calling_key.router,
                identifications.router)
     for router in routers:
         app.include_router(router)

@@ -5,7 +5,7 @@ when it is sane (1 to 128 characters of `A-Z a-z 0-9 - _ . : / + = @ ~`), else m
 digits); the id is returned in the `X-Request-ID` header of every answer, is in the access log line,
 the problem body (`request_id`), every log record written while the request runs and the
 identification log. The same middleware counts each request and its latency per route template
-(`app.metrics`), never per raw path.
+(`app.prometheus`), never per raw path.
 """
 
 from __future__ import annotations

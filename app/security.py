@@ -13,7 +13,7 @@ from enum import IntEnum
 
 from sqlalchemy.orm import Session
 
-from app.errors import Forbidden, Unauthorized
+from app.problems import Forbidden, Unauthorized
 from indexer.store.keys import create_api_key, hash_api_key, inactive_reason, lookup_api_key, touch_api_key
 from indexer.store.schema import ApiKey
 

@@ -13,7 +13,7 @@ import threading
 from pathlib import Path
 
 from app.jobs import EnrollmentWorker, StagedPhoto, stage_job, stage_retry
-from app.metrics import Metrics
+from app.prometheus import Metrics
 from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable
 from indexer.serving.admission import SignatureSlots

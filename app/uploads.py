@@ -25,7 +25,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import (
+from app.problems import (
     PROBLEM_MEDIA_TYPE,
     PROBLEMS,
     ApiError,

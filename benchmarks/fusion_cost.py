@@ -5,7 +5,7 @@ on one database, per stage, for 12 MP phone photos.
                      [--weights-dir DIR] [--companion deepbark] [--out result.json]
 
 DATA_DIR is a service data dir enrolled with the fusion (every photo has both signature rows:
-`benchmarks/service_bars.py run --descriptor sift+deepbark` leaves one). Both identifiers open
+`benchmarks/service_accuracy.py run --descriptor sift+deepbark` leaves one). Both identifiers open
 it: SIFT alone reads only the SIFT rows, the fusion both; so both search the same photos, get
 the same BoW candidates (min(200, enrolled)) and differ only by what the fusion adds: the
 learned descriptors of the query's keypoints, and GV of them on every candidate. Each

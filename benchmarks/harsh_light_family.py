@@ -1,7 +1,7 @@
 """Why one bark family fails under harsh side light: SIFT at the service settings, per family ×
 light × pose pair, on the test surfaces of `barkid align` outputs.
 
-The service bars (docs/eval/service_bars.md) enroll each surface from its 4 front-lit photos and
+The service bars (docs/eval/service_accuracy.md) enroll each surface from its 4 front-lit photos and
 identify its 8 side-lit ones. This measures, for the same split and the same signatures
 (`preset("sift")`, the service's GV α = 10, ρ = 0.2 from `indexer.serving.defaults`):
 
@@ -13,7 +13,7 @@ identify its 8 side-lit ones. This measures, for the same split and the same sig
   near-black area the two photos share (Jaccard, in the second photo's frame); the correlation of
   their σ-blurred grey images once aligned; the repeatability of the second photo's keypoints
   that lie on a shadow edge (≥ EDGE of their disk near-black) and of the others;
-- the service_bars protocol: gallery = the front-lit photos of every test surface (both
+- the service_accuracy protocol: gallery = the front-lit photos of every test surface (both
   families), queries = the side-lit photos; per query the GV score of its own surface, of the
   best other surface and of the best surface of another tree (a surface's score = its best
   photo's); rank-1 = own surface strictly first.
@@ -202,7 +202,7 @@ def pair_figures(a: Photo, b: Photo) -> dict:
 
 
 def gallery_scores(photos: list[Photo]) -> list[dict]:
-    """service_bars protocol: front-lit gallery, side-lit queries, service GV; per query the own
+    """service_accuracy protocol: front-lit gallery, side-lit queries, service GV; per query the own
     surface's score, the best other surface's and the best surface's of another tree (a surface
     scores its best photo; the service names trees, and a tree's other surface is not wrong)."""
     gallery = [p for p in photos if p.pose == "front"]

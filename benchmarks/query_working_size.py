@@ -20,7 +20,7 @@ out). Two protocols, both ranked as the service ranks: the BoW top `--candidates
 count (service GV, α and ρ of `indexer.serving.defaults`), ties and the rest by BoW similarity.
 - *all photos* (Table 3.4 protocol): relevant = the other photos of the query's surface;
   P@1 and mAP;
-- *side → front* (what `benchmarks/service_bars.py` serves): side-lit queries (left_*, right_*)
+- *side → front* (what `benchmarks/service_accuracy.py` serves): side-lit queries (left_*, right_*)
   against the front-lit photos only; P@1 = right surface first.
 Also printed: the signature time per scale (wall, one process) and GV time per query. The
 end-to-end latency of a 12 MP photo at a working size is `benchmarks/identify.py

@@ -12,7 +12,7 @@ from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.backends import resolve_descriptors
-from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
 from indexer.serving.identifier import Identifier
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store, default_database_url

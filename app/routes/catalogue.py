@@ -18,9 +18,9 @@ import numpy as np
 from fastapi import APIRouter, Body, File, Form, Header, Query, Request, Response, UploadFile
 from fastapi.responses import FileResponse
 
-from app.admission import SignatureSlot
+from app.signature_slot import SignatureSlot
 from app.deps import AdminKey, EnrollKey, IdentifierDep, LookupKey, MetricsDep, SessionDep, SettingsDep, StoreDep
-from app.errors import PreconditionRequired, not_found, problems
+from app.problems import PreconditionRequired, not_found, problems
 from indexer.serving.errors import AlreadyExists
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
@@ -41,8 +41,8 @@ from app.schemas import (
     TreePatch,
 )
 from indexer.core.imageio import ACCEPTED_FORMATS, ImageError, decode_image, encode_jpeg
-from indexer.serving.catalogue import create_tree as create_tree_row
-from indexer.serving.catalogue import update_tree as update_tree_row
+from indexer.serving.catalogue_edits import create_tree as create_tree_row
+from indexer.serving.catalogue_edits import update_tree as update_tree_row
 from indexer.serving.enrollment import NewSurface
 from indexer.serving.catalogue_queries import (
     find_image,

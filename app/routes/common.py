@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import UploadFile
 
-from app.errors import BadRequest, RepeatedPhoto, TooManyPhotos
-from app.metrics import Metrics
+from app.problems import BadRequest, RepeatedPhoto, TooManyPhotos
+from app.prometheus import Metrics
 from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes

@@ -12,7 +12,7 @@ from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
-from app.errors import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
+from app.problems import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
 from app.jobs import (
     CALLBACK_URL_PATTERN,
     MAX_CALLBACK_URL,

@@ -16,13 +16,13 @@ from fastapi import APIRouter, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import IdentifyKey, LookupKey, SessionDep, StoreDep
-from app.errors import UnknownResource, not_found, problems
+from app.problems import UnknownResource, not_found, problems
 from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
 from app.schemas import RowId, TreeSighting, TreeSightingList, UtcDateTime
 from app.security import Caller, Role
 from indexer.serving.errors import MissingSignature
 from indexer.serving.catalogue_queries import find_tree
-from indexer.serving.identifications import identification_matches_png, sightings_of
+from indexer.serving.kept_identifications import identification_matches_png, sightings_of
 from indexer.store.schema import IdentificationLog, ImageRecord
 
 router = APIRouter(prefix="/v1", tags=["identify"])

@@ -7,9 +7,9 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile
 
-from app.admission import SignatureSlot
+from app.signature_slot import SignatureSlot
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
-from app.errors import problems
+from app.problems import problems
 from app.request_context import current_request_id
 from app.schemas import IdentifyResponse
 from app.uploads import decode_photo, read_photo_bytes

@@ -14,7 +14,7 @@ from urllib.parse import urlencode
 
 from fastapi import Query, Request, Response
 
-from app.errors import InvalidCursor
+from app.problems import InvalidCursor
 from app.schemas import MAX_ROW_ID
 from indexer.serving.cursors import MAX_CURSOR_CHARS, BadCursor, encode_cursor, id_after
 

@@ -12,7 +12,7 @@ from indexer.core.imageio import ImageError, decode_image, read_image, read_mask
 from indexer.core.signatures import DescriptorBackend, SignatureConf, compute_signature
 from indexer.core.vocabulary import Vocabulary, train_vocabulary
 from indexer.pipeline.photos import PhotoItem, discover_photos, hold_out
-from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
 from indexer.serving.errors import DuplicateImage
 from indexer.serving.identifier import Identifier
 

@@ -37,7 +37,7 @@ from indexer.core.vocabulary import Vocabulary
 from indexer.serving.backends import register_model, resolve_descriptors
 from indexer.serving.blas import BlasLimit
 from indexer.serving.candidates import CandidateSignature, load_candidates, other_photos
-from indexer.serving.catalogue import validate_location
+from indexer.serving.catalogue_edits import validate_location
 from indexer.serving.defaults import (
     COMPLETED_SURFACES,
     COMPLETION_PHOTOS,
@@ -55,8 +55,8 @@ from indexer.serving.disk_full import storage_full_guard
 from indexer.serving.enrollment import enroll_image
 from indexer.serving.errors import IdentifyError
 from indexer.serving.geo import admissible_image_ids
-from indexer.serving.identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.serving.index_sync import IndexSync
+from indexer.serving.kept_identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from app import keys as keys_cli
-from app.keys import create_key
+from app import keys_cli
+from app.keys_cli import create_key
 from app.settings import Settings
 from indexer.core.imageio import encode_jpeg
 from indexer.store.database import Store

@@ -7,7 +7,7 @@ import zipfile
 
 import pytest
 
-from app import keys as keys_cli
+from app import keys_cli
 from app import serve
 from app.security import Role
 from app.settings import Settings

@@ -7,7 +7,7 @@ import httpx
 import numpy as np
 import pytest
 
-from app.keys import create_key
+from app.keys_cli import create_key
 from app.settings import Settings
 from indexer.core.imageio import decode_image
 from tests.app.conftest import assert_problem, photos_of

@@ -7,7 +7,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.keys import create_key
+from app.keys_cli import create_key
 from app.settings import Settings
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.enroll import train_vocabulary_from

@@ -28,7 +28,7 @@ from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.index import cli as index_cli
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.candidates import other_photos
-from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
 from indexer.serving.defaults import GV_ALPHA, GV_RHO
 from indexer.serving.errors import DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
 from indexer.serving.identifier import Identifier

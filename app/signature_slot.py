@@ -18,7 +18,7 @@ from app.deps import ServiceDep
 def signature_slot(service: ServiceDep) -> Iterator[None]:
     """Hold a signature slot while the route runs; `Busy` (503 + Retry-After) when none can be had."""
     slots = service.signature_slots
-    slots.acquire()  # Busy is answered 503 busy with Retry-After (app.errors)
+    slots.acquire()  # Busy is answered 503 busy with Retry-After (app.problems)
     try:
         yield
     finally:

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Render the held-out forests of the bars (docs/eval/service_bars.md, docs/eval/fusion.md) from
+# Render the held-out forests of the bars (docs/eval/service_accuracy.md, docs/eval/fusion.md) from
 # their seeds, and crop them: standard light (7171), harsh light (7272), the held-out family
 # blocky (7373), and the never-enrolled forests (7474 standard, 7575 harsh).
-# Usage: scripts/render_bars.sh [OUT]   (default /work/data/bars; forests already there are kept)
+# Usage: scripts/render_eval_forests.sh [OUT]   (default /work/data/bars; forests already there are kept)
 # ≈ 20 min of 2 cores. Each step prints its progress; a finished forest is skipped.
 set -euo pipefail
 OUT=${1:-/work/data/bars}

@@ -7,7 +7,7 @@ from datetime import datetime, timedelta, timezone
 
 import pytest
 
-from indexer.serving.identifications import expiry, keep_query_photo, purge_expired_photos
+from indexer.serving.kept_identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.store.database import Store
 from indexer.store.schema import IdentificationLog
 

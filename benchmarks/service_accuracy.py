@@ -1,13 +1,13 @@
 """The service-level bars, as a user meets them: enroll each surface from its front-lit photos,
 calibrate, identify its side-lit photos and photos of never-enrolled trees over HTTP.
 
-    .venv/bin/python benchmarks/service_bars.py run --forest harsh --descriptor sift
+    .venv/bin/python benchmarks/service_accuracy.py run --forest harsh --descriptor sift
                      [--bars /work/data/bars] [--work /work/data/servicebars]
                      [--weights-dir DIR] [--normalise clahe:2:8] [--tag NAME]
                      [--limit-surfaces N] [--limit-novel-surfaces N] [--k 1000]
                      [--tilt DEG] [--similarity-tolerance T|off]
-    .venv/bin/python benchmarks/service_bars.py table RESULT.json [RESULT.json ...]
-    .venv/bin/python benchmarks/service_bars.py plot RESULT.json [RESULT.json ...] --out scores.png
+    .venv/bin/python benchmarks/service_accuracy.py table RESULT.json [RESULT.json ...]
+    .venv/bin/python benchmarks/service_accuracy.py plot RESULT.json [RESULT.json ...] --out scores.png
 
 One run, for a forest (`standard` or `harsh`: BARS/<forest>-forest, the split of
 BARS/<forest>-crops/splits.json, the never-enrolled trees of BARS/novel-<forest>-forest) and a
@@ -39,7 +39,7 @@ names its tree first; `ambiguous` answers are never right (no single tree is nam
 the right tree first is counted apart); `wrong` names another tree; `novel` is novel. A
 never-enrolled query is `novel` (what it should be), `named` or `ambiguous`. Writes
 WORK/<forest>-<descriptor>[-limN]/result.json and prints one line
-`service_bars forest=F descriptor=D right=R novel_ok=N p50_ms=P ...`.
+`service_accuracy forest=F descriptor=D right=R novel_ok=N p50_ms=P ...`.
 """
 
 from __future__ import annotations
@@ -387,7 +387,7 @@ def run(args: argparse.Namespace) -> dict:
 def summary_line(result: dict) -> str:
     """The run's one machine-readable line."""
     t, n, ms = result["test"]["rate"], result["never_enrolled"]["rate"], result["wall_ms"]
-    return (f"service_bars forest={result['forest']} descriptor={result['descriptor']} "
+    return (f"service_accuracy forest={result['forest']} descriptor={result['descriptor']} "
             f"right={t['right']:.3f} wrong={t['wrong']:.3f} novel={t['novel']:.3f} ambiguous={t['ambiguous']:.3f} "
             f"novel_ok={n['novel']:.3f} queries={result['test']['queries']}+{result['never_enrolled']['queries']} "
             f"threshold={result['calibration']['threshold']:g} margin={result['calibration']['min_margin']:g} "

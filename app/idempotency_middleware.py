@@ -30,7 +30,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import (
+from app.problems import (
     PROBLEM_MEDIA_TYPE,
     PROBLEMS,
     ApiError,

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import LookupKey
-from app.errors import problems
+from app.problems import problems
 
 router = APIRouter(prefix="/v1", tags=["keys"])
 

@@ -1,4 +1,4 @@
-"""The pure parts of `benchmarks/service_bars.py`: which photos of a synth manifest are front-lit
+"""The pure parts of `benchmarks/service_accuracy.py`: which photos of a synth manifest are front-lit
 (enrolled) and side-lit (queried), and how identify answers are counted."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.service_bars import (
+from benchmarks.service_accuracy import (
     NOVEL_OUTCOMES,
     TEST_OUTCOMES,
     outcome_of,
