@@ -15,7 +15,7 @@ from collections.abc import Iterable
 
 from sqlalchemy import Delete, Select, delete, select
 
-from indexer.serving.disk_full import is_storage_full, storage_full_guard
+from indexer.serving.storage_full import is_storage_full, storage_full_guard
 from indexer.serving.errors import UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.photo_files import remove_unreferenced

@@ -38,7 +38,7 @@ from sqlalchemy.orm import Session
 from indexer.core.files import sha256_bytes
 from indexer.core.imageio import decode_image, photo_size
 from indexer.serving.catalogue_edits import get_or_create_tree, new_surface_label
-from indexer.serving.disk_full import storage_full_guard
+from indexer.serving.storage_full import storage_full_guard
 from indexer.serving.errors import AlreadyExists, DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.photo_files import remove_unreferenced, store_mask, store_photo

@@ -51,7 +51,6 @@ from indexer.serving.defaults import (
     QUERY_MAX_SIDE,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
-from indexer.serving.disk_full import storage_full_guard
 from indexer.serving.enrollment import enroll_image
 from indexer.serving.errors import IdentifyError
 from indexer.serving.geo import admissible_image_ids
@@ -63,6 +62,7 @@ from indexer.serving.reindex import reindex
 from indexer.serving.results import Candidate, IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
+from indexer.serving.storage_full import storage_full_guard
 from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent

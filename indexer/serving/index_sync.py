@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from indexer.serving.disk_full import is_storage_full, storage_full_guard
+from indexer.serving.storage_full import is_storage_full, storage_full_guard
 from indexer.store.bow_index import BowIndex, Consistency, ensure_consistent, rebuild_from_database
 from indexer.store.database import Store
 
