@@ -12,7 +12,7 @@ import os
 import threading
 from pathlib import Path
 
-from app.jobs import EnrollmentWorker, StagedPhoto, stage_job, stage_retry
+from app.jobs.worker import EnrollmentWorker, StagedPhoto, stage_job, stage_retry
 from app.prometheus import Metrics
 from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
 from app.problems import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
-from app.jobs import (
+from app.jobs.worker import (
     CALLBACK_URL_PATTERN,
     MAX_CALLBACK_URL,
     StagedPhoto,
