@@ -21,6 +21,7 @@ from starlette.types import Scope
 from app.problems import NOT_READY_RETRY_AFTER_S, ModelNotReady, ServiceStarting
 from app.prometheus import Metrics
 from app.security import API_KEY_HEADER, Caller, Role, authenticate
+from app.jobs.bulk_enrollment import BulkEnrollment
 from app.service import Service, ServiceUnavailable
 from app.settings import Settings
 from indexer.serving.identifier import Identifier
@@ -77,6 +78,15 @@ def get_identifier(service: ServiceDep) -> Identifier:
 
 
 IdentifierDep = Annotated[Identifier, Depends(get_identifier)]
+
+
+def get_bulk_enrollment(service: ServiceDep) -> BulkEnrollment:
+    if service.bulk is None:
+        raise ServiceStarting("bulk enrollment is not started yet", retry_after_s=1)
+    return service.bulk
+
+
+BulkEnrollmentDep = Annotated[BulkEnrollment, Depends(get_bulk_enrollment)]
 
 
 class RequireKey:

@@ -162,14 +162,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                         weights_dir=settings.weights_dir)
         if service.try_identifier() is None:
             log.warning("not ready: %s", service.identifier_error)
-        service.start_worker()
+        service.start_bulk_enrollment()
         if demo is not None:
             print(f"\nbarkid demo ready. Identify a held-out photo with:\n\n  {demo.curl(settings.public_url)}\n",
                   flush=True)
         try:
             yield
         finally:
-            service.worker.stop()
+            service.bulk.stop()
             service.close()
 
     app = FastAPI(

@@ -1,4 +1,4 @@
-"""The running service's state: settings, store, metrics, the identifier and the enrollment worker.
+"""The running service's state: settings, store, metrics, the identifier and bulk enrollment.
 
 One `Service` per app (kept on `app.state.service`); the routes reach it through `app.deps`. The
 identifier is opened at start and, while the database has no vocabulary yet, again on each use, so a
@@ -10,9 +10,8 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from pathlib import Path
 
-from app.jobs.worker import EnrollmentWorker, StagedPhoto, stage_job, stage_retry
+from app.jobs.bulk_enrollment import BulkEnrollment
 from app.prometheus import Metrics
 from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable
@@ -23,7 +22,6 @@ from indexer.serving.errors import NotReady
 from indexer.serving.housekeeping import sweep
 from indexer.serving.identifier import Identifier
 from indexer.store.database import Store
-from indexer.store.schema import EnrollmentJob
 
 log = logging.getLogger("barkid.app")
 
@@ -45,7 +43,7 @@ class Service:
         self.signature_slots = SignatureSlots(settings.signature_slots, settings.signature_queue,
                                               settings.busy_retry_after_s)
         self.store: Store | None = None
-        self.worker: EnrollmentWorker | None = None
+        self.bulk: BulkEnrollment | None = None
         self.startup_notes: list[str] = []
         self._identifier: Identifier | None = None
         self._identifier_error: str | None = "not started"
@@ -60,38 +58,15 @@ class Service:
         self.store = Store(self.settings.resolved_database_url, self.settings.data_dir, upgrade=True)
         return self.store
 
-    def start_worker(self) -> None:
+    def start_bulk_enrollment(self) -> None:
         """Resume or fail the bulk jobs a previous process left (notes in `startup_notes`), sweep
         what a crash left behind (`housekeeping.sweep`), then start the enrollment worker."""
         assert self.store is not None, "open_store first"
-        self.worker = EnrollmentWorker(self, self.store, self.settings, self.metrics)
-        self.startup_notes.extend(self.worker.recover())
+        self.bulk = BulkEnrollment(self, self.store, self.settings, self.metrics)
+        self.startup_notes.extend(self.bulk.recover())
         counts = sweep(self.store)
         self.startup_notes.append("start-up sweep: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-        self.worker.start()
-
-    def stage_enrollment(self, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,
-                         params: dict[str, object], callback_url: str | None = None) -> EnrollmentJob:
-        """Commit a bulk job of the photos staged under `staging` and wake the worker for it."""
-        assert self.store is not None, "open_store first"
-        job = stage_job(self.store, self.settings.data_dir, staging, photos, key_id=key_id, params=params,
-                        callback_url=callback_url)
-        if self.worker is not None:
-            self.worker.wake()
-        return job
-
-    def cancel_enrollment(self, job_id: int) -> None:
-        """Cancel a queued or running bulk job (the worker finishes the photo in hand)."""
-        assert self.worker is not None, "start_worker first"
-        self.worker.cancel(job_id)
-
-    def retry_enrollment(self, job_id: int, *, key_id: int | None) -> EnrollmentJob:
-        """A new bulk job over an ended job's failed and cancelled items, and wake the worker for it."""
-        assert self.store is not None, "open_store first"
-        job = stage_retry(self.store, self.settings, job_id, key_id=key_id)
-        if self.worker is not None:
-            self.worker.wake()
-        return job
+        self.bulk.start()
 
     def close(self) -> None:
         if self._identifier is not None:

@@ -1,71 +1,38 @@
-"""Bulk enrollment jobs: uploaded photos are staged on disk, queued in the database, and enrolled
-by one background thread. Jobs survive a restart; a client can list, cancel and retry them, and be
-called back when one ends.
+"""The enrollment worker: one background thread that enrolls the photos of queued jobs, oldest job
+first, through `Identifier.enroll_image(..., enrollment_item_id=...)`, which marks the item done in
+the same transaction that inserts the image: an item is done ⇔ its image is enrolled.
 
-Life of a job:
-
-1. `stage_job` (in the request): every uploaded photo is written under
-   `<data_dir>/uploads/job-<token>/` and fsynced; then one transaction inserts the job and one
-   item per photo. Only after that commit is the request answered 202, so every acknowledged
-   photo is on disk and in the database.
-2. `EnrollmentWorker` picks queued/running jobs oldest first and enrolls their pending items one
-   by one through `Identifier.enroll_image(..., enrollment_item_id=...)`, which marks the item done
-   in the same transaction that inserts the image: an item is done ⇔ its image is enrolled.
-   A failing photo marks only its item failed, with the reason; its staged file is kept (for
-   `keep_failed_photos_hours`) so that a retry can enroll it again.
-3. A cancel (`cancel_job`) marks the job and its unprocessed items cancelled in one commit; the
-   worker checks the job's status before each photo, so it stops after the photo in hand.
-4. A retry (`stage_retry`) is a new job over the failed and cancelled items whose photos are still
-   kept: each photo is hard-linked into the new job's folder, the job committed, then the old link
-   removed, so a crash at any point leaves the photo in one job or the other.
-5. When a job with a `callback_url` ends, `CallbackSender` (its own thread: the worker never waits
-   on a client's server) POSTs the job summary, retrying with backoff, and keeps a delivery record
-   on the job (`callback`).
-6. On start (`recover`), jobs left queued or running by a crash are resumed from their pending
-   items; an item whose staged file is gone is failed with that reason; when no identifier can be
-   opened (no vocabulary, model missing) the job is failed with the reason, never silently dropped.
-   Cancelled jobs stay cancelled; callbacks not yet settled are sent again.
+A failing photo marks only its item failed, with the reason; its staged file is kept (for
+`keep_failed_photos_hours`) so that a retry can enroll it again. A cancel marks the job and its
+unprocessed items cancelled in one commit; the worker checks the job's status before each photo, so
+it stops after the photo in hand. On start (`recover`), jobs left queued or running by a crash are
+resumed from their pending items; an item whose staged file is gone is failed with that reason; when
+no identifier can be opened (no vocabulary, model missing) the job is failed with the reason, never
+silently dropped. Cancelled jobs stay cancelled; callbacks not yet settled are sent again.
 """
 
 from __future__ import annotations
 
-import heapq
 import logging
-import os
-import secrets
 import shutil
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import timedelta
-from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
-import httpx
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.problems import BadRequest, JobEnded, JobNotEnded, NothingToRetry, not_found
+from app.jobs.callbacks import CallbackSender
+from app.jobs.staging import remove_if_empty
+from app.problems import JobEnded, not_found
 from app.prometheus import Metrics
-from app.schemas import CallbackDelivery, EnrollmentJobOut
 from app.settings import Settings
-from indexer.core.files import fsync_dir, write_durable
 from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
 from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.enrollment import NewSurface
-from indexer.serving.enrollment_jobs import (
-    ENDED,
-    PENDING,
-    cancel_job,
-    claim_job,
-    find_job,
-    job_counts,
-    job_status,
-    jobs_with_callbacks_due,
-    retry_candidates,
-)
+from indexer.serving.enrollment_jobs import ENDED, PENDING, cancel_job, claim_job, find_job, job_status, jobs_with_callbacks_due
 from indexer.serving.errors import DuplicateImage, IdentifyError, NotFound, StorageFull
 from indexer.serving.identifier import Identifier
 from indexer.store.database import Store
@@ -73,9 +40,6 @@ from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface, utcnow
 
 log = logging.getLogger("barkid.jobs")
 
-# A callback URL: http or https, no spaces or control characters (the rest is checked by `checked_callback_url`).
-CALLBACK_URL_PATTERN = r"^[hH][tT][tT][pP][sS]?://[^\s\x00-\x1f\x7f]+$"
-MAX_CALLBACK_URL = 2000
 # How often an idle worker removes the kept photos of jobs that ended longer ago than the setting.
 PRUNE_EVERY_S = 600.0
 
@@ -91,262 +55,6 @@ class IdentifierSource(Protocol):
     @property
     def signature_slots(self) -> SignatureSlots: ...
 
-
-@dataclass(frozen=True)
-class StagedPhoto:
-    """A photo written under the job's upload folder, and where it should be enrolled."""
-
-    file_name: str  # as uploaded (or its path inside the zip)
-    path: Path  # absolute path of the staged copy
-    tree_ref: str | None = None
-    surface_label: str | None = None
-    surface_id: int | None = None
-
-
-def checked_callback_url(url: str | None) -> str | None:
-    """`url` when it is an absolute http(s) URL with a host that httpx can send to; 400 otherwise
-    (checked before any photo is read)."""
-    if url is None:
-        return None
-    try:
-        parsed = httpx.URL(url)
-        ok = (parsed.scheme in ("http", "https") and bool(parsed.host) and len(url) <= MAX_CALLBACK_URL
-              and (parsed.port is None or 1 <= parsed.port <= 65535))
-    except Exception:  # httpx.InvalidURL and the errors of odd ports or hosts
-        ok = False
-    if not ok:
-        raise BadRequest(f"callback_url {url[:200]!r} is not an absolute http:// or https:// URL with a host")
-    return url
-
-
-def new_staging_dir(uploads_dir: Path) -> Path:
-    """A fresh folder for one job's photos (`uploads/job-<random>`)."""
-    uploads_dir.mkdir(parents=True, exist_ok=True)
-    path = uploads_dir / f"job-{secrets.token_hex(8)}"
-    path.mkdir()
-    return path
-
-
-def stage_job(store: Store, data_dir: Path, staging: Path, photos: list[StagedPhoto], *, key_id: int | None,
-              params: dict[str, object], callback_url: str | None = None,
-              retry_of: int | None = None) -> EnrollmentJob:
-    """Commit a queued job with one item per staged photo (after fsyncing the staging folder);
-    paths are stored relative to `data_dir`. With `callback_url`, its delivery starts pending."""
-    fsync_dir(staging)
-    fsync_dir(staging.parent)
-    data_dir = data_dir.resolve()
-    with store.session() as session:
-        job = EnrollmentJob(status="queued", key_id=key_id, total=len(photos), retry_of=retry_of,
-                            callback_url=callback_url,
-                            callback=new_delivery() if callback_url else None,
-                            params={**params, "staging": staging.resolve().relative_to(data_dir).as_posix()})
-        session.add(job)
-        session.flush()
-        for photo in photos:
-            session.add(EnrollmentItem(
-                job_id=job.id, file_name=photo.file_name[:1000], status="queued",
-                staged_path=photo.path.resolve().relative_to(data_dir).as_posix(),
-                tree_ref=photo.tree_ref, surface_label=photo.surface_label, surface_id=photo.surface_id))
-    return job
-
-
-def _link_durably(old: Path, new: Path) -> None:
-    """`new` names the bytes of `old` (a hard link; a durable copy where links are refused)."""
-    try:
-        os.link(old, new)
-    except FileNotFoundError:
-        raise
-    except OSError:
-        with open(old, "rb") as source:
-            write_durable(new, source)
-
-
-def stage_retry(store: Store, settings: Settings, job_id: int, *, key_id: int | None) -> EnrollmentJob:
-    """A new queued job over the failed and cancelled items of an ended job whose photos are kept.
-
-    Each photo is hard-linked into the new job's folder, the job committed, then the old name
-    removed (so the original items can be retried only once). The new job has the original's
-    targets, descriptor model and callback URL, and `retry_of` = `job_id`. 404 unknown job,
-    409 `job-not-ended` while it is queued or running, 409 `nothing-to-retry`.
-    """
-    data_dir = settings.data_dir
-    with store.sessionmaker() as session:
-        job = find_job(session, job_id)
-        if job is None:
-            raise not_found("enrollment job", job_id)
-        if job.status in PENDING:
-            raise JobNotEnded(f"enrollment job {job_id} is {job.status}; retry it once it has ended "
-                              "(or cancel it first)", job_status=job.status)
-        candidates = [(i.file_name, i.staged_path, i.tree_ref, i.surface_label, i.surface_id)
-                      for i in retry_candidates(session, job_id)]
-        params = {k: v for k, v in (job.params or {}).items() if k == "descriptor_model"}
-        callback_url, status = job.callback_url, job.status
-    kept = [c for c in candidates if c[1] and (data_dir / c[1]).is_file()]
-    if not kept:
-        why = ("it has no failed or cancelled item" if not candidates else
-               f"the photos of its {len(candidates)} failed or cancelled items are no longer kept "
-               f"(kept {settings.keep_failed_photos_hours:g} h after a job ends, and retried only once)")
-        raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: {why}", job_status=status)
-    staging = new_staging_dir(settings.uploads_dir)
-    old_paths: list[Path] = []
-    try:
-        photos: list[StagedPhoto] = []
-        for file_name, staged_path, tree_ref, label, surface_id in kept:
-            old = data_dir / staged_path
-            new = staging / old.name
-            try:
-                _link_durably(old, new)
-            except FileNotFoundError:  # removed meanwhile (a concurrent retry, or pruned)
-                continue
-            old_paths.append(old)
-            photos.append(StagedPhoto(file_name, new, tree_ref, label, surface_id))
-        if not photos:
-            raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: its photos were just taken "
-                                 "by another retry or removed", job_status=status)
-        new_job = stage_job(store, data_dir, staging, photos, key_id=key_id, params=params,
-                            callback_url=callback_url, retry_of=job_id)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    for old in old_paths:
-        old.unlink(missing_ok=True)
-    if old_paths:
-        remove_if_empty(old_paths[0].parent)
-    return new_job
-
-
-def remove_if_empty(folder: Path) -> None:
-    """Remove a job's upload folder once it holds no photo."""
-    try:
-        if folder.is_dir() and not any(p.is_file() for p in folder.iterdir()):
-            shutil.rmtree(folder, ignore_errors=True)
-    except OSError:
-        pass
-
-
-def job_summary(session: Session, job: EnrollmentJob, items: list | None = None) -> EnrollmentJobOut:
-    """A job with its counts by status and progress (and `items` when given): the body of the job
-    routes and of the end-of-job callback."""
-    counts = job_counts(session, job.id)
-    done, failed, cancelled = counts.get("done", 0), counts.get("failed", 0), counts.get("cancelled", 0)
-    total = job.total or sum(counts.values())
-    processed = done + failed + cancelled
-    record = job.callback if isinstance(job.callback, dict) else None
-    return EnrollmentJobOut(id=job.id, status=job.status, total=total, done=done, failed=failed,
-                            cancelled=cancelled, pending=total - processed,
-                            progress=round(processed / total, 4) if total else 1.0, error=job.error,
-                            created=job.created, updated=job.updated, retry_of=job.retry_of,
-                            callback_url=job.callback_url,
-                            callback=CallbackDelivery(**record) if record is not None else None, items=items)
-
-
-# ---------------------------------------------------------------------------------------- callbacks
-
-
-def new_delivery() -> dict[str, Any]:
-    """The delivery record of a callback not tried yet."""
-    return {"state": "pending", "attempts": 0, "last_status": None, "last_error": None, "delivered_at": None}
-
-
-class CallbackSender:
-    """One thread that POSTs the summary of each ended job to its `callback_url`.
-
-    Deliveries are tried `callback_attempts` times, waiting `callback_backoff_s`, then twice as long
-    before each further try; a 2xx answer settles it. Every try is written to the job's delivery
-    record, so a restart sends the unsettled ones again (`EnrollmentWorker.recover`). `busy(job_id)`
-    says the worker is still on that job (its summary would not be final yet).
-    """
-
-    def __init__(self, store: Store, settings: Settings, busy: Callable[[int], bool]) -> None:
-        self.store = store
-        self.settings = settings
-        self.busy = busy
-        self._due: list[tuple[float, int]] = []  # (time.monotonic() when due, job id), a heap
-        self._lock = threading.Lock()
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="barkid-callbacks", daemon=True)
-        self._thread.start()
-
-    def stop(self, timeout: float = 10.0) -> None:
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-
-    def notify(self, job_id: int, delay_s: float = 0.0) -> None:
-        """Deliver the callback of `job_id` (if it has one and has ended) after `delay_s`."""
-        with self._lock:
-            heapq.heappush(self._due, (time.monotonic() + delay_s, job_id))
-        self._wake.set()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            with self._lock:
-                now = time.monotonic()
-                ready = self._due[0][1] if self._due and self._due[0][0] <= now else None
-                if ready is not None:
-                    heapq.heappop(self._due)
-                wait = None if ready is not None else (self._due[0][0] - now if self._due else 60.0)
-            if ready is None:
-                self._wake.wait(wait)
-                self._wake.clear()
-                continue
-            try:
-                again = self._deliver(ready)
-            except Exception:  # a database hiccup: try again later, never end the thread
-                log.exception("callback of enrollment job %s", ready)
-                again = self.settings.callback_backoff_s
-            if again is not None:
-                self.notify(ready, again)
-
-    def _deliver(self, job_id: int) -> float | None:
-        """One try; the delay before the next one, or None when settled (or nothing to send)."""
-        if self.busy(job_id):
-            return 0.2
-        with self.store.sessionmaker() as session:
-            job = find_job(session, job_id)
-            if job is None or job.callback_url is None or job.status not in ENDED:
-                return None
-            record = dict(job.callback) if isinstance(job.callback, dict) else new_delivery()
-            if record.get("state") != "pending":
-                return None
-            url = job.callback_url
-            body = job_summary(session, job).model_dump(mode="json")
-        status: int | None = None
-        error: str | None = None
-        try:
-            with httpx.Client(timeout=self.settings.callback_timeout_s, follow_redirects=False,
-                              trust_env=False) as client:
-                answer = client.post(url, json=body, headers={"User-Agent": "barkid"})
-            status = answer.status_code
-            if not 200 <= status < 300:
-                error = f"answered {status}"
-        except Exception as exc:  # unreachable, refused, timed out, a URL httpx cannot use
-            error = f"{type(exc).__name__}: {exc}"[:500]
-        record["attempts"] = int(record.get("attempts") or 0) + 1
-        record["last_status"], record["last_error"] = status, error
-        if error is None:
-            record["state"], record["delivered_at"] = "delivered", utcnow().isoformat()
-        elif record["attempts"] >= self.settings.callback_attempts:
-            record["state"] = "failed"
-        with self.store.session() as session:
-            job = find_job(session, job_id)
-            if job is not None:
-                job.callback = record
-        if record["state"] == "delivered":
-            log.info("enrollment job %s: callback delivered (%s)", job_id, status)
-            return None
-        if record["state"] == "failed":
-            log.warning("enrollment job %s: callback given up after %s tries: %s", job_id, record["attempts"], error)
-            return None
-        return self.settings.callback_backoff_s * 2 ** (record["attempts"] - 1)
-
-
-# ---------------------------------------------------------------------------------------- worker
 
 
 class EnrollmentWorker:

@@ -2,41 +2,20 @@
 
 from __future__ import annotations
 
-import shutil
-from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, Query, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
-from sqlalchemy.orm import Session
 
-from app.deps import EnrollKey, IdentifierDep, ServiceDep, SessionDep
-from app.problems import BadArchive, BadRequest, PhotoTooLarge, TooManyPhotos, not_found, problems
-from app.jobs.worker import (
-    CALLBACK_URL_PATTERN,
-    MAX_CALLBACK_URL,
-    StagedPhoto,
-    checked_callback_url,
-    job_summary,
-    new_staging_dir,
-)
+from app.deps import BulkEnrollmentDep, EnrollKey, IdentifierDep, SessionDep
+from app.jobs.callbacks import CALLBACK_URL_PATTERN, MAX_CALLBACK_URL, checked_callback_url
+from app.jobs.staging import BulkUpload
+from app.jobs.summary import item_summary, job_summary
+from app.problems import BadRequest, not_found, problems
 from app.routes.pages import CURSOR, cursor_after, next_link, read_cursor
-from app.schemas import NO_NUL, EnrollmentItemList, EnrollmentItemOut, EnrollmentJobList, EnrollmentJobOut, RowId
-from app.uploads import check_bark_id_zip, extract_member, human_bytes, safe_file_name
-from indexer.core.files import write_durable
-from indexer.core.imageio import ImageError
-from indexer.core.naming import surface_to_tree_ref
-from indexer.serving.catalogue_queries import find_surface
-from indexer.serving.enrollment_jobs import (
-    ITEM_STATUSES,
-    JOB_STATUSES,
-    find_job,
-    job_items,
-    list_items,
-    list_jobs,
-)
-from indexer.store.schema import EnrollmentItem, EnrollmentJob
+from app.schemas import NO_NUL, EnrollmentItemList, EnrollmentJobList, EnrollmentJobOut, RowId
+from indexer.serving.enrollment_jobs import ITEM_STATUSES, JOB_STATUSES, find_job, list_items, list_jobs
 
 router = APIRouter(prefix="/v1", tags=["bulk enrollment"])
 
@@ -59,53 +38,40 @@ MAX_PAGE_LIMIT = 200
 LIMIT = Query(ge=1, le=MAX_PAGE_LIMIT, description="Most rows in the page")
 
 
-def item_out(item: EnrollmentItem) -> EnrollmentItemOut:
-    return EnrollmentItemOut(id=item.id, file_name=item.file_name, status=item.status, error=item.error,
-                             tree_ref=item.tree_ref, surface_label=item.surface_label, surface_id=item.surface_id,
-                             image_id=item.image_id)
-
-
-def job_out(session: Session, job: EnrollmentJob, with_items: bool) -> EnrollmentJobOut:
-    """A job with its counts by status, progress and (with `with_items`) every file's outcome."""
-    items = [item_out(i) for i in job_items(session, job.id)] if with_items else None
-    return job_summary(session, job, items)
-
-
-def _target_of(file_name: str, surface_id: int | None, tree: str | None, surface: str | None
-               ) -> tuple[str | None, str | None, int | None]:
-    """(tree_ref, surface_label, surface_id) of one photo: the form fields, else its folder."""
-    if surface_id is not None:
-        return None, None, surface_id
-    if surface is not None:
-        return tree or surface_to_tree_ref(surface), surface, None
-    parts = PurePosixPath(file_name.replace("\\", "/")).parts
-    if len(parts) >= 2:
-        label = parts[-2]
-        return tree or surface_to_tree_ref(label), label, None
-    raise BadRequest(f"{file_name}: cannot tell which surface it belongs to; send `surface_id`, or "
-                     "`surface` (and `tree`), or file names <tree>_<frame>/<photo>, or a zip in that layout")
-
-
-@router.post("/enrollments", status_code=202, response_model=EnrollmentJobOut, operation_id="createEnrollment",
-             responses={202: {"links": JOB_LINKS}, **CREATE_ERRORS})
-def create_enrollment(
-    caller: EnrollKey,
-    service: ServiceDep,
-    identifier: IdentifierDep,
+def bulk_upload(
     photos: Annotated[list[UploadFile] | None, File(description="Photos to enroll")] = None,
     archive: Annotated[
         UploadFile | None, File(description="A zip in the Bark-Id layout <tree>_<frame>/<photo>.jpg")
     ] = None,
-    surface_id: Annotated[RowId | None, Form(description="Enroll every photo on this existing surface", examples=[3])] = None,
+    surface_id: Annotated[RowId | None, Form(description="Enroll every photo on this existing surface",
+                                             examples=[3])] = None,
     tree: Annotated[str | None, Form(max_length=200, pattern=NO_NUL, description="external_ref of the tree (created if new)",
-                                                examples=["EL-tree-5"])] = None,
+                                     examples=["EL-tree-5"])] = None,
     surface: Annotated[str | None, Form(max_length=200, pattern=NO_NUL, description="Surface label (created if new)",
-                                                   examples=["EL-tree-5_frame-2"])] = None,
+                                        examples=["EL-tree-5_frame-2"])] = None,
     callback_url: Annotated[str | None, Form(
         max_length=MAX_CALLBACK_URL, pattern=CALLBACK_URL_PATTERN,
         description="http(s) URL POSTed the job summary (JSON) once the job ends",
         examples=["https://ops.example.org/barkid-jobs"])] = None,
-) -> JSONResponse:
+) -> BulkUpload:
+    """The form of a bulk enrollment, checked before any photo is read: 400 for a callback URL that
+    cannot be called or a request without photos."""
+    callback_url = checked_callback_url(callback_url)
+    uploads = [p for p in (photos or []) if p.filename or p.size]
+    if not uploads and archive is None:
+        raise BadRequest("no photos: send files in `photos` or a zip in `archive`")
+    return BulkUpload(uploads, archive, surface_id=surface_id, tree=tree, surface=surface, callback_url=callback_url)
+
+
+def _accepted(job: EnrollmentJobOut) -> JSONResponse:
+    """202 with the job and its `Location`."""
+    return JSONResponse(job.model_dump(mode="json"), status_code=202, headers={"Location": f"/v1/enrollments/{job.id}"})
+
+
+@router.post("/enrollments", status_code=202, response_model=EnrollmentJobOut, operation_id="createEnrollment",
+             responses={202: {"links": JOB_LINKS}, **CREATE_ERRORS})
+def create_enrollment(caller: EnrollKey, bulk: BulkEnrollmentDep, identifier: IdentifierDep,
+                      upload: Annotated[BulkUpload, Depends(bulk_upload)]) -> JSONResponse:
     """Queue a bulk enrollment and answer 202 with the job; poll `GET /v1/enrollments/{id}`.
 
     Send photos (`photos`, several files) and/or a zip (`archive`) in the Bark-Id layout: one
@@ -120,66 +86,7 @@ def create_enrollment(
     With `callback_url` (http or https), the job's summary is POSTed there as JSON once it ends
     (done, failed or cancelled), retried with backoff; the job's `callback` records the delivery.
     """
-    settings = service.settings
-    callback_url = checked_callback_url(callback_url)
-    uploads = [p for p in (photos or []) if p.filename or p.size]
-    if not uploads and archive is None:
-        raise BadRequest("no photos: send files in `photos` or a zip in `archive`")
-    if surface_id is not None:
-        with service.store.sessionmaker() as session:
-            if find_surface(session, surface_id) is None:
-                raise not_found("surface", surface_id)
-    staging = new_staging_dir(settings.uploads_dir)
-    try:
-        staged: list[StagedPhoto] = []
-
-        def next_path(name: str) -> Path:
-            return staging / f"{len(staged):05d}_{safe_file_name(name)}"
-
-        for upload in uploads:
-            name = upload.filename or f"photo-{len(staged) + 1}.jpg"
-            if upload.size is not None and upload.size > settings.max_upload_bytes:
-                raise PhotoTooLarge(f"{name}: file is larger than the {human_bytes(settings.max_upload_bytes)} "
-                                    "allowed per photo", max_bytes=settings.max_upload_bytes)
-            if upload.size == 0:
-                raise ImageError(f"{name}: empty file (0 bytes)")
-            tree_ref, label, target_surface = _target_of(name, surface_id, tree, surface)
-            path = next_path(name)
-            upload.file.seek(0)
-            write_durable(path, upload.file)
-            staged.append(StagedPhoto(name, path, tree_ref, label, target_surface))
-        if archive is not None:
-            zip_path = staging / "upload.zip"
-            archive.file.seek(0)
-            write_durable(zip_path, archive.file)
-            try:
-                members = check_bark_id_zip(zip_path, max_members=settings.max_bulk_files - len(staged),
-                                            max_member_bytes=settings.max_upload_bytes,
-                                            max_total_bytes=settings.max_zip_bytes,
-                                            max_entries=settings.max_zip_entries)
-                for member in members:
-                    tree_ref, label, target_surface = _target_of(member.name, surface_id, tree, None)
-                    path = next_path(member.file_name)
-                    extract_member(zip_path, member, path, settings.max_upload_bytes)
-                    staged.append(StagedPhoto(member.name, path, tree_ref, label, target_surface))
-            except ValueError as exc:
-                raise BadArchive(f"{archive.filename or 'archive'}: {exc}") from None
-            zip_path.unlink()
-        if len(staged) > settings.max_bulk_files:
-            raise TooManyPhotos(f"at most {settings.max_bulk_files} photos per bulk enrollment",
-                                max_photos=settings.max_bulk_files)
-        if not staged:
-            raise BadRequest("no photos to enroll")
-        params = {"descriptor_model": identifier.descriptor_model}
-        job = service.stage_enrollment(staging, staged, key_id=caller.key_id, params=params,
-                                       callback_url=callback_url)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    with service.store.sessionmaker() as session:
-        body = job_out(session, find_job(session, job.id), with_items=False)
-    return JSONResponse(body.model_dump(mode="json"), status_code=202,
-                        headers={"Location": f"/v1/enrollments/{job.id}"})
+    return _accepted(bulk.submit(upload, key_id=caller.key_id, descriptor_model=identifier.descriptor_model))
 
 
 @router.get("/enrollments/{job_id}", response_model=EnrollmentJobOut, operation_id="getEnrollment",
@@ -194,7 +101,7 @@ def get_enrollment(
     job = find_job(session, job_id)
     if job is None:
         raise not_found("enrollment job", job_id)
-    return job_out(session, job, with_items=items)
+    return job_summary(session, job, with_items=items)
 
 
 JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
@@ -226,7 +133,7 @@ def list_enrollments(
     jobs = list_jobs(session, status=status, before_id=read_cursor(cursor, scope), limit=limit + 1)
     page = jobs[:limit]
     next_cursor = cursor_after(scope, page[-1].id) if len(jobs) > limit else None
-    body = EnrollmentJobList(jobs=[job_out(session, job, with_items=False) for job in page], next_cursor=next_cursor)
+    body = EnrollmentJobList(jobs=[job_summary(session, job) for job in page], next_cursor=next_cursor)
     return _page_answer(request, body, next_cursor)
 
 
@@ -249,30 +156,24 @@ def list_enrollment_items(
     items = list_items(session, job_id, status=status, after_id=read_cursor(cursor, scope), limit=limit + 1)
     page = items[:limit]
     next_cursor = cursor_after(scope, page[-1].id) if len(items) > limit else None
-    body = EnrollmentItemList(job_id=job_id, items=[item_out(i) for i in page], next_cursor=next_cursor)
+    body = EnrollmentItemList(job_id=job_id, items=[item_summary(i) for i in page], next_cursor=next_cursor)
     return _page_answer(request, body, next_cursor)
 
 
 @router.post("/enrollments/{job_id}/cancel", response_model=EnrollmentJobOut, operation_id="cancelEnrollment",
              responses=CANCEL_ERRORS)
-def cancel_enrollment(job_id: RowId, caller: EnrollKey, service: ServiceDep) -> EnrollmentJobOut:
+def cancel_enrollment(job_id: RowId, caller: EnrollKey, bulk: BulkEnrollmentDep) -> EnrollmentJobOut:
     """Cancel a queued or running bulk job: the photo being enrolled is finished, the others are
     marked `cancelled` (their photos are kept for a retry). The job stays cancelled across a restart;
     a job that has ended is 409 `job-ended`."""
-    service.cancel_enrollment(job_id)
-    with service.store.sessionmaker() as session:
-        return job_out(session, find_job(session, job_id), with_items=False)
+    return bulk.cancel(job_id)
 
 
 @router.post("/enrollments/{job_id}/retry", status_code=202, response_model=EnrollmentJobOut,
              operation_id="retryEnrollment", responses={202: {"links": JOB_LINKS}, **RETRY_ERRORS})
-def retry_enrollment(job_id: RowId, caller: EnrollKey, service: ServiceDep) -> JSONResponse:
+def retry_enrollment(job_id: RowId, caller: EnrollKey, bulk: BulkEnrollmentDep) -> JSONResponse:
     """Enroll an ended job's failed and cancelled items again, as a new job (202, `retry_of` = this
     job, the same targets and callback). Their photos are kept `keep_failed_photos_hours` after the
     job ended, and move to the new job: each item is retried once. 409 `job-not-ended` while the job
     is queued or running, 409 `nothing-to-retry` without such an item."""
-    job = service.retry_enrollment(job_id, key_id=caller.key_id)
-    with service.store.sessionmaker() as session:
-        body = job_out(session, find_job(session, job.id), with_items=False)
-    return JSONResponse(body.model_dump(mode="json"), status_code=202,
-                        headers={"Location": f"/v1/enrollments/{job.id}"})
+    return _accepted(bulk.retry(job_id, key_id=caller.key_id))

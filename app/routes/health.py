@@ -52,7 +52,7 @@ def readyz(service: ServiceDep) -> JSONResponse:
             reasons.append(f"index check failed: {type(exc).__name__}: {exc}")
     elif checks["database"]:
         reasons.append(f"model not loaded: {service.identifier_error}")
-    checks["worker"] = service.worker is not None and service.worker.alive
+    checks["worker"] = service.bulk is not None and service.bulk.alive
     if not checks["worker"]:
         reasons.append("the enrollment worker is not running")
     ready = all(checks.values())

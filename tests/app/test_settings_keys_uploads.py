@@ -12,7 +12,8 @@ from app import serve
 from app.security import Role
 from app.settings import Settings
 from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
-from app.uploads import MAX_FILE_NAME_BYTES, ZipMember, check_bark_id_zip, extract_member, safe_file_name
+from app.jobs.bark_id_zip import ZipMember, check_bark_id_zip, extract_member
+from app.uploads import MAX_FILE_NAME_BYTES, safe_file_name
 
 
 def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):
