@@ -2,7 +2,7 @@
 enrolled by the service's enrollment worker).
 
 A job is `queued` → `running` → `done` | `failed` | `cancelled`; its items are `queued` →
-`done` | `failed` | `cancelled`. Listings are keyset pages (`indexer.serving.cursors`): jobs newest
+`done` | `failed` | `cancelled`. Listings are keyset pages (after or before a row id): jobs newest
 first, items in upload order.
 """
 
