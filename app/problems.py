@@ -31,7 +31,7 @@ from indexer.serving.admission import Busy
 from indexer.serving.errors import (
     AlreadyExists,
     DuplicateImage,
-    IdentifyError,
+    InvalidRequest,
     MissingSignature,
     NotFound,
     NotReady,
@@ -167,7 +167,7 @@ class ModelNotReady(ApiError):
 PROBLEMS: dict[type[BaseException], ProblemType] = {
     RequestValidationError: ProblemType("validation-error", 422, "The request is not valid"),
     BadRequest: ProblemType("bad-request", 400, "The request cannot be carried out"),
-    IdentifyError: ProblemType("bad-request", 400, "The request cannot be carried out"),
+    InvalidRequest: ProblemType("bad-request", 400, "The request cannot be carried out"),
     RepeatedPhoto: ProblemType("repeated-photo", 400, "The same photo was sent twice"),
     BadArchive: ProblemType("bad-archive", 400, "The zip cannot be enrolled"),
     ImageError: ProblemType("bad-photo", 400, "The photo cannot be read"),

@@ -33,7 +33,7 @@ from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.enrollment import NewSurface
 from indexer.serving.enrollment_jobs import ENDED, PENDING, cancel_job, claim_job, find_job, job_status, jobs_with_callbacks_due
-from indexer.serving.errors import DuplicateImage, IdentifyError, NotFound, StorageFull
+from indexer.serving.errors import DuplicateImage, InvalidRequest, NotFound, StorageFull
 from indexer.serving.identifier import Identifier
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface, utcnow
@@ -268,10 +268,10 @@ class EnrollmentWorker:
         error: str | None = None
         try:
             if staged is None or not staged.exists():
-                raise IdentifyError("the uploaded file is missing")
+                raise InvalidRequest("the uploaded file is missing")
             data = staged.read_bytes()
             if len(data) > settings.max_upload_bytes:
-                raise IdentifyError(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
+                raise InvalidRequest(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
             image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side)
             width, height = photo_size(image)
             if width * height > settings.max_pixels:
@@ -293,7 +293,7 @@ class EnrollmentWorker:
                 item = session.get(EnrollmentItem, item_id)
                 item.status, item.image_id = "done", exc.image_id
                 item.error = f"already enrolled as image {exc.image_id}; skipped"
-        except (ImageError, IdentifyError, NotFound, ValueError) as exc:
+        except (ImageError, InvalidRequest, NotFound, ValueError) as exc:
             error = str(exc)
         except Exception as exc:  # one photo must not stop the job
             log.exception("enrolling %s failed", name)

@@ -11,19 +11,19 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from indexer.serving.errors import AlreadyExists, IdentifyError, UnknownTree, VersionMismatch
+from indexer.serving.errors import AlreadyExists, InvalidRequest, UnknownTree, VersionMismatch
 from indexer.store.database import Store
 from indexer.store.schema import Surface, Tree, utcnow
 
 
 def validate_location(latitude: float | None, longitude: float | None) -> None:
-    """Raise IdentifyError unless both are None or a valid (lat, lon) in degrees."""
+    """Raise InvalidRequest unless both are None or a valid (lat, lon) in degrees."""
     if (latitude is None) != (longitude is None):
-        raise IdentifyError("give both lat and lon, or neither")
+        raise InvalidRequest("give both lat and lon, or neither")
     if latitude is not None and longitude is not None:
         if not (-90.0 <= latitude <= 90.0) or not (-180.0 <= longitude <= 180.0) \
                 or not (math.isfinite(latitude) and math.isfinite(longitude)):
-            raise IdentifyError(f"invalid location lat={latitude}, lon={longitude}")
+            raise InvalidRequest(f"invalid location lat={latitude}, lon={longitude}")
 
 
 def get_or_create_tree(session: Session, external_ref: str, *, species: str | None = None,
@@ -54,7 +54,7 @@ def get_or_create_surface(session: Session, tree: Tree, label: str) -> Surface:
 def create_tree(store: Store, external_ref: str, *, species: str | None, latitude: float | None,
                 longitude: float | None, metadata: dict[str, Any]) -> Tree:
     """A new tree, committed; AlreadyExists when `external_ref` is taken (also by a concurrent
-    request), IdentifyError for a bad location."""
+    request), InvalidRequest for a bad location."""
     validate_location(latitude, longitude)
     taken = AlreadyExists(f"a tree with external_ref {external_ref!r} already exists")
     try:
@@ -115,11 +115,11 @@ def update_tree(store: Store, tree_id: int, patch: dict[str, Any], *,
     """Apply a merge patch of `EDITABLE_TREE_FIELDS` to tree `tree_id` and commit, with its
     `version` bumped and `updated_at` set, provided `if_version(tree)` holds for the tree as it is
     (the row is locked meanwhile). UnknownTree; VersionMismatch when `if_version` fails (nothing
-    changed); AlreadyExists for a taken external_ref; IdentifyError for a half or bad location.
+    changed); AlreadyExists for a taken external_ref; InvalidRequest for a half or bad location.
     A patch that changes nothing changes neither the version nor `updated_at`."""
     unknown = set(patch) - set(EDITABLE_TREE_FIELDS)
     if unknown:
-        raise IdentifyError(f"fields that cannot be changed: {', '.join(sorted(unknown))}")
+        raise InvalidRequest(f"fields that cannot be changed: {', '.join(sorted(unknown))}")
     try:
         with store.session() as session:
             tree = session.get(Tree, tree_id, with_for_update=True)
@@ -133,7 +133,7 @@ def update_tree(store: Store, tree_id: int, patch: dict[str, Any], *,
             merged = {name: merged.get(name) for name in EDITABLE_TREE_FIELDS} | {
                 "metadata": merged.get("metadata") or {}}
             if merged.get("external_ref") is None:
-                raise IdentifyError("external_ref cannot be removed")
+                raise InvalidRequest("external_ref cannot be removed")
             validate_location(merged.get("latitude"), merged.get("longitude"))
             if merged["external_ref"] != tree.external_ref and session.scalars(
                     select(Tree.id).where(Tree.external_ref == merged["external_ref"])).first() is not None:

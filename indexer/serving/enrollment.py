@@ -39,7 +39,7 @@ from indexer.core.files import sha256_bytes
 from indexer.core.imageio import decode_image, photo_size
 from indexer.serving.catalogue_edits import get_or_create_tree, new_surface_label
 from indexer.serving.storage_full import storage_full_guard
-from indexer.serving.errors import AlreadyExists, DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
+from indexer.serving.errors import AlreadyExists, DuplicateImage, InvalidRequest, UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.photo_files import remove_unreferenced, store_mask, store_photo
 from indexer.serving.signature_maker import SignatureMaker
@@ -81,7 +81,7 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
     nothing is left in the database or the index.
     """
     if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
-        raise IdentifyError("image_bytes must be bytes")
+        raise InvalidRequest("image_bytes must be bytes")
     store = sync.store
     image_bytes = bytes(image_bytes)
     if image is None:
@@ -120,7 +120,7 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
             _remove_files(sync, written)
             with store.sessionmaker() as session:
                 _check_surface(session, surface_id, digest, allow_duplicate)
-            raise IdentifyError(f"could not enroll {name}: {error.orig}") from error
+            raise InvalidRequest(f"could not enroll {name}: {error.orig}") from error
         except BaseException:
             _remove_files(sync, written)
             raise
@@ -178,7 +178,7 @@ def _check_surface(session: Session, target: SurfaceTarget, digest: str,
                                    .with_for_update(key_share=True)).first()
         if target.label is None:
             if tree is None:
-                raise IdentifyError("a surface without a label needs a known tree")
+                raise InvalidRequest("a surface without a label needs a known tree")
             labels = set(session.scalars(select(Surface.label).where(Surface.tree_id == tree.id)).all())
             target = replace(target, label=new_surface_label(tree, None, labels))
         existing_surface = None if tree is None else session.scalars(select(Surface.id).where(
@@ -215,7 +215,7 @@ def _create_surface(session: Session, new: NewSurface) -> int:
     tree_id = new.tree_id
     if tree_id is None:
         if not new.tree_ref:
-            raise IdentifyError(f"no tree given for the new surface {new.label!r}")
+            raise InvalidRequest(f"no tree given for the new surface {new.label!r}")
         tree_id = get_or_create_tree(session, new.tree_ref).id
     surface = Surface(tree_id=tree_id, label=new.label)
     session.add(surface)
@@ -248,7 +248,7 @@ def _restore_files(sync: IndexSync, written: list[Path], digest: str, image_byte
 def _mark_item_done(session: Session, item_id: int, image_id: int, surface_id: int) -> None:
     item = session.get(EnrollmentItem, item_id)
     if item is None:
-        raise IdentifyError(f"no enrollment item {item_id}")
+        raise InvalidRequest(f"no enrollment item {item_id}")
     item.status = "done"
     item.error = None
     item.image_id = image_id

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 
-class IdentifyError(ValueError):
-    """Bad input to enrollment / identification (the service answers 400); nothing was written."""
+class InvalidRequest(ValueError):
+    """Bad input to the catalogue, enrollment or identification (the service answers 400); nothing
+    was written."""
 
 
 class NotFound(LookupError):

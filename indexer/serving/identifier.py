@@ -52,7 +52,7 @@ from indexer.serving.defaults import (
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
 from indexer.serving.enrollment import enroll_image
-from indexer.serving.errors import IdentifyError
+from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.kept_identifications import expiry, keep_query_photo, purge_expired_photos
@@ -310,14 +310,14 @@ class Identifier:
         `key_id` (and `request_id`, the HTTP request's id); with `keep_photo_days` > 0 the query photo
         and each candidate's matches are kept that long (`identifications`), and the result's
         `identification_id` names the log row. `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
-        IdentifyError for bad arguments. BLAS threads are capped (`BlasLimit`) meanwhile.
+        InvalidRequest for bad arguments. BLAS threads are capped (`BlasLimit`) meanwhile.
         """
         if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
-            raise IdentifyError(f"top_k must be a positive integer, got {top_k!r}")
+            raise InvalidRequest(f"top_k must be a positive integer, got {top_k!r}")
         validate_location(lat, lon)
         radius = self.radius_km if radius_km is None else float(radius_km)
         if not (radius > 0 and math.isfinite(radius)):
-            raise IdentifyError(f"radius_km must be a positive number, got {radius_km!r}")
+            raise InvalidRequest(f"radius_km must be a positive number, got {radius_km!r}")
         with self.blas.limit():
             result = self._search(image_bytes, image, mask, name, int(top_k), lat, lon, radius)
         if log:  # an identification is answered only once it is logged (507 on a full disk)
@@ -346,7 +346,7 @@ class Identifier:
         conf = self.query_conf
         if image is None:
             if image_bytes is None:
-                raise IdentifyError("no photo given")
+                raise InvalidRequest("no photo given")
             image = decode_image(bytes(image_bytes), name=name, max_side=conf.max_side)
         timer.lap("decode")
         signature, companion = self.maker.signatures(image, mask, conf=conf)

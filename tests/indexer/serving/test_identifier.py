@@ -30,7 +30,7 @@ from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.candidates import other_photos
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
 from indexer.serving.defaults import GV_ALPHA, GV_RHO
-from indexer.serving.errors import DuplicateImage, IdentifyError, UnknownSurface, UnknownTree
+from indexer.serving.errors import DuplicateImage, InvalidRequest, UnknownSurface, UnknownTree
 from indexer.serving.identifier import Identifier
 from indexer.serving.match_image import draw_matches
 from indexer.serving.vocabularies import save_vocabulary
@@ -281,11 +281,11 @@ def test_bad_input_is_refused_and_changes_nothing(forest):
     assert duplicate.value.image_id > 0
     with pytest.raises(ImageError):
         forest.identifier.identify(b"")
-    with pytest.raises(IdentifyError):
+    with pytest.raises(InvalidRequest):
         forest.identifier.identify(enrolled_photo.read_bytes(), lat=46.8)
-    with pytest.raises(IdentifyError):
+    with pytest.raises(InvalidRequest):
         forest.identifier.identify(enrolled_photo.read_bytes(), lat=123.0, lon=0.0)
-    with pytest.raises(IdentifyError):
+    with pytest.raises(InvalidRequest):
         forest.identifier.identify(enrolled_photo.read_bytes(), top_k=0)
     assert (count(forest.store, ImageRecord), forest.store.index_generation()) == (images, generation)
 
