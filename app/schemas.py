@@ -19,7 +19,7 @@ UtcDateTime = Annotated[datetime, AfterValidator(_as_utc)]
 # id is a 422, never an overflow inside the query.
 MAX_ROW_ID = 2**63 - 1
 # Names and labels may hold any character but NUL, which PostgreSQL's text cannot store: it is a
-# 422 on every backend, never a database error.
+# 422 on every database engine (SQLite, PostgreSQL), never a database error.
 NO_NUL = r"^[^\x00]*$"
 RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from indexer.synth import SynthConf, main
-from tests.support.databases import BACKENDS
+from tests.support.databases import DATABASE_ENGINES
 from tests.support.postgres import PostgresServer, PostgresUnavailable, start_postgres
 
 
@@ -32,9 +32,9 @@ def postgres() -> PostgresServer:
     server.stop()
 
 
-@pytest.fixture(params=BACKENDS)
+@pytest.fixture(params=DATABASE_ENGINES)
 def database_url(request, tmp_path) -> str:
-    """A fresh, empty database for one test, on each backend: a SQLite file under tmp_path, or a
+    """A fresh, empty database for one test, on each database engine: a SQLite file under tmp_path, or a
     new database of the `postgres` cluster (dropped afterwards)."""
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'db' / 'barkid.sqlite'}"

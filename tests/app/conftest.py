@@ -9,7 +9,7 @@ import pytest
 
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.store.database import DATABASE_FILE, default_database_url
-from tests.support.databases import BACKENDS, copy_database, database_snapshot, query_rows  # noqa: F401
+from tests.support.databases import DATABASE_ENGINES, copy_database, database_snapshot, query_rows  # noqa: F401
 from tests.support.forest import Keys, Prepared, copy_prepared, prepare_data_dir  # noqa: F401
 from tests.support.server import PROBLEM_BASE, REPO, Server, assert_problem, free_port  # noqa: F401  (shared by the app tests)
 
@@ -51,9 +51,9 @@ def files_under(folder: Path) -> set[str]:
 
 
 @pytest.fixture(scope="module")
-def database_backend(request) -> str:
+def database_engine(request) -> str:
     """The module's database: "sqlite" (a file in the data dir, the default), or "postgres" in
-    modules parametrized with ``pytest.mark.parametrize("database_backend", BACKENDS,
+    modules parametrized with ``pytest.mark.parametrize("database_engine", DATABASE_ENGINES,
     indirect=True, scope="module")`` (a database of the throwaway cluster, `-k postgres`)."""
     return getattr(request, "param", "sqlite")
 
@@ -68,21 +68,21 @@ def postgres_template(postgres, vocabulary_template: Prepared) -> str:
 
 
 @pytest.fixture(scope="module")
-def prepared(vocabulary_template: Prepared, database_backend: str, tmp_path_factory) -> Prepared:
+def prepared(vocabulary_template: Prepared, database_engine: str, tmp_path_factory) -> Prepared:
     """A fresh copy of the template data directory for one test module (without the SQLite file
     when the module runs on PostgreSQL: `service_database_url` is then its database)."""
     copy = copy_prepared(vocabulary_template, tmp_path_factory.mktemp("service") / "data")
-    if database_backend == "postgres":
+    if database_engine == "postgres":
         for file in copy.data_dir.glob(DATABASE_FILE + "*"):
             file.unlink()
     return copy
 
 
 @pytest.fixture(scope="module")
-def service_database_url(prepared: Prepared, database_backend: str, request) -> str | None:
+def service_database_url(prepared: Prepared, database_engine: str, request) -> str | None:
     """The database URL the module's server is given: None (the data dir's SQLite file), or a
     new PostgreSQL database copied from `postgres_template`, dropped after the module."""
-    if database_backend == "sqlite":
+    if database_engine == "sqlite":
         yield None
         return
     postgres = request.getfixturevalue("postgres")

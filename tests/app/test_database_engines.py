@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 
-from tests.app.conftest import BACKENDS, ENROLLED, assert_problem, database_snapshot, split
+from tests.app.conftest import DATABASE_ENGINES, ENROLLED, assert_problem, database_snapshot, split
 
-pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
+pytestmark = pytest.mark.parametrize("database_engine", DATABASE_ENGINES, indirect=True, scope="module")
 
 
 def test_names_with_nul_are_refused_and_write_nothing(server, keys, synth_crops):

@@ -14,11 +14,11 @@ import uuid
 import httpx
 import pytest
 
-from tests.app.conftest import BACKENDS, Server, assert_problem, photos_of
+from tests.app.conftest import DATABASE_ENGINES, Server, assert_problem, photos_of
 
 SURFACE = "EL-tree-1_frame-1"
 
-pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
+pytestmark = pytest.mark.parametrize("database_engine", DATABASE_ENGINES, indirect=True, scope="module")
 
 
 def multipart(photos, boundary: str = "barkid-test-boundary") -> tuple[bytes, str]:

@@ -18,10 +18,10 @@ from indexer.core.imageio import encode_jpeg
 from indexer.store.database import Store
 from indexer.store.keys import as_utc, hash_api_key
 from indexer.store.schema import ApiKey, utcnow
-from tests.app.conftest import BACKENDS
+from tests.app.conftest import DATABASE_ENGINES
 
 # The server tests run on SQLite and on PostgreSQL (`-k postgres`).
-on_both = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
+on_both = pytest.mark.parametrize("database_engine", DATABASE_ENGINES, indirect=True, scope="module")
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 
 from tests.app.conftest import ENROLLED, Server, database_env, photos_of, query_rows, split
 
-pytestmark = pytest.mark.parametrize("database_backend", ["postgres"], indirect=True, scope="module")
+pytestmark = pytest.mark.parametrize("database_engine", ["postgres"], indirect=True, scope="module")
 
 SURFACES = (ENROLLED[0], ENROLLED[2])  # EL-tree-1_frame-1, RP-tree-1_frame-1
 PHOTOS_PER_SURFACE = 6

@@ -17,7 +17,7 @@ import pytest
 
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, QUERY_MAX_SIDE
 from tests.app.conftest import (
-    BACKENDS,
+    DATABASE_ENGINES,
     ENROLLED,
     NEVER_ENROLLED,
     assert_problem,
@@ -28,7 +28,7 @@ from tests.app.conftest import (
     split,
 )
 
-pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
+pytestmark = pytest.mark.parametrize("database_engine", DATABASE_ENGINES, indirect=True, scope="module")
 
 BULK_SURFACE = "EL-tree-2_frame-2"  # enrolled through a bulk zip
 LOCATED_TREE = ("EL-tree-1", 46.80, -71.22)  # the one tree with a location

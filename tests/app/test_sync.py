@@ -13,11 +13,11 @@ from datetime import UTC, datetime, timedelta
 import httpx
 import pytest
 
-from tests.app.conftest import BACKENDS, Server, assert_problem, database_env, photos_of
+from tests.app.conftest import DATABASE_ENGINES, Server, assert_problem, database_env, photos_of
 
 MERGE_PATCH = "application/merge-patch+json"
 
-pytestmark = pytest.mark.parametrize("database_backend", BACKENDS, indirect=True, scope="module")
+pytestmark = pytest.mark.parametrize("database_engine", DATABASE_ENGINES, indirect=True, scope="module")
 
 
 def new_tree(client: httpx.Client, ref: str, **fields) -> dict:
@@ -188,10 +188,10 @@ def test_two_surfaces_created_at_once_on_one_tree_get_different_frame_labels(ser
 
 
 def test_two_processes_on_one_postgresql_database_give_one_tree_different_labels_and_share_keys(
-        server, keys, synth_crops, prepared, service_database_url, database_backend):
+        server, keys, synth_crops, prepared, service_database_url, database_engine):
     """Across processes only the database orders writers: the tree row lock and the unique label
     (a losing transaction takes the next frame), and the idempotency table."""
-    if database_backend != "postgres":
+    if database_engine != "postgres":
         pytest.skip("two service processes share a database on PostgreSQL")
     other = Server(prepared.data_dir, extra_env=database_env(service_database_url)).start(timeout=120)
     try:

@@ -1,4 +1,4 @@
-"""A service's database as the tests read it, whichever the backend (a SQLite file `Path` or a
+"""A service's database as the tests read it, whichever the database engine (a SQLite file `Path` or a
 database URL `str`): row counts, one query; and copying a database into another (how the
 service tests' PostgreSQL template gets the SQLite template's vocabulary and keys)."""
 
@@ -14,7 +14,7 @@ from indexer.store.database import make_engine, upgrade_database
 from indexer.store.schema import Base
 
 Database = Path | str  # a SQLite file, or a SQLAlchemy URL
-BACKENDS = ("sqlite", "postgres")  # the parameter ids: `-k postgres` selects the PostgreSQL half
+DATABASE_ENGINES = ("sqlite", "postgres")  # the parameter ids: `-k postgres` selects the PostgreSQL half
 
 
 def database_snapshot(database: Database) -> dict[str, int]:
