@@ -1,4 +1,4 @@
-"""The service-level bars, as a user meets them: enroll each surface from its front-lit photos,
+"""The service's accuracy as a user meets it: enroll each surface from its front-lit photos,
 calibrate, identify its side-lit photos and photos of never-enrolled trees over HTTP.
 
     .venv/bin/python benchmarks/service_accuracy.py run --forest harsh --descriptor sift
@@ -327,7 +327,7 @@ def run(args: argparse.Namespace) -> dict:
     normalise = ("--normalise", args.normalise) if args.normalise else ()
     barkid("index", "vocab", str(link_surfaces(crops, train, out / "train")), "--k", str(args.k),
            "--descriptor", args.descriptor, *weights, *normalise, "--data-dir", str(data_dir))
-    key = barkid("keys", "create", "--role", "admin", "--label", "service bars",
+    key = barkid("keys", "create", "--role", "admin", "--label", "service accuracy",
                  "--data-dir", str(data_dir)).strip()
     server = Server(data_dir, extra_env=env, extra_args=("--descriptor", args.descriptor, *weights))
     server.start(timeout=180)
@@ -463,7 +463,8 @@ def main(argv: list[str] | None = None) -> int:
     one = commands.add_parser("run", help="one forest × descriptor through a real service")
     one.add_argument("--forest", required=True, choices=["standard", "harsh"])
     one.add_argument("--descriptor", required=True, help="barkid serve --descriptor (sift, deepbark, ...)")
-    one.add_argument("--bars", type=Path, default=Path("/work/data/bars"))
+    one.add_argument("--bars", type=Path, default=Path("/work/data/bars"),
+                     help="the folder of the rendered evaluation forests (scripts/render_eval_forests.sh)")
     one.add_argument("--work", type=Path, default=Path("/work/data/servicebars"))
     one.add_argument("--limit-surfaces", type=int, help="query only N test surfaces (all stay enrolled)")
     one.add_argument("--limit-novel-surfaces", type=int, help="query only N never-enrolled surfaces")

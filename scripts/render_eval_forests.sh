@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Render the held-out forests of the bars (docs/eval/service_accuracy.md, docs/eval/fusion.md) from
+# Render the held-out evaluation forests (docs/eval/service_accuracy.md, docs/eval/fusion.md) from
 # their seeds, and crop them: standard light (7171), harsh light (7272), the held-out family
 # blocky (7373), and the never-enrolled forests (7474 standard, 7575 harsh).
 # Usage: scripts/render_eval_forests.sh [OUT]   (default /work/data/bars; forests already there are kept)
