@@ -2,7 +2,7 @@
 `barkid serve`: identify, trees, enroll and a bulk job, each through the page's own /v1 calls.
 
 With BARKID_UI_SCREENSHOTS=<dir> every page is also saved as <dir>/<page>-phone.png (390×844) and
-<dir>/<page>-desktop.png (1280×900); `docs/ui/` holds the ones the README shows.
+<dir>/<page>-desktop.png (1280×900); `docs/ui/` holds the ones docs/api.md shows.
 """
 
 from __future__ import annotations
