@@ -165,15 +165,12 @@ class Preset:
 # and CLAHE before detection, each with the decision file that holds its evidence. Change a value only with a new
 # measurement (`barkid eval DATA --grid-search`, thesis Table 3.1 protocol) and its source.
 CONTRAST_THRESHOLD = 0.02
-# The working size: photos with a longer side are detected at this long side. It is the long side
-# of every evaluation and demo photo (1600×1200 crops), which it leaves as they are, so that the
-# figures hold; a 12 MP phone photo is detected at 1600×1200, in about a quarter of the memory
-# SIFT needs at 2000 px and more (benchmarks/working_resolution.py: docs/eval/working_resolution.md).
+# The working size: photos with a longer side are detected at this long side, the long side of every
+# evaluation and demo photo, so that a phone photo costs what they cost (docs/decisions/working-size.md).
 WORKING_MAX_SIDE = 1600
 # The illumination normalisation before detection: CLAHE, clip limit 2 on 8 × 8 tiles. Under
-# near-grazing light it spreads the keypoints over the shadowed bark (GV mAP of the served fusion
-# 0.801 → 0.834 on 52 harsh-light test surfaces, ties under standard light and on a held-out
-# family: docs/decisions/illumination-normalisation.md).
+# near-grazing light it spreads the keypoints over the shadowed bark
+# (docs/decisions/illumination-normalisation.md).
 NORMALISE = "clahe:2:8"
 
 

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from indexer.core import matching
@@ -34,15 +33,9 @@ from indexer.core.vocabulary import Vocabulary, train_vocabulary
 from indexer.pipeline import metrics
 from indexer.pipeline.datasets import EvalDataset, EvalItem
 from indexer.pipeline.eval_conf import EvalConf
+from indexer.serving.blas import BlasLimit
 
 CURVE_POINTS = 101  # US-PR / ROC points kept in the JSON report
-
-
-def _one_blas_thread() -> threadpool_limits:
-    """Single-threaded BLAS for the many small per-pair GEMMs: on a shared machine OpenBLAS threads
-    spin against each other (measured under load: 3.0 ms per LR+GV comparison with one thread,
-    31.6 ms with two)."""
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _gv(q: Signature, d: Signature, conf: EvalConf, table: matching.MatchTable, nb_q: np.ndarray,
@@ -119,7 +112,7 @@ def score_block(queries: list[Signature], database: list[Signature], scorings: t
             return cache[key]
 
         batched = _service_gv(conf, tuple(pairwise))
-        with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
+        with BlasLimit(1).limit(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
                                       mininterval=1.0) as bar:
             for row, q in enumerate(queries):
                 skip = -1 if self_columns is None else int(self_columns[row])
@@ -172,7 +165,7 @@ def fused_score_block(queries: tuple[list[Signature], list[Signature]],
         return cache[id(sig)]
 
     batched = all(_service_gv(conf, wanted) for wanted in scorings)
-    with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
+    with BlasLimit(1).limit(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
                                   mininterval=1.0) as bar:
         for row in range(nq):
             skip = -1 if self_columns is None else int(self_columns[row])

@@ -1,4 +1,5 @@
-"""`BlasLimit`: BLAS threads capped while a query runs."""
+"""`BlasLimit`: the one BLAS-thread cap, held while a query runs and while `barkid eval` scores its
+pairs (docs/decisions/blas-threads.md)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,8 @@ from threadpoolctl import ThreadpoolController
 
 class BlasLimit:
     """Caps BLAS threads at `threads` inside `limit()` (threadpoolctl); None leaves BLAS as
-    configured (OPENBLAS_NUM_THREADS).
-
-    GV's GEMMs are many medium ones; on a shared 2-core machine, two OpenBLAS threads made them
-    2.7× slower than one (200 candidates: 418 ms vs 152 ms wall; docs/decisions/blas-threads.md)."""
+    configured (OPENBLAS_NUM_THREADS). One thread by default: GV's many medium GEMMs run slower
+    when OpenBLAS threads spin against each other on a shared CPU (blas-threads.md)."""
 
     def __init__(self, threads: int | None = 1) -> None:
         self.threads = threads
