@@ -34,6 +34,7 @@ system-deps:
 	@.ci/system_deps.sh
 
 test: system-deps install-dev
+	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/pytest -q
 

@@ -197,15 +197,3 @@ def transfer_keypoints(keypoints: np.ndarray, homography: np.ndarray) -> np.ndar
     scale = np.sqrt(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])) / step[:, 0]
     new_angle = np.rad2deg(np.arctan2(u[:, 1], u[:, 0])) % 360.0
     return np.c_[centre, kp[:, 2] * scale, new_angle].astype(np.float32)
-
-
-def keypoints_to_array(keypoints: list[cv2.KeyPoint]) -> np.ndarray:
-    """OpenCV keypoints -> (N, 4) float32 (x, y, size, angle)."""
-    if not keypoints:
-        return np.zeros((0, 4), np.float32)
-    return np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], np.float32)
-
-
-def array_to_keypoints(keypoints: np.ndarray) -> list[cv2.KeyPoint]:
-    """(N, 4) float32 -> OpenCV keypoints (for SIFT's compute)."""
-    return [cv2.KeyPoint(float(x), float(y), float(s), float(a)) for x, y, s, a in keypoints]

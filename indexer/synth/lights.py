@@ -99,10 +99,6 @@ class RandomPhotoLight:
     flash_beam: float
     wet: tuple[float, float, float] | None
 
-    @property
-    def has_flash(self) -> bool:
-        return any(lamp.pool_index is None for lamp in self.lamps)
-
     def ambient(self) -> float:
         return AMBIENT + self.ambient_fill * sum(lamp.power for lamp in self.lamps)
 

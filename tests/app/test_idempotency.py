@@ -173,7 +173,7 @@ def test_a_key_longer_than_255_characters_or_not_printable_is_422(server, keys):
 def test_an_error_answer_is_replayed_too(server, keys):
     key = str(uuid.uuid4())
     with server.client(keys.enroll) as client:
-        tree_id = new_tree(client, "idem-error")
+        new_tree(client, "idem-error")
         taken = client.post("/v1/trees", json={"external_ref": "idem-error"}, headers={"Idempotency-Key": key})
         again = client.post("/v1/trees", json={"external_ref": "idem-error"}, headers={"Idempotency-Key": key})
     assert_problem(taken, 409, type="already-exists")
