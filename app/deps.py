@@ -18,10 +18,10 @@ from sqlalchemy.orm import Session
 from starlette.routing import BaseRoute, Match
 from starlette.types import Scope
 
+from app.jobs.bulk_enrollment import BulkEnrollment
 from app.problems import NOT_READY_RETRY_AFTER_S, ModelNotReady, ServiceStarting
 from app.prometheus import Metrics
 from app.security import API_KEY_HEADER, Caller, Role, authenticate
-from app.jobs.bulk_enrollment import BulkEnrollment
 from app.service import Service, ServiceUnavailable
 from app.settings import Settings
 from indexer.serving.identifier import Identifier

@@ -17,7 +17,6 @@ import inspect
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-
 from typing import Any
 
 from fastapi import FastAPI
@@ -26,10 +25,10 @@ from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
-from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.idempotency_middleware import IdempotencyMiddleware, document_idempotency
-from app.routes import calling_key, catalogue, enrollments, health, identifications, identify
+from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.request_context import RequestContextMiddleware
+from app.routes import calling_key, catalogue, enrollments, health, identifications, identify
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service

@@ -46,6 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
+# isort: split
+
 import cv2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 

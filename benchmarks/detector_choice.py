@@ -36,6 +36,8 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
+
+# isort: split
 from indexer.core import matching  # noqa: E402
 from indexer.core.signatures import SignatureConf, make_backend, preset  # noqa: E402
 from indexer.pipeline.datasets import load_dataset  # noqa: E402

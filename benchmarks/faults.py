@@ -627,7 +627,8 @@ def make_forest(work: Path) -> tuple[Prepared, dict[str, list[Path]]]:
     """A synthetic forest cropped to its bark, and a data dir with a vocabulary trained on one
     surface per tree (the other surfaces' photos are the load's uploads)."""
     from indexer.pipeline.photos import crop_synth_dataset
-    from indexer.synth import SynthConf, main as synth
+    from indexer.synth import SynthConf
+    from indexer.synth import main as synth
 
     crops = work / "crops"
     if not crops.exists():

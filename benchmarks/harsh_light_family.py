@@ -52,16 +52,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
+# isort: split
+
 import cv2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from benchmarks.correspondences import RADIUS_PX  # noqa: E402
 from indexer.core import keypoints as detector  # noqa: E402
 from indexer.core.imageio import read_image, read_mask  # noqa: E402
-from indexer.core.matching import (batched_geometric_verification, geometric_verification,  # noqa: E402
-                                   match_table, putative_matches, spatial_neighbours)
-from indexer.core.signatures import (Signature, load_signature, make_backend, prepare, preset,  # noqa: E402
-                                     save_signature, to_input_frame)
+from indexer.core.matching import (  # noqa: E402
+    batched_geometric_verification,
+    geometric_verification,
+    match_table,
+    putative_matches,
+    spatial_neighbours,
+)
+from indexer.core.signatures import (  # noqa: E402
+    Signature,
+    load_signature,
+    make_backend,
+    prepare,
+    preset,
+    save_signature,
+    to_input_frame,
+)
 from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 
 DARK, BRIGHT = 15, 245  # grey levels: near-black (shadow), near-white (saturated)
@@ -444,7 +458,7 @@ def texture(surfaces: int, seed: int, px_per_cm: float) -> dict:
     from indexer.core.signatures import compute_signature
     from indexer.synth.lights import sample_lamps
     from indexer.synth.relief import make_relief, sample_params
-    from indexer.synth.scene import Layout, R_PX_PER_CM, shade
+    from indexer.synth.scene import R_PX_PER_CM, Layout, shade
 
     layout = Layout(R_PX_PER_CM)
     rows, cols = layout.window_slices()

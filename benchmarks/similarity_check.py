@@ -13,7 +13,6 @@ descriptor's matches and on both together (the served fusion), at each tolerance
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -26,9 +25,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
+# isort: split
+
+from surface_scores import FRONT, data_arguments, held_out_photos, replay, tree_scores  # noqa: E402
+
 from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours  # noqa: E402
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE  # noqa: E402
-from surface_scores import FRONT, data_arguments, held_out_photos, replay, tree_scores  # noqa: E402
 
 
 def score_matrices(sigs, front: np.ndarray, tolerances: tuple[float, ...], names: tuple[str, str]) -> dict:

@@ -33,6 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
+# isort: split
+
 from indexer.pipeline.calibrate import margin_from_scores, threshold_from_scores  # noqa: E402
 from indexer.pipeline.datasets import load_dataset  # noqa: E402
 from indexer.pipeline.eval_conf import EvalConf  # noqa: E402

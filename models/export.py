@@ -34,13 +34,19 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import torch
-from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
-                                      quant_pre_process, quantize_static)
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    quant_pre_process,
+    quantize_static,
+)
 from tqdm import tqdm
 
-from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, build_network, parameter_count
 from models.data import BarkAlignedPoints, fixed_validation_pairs, split_surfaces
 from models.files import write_durable
+from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, build_network, parameter_count
 from models.runtime import PATCHES_WHEN_UNRECORDED, OnnxDescriptor, sha256_of
 from models.validation import batched_pair_p1, patch_retrieval_map
 

@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.harsh_light_family import (BRIGHT, DARK, disk_shares, parse_choice, pose_pair, signature_of,
-                                           tree_of)
+from benchmarks.harsh_light_family import BRIGHT, DARK, disk_shares, parse_choice, pose_pair, signature_of, tree_of
 from indexer.core.signatures import compute_signature, make_backend, preset
 
 

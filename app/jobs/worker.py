@@ -32,7 +32,15 @@ from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_
 from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.enrollment import NewSurface
-from indexer.serving.enrollment_jobs import ENDED, PENDING, cancel_job, claim_job, find_job, job_status, jobs_with_callbacks_due
+from indexer.serving.enrollment_jobs import (
+    ENDED,
+    PENDING,
+    cancel_job,
+    claim_job,
+    find_job,
+    job_status,
+    jobs_with_callbacks_due,
+)
 from indexer.serving.errors import DuplicateImage, InvalidRequest, NotFound, StorageFull
 from indexer.serving.identifier import Identifier
 from indexer.store.database import Store

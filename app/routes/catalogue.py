@@ -18,10 +18,8 @@ import numpy as np
 from fastapi import APIRouter, Body, File, Form, Header, Query, Request, Response, UploadFile
 from fastapi.responses import FileResponse
 
-from app.signature_slot import SignatureSlot
 from app.deps import AdminKey, EnrollKey, IdentifierDep, LookupKey, MetricsDep, SessionDep, SettingsDep, StoreDep
 from app.problems import PreconditionRequired, not_found, problems
-from indexer.serving.errors import AlreadyExists
 from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
 from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
 from app.schemas import (
@@ -40,24 +38,26 @@ from app.schemas import (
     TreeOut,
     TreePatch,
 )
+from app.signature_slot import SignatureSlot
 from indexer.core.imageio import ACCEPTED_FORMATS, ImageError, decode_image, encode_jpeg
 from indexer.serving.catalogue_edits import create_tree as create_tree_row
 from indexer.serving.catalogue_edits import update_tree as update_tree_row
-from indexer.serving.enrollment import NewSurface
 from indexer.serving.catalogue_queries import (
+    TreeFilter,
     find_image,
     find_surface,
-    TreeFilter,
     find_tree,
     image_signatures,
     images_by_id,
     images_of,
     images_page,
-    list_trees as list_tree_rows,
     surface_counts,
     surfaces_of,
     tree_counts,
 )
+from indexer.serving.catalogue_queries import list_trees as list_tree_rows
+from indexer.serving.enrollment import NewSurface
+from indexer.serving.errors import AlreadyExists
 from indexer.store.schema import Tree
 
 router = APIRouter(prefix="/v1", tags=["catalogue"])

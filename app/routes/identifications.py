@@ -8,9 +8,7 @@ tell nothing)."""
 
 from __future__ import annotations
 
-from typing import Any
-
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
@@ -20,8 +18,8 @@ from app.problems import UnknownResource, not_found, problems
 from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
 from app.schemas import RowId, TreeSighting, TreeSightingList, UtcDateTime
 from app.security import Caller, Role
-from indexer.serving.errors import MissingSignature
 from indexer.serving.catalogue_queries import find_tree
+from indexer.serving.errors import MissingSignature
 from indexer.serving.kept_identifications import identification_matches_png, sightings_of
 from indexer.store.schema import IdentificationLog, ImageRecord
 

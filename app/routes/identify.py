@@ -7,11 +7,11 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile
 
-from app.signature_slot import SignatureSlot
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
 from app.problems import problems
 from app.request_context import current_request_id
 from app.schemas import IdentifyResponse
+from app.signature_slot import SignatureSlot
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.imageio import ACCEPTED_FORMATS
 

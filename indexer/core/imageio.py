@@ -31,10 +31,10 @@ import math
 import struct
 from pathlib import Path
 
-from indexer import MAX_IMAGE_PIXELS  # sets the OpenCV decode limit before cv2 is imported
-
 import cv2
 import numpy as np
+
+from indexer import MAX_IMAGE_PIXELS  # sets the OpenCV decode limit before cv2 is imported
 
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -47,7 +47,6 @@ from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sif
 from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
 from indexer.core.vocabulary import Vocabulary
 
-
 # "disk" is an evaluation peer only (torch; `indexer.core.disk_backend`): the service never serves it.
 DESCRIPTORS = ("sift", "rootsift", "deepbark", "squeezebark", "disk")
 LEARNED_DESCRIPTORS = ("deepbark", "squeezebark")

@@ -21,21 +21,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import multiprocessing
 import shutil
 import sys
 import time
-import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 
-from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
-
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
 from indexer.core.imageio import ImageError, read_image, write_jpeg, write_png
 from indexer.core.naming import (
     DISTRACTOR_DIR,

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from indexer.core.keypoints import Keypoints, PreparedImage, detect_keypoints, on_bark, prepare
-from indexer.pipeline.align_conf import AlignConf
 from indexer.core.patches import (
     PATCH_SIZE,
     PatchConf,
@@ -28,7 +27,7 @@ from indexer.core.patches import (
     structure_oriented,
     transfer_keypoints,
 )
-
+from indexer.pipeline.align_conf import AlignConf
 
 CUT_CHUNK = 500  # patches per cv2.remap call (its maps must stay under 32767 rows)
 

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
-
 import cv2
 import numpy as np
+
+from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
 
 MARKER_IDS = (0, 1, 2, 3)
 DETECT_SIDE = 2000  # markers are first searched on a copy of at most this long side

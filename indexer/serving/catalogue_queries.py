@@ -10,7 +10,6 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from indexer.serving.geo import haversine_km, near_box
-
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
 

@@ -15,10 +15,10 @@ from collections.abc import Iterable
 
 from sqlalchemy import Delete, Select, delete, select
 
-from indexer.serving.storage_full import is_storage_full, storage_full_guard
 from indexer.serving.errors import UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.photo_files import remove_unreferenced
+from indexer.serving.storage_full import is_storage_full, storage_full_guard
 from indexer.store.schema import ImageRecord, Surface, Tree
 
 log = logging.getLogger("barkid.deletion")

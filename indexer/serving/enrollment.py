@@ -38,12 +38,12 @@ from sqlalchemy.orm import Session
 from indexer.core.files import sha256_bytes
 from indexer.core.imageio import decode_image, photo_size
 from indexer.serving.catalogue_edits import get_or_create_tree, new_surface_label
-from indexer.serving.storage_full import storage_full_guard
 from indexer.serving.errors import AlreadyExists, DuplicateImage, InvalidRequest, UnknownSurface, UnknownTree
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.photo_files import remove_unreferenced, store_mask, store_photo
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.signature_rows import signature_records
+from indexer.serving.storage_full import storage_full_guard
 from indexer.store.schema import EnrollmentItem, ImageRecord, Surface, Tree
 
 log = logging.getLogger("barkid.enrollment")

@@ -59,7 +59,7 @@ from indexer.serving.kept_identifications import expiry, keep_query_photo, purge
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex
-from indexer.serving.results import Candidate, IdentifyResult
+from indexer.serving.results import IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
 from indexer.serving.storage_full import storage_full_guard

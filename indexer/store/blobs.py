@@ -10,6 +10,7 @@ import numpy as np
 
 from indexer.store.schema import SignatureRecord
 
+
 def encode_keypoints(keypoints: np.ndarray) -> bytes:
     """(N, 4) float32 (x, y, size, angle) -> little-endian bytes."""
     kp = np.asarray(keypoints, dtype="<f4")

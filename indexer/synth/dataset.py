@@ -29,14 +29,46 @@ from indexer import MAX_IMAGE_PIXELS
 from indexer.core.imageio import encode_jpeg, read_image, write_png
 from indexer.core.naming import FAMILIES, surface_name, tree_name
 from indexer.synth.lights import (
-    LIGHT_MODES, LIGHT_SETUPS, LIGHTS, MIXED_SLOTS, RANDOM_LIGHT, RANDOM_POOL, RandomPhotoLight, flash_lamp,
-    lamp_entry, light_entry, sample_lamps, sample_photo_light, sample_placements,
+    LIGHT_MODES,
+    LIGHT_SETUPS,
+    LIGHTS,
+    MIXED_SLOTS,
+    RANDOM_LIGHT,
+    RANDOM_POOL,
+    RandomPhotoLight,
+    flash_lamp,
+    lamp_entry,
+    light_entry,
+    sample_lamps,
+    sample_photo_light,
+    sample_placements,
 )
 from indexer.synth.relief import make_relief, sample_params
 from indexer.synth.scene import (
-    MARKER_IDS, NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, Background, Lamp, LampLight, Layout, Pose,
-    SurfaceShape, build_reference, camera_position, lamp_light, light_background, make_background, optics_in_r,
-    photo_scale, project, sample_pose, sensor, shade, shade_lamps, surface_shape, temperature_tint,
+    MARKER_IDS,
+    NOMINAL_PHOTO_PX_PER_CM,
+    R_PX_PER_CM,
+    WINDOW_CM,
+    Background,
+    Lamp,
+    LampLight,
+    Layout,
+    Pose,
+    SurfaceShape,
+    build_reference,
+    camera_position,
+    lamp_light,
+    light_background,
+    make_background,
+    optics_in_r,
+    photo_scale,
+    project,
+    sample_pose,
+    sensor,
+    shade,
+    shade_lamps,
+    surface_shape,
+    temperature_tint,
 )
 
 FORMAT = "barkid-synth/1"

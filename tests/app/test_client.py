@@ -94,7 +94,7 @@ def test_identify_names_the_enrolled_tree_and_a_far_location_finds_none(server, 
     held_out = split(synth_crops, SURFACE)[1][0]
     found = run_client(server, keys.identify, "identify", str(held_out), "--lat", LOCATION[0], "--lon", LOCATION[1])
     assert found.returncode == 0, found.stdout + found.stderr
-    assert found.stdout.startswith(f"EL-tree-1 (tree ") and f"surface {SURFACE}" in found.stdout
+    assert found.stdout.startswith("EL-tree-1 (tree ") and f"surface {SURFACE}" in found.stdout
     as_json = run_client(server, keys.identify, "identify", str(held_out), "--json", "--top-k", "1")
     answer = json.loads(as_json.stdout)
     assert as_json.returncode == 0 and answer["candidates"][0]["external_ref"] == "EL-tree-1"

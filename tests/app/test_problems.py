@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from fastapi import FastAPI
 
-from app.problems import PROBLEMS, install_error_handlers, problem_of
 from app.keys_cli import create_key
+from app.problems import PROBLEMS, install_error_handlers, problem_of
 from app.settings import Settings
 from indexer.core.imageio import UnsupportedFormat
 from indexer.serving.admission import Busy

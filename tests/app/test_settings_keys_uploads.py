@@ -7,13 +7,12 @@ import zipfile
 
 import pytest
 
-from app import keys_cli
-from app import serve
+from app import keys_cli, serve
+from app.jobs.bark_id_zip import ZipMember, check_bark_id_zip, extract_member
 from app.security import Role
 from app.settings import Settings
-from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
-from app.jobs.bark_id_zip import ZipMember, check_bark_id_zip, extract_member
 from app.uploads import MAX_FILE_NAME_BYTES, safe_file_name
+from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
 
 
 def test_settings_come_from_barkid_environment_variables(monkeypatch, tmp_path):

@@ -4,7 +4,6 @@ cacheable by the photo's hash, a 422 problem for a size out of range; any key ma
 from __future__ import annotations
 
 import httpx
-import numpy as np
 import pytest
 
 from app.keys_cli import create_key

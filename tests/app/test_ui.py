@@ -7,7 +7,6 @@ With BARKID_UI_SCREENSHOTS=<dir> every page is also saved as <dir>/<page>-phone.
 
 from __future__ import annotations
 
-import io
 import os
 import shutil
 import zipfile

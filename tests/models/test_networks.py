@@ -4,8 +4,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from models.networks import (ARCHS, THESIS_CONV_WEIGHTS, build_network, parameter_count,
-                             thesis_conv_weight_count)
+from models.networks import ARCHS, THESIS_CONV_WEIGHTS, build_network, parameter_count, thesis_conv_weight_count
 
 torch.set_num_threads(2)
 

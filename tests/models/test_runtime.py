@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from models.export import sample_patches
-from models.runtime import (PATCHES_WHEN_UNRECORDED, WEIGHTS_DIR, OnnxDescriptor, patch_settings,
-                            shipped_model_path)
+from models.runtime import PATCHES_WHEN_UNRECORDED, WEIGHTS_DIR, OnnxDescriptor, patch_settings, shipped_model_path
 
 REPO = Path(__file__).resolve().parents[2]
 

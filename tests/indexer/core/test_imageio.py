@@ -10,8 +10,20 @@ import numpy as np
 import pytest
 
 from indexer import MAX_IMAGE_PIXELS
-from indexer.core.imageio import (ImageError, ReducedImage, TooManyPixels, UnsupportedFormat, decode_image, encode_jpeg,
-                                  photo_size, read_image, read_mask, reduction_factor, write_jpeg, write_png)
+from indexer.core.imageio import (
+    ImageError,
+    ReducedImage,
+    TooManyPixels,
+    UnsupportedFormat,
+    decode_image,
+    encode_jpeg,
+    photo_size,
+    read_image,
+    read_mask,
+    reduction_factor,
+    write_jpeg,
+    write_png,
+)
 
 
 def _photo(seed: int = 0, shape=(120, 160, 3)) -> np.ndarray:

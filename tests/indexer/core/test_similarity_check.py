@@ -3,8 +3,13 @@
 import numpy as np
 import pytest
 
-from indexer.core.matching import (batched_geometric_verification, keypoint_extent, similarity_check, spatial_neighbours,
-                                   unique_pairs)
+from indexer.core.matching import (
+    batched_geometric_verification,
+    keypoint_extent,
+    similarity_check,
+    spatial_neighbours,
+    unique_pairs,
+)
 
 
 def _keypoints(xy: np.ndarray) -> np.ndarray:

@@ -17,8 +17,8 @@ import pytest
 from indexer.core.imageio import read_image, read_mask
 from indexer.core.patches import apply_homography
 from indexer.core.signatures import NORMALISE
-from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.align import SurfacePhotos, _align_surface, align_photo, cli, main
+from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.markers import ReferenceFrame, detect_markers
 from tests.indexer.pipeline.conftest import manifest_of, over_marker
 

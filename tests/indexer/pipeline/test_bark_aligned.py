@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 
 from indexer.core.imageio import read_image
-from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.align import align_photo
+from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.bark_aligned import bark_aligned, greedy_spacing, match_detections, photo_keypoints
 from indexer.pipeline.markers import ReferenceFrame
 from tests.indexer.pipeline.conftest import manifest_of

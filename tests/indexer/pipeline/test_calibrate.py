@@ -12,8 +12,14 @@ import pytest
 from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.calibrate import Calibration, store_calibration, threshold_from_scores
-from indexer.serving.defaults import (DEFAULT_THRESHOLD, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE, SURFACE_PHOTOS, THESIS_GV_ALPHA,
-                                      THESIS_GV_RHO)
+from indexer.serving.defaults import (
+    DEFAULT_THRESHOLD,
+    GV_SIMILARITY_TOLERANCE,
+    QUERY_MAX_SIDE,
+    SURFACE_PHOTOS,
+    THESIS_GV_ALPHA,
+    THESIS_GV_RHO,
+)
 from indexer.serving.identifier import Identifier
 from indexer.store.bow_index import BowIndex
 from indexer.store.database import SETTING_THRESHOLD_INFO, Store

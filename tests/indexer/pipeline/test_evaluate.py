@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from indexer.core.matching import geometric_verification, putative_matches, similarity_check
+from indexer.core.signatures import Signature
 from indexer.pipeline.datasets import DatasetError, load_dataset
 from indexer.pipeline.eval_conf import EvalConf
 from indexer.pipeline.eval_retrieval import score_block
 from indexer.pipeline.evaluate import cli, main
-from indexer.core.signatures import Signature
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TABLE_KEYS = ("p_at_1", "r_precision", "map", "auc", "best_f1", "recall_at_25", "recall_at_200")

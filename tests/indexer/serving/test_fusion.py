@@ -21,8 +21,8 @@ from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.backends import resolve_descriptors
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
-from indexer.serving.identifier import Identifier
 from indexer.serving.defaults import SURFACE_PHOTOS
+from indexer.serving.identifier import Identifier
 from indexer.serving.thresholds import save_threshold
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.blobs import decode_descriptors, decode_keypoints

@@ -24,11 +24,11 @@ from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree, new_surface_label
-from indexer.serving.storage_full import is_storage_full
 from indexer.serving.enrollment import NewSurface
 from indexer.serving.errors import AlreadyExists, StorageFull
 from indexer.serving.housekeeping import remove_empty_surfaces, sweep
 from indexer.serving.identifier import Identifier
+from indexer.serving.storage_full import is_storage_full
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, ImageRecord, Surface, Tree

@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from indexer.store.bow_index import BowIndex, ensure_consistent, l2_normalise, rebuild_from_database
 from indexer.store.blobs import encode_bow
+from indexer.store.bow_index import BowIndex, ensure_consistent, l2_normalise, rebuild_from_database
 from indexer.store.database import Store
-from tests.indexer.store.conftest import add_tree_surface
 from indexer.store.schema import ImageRecord, SignatureRecord
+from tests.indexer.store.conftest import add_tree_surface
 
 DIM = 64
 

@@ -23,7 +23,6 @@ from indexer.store.database import (
     upgrade_database,
 )
 from indexer.store.keys import create_api_key, find_api_key
-from tests.indexer.store.conftest import add_tree_surface
 from indexer.store.schema import (
     ApiKey,
     Base,
@@ -34,6 +33,7 @@ from indexer.store.schema import (
     Surface,
     Tree,
 )
+from tests.indexer.store.conftest import add_tree_surface
 
 EXPECTED_TABLES = {
     "trees", "surfaces", "images", "signatures", "vocabularies", "models", "api_keys",
