@@ -17,7 +17,6 @@ import inspect
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-
 from typing import Any
 
 from fastapi import FastAPI
@@ -26,10 +25,10 @@ from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
-from app.errors import PROBLEM_MEDIA_TYPE, install_error_handlers
-from app.idempotency import IdempotencyMiddleware, document_idempotency
-from app.routes import catalogue, enrollments, health, identifications, identify, keys
+from app.idempotency_middleware import IdempotencyMiddleware, document_idempotency
+from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.request_context import RequestContextMiddleware
+from app.routes import calling_key, catalogue, enrollments, health, identifications, identify
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service
@@ -162,14 +161,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                         weights_dir=settings.weights_dir)
         if service.try_identifier() is None:
             log.warning("not ready: %s", service.identifier_error)
-        service.start_worker()
+        service.start_bulk_enrollment()
         if demo is not None:
             print(f"\nbarkid demo ready. Identify a held-out photo with:\n\n  {demo.curl(settings.public_url)}\n",
                   flush=True)
         try:
             yield
         finally:
-            service.worker.stop()
+            service.bulk.stop()
             service.close()
 
     app = FastAPI(
@@ -184,7 +183,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def count_error(status: int) -> None:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
-    routers = (identify.router, catalogue.router, enrollments.router, health.router, keys.router,
+    routers = (identify.router, catalogue.router, enrollments.router, health.router, calling_key.router,
                identifications.router)
     for router in routers:
         app.include_router(router)

@@ -1,7 +1,7 @@
 """Why one bark family fails under harsh side light: SIFT at the service settings, per family ×
 light × pose pair, on the test surfaces of `barkid align` outputs.
 
-The service bars (docs/eval/service_bars.md) enroll each surface from its 4 front-lit photos and
+The service bars (docs/eval/service_accuracy.md) enroll each surface from its 4 front-lit photos and
 identify its 8 side-lit ones. This measures, for the same split and the same signatures
 (`preset("sift")`, the service's GV α = 10, ρ = 0.2 from `indexer.serving.defaults`):
 
@@ -13,7 +13,7 @@ identify its 8 side-lit ones. This measures, for the same split and the same sig
   near-black area the two photos share (Jaccard, in the second photo's frame); the correlation of
   their σ-blurred grey images once aligned; the repeatability of the second photo's keypoints
   that lie on a shadow edge (≥ EDGE of their disk near-black) and of the others;
-- the service_bars protocol: gallery = the front-lit photos of every test surface (both
+- the service_accuracy protocol: gallery = the front-lit photos of every test surface (both
   families), queries = the side-lit photos; per query the GV score of its own surface, of the
   best other surface and of the best surface of another tree (a surface's score = its best
   photo's); rank-1 = own surface strictly first.
@@ -52,16 +52,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
+# isort: split
+
 import cv2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from benchmarks.correspondences import RADIUS_PX  # noqa: E402
 from indexer.core import keypoints as detector  # noqa: E402
 from indexer.core.imageio import read_image, read_mask  # noqa: E402
-from indexer.core.matching import (batched_geometric_verification, geometric_verification,  # noqa: E402
-                                   match_table, putative_matches, spatial_neighbours)
-from indexer.core.signatures import (Signature, load_signature, make_backend, prepare, preset,  # noqa: E402
-                                     save_signature, to_input_frame)
+from indexer.core.matching import (  # noqa: E402
+    batched_geometric_verification,
+    geometric_verification,
+    match_table,
+    putative_matches,
+    spatial_neighbours,
+)
+from indexer.core.signatures import (  # noqa: E402
+    Signature,
+    load_signature,
+    make_backend,
+    prepare,
+    preset,
+    save_signature,
+    to_input_frame,
+)
 from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 
 DARK, BRIGHT = 15, 245  # grey levels: near-black (shadow), near-white (saturated)
@@ -202,7 +216,7 @@ def pair_figures(a: Photo, b: Photo) -> dict:
 
 
 def gallery_scores(photos: list[Photo]) -> list[dict]:
-    """service_bars protocol: front-lit gallery, side-lit queries, service GV; per query the own
+    """service_accuracy protocol: front-lit gallery, side-lit queries, service GV; per query the own
     surface's score, the best other surface's and the best surface's of another tree (a surface
     scores its best photo; the service names trees, and a tree's other surface is not wrong)."""
     gallery = [p for p in photos if p.pose == "front"]
@@ -444,7 +458,7 @@ def texture(surfaces: int, seed: int, px_per_cm: float) -> dict:
     from indexer.core.signatures import compute_signature
     from indexer.synth.lights import sample_lamps
     from indexer.synth.relief import make_relief, sample_params
-    from indexer.synth.scene import Layout, R_PX_PER_CM, shade
+    from indexer.synth.scene import R_PX_PER_CM, Layout, shade
 
     layout = Layout(R_PX_PER_CM)
     rows, cols = layout.window_slices()

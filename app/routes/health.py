@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
+
 from app.deps import ServiceDep
 from app.schemas import Health, Readiness
 from indexer.serving.backends import served_selection
@@ -52,7 +53,7 @@ def readyz(service: ServiceDep) -> JSONResponse:
             reasons.append(f"index check failed: {type(exc).__name__}: {exc}")
     elif checks["database"]:
         reasons.append(f"model not loaded: {service.identifier_error}")
-    checks["worker"] = service.worker is not None and service.worker.alive
+    checks["worker"] = service.bulk is not None and service.bulk.alive
     if not checks["worker"]:
         reasons.append("the enrollment worker is not running")
     ready = all(checks.values())

@@ -4,10 +4,9 @@ cacheable by the photo's hash, a 422 problem for a size out of range; any key ma
 from __future__ import annotations
 
 import httpx
-import numpy as np
 import pytest
 
-from app.keys import create_key
+from app.keys_cli import create_key
 from app.settings import Settings
 from indexer.core.imageio import decode_image
 from tests.app.conftest import assert_problem, photos_of

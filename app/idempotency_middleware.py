@@ -25,12 +25,12 @@ from datetime import timedelta
 from typing import Any
 
 from fastapi.exceptions import RequestValidationError
-from starlette.concurrency import run_in_threadpool
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import (
+from app.problems import (
     PROBLEM_MEDIA_TYPE,
     PROBLEMS,
     ApiError,
