@@ -109,6 +109,7 @@ class Service:
                         query_max_side=self.settings.query_max_side,
                         gv_threads=self.settings.gv_threads,
                         similarity_tolerance=self.settings.similarity_tolerance,
+                        prefilter=self.settings.prefilter,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

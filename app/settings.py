@@ -22,6 +22,7 @@ from indexer.serving.defaults import (
     GV_RHO,
     GV_SIMILARITY_TOLERANCE,
     GV_THREADS,
+    PREFILTER,
     QUERY_MAX_SIDE,
 )
 from indexer.store.database import default_database_url
@@ -95,6 +96,11 @@ class Settings(BaseSettings):
         GV_SIMILARITY_TOLERANCE, gt=0, le=0.5, description="After GV, a photo scores the matches one similarity "
         "transform explains within this fraction of its keypoints' extent (docs/decisions/similarity-check.md); "
         "off: GV's count alone. A calibrated threshold applies only to the tolerance it was calibrated with."
+    )
+    prefilter: Literal["votes", "bow"] = Field(
+        PREFILTER, description="Which enrolled photos GV sees: votes (every query descriptor's nearest enrolled "
+        "descriptors vote for their photos; holds under another light among thousands of look-alike photos) or "
+        "bow (the bag-of-words search; docs/decisions/registry-prefilter.md)."
     )
     gv_threads: int = Field(
         GV_THREADS, ge=1, le=64, description="Threads one identification's geometric verification runs its "

@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/registry.py run --gallery G --work W [--sizes 1000,10000]
                      [--descriptors auto,sift] [--prefilters votes,bow] [--test-queries 240]
                      [--novel-queries 220]
-    .venv/bin/python benchmarks/registry.py measure --gallery G --work W --size N --descriptor D --prefilter P
+    .venv/bin/python benchmarks/registry.py grow --gallery G --work W --size N [--workers 2]
+    .venv/bin/python benchmarks/registry.py measure --gallery G --work W --size N --descriptor D [--prefilters votes,bow]
     .venv/bin/python benchmarks/registry.py report W/results/*.json --out docs/eval/registry
 
 G is a gallery of `indexer.pipeline.registry_gallery` (render it first: its `render` step, the
@@ -56,7 +57,12 @@ from indexer.pipeline.calibrate import DEFAULT_TARGET_FAR, margin_from_scores, t
 from indexer.pipeline.enroll import train_vocabulary_from  # noqa: E402
 from indexer.pipeline.photos import PhotoItem  # noqa: E402
 from indexer.pipeline.registry_gallery import (  # noqa: E402
-    GalleryPlan, enroll, load_plan, photo_path, surface_entry, surface_name,
+    GalleryPlan,
+    enroll,
+    load_plan,
+    photo_path,
+    surface_entry,
+    surface_name,
 )
 from indexer.serving.backends import resolve_descriptors  # noqa: E402
 from indexer.serving.errors import NotReady  # noqa: E402
@@ -129,13 +135,14 @@ def ensure_vocabulary(store: Store, gallery: Path, plan: GalleryPlan, descriptor
     return vocabulary.version
 
 
-def grow(work: Path, gallery: Path, plan: GalleryPlan, size: int) -> int:
-    """Enroll the gallery up to `size` photos with the served descriptor (resumes)."""
+def grow(work: Path, gallery: Path, plan: GalleryPlan, size: int, workers: int = 1) -> int:
+    """Enroll the gallery up to `size` photos with the served descriptor (resumes); photos are
+    described on `workers` processes."""
     store = open_store(work)
     try:
         ensure_vocabulary(store, gallery, plan, "auto")
         identifier = Identifier.open(store, descriptor="auto", prefilter="bow")
-        return enroll(identifier, plan, gallery, size)
+        return enroll(identifier, plan, gallery, size, workers=workers, descriptor="auto")
     finally:
         store.dispose()
 
@@ -314,7 +321,7 @@ def report(results: list[Path], out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
-    for name in ("run", "measure"):
+    for name in ("run", "measure", "grow"):
         sub = commands.add_parser(name)
         sub.add_argument("--gallery", type=Path, required=True)
         sub.add_argument("--work", type=Path, required=True)
@@ -324,6 +331,10 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--sizes", default="1000,10000")
     run.add_argument("--descriptors", default="auto,sift")
     run.add_argument("--prefilters", default="votes,bow")
+    run.add_argument("--workers", type=int, default=1, help="processes describing the photos enrolled")
+    more = commands.choices["grow"]
+    more.add_argument("--size", type=int, required=True)
+    more.add_argument("--workers", type=int, default=1)
     one = commands.choices["measure"]
     one.add_argument("--size", type=int, required=True)
     one.add_argument("--descriptor", required=True)
@@ -336,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
         report(args.results, args.out)
         return 0
     plan = load_plan(args.gallery)
+    if args.command == "grow":
+        print(f"registry: {grow(args.work, args.gallery, plan, args.size, args.workers)} photos enrolled", flush=True)
+        return 0
     if args.command == "measure":
         for result in measure(args.work, args.gallery, plan, args.size, args.descriptor, args.prefilters.split(","),
                               args.test_queries, args.novel_queries):
@@ -347,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(machine()), flush=True)
     for size in (int(s) for s in args.sizes.split(",")):
         print(f"registry: growing the gallery to {size} photos", flush=True)
-        grow(args.work, args.gallery, plan, size)
+        grow(args.work, args.gallery, plan, size, args.workers)
         for descriptor in args.descriptors.split(","):
             prefilters = args.prefilters.split(",")
             targets = [args.work / "results" / f"{size}-{descriptor}-{p}.json" for p in prefilters]

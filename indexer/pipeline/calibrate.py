@@ -61,6 +61,8 @@ class Calibration:
     query_max_side: int | None = None  # the working size the queries were detected at (None: no limit)
     surface_photos: int | None = None  # the tree score: its best surface's best that many photos (None: 1)
     similarity_tolerance: float | None = None  # the similarity check after GV (None: GV's count alone)
+    prefilter: str | None = None  # the pre-filter whose vote check scored the queries (None: bow)
+    gallery_images: int | None = None  # photos enrolled when calibrated: chance scores grow with the gallery
     # The tree margin (best − second-best other tree's score) that names one tree, and its rates:
     # accepted positives whose margin reaches it / accepted positives; negatives whose gap does.
     min_margin: float | None = None
@@ -174,7 +176,9 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
                                                                    "gv_rho": identifier.gv_rho,
                                                                    "query_max_side": identifier.query_conf.max_side,
                                                                    "surface_photos": SURFACE_PHOTOS,
-                                                                   "similarity_tolerance": identifier.similarity_tolerance}))
+                                                                   "similarity_tolerance": identifier.similarity_tolerance,
+                                                                   "prefilter": identifier.prefilter,
+                                                                   "gallery_images": identifier.index.ntotal}))
     if store:
         store_calibration(identifier.store, calibration)
     return calibration

@@ -207,7 +207,7 @@ def enroll(identifier, plan: GalleryPlan, out: Path, photos: int, *, progress: b
     and written by this one. Returns the photos now enrolled."""
     from multiprocessing import get_context
 
-    from indexer.serving.catalogue import get_or_create_surface, get_or_create_tree
+    from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
     from indexer.serving.errors import DuplicateImage
     from indexer.store.schema import Surface
 

@@ -1,11 +1,12 @@
 """The query path, and `Identifier`: the one object a service holds.
 
-Identify (``Identifier.identify``): decode → signature (keypoints, descriptors, BoW) → FAISS BoW
-search for the top ``candidates`` (200) images, restricted *inside* the search to the images of
-trees within ``radius_km`` of (lat, lon) when given (`geo`; trees without a location stay
-admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
+Identify (``Identifier.identify``): decode → signature (keypoints, descriptors, BoW) → the
+pre-filter's top ``candidates`` (200) images (`prefilter`: descriptor votes by default, else the
+FAISS BoW search), restricted to the images of trees within ``radius_km`` of (lat, lon) when
+given (`geo`; trees without a location stay admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
 (with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
-the image's score the sum of both counts) → the best surfaces verified on one photo get up to
+the image's score the sum of both counts; with votes, the larger of that and the photo's vote
+check, `core.vote_check`) → the best surfaces verified on one photo get up to
 three more of their enrolled photos verified → per surface, the mean score of its best two
 photos, per tree its best surface (`ranking`) → the decision (`thresholds.decide`): the best
 tree's score below the novel-surface threshold → novel; above it but less than the calibrated
@@ -32,9 +33,9 @@ import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
 from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours, unique_pairs
-from indexer.core.vote_check import vote_check
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
+from indexer.core.vote_check import vote_check
 from indexer.serving.backends import register_model, resolve_descriptors
 from indexer.serving.blas import BlasLimit
 from indexer.serving.candidates import CandidateSignature, load_candidates, other_photos
@@ -66,7 +67,7 @@ from indexer.serving.results import IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
 from indexer.serving.storage_full import storage_full_guard
-from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, decide
+from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, calibration_staleness, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent
 from indexer.store.database import Store
@@ -262,7 +263,7 @@ class Identifier:
                                         gv_rho=self.gv_rho, descriptor_model=self.scoring_model,
                                         query_max_side=self.query_conf.max_side,
                                         signature_max_side=self.signature_conf.max_side,
-                                        similarity_tolerance=self.similarity_tolerance)
+                                        similarity_tolerance=self.similarity_tolerance, prefilter=self.prefilter)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -516,6 +517,7 @@ class Identifier:
             "similarity_tolerance": self.similarity_tolerance,
             "prefilter": self.prefilter,
             "votes": None if self.votes is None else self.votes.status(),
+            **calibration_staleness(self.store, index.ntotal, settings.threshold_source),
         }
 
 

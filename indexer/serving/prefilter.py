@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.serving.disk_full import storage_full_guard
+from indexer.serving.storage_full import storage_full_guard
 from indexer.store.database import Store
 from indexer.store.vote_index import VoteIndex, VoteIndexCorrupt, Votes, catch_up, rebuild_from_database
 

@@ -39,6 +39,8 @@ class IdentifierStatus(TypedDict):
     similarity_tolerance: float | None  # the similarity check after GV; None: GV's count alone
     prefilter: str  # which photos GV sees: descriptor votes or the BoW search (`prefilter.PREFILTERS`)
     votes: dict | None  # the vote index: kind, nlist, descriptors, photos, generation; None with bow
+    calibrated_gallery_images: int | None  # photos enrolled when the threshold was calibrated
+    calibration_stale: bool | None  # the gallery has since grown or shrunk past 2×: calibrate again
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,7 @@ _UNCHECKED = object()
 
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
                         query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None,
-                        similarity_tolerance: Any = _UNCHECKED) -> bool:
+                        similarity_tolerance: Any = _UNCHECKED, prefilter: Any = _UNCHECKED) -> bool:
     """Whether the calibration record `info` was made with this GV α, ρ, descriptor model, tree
     score (`surface_photos`: a surface scored by its best that many photos), when
     `similarity_tolerance` is given the same similarity check after GV (a record without one was
@@ -75,7 +75,9 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
     best photo (1), without a model with any model, and without a query
     working size (or with None) with queries detected at the signature's own working size
     `signature_max_side` (as every query was before the service had a query working size).
-    query_max_side: the working size queries are detected at now (`Identifier.query_conf`)."""
+    query_max_side: the working size queries are detected at now (`Identifier.query_conf`).
+    `prefilter`, when given: the vote pre-filter adds its vote check to a photo's score, so a
+    record made under the other pre-filter (without one: ``bow``) does not apply."""
     alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
     applies = (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
@@ -86,10 +88,28 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
         applies = applies and (recorded_tolerance is None if similarity_tolerance is None else
                                recorded_tolerance is not None
                                and math.isclose(float(recorded_tolerance), float(similarity_tolerance)))
+    if prefilter is not _UNCHECKED:
+        applies = applies and (info.get("prefilter") or "bow") == prefilter
     if query_max_side is _UNCHECKED:
         return applies
     recorded = info.get("query_max_side")
     return applies and (signature_max_side if recorded is None else int(recorded)) == query_max_side
+
+
+STALE_GROWTH = 2.0  # a calibration is stale once the gallery is this many times larger or smaller
+
+
+def calibration_staleness(store: Store, images: int, threshold_source: str) -> dict[str, Any]:
+    """{calibrated_gallery_images, calibration_stale}: chance scores rise with the number of
+    look-alike photos a query meets, so a threshold calibrated on a gallery of n photos is stale
+    once the gallery holds more than STALE_GROWTH · n (or fewer than n / STALE_GROWTH): run
+    `barkid calibrate` again. Unknown (None) for a record without its gallery size."""
+    info = store.get_json_setting(SETTING_THRESHOLD_INFO) or {}
+    recorded = info.get("gallery_images") if threshold_source == "calibrated" else None
+    stale = None
+    if isinstance(recorded, int) and recorded > 0:
+        stale = not (recorded / STALE_GROWTH <= images <= recorded * STALE_GROWTH)
+    return {"calibrated_gallery_images": recorded, "calibration_stale": stale}
 
 
 def save_threshold(store: Store, threshold: float, info: dict[str, Any]) -> None:
@@ -131,7 +151,7 @@ class ThresholdLookup:
                                                              descriptor_model=descriptor_model, **working_sizes)
         if stored is not None and not applies and not self._warned:
             log.warning("the stored threshold was calibrated for other GV settings, another model, "
-                        "another tree score, another query working size or another similarity check "
+                        "another tree score, another query working size, similarity check or pre-filter "
                         "(%s); using the defaults %g (threshold), %g (tree margin) until `barkid "
                         "calibrate` runs again", info, DEFAULT_THRESHOLD, DEFAULT_MIN_MARGIN)
             self._warned = True

@@ -23,7 +23,13 @@ from indexer.synth.dataset import auto_exposure, pool_lamps, random_light_radian
 from indexer.synth.lights import LIGHT_SETUPS, LIGHTS, RANDOM_LIGHT, sample_lamps, sample_photo_light
 from indexer.synth.relief import make_relief, sample_params
 from indexer.synth.scene import (
-    NOMINAL_PHOTO_PX_PER_CM, R_PX_PER_CM, WINDOW_CM, optics_in_r, sensor, shade, surface_shape,
+    NOMINAL_PHOTO_PX_PER_CM,
+    R_PX_PER_CM,
+    WINDOW_CM,
+    optics_in_r,
+    sensor,
+    shade,
+    surface_shape,
 )
 
 MARGIN_CM = (3.0, 5.0)  # relief around the window (x, y) so that a turned pose still sees bark

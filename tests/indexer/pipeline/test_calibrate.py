@@ -88,7 +88,7 @@ def test_stored_threshold_is_used_by_identification(identifier):
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
-                          query_max_side=identifier.query_conf.max_side)
+                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter)
     store_calibration(identifier.store, calibration)
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     info = identifier.store.get_json_setting(SETTING_THRESHOLD_INFO)
@@ -162,3 +162,18 @@ def test_a_threshold_calibrated_at_another_query_working_size_is_not_used(identi
     identifier.query_max_side = 960
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     identifier.query_max_side = QUERY_MAX_SIDE
+
+
+def test_a_threshold_calibrated_under_the_other_prefilter_is_not_used(identifier):
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
+                          surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
+                          query_max_side=identifier.query_conf.max_side, prefilter="bow")
+    store_calibration(identifier.store, calibration)
+    assert identifier.prefilter == "votes"
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")  # bow's scores lack the vote check
+    store_calibration(identifier.store, replace(calibration, prefilter="votes", gallery_images=10))
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    status = identifier.status()
+    assert status["calibrated_gallery_images"] == 10
+    assert status["calibration_stale"] == (not 5 <= status["indexed_images"] <= 20)

@@ -530,16 +530,18 @@ def test_the_bow_prefilter_hands_gv_every_photo_of_a_small_gallery(forest):
     item = forest.queries[0]
     result = identifier.identify(item.path.read_bytes(), log=False)
     assert identifier.votes is None and "bow_search" in result.timings_ms
-    assert result.searched == 25  # 24 + flat, all within the 200 candidates
+    assert result.searched == identifier.index.ntotal < identifier.candidates  # every photo enrolled
     assert result.best.tree_ref == item.tree_ref
 
 
 def test_votes_follow_enrollments_and_deletions_by_the_difference(forest):
     votes = forest.identifier.votes
-    assert votes.status()["photos"] == 25 and votes.status()["generation"] == forest.store.index_generation()
-    spare = forest.spare[0]
-    image_id = forest.identifier.enroll_image(forest.surface_ids[spare.surface_label], spare.path.read_bytes(),
-                                              spare.path.name)
+    votes.refresh()
+    assert votes.index.image_ids() == forest.identifier.index.ids()
+    assert votes.status()["generation"] == forest.store.index_generation()
+    spare = forest.spare[-1]
+    mirrored = cv2.imencode(".jpg", read_image(spare.path)[:, ::-1])[1].tobytes()  # bytes no other test enrolls
+    image_id = forest.identifier.enroll_image(forest.surface_ids[spare.surface_label], mirrored, "mirrored.jpg")
     assert votes.refresh() == (1, 0)
     forest.identifier.delete_images([image_id])
     assert votes.refresh() == (0, 1)

@@ -15,7 +15,13 @@ from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 from indexer.store.vote_index import (
-    KEYPOINT_BITS, VoteIndex, VoteIndexCorrupt, catch_up, lnbnn_votes, rebuild_from_database, vote_ids,
+    KEYPOINT_BITS,
+    VoteIndex,
+    VoteIndexCorrupt,
+    catch_up,
+    lnbnn_votes,
+    rebuild_from_database,
+    vote_ids,
 )
 from indexer.synth.cropped import Shot, render_cropped_surface
 
