@@ -6,7 +6,8 @@ is lit by a tripod lamp of a standard or harsh set-up (`lights.sample_lamps`) or
 light, then photographed straight into the crop through a hand-held pose (rotation, scale, a
 little perspective), the optics and the sensor of `scene`. Every surface draws from its own
 ``SeedSequence(seed, spawn_key=(3, index))``: the same (seed, index) gives the same bark under
-every light, and the same bytes whatever the order or the number of workers.
+every light, and the same (seed, index, shots) the same bytes whatever the order of surfaces or
+the number of workers.
 """
 
 from __future__ import annotations
