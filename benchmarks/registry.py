@@ -200,6 +200,17 @@ def search_all(identifiers: dict[str, Identifier], path: Path, tree_of_image: di
     return answers
 
 
+def right_by_condition(tests: list[tuple[int, Path]], misses: list[dict]) -> dict[str, float]:
+    """Right-tree rate of the test queries per light condition (standard / harsh side light)."""
+    missed = {m["query"].rsplit("/", 1)[-1] + m["query"].split("/")[-2] for m in misses}
+    out = {}
+    for condition in ("standard", "harsh"):
+        names = [p.name + p.parent.name for _, p in tests if p.name.startswith(condition)]
+        if names:
+            out[condition] = round(sum(n not in missed for n in names) / len(names), 4)
+    return out
+
+
 def two_best(answers: list[Answer]) -> np.ndarray:
     return np.array([(a.scores + [0.0, 0.0])[:2] for a in answers], np.float64).reshape(-1, 2)
 
@@ -259,6 +270,7 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
             "right": round(outcomes["right"] / tests, 4), "novel": round(novel["novel"] / nov, 4),
             "ambiguous": round((outcomes["ambiguous"] + novel["ambiguous"]) / (tests + nov), 4),
             "recall200": round(sum(t in a.candidate_trees for t, a in zip(truths, got["test"])) / tests, 4),
+            "right_by_condition": right_by_condition(sets["test"], misses),
             "recall_at": {k: round(sum(t in a.candidate_trees[:k] for t, a in zip(truths, got["test"])) / tests, 4)
                           for k in (1, 10, 25, 50, 100, 200)},
             "p50_ms": round(percentile(latencies, 50), 1), "p95_ms": round(percentile(latencies, 95), 1),

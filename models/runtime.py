@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +70,9 @@ def sha256_of(path: Path) -> str:
 class OnnxDescriptor:
     """128-d descriptors of 64×64 grey patches from an exported ONNX model.
 
-    threads: onnxruntime intra-op threads (None: onnxruntime's default, all cores).
+    threads: onnxruntime intra-op threads (None: ``BARKID_ONNX_THREADS`` when set, else onnxruntime's
+    default, all cores). One thread also stops its spin-waiting, which only burns a core that
+    other processes of the machine (describing workers, a second service) need.
     chunk: patches per inference call, bounding memory for large inputs.
     model_id: "<name>-<precision>:<sha256[:12]>" of the file, stored with every signature.
     patches: how its input patches are cut, from the export report beside the file
@@ -94,8 +97,14 @@ class OnnxDescriptor:
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.inter_op_num_threads = 1
+        if threads is None and os.environ.get("BARKID_ONNX_THREADS", "").strip():
+            threads = int(os.environ["BARKID_ONNX_THREADS"])
+            if threads < 1:
+                raise ValueError(f"BARKID_ONNX_THREADS must be at least 1, got {threads}")
         if threads is not None:
             options.intra_op_num_threads = threads
+            if threads == 1:
+                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own exception types for a bad file

@@ -175,7 +175,11 @@ _WORKER: dict = {}
 
 
 def _describe_init(database_url: str, data_dir: str, descriptor: str) -> None:
-    """A describing worker: its own backends, signature conf and vocabulary, as the writer's."""
+    """A describing worker: its own backends, signature conf and vocabulary, as the writer's; one
+    ONNX thread each (the workers are the parallelism)."""
+    import os
+
+    os.environ.setdefault("BARKID_ONNX_THREADS", "1")
     from indexer.serving.backends import resolve_descriptors
     from indexer.serving.signature_maker import SignatureMaker
     from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
