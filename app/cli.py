@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("models.train", "train DeepBark / SqueezeBark on Bark-Aligned patches"),
     "export": ("models.export", "export a checkpoint to ONNX fp32 and int8"),
     "index": ("indexer.pipeline.index", "build a vocabulary, enroll photos, re-index"),
-    "eval": ("indexer.pipeline.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
+    "eval": ("indexer.pipeline.evaluation.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
     "calibrate": ("indexer.pipeline.calibrate", "compute the novel-surface threshold and the tree margin"),
     "select": ("indexer.pipeline.selection", "record which descriptor `auto` serves, from eval reports"),
     "keys": ("app.keys", "create, list and revoke API keys"),

@@ -4,7 +4,7 @@ preset in the illumination normalisation (`SignatureConf.normalise`), the contra
 σ or γ.
 
 Signatures go through `indexer.core.signatures.compute_signatures` (cached on disk per settings),
-scores through `indexer.pipeline.eval_retrieval`'s `Runner.score` (`score_block`, cached) and
+scores through `indexer.pipeline.evaluation.retrieval`'s `Runner.score` (`score_block`, cached) and
 `summarise_scores`, with the service's GV (α = 10, ρ = 0.2, mutual matches) and Lowe's ratio
 0.8. The GV cost is timed apart, single-threaded as benchmarks/matching.py does: one distance
 table and one GV per comparison, over the first `--timing-queries` queries against every photo.
@@ -38,9 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 from indexer.core import matching  # noqa: E402
 from indexer.core.signatures import SignatureConf, make_backend, preset  # noqa: E402
-from indexer.pipeline.datasets import load_dataset  # noqa: E402
-from indexer.pipeline.eval_conf import EvalConf  # noqa: E402
-from indexer.pipeline.eval_retrieval import DescriptorSetup, Runner, limit_surfaces, summarise_scores  # noqa: E402
+from indexer.pipeline.evaluation.datasets import load_dataset  # noqa: E402
+from indexer.pipeline.evaluation.conf import EvalConf  # noqa: E402
+from indexer.pipeline.evaluation.retrieval import DescriptorSetup, Runner, limit_surfaces, summarise_scores  # noqa: E402
 
 SERVICE_GV = {"gv_alpha": 10, "gv_rho": 0.2, "gv_one_to_one": True}
 CHOICE_FIELDS = {"contrast": ("contrast_threshold", float), "sigma": ("sigma", float),

@@ -23,9 +23,9 @@ from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv
 
 from tqdm import tqdm  # noqa: E402
 
-from indexer.pipeline.datasets import load_dataset  # noqa: E402
-from indexer.pipeline.eval_fusion import score_gap  # noqa: E402
-from indexer.pipeline.eval_retrieval import limit_surfaces as _limit_surfaces, relevance  # noqa: E402
+from indexer.pipeline.evaluation.datasets import load_dataset  # noqa: E402
+from indexer.pipeline.evaluation.fusion import score_gap  # noqa: E402
+from indexer.pipeline.evaluation.retrieval import limit_surfaces as _limit_surfaces, relevance  # noqa: E402
 from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 from indexer.core.matching import batched_geometric_verification, spatial_neighbours  # noqa: E402
 from indexer.core.signatures import compute_signatures, make_backend, preset  # noqa: E402

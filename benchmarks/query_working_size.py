@@ -59,8 +59,8 @@ from indexer.core.signatures import (  # noqa: E402
     save_signature,
 )
 from indexer.core.vocabulary import Vocabulary, train_vocabulary  # noqa: E402
-from indexer.pipeline import metrics  # noqa: E402
-from indexer.pipeline.datasets import EvalItem, load_dataset  # noqa: E402
+from indexer.pipeline.evaluation import retrieval_metrics  # noqa: E402
+from indexer.pipeline.evaluation.datasets import EvalItem, load_dataset  # noqa: E402
 from indexer.serving.defaults import DEFAULT_CANDIDATES, GV_ALPHA, GV_RHO  # noqa: E402
 
 SIDE_POSES = ("left", "right")
@@ -172,7 +172,7 @@ def run_forest(args: argparse.Namespace, forest: str) -> dict:
                                         args.candidates)
                     side_hits += int(surfaces[front[int(np.argmax(score_f))]] == surfaces[q])
                     side_total += 1
-            summary = metrics.summarise(all_scores, all_relevant)
+            summary = retrieval_metrics.summarise(all_scores, all_relevant)
             row = {"forest": forest, "scale": scale, "working_side_of_1600": round(1600 * scale),
                    "keypoints": keypoints, "queries": len(sigs),
                    "p1": summary["p_at_1"], "map": summary["map"],

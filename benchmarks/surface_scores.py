@@ -34,10 +34,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from indexer import MAX_IMAGE_PIXELS  # noqa: E402,F401  (decode limit before cv2)
 
 from indexer.pipeline.calibrate import margin_from_scores, threshold_from_scores  # noqa: E402
-from indexer.pipeline.datasets import load_dataset  # noqa: E402
-from indexer.pipeline.eval_conf import EvalConf  # noqa: E402
-from indexer.pipeline.eval_fusion import signature_pair  # noqa: E402
-from indexer.pipeline.eval_retrieval import Runner, limit_surfaces, setup_descriptor  # noqa: E402
+from indexer.pipeline.evaluation.datasets import load_dataset  # noqa: E402
+from indexer.pipeline.evaluation.conf import EvalConf  # noqa: E402
+from indexer.pipeline.evaluation.fusion import signature_pair  # noqa: E402
+from indexer.pipeline.evaluation.retrieval import Runner, limit_surfaces, setup_descriptor  # noqa: E402
 from indexer.serving.defaults import GV_ALPHA, GV_RHO  # noqa: E402
 from indexer.serving.ranking import surface_score  # noqa: E402
 

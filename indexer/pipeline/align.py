@@ -13,7 +13,7 @@ Per photo (`align_photo`):
 Per surface, the aligned photos' Bark-Aligned tuples are cut by `indexer.pipeline.bark_aligned`.
 The alignment itself comes only from detected markers: a synthetic manifest is read for the
 frame's geometry (R), tree / family ids and distractors, never for poses. Surfaces are split by
-tree (`indexer.pipeline.datasets.make_splits`) into OUT/splits.json.
+tree (`indexer.pipeline.evaluation.datasets.make_splits`) into OUT/splits.json.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ from indexer.core.naming import (
 from indexer.core.patches import ORIENTATIONS, PATCH_MODES, PATCH_SIZE, apply_homography
 from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.bark_aligned import bark_aligned, example_figure
-from indexer.pipeline.datasets import make_splits
+from indexer.pipeline.evaluation.datasets import make_splits
 from indexer.pipeline.markers import (
     MARKER_CENTRES,
     MARKER_IDS,

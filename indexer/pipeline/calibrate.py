@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from indexer.core.naming import is_photo
 from indexer.pipeline.cli_common import add_common_arguments, open_store
-from indexer.pipeline.metrics import choose_threshold
+from indexer.pipeline.evaluation.retrieval_metrics import choose_threshold
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE, SURFACE_PHOTOS
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
@@ -83,7 +83,7 @@ def threshold_from_scores(positive_scores: np.ndarray, negative_scores: np.ndarr
     counts with a light tail while those of known surfaces spread over a wide range, so the
     geometric middle leaves a margin on both sides; calibration sets are small, and the lowest
     threshold (r + 1) would put a new negative just above the highest one seen straight into
-    "known", the highest (p, `indexer.pipeline.metrics.choose_threshold`) a new photo of a known surface
+    "known", the highest (p, `indexer.pipeline.evaluation.retrieval_metrics.choose_threshold`) a new photo of a known surface
     just below the weakest one seen into "novel". No positive above r: r + 1 (just above r).
     positive_scores (p,), negative_scores (n,): best GV score of each calibration query. Raises
     ValueError on empty sets, NaN or a rate outside [0, 1].

@@ -23,7 +23,7 @@ from indexer.core.imageio import read_image, write_jpeg, write_png
 from indexer.core.naming import DISTRACTOR_DIR, is_hidden, is_photo, mask_path, surface_species, surface_to_tree_ref
 from indexer.core.patches import apply_homography
 from indexer.pipeline.align import ReferenceFrame
-from indexer.pipeline.datasets import is_synth_manifest
+from indexer.pipeline.evaluation.datasets import is_synth_manifest
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from indexer.core.signatures import DESCRIPTORS, preset
 from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE
-from indexer.pipeline.eval_conf import GRID_PHIS, GRID_SIGMAS, SCORINGS, SWEEP_LEVELS, EvalConf
+from indexer.pipeline.evaluation.conf import GRID_PHIS, GRID_SIGMAS, SCORINGS, SWEEP_LEVELS, EvalConf
 
 
 def _names(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:

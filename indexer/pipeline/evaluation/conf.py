@@ -15,8 +15,8 @@ GRID_SIGMAS = (0.0, 1.0, 2.0, 3.0)  # blur σ of the grid search
 
 @dataclass(frozen=True)
 class EvalConf:
-    """Settings of `barkid eval` (the experiments: `indexer.pipeline.evaluate`; the options:
-    `indexer.pipeline.eval_args`). Checked on creation, so that a bad value fails before any work."""
+    """Settings of `barkid eval` (the experiments: `indexer.pipeline.evaluation.evaluate`; the options:
+    `indexer.pipeline.evaluation.args`). Checked on creation, so that a bad value fails before any work."""
 
     descriptors: tuple[str, ...] = ("sift",)
     scorings: tuple[str, ...] = SCORINGS
@@ -44,7 +44,7 @@ class EvalConf:
     generalisation_only: bool = False
     family_weights: dict[str, Path] | None = None  # family → weights dir of a model trained on it alone
     max_surfaces: int | None = None
-    fusion: tuple[str, str] | None = None  # two descriptors of the same keypoints, fused GV (`eval_fusion`)
+    fusion: tuple[str, str] | None = None  # two descriptors of the same keypoints, fused GV (`fusion`)
     calibration_split: str = "validation"  # the split the fused GV's calibrators are fit on
     generalisation_max_surfaces: int | None = None
     precision: str = "int8"

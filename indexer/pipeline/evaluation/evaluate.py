@@ -20,7 +20,7 @@ Experiments (all through the same `indexer.core.signatures` / `indexer.core.matc
   model trained on that family alone (`--family-weights elm=DIR redpine=DIR`, each DIR holding the
   export of `barkid train --family F`) — without one that direction is skipped for it, since the
   all-family model has seen both families. `--generalisation-only` skips the main experiment.
-- fusion (`--fusion sift+deepbark`, both also in --descriptor; `eval_fusion`): two descriptors of the
+- fusion (`--fusion sift+deepbark`, both also in --descriptor; `fusion`): two descriptors of the
   same keypoints, fused three ways beside each descriptor's own GV row — union GV (GV on the union of
   both descriptors' mutual matches), sum GV (the two GV scores added), calibrated GV (each GV score
   mapped to P(same surface) by isotonic regression fit on the --calibration-split, validation by
@@ -31,11 +31,11 @@ Experiments (all through the same `indexer.core.signatures` / `indexer.core.matc
 The BoW vocabulary is trained on the training split's photos (never the test photos). Signatures
 are cached on disk per (image, descriptor model, settings), so a rerun skips finished work.
 Scores: BoW = -||b_q - b_i||², LR and GV = number of accepted matches; ranking ties are broken
-pessimistically (`indexer.pipeline.metrics`).
+pessimistically (`indexer.pipeline.evaluation.retrieval_metrics`).
 
 This module composes the experiments into the report (`main`) and runs the command (`cli`); the
-settings are `eval_conf.EvalConf`, the options `eval_args`, the runs with their caches
-`eval_retrieval`, and report.json / report.md / figures `eval_report`.
+settings are `conf.EvalConf`, the options `args`, the runs with their caches
+`retrieval`, and report.json / report.md / figures `report`.
 """
 
 from __future__ import annotations
@@ -47,11 +47,11 @@ from pathlib import Path
 
 from indexer.core.signatures import LEARNED_DESCRIPTORS, BackendUnavailable, make_backend
 from indexer.pipeline import align
-from indexer.pipeline.datasets import DatasetError, EvalDataset, EvalItem, is_synth_manifest, load_dataset
-from indexer.pipeline.eval_args import build_parser, conf_from_args
-from indexer.pipeline.eval_conf import EvalConf
-from indexer.pipeline.eval_fusion import run_fusion
-from indexer.pipeline.eval_report import (
+from indexer.pipeline.evaluation.datasets import DatasetError, EvalDataset, EvalItem, is_synth_manifest, load_dataset
+from indexer.pipeline.evaluation.args import build_parser, conf_from_args
+from indexer.pipeline.evaluation.conf import EvalConf
+from indexer.pipeline.evaluation.fusion import run_fusion
+from indexer.pipeline.evaluation.report import (
     REPORT_FORMAT,
     curve_label,
     descriptor_label,
@@ -60,7 +60,7 @@ from indexer.pipeline.eval_report import (
     write_json,
     write_markdown,
 )
-from indexer.pipeline.eval_retrieval import (
+from indexer.pipeline.evaluation.retrieval import (
     DescriptorSetup,
     Runner,
     limit_surfaces,
@@ -150,7 +150,7 @@ def _main_experiment(runner: Runner, report: dict, setup: DescriptorSetup, test_
 
 
 def _fused_rows(report: dict, fused: dict, main_curves: dict, figures_dir: Path) -> list[Path]:
-    """The fused rows (`eval_fusion.run_fusion`) into report["main"] beside the descriptors', the
+    """The fused rows (`fusion.run_fusion`) into report["main"] beside the descriptors', the
     calibration and both combinations into report["fusion"]; their curves into `main_curves`.
     Returns the histograms drawn (of the match-count rows)."""
     figures = []

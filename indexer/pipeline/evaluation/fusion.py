@@ -26,7 +26,7 @@ import numpy as np
 
 from indexer.core.signatures import Signature
 from indexer.pipeline.calibrate import threshold_from_scores
-from indexer.pipeline.eval_retrieval import DescriptorSetup, Runner, check_queries, relevance, summarise_scores
+from indexer.pipeline.evaluation.retrieval import DescriptorSetup, Runner, check_queries, relevance, summarise_scores
 
 FUSED_SCORINGS = ("union_gv", "sum_gv", "calibrated_gv")
 COMBINATIONS = ("mean_probability", "sum_log_odds")

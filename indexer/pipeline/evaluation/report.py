@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.pipeline import metrics, plots
+from indexer.pipeline.evaluation import retrieval_metrics, plots
 
 REPORT_FORMAT = "barkid-eval/1"
 DESCRIPTOR_LABELS = {"sift": "SIFT", "rootsift": "RootSIFT", "deepbark": "DeepBark", "squeezebark": "SqueezeBark",
@@ -85,7 +85,7 @@ def write_markdown(report: dict, path: Path) -> Path:
             for r in bow:
                 s = r["summary"]
                 lines.append(f"| {descriptor_label(r['descriptor'])}-{r['distractors']} | "
-                             + " | ".join(f"{s[f'recall_at_{k}']:.3f}" for k in metrics.RECALL_AT) + " |")
+                             + " | ".join(f"{s[f'recall_at_{k}']:.3f}" for k in retrieval_metrics.RECALL_AT) + " |")
             lines.append("")
     if report.get("fusion"):
         lines += _fusion_section(report["fusion"], report["conf"].get("similarity_tolerance"))

@@ -31,9 +31,9 @@ from indexer.core.signatures import (
     preset,
 )
 from indexer.core.vocabulary import Vocabulary, train_vocabulary
-from indexer.pipeline import metrics
-from indexer.pipeline.datasets import EvalDataset, EvalItem
-from indexer.pipeline.eval_conf import EvalConf
+from indexer.pipeline.evaluation import retrieval_metrics
+from indexer.pipeline.evaluation.datasets import EvalDataset, EvalItem
+from indexer.pipeline.evaluation.conf import EvalConf
 
 CURVE_POINTS = 101  # US-PR / ROC points kept in the JSON report
 
@@ -256,19 +256,19 @@ def summarise_scores(scores: np.ndarray, relevant: np.ndarray) -> tuple[dict, di
     """Metrics and curves of one experiment.
 
     scores (Q, n) float64 with NaN where a pair is not scored (the query itself); relevant (Q, n)
-    bool. Returns (summary of `indexer.pipeline.metrics.summarise`, curves {os_pr, us_pr, roc} as lists).
+    bool. Returns (summary of `indexer.pipeline.evaluation.retrieval_metrics.summarise`, curves {os_pr, us_pr, roc} as lists).
     """
     valid = np.isfinite(scores)
     per_scores = [scores[q][valid[q]] for q in range(len(scores))]
     per_relevant = [relevant[q][valid[q]] for q in range(len(scores))]
-    summary = metrics.summarise(per_scores, per_relevant)
+    summary = retrieval_metrics.summarise(per_scores, per_relevant)
     sizes = {int(r.sum()) for r in per_relevant}
     levels = None if len(sizes) == 1 else np.linspace(0.1, 1.0, 10)
-    recall, precision = metrics.mean_os_pr_curve(per_scores, per_relevant, recall_levels=levels)
+    recall, precision = retrieval_metrics.mean_os_pr_curve(per_scores, per_relevant, recall_levels=levels)
     pooled_s = np.concatenate(per_scores)
     pooled_r = np.concatenate(per_relevant)
-    us_recall, us_precision, _ = metrics.us_pr_curve(pooled_s, pooled_r)
-    fpr, tpr, _ = metrics.roc_curve(pooled_s, pooled_r)
+    us_recall, us_precision, _ = retrieval_metrics.us_pr_curve(pooled_s, pooled_r)
+    fpr, tpr, _ = retrieval_metrics.roc_curve(pooled_s, pooled_r)
     curves = {
         "os_pr": ([round(float(v), 5) for v in recall], [round(float(v), 5) for v in precision]),
         "us_pr": _thin(us_recall, us_precision),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from indexer.pipeline.evaluate import cli as eval_cli
+from indexer.pipeline.evaluation.evaluate import cli as eval_cli
 from indexer.pipeline.selection import cli as select_cli
 from indexer.serving.backends import SELECTION_CONDITIONS, auto_choice, choose_descriptor
 from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE

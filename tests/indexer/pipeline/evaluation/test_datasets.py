@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from indexer.pipeline.datasets import load_dataset, make_splits
+from indexer.pipeline.evaluation.datasets import load_dataset, make_splits
 
 
 def test_make_splits_cuts_by_tree_per_family_with_the_fractions():

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from indexer.core.matching import geometric_verification, putative_matches, similarity_check
-from indexer.pipeline.datasets import DatasetError, load_dataset
-from indexer.pipeline.eval_conf import EvalConf
-from indexer.pipeline.eval_retrieval import score_block
-from indexer.pipeline.evaluate import cli, main
+from indexer.pipeline.evaluation.datasets import DatasetError, load_dataset
+from indexer.pipeline.evaluation.conf import EvalConf
+from indexer.pipeline.evaluation.retrieval import score_block
+from indexer.pipeline.evaluation.evaluate import cli, main
 from indexer.core.signatures import Signature
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -13,11 +13,11 @@ import pytest
 from indexer.core.matching import (geometric_verification, putative_matches, similarity_check, spatial_neighbours,
                                    verify_match_union)
 from indexer.pipeline import align
-from indexer.pipeline.datasets import load_dataset
-from indexer.pipeline.eval_conf import EvalConf
-from indexer.pipeline.eval_fusion import combine, fit_calibrator, score_gap
-from indexer.pipeline.eval_retrieval import fused_score_block
-from indexer.pipeline.evaluate import cli
+from indexer.pipeline.evaluation.datasets import load_dataset
+from indexer.pipeline.evaluation.conf import EvalConf
+from indexer.pipeline.evaluation.fusion import combine, fit_calibrator, score_gap
+from indexer.pipeline.evaluation.retrieval import fused_score_block
+from indexer.pipeline.evaluation.evaluate import cli
 from indexer.core.signatures import Signature
 
 PHOTOS_PER_SURFACE = 3
