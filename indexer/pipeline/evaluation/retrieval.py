@@ -12,6 +12,7 @@ import hashlib
 import io
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,161 +89,140 @@ def _checked_score(q: Signature, d: Signature, verified: np.ndarray, mutual: np.
     return matching.similarity_check(q.keypoints, d.keypoints, verified, mutual, conf.similarity_tolerance).score
 
 
-def score_block(queries: list[Signature], database: list[Signature], scorings: tuple[str, ...],
-                conf: EvalConf, self_columns: np.ndarray | None = None,
-                neighbours: dict[int, np.ndarray] | None = None, progress: bool = True,
-                desc: str = "scoring") -> dict[str, np.ndarray]:
-    """Scores of every query against every database signature, per scoring.
-
-    Returns {scoring: (Q, n) float64}, higher = more similar (BoW: -l2²; LR, GV: match counts).
-    self_columns (Q,): the database column of each query itself (-1 = none); it gets NaN.
-    One descriptor distance table (`matching.match_table`) per pair serves both LR and GV, and
-    the spatial neighbours of each photo are computed once (`neighbours`, keyed by id()). GV
-    without LR runs a query's whole row in one pass, the service's (`_gv_row`).
-    """
-    nq, ndb = len(queries), len(database)
-    out = {s: np.zeros((nq, ndb), np.float64) for s in scorings}
-    if "bow" in scorings and nq and ndb:
-        if any(s.bow is None for s in queries + database):
-            raise ValueError("BoW scoring needs signatures with a BoW (no vocabulary given?)")
-        bows = np.stack([s.bow for s in database])
-        for row, q in enumerate(queries):
-            out["bow"][row] = -matching.bow_distance(q.bow, bows)
-    pairwise = [s for s in scorings if s in ("lr", "gv")]
-    if pairwise and nq and ndb:
-        cache = neighbours if neighbours is not None else {}
-
-        def nb(sig: Signature) -> np.ndarray:
-            key = id(sig)
-            if key not in cache:
-                cache[key] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
-            return cache[key]
-
-        batched = _service_gv(conf, tuple(pairwise))
-        with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
-                                      mininterval=1.0) as bar:
-            for row, q in enumerate(queries):
-                skip = -1 if self_columns is None else int(self_columns[row])
-                nb_q = nb(q) if "gv" in pairwise else None
-                if batched:
-                    columns = [c for c in range(ndb) if c != skip]
-                    for col, verified, mutual in zip(columns, *_gv_row(q, nb_q, database, columns, conf, nb)):
-                        out["gv"][row, col] = _checked_score(q, database[col], verified, mutual, conf)
-                    bar.update(ndb)
-                    continue
-                for col, d in enumerate(database):
-                    if col == skip:
-                        continue
-                    table = matching.match_table(q.descriptors, d.descriptors)
-                    if "lr" in pairwise:
-                        out["lr"][row, col] = matching.lowe_ratio(
-                            q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
-                    if "gv" in pairwise:
-                        out["gv"][row, col] = _gv(q, d, conf, table, nb_q, nb(d), mutual_wanted=False)[0].score
-                bar.update(ndb)
-    if self_columns is not None:
-        rows = np.flatnonzero(np.asarray(self_columns) >= 0)
-        for matrix in out.values():
-            matrix[rows, np.asarray(self_columns)[rows]] = np.nan
-    return out
-
-
-def fused_score_block(queries: tuple[list[Signature], list[Signature]],
-                      database: tuple[list[Signature], list[Signature]],
-                      scorings: tuple[tuple[str, ...], tuple[str, ...]], conf: EvalConf,
-                      self_columns: np.ndarray | None = None, neighbours: dict[int, np.ndarray] | None = None,
-                      progress: bool = True, desc: str = "fused scoring") -> dict[str, dict[str, np.ndarray]]:
-    """`score_block` of two descriptors A, B of the same keypoints at once, plus "union GV": GV
-    (`matching.verify_match_union`, the same α, ρ) on the union of both descriptors' mutual
-    nearest-neighbour matches. One distance table per descriptor and pair serves all of them.
-
-    queries, database: (A signatures, B signatures), photo by photo with equal keypoints;
-    scorings: the LR / GV scorings still wanted of A and of B (may be empty). Returns
-    {"a": {scoring: (Q, n)}, "b": {...}, "union": {"union_gv": (Q, n)}} float64, NaN at
-    self_columns (Q,) as in `score_block`.
-    """
-    nq, ndb = len(queries[0]), len(database[0])
-    out = {side: {s: np.zeros((nq, ndb), np.float64) for s in wanted} for side, wanted in zip("ab", scorings)}
-    out["union"] = {"union_gv": np.zeros((nq, ndb), np.float64)}
+def _neighbour_cache(conf: EvalConf, neighbours: dict[int, np.ndarray] | None):
+    """`nb(signature)`: its spatial neighbours (N, α), computed once per photo (keyed by id())."""
     cache = neighbours if neighbours is not None else {}
 
     def nb(sig: Signature) -> np.ndarray:
         if id(sig) not in cache:
             cache[id(sig)] = matching.spatial_neighbours(sig.keypoints, conf.gv_alpha)
         return cache[id(sig)]
+    return nb
 
-    batched = all(_service_gv(conf, wanted) for wanted in scorings)
-    with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
-                                  mininterval=1.0) as bar:
-        for row in range(nq):
-            skip = -1 if self_columns is None else int(self_columns[row])
-            qa = queries[0][row]
-            nb_q = nb(qa)
-            if batched:
-                _fused_row(row, skip, queries, database, scorings, conf, nb, nb_q, out)
-                bar.update(ndb)
-                continue
-            for col in range(ndb):
-                if col == skip:
-                    continue
-                da = database[0][col]
-                nb_d = nb(da)
-                putative, verified = [], []
-                for side, q_sigs, d_sigs, wanted in zip("ab", queries, database, scorings):
-                    q, d = q_sigs[row], d_sigs[col]
-                    table = matching.match_table(q.descriptors, d.descriptors, second="lr" in wanted)
-                    if "lr" in wanted:
-                        out[side]["lr"][row, col] = matching.lowe_ratio(
-                            q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
-                    if "gv" in wanted or conf.similarity_tolerance is not None:
-                        checked, gv_pairs, mutual = _gv(q, d, conf, table, nb_q, nb_d)
-                        if "gv" in wanted:
-                            out[side]["gv"][row, col] = checked.score
-                        verified.append(gv_pairs)
-                    else:  # the thesis's union row needs only the mutual matches
-                        mutual = matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one,
-                                                           table=table).pairs
-                    putative.append(mutual)
-                if conf.similarity_tolerance is None:
-                    union = matching.verify_match_union(qa.keypoints, da.keypoints, putative, conf.gv_alpha,
-                                                        conf.gv_rho, neighbours_q=nb_q, neighbours_db=nb_d)
-                else:  # as the service scores a fusion
-                    union = matching.similarity_check(qa.keypoints, da.keypoints, np.concatenate(verified),
-                                                      np.concatenate(putative), conf.similarity_tolerance)
-                out["union"]["union_gv"][row, col] = union.score
-            bar.update(ndb)
+
+def score_block(queries: Sequence[list[Signature]], database: Sequence[list[Signature]],
+                scorings: Sequence[tuple[str, ...]], conf: EvalConf, self_columns: np.ndarray | None = None,
+                neighbours: dict[int, np.ndarray] | None = None, progress: bool = True,
+                desc: str = "scoring", union: bool = False) -> list[dict[str, np.ndarray]]:
+    """Scores of every query against every database signature, per descriptor and scoring: the
+    one scoring path of a single descriptor and of a fusion.
+
+    queries, database: one signature list per descriptor, photo by photo (two descriptors of the
+    same keypoints for a fusion); scorings: the scorings wanted of each descriptor (may be empty).
+    Returns one {scoring: (Q, n) float64} per descriptor, higher = more similar (BoW: -l2²; LR,
+    GV: match counts), and with `union` a last {"union_gv": (Q, n)}: GV
+    (`matching.verify_match_union`, the same α, ρ) on the union of the descriptors' mutual
+    nearest-neighbour matches, or with `conf.similarity_tolerance` the similarity check on the
+    union of their GV pairs, as the service fuses. self_columns (Q,): the database column of
+    each query itself (-1 = none); it gets NaN. One descriptor distance table
+    (`matching.match_table`) per pair serves LR, GV and the union, and the spatial neighbours of
+    each photo are computed once (`neighbours`, keyed by id()). GV without LR runs a query's
+    whole row in one pass, the service's (`_gv_row`).
+    """
+    nq, ndb = len(queries[0]), len(database[0])
+    out = [{s: np.zeros((nq, ndb), np.float64) for s in wanted} for wanted in scorings]
+    if union:
+        out.append({"union_gv": np.zeros((nq, ndb), np.float64)})
+    for side, q_sigs, d_sigs, wanted in zip(out, queries, database, scorings):
+        if "bow" in wanted and nq and ndb:
+            _bow_scores(q_sigs, d_sigs, side["bow"])
+    pairwise = tuple(tuple(s for s in wanted if s in ("lr", "gv")) for wanted in scorings)
+    if (union or any(pairwise)) and nq and ndb:
+        _pairwise_scores(queries, database, pairwise, conf, self_columns, _neighbour_cache(conf, neighbours),
+                         progress, desc, out, union)
     if self_columns is not None:
         rows = np.flatnonzero(np.asarray(self_columns) >= 0)
-        for block in out.values():
+        for block in out:
             for matrix in block.values():
                 matrix[rows, np.asarray(self_columns)[rows]] = np.nan
     return out
 
 
-def _fused_row(row: int, skip: int, queries: tuple[list[Signature], list[Signature]],
-               database: tuple[list[Signature], list[Signature]], scorings: tuple[tuple[str, ...], tuple[str, ...]],
-               conf: EvalConf, nb, nb_q: np.ndarray, out: dict[str, dict[str, np.ndarray]]) -> None:
-    """One query row of `fused_score_block` by the service's batched GV (`_gv_row`), one pass per
-    descriptor; the union row from both descriptors' pairs, as the service fuses (with the check)
-    or as the thesis does (GV on the union of the mutual matches)."""
+def _bow_scores(queries: list[Signature], database: list[Signature], out: np.ndarray) -> None:
+    """-||b_q - b_i||² of every query (Q,) against every database BoW (n,) into `out` (Q, n)."""
+    if any(s.bow is None for s in queries + database):
+        raise ValueError("BoW scoring needs signatures with a BoW (no vocabulary given?)")
+    bows = np.stack([s.bow for s in database])
+    for row, q in enumerate(queries):
+        out[row] = -matching.bow_distance(q.bow, bows)
+
+
+def _pairwise_scores(queries: Sequence[list[Signature]], database: Sequence[list[Signature]],
+                     pairwise: tuple[tuple[str, ...], ...], conf: EvalConf, self_columns: np.ndarray | None,
+                     nb, progress: bool, desc: str, out: list[dict[str, np.ndarray]], union: bool) -> None:
+    """The LR / GV (and union) rows of `score_block`, query by query: a row by the service's
+    batched GV when no descriptor wants LR, else pair by pair."""
+    nq, ndb = len(queries[0]), len(database[0])
+    batched = all(_service_gv(conf, wanted) for wanted in pairwise)
+    with _one_blas_thread(), tqdm(total=nq * ndb, desc=desc, unit="pair", disable=not progress,
+                                  mininterval=1.0) as bar:
+        for row in range(nq):
+            skip = -1 if self_columns is None else int(self_columns[row])
+            # the descriptors share their keypoints: the first one's neighbours serve all of them
+            nb_q = nb(queries[0][row]) if union or any("gv" in w for w in pairwise) else None
+            if batched:
+                _batched_row(row, skip, queries, database, pairwise, conf, nb, nb_q, out, union)
+            else:
+                for col in range(ndb):
+                    if col != skip:
+                        _pair_scores(row, col, queries, database, pairwise, conf, nb, nb_q, out, union)
+            bar.update(ndb)
+
+
+def _pair_scores(row: int, col: int, queries: Sequence[list[Signature]], database: Sequence[list[Signature]],
+                 pairwise: tuple[tuple[str, ...], ...], conf: EvalConf, nb, nb_q: np.ndarray | None,
+                 out: list[dict[str, np.ndarray]], union: bool) -> None:
+    """LR / GV of one (query, database) pair of photos for each descriptor, and their union."""
+    nb_d = nb(database[0][col]) if nb_q is not None else None
+    putative, verified = [], []
+    for side, q_sigs, d_sigs, wanted in zip(out, queries, database, pairwise):
+        q, d = q_sigs[row], d_sigs[col]
+        table = matching.match_table(q.descriptors, d.descriptors, second="lr" in wanted)
+        if "lr" in wanted:
+            side["lr"][row, col] = matching.lowe_ratio(q.descriptors, d.descriptors, conf.lr_ratio, table=table).score
+        if "gv" in wanted or (union and conf.similarity_tolerance is not None):
+            checked, gv_pairs, mutual = _gv(q, d, conf, table, nb_q, nb_d, mutual_wanted=union)
+            if "gv" in wanted:
+                side["gv"][row, col] = checked.score
+            verified.append(gv_pairs)
+        elif union:  # the thesis's union row needs only the mutual matches
+            mutual = matching.putative_matches(q.descriptors, d.descriptors, conf.gv_one_to_one, table=table).pairs
+        if union:
+            putative.append(mutual)
+    if union:
+        out[-1]["union_gv"][row, col] = _union_score(queries[0][row], database[0][col], verified, putative,
+                                                     conf, nb_q, nb_d)
+
+
+def _union_score(q: Signature, d: Signature, verified: list[np.ndarray], putative: list[np.ndarray],
+                 conf: EvalConf, nb_q: np.ndarray, nb_d: np.ndarray) -> int:
+    """Union GV of one pair from each descriptor's GV pairs (M_i, 2) and mutual pairs (P_i, 2):
+    as the service fuses (the similarity check on the GV pairs) or as the thesis does (GV on the
+    union of the mutual matches)."""
+    if conf.similarity_tolerance is None:
+        return matching.verify_match_union(q.keypoints, d.keypoints, putative, conf.gv_alpha, conf.gv_rho,
+                                           neighbours_q=nb_q, neighbours_db=nb_d).score
+    return matching.similarity_check(q.keypoints, d.keypoints, np.concatenate(verified), np.concatenate(putative),
+                                     conf.similarity_tolerance).score
+
+
+def _batched_row(row: int, skip: int, queries: Sequence[list[Signature]], database: Sequence[list[Signature]],
+                 pairwise: tuple[tuple[str, ...], ...], conf: EvalConf, nb, nb_q: np.ndarray,
+                 out: list[dict[str, np.ndarray]], union: bool) -> None:
+    """One query row of `score_block` by the service's batched GV (`_gv_row`), one pass per
+    descriptor that is scored or enters the union."""
     columns = [c for c in range(len(database[0])) if c != skip]
-    rows = [_gv_row(q_sigs[row], nb_q, d_sigs, columns, conf, nb) for q_sigs, d_sigs in zip(queries, database)]
-    qa = queries[0][row]
-    for side, (verified, mutual), q_sigs, d_sigs, wanted in zip("ab", rows, queries, database, scorings):
+    rows = [_gv_row(q_sigs[row], nb_q, d_sigs, columns, conf, nb) if union or "gv" in wanted else None
+            for q_sigs, d_sigs, wanted in zip(queries, database, pairwise)]
+    for side, found, q_sigs, d_sigs, wanted in zip(out, rows, queries, database, pairwise):
         if "gv" in wanted:
-            for col, v, m in zip(columns, verified, mutual):
-                out[side]["gv"][row, col] = _checked_score(q_sigs[row], d_sigs[col], v, m, conf)
-    for k, col in enumerate(columns):
-        da = database[0][col]
-        if conf.similarity_tolerance is None:
-            union = matching.verify_match_union(qa.keypoints, da.keypoints, [rows[0][1][k], rows[1][1][k]],
-                                                conf.gv_alpha, conf.gv_rho, neighbours_q=nb_q, neighbours_db=nb(da))
-        else:
-            union = matching.similarity_check(qa.keypoints, da.keypoints,
-                                              np.concatenate([rows[0][0][k], rows[1][0][k]]),
-                                              np.concatenate([rows[0][1][k], rows[1][1][k]]),
-                                              conf.similarity_tolerance)
-        out["union"]["union_gv"][row, col] = union.score
+            for col, v, m in zip(columns, *found):
+                side["gv"][row, col] = _checked_score(q_sigs[row], d_sigs[col], v, m, conf)
+    if union:
+        for k, col in enumerate(columns):
+            out[-1]["union_gv"][row, col] = _union_score(
+                queries[0][row], database[0][col], [found[0][k] for found in rows],
+                [found[1][k] for found in rows], conf, nb_q, nb(database[0][col]))
 
 
 def _thin(x: np.ndarray, y: np.ndarray, n: int = CURVE_POINTS) -> tuple[list, list]:
@@ -407,8 +387,8 @@ class Runner:
         path = self._scores_path(queries, database, pairwise, self_columns) if pairwise else None
         cached = self._load_scores(path, pairwise)
         todo = tuple(s for s in scorings if s not in cached)
-        result = score_block(queries, database, todo, self.conf, self_columns, neighbours,
-                             self.conf.progress, desc) if todo else {}
+        result = score_block((queries,), (database,), (todo,), self.conf, self_columns, neighbours,
+                             self.conf.progress, desc)[0] if todo else {}
         elapsed = time.perf_counter() - started
         if path is not None and not cached:
             self._count_pairs(len(queries), len(database), self_columns, elapsed)
@@ -421,7 +401,7 @@ class Runner:
                      database: tuple[list[Signature], list[Signature]], self_columns: np.ndarray | None = None,
                      neighbours: dict[int, np.ndarray] | None = None,
                      desc: str = "fused scoring") -> dict[str, dict[str, np.ndarray]]:
-        """`fused_score_block` with its caches: A's and B's LR / GV matrices go to the same files
+        """`score_block` of two descriptors and their union, with its caches: A's and B's LR / GV matrices go to the same files
         `score` reads (so the per-descriptor runs after it find them), union GV to its own; only
         what is missing is scored, in one pass. Returns {"a": {...}, "b": {...}, "union": {"union_gv"}}."""
         started = time.perf_counter()
@@ -435,8 +415,9 @@ class Runner:
         if all(cached.values()):
             return cached
         wanted = tuple(() if cached[side] else pairwise for side in "ab")
-        result = fused_score_block(queries, database, wanted, self.conf, self_columns, neighbours,
-                                   self.conf.progress, desc)
+        a, b, fused = score_block(queries, database, wanted, self.conf, self_columns, neighbours,
+                                  self.conf.progress, desc, union=True)
+        result = {"a": a, "b": b, "union": fused}
         elapsed = time.perf_counter() - started
         self._count_pairs(len(queries[0]), len(database[0]), self_columns, elapsed)
         for side, path in paths.items():

@@ -137,7 +137,7 @@ def test_score_block_leaves_the_query_itself_out():
     rng = np.random.default_rng(0)
     sigs = [Signature(np.c_[rng.random((60, 2)) * 300, np.full((60, 1), 4.0), np.zeros((60, 1))].astype(np.float32),
                       rng.random((60, 128)).astype(np.float32), None, "toy") for _ in range(3)]
-    scores = score_block(sigs, sigs, ("lr", "gv"), EvalConf(progress=False), np.arange(3), progress=False)
+    scores, = score_block([sigs], [sigs], [("lr", "gv")], EvalConf(progress=False), np.arange(3), progress=False)
     for matrix in scores.values():
         assert np.isnan(np.diag(matrix)).all() and np.isfinite(matrix[~np.eye(3, dtype=bool)]).all()
 
@@ -156,8 +156,8 @@ def test_gv_alone_scores_each_row_in_one_pass_as_pair_by_pair_gv_does(tolerance)
         kp = np.c_[xy + shift, np.full((150, 1), 4.0), np.zeros((150, 1))].astype(np.float32)
         sigs.append(Signature(kp, noisy, None, "toy"))
     conf = EvalConf(gv_alpha=10, gv_rho=0.2, similarity_tolerance=tolerance, progress=False)
-    alone = score_block(sigs, sigs, ("gv",), conf, np.arange(4), progress=False)["gv"]
-    beside_lr = score_block(sigs, sigs, ("lr", "gv"), conf, np.arange(4), progress=False)["gv"]
+    alone = score_block([sigs], [sigs], [("gv",)], conf, np.arange(4), progress=False)[0]["gv"]
+    beside_lr = score_block([sigs], [sigs], [("lr", "gv")], conf, np.arange(4), progress=False)[0]["gv"]
     np.testing.assert_array_equal(alone, beside_lr)
     for row in range(4):
         for col in range(4):

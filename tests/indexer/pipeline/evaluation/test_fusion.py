@@ -16,7 +16,7 @@ from indexer.pipeline import align
 from indexer.pipeline.evaluation.datasets import load_dataset
 from indexer.pipeline.evaluation.conf import EvalConf
 from indexer.pipeline.evaluation.fusion import combine, fit_calibrator, score_gap
-from indexer.pipeline.evaluation.retrieval import fused_score_block
+from indexer.pipeline.evaluation.retrieval import score_block
 from indexer.pipeline.evaluation.evaluate import cli
 from indexer.core.signatures import Signature
 
@@ -80,10 +80,10 @@ def test_fused_block_gives_each_descriptors_gv_and_a_union_never_below_either():
     queries = ([sig(p[0], p[2]["a"][0], "a") for p in pairs], [sig(p[0], p[2]["b"][0], "b") for p in pairs])
     database = ([sig(p[1], p[2]["a"][1], "a") for p in pairs], [sig(p[1], p[2]["b"][1], "b") for p in pairs])
     conf = EvalConf(gv_alpha=10, gv_rho=0.2, progress=False)
-    out = fused_score_block(queries, database, (("gv",), ("gv",)), conf, progress=False)
-    union = out["union"]["union_gv"]
-    assert (union >= np.maximum(out["a"]["gv"], out["b"]["gv"])).all()
-    assert (np.diag(union) > np.diag(np.maximum(out["a"]["gv"], out["b"]["gv"]))).all()
+    a, b, fused = score_block(queries, database, (("gv",), ("gv",)), conf, progress=False, union=True)
+    union = fused["union_gv"]
+    assert (union >= np.maximum(a["gv"], b["gv"])).all()
+    assert (np.diag(union) > np.diag(np.maximum(a["gv"], b["gv"]))).all()
     assert union.shape == (3, 3)
 
 
@@ -96,7 +96,9 @@ def test_fused_block_scores_every_pair_as_pair_by_pair_gv_and_the_check_do(toler
     queries = ([sig(p[0], p[2]["a"][0], "a") for p in pairs], [sig(p[0], p[2]["b"][0], "b") for p in pairs])
     database = ([sig(p[1], p[2]["a"][1], "a") for p in pairs], [sig(p[1], p[2]["b"][1], "b") for p in pairs])
     conf = EvalConf(gv_alpha=10, gv_rho=0.2, similarity_tolerance=tolerance, progress=False)
-    out = fused_score_block(queries, database, (("gv",), ("gv",)), conf, np.array([1, -1, 0, -1]), progress=False)
+    a, b, fused = score_block(queries, database, (("gv",), ("gv",)), conf, np.array([1, -1, 0, -1]), progress=False,
+                              union=True)
+    out = {"a": a, "b": b, "union": fused}
     for row in range(4):
         for col in range(4):
             if (row, col) in ((0, 1), (2, 0)):
@@ -117,6 +119,26 @@ def test_fused_block_scores_every_pair_as_pair_by_pair_gv_and_the_check_do(toler
             assert [out["a"]["gv"][row, col], out["b"]["gv"][row, col]] == single, (row, col)
             assert out["union"]["union_gv"][row, col] == union, (row, col)
     assert (np.diag(out["union"]["union_gv"])[[1, 3]] > 20).all()  # the true pairs match well
+
+
+@pytest.mark.parametrize("tolerance", [None, 0.027])
+def test_the_block_pair_by_pair_with_lr_gives_the_batched_gv_and_union(tolerance):
+    """With LR wanted the block scores pair by pair; GV and union GV are the batched pass's, and
+    one descriptor alone is scored as it is beside the other."""
+    pairs = [_two_descriptor_pair(s) for s in range(3)]
+    sig = lambda kp, d, name: Signature(kp, d, None, name)  # noqa: E731
+    queries = ([sig(p[0], p[2]["a"][0], "a") for p in pairs], [sig(p[0], p[2]["b"][0], "b") for p in pairs])
+    database = ([sig(p[1], p[2]["a"][1], "a") for p in pairs], [sig(p[1], p[2]["b"][1], "b") for p in pairs])
+    conf = EvalConf(gv_alpha=10, gv_rho=0.2, similarity_tolerance=tolerance, progress=False)
+    skip = np.array([1, -1, 0])
+    batched = score_block(queries, database, (("gv",), ("gv",)), conf, skip, progress=False, union=True)
+    paired = score_block(queries, database, (("lr", "gv"), ("lr", "gv")), conf, skip, progress=False, union=True)
+    for one, other in zip(batched, paired):
+        for name, matrix in one.items():
+            np.testing.assert_array_equal(matrix, other[name])
+    alone, = score_block(queries[:1], database[:1], (("lr", "gv"),), conf, skip, progress=False)
+    for name, matrix in alone.items():
+        np.testing.assert_array_equal(matrix, paired[0][name])
 
 
 def test_isotonic_calibrator_is_monotone_and_combinations_rank_the_same_way():
