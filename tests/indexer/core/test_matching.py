@@ -311,8 +311,8 @@ def test_gv_equals_the_rule_written_out_with_loops(one_to_one, monkeypatch):
     got = geometric_verification(kp_q, desc_q, kp_db, desc_db, alpha=6, rho=0.4, one_to_one=one_to_one)
     assert got.to_lists() == expected and len(expected) >= 10
     # The same with memory blocks of a few rows (the path taken for very large keypoint sets).
-    import indexer.core.matching as matching
+    from indexer.core.matching import spatial
 
-    monkeypatch.setattr(matching, "_SPATIAL_BLOCK_ELEMENTS", 7 * 60)
+    monkeypatch.setattr(spatial, "BLOCK_ELEMENTS", 7 * 60)
     blocked = geometric_verification(kp_q, desc_q, kp_db, desc_db, alpha=6, rho=0.4, one_to_one=one_to_one)
     assert blocked.to_lists() == expected
