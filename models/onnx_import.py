@@ -56,17 +56,7 @@ def network_from_onnx(path: str | Path, arch: str) -> PatchDescriptor:
     path = Path(path)
     if arch not in ARCHS:
         raise ValueError(f"unknown architecture {arch!r}; expected one of {ARCHS}")
-    if not path.is_file():
-        raise FileNotFoundError(f"ONNX file {path} not found")
-    try:
-        graph = onnx.load(str(path)).graph
-    except Exception as error:  # onnx raises protobuf's own error types for a file that is not ONNX
-        raise ValueError(f"{path} is not a readable ONNX file: {error}") from error
-    quantised = sorted({node.op_type for node in graph.node} & QUANTISED_OPS)
-    if quantised:
-        fp32 = path.name.removesuffix(".onnx").removesuffix(".int8") + ".onnx"
-        raise ValueError(f"{path} is a quantised graph ({', '.join(quantised)} nodes, int8 weights); "
-                         f"the network's weights are only in the fp32 export, e.g. {fp32}")
+    graph = _fp32_graph(path)
     initialisers = {tensor.name: tensor for tensor in graph.initializer}
     # weight initialiser → the Conv / Gemm node that applies it (its bias is the node's third input)
     layers = {node.input[1]: node for node in graph.node
@@ -80,6 +70,33 @@ def network_from_onnx(path: str | Path, arch: str) -> PatchDescriptor:
                          f"weights of the graph's Conv / Gemm nodes ({', '.join(missing[:3])}{', …' if len(missing) > 3 else ''})"
                          + (f"; the graph fits {hint[0]}" if hint else ""))
 
+    state = _folded_state(path, arch, net, initialisers, layers)
+    net.load_state_dict(state)
+    net.eval()
+    _check_parity(path, net)
+    return net
+
+
+def _fp32_graph(path: Path) -> onnx.GraphProto:
+    """The graph of the ONNX file `path`, refused with the reason when missing, unreadable or
+    quantised (int8 weights, not the network's)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"ONNX file {path} not found")
+    try:
+        graph = onnx.load(str(path)).graph
+    except Exception as error:  # onnx raises protobuf's own error types for a file that is not ONNX
+        raise ValueError(f"{path} is not a readable ONNX file: {error}") from error
+    quantised = sorted({node.op_type for node in graph.node} & QUANTISED_OPS)
+    if quantised:
+        fp32 = path.name.removesuffix(".onnx").removesuffix(".int8") + ".onnx"
+        raise ValueError(f"{path} is a quantised graph ({', '.join(quantised)} nodes, int8 weights); "
+                         f"the network's weights are only in the fp32 export, e.g. {fp32}")
+    return graph
+
+
+def _folded_state(path: Path, arch: str, net: PatchDescriptor, initialisers: dict, layers: dict) -> dict:
+    """`net`'s state dict filled from the graph: each convolution's (folded) weight, its batch
+    norm the identity carrying the folded shift, the other layers' weights and biases as stored."""
     state = {key: value.clone() for key, value in net.state_dict().items()}
     loaded: set[str] = set()
 
@@ -128,10 +145,7 @@ def network_from_onnx(path: str | Path, arch: str) -> PatchDescriptor:
     if uncovered:
         raise ValueError(f"{path} does not cover the {arch} network: nothing in the graph for "
                          f"{', '.join(uncovered[:3])}{', …' if len(uncovered) > 3 else ''}")
-    net.load_state_dict(state)
-    net.eval()
-    _check_parity(path, net)
-    return net
+    return state
 
 
 def recalibrate_batchnorm(net: nn.Module, patches: torch.Tensor, batch: int = 64) -> int:

@@ -220,13 +220,8 @@ def calibration_patches(points: BarkAlignedPoints, count: int, seed: int, jitter
     return x
 
 
-def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
-    """Train on the Bark-Aligned folder(s) `inputs`; write checkpoints, log and curve into `out`.
-
-    Returns OUT/best.pt. Everything about the inputs is checked before OUT is touched.
-    """
-    folders = [Path(folder) for folder in inputs] if isinstance(inputs, (list, tuple)) else [Path(inputs)]
-    out = Path(out)
+def _check_conf(conf: TrainConf, folders: list[Path]) -> None:
+    """Refuse bad settings and missing DATA folders before anything is read or written."""
     if conf.arch not in ARCHS:
         raise ValueError(f"unknown architecture {conf.arch!r}; expected one of {ARCHS}")
     for name in ("steps", "batch", "val_every", "threads", "val_batch", "patience_lr", "patience_stop"):
@@ -237,22 +232,30 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
     for folder in folders:
         if not folder.is_dir():
             raise FileNotFoundError(f"data folder {folder} not found")
-    device = _resolve_device(conf.device)
-    checkpoint: dict | None = None
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    if conf.resume:
-        if not last_path.is_file():
-            raise FileNotFoundError(f"--resume: {last_path} not found")
-        checkpoint = torch.load(last_path, map_location="cpu", weights_only=False)
-        saved = checkpoint["conf"]
-        differing = [k for k in RESUME_FIXED if saved.get(k) != getattr(conf, k)]
-        if differing:
-            raise ValueError("--resume with options different from the saved run: "
-                             + ", ".join(f"{k}={getattr(conf, k)!r} (saved {saved.get(k)!r})" for k in differing)
-                             + "; only --steps, --val-every, --threads and --device may change")
-    elif last_path.exists() or best_path.exists():
-        raise FileExistsError(f"{out} already holds a training run; use --resume or another OUT")
 
+
+def _saved_run(conf: TrainConf, last_path: Path, best_path: Path) -> dict | None:
+    """OUT/last.pt with `--resume` (its fixed options must be `conf`'s), else None; a run folder
+    that already holds a run without `--resume` is refused."""
+    if not conf.resume:
+        if last_path.exists() or best_path.exists():
+            raise FileExistsError(f"{last_path.parent} already holds a training run; use --resume or another OUT")
+        return None
+    if not last_path.is_file():
+        raise FileNotFoundError(f"--resume: {last_path} not found")
+    checkpoint = torch.load(last_path, map_location="cpu", weights_only=False)
+    saved = checkpoint["conf"]
+    differing = [k for k in RESUME_FIXED if saved.get(k) != getattr(conf, k)]
+    if differing:
+        raise ValueError("--resume with options different from the saved run: "
+                         + ", ".join(f"{k}={getattr(conf, k)!r} (saved {saved.get(k)!r})" for k in differing)
+                         + "; only --steps, --val-every, --threads and --device may change")
+    return checkpoint
+
+
+def _training_data(conf: TrainConf, folders: list[Path]) -> tuple[BarkAlignedPoints, BarkAlignedPoints, dict]:
+    """The training and validation points of the DATA folders, and the summary the checkpoints
+    and log record of them."""
     train_sources, validation_sources = select_sources(folders, conf.train_surfaces, conf.family)
     patches = data_folders_patches(folders)
     train_ids = [surface for _, surface in train_sources]
@@ -262,7 +265,6 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
                                           [surface for _, surface in validation_sources])
     if len(validation_points) < 2:
         raise ValueError(f"validation needs at least 2 points, the validation surfaces have {len(validation_points)}")
-    sampler = PairSampler(train_points.patches_per_point, conf.batch, conf.seed)
     data_summary = {
         "data": str(folders[0].resolve()), "data_folders": [str(folder.resolve()) for folder in folders],
         "family": conf.family,
@@ -272,23 +274,76 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
         "train_points_per_surface": train_points.counts.tolist(),
         "patches": patches,
     }
+    return train_points, validation_points, data_summary
+
+
+def _check_resumed_data(checkpoint: dict, data_summary: dict, folders: list[Path]) -> None:
+    """`--resume` reads the training surfaces of the saved run, from its DATA folders."""
+    saved_data = checkpoint["data"]
+    if (saved_data["train_surface_ids"] != data_summary["train_surface_ids"]
+            or saved_data.get("train_surface_folders", [0] * len(saved_data["train_surface_ids"]))
+            != data_summary["train_surface_folders"]
+            or saved_data["train_points_per_surface"] != data_summary["train_points_per_surface"]):
+        raise ValueError("--resume: the training surfaces, their DATA folders or their point counts differ "
+                         "from the saved run")
+    saved_folders = saved_data.get("data_folders", [saved_data["data"]])
+    if len(folders) > 1 and saved_folders != data_summary["data_folders"]:
+        raise ValueError("--resume: several DATA folders must be the saved run's, in its order: "
+                         + " ".join(saved_folders))
+
+
+@dataclass
+class _Run:
+    """What a training run updates step by step, and what it saves at each validation."""
+
+    conf: TrainConf
+    net: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    sampler: PairSampler
+    gen: torch.Generator
+    progress: Progress
+    train_points: BarkAlignedPoints
+    validation_pairs: object
+    jitter: Jitter
+    data_summary: dict
+    init_summary: dict | None
+    out: Path
+    device: str
+
+    def save_and_log(self, title: str) -> None:
+        """OUT/best.pt when this validation is the best, OUT/last.pt, OUT/log.json and OUT/curve.png."""
+        conf, progress, net = self.conf, self.progress, self.net
+        stored_conf = asdict(conf)
+        stored_conf.pop("resume")
+        state = {"format": CHECKPOINT_FORMAT, "arch": conf.arch, "model": net.state_dict(),
+                 "step": progress.step, "val_p1": progress.history[-1]["val_p1"],
+                 "conf": stored_conf, "data": self.data_summary, "init": self.init_summary,
+                 "torch": torch.__version__}
+        if progress.best_step == progress.step:
+            save_checkpoint({**state, "best_p1": progress.best_p1}, self.out / "best.pt")
+        save_checkpoint({**state, "optimizer": self.optimizer.state_dict(), "sampler": self.sampler.state(),
+                         "rng": {"augment": self.gen.get_state(), "torch": torch.get_rng_state()},
+                         "progress": asdict(progress)}, self.out / "last.pt")
+        log = {"format": LOG_FORMAT, "arch": conf.arch, "conf": stored_conf, "data": self.data_summary,
+               "init": self.init_summary, "parameters": parameter_count(net), "status": progress.status,
+               "step": progress.step, "best": {"step": progress.best_step, "val_p1": progress.best_p1},
+               "train_seconds": progress.train_seconds, "history": progress.history}
+        write_durable(self.out / "log.json", json.dumps(log, indent=1).encode())
+        plot_curves(progress.history, self.out / "curve.png", title)
+
+
+def _start_run(conf: TrainConf, folders: list[Path], out: Path, checkpoint: dict | None, device: str) -> _Run:
+    """Data, network, optimizer, sampler and random generators of a run: fresh (from `--init`
+    when given) or, with `checkpoint`, exactly where the saved run stopped."""
+    train_points, validation_points, data_summary = _training_data(conf, folders)
+    sampler = PairSampler(train_points.patches_per_point, conf.batch, conf.seed)
     jitter = jitter_for(data_summary["patches"])
     initial = None
     init_summary = checkpoint.get("init") if checkpoint is not None else None
     if conf.init is not None and checkpoint is None:
         initial, init_summary = initial_weights(conf.init, conf.arch)
     if checkpoint is not None:
-        saved_data = checkpoint["data"]
-        if (saved_data["train_surface_ids"] != train_ids
-                or saved_data.get("train_surface_folders", [0] * len(saved_data["train_surface_ids"])) != train_folders
-                or saved_data["train_points_per_surface"] != data_summary["train_points_per_surface"]):
-            raise ValueError("--resume: the training surfaces, their DATA folders or their point counts differ "
-                             "from the saved run")
-        saved_folders = saved_data.get("data_folders", [saved_data["data"]])
-        if len(folders) > 1 and saved_folders != data_summary["data_folders"]:
-            raise ValueError("--resume: several DATA folders must be the saved run's, in its order: "
-                             + " ".join(saved_folders))
-
+        _check_resumed_data(checkpoint, data_summary, folders)
     torch.set_num_threads(conf.threads)
     torch.manual_seed(conf.seed)
     validation_pairs = fixed_validation_pairs(validation_points, conf.seed, conf.val_points)
@@ -312,50 +367,73 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
         torch.set_rng_state(checkpoint["rng"]["torch"])
         progress = Progress(**checkpoint["progress"])
         progress.status = "running"
-    out.mkdir(parents=True, exist_ok=True)
+    return _Run(conf, net, optimizer, sampler, gen, progress, train_points, validation_pairs, jitter, data_summary,
+                init_summary, out, device)
 
-    stored_conf = asdict(conf)
-    stored_conf.pop("resume")
-    title = f"{conf.arch}: {len(train_points)} train points, {len(validation_pairs)} validation pairs"
+
+def _train_step(run: _Run) -> float:
+    """One optimizer step on a batch of pairs (B, 2, 64, 64); returns its loss."""
+    conf, progress = run.conf, run.progress
+    step_started, step_cpu_started = time.perf_counter(), time.process_time()
+    points, photos = run.sampler.next()
+    pairs = torch.from_numpy(run.train_points.gather(points, photos)).float().to(run.device)  # (B, 2, 64, 64)
+    x = pairs.reshape(-1, 1, PATCH_SIZE, PATCH_SIZE)
+    if conf.augment:
+        x = augment_patches(x, run.gen, run.jitter)
+    descriptors = run.net(x).reshape(len(points), 2, -1)
+    loss = npair_mc_loss(descriptors[:, 0], descriptors[:, 1], conf.scale)
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    run.optimizer.step()
+    progress.step += 1
+    progress.step_seconds += time.perf_counter() - step_started
+    progress.step_cpu_seconds += time.process_time() - step_cpu_started
+    return float(loss.detach())
+
+
+def _schedule(run: _Run, p1: float) -> None:
+    """After a validation of P@1 `p1`: keep the best, halve the learning rate after `patience_lr`
+    validations without gain, stop after `patience_stop` or at the step budget."""
+    conf, progress = run.conf, run.progress
+    if p1 > progress.best_p1:
+        progress.best_p1, progress.best_step = p1, progress.step
+        progress.since_best = progress.since_lr_change = 0
+    else:
+        progress.since_best += 1
+        progress.since_lr_change += 1
+        if progress.since_lr_change >= conf.patience_lr:
+            progress.lr *= 0.5
+            progress.since_lr_change = 0
+            for group in run.optimizer.param_groups:
+                group["lr"] = progress.lr
+        if progress.since_best >= conf.patience_stop:
+            progress.status = "stopped-early"
+    if progress.status == "running" and progress.step >= conf.steps:
+        progress.status = "step-budget"
+
+
+def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
+    """Train on the Bark-Aligned folder(s) `inputs`; write checkpoints, log and curve into `out`.
+
+    Returns OUT/best.pt. Everything about the inputs is checked before OUT is touched.
+    """
+    folders = [Path(folder) for folder in inputs] if isinstance(inputs, (list, tuple)) else [Path(inputs)]
+    out = Path(out)
+    _check_conf(conf, folders)
+    device = _resolve_device(conf.device)
+    checkpoint = _saved_run(conf, out / "last.pt", out / "best.pt")
+    run = _start_run(conf, folders, out, checkpoint, device)
+    progress = run.progress
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"{conf.arch}: {len(run.train_points)} train points, {len(run.validation_pairs)} validation pairs"
     bar = tqdm(total=conf.steps, initial=progress.step, desc=f"train {conf.arch}", unit="step",
                dynamic_ncols=True, file=sys.stderr)
     losses: list[float] = []
     started = time.perf_counter()
-    net.train()
-
-    def save_and_log() -> None:
-        state = {"format": CHECKPOINT_FORMAT, "arch": conf.arch, "model": net.state_dict(),
-                 "step": progress.step, "val_p1": progress.history[-1]["val_p1"],
-                 "conf": stored_conf, "data": data_summary, "init": init_summary, "torch": torch.__version__}
-        if progress.best_step == progress.step:
-            save_checkpoint({**state, "best_p1": progress.best_p1}, best_path)
-        save_checkpoint({**state, "optimizer": optimizer.state_dict(), "sampler": sampler.state(),
-                      "rng": {"augment": gen.get_state(), "torch": torch.get_rng_state()},
-                      "progress": asdict(progress)}, last_path)
-        log = {"format": LOG_FORMAT, "arch": conf.arch, "conf": stored_conf, "data": data_summary, "init": init_summary,
-               "parameters": parameter_count(net), "status": progress.status,
-               "step": progress.step, "best": {"step": progress.best_step, "val_p1": progress.best_p1},
-               "train_seconds": progress.train_seconds, "history": progress.history}
-        write_durable(out / "log.json", json.dumps(log, indent=1).encode())
-        plot_curves(progress.history, out / "curve.png", title)
-
+    run.net.train()
     try:
         while progress.step < conf.steps and progress.status == "running":
-            step_started, step_cpu_started = time.perf_counter(), time.process_time()
-            points, photos = sampler.next()
-            pairs = torch.from_numpy(train_points.gather(points, photos)).float().to(device)  # (B, 2, 64, 64)
-            x = pairs.reshape(-1, 1, PATCH_SIZE, PATCH_SIZE)
-            if conf.augment:
-                x = augment_patches(x, gen, jitter)
-            descriptors = net(x).reshape(len(points), 2, -1)
-            loss = npair_mc_loss(descriptors[:, 0], descriptors[:, 1], conf.scale)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            progress.step += 1
-            losses.append(float(loss.detach()))
-            progress.step_seconds += time.perf_counter() - step_started
-            progress.step_cpu_seconds += time.process_time() - step_cpu_started
+            losses.append(_train_step(run))
             # refresh=False: the bar redraws at its own pace (tqdm's mininterval, TQDM_MININTERVAL),
             # so that a log file of a long run gets a line a minute, not one a step
             bar.set_postfix(loss=f"{losses[-1]:.3f}", best_p1=f"{max(progress.best_p1, 0):.3f}", lr=f"{progress.lr:.1e}",
@@ -363,38 +441,24 @@ def main(conf: TrainConf, inputs: Path | list[Path], out: Path) -> Path:
             bar.update(1)
             if progress.step % conf.val_every and progress.step < conf.steps:
                 continue
-            p1 = validation_p1(net, validation_pairs, conf.val_batch, device)
+            p1 = validation_p1(run.net, run.validation_pairs, conf.val_batch, device)
             now = time.perf_counter()
             progress.train_seconds += now - started
             started = now
-            if p1 > progress.best_p1:
-                progress.best_p1, progress.best_step = p1, progress.step
-                progress.since_best = progress.since_lr_change = 0
-            else:
-                progress.since_best += 1
-                progress.since_lr_change += 1
-                if progress.since_lr_change >= conf.patience_lr:
-                    progress.lr *= 0.5
-                    progress.since_lr_change = 0
-                    for group in optimizer.param_groups:
-                        group["lr"] = progress.lr
-                if progress.since_best >= conf.patience_stop:
-                    progress.status = "stopped-early"
-            if progress.status == "running" and progress.step >= conf.steps:
-                progress.status = "step-budget"
+            _schedule(run, p1)
             progress.history.append({
-                "step": progress.step, "epoch": sampler.epoch, "train_loss": float(np.mean(losses)),
+                "step": progress.step, "epoch": run.sampler.epoch, "train_loss": float(np.mean(losses)),
                 "val_p1": p1, "lr": progress.lr, "train_seconds": round(progress.train_seconds, 2),
                 "seconds_per_step": round(progress.step_seconds / progress.step, 4),
                 "cpu_seconds_per_step": round(progress.step_cpu_seconds / progress.step, 4),
             })
             losses = []
-            save_and_log()
+            run.save_and_log(title)
             bar.set_postfix(loss=f"{progress.history[-1]['train_loss']:.3f}", p1=f"{p1:.3f}",
                             best_p1=f"{progress.best_p1:.3f}", lr=f"{progress.lr:.1e}")
     finally:
         bar.close()
-    return best_path
+    return out / "best.pt"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -227,13 +227,39 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     (aligned_root / "points").mkdir(parents=True, exist_ok=True)
     crop_root.mkdir(parents=True, exist_ok=True)
 
+    started = time.perf_counter()
+    job = partial(process_surface, frame=frame, quad_R=quad_R, conf=conf, strict_chirality=bool(manifest),
+                  crop_root=crop_root, aligned_root=aligned_root)
+    photos_json, surfaces_json, failures, example = _align_surfaces(surfaces, job, conf)
+
+    distractors_json = _copy_distractors(distractors, inputs, crop_root / DISTRACTOR_DIR, manifest, failures)
+    usable = [(sid, i["tree_id"], i["family"]) for sid, i in surfaces_json.items() if i["n_points"] > 0]
+    splits = make_splits(usable, conf.split, conf.seed)
+    (out / "splits.json").write_text(json.dumps(splits, indent=1))
+    if example is not None:
+        example_figure(out / "aligned_example.png", *example, mode=conf.patch_mode)
+
+    summary = _summary(photos_json, surfaces_json, distractors_json, usable, frame, started, failures)
+    alignment = {
+        "format": ALIGNMENT_FORMAT, "input": str(inputs),
+        "conf": {**asdict(conf), "margin_cm_used": margin_cm},
+        "reference_frame": {**frame.to_json(), "inset_quad": quad_R.tolist()},
+        "patch_size": PATCH_SIZE, "photos": photos_json, "surfaces": surfaces_json,
+        "distractors": distractors_json, "summary": summary,
+    }
+    (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
+    return out
+
+
+def _align_surfaces(surfaces: list[SurfacePhotos], job, conf: AlignConf) -> tuple[list[dict], dict[str, dict],
+                                                                                 list[str], tuple | None]:
+    """`job` (`process_surface` with the frame bound) on every surface, in `conf.workers`
+    processes: the photo entries, the surface entries by id, the failure reasons, and the first
+    example figure's data."""
     photos_json: list[dict] = []
     surfaces_json: dict[str, dict] = {}
     failures: list[str] = []
     example: tuple | None = None
-    started = time.perf_counter()
-    job = partial(process_surface, frame=frame, quad_R=quad_R, conf=conf, strict_chirality=bool(manifest),
-                  crop_root=crop_root, aligned_root=aligned_root)
     with tqdm(total=sum(len(s.files) for s in surfaces), desc="align", unit="photo",
               disable=not conf.progress) as bar:
         if conf.workers == 1:
@@ -262,14 +288,12 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         finally:
             if conf.workers != 1:
                 pool.shutdown(cancel_futures=True)
+    return photos_json, surfaces_json, failures, example
 
-    distractors_json = _copy_distractors(distractors, inputs, crop_root / DISTRACTOR_DIR, manifest, failures)
-    usable = [(sid, i["tree_id"], i["family"]) for sid, i in surfaces_json.items() if i["n_points"] > 0]
-    splits = make_splits(usable, conf.split, conf.seed)
-    (out / "splits.json").write_text(json.dumps(splits, indent=1))
-    if example is not None:
-        example_figure(out / "aligned_example.png", *example, mode=conf.patch_mode)
 
+def _summary(photos_json: list[dict], surfaces_json: dict[str, dict], distractors_json: list[dict],
+             usable: list, frame: ReferenceFrame, started: float, failures: list[str]) -> dict:
+    """The counts, scales and timings alignment.json sums up."""
     ok = sum(p["status"] == "ok" for p in photos_json)
     points = [i["n_points"] for i in surfaces_json.values()]
     scales = [p["crop_px_per_cm"] for p in photos_json if p["status"] == "ok"]
@@ -286,15 +310,7 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         "cpu_seconds_per_surface": round(float(np.median([i["cpu_seconds"] for i in surfaces_json.values()])), 2),
         "failures": failures,
     }
-    alignment = {
-        "format": ALIGNMENT_FORMAT, "input": str(inputs),
-        "conf": {**asdict(conf), "margin_cm_used": margin_cm},
-        "reference_frame": {**frame.to_json(), "inset_quad": quad_R.tolist()},
-        "patch_size": PATCH_SIZE, "photos": photos_json, "surfaces": surfaces_json,
-        "distractors": distractors_json, "summary": summary,
-    }
-    (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
-    return out
+    return summary
 
 
 def process_surface(surface: SurfacePhotos, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,

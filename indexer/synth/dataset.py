@@ -230,6 +230,88 @@ def random_light_radiance(light: RandomPhotoLight, pool: PooledLamps, shape: Sur
     return radiance, behind, entries
 
 
+class _SurfaceCamera:
+    """What every photo of one surface shares — the reference render (height, albedo, gloss on
+    the layout's R grid), the background, the random stream, the output folder — and the photos
+    taken so far (their manifest entries, in order)."""
+
+    def __init__(self, task: SurfaceTask, layout: Layout, height: np.ndarray, albedo: np.ndarray, gloss: np.ndarray,
+                 background, rng: np.random.Generator) -> None:
+        self.task, self.layout, self.rng, self.background = task, layout, rng, background
+        self.height, self.albedo, self.gloss = height, albedo, gloss
+        self.k = layout.px_per_cm
+        self.rows, self.cols = layout.window_slices()
+        self.ones = np.ones(height.shape, np.float32)
+        self.size = task.conf.size
+        self.centres_r = layout.marker_centres()
+        self.folder = task.out / task.surface_id
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.images: list[dict] = []
+
+    def photograph(self, radiance: np.ndarray, behind_r: np.ndarray, exposure: float, pose: Pose,
+                   homography: np.ndarray, light_name: str, pose_index: int, first_lamp: dict,
+                   light_fields: dict) -> None:
+        """Optics, warp into the photo, background, sensor, JPEG; appends the photo's manifest entry."""
+        size, rng, surface_id = self.size, self.rng, self.task.surface_id
+        ratio = self.k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
+        source, _ = optics_in_r(radiance, ratio, photo_scale(size), rng)
+        bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        alpha = cv2.warpPerspective(self.ones, homography, size, flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT)
+        behind = cv2.warpPerspective(behind_r, homography @ self.background.to_r, size, flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REFLECT_101)
+        photo = cv2.blendLinear(bark, behind, alpha, cv2.subtract(1.0, alpha))
+        pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
+        quality = int(rng.integers(86, 96))
+        name = f"{surface_id}_{light_name}_{pose_index}.jpg"
+        (self.folder / name).write_bytes(encode_jpeg(pixels, quality))
+        self.images.append({
+            "file": f"{surface_id}/{name}",
+            "light": light_name,
+            "light_azimuth_deg": first_lamp["azimuth_deg"],
+            "light_elevation_deg": first_lamp["elevation_deg"],
+            "pose": pose_index,
+            "H_R_to_image": homography,
+            "marker_centres": project(self.centres_r, homography),
+            **light_fields,
+        })
+
+    def tripod_photos(self, lamp: Lamp, condition: str, light_name: str, count: int) -> None:
+        """`count` poses under one tripod placement of a standard or harsh set-up."""
+        radiance = shade(self.height, self.albedo, self.gloss, self.k, lamp)
+        exposure = auto_exposure(radiance, radiance[self.rows, self.cols])
+        behind_r = light_background(self.background, lamp)
+        entry = lamp_entry(lamp, "tripod")
+        fields = light_entry(condition, [entry])
+        for pose_index in range(count):
+            pose, homography = sample_pose(self.layout, self.size, self.rng)
+            self.photograph(radiance, behind_r, exposure, pose, homography, light_name, pose_index, entry, fields)
+
+    def random_light_photos(self, light_kind: str, scene: dict) -> None:
+        """The photos of a random or mixed light: each under its own draw from a pool of lamp
+        placements, or (mixed) some slots under a tripod set-up."""
+        rng, k = self.rng, self.k
+        shape = surface_shape(self.height, k)
+        pool = pool_lamps(rng, shape, k, RANDOM_POOL[light_kind], self.background)
+        slots = [("random", PHOTOS_PER_SURFACE)] if light_kind == "random" else [
+            (slot, POSES_PER_LIGHT) for slot in MIXED_SLOTS]
+        for condition, count in slots:
+            if condition in LIGHT_SETUPS:
+                placements = sample_lamps(rng, scene, condition)
+                self.tripod_photos(placements[int(rng.integers(len(placements)))], condition, condition, count)
+                continue
+            for pose_index in range(count):
+                pose, homography = sample_pose(self.layout, self.size, rng)
+                light = sample_photo_light(rng, len(pool.placements))
+                radiance, behind_r, lamps = random_light_radiance(
+                    light, pool, shape, self.albedo, self.gloss, k, (self.rows, self.cols),
+                    camera_position(self.layout, pose, self.size), self.background)
+                exposure = auto_exposure(radiance, radiance[self.rows, self.cols])
+                fields = light_entry("random", lamps, light.ambient_fill, light.wet)
+                self.photograph(radiance, behind_r, exposure, pose, homography, condition, pose_index, lamps[0],
+                                fields)
+
+
 def render_surface(task: SurfaceTask) -> dict:
     """Render and write the 12 photos of one surface. Returns its manifest entry."""
     conf = task.conf
@@ -240,80 +322,20 @@ def render_surface(task: SurfaceTask) -> dict:
     rows, cols = layout.window_slices()
     relief = make_relief(task.family, params, (rows.stop - rows.start, cols.stop - cols.start), k, rng)
     height, albedo, gloss = build_reference(layout, relief, scene["trunk_radius_cm"], scene["frame_top_cm"], rng)
-    ones = np.ones(height.shape, np.float32)
-    folder = task.out / task.surface_id
-    folder.mkdir(parents=True, exist_ok=True)
-    images = []
     albedo_mean = relief.albedo.reshape(-1, 3).mean(axis=0)
-    centres_r = layout.marker_centres()
-    size = conf.size
     background = make_background(layout, albedo_mean, scene["trunk_radius_cm"], rng)
-
-    def photograph(radiance: np.ndarray, behind_r: np.ndarray, exposure: float, pose: Pose, homography: np.ndarray,
-                   light_name: str, pose_index: int, first_lamp: dict, light_fields: dict) -> dict:
-        """Optics, warp into the photo, background, sensor, JPEG; -> the photo's manifest entry."""
-        ratio = k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
-        source, _ = optics_in_r(radiance, ratio, photo_scale(size), rng)
-        bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        alpha = cv2.warpPerspective(ones, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        behind = cv2.warpPerspective(behind_r, homography @ background.to_r, size, flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_REFLECT_101)
-        photo = cv2.blendLinear(bark, behind, alpha, cv2.subtract(1.0, alpha))
-        pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
-        quality = int(rng.integers(86, 96))
-        name = f"{task.surface_id}_{light_name}_{pose_index}.jpg"
-        (folder / name).write_bytes(encode_jpeg(pixels, quality))
-        return {
-            "file": f"{task.surface_id}/{name}",
-            "light": light_name,
-            "light_azimuth_deg": first_lamp["azimuth_deg"],
-            "light_elevation_deg": first_lamp["elevation_deg"],
-            "pose": pose_index,
-            "H_R_to_image": homography,
-            "marker_centres": project(centres_r, homography),
-            **light_fields,
-        }
-
-    def tripod_photos(lamp: Lamp, condition: str, light_name: str, count: int) -> None:
-        """`count` poses under one tripod placement of a standard or harsh set-up."""
-        radiance = shade(height, albedo, gloss, k, lamp)
-        exposure = auto_exposure(radiance, radiance[rows, cols])
-        behind_r = light_background(background, lamp)
-        entry = lamp_entry(lamp, "tripod")
-        fields = light_entry(condition, [entry])
-        for pose_index in range(count):
-            pose, homography = sample_pose(layout, size, rng)
-            images.append(photograph(radiance, behind_r, exposure, pose, homography, light_name, pose_index,
-                                     entry, fields))
-
+    camera = _SurfaceCamera(task, layout, height, albedo, gloss, background, rng)
     if conf.light in LIGHT_SETUPS:
         for lamp in sample_lamps(rng, scene, conf.light):
-            tripod_photos(lamp, conf.light, lamp.name, POSES_PER_LIGHT)
+            camera.tripod_photos(lamp, conf.light, lamp.name, POSES_PER_LIGHT)
     else:
-        shape = surface_shape(height, k)
-        pool = pool_lamps(rng, shape, k, RANDOM_POOL[conf.light], background)
-        slots = [("random", PHOTOS_PER_SURFACE)] if conf.light == "random" else [
-            (slot, POSES_PER_LIGHT) for slot in MIXED_SLOTS]
-        for condition, count in slots:
-            if condition in LIGHT_SETUPS:
-                placements = sample_lamps(rng, scene, condition)
-                tripod_photos(placements[int(rng.integers(len(placements)))], condition, condition, count)
-                continue
-            for pose_index in range(count):
-                pose, homography = sample_pose(layout, size, rng)
-                light = sample_photo_light(rng, len(pool.placements))
-                radiance, behind_r, lamps = random_light_radiance(
-                    light, pool, shape, albedo, gloss, k, (rows, cols), camera_position(layout, pose, size), background)
-                exposure = auto_exposure(radiance, radiance[rows, cols])
-                fields = light_entry("random", lamps, light.ambient_fill, light.wet)
-                images.append(photograph(radiance, behind_r, exposure, pose, homography, condition, pose_index,
-                                         lamps[0], fields))
+        camera.random_light_photos(conf.light, scene)
     return _rounded({
         "surface_id": task.surface_id,
         "tree_id": task.tree_id,
         "family": task.family,
         "params": {**params, **scene},
-        "images": images,
+        "images": camera.images,
     })
 
 

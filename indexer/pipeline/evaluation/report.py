@@ -53,80 +53,14 @@ def _retrieval_table(rows: list[tuple[str, str, dict]]) -> list[str]:
 
 def write_markdown(report: dict, path: Path) -> Path:
     """The report laid out like the thesis's tables (3.4, 3.8, 3.6, 3.5, 3.1)."""
-    lines = [f"# barkid eval — {report['dataset']['root']}", ""]
-    d = report["dataset"]
-    lines += [f"Dataset: {d['layout']} layout, {d['surfaces']} surfaces, {d['photos']} photos, "
-              f"{d['distractors']} distractors; test split `{report['conf']['split']}` "
-              f"({d['test_surfaces']} surfaces); vocabulary from split `{report['conf']['train_split']}` "
-              f"({d['train_surfaces']} surfaces), k = {report['conf']['k']}.", ""]
-    for note in d.get("notes", []):
-        lines.append(f"- {note}")
-    lines.append("")
-    lines += ["## Settings per descriptor", "",
-              "| Descriptor | model | φ | σ | γ | patch mode | keypoints/photo | source |", "|---|---|---|---|---|---|---|---|"]
-    for entry in report["descriptors"]:
-        c = entry["signature_conf"]
-        label = descriptor_label(entry["descriptor"]) + (f" ({entry['family']} model)" if entry.get("family") else "")
-        keypoints = (f"{entry['keypoints_mean']:.1f} ±{entry['keypoints_std']:.1f}" if "keypoints_mean" in entry
-                     else "–")
-        lines.append(f"| {label} | `{entry['model_id']}` | {c['phi']:g} | {c['sigma']:g} | "
-                     f"{c['max_keypoints']} | {c['patch_mode']} | {keypoints} | {entry['source']} |")
-    lines.append("")
-    main = report.get("main", [])
-    if main:
-        n = main[0]["summary"]["n_queries"]
-        lines += [f"## Retrieval (Table 3.4 layout): {n} queries, {main[0]['distractors']} distractors", ""]
-        lines += _retrieval_table([(descriptor_label(r["descriptor"]), r["scoring"], r["summary"]) for r in main])
-        lines += ["", "Mean ± std over queries for P@1, R-P and mAP; AUC and best F1 on all scores pooled.", ""]
-        bow = [r for r in main if r["scoring"] == "bow"]
-        if bow:
-            lines += ["### BoW as a pre-filter (Table 3.8 layout)", "",
-                      "| Descriptor | R@25 | R@50 | R@100 | R@200 |", "|---|---|---|---|---|"]
-            for r in bow:
-                s = r["summary"]
-                lines.append(f"| {descriptor_label(r['descriptor'])}-{r['distractors']} | "
-                             + " | ".join(f"{s[f'recall_at_{k}']:.3f}" for k in retrieval_metrics.RECALL_AT) + " |")
-            lines.append("")
+    lines = _dataset_section(report) + _settings_section(report) + _main_section(report.get("main", []))
     if report.get("fusion"):
         lines += _fusion_section(report["fusion"], report["conf"].get("similarity_tolerance"))
     for sweep in report.get("sweep", []):
-        levels = sorted({int(level) for r in sweep["rows"] for level in r["levels"]})
-        lines += [f"## Distractor sweep, {descriptor_label(sweep['descriptor'])} (Table 3.6 layout)", "",
-                  f"Reached: {', '.join(f'{s.upper()} {n}' for s, n in sweep['reached'].items())} added negatives "
-                  f"(asked {', '.join(str(x) for x in sweep['asked'])}; {sweep['available']} available).", ""]
-        lines += ["| Scoring | Metric | " + " | ".join(str(x) for x in levels) + " |",
-                  "|---|---|" + "---|" * len(levels)]
-        for r in sweep["rows"]:
-            for metric, key, std in TABLE_METRICS:
-                cells = [(_metric_cell(r["levels"][str(x)], key, std) if str(x) in r["levels"] else "–") for x in levels]
-                lines.append(f"| {r['scoring'].upper()} | {metric} | " + " | ".join(cells) + " |")
-        lines.append("")
-        for note in sweep.get("notes", []):
-            lines.append(f"- {note}")
-        lines.append("")
-    gen = report.get("generalisation", [])
-    if gen:
-        lines += ["## Generalisation across families (Table 3.5 layout)", "",
-                  "Vocabulary from the training-split photos of the first family and, for a learned "
-                  "descriptor, the model trained on that family alone; queries from the second family.", ""]
-        lines += _retrieval_table([(f"{descriptor_label(r['descriptor'])} ({r['direction']})", r["scoring"],
-                                    r["summary"]) for r in gen])
-        lines.append("")
+        lines += _sweep_section(sweep)
+    lines += _generalisation_section(report.get("generalisation", []))
     for grid in report.get("grid", []):
-        lines += [f"## Grid search φ × σ, {descriptor_label(grid['descriptor'])} (Table 3.1 layout)", "",
-                  f"mAP of {grid['n_queries']} random `{grid['split']}` queries against the {grid['n_database']} "
-                  f"photos of that split ({grid['validation_surfaces']} surfaces).", ""]
-        sigmas = sorted({c["sigma"] for c in grid["cells"]})
-        lines += ["| φ | " + " | ".join(f"GV σ={s:g}" for s in sigmas) + " | "
-                  + " | ".join(f"LR σ={s:g}" for s in sigmas) + " |",
-                  "|---|" + "---|" * (2 * len(sigmas))]
-        for phi in sorted({c["phi"] for c in grid["cells"]}):
-            cells = {c["sigma"]: c for c in grid["cells"] if c["phi"] == phi}
-            lines.append(f"| {phi:g} | " + " | ".join(f"{cells[s]['gv']['map']:.3f}" for s in sigmas) + " | "
-                         + " | ".join(f"{cells[s]['lr']['map']:.3f}" for s in sigmas) + " |")
-        ch = grid["chosen"]
-        lines += ["", f"Chosen: φ = {ch['phi']:g}, σ = {ch['sigma']:g} (best {grid['best_scoring'].upper()} "
-                  f"mAP {ch['map']:.3f}).", ""]
+        lines += _grid_section(grid)
     t = report["timing"]
     timing = (f"- LR + GV: {t['ms_per_pair']:.2f} ms per comparison ({t['pairs']} comparisons scored in this run, "
               f"one thread)" if t.get("pairs") else "- LR + GV: every score came from the cache")
@@ -136,6 +70,106 @@ def write_markdown(report: dict, path: Path) -> Path:
     lines += ["Command:", "", "```", report["command"], "```", ""]
     path.write_text("\n".join(lines))
     return path
+
+
+def _dataset_section(report: dict) -> list[str]:
+    """The title and what was evaluated: layout, counts, splits, vocabulary size, notes."""
+    lines = [f"# barkid eval — {report['dataset']['root']}", ""]
+    d = report["dataset"]
+    lines += [f"Dataset: {d['layout']} layout, {d['surfaces']} surfaces, {d['photos']} photos, "
+              f"{d['distractors']} distractors; test split `{report['conf']['split']}` "
+              f"({d['test_surfaces']} surfaces); vocabulary from split `{report['conf']['train_split']}` "
+              f"({d['train_surfaces']} surfaces), k = {report['conf']['k']}.", ""]
+    for note in d.get("notes", []):
+        lines.append(f"- {note}")
+    lines.append("")
+    return lines
+
+
+def _settings_section(report: dict) -> list[str]:
+    """One row of signature settings per descriptor."""
+    lines = ["## Settings per descriptor", "",
+             "| Descriptor | model | φ | σ | γ | patch mode | keypoints/photo | source |", "|---|---|---|---|---|---|---|---|"]
+    for entry in report["descriptors"]:
+        c = entry["signature_conf"]
+        label = descriptor_label(entry["descriptor"]) + (f" ({entry['family']} model)" if entry.get("family") else "")
+        keypoints = (f"{entry['keypoints_mean']:.1f} ±{entry['keypoints_std']:.1f}" if "keypoints_mean" in entry
+                     else "–")
+        lines.append(f"| {label} | `{entry['model_id']}` | {c['phi']:g} | {c['sigma']:g} | "
+                     f"{c['max_keypoints']} | {c['patch_mode']} | {keypoints} | {entry['source']} |")
+    lines.append("")
+    return lines
+
+
+def _main_section(main: list[dict]) -> list[str]:
+    """Table 3.4 of the main experiment, and Table 3.8 of its BoW rows."""
+    if not main:
+        return []
+    n = main[0]["summary"]["n_queries"]
+    lines = [f"## Retrieval (Table 3.4 layout): {n} queries, {main[0]['distractors']} distractors", ""]
+    lines += _retrieval_table([(descriptor_label(r["descriptor"]), r["scoring"], r["summary"]) for r in main])
+    lines += ["", "Mean ± std over queries for P@1, R-P and mAP; AUC and best F1 on all scores pooled.", ""]
+    bow = [r for r in main if r["scoring"] == "bow"]
+    if bow:
+        lines += ["### BoW as a pre-filter (Table 3.8 layout)", "",
+                  "| Descriptor | R@25 | R@50 | R@100 | R@200 |", "|---|---|---|---|---|"]
+        for r in bow:
+            s = r["summary"]
+            lines.append(f"| {descriptor_label(r['descriptor'])}-{r['distractors']} | "
+                         + " | ".join(f"{s[f'recall_at_{k}']:.3f}" for k in retrieval_metrics.RECALL_AT) + " |")
+        lines.append("")
+    return lines
+
+
+def _sweep_section(sweep: dict) -> list[str]:
+    """Table 3.6: one descriptor's metrics per number of added distractors."""
+    levels = sorted({int(level) for r in sweep["rows"] for level in r["levels"]})
+    lines = [f"## Distractor sweep, {descriptor_label(sweep['descriptor'])} (Table 3.6 layout)", "",
+             f"Reached: {', '.join(f'{s.upper()} {n}' for s, n in sweep['reached'].items())} added negatives "
+             f"(asked {', '.join(str(x) for x in sweep['asked'])}; {sweep['available']} available).", ""]
+    lines += ["| Scoring | Metric | " + " | ".join(str(x) for x in levels) + " |",
+              "|---|---|" + "---|" * len(levels)]
+    for r in sweep["rows"]:
+        for metric, key, std in TABLE_METRICS:
+            cells = [(_metric_cell(r["levels"][str(x)], key, std) if str(x) in r["levels"] else "–") for x in levels]
+            lines.append(f"| {r['scoring'].upper()} | {metric} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for note in sweep.get("notes", []):
+        lines.append(f"- {note}")
+    lines.append("")
+    return lines
+
+
+def _generalisation_section(gen: list[dict]) -> list[str]:
+    """Table 3.5: the per-family experiment's rows."""
+    if not gen:
+        return []
+    lines = ["## Generalisation across families (Table 3.5 layout)", "",
+             "Vocabulary from the training-split photos of the first family and, for a learned "
+             "descriptor, the model trained on that family alone; queries from the second family.", ""]
+    lines += _retrieval_table([(f"{descriptor_label(r['descriptor'])} ({r['direction']})", r["scoring"],
+                                r["summary"]) for r in gen])
+    lines.append("")
+    return lines
+
+
+def _grid_section(grid: dict) -> list[str]:
+    """Table 3.1: GV and LR mAP per φ × σ, and the values chosen."""
+    lines = [f"## Grid search φ × σ, {descriptor_label(grid['descriptor'])} (Table 3.1 layout)", "",
+             f"mAP of {grid['n_queries']} random `{grid['split']}` queries against the {grid['n_database']} "
+             f"photos of that split ({grid['validation_surfaces']} surfaces).", ""]
+    sigmas = sorted({c["sigma"] for c in grid["cells"]})
+    lines += ["| φ | " + " | ".join(f"GV σ={s:g}" for s in sigmas) + " | "
+              + " | ".join(f"LR σ={s:g}" for s in sigmas) + " |",
+              "|---|" + "---|" * (2 * len(sigmas))]
+    for phi in sorted({c["phi"] for c in grid["cells"]}):
+        cells = {c["sigma"]: c for c in grid["cells"] if c["phi"] == phi}
+        lines.append(f"| {phi:g} | " + " | ".join(f"{cells[s]['gv']['map']:.3f}" for s in sigmas) + " | "
+                     + " | ".join(f"{cells[s]['lr']['map']:.3f}" for s in sigmas) + " |")
+    ch = grid["chosen"]
+    lines += ["", f"Chosen: φ = {ch['phi']:g}, σ = {ch['sigma']:g} (best {grid['best_scoring'].upper()} "
+              f"mAP {ch['map']:.3f}).", ""]
+    return lines
 
 
 def _fusion_section(fusion: dict, similarity_tolerance: float | None = None) -> list[str]:
