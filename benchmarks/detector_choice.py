@@ -41,6 +41,7 @@ from indexer.core.signatures import SignatureConf, make_backend, preset  # noqa:
 from indexer.pipeline.evaluation.datasets import load_dataset  # noqa: E402
 from indexer.pipeline.evaluation.conf import EvalConf  # noqa: E402
 from indexer.pipeline.evaluation.retrieval import DescriptorSetup, Runner, limit_surfaces, summarise_scores  # noqa: E402
+from models.paths import data_root  # noqa: E402
 
 SERVICE_GV = {"gv_alpha": 10, "gv_rho": 0.2, "gv_one_to_one": True}
 CHOICE_FIELDS = {"contrast": ("contrast_threshold", float), "sigma": ("sigma", float),
@@ -145,7 +146,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--split", default="test")
     parser.add_argument("--max-surfaces", type=int, default=10)
     parser.add_argument("--timing-queries", type=int, default=3)
-    parser.add_argument("--cache", type=Path, default=Path("/work/data/detector/cache"))
+    parser.add_argument("--cache", type=Path, default=data_root() / "detector" / "cache")
     parser.add_argument("--json", type=Path, default=None, help="write (and extend) the figures here")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--markdown", action="store_true", help="print --json's figures as a markdown table")

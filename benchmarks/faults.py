@@ -2,7 +2,7 @@
 a damaged index file.
 
     .venv/bin/python benchmarks/faults.py [--kills 200] [--max-minutes 90] [--seed 0]
-                                          [--work-dir /tmp/barkid-faults] [--out faults.json]
+                                          [--work-dir TMPDIR/barkid-faults] [--out faults.json]
                                           [--skip-disk-full] [--skip-index-damage]
 
 (a) kills: the service runs under mixed load from a few client threads — bulk zip jobs, single
@@ -39,6 +39,7 @@ import random
 import shutil
 import sqlite3
 import sys
+import tempfile
 import threading
 import time
 import zipfile
@@ -666,7 +667,7 @@ def main() -> int:
     parser.add_argument("--kills", type=int, default=200)
     parser.add_argument("--max-minutes", type=float, default=90.0, help="stop the kill loop after this long")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--work-dir", type=Path, default=Path("/tmp/barkid-faults"))
+    parser.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "barkid-faults")
     parser.add_argument("--out", type=Path, default=None, help="write the report as JSON here")
     parser.add_argument("--skip-disk-full", action="store_true")
     parser.add_argument("--skip-index-damage", action="store_true")

@@ -28,7 +28,7 @@ matches across a lamp move into paint and relief (see `texture`). docs/eval/hars
 has the figures.
 
     python benchmarks/harsh_light_family.py measure standard=DATA_S harsh=DATA_H --choice none \
-        [--choice clahe:2:8 ...] [--max-surfaces N] --cache /work/data/elm/cache --json OUT.json
+        [--choice clahe:2:8 ...] [--max-surfaces N] --cache $BARKID_DATA_ROOT/elm/cache --json OUT.json
     python benchmarks/harsh_light_family.py table OUT.json [OUT.json ...] [--compact]
     python benchmarks/harsh_light_family.py figure DATA SURFACE [SURFACE ...] --out PNG [--choice none] [--query left_0]
     python benchmarks/harsh_light_family.py rescore OUT.json [...] --cache DIR

@@ -2,9 +2,9 @@
 searches (BoW top 200 → service GV), with each query photo detected at a smaller working size
 and/or with fewer keypoints than the enrolled photos, which stay at the preset.
 
-    .venv/bin/python benchmarks/query_working_size.py [--bars /work/data/bars]
+    .venv/bin/python benchmarks/query_working_size.py [--bars $BARKID_DATA_ROOT/bars]
         [--forests standard harsh] [--scales 1.0 0.8 0.7] [--keypoints 500 400 300]
-        [--descriptor sift] [--work /work/data/querysize] [--out results.json]
+        [--descriptor sift] [--work $BARKID_DATA_ROOT/querysize] [--out results.json]
 
 Why scales: a 12 MP phone photo is decoded and detected at the working size (the preset's
 1,600 px long side), so its bark appears at the scale of the enrolled photos. Detecting the query
@@ -62,6 +62,7 @@ from indexer.core.vocabulary import Vocabulary, train_vocabulary  # noqa: E402
 from indexer.pipeline.evaluation import retrieval_metrics  # noqa: E402
 from indexer.pipeline.evaluation.datasets import EvalItem, load_dataset  # noqa: E402
 from indexer.serving.defaults import DEFAULT_CANDIDATES, GV_ALPHA, GV_RHO  # noqa: E402
+from models.paths import data_root  # noqa: E402
 
 SIDE_POSES = ("left", "right")
 FRONT_POSE = "front"
@@ -204,7 +205,7 @@ def table(results: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--bars", type=Path, default=Path("/work/data/bars"))
+    parser.add_argument("--bars", type=Path, default=data_root() / "bars")
     parser.add_argument("--forests", nargs="+", default=["standard", "harsh"])
     parser.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.8, 0.7])
     parser.add_argument("--keypoints", type=int, nargs="+", default=[500, 400, 300])
@@ -212,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", type=int, default=DEFAULT_CANDIDATES)
     parser.add_argument("--k", type=int, default=1000)
     parser.add_argument("--max-surfaces", type=int, help="only the first N test surfaces")
-    parser.add_argument("--work", type=Path, default=Path("/work/data/querysize"))
+    parser.add_argument("--work", type=Path, default=data_root() / "querysize")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     if any(not (0.1 <= s <= 1.0) for s in args.scales) or any(k < 1 for k in args.keypoints):

@@ -2,7 +2,7 @@
 calibrate, identify its side-lit photos and photos of never-enrolled trees over HTTP.
 
     .venv/bin/python benchmarks/service_bars.py run --forest harsh --descriptor sift
-                     [--bars /work/data/bars] [--work /work/data/servicebars]
+                     [--bars $BARKID_DATA_ROOT/bars] [--work $BARKID_DATA_ROOT/servicebars]
                      [--weights-dir DIR] [--normalise clahe:2:8] [--tag NAME]
                      [--limit-surfaces N] [--limit-novel-surfaces N] [--k 1000]
                      [--tilt DEG] [--similarity-tolerance T|off]
@@ -63,6 +63,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from models.paths import data_root  # noqa: E402
 from tests.support.server import REPO, Server  # noqa: E402
 
 FRONT = "front"
@@ -463,8 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     one = commands.add_parser("run", help="one forest × descriptor through a real service")
     one.add_argument("--forest", required=True, choices=["standard", "harsh"])
     one.add_argument("--descriptor", required=True, help="barkid serve --descriptor (sift, deepbark, ...)")
-    one.add_argument("--bars", type=Path, default=Path("/work/data/bars"))
-    one.add_argument("--work", type=Path, default=Path("/work/data/servicebars"))
+    one.add_argument("--bars", type=Path, default=data_root() / "bars")
+    one.add_argument("--work", type=Path, default=data_root() / "servicebars")
     one.add_argument("--limit-surfaces", type=int, help="query only N test surfaces (all stay enrolled)")
     one.add_argument("--limit-novel-surfaces", type=int, help="query only N never-enrolled surfaces")
     one.add_argument("--k", type=int, default=1000, help="visual words of the vocabulary (default 1000)")

@@ -13,7 +13,8 @@ Writes, all or nothing:
                             training summary.
 
 Parity (max |torch − onnxruntime| < 1e-4 on 256 real patches) is asserted: the export fails and
-writes nothing when it does not hold.
+writes nothing when it does not hold. Neither ONNX file names the exporting machine: the
+exporter's stack traces of its source files are stripped (`strip_machine_metadata`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import torch
 from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
@@ -41,6 +43,7 @@ from tqdm import tqdm
 from models.networks import ARCHS, DESCRIPTOR_DIM, PATCH_SIZE, PatchDescriptor, build_network, parameter_count
 from models.data import BarkAlignedPoints, fixed_validation_pairs, split_surfaces
 from models.files import write_durable
+from models.paths import recorded_path, resolve_recorded
 from models.runtime import PATCHES_WHEN_UNRECORDED, OnnxDescriptor, sha256_of
 from models.validation import batched_pair_p1, patch_retrieval_map
 
@@ -49,6 +52,8 @@ OPSET = 18
 PARITY_PATCHES = 256
 PARITY_TOLERANCE = 1e-4
 NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
+# Node metadata of torch's exporter that quotes the exporting machine's source files (stack traces).
+MACHINE_METADATA = frozenset({"pkg.torch.onnx.stack_trace"})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,6 +173,39 @@ def export_fp32(net: PatchDescriptor, path: Path, exporter: str = "dynamo") -> s
     return "legacy"
 
 
+def strip_machine_metadata(model: onnx.ModelProto) -> int:
+    """Remove from every node of `model` (subgraphs included) what names the exporting machine:
+    doc strings and the exporter's stack-trace metadata, which quote its source paths. Weights,
+    attributes and graph structure are untouched, so the outputs stay bit-identical. Returns the
+    number of entries removed."""
+    removed = 0
+    graphs = [model.graph]
+    while graphs:
+        graph = graphs.pop()
+        for node in graph.node:
+            if node.doc_string:
+                node.doc_string = ""
+                removed += 1
+            kept = [entry for entry in node.metadata_props if entry.key not in MACHINE_METADATA]
+            if len(kept) != len(node.metadata_props):
+                removed += len(node.metadata_props) - len(kept)
+                del node.metadata_props[:]
+                node.metadata_props.extend(kept)
+            for attribute in node.attribute:
+                graphs.extend([attribute.g] if attribute.HasField("g") else [])
+                graphs.extend(attribute.graphs)
+    return removed
+
+
+def strip_machine_metadata_file(path: Path) -> int:
+    """`strip_machine_metadata` on the ONNX file `path`, rewritten in place when anything went."""
+    model = onnx.load(str(path))
+    removed = strip_machine_metadata(model)
+    if removed:
+        onnx.save(model, str(path))
+    return removed
+
+
 def quantize_int8(fp32_path: Path, int8_path: Path, calibration: np.ndarray, work: Path) -> dict:
     """Static int8 QDQ quantisation of the fp32 graph, calibrated (min/max) on real patches.
 
@@ -221,7 +259,7 @@ def export_network(net: PatchDescriptor, out_dir: Path, name: str | None = None,
         pool = sample_patches(calibration_data, calibration_patches + PARITY_PATCHES, seed)
         pairs = validation_pairs(calibration_data, seed=seed)
         tuples = held_out_tuples(calibration_data, seed=seed)
-        source = str(Path(calibration_data).resolve())
+        source = recorded_path(calibration_data)
     # Disjoint patches: the calibration ones, then the check ones (parity and int8 agreement).
     if len(pool) > PARITY_PATCHES:
         check, calibration = pool[:PARITY_PATCHES], pool[PARITY_PATCHES:PARITY_PATCHES + calibration_patches]
@@ -249,6 +287,7 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
         work = Path(tmp)
         fp32_path, int8_path = work / f"{name}.onnx", work / f"{name}.int8.onnx"
         exporter = export_fp32(net, fp32_path, exporter)
+        strip_machine_metadata_file(fp32_path)
         fp32_model = OnnxDescriptor(fp32_path, threads)
         with torch.no_grad():
             reference = net(torch.from_numpy(check[:, None].astype(np.float32))).numpy()
@@ -258,6 +297,7 @@ def _export_into(net: PatchDescriptor, out_dir: Path, name: str, check: np.ndarr
             raise RuntimeError(f"ONNX fp32 differs from torch by {parity:.3g} (limit {PARITY_TOLERANCE}) "
                                f"on {len(check)} patches; nothing written")
         quantisation = quantize_int8(fp32_path, int8_path, calibration, work)
+        strip_machine_metadata_file(int8_path)
         int8_model = OnnxDescriptor(int8_path, threads)
         onnx_int8 = int8_model.describe(check)
         cosine = np.sum(onnx_fp32 * onnx_int8, axis=1) / np.maximum(
@@ -327,7 +367,7 @@ def training_summary(checkpoint: dict, checkpoint_path: Path) -> dict:
     data.pop("train_surface_ids", None)
     data.pop("train_points_per_surface", None)
     data.pop("train_surface_folders", None)
-    summary = {"checkpoint": str(Path(checkpoint_path).resolve()), "checkpoint_step": checkpoint.get("step"),
+    summary = {"checkpoint": recorded_path(checkpoint_path), "checkpoint_step": checkpoint.get("step"),
                "validation_p1": checkpoint.get("val_p1"), "conf": checkpoint.get("conf"), "data": data,
                "patches": data.get("patches") or PATCHES_WHEN_UNRECORDED}
     log_path = Path(checkpoint_path).parent / "log.json"
@@ -354,8 +394,8 @@ def main(conf: ExportConf, inputs: Path, out: Path) -> Path:
     calibration = conf.calibration
     if calibration is None:
         recorded = (checkpoint.get("data") or {}).get("data")
-        if recorded and Path(recorded).is_dir():
-            calibration = Path(recorded)
+        if recorded and resolve_recorded(recorded).is_dir():
+            calibration = resolve_recorded(recorded)
         else:
             raise ValueError("int8 calibration needs real patches: pass --calibration DATA "
                              "(a Bark-Aligned folder)")

@@ -55,6 +55,7 @@ from models.files import write_durable
 from models.loss import npair_mc_loss
 from models.networks import ARCHS, PATCH_SIZE, build_network, parameter_count
 from models.onnx_import import network_from_onnx, recalibrate_batchnorm
+from models.paths import recorded_path, resolve_recorded
 from models.runtime import sha256_of
 from models.validation import validation_p1
 
@@ -192,7 +193,7 @@ def initial_weights(path: str, arch: str) -> tuple[dict, dict]:
             net = network_from_onnx(Path(path), arch)
         except ValueError as error:
             raise ValueError(f"--init: {error}") from error
-        return net.state_dict(), {"path": str(Path(path).resolve()), "format": "onnx", "sha256": sha256_of(Path(path))}
+        return net.state_dict(), {"path": recorded_path(path), "format": "onnx", "sha256": sha256_of(Path(path))}
     try:
         initial = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:  # torch raises several types for a file that is not a checkpoint
@@ -200,7 +201,7 @@ def initial_weights(path: str, arch: str) -> tuple[dict, dict]:
     if not isinstance(initial, dict) or initial.get("arch") != arch or "model" not in initial:
         raise ValueError(f"--init: {path} is not a `barkid train` checkpoint of {arch} "
                          "(nor an .onnx file of `barkid export`)")
-    return initial["model"], {"path": str(Path(path).resolve()), "format": initial.get("format", CHECKPOINT_FORMAT),
+    return initial["model"], {"path": recorded_path(path), "format": initial.get("format", CHECKPOINT_FORMAT),
                               "step": initial.get("step")}
 
 
@@ -266,7 +267,7 @@ def _training_data(conf: TrainConf, folders: list[Path]) -> tuple[BarkAlignedPoi
     if len(validation_points) < 2:
         raise ValueError(f"validation needs at least 2 points, the validation surfaces have {len(validation_points)}")
     data_summary = {
-        "data": str(folders[0].resolve()), "data_folders": [str(folder.resolve()) for folder in folders],
+        "data": recorded_path(folders[0]), "data_folders": [recorded_path(folder) for folder in folders],
         "family": conf.family,
         "train_surfaces": len(train_ids), "train_points": len(train_points),
         "validation_surfaces": len(validation_sources), "validation_points": len(validation_points),
@@ -287,7 +288,7 @@ def _check_resumed_data(checkpoint: dict, data_summary: dict, folders: list[Path
         raise ValueError("--resume: the training surfaces, their DATA folders or their point counts differ "
                          "from the saved run")
     saved_folders = saved_data.get("data_folders", [saved_data["data"]])
-    if len(folders) > 1 and saved_folders != data_summary["data_folders"]:
+    if len(folders) > 1 and [resolve_recorded(f).resolve() for f in saved_folders] != [f.resolve() for f in folders]:
         raise ValueError("--resume: several DATA folders must be the saved run's, in its order: "
                          + " ".join(saved_folders))
 

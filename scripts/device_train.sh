@@ -10,12 +10,12 @@
 # random | mixed.
 # The data stays on the device (it is over the 64 MiB a call may carry); the same seeds rebuild
 # the same data here for export and `barkid eval`:
-#   barkid synth /work/data/forest --trees TREES --seed 2026 --distractors 0 --light LIGHT
-#   barkid align /work/data/forest /work/data/aligned --split 0.55,0.1,0.35 --seed 0
+#   barkid synth "$BARKID_DATA_ROOT/forest" --trees TREES --seed 2026 --distractors 0 --light LIGHT
+#   barkid align "$BARKID_DATA_ROOT/forest" "$BARKID_DATA_ROOT/aligned" --split 0.55,0.1,0.35 --seed 0
 # What comes back under $OUT (at most 16 MB a file, 8 files): best.pt in 15 MB parts
 # (`cat best.pt.part-* > best.pt`), log.json, curve.png, device.log.
 # BARKID_TRAIN_DEVICE=cpu runs the same script here, as a dry run:
-#   OUT=/tmp/o BARKID_TRAIN_DEVICE=cpu bash scripts/device_train.sh squeezebark 2 5 120
+#   OUT=$(mktemp -d) BARKID_TRAIN_DEVICE=cpu bash scripts/device_train.sh squeezebark 2 5 120
 # The device image has torch, numpy, opencv, tqdm and matplotlib, which is all that
 # synth / align / train import; nothing is installed there.
 set -euo pipefail
@@ -26,7 +26,7 @@ budget_s=${4:-420}   # training wall-clock budget: leaves time to synthesise bef
 light=${5:-standard} # `barkid synth --light`: standard | harsh | random | mixed
 : "${OUT:?run this through the device tool, which sets OUT}"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD
-work=/tmp/barkid
+work=${TMPDIR:-/tmp}/barkid
 mkdir -p "$work"
 exec > >(tee "$OUT/device.log") 2>&1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true

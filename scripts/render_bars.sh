@@ -2,10 +2,11 @@
 # Render the held-out forests of the bars (docs/eval/service_bars.md, docs/eval/fusion.md) from
 # their seeds, and crop them: standard light (7171), harsh light (7272), the held-out family
 # blocky (7373), and the never-enrolled forests (7474 standard, 7575 harsh).
-# Usage: scripts/render_bars.sh [OUT]   (default /work/data/bars; forests already there are kept)
+# Usage: scripts/render_bars.sh [OUT]   (default $BARKID_DATA_ROOT/bars, BARKID_DATA_ROOT defaulting to
+# data/ in the repository; forests already there are kept)
 # ≈ 20 min of 2 cores. Each step prints its progress; a finished forest is skipped.
 set -euo pipefail
-OUT=${1:-/work/data/bars}
+OUT=${1:-${BARKID_DATA_ROOT:-data}/bars}
 BARKID=${BARKID:-.venv/bin/barkid}
 WORKERS=${WORKERS:-2}
 mkdir -p "$OUT"

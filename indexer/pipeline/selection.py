@@ -31,6 +31,7 @@ from indexer.serving.backends import (
 )
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE
 from models.files import write_durable
+from models.paths import recorded_path, recorded_text
 
 SELECTION_FORMAT = "barkid-selection/1"
 DEFAULT_OUT = SHIPPED_WEIGHTS_DIR / "selection.json"
@@ -83,7 +84,7 @@ def _synth_source(dataset_root: str) -> dict[str, Any] | None:
     except (OSError, ValueError, TypeError, AttributeError):
         return None
     families = sorted({s.get("family") for s in manifest.get("surfaces", []) if s.get("family")})
-    return {"path": str(source), "seed": manifest.get("seed"), "light": manifest.get("light"),
+    return {"path": recorded_path(source), "seed": manifest.get("seed"), "light": manifest.get("light"),
             "families": families}
 
 
@@ -106,8 +107,9 @@ def read_condition(path: Path) -> dict[str, Any]:
         raise SelectionError(f"{path}: measured with --similarity-tolerance {tolerance}; the service checks at "
                              f"{GV_SIMILARITY_TOLERANCE:g}")
     dataset = report.get("dataset", {})
-    run = {"report": str(Path(path).resolve()), "command": report.get("command"),
-           "data": dataset.get("root"), "test_surfaces": dataset.get("test_surfaces"),
+    command, root = report.get("command"), dataset.get("root")
+    run = {"report": recorded_path(path), "command": recorded_text(command) if command else command,
+           "data": recorded_path(root) if root else root, "test_surfaces": dataset.get("test_surfaces"),
            "precision": conf.get("precision"), "gv_alpha": alpha, "gv_rho": rho,
            "similarity_tolerance": tolerance,
            "maps": _gv_maps(report, Path(path)),
@@ -191,7 +193,7 @@ def cli(argv: list[str]) -> int:
     if not inputs:
         parser.error("name at least one report: --standard, --harsh, --held-out-family")
     try:
-        path = main({"family": args.family, "command": "barkid select " + " ".join(argv)}, inputs, args.out)
+        path = main({"family": args.family, "command": recorded_text("barkid select " + " ".join(argv))}, inputs, args.out)
     except SelectionError as error:
         print(f"barkid select: {error}", file=sys.stderr)
         return 2
