@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 import models.export
-from models.export import cli, export_network, sample_patches
+from models.export import MACHINE_METADATA, cli, export_network, sample_patches, strip_machine_metadata_file
 from models.networks import build_network
 from models.train import cli as train_cli
 from models.validation import patch_retrieval_map
@@ -35,6 +36,30 @@ def test_fp32_export_matches_torch_and_takes_any_batch(squeezebark_export, bark_
         (descriptors,) = session.run(["descriptors"], {"patches": x})
         assert descriptors.shape == (batch, 128)
         assert np.allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
+
+
+def test_exported_files_name_no_path_of_the_exporting_machine(squeezebark_export):
+    out, _ = squeezebark_export
+    source = str(Path(__file__).resolve().parents[2]).encode()
+    for name in ("squeezebark.onnx", "squeezebark.int8.onnx"):
+        model = onnx.load(str(out / name))
+        assert not any(n.doc_string or any(p.key in MACHINE_METADATA for p in n.metadata_props)
+                       for n in model.graph.node), name
+        assert source not in (out / name).read_bytes(), name
+
+
+def test_stripping_the_metadata_keeps_the_outputs_bit_identical(squeezebark_export, tmp_path):
+    out, _ = squeezebark_export
+    model = onnx.load(str(out / "squeezebark.onnx"))
+    model.graph.node[0].doc_string = "File \"/somewhere/models/networks.py\", line 1"
+    model.graph.node[0].metadata_props.add(key="pkg.torch.onnx.stack_trace", value="File \"/somewhere\"")
+    traced, stripped = tmp_path / "traced.onnx", tmp_path / "stripped.onnx"
+    onnx.save(model, str(traced))
+    onnx.save(model, str(stripped))
+    assert strip_machine_metadata_file(stripped) == 2 and b"/somewhere" not in stripped.read_bytes()
+    patches = np.random.default_rng(3).integers(0, 256, (9, 1, 64, 64)).astype(np.float32)
+    (a,), (b,) = (_session(p).run(["descriptors"], {"patches": patches}) for p in (traced, stripped))
+    assert a.tobytes() == b.tobytes()
 
 
 def test_int8_model_is_quantised_runs_and_agrees_with_fp32(squeezebark_export, bark_aligned):

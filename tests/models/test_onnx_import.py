@@ -14,6 +14,7 @@ from models.data import BarkAlignedPoints, fixed_validation_pairs
 from models.export import export_fp32
 from models.networks import build_network
 from models.onnx_import import network_from_onnx, recalibrate_batchnorm
+from models.paths import resolve_recorded
 from models.runtime import OnnxDescriptor, shipped_model_path
 from models.train import cli
 from models.validation import batched_pair_p1
@@ -170,7 +171,8 @@ def test_train_init_from_the_shipped_onnx_starts_at_its_p1_and_records_it(bark_a
 
     log = json.loads((tuned / "log.json").read_text())
     assert log["conf"]["init"] == str(DEEPBARK_ONNX)
-    assert log["init"]["format"] == "onnx" and log["init"]["path"] == str(DEEPBARK_ONNX.resolve())
+    assert log["init"]["format"] == "onnx" and log["init"]["path"] == "models/weights/deepbark.onnx"
+    assert resolve_recorded(log["init"]["path"]) == DEEPBARK_ONNX.resolve()
     assert log["init"]["batchnorm_layers"] == 20 and log["init"]["batchnorm_calibration_patches"] == 256
     last = torch.load(tuned / "last.pt", weights_only=False)
     assert last["init"] == log["init"]
