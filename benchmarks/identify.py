@@ -2,7 +2,7 @@
 for 12 MP phone photos, against the thesis's 35.9 s, with storage, memory and enrollment rate.
 
     .venv/bin/python benchmarks/identify.py [--sizes 10000 100000] [--descriptors auto sift]
-                                            [--queries 12] [--repeats 2] [--work-dir /tmp/barkid-bench]
+                                            [--queries 12] [--repeats 2] [--work-dir TMP/barkid-bench]
                                             [--index-compare] [--cold-load] [--patch-rate]
                                             [--query-keypoints 250] [--query-max-side 1000]
                                             [--out results.json]
@@ -49,6 +49,7 @@ import os
 import platform
 import shutil
 import sys
+import tempfile
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -725,7 +726,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--k", type=int, default=1000, help="vocabulary size (thesis: 1000)")
     parser.add_argument("--precision", default="int8")
-    parser.add_argument("--work-dir", default="/tmp/barkid-bench")
+    parser.add_argument("--work-dir", default=str(Path(tempfile.gettempdir()) / "barkid-bench"),
+                        help="the databases, one folder per size and descriptor (default: barkid-bench in "
+                             "the system temp folder)")
     parser.add_argument("--rebuild", action="store_true", help="rebuild the databases")
     parser.add_argument("--enroll-photos", type=int, default=12, help="real photos timed for enrollment (0: skip)")
     parser.add_argument("--index-compare", action="store_true", help="flat vs IVF: search ms, recall@200")
