@@ -108,7 +108,7 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01),
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
-                          query_max_side=identifier.query_conf.max_side)
+                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter)
     # a record without GV settings counts as made with the thesis's GV
     store_calibration(identifier.store, calibration)
     identifier.gv_alpha, identifier.gv_rho = THESIS_GV_ALPHA, THESIS_GV_RHO
@@ -132,7 +132,8 @@ def test_a_threshold_calibrated_without_the_similarity_check_is_not_used_with_it
     assert identifier.similarity_tolerance == GV_SIMILARITY_TOLERANCE
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, gv_rho=identifier.gv_rho,
-                          descriptor_model=identifier.descriptor_model, query_max_side=identifier.query_conf.max_side)
+                          descriptor_model=identifier.descriptor_model, query_max_side=identifier.query_conf.max_side,
+                          prefilter=identifier.prefilter)
     store_calibration(identifier.store, calibration)
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     identifier.similarity_tolerance = None  # the check turned off: the record fits
@@ -150,7 +151,8 @@ def test_a_threshold_calibrated_at_another_query_working_size_is_not_used(identi
     assert identifier.signature_conf.max_side == 1600 and identifier.query_conf.max_side == QUERY_MAX_SIDE < 1600
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
-                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model)
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
+                          prefilter=identifier.prefilter)
     store_calibration(identifier.store, calibration)  # query_max_side None: made at 1,600 px
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     identifier.query_max_side = None  # queries at the signature's working size, as the record was made

@@ -140,7 +140,10 @@ def test_an_image_scores_the_matches_of_both_descriptors_one_similarity_explains
     alone = [similarity_check(kp_q, kp_db, v, m, identifier.similarity_tolerance).score
              for v, m in zip(verified, mutual)]
     assert best.image_score > max(alone)
-    sift_alone = Identifier.open(fused.store, backend=identifier.backend).identify(data, top_k=2, log=False)
+    # SIFT's service scores the photo by its own check alone (the BoW pre-filter: votes would add
+    # the larger vote check, `core.vote_check`)
+    sift_alone = Identifier.open(fused.store, backend=identifier.backend, prefilter="bow").identify(
+        data, top_k=2, log=False)
     assert sift_alone.best.image_id == best.image_id and sift_alone.best.image_score == alone[0]
 
 
