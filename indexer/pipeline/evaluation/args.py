@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from indexer.core.signatures import DESCRIPTORS, preset
-from indexer.pipeline.eval_conf import GRID_PHIS, GRID_SIGMAS, SCORINGS, SWEEP_LEVELS, EvalConf
+from indexer.pipeline.evaluation.conf import GRID_PHIS, GRID_SIGMAS, SCORINGS, SWEEP_LEVELS, EvalConf
 from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE
 
 
