@@ -31,18 +31,13 @@ PREFILTERS = ("votes", "bow")
 SAVE_EVERY = 500
 
 
-def votes_path(store: Store) -> Path:
-    index = store.index_path
-    return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + ".votes.faiss")
-
-
 class VotePrefilter:
     """The vote index of one descriptor model, kept in step with the database."""
 
     def __init__(self, store: Store, descriptor_model: str, dim: int, path: Path | None = None) -> None:
         self.store = store
         self.descriptor_model = descriptor_model
-        self.path = Path(path) if path is not None else votes_path(store)
+        self.path = Path(path) if path is not None else store.votes_path
         self.lock = threading.Lock()
         self._unsaved = 0
         try:

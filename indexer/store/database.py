@@ -171,11 +171,18 @@ class Store:
     def index_path(self) -> Path:
         return default_index_path(self.url, self.data_dir)
 
+    @property
+    def votes_path(self) -> Path:
+        """Where the vote index lives: beside the BoW index, ``<name>.votes.faiss``."""
+        index = self.index_path
+        return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + ".votes.faiss")
+
     def restrict_permissions(self) -> list[Path]:
         """Make the data dir 0700 and the SQLite files and index files 0600 where they are wider
         (a data dir from an older version); returns the paths changed."""
-        index = self.index_path
-        files = [*sqlite_files(self.url), index, index.with_name(index.name + ".json")]
+        index, votes = self.index_path, self.votes_path
+        files = [*sqlite_files(self.url), index, index.with_name(index.name + ".json"), votes,
+                 *(votes.with_name(votes.name + suffix) for suffix in (".json", ".photos.npz"))]
         return restrict_permissions([self.data_dir], PRIVATE_DIR) + restrict_permissions(files, PRIVATE_FILE)
 
     @contextmanager

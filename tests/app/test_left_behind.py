@@ -96,7 +96,8 @@ def test_a_restart_sweeps_what_a_crash_left_and_makes_the_files_private(server, 
     assert second.status_code == 201 and second.json()["label"] == "SWEEP-tree-1_frame-2", second.text
     assert stat.S_IMODE(data_dir.stat().st_mode) == 0o700
     for name in ("barkid.sqlite", "barkid.sqlite-wal", "barkid.sqlite-shm", "barkid.bow.faiss",
-                 "barkid.bow.faiss.json"):
+                 "barkid.bow.faiss.json", "barkid.votes.faiss", "barkid.votes.faiss.json",
+                 "barkid.votes.faiss.photos.npz"):
         assert stat.S_IMODE((data_dir / name).stat().st_mode) == 0o600, name
     new_photo = data_dir / "images" / image_path(server, second.json()["images"][0]["id"])
     assert stat.S_IMODE(new_photo.stat().st_mode) == 0o600
