@@ -267,6 +267,7 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
         db = Path(store.url.removeprefix("sqlite:///"))
         results.append({
             "photos": size, "enrolled_photos": images, "descriptor": descriptor, "prefilter": prefilter,
+            "served_descriptor": identifier.status()["descriptor"],
             "right": round(outcomes["right"] / tests, 4), "novel": round(novel["novel"] / nov, 4),
             "ambiguous": round((outcomes["ambiguous"] + novel["ambiguous"]) / (tests + nov), 4),
             "recall200": round(sum(t in a.candidate_trees for t, a in zip(truths, got["test"])) / tests, 4),

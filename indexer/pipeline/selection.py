@@ -1,7 +1,8 @@
 """`barkid select`: the selection record `auto` reads — which descriptor leads SIFT where.
 
     barkid select --standard REPORT --harsh REPORT --held-out-family REPORT --family NAME
-                  [--out models/weights/selection.json]
+                  [--registry RESULT.json ...] [--time-budget-ms 500] [--out models/weights/selection.json]
+    barkid select --registry RESULT.json ... --update models/weights/selection.json
 
 Each REPORT is the report.json of one `barkid eval DATA --descriptor sift,deepbark,...
 --scoring gv --gv-alpha 10 --gv-rho 0.2 [--fusion sift+deepbark]` run (the service's GV; a
@@ -10,6 +11,12 @@ one condition: standard light, harsh light, and a bark family the learned models
 (`--family` names it). The record keeps, per candidate descriptor and condition, its GV mAP and
 SIFT's from the same run, with the run's command, data and counts, and the choice that
 `indexer.serving.backends.auto_choice` makes from it (docs/decisions/auto-selection.md).
+
+`--registry` adds what a registry needs (`benchmarks/registry.py` results: look-alike bark,
+another light, the served pre-filter): per descriptor its right-tree rate and p50 at the
+largest gallery measured for SIFT and every candidate, and the time budget; `auto` then also
+rules out a candidate that finds the right tree less often than SIFT there, or is over the budget
+while SIFT is not (`backends.registry_verdict`). `--update` adds them to an existing record.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from typing import Any
 
 from indexer.serving.backends import (
     BASELINE_DESCRIPTOR,
+    DEFAULT_TIME_BUDGET_MS,
     FUSIONS,
     SELECTION_CONDITIONS,
     SHIPPED_WEIGHTS_DIR,
@@ -163,6 +171,47 @@ def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: s
     return record
 
 
+def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET_MS) -> dict[str, Any]:
+    """The registry section from `benchmarks/registry.py` results: the largest gallery where SIFT
+    and at least one other descriptor were measured under the served pre-filter."""
+    from indexer.serving.defaults import PREFILTER
+
+    rows: dict[int, dict[str, dict[str, Any]]] = {}
+    for path in paths:
+        try:
+            result = json.loads(Path(path).read_text())
+            name = str(result.get("served_descriptor") or result["descriptor"])
+            if result["prefilter"] != PREFILTER:
+                continue
+            row = {"right": float(result["right"]), "novel": float(result["novel"]),
+                   "recall200": float(result["recall200"]), "p50_ms": float(result["p50_ms"]),
+                   "p95_ms": float(result["p95_ms"]), "prefilter": result["prefilter"],
+                   "test_queries": int(result["test_queries"]), "novel_queries": int(result["novel_queries"]),
+                   "cpu": (result.get("machine") or {}).get("cpu"), "result": recorded_text(str(path))}
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise SelectionError(f"{path}: not a registry result ({error})") from error
+        if name == "auto":
+            raise SelectionError(f"{path}: measured `auto` without naming what it served (served_descriptor)")
+        rows.setdefault(int(result["photos"]), {})[name] = row
+    sizes = [n for n, by_name in rows.items() if BASELINE_DESCRIPTOR in by_name and len(by_name) > 1]
+    if not sizes:
+        raise SelectionError(f"no gallery size with {BASELINE_DESCRIPTOR} and another descriptor under {PREFILTER}")
+    photos = max(sizes)
+    return {"photos": photos, "time_budget_ms": float(time_budget_ms), "prefilter": PREFILTER,
+            "descriptors": rows[photos]}
+
+
+def with_registry(record: dict[str, Any], registry: dict[str, Any]) -> dict[str, Any]:
+    """The record with its registry section replaced and its choice made again."""
+    record = dict(record, registry=registry)
+    record["rule"] = (record.get("rule", "").split("; at registry size")[0]
+                      + f"; at registry size it must also find the right tree at least as often as "
+                        f"{BASELINE_DESCRIPTOR} and answer within the time budget whenever {BASELINE_DESCRIPTOR} does")
+    choice = auto_choice(record)
+    record["chosen"] = {"descriptor": choice.descriptor, "reason": choice.reason}
+    return record
+
+
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     """Step form: conf {family, command}, inputs {condition: report.json} for every condition of
     `SELECTION_CONDITIONS` present; writes the record to `out` (a .json path, or a folder to hold
@@ -172,6 +221,8 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
         raise SelectionError(f"unknown conditions {sorted(unknown)}; expected {list(SELECTION_CONDITIONS)}")
     runs = {c: read_condition(Path(inputs[c])) for c in SELECTION_CONDITIONS if c in inputs}
     record = build_record(runs, conf.get("family"), conf.get("command", "barkid select (API)"))
+    if conf.get("registry"):
+        record = with_registry(record, read_registry(conf["registry"], conf.get("time_budget_ms", DEFAULT_TIME_BUDGET_MS)))
     out = Path(out)
     target = out if out.suffix == ".json" else out / "selection.json"
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -188,19 +239,37 @@ def cli(argv: list[str]) -> int:
                         help="report.json of a bark family the learned models were not trained on")
     parser.add_argument("--family", help="the held-out family's name (e.g. lenticel)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"record path (default {DEFAULT_OUT})")
+    parser.add_argument("--registry", type=Path, nargs="+", help="benchmarks/registry.py results (JSON)")
+    parser.add_argument("--time-budget-ms", type=float, default=DEFAULT_TIME_BUDGET_MS,
+                        help=f"p50 a 12 MP identification may take at registry size (default {DEFAULT_TIME_BUDGET_MS:.0f})")
+    parser.add_argument("--update", type=Path, metavar="RECORD",
+                        help="add --registry to this existing record (written back in place)")
     args = parser.parse_args(argv)
     inputs = {c: getattr(args, c) for c in SELECTION_CONDITIONS if getattr(args, c) is not None}
-    if not inputs:
+    if args.update is not None and (inputs or not args.registry):
+        parser.error("--update takes --registry and no condition report")
+    if not inputs and args.update is None:
         parser.error("name at least one report: --standard, --harsh, --held-out-family")
     try:
-        path = main({"family": args.family, "command": recorded_text("barkid select " + " ".join(argv))}, inputs, args.out)
-    except SelectionError as error:
+        if args.update is not None:
+            record = with_registry(json.loads(args.update.read_text()),
+                                   read_registry(args.registry, args.time_budget_ms))
+            write_durable(args.update, (json.dumps(record, indent=1) + "\n").encode())
+            path = args.update
+        else:
+            path = main({"family": args.family, "command": recorded_text("barkid select " + " ".join(argv)),
+                         "registry": args.registry, "time_budget_ms": args.time_budget_ms}, inputs, args.out)
+    except (SelectionError, OSError, ValueError) as error:
         print(f"barkid select: {error}", file=sys.stderr)
         return 2
     record = json.loads(path.read_text())
     for name, entry in record["candidates"].items():
         for condition, row in entry["conditions"].items():
             print(f"{name:<16} {condition:<16} GV mAP {row['map']:.3f}  sift {row['sift_map']:.3f}")
+    registry = record.get("registry")
+    if registry:
+        for name, row in registry["descriptors"].items():
+            print(f"{name:<16} registry {registry['photos']:>7} photos  right {row['right']:.3f}  p50 {row['p50_ms']:.0f} ms")
     print(f"auto serves {record['chosen']['descriptor']}: {record['chosen']['reason']}")
     print(f"record: {path}")
     return 0

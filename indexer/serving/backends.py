@@ -45,11 +45,45 @@ def _condition_words(name: str, entry: dict[str, Any]) -> str:
     return f"on the held-out {family} family" if name == "held_out_family" and family else words
 
 
+DEFAULT_TIME_BUDGET_MS = 500.0  # p50 of one 12 MP identification at registry size, 2 cores
+
+
+def registry_verdict(record: dict[str, Any], name: str) -> str | None:
+    """Why the record's registry section rules `name` out, None when it does not (or there is no
+    section: a record from before registry-size measurements). At the registry size it names
+    (`benchmarks/registry.py` results), `name` must find the right tree at least as often as
+    SIFT, and answer within the time budget (p50) whenever SIFT does.
+
+    record["registry"]: {"photos": int, "time_budget_ms": float, "descriptors": {name: {"right":
+    float, "p50_ms": float, ...}}}."""
+    registry = record.get("registry")
+    if not isinstance(registry, dict):
+        return None
+    rows = registry.get("descriptors") if isinstance(registry.get("descriptors"), dict) else {}
+    photos, budget = registry.get("photos"), float(registry.get("time_budget_ms") or DEFAULT_TIME_BUDGET_MS)
+    ours, theirs = rows.get(name), rows.get(BASELINE_DESCRIPTOR)
+    if not isinstance(ours, dict) or not isinstance(theirs, dict):
+        return f"{name} was not measured beside {BASELINE_DESCRIPTOR} at registry size"
+    try:
+        right, sift_right = float(ours["right"]), float(theirs["right"])
+        p50, sift_p50 = float(ours["p50_ms"]), float(theirs["p50_ms"])
+    except (KeyError, TypeError, ValueError):
+        return f"{name} has no right-tree rate and p50 beside {BASELINE_DESCRIPTOR}'s at registry size"
+    if right < sift_right:
+        return (f"{name} finds the right tree less often than {BASELINE_DESCRIPTOR} among {photos} photos "
+                f"({right:.3f} vs {sift_right:.3f})")
+    if p50 > budget >= sift_p50:
+        return (f"{name} is over the {budget:.0f} ms time budget among {photos} photos "
+                f"(p50 {p50:.0f} ms; {BASELINE_DESCRIPTOR} {sift_p50:.0f} ms)")
+    return None
+
+
 def auto_choice(record: dict[str, Any] | None) -> DescriptorChoice:
     """The rule of ``auto``: a learned descriptor is served only when its GV mAP leads SIFT's
     (measured in the same run) under every one of `SELECTION_CONDITIONS`; of several such, the
-    one with the best worst-condition lead. Otherwise SIFT — also when there is no record, or a
-    condition, a figure or SIFT's figure is missing from it.
+    one with the best worst-condition lead — and, where the record measured the registry size,
+    one that `registry_verdict` does not rule out. Otherwise SIFT — also when there is no record,
+    or a condition, a figure or SIFT's figure is missing from it.
 
     record: the selection record (`indexer.pipeline.selection` writes it):
     {"candidates": {name: {"model_id": str, "conditions": {condition: {"map": float,
@@ -80,12 +114,18 @@ def auto_choice(record: dict[str, Any] | None) -> DescriptorChoice:
                 break
             leads.append(float(ours) - float(theirs))
         else:
+            ruled_out = registry_verdict(record, name)
+            if ruled_out is not None:
+                failures.append(ruled_out)
+                continue
             leaders.append((min(leads), name, entry.get("model_id")))
     if not leaders:
         return DescriptorChoice(BASELINE_DESCRIPTOR, "; ".join(failures))
     lead, name, model_id = max(leaders, key=lambda t: (t[0], t[1]))
+    at_size = "" if not isinstance(record.get("registry"), dict) else (
+        f", and holds among {record['registry'].get('photos')} registry photos")
     return DescriptorChoice(name, f"{name} leads sift under every selection condition "
-                                  f"(smallest lead {lead:.3f} GV mAP)", model_id)
+                                  f"(smallest lead {lead:.3f} GV mAP){at_size}", model_id)
 
 
 def load_selection(weights_dir: Path | None = None) -> dict[str, Any] | None:

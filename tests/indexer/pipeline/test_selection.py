@@ -109,3 +109,50 @@ def test_a_file_that_is_not_an_eval_report_is_refused(tmp_path, capsys):
     bogus.write_text("[1, 2]")
     assert select_cli(["--harsh", str(bogus), "--out", str(tmp_path / "selection.json")]) == 2
     assert "not a barkid eval report" in capsys.readouterr().err
+
+
+def _leading_record() -> dict:
+    conditions = {c: {"map": 0.95, "sift_map": 0.90} for c in SELECTION_CONDITIONS}
+    return {"candidates": {"sift+deepbark": {"model_id": "deepbark-int8:abc", "conditions": conditions}}}
+
+
+def _registry_result(path: Path, name: str, right: float, p50: float, photos: int = 10_000) -> Path:
+    path.write_text(json.dumps({"photos": photos, "descriptor": name, "served_descriptor": name, "prefilter": "votes",
+                                "right": right, "novel": 1.0, "recall200": 0.99, "p50_ms": p50, "p95_ms": p50 * 1.5,
+                                "test_queries": 240, "novel_queries": 220, "machine": {"cpu": "test"}}))
+    return path
+
+
+def test_at_registry_size_a_candidate_must_find_the_right_tree_as_often_as_sift(tmp_path, capsys):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    assert auto_choice(_leading_record()).descriptor == "sift+deepbark"
+    results = [_registry_result(tmp_path / "s.json", "sift", 0.90, 400),
+               _registry_result(tmp_path / "f.json", "sift+deepbark", 0.85, 450)]
+    assert select_cli(["--registry", *map(str, results), "--update", str(record)]) == 0
+    updated = json.loads(record.read_text())
+    assert updated["registry"]["photos"] == 10_000
+    assert updated["chosen"]["descriptor"] == "sift"
+    assert "right tree less often" in updated["chosen"]["reason"]
+    assert "auto serves sift" in capsys.readouterr().out
+
+
+def test_at_registry_size_a_candidate_over_the_time_budget_loses_to_sift_within_it(tmp_path):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    results = [_registry_result(tmp_path / "s.json", "sift", 0.90, 400),
+               _registry_result(tmp_path / "f.json", "sift+deepbark", 0.95, 900)]
+    assert select_cli(["--registry", *map(str, results), "--update", str(record)]) == 0
+    assert "time budget" in json.loads(record.read_text())["chosen"]["reason"]
+    assert select_cli(["--registry", *map(str, results), "--update", str(record), "--time-budget-ms", "1000"]) == 0
+    chosen = json.loads(record.read_text())["chosen"]
+    assert chosen["descriptor"] == "sift+deepbark" and "registry photos" in chosen["reason"]
+
+
+def test_registry_results_without_sift_at_one_size_are_refused(tmp_path, capsys):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    results = [_registry_result(tmp_path / "s.json", "sift", 0.90, 400, photos=1000),
+               _registry_result(tmp_path / "f.json", "sift+deepbark", 0.95, 450)]
+    assert select_cli(["--registry", *map(str, results), "--update", str(record)]) == 2
+    assert "no gallery size" in capsys.readouterr().err
