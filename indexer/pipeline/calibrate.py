@@ -248,7 +248,7 @@ def cli(argv: list[str]) -> int:
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
                                      gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
                                      query_max_side=args.query_max_side,
-                                     similarity_tolerance=args.similarity_tolerance)
+                                     similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
         calibration = calibrate(identifier, positives, negatives, args.target_far, store=not args.dry_run)
     except NotReady as error:
         print(f"barkid calibrate: {error}", file=sys.stderr)

@@ -7,7 +7,8 @@ import argparse
 import os
 from pathlib import Path
 
-from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, PREFILTER, QUERY_MAX_SIDE
+from indexer.serving.prefilter import PREFILTERS
 from indexer.store.database import Store
 
 DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
@@ -22,7 +23,7 @@ def open_store(database_url: str | None = None, data_dir: Path | str | None = No
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """--database-url, --data-dir, --descriptor, --precision, --weights-dir, --no-progress,
-    --gv-alpha, --gv-rho, --similarity-tolerance, --query-max-side (defaults from the BARKID_*
+    --gv-alpha, --gv-rho, --prefilter, --similarity-tolerance, --query-max-side (defaults from the BARKID_*
     environment, as the service reads it)."""
     parser.add_argument("--database-url", help="SQLAlchemy URL (default: BARKID_DATABASE_URL or "
                                                "sqlite:///<data dir>/barkid.sqlite)")
@@ -41,6 +42,9 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"GV neighbours α, as the service runs (BARKID_GV_ALPHA, default {GV_ALPHA})")
     parser.add_argument("--gv-rho", type=float, default=float(os.environ.get("BARKID_GV_RHO", GV_RHO)),
                         help=f"GV share ρ, as the service runs (BARKID_GV_RHO, default {GV_RHO})")
+    parser.add_argument("--prefilter", choices=PREFILTERS, default=os.environ.get("BARKID_PREFILTER", PREFILTER),
+                        help="which photos GV sees, as the service runs (BARKID_PREFILTER; default %(default)s): "
+                             "descriptor votes or the bag of words")
     parser.add_argument("--similarity-tolerance", type=similarity_tolerance_value,
                         default=similarity_tolerance_value(os.environ.get("BARKID_SIMILARITY_TOLERANCE",
                                                                           str(GV_SIMILARITY_TOLERANCE))),

@@ -125,7 +125,7 @@ def cli(argv: list[str]) -> int:
             return 0
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
                                      gv_alpha=args.gv_alpha, gv_rho=args.gv_rho, query_max_side=args.query_max_side,
-                                     similarity_tolerance=args.similarity_tolerance)
+                                     similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
         if args.command == "enroll":
             report = enroll_path(identifier, args.path, progress=progress, hold_out_per_surface=args.hold_out,
                                  surface=args.surface, tree=args.tree)
