@@ -322,11 +322,20 @@ def report(results: list[Path], out: Path) -> None:
     axes[0].legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(out.with_suffix(".png"), dpi=110)
-    header = ("| photos | descriptor | pre-filter | right | novel | ambiguous | recall@200 | p50 ms | p95 ms | "
-              "RSS MB | database MB | index MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n")
-    body = "".join(f"| {r['photos']} | {r['descriptor']} | {r['prefilter']} | {r['right']:.3f} | {r['novel']:.3f} | "
-                   f"{r['ambiguous']:.3f} | {r['recall200']:.3f} | {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | "
-                   f"{r['rss_mb']:.0f} | {r['database_mb']:.0f} | {r['index_mb']:.0f} |\n" for r in rows)
+    header = ("| photos | descriptor | pre-filter | right tree | standard side light | harsh side light | novel | "
+              "ambiguous | recall@1 | recall@200 | p50 ms | p95 ms | RSS MB | database MB | index MB |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+
+    def cells(r: dict) -> str:
+        by = r.get("right_by_condition", {})
+        served = r.get("served_descriptor", r["descriptor"])
+        name = served if served == r["descriptor"] else f"{r['descriptor']} ({served})"
+        return (f"| {r['photos']:,} | {name} | {r['prefilter']} | {r['right']:.3f} | {by.get('standard', float('nan')):.3f} | "
+                f"{by.get('harsh', float('nan')):.3f} | {r['novel']:.3f} | {r['ambiguous']:.3f} | "
+                f"{r['recall_at']['1']:.3f} | {r['recall200']:.3f} | {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | "
+                f"{r['rss_mb']:.0f} | {r['database_mb']:.0f} | {r['index_mb']:.0f} |\n")
+
+    body = "".join(cells(r) for r in rows)
     out.with_suffix(".table.md").write_text(header + body)
     print(header + body)
 
