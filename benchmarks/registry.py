@@ -306,7 +306,7 @@ def report(results: list[Path], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = sorted((json.loads(p.read_text()) for p in results),
-                  key=lambda r: (r["descriptor"], r["prefilter"], r["photos"]))
+                  key=lambda r: (r["photos"], r["descriptor"], r["prefilter"]))
     out.parent.mkdir(parents=True, exist_ok=True)
     figure, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharex=True)
     for key, axis in zip(("right", "novel", "recall200"), axes):
