@@ -29,6 +29,7 @@ import json
 import sys
 import time
 from dataclasses import asdict, dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,9 @@ from tqdm import tqdm
 
 from indexer.core.files import write_durable
 from indexer.core.naming import FAMILIES
+from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
+from indexer.serving.errors import DuplicateImage
+from indexer.store.schema import Surface
 from indexer.synth.cropped import Shot, render_cropped_surface
 
 FORMAT = "barkid-registry-gallery/1"
@@ -209,12 +213,6 @@ def enroll(identifier, plan: GalleryPlan, out: Path, photos: int, *, progress: b
     code); surfaces already enrolled are skipped. With `workers` > 1 the photos are described in
     that many processes (the identifier's `descriptor` setting, its stored conf and vocabulary)
     and written by this one. Returns the photos now enrolled."""
-    from multiprocessing import get_context
-
-    from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
-    from indexer.serving.errors import DuplicateImage
-    from indexer.store.schema import Surface
-
     with identifier.store.session() as session:
         done = {label for (label,) in session.query(Surface.label).all()}
     order = [i for i in enrollment_order(plan, photos) if f"{surface_name(i)}_frame-1" not in done]
