@@ -11,6 +11,7 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("indexer.synth", "render synthetic bark photographed in the marker frame"),
+    "frame": ("indexer.pipeline.frame", "write a print-ready marker frame (PDF, SVG, PNG) and its definition"),
     "align": ("indexer.pipeline.align", "crop frame photos and cut Bark-Aligned patch tuples"),
     "train": ("models.train", "train DeepBark / SqueezeBark on Bark-Aligned patches"),
     "export": ("models.export", "export a checkpoint to ONNX fp32 and int8"),

@@ -35,6 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
+from indexer.core.frame import load_frame
 from indexer.core.imageio import ImageError, read_image, write_jpeg, write_png
 from indexer.core.naming import (
     DISTRACTOR_DIR,
@@ -45,6 +46,7 @@ from indexer.core.naming import (
 )
 from indexer.core.patches import ORIENTATIONS, PATCH_MODES, PATCH_SIZE, apply_homography
 from indexer.pipeline.align_conf import AlignConf
+from indexer.pipeline.align_report import inspect_photo, problem, reprojection_px, write_contact_sheet, write_thumbnails
 from indexer.pipeline.bark_aligned import bark_aligned, example_figure
 from indexer.pipeline.evaluation.datasets import make_splits
 from indexer.pipeline.markers import (
@@ -63,6 +65,7 @@ ALIGNMENT_FORMAT = "barkid-align/1"
 # R's resolution for real photos: about what a 4160 × 3120 phone photo of the frame shows, divided
 # by φ, so that R's pixels are about the crops' pixels (the 32 px spacing is meant in patch pixels).
 DEFAULT_PHOTO_PX_PER_CM = 36.0
+FRAME_FILE = "frame.json"  # IN/frame.json, when there, says which frame the photos show
 
 
 # --------------------------------------------------------------------------------------------
@@ -71,7 +74,12 @@ DEFAULT_PHOTO_PX_PER_CM = 36.0
 
 
 class AlignError(ValueError):
-    """A photo cannot be aligned (markers missing, inconsistent layout, bark outside the photo)."""
+    """A photo cannot be aligned (markers missing, inconsistent layout, bark outside the photo);
+    markers: what detection found, for the contact sheet."""
+
+    def __init__(self, message: str, markers: MarkerResult | None = None):
+        super().__init__(message)
+        self.markers = markers
 
 
 @dataclass
@@ -79,7 +87,7 @@ class AlignedPhoto:
     """crop (h, w, 3) uint8 BGR painted outside the bark; mask (h, w) uint8 255 = bark;
     H_R_to_photo, H_R_to_crop (3, 3); crop_box (x0, y0, x1, y1) in the photo; mirrored: the
     markers turn the other way round than in R; crop_px_per_cm: the crop's resolution at the
-    centre of the bark."""
+    centre of the bark; reprojection_px: RMS of the 16 marker corners against R's through H."""
 
     crop: np.ndarray
     mask: np.ndarray
@@ -89,6 +97,7 @@ class AlignedPhoto:
     markers: MarkerResult
     mirrored: bool = False
     crop_px_per_cm: float = 0.0
+    reprojection_px: float | None = None
 
 
 def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
@@ -100,25 +109,24 @@ def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, co
         found = sorted(markers.centres)
         raise AlignError(
             f"{name}: marker(s) {', '.join(map(str, markers.missing))} not found "
-            f"(found {found if found else 'none'}) after tries: {', '.join(markers.tries)}"
-        )
+            f"(found {found if found else 'none'}) after tries: {', '.join(markers.tries)}", markers)
     photo_centres = np.array([markers.centres[i] for i in MARKER_IDS], np.float64)
     order = clockwise_order(frame.marker_centres)  # the frame's corners in turning order
     turn = quad_orientation(photo_centres[order])
     if turn == 0:
         raise AlignError(f"{name}: the four markers do not form a convex quadrilateral "
-                         f"(ids 0..3 at {np.round(photo_centres, 1).tolist()})")
+                         f"(ids 0..3 at {np.round(photo_centres, 1).tolist()})", markers)
     mirrored = turn != quad_orientation(frame.marker_centres[order])
     H, _ = cv2.findHomography(frame.marker_centres, photo_centres, 0)
     if H is None or not np.all(np.isfinite(H)):
-        raise AlignError(f"{name}: no homography from the marker centres")
+        raise AlignError(f"{name}: no homography from the marker centres", markers)
     height, width = grey.shape
     quad = apply_homography(quad_R, H).astype(np.float64)
     x0, y0 = np.floor(quad.min(0)).astype(int)
     x1, y1 = np.ceil(quad.max(0)).astype(int) + 1
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
     if x1 - x0 < 8 or y1 - y0 < 8:
-        raise AlignError(f"{name}: the bark quad lies outside the photo")
+        raise AlignError(f"{name}: the bark quad lies outside the photo", markers)
     crop = image[y0:y1, x0:x1]
     to_crop = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
     if conf.downsize != 1.0:
@@ -135,10 +143,11 @@ def align_photo(image: np.ndarray, frame: ReferenceFrame, quad_R: np.ndarray, co
     poly = np.round(apply_homography(quad_R, H_crop).astype(np.float64) * 16).astype(np.int32)
     cv2.fillConvexPoly(mask, poly, 255, lineType=cv2.LINE_8, shift=4)
     if not mask.any():
-        raise AlignError(f"{name}: the bark quad lies outside the photo")
+        raise AlignError(f"{name}: the bark quad lies outside the photo", markers)
     crop[mask == 0] = conf.paint_bgr
     return AlignedPhoto(crop, mask, H / H[2, 2], H_crop, (int(x0), int(y0), int(x1), int(y1)), markers,
-                        mirrored, frame.px_per_cm * local_scale(H_crop, quad_R.mean(0)))
+                        mirrored, frame.px_per_cm * local_scale(H_crop, quad_R.mean(0)),
+                        reprojection_px(frame, markers, H / H[2, 2]))
 
 
 def local_scale(homography: np.ndarray, point: np.ndarray) -> float:
@@ -216,8 +225,11 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         raise ValueError(f"{inputs}: no surface folders with photos (expected IN/<surface_id>/*.jpg)")
     if out.resolve() == inputs.resolve() or inputs.resolve() in out.resolve().parents:
         raise ValueError(f"{out}: the output folder must not be the input folder or inside it")
+    if frame is not None and conf.frame is not None:
+        raise ValueError(f"{inputs}: its manifest.json defines the frame; --frame is for photos without one")
     if frame is None:
-        frame = ReferenceFrame.default(conf.px_per_cm or DEFAULT_PHOTO_PX_PER_CM / conf.downsize)
+        spec = load_frame(conf.frame or (inputs / FRAME_FILE if (inputs / FRAME_FILE).is_file() else "thesis"))
+        frame = ReferenceFrame.from_spec(spec, conf.px_per_cm or DEFAULT_PHOTO_PX_PER_CM / conf.downsize)
     elif conf.px_per_cm is not None:
         frame = frame.rescaled(conf.px_per_cm)
     margin_cm = frame.margin_for(conf.margin_cm)
@@ -247,6 +259,7 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         "distractors": distractors_json, "summary": summary,
     }
     (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
+    write_contact_sheet(out)
     return out
 
 
@@ -318,7 +331,8 @@ def process_surface(surface: SurfacePhotos, frame: ReferenceFrame, quad_R: np.nd
     """Align one surface and write its crops, masks and Bark-Aligned files.
     -> (alignment.json entry per file, the surface's entry, the example figure's data or None)."""
     t0, c0 = time.perf_counter(), time.process_time()
-    entries, aligned = _align_surface(surface, frame, quad_R, conf, strict_chirality, progress)
+    entries, aligned = _align_surface(surface, frame, quad_R, conf, strict_chirality, progress,
+                                      report_root=crop_root.parent / "contact")
     folder = crop_root / surface.surface_id
     folder.mkdir(exist_ok=True)
     greys, masks, homs, stems = [], [], [], []
@@ -360,26 +374,33 @@ def process_surface(surface: SurfacePhotos, frame: ReferenceFrame, quad_R: np.nd
 
 
 def _align_surface(surface: SurfacePhotos, frame: ReferenceFrame, quad_R: np.ndarray, conf: AlignConf,
-                   strict_chirality: bool, progress=lambda n: None) -> tuple[list[dict], list[AlignedPhoto | None]]:
+                   strict_chirality: bool, progress=lambda n: None,
+                   report_root: Path | None = None) -> tuple[list[dict], list[AlignedPhoto | None]]:
     """Align the photos of one surface (in memory). -> one alignment.json entry per file and the
     aligned photo (or None). The markers of every photo must turn the same way as R's
-    (`strict_chirality`, known frame) or as most photos of the surface (unknown real frame)."""
+    (`strict_chirality`, known frame) or as most photos of the surface (unknown real frame).
+    With report_root, each entry gets its checks and thumbnails (`align_report`) there."""
     entries: list[dict] = []
     aligned: list[AlignedPhoto | None] = []
     seen_stems: set[str] = set()
     for path in surface.files:
         rel = f"{surface.surface_id}/{path.name}"
         entry: dict = {"surface_id": surface.surface_id, "file": rel, "status": "ok", "reason": None}
-        photo = None
+        photo = image = markers = None
         try:
             if path.stem in seen_stems:
                 raise AlignError(f"{rel}: another photo of this folder has the same stem {path.stem!r}")
-            photo = align_photo(read_image(path), frame, quad_R, conf, name=rel)
+            image = read_image(path)
+            photo = align_photo(image, frame, quad_R, conf, name=rel)
+            markers = photo.markers
             seen_stems.add(path.stem)
         except ImageError as error:
             entry.update(status="error", reason=str(error))
         except AlignError as error:
             entry.update(status="failed", reason=str(error))
+            markers = error.markers
+        if report_root is not None:
+            _report_photo(entry, report_root / surface.surface_id, image, frame, quad_R, markers, photo)
         entries.append(entry)
         aligned.append(photo)
         progress(1)
@@ -393,6 +414,8 @@ def _align_surface(surface: SurfacePhotos, frame: ReferenceFrame, quad_R: np.nda
                 f"{entry['file']}: markers 0..3 go round the other way than "
                 f"{'in the frame' if strict_chirality else 'in the other photos of the surface'} "
                 f"(a misread marker id?)"))
+            if "checks" in entry:
+                entry["checks"]["problems"].append(problem("layout", "markers 0..3 go round the other way"))
             aligned[i] = None
             continue
         crop = Path("CropDataset") / surface.surface_id / f"{Path(entry['file']).stem}.jpg"
@@ -401,9 +424,24 @@ def _align_surface(surface: SurfacePhotos, frame: ReferenceFrame, quad_R: np.nda
             H_R_to_photo=photo.H_R_to_photo.tolist(), H_R_to_crop=photo.H_R_to_crop.tolist(),
             crop_box=list(photo.crop_box), crop_size=[photo.crop.shape[1], photo.crop.shape[0]],
             crop_px_per_cm=round(photo.crop_px_per_cm, 3),
+            reprojection_px=None if photo.reprojection_px is None else round(photo.reprojection_px, 3),
+            marker_corners={str(k): np.round(q, 2).tolist() for k, q in sorted(photo.markers.corners.items())},
             markers_found_by={str(k): n for k, n in sorted(photo.markers.found_by.items())},
         )
     return entries, aligned
+
+
+def _report_photo(entry: dict, folder: Path, image: np.ndarray | None, frame: ReferenceFrame, quad_R: np.ndarray,
+                  markers: MarkerResult | None, photo: AlignedPhoto | None) -> None:
+    """The contact sheet's part of one photo: its checks (with what to retake) and thumbnails."""
+    if image is None:
+        entry["checks"] = inspect_photo(np.zeros((1, 1), np.uint8), frame, None, None, False)
+        return
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    entry["checks"] = inspect_photo(grey, frame, markers, None if photo is None else photo.crop_px_per_cm,
+                                    photo is not None)
+    entry["thumbnails"] = write_thumbnails(folder, Path(entry["file"]).stem, image, frame, markers, quad_R,
+                                           None if photo is None else photo.crop)
 
 
 def _copy_distractors(files: list[Path], inputs: Path, target: Path, manifest: dict,
@@ -468,6 +506,9 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("inputs", metavar="IN", type=Path,
                         help="IN/<surface_id>/*.jpg (Bark-Id layout) or a `barkid synth` folder")
     parser.add_argument("out", metavar="OUT", type=Path, help="output folder")
+    parser.add_argument("--frame", metavar="FRAME", default=None,
+                        help="the frame in the photos: a frame-<name>.json of `barkid frame`, or a name "
+                        "(thesis, page); default IN/frame.json, else the thesis frame")
     parser.add_argument("--downsize", metavar="PHI", type=lambda t: _positive(t, 1.0, "--downsize"),
                         default=1.0, help="divide each crop by PHI >= 1 (default 1)")
     parser.add_argument("--margin", metavar="CM", type=lambda t: _positive(t, 0.0, "--margin"),
@@ -507,7 +548,7 @@ def cli(argv: list[str]) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        conf = AlignConf(downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
+        conf = AlignConf(frame=args.frame, downsize=args.downsize, margin_cm=args.margin, px_per_cm=args.px_per_cm,
                          marker_centre=args.marker_centre, patch_mode=args.patch_mode,
                          orientation=args.orientation, detect_sigma=args.detect_sigma,
                          detect_contrast=args.detect_contrast, detect_normalise=args.detect_normalise, seed=args.seed,

@@ -44,7 +44,9 @@ class AlignConf:
       (`indexer.core.keypoints.parse_normalisation`, as `SignatureConf.normalise`): by default the
       presets' `NORMALISE` ("clahe:2:8", as the shipped DeepBark was trained), so that the training
       points are the keypoints a query detects; "none" as the shipped SqueezeBark was trained.
-    paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes.
+    paint_bgr: the colour outside the bark quad; workers: surfaces aligned in parallel processes;
+    frame: the frame in photos without a manifest — a frame-<name>.json of `barkid frame` or a
+      name of `indexer.core.frame.FRAMES`; None = IN/frame.json, else the thesis frame.
     """
 
     downsize: float = 1.0
@@ -66,6 +68,7 @@ class AlignConf:
     jpeg_quality: int = 95
     workers: int = 1
     progress: bool = True
+    frame: str | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.downsize) and self.downsize >= 1.0):

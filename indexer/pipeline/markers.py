@@ -17,17 +17,13 @@ import cv2
 import numpy as np
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
+from indexer.core.frame import MARKER_IDS, THESIS_FRAME, FrameSpec, aruco_dictionary
 
-MARKER_IDS = (0, 1, 2, 3)
 DETECT_SIDE = 2000  # markers are first searched on a copy of at most this long side
 MARKER_CENTRES = ("mean", "diagonals")
-# Default frame for real photos without a manifest: the thesis's frame, laid out as `barkid synth`
-# draws it: a 50.5 cm × 15 cm bark window (long side = trunk axis = R's x), 8.5 cm of wood around
-# it, the markers centred in the wood at the corners, ids 0..3 = top-left, top-right,
-# bottom-right, bottom-left. Which way round the ids really go on a frame does not matter: a
-# mirrored layout is recognised per surface (`indexer.pipeline.align`).
-DEFAULT_WINDOW_CM = (50.5, 15.0)
-DEFAULT_BORDER_CM = 8.5
+# Default frame for real photos without a manifest or a frame definition: the thesis's frame, as
+# `barkid synth` draws it (`indexer.core.frame.THESIS_FRAME`). Which way round the ids really go
+# on a frame does not matter: a mirrored layout is recognised per surface (`indexer.pipeline.align`).
 # The default margin puts the crop this far inside the bark window (frame edges, shadows).
 WINDOW_INSET_CM = 0.5
 
@@ -42,22 +38,33 @@ class ReferenceFrame:
     px_per_cm: float
     marker_centres: np.ndarray
     bark_window: np.ndarray | None = None
+    marker_cm: float = THESIS_FRAME.marker_cm
+    name: str = THESIS_FRAME.name
 
     @classmethod
     def default(cls, px_per_cm: float) -> "ReferenceFrame":
-        """The thesis's frame (DEFAULT_WINDOW_CM, DEFAULT_BORDER_CM) at px_per_cm."""
-        k, b, (w, h) = float(px_per_cm), DEFAULT_BORDER_CM, DEFAULT_WINDOW_CM
-        window = np.array([[b, b], [b + w, b], [b + w, b + h], [b, b + h]]) * k - 0.5
-        markers = np.array([[b / 2, b / 2], [b + w + b / 2, b / 2], [b + w + b / 2, b + h + b / 2],
-                            [b / 2, b + h + b / 2]]) * k - 0.5
-        return cls((w + 2 * b) * k, (h + 2 * b) * k, k, markers, window)
+        """The thesis's frame at px_per_cm."""
+        return cls.from_spec(THESIS_FRAME, px_per_cm)
+
+    @classmethod
+    def from_spec(cls, spec: FrameSpec, px_per_cm: float) -> "ReferenceFrame":
+        """A frame definition (`indexer.core.frame`) at px_per_cm R pixels per cm."""
+        k = float(px_per_cm)
+        (w, h) = spec.size_cm
+        return cls(w * k, h * k, k, spec.marker_centres_cm() * k - 0.5, spec.window_corners_cm() * k - 0.5,
+                   spec.marker_cm, spec.name)
+
+    def marker_corners(self) -> np.ndarray:
+        """The black squares' corners (4 markers, 4, 2) in R, in ArUco's corner order."""
+        offsets = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * self.marker_cm * self.px_per_cm / 2
+        return self.marker_centres[:, None, :] + offsets[None]
 
     def rescaled(self, px_per_cm: float) -> "ReferenceFrame":
         """The same frame at another resolution."""
         f = float(px_per_cm) / self.px_per_cm
         scale = lambda pts: (pts + 0.5) * f - 0.5  # noqa: E731  (pixel centres at c * k - 0.5)
         return ReferenceFrame(self.width * f, self.height * f, float(px_per_cm), scale(self.marker_centres),
-                              None if self.bark_window is None else scale(self.bark_window))
+                              None if self.bark_window is None else scale(self.bark_window), self.marker_cm, self.name)
 
     @classmethod
     def from_manifest(cls, frame: dict) -> "ReferenceFrame":
@@ -67,7 +74,8 @@ class ReferenceFrame:
         centres = np.asarray(frame["marker_centres"], np.float64)[np.argsort(ids)]
         window = frame.get("bark_window")
         return cls(float(frame["width"]), float(frame["height"]), float(frame["px_per_cm"]),
-                   centres, None if window is None else np.asarray(window, np.float64))
+                   centres, None if window is None else np.asarray(window, np.float64),
+                   float(frame.get("marker_cm", THESIS_FRAME.marker_cm)), str(frame.get("name", THESIS_FRAME.name)))
 
     def margin_for(self, margin_cm: float | None) -> float:
         """The margin (cm) actually used: the given one, or the one that reaches WINDOW_INSET_CM
@@ -93,7 +101,8 @@ class ReferenceFrame:
     def to_json(self) -> dict:
         return {"width": self.width, "height": self.height, "px_per_cm": self.px_per_cm,
                 "marker_ids": list(MARKER_IDS), "marker_centres": self.marker_centres.tolist(),
-                "bark_window": None if self.bark_window is None else self.bark_window.tolist()}
+                "bark_window": None if self.bark_window is None else self.bark_window.tolist(),
+                "marker_cm": self.marker_cm, "name": self.name}
 
 
 # --------------------------------------------------------------------------------------------
@@ -124,17 +133,17 @@ def _detector() -> cv2.aruco.ArucoDetector:
     if _DETECTOR is None:
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
-        _DETECTOR = cv2.aruco.ArucoDetector(dictionary, params)
+        _DETECTOR = cv2.aruco.ArucoDetector(aruco_dictionary(), params)
     return _DETECTOR
 
 
 @dataclass
 class MarkerResult:
-    """centres: marker id -> (x, y) in the photo (mean of its corners); tries: the fixes run;
-    found_by: marker id -> the try that found it."""
+    """centres: marker id -> (x, y) in the photo; corners: marker id -> its corners (4, 2) in
+    ArUco's order; tries: the fixes run; found_by: marker id -> the try that found it."""
 
     centres: dict[int, np.ndarray] = field(default_factory=dict)
+    corners: dict[int, np.ndarray] = field(default_factory=dict)
     tries: list[str] = field(default_factory=list)
     found_by: dict[int, str] = field(default_factory=dict)
 
@@ -175,15 +184,16 @@ def _marker_quads(grey: np.ndarray, reduce_to: int | None) -> list[tuple[int, np
 
 
 def _detect_once(grey: np.ndarray, reduce_to: int | None = None,
-                 centre: str = "diagonals") -> dict[int, tuple[float, np.ndarray]]:
-    """id -> (perimeter, centre) for ids 0..3; a repeated id keeps its largest detection."""
-    found: dict[int, tuple[float, np.ndarray]] = {}
+                 centre: str = "diagonals") -> dict[int, tuple[float, np.ndarray, np.ndarray]]:
+    """id -> (perimeter, centre, corners (4, 2)) for ids 0..3; a repeated id keeps its largest
+    detection."""
+    found: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}
     for marker_id, quad in _marker_quads(grey, reduce_to):
         if marker_id not in MARKER_IDS:
             continue
         perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
         if marker_id not in found or perimeter > found[marker_id][0]:
-            found[marker_id] = (perimeter, marker_centre(quad, centre))
+            found[marker_id] = (perimeter, marker_centre(quad, centre), quad)
     return found
 
 
@@ -200,9 +210,10 @@ def detect_markers(grey: np.ndarray, centre: str = "diagonals") -> MarkerResult:
         for name, fix in (("plain", None), *MARKER_FIXES):
             result.tries.append(name + suffix)
             image = grey if fix is None else fix(grey)
-            for marker_id, (_, found) in sorted(_detect_once(image, reduce_to, centre).items()):
+            for marker_id, (_, found, quad) in sorted(_detect_once(image, reduce_to, centre).items()):
                 if marker_id not in result.centres:
                     result.centres[marker_id] = found
+                    result.corners[marker_id] = quad
                     result.found_by[marker_id] = name + suffix
             if not result.missing:
                 return result

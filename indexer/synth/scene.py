@@ -26,14 +26,14 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from indexer.core.frame import MARKER_IDS, THESIS_FRAME, marker_bits
 from indexer.synth.relief import BarkRelief, fractal, value_noise
 
-WINDOW_CM = (50.5, 15.0)  # inner bark window of the thesis's frame (width along the trunk, height)
-BORDER_CM = 8.5  # width of the wood around the window
-MARKER_CM = 6.0  # black ArUco square (6 × 6 cells of 1 cm, with its 1-cell black border)
-FABRIC_CM = 7.2  # white fabric square the marker is printed on
-ARUCO_DICT = cv2.aruco.DICT_4X4_50
-MARKER_IDS = (0, 1, 2, 3)
+# The thesis's frame, from its one definition (`indexer.core.frame`).
+WINDOW_CM = THESIS_FRAME.window_cm  # inner bark window (width along the trunk, height)
+BORDER_CM = THESIS_FRAME.border_cm  # width of the wood around the window
+MARKER_CM = THESIS_FRAME.marker_cm  # black ArUco square (6 × 6 cells of 1 cm, with its 1-cell black border)
+FABRIC_CM = THESIS_FRAME.quiet_cm  # white fabric square the marker is printed on
 NOMINAL_PHOTO_PX_PER_CM = 15.0  # at scale 1.0 in a 1600-pixel-wide photo
 R_PX_PER_CM = 20.0  # reference frame resolution for a 1600-pixel-wide photo (≥ photo at scale 1.4)
 
@@ -69,8 +69,7 @@ class Layout:
 
     def marker_centres_cm(self) -> np.ndarray:
         """Marker centres (4, 2) in cm, ids 0..3 = top-left, top-right, bottom-right, bottom-left."""
-        b, (w, h) = BORDER_CM, WINDOW_CM
-        return np.array([[b / 2, b / 2], [b + w + b / 2, b / 2], [b + w + b / 2, b + h + b / 2], [b / 2, b + h + b / 2]])
+        return THESIS_FRAME.marker_centres_cm()
 
     def marker_centres(self) -> np.ndarray:
         return self.to_px(self.marker_centres_cm())
@@ -82,14 +81,6 @@ class Layout:
 
 
 # ----------------------------------------------------------------------------------------- frame
-
-@lru_cache(maxsize=4)
-def marker_bits(marker_id: int) -> np.ndarray:
-    """The 6 × 6 cell pattern (1 = black) of a DICT_4X4_50 marker, border included."""
-    dictionary = cv2.aruco.getPredefinedDictionary(ARUCO_DICT)
-    image = cv2.aruco.generateImageMarker(dictionary, marker_id, 6, borderBits=1)
-    return (image < 128).astype(np.float32)
-
 
 def paint_markers(layout: Layout, albedo: np.ndarray, height: np.ndarray, gloss: np.ndarray,
                   top_cm: float, rng: np.random.Generator) -> None:

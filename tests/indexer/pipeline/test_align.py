@@ -259,7 +259,8 @@ def test_parallel_workers_write_the_same_files(synth_small, tmp_path):
     one = main(AlignConf(progress=False), tmp_path / "in", tmp_path / "one")
     two = main(AlignConf(progress=False, workers=2), tmp_path / "in", tmp_path / "two")
     files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file() and p.suffix in (".npy", ".jpg", ".png"))
-    assert len(files) == 2 * (1 + 1) + 2 * 2 * 2 + 1  # patches + points, crops + masks, example
+    # patches + points, crops + masks, contact-sheet thumbnails (photo + crop), example
+    assert len(files) == 2 * (1 + 1) + 2 * 2 * 2 + 2 * 2 * 2 + 1
     for rel in files:
         if rel.name != "aligned_example.png":
             assert (one / rel).read_bytes() == (two / rel).read_bytes(), rel
