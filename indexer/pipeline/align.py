@@ -559,6 +559,7 @@ def cli(argv: list[str]) -> int:
         print(f"barkid align: {error}", file=sys.stderr)
         return 2
     print(summary_line(out))
+    print(f"contact sheet: {out / 'contact_sheet.html'}")
     failures = json.loads((out / "alignment.json").read_text())["summary"]["failures"]
     for reason in failures:
         print(f"  not aligned: {reason}")

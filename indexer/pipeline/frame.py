@@ -94,14 +94,17 @@ def instructions(spec: FrameSpec) -> list[str]:
     ]
 
 
-def draw_sheet(spec: FrameSpec, paper: str):
-    """The sheet as a matplotlib Figure of the paper's size, axes in cm (y down)."""
+def draw_sheet(spec: FrameSpec, paper: str, dpi: int | None = None):
+    """The sheet as a matplotlib Figure of the paper's size, axes in cm (y down). With dpi (a
+    raster), the axes are stretched by the fraction of a pixel the raster's whole-pixel size cuts
+    off, so that a cm is exactly dpi / 2.54 pixels from the top-left corner."""
     from matplotlib.figure import Figure
 
     (pw, ph), (fw, fh) = PAPERS[paper], spec.size_cm
     x0, y0 = placement(spec, paper)
     fig = Figure(figsize=(pw / 2.54, ph / 2.54))
-    ax = fig.add_axes((0, 0, 1, 1))
+    fx, fy = (1.0, 1.0) if dpi is None else (pw / 2.54 * dpi / int(pw / 2.54 * dpi), ph / 2.54 * dpi / int(ph / 2.54 * dpi))
+    ax = fig.add_axes((0, 1 - fy, fx, fy))
     ax.set_xlim(0, pw)
     ax.set_ylim(ph, 0)
     ax.set_axis_off()
@@ -161,10 +164,9 @@ def main(conf: FrameConf, inputs: None, out: Path) -> Path:
     out = Path(out)
     sheets = {}
     for paper, (x0, y0) in layouts.items():
-        fig = draw_sheet(spec, paper)
         for fmt in conf.formats:
-            name = f"frame-{spec.name}-{paper}.{fmt}"
-            write_durable(out / name, _figure_bytes(fig, fmt, conf.dpi))
+            fig = draw_sheet(spec, paper, conf.dpi if fmt == "png" else None)
+            write_durable(out / f"frame-{spec.name}-{paper}.{fmt}", _figure_bytes(fig, fmt, conf.dpi))
         sheets[paper] = {"paper_cm": list(PAPERS[paper]), "frame_top_left_cm": [x0, y0],
                          "files": [f"frame-{spec.name}-{paper}.{fmt}" for fmt in conf.formats],
                          "png_dpi": conf.dpi}

@@ -1,0 +1,108 @@
+"""`barkid frame`: a print-ready sheet at exact scale whose phone photo `barkid align` aligns
+with the same frame definition."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from indexer.core.frame import PAGE_FRAME
+from indexer.core.imageio import read_image, write_jpeg
+from indexer.pipeline.align import main as align_main
+from indexer.pipeline.align_conf import AlignConf
+from indexer.pipeline.frame import PAPERS, FrameConf, cli, main
+from indexer.pipeline.markers import ReferenceFrame, detect_markers
+from indexer.synth.printed import photograph_sheet
+
+PT_PER_CM = 72 / 2.54
+DPI = 150  # the tests' sheets; the command's default is 300
+
+
+@pytest.fixture(scope="module")
+def printed(tmp_path_factory) -> SimpleNamespace:
+    """The page frame on A4 and Letter, and three phone photos of the A4 sheet (window cut out,
+    bark behind) with their true sheet -> photo homographies."""
+    root = tmp_path_factory.mktemp("frame")
+    out = main(FrameConf(papers=("a4", "letter"), dpi=DPI), None, root / "frame")
+    record = json.loads((out / "frame-page.json").read_text())
+    k = DPI / 2.54
+    offset = np.array(record["sheets"]["a4"]["frame_top_left_cm"])
+    sheet = read_image(out / "frame-page-a4.png")
+    window = (PAGE_FRAME.window_corners_cm() + offset) * k - 0.5
+    truth = {}
+    folder = root / "photos" / "PG-tree-1_frame-1"
+    folder.mkdir(parents=True)
+    for seed in range(3):
+        photo, H = photograph_sheet(sheet, k, window, seed=seed)
+        write_jpeg(folder / f"phone_{seed}.jpg", photo, 92)
+        truth[f"phone_{seed}"] = H
+    return SimpleNamespace(out=out, record=record, k=k, offset=offset, sheet=sheet, photos=root / "photos",
+                           folder=folder, truth=truth, root=root)
+
+
+def test_the_sheets_are_at_exact_scale_in_every_format(printed):
+    for paper in ("a4", "letter"):
+        width_cm, height_cm = PAPERS[paper]
+        pdf = (printed.out / f"frame-page-{paper}.pdf").read_bytes()
+        box = [float(v) for v in re.search(rb"MediaBox \[ *([\d. ]+)\]", pdf).group(1).split()]
+        assert box[2:] == pytest.approx([width_cm * PT_PER_CM, height_cm * PT_PER_CM], abs=0.01)
+        svg = (printed.out / f"frame-page-{paper}.svg").read_text()
+        size = re.search(r'width="([\d.]+)pt" height="([\d.]+)pt"', svg)
+        assert [float(size.group(1)), float(size.group(2))] == pytest.approx(box[2:], abs=0.01)
+        with Image.open(printed.out / f"frame-page-{paper}.png") as png:
+            assert png.size == (int(width_cm / 2.54 * DPI), int(height_cm / 2.54 * DPI))  # whole pixels
+            assert png.info["dpi"] == pytest.approx((DPI, DPI), abs=0.05)  # stored as pixels per metre
+
+
+def test_the_printed_markers_sit_where_the_definition_puts_them(printed):
+    markers = detect_markers(cv2.cvtColor(printed.sheet, cv2.COLOR_BGR2GRAY))
+    assert sorted(markers.centres) == [0, 1, 2, 3]
+    expected = (PAGE_FRAME.marker_centres_cm() + printed.offset) * printed.k - 0.5
+    found = np.array([markers.centres[i] for i in range(4)])
+    np.testing.assert_allclose(found, expected, atol=1.0)  # the raster snaps the squares to whole pixels: 0.17 mm at 150 dpi
+    corners = (PAGE_FRAME.marker_corners_cm() + printed.offset) * printed.k - 0.5
+    np.testing.assert_allclose(np.array([markers.corners[i] for i in range(4)]), corners, atol=1.0)
+
+
+def test_the_sheet_carries_its_ruler_dictionary_ids_and_build_instructions(printed):
+    svg = (printed.out / "frame-page-a4.svg").read_text()
+    for words in ("DICT_4X4_50", "must measure 10.0 cm", "Print at 100 %", "frame-page.json"):
+        assert words in svg
+    notes = (printed.out / "frame-page.md").read_text()
+    assert "| 0 | top-left | 2 | 2 |" in notes and "| 2 | bottom-right | 23 | 14 |" in notes
+    assert printed.record["frame"]["marker_cm"] == 3.0 and printed.record["frame"]["dictionary"] == "DICT_4X4_50"
+
+
+def test_a_phone_photo_of_the_printed_page_aligns_with_the_frame_file(printed):
+    out = align_main(AlignConf(frame=str(printed.out / "frame-page.json"), progress=False), printed.photos,
+                     printed.root / "aligned")
+    alignment = json.loads((out / "alignment.json").read_text())
+    assert alignment["reference_frame"]["name"] == "page"
+    frame = ReferenceFrame.from_spec(PAGE_FRAME, alignment["reference_frame"]["px_per_cm"])
+    kr, k, (ox, oy) = frame.px_per_cm, printed.k, printed.offset
+    r_to_sheet = np.array([[k / kr, 0, (0.5 / kr + ox) * k - 0.5], [0, k / kr, (0.5 / kr + oy) * k - 0.5], [0, 0, 1]])
+    assert [p["status"] for p in alignment["photos"]] == ["ok"] * 3
+    for photo in alignment["photos"]:
+        true = printed.truth[Path(photo["file"]).stem] @ r_to_sheet
+        corners = frame.bark_window.reshape(-1, 1, 2)
+        error = np.linalg.norm(cv2.perspectiveTransform(corners, true) - cv2.perspectiveTransform(
+            corners, np.array(photo["H_R_to_photo"])), axis=-1)
+        assert error.max() < 1.5, (photo["file"], error.ravel())
+        assert photo["reprojection_px"] < 2.5 and photo["checks"]["problems"] == []
+    assert alignment["summary"]["surfaces_with_points"] == 1
+
+
+def test_a_frame_too_large_for_the_paper_is_refused_before_anything_is_written(tmp_path, capsys):
+    assert cli([str(tmp_path / "out"), "--frame", "thesis", "--paper", "a4"]) == 2
+    err = capsys.readouterr().err
+    assert "does not fit on a4" in err and "papers it fits: a1" in err
+    assert not (tmp_path / "out").exists()
+    assert cli([str(tmp_path / "out"), "--paper", "tabloid"]) == 2
+    assert "unknown paper" in capsys.readouterr().err
