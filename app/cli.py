@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("indexer.pipeline.evaluation.evaluate", "evaluate descriptors and scorings (thesis protocol)"),
     "calibrate": ("indexer.pipeline.calibrate", "compute the novel-surface threshold and the tree margin"),
     "select": ("indexer.pipeline.selection", "record which descriptor `auto` serves, from eval reports"),
+    "adopt": ("indexer.pipeline.adopt", "align, train, export, evaluate and select a model of your own photos"),
     "keys": ("app.keys_cli", "create, list and revoke API keys"),
     "serve": ("app.serve", "run the HTTP service"),
     "client": ("app.client", "talk to a running service: identify, enroll a folder, list jobs"),

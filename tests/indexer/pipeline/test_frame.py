@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 import re
+import struct
 from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
 
 from indexer.core.frame import PAGE_FRAME
 from indexer.core.imageio import read_image, write_jpeg
@@ -56,9 +56,12 @@ def test_the_sheets_are_at_exact_scale_in_every_format(printed):
         svg = (printed.out / f"frame-page-{paper}.svg").read_text()
         size = re.search(r'width="([\d.]+)pt" height="([\d.]+)pt"', svg)
         assert [float(size.group(1)), float(size.group(2))] == pytest.approx(box[2:], abs=0.01)
-        with Image.open(printed.out / f"frame-page-{paper}.png") as png:
-            assert png.size == (int(width_cm / 2.54 * DPI), int(height_cm / 2.54 * DPI))  # whole pixels
-            assert png.info["dpi"] == pytest.approx((DPI, DPI), abs=0.05)  # stored as pixels per metre
+        png = (printed.out / f"frame-page-{paper}.png").read_bytes()
+        width, height = struct.unpack(">II", png[16:24])  # the IHDR chunk
+        assert (width, height) == (int(width_cm / 2.54 * DPI), int(height_cm / 2.54 * DPI))  # whole pixels
+        at = png.index(b"pHYs") + 4
+        per_x, per_y, unit = struct.unpack(">IIB", png[at:at + 9])
+        assert unit == 1 and [per_x * 0.0254, per_y * 0.0254] == pytest.approx([DPI, DPI], abs=0.05)  # per metre
 
 
 def test_the_printed_markers_sit_where_the_definition_puts_them(printed):
@@ -106,3 +109,14 @@ def test_a_frame_too_large_for_the_paper_is_refused_before_anything_is_written(t
     assert not (tmp_path / "out").exists()
     assert cli([str(tmp_path / "out"), "--paper", "tabloid"]) == 2
     assert "unknown paper" in capsys.readouterr().err
+
+
+def test_the_thesis_frame_prints_at_full_size_on_a1(tmp_path):
+    assert cli([str(tmp_path), "--frame", "thesis", "--formats", "pdf,svg"]) == 0
+    pdf = (tmp_path / "frame-thesis-a1.pdf").read_bytes()
+    box = [float(v) for v in re.search(rb"MediaBox \[ *([\d. ]+)\]", pdf).group(1).split()]
+    assert box[2:] == pytest.approx([84.1 * PT_PER_CM, 59.4 * PT_PER_CM], abs=0.01)
+    record = json.loads((tmp_path / "frame-thesis.json").read_text())
+    assert record["frame"]["size_cm"] == [67.5, 32.0] and record["sheets"]["a1"]["files"] == [
+        "frame-thesis-a1.pdf", "frame-thesis-a1.svg"]
+    assert "| 1 | top-right | 63.25 | 4.25 |" in (tmp_path / "frame-thesis.md").read_text()
