@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import struct
 from pathlib import Path
 from types import SimpleNamespace
@@ -120,3 +121,20 @@ def test_the_thesis_frame_prints_at_full_size_on_a1(tmp_path):
     assert record["frame"]["size_cm"] == [67.5, 32.0] and record["sheets"]["a1"]["files"] == [
         "frame-thesis-a1.pdf", "frame-thesis-a1.svg"]
     assert "| 1 | top-right | 63.25 | 4.25 |" in (tmp_path / "frame-thesis.md").read_text()
+
+
+def test_align_reads_the_frame_file_beside_the_photos_and_refuses_a_second_definition(printed, tmp_path):
+    photos = tmp_path / "photos"
+    (photos / "PG-tree-1_frame-1").mkdir(parents=True)
+    for path in sorted(printed.folder.iterdir())[:2]:
+        (photos / "PG-tree-1_frame-1" / path.name).symlink_to(path)
+    (photos / "frame.json").write_text((printed.out / "frame-page.json").read_text())
+    out = align_main(AlignConf(progress=False), photos, tmp_path / "aligned")
+    alignment = json.loads((out / "alignment.json").read_text())
+    assert alignment["reference_frame"]["name"] == "page" and alignment["summary"]["photos_ok"] == 2
+    rendered = tmp_path / "rendered"  # a `barkid synth` folder: its manifest defines the frame
+    shutil.copytree(photos, rendered, symlinks=True, ignore=shutil.ignore_patterns("frame.json"))
+    (rendered / "manifest.json").write_text(json.dumps({"reference_frame": ReferenceFrame.default(20.0).to_json()}))
+    with pytest.raises(ValueError, match="manifest.json defines the frame"):
+        align_main(AlignConf(frame="page", progress=False), rendered, tmp_path / "synth-aligned")
+    assert not (tmp_path / "synth-aligned").exists()
