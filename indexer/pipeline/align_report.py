@@ -6,7 +6,9 @@ glance with the failures first.
 The checks are measured on the photo itself, where its markers are (or, when they were not found,
 where the found ones put them):
 - reprojection: the markers' 16 corners against R's through the homography of their 4 centres,
-  RMS in photo pixels — a bent frame, a misread corner or a badly printed sheet shows here;
+  RMS in photo pixels and in mm on the frame (by the markers' size in the photo, so that one
+  threshold holds at any resolution) — a bent frame, a misread corner or a badly printed sheet
+  shows here;
 - sharpness: the 99th percentile of |Laplacian| over the marker squares, per unit of their
   contrast (1.0 = a step edge; a Gaussian blur of σ pixels gives about 0.4 / σ²);
 - glare: the share of saturated pixels (≥ 250) over the marker squares;
@@ -34,7 +36,7 @@ THUMB_SIDE = 360
 MIN_SHARPNESS = 0.05  # below: markers and bark blurred by σ ≳ 2 px more than a sharp phone photo
 MAX_GLARE = 0.05  # above: a marker washed out
 MIN_MARKER_PX = 24.0  # below: 4 px a cell or less, detection becomes unreliable
-MAX_REPROJECTION_PX = 3.0
+MAX_REPROJECTION_MM = 1.0  # rendered photos of a flat printed frame: 0.2–0.35 mm (benchmarks/printed_frame.py)
 MIN_SCALE = 0.75  # the bark's px/cm in the photo against R's: below, the crops are upsampled
 RETAKE = {
     "markers-missing": "keep all four markers in the photo, uncovered",
@@ -101,7 +103,7 @@ def inspect_photo(grey: np.ndarray, frame: ReferenceFrame, markers: MarkerResult
                   crop_px_per_cm: float | None, aligned: bool) -> dict:
     """The checks of one photo (grey (H, W) u8) and its problems, each with what to retake.
     markers: what detection found (None: the photo could not be read)."""
-    checks: dict = {"reprojection_px": None, "sharpness": None, "glare": None, "marker_side_px": None,
+    checks: dict = {"reprojection_px": None, "reprojection_mm": None, "sharpness": None, "glare": None, "marker_side_px": None,
                     "scale": None, "problems": []}
     if markers is None:
         checks["problems"].append(problem("unreadable", "the file could not be decoded"))
@@ -116,7 +118,9 @@ def inspect_photo(grey: np.ndarray, frame: ReferenceFrame, markers: MarkerResult
         checks["glare"] = round(float(max(s[1] for s in stats)), 3)
         if len(markers.centres) == 4:
             error = reprojection_px(frame, markers, H)
-            checks["reprojection_px"] = None if error is None else round(error, 2)
+            if error is not None and checks["marker_side_px"]:
+                checks["reprojection_px"] = round(error, 2)
+                checks["reprojection_mm"] = round(error / checks["marker_side_px"] * frame.marker_cm * 10, 3)
     elif markers.corners:
         stats = [_region_stats(grey, q) for q in markers.corners.values()]
         checks["sharpness"] = round(float(min(s[0] for s in stats)), 3)
@@ -157,9 +161,10 @@ def _problems(checks: dict, markers: MarkerResult, H: np.ndarray | None, stats: 
     if checks["scale"] is not None and checks["scale"] < MIN_SCALE:
         problems.append(problem("scale", f"bark at {checks['scale']:.2f} × the alignment's resolution "
                                  f"(needs ≥ {MIN_SCALE:g})"))
-    error = checks["reprojection_px"]
-    if error is not None and error > MAX_REPROJECTION_PX:
-        problems.append(problem("reprojection", f"marker corners {error:.1f} px off the frame's geometry"))
+    error = checks["reprojection_mm"]
+    if error is not None and error > MAX_REPROJECTION_MM:
+        problems.append(problem("reprojection", f"marker corners {error:.1f} mm ({checks['reprojection_px']:.1f} px) "
+                                f"off the frame's geometry (at most {MAX_REPROJECTION_MM:g} mm)"))
     if missing:
         problems.append(problem("markers-missing", f"marker(s) {', '.join(map(str, missing))} not found"))
     elif not aligned and not problems:
@@ -202,7 +207,7 @@ def _card(entry: dict) -> str:
     folder = f"contact/{entry['surface_id']}/"
     images = "".join(f'<img src="{html.escape(folder + thumbs[k])}" alt="{k}">' for k in ("photo", "crop") if k in thumbs)
     figures = [f"{name} {checks[key]:{fmt}}" for key, name, fmt in (
-        ("reprojection_px", "reprojection px", ".2f"), ("sharpness", "sharpness", ".2f"), ("glare", "glare", ".1%"),
+        ("reprojection_px", "reprojection px", ".2f"), ("reprojection_mm", "mm", ".2f"), ("sharpness", "sharpness", ".2f"), ("glare", "glare", ".1%"),
         ("marker_side_px", "marker px", ".0f"), ("scale", "scale", ".2f")) if checks.get(key) is not None]
     problems = "".join(f"<li><b>{html.escape(p['kind'])}</b>: {html.escape(p['detail'])} — retake: "
                        f"{html.escape(p['retake'])}</li>" for p in checks.get("problems", []))
