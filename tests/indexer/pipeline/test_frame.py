@@ -16,6 +16,7 @@ import pytest
 
 from indexer.core.frame import PAGE_FRAME
 from indexer.core.imageio import read_image, write_jpeg
+from indexer.pipeline.align import cli as align_cli
 from indexer.pipeline.align import main as align_main
 from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.frame import PAPERS, FrameConf, cli, main
@@ -138,3 +139,11 @@ def test_align_reads_the_frame_file_beside_the_photos_and_refuses_a_second_defin
     with pytest.raises(ValueError, match="manifest.json defines the frame"):
         align_main(AlignConf(frame="page", progress=False), rendered, tmp_path / "synth-aligned")
     assert not (tmp_path / "synth-aligned").exists()
+
+
+def test_align_refuses_an_unreadable_frame_file_before_writing(printed, tmp_path, capsys):
+    (tmp_path / "bad.json").write_text('{"frame": {"format": "barkid-frame/1", "name": "x"}}')
+    for frame in (tmp_path / "missing.json", tmp_path / "bad.json"):
+        assert align_cli([str(printed.photos), str(tmp_path / "out"), "--frame", str(frame), "--quiet"]) == 2
+        assert "frame definition" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
