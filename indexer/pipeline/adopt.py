@@ -8,7 +8,8 @@ that the same command continues after any stop:
 2. train   `barkid train OUT/aligned OUT/run`  DeepBark fine-tuned from the shipped model (CPU,
            `--resume` after a stop; a run trained elsewhere, e.g. on a GPU, can be put in OUT/run);
 3. export  `barkid export OUT/run/best.pt OUT/weights`;
-4. eval    `barkid eval OUT/aligned` on the test trees with the service's GV, twice: SIFT and the
+4. eval    `barkid eval OUT/aligned` on the test trees with the service's GV and similarity
+           check, twice: SIFT and the
            new model, then SIFT and the shipped model (the same queries, one signature cache);
 5. select  OUT/selection.json: the new model would be served (`--descriptor deepbark
            --weights-dir OUT/weights`) only when its GV mAP leads both SIFT's and the shipped
@@ -31,7 +32,7 @@ from pathlib import Path
 
 from indexer.pipeline.selection import SelectionError, read_condition
 from indexer.serving.backends import BASELINE_DESCRIPTOR, SHIPPED_WEIGHTS_DIR
-from indexer.serving.defaults import GV_ALPHA, GV_RHO
+from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE
 from models.files import write_durable
 
 ADOPT_FORMAT = "barkid-adopt/1"
@@ -86,7 +87,7 @@ def plan(conf: AdoptConf, photos: Path, out: Path) -> dict[str, list[str]]:
     elif conf.init:
         train += ["--init", conf.init]
     evaluate = ["eval", str(aligned), "--scoring", "gv", "--gv-alpha", str(GV_ALPHA), "--gv-rho", str(GV_RHO),
-                "--split", "test", "--train-split", "validation", "--cache", str(out / "cache"), "--quiet"]
+                "--similarity-tolerance", str(GV_SIMILARITY_TOLERANCE), "--split", "test", "--train-split", "validation", "--cache", str(out / "cache"), "--quiet"]
     return {
         "align": _barkid(*align),
         "train": _barkid(*train),
@@ -148,7 +149,8 @@ def select(conf: AdoptConf, out: Path) -> dict:
     record = {
         "format": ADOPT_FORMAT, "made": datetime.now(UTC).isoformat(timespec="seconds"),
         "served": served, "reason": reason,
-        "rule": (f"served only when the new model's GV mAP (α={GV_ALPHA}, ρ={GV_RHO}) on the held-out test trees "
+        "rule": (f"served only when the new model's GV mAP (α={GV_ALPHA}, ρ={GV_RHO}, the similarity check at "
+                 f"{GV_SIMILARITY_TOLERANCE:g}: the service's scoring) on the held-out test trees "
                  f"leads both SIFT's and the shipped model's, on ≥ {conf.min_test_surfaces} held-out surfaces"),
         "gv_map": {BASELINE_DESCRIPTOR: sift, "new": ours, "shipped": theirs},
         "model_ids": {"new": new["model_ids"].get(ARCH), "shipped": shipped["model_ids"].get(ARCH)},
