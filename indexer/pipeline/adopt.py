@@ -169,16 +169,19 @@ def write_report(out: Path, record: dict) -> Path:
     pictures = [("aligned/aligned_example.png", "one bark point's patches in every aligned photo of its surface"),
                 ("run/curve.png", "training: loss and validation P@1 by step")]
     for run in ("eval-new", "eval-shipped"):
-        pictures += [(p.relative_to(out).as_posix(), f"{run}: {p.stem}") for p in sorted((out / run).glob("*.png"))]
+        pictures += [(p.relative_to(out).as_posix(), f"{run}: {p.stem}") for p in sorted((out / run).rglob("*.png"))]
     images = "\n".join(f"![{text}]({path})\n\n*{text}*\n" for path, text in pictures if (out / path).is_file())
     training = record["training"]
+    aligned = json.loads((out / "aligned" / "alignment.json").read_text())["summary"]
     text = (f"# Your own model\n\n**{'Would be served' if record['served'] else 'Not served'}**: {record['reason']}.\n\n"
             f"Rule: {record['rule']}.\n\n"
             f"| on {len(record['held_out']['surfaces'])} held-out surfaces of {len(record['held_out']['trees'])} trees "
-            f"| GV mAP |\n|---|---|\n| SIFT | {m[BASELINE_DESCRIPTOR]:.3f} |\n| shipped {ARCH} | {m['shipped']:.3f} |\n"
-            f"| new {ARCH} | {m['new']:.3f} |\n\n"
-            f"Training: {training['status']} at step {training['step']} on {training['device']}. "
-            f"Which photos aligned, and what to retake: [the contact sheet](aligned/contact_sheet.html).\n\n"
+            f"| GV mAP |\n|---|---|\n| SIFT | {m[BASELINE_DESCRIPTOR]:.4f} |\n| shipped {ARCH} | {m['shipped']:.4f} |\n"
+            f"| new {ARCH} | {m['new']:.4f} |\n\n"
+            f"Alignment: {aligned['photos_ok']} of {aligned['photos']} photos aligned, "
+            f"{aligned['surfaces_with_points']} of {aligned['surfaces']} surfaces with training points. "
+            f"Which photos aligned, and what to retake: [the contact sheet](aligned/contact_sheet.html). "
+            f"Training: {training['status']} at step {training['step']} on {training['device']}.\n\n"
             + (f"Serve it: `{record['serve']}`\n\n" if record["serve"] else "") + images)
     write_durable(out / "report.md", text.encode())
     return out / "report.md"

@@ -33,6 +33,7 @@ def test_adopt_runs_every_step_and_a_rerun_skips_them_all(synth_small, tmp_path,
     assert (record["serve"] is not None) == record["served"]
     report = (out / "report.md").read_text()
     assert "contact_sheet.html" in report and "run/curve.png" in report and "| new deepbark |" in report
+    assert "eval-new/figures/os_pr.png" in report and "eval-shipped/figures/os_pr.png" in report
     first = json.loads((out / "adopt.json").read_text())["runs"][0]
     assert list(first) == list(STEPS) and all(v.startswith("barkid ") for v in first.values())
 
