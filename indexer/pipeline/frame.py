@@ -81,10 +81,10 @@ def instructions(spec: FrameSpec) -> list[str]:
     """The build instructions, printed in the window (cut away later) and written beside."""
     (w, h), (fw, fh) = spec.window_cm, spec.size_cm
     return [
-        "1. Print at 100 % (actual size). Check the ruler below: it must measure exactly as marked.",
+        "1. Print at 100 % (actual size). Check the ruler under the frame: it must measure exactly as marked.",
         "2. Glue the sheet flat on stiff card or board. Do not bend the markers.",
-        f"3. Cut along the solid outline ({fw:g} × {fh:g} cm) and cut out this window "
-        f"({w:g} × {h:g} cm, dashed).",
+        f"3. Cut along the solid outline ({fw:g} × {fh:g} cm) and cut out the window "
+        f"({w:g} × {h:g} cm, dashed, where this text is).",
         "4. Hold or pin the frame flat against the bark; the bark shows through the window.",
         "5. Photograph the whole frame: all four markers sharp and in view, no glare on them,",
         "   the frame filling most of the photo. Several photos per tree, from slightly different angles.",
@@ -144,7 +144,13 @@ def build_notes(spec: FrameSpec) -> str:
     """frame-<name>.md: the instructions and the exact geometry."""
     rows = "\n".join(f"| {i} | {['top-left', 'top-right', 'bottom-right', 'bottom-left'][i]} | "
                      f"{x:g} | {y:g} |" for i, (x, y) in zip(MARKER_IDS, spec.marker_centres_cm()))
-    steps = "\n".join(f"- {line.strip()}" for line in instructions(spec))
+    merged: list[str] = []
+    for line in instructions(spec):  # a line starting with spaces continues the one before
+        if line.startswith(" ") and merged:
+            merged[-1] += " " + line.strip()
+        else:
+            merged.append(line)
+    steps = "\n".join(line if line[0].isdigit() else f"\n{line}" for line in merged)
     return (f"# Marker frame \"{spec.name}\"\n\n{steps}\n\n"
             f"Outer size {spec.size_cm[0]:g} × {spec.size_cm[1]:g} cm; bark window {spec.window_cm[0]:g} × "
             f"{spec.window_cm[1]:g} cm, {spec.border_cm:g} cm of border around it. Markers: {spec.dictionary}, "
