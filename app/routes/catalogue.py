@@ -168,7 +168,7 @@ def get_tree(tree_id: RowId, caller: LookupKey, session: SessionDep, response: R
         428: "precondition-required: no If-Match"})},
     openapi_extra={"parameters": [{
         "name": "If-Match", "in": "header", "required": True, "schema": {"type": "string", "maxLength": 200},
-        "description": "The tree's ETag (from GET, POST or a previous PATCH), or `*`", "example": '"tree-5-v1"'}]},
+        "description": "The tree's ETag (from GET, POST or a previous PATCH), or `*`", "example": '"tree-5-v1-ldt5g1x0a8"'}]},
 )
 def update_tree(
     tree_id: RowId,
@@ -443,8 +443,21 @@ def _photo_type(name: str) -> str:
 
 
 def etag_of(tree: Tree) -> str:
-    """The strong ETag of a tree's fields: its id and version."""
-    return f'"tree-{tree.id}-v{tree.version or 1}"'
+    """The strong ETag of a tree's fields: its id, version and creation instant (microseconds
+    since 1970, base 36), so that no tree created later ever answers to a deleted tree's ETag, even
+    where an id was given again (a database restored from before migration 0007)."""
+    created = int(_as_utc(tree.created).timestamp() * 1_000_000) if tree.created is not None else 0
+    return f'"tree-{tree.id}-v{tree.version or 1}-{_base36(created)}"'
+
+
+def _base36(number: int) -> str:
+    digits = "0123456789abcdefghijklmnopqrstuvwxyz"
+    out = ""
+    while True:
+        number, digit = divmod(number, 36)
+        out = digits[digit] + out
+        if number == 0:
+            return out
 
 
 def _as_utc(moment: datetime) -> datetime:

@@ -69,6 +69,11 @@ ITEM_STATUSES = ("queued", "running", "done", "failed")
 # is 32-bit, so there ids and the foreign keys to them are BIGINT (migration 0003).
 RowIdType = Integer().with_variant(BigInteger(), "postgresql")
 
+# The tables whose ids clients see are AUTOINCREMENT on SQLite (migration 0007): a deleted row's id
+# is never given to another row (SQLite's plain rowid reuses the highest id once it is deleted);
+# PostgreSQL's id sequences never go back.
+NEVER_REUSED = {"sqlite_autoincrement": True}
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
@@ -80,6 +85,7 @@ class Base(DeclarativeBase):
 
 class Tree(Base):
     __tablename__ = "trees"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     external_ref: Mapped[str] = mapped_column(String(200), unique=True)
@@ -100,7 +106,7 @@ class Tree(Base):
 class Surface(Base):
     __tablename__ = "surfaces"
     # A unique index (not a constraint) so that SQLite adds it without rebuilding the table.
-    __table_args__ = (Index("uq_surfaces_tree_label", "tree_id", "label", unique=True),)
+    __table_args__ = (Index("uq_surfaces_tree_label", "tree_id", "label", unique=True), NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     tree_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("trees.id", ondelete="CASCADE"), index=True)
@@ -115,7 +121,7 @@ class Surface(Base):
 
 class ImageRecord(Base):
     __tablename__ = "images"
-    __table_args__ = (UniqueConstraint("surface_id", "sha256", name="uq_images_surface_sha256"),)
+    __table_args__ = (UniqueConstraint("surface_id", "sha256", name="uq_images_surface_sha256"), NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     surface_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("surfaces.id", ondelete="CASCADE"), index=True)
@@ -190,6 +196,7 @@ class ModelRecord(Base):
 
 class ApiKey(Base):
     __tablename__ = "api_keys"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)
@@ -205,6 +212,7 @@ class ApiKey(Base):
 
 class EnrollmentJob(Base):
     __tablename__ = "enrollment_jobs"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
@@ -233,7 +241,7 @@ class EnrollmentJob(Base):
 class EnrollmentItem(Base):
     __tablename__ = "enrollment_items"
     # The items of one job by status, in upload order (GET /v1/enrollments/{id}/items?status=...).
-    __table_args__ = (Index("ix_enrollment_items_job_status", "job_id", "status", "id"),)
+    __table_args__ = (Index("ix_enrollment_items_job_status", "job_id", "status", "id"), NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     job_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("enrollment_jobs.id", ondelete="CASCADE"), index=True)
@@ -257,6 +265,7 @@ class EnrollmentItem(Base):
 
 class IdentificationLog(Base):
     __tablename__ = "identification_log"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     time: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)

@@ -55,6 +55,20 @@ def test_a_tree_edit_needs_the_current_etag(server, keys):
     assert after["species"] == "Ulmus rubra" and after["version"] == body["version"]
 
 
+def test_a_deleted_trees_id_and_etag_never_name_the_tree_created_after_it(server, keys):
+    with server.client(keys.admin) as client:
+        gone = new_tree(client, "sync-deleted")
+        assert client.delete(f"/v1/trees/{gone['id']}").status_code == 200
+        after = new_tree(client, "sync-after-delete")
+        old_etag = patch(client, after["id"], {"species": "Quercus alba"}, gone["etag"])
+        same_id_etag = patch(client, after["id"], {"species": "Quercus alba"}, f'"tree-{after["id"]}-v1"')
+        current = patch(client, after["id"], {"species": "Quercus alba"}, after["etag"])
+    assert after["id"] > gone["id"]
+    assert_problem(old_etag, 412, type="precondition-failed")
+    assert_problem(same_id_etag, 412, type="precondition-failed")
+    assert current.status_code == 200, current.text
+
+
 def test_an_edit_with_if_match_star_or_to_a_taken_external_ref(server, keys):
     with server.client(keys.enroll) as client:
         new_tree(client, "sync-taken")
