@@ -121,6 +121,11 @@ class Settings(BaseSettings):
     demo_trees: int = Field(4, ge=1, le=50, description="Trees in the demo forest (2 surfaces each).")
     public_url: str = Field("http://127.0.0.1:8000", description="Base URL the service is reached at (printed curl).")
     job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
+    job_lease_seconds: float = Field(
+        30.0, ge=1, le=3600,
+        description="How long a bulk job's lease lasts unrenewed: a process that dies with a job lets "
+                    "another take it over this long after its last heartbeat (renewed every third of it).",
+    )
     signature_slots: int = Field(
         default_factory=lambda: os.cpu_count() or 1, ge=1,
         description="Identify and enrollment requests computing signatures at once (default: the number of cores).",

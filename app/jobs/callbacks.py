@@ -1,6 +1,10 @@
 """End-of-job callbacks: the job summary POSTed to the job's `callback_url` once it ends, from a
 thread of its own (the worker never waits on a client's server), retried with backoff, and a
-delivery record kept on the job (`callback`) so that a restart sends the unsettled ones again."""
+delivery record kept on the job (`callback`) so that a restart sends the unsettled ones again.
+
+Of processes sharing the database, the one holding the ended job's lease sends its callback (the
+worker still finishing a cancelled job's photo holds it too, so the summary is final); the next
+try's time is in the record, so a process picking up another's unsettled callback keeps its backoff."""
 
 from __future__ import annotations
 
@@ -8,7 +12,7 @@ import heapq
 import logging
 import threading
 import time
-from collections.abc import Callable
+from datetime import UTC, datetime
 from typing import Any
 
 import httpx
@@ -16,7 +20,7 @@ import httpx
 from app.jobs.summary import job_summary
 from app.problems import BadRequest
 from app.settings import Settings
-from indexer.serving.enrollment_jobs import ENDED, find_job
+from indexer.serving.enrollment_jobs import ENDED, claim_job, find_job, release_lease
 from indexer.store.database import Store
 from indexer.store.schema import utcnow
 
@@ -53,15 +57,19 @@ class CallbackSender:
 
     Deliveries are tried `callback_attempts` times, waiting `callback_backoff_s`, then twice as long
     before each further try; a 2xx answer settles it. Every try is written to the job's delivery
-    record, so a restart sends the unsettled ones again (`EnrollmentWorker.recover`). `busy(job_id)`
-    says the worker is still on that job (its summary would not be final yet).
+    record, so a restart sends the unsettled ones again (`EnrollmentWorker.recover`). `owner`
+    names this process in the job's lease, taken for each try.
     """
 
-    def __init__(self, store: Store, settings: Settings, busy: Callable[[int], bool]) -> None:
+    def __init__(self, store: Store, settings: Settings, owner: str) -> None:
         self.store = store
         self.settings = settings
-        self.busy = busy
+        self.owner = owner
+        # Held through one POST: longer than its timeout, so no other process takes it meanwhile.
+        self.lease_s = max(settings.job_lease_seconds, settings.callback_timeout_s + 10.0)
         self._due: list[tuple[float, int]] = []  # (time.monotonic() when due, job id), a heap
+        self._scheduled: dict[int, float] = {}  # job id -> when due: one live entry per job
+        self._now: set[int] = set()  # jobs to try at once, whatever their record's next try says
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -77,10 +85,17 @@ class CallbackSender:
         if self._thread is not None:
             self._thread.join(timeout)
 
-    def notify(self, job_id: int, delay_s: float = 0.0) -> None:
-        """Deliver the callback of `job_id` (if it has one and has ended) after `delay_s`."""
+    def notify(self, job_id: int, delay_s: float = 0.0, *, at_once: bool = False) -> None:
+        """Deliver the callback of `job_id` (if it has one and has ended) after `delay_s`; with
+        `at_once` (a restart) without waiting for the next try its record names."""
+        due = time.monotonic() + delay_s
         with self._lock:
-            heapq.heappush(self._due, (time.monotonic() + delay_s, job_id))
+            if at_once:
+                self._now.add(job_id)
+            if job_id in self._scheduled and self._scheduled[job_id] <= due:
+                return
+            self._scheduled[job_id] = due
+            heapq.heappush(self._due, (due, job_id))
         self._wake.set()
 
     def _run(self) -> None:
@@ -89,7 +104,10 @@ class CallbackSender:
                 now = time.monotonic()
                 ready = self._due[0][1] if self._due and self._due[0][0] <= now else None
                 if ready is not None:
-                    heapq.heappop(self._due)
+                    due, _ = heapq.heappop(self._due)
+                    if self._scheduled.get(ready) != due:
+                        continue  # replaced by an earlier entry
+                    del self._scheduled[ready]
                 wait = None if ready is not None else (self._due[0][0] - now if self._due else 60.0)
             if ready is None:
                 self._wake.wait(wait)
@@ -105,15 +123,19 @@ class CallbackSender:
 
     def _deliver(self, job_id: int) -> float | None:
         """One try; the delay before the next one, or None when settled (or nothing to send)."""
-        if self.busy(job_id):
-            return 0.2
-        with self.store.sessionmaker() as session:
+        with self.store.session() as session:
             job = find_job(session, job_id)
             if job is None or job.callback_url is None or job.status not in ENDED:
                 return None
             record = dict(job.callback) if isinstance(job.callback, dict) else new_delivery()
             if record.get("state") != "pending":
                 return None
+            wait = _seconds_until(record.get("next_at"))
+            if wait > 0 and job_id not in self._now:
+                return wait
+            if claim_job(session, job_id, self.owner, self.lease_s, statuses=ENDED) is None:
+                return 0.2  # its worker is finishing the photo in hand, or another process sends it
+            self._now.discard(job_id)
             url = job.callback_url
             body = job_summary(session, job).model_dump(mode="json")
         status: int | None = None
@@ -133,15 +155,29 @@ class CallbackSender:
             record["state"], record["delivered_at"] = "delivered", utcnow().isoformat()
         elif record["attempts"] >= self.settings.callback_attempts:
             record["state"] = "failed"
+        again = self.settings.callback_backoff_s * 2 ** (record["attempts"] - 1)
+        record["next_at"] = None if record["state"] != "pending" else datetime.fromtimestamp(
+            time.time() + again, UTC).isoformat()
         with self.store.session() as session:
             job = find_job(session, job_id)
             if job is not None:
                 job.callback = record
+                release_lease(session, job_id, self.owner)
         if record["state"] == "delivered":
             log.info("enrollment job %s: callback delivered (%s)", job_id, status)
             return None
         if record["state"] == "failed":
             log.warning("enrollment job %s: callback given up after %s tries: %s", job_id, record["attempts"], error)
             return None
-        return self.settings.callback_backoff_s * 2 ** (record["attempts"] - 1)
+        return again
+
+
+def _seconds_until(moment: str | None) -> float:
+    """Seconds from now until the ISO instant `moment` (0 when past, absent or unreadable)."""
+    if not moment:
+        return 0.0
+    try:
+        return max(0.0, datetime.fromisoformat(moment).timestamp() - time.time())
+    except (TypeError, ValueError):
+        return 0.0
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from fastapi import UploadFile
+from sqlalchemy import update
 
 from app.jobs.bark_id_zip import check_bark_id_zip, extract_member
 from app.jobs.callbacks import new_delivery
@@ -136,7 +137,7 @@ class JobStaging:
             if job.status in PENDING:
                 raise JobNotEnded(f"enrollment job {job_id} is {job.status}; retry it once it has ended "
                                   "(or cancel it first)", job_status=job.status)
-            candidates = [(i.file_name, i.staged_path, i.tree_ref, i.surface_label, i.surface_id)
+            candidates = [(i.file_name, i.staged_path, i.tree_ref, i.surface_label, i.surface_id, i.id)
                           for i in retry_candidates(session, job_id)]
             params = {k: v for k, v in (job.params or {}).items() if k == "descriptor_model"}
             callback_url, status = job.callback_url, job.status
@@ -148,9 +149,10 @@ class JobStaging:
             raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: {why}", job_status=status)
         staging = new_staging_dir(settings.uploads_dir)
         old_paths: list[Path] = []
+        moved: dict[int, str] = {}  # retried item id -> its staged path, cleared when the new job commits
         try:
             photos: list[StagedPhoto] = []
-            for file_name, staged_path, tree_ref, label, surface_id in kept:
+            for file_name, staged_path, tree_ref, label, surface_id, item_id in kept:
                 old = data_dir / staged_path
                 new = staging / old.name
                 try:
@@ -158,12 +160,17 @@ class JobStaging:
                 except FileNotFoundError:  # removed meanwhile (a concurrent retry, or pruned)
                     continue
                 old_paths.append(old)
+                moved[item_id] = staged_path
                 photos.append(StagedPhoto(file_name, new, tree_ref, label, surface_id))
             if not photos:
                 raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: its photos were just taken "
                                      "by another retry or removed", job_status=status)
             new_job = self._commit(staging, photos, key_id=key_id, params=params, callback_url=callback_url,
-                                   retry_of=job_id)
+                                   retry_of=job_id, moved=moved)
+        except RetryTaken:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: its photos were just taken "
+                                 "by another retry", job_status=status) from None
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
@@ -174,13 +181,21 @@ class JobStaging:
         return new_job
 
     def _commit(self, staging: Path, photos: list[StagedPhoto], *, key_id: int | None, params: dict[str, object],
-                callback_url: str | None = None, retry_of: int | None = None) -> EnrollmentJob:
+                callback_url: str | None = None, retry_of: int | None = None,
+                moved: dict[int, str] | None = None) -> EnrollmentJob:
         """Commit a queued job with one item per staged photo (after fsyncing the staging folder);
-        paths are stored relative to `data_dir`. With `callback_url`, its delivery starts pending."""
+        paths are stored relative to `data_dir`. With `callback_url`, its delivery starts pending.
+        `moved` (a retry): the retried items, whose staged path is cleared in the same transaction
+        if still theirs; when another retry took one first, nothing is committed (409)."""
         fsync_dir(staging)
         fsync_dir(staging.parent)
         data_dir = self.settings.data_dir.resolve()
         with self.store.session() as session:
+            for item_id, path in (moved or {}).items():
+                if not session.execute(update(EnrollmentItem).where(
+                        EnrollmentItem.id == item_id, EnrollmentItem.staged_path == path)
+                        .values(staged_path=None)).rowcount:
+                    raise RetryTaken(item_id)
             job = EnrollmentJob(status="queued", key_id=key_id, total=len(photos), retry_of=retry_of,
                                 callback_url=callback_url,
                                 callback=new_delivery() if callback_url else None,
@@ -193,6 +208,10 @@ class JobStaging:
                     staged_path=photo.path.resolve().relative_to(data_dir).as_posix(),
                     tree_ref=photo.tree_ref, surface_label=photo.surface_label, surface_id=photo.surface_id))
         return job
+
+
+class RetryTaken(Exception):
+    """A retried item's photo was moved to another retry job first (its transaction rolls back)."""
 
 
 def new_staging_dir(uploads_dir: Path) -> Path:

@@ -9,12 +9,20 @@ it stops after the photo in hand. On start (`recover`), jobs left queued or runn
 resumed from their pending items; an item whose staged file is gone is failed with that reason; when
 no identifier can be opened (no vocabulary, model missing) the job is failed with the reason, never
 silently dropped. Cancelled jobs stay cancelled; callbacks not yet settled are sent again.
+
+Several processes may share one database: each job is worked by the one holding its lease
+(`indexer.serving.enrollment_jobs.claim_next_job`), renewed by a heartbeat thread every third of
+`job_lease_seconds`; a process that loses the lease stops before its next photo, and a job whose
+process died is taken over once its lease runs out. Recovery touches only jobs no live process holds.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import secrets
 import shutil
+import socket
 import threading
 import time
 from datetime import timedelta
@@ -37,9 +45,11 @@ from indexer.serving.enrollment_jobs import (
     PENDING,
     cancel_job,
     claim_job,
+    claim_next_job,
     find_job,
-    job_status,
     jobs_with_callbacks_due,
+    release_lease,
+    renew_lease,
 )
 from indexer.serving.errors import DuplicateImage, InvalidRequest, NotFound, StorageFull
 from indexer.serving.identifier import Identifier
@@ -50,6 +60,23 @@ log = logging.getLogger("barkid.jobs")
 
 # How often an idle worker removes the kept photos of jobs that ended longer ago than the setting.
 PRUNE_EVERY_S = 600.0
+# How often an idle worker looks for callbacks left unsent (by a process that died, for one).
+CALLBACKS_EVERY_S = 30.0
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def process_name() -> str:
+    """This process among those sharing the database: host, pid and a random tag (pids repeat)."""
+    return f"{socket.gethostname()[:100]}:{os.getpid()}:{secrets.token_hex(4)}"
 
 
 class IdentifierSource(Protocol):
@@ -74,16 +101,22 @@ class EnrollmentWorker:
         self.settings = settings
         self.metrics = metrics
         self.current_job: int | None = None  # the job being enrolled right now
-        self.callbacks = CallbackSender(store, settings, busy=lambda job_id: self.current_job == job_id)
+        self.owner = process_name()
+        self.lease_s = settings.job_lease_seconds
+        self.callbacks = CallbackSender(store, settings, owner=self.owner)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._heartbeat_thread: threading.Thread | None = None
         self._pruned = 0.0
+        self._callbacks_polled = time.monotonic()
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="barkid-enrollment", daemon=True)
         self._thread.start()
+        self._heartbeat_thread = threading.Thread(target=self._heartbeat, name="barkid-job-lease", daemon=True)
+        self._heartbeat_thread.start()
         self.callbacks.start()
 
     def stop(self, timeout: float = 30.0) -> None:
@@ -92,6 +125,8 @@ class EnrollmentWorker:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
+        if self._heartbeat_thread is not None:
+            self._heartbeat_thread.join(timeout)
         self.callbacks.stop()
 
     def wake(self) -> None:
@@ -122,34 +157,15 @@ class EnrollmentWorker:
         """
         notes: list[str] = []
         identifier = self.source.try_identifier()
-        with self.store.session() as session:
-            jobs = session.scalars(select(EnrollmentJob).where(EnrollmentJob.status.in_(PENDING))
-                                   .order_by(EnrollmentJob.id)).all()
-            for job in jobs:
-                pending = [i for i in job.items if i.status in PENDING]
-                for item in pending:
-                    if item.image_id is not None:  # enrolled just before the crash
-                        item.status = "done"
-                    elif item.staged_path is None or not (self.settings.data_dir / item.staged_path).exists():
-                        item.status = "failed"
-                        item.error = "the uploaded file was lost before it was enrolled (missing after restart)"
-                    else:
-                        item.status = "queued"
-                left = sum(1 for i in pending if i.status == "queued")
-                if identifier is None:
-                    reason = f"cannot resume after restart: {self.source.identifier_error}"
-                    for item in pending:
-                        if item.status == "queued":
-                            item.status, item.error = "failed", reason
-                    self._finish(session, job, reason)
-                    notes.append(f"enrollment job {job.id} failed: {reason}")
-                elif left:
-                    job.status = "queued"
-                    job.params = {**(job.params or {}), "resumed": int((job.params or {}).get("resumed", 0)) + 1}
-                    notes.append(f"enrollment job {job.id} resumed: {left} photos left")
-                else:
-                    self._finish(session, job)
-                    notes.append(f"enrollment job {job.id} finished on restart")
+        with self.store.sessionmaker() as session:
+            job_ids = session.scalars(select(EnrollmentJob.id).where(EnrollmentJob.status.in_(PENDING))
+                                      .order_by(EnrollmentJob.id)).all()
+        for job_id in job_ids:
+            self._expire_if_dead_here(job_id)
+            note = self._recover_job(job_id, identifier)
+            if note is not None:
+                notes.append(note)
+        with self.store.sessionmaker() as session:
             live = {(params or {}).get("staging") for params in session.scalars(select(EnrollmentJob.params)).all()}
         uploads = self.settings.uploads_dir
         if uploads.exists():
@@ -163,12 +179,57 @@ class EnrollmentWorker:
         with self.store.sessionmaker() as session:
             due = jobs_with_callbacks_due(session)
         for job_id in due:
-            self.callbacks.notify(job_id)
+            self.callbacks.notify(job_id, at_once=True)
         if due:
             notes.append(f"{len(due)} enrollment job callbacks to deliver")
         for note in notes:
             log.info(note)
         return notes
+
+    def _expire_if_dead_here(self, job_id: int) -> None:
+        """End at once the lease of a job held by a process of this host that no longer runs (a
+        restart after a crash need not wait for the lease to run out). A pid now reused by
+        another process counts as alive: the lease then runs out as usual."""
+        with self.store.session() as session:
+            owner = session.scalar(select(EnrollmentJob.lease_owner).where(EnrollmentJob.id == job_id))
+            host, _, rest = (owner or "").partition(":")
+            pid = rest.partition(":")[0]
+            if not owner or host != socket.gethostname()[:100] or not pid.isdigit() or _pid_alive(int(pid)):
+                return
+            session.execute(update(EnrollmentJob).where(EnrollmentJob.id == job_id, EnrollmentJob.lease_owner == owner)
+                            .values(lease_until=None))
+            log.info("enrollment job %s: its process %s has ended; lease freed", job_id, owner)
+
+    def _recover_job(self, job_id: int, identifier: Identifier | None) -> str | None:
+        """Resume or fail one unfinished job no live process holds (its lease taken for the
+        change); None when another process holds it."""
+        with self.store.session() as session:
+            if claim_job(session, job_id, self.owner, self.lease_s) is None:
+                return None  # worked by a live process, or ended meanwhile
+            job = session.get(EnrollmentJob, job_id)
+            pending = [i for i in job.items if i.status in PENDING]
+            for item in pending:
+                if item.image_id is not None:  # enrolled just before the crash
+                    item.status = "done"
+                elif item.staged_path is None or not (self.settings.data_dir / item.staged_path).exists():
+                    item.status = "failed"
+                    item.error = "the uploaded file was lost before it was enrolled (missing after restart)"
+                else:
+                    item.status = "queued"
+            left = sum(1 for i in pending if i.status == "queued")
+            if identifier is None:
+                reason = f"cannot resume after restart: {self.source.identifier_error}"
+                for item in pending:
+                    if item.status == "queued":
+                        item.status, item.error = "failed", reason
+                self._finish(session, job, reason)
+                return f"enrollment job {job.id} failed: {reason}"
+            if left:
+                job.status, job.lease_owner, job.lease_until = "queued", None, None
+                job.params = {**(job.params or {}), "resumed": int((job.params or {}).get("resumed", 0)) + 1}
+                return f"enrollment job {job.id} resumed: {left} photos left"
+            self._finish(session, job)
+            return f"enrollment job {job.id} finished on restart"
 
     def prune_kept_photos(self) -> int:
         """Remove the upload folders of jobs that ended more than `keep_failed_photos_hours` ago
@@ -193,8 +254,7 @@ class EnrollmentWorker:
             try:
                 job_id = self._next_job()
                 if job_id is None:
-                    if time.monotonic() - self._pruned > PRUNE_EVERY_S:
-                        self.prune_kept_photos()
+                    self._idle_chores()
                     self._wake.wait(poll)
                     self._wake.clear()
                     continue
@@ -203,14 +263,56 @@ class EnrollmentWorker:
                 log.exception("enrollment worker error")
                 self._stop.wait(poll)
 
+    def _idle_chores(self) -> None:
+        now = time.monotonic()
+        if now - self._pruned > PRUNE_EVERY_S:
+            self.prune_kept_photos()
+        if now - self._callbacks_polled > CALLBACKS_EVERY_S:
+            self._callbacks_polled = now
+            with self.store.sessionmaker() as session:
+                due = jobs_with_callbacks_due(session)
+            for job_id in due:
+                self.callbacks.notify(job_id)
+
     def _next_job(self) -> int | None:
-        with self.store.sessionmaker() as session:
-            return session.scalars(select(EnrollmentJob.id).where(EnrollmentJob.status.in_(PENDING))
-                                   .order_by(EnrollmentJob.id).limit(1)).first()
+        """Lease the oldest job no live process holds; its id, or None."""
+        with self.store.session() as session:
+            claimed = claim_next_job(session, self.owner, self.lease_s)
+        if claimed is None:
+            return None
+        job_id, previous = claimed
+        if previous:
+            log.warning("enrollment job %s taken over from %s, whose lease ran out", job_id, previous)
+            with self.store.session() as session:
+                job = session.get(EnrollmentJob, job_id)
+                job.params = {**(job.params or {}), "taken_over": int((job.params or {}).get("taken_over", 0)) + 1}
+        return job_id
+
+    def _heartbeat(self) -> None:
+        """Renew the lease of the job in hand every third of `job_lease_seconds`."""
+        while not self._stop.wait(self.lease_s / 3):
+            job_id = self.current_job
+            if job_id is None:
+                continue
+            try:
+                with self.store.session() as session:
+                    if not renew_lease(session, job_id, self.owner, self.lease_s):
+                        log.warning("enrollment job %s: lease lost to another process", job_id)
+            except Exception:  # a database hiccup: the next beat tries again
+                log.exception("renewing the lease of enrollment job %s", job_id)
+
+    def _give_back(self, job_id: int) -> None:
+        """Put a job this process holds back in the queue (stopping, paused, no model)."""
+        with self.store.session() as session:
+            session.execute(update(EnrollmentJob).where(
+                EnrollmentJob.id == job_id, EnrollmentJob.lease_owner == self.owner,
+                EnrollmentJob.status == "running").values(status="queued"))
+            release_lease(session, job_id, self.owner)
 
     def _process(self, job_id: int) -> None:
         identifier = self.source.try_identifier()
         if identifier is None:  # wait for a model; the job stays queued
+            self._give_back(job_id)
             self._stop.wait(self.settings.job_poll_seconds * 4)
             return
         self.current_job = job_id
@@ -224,25 +326,24 @@ class EnrollmentWorker:
     def _enroll_job(self, identifier: Identifier, job_id: int) -> bool:
         """Enroll a job's pending items until done, cancelled or stopped; True when it ended."""
         store = self.store
-        with store.session() as session:
-            if not claim_job(session, job_id):  # cancelled since it was picked
-                return True
+        with store.sessionmaker() as session:
             item_ids = list(session.scalars(select(EnrollmentItem.id).where(
                 EnrollmentItem.job_id == job_id, EnrollmentItem.status.in_(PENDING)).order_by(EnrollmentItem.id)))
         try:
             with identifier.batch():
                 for item_id in item_ids:
                     if self._stop.is_set():
-                        return False  # resumed at the next start
-                    if self._cancelled(job_id):
+                        self._give_back(job_id)
+                        return False  # resumed by this or another process
+                    state = self._job_state(job_id)
+                    if state == "lost":
+                        return False  # another process works it now
+                    if state == "cancelled":
                         break
                     self._enroll_item(identifier, item_id)
         except StorageFull as exc:  # nothing of the photo was kept; retried once space is freed
             log.warning("enrollment job %s paused: %s", job_id, exc)
-            with store.session() as session:
-                job = session.get(EnrollmentJob, job_id)
-                if job.status == "running":
-                    job.status = "queued"
+            self._give_back(job_id)
             self._stop.wait(self.settings.job_poll_seconds * 4)
             return False
         except Exception as exc:
@@ -250,18 +351,16 @@ class EnrollmentWorker:
             with store.session() as session:
                 job = session.get(EnrollmentJob, job_id)
                 reason = f"job stopped by an internal error: {type(exc).__name__}: {exc}"
-                for item in job.items:
-                    if item.status in PENDING:
-                        item.status, item.error = "failed", reason
-                self._finish(session, job, reason)
-            return True
+                return self._finish(session, job, reason, fail_pending=True)
         with store.session() as session:
-            self._finish(session, session.get(EnrollmentJob, job_id))
-        return True
+            return self._finish(session, session.get(EnrollmentJob, job_id))
 
-    def _cancelled(self, job_id: int) -> bool:
+    def _job_state(self, job_id: int) -> str:
+        """'lost' when another process holds the job's lease, else its status."""
         with self.store.sessionmaker() as session:
-            return job_status(session, job_id) == "cancelled"
+            status, owner = session.execute(select(EnrollmentJob.status, EnrollmentJob.lease_owner)
+                                            .where(EnrollmentJob.id == job_id)).one()
+        return "lost" if owner != self.owner else status
 
     def _enroll_item(self, identifier: Identifier, item_id: int) -> None:
         """Enroll one staged photo; its item ends done (with the image id) or failed (with why).
@@ -314,13 +413,22 @@ class EnrollmentWorker:
         elif staged is not None:
             staged.unlink(missing_ok=True)
 
-    def _finish(self, session: Session, job: EnrollmentJob, reason: str | None = None) -> None:
-        """Close a job: counts from its items; cancelled stays cancelled; failed with `reason`, or
-        when every photo failed; else done. Its upload folder goes once no photo is kept in it."""
+    def _finish(self, session: Session, job: EnrollmentJob, reason: str | None = None, *,
+                fail_pending: bool = False) -> bool:
+        """Close a job this process holds the lease of, and give the lease back: counts from its
+        items; cancelled stays cancelled; failed with `reason`, or when every photo failed; else
+        done (with `fail_pending`, its unprocessed items fail with `reason` first). Its upload folder goes
+        once no photo is kept in it. False, changing nothing, when the lease was lost."""
         # Write the row before reading its state (SQLite's write lock, PostgreSQL's row lock), so a
         # cancel committed meanwhile is seen here and kept, and none lands until this commits.
-        session.execute(update(EnrollmentJob).where(EnrollmentJob.id == job.id).values(updated=utcnow()))
+        if not session.execute(update(EnrollmentJob).where(
+                EnrollmentJob.id == job.id, EnrollmentJob.lease_owner == self.owner).values(updated=utcnow())).rowcount:
+            return False
         session.refresh(job)
+        if fail_pending:
+            for item in job.items:
+                if item.status in PENDING:
+                    item.status, item.error = "failed", reason
         counts: dict[str, int] = {}
         for item in job.items:
             counts[item.status] = counts.get(item.status, 0) + 1
@@ -334,6 +442,8 @@ class EnrollmentWorker:
         else:
             job.status = "done"
         job.updated = utcnow()
+        job.lease_owner, job.lease_until = None, None
         staging = (job.params or {}).get("staging")
         if staging:
             remove_if_empty(self.settings.data_dir / staging)
+        return True

@@ -2,13 +2,18 @@
 enrolled by the service's enrollment worker).
 
 A job is `queued` → `running` → `done` | `failed` | `cancelled`; its items are `queued` →
-`done` | `failed` | `cancelled`. Listings are keyset pages (after or before a row id): jobs newest
+`done` | `failed` | `cancelled`. One process at a time works a job: it holds the job's lease
+(`lease_owner`, `lease_until`), renews it while it works, and gives it back when the job ends; a
+lease left to run out (its process died) lets another process take the job over. An ended job's
+callback is sent under the same lease, so one process sends it. Listings are keyset pages (after or before a row id): jobs newest
 first, items in upload order.
 """
 
 from __future__ import annotations
 
-from sqlalchemy import func, select, update
+from datetime import timedelta
+
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
 
 from indexer.store.database import Store
@@ -75,11 +80,58 @@ def cancel_job(session: Session, job_id: int) -> bool:
     return True
 
 
-def claim_job(session: Session, job_id: int) -> bool:
-    """Mark a queued job running; False when it was cancelled (or ended) meanwhile."""
-    return bool(session.execute(update(EnrollmentJob).where(EnrollmentJob.id == job_id,
-                                                            EnrollmentJob.status.in_(PENDING))
-                                .values(status="running")).rowcount)
+def _lease_free(now):
+    """A job no process holds: never leased, released, or its lease run out."""
+    return or_(EnrollmentJob.lease_owner.is_(None), EnrollmentJob.lease_until.is_(None),
+               EnrollmentJob.lease_until < now)
+
+
+def claim_job(session: Session, job_id: int, owner: str, lease_s: float, *,
+              statuses: tuple[str, ...] = PENDING) -> str | None:
+    """Take the lease of job `job_id` for `owner` (a queued or running job is marked running) when
+    no live process holds it and its status is one of `statuses`. One compare-and-set UPDATE: of
+    processes racing for a job, one wins (SQLite's one writer; PostgreSQL re-reads the row once the
+    first commits). Returns the previous holder ('' when none), or None when not taken."""
+    now = utcnow()
+    previous = session.scalar(select(EnrollmentJob.lease_owner).where(EnrollmentJob.id == job_id))
+    values = {"lease_owner": owner, "lease_until": now + timedelta(seconds=lease_s)}
+    if statuses == PENDING:
+        values["status"] = "running"
+    taken = session.execute(update(EnrollmentJob).where(
+        EnrollmentJob.id == job_id, EnrollmentJob.status.in_(statuses), _lease_free(now)).values(**values)).rowcount
+    return (previous or "") if taken else None
+
+
+def claim_next_job(session: Session, owner: str, lease_s: float) -> tuple[int, str] | None:
+    """Lease the oldest queued or running job no live process holds: (job id, previous holder or
+    ''), or None. On PostgreSQL the candidates are read ``FOR UPDATE SKIP LOCKED``, so processes
+    looking at once take different jobs instead of queueing on one row."""
+    now = utcnow()
+    candidates = session.scalars(select(EnrollmentJob.id).where(
+        EnrollmentJob.status.in_(PENDING), _lease_free(now)).order_by(EnrollmentJob.id).limit(4)
+        .with_for_update(skip_locked=True)).all()
+    for job_id in candidates:
+        previous = claim_job(session, job_id, owner, lease_s)
+        if previous is not None:
+            return int(job_id), previous
+    return None
+
+
+def renew_lease(session: Session, job_id: int, owner: str, lease_s: float) -> bool:
+    """Extend `owner`'s lease of a job (its heartbeat); False when it was lost to another process."""
+    return bool(session.execute(update(EnrollmentJob).where(
+        EnrollmentJob.id == job_id, EnrollmentJob.lease_owner == owner)
+        .values(lease_until=utcnow() + timedelta(seconds=lease_s))).rowcount)
+
+
+def release_lease(session: Session, job_id: int, owner: str) -> None:
+    """Give a job's lease back (no-op when `owner` no longer holds it)."""
+    session.execute(update(EnrollmentJob).where(EnrollmentJob.id == job_id, EnrollmentJob.lease_owner == owner)
+                    .values(lease_owner=None, lease_until=None))
+
+
+def holds_lease(session: Session, job_id: int, owner: str) -> bool:
+    return session.scalar(select(EnrollmentJob.lease_owner).where(EnrollmentJob.id == job_id)) == owner
 
 
 def job_status(session: Session, job_id: int) -> str | None:

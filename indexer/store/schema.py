@@ -26,6 +26,7 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``api_keys``: only the sha256 of a key is stored; ``role`` is identify | enroll | admin.
 - ``enrollment_jobs`` / ``enrollment_items``: bulk enrollments, one item per uploaded file; an
   item's ``image_id`` is set in the same transaction that inserts the image (see identify.py).
+  ``lease_owner`` / ``lease_until``: the one process working a job (or sending its callback).
 - ``identification_log``: every query: time, key, result JSON, novel flag, latency, the kept query photo.
 - ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
   request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
@@ -231,6 +232,10 @@ class EnrollmentJob(Base):
     # POSTed the job summary once the job ends; `callback` is the delivery record (state, attempts, last answer).
     callback_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     callback: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # The process working the job (its worker, or its callback sender once ended) and until when;
+    # renewed while it works, free (null) or expired for any other process to take (migration 0008).
+    lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    lease_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
     items: Mapped[list[EnrollmentItem]] = relationship(
         back_populates="job", cascade="all, delete-orphan", passive_deletes=True,

@@ -204,6 +204,36 @@ def test_a_retry_enrolls_the_failed_items_again_as_a_new_job(server, keys, prepa
         assert_problem(field_app.post(f"/v1/enrollments/{original}/retry"), 403, type="forbidden")
 
 
+def test_two_retries_of_one_job_at_once_make_one_new_job(server, keys):
+    with server.client(keys.enroll) as client:
+        original = junk_job(client, 4)
+        wait_for(client, original)
+    answers: list = []
+    start = threading.Barrier(4)
+
+    def retry() -> None:
+        with server.client(keys.enroll) as own:
+            start.wait()
+            answers.append(own.post(f"/v1/enrollments/{original}/retry"))
+
+    threads = [threading.Thread(target=retry) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    accepted = [a for a in answers if a.status_code == 202]
+    assert len(answers) == 4 and len(accepted) == 1, [a.text for a in answers]
+    for answer in answers:
+        if answer.status_code != 202:
+            assert_problem(answer, 409, type="nothing-to-retry")
+    assert accepted[0].json()["total"] == 4
+    with server.client(keys.enroll) as client:
+        retries = [j for j in client.get("/v1/enrollments", params={"limit": 50}).json()["jobs"]
+                   if j["retry_of"] == original]
+        assert [j["id"] for j in retries] == [accepted[0].json()["id"]]
+        wait_for(client, accepted[0].json()["id"])
+
+
 def test_a_running_job_cannot_be_retried(server, keys, synth_crops):
     with server.client(keys.enroll) as client:
         job_id = real_job(client, synth_crops, 3, surface="EL-tree-1_frame-2")
