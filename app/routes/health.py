@@ -24,6 +24,9 @@ def healthz() -> Health:
 def readyz(service: ServiceDep) -> JSONResponse:
     """Readiness: the database answers, the descriptor model and vocabulary are loaded, the BoW
     index matches the database (same generation and size), the enrollment worker runs. 503 otherwise.
+    `status.index_generation` is the index's generation, `generation_lag` how many generations it
+    was behind the database when asked (then caught up), `last_catch_up` the last catch-up with
+    other processes' writes (generations, photos, ms).
     `status` names the served `descriptor` and, in `selection`, why it is served."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
@@ -38,9 +41,11 @@ def readyz(service: ServiceDep) -> JSONResponse:
         checks["model"] = True
         try:
             status = identifier.status()
-            if status["index_generation"] != status["database_generation"]:
-                identifier.ensure_consistent()  # another process enrolled or deleted: catch up
+            lag = status["database_generation"] - status["index_generation"]
+            if lag:
+                identifier.catch_up()  # another process enrolled or deleted: take its changes
                 status = identifier.status()
+            status["generation_lag"] = lag
             status["selection"] = served_selection(service.settings.descriptor,
                                                    status["companion_model"] or status["descriptor_model"],
                                                    service.settings.weights_dir)

@@ -36,7 +36,7 @@ def _delete_where(sync: IndexSync, image_ids_query: Select[tuple[int]], statemen
                 session.rollback()
                 return -1
             previous = store.index_generation(session)
-            generation = store.bump_index_generation(session)
+            generation = store.bump_index_generation(session, removed=ids)
         # Committed: the deletion stands. An index file that cannot be saved now (full disk) is
         # behind the database and is rebuilt on the next start; the index in memory is current.
         try:

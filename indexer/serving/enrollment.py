@@ -161,7 +161,7 @@ def _commit_image(store, surface_id: SurfaceTarget, digest: str, allow_duplicate
         if enrollment_item_id is not None:
             _mark_item_done(session, enrollment_item_id, record.id, target)
         previous = store.index_generation(session)
-        generation = store.bump_index_generation(session)
+        generation = store.bump_index_generation(session, added=[record.id])
         image_id = int(record.id)
     return previous, generation, image_id
 
@@ -266,7 +266,7 @@ def _undo_enrollment(sync: IndexSync, image_id: int, written: list[Path]) -> Non
     try:
         with store.session() as session:
             session.execute(delete(ImageRecord).where(ImageRecord.id == image_id))
-            generation = store.bump_index_generation(session)
+            generation = store.bump_index_generation(session, removed=[image_id])
     except Exception:  # the row stays (e.g. the database's disk is full too): index it
         log.warning("could not undo the enrollment of image %s; it stays enrolled", image_id)
         try:

@@ -269,6 +269,10 @@ class Identifier:
     def ensure_consistent(self) -> Consistency:
         return self.sync.ensure_consistent()
 
+    def catch_up(self) -> None:
+        """Take other processes' writes into the index (by the change log where it can)."""
+        self.sync.refresh_if_stale()
+
     @contextmanager
     def batch(self) -> Iterator[None]:
         """Index saves deferred to the end of the block (`IndexSync.batch`)."""
@@ -505,6 +509,7 @@ class Identifier:
             "indexed_images": index.ntotal, "stale_images": counts.stale_images,
             "index_kind": index.kind, "index_generation": index.generation,
             "database_generation": self.store.index_generation(),
+            "last_catch_up": self.sync.last_catch_up,
             "descriptor": self.maker.descriptor_name,
             "descriptor_model": self.descriptor_model, "companion_model": self.maker.companion_model,
             "images_without_companion": (0 if self.maker.companion_model is None else

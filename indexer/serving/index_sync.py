@@ -3,8 +3,11 @@
 The database is the source of truth; every committed change of the enrolled set bumps its
 ``index_generation``. The in-memory index then takes the change and the new generation and is
 saved atomically (temp file, fsync, rename); in a ``batch()`` the save happens once at the end.
-A stale index file (a crash between commit and save, another process enrolling) shows as a
-generation behind the database, and `ensure_consistent` rebuilds the index from the database.
+An index behind the database (another process enrolled or deleted) catches up by the index
+change log (`indexer.store.index_changes`): only the photos added or removed since are read, and
+the file is saved every `SAVE_EVERY` photos so caught up (or at the next own write). Where the log
+cannot say what changed, and for a stale or unreadable file, `ensure_consistent` rebuilds the index
+from the database.
 
 A save that meets a full disk leaves the previous file intact (the durable write removes its
 temporary file) and raises `StorageFull` from `apply` / `flush` / `rebuild`; the index in memory
@@ -16,17 +19,19 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from indexer.serving.storage_full import is_storage_full, storage_full_guard
-from indexer.store.bow_index import BowIndex, Consistency, ensure_consistent, rebuild_from_database
+from indexer.store.bow_index import BowIndex, Consistency, catch_up, ensure_consistent, rebuild_from_database
 from indexer.store.database import Store
 
 log = logging.getLogger("barkid.index")
 
 IndexChange = Callable[[BowIndex], object]
+SAVE_EVERY = 500  # photos caught up from other processes' writes between saves of the file
 
 
 class IndexSync:
@@ -48,6 +53,9 @@ class IndexSync:
         self.lock = threading.RLock()
         self._batch_depth = 0
         self._dirty = False
+        self._caught_up_unsaved = 0
+        # The last catch-up by the change log: generations behind, photos changed, milliseconds.
+        self.last_catch_up: dict[str, float] | None = None
 
     @property
     def path(self) -> Path:
@@ -88,12 +96,40 @@ class IndexSync:
             self._save()
 
     def refresh_if_stale(self) -> None:
-        """Another process changed the enrolled set: bring the index up to the database."""
+        """Another process changed the enrolled set: bring the index up to the database, by the
+        change log where it can say what changed, else by a rebuild."""
         if self.store.index_generation() == self.index.generation:
             return
         with self.lock:
-            if self.store.index_generation() != self.index.generation:
+            if self.store.index_generation() != self.index.generation and not self._catch_up():
                 self.ensure_consistent()
+
+    def _catch_up(self) -> bool:
+        """Apply the change log to the index in memory; False when it cannot (rebuild instead)."""
+        behind_from, started = self.index.generation, time.perf_counter()
+        changed = catch_up(self.index, self.store, descriptor_model=self.descriptor_model,
+                           vocabulary_version=self.vocabulary_version)
+        if changed is None:
+            return False
+        self.last_catch_up = {"generations": self.index.generation - behind_from, "photos": changed,
+                              "ms": round((time.perf_counter() - started) * 1000, 2)}
+        self._caught_up_unsaved += changed
+        if self.index.needs_rebuild():
+            self.rebuild()
+        elif self._caught_up_unsaved >= SAVE_EVERY and not self._batch_depth:
+            self._save_quietly()
+        else:
+            self._dirty = True
+        return True
+
+    def _save_quietly(self) -> None:
+        """Save a caught-up index; a full disk leaves it unsaved (the next save or start catches up)."""
+        try:
+            self._save()
+        except Exception as error:
+            if not is_storage_full(error):
+                raise
+            self._dirty = True
 
     @contextmanager
     def batch(self) -> Iterator[None]:
@@ -122,6 +158,12 @@ class IndexSync:
         the index (another process changed the enrolled set meanwhile), re-check the whole index
         against the database instead, so its changes are not hidden behind a matching number."""
         in_step = previous == self.index.generation
+        if not in_step and self.index.generation < previous and self._catch_up():
+            # the log (which holds this change too) brought the index to the database
+            self._dirty = True
+            if not self._batch_depth:
+                self._save_or_rebuild()
+            return
         change(self.index)
         self.index.generation = generation
         if not in_step:
@@ -143,3 +185,4 @@ class IndexSync:
         with storage_full_guard("the BoW index"):
             self.index.save(self.path)
         self._dirty = False
+        self._caught_up_unsaved = 0

@@ -22,6 +22,8 @@ class IdentifierStatus(TypedDict):
     index_kind: str
     index_generation: int
     database_generation: int
+    # The last catch-up with other processes' writes by the change log: generations, photos, ms.
+    last_catch_up: dict | None
     descriptor: str  # what is served: the backend's name (sift, deepbark, ...) or a fusion (sift+deepbark)
     descriptor_model: str  # the backend's model id (the BoW and the index are its)
     companion_model: str | None  # a fusion's learned model id, described at the backend's keypoints

@@ -41,6 +41,7 @@ from sqlalchemy import select
 from indexer.core.files import write_durable
 from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
+from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureRecord
 
 DEFAULT_FAST_THRESHOLD = 20_000  # docs/decisions/bow-index-type.md: PQ fast-scan + exact refinement from here
@@ -426,13 +427,17 @@ def index_tag(descriptor_model: str | None, vocabulary_version: str | None) -> s
 
 
 def database_bows(store: Store, descriptor_model: str | None = None,
-                  vocabulary_version: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """All BoW vectors in the database: ids (n,) int64 image ids, vectors (n, k) float32.
+                  vocabulary_version: str | None = None,
+                  image_ids: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """All BoW vectors in the database (of `image_ids` alone when given): ids (n,) int64 image
+    ids, vectors (n, k) float32.
 
     Only signatures of `descriptor_model` and `vocabulary_version` (any when None) with a BoW.
     """
     query = _signature_filter(select(SignatureRecord.image_id, SignatureRecord.bow),
                               descriptor_model, vocabulary_version)
+    if image_ids is not None:
+        query = query.where(SignatureRecord.image_id.in_(image_ids))
     with store.sessionmaker() as session:
         rows = session.execute(query.order_by(SignatureRecord.image_id)).all()
     if not rows:
@@ -470,6 +475,31 @@ def rebuild_from_database(store: Store, dim: int, path: Path | str | None = None
     return index
 
 
+READ_CHUNK = 500  # image ids per query when catching up
+
+
+def catch_up(index: BowIndex, store: Store, *, descriptor_model: str | None = None,
+             vocabulary_version: str | None = None) -> int | None:
+    """Bring `index` to the database's generation by the change log (`index_changes`): the BoW of
+    each photo added is read and added, each photo removed is dropped. Returns the photos changed,
+    or None (nothing done) when the log cannot say what changed: then rebuild."""
+    changes = changes_since(store, index.generation)
+    if changes is None:
+        return None
+    if changes.removed:
+        index.remove(changes.removed)
+    added = 0
+    for start in range(0, len(changes.added), READ_CHUNK):
+        ids, vectors = database_bows(store, descriptor_model, vocabulary_version,
+                                     image_ids=changes.added[start:start + READ_CHUNK])
+        if len(ids):
+            index.remove(ids)  # a photo already indexed (its own writer) is not held twice
+            index.add(ids, vectors)
+            added += len(ids)
+    index.generation = changes.generation
+    return added + len(changes.removed)
+
+
 @dataclass(frozen=True)
 class Consistency:
     """What `ensure_consistent` found: ``ok`` or why it rebuilt."""
@@ -504,7 +534,10 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
             reason = f"index dimension {index.dim} != vocabulary size {dim}"
         elif index.tag != tag:
             reason = f"index holds {index.tag!r}, expected {tag!r}"
-        elif index.generation != db_generation:
+        elif index.generation != db_generation and not (
+                index.generation < db_generation and index.tag == tag
+                and catch_up(index, store, descriptor_model=descriptor_model,
+                             vocabulary_version=vocabulary_version) is not None):
             reason = f"index generation {index.generation} != database generation {db_generation}"
         elif index.ids() != database_ids(store, descriptor_model, vocabulary_version):
             reason = "index ids differ from the database"

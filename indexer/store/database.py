@@ -15,7 +15,7 @@ import fcntl
 import json
 import os
 import stat
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.util import identity_key
 
+from indexer.store.index_changes import GENERATION_KEY, record_changes
 from indexer.store.schema import Base, Setting, utcnow
 
 DEFAULT_DATA_DIR = Path("data")
@@ -38,7 +39,7 @@ DATABASE_FILE = "barkid.sqlite"
 # Keys of the settings table used by the indexer.
 SETTING_THRESHOLD = "threshold"
 SETTING_THRESHOLD_INFO = "threshold_calibration"  # JSON: rates, counts, target, time
-SETTING_INDEX_GENERATION = "index_generation"
+SETTING_INDEX_GENERATION = GENERATION_KEY
 SETTING_VOCABULARY = "vocabulary_version"  # active vocabulary version (of the active model)
 SETTING_DESCRIPTOR_MODEL = "descriptor_model"  # model_id the signatures were computed with
 
@@ -227,12 +228,16 @@ class Store:
         locked = select(Setting.value).where(Setting.key == SETTING_INDEX_GENERATION).with_for_update()
         return int(session.scalars(locked).one())
 
-    def bump_index_generation(self, session: Session) -> int:
+    def bump_index_generation(self, session: Session, *, added: Iterable[int] = (),
+                              removed: Iterable[int] = ()) -> int:
         """Increment the index generation inside `session`'s transaction, atomically in the
         database (``value = value + 1``: concurrent writers each get their own number, none is
-        lost); returns the new value."""
+        lost), and log the image ids it `added` and `removed` (neither: an ``all`` change, which
+        processes catching up rebuild for; `index_changes`). Returns the new value."""
         incremented = cast(cast(Setting.value, Integer) + 1, Text)
-        return int(_upsert_setting(session, SETTING_INDEX_GENERATION, "1", incremented))
+        generation = int(_upsert_setting(session, SETTING_INDEX_GENERATION, "1", incremented))
+        record_changes(session, generation, added, removed)
+        return generation
 
     def dispose(self) -> None:
         self.engine.dispose()

@@ -30,6 +30,7 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``identification_log``: every query: time, key, result JSON, novel flag, latency, the kept query photo.
 - ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
   request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
+- ``index_changes``: the index change log: generation → the photos it added or removed.
 - ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
 
 SQLite is the default (``<data dir>/barkid.sqlite``, `indexer.store.database.default_database_url`) with foreign keys ON, WAL journal and
@@ -283,6 +284,22 @@ class IdentificationLog(Base):
     # The query photo (under the data dir) while kept, for drawing its matches; null when not kept.
     photo_path: Mapped[str | None] = mapped_column(String(500), nullable=True)
     photo_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True, index=True)
+
+
+class IndexChangeRecord(Base):
+    """One photo added to or removed from the enrolled set by the commit that moved
+    ``index_generation`` to `generation` (``change`` add | remove), or ``all`` (image_id null):
+    that generation changed what cannot be listed (a reindex), so a process catching up rebuilds.
+    Written in the transaction of the bump; a process whose index is at generation g applies the
+    rows of g+1 … (`indexer.store.index_changes`). Old rows are pruned."""
+
+    __tablename__ = "index_changes"
+    __table_args__ = NEVER_REUSED
+
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    generation: Mapped[int] = mapped_column(RowIdType, index=True)
+    image_id: Mapped[int | None] = mapped_column(RowIdType, nullable=True)
+    change: Mapped[str] = mapped_column(String(8))
 
 
 class IdempotencyRecord(Base):

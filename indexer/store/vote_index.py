@@ -35,6 +35,7 @@ from sqlalchemy import select
 from indexer.core.files import write_durable
 from indexer.store.blobs import decode_descriptors
 from indexer.store.database import Store
+from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureRecord
 
 KEYPOINT_BITS = 12  # up to 4,096 descriptors a photo
@@ -322,17 +323,24 @@ def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str,
 
 
 def catch_up(index: VoteIndex, store: Store, descriptor_model: str) -> tuple[int, int]:
-    """Bring the index to the database by the difference of photo sets: photos added are read and
-    added, photos gone are removed; rebuilt when n outgrows its kind. Returns (added, removed)."""
+    """Bring the index to the database by the index change log (`index_changes`), else — where
+    the log cannot say — by the difference of photo sets: photos added are read and added, photos
+    gone are removed; rebuilt when n outgrows its kind. Returns (added, removed)."""
     generation = store.index_generation()
     if generation == index.generation and index.tag == descriptor_model:
         return 0, 0
     if index.tag != descriptor_model:
         rebuild_from_database(index, store, descriptor_model)
         return index.ntotal, 0
-    wanted = {i for i, _ in _rows(store, descriptor_model)}
+    changes = changes_since(store, index.generation) if index.generation < generation else None
     have = index.image_ids()
-    added, gone = sorted(wanted - have), sorted(have - wanted)
+    if changes is not None and len(changes.added) <= READ_CHUNK * 20:
+        generation = changes.generation
+        added = sorted({i for i, _ in _rows(store, descriptor_model, changes.added)} - have)
+        gone = sorted(have.intersection(changes.removed))
+    else:
+        wanted = {i for i, _ in _rows(store, descriptor_model)}
+        added, gone = sorted(wanted - have), sorted(have - wanted)
     index.remove(gone)
     _add_from_database(index, store, descriptor_model, added)
     index.generation = generation
