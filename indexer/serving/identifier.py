@@ -58,7 +58,7 @@ from indexer.serving.enrollment import enroll_image
 from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
-from indexer.serving.kept_identifications import expiry, keep_query_photo, purge_expired_photos
+from indexer.serving.kept_identifications import expiry, keep_query_photo, log_candidates, purge_expired_photos
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.prefilter import PREFILTERS, VotePrefilter
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
@@ -353,6 +353,7 @@ class Identifier:
                                             photo_expires_at=expiry(keep_photo_days) if keep else None)
                     session.add(row)
                     session.flush()
+                    log_candidates(session, row)
                     result.identification_id = row.id
             purge_expired_photos(self.store)
         return result

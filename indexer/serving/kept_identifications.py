@@ -21,7 +21,7 @@ from indexer.core.imageio import read_image
 from indexer.serving.errors import MissingSignature, UnknownImage
 from indexer.serving.match_image import draw_matches
 from indexer.store.database import Store
-from indexer.store.schema import IdentificationLog
+from indexer.store.schema import IdentificationCandidate, IdentificationLog
 
 PHOTO_DIR = "identifications"
 # Expired photos removed per identification, so a backlog never holds one request up for long.
@@ -79,13 +79,6 @@ def identification_matches_png(store: Store, row: IdentificationLog, image_id: i
                         max_side=max_side)
 
 
-# Log rows read per batch, and at most per page, while looking for a tree's sightings: the tree is
-# inside each row's result JSON, so a page reads rows newest first until it is full or this many
-# were read (then it ends early, with a cursor to go on from).
-SIGHTING_BATCH = 200
-SIGHTING_SCAN = 2000
-
-
 @dataclass(frozen=True)
 class Sighting:
     """One logged identification in which a tree reached the threshold."""
@@ -113,29 +106,39 @@ def sighting_in(row: IdentificationLog, tree_id: int) -> Sighting | None:
                     row.photo_path is not None, int(mine.get("image_id", 0)))
 
 
-def sightings_of(session: Session, tree_id: int, key_id: int | None, before_id: int | None, limit: int,
-                 scan: int = SIGHTING_SCAN) -> tuple[list[Sighting], int | None]:
+def sighted_trees(result: dict | None) -> dict[int, float]:
+    """tree id -> score of each candidate of a logged result at or above its threshold (the rows of
+    `identification_candidates` written with the log row)."""
+    result = result or {}
+    threshold = result.get("threshold", 0) or 0
+    found: dict[int, float] = {}
+    for candidate in result.get("candidates") or []:
+        tree_id, score = candidate.get("tree_id"), candidate.get("score", 0)
+        if isinstance(tree_id, int) and isinstance(score, (int, float)) and score >= threshold:
+            found.setdefault(tree_id, float(score))
+    return found
+
+
+def log_candidates(session: Session, row: IdentificationLog) -> None:
+    """Write the sightings of a flushed log row (in its transaction)."""
+    session.add_all([IdentificationCandidate(identification_id=row.id, tree_id=tree_id, key_id=row.key_id,
+                                             score=score) for tree_id, score in sighted_trees(row.result).items()])
+
+
+def sightings_of(session: Session, tree_id: int, key_id: int | None, before_id: int | None,
+                 limit: int) -> tuple[list[Sighting], int | None]:
     """Sightings of `tree_id`, newest first, in identifications older than `before_id` (None: from
-    the newest), asked for by `key_id` (None: by any key). Returns up to `limit` of them and the id
-    to go on before (None when the log is read to its end)."""
-    found: list[Sighting] = []
-    read = 0
-    while True:
-        query = select(IdentificationLog).order_by(IdentificationLog.id.desc()).limit(SIGHTING_BATCH)
-        if before_id is not None:
-            query = query.where(IdentificationLog.id < before_id)
-        if key_id is not None:
-            query = query.where(IdentificationLog.key_id == key_id)
-        rows = session.scalars(query).all()
-        for row in rows:
-            before_id = row.id
-            read += 1
-            sighting = sighting_in(row, tree_id)
-            if sighting is not None:
-                found.append(sighting)
-                if len(found) == limit:
-                    return found, before_id
-            if read >= scan:
-                return found, before_id
-        if len(rows) < SIGHTING_BATCH:
-            return found, None
+    the newest), asked for by `key_id` (None: by any key): found by the index on
+    `identification_candidates`, then only their `limit` log rows read. Returns them and the id to
+    go on before (None when there are no more)."""
+    query = select(IdentificationCandidate.identification_id).where(IdentificationCandidate.tree_id == tree_id)
+    if key_id is not None:
+        query = query.where(IdentificationCandidate.key_id == key_id)
+    if before_id is not None:
+        query = query.where(IdentificationCandidate.identification_id < before_id)
+    ids = list(session.scalars(query.order_by(IdentificationCandidate.identification_id.desc()).limit(limit + 1)))
+    page = ids[:limit]
+    rows = session.scalars(select(IdentificationLog).where(IdentificationLog.id.in_(page))
+                           .order_by(IdentificationLog.id.desc())).all() if page else []
+    found = [s for s in (sighting_in(row, tree_id) for row in rows) if s is not None]
+    return found, (page[-1] if len(ids) > limit else None)

@@ -28,6 +28,8 @@ blobs next to their shape, so any language can read them back without pickle):
   item's ``image_id`` is set in the same transaction that inserts the image (see identify.py).
   ``lease_owner`` / ``lease_until``: the one process working a job (or sending its callback).
 - ``identification_log``: every query: time, key, result JSON, novel flag, latency, the kept query photo.
+- ``identification_candidates``: (identification, tree, score) of every tree an identification
+  saw at or above the threshold: the trees' sightings, indexed by tree.
 - ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
   request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
 - ``index_changes``: the index change log: generation → the photos it added or removed.
@@ -300,6 +302,27 @@ class IndexChangeRecord(Base):
     generation: Mapped[int] = mapped_column(RowIdType, index=True)
     image_id: Mapped[int | None] = mapped_column(RowIdType, nullable=True)
     change: Mapped[str] = mapped_column(String(8))
+
+
+class IdentificationCandidate(Base):
+    """A tree at or above the threshold in one logged identification (a sighting of it): written
+    with the log row, so a tree's sightings are read by the index on (tree, identification)
+    instead of from every row's result JSON. `key_id` is the log row's, for a key's own listing.
+    No foreign key to the tree: a tree deleted meanwhile must not fail the identification, and its
+    id is never given again."""
+
+    __tablename__ = "identification_candidates"
+    __table_args__ = (
+        Index("ix_identification_candidates_tree", "tree_id", "identification_id"),
+        Index("ix_identification_candidates_tree_key", "tree_id", "key_id", "identification_id"),
+    )
+
+    identification_id: Mapped[int] = mapped_column(
+        RowIdType, ForeignKey("identification_log.id", ondelete="CASCADE"), primary_key=True)
+    tree_id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    key_id: Mapped[int | None] = mapped_column(
+        RowIdType, ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True)
+    score: Mapped[float] = mapped_column(Float)
 
 
 class IdempotencyRecord(Base):
