@@ -100,6 +100,19 @@ def test_compose_runs_the_service_after_a_healthy_postgres():
     assert barkid["environment"]["BARKID_DEMO_IF_EMPTY"].endswith(":-false}")
 
 
+def test_compose_runs_three_replicas_behind_one_proxy_port_on_one_shared_volume():
+    services = compose()["services"]
+    barkid, proxy = services["barkid"], services["proxy"]
+    assert barkid["deploy"]["replicas"] == "${BARKID_REPLICAS:-3}"
+    assert "ports" not in barkid  # reached through the proxy only
+    assert proxy["image"].split(":")[0] == "caddy" and proxy["ports"] == ["${BARKID_PORT:-8000}:8000"]
+    source, target = proxy["volumes"][0].split(":")[:2]
+    assert target == "/etc/caddy/Caddyfile"
+    caddyfile = (REPO / source).read_text()
+    assert "dynamic a" in caddyfile and "name barkid" in caddyfile and "port 8000" in caddyfile
+    assert [v.split(":")[1] for v in barkid["volumes"]] == ["/data"]  # one volume, shared by every replica
+
+
 def test_the_documented_first_admin_key_command_names_the_compose_service():
     command = "docker compose exec barkid barkid keys create --role admin"
     assert "barkid" in compose()["services"]
