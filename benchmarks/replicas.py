@@ -7,7 +7,7 @@ DATA_DIR is a service data dir with an enrolled registry (its `barkid.sqlite`, B
 files; e.g. the 10,000-photo one of `benchmarks/registry.py`): it is copied into W once and never
 written. Then, per mode, a follower process loads the BoW index and the vote index of the served
 model as a service does and polls the database generation every 2 ms (what every identify does,
-`IndexSync.refresh_if_stale` and `VotePrefilter.refresh`); the leader — this process — enrolls
+`IndexSync.refresh_if_stale` and `VotePrefilter.refresh`, one FAISS thread); the leader — this process — enrolls
 `--writes` photos one at a time: each a new tree and surface holding a copy of an enrolled photo's
 real signature rows (SIFT and its companion), committed with its generation bump as enrollment
 commits it. The follower reports, per generation, when its indexes held the photo and the CPU time
@@ -33,6 +33,7 @@ import sys
 import time
 from pathlib import Path
 
+import faiss
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,7 +78,9 @@ def served(store: Store) -> tuple[str, str, int]:
 
 
 def follow(data: Path) -> None:
-    """The follower: load both indexes, then poll and catch up, one JSON line per generation."""
+    """The follower: load both indexes, then poll and catch up, one JSON line per generation.
+    One FAISS thread, as the service runs (`Identifier(faiss_threads=1)`)."""
+    faiss.omp_set_num_threads(1)
     store = Store(data_dir=data, upgrade=False)
     model, vocabulary, k = served(store)
     index, _ = ensure_consistent(store, k, descriptor_model=model, vocabulary_version=vocabulary)
@@ -135,7 +138,7 @@ def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
         rng = np.random.default_rng(seed)
         delays, cpu = [], []
         for n in range(writes):
-            generation, committed = enroll_copy(store, int(rng.choice(ids)), f"{mode}-{seed}-{n}", mode == "log")
+            generation, committed = enroll_copy(store, int(rng.choice(ids)), f"{mode}-{time.time_ns()}-{n}", mode == "log")
             while True:
                 line = json.loads(follower.stdout.readline())
                 if line["generation"] >= generation:
