@@ -514,9 +514,10 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
                       fast_threshold: int = DEFAULT_FAST_THRESHOLD) -> tuple[BowIndex, Consistency]:
     """Load the index at `path` (default: beside the database) and check it against the database.
 
-    Rebuilds (and saves) from the database when the file is missing or corrupt, its dimension
-    differs from `dim`, its tag (descriptor model | vocabulary) differs, its generation differs
-    from the database's, its id set differs, or its kind no longer fits its size (a flat file
+    A file behind the database is caught up by the index change log (and saved). Rebuilds (and
+    saves) from the database when the file is missing or corrupt, its dimension differs from
+    `dim`, its tag (descriptor model | vocabulary) differs, its generation differs from the
+    database's and the log cannot say what changed, its id set differs, or its kind no longer fits its size (a flat file
     of a collection now past fast_threshold becomes pqfs).
     Returns the index to use and what was done.
     """
@@ -528,7 +529,7 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
     except IndexCorrupt as exc:
         reason = f"index file unreadable: {exc}"
     else:
-        db_generation = store.index_generation()
+        db_generation, file_generation = store.index_generation(), index.generation
         tag = index_tag(descriptor_model, vocabulary_version)
         if index.dim != dim:
             reason = f"index dimension {index.dim} != vocabulary size {dim}"
@@ -543,6 +544,9 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
             reason = "index ids differ from the database"
         elif index.needs_rebuild():
             reason = f"index kind {index.kind} does not fit {index.ntotal} vectors"
+        elif index.generation != file_generation:  # caught up: the file takes the change too
+            index.save(path)
+            return index, Consistency(False, f"caught up from generation {file_generation} by the change log")
         else:
             return index, Consistency(False, "ok")
     index = rebuild_from_database(store, dim, path, descriptor_model=descriptor_model,

@@ -291,9 +291,10 @@ def test_bad_input_is_refused_and_changes_nothing(forest):
     assert (count(forest.store, ImageRecord), forest.store.index_generation()) == (images, generation)
 
 
-def test_a_crash_between_commit_and_index_save_is_repaired_on_start(forest):
+def test_a_crash_between_commit_and_index_save_is_caught_up_on_start(forest):
     """Committed in the database, index file not yet saved (as after a SIGKILL): the next
-    start sees the generation behind and rebuilds, so the photo is searchable."""
+    start sees the generation behind and catches the file up by the index change log (no
+    rebuild), so the photo is searchable."""
     spare = forest.spare[0]
     with forest.identifier.batch():  # the index save is deferred to the end of the block
         image_id = forest.identifier.enroll_image(forest.surface_ids[spare.surface_label], spare.path.read_bytes(),
@@ -301,7 +302,7 @@ def test_a_crash_between_commit_and_index_save_is_repaired_on_start(forest):
         on_disk = json.loads(forest.store.index_path.with_name(forest.store.index_path.name + ".json").read_text())
         assert on_disk["generation"] < forest.store.index_generation()
         restarted = Identifier.open(forest.store, backend=forest.identifier.backend)
-        assert restarted.last_consistency.rebuilt and "generation" in restarted.last_consistency.reason
+        assert not restarted.last_consistency.rebuilt and "change log" in restarted.last_consistency.reason
         assert image_id in restarted.index.ids()
     assert Identifier.open(forest.store, backend=forest.identifier.backend).last_consistency.reason == "ok"
 
