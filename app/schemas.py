@@ -364,6 +364,5 @@ class TreeSightingList(BaseModel):
                                                                "next_cursor": None}]})
 
     tree_id: int
-    sightings: list[TreeSighting] = Field(description="Newest first; a page may hold fewer than `limit` "
-                                          "(the log is read a bounded stretch per page) and still have a next one")
+    sightings: list[TreeSighting] = Field(description="Newest first; `limit` of them while there are more")
     next_cursor: str | None = Field(None, description="Send as `cursor` for the next page (null: the last page)")
