@@ -7,7 +7,7 @@ DATA_DIR is a service data dir with an enrolled registry (its `barkid.sqlite`, B
 files; e.g. the 10,000-photo one of `benchmarks/registry.py`): it is copied into W once and never
 written. Then, per mode, a follower process loads the BoW index and the vote index of the served
 model as a service does and polls the database generation every 2 ms (what every identify does,
-`IndexSync.refresh_if_stale` and `VotePrefilter.refresh`, one FAISS thread); the leader — this process — enrolls
+`IndexSync.refresh_if_stale` and `VotePrefilter.refresh`, one FAISS thread); the writer — this process — enrolls
 `--writes` photos one at a time: each a new tree and surface holding a copy of an enrolled photo's
 real signature rows (SIFT and its companion), committed with its generation bump as enrollment
 commits it. The follower reports, per generation, when its indexes held the photo and the CPU time
@@ -18,7 +18,7 @@ photo); `rebuild` — the bump lists nothing, so the follower does what it did b
 BoW index rebuilt from every BoW row, the vote index by the difference of photo sets.
 
 Prints one line per mode `replicas mode=M photos=N catchup_p50_ms=.. catchup_p95_ms=..
-cpu_per_write_ms=..` (delay = the follower's caught-up instant − the leader's commit instant, one
+cpu_per_write_ms=..` (delay = the follower's caught-up instant − the writer's commit instant, one
 clock), the CPU and ISA, and last `replicas photos=N catchup_p95_ms=X cpu_per_write_ms=Y` of the
 log mode.
 """
