@@ -82,13 +82,13 @@ def database_vectors(db_folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
     from indexer.store.bow_index import l2_normalise
     from indexer.store.database import Store
-    from indexer.store.schema import ImageRecord, SignatureRecord
+    from indexer.store.schema import ImageRecord, SignatureBow, SignatureRecord
 
     store = Store(f"sqlite:///{db_folder / 'barkid.sqlite'}", db_folder, upgrade=False)
     with store.sessionmaker() as session:
-        rows = session.execute(select(SignatureRecord.image_id, SignatureRecord.bow, ImageRecord.sha256)
+        rows = session.execute(select(SignatureRecord.image_id, SignatureBow.bow, ImageRecord.sha256)
                                .join(ImageRecord, ImageRecord.id == SignatureRecord.image_id)
-                               .where(SignatureRecord.bow.is_not(None))).all()
+                               .join(SignatureBow, SignatureBow.signature_id == SignatureRecord.id)).all()
     store.dispose()
     ids = np.fromiter((r[0] for r in rows), np.int64, len(rows))
     vectors = l2_normalise(np.stack([np.frombuffer(r[1], "<f4") for r in rows]))

@@ -152,7 +152,7 @@ def add_filler(store, identifier, first: int, n_filler: int, layouts: list[np.nd
     one transaction per FILLER_CHUNK photos (a build interrupted between chunks resumes)."""
     from indexer.core.matching import spatial_neighbours
     from indexer.store.blobs import encode_bow, encode_keypoints, encode_neighbours
-    from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+    from indexer.store.schema import ImageRecord, SignatureBow, SignatureRecord, Surface, Tree
 
     cols, dtype = descriptor
     neighbour_pool = [encode_neighbours(spatial_neighbours(kp, identifier.gv_alpha)) for kp in layouts]
@@ -182,13 +182,16 @@ def add_filler(store, identifier, first: int, n_filler: int, layouts: list[np.nd
                 {"id": image0 + j, "surface_id": surface0 + (start + j) // 10 - s_lo,
                  "sha256": f"{FILLER_PREFIX}{seed:015x}{start + j:048x}", "width": 1600, "height": 1200,
                  "bytes": 1_800_000} for j in range(count)])
+            signature0 = _next_id(session, SignatureRecord)
             session.execute(insert(SignatureRecord), [
-                {"image_id": image0 + j, "descriptor_model": identifier.descriptor_model,
+                {"id": signature0 + j, "image_id": image0 + j, "descriptor_model": identifier.descriptor_model,
                  "vocabulary_version": identifier.vocabulary_version, "n": n,
                  "keypoints": keypoint_pool[which[j]], "descriptor_rows": n, "descriptor_cols": cols,
                  "descriptor_dtype": dtype, "descriptors": descriptors[j].tobytes(),
-                 "bow": encode_bow(bows[j]), "neighbours_alpha": identifier.gv_alpha,
+                 "neighbours_alpha": identifier.gv_alpha,
                  "neighbours": neighbour_pool[which[j]]} for j in range(count)])
+            session.execute(insert(SignatureBow), [{"signature_id": signature0 + j, "bow": encode_bow(bows[j])}
+                                                   for j in range(count)])
             store.bump_index_generation(session)
         bar.update(count)
     bar.close()

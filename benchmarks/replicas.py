@@ -44,7 +44,7 @@ from indexer.serving.index_sync import IndexSync  # noqa: E402
 from indexer.serving.prefilter import VotePrefilter  # noqa: E402
 from indexer.store.bow_index import ensure_consistent  # noqa: E402
 from indexer.store.database import SETTING_VOCABULARY, Store  # noqa: E402
-from indexer.store.schema import ImageRecord, Setting, SignatureRecord, Surface, Tree  # noqa: E402
+from indexer.store.schema import ImageRecord, Setting, SignatureBow, SignatureRecord, Surface, Tree  # noqa: E402
 
 FILES = ("barkid.sqlite", "barkid.bow.faiss", "barkid.bow.faiss.json", "barkid.votes.faiss",
          "barkid.votes.faiss.json", "barkid.votes.faiss.photos.npz")
@@ -72,8 +72,8 @@ def served(store: Store) -> tuple[str, str, int]:
         key, vocabulary = session.query(Setting.key, Setting.value).filter(
             Setting.key.like(f"{SETTING_VOCABULARY}:%")).order_by(Setting.key).first()
         model = key.split(":", 1)[1]
-        row = session.query(SignatureRecord.bow).filter(SignatureRecord.descriptor_model == model,
-                                                        SignatureRecord.bow.is_not(None)).first()
+        row = session.query(SignatureBow.bow).join(SignatureRecord, SignatureRecord.id == SignatureBow.signature_id
+                                                   ).filter(SignatureRecord.descriptor_model == model).first()
     return model, vocabulary, len(row[0]) // 4
 
 

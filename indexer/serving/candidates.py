@@ -9,7 +9,7 @@ from sqlalchemy import select
 
 from indexer.store.blobs import decode_bow, decode_descriptors, decode_keypoints, decode_neighbours
 from indexer.store.database import Store
-from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+from indexer.store.schema import ImageRecord, SignatureBow, SignatureRecord, Surface, Tree
 
 
 @dataclass
@@ -89,7 +89,8 @@ def other_photos(store: Store, surface_ids: list[int], known: set[int], *, descr
                 chosen.append(image_id)
         out = dict.fromkeys(chosen, 0.0)
         if query_bow is not None and chosen:
-            bows = select(SignatureRecord.image_id, SignatureRecord.bow).where(
+            bows = select(SignatureRecord.image_id, SignatureBow.bow).join(
+                SignatureBow, SignatureBow.signature_id == SignatureRecord.id).where(
                 SignatureRecord.descriptor_model == descriptor_model, SignatureRecord.image_id.in_(chosen))
             for image_id, bow in session.execute(bows):
                 if bow is not None:

@@ -42,7 +42,7 @@ from indexer.core.files import write_durable
 from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
 from indexer.store.index_changes import changes_since
-from indexer.store.schema import SignatureRecord
+from indexer.store.schema import SignatureBow, SignatureRecord
 
 DEFAULT_FAST_THRESHOLD = 20_000  # docs/decisions/bow-index-type.md: PQ fast-scan + exact refinement from here
 DEFAULT_PQ_DIMS = 2  # dimensions per 4-bit sub-quantiser: m = 500 for k = 1000 words
@@ -414,7 +414,7 @@ def _ivf_ids(index: faiss.IndexIVF) -> np.ndarray:
 
 
 def _signature_filter(query, descriptor_model: str | None, vocabulary_version: str | None):
-    query = query.where(SignatureRecord.bow.is_not(None))
+    query = query.join(SignatureBow, SignatureBow.signature_id == SignatureRecord.id)
     if descriptor_model is not None:
         query = query.where(SignatureRecord.descriptor_model == descriptor_model)
     if vocabulary_version is not None:
@@ -434,7 +434,7 @@ def database_bows(store: Store, descriptor_model: str | None = None,
 
     Only signatures of `descriptor_model` and `vocabulary_version` (any when None) with a BoW.
     """
-    query = _signature_filter(select(SignatureRecord.image_id, SignatureRecord.bow),
+    query = _signature_filter(select(SignatureRecord.image_id, SignatureBow.bow),
                               descriptor_model, vocabulary_version)
     if image_ids is not None:
         query = query.where(SignatureRecord.image_id.in_(image_ids))

@@ -16,7 +16,8 @@ blobs next to their shape, so any language can read them back without pickle):
   ``keypoints`` float32 (n, 4) rows (x, y, size, angle) in the photo's pixel frame, ``n`` rows;
   ``descriptors`` a (``descriptor_rows``, ``descriptor_cols``) array of ``descriptor_dtype``
   (``uint8`` for SIFT, whose values are integers 0..255, ``float16`` for learned l2-normalised
-  descriptors); ``bow`` float32 (k,) TF-IDF l2-normalised vector of ``vocabulary_version``.
+  descriptors); ``bow`` float32 (k,) TF-IDF l2-normalised vector of ``vocabulary_version``, in
+  ``signature_bows`` (one row per signature that has one), apart from the descriptors.
   ``neighbours``: int16 (n, a) the a = min(alpha, n − 1) spatial nearest keypoints of each keypoint
   (GV's neighbourhoods, computed once at enrollment), ``neighbours_alpha`` the alpha used.
   One row per (image, descriptor model).
@@ -162,7 +163,6 @@ class SignatureRecord(Base):
     descriptor_cols: Mapped[int] = mapped_column(Integer)
     descriptor_dtype: Mapped[str] = mapped_column(String(16))
     descriptors: Mapped[bytes] = mapped_column(LargeBinary)
-    bow: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     # GV's spatial neighbours, precomputed once: int16 (n, neighbours_alpha') blob, the
     # `neighbours_alpha` nearest other keypoints of each keypoint (derived data, recomputed when
     # GV's alpha differs).
@@ -171,6 +171,35 @@ class SignatureRecord(Base):
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     image: Mapped[ImageRecord] = relationship(back_populates="signatures")
+    # Loaded with the signature (a join), so `bow` reads as a column did, sessions closed or not.
+    bow_row: Mapped[SignatureBow | None] = relationship(
+        cascade="all, delete-orphan", passive_deletes=True, uselist=False, lazy="joined")
+
+    @property
+    def bow(self) -> bytes | None:
+        """The BoW blob, float32 (k,) (kept in `signature_bows`; None: no BoW)."""
+        return None if self.bow_row is None else self.bow_row.bow
+
+    @bow.setter
+    def bow(self, value: bytes | None) -> None:
+        if value is None:
+            self.bow_row = None
+        elif self.bow_row is None:
+            self.bow_row = SignatureBow(bow=value)
+        else:
+            self.bow_row.bow = value
+
+
+class SignatureBow(Base):
+    """The BoW vector of a signature, in a table of its own (migration 0011): an index rebuild
+    reads these rows alone. In the signature's row it lay after the descriptor blob, so SQLite
+    read every descriptor's overflow pages to reach it."""
+
+    __tablename__ = "signature_bows"
+
+    signature_id: Mapped[int] = mapped_column(
+        RowIdType, ForeignKey("signatures.id", ondelete="CASCADE"), primary_key=True)
+    bow: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class VocabularyRecord(Base):

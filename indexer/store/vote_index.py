@@ -36,7 +36,7 @@ from indexer.core.files import write_durable
 from indexer.store.blobs import decode_descriptors
 from indexer.store.database import Store
 from indexer.store.index_changes import changes_since
-from indexer.store.schema import SignatureRecord
+from indexer.store.schema import SignatureBow, SignatureRecord
 
 KEYPOINT_BITS = 12  # up to 4,096 descriptors a photo
 FORMAT = "barkid-vote-index/1"
@@ -278,7 +278,8 @@ class VoteIndex:
 def _rows(store: Store, descriptor_model: str, image_ids: list[int] | None = None) -> list[tuple[int, int]]:
     """(image id, descriptor count) of every signature of the model (that has a BoW)."""
     query = (select(SignatureRecord.image_id, SignatureRecord.descriptor_rows)
-             .where(SignatureRecord.descriptor_model == descriptor_model, SignatureRecord.bow.is_not(None)))
+             .join(SignatureBow, SignatureBow.signature_id == SignatureRecord.id)
+             .where(SignatureRecord.descriptor_model == descriptor_model))
     if image_ids is not None:
         query = query.where(SignatureRecord.image_id.in_(image_ids))
     with store.sessionmaker() as session:
