@@ -116,7 +116,8 @@ def test_every_enrollment_answered_201_is_stored_exactly_once(servers, enrolled)
     assert sorted(r[0] for r in rows) == sorted(enrolled["images"])
     assert len({(r[1], r[2]) for r in rows}) == len(rows)  # no photo twice on a surface
     assert len(rows) == len(SURFACES) * PHOTOS_PER_SURFACE
-    [(signatures,)] = query_rows(database, f"SELECT count(*) FROM signatures WHERE bow IS NOT NULL AND image_id IN "
+    [(signatures,)] = query_rows(database, "SELECT count(*) FROM signatures s JOIN signature_bows b "
+                                           f"ON b.signature_id = s.id WHERE s.image_id IN "
                                            f"({','.join(str(r[0]) for r in rows)})")
     assert signatures == len(rows)  # one searchable signature each (a fusion's companion rows carry no BoW)
     before, after = enrolled["generations"]
