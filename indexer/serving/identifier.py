@@ -58,7 +58,7 @@ from indexer.serving.enrollment import enroll_image
 from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
-from indexer.serving.kept_identifications import expiry, keep_query_photo, purge_expired_photos
+from indexer.serving.kept_identifications import expiry, keep_query_photo, log_candidates, purge_expired_photos
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.prefilter import PREFILTERS, VotePrefilter
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
@@ -269,6 +269,10 @@ class Identifier:
     def ensure_consistent(self) -> Consistency:
         return self.sync.ensure_consistent()
 
+    def catch_up(self) -> None:
+        """Take other processes' writes into the index (by the change log where it can)."""
+        self.sync.refresh_if_stale()
+
     @contextmanager
     def batch(self) -> Iterator[None]:
         """Index saves deferred to the end of the block (`IndexSync.batch`)."""
@@ -349,6 +353,7 @@ class Identifier:
                                             photo_expires_at=expiry(keep_photo_days) if keep else None)
                     session.add(row)
                     session.flush()
+                    log_candidates(session, row)
                     result.identification_id = row.id
             purge_expired_photos(self.store)
         return result
@@ -505,6 +510,7 @@ class Identifier:
             "indexed_images": index.ntotal, "stale_images": counts.stale_images,
             "index_kind": index.kind, "index_generation": index.generation,
             "database_generation": self.store.index_generation(),
+            "last_catch_up": self.sync.last_catch_up,
             "descriptor": self.maker.descriptor_name,
             "descriptor_model": self.descriptor_model, "companion_model": self.maker.companion_model,
             "images_without_companion": (0 if self.maker.companion_model is None else

@@ -41,7 +41,8 @@ from sqlalchemy import select
 from indexer.core.files import write_durable
 from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
-from indexer.store.schema import SignatureRecord
+from indexer.store.index_changes import changes_since
+from indexer.store.schema import SignatureBow, SignatureRecord
 
 DEFAULT_FAST_THRESHOLD = 20_000  # docs/decisions/bow-index-type.md: PQ fast-scan + exact refinement from here
 DEFAULT_PQ_DIMS = 2  # dimensions per 4-bit sub-quantiser: m = 500 for k = 1000 words
@@ -413,7 +414,7 @@ def _ivf_ids(index: faiss.IndexIVF) -> np.ndarray:
 
 
 def _signature_filter(query, descriptor_model: str | None, vocabulary_version: str | None):
-    query = query.where(SignatureRecord.bow.is_not(None))
+    query = query.join(SignatureBow, SignatureBow.signature_id == SignatureRecord.id)
     if descriptor_model is not None:
         query = query.where(SignatureRecord.descriptor_model == descriptor_model)
     if vocabulary_version is not None:
@@ -426,13 +427,17 @@ def index_tag(descriptor_model: str | None, vocabulary_version: str | None) -> s
 
 
 def database_bows(store: Store, descriptor_model: str | None = None,
-                  vocabulary_version: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """All BoW vectors in the database: ids (n,) int64 image ids, vectors (n, k) float32.
+                  vocabulary_version: str | None = None,
+                  image_ids: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """All BoW vectors in the database (of `image_ids` alone when given): ids (n,) int64 image
+    ids, vectors (n, k) float32.
 
     Only signatures of `descriptor_model` and `vocabulary_version` (any when None) with a BoW.
     """
-    query = _signature_filter(select(SignatureRecord.image_id, SignatureRecord.bow),
+    query = _signature_filter(select(SignatureRecord.image_id, SignatureBow.bow),
                               descriptor_model, vocabulary_version)
+    if image_ids is not None:
+        query = query.where(SignatureRecord.image_id.in_(image_ids))
     with store.sessionmaker() as session:
         rows = session.execute(query.order_by(SignatureRecord.image_id)).all()
     if not rows:
@@ -470,6 +475,31 @@ def rebuild_from_database(store: Store, dim: int, path: Path | str | None = None
     return index
 
 
+READ_CHUNK = 500  # image ids per query when catching up
+
+
+def catch_up(index: BowIndex, store: Store, *, descriptor_model: str | None = None,
+             vocabulary_version: str | None = None) -> int | None:
+    """Bring `index` to the database's generation by the change log (`index_changes`): the BoW of
+    each photo added is read and added, each photo removed is dropped. Returns the photos changed,
+    or None (nothing done) when the log cannot say what changed: then rebuild."""
+    changes = changes_since(store, index.generation)
+    if changes is None:
+        return None
+    if changes.removed:
+        index.remove(changes.removed)
+    added = 0
+    for start in range(0, len(changes.added), READ_CHUNK):
+        ids, vectors = database_bows(store, descriptor_model, vocabulary_version,
+                                     image_ids=changes.added[start:start + READ_CHUNK])
+        if len(ids):
+            index.remove(ids)  # a photo already indexed (its own writer) is not held twice
+            index.add(ids, vectors)
+            added += len(ids)
+    index.generation = changes.generation
+    return added + len(changes.removed)
+
+
 @dataclass(frozen=True)
 class Consistency:
     """What `ensure_consistent` found: ``ok`` or why it rebuilt."""
@@ -484,9 +514,10 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
                       fast_threshold: int = DEFAULT_FAST_THRESHOLD) -> tuple[BowIndex, Consistency]:
     """Load the index at `path` (default: beside the database) and check it against the database.
 
-    Rebuilds (and saves) from the database when the file is missing or corrupt, its dimension
-    differs from `dim`, its tag (descriptor model | vocabulary) differs, its generation differs
-    from the database's, its id set differs, or its kind no longer fits its size (a flat file
+    A file behind the database is caught up by the index change log (and saved). Rebuilds (and
+    saves) from the database when the file is missing or corrupt, its dimension differs from
+    `dim`, its tag (descriptor model | vocabulary) differs, its generation differs from the
+    database's and the log cannot say what changed, its id set differs, or its kind no longer fits its size (a flat file
     of a collection now past fast_threshold becomes pqfs).
     Returns the index to use and what was done.
     """
@@ -498,18 +529,24 @@ def ensure_consistent(store: Store, dim: int, path: Path | str | None = None, *,
     except IndexCorrupt as exc:
         reason = f"index file unreadable: {exc}"
     else:
-        db_generation = store.index_generation()
+        db_generation, file_generation = store.index_generation(), index.generation
         tag = index_tag(descriptor_model, vocabulary_version)
         if index.dim != dim:
             reason = f"index dimension {index.dim} != vocabulary size {dim}"
         elif index.tag != tag:
             reason = f"index holds {index.tag!r}, expected {tag!r}"
-        elif index.generation != db_generation:
+        elif index.generation != db_generation and not (
+                index.generation < db_generation and index.tag == tag
+                and catch_up(index, store, descriptor_model=descriptor_model,
+                             vocabulary_version=vocabulary_version) is not None):
             reason = f"index generation {index.generation} != database generation {db_generation}"
         elif index.ids() != database_ids(store, descriptor_model, vocabulary_version):
             reason = "index ids differ from the database"
         elif index.needs_rebuild():
             reason = f"index kind {index.kind} does not fit {index.ntotal} vectors"
+        elif index.generation != file_generation:  # caught up: the file takes the change too
+            index.save(path)
+            return index, Consistency(False, f"caught up from generation {file_generation} by the change log")
         else:
             return index, Consistency(False, "ok")
     index = rebuild_from_database(store, dim, path, descriptor_model=descriptor_model,

@@ -16,7 +16,8 @@ blobs next to their shape, so any language can read them back without pickle):
   ``keypoints`` float32 (n, 4) rows (x, y, size, angle) in the photo's pixel frame, ``n`` rows;
   ``descriptors`` a (``descriptor_rows``, ``descriptor_cols``) array of ``descriptor_dtype``
   (``uint8`` for SIFT, whose values are integers 0..255, ``float16`` for learned l2-normalised
-  descriptors); ``bow`` float32 (k,) TF-IDF l2-normalised vector of ``vocabulary_version``.
+  descriptors); ``bow`` float32 (k,) TF-IDF l2-normalised vector of ``vocabulary_version``, in
+  ``signature_bows`` (one row per signature that has one), apart from the descriptors.
   ``neighbours``: int16 (n, a) the a = min(alpha, n − 1) spatial nearest keypoints of each keypoint
   (GV's neighbourhoods, computed once at enrollment), ``neighbours_alpha`` the alpha used.
   One row per (image, descriptor model).
@@ -26,9 +27,13 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``api_keys``: only the sha256 of a key is stored; ``role`` is identify | enroll | admin.
 - ``enrollment_jobs`` / ``enrollment_items``: bulk enrollments, one item per uploaded file; an
   item's ``image_id`` is set in the same transaction that inserts the image (see identify.py).
+  ``lease_owner`` / ``lease_until``: the one process working a job (or sending its callback).
 - ``identification_log``: every query: time, key, result JSON, novel flag, latency, the kept query photo.
+- ``identification_candidates``: (identification, tree, score) of every tree an identification
+  saw at or above the threshold: the trees' sightings, indexed by tree.
 - ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
   request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
+- ``index_changes``: the index change log: generation → the photos it added or removed.
 - ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
 
 SQLite is the default (``<data dir>/barkid.sqlite``, `indexer.store.database.default_database_url`) with foreign keys ON, WAL journal and
@@ -69,6 +74,11 @@ ITEM_STATUSES = ("queued", "running", "done", "failed")
 # is 32-bit, so there ids and the foreign keys to them are BIGINT (migration 0003).
 RowIdType = Integer().with_variant(BigInteger(), "postgresql")
 
+# The tables whose ids clients see are AUTOINCREMENT on SQLite (migration 0007): a deleted row's id
+# is never given to another row (SQLite's plain rowid reuses the highest id once it is deleted);
+# PostgreSQL's id sequences never go back.
+NEVER_REUSED = {"sqlite_autoincrement": True}
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
@@ -80,6 +90,7 @@ class Base(DeclarativeBase):
 
 class Tree(Base):
     __tablename__ = "trees"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     external_ref: Mapped[str] = mapped_column(String(200), unique=True)
@@ -100,7 +111,7 @@ class Tree(Base):
 class Surface(Base):
     __tablename__ = "surfaces"
     # A unique index (not a constraint) so that SQLite adds it without rebuilding the table.
-    __table_args__ = (Index("uq_surfaces_tree_label", "tree_id", "label", unique=True),)
+    __table_args__ = (Index("uq_surfaces_tree_label", "tree_id", "label", unique=True), NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     tree_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("trees.id", ondelete="CASCADE"), index=True)
@@ -115,7 +126,7 @@ class Surface(Base):
 
 class ImageRecord(Base):
     __tablename__ = "images"
-    __table_args__ = (UniqueConstraint("surface_id", "sha256", name="uq_images_surface_sha256"),)
+    __table_args__ = (UniqueConstraint("surface_id", "sha256", name="uq_images_surface_sha256"), NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     surface_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("surfaces.id", ondelete="CASCADE"), index=True)
@@ -152,7 +163,6 @@ class SignatureRecord(Base):
     descriptor_cols: Mapped[int] = mapped_column(Integer)
     descriptor_dtype: Mapped[str] = mapped_column(String(16))
     descriptors: Mapped[bytes] = mapped_column(LargeBinary)
-    bow: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     # GV's spatial neighbours, precomputed once: int16 (n, neighbours_alpha') blob, the
     # `neighbours_alpha` nearest other keypoints of each keypoint (derived data, recomputed when
     # GV's alpha differs).
@@ -161,6 +171,35 @@ class SignatureRecord(Base):
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     image: Mapped[ImageRecord] = relationship(back_populates="signatures")
+    # Loaded with the signature (a join), so `bow` reads as a column did, sessions closed or not.
+    bow_row: Mapped[SignatureBow | None] = relationship(
+        cascade="all, delete-orphan", passive_deletes=True, uselist=False, lazy="joined")
+
+    @property
+    def bow(self) -> bytes | None:
+        """The BoW blob, float32 (k,) (kept in `signature_bows`; None: no BoW)."""
+        return None if self.bow_row is None else self.bow_row.bow
+
+    @bow.setter
+    def bow(self, value: bytes | None) -> None:
+        if value is None:
+            self.bow_row = None
+        elif self.bow_row is None:
+            self.bow_row = SignatureBow(bow=value)
+        else:
+            self.bow_row.bow = value
+
+
+class SignatureBow(Base):
+    """The BoW vector of a signature, in a table of its own (migration 0011): an index rebuild
+    reads these rows alone. In the signature's row it lay after the descriptor blob, so SQLite
+    read every descriptor's overflow pages to reach it."""
+
+    __tablename__ = "signature_bows"
+
+    signature_id: Mapped[int] = mapped_column(
+        RowIdType, ForeignKey("signatures.id", ondelete="CASCADE"), primary_key=True)
+    bow: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class VocabularyRecord(Base):
@@ -190,6 +229,7 @@ class ModelRecord(Base):
 
 class ApiKey(Base):
     __tablename__ = "api_keys"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)
@@ -205,6 +245,7 @@ class ApiKey(Base):
 
 class EnrollmentJob(Base):
     __tablename__ = "enrollment_jobs"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
@@ -223,6 +264,10 @@ class EnrollmentJob(Base):
     # POSTed the job summary once the job ends; `callback` is the delivery record (state, attempts, last answer).
     callback_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     callback: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # The process working the job (its worker, or its callback sender once ended) and until when;
+    # renewed while it works, free (null) or expired for any other process to take (migration 0008).
+    lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    lease_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
     items: Mapped[list[EnrollmentItem]] = relationship(
         back_populates="job", cascade="all, delete-orphan", passive_deletes=True,
@@ -233,7 +278,7 @@ class EnrollmentJob(Base):
 class EnrollmentItem(Base):
     __tablename__ = "enrollment_items"
     # The items of one job by status, in upload order (GET /v1/enrollments/{id}/items?status=...).
-    __table_args__ = (Index("ix_enrollment_items_job_status", "job_id", "status", "id"),)
+    __table_args__ = (Index("ix_enrollment_items_job_status", "job_id", "status", "id"), NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     job_id: Mapped[int] = mapped_column(RowIdType, ForeignKey("enrollment_jobs.id", ondelete="CASCADE"), index=True)
@@ -257,6 +302,7 @@ class EnrollmentItem(Base):
 
 class IdentificationLog(Base):
     __tablename__ = "identification_log"
+    __table_args__ = NEVER_REUSED
 
     id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
     time: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
@@ -269,6 +315,43 @@ class IdentificationLog(Base):
     # The query photo (under the data dir) while kept, for drawing its matches; null when not kept.
     photo_path: Mapped[str | None] = mapped_column(String(500), nullable=True)
     photo_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True, index=True)
+
+
+class IndexChangeRecord(Base):
+    """One photo added to or removed from the enrolled set by the commit that moved
+    ``index_generation`` to `generation` (``change`` add | remove), or ``all`` (image_id null):
+    that generation changed what cannot be listed (a reindex), so a process catching up rebuilds.
+    Written in the transaction of the bump; a process whose index is at generation g applies the
+    rows of g+1 … (`indexer.store.index_changes`). Old rows are pruned."""
+
+    __tablename__ = "index_changes"
+    __table_args__ = NEVER_REUSED
+
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    generation: Mapped[int] = mapped_column(RowIdType, index=True)
+    image_id: Mapped[int | None] = mapped_column(RowIdType, nullable=True)
+    change: Mapped[str] = mapped_column(String(8))
+
+
+class IdentificationCandidate(Base):
+    """A tree at or above the threshold in one logged identification (a sighting of it): written
+    with the log row, so a tree's sightings are read by the index on (tree, identification)
+    instead of from every row's result JSON. `key_id` is the log row's, for a key's own listing.
+    No foreign key to the tree: a tree deleted meanwhile must not fail the identification, and its
+    id is never given again."""
+
+    __tablename__ = "identification_candidates"
+    __table_args__ = (
+        Index("ix_identification_candidates_tree", "tree_id", "identification_id"),
+        Index("ix_identification_candidates_tree_key", "tree_id", "key_id", "identification_id"),
+    )
+
+    identification_id: Mapped[int] = mapped_column(
+        RowIdType, ForeignKey("identification_log.id", ondelete="CASCADE"), primary_key=True)
+    tree_id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    key_id: Mapped[int | None] = mapped_column(
+        RowIdType, ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True)
+    score: Mapped[float] = mapped_column(Float)
 
 
 class IdempotencyRecord(Base):
