@@ -51,12 +51,12 @@ bulk enrollments), `admin` for deletes. Every error answer is an RFC 9457 proble
 
 
 def body_limits(settings: Settings) -> Callable[[str], int | None]:
-    """Request-body cap per path: one photo for identify, many for surfaces / images, the bulk cap
+    """Request-body cap per path: five photos for identify, many for surfaces / images, the bulk cap
     for enrollments, 1 MB for JSON bodies."""
 
     def limit_for(path: str) -> int | None:
         if path == "/v1/identify":
-            return settings.max_single_photo_request_bytes
+            return settings.max_identify_request_bytes
         if path == "/v1/enrollments":
             return settings.max_bulk_bytes
         if path.startswith("/v1/trees/") and path.endswith("/surfaces") or path.startswith("/v1/surfaces/"):

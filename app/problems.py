@@ -30,12 +30,18 @@ from indexer.core.imageio import ImageError, TooManyPixels, UnsupportedFormat
 from indexer.serving.admission import Busy
 from indexer.serving.errors import (
     AlreadyExists,
+    BlurredPhoto,
+    BrightPhoto,
+    DarkPhoto,
     DuplicateImage,
+    FewKeypoints,
     InvalidRequest,
+    LittleBark,
     MissingSignature,
     NotFound,
     NotReady,
     StorageFull,
+    UnusablePhoto,
     VersionMismatch,
 )
 
@@ -172,6 +178,11 @@ PROBLEMS: dict[type[BaseException], ProblemType] = {
     BadArchive: ProblemType("bad-archive", 400, "The zip cannot be enrolled"),
     ImageError: ProblemType("bad-photo", 400, "The photo cannot be read"),
     PhotoTooSmall: ProblemType("photo-too-small", 400, "The photo is too small for a signature"),
+    BlurredPhoto: ProblemType("photo-blurred", 400, "The photo is too blurred to identify"),
+    DarkPhoto: ProblemType("photo-too-dark", 400, "The photo is too dark to identify"),
+    BrightPhoto: ProblemType("photo-too-bright", 400, "The photo is too bright to identify"),
+    FewKeypoints: ProblemType("photo-too-few-keypoints", 400, "The photo shows too little texture to identify"),
+    LittleBark: ProblemType("photo-too-little-bark", 400, "The photo shows too little bark to identify"),
     UnsupportedFormat: ProblemType("unsupported-media-type", 415, "The photo's format is not accepted"),
     TooManyPixels: ProblemType("photo-too-many-pixels", 413, "The photo has too many pixels"),
     PhotoTooLarge: ProblemType("photo-too-large", 413, "The photo is too large"),
@@ -259,6 +270,12 @@ class Problem(BaseModel):
     max_bytes: int | None = Field(None, description="photo-too-large, request-too-large: the limit")
     max_pixels: int | None = Field(None, description="photo-too-many-pixels: the limit")
     max_photos: int | None = Field(None, description="too-many-photos: the limit")
+    advice: str | None = Field(None, description="photo-blurred, photo-too-dark, photo-too-bright, "
+                               "photo-too-few-keypoints, photo-too-little-bark: what to do to retake the photo")
+    measured: float | None = Field(None, description="photo-blurred ... photo-too-little-bark: the photo's measure")
+    limit: float | None = Field(None, description="photo-blurred ... photo-too-little-bark: the limit it missed")
+    photo: int | None = Field(None, description="photo-blurred ... photo-too-little-bark: which photo of the "
+                              "request (0-based)")
     retry_after_s: int | None = Field(None, description="busy, model-not-ready, idempotency-key-in-flight: also the "
                                       "Retry-After header")
     allowed: list[str] | None = Field(None, description="method-not-allowed: also the Allow header")
@@ -269,7 +286,8 @@ class Problem(BaseModel):
 
 # What each status of a Problem answer can mean (the OpenAPI description of the status).
 STATUS_PROBLEMS: dict[int, str] = {
-    400: "bad-request, bad-photo, photo-too-small, repeated-photo or bad-archive",
+    400: "bad-request, bad-photo, photo-too-small, repeated-photo, bad-archive, or photo-blurred, "
+         "photo-too-dark, photo-too-bright, photo-too-few-keypoints, photo-too-little-bark (retake the photo)",
     401: "unauthorized: missing or unknown API key",
     403: "forbidden: the key's role is too low",
     404: "not-found: unknown id",
@@ -324,6 +342,9 @@ def problem_of(exc: BaseException, settings_max_pixels: int | None = None) -> tu
     detail = str(exc)
     if isinstance(exc, (ApiError, RequestTooLarge)):
         detail, extensions = str(exc.detail), dict(exc.extensions)
+    elif isinstance(exc, UnusablePhoto):
+        extensions = {"advice": exc.advice, "measured": round(exc.measured, 4), "limit": exc.limit,
+                      "photo": exc.photo}
     elif isinstance(exc, DuplicateImage):
         extensions = {"existing_image_id": exc.image_id, "surface_id": exc.surface_id}
     elif isinstance(exc, TooManyPixels):

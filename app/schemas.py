@@ -186,6 +186,7 @@ class CandidateOut(BaseModel):
     bow_similarity: float
     verified_matches: int = Field(description="Distinct verified keypoint pairs with `image_id`, the length "
                                   "of `matches` (= image_score, except for a fusion)")
+    query_photo: int = Field(0, description="Which photo of the request `matches` lie in (0-based; 0 for one photo)")
     matches: list[Match]
 
 
@@ -211,7 +212,8 @@ class IdentifyResponse(BaseModel):
     candidates: list[CandidateOut]
     searched: int = Field(description="BoW candidates verified")
     admissible_images: int | None = Field(description="Images within the radius (null without lat/lon)")
-    query: dict[str, int]
+    query: dict[str, int] = Field(description="The first photo's keypoints, width and height")
+    photos: list[dict[str, int]] = Field(description="Each photo's keypoints, width and height, in request order")
     timings_ms: Timings
     stages_ms: dict[str, float] = Field(description="Finer stage times from the indexer")
 
@@ -295,7 +297,7 @@ _MATCH = {"query": [812.5, 430.0], "image": [790.25, 455.5]}
 _CANDIDATE = {"rank": 1, "tree_id": 5, "external_ref": "EL-tree-5", "surface_id": 3,
               "surface_label": "EL-tree-5_frame-1", "image_id": 17, "score": 81.5, "image_score": 84,
               "bow_similarity": 0.41,
-              "verified_matches": 84, "matches": [_MATCH]}
+              "verified_matches": 84, "query_photo": 0, "matches": [_MATCH]}
 _TIMINGS = {"signature": 310.2, "prefilter": 1.8, "rerank": 95.4, "total": 407.4}
 _ITEM = {"id": 1, "file_name": "EL-tree-5_frame-2/left_1.jpg", "status": "done", "error": None,
          "tree_ref": "EL-tree-5", "surface_label": "EL-tree-5_frame-2", "surface_id": 4, "image_id": 18}
@@ -324,6 +326,7 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     IdentifyResponse: {"novel": False, "threshold": 21.8, "threshold_source": "calibrated",
                        "descriptor_model": "sift:opencv-5.1.0+deepbark-int8:7176c71359a6", "candidates": [_CANDIDATE],
                        "searched": 200, "admissible_images": None, "query": {"keypoints": 500},
+                       "photos": [{"keypoints": 500, "width": 1280, "height": 960}],
                        "timings_ms": _TIMINGS, "stages_ms": {"decode": 20.1, "signature": 290.1, "gv": 90.2}},
     EnrollmentItemOut: _ITEM,
     EnrollmentJobOut: {**_JOB, "items": [_ITEM]},

@@ -21,6 +21,7 @@ from indexer.serving.enrollment_jobs import active_job_count
 from indexer.serving.errors import NotReady
 from indexer.serving.housekeeping import sweep
 from indexer.serving.identifier import Identifier
+from indexer.serving.photo_checks import PHOTO_LIMITS
 from indexer.store.database import Store
 
 log = logging.getLogger("barkid.app")
@@ -110,6 +111,7 @@ class Service:
                         gv_threads=self.settings.gv_threads,
                         similarity_tolerance=self.settings.similarity_tolerance,
                         prefilter=self.settings.prefilter,
+                        photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

@@ -25,6 +25,7 @@ from indexer.serving.defaults import (
     PREFILTER,
     QUERY_MAX_SIDE,
 )
+from indexer.serving.query_photos import MAX_QUERY_PHOTOS
 from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
@@ -111,6 +112,11 @@ class Settings(BaseSettings):
         MAX_IMAGE_PIXELS, ge=1, le=MAX_IMAGE_PIXELS, description="Largest photo accepted (pixels; at most 40 MP)."
     )
     max_photos_per_request: int = Field(24, ge=1, description="Photos in one surface / image upload.")
+    photo_checks: bool = Field(
+        True, description="Refuse a query photo that cannot be identified (too blurred, dark, bright, too few "
+        "keypoints, too little bark) before it is searched, with the advice to retake it "
+        "(docs/decisions/photo-checks.md)."
+    )
     max_bulk_bytes: int = Field(512 * MEGABYTE, ge=1, description="Largest bulk enrollment request (bytes).")
     max_bulk_files: int = Field(2000, ge=1, description="Photos in one bulk enrollment (files or zip members).")
     max_zip_bytes: int = Field(1024 * MEGABYTE, ge=1, description="Largest bulk zip content, all entries "
@@ -176,6 +182,6 @@ class Settings(BaseSettings):
         return self.max_upload_bytes * self.max_photos_per_request + MEGABYTE
 
     @property
-    def max_single_photo_request_bytes(self) -> int:
-        """Largest multipart body for a one-photo upload (identify): the photo plus form overhead."""
-        return self.max_upload_bytes + 64 * 1024
+    def max_identify_request_bytes(self) -> int:
+        """Largest multipart body of an identification: its photos (`MAX_QUERY_PHOTOS`) plus form overhead."""
+        return self.max_upload_bytes * MAX_QUERY_PHOTOS + 64 * 1024

@@ -30,17 +30,19 @@ class CheckedPhoto:
     image: np.ndarray | None
 
 
-def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | None = None) -> list[CheckedPhoto]:
+def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | None = None, *,
+                 max_photos: int | None = None, field: str = "photos") -> list[CheckedPhoto]:
     """Read and decode every photo of a request before anything is written.
 
     413 / 415 / 400 for the first photo over the limits, in a refused format, empty, truncated or not
-    an image; 400 repeated-photo when the same photo is sent twice.
+    an image; 413 too-many-photos over `max_photos` (default: the setting `max_photos_per_request`);
+    400 repeated-photo when the same photo is sent twice. `field`: the form field, for messages.
     """
+    limit = settings.max_photos_per_request if max_photos is None else max_photos
     if not uploads:
-        raise BadRequest("no photos: send one or more files in the `photos` field")
-    if len(uploads) > settings.max_photos_per_request:
-        raise TooManyPhotos(f"at most {settings.max_photos_per_request} photos per request",
-                            max_photos=settings.max_photos_per_request)
+        raise BadRequest(f"no photos: send one or more files in the `{field}` field")
+    if len(uploads) > limit:
+        raise TooManyPhotos(f"at most {limit} photos per request", max_photos=limit)
     checked: list[CheckedPhoto] = []
     seen: dict[str, str] = {}
     kept_pixels = 0

@@ -10,17 +10,20 @@ from fastapi import APIRouter, File, Form, UploadFile
 from app.deps import IdentifierDep, IdentifyKey, MetricsDep, SettingsDep
 from app.problems import problems
 from app.request_context import current_request_id
+from app.routes.common import check_photos
 from app.schemas import IdentifyResponse
 from app.signature_slot import SignatureSlot
-from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.imageio import ACCEPTED_FORMATS
+from indexer.serving.query_photos import MAX_QUERY_PHOTOS, QueryPhoto
 
 router = APIRouter(prefix="/v1", tags=["identify"])
 
 # Every key may identify: no 403.
 ERRORS = problems(400, 401, 413, 415, 422, 503, notes={
-    400: "bad-photo (empty, truncated, not an image) or photo-too-small",
-    413: "request-too-large, photo-too-large or photo-too-many-pixels",
+    400: "bad-photo (empty, truncated, not an image), photo-too-small, repeated-photo, or a photo that cannot be "
+         "identified as taken — photo-blurred, photo-too-dark, photo-too-bright, photo-too-few-keypoints, "
+         "photo-too-little-bark — with `advice` to retake it, `measured`, `limit` and `photo` (its place, 0-based)",
+    413: "request-too-large, photo-too-large, photo-too-many-pixels or too-many-photos (more than 5)",
     503: "busy (every signature slot taken) or model-not-ready; send it again after Retry-After",
 })
 
@@ -39,7 +42,9 @@ def timings_summary(stages: dict[str, float]) -> dict[str, float]:
 
 @router.post("/identify", response_model=IdentifyResponse, operation_id="identify", responses=ERRORS)
 def identify(
-    photo: Annotated[UploadFile, File(description=f"The bark photo ({ACCEPTED_FORMATS}; at most 20 MB and 40 MP)")],
+    photo: Annotated[list[UploadFile], File(description=f"The bark photo, or 1–{MAX_QUERY_PHOTOS} photos of the same "
+                                            f"surface in repeated `photo` fields ({ACCEPTED_FORMATS}; each at "
+                                            "most 20 MB and 40 MP)")],
     caller: IdentifyKey,
     identifier: IdentifierDep,
     slot: SignatureSlot,
@@ -51,7 +56,7 @@ def identify(
     lon: Annotated[float | None, Form(ge=-180, le=180, description="Where the photo was taken (WGS84)",
                                        examples=[-71.22])] = None,
 ) -> IdentifyResponse:
-    """Identify the tree in a bark photo.
+    """Identify the tree in a bark photo, or in up to five photos of the same surface.
 
     Pipeline: signature (keypoints, descriptors, BoW) → FAISS BoW search for the best
     `candidates` (200) enrolled photos → geometric verification of each (and of the best
@@ -61,20 +66,29 @@ def identify(
     With `lat` and `lon`, only trees within `radius_km` (5 km) of that point, or without a
     location, are searched (the filter is applied inside the index search).
 
+    Several photos (another angle, distance or light, when one is not enough) give one answer:
+    each is verified against the enrolled photos, and a surface scores the mean of its best two
+    (query photo, enrolled photo) pairs — the scale of one photo, so the threshold and its
+    calibration hold; each candidate's `query_photo` says which photo its `matches` lie in.
+
+    Before anything is searched, each photo is checked: one that cannot be identified as taken
+    (too blurred, too dark or too bright, too few keypoints, too little bark) is answered 400 with
+    its problem type, what was measured, the limit and the `advice` to retake it.
+
     `novel` is true when no enrolled tree reaches the threshold; `ambiguous` when one does but the
     second-best other tree is less than `min_margin` behind it (both are listed, neither is the
     answer); `threshold_source` says whether
     the threshold is a setting, calibrated (`barkid calibrate`) or the default. Every query is
     written to the identification log with the calling key. Needs a key of role identify or higher.
     """
-    name = photo.filename or "photo"
-    data = read_photo_bytes(photo, settings.max_upload_bytes)
     started = time.perf_counter()
-    image = decode_photo(data, name, settings.max_pixels, identifier.maker.conf.max_side)
+    checked = check_photos(photo, settings, identifier.maker.conf.max_side, max_photos=MAX_QUERY_PHOTOS,
+                           field="photo")
     decode_ms = (time.perf_counter() - started) * 1e3
-    result = identifier.identify(
-        data, image=image, top_k=top_k or settings.top_k, lat=lat, lon=lon, key_id=caller.key_id, name=name,
-        request_id=current_request_id(), keep_photo_days=settings.identification_retention_days,
+    result = identifier.identify_photos(
+        [QueryPhoto(p.data, p.image, None, p.name) for p in checked], top_k=top_k or settings.top_k, lat=lat,
+        lon=lon, key_id=caller.key_id, request_id=current_request_id(),
+        keep_photo_days=settings.identification_retention_days,
     )
     body = result.to_dict(include_matches=True)
     stages = body.pop("timings_ms")

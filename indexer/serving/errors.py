@@ -56,3 +56,38 @@ class NotReady(RuntimeError):
 
 class StorageFull(OSError):
     """The data directory's disk is full (ENOSPC/EDQUOT): nothing was saved (the service answers 507)."""
+
+
+class UnusablePhoto(InvalidRequest):
+    """A query photo that cannot be identified as taken (too blurred, too dark or bright, too few
+    keypoints, too little bark): refused before GV with what was measured, the limit it missed
+    and the advice to retake it (the service answers 400). `photo`: its place among the photos
+    of the request (0-based)."""
+
+    advice = "Take the photo again."
+
+    def __init__(self, detail: str, *, measured: float, limit: float, photo: int = 0) -> None:
+        super().__init__(detail)
+        self.measured = float(measured)
+        self.limit = float(limit)
+        self.photo = int(photo)
+
+
+class BlurredPhoto(UnusablePhoto):
+    advice = "Hold the phone still, tap the bark to focus, and take the photo again."
+
+
+class DarkPhoto(UnusablePhoto):
+    advice = "Find more light or turn on the flash, and take the photo again."
+
+
+class BrightPhoto(UnusablePhoto):
+    advice = "Shade the bark from direct sun or turn off the flash, and take the photo again."
+
+
+class FewKeypoints(UnusablePhoto):
+    advice = "Step closer so that the bark's texture fills the photo, and take the photo again."
+
+
+class LittleBark(UnusablePhoto):
+    advice = "Fill the whole photo with bark (nothing in front of it, no sky or ground), and take it again."

@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import replace
@@ -60,7 +60,9 @@ from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.kept_identifications import expiry, keep_query_photo, purge_expired_photos
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
+from indexer.serving.photo_checks import PhotoLimits, check_photo, measure_photo
 from indexer.serving.prefilter import PREFILTERS, VotePrefilter
+from indexer.serving.query_photos import MAX_QUERY_PHOTOS, QueryPhoto, QuerySignature
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex
 from indexer.serving.results import IdentifyResult
@@ -77,7 +79,8 @@ log = logging.getLogger(__name__)
 
 
 class StageTimer:
-    """Milliseconds per stage of one query, each from the end of the previous one."""
+    """Milliseconds per stage of one query, each from the end of the previous one (a stage met
+    again, for another photo of the request, adds up)."""
 
     def __init__(self) -> None:
         self.timings: dict[str, float] = {}
@@ -85,7 +88,7 @@ class StageTimer:
 
     def lap(self, stage: str) -> None:
         now = time.perf_counter()
-        self.timings[stage] = (now - self._tick) * 1e3
+        self.timings[stage] = self.timings.get(stage, 0.0) + (now - self._tick) * 1e3
         self._tick = now
 
     def total(self) -> float:
@@ -109,7 +112,8 @@ class Identifier:
                  ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
                  query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS,
                  companion: DescriptorBackend | None = None,
-                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> None:
+                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
+                 photo_limits: PhotoLimits | None = None) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -137,6 +141,7 @@ class Identifier:
         self.query_max_side = None if query_max_side is None else int(query_max_side)
         self._gv_executor: ThreadPoolExecutor | None = None
         self.gv_threads = gv_threads
+        self.photo_limits = photo_limits  # None: query photos are searched unchecked
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -147,7 +152,8 @@ class Identifier:
              gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO, faiss_threads: int | None = 1,
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
              gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
-             similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> Identifier:
+             similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
+             photo_limits: PhotoLimits | None = None) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -158,7 +164,8 @@ class Identifier:
         pixels (None: the signature conf's), enrolled photos at the conf's. `prefilter` picks the
         candidates GV sees (`prefilter.PREFILTERS`: descriptor votes or the BoW search). GV's candidate
         groups run on `gv_threads` threads (one BLAS thread each); `similarity_tolerance`: the
-        similarity check after GV (`matching.similarity_check`; None: GV's count alone).
+        similarity check after GV (`matching.similarity_check`; None: GV's count alone); `photo_limits`:
+        the checks a query photo passes before it is searched (`photo_checks.PHOTO_LIMITS`; None: none).
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -189,7 +196,8 @@ class Identifier:
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
-                         similarity_tolerance=similarity_tolerance, prefilter=prefilter)
+                         similarity_tolerance=similarity_tolerance, prefilter=prefilter,
+                         photo_limits=photo_limits)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -316,57 +324,88 @@ class Identifier:
                  mask: np.ndarray | None = None, key_id: int | None = None, log: bool = True,
                  name: str = "upload", request_id: str | None = None,
                  keep_photo_days: float = 0) -> IdentifyResult:
-        """Identify one photo (see the module docstring for the stages).
+        """Identify one photo (see the module docstring for the stages; `identify_photos`)."""
+        return self.identify_photos([QueryPhoto(image_bytes, image, mask, name)], top_k=top_k, lat=lat, lon=lon,
+                                    radius_km=radius_km, key_id=key_id, log=log, request_id=request_id,
+                                    keep_photo_days=keep_photo_days)
 
+    def identify_photos(self, photos: Sequence[QueryPhoto], *, top_k: int = DEFAULT_TOP_K,
+                        lat: float | None = None, lon: float | None = None, radius_km: float | None = None,
+                        key_id: int | None = None, log: bool = True, request_id: str | None = None,
+                        keep_photo_days: float = 0) -> IdentifyResult:
+        """Identify 1–`MAX_QUERY_PHOTOS` photos of one surface as one answer (one decision on one
+        score scale: each query photo is verified against the enrolled photos, and a surface scores
+        the mean of its best two (query photo, enrolled photo) pairs, so one photo scores as ever).
+
+        Each photo is checked (`photo_checks`, unless `photo_limits` is None) after its signature
+        and before any search: an unusable one raises `UnusablePhoto`, nothing is searched or logged.
         lat/lon in degrees: only trees within `radius_km` (default: the identifier's) or without a
         location are searched. With `log`, the query is written to the identification log with
-        `key_id` (and `request_id`, the HTTP request's id); with `keep_photo_days` > 0 the query photo
-        and each candidate's matches are kept that long (`identifications`), and the result's
-        `identification_id` names the log row. `image` (H, W, 3) uint8 BGR skips decoding. Raises ImageError for bad bytes,
+        `key_id` (and `request_id`, the HTTP request's id); with `keep_photo_days` > 0 the photo
+        the best tree was found on and that tree's matches are kept that long (`identifications`),
+        and the result's `identification_id` names the log row. Raises ImageError for bad bytes,
         InvalidRequest for bad arguments. BLAS threads are capped (`BlasLimit`) meanwhile.
         """
         if isinstance(top_k, bool) or int(top_k) != top_k or top_k < 1:
             raise InvalidRequest(f"top_k must be a positive integer, got {top_k!r}")
+        if not 1 <= len(photos) <= MAX_QUERY_PHOTOS:
+            raise InvalidRequest(f"1 to {MAX_QUERY_PHOTOS} photos of one surface, got {len(photos)}")
         validate_location(lat, lon)
         radius = self.radius_km if radius_km is None else float(radius_km)
         if not (radius > 0 and math.isfinite(radius)):
             raise InvalidRequest(f"radius_km must be a positive number, got {radius_km!r}")
         with self.blas.limit():
-            result = self._search(image_bytes, image, mask, name, int(top_k), lat, lon, radius)
-        if log:  # an identification is answered only once it is logged (507 on a full disk)
-            keep = keep_photo_days > 0 and image_bytes is not None
-            with storage_full_guard("the identification log"):
-                photo_path = keep_query_photo(self.store, bytes(image_bytes), name) if keep else None
-                with self.store.session() as session:
-                    logged = result.to_dict(include_matches=False)
-                    if keep:  # rows (x_query, y_query, x_enrolled, y_enrolled), for drawing them later
-                        for out, candidate in zip(logged["candidates"], result.candidates):
-                            out["matches"] = np.round(np.asarray(candidate.matches, np.float64), 2).tolist()
-                    if request_id is not None:
-                        logged["request_id"] = request_id
-                    row = IdentificationLog(key_id=key_id, result=logged, novel=result.novel,
-                                            latency_ms=result.timings_ms["total"], photo_path=photo_path,
-                                            photo_expires_at=expiry(keep_photo_days) if keep else None)
-                    session.add(row)
-                    session.flush()
-                    result.identification_id = row.id
-            purge_expired_photos(self.store)
+            result = self._search(photos, int(top_k), lat, lon, radius)
+        if log:
+            self._log(result, photos, key_id, request_id, keep_photo_days)
         return result
 
-    def _search(self, image_bytes: bytes | None, image: np.ndarray | None, mask: np.ndarray | None, name: str,
-                top_k: int, lat: float | None, lon: float | None, radius_km: float) -> IdentifyResult:
+    def _log(self, result: IdentifyResult, photos: Sequence[QueryPhoto], key_id: int | None,
+             request_id: str | None, keep_photo_days: float) -> None:
+        """Write the identification log row (an identification is answered only once it is logged:
+        507 on a full disk). The photo kept is the one the best tree was found on; candidates
+        found on another photo of the request are logged without their matches."""
+        shown = result.best.query_photo if result.best is not None else 0
+        kept_bytes = photos[shown].image_bytes
+        keep = keep_photo_days > 0 and kept_bytes is not None
+        with storage_full_guard("the identification log"):
+            photo_path = keep_query_photo(self.store, bytes(kept_bytes), photos[shown].name) if keep else None
+            with self.store.session() as session:
+                logged = result.to_dict(include_matches=False)
+                if keep:  # rows (x_query, y_query, x_enrolled, y_enrolled), for drawing them later
+                    for out, candidate in zip(logged["candidates"], result.candidates):
+                        rows = candidate.matches if candidate.query_photo == shown else np.zeros((0, 4))
+                        out["matches"] = np.round(np.asarray(rows, np.float64), 2).tolist()
+                if request_id is not None:
+                    logged["request_id"] = request_id
+                row = IdentificationLog(key_id=key_id, result=logged, novel=result.novel,
+                                        latency_ms=result.timings_ms["total"], photo_path=photo_path,
+                                        photo_expires_at=expiry(keep_photo_days) if keep else None)
+                session.add(row)
+                session.flush()
+                result.identification_id = row.id
+        purge_expired_photos(self.store)
+
+    def _search(self, photos: Sequence[QueryPhoto], top_k: int, lat: float | None, lon: float | None,
+                radius_km: float) -> IdentifyResult:
         timer = StageTimer()
         conf = self.query_conf
-        if image is None:
-            if image_bytes is None:
+        images = []
+        for photo in photos:
+            if photo.image is None and photo.image_bytes is None:
                 raise InvalidRequest("no photo given")
-            image = decode_image(bytes(image_bytes), name=name, max_side=conf.max_side)
+            images.append(photo.image if photo.image is not None else
+                          decode_image(bytes(photo.image_bytes), name=photo.name, max_side=conf.max_side))
         timer.lap("decode")
-        signature, companion = self.maker.signatures(image, mask, conf=conf)
-        query_neighbours = spatial_neighbours(signature.keypoints, self.gv_alpha)
+        queries = []
+        for number, (photo, image) in enumerate(zip(photos, images)):
+            signature, companion = self.maker.signatures(image, photo.mask, conf=conf)
+            if self.photo_limits is not None:
+                check_photo(measure_photo(image, signature.keypoints), self.photo_limits, photo.name, number)
+            queries.append(QuerySignature(signature, companion, spatial_neighbours(signature.keypoints, self.gv_alpha),
+                                          photo_size(image)))
         timer.lap("signature")
-        return self.search_signature(signature, companion, query_neighbours, photo_size(image), timer, top_k=top_k,
-                                     lat=lat, lon=lon, radius_km=radius_km)
+        return self.search_signatures(queries, timer, top_k=top_k, lat=lat, lon=lon, radius_km=radius_km)
 
     def search_signature(self, signature: Signature, companion: Signature | None, query_neighbours: np.ndarray,
                          query_size: tuple[int, int], timer: StageTimer, *, top_k: int = DEFAULT_TOP_K,
@@ -375,6 +414,14 @@ class Identifier:
         """The stages after the signature (pre-filter, GV, ranking, decision) for a query signature
         made by this identifier's `maker` at `query_conf` — so that one signature can be searched
         by several identifiers of one database (benchmarks/registry.py compares pre-filters so)."""
+        return self.search_signatures([QuerySignature(signature, companion, query_neighbours, query_size)], timer,
+                                      top_k=top_k, lat=lat, lon=lon, radius_km=radius_km)
+
+    def search_signatures(self, queries: Sequence[QuerySignature], timer: StageTimer, *,
+                          top_k: int = DEFAULT_TOP_K, lat: float | None = None, lon: float | None = None,
+                          radius_km: float | None = None) -> IdentifyResult:
+        """`search_signature` of the photos of one surface: each is pre-filtered and verified on its
+        own, their verified pairs ranked together (`rank_trees`) into one decision."""
         radius_km = self.radius_km if radius_km is None else radius_km
         self.sync.refresh_if_stale()
         admissible = None
@@ -382,30 +429,38 @@ class Identifier:
             admissible = admissible_image_ids(self.store, lat, lon, radius_km, descriptor_model=self.descriptor_model,
                                               vocabulary_version=self.vocabulary_version)
         timer.lap("geo_filter")
-        found_ids, similarities, vote_pairs = self._candidates(signature, admissible)
-        timer.lap("bow_search" if self.votes is None else "votes")
-        photos = self._verify(signature, companion, query_neighbours, found_ids, similarities, timer, vote_pairs)
-        searched = len(photos)
-        timer.lap("gv")
-        more = other_photos(self.store, surfaces_to_complete(photos, COMPLETED_SURFACES),
-                            {p.enrolled.image_id for p in photos}, descriptor_model=self.descriptor_model,
-                            per_surface=COMPLETION_PHOTOS, admissible=admissible, query_bow=signature.bow)
-        if more:
-            photos += self._verify(signature, companion, query_neighbours, np.array(list(more), np.int64), more)
-        ranked = rank_trees(signature, photos, max(top_k, 2))
+        photos: list[VerifiedPhoto] = []
+        searched = 0
+        for number, q in enumerate(queries):
+            found_ids, similarities, vote_pairs = self._candidates(q.signature, admissible)
+            timer.lap("bow_search" if self.votes is None else "votes")
+            verified = self._verify(q.signature, q.companion, q.neighbours, found_ids, similarities, timer,
+                                    vote_pairs)
+            searched += len(verified)
+            timer.lap("gv")
+            more = other_photos(self.store, surfaces_to_complete(verified, COMPLETED_SURFACES),
+                                {p.enrolled.image_id for p in verified}, descriptor_model=self.descriptor_model,
+                                per_surface=COMPLETION_PHOTOS, admissible=admissible, query_bow=q.signature.bow)
+            if more:
+                verified += self._verify(q.signature, q.companion, q.neighbours, np.array(list(more), np.int64), more)
+            photos += [replace(p, query=number) for p in verified]
+        ranked = rank_trees([q.signature for q in queries], photos, max(top_k, 2))
         settings = self.decision_settings()
         decision = decide([c.score for c in ranked], settings.threshold, settings.min_margin)
         candidates = ranked if decision.ambiguous else ranked[:top_k]  # ambiguous: both trees
         timer.lap("aggregate")
         timer.total()
+        first = queries[0]
         return IdentifyResult(
             novel=decision.novel, ambiguous=decision.ambiguous, margin=decision.margin,
             min_margin=settings.min_margin, threshold=settings.threshold,
             threshold_source=settings.threshold_source, candidates=candidates,
-            timings_ms=timer.timings, query_keypoints=len(signature.keypoints),
-            query_size=query_size, searched=searched,
+            timings_ms=timer.timings, query_keypoints=len(first.signature.keypoints),
+            query_size=first.size, searched=searched,
             admissible_images=None if admissible is None else int(len(admissible)),
-            descriptor_model=self.scoring_model)
+            descriptor_model=self.scoring_model,
+            photos=[{"keypoints": len(q.signature.keypoints), "width": q.size[0], "height": q.size[1]}
+                    for q in queries])
 
     def _candidates(self, signature: Signature, admissible: np.ndarray | None
                     ) -> tuple[np.ndarray, dict[int, float], dict[int, np.ndarray] | None]:

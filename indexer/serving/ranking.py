@@ -27,14 +27,16 @@ from indexer.serving.results import Candidate
 
 @dataclass
 class VerifiedPhoto:
-    """One enrolled photo after GV: its signature, the verified pairs (M, 2) int (query keypoint,
-    enrolled keypoint) to draw, its score (verified matches; a fusion: both descriptors' counts
-    summed) and its BoW cosine with the query."""
+    """One enrolled photo after GV against one query photo: its signature, the verified pairs
+    (M, 2) int (query keypoint, enrolled keypoint) to draw, its score (verified matches; a fusion:
+    both descriptors' counts summed), its BoW cosine with the query and which query photo of the
+    request (`query`, 0-based) it was verified against."""
 
     enrolled: CandidateSignature
     pairs: np.ndarray
     score: int
     similarity: float
+    query: int = 0
 
     def key(self) -> tuple[int, float]:
         return self.score, self.similarity
@@ -67,11 +69,17 @@ def surfaces_to_complete(photos: Sequence[VerifiedPhoto], count: int,
     return [surface_id for surface_id, group in best[:count] if len(group) < surface_photos]
 
 
-def rank_trees(query: Signature, photos: Sequence[VerifiedPhoto], top_k: int,
+def rank_trees(query: Signature | Sequence[Signature], photos: Sequence[VerifiedPhoto], top_k: int,
                surface_photos: int = SURFACE_PHOTOS) -> list[Candidate]:
     """The best `top_k` trees, ranked by their best surface's score (`surface_score`), then that
     surface's best photo (score, BoW similarity), then tree id. Each answer carries the best photo
-    of its best surface: its id, its own score (`image_score`) and its verified matches."""
+    of its best surface: its id, its own score (`image_score`) and its verified matches.
+
+    `query`: the query photo's signature, or the signatures of several photos of one surface
+    (`photos` then hold the verified pairs of each query photo with each enrolled photo, each
+    pair counted as one photo of its surface: a surface scores the mean of its best two pairs,
+    on the one scale of a single photo)."""
+    queries = [query] if isinstance(query, Signature) else list(query)
     per_tree: dict[int, tuple[float, VerifiedPhoto]] = {}
     for group in _by_surface(photos).values():
         entry = (surface_score([p.score for p in group], surface_photos), group[0])
@@ -84,9 +92,10 @@ def rank_trees(query: Signature, photos: Sequence[VerifiedPhoto], top_k: int,
     out = []
     for rank, (score, photo) in enumerate(ranked, start=1):
         enrolled, pairs = photo.enrolled, np.asarray(photo.pairs).reshape(-1, 2)
-        coords = (np.concatenate([query.keypoints[pairs[:, 0], :2], enrolled.keypoints[pairs[:, 1], :2]],
+        query_keypoints = queries[photo.query].keypoints
+        coords = (np.concatenate([query_keypoints[pairs[:, 0], :2], enrolled.keypoints[pairs[:, 1], :2]],
                                  axis=1).astype(np.float32) if len(pairs) else np.zeros((0, 4), np.float32))
         out.append(Candidate(rank, enrolled.tree_id, enrolled.tree_ref, enrolled.surface_id, enrolled.surface_label,
                              enrolled.image_id, score, photo.similarity, coords, np.asarray(pairs, np.int32),
-                             image_score=int(photo.score)))
+                             image_score=int(photo.score), query_photo=photo.query))
     return out

@@ -32,6 +32,7 @@ class Candidate:
     matches: np.ndarray = field(repr=False)
     pairs: np.ndarray | None = field(default=None, repr=False)  # (M, 2) int32 keypoint indices
     image_score: int | None = None  # None: the score is the image's own (int(score))
+    query_photo: int = 0  # which photo of the request `matches` lie in (0-based)
 
     def to_dict(self, include_matches: bool = True) -> dict[str, Any]:
         """The JSON form (the API's candidate, the identification log's without matches)."""
@@ -42,6 +43,7 @@ class Candidate:
             "image_score": int(self.score if self.image_score is None else self.image_score),
             "bow_similarity": round(float(self.bow_similarity), 6),
             "verified_matches": int(len(self.matches)),
+            "query_photo": int(self.query_photo),
         }
         if include_matches:
             pairs = self.pairs if self.pairs is not None else np.full((len(self.matches), 2), -1)
@@ -65,6 +67,8 @@ class IdentifyResult:
     (decode, signature, geo_filter, bow_search or votes (the pre-filter), load, gv, aggregate, total).
     admissible_images: images the geographic filter allowed (None without lat/lon).
     searched: BoW candidates verified. query_keypoints: keypoints found in the query.
+    photos: per query photo of the request, {"keypoints", "width", "height"} (one for a single
+    photo; `query_keypoints` / `query_size` are the first photo's).
     """
 
     novel: bool
@@ -81,6 +85,7 @@ class IdentifyResult:
     margin: float | None = None
     min_margin: float | None = None
     identification_id: int | None = None  # the identification log row, once logged
+    photos: list[dict[str, int]] = field(default_factory=list)
 
     @property
     def best(self) -> Candidate | None:
@@ -98,6 +103,8 @@ class IdentifyResult:
             "descriptor_model": self.descriptor_model,
             "query": {"keypoints": self.query_keypoints, "width": self.query_size[0],
                       "height": self.query_size[1]},
+            "photos": self.photos or [{"keypoints": self.query_keypoints, "width": self.query_size[0],
+                                       "height": self.query_size[1]}],
             "searched": self.searched,
             "admissible_images": self.admissible_images,
             "candidates": [c.to_dict(include_matches) for c in self.candidates],
