@@ -213,7 +213,9 @@ class IdentifyResponse(BaseModel):
     searched: int = Field(description="BoW candidates verified")
     admissible_images: int | None = Field(description="Images within the radius (null without lat/lon)")
     query: dict[str, int] = Field(description="The first photo's keypoints, width and height")
-    photos: list[dict[str, int]] = Field(description="Each photo's keypoints, width and height, in request order")
+    photos: list[dict[str, float]] = Field(description="Each photo in request order: its keypoints, width, height "
+                                           "and what the photo checks measured (sharpness, brightness, clipped, "
+                                           "coverage: docs/decisions/photo-checks.md)")
     timings_ms: Timings
     stages_ms: dict[str, float] = Field(description="Finer stage times from the indexer")
 
@@ -326,7 +328,8 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     IdentifyResponse: {"novel": False, "threshold": 21.8, "threshold_source": "calibrated",
                        "descriptor_model": "sift:opencv-5.1.0+deepbark-int8:7176c71359a6", "candidates": [_CANDIDATE],
                        "searched": 200, "admissible_images": None, "query": {"keypoints": 500},
-                       "photos": [{"keypoints": 500, "width": 1280, "height": 960}],
+                       "photos": [{"keypoints": 500, "width": 1280, "height": 960, "sharpness": 2.91,
+                                   "brightness": 0.41, "clipped": 0.002, "coverage": 0.98}],
                        "timings_ms": _TIMINGS, "stages_ms": {"decode": 20.1, "signature": 290.1, "gv": 90.2}},
     EnrollmentItemOut: _ITEM,
     EnrollmentJobOut: {**_JOB, "items": [_ITEM]},

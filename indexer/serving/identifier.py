@@ -400,10 +400,11 @@ class Identifier:
         queries = []
         for number, (photo, image) in enumerate(zip(photos, images)):
             signature, companion = self.maker.signatures(image, photo.mask, conf=conf)
+            measures = measure_photo(image, signature.keypoints)
             if self.photo_limits is not None:
-                check_photo(measure_photo(image, signature.keypoints), self.photo_limits, photo.name, number)
+                check_photo(measures, self.photo_limits, photo.name, number)
             queries.append(QuerySignature(signature, companion, spatial_neighbours(signature.keypoints, self.gv_alpha),
-                                          photo_size(image)))
+                                          photo_size(image), measures))
         timer.lap("signature")
         return self.search_signatures(queries, timer, top_k=top_k, lat=lat, lon=lon, radius_km=radius_km)
 
@@ -459,8 +460,8 @@ class Identifier:
             query_size=first.size, searched=searched,
             admissible_images=None if admissible is None else int(len(admissible)),
             descriptor_model=self.scoring_model,
-            photos=[{"keypoints": len(q.signature.keypoints), "width": q.size[0], "height": q.size[1]}
-                    for q in queries])
+            photos=[{"keypoints": len(q.signature.keypoints), "width": q.size[0], "height": q.size[1],
+                     **({} if q.measures is None else q.measures.to_dict())} for q in queries])
 
     def _candidates(self, signature: Signature, admissible: np.ndarray | None
                     ) -> tuple[np.ndarray, dict[int, float], dict[int, np.ndarray] | None]:

@@ -36,7 +36,8 @@ class PhotoMeasures:
     coverage: float
 
     def to_dict(self) -> dict[str, float]:
-        return {k: round(float(v), 4) for k, v in asdict(self).items()}
+        """The measures but the keypoints (counted apart), rounded."""
+        return {k: round(float(v), 4) for k, v in asdict(self).items() if k != "keypoints"}
 
 
 @dataclass(frozen=True)

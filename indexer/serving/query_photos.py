@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from indexer.core.signatures import Signature
+from indexer.serving.photo_checks import PhotoMeasures
 
 # Photos of one surface in one identification: a second (or third) photo from another angle or
 # distance lifts the right tree where one photo is not enough (docs/eval/field_photos.md); each
@@ -28,9 +29,11 @@ class QueryPhoto:
 @dataclass(frozen=True)
 class QuerySignature:
     """A query photo's signatures ready to search: the backend's (with BoW), the companion's (or
-    None), the keypoints' spatial neighbours (N, α) for GV, the photo's (width, height)."""
+    None), the keypoints' spatial neighbours (N, α) for GV, the photo's (width, height) and its
+    measures (`photo_checks`; None when not measured)."""
 
     signature: Signature
     companion: Signature | None
     neighbours: np.ndarray
     size: tuple[int, int]
+    measures: PhotoMeasures | None = None

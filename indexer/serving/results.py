@@ -67,8 +67,9 @@ class IdentifyResult:
     (decode, signature, geo_filter, bow_search or votes (the pre-filter), load, gv, aggregate, total).
     admissible_images: images the geographic filter allowed (None without lat/lon).
     searched: BoW candidates verified. query_keypoints: keypoints found in the query.
-    photos: per query photo of the request, {"keypoints", "width", "height"} (one for a single
-    photo; `query_keypoints` / `query_size` are the first photo's).
+    photos: per query photo of the request, {"keypoints", "width", "height"} and its measures
+    (`photo_checks.PhotoMeasures`: sharpness, brightness, clipped, coverage); one for a single
+    photo; `query_keypoints` / `query_size` are the first photo's.
     """
 
     novel: bool
@@ -85,7 +86,7 @@ class IdentifyResult:
     margin: float | None = None
     min_margin: float | None = None
     identification_id: int | None = None  # the identification log row, once logged
-    photos: list[dict[str, int]] = field(default_factory=list)
+    photos: list[dict[str, float]] = field(default_factory=list)
 
     @property
     def best(self) -> Candidate | None:

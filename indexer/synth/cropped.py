@@ -81,7 +81,7 @@ def crop_pose(rng: np.random.Generator, px_per_cm: float, source: tuple[int, int
     return homography, out
 
 
-def _radiance(shot: Shot, relief, k: float, scene: dict, lamps: dict, setup_rng: np.random.Generator,
+def shot_radiance(shot: Shot, relief, k: float, scene: dict, lamps: dict, setup_rng: np.random.Generator,
               shot_rng: np.random.Generator) -> np.ndarray:
     """Linear radiance (H, W, 3) of the relief under the shot's light."""
     y_cm = (np.arange(relief.height.shape[0], dtype=np.float32) + 0.5) / k - relief.height.shape[0] / k / 2
@@ -99,25 +99,35 @@ def _radiance(shot: Shot, relief, k: float, scene: dict, lamps: dict, setup_rng:
     return radiance
 
 
-def render_cropped_surface(seed: int, index: int, shots: list[Shot], *, families: tuple[str, ...] = FAMILIES,
-                           quality: int = 92) -> tuple[dict, list[bytes]]:
-    """The JPEG bytes of `shots` of surface `index` (its family drawn from `families`, its relief
-    parameters, the relief scale among them, from `sample_params`) and its manifest entry."""
+def surface_scene(seed: int, index: int, families: tuple[str, ...], margin_cm: tuple[float, float]):
+    """Surface `index`'s family, relief (the window plus `margin_cm` (x, y) on each side, at
+    `R_PX_PER_CM`) and scene (trunk radius, lamp distance and colour), all drawn from its own
+    generator: the same (seed, index, margin) gives the same bark."""
     rng = surface_rng(seed, index)
     family = families[int(rng.integers(len(families)))]
     params = sample_params(family, rng)
     k = float(R_PX_PER_CM)
-    shape = (int(round((WINDOW_CM[1] + 2 * MARGIN_CM[1]) * k)), int(round((WINDOW_CM[0] + 2 * MARGIN_CM[0]) * k)))
+    shape = (int(round((WINDOW_CM[1] + 2 * margin_cm[1]) * k)), int(round((WINDOW_CM[0] + 2 * margin_cm[0]) * k)))
     relief = make_relief(family, params, shape, k, rng)
     scene = {"trunk_radius_cm": float(rng.uniform(18.0, 40.0)), "lamp_distance_cm": float(rng.uniform(70, 110)),
              "lamp_colour": [float(v) for v in np.exp(rng.normal(0, 0.04, 3)) * [1.02, 1.0, 0.97]]}
+    return family, relief, scene
+
+
+def render_cropped_surface(seed: int, index: int, shots: list[Shot], *, families: tuple[str, ...] = FAMILIES,
+                           quality: int = 92) -> tuple[dict, list[bytes]]:
+    """The JPEG bytes of `shots` of surface `index` (its family drawn from `families`, its relief
+    parameters, the relief scale among them, from `sample_params`) and its manifest entry."""
+    family, relief, scene = surface_scene(seed, index, families, MARGIN_CM)
+    k = float(R_PX_PER_CM)
+    shape = relief.height.shape
     lamps: dict = {}
     setup_rng = surface_rng(seed, index, 0)
     photos, entries = [], []
     for shot in shots:
         shot_rng = surface_rng(seed, index, 1 + SHOT_CONDITIONS.index(shot.condition),
                                0 if shot.condition == "random" else LIGHTS.index(shot.light), shot.pose)
-        radiance = _radiance(shot, relief, k, scene, lamps, setup_rng, shot_rng)
+        radiance = shot_radiance(shot, relief, k, scene, lamps, setup_rng, shot_rng)
         homography, out = crop_pose(shot_rng, NOMINAL_PHOTO_PX_PER_CM, shape, 1.0)
         source, _ = optics_in_r(radiance, k / NOMINAL_PHOTO_PX_PER_CM, 1.0, shot_rng)
         photo = cv2.warpPerspective(source, homography, out, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)

@@ -250,3 +250,37 @@ def test_identify_page_shows_an_ambiguous_answer_with_both_trees(browser, server
     assert set(twins) <= set(shown[:2]), shown
     snap(page, "identify-ambiguous")
     assert page.errors == []
+
+
+def test_identify_page_sends_a_second_photo_for_one_answer(browser, server, keys, enrolled_tree):
+    page = open_ui(browser, server, keys.identify)
+    first, second = enrolled_tree["held_out"][:2]
+    page.locator("#identify-photo").set_input_files(str(first))
+    page.locator("#identify-second summary").click()
+    page.locator("#identify-photo-2").set_input_files(str(second))
+    with page.expect_response(lambda r: r.url.endswith("/v1/identify")) as identified:
+        page.locator("#identify-form button").click()
+    answer = identified.value.json()
+    assert len(answer["photos"]) == 2  # both photos went in one request
+    verdict = page.locator("#identify-result .verdict")
+    verdict.wait_for()
+    assert "match" in verdict.get_attribute("class") and "EL-tree-1" in verdict.inner_text()
+    snap(page, "identify-two-photos")
+    assert page.errors == []
+
+
+def test_identify_page_shows_the_advice_to_retake_a_blurred_photo(browser, server, keys, enrolled_tree, tmp_path):
+    import cv2
+
+    image = cv2.imread(str(enrolled_tree["held_out"][0]))
+    blurred = tmp_path / "blurred.jpg"
+    cv2.imwrite(str(blurred), cv2.GaussianBlur(image, (0, 0), 12.0))
+    page = open_ui(browser, server, keys.identify)
+    page.locator("#identify-photo").set_input_files(str(blurred))
+    page.locator("#identify-form button").click()
+    verdict = page.locator("#identify-result .verdict.retake")
+    verdict.wait_for()
+    assert "blurred" in verdict.inner_text() or "texture" in verdict.inner_text()
+    assert "again" in page.locator("#identify-result .advice").inner_text()
+    snap(page, "identify-retake")
+    assert page.errors == []

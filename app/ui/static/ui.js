@@ -156,6 +156,8 @@ $("identify-form").addEventListener("submit", async (event) => {
   if (!file) return;
   const form = new FormData();
   form.append("photo", file);
+  const second = $("identify-second").open ? $("identify-photo-2").files[0] : null;
+  if (second) form.append("photo", second);  // two photos of one surface: one answer
   const button = event.submitter || event.target.querySelector("button");
   button.disabled = true;
   out.replaceChildren(el("p", {class: "busy"}, "Identifying…"));
@@ -189,7 +191,15 @@ $("identify-form").addEventListener("submit", async (event) => {
       result.candidates.length ? list : el("p", {}, "No candidate tree."), ...drawings);
   } catch (err) {
     out.replaceChildren();
-    say(`Identify failed: ${err.message}`);
+    if (err.problem && err.problem.advice) {  // the photo cannot be identified as taken: say how to retake it
+      const which = second ? (err.problem.photo === 1 ? "The second photo" : "The first photo") : "The photo";
+      out.replaceChildren(el("div", {class: "retake", role: "alert"},
+        el("p", {class: "verdict retake"}, `${which}: ${err.problem.title.toLowerCase()}.`),
+        el("p", {class: "advice"}, err.problem.advice),
+        el("p", {class: "muted"}, err.problem.detail)));
+    } else {
+      say(`Identify failed: ${err.message}`);
+    }
   } finally {
     button.disabled = false;
   }

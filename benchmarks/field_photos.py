@@ -1,0 +1,290 @@
+"""Field photos through the real service: bark enrolled square-on, queried as people take photos.
+
+    .venv/bin/python benchmarks/field_photos.py run [--work DIR] [--enrolled 16] [--novel 6]
+                     [--descriptors auto,sift] [--k 256] [--seed 31] [--conditions yaw,pitch,...]
+                     [--enroll-views] [--similarity-tolerance T|off] [--tag NAME]
+    .venv/bin/python benchmarks/field_photos.py report RESULT.json [RESULT.json ...] --out docs/eval
+
+One run:
+
+1. renders (`indexer.synth.field.render_field_surface`) `--enrolled` surfaces and `--novel`
+   never-enrolled ones of every bark family: per surface two square-on front-lit photos to
+   enroll (with `--enroll-views` also front-lit views turned 35° either way and from 2× away),
+   and one side-lit query (standard light, left or right lamp, another hand-held pose) under
+   each condition alone — yaw and pitch 20/35/50°, distance 0.5/0.7/1.5/2×, roll 90/180°,
+   defocus (a disk of radius 1.5/3/5 px), motion blur (5/10/20 px), low light (2/4/6 stops
+   under, brightened again by the phone's gain), JPEG quality 50, 25/50 % of the photo occluded
+   or out of frame — on 758 × 225 px photos (the window at 15 px/cm); for the hardest
+   conditions also a second photo (the other lamp, another pose) under the same condition;
+2. per descriptor of `--descriptors`: an empty data dir with a vocabulary (`--k` words) of six
+   other surfaces, a real `barkid serve` on 127.0.0.1 with the photo checks off (every photo is
+   searched and measured), the enrolled surfaces enrolled over HTTP, then `POST /v1/identify`
+   with each query alone and with each pair of hardest-condition photos, timed on the client.
+   The threshold is the default (no calibration), as a new deployment serves.
+
+Counting as `benchmarks/service_accuracy.py` (`outcome_of`): right (not novel, not ambiguous,
+its tree first), wrong, novel, ambiguous; never-enrolled queries novel (what they should be),
+named or ambiguous. `report` writes the table (docs/eval/field_photos.md's figures), one
+picture per condition (the query at its middle strength beside its best match) and the photo
+checks' evidence: each measure of the photos identified and of those missed, and the share each
+candidate limit would refuse. Prints one line per descriptor `field_photos descriptor=D ...`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import httpx
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.service_accuracy import barkid, machine, outcome_of, percentiles_ms  # noqa: E402
+from tests.support.server import Server  # noqa: E402
+
+# condition -> (FieldShot field, strengths); "as rendered" is the side-lit query with nothing done.
+CONDITIONS: dict[str, tuple[str, tuple]] = {
+    "as rendered": ("yaw_deg", (0.0,)),
+    "yaw": ("yaw_deg", (20.0, 35.0, 50.0)),
+    "pitch": ("pitch_deg", (20.0, 35.0, 50.0)),
+    "distance": ("distance", (0.5, 0.7, 1.5, 2.0)),
+    "roll": ("roll_deg", (90, 180)),
+    "defocus": ("defocus_px", (1.5, 3.0, 5.0)),
+    "motion": ("motion_px", (5.0, 10.0, 20.0)),
+    "low light": ("light", (1 / 4, 1 / 16, 1 / 64)),
+    "jpeg": ("jpeg_quality", (50,)),
+    "occluded": ("occluded", (0.25, 0.5)),
+    "out of frame": ("out_of_frame", (0.25, 0.5)),
+}
+# The hardest strengths, queried again with a second photo of the same condition.
+HARDEST = (("yaw", 50.0), ("pitch", 50.0), ("distance", 2.0), ("occluded", 0.5), ("defocus", 5.0),
+           ("motion", 20.0), ("low light", 1 / 64))
+UNITS = {"yaw": "°", "pitch": "°", "distance": "×", "roll": "°", "defocus": " px", "motion": " px",
+         "low light": " stops", "jpeg": "", "occluded": " %", "out of frame": " %", "as rendered": ""}
+VOCABULARY_SURFACES = 6
+FAMILIES_ALL = ("elm", "redpine", "lenticel", "birch", "blocky")
+
+
+@dataclass(frozen=True)
+class Query:
+    """One query: its photo files (1 or 2), its surface's tree (None: never enrolled), the condition."""
+
+    files: tuple[str, ...]
+    tree: str | None
+    condition: str
+    strength: float
+
+
+def strength_label(condition: str, strength: float) -> str:
+    if condition == "low light":
+        return f"{round(-math.log2(strength))} stops"
+    if condition in ("occluded", "out of frame"):
+        return f"{strength * 100:.0f} %"
+    return f"{strength:g}{UNITS[condition]}"
+
+
+def render(work: Path, args: argparse.Namespace) -> dict:
+    """Render every photo of the run under WORK/photos (once per seed and size); the manifest."""
+    from indexer.synth.cropped import Shot, render_cropped_surface
+    from indexer.synth.field import FieldShot, render_field_surface
+
+    folder = work / "photos"
+    manifest_path = folder / "manifest.json"
+    key = {"seed": args.seed, "enrolled": args.enrolled, "novel": args.novel}
+    if manifest_path.exists() and json.loads(manifest_path.read_text())["key"] == key:
+        return json.loads(manifest_path.read_text())
+    shutil.rmtree(folder, ignore_errors=True)
+    surfaces = []
+    for index in tqdm(range(args.enrolled + args.novel), desc="render", unit="surface"):
+        enrolled = index < args.enrolled
+        side = "left" if index % 2 == 0 else "right"
+        other = "right" if side == "left" else "left"
+        shots, names = [], []
+        if enrolled:
+            front = [FieldShot(Shot("standard", "front", pose)) for pose in (0, 1)]
+            views = [FieldShot(Shot("standard", "front", 4), yaw_deg=35.0), FieldShot(Shot("standard", "front", 5),
+                     yaw_deg=-35.0), FieldShot(Shot("standard", "front", 6), distance=2.0)]
+            shots += front + views
+            names += ["enrol_0", "enrol_1", "view_yaw35", "view_yaw-35", "view_far"]
+        for condition, (field, strengths) in CONDITIONS.items():
+            for strength in strengths:
+                shots.append(FieldShot(Shot("standard", side, 2), **{field: strength}))
+                names.append(f"{condition.replace(' ', '-')}_{strength:g}")
+                if (condition, strength) in HARDEST:
+                    shots.append(FieldShot(Shot("standard", other, 3), **{field: strength}))
+                    names.append(f"{condition.replace(' ', '-')}_{strength:g}_second")
+        entry, photos = render_field_surface(args.seed, index, shots, families=FAMILIES_ALL)
+        label = f"S{index:03d}"
+        (folder / label).mkdir(parents=True)
+        for name, data in zip(names, photos):
+            (folder / label / f"{label}_{name}.jpg").write_bytes(data)
+        surfaces.append({"label": label, "tree": f"T{index:03d}", "enrolled": enrolled, "family": entry["family"],
+                         "photos": names, "shots": entry["photos"]})
+    train = folder / "vocabulary"
+    for index in range(VOCABULARY_SURFACES):
+        number = 10_000 + index
+        _, photos = render_cropped_surface(args.seed, number, [Shot("standard", light, pose)
+                                                               for light in ("front", "left") for pose in (0, 1)],
+                                           families=FAMILIES_ALL)
+        (train / f"V{index}").mkdir(parents=True)
+        for i, data in enumerate(photos):
+            (train / f"V{index}" / f"V{index}_{i}.jpg").write_bytes(data)
+    manifest = {"key": key, "surfaces": surfaces, "vocabulary": str(train.relative_to(work))}
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def queries_of(manifest: dict, conditions: list[str]) -> list[Query]:
+    out = []
+    for surface in manifest["surfaces"]:
+        tree = surface["tree"] if surface["enrolled"] else None
+        for condition in conditions:
+            for strength in CONDITIONS[condition][1]:
+                stem = f"{surface['label']}/{surface['label']}_{condition.replace(' ', '-')}_{strength:g}"
+                out.append(Query((stem + ".jpg",), tree, condition, strength))
+                if (condition, strength) in HARDEST:
+                    out.append(Query((stem + ".jpg", stem + "_second.jpg"), tree, condition, strength))
+    return out
+
+
+def enroll(api: httpx.Client, photos: Path, manifest: dict, views: bool) -> dict:
+    """One tree and one surface per enrolled surface; image id -> photo file."""
+    images = {}
+    for surface in tqdm([s for s in manifest["surfaces"] if s["enrolled"]], desc="enroll", unit="surface"):
+        tree = api.post("/v1/trees", json={"external_ref": surface["tree"]})
+        tree.raise_for_status()
+        names = [n for n in surface["photos"] if n.startswith("enrol") or (views and n.startswith("view"))]
+        files = [("photos", (f"{surface['label']}_{n}.jpg",
+                             (photos / surface["label"] / f"{surface['label']}_{n}.jpg").read_bytes(), "image/jpeg"))
+                 for n in names]
+        answer = api.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": surface["label"]})
+        if answer.status_code != 201:
+            raise RuntimeError(f"enrolling {surface['label']}: {answer.status_code} {answer.text}")
+        for image in answer.json()["images"]:
+            images[image["id"]] = f"{surface['label']}/{image['file_name']}"
+    return images
+
+
+def identify_all(api: httpx.Client, photos: Path, queries: list[Query], desc: str) -> list[dict]:
+    rows = []
+    for query in tqdm(queries, desc=desc, unit="query"):
+        files = [("photo", (Path(f).name, (photos / f).read_bytes(), "image/jpeg")) for f in query.files]
+        start = time.perf_counter()
+        answer = api.post("/v1/identify", files=files)
+        wall = time.perf_counter() - start
+        if answer.status_code != 200:
+            raise RuntimeError(f"identify {query.files}: {answer.status_code} {answer.text}")
+        body = answer.json()
+        best = body["candidates"][0] if body["candidates"] else None
+        rows.append({**asdict(query), "outcome": outcome_of(body, query.tree), "wall_s": wall,
+                     "best_tree": best["external_ref"] if best else None, "best_score": best["score"] if best else 0,
+                     "best_image": best["image_id"] if best else None,
+                     "matches": [m["query"] + m["image"] for m in best["matches"]] if best else [],
+                     "query_photo": best["query_photo"] if best else 0, "photos": body["photos"],
+                     "threshold": body["threshold"], "descriptor_model": body["descriptor_model"]})
+    return rows
+
+
+def run_descriptor(work: Path, manifest: dict, descriptor: str, queries: list[Query], args: argparse.Namespace) -> dict:
+    name = descriptor + (f"-{args.tag}" if args.tag else "")
+    out = work / name
+    shutil.rmtree(out, ignore_errors=True)
+    data_dir = out / "data"
+    data_dir.mkdir(parents=True)
+    barkid("index", "vocab", str(work / manifest["vocabulary"]), "--k", str(args.k), "--descriptor", descriptor,
+           "--data-dir", str(data_dir))
+    key = barkid("keys", "create", "--role", "admin", "--label", "field photos", "--data-dir", str(data_dir)).strip()
+    env = {"BARKID_PHOTO_CHECKS": "false"}
+    if args.similarity_tolerance:
+        env["BARKID_SIMILARITY_TOLERANCE"] = args.similarity_tolerance
+    server = Server(data_dir, extra_env=env, extra_args=("--descriptor", descriptor))
+    server.start(timeout=300)
+    photos = work / "photos"
+    try:
+        with server.client(key, timeout=300) as api:
+            images = enroll(api, photos, manifest, args.enroll_views)
+            rows = identify_all(api, photos, queries, f"identify {descriptor}")
+    finally:
+        server.stop()
+    return {"descriptor": descriptor, "tag": args.tag, "images": images, "rows": rows}
+
+
+def run(args: argparse.Namespace) -> Path:
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    before = machine()
+    manifest = render(work, args)
+    conditions = args.conditions.split(",") if args.conditions else list(CONDITIONS)
+    queries = queries_of(manifest, conditions)
+    runs = [run_descriptor(work, manifest, d, queries, args) for d in args.descriptors.split(",")]
+    result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+                           if k != "func"},
+              "photo_size": [758, 225], "machine_before": before, "machine_after": machine(),
+              "manifest": manifest, "runs": runs}
+    path = work / f"result{'-' + args.tag if args.tag else ''}.json"
+    path.write_text(json.dumps(result))
+    for r in runs:
+        print(summary_line(r))
+    return path
+
+
+def rates(rows: list[dict]) -> dict:
+    known = [r for r in rows if r["tree"] is not None]
+    novel = [r for r in rows if r["tree"] is None]
+    ms = percentiles_ms([r["wall_s"] for r in rows])
+    return {"right": sum(r["outcome"] == "right" for r in known) / max(len(known), 1),
+            "ambiguous": sum(r["outcome"] == "ambiguous" for r in known) / max(len(known), 1),
+            "novel_ok": sum(r["outcome"] == "novel" for r in novel) / max(len(novel), 1),
+            "known": len(known), "never": len(novel), "p50_ms": ms["p50"]}
+
+
+def summary_line(run: dict) -> str:
+    single = [r for r in run["rows"] if len(r["files"]) == 1]
+    worst = min((rates([r for r in single if (r["condition"], r["strength"]) == key])["right"], key)
+                for key in {(r["condition"], r["strength"]) for r in single})
+    all_rates = rates(single)
+    return (f"field_photos descriptor={run['descriptor']} right={all_rates['right']:.3f} "
+            f"novel_ok={all_rates['novel_ok']:.3f} worst={worst[1][0]}:{worst[1][1]:g}={worst[0]:.3f} "
+            f"queries={len(run['rows'])} p50_ms={all_rates['p50_ms']:.0f}")
+
+
+def write_report(args: argparse.Namespace) -> None:
+    from benchmarks.field_photos_report import write  # matplotlib only for the report
+
+    write(args.results, args.out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    go = commands.add_parser("run")
+    go.add_argument("--work", type=Path, default=Path(os.environ.get("BARKID_DATA_ROOT", "data")) / "field_photos")
+    go.add_argument("--enrolled", type=int, default=16)
+    go.add_argument("--novel", type=int, default=6)
+    go.add_argument("--descriptors", default="auto,sift")
+    go.add_argument("--k", type=int, default=256)
+    go.add_argument("--seed", type=int, default=31)
+    go.add_argument("--conditions", default="", help="comma-separated; default: every condition")
+    go.add_argument("--enroll-views", action="store_true", help="enroll the turned and far views too")
+    go.add_argument("--similarity-tolerance", default="")
+    go.add_argument("--tag", default="")
+    go.set_defaults(func=run)
+    report = commands.add_parser("report")
+    report.add_argument("results", type=Path, nargs="+")
+    report.add_argument("--out", type=Path, default=Path("docs/eval"))
+    report.set_defaults(func=write_report)
+    args = parser.parse_args(argv)
+    args.func(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
