@@ -80,8 +80,8 @@ def measures_table(run: dict) -> list[str]:
 def refused(run: dict, limits) -> list[str]:
     """What `limits` (`photo_checks.PhotoLimits`) would refuse: per condition and strength, the
     share of known-surface queries refused that were identified right, and that were missed."""
-    from indexer.serving.photo_checks import PhotoMeasures, check_photo
     from indexer.serving.errors import UnusablePhoto
+    from indexer.serving.photo_checks import PhotoMeasures, check_photo
 
     def is_refused(row: dict) -> bool:
         p = row["photos"][0]
