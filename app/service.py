@@ -112,6 +112,7 @@ class Service:
                         similarity_tolerance=self.settings.similarity_tolerance,
                         prefilter=self.settings.prefilter,
                         photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None,
+                        check_model=self.settings.check_model,
                     )
                 except (NotReady, BackendUnavailable) as exc:
                     self._identifier_error = str(exc)

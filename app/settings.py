@@ -112,6 +112,11 @@ class Settings(BaseSettings):
         MAX_IMAGE_PIXELS, ge=1, le=MAX_IMAGE_PIXELS, description="Largest photo accepted (pixels; at most 40 MP)."
     )
     max_photos_per_request: int = Field(24, ge=1, description="Photos in one surface / image upload.")
+    check_model: Literal["similarity", "affine", "homography"] = Field(
+        "similarity", description="The transform the similarity check after GV fits to a photo's matches: "
+        "similarity (the default), affine or homography (measured on oblique field photos: "
+        "docs/eval/field_photos.md). A calibrated threshold applies only to the model it was calibrated with."
+    )
     photo_checks: bool = Field(
         True, description="Refuse a query photo that cannot be identified (too blurred, dark, bright, too few "
         "keypoints, too little bark) before it is searched, with the advice to retake it "

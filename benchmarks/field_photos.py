@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/field_photos.py run [--work DIR] [--enrolled 16] [--novel 6]
                      [--descriptors auto,sift] [--k 256] [--seed 31] [--conditions yaw,pitch,...]
-                     [--enroll-views] [--similarity-tolerance T|off] [--tag NAME]
+                     [--enroll-views] [--similarity-tolerance T|off] [--check-model M] [--tag NAME]
     .venv/bin/python benchmarks/field_photos.py report RESULT.json [RESULT.json ...] --out docs/eval
 
 One run:
@@ -205,6 +205,8 @@ def run_descriptor(work: Path, manifest: dict, descriptor: str, queries: list[Qu
     env = {"BARKID_PHOTO_CHECKS": "false"}
     if args.similarity_tolerance:
         env["BARKID_SIMILARITY_TOLERANCE"] = args.similarity_tolerance
+    if args.check_model:
+        env["BARKID_CHECK_MODEL"] = args.check_model
     server = Server(data_dir, extra_env=env, extra_args=("--descriptor", descriptor))
     server.start(timeout=300)
     photos = work / "photos"
@@ -275,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     go.add_argument("--conditions", default="", help="comma-separated; default: every condition")
     go.add_argument("--enroll-views", action="store_true", help="enroll the turned and far views too")
     go.add_argument("--similarity-tolerance", default="")
+    go.add_argument("--check-model", default="", help="similarity | affine | homography (BARKID_CHECK_MODEL)")
     go.add_argument("--tag", default="")
     go.set_defaults(func=run)
     report = commands.add_parser("report")

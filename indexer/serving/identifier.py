@@ -33,6 +33,7 @@ import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
 from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours, unique_pairs
+from indexer.core.matching.similarity import CHECK_MODELS
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
 from indexer.core.vote_check import vote_check
@@ -113,7 +114,7 @@ class Identifier:
                  query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS,
                  companion: DescriptorBackend | None = None,
                  similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
-                 photo_limits: PhotoLimits | None = None) -> None:
+                 photo_limits: PhotoLimits | None = None, check_model: str = "similarity") -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -142,6 +143,9 @@ class Identifier:
         self._gv_executor: ThreadPoolExecutor | None = None
         self.gv_threads = gv_threads
         self.photo_limits = photo_limits  # None: query photos are searched unchecked
+        if check_model not in CHECK_MODELS:
+            raise ValueError(f"check_model must be one of {', '.join(CHECK_MODELS)}, got {check_model!r}")
+        self.check_model = check_model  # the transform the similarity check fits
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -153,7 +157,7 @@ class Identifier:
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
              gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
              similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
-             photo_limits: PhotoLimits | None = None) -> Identifier:
+             photo_limits: PhotoLimits | None = None, check_model: str = "similarity") -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -165,7 +169,8 @@ class Identifier:
         candidates GV sees (`prefilter.PREFILTERS`: descriptor votes or the BoW search). GV's candidate
         groups run on `gv_threads` threads (one BLAS thread each); `similarity_tolerance`: the
         similarity check after GV (`matching.similarity_check`; None: GV's count alone); `photo_limits`:
-        the checks a query photo passes before it is searched (`photo_checks.PHOTO_LIMITS`; None: none).
+        the checks a query photo passes before it is searched (`photo_checks.PHOTO_LIMITS`; None: none); `check_model`:
+        the transform the similarity check fits (`matching.CHECK_MODELS`).
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -197,7 +202,7 @@ class Identifier:
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
                          similarity_tolerance=similarity_tolerance, prefilter=prefilter,
-                         photo_limits=photo_limits)
+                         photo_limits=photo_limits, check_model=check_model)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -271,7 +276,8 @@ class Identifier:
                                         gv_rho=self.gv_rho, descriptor_model=self.scoring_model,
                                         query_max_side=self.query_conf.max_side,
                                         signature_max_side=self.signature_conf.max_side,
-                                        similarity_tolerance=self.similarity_tolerance, prefilter=self.prefilter)
+                                        similarity_tolerance=self.similarity_tolerance, prefilter=self.prefilter,
+                                        check_model=self.check_model)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -509,7 +515,8 @@ class Identifier:
             verified, scores, putative = self._companion_gv(signature, companion, query_neighbours, enrolled, rows,
                                                             inputs, verified, putative)
         if self.similarity_tolerance is not None:
-            verified = [similarity_check(signature.keypoints, e.keypoints, pairs, mutual, self.similarity_tolerance).pairs
+            verified = [similarity_check(signature.keypoints, e.keypoints, pairs, mutual, self.similarity_tolerance,
+                                         self.check_model).pairs
                         for e, pairs, mutual in zip(enrolled, verified, putative)]
             scores = [len(pairs) for pairs in verified]
         if vote_pairs is not None:

@@ -63,7 +63,8 @@ _UNCHECKED = object()
 
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
                         query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None,
-                        similarity_tolerance: Any = _UNCHECKED, prefilter: Any = _UNCHECKED) -> bool:
+                        similarity_tolerance: Any = _UNCHECKED, prefilter: Any = _UNCHECKED,
+                        check_model: Any = _UNCHECKED) -> bool:
     """Whether the calibration record `info` was made with this GV α, ρ, descriptor model, tree
     score (`surface_photos`: a surface scored by its best that many photos), when
     `similarity_tolerance` is given the same similarity check after GV (a record without one was
@@ -77,7 +78,8 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
     `signature_max_side` (as every query was before the service had a query working size).
     query_max_side: the working size queries are detected at now (`Identifier.query_conf`).
     `prefilter`, when given: the vote pre-filter adds its vote check to a photo's score, so a
-    record made under the other pre-filter (without one: ``bow``) does not apply."""
+    record made under the other pre-filter (without one: ``bow``) does not apply. `check_model`,
+    when given: the similarity check's transform (a record without one: ``similarity``)."""
     alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
     applies = (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
@@ -90,6 +92,8 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
                                and math.isclose(float(recorded_tolerance), float(similarity_tolerance)))
     if prefilter is not _UNCHECKED:
         applies = applies and (info.get("prefilter") or "bow") == prefilter
+    if check_model is not _UNCHECKED:
+        applies = applies and (info.get("check_model") or "similarity") == check_model
     if query_max_side is _UNCHECKED:
         return applies
     recorded = info.get("query_max_side")

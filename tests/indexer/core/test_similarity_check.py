@@ -116,3 +116,32 @@ def test_unique_pairs_are_numpys_distinct_rows_in_its_order():
     np.testing.assert_array_equal(got, np.unique(pairs, axis=0))
     assert got.dtype == np.int32
     assert unique_pairs(np.zeros((0, 2), np.int32), 0).shape == (0, 2)
+
+
+def _oblique(xy: np.ndarray) -> np.ndarray:
+    """A plane seen by a camera turned 50° about the vertical axis: a homography that no
+    similarity fits (the x axis foreshortened, more so on the far side)."""
+    h = np.array([[0.64, 0.0, 40.0], [0.0, 1.0, -25.0], [-0.0002, 0.0, 1.0]])
+    p = np.column_stack([xy, np.ones(len(xy))]) @ h.T
+    return p[:, :2] / p[:, 2:]
+
+
+@pytest.mark.parametrize("model", ["affine", "homography"])
+def test_an_oblique_view_keeps_more_true_matches_with_a_richer_model(model):
+    rng = np.random.default_rng(5)
+    xy_q = rng.uniform(0, 600, (200, 2))
+    kp_q, kp_db = _keypoints(xy_q), _keypoints(_oblique(xy_q) + rng.normal(0, 0.5, xy_q.shape))
+    putative = np.column_stack([np.arange(200), np.concatenate([np.arange(60), rng.permutation(np.arange(60, 200))])])
+    verified = putative[:20]
+    plain = similarity_check(kp_q, kp_db, verified, putative, tolerance=0.01)
+    richer = similarity_check(kp_q, kp_db, verified, putative, tolerance=0.01, model=model)
+    true_kept = int((richer.pairs[:, 0] < 60).sum())
+    assert true_kept > int((plain.pairs[:, 0] < 60).sum())
+    assert true_kept >= (30 if model == "affine" else 58)  # of 60; the similarity keeps 8
+    assert len(richer.pairs) - true_kept <= 3  # chance matches still rarely fit
+
+
+def test_an_unknown_model_is_refused(photos):
+    kp_q, kp_db, putative = photos
+    with pytest.raises(ValueError, match="model must be one of"):
+        similarity_check(kp_q, kp_db, putative[:12], putative, tolerance=0.01, model="projective")
