@@ -1,7 +1,7 @@
 """Field photos through the real service: bark enrolled square-on, queried as people take photos.
 
     .venv/bin/python benchmarks/field_photos.py run [--work DIR] [--enrolled 16] [--novel 6]
-                     [--descriptors auto,sift] [--k 256] [--seed 31] [--conditions yaw,pitch,...]
+                     [--descriptors auto,sift] [--query-enrolled N] [--query-novel N] [--k 256] [--seed 31] [--conditions yaw,pitch,...]
                      [--enroll-views] [--similarity-tolerance T|off] [--check-model M] [--tag NAME]
     .venv/bin/python benchmarks/field_photos.py report RESULT.json [RESULT.json ...] --out docs/eval
 
@@ -19,7 +19,9 @@ One run:
 2. per descriptor of `--descriptors`: an empty data dir with a vocabulary (`--k` words) of six
    other surfaces, a real `barkid serve` on 127.0.0.1 with the photo checks off (every photo is
    searched and measured), the enrolled surfaces enrolled over HTTP, then `POST /v1/identify`
-   with each query alone and with each pair of hardest-condition photos, timed on the client.
+   with each query alone and with each pair of hardest-condition photos, timed on the client
+   (`--query-enrolled` / `--query-novel`: the queries of the first N surfaces only); writes
+   WORK/result-<descriptor>[-tag].json.
    The threshold is the default (no calibration), as a new deployment serves.
 
 Counting as `benchmarks/service_accuracy.py` (`outcome_of`): right (not novel, not ambiguous,
@@ -142,9 +144,13 @@ def render(work: Path, args: argparse.Namespace) -> dict:
     return manifest
 
 
-def queries_of(manifest: dict, conditions: list[str]) -> list[Query]:
+def queries_of(manifest: dict, conditions: list[str], known: int | None = None,
+               never: int | None = None) -> list[Query]:
+    """The queries of the first `known` enrolled and `never` never-enrolled surfaces (None: all)."""
     out = []
-    for surface in manifest["surfaces"]:
+    enrolled = [s for s in manifest["surfaces"] if s["enrolled"]][:known]
+    novel = [s for s in manifest["surfaces"] if not s["enrolled"]][:never]
+    for surface in enrolled + novel:
         tree = surface["tree"] if surface["enrolled"] else None
         for condition in conditions:
             for strength in CONDITIONS[condition][1]:
@@ -225,17 +231,17 @@ def run(args: argparse.Namespace) -> Path:
     before = machine()
     manifest = render(work, args)
     conditions = args.conditions.split(",") if args.conditions else list(CONDITIONS)
-    queries = queries_of(manifest, conditions)
-    runs = [run_descriptor(work, manifest, d, queries, args) for d in args.descriptors.split(",")]
-    result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-                           if k != "func"},
-              "photo_size": [758, 225], "machine_before": before, "machine_after": machine(),
-              "manifest": manifest, "runs": runs}
-    path = work / f"result{'-' + args.tag if args.tag else ''}.json"
-    path.write_text(json.dumps(result))
-    for r in runs:
-        print(summary_line(r))
-    return path
+    queries = queries_of(manifest, conditions, args.query_enrolled, args.query_novel)
+    for descriptor in args.descriptors.split(","):
+        one = run_descriptor(work, manifest, descriptor, queries, args)
+        result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+                               if k != "func"},
+                  "photo_size": [758, 225], "machine_before": before, "machine_after": machine(),
+                  "manifest": manifest, "runs": [one]}
+        path = work / f"result-{descriptor}{'-' + args.tag if args.tag else ''}.json"
+        path.write_text(json.dumps(result))
+        print(summary_line(one), flush=True)
+    return work
 
 
 def rates(rows: list[dict]) -> dict:
@@ -272,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     go.add_argument("--enrolled", type=int, default=16)
     go.add_argument("--novel", type=int, default=6)
     go.add_argument("--descriptors", default="auto,sift")
+    go.add_argument("--query-enrolled", type=int, default=None, help="query only the first N enrolled surfaces")
+    go.add_argument("--query-novel", type=int, default=None, help="query only the first N never-enrolled ones")
     go.add_argument("--k", type=int, default=256)
     go.add_argument("--seed", type=int, default=31)
     go.add_argument("--conditions", default="", help="comma-separated; default: every condition")
