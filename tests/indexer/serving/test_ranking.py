@@ -67,11 +67,11 @@ def test_pairs_of_two_query_photos_count_as_photos_of_their_surface_with_matches
 
     second = Signature(QUERY.keypoints + 500, QUERY.descriptors, None, "toy")
     # the same enrolled photo verified by both query photos: two pairs of one surface
-    photos = [photo(1, 1, 1, 18), replace(photo(1, 1, 1, 20), query=1), photo(3, 2, 2, 22)]
+    photos = [photo(1, 1, 1, 18), replace(photo(1, 1, 1, 20), query=1), photo(3, 2, 2, 22), photo(4, 2, 2, 3)]
     ranked = rank_trees([QUERY, second], photos, top_k=2)
     assert [c.tree_id for c in ranked] == [1, 2]
     assert ranked[0].score == 19.0 and ranked[0].query_photo == 1
     assert ranked[0].matches[0, 0] >= 500  # the second photo's keypoints
     assert ranked[1].query_photo == 0 and ranked[1].matches[0, 0] < 500
-    # one photo scores as before
-    assert [c.score for c in rank_trees(QUERY, photos[:1] + photos[2:], top_k=2)] == [22.0, 18.0]
+    # the first photo alone: its one pair with the surface
+    assert [c.score for c in rank_trees(QUERY, photos[:1] + photos[2:], top_k=2)] == [18.0, 12.5]
