@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/field_photos.py run [--work DIR] [--enrolled 16] [--novel 6]
                      [--descriptors auto,sift] [--query-enrolled N] [--query-novel N] [--k 256] [--seed 31] [--conditions yaw,pitch,...]
                      [--enroll-views] [--similarity-tolerance T|off] [--check-model M] [--tag NAME]
+    .venv/bin/python benchmarks/field_photos.py sweep [--work DIR] [--query-enrolled 8] [--query-novel 2]
     .venv/bin/python benchmarks/field_photos.py report RESULT.json [RESULT.json ...] --out docs/eval
 
 One run:
@@ -23,6 +24,11 @@ One run:
    (`--query-enrolled` / `--query-novel`: the queries of the first N surfaces only); writes
    WORK/result-<descriptor>[-tag].json.
    The threshold is the default (no calibration), as a new deployment serves.
+
+`sweep` degrades each surface's as-rendered query beyond what a phone produces (defocus 8/12/16
+px, motion 30/45 px, exposure 1/8–1/32 without the gain and 2–4× with clipping, 70/85 %
+occluded) and identifies those through one service, to find where each photo check's measure
+stops identifying (docs/decisions/photo-checks.md).
 
 Counting as `benchmarks/service_accuracy.py` (`outcome_of`): right (not novel, not ambiguous,
 its tree first), wrong, novel, ambiguous; never-enrolled queries novel (what they should be),
@@ -72,6 +78,15 @@ HARDEST = (("yaw", 50.0), ("pitch", 50.0), ("distance", 2.0), ("occluded", 0.5),
 UNITS = {"yaw": "°", "pitch": "°", "distance": "×", "roll": "°", "defocus": " px", "motion": " px",
          "low light": " stops", "jpeg": "", "occluded": " %", "out of frame": " %", "as rendered": ""}
 VOCABULARY_SURFACES = 6
+# Beyond what a phone produces, to find where each photo check's measure stops identifying:
+# the as-rendered query of each surface degraded further (`sweep`).
+SWEEP: dict[str, tuple] = {
+    "sweep defocus": (8.0, 12.0, 16.0),
+    "sweep motion": (30.0, 45.0),
+    "sweep under-exposed": (1 / 8, 1 / 16, 1 / 32),
+    "sweep over-exposed": (2.0, 3.0, 4.0),
+    "sweep occluded": (0.7, 0.85),
+}
 FAMILIES_ALL = ("elm", "redpine", "lenticel", "birch", "blocky")
 
 
@@ -159,6 +174,52 @@ def queries_of(manifest: dict, conditions: list[str], known: int | None = None,
                 if (condition, strength) in HARDEST:
                     out.append(Query((stem + ".jpg", stem + "_second.jpg"), tree, condition, strength))
     return out
+
+
+def sweep_photos(work: Path, manifest: dict, known: int, never: int) -> list[Query]:
+    """Write the SWEEP degradations of each surface's as-rendered query (the first `known`
+    enrolled and `never` never-enrolled surfaces) beside it; their queries."""
+    import cv2
+    import numpy as np
+
+    from indexer.core.imageio import decode_image, encode_jpeg
+    from indexer.synth.field import blur_photo, hide_bark
+
+    enrolled = [s for s in manifest["surfaces"] if s["enrolled"]][:known]
+    novel = [s for s in manifest["surfaces"] if not s["enrolled"]][:never]
+    queries = []
+    for number, surface in enumerate(enrolled + novel):
+        label = surface["label"]
+        base = decode_image((work / "photos" / label / f"{label}_as-rendered_0.jpg").read_bytes())
+        rng = np.random.default_rng(number)
+        for condition, strengths in SWEEP.items():
+            for strength in strengths:
+                kind = condition.split(" ", 1)[1]
+                if kind in ("defocus", "motion"):
+                    blurred = blur_photo(base.astype(np.float32), strength if kind == "defocus" else 0.0,
+                                         strength if kind == "motion" else 0.0, rng)
+                    pixels = np.clip(blurred, 0, 255).astype(np.uint8)
+                elif kind == "occluded":
+                    pixels = hide_bark(base, strength, 0.0, rng)
+                else:
+                    pixels = cv2.convertScaleAbs(base, alpha=strength)
+                name = f"{label}/{label}_{condition.replace(' ', '-')}_{strength:g}.jpg"
+                (work / "photos" / name).write_bytes(encode_jpeg(pixels, 92))
+                queries.append(Query((name,), surface["tree"] if surface["enrolled"] else None, condition, strength))
+    return queries
+
+
+def sweep(args: argparse.Namespace) -> Path:
+    """The SWEEP queries through one service (`--descriptors`' first), the photo checks off."""
+    work = args.work
+    manifest = json.loads((work / "photos" / "manifest.json").read_text())
+    queries = sweep_photos(work, manifest, args.query_enrolled, args.query_novel)
+    descriptor = args.descriptors.split(",")[0]
+    one = run_descriptor(work, manifest, descriptor, queries, args)
+    path = work / f"result-{descriptor}-sweep.json"
+    path.write_text(json.dumps({"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+                                             if k != "func"}, "machine_after": machine(), "runs": [one]}))
+    return path
 
 
 def enroll(api: httpx.Client, photos: Path, manifest: dict, views: bool) -> dict:
@@ -288,6 +349,17 @@ def main(argv: list[str] | None = None) -> int:
     go.add_argument("--check-model", default="", help="similarity | affine | homography (BARKID_CHECK_MODEL)")
     go.add_argument("--tag", default="")
     go.set_defaults(func=run)
+    more = commands.add_parser("sweep", parents=[], help="degradations beyond a phone's, for the photo checks")
+    more.add_argument("--work", type=Path, default=Path(os.environ.get("BARKID_DATA_ROOT", "data")) / "field_photos")
+    more.add_argument("--query-enrolled", type=int, default=8)
+    more.add_argument("--query-novel", type=int, default=2)
+    more.add_argument("--descriptors", default="sift")
+    more.add_argument("--k", type=int, default=256)
+    more.add_argument("--enroll-views", action="store_true")
+    more.add_argument("--similarity-tolerance", default="")
+    more.add_argument("--check-model", default="")
+    more.add_argument("--tag", default="sweep")
+    more.set_defaults(func=sweep)
     report = commands.add_parser("report")
     report.add_argument("results", type=Path, nargs="+")
     report.add_argument("--out", type=Path, default=Path("docs/eval"))

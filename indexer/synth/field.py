@@ -74,19 +74,19 @@ def field_homography(shot: FieldShot, shape: tuple[int, int], jitter: np.ndarray
     return camera @ plane @ to_cm, out
 
 
-def _blur(photo: np.ndarray, shot: FieldShot, rng: np.random.Generator) -> np.ndarray:
-    """Defocus (a disk of radius defocus_px) and motion (a line of motion_px, any direction) on
-    the linear photo (H, W, 3) float32."""
-    if shot.defocus_px > 0:
-        r = shot.defocus_px
+def blur_photo(photo: np.ndarray, defocus_px: float, motion_px: float, rng: np.random.Generator) -> np.ndarray:
+    """Defocus (a disk of radius `defocus_px`) and motion (a line of `motion_px`, any direction) on
+    a photo (H, W, 3) float32."""
+    if defocus_px > 0:
+        r = defocus_px
         half = int(math.ceil(r))
         yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
         disk = np.clip(r + 0.5 - np.hypot(xx, yy), 0, 1).astype(np.float32)
         photo = cv2.filter2D(photo, -1, disk / disk.sum())
-    if shot.motion_px > 0:
-        half = int(math.ceil(shot.motion_px / 2)) + 1
+    if motion_px > 0:
+        half = int(math.ceil(motion_px / 2)) + 1
         angle = float(rng.uniform(0, math.pi))
-        d = np.array([math.cos(angle), math.sin(angle)]) * shot.motion_px / 2
+        d = np.array([math.cos(angle), math.sin(angle)]) * motion_px / 2
         line = np.zeros((2 * half + 1, 2 * half + 1), np.float32)
         start, end = np.round((half - d) * 16).astype(int), np.round((half + d) * 16).astype(int)
         cv2.line(line, tuple(int(v) for v in start), tuple(int(v) for v in end), 1.0, 1, cv2.LINE_AA, shift=4)
@@ -94,12 +94,12 @@ def _blur(photo: np.ndarray, shot: FieldShot, rng: np.random.Generator) -> np.nd
     return photo
 
 
-def _hide(pixels: np.ndarray, shot: FieldShot, rng: np.random.Generator) -> np.ndarray:
-    """Part of the photo (H, W, 3) uint8 not bark: `occluded` under a flat, slightly shaded
-    object (a hand, a leaf, a sign) from a random side, `out_of_frame` the blurred scene beside
-    the trunk from a random side."""
+def hide_bark(pixels: np.ndarray, occluded: float, out_of_frame: float, rng: np.random.Generator) -> np.ndarray:
+    """Part of the photo (H, W, 3) uint8 not bark: a share `occluded` under a flat, slightly shaded
+    object (a hand, a leaf, a sign) from a random side, a share `out_of_frame` the blurred scene
+    beside the trunk from a random side."""
     h, w = pixels.shape[:2]
-    for share, flat in ((shot.occluded, True), (shot.out_of_frame, False)):
+    for share, flat in ((occluded, True), (out_of_frame, False)):
         if share <= 0:
             continue
         side = int(rng.integers(4))
@@ -148,12 +148,12 @@ def render_field_surface(seed: int, index: int, shots: list[FieldShot], *,
         homography, out = field_homography(field, relief.height.shape, jitter)
         source, _ = optics_in_r(radiance, k / (NOMINAL_PHOTO_PX_PER_CM / field.distance), 1.0, shot_rng)
         photo = cv2.warpPerspective(source, homography, out, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        photo = _blur(photo, field, shot_rng)
+        photo = blur_photo(photo, field.defocus_px, field.motion_px, shot_rng)
         exposure = auto_exposure(radiance, radiance) * math.exp(shot_rng.normal(0, 0.04))
         pixels = sensor(photo, exposure * field.light, shot_rng)
         if field.light < 1:  # the phone's gain: brightness back, noise with it (the encoding is √)
             pixels = cv2.convertScaleAbs(pixels, alpha=1 / math.sqrt(field.light))
-        pixels = _hide(pixels, field, shot_rng)
+        pixels = hide_bark(pixels, field.occluded, field.out_of_frame, shot_rng)
         if field.roll_deg % 360:
             pixels = np.ascontiguousarray(np.rot90(pixels, k=(field.roll_deg // 90) % 4))
         photos.append(encode_jpeg(pixels, field.jpeg_quality))
