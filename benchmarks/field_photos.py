@@ -105,7 +105,7 @@ def strength_label(condition: str, strength: float) -> str:
         return f"{round(-math.log2(strength))} stops"
     if condition in ("occluded", "out of frame"):
         return f"{strength * 100:.0f} %"
-    return f"{strength:g}{UNITS[condition]}"
+    return f"{strength:g}{UNITS.get(condition, '')}"
 
 
 def render(work: Path, args: argparse.Namespace) -> dict:

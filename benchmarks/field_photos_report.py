@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.field_photos import CONDITIONS, HARDEST, rates, strength_label
+from benchmarks.field_photos import CONDITIONS, HARDEST, SWEEP, rates, strength_label
 
 MEASURES = ("sharpness", "brightness", "clipped", "keypoints", "coverage")
 
@@ -77,6 +77,24 @@ def measures_table(run: dict) -> list[str]:
     return lines
 
 
+def sweep_table(run: dict) -> list[str]:
+    """The sweep beyond a phone's degradations: per level, right tree, and every measure's median
+    over its known-surface queries (min over those identified right)."""
+    lines = ["| degradation | level | right | " + " | ".join(f"{m}: median (min of right)" for m in MEASURES) + " |",
+             "|---|---|---|" + "---|" * len(MEASURES)]
+    for condition, strengths in SWEEP.items():
+        for strength in strengths:
+            rows = [r for r in run["rows"] if (r["condition"], r["strength"]) == (condition, strength)]
+            known = [r for r in rows if r["tree"] is not None]
+            right = [r for r in known if r["outcome"] == "right"]
+            cells = []
+            for m in MEASURES:
+                low = f"{min(measure_of(r, m) for r in right):.3f}" if right else "–"
+                cells.append(f"{np.median([measure_of(r, m) for r in known]):.3f} ({low})")
+            lines.append(f"| {condition[6:]} | {strength:g} | {rates(known)['right']:.3f} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def refused(run: dict, limits) -> list[str]:
     """What `limits` (`photo_checks.PhotoLimits`) would refuse: per condition and strength, the
     share of known-surface queries refused that were identified right, and that were missed."""
@@ -96,8 +114,9 @@ def refused(run: dict, limits) -> list[str]:
     rows = [r for r in single(run["rows"]) if r["tree"] is not None]
     lines = ["| condition | strength | refused of right | refused of missed |", "|---|---|---|---|"]
     total_right = total_missed = 0
-    for condition, (_, strengths) in CONDITIONS.items():
-        for strength in strengths:
+    levels = [(c, s) for c, (_, ss) in CONDITIONS.items() for s in ss] + [(c, s) for c, ss in SWEEP.items() for s in ss]
+    for condition, strength in levels:
+        if True:
             group = [r for r in rows if (r["condition"], r["strength"]) == (condition, strength)]
             right = [r for r in group if r["outcome"] == "right"]
             missed = [r for r in group if r["outcome"] != "right"]
@@ -132,7 +151,7 @@ def pictures(run: dict, work: Path, out: Path) -> list[Path]:
         query = cv2.imread(str(work / "photos" / row["files"][0]))[:, :, ::-1]
         match = (cv2.imread(str(work / "photos" / run["images"][str(row["best_image"])]))[:, :, ::-1]
                  if row["best_image"] is not None else np.zeros_like(query))
-        fig, axes = plt.subplots(2, 1, figsize=(7.6, 5.2), dpi=80)
+        fig, axes = plt.subplots(2, 1, figsize=(7.6, 5.2), dpi=60)
         axes[0].imshow(query)
         axes[0].set_title(f"{condition} {strength_label(condition, strength)}: query ({row['outcome']}, "
                           f"score {row['best_score']:g})", fontsize=9)
@@ -149,6 +168,9 @@ def pictures(run: dict, work: Path, out: Path) -> list[Path]:
         path = out / f"{condition.replace(' ', '_')}.png"
         fig.savefig(path)
         plt.close(fig)
+        from PIL import Image  # matplotlib's own dependency: 256 colours keep the PNG small
+
+        Image.open(path).convert("RGB").quantize(256).save(path, optimize=True)
         written.append(path)
     return written
 
@@ -161,11 +183,16 @@ def write(results: list[Path], out: Path) -> None:
         result = json.loads(path.read_text())
         work = work or path.parent
         runs += result["runs"]
-        print(f"<!-- {path.name}: {json.dumps(result['settings'])}; cpu {result['machine_before']['cpu']}, "
-              f"load {result['machine_before']['loadavg']} -> {result['machine_after']['loadavg']} -->")
+        before = result.get("machine_before", result["machine_after"])
+        print(f"<!-- {path.name}: {json.dumps(result['settings'])}; cpu {before['cpu']}, "
+              f"load {before['loadavg']} -> {result['machine_after']['loadavg']} -->")
+    sweeps = [r for r in runs if r["tag"] == "sweep"]
+    runs = [r for r in runs if r["tag"] != "sweep"]
+    for run in sweeps:
+        print(f"sweep, {run['descriptor']}:\n" + "\n".join(sweep_table(run)), "\n")
     print("\n".join(condition_table(runs)), "\n")
-    print("\n".join(second_photo_table(runs)), "\n")
-    for run in runs:
+    print("\n".join(second_photo_table([r for r in runs if any(len(q["files"]) == 2 for q in r["rows"])])), "\n")
+    for run in runs + sweeps:
         print(f"measures, {run['descriptor']} {run['tag']}:\n" + "\n".join(measures_table(run)), "\n")
         print(f"refused by {PHOTO_LIMITS}, {run['descriptor']} {run['tag']}:\n" + "\n".join(refused(run, PHOTO_LIMITS)),
               "\n")

@@ -54,8 +54,8 @@ class PhotoLimits:
 
 
 # From the field-conditions benchmark (docs/decisions/photo-checks.md).
-PHOTO_LIMITS = PhotoLimits(min_sharpness=1.35, min_brightness=0.06, max_brightness=0.92, max_clipped=0.5,
-                           min_keypoints=40, min_coverage=0.3)
+PHOTO_LIMITS = PhotoLimits(min_sharpness=1.4, min_brightness=0.015, max_brightness=0.95, max_clipped=0.8,
+                           min_keypoints=75, min_coverage=0.3)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -90,7 +90,7 @@ def measure_photo(image: np.ndarray, keypoints: np.ndarray) -> PhotoMeasures:
 
 def check_photo(measures: PhotoMeasures, limits: PhotoLimits, name: str, photo: int = 0) -> None:
     """Raise the `UnusablePhoto` the photo's measures call for (the first limit missed, in the order
-    light, blur, keypoints, bark); nothing when it may be searched."""
+    light, blur, bark, keypoints: the most specific advice first); nothing when it may be searched."""
     m, lim = measures, limits
     if m.brightness < lim.min_brightness:
         raise DarkPhoto(f"{name}: too dark to identify (mean brightness {m.brightness:.3f}, "
@@ -107,11 +107,11 @@ def check_photo(measures: PhotoMeasures, limits: PhotoLimits, name: str, photo: 
         raise BlurredPhoto(f"{name}: too blurred to identify (sharpness {m.sharpness:.2f}, at least "
                            f"{lim.min_sharpness:g} needed)", measured=m.sharpness, limit=lim.min_sharpness,
                            photo=photo)
-    if m.keypoints < lim.min_keypoints:
-        raise FewKeypoints(f"{name}: too few keypoints to identify ({m.keypoints}, at least "
-                           f"{lim.min_keypoints} needed)", measured=m.keypoints, limit=lim.min_keypoints,
-                           photo=photo)
     if m.coverage < lim.min_coverage:
         raise LittleBark(f"{name}: too little bark in the photo (texture in {m.coverage:.0%} of it, at least "
                          f"{lim.min_coverage:.0%} needed)", measured=m.coverage, limit=lim.min_coverage,
                          photo=photo)
+    if m.keypoints < lim.min_keypoints:
+        raise FewKeypoints(f"{name}: too few keypoints to identify ({m.keypoints}, at least "
+                           f"{lim.min_keypoints} needed)", measured=m.keypoints, limit=lim.min_keypoints,
+                           photo=photo)

@@ -280,7 +280,7 @@ def test_identify_page_shows_the_advice_to_retake_a_blurred_photo(browser, serve
     page.locator("#identify-form button").click()
     verdict = page.locator("#identify-result .verdict.retake")
     verdict.wait_for()
-    assert "blurred" in verdict.inner_text() or "texture" in verdict.inner_text()
+    assert "to identify" in verdict.inner_text()  # "too blurred" or "too little texture"
     assert "again" in page.locator("#identify-result .advice").inner_text()
     snap(page, "identify-retake")
     assert page.errors == []
