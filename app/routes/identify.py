@@ -23,7 +23,8 @@ ERRORS = problems(400, 401, 413, 415, 422, 503, notes={
     400: "bad-photo (empty, truncated, not an image), photo-too-small, repeated-photo, or a photo that cannot be "
          "identified as taken — photo-blurred, photo-too-dark, photo-too-bright, photo-too-few-keypoints, "
          "photo-too-little-bark — with `advice` to retake it, `measured`, `limit` and `photo` (its place, 0-based)",
-    413: "request-too-large, photo-too-large, photo-too-many-pixels or too-many-photos (more than 5)",
+    413: "request-too-large, photo-too-large or photo-too-many-pixels",
+    422: "validation-error (a parameter missing or out of range, more than 5 photos) or idempotency-key-reused",
     503: "busy (every signature slot taken) or model-not-ready; send it again after Retry-After",
 })
 
@@ -42,7 +43,7 @@ def timings_summary(stages: dict[str, float]) -> dict[str, float]:
 
 @router.post("/identify", response_model=IdentifyResponse, operation_id="identify", responses=ERRORS)
 def identify(
-    photo: Annotated[list[UploadFile], File(description=f"The bark photo, or 1–{MAX_QUERY_PHOTOS} photos of the same "
+    photo: Annotated[list[UploadFile], File(min_length=1, max_length=MAX_QUERY_PHOTOS, description=f"The bark photo, or 1–{MAX_QUERY_PHOTOS} photos of the same "
                                             f"surface in repeated `photo` fields ({ACCEPTED_FORMATS}; each at "
                                             "most 20 MB and 40 MP)")],
     caller: IdentifyKey,

@@ -92,9 +92,14 @@ def test_more_than_five_photos_are_refused_and_nothing_is_logged(server, keys, e
     photos = [as_upload(p) for p in photos_of(synth_crops, ENROLLED[2])[:6]]
     before = logged(server)
     with server.client(keys.identify) as client:
-        problem = assert_problem(identify(client, *photos), 413, "at most 5", type="too-many-photos")
-    assert problem["max_photos"] == 5
+        problem = assert_problem(identify(client, *photos), 422, type="validation-error")
+        schema = client.get("/openapi.json").json()
+    assert problem["errors"][0]["loc"] == ["body", "photo"] and "at most 5" in problem["errors"][0]["msg"]
     assert logged(server) == before
+    body = schema["paths"]["/v1/identify"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
+    if "$ref" in body:
+        body = schema["components"]["schemas"][body["$ref"].rsplit("/", 1)[1]]
+    assert body["properties"]["photo"]["maxItems"] == 5
 
 
 def test_the_same_photo_twice_is_refused(server, keys, enrolled):

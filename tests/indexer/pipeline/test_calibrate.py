@@ -179,3 +179,17 @@ def test_a_threshold_calibrated_under_the_other_prefilter_is_not_used(identifier
     status = identifier.status()
     assert status["calibrated_gallery_images"] == 10
     assert status["calibration_stale"] == (not 5 <= status["indexed_images"] <= 20)
+
+
+def test_a_threshold_calibrated_under_another_check_model_is_not_used(identifier):
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
+                          surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
+                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter)
+    store_calibration(identifier.store, calibration)  # a record without a model: the similarity's
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    identifier.check_model = "affine"
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    store_calibration(identifier.store, replace(calibration, check_model="affine"))
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+    identifier.check_model = "similarity"
