@@ -101,14 +101,14 @@ MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].de
 
 def _form_fields(schema: dict[str, Any], max_files: int) -> None:
     """A multipart form field is sent or left out, never null: `anyOf [X, null]` becomes X. A list
-    of files holds 1 to `max_files`."""
+    of files holds 1 to `max_files` (or to the route's own lower limit: identify's 5)."""
     for name, prop in schema.get("properties", {}).items():
         branches = [b for b in prop.get("anyOf", ()) if b.get("type") != "null"]
         if len(branches) == 1 and len(prop["anyOf"]) == 2:
             del prop["anyOf"]
             prop.update(branches[0])
         if prop.get("type") == "array" and prop.get("items", {}).get("format") == "binary":
-            prop.update(minItems=1, maxItems=max_files)
+            prop.update(minItems=1, maxItems=min(max_files, prop.get("maxItems", max_files)))
 
 
 def api_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]]:
