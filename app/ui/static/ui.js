@@ -194,7 +194,7 @@ $("identify-form").addEventListener("submit", async (event) => {
     if (err.problem && err.problem.advice) {  // the photo cannot be identified as taken: say how to retake it
       const which = second ? (err.problem.photo === 1 ? "The second photo" : "The first photo") : "The photo";
       out.replaceChildren(el("div", {class: "retake", role: "alert"},
-        el("p", {class: "verdict retake"}, `${which}: ${err.problem.title.toLowerCase()}.`),
+        el("p", {class: "verdict retake"}, `${which} ${err.problem.title.replace(/^The photo /, "")}.`),
         el("p", {class: "advice"}, err.problem.advice),
         el("p", {class: "muted"}, err.problem.detail)));
     } else {
