@@ -43,9 +43,10 @@ def timings_summary(stages: dict[str, float]) -> dict[str, float]:
 
 @router.post("/identify", response_model=IdentifyResponse, operation_id="identify", responses=ERRORS)
 def identify(
-    photo: Annotated[list[UploadFile], File(min_length=1, max_length=MAX_QUERY_PHOTOS, description=f"The bark photo, or 1–{MAX_QUERY_PHOTOS} photos of the same "
-                                            f"surface in repeated `photo` fields ({ACCEPTED_FORMATS}; each at "
-                                            "most 20 MB and 40 MP)")],
+    photo: Annotated[list[UploadFile], File(
+        min_length=1, max_length=MAX_QUERY_PHOTOS,
+        description=f"The bark photo, or 1–{MAX_QUERY_PHOTOS} photos of the same surface in repeated `photo` "
+                    f"fields ({ACCEPTED_FORMATS}; each at most 20 MB and 40 MP)")],
     caller: IdentifyKey,
     identifier: IdentifierDep,
     slot: SignatureSlot,
