@@ -28,7 +28,7 @@ from app.deps import route_role
 from app.idempotency_middleware import IdempotencyMiddleware, document_idempotency
 from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.request_context import RequestContextMiddleware
-from app.routes import calling_key, catalogue, enrollments, health, identifications, identify
+from app.routes import admin, calling_key, catalogue, enrollments, health, identifications, identify
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service
@@ -162,6 +162,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if service.try_identifier() is None:
             log.warning("not ready: %s", service.identifier_error)
         service.start_bulk_enrollment()
+        resumed = service.upgrades.resume()
+        if resumed is not None:
+            service.startup_notes.append(resumed)
+            log.info(resumed)
         if demo is not None:
             print(f"\nbarkid demo ready. Identify a held-out photo with:\n\n  {demo.curl(settings.public_url)}\n",
                   flush=True)
@@ -184,7 +188,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         service.metrics.http_errors.labels(status=str(status)).inc()
 
     routers = (identify.router, catalogue.router, enrollments.router, health.router, calling_key.router,
-               identifications.router)
+               identifications.router, admin.router)
     for router in routers:
         app.include_router(router)
     install_ui(app)  # /ui: the browser page over the /v1 API

@@ -38,6 +38,7 @@ from indexer.serving.errors import (
     StorageFull,
     VersionMismatch,
 )
+from indexer.serving.model_switch import UpgradeConflict
 
 log = logging.getLogger("barkid.app")
 
@@ -194,6 +195,7 @@ PROBLEMS: dict[type[BaseException], ProblemType] = {
     JobEnded: ProblemType("job-ended", 409, "The job has already ended"),
     JobNotEnded: ProblemType("job-not-ended", 409, "The job has not ended yet"),
     NothingToRetry: ProblemType("nothing-to-retry", 409, "The job has nothing to retry"),
+    UpgradeConflict: ProblemType("model-upgrade-conflict", 409, "The model upgrade cannot do that now"),
     CorsRefused: ProblemType("cors-refused", 400, "The cross-origin request is not allowed"),
     MissingSignature: ProblemType("missing-signature", 409, "The image has no signature of the served model"),
     Busy: ProblemType("busy", 503, "Every signature slot is taken"),

@@ -8,6 +8,7 @@ from fastapi.responses import JSONResponse
 from app.deps import ServiceDep
 from app.schemas import Health, Readiness
 from indexer.serving.backends import served_selection
+from indexer.serving.model_switch import served_model, upgrade_record, upgrade_summary
 from indexer.serving.status import check_database
 
 router = APIRouter(tags=["operations"])
@@ -24,7 +25,8 @@ def healthz() -> Health:
 def readyz(service: ServiceDep) -> JSONResponse:
     """Readiness: the database answers, the descriptor model and vocabulary are loaded, the BoW
     index matches the database (same generation and size), the enrollment worker runs. 503 otherwise.
-    `status` names the served `descriptor` and, in `selection`, why it is served."""
+    `status` names the served `descriptor` and, in `selection`, why it is served; `model_upgrade`
+    the last model upgrade's state (status, target, `done` of `photos`, threshold, error) or null."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
     status = None
@@ -41,9 +43,13 @@ def readyz(service: ServiceDep) -> JSONResponse:
             if status["index_generation"] != status["database_generation"]:
                 identifier.ensure_consistent()  # another process enrolled or deleted: catch up
                 status = identifier.status()
-            status["selection"] = served_selection(service.settings.descriptor,
-                                                   status["companion_model"] or status["descriptor_model"],
-                                                   service.settings.weights_dir)
+            spec = service.served_spec()
+            status["selection"] = (served_selection(service.settings.descriptor,
+                                                    status["companion_model"] or status["descriptor_model"],
+                                                    service.settings.weights_dir)
+                                   if served_model(service.store) is None else
+                                   f"{spec['descriptor']} switched to by a model upgrade")
+            status["model_upgrade"] = upgrade_summary(upgrade_record(service.store))
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])
             checks["index"] = consistent

@@ -13,6 +13,12 @@
                                                   the folder, or --surface / --tree).
     barkid index reindex                        recompute every signature for the current model
                                                 and vocabulary (BoW only when the model is the same)
+    barkid index reindex --background --to D --positives DIR --negatives DIR
+                                                upgrade the served model to D with no downtime
+                                                (`upgrade`): D's signatures beside the served ones,
+                                                D calibrated, then the switch; without --to, the
+                                                recorded upgrade is resumed
+    barkid index rollback                       serve again the model served before the switch
     barkid index status                         counts, index, threshold
     barkid index demo [--trees 4]               enroll the synthetic demo forest (`demo`)
 
@@ -30,14 +36,26 @@ from pathlib import Path
 from typing import Any
 
 from indexer.core.signatures import BackendUnavailable, preset
-from indexer.pipeline.cli_common import add_common_arguments, open_store
+from indexer.pipeline.calibrate import DEFAULT_TARGET_FAR
+from indexer.pipeline.cli_common import DESCRIPTOR_CHOICES, add_common_arguments, open_store
 from indexer.pipeline.demo import enroll_demo_forest
 from indexer.pipeline.enroll import enroll_path, train_vocabulary_from
 from indexer.pipeline.photos import discover_photos
+from indexer.pipeline.upgrade import run_upgrade, start_upgrade
 from indexer.serving.backends import resolve_backend
 from indexer.serving.errors import NotReady
-from indexer.serving.identifier import open_identifier
+from indexer.serving.identifier import Identifier, open_identifier
+from indexer.serving.model_switch import (
+    SWITCHED,
+    model_spec,
+    rollback,
+    scoring_model_of,
+    served_model,
+    spec_descriptors,
+    upgrade_summary,
+)
 from indexer.serving.vocabularies import save_vocabulary
+from indexer.store.database import Store, model_index_path
 
 
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
@@ -58,6 +76,27 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
                                   "failed": report.failed, "held_out": [str(p) for p in report.held_out],
                                   "trees": report.trees, "surfaces": report.surfaces}, indent=2))
     return target
+
+
+def _upgrade(args: argparse.Namespace, store: Store, progress: bool) -> int:
+    """`reindex --background`: record the upgrade to --to (or resume the recorded one) and run it here."""
+    served_spec = served_model(store) or model_spec(args.descriptor, args.precision, args.weights_dir)
+    if args.to is not None:
+        start_upgrade(store, model_spec(args.to, args.to_precision, args.to_weights_dir), served_spec,
+                      positives=args.positives, negatives=args.negatives, target_far=args.target_far)
+    scoring = scoring_model_of(spec_descriptors(served_spec))
+
+    def open_target(spec: dict[str, Any]) -> Identifier:
+        backends = spec_descriptors(spec)
+        return Identifier.open(store, backend=backends.backend, companion=backends.companion,
+                               index_path=model_index_path(store.index_path, scoring_model_of(backends)),
+                               gv_alpha=args.gv_alpha,
+                               gv_rho=args.gv_rho, query_max_side=args.query_max_side,
+                               similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
+
+    record, _ = run_upgrade(store, open_target, served_scoring_model=scoring, progress=progress)
+    print(json.dumps(upgrade_summary(record), indent=2))
+    return 0 if record["status"] == SWITCHED else 1
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -81,7 +120,19 @@ def _parser() -> argparse.ArgumentParser:
                         help="leave the last N photos of each surface out (listed, for calibration)")
     enroll.add_argument("--surface", help="surface label for a folder / photo of one surface")
     enroll.add_argument("--tree", help="tree reference for all photos (default: from the surface id)")
-    commands.add_parser("reindex", parents=[common], help="recompute signatures for the current model")
+    reindex = commands.add_parser("reindex", parents=[common], help="recompute signatures for the current model")
+    reindex.add_argument("--background", action="store_true",
+                         help="a model upgrade: --to's signatures beside the served model's (--descriptor), "
+                              "calibrated, then switched to, while the service serves")
+    reindex.add_argument("--to", choices=DESCRIPTOR_CHOICES, help="the new model (with --background)")
+    reindex.add_argument("--to-precision", default="int8", choices=("int8", "fp32"))
+    reindex.add_argument("--to-weights-dir", type=Path, help="folder of the new model's ONNX weights")
+    reindex.add_argument("--positives", nargs="+", type=Path, default=[],
+                         help="held-out photos of enrolled surfaces, to calibrate the new model")
+    reindex.add_argument("--negatives", nargs="+", type=Path, default=[],
+                         help="photos of surfaces never enrolled, to calibrate the new model")
+    reindex.add_argument("--target-far", type=float, default=DEFAULT_TARGET_FAR)
+    commands.add_parser("rollback", parents=[common], help="serve the model served before the last switch")
     commands.add_parser("status", parents=[common], help="print counts, index and threshold")
     demo = commands.add_parser("demo", parents=[common], help="enroll the synthetic demo forest")
     demo.add_argument("--trees", type=int, default=4)
@@ -123,6 +174,13 @@ def cli(argv: list[str]) -> int:
                                       similarity_tolerance=args.similarity_tolerance, progress=progress)
             print(json.dumps(demo.to_json(), indent=2))
             return 0
+        if args.command == "rollback":
+            record = rollback(store)
+            print(f"rollback: serving {(served_model(store) or {}).get('descriptor', args.descriptor)} again "
+                  f"(the upgrade is {record['status']})")
+            return 0
+        if args.command == "reindex" and args.background:
+            return _upgrade(args, store, progress)
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
                                      gv_alpha=args.gv_alpha, gv_rho=args.gv_rho, query_max_side=args.query_max_side,
                                      similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
@@ -141,7 +199,7 @@ def cli(argv: list[str]) -> int:
             return 0
         print(json.dumps(identifier.status(), indent=2))
         return 0
-    except (NotReady, BackendUnavailable, ValueError) as error:
+    except (NotReady, BackendUnavailable, ValueError) as error:  # UpgradeConflict is a ValueError
         print(f"barkid index {args.command}: {error}", file=sys.stderr)
         return 1
     finally:

@@ -70,7 +70,7 @@ from indexer.serving.storage_full import storage_full_guard
 from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, calibration_staleness, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent
-from indexer.store.database import Store
+from indexer.store.database import Store, votes_beside
 from indexer.store.schema import IdentificationLog
 
 log = logging.getLogger(__name__)
@@ -109,7 +109,8 @@ class Identifier:
                  ivf_threshold: int = DEFAULT_IVF_THRESHOLD, blas_threads: int | None = 1,
                  query_max_side: int | None = QUERY_MAX_SIDE, gv_threads: int = GV_THREADS,
                  companion: DescriptorBackend | None = None,
-                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> None:
+                 similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
+                 votes_path: Path | None = None) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -123,7 +124,7 @@ class Identifier:
         if prefilter not in PREFILTERS:
             raise ValueError(f"prefilter must be one of {', '.join(PREFILTERS)}, got {prefilter!r}")
         self.prefilter = prefilter
-        self.votes = (VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim)
+        self.votes = (VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim, votes_path)
                       if prefilter == "votes" else None)
         self.blas = BlasLimit(blas_threads)
         self.candidates = int(candidates)
@@ -162,6 +163,7 @@ class Identifier:
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
+        An `index_path` of its own puts the vote index beside it (``<name>.votes.faiss``).
         Runs `ensure_consistent` (the index is rebuilt from the database when needed); what it
         found is in `last_consistency`. `faiss_threads` sets FAISS's OpenMP threads for the
         process (None: leave them): a one-query search gains nothing from them and, on a shared
@@ -189,7 +191,8 @@ class Identifier:
                          threshold=threshold, radius_km=radius_km, ivf_threshold=ivf_threshold,
                          gv_alpha=gv_alpha, gv_rho=gv_rho, blas_threads=blas_threads,
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
-                         similarity_tolerance=similarity_tolerance, prefilter=prefilter)
+                         similarity_tolerance=similarity_tolerance, prefilter=prefilter,
+                         votes_path=None if index_path is None else votes_beside(path))
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -299,9 +302,11 @@ class Identifier:
     def delete_tree(self, tree_id: int) -> int:
         return delete_tree(self.sync, tree_id)
 
-    def reindex(self, *, progress: bool = True) -> dict[str, int]:
-        """Every signature brought up to this model, vocabulary and GV α (`reindex.reindex`)."""
-        return reindex(self.sync, self.maker, gv_alpha=self.gv_alpha, progress=progress)
+    def reindex(self, *, progress: bool = True, beside: bool = False, on_progress=None) -> dict[str, int]:
+        """Every signature brought up to this model, vocabulary and GV α (`reindex.reindex`;
+        `beside`: other models' rows kept)."""
+        return reindex(self.sync, self.maker, gv_alpha=self.gv_alpha, progress=progress, beside=beside,
+                       on_progress=on_progress)
 
     def image_matches(self, image_id: int, against: int) -> ImageMatches:
         """The verified matches between two enrolled photos, drawn (`match_image`)."""

@@ -3,6 +3,8 @@ vocabulary and GV α."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from sqlalchemy import select
 from tqdm import tqdm
 
@@ -22,7 +24,8 @@ def _same_keypoints(row: SignatureRecord, other: SignatureRecord) -> bool:
     return row.n == other.n and row.keypoints == other.keypoints
 
 
-def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: bool = True) -> dict[str, int]:
+def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: bool = True, beside: bool = False,
+            on_progress: Callable[[int, int, dict[str, int]], None] | None = None) -> dict[str, int]:
     """Recompute every image's signature for `maker`'s backend and vocabulary, then rebuild the index.
 
     Same descriptor model: only the BoW (and the GV neighbours) is recomputed from the stored
@@ -30,13 +33,19 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
     missing or was cut at other keypoints: the stored photo (and mask) is read again and the
     signatures recomputed; images whose photo is missing are counted as ``missing`` and keep
     their old signatures. Returns counts {"current": ..., "bow": ..., "recomputed": ..., "missing": ...}.
+
+    `beside`: the rows of other models stay (a model upgrade computes the new model's while the
+    old one is served; a photo already done for `maker` is skipped, so a second run resumes).
+    `on_progress(done, total, counts)` is called after each photo.
     """
     store = sync.store
     counts = {"current": 0, "bow": 0, "recomputed": 0, "missing": 0}
     with store.sessionmaker() as session:
         image_ids = [int(i) for i in session.scalars(select(ImageRecord.id).order_by(ImageRecord.id))]
     with sync.lock:
-        for image_id in tqdm(image_ids, desc="reindex", unit="photo", disable=not progress):
+        for done, image_id in enumerate(tqdm(image_ids, desc="reindex", unit="photo", disable=not progress), 1):
+            if on_progress is not None and done > 1:
+                on_progress(done - 1, len(image_ids), counts)
             with store.session() as session:
                 record = session.get(ImageRecord, image_id)
                 if record is None:
@@ -65,12 +74,16 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
                     continue
                 mask = read_mask(store.data_dir / record.mask_path) if record.mask_path else None
                 signature, companion_signature = maker.signatures(read_image(photo, max_side=maker.conf.max_side), mask)
+                ours = (maker.descriptor_model, maker.companion_model)
                 for old in record.signatures:
-                    session.delete(old)
+                    if not beside or old.descriptor_model in ours:
+                        session.delete(old)
                 session.flush()
                 session.add_all(signature_records(signature, companion_signature, maker, gv_alpha, image_id))
                 counts["recomputed"] += 1
         with store.session() as session:
             store.bump_index_generation(session)
         sync.rebuild()
+    if on_progress is not None:
+        on_progress(len(image_ids), len(image_ids), counts)
     return counts

@@ -112,11 +112,21 @@ def calibration_staleness(store: Store, images: int, threshold_source: str) -> d
     return {"calibrated_gallery_images": recorded, "calibration_stale": stale}
 
 
+def calibration_key(descriptor_model: str) -> str:
+    """Settings key of the last calibration made for `descriptor_model` (its record with
+    ``threshold``): what a query of that model is decided with when the stored calibration is
+    another model's (a model switch in flight: docs/decisions/model-upgrade.md)."""
+    return f"{SETTING_THRESHOLD_INFO}:{descriptor_model}"
+
+
 def save_threshold(store: Store, threshold: float, info: dict[str, Any]) -> None:
-    """Store a calibrated threshold and its record (one transaction)."""
+    """Store a calibrated threshold and its record (one transaction), also under its model's key."""
     with store.session() as session:
         store.set_setting(SETTING_THRESHOLD, json.dumps(threshold), session)
         store.set_setting(SETTING_THRESHOLD_INFO, json.dumps(info), session)
+        if info.get("descriptor_model"):
+            store.set_setting(calibration_key(str(info["descriptor_model"])),
+                              json.dumps(info | {"threshold": threshold}), session)
 
 
 class ThresholdLookup:
@@ -147,6 +157,10 @@ class ThresholdLookup:
         calibration made for others is not used (`calibration_applies`)."""
         stored = self.store.get_setting(SETTING_THRESHOLD)
         info = (self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}) if stored is not None else {}
+        if stored is not None and info.get("descriptor_model") not in (None, descriptor_model):
+            own = self.store.get_json_setting(calibration_key(descriptor_model))
+            if isinstance(own, dict) and "threshold" in own:  # the model's own, kept beside another's
+                stored, info = json.dumps(own["threshold"]), own
         applies = stored is not None and calibration_applies(info, gv_alpha=gv_alpha, gv_rho=gv_rho,
                                                              descriptor_model=descriptor_model, **working_sizes)
         if stored is not None and not applies and not self._warned:

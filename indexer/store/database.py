@@ -152,6 +152,18 @@ def default_index_path(url: str, data_dir: Path | None = None) -> Path:
     return Path(data_dir or DEFAULT_DATA_DIR) / "barkid.bow.faiss"
 
 
+def votes_beside(index: Path) -> Path:
+    """The vote index's file beside the BoW index file `index`: ``<name>.votes.faiss``."""
+    return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + ".votes.faiss")
+
+
+def model_index_path(index: Path, descriptor_model: str) -> Path:
+    """A BoW index file of its own for `descriptor_model` beside `index` (a model upgrade's, built
+    while `index` serves the old model): ``<name>.<model, filename-safe>.bow.faiss``."""
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in descriptor_model)
+    return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + f".{safe}.bow.faiss")
+
+
 class Store:
     """The database of one service: an engine, a session factory and the settings helpers.
 
@@ -174,8 +186,7 @@ class Store:
     @property
     def votes_path(self) -> Path:
         """Where the vote index lives: beside the BoW index, ``<name>.votes.faiss``."""
-        index = self.index_path
-        return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + ".votes.faiss")
+        return votes_beside(self.index_path)
 
     def restrict_permissions(self) -> list[Path]:
         """Make the data dir 0700 and the SQLite files and index files 0600 where they are wider

@@ -1,0 +1,104 @@
+"""Operations on the served model (admin key): a model upgrade as a job, its progress, rollback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.deps import AdminKey, ServiceDep
+from app.problems import BadRequest, UnknownResource, problems
+from app.schemas import NO_NUL
+from app.settings import Descriptor, Precision
+from indexer.serving.model_switch import model_spec
+
+router = APIRouter(prefix="/v1/admin", tags=["operations"])
+
+ServerPath = Annotated[str, Field(min_length=1, max_length=1000, pattern=NO_NUL)]
+
+class ReindexRequest(BaseModel):
+    """The model to upgrade to, and the photos that calibrate it (`barkid calibrate`'s sets)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    descriptor: Descriptor = Field(description="The new model, as the `descriptor` setting names it",
+                                   examples=["sift+deepbark"])
+    precision: Precision = Field("int8", description="Precision of its ONNX model")
+    weights_dir: ServerPath | None = Field(None, description="Folder of its ONNX weights (what "
+                                    "`barkid export` / `barkid adopt` wrote); default: the shipped ones")
+    positives: list[ServerPath] = Field(min_length=1, max_length=20, description="Held-out photos of enrolled "
+                                 "surfaces (folders or files on the service's machine)")
+    negatives: list[ServerPath] = Field(min_length=1, max_length=20, description="Photos of surfaces never "
+                                 "enrolled (folders or files on the service's machine)")
+    target_far: float = Field(0.01, ge=0, le=1, description="Largest share of negatives called known")
+
+
+class ModelUpgrade(BaseModel):
+    """The model upgrade's record: `status` reindexing | calibrating | calibrated | switched |
+    rolled_back | failed; `done` of `photos` reindexed; `calibration` of the new model; `error`."""
+
+    model_config = ConfigDict(extra="allow")
+
+    status: str
+    target: dict[str, Any]
+    done: int = 0
+    photos: int | None = None
+
+
+UPGRADE_ERRORS = problems(400, 401, 403, 409, 422, 503, notes={
+    400: "bad-request: a calibration folder without photos, or the weights folder missing",
+    409: "model-upgrade-conflict: an upgrade is running, or the model named is the one served"})
+
+
+def _is_folder(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except OSError:  # a name too long, say: not a folder of ours
+        return False
+
+
+def _public(record: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in record.items() if k != "previous"}
+
+
+@router.post("/reindex", status_code=202, response_model=ModelUpgrade, operation_id="startModelUpgrade",
+             responses=UPGRADE_ERRORS)
+def start_reindex(body: ReindexRequest, caller: AdminKey, service: ServiceDep) -> JSONResponse:
+    """Upgrade the served model with no downtime: the new model's signatures are computed beside the
+    old ones (every enrolled photo read again, resumed after a restart), the new model is calibrated
+    on `positives` and `negatives`, then one settings write switches every process to it. Identify
+    keeps serving the old model meanwhile; `GET /v1/admin/reindex` and `/readyz` show the progress,
+    `POST /v1/admin/reindex/rollback` goes back. Needs an admin key."""
+    if body.weights_dir is not None and not _is_folder(Path(body.weights_dir)):
+        raise BadRequest(f"weights_dir {body.weights_dir!r} is not a folder")
+    target = model_spec(body.descriptor, body.precision, body.weights_dir)
+    try:
+        record = service.upgrades.start(target, positives=[Path(p) for p in body.positives],
+                                        negatives=[Path(p) for p in body.negatives], target_far=body.target_far)
+    except ValueError as error:
+        if type(error) is not ValueError:
+            raise
+        raise BadRequest(str(error)) from None
+    return JSONResponse(_public(record), status_code=202)
+
+
+@router.get("/reindex", response_model=ModelUpgrade, operation_id="getModelUpgrade",
+            responses=problems(401, 403, 404, 503))
+def get_reindex(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
+    """The last model upgrade's record: its status, progress, calibration and error. Needs an admin key."""
+    record = service.upgrades.record()
+    if record is None:
+        raise UnknownResource("no model upgrade has been asked for")
+    return _public(record)
+
+
+@router.post("/reindex/rollback", response_model=ModelUpgrade, operation_id="rollbackModelUpgrade",
+             responses=problems(401, 403, 409, 503, notes={409: "model-upgrade-conflict: no switch to roll "
+                                                           "back, or an upgrade is running"}))
+def rollback_reindex(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
+    """Serve again the model served before the last switch, and its calibration (one settings
+    write every process sees). Needs an admin key."""
+    return _public(service.upgrades.rollback())
