@@ -150,6 +150,5 @@ def keep_served_calibration(store: Store) -> None:
         info = store.get_json_setting(SETTING_THRESHOLD_INFO, None, session)
         if threshold is None or not isinstance(info, dict) or not info.get("descriptor_model"):
             return
-        key = calibration_key(str(info["descriptor_model"]))
-        if store.get_setting(key, None, session) is None:
-            store.set_setting(key, json.dumps(info | {"threshold": json.loads(threshold)}, sort_keys=True), session)
+        store.set_setting(calibration_key(str(info["descriptor_model"])),
+                          json.dumps(info | {"threshold": json.loads(threshold)}, sort_keys=True), session)

@@ -113,20 +113,18 @@ def calibration_staleness(store: Store, images: int, threshold_source: str) -> d
 
 
 def calibration_key(descriptor_model: str) -> str:
-    """Settings key of the last calibration made for `descriptor_model` (its record with
-    ``threshold``): what a query of that model is decided with when the stored calibration is
-    another model's (a model switch in flight: docs/decisions/model-upgrade.md)."""
+    """Settings key of a model upgrade's calibration of `descriptor_model` (its record with
+    ``threshold``, `indexer.pipeline.upgrade`): what a query of that model is decided with when
+    the stored calibration is another model's or absent (a query in flight across a switch or a
+    rollback: docs/decisions/model-upgrade.md)."""
     return f"{SETTING_THRESHOLD_INFO}:{descriptor_model}"
 
 
 def save_threshold(store: Store, threshold: float, info: dict[str, Any]) -> None:
-    """Store a calibrated threshold and its record (one transaction), also under its model's key."""
+    """Store a calibrated threshold and its record (one transaction)."""
     with store.session() as session:
         store.set_setting(SETTING_THRESHOLD, json.dumps(threshold), session)
         store.set_setting(SETTING_THRESHOLD_INFO, json.dumps(info), session)
-        if info.get("descriptor_model"):
-            store.set_setting(calibration_key(str(info["descriptor_model"])),
-                              json.dumps(info | {"threshold": threshold}), session)
 
 
 class ThresholdLookup:
@@ -157,7 +155,7 @@ class ThresholdLookup:
         calibration made for others is not used (`calibration_applies`)."""
         stored = self.store.get_setting(SETTING_THRESHOLD)
         info = (self.store.get_json_setting(SETTING_THRESHOLD_INFO) or {}) if stored is not None else {}
-        if stored is not None and info.get("descriptor_model") not in (None, descriptor_model):
+        if stored is None or info.get("descriptor_model") not in (None, descriptor_model):
             own = self.store.get_json_setting(calibration_key(descriptor_model))
             if isinstance(own, dict) and "threshold" in own:  # the model's own, kept beside another's
                 stored, info = json.dumps(own["threshold"]), own

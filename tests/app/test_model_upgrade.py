@@ -1,0 +1,192 @@
+"""A model upgrade on a live service (real `barkid serve`, real SQLite, FAISS and ONNX model): the
+new model's signatures computed beside the served ones and calibrated while identify keeps
+answering with the old model, one switch, rollback, and a job resumed after the process is killed."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from indexer.pipeline.demo import demo_signature_conf
+from indexer.pipeline.enroll import train_vocabulary_from
+from indexer.pipeline.photos import discover_photos
+from indexer.serving.backends import resolve_backend
+from indexer.serving.vocabularies import save_vocabulary
+from indexer.store.database import Store
+from tests.app.conftest import ENROLLED, NEVER_ENROLLED, VOCABULARY_K, Server, assert_problem, photos_of, split
+
+ENROLLED_PHOTOS = 6  # per surface: a tiny forest keeps the upgrade's recompute short
+NEW_MODEL = "rootsift"  # every photo read again: its own vocabulary, another descriptor
+
+
+@pytest.fixture(scope="module")
+def calibration_sets(synth_crops: Path, tmp_path_factory) -> dict[str, list[str]]:
+    """Folders on the service's machine: held-out photos of the enrolled surfaces (positives) and
+    photos of never-enrolled surfaces (negatives)."""
+    root = tmp_path_factory.mktemp("calibration")
+    for name, photos in (("positives", [p for s in ENROLLED for p in split(synth_crops, s)[1]]),
+                         ("negatives", [p for s in NEVER_ENROLLED for p in photos_of(synth_crops, s)[:4]])):
+        (root / name).mkdir()
+        for photo in photos:
+            shutil.copy(photo, root / name / photo.name)
+    return {"positives": [str(root / "positives")], "negatives": [str(root / "negatives")]}
+
+
+@pytest.fixture(scope="module")
+def server(prepared, synth_crops):
+    """A served forest of three surfaces, and a vocabulary of the new model stored beside the
+    served model's (what `barkid index vocab --descriptor rootsift` leaves)."""
+    store = Store(None, prepared.data_dir)
+    backend = resolve_backend(NEW_MODEL)
+    conf = demo_signature_conf(backend.name)
+    items = [i for s in NEVER_ENROLLED for i in discover_photos(synth_crops / s, progress=False)]
+    save_vocabulary(store, train_vocabulary_from(items, backend, conf, k=VOCABULARY_K, progress=False),
+                    signature_conf=conf)
+    store.dispose()
+    server = Server(prepared.data_dir).start()
+    with server.client(prepared.keys.enroll) as client:
+        for label in ENROLLED:
+            tree = client.post("/v1/trees", json={"external_ref": label.split("_")[0]})
+            assert tree.status_code == 201, tree.text
+            files = [("photos", (p.name, p.read_bytes(), "image/jpeg"))
+                     for p in split(synth_crops, label)[0][:ENROLLED_PHOTOS]]
+            surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label})
+            assert surface.status_code == 201, surface.text
+    yield server
+    server.stop()
+
+
+class IdentifyLoad:
+    """One client identifying held-out photos back to back: (status, model, threshold, source, best tree)."""
+
+    def __init__(self, server: Server, key: str, photos: list[Path]) -> None:
+        self.server, self.key, self.photos = server, key, photos
+        self.answers: list[tuple[int, str | None, float | None, str | None, str | None]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> IdentifyLoad:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_) -> None:
+        self._stop.set()
+        self._thread.join(120)
+
+    def _run(self) -> None:
+        with self.server.client(self.key) as client:
+            while not self._stop.is_set():
+                photo = self.photos[len(self.answers) % len(self.photos)]
+                answer = client.post("/v1/identify", files={"photo": (photo.name, photo.read_bytes(), "image/jpeg")})
+                body = answer.json() if answer.status_code == 200 else {}
+                best = (body.get("candidates") or [{}])[0].get("external_ref")
+                self.answers.append((answer.status_code, body.get("descriptor_model"), body.get("threshold"),
+                                     body.get("threshold_source"), best))
+
+    def wait_for(self, model: str, count: int = 3, timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        while sum(1 for a in self.answers if a[1] == model) < count:
+            assert time.monotonic() < deadline, f"no {count} answers of {model}: {self.answers[-5:]}"
+            time.sleep(0.1)
+
+
+def readiness(server: Server) -> dict:
+    answer = server.client().get("/readyz")
+    assert answer.status_code == 200, answer.text
+    return answer.json()["status"]
+
+
+def wait_for_status(server: Server, key: str, wanted: str, timeout: float = 120) -> dict:
+    """Poll GET /v1/admin/reindex until the upgrade's status is `wanted` (failed ends the wait)."""
+    deadline = time.monotonic() + timeout
+    with server.client(key) as client:
+        while True:
+            record = client.get("/v1/admin/reindex").json()
+            if record["status"] in (wanted, "failed"):
+                assert record["status"] == wanted, record
+                return record
+            assert time.monotonic() < deadline, record
+            time.sleep(0.1)
+
+
+def test_bad_upgrade_requests_get_problems_and_change_nothing(server, keys, calibration_sets, tmp_path):
+    with server.client(keys.admin) as client:
+        assert_problem(client.get("/v1/admin/reindex"), 404, "no model upgrade")
+        assert_problem(client.post("/v1/admin/reindex/rollback"), 409, "no model switch", type="model-upgrade-conflict")
+        empty = tmp_path / "empty"
+        empty.mkdir()
+        for body, status, words in (
+                ({**calibration_sets, "descriptor": "nonsense"}, 422, ()),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "target_far": 2}, 422, ()),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "negatives": [str(empty)]}, 400, ("0 negatives",)),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "positives": [str(tmp_path / "absent")]}, 400,
+                 ("no such file",)),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "positives": ["x" * 300]}, 400, ()),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "weights_dir": str(tmp_path / "absent")}, 400,
+                 ("not a folder",)),
+                ({**calibration_sets, "descriptor": "auto"}, 409, ("served now",))):
+            assert_problem(client.post("/v1/admin/reindex", json=body), status, *words)
+        assert_problem(client.get("/v1/admin/reindex"), 404)
+    with server.client(keys.enroll) as client:
+        assert_problem(client.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": NEW_MODEL}), 403)
+    assert readiness(server)["model_upgrade"] is None
+
+
+def test_an_upgrade_under_identify_load_fails_no_request_and_mixes_no_models(server, keys, calibration_sets,
+                                                                             synth_crops):
+    before = readiness(server)
+    old_model = before["descriptor_model"] + (f"+{before['companion_model']}" if before["companion_model"] else "")
+    held_out = [p for s in ENROLLED for p in split(synth_crops, s)[1]]
+    progress_seen = []
+    with IdentifyLoad(server, keys.identify, held_out) as load, server.client(keys.admin) as admin:
+        load.wait_for(old_model, 1)
+        started = admin.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": NEW_MODEL})
+        assert started.status_code == 202, started.text
+        assert started.json()["status"] == "reindexing"
+        assert_problem(admin.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": "sift"}), 409,
+                       "running", type="model-upgrade-conflict")
+        deadline = time.monotonic() + 120
+        while (state := readiness(server)["model_upgrade"])["status"] in ("reindexing", "calibrating"):
+            progress_seen.append((state["status"], state["done"], state["photos"]))
+            assert time.monotonic() < deadline, state
+            time.sleep(0.2)
+        record = wait_for_status(server, keys.admin, "switched")
+        new_model = record["target_model"]
+        load.wait_for(new_model)
+        after = readiness(server)
+        rolled = admin.post("/v1/admin/reindex/rollback")
+        assert rolled.status_code == 200, rolled.text
+        assert rolled.json()["status"] == "rolled_back"
+        load.wait_for(old_model, sum(1 for a in load.answers if a[1] == old_model) + 3)
+    assert progress_seen and progress_seen[0][0] == "reindexing"
+    assert all(a[0] == 200 for a in load.answers), [a for a in load.answers if a[0] != 200]
+    models = [a[1] for a in load.answers]
+    assert set(models) == {old_model, new_model}
+    changes = [m for i, m in enumerate(models) if i == 0 or m != models[i - 1]]
+    assert changes == [old_model, new_model, old_model]  # one switch, one rollback, no answer in between
+    for model in (old_model, new_model):  # each answer decided with its own model's threshold
+        assert len({(a[2], a[3]) for a in load.answers if a[1] == model}) == 1
+    assert {(a[2], a[3]) for a in load.answers if a[1] == new_model} == {(record["calibration"]["threshold"],
+                                                                         "calibrated")}
+    assert after["descriptor"] == NEW_MODEL and after["model_upgrade"]["status"] == "switched"
+    assert after["indexed_images"] == after["images"] == len(ENROLLED) * ENROLLED_PHOTOS
+    assert record["counts"]["recomputed"] == len(ENROLLED) * ENROLLED_PHOTOS
+    assert readiness(server)["descriptor_model"] == before["descriptor_model"]
+
+
+def test_an_upgrade_killed_midway_is_resumed_by_the_next_start(server, keys, calibration_sets):
+    with server.client(keys.admin) as admin:
+        started = admin.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": "sift"})
+        assert started.status_code == 202, started.text
+    wait_for_status(server, keys.admin, "calibrating")
+    server.kill()
+    server.start()
+    record = wait_for_status(server, keys.admin, "switched")
+    assert record["calibration"]["positives"] == len(ENROLLED) * 2
+    status = readiness(server)
+    assert status["descriptor"] == "sift" and status["companion_model"] is None
+    assert status["threshold_source"] == "calibrated" and status["threshold"] == record["calibration"]["threshold"]
