@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Annotated, Any
 
 from fastapi import APIRouter
@@ -30,9 +30,11 @@ class ReindexRequest(BaseModel):
     weights_dir: ServerPath | None = Field(None, description="Folder of its ONNX weights (what "
                                     "`barkid export` / `barkid adopt` wrote); default: the shipped ones")
     positives: list[ServerPath] = Field(min_length=1, max_length=20, description="Held-out photos of enrolled "
-                                 "surfaces (folders or files on the service's machine)")
+                                        "surfaces: folders or files inside the data directory (relative paths)",
+                                        examples=[["calibration/positives"]])
     negatives: list[ServerPath] = Field(min_length=1, max_length=20, description="Photos of surfaces never "
-                                 "enrolled (folders or files on the service's machine)")
+                                        "enrolled: folders or files inside the data directory (relative paths)",
+                                        examples=[["calibration/negatives"]])
     target_far: float = Field(0.01, ge=0, le=1, description="Largest share of negatives called known")
 
 
@@ -49,8 +51,18 @@ class ModelUpgrade(BaseModel):
 
 
 UPGRADE_ERRORS = problems(400, 401, 403, 409, 422, 503, notes={
-    400: "bad-request: a calibration folder without photos, or the weights folder missing",
+    400: "bad-request: a calibration folder outside the data directory or without photos, or the weights "
+         "folder missing",
     409: "model-upgrade-conflict: an upgrade is running, or the model named is the one served"})
+
+
+def _in_data_dir(service_data_dir: Path, value: str) -> Path:
+    """`value` as a path inside the data directory; 400 for an absolute path, `.` or `..`."""
+    path = PurePosixPath(value)
+    if path.is_absolute() or not path.parts or any(part in (".", "..") for part in path.parts):
+        raise BadRequest(f"{value!r}: calibration photos are named by a path inside the data directory "
+                         "(relative, without '..')")
+    return service_data_dir / path
 
 
 def _is_folder(path: Path) -> bool:
@@ -69,15 +81,17 @@ def _public(record: dict[str, Any]) -> dict[str, Any]:
 def start_reindex(body: ReindexRequest, caller: AdminKey, service: ServiceDep) -> JSONResponse:
     """Upgrade the served model with no downtime: the new model's signatures are computed beside the
     old ones (every enrolled photo read again, resumed after a restart), the new model is calibrated
-    on `positives` and `negatives`, then one settings write switches every process to it. Identify
+    on `positives` and `negatives` (folders inside the data directory), then one settings write switches every process to it. Identify
     keeps serving the old model meanwhile; `GET /v1/admin/reindex` and `/readyz` show the progress,
     `POST /v1/admin/reindex/rollback` goes back. Needs an admin key."""
     if body.weights_dir is not None and not _is_folder(Path(body.weights_dir)):
         raise BadRequest(f"weights_dir {body.weights_dir!r} is not a folder")
     target = model_spec(body.descriptor, body.precision, body.weights_dir)
     try:
-        record = service.upgrades.start(target, positives=[Path(p) for p in body.positives],
-                                        negatives=[Path(p) for p in body.negatives], target_far=body.target_far)
+        data_dir = service.settings.data_dir
+        record = service.upgrades.start(target, positives=[_in_data_dir(data_dir, p) for p in body.positives],
+                                        negatives=[_in_data_dir(data_dir, p) for p in body.negatives],
+                                        target_far=body.target_far)
     except ValueError as error:
         if type(error) is not ValueError:
             raise

@@ -19,7 +19,9 @@ bytes are not a photo a signature can be made of (nor a zip); where a loose bulk
 by the folder in its file name, which a schema cannot say. On the paged lists (listTrees,
 listImages, listEnrollments, listEnrollmentItems) it also accepts 422: a cursor is opaque, any
 string of its pattern is schema-valid, and only one the list handed out (for the same filters) is
-accepted; `test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out` pins that.
+accepted; `test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out` pins that. On
+startModelUpgrade it accepts 400: the calibration folders must exist inside the data directory,
+which a schema cannot say (`test_model_upgrade.py` pins the refusals).
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ from tests.app.conftest import REPO, assert_problem
 CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
           "response_schema_conformance", "positive_data_acceptance", "allow_header_conformance")
 PHOTO_OPERATIONS = ("identify", "createSurface", "addImages", "createEnrollment")
+# A model upgrade names folders of calibration photos inside the data directory: a schema cannot
+# know which exist (400 bad-request otherwise; tests/app/test_model_upgrade.py pins it).
+FOLDER_OPERATIONS = ("startModelUpgrade",)
 # Paged lists: a cursor is opaque, so any string of its pattern is schema-valid, and only the ones a
 # list handed out are accepted (422 invalid-cursor otherwise).
 CURSOR_OPERATIONS = ("listTrees", "listImages", "listEnrollments", "listEnrollmentItems")
@@ -55,6 +60,9 @@ expected-statuses = ["2xx", "401", "403", "404", "409"]
 include-operation-id = {list(PHOTO_OPERATIONS)!r}
 checks.positive_data_acceptance.expected-statuses = ["2xx", "400", "401", "403", "404", "409", "415"]
 
+[[operations]]
+include-operation-id = {list(FOLDER_OPERATIONS)!r}
+checks.positive_data_acceptance.expected-statuses = ["2xx", "400", "401", "403", "404", "409"]
 [[operations]]
 include-operation-id = {list(CURSOR_OPERATIONS)!r}
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "422"]

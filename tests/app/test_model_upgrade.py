@@ -24,16 +24,16 @@ NEW_MODEL = "rootsift"  # every photo read again: its own vocabulary, another de
 
 
 @pytest.fixture(scope="module")
-def calibration_sets(synth_crops: Path, tmp_path_factory) -> dict[str, list[str]]:
-    """Folders on the service's machine: held-out photos of the enrolled surfaces (positives) and
+def calibration_sets(prepared, synth_crops: Path) -> dict[str, list[str]]:
+    """Folders inside the data directory: held-out photos of the enrolled surfaces (positives) and
     photos of never-enrolled surfaces (negatives)."""
-    root = tmp_path_factory.mktemp("calibration")
+    root = prepared.data_dir / "calibration"
     for name, photos in (("positives", [p for s in ENROLLED for p in split(synth_crops, s)[1]]),
                          ("negatives", [p for s in NEVER_ENROLLED for p in photos_of(synth_crops, s)[:4]])):
-        (root / name).mkdir()
+        (root / name).mkdir(parents=True)
         for photo in photos:
             shutil.copy(photo, root / name / photo.name)
-    return {"positives": [str(root / "positives")], "negatives": [str(root / "negatives")]}
+    return {"positives": ["calibration/positives"], "negatives": ["calibration/negatives"]}
 
 
 @pytest.fixture(scope="module")
@@ -117,15 +117,17 @@ def test_bad_upgrade_requests_get_problems_and_change_nothing(server, keys, cali
     with server.client(keys.admin) as client:
         assert_problem(client.get("/v1/admin/reindex"), 404, "no model upgrade")
         assert_problem(client.post("/v1/admin/reindex/rollback"), 409, "no model switch", type="model-upgrade-conflict")
-        empty = tmp_path / "empty"
-        empty.mkdir()
+        (server.data_dir / "empty").mkdir()
         for body, status, words in (
                 ({**calibration_sets, "descriptor": "nonsense"}, 422, ()),
                 ({**calibration_sets, "descriptor": NEW_MODEL, "target_far": 2}, 422, ()),
-                ({**calibration_sets, "descriptor": NEW_MODEL, "negatives": [str(empty)]}, 400, ("0 negatives",)),
-                ({**calibration_sets, "descriptor": NEW_MODEL, "positives": [str(tmp_path / "absent")]}, 400,
-                 ("no such file",)),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "negatives": ["empty"]}, 400, ("0 negatives",)),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "positives": ["absent"]}, 400, ("no such file",)),
                 ({**calibration_sets, "descriptor": NEW_MODEL, "positives": ["x" * 300]}, 400, ()),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "positives": [str(server.data_dir / "calibration")]},
+                 400, ("inside the data directory",)),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "negatives": ["../calibration"]}, 400, ("'..'",)),
+                ({**calibration_sets, "descriptor": NEW_MODEL, "negatives": ["."]}, 400, ()),
                 ({**calibration_sets, "descriptor": NEW_MODEL, "weights_dir": str(tmp_path / "absent")}, 400,
                  ("not a folder",)),
                 ({**calibration_sets, "descriptor": "auto"}, 409, ("served now",))):

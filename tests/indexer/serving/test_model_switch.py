@@ -1,0 +1,120 @@
+"""The served model in the settings table: a new model's signatures computed beside the served
+ones (resumed, never replacing them), the switch refused without a calibration, the switch and the
+rollback each one transaction, and each model's queries decided with that model's calibration."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
+from indexer.core.vocabulary import train_vocabulary
+from indexer.serving.catalogue_edits import create_surface, create_tree
+from indexer.serving.defaults import SURFACE_PHOTOS
+from indexer.serving.identifier import Identifier
+from indexer.serving.model_switch import (
+    UpgradeConflict,
+    keep_served_calibration,
+    model_spec,
+    rollback,
+    save_upgrade_record,
+    served_model,
+    switch,
+    upgrade_record,
+)
+from indexer.serving.thresholds import ThresholdLookup, calibration_key, save_threshold
+from indexer.store.bow_index import BowIndex
+from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store, model_index_path
+from indexer.store.schema import SignatureRecord
+
+
+def identifier_of(store: Store, name: str, index_path=None) -> Identifier:
+    """An identifier of descriptor `name` with a tiny random vocabulary (BoW index of its own file)."""
+    backend = make_backend(name)
+    rng = np.random.default_rng(0)
+    vocabulary = train_vocabulary([rng.random((400, 128)).astype(np.float32)], k=8, descriptor_model=backend.model_id)
+    return Identifier(store, backend, SIGNATURE_PRESETS[name], vocabulary,
+                      BowIndex(8, index_path or store.index_path), prefilter="bow")
+
+
+@pytest.fixture
+def store(tmp_path):
+    store = Store(f"sqlite:///{tmp_path / 'barkid.sqlite'}", tmp_path)
+    yield store
+    store.dispose()
+
+
+def bark(seed: int) -> bytes:
+    rng = np.random.default_rng(seed)
+    return cv2.imencode(".png", cv2.GaussianBlur(rng.integers(0, 256, (300, 400), dtype=np.uint8), (0, 0), 2))[1].tobytes()
+
+
+def rows_by_model(store: Store) -> dict[str, int]:
+    with store.sessionmaker() as session:
+        models = [r.descriptor_model for r in session.query(SignatureRecord)]
+    return {m: models.count(m) for m in set(models)}
+
+
+def test_reindex_beside_keeps_the_served_rows_and_skips_photos_already_done(store):
+    served = identifier_of(store, "sift")
+    tree = create_tree(store, "EL-tree-1", species=None, latitude=None, longitude=None, metadata={})
+    surface = create_surface(store, tree.id, "EL-tree-1_frame-1")
+    for seed in range(3):
+        served.enroll_image(surface.id, bark(seed), f"{seed}.png")
+    new = identifier_of(store, "rootsift", model_index_path(store.index_path, "rootsift"))
+    seen = []
+    first = new.reindex(progress=False, beside=True, on_progress=lambda done, total, counts: seen.append((done, total)))
+    assert first["recomputed"] == 3 and seen[-1] == (3, 3)
+    assert rows_by_model(store) == {served.descriptor_model: 3, new.descriptor_model: 3}
+    again = new.reindex(progress=False, beside=True)  # a resumed job: nothing read again
+    assert again == {"current": 3, "bow": 0, "recomputed": 0, "missing": 0}
+    assert served.ensure_consistent() is not None and served.index.ntotal == new.index.ntotal == 3
+
+
+def test_the_switch_is_refused_without_a_calibration_of_the_new_model(store):
+    with pytest.raises(UpgradeConflict, match="no calibrated model upgrade"):
+        switch(store)
+    save_upgrade_record(store, {"status": "calibrated", "target": model_spec("rootsift"), "calibration": None})
+    with pytest.raises(UpgradeConflict, match="no calibration"):
+        switch(store)
+    assert served_model(store) is None and store.get_setting(SETTING_THRESHOLD) is None
+
+
+def test_the_switch_and_the_rollback_write_model_and_calibration_together(store):
+    old = {"threshold": 20.0, "descriptor_model": "sift:x", "gv_alpha": 15}
+    save_threshold(store, 20.0, old)
+    calibration = {"threshold": 31.0, "descriptor_model": "rootsift:x", "gv_alpha": 15}
+    save_upgrade_record(store, {"status": "calibrated", "target": model_spec("rootsift"), "calibration": calibration})
+    record = switch(store)
+    assert record["status"] == "switched" and served_model(store) == model_spec("rootsift")
+    assert store.get_json_setting(SETTING_THRESHOLD) == 31.0
+    assert store.get_json_setting(SETTING_THRESHOLD_INFO) == calibration
+    back = rollback(store)
+    assert back["status"] == "rolled_back" and served_model(store) is None  # the service's own setting again
+    assert store.get_json_setting(SETTING_THRESHOLD) == 20.0 and store.get_json_setting(SETTING_THRESHOLD_INFO) == old
+    assert rollback(store)["status"] == "switched" and served_model(store) == model_spec("rootsift")
+    assert upgrade_record(store)["previous"]["served_model"] is None
+
+
+def test_a_query_of_either_model_is_decided_with_its_own_calibration_across_a_switch(store):
+    kept = {"descriptor_model": "sift:x", "gv_alpha": 15, "gv_rho": 0.33, "surface_photos": SURFACE_PHOTOS}
+    save_threshold(store, 20.0, kept)
+    keep_served_calibration(store)
+    assert store.get_json_setting(calibration_key("sift:x"))["threshold"] == 20.0
+    save_threshold(store, 31.0, kept | {"descriptor_model": "rootsift:x"})  # the new model's, after the switch
+    lookup = ThresholdLookup(store)
+    common = {"override": None, "gv_alpha": 15, "gv_rho": 0.33}
+    assert lookup.settings(descriptor_model="sift:x", **common)[:2] == (20.0, "calibrated")
+    assert lookup.settings(descriptor_model="rootsift:x", **common)[:2] == (31.0, "calibrated")
+    assert lookup.settings(descriptor_model="other:x", **common).threshold_source == "default"
+
+
+def test_a_model_index_file_is_its_own_beside_the_served_one(store):
+    path = model_index_path(store.index_path, "sift:opencv-5.1.0+deepbark-int8:7176c71359a6")
+    assert path.parent == store.index_path.parent and path != store.index_path
+    assert path.name.endswith(".bow.faiss") and ":" not in path.name and "+" not in path.name
+    assert json.loads(json.dumps(model_spec("sift", "int8", None))) == {"descriptor": "sift", "precision": "int8",
+                                                                        "weights_dir": None}
