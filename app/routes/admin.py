@@ -22,7 +22,9 @@ ServerPath = Annotated[str, Field(min_length=1, max_length=1000, pattern=NO_NUL)
 class ReindexRequest(BaseModel):
     """The model to upgrade to, and the photos that calibrate it (`barkid calibrate`'s sets)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "descriptor": "sift+deepbark", "positives": ["calibration/positives"],
+        "negatives": ["calibration/negatives"], "target_far": 0.01}]})
 
     descriptor: Descriptor = Field(description="The new model, as the `descriptor` setting names it",
                                    examples=["sift+deepbark"])
@@ -42,7 +44,10 @@ class ModelUpgrade(BaseModel):
     """The model upgrade's record: `status` reindexing | calibrating | calibrated | switched |
     rolled_back | failed; `done` of `photos` reindexed; `calibration` of the new model; `error`."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "status": "reindexing", "target": {"descriptor": "sift+deepbark", "precision": "int8", "weights_dir": None},
+        "target_model": "sift:opencv-5.1.0+deepbark-int8:7176c71359a6", "done": 1200, "photos": 5000,
+        "calibration": None, "error": None}]})
 
     status: str
     target: dict[str, Any]
@@ -100,7 +105,7 @@ def start_reindex(body: ReindexRequest, caller: AdminKey, service: ServiceDep) -
 
 
 @router.get("/reindex", response_model=ModelUpgrade, operation_id="getModelUpgrade",
-            responses=problems(401, 403, 404, 503))
+            responses=problems(401, 403, 404, 422, 503))
 def get_reindex(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
     """The last model upgrade's record: its status, progress, calibration and error. Needs an admin key."""
     record = service.upgrades.record()
@@ -110,7 +115,7 @@ def get_reindex(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
 
 
 @router.post("/reindex/rollback", response_model=ModelUpgrade, operation_id="rollbackModelUpgrade",
-             responses=problems(401, 403, 409, 503, notes={409: "model-upgrade-conflict: no switch to roll "
+             responses=problems(401, 403, 409, 422, 503, notes={409: "model-upgrade-conflict: no switch to roll "
                                                            "back, or an upgrade is running"}))
 def rollback_reindex(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
     """Serve again the model served before the last switch, and its calibration (one settings
