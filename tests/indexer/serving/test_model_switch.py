@@ -6,15 +6,10 @@ from __future__ import annotations
 
 import json
 
-import cv2
-import numpy as np
 import pytest
 
-from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
-from indexer.core.vocabulary import train_vocabulary
 from indexer.serving.catalogue_edits import create_surface, create_tree
 from indexer.serving.defaults import SURFACE_PHOTOS
-from indexer.serving.identifier import Identifier
 from indexer.serving.model_switch import (
     UpgradeConflict,
     keep_served_calibration,
@@ -26,18 +21,8 @@ from indexer.serving.model_switch import (
     upgrade_record,
 )
 from indexer.serving.thresholds import ThresholdLookup, calibration_key, save_threshold
-from indexer.store.bow_index import BowIndex
 from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store, model_index_path
-from indexer.store.schema import SignatureRecord
-
-
-def identifier_of(store: Store, name: str, index_path=None) -> Identifier:
-    """An identifier of descriptor `name` with a tiny random vocabulary (BoW index of its own file)."""
-    backend = make_backend(name)
-    rng = np.random.default_rng(0)
-    vocabulary = train_vocabulary([rng.random((400, 128)).astype(np.float32)], k=8, descriptor_model=backend.model_id)
-    return Identifier(store, backend, SIGNATURE_PRESETS[name], vocabulary,
-                      BowIndex(8, index_path or store.index_path), prefilter="bow")
+from tests.support.tiny_gallery import bark, identifier_of, rows_by_model
 
 
 @pytest.fixture
@@ -45,17 +30,6 @@ def store(tmp_path):
     store = Store(f"sqlite:///{tmp_path / 'barkid.sqlite'}", tmp_path)
     yield store
     store.dispose()
-
-
-def bark(seed: int) -> bytes:
-    rng = np.random.default_rng(seed)
-    return cv2.imencode(".png", cv2.GaussianBlur(rng.integers(0, 256, (300, 400), dtype=np.uint8), (0, 0), 2))[1].tobytes()
-
-
-def rows_by_model(store: Store) -> dict[str, int]:
-    with store.sessionmaker() as session:
-        models = [r.descriptor_model for r in session.query(SignatureRecord)]
-    return {m: models.count(m) for m in set(models)}
 
 
 def test_reindex_beside_keeps_the_served_rows_and_skips_photos_already_done(store):
