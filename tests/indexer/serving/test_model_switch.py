@@ -26,8 +26,9 @@ from tests.support.tiny_gallery import bark, identifier_of, rows_by_model
 
 
 @pytest.fixture
-def store(tmp_path):
-    store = Store(f"sqlite:///{tmp_path / 'barkid.sqlite'}", tmp_path)
+def store(database_url, tmp_path):
+    """A real store on each database engine (SQLite file, PostgreSQL server)."""
+    store = Store(database_url, tmp_path)
     yield store
     store.dispose()
 
