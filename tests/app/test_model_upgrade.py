@@ -151,6 +151,12 @@ def test_an_upgrade_under_identify_load_fails_no_request_and_mixes_no_models(ser
         assert started.json()["status"] == "reindexing"
         assert_problem(admin.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": "sift"}), 409,
                        "running", type="model-upgrade-conflict")
+        with server.client(keys.enroll) as enroll:  # enrolled while the job runs: caught up before the switch
+            tree = enroll.post("/v1/trees", json={"external_ref": "EL-tree-9"})
+            photo = split(synth_crops, ENROLLED[0])[0][ENROLLED_PHOTOS]
+            added = enroll.post(f"/v1/trees/{tree.json()['id']}/surfaces", data={"label": "EL-tree-9_frame-1"},
+                                files=[("photos", (photo.name, photo.read_bytes(), "image/jpeg"))])
+            assert added.status_code == 201, added.text
         deadline = time.monotonic() + 120
         while (state := readiness(server)["model_upgrade"])["status"] in ("reindexing", "calibrating"):
             progress_seen.append((state["status"], state["done"], state["photos"]))
@@ -164,6 +170,9 @@ def test_an_upgrade_under_identify_load_fails_no_request_and_mixes_no_models(ser
         assert rolled.status_code == 200, rolled.text
         assert rolled.json()["status"] == "rolled_back"
         load.wait_for(old_model, sum(1 for a in load.answers if a[1] == old_model) + 3)
+    print(f"identify answers: {len(load.answers)} ({sum(1 for a in load.answers if a[1] == old_model)} "
+          f"{old_model}, {sum(1 for a in load.answers if a[1] != old_model)} {new_model}); progress seen "
+          f"{progress_seen[:1]} … {progress_seen[-1:]}")
     assert progress_seen and progress_seen[0][0] == "reindexing"
     assert all(a[0] == 200 for a in load.answers), [a for a in load.answers if a[0] != 200]
     models = [a[1] for a in load.answers]
@@ -175,8 +184,9 @@ def test_an_upgrade_under_identify_load_fails_no_request_and_mixes_no_models(ser
     assert {(a[2], a[3]) for a in load.answers if a[1] == new_model} == {(record["calibration"]["threshold"],
                                                                          "calibrated")}
     assert after["descriptor"] == NEW_MODEL and after["model_upgrade"]["status"] == "switched"
-    assert after["indexed_images"] == after["images"] == len(ENROLLED) * ENROLLED_PHOTOS
-    assert record["counts"]["recomputed"] == len(ENROLLED) * ENROLLED_PHOTOS
+    assert after["indexed_images"] == after["images"] == len(ENROLLED) * ENROLLED_PHOTOS + 1
+    assert after["stale_images"] == 0
+    assert record["counts"]["recomputed"] >= len(ENROLLED) * ENROLLED_PHOTOS
     assert readiness(server)["descriptor_model"] == before["descriptor_model"]
 
 
