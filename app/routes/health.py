@@ -8,6 +8,7 @@ from fastapi.responses import JSONResponse
 from app.deps import ServiceDep
 from app.schemas import Health, Readiness
 from indexer.serving.backends import served_selection
+from indexer.serving.model_switch import served_model, upgrade_record, upgrade_summary
 from indexer.serving.status import check_database
 
 router = APIRouter(tags=["operations"])
@@ -27,7 +28,8 @@ def readyz(service: ServiceDep) -> JSONResponse:
     `status.index_generation` is the index's generation, `generation_lag` how many generations it
     was behind the database when asked (then caught up), `last_catch_up` the last catch-up with
     other processes' writes (generations, photos, ms).
-    `status` names the served `descriptor` and, in `selection`, why it is served."""
+    `status` names the served `descriptor` and, in `selection`, why it is served; `model_upgrade`
+    the last model upgrade's state (status, target, `done` of `photos`, threshold, error) or null."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
     status = None
@@ -46,9 +48,13 @@ def readyz(service: ServiceDep) -> JSONResponse:
                 identifier.catch_up()  # another process enrolled or deleted: take its changes
                 status = identifier.status()
             status["generation_lag"] = lag
-            status["selection"] = served_selection(service.settings.descriptor,
-                                                   status["companion_model"] or status["descriptor_model"],
-                                                   service.settings.weights_dir)
+            spec = service.served_spec()
+            status["selection"] = (served_selection(service.settings.descriptor,
+                                                    status["companion_model"] or status["descriptor_model"],
+                                                    service.settings.weights_dir)
+                                   if served_model(service.store) is None else
+                                   f"{spec['descriptor']} switched to by a model upgrade")
+            status["model_upgrade"] = upgrade_summary(upgrade_record(service.store))
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])
             checks["index"] = consistent
