@@ -1,0 +1,204 @@
+"""Candidate recall of the vote pre-filter at registry size: which index, which descriptor.
+
+    .venv/bin/python benchmarks/vote_recall.py --gallery G --work W [--variants pq32,ivfflat,pq16]
+                     [--descriptors sift,deepbark] [--nprobes 16,64] [--neighbours 5,10] [--out FILE]
+
+G and W are `benchmarks/registry.py`'s gallery and grown database (W/data). Every test query (a
+side-lit photo, standard or harsh, of a surface enrolled front-lit) is read as the service reads
+it (the crop upscaled to a 12 MP JPEG, decoded at the query working size) and described once by
+the served `auto` maker: SIFT's signature and DeepBark's descriptors of the same keypoints; those
+are cached in W/recall/. Every enrolled descriptor of a model is read from the database once
+(W/recall/enrolled-<model>.npy). Per (descriptor, index variant, nprobe, K) the queries vote as
+the service votes (`indexer.store.vote_index.lnbnn_votes`) and the rank of the query's own tree
+among the voted photos is recorded: recall@k is the share of queries whose tree has a photo among
+the first k (the service hands the first 200 to GV). `fused` sums both descriptors' votes, each
+scaled by its best photo's. Variants: `pq32` (the served IVF-PQ, 32 bytes a descriptor),
+`pq16`, `sq8` (8 bits a dimension), `ivfflat` (no compression: what quantisation costs). One line
+per row: `vote_recall photos=N descriptor=D index=V nprobe=P K=K recall1=.. recall200=..
+standard200=.. harsh200=.. bytes_per_descriptor=B ms_per_query=T`; all rows to --out as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import faiss
+import numpy as np
+from sqlalchemy import select
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import registry  # noqa: E402  (the registry benchmark's gallery, store and query helpers)
+
+from indexer.core.imageio import decode_image  # noqa: E402
+from indexer.store.schema import SignatureRecord  # noqa: E402
+from indexer.store.vote_index import TRAIN_VECTORS, database_descriptors, lnbnn_votes, vote_ids  # noqa: E402
+
+RANKS = (1, 10, 50, 200)
+MISSING = 10**9
+
+
+def cached_queries(work: Path, gallery: Path) -> dict:
+    """Test queries' SIFT keypoints' descriptors of both models, their trees and light:
+    {"sift": [(n, 128)], "deepbark": [(n, 128)], "trees": [str], "harsh": (q,) bool}."""
+    cache = work / "recall" / "queries.npz"
+    if cache.exists():
+        data = np.load(cache, allow_pickle=True)
+        return {k: list(data[k]) if k != "harsh" else data[k] for k in data.files}
+    plan = registry.load_plan(gallery)
+    store = registry.open_store(work)
+    identifier = registry.Identifier.open(store, descriptor="auto", prefilter="bow")
+    out = {"sift": [], "deepbark": [], "trees": [], "harsh": []}
+    for index, path in tqdm(registry.queries(gallery, plan, "test"), desc="describe queries", unit="query"):
+        image = decode_image(registry.twelve_mp_jpeg(path), name=path.name, max_side=identifier.query_conf.max_side)
+        signature, companion = identifier.maker.signatures(image, None, conf=identifier.query_conf)
+        out["sift"].append(signature.descriptors)
+        out["deepbark"].append(companion.descriptors)
+        out["trees"].append(registry.surface_name(index))
+        out["harsh"].append(path.name.startswith("harsh"))
+    out["harsh"] = np.array(out["harsh"])
+    out["models"] = [identifier.descriptor_model, str(identifier.maker.companion_model)]
+    store.dispose()
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, **{k: np.array(v, dtype=object) if k in ("sift", "deepbark") else np.array(v) for k, v in out.items()})
+    return out
+
+
+def enrolled(work: Path, model: str) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
+    """Every enrolled descriptor of `model` (N, 128) float32 (memory-mapped), their vote ids (N,)
+    and image id -> tree."""
+    folder = work / "recall"
+    name = model.split(":")[0]
+    vectors, ids = folder / f"enrolled-{name}.npy", folder / f"enrolled-{name}-ids.npy"
+    store = registry.open_store(work)
+    with store.sessionmaker() as session:
+        trees = {int(i): ref for i, ref in session.query(registry.ImageRecord.id, registry.Tree.external_ref)
+                 .join(registry.Surface, registry.ImageRecord.surface_id == registry.Surface.id)
+                 .join(registry.Tree, registry.Surface.tree_id == registry.Tree.id).all()}
+        rows = session.execute(select(SignatureRecord.image_id, SignatureRecord.descriptor_rows)
+                               .where(SignatureRecord.descriptor_model == model)
+                               .order_by(SignatureRecord.image_id)).all()
+    if not ids.exists():
+        total = sum(int(n) for _, n in rows)
+        out = np.lib.format.open_memmap(vectors, mode="w+", dtype=np.float32, shape=(total, 128))
+        labels, at = np.zeros(total, np.int64), 0
+        image_ids = [int(i) for i, _ in rows]
+        for start in tqdm(range(0, len(image_ids), 512), desc=f"read {name}", unit="512 photos"):
+            chunk = image_ids[start:start + 512]
+            found = database_descriptors(store, model, chunk)
+            for image_id in chunk:
+                d = found[image_id]
+                out[at:at + len(d)], labels[at:at + len(d)] = d, vote_ids(image_id, len(d))
+                at += len(d)
+        out.flush()
+        np.save(ids, labels)
+    store.dispose()
+    return np.load(vectors, mmap_mode="r"), np.load(ids), trees
+
+
+def build(variant: str, vectors: np.ndarray, ids: np.ndarray) -> tuple[faiss.Index, int]:
+    """One IVF index of the variant over every vector (lists as the service picks them, trained on
+    TRAIN_VECTORS drawn at random), and its bytes a descriptor."""
+    rng = np.random.default_rng(0)
+    training = np.ascontiguousarray(vectors[np.sort(rng.choice(len(vectors), min(TRAIN_VECTORS, len(vectors)),
+                                                                replace=False))])
+    nlist = min(int(2 ** round(np.log2(4 * np.sqrt(len(vectors))))), len(training) // 39)
+    quantizer = faiss.IndexFlatL2(128)
+    if variant == "ivfflat":
+        index, size = faiss.IndexIVFFlat(quantizer, 128, nlist), 512
+    elif variant == "sq8":
+        index, size = faiss.IndexIVFScalarQuantizer(quantizer, 128, nlist, faiss.ScalarQuantizer.QT_8bit), 128
+    elif variant.startswith("pq"):
+        m = int(variant[2:])
+        index, size = faiss.IndexIVFPQ(quantizer, 128, nlist, m, 8), m
+    else:
+        raise SystemExit(f"unknown variant {variant!r}")
+    index.train(training)
+    for start in tqdm(range(0, len(vectors), 500_000), desc=f"add {variant}", unit="500k"):
+        index.add_with_ids(np.ascontiguousarray(vectors[start:start + 500_000]), ids[start:start + 500_000])
+    return index, size + 8  # + the 8-byte id
+
+
+def votes(index: faiss.Index, descriptors: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    distances, labels = index.search(np.ascontiguousarray(descriptors, np.float32), neighbours + 1)
+    return lnbnn_votes(distances, labels, neighbours)
+
+
+def tree_rank(ids: np.ndarray, weights: np.ndarray, tree: str, trees: dict[int, str]) -> int:
+    """Position of the first photo of `tree` among the photos by votes (MISSING: none voted)."""
+    order = np.lexsort((ids, -weights))
+    return next((rank for rank, i in enumerate(ids[order]) if trees.get(int(i)) == tree), MISSING)
+
+
+def fused(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Both descriptors' votes summed per photo, each scaled by its best photo's."""
+    ids = np.union1d(a[0], b[0])
+    total = np.zeros(len(ids))
+    for photo_ids, weights in (a, b):
+        if len(weights):
+            total[np.searchsorted(ids, photo_ids)] += weights / weights.max()
+    return ids, total
+
+
+def row(ranks: list[int], harsh: np.ndarray, **fields) -> dict:
+    r = np.array(ranks)
+    return fields | {f"recall{k}": round(float((r < k).mean()), 4) for k in RANKS} | {
+        "standard200": round(float((r[~harsh] < 200).mean()), 4), "harsh200": round(float((r[harsh] < 200).mean()), 4)}
+
+
+def print_row(r: dict) -> None:
+    print("vote_recall " + " ".join(f"{k}={v}" for k, v in r.items() if k not in ("recall10", "recall50")), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--gallery", type=Path, required=True)
+    parser.add_argument("--work", type=Path, required=True)
+    parser.add_argument("--variants", default="pq32,ivfflat,pq16")
+    parser.add_argument("--descriptors", default="sift,deepbark")
+    parser.add_argument("--nprobes", default="16")
+    parser.add_argument("--neighbours", default="5")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    print("machine", json.dumps(registry.machine()), flush=True)
+    queries = cached_queries(args.work, args.gallery)
+    harsh = np.asarray(queries["harsh"], bool)
+    rows: list[dict] = []
+    for variant in args.variants.split(","):
+        found: dict[tuple, dict[str, list]] = {}
+        for descriptor in args.descriptors.split(","):
+            model = queries["models"][0 if descriptor == "sift" else 1]
+            vectors, ids, trees = enrolled(args.work, model)
+            index, size = build(variant, vectors, ids)
+            for nprobe in map(int, args.nprobes.split(",")):
+                index.nprobe = nprobe
+                for k in map(int, args.neighbours.split(",")):
+                    started = time.perf_counter()
+                    got = [votes(index, d, k) for d in queries[descriptor]]
+                    ms = (time.perf_counter() - started) * 1e3 / len(got)
+                    found.setdefault((nprobe, k), {})[descriptor] = got
+                    ranks = [tree_rank(*v, t, trees) for v, t in zip(got, queries["trees"])]
+                    rows.append(row(ranks, harsh, photos=len(trees), descriptor=descriptor, index=variant,
+                                    nprobe=nprobe, K=k, bytes_per_descriptor=size, ms_per_query=round(ms, 1)))
+                    print_row(rows[-1])
+            del index
+        for (nprobe, k), both in found.items():
+            if len(both) == 2:
+                ranks = [tree_rank(*fused(a, b), t, trees)
+                         for a, b, t in zip(both["sift"], both["deepbark"], queries["trees"])]
+                rows.append(row(ranks, harsh, photos=len(trees), descriptor="fused", index=variant, nprobe=nprobe, K=k,
+                                bytes_per_descriptor=2 * size, ms_per_query=None))
+                print_row(rows[-1])
+    if args.out:
+        args.out.write_text(json.dumps({"machine": registry.machine(), "command": " ".join(sys.argv),
+                                        "test_queries": len(queries["trees"]), "rows": rows}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
