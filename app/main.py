@@ -33,6 +33,7 @@ from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.service import Service
 from app.settings import Settings
+from app.stored_text import install_strict_forms
 from app.ui import install_ui
 from app.uploads import BodyLimitMiddleware, KeyBeforeBodyMiddleware
 from indexer.pipeline.demo import DemoAccess, demo_access_if_empty
@@ -147,6 +148,7 @@ def api_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The application for `settings` (default: from the environment)."""
     settings = settings or Settings()
+    install_strict_forms()  # multipart text is UTF-8 or a 422, never Latin-1 mojibake
     service = Service(settings)
 
     @asynccontextmanager

@@ -25,6 +25,7 @@ from starlette.routing import BaseRoute, Match, Route
 from starlette.types import Scope
 
 from app.request_context import REQUEST_ID_HEADER, current_request_id
+from app.stored_text import printable
 from indexer import MAX_IMAGE_PIXELS
 from indexer.core.imageio import ImageError, TooManyPixels, UnsupportedFormat
 from indexer.serving.admission import Busy
@@ -361,8 +362,8 @@ def not_found(kind: str, ident: object) -> UnknownResource:
 
 def validation_items(errors: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """pydantic's error list cut to what a client needs (no input echo, no context objects)."""
-    return [{"loc": [p if isinstance(p, int) else str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", "")),
-             "type": str(e.get("type", ""))} for e in errors]
+    return [{"loc": [p if isinstance(p, int) else printable(str(p)) for p in e.get("loc", ())],
+             "msg": printable(str(e.get("msg", ""))), "type": str(e.get("type", ""))} for e in errors]
 
 
 def install_error_handlers(app: FastAPI, routes: Sequence[BaseRoute],

@@ -7,6 +7,8 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
+from app.stored_text import json_problem
+
 
 def _as_utc(value: datetime) -> datetime:
     """Times are stored in UTC; SQLite hands them back without a zone, so say it is UTC."""
@@ -22,6 +24,17 @@ MAX_ROW_ID = 2**63 - 1
 # 422 on every database engine (SQLite, PostgreSQL), never a database error.
 NO_NUL = r"^[^\x00]*$"
 RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
+
+
+def _storable_metadata(value: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Free JSON both engines store and every answer echoes unchanged (`app.stored_text`)."""
+    why = None if value is None else json_problem(value, "metadata")
+    if why is not None:
+        raise ValueError(why)
+    return value
+
+
+Metadata = Annotated[dict[str, Any], AfterValidator(_storable_metadata)]
 
 
 # Latitude and longitude come together or not at all; null is accepted as "not given", and the
@@ -45,7 +58,8 @@ class TreeCreate(BaseModel):
     species: str | None = Field(None, max_length=200, pattern=NO_NUL, examples=["Ulmus americana"])
     latitude: Latitude = Field(None, description="WGS84 degrees (with longitude)")
     longitude: Longitude = Field(None, description="WGS84 degrees (with latitude)")
-    metadata: dict[str, Any] = Field(default_factory=dict, description="Free JSON kept with the tree")
+    metadata: Metadata = Field(default_factory=dict, description="Free JSON kept with the tree (no NUL, no lone "
+                               "surrogate, finite numbers, nested at most 32 deep)")
 
     @model_validator(mode="after")
     def _both_or_neither(self) -> TreeCreate:
@@ -72,7 +86,7 @@ class TreePatch(BaseModel):
     latitude: Annotated[float, Field(ge=-90, le=90)] | None = Field(None, description="WGS84 degrees (with longitude)")
     longitude: Annotated[float, Field(ge=-180, le=180)] | None = Field(None,
                                                                       description="WGS84 degrees (with latitude)")
-    metadata: dict[str, Any] | None = Field(None, description="Merged into the tree's metadata; null clears it")
+    metadata: Metadata | None = Field(None, description="Merged into the tree's metadata; null clears it")
 
     @model_validator(mode="after")
     def _location_as_a_pair(self) -> TreePatch:
