@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,7 +14,7 @@ from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.files import sha256_bytes
-from indexer.serving.enrollment import NewSurface
+from indexer.serving.enrollment import NewSurface, PhotoToEnroll
 from indexer.serving.identifier import Identifier
 from indexer.store.schema import ImageRecord, Surface, Tree
 
@@ -61,28 +62,20 @@ def enroll_all(
     identifier: Identifier, surface: int | NewSurface, photos: list[CheckedPhoto], metrics: Metrics, *,
     source: str = "api", allow_duplicate: bool = True
 ) -> list[int]:
-    """Enroll every photo on the surface `surface` (an id, or a `NewSurface` created with the
-    first photo), or none: on any failure the ones already enrolled (and a new surface) are
-    deleted again and the error is raised. Returns the new image ids in upload order.
+    """Enroll every photo on the surface `surface` (an id, or a `NewSurface` created with them) in
+    one transaction, or none (`Identifier.enroll_images`): a request cut off at any point leaves all
+    or nothing, so its retry replays or creates it whole. Returns the new image ids in upload order.
     `allow_duplicate`: photos already enrolled on another surface are accepted."""
-    enrolled: list[int] = []
-    target = surface
+    started = time.perf_counter()
     try:
-        with identifier.batch():
-            for photo in photos:
-                with metrics.enroll_seconds.time():
-                    enrolled.append(identifier.enroll_image(target, photo.data, photo.name, image=photo.image,
-                                                            allow_duplicate=allow_duplicate))
-                if isinstance(target, NewSurface):
-                    with identifier.store.sessionmaker() as session:
-                        target = session.get(ImageRecord, enrolled[0]).surface_id
+        enrolled = identifier.enroll_images(
+            surface, [PhotoToEnroll(photo.data, photo.name, photo.image) for photo in photos],
+            allow_duplicate=allow_duplicate)
     except BaseException:
-        metrics.enroll_failures.labels(source=source).inc()
-        if isinstance(surface, NewSurface) and not isinstance(target, NewSurface):
-            identifier.delete_surface(target)
-        elif enrolled:
-            identifier.delete_images(enrolled)
+        metrics.enroll_failures.labels(source=source).inc(len(photos))
         raise
+    for _ in enrolled:  # the histogram is per photo: each gets its share of the transaction
+        metrics.enroll_seconds.observe((time.perf_counter() - started) / len(enrolled))
     metrics.enrolled_images.labels(source=source).inc(len(enrolled))
     return enrolled
 

@@ -1,13 +1,14 @@
-"""Enrolling one photo so that, after a crash, it is either fully enrolled (database row +
-signature + index entry) or absent:
+"""Enrolling photos so that, after a crash, they are either all fully enrolled (database rows +
+signatures + index entries) or all absent — one photo, or the several photos of one request
+(`enroll_images`):
 
 1. decode and compute the signature (and the companion's, `SignatureMaker`), outside any transaction (nothing written yet); the photo
    (and mask) is stored content-addressed and durably (`photo_files`);
-2. one database transaction inserts the image and its signature rows — and, for the first photo of a
-   new surface (`NewSurface`), the surface (and its tree) too, so no crash leaves a surface
-   without photos —, bumps ``index_generation`` and, for a bulk job, marks its enrollment item
+2. one database transaction inserts every image and its signature rows — and, for a new surface
+   (`NewSurface`), the surface (and its tree) too, so no crash leaves a surface without photos or
+   with some of them —, bumps ``index_generation`` and, for a bulk job, marks its enrollment item
    done with the image id; commit (fsync, WAL);
-3. the in-memory index gets the vector and the new generation, and is saved (`IndexSync.apply`).
+3. the in-memory index gets the vectors and the new generation, and is saved (`IndexSync.apply`).
 
 A new surface without a label gets the tree's next free frame name inside that transaction, with
 the tree row locked; (tree, label) is unique in the schema, so should two writers still pick one
@@ -17,7 +18,7 @@ naming it); on its own surface it is refused always.
 
 A crash after 2 and before 3 leaves an index file whose generation is behind the database; the
 next `IndexSync.ensure_consistent` rebuilds it. If step 3 fails in the running process (disk
-full, ...), the image is deleted again in a compensating transaction and the error is raised; if
+full, ...), the images are deleted again in a compensating transaction and the error is raised; if
 even that fails, the index is rebuilt from the database. No path leaves a row that the index
 silently lacks. A photo file written for an enrollment that did not commit is removed again
 unless another row references it. A full disk at any write (photo, commit, index save) raises
@@ -27,6 +28,7 @@ unless another row references it. A full disk at any write (photo, commit, index
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -68,102 +70,153 @@ class NewSurface:
 SurfaceTarget = int | NewSurface
 
 
+@dataclass(frozen=True)
+class PhotoToEnroll:
+    """One photo of an enrollment: its bytes and name; `image` (H, W, 3) uint8 BGR when the
+    caller already decoded them; `mask` (H, W) uint8 255 = bark; `enrollment_item_id`: the bulk
+    item marked done with it; `signatures`: its (signature, companion) when another process
+    already made them with the maker's settings (`SignatureMaker.signatures`)."""
+
+    data: bytes
+    name: str = "upload"
+    image: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    enrollment_item_id: int | None = None
+    signatures: tuple | None = None
+
+
+@dataclass
+class _Described:
+    """A photo ready for the transaction: its digest, size (W, H), signatures and stored files."""
+
+    photo: PhotoToEnroll
+    digest: str
+    size: tuple[int, int]
+    signature: object
+    companion: object
+    files: list[Path]
+
+
 def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget, image_bytes: bytes,
                  name: str = "upload", *, gv_alpha: int, image: np.ndarray | None = None,
                  mask: np.ndarray | None = None, enrollment_item_id: int | None = None,
                  allow_duplicate: bool = True, signatures: tuple | None = None) -> int:
-    """Enroll one photo on an existing surface (an id) or a `NewSurface`; returns the new image id.
-
-    `signatures`: the photo's (signature, companion) when another process already made them with
-    this `maker`'s settings (`SignatureMaker.signatures`): a bulk enrollment that describes photos
-    on several cores writes them through one writer.
-
-    `image` (H, W, 3) uint8 BGR when the caller already decoded `image_bytes`; `mask` (H, W)
-    uint8 255 = bark. With `enrollment_item_id`, that item is marked done with the image id
-    in the same transaction. Without `allow_duplicate`, bytes enrolled on another surface are
-    refused too. Raises ImageError (bad bytes), UnknownSurface, DuplicateImage; on any error
-    nothing is left in the database or the index.
-    """
+    """Enroll one photo on an existing surface (an id) or a `NewSurface`; returns the new image id
+    (`enroll_images` with one `PhotoToEnroll`)."""
     if not isinstance(image_bytes, (bytes, bytearray, memoryview)):
         raise InvalidRequest("image_bytes must be bytes")
+    photo = PhotoToEnroll(bytes(image_bytes), name, image, mask, enrollment_item_id, signatures)
+    return enroll_images(sync, maker, surface_id, [photo], gv_alpha=gv_alpha, allow_duplicate=allow_duplicate)[0]
+
+
+def enroll_images(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget,
+                  photos: Sequence[PhotoToEnroll], *, gv_alpha: int, allow_duplicate: bool = True) -> list[int]:
+    """Enroll every photo on an existing surface (an id) or a `NewSurface`, in one transaction:
+    all of them (and the new surface) or none. Returns the new image ids in order.
+
+    Without `allow_duplicate`, bytes enrolled on another surface are refused too. Raises
+    ImageError (bad bytes), UnknownSurface, DuplicateImage; on any error nothing is left in the
+    database or the index, and the photo files written for it are removed (a crash leaves them to
+    the start-up sweep of unreferenced files).
+    """
+    if not photos:
+        raise InvalidRequest("no photos to enroll")
     store = sync.store
-    image_bytes = bytes(image_bytes)
-    if image is None:
-        image = decode_image(image_bytes, name=name, max_side=maker.conf.max_side)
-    digest = sha256_bytes(image_bytes)
-    with store.sessionmaker() as session:  # fail fast, before the costly signature
-        _check_surface(session, surface_id, digest, allow_duplicate)
-    signature, companion = maker.signatures(image, mask) if signatures is None else signatures
-    signature_rows = signature_records(signature, companion, maker, gv_alpha)
-    written: list[Path] = []
+    described: list[_Described] = []
     try:
-        with storage_full_guard(f"the photo {name}"):
-            written.append(store_photo(store.data_dir, digest, image_bytes))
-            if mask is not None:
-                written.append(store_mask(store.data_dir, digest, mask))
+        for photo in photos:
+            described.append(_describe(store, maker, surface_id, photo, allow_duplicate))
     except BaseException:
-        with sync.lock:
-            _remove_files(sync, written)
+        _remove_files(sync, [f for d in described for f in d.files])
         raise
-    photo = written[0]
-    mask_file = written[1] if len(written) > 1 else None
+    written = [f for d in described for f in d.files]
     with sync.lock:
         try:
-            for attempt in range(LABEL_ATTEMPTS):
-                try:
-                    previous, generation, image_id = _commit_image(
-                        store, surface_id, digest, allow_duplicate, name, image, image_bytes, photo, mask_file,
-                        signature_rows, enrollment_item_id)
-                    break
-                except IntegrityError:
-                    chosen_here = isinstance(surface_id, NewSurface) and surface_id.label is None
-                    if not chosen_here or attempt == LABEL_ATTEMPTS - 1:
-                        raise
-                    signature_rows = signature_records(signature, companion, maker, gv_alpha)  # fresh, unsaved rows
-        except IntegrityError as error:
-            _remove_files(sync, written)
-            with store.sessionmaker() as session:
-                _check_surface(session, surface_id, digest, allow_duplicate)
-            raise InvalidRequest(f"could not enroll {name}: {error.orig}") from error
+            previous, generation, image_ids, created = _commit_with_label_retries(
+                store, maker, surface_id, described, allow_duplicate, gv_alpha)
         except BaseException:
             _remove_files(sync, written)
             raise
-        # Committed. A delete of the last other row with these bytes may have unlinked the file
+        # Committed. A delete of the last other row with these bytes may have unlinked a file
         # between its write and this commit: write it again (both hold the lock around the commit).
-        _restore_files(sync, written, digest, image_bytes, mask)
+        for item in described:
+            _restore_files(sync, item.files, item.digest, item.photo.data, item.photo.mask)
         # Now the index; on failure undo the database (or rebuild the index).
+        bows = np.stack([item.signature.bow for item in described])
         try:
-            sync.apply(previous, generation, lambda index: index.add([image_id], signature.bow[None, :]))
+            sync.apply(previous, generation, lambda index: index.add(image_ids, bows))
         except BaseException:
-            _undo_enrollment(sync, image_id, written)
+            _undo_enrollment(sync, image_ids, written, created)
             raise
-    return image_id
+    return image_ids
 
 
-def _commit_image(store, surface_id: SurfaceTarget, digest: str, allow_duplicate: bool, name: str,
-                  image: np.ndarray, image_bytes: bytes, photo: Path, mask_file: Path | None, signature_rows,
-                  enrollment_item_id: int | None) -> tuple[int, int, int]:
+def _describe(store, maker: SignatureMaker, surface_id: SurfaceTarget, photo: PhotoToEnroll,
+              allow_duplicate: bool) -> _Described:
+    """Decode, check, describe and durably store one photo, outside any transaction."""
+    image = photo.image
+    if image is None:
+        image = decode_image(photo.data, name=photo.name, max_side=maker.conf.max_side)
+    digest = sha256_bytes(photo.data)
+    with store.sessionmaker() as session:  # fail fast, before the costly signature
+        _check_surface(session, surface_id, digest, allow_duplicate)
+    signature, companion = maker.signatures(image, photo.mask) if photo.signatures is None else photo.signatures
+    files: list[Path] = []
+    item = _Described(photo, digest, photo_size(image), signature, companion, files)
+    with storage_full_guard(f"the photo {photo.name}"):
+        files.append(store_photo(store.data_dir, digest, photo.data))
+        if photo.mask is not None:
+            files.append(store_mask(store.data_dir, digest, photo.mask))
+    return item
+
+
+def _commit_with_label_retries(store, maker: SignatureMaker, surface_id: SurfaceTarget,
+                               described: list[_Described], allow_duplicate: bool,
+                               gv_alpha: int) -> tuple[int, int, list[int], int | None]:
+    """`_commit_images`, run again when a label chosen here lost a race (`LABEL_ATTEMPTS`); an
+    IntegrityError left is the checks' own error, or InvalidRequest."""
+    chosen_here = isinstance(surface_id, NewSurface) and surface_id.label is None
+    for attempt in range(LABEL_ATTEMPTS):
+        rows = [signature_records(d.signature, d.companion, maker, gv_alpha) for d in described]  # fresh rows
+        try:
+            return _commit_images(store, surface_id, described, rows, allow_duplicate)
+        except IntegrityError as error:
+            if chosen_here and attempt < LABEL_ATTEMPTS - 1:
+                continue
+            with store.sessionmaker() as session:
+                for item in described:
+                    _check_surface(session, surface_id, item.digest, allow_duplicate)
+            raise InvalidRequest(f"could not enroll {described[0].photo.name}: {error.orig}") from error
+    raise AssertionError("unreachable")
+
+
+def _commit_images(store, surface_id: SurfaceTarget, described: list[_Described], signature_rows: list,
+                   allow_duplicate: bool) -> tuple[int, int, list[int], int | None]:
     """The enrollment's one transaction (see the module); (previous generation, new generation,
-    image id) once committed."""
-    with storage_full_guard(f"the photo {name}"), store.session() as session:
-        target = _check_surface(session, surface_id, digest, allow_duplicate)
-        if isinstance(target, NewSurface):
-            target = _create_surface(session, target)
-        record = ImageRecord(surface_id=target, sha256=digest, file_name=name[:500],
-                             path=photo.as_posix(), mask_path=mask_file.as_posix() if mask_file else None,
-                             width=photo_size(image)[0], height=photo_size(image)[1],
-                             bytes=len(image_bytes))
-        session.add(record)
-        session.flush()
-        for row in signature_rows:
-            row.image_id = record.id
-            session.add(row)
-        if enrollment_item_id is not None:
-            _mark_item_done(session, enrollment_item_id, record.id, target)
+    image ids, the surface id when it was created here) once committed."""
+    created: int | None = None
+    image_ids: list[int] = []
+    with storage_full_guard(f"the photo {described[0].photo.name}"), store.session() as session:
+        target = surface_id
+        for item, rows in zip(described, signature_rows, strict=True):
+            target = _check_surface(session, target, item.digest, allow_duplicate)
+            if isinstance(target, NewSurface):
+                target = created = _create_surface(session, target)
+            photo, mask_file = item.files[0], item.files[1] if len(item.files) > 1 else None
+            record = ImageRecord(surface_id=target, sha256=item.digest, file_name=item.photo.name[:500],
+                                 path=photo.as_posix(), mask_path=mask_file.as_posix() if mask_file else None,
+                                 width=item.size[0], height=item.size[1], bytes=len(item.photo.data))
+            session.add(record)
+            session.flush()
+            for row in rows:
+                row.image_id = record.id
+                session.add(row)
+            if item.photo.enrollment_item_id is not None:
+                _mark_item_done(session, item.photo.enrollment_item_id, record.id, target)
+            image_ids.append(int(record.id))
         previous = store.index_generation(session)
         generation = store.bump_index_generation(session)
-        image_id = int(record.id)
-    return previous, generation, image_id
+    return previous, generation, image_ids, created
 
 
 def _check_surface(session: Session, target: SurfaceTarget, digest: str,
@@ -259,22 +312,25 @@ def _mark_item_done(session: Session, item_id: int, image_id: int, surface_id: i
     item.surface_id = surface_id
 
 
-def _undo_enrollment(sync: IndexSync, image_id: int, written: list[Path]) -> None:
-    """The index write failed after the commit: delete the image again (and its files), else
-    rebuild the index in memory from the database (its file is then caught up later)."""
+def _undo_enrollment(sync: IndexSync, image_ids: list[int], written: list[Path], created: int | None) -> None:
+    """The index write failed after the commit: delete the images again (with the surface created
+    for them, and their files), else rebuild the index in memory from the database (its file is
+    then caught up later)."""
     store = sync.store
     try:
         with store.session() as session:
-            session.execute(delete(ImageRecord).where(ImageRecord.id == image_id))
+            session.execute(delete(ImageRecord).where(ImageRecord.id.in_(image_ids)))
+            if created is not None:
+                session.execute(delete(Surface).where(Surface.id == created))
             generation = store.bump_index_generation(session)
-    except Exception:  # the row stays (e.g. the database's disk is full too): index it
-        log.warning("could not undo the enrollment of image %s; it stays enrolled", image_id)
+    except Exception:  # the rows stay (e.g. the database's disk is full too): index them
+        log.warning("could not undo the enrollment of images %s; they stay enrolled", image_ids)
         try:
             sync.rebuild()
         except Exception:
             pass  # served from memory; the file is rebuilt on the next start
         return
-    sync.index.remove([image_id])
+    sync.index.remove(image_ids)
     sync.index.generation = generation
     _remove_files(sync, written)
     try:

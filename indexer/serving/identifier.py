@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import replace
@@ -54,7 +54,7 @@ from indexer.serving.defaults import (
     QUERY_MAX_SIDE,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
-from indexer.serving.enrollment import enroll_image
+from indexer.serving.enrollment import PhotoToEnroll, SurfaceTarget, enroll_image, enroll_images
 from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
@@ -289,6 +289,12 @@ class Identifier:
         return enroll_image(self.sync, self.maker, surface_id, image_bytes, name, gv_alpha=self.gv_alpha,
                             image=image, mask=mask, enrollment_item_id=enrollment_item_id,
                             allow_duplicate=allow_duplicate, signatures=signatures)
+
+    def enroll_images(self, surface_id: SurfaceTarget, photos: Sequence[PhotoToEnroll], *,
+                      allow_duplicate: bool = True) -> list[int]:
+        """Enroll several photos in one transaction, all or none; their ids (`enrollment.enroll_images`)."""
+        return enroll_images(self.sync, self.maker, surface_id, photos, gv_alpha=self.gv_alpha,
+                             allow_duplicate=allow_duplicate)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
         return delete_images(self.sync, image_ids)

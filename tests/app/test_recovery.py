@@ -1,14 +1,18 @@
-"""Crash and restart of the real service: SIGKILL during a bulk enrollment, a restart that cannot
-resume, and a deleted index file. The tests run in order on one data directory."""
+"""Crash and restart of the real service: SIGKILL during a bulk enrollment and during a
+multi-photo surface creation, a restart that cannot resume, and a deleted index file. The tests
+run in order on one data directory."""
 
 from __future__ import annotations
 
 import io
 import json
 import sqlite3
+import threading
 import time
 import zipfile
 
+import cv2
+import httpx
 import pytest
 
 from indexer.store.bow_index import BowIndex
@@ -144,3 +148,54 @@ def test_index_is_rebuilt_after_its_file_is_deleted(server, prepared, synth_crop
     assert answer.status_code == 200
     best = answer.json()["candidates"][0]
     assert (best["external_ref"], best["surface_label"]) == ("RP-tree-1", "RP-tree-1_frame-1")
+
+
+def _new_photos(synth_crops, quality: int, count: int) -> list[tuple[str, bytes]]:
+    """`count` photos no other test enrolled: enrolled crops encoded again at JPEG `quality`."""
+    sources = split(synth_crops, "EL-tree-2_frame-1")[0][:count]
+    return [(f"q{quality}-{p.name}", cv2.imencode(".jpg", cv2.imread(str(p)), [cv2.IMWRITE_JPEG_QUALITY, quality])[1]
+             .tobytes()) for p in sources]
+
+
+@pytest.mark.parametrize("kill_after_s, quality", [(0.5, 91), (2.0, 92), (4.0, 93), (12.0, 94)])
+def test_sigkill_during_multi_photo_surface_creation_leaves_all_or_none_and_the_retry_completes(
+        server, prepared, synth_crops, kill_after_s, quality):
+    server.stop()  # the module's server: one process on the data directory at a time
+    keys = prepared.keys
+    photos = _new_photos(synth_crops, quality, 6)
+    files = [("photos", (name, data, "image/jpeg")) for name, data in photos]
+    retried = Server(prepared.data_dir, {"BARKID_IDEMPOTENCY_LEASE_S": "1"}).start()
+    with retried.client(keys.enroll) as client:
+        tree_id = client.post("/v1/trees", json={"external_ref": f"crash-surface-{quality}"}).json()["id"]
+    headers = {"X-API-Key": keys.enroll, "Idempotency-Key": f"crash-surface-{quality}"}
+    answered: list[int] = []
+    cut_off = threading.Thread(target=_post_ignoring_the_crash,
+                               args=(f"{retried.url}/v1/trees/{tree_id}/surfaces", files, headers, answered))
+    cut_off.start()
+    time.sleep(kill_after_s)
+    retried.kill()
+    cut_off.join()
+    counts = query(retried.database, "SELECT count(i.id) FROM surfaces s LEFT JOIN images i ON i.surface_id = s.id "
+                                     "WHERE s.tree_id = ? GROUP BY s.id", tree_id)
+    print(f"killed after {kill_after_s} s (answer: {answered or 'lost'}): surfaces with {counts} photos")
+    assert counts in ([], [(len(photos),)])
+
+    retried.start()
+    time.sleep(1.1)  # past the lease of the key the killed process held
+    with retried.client(keys.enroll) as client:
+        retry = client.post(f"/v1/trees/{tree_id}/surfaces", files=files, headers=headers)
+        surfaces = client.get(f"/v1/trees/{tree_id}").json()["surfaces"]
+    referenced = {r[0] for r in query(retried.database, "SELECT path FROM images")}
+    retried.stop()
+    assert retry.status_code in (201, 409), retry.text
+    assert [s["image_count"] for s in surfaces] == [len(photos)]
+    if retry.status_code == 409:  # committed, the answer lost before it was stored: it names the surface
+        assert retry.json()["surface_id"] == surfaces[0]["id"], retry.text
+    assert files_under(retried.data_dir / "images") == {p.removeprefix("images/") for p in referenced}
+
+
+def _post_ignoring_the_crash(url: str, files, headers, answered: list[int]) -> None:
+    try:
+        answered.append(httpx.post(url, files=files, headers=headers, timeout=60).status_code)
+    except httpx.TransportError:
+        pass  # the server was killed: the answer is lost
