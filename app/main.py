@@ -25,6 +25,7 @@ from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
+from app.http_limits import BodyTimeoutMiddleware
 from app.idempotency_middleware import IdempotencyMiddleware, document_idempotency
 from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.request_context import RequestContextMiddleware
@@ -200,6 +201,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        check_key=key_check(service), on_reject=count_error)
     if settings.cors_origin_list:  # preflights carry no key: answered before the key check
         app.add_middleware(ProblemCORSMiddleware, origins=settings.cors_origin_list)
+    # A body that stalls is a 408 wherever it is being read (the idempotency spool, a form parser).
+    app.add_middleware(BodyTimeoutMiddleware, timeout_s=settings.body_timeout_s, on_reject=count_error)
     # Outermost: every answer (middleware refusals included) has a request id, a log line and metrics.
     app.add_middleware(RequestContextMiddleware, routes=lambda: routes, observe=service.metrics.observe_request)
     install_error_handlers(app, routes, on_error=count_error)

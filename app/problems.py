@@ -157,6 +157,16 @@ class CorsRefused(ApiError):
     """A CORS preflight from an origin, or asking for a method or headers, that is not allowed."""
 
 
+class HeadersTooLarge(ApiError):
+    """The request line and headers are over the server's size or count limit (`max_header_bytes`,
+    `max_header_count`), answered before any route runs."""
+
+
+class RequestTimedOut(ApiError):
+    """The client sent its request line and headers, or the next part of its body, too slowly
+    (`header_timeout_s`, `body_timeout_s`)."""
+
+
 class ServiceStarting(ApiError):
     """The database is not open yet."""
 
@@ -196,6 +206,8 @@ PROBLEMS: dict[type[BaseException], ProblemType] = {
     JobNotEnded: ProblemType("job-not-ended", 409, "The job has not ended yet"),
     NothingToRetry: ProblemType("nothing-to-retry", 409, "The job has nothing to retry"),
     CorsRefused: ProblemType("cors-refused", 400, "The cross-origin request is not allowed"),
+    HeadersTooLarge: ProblemType("request-headers-too-large", 431, "The request's headers are too large"),
+    RequestTimedOut: ProblemType("request-timeout", 408, "The request was sent too slowly"),
     MissingSignature: ProblemType("missing-signature", 409, "The image has no signature of the served model"),
     Busy: ProblemType("busy", 503, "Every signature slot is taken"),
     ServiceStarting: ProblemType("service-starting", 503, "The service is starting"),
@@ -389,6 +401,9 @@ def install_error_handlers(app: FastAPI, routes: Sequence[BaseRoute],
         if (kind := problem_type_of(exc)) is not None:  # an HTTPException subclass of our own
             _, detail, extensions = problem_of(exc)
             return answer(request, kind, str(exc.detail), extensions, exc.headers)
+        if exc.status_code == 400 and isinstance(exc.__cause__, ApiError):  # e.g. a body that stalled
+            kind, detail, extensions = problem_of(exc.__cause__)
+            return answer(request, kind, detail, extensions, exc.__cause__.headers)
         if exc.status_code == 400:
             # A body the framework could not decode (JSON with bad UTF-8 or nested too deep, a
             # broken multipart form): invalid like any other.

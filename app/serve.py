@@ -12,6 +12,7 @@ from pathlib import Path
 import uvicorn
 from pydantic import ValidationError
 
+from app.http_limits import bounded_h11
 from app.logs import configure_logging
 from app.main import create_app
 from app.settings import Settings
@@ -69,8 +70,9 @@ def cli(argv: list[str]) -> int:
     configure_logging(settings.log_format, args.log_level)
     app = create_app(settings)
     # uvicorn logs through the root handler (log_config=None); barkid.access writes the access lines.
+    # Its h11 parser, bounded: request line and headers in size, fields and time (`app.http_limits`).
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10,
-                log_config=None, access_log=False)
+                log_config=None, access_log=False, http=bounded_h11(settings))
     return 0
 
 

@@ -150,6 +150,18 @@ class Settings(BaseSettings):
         "", description="Comma-separated origins a browser may call the API from (e.g. "
         "`https://field.example.org`); `*` for any; empty: no CORS headers."
     )
+    max_header_bytes: int = Field(
+        32 * 1024, ge=1024, le=MEGABYTE, description="Largest request line and headers together (bytes); more is "
+        "431 request-headers-too-large."
+    )
+    max_header_count: int = Field(100, ge=10, le=10_000, description="Most header fields in one request; more is 431.")
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=600, description="Time a client has to send its request line and headers, from connecting "
+        "or from the previous answer (seconds); then 408 request-timeout and the connection is closed."
+    )
+    body_timeout_s: float = Field(
+        30.0, gt=0, le=3600, description="Longest wait for the next part of a request body (seconds); then 408."
+    )
     log_format: Literal["text", "json"] = Field(
         "text", description="Log lines as text, or one JSON object per line (for log collectors)."
     )

@@ -78,7 +78,7 @@ class BodyLimitMiddleware:
         if declared is not None and declared > limit:
             if self.on_reject is not None:
                 self.on_reject(413)
-            await _send_problem(send, scope, BodyTooLarge(limit))
+            await send_problem(send, scope, BodyTooLarge(limit))
             return
         received = 0
         response_started = False
@@ -105,7 +105,7 @@ class BodyLimitMiddleware:
                 raise
             if self.on_reject is not None:
                 self.on_reject(413)
-            await _send_problem(send, scope, exc)
+            await send_problem(send, scope, exc)
 
 
 class KeyBeforeBodyMiddleware:
@@ -134,7 +134,7 @@ class KeyBeforeBodyMiddleware:
             except ApiError as exc:
                 if self.on_reject is not None:
                     self.on_reject(PROBLEMS[type(exc)].status)
-                await _send_problem(send, scope, exc)
+                await send_problem(send, scope, exc)
                 return
         await self.app(scope, receive, send)
 
@@ -149,7 +149,7 @@ def _content_length(scope: Scope) -> int | None:
     return None
 
 
-async def _send_problem(send: Send, scope: Scope, exc: ApiError | BodyTooLarge) -> None:
+async def send_problem(send: Send, scope: Scope, exc: ApiError | BodyTooLarge) -> None:
     """Answer `exc` as a problem document from a middleware (before any route, nothing read) and close."""
     kind, detail, extensions = problem_of(exc)
     body = json.dumps(problem_body(kind, detail, scope["path"], **extensions)).encode()
