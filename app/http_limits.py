@@ -1,6 +1,7 @@
 """How much and how slowly a client may send: the request line and headers are bounded in bytes
 and in fields (431), and in time (408), at the HTTP parser, before any middleware or route runs;
-each part of a body must arrive within `body_timeout_s` of the one before (408).
+each part of a body must arrive within `body_timeout_s` of the one before, and the body at
+`min_body_rate` on average after its first `body_timeout_s` (408).
 
 `barkid serve` runs uvicorn with `bounded_h11(settings)`, uvicorn's h11 protocol with these bounds
 (uvicorn's httptools parser has no header limit). Its answers are problem documents written
@@ -59,6 +60,8 @@ class _BoundedConnection(h11.Connection):
         return event
 
 
+# A body cut off is not read to its end: the connection cannot carry another request.
+CLOSE = {"Connection": "close"}
 # Seconds a refused connection stays open, its input read and dropped, after the answer.
 LINGER_S = 2.0
 
@@ -123,8 +126,8 @@ def bounded_h11(limits: Settings) -> type[H11Protocol]:
             self._head_timer = None
             if self.transport.is_closing():
                 return
-            if self._head_bytes == 0:
-                self.transport.close()
+            if self._head_bytes == 0 or self.conn.their_state is not h11.IDLE:
+                self.transport.close()  # idle, or the rest of a body already answered
                 return
             self._answer(RequestTimedOut(f"the request line and headers did not arrive within "
                                              f"{limits.header_timeout_s:g} s", timeout_s=limits.header_timeout_s))
@@ -148,12 +151,15 @@ def bounded_h11(limits: Settings) -> type[H11Protocol]:
 
 
 class BodyTimeoutMiddleware:
-    """A 408 problem when the next part of a request body does not arrive within `timeout_s`
-    (a body sent a byte at a time holds no worker for longer), before the route has answered."""
+    """A 408 problem, before the route has answered, when the next part of a request body does
+    not arrive within `timeout_s`, or when the body, after its first `timeout_s`, falls below
+    `min_rate` bytes per second on average: a body sent a byte at a time holds no worker long."""
 
-    def __init__(self, app: ASGIApp, timeout_s: float, on_reject: Callable[[int], None] | None = None) -> None:
+    def __init__(self, app: ASGIApp, timeout_s: float, min_rate: float,
+                 on_reject: Callable[[int], None] | None = None) -> None:
         self.app = app
         self.timeout_s = timeout_s
+        self.min_rate = min_rate
         self.on_reject = on_reject
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -162,17 +168,24 @@ class BodyTimeoutMiddleware:
             return
         started = False
         body_done = False
+        received = 0
+        began = asyncio.get_running_loop().time()
 
         async def timed_receive() -> Message:
-            nonlocal body_done
+            nonlocal body_done, received
             if body_done:  # after the body only a disconnect can come: wait for it as long as it takes
                 return await receive()
             try:
                 message = await asyncio.wait_for(receive(), self.timeout_s)
             except TimeoutError:
                 raise RequestTimedOut(f"the next part of the body did not arrive within {self.timeout_s:g} s",
-                                      timeout_s=self.timeout_s) from None
+                                      timeout_s=self.timeout_s, headers=CLOSE) from None
             body_done = message["type"] != "http.request" or not message.get("more_body", False)
+            received += len(message.get("body", b""))
+            late = asyncio.get_running_loop().time() - began - self.timeout_s
+            if not body_done and late > 0 and received < self.min_rate * late:
+                raise RequestTimedOut(f"the body arrives slower than {self.min_rate:g} bytes/s",
+                                      timeout_s=self.timeout_s, min_body_rate=self.min_rate, headers=CLOSE)
             return message
 
         async def tracking_send(message: Message) -> None:

@@ -202,7 +202,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.cors_origin_list:  # preflights carry no key: answered before the key check
         app.add_middleware(ProblemCORSMiddleware, origins=settings.cors_origin_list)
     # A body that stalls is a 408 wherever it is being read (the idempotency spool, a form parser).
-    app.add_middleware(BodyTimeoutMiddleware, timeout_s=settings.body_timeout_s, on_reject=count_error)
+    app.add_middleware(BodyTimeoutMiddleware, timeout_s=settings.body_timeout_s, min_rate=settings.min_body_rate,
+                       on_reject=count_error)
     # Outermost: every answer (middleware refusals included) has a request id, a log line and metrics.
     app.add_middleware(RequestContextMiddleware, routes=lambda: routes, observe=service.metrics.observe_request)
     install_error_handlers(app, routes, on_error=count_error)

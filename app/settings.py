@@ -162,6 +162,10 @@ class Settings(BaseSettings):
     body_timeout_s: float = Field(
         30.0, gt=0, le=3600, description="Longest wait for the next part of a request body (seconds); then 408."
     )
+    min_body_rate: float = Field(
+        1024, gt=0, description="Least average rate of a request body after its first body_timeout_s "
+        "(bytes/s); slower is 408, so a body sent a byte at a time holds no worker for long."
+    )
     log_format: Literal["text", "json"] = Field(
         "text", description="Log lines as text, or one JSON object per line (for log collectors)."
     )

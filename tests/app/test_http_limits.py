@@ -105,6 +105,25 @@ def test_an_idle_connection_that_never_sends_a_request_is_closed_without_an_answ
         assert sock.recv(65536) == b""  # closed by the server, nothing sent
 
 
+def test_a_body_sent_a_byte_at_a_time_is_cut_off_with_408(server, keys):
+    trickle = b"a" * 400  # one byte every 0.05 s: 20 s if it were let through, 20 bytes/s
+    sent = 0
+    with socket.create_connection(("127.0.0.1", server.port), timeout=30) as sock:
+        sock.sendall(b"POST /v1/trees HTTP/1.1\r\nHost: x\r\nX-API-Key: " + keys.enroll.encode()
+                     + b"\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n")
+        try:
+            for byte in trickle:
+                sock.sendall(bytes([byte]))
+                sent += 1
+                time.sleep(0.05)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        status, headers, body = _answer(sock)
+    _assert_problem(status, headers, body, 408, "request-timeout")
+    assert body["min_body_rate"] == 1024
+    assert sent < len(trickle), "the slow body was read to its end"
+
+
 def test_a_body_that_stalls_is_408_and_writes_nothing(server, keys):
     with socket.create_connection(("127.0.0.1", server.port), timeout=30) as sock:
         sock.sendall(b"POST /v1/trees HTTP/1.1\r\nHost: x\r\nX-API-Key: " + keys.enroll.encode()
