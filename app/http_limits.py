@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import Callable
+from http import HTTPStatus
 from typing import Any
 
 import h11
@@ -71,8 +72,8 @@ def raw_problem(exc: ApiError, instance: str = "/") -> bytes:
     reached the app."""
     kind, detail, extensions = problem_of(exc)
     body = json.dumps(problem_body(kind, detail, instance, **extensions)).encode()
-    head = (f"HTTP/1.1 {kind.status} {kind.title}\r\nContent-Type: {PROBLEM_MEDIA_TYPE}\r\n"
-            f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n")
+    head = (f"HTTP/1.1 {kind.status} {HTTPStatus(kind.status).phrase}\r\nContent-Type: {PROBLEM_MEDIA_TYPE}\r\n"
+            f"Content-Length: {len(body)}\r\nX-Content-Type-Options: nosniff\r\nConnection: close\r\n\r\n")
     return head.encode("latin-1", "replace") + body
 
 

@@ -32,6 +32,7 @@ from app.request_context import RequestContextMiddleware
 from app.routes import calling_key, catalogue, enrollments, health, identifications, identify
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
+from app.security_headers import SecurityHeadersMiddleware
 from app.service import Service
 from app.settings import Settings
 from app.stored_text import install_strict_forms
@@ -204,6 +205,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # A body that stalls is a 408 wherever it is being read (the idempotency spool, a form parser).
     app.add_middleware(BodyTimeoutMiddleware, timeout_s=settings.body_timeout_s, min_rate=settings.min_body_rate,
                        on_reject=count_error)
+    # Every answer (middleware refusals included) carries the security headers (`app.security_headers`).
+    app.add_middleware(SecurityHeadersMiddleware)
     # Outermost: every answer (middleware refusals included) has a request id, a log line and metrics.
     app.add_middleware(RequestContextMiddleware, routes=lambda: routes, observe=service.metrics.observe_request)
     install_error_handlers(app, routes, on_error=count_error)

@@ -153,14 +153,14 @@ def test_enrolling_a_surface_shows_it_with_its_photos_on_the_tree_page(browser, 
     page.locator("#surface-form button").click()
     surface = page.locator('#tree-surfaces [data-surface="EL-tree-2_frame-1"]')
     surface.wait_for()
-    page.wait_for_function("document.querySelectorAll('#tree-surfaces img.thumb').length === 3 && "
+    page.wait_for_function("() => document.querySelectorAll('#tree-surfaces img.thumb').length === 3 && "
                            "[...document.querySelectorAll('#tree-surfaces img.thumb')].every(i => i.naturalWidth > 0)")
     assert "3 photos" in surface.inner_text()
     # The strip shows 256 px thumbnails; a tap opens the photo as enrolled.
     sides = page.eval_on_selector_all("#tree-surfaces img.thumb", "ims => ims.map(i => Math.max(i.naturalWidth, i.naturalHeight))")
     assert all(0 < side <= 256 for side in sides), sides
     page.locator("#tree-surfaces img.thumb").first.click()
-    page.wait_for_function("document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
+    page.wait_for_function("() => document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
     full = page.locator("#photo-full").evaluate("i => Math.max(i.naturalWidth, i.naturalHeight)")
     assert full >= max(sides)
     page.locator("#photo-dialog button").click()
@@ -183,7 +183,7 @@ def test_bulk_job_page_follows_the_job_to_its_end_with_each_failed_photo(browser
     page.locator("#bulk-form [name=archive]").set_input_files(str(archive))
     page.locator("#bulk-form button").click()
     page.wait_for_url("**#job/*")
-    page.wait_for_function("document.querySelector('#job-status').dataset.status === 'done'")
+    page.wait_for_function("() => document.querySelector('#job-status').dataset.status === 'done'")
     assert page.locator("#job-progress").evaluate("p => p.value") == 1
     assert "2 done · 1 failed" in page.locator("#job-counts").inner_text()
     failed = page.locator("#job-failed .failed-item")
@@ -221,7 +221,7 @@ def test_a_tree_page_lists_the_identification_that_named_it_with_its_match_drawi
     newest = page.locator("#tree-sightings .sighting").first.get_attribute("data-identification")
     assert int(newest) == answer["identification_id"]
     sighting.locator(".drawing-link").click()
-    page.wait_for_function("document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
+    page.wait_for_function("() => document.querySelector('#photo-dialog').open && document.querySelector('#photo-full').naturalWidth > 0")
     snap(page, "tree-sightings")
     assert page.errors == []
 
@@ -250,3 +250,40 @@ def test_identify_page_shows_an_ambiguous_answer_with_both_trees(browser, server
     assert set(twins) <= set(shown[:2]), shown
     snap(page, "identify-ambiguous")
     assert page.errors == []
+
+
+def test_every_answer_carries_the_security_headers_and_the_page_a_strict_policy(server, keys):
+    with server.client() as client:
+        answers = {"page": client.get("/ui"), "script": client.get("/ui/static/ui.js"),
+                   "refused": client.get("/v1/trees"), "health": client.get("/healthz"),
+                   "docs": client.get("/docs")}
+    for name, answer in answers.items():
+        assert answer.headers["x-content-type-options"] == "nosniff", name
+        assert answer.headers["referrer-policy"] == "no-referrer", name
+        assert "frame-ancestors 'none'" in answer.headers["content-security-policy"], name
+    policy = answers["page"].headers["content-security-policy"]
+    assert "script-src 'self'" in policy and "default-src 'none'" in policy and "unsafe-inline" not in policy
+    assert answers["refused"].status_code == 401
+    assert answers["refused"].headers["content-security-policy"].startswith("default-src 'none'")
+
+
+def test_the_page_works_under_its_content_security_policy_and_refuses_inline_script(browser, server, keys,
+                                                                                   enrolled_tree):
+    page = open_ui(browser, server, keys.identify)
+    violations: list[str] = []
+    page.on("console", lambda message: violations.append(message.text)
+            if "Content Security Policy" in message.text else None)
+    page.locator("#identify-photo").set_input_files(str(enrolled_tree["held_out"][0]))
+    page.locator("#identify-form button").click()
+    page.locator("#identify-result .verdict").wait_for()
+    page.wait_for_function("(() => { const d = [...document.querySelectorAll('#identify-result figure.matches img')];"
+                           " return d.length > 0 && d.every(i => i.naturalWidth > 0); })()")
+    bar = page.locator("#identify-result .candidate .bar .fill").first
+    assert bar.evaluate("node => node.style.width").endswith("%")  # set through CSSOM, allowed
+    assert violations == [] and page.errors == []
+    # An injected inline script does not run: the policy holds, and the browser says so.
+    page.evaluate("() => { const s = document.createElement('script'); s.textContent = 'window.injected = 1';"
+                  " document.body.append(s); }")
+    page.wait_for_timeout(200)
+    assert page.evaluate("() => window.injected") is None
+    assert any("script-src" in v for v in violations), violations

@@ -16,7 +16,7 @@ function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);
   for (const [name, value] of Object.entries(attrs)) {
     if (name === "class") node.className = value;
-    else if (name === "style") node.setAttribute("style", value);
+    else if (name === "style") node.style.cssText = value;  // CSSOM: allowed under the CSP, a style attribute is not
     else if (name.startsWith("data-") || name === "href" || name === "role" || name.startsWith("aria-")) node.setAttribute(name, value);
     else node[name] = value;
   }
