@@ -13,7 +13,6 @@ any body is read; the body cap per route.
 
 from __future__ import annotations
 
-import inspect
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -21,7 +20,6 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
-from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
@@ -34,7 +32,7 @@ from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
 from app.security_headers import SecurityHeadersMiddleware
 from app.service import Service
-from app.settings import Settings
+from app.settings import MAX_FORM_FILES, Settings
 from app.stored_text import install_strict_forms
 from app.ui import install_ui
 from app.uploads import BodyLimitMiddleware, KeyBeforeBodyMiddleware
@@ -96,10 +94,8 @@ def _integral_bounds(node: Any) -> None:
             _integral_bounds(item)
 
 
-# Files the multipart parser takes in one request (Starlette's `Request.form(max_files=...)`
-# default, which FastAPI keeps): more are 422 whatever the settings. A bulk request's loose photos
-# are one fewer (the zip is a file too); more go in a zip.
-MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].default
+# Files the multipart parser takes in one request (`app.settings.MAX_FORM_FILES`): more are 422
+# whatever the settings. A bulk request's loose photos are one fewer (the zip is a file too).
 
 
 def _form_fields(schema: dict[str, Any], max_files: int) -> None:

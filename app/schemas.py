@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema, model_validator
 
 from app.stored_text import json_problem
 
@@ -23,7 +24,28 @@ MAX_ROW_ID = 2**63 - 1
 # Names and labels may hold any character but NUL, which PostgreSQL's text cannot store: it is a
 # 422 on every database engine (SQLite, PostgreSQL), never a database error.
 NO_NUL = r"^[^\x00]*$"
-RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
+_DECIMAL = re.compile(r"[0-9]{1,19}")
+# ISO 8601 / RFC 3339 dates and times, as the schema's `format: date-time` says: not a number
+# (pydantic would read `0.5` as seconds since 1970).
+_ISO_DATE = re.compile(r"[0-9]{4}-[0-9]{2}-[0-9]{2}([T ][0-9]{2}:[0-9]{2}(:[0-9]{2}(\.[0-9]+)?)?"
+                       r"(Z|[+-][0-9]{2}:?[0-9]{2})?)?", re.IGNORECASE)
+
+
+def _plain_integer(value: object) -> object:
+    """An id sent as text is ASCII digits alone (`" 1"`, `"1 "`, `"+1"`, `"1_0"` are not ids)."""
+    if isinstance(value, str) and not _DECIMAL.fullmatch(value):
+        raise ValueError("an id is a decimal integer of ASCII digits, nothing around them")
+    return value
+
+
+def _iso_date_time(value: object) -> object:
+    if isinstance(value, str) and not _ISO_DATE.fullmatch(value):
+        raise ValueError("a date is ISO 8601, e.g. 2026-05-04 or 2026-05-04T09:30:00Z")
+    return value
+
+
+RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID), BeforeValidator(_plain_integer)]
+IsoDateTime = Annotated[datetime, BeforeValidator(_iso_date_time)]
 
 
 def _storable_metadata(value: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -6,6 +6,7 @@ Flags override `BARKID_*` environment variables, which override the defaults of 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -51,6 +52,15 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(**overrides)
 
 
+def settings_errors(error: ValidationError) -> str:
+    """One line per bad setting, named as its environment variable: `BARKID_CORS_ORIGINS: ...`."""
+    lines = []
+    for item in error.errors():
+        name = "BARKID_" + str(item["loc"][0]).upper() if item.get("loc") else "settings"
+        lines.append(f"  {name}: {str(item['msg']).removeprefix('Value error, ')}")
+    return "\n".join(lines)
+
+
 def _url_host(host: str) -> str:
     if host in {"0.0.0.0", ""}:
         return "127.0.0.1"
@@ -65,9 +75,10 @@ def cli(argv: list[str]) -> int:
     try:
         settings = settings_from_args(args)
     except ValidationError as exc:
-        print(f"barkid serve: bad setting: {exc}", file=sys.stderr)
+        print(f"barkid serve: bad settings, not started:\n{settings_errors(exc)}", file=sys.stderr)
         return 2
     configure_logging(settings.log_format, args.log_level)
+    os.umask(0o077)  # every file the service writes is its own: 0600, folders 0700
     app = create_app(settings)
     # uvicorn logs through the root handler (log_config=None); barkid.access writes the access lines.
     # Its h11 parser, bounded: request line and headers in size, fields and time (`app.http_limits`).

@@ -6,12 +6,17 @@ only entry point; tests build a `Settings` for a temporary data directory and a 
 
 from __future__ import annotations
 
+import inspect
 import os
+import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, computed_field, field_validator
+from pydantic import Field, computed_field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
+from starlette.requests import Request
 
 from indexer import MAX_IMAGE_PIXELS
 from indexer.serving.defaults import (
@@ -28,6 +33,11 @@ from indexer.serving.defaults import (
 from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
+# A browser origin (RFC 6454): scheme, host (a name, IPv4 or [IPv6]) and an optional port.
+ORIGIN = re.compile(r"https?://([A-Za-z0-9-]+(\.[A-Za-z0-9-]+)*|\[[0-9A-Fa-f:.]+\])(:[0-9]{1,5})?")
+PUBLIC_URL = re.compile(r"https?://([A-Za-z0-9-]+(\.[A-Za-z0-9-]+)*|\[[0-9A-Fa-f:.]+\])(:[0-9]{1,5})?(/\S*)?")
+# Files Starlette's multipart parser takes in one request (`Request.form(max_files=...)`).
+MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].default
 
 Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
 Precision = Literal["int8", "fp32"]
@@ -169,6 +179,52 @@ class Settings(BaseSettings):
     log_format: Literal["text", "json"] = Field(
         "text", description="Log lines as text, or one JSON object per line (for log collectors)."
     )
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _check_origins(cls, value: str) -> str:
+        """Each entry is `*` or an origin, scheme://host[:port] with no path: anything else (a
+        JSON list, a URL with a path) would silently match no browser."""
+        for origin in (part.strip() for part in value.split(",")):
+            if origin and origin != "*" and not ORIGIN.fullmatch(origin):
+                raise ValueError(f"{origin!r} is not an origin: give comma-separated origins such as "
+                                 "https://field.example.org or http://127.0.0.1:8080 (scheme://host[:port], no "
+                                 "path, no quotes or brackets), or *")
+        return value
+
+    @field_validator("public_url")
+    @classmethod
+    def _check_public_url(cls, value: str) -> str:
+        if not PUBLIC_URL.fullmatch(value):
+            raise ValueError(f"{value!r} is not an http(s) URL such as https://barkid.example.org")
+        return value
+
+    @field_validator("database_url")
+    @classmethod
+    def _check_database_url(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        try:
+            backend = make_url(value).get_backend_name()
+        except (ArgumentError, ValueError):
+            raise ValueError("not a database URL (e.g. postgresql+psycopg://user@host/barkid or "
+                             "sqlite:///data/barkid.sqlite)") from None
+        if backend not in ("sqlite", "postgresql"):
+            raise ValueError(f"the database is SQLite or PostgreSQL, not {backend!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _check_limits(self) -> Settings:
+        """Limits that contradict each other are refused at start-up, not met by the first request."""
+        if self.max_upload_bytes > self.max_bulk_bytes:
+            raise ValueError("max_upload_bytes is larger than max_bulk_bytes: no bulk job could hold such a photo")
+        if self.max_bulk_files > self.max_zip_entries:
+            raise ValueError("max_bulk_files is larger than max_zip_entries: a zip of that many photos is refused")
+        if self.max_photos_per_request > MAX_FORM_FILES:
+            raise ValueError(f"max_photos_per_request is over {MAX_FORM_FILES}, the files one form may hold")
+        if self.idempotency_lease_s >= self.idempotency_ttl_s:
+            raise ValueError("idempotency_lease_s must be shorter than idempotency_ttl_s")
+        return self
 
     @computed_field  # type: ignore[prop-decorator]
     @property

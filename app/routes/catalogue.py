@@ -29,6 +29,7 @@ from app.schemas import (
     ImageDetail,
     ImageList,
     ImagesAdded,
+    IsoDateTime,
     RowId,
     SurfaceCreated,
     SurfaceDetail,
@@ -128,7 +129,7 @@ def list_trees(
                                          "(exact)")] = None,
     near: Annotated[str | None, Query(pattern=NEAR_PATTERN, description="`lat,lon,km`: only located trees within "
                                       "km of (lat, lon), WGS84 degrees", examples=["46.8,-71.22,5"])] = None,
-    updated_since: Annotated[datetime | None, Query(description="ISO 8601; only trees whose fields changed at or "
+    updated_since: Annotated[IsoDateTime | None, Query(description="ISO 8601; only trees whose fields changed at or "
                                                     "after it (UTC when it has no offset)")] = None,
     cursor: Annotated[str | None, CURSOR] = None,
     limit: Annotated[int, LIMIT] = 100,
@@ -176,7 +177,7 @@ def update_tree(
     caller: EnrollKey,
     store: StoreDep,
     response: Response,
-    if_match: Annotated[str | None, Header(alias="If-Match", include_in_schema=False)] = None,
+    if_match: Annotated[str | None, Header(alias="If-Match", max_length=200, include_in_schema=False)] = None,
 ) -> TreeOut:
     """Edit a tree's fields with a JSON merge patch (RFC 7396; `application/merge-patch+json` or
     `application/json`), only if it is still the version the client read: `If-Match` with its

@@ -178,12 +178,18 @@ class Store:
         return index.with_name(index.name.removesuffix(".bow.faiss").removesuffix(".faiss") + ".votes.faiss")
 
     def restrict_permissions(self) -> list[Path]:
-        """Make the data dir 0700 and the SQLite files and index files 0600 where they are wider
-        (a data dir from an older version); returns the paths changed."""
+        """Make the data dir and every folder under it 0700, and every file under it, the SQLite
+        files and the index files 0600 where they are wider (a data dir from an older version, or
+        written by a process with a wider umask); returns the paths changed. Links are left alone."""
         index, votes = self.index_path, self.votes_path
         files = [*sqlite_files(self.url), index, index.with_name(index.name + ".json"), votes,
                  *(votes.with_name(votes.name + suffix) for suffix in (".json", ".photos.npz"))]
-        return restrict_permissions([self.data_dir], PRIVATE_DIR) + restrict_permissions(files, PRIVATE_FILE)
+        folders = [self.data_dir]
+        for root, subfolders, names in os.walk(self.data_dir):
+            folders += [Path(root, name) for name in subfolders if not Path(root, name).is_symlink()]
+            files += [Path(root, name) for name in names if not Path(root, name).is_symlink()]
+        return restrict_permissions(folders, PRIVATE_DIR) + restrict_permissions(list(dict.fromkeys(files)),
+                                                                                 PRIVATE_FILE)
 
     @contextmanager
     def session(self) -> Iterator[Session]:

@@ -17,7 +17,7 @@ also accepts 400 (bad-photo, photo-too-small, bad-archive, bad-request) and 415
 (unsupported-media-type). A photo field is `format: binary`: any bytes are schema-valid, and random
 bytes are not a photo a signature can be made of (nor a zip); where a loose bulk photo goes is told
 by the folder in its file name, which a schema cannot say. On the paged lists (listTrees,
-listImages, listEnrollments, listEnrollmentItems) it also accepts 422: a cursor is opaque, any
+listImages, listEnrollments, listEnrollmentItems, listTreeIdentifications) it also accepts 422: a cursor is opaque, any
 string of its pattern is schema-valid, and only one the list handed out (for the same filters) is
 accepted; `test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out` pins that.
 """
@@ -39,7 +39,7 @@ CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conform
 PHOTO_OPERATIONS = ("identify", "createSurface", "addImages", "createEnrollment")
 # Paged lists: a cursor is opaque, so any string of its pattern is schema-valid, and only the ones a
 # list handed out are accepted (422 invalid-cursor otherwise).
-CURSOR_OPERATIONS = ("listTrees", "listImages", "listEnrollments", "listEnrollmentItems")
+CURSOR_OPERATIONS = ("listTrees", "listImages", "listEnrollments", "listEnrollmentItems", "listTreeIdentifications")
 # Test cases per operation and phase: one pass of every phase, about 1,400 requests in 40 s on two
 # busy cores, so the module stays within 3 minutes (`--max-time` would repeat the fuzzing and
 # stateful phases until it is spent: a floor, not a ceiling). RUN_TIMEOUT_S is the hard bound.
@@ -120,9 +120,13 @@ def test_photo_routes_refuse_schema_valid_bytes_that_are_no_photo(server, keys, 
     assert_problem(answer, status, type=kind)
 
 
-@pytest.mark.parametrize("path", ["/v1/trees", "/v1/enrollments"])
+@pytest.mark.parametrize("path", ["/v1/trees", "/v1/enrollments", "/v1/trees/{tree}/identifications"])
 def test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out(server, keys, path):
     """Why positive_data_acceptance allows 422 on the paged lists: `cursor=0` matches the cursor's
     pattern, but no list hands it out."""
     with server.client(keys.admin) as client:
+        if "{tree}" in path:
+            tree = client.post("/v1/trees", json={"external_ref": "conformance-cursor"})
+            assert tree.status_code == 201, tree.text
+            path = path.format(tree=tree.json()["id"])
         assert_problem(client.get(path, params={"cursor": "0"}), 422, type="invalid-cursor")

@@ -81,9 +81,10 @@ def test_a_restart_sweeps_what_a_crash_left_and_makes_the_files_private(server, 
     gone.wait()
     temporary = data_dir / f".barkid.bow.faiss.{gone.pid}-0123abcd.tmp"
     temporary.write_bytes(b"half an index")
-    for path in (data_dir / "barkid.sqlite", data_dir / "barkid.bow.faiss"):
+    for path in (data_dir / "barkid.sqlite", data_dir / "barkid.bow.faiss", *data_dir.glob("images/*/*")):
         os.chmod(path, 0o644)
-    os.chmod(data_dir, 0o755)
+    for path in (data_dir, *data_dir.glob("images/*")):
+        os.chmod(path, 0o755)
 
     server.start()
     assert not orphan.exists() and not temporary.exists()
@@ -101,3 +102,5 @@ def test_a_restart_sweeps_what_a_crash_left_and_makes_the_files_private(server, 
         assert stat.S_IMODE((data_dir / name).stat().st_mode) == 0o600, name
     new_photo = data_dir / "images" / image_path(server, second.json()["images"][0]["id"])
     assert stat.S_IMODE(new_photo.stat().st_mode) == 0o600
+    for path in data_dir.rglob("*"):  # photos, uploads, every folder: the owner alone
+        assert stat.S_IMODE(path.stat().st_mode) == (0o700 if path.is_dir() else 0o600), path
