@@ -49,3 +49,4 @@ clean:
 # The fault suite in full: 200 SIGKILLs under mixed load, a full disk, a damaged index (docs/eval/fault_tolerance.md).
 soak: install-dev
 	$(BIN)/python benchmarks/faults.py --kills 200
+	$(BIN)/python benchmarks/fuzz_soak.py --minutes 10

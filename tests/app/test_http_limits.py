@@ -45,6 +45,22 @@ def _send_head(server: Server, head: bytes) -> tuple[int, dict[str, str], dict]:
         return _answer(sock)
 
 
+def _trickle(server: Server, start: bytes, trickle: bytes, pause_s: float) -> tuple[int, dict, dict, int]:
+    """Send `start`, then `trickle` a byte per `pause_s` until the server cuts in; the answer and
+    the bytes of `trickle` sent."""
+    sent = 0
+    with socket.create_connection(("127.0.0.1", server.port), timeout=30) as sock:
+        sock.sendall(start)
+        try:
+            for byte in trickle:
+                sock.sendall(bytes([byte]))
+                sent += 1
+                time.sleep(pause_s)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        return (*_answer(sock), sent)
+
+
 def _assert_problem(status: int, headers: dict[str, str], body: dict, expected: int, name: str) -> None:
     assert status == expected, body
     assert headers["content-type"] == "application/problem+json"
@@ -84,17 +100,7 @@ def test_a_malformed_request_line_is_a_400_problem(server):
 
 def test_a_head_sent_a_byte_at_a_time_is_cut_off_with_408(server):
     trickle = b"X-Slow: " + b"a" * 200  # one byte every 0.1 s: 20 s if it were let through
-    sent = 0
-    with socket.create_connection(("127.0.0.1", server.port), timeout=30) as sock:
-        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
-        try:
-            for byte in trickle:
-                sock.sendall(bytes([byte]))
-                sent += 1
-                time.sleep(0.1)
-        except (BrokenPipeError, ConnectionResetError):
-            pass
-        status, headers, body = _answer(sock)
+    status, headers, body, sent = _trickle(server, b"GET /healthz HTTP/1.1\r\nHost: x\r\n", trickle, 0.1)
     _assert_problem(status, headers, body, 408, "request-timeout")
     assert sent < len(trickle), "the slow head was read to its end"
     _still_serving(server)
@@ -107,18 +113,9 @@ def test_an_idle_connection_that_never_sends_a_request_is_closed_without_an_answ
 
 def test_a_body_sent_a_byte_at_a_time_is_cut_off_with_408(server, keys):
     trickle = b"a" * 400  # one byte every 0.05 s: 20 s if it were let through, 20 bytes/s
-    sent = 0
-    with socket.create_connection(("127.0.0.1", server.port), timeout=30) as sock:
-        sock.sendall(b"POST /v1/trees HTTP/1.1\r\nHost: x\r\nX-API-Key: " + keys.enroll.encode()
-                     + b"\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n")
-        try:
-            for byte in trickle:
-                sock.sendall(bytes([byte]))
-                sent += 1
-                time.sleep(0.05)
-        except (BrokenPipeError, ConnectionResetError):
-            pass
-        status, headers, body = _answer(sock)
+    head = (b"POST /v1/trees HTTP/1.1\r\nHost: x\r\nX-API-Key: " + keys.enroll.encode()
+            + b"\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n")
+    status, headers, body, sent = _trickle(server, head, trickle, 0.05)
     _assert_problem(status, headers, body, 408, "request-timeout")
     assert body["min_body_rate"] == 1024
     assert sent < len(trickle), "the slow body was read to its end"
