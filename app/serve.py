@@ -13,6 +13,7 @@ from pathlib import Path
 import uvicorn
 from pydantic import ValidationError
 
+from app.heap import limit_arenas
 from app.http_limits import bounded_h11
 from app.logs import configure_logging
 from app.main import create_app
@@ -79,6 +80,7 @@ def cli(argv: list[str]) -> int:
         return 2
     configure_logging(settings.log_format, args.log_level)
     os.umask(0o077)  # every file the service writes is its own: 0600, folders 0700
+    limit_arenas()  # a few malloc arenas, so a large photo's memory goes back (app.heap)
     app = create_app(settings)
     # uvicorn logs through the root handler (log_config=None); barkid.access writes the access lines.
     # Its h11 parser, bounded: request line and headers in size, fields and time (`app.http_limits`).

@@ -13,6 +13,7 @@ from typing import Annotated
 from fastapi import Depends
 
 from app.deps import ServiceDep
+from app.heap import give_back
 
 
 def signature_slot(service: ServiceDep) -> Iterator[None]:
@@ -23,6 +24,7 @@ def signature_slot(service: ServiceDep) -> Iterator[None]:
         yield
     finally:
         slots.release()
+        give_back()  # a photo's decode and pyramid are freed: hand the memory back (app.heap)
 
 
 SignatureSlot = Annotated[None, Depends(signature_slot, scope="function")]

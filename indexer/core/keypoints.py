@@ -28,6 +28,7 @@ default) leaves detection exactly as it always was.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 
@@ -154,13 +155,22 @@ class PreparedImage:
         return self.blurred if self.detection is None else self.detection
 
 
+# The working frame's pixels are capped at a 4:3 frame of long side `max_side` (1600 × 1200 for the
+# signature's 1,600): a squarer photo is brought down a little further than its long side alone
+# would, so that SIFT's pyramid (its first octave at twice the frame) costs what a 4:3 photo's does
+# (docs/decisions/working-pixels.md). 4:3 and wider photos are unchanged.
+WORKING_ASPECT = 4 / 3
+
+
 def working_factor(width: int, height: int, phi: float = 1.0, max_side: int | None = None) -> float:
     """The downsize factor from a (width, height) photo to the detector's frame: φ, or more where
-    the long side would still exceed `max_side` (None = no limit), so that SIFT's cost and memory
-    stay bounded whatever the photo's size."""
-    if max_side is not None and max(width, height) / phi > max_side:
-        return max(width, height) / max_side
-    return phi
+    the long side would still exceed `max_side` or the frame would hold more pixels than a 4:3
+    frame of that long side (None = no limit), so that SIFT's cost and memory stay bounded
+    whatever the photo's size and shape."""
+    if max_side is None:
+        return phi
+    max_pixels = max_side * max_side / WORKING_ASPECT
+    return max(phi, max(width, height) / max_side, math.sqrt(width * height / max_pixels))
 
 
 def prepare(grey: np.ndarray, mask: np.ndarray | None, *, phi: float = 1.0, sigma: float = 0.0,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from indexer.core import signatures
-from indexer.core.keypoints import bark_distance, detect_keypoints, prepare
+from indexer.core.keypoints import bark_distance, detect_keypoints, prepare, working_factor
 from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.bark_aligned import photo_keypoints, training_keypoints
 
@@ -69,3 +69,16 @@ def test_the_cap_keeps_the_strongest_in_a_canonical_order_and_no_cap_keeps_the_d
     # OpenCV's own order: by x, then y (its duplicate removal sorts them)
     assert np.all(np.diff(every.keypoints[:, 0]) >= 0)
     assert np.all(every.border_distance >= 16.0 + every.keypoints[:, 2])
+
+
+@pytest.mark.parametrize("width, height", [(6292, 6292), (1600, 1600), (3000, 4000), (9000, 2000)])
+def test_the_working_frame_holds_no_more_pixels_than_a_4_3_frame_of_the_working_size(width, height):
+    factor = working_factor(width, height, 1.0, 1600)
+    assert (width / factor) * (height / factor) <= 1600 * 1200 * (1 + 1e-9)
+    assert max(width, height) / factor <= 1600 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("width, height", [(1600, 1200), (4032, 3024), (1200, 1600), (1000, 900)])
+def test_a_4_3_or_smaller_photo_keeps_the_working_size_of_its_long_side(width, height):
+    expected = max(1.0, max(width, height) / 1600)
+    assert working_factor(width, height, 1.0, 1600) == pytest.approx(expected)
