@@ -74,13 +74,13 @@ def _utf8(raw: bytes | bytearray, what: str, *, nul: bool = False) -> None:
 
 class StrictMultiPartParser(MultiPartParser):
     """Starlette's multipart parser, refusing text parts, part names and file names that are not
-    UTF-8 (it would decode them as Latin-1), and names holding NUL: a 422 naming the field (NUL
-    in a text field is the field's own pattern error)."""
+    UTF-8 (it would decode them as Latin-1), and file names holding NUL: a 422 naming the field
+    (NUL in a text field is the field's own pattern error)."""
 
     def on_headers_finished(self) -> None:
         _, options = parse_options_header(self._current_part.content_disposition)
-        if b"name" in options:
-            _utf8(options[b"name"], "a form field name")
+        if b"name" in options:  # names are looked up, never stored: NUL in one is just no field of ours
+            _utf8(options[b"name"], "a form field name", nul=True)
         if b"filename" in options:
             _utf8(options[b"filename"], "the file name of form field " + printable(repr(
                 bytes(options.get(b"name", b"")).decode("utf-8", "backslashreplace"))))

@@ -23,7 +23,10 @@ from indexer.store.schema import utcnow
 log = logging.getLogger("barkid.jobs")
 
 # A callback URL: http or https, no spaces or control characters (the rest is checked by `checked_callback_url`).
-CALLBACK_URL_PATTERN = r"^[hH][tT][tT][pP][sS]?://[^\s\x00-\x1f\x7f]+$"
+# No control character and no white space of either regex engine: Python's `\s` and JSON
+# Schema's (ECMA) differ (U+0085, U+FEFF), so the class is spelled out for both to agree.
+CALLBACK_URL_PATTERN = (r"^[hH][tT][tT][pP][sS]?://"
+                        r"[^\x00-\x20\x7f-\xa0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]+$")
 MAX_CALLBACK_URL = 2000
 
 

@@ -19,7 +19,10 @@ bytes are not a photo a signature can be made of (nor a zip); where a loose bulk
 by the folder in its file name, which a schema cannot say. On the paged lists (listTrees,
 listImages, listEnrollments, listEnrollmentItems, listTreeIdentifications) it also accepts 422: a cursor is opaque, any
 string of its pattern is schema-valid, and only one the list handed out (for the same filters) is
-accepted; `test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out` pins that.
+accepted; `test_lists_refuse_a_schema_valid_cursor_they_did_not_hand_out` pins that. On createTree
+and updateTree it also accepts 422: `metadata` is free JSON in the schema, and NUL in a key or
+text at any depth (which PostgreSQL cannot store) or nesting past 32 levels is refused;
+`tests/app/test_stored_text.py` pins each.
 """
 
 from __future__ import annotations
@@ -60,8 +63,12 @@ include-operation-id = {list(CURSOR_OPERATIONS)!r}
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "422"]
 
 [[operations]]
+include-operation-id = ["createTree"]
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "422"]
+
+[[operations]]
 include-operation-id = ["updateTree"]
-checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "412"]
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "412", "422"]
 """
 
 
