@@ -176,8 +176,9 @@ class BodyTimeoutMiddleware:
             nonlocal body_done, received
             if body_done:  # after the body only a disconnect can come: wait for it as long as it takes
                 return await receive()
-            try:
-                message = await asyncio.wait_for(receive(), self.timeout_s)
+            try:  # asyncio.timeout, not wait_for: no task per part, so a body is read as promptly as before
+                async with asyncio.timeout(self.timeout_s):
+                    message = await receive()
             except TimeoutError:
                 raise RequestTimedOut(f"the next part of the body did not arrive within {self.timeout_s:g} s",
                                       timeout_s=self.timeout_s, headers=CLOSE) from None

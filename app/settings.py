@@ -218,8 +218,6 @@ class Settings(BaseSettings):
         """Limits that contradict each other are refused at start-up, not met by the first request."""
         if self.max_upload_bytes > self.max_bulk_bytes:
             raise ValueError("max_upload_bytes is larger than max_bulk_bytes: no bulk job could hold such a photo")
-        if self.max_bulk_files > self.max_zip_entries:
-            raise ValueError("max_bulk_files is larger than max_zip_entries: a zip of that many photos is refused")
         if self.max_photos_per_request > MAX_FORM_FILES:
             raise ValueError(f"max_photos_per_request is over {MAX_FORM_FILES}, the files one form may hold")
         if self.idempotency_lease_s >= self.idempotency_ttl_s:
