@@ -7,8 +7,9 @@ crash are resumed or failed with the reason; the enrollment worker (and its call
 Shut-down stops the worker after its current photo and saves the index.
 
 Middlewares, outermost first: request id, access log and per-route metrics
-(`app.request_context`); CORS when `cors_origins` is set (`app.cors`); the API-key check before
-any body is read; the body cap per route.
+(`app.request_context`); security headers (`app.security_headers`); the body timeout
+(`app.http_limits`); CORS when `cors_origins` is set (`app.cors`); the API-key check before
+any body is read; the body cap per route; Idempotency-Key.
 """
 
 from __future__ import annotations
