@@ -43,7 +43,8 @@ def failures_by_check(junit: Path) -> Counter:
             text = (problem.get("message") or "") + (problem.text or "")
             named = [c for c in ("Server error", "Undocumented HTTP status", "Undocumented Content-Type",
                                  "Response violates schema", "API rejected schema-compliant request",
-                                 "API accepted schema-violating request", "Missing header") if c in text]
+                                 "Schema-violating request accepted", "Missing required header accepted",
+                                 "Missing header") if c in text]
             counts.update(named or ["other"])
     return counts
 
