@@ -7,13 +7,13 @@ crash are resumed or failed with the reason; the enrollment worker (and its call
 Shut-down stops the worker after its current photo and saves the index.
 
 Middlewares, outermost first: request id, access log and per-route metrics
-(`app.request_context`); CORS when `cors_origins` is set (`app.cors`); the API-key check before
-any body is read; the body cap per route.
+(`app.request_context`); security headers (`app.security_headers`); the body timeout
+(`app.http_limits`); CORS when `cors_origins` is set (`app.cors`); the API-key check before
+any body is read; the body cap per route; Idempotency-Key.
 """
 
 from __future__ import annotations
 
-import inspect
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -21,18 +21,20 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
-from starlette.requests import Request
 
 from app.cors import ProblemCORSMiddleware
 from app.deps import route_role
+from app.http_limits import BodyTimeoutMiddleware
 from app.idempotency_middleware import IdempotencyMiddleware, document_idempotency
 from app.problems import PROBLEM_MEDIA_TYPE, install_error_handlers
 from app.request_context import RequestContextMiddleware
 from app.routes import admin, calling_key, catalogue, enrollments, health, identifications, identify
 from app.schemas import MAX_ROW_ID
 from app.security import Role, authenticate
+from app.security_headers import SecurityHeadersMiddleware
 from app.service import Service
-from app.settings import Settings
+from app.settings import MAX_FORM_FILES, Settings
+from app.stored_text import install_strict_forms
 from app.ui import install_ui
 from app.uploads import BodyLimitMiddleware, KeyBeforeBodyMiddleware
 from indexer.pipeline.demo import DemoAccess, demo_access_if_empty
@@ -93,10 +95,8 @@ def _integral_bounds(node: Any) -> None:
             _integral_bounds(item)
 
 
-# Files the multipart parser takes in one request (Starlette's `Request.form(max_files=...)`
-# default, which FastAPI keeps): more are 422 whatever the settings. A bulk request's loose photos
-# are one fewer (the zip is a file too); more go in a zip.
-MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].default
+# Files the multipart parser takes in one request (`app.settings.MAX_FORM_FILES`): more are 422
+# whatever the settings. A bulk request's loose photos are one fewer (the zip is a file too).
 
 
 def _form_fields(schema: dict[str, Any], max_files: int) -> None:
@@ -147,6 +147,7 @@ def api_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The application for `settings` (default: from the environment)."""
     settings = settings or Settings()
+    install_strict_forms()  # multipart text is UTF-8 or a 422, never Latin-1 mojibake
     service = Service(settings)
 
     @asynccontextmanager
@@ -202,6 +203,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        check_key=key_check(service), on_reject=count_error)
     if settings.cors_origin_list:  # preflights carry no key: answered before the key check
         app.add_middleware(ProblemCORSMiddleware, origins=settings.cors_origin_list)
+    # A body that stalls is a 408 wherever it is being read (the idempotency spool, a form parser).
+    app.add_middleware(BodyTimeoutMiddleware, timeout_s=settings.body_timeout_s, min_rate=settings.min_body_rate,
+                       on_reject=count_error)
+    # Every answer (middleware refusals included) carries the security headers (`app.security_headers`).
+    app.add_middleware(SecurityHeadersMiddleware)
     # Outermost: every answer (middleware refusals included) has a request id, a log line and metrics.
     app.add_middleware(RequestContextMiddleware, routes=lambda: routes, observe=service.metrics.observe_request)
     install_error_handlers(app, routes, on_error=count_error)

@@ -6,12 +6,17 @@ only entry point; tests build a `Settings` for a temporary data directory and a 
 
 from __future__ import annotations
 
+import inspect
 import os
+import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, computed_field, field_validator
+from pydantic import Field, computed_field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
+from starlette.requests import Request
 
 from indexer import MAX_IMAGE_PIXELS
 from indexer.serving.defaults import (
@@ -29,6 +34,11 @@ from indexer.serving.query_photos import MAX_QUERY_PHOTOS
 from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
+# A browser origin (RFC 6454): scheme, host (a name, IPv4 or [IPv6]) and an optional port.
+ORIGIN = re.compile(r"https?://([A-Za-z0-9-]+(\.[A-Za-z0-9-]+)*|\[[0-9A-Fa-f:.]+\])(:[0-9]{1,5})?")
+PUBLIC_URL = re.compile(r"https?://([A-Za-z0-9-]+(\.[A-Za-z0-9-]+)*|\[[0-9A-Fa-f:.]+\])(:[0-9]{1,5})?(/\S*)?")
+# Files Starlette's multipart parser takes in one request (`Request.form(max_files=...)`).
+MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].default
 
 Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
 Precision = Literal["int8", "fp32"]
@@ -166,9 +176,69 @@ class Settings(BaseSettings):
         "", description="Comma-separated origins a browser may call the API from (e.g. "
         "`https://field.example.org`); `*` for any; empty: no CORS headers."
     )
+    max_header_bytes: int = Field(
+        32 * 1024, ge=1024, le=MEGABYTE, description="Largest request line and headers together (bytes); more is "
+        "431 request-headers-too-large."
+    )
+    max_header_count: int = Field(100, ge=10, le=10_000, description="Most header fields in one request; more is 431.")
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=600, description="Time a client has to send its request line and headers, from connecting "
+        "or from the previous answer (seconds); then 408 request-timeout and the connection is closed."
+    )
+    body_timeout_s: float = Field(
+        30.0, gt=0, le=3600, description="Longest wait for the next part of a request body (seconds); then 408."
+    )
+    min_body_rate: float = Field(
+        1024, gt=0, description="Least average rate of a request body after its first body_timeout_s "
+        "(bytes/s); slower is 408, so a body sent a byte at a time holds no worker for long."
+    )
     log_format: Literal["text", "json"] = Field(
         "text", description="Log lines as text, or one JSON object per line (for log collectors)."
     )
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _check_origins(cls, value: str) -> str:
+        """Each entry is `*` or an origin, scheme://host[:port] with no path: anything else (a
+        JSON list, a URL with a path) would silently match no browser."""
+        for origin in (part.strip() for part in value.split(",")):
+            if origin and origin != "*" and not ORIGIN.fullmatch(origin):
+                raise ValueError(f"{origin!r} is not an origin: give comma-separated origins such as "
+                                 "https://field.example.org or http://127.0.0.1:8080 (scheme://host[:port], no "
+                                 "path, no quotes or brackets), or *")
+        return value
+
+    @field_validator("public_url")
+    @classmethod
+    def _check_public_url(cls, value: str) -> str:
+        if not PUBLIC_URL.fullmatch(value):
+            raise ValueError(f"{value!r} is not an http(s) URL such as https://barkid.example.org")
+        return value
+
+    @field_validator("database_url")
+    @classmethod
+    def _check_database_url(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        try:
+            backend = make_url(value).get_backend_name()
+        except (ArgumentError, ValueError):
+            raise ValueError("not a database URL (e.g. postgresql+psycopg://user@host/barkid or "
+                             "sqlite:///data/barkid.sqlite)") from None
+        if backend not in ("sqlite", "postgresql"):
+            raise ValueError(f"the database is SQLite or PostgreSQL, not {backend!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _check_limits(self) -> Settings:
+        """Limits that contradict each other are refused at start-up, not met by the first request."""
+        if self.max_upload_bytes > self.max_bulk_bytes:
+            raise ValueError("max_upload_bytes is larger than max_bulk_bytes: no bulk job could hold such a photo")
+        if self.max_photos_per_request > MAX_FORM_FILES:
+            raise ValueError(f"max_photos_per_request is over {MAX_FORM_FILES}, the files one form may hold")
+        if self.idempotency_lease_s >= self.idempotency_ttl_s:
+            raise ValueError("idempotency_lease_s must be shorter than idempotency_ttl_s")
+        return self
 
     @computed_field  # type: ignore[prop-decorator]
     @property
