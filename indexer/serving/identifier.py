@@ -59,7 +59,7 @@ from indexer.serving.enrollment import PhotoToEnroll, SurfaceTarget, enroll_imag
 from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
-from indexer.serving.kept_identifications import expiry, keep_query_photo, log_candidates, purge_expired_photos
+from indexer.serving.kept_identifications import log_identification
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.photo_checks import PhotoLimits, check_photo, measure_photo
 from indexer.serving.prefilter import PREFILTERS, VotePrefilter
@@ -69,12 +69,10 @@ from indexer.serving.reindex import reindex
 from indexer.serving.results import IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
-from indexer.serving.storage_full import storage_full_guard
 from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, calibration_staleness, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent
 from indexer.store.database import Store, votes_beside
-from indexer.store.schema import IdentificationLog
 
 log = logging.getLogger(__name__)
 
@@ -378,35 +376,8 @@ class Identifier:
         with self.blas.limit():
             result = self._search(photos, int(top_k), lat, lon, radius)
         if log:
-            self._log(result, photos, key_id, request_id, keep_photo_days)
+            log_identification(self.store, result, photos, key_id, request_id, keep_photo_days)
         return result
-
-    def _log(self, result: IdentifyResult, photos: Sequence[QueryPhoto], key_id: int | None,
-             request_id: str | None, keep_photo_days: float) -> None:
-        """Write the identification log row (an identification is answered only once it is logged:
-        507 on a full disk). The photo kept is the one the best tree was found on; candidates
-        found on another photo of the request are logged without their matches."""
-        shown = result.best.query_photo if result.best is not None else 0
-        kept_bytes = photos[shown].image_bytes
-        keep = keep_photo_days > 0 and kept_bytes is not None
-        with storage_full_guard("the identification log"):
-            photo_path = keep_query_photo(self.store, bytes(kept_bytes), photos[shown].name) if keep else None
-            with self.store.session() as session:
-                logged = result.to_dict(include_matches=False)
-                if keep:  # rows (x_query, y_query, x_enrolled, y_enrolled), for drawing them later
-                    for out, candidate in zip(logged["candidates"], result.candidates):
-                        rows = candidate.matches if candidate.query_photo == shown else np.zeros((0, 4))
-                        out["matches"] = np.round(np.asarray(rows, np.float64), 2).tolist()
-                if request_id is not None:
-                    logged["request_id"] = request_id
-                row = IdentificationLog(key_id=key_id, result=logged, novel=result.novel,
-                                        latency_ms=result.timings_ms["total"], photo_path=photo_path,
-                                        photo_expires_at=expiry(keep_photo_days) if keep else None)
-                session.add(row)
-                session.flush()
-                log_candidates(session, row)
-                result.identification_id = row.id
-        purge_expired_photos(self.store)
 
     def _search(self, photos: Sequence[QueryPhoto], top_k: int, lat: float | None, lon: float | None,
                 radius_km: float) -> IdentifyResult:

@@ -8,9 +8,11 @@ photos, with `match_image.draw_matches`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from sqlalchemy import select
@@ -20,8 +22,13 @@ from indexer.core.files import sha256_bytes, write_durable
 from indexer.core.imageio import read_image
 from indexer.serving.errors import MissingSignature, UnknownImage
 from indexer.serving.match_image import draw_matches
+from indexer.serving.storage_full import storage_full_guard
 from indexer.store.database import Store
 from indexer.store.schema import IdentificationCandidate, IdentificationLog
+
+if TYPE_CHECKING:  # annotations only
+    from indexer.serving.query_photos import QueryPhoto
+    from indexer.serving.results import IdentifyResult
 
 PHOTO_DIR = "identifications"
 # Expired photos removed per identification, so a backlog never holds one request up for long.
@@ -142,3 +149,31 @@ def sightings_of(session: Session, tree_id: int, key_id: int | None, before_id: 
                            .order_by(IdentificationLog.id.desc())).all() if page else []
     found = [s for s in (sighting_in(row, tree_id) for row in rows) if s is not None]
     return found, (page[-1] if len(ids) > limit else None)
+
+
+def log_identification(store: Store, result: IdentifyResult, photos: Sequence[QueryPhoto], key_id: int | None,
+                       request_id: str | None, keep_photo_days: float) -> None:
+    """Write the identification log row and its sightings (an identification is answered only
+    once it is logged: 507 on a full disk). The photo kept is the one the best tree was found on;
+    candidates found on another photo of the request are logged without their matches."""
+    shown = result.best.query_photo if result.best is not None else 0
+    kept_bytes = photos[shown].image_bytes
+    keep = keep_photo_days > 0 and kept_bytes is not None
+    with storage_full_guard("the identification log"):
+        photo_path = keep_query_photo(store, bytes(kept_bytes), photos[shown].name) if keep else None
+        with store.session() as session:
+            logged = result.to_dict(include_matches=False)
+            if keep:  # rows (x_query, y_query, x_enrolled, y_enrolled), for drawing them later
+                for out, candidate in zip(logged["candidates"], result.candidates):
+                    rows = candidate.matches if candidate.query_photo == shown else np.zeros((0, 4))
+                    out["matches"] = np.round(np.asarray(rows, np.float64), 2).tolist()
+            if request_id is not None:
+                logged["request_id"] = request_id
+            row = IdentificationLog(key_id=key_id, result=logged, novel=result.novel,
+                                    latency_ms=result.timings_ms["total"], photo_path=photo_path,
+                                    photo_expires_at=expiry(keep_photo_days) if keep else None)
+            session.add(row)
+            session.flush()
+            log_candidates(session, row)
+            result.identification_id = row.id
+    purge_expired_photos(store)
