@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from indexer.core.signatures import BackendUnavailable
 from indexer.pipeline.calibrate import DEFAULT_TARGET_FAR, calibrate, photo_files
 from indexer.serving.identifier import Identifier
 from indexer.serving.model_switch import (
@@ -28,6 +29,8 @@ from indexer.serving.model_switch import (
     keep_served_calibration,
     now,
     save_upgrade_record,
+    scoring_model_of,
+    spec_descriptors,
     switch,
     upgrade_record,
 )
@@ -51,6 +54,14 @@ def calibration_photos(positives: list[Path], negatives: list[Path]) -> tuple[li
     return found
 
 
+def _scoring_model(spec: dict[str, Any]) -> str | None:
+    """The scores a model spec's backends make (None when they cannot be loaded: the job says why)."""
+    try:
+        return scoring_model_of(spec_descriptors(spec))
+    except (BackendUnavailable, ValueError, KeyError, OSError):
+        return None
+
+
 def start_upgrade(store: Store, target: dict[str, Any], served: dict[str, Any], *, positives: list[Path],
                   negatives: list[Path], target_far: float = DEFAULT_TARGET_FAR) -> dict[str, Any]:
     """Record a new upgrade to the model `target` (`model_switch.model_spec`) from `served`.
@@ -61,6 +72,9 @@ def start_upgrade(store: Store, target: dict[str, Any], served: dict[str, Any], 
     calibration_photos(positives, negatives)
     if target == served:
         raise UpgradeConflict(f"{target['descriptor']} is the model served now")
+    resolved = _scoring_model(target)
+    if resolved is not None and resolved == _scoring_model(served):  # e.g. "auto" named by what it serves
+        raise UpgradeConflict(f"{target['descriptor']} is {resolved}, the model served now")
     with store.session() as session:
         record = upgrade_record(store, session)
         if record is not None and record.get("status") in RUNNING:

@@ -9,8 +9,9 @@ import pytest
 from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.index import cli
+from indexer.pipeline.upgrade import start_upgrade
 from indexer.serving.catalogue_edits import create_surface, create_tree
-from indexer.serving.model_switch import model_spec, served_model, upgrade_record
+from indexer.serving.model_switch import UpgradeConflict, model_spec, served_model, upgrade_record
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
 from tests.support.tiny_gallery import bark, identifier_of, rows_by_model
@@ -54,3 +55,13 @@ def test_the_cli_upgrades_beside_the_served_model_then_rolls_back(served, tmp_pa
     assert cli(["rollback", *common]) == 0
     assert served_model(store) is None and upgrade_record(store)["status"] == "rolled_back"
     assert cli(["rollback", *common]) == 0 and served_model(store) == model_spec("rootsift")  # forward again
+
+
+def test_an_upgrade_to_the_served_model_under_another_name_is_refused_before_it_starts(served, tmp_path):
+    store, _ = served
+    folders = {"positives": [tmp_path / "positives"], "negatives": [tmp_path / "negatives"]}
+    with pytest.raises(UpgradeConflict, match="the model served now"):
+        start_upgrade(store, model_spec("sift+deepbark"), model_spec("auto"), **folders)
+    with pytest.raises(UpgradeConflict, match="the model served now"):
+        start_upgrade(store, model_spec("sift", "fp32"), model_spec("sift"), **folders)  # SIFT has no precision
+    assert upgrade_record(store) is None  # nothing recorded
