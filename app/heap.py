@@ -1,10 +1,14 @@
-"""The C heap of `barkid serve`: few malloc arenas, and freed memory handed back after each photo.
+"""The C heap of `barkid serve`: few malloc arenas, large blocks mapped on their own, and freed
+memory handed back after each photo.
 
-A photo's decode and SIFT pyramid take a few hundred MB for a moment; glibc keeps what is freed in
-the arena of the thread that freed it, one arena per worker thread, so the resident set grew with
-every large photo instead of returning to its base (`benchmarks/photo_memory.py`,
-docs/decisions/working-pixels.md). Two arenas, and `malloc_trim` once a signature slot is given
-back, keep it near the base. Elsewhere than glibc both are no-ops.
+A photo's decode and SIFT pyramid take a few hundred MB for a moment, in blocks of 1–120 MB.
+glibc raises its mmap threshold to the size of the largest block freed (up to 32 MB), so after
+the first photo such blocks come from the arenas, where what is freed stays resident and is cut
+into pieces that the next photo's differently sized blocks do not fit: the resident set grew
+from one photo to the next (`benchmarks/photo_memory.py`, docs/decisions/working-pixels.md).
+A fixed threshold (`MMAP_THRESHOLD`: every block of 1 MiB or more is a mapping of its own,
+unmapped when freed), two arenas, and `malloc_trim` once a signature slot is given back keep it
+at its base. Elsewhere than glibc all three are no-ops.
 """
 
 from __future__ import annotations
@@ -12,8 +16,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 
-M_ARENA_MAX = -8  # mallopt parameter (glibc malloc.h)
+M_MMAP_THRESHOLD = -3  # mallopt parameters (glibc malloc.h)
+M_ARENA_MAX = -8
 ARENAS = 2
+MMAP_THRESHOLD = 1 << 20  # bytes: a 1600 × 1200 grey frame (1.9 MB) and everything larger is mapped
 
 _libc = None
 
@@ -30,9 +36,11 @@ def _glibc():
 
 
 def limit_arenas() -> None:
-    """At most `ARENAS` malloc arenas for the process (call before the worker threads start)."""
+    """At most `ARENAS` malloc arenas for the process, and blocks of `MMAP_THRESHOLD` bytes or more
+    mapped on their own (call before the worker threads start)."""
     if (libc := _glibc()) is not None:
         libc.mallopt(M_ARENA_MAX, ARENAS)
+        libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
 
 
 def give_back() -> None:

@@ -189,14 +189,17 @@ def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
 
 
 def decode_photo(data: bytes, name: str, max_pixels: int, max_side: int | None = None) -> np.ndarray:
-    """Decode an uploaded photo (H, W, 3) uint8 BGR; ImageError for bad bytes or too many pixels.
+    """Decode an uploaded photo to the (H, W) uint8 grey its signature and checks read; ImageError
+    for bad bytes or too many pixels.
 
     `indexer.core.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
     `max_pixels` setting, and the smallest side a signature needs, are checked here, after decoding,
     on the photo's full size. `max_side`: the signature settings' working size, to decode a large
-    JPEG reduced (`decode_image`); None = full size.
+    photo reduced (`decode_image`); None = full size. Grey, not colour: the colour decode is freed
+    before the request goes on to SIFT's pyramid, and the signature is the same bit for bit
+    (docs/decisions/working-pixels.md).
     """
-    image = decode_image(data, name=name, max_side=max_side)
+    image = decode_image(data, name=name, max_side=max_side, grey=True)
     width, height = photo_size(image)
     if width * height > max_pixels:
         raise TooManyPixels(

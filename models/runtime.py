@@ -97,6 +97,9 @@ class OnnxDescriptor:
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.inter_op_num_threads = 1
+        # No memory arena: a 512-patch batch's activations (~95 MB) are freed after each call
+        # instead of kept for the process's life (docs/decisions/working-pixels.md); same output.
+        options.enable_cpu_mem_arena = False
         if threads is None and os.environ.get("BARKID_ONNX_THREADS", "").strip():
             threads = int(os.environ["BARKID_ONNX_THREADS"])
             if threads < 1:

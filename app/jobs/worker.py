@@ -379,7 +379,7 @@ class EnrollmentWorker:
             data = staged.read_bytes()
             if len(data) > settings.max_upload_bytes:
                 raise InvalidRequest(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
-            image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side)
+            image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side, grey=True)
             width, height = photo_size(image)
             if width * height > settings.max_pixels:
                 raise TooManyPixels(f"{name}: too many pixels ({width}x{height})")

@@ -24,7 +24,8 @@ KEEP_DECODED_PIXELS = 100_000_000
 
 @dataclass
 class CheckedPhoto:
-    """An uploaded photo that decoded fine: its bytes, name and (when kept) pixels (H, W, 3) BGR."""
+    """An uploaded photo that decoded fine: its bytes, name and (when kept) its grey pixels (H, W)
+    (`app.uploads.decode_photo`)."""
 
     name: str
     data: bytes

@@ -23,6 +23,11 @@ libjpeg itself (the full-size pixels never exist); PNG (no scaled decoding in it
 and HEIF are decoded at full size and resized at once. Either way the result is a
 `ReducedImage`, which remembers the photo's full size so that signatures keep reporting keypoints
 in the photo's pixels.
+
+Grey decode: with `grey`, the colour decode is turned grey (OpenCV's BGR → grey, the conversion
+the signature makes itself) and freed at once, so that what a request keeps while SIFT's pyramid
+is built is a third of it; the signature of the grey decode is the colour decode's, bit for bit
+(docs/decisions/working-pixels.md).
 """
 
 from __future__ import annotations
@@ -69,8 +74,9 @@ class UnsupportedFormat(ImageError):
 
 
 class ReducedImage(np.ndarray):
-    """A photo decoded below its size: (h, w, 3) uint8 BGR pixels plus `frame_size`, the photo's
-    (width, height) upright. Views and copies are plain arrays again (a crop is another frame)."""
+    """A photo decoded below its size: (h, w, 3) uint8 BGR pixels (or (h, w) grey, `grey_image`)
+    plus `frame_size`, the photo's (width, height) upright. Views and copies are plain arrays again
+    (a crop is another frame)."""
 
     frame_size: tuple[int, int]
 
@@ -301,15 +307,26 @@ def _decode(data: bytes, name: str, flags: int, max_side: int | None = None) -> 
     return _resize_reduced(image, max_side) if flags == cv2.IMREAD_COLOR else image
 
 
-def decode_image(data: bytes, *, name: str = "upload", max_side: int | None = None) -> np.ndarray:
+def grey_image(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR -> (H, W) uint8 grey by OpenCV's BGR → grey (what a signature reads),
+    keeping a `ReducedImage`'s photo size; (H, W) grey comes back as it is."""
+    if image.ndim == 2:
+        return image
+    return _reduced(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), photo_size(image))
+
+
+def decode_image(data: bytes, *, name: str = "upload", max_side: int | None = None,
+                 grey: bool = False) -> np.ndarray:
     """Decode image bytes to (H, W, 3) uint8 BGR, upright. Raises ImageError with a clear message
     (UnsupportedFormat for an image in a refused format, TooManyPixels over the cap).
 
     With `max_side` (a signature's working size), a photo whose long side is at least twice that
     comes back reduced by 2, 4 or 8 (long side still >= max_side), as a `ReducedImage` whose
-    `frame_size` is the photo's size (`photo_size`). None decodes at full size.
+    `frame_size` is the photo's size (`photo_size`). None decodes at full size. With `grey`, the
+    result is that decode's (H, W) grey (`grey_image`), its colour pixels already freed.
     """
-    return _decode(bytes(data), name, cv2.IMREAD_COLOR, max_side)
+    image = _decode(bytes(data), name, cv2.IMREAD_COLOR, max_side)
+    return grey_image(image) if grey else image
 
 
 def _read_bytes(path: str | Path) -> bytes:
@@ -323,10 +340,10 @@ def _read_bytes(path: str | Path) -> bytes:
         raise ImageError(f"{path}: cannot read ({error.strerror})") from None
 
 
-def read_image(path: str | Path, *, max_side: int | None = None) -> np.ndarray:
-    """Read an image file as (H, W, 3) uint8 BGR (`decode_image`, reduced with `max_side`).
-    Raises ImageError with a clear message."""
-    return decode_image(_read_bytes(path), name=str(path), max_side=max_side)
+def read_image(path: str | Path, *, max_side: int | None = None, grey: bool = False) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 BGR (`decode_image`, reduced with `max_side`, (H, W)
+    grey with `grey`). Raises ImageError with a clear message."""
+    return decode_image(_read_bytes(path), name=str(path), max_side=max_side, grey=grey)
 
 
 def read_mask(path: str | Path) -> np.ndarray | None:

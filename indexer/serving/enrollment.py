@@ -72,8 +72,8 @@ SurfaceTarget = int | NewSurface
 
 @dataclass(frozen=True)
 class PhotoToEnroll:
-    """One photo of an enrollment: its bytes and name; `image` (H, W, 3) uint8 BGR when the
-    caller already decoded them; `mask` (H, W) uint8 255 = bark; `enrollment_item_id`: the bulk
+    """One photo of an enrollment: its bytes and name; `image` (H, W, 3) uint8 BGR or (H, W)
+    grey when the caller already decoded them; `mask` (H, W) uint8 255 = bark; `enrollment_item_id`: the bulk
     item marked done with it; `signatures`: its (signature, companion) when another process
     already made them with the maker's settings (`SignatureMaker.signatures`)."""
 
@@ -156,7 +156,7 @@ def _describe(store, maker: SignatureMaker, surface_id: SurfaceTarget, photo: Ph
     """Decode, check, describe and durably store one photo, outside any transaction."""
     image = photo.image
     if image is None:
-        image = decode_image(photo.data, name=photo.name, max_side=maker.conf.max_side)
+        image = decode_image(photo.data, name=photo.name, max_side=maker.conf.max_side, grey=True)
     digest = sha256_bytes(photo.data)
     with store.sessionmaker() as session:  # fail fast, before the costly signature
         _check_surface(session, surface_id, digest, allow_duplicate)

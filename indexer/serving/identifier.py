@@ -388,7 +388,7 @@ class Identifier:
             if photo.image is None and photo.image_bytes is None:
                 raise InvalidRequest("no photo given")
             images.append(photo.image if photo.image is not None else
-                          decode_image(bytes(photo.image_bytes), name=photo.name, max_side=conf.max_side))
+                          decode_image(bytes(photo.image_bytes), name=photo.name, max_side=conf.max_side, grey=True))
         timer.lap("decode")
         queries = []
         for number, (photo, image) in enumerate(zip(photos, images)):

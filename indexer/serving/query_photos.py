@@ -18,7 +18,7 @@ MAX_QUERY_PHOTOS = 5
 @dataclass(frozen=True)
 class QueryPhoto:
     """One query photo: its bytes (kept for the identification log; None when only decoded), or
-    the decoded image (H, W, 3) uint8 BGR, an optional mask (H, W) uint8, its name for messages."""
+    the decoded image (H, W, 3) uint8 BGR or (H, W) grey, an optional mask (H, W) uint8, its name for messages."""
 
     image_bytes: bytes | None
     image: np.ndarray | None = None

@@ -73,7 +73,8 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
                     counts["missing"] += 1
                     continue
                 mask = read_mask(store.data_dir / record.mask_path) if record.mask_path else None
-                signature, companion_signature = maker.signatures(read_image(photo, max_side=maker.conf.max_side), mask)
+                image = read_image(photo, max_side=maker.conf.max_side, grey=True)
+                signature, companion_signature = maker.signatures(image, mask)
                 ours = (maker.descriptor_model, maker.companion_model)
                 for old in record.signatures:
                     if not beside or old.descriptor_model in ours:
