@@ -89,3 +89,33 @@ def test_patch_settings_come_from_the_export_report_beside_the_model(squeezebark
     (tmp_path / "squeezebark.json").write_text("{not json")
     with pytest.raises(ValueError, match="export report"):
         patch_settings(alone)
+
+
+def test_a_batch_of_patches_leaves_no_memory_behind_once_described():
+    """The session keeps no memory arena: a full chunk's activations (~95 MB for the shipped
+    DeepBark) are handed back after the call, so the service's base does not grow with its first
+    photo (docs/decisions/working-pixels.md)."""
+    script = """
+import ctypes, json
+from pathlib import Path
+import numpy as np
+from models.runtime import OnnxDescriptor, shipped_model_path
+
+def rss_mb():
+    return next(int(l.split()[1]) for l in Path("/proc/self/status").read_text().splitlines()
+                if l.startswith("VmRSS:")) / 1024
+
+descriptor = OnnxDescriptor(shipped_model_path("deepbark", "int8", must_exist=True), threads=1)
+patches = np.random.default_rng(0).integers(0, 256, (descriptor.chunk, 64, 64), dtype=np.uint8)
+libc = ctypes.CDLL("libc.so.6")
+libc.mallopt(-3, 1 << 20)  # blocks of 1 MiB or more mapped on their own, as `barkid serve` has it
+base = rss_mb()
+out = [descriptor.describe(patches) for _ in range(2)]
+libc.malloc_trim(0)
+print(json.dumps({"growth_mb": rss_mb() - base, "same": bool(np.array_equal(out[0], out[1]))}))
+"""
+    result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["same"]
+    assert report["growth_mb"] < 20, report
