@@ -4,6 +4,7 @@ SIFT description, patches, the companion network, the photo checks, the photo fi
 and an enrollment of each format of `photo_memory.py`.
 
     .venv/bin/python benchmarks/photo_memory_stages.py [--side 6292] [--kinds png-rgb8,jpeg]
+                     [--enroll-max-side 1280]
 
 tracemalloc does not see OpenCV's or ONNX Runtime's allocations, so each stage is measured by the
 kernel's counters: the peak resident set VmHWM is reset (/proc/self/clear_refs) when a stage
@@ -11,6 +12,8 @@ starts and read when it ends. The functions of the pipeline are wrapped where th
 (nothing of the pipeline is re-implemented here), so the figures are those of the code that
 serves. Per stage: the resident set before it, its peak above that (what the stage adds at its
 worst) and the resident set after it (MB). Stages nest: a stage's peak includes its inner ones.
+`--enroll-max-side` measures another enrollment working size than the served 1,600 px (a change
+of the signature: docs/decisions/working-pixels.md).
 """
 
 from __future__ import annotations
@@ -136,7 +139,8 @@ def instrument(probe: Probe, companion) -> None:
 def run_photo(probe: Probe, kind: str, data: bytes, backend, companion, conf, work: Path) -> None:
     """A query (decode, signature at the query size, photo checks) and an enrollment (decode,
     signature at the enrollment size, photo file) of one photo, each its own top stage."""
-    for route, at in (("identify", replace(conf, max_side=QUERY_MAX_SIDE)), ("createSurface", conf)):
+    query = replace(conf, max_side=min(conf.max_side, QUERY_MAX_SIDE))
+    for route, at in (("identify", query), ("createSurface", conf)):
         with probe.stage(f"{kind} {route}"):
             with probe.stage("decode"):
                 image = decode_photo(data, kind, MAX_IMAGE_PIXELS, conf.max_side)  # as the routes do
@@ -168,11 +172,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--side", type=int, default=6292)
     parser.add_argument("--kinds", default="", help="comma-separated photo kinds (default: every one)")
+    parser.add_argument("--enroll-max-side", type=int, help="enrollment working size (default: the preset's)")
     args = parser.parse_args()
     limit_arenas()  # as `barkid serve`
     cpu = cpu_description()
     print(f"CPU: {cpu['model']}; ISA: {' '.join(cpu['isa'])}")
-    conf = signatures.preset("sift")
+    conf = signatures.preset("sift", max_side=args.enroll_max_side)
     backend, companion = signatures.make_backend("sift"), signatures.make_backend("deepbark")
     made = photos(args.side)
     kinds = [k for k in args.kinds.split(",") if k] or list(made)
