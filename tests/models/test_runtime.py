@@ -92,7 +92,7 @@ def test_patch_settings_come_from_the_export_report_beside_the_model(squeezebark
 
 
 def test_a_batch_of_patches_leaves_no_memory_behind_once_described():
-    """The session keeps no memory arena: a full chunk's activations (~95 MB for the shipped
+    """ONNX Runtime keeps no memory arena: a full chunk's activations (~95 MB for the shipped
     DeepBark) are handed back after the call, so the service's base does not grow with its first
     photo (docs/decisions/working-pixels.md)."""
     script = """
