@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from indexer.core.imageio import photo_size
 from indexer.serving.errors import BlurredPhoto, BrightPhoto, DarkPhoto, FewKeypoints, LittleBark
 
 MEASURE_SIDE = 640  # the photo is measured at this longest side (px): the same figure at any resolution
@@ -69,13 +70,14 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 def measure_photo(image: np.ndarray, keypoints: np.ndarray) -> PhotoMeasures:
     """The measures of a decoded photo (H, W, 3) BGR or (H, W) grey uint8 and its signature's
-    keypoints (N, ≥2) float32 (x, y in the photo's pixel frame)."""
+    keypoints (N, ≥2) float32 (x, y in the photo's pixel frame: the full photo's for a reduced
+    decode, `photo_size`)."""
     grey = _grey(image)
     flat = grey.astype(np.float32)
     fine = float(np.mean(np.abs(cv2.Laplacian(cv2.GaussianBlur(flat, (0, 0), 1.0), cv2.CV_32F))))
     coarse = float(np.mean(np.abs(cv2.Laplacian(cv2.GaussianBlur(flat, (0, 0), 3.0), cv2.CV_32F))))
     sharpness = fine / max(coarse, 1e-6) if fine > 1e-6 else 1.0
-    h, w = image.shape[:2]
+    w, h = photo_size(image)
     cell = max(h, w) / GRID_CELLS
     cols, rows = max(1, round(w / cell)), max(1, round(h / cell))
     coverage = 0.0

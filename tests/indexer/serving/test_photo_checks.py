@@ -57,3 +57,15 @@ def test_each_limit_missed_raises_its_own_problem_with_measure_limit_and_advice(
     assert isinstance(caught.value, UnusablePhoto) and caught.value.photo == 1
     assert "bad.jpg" in str(caught.value) and "again" in caught.value.advice
     assert caught.value.measured == pytest.approx(list(values.values())[0])
+
+
+def test_coverage_of_a_photo_decoded_reduced_is_measured_in_the_full_photos_frame(bark):
+    half = bark.copy()
+    half[:, bark.shape[1] // 2:] = 110
+    side = SIGNATURE_PRESETS["sift"].max_side
+    factor = 2 * side / max(half.shape[:2]) + 0.5
+    large = cv2.resize(half, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
+    ok, png = cv2.imencode(".png", large)
+    reduced = decode_image(png.tobytes(), max_side=side)
+    assert max(reduced.shape[:2]) < max(large.shape[:2])  # decoded reduced: keypoints come in the full frame
+    assert measured(reduced).coverage == pytest.approx(0.5, abs=0.1)
