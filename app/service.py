@@ -75,7 +75,7 @@ class Service:
         assert self.store is not None, "open_store first"
         self.bulk = BulkEnrollment(self, self.store, self.settings, self.metrics)
         self.startup_notes.extend(self.bulk.recover())
-        counts = sweep(self.store)
+        counts = sweep(self.store, grace_s=self.settings.orphan_grace_s)
         self.startup_notes.append("start-up sweep: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         self.bulk.start()
 

@@ -163,6 +163,12 @@ class Settings(BaseSettings):
         600, ge=1, description="How long an unanswered first request blocks its Idempotency-Key (409 to a retry); "
         "after it the key is taken as abandoned (its process died) and a retry is carried out."
     )
+    orphan_grace_s: float = Field(
+        3600, ge=0, le=7 * 24 * 3600,
+        description="Age (seconds) an upload folder no job names, or a photo file no row references, must reach "
+                    "before it is removed: younger ones may be another process's write in progress, and are swept "
+                    "by a later start or the hourly housekeeping (0: at once, for a single process).",
+    )
     keep_failed_photos_hours: float = Field(
         168, ge=0, description="How long the photos of failed or cancelled bulk items are kept for a retry "
         "(POST /v1/enrollments/{id}/retry) after their job ended."

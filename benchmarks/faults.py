@@ -58,7 +58,8 @@ from tests.support.tmpfs import MountRefused, fill, tmpfs  # noqa: E402
 READY_LIMIT_S = 10.0
 DISK_FULL_STATUS = 507
 INDEX_FILE = "barkid.bow.faiss"
-SERVER_ENV = {"BARKID_JOB_POLL_SECONDS": "0.2"}
+# One process on its data dir: nothing else writes there, so orphans are swept at once (no grace age).
+SERVER_ENV = {"BARKID_JOB_POLL_SECONDS": "0.2", "BARKID_ORPHAN_GRACE_S": "0"}
 # The load draws from a few dozen photos, so the same bytes go to several surfaces (one shared file).
 SAME_BYTES_ELSEWHERE = {"allow_duplicate": "true"}
 

@@ -5,6 +5,9 @@ request answered 202, so every acknowledged photo is on disk and in the database
 A retry is a new job over the failed and cancelled items whose photos are still kept: each photo is
 hard-linked into the new job's folder, the job committed, then the old link removed, so a crash at
 any point leaves the photo in one job or the other.
+
+A folder no job names is what a request that never got its 202 left, or one another process is
+filling right now: `sweep_unnamed_uploads` removes only those untouched for the grace age.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
+import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -260,3 +265,41 @@ def remove_if_empty(folder: Path) -> None:
             shutil.rmtree(folder, ignore_errors=True)
     except OSError:
         pass
+
+
+def last_modified(folder: Path) -> float:
+    """The newest modification time of `folder` and everything under it (a file being written
+    renews its own; a new entry renews the folder's)."""
+    newest = folder.stat().st_mtime
+    for root, folders, files in os.walk(folder):
+        for name in (*folders, *files):
+            try:
+                newest = max(newest, os.stat(os.path.join(root, name), follow_symlinks=False).st_mtime)
+            except FileNotFoundError:
+                pass
+    return newest
+
+
+def sweep_unnamed_uploads(uploads_dir: Path, data_dir: Path, named: Iterable[str | None], *,
+                          grace_s: float) -> tuple[int, int]:
+    """Remove the upload folders no job names (`named`: the jobs' staging paths relative to
+    `data_dir`, read before this is called) that nothing touched for `grace_s` seconds; a younger
+    one may be another process's upload not yet committed. Returns (removed, kept as young)."""
+    if not uploads_dir.is_dir():
+        return 0, 0
+    named = {n for n in named if n}
+    data_dir = data_dir.resolve()
+    cutoff = time.time() - grace_s
+    removed = young = 0
+    for folder in uploads_dir.iterdir():
+        try:
+            if not folder.is_dir() or folder.resolve().relative_to(data_dir).as_posix() in named:
+                continue
+            if last_modified(folder) > cutoff:
+                young += 1
+                continue
+        except (FileNotFoundError, ValueError):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        removed += 1
+    return removed, young

@@ -19,10 +19,7 @@ process died is taken over once its lease runs out. Recovery touches only jobs n
 from __future__ import annotations
 
 import logging
-import os
-import secrets
 import shutil
-import socket
 import threading
 import time
 from datetime import timedelta
@@ -32,7 +29,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from app.jobs.callbacks import CallbackSender
-from app.jobs.staging import remove_if_empty
+from app.jobs.staging import remove_if_empty, sweep_unnamed_uploads
 from app.problems import JobEnded, not_found
 from app.prometheus import Metrics
 from app.settings import Settings
@@ -53,6 +50,8 @@ from indexer.serving.enrollment_jobs import (
 )
 from indexer.serving.errors import DuplicateImage, InvalidRequest, NotFound, StorageFull
 from indexer.serving.identifier import Identifier
+from indexer.serving.leases import holder_gone_here, process_name
+from indexer.serving.photo_files import sweep_orphans
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, Surface, utcnow
 
@@ -60,23 +59,10 @@ log = logging.getLogger("barkid.jobs")
 
 # How often an idle worker removes the kept photos of jobs that ended longer ago than the setting.
 PRUNE_EVERY_S = 600.0
+# How often an idle worker removes the photo files no row references (older than `orphan_grace_s`).
+ORPHANS_EVERY_S = 3600.0
 # How often an idle worker looks for callbacks left unsent (by a process that died, for one).
 CALLBACKS_EVERY_S = 30.0
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    return True
-
-
-def process_name() -> str:
-    """This process among those sharing the database: host, pid and a random tag (pids repeat)."""
-    return f"{socket.gethostname()[:100]}:{os.getpid()}:{secrets.token_hex(4)}"
 
 
 class IdentifierSource(Protocol):
@@ -109,6 +95,7 @@ class EnrollmentWorker:
         self._thread: threading.Thread | None = None
         self._heartbeat_thread: threading.Thread | None = None
         self._pruned = 0.0
+        self._orphans_swept = time.monotonic()  # the start-up sweep has just run
         self._callbacks_polled = time.monotonic()
 
     # ------------------------------------------------------------------ life cycle
@@ -165,14 +152,7 @@ class EnrollmentWorker:
             note = self._recover_job(job_id, identifier)
             if note is not None:
                 notes.append(note)
-        with self.store.sessionmaker() as session:
-            live = {(params or {}).get("staging") for params in session.scalars(select(EnrollmentJob.params)).all()}
-        uploads = self.settings.uploads_dir
-        if uploads.exists():
-            data_dir = self.settings.data_dir.resolve()
-            for folder in uploads.iterdir():
-                if folder.is_dir() and folder.resolve().relative_to(data_dir).as_posix() not in live:
-                    shutil.rmtree(folder, ignore_errors=True)  # a request that never got its 202
+        self.sweep_unnamed_uploads()
         pruned = self.prune_kept_photos()
         if pruned:
             notes.append(f"kept photos of {pruned} ended enrollment jobs removed")
@@ -192,9 +172,7 @@ class EnrollmentWorker:
         another process counts as alive: the lease then runs out as usual."""
         with self.store.session() as session:
             owner = session.scalar(select(EnrollmentJob.lease_owner).where(EnrollmentJob.id == job_id))
-            host, _, rest = (owner or "").partition(":")
-            pid = rest.partition(":")[0]
-            if not owner or host != socket.gethostname()[:100] or not pid.isdigit() or _pid_alive(int(pid)):
+            if not holder_gone_here(owner):
                 return
             session.execute(update(EnrollmentJob).where(EnrollmentJob.id == job_id, EnrollmentJob.lease_owner == owner)
                             .values(lease_until=None))
@@ -230,6 +208,18 @@ class EnrollmentWorker:
                 return f"enrollment job {job.id} resumed: {left} photos left"
             self._finish(session, job)
             return f"enrollment job {job.id} finished on restart"
+
+    def sweep_unnamed_uploads(self) -> int:
+        """Remove the upload folders no job names and nothing touched for `orphan_grace_s` (a
+        request that never got its 202; a younger one may be another process's upload in progress)."""
+        with self.store.sessionmaker() as session:
+            named = [(params or {}).get("staging") for params in session.scalars(select(EnrollmentJob.params)).all()]
+        removed, young = sweep_unnamed_uploads(self.settings.uploads_dir, self.settings.data_dir, named,
+                                               grace_s=self.settings.orphan_grace_s)
+        if removed or young:
+            log.info("upload folders no job names: %d removed, %d younger than %g s kept", removed, young,
+                     self.settings.orphan_grace_s)
+        return removed
 
     def prune_kept_photos(self) -> int:
         """Remove the upload folders of jobs that ended more than `keep_failed_photos_hours` ago
@@ -267,6 +257,10 @@ class EnrollmentWorker:
         now = time.monotonic()
         if now - self._pruned > PRUNE_EVERY_S:
             self.prune_kept_photos()
+            self.sweep_unnamed_uploads()
+        if now - self._orphans_swept > ORPHANS_EVERY_S:
+            self._orphans_swept = now
+            sweep_orphans(self.store, grace_s=self.settings.orphan_grace_s)
         if now - self._callbacks_polled > CALLBACKS_EVERY_S:
             self._callbacks_polled = now
             with self.store.sessionmaker() as session:

@@ -45,6 +45,7 @@ from indexer.pipeline.upgrade import run_upgrade, start_upgrade
 from indexer.serving.backends import resolve_backend
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
+from indexer.serving.leases import holder_gone_here, process_name
 from indexer.serving.model_switch import (
     SWITCHED,
     model_spec,
@@ -81,9 +82,10 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
 def _upgrade(args: argparse.Namespace, store: Store, progress: bool) -> int:
     """`reindex --background`: record the upgrade to --to (or resume the recorded one) and run it here."""
     served_spec = served_model(store) or model_spec(args.descriptor, args.precision, args.weights_dir)
+    owner = process_name()
     if args.to is not None:
         start_upgrade(store, model_spec(args.to, args.to_precision, args.to_weights_dir), served_spec,
-                      positives=args.positives, negatives=args.negatives, target_far=args.target_far)
+                      positives=args.positives, negatives=args.negatives, target_far=args.target_far, owner=owner)
     scoring = scoring_model_of(spec_descriptors(served_spec))
 
     def open_target(spec: dict[str, Any]) -> Identifier:
@@ -94,7 +96,8 @@ def _upgrade(args: argparse.Namespace, store: Store, progress: bool) -> int:
                                gv_rho=args.gv_rho, query_max_side=args.query_max_side,
                                similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
 
-    record, _ = run_upgrade(store, open_target, served_scoring_model=scoring, progress=progress)
+    record, _ = run_upgrade(store, open_target, owner=owner, holder_gone=holder_gone_here,
+                            served_scoring_model=scoring, progress=progress)
     print(json.dumps(upgrade_summary(record), indent=2))
     return 0 if record["status"] == SWITCHED else 1
 

@@ -5,7 +5,9 @@ the service takes requests, and each kind is counted in the log.
   crash in an older version, or deleting a surface's last photo, leaves one; it is removed
   (its label is free again) unless a queued bulk job still means to enroll into it;
 - photo files no image row references (a crash between a delete's commit and its unlink, or
-  between a photo's write and its commit), and stray temporary files of interrupted durable writes;
+  between a photo's write and its commit) once older than the grace age (`orphan_grace_s`: a
+  younger one may be another process's photo not yet committed), and stray temporary files of
+  interrupted durable writes;
 - permissions wider than the owner's: the data dir becomes 0700, the SQLite files and the index
   files 0600.
 """
@@ -36,12 +38,13 @@ def remove_empty_surfaces(store: Store) -> list[str]:
     return [r[1] for r in rows]
 
 
-def sweep(store: Store) -> dict[str, int]:
-    """Run every start-up clean-up; returns the counts (all logged)."""
+def sweep(store: Store, *, grace_s: float) -> dict[str, int]:
+    """Run every start-up clean-up (`grace_s`: the age an orphan photo file must reach before it
+    is removed); returns the counts (all logged)."""
     counts = {"permissions_fixed": len(store.restrict_permissions())}
     labels = remove_empty_surfaces(store)
     counts["empty_surfaces"] = len(labels)
-    counts.update(sweep_orphans(store))
+    counts.update(sweep_orphans(store, grace_s=grace_s))
     if labels:
         log.warning("removed %d surfaces without photos: %s", len(labels), ", ".join(labels[:20]))
     log.info("start-up sweep: %s", ", ".join(f"{k} {v}" for k, v in counts.items()))

@@ -3,12 +3,16 @@
 One file may back the image rows of several surfaces (same bytes), so a file is removed only
 after the commit that deleted its last row, and only when no row references it any more
 (`remove_unreferenced`). A crash between that commit and the unlink leaves an orphan file;
-`sweep_orphans` removes those (and stray temporary files of interrupted writes) on start.
+`sweep_orphans` removes those (and stray temporary files of interrupted writes) on start and in
+the periodic housekeeping. A file written and not yet committed looks the same, so only orphans
+older than a grace age go: the writes of other processes on the same data dir are never in it.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import time
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -41,9 +45,14 @@ def photo_extension(data: bytes) -> str:
 
 
 def _write_once(path: Path, data: bytes) -> None:
-    """Store a content-addressed file durably; skipped when it is already there."""
+    """Store a content-addressed file durably; when it is already there, only its modification
+    time is renewed, so that a sweep sees a file a write is about to commit as young."""
     if path.exists() and path.stat().st_size == len(data):
-        return
+        try:
+            os.utime(path)
+            return
+        except FileNotFoundError:  # swept meanwhile: write it again
+            pass
     write_durable(path, data)
 
 
@@ -96,24 +105,34 @@ def remove_unreferenced(store: Store, paths: Iterable[str | None]) -> int:
     return removed
 
 
-def sweep_orphans(store: Store) -> dict[str, int]:
+def sweep_orphans(store: Store, *, grace_s: float) -> dict[str, int]:
     """Remove photo files no image row references and stray temporary files of interrupted
-    writes (under the data dir and beside the index); returns the counts removed."""
+    writes (under the data dir and beside the index); returns the counts. An unreferenced file
+    modified less than `grace_s` ago is kept (`orphans_kept_young`): it may be a photo another
+    process has written and not committed yet."""
     images = store.data_dir / IMAGES_DIR
-    referenced = referenced_paths(store)
-    orphans = 0
+    referenced = referenced_paths(store)  # read before the files are listed: a later commit's file is young
+    cutoff = time.time() - grace_s
+    orphans = young = 0
     if images.is_dir():
         for path in images.rglob("*"):
-            if path.is_file() and not path.name.startswith("."):
-                relative = path.relative_to(store.data_dir).as_posix()
-                if relative not in referenced:
-                    path.unlink(missing_ok=True)
-                    orphans += 1
+            if path.name.startswith(".") or path.relative_to(store.data_dir).as_posix() in referenced:
+                continue
+            try:
+                if not path.is_file():
+                    continue
+                if path.stat().st_mtime > cutoff:
+                    young += 1
+                    continue
+                path.unlink()
+                orphans += 1
+            except FileNotFoundError:
+                pass
     folders = {store.data_dir.resolve(), store.index_path.parent.resolve()}
     stray = {p for folder in folders for p in stray_temporaries(folder)}
     for path in stray:
         path.unlink(missing_ok=True)
-    counts = {"orphan_photo_files": orphans, "temporary_files": len(stray)}
+    counts = {"orphan_photo_files": orphans, "orphans_kept_young": young, "temporary_files": len(stray)}
     if orphans or stray:
         log.info("removed %d orphan photo files and %d temporary files", orphans, len(stray))
     return counts

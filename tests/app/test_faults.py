@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks.faults import run_disk_full, run_index_damage, run_kills
+from benchmarks.faults import SERVER_ENV, run_disk_full, run_index_damage, run_kills
 from tests.app.conftest import ENROLLED, copy_prepared, split
 from tests.support.server import Server
 
@@ -20,7 +20,7 @@ def photos(synth_crops):
 
 def test_sigkills_under_mixed_load_lose_no_acknowledged_write(vocabulary_template, photos, tmp_path):
     prepared = copy_prepared(vocabulary_template, tmp_path / "data")
-    server = Server(prepared.data_dir, {"BARKID_JOB_POLL_SECONDS": "0.2"})
+    server = Server(prepared.data_dir, SERVER_ENV)
     try:
         report = run_kills(server, prepared, photos, KILLS, seed=1, load_seconds=(1.0, 3.0), progress=print)
     finally:

@@ -10,6 +10,7 @@ import sqlite3
 import stat
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -77,6 +78,8 @@ def test_a_restart_sweeps_what_a_crash_left_and_makes_the_files_private(server, 
     orphan = data_dir / "images" / "ee" / ("ee" * 32 + ".jpg")
     orphan.parent.mkdir(parents=True, exist_ok=True)
     orphan.write_bytes(b"\xff\xd8\xff left by a crash")
+    two_hours_ago = time.time() - 7200  # older than the grace age: no process is still writing it
+    os.utime(orphan, (two_hours_ago, two_hours_ago))
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()
     temporary = data_dir / f".barkid.bow.faiss.{gone.pid}-0123abcd.tmp"

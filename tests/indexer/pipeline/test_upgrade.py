@@ -61,7 +61,7 @@ def test_an_upgrade_to_the_served_model_under_another_name_is_refused_before_it_
     store, _ = served
     folders = {"positives": [tmp_path / "positives"], "negatives": [tmp_path / "negatives"]}
     with pytest.raises(UpgradeConflict, match="the model served now"):
-        start_upgrade(store, model_spec("sift+deepbark"), model_spec("auto"), **folders)
+        start_upgrade(store, model_spec("sift+deepbark"), model_spec("auto"), owner="host:1:0", **folders)
     with pytest.raises(UpgradeConflict, match="the model served now"):
-        start_upgrade(store, model_spec("sift", "fp32"), model_spec("sift"), **folders)  # SIFT has no precision
+        start_upgrade(store, model_spec("sift", "fp32"), model_spec("sift"), owner="host:1:0", **folders)  # SIFT has no precision
     assert upgrade_record(store) is None  # nothing recorded

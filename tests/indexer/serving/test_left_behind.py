@@ -11,6 +11,7 @@ import sqlite3
 import stat
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from indexer.serving.enrollment import NewSurface
 from indexer.serving.errors import AlreadyExists, StorageFull
 from indexer.serving.housekeeping import remove_empty_surfaces, sweep
 from indexer.serving.identifier import Identifier
+from indexer.serving.photo_files import store_photo, sweep_orphans
 from indexer.serving.storage_full import is_storage_full
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
@@ -172,6 +174,10 @@ def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifi
     orphan = store.data_dir / "images" / "ab" / ("ab" * 32 + ".jpg")  # a crash between commit and unlink
     orphan.parent.mkdir(parents=True)
     orphan.write_bytes(b"\xff\xd8\xff orphan")
+    two_hours_ago = time.time() - 7200
+    os.utime(orphan, (two_hours_ago, two_hours_ago))
+    young = store.data_dir / "images" / "ab" / ("ab" * 31 + "cd.jpg")  # written, its row not committed yet
+    young.write_bytes(b"\xff\xd8\xff in progress")
     stray = store.data_dir / "images" / "ab" / f".{orphan.name}.{dead_pid()}-0badc0de.tmp"
     stray.write_bytes(b"half a photo")
     stray_index = store.index_path.with_name(f".{store.index_path.name}.{dead_pid()}-12345678.tmp")
@@ -179,10 +185,12 @@ def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifi
     in_progress = store.data_dir / "images" / "ab" / f".{orphan.name}.{os.getpid()}-feedf00d.tmp"
     in_progress.write_bytes(b"a write of a live process")
 
-    counts = sweep(store)
+    counts = sweep(store, grace_s=3600)
     assert counts["orphan_photo_files"] == 1 and counts["temporary_files"] == 2
+    assert counts["orphans_kept_young"] == 1
     assert not orphan.exists() and not stray.exists() and not stray_index.exists()
     assert in_progress.exists()  # its writer is alive
+    assert young.exists()  # younger than the grace age: perhaps another process's photo in progress
     assert (store.data_dir / referenced).exists()
     assert identifier.sync.index.ids() == {image_id}
 
@@ -225,7 +233,7 @@ def test_the_sweep_makes_the_database_and_index_files_private(identifier, bench)
         os.chmod(path, 0o644)
     os.chmod(store.data_dir, 0o755)
 
-    assert sweep(store)["permissions_fixed"] >= len(wide) + 1
+    assert sweep(store, grace_s=3600)["permissions_fixed"] >= len(wide) + 1
     assert stat.S_IMODE(store.data_dir.stat().st_mode) == 0o700
     for path in wide + [p for p in (store.data_dir / "barkid.sqlite-wal", store.data_dir / "barkid.sqlite-shm")
                         if p.exists()]:
@@ -293,3 +301,23 @@ def test_an_index_save_on_a_full_disk_undoes_the_photo_and_keeps_the_previous_in
             assert identifier.sync.ensure_consistent().reason == "ok"  # the saved file matches the database
         finally:
             store.dispose()
+
+
+def test_an_orphan_kept_as_young_is_swept_once_older_than_the_grace_age(identifier, bench):
+    store = identifier.store
+    orphan = store.data_dir / "images" / "ba" / ("ba" * 32 + ".jpg")
+    orphan.parent.mkdir(parents=True)
+    orphan.write_bytes(b"\xff\xd8\xff never committed")
+    assert sweep_orphans(store, grace_s=3600)["orphans_kept_young"] == 1 and orphan.exists()
+    two_hours_ago = time.time() - 7200
+    os.utime(orphan, (two_hours_ago, two_hours_ago))
+    assert sweep_orphans(store, grace_s=3600)["orphan_photo_files"] == 1 and not orphan.exists()
+
+
+def test_writing_a_photo_whose_file_is_already_there_renews_its_age(bench, tmp_path):
+    data = bench.photos[0].read_bytes()
+    relative = store_photo(tmp_path, "ac" * 32, data)
+    two_hours_ago = time.time() - 7200
+    os.utime(tmp_path / relative, (two_hours_ago, two_hours_ago))
+    assert store_photo(tmp_path, "ac" * 32, data) == relative  # the bytes are not written again,
+    assert (tmp_path / relative).stat().st_mtime > time.time() - 60  # but a sweep now sees a young file
