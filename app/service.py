@@ -80,6 +80,7 @@ class Service:
         self.bulk.start()
 
     def close(self) -> None:
+        self.upgrades.close()
         if self._identifier is not None:
             try:
                 self._identifier.flush()

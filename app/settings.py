@@ -144,8 +144,8 @@ class Settings(BaseSettings):
     job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
     job_lease_seconds: float = Field(
         30.0, ge=1, le=3600,
-        description="How long a bulk job's lease lasts unrenewed: a process that dies with a job lets "
-                    "another take it over this long after its last heartbeat (renewed every third of it).",
+        description="How long the lease of a bulk job or a model upgrade lasts unrenewed: a process that dies "
+                    "with one lets another take it over this long after its last heartbeat (renewed every third of it).",
     )
     signature_slots: int = Field(
         default_factory=lambda: os.cpu_count() or 1, ge=1,
