@@ -189,6 +189,13 @@ def measure(data_dir: Path, url: str, key: str, photos: list[bytes], processes: 
     return result
 
 
+def named_root(value: object) -> str:
+    """An argument as text, a path under $BARKID_DATA_ROOT written under that name."""
+    root = os.environ.get("BARKID_DATA_ROOT")
+    text = str(value)
+    return "$BARKID_DATA_ROOT" + text[len(root.rstrip("/")):] if root and text.startswith(root.rstrip("/")) else text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--source", type=Path, required=True, help="the enrolled registry's data dir (SQLite)")
@@ -227,7 +234,7 @@ def main() -> None:
     finally:
         postgres.stop()
     (args.work / "throughput.json").write_text(json.dumps(
-        {"machine": machine(), "photos": enrolled, "args": {k: str(v) for k, v in vars(args).items()},
+        {"machine": machine(), "photos": enrolled, "args": {k: named_root(v) for k, v in vars(args).items()},
          "runs": runs}, indent=2))
     one = [r["per_s"] for r in runs if r["processes"] == 1]
     two = [r["per_s"] for r in runs if r["processes"] == 2]

@@ -4,20 +4,14 @@ answering with the old model, one switch, rollback, and a job resumed after the 
 
 from __future__ import annotations
 
-import shutil
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from indexer.pipeline.demo import demo_signature_conf
-from indexer.pipeline.enroll import train_vocabulary_from
-from indexer.pipeline.photos import discover_photos
-from indexer.serving.backends import resolve_backend
-from indexer.serving.vocabularies import save_vocabulary
-from indexer.store.database import Store
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, VOCABULARY_K, Server, assert_problem, photos_of, split
+from tests.support.model_upgrade import calibration_folders, enroll_forest, store_vocabulary
 
 ENROLLED_PHOTOS = 6  # per surface: a tiny forest keeps the upgrade's recompute short
 NEW_MODEL = "rootsift"  # every photo read again: its own vocabulary, another descriptor
@@ -27,35 +21,18 @@ NEW_MODEL = "rootsift"  # every photo read again: its own vocabulary, another de
 def calibration_sets(prepared, synth_crops: Path) -> dict[str, list[str]]:
     """Folders inside the data directory: held-out photos of the enrolled surfaces (positives) and
     photos of never-enrolled surfaces (negatives)."""
-    root = prepared.data_dir / "calibration"
-    for name, photos in (("positives", [p for s in ENROLLED for p in split(synth_crops, s)[1]]),
-                         ("negatives", [p for s in NEVER_ENROLLED for p in photos_of(synth_crops, s)[:4]])):
-        (root / name).mkdir(parents=True)
-        for photo in photos:
-            shutil.copy(photo, root / name / photo.name)
-    return {"positives": ["calibration/positives"], "negatives": ["calibration/negatives"]}
+    return calibration_folders(prepared.data_dir, [p for s in ENROLLED for p in split(synth_crops, s)[1]],
+                               [p for s in NEVER_ENROLLED for p in photos_of(synth_crops, s)[:4]])
 
 
 @pytest.fixture(scope="module")
 def server(prepared, synth_crops):
     """A served forest of three surfaces, and a vocabulary of the new model stored beside the
     served model's (what `barkid index vocab --descriptor rootsift` leaves)."""
-    store = Store(None, prepared.data_dir)
-    backend = resolve_backend(NEW_MODEL)
-    conf = demo_signature_conf(backend.name)
-    items = [i for s in NEVER_ENROLLED for i in discover_photos(synth_crops / s, progress=False)]
-    save_vocabulary(store, train_vocabulary_from(items, backend, conf, k=VOCABULARY_K, progress=False),
-                    signature_conf=conf)
-    store.dispose()
+    store_vocabulary(None, prepared.data_dir, NEW_MODEL, [synth_crops / s for s in NEVER_ENROLLED], VOCABULARY_K)
     server = Server(prepared.data_dir).start()
-    with server.client(prepared.keys.enroll) as client:
-        for label in ENROLLED:
-            tree = client.post("/v1/trees", json={"external_ref": label.split("_")[0]})
-            assert tree.status_code == 201, tree.text
-            files = [("photos", (p.name, p.read_bytes(), "image/jpeg"))
-                     for p in split(synth_crops, label)[0][:ENROLLED_PHOTOS]]
-            surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label})
-            assert surface.status_code == 201, surface.text
+    enroll_forest(server, prepared.keys.enroll, {label: split(synth_crops, label)[0][:ENROLLED_PHOTOS]
+                                                  for label in ENROLLED})
     yield server
     server.stop()
 

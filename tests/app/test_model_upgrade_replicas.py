@@ -6,19 +6,11 @@ it over once the lease has run out and switches. A tiny gallery keeps the recomp
 from __future__ import annotations
 
 import json
-import shutil
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 
-from indexer.pipeline.demo import demo_signature_conf
-from indexer.pipeline.enroll import train_vocabulary_from
-from indexer.pipeline.photos import discover_photos
-from indexer.serving.backends import resolve_backend
-from indexer.serving.vocabularies import save_vocabulary
-from indexer.store.database import Store
 from tests.app.conftest import (
     ENROLLED,
     NEVER_ENROLLED,
@@ -30,6 +22,8 @@ from tests.app.conftest import (
     query_rows,
     split,
 )
+from tests.support.model_upgrade import calibration_folders, enroll_forest, store_vocabulary
+from tests.support.server import wait_until
 
 pytestmark = pytest.mark.parametrize("database_engine", ["postgres"], indirect=True, scope="module")
 
@@ -42,30 +36,16 @@ NEW_MODEL = "rootsift"
 def two(prepared, service_database_url, synth_crops: Path):
     """Two processes on one database, a forest of three surfaces enrolled through the first, a
     vocabulary of the new model stored, and calibration folders in the shared data dir."""
-    store = Store(service_database_url, prepared.data_dir)
-    backend = resolve_backend(NEW_MODEL)
-    conf = demo_signature_conf(backend.name)
-    items = [i for s in NEVER_ENROLLED for i in discover_photos(synth_crops / s, progress=False)]
-    save_vocabulary(store, train_vocabulary_from(items, backend, conf, k=VOCABULARY_K, progress=False),
-                    signature_conf=conf)
-    store.dispose()
-    root = prepared.data_dir / "calibration"
-    for name, photos in (("positives", [p for s in ENROLLED for p in split(synth_crops, s)[1]]),
-                         ("negatives", [p for s in NEVER_ENROLLED for p in photos_of(synth_crops, s)[:3]])):
-        (root / name).mkdir(parents=True)
-        for photo in photos:
-            shutil.copy(photo, root / name / photo.name)
+    store_vocabulary(service_database_url, prepared.data_dir, NEW_MODEL, [synth_crops / s for s in NEVER_ENROLLED],
+                     VOCABULARY_K)
+    calibration_folders(prepared.data_dir, [p for s in ENROLLED for p in split(synth_crops, s)[1]],
+                        [p for s in NEVER_ENROLLED for p in photos_of(synth_crops, s)[:3]])
     env = {**database_env(service_database_url), "BARKID_JOB_LEASE_SECONDS": str(LEASE_S)}
     servers = [Server(prepared.data_dir, extra_env=env) for _ in range(2)]
     with ThreadPoolExecutor(2) as pool:
         list(pool.map(lambda s: s.start(timeout=150), servers))
-    with servers[0].client(prepared.keys.enroll) as client:
-        for label in ENROLLED:
-            tree = client.post("/v1/trees", json={"external_ref": label.split("_")[0]}).json()["id"]
-            files = [("photos", (p.name, p.read_bytes(), "image/jpeg"))
-                     for p in split(synth_crops, label)[0][:PHOTOS_PER_SURFACE]]
-            answer = client.post(f"/v1/trees/{tree}/surfaces", files=files, data={"label": label})
-            assert answer.status_code == 201, answer.text
+    enroll_forest(servers[0], prepared.keys.enroll, {label: split(synth_crops, label)[0][:PHOTOS_PER_SURFACE]
+                                                      for label in ENROLLED})
     yield servers
     for server in servers:
         server.stop()
@@ -74,16 +54,6 @@ def two(prepared, service_database_url, synth_crops: Path):
 def stored_record(database: str) -> dict:
     (text,) = query_rows(database, "SELECT value FROM settings WHERE key = 'model_upgrade'")[0]
     return json.loads(text)
-
-
-def wait_until(condition, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, what
-        time.sleep(0.1)
 
 
 def test_an_upgrade_asked_of_two_processes_runs_once_refuses_a_rollback_and_survives_its_process(two, keys):

@@ -7,12 +7,12 @@ all stored, and ids only grow, across a delete too."""
 from __future__ import annotations
 
 import json
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
 from tests.app.conftest import ENROLLED, Server, database_env, photos_of, query_rows
+from tests.support.server import wait_until
 
 pytestmark = pytest.mark.parametrize("database_engine", ["postgres"], indirect=True, scope="module")
 
@@ -44,16 +44,6 @@ def jobs(database: str, job_ids: list[int]) -> dict[int, tuple[str, str | None, 
     """job id -> (status, lease owner, params)."""
     rows = query_rows(database, "SELECT id, status, lease_owner, params FROM enrollment_jobs")
     return {i: (s, o, p if isinstance(p, dict) else json.loads(p)) for i, s, o, p in rows if i in job_ids}
-
-
-def wait_until(condition, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, what
-        time.sleep(0.1)
 
 
 def test_jobs_are_worked_once_and_a_killed_processs_job_is_finished_by_another(replicas, keys, synth_crops):

@@ -103,3 +103,14 @@ def assert_problem(answer: httpx.Response, status: int, *words: str, type: str |
     for word in words:
         assert word in body["detail"], body["detail"]
     return body
+
+
+def wait_until(condition, timeout: float, what: str):
+    """Poll `condition` every 0.1 s until it returns something true (returned), or fail with `what`."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        assert time.monotonic() < deadline, what
+        time.sleep(0.1)
