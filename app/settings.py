@@ -144,8 +144,8 @@ class Settings(BaseSettings):
     job_poll_seconds: float = Field(0.5, gt=0, description="How often the enrollment worker looks for queued jobs.")
     job_lease_seconds: float = Field(
         30.0, ge=1, le=3600,
-        description="How long a bulk job's lease lasts unrenewed: a process that dies with a job lets "
-                    "another take it over this long after its last heartbeat (renewed every third of it).",
+        description="How long the lease of a bulk job or a model upgrade lasts unrenewed: a process that dies "
+                    "with one lets another take it over this long after its last heartbeat (renewed every third of it).",
     )
     signature_slots: int = Field(
         default_factory=lambda: os.cpu_count() or 1, ge=1,
@@ -162,6 +162,12 @@ class Settings(BaseSettings):
     idempotency_lease_s: int = Field(
         600, ge=1, description="How long an unanswered first request blocks its Idempotency-Key (409 to a retry); "
         "after it the key is taken as abandoned (its process died) and a retry is carried out."
+    )
+    orphan_grace_s: float = Field(
+        3600, ge=0, le=7 * 24 * 3600,
+        description="Age (seconds) an upload folder no job names, or a photo file no row references, must reach "
+                    "before it is removed: younger ones may be another process's write in progress, and are swept "
+                    "by a later start or the hourly housekeeping (0: at once, for a single process).",
     )
     keep_failed_photos_hours: float = Field(
         168, ge=0, description="How long the photos of failed or cancelled bulk items are kept for a retry "
