@@ -10,9 +10,9 @@ lost connection and on 429 / 502 / 503 / 504 (after `Retry-After`); each logical
 one `Idempotency-Key`, the same on every retry, so that a retried write is applied once.
 
 Exit codes: 0 done; 1 the service answered an error; 2 a usage error (bad flag, no key, no
-photos); 3 the service could not be reached; 4 answered but not a success (identify: novel or
-ambiguous; enroll/job --wait: the job failed, was cancelled or has failed photos); 130
-interrupted (Ctrl-C; a queued job goes on in the service).
+photos, more than 5 photos to identify); 3 the service could not be reached; 4 answered but not a
+success (identify: novel or ambiguous; enroll/job --wait: the job failed, was cancelled or has
+failed photos); 130 interrupted (Ctrl-C; a queued job goes on in the service).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import uuid
 import zipfile
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import httpx
 from tqdm import tqdm
@@ -42,6 +42,9 @@ RETRY_STATUSES = {429, 502, 503, 504}
 IN_FLIGHT = "idempotency-key-in-flight"  # 409: the same write is still being carried out
 RUNNING_JOB = {"queued", "running"}
 MAX_BACKOFF_S = 30.0
+# Photos of one surface in one identification: the endpoint's limit
+# (`indexer.serving.query_photos.MAX_QUERY_PHOTOS`, not imported: it would load numpy).
+MAX_PHOTOS = 5
 
 
 class ApiError(Exception):
@@ -108,11 +111,12 @@ class Client:
             time.sleep(_retry_after(response, attempt))
             attempt += 1
 
-    def identify(self, photo: Path, lat: float | None, lon: float | None, top_k: int | None) -> dict:
+    def identify(self, photos: Sequence[Path], lat: float | None, lon: float | None, top_k: int | None) -> dict:
+        """One answer for 1–`MAX_PHOTOS` photos of one surface (one `photo` field each)."""
         form = {name: str(value) for name, value in (("lat", lat), ("lon", lon), ("top_k", top_k))
                 if value is not None}
         return self.request("POST", "/v1/identify", data=form,
-                            files=lambda stack: {"photo": _upload(stack, photo)})
+                            files=lambda stack: [("photo", _upload(stack, photo)) for photo in photos])
 
     def find_or_create_tree(self, external_ref: str, **fields: Any) -> tuple[dict, bool]:
         """(tree, created): the tree with this external ref, created with `fields` when new."""
@@ -199,8 +203,11 @@ def _retry_after(response: httpx.Response, attempt: int) -> float:
 def _identify(client: Client, args: argparse.Namespace) -> int:
     if (args.lat is None) != (args.lon is None):
         return _usage("give both --lat and --lon, or neither")
-    if not args.photo.is_file():
-        return _usage(f"{args.photo}: no such file")
+    if not 1 <= len(args.photo) <= MAX_PHOTOS:
+        return _usage(f"1 to {MAX_PHOTOS} photos of one surface, got {len(args.photo)}")
+    missing = [str(p) for p in args.photo if not p.is_file()]
+    if missing:
+        return _usage(f"{', '.join(missing)}: no such file")
     answer = client.identify(args.photo, args.lat, args.lon, args.top_k)
     if args.json:
         print(json.dumps(answer, indent=2))
@@ -299,8 +306,9 @@ def _parser() -> argparse.ArgumentParser:
                                      "read from BARKID_API_KEY. Exit codes: 0 done, 1 error answer, 2 usage, "
                                      "3 unreachable, 4 novel / ambiguous / failed photos.")
     commands = parser.add_subparsers(dest="command", required=True)
-    identify = commands.add_parser("identify", parents=[common], help="identify the tree of a bark photo")
-    identify.add_argument("photo", type=Path)
+    identify = commands.add_parser("identify", parents=[common],
+                                   help=f"identify the tree of a bark photo (or up to {MAX_PHOTOS} of one surface)")
+    identify.add_argument("photo", type=Path, nargs="+", help="photos of one surface, answered as one")
     identify.add_argument("--lat", type=float, help="where the photo was taken (WGS84, with --lon)")
     identify.add_argument("--lon", type=float)
     identify.add_argument("--top-k", type=int, help="trees to list (default: the service's)")

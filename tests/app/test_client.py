@@ -16,6 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from app import client as app_client
 from app.client import Client
 from tests.app.conftest import REPO, free_port, split
 
@@ -102,6 +103,27 @@ def test_identify_names_the_enrolled_tree_and_a_far_location_finds_none(server, 
     far = run_client(server, keys.identify, "identify", str(held_out), "--lat", "10", "--lon", "10", "--json")
     assert far.returncode == 4, far.stdout + far.stderr
     assert all(c["external_ref"] != "EL-tree-1" for c in json.loads(far.stdout)["candidates"])
+
+
+def test_identify_sends_several_photos_of_one_surface_as_one_answer(server, keys, synth_crops, enrolled):
+    assert enrolled[0].returncode == 0, enrolled[0].stderr
+    held_out = split(synth_crops, SURFACE)[1][:2]
+    both = run_client(server, keys.identify, "identify", *map(str, held_out), "--json")
+    assert both.returncode == 0, both.stdout + both.stderr
+    answer = json.loads(both.stdout)
+    assert answer["candidates"][0]["external_ref"] == "EL-tree-1"
+    assert len(answer["photos"]) == 2  # the service measured both photos of the one identification
+
+
+def test_identify_refuses_more_photos_than_the_endpoint_takes_or_a_missing_one(server, keys, synth_crops):
+    from indexer.serving.query_photos import MAX_QUERY_PHOTOS
+
+    assert MAX_QUERY_PHOTOS == app_client.MAX_PHOTOS
+    photo = split(synth_crops, SURFACE)[1][0]
+    too_many = run_client(server, keys.identify, "identify", *[str(photo)] * (MAX_QUERY_PHOTOS + 1))
+    assert too_many.returncode == 2 and f"1 to {MAX_QUERY_PHOTOS} photos" in too_many.stderr
+    missing = run_client(server, keys.identify, "identify", str(photo), str(photo.with_name("absent.jpg")))
+    assert missing.returncode == 2 and "absent.jpg: no such file" in missing.stderr
 
 
 def test_error_answers_print_the_problem_title_and_detail(server, keys, tmp_path):
