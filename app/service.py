@@ -28,6 +28,7 @@ from indexer.serving.housekeeping import sweep
 from indexer.serving.identifier import Identifier
 from indexer.serving.model_switch import model_spec, scoring_model_of, served_model, spec_descriptors
 from indexer.serving.photo_checks import PHOTO_LIMITS
+from indexer.serving.query_scale import parse_factors
 from indexer.store.database import Store, model_index_path
 
 log = logging.getLogger("barkid.app")
@@ -114,7 +115,7 @@ class Service:
             self._backends[key] = spec_descriptors(spec)
         backends = self._backends[key]
         own = spec == model_spec(self.settings.descriptor, self.settings.precision, self.settings.weights_dir)
-        return Identifier.open(
+        identifier = Identifier.open(
             self.store, backend=backends.backend, companion=backends.companion,
             index_path=None if own else model_index_path(self.store.index_path, scoring_model_of(backends)),
             candidates=self.settings.candidates, threshold=self.settings.threshold,
@@ -122,6 +123,8 @@ class Service:
             query_max_side=self.settings.query_max_side, gv_threads=self.settings.gv_threads,
             similarity_tolerance=self.settings.similarity_tolerance, prefilter=self.settings.prefilter,
             photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model)
+        identifier.query_rescale = parse_factors(self.settings.query_rescale)
+        return identifier
 
     def adopt_identifier(self, spec: dict[str, Any], identifier: Identifier) -> None:
         """Serve `identifier` (of the model `spec`, opened by a model upgrade) from now on: one

@@ -31,6 +31,7 @@ from indexer.serving.defaults import (
     QUERY_MAX_SIDE,
 )
 from indexer.serving.query_photos import MAX_QUERY_PHOTOS
+from indexer.serving.query_scale import parse_factors
 from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
@@ -55,6 +56,13 @@ class Settings(BaseSettings):
         """BARKID_SIMILARITY_TOLERANCE=off (or none, null) turns the similarity check off."""
         if isinstance(value, str) and value.strip().lower() in ("off", "none", "null"):
             return None
+        return value
+
+    @field_validator("query_rescale")
+    @classmethod
+    def _check_rescale(cls, value: str) -> str:
+        """BARKID_QUERY_RESCALE: off, or factors `query_scale.parse_factors` takes."""
+        parse_factors(value)
         return value
 
     data_dir: Path = Field(Path("data"), description="Directory for the database, the FAISS index and uploads.")
@@ -126,6 +134,11 @@ class Settings(BaseSettings):
         "similarity", description="The transform the similarity check after GV fits to a photo's matches: "
         "similarity (the default), affine or homography (measured on oblique field photos: "
         "docs/eval/field_photos.md). A calibrated threshold applies only to the model it was calibrated with."
+    )
+    query_rescale: str = Field(
+        "off", description="When a query is answered novel, search its photos once more detected at these "
+        "multiples of the first pass's scale (comma-separated, each in [0.25, 2], e.g. '0.5,2': a photo taken "
+        "nearer or farther than the enrolled ones; docs/decisions/query-scale.md); off: one pass only."
     )
     photo_checks: bool = Field(
         True, description="Refuse a query photo that cannot be identified (too blurred, dark, bright, too few "

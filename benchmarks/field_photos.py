@@ -88,6 +88,18 @@ SWEEP: dict[str, tuple] = {
     "sweep occluded": (0.7, 0.85),
 }
 FAMILIES_ALL = ("elm", "redpine", "lenticel", "birch", "blocky")
+# What a lever changes in one run (`--levers`): the service's environment, or extra enrolled rows
+# (each enrolled photo also sent resized so that the service detects it at these multiples of
+# its own detection scale).
+LEVERS: dict[str, dict] = {
+    "served": {},
+    "rescale-2": {"env": {"BARKID_QUERY_RESCALE": "2"}},
+    "rescale-0.5": {"env": {"BARKID_QUERY_RESCALE": "0.5"}},
+    "rescale-both": {"env": {"BARKID_QUERY_RESCALE": "0.5,2"}},
+    "enrol-scales": {"enrol_scales": (0.5, 2.0)},
+    "affine": {"env": {"BARKID_CHECK_MODEL": "affine"}},
+    "homography": {"env": {"BARKID_CHECK_MODEL": "homography"}},
+}
 
 
 @dataclass(frozen=True)
@@ -113,9 +125,11 @@ def render(work: Path, args: argparse.Namespace) -> dict:
     from indexer.synth.cropped import Shot, render_cropped_surface
     from indexer.synth.field import FieldShot, render_field_surface
 
-    folder = work / "photos"
+    folder = photos_dir(work, args.px_scale)
     manifest_path = folder / "manifest.json"
-    key = {"seed": args.seed, "enrolled": args.enrolled, "novel": args.novel}
+    conditions = selected_conditions(args)
+    key = {"seed": args.seed, "enrolled": args.enrolled, "novel": args.novel, "px_scale": args.px_scale,
+           "conditions": conditions}
     if manifest_path.exists() and json.loads(manifest_path.read_text())["key"] == key:
         return json.loads(manifest_path.read_text())
     shutil.rmtree(folder, ignore_errors=True)
@@ -125,18 +139,21 @@ def render(work: Path, args: argparse.Namespace) -> dict:
         side = "left" if index % 2 == 0 else "right"
         other = "right" if side == "left" else "left"
         shots, names = [], []
+        px = {"px_scale": args.px_scale}
         if enrolled:
-            front = [FieldShot(Shot("standard", "front", pose)) for pose in (0, 1)]
-            views = [FieldShot(Shot("standard", "front", 4), yaw_deg=35.0), FieldShot(Shot("standard", "front", 5),
-                     yaw_deg=-35.0), FieldShot(Shot("standard", "front", 6), distance=2.0)]
+            front = [FieldShot(Shot("standard", "front", pose), **px) for pose in (0, 1)]
+            views = [FieldShot(Shot("standard", "front", 4), yaw_deg=35.0, **px),
+                     FieldShot(Shot("standard", "front", 5), yaw_deg=-35.0, **px),
+                     FieldShot(Shot("standard", "front", 6), distance=2.0, **px)]
             shots += front + views
             names += ["enrol_0", "enrol_1", "view_yaw35", "view_yaw-35", "view_far"]
-        for condition, (field, strengths) in CONDITIONS.items():
+        for condition in conditions:
+            field, strengths = CONDITIONS[condition]
             for strength in strengths:
-                shots.append(FieldShot(Shot("standard", side, 2), **{field: strength}))
+                shots.append(FieldShot(Shot("standard", side, 2), **{field: strength}, **px))
                 names.append(f"{condition.replace(' ', '-')}_{strength:g}")
                 if (condition, strength) in HARDEST:
-                    shots.append(FieldShot(Shot("standard", other, 3), **{field: strength}))
+                    shots.append(FieldShot(Shot("standard", other, 3), **{field: strength}, **px))
                     names.append(f"{condition.replace(' ', '-')}_{strength:g}_second")
         entry, photos = render_field_surface(args.seed, index, shots, families=FAMILIES_ALL)
         label = f"S{index:03d}"
@@ -157,6 +174,18 @@ def render(work: Path, args: argparse.Namespace) -> dict:
     manifest = {"key": key, "surfaces": surfaces, "vocabulary": str(train.relative_to(work))}
     manifest_path.write_text(json.dumps(manifest, indent=1))
     return manifest
+
+
+def photos_dir(work: Path, px_scale: float) -> Path:
+    """WORK/photos for the 15 px/cm photos, WORK/photos-px<scale> for `--px-scale`'s."""
+    return work / ("photos" if px_scale == 1 else f"photos-px{px_scale:g}")
+
+
+def selected_conditions(args: argparse.Namespace) -> list[str]:
+    """`--conditions` (always with "as rendered"), else every condition."""
+    if not args.conditions:
+        return list(CONDITIONS)
+    return ["as rendered"] + [c for c in args.conditions.split(",") if c != "as rendered"]
 
 
 def queries_of(manifest: dict, conditions: list[str], known: int | None = None,
@@ -190,7 +219,7 @@ def sweep_photos(work: Path, manifest: dict, known: int, never: int) -> list[Que
     queries = []
     for number, surface in enumerate(enrolled + novel):
         label = surface["label"]
-        base = decode_image((work / "photos" / label / f"{label}_as-rendered_0.jpg").read_bytes())
+        base = decode_image((photos_dir(work, 1) / label / f"{label}_as-rendered_0.jpg").read_bytes())
         rng = np.random.default_rng(number)
         for condition, strengths in SWEEP.items():
             for strength in strengths:
@@ -204,7 +233,7 @@ def sweep_photos(work: Path, manifest: dict, known: int, never: int) -> list[Que
                 else:
                     pixels = cv2.convertScaleAbs(base, alpha=strength)
                 name = f"{label}/{label}_{condition.replace(' ', '-')}_{strength:g}.jpg"
-                (work / "photos" / name).write_bytes(encode_jpeg(pixels, 92))
+                (photos_dir(work, 1) / name).write_bytes(encode_jpeg(pixels, 92))
                 queries.append(Query((name,), surface["tree"] if surface["enrolled"] else None, condition, strength))
     return queries
 
@@ -212,7 +241,7 @@ def sweep_photos(work: Path, manifest: dict, known: int, never: int) -> list[Que
 def sweep(args: argparse.Namespace) -> Path:
     """The SWEEP queries through one service (`--descriptors`' first), the photo checks off."""
     work = args.work
-    manifest = json.loads((work / "photos" / "manifest.json").read_text())
+    manifest = json.loads((photos_dir(work, 1) / "manifest.json").read_text())
     queries = sweep_photos(work, manifest, args.query_enrolled, args.query_novel)
     descriptor = args.descriptors.split(",")[0]
     one = run_descriptor(work, manifest, descriptor, queries, args)
@@ -222,8 +251,28 @@ def sweep(args: argparse.Namespace) -> Path:
     return path
 
 
-def enroll(api: httpx.Client, photos: Path, manifest: dict, views: bool) -> dict:
-    """One tree and one surface per enrolled surface; image id -> photo file."""
+def scaled_copy(data: bytes, factor: float) -> bytes | None:
+    """The photo resized so that the service's enrolment (SIFT's φ and working size) detects it at
+    `factor` × the scale it detects the photo itself at; None where the working size forbids it."""
+    import cv2
+
+    from indexer.core.imageio import decode_image, encode_jpeg
+    from indexer.core.keypoints import working_factor
+    from indexer.core.signatures import SIGNATURE_PRESETS
+
+    conf = SIGNATURE_PRESETS["sift"]
+    image = decode_image(data)
+    h, w = image.shape[:2]
+    resize = conf.phi * factor / working_factor(w, h, conf.phi, conf.max_side)
+    if working_factor(int(round(w * resize)), int(round(h * resize)), conf.phi, conf.max_side) > conf.phi + 1e-6:
+        return None
+    size = (int(round(w * resize)), int(round(h * resize)))
+    return encode_jpeg(cv2.resize(image, size, interpolation=cv2.INTER_AREA if resize < 1 else cv2.INTER_LINEAR), 95)
+
+
+def enroll(api: httpx.Client, photos: Path, manifest: dict, views: bool, scales: tuple = ()) -> dict:
+    """One tree and one surface per enrolled surface (with `scales`: each photo also as its
+    `scaled_copy` at each factor); image id -> photo file."""
     images = {}
     for surface in tqdm([s for s in manifest["surfaces"] if s["enrolled"]], desc="enroll", unit="surface"):
         tree = api.post("/v1/trees", json={"external_ref": surface["tree"]})
@@ -232,11 +281,15 @@ def enroll(api: httpx.Client, photos: Path, manifest: dict, views: bool) -> dict
         files = [("photos", (f"{surface['label']}_{n}.jpg",
                              (photos / surface["label"] / f"{surface['label']}_{n}.jpg").read_bytes(), "image/jpeg"))
                  for n in names]
+        for factor in scales:
+            copies = [(f"{name[:-4]}_x{factor:g}.jpg", scaled_copy(data, factor)) for _, (name, data, _) in files
+                      if "_x" not in name]
+            files += [("photos", (name, data, "image/jpeg")) for name, data in copies if data is not None]
         answer = api.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": surface["label"]})
         if answer.status_code != 201:
             raise RuntimeError(f"enrolling {surface['label']}: {answer.status_code} {answer.text}")
         for image in answer.json()["images"]:
-            images[image["id"]] = f"{surface['label']}/{image['file_name']}"
+            images[image["id"]] = f"{surface['label']}/{image['file_name'].split('_x')[0].removesuffix('.jpg')}.jpg"
     return images
 
 
@@ -256,13 +309,16 @@ def identify_all(api: httpx.Client, photos: Path, queries: list[Query], desc: st
                      "best_image": best["image_id"] if best else None,
                      "matches": [m["query"] + m["image"] for m in best["matches"]] if best else [],
                      "query_photo": best["query_photo"] if best else 0, "photos": body["photos"],
-                     "threshold": body["threshold"], "descriptor_model": body["descriptor_model"]})
+                     "threshold": body["threshold"], "descriptor_model": body["descriptor_model"],
+                     "rescaled": "rescale" in body.get("stages_ms", {})})
     return rows
 
 
-def run_descriptor(work: Path, manifest: dict, descriptor: str, queries: list[Query], args: argparse.Namespace) -> dict:
-    name = descriptor + (f"-{args.tag}" if args.tag else "")
-    out = work / name
+def run_descriptor(work: Path, manifest: dict, descriptor: str, queries: list[Query], args: argparse.Namespace,
+                   lever: str = "") -> dict:
+    """One service (`descriptor`, `lever` of LEVERS) in an empty data dir: enroll, identify."""
+    tag = "-".join(part for part in (args.tag, lever) if part)
+    out = work / (descriptor + (f"-{tag}" if tag else ""))
     shutil.rmtree(out, ignore_errors=True)
     data_dir = out / "data"
     data_dir.mkdir(parents=True)
@@ -274,34 +330,49 @@ def run_descriptor(work: Path, manifest: dict, descriptor: str, queries: list[Qu
         env["BARKID_SIMILARITY_TOLERANCE"] = args.similarity_tolerance
     if args.check_model:
         env["BARKID_CHECK_MODEL"] = args.check_model
+    env.update(LEVERS.get(lever, {}).get("env", {}))
     server = Server(data_dir, extra_env=env, extra_args=("--descriptor", descriptor))
     server.start(timeout=300)
-    photos = work / "photos"
+    photos = photos_dir(work, getattr(args, "px_scale", 1.0))
     try:
         with server.client(key, timeout=300) as api:
-            images = enroll(api, photos, manifest, args.enroll_views)
-            rows = identify_all(api, photos, queries, f"identify {descriptor}")
+            images = enroll(api, photos, manifest, args.enroll_views, LEVERS.get(lever, {}).get("enrol_scales", ()))
+            index = api.get("/readyz").json()
+            rows = identify_all(api, photos, queries, f"identify {descriptor} {tag}")
     finally:
         server.stop()
-    return {"descriptor": descriptor, "tag": args.tag, "images": images, "rows": rows}
+    return {"descriptor": descriptor, "tag": tag, "images": images, "rows": rows, "lever": lever,
+            "px_scale": getattr(args, "px_scale", 1.0), "enrolled_rows": len(images), "readyz": index,
+            "index_bytes": sum(f.stat().st_size for f in data_dir.glob("*.faiss*")),
+            "database_bytes": (data_dir / "barkid.sqlite").stat().st_size}
 
 
 def run(args: argparse.Namespace) -> Path:
+    """Every (px scale, lever, descriptor) of the arguments in one run, the same photos for each."""
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     before = machine()
-    manifest = render(work, args)
-    conditions = args.conditions.split(",") if args.conditions else list(CONDITIONS)
-    queries = queries_of(manifest, conditions, args.query_enrolled, args.query_novel)
-    for descriptor in args.descriptors.split(","):
-        one = run_descriptor(work, manifest, descriptor, queries, args)
-        result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-                               if k != "func"},
-                  "photo_size": [758, 225], "machine_before": before, "machine_after": machine(),
-                  "manifest": manifest, "runs": [one]}
-        path = work / f"result-{descriptor}{'-' + args.tag if args.tag else ''}.json"
-        path.write_text(json.dumps(result))
-        print(summary_line(one), flush=True)
+    levers = args.levers.split(",") if args.levers else [""]
+    unknown = [lever for lever in levers if lever and lever not in LEVERS]
+    if unknown:
+        raise SystemExit(f"unknown levers {unknown}; known: {', '.join(LEVERS)}")
+    scales = [float(v) for v in str(args.px_scale).split(",")]
+    for px_scale in scales:
+        one_scale = argparse.Namespace(**{**vars(args), "px_scale": px_scale})
+        if len(scales) > 1 or px_scale != 1:
+            one_scale.tag = "-".join(part for part in (args.tag, f"px{px_scale:g}") if part)
+        manifest = render(work, one_scale)
+        queries = queries_of(manifest, selected_conditions(args), args.query_enrolled, args.query_novel)
+        for lever in levers:
+            for descriptor in args.descriptors.split(","):
+                one = run_descriptor(work, manifest, descriptor, queries, one_scale, lever)
+                result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(one_scale).items()
+                                       if k != "func"},
+                          "photo_size": manifest["surfaces"][0]["shots"][0]["size"], "machine_before": before,
+                          "machine_after": machine(), "manifest": manifest, "runs": [one]}
+                path = work / f"result-{descriptor}{'-' + one['tag'] if one['tag'] else ''}.json"
+                path.write_text(json.dumps(result))
+                print(summary_line(one), flush=True)
     return work
 
 
@@ -322,7 +393,8 @@ def summary_line(run: dict) -> str:
     all_rates = rates(single)
     return (f"field_photos descriptor={run['descriptor']} right={all_rates['right']:.3f} "
             f"novel_ok={all_rates['novel_ok']:.3f} worst={worst[1][0]}:{worst[1][1]:g}={worst[0]:.3f} "
-            f"queries={len(run['rows'])} p50_ms={all_rates['p50_ms']:.0f}")
+            f"queries={len(run['rows'])} p50_ms={all_rates['p50_ms']:.0f} tag={run['tag']} "
+            f"rescaled={sum(r.get('rescaled', False) for r in run['rows'])} rows={run.get('enrolled_rows')}")
 
 
 def write_report(args: argparse.Namespace) -> None:
@@ -348,6 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     go.add_argument("--similarity-tolerance", default="")
     go.add_argument("--check-model", default="", help="similarity | affine | homography (BARKID_CHECK_MODEL)")
     go.add_argument("--tag", default="")
+    go.add_argument("--px-scale", default="1", help="pixels per side over the 15 px/cm photo, e.g. 1,3.2: "
+                    "3.2 = a phone's pixel count, brought down by the service's working size")
+    go.add_argument("--levers", default="", help=f"comma-separated, each its own service: {', '.join(LEVERS)}")
     go.set_defaults(func=run)
     more = commands.add_parser("sweep", parents=[], help="degradations beyond a phone's, for the photo checks")
     more.add_argument("--work", type=Path, default=Path(os.environ.get("BARKID_DATA_ROOT", "data")) / "field_photos")

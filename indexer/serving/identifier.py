@@ -64,6 +64,7 @@ from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.photo_checks import PhotoLimits, check_photo, measure_photo
 from indexer.serving.prefilter import PREFILTERS, VotePrefilter
 from indexer.serving.query_photos import MAX_QUERY_PHOTOS, QueryPhoto, QuerySignature
+from indexer.serving.query_scale import second_look
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex
 from indexer.serving.results import IdentifyResult
@@ -145,6 +146,7 @@ class Identifier:
         if check_model not in CHECK_MODELS:
             raise ValueError(f"check_model must be one of {', '.join(CHECK_MODELS)}, got {check_model!r}")
         self.check_model = check_model  # the transform the similarity check fits
+        self.query_rescale: tuple[float, ...] = ()  # `query_scale.parse_factors`; (): one pass only
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -399,7 +401,9 @@ class Identifier:
             queries.append(QuerySignature(signature, companion, spatial_neighbours(signature.keypoints, self.gv_alpha),
                                           photo_size(image), measures))
         timer.lap("signature")
-        return self.search_signatures(queries, timer, top_k=top_k, lat=lat, lon=lon, radius_km=radius_km)
+        first = self.search_signatures(queries, timer, top_k=top_k, lat=lat, lon=lon, radius_km=radius_km)
+        return second_look(self, photos, images, queries, first, timer, top_k=top_k, lat=lat, lon=lon,
+                           radius_km=radius_km)  # a novel answer: once more at other scales (query_scale)
 
     def search_signature(self, signature: Signature, companion: Signature | None, query_neighbours: np.ndarray,
                          query_size: tuple[int, int], timer: StageTimer, *, top_k: int = DEFAULT_TOP_K,

@@ -11,6 +11,10 @@ bringing the brightness back with the noise), JPEG quality, part of the photo hi
 something in front of the bark (`occluded`) or showing the scene beside the trunk
 (`out_of_frame`). The bark is planar here: a trunk's curvature changes the light
 (`shot_radiance`) but not the geometry of the warp.
+
+`px_scale` renders the same view with that many times the pixels on each side (a phone's pixel
+count: the service's working-size step then brings the photo down as it does a 12 MP photo);
+the blur lengths stay those of the 15 px/cm photo, scaled with it.
 """
 
 from __future__ import annotations
@@ -48,21 +52,25 @@ class FieldShot:
     jpeg_quality: int = 92
     occluded: float = 0.0
     out_of_frame: float = 0.0
+    px_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.roll_deg % 90:
             raise ValueError(f"roll_deg must be a multiple of 90, got {self.roll_deg}")
-        if not (0 < self.distance and 0 < self.light <= 1 and 0 <= self.occluded < 1 and 0 <= self.out_of_frame < 1):
-            raise ValueError(f"distance > 0, light in (0, 1], occluded and out_of_frame in [0, 1) needed: {self}")
+        if not (0 < self.distance and 0 < self.light <= 1 and 0 <= self.occluded < 1 and 0 <= self.out_of_frame < 1
+                and 0 < self.px_scale):
+            raise ValueError(f"distance > 0, light in (0, 1], occluded and out_of_frame in [0, 1), px_scale > 0 "
+                             f"needed: {self}")
 
 
 def field_homography(shot: FieldShot, shape: tuple[int, int], jitter: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
     """Relief (shape (H, W) R px) -> photo homography (3, 3) of a pinhole camera looking at the
     relief's centre (+ `jitter` (2,) cm) from FIELD_DISTANCE_CM × distance, turned by yaw about
     the bark's vertical axis and pitch about its horizontal one; photo size (w, h) = the window's
-    at 15 px/cm (the enrolled photos' size)."""
-    k, f = float(R_PX_PER_CM), NOMINAL_PHOTO_PX_PER_CM * FIELD_DISTANCE_CM
-    out = (int(round(WINDOW_CM[0] * NOMINAL_PHOTO_PX_PER_CM)), int(round(WINDOW_CM[1] * NOMINAL_PHOTO_PX_PER_CM)))
+    at 15 px/cm (the enrolled photos' size) × `px_scale`."""
+    px_per_cm = NOMINAL_PHOTO_PX_PER_CM * shot.px_scale
+    k, f = float(R_PX_PER_CM), px_per_cm * FIELD_DISTANCE_CM
+    out = (int(round(WINDOW_CM[0] * px_per_cm)), int(round(WINDOW_CM[1] * px_per_cm)))
     to_cm = np.array([[1 / k, 0, -(shape[1] - 1) / (2 * k) - jitter[0]],
                       [0, 1 / k, -(shape[0] - 1) / (2 * k) - jitter[1]], [0, 0, 1]])
     yaw, pitch = math.radians(shot.yaw_deg), math.radians(shot.pitch_deg)
@@ -146,9 +154,10 @@ def render_field_surface(seed: int, index: int, shots: list[FieldShot], *,
                 lit[shot] = radiance
         jitter = shot_rng.normal(0, 0.4, 2)
         homography, out = field_homography(field, relief.height.shape, jitter)
-        source, _ = optics_in_r(radiance, k / (NOMINAL_PHOTO_PX_PER_CM / field.distance), 1.0, shot_rng)
+        scale = field.px_scale
+        source, _ = optics_in_r(radiance, k / (NOMINAL_PHOTO_PX_PER_CM * scale / field.distance), scale, shot_rng)
         photo = cv2.warpPerspective(source, homography, out, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        photo = blur_photo(photo, field.defocus_px, field.motion_px, shot_rng)
+        photo = blur_photo(photo, field.defocus_px * scale, field.motion_px * scale, shot_rng)
         exposure = auto_exposure(radiance, radiance) * math.exp(shot_rng.normal(0, 0.04))
         pixels = sensor(photo, exposure * field.light, shot_rng)
         if field.light < 1:  # the phone's gain: brightness back, noise with it (the encoding is √)
@@ -160,6 +169,6 @@ def render_field_surface(seed: int, index: int, shots: list[FieldShot], *,
         entries.append({"number": number, "shot": shot.name, "yaw_deg": field.yaw_deg, "pitch_deg": field.pitch_deg,
                         "roll_deg": field.roll_deg, "distance": field.distance, "defocus_px": field.defocus_px,
                         "motion_px": field.motion_px, "light": field.light, "jpeg_quality": field.jpeg_quality,
-                        "occluded": field.occluded, "out_of_frame": field.out_of_frame,
+                        "occluded": field.occluded, "out_of_frame": field.out_of_frame, "px_scale": scale,
                         "size": [int(pixels.shape[1]), int(pixels.shape[0])]})
     return {"index": index, "seed": seed, "family": family, "photos": entries}, photos

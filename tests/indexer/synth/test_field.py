@@ -57,3 +57,19 @@ def test_the_same_surface_is_the_same_bark_in_every_shot_and_degradations_change
 def test_a_roll_that_is_not_a_quarter_turn_is_refused():
     with pytest.raises(ValueError, match="multiple of 90"):
         FieldShot(SIDE, roll_deg=45)
+
+
+def test_a_phone_pixel_count_renders_the_same_view_with_more_pixels():
+    import cv2
+
+    _, (small, large) = render_field_surface(0, 2, [FieldShot(SIDE), FieldShot(SIDE, px_scale=3.0)])
+    small_px, large_px = decode_image(small).astype(np.float32), decode_image(large)
+    assert large_px.shape == (675, 2272, 3)
+    reduced = cv2.resize(large_px, (758, 225), interpolation=cv2.INTER_AREA).astype(np.float32)
+    grey_small, grey_reduced = small_px.mean(axis=2), reduced.mean(axis=2)
+    # the same bark in the same place: the two views correlate far above two unrelated crops
+    same = np.corrcoef(grey_small.ravel(), grey_reduced.ravel())[0, 1]
+    shifted = np.corrcoef(grey_small[:, :-80].ravel(), grey_reduced[:, 80:].ravel())[0, 1]
+    assert same > 0.6 and same > shifted + 0.3
+    with pytest.raises(ValueError, match="px_scale"):
+        FieldShot(SIDE, px_scale=0.0)
