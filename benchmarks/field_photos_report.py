@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.field_photos import CONDITIONS, HARDEST, SWEEP, rates, strength_label
+from benchmarks.field_photos import CONDITIONS, HARDEST, SWEEP, photos_dir, rates, strength_label
 
 MEASURES = ("sharpness", "brightness", "clipped", "keypoints", "coverage")
 
@@ -148,8 +148,9 @@ def pictures(run: dict, work: Path, out: Path) -> list[Path]:
         if not group:
             continue
         row = next((r for r in group if r["outcome"] == "right"), group[0])
-        query = cv2.imread(str(work / "photos" / row["files"][0]))[:, :, ::-1]
-        match = (cv2.imread(str(work / "photos" / run["images"][str(row["best_image"])]))[:, :, ::-1]
+        photos = photos_dir(work, run.get("px_scale", 1.0))
+        query = cv2.imread(str(photos / row["files"][0]))[:, :, ::-1]
+        match = (cv2.imread(str(photos / run["images"][str(row["best_image"])]))[:, :, ::-1]
                  if row["best_image"] is not None else np.zeros_like(query))
         fig, axes = plt.subplots(2, 1, figsize=(7.6, 5.2), dpi=60)
         axes[0].imshow(query)
@@ -165,7 +166,8 @@ def pictures(run: dict, work: Path, out: Path) -> list[Path]:
             fig.add_artist(ConnectionPatch(xyA=(m[0], m[1]), coordsA=axes[0].transData, xyB=(m[2], m[3]),
                                            coordsB=axes[1].transData, color="#ffd400", linewidth=0.5, alpha=0.7))
         fig.tight_layout()
-        path = out / f"{condition.replace(' ', '_')}.png"
+        suffix = "" if run.get("px_scale", 1.0) == 1 else f"_px{run['px_scale']:g}"
+        path = out / f"{condition.replace(' ', '_')}{suffix}{'_' + run['lever'] if run.get('lever') not in (None, '', 'served') else ''}.png"
         fig.savefig(path)
         plt.close(fig)
         from PIL import Image  # matplotlib's own dependency: 256 colours keep the PNG small
