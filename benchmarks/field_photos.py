@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/field_photos.py run [--work DIR] [--enrolled 16] [--novel 6]
                      [--descriptors auto,sift] [--query-enrolled N] [--query-novel N] [--k 256] [--seed 31] [--conditions yaw,pitch,...]
                      [--enroll-views] [--similarity-tolerance T|off] [--check-model M] [--tag NAME]
+                     [--px-scale 1,3.2] [--levers served,rescale-both,enrol-scales,...]
     .venv/bin/python benchmarks/field_photos.py sweep [--work DIR] [--query-enrolled 8] [--query-novel 2]
     .venv/bin/python benchmarks/field_photos.py report RESULT.json [RESULT.json ...] --out docs/eval
 
@@ -24,6 +25,11 @@ One run:
    (`--query-enrolled` / `--query-novel`: the queries of the first N surfaces only); writes
    WORK/result-<descriptor>[-tag].json.
    The threshold is the default (no calibration), as a new deployment serves.
+   `--px-scale` renders every photo with that many times the pixels on each side (3.2: a
+   phone's pixel count, which the service's working size brings down as it does a 12 MP
+   photo); several scales and several `--levers` (LEVERS: the service's environment, or extra
+   enrolled rows at other scales) run in one run, one service each, on the same photos, each
+   writing WORK/result-<descriptor>-<tag>.json.
 
 `sweep` degrades each surface's as-rendered query beyond what a phone produces (defocus 8/12/16
 px, motion 30/45 px, exposure 1/8–1/32 without the gain and 2–4× with clipping, 70/85 %
