@@ -32,7 +32,7 @@ ERRORS = problems(400, 401, 413, 415, 422, 503, notes={
 def timings_summary(stages: dict[str, float]) -> dict[str, float]:
     """The indexer's fine stages folded into the API's four: signature, prefilter, rerank, total (ms)."""
     fold = {
-        "signature": ("decode", "signature"),
+        "signature": ("decode", "signature", "rescale"),  # rescale: a novel answer's second look
         "prefilter": ("geo_filter", "bow_search", "votes"),
         "rerank": ("load", "gv", "aggregate"),
     }
