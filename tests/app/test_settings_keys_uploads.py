@@ -52,6 +52,16 @@ def test_the_similarity_check_is_on_by_default_and_off_on_request(monkeypatch):
             Settings()
 
 
+def test_the_second_look_at_other_scales_is_off_by_default_and_bounded(monkeypatch):
+    assert Settings().query_rescale == "off"
+    monkeypatch.setenv("BARKID_QUERY_RESCALE", "0.5,2")
+    assert Settings().query_rescale == "0.5,2"
+    for bad in ("1", "4", "0.1", "near"):
+        monkeypatch.setenv("BARKID_QUERY_RESCALE", bad)
+        with pytest.raises(ValueError):
+            Settings()
+
+
 def test_roles_are_a_ladder():
     assert Role.identify < Role.enroll < Role.admin
     with pytest.raises(ValueError, match="valid roles"):
