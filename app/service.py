@@ -22,6 +22,7 @@ from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.backends import ServedDescriptors
+from indexer.serving.companion import CompanionPlan
 from indexer.serving.enrollment_jobs import active_job_count
 from indexer.serving.errors import NotReady
 from indexer.serving.housekeeping import sweep
@@ -121,7 +122,9 @@ class Service:
             radius_km=self.settings.radius_km, gv_alpha=self.settings.gv_alpha, gv_rho=self.settings.gv_rho,
             query_max_side=self.settings.query_max_side, gv_threads=self.settings.gv_threads,
             similarity_tolerance=self.settings.similarity_tolerance, prefilter=self.settings.prefilter,
-            photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model)
+            photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model,
+            companion_plan=CompanionPlan(self.settings.companion_keypoints, self.settings.companion_shortlist,
+                                         self.settings.companion_thread))
 
     def adopt_identifier(self, spec: dict[str, Any], identifier: Identifier) -> None:
         """Serve `identifier` (of the model `spec`, opened by a model upgrade) from now on: one

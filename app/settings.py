@@ -20,6 +20,9 @@ from starlette.requests import Request
 
 from indexer import MAX_IMAGE_PIXELS
 from indexer.serving.defaults import (
+    COMPANION_KEYPOINTS,
+    COMPANION_SHORTLIST,
+    COMPANION_THREAD,
     DEFAULT_CANDIDATES,
     DEFAULT_RADIUS_KM,
     DEFAULT_TOP_K,
@@ -49,10 +52,11 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="BARKID_", extra="ignore", frozen=True)
 
-    @field_validator("similarity_tolerance", mode="before")
+    @field_validator("similarity_tolerance", "companion_keypoints", "companion_shortlist", mode="before")
     @classmethod
     def _check_off(cls, value: object) -> object:
-        """BARKID_SIMILARITY_TOLERANCE=off (or none, null) turns the similarity check off."""
+        """BARKID_SIMILARITY_TOLERANCE=off (or none, null) turns the similarity check off; the
+        companion limits the same (off: all keypoints, every candidate)."""
         if isinstance(value, str) and value.strip().lower() in ("off", "none", "null"):
             return None
         return value
@@ -112,6 +116,20 @@ class Settings(BaseSettings):
         PREFILTER, description="Which enrolled photos GV sees: votes (every query descriptor's nearest enrolled "
         "descriptors vote for their photos; holds under another light among thousands of look-alike photos) or "
         "bow (the bag-of-words search; docs/decisions/registry-prefilter.md)."
+    )
+    companion_keypoints: int | None = Field(
+        COMPANION_KEYPOINTS, ge=1, le=100_000, description="A fusion's companion (sift+deepbark) describes only "
+        "the query's strongest this many keypoints; unset: all of them (docs/decisions/companion-cost.md). A "
+        "calibrated threshold applies only to the companion limits it was calibrated with."
+    )
+    companion_shortlist: int | None = Field(
+        COMPANION_SHORTLIST, ge=1, le=10_000, description="A fusion's companion verifies only the candidates "
+        "SIFT's geometric verification verified best, this many; unset: every candidate. A calibrated threshold "
+        "applies only to the companion limits it was calibrated with."
+    )
+    companion_thread: bool = Field(
+        COMPANION_THREAD, description="A fusion's companion describes the query on a thread of its own while "
+        "SIFT's pre-filter and geometric verification run (the same scores, sooner on a free core)."
     )
     gv_threads: int = Field(
         GV_THREADS, ge=1, le=64, description="Threads one identification's geometric verification runs its "

@@ -29,6 +29,9 @@ PRECISIONS = ("int8", "fp32")
 PATCH_SIZE = 64
 INPUT_NAME = "patches"
 OUTPUT_NAME = "descriptors"
+# Intra-op threads of a session when neither the caller nor BARKID_ONNX_THREADS names them: one,
+# so that a query's network leaves the other core to SIFT's search (docs/decisions/companion-cost.md).
+DEFAULT_THREADS = 1
 # The patches of a model whose export report does not record them (no "patches", or some keys missing).
 PATCHES_WHEN_UNRECORDED = {"mode": "oriented", "orientation": "structure", "detect_sigma": 0.0, "detect_contrast": 0.04,
                            "detect_normalise": "none"}
@@ -70,9 +73,11 @@ def sha256_of(path: Path) -> str:
 class OnnxDescriptor:
     """128-d descriptors of 64×64 grey patches from an exported ONNX model.
 
-    threads: onnxruntime intra-op threads (None: ``BARKID_ONNX_THREADS`` when set, else onnxruntime's
-    default, all cores). One thread also stops its spin-waiting, which only burns a core that
-    other processes of the machine (describing workers, a second service) need.
+    threads: onnxruntime intra-op threads (None: ``BARKID_ONNX_THREADS`` when set, else
+    `DEFAULT_THREADS`). One thread also stops its spin-waiting, which only burns a core that the
+    query's own SIFT search, or other processes of the machine, need: on the shared 2-core
+    machine one thread described 500 patches in half the time two did
+    (docs/decisions/companion-cost.md).
     chunk: patches per inference call, bounding memory for large inputs.
     model_id: "<name>-<precision>:<sha256[:12]>" of the file, stored with every signature.
     patches: how its input patches are cut, from the export report beside the file
@@ -101,10 +106,10 @@ class OnnxDescriptor:
             threads = int(os.environ["BARKID_ONNX_THREADS"])
             if threads < 1:
                 raise ValueError(f"BARKID_ONNX_THREADS must be at least 1, got {threads}")
-        if threads is not None:
-            options.intra_op_num_threads = threads
-            if threads == 1:
-                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.threads = DEFAULT_THREADS if threads is None else int(threads)
+        options.intra_op_num_threads = self.threads
+        if self.threads == 1:
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own exception types for a bad file

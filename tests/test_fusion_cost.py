@@ -1,11 +1,14 @@
-"""`benchmarks/fusion_cost.py` on a small fused database: both identifiers answer every query, the
-fusion's stages are timed beside SIFT's, and a database without the companion's rows is refused."""
+"""`benchmarks/fusion_cost.py` on a small fused database: SIFT and each companion plan answer every
+query, their stages are timed side by side, the last line states the served plan's cost, and a
+database without the companion's rows is refused."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
-from benchmarks.fusion_cost import STAGES, measure
+from benchmarks.fusion_cost import STAGES, Bench, main, parse_plan, time_plans
 from indexer.core.imageio import read_image, read_mask
 from indexer.core.signatures import compute_signature
 from indexer.core.vocabulary import train_vocabulary
@@ -43,18 +46,46 @@ def fused_data_dir(synth_small, root, *, with_companion: bool):
     return data_dir, [i.path for i in items[4:5]]
 
 
-def test_both_identifiers_are_timed_per_stage_on_one_database(synth_small, tmp_path):
+def test_sift_and_every_companion_plan_are_timed_per_stage_on_one_database(synth_small, tmp_path):
     data_dir, photos = fused_data_dir(synth_small, tmp_path, with_companion=True)
-    result = measure(data_dir, photos, 1, None, "deepbark")
-    for name in ("sift", "fusion"):
-        assert set(result[name]) == set(STAGES)
+    bench = Bench(data_dir, None)
+    try:
+        plans = ["full/ort2", "k40+s2+thread"]
+        result = time_plans(bench, [p.read_bytes() for p in photos], plans, 1)
+    finally:
+        bench.close()
+    for name in ("sift", *plans):
+        assert set(STAGES) <= set(result[name])
         assert result[name]["total"]["p50_ms"] > 0
-    assert result["same_first_tree"] == "1/1" and result["candidates_searched"] == 4
-    assert result["ratio_p50"] == pytest.approx(result["fusion"]["total"]["p50_ms"] / result["sift"]["total"]["p50_ms"])
-    assert result["companion_model"].startswith("deepbark-int8:")
+    for name in plans:
+        assert result[name]["ratio_p50"] == pytest.approx(result[name]["total"]["p50_ms"]
+                                                          / result["sift"]["total"]["p50_ms"])
+        assert result[name]["same_first_tree_as_sift"] == "1/1"
+    assert result["full/ort2"]["companion"]["p50_ms"] > 0
+
+
+def test_a_plan_names_its_companion_limits_and_onnxruntime_threads():
+    from indexer.serving.companion import COMPANION_PLAN, CompanionPlan
+
+    assert parse_plan("k150+s10+thread/ort2") == (CompanionPlan(150, 10, True), 2)
+    assert parse_plan("full") == (CompanionPlan(), 1)
+    assert parse_plan("served") == (COMPANION_PLAN, 1)
+    with pytest.raises(SystemExit, match="unknown plan token"):
+        parse_plan("k150+fast")
+
+
+def test_the_last_line_states_both_p50s_the_ratio_and_the_fusion(synth_small, tmp_path, capsys):
+    data_dir, photos = fused_data_dir(synth_small, tmp_path, with_companion=True)
+    out = tmp_path / "cost.json"
+    assert main([str(data_dir), *map(str, photos), "--plans", "served", "--repeats", "1", "--out", str(out)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    summary = json.loads(out.read_text())["summary"]
+    assert last == (f"fusion_cost sift_p50_ms={summary['sift_p50_ms']:.0f} served_p50_ms={summary['served_p50_ms']:.0f} "
+                    f"ratio={summary['ratio']:.2f} descriptor=sift+deepbark")
+    assert summary["budget_ratio"] == 1.15
 
 
 def test_a_database_without_the_companion_s_rows_is_refused(synth_small, tmp_path):
-    data_dir, photos = fused_data_dir(synth_small, tmp_path, with_companion=False)
+    data_dir, _ = fused_data_dir(synth_small, tmp_path, with_companion=False)
     with pytest.raises(SystemExit, match="not a fused database"):
-        measure(data_dir, photos, 1, None, "deepbark")
+        Bench(data_dir, None)

@@ -9,7 +9,7 @@ from app.deps import ServiceDep
 from app.schemas import Health, Readiness
 from indexer.serving.backends import served_selection
 from indexer.serving.model_switch import served_model, upgrade_record, upgrade_summary
-from indexer.serving.status import check_database
+from indexer.serving.status import check_database, fusion_cost_status
 
 router = APIRouter(tags=["operations"])
 
@@ -28,7 +28,9 @@ def readyz(service: ServiceDep) -> JSONResponse:
     `status.index_generation` is the index's generation, `generation_lag` how many generations it
     was behind the database when asked (then caught up), `last_catch_up` the last catch-up with
     other processes' writes (generations, photos, ms).
-    `status` names the served `descriptor` and, in `selection`, why it is served; `model_upgrade`
+    `status` names the served `descriptor` and, in `selection`, why it is served; `fusion_cost` what
+    the selection record measured of a served fusion's identify time against SIFT's (`ratio`,
+    `budget_ratio`, `within_budget`; null when none is served or measured); `model_upgrade`
     the last model upgrade's state (status, target, `done` of `photos`, threshold, error) or null."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
@@ -54,6 +56,7 @@ def readyz(service: ServiceDep) -> JSONResponse:
                                                     service.settings.weights_dir)
                                    if served_model(service.store) is None else
                                    f"{spec['descriptor']} switched to by a model upgrade")
+            status["fusion_cost"] = fusion_cost_status(status["descriptor"], spec.get("weights_dir"))
             status["model_upgrade"] = upgrade_summary(upgrade_record(service.store))
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])

@@ -31,8 +31,10 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -468,21 +470,25 @@ def compute_signature(image: np.ndarray, mask: np.ndarray | None, backend: Descr
 
 def compute_signature_pair(image: np.ndarray, mask: np.ndarray | None, backend: DescriptorBackend,
                            companion: DescriptorBackend, conf: SignatureConf,
-                           vocabulary: Vocabulary | None = None) -> tuple[Signature, Signature]:
+                           vocabulary: Vocabulary | None = None, *, companion_keypoints: int | None = None,
+                           submit: Callable[[Callable[[], Signature]], Future] | None = None
+                           ) -> tuple[Signature, Signature | Future]:
     """`backend`'s signature of one photo (as `compute_signature`) and `companion`'s descriptors
-    of the same keypoints, detected once: the companion's patches are cut at `backend`'s
-    keypoints (`conf.patch_mode`), so the two signatures share keypoints (N, 4) and their matches
-    are pairs of the same two images. The companion's signature has no BoW (bow None)."""
+    of the same keypoints (N, 4), or of the first (strongest) `companion_keypoints` of them,
+    detected once, so their matches are pairs of the same two images; the companion's has no BoW.
+    With `submit` (an executor's), the companion is described there: the second is its Future."""
     if getattr(companion, "detects_keypoints", False):
         raise ValueError(f"{companion.name} detects its own keypoints; a companion describes another's")
-    primary, second = _signatures(image, mask, (backend, companion), conf, vocabulary)
+    primary, second = _signatures(image, mask, (backend, companion), conf, vocabulary,
+                                  companion_keypoints=companion_keypoints, submit=submit)
     return primary, second
 
 
 def _signatures(image: np.ndarray, mask: np.ndarray | None, backends: tuple[DescriptorBackend, ...],
-                conf: SignatureConf, vocabulary: Vocabulary | None) -> list[Signature]:
-    """The signatures of `backends` at one detection of `conf` (the first backend's conf); the
-    BoW of `vocabulary` for the first only."""
+                conf: SignatureConf, vocabulary: Vocabulary | None, *, companion_keypoints: int | None = None,
+                submit: Callable[[Callable[[], Signature]], Future] | None = None) -> list:
+    """The signatures of `backends` at one detection of `conf` (the first's conf; the BoW of
+    `vocabulary` for the first only); the others of `compute_signature_pair`'s companion limits."""
     backend = backends[0]
     if conf.descriptor != backend.name:
         raise ValueError(f"conf is for {conf.descriptor!r} but the backend is {backend.name!r}")
@@ -494,22 +500,29 @@ def _signatures(image: np.ndarray, mask: np.ndarray | None, backends: tuple[Desc
     prepared = prepare(image, mask, conf)
     if getattr(backend, "detects_keypoints", False):  # DISK: its own keypoints, the same bark rule and γ
         keypoints, descriptors = backend.detect_and_describe(prepared.small, prepared.allowed, conf)
-        described = [descriptors]
+        out = [Signature(to_input_frame(keypoints, prepared.scale), np.ascontiguousarray(descriptors, np.float32),
+                         None, backend.model_id)]
     else:
         keypoints = detect_keypoints(prepared, conf)
-        described = [b.describe(prepared.blurred if b.reads_blurred else prepared.small, keypoints,
-                                patch_mode=conf.patch_mode) for b in backends]
-    frame_keypoints = to_input_frame(keypoints, prepared.scale)
-    out = []
-    for b, descriptors in zip(backends, described):
-        if descriptors.shape[0] != len(keypoints):
-            raise RuntimeError(f"{b.name} returned {descriptors.shape[0]} descriptors for "
-                               f"{len(keypoints)} keypoints")
-        out.append(Signature(frame_keypoints.copy() if out else frame_keypoints,
-                             np.ascontiguousarray(descriptors, np.float32), None, b.model_id))
+        frame_keypoints = to_input_frame(keypoints, prepared.scale)
+        rest = [partial(_described, b, prepared, keypoints[:companion_keypoints],
+                        frame_keypoints[:companion_keypoints].copy(), conf) for b in backends[1:]]
+        later = [submit(task) for task in rest] if submit is not None else []  # started first: they overlap
+        out = [_described(backend, prepared, keypoints, frame_keypoints, conf)] + (later or [t() for t in rest])
     if vocabulary is not None:
         out[0].bow = vocabulary.bow(out[0].descriptors, descriptor_model=backend.model_id)
     return out
+
+
+def _described(backend: DescriptorBackend, prepared: PreparedImage, keypoints: np.ndarray,
+               frame_keypoints: np.ndarray, conf: SignatureConf) -> Signature:
+    """`backend`'s signature of `keypoints` (n, 4) of the downsized frame (`frame_keypoints`: the
+    same in the input image's frame), no BoW."""
+    image = prepared.blurred if backend.reads_blurred else prepared.small
+    descriptors = backend.describe(image, keypoints, patch_mode=conf.patch_mode)
+    if descriptors.shape[0] != len(frame_keypoints):
+        raise RuntimeError(f"{backend.name} returned {descriptors.shape[0]} descriptors for {len(frame_keypoints)} keypoints")
+    return Signature(frame_keypoints, np.ascontiguousarray(descriptors, np.float32), None, backend.model_id)
 
 
 # --------------------------------------------------------------------------------------------

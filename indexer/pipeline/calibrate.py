@@ -63,6 +63,7 @@ class Calibration:
     similarity_tolerance: float | None = None  # the similarity check after GV (None: GV's count alone)
     prefilter: str | None = None  # the pre-filter whose vote check scored the queries (None: bow)
     check_model: str | None = None  # the similarity check's transform (None: similarity)
+    companion: dict | None = None  # a fusion companion's limits (`CompanionPlan.record`; None: the full one)
     gallery_images: int | None = None  # photos enrolled when calibrated: chance scores grow with the gallery
     # The tree margin (best − second-best other tree's score) that names one tree, and its rates:
     # accepted positives whose margin reaches it / accepted positives; negatives whose gap does.
@@ -180,6 +181,7 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
                                                                    "similarity_tolerance": identifier.similarity_tolerance,
                                                                    "prefilter": identifier.prefilter,
                                                                    "check_model": identifier.check_model,
+                                                                   "companion": identifier.companion_record(),
                                                                    "gallery_images": identifier.index.ntotal}))
     if store:
         store_calibration(identifier.store, calibration)

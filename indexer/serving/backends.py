@@ -21,8 +21,12 @@ log = logging.getLogger(__name__)
 BASELINE_DESCRIPTOR = "sift"
 # The held-out test conditions a learned descriptor must lead SIFT under, all of them.
 SELECTION_CONDITIONS = ("standard", "harsh", "held_out_family")
+# Conditions a candidate must also lead under once the record measured them (bark of a renderer
+# that no training, vocabulary or choice saw).
+OPTIONAL_CONDITIONS = ("held_out_generator",)
 CONDITION_WORDS = {"standard": "on standard light", "harsh": "under harsh light",
-                   "held_out_family": "on a bark family held out of training"}
+                   "held_out_family": "on a bark family held out of training",
+                   "held_out_generator": "on bark of a generator held out of training"}
 SELECTION_FILE = "selection.json"
 SHIPPED_WEIGHTS_DIR = Path(models.__file__).resolve().parent / "weights"
 # The fusions a service can serve: SIFT's signature (BoW, index) with a learned companion
@@ -46,6 +50,24 @@ def _condition_words(name: str, entry: dict[str, Any]) -> str:
 
 
 DEFAULT_TIME_BUDGET_MS = 500.0  # p50 of one 12 MP identification at registry size, 2 cores
+# The most a fusion's companion may add to SIFT's identify time, as a ratio (same run, same machine).
+DEFAULT_BUDGET_RATIO = 1.15
+
+
+def share_of_error(ours: float, sift: float) -> float:
+    """The share of SIFT's remaining error a candidate closes: (ours − sift) / (1 − sift), both
+    from the same run and scoring (> 0: a lead; SIFT at 1.0 leaves nothing to close)."""
+    return (float(ours) - float(sift)) / max(1.0 - float(sift), 1e-9)
+
+
+def judged_conditions(record: dict[str, Any]) -> tuple[str, ...]:
+    """The conditions `auto_choice` judges on: `SELECTION_CONDITIONS`, and each of
+    `OPTIONAL_CONDITIONS` that the record measured (a run, or a candidate's figure)."""
+    runs = record.get("runs") if isinstance(record.get("runs"), dict) else {}
+    candidates = record.get("candidates") if isinstance(record.get("candidates"), dict) else {}
+    measured = set(runs) | {c for e in candidates.values() if isinstance(e, dict)
+                            and isinstance(e.get("conditions"), dict) for c in e["conditions"]}
+    return SELECTION_CONDITIONS + tuple(c for c in OPTIONAL_CONDITIONS if c in measured)
 
 
 def registry_verdict(record: dict[str, Any], name: str) -> str | None:
@@ -78,54 +100,90 @@ def registry_verdict(record: dict[str, Any], name: str) -> str | None:
     return None
 
 
+def cost_verdict(record: dict[str, Any], name: str) -> tuple[str | None, str | None]:
+    """(why the record's fusion cost rules `name` out or None, what it says of the cost or None).
+    record["cost"] (`benchmarks/fusion_cost.py` through `barkid select --fusion-cost`):
+    {"descriptor", "ratio", "budget_ratio", "sift_p50_ms", "served_p50_ms", "time_budget_ms"}.
+    A ratio over its budget is stated, not ruled out (no companion plan gets under it on every
+    machine); a p50 over the time budget while SIFT's is within rules the fusion out."""
+    cost = record.get("cost")
+    if not isinstance(cost, dict) or cost.get("descriptor") != name:
+        return None, None
+    try:
+        ratio, budget = float(cost["ratio"]), float(cost.get("budget_ratio") or DEFAULT_BUDGET_RATIO)
+        p50, sift_p50 = float(cost["served_p50_ms"]), float(cost["sift_p50_ms"])
+        time_budget = float(cost.get("time_budget_ms") or DEFAULT_TIME_BUDGET_MS)
+    except (KeyError, TypeError, ValueError):
+        return None, f"{name}'s cost record is incomplete"
+    if p50 > time_budget >= sift_p50:
+        return (f"{name} is over the {time_budget:.0f} ms time budget (p50 {p50:.0f} ms; "
+                f"{BASELINE_DESCRIPTOR} {sift_p50:.0f} ms)"), None
+    words = "within" if ratio <= budget else "over"
+    return None, f"it costs {ratio:.2f}× {BASELINE_DESCRIPTOR}'s identify time, {words} the {budget:.2f}× budget"
+
+
+def _shares(name: str, entry: dict[str, Any], conditions: tuple[str, ...],
+            minimum: dict[str, Any]) -> tuple[dict[str, float] | None, str | None]:
+    """({condition: share of SIFT's error closed}, None) when `name` leads under every condition
+    by more than the record's minimum share there (0 by default), else (None, why not)."""
+    measured_at = entry.get("conditions") if isinstance(entry.get("conditions"), dict) else {}
+    shares: dict[str, float] = {}
+    for condition in conditions:
+        measured = measured_at.get(condition)
+        if not isinstance(measured, dict):
+            return None, f"{name} was not measured {CONDITION_WORDS[condition]}"
+        ours, theirs = measured.get("map"), measured.get("sift_map")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (ours, theirs)):
+            return None, f"{name} has no GV mAP beside sift's {CONDITION_WORDS[condition]}"
+        share, least = share_of_error(ours, theirs), float(minimum.get(condition) or 0.0)
+        if not ours > theirs:
+            return None, f"{name} does not lead sift {_condition_words(condition, measured)} ({ours:.3f} vs {theirs:.3f})"
+        if not share > least:
+            return None, (f"{name} closes {share:.0%} of sift's remaining error {_condition_words(condition, measured)}, "
+                          f"not more than {least:.0%} ({ours:.3f} vs {theirs:.3f})")
+        shares[condition] = share
+    return shares, None
+
+
 def auto_choice(record: dict[str, Any] | None) -> DescriptorChoice:
-    """The rule of ``auto``: a learned descriptor is served only when its GV mAP leads SIFT's
-    (measured in the same run) under every one of `SELECTION_CONDITIONS`; of several such, the
-    one with the best worst-condition lead — and, where the record measured the registry size,
-    one that `registry_verdict` does not rule out. Otherwise SIFT — also when there is no record,
-    or a condition, a figure or SIFT's figure is missing from it.
+    """The rule of ``auto``: a learned descriptor (or a fusion) is served only when it closes a
+    share of SIFT's remaining error, (its GV mAP − SIFT's) / (1 − SIFT's) from the same run, above
+    the record's minimum (``min_share_of_error``, 0 where it names none) under every condition of
+    `judged_conditions`; of several such, the one with the largest smallest share — and, where
+    the record measured the registry size or the fusion's cost, one that `registry_verdict` and
+    `cost_verdict` do not rule out. Otherwise SIFT — also when there is no record, or a
+    condition, a figure or SIFT's figure is missing from it.
 
     record: the selection record (`indexer.pipeline.selection` writes it):
     {"candidates": {name: {"model_id": str, "conditions": {condition: {"map": float,
-    "sift_map": float, ...}}}}}."""
+    "sift_map": float, ...}}}}, "min_share_of_error": {condition: float}, "registry", "cost"}."""
     if not record:
         return DescriptorChoice(BASELINE_DESCRIPTOR, f"no selection record: {BASELINE_DESCRIPTOR} by default")
     candidates = record.get("candidates")
     if not isinstance(candidates, dict) or not candidates:
         return DescriptorChoice(BASELINE_DESCRIPTOR, f"the selection record lists no candidate: {BASELINE_DESCRIPTOR}")
-    leaders: list[tuple[float, str, str | None]] = []
+    conditions = judged_conditions(record)
+    minimum = record.get("min_share_of_error") if isinstance(record.get("min_share_of_error"), dict) else {}
+    leaders: list[tuple[float, str, str | None, dict[str, float], str | None]] = []
     failures: list[str] = []
     for name in sorted(candidates):
         entry = candidates[name] if isinstance(candidates[name], dict) else {}
-        conditions = entry.get("conditions") if isinstance(entry.get("conditions"), dict) else {}
-        leads: list[float] = []
-        for condition in SELECTION_CONDITIONS:
-            measured = conditions.get(condition)
-            if not isinstance(measured, dict):
-                failures.append(f"{name} was not measured {CONDITION_WORDS[condition]}")
-                break
-            ours, theirs = measured.get("map"), measured.get("sift_map")
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (ours, theirs)):
-                failures.append(f"{name} has no GV mAP beside sift's {CONDITION_WORDS[condition]}")
-                break
-            if not ours > theirs:
-                failures.append(f"{name} does not lead sift {_condition_words(condition, measured)} "
-                                f"({ours:.3f} vs {theirs:.3f})")
-                break
-            leads.append(float(ours) - float(theirs))
-        else:
-            ruled_out = registry_verdict(record, name)
-            if ruled_out is not None:
-                failures.append(ruled_out)
-                continue
-            leaders.append((min(leads), name, entry.get("model_id")))
+        shares, failure = _shares(name, entry, conditions, minimum)
+        ruled_out, cost = (None, None) if shares is None else cost_verdict(record, name)
+        failure = failure or (registry_verdict(record, name) if shares is not None else None) or ruled_out
+        if failure is not None:
+            failures.append(failure)
+            continue
+        leaders.append((min(shares.values()), name, entry.get("model_id"), shares, cost))
     if not leaders:
         return DescriptorChoice(BASELINE_DESCRIPTOR, "; ".join(failures))
-    lead, name, model_id = max(leaders, key=lambda t: (t[0], t[1]))
+    least, name, model_id, shares, cost = max(leaders, key=lambda t: (t[0], t[1]))
+    closed = ", ".join(f"{condition.replace('_', ' ')} {share:.0%}" for condition, share in shares.items())
     at_size = "" if not isinstance(record.get("registry"), dict) else (
         f", and holds among {record['registry'].get('photos')} registry photos")
-    return DescriptorChoice(name, f"{name} leads sift under every selection condition "
-                                  f"(smallest lead {lead:.3f} GV mAP){at_size}", model_id)
+    return DescriptorChoice(name, f"{name} leads sift under every selection condition, closing this share of "
+                                  f"sift's remaining error: {closed} (smallest {least:.0%}){at_size}"
+                                  + (f"; {cost}" if cost else ""), model_id)
 
 
 def load_selection(weights_dir: Path | None = None) -> dict[str, Any] | None:

@@ -53,3 +53,11 @@ DEFAULT_THRESHOLD = 24.0
 # Chance matches rarely fit one transform; true matches GV dropped under a light change are
 # counted again (source: docs/decisions/similarity-check.md). None: GV's count alone.
 GV_SIMILARITY_TOLERANCE = 0.027
+
+# A fusion's companion per query: it describes the query's strongest COMPANION_KEYPOINTS keypoints
+# (None: all), its GV verifies the COMPANION_SHORTLIST candidates SIFT's GV verified best (None:
+# every candidate), on a thread of its own beside SIFT's search when COMPANION_THREAD (source:
+# docs/decisions/companion-cost.md).
+COMPANION_KEYPOINTS: int | None = None
+COMPANION_SHORTLIST: int | None = None
+COMPANION_THREAD = False

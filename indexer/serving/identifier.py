@@ -32,7 +32,7 @@ import faiss
 import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
-from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours, unique_pairs
+from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours
 from indexer.core.matching.similarity import CHECK_MODELS
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
@@ -41,6 +41,14 @@ from indexer.serving.backends import register_model, resolve_descriptors
 from indexer.serving.blas import BlasLimit
 from indexer.serving.candidates import CandidateSignature, load_candidates, other_photos
 from indexer.serving.catalogue_edits import validate_location
+from indexer.serving.companion import (
+    COMPANION_PLAN,
+    CompanionPlan,
+    companion_gv,
+    companion_status,
+    resolved,
+    shortlist,
+)
 from indexer.serving.defaults import (
     COMPLETED_SURFACES,
     COMPLETION_PHOTOS,
@@ -113,7 +121,7 @@ class Identifier:
                  companion: DescriptorBackend | None = None,
                  similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
                  photo_limits: PhotoLimits | None = None, check_model: str = "similarity",
-                 votes_path: Path | None = None) -> None:
+                 votes_path: Path | None = None, companion_plan: CompanionPlan = COMPANION_PLAN) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -145,6 +153,8 @@ class Identifier:
         if check_model not in CHECK_MODELS:
             raise ValueError(f"check_model must be one of {', '.join(CHECK_MODELS)}, got {check_model!r}")
         self.check_model = check_model  # the transform the similarity check fits
+        self.companion_plan = companion_plan  # what the companion does per query (`companion`)
+        self._companion_executor = ThreadPoolExecutor(1, thread_name_prefix="companion")
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -156,7 +166,8 @@ class Identifier:
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
              gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
              similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
-             photo_limits: PhotoLimits | None = None, check_model: str = "similarity") -> Identifier:
+             photo_limits: PhotoLimits | None = None, check_model: str = "similarity",
+             companion_plan: CompanionPlan = COMPANION_PLAN) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -169,7 +180,8 @@ class Identifier:
         groups run on `gv_threads` threads (one BLAS thread each); `similarity_tolerance`: the
         similarity check after GV (`matching.similarity_check`; None: GV's count alone); `photo_limits`:
         the checks a query photo passes before it is searched (`photo_checks.PHOTO_LIMITS`; None: none); `check_model`:
-        the transform the similarity check fits (`matching.CHECK_MODELS`).
+        the transform the similarity check fits (`matching.CHECK_MODELS`); `companion_plan`: what a
+        fusion's companion describes and verifies per query (`companion.CompanionPlan`).
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -203,7 +215,7 @@ class Identifier:
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
                          similarity_tolerance=similarity_tolerance, prefilter=prefilter,
                          photo_limits=photo_limits, check_model=check_model,
-                         votes_path=None if index_path is None else votes_beside(path))
+                         votes_path=None if index_path is None else votes_beside(path), companion_plan=companion_plan)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -278,7 +290,8 @@ class Identifier:
                                         query_max_side=self.query_conf.max_side,
                                         signature_max_side=self.signature_conf.max_side,
                                         similarity_tolerance=self.similarity_tolerance, prefilter=self.prefilter,
-                                        check_model=self.check_model)
+                                        check_model=self.check_model,
+                                        companion=None if self.maker.companion is None else self.companion_plan)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -392,7 +405,9 @@ class Identifier:
         timer.lap("decode")
         queries = []
         for number, (photo, image) in enumerate(zip(photos, images)):
-            signature, companion = self.maker.signatures(image, photo.mask, conf=conf)
+            signature, companion = self.maker.signatures(
+                image, photo.mask, conf=conf, companion_keypoints=self.companion_plan.keypoints,
+                submit=self._companion_executor.submit if self.companion_plan.thread else None)
             measures = measure_photo(image, signature.keypoints)
             if self.photo_limits is not None:
                 check_photo(measures, self.photo_limits, photo.name, number)
@@ -485,22 +500,17 @@ class Identifier:
         loaded = load_candidates(self.store, image_ids, descriptor_model=self.descriptor_model,
                                  gv_alpha=self.gv_alpha)
         enrolled = [loaded[int(i)] for i in image_ids if int(i) in loaded]
-        rows = None
-        if companion is not None:  # the companion's rows of the same photos
-            rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
-                                   descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
         if timer is not None:
             timer.lap("load")
-        inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
-                   else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
+        neighbours = [e.neighbours if e.neighbours is not None else spatial_neighbours(e.keypoints, self.gv_alpha)
+                      for e in enrolled]
         putative: list[np.ndarray] = []
-        verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
-                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor,
-                                                  putative=putative)
+        verified = self._gv(signature.keypoints, signature.descriptors, query_neighbours,
+                            [(e.descriptors, n) for e, n in zip(enrolled, neighbours)], putative=putative)
         scores = [len(pairs) for pairs in verified]
-        if companion is not None and rows is not None:
-            verified, scores, putative = self._companion_gv(signature, companion, query_neighbours, enrolled, rows,
-                                                            inputs, verified, putative)
+        if companion is not None:
+            verified, scores, putative = self._companion_gv(signature, resolved(companion), query_neighbours,
+                                                            enrolled, neighbours, verified, putative, timer)
         if self.similarity_tolerance is not None:
             verified = [similarity_check(signature.keypoints, e.keypoints, pairs, mutual, self.similarity_tolerance,
                                          self.check_model).pairs
@@ -518,31 +528,33 @@ class Identifier:
         return [VerifiedPhoto(e, pairs, int(score), similarities[e.image_id])
                 for e, pairs, score in zip(enrolled, verified, scores)]
 
+    def _gv(self, keypoints: np.ndarray, descriptors: np.ndarray, neighbours: np.ndarray,
+            databases: list[tuple[np.ndarray, np.ndarray]], putative: list[np.ndarray]) -> list[np.ndarray]:
+        """`batched_geometric_verification` with this identifier's α, ρ and GV threads."""
+        return batched_geometric_verification(keypoints, descriptors, neighbours, databases, self.gv_alpha,
+                                              self.gv_rho, executor=self._gv_executor, putative=putative)
+
     def _companion_gv(self, signature: Signature, companion: Signature, query_neighbours: np.ndarray,
-                      enrolled: list[CandidateSignature], rows: dict[int, CandidateSignature],
-                      inputs: list[tuple[np.ndarray, np.ndarray]], verified: list[np.ndarray],
-                      putative: list[np.ndarray]) -> tuple[list[np.ndarray], list[int], list[np.ndarray]]:
-        """GV of the companion's descriptors on the same candidates (their companion `rows`, the
-        same keypoints and neighbours): (pairs, the union of both descriptors' verified pairs
-        (M, 2); scores, the sum of both verified counts; the union of both descriptors' mutual
-        pairs). A candidate without a companion row (enrolled before the companion was served:
-        `barkid index reindex`) keeps its backend's alone."""
-        present = [i for i, e in enumerate(enrolled) if e.image_id in rows
-                   and np.array_equal(rows[e.image_id].keypoints, e.keypoints)]
-        mutual: list[np.ndarray] = []
-        second = batched_geometric_verification(
-            signature.keypoints, companion.descriptors, query_neighbours,
-            [(rows[enrolled[i].image_id].descriptors, inputs[i][1]) for i in present],
-            self.gv_alpha, self.gv_rho, executor=self._gv_executor, putative=mutual)
-        pairs, scores, union = list(verified), [len(p) for p in verified], list(putative)
-        for i, extra, more in zip(present, second, mutual):
-            scores[i] += len(extra)
-            n_db = len(enrolled[i].keypoints)
-            if len(extra):
-                pairs[i] = unique_pairs(np.concatenate([verified[i].reshape(-1, 2), extra.reshape(-1, 2)]), n_db)
-            if len(more):
-                union[i] = unique_pairs(np.concatenate([putative[i].reshape(-1, 2), more.reshape(-1, 2)]), n_db)
-        return pairs, scores, union
+                      enrolled: list[CandidateSignature], neighbours: list[np.ndarray], verified: list[np.ndarray],
+                      putative: list[np.ndarray], timer: StageTimer | None
+                      ) -> tuple[list[np.ndarray], list[int], list[np.ndarray]]:
+        """The companion's GV on the candidates SIFT verified best (`companion_plan.shortlist`; its
+        rows loaded for those only), added to SIFT's (`companion.companion_gv`)."""
+        if timer is not None:
+            timer.lap("gv")
+        chosen = shortlist([len(p) for p in verified], self.companion_plan.shortlist)
+        rows = load_candidates(self.store, np.array([enrolled[i].image_id for i in chosen], np.int64),
+                               descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
+        found = companion_gv(signature, companion, query_neighbours, enrolled, rows, neighbours, verified, putative,
+                             chosen, self.gv_alpha, self._gv)
+        if timer is not None:
+            timer.lap("companion")
+        return found
+
+    def companion_record(self) -> dict[str, int] | None:
+        """What a calibration records of the companion's limits (`CompanionPlan.record`; None
+        without a companion or for the full one)."""
+        return None if self.maker.companion is None else self.companion_plan.record()
 
     def status(self) -> IdentifierStatus:
         """For /readyz and /metrics: enrolled images, index kind/size/generation, threshold, model."""
@@ -567,6 +579,7 @@ class Identifier:
             "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
             "similarity_tolerance": self.similarity_tolerance,
             "prefilter": self.prefilter,
+            "companion": companion_status(self.companion_plan, self.maker.companion_model),
             "votes": None if self.votes is None else self.votes.status(),
             **calibration_staleness(self.store, index.ntotal, settings.threshold_source),
         }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -77,9 +79,13 @@ class SignatureMaker:
         return compute_signature(image, mask, self.backend, conf or self.conf, self.vocabulary)
 
     def signatures(self, image: np.ndarray, mask: np.ndarray | None = None, *,
-                   conf: SignatureConf | None = None) -> tuple[Signature, Signature | None]:
+                   conf: SignatureConf | None = None, companion_keypoints: int | None = None,
+                   submit: Callable[[Callable[[], Signature]], Future] | None = None
+                   ) -> tuple[Signature, Signature | Future | None]:
         """The backend's signature (with BoW) and the companion's of the same keypoints (None
-        without a companion), detected once."""
+        without a companion), detected once; the companion of the strongest `companion_keypoints`
+        only (None: all), described on `submit` when given (then a Future of it)."""
         if self.companion is None:
             return self.signature(image, mask, conf=conf), None
-        return compute_signature_pair(image, mask, self.backend, self.companion, conf or self.conf, self.vocabulary)
+        return compute_signature_pair(image, mask, self.backend, self.companion, conf or self.conf, self.vocabulary,
+                                      companion_keypoints=companion_keypoints, submit=submit)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TypedDict
+from pathlib import Path
+from typing import Any, TypedDict
 
 from sqlalchemy import func, select, text
 
+from indexer.serving.backends import DEFAULT_BUDGET_RATIO, load_selection
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
@@ -40,6 +42,7 @@ class IdentifierStatus(TypedDict):
     gv_rho: float
     similarity_tolerance: float | None  # the similarity check after GV; None: GV's count alone
     prefilter: str  # which photos GV sees: descriptor votes or the BoW search (`prefilter.PREFILTERS`)
+    companion: dict | None  # a fusion companion's plan: keypoints, shortlist, thread (`companion.CompanionPlan`)
     votes: dict | None  # the vote index: kind, nlist, descriptors, photos, generation; None with bow
     calibrated_gallery_images: int | None  # photos enrolled when the threshold was calibrated
     calibration_stale: bool | None  # the gallery has since grown or shrunk past 2×: calibrate again
@@ -90,3 +93,22 @@ def image_count(store: Store) -> int:
     """Enrolled images, of any model."""
     with store.sessionmaker() as session:
         return int(session.scalar(select(func.count()).select_from(ImageRecord)) or 0)
+
+
+def fusion_cost_status(descriptor: str, weights_dir: Path | str | None = None) -> dict[str, Any] | None:
+    """For /readyz: what the selection record of `weights_dir` measured of the served fusion's
+    cost — {"ratio" (its identify time over SIFT's, one run), "budget_ratio", "within_budget",
+    "sift_p50_ms", "served_p50_ms", "plan", "cpu", "result"} — or None when `descriptor` is no
+    fusion or the record holds no cost of it (`barkid select --fusion-cost`)."""
+    if "+" not in descriptor:
+        return None
+    record = load_selection(None if weights_dir is None else Path(weights_dir)) or {}
+    cost = record.get("cost")
+    if not isinstance(cost, dict) or cost.get("descriptor") != descriptor:
+        return None
+    try:
+        ratio, budget = float(cost["ratio"]), float(cost.get("budget_ratio") or DEFAULT_BUDGET_RATIO)
+    except (KeyError, TypeError, ValueError):
+        return None
+    return {"ratio": ratio, "budget_ratio": budget, "within_budget": ratio <= budget,
+            **{k: cost.get(k) for k in ("sift_p50_ms", "served_p50_ms", "plan", "cpu", "result")}}

@@ -15,6 +15,7 @@ import logging
 import math
 from typing import Any, NamedTuple
 
+from indexer.serving.companion import companion_record_applies
 from indexer.serving.defaults import DEFAULT_THRESHOLD, SURFACE_PHOTOS, THESIS_GV_ALPHA, THESIS_GV_RHO
 from indexer.store.database import SETTING_THRESHOLD, SETTING_THRESHOLD_INFO, Store
 
@@ -64,7 +65,7 @@ _UNCHECKED = object()
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
                         query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None,
                         similarity_tolerance: Any = _UNCHECKED, prefilter: Any = _UNCHECKED,
-                        check_model: Any = _UNCHECKED) -> bool:
+                        check_model: Any = _UNCHECKED, companion: Any = _UNCHECKED) -> bool:
     """Whether the calibration record `info` was made with this GV α, ρ, descriptor model, tree
     score (`surface_photos`: a surface scored by its best that many photos), when
     `similarity_tolerance` is given the same similarity check after GV (a record without one was
@@ -79,7 +80,9 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
     query_max_side: the working size queries are detected at now (`Identifier.query_conf`).
     `prefilter`, when given: the vote pre-filter adds its vote check to a photo's score, so a
     record made under the other pre-filter (without one: ``bow``) does not apply. `check_model`,
-    when given: the similarity check's transform (a record without one: ``similarity``)."""
+    when given: the similarity check's transform (a record without one: ``similarity``).
+    `companion`, when given: a fusion's `CompanionPlan` (None: no companion), whose limits the
+    record must hold (a record without them: the full companion)."""
     alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
     applies = (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
@@ -94,6 +97,8 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
         applies = applies and (info.get("prefilter") or "bow") == prefilter
     if check_model is not _UNCHECKED:
         applies = applies and (info.get("check_model") or "similarity") == check_model
+    if companion is not _UNCHECKED:
+        applies = applies and companion_record_applies(info.get("companion"), companion)
     if query_max_side is _UNCHECKED:
         return applies
     recorded = info.get("query_max_side")

@@ -7,6 +7,7 @@ per surface are the queries.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,10 +18,12 @@ from indexer.core.imageio import decode_image, read_image, read_mask
 from indexer.core.matching import geometric_verification, putative_matches, similarity_check, spatial_neighbours
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.core.vocabulary import train_vocabulary
+from indexer.pipeline.calibrate import calibrate
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.backends import resolve_descriptors
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
+from indexer.serving.companion import CompanionPlan
 from indexer.serving.defaults import SURFACE_PHOTOS
 from indexer.serving.identifier import Identifier
 from indexer.serving.thresholds import save_threshold
@@ -212,3 +215,66 @@ def test_a_companion_that_is_the_backend_itself_is_refused(fused):
     with pytest.raises(ValueError, match="the backend itself"):
         SignatureMaker(fused.identifier.backend, fused.identifier.signature_conf, fused.identifier.vocabulary,
                        fused.identifier.backend)
+
+
+def _query_signatures(fused, item, **limits):
+    identifier = fused.identifier
+    image = decode_image(item.path.read_bytes(), name=item.path.name, max_side=identifier.query_conf.max_side)
+    return identifier.maker.signatures(image, None, conf=identifier.query_conf, **limits)
+
+
+def test_the_companion_of_the_strongest_keypoints_is_the_full_companion_s_first_rows(fused):
+    signature, full = _query_signatures(fused, fused.queries[0])
+    _, few = _query_signatures(fused, fused.queries[0], companion_keypoints=40)
+    assert len(few.descriptors) == 40 and np.array_equal(few.keypoints, signature.keypoints[:40])
+    np.testing.assert_allclose(few.descriptors, full.descriptors[:40], atol=1e-5)
+    with ThreadPoolExecutor(1) as pool:
+        _, later = _query_signatures(fused, fused.queries[0], submit=pool.submit)
+        assert isinstance(later, Future)
+        np.testing.assert_array_equal(later.result().descriptors, full.descriptors)
+
+
+def test_a_companion_described_on_its_own_thread_scores_as_one_described_inline(fused):
+    identifier = fused.identifier
+    threaded = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion,
+                               companion_plan=CompanionPlan(thread=True))
+    for item in fused.queries[:2]:
+        inline, beside = (i.identify(item.path.read_bytes(), top_k=2, log=False) for i in (identifier, threaded))
+        assert [(c.tree_id, c.score) for c in inline.candidates] == [(c.tree_id, c.score) for c in beside.candidates]
+        assert beside.timings_ms["companion"] > 0
+
+
+def test_with_a_shortlist_only_sift_s_best_candidates_get_the_companion_s_matches(fused):
+    identifier = fused.identifier
+    common = {"backend": identifier.backend, "similarity_tolerance": None, "prefilter": "bow"}
+    sift = Identifier.open(fused.store, **common)
+    every = Identifier.open(fused.store, companion=identifier.companion, **common)
+    two = Identifier.open(fused.store, companion=identifier.companion, companion_plan=CompanionPlan(shortlist=2),
+                          **common)
+    signature, companion = _query_signatures(fused, fused.queries[0])
+    neighbours = spatial_neighbours(signature.keypoints, identifier.gv_alpha)
+    with fused.store.sessionmaker() as session:
+        ids = np.array(sorted(set(session.scalars(select(SignatureRecord.image_id)))), np.int64)
+
+    def scores(by, described):
+        return {p.enrolled.image_id: p.score for p in by._verify(signature, described, neighbours, ids,
+                                                                  {int(i): 0.0 for i in ids})}
+
+    alone, full, short = scores(sift, None), scores(every, companion), scores(two, companion)
+    best = sorted(alone, key=lambda i: (-alone[i], list(ids).index(i)))[:2]
+    assert all(short[i] == full[i] > alone[i] for i in best)
+    assert all(short[i] == alone[i] for i in alone if i not in best)
+
+
+def test_a_limited_companion_names_the_tree_and_its_calibration_records_the_limits(fused):
+    identifier = fused.identifier
+    limited = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion,
+                              companion_plan=CompanionPlan(keypoints=100, shortlist=5, thread=True))
+    for item in fused.queries:
+        result = limited.identify(item.path.read_bytes(), top_k=2, log=False)
+        assert result.best is not None and result.best.tree_ref == item.tree_ref, result.to_dict(False)
+    assert limited.status()["companion"] == {"keypoints": 100, "shortlist": 5, "thread": True}
+    paths = [item.path for item in fused.queries[:4]]
+    calibration = calibrate(limited, paths[:2], paths[2:], store=False, progress=False)
+    assert calibration.companion == {"keypoints": 100, "shortlist": 5}
+    assert calibrate(identifier, paths[:2], paths[2:], store=False, progress=False).companion is None
