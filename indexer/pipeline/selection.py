@@ -172,6 +172,32 @@ def _one_tolerance(runs: dict[str, dict[str, Any]]) -> float | None:
     return tolerances.pop() if tolerances else None
 
 
+def rule_text(registry: bool, cost: bool = False) -> str:
+    """The rule `auto_choice` applies, in words (with the registry's and the cost's parts when the
+    record holds them)."""
+    sift = BASELINE_DESCRIPTOR
+    text = (f"auto serves a learned descriptor (or a fusion) only when it closes more than min_share_of_error "
+            f"of {sift}'s remaining error, (GV mAP - {sift}'s) / (1 - {sift}'s) from the same run, under every "
+            f"condition of {list(SELECTION_CONDITIONS)} and of {list(OPTIONAL_CONDITIONS)} where measured; of "
+            f"several, the largest smallest share; otherwise {sift}")
+    if registry:
+        text += (f"; at registry size it must also find the right tree at least as often as {sift} and answer "
+                 f"within the time budget whenever {sift} does")
+    if cost:
+        text += (f"; a fusion's p50 must be within the time budget whenever {sift}'s is, and its cost as a ratio "
+                 f"to {sift}'s identify time is stated against the budget ratio")
+    return text
+
+
+def _rechosen(record: dict[str, Any]) -> dict[str, Any]:
+    """The record with its rule text and choice brought up to this rule."""
+    record.setdefault("min_share_of_error", {c: 0.0 for c in CONDITIONS})
+    record["rule"] = rule_text(isinstance(record.get("registry"), dict), isinstance(record.get("cost"), dict))
+    choice = auto_choice(record)
+    record["chosen"] = {"descriptor": choice.descriptor, "reason": choice.reason}
+    return record
+
+
 def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: str,
                  generator: str | None = None, min_share: dict[str, float] | None = None) -> dict[str, Any]:
     """The record from the runs of each condition ({condition: `read_condition`}); `min_share`:
@@ -195,11 +221,7 @@ def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: s
                             "conditions": conditions}
     record: dict[str, Any] = {
         "format": SELECTION_FORMAT,
-        "rule": (f"auto serves a learned descriptor (or a fusion) only when it closes more than min_share_of_error "
-                 f"of {BASELINE_DESCRIPTOR}'s remaining error, (GV mAP - {BASELINE_DESCRIPTOR}'s) / (1 - "
-                 f"{BASELINE_DESCRIPTOR}'s) from the same run, under every condition of {list(SELECTION_CONDITIONS)} "
-                 f"and of {list(OPTIONAL_CONDITIONS)} where measured; of several, the largest smallest share; "
-                 f"otherwise {BASELINE_DESCRIPTOR}"),
+        "rule": rule_text(False),
         "min_share_of_error": {c: float((min_share or {}).get(c, 0.0)) for c in CONDITIONS},
         "scoring": {"kind": "gv", "gv_alpha": GV_ALPHA, "gv_rho": GV_RHO,
                     "similarity_tolerance": _one_tolerance(runs)},
@@ -245,13 +267,7 @@ def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET
 
 def with_registry(record: dict[str, Any], registry: dict[str, Any]) -> dict[str, Any]:
     """The record with its registry section replaced and its choice made again."""
-    record = dict(record, registry=registry)
-    record["rule"] = (record.get("rule", "").split("; at registry size")[0]
-                      + f"; at registry size it must also find the right tree at least as often as "
-                        f"{BASELINE_DESCRIPTOR} and answer within the time budget whenever {BASELINE_DESCRIPTOR} does")
-    choice = auto_choice(record)
-    record["chosen"] = {"descriptor": choice.descriptor, "reason": choice.reason}
-    return record
+    return _rechosen(dict(record, registry=registry))
 
 
 def read_cost(path: Path, budget_ratio: float = DEFAULT_BUDGET_RATIO,
@@ -278,10 +294,7 @@ def read_cost(path: Path, budget_ratio: float = DEFAULT_BUDGET_RATIO,
 
 def with_cost(record: dict[str, Any], cost: dict[str, Any]) -> dict[str, Any]:
     """The record with its cost section replaced and its choice made again."""
-    record = dict(record, cost=cost)
-    choice = auto_choice(record)
-    record["chosen"] = {"descriptor": choice.descriptor, "reason": choice.reason}
-    return record
+    return _rechosen(dict(record, cost=cost))
 
 
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:

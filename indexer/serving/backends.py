@@ -178,7 +178,7 @@ def auto_choice(record: dict[str, Any] | None) -> DescriptorChoice:
     if not leaders:
         return DescriptorChoice(BASELINE_DESCRIPTOR, "; ".join(failures))
     least, name, model_id, shares, cost = max(leaders, key=lambda t: (t[0], t[1]))
-    closed = ", ".join(f"{condition.replace('_', ' ')} {share:.0%}" for condition, share in shares.items())
+    closed = ", ".join(f"{condition.replace('held_out_', 'held-out ')} {share:.0%}" for condition, share in shares.items())
     at_size = "" if not isinstance(record.get("registry"), dict) else (
         f", and holds among {record['registry'].get('photos')} registry photos")
     return DescriptorChoice(name, f"{name} leads sift under every selection condition, closing this share of "

@@ -76,6 +76,15 @@ def resolved(companion: Signature | Future | None) -> Signature | None:
     return companion.result() if isinstance(companion, Future) else companion
 
 
+def strongest(companion: Signature, keypoints: int | None) -> Signature:
+    """The companion signature of its first (strongest) `keypoints` keypoints (None: as it is): a
+    caller that described every keypoint (`Identifier.search_signature`) is scored as the plan says."""
+    if keypoints is None or len(companion.descriptors) <= keypoints:
+        return companion
+    return Signature(companion.keypoints[:keypoints], companion.descriptors[:keypoints], None,
+                     companion.descriptor_model)
+
+
 def shortlist(scores: list[int], size: int | None) -> list[int]:
     """Indexes of the `size` best of `scores` (n,) (SIFT's verified counts, in pre-filter order:
     ties keep that order); all of them when `size` is None."""

@@ -48,6 +48,7 @@ from indexer.serving.companion import (
     companion_status,
     resolved,
     shortlist,
+    strongest,
 )
 from indexer.serving.defaults import (
     COMPLETED_SURFACES,
@@ -545,8 +546,8 @@ class Identifier:
         chosen = shortlist([len(p) for p in verified], self.companion_plan.shortlist)
         rows = load_candidates(self.store, np.array([enrolled[i].image_id for i in chosen], np.int64),
                                descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
-        found = companion_gv(signature, companion, query_neighbours, enrolled, rows, neighbours, verified, putative,
-                             chosen, self.gv_alpha, self._gv)
+        found = companion_gv(signature, strongest(companion, self.companion_plan.keypoints), query_neighbours, enrolled,
+                             rows, neighbours, verified, putative, chosen, self.gv_alpha, self._gv)
         if timer is not None:
             timer.lap("companion")
         return found

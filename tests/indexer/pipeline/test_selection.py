@@ -10,6 +10,7 @@ import pytest
 
 from indexer.pipeline.evaluation.evaluate import cli as eval_cli
 from indexer.pipeline.selection import cli as select_cli
+from indexer.pipeline.selection import portable_text
 from indexer.serving.backends import SELECTION_CONDITIONS, auto_choice, choose_descriptor
 from indexer.serving.defaults import GV_SIMILARITY_TOLERANCE
 
@@ -40,7 +41,7 @@ def test_the_record_holds_each_condition_s_gv_maps_beside_sift_s_and_the_rule_s_
         assert row["sift_map"] == pytest.approx(maps["sift"], abs=1e-4)
     assert entry["conditions"]["held_out_family"]["family"] == "lenticel"
     assert entry["model_id"] == next(d["model_id"] for d in report["descriptors"] if d["descriptor"] == "squeezebark")
-    assert record["runs"]["harsh"]["command"] == report["command"]
+    assert record["runs"]["harsh"]["command"] == portable_text(report["command"])
     rendered = json.loads((synth_small / "manifest.json").read_text())
     assert record["runs"]["standard"]["rendered"]["seed"] == rendered["seed"]
     choice = auto_choice(record)
@@ -156,3 +157,53 @@ def test_registry_results_without_sift_at_one_size_are_refused(tmp_path, capsys)
                _registry_result(tmp_path / "f.json", "sift+deepbark", 0.95, 450)]
     assert select_cli(["--registry", *map(str, results), "--update", str(record)]) == 2
     assert "no gallery size" in capsys.readouterr().err
+
+
+def _strings(value):
+    if isinstance(value, str):
+        yield value
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _strings(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _strings(item)
+
+
+@pytest.mark.parametrize("under_data_root", [True, False])
+def test_no_path_the_record_holds_is_absolute(service_gv_report, tmp_path, monkeypatch, under_data_root):
+    if under_data_root:
+        monkeypatch.setenv("BARKID_DATA_ROOT", str(service_gv_report.parents[2]))
+    target = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
+                       "--held-out-family", str(service_gv_report), "--out", str(target)]) == 0
+    record = json.loads(target.read_text())
+    words = [w for text in _strings(record) for w in text.split()]
+    assert words and not [w for w in words if w.startswith("/") and len(w) > 1]
+    if under_data_root:
+        assert record["runs"]["standard"]["report"].startswith("$BARKID_DATA_ROOT/")
+    else:
+        assert record["runs"]["standard"]["report"] == ".../report.json"
+
+
+def test_each_condition_states_the_share_of_sift_s_remaining_error_closed(service_gv_report, tmp_path, capsys):
+    target = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
+                       "--held-out-family", str(service_gv_report), "--held-out-generator", str(service_gv_report),
+                       "--generator", "cellular", "--min-share", "harsh=0.5", "--out", str(target)]) == 0
+    record = json.loads(target.read_text())
+    for entry in record["candidates"].values():
+        assert set(entry["conditions"]) == set(SELECTION_CONDITIONS) | {"held_out_generator"}
+        for row in entry["conditions"].values():
+            closed = (row["map"] - row["sift_map"]) / max(1 - row["sift_map"], 1e-9)  # SIFT at 1.0: nothing closed
+            assert row["share_of_error"] == pytest.approx(closed, abs=1e-3)
+        assert entry["conditions"]["held_out_generator"]["generator"] == "cellular"
+    assert record["min_share_of_error"]["harsh"] == 0.5 and record["min_share_of_error"]["standard"] == 0.0
+    assert "closes" in capsys.readouterr().out
+    assert record["chosen"]["descriptor"] == auto_choice(record).descriptor
+
+
+def test_a_minimum_share_that_is_not_a_share_of_the_error_is_refused(service_gv_report, tmp_path, capsys):
+    assert select_cli(["--standard", str(service_gv_report), "--min-share", "harsh=1.5",
+                       "--out", str(tmp_path / "s.json")]) == 2
+    assert "a share of the error" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import shutil
 import pytest
 
 from indexer.serving.backends import (
+    OPTIONAL_CONDITIONS,
     SELECTION_CONDITIONS,
     SHIPPED_WEIGHTS_DIR,
     auto_choice,
@@ -16,8 +17,10 @@ from indexer.serving.backends import (
     resolve_backend,
     resolve_descriptors,
     served_selection,
+    share_of_error,
     split_descriptor,
 )
+from indexer.serving.status import fusion_cost_status
 
 
 def record_of(maps: dict[str, dict[str, tuple[float, float]]], model_ids: dict[str, str] | None = None) -> dict:
@@ -144,3 +147,54 @@ def test_a_fusion_record_of_other_weights_serves_sift_alone(tmp_path):
         {"sift+deepbark": LEADS_EVERYWHERE}, {"sift+deepbark": "deepbark-int8:000000000000"})))
     served = resolve_descriptors("auto", weights_dir=tmp_path)
     assert served.backend.name == "sift" and served.companion is None
+
+
+def test_a_lead_is_the_share_of_sift_s_remaining_error_closed():
+    assert share_of_error(0.990, 0.977) == pytest.approx(0.565, abs=1e-3)
+    assert share_of_error(0.90, 0.90) == 0.0 and share_of_error(0.85, 0.90) < 0
+    choice = auto_choice(record_of({"deepbark": LEADS_EVERYWHERE}))
+    assert "standard 30%, harsh 29%, held-out family 9% (smallest 9%)" in choice.reason
+
+
+def test_a_lead_below_the_record_s_minimum_share_serves_sift():
+    record = record_of({"deepbark": LEADS_EVERYWHERE}) | {"min_share_of_error": {"held_out_family": 0.30}}
+    choice = auto_choice(record)
+    assert choice.descriptor == "sift"
+    assert "closes 9% of sift's remaining error on a bark family held out of training, not more than 30%" in choice.reason
+
+
+def test_the_held_out_generator_is_judged_once_the_record_measured_it():
+    assert OPTIONAL_CONDITIONS == ("held_out_generator",)
+    behind = dict(LEADS_EVERYWHERE, held_out_generator=(0.84, 0.85))
+    choice = auto_choice(record_of({"deepbark": behind}))
+    assert choice.descriptor == "sift"
+    assert "does not lead sift on bark of a generator held out of training (0.840 vs 0.850)" in choice.reason
+    ahead = auto_choice(record_of({"deepbark": dict(LEADS_EVERYWHERE, held_out_generator=(0.90, 0.85))}))
+    assert ahead.descriptor == "deepbark" and "held-out generator 33%" in ahead.reason
+    measured = record_of({"deepbark": LEADS_EVERYWHERE}) | {"runs": {"held_out_generator": {}}}
+    assert "was not measured on bark of a generator" in auto_choice(measured).reason
+
+
+def _costed(ratio: float, served_p50: float, sift_p50: float = 400.0) -> dict:
+    return record_of({"sift+deepbark": LEADS_EVERYWHERE}) | {"cost": {
+        "descriptor": "sift+deepbark", "ratio": ratio, "budget_ratio": 1.15, "sift_p50_ms": sift_p50,
+        "served_p50_ms": served_p50, "time_budget_ms": 500.0, "cpu": "test"}}
+
+
+def test_the_choice_states_the_fusion_s_cost_against_its_budget():
+    within = auto_choice(_costed(1.10, 440.0))
+    assert within.descriptor == "sift+deepbark"
+    assert within.reason.endswith("it costs 1.10× sift's identify time, within the 1.15× budget")
+    over = auto_choice(_costed(1.60, 480.0, 300.0))
+    assert over.descriptor == "sift+deepbark" and "over the 1.15× budget" in over.reason
+    slow = auto_choice(_costed(1.60, 640.0))
+    assert slow.descriptor == "sift" and "over the 500 ms time budget (p50 640 ms; sift 400 ms)" in slow.reason
+
+
+def test_readiness_shows_the_record_s_cost_of_the_served_fusion(tmp_path):
+    (tmp_path / "selection.json").write_text(json.dumps(_costed(1.6, 480.0, 300.0)))
+    cost = fusion_cost_status("sift+deepbark", tmp_path)
+    assert cost["ratio"] == 1.6 and cost["budget_ratio"] == 1.15 and cost["within_budget"] is False
+    assert (cost["served_p50_ms"], cost["sift_p50_ms"]) == (480.0, 300.0)
+    assert fusion_cost_status("sift", tmp_path) is None
+    assert fusion_cost_status("sift+squeezebark", tmp_path) is None
