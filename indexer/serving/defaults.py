@@ -58,6 +58,6 @@ GV_SIMILARITY_TOLERANCE = 0.027
 # (None: all), its GV verifies the COMPANION_SHORTLIST candidates SIFT's GV verified best (None:
 # every candidate), on a thread of its own beside SIFT's search when COMPANION_THREAD (source:
 # docs/decisions/companion-cost.md).
-COMPANION_KEYPOINTS: int | None = None
-COMPANION_SHORTLIST: int | None = None
-COMPANION_THREAD = False
+COMPANION_KEYPOINTS: int | None = 150
+COMPANION_SHORTLIST: int | None = 10
+COMPANION_THREAD = True

@@ -23,7 +23,7 @@ from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
 from indexer.serving.backends import resolve_descriptors
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
-from indexer.serving.companion import CompanionPlan
+from indexer.serving.companion import COMPANION_PLAN, CompanionPlan
 from indexer.serving.defaults import SURFACE_PHOTOS
 from indexer.serving.identifier import Identifier
 from indexer.serving.thresholds import save_threshold
@@ -65,7 +65,9 @@ def fused(synth_small, tmp_path_factory) -> FusedForest:
     descriptors = [compute_signature(image, mask, served.backend, conf).descriptors for _, image, mask in loaded]
     save_vocabulary(store, train_vocabulary(descriptors, k=64, seed=0, descriptor_model=served.backend.model_id),
                     signature_conf=conf)
-    identifier = Identifier.open(store, backend=served.backend, companion=served.companion)
+    # every keypoint's companion on every candidate: the scoring the tests below pin down
+    identifier = Identifier.open(store, backend=served.backend, companion=served.companion,
+                                 companion_plan=CompanionPlan())
     surface_ids: dict[str, int] = {}
     with store.session() as session:
         for item in known:
@@ -155,7 +157,7 @@ def test_without_the_similarity_check_an_image_scores_the_sum_of_both_descriptor
     item = fused.queries[0]
     data = item.path.read_bytes()
     plain = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion,
-                            similarity_tolerance=None)
+                            similarity_tolerance=None, companion_plan=CompanionPlan())
     best = plain.identify(data, top_k=2, log=False).best
     _, _, verified, _ = _matches_of_both(fused, data, item.path.name, best.image_id)
     assert best.image_score == len(verified[0]) + len(verified[1])
@@ -235,9 +237,10 @@ def test_the_companion_of_the_strongest_keypoints_is_the_full_companion_s_first_
 
 
 def test_a_companion_described_on_its_own_thread_scores_as_one_described_inline(fused):
-    identifier = fused.identifier
+    identifier = Identifier.open(fused.store, backend=fused.identifier.backend, companion=fused.identifier.companion,
+                                 companion_plan=CompanionPlan(150, 10, thread=False))
     threaded = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion,
-                               companion_plan=CompanionPlan(thread=True))
+                               companion_plan=CompanionPlan(150, 10, thread=True))
     for item in fused.queries[:2]:
         inline, beside = (i.identify(item.path.read_bytes(), top_k=2, log=False) for i in (identifier, threaded))
         assert [(c.tree_id, c.score) for c in inline.candidates] == [(c.tree_id, c.score) for c in beside.candidates]
@@ -248,7 +251,7 @@ def test_with_a_shortlist_only_sift_s_best_candidates_get_the_companion_s_matche
     identifier = fused.identifier
     common = {"backend": identifier.backend, "similarity_tolerance": None, "prefilter": "bow"}
     sift = Identifier.open(fused.store, **common)
-    every = Identifier.open(fused.store, companion=identifier.companion, **common)
+    every = Identifier.open(fused.store, companion=identifier.companion, companion_plan=CompanionPlan(), **common)
     two = Identifier.open(fused.store, companion=identifier.companion, companion_plan=CompanionPlan(shortlist=2),
                           **common)
     signature, companion = _query_signatures(fused, fused.queries[0])
@@ -266,15 +269,17 @@ def test_with_a_shortlist_only_sift_s_best_candidates_get_the_companion_s_matche
     assert all(short[i] == alone[i] for i in alone if i not in best)
 
 
-def test_a_limited_companion_names_the_tree_and_its_calibration_records_the_limits(fused):
+def test_the_served_companion_plan_names_the_tree_and_its_calibration_records_the_limits(fused):
     identifier = fused.identifier
-    limited = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion,
-                              companion_plan=CompanionPlan(keypoints=100, shortlist=5, thread=True))
+    limited = Identifier.open(fused.store, backend=identifier.backend, companion=identifier.companion)
+    assert limited.companion_plan == COMPANION_PLAN
     for item in fused.queries:
         result = limited.identify(item.path.read_bytes(), top_k=2, log=False)
         assert result.best is not None and result.best.tree_ref == item.tree_ref, result.to_dict(False)
-    assert limited.status()["companion"] == {"keypoints": 100, "shortlist": 5, "thread": True}
+    plan = COMPANION_PLAN
+    assert limited.status()["companion"] == {"keypoints": plan.keypoints, "shortlist": plan.shortlist,
+                                             "thread": plan.thread}
     paths = [item.path for item in fused.queries[:4]]
     calibration = calibrate(limited, paths[:2], paths[2:], store=False, progress=False)
-    assert calibration.companion == {"keypoints": 100, "shortlist": 5}
+    assert calibration.companion == plan.record() == {"keypoints": plan.keypoints, "shortlist": plan.shortlist}
     assert calibrate(identifier, paths[:2], paths[2:], store=False, progress=False).companion is None
