@@ -316,6 +316,7 @@ def report(result: dict, plans: list[str], out: Path | None) -> int:
     sift_p50, served_p50 = result["time"]["sift"]["total"]["p50_ms"], result["time"][served]["total"]["p50_ms"]
     result["summary"] = {"sift_p50_ms": sift_p50, "served_p50_ms": served_p50, "ratio": served_p50 / sift_p50,
                          "budget_ratio": BUDGET_RATIO, "served_plan": served,
+                         "companion_plan": vars(parse_plan(served)[0]) | {"onnx_threads": parse_plan(served)[1]},
                          "descriptor": f"sift+{result['companion_model'].split('-')[0]}"}
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

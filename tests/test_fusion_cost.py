@@ -14,6 +14,7 @@ from indexer.core.signatures import compute_signature
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset, discover_photos
+from indexer.pipeline.selection import cli as select_cli
 from indexer.serving.backends import resolve_descriptors
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree
 from indexer.serving.identifier import Identifier
@@ -83,6 +84,14 @@ def test_the_last_line_states_both_p50s_the_ratio_and_the_fusion(synth_small, tm
     assert last == (f"fusion_cost sift_p50_ms={summary['sift_p50_ms']:.0f} served_p50_ms={summary['served_p50_ms']:.0f} "
                     f"ratio={summary['ratio']:.2f} descriptor=sift+deepbark")
     assert summary["budget_ratio"] == 1.15
+    record = tmp_path / "selection.json"
+    conditions = {c: {"map": 0.95, "sift_map": 0.90} for c in ("standard", "harsh", "held_out_family")}
+    record.write_text(json.dumps({"candidates": {"sift+deepbark": {"model_id": None, "conditions": conditions}}}))
+    assert select_cli(["--fusion-cost", str(out), "--update", str(record)]) == 0
+    updated = json.loads(record.read_text())
+    assert updated["cost"]["ratio"] == round(summary["ratio"], 3) and updated["cost"]["budget_ratio"] == 1.15
+    words = "within" if updated["cost"]["ratio"] <= 1.15 else "over"
+    assert updated["chosen"]["reason"].endswith(f"× sift's identify time, {words} the 1.15× budget")
 
 
 def test_a_database_without_the_companion_s_rows_is_refused(synth_small, tmp_path):

@@ -7,6 +7,8 @@ from __future__ import annotations
 import pytest
 
 from indexer.pipeline.calibrate import cli as calibrate_cli
+from indexer.serving.backends import load_selection
+from indexer.serving.companion import COMPANION_PLAN
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, Server, database_env, split
 from tests.app.test_tree_decision import enroll, identify
 
@@ -36,6 +38,16 @@ def test_readiness_names_the_fusion_and_its_learned_model(server, trees):
     assert status["companion_model"].startswith("deepbark-int8:")
     assert status["images_without_companion"] == 0 and status["images"] > 0
     assert status["selection"] == f"{FUSION} named by the descriptor setting"
+    plan = COMPANION_PLAN
+    assert status["companion"] == {"keypoints": plan.keypoints, "shortlist": plan.shortlist, "thread": plan.thread}
+
+
+def test_readiness_states_the_served_fusion_s_cost_against_its_budget(server, trees):
+    cost = server.client().get("/readyz").json()["status"]["fusion_cost"]
+    shipped = load_selection()["cost"]
+    assert cost["ratio"] == shipped["ratio"] and cost["budget_ratio"] == shipped["budget_ratio"] == 1.15
+    assert cost["within_budget"] is (shipped["ratio"] <= 1.15)
+    assert cost["result"].startswith("$BARKID_DATA_ROOT/")
 
 
 def test_held_out_photos_name_their_tree_by_the_fused_score(server, keys, trees, synth_crops):
