@@ -81,7 +81,7 @@ def parse_plan(spec: str):
 
 class Bench:
     """SIFT alone and the fusion on one database; `use(plan)` switches what the fusion's companion
-    does (its plan, and a companion backend whose onnxruntime session has that many threads)."""
+    does (its plan, and a companion backend whose onnxruntime InferenceSession has that many threads)."""
 
     def __init__(self, data_dir: Path, weights_dir: Path | None, companion: str = "deepbark") -> None:
         from indexer.core.signatures import OnnxBackend, make_backend

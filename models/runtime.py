@@ -29,7 +29,7 @@ PRECISIONS = ("int8", "fp32")
 PATCH_SIZE = 64
 INPUT_NAME = "patches"
 OUTPUT_NAME = "descriptors"
-# Intra-op threads of a session when neither the caller nor BARKID_ONNX_THREADS names them: one,
+# Intra-op threads of an InferenceSession when neither the caller nor BARKID_ONNX_THREADS names them: one,
 # so that a query's network leaves the other core to SIFT's search (docs/decisions/companion-cost.md).
 DEFAULT_THREADS = 1
 # The patches of a model whose export report does not record them (no "patches", or some keys missing).
