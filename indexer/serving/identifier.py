@@ -5,7 +5,7 @@ pre-filter's top ``candidates`` (200) images (`prefilter`: descriptor votes by d
 FAISS BoW search), restricted to the images of trees within ``radius_km`` of (lat, lon) when
 given (`geo`; trees without a location stay admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
 (with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
-the image's score the sum of both counts; with votes, the larger of that and the photo's vote
+the companion's on SIFT's best candidates only, `companion.CompanionPlan`; the image's score the sum of both counts; with votes, the larger of that and the photo's vote
 check, `core.vote_check`) → the best surfaces verified on one photo get up to
 three more of their enrolled photos verified → per surface, the mean score of its best two
 photos, per tree its best surface (`ranking`) → the decision (`thresholds.decide`): the best
