@@ -5,7 +5,7 @@ pre-filter's top ``candidates`` (200) images (`prefilter`: descriptor votes by d
 FAISS BoW search), restricted to the images of trees within ``radius_km`` of (lat, lon) when
 given (`geo`; trees without a location stay admissible) → geometric verification (GV, thesis §2.9, α and ρ in `defaults`) of each candidate
 (with a companion descriptor, a fusion such as sift+deepbark: GV of each descriptor's matches,
-the image's score the sum of both counts; with votes, the larger of that and the photo's vote
+the companion's on SIFT's best candidates only, `companion.CompanionPlan`; the image's score the sum of both counts; with votes, the larger of that and the photo's vote
 check, `core.vote_check`) → the best surfaces verified on one photo get up to
 three more of their enrolled photos verified → per surface, the mean score of its best two
 photos, per tree its best surface (`ranking`) → the decision (`thresholds.decide`): the best
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -32,7 +31,7 @@ import faiss
 import numpy as np
 
 from indexer.core.imageio import decode_image, photo_size
-from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours, unique_pairs
+from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours
 from indexer.core.matching.similarity import CHECK_MODELS
 from indexer.core.signatures import SIGNATURE_PRESETS, DescriptorBackend, Signature, SignatureConf, patch_mismatches
 from indexer.core.vocabulary import Vocabulary
@@ -41,6 +40,15 @@ from indexer.serving.backends import register_model, resolve_descriptors
 from indexer.serving.blas import BlasLimit
 from indexer.serving.candidates import CandidateSignature, load_candidates, other_photos
 from indexer.serving.catalogue_edits import validate_location
+from indexer.serving.companion import (
+    COMPANION_PLAN,
+    CompanionPlan,
+    companion_gv,
+    companion_status,
+    resolved,
+    shortlist,
+    strongest,
+)
 from indexer.serving.defaults import (
     COMPLETED_SURFACES,
     COMPLETION_PHOTOS,
@@ -67,7 +75,7 @@ from indexer.serving.query_photos import MAX_QUERY_PHOTOS, QueryPhoto, QuerySign
 from indexer.serving.query_scale import second_look
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
 from indexer.serving.reindex import reindex
-from indexer.serving.results import IdentifyResult
+from indexer.serving.results import IdentifyResult, StageTimer
 from indexer.serving.signature_maker import SignatureMaker
 from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
 from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, calibration_staleness, decide
@@ -76,24 +84,6 @@ from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency
 from indexer.store.database import Store, votes_beside
 
 log = logging.getLogger(__name__)
-
-
-class StageTimer:
-    """Milliseconds per stage of one query, each from the end of the previous one (a stage met
-    again, for another photo of the request, adds up)."""
-
-    def __init__(self) -> None:
-        self.timings: dict[str, float] = {}
-        self._start = self._tick = time.perf_counter()
-
-    def lap(self, stage: str) -> None:
-        now = time.perf_counter()
-        self.timings[stage] = self.timings.get(stage, 0.0) + (now - self._tick) * 1e3
-        self._tick = now
-
-    def total(self) -> float:
-        self.timings["total"] = (time.perf_counter() - self._start) * 1e3
-        return self.timings["total"]
 
 
 class Identifier:
@@ -114,7 +104,7 @@ class Identifier:
                  companion: DescriptorBackend | None = None,
                  similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
                  photo_limits: PhotoLimits | None = None, check_model: str = "similarity",
-                 votes_path: Path | None = None) -> None:
+                 votes_path: Path | None = None, companion_plan: CompanionPlan = COMPANION_PLAN) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -147,6 +137,8 @@ class Identifier:
             raise ValueError(f"check_model must be one of {', '.join(CHECK_MODELS)}, got {check_model!r}")
         self.check_model = check_model  # the transform the similarity check fits
         self.query_rescale: tuple[float, ...] = ()  # `query_scale.parse_factors`; (): one pass only
+        self.companion_plan = companion_plan  # what the companion does per query (`companion`)
+        self._companion_executor = ThreadPoolExecutor(1, thread_name_prefix="companion")
 
     @classmethod
     def open(cls, store: Store, *, descriptor: str = "sift", precision: str = "int8",
@@ -158,7 +150,8 @@ class Identifier:
              blas_threads: int | None = 1, query_max_side: int | None = QUERY_MAX_SIDE,
              gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
              similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
-             photo_limits: PhotoLimits | None = None, check_model: str = "similarity") -> Identifier:
+             photo_limits: PhotoLimits | None = None, check_model: str = "similarity",
+             companion_plan: CompanionPlan = COMPANION_PLAN) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -171,7 +164,8 @@ class Identifier:
         groups run on `gv_threads` threads (one BLAS thread each); `similarity_tolerance`: the
         similarity check after GV (`matching.similarity_check`; None: GV's count alone); `photo_limits`:
         the checks a query photo passes before it is searched (`photo_checks.PHOTO_LIMITS`; None: none); `check_model`:
-        the transform the similarity check fits (`matching.CHECK_MODELS`).
+        the transform the similarity check fits (`matching.CHECK_MODELS`); `companion_plan`: what a
+        fusion's companion describes and verifies per query (`companion.CompanionPlan`).
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
@@ -205,7 +199,7 @@ class Identifier:
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
                          similarity_tolerance=similarity_tolerance, prefilter=prefilter,
                          photo_limits=photo_limits, check_model=check_model,
-                         votes_path=None if index_path is None else votes_beside(path))
+                         votes_path=None if index_path is None else votes_beside(path), companion_plan=companion_plan)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -280,7 +274,8 @@ class Identifier:
                                         query_max_side=self.query_conf.max_side,
                                         signature_max_side=self.signature_conf.max_side,
                                         similarity_tolerance=self.similarity_tolerance, prefilter=self.prefilter,
-                                        check_model=self.check_model)
+                                        check_model=self.check_model,
+                                        companion=None if self.maker.companion is None else self.companion_plan)
 
     # ---------------------------------------------------------------- index upkeep
     def ensure_consistent(self) -> Consistency:
@@ -394,7 +389,9 @@ class Identifier:
         timer.lap("decode")
         queries = []
         for number, (photo, image) in enumerate(zip(photos, images)):
-            signature, companion = self.maker.signatures(image, photo.mask, conf=conf)
+            signature, companion = self.maker.signatures(
+                image, photo.mask, conf=conf, companion_keypoints=self.companion_plan.keypoints,
+                submit=self._companion_executor.submit if self.companion_plan.thread else None)
             measures = measure_photo(image, signature.keypoints)
             if self.photo_limits is not None:
                 check_photo(measures, self.photo_limits, photo.name, number)
@@ -489,22 +486,17 @@ class Identifier:
         loaded = load_candidates(self.store, image_ids, descriptor_model=self.descriptor_model,
                                  gv_alpha=self.gv_alpha)
         enrolled = [loaded[int(i)] for i in image_ids if int(i) in loaded]
-        rows = None
-        if companion is not None:  # the companion's rows of the same photos
-            rows = load_candidates(self.store, np.array([e.image_id for e in enrolled], np.int64),
-                                   descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
         if timer is not None:
             timer.lap("load")
-        inputs = [(e.descriptors, e.neighbours if e.neighbours is not None
-                   else spatial_neighbours(e.keypoints, self.gv_alpha)) for e in enrolled]
+        neighbours = [e.neighbours if e.neighbours is not None else spatial_neighbours(e.keypoints, self.gv_alpha)
+                      for e in enrolled]
         putative: list[np.ndarray] = []
-        verified = batched_geometric_verification(signature.keypoints, signature.descriptors, query_neighbours,
-                                                  inputs, self.gv_alpha, self.gv_rho, executor=self._gv_executor,
-                                                  putative=putative)
+        verified = self._gv(signature.keypoints, signature.descriptors, query_neighbours,
+                            [(e.descriptors, n) for e, n in zip(enrolled, neighbours)], putative=putative)
         scores = [len(pairs) for pairs in verified]
-        if companion is not None and rows is not None:
-            verified, scores, putative = self._companion_gv(signature, companion, query_neighbours, enrolled, rows,
-                                                            inputs, verified, putative)
+        if companion is not None:
+            verified, scores, putative = self._companion_gv(signature, resolved(companion), query_neighbours,
+                                                            enrolled, neighbours, verified, putative, timer)
         if self.similarity_tolerance is not None:
             verified = [similarity_check(signature.keypoints, e.keypoints, pairs, mutual, self.similarity_tolerance,
                                          self.check_model).pairs
@@ -522,31 +514,33 @@ class Identifier:
         return [VerifiedPhoto(e, pairs, int(score), similarities[e.image_id])
                 for e, pairs, score in zip(enrolled, verified, scores)]
 
+    def _gv(self, keypoints: np.ndarray, descriptors: np.ndarray, neighbours: np.ndarray,
+            databases: list[tuple[np.ndarray, np.ndarray]], putative: list[np.ndarray]) -> list[np.ndarray]:
+        """`batched_geometric_verification` with this identifier's α, ρ and GV threads."""
+        return batched_geometric_verification(keypoints, descriptors, neighbours, databases, self.gv_alpha,
+                                              self.gv_rho, executor=self._gv_executor, putative=putative)
+
     def _companion_gv(self, signature: Signature, companion: Signature, query_neighbours: np.ndarray,
-                      enrolled: list[CandidateSignature], rows: dict[int, CandidateSignature],
-                      inputs: list[tuple[np.ndarray, np.ndarray]], verified: list[np.ndarray],
-                      putative: list[np.ndarray]) -> tuple[list[np.ndarray], list[int], list[np.ndarray]]:
-        """GV of the companion's descriptors on the same candidates (their companion `rows`, the
-        same keypoints and neighbours): (pairs, the union of both descriptors' verified pairs
-        (M, 2); scores, the sum of both verified counts; the union of both descriptors' mutual
-        pairs). A candidate without a companion row (enrolled before the companion was served:
-        `barkid index reindex`) keeps its backend's alone."""
-        present = [i for i, e in enumerate(enrolled) if e.image_id in rows
-                   and np.array_equal(rows[e.image_id].keypoints, e.keypoints)]
-        mutual: list[np.ndarray] = []
-        second = batched_geometric_verification(
-            signature.keypoints, companion.descriptors, query_neighbours,
-            [(rows[enrolled[i].image_id].descriptors, inputs[i][1]) for i in present],
-            self.gv_alpha, self.gv_rho, executor=self._gv_executor, putative=mutual)
-        pairs, scores, union = list(verified), [len(p) for p in verified], list(putative)
-        for i, extra, more in zip(present, second, mutual):
-            scores[i] += len(extra)
-            n_db = len(enrolled[i].keypoints)
-            if len(extra):
-                pairs[i] = unique_pairs(np.concatenate([verified[i].reshape(-1, 2), extra.reshape(-1, 2)]), n_db)
-            if len(more):
-                union[i] = unique_pairs(np.concatenate([putative[i].reshape(-1, 2), more.reshape(-1, 2)]), n_db)
-        return pairs, scores, union
+                      enrolled: list[CandidateSignature], neighbours: list[np.ndarray], verified: list[np.ndarray],
+                      putative: list[np.ndarray], timer: StageTimer | None
+                      ) -> tuple[list[np.ndarray], list[int], list[np.ndarray]]:
+        """The companion's GV on the candidates SIFT verified best (`companion_plan.shortlist`; its
+        rows loaded for those only), added to SIFT's (`companion.companion_gv`)."""
+        if timer is not None:
+            timer.lap("gv")
+        chosen = shortlist([len(p) for p in verified], self.companion_plan.shortlist)
+        rows = load_candidates(self.store, np.array([enrolled[i].image_id for i in chosen], np.int64),
+                               descriptor_model=str(self.maker.companion_model), gv_alpha=self.gv_alpha)
+        found = companion_gv(signature, strongest(companion, self.companion_plan.keypoints), query_neighbours, enrolled,
+                             rows, neighbours, verified, putative, chosen, self.gv_alpha, self._gv)
+        if timer is not None:
+            timer.lap("companion")
+        return found
+
+    def companion_record(self) -> dict[str, int] | None:
+        """What a calibration records of the companion's limits (`CompanionPlan.record`; None
+        without a companion or for the full one)."""
+        return None if self.maker.companion is None else self.companion_plan.record()
 
     def status(self) -> IdentifierStatus:
         """For /readyz and /metrics: enrolled images, index kind/size/generation, threshold, model."""
@@ -571,6 +565,7 @@ class Identifier:
             "radius_km": self.radius_km, "gv_alpha": self.gv_alpha, "gv_rho": self.gv_rho,
             "similarity_tolerance": self.similarity_tolerance,
             "prefilter": self.prefilter,
+            "companion": companion_status(self.companion_plan, self.maker.companion_model),
             "votes": None if self.votes is None else self.votes.status(),
             **calibration_staleness(self.store, index.ntotal, settings.threshold_source),
         }

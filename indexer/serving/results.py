@@ -1,7 +1,9 @@
-"""What an identification answers: the ranked trees (`Candidate`) and the whole `IdentifyResult`."""
+"""What an identification answers: the ranked trees (`Candidate`), the whole `IdentifyResult`, and
+the `StageTimer` that times its stages."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -111,3 +113,21 @@ class IdentifyResult:
             "candidates": [c.to_dict(include_matches) for c in self.candidates],
             "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
         }
+
+
+class StageTimer:
+    """Milliseconds per stage of one query, each from the end of the previous one (a stage met
+    again, for another photo of the request, adds up)."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+        self._start = self._tick = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + (now - self._tick) * 1e3
+        self._tick = now
+
+    def total(self) -> float:
+        self.timings["total"] = (time.perf_counter() - self._start) * 1e3
+        return self.timings["total"]
