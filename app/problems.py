@@ -46,6 +46,7 @@ from indexer.serving.errors import (
     VersionMismatch,
 )
 from indexer.serving.model_switch import UpgradeConflict
+from indexer.serving.recalibration_jobs import RecalibrationRunning
 
 log = logging.getLogger("barkid.app")
 
@@ -218,6 +219,7 @@ PROBLEMS: dict[type[BaseException], ProblemType] = {
     JobNotEnded: ProblemType("job-not-ended", 409, "The job has not ended yet"),
     NothingToRetry: ProblemType("nothing-to-retry", 409, "The job has nothing to retry"),
     UpgradeConflict: ProblemType("model-upgrade-conflict", 409, "The model upgrade cannot do that now"),
+    RecalibrationRunning: ProblemType("recalibration-running", 409, "A recalibration is already queued or running"),
     CorsRefused: ProblemType("cors-refused", 400, "The cross-origin request is not allowed"),
     HeadersTooLarge: ProblemType("request-headers-too-large", 431, "The request's headers are too large"),
     RequestTimedOut: ProblemType("request-timeout", 408, "The request was sent too slowly"),

@@ -147,6 +147,15 @@ class Settings(BaseSettings):
         description="How long a bulk job's lease lasts unrenewed: a process that dies with a job lets "
                     "another take it over this long after its last heartbeat (renewed every third of it).",
     )
+    recalibration: Literal["raise", "replace", "off"] = Field(
+        "raise", description="The threshold recalibrated from the gallery's own impostor scores once a bulk job "
+        "leaves the calibration stale (and on POST /v1/admin/recalibrate): raise (the default) moves the threshold "
+        "and tree margin only upward from the validation-set calibration of `barkid calibrate`; replace serves "
+        "the gallery's own fit; off never recalibrates after a bulk job (docs/decisions/gallery-recalibration.md)."
+    )
+    recalibration_sample: int = Field(
+        200, ge=10, le=5000, description="Enrolled photos (one per tree) a recalibration queries as impostors."
+    )
     signature_slots: int = Field(
         default_factory=lambda: os.cpu_count() or 1, ge=1,
         description="Identify and enrollment requests computing signatures at once (default: the number of cores).",

@@ -1,10 +1,12 @@
 """Bulk enrollment as one service: a request's photos are staged and its job committed
 (`staging`), the worker enrolls them in the background (`worker`), the job's summary is POSTed to
-its `callback_url` once it ends (`callbacks`). Jobs survive a restart; a client can list, cancel
-and retry them."""
+its `callback_url` once it ends (`callbacks`), then the threshold is recalibrated from the gallery
+when the job left the calibration stale (`recalibration`). Jobs survive a restart; a client can
+list, cancel and retry them."""
 
 from __future__ import annotations
 
+from app.jobs.recalibration import RecalibrationWorker
 from app.jobs.staging import BulkUpload, JobStaging
 from app.jobs.summary import job_summary
 from app.jobs.worker import EnrollmentWorker, IdentifierSource
@@ -24,7 +26,9 @@ class BulkEnrollment:
     def __init__(self, source: IdentifierSource, store: Store, settings: Settings, metrics: Metrics) -> None:
         self.store = store
         self.staging = JobStaging(store, settings)
-        self.worker = EnrollmentWorker(source, store, settings, metrics)
+        self.recalibration = RecalibrationWorker(source, store, settings)
+        self.worker = EnrollmentWorker(source, store, settings, metrics,
+                                       on_job_ended=self.recalibration.after_bulk_job)
 
     def recover(self) -> list[str]:
         """Resume or fail the jobs a previous process left unfinished (one note per job touched)."""
@@ -32,9 +36,11 @@ class BulkEnrollment:
 
     def start(self) -> None:
         self.worker.start()
+        self.recalibration.start()
 
     def stop(self) -> None:
         self.worker.stop()
+        self.recalibration.stop()
 
     @property
     def alive(self) -> bool:

@@ -25,6 +25,7 @@ import shutil
 import socket
 import threading
 import time
+from collections.abc import Callable
 from datetime import timedelta
 from typing import Protocol
 
@@ -95,8 +96,10 @@ class IdentifierSource(Protocol):
 class EnrollmentWorker:
     """One background thread that enrolls the photos of queued jobs, oldest job first."""
 
-    def __init__(self, source: IdentifierSource, store: Store, settings: Settings, metrics: Metrics) -> None:
+    def __init__(self, source: IdentifierSource, store: Store, settings: Settings, metrics: Metrics,
+                 on_job_ended: Callable[[int], None] | None = None) -> None:
         self.source = source
+        self.on_job_ended = on_job_ended  # called with the job's id once it ended here (the recalibration's check)
         self.store = store
         self.settings = settings
         self.metrics = metrics
@@ -322,6 +325,11 @@ class EnrollmentWorker:
             self.current_job = None
         if ended:
             self.callbacks.notify(job_id)
+            if self.on_job_ended is not None:
+                try:
+                    self.on_job_ended(job_id)
+                except Exception:  # the job is done whatever its follow-up does
+                    log.exception("after enrollment job %s", job_id)
 
     def _enroll_job(self, identifier: Identifier, job_id: int) -> bool:
         """Enroll a job's pending items until done, cancelled or stopped; True when it ended."""

@@ -1,4 +1,5 @@
-"""Operations on the served model (admin key): a model upgrade as a job, its progress, rollback."""
+"""Operations on the served model (admin key): a model upgrade as a job, its progress, rollback;
+the threshold recalibrated from the gallery as a job, and its state."""
 
 from __future__ import annotations
 
@@ -9,11 +10,12 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.deps import AdminKey, ServiceDep
-from app.problems import BadRequest, UnknownResource, problems
+from app.deps import AdminKey, BulkEnrollmentDep, ServiceDep
+from app.problems import BadRequest, ServiceStarting, UnknownResource, problems
 from app.schemas import NO_NUL
 from app.settings import Descriptor, Precision
 from indexer.serving.model_switch import model_spec
+from indexer.serving.recalibration_jobs import latest_recalibration
 
 router = APIRouter(prefix="/v1/admin", tags=["operations"])
 
@@ -121,3 +123,52 @@ def rollback_reindex(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
     """Serve again the model served before the last switch, and its calibration (one settings
     write every process sees). Needs an admin key."""
     return _public(service.upgrades.rollback())
+
+
+class Recalibration(BaseModel):
+    """A recalibration of the threshold from the gallery's impostor scores: `status` queued |
+    running | done | failed; `done` of `sample` photos queried; `result` the calibration record it
+    wrote (threshold, tree margin, the gallery's own fit, the validation-set base, sample and
+    gallery size, pre-filter, scoring model); `error` why it failed."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "id": 3, "status": "running", "trigger": "enrollment job 41", "sample": 200, "done": 57, "result": None,
+        "error": None, "created": "2026-05-04T09:30:00+00:00", "started": "2026-05-04T09:30:01+00:00",
+        "finished": None}]})
+
+    id: int
+    status: str
+    trigger: str
+    sample: int
+    done: int = 0
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    created: str | None = None
+    started: str | None = None
+    finished: str | None = None
+
+
+@router.post("/recalibrate", status_code=202, response_model=Recalibration, operation_id="startRecalibration",
+             responses=problems(401, 403, 409, 503, notes={409: "recalibration-running: one is already queued "
+                                                           "or running"}))
+def start_recalibration(caller: AdminKey, bulk: BulkEnrollmentDep) -> JSONResponse:
+    """Recalibrate the novel-surface threshold from the gallery itself, as a job: a sample of
+    enrolled photos (one per tree, `recalibration_sample`) is queried against the gallery with
+    its own tree left out, and the threshold set above their scores for the calibration's
+    false-accept target; under the `recalibration` setting `raise` (the default) it only moves up
+    from the `barkid calibrate` threshold. One runs at a time per database (409 while one is
+    queued or running); `GET /v1/admin/recalibrate` and `/readyz` show its state. Needs an admin key."""
+    return JSONResponse(bulk.recalibration.request(f"admin key {caller.key_id}"), status_code=202)
+
+
+@router.get("/recalibrate", response_model=Recalibration, operation_id="getRecalibration",
+            responses=problems(401, 403, 404, 503))
+def get_recalibration(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
+    """The last recalibration: its status, progress (`done` of `sample`), the record it wrote and
+    its error. Needs an admin key."""
+    if service.store is None:
+        raise ServiceStarting("the service is starting")
+    record = latest_recalibration(service.store)
+    if record is None:
+        raise UnknownResource("no recalibration has been asked for")
+    return record

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from indexer.core.files import write_durable
 from indexer.core.naming import is_photo
 from indexer.pipeline.cli_common import add_common_arguments, open_store
 from indexer.pipeline.evaluation.retrieval_metrics import choose_threshold
@@ -43,6 +44,9 @@ from indexer.serving.thresholds import save_threshold
 from indexer.store.database import Store
 
 DEFAULT_TARGET_FAR = 0.01
+# The source of a record made from held-out photos of enrolled and never-enrolled surfaces (this
+# step, a model upgrade's); `indexer.pipeline.recalibration` writes "gallery-impostors" ones.
+VALIDATION_SOURCE = "validation-set"
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,10 @@ class Calibration:
     margin_decided_rate: float | None = None
     margin_false_decided_rate: float | None = None
     margin_positives: int | None = None
+    source: str | None = None  # VALIDATION_SOURCE here (None: a record made before sources were kept)
+    # The positives' two best tree scores (p, 2): the gallery's recalibration places its threshold
+    # against them (docs/decisions/gallery-recalibration.md).
+    positive_scores: list[list[float]] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -180,7 +188,9 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
                                                                    "similarity_tolerance": identifier.similarity_tolerance,
                                                                    "prefilter": identifier.prefilter,
                                                                    "check_model": identifier.check_model,
-                                                                   "gallery_images": identifier.index.ntotal}))
+                                                                   "gallery_images": identifier.index.ntotal,
+                                                                   "source": VALIDATION_SOURCE,
+                                                                   "positive_scores": pos.tolist()}))
     if store:
         store_calibration(identifier.store, calibration)
     return calibration
@@ -221,7 +231,7 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     target = out / "calibration.json"
-    target.write_text(json.dumps(calibration.to_dict(), indent=2))
+    write_durable(target, json.dumps(calibration.to_dict(), indent=2).encode())
     return target
 
 

@@ -68,8 +68,8 @@ from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_compl
 from indexer.serving.reindex import reindex
 from indexer.serving.results import IdentifyResult
 from indexer.serving.signature_maker import SignatureMaker
-from indexer.serving.status import IdentifierStatus, catalogue_counts, images_without_signature
-from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, calibration_staleness, decide
+from indexer.serving.status import IdentifierStatus, calibration_status, catalogue_counts, images_without_signature
+from indexer.serving.thresholds import DecisionSettings, ThresholdLookup, decide
 from indexer.serving.vocabularies import load_signature_conf, load_vocabulary
 from indexer.store.bow_index import DEFAULT_IVF_THRESHOLD, BowIndex, Consistency, ensure_consistent
 from indexer.store.database import Store, votes_beside
@@ -413,15 +413,16 @@ class Identifier:
 
     def search_signatures(self, queries: Sequence[QuerySignature], timer: StageTimer, *,
                           top_k: int = DEFAULT_TOP_K, lat: float | None = None, lon: float | None = None,
-                          radius_km: float | None = None) -> IdentifyResult:
+                          radius_km: float | None = None, admissible: np.ndarray | None = None) -> IdentifyResult:
         """`search_signature` of the photos of one surface: each is pre-filtered and verified on its
-        own, their verified pairs ranked together (`rank_trees`) into one decision."""
+        own, their verified pairs ranked together (`rank_trees`) into one decision. `admissible`
+        (n,) int64: only these photos are searched (the gallery's recalibration leaves a tree out)."""
         radius_km = self.radius_km if radius_km is None else radius_km
         self.sync.refresh_if_stale()
-        admissible = None
         if lat is not None and lon is not None:
-            admissible = admissible_image_ids(self.store, lat, lon, radius_km, descriptor_model=self.descriptor_model,
-                                              vocabulary_version=self.vocabulary_version)
+            near = admissible_image_ids(self.store, lat, lon, radius_km, descriptor_model=self.descriptor_model,
+                                        vocabulary_version=self.vocabulary_version)
+            admissible = near if admissible is None else np.intersect1d(near, admissible)
         timer.lap("geo_filter")
         photos: list[VerifiedPhoto] = []
         searched = 0
@@ -568,7 +569,7 @@ class Identifier:
             "similarity_tolerance": self.similarity_tolerance,
             "prefilter": self.prefilter,
             "votes": None if self.votes is None else self.votes.status(),
-            **calibration_staleness(self.store, index.ntotal, settings.threshold_source),
+            **calibration_status(self.store, index.ntotal, settings.threshold_source),
         }
 
 

@@ -7,6 +7,8 @@ from typing import TypedDict
 
 from sqlalchemy import func, select, text
 
+from indexer.serving.recalibration_jobs import ACTIVE, last_finished, latest_recalibration
+from indexer.serving.thresholds import calibration_staleness
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 
@@ -43,6 +45,11 @@ class IdentifierStatus(TypedDict):
     votes: dict | None  # the vote index: kind, nlist, descriptors, photos, generation; None with bow
     calibrated_gallery_images: int | None  # photos enrolled when the threshold was calibrated
     calibration_stale: bool | None  # the gallery has since grown or shrunk past 2×: calibrate again
+    calibration_source: str | None  # validation-set | gallery-impostors; None unless calibrated
+    calibrated_at: str | None  # when the served calibration was made (ISO 8601)
+    recalibrating: bool  # a recalibration from the gallery is queued or running
+    recalibration: dict | None  # the last one: id, status, trigger, done of sample, times, threshold, error
+    last_recalibrated: str | None  # when a recalibration last ended done
 
 
 @dataclass(frozen=True)
@@ -90,3 +97,18 @@ def image_count(store: Store) -> int:
     """Enrolled images, of any model."""
     with store.sessionmaker() as session:
         return int(session.scalar(select(func.count()).select_from(ImageRecord)) or 0)
+
+
+def calibration_status(store: Store, images: int, threshold_source: str) -> dict:
+    """What /readyz says of the calibration: its staleness and source (`calibration_staleness`),
+    the last recalibration from the gallery (its state and threshold, no scores), whether one is
+    queued or running, and when one last ended done."""
+    latest = latest_recalibration(store)
+    summary = None
+    if latest is not None:
+        result = latest.pop("result") or {}
+        summary = latest | {"threshold": result.get("threshold"), "gallery_images": result.get("gallery_images")}
+    finished = last_finished(store) if summary is None or summary["status"] != "done" else summary
+    return {**calibration_staleness(store, images, threshold_source),
+            "recalibrating": summary is not None and summary["status"] in ACTIVE,
+            "recalibration": summary, "last_recalibrated": None if finished is None else finished["finished"]}

@@ -104,16 +104,22 @@ STALE_GROWTH = 2.0  # a calibration is stale once the gallery is this many times
 
 
 def calibration_staleness(store: Store, images: int, threshold_source: str) -> dict[str, Any]:
-    """{calibrated_gallery_images, calibration_stale}: chance scores rise with the number of
-    look-alike photos a query meets, so a threshold calibrated on a gallery of n photos is stale
-    once the gallery holds more than STALE_GROWTH · n (or fewer than n / STALE_GROWTH): run
-    `barkid calibrate` again. Unknown (None) for a record without its gallery size."""
+    """{calibrated_gallery_images, calibration_stale, calibration_source, calibrated_at}: chance
+    scores rise with the number of look-alike photos a query meets, so a threshold calibrated on
+    a gallery of n photos is stale once the gallery holds more than STALE_GROWTH · n (or fewer
+    than n / STALE_GROWTH): recalibrate (`POST /v1/admin/recalibrate`, `barkid calibrate`).
+    Unknown (None) for a record without its gallery size. The source: ``validation-set``
+    (`barkid calibrate`, a model upgrade; also a record made before sources were kept) or
+    ``gallery-impostors`` (`indexer.pipeline.recalibration`); None unless calibrated."""
     info = store.get_json_setting(SETTING_THRESHOLD_INFO) or {}
-    recorded = info.get("gallery_images") if threshold_source == "calibrated" else None
+    calibrated = threshold_source == "calibrated" and isinstance(info, dict)
+    recorded = info.get("gallery_images") if calibrated else None
     stale = None
     if isinstance(recorded, int) and recorded > 0:
         stale = not (recorded / STALE_GROWTH <= images <= recorded * STALE_GROWTH)
-    return {"calibrated_gallery_images": recorded, "calibration_stale": stale}
+    return {"calibrated_gallery_images": recorded, "calibration_stale": stale,
+            "calibration_source": (info.get("source") or "validation-set") if calibrated else None,
+            "calibrated_at": info.get("time") if calibrated else None}
 
 
 def calibration_key(descriptor_model: str) -> str:

@@ -34,6 +34,8 @@ blobs next to their shape, so any language can read them back without pickle):
 - ``idempotency_keys``: the answer to a POST sent with an ``Idempotency-Key`` (per API key): the
   request's fingerprint, ``in_flight`` until the answer is stored, kept until ``expires_at``.
 - ``index_changes``: the index change log: generation → the photos it added or removed.
+- ``recalibrations``: the threshold recalibrated from the gallery's impostor scores, one leased
+  job at a time (``active`` unique while queued or running).
 - ``settings``: key/value strings: ``threshold``, ``index_generation``, active vocabulary, ...
 
 SQLite is the default (``<data dir>/barkid.sqlite``, `indexer.store.database.default_database_url`) with foreign keys ON, WAL journal and
@@ -374,6 +376,31 @@ class IdempotencyRecord(Base):
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     locked_until: Mapped[datetime] = mapped_column(DateTime(timezone=True))
     expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), index=True)
+
+
+class RecalibrationRecord(Base):
+    """One recalibration of the threshold from the gallery's own impostor scores
+    (`indexer.serving.recalibration`): ``queued`` → ``running`` → ``done`` | ``failed``, worked
+    by the process holding its lease (as enrollment jobs'). ``active`` is 1 while queued or
+    running, NULL after: unique, so one is active at a time per database. ``done`` of ``sample``
+    photos scored; ``result`` the calibration record it wrote (migration 0012)."""
+
+    __tablename__ = "recalibrations"
+    __table_args__ = (UniqueConstraint("active", name="uq_recalibrations_active"), NEVER_REUSED)
+
+    id: Mapped[int] = mapped_column(RowIdType, primary_key=True)
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    active: Mapped[int | None] = mapped_column(Integer, nullable=True, default=1)
+    trigger: Mapped[str] = mapped_column(String(200))
+    sample: Mapped[int] = mapped_column(Integer)
+    done: Mapped[int] = mapped_column(Integer, default=0)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    lease_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    started: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
 
 class Setting(Base):
