@@ -5,6 +5,7 @@
                      [--novel-queries 220]
     .venv/bin/python benchmarks/registry.py grow --gallery G --work W --size N [--workers 2]
     .venv/bin/python benchmarks/registry.py measure --gallery G --work W --size N --descriptor D [--prefilters votes,bow]
+                     [--recalibration-sample 200]
     .venv/bin/python benchmarks/registry.py report W/results/*.json --out docs/eval/registry
 
 G is a gallery of `indexer.pipeline.registry_gallery` (render it first: its `render` step, the
@@ -28,6 +29,14 @@ pre-filter's candidates. A never-enrolled query is `novel` when answered novel. 
 prints one line `registry photos=N descriptor=D prefilter=P right=X novel=Y ambiguous=Z
 recall200=R p50_ms=P p95_ms=Q rss_mb=M` and writes W/results/<N>-<D>-<P>.json; `run` skips
 results already written, so it resumes.
+
+Threshold sources (`measure --recalibration-sample S`): besides the validation-set calibration
+above, the threshold the service's own recalibration from the gallery picks
+(`indexer.pipeline.recalibration`: S enrolled photos, one per tree, queried against the gallery
+without their tree; the validation record as its base), under each precedence (``replace``: the
+gallery's own fit; ``raise``: never below the validation one); the same answers decided with
+each, one line per source `registry ... threshold_source=T threshold=X min_margin=M right=...
+novel=... ambiguous=...` and ``threshold_sources`` in the JSON.
 """
 
 from __future__ import annotations
@@ -53,9 +62,22 @@ sys.path.insert(0, str(ROOT))
 from indexer.core.imageio import decode_image, encode_jpeg, photo_size  # noqa: E402
 from indexer.core.matching import spatial_neighbours  # noqa: E402
 from indexer.core.signatures import preset  # noqa: E402
-from indexer.pipeline.calibrate import DEFAULT_TARGET_FAR, margin_from_scores, threshold_from_scores  # noqa: E402
+from indexer.pipeline.calibrate import (  # noqa: E402
+    DEFAULT_TARGET_FAR,
+    VALIDATION_SOURCE,
+    margin_from_scores,
+    threshold_from_scores,
+)
 from indexer.pipeline.enroll import train_vocabulary_from  # noqa: E402
 from indexer.pipeline.photos import PhotoItem  # noqa: E402
+from indexer.pipeline.recalibration import (  # noqa: E402
+    GALLERY_SOURCE,
+    PRECEDENCES,
+    fit,
+    gallery_photos,
+    impostor_scores,
+    sample_photos,
+)
 from indexer.pipeline.registry_gallery import (  # noqa: E402
     GalleryPlan,
     enroll,
@@ -215,11 +237,55 @@ def two_best(answers: list[Answer]) -> np.ndarray:
     return np.array([(a.scores + [0.0, 0.0])[:2] for a in answers], np.float64).reshape(-1, 2)
 
 
+def outcomes_of(truths: list[str], got: dict[str, list[Answer]], tests: list[tuple[int, Path]], gallery: Path,
+                threshold: float, margin: float) -> dict:
+    """The test and never-enrolled queries decided with one threshold and tree margin: right /
+    wrong / novel / ambiguous counts, the misses, the never-enrolled outcomes and the rates."""
+    outcomes, misses = {"right": 0, "wrong": 0, "novel": 0, "ambiguous": 0}, []
+    for truth, answer, (_, path) in zip(truths, got["test"], tests):
+        decision = decide(answer.scores, threshold, margin)
+        outcome = ("novel" if decision.novel else "ambiguous" if decision.ambiguous
+                   else "right" if answer.refs[0] == truth else "wrong")
+        outcomes[outcome] += 1
+        if outcome != "right":
+            misses.append({"query": str(path.relative_to(gallery)), "outcome": outcome,
+                           "in_candidates": truth in answer.candidate_trees,
+                           "best": list(zip(answer.refs, answer.scores))})
+    novel = {"novel": 0, "named": 0, "ambiguous": 0}
+    for answer in got["novel"]:
+        decision = decide(answer.scores, threshold, margin)
+        novel["novel" if decision.novel else "ambiguous" if decision.ambiguous else "named"] += 1
+    n_tests, n_novel = max(1, len(got["test"])), max(1, len(got["novel"]))
+    return {"threshold": threshold, "min_margin": margin, "right": round(outcomes["right"] / n_tests, 4),
+            "novel": round(novel["novel"] / n_novel, 4),
+            "ambiguous": round((outcomes["ambiguous"] + novel["ambiguous"]) / (n_tests + n_novel), 4),
+            "right_by_condition": right_by_condition(tests, misses), "outcomes": outcomes,
+            "novel_outcomes": novel, "misses": misses}
+
+
+def gallery_thresholds(identifier: Identifier, validation: dict, sample: int) -> dict[str, dict]:
+    """The gallery's own recalibration (`indexer.pipeline.recalibration`: `sample` enrolled photos,
+    one per tree, queried with their tree left out) from the validation record `validation`
+    (with its positives' scores): the fit of each precedence, with the impostors' figures."""
+    started = time.perf_counter()
+    ids, trees, photos = gallery_photos(identifier.store, identifier.descriptor_model, identifier.vocabulary_version)
+    chosen = sample_photos(photos, sample)
+    impostors = impostor_scores(identifier, chosen, ids, trees)
+    seconds = round(time.perf_counter() - started, 1)
+    finite = impostors[~np.isnan(impostors).any(axis=1)]
+    figures = {"sample": len(chosen), "seconds": seconds, "impostor_mean": float(finite[:, 0].mean()),
+               "impostor_p99": float(np.percentile(finite[:, 0], 99)), "impostor_max": float(finite[:, 0].max())}
+    return {f"{GALLERY_SOURCE}-{precedence}": fit(impostors, validation, precedence) | figures
+            for precedence in PRECEDENCES}
+
+
 def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor: str, prefilters: list[str],
-            test_limit: int | None, novel_limit: int | None) -> list[dict]:
+            test_limit: int | None, novel_limit: int | None, recalibration_sample: int = 0) -> list[dict]:
     """One (size, descriptor), every pre-filter on the same query signatures: each calibrated as
     `barkid calibrate` does (its own threshold and tree margin), then every test and
-    never-enrolled query decided with them."""
+    never-enrolled query decided with them; with `recalibration_sample`, also with the
+    thresholds the gallery's own recalibration picks from that many impostors
+    (``threshold_sources``)."""
     store = open_store(work)
     identifiers, open_s = {}, {}
     for prefilter in prefilters:
@@ -247,31 +313,22 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
         pos, neg = two_best(got["positives"]), two_best(got["negatives"])
         calibration = threshold_from_scores(pos[:, 0], neg[:, 0], DEFAULT_TARGET_FAR)
         margin = margin_from_scores(pos, neg, calibration.threshold, DEFAULT_TARGET_FAR)["min_margin"]
-        outcomes, misses = {"right": 0, "wrong": 0, "novel": 0, "ambiguous": 0}, []
-        for truth, answer, (_, path) in zip(truths, got["test"], sets["test"]):
-            decision = decide(answer.scores, calibration.threshold, margin)
-            outcome = ("novel" if decision.novel else "ambiguous" if decision.ambiguous
-                       else "right" if answer.refs[0] == truth else "wrong")
-            outcomes[outcome] += 1
-            if outcome != "right":
-                misses.append({"query": str(path.relative_to(gallery)), "outcome": outcome,
-                               "in_candidates": truth in answer.candidate_trees,
-                               "best": list(zip(answer.refs, answer.scores))})
-        novel = {"novel": 0, "named": 0, "ambiguous": 0}
-        for answer in got["novel"]:
-            decision = decide(answer.scores, calibration.threshold, margin)
-            novel["novel" if decision.novel else "ambiguous" if decision.ambiguous else "named"] += 1
-        tests, nov = max(1, len(got["test"])), max(1, len(got["novel"]))
+        decided = outcomes_of(truths, got, sets["test"], gallery, calibration.threshold, margin)
+        sources = {VALIDATION_SOURCE: {k: v for k, v in decided.items() if k != "misses"}}
+        if recalibration_sample:
+            validation = calibration.to_dict() | {"min_margin": margin, "positive_scores": pos.tolist()}
+            for name, fitted in gallery_thresholds(identifiers[prefilter], validation, recalibration_sample).items():
+                chosen = outcomes_of(truths, got, sets["test"], gallery, fitted["threshold"], fitted["min_margin"])
+                sources[name] = fitted | {k: v for k, v in chosen.items() if k != "misses"}
+        tests = max(1, len(got["test"]))
         latencies = [a.ms for a in got["test"] + got["novel"]]
         identifier = identifiers[prefilter]
         db = Path(store.url.removeprefix("sqlite:///"))
         results.append({
             "photos": size, "enrolled_photos": images, "descriptor": descriptor, "prefilter": prefilter,
             "served_descriptor": identifier.status()["descriptor"],
-            "right": round(outcomes["right"] / tests, 4), "novel": round(novel["novel"] / nov, 4),
-            "ambiguous": round((outcomes["ambiguous"] + novel["ambiguous"]) / (tests + nov), 4),
+            **{k: decided[k] for k in ("right", "novel", "ambiguous", "right_by_condition")},
             "recall200": round(sum(t in a.candidate_trees for t, a in zip(truths, got["test"])) / tests, 4),
-            "right_by_condition": right_by_condition(sets["test"], misses),
             "recall_at": {k: round(sum(t in a.candidate_trees[:k] for t, a in zip(truths, got["test"])) / tests, 4)
                           for k in (1, 10, 25, 50, 100, 200)},
             "p50_ms": round(percentile(latencies, 50), 1), "p95_ms": round(percentile(latencies, 95), 1),
@@ -281,15 +338,25 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
             "index_mb": file_mb(store.index_path) if identifier.votes is None
             else file_mb(store.index_path, identifier.votes.path),
             "open_s": open_s[prefilter], "test_queries": len(got["test"]), "novel_queries": len(got["novel"]),
-            "outcomes": outcomes, "novel_outcomes": novel, "threshold": calibration.threshold, "min_margin": margin,
+            "outcomes": decided["outcomes"], "novel_outcomes": decided["novel_outcomes"],
+            "threshold": calibration.threshold, "min_margin": margin,
             "calibration": {"positives": len(pos), "negatives": len(neg),
                             "false_accept_rate": calibration.false_accept_rate,
                             "true_accept_rate": calibration.true_accept_rate},
-            "votes": identifier.status()["votes"], "misses": misses, "machine": machine(),
+            "threshold_sources": sources,
+            "votes": identifier.status()["votes"], "misses": decided["misses"], "machine": machine(),
             "gallery_seed": plan.seed, "command": " ".join(sys.argv),
         })
     store.dispose()
     return results
+
+
+def source_lines(r: dict) -> list[str]:
+    """One line per threshold source of a result: the threshold and what it decides."""
+    return [f"registry photos={r['photos']} descriptor={r['descriptor']} prefilter={r['prefilter']} "
+            f"threshold_source={name} threshold={s['threshold']:g} min_margin={s['min_margin']:g} "
+            f"right={s['right']:.3f} novel={s['novel']:.3f} ambiguous={s['ambiguous']:.3f}"
+            for name, s in r.get("threshold_sources", {}).items()]
 
 
 def line(r: dict) -> str:
@@ -361,6 +428,9 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--size", type=int, required=True)
     one.add_argument("--descriptor", required=True)
     one.add_argument("--prefilters", default="votes,bow")
+    one.add_argument("--recalibration-sample", type=int, default=0,
+                     help="also decide with the thresholds the gallery's own recalibration picks from this "
+                          "many enrolled photos (one per tree) queried as impostors; 0: validation only")
     rep = commands.add_parser("report")
     rep.add_argument("results", type=Path, nargs="+")
     rep.add_argument("--out", type=Path, required=True)
@@ -374,11 +444,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "measure":
         for result in measure(args.work, args.gallery, plan, args.size, args.descriptor, args.prefilters.split(","),
-                              args.test_queries, args.novel_queries):
+                              args.test_queries, args.novel_queries, args.recalibration_sample):
             target = args.work / "results" / f"{args.size}-{args.descriptor}-{result['prefilter']}.json"
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_text(json.dumps(result, indent=1))
             print(line(result), flush=True)
+            for text in source_lines(result):
+                print(text, flush=True)
         return 0
     print(json.dumps(machine()), flush=True)
     for size in (int(s) for s in args.sizes.split(",")):
