@@ -11,7 +11,13 @@ import pytest
 
 from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.core.vocabulary import train_vocabulary
-from indexer.pipeline.calibrate import Calibration, store_calibration, threshold_from_scores
+from indexer.pipeline.calibrate import (
+    VALIDATION_SOURCE,
+    Calibration,
+    calibrate,
+    store_calibration,
+    threshold_from_scores,
+)
 from indexer.serving.defaults import (
     DEFAULT_THRESHOLD,
     GV_SIMILARITY_TOLERANCE,
@@ -193,3 +199,19 @@ def test_a_threshold_calibrated_under_another_check_model_is_not_used(identifier
     store_calibration(identifier.store, replace(calibration, check_model="affine"))
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     identifier.check_model = "similarity"
+
+
+def test_a_calibration_records_its_source_and_its_positives_scores_for_the_gallery_recalibration(identifier, tmp_path):
+    """`barkid calibrate` keeps the positives' two best tree scores (p, 2) and says where the
+    record came from: the gallery's recalibration places its threshold against those positives."""
+    photos = []
+    for seed in range(3):
+        path = tmp_path / f"photo-{seed}.png"
+        rng = np.random.default_rng(seed)
+        cv2.imwrite(str(path), cv2.GaussianBlur(rng.integers(0, 256, (300, 400), dtype=np.uint8), (0, 0), 2))
+        photos.append(path)
+    calibration = calibrate(identifier, photos[:2], photos[2:], 0.01, progress=False)
+    info = identifier.store.get_json_setting(SETTING_THRESHOLD_INFO)
+    assert calibration.source == info["source"] == VALIDATION_SOURCE
+    assert np.asarray(info["positive_scores"]).shape == (2, 2)  # nothing enrolled: every score 0
+    assert info["positive_scores"] == calibration.positive_scores == [[0.0, 0.0], [0.0, 0.0]]
