@@ -37,6 +37,19 @@ def split(crops: Path, surface_id: str) -> tuple[list[Path], list[Path]]:
     return photos[:-HELD_OUT_PER_SURFACE], photos[-HELD_OUT_PER_SURFACE:]
 
 
+def enroll_forest(server: Server, key: str, crops: Path, photos_per_surface: int) -> None:
+    """Enroll each of ENROLLED over REST as its tree's one surface, from its first
+    `photos_per_surface` photos that are not held out."""
+    with server.client(key) as client:
+        for label in ENROLLED:
+            tree = client.post("/v1/trees", json={"external_ref": label.split("_")[0]})
+            assert tree.status_code == 201, tree.text
+            files = [("photos", (p.name, p.read_bytes(), "image/jpeg"))
+                     for p in split(crops, label)[0][:photos_per_surface]]
+            surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label})
+            assert surface.status_code == 201, surface.text
+
+
 @pytest.fixture(scope="session")
 def vocabulary_template(synth_crops: Path, tmp_path_factory) -> Prepared:
     """A data directory whose database holds a vocabulary (trained on the never-enrolled surfaces

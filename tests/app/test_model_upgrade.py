@@ -17,7 +17,16 @@ from indexer.pipeline.photos import discover_photos
 from indexer.serving.backends import resolve_backend
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
-from tests.app.conftest import ENROLLED, NEVER_ENROLLED, VOCABULARY_K, Server, assert_problem, photos_of, split
+from tests.app.conftest import (
+    ENROLLED,
+    NEVER_ENROLLED,
+    VOCABULARY_K,
+    Server,
+    assert_problem,
+    enroll_forest,
+    photos_of,
+    split,
+)
 
 ENROLLED_PHOTOS = 6  # per surface: a tiny forest keeps the upgrade's recompute short
 NEW_MODEL = "rootsift"  # every photo read again: its own vocabulary, another descriptor
@@ -48,14 +57,7 @@ def server(prepared, synth_crops):
                     signature_conf=conf)
     store.dispose()
     server = Server(prepared.data_dir).start()
-    with server.client(prepared.keys.enroll) as client:
-        for label in ENROLLED:
-            tree = client.post("/v1/trees", json={"external_ref": label.split("_")[0]})
-            assert tree.status_code == 201, tree.text
-            files = [("photos", (p.name, p.read_bytes(), "image/jpeg"))
-                     for p in split(synth_crops, label)[0][:ENROLLED_PHOTOS]]
-            surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label})
-            assert surface.status_code == 201, surface.text
+    enroll_forest(server, prepared.keys.enroll, synth_crops, ENROLLED_PHOTOS)
     yield server
     server.stop()
 

@@ -19,6 +19,7 @@ from tests.app.conftest import (
     Server,
     assert_problem,
     database_env,
+    enroll_forest,
     photos_of,
     split,
 )
@@ -33,14 +34,7 @@ SAMPLE = 10  # the smallest sample the setting allows: every tree of this galler
 def server(prepared, service_database_url, synth_crops):
     server = Server(prepared.data_dir, extra_env={**database_env(service_database_url),
                                                   "BARKID_RECALIBRATION_SAMPLE": str(SAMPLE)}).start()
-    with server.client(prepared.keys.enroll) as client:
-        for label in ENROLLED:
-            tree = client.post("/v1/trees", json={"external_ref": label.split("_")[0]})
-            assert tree.status_code == 201, tree.text
-            files = [("photos", (p.name, p.read_bytes(), "image/jpeg"))
-                     for p in split(synth_crops, label)[0][:ENROLLED_PHOTOS]]
-            surface = client.post(f"/v1/trees/{tree.json()['id']}/surfaces", files=files, data={"label": label})
-            assert surface.status_code == 201, surface.text
+    enroll_forest(server, prepared.keys.enroll, synth_crops, ENROLLED_PHOTOS)
     yield server
     server.stop()
 
