@@ -31,7 +31,7 @@ import numpy as np
 from sqlalchemy import select
 
 from indexer.core.files import write_durable
-from indexer.core.imageio import decode_image, photo_size
+from indexer.core.imageio import ImageError, decode_image, photo_size
 from indexer.core.matching import spatial_neighbours
 from indexer.pipeline.calibrate import (
     DEFAULT_TARGET_FAR,
@@ -96,17 +96,22 @@ def impostor_scores(identifier: Identifier, photos: list[GalleryPhoto], ids: np.
     """The two best tree scores (n, 2) float64 of each photo queried as the service queries a
     photo (decoded at the query working size, its signature, then `search_signatures`) against the
     gallery without its own tree (`ids` (m,), `trees` (m,): the indexed photos and their trees).
-    A photo whose file cannot be read scores nothing and is left out (the row is NaN)."""
+    A photo whose file cannot be read or decoded scores nothing and is left out (the row is NaN).
+
+    The vote pre-filter drops the left-out tree's votes after its nearest-neighbour search (as it
+    drops those outside a geo filter's radius): the photo's own enrolled descriptors still take
+    neighbour places there, so the other photos it votes for get fewer votes than a never-enrolled
+    photo's would (docs/decisions/gallery-recalibration.md, what is not measured)."""
     out = np.full((len(photos), 2), np.nan)
     conf = identifier.query_conf
     for number, photo in enumerate(photos):
         try:
             data = (identifier.store.data_dir / photo.path).read_bytes()
-        except OSError as error:
+            image = decode_image(data, name=f"image {photo.image_id}", max_side=conf.max_side)
+        except (OSError, ImageError) as error:
             log.warning("recalibration: photo %s unreadable (%s); left out", photo.image_id, error)
             continue
         with identifier.blas.limit():
-            image = decode_image(data, name=f"image {photo.image_id}", max_side=conf.max_side)
             signature, companion = identifier.maker.signatures(image, None, conf=conf)
             query = QuerySignature(signature, companion, spatial_neighbours(signature.keypoints, identifier.gv_alpha),
                                    photo_size(image))
