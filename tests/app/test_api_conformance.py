@@ -37,7 +37,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.app.conftest import REPO, assert_problem
+from tests.app.conftest import REPO, Server, assert_problem
 
 CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
           "response_schema_conformance", "positive_data_acceptance", "allow_header_conformance")
@@ -78,6 +78,15 @@ checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404",
 include-operation-id = ["updateTree"]
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "404", "409", "412", "422"]
 """
+
+
+@pytest.fixture(scope="module")
+def server(prepared):
+    """The served API; a recalibration the run asks for (startRecalibration) queries the fewest
+    photos the setting allows, so that the run's time is the API's, not the background job's."""
+    server = Server(prepared.data_dir, extra_env={"BARKID_RECALIBRATION_SAMPLE": "10"}).start()
+    yield server
+    server.stop()
 
 
 def _failures(junit: Path) -> list[str]:
