@@ -211,7 +211,8 @@ def record_of(identifier: Identifier, fitted: dict[str, Any], base: dict[str, An
         "gv_rho": identifier.gv_rho, "query_max_side": identifier.query_conf.max_side,
         "surface_photos": SURFACE_PHOTOS, "similarity_tolerance": identifier.similarity_tolerance,
         "prefilter": identifier.prefilter, "check_model": identifier.check_model,
-        "companion": identifier.companion_record(), "validation": base, "base_source": VALIDATION_SOURCE if base is not None else "default",
+        "companion": identifier.companion_record(), "validation": base,
+        "base_source": VALIDATION_SOURCE if base is not None else "default",
         "time": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
