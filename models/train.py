@@ -49,9 +49,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from models.augment import Jitter, augment_patches, jitter_for
+from models.augment import PROFILES, Jitter, augment_patches, jitter_for
 from models.data import BarkAlignedPoints, PairSampler, data_patches, fixed_validation_pairs, select_sources
 from models.files import write_durable
+from models.held_out import refuse_held_out
 from models.loss import npair_mc_loss
 from models.networks import ARCHS, PATCH_SIZE, build_network, parameter_count
 from models.onnx_import import network_from_onnx, recalibrate_batchnorm
@@ -67,7 +68,7 @@ INIT_CALIBRATION_PATCHES = 256
 # Options that define the run: `--resume` refuses to continue with different values, because the
 # sampler state, the validation set or the loss would no longer be the ones that were saved.
 RESUME_FIXED = ("arch", "batch", "family", "train_surfaces", "lr", "scale", "seed", "val_points",
-                "val_batch", "augment", "patience_lr", "patience_stop", "init")
+                "val_batch", "augment", "jitter", "patience_lr", "patience_stop", "init")
 
 
 @dataclass
@@ -95,6 +96,8 @@ class TrainConf:
     val_points: int | None = None  # cap on validation points (None: all)
     val_batch: int = 50
     augment: bool = True
+    jitter: str = "standard"     # jitter profile (models.augment.PROFILES): standard or appearance
+    allow_held_out: bool = False  # train on data of a held-out generator all the same (models.held_out)
     patience_lr: int = 20
     patience_stop: int = 40
     device: str = "cpu"
@@ -230,9 +233,12 @@ def _check_conf(conf: TrainConf, folders: list[Path]) -> None:
             raise ValueError(f"{name} must be at least 1, got {getattr(conf, name)}")
     if conf.val_points is not None and conf.val_points < 2:
         raise ValueError(f"val_points must be at least 2, got {conf.val_points}")
+    if conf.jitter not in PROFILES:
+        raise ValueError(f"unknown jitter profile {conf.jitter!r}; expected one of {', '.join(PROFILES)}")
     for folder in folders:
         if not folder.is_dir():
             raise FileNotFoundError(f"data folder {folder} not found")
+    refuse_held_out(folders, "training", conf.allow_held_out)
 
 
 def _saved_run(conf: TrainConf, last_path: Path, best_path: Path) -> dict | None:
@@ -246,7 +252,9 @@ def _saved_run(conf: TrainConf, last_path: Path, best_path: Path) -> dict | None
         raise FileNotFoundError(f"--resume: {last_path} not found")
     checkpoint = torch.load(last_path, map_location="cpu", weights_only=False)
     saved = checkpoint["conf"]
-    differing = [k for k in RESUME_FIXED if saved.get(k) != getattr(conf, k)]
+    # An option a run saved before it existed had its default value then.
+    defaults = {k: TrainConf.__dataclass_fields__[k].default for k in RESUME_FIXED}
+    differing = [k for k in RESUME_FIXED if saved.get(k, defaults[k]) != getattr(conf, k)]
     if differing:
         raise ValueError("--resume with options different from the saved run: "
                          + ", ".join(f"{k}={getattr(conf, k)!r} (saved {saved.get(k)!r})" for k in differing)
@@ -338,7 +346,7 @@ def _start_run(conf: TrainConf, folders: list[Path], out: Path, checkpoint: dict
     when given) or, with `checkpoint`, exactly where the saved run stopped."""
     train_points, validation_points, data_summary = _training_data(conf, folders)
     sampler = PairSampler(train_points.patches_per_point, conf.batch, conf.seed)
-    jitter = jitter_for(data_summary["patches"])
+    jitter = jitter_for(data_summary["patches"], conf.jitter)
     initial = None
     init_summary = checkpoint.get("init") if checkpoint is not None else None
     if conf.init is not None and checkpoint is None:
@@ -481,6 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=TrainConf.seed)
     parser.add_argument("--val-points", type=int, default=None, help="cap on validation points (default all)")
     parser.add_argument("--no-augment", dest="augment", action="store_false", help="switch the online jitter off")
+    parser.add_argument("--jitter", choices=sorted(PROFILES), default=TrainConf.jitter,
+                        help="jitter profile: standard, or appearance (also shading gradients, shot noise, "
+                        "JPEG, wider blur / gamma / contrast / noise)")
+    parser.add_argument("--allow-held-out", action="store_true",
+                        help="train on data that a held-out generator rendered (refused otherwise)")
     parser.add_argument("--patience-lr", type=int, default=TrainConf.patience_lr)
     parser.add_argument("--patience-stop", type=int, default=TrainConf.patience_stop)
     parser.add_argument("--device", default=TrainConf.device, help="cpu, cuda or auto")
@@ -496,7 +509,8 @@ def cli(argv: list[str]) -> int:
     conf = TrainConf(arch=args.arch, steps=args.steps, batch=args.batch, val_every=args.val_every,
                      threads=args.threads, resume=args.resume, family=args.family,
                      train_surfaces=args.train_surfaces, lr=args.lr, scale=args.scale, seed=args.seed,
-                     val_points=args.val_points, augment=args.augment, patience_lr=args.patience_lr,
+                     val_points=args.val_points, augment=args.augment, jitter=args.jitter,
+                     allow_held_out=args.allow_held_out, patience_lr=args.patience_lr,
                      patience_stop=args.patience_stop, device=args.device,
                      init=str(args.init) if args.init else None)
     try:

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Render the held-out evaluation forests (docs/eval/service_accuracy.md, docs/eval/fusion.md) from
 # their seeds, and crop them: standard light (7171), harsh light (7272), the held-out family
-# blocky (7373), and the never-enrolled forests (7474 standard, 7575 harsh).
+# blocky (7373), the never-enrolled forests (7474 standard, 7575 harsh), and the held-out
+# generator's forest (7676: `barkid synth --generator cellular`, 24 trees, ≈ 10 min of 2 cores;
+# docs/eval/held_out_generator.md).
 # Usage: scripts/render_eval_forests.sh [OUT]   (default $BARKID_DATA_ROOT/bars, BARKID_DATA_ROOT defaulting to
 # data/ in the repository; forests already there are kept)
 # ≈ 20 min of 2 cores. Each step prints its progress; a finished forest is skipped.
@@ -11,13 +13,17 @@ BARKID=${BARKID:-.venv/bin/barkid}
 WORKERS=${WORKERS:-2}
 mkdir -p "$OUT"
 
-render() {  # name trees seed light families
-  local name=$1 trees=$2 seed=$3 light=$4 families=$5
+render() {  # name trees seed light families | name trees seed --generator GENERATOR
+  local name=$1 trees=$2 seed=$3
+  shift 3
+  local options=("$@")
+  if [ "$1" != "--generator" ]; then
+    options=(--light "$1" --families "$2")
+  fi
   if [ ! -f "$OUT/$name-forest/manifest.json" ]; then
     rm -rf "$OUT/$name-forest"
-    echo "== synth $name ($trees trees, seed $seed, $light light, $families)"
-    "$BARKID" synth "$OUT/$name-forest" --trees "$trees" --seed "$seed" --light "$light" \
-      --families "$families" --workers "$WORKERS"
+    echo "== synth $name ($trees trees, seed $seed, ${options[*]})"
+    "$BARKID" synth "$OUT/$name-forest" --trees "$trees" --seed "$seed" "${options[@]}" --workers "$WORKERS"
   fi
 }
 
@@ -36,5 +42,6 @@ render harsh 32 7272 harsh elm,redpine
 render family 32 7373 standard blocky
 render novel-standard 10 7474 standard elm,redpine
 render novel-harsh 10 7575 harsh elm,redpine
-for name in standard harsh family; do crop "$name"; done
+render generator 24 7676 --generator cellular
+for name in standard harsh family generator; do crop "$name"; done
 echo "== done: $OUT"

@@ -8,6 +8,9 @@ already cropped distractor photos. The physics is in `relief` (height field, alb
 
 Every surface and distractor draws from its own `SeedSequence(seed, spawn_key=...)`, so the
 output is byte-identical for a seed whatever the number of workers or their order.
+
+`--generator` picks the renderer: `families` (the default: the bark families of `relief`, the
+lights of `lights`) or `cellular`, the held-out generator that training never sees (`cellular`).
 """
 
 from __future__ import annotations
@@ -76,6 +79,8 @@ FORMAT = "barkid-synth/1"
 DEFAULT_FAMILIES = ("elm", "redpine")
 POSES_PER_LIGHT = 4
 PHOTOS_PER_SURFACE = len(LIGHTS) * POSES_PER_LIGHT
+GENERATORS = ("families", "cellular")  # the default generator, and the held-out one
+HELD_OUT_GENERATORS = ("cellular",)
 SURFACES_PER_TREE = 2
 MIN_SIZE = (320, 240)
 
@@ -93,6 +98,7 @@ class SynthConf:
     preview: bool = False
     progress: bool = True
     light: str = "standard"
+    generator: str = "families"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -111,6 +117,11 @@ class SynthConf:
             raise ValueError(f"--size {self.size[0]}x{self.size[1]} has more than {MAX_IMAGE_PIXELS:,} pixels")
         if self.light not in LIGHT_MODES:
             raise ValueError(f"unknown --light {self.light!r}; expected one of {', '.join(LIGHT_MODES)}")
+        if self.generator not in GENERATORS:
+            raise ValueError(f"unknown --generator {self.generator!r}; expected one of {', '.join(GENERATORS)}")
+        if self.generator != "families" and (self.light != "standard" or self.distractors):
+            raise ValueError(f"--generator {self.generator} draws its own lights and renders no distractors; "
+                             "--light and --distractors are the families generator's")
         if not self.families:
             raise ValueError("--families must name at least one family")
         unknown = [f for f in self.families if f not in FAMILIES]
@@ -152,11 +163,17 @@ class Plan:
 def make_plan(conf: SynthConf, out: Path) -> Plan:
     """Name every tree and surface: trees take the families in turn, numbered per family from 1."""
     plan = Plan()
-    counters = {family: 0 for family in conf.families}
+    from indexer.synth import cellular
+
+    families = conf.families if conf.generator == "families" else (cellular.FAMILY,)
+    counters = {family: 0 for family in families}
     for tree_index in range(conf.trees):
-        family = conf.families[tree_index % len(conf.families)]
+        family = families[tree_index % len(families)]
         counters[family] += 1
-        tree_id = tree_name(family, counters[family])
+        if conf.generator == "families":
+            tree_id = tree_name(family, counters[family])
+        else:
+            tree_id = f"{cellular.CODE}-tree-{counters[family]}"
         for frame in range(1, SURFACES_PER_TREE + 1):
             plan.surfaces.append(SurfaceTask(conf, len(plan.surfaces), tree_index, surface_name(tree_id, frame),
                                              tree_id, family, out))
@@ -262,10 +279,15 @@ def random_light_radiance(light: RandomPhotoLight, pool: PooledLamps, shape: Sur
     return radiance, behind, entries
 
 
-class _SurfaceCamera:
+class SurfaceCamera:
     """What every photo of one surface shares — the reference render (height, albedo, gloss on
     the layout's R grid), the background, the random stream, the output folder — and the photos
-    taken so far (their manifest entries, in order)."""
+    taken so far (their manifest entries, in order). A generator with another camera overrides
+    `optics`, `sensor` and `jpeg_quality` (`cellular.CellularCamera`)."""
+
+    optics = staticmethod(optics_in_r)
+    sensor = staticmethod(sensor)
+    jpeg_quality = (86, 96)  # drawn in [low, high)
 
     def __init__(self, task: SurfaceTask, layout: Layout, height: np.ndarray, albedo: np.ndarray, gloss: np.ndarray,
                  background, rng: np.random.Generator) -> None:
@@ -286,15 +308,15 @@ class _SurfaceCamera:
         """Optics, warp into the photo, background, sensor, JPEG; appends the photo's manifest entry."""
         size, rng, surface_id = self.size, self.rng, self.task.surface_id
         ratio = self.k / (NOMINAL_PHOTO_PX_PER_CM * photo_scale(size) * pose.scale)
-        source, _ = optics_in_r(radiance, ratio, photo_scale(size), rng)
+        source, _ = self.optics(radiance, ratio, photo_scale(size), rng)
         bark = cv2.warpPerspective(source, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         alpha = cv2.warpPerspective(self.ones, homography, size, flags=cv2.INTER_LINEAR,
                                     borderMode=cv2.BORDER_CONSTANT)
         behind = cv2.warpPerspective(behind_r, homography @ self.background.to_r, size, flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REFLECT_101)
         photo = cv2.blendLinear(bark, behind, alpha, cv2.subtract(1.0, alpha))
-        pixels = sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
-        quality = int(rng.integers(86, 96))
+        pixels = self.sensor(photo, exposure * math.exp(rng.normal(0, 0.04)), rng)
+        quality = int(rng.integers(*self.jpeg_quality))
         name = f"{surface_id}_{light_name}_{pose_index}.jpg"
         (self.folder / name).write_bytes(encode_jpeg(pixels, quality))
         self.images.append({
@@ -356,7 +378,7 @@ def render_surface(task: SurfaceTask) -> dict:
     height, albedo, gloss = build_reference(layout, relief, scene["trunk_radius_cm"], scene["frame_top_cm"], rng)
     albedo_mean = relief.albedo.reshape(-1, 3).mean(axis=0)
     background = make_background(layout, albedo_mean, scene["trunk_radius_cm"], rng)
-    camera = _SurfaceCamera(task, layout, height, albedo, gloss, background, rng)
+    camera = SurfaceCamera(task, layout, height, albedo, gloss, background, rng)
     if conf.light in LIGHT_SETUPS:
         for lamp in sample_lamps(rng, scene, conf.light):
             camera.tripod_photos(lamp, conf.light, lamp.name, POSES_PER_LIGHT)
@@ -417,6 +439,10 @@ def render_distractor(task: DistractorTask) -> dict:
 
 
 def _run(task: SurfaceTask | DistractorTask) -> tuple[str, int, dict]:
+    if isinstance(task, SurfaceTask) and task.conf.generator == "cellular":
+        from indexer.synth.cellular import render_cellular_surface
+
+        return "surface", task.index, render_cellular_surface(task)
     if isinstance(task, SurfaceTask):
         return "surface", task.index, render_surface(task)
     return "distractor", task.index, render_distractor(task)
@@ -512,7 +538,9 @@ def main(conf: SynthConf, out: Path) -> Path:
     manifest = {
         "format": FORMAT,
         "seed": conf.seed,
-        "light": conf.light,
+        "generator": conf.generator,
+        "held_out": conf.generator in HELD_OUT_GENERATORS,
+        "light": conf.light if conf.generator == "families" else conf.generator,
         "image_size": list(conf.size),
         "reference_frame": _rounded(reference_frame_entry(conf)),
         "surfaces": surfaces,
@@ -547,13 +575,18 @@ def cli(argv: list[str]) -> int:
                         help="standard (lamp at ±35°, raised 25–40°), harsh (±65°, 10–25°, near grazing), "
                         "random (per photo 1–3 lamps 5–60° above the frame, 2700–6500 K, ambient fill, "
                         "sometimes a flash or wet bark) or mixed (per surface 4 standard, 4 harsh, 4 random)")
+    parser.add_argument("--generator", choices=GENERATORS, default="families",
+                        help="families (default: the bark families and lights above) or cellular, the held-out "
+                        "generator (Worley cracks, Oren-Nayar + GGX, sun / softbox / overcast light, a Bayer "
+                        "sensor; no --light, --families or --distractors; never to train on)")
     parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet of one surface")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
         conf = SynthConf(trees=args.trees, seed=args.seed, distractors=args.distractors, size=args.size,
                          families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
-                         workers=args.workers, preview=args.preview, progress=not args.quiet, light=args.light)
+                         workers=args.workers, preview=args.preview, progress=not args.quiet, light=args.light,
+                         generator=args.generator)
         out = main(conf, args.out)
     except ValueError as error:
         print(f"barkid synth: error: {error}", file=sys.stderr)
