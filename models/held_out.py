@@ -9,6 +9,7 @@ explicitly (`--allow-held-out`), so that the held-out generator stays a test tha
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 from pathlib import Path
 
 # How far above a given path a manifest.json or alignment.json is looked for: a forest or aligned
@@ -18,19 +19,30 @@ _LEVELS = 4
 
 def _mark(document: Path) -> str | None:
     """The held-out generator a manifest.json / alignment.json names, or None."""
+    stat = document.stat()
+    mark, forest = _read_mark(str(document), stat.st_mtime_ns, stat.st_size)
+    if forest is not None:  # an alignment.json older than its `source`: its forest's manifest says
+        manifest = Path(forest) / "manifest.json"
+        return _mark(manifest) if manifest.is_file() else None
+    return mark
+
+
+@lru_cache(maxsize=64)
+def _read_mark(name: str, mtime_ns: int, size: int) -> tuple[str | None, str | None]:
+    """What one version of a file says (a large manifest is read once for many photos in it):
+    (the held-out generator or None, the forest to ask instead or None)."""
     try:
-        data = json.loads(document.read_text())
+        data = json.loads(Path(name).read_text())
     except (OSError, ValueError):
-        return None
+        return None, None
     if not isinstance(data, dict):
-        return None
+        return None, None
     source = data.get("source") if isinstance(data.get("source"), dict) else data
     if source.get("held_out"):
-        return str(source.get("generator") or "held-out")
-    if document.name == "alignment.json" and isinstance(data.get("input"), str) and "source" not in data:
-        manifest = Path(data["input"]) / "manifest.json"  # an alignment.json older than its `source`
-        return _mark(manifest) if manifest.is_file() else None
-    return None
+        return str(source.get("generator") or "held-out"), None
+    if Path(name).name == "alignment.json" and isinstance(data.get("input"), str) and "source" not in data:
+        return None, data["input"]
+    return None, None
 
 
 def held_out_generator(path: str | Path) -> str | None:

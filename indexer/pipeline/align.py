@@ -253,6 +253,9 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     summary = _summary(photos_json, surfaces_json, distractors_json, usable, frame, started, failures)
     alignment = {
         "format": ALIGNMENT_FORMAT, "input": str(inputs),
+        # which generator rendered a synthetic forest; a held-out one is refused to training,
+        # vocabularies and calibration (models.held_out)
+        "source": {"generator": manifest.get("generator"), "held_out": bool(manifest.get("held_out"))},
         "conf": {**asdict(conf), "margin_cm_used": margin_cm},
         "reference_frame": {**frame.to_json(), "inset_quad": quad_R.tolist()},
         "patch_size": PATCH_SIZE, "photos": photos_json, "surfaces": surfaces_json,

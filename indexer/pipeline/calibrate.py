@@ -41,6 +41,7 @@ from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
 from indexer.serving.thresholds import save_threshold
 from indexer.store.database import Store
+from models.held_out import refuse_held_out
 
 DEFAULT_TARGET_FAR = 0.01
 
@@ -205,6 +206,8 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     """Step form: conf {target_far, descriptor, precision, database_url, data_dir, weights_dir,
     gv_alpha, gv_rho, similarity_tolerance (None: off)}, inputs {"positives": path, "negatives": path}; writes and returns
     out/calibration.json."""
+    refuse_held_out([Path(inputs["positives"]), Path(inputs["negatives"])], "calibration",
+                    bool(conf.get("allow_held_out")))
     store = open_store(conf.get("database_url"), conf.get("data_dir"))
     try:
         identifier = open_identifier(store, conf.get("descriptor", "auto"), conf.get("precision", "int8"),
@@ -234,6 +237,8 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--target-far", type=float, default=DEFAULT_TARGET_FAR,
                         help="largest share of negatives called known (default 0.01)")
     parser.add_argument("--dry-run", action="store_true", help="print the threshold, do not store it")
+    parser.add_argument("--allow-held-out", action="store_true",
+                        help="calibrate on photos of a held-out generator's forest (refused otherwise)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     add_common_arguments(parser)  # with --gv-alpha / --gv-rho / --similarity-tolerance / --query-max-side
     args = parser.parse_args(argv)
@@ -241,7 +246,8 @@ def cli(argv: list[str]) -> int:
         parser.error(f"--target-far must be in [0, 1], got {args.target_far}")
     try:
         positives, negatives = photo_files(args.positives), photo_files(args.negatives)
-    except FileNotFoundError as error:
+        refuse_held_out([*args.positives, *args.negatives], "calibration", args.allow_held_out)
+    except (FileNotFoundError, ValueError) as error:
         parser.error(str(error))
     if not positives or not negatives:
         parser.error(f"found {len(positives)} positive and {len(negatives)} negative photos; need both")

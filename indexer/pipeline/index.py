@@ -56,6 +56,7 @@ from indexer.serving.model_switch import (
 )
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store, model_index_path
+from models.held_out import refuse_held_out
 
 
 def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
@@ -108,6 +109,8 @@ def _parser() -> argparse.ArgumentParser:
     vocab.add_argument("train_path", type=Path, help="photos to train on (any enroll layout)")
     vocab.add_argument("--k", type=int, default=1000, help="number of visual words (default 1000)")
     vocab.add_argument("--seed", type=int, default=0)
+    vocab.add_argument("--allow-held-out", action="store_true",
+                       help="train on photos of a held-out generator's forest (refused otherwise)")
     vocab.add_argument("--phi", type=float, help="downsize factor φ (default: the descriptor's preset)")
     vocab.add_argument("--sigma", type=float, help="blur σ before detection (default: preset)")
     vocab.add_argument("--max-keypoints", type=int, help="γ, keypoints per photo (default: preset, 500)")
@@ -150,6 +153,11 @@ def cli(argv: list[str]) -> int:
     path = getattr(args, "train_path", None) or getattr(args, "path", None)
     if path is not None and not Path(path).exists():
         parser.error(f"{path}: no such file or folder")
+    if args.command == "vocab":
+        try:
+            refuse_held_out([args.train_path], "vocabulary", args.allow_held_out)
+        except ValueError as error:
+            parser.error(str(error))
     store = open_store(args.database_url, args.data_dir)
     try:
         if args.command == "vocab":
