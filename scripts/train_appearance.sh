@@ -20,7 +20,8 @@
 # with an alignment.json newer than its forest's manifest is kept. Log: RUN_DIR/train.log.
 #
 # Environment (defaults): TREES (16), FAMILIES (elm,redpine,lenticel,birch), LR (1e-4),
-# JITTER (appearance), THREADS (1), WORKERS (2), BATCH (128), VAL_EVERY (50), PATIENCE_STOP (40),
+# JITTER (appearance), THREADS (1), WORKERS (2), BATCH (128), VAL_EVERY (50), VAL_POINTS (all the
+# validation points; a number caps them), PATIENCE_STOP (40),
 # INIT (models/weights/deepbark.onnx), BARKID (.venv/bin/barkid, else barkid on PATH).
 set -euo pipefail
 
@@ -80,6 +81,9 @@ align "$data_root/forest-harsh" "$data_root/aligned-harsh"
 
 # --init stays on the command line of a resumed run (`barkid train` checks it is the run's own).
 start=(--init "$init")
+if [ -n "${VAL_POINTS:-}" ]; then
+    start+=(--val-points "$VAL_POINTS")
+fi
 if [ -f "$run_dir/last.pt" ]; then
     start+=(--resume)
     stamp "resuming $run_dir/last.pt"
