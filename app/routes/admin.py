@@ -149,7 +149,7 @@ class Recalibration(BaseModel):
 
 
 @router.post("/recalibrate", status_code=202, response_model=Recalibration, operation_id="startRecalibration",
-             responses=problems(401, 403, 409, 503, notes={409: "recalibration-running: one is already queued "
+             responses=problems(401, 403, 409, 422, 503, notes={409: "recalibration-running: one is already queued "
                                                            "or running"}))
 def start_recalibration(caller: AdminKey, bulk: BulkEnrollmentDep) -> JSONResponse:
     """Recalibrate the novel-surface threshold from the gallery itself, as a job: a sample of
@@ -162,7 +162,7 @@ def start_recalibration(caller: AdminKey, bulk: BulkEnrollmentDep) -> JSONRespon
 
 
 @router.get("/recalibrate", response_model=Recalibration, operation_id="getRecalibration",
-            responses=problems(401, 403, 404, 503))
+            responses=problems(401, 403, 404, 422, 503))
 def get_recalibration(caller: AdminKey, service: ServiceDep) -> dict[str, Any]:
     """The last recalibration: its status, progress (`done` of `sample`), the record it wrote and
     its error. Needs an admin key."""
