@@ -52,3 +52,24 @@ def test_disk_is_deterministic_and_finds_a_shifted_texture_at_the_shifted_places
 def test_disk_refuses_anything_but_a_grey_uint8_image(disk, bad):
     with pytest.raises(ValueError, match="grey"):
         disk(bad, max_keypoints=10)
+
+
+def test_disk_describes_given_points_as_it_describes_its_own_keypoints(disk):
+    grey = _texture(2, 176)  # not a multiple of DISK's 16: describe_at pads as the detector does
+    xy, _, own = disk(grey, max_keypoints=50)
+    at = disk.describe_at(grey, xy)
+    assert at.shape == own.shape
+    np.testing.assert_allclose(np.sum(at * own, axis=1), 1.0, atol=1e-3)
+
+
+def test_disk_describes_points_between_pixels_with_unit_vectors(disk):
+    grey = _texture(3, 96)
+    at = disk.describe_at(grey, np.array([[10.5, 20.25], [50.0, 60.75]], np.float32))
+    assert at.shape == (2, 128)
+    np.testing.assert_allclose(np.linalg.norm(at, axis=1), 1.0, atol=1e-4)
+    assert disk.describe_at(grey, np.zeros((0, 2), np.float32)).shape == (0, 128)
+
+
+def test_disk_refuses_points_outside_the_image(disk):
+    with pytest.raises(ValueError, match="inside"):
+        disk.describe_at(_texture(size=64), np.array([[-1.0, 3.0]], np.float32))
