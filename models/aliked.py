@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.disk import check_grey, check_points, weights_digest, wheel_weights
+from models.disk import PointDescriber, check_grey, ready, rgb_tensor, strongest_first, weights_digest, wheel_weights
 
 MODEL_NAME = "aliked-n16"
 WEIGHTS_FILE = f"pretrained_weights/{MODEL_NAME}.pth"
@@ -31,13 +31,15 @@ def shipped_weights() -> Path:
     return wheel_weights(WEIGHTS_FILE)
 
 
-class AlikedFeatures:
+class AlikedFeatures(PointDescriber):
     """ALIKED keypoints, scores and descriptors of a grey photo, on the CPU.
 
     `AlikedFeatures()(grey (h, w) u8, max_keypoints ≤ MAX_KEYPOINTS) -> (xy (N, 2) f32 in grey's
     pixels, scores (N,) f32, descriptors (N, 128) f32 unit length)`, strongest first;
     `describe_at(grey, xy (N, 2)) -> (N, 128) f32`: its descriptor head at given points.
     """
+
+    name = "ALIKED"
 
     def __init__(self, weights: str | Path | None = None, threads: int | None = None) -> None:
         import torch
@@ -46,42 +48,28 @@ class AlikedFeatures:
         path = Path(weights) if weights is not None else shipped_weights()
         self._torch = torch
         # top-k mode (threshold 0): the MAX_KEYPOINTS strongest maxima, so that the bark rule can pick γ of them
-        self._model = ALIKED(MODEL_NAME, max_num_keypoints=MAX_KEYPOINTS, detection_threshold=0.0,
-                             nms_radius=NMS_RADIUS)
-        self._model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-        self._model.eval()
-        if threads is not None:
-            torch.set_num_threads(threads)
+        network = ALIKED(MODEL_NAME, max_num_keypoints=MAX_KEYPOINTS, detection_threshold=0.0, nms_radius=NMS_RADIUS)
+        self._model = ready(network, torch.load(path, map_location="cpu", weights_only=True), threads)
         self.model_id = f"aliked:n16-{weights_digest(path)}"
 
-    def _image(self, grey: np.ndarray):
-        return self._torch.from_numpy(grey).float().div_(255.0)[None, None].expand(1, 3, *grey.shape).contiguous()
-
     def __call__(self, grey: np.ndarray, max_keypoints: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        grey = check_grey(grey, "ALIKED")
+        grey = check_grey(grey, self.name)
         if not 1 <= max_keypoints <= MAX_KEYPOINTS:
             raise ValueError(f"max_keypoints must be in 1..{MAX_KEYPOINTS}, got {max_keypoints}")
         with self._torch.inference_mode():
-            found = self._model(self._image(grey))[0]
-        xy = found.keypoints.numpy().astype(np.float32).reshape(-1, 2)
-        scores = found.keypoint_scores.numpy().astype(np.float32).reshape(-1)
-        descriptors = found.descriptors.numpy().astype(np.float32).reshape(-1, DESCRIPTOR_DIM)
-        order = np.argsort(-scores, kind="stable")[:max_keypoints]
-        return xy[order], scores[order], descriptors[order]
+            found = self._model(rgb_tensor(grey))[0]
+        return strongest_first(found.keypoints.numpy(), found.keypoint_scores.numpy(), found.descriptors.numpy(),
+                               limit=max_keypoints)
 
-    def describe_at(self, grey: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    def _describe_at(self, grey: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """ALIKED's descriptors of grey (h, w) u8 at xy (N, 2) pixel centres -> (N, 128) f32 unit
         rows: its deformable head sampling the dense feature map around each given point."""
-        grey = check_grey(grey, "ALIKED")
-        xy = check_points(xy, grey)
-        if len(xy) == 0:
-            return np.zeros((0, DESCRIPTOR_DIM), np.float32)
         torch = self._torch
         h, w = grey.shape
         points = torch.from_numpy(xy).clone()
         points[:, 0] = 2.0 * points[:, 0] / max(w - 1, 1) - 1.0  # the head's [-1, 1] frame, corners aligned
         points[:, 1] = 2.0 * points[:, 1] / max(h - 1, 1) - 1.0
         with torch.inference_mode():
-            feature_map, _scores = self._model.extract_dense_map(self._image(grey), channels_last=True)
+            feature_map, _scores = self._model.extract_dense_map(rgb_tensor(grey), channels_last=True)
             descriptors, _offsets = self._model.desc_head(feature_map, [points])
         return np.ascontiguousarray(descriptors[0].numpy(), np.float32)

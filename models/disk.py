@@ -70,6 +70,52 @@ def check_points(xy: np.ndarray, grey: np.ndarray) -> np.ndarray:
     return xy
 
 
+def ready(model, state: dict, threads: int | None):
+    """model with the weights state loaded, in evaluation mode, torch on `threads` threads (None:
+    torch's default)."""
+    import torch
+
+    model.load_state_dict(state)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    return model.eval()
+
+
+def strongest_first(xy, scores, descriptors, limit: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A network's keypoints xy (N, 2), scores (N,), descriptors (N, D) as float32 arrays ordered
+    by decreasing score (ties: detection order), the first `limit`."""
+    xy = np.asarray(xy, np.float32).reshape(-1, 2)
+    scores = np.asarray(scores, np.float32).reshape(-1)
+    descriptors = np.asarray(descriptors, np.float32).reshape(len(xy), -1)
+    order = np.argsort(-scores, kind="stable")[:limit]
+    return xy[order], scores[order], descriptors[order]
+
+
+class PointDescriber:
+    """`describe_at(grey (h, w) u8, xy (N, 2) pixel centres inside it) -> (N, D) f32` unit rows,
+    checked here, described by the subclass's `_describe_at` (called with N ≥ 1)."""
+
+    name = "network"
+    dim = DESCRIPTOR_DIM
+
+    def describe_at(self, grey: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        grey = check_grey(grey, self.name)
+        xy = check_points(xy, grey)
+        if len(xy) == 0:
+            return np.zeros((0, self.dim), np.float32)
+        return self._describe_at(grey, xy)
+
+    def _describe_at(self, grey: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+def rgb_tensor(grey: np.ndarray):
+    """grey (h, w) u8 -> (1, 3, h, w) float32 torch in [0, 1]: the networks were trained on RGB."""
+    import torch
+
+    return torch.from_numpy(grey).float().div_(255.0)[None, None].expand(1, 3, *grey.shape).contiguous()
+
+
 def sample_dense(dense, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of a dense descriptor map dense (1, C, h, w) torch at xy (N, 2) pixel
     centres -> (N, C) f32, each row l2-normalised (a learned feature's descriptors are unit
@@ -88,13 +134,15 @@ def sample_dense(dense, xy: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(rows.numpy(), np.float32)
 
 
-class DiskFeatures:
+class DiskFeatures(PointDescriber):
     """DISK keypoints, scores and descriptors of a grey photo, on the CPU.
 
     `DiskFeatures()(grey (h, w) u8, max_keypoints) -> (xy (N, 2) f32 in grey's pixels,
     scores (N,) f32, descriptors (N, 128) f32 unit length)`, strongest first, N ≤ max_keypoints;
     `describe_at(grey, xy (N, 2)) -> (N, 128) f32`: the dense map sampled at given points.
     """
+
+    name = "DISK"
 
     def __init__(self, weights: str | Path | None = None, threads: int | None = None) -> None:
         import torch
@@ -103,41 +151,28 @@ class DiskFeatures:
         path = Path(weights) if weights is not None else shipped_weights()
         state = torch.load(path, map_location="cpu", weights_only=True)
         self._torch = torch
-        self._model = DISK()
-        self._model.load_state_dict(state["extractor"] if "extractor" in state else state)
-        self._model.eval()
-        if threads is not None:
-            torch.set_num_threads(threads)
+        self._model = ready(DISK(), state["extractor"] if "extractor" in state else state, threads)
         self.model_id = f"disk:depth-{weights_digest(path)}"
 
-    def _image(self, grey: np.ndarray):
-        return self._torch.from_numpy(grey).float().div_(255.0)[None, None].expand(1, 3, *grey.shape).contiguous()
-
     def __call__(self, grey: np.ndarray, max_keypoints: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        grey = check_grey(grey, "DISK")
+        grey = check_grey(grey, self.name)
         if max_keypoints < 1:
             raise ValueError(f"max_keypoints must be >= 1, got {max_keypoints}")
         with self._torch.inference_mode():
-            found = self._model(self._image(grey), n=max_keypoints, window_size=5, score_threshold=0.0,
+            found = self._model(rgb_tensor(grey), n=max_keypoints, window_size=5, score_threshold=0.0,
                                 pad_if_not_divisible=True)[0]
-        xy = found.keypoints.numpy().astype(np.float32).reshape(-1, 2)
-        scores = found.detection_scores.numpy().astype(np.float32).reshape(-1)
-        descriptors = found.descriptors.numpy().astype(np.float32).reshape(-1, DESCRIPTOR_DIM)
+        xy = found.keypoints.numpy().reshape(-1, 2)
         inside = (xy[:, 0] < grey.shape[1]) & (xy[:, 1] < grey.shape[0])  # padding adds none, but be sure
-        order = np.argsort(-scores[inside], kind="stable")
-        return xy[inside][order], scores[inside][order], descriptors[inside][order]
+        return strongest_first(xy[inside], found.detection_scores.numpy().reshape(-1)[inside],
+                               found.descriptors.numpy().reshape(-1, DESCRIPTOR_DIM)[inside])
 
-    def describe_at(self, grey: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    def _describe_at(self, grey: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """DISK's dense descriptors of grey (h, w) u8 read bilinearly at xy (N, 2) pixel centres
         -> (N, 128) f32 unit rows: DISK as a descriptor of another detector's keypoints."""
-        grey = check_grey(grey, "DISK")
-        xy = check_points(xy, grey)
-        if len(xy) == 0:
-            return np.zeros((0, DESCRIPTOR_DIM), np.float32)
         torch = self._torch
         h, w = grey.shape
         pad_h, pad_w = -h % DISK_STRIDE, -w % DISK_STRIDE
-        image = torch.nn.functional.pad(self._image(grey), (0, pad_w, 0, pad_h), value=0.0)
+        image = torch.nn.functional.pad(rgb_tensor(grey), (0, pad_w, 0, pad_h), value=0.0)
         with torch.inference_mode():
             _heatmap, dense = self._model.heatmap_and_dense_descriptors(image)
             return sample_dense(dense[..., :h, :w], xy)

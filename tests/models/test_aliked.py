@@ -7,17 +7,12 @@ import numpy as np
 import pytest
 
 from models.aliked import MAX_KEYPOINTS, AlikedFeatures, shipped_weights
+from tests.models.test_disk import _texture
 
 
 @pytest.fixture(scope="module")
 def aliked() -> AlikedFeatures:
     return AlikedFeatures(threads=1)
-
-
-def _texture(seed: int = 0, size: int = 160) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    coarse = rng.random((size // 8, size // 8))
-    return np.clip(np.kron(coarse, np.ones((8, 8))) * 200 + rng.normal(0, 10, (size, size)) + 20, 0, 255).astype(np.uint8)
 
 
 def test_the_aliked_weights_come_from_the_installed_wheel():
