@@ -1,18 +1,17 @@
 """The peers table (docs/eval/peers.md) from the `barkid eval` reports of one or more forests: per
-descriptor its GV mAP, P@1, the share of SIFT's remaining error it closes, keypoints and seconds a
-photo; and one OS-PR figure per forest with every descriptor's GV curve.
+descriptor its GV mAP, P@1, the share of SIFT's remaining error it closes, keypoints and CPU
+seconds a photo; and one OS-PR figure per forest with every descriptor's GV curve.
 
     .venv/bin/python benchmarks/peers_report.py FOREST=REPORT.json[,REPORT.json...] ... [--figures DIR]
         [--time DATA --time-photos 6]
 
 Each report holds SIFT's GV row (every peers run scores SIFT too, from the same cache); a fusion
-row is its union GV, the service's score. Seconds a photo: the run's wall time on the
-descriptor's signatures over the photos it computed them for (the queries, and the calibration
-photos for a fusion's two descriptors), a fusion's the sum of its two descriptors' (each detects
-SIFT's keypoints once: an upper bound); a shared machine inflates them, so compare them within one
-run only. With `--time DATA`, each descriptor's signature of `--time-photos` test photos of DATA
-is also computed afresh, on one thread: CPU seconds a photo, which a shared machine inflates far
-less. Prints a markdown table, and the CPU and its ISA flags.
+row is its union GV, the service's score. With `--time DATA`, each descriptor's signature of
+`--time-photos` test photos of DATA is computed afresh on one thread: CPU seconds a photo (a
+fusion's: the sum of its two descriptors', each detecting SIFT's keypoints once, an upper bound),
+which a shared machine inflates far less than wall time (the runs' wall times depend on what
+else ran, and on what the signature cache already held). Prints a markdown table, and the CPU
+and its ISA flags.
 """
 
 from __future__ import annotations
@@ -41,28 +40,18 @@ ORDER = ("sift", "rootsift", "deepbark", "sift+deepbark", "disk", "disk-sift", "
 
 
 def rows_of(report: dict) -> dict[str, dict]:
-    """{descriptor: row} of one report's GV rows, with keypoints and seconds a photo."""
+    """{descriptor: row} of one report's GV rows, with keypoints a photo."""
     entries = {e["descriptor"]: e for e in report["descriptors"]}
-    fusion = report.get("fusion") or {}
-    fused = set(fusion.get("descriptor", "").split("+")) if fusion else set()
-    calibration = (fusion.get("calibration") or {}).get("photos", 0)
-    timing = report.get("timing", {})
     rows = {}
     for row in report["main"]:
         if row["scoring"] not in ROW_SCORING or row.get("distractors", 0):
             continue
         name, summary = row["descriptor"], row["summary"]
-        photos = summary["n_queries"] + (calibration if name in fused else 0)
-        seconds = timing.get(f"signatures_{name}")
-        entry = entries.get(name, {})
         rows[name] = {"map": summary["map"], "p_at_1": summary["p_at_1"], "queries": summary["n_queries"],
-                      "keypoints": entry.get("keypoints_mean"),
-                      "seconds": seconds / photos if seconds else None, "curve": row["curves"]["os_pr"]}
-    for name in [n for n in rows if "+" in n]:  # a fusion: its descriptors' keypoints, both signatures' time
-        members = [rows.get(m) for m in name.split("+")]
-        if all(m is not None and m["seconds"] is not None for m in members):
-            rows[name]["keypoints"] = members[0]["keypoints"]
-            rows[name]["seconds"] = sum(m["seconds"] for m in members)
+                      "keypoints": entries.get(name, {}).get("keypoints_mean"), "curve": row["curves"]["os_pr"]}
+    for name in [n for n in rows if "+" in n]:  # a fusion: its descriptors' keypoints
+        first = rows.get(name.split("+")[0])
+        rows[name]["keypoints"] = first["keypoints"] if first else None
     return rows
 
 
@@ -88,19 +77,18 @@ def cpu_seconds(data: Path, names: list[str], photos: int) -> dict[str, float]:
 
 def table(forests: dict[str, dict[str, dict]], cpu: dict[str, float] | None = None) -> str:
     cpu = cpu or {}
-    lines = ["| forest | descriptor | GV mAP | GV P@1 | SIFT's error closed | keypoints / photo | s / photo (wall, "
-             "in its run) | CPU s / photo |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| forest | descriptor | GV mAP | GV P@1 | SIFT's error closed | keypoints / photo | CPU s / photo |",
+             "|---|---|---|---|---|---|---|"]
     for forest, rows in forests.items():
         sift = rows["sift"]["map"]
         for name in sorted(rows, key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER)):
             r = rows[name]
             closed = "–" if name == "sift" else f"{(r['map'] - sift) / (1 - sift):+.0%}"
             keypoints = "–" if r["keypoints"] is None else f"{r['keypoints']:.0f}"
-            seconds = "–" if r["seconds"] is None else f"{r['seconds']:.2f}"
             members = name.split("+")
             cpu_cell = f"{sum(cpu[m] for m in members):.2f}" if all(m in cpu for m in members) else "–"
             lines.append(f"| {forest} | {descriptor_label(name)} | {r['map']:.3f} | {r['p_at_1']:.3f} | {closed} | "
-                         f"{keypoints} | {seconds} | {cpu_cell} |")
+                         f"{keypoints} | {cpu_cell} |")
     return "\n".join(lines)
 
 
