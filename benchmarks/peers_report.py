@@ -3,15 +3,16 @@ descriptor its GV mAP, P@1, the share of SIFT's remaining error it closes, keypo
 seconds a photo; and one OS-PR figure per forest with every descriptor's GV curve.
 
     .venv/bin/python benchmarks/peers_report.py FOREST=REPORT.json[,REPORT.json...] ... [--figures DIR]
-        [--time DATA --time-photos 6]
+        [--time DATA --time-photos 6 --cpu CPU.json]
 
 Each report holds SIFT's GV row (every peers run scores SIFT too, from the same cache); a fusion
 row is its union GV, the service's score. With `--time DATA`, each descriptor's signature of
 `--time-photos` test photos of DATA is computed afresh on one thread: CPU seconds a photo (a
 fusion's: the sum of its two descriptors', each detecting SIFT's keypoints once, an upper bound),
 which a shared machine inflates far less than wall time (the runs' wall times depend on what
-else ran, and on what the signature cache already held). Prints a markdown table, and the CPU
-and its ISA flags.
+else ran, and on what the signature cache already held); every descriptor of the table is timed,
+and with `--cpu FILE` the figures are written there, or read from it when it exists. Prints a
+markdown table, and the CPU and its ISA flags.
 """
 
 from __future__ import annotations
@@ -98,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figures", type=Path, default=None, help="write DIR/peers_<forest>_pr.png")
     parser.add_argument("--time", type=Path, default=None, metavar="DATA", help="also time the signatures on DATA")
     parser.add_argument("--time-photos", type=int, default=6)
+    parser.add_argument("--cpu", type=Path, default=None, help="CPU seconds a photo: written here, or read if there")
     args = parser.parse_args(argv)
     forests: dict[str, dict[str, dict]] = {}
     for spec in args.forests:
@@ -107,8 +109,13 @@ def main(argv: list[str] | None = None) -> int:
             for name, row in rows_of(json.loads(Path(path).read_text())).items():
                 rows.setdefault(name, row)  # SIFT's row: the first report's (every run's is the same)
         forests[forest] = rows
-    names = sorted({n for rows in forests.values() for n in rows if "+" not in n}, key=ORDER.index)
-    cpu = cpu_seconds(args.time, names, args.time_photos) if args.time is not None else None
+    cpu = None
+    if args.cpu is not None and args.cpu.is_file():
+        cpu = json.loads(args.cpu.read_text())
+    elif args.time is not None:
+        cpu = cpu_seconds(args.time, [n for n in ORDER if "+" not in n], args.time_photos)
+        if args.cpu is not None:
+            args.cpu.write_text(json.dumps(cpu, indent=1))
     info = cpu_description()
     print(f"CPU: {info['model']}; {os.cpu_count()} CPUs; ISA: {' '.join(info['isa'])}; "
           f"load average {os.getloadavg()[0]:.1f}")
