@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table(forests, cpu))
     if args.figures is not None:
         for forest, rows in forests.items():
-            curves = {f"{descriptor_label(n)} GV": tuple(rows[n]["curve"]) for n in ORDER if n in rows}
+            curves = {f"{descriptor_label(n)} {'union GV' if '+' in n else 'GV'}": tuple(rows[n]["curve"])
+                      for n in ORDER if n in rows}
             path = plots.plot_os_pr(curves, args.figures / f"peers_{forest}_pr.png",
                                     title=f"OS-PR, {forest} forest, service scoring")
             print(f"figure: {path}")
