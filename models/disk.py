@@ -8,7 +8,7 @@ with the project's headless OpenCV and CPU torch): only the weights files are re
 never imported. Offline only (torch, kornia: the `train` extra); the service never serves DISK.
 
 Besides DISK's own keypoints, `DiskFeatures.describe_at` samples its dense descriptor map at given
-points (SIFT's, in `barkid eval --descriptor disk-sift`). The helpers here (the wheel's files, the
+points (SIFT's, in `barkid eval --descriptor disk-sift`). The functions here (the wheel's files, the
 grey-image check, bilinear sampling of a dense map) are shared with `models.aliked`.
 """
 
