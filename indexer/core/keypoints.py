@@ -259,3 +259,19 @@ def detect_keypoints(prepared: PreparedImage, *, contrast_threshold: float, bord
     rounded = np.round(rows[:, :4], 3)
     order = np.lexsort((rounded[:, 3], rounded[:, 2], rounded[:, 1], rounded[:, 0], -rows[:, 4]))
     return found.take(order[:max_keypoints])
+
+
+def sift_octave_codes(sizes: np.ndarray, n_octave_layers: int = 3, sigma: float = 1.6) -> np.ndarray:
+    """OpenCV's packed `KeyPoint.octave` (octave | layer << 8 | xi << 16) recovered from keypoint
+    sizes (N,) -> (N,) int32, so that SIFT describes an (x, y, size, angle) row on the same pyramid
+    level its detector found it on (size = 2σ·2^(o + (layer + xi)/L), o ≥ -1 with the upsampled base).
+    """
+    sizes = np.maximum(np.asarray(sizes, np.float64), 1e-3)
+    t = n_octave_layers * np.log2(sizes / (2.0 * sigma))
+    octave = np.floor((t - 0.5) / n_octave_layers).astype(np.int64)
+    octave = np.maximum(octave, -1)
+    rest = t - n_octave_layers * octave
+    layer = np.clip(np.round(rest), 1, n_octave_layers).astype(np.int64)
+    xi = np.clip(rest - layer, -0.5, 0.5)
+    code = (octave & 255) | (layer << 8) | (np.round((xi + 0.5) * 255).astype(np.int64) << 16)
+    return code.astype(np.int32)

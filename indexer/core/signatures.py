@@ -45,7 +45,7 @@ from tqdm import tqdm
 from indexer.core import keypoints as detector
 from indexer.core.files import write_durable
 from indexer.core.imageio import photo_size, read_image, read_mask
-from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift
+from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift, sift_octave_codes
 from indexer.core.patches import PATCH_MODES, PatchConf, extract_patches
 from indexer.core.vocabulary import Vocabulary
 
@@ -228,22 +228,6 @@ class DescriptorBackend(Protocol):
 
     def describe(self, grey: np.ndarray, keypoints: np.ndarray,
                  patch_mode: str | None = None) -> np.ndarray: ...
-
-
-def sift_octave_codes(sizes: np.ndarray, n_octave_layers: int = 3, sigma: float = 1.6) -> np.ndarray:
-    """OpenCV's packed `KeyPoint.octave` (octave | layer << 8 | xi << 16) recovered from keypoint
-    sizes (N,) -> (N,) int32, so that SIFT describes an (x, y, size, angle) row on the same pyramid
-    level its detector found it on (size = 2σ·2^(o + (layer + xi)/L), o ≥ -1 with the upsampled base).
-    """
-    sizes = np.maximum(np.asarray(sizes, np.float64), 1e-3)
-    t = n_octave_layers * np.log2(sizes / (2.0 * sigma))
-    octave = np.floor((t - 0.5) / n_octave_layers).astype(np.int64)
-    octave = np.maximum(octave, -1)
-    rest = t - n_octave_layers * octave
-    layer = np.clip(np.round(rest), 1, n_octave_layers).astype(np.int64)
-    xi = np.clip(rest - layer, -0.5, 0.5)
-    code = (octave & 255) | (layer << 8) | (np.round((xi + 0.5) * 255).astype(np.int64) << 16)
-    return code.astype(np.int32)
 
 
 class SiftBackend:
