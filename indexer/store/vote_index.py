@@ -46,6 +46,7 @@ DEFAULT_PQ_M = 32
 DEFAULT_NPROBE = 16
 TRAIN_VECTORS = 200_000
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
+EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -195,22 +196,57 @@ class VoteIndex:
             return removed
 
     def search(self, descriptors: np.ndarray, k: int = 200, allowed_ids: np.ndarray | None = None) -> Votes:
-        """The `k` photos with most votes from the query's descriptors (n, d); only `allowed_ids`
-        (image ids) when given."""
+        """The `k` photos with most votes from the query's descriptors (n, d); with `allowed_ids`
+        (image ids) the K + 1 neighbours themselves are admissible ones (`selector`), so a photo
+        left out takes no neighbour place and no admissible photo's vote is lowered by it."""
         query = np.ascontiguousarray(descriptors, np.float32)
         with self._lock:
             if self.ntotal == 0 or len(query) == 0:
                 return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
-            distances, labels = self._index.search(query, self.neighbours + 1)
+            params = None
+            if allowed_ids is not None:
+                selector = self.selector(np.asarray(allowed_ids, np.int64))
+                if selector is EMPTY:
+                    return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
+                params = self._parameters(selector)
+            distances, labels = self._index.search(query, self.neighbours + 1, params=params)
         ids, votes = lnbnn_votes(distances, labels, self.neighbours)
-        if allowed_ids is not None:
-            keep = np.isin(ids, np.asarray(allowed_ids, np.int64))
-            ids, votes = ids[keep], votes[keep]
         if len(ids) > k:
             top = np.argpartition(-votes, k - 1)[:k]
             ids, votes = ids[top], votes[top]
         order = np.lexsort((ids, -votes))
         return Votes(ids[order], votes[order], neighbour_pairs(labels, self.neighbours, ids))
+
+    def selector(self, allowed_ids: np.ndarray):
+        """The faiss selector of the descriptors of the photos `allowed_ids` (m,) that the index
+        holds (caller holds the lock): None when every photo is admissible, EMPTY when none is.
+        A batch of descriptor ids over the smaller side — the admitted photos', or the left-out
+        photos' under `IDSelectorNot` (a tree left out of a registry: a few thousand ids) —
+        hashes only that side (docs/decisions/gallery-recalibration.md#the-vote-pre-filter)."""
+        held = np.fromiter(self._counts, np.int64, len(self._counts))
+        admitted = np.isin(held, allowed_ids)
+        if admitted.all():
+            return None
+        if not admitted.any():
+            return EMPTY
+        counts = np.fromiter(self._counts.values(), np.int64, len(self._counts))
+        inside = int(counts[admitted].sum())
+        side = admitted if inside <= self.ntotal - inside else ~admitted
+        ids = np.concatenate([vote_ids(i, n) for i, n in zip(held[side].tolist(), counts[side].tolist())] or
+                             [np.zeros(0, np.int64)])
+        batch = faiss.IDSelectorBatch(ids)
+        if side is admitted:
+            return batch
+        selector = faiss.IDSelectorNot(batch)
+        selector.referenced = batch  # the wrapped selector lives as long as the one around it
+        return selector
+
+    def _parameters(self, selector) -> faiss.SearchParameters | None:
+        if selector is None:
+            return None
+        if self.kind == "ivfpq":
+            return faiss.SearchParametersIVF(sel=selector, nprobe=faiss.extract_index_ivf(self._index).nprobe)
+        return faiss.SearchParameters(sel=selector)
 
     # ------------------------------------------------------------------ disk
     def _sidecars(self, path: Path) -> tuple[Path, Path]:

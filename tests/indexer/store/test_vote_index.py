@@ -152,3 +152,67 @@ def test_catch_up_reads_only_the_photos_added_and_drops_those_deleted(bark, tmp_
     assert index.search(bark["side"][4], 1).ids.tolist() == [4]
     assert catch_up(index, store, "sift:test") == (0, 0)
     store.dispose()
+
+
+def _trees(bark, index: VoteIndex, left_out: int | None = None) -> np.ndarray:
+    """Fill `index` with both photos of every surface (tree t: photos t and 100 + t) but those of
+    tree `left_out`; returns the image ids added (m,)."""
+    added = []
+    for tree in bark["front"]:
+        if tree == left_out:
+            continue
+        for image_id, descriptors in ((tree, bark["front"][tree]), (100 + tree, bark["side"][tree])):
+            index.add(image_id, descriptors)
+            added.append(image_id)
+    return np.array(added, np.int64)
+
+
+def _same_votes(found, reference, rtol: float = 0.0) -> None:
+    assert found.ids.tolist() == reference.ids.tolist()
+    np.testing.assert_allclose(found.votes, reference.votes, rtol=rtol)
+    assert found.pairs.keys() == reference.pairs.keys()
+    for image_id, pairs in reference.pairs.items():
+        np.testing.assert_array_equal(found.pairs[image_id], pairs)
+
+
+@pytest.mark.parametrize("kind", ["flat", "ivfpq"])
+def test_a_tree_left_out_votes_as_a_gallery_that_never_held_it(bark, kind):
+    """Leaving the query's own tree out inside the search: every one of the K + 1 neighbours is an
+    admissible photo's, and the votes are those of a gallery without the tree (IVF-PQ too: the same
+    trained lists and codes, so equal up to float rounding)."""
+    indexes = [VoteIndex(128, flat_max=10, pq_m=16) for _ in range(2)]
+    if kind == "ivfpq":
+        training = np.concatenate(list(bark["front"].values()) + list(bark["side"].values()))
+        for index in indexes:
+            index.reset(16, training)
+    full, without = indexes
+    _trees(bark, full)
+    for tree in (2, 5):
+        without.reset(without.nlist, training if kind == "ivfpq" else None)
+        admissible = _trees(bark, without, left_out=tree)
+        query = bark["side"][tree][:200]
+        selector = full.selector(admissible)
+        params = full._parameters(selector)
+        _, labels = full._index.search(np.ascontiguousarray(query), full.neighbours + 1, params=params)
+        assert (labels >= 0).all() and np.isin(labels >> KEYPOINT_BITS, admissible).all()
+        _same_votes(full.search(query, 200, admissible), without.search(query, 200), rtol=1e-6)
+
+
+def test_the_search_without_anything_left_out_is_the_unfiltered_one(bark):
+    index = VoteIndex(128)
+    held = _trees(bark, index)
+    assert index.selector(held) is None
+    _same_votes(index.search(bark["side"][3], 200, held), index.search(bark["side"][3], 200))
+    assert len(index.search(bark["side"][3], 200, np.array([999])).ids) == 0
+
+
+def test_few_admissible_photos_fill_every_neighbour_place(bark):
+    """A geo-like filter admitting two photos of sixteen: the admitted side is the smaller, and
+    all K + 1 neighbours of every query descriptor are theirs."""
+    index = VoteIndex(128)
+    _trees(bark, index)
+    admissible = np.array([4, 104])
+    found = index.search(bark["side"][4], 200, admissible)
+    assert set(found.ids.tolist()) == {4, 104}
+    rows = len(bark["side"][4])
+    assert sum(len(p) for p in found.pairs.values()) == rows * index.neighbours  # every place theirs
