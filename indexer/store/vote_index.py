@@ -47,6 +47,7 @@ DEFAULT_NPROBE = 16
 TRAIN_VECTORS = 200_000
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
 EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
+BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -83,6 +84,15 @@ def neighbour_pairs(labels: np.ndarray, neighbours: int, image_ids: np.ndarray) 
 def vote_ids(image_id: int, count: int) -> np.ndarray:
     """(count,) int64 index ids of one photo's descriptors."""
     return (np.int64(image_id) << KEYPOINT_BITS) + np.arange(count, dtype=np.int64)
+
+
+def _descriptor_ids(image_ids: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(Σ counts,) int64 index ids of the descriptors of photos `image_ids` (m,) with `counts` (m,)."""
+    if len(image_ids) == 0:
+        return np.zeros(0, np.int64)
+    starts = np.repeat(image_ids.astype(np.int64) << KEYPOINT_BITS, counts)
+    offsets = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+    return starts + offsets
 
 
 def lnbnn_votes(distances: np.ndarray, labels: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
@@ -220,9 +230,10 @@ class VoteIndex:
     def selector(self, allowed_ids: np.ndarray):
         """The faiss selector of the descriptors of the photos `allowed_ids` (m,) that the index
         holds (caller holds the lock): None when every photo is admissible, EMPTY when none is.
-        A batch of descriptor ids over the smaller side — the admitted photos', or the left-out
-        photos' under `IDSelectorNot` (a tree left out of a registry: a few thousand ids) —
-        hashes only that side (docs/decisions/gallery-recalibration.md#the-vote-pre-filter)."""
+        By cost (docs/decisions/registry-prefilter.md#geo-inside-the-vote-search): fewer left
+        out than admitted (a tree left out: a few thousand ids) — ``IDSelectorNot`` of a batch
+        of theirs; else a bitmap over descriptor ids (512 bytes a photo id, one bit test a
+        vector), or a batch of the admitted ids where that bitmap would pass BITMAP_MAX_BYTES."""
         held = np.fromiter(self._counts, np.int64, len(self._counts))
         admitted = np.isin(held, allowed_ids)
         if admitted.all():
@@ -231,14 +242,20 @@ class VoteIndex:
             return EMPTY
         counts = np.fromiter(self._counts.values(), np.int64, len(self._counts))
         inside = int(counts[admitted].sum())
-        side = admitted if inside <= self.ntotal - inside else ~admitted
-        ids = np.concatenate([vote_ids(i, n) for i, n in zip(held[side].tolist(), counts[side].tolist())] or
-                             [np.zeros(0, np.int64)])
-        batch = faiss.IDSelectorBatch(ids)
-        if side is admitted:
-            return batch
-        selector = faiss.IDSelectorNot(batch)
-        selector.referenced = batch  # the wrapped selector lives as long as the one around it
+        if inside > self.ntotal - inside:
+            batch = faiss.IDSelectorBatch(_descriptor_ids(held[~admitted], counts[~admitted]))
+            selector = faiss.IDSelectorNot(batch)
+            selector.referenced = batch  # the wrapped selector lives as long as the one around it
+            return selector
+        width = (1 << KEYPOINT_BITS) // 8
+        top = int(held.max()) + 1
+        if top * width > BITMAP_MAX_BYTES:
+            return faiss.IDSelectorBatch(_descriptor_ids(held[admitted], counts[admitted]))
+        bits = np.zeros((top, width), np.uint8)
+        bits[held[admitted]] = 0xFF  # bit (id & 7) of byte id >> 3: a photo's ids fill its row
+        bits = bits.ravel()
+        selector = faiss.IDSelectorBitmap(top << KEYPOINT_BITS, faiss.swig_ptr(bits))
+        selector.referenced = bits
         return selector
 
     def _parameters(self, selector) -> faiss.SearchParameters | None:

@@ -6,6 +6,7 @@ must find a photo of the same surface under another light among other bark surfa
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import pytest
 
@@ -15,6 +16,7 @@ from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 from indexer.store.vote_index import (
+    BITMAP_MAX_BYTES,
     KEYPOINT_BITS,
     VoteIndex,
     VoteIndexCorrupt,
@@ -216,3 +218,19 @@ def test_few_admissible_photos_fill_every_neighbour_place(bark):
     assert set(found.ids.tolist()) == {4, 104}
     rows = len(bark["side"][4])
     assert sum(len(p) for p in found.pairs.values()) == rows * index.neighbours  # every place theirs
+
+
+def test_photo_ids_past_the_bitmap_size_are_selected_by_a_batch(bark):
+    """A photo id whose selector bitmap would pass BITMAP_MAX_BYTES: the admitted photos' batch
+    selects them, and the votes equal those of the bitmap's ids."""
+    far = (BITMAP_MAX_BYTES // 512) + 10
+    small, large = VoteIndex(128), VoteIndex(128)
+    for tree in bark["front"]:
+        small.add(tree, bark["front"][tree])
+        large.add(far + tree, bark["front"][tree])
+    assert isinstance(large.selector(np.array([far + 3, far + 4])), faiss.IDSelectorBatch)
+    assert isinstance(small.selector(np.array([3, 4])), faiss.IDSelectorBitmap)
+    found = large.search(bark["side"][3], 200, np.array([far + 3, far + 4]))
+    reference = small.search(bark["side"][3], 200, np.array([3, 4]))
+    assert (found.ids - far).tolist() == reference.ids.tolist()
+    np.testing.assert_array_equal(found.votes, reference.votes)
