@@ -48,6 +48,7 @@ TRAIN_VECTORS = 200_000
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
 EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
+NOT_BATCH_MAX = 65_536  # descriptors left out through IDSelectorNot of their batch
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -230,10 +231,11 @@ class VoteIndex:
     def selector(self, allowed_ids: np.ndarray):
         """The faiss selector of the descriptors of the photos `allowed_ids` (m,) that the index
         holds (caller holds the lock): None when every photo is admissible, EMPTY when none is.
-        By cost (docs/decisions/registry-prefilter.md#geo-inside-the-vote-search): fewer left
-        out than admitted (a tree left out: a few thousand ids) — ``IDSelectorNot`` of a batch
-        of theirs; else a bitmap over descriptor ids (512 bytes a photo id, one bit test a
-        vector), or a batch of the admitted ids where that bitmap would pass BITMAP_MAX_BYTES."""
+        By cost (`benchmarks/vote_selector.py`, docs/decisions/registry-prefilter.md): up to
+        NOT_BATCH_MAX descriptors left out (a tree left out: about a thousand) — ``IDSelectorNot``
+        of a batch of theirs (its Bloom filter stays in cache); else a bitmap over descriptor ids
+        (512 bytes a photo id, one bit test a vector); a batch of the smaller side where that
+        bitmap would pass BITMAP_MAX_BYTES."""
         held = np.fromiter(self._counts, np.int64, len(self._counts))
         admitted = np.isin(held, allowed_ids)
         if admitted.all():
@@ -242,13 +244,14 @@ class VoteIndex:
             return EMPTY
         counts = np.fromiter(self._counts.values(), np.int64, len(self._counts))
         inside = int(counts[admitted].sum())
-        if inside > self.ntotal - inside:
+        outside = self.ntotal - inside
+        width = (1 << KEYPOINT_BITS) // 8
+        top = int(held.max()) + 1
+        if outside <= NOT_BATCH_MAX or (top * width > BITMAP_MAX_BYTES and outside < inside):
             batch = faiss.IDSelectorBatch(_descriptor_ids(held[~admitted], counts[~admitted]))
             selector = faiss.IDSelectorNot(batch)
             selector.referenced = batch  # the wrapped selector lives as long as the one around it
             return selector
-        width = (1 << KEYPOINT_BITS) // 8
-        top = int(held.max()) + 1
         if top * width > BITMAP_MAX_BYTES:
             return faiss.IDSelectorBatch(_descriptor_ids(held[admitted], counts[admitted]))
         bits = np.zeros((top, width), np.uint8)

@@ -18,6 +18,7 @@ from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 from indexer.store.vote_index import (
     BITMAP_MAX_BYTES,
     KEYPOINT_BITS,
+    NOT_BATCH_MAX,
     VoteIndex,
     VoteIndexCorrupt,
     catch_up,
@@ -209,8 +210,8 @@ def test_the_search_without_anything_left_out_is_the_unfiltered_one(bark):
 
 
 def test_few_admissible_photos_fill_every_neighbour_place(bark):
-    """A geo-like filter admitting two photos of sixteen: the admitted side is the smaller, and
-    all K + 1 neighbours of every query descriptor are theirs."""
+    """A geo-like filter admitting two photos of sixteen: all K neighbour places of every query
+    descriptor are theirs."""
     index = VoteIndex(128)
     _trees(bark, index)
     admissible = np.array([4, 104])
@@ -220,17 +221,24 @@ def test_few_admissible_photos_fill_every_neighbour_place(bark):
     assert sum(len(p) for p in found.pairs.values()) == rows * index.neighbours  # every place theirs
 
 
-def test_photo_ids_past_the_bitmap_size_are_selected_by_a_batch(bark):
-    """A photo id whose selector bitmap would pass BITMAP_MAX_BYTES: the admitted photos' batch
-    selects them, and the votes equal those of the bitmap's ids."""
+def test_many_photos_left_out_are_selected_by_a_bitmap_or_past_its_size_by_a_batch(bark):
+    """More than NOT_BATCH_MAX descriptors left out (24 copies of 8 photos, two admitted): a
+    bitmap over descriptor ids; with photo ids whose bitmap would pass BITMAP_MAX_BYTES, a batch
+    of the admitted ids. Both give the votes of an index of the admitted photos alone."""
     far = (BITMAP_MAX_BYTES // 512) + 10
-    small, large = VoteIndex(128), VoteIndex(128)
-    for tree in bark["front"]:
-        small.add(tree, bark["front"][tree])
-        large.add(far + tree, bark["front"][tree])
-    assert isinstance(large.selector(np.array([far + 3, far + 4])), faiss.IDSelectorBatch)
-    assert isinstance(small.selector(np.array([3, 4])), faiss.IDSelectorBitmap)
-    found = large.search(bark["side"][3], 200, np.array([far + 3, far + 4]))
-    reference = small.search(bark["side"][3], 200, np.array([3, 4]))
+    small, large, alone = VoteIndex(128), VoteIndex(128), VoteIndex(128)
+    for copy in range(24):
+        for tree in bark["front"]:
+            small.add(100 * copy + tree, bark["front"][tree])
+            large.add(far + 100 * copy + tree, bark["front"][tree])
+    admitted = np.array([3, 4])
+    for tree in admitted.tolist():
+        alone.add(tree, bark["front"][tree])
+    assert small.ntotal - len(bark["front"][3]) - len(bark["front"][4]) > NOT_BATCH_MAX
+    assert isinstance(small.selector(admitted), faiss.IDSelectorBitmap)
+    assert isinstance(large.selector(far + admitted), faiss.IDSelectorBatch)
+    reference = alone.search(bark["side"][3], 200)
+    _same_votes(small.search(bark["side"][3], 200, admitted), reference)
+    found = large.search(bark["side"][3], 200, far + admitted)
     assert (found.ids - far).tolist() == reference.ids.tolist()
     np.testing.assert_array_equal(found.votes, reference.votes)
