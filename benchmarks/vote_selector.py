@@ -1,6 +1,7 @@
 """What leaving photos out inside the vote search costs: search time with and without a selector.
 
-    .venv/bin/python benchmarks/vote_selector.py --work W [--queries 20] [--flat-photos 300] [--out FILE]
+    .venv/bin/python benchmarks/vote_selector.py --work W [--queries 20] [--flat-photos 300]
+                     [--kinds ivfpq,flat] [--forms none,served,...] [--out FILE]
 
 W is `benchmarks/registry.py`'s grown work folder, read only: its saved vote index
 (W/data/barkid.votes.faiss, the served IVF-PQ kind), its cached test queries and enrolled SIFT
@@ -119,6 +120,8 @@ def main() -> None:
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--queries", type=int, default=20)
     parser.add_argument("--flat-photos", type=int, default=300)
+    parser.add_argument("--kinds", default="ivfpq,flat", help="comma-separated: ivfpq, flat")
+    parser.add_argument("--forms", default=",".join(FORMS), help="comma-separated, none first")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     faiss.omp_set_num_threads(1)
@@ -131,13 +134,14 @@ def main() -> None:
     rows = []
     kinds = {"ivfpq": lambda: VoteIndex.load(args.work / "data" / "barkid.votes.faiss"),
              "flat": lambda: flat_index(args.work, args.flat_photos)}
-    for kind, make in kinds.items():
+    forms = args.forms.split(",")
+    for kind, make in ((k, kinds[k]) for k in args.kinds.split(",")):
         index = make()
         print(f"{kind}: {len(index.image_ids())} photos, {index.ntotal} descriptors", flush=True)
         flat_trees = own if kind == "ivfpq" else [trees[min(index.image_ids())]] * len(queries)
         baseline = None
         for name, allowed in filters(index, trees, flat_trees, rng).items():
-            for form in FORMS:
+            for form in forms:
                 if form == "none" and baseline is not None:
                     row = baseline
                 else:

@@ -232,7 +232,7 @@ class VoteIndex:
         """The faiss selector of the descriptors of the photos `allowed_ids` (m,) that the index
         holds (caller holds the lock): None when every photo is admissible, EMPTY when none is.
         By cost (`benchmarks/vote_selector.py`, docs/decisions/registry-prefilter.md): up to
-        NOT_BATCH_MAX descriptors left out (a tree left out: about a thousand) — ``IDSelectorNot``
+        NOT_BATCH_MAX descriptors left out, fewer than admitted (a tree: about a thousand) — ``IDSelectorNot``
         of a batch of theirs (its Bloom filter stays in cache); else a bitmap over descriptor ids
         (512 bytes a photo id, one bit test a vector); a batch of the smaller side where that
         bitmap would pass BITMAP_MAX_BYTES."""
@@ -247,7 +247,7 @@ class VoteIndex:
         outside = self.ntotal - inside
         width = (1 << KEYPOINT_BITS) // 8
         top = int(held.max()) + 1
-        if outside <= NOT_BATCH_MAX or (top * width > BITMAP_MAX_BYTES and outside < inside):
+        if outside <= min(NOT_BATCH_MAX, inside) or (top * width > BITMAP_MAX_BYTES and outside < inside):
             batch = faiss.IDSelectorBatch(_descriptor_ids(held[~admitted], counts[~admitted]))
             selector = faiss.IDSelectorNot(batch)
             selector.referenced = batch  # the wrapped selector lives as long as the one around it
