@@ -75,7 +75,9 @@ class VotePrefilter:
             log.warning("vote index not saved: %s", error)
 
     def search(self, descriptors: np.ndarray, k: int, admissible: np.ndarray | None = None) -> Votes:
-        """The `k` photos with most votes of the query descriptors (n, d) (`VoteIndex.search`)."""
+        """The `k` photos with most votes of the query descriptors (n, d) (`VoteIndex.search`);
+        `admissible` image ids (m,) restrict the neighbour search itself (a geo radius, a tree
+        left out), so a photo outside them takes no neighbour place."""
         self.refresh()
         return self.index.search(descriptors, k, admissible)
 
