@@ -46,6 +46,9 @@ DEFAULT_PQ_M = 32
 DEFAULT_NPROBE = 16
 TRAIN_VECTORS = 200_000
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
+EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
+BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
+NOT_BATCH_MAX = 65_536  # descriptors left out through IDSelectorNot of their batch
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -82,6 +85,15 @@ def neighbour_pairs(labels: np.ndarray, neighbours: int, image_ids: np.ndarray) 
 def vote_ids(image_id: int, count: int) -> np.ndarray:
     """(count,) int64 index ids of one photo's descriptors."""
     return (np.int64(image_id) << KEYPOINT_BITS) + np.arange(count, dtype=np.int64)
+
+
+def _descriptor_ids(image_ids: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(Σ counts,) int64 index ids of the descriptors of photos `image_ids` (m,) with `counts` (m,)."""
+    if len(image_ids) == 0:
+        return np.zeros(0, np.int64)
+    starts = np.repeat(image_ids.astype(np.int64) << KEYPOINT_BITS, counts)
+    offsets = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+    return starts + offsets
 
 
 def lnbnn_votes(distances: np.ndarray, labels: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
@@ -195,22 +207,66 @@ class VoteIndex:
             return removed
 
     def search(self, descriptors: np.ndarray, k: int = 200, allowed_ids: np.ndarray | None = None) -> Votes:
-        """The `k` photos with most votes from the query's descriptors (n, d); only `allowed_ids`
-        (image ids) when given."""
+        """The `k` photos with most votes from the query's descriptors (n, d); with `allowed_ids`
+        (image ids) the K + 1 neighbours themselves are admissible ones (`selector`), so a photo
+        left out takes no neighbour place and no admissible photo's vote is lowered by it."""
         query = np.ascontiguousarray(descriptors, np.float32)
         with self._lock:
             if self.ntotal == 0 or len(query) == 0:
                 return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
-            distances, labels = self._index.search(query, self.neighbours + 1)
+            params = None
+            if allowed_ids is not None:
+                selector = self.selector(np.asarray(allowed_ids, np.int64))
+                if selector is EMPTY:
+                    return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
+                params = self._parameters(selector)
+            distances, labels = self._index.search(query, self.neighbours + 1, params=params)
         ids, votes = lnbnn_votes(distances, labels, self.neighbours)
-        if allowed_ids is not None:
-            keep = np.isin(ids, np.asarray(allowed_ids, np.int64))
-            ids, votes = ids[keep], votes[keep]
         if len(ids) > k:
             top = np.argpartition(-votes, k - 1)[:k]
             ids, votes = ids[top], votes[top]
         order = np.lexsort((ids, -votes))
         return Votes(ids[order], votes[order], neighbour_pairs(labels, self.neighbours, ids))
+
+    def selector(self, allowed_ids: np.ndarray):
+        """The faiss selector of the descriptors of the photos `allowed_ids` (m,) that the index
+        holds (caller holds the lock): None when every photo is admissible, EMPTY when none is.
+        By cost (`benchmarks/vote_selector.py`, docs/decisions/registry-prefilter.md): up to
+        NOT_BATCH_MAX descriptors left out, fewer than admitted (a tree: about a thousand) — ``IDSelectorNot``
+        of a batch of theirs (its Bloom filter stays in cache); else a bitmap over descriptor ids
+        (512 bytes a photo id, one bit test a vector); a batch of the smaller side where that
+        bitmap would pass BITMAP_MAX_BYTES."""
+        held = np.fromiter(self._counts, np.int64, len(self._counts))
+        admitted = np.isin(held, allowed_ids)
+        if admitted.all():
+            return None
+        if not admitted.any():
+            return EMPTY
+        counts = np.fromiter(self._counts.values(), np.int64, len(self._counts))
+        inside = int(counts[admitted].sum())
+        outside = self.ntotal - inside
+        width = (1 << KEYPOINT_BITS) // 8
+        top = int(held.max()) + 1
+        if outside <= min(NOT_BATCH_MAX, inside) or (top * width > BITMAP_MAX_BYTES and outside < inside):
+            batch = faiss.IDSelectorBatch(_descriptor_ids(held[~admitted], counts[~admitted]))
+            selector = faiss.IDSelectorNot(batch)
+            selector.referenced = batch  # the wrapped selector lives as long as the one around it
+            return selector
+        if top * width > BITMAP_MAX_BYTES:
+            return faiss.IDSelectorBatch(_descriptor_ids(held[admitted], counts[admitted]))
+        bits = np.zeros((top, width), np.uint8)
+        bits[held[admitted]] = 0xFF  # bit (id & 7) of byte id >> 3: a photo's ids fill its row
+        bits = bits.ravel()
+        selector = faiss.IDSelectorBitmap(top << KEYPOINT_BITS, faiss.swig_ptr(bits))
+        selector.referenced = bits
+        return selector
+
+    def _parameters(self, selector) -> faiss.SearchParameters | None:
+        if selector is None:
+            return None
+        if self.kind == "ivfpq":
+            return faiss.SearchParametersIVF(sel=selector, nprobe=faiss.extract_index_ivf(self._index).nprobe)
+        return faiss.SearchParameters(sel=selector)
 
     # ------------------------------------------------------------------ disk
     def _sidecars(self, path: Path) -> tuple[Path, Path]:
