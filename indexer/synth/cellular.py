@@ -8,11 +8,12 @@ sees, different from the default generator in every part that makes a photo.
 - Reflectance: Oren–Nayar rough diffuse and a GGX (Trowbridge–Reitz) specular lobe with Schlick
   Fresnel, instead of Lambert and Blinn–Phong; albedo per cell from a palette of greys and
   browns, pale cork on the crack walls, crustose lichen dots.
-- Lights: per surface three slots — `sun` (a distant lamp 25–80° above the frame plane with a
-  blue sky dome), `softbox` (an area light: four lamps on a 15–25 cm disc, 20–50° above the
-  plane, 50–90 cm away) and `overcast` (a sky dome brighter on one side, a weak sun) — in an
-  order drawn per surface; the sky is shaded by cavity occlusion and the normal's
-  agreement with the dome's bright side.
+- Lights (`cellular/2`): per surface three slots, each a low grazing sun 10–30° above the frame
+  plane from an azimuth drawn per slot (anywhere), 2,800–6,000 K, with a weak blue sky dome
+  (2–10 % of the sun's power) shaded by cavity occlusion and the normal's agreement with the
+  dome's bright side, so the relief casts hard shadows that fall a different way in each slot;
+  each slot's exposure is the auto exposure × 2^U(−1, 1). The default generator's lights
+  (`lights`) are lamps on tripods in front of the trunk; these are a sun near the horizon.
 - Camera: a defocus disc (pillbox) PSF instead of a Gaussian, then a sensor with an RGGB Bayer
   mosaic, Poisson–Gaussian noise in electrons (full well 1,500–6,000 e⁻, read noise 2–8 e⁻),
   12-bit raw, OpenCV demosaicing, cos⁴-like vignetting of random strength, the sRGB curve, an
@@ -50,9 +51,12 @@ from indexer.synth.scene import (
 GENERATOR = "cellular"
 FAMILY = "cellular"
 CODE = "CW"  # its trees' Bark-Id code (CW-tree-1): a family of its own (indexer.core.naming)
-LIGHT_SLOTS = ("sun", "softbox", "overcast")
-SOFTBOX_LAMPS = 4
+GENERATOR_VERSION = "cellular/2"  # 2: low grazing suns (1: sun + sky, softbox, overcast)
+LIGHT_SLOTS = ("graze1", "graze2", "graze3")
 SUN_DISTANCE_CM = 10_000.0
+SUN_ELEVATION_DEG = (10.0, 30.0)  # above the frame plane; the azimuth is anywhere
+SKY_FILL = (0.02, 0.1)  # the sky's share of the sun's power: hard shadows
+EXPOSURE_STOPS = 1.0  # each slot's exposure is the auto exposure × 2^U(−stops, stops)
 
 
 # ------------------------------------------------------------------------------------- relief
@@ -216,31 +220,16 @@ def _lamp_at(name: str, position_cm: np.ndarray, power: float, colour: tuple[flo
 
 
 def slot_light(rng: np.random.Generator, slot: str) -> tuple[list[Lamp], dict]:
-    """The lamps of one light slot and its sky: {"fill": share of the lamps' power, "colour": BGR
-    (3,), "toward": the dome's bright side (3,), "bias": how much brighter it is there}."""
-    sky_colour = temperature_tint(float(rng.uniform(9000.0, 14000.0)))
-    if slot == "sun":
-        lamps = [_lamp_at("sun", _direction(rng, (25.0, 80.0)) * SUN_DISTANCE_CM, 1.0,
-                          temperature_tint(float(rng.uniform(4800.0, 6500.0))))]
-        sky = {"fill": float(rng.uniform(0.15, 0.45)), "bias": 0.4}
-    elif slot == "softbox":
-        axis = _direction(rng, (20.0, 50.0))
-        centre = axis * float(rng.uniform(50.0, 90.0))
-        side = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
-        side /= np.linalg.norm(side)
-        up = np.cross(axis, side)
-        radius, phase = float(rng.uniform(15.0, 25.0)), float(rng.uniform(0.0, 2.0 * math.pi))
-        colour = temperature_tint(float(rng.uniform(3200.0, 5600.0)))
-        lamps = [_lamp_at(f"softbox-{i}", centre + radius * (math.cos(t) * side + math.sin(t) * up), 1.0 / SOFTBOX_LAMPS,
-                          colour)
-                 for i, t in enumerate(phase + 2 * math.pi * np.arange(SOFTBOX_LAMPS) / SOFTBOX_LAMPS)]
-        sky = {"fill": float(rng.uniform(0.03, 0.1)), "bias": 0.2}
-    else:  # overcast: the dome is the main light, a weak sun through the clouds
-        lamps = [_lamp_at("sun", _direction(rng, (30.0, 70.0)) * SUN_DISTANCE_CM, float(rng.uniform(0.05, 0.2)),
-                          temperature_tint(float(rng.uniform(5500.0, 7000.0))))]
-        sky = {"fill": float(rng.uniform(3.0, 6.0)), "bias": float(rng.uniform(0.3, 0.7))}
-    sky["colour"] = sky_colour
-    sky["toward"] = _direction(rng, (30.0, 80.0))
+    """The low sun of one light slot and its sky: {"fill": share of the sun's power, "colour": BGR
+    (3,), "toward": the dome's bright side (3,), "bias": how much brighter it is there, "gain":
+    the exposure's factor on the auto exposure}. Each slot draws its own direction, so photos
+    of one surface meet hard relief shadows falling different ways and different exposures."""
+    direction = _direction(rng, SUN_ELEVATION_DEG)
+    lamps = [_lamp_at("sun", direction * SUN_DISTANCE_CM, 1.0, temperature_tint(float(rng.uniform(2800.0, 6000.0))))]
+    sky = {"fill": float(rng.uniform(*SKY_FILL)), "bias": 0.5,
+           "colour": temperature_tint(float(rng.uniform(9000.0, 14000.0))),
+           "toward": _direction(rng, (30.0, 80.0)),
+           "gain": float(2.0 ** rng.uniform(-EXPOSURE_STOPS, EXPOSURE_STOPS))}
     return lamps, sky
 
 
@@ -345,13 +334,13 @@ def render_cellular_surface(task) -> dict:
     for slot in rng.permutation(LIGHT_SLOTS):
         lamps, sky = slot_light(rng, str(slot))
         radiance = cellular_radiance(surface, albedo, gloss, k, lamps, sky, params["roughness"])
-        exposure = auto_exposure(radiance, radiance[rows, cols])
+        exposure = auto_exposure(radiance, radiance[rows, cols]) * sky["gain"]
         behind = light_background(background, lamps[0])
-        entries = [lamp_entry(lamp, "sun" if lamp.name == "sun" else "softbox") for lamp in lamps]
+        entries = [lamp_entry(lamp, "sun") for lamp in lamps]
         fields = {**light_entry(f"{GENERATOR}-{slot}", entries, ambient_fill=sky["fill"]),
-                  "sky": {key: sky[key] for key in ("fill", "bias", "colour", "toward")}}
+                  "sky": {key: sky[key] for key in ("fill", "bias", "colour", "toward", "gain")}}
         for pose_index in range(POSES_PER_LIGHT):
             pose, homography = sample_pose(layout, conf.size, rng)
             camera.photograph(radiance, behind, exposure, pose, homography, str(slot), pose_index, entries[0], fields)
     return _rounded({"surface_id": task.surface_id, "tree_id": task.tree_id, "family": FAMILY,
-                     "generator": GENERATOR, "params": params, "images": camera.images})
+                     "generator": GENERATOR, "generator_version": GENERATOR_VERSION, "params": params, "images": camera.images})

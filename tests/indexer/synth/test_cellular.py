@@ -16,7 +16,7 @@ from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.calibrate import cli as calibrate_cli
 from indexer.pipeline.index import cli as index_cli
 from indexer.synth import SynthConf, cli, main
-from indexer.synth.cellular import LIGHT_SLOTS, bayer_sensor, spectral_noise, worley
+from indexer.synth.cellular import GENERATOR_VERSION, LIGHT_SLOTS, bayer_sensor, spectral_noise, worley
 from indexer.synth.scene import sensor
 
 SMALL = (400, 300)
@@ -46,18 +46,30 @@ def test_a_cellular_forest_aligns_with_barkid_align_unchanged(cellular_forest, t
     assert patches.shape[1:] == (12, 64, 64)
 
 
-def test_the_manifest_records_the_generator_and_its_lights(cellular_forest):
+def test_the_manifest_records_the_generator_its_version_and_its_lights(cellular_forest):
     manifest = _manifest(cellular_forest)
     assert manifest["generator"] == "cellular" and manifest["held_out"] is True and manifest["light"] == "cellular"
     for surface in manifest["surfaces"]:
         assert surface["family"] == "cellular" and surface["surface_id"].startswith("CW-tree-1_frame-")
+        assert surface["generator_version"] == GENERATOR_VERSION == "cellular/2"
         assert sorted({image["light"] for image in surface["images"]}) == sorted(LIGHT_SLOTS)
         assert len(surface["images"]) == 12
         for image in surface["images"]:
-            assert image["light_condition"] == f"cellular-{image['light']}" and image["lamps"]
+            assert image["light_condition"] == f"cellular-{image['light']}" and len(image["lamps"]) == 1
             assert (cellular_forest / image["file"]).is_file()
-        softbox = [image for image in surface["images"] if image["light"] == "softbox"][0]
-        assert len(softbox["lamps"]) == 4
+
+
+def test_each_light_slot_is_a_low_sun_from_its_own_direction_with_its_own_exposure(cellular_forest):
+    """The lights are grazing suns 10–30° above the frame plane, a weak sky, and the three slots of
+    a surface differ in the sun's direction and in the exposure's factor."""
+    for surface in _manifest(cellular_forest)["surfaces"]:
+        slots = {image["light"]: image for image in surface["images"]}
+        for image in slots.values():
+            assert 10.0 - 0.01 <= image["lamps"][0]["above_plane_deg"] <= 30.0 + 0.01
+            assert 0.02 <= image["sky"]["fill"] <= 0.1 and 0.5 - 1e-3 <= image["sky"]["gain"] <= 2.0 + 1e-3
+        lamps = [image["lamps"][0] for image in slots.values()]
+        assert len({(lamp["azimuth_deg"], lamp["elevation_deg"]) for lamp in lamps}) == 3
+        assert len({image["sky"]["gain"] for image in slots.values()}) == 3
 
 
 def test_same_seed_gives_the_same_bytes_whatever_the_workers_and_another_seed_other_bark(tmp_path):
@@ -66,7 +78,7 @@ def test_same_seed_gives_the_same_bytes_whatever_the_workers_and_another_seed_ot
     two = _files(main(SynthConf(**conf, seed=3, workers=2), tmp_path / "two"))
     other = main(SynthConf(**conf, seed=4), tmp_path / "other")
     assert len(one) == 1 + 2 * 12 and one == two
-    name = sorted(n for n in one if n.endswith("_sun_0.jpg"))[0]
+    name = sorted(n for n in one if n.endswith("_graze1_0.jpg"))[0]
     photo = read_image(tmp_path / "one" / name).astype(int)
     assert np.abs(photo - read_image(other / name).astype(int)).mean() > 5
 
