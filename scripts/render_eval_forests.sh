@@ -2,8 +2,8 @@
 # Render the held-out evaluation forests (docs/eval/service_accuracy.md, docs/eval/fusion.md) from
 # their seeds, and crop them: standard light (7171), harsh light (7272), the held-out family
 # blocky (7373), the never-enrolled forests (7474 standard, 7575 harsh), and the held-out
-# generator's forest (7676: `barkid synth --generator cellular`, 24 trees, ≈ 10 min of 2 cores;
-# docs/eval/held_out_generator.md).
+# generator's forest (7676: `barkid synth --generator cellular`, its manifest's surfaces say
+# `cellular/2` — low grazing suns —, 24 trees, ≈ 6 min of 2 cores; docs/eval/held_out_generator.md).
 # Usage: scripts/render_eval_forests.sh [OUT]   (default $BARKID_DATA_ROOT/bars, BARKID_DATA_ROOT defaulting to
 # data/ in the repository; forests already there are kept)
 # ≈ 20 min of 2 cores. Each step prints its progress; a finished forest is skipped.
