@@ -577,7 +577,7 @@ def cli(argv: list[str]) -> int:
                         "sometimes a flash or wet bark) or mixed (per surface 4 standard, 4 harsh, 4 random)")
     parser.add_argument("--generator", choices=GENERATORS, default="families",
                         help="families (default: the bark families and lights above) or cellular, the held-out "
-                        "generator (Worley cracks, Oren-Nayar + GGX, sun / softbox / overcast light, a Bayer "
+                        "generator (Worley cracks, Oren-Nayar + GGX, low grazing suns, a Bayer "
                         "sensor; no --light, --families or --distractors; never to train on)")
     parser.add_argument("--preview", action="store_true", help="also write OUT/preview.png, a contact sheet of one surface")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
