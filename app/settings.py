@@ -120,10 +120,12 @@ class Settings(BaseSettings):
         "transform explains within this fraction of its keypoints' extent (docs/decisions/similarity-check.md); "
         "off: GV's count alone. A calibrated threshold applies only to the tolerance it was calibrated with."
     )
-    prefilter: Literal["votes", "bow"] = Field(
+    prefilter: Literal["votes", "raw-votes", "bow"] = Field(
         PREFILTER, description="Which enrolled photos GV sees: votes (every query descriptor's nearest enrolled "
-        "descriptors vote for their photos; holds under another light among thousands of look-alike photos) or "
-        "bow (the bag-of-words search; docs/decisions/registry-prefilter.md)."
+        "descriptors vote for their photos; holds under another light among thousands of look-alike photos; "
+        "SIFT's descriptors vote in RootSIFT's space), raw-votes (the same over the descriptors as stored) or "
+        "bow (the bag-of-words search; docs/decisions/registry-prefilter.md). A calibrated threshold applies "
+        "only to the pre-filter it was calibrated with."
     )
     companion_keypoints: int | None = Field(
         COMPANION_KEYPOINTS, ge=1, le=100_000, description="A fusion's companion (sift+deepbark) describes only "

@@ -11,7 +11,9 @@ are cached in W/recall/. Every enrolled descriptor of a model is read from the d
 (W/recall/enrolled-<model>.npy). Per (descriptor, index variant, nprobe, K) the queries vote as
 the service votes (`indexer.store.vote_index.lnbnn_votes`) and the rank of the query's own tree
 among the voted photos is recorded: recall@k is the share of queries whose tree has a photo among
-the first k (the service hands the first 200 to GV). `fused` sums both descriptors' votes, each
+the first k (the service hands the first 200 to GV). `rootsift` votes with the stored SIFT rows and the
+queries' SIFT descriptors through RootSIFT (no re-enrolment: a transform of what is stored);
+`rootsift-pcaw` then PCA-whitened (fitted on enrolled rows, never a query) and l2-normalised. `fused` sums both descriptors' votes, each
 scaled by its best photo's. Variants: `pq32` (the served IVF-PQ, 32 bytes a descriptor),
 `pq16`, `sq8` (8 bits a dimension), `ivfflat` (no compression: what quantisation costs). One line
 per row: `vote_recall photos=N descriptor=D index=V nprobe=P K=K recall1=.. recall200=..
@@ -36,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import registry  # noqa: E402  (the registry benchmark's gallery, store and query helpers)
 
 from indexer.core.imageio import decode_image  # noqa: E402
+from indexer.core.signatures import root_sift  # noqa: E402
 from indexer.store.schema import SignatureRecord  # noqa: E402
 from indexer.store.vote_index import TRAIN_VECTORS, database_descriptors, lnbnn_votes, vote_ids  # noqa: E402
 
@@ -99,6 +102,32 @@ def enrolled(work: Path, model: str) -> tuple[np.ndarray, np.ndarray, dict[int, 
         np.save(ids, labels)
     store.dispose()
     return np.load(vectors, mmap_mode="r"), np.load(ids), trees
+
+
+SIFT_ROWS = ("sift", "rootsift", "rootsift-pcaw")  # descriptors made from the stored SIFT rows
+
+
+def pca_whitening(vectors: np.ndarray, seed: int = 0):
+    """A PCA-whitening of RootSIFT fitted on TRAIN_VECTORS enrolled rows drawn at random (never a
+    query): x -> l2-normalised ((root(x) - mean) @ V / sqrt(eigenvalues)). (N, 128) -> (N, 128)."""
+    rng = np.random.default_rng(seed)
+    sample = root_sift(vectors[np.sort(rng.choice(len(vectors), min(TRAIN_VECTORS, len(vectors)), replace=False))])
+    mean = sample.mean(axis=0)
+    eigenvalues, eigenvectors = np.linalg.eigh(np.cov(sample - mean, rowvar=False))
+    projection = (eigenvectors / np.sqrt(np.maximum(eigenvalues, 1e-9))).astype(np.float32)
+
+    def transform(x: np.ndarray) -> np.ndarray:
+        y = (root_sift(x) - mean) @ projection
+        return (y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    return transform
+
+
+def transformed(vectors: np.ndarray, transform, chunk: int = 1_000_000) -> np.ndarray:
+    """The stored rows (N, 128) through a row-wise transform, in chunks (memory: one copy)."""
+    out = np.empty(vectors.shape, np.float32)
+    for start in range(0, len(vectors), chunk):
+        out[start:start + chunk] = transform(vectors[start:start + chunk])
+    return out
 
 
 def build(variant: str, vectors: np.ndarray, ids: np.ndarray) -> tuple[faiss.Index, int]:
@@ -172,14 +201,18 @@ def main(argv: list[str] | None = None) -> int:
     for variant in args.variants.split(","):
         found: dict[tuple, dict[str, list]] = {}
         for descriptor in args.descriptors.split(","):
-            model = queries["models"][0 if descriptor == "sift" else 1]
+            model = queries["models"][0 if descriptor in SIFT_ROWS else 1]
             vectors, ids, trees = enrolled(args.work, model)
+            described = queries["sift" if descriptor in SIFT_ROWS else "deepbark"]
+            if descriptor in ("rootsift", "rootsift-pcaw"):
+                transform = root_sift if descriptor == "rootsift" else pca_whitening(vectors)
+                vectors, described = transformed(vectors, transform), [transform(d) for d in described]
             index, size = build(variant, vectors, ids)
             for nprobe in map(int, args.nprobes.split(",")):
                 index.nprobe = nprobe
                 for k in map(int, args.neighbours.split(",")):
                     started = time.perf_counter()
-                    got = [votes(index, d, k) for d in queries[descriptor]]
+                    got = [votes(index, d, k) for d in described]
                     ms = (time.perf_counter() - started) * 1e3 / len(got)
                     found.setdefault((nprobe, k), {})[descriptor] = got
                     ranks = [tree_rank(*v, t, trees) for v, t in zip(got, queries["trees"])]
@@ -188,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                     print_row(rows[-1])
             del index
         for (nprobe, k), both in found.items():
-            if len(both) == 2:
+            if {"sift", "deepbark"} <= both.keys():
                 ranks = [tree_rank(*fused(a, b), t, trees)
                          for a, b, t in zip(both["sift"], both["deepbark"], queries["trees"])]
                 rows.append(row(ranks, harsh, photos=len(trees), descriptor="fused", index=variant, nprobe=nprobe, K=k,

@@ -67,6 +67,7 @@ class Calibration:
     surface_photos: int | None = None  # the tree score: its best surface's best that many photos (None: 1)
     similarity_tolerance: float | None = None  # the similarity check after GV (None: GV's count alone)
     prefilter: str | None = None  # the pre-filter whose vote check scored the queries (None: bow)
+    vote_space: str | None = None  # the space its votes searched (`vote_index.vote_space`; None: no votes)
     check_model: str | None = None  # the similarity check's transform (None: similarity)
     companion: dict | None = None  # a fusion companion's limits (`CompanionPlan.record`; None: the full one)
     gallery_images: int | None = None  # photos enrolled when calibrated: chance scores grow with the gallery
@@ -189,6 +190,7 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
                                                                    "surface_photos": SURFACE_PHOTOS,
                                                                    "similarity_tolerance": identifier.similarity_tolerance,
                                                                    "prefilter": identifier.prefilter,
+                                                                   "vote_space": identifier.vote_space,
                                                                    "check_model": identifier.check_model,
                                                                    "companion": identifier.companion_record(),
                                                                    "gallery_images": identifier.index.ntotal,

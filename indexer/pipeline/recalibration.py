@@ -151,7 +151,8 @@ def base_record(store: Store, identifier: Identifier) -> dict[str, Any] | None:
                                   query_max_side=identifier.query_conf.max_side,
                                   signature_max_side=identifier.signature_conf.max_side,
                                   similarity_tolerance=identifier.similarity_tolerance,
-                                  prefilter=identifier.prefilter, check_model=identifier.check_model)
+                                  prefilter=identifier.prefilter, check_model=identifier.check_model,
+                                  vote_space=identifier.vote_space)
     return base if applies else None
 
 
@@ -210,8 +211,8 @@ def record_of(identifier: Identifier, fitted: dict[str, Any], base: dict[str, An
         "descriptor_model": identifier.scoring_model, "gv_alpha": identifier.gv_alpha,
         "gv_rho": identifier.gv_rho, "query_max_side": identifier.query_conf.max_side,
         "surface_photos": SURFACE_PHOTOS, "similarity_tolerance": identifier.similarity_tolerance,
-        "prefilter": identifier.prefilter, "check_model": identifier.check_model,
-        "companion": identifier.companion_record(), "validation": base,
+        "prefilter": identifier.prefilter, "vote_space": identifier.vote_space,
+        "check_model": identifier.check_model, "companion": identifier.companion_record(), "validation": base,
         "base_source": VALIDATION_SOURCE if base is not None else "default",
         "time": datetime.now(UTC).isoformat(timespec="seconds"),
     }

@@ -70,7 +70,7 @@ from indexer.serving.index_sync import IndexSync
 from indexer.serving.kept_identifications import log_identification
 from indexer.serving.match_image import ImageMatches, enrolled_image_matches
 from indexer.serving.photo_checks import PhotoLimits, check_photo, measure_photo
-from indexer.serving.prefilter import PREFILTERS, VotePrefilter
+from indexer.serving.prefilter import PREFILTERS, VotePrefilter, prefilter_space, votes_file
 from indexer.serving.query_photos import MAX_QUERY_PHOTOS, QueryPhoto, QuerySignature
 from indexer.serving.query_scale import second_look
 from indexer.serving.ranking import VerifiedPhoto, rank_trees, surfaces_to_complete
@@ -118,8 +118,10 @@ class Identifier:
         if prefilter not in PREFILTERS:
             raise ValueError(f"prefilter must be one of {', '.join(PREFILTERS)}, got {prefilter!r}")
         self.prefilter = prefilter
-        self.votes = (VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim, votes_path)
-                      if prefilter == "votes" else None)
+        space = prefilter_space(prefilter, self.maker.descriptor_model)
+        self.votes = (None if space is None else
+                      VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim,
+                                    votes_file(votes_path or store.votes_path, prefilter), space))
         self.blas = BlasLimit(blas_threads)
         self.candidates = int(candidates)
         self.threshold_override = threshold
@@ -246,6 +248,11 @@ class Identifier:
         return self.maker.descriptor_model
 
     @property
+    def vote_space(self) -> str | None:
+        """The space the vote pre-filter searches (`vote_index.vote_space`); None: the bag of words."""
+        return None if self.votes is None else self.votes.space
+
+    @property
     def scoring_model(self) -> str:
         """What a GV score counts the matches of (`SignatureMaker.scoring_model`)."""
         return self.maker.scoring_model
@@ -274,7 +281,7 @@ class Identifier:
                                         query_max_side=self.query_conf.max_side,
                                         signature_max_side=self.signature_conf.max_side,
                                         similarity_tolerance=self.similarity_tolerance, prefilter=self.prefilter,
-                                        check_model=self.check_model,
+                                        check_model=self.check_model, vote_space=self.vote_space,
                                         companion=None if self.maker.companion is None else self.companion_plan)
 
     # ---------------------------------------------------------------- index upkeep

@@ -2,7 +2,9 @@
 
 - ``votes`` (the default): descriptor votes (`indexer.store.vote_index`), which find a surface
   under another light among thousands of look-alike photos where the bag of words ranks by light
-  (docs/decisions/registry-prefilter.md);
+  (docs/decisions/registry-prefilter.md); SIFT's rows vote in RootSIFT's space
+  (`vote_index.vote_space`: more of a side-lit query's neighbours are its own bark's);
+- ``raw-votes``: the same votes over the rows as stored (SIFT's as SIFT's);
 - ``bow``: the FAISS BoW search alone.
 
 The vote index is derived data beside the BoW index (``<db>.votes.faiss``). It follows the
@@ -23,20 +25,40 @@ import numpy as np
 
 from indexer.serving.storage_full import storage_full_guard
 from indexer.store.database import Store
-from indexer.store.vote_index import VoteIndex, VoteIndexCorrupt, Votes, catch_up, rebuild_from_database
+from indexer.store.vote_index import VoteIndex, VoteIndexCorrupt, Votes, catch_up, rebuild_from_database, vote_space
 
 log = logging.getLogger("barkid.prefilter")
 
-PREFILTERS = ("votes", "bow")
+PREFILTERS = ("votes", "raw-votes", "bow")
+VOTE_PREFILTERS = ("votes", "raw-votes")
+
+
+def prefilter_space(prefilter: str, descriptor_model: str) -> str | None:
+    """The vote space of a pre-filter for a model's rows (None: no votes, the bag of words)."""
+    if prefilter not in VOTE_PREFILTERS:
+        return None
+    return vote_space(descriptor_model, mapped=prefilter == "votes")
 SAVE_EVERY = 500
+
+
+def votes_file(path: Path, prefilter: str) -> Path:
+    """The vote index file of a pre-filter: `path` (``<name>.votes.faiss``) for ``votes``, its
+    sibling ``<name>.raw-votes.faiss`` for ``raw-votes`` (so both can be compared on one database
+    without rebuilding each other's file)."""
+    path = Path(path)
+    if prefilter != "raw-votes":
+        return path
+    return path.with_name(path.name.removesuffix(".votes.faiss").removesuffix(".faiss") + ".raw-votes.faiss")
 
 
 class VotePrefilter:
     """The vote index of one descriptor model, kept in step with the database."""
 
-    def __init__(self, store: Store, descriptor_model: str, dim: int, path: Path | None = None) -> None:
+    def __init__(self, store: Store, descriptor_model: str, dim: int, path: Path | None = None,
+                 space: str = "raw") -> None:
         self.store = store
         self.descriptor_model = descriptor_model
+        self.space = space
         self.path = Path(path) if path is not None else store.votes_path
         self.lock = threading.Lock()
         self._unsaved = 0
@@ -44,9 +66,11 @@ class VotePrefilter:
             self.index = VoteIndex.load(self.path)
             if self.index.dim != dim:
                 raise VoteIndexCorrupt(f"dimension {self.index.dim} != {dim}")
+            if self.index.space != space:
+                raise VoteIndexCorrupt(f"vote space {self.index.space} != {space}")
         except (FileNotFoundError, VoteIndexCorrupt) as error:
             log.info("vote index %s: %s; built from the database", self.path, error)
-            self.index = VoteIndex(dim, self.path)
+            self.index = VoteIndex(dim, self.path, space=space)
             rebuild_from_database(self.index, store, descriptor_model)
             self._unsaved = SAVE_EVERY
         self.refresh()
@@ -82,5 +106,6 @@ class VotePrefilter:
         return self.index.search(descriptors, k, admissible)
 
     def status(self) -> dict:
-        return {"kind": self.index.kind, "nlist": self.index.nlist, "descriptors": self.index.ntotal,
-                "photos": len(self.index.image_ids()), "generation": self.index.generation}
+        return {"kind": self.index.kind, "space": self.index.space, "nlist": self.index.nlist,
+                "descriptors": self.index.ntotal, "photos": len(self.index.image_ids()),
+                "generation": self.index.generation}

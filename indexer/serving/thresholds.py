@@ -65,7 +65,8 @@ _UNCHECKED = object()
 def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, descriptor_model: str,
                         query_max_side: Any = _UNCHECKED, signature_max_side: int | None = None,
                         similarity_tolerance: Any = _UNCHECKED, prefilter: Any = _UNCHECKED,
-                        check_model: Any = _UNCHECKED, companion: Any = _UNCHECKED) -> bool:
+                        check_model: Any = _UNCHECKED, companion: Any = _UNCHECKED,
+                        vote_space: Any = _UNCHECKED) -> bool:
     """Whether the calibration record `info` was made with this GV α, ρ, descriptor model, tree
     score (`surface_photos`: a surface scored by its best that many photos), when
     `similarity_tolerance` is given the same similarity check after GV (a record without one was
@@ -82,7 +83,9 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
     record made under the other pre-filter (without one: ``bow``) does not apply. `check_model`,
     when given: the similarity check's transform (a record without one: ``similarity``).
     `companion`, when given: a fusion's `CompanionPlan` (None: no companion), whose limits the
-    record must hold (a record without them: the full companion)."""
+    record must hold (a record without them: the full companion). `vote_space`, when given: the
+    space the vote pre-filter searched (None: no votes), which moves the vote check's pairs (a
+    record without one: the rows as stored, ``raw``, under a vote pre-filter)."""
     alpha, rho, model = info.get("gv_alpha"), info.get("gv_rho"), info.get("descriptor_model")
     applies = (int(THESIS_GV_ALPHA if alpha is None else alpha) == gv_alpha
                and math.isclose(float(THESIS_GV_RHO if rho is None else rho), gv_rho)
@@ -97,6 +100,9 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
         applies = applies and (info.get("prefilter") or "bow") == prefilter
     if check_model is not _UNCHECKED:
         applies = applies and (info.get("check_model") or "similarity") == check_model
+    if vote_space is not _UNCHECKED:
+        voted = (info.get("prefilter") or "bow") != "bow"
+        applies = applies and (info.get("vote_space") or ("raw" if voted else None)) == vote_space
     if companion is not _UNCHECKED:
         applies = applies and companion_record_applies(info.get("companion"), companion)
     if query_max_side is _UNCHECKED:

@@ -13,6 +13,13 @@ Kinds: ``flat`` (exact L2, `IndexIDMap2(IndexFlatL2)`) while the index holds few
 vector, trained on a sample of the enrolled descriptors, ``nprobe`` lists searched). The kind
 and nlist are chosen by n at each (re)build; `needs_rebuild` says when n has outgrown them.
 
+Vote space: the rows as stored (``raw``) or, for SIFT's rows, through RootSIFT's Hellinger
+mapping (``rootsift``: l1-normalised square roots, `indexer.core.signatures.root_sift`) before they
+enter the index and before a query searches it. Under a strong change of light the nearest
+neighbours of SIFT's rows in that space belong to the right bark more often
+(docs/eval/registry_vote_recall.md); the stored signatures are unchanged, only the index's copy
+is mapped (`VOTE_SPACES`, `vote_space`).
+
 The index is derived data like the BoW index: saved atomically with a JSON sidecar (generation,
 kind, checksum) and an ``.npz`` of its photos and their descriptor counts; `catch_up` brings it to
 the database by the difference of photo sets, reading only the descriptors of photos added.
@@ -33,6 +40,7 @@ import numpy as np
 from sqlalchemy import select
 
 from indexer.core.files import write_durable
+from indexer.core.signatures import root_sift
 from indexer.store.blobs import decode_descriptors
 from indexer.store.database import Store
 from indexer.store.index_changes import changes_since
@@ -49,6 +57,14 @@ READ_CHUNK = 256  # photos whose descriptors are read and added at a time
 EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
 NOT_BATCH_MAX = 65_536  # descriptors left out through IDSelectorNot of their batch
+VOTE_SPACES = ("raw", "rootsift")
+ROOTSIFT_ROWS = ("sift:",)  # descriptor models whose rows the ``rootsift`` space maps (SIFT's own)
+
+
+def vote_space(descriptor_model: str, mapped: bool = True) -> str:
+    """The space votes are searched in for a model's rows: ``rootsift`` for SIFT's rows when
+    `mapped`, else ``raw`` (learned rows, and RootSIFT's rows, which already are in it)."""
+    return "rootsift" if mapped and descriptor_model.startswith(ROOTSIFT_ROWS) else "raw"
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -125,9 +141,13 @@ class VoteIndex:
     """
 
     def __init__(self, dim: int, path: Path | str | None = None, *, neighbours: int = DEFAULT_NEIGHBOURS,
-                 flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE) -> None:
+                 flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE,
+                 space: str = "raw") -> None:
         if neighbours < 1:
             raise ValueError(f"neighbours must be >= 1, got {neighbours}")
+        if space not in VOTE_SPACES:
+            raise ValueError(f"space must be one of {', '.join(VOTE_SPACES)}, got {space!r}")
+        self.space = space
         self.dim = int(dim)
         self.path = Path(path) if path is not None else None
         self.neighbours = int(neighbours)
@@ -144,6 +164,11 @@ class VoteIndex:
 
     def _flat(self) -> faiss.Index:
         return faiss.IndexIDMap2(faiss.IndexFlatL2(self.dim))
+
+    def mapped(self, descriptors: np.ndarray) -> np.ndarray:
+        """Rows (n, d) as stored -> (n, d) float32 C-contiguous in the index's vote space."""
+        rows = np.ascontiguousarray(descriptors, np.float32)
+        return root_sift(rows) if self.space == "rootsift" and rows.size else rows
 
     @property
     def ntotal(self) -> int:
@@ -176,12 +201,12 @@ class VoteIndex:
                 return
             quantizer = faiss.IndexFlatL2(self.dim)
             index = faiss.IndexIVFPQ(quantizer, self.dim, int(nlist), self.pq_m, 8)
-            index.train(np.ascontiguousarray(training, np.float32))
+            index.train(self.mapped(training))
             index.nprobe = min(self.nprobe, int(nlist))
             self._index, self.kind, self.nlist = index, "ivfpq", int(nlist)
 
     def add(self, image_id: int, descriptors: np.ndarray) -> None:
-        """Add one photo's descriptors (n, d) (replacing any it had)."""
+        """Add one photo's descriptors (n, d) as stored (replacing any it had)."""
         descriptors = np.ascontiguousarray(descriptors, np.float32)
         if descriptors.ndim != 2 or (len(descriptors) and descriptors.shape[1] != self.dim):
             raise ValueError(f"descriptors must be (n, {self.dim}), got {descriptors.shape}")
@@ -191,7 +216,7 @@ class VoteIndex:
             if int(image_id) in self._counts:
                 self.remove([image_id])
             if len(descriptors):
-                self._index.add_with_ids(descriptors, vote_ids(int(image_id), len(descriptors)))
+                self._index.add_with_ids(self.mapped(descriptors), vote_ids(int(image_id), len(descriptors)))
             self._counts[int(image_id)] = len(descriptors)
 
     def remove(self, image_ids) -> int:
@@ -210,7 +235,7 @@ class VoteIndex:
         """The `k` photos with most votes from the query's descriptors (n, d); with `allowed_ids`
         (image ids) the K + 1 neighbours themselves are admissible ones (`selector`), so a photo
         left out takes no neighbour place and no admissible photo's vote is lowered by it."""
-        query = np.ascontiguousarray(descriptors, np.float32)
+        query = self.mapped(descriptors)
         with self._lock:
             if self.ntotal == 0 or len(query) == 0:
                 return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
@@ -287,7 +312,7 @@ class VoteIndex:
             np.savez(buffer, ids=ids, counts=counts)
             listing = buffer.getvalue()
             meta = {"format": FORMAT, "generation": self.generation, "tag": self.tag, "kind": self.kind,
-                    "nlist": self.nlist, "dim": self.dim, "ntotal": self.ntotal, "pq_m": self.pq_m,
+                    "nlist": self.nlist, "dim": self.dim, "ntotal": self.ntotal, "pq_m": self.pq_m, "space": self.space,
                     "sha256": hashlib.sha256(data).hexdigest(), "photos_sha256": hashlib.sha256(listing).hexdigest()}
         write_durable(target, data)
         write_durable(photos, listing)
@@ -322,6 +347,7 @@ class VoteIndex:
             raise VoteIndexCorrupt(f"{path}: content does not match its sidecar")
         self.dim, self.generation, self.tag = int(meta["dim"]), int(meta["generation"]), str(meta["tag"])
         self.kind, self.nlist, self.pq_m = str(meta["kind"]), int(meta["nlist"]), int(meta["pq_m"])
+        self.space = str(meta.get("space", "raw"))  # a file from before vote spaces holds the rows as stored
         if self.kind == "ivfpq":
             faiss.extract_index_ivf(index).nprobe = min(self.nprobe, self.nlist)
         self._index, self._counts = index, counts

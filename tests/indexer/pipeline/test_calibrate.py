@@ -94,7 +94,7 @@ def test_stored_threshold_is_used_by_identification(identifier):
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
-                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter)
+                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter, vote_space=identifier.vote_space)
     store_calibration(identifier.store, calibration)
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     info = identifier.store.get_json_setting(SETTING_THRESHOLD_INFO)
@@ -114,7 +114,7 @@ def test_nothing_enrolled_means_novel_with_the_threshold_reported(identifier):
 def test_a_threshold_calibrated_for_other_gv_settings_or_model_is_not_used(identifier):
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01),
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
-                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter)
+                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter, vote_space=identifier.vote_space)
     # a record without GV settings counts as made with the thesis's GV
     store_calibration(identifier.store, calibration)
     identifier.gv_alpha, identifier.gv_rho = THESIS_GV_ALPHA, THESIS_GV_RHO
@@ -139,7 +139,7 @@ def test_a_threshold_calibrated_without_the_similarity_check_is_not_used_with_it
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, gv_rho=identifier.gv_rho,
                           descriptor_model=identifier.descriptor_model, query_max_side=identifier.query_conf.max_side,
-                          prefilter=identifier.prefilter)
+                          prefilter=identifier.prefilter, vote_space=identifier.vote_space)
     store_calibration(identifier.store, calibration)
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     identifier.similarity_tolerance = None  # the check turned off: the record fits
@@ -158,7 +158,7 @@ def test_a_threshold_calibrated_at_another_query_working_size_is_not_used(identi
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
-                          prefilter=identifier.prefilter)
+                          prefilter=identifier.prefilter, vote_space=identifier.vote_space)
     store_calibration(identifier.store, calibration)  # query_max_side None: made at 1,600 px
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
     identifier.query_max_side = None  # queries at the signature's working size, as the record was made
@@ -180,18 +180,30 @@ def test_a_threshold_calibrated_under_the_other_prefilter_is_not_used(identifier
     store_calibration(identifier.store, calibration)
     assert identifier.prefilter == "votes"
     assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")  # bow's scores lack the vote check
-    store_calibration(identifier.store, replace(calibration, prefilter="votes", gallery_images=10))
+    store_calibration(identifier.store, replace(calibration, prefilter="votes", vote_space=identifier.vote_space, gallery_images=10))
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     status = identifier.status()
     assert status["calibrated_gallery_images"] == 10
     assert status["calibration_stale"] == (not 5 <= status["indexed_images"] <= 20)
 
 
+def test_a_threshold_calibrated_with_votes_in_another_space_is_not_used(identifier):
+    calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
+                          surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
+                          gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
+                          query_max_side=identifier.query_conf.max_side, prefilter="votes")
+    assert identifier.vote_space == "rootsift"  # SIFT's rows vote in RootSIFT's space
+    store_calibration(identifier.store, calibration)  # a votes record without a space: the rows as stored
+    assert identifier.current_threshold() == (DEFAULT_THRESHOLD, "default")
+    store_calibration(identifier.store, replace(calibration, vote_space="rootsift"))
+    assert identifier.current_threshold() == (calibration.threshold, "calibrated")
+
+
 def test_a_threshold_calibrated_under_another_check_model_is_not_used(identifier):
     calibration = replace(threshold_from_scores([20, 30, 40], [0, 1, 2, 9], 0.01), gv_alpha=identifier.gv_alpha,
                           surface_photos=SURFACE_PHOTOS, similarity_tolerance=identifier.similarity_tolerance,
                           gv_rho=identifier.gv_rho, descriptor_model=identifier.descriptor_model,
-                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter)
+                          query_max_side=identifier.query_conf.max_side, prefilter=identifier.prefilter, vote_space=identifier.vote_space)
     store_calibration(identifier.store, calibration)  # a record without a model: the similarity's
     assert identifier.current_threshold() == (calibration.threshold, "calibrated")
     identifier.check_model = "affine"

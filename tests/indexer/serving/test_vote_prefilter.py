@@ -6,16 +6,19 @@ photos from `geo.admissible_image_ids`, and the vote index built from the databa
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from indexer.core.imageio import decode_image
 from indexer.core.signatures import compute_signature, make_backend, preset
 from indexer.serving.geo import admissible_image_ids
-from indexer.serving.prefilter import VotePrefilter
+from indexer.serving.prefilter import VotePrefilter, prefilter_space, votes_file
 from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+from indexer.store.vote_index import VoteIndex
 from indexer.synth.cropped import Shot, render_cropped_surface
 
 MODEL, VOCABULARY = "sift:test", "vocabulary:test"
@@ -87,3 +90,25 @@ def test_geo_filtered_votes_are_those_of_a_gallery_without_the_far_trees(bark, t
     assert unfiltered.ids[0] == 50  # without the radius the far look-alike wins the votes
     dropped_after = dict(zip(unfiltered.ids.tolist(), unfiltered.votes.tolist()))
     assert dropped_after[2] < found.votes[0]  # what a post-search drop left the near tree
+
+
+def test_a_vote_index_saved_in_another_space_is_rebuilt_in_the_space_asked_for(bark, tmp_path):
+    store = Store(None, tmp_path / "data")
+    _near_trees(store, bark)
+    path = tmp_path / "votes.faiss"
+    raw = VotePrefilter(store, MODEL, 128, path)
+    raw._save()
+    assert raw.index.space == "raw" and VoteIndex.load(path).space == "raw"
+    mapped = VotePrefilter(store, MODEL, 128, path, space="rootsift")
+    assert mapped.index.space == "rootsift" and mapped.index.image_ids() == {1, 2, 3, 4}
+    assert mapped.status()["space"] == "rootsift"
+    assert mapped.search(bark["side"][1], 3).ids[0] == 2
+
+
+def test_each_vote_prefilter_has_its_file_and_space():
+    assert votes_file(Path("d/barkid.votes.faiss"), "votes") == Path("d/barkid.votes.faiss")
+    assert votes_file(Path("d/barkid.votes.faiss"), "raw-votes") == Path("d/barkid.raw-votes.faiss")
+    assert prefilter_space("votes", "sift:opencv") == "rootsift"
+    assert prefilter_space("raw-votes", "sift:opencv") == "raw"
+    assert prefilter_space("votes", "deepbark-int8:abc") == "raw"
+    assert prefilter_space("bow", "sift:opencv") is None

@@ -6,12 +6,14 @@ must find a photo of the same surface under another light among other bark surfa
 
 from __future__ import annotations
 
+import json
+
 import faiss
 import numpy as np
 import pytest
 
 from indexer.core.imageio import decode_image
-from indexer.core.signatures import compute_signature, make_backend, preset
+from indexer.core.signatures import compute_signature, make_backend, preset, root_sift
 from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
@@ -25,6 +27,7 @@ from indexer.store.vote_index import (
     lnbnn_votes,
     rebuild_from_database,
     vote_ids,
+    vote_space,
 )
 from indexer.synth.cropped import Shot, render_cropped_surface
 
@@ -121,6 +124,41 @@ def test_saved_index_loads_identically_and_a_damaged_file_is_refused(bark, tmp_p
         VoteIndex.load(path)
     with pytest.raises(FileNotFoundError):
         VoteIndex.load(tmp_path / "absent.faiss")
+
+
+def test_rootsift_space_votes_as_an_index_of_the_mapped_rows_and_keeps_the_stored_rows_unchanged(bark):
+    mapped, reference = VoteIndex(128, space="rootsift"), VoteIndex(128)
+    for image_id, descriptors in bark["front"].items():
+        kept = descriptors.copy()
+        mapped.add(image_id, descriptors)
+        reference.add(image_id, root_sift(descriptors))
+        assert np.array_equal(descriptors, kept)
+    for i in bark["side"]:
+        got, want = mapped.search(bark["side"][i], 5), reference.search(root_sift(bark["side"][i]), 5)
+        assert got.ids.tolist() == want.ids.tolist()
+        assert np.allclose(got.votes, want.votes)
+    assert sum(mapped.search(bark["side"][i], 3).ids[0] == i for i in bark["side"]) >= SURFACES - 1
+
+
+def test_the_vote_space_survives_a_save_and_a_file_from_before_spaces_holds_the_rows_as_stored(bark, tmp_path):
+    index = VoteIndex(128, tmp_path / "votes.faiss", space="rootsift")
+    index.add(1, bark["front"][1])
+    path = index.save()
+    assert VoteIndex.load(path).space == "rootsift"
+    sidecar = path.with_name(path.name + ".json")
+    meta = json.loads(sidecar.read_text())
+    del meta["space"]
+    sidecar.write_text(json.dumps(meta))
+    assert VoteIndex.load(path).space == "raw"
+    with pytest.raises(ValueError, match="space"):
+        VoteIndex(128, space="hellinger")
+
+
+def test_only_sifts_own_rows_are_mapped_to_rootsift():
+    assert vote_space("sift:opencv-4.12.0") == "rootsift"
+    assert vote_space("sift:opencv-4.12.0", mapped=False) == "raw"
+    assert vote_space("rootsift:opencv-4.12.0") == "raw"  # already RootSIFT
+    assert vote_space("deepbark-int8:7176c71359a6") == "raw"
 
 
 def _enroll(store: Store, image_id: int, descriptors: np.ndarray, model: str = "sift:test") -> None:
