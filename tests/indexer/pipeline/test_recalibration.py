@@ -69,6 +69,7 @@ def _validation_record(identifier: Identifier, threshold: float, positives: list
             "descriptor_model": identifier.scoring_model, "gv_alpha": identifier.gv_alpha,
             "gv_rho": identifier.gv_rho, "query_max_side": identifier.query_conf.max_side, "surface_photos": 2,
             "similarity_tolerance": identifier.similarity_tolerance, "prefilter": identifier.prefilter,
+            "vote_space": identifier.vote_space,
             "check_model": identifier.check_model, "gallery_images": 10, "source": VALIDATION_SOURCE,
             "positive_scores": positives}
 

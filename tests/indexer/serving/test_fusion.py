@@ -168,7 +168,8 @@ def test_a_calibration_made_for_sift_alone_does_not_apply_to_the_fusion(fused):
     identifier = fused.identifier
     settings = {"gv_alpha": identifier.gv_alpha, "gv_rho": identifier.gv_rho,
                 "query_max_side": identifier.query_conf.max_side, "surface_photos": SURFACE_PHOTOS,
-                "similarity_tolerance": identifier.similarity_tolerance, "prefilter": identifier.prefilter}
+                "similarity_tolerance": identifier.similarity_tolerance, "prefilter": identifier.prefilter,
+                "vote_space": identifier.vote_space}
     try:
         save_threshold(fused.store, 7.0, settings | {"descriptor_model": identifier.descriptor_model})
         assert identifier.decision_settings().threshold_source == "default"
