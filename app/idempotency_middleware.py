@@ -12,7 +12,10 @@ another random boundary, and it is still the same request. Then
 replay the stored answer, or to refuse: 422 `idempotency-key-reused` (same key, other request) or
 409 `idempotency-key-in-flight` with Retry-After (the first is still running). The answer of a
 carried-out request is committed before it is sent; a 5xx or a crash forgets the key, so a retry
-carries the request out again. Keys are kept `idempotency_ttl_s` (24 h by default).
+carries the request out again. A route whose write commits in one transaction stores its answer
+in it (`held_claim(scope)` names the key, `stored_headers` what is kept of the answer's headers):
+a crash right after that commit leaves the answer to replay, not a write the retry would refuse
+as a duplicate. Keys are kept `idempotency_ttl_s` (24 h by default).
 """
 
 from __future__ import annotations
@@ -52,6 +55,21 @@ SPOOL_IN_MEMORY = 1024 * 1024
 CHUNK = 64 * 1024
 # Headers of a stored answer that are not replayed (the server sets them anew).
 NOT_REPLAYED = {"date", "server", "connection"}
+
+
+# Where `_carry_out` puts (API key id, Idempotency-Key) in the request's scope for the route.
+CLAIM_SCOPE_KEY = "barkid.idempotency_claim"
+
+
+def held_claim(scope: Scope) -> tuple[int, str] | None:
+    """(API key id, Idempotency-Key) of the claim this request carries out; None without a key."""
+    return scope.get(CLAIM_SCOPE_KEY)
+
+
+def stored_headers(raw_headers: list[tuple[bytes, bytes]]) -> dict[str, str]:
+    """The headers of an answer that are stored to be replayed."""
+    return {k.decode("latin-1"): v.decode("latin-1") for k, v in raw_headers
+            if k.decode("latin-1").lower() not in NOT_REPLAYED}
 
 
 def _key_problem(key: str) -> str | None:
@@ -154,12 +172,12 @@ class IdempotencyMiddleware:
             if status >= 500:
                 await run_in_threadpool(release, store, key_id, key)
             else:
-                stored = {k.decode("latin-1"): v.decode("latin-1") for k, v in start.get("headers", [])
-                          if k.decode("latin-1").lower() not in NOT_REPLAYED}
-                await run_in_threadpool(complete, store, key_id, key, status, stored, content)
+                await run_in_threadpool(complete, store, key_id, key, status, stored_headers(start.get("headers", [])),
+                                        content)
             await send(start)
             await send({"type": "http.response.body", "body": content})
 
+        scope[CLAIM_SCOPE_KEY] = (key_id, key)
         try:
             await self.app(scope, receive, capture)
         except BaseException:

@@ -16,11 +16,11 @@ from typing import Annotated
 import cv2
 import numpy as np
 from fastapi import APIRouter, Body, File, Form, Header, Query, Request, Response, UploadFile
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, JSONResponse
 
 from app.deps import AdminKey, EnrollKey, IdentifierDep, LookupKey, MetricsDep, SessionDep, SettingsDep, StoreDep
 from app.problems import PreconditionRequired, not_found, problems
-from app.routes.common import check_photos, enroll_all, image_out, surface_out, tree_out
+from app.routes.common import AnswerWithWrite, check_photos, enroll_all, image_out, surface_out, tree_out
 from app.routes.pages import CURSOR, LINK_HEADER, cursor_scope, next_page, read_cursor
 from app.schemas import (
     MAX_ROW_ID,
@@ -213,6 +213,7 @@ def delete_tree(tree_id: RowId, caller: AdminKey, identifier: IdentifierDep) -> 
 )
 def create_surface(
     tree_id: RowId,
+    request: Request,
     photos: Annotated[list[UploadFile], PHOTOS],
     caller: EnrollKey,
     identifier: IdentifierDep,
@@ -227,7 +228,7 @@ def create_surface(
     ] = None,
     allow_duplicate: Annotated[bool, Form(description=ALLOW_DUPLICATE)] = False,
     allow_duplicate_query: Annotated[bool, Query(alias="allow_duplicate", description=ALLOW_DUPLICATE)] = False,
-) -> SurfaceCreated:
+) -> JSONResponse:
     """Add a surface to a tree, enrolled from one or more photos.
 
     All photos are checked first; if any is bad nothing is written. If enrolling one fails, the
@@ -241,15 +242,19 @@ def create_surface(
         if label is not None and label in {s.label for s in surfaces_of(session, tree_id)}:
             raise AlreadyExists(f"tree {tree_id} already has a surface labelled {label!r}")
     checked = check_photos(photos, settings, identifier.maker.conf.max_side)
-    # The surface is committed with its first photo: no crash leaves it without photos.
-    image_ids = enroll_all(identifier, NewSurface(label, tree_id=tree_id), checked, metrics,
-                           allow_duplicate=allow_duplicate or allow_duplicate_query)
-    with store.sessionmaker() as session:
+
+    def created(session, image_ids: list[int]) -> SurfaceCreated:
         image_rows = [image_out(i) for i in images_by_id(session, image_ids)]
         surface = find_surface(session, image_rows[0].surface_id)
-    return SurfaceCreated(
-        **surface_out(surface, len(image_rows)).model_dump(), external_ref=tree.external_ref, images=image_rows
-    )
+        return SurfaceCreated(**surface_out(surface, len(image_rows)).model_dump(), external_ref=tree.external_ref,
+                              images=image_rows)
+
+    # The surface is committed with its first photo (no crash leaves it without photos), and the
+    # answer with them (a retry after any crash replays it or creates the surface whole).
+    answer = AnswerWithWrite(request, 201, created)
+    enroll_all(identifier, NewSurface(label, tree_id=tree_id), checked, metrics,
+               allow_duplicate=allow_duplicate or allow_duplicate_query, answer=answer)
+    return answer.response
 
 
 @router.get("/surfaces/{surface_id}", response_model=SurfaceDetail, operation_id="getSurface",
@@ -276,6 +281,7 @@ def get_surface(surface_id: RowId, caller: LookupKey, session: SessionDep) -> Su
 )
 def add_images(
     surface_id: RowId,
+    request: Request,
     photos: Annotated[list[UploadFile], PHOTOS],
     caller: EnrollKey,
     identifier: IdentifierDep,
@@ -285,16 +291,17 @@ def add_images(
     metrics: MetricsDep,
     allow_duplicate: Annotated[bool, Form(description=ALLOW_DUPLICATE)] = False,
     allow_duplicate_query: Annotated[bool, Query(alias="allow_duplicate", description=ALLOW_DUPLICATE)] = False,
-) -> ImagesAdded:
+) -> JSONResponse:
     """Add photos to a known surface (e.g. new photos as its bark ages). All or nothing."""
     with store.sessionmaker() as session:
         if find_surface(session, surface_id) is None:
             raise not_found("surface", surface_id)
     checked = check_photos(photos, settings, identifier.maker.conf.max_side)
-    image_ids = enroll_all(identifier, surface_id, checked, metrics,
-                           allow_duplicate=allow_duplicate or allow_duplicate_query)
-    with store.sessionmaker() as session:
-        return ImagesAdded(surface_id=surface_id, images=[image_out(i) for i in images_by_id(session, image_ids)])
+    answer = AnswerWithWrite(request, 201, lambda session, image_ids: ImagesAdded(
+        surface_id=surface_id, images=[image_out(i) for i in images_by_id(session, image_ids)]))
+    enroll_all(identifier, surface_id, checked, metrics, allow_duplicate=allow_duplicate or allow_duplicate_query,
+               answer=answer)
+    return answer.response
 
 
 @router.get("/surfaces/{surface_id}/images", response_model=ImageList, operation_id="listImages",

@@ -3,19 +3,25 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import UploadFile
+from fastapi import Request, UploadFile
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from sqlalchemy.orm import Session
 
+from app.idempotency_middleware import held_claim, stored_headers
 from app.problems import BadRequest, RepeatedPhoto, TooManyPhotos
 from app.prometheus import Metrics
 from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.files import sha256_bytes
-from indexer.serving.enrollment import NewSurface, PhotoToEnroll
+from indexer.serving.enrollment import InTransaction, NewSurface, PhotoToEnroll
 from indexer.serving.identifier import Identifier
+from indexer.store.idempotency import forget_answer, record_answer
 from indexer.store.schema import ImageRecord, Surface, Tree
 
 # Keep decoded photos of one request in memory up to this many pixels (else decode them again).
@@ -61,19 +67,49 @@ def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | 
     return checked
 
 
+class AnswerWithWrite:
+    """A route's answer built inside its write's transaction (`InTransaction`) and, when the request
+    carries an Idempotency-Key, stored there too: a process killed at any instant leaves either no
+    write or the write with its answer, so the retry creates it whole or replays it, never a 409.
+
+    `build(session, image_ids)` makes the answer's model from the flushed rows; `response` is the
+    JSON answer once committed (the same bytes a replay sends)."""
+
+    def __init__(self, request: Request, status: int, build: Callable[[Session, list[int]], BaseModel]) -> None:
+        self.claim = held_claim(request.scope)
+        self.status = status
+        self.build = build
+        self.response: JSONResponse | None = None
+
+    def _commit(self, session: Session, image_ids: list[int]) -> None:
+        response = JSONResponse(self.build(session, image_ids).model_dump(mode="json"), status_code=self.status)
+        if self.claim is not None:
+            record_answer(session, *self.claim, self.status, stored_headers(response.raw_headers), bytes(response.body))
+        self.response = response
+
+    def _undo(self, session: Session) -> None:
+        self.response = None
+        if self.claim is not None:
+            forget_answer(session, *self.claim)
+
+    def in_transaction(self) -> InTransaction:
+        return InTransaction(self._commit, self._undo)
+
+
 def enroll_all(
     identifier: Identifier, surface: int | NewSurface, photos: list[CheckedPhoto], metrics: Metrics, *,
-    source: str = "api", allow_duplicate: bool = True
+    source: str = "api", allow_duplicate: bool = True, answer: AnswerWithWrite | None = None
 ) -> list[int]:
     """Enroll every photo on the surface `surface` (an id, or a `NewSurface` created with them) in
     one transaction, or none (`Identifier.enroll_images`): a request cut off at any point leaves all
-    or nothing, so its retry replays or creates it whole. Returns the new image ids in upload order.
-    `allow_duplicate`: photos already enrolled on another surface are accepted."""
+    or nothing, and `answer` commits with it, so its retry replays or creates it whole. Returns the
+    new image ids in upload order. `allow_duplicate`: photos already enrolled on another surface
+    are accepted."""
     started = time.perf_counter()
     try:
         enrolled = identifier.enroll_images(
             surface, [PhotoToEnroll(photo.data, photo.name, photo.image) for photo in photos],
-            allow_duplicate=allow_duplicate)
+            allow_duplicate=allow_duplicate, with_commit=None if answer is None else answer.in_transaction())
     except BaseException:
         metrics.enroll_failures.labels(source=source).inc(len(photos))
         raise

@@ -16,6 +16,11 @@ name, the second transaction fails and is run again with the next name (`LABEL_A
 `allow_duplicate`, a photo whose bytes are enrolled on any surface is refused (`DuplicateImage`
 naming it); on its own surface it is refused always.
 
+A caller's own rows can commit with the enrollment (`InTransaction`: the request's answer, kept
+for its Idempotency-Key, so a process killed after the commit leaves that answer to replay and
+never a write its retry would refuse as a duplicate); the compensating transaction below undoes
+them with the images.
+
 A crash after 2 and before 3 leaves an index file whose generation is behind the database; the
 next `IndexSync.ensure_consistent` rebuilds it. If step 3 fails in the running process (disk
 full, ...), the images are deleted again in a compensating transaction and the error is raised; if
@@ -28,7 +33,7 @@ unless another row references it. A full disk at any write (photo, commit, index
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -71,6 +76,16 @@ SurfaceTarget = int | NewSurface
 
 
 @dataclass(frozen=True)
+class InTransaction:
+    """The caller's writes that commit and roll back with the enrollment: `on_commit(session,
+    image_ids)` runs in its transaction once the rows are flushed, before the commit (raising
+    aborts the enrollment); `on_undo(session)` in the compensating transaction that deletes them."""
+
+    on_commit: Callable[[Session, list[int]], None]
+    on_undo: Callable[[Session], None]
+
+
+@dataclass(frozen=True)
 class PhotoToEnroll:
     """One photo of an enrollment: its bytes and name; `image` (H, W, 3) uint8 BGR or (H, W)
     grey when the caller already decoded them; `mask` (H, W) uint8 255 = bark; `enrollment_item_id`: the bulk
@@ -110,9 +125,11 @@ def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarg
 
 
 def enroll_images(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget,
-                  photos: Sequence[PhotoToEnroll], *, gv_alpha: int, allow_duplicate: bool = True) -> list[int]:
+                  photos: Sequence[PhotoToEnroll], *, gv_alpha: int, allow_duplicate: bool = True,
+                  with_commit: InTransaction | None = None) -> list[int]:
     """Enroll every photo on an existing surface (an id) or a `NewSurface`, in one transaction:
-    all of them (and the new surface) or none. Returns the new image ids in order.
+    all of them (and the new surface, and `with_commit`'s rows) or none. Returns the new image ids
+    in order.
 
     Without `allow_duplicate`, bytes enrolled on another surface are refused too. Raises
     ImageError (bad bytes), UnknownSurface, DuplicateImage; on any error nothing is left in the
@@ -133,7 +150,7 @@ def enroll_images(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTar
     with sync.lock:
         try:
             previous, generation, image_ids, created = _commit_with_label_retries(
-                store, maker, surface_id, described, allow_duplicate, gv_alpha)
+                store, maker, surface_id, described, allow_duplicate, gv_alpha, with_commit)
         except BaseException:
             _remove_files(sync, written)
             raise
@@ -146,7 +163,7 @@ def enroll_images(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTar
         try:
             sync.apply(previous, generation, lambda index: index.add(image_ids, bows))
         except BaseException:
-            _undo_enrollment(sync, image_ids, written, created)
+            _undo_enrollment(sync, image_ids, written, created, with_commit)
             raise
     return image_ids
 
@@ -171,15 +188,15 @@ def _describe(store, maker: SignatureMaker, surface_id: SurfaceTarget, photo: Ph
 
 
 def _commit_with_label_retries(store, maker: SignatureMaker, surface_id: SurfaceTarget,
-                               described: list[_Described], allow_duplicate: bool,
-                               gv_alpha: int) -> tuple[int, int, list[int], int | None]:
+                               described: list[_Described], allow_duplicate: bool, gv_alpha: int,
+                               with_commit: InTransaction | None) -> tuple[int, int, list[int], int | None]:
     """`_commit_images`, run again when a label chosen here lost a race (`LABEL_ATTEMPTS`); an
     IntegrityError left is the checks' own error, or InvalidRequest."""
     chosen_here = isinstance(surface_id, NewSurface) and surface_id.label is None
     for attempt in range(LABEL_ATTEMPTS):
         rows = [signature_records(d.signature, d.companion, maker, gv_alpha) for d in described]  # fresh rows
         try:
-            return _commit_images(store, surface_id, described, rows, allow_duplicate)
+            return _commit_images(store, surface_id, described, rows, allow_duplicate, with_commit)
         except IntegrityError as error:
             if chosen_here and attempt < LABEL_ATTEMPTS - 1:
                 continue
@@ -191,7 +208,7 @@ def _commit_with_label_retries(store, maker: SignatureMaker, surface_id: Surface
 
 
 def _commit_images(store, surface_id: SurfaceTarget, described: list[_Described], signature_rows: list,
-                   allow_duplicate: bool) -> tuple[int, int, list[int], int | None]:
+                   allow_duplicate: bool, with_commit: InTransaction | None) -> tuple[int, int, list[int], int | None]:
     """The enrollment's one transaction (see the module); (previous generation, new generation,
     image ids, the surface id when it was created here) once committed."""
     created: int | None = None
@@ -216,6 +233,8 @@ def _commit_images(store, surface_id: SurfaceTarget, described: list[_Described]
             image_ids.append(int(record.id))
         previous = store.index_generation(session)
         generation = store.bump_index_generation(session, added=image_ids)
+        if with_commit is not None:
+            with_commit.on_commit(session, image_ids)
     return previous, generation, image_ids, created
 
 
@@ -312,7 +331,8 @@ def _mark_item_done(session: Session, item_id: int, image_id: int, surface_id: i
     item.surface_id = surface_id
 
 
-def _undo_enrollment(sync: IndexSync, image_ids: list[int], written: list[Path], created: int | None) -> None:
+def _undo_enrollment(sync: IndexSync, image_ids: list[int], written: list[Path], created: int | None,
+                     with_commit: InTransaction | None) -> None:
     """The index write failed after the commit: delete the images again (with the surface created
     for them, and their files), else rebuild the index in memory from the database (its file is
     then caught up later)."""
@@ -322,6 +342,8 @@ def _undo_enrollment(sync: IndexSync, image_ids: list[int], written: list[Path],
             session.execute(delete(ImageRecord).where(ImageRecord.id.in_(image_ids)))
             if created is not None:
                 session.execute(delete(Surface).where(Surface.id == created))
+            if with_commit is not None:
+                with_commit.on_undo(session)
             generation = store.bump_index_generation(session, removed=image_ids)
     except Exception:  # the rows stay (e.g. the database's disk is full too): index them
         log.warning("could not undo the enrollment of images %s; they stay enrolled", image_ids)

@@ -63,7 +63,7 @@ from indexer.serving.defaults import (
     QUERY_MAX_SIDE,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
-from indexer.serving.enrollment import PhotoToEnroll, SurfaceTarget, enroll_image, enroll_images
+from indexer.serving.enrollment import InTransaction, PhotoToEnroll, SurfaceTarget, enroll_image, enroll_images
 from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
@@ -307,10 +307,10 @@ class Identifier:
                             allow_duplicate=allow_duplicate, signatures=signatures)
 
     def enroll_images(self, surface_id: SurfaceTarget, photos: Sequence[PhotoToEnroll], *,
-                      allow_duplicate: bool = True) -> list[int]:
+                      allow_duplicate: bool = True, with_commit: InTransaction | None = None) -> list[int]:
         """Enroll several photos in one transaction, all or none; their ids (`enrollment.enroll_images`)."""
         return enroll_images(self.sync, self.maker, surface_id, photos, gv_alpha=self.gv_alpha,
-                             allow_duplicate=allow_duplicate)
+                             allow_duplicate=allow_duplicate, with_commit=with_commit)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
         return delete_images(self.sync, image_ids)

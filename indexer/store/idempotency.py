@@ -4,7 +4,9 @@ from the first attempt instead of being carried out again.
 A key belongs to one API key (`key_id`). `claim` runs in its own committed transaction before the
 write: it records the request's fingerprint as `in_flight` (or finds the key's record); `complete`
 stores the answer before it is sent, `release` forgets the key when the request produced no answer
-worth replaying (a 5xx, a crash). An `in_flight` record past `locked_until` is the trace of a
+worth replaying (a 5xx, a crash). A write can store its answer in its own transaction
+(`record_answer`, undone by `forget_answer` in a compensating one): then no instant lies between
+its commit and its answer's, and a retry after any crash replays it or carries it out anew. An `in_flight` record past `locked_until` is the trace of a
 process that died mid-request: the next request with that key takes it over. Expired records are
 deleted lazily, a few at a time, by `claim`.
 """
@@ -111,13 +113,26 @@ def claim(store: Store, key_id: int, key: str, fingerprint: str, *, ttl: timedel
     return InFlight(1)
 
 
+def record_answer(session: Session, key_id: int, key: str, status: int, headers: dict[str, str],
+                  body: bytes) -> None:
+    """Store the answer of the claimed request in `session` (the write's own transaction, or `complete`'s)."""
+    record = _find(session, key_id, key)
+    if record is None:  # purged meanwhile (a lease longer than the ttl): nothing to replay
+        return
+    record.state, record.status, record.headers, record.body = DONE, status, headers, body
+
+
+def forget_answer(session: Session, key_id: int, key: str) -> None:
+    """Back to in flight (the write that stored its answer was undone): `release` then forgets it."""
+    record = _find(session, key_id, key)
+    if record is not None:
+        record.state, record.status, record.headers, record.body = IN_FLIGHT, None, None, None
+
+
 def complete(store: Store, key_id: int, key: str, status: int, headers: dict[str, str], body: bytes) -> None:
     """Store the answer of the claimed request (committed before the answer is sent)."""
     with store.session() as session:
-        record = _find(session, key_id, key)
-        if record is None:  # purged meanwhile (a lease longer than the ttl): nothing to replay
-            return
-        record.state, record.status, record.headers, record.body = DONE, status, headers, body
+        record_answer(session, key_id, key, status, headers, body)
 
 
 def release(store: Store, key_id: int, key: str) -> None:

@@ -157,9 +157,22 @@ def _new_photos(synth_crops, quality: int, count: int) -> list[tuple[str, bytes]
              .tobytes()) for p in sources]
 
 
-@pytest.mark.parametrize("kill_after_s, quality", [(0.5, 91), (2.0, 92), (4.0, 93), (12.0, 94)])
-def test_sigkill_during_multi_photo_surface_creation_leaves_all_or_none_and_the_retry_completes(
-        server, prepared, synth_crops, kill_after_s, quality):
+def _kill_when_committed(server: Server, tree_id: int, timeout: float = 120.0) -> None:
+    """SIGKILL `server` the moment a surface of `tree_id` holds committed photos: the instant between
+    the write's commit and its answer."""
+    deadline = time.monotonic() + timeout
+    with sqlite3.connect(f"file:{server.database}?mode=ro", uri=True) as db:
+        while not db.execute("SELECT count(*) FROM images i JOIN surfaces s ON s.id = i.surface_id "
+                             "WHERE s.tree_id = ?", (tree_id,)).fetchone()[0]:
+            assert time.monotonic() < deadline, "the surface was never committed"
+            time.sleep(0.001)
+    server.kill()
+
+
+@pytest.mark.parametrize("kill_after, quality",
+                         [(0.5, 91), (2.0, 92), (4.0, 93), (12.0, 94), ("commit", 95), ("commit", 96)])
+def test_sigkill_during_multi_photo_surface_creation_leaves_all_or_none_and_the_retry_replays_or_creates_it(
+        server, prepared, synth_crops, kill_after, quality):
     server.stop()  # the module's server: one process on the data directory at a time
     keys = prepared.keys
     photos = _new_photos(synth_crops, quality, 6)
@@ -172,12 +185,15 @@ def test_sigkill_during_multi_photo_surface_creation_leaves_all_or_none_and_the_
     cut_off = threading.Thread(target=_post_ignoring_the_crash,
                                args=(f"{retried.url}/v1/trees/{tree_id}/surfaces", files, headers, answered))
     cut_off.start()
-    time.sleep(kill_after_s)
-    retried.kill()
+    if kill_after == "commit":
+        _kill_when_committed(retried, tree_id)
+    else:
+        time.sleep(kill_after)
+        retried.kill()
     cut_off.join()
     counts = query(retried.database, "SELECT count(i.id) FROM surfaces s LEFT JOIN images i ON i.surface_id = s.id "
                                      "WHERE s.tree_id = ? GROUP BY s.id", tree_id)
-    print(f"killed after {kill_after_s} s (answer: {answered or 'lost'}): surfaces with {counts} photos")
+    print(f"killed after {kill_after} (answer: {answered or 'lost'}): surfaces with {counts} photos")
     assert counts in ([], [(len(photos),)])
 
     retried.start()
@@ -187,10 +203,13 @@ def test_sigkill_during_multi_photo_surface_creation_leaves_all_or_none_and_the_
         surfaces = client.get(f"/v1/trees/{tree_id}").json()["surfaces"]
     referenced = {r[0] for r in query(retried.database, "SELECT path FROM images")}
     retried.stop()
-    assert retry.status_code in (201, 409), retry.text
+    # Never 409 duplicate-image: the answer was committed with the surface, or neither was.
+    assert retry.status_code == 201, retry.text
     assert [s["image_count"] for s in surfaces] == [len(photos)]
-    if retry.status_code == 409:  # committed, the answer lost before it was stored: it names the surface
-        assert retry.json()["surface_id"] == surfaces[0]["id"], retry.text
+    assert retry.json()["id"] == surfaces[0]["id"]
+    assert len(retry.json()["images"]) == len(photos)
+    if counts:  # committed before the kill: the retry is the stored answer
+        assert retry.headers.get("Idempotent-Replayed") == "true", retry.headers
     assert files_under(retried.data_dir / "images") == {p.removeprefix("images/") for p in referenced}
 
 

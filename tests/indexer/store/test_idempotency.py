@@ -12,9 +12,19 @@ from sqlalchemy import func, select, text
 from sqlalchemy.exc import IntegrityError
 
 from indexer.store.database import Store, alembic_config, make_engine
-from indexer.store.idempotency import Claimed, InFlight, Replay, Reused, claim, complete, release
+from indexer.store.idempotency import (
+    Claimed,
+    InFlight,
+    Replay,
+    Reused,
+    claim,
+    complete,
+    forget_answer,
+    record_answer,
+    release,
+)
 from indexer.store.keys import create_api_key
-from indexer.store.schema import IdempotencyRecord, Surface, utcnow
+from indexer.store.schema import IdempotencyRecord, Surface, Tree, utcnow
 from tests.indexer.store.conftest import add_tree_surface
 
 TTL = timedelta(hours=24)
@@ -51,6 +61,28 @@ def test_a_claimed_key_is_in_flight_then_replayed_and_refused_for_another_reques
         201, {"content-type": "application/json"}, b'{"id": 5}')
     assert claim(store, key_id, "k1", "b" * 64, ttl=TTL, lease=LEASE) == Reused()
     assert claim(store, key_ids[1], "k1", "b" * 64, ttl=TTL, lease=LEASE) == Claimed()  # another API key
+
+
+def test_an_answer_recorded_in_the_writes_transaction_commits_and_rolls_back_with_the_write(store, key_ids):
+    key_id = key_ids[0]
+    assert claim(store, key_id, "w", "a" * 64, ttl=TTL, lease=LEASE) == Claimed()
+    with pytest.raises(RuntimeError), store.session() as session:  # the write fails before its commit
+        add_tree_surface(session, "rolled-back", "f1")
+        record_answer(session, key_id, "w", 201, {"content-type": "application/json"}, b'{"id": 1}')
+        raise RuntimeError("cut off")
+    assert isinstance(claim(store, key_id, "w", "a" * 64, ttl=TTL, lease=LEASE), InFlight)  # no answer
+    with store.session() as session:
+        add_tree_surface(session, "committed", "f1")
+        record_answer(session, key_id, "w", 201, {"content-type": "application/json"}, b'{"id": 2}')
+    assert claim(store, key_id, "w", "a" * 64, ttl=TTL, lease=LEASE) == Replay(
+        201, {"content-type": "application/json"}, b'{"id": 2}')
+    with store.sessionmaker() as session:
+        assert session.scalars(select(Tree.external_ref)).all() == ["committed"]
+    with store.session() as session:  # the write undone by a compensating transaction
+        forget_answer(session, key_id, "w")
+    assert isinstance(claim(store, key_id, "w", "a" * 64, ttl=TTL, lease=LEASE), InFlight)
+    release(store, key_id, "w")
+    assert claim(store, key_id, "w", "a" * 64, ttl=TTL, lease=LEASE) == Claimed()
 
 
 def test_a_released_or_abandoned_key_is_carried_out_again(store, key_ids):
