@@ -8,21 +8,41 @@ signatures, staged uploads — through `indexer.core.files`) all write through i
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import re
 import secrets
+import socket
+import time
 from pathlib import Path
 from typing import BinaryIO
 
 COPY_CHUNK = 1 << 20  # bytes per read when `data` is a file object
-# The temporary file of a write in progress: ".<name>.<writer pid>-<8 hex>.tmp" beside the target.
-TEMPORARY_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-[0-9a-f]{8}\.tmp$")
+# The temporary file of a write in progress, beside the target:
+# ".<name>.<writer pid>-<writer's pid namespace: 8 hex>-<8 hex>.tmp".
+TEMPORARY_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-(?:(?P<namespace>[0-9a-f]{8})-)?[0-9a-f]{8}\.tmp$")
+
+
+@functools.cache
+def pid_namespace() -> str:
+    """8 hex naming the pid namespace of this process on this host and boot: a pid means the
+    same process only where this tag matches (containers on one data volume each have their own
+    pids, and so have other hosts on a shared file system)."""
+    parts = [socket.gethostname()]
+    for source in ("/proc/sys/kernel/random/boot_id", "/proc/self/ns/pid"):
+        try:
+            parts.append(os.readlink(source) if source.endswith("/pid") else Path(source).read_text().strip())
+        except OSError:
+            parts.append("?")
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:8]
 
 
 def temporary_path(path: Path) -> Path:
     """Where `write_durable` stages the bytes of `path` (same folder, so the rename stays on one
-    file system; the writer's pid in the name tells a crashed write from one in progress)."""
-    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+    file system; the writer's pid and pid namespace in the name tell a crashed write of this
+    namespace from one in progress)."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{pid_namespace()}-{secrets.token_hex(4)}.tmp")
 
 
 def _process_alive(pid: int) -> bool:
@@ -37,17 +57,32 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
-def stray_temporaries(folder: str | Path) -> list[Path]:
-    """The temporary files of `write_durable` under `folder` (recursively) whose writing process
-    is gone: what a crash in the middle of a write leaves. Writes of live processes are skipped."""
+def _writer_gone(match: re.Match, path: Path, cutoff: float) -> bool:
+    """Whether the write that left the temporary file `path` has ended: its pid is gone when the
+    writer shared this pid namespace; otherwise (another container or host, or a name without a
+    namespace) only once the file is older than `cutoff` (epoch seconds)."""
+    if match["namespace"] == pid_namespace():
+        return not _process_alive(int(match["pid"]))
+    return path.stat().st_mtime < cutoff
+
+
+def stray_temporaries(folder: str | Path, *, grace_s: float) -> list[Path]:
+    """The temporary files of `write_durable` under `folder` (recursively) whose write has ended
+    without its rename: what a crash in the middle of a write leaves. A writer of this pid
+    namespace is judged by its pid, any other by the file's age (unmodified for `grace_s`): a pid
+    alone says nothing across pid namespaces."""
     folder = Path(folder)
     if not folder.is_dir():
         return []
+    cutoff = time.time() - grace_s
     stray = []
     for path in folder.rglob(".*.tmp"):
         match = TEMPORARY_NAME.match(path.name)
-        if match and path.is_file() and not _process_alive(int(match["pid"])):
-            stray.append(path)
+        try:
+            if match and path.is_file() and _writer_gone(match, path, cutoff):
+                stray.append(path)
+        except FileNotFoundError:  # renamed or removed meanwhile
+            continue
     return sorted(stray)
 
 

@@ -109,7 +109,8 @@ def sweep_orphans(store: Store, *, grace_s: float) -> dict[str, int]:
     """Remove photo files no image row references and stray temporary files of interrupted
     writes (under the data dir and beside the index); returns the counts. An unreferenced file
     modified less than `grace_s` ago is kept (`orphans_kept_young`): it may be a photo another
-    process has written and not committed yet."""
+    process has written and not committed yet; so is a temporary file of a writer in another pid
+    namespace (`stray_temporaries`)."""
     images = store.data_dir / IMAGES_DIR
     referenced = referenced_paths(store)  # read before the files are listed: a later commit's file is young
     cutoff = time.time() - grace_s
@@ -129,7 +130,7 @@ def sweep_orphans(store: Store, *, grace_s: float) -> dict[str, int]:
             except FileNotFoundError:
                 pass
     folders = {store.data_dir.resolve(), store.index_path.parent.resolve()}
-    stray = {p for folder in folders for p in stray_temporaries(folder)}
+    stray = {p for folder in folders for p in stray_temporaries(folder, grace_s=grace_s)}
     for path in stray:
         path.unlink(missing_ok=True)
     counts = {"orphan_photo_files": orphans, "orphans_kept_young": young, "temporary_files": len(stray)}

@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from models.files import pid_namespace
 from tests.app.conftest import files_under, split
 from tests.support.server import Server
 
@@ -82,8 +83,12 @@ def test_a_restart_sweeps_what_a_crash_left_and_makes_the_files_private(server, 
     os.utime(orphan, (two_hours_ago, two_hours_ago))
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()
-    temporary = data_dir / f".barkid.bow.faiss.{gone.pid}-0123abcd.tmp"
+    temporary = data_dir / f".barkid.bow.faiss.{gone.pid}-{pid_namespace()}-0123abcd.tmp"
     temporary.write_bytes(b"half an index")
+    # A young temporary file of a writer in another container (its own pids): not this start's to judge.
+    elsewhere = "0" * 8 if pid_namespace() != "0" * 8 else "f" * 8
+    foreign = data_dir / "images" / "ee" / f".{'ef' * 32}.jpg.{gone.pid}-{elsewhere}-0123abcd.tmp"
+    foreign.write_bytes(b"half a photo of another replica")
     for path in (data_dir / "barkid.sqlite", data_dir / "barkid.bow.faiss", *data_dir.glob("images/*/*")):
         os.chmod(path, 0o644)
     for path in (data_dir, *data_dir.glob("images/*")):
@@ -91,6 +96,8 @@ def test_a_restart_sweeps_what_a_crash_left_and_makes_the_files_private(server, 
 
     server.start()
     assert not orphan.exists() and not temporary.exists()
+    assert foreign.exists()
+    foreign.unlink()
     with server.client(keys.enroll) as client:
         answer = client.get(f"/v1/trees/{tree}")
         assert answer.status_code == 200, answer.text

@@ -34,6 +34,7 @@ from indexer.serving.storage_full import is_storage_full
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, ImageRecord, Surface, Tree
+from models.files import TEMPORARY_NAME, pid_namespace, stray_temporaries, temporary_path, write_durable
 from tests.support.tmpfs import fill, mounted_tmpfs
 
 
@@ -178,11 +179,12 @@ def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifi
     os.utime(orphan, (two_hours_ago, two_hours_ago))
     young = store.data_dir / "images" / "ab" / ("ab" * 31 + "cd.jpg")  # written, its row not committed yet
     young.write_bytes(b"\xff\xd8\xff in progress")
-    stray = store.data_dir / "images" / "ab" / f".{orphan.name}.{dead_pid()}-0badc0de.tmp"
+    here = pid_namespace()
+    stray = store.data_dir / "images" / "ab" / f".{orphan.name}.{dead_pid()}-{here}-0badc0de.tmp"
     stray.write_bytes(b"half a photo")
-    stray_index = store.index_path.with_name(f".{store.index_path.name}.{dead_pid()}-12345678.tmp")
+    stray_index = store.index_path.with_name(f".{store.index_path.name}.{dead_pid()}-{here}-12345678.tmp")
     stray_index.write_bytes(b"half an index")
-    in_progress = store.data_dir / "images" / "ab" / f".{orphan.name}.{os.getpid()}-feedf00d.tmp"
+    in_progress = store.data_dir / "images" / "ab" / f".{orphan.name}.{os.getpid()}-{here}-feedf00d.tmp"
     in_progress.write_bytes(b"a write of a live process")
 
     counts = sweep(store, grace_s=3600)
@@ -193,6 +195,25 @@ def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifi
     assert young.exists()  # younger than the grace age: perhaps another process's photo in progress
     assert (store.data_dir / referenced).exists()
     assert identifier.sync.index.ids() == {image_id}
+
+
+def test_a_temporary_file_of_another_pid_namespace_is_judged_by_its_age_not_its_pid(tmp_path):
+    """Replicas in containers share the data volume with pids of their own: a pid that is dead
+    here may be another container's writer at work."""
+    folder = tmp_path / "images" / "ab"
+    folder.mkdir(parents=True)
+    elsewhere = "0" * 8 if pid_namespace() != "0" * 8 else "f" * 8
+    at_work = folder / f".{'ab' * 32}.jpg.{dead_pid()}-{elsewhere}-0badc0de.tmp"  # young, pid dead here
+    unnamed = folder / f".{'ab' * 31}cd.jpg.{dead_pid()}-feedf00d.tmp"  # no namespace in the name, young
+    abandoned = folder / f".{'ab' * 30}ef.jpg.{os.getpid()}-{elsewhere}-12345678.tmp"  # a pid alive here
+    for path in (at_work, unnamed, abandoned):
+        path.write_bytes(b"part of a photo")
+    two_hours_ago = time.time() - 7200
+    os.utime(abandoned, (two_hours_ago, two_hours_ago))
+
+    assert stray_temporaries(tmp_path, grace_s=3600) == [abandoned]
+    write_durable(folder / "done.jpg", b"\xff\xd8\xff")  # its own temporary name names this namespace
+    assert TEMPORARY_NAME.match(temporary_path(folder / "x.jpg").name)["namespace"] == pid_namespace()
 
 
 def test_an_empty_surface_left_by_a_crash_is_removed_and_its_label_reused(identifier, bench):
