@@ -26,7 +26,9 @@ next `IndexSync.ensure_consistent` rebuilds it. If step 3 fails in the running p
 full, ...), the images are deleted again in a compensating transaction and the error is raised; if
 even that fails, the index is rebuilt from the database. No path leaves a row that the index
 silently lacks. A photo file written for an enrollment that did not commit is removed again
-unless another row references it. A full disk at any write (photo, commit, index save) raises
+unless another row references it — only a file this enrollment created: one that was there
+already may be another process's photo of the same bytes, not committed yet, and is left to the
+graced sweep (`sweep_orphans`). A full disk at any write (photo, commit, index save) raises
 `StorageFull` after that clean-up.
 """
 
@@ -102,7 +104,8 @@ class PhotoToEnroll:
 
 @dataclass
 class _Described:
-    """A photo ready for the transaction: its digest, size (W, H), signatures and stored files."""
+    """A photo ready for the transaction: its digest, size (W, H), signatures and stored files
+    (`created`: those of them this enrollment wrote, the only ones it may remove again)."""
 
     photo: PhotoToEnroll
     digest: str
@@ -110,6 +113,7 @@ class _Described:
     signature: object
     companion: object
     files: list[Path]
+    created: list[Path]
 
 
 def enroll_image(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTarget, image_bytes: bytes,
@@ -144,9 +148,9 @@ def enroll_images(sync: IndexSync, maker: SignatureMaker, surface_id: SurfaceTar
         for photo in photos:
             described.append(_describe(store, maker, surface_id, photo, allow_duplicate))
     except BaseException:
-        _remove_files(sync, [f for d in described for f in d.files])
+        _remove_files(sync, [f for d in described for f in d.created])
         raise
-    written = [f for d in described for f in d.files]
+    written = [f for d in described for f in d.created]
     with sync.lock:
         try:
             previous, generation, image_ids, created = _commit_with_label_retries(
@@ -178,12 +182,11 @@ def _describe(store, maker: SignatureMaker, surface_id: SurfaceTarget, photo: Ph
     with store.sessionmaker() as session:  # fail fast, before the costly signature
         _check_surface(session, surface_id, digest, allow_duplicate)
     signature, companion = maker.signatures(image, photo.mask) if photo.signatures is None else photo.signatures
-    files: list[Path] = []
-    item = _Described(photo, digest, photo_size(image), signature, companion, files)
+    item = _Described(photo, digest, photo_size(image), signature, companion, [], [])
     with storage_full_guard(f"the photo {photo.name}"):
-        files.append(store_photo(store.data_dir, digest, photo.data))
+        item.files.append(store_photo(store.data_dir, digest, photo.data, item.created))
         if photo.mask is not None:
-            files.append(store_mask(store.data_dir, digest, photo.mask))
+            item.files.append(store_mask(store.data_dir, digest, photo.mask, item.created))
     return item
 
 
@@ -300,7 +303,7 @@ def _create_surface(session: Session, new: NewSurface) -> int:
 
 
 def _remove_files(sync: IndexSync, written: list[Path]) -> None:
-    """Remove the photo files written for an enrollment that did not commit, unless another row
+    """Remove the photo files an enrollment that did not commit created, unless another row
     references them (caller holds `sync.lock`, or the files were not committed anywhere)."""
     with sync.lock:
         try:

@@ -44,33 +44,39 @@ def photo_extension(data: bytes) -> str:
     return next((extension for magic, extension in MAGIC_EXTENSIONS if data.startswith(magic)), ".img")
 
 
-def _write_once(path: Path, data: bytes) -> None:
+def _write_once(path: Path, data: bytes) -> bool:
     """Store a content-addressed file durably; when it is already there, only its modification
-    time is renewed, so that a sweep sees a file a write is about to commit as young."""
-    if path.exists() and path.stat().st_size == len(data):
+    time is renewed, so that a sweep sees a file a write is about to commit as young. Whether
+    the file is new (this write made it: only then is it the write's to remove again)."""
+    existed = path.exists()
+    if existed and path.stat().st_size == len(data):
         try:
             os.utime(path)
-            return
+            return False
         except FileNotFoundError:  # swept meanwhile: write it again
-            pass
+            existed = False
     write_durable(path, data)
+    return not existed
 
 
-def store_photo(data_dir: Path, digest: str, data: bytes) -> Path:
-    """Write the photo `data` (sha256 `digest`) under `data_dir`; returns its path relative to it."""
+def store_photo(data_dir: Path, digest: str, data: bytes, created: list[Path] | None = None) -> Path:
+    """Write the photo `data` (sha256 `digest`) under `data_dir`; returns its path relative to it,
+    also appended to `created` when this write made the file."""
     relative = Path(IMAGES_DIR) / digest[:2] / (digest + photo_extension(data))
-    _write_once(data_dir / relative, data)
+    if _write_once(data_dir / relative, data) and created is not None:
+        created.append(relative)
     return relative
 
 
-def store_mask(data_dir: Path, digest: str, mask: np.ndarray) -> Path | None:
-    """Write a photo's bark mask (H, W) uint8 as PNG beside it; its relative path, or None when
-    it cannot be encoded."""
+def store_mask(data_dir: Path, digest: str, mask: np.ndarray, created: list[Path] | None = None) -> Path | None:
+    """Write a photo's bark mask (H, W) uint8 as PNG beside it; its relative path (appended to
+    `created` when this write made the file), or None when it cannot be encoded."""
     ok, png = cv2.imencode(".png", np.asarray(mask, np.uint8))
     if not ok:
         return None
     relative = Path(IMAGES_DIR) / digest[:2] / (digest + "_mask.png")
-    _write_once(data_dir / relative, png.tobytes())
+    if _write_once(data_dir / relative, png.tobytes()) and created is not None:
+        created.append(relative)
     return relative
 
 

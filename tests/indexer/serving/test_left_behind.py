@@ -19,13 +19,14 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.exc import OperationalError
 
+from indexer.core.files import sha256_bytes
 from indexer.core.imageio import ImageError, read_image
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree, new_surface_label
-from indexer.serving.enrollment import NewSurface
+from indexer.serving.enrollment import NewSurface, PhotoToEnroll
 from indexer.serving.errors import AlreadyExists, StorageFull
 from indexer.serving.housekeeping import remove_empty_surfaces, sweep
 from indexer.serving.identifier import Identifier
@@ -61,8 +62,9 @@ def bench(synth_small, tmp_path_factory) -> Bench:
     return Bench(root, photos, vocabulary, conf, backend)
 
 
-def open_identifier(bench: Bench, data_dir: Path, index_path: Path | None = None) -> Identifier:
-    store = Store(f"sqlite:///{data_dir / 'barkid.sqlite'}", data_dir)
+def open_identifier(bench: Bench, data_dir: Path, index_path: Path | None = None,
+                    database_url: str | None = None) -> Identifier:
+    store = Store(database_url or f"sqlite:///{data_dir / 'barkid.sqlite'}", data_dir)
     save_vocabulary(store, bench.vocabulary, signature_conf=bench.conf)
     return Identifier.open(store, backend=bench.backend, index_path=index_path)
 
@@ -161,6 +163,26 @@ def test_a_new_surface_is_committed_with_its_first_photo(identifier, bench):
     with store.sessionmaker() as session:
         assert session.get(ImageRecord, bulk).surface_id == session.get(ImageRecord, again).surface_id
     assert count(store, Surface) == 2 and count(store, Tree) == 2
+
+
+def test_a_failed_enrollment_removes_only_the_photo_files_it_created(bench, database_url, tmp_path):
+    """Photos are content-addressed: the file of a photo already there may be another process's
+    write of the same bytes, whose commit is still to come."""
+    identifier = open_identifier(bench, tmp_path / "data", database_url=database_url)
+    store = identifier.store
+    try:
+        surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+        theirs, mine = bench.photos[0].read_bytes(), bench.photos[1].read_bytes()
+        their_file = store.data_dir / store_photo(store.data_dir, sha256_bytes(theirs), theirs)
+        photos = [PhotoToEnroll(theirs, "theirs.jpg"), PhotoToEnroll(mine, "mine.jpg"),
+                  PhotoToEnroll(b"not a photo", "bad.jpg")]
+        with pytest.raises(ImageError):
+            identifier.enroll_images(surface, photos)
+        assert their_file.exists()  # left to the graced sweep
+        assert photo_files(store.data_dir) == {their_file.relative_to(store.data_dir).as_posix()}
+        assert count(store, ImageRecord) == 0
+    finally:
+        store.dispose()
 
 
 # ---------------------------------------------------------------------------------- start-up sweep
