@@ -14,17 +14,19 @@ from fastapi import Depends
 
 from app.deps import ServiceDep
 from app.heap import give_back
+from indexer.serving.admission import SignatureSlots
 
 
-def signature_slot(service: ServiceDep) -> Iterator[None]:
-    """Hold a signature slot while the route runs; `Busy` (503 + Retry-After) when none can be had."""
+def signature_slot(service: ServiceDep) -> Iterator[SignatureSlots]:
+    """Hold a signature slot while the route runs (its photos are decoded in it, counted by
+    `SignatureSlots.decoding`); `Busy` (503 + Retry-After) when none can be had."""
     slots = service.signature_slots
     slots.acquire()  # Busy is answered 503 busy with Retry-After (app.problems)
     try:
-        yield
+        yield slots
     finally:
         slots.release()
         give_back()  # a photo's decode and pyramid are freed: hand the memory back (app.heap)
 
 
-SignatureSlot = Annotated[None, Depends(signature_slot, scope="function")]
+SignatureSlot = Annotated[SignatureSlots, Depends(signature_slot, scope="function")]

@@ -375,16 +375,10 @@ class EnrollmentWorker:
             staged = settings.data_dir / item.staged_path if item.staged_path else None
             name, tree_ref, label, surface_id = item.file_name, item.tree_ref, item.surface_label, item.surface_id
         error: str | None = None
+        slots = self.source.signature_slots
         try:
             if staged is None or not staged.exists():
                 raise InvalidRequest("the uploaded file is missing")
-            data = staged.read_bytes()
-            if len(data) > settings.max_upload_bytes:
-                raise InvalidRequest(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
-            image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side, grey=True)
-            width, height = photo_size(image)
-            if width * height > settings.max_pixels:
-                raise TooManyPixels(f"{name}: too many pixels ({width}x{height})")
             # A new surface (and tree) is created in the transaction of its first photo.
             target = surface_id if surface_id is not None else NewSurface(
                 label, tree_ref=tree_ref or surface_to_tree_ref(label), existing_ok=True)
@@ -392,8 +386,18 @@ class EnrollmentWorker:
                 with store.sessionmaker() as session:
                     if session.get(Surface, surface_id) is None:
                         raise NotFound(f"surface {surface_id} no longer exists")
-            with self.source.signature_slots.hold_waiting(), metrics.enroll_seconds.time():
-                identifier.enroll_image(target, data, name, image=image, enrollment_item_id=item_id)
+            # The slot before the photo is read: its decode's memory is inside the bound too.
+            with slots.hold_waiting():
+                data = staged.read_bytes()
+                if len(data) > settings.max_upload_bytes:
+                    raise InvalidRequest(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
+                with slots.decoding():
+                    image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side, grey=True)
+                width, height = photo_size(image)
+                if width * height > settings.max_pixels:
+                    raise TooManyPixels(f"{name}: too many pixels ({width}x{height})")
+                with metrics.enroll_seconds.time():
+                    identifier.enroll_image(target, data, name, image=image, enrollment_item_id=item_id)
             metrics.enrolled_images.labels(source="bulk").inc()
         except StorageFull:
             raise  # the item stays queued with its staged file; the job is retried (`_process`)

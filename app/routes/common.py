@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,7 @@ from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
 from indexer.core.files import sha256_bytes
+from indexer.serving.admission import SignatureSlots
 from indexer.serving.enrollment import InTransaction, NewSurface, PhotoToEnroll
 from indexer.serving.identifier import Identifier
 from indexer.store.idempotency import forget_answer, record_answer
@@ -39,8 +41,10 @@ class CheckedPhoto:
 
 
 def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | None = None, *,
-                 max_photos: int | None = None, field: str = "photos") -> list[CheckedPhoto]:
-    """Read and decode every photo of a request before anything is written.
+                 max_photos: int | None = None, field: str = "photos",
+                 slots: SignatureSlots | None = None) -> list[CheckedPhoto]:
+    """Read and decode every photo of a request before anything is written (each decode counted by
+    `slots`, the route's held signature slot).
 
     413 / 415 / 400 for the first photo over the limits, in a refused format, empty, truncated or not
     an image; 413 too-many-photos over `max_photos` (default: the setting `max_photos_per_request`);
@@ -61,7 +65,8 @@ def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | 
         if digest in seen:
             raise RepeatedPhoto(f"{name}: same photo as {seen[digest]} in this request")
         seen[digest] = name
-        image = decode_photo(data, name, settings.max_pixels, max_side)
+        with slots.decoding() if slots is not None else nullcontext():
+            image = decode_photo(data, name, settings.max_pixels, max_side)
         kept_pixels += image.shape[0] * image.shape[1]
         checked.append(CheckedPhoto(name, data, image if kept_pixels <= KEEP_DECODED_PIXELS else None))
     return checked

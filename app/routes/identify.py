@@ -84,7 +84,7 @@ def identify(
     written to the identification log with the calling key. Needs a key of role identify or higher.
     """
     started = time.perf_counter()
-    checked = check_photos(photo, settings, identifier.maker.conf.max_side, max_photos=MAX_QUERY_PHOTOS,
+    checked = check_photos(photo, settings, identifier.maker.conf.max_side, slots=slot, max_photos=MAX_QUERY_PHOTOS,
                            field="photo")
     decode_ms = (time.perf_counter() - started) * 1e3
     result = identifier.identify_photos(

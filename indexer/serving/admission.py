@@ -3,7 +3,9 @@
 A signature of a large photo takes seconds and hundreds of megabytes; without a bound, a burst of
 uploads takes every core and the memory with it. A request holds a slot while it computes; when
 every slot is taken it waits in a short queue, and when the queue is full too it is refused at
-once with `Busy` (the service answers 503 with Retry-After) instead of piling up.
+once with `Busy` (the service answers 503 with Retry-After) instead of piling up. A photo is
+decoded inside its slot too (`decoding` counts the decodes in progress, `peak_decoding` the most
+at once), so the bound covers the decode's memory as well as the signature's.
 """
 
 from __future__ import annotations
@@ -32,6 +34,14 @@ class SignatureSlots:
         self._free = threading.Semaphore(self.slots)
         self._lock = threading.Lock()
         self._waiting = 0
+        self._background_waiting = 0
+        self.decodes = 0  # decodes in progress
+        self.peak_decodes = 0  # the most decodes that ran at once
+
+    @property
+    def background_waiting(self) -> int:
+        """Background holders (`hold_waiting`) waiting for a slot now."""
+        return self._background_waiting
 
     @property
     def waiting(self) -> int:
@@ -68,8 +78,26 @@ class SignatureSlots:
     def hold_waiting(self) -> Iterator[None]:
         """A slot for the duration of the block, waiting however long it takes and outside the
         queue's bound: for background work (bulk enrollment), which has nobody to answer 503 to."""
-        self._free.acquire()
+        with self._lock:
+            self._background_waiting += 1
+        try:
+            self._free.acquire()
+        finally:
+            with self._lock:
+                self._background_waiting -= 1
         try:
             yield
         finally:
             self.release()
+
+    @contextmanager
+    def decoding(self) -> Iterator[None]:
+        """A photo's decode, counted (`decodes`, `peak_decodes`); run it inside a held slot."""
+        with self._lock:
+            self.decodes += 1
+            self.peak_decodes = max(self.peak_decodes, self.decodes)
+        try:
+            yield
+        finally:
+            with self._lock:
+                self.decodes -= 1
