@@ -26,6 +26,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# Steps that score as the service does: they get the service's settings object (`app.settings`),
+# so that what they calibrate or enroll is made with the service's companion plan.
+SERVICE_SETTINGS_STEPS = {"index", "calibrate"}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in {"-h", "--help"} or argv[0] not in COMMANDS:
@@ -37,7 +42,18 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     module = importlib.import_module(COMMANDS[argv[0]][0])
-    return int(module.cli(argv[1:]) or 0)
+    if argv[0] not in SERVICE_SETTINGS_STEPS:
+        return int(module.cli(argv[1:]) or 0)
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+    try:
+        settings = Settings()
+    except ValidationError as exc:
+        from app.serve import settings_errors
+        print(f"barkid {argv[0]}: bad settings:\n{settings_errors(exc)}", file=sys.stderr)
+        return 2
+    return int(module.cli(argv[1:], settings=settings) or 0)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from app.settings import Settings
 from indexer.core.signatures import BackendUnavailable
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.backends import ServedDescriptors
-from indexer.serving.companion import CompanionPlan
+from indexer.serving.companion import companion_plan_of
 from indexer.serving.enrollment_jobs import active_job_count
 from indexer.serving.errors import NotReady
 from indexer.serving.housekeeping import sweep
@@ -125,8 +125,7 @@ class Service:
             query_max_side=self.settings.query_max_side, gv_threads=self.settings.gv_threads,
             similarity_tolerance=self.settings.similarity_tolerance, prefilter=self.settings.prefilter,
             photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model,
-            companion_plan=CompanionPlan(self.settings.companion_keypoints, self.settings.companion_shortlist,
-                                         self.settings.companion_thread))
+            companion_plan=companion_plan_of(self.settings))
         identifier.query_rescale = parse_factors(self.settings.query_rescale)
         return identifier
 

@@ -37,6 +37,7 @@ from indexer.core.files import write_durable
 from indexer.core.naming import is_photo
 from indexer.pipeline.cli_common import add_common_arguments, open_store
 from indexer.pipeline.evaluation.retrieval_metrics import choose_threshold
+from indexer.serving.companion import CompanionSettings, companion_plan_of
 from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, QUERY_MAX_SIDE, SURFACE_PHOTOS
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
@@ -240,7 +241,8 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     return target
 
 
-def cli(argv: list[str]) -> int:
+def cli(argv: list[str], settings: CompanionSettings | None = None) -> int:
+    """`barkid calibrate`; `settings`: the service's settings object (its companion plan is scored)."""
     parser = argparse.ArgumentParser(prog="barkid calibrate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--positives", nargs="+", type=Path, required=True,
                         help="held-out photos (files or folders) of surfaces that are enrolled")
@@ -268,7 +270,8 @@ def cli(argv: list[str]) -> int:
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
                                      gv_alpha=args.gv_alpha, gv_rho=args.gv_rho,
                                      query_max_side=args.query_max_side,
-                                     similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
+                                     similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter,
+                                     companion_plan=companion_plan_of(settings))
         calibration = calibrate(identifier, positives, negatives, args.target_far, store=not args.dry_run)
     except NotReady as error:
         print(f"barkid calibrate: {error}", file=sys.stderr)

@@ -43,6 +43,7 @@ from indexer.pipeline.enroll import enroll_path, train_vocabulary_from
 from indexer.pipeline.photos import discover_photos
 from indexer.pipeline.upgrade import run_upgrade, start_upgrade
 from indexer.serving.backends import resolve_backend
+from indexer.serving.companion import CompanionPlan, CompanionSettings, companion_plan_of
 from indexer.serving.errors import NotReady
 from indexer.serving.identifier import Identifier, open_identifier
 from indexer.serving.leases import holder_gone_here, process_name
@@ -80,7 +81,7 @@ def main(conf: dict[str, Any], inputs: dict[str, Path], out: Path) -> Path:
     return target
 
 
-def _upgrade(args: argparse.Namespace, store: Store, progress: bool) -> int:
+def _upgrade(args: argparse.Namespace, store: Store, progress: bool, companion_plan: CompanionPlan) -> int:
     """`reindex --background`: record the upgrade to --to (or resume the recorded one) and run it here."""
     served_spec = served_model(store) or model_spec(args.descriptor, args.precision, args.weights_dir)
     owner = process_name()
@@ -95,7 +96,8 @@ def _upgrade(args: argparse.Namespace, store: Store, progress: bool) -> int:
                                index_path=model_index_path(store.index_path, scoring_model_of(backends)),
                                gv_alpha=args.gv_alpha,
                                gv_rho=args.gv_rho, query_max_side=args.query_max_side,
-                               similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
+                               similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter,
+                               companion_plan=companion_plan)
 
     record, _ = run_upgrade(store, open_target, owner=owner, holder_gone=holder_gone_here,
                             served_scoring_model=scoring, progress=progress)
@@ -145,7 +147,8 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def cli(argv: list[str]) -> int:
+def cli(argv: list[str], settings: CompanionSettings | None = None) -> int:
+    """`barkid index`; `settings`: the service's settings object (its companion plan is scored)."""
     parser = _parser()
     args = parser.parse_args(argv)
     progress = not args.no_progress
@@ -191,10 +194,11 @@ def cli(argv: list[str]) -> int:
                   f"(the upgrade is {record['status']})")
             return 0
         if args.command == "reindex" and args.background:
-            return _upgrade(args, store, progress)
+            return _upgrade(args, store, progress, companion_plan_of(settings))
         identifier = open_identifier(store, args.descriptor, args.precision, args.weights_dir,
                                      gv_alpha=args.gv_alpha, gv_rho=args.gv_rho, query_max_side=args.query_max_side,
-                                     similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter)
+                                     similarity_tolerance=args.similarity_tolerance, prefilter=args.prefilter,
+                                     companion_plan=companion_plan_of(settings))
         if args.command == "enroll":
             report = enroll_path(identifier, args.path, progress=progress, hold_out_per_surface=args.hold_out,
                                  surface=args.surface, tree=args.tree)

@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -55,6 +55,22 @@ class CompanionPlan:
 
 # What a service's companion does by default (the figures: docs/decisions/companion-cost.md).
 COMPANION_PLAN = CompanionPlan(COMPANION_KEYPOINTS, COMPANION_SHORTLIST, COMPANION_THREAD)
+
+
+class CompanionSettings(Protocol):
+    """What a step reads of the service's settings object (`app.settings.Settings`)."""
+
+    companion_keypoints: int | None
+    companion_shortlist: int | None
+    companion_thread: bool
+
+
+def companion_plan_of(settings: CompanionSettings | None) -> CompanionPlan:
+    """The companion plan the service runs under `settings` (None: the service's default), so that
+    a calibration made from the command line applies to the service of those settings."""
+    if settings is None:
+        return COMPANION_PLAN
+    return CompanionPlan(settings.companion_keypoints, settings.companion_shortlist, settings.companion_thread)
 
 
 def companion_status(plan: CompanionPlan, companion_model: str | None) -> dict[str, Any] | None:

@@ -575,11 +575,13 @@ class Identifier:
 def open_identifier(store: Store, descriptor: str = "auto", precision: str = "int8",
                     weights_dir: Path | None = None, *, gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
                     query_max_side: int | None = QUERY_MAX_SIDE,
-                    similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> Identifier:
+                    similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
+                    companion_plan: CompanionPlan = COMPANION_PLAN) -> Identifier:
     """`Identifier.open` with the backends of `resolve_descriptors` (``auto``: the served default)
-    and the given GV α, ρ, similarity check and query working size — what the `barkid index` and
-    `barkid calibrate` steps open, so that they score as the service they serve does."""
+    and the given GV α, ρ, similarity check, query working size and companion plan — what the
+    `barkid index` and `barkid calibrate` steps open, so that they score as the service they serve
+    does."""
     backend, companion = resolve_descriptors(descriptor, precision, weights_dir)
     return Identifier.open(store, backend=backend, companion=companion, gv_alpha=gv_alpha, gv_rho=gv_rho,
                            query_max_side=query_max_side, similarity_tolerance=similarity_tolerance,
-                           prefilter=prefilter)
+                           prefilter=prefilter, companion_plan=companion_plan)
