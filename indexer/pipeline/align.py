@@ -13,7 +13,8 @@ Per photo (`align_photo`):
 Per surface, the aligned photos' Bark-Aligned tuples are cut by `indexer.pipeline.bark_aligned`.
 The alignment itself comes only from detected markers: a synthetic manifest is read for the
 frame's geometry (R), tree / family ids and distractors, never for poses. Surfaces are split by
-tree (`indexer.pipeline.evaluation.datasets.make_splits`) into OUT/splits.json.
+tree (`indexer.pipeline.evaluation.datasets.make_splits`) into OUT/splits.json, written last
+(durably, after alignment.json and the contact sheet): a reader that waits on it finds the run whole.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from indexer import MAX_IMAGE_PIXELS  # noqa: F401  (sets the OpenCV decode limit before cv2)
+from indexer.core.files import write_durable
 from indexer.core.frame import load_frame
 from indexer.core.imageio import ImageError, read_image, write_jpeg, write_png
 from indexer.core.naming import (
@@ -235,6 +237,9 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     margin_cm = frame.margin_for(conf.margin_cm)
     quad_R = frame.inset_quad(margin_cm)
     crop_root, aligned_root = out / "CropDataset", out / "BarkAligned"
+    # splits.json is written last: its presence says the run is complete (a reader waits on it),
+    # so an earlier run's goes first.
+    (out / "splits.json").unlink(missing_ok=True)
     (aligned_root / "points").mkdir(parents=True, exist_ok=True)
     crop_root.mkdir(parents=True, exist_ok=True)
 
@@ -246,7 +251,6 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
     distractors_json = _copy_distractors(distractors, inputs, crop_root / DISTRACTOR_DIR, manifest, failures)
     usable = [(sid, i["tree_id"], i["family"]) for sid, i in surfaces_json.items() if i["n_points"] > 0]
     splits = make_splits(usable, conf.split, conf.seed)
-    (out / "splits.json").write_text(json.dumps(splits, indent=1))
     if example is not None:
         example_figure(out / "aligned_example.png", *example, mode=conf.patch_mode)
 
@@ -261,8 +265,9 @@ def main(conf: AlignConf, inputs: Path, out: Path) -> Path:
         "patch_size": PATCH_SIZE, "photos": photos_json, "surfaces": surfaces_json,
         "distractors": distractors_json, "summary": summary,
     }
-    (out / "alignment.json").write_text(json.dumps(alignment, indent=1))
+    write_durable(out / "alignment.json", json.dumps(alignment, indent=1).encode())
     write_contact_sheet(out)
+    write_durable(out / "splits.json", json.dumps(splits, indent=1).encode())  # last: the run is complete
     return out
 
 

@@ -184,6 +184,13 @@ def test_splits_keep_trees_whole_and_list_families(aligned):
     }
 
 
+def test_splits_json_is_written_after_every_other_output_so_a_reader_waiting_on_it_finds_the_run_whole(aligned):
+    written = {p.name: p.stat().st_mtime_ns for p in aligned.out.iterdir() if p.is_file()}
+    assert {"alignment.json", "contact_sheet.html", "splits.json"} <= set(written)
+    assert max(written, key=lambda name: (written[name], name == "splits.json")) == "splits.json", written
+    assert not list(aligned.out.glob(".*.tmp"))  # written durably, no temporary file left
+
+
 def test_the_manifest_records_how_the_patches_were_cut(aligned):
     conf = json.loads((aligned.out / "alignment.json").read_text())["conf"]
     assert conf["patch_mode"] == "oriented" and conf["orientation"] == "keypoint"
