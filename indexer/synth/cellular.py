@@ -265,7 +265,9 @@ def disc_optics(radiance: np.ndarray, ratio: float, scale: float, rng: np.random
     inside = (sub ** 2 + sub.T ** 2 <= radius * radius).astype(np.float32)
     size = 2 * half + 1
     kernel = inside[:4 * size, :4 * size].reshape(size, 4, size, 4).mean(axis=(1, 3))
-    out = cv2.filter2D(out, -1, kernel / kernel.sum())
+    total = float(kernel.sum())
+    if total > 0.0:  # else a disc narrower than the supersampling (small photos): no defocus beyond the low-pass
+        out = cv2.filter2D(out, -1, kernel / np.float32(total))
     return out, {"defocus_disc_px": round(radius_photo, 3)}
 
 

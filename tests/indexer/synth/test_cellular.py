@@ -5,8 +5,11 @@ its forests are refused to vocabularies and calibration."""
 from __future__ import annotations
 
 import json
+import math
+import warnings
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -15,8 +18,8 @@ from indexer.pipeline.align import main as align
 from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.calibrate import cli as calibrate_cli
 from indexer.pipeline.index import cli as index_cli
-from indexer.synth import SynthConf, cli, main
-from indexer.synth.cellular import GENERATOR_VERSION, LIGHT_SLOTS, bayer_sensor, spectral_noise, worley
+from indexer.synth import SynthConf, cellular, cli, main
+from indexer.synth.cellular import GENERATOR_VERSION, LIGHT_SLOTS, bayer_sensor, disc_optics, spectral_noise, worley
 from indexer.synth.scene import sensor
 
 SMALL = (400, 300)
@@ -91,6 +94,42 @@ def test_the_default_generator_is_unchanged_and_differs_from_the_cellular_one(tm
     assert set(a["surfaces"][0]["params"]).isdisjoint({"metric_exponent", "cell_length_cm"})
     assert {"metric_exponent", "cell_length_cm", "roughness"} <= set(b["surfaces"][0]["params"])
     assert {image["light"] for image in a["surfaces"][0]["images"]} == {"front", "left", "right"}
+
+
+def _unguarded_disc_optics(radiance, ratio, scale, rng):
+    """`disc_optics` as it was before small photos were handled: the disc normalised by its sum
+    whatever it is (NaN when no supersample falls inside)."""
+    radius_photo = float(rng.uniform(0.5, 1.6)) * max(scale, 0.3)
+    out = cv2.GaussianBlur(radiance, (0, 0), max(0.5 * math.sqrt(max(ratio * ratio - 1.0, 0.0)), 0.3))
+    radius = radius_photo * ratio
+    half = int(math.ceil(radius)) + 1
+    sub = (np.arange(-half, half + 1, 0.25) + 0.125)[:, None]
+    inside = (sub ** 2 + sub.T ** 2 <= radius * radius).astype(np.float32)
+    size = 2 * half + 1
+    kernel = inside[:4 * size, :4 * size].reshape(size, 4, size, 4).mean(axis=(1, 3))
+    return cv2.filter2D(out, -1, kernel / kernel.sum()), {"defocus_disc_px": round(radius_photo, 3)}
+
+
+def test_a_small_cellular_render_warns_nothing_and_its_camera_gives_finite_pixels(tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning (NaN in the disc, a NaN cast) fails the render
+        forest = main(SynthConf(trees=1, seed=3, size=SMALL, generator="cellular", progress=False), tmp_path / "small")
+        radiance = np.random.default_rng(0).uniform(0.0, 1.0, (64, 64, 3)).astype(np.float32)
+        # A disc narrower than its supersampling (a small photo's): only the low-pass is left.
+        optics, _ = disc_optics(radiance, 0.1, 0.3, np.random.default_rng(1))
+        photo = bayer_sensor(optics, 1.0, np.random.default_rng(2))
+    assert np.isfinite(optics).all()
+    assert np.array_equal(optics, cv2.GaussianBlur(radiance, (0, 0), 0.3))
+    assert photo.dtype == np.uint8 and photo.std() > 0
+    photos = sorted(forest.rglob("*.jpg"))
+    assert len(photos) == 2 * 12 and all(read_image(p).std() > 1 for p in photos)
+
+
+def test_full_size_cellular_renders_are_byte_identical_to_the_unguarded_disc(cellular_forest, tmp_path, monkeypatch):
+    monkeypatch.setattr(cellular, "disc_optics", _unguarded_disc_optics)  # the code path before the guard
+    before = main(SynthConf(trees=1, seed=5, size=(1600, 1200), generator="cellular", progress=False),
+                  tmp_path / "before")
+    assert _files(before) == _files(cellular_forest)
 
 
 def test_worley_cracks_lie_where_two_cells_meet():
