@@ -101,8 +101,8 @@ def plan(conf: AdoptConf, photos: Path, out: Path) -> dict[str, list[str]]:
 
 def done(step: str, conf: AdoptConf, out: Path) -> bool:
     """Whether a step's output is complete (then it is skipped)."""
-    if step == "align":
-        return (out / "aligned" / "alignment.json").is_file()
+    if step == "align":  # splits.json is what `barkid align` writes last
+        return (out / "aligned" / "splits.json").is_file()
     if step == "train":
         try:
             log = json.loads((out / "run" / "log.json").read_text())

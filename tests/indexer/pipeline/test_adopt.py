@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from indexer.pipeline.adopt import STEPS, AdoptConf, cli, main
+from indexer.pipeline.adopt import STEPS, AdoptConf, cli, done, main
 
 TINY = ["--split", "0.34,0.33,0.33", "--steps", "2", "--batch", "16", "--val-every", "1", "--threads", "1"]
 
@@ -52,3 +52,12 @@ def test_adopt_with_too_few_held_out_trees_is_refused_by_its_settings(tmp_path, 
     assert cli([str(tmp_path), str(tmp_path / "out"), "--split", "0.8,0.2,0"]) == 2
     assert "test trees" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_an_alignment_stopped_before_its_splits_is_not_taken_as_done(tmp_path):
+    aligned = tmp_path / "aligned"
+    aligned.mkdir()
+    (aligned / "alignment.json").write_text("{}")  # stopped after alignment.json, before splits.json
+    assert not done("align", AdoptConf(), tmp_path)
+    (aligned / "splits.json").write_text("{}")
+    assert done("align", AdoptConf(), tmp_path)
