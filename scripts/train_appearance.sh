@@ -17,7 +17,8 @@
 # 3. trains deepbark for STEPS steps in all: resumes RUN_DIR/last.pt when it is there, else starts
 #    from INIT (default the shipped models/weights/deepbark.onnx) at LR.
 # A forest without its manifest.json (a stopped render) is rendered again; an aligned folder
-# with an alignment.json newer than its forest's manifest is kept. Log: RUN_DIR/train.log.
+# with a splits.json newer than its forest's manifest is kept (scripts/train_common.sh). Log:
+# RUN_DIR/train.log.
 #
 # Environment (defaults): TREES (16), FAMILIES (elm,redpine,lenticel,birch), LR (1e-4),
 # JITTER (appearance), THREADS (1), WORKERS (2), BATCH (128), VAL_EVERY (50), VAL_POINTS (all the
@@ -37,47 +38,15 @@ families=${FAMILIES:-elm,redpine,lenticel,birch}
 here=$(cd "$(dirname "$0")/.." && pwd)
 init=${INIT:-$here/models/weights/deepbark.onnx}
 workers=${WORKERS:-2}
-if [ -n "${BARKID:-}" ]; then
-    barkid=$BARKID
-elif [ -x "$here/.venv/bin/barkid" ]; then
-    barkid=$here/.venv/bin/barkid
-else
-    barkid=barkid
-fi
+# shellcheck source=scripts/train_common.sh
+. "$here/scripts/train_common.sh"
 
-mkdir -p "$data_root" "$run_dir"
-exec >> "$run_dir/train.log" 2>&1
-export PYTHONUNBUFFERED=1 TQDM_MININTERVAL=60
-stamp() { echo "[$(date '+%F %T')] $*"; }
-stamp "train_appearance.sh $data_root $run_dir $steps ($trees trees mixed + harsh, $families)"
+train_log "$data_root" "$run_dir" "train_appearance.sh $data_root $run_dir $steps ($trees trees mixed + harsh, $families)"
 
-render() {  # render OUT LIGHT SEED
-    local out=$1 light=$2 seed=$3
-    if [ -f "$out/manifest.json" ]; then
-        stamp "$out: rendered already"
-        return
-    fi
-    rm -rf -- "$out"
-    stamp "rendering $out: $trees trees, --light $light, seed $seed"
-    "$barkid" synth "$out" --trees "$trees" --seed "$seed" --light "$light" --families "$families" \
-        --workers "$workers" --quiet
-}
-
-align() {  # align IN OUT
-    local in=$1 out=$2
-    if [ -f "$out/alignment.json" ] && [ "$out/alignment.json" -nt "$in/manifest.json" ]; then
-        stamp "$out: aligned already"
-        return
-    fi
-    stamp "aligning $in -> $out"
-    "$barkid" align "$in" "$out" --split 0.7,0.1,0.2 --seed 0 --min-distance 20 --detect-normalise clahe:2:8 \
-        --workers "$workers" --quiet
-}
-
-render "$data_root/forest-mixed" mixed 6160
-render "$data_root/forest-harsh" harsh 6161
-align "$data_root/forest-mixed" "$data_root/aligned-mixed"
-align "$data_root/forest-harsh" "$data_root/aligned-harsh"
+render "$data_root/forest-mixed" mixed "$trees" 6160 "$families" 1600x1200 "$workers"
+render "$data_root/forest-harsh" harsh "$trees" 6161 "$families" 1600x1200 "$workers"
+align "$data_root/forest-mixed" "$data_root/aligned-mixed" 0.7,0.1,0.2 clahe:2:8 "$workers"
+align "$data_root/forest-harsh" "$data_root/aligned-harsh" 0.7,0.1,0.2 clahe:2:8 "$workers"
 
 # --init stays on the command line of a resumed run (`barkid train` checks it is the run's own).
 start=(--init "$init")
@@ -92,4 +61,4 @@ stamp "training deepbark for $steps steps"
 "$barkid" train "$data_root/aligned-mixed" "$data_root/aligned-harsh" "$run_dir" --arch deepbark \
     --steps "$steps" --batch "${BATCH:-128}" --val-every "${VAL_EVERY:-50}" --lr "${LR:-1e-4}" \
     --jitter "${JITTER:-appearance}" --patience-stop "${PATIENCE_STOP:-40}" --threads "${THREADS:-1}" "${start[@]}"
-stamp "done: $(tail -n 1 "$run_dir/log.json" > /dev/null 2>&1 && python3 -c 'import json, sys; log = json.load(open(sys.argv[1])); print(log["status"], "at step", log["step"], "best P@1", round(log["best"]["val_p1"], 4), "at step", log["best"]["step"])' "$run_dir/log.json" || echo "see $run_dir/log.json")"
+training_done "$run_dir"

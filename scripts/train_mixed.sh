@@ -19,7 +19,7 @@
 #    from scratch.
 #
 # Every step is skipped when its output is complete (a forest has its manifest.json, an aligned
-# folder an alignment.json newer than its forest's manifest), so the script can be stopped at any
+# folder a splits.json newer than its forest's manifest: scripts/train_common.sh), so the script can be stopped at any
 # point and started again with the same arguments; a forest left without its manifest by a stop
 # is rendered again (and then aligned again). Everything
 # is logged to RUN_DIR/train.log (progress bars at most once a minute).
@@ -62,51 +62,16 @@ if [ "$align_normalise" != "none" ]; then
     aligned_suffix="-${align_normalise//:/-}"
 fi
 here=$(cd "$(dirname "$0")/.." && pwd)
-if [ -n "${BARKID:-}" ]; then
-    barkid=$BARKID
-elif [ -x "$here/.venv/bin/barkid" ]; then
-    barkid=$here/.venv/bin/barkid
-else
-    barkid=barkid
-fi
 case "$arch" in deepbark|squeezebark) ;; *) echo "ARCH must be deepbark or squeezebark, got $arch" >&2; exit 2 ;; esac
+# shellcheck source=scripts/train_common.sh
+. "$here/scripts/train_common.sh"
 
-mkdir -p "$data_root" "$run_dir"
-exec >> "$run_dir/train.log" 2>&1
-export PYTHONUNBUFFERED=1 TQDM_MININTERVAL=60
-stamp() { echo "[$(date '+%F %T')] $*"; }
-stamp "train_mixed.sh $data_root $run_dir $arch $steps (trees $trees mixed / $harsh_trees harsh, $families)"
+train_log "$data_root" "$run_dir" "train_mixed.sh $data_root $run_dir $arch $steps (trees $trees mixed / $harsh_trees harsh, $families)"
 
-render() {  # render OUT LIGHT TREES SEED FAMILIES
-    local out=$1 light=$2 count=$3 seed=$4 kinds=$5
-    if [ -f "$out/manifest.json" ]; then
-        stamp "$out: rendered already"
-        return
-    fi
-    if [ -d "$out" ]; then
-        stamp "$out: no manifest.json (a stopped render), rendering it again"
-        rm -rf -- "$out"
-    fi
-    stamp "rendering $out: $count trees, --light $light, seed $seed"
-    "$barkid" synth "$out" --trees "$count" --seed "$seed" --light "$light" --families "$kinds" \
-        --size "$size" --workers "$workers" --quiet
-}
-
-align() {  # align IN OUT
-    local in=$1 out=$2
-    if [ -f "$out/alignment.json" ] && [ "$out/alignment.json" -nt "$in/manifest.json" ]; then
-        stamp "$out: aligned already"
-        return
-    fi
-    stamp "aligning $in -> $out"
-    "$barkid" align "$in" "$out" --split "$split" --seed 0 --min-distance 20 --detect-normalise "$align_normalise" \
-        --workers "$workers" --quiet
-}
-
-render "$data_root/forest-mixed" mixed "$trees" "$mixed_seed" "$families"
-render "$data_root/forest-harsh" harsh "$harsh_trees" "$harsh_seed" "$harsh_families"
-align "$data_root/forest-mixed" "$data_root/aligned-mixed$aligned_suffix"
-align "$data_root/forest-harsh" "$data_root/aligned-harsh$aligned_suffix"
+render "$data_root/forest-mixed" mixed "$trees" "$mixed_seed" "$families" "$size" "$workers"
+render "$data_root/forest-harsh" harsh "$harsh_trees" "$harsh_seed" "$harsh_families" "$size" "$workers"
+align "$data_root/forest-mixed" "$data_root/aligned-mixed$aligned_suffix" "$split" "$align_normalise" "$workers"
+align "$data_root/forest-harsh" "$data_root/aligned-harsh$aligned_suffix" "$split" "$align_normalise" "$workers"
 
 start=()
 if [ -f "$run_dir/last.pt" ]; then
@@ -124,4 +89,4 @@ stamp "training $arch for $steps steps"
 "$barkid" train "$data_root/aligned-mixed$aligned_suffix" "$data_root/aligned-harsh$aligned_suffix" "$run_dir" --arch "$arch" \
     --steps "$steps" --batch "$batch" --val-every "$val_every" --lr "$lr" --patience-stop "$patience_stop" \
     --device "$device" --threads "$threads" "${start[@]}"
-stamp "done: $(python3 -c 'import json, sys; log = json.load(open(sys.argv[1])); print(log["status"], "at step", log["step"], "best P@1", round(log["best"]["val_p1"], 4), "at step", log["best"]["step"])' "$run_dir/log.json" 2>/dev/null || echo "see $run_dir/log.json")"
+training_done "$run_dir"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from models.aliked import MAX_KEYPOINTS, AlikedFeatures, shipped_weights
-from tests.models.test_disk import _texture
+from tests.models.peer_checks import check_describes_own_keypoints, checked_keypoints, texture
 
 
 @pytest.fixture(scope="module")
@@ -21,30 +21,23 @@ def test_the_aliked_weights_come_from_the_installed_wheel():
 
 
 def test_aliked_gives_at_most_the_asked_keypoints_strongest_first_with_unit_descriptors(aliked):
-    grey = _texture()
-    xy, scores, descriptors = aliked(grey, max_keypoints=64)
+    grey = texture()
+    xy = checked_keypoints(aliked, grey, 64)
     assert len(xy) == 64
-    assert xy.shape == (64, 2) and descriptors.shape == (64, 128)
-    assert np.all(np.diff(scores) <= 0)
     assert np.all((xy >= 0).all(axis=1) & (xy[:, 0] <= grey.shape[1] - 1) & (xy[:, 1] <= grey.shape[0] - 1))
-    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-4)
     assert aliked.model_id.startswith("aliked:n16-")
 
 
 def test_aliked_describes_given_points_as_it_describes_its_own_keypoints(aliked):
-    grey = _texture(2, 192)
-    xy, _, own = aliked(grey, max_keypoints=50)
-    at = aliked.describe_at(grey, xy)
-    assert at.shape == own.shape
-    np.testing.assert_allclose(np.sum(at * own, axis=1), 1.0, atol=1e-3)
+    check_describes_own_keypoints(aliked, texture(2, 192))
 
 
 def test_aliked_describes_no_points_as_an_empty_array(aliked):
-    assert aliked.describe_at(_texture(), np.zeros((0, 2), np.float32)).shape == (0, 128)
+    assert aliked.describe_at(texture(), np.zeros((0, 2), np.float32)).shape == (0, 128)
 
 
 def test_aliked_is_deterministic(aliked):
-    grey = _texture(1, 128)
+    grey = texture(1, 128)
     first, again = aliked(grey, max_keypoints=30), aliked(grey, max_keypoints=30)
     np.testing.assert_array_equal(first[0], again[0])
     np.testing.assert_array_equal(first[2], again[2])
@@ -59,7 +52,7 @@ def test_aliked_refuses_anything_but_a_grey_uint8_image(aliked, bad):
 
 
 def test_aliked_refuses_points_outside_the_image_and_more_keypoints_than_its_top_k(aliked):
-    grey = _texture(size=64)
+    grey = texture(size=64)
     with pytest.raises(ValueError, match="inside"):
         aliked.describe_at(grey, np.array([[64.0, 10.0]], np.float32))
     with pytest.raises(ValueError, match="max_keypoints"):

@@ -6,17 +6,12 @@ import numpy as np
 import pytest
 
 from models.disk import DiskFeatures, shipped_weights
+from tests.models.peer_checks import check_describes_own_keypoints, checked_keypoints, texture
 
 
 @pytest.fixture(scope="module")
 def disk() -> DiskFeatures:
     return DiskFeatures(threads=1)
-
-
-def _texture(seed: int = 0, size: int = 160) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    coarse = rng.random((size // 8, size // 8))
-    return np.clip(np.kron(coarse, np.ones((8, 8))) * 200 + rng.normal(0, 10, (size, size)) + 20, 0, 255).astype(np.uint8)
 
 
 def test_the_weights_come_from_the_installed_wheel():
@@ -25,18 +20,14 @@ def test_the_weights_come_from_the_installed_wheel():
 
 
 def test_disk_gives_at_most_the_asked_keypoints_strongest_first_with_unit_descriptors(disk):
-    grey = _texture()
-    xy, scores, descriptors = disk(grey, max_keypoints=64)
-    assert 0 < len(xy) <= 64
-    assert xy.shape == (len(xy), 2) and descriptors.shape == (len(xy), 128)
-    assert np.all(np.diff(scores) <= 0)
+    grey = texture()
+    xy = checked_keypoints(disk, grey, 64)
     assert np.all((xy[:, 0] >= 0) & (xy[:, 0] < grey.shape[1]) & (xy[:, 1] >= 0) & (xy[:, 1] < grey.shape[0]))
-    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-4)
     assert disk.model_id.startswith("disk:depth-")
 
 
 def test_disk_is_deterministic_and_finds_a_shifted_texture_at_the_shifted_places(disk):
-    grey = _texture(1, 192)
+    grey = texture(1, 192)
     first = disk(grey, max_keypoints=40)
     again = disk(grey, max_keypoints=40)
     np.testing.assert_array_equal(first[0], again[0])
@@ -55,15 +46,11 @@ def test_disk_refuses_anything_but_a_grey_uint8_image(disk, bad):
 
 
 def test_disk_describes_given_points_as_it_describes_its_own_keypoints(disk):
-    grey = _texture(2, 176)  # not a multiple of DISK's 16: describe_at pads as the detector does
-    xy, _, own = disk(grey, max_keypoints=50)
-    at = disk.describe_at(grey, xy)
-    assert at.shape == own.shape
-    np.testing.assert_allclose(np.sum(at * own, axis=1), 1.0, atol=1e-3)
+    check_describes_own_keypoints(disk, texture(2, 176))  # not a multiple of DISK's 16: describe_at pads as the detector does
 
 
 def test_disk_describes_points_between_pixels_with_unit_vectors(disk):
-    grey = _texture(3, 96)
+    grey = texture(3, 96)
     at = disk.describe_at(grey, np.array([[10.5, 20.25], [50.0, 60.75]], np.float32))
     assert at.shape == (2, 128)
     np.testing.assert_allclose(np.linalg.norm(at, axis=1), 1.0, atol=1e-4)
@@ -72,4 +59,4 @@ def test_disk_describes_points_between_pixels_with_unit_vectors(disk):
 
 def test_disk_refuses_points_outside_the_image(disk):
     with pytest.raises(ValueError, match="inside"):
-        disk.describe_at(_texture(size=64), np.array([[-1.0, 3.0]], np.float32))
+        disk.describe_at(texture(size=64), np.array([[-1.0, 3.0]], np.float32))
