@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
@@ -26,7 +27,7 @@ from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree, new_surface_label
-from indexer.serving.enrollment import NewSurface, PhotoToEnroll
+from indexer.serving.enrollment import InTransaction, NewSurface, PhotoToEnroll
 from indexer.serving.errors import AlreadyExists, StorageFull
 from indexer.serving.housekeeping import remove_empty_surfaces, sweep
 from indexer.serving.identifier import Identifier
@@ -34,6 +35,8 @@ from indexer.serving.photo_files import store_photo, sweep_orphans
 from indexer.serving.storage_full import is_storage_full
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
+from indexer.store.idempotency import Claimed, InFlight, claim, forget_answer, record_answer
+from indexer.store.keys import create_api_key
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, ImageRecord, Surface, Tree
 from models.files import TEMPORARY_NAME, pid_namespace, stray_temporaries, temporary_path, write_durable
 from tests.support.tmpfs import fill, mounted_tmpfs
@@ -364,3 +367,29 @@ def test_writing_a_photo_whose_file_is_already_there_renews_its_age(bench, tmp_p
     os.utime(tmp_path / relative, (two_hours_ago, two_hours_ago))
     assert store_photo(tmp_path, "ac" * 32, data) == relative  # the bytes are not written again,
     assert (tmp_path / relative).stat().st_mtime > time.time() - 60  # but a sweep now sees a young file
+
+
+def test_an_enrollment_undone_after_its_commit_takes_back_the_answer_it_committed(bench, tmp_path):
+    """The index save fails after the commit: the compensating transaction deletes the photo and
+    puts the request's Idempotency-Key back in flight, so no retry replays an answer for nothing."""
+    with mounted_tmpfs(tmp_path / "full-answer", "4m") as root:
+        identifier = open_identifier(bench, tmp_path / "data", index_path=root / "bow.faiss")
+        store = identifier.store
+        try:
+            with store.session() as session:
+                key_id = create_api_key(session, "enroll")[1].id
+            lease, ttl = timedelta(minutes=10), timedelta(hours=24)
+            assert claim(store, key_id, "undone", "a" * 64, ttl=ttl, lease=lease) == Claimed()
+            surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+            identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+            answer = InTransaction(lambda session, ids: record_answer(session, key_id, "undone", 201, {}, b"{}"),
+                                   lambda session: forget_answer(session, key_id, "undone"))
+            filler = fill(root)
+            with pytest.raises(StorageFull, match="BoW index"):
+                identifier.enroll_images(surface, [PhotoToEnroll(bench.photos[1].read_bytes(), "second.jpg")],
+                                         with_commit=answer)
+            assert count(store, ImageRecord) == 1
+            assert isinstance(claim(store, key_id, "undone", "a" * 64, ttl=ttl, lease=lease), InFlight)
+            filler.unlink()
+        finally:
+            store.dispose()
