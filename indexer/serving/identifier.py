@@ -63,7 +63,7 @@ from indexer.serving.defaults import (
     QUERY_MAX_SIDE,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
-from indexer.serving.enrollment import PhotoToEnroll, SurfaceTarget, enroll_image, enroll_images
+from indexer.serving.enrollment import InTransaction, PhotoToEnroll, SurfaceTarget, enroll_image, enroll_images
 from indexer.serving.errors import InvalidRequest
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.index_sync import IndexSync
@@ -314,10 +314,10 @@ class Identifier:
                             allow_duplicate=allow_duplicate, signatures=signatures)
 
     def enroll_images(self, surface_id: SurfaceTarget, photos: Sequence[PhotoToEnroll], *,
-                      allow_duplicate: bool = True) -> list[int]:
+                      allow_duplicate: bool = True, with_commit: InTransaction | None = None) -> list[int]:
         """Enroll several photos in one transaction, all or none; their ids (`enrollment.enroll_images`)."""
         return enroll_images(self.sync, self.maker, surface_id, photos, gv_alpha=self.gv_alpha,
-                             allow_duplicate=allow_duplicate)
+                             allow_duplicate=allow_duplicate, with_commit=with_commit)
 
     def delete_images(self, image_ids: Iterable[int]) -> int:
         return delete_images(self.sync, image_ids)
@@ -582,11 +582,13 @@ class Identifier:
 def open_identifier(store: Store, descriptor: str = "auto", precision: str = "int8",
                     weights_dir: Path | None = None, *, gv_alpha: int = GV_ALPHA, gv_rho: float = GV_RHO,
                     query_max_side: int | None = QUERY_MAX_SIDE,
-                    similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER) -> Identifier:
+                    similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
+                    companion_plan: CompanionPlan = COMPANION_PLAN) -> Identifier:
     """`Identifier.open` with the backends of `resolve_descriptors` (``auto``: the served default)
-    and the given GV α, ρ, similarity check and query working size — what the `barkid index` and
-    `barkid calibrate` steps open, so that they score as the service they serve does."""
+    and the given GV α, ρ, similarity check, query working size and companion plan — what the
+    `barkid index` and `barkid calibrate` steps open, so that they score as the service they serve
+    does."""
     backend, companion = resolve_descriptors(descriptor, precision, weights_dir)
     return Identifier.open(store, backend=backend, companion=companion, gv_alpha=gv_alpha, gv_rho=gv_rho,
                            query_max_side=query_max_side, similarity_tolerance=similarity_tolerance,
-                           prefilter=prefilter)
+                           prefilter=prefilter, companion_plan=companion_plan)

@@ -13,19 +13,21 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
 from sqlalchemy import func, select
 from sqlalchemy.exc import OperationalError
 
+from indexer.core.files import sha256_bytes
 from indexer.core.imageio import ImageError, read_image
 from indexer.core.signatures import compute_signature, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.demo import demo_signature_conf
 from indexer.pipeline.photos import crop_synth_dataset
 from indexer.serving.catalogue_edits import get_or_create_surface, get_or_create_tree, new_surface_label
-from indexer.serving.enrollment import NewSurface
+from indexer.serving.enrollment import InTransaction, NewSurface, PhotoToEnroll
 from indexer.serving.errors import AlreadyExists, StorageFull
 from indexer.serving.housekeeping import remove_empty_surfaces, sweep
 from indexer.serving.identifier import Identifier
@@ -33,7 +35,10 @@ from indexer.serving.photo_files import store_photo, sweep_orphans
 from indexer.serving.storage_full import is_storage_full
 from indexer.serving.vocabularies import save_vocabulary
 from indexer.store.database import Store
+from indexer.store.idempotency import Claimed, InFlight, claim, forget_answer, record_answer
+from indexer.store.keys import create_api_key
 from indexer.store.schema import EnrollmentItem, EnrollmentJob, ImageRecord, Surface, Tree
+from models.files import TEMPORARY_NAME, pid_namespace, stray_temporaries, temporary_path, write_durable
 from tests.support.tmpfs import fill, mounted_tmpfs
 
 
@@ -60,8 +65,9 @@ def bench(synth_small, tmp_path_factory) -> Bench:
     return Bench(root, photos, vocabulary, conf, backend)
 
 
-def open_identifier(bench: Bench, data_dir: Path, index_path: Path | None = None) -> Identifier:
-    store = Store(f"sqlite:///{data_dir / 'barkid.sqlite'}", data_dir)
+def open_identifier(bench: Bench, data_dir: Path, index_path: Path | None = None,
+                    database_url: str | None = None) -> Identifier:
+    store = Store(database_url or f"sqlite:///{data_dir / 'barkid.sqlite'}", data_dir)
     save_vocabulary(store, bench.vocabulary, signature_conf=bench.conf)
     return Identifier.open(store, backend=bench.backend, index_path=index_path)
 
@@ -162,6 +168,26 @@ def test_a_new_surface_is_committed_with_its_first_photo(identifier, bench):
     assert count(store, Surface) == 2 and count(store, Tree) == 2
 
 
+def test_a_failed_enrollment_removes_only_the_photo_files_it_created(bench, database_url, tmp_path):
+    """Photos are content-addressed: the file of a photo already there may be another process's
+    write of the same bytes, whose commit is still to come."""
+    identifier = open_identifier(bench, tmp_path / "data", database_url=database_url)
+    store = identifier.store
+    try:
+        surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+        theirs, mine = bench.photos[0].read_bytes(), bench.photos[1].read_bytes()
+        their_file = store.data_dir / store_photo(store.data_dir, sha256_bytes(theirs), theirs)
+        photos = [PhotoToEnroll(theirs, "theirs.jpg"), PhotoToEnroll(mine, "mine.jpg"),
+                  PhotoToEnroll(b"not a photo", "bad.jpg")]
+        with pytest.raises(ImageError):
+            identifier.enroll_images(surface, photos)
+        assert their_file.exists()  # left to the graced sweep
+        assert photo_files(store.data_dir) == {their_file.relative_to(store.data_dir).as_posix()}
+        assert count(store, ImageRecord) == 0
+    finally:
+        store.dispose()
+
+
 # ---------------------------------------------------------------------------------- start-up sweep
 
 
@@ -178,11 +204,12 @@ def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifi
     os.utime(orphan, (two_hours_ago, two_hours_ago))
     young = store.data_dir / "images" / "ab" / ("ab" * 31 + "cd.jpg")  # written, its row not committed yet
     young.write_bytes(b"\xff\xd8\xff in progress")
-    stray = store.data_dir / "images" / "ab" / f".{orphan.name}.{dead_pid()}-0badc0de.tmp"
+    here = pid_namespace()
+    stray = store.data_dir / "images" / "ab" / f".{orphan.name}.{dead_pid()}-{here}-0badc0de.tmp"
     stray.write_bytes(b"half a photo")
-    stray_index = store.index_path.with_name(f".{store.index_path.name}.{dead_pid()}-12345678.tmp")
+    stray_index = store.index_path.with_name(f".{store.index_path.name}.{dead_pid()}-{here}-12345678.tmp")
     stray_index.write_bytes(b"half an index")
-    in_progress = store.data_dir / "images" / "ab" / f".{orphan.name}.{os.getpid()}-feedf00d.tmp"
+    in_progress = store.data_dir / "images" / "ab" / f".{orphan.name}.{os.getpid()}-{here}-feedf00d.tmp"
     in_progress.write_bytes(b"a write of a live process")
 
     counts = sweep(store, grace_s=3600)
@@ -193,6 +220,25 @@ def test_the_sweep_removes_orphan_photo_files_and_stray_temporary_files(identifi
     assert young.exists()  # younger than the grace age: perhaps another process's photo in progress
     assert (store.data_dir / referenced).exists()
     assert identifier.sync.index.ids() == {image_id}
+
+
+def test_a_temporary_file_of_another_pid_namespace_is_judged_by_its_age_not_its_pid(tmp_path):
+    """Replicas in containers share the data volume with pids of their own: a pid that is dead
+    here may be another container's writer at work."""
+    folder = tmp_path / "images" / "ab"
+    folder.mkdir(parents=True)
+    elsewhere = "0" * 8 if pid_namespace() != "0" * 8 else "f" * 8
+    at_work = folder / f".{'ab' * 32}.jpg.{dead_pid()}-{elsewhere}-0badc0de.tmp"  # young, pid dead here
+    unnamed = folder / f".{'ab' * 31}cd.jpg.{dead_pid()}-feedf00d.tmp"  # no namespace in the name, young
+    abandoned = folder / f".{'ab' * 30}ef.jpg.{os.getpid()}-{elsewhere}-12345678.tmp"  # a pid alive here
+    for path in (at_work, unnamed, abandoned):
+        path.write_bytes(b"part of a photo")
+    two_hours_ago = time.time() - 7200
+    os.utime(abandoned, (two_hours_ago, two_hours_ago))
+
+    assert stray_temporaries(tmp_path, grace_s=3600) == [abandoned]
+    write_durable(folder / "done.jpg", b"\xff\xd8\xff")  # its own temporary name names this namespace
+    assert TEMPORARY_NAME.match(temporary_path(folder / "x.jpg").name)["namespace"] == pid_namespace()
 
 
 def test_an_empty_surface_left_by_a_crash_is_removed_and_its_label_reused(identifier, bench):
@@ -321,3 +367,29 @@ def test_writing_a_photo_whose_file_is_already_there_renews_its_age(bench, tmp_p
     os.utime(tmp_path / relative, (two_hours_ago, two_hours_ago))
     assert store_photo(tmp_path, "ac" * 32, data) == relative  # the bytes are not written again,
     assert (tmp_path / relative).stat().st_mtime > time.time() - 60  # but a sweep now sees a young file
+
+
+def test_an_enrollment_undone_after_its_commit_takes_back_the_answer_it_committed(bench, tmp_path):
+    """The index save fails after the commit: the compensating transaction deletes the photo and
+    puts the request's Idempotency-Key back in flight, so no retry replays an answer for nothing."""
+    with mounted_tmpfs(tmp_path / "full-answer", "4m") as root:
+        identifier = open_identifier(bench, tmp_path / "data", index_path=root / "bow.faiss")
+        store = identifier.store
+        try:
+            with store.session() as session:
+                key_id = create_api_key(session, "enroll")[1].id
+            lease, ttl = timedelta(minutes=10), timedelta(hours=24)
+            assert claim(store, key_id, "undone", "a" * 64, ttl=ttl, lease=lease) == Claimed()
+            surface = new_surface(store, "EL-tree-1", "EL-tree-1_frame-1")
+            identifier.enroll_image(surface, bench.photos[0].read_bytes(), bench.photos[0].name)
+            answer = InTransaction(lambda session, ids: record_answer(session, key_id, "undone", 201, {}, b"{}"),
+                                   lambda session: forget_answer(session, key_id, "undone"))
+            filler = fill(root)
+            with pytest.raises(StorageFull, match="BoW index"):
+                identifier.enroll_images(surface, [PhotoToEnroll(bench.photos[1].read_bytes(), "second.jpg")],
+                                         with_commit=answer)
+            assert count(store, ImageRecord) == 1
+            assert isinstance(claim(store, key_id, "undone", "a" * 64, ttl=ttl, lease=lease), InFlight)
+            filler.unlink()
+        finally:
+            store.dispose()
