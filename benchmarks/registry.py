@@ -86,6 +86,7 @@ from indexer.pipeline.registry_gallery import (  # noqa: E402
     surface_entry,
     surface_name,
 )
+from indexer.pipeline.selection import portable_text  # noqa: E402
 from indexer.serving.backends import resolve_descriptors  # noqa: E402
 from indexer.serving.errors import NotReady  # noqa: E402
 from indexer.serving.identifier import Identifier, StageTimer  # noqa: E402
@@ -345,7 +346,7 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
                             "true_accept_rate": calibration.true_accept_rate},
             "threshold_sources": sources,
             "votes": identifier.status()["votes"], "misses": decided["misses"], "machine": machine(),
-            "gallery_seed": plan.seed, "command": " ".join(sys.argv),
+            "gallery_seed": plan.seed, "command": portable_text(" ".join(sys.argv)),
         })
     store.dispose()
     return results
