@@ -9,7 +9,7 @@ from app.deps import ServiceDep
 from app.schemas import Health, Readiness
 from indexer.serving.backends import served_selection
 from indexer.serving.model_switch import served_model, upgrade_record, upgrade_summary
-from indexer.serving.status import check_database, fusion_cost_status
+from indexer.serving.status import check_database, fusion_cost_status, registry_status
 
 router = APIRouter(tags=["operations"])
 
@@ -30,7 +30,10 @@ def readyz(service: ServiceDep) -> JSONResponse:
     other processes' writes (generations, photos, ms).
     `status` names the served `descriptor` and, in `selection`, why it is served; `fusion_cost` what
     the selection record measured of a served fusion's identify time against SIFT's (`ratio`,
-    `budget_ratio`, `within_budget`; null when none is served or measured); `model_upgrade`
+    `budget_ratio`, `within_budget`; null when none is served or measured); `registry` what it
+    measured of the served descriptor at the largest registry gallery measured beside SIFT
+    (`photos`, `right` and `sift_right`, `p50_ms` against `time_budget_ms`, `within_budget`,
+    `target_size_measured`, `targets_met`, `says`; null when not measured); `model_upgrade`
     the last model upgrade's state (status, target, `done` of `photos`, threshold, error) or null."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
@@ -57,6 +60,7 @@ def readyz(service: ServiceDep) -> JSONResponse:
                                    if served_model(service.store) is None else
                                    f"{spec['descriptor']} switched to by a model upgrade")
             status["fusion_cost"] = fusion_cost_status(status["descriptor"], spec.get("weights_dir"))
+            status["registry"] = registry_status(status["descriptor"], spec.get("weights_dir"))
             status["model_upgrade"] = upgrade_summary(upgrade_record(service.store))
             consistent = (status["index_generation"] == status["database_generation"]
                           and status["indexed_images"] == status["images"] - status["stale_images"])

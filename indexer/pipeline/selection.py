@@ -19,11 +19,14 @@ a condition asks (`--min-share`, 0 by default: any lead), and the choice that
 path it holds is relative to the repository or written `$BARKID_DATA_ROOT/...`, never one
 machine's absolute path.
 
-`--registry` adds what a registry needs (`benchmarks/registry.py` results: look-alike bark,
-another light, the served pre-filter): per descriptor its right-tree rate and p50 at the
-largest gallery measured for SIFT and every candidate, and the time budget; `auto` then also
-rules out a candidate that finds the right tree less often than SIFT there, or is over the budget
-while SIFT is not (`backends.registry_verdict`). `--fusion-cost` adds the fusion's cost
+`--registry` adds what a registry needs (`benchmarks/registry.py` results, one per gallery size and
+descriptor: look-alike bark, another light, the served pre-filter): per size and descriptor
+its right-tree rate, never-enrolled novel rate, recall@200, p50 and p95; the registry targets
+(`REGISTRY_TARGETS`, the p50's is the time budget) and whether each is met at the largest size
+measured, which says when it is smaller than the target's. `auto` then also rules out a
+candidate that finds the right tree less often than SIFT at the largest gallery measured beside
+it, or is over the budget while SIFT is not, and states its p50 against the budget
+(`backends.registry_verdict`). `--fusion-cost` adds the fusion's cost
 (`benchmarks/fusion_cost.py --out` result: its identify time as a ratio to SIFT's in one run,
 against the `--budget-ratio`, and both p50s), which the choice states (`backends.cost_verdict`).
 `--update` adds them to an existing record.
@@ -64,6 +67,11 @@ DEFAULT_OUT = SHIPPED_WEIGHTS_DIR / "selection.json"
 # both descriptors' GV counts, what the service scored before the check (docs/decisions/served-fusion.md).
 SERVED_FUSION_SCORING = "union_gv"
 SERVED_FUSION_SCORING_WITHOUT_CHECK = "sum_gv"
+# What a registry needs (the registry targets: 10⁵ photos of look-alike bark, queried under another
+# light than enrolled, the served descriptor, 2 cores); the p50 target is the time budget.
+REGISTRY_TARGETS = {"photos": 100_000, "right": 0.95, "novel": 0.99, "recall200": 0.98, "p50_ms": DEFAULT_TIME_BUDGET_MS,
+                    "p95_ms": 800.0}
+_AT_MOST = ("p50_ms", "p95_ms")  # targets that are ceilings; the others are floors
 
 
 class SelectionError(ValueError):
@@ -181,8 +189,9 @@ def rule_text(registry: bool, cost: bool = False) -> str:
             f"condition of {list(SELECTION_CONDITIONS)} and of {list(OPTIONAL_CONDITIONS)} where measured; of "
             f"several, the largest smallest share; otherwise {sift}")
     if registry:
-        text += (f"; at registry size it must also find the right tree at least as often as {sift} and answer "
-                 f"within the time budget whenever {sift} does")
+        text += (f"; at the largest registry gallery measured beside {sift} (same gallery, served pre-filter) it must "
+                 f"also find the right tree at least as often as {sift} and answer within the time budget whenever "
+                 f"{sift} does, and its p50 there is stated against the time budget")
     if cost:
         text += (f"; a fusion's p50 must be within the time budget whenever {sift}'s is, and its cost as a ratio "
                  f"to {sift}'s identify time is stated against the budget ratio")
@@ -235,34 +244,82 @@ def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: s
     return record
 
 
-def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET_MS) -> dict[str, Any]:
-    """The registry section from `benchmarks/registry.py` results: the largest gallery where SIFT
-    and at least one other descriptor were measured under the served pre-filter."""
+def _registry_row(path: Path) -> tuple[str, int, Any, dict[str, Any]]:
+    """(descriptor, photos, gallery seed, row) of one `benchmarks/registry.py` result; row None for
+    another pre-filter than the served one."""
     from indexer.serving.defaults import PREFILTER
 
-    rows: dict[int, dict[str, dict[str, Any]]] = {}
+    try:
+        result = json.loads(Path(path).read_text())
+        name = str(result.get("served_descriptor") or result["descriptor"])
+        photos, seed = int(result["photos"]), result.get("gallery_seed")
+        if result["prefilter"] != PREFILTER:
+            return name, photos, seed, None
+        row = {"right": float(result["right"]), "novel": float(result["novel"]),
+               "recall200": float(result["recall200"]), "p50_ms": float(result["p50_ms"]),
+               "p95_ms": float(result["p95_ms"]), "rss_mb": result.get("rss_mb"),
+               "ambiguous": result.get("ambiguous"), "prefilter": result["prefilter"],
+               "test_queries": int(result["test_queries"]), "novel_queries": int(result["novel_queries"]),
+               "cpu": (result.get("machine") or {}).get("cpu"), "result": portable_path(path),
+               "command": portable_text(str(result.get("command") or ""))}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise SelectionError(f"{path}: not a registry result ({error})") from error
+    if name == "auto":
+        raise SelectionError(f"{path}: measured `auto` without naming what it served (served_descriptor)")
+    return name, photos, seed, row
+
+
+def registry_targets_met(row: dict[str, Any], photos: int, targets: dict[str, Any]) -> dict[str, Any]:
+    """Each registry target against `row`, measured among `photos` photos: {"photos", figure:
+    {"value", "target", "met"}, "all_met", "target_size_measured", "says"}; a target is met only
+    at the size measured, which says so plainly when it is smaller than the target's."""
+    met: dict[str, Any] = {"photos": photos}
+    for figure, target in targets.items():
+        if figure == "photos":
+            continue
+        value = float(row[figure])
+        met[figure] = {"value": value, "target": target,
+                       "met": value <= target if figure in _AT_MOST else value >= target}
+    met["all_met"] = all(v["met"] for v in met.values() if isinstance(v, dict))
+    met["target_size_measured"] = photos >= int(targets["photos"])
+    size = "" if met["target_size_measured"] else f"; {int(targets['photos'])} photos were not measured"
+    met["says"] = f"at {photos} photos{size}: " + ", ".join(
+        f"{figure} {v['value']:g} {'≤' if figure in _AT_MOST else '≥'} {v['target']:g} {'met' if v['met'] else 'not met'}"
+        for figure, v in met.items() if isinstance(v, dict))
+    return met
+
+
+def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET_MS) -> dict[str, Any]:
+    """The registry section from `benchmarks/registry.py` results (one per size and descriptor):
+    per gallery size and descriptor the served pre-filter's figures; the largest gallery where
+    SIFT and another descriptor were measured (`photos`); the registry
+    targets and, per descriptor at the largest size it was measured beside SIFT, which are met.
+    Raises SelectionError for an unreadable result, two results of one descriptor and size, or
+    one size measured on galleries of different seeds."""
+    from indexer.serving.defaults import PREFILTER
+
+    sizes: dict[int, dict[str, dict[str, Any]]] = {}
+    seeds: dict[int, set] = {}
     for path in paths:
-        try:
-            result = json.loads(Path(path).read_text())
-            name = str(result.get("served_descriptor") or result["descriptor"])
-            if result["prefilter"] != PREFILTER:
-                continue
-            row = {"right": float(result["right"]), "novel": float(result["novel"]),
-                   "recall200": float(result["recall200"]), "p50_ms": float(result["p50_ms"]),
-                   "p95_ms": float(result["p95_ms"]), "prefilter": result["prefilter"],
-                   "test_queries": int(result["test_queries"]), "novel_queries": int(result["novel_queries"]),
-                   "cpu": (result.get("machine") or {}).get("cpu"), "result": portable_path(path)}
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            raise SelectionError(f"{path}: not a registry result ({error})") from error
-        if name == "auto":
-            raise SelectionError(f"{path}: measured `auto` without naming what it served (served_descriptor)")
-        rows.setdefault(int(result["photos"]), {})[name] = row
-    sizes = [n for n, by_name in rows.items() if BASELINE_DESCRIPTOR in by_name and len(by_name) > 1]
-    if not sizes:
+        name, photos, seed, row = _registry_row(path)
+        if row is None:
+            continue
+        if name in sizes.get(photos, {}):
+            raise SelectionError(f"{path}: a second {PREFILTER} result of {name} at {photos} photos")
+        sizes.setdefault(photos, {})[name] = row
+        seeds.setdefault(photos, set()).add(seed)
+    for photos, seen in seeds.items():
+        if len(seen) > 1:
+            raise SelectionError(f"the results at {photos} photos come from galleries of different seeds {sorted(map(str, seen))}")
+    judged = [n for n, by_name in sizes.items() if BASELINE_DESCRIPTOR in by_name and len(by_name) > 1]
+    if not judged:
         raise SelectionError(f"no gallery size with {BASELINE_DESCRIPTOR} and another descriptor under {PREFILTER}")
-    photos = max(sizes)
+    targets = {**REGISTRY_TARGETS, "p50_ms": float(time_budget_ms)}
+    largest = {name: max(n for n in judged if name in sizes[n]) for n in judged for name in sizes[n]}
+    photos = max(judged)
     return {"photos": photos, "time_budget_ms": float(time_budget_ms), "prefilter": PREFILTER,
-            "descriptors": rows[photos]}
+            "gallery_seed": seeds[photos].pop(), "sizes": {str(n): sizes[n] for n in sorted(sizes)}, "targets": targets,
+            "targets_met": {name: registry_targets_met(sizes[n][name], n, targets) for name, n in sorted(largest.items())}}
 
 
 def with_registry(record: dict[str, Any], registry: dict[str, Any]) -> dict[str, Any]:
@@ -404,8 +461,12 @@ def _print_record(record: dict[str, Any]) -> None:
                   f"closes {share:.0%} of sift's error")
     registry = record.get("registry")
     if registry:
-        for name, row in registry["descriptors"].items():
-            print(f"{name:<16} registry {registry['photos']:>7} photos  right {row['right']:.3f}  p50 {row['p50_ms']:.0f} ms")
+        for photos, rows in (registry.get("sizes") or {}).items():
+            for name, row in rows.items():
+                print(f"{name:<16} registry {photos:>7} photos  right {row['right']:.3f}  novel {row['novel']:.3f}  "
+                      f"recall@200 {row['recall200']:.3f}  p50 {row['p50_ms']:.0f} ms  p95 {row['p95_ms']:.0f} ms")
+        for name, met in registry.get("targets_met", {}).items():
+            print(f"{name:<16} registry targets {met['says']}")
     cost = record.get("cost")
     if cost:
         print(f"{cost['descriptor']:<16} cost {cost['ratio']:.2f}× sift (budget {cost['budget_ratio']:.2f}×), "

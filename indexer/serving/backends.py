@@ -70,34 +70,77 @@ def judged_conditions(record: dict[str, Any]) -> tuple[str, ...]:
     return SELECTION_CONDITIONS + tuple(c for c in OPTIONAL_CONDITIONS if c in measured)
 
 
-def registry_verdict(record: dict[str, Any], name: str) -> str | None:
-    """Why the record's registry section rules `name` out, None when it does not (or there is no
-    section: a record from before registry-size measurements). At the registry size it names
-    (`benchmarks/registry.py` results), `name` must find the right tree at least as often as
-    SIFT, and answer within the time budget (p50) whenever SIFT does.
-
-    record["registry"]: {"photos": int, "time_budget_ms": float, "descriptors": {name: {"right":
-    float, "p50_ms": float, ...}}}."""
-    registry = record.get("registry")
+def registry_figures(record: dict[str, Any], name: str) -> dict[str, Any] | None:
+    """What the record's registry section (`barkid select --registry`) measured of `name` at the
+    largest gallery where SIFT was measured beside it (one gallery, the served pre-filter), None
+    when there is no section or no such gallery. {"descriptor", "photos", "right", "sift_right",
+    "p50_ms", "sift_p50_ms", "time_budget_ms", "within_budget", "target_photos",
+    "target_size_measured"}; `name` may be SIFT itself."""
+    registry = record.get("registry") if isinstance(record, dict) else None
     if not isinstance(registry, dict):
         return None
-    rows = registry.get("descriptors") if isinstance(registry.get("descriptors"), dict) else {}
-    photos, budget = registry.get("photos"), float(registry.get("time_budget_ms") or DEFAULT_TIME_BUDGET_MS)
-    ours, theirs = rows.get(name), rows.get(BASELINE_DESCRIPTOR)
-    if not isinstance(ours, dict) or not isinstance(theirs, dict):
-        return f"{name} was not measured beside {BASELINE_DESCRIPTOR} at registry size"
-    try:
-        right, sift_right = float(ours["right"]), float(theirs["right"])
-        p50, sift_p50 = float(ours["p50_ms"]), float(theirs["p50_ms"])
-    except (KeyError, TypeError, ValueError):
-        return f"{name} has no right-tree rate and p50 beside {BASELINE_DESCRIPTOR}'s at registry size"
-    if right < sift_right:
-        return (f"{name} finds the right tree less often than {BASELINE_DESCRIPTOR} among {photos} photos "
-                f"({right:.3f} vs {sift_right:.3f})")
-    if p50 > budget >= sift_p50:
-        return (f"{name} is over the {budget:.0f} ms time budget among {photos} photos "
-                f"(p50 {p50:.0f} ms; {BASELINE_DESCRIPTOR} {sift_p50:.0f} ms)")
-    return None
+    sizes = registry.get("sizes")
+    if not isinstance(sizes, dict):  # a section of one size only
+        sizes = {str(registry.get("photos")): registry.get("descriptors")}
+    both = []
+    for photos, rows in sizes.items():
+        if not isinstance(rows, dict) or not isinstance(rows.get(name), dict):
+            continue
+        if not isinstance(rows.get(BASELINE_DESCRIPTOR), dict):
+            continue
+        try:
+            both.append((int(photos), float(rows[name]["right"]), float(rows[BASELINE_DESCRIPTOR]["right"]),
+                         float(rows[name]["p50_ms"]), float(rows[BASELINE_DESCRIPTOR]["p50_ms"])))
+        except (KeyError, TypeError, ValueError):
+            continue
+    if not both:
+        return None
+    photos, right, sift_right, p50, sift_p50 = max(both)
+    budget = float(registry.get("time_budget_ms") or DEFAULT_TIME_BUDGET_MS)
+    targets = registry.get("targets") if isinstance(registry.get("targets"), dict) else {}
+    target_photos = targets.get("photos")
+    return {"descriptor": name, "photos": photos, "right": right, "sift_right": sift_right, "p50_ms": p50,
+            "sift_p50_ms": sift_p50, "time_budget_ms": budget, "within_budget": p50 <= budget,
+            "target_photos": target_photos,
+            "target_size_measured": None if target_photos is None else photos >= int(target_photos)}
+
+
+def registry_words(figures: dict[str, Any]) -> str:
+    """`registry_figures` in words (what auto's reason and /readyz say)."""
+    name, sift = figures["descriptor"], BASELINE_DESCRIPTOR
+    beside = "" if name == sift else f" ({sift} {figures['sift_right']:.3f})"
+    words = "within" if figures["within_budget"] else "over"
+    text = (f"among {figures['photos']} registry photos {name} finds the right tree for {figures['right']:.3f} of "
+            f"queries under another light{beside}, p50 {figures['p50_ms']:.0f} ms, {words} the "
+            f"{figures['time_budget_ms']:.0f} ms time budget")
+    if figures.get("target_size_measured") is False:
+        text += f" ({figures['target_photos']} photos not measured)"
+    return text
+
+
+def registry_verdict(record: dict[str, Any], name: str) -> tuple[str | None, str | None]:
+    """(why the record's registry section rules `name` out or None, what it says of `name` there
+    or None when there is no section: a record from before registry-size measurements). At the
+    largest gallery measured beside SIFT (`registry_figures`), `name` must find the right tree at
+    least as often as SIFT, and answer within the time budget (p50) whenever SIFT does; its p50 is
+    stated against the budget either way.
+
+    record["registry"]: {"photos", "time_budget_ms", "targets", "sizes": {photos: {name: {"right":
+    float, "p50_ms": float, ...}}}} (`indexer.pipeline.selection.read_registry`)."""
+    if not isinstance(record.get("registry"), dict):
+        return None, None
+    figures = registry_figures(record, name)
+    if figures is None:
+        return f"{name} was not measured beside {BASELINE_DESCRIPTOR} at registry size", None
+    photos, sift = figures["photos"], BASELINE_DESCRIPTOR
+    if figures["right"] < figures["sift_right"]:
+        return (f"{name} finds the right tree less often than {sift} among {photos} registry photos "
+                f"({figures['right']:.3f} vs {figures['sift_right']:.3f}; p50 {figures['p50_ms']:.0f} ms against the "
+                f"{figures['time_budget_ms']:.0f} ms time budget)"), None
+    if not figures["within_budget"] and figures["sift_p50_ms"] <= figures["time_budget_ms"]:
+        return (f"{name} is over the {figures['time_budget_ms']:.0f} ms time budget among {photos} registry photos "
+                f"(p50 {figures['p50_ms']:.0f} ms; {sift} {figures['sift_p50_ms']:.0f} ms)"), None
+    return None, registry_words(figures)
 
 
 def cost_verdict(record: dict[str, Any], name: str) -> tuple[str | None, str | None]:
@@ -164,26 +207,30 @@ def auto_choice(record: dict[str, Any] | None) -> DescriptorChoice:
         return DescriptorChoice(BASELINE_DESCRIPTOR, f"the selection record lists no candidate: {BASELINE_DESCRIPTOR}")
     conditions = judged_conditions(record)
     minimum = record.get("min_share_of_error") if isinstance(record.get("min_share_of_error"), dict) else {}
-    leaders: list[tuple[float, str, str | None, dict[str, float], str | None]] = []
+    leaders: list[tuple[float, str, str | None, dict[str, float], list[str]]] = []
     failures: list[str] = []
     for name in sorted(candidates):
         entry = candidates[name] if isinstance(candidates[name], dict) else {}
         shares, failure = _shares(name, entry, conditions, minimum)
-        ruled_out, cost = (None, None) if shares is None else cost_verdict(record, name)
-        failure = failure or (registry_verdict(record, name) if shares is not None else None) or ruled_out
+        said: list[str] = []
+        if shares is not None:
+            out_at_size, at_size = registry_verdict(record, name)
+            ruled_out, cost = cost_verdict(record, name)
+            failure = out_at_size or ruled_out
+            said = [words for words in (at_size, cost) if words]
         if failure is not None:
             failures.append(failure)
             continue
-        leaders.append((min(shares.values()), name, entry.get("model_id"), shares, cost))
+        leaders.append((min(shares.values()), name, entry.get("model_id"), shares, said))
     if not leaders:
-        return DescriptorChoice(BASELINE_DESCRIPTOR, "; ".join(failures))
-    least, name, model_id, shares, cost = max(leaders, key=lambda t: (t[0], t[1]))
+        sift_at_size = registry_figures(record, BASELINE_DESCRIPTOR)
+        return DescriptorChoice(BASELINE_DESCRIPTOR, "; ".join(
+            failures + ([] if sift_at_size is None else [f"{BASELINE_DESCRIPTOR}: {registry_words(sift_at_size)}"])))
+    least, name, model_id, shares, said = max(leaders, key=lambda t: (t[0], t[1]))
     closed = ", ".join(f"{condition.replace('held_out_', 'held-out ')} {share:.0%}" for condition, share in shares.items())
-    at_size = "" if not isinstance(record.get("registry"), dict) else (
-        f", and holds among {record['registry'].get('photos')} registry photos")
     return DescriptorChoice(name, f"{name} leads sift under every selection condition, closing this share of "
-                                  f"sift's remaining error: {closed} (smallest {least:.0%}){at_size}"
-                                  + (f"; {cost}" if cost else ""), model_id)
+                                  f"sift's remaining error: {closed} (smallest {least:.0%})"
+                                  + "".join(f"; {words}" for words in said), model_id)
 
 
 def load_selection(weights_dir: Path | None = None) -> dict[str, Any] | None:

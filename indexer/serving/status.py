@@ -8,7 +8,7 @@ from typing import Any, TypedDict
 
 from sqlalchemy import func, select, text
 
-from indexer.serving.backends import DEFAULT_BUDGET_RATIO, load_selection
+from indexer.serving.backends import DEFAULT_BUDGET_RATIO, load_selection, registry_figures, registry_words
 from indexer.serving.recalibration_jobs import ACTIVE, last_finished, latest_recalibration
 from indexer.serving.thresholds import calibration_staleness
 from indexer.store.database import Store
@@ -119,6 +119,22 @@ def fusion_cost_status(descriptor: str, weights_dir: Path | str | None = None) -
         return None
     return {"ratio": ratio, "budget_ratio": budget, "within_budget": ratio <= budget,
             **{k: cost.get(k) for k in ("sift_p50_ms", "served_p50_ms", "plan", "cpu", "result")}}
+
+
+def registry_status(descriptor: str, weights_dir: Path | str | None = None) -> dict[str, Any] | None:
+    """For /readyz: what the selection record of `weights_dir` measured of `descriptor` at
+    registry size (`barkid select --registry`) — `backends.registry_figures` (photos, right tree
+    and SIFT's, p50 and SIFT's, the time budget and whether the p50 is within it, whether the
+    target's gallery size was measured), `says` in words and `targets_met` (each registry target
+    at the size measured) — or None when the record holds no registry figure of it."""
+    record = load_selection(None if weights_dir is None else Path(weights_dir)) or {}
+    figures = registry_figures(record, descriptor)
+    if figures is None:
+        return None
+    met = (record["registry"].get("targets_met") or {}).get(descriptor)
+    return {**figures, "says": registry_words(figures), "targets_met": met if isinstance(met, dict) else None}
+
+
 def calibration_status(store: Store, images: int, threshold_source: str) -> dict:
     """What /readyz says of the calibration: its staleness and source (`calibration_staleness`),
     the last recalibration from the gallery (its state and threshold, no scores), whether one is

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from indexer.pipeline.calibrate import cli as calibrate_cli
-from indexer.serving.backends import choose_descriptor, split_descriptor
+from indexer.serving.backends import choose_descriptor, load_selection, split_descriptor
 from indexer.store.database import SETTING_THRESHOLD_INFO, Store, default_database_url
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, photos_of, split
 
@@ -48,6 +48,19 @@ def test_readiness_names_the_served_descriptor_and_why(server):
     assert status["descriptor_model"].startswith(split_descriptor(choice.descriptor)[0])  # a fusion's: SIFT's
     assert status["selection"] == choice.reason and status["selection"]
     assert status["min_margin"] > 0 and status["margin_source"] in {"default", "calibrated"}
+
+
+def test_readiness_states_the_registry_figures_of_the_served_choice_against_the_time_budget(server):
+    status = server.client().get("/readyz").json()["status"]
+    registry = load_selection()["registry"]
+    figures = status["registry"]
+    row = registry["sizes"][str(figures["photos"])][status["descriptor"]]
+    assert figures["descriptor"] == status["descriptor"] and figures["photos"] == registry["photos"]
+    assert (figures["right"], figures["p50_ms"]) == (row["right"], row["p50_ms"])
+    assert figures["within_budget"] is (row["p50_ms"] <= registry["time_budget_ms"] == figures["time_budget_ms"])
+    assert figures["target_size_measured"] is (figures["photos"] >= registry["targets"]["photos"])
+    assert figures["targets_met"] == registry["targets_met"][status["descriptor"]]
+    assert figures["says"] in status["selection"] and f"among {figures['photos']} registry photos" in figures["says"]
 
 
 def test_a_held_out_photo_of_one_tree_names_that_tree_and_is_not_ambiguous(server, keys, trees, synth_crops):

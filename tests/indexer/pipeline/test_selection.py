@@ -159,6 +159,93 @@ def test_registry_results_without_sift_at_one_size_are_refused(tmp_path, capsys)
     assert "no gallery size" in capsys.readouterr().err
 
 
+REGISTRY_RESULTS = Path(__file__).resolve().parents[3] / "docs" / "eval" / "registry"
+
+
+def _committed_registry(folder: Path, changes: dict[str, dict] | None = None) -> list[Path]:
+    """Copies of the committed `benchmarks/registry.py` results (every size, descriptor and
+    pre-filter) in `folder`; `changes`: {file name: fields to overwrite in its copy}."""
+    folder.mkdir(parents=True, exist_ok=True)
+    copies = []
+    for path in sorted(REGISTRY_RESULTS.glob("*.json")):
+        result = json.loads(path.read_text()) | (changes or {}).get(path.name, {})
+        (folder / path.name).write_text(json.dumps(result))
+        copies.append(folder / path.name)
+    return copies
+
+
+def test_the_registry_section_holds_every_size_and_descriptor_of_the_served_prefilter_and_the_targets(tmp_path,
+                                                                                                      capsys):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    results = sorted(REGISTRY_RESULTS.glob("*.json"))
+    assert select_cli(["--registry", *map(str, results), "--update", str(record)]) == 0
+    registry = json.loads(record.read_text())["registry"]
+    measured = {(r["photos"], r["served_descriptor"]): r for r in map(json.loads, map(Path.read_text, results))
+                if r["prefilter"] == "votes"}
+    assert set(registry["sizes"]) == {"1000", "10000"} and registry["photos"] == 10_000
+    for (photos, name), result in measured.items():
+        row = registry["sizes"][str(photos)][name]
+        assert [row[k] for k in ("right", "novel", "recall200", "p50_ms", "p95_ms")] == \
+            [result[k] for k in ("right", "novel", "recall200", "p50_ms", "p95_ms")]
+        assert row["prefilter"] == "votes" and row["result"].startswith("docs/eval/registry/")
+    assert registry["targets"] == {"photos": 100_000, "right": 0.95, "novel": 0.99, "recall200": 0.98,
+                                   "p50_ms": 500.0, "p95_ms": 800.0}
+    for name in ("sift", "sift+deepbark"):
+        met = registry["targets_met"][name]
+        assert met["photos"] == 10_000 and met["target_size_measured"] is False
+        assert "100000 photos were not measured" in met["says"]
+        assert met["right"] == {"value": measured[(10_000, name)]["right"], "target": 0.95,
+                                "met": measured[(10_000, name)]["right"] >= 0.95}
+    out = capsys.readouterr().out
+    assert "registry   10000 photos" in out and "100000 photos were not measured" in out
+
+
+def test_the_served_choice_states_the_registry_figures_and_the_time_budget(tmp_path):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    assert select_cli(["--registry", *map(str, sorted(REGISTRY_RESULTS.glob("*.json"))), "--update", str(record)]) == 0
+    updated = json.loads(record.read_text())
+    fused = updated["registry"]["sizes"]["10000"]["sift+deepbark"]
+    sift = updated["registry"]["sizes"]["10000"]["sift"]
+    assert fused["right"] >= sift["right"]  # the committed figures: the fusion holds at 10,000 photos
+    reason = updated["chosen"]["reason"]
+    assert updated["chosen"]["descriptor"] == "sift+deepbark"
+    assert (f"among 10000 registry photos sift+deepbark finds the right tree for {fused['right']:.3f}" in reason
+            and f"(sift {sift['right']:.3f})" in reason)
+    words = "within" if fused["p50_ms"] <= 500 else "over"
+    assert f"p50 {fused['p50_ms']:.0f} ms, {words} the 500 ms time budget (100000 photos not measured)" in reason
+
+
+def test_a_candidate_that_loses_the_right_tree_to_sift_at_the_largest_registry_size_is_not_served(tmp_path):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    sift_right = json.loads((REGISTRY_RESULTS / "10000-sift-votes.json").read_text())["right"]
+    results = _committed_registry(tmp_path / "results", {"10000-auto-votes.json": {"right": sift_right - 0.01}})
+    assert select_cli(["--registry", *map(str, results), "--update", str(record)]) == 0
+    updated = json.loads(record.read_text())
+    fused_small = updated["registry"]["sizes"]["1000"]["sift+deepbark"]
+    assert fused_small["right"] > updated["registry"]["sizes"]["1000"]["sift"]["right"]  # leads at 1,000 photos
+    chosen = updated["chosen"]
+    assert chosen["descriptor"] == "sift"
+    assert (f"sift+deepbark finds the right tree less often than sift among 10000 registry photos "
+            f"({sift_right - 0.01:.3f} vs {sift_right:.3f}; p50 1086 ms against the 500 ms time budget)") in chosen["reason"]
+    assert "sift: among 10000 registry photos sift finds the right tree" in chosen["reason"]
+    assert chosen["descriptor"] == auto_choice(updated).descriptor
+
+
+def test_registry_results_of_different_galleries_at_one_size_or_twice_the_same_run_are_refused(tmp_path, capsys):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    other = _committed_registry(tmp_path / "other", {"10000-auto-votes.json": {"gallery_seed": 1}})
+    assert select_cli(["--registry", *map(str, other), "--update", str(record)]) == 2
+    assert "galleries of different seeds" in capsys.readouterr().err
+    twice = [*_committed_registry(tmp_path / "a"), tmp_path / "a" / "10000-sift-votes.json"]
+    assert select_cli(["--registry", *map(str, twice), "--update", str(record)]) == 2
+    assert "a second votes result of sift at 10000 photos" in capsys.readouterr().err
+    assert json.loads(record.read_text()) == _leading_record()
+
+
 def _strings(value):
     if isinstance(value, str):
         yield value
@@ -175,15 +262,20 @@ def test_no_path_the_record_holds_is_absolute(service_gv_report, tmp_path, monke
     if under_data_root:
         monkeypatch.setenv("BARKID_DATA_ROOT", str(service_gv_report.parents[2]))
     target = tmp_path / "selection.json"
+    results = _committed_registry(service_gv_report.parent / "registry" if under_data_root else tmp_path / "registry")
     assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
-                       "--held-out-family", str(service_gv_report), "--out", str(target)]) == 0
+                       "--held-out-family", str(service_gv_report), "--registry", *map(str, results),
+                       "--out", str(target)]) == 0
     record = json.loads(target.read_text())
     words = [w for text in _strings(record) for w in text.split()]
     assert words and not [w for w in words if w.startswith("/") and len(w) > 1]
+    registry_paths = [row["result"] for rows in record["registry"]["sizes"].values() for row in rows.values()]
     if under_data_root:
         assert record["runs"]["standard"]["report"].startswith("$BARKID_DATA_ROOT/")
+        assert registry_paths and all(p.startswith("$BARKID_DATA_ROOT/") for p in registry_paths)
     else:
         assert record["runs"]["standard"]["report"] == ".../report.json"
+        assert registry_paths and all(p.startswith(".../") and p.endswith("-votes.json") for p in registry_paths)
 
 
 def test_each_condition_states_the_share_of_sift_s_remaining_error_closed(service_gv_report, tmp_path, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -20,7 +21,7 @@ from indexer.serving.backends import (
     share_of_error,
     split_descriptor,
 )
-from indexer.serving.status import fusion_cost_status
+from indexer.serving.status import fusion_cost_status, registry_status
 
 
 def record_of(maps: dict[str, dict[str, tuple[float, float]]], model_ids: dict[str, str] | None = None) -> dict:
@@ -198,3 +199,20 @@ def test_readiness_shows_the_record_s_cost_of_the_served_fusion(tmp_path):
     assert (cost["served_p50_ms"], cost["sift_p50_ms"]) == (480.0, 300.0)
     assert fusion_cost_status("sift", tmp_path) is None
     assert fusion_cost_status("sift+squeezebark", tmp_path) is None
+
+
+def test_readiness_shows_the_record_s_registry_figures_of_the_served_descriptor(tmp_path):
+    from indexer.pipeline.selection import read_registry
+
+    committed = Path(__file__).resolve().parents[3] / "docs" / "eval" / "registry"
+    registry = read_registry(sorted(committed.glob("*.json")))
+    (tmp_path / "selection.json").write_text(json.dumps({"registry": registry}))
+    for name in ("sift", "sift+deepbark"):
+        figures = registry_status(name, tmp_path)
+        row, sift = registry["sizes"]["10000"][name], registry["sizes"]["10000"]["sift"]
+        assert (figures["photos"], figures["right"], figures["sift_right"]) == (10_000, row["right"], sift["right"])
+        assert figures["p50_ms"] == row["p50_ms"] and figures["within_budget"] is (row["p50_ms"] <= 500.0)
+        assert figures["target_size_measured"] is False and "100000 photos not measured" in figures["says"]
+        assert figures["targets_met"]["right"]["target"] == 0.95
+    assert registry_status("sift+squeezebark", tmp_path) is None
+    assert registry_status("sift", tmp_path / "absent") is None
