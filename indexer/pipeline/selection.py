@@ -4,7 +4,8 @@
                   [--held-out-generator REPORT --generator NAME] [--min-share CONDITION=SHARE ...]
                   [--registry RESULT.json ...] [--fusion-cost RESULT.json] [--time-budget-ms 500]
                   [--budget-ratio 1.15] [--out models/weights/selection.json]
-    barkid select [--registry RESULT.json ...] [--fusion-cost RESULT.json] --update models/weights/selection.json
+    barkid select [--standard REPORT ...] [--registry RESULT.json ...] [--fusion-cost RESULT.json]
+                  --update models/weights/selection.json
 
 Each REPORT is the report.json of one `barkid eval DATA --descriptor sift,deepbark,...
 --scoring gv --gv-alpha 10 --gv-rho 0.2 [--fusion sift+deepbark]` run (the service's GV; a
@@ -29,7 +30,8 @@ it, or is over the budget while SIFT is not, and states its p50 against the budg
 (`backends.registry_verdict`). `--fusion-cost` adds the fusion's cost
 (`benchmarks/fusion_cost.py --out` result: its identify time as a ratio to SIFT's in one run,
 against the `--budget-ratio`, and both p50s), which the choice states (`backends.cost_verdict`).
-`--update` adds them to an existing record.
+`--update` adds them to an existing record, and measures again the conditions it is given reports
+of (their runs and figures replaced, the others kept; each update listed under `updated`).
 """
 
 from __future__ import annotations
@@ -244,6 +246,33 @@ def build_record(runs: dict[str, dict[str, Any]], family: str | None, command: s
     return record
 
 
+def with_conditions(record: dict[str, Any], runs: dict[str, dict[str, Any]], family: str | None,
+                    generator: str | None = None) -> dict[str, Any]:
+    """The record with the conditions of `runs` ({condition: `read_condition`}) measured again:
+    their runs and every candidate's figures there replaced, the other conditions' kept as they
+    were. Raises SelectionError when a run measured another learned model than the record's
+    candidate still holds figures of, or another similarity tolerance than the record's."""
+    fresh = build_record(runs, family, "", generator)
+    tolerance = (record.get("scoring") or {}).get("similarity_tolerance")
+    if fresh["scoring"]["similarity_tolerance"] != tolerance:
+        raise SelectionError(f"the reports were measured with --similarity-tolerance "
+                             f"{fresh['scoring']['similarity_tolerance']}, the record with {tolerance}")
+    order = {c: i for i, c in enumerate(CONDITIONS)}
+    candidates = {name: dict(entry, conditions={c: v for c, v in (entry.get("conditions") or {}).items() if c not in runs})
+                  for name, entry in (record.get("candidates") or {}).items()}
+    for name, entry in fresh["candidates"].items():
+        kept = candidates.get(name, {})
+        if kept.get("conditions") and kept.get("model_id") != entry["model_id"]:
+            raise SelectionError(f"{name}: the record measured {kept.get('model_id')}, these reports "
+                                 f"{entry['model_id']}; write a new record from every condition")
+        candidates[name] = {"model_id": entry["model_id"], "conditions": {**kept.get("conditions", {}), **entry["conditions"]}}
+    for entry in candidates.values():
+        entry["conditions"] = dict(sorted(entry["conditions"].items(), key=lambda item: order.get(item[0], len(order))))
+    merged_runs = {**(record.get("runs") or {}), **fresh["runs"]}
+    return _rechosen(dict(record, candidates=candidates,
+                          runs=dict(sorted(merged_runs.items(), key=lambda item: order.get(item[0], len(order))))))
+
+
 def _registry_row(path: Path) -> tuple[str, int, Any, dict[str, Any]]:
     """(descriptor, photos, gallery seed, row) of one `benchmarks/registry.py` result; row None for
     another pre-filter than the served one."""
@@ -421,7 +450,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--budget-ratio", type=float, default=DEFAULT_BUDGET_RATIO,
                         help=f"the most a fusion's identify time may be of SIFT's (default {DEFAULT_BUDGET_RATIO})")
     parser.add_argument("--update", type=Path, metavar="RECORD",
-                        help="add --registry / --fusion-cost to this existing record (written back in place)")
+                        help="add --registry / --fusion-cost and the condition reports given to this existing "
+                             "record, the other conditions kept (written back in place)")
     return parser
 
 
@@ -430,8 +460,8 @@ def cli(argv: list[str]) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     inputs = {c: getattr(args, c) for c in CONDITIONS if getattr(args, c) is not None}
-    if args.update is not None and (inputs or not (args.registry or args.fusion_cost)):
-        parser.error("--update takes --registry or --fusion-cost and no condition report")
+    if args.update is not None and not (inputs or args.registry or args.fusion_cost):
+        parser.error("--update takes condition reports, --registry or --fusion-cost")
     if not inputs and args.update is None:
         parser.error("name at least one report: --standard, --harsh, --held-out-family, --held-out-generator")
     conf = {"family": args.family, "generator": args.generator, "registry": args.registry,
@@ -440,9 +470,7 @@ def cli(argv: list[str]) -> int:
     try:
         conf["min_share"] = _min_shares(args.min_share)
         if args.update is not None:
-            record = _with_measurements(json.loads(args.update.read_text()), conf)
-            write_durable(args.update, (json.dumps(record, indent=1) + "\n").encode())
-            path = args.update
+            path = _update(args.update, inputs, conf)
         else:
             path = main(conf, inputs, args.out)
     except (SelectionError, OSError, ValueError) as error:
@@ -451,6 +479,31 @@ def cli(argv: list[str]) -> int:
     _print_record(json.loads(path.read_text()))
     print(f"record: {path}")
     return 0
+
+
+def _update(path: Path, inputs: dict[str, Path], conf: dict[str, Any]) -> Path:
+    """`--update RECORD`: the conditions of `inputs` measured again (`with_conditions`), then
+    conf's registry results and fusion cost; the record lists each update (date, command,
+    conditions) under `updated` and is written back in place."""
+    record = json.loads(Path(path).read_text())
+    if inputs:
+        runs = {c: read_condition(Path(inputs[c])) for c in CONDITIONS if c in inputs}
+        family = conf.get("family") or _named(record, "held_out_family")
+        record = with_conditions(record, runs, family, conf.get("generator") or _named(record, "held_out_generator"))
+    record = _with_measurements(record, conf)
+    record["updated"] = [*record.get("updated", []), {"date": datetime.now(UTC).isoformat(timespec="seconds"),
+                                                      "command": conf["command"], "conditions": sorted(inputs)}]
+    write_durable(Path(path), (json.dumps(record, indent=1) + "\n").encode())
+    return Path(path)
+
+
+def _named(record: dict[str, Any], condition: str) -> str | None:
+    """The bark a record's condition names (its family or generator), None when none."""
+    for entry in (record.get("candidates") or {}).values():
+        name = ((entry.get("conditions") or {}).get(condition) or {}).get(NAMED[condition])
+        if name:
+            return name
+    return None
 
 
 def _print_record(record: dict[str, Any]) -> None:

@@ -299,3 +299,37 @@ def test_a_minimum_share_that_is_not_a_share_of_the_error_is_refused(service_gv_
     assert select_cli(["--standard", str(service_gv_report), "--min-share", "harsh=1.5",
                        "--out", str(tmp_path / "s.json")]) == 2
     assert "a share of the error" in capsys.readouterr().err
+
+
+def test_measuring_conditions_again_replaces_their_figures_and_keeps_the_others(service_gv_report, tmp_path):
+    record = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
+                       "--held-out-family", str(service_gv_report), "--family", "blocky", "--out", str(record)]) == 0
+    before = json.loads(record.read_text())
+    kept = before["candidates"]["squeezebark"]["conditions"]["harsh"] | {"map": 0.5}
+    before["candidates"]["squeezebark"]["conditions"]["harsh"] = kept
+    record.write_text(json.dumps(before))
+    assert select_cli(["--standard", str(service_gv_report), "--held-out-generator", str(service_gv_report),
+                       "--generator", "cellular", "--update", str(record)]) == 0
+    after = json.loads(record.read_text())
+    conditions = after["candidates"]["squeezebark"]["conditions"]
+    assert list(conditions) == ["standard", "harsh", "held_out_family", "held_out_generator"]
+    assert conditions["harsh"] == kept  # not measured again: as it was
+    assert conditions["standard"] == before["candidates"]["squeezebark"]["conditions"]["standard"]  # same report
+    assert conditions["held_out_generator"]["generator"] == "cellular"
+    assert conditions["held_out_family"]["family"] == "blocky"
+    assert set(after["runs"]) == {"standard", "harsh", "held_out_family", "held_out_generator"}
+    assert after["updated"][-1]["conditions"] == ["held_out_generator", "standard"]
+    assert after["chosen"]["descriptor"] == auto_choice(after).descriptor
+
+
+def test_measuring_a_condition_again_with_another_learned_model_is_refused(service_gv_report, tmp_path, capsys):
+    record = tmp_path / "selection.json"
+    assert select_cli(["--standard", str(service_gv_report), "--harsh", str(service_gv_report),
+                       "--held-out-family", str(service_gv_report), "--out", str(record)]) == 0
+    other = json.loads(record.read_text())
+    other["candidates"]["squeezebark"]["model_id"] = "squeezebark-int8:000000000000"
+    record.write_text(json.dumps(other))
+    assert select_cli(["--harsh", str(service_gv_report), "--update", str(record)]) == 2
+    assert "write a new record from every condition" in capsys.readouterr().err
+    assert json.loads(record.read_text()) == other
