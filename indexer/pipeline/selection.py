@@ -268,6 +268,9 @@ def with_conditions(record: dict[str, Any], runs: dict[str, dict[str, Any]], fam
         candidates[name] = {"model_id": entry["model_id"], "conditions": {**kept.get("conditions", {}), **entry["conditions"]}}
     for entry in candidates.values():
         entry["conditions"] = dict(sorted(entry["conditions"].items(), key=lambda item: order.get(item[0], len(order))))
+        for row in entry["conditions"].values():  # kept rows of a record from before shares were stated
+            if "share_of_error" not in row and {"map", "sift_map"} <= set(row):
+                row["share_of_error"] = round(share_of_error(row["map"], row["sift_map"]), 4)
     merged_runs = {**(record.get("runs") or {}), **fresh["runs"]}
     return _rechosen(dict(record, candidates=candidates,
                           runs=dict(sorted(merged_runs.items(), key=lambda item: order.get(item[0], len(order))))))
