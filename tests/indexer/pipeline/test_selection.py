@@ -307,6 +307,7 @@ def test_measuring_conditions_again_replaces_their_figures_and_keeps_the_others(
                        "--held-out-family", str(service_gv_report), "--family", "blocky", "--out", str(record)]) == 0
     before = json.loads(record.read_text())
     kept = before["candidates"]["squeezebark"]["conditions"]["harsh"] | {"map": 0.5}
+    del kept["share_of_error"]  # as a record from before shares were stated holds it
     before["candidates"]["squeezebark"]["conditions"]["harsh"] = kept
     record.write_text(json.dumps(before))
     assert select_cli(["--standard", str(service_gv_report), "--held-out-generator", str(service_gv_report),
@@ -314,7 +315,8 @@ def test_measuring_conditions_again_replaces_their_figures_and_keeps_the_others(
     after = json.loads(record.read_text())
     conditions = after["candidates"]["squeezebark"]["conditions"]
     assert list(conditions) == ["standard", "harsh", "held_out_family", "held_out_generator"]
-    assert conditions["harsh"] == kept  # not measured again: as it was
+    closed = round((0.5 - kept["sift_map"]) / max(1 - kept["sift_map"], 1e-9), 4)
+    assert conditions["harsh"] == kept | {"share_of_error": closed}  # not measured again: as it was, its share stated
     assert conditions["standard"] == before["candidates"]["squeezebark"]["conditions"]["standard"]  # same report
     assert conditions["held_out_generator"]["generator"] == "cellular"
     assert conditions["held_out_family"]["family"] == "blocky"
