@@ -327,6 +327,7 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
         db = Path(store.url.removeprefix("sqlite:///"))
         results.append({
             "photos": size, "enrolled_photos": images, "descriptor": descriptor, "prefilter": prefilter,
+            "vote_space": identifier.vote_space,
             "served_descriptor": identifier.status()["descriptor"],
             **{k: decided[k] for k in ("right", "novel", "ambiguous", "right_by_condition")},
             "recall200": round(sum(t in a.candidate_trees for t, a in zip(truths, got["test"])) / tests, 4),

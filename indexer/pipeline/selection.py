@@ -291,6 +291,7 @@ def _registry_row(path: Path) -> tuple[str, int, Any, dict[str, Any]]:
                "recall200": float(result["recall200"]), "p50_ms": float(result["p50_ms"]),
                "p95_ms": float(result["p95_ms"]), "rss_mb": result.get("rss_mb"),
                "ambiguous": result.get("ambiguous"), "prefilter": result["prefilter"],
+               "vote_space": result.get("vote_space") or "raw",  # a result from before vote spaces: raw
                "test_queries": int(result["test_queries"]), "novel_queries": int(result["novel_queries"]),
                "cpu": (result.get("machine") or {}).get("cpu"), "result": portable_path(path),
                "command": portable_text(str(result.get("command") or ""))}
@@ -327,7 +328,8 @@ def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET
     SIFT and another descriptor were measured (`photos`); the registry
     targets and, per descriptor at the largest size it was measured beside SIFT, which are met.
     Raises SelectionError for an unreadable result, two results of one descriptor and size, or
-    one size measured on galleries of different seeds."""
+    one size measured on galleries of different seeds or with votes in different spaces (a result
+    without its `vote_space` voted in the raw one; the section names the judged size's)."""
     from indexer.serving.defaults import PREFILTER
 
     sizes: dict[int, dict[str, dict[str, Any]]] = {}
@@ -343,6 +345,9 @@ def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET
     for photos, seen in seeds.items():
         if len(seen) > 1:
             raise SelectionError(f"the results at {photos} photos come from galleries of different seeds {sorted(map(str, seen))}")
+        spaces = {row["vote_space"] for row in sizes[photos].values()}
+        if len(spaces) > 1:  # votes in another space find other candidates: not one comparison
+            raise SelectionError(f"the results at {photos} photos voted in different spaces {sorted(spaces)}")
     judged = [n for n, by_name in sizes.items() if BASELINE_DESCRIPTOR in by_name and len(by_name) > 1]
     if not judged:
         raise SelectionError(f"no gallery size with {BASELINE_DESCRIPTOR} and another descriptor under {PREFILTER}")
@@ -350,6 +355,7 @@ def read_registry(paths: list[Path], time_budget_ms: float = DEFAULT_TIME_BUDGET
     largest = {name: max(n for n in judged if name in sizes[n]) for n in judged for name in sizes[n]}
     photos = max(judged)
     return {"photos": photos, "time_budget_ms": float(time_budget_ms), "prefilter": PREFILTER,
+            "vote_space": next(iter({row["vote_space"] for row in sizes[photos].values()})),
             "gallery_seed": seeds[photos].pop(), "sizes": {str(n): sizes[n] for n in sorted(sizes)}, "targets": targets,
             "targets_met": {name: registry_targets_met(sizes[n][name], n, targets) for name, n in sorted(largest.items())}}
 

@@ -101,7 +101,7 @@ def registry_figures(record: dict[str, Any], name: str) -> dict[str, Any] | None
     target_photos = targets.get("photos")
     return {"descriptor": name, "photos": photos, "right": right, "sift_right": sift_right, "p50_ms": p50,
             "sift_p50_ms": sift_p50, "time_budget_ms": budget, "within_budget": p50 <= budget,
-            "target_photos": target_photos,
+            "target_photos": target_photos, "vote_space": registry.get("vote_space") or "raw",
             "target_size_measured": None if target_photos is None else photos >= int(target_photos)}
 
 
@@ -115,6 +115,8 @@ def registry_words(figures: dict[str, Any]) -> str:
             f"{figures['time_budget_ms']:.0f} ms time budget")
     if figures.get("target_size_measured") is False:
         text += f" ({figures['target_photos']} photos not measured)"
+    if figures.get("vote_space") == "raw" and name.split("+")[0] == "sift":  # SIFT's rows now vote as RootSIFT
+        text += "; measured with SIFT's votes as stored (raw-votes), not in the RootSIFT space served"
     return text
 
 

@@ -246,6 +246,18 @@ def test_registry_results_of_different_galleries_at_one_size_or_twice_the_same_r
     assert json.loads(record.read_text()) == _leading_record()
 
 
+def test_registry_results_of_one_size_whose_votes_searched_different_spaces_are_refused(tmp_path, capsys):
+    record = tmp_path / "selection.json"
+    record.write_text(json.dumps(_leading_record()))
+    mixed = _committed_registry(tmp_path / "mixed", {"10000-auto-votes.json": {"vote_space": "rootsift"}})
+    assert select_cli(["--registry", *map(str, mixed), "--update", str(record)]) == 2
+    assert "voted in different spaces ['raw', 'rootsift']" in capsys.readouterr().err
+    assert json.loads(record.read_text()) == _leading_record()
+    alike = _committed_registry(tmp_path / "alike")  # results from before vote spaces: the raw one
+    assert select_cli(["--registry", *map(str, alike), "--update", str(record)]) == 0
+    assert json.loads(record.read_text())["registry"]["vote_space"] == "raw"
+
+
 def _strings(value):
     if isinstance(value, str):
         yield value
