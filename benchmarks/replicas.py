@@ -39,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.grow_copies import build_indexes, grow  # noqa: E402
 from benchmarks.registry import machine  # noqa: E402
 from indexer.serving.index_sync import IndexSync  # noqa: E402
 from indexer.serving.prefilter import VotePrefilter  # noqa: E402
@@ -161,19 +162,29 @@ def main() -> None:
     parser.add_argument("--work", type=Path)
     parser.add_argument("--writes", type=int, default=20)
     parser.add_argument("--modes", default="log,rebuild")
+    parser.add_argument("--grow-to", type=int, default=None,
+                        help="first grow the copy to N photos with copies of its photos' rows (cost figures only)")
     parser.add_argument("--follow", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.follow is not None:
         follow(args.follow)
         return
     data = prepare(args.source, args.work)
+    if args.grow_to:
+        store = Store(data_dir=data, upgrade=False)
+        grow(store, args.grow_to)
+        model, vocabulary, k = served(store)
+        build_indexes(store, model, vocabulary, k)
+        store.dispose()
     print(json.dumps(machine()))
     results = {}
-    for seed, mode in enumerate(args.modes.split(",")):
+    for seed, mode in enumerate(m for m in args.modes.split(",") if m):
         results[mode] = result = run_mode(data, mode, args.writes, seed)
         print(f"replicas mode={mode} photos={result['photos']} writes={result['writes']} "
               f"catchup_p50_ms={result['catchup_p50_ms']:.1f} catchup_p95_ms={result['catchup_p95_ms']:.1f} "
               f"cpu_per_write_ms={result['cpu_per_write_ms']:.1f} cpu_p95_ms={result['cpu_p95_ms']:.1f}", flush=True)
+    if not results:
+        return
     (args.work / "replicas.json").write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
     if "log" in results and "rebuild" in results:
         print(f"replicas rebuild/log cpu ratio={results['rebuild']['cpu_per_write_ms'] / results['log']['cpu_per_write_ms']:.1f}")

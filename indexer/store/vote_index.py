@@ -45,6 +45,7 @@ DEFAULT_FLAT_MAX = 100_000
 DEFAULT_PQ_M = 32
 DEFAULT_NPROBE = 16
 TRAIN_VECTORS = 200_000
+TRAIN_PER_LIST = 39  # FAISS wants ≥ 39 training points a list
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
 EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
@@ -125,7 +126,8 @@ class VoteIndex:
     """
 
     def __init__(self, dim: int, path: Path | str | None = None, *, neighbours: int = DEFAULT_NEIGHBOURS,
-                 flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE) -> None:
+                 flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE,
+                 train_vectors: int = TRAIN_VECTORS) -> None:
         if neighbours < 1:
             raise ValueError(f"neighbours must be >= 1, got {neighbours}")
         self.dim = int(dim)
@@ -134,6 +136,7 @@ class VoteIndex:
         self.flat_max = int(flat_max)
         self.pq_m = int(pq_m)
         self.nprobe = int(nprobe)
+        self.train_vectors = int(train_vectors)  # descriptors an IVF-PQ rebuild trains on
         self.generation = -1
         self.tag = ""
         self._counts: dict[int, int] = {}
@@ -154,10 +157,13 @@ class VoteIndex:
             return set(self._counts)
 
     def nlist_for(self, n: int) -> int:
-        """IVF lists for n vectors: 4·√n rounded to a power of two (0 below flat_max: flat)."""
+        """IVF lists for n vectors: 4·√n rounded to a power of two, but no more than the training
+        sample can train (train_vectors / TRAIN_PER_LIST: 5,128 from 33.5M descriptors, about
+        81,000 photos, up); 0 below flat_max: flat. `needs_rebuild` compares with the same cap,
+        so an index a rebuild could not improve is never rebuilt again."""
         if n < self.flat_max:
             return 0
-        return int(2 ** round(math.log2(4 * math.sqrt(n))))
+        return min(int(2 ** round(math.log2(4 * math.sqrt(n)))), max(1, self.train_vectors // TRAIN_PER_LIST))
 
     def needs_rebuild(self) -> bool:
         """True when n has outgrown the kind (flat past flat_max) or the lists (n 4× past the
@@ -360,7 +366,7 @@ def _add_from_database(index: VoteIndex, store: Store, descriptor_model: str, im
 
 def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str, *, seed: int = 0) -> VoteIndex:
     """Empty `index` and fill it with every descriptor of the model, at the database's generation
-    (an IVF-PQ index is trained on TRAIN_VECTORS descriptors of photos drawn at random)."""
+    (an IVF-PQ index is trained on `index.train_vectors` descriptors of photos drawn at random)."""
     generation = store.index_generation()
     rows = _rows(store, descriptor_model)
     total = sum(n for _, n in rows)
@@ -369,10 +375,10 @@ def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str,
     if nlist:
         rng = np.random.default_rng(seed)
         per_photo = max(1, total // max(len(rows), 1))
-        drawn = rng.choice(len(rows), size=min(len(rows), TRAIN_VECTORS // per_photo + 1), replace=False)
+        drawn = rng.choice(len(rows), size=min(len(rows), index.train_vectors // per_photo + 1), replace=False)
         sample = database_descriptors(store, descriptor_model, [rows[i][0] for i in drawn])
         training = np.concatenate(list(sample.values())).astype(np.float32)
-        nlist = min(nlist, max(1, len(training) // 39))  # FAISS wants ≥ 39 training points a list
+        nlist = min(nlist, max(1, len(training) // TRAIN_PER_LIST))
     index.reset(nlist, training)
     _add_from_database(index, store, descriptor_model, [i for i, _ in rows])
     index.generation, index.tag = generation, descriptor_model

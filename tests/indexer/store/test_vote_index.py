@@ -157,6 +157,37 @@ def test_catch_up_reads_only_the_photos_added_and_drops_those_deleted(bark, tmp_
     store.dispose()
 
 
+def test_an_index_whose_lists_its_training_sample_caps_is_not_rebuilt_at_every_catch_up(bark, tmp_path):
+    """Past 33.5M descriptors (about 81,000 photos) 4·√n asks for four times the lists that
+    TRAIN_VECTORS can train; a rebuild then trains the same capped lists again, so the index
+    must count as fitting. Here the cap is 1,950 / 39 = 50 lists, and 4·√n asks for 256."""
+    store = Store(None, tmp_path / "data")
+    photos = {i: bark[light][s] for i, (light, s) in enumerate(
+        ((light, s) for light in ("front", "side") for s in bark[light]), start=1)}
+    for image_id in list(photos)[:-1]:
+        _enroll(store, image_id, photos[image_id])
+    index = rebuild_from_database(VoteIndex(128, flat_max=1000, pq_m=8, train_vectors=1950), store, "sift:test")
+    assert index.kind == "ivfpq" and index.nlist <= 50
+    assert int(2 ** round(np.log2(4 * np.sqrt(index.ntotal)))) >= 4 * index.nlist  # what 4·√n alone asks for
+    assert not index.needs_rebuild()
+    faiss_index = index._index
+    last = max(photos)
+    _enroll(store, last, photos[last])
+    assert catch_up(index, store, "sift:test") == (1, 0)
+    assert index._index is faiss_index and not index.needs_rebuild()  # added to, not rebuilt
+    assert index.search(photos[last], 1).ids.tolist() == [last]
+    store.dispose()
+
+
+def test_an_index_with_too_few_lists_for_its_size_still_asks_for_a_rebuild(bark):
+    index = VoteIndex(128, flat_max=1000, pq_m=8, train_vectors=1950)
+    training = np.concatenate(list(bark["front"].values()))
+    index.reset(4, training)
+    for image_id, descriptors in bark["front"].items():
+        index.add(image_id, descriptors)
+    assert index.nlist_for(index.ntotal) >= 4 * 4 and index.needs_rebuild()
+
+
 def _trees(bark, index: VoteIndex, left_out: int | None = None) -> np.ndarray:
     """Fill `index` with both photos of every surface (tree t: photos t and 100 + t) but those of
     tree `left_out`; returns the image ids added (m,)."""
