@@ -10,9 +10,11 @@ recall figure may be read from such a gallery.
     grow(store, target, chunk=1000) -> photos
     build_indexes(store, descriptor_model, vocabulary_version, k) -> timings
 
-Then both indexes are built once from the database and saved beside it as the service builds
-them (`bow_index.rebuild_from_database`, `vote_index.rebuild_from_database`), so that a process
-loads files; an index already saved at the database's generation is kept.
+Then both indexes are built once from the database and saved beside it, so that a process loads
+files: the BoW index by the service's `bow_index.rebuild_from_database`, the vote index by
+`build_votes`, which makes what `vote_index.rebuild_from_database` makes but assigns each source
+photo's descriptors to the IVF lists once for all its copies; an index already saved at the
+database's generation is kept.
 
 Rows are copied inside the database by ``INSERT … SELECT`` (SQLAlchemy Core `insert().from_select`
 on the ORM's tables; no blob passes through Python), `chunk` source photos a transaction, each
@@ -28,6 +30,8 @@ import json
 import time
 from pathlib import Path
 
+import faiss
+import numpy as np
 from sqlalchemy import String, cast, func, insert, literal, select
 from tqdm import tqdm
 
@@ -130,9 +134,53 @@ def _saved_generation(path: Path) -> int | None:
     return json.loads(sidecar.read_text()).get("generation") if sidecar.exists() else None
 
 
+def build_votes(store: Store, descriptor_model: str, seed: int = 0, **settings) -> vote_index.VoteIndex:
+    """The vote index of a gallery grown by `grow`, as `vote_index.rebuild_from_database` makes it
+    (kind, lists, training recipe, ids, generation), but each source photo's descriptors (n, 128)
+    are read and assigned to their IVF lists once, then encoded into the lists once per copy
+    (FAISS `add_core` with the lists given): a copy's descriptors are its source's, so its lists
+    and PQ codes are too. The service's rebuild assigns 10⁵ photos one by one, 4·10⁷
+    descriptors against the lists: about 1.5 h of this shared 2-core machine. `settings`: the
+    `VoteIndex`'s (pq_m, flat_max, train_vectors …)."""
+    grown = plan(store, store.data_dir / PLAN)
+    generation = store.index_generation()
+    rows = dict(vote_index._rows(store, descriptor_model))  # image id -> descriptors
+    sources = [i for i in grown["sources"] if i in rows]
+    copies = {i: [j for j in (i + offsets_of(grown, c)["images"] for c in range(1, 1 + len(rows) // len(sources) + 1))
+                  if j in rows] for i in sources}
+    if sum(1 + len(c) for c in copies.values()) != len(rows):
+        raise ValueError("the gallery holds photos that are neither sources nor their copies")
+    index = vote_index.VoteIndex(128, **settings)
+    rng = np.random.default_rng(seed)
+    per_photo = max(1, sum(rows.values()) // len(rows))
+    drawn = rng.choice(sources, size=min(len(sources), index.train_vectors // per_photo + 1), replace=False)
+    training = np.concatenate(list(vote_index.database_descriptors(store, descriptor_model, drawn.tolist()).values()))
+    index.reset(min(index.nlist_for(sum(rows.values())), max(1, len(training) // vote_index.TRAIN_PER_LIST)), training)
+    if index.kind != "ivfpq":
+        raise ValueError(f"{sum(rows.values())} descriptors make a {index.kind} index: rebuild it from the database")
+    ivf = faiss.extract_index_ivf(index._index)
+    for start in tqdm(range(0, len(sources), vote_index.READ_CHUNK), desc="vote index from sources", unit="chunk"):
+        chunk = sources[start:start + vote_index.READ_CHUNK]
+        found = vote_index.database_descriptors(store, descriptor_model, chunk)
+        vectors = np.ascontiguousarray(np.concatenate([found[i] for i in chunk]), np.float32)
+        lists = np.ascontiguousarray(ivf.quantizer.assign(vectors, 1).ravel(), np.int64)
+        counts = np.array([len(found[i]) for i in chunk])
+        for copy in range(1 + max(len(copies[i]) for i in chunk)):
+            take = [k for k, i in enumerate(chunk) if copy == 0 or len(copies[i]) >= copy]
+            ids = [i if copy == 0 else copies[i][copy - 1] for i in (chunk[k] for k in take)]
+            keep = np.repeat(np.isin(np.arange(len(chunk)), take), counts)
+            vote_ids = vote_index._descriptor_ids(np.array(ids, np.int64), counts[take])
+            x, assigned = np.ascontiguousarray(vectors[keep]), np.ascontiguousarray(lists[keep])
+            ivf.add_core(len(x), faiss.swig_ptr(x), faiss.swig_ptr(vote_ids), faiss.swig_ptr(assigned))
+            index._counts.update(zip(ids, counts[take].tolist()))
+    index.generation, index.tag = generation, descriptor_model
+    return index
+
+
 def build_indexes(store: Store, descriptor_model: str, vocabulary_version: str, k: int) -> dict:
-    """Build and save the BoW index and the vote index of the model from the database, unless
-    saved at its generation already; wall and CPU seconds of each build (None: kept)."""
+    """Build and save the BoW index (`bow_index.rebuild_from_database`) and the vote index
+    (`build_votes`) of the model from the database, unless saved at its generation already;
+    wall and CPU seconds of each build (None: kept)."""
     generation, timings = store.index_generation(), {}
     for name, path in (("bow", store.index_path), ("votes", store.votes_path)):
         if _saved_generation(path) == generation:
@@ -143,8 +191,7 @@ def build_indexes(store: Store, descriptor_model: str, vocabulary_version: str, 
             bow_index.rebuild_from_database(store, k, path, descriptor_model=descriptor_model,
                                             vocabulary_version=vocabulary_version)
         else:
-            index = vote_index.rebuild_from_database(vote_index.VoteIndex(128, path), store, descriptor_model)
-            index.save(path)
+            build_votes(store, descriptor_model).save(path)
         timings[name] = {"wall_s": round(time.perf_counter() - wall, 1), "cpu_s": round(time.process_time() - cpu, 1)}
         print(json.dumps({"built": name, "generation": generation, **timings[name]}), flush=True)
     return timings

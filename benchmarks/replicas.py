@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -81,6 +82,7 @@ def served(store: Store) -> tuple[str, str, int]:
 def follow(data: Path) -> None:
     """The follower: load both indexes, then poll and catch up, one JSON line per generation.
     One FAISS thread, as the service runs (`Identifier(faiss_threads=1)`)."""
+    started = time.perf_counter()
     faiss.omp_set_num_threads(1)
     store = Store(data_dir=data, upgrade=False)
     model, vocabulary, k = served(store)
@@ -88,7 +90,8 @@ def follow(data: Path) -> None:
     sync = IndexSync(store, index, dim=k, descriptor_model=model, vocabulary_version=vocabulary,
                      ivf_threshold=index.ivf_threshold)
     votes = VotePrefilter(store, model, 128)
-    print(json.dumps({"ready": True, "generation": index.generation, "photos": index.ntotal}), flush=True)
+    print(json.dumps({"ready": True, "generation": index.generation, "photos": index.ntotal,
+                      "load_s": time.perf_counter() - started, **memory_mb()}), flush=True)
     seen = index.generation
     while True:
         if store.index_generation() == seen:
@@ -96,11 +99,19 @@ def follow(data: Path) -> None:
             continue
         cpu = time.process_time()
         sync.refresh_if_stale()
+        bow = time.process_time()
         votes.refresh()
-        cpu = time.process_time() - cpu
+        bow, cpu = bow - cpu, time.process_time() - cpu
         seen = sync.index.generation
-        print(json.dumps({"generation": seen, "at": time.time(), "cpu_ms": cpu * 1000,
+        print(json.dumps({"generation": seen, "at": time.time(), "cpu_ms": cpu * 1000, "bow_cpu_ms": bow * 1000,
                           "photos": sync.index.ntotal, "votes_photos": len(votes.index.image_ids())}), flush=True)
+
+
+def memory_mb() -> dict:
+    """The process's resident memory now and at its peak (MB), from /proc/self/status."""
+    fields = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    return {name: round(int(fields[key].split()[0]) / 1024, 1) for name, key in (("rss_mb", "VmRSS"),
+                                                                                 ("peak_rss_mb", "VmHWM"))}
 
 
 def enroll_copy(store: Store, source_image: int, tag: str, log: bool) -> tuple[int, float]:
@@ -128,6 +139,7 @@ def enroll_copy(store: Store, source_image: int, tag: str, log: bool) -> tuple[i
 
 
 def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
+    load = os.getloadavg()[0]
     follower = subprocess.Popen([sys.executable, __file__, "--follow", str(data)], stdout=subprocess.PIPE,
                                 text=True, cwd=ROOT)
     try:
@@ -137,7 +149,7 @@ def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
         with store.sessionmaker() as session:
             ids = [i for (i,) in session.query(ImageRecord.id).order_by(ImageRecord.id).all()]
         rng = np.random.default_rng(seed)
-        delays, cpu = [], []
+        delays, cpu, bow = [], [], []
         for n in range(writes):
             generation, committed = enroll_copy(store, int(rng.choice(ids)), f"{mode}-{time.time_ns()}-{n}", mode == "log")
             while True:
@@ -146,14 +158,18 @@ def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
                     break
             delays.append((line["at"] - committed) * 1000)
             cpu.append(line["cpu_ms"])
+            bow.append(line["bow_cpu_ms"])
             time.sleep(0.05)
         store.dispose()
     finally:
         follower.kill()
         follower.wait()
-    return {"mode": mode, "photos": first["photos"], "writes": writes,
+    return {"mode": mode, "photos": first["photos"], "writes": writes, "load_average": [load, os.getloadavg()[0]],
             "catchup_p50_ms": float(np.percentile(delays, 50)), "catchup_p95_ms": float(np.percentile(delays, 95)),
-            "cpu_per_write_ms": float(np.mean(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95))}
+            "cpu_per_write_ms": float(np.mean(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95)),
+            "bow_cpu_per_write_ms": float(np.mean(bow)), "follower_load_s": first["load_s"],
+            "follower_rss_mb": first["rss_mb"], "follower_peak_rss_mb": first["peak_rss_mb"],
+            "delays_ms": delays, "cpu_ms": cpu}
 
 
 def main() -> None:
@@ -171,6 +187,7 @@ def main() -> None:
         return
     data = prepare(args.source, args.work)
     if args.grow_to:
+        faiss.omp_set_num_threads(1)  # a shared machine: OpenMP's spinning threads cost more than they give
         store = Store(data_dir=data, upgrade=False)
         grow(store, args.grow_to)
         model, vocabulary, k = served(store)
@@ -182,7 +199,9 @@ def main() -> None:
         results[mode] = result = run_mode(data, mode, args.writes, seed)
         print(f"replicas mode={mode} photos={result['photos']} writes={result['writes']} "
               f"catchup_p50_ms={result['catchup_p50_ms']:.1f} catchup_p95_ms={result['catchup_p95_ms']:.1f} "
-              f"cpu_per_write_ms={result['cpu_per_write_ms']:.1f} cpu_p95_ms={result['cpu_p95_ms']:.1f}", flush=True)
+              f"cpu_per_write_ms={result['cpu_per_write_ms']:.1f} cpu_p95_ms={result['cpu_p95_ms']:.1f} "
+              f"bow_cpu_per_write_ms={result['bow_cpu_per_write_ms']:.1f} follower_load_s={result['follower_load_s']:.1f} "
+              f"follower_rss_mb={result['follower_rss_mb']:.0f}", flush=True)
     if not results:
         return
     (args.work / "replicas.json").write_text(json.dumps({"machine": machine(), "results": results}, indent=2))

@@ -1,20 +1,22 @@
 """`benchmarks/grow_copies.py`: a gallery grown with copies of enrolled photos' rows (cost figures
 only) — each copy a new tree, surface and image with every signature row and its BoW, logged in
-the index change log, and a rerun continuing where the last stopped."""
+the index change log, a rerun continuing where the last stopped, and the vote index of the copies
+built from their sources."""
 
 from __future__ import annotations
 
 import numpy as np
 from sqlalchemy import func, select
 
-from benchmarks.grow_copies import grow
+from benchmarks.grow_copies import build_votes, grow
 from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.index_changes import changes_since
 from indexer.store.schema import ImageRecord, SignatureBow, SignatureRecord, Surface, Tree
+from indexer.store.vote_index import database_descriptors
 
 
-def _enroll(store: Store, ref: str, photos: int, rng: np.random.Generator) -> None:
+def _enroll(store: Store, ref: str, photos: int, rng: np.random.Generator, dim: int = 8, n: int = 5) -> None:
     """One tree with one surface of `photos` photos, each with a SIFT row (with BoW) and a
     companion row (without)."""
     with store.session() as session:
@@ -28,11 +30,10 @@ def _enroll(store: Store, ref: str, photos: int, rng: np.random.Generator) -> No
             image = ImageRecord(surface_id=surface.id, sha256=f"{ref}{p}".ljust(64, "0"), width=10, height=10, bytes=1)
             session.add(image)
             session.flush()
-            n = 5 + p
             for model, dtype in (("sift:test", "uint8"), ("deepbark:test", "float16")):
-                rows, cols, kind, blob = encode_descriptors(rng.integers(0, 255, (n, 8)).astype(np.float32), dtype)
-                record = SignatureRecord(image_id=image.id, descriptor_model=model, n=n,
-                                         keypoints=encode_keypoints(rng.random((n, 4))), descriptor_rows=rows,
+                rows, cols, kind, blob = encode_descriptors(rng.integers(0, 255, (n + p, dim)).astype(np.float32), dtype)
+                record = SignatureRecord(image_id=image.id, descriptor_model=model, n=n + p,
+                                         keypoints=encode_keypoints(rng.random((n + p, 4))), descriptor_rows=rows,
                                          descriptor_cols=cols, descriptor_dtype=kind, descriptors=blob)
                 if model == "sift:test":
                     record.bow = encode_bow(rng.random(16))
@@ -86,4 +87,22 @@ def test_a_rerun_continues_from_the_copies_committed(tmp_path):
     assert grow(store, 8, chunk=2) == 8  # copy 1 finished with another chunk size, copy 2 begun
     refs = sorted(r[0] for r in _rows(store) if r[3] == "sift:test")
     assert refs == sorted(["T0", "T1", "T2"] + [f"COPY-1-{i}" for i in (1, 2, 3)] + [f"COPY-2-{i}" for i in (1, 2)])
+    store.dispose()
+
+
+def test_the_vote_index_of_copies_holds_every_photo_and_encodes_a_copy_as_its_source(tmp_path):
+    store = Store(None, tmp_path / "data")
+    rng = np.random.default_rng(2)
+    for t in range(2):
+        _enroll(store, f"T{t}", 2, rng, dim=128, n=100)
+    grow(store, 12, chunk=3)
+    index = build_votes(store, "sift:test", flat_max=100, pq_m=8, train_vectors=400)
+    assert index.kind == "ivfpq" and index.generation == store.index_generation()
+    with store.sessionmaker() as session:
+        held = {int(i): int(n) for i, n in session.execute(select(SignatureRecord.image_id, SignatureRecord.n)
+                                                           .where(SignatureRecord.descriptor_model == "sift:test"))}
+    assert index.image_ids() == set(held) and index.ntotal == sum(held.values())
+    query = database_descriptors(store, "sift:test", [1])[1]
+    found = index.search(query, 3)
+    assert 1 in found.ids.tolist() and np.unique(found.votes).size == 1  # the source and its two copies tie
     store.dispose()

@@ -1,0 +1,111 @@
+"""What one vote search costs at registry size: time per query, index bytes and process memory,
+for the served IVF-PQ32 vote index and for PQ16. **Cost only, never accuracy** when the gallery
+holds copies (`benchmarks/grow_copies.py`): twins of every descriptor break LNBNN's statistics.
+
+    .venv/bin/python benchmarks/vote_search_cost.py --data W/data --queries Q.npz [--variants pq32,pq16]
+                     [--threads 1] [--out FILE]
+
+W/data is a service data dir (`benchmarks/replicas.py --grow-to`); Q.npz the cached query
+descriptors of `benchmarks/vote_recall.py` (its `sift` entry: one (n, 128) array a query, the
+test surfaces' side-lit photos described as the service describes a query). Each variant runs in
+a process of its own, so that its memory is its index's: ``pq32`` loads the vote index the
+service saved beside the database; another ``pq<m>`` is built from the database in the process
+(`vote_index.rebuild_from_database`, the same lists and training; not saved, to keep the disk).
+Every query is one `VoteIndex.search(descriptors, 200)`, as the served
+pre-filter calls it, on `--threads` FAISS threads. One line per variant:
+`vote_search photos=N index=V nlist=L nprobe=P bytes_per_descriptor=B index_mb=S p50_ms=.. p95_ms=..
+rss_mb=M load_s=T`, with the CPU, its ISA flags and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import faiss
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.registry import machine  # noqa: E402
+from benchmarks.replicas import memory_mb, served  # noqa: E402
+from indexer.store.database import Store  # noqa: E402
+from indexer.store.vote_index import VoteIndex, rebuild_from_database  # noqa: E402
+
+CANDIDATES = 200  # photos the pre-filter hands to GV
+
+
+def variant_index(data: Path, variant: str) -> tuple[VoteIndex, float | None]:
+    """The variant's index and the seconds a build from the database took (None: loaded)."""
+    store = Store(data_dir=data, upgrade=False)
+    try:
+        if variant == "pq32":
+            return VoteIndex.load(store.votes_path), None
+        started = time.perf_counter()
+        index = rebuild_from_database(VoteIndex(128, pq_m=int(variant[2:])), store, served(store)[0])
+        return index, time.perf_counter() - started
+    finally:
+        store.dispose()
+
+
+def measure(data: Path, queries: Path, variant: str, threads: int) -> dict:
+    """Load (or build) one variant and time every query's search; in its own process."""
+    faiss.omp_set_num_threads(threads)
+    started = time.perf_counter()
+    index, built_s = variant_index(data, variant)
+    load_s = time.perf_counter() - started
+    loaded = memory_mb()
+    descriptors = list(np.load(queries, allow_pickle=True)["sift"])
+    load = os.getloadavg()[0]
+    times = []
+    for d in descriptors:
+        t = time.perf_counter()
+        index.search(np.asarray(d, np.float32), CANDIDATES)
+        times.append((time.perf_counter() - t) * 1000)
+    after = memory_mb()
+    size = len(faiss.serialize_index(index._index))  # what its file holds (the photo list apart)
+    return {"variant": variant, "photos": len(index.image_ids()), "descriptors": index.ntotal, "kind": index.kind,
+            "nlist": index.nlist, "nprobe": index.nprobe, "pq_m": index.pq_m, "threads": threads,
+            "bytes_per_descriptor": index.pq_m + 8, "index_mb": round(size / 2**20, 1),
+            "queries": len(times), "query_descriptors_mean": float(np.mean([len(d) for d in descriptors])),
+            "p50_ms": float(np.percentile(times, 50)), "p95_ms": float(np.percentile(times, 95)),
+            "mean_ms": float(np.mean(times)), "load_s": round(load_s, 1), "built_s": built_s,
+            "rss_after_load_mb": loaded["rss_mb"], **after, "load_average": [load, os.getloadavg()[0]]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--queries", type=Path, required=True)
+    parser.add_argument("--variants", default="pq32,pq16")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        print(json.dumps(measure(args.data, args.queries, args.one, args.threads)), flush=True)
+        return
+    print(json.dumps(machine()), flush=True)
+    rows = []
+    for variant in args.variants.split(","):
+        out = subprocess.run([sys.executable, __file__, "--data", str(args.data), "--queries", str(args.queries),
+                              "--threads", str(args.threads), "--one", variant], cwd=ROOT, check=True,
+                             stdout=subprocess.PIPE, text=True).stdout
+        rows.append(r := json.loads(out.strip().splitlines()[-1]))
+        print(f"vote_search photos={r['photos']} index={variant} nlist={r['nlist']} nprobe={r['nprobe']} "
+              f"bytes_per_descriptor={r['bytes_per_descriptor']} index_mb={r['index_mb']} p50_ms={r['p50_ms']:.0f} "
+              f"p95_ms={r['p95_ms']:.0f} rss_mb={r['rss_mb']:.0f} load_s={r['load_s']} "
+              f"load_average={r['load_average'][0]:.1f}-{r['load_average'][1]:.1f}", flush=True)
+    if args.out:
+        args.out.write_text(json.dumps({"machine": machine(), "command": " ".join(sys.argv), "copies": True,
+                                        "note": "copies: cost only, not accuracy", "rows": rows}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
