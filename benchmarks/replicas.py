@@ -2,16 +2,20 @@
 photo the other enrolled.
 
     .venv/bin/python benchmarks/replicas.py --source DATA_DIR --work W [--writes 20] [--modes log,rebuild]
+                     [--grow-to N] [--out FILE]
 
 DATA_DIR is a service data dir with an enrolled registry (its `barkid.sqlite`, BoW and vote index
 files; e.g. the 10,000-photo one of `benchmarks/registry.py`): it is copied into W once and never
-written. Then, per mode, a follower process loads the BoW index and the vote index of the served
+written. `--grow-to N` first grows the copy to N photos with copies of its photos' signature rows
+and builds both indexes from it (`benchmarks/grow_copies.py`; resumable): **copies, for cost
+figures only, never accuracy**. Then, per mode, a follower process loads the BoW index and the vote index of the served
 model as a service does and polls the database generation every 2 ms (what every identify does,
 `IndexSync.refresh_if_stale` and `VotePrefilter.refresh`, one FAISS thread); the writer — this process — enrolls
 `--writes` photos one at a time: each a new tree and surface holding a copy of an enrolled photo's
 real signature rows (SIFT and its companion), committed with its generation bump as enrollment
 commits it. The follower reports, per generation, when its indexes held the photo and the CPU time
-its catch-up took (`time.process_time`, the follower's own, over both indexes).
+its catch-up took (`time.process_time`, the follower's own, over both indexes; the BoW index's
+share apart), and once its start: the seconds to load both index files and its RSS then.
 
 Modes: `log` — the bump logs the photo added (the index change log: the follower reads that one
 photo); `rebuild` — the bump lists nothing, so the follower does what it did before the log: the
@@ -26,6 +30,7 @@ log mode.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
 import shutil
@@ -79,7 +84,7 @@ def served(store: Store) -> tuple[str, str, int]:
     return model, vocabulary, len(row[0]) // 4
 
 
-def follow(data: Path) -> None:
+def follow(data: Path, profile: Path | None = None) -> None:
     """The follower: load both indexes, then poll and catch up, one JSON line per generation.
     One FAISS thread, as the service runs (`Identifier(faiss_threads=1)`)."""
     started = time.perf_counter()
@@ -97,11 +102,17 @@ def follow(data: Path) -> None:
         if store.index_generation() == seen:
             time.sleep(POLL_S)
             continue
+        profiler = cProfile.Profile() if profile else None
+        if profiler:
+            profiler.enable()
         cpu = time.process_time()
         sync.refresh_if_stale()
         bow = time.process_time()
         votes.refresh()
         bow, cpu = bow - cpu, time.process_time() - cpu
+        if profiler:
+            profiler.disable()
+            profiler.dump_stats(profile.with_name(f"{profile.name}.{sync.index.generation}"))
         seen = sync.index.generation
         print(json.dumps({"generation": seen, "at": time.time(), "cpu_ms": cpu * 1000, "bow_cpu_ms": bow * 1000,
                           "photos": sync.index.ntotal, "votes_photos": len(votes.index.image_ids())}), flush=True)
@@ -138,9 +149,10 @@ def enroll_copy(store: Store, source_image: int, tag: str, log: bool) -> tuple[i
     return generation, time.time()
 
 
-def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
+def run_mode(data: Path, mode: str, writes: int, seed: int, profile: Path | None = None) -> dict:
     load = os.getloadavg()[0]
-    follower = subprocess.Popen([sys.executable, __file__, "--follow", str(data)], stdout=subprocess.PIPE,
+    follower = subprocess.Popen([sys.executable, __file__, "--follow", str(data)]
+                                + (["--profile", str(profile)] if profile else []), stdout=subprocess.PIPE,
                                 text=True, cwd=ROOT)
     try:
         first = json.loads(follower.stdout.readline())
@@ -178,12 +190,15 @@ def main() -> None:
     parser.add_argument("--work", type=Path)
     parser.add_argument("--writes", type=int, default=20)
     parser.add_argument("--modes", default="log,rebuild")
+    parser.add_argument("--out", type=Path, default=None, help="the results as JSON (default W/replicas.json)")
     parser.add_argument("--grow-to", type=int, default=None,
                         help="first grow the copy to N photos with copies of its photos' rows (cost figures only)")
+    parser.add_argument("--profile", type=Path, default=None,
+                        help="cProfile the follower's catch-ups: one stats file FILE.<generation> a write")
     parser.add_argument("--follow", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.follow is not None:
-        follow(args.follow)
+        follow(args.follow, args.profile)
         return
     data = prepare(args.source, args.work)
     if args.grow_to:
@@ -196,7 +211,7 @@ def main() -> None:
     print(json.dumps(machine()))
     results = {}
     for seed, mode in enumerate(m for m in args.modes.split(",") if m):
-        results[mode] = result = run_mode(data, mode, args.writes, seed)
+        results[mode] = result = run_mode(data, mode, args.writes, seed, args.profile)
         print(f"replicas mode={mode} photos={result['photos']} writes={result['writes']} "
               f"catchup_p50_ms={result['catchup_p50_ms']:.1f} catchup_p95_ms={result['catchup_p95_ms']:.1f} "
               f"cpu_per_write_ms={result['cpu_per_write_ms']:.1f} cpu_p95_ms={result['cpu_p95_ms']:.1f} "
@@ -204,7 +219,8 @@ def main() -> None:
               f"follower_rss_mb={result['follower_rss_mb']:.0f}", flush=True)
     if not results:
         return
-    (args.work / "replicas.json").write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
+    (args.out or args.work / "replicas.json").write_text(json.dumps(
+        {"machine": machine(), "command": " ".join(sys.argv[1:]), "results": results}, indent=2))
     if "log" in results and "rebuild" in results:
         print(f"replicas rebuild/log cpu ratio={results['rebuild']['cpu_per_write_ms'] / results['log']['cpu_per_write_ms']:.1f}")
     last = results.get("log") or next(iter(results.values()))
