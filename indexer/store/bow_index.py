@@ -245,13 +245,16 @@ class BowIndex:
         return removed
 
     def remove(self, ids: np.ndarray | list[int]) -> int:
-        """Remove `ids`; returns how many were present."""
-        ids = np.asarray(list(ids), dtype=np.int64).ravel()
-        if not len(ids):
-            return 0
+        """Remove `ids`; returns how many were present. Ids the index does not hold are dropped
+        first: FAISS's removal scans every vector, and a catch-up asks to remove each photo it
+        adds (in case its own writer indexed it), which at 10⁵ photos cost more than the add."""
         with self._lock:
-            removed = self._remove_present(ids)
-            self._ids.difference_update(int(i) for i in ids)
+            present = np.array([i for i in map(int, np.asarray(list(ids), dtype=np.int64).ravel())
+                                if i in self._ids], np.int64)
+            if not len(present):
+                return 0
+            removed = self._remove_present(present)
+            self._ids.difference_update(present.tolist())
             return removed
 
     # ------------------------------------------------------------------ search

@@ -156,6 +156,11 @@ class VoteIndex:
         with self._lock:
             return set(self._counts)
 
+    def held(self, image_ids) -> set[int]:
+        """Those of `image_ids` the index holds: in proportion to them, not to the index."""
+        with self._lock:
+            return {int(i) for i in image_ids if int(i) in self._counts}
+
     def nlist_for(self, n: int) -> int:
         """IVF lists for n vectors: 4·√n rounded to a power of two, but no more than the training
         sample can train (train_vectors / TRAIN_PER_LIST: 5,128 from 33.5M descriptors, about
@@ -396,12 +401,13 @@ def catch_up(index: VoteIndex, store: Store, descriptor_model: str) -> tuple[int
         rebuild_from_database(index, store, descriptor_model)
         return index.ntotal, 0
     changes = changes_since(store, index.generation) if index.generation < generation else None
-    have = index.image_ids()
     if changes is not None and len(changes.added) <= READ_CHUNK * 20:
         generation = changes.generation
-        added = sorted({i for i, _ in _rows(store, descriptor_model, changes.added)} - have)
-        gone = sorted(have.intersection(changes.removed))
+        wanted = {i for i, _ in _rows(store, descriptor_model, changes.added)}
+        added = sorted(wanted - index.held(wanted))
+        gone = sorted(index.held(changes.removed))
     else:
+        have = index.image_ids()
         wanted = {i for i, _ in _rows(store, descriptor_model)}
         added, gone = sorted(wanted - have), sorted(have - wanted)
     index.remove(gone)

@@ -129,6 +129,19 @@ def test_pqfs_remove_and_replace_keep_the_kind_and_the_other_vectors():
     assert index.kind == "flat"
 
 
+def test_removing_ids_the_index_does_not_hold_changes_nothing_and_counts_only_those_held():
+    bows = clustered_bows(1200, seed=3)
+    ids = np.arange(1, 1201)
+    index = BowIndex(DIM, fast_threshold=THRESHOLD)
+    index.rebuild(ids, bows)
+    before = index.search(bows[5], 20)
+    assert index.remove([5000, 5001]) == 0  # what a catch-up asks for each photo it adds
+    assert index.ntotal == 1200 and index.ids() == set(ids.tolist())
+    after = index.search(bows[5], 20)
+    assert after.ids.tolist() == before.ids.tolist()
+    assert index.remove([5000, 7, 8]) == 2 and index.ntotal == 1198 and not index.ids() & {7, 8}
+
+
 def test_pqfs_after_removals_and_adds_finds_the_added_vectors_and_keeps_recall():
     bows = clustered_bows(2300, seed=7)
     index = BowIndex(DIM, fast_threshold=THRESHOLD)

@@ -157,6 +157,13 @@ def test_catch_up_reads_only_the_photos_added_and_drops_those_deleted(bark, tmp_
     store.dispose()
 
 
+def test_held_names_only_the_asked_photos_the_index_holds(bark):
+    index = VoteIndex(128)
+    for image_id in (1, 2, 3):
+        index.add(image_id, bark["front"][image_id])
+    assert index.held([2, 3, 9]) == {2, 3} and index.held([]) == set()
+
+
 def test_an_index_whose_lists_its_training_sample_caps_is_not_rebuilt_at_every_catch_up(bark, tmp_path):
     """Past 33.5M descriptors (about 81,000 photos) 4·√n asks for four times the lists that
     TRAIN_VECTORS can train; a rebuild then trains the same capped lists again, so the index
