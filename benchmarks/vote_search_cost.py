@@ -3,7 +3,7 @@ for the served IVF-PQ32 vote index and for PQ16. **Cost only, never accuracy** w
 holds copies (`benchmarks/grow_copies.py`): twins of every descriptor break LNBNN's statistics.
 
     .venv/bin/python benchmarks/vote_search_cost.py --data W/data --queries Q.npz [--variants pq32,pq16]
-                     [--threads 1] [--out FILE]
+                     [--threads 1] [--adds 0] [--out FILE]
 
 W/data is a service data dir (`benchmarks/replicas.py --grow-to`); Q.npz the cached query
 descriptors of `benchmarks/vote_recall.py` (its `sift` entry: one (n, 128) array a query, the
@@ -14,7 +14,9 @@ service saved beside the database; another ``pq<m>`` is built from the database 
 Every query is one `VoteIndex.search(descriptors, 200)`, as the served
 pre-filter calls it, on `--threads` FAISS threads. One line per variant:
 `vote_search photos=N index=V nlist=L nprobe=P bytes_per_descriptor=B index_mb=S p50_ms=.. p95_ms=..
-rss_mb=M load_s=T`, with the CPU, its ISA flags and the load average.
+rss_mb=M load_s=T`, with the CPU, its ISA flags and the load average. `--adds N` then adds N
+photos (the query descriptors under new ids) and prints the CPU of the first N/2 adds after the
+load against the next: what a catch-up's add costs in a process that has just loaded its index.
 """
 
 from __future__ import annotations
@@ -54,7 +56,18 @@ def variant_index(data: Path, variant: str) -> tuple[VoteIndex, float | None]:
         store.dispose()
 
 
-def measure(data: Path, queries: Path, variant: str, threads: int) -> dict:
+def add_cost(index: VoteIndex, descriptors: list[np.ndarray], adds: int) -> list[float]:
+    """CPU ms of each of `adds` photos added after the searches (a catch-up's add; the query
+    descriptors as the photos, under ids the index does not hold)."""
+    top, out = max(index.image_ids()) + 1, []
+    for n in range(adds):
+        started = time.process_time()
+        index.add(top + n, np.asarray(descriptors[n % len(descriptors)], np.float32))
+        out.append((time.process_time() - started) * 1000)
+    return out
+
+
+def measure(data: Path, queries: Path, variant: str, threads: int, adds: int = 0) -> dict:
     """Load (or build) one variant and time every query's search; in its own process."""
     faiss.omp_set_num_threads(threads)
     started = time.perf_counter()
@@ -69,6 +82,7 @@ def measure(data: Path, queries: Path, variant: str, threads: int) -> dict:
         index.search(np.asarray(d, np.float32), CANDIDATES)
         times.append((time.perf_counter() - t) * 1000)
     after = memory_mb()
+    added = add_cost(index, descriptors, adds)
     size = len(faiss.serialize_index(index._index))  # what its file holds (the photo list apart)
     return {"variant": variant, "photos": len(index.image_ids()), "descriptors": index.ntotal, "kind": index.kind,
             "nlist": index.nlist, "nprobe": index.nprobe, "pq_m": index.pq_m, "threads": threads,
@@ -76,7 +90,8 @@ def measure(data: Path, queries: Path, variant: str, threads: int) -> dict:
             "queries": len(times), "query_descriptors_mean": float(np.mean([len(d) for d in descriptors])),
             "p50_ms": float(np.percentile(times, 50)), "p95_ms": float(np.percentile(times, 95)),
             "mean_ms": float(np.mean(times)), "load_s": round(load_s, 1), "built_s": built_s,
-            "rss_after_load_mb": loaded["rss_mb"], **after, "load_average": [load, os.getloadavg()[0]]}
+            "rss_after_load_mb": loaded["rss_mb"], **after, "load_average": [load, os.getloadavg()[0]],
+            "add_cpu_ms": added}
 
 
 def main() -> None:
@@ -85,23 +100,29 @@ def main() -> None:
     parser.add_argument("--queries", type=Path, required=True)
     parser.add_argument("--variants", default="pq32,pq16")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--adds", type=int, default=0, help="then add N photos, CPU ms each (after a load)")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(measure(args.data, args.queries, args.one, args.threads)), flush=True)
+        print(json.dumps(measure(args.data, args.queries, args.one, args.threads, args.adds)), flush=True)
         return
     print(json.dumps(machine()), flush=True)
     rows = []
     for variant in args.variants.split(","):
         out = subprocess.run([sys.executable, __file__, "--data", str(args.data), "--queries", str(args.queries),
-                              "--threads", str(args.threads), "--one", variant], cwd=ROOT, check=True,
+                              "--threads", str(args.threads), "--adds", str(args.adds), "--one", variant],
+                             cwd=ROOT, check=True,
                              stdout=subprocess.PIPE, text=True).stdout
         rows.append(r := json.loads(out.strip().splitlines()[-1]))
         print(f"vote_search photos={r['photos']} index={variant} nlist={r['nlist']} nprobe={r['nprobe']} "
               f"bytes_per_descriptor={r['bytes_per_descriptor']} index_mb={r['index_mb']} p50_ms={r['p50_ms']:.0f} "
               f"p95_ms={r['p95_ms']:.0f} rss_mb={r['rss_mb']:.0f} load_s={r['load_s']} "
               f"load_average={r['load_average'][0]:.1f}-{r['load_average'][1]:.1f}", flush=True)
+        if r["add_cpu_ms"]:
+            half = len(r["add_cpu_ms"]) // 2
+            print(f"vote_add index={variant} first_{half}_cpu_ms={np.mean(r['add_cpu_ms'][:half]):.1f} "
+                  f"next_cpu_ms={np.mean(r['add_cpu_ms'][half:]):.1f}", flush=True)
     if args.out:
         args.out.write_text(json.dumps({"machine": machine(), "command": " ".join(sys.argv), "copies": True,
                                         "note": "copies: cost only, not accuracy", "rows": rows}, indent=1) + "\n")
