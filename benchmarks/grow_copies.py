@@ -134,22 +134,38 @@ def _saved_generation(path: Path) -> int | None:
     return json.loads(sidecar.read_text()).get("generation") if sidecar.exists() else None
 
 
+def _copies(store: Store) -> list[tuple[int, int, int]]:
+    """(image id, copy number, source image id) of every copy, read from its tree's name."""
+    with store.sessionmaker() as session:
+        named = session.execute(select(ImageRecord.id, Tree.external_ref)
+                                .join(Surface, Surface.id == ImageRecord.surface_id)
+                                .join(Tree, Tree.id == Surface.tree_id)
+                                .where(Tree.external_ref.like(f"{PREFIX}-%"))).all()
+    out = []
+    for image_id, ref in named:
+        _, copy, source = ref.split("-", 2)
+        out.append((int(image_id), int(copy), int(source)))
+    return sorted(out, key=lambda row: (row[1], row[2]))
+
+
 def build_votes(store: Store, descriptor_model: str, seed: int = 0, **settings) -> vote_index.VoteIndex:
     """The vote index of a gallery grown by `grow`, as `vote_index.rebuild_from_database` makes it
     (kind, lists, training recipe, ids, generation), but each source photo's descriptors (n, 128)
     are read and assigned to their IVF lists once, then encoded into the lists once per copy
     (FAISS `add_core` with the lists given): a copy's descriptors are its source's, so its lists
     and PQ codes are too. The service's rebuild assigns 10⁵ photos one by one, 4·10⁷
-    descriptors against the lists: about 1.5 h of this shared 2-core machine. `settings`: the
+    descriptors against the lists: about 1.5 h of this shared 2-core machine. Photos enrolled
+    since the gallery grew are read and added one by one. `settings`: the
     `VoteIndex`'s (pq_m, flat_max, train_vectors …)."""
     grown = plan(store, store.data_dir / PLAN)
     generation = store.index_generation()
     rows = dict(vote_index._rows(store, descriptor_model))  # image id -> descriptors
     sources = [i for i in grown["sources"] if i in rows]
-    copies = {i: [j for j in (i + offsets_of(grown, c)["images"] for c in range(1, 1 + len(rows) // len(sources) + 1))
-                  if j in rows] for i in sources}
-    if sum(1 + len(c) for c in copies.values()) != len(rows):
-        raise ValueError("the gallery holds photos that are neither sources nor their copies")
+    copies: dict[int, list[int]] = {i: [] for i in sources}
+    for image_id, copy, source in _copies(store):
+        if image_id in rows and source in copies:
+            copies[source].append(image_id)
+    others = sorted(set(rows) - set(sources) - {j for c in copies.values() for j in c})  # enrolled since
     index = vote_index.VoteIndex(128, **settings)
     rng = np.random.default_rng(seed)
     per_photo = max(1, sum(rows.values()) // len(rows))
@@ -173,6 +189,7 @@ def build_votes(store: Store, descriptor_model: str, seed: int = 0, **settings) 
             x, assigned = np.ascontiguousarray(vectors[keep]), np.ascontiguousarray(lists[keep])
             ivf.add_core(len(x), faiss.swig_ptr(x), faiss.swig_ptr(vote_ids), faiss.swig_ptr(assigned))
             index._counts.update(zip(ids, counts[take].tolist()))
+    vote_index._add_from_database(index, store, descriptor_model, others)
     index.generation, index.tag = generation, descriptor_model
     return index
 

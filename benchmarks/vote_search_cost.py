@@ -10,7 +10,8 @@ descriptors of `benchmarks/vote_recall.py` (its `sift` entry: one (n, 128) array
 test surfaces' side-lit photos described as the service describes a query). Each variant runs in
 a process of its own, so that its memory is its index's: ``pq32`` loads the vote index the
 service saved beside the database; another ``pq<m>`` is built from the database in the process
-(`vote_index.rebuild_from_database`, the same lists and training; not saved, to keep the disk).
+(`vote_index.rebuild_from_database`, the same lists and training, or in a gallery of copies
+`grow_copies.build_votes`, which assigns each source photo once; not saved, to keep the disk).
 Every query is one `VoteIndex.search(descriptors, 200)`, as the served
 pre-filter calls it, on `--threads` FAISS threads. One line per variant:
 `vote_search photos=N index=V nlist=L nprobe=P bytes_per_descriptor=B index_mb=S p50_ms=.. p95_ms=..
@@ -35,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.grow_copies import PLAN, build_votes  # noqa: E402
 from benchmarks.registry import machine  # noqa: E402
 from benchmarks.replicas import memory_mb, served  # noqa: E402
 from indexer.store.database import Store  # noqa: E402
@@ -50,7 +52,10 @@ def variant_index(data: Path, variant: str) -> tuple[VoteIndex, float | None]:
         if variant == "pq32":
             return VoteIndex.load(store.votes_path), None
         started = time.perf_counter()
-        index = rebuild_from_database(VoteIndex(128, pq_m=int(variant[2:])), store, served(store)[0])
+        if (store.data_dir / PLAN).exists():  # a gallery of copies: each source assigned once
+            index = build_votes(store, served(store)[0], pq_m=int(variant[2:]))
+        else:
+            index = rebuild_from_database(VoteIndex(128, pq_m=int(variant[2:])), store, served(store)[0])
         return index, time.perf_counter() - started
     finally:
         store.dispose()
@@ -81,10 +86,10 @@ def measure(data: Path, queries: Path, variant: str, threads: int, adds: int = 0
         t = time.perf_counter()
         index.search(np.asarray(d, np.float32), CANDIDATES)
         times.append((time.perf_counter() - t) * 1000)
-    after = memory_mb()
+    after, photos, held = memory_mb(), len(index.image_ids()), index.ntotal
     added = add_cost(index, descriptors, adds)
     size = len(faiss.serialize_index(index._index))  # what its file holds (the photo list apart)
-    return {"variant": variant, "photos": len(index.image_ids()), "descriptors": index.ntotal, "kind": index.kind,
+    return {"variant": variant, "photos": photos, "descriptors": held, "kind": index.kind,
             "nlist": index.nlist, "nprobe": index.nprobe, "pq_m": index.pq_m, "threads": threads,
             "bytes_per_descriptor": index.pq_m + 8, "index_mb": round(size / 2**20, 1),
             "queries": len(times), "query_descriptors_mean": float(np.mean([len(d) for d in descriptors])),

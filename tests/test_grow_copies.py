@@ -96,6 +96,7 @@ def test_the_vote_index_of_copies_holds_every_photo_and_encodes_a_copy_as_its_so
     for t in range(2):
         _enroll(store, f"T{t}", 2, rng, dim=128, n=100)
     grow(store, 12, chunk=3)
+    _enroll(store, "LATER", 1, rng, dim=128, n=100)  # enrolled after the gallery grew: not a copy
     index = build_votes(store, "sift:test", flat_max=100, pq_m=8, train_vectors=400)
     assert index.kind == "ivfpq" and index.generation == store.index_generation()
     with store.sessionmaker() as session:
@@ -105,4 +106,6 @@ def test_the_vote_index_of_copies_holds_every_photo_and_encodes_a_copy_as_its_so
     query = database_descriptors(store, "sift:test", [1])[1]
     found = index.search(query, 3)
     assert 1 in found.ids.tolist() and np.unique(found.votes).size == 1  # the source and its two copies tie
+    later = max(held)
+    assert index.search(database_descriptors(store, "sift:test", [later])[later], 1).ids.tolist() == [later]
     store.dispose()
