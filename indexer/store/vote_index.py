@@ -163,9 +163,10 @@ class VoteIndex:
 
     def nlist_for(self, n: int) -> int:
         """IVF lists for n vectors: 4·√n rounded to a power of two, but no more than the training
-        sample can train (train_vectors / TRAIN_PER_LIST: 5,128 from 33.5M descriptors, about
-        81,000 photos, up); 0 below flat_max: flat. `needs_rebuild` compares with the same cap,
-        so an index a rebuild could not improve is never rebuilt again."""
+        sample can train (train_vectors / TRAIN_PER_LIST = 5,128, reached at about 2.1M
+        descriptors); 0 below flat_max: flat. `needs_rebuild` compares with the same cap, so an
+        index a rebuild could not improve is not rebuilt again (uncapped, it asked for 32,768
+        lists from 33.5M descriptors, ≥ 4 × 5,128, and every catch-up rebuilt)."""
         if n < self.flat_max:
             return 0
         return min(int(2 ** round(math.log2(4 * math.sqrt(n)))), max(1, self.train_vectors // TRAIN_PER_LIST))
