@@ -2,16 +2,20 @@
 photo the other enrolled.
 
     .venv/bin/python benchmarks/replicas.py --source DATA_DIR --work W [--writes 20] [--modes log,rebuild]
+                     [--grow-to N] [--out FILE]
 
 DATA_DIR is a service data dir with an enrolled registry (its `barkid.sqlite`, BoW and vote index
 files; e.g. the 10,000-photo one of `benchmarks/registry.py`): it is copied into W once and never
-written. Then, per mode, a follower process loads the BoW index and the vote index of the served
+written. `--grow-to N` first grows the copy to N photos with copies of its photos' signature rows
+and builds both indexes from it (`benchmarks/grow_copies.py`; resumable): **copies, for cost
+figures only, never accuracy**. Then, per mode, a follower process loads the BoW index and the vote index of the served
 model as a service does and polls the database generation every 2 ms (what every identify does,
 `IndexSync.refresh_if_stale` and `VotePrefilter.refresh`, one FAISS thread); the writer — this process — enrolls
 `--writes` photos one at a time: each a new tree and surface holding a copy of an enrolled photo's
 real signature rows (SIFT and its companion), committed with its generation bump as enrollment
 commits it. The follower reports, per generation, when its indexes held the photo and the CPU time
-its catch-up took (`time.process_time`, the follower's own, over both indexes).
+its catch-up took (`time.process_time`, the follower's own, over both indexes; the BoW index's
+share apart), and once its start: the seconds to load both index files and its RSS then.
 
 Modes: `log` — the bump logs the photo added (the index change log: the follower reads that one
 photo); `rebuild` — the bump lists nothing, so the follower does what it did before the log: the
@@ -26,7 +30,9 @@ log mode.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -39,6 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.grow_copies import build_indexes, grow  # noqa: E402
 from benchmarks.registry import machine  # noqa: E402
 from indexer.serving.index_sync import IndexSync  # noqa: E402
 from indexer.serving.prefilter import VotePrefilter  # noqa: E402
@@ -77,9 +84,10 @@ def served(store: Store) -> tuple[str, str, int]:
     return model, vocabulary, len(row[0]) // 4
 
 
-def follow(data: Path) -> None:
+def follow(data: Path, profile: Path | None = None) -> None:
     """The follower: load both indexes, then poll and catch up, one JSON line per generation.
     One FAISS thread, as the service runs (`Identifier(faiss_threads=1)`)."""
+    started = time.perf_counter()
     faiss.omp_set_num_threads(1)
     store = Store(data_dir=data, upgrade=False)
     model, vocabulary, k = served(store)
@@ -87,19 +95,34 @@ def follow(data: Path) -> None:
     sync = IndexSync(store, index, dim=k, descriptor_model=model, vocabulary_version=vocabulary,
                      ivf_threshold=index.ivf_threshold)
     votes = VotePrefilter(store, model, 128)
-    print(json.dumps({"ready": True, "generation": index.generation, "photos": index.ntotal}), flush=True)
+    print(json.dumps({"ready": True, "generation": index.generation, "photos": index.ntotal,
+                      "load_s": time.perf_counter() - started, **memory_mb()}), flush=True)
     seen = index.generation
     while True:
         if store.index_generation() == seen:
             time.sleep(POLL_S)
             continue
+        profiler = cProfile.Profile() if profile else None
+        if profiler:
+            profiler.enable()
         cpu = time.process_time()
         sync.refresh_if_stale()
+        bow = time.process_time()
         votes.refresh()
-        cpu = time.process_time() - cpu
+        bow, cpu = bow - cpu, time.process_time() - cpu
+        if profiler:
+            profiler.disable()
+            profiler.dump_stats(profile.with_name(f"{profile.name}.{sync.index.generation}"))
         seen = sync.index.generation
-        print(json.dumps({"generation": seen, "at": time.time(), "cpu_ms": cpu * 1000,
+        print(json.dumps({"generation": seen, "at": time.time(), "cpu_ms": cpu * 1000, "bow_cpu_ms": bow * 1000,
                           "photos": sync.index.ntotal, "votes_photos": len(votes.index.image_ids())}), flush=True)
+
+
+def memory_mb() -> dict:
+    """The process's resident memory now and at its peak (MB), from /proc/self/status."""
+    fields = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    return {name: round(int(fields[key].split()[0]) / 1024, 1) for name, key in (("rss_mb", "VmRSS"),
+                                                                                 ("peak_rss_mb", "VmHWM"))}
 
 
 def enroll_copy(store: Store, source_image: int, tag: str, log: bool) -> tuple[int, float]:
@@ -126,8 +149,10 @@ def enroll_copy(store: Store, source_image: int, tag: str, log: bool) -> tuple[i
     return generation, time.time()
 
 
-def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
-    follower = subprocess.Popen([sys.executable, __file__, "--follow", str(data)], stdout=subprocess.PIPE,
+def run_mode(data: Path, mode: str, writes: int, seed: int, profile: Path | None = None) -> dict:
+    load = os.getloadavg()[0]
+    follower = subprocess.Popen([sys.executable, __file__, "--follow", str(data)]
+                                + (["--profile", str(profile)] if profile else []), stdout=subprocess.PIPE,
                                 text=True, cwd=ROOT)
     try:
         first = json.loads(follower.stdout.readline())
@@ -136,7 +161,7 @@ def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
         with store.sessionmaker() as session:
             ids = [i for (i,) in session.query(ImageRecord.id).order_by(ImageRecord.id).all()]
         rng = np.random.default_rng(seed)
-        delays, cpu = [], []
+        delays, cpu, bow = [], [], []
         for n in range(writes):
             generation, committed = enroll_copy(store, int(rng.choice(ids)), f"{mode}-{time.time_ns()}-{n}", mode == "log")
             while True:
@@ -145,14 +170,18 @@ def run_mode(data: Path, mode: str, writes: int, seed: int) -> dict:
                     break
             delays.append((line["at"] - committed) * 1000)
             cpu.append(line["cpu_ms"])
+            bow.append(line["bow_cpu_ms"])
             time.sleep(0.05)
         store.dispose()
     finally:
         follower.kill()
         follower.wait()
-    return {"mode": mode, "photos": first["photos"], "writes": writes,
+    return {"mode": mode, "photos": first["photos"], "writes": writes, "load_average": [load, os.getloadavg()[0]],
             "catchup_p50_ms": float(np.percentile(delays, 50)), "catchup_p95_ms": float(np.percentile(delays, 95)),
-            "cpu_per_write_ms": float(np.mean(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95))}
+            "cpu_per_write_ms": float(np.mean(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95)),
+            "bow_cpu_per_write_ms": float(np.mean(bow)), "follower_load_s": first["load_s"],
+            "follower_rss_mb": first["rss_mb"], "follower_peak_rss_mb": first["peak_rss_mb"],
+            "delays_ms": delays, "cpu_ms": cpu}
 
 
 def main() -> None:
@@ -161,20 +190,37 @@ def main() -> None:
     parser.add_argument("--work", type=Path)
     parser.add_argument("--writes", type=int, default=20)
     parser.add_argument("--modes", default="log,rebuild")
+    parser.add_argument("--out", type=Path, default=None, help="the results as JSON (default W/replicas.json)")
+    parser.add_argument("--grow-to", type=int, default=None,
+                        help="first grow the copy to N photos with copies of its photos' rows (cost figures only)")
+    parser.add_argument("--profile", type=Path, default=None,
+                        help="cProfile the follower's catch-ups: one stats file FILE.<generation> a write")
     parser.add_argument("--follow", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.follow is not None:
-        follow(args.follow)
+        follow(args.follow, args.profile)
         return
     data = prepare(args.source, args.work)
+    if args.grow_to:
+        faiss.omp_set_num_threads(1)  # a shared machine: OpenMP's spinning threads cost more than they give
+        store = Store(data_dir=data, upgrade=False)
+        grow(store, args.grow_to)
+        model, vocabulary, k = served(store)
+        build_indexes(store, model, vocabulary, k)
+        store.dispose()
     print(json.dumps(machine()))
     results = {}
-    for seed, mode in enumerate(args.modes.split(",")):
-        results[mode] = result = run_mode(data, mode, args.writes, seed)
+    for seed, mode in enumerate(m for m in args.modes.split(",") if m):
+        results[mode] = result = run_mode(data, mode, args.writes, seed, args.profile)
         print(f"replicas mode={mode} photos={result['photos']} writes={result['writes']} "
               f"catchup_p50_ms={result['catchup_p50_ms']:.1f} catchup_p95_ms={result['catchup_p95_ms']:.1f} "
-              f"cpu_per_write_ms={result['cpu_per_write_ms']:.1f} cpu_p95_ms={result['cpu_p95_ms']:.1f}", flush=True)
-    (args.work / "replicas.json").write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
+              f"cpu_per_write_ms={result['cpu_per_write_ms']:.1f} cpu_p95_ms={result['cpu_p95_ms']:.1f} "
+              f"bow_cpu_per_write_ms={result['bow_cpu_per_write_ms']:.1f} follower_load_s={result['follower_load_s']:.1f} "
+              f"follower_rss_mb={result['follower_rss_mb']:.0f}", flush=True)
+    if not results:
+        return
+    (args.out or args.work / "replicas.json").write_text(json.dumps(
+        {"machine": machine(), "command": " ".join(sys.argv[1:]), "results": results}, indent=2))
     if "log" in results and "rebuild" in results:
         print(f"replicas rebuild/log cpu ratio={results['rebuild']['cpu_per_write_ms'] / results['log']['cpu_per_write_ms']:.1f}")
     last = results.get("log") or next(iter(results.values()))

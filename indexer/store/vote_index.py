@@ -53,6 +53,7 @@ DEFAULT_FLAT_MAX = 100_000
 DEFAULT_PQ_M = 32
 DEFAULT_NPROBE = 16
 TRAIN_VECTORS = 200_000
+TRAIN_PER_LIST = 39  # FAISS wants ≥ 39 training points a list
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
 EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
@@ -142,7 +143,7 @@ class VoteIndex:
 
     def __init__(self, dim: int, path: Path | str | None = None, *, neighbours: int = DEFAULT_NEIGHBOURS,
                  flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE,
-                 space: str = "raw") -> None:
+                 train_vectors: int = TRAIN_VECTORS, space: str = "raw") -> None:
         if neighbours < 1:
             raise ValueError(f"neighbours must be >= 1, got {neighbours}")
         if space not in VOTE_SPACES:
@@ -154,6 +155,7 @@ class VoteIndex:
         self.flat_max = int(flat_max)
         self.pq_m = int(pq_m)
         self.nprobe = int(nprobe)
+        self.train_vectors = int(train_vectors)  # descriptors an IVF-PQ rebuild trains on
         self.generation = -1
         self.tag = ""
         self._counts: dict[int, int] = {}
@@ -178,11 +180,20 @@ class VoteIndex:
         with self._lock:
             return set(self._counts)
 
+    def held(self, image_ids) -> set[int]:
+        """Those of `image_ids` the index holds: in proportion to them, not to the index."""
+        with self._lock:
+            return {int(i) for i in image_ids if int(i) in self._counts}
+
     def nlist_for(self, n: int) -> int:
-        """IVF lists for n vectors: 4·√n rounded to a power of two (0 below flat_max: flat)."""
+        """IVF lists for n vectors: 4·√n rounded to a power of two, but no more than the training
+        sample can train (train_vectors / TRAIN_PER_LIST = 5,128, reached at about 2.1M
+        descriptors); 0 below flat_max: flat. `needs_rebuild` compares with the same cap, so an
+        index a rebuild could not improve is not rebuilt again (uncapped, it asked for 32,768
+        lists from 33.5M descriptors, ≥ 4 × 5,128, and every catch-up rebuilt)."""
         if n < self.flat_max:
             return 0
-        return int(2 ** round(math.log2(4 * math.sqrt(n))))
+        return min(int(2 ** round(math.log2(4 * math.sqrt(n)))), max(1, self.train_vectors // TRAIN_PER_LIST))
 
     def needs_rebuild(self) -> bool:
         """True when n has outgrown the kind (flat past flat_max) or the lists (n 4× past the
@@ -386,7 +397,7 @@ def _add_from_database(index: VoteIndex, store: Store, descriptor_model: str, im
 
 def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str, *, seed: int = 0) -> VoteIndex:
     """Empty `index` and fill it with every descriptor of the model, at the database's generation
-    (an IVF-PQ index is trained on TRAIN_VECTORS descriptors of photos drawn at random)."""
+    (an IVF-PQ index is trained on `index.train_vectors` descriptors of photos drawn at random)."""
     generation = store.index_generation()
     rows = _rows(store, descriptor_model)
     total = sum(n for _, n in rows)
@@ -395,10 +406,10 @@ def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str,
     if nlist:
         rng = np.random.default_rng(seed)
         per_photo = max(1, total // max(len(rows), 1))
-        drawn = rng.choice(len(rows), size=min(len(rows), TRAIN_VECTORS // per_photo + 1), replace=False)
+        drawn = rng.choice(len(rows), size=min(len(rows), index.train_vectors // per_photo + 1), replace=False)
         sample = database_descriptors(store, descriptor_model, [rows[i][0] for i in drawn])
         training = np.concatenate(list(sample.values())).astype(np.float32)
-        nlist = min(nlist, max(1, len(training) // 39))  # FAISS wants ≥ 39 training points a list
+        nlist = min(nlist, max(1, len(training) // TRAIN_PER_LIST))
     index.reset(nlist, training)
     _add_from_database(index, store, descriptor_model, [i for i, _ in rows])
     index.generation, index.tag = generation, descriptor_model
@@ -416,12 +427,13 @@ def catch_up(index: VoteIndex, store: Store, descriptor_model: str) -> tuple[int
         rebuild_from_database(index, store, descriptor_model)
         return index.ntotal, 0
     changes = changes_since(store, index.generation) if index.generation < generation else None
-    have = index.image_ids()
     if changes is not None and len(changes.added) <= READ_CHUNK * 20:
         generation = changes.generation
-        added = sorted({i for i, _ in _rows(store, descriptor_model, changes.added)} - have)
-        gone = sorted(have.intersection(changes.removed))
+        wanted = {i for i, _ in _rows(store, descriptor_model, changes.added)}
+        added = sorted(wanted - index.held(wanted))
+        gone = sorted(index.held(changes.removed))
     else:
+        have = index.image_ids()
         wanted = {i for i, _ in _rows(store, descriptor_model)}
         added, gone = sorted(wanted - have), sorted(have - wanted)
     index.remove(gone)
