@@ -121,7 +121,8 @@ class Identifier:
         space = prefilter_space(prefilter, self.maker.descriptor_model)
         self.votes = (None if space is None else
                       VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim,
-                                    votes_file(votes_path or store.votes_path, prefilter), space))
+                                    votes_file(votes_path or store.votes_path, prefilter), space,
+                                    also=(votes_path or store.votes_path,)))
         self.blas = BlasLimit(blas_threads)
         self.candidates = int(candidates)
         self.threshold_override = threshold

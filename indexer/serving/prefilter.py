@@ -55,25 +55,38 @@ class VotePrefilter:
     """The vote index of one descriptor model, kept in step with the database."""
 
     def __init__(self, store: Store, descriptor_model: str, dim: int, path: Path | None = None,
-                 space: str = "raw") -> None:
+                 space: str = "raw", also: tuple[Path, ...] = ()) -> None:
         self.store = store
         self.descriptor_model = descriptor_model
         self.space = space
         self.path = Path(path) if path is not None else store.votes_path
         self.lock = threading.Lock()
         self._unsaved = 0
-        try:
-            self.index = VoteIndex.load(self.path)
-            if self.index.dim != dim:
-                raise VoteIndexCorrupt(f"dimension {self.index.dim} != {dim}")
-            if self.index.space != space:
-                raise VoteIndexCorrupt(f"vote space {self.index.space} != {space}")
-        except (FileNotFoundError, VoteIndexCorrupt) as error:
-            log.info("vote index %s: %s; built from the database", self.path, error)
+        self.index = self._load(dim, (self.path, *map(Path, also)))
+        if self.index is None:
             self.index = VoteIndex(dim, self.path, space=space)
             rebuild_from_database(self.index, store, descriptor_model)
             self._unsaved = SAVE_EVERY
+        elif self.index.path != self.path:  # taken over from another pre-filter's file: saved as this one's
+            self.index.path, self._unsaved = self.path, SAVE_EVERY
         self.refresh()
+
+    def _load(self, dim: int, paths: tuple[Path, ...]) -> VoteIndex | None:
+        """The first file of `paths` that holds a vote index of this dimension and space (`also`:
+        files of the other vote pre-filter, e.g. the raw ``barkid.votes.faiss`` a service saved
+        before vote spaces, which ``raw-votes`` takes over instead of rebuilding); None: none."""
+        for path in dict.fromkeys(paths):
+            try:
+                index = VoteIndex.load(path)
+                if index.dim != dim:
+                    raise VoteIndexCorrupt(f"dimension {index.dim} != {dim}")
+                if index.space != self.space:
+                    raise VoteIndexCorrupt(f"vote space {index.space} != {self.space}")
+                return index
+            except (FileNotFoundError, VoteIndexCorrupt) as error:
+                log.info("vote index %s: %s", path, error)
+        log.info("vote index %s: built from the database", self.path)
+        return None
 
     def refresh(self) -> tuple[int, int]:
         """Catch up with the database if its generation moved; returns (photos added, removed)."""

@@ -79,8 +79,9 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
     working size (or with None) with queries detected at the signature's own working size
     `signature_max_side` (as every query was before the service had a query working size).
     query_max_side: the working size queries are detected at now (`Identifier.query_conf`).
-    `prefilter`, when given: the vote pre-filter adds its vote check to a photo's score, so a
-    record made under the other pre-filter (without one: ``bow``) does not apply. `check_model`,
+    `prefilter`, when given: the vote pre-filters add their vote check to a photo's score, so a
+    record made under the bag of words (a record without a pre-filter) does not apply to them nor
+    one of theirs to it. `check_model`,
     when given: the similarity check's transform (a record without one: ``similarity``).
     `companion`, when given: a fusion's `CompanionPlan` (None: no companion), whose limits the
     record must hold (a record without them: the full companion). `vote_space`, when given: the
@@ -96,8 +97,8 @@ def calibration_applies(info: dict[str, Any], *, gv_alpha: int, gv_rho: float, d
         applies = applies and (recorded_tolerance is None if similarity_tolerance is None else
                                recorded_tolerance is not None
                                and math.isclose(float(recorded_tolerance), float(similarity_tolerance)))
-    if prefilter is not _UNCHECKED:
-        applies = applies and (info.get("prefilter") or "bow") == prefilter
+    if prefilter is not _UNCHECKED:  # either vote pre-filter: their space tells them apart (`vote_space`)
+        applies = applies and ((info.get("prefilter") or "bow") == "bow") == (prefilter == "bow")
     if check_model is not _UNCHECKED:
         applies = applies and (info.get("check_model") or "similarity") == check_model
     if vote_space is not _UNCHECKED:

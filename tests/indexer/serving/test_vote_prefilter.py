@@ -13,8 +13,10 @@ import pytest
 
 from indexer.core.imageio import decode_image
 from indexer.core.signatures import compute_signature, make_backend, preset
+from indexer.serving.defaults import SURFACE_PHOTOS
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.prefilter import VotePrefilter, prefilter_space, votes_file
+from indexer.serving.thresholds import calibration_applies
 from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
@@ -112,3 +114,29 @@ def test_each_vote_prefilter_has_its_file_and_space():
     assert prefilter_space("raw-votes", "sift:opencv") == "raw"
     assert prefilter_space("votes", "deepbark-int8:abc") == "raw"
     assert prefilter_space("bow", "sift:opencv") is None
+
+
+def test_raw_votes_take_over_the_raw_file_saved_before_vote_spaces_instead_of_rebuilding(bark, tmp_path):
+    store = Store(None, tmp_path / "data")
+    _near_trees(store, bark)
+    old = tmp_path / "barkid.votes.faiss"
+    saved = VotePrefilter(store, MODEL, 128, old)  # as a service saved it before vote spaces: raw
+    saved._save()
+    own = votes_file(old, "raw-votes")
+    raw = VotePrefilter(store, MODEL, 128, own, "raw", also=(old,))
+    assert raw.index.space == "raw" and raw.index.image_ids() == {1, 2, 3, 4} and raw.path == own
+    raw.refresh()  # saves the taken-over index as its own file
+    assert VoteIndex.load(own).image_ids() == {1, 2, 3, 4}
+    mapped = VotePrefilter(store, MODEL, 128, old, "rootsift", also=(old,))  # another space: rebuilt
+    assert mapped.index.space == "rootsift" and mapped.index.image_ids() == {1, 2, 3, 4}
+
+
+def test_a_calibration_of_raw_votes_applies_to_either_vote_prefilter_of_its_space_not_to_the_bag_of_words():
+    made = {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL, "surface_photos": SURFACE_PHOTOS,
+            "prefilter": "votes"}  # a record from before vote spaces: raw
+    same = {"gv_alpha": 10, "gv_rho": 0.2, "descriptor_model": MODEL}
+    assert calibration_applies(made, **same, prefilter="raw-votes", vote_space="raw")
+    assert not calibration_applies(made, **same, prefilter="votes", vote_space="rootsift")
+    assert not calibration_applies(made, **same, prefilter="bow", vote_space=None)
+    assert calibration_applies(made | {"vote_space": "rootsift"}, **same, prefilter="votes", vote_space="rootsift")
+    assert not calibration_applies({**made, "prefilter": "bow"}, **same, prefilter="raw-votes", vote_space="raw")
