@@ -1,9 +1,10 @@
 """A tree's sightings page among many logged identifications (`identification_candidates`).
 
-    .venv/bin/python benchmarks/sightings.py --work W [--identifications 100000] [--trees 1000] [--url URL]
-                                             [--http]
+    .venv/bin/python benchmarks/sightings.py --work W [--identifications 100000] [--trees 1000]
+                                             [--url URL | --postgres] [--http]
 
-Fills a fresh database (W/sightings.sqlite, W/data/barkid.sqlite with `--http`, or `--url`) with
+Fills a fresh database (W/sightings.sqlite, W/data/barkid.sqlite with `--http`, `--url`, or with
+`--postgres` one on a PostgreSQL server started under W by `tests/support/postgres.py`) with
 `--trees` trees and `--identifications` log rows, each naming 5 of the trees (3 at or above the
 threshold on average), their candidate rows written by `log_candidates` as identify writes them,
 then times `sightings_of` — what `GET /v1/trees/{id}/identifications` runs — for pages of 50: the
@@ -44,6 +45,7 @@ from indexer.serving.kept_identifications import log_candidates, sightings_of  #
 from indexer.store.database import Store, default_database_url  # noqa: E402
 from indexer.store.keys import create_api_key  # noqa: E402
 from indexer.store.schema import IdentificationLog, Tree  # noqa: E402
+from tests.support.postgres import start_postgres  # noqa: E402
 from tests.support.server import Server  # noqa: E402
 
 CHUNK = 2000
@@ -134,13 +136,14 @@ def timed_http(client: httpx.Client, path: str, headers: dict, query: dict, runs
     return out
 
 
-def over_http(store: Store, args: argparse.Namespace, data_dir: Path, tree_id: int, own: tuple[str, int],
-              expected: dict) -> float:
-    """Time the pages against a real `barkid serve` on this database (each checked first against
-    `expected`, the same kinds as `sightings_of` calls); the worst p95 (ms)."""
+def over_http(store: Store, count: int, data_dir: Path, tree_id: int, own: tuple[str, int], expected: dict,
+              database_url: str | None) -> float:
+    """Time the pages against a real `barkid serve` on this database (`database_url`, None: the
+    data dir's own), each checked first against `expected`, the same kinds as `sightings_of`
+    calls; the worst p95 (ms)."""
     with store.session() as session:
         admin = create_api_key(session, "admin", "sightings benchmark")[0]
-    server = Server(data_dir, extra_env={"BARKID_DATABASE_URL": args.url} if args.url else None)
+    server = Server(data_dir, extra_env={"BARKID_DATABASE_URL": database_url} if database_url else None)
     path = f"/v1/trees/{tree_id}/identifications"
     try:
         server.start(timeout=120)
@@ -156,31 +159,20 @@ def over_http(store: Store, args: argparse.Namespace, data_dir: Path, tree_id: i
                 timed_http(client, path, headers, query, WARM_UP)
                 times[kind] = timed_http(client, path, headers, query, RUNS)
         print(json.dumps({"load_average": os.getloadavg()}), flush=True)
-        return report("sightings_http", args.identifications, times)
+        return report("sightings_http", count, times)
     finally:
         server.stop()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--work", type=Path, required=True)
-    parser.add_argument("--identifications", type=int, default=100_000)
-    parser.add_argument("--trees", type=int, default=1000)
-    parser.add_argument("--url", help="a database URL (e.g. an empty PostgreSQL database) instead of SQLite in W")
-    parser.add_argument("--http", action="store_true", help="also time the pages over HTTP from a real barkid serve")
-    args = parser.parse_args()
-    if args.trees < PAGE_TREE:
-        parser.error(f"--trees must be at least {PAGE_TREE}")
-    data_dir = args.work / "data" if args.http else args.work
-    data_dir.mkdir(parents=True, exist_ok=True)
-    url = args.url or (default_database_url(data_dir.resolve()) if args.http
-                       else f"sqlite:///{(data_dir / 'sightings.sqlite').resolve()}")
+def run(args: argparse.Namespace, url: str, data_dir: Path) -> None:
+    """Fill the database at `url`, time the pages in the function, then over HTTP with `--http`."""
     store = Store(url, data_dir)
     try:
         with store.sessionmaker() as session:
             if session.scalar(select(func.count()).select_from(IdentificationLog)):
                 raise SystemExit(f"{url} already holds identifications: give a fresh --work or an empty --url")
-        print(json.dumps({**machine(), "load_average": os.getloadavg()}), flush=True)
+        print(json.dumps({**machine(), "database": store.engine.dialect.name, "load_average": os.getloadavg()}),
+              flush=True)
         started = time.perf_counter()
         tree_ids, keys = fill(store, args.identifications, args.trees)
         print(f"filled {args.identifications} identifications in {time.perf_counter() - started:.0f} s", flush=True)
@@ -191,10 +183,36 @@ def main() -> None:
         worst = report("sightings", args.identifications, {kind: timed(store, RUNS, call) for kind, call in kinds.items()})
         print(f"sightings identifications={args.identifications} page_p95_ms={worst:.2f}", flush=True)
         if args.http:
-            worst = over_http(store, args, data_dir, tree_id, keys[1], kinds)
+            served_url = None if url == default_database_url(data_dir.resolve()) else url
+            worst = over_http(store, args.identifications, data_dir, tree_id, keys[1], kinds, served_url)
             print(f"sightings identifications={args.identifications} http_page_p95_ms={worst:.2f}")
     finally:
         store.dispose()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, required=True)
+    parser.add_argument("--identifications", type=int, default=100_000)
+    parser.add_argument("--trees", type=int, default=1000)
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--url", help="a database URL (e.g. an empty PostgreSQL database) instead of SQLite in W")
+    where.add_argument("--postgres", action="store_true", help="a PostgreSQL server started under W (removed after)")
+    parser.add_argument("--http", action="store_true", help="also time the pages over HTTP from a real barkid serve")
+    args = parser.parse_args()
+    if args.trees < PAGE_TREE:
+        parser.error(f"--trees must be at least {PAGE_TREE}")
+    data_dir = args.work / "data" if args.http else args.work
+    data_dir.mkdir(parents=True, exist_ok=True)
+    if not args.postgres:
+        run(args, args.url or (default_database_url(data_dir.resolve()) if args.http
+                               else f"sqlite:///{(data_dir / 'sightings.sqlite').resolve()}"), data_dir)
+        return
+    postgres = start_postgres(args.work.resolve())
+    try:
+        run(args, postgres.create_database("barkid_sightings"), data_dir)
+    finally:
+        postgres.stop()
 
 
 if __name__ == "__main__":
