@@ -5,7 +5,7 @@
 
 Fills a fresh database (W/sightings.sqlite, W/data/barkid.sqlite with `--http`, `--url`, or with
 `--postgres` one on a PostgreSQL server started under W by `tests/support/postgres.py`) with
-`--trees` trees and `--identifications` log rows, each naming 5 of the trees (3 at or above the
+`--trees` trees and `--identifications` log rows, each naming 5 of the trees (3.3 at or above the
 threshold on average), their candidate rows written by `log_candidates` as identify writes them,
 then times `sightings_of` — what `GET /v1/trees/{id}/identifications` runs — for pages of 50: the
 newest page of a tree, a page deep in its history, and a key's own page, 50 times each. Prints the
