@@ -106,7 +106,9 @@ def test_the_same_photos_on_two_trees_are_ambiguous_with_both_trees(server, keys
             assert body["novel"] is False and body["ambiguous"] is True, json.dumps(body)[:400]
             assert body["margin"] < body["min_margin"]
             assert {c["tree_id"] for c in body["candidates"][:2]} == {trees[TWIN_SURFACE], twin}
-            assert body["candidates"][0]["score"] == body["candidates"][1]["score"]
+            # the same GV scores; their vote checks may differ by the pair a tie at the LNBNN
+            # background gives one twin and not the other (a tree scores its best two photos' mean)
+            assert abs(body["candidates"][0]["score"] - body["candidates"][1]["score"]) <= 1.0
         # a photo of a tree enrolled once still names it
         other = ENROLLED[2]
         body = identify(client, split(synth_crops, other)[1][0]).json()

@@ -132,7 +132,9 @@ def _matches_of_both(fused, data: bytes, name: str, image_id: int):
 
 
 def test_an_image_scores_the_matches_of_both_descriptors_one_similarity_explains(fused):
-    identifier = fused.identifier
+    # the BoW pre-filter: under votes a photo scores the larger of this and its vote check
+    identifier = Identifier.open(fused.store, backend=fused.identifier.backend, companion=fused.identifier.maker.companion,
+                                 companion_plan=CompanionPlan(), prefilter="bow")
     item = fused.queries[0]
     data = item.path.read_bytes()
     best = identifier.identify(data, top_k=2, log=False).best
