@@ -168,8 +168,10 @@ def test_an_upgrade_under_identify_load_fails_no_request_and_mixes_no_models(ser
 
 
 def test_an_upgrade_killed_midway_is_resumed_by_the_next_start(server, keys, calibration_sets):
+    # SIFT's signatures kept, the companion dropped or added: whichever `auto` does not serve now
+    target = "sift" if readiness(server)["companion_model"] else "sift+deepbark"
     with server.client(keys.admin) as admin:
-        started = admin.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": "sift"})
+        started = admin.post("/v1/admin/reindex", json={**calibration_sets, "descriptor": target})
         assert started.status_code == 202, started.text
     wait_for_status(server, keys.admin, "calibrating")
     server.kill()
@@ -177,5 +179,5 @@ def test_an_upgrade_killed_midway_is_resumed_by_the_next_start(server, keys, cal
     record = wait_for_status(server, keys.admin, "switched")
     assert record["calibration"]["positives"] == len(ENROLLED) * 2
     status = readiness(server)
-    assert status["descriptor"] == "sift" and status["companion_model"] is None
+    assert status["descriptor"] == target and (status["companion_model"] is None) == (target == "sift")
     assert status["threshold_source"] == "calibrated" and status["threshold"] == record["calibration"]["threshold"]
