@@ -10,6 +10,7 @@ from indexer.core.signatures import SIGNATURE_PRESETS, make_backend
 from indexer.core.vocabulary import train_vocabulary
 from indexer.pipeline.index import cli
 from indexer.pipeline.upgrade import start_upgrade
+from indexer.serving.backends import choose_descriptor
 from indexer.serving.catalogue_edits import create_surface, create_tree
 from indexer.serving.model_switch import UpgradeConflict, model_spec, served_model, upgrade_record
 from indexer.serving.vocabularies import save_vocabulary
@@ -61,7 +62,8 @@ def test_an_upgrade_to_the_served_model_under_another_name_is_refused_before_it_
     store, _ = served
     folders = {"positives": [tmp_path / "positives"], "negatives": [tmp_path / "negatives"]}
     with pytest.raises(UpgradeConflict, match="the model served now"):
-        start_upgrade(store, model_spec("sift+deepbark"), model_spec("auto"), owner="host:1:0", **folders)
+        start_upgrade(store, model_spec(choose_descriptor("auto").descriptor), model_spec("auto"), owner="host:1:0",
+                      **folders)
     with pytest.raises(UpgradeConflict, match="the model served now"):
         start_upgrade(store, model_spec("sift", "fp32"), model_spec("sift"), owner="host:1:0", **folders)  # SIFT has no precision
     assert upgrade_record(store) is None  # nothing recorded
