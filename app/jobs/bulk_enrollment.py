@@ -7,7 +7,7 @@ list, cancel and retry them."""
 from __future__ import annotations
 
 from app.jobs.recalibration import RecalibrationWorker
-from app.jobs.staging import BulkUpload, JobStaging
+from app.jobs.staging import BulkUpload, JobStaging, OnCommit
 from app.jobs.summary import job_summary
 from app.jobs.worker import EnrollmentWorker, IdentifierSource
 from app.problems import not_found
@@ -46,14 +46,16 @@ class BulkEnrollment:
     def alive(self) -> bool:
         return self.worker.alive
 
-    def submit(self, upload: BulkUpload, *, key_id: int | None, descriptor_model: str) -> EnrollmentJobOut:
-        """Stage the upload's photos, commit its job and wake the worker; 404 for an unknown
-        `surface_id` (checked before any photo is written)."""
+    def submit(self, upload: BulkUpload, *, key_id: int | None, descriptor_model: str,
+               on_commit: OnCommit | None = None) -> EnrollmentJobOut:
+        """Stage the upload's photos, commit its job (with `on_commit`'s writes) and wake the
+        worker; 404 for an unknown `surface_id` (checked before any photo is written)."""
         if upload.surface_id is not None:
             with self.store.sessionmaker() as session:
                 if find_surface(session, upload.surface_id) is None:
                     raise not_found("surface", upload.surface_id)
-        job = self.staging.stage_upload(upload, key_id=key_id, params={"descriptor_model": descriptor_model})
+        job = self.staging.stage_upload(upload, key_id=key_id, params={"descriptor_model": descriptor_model},
+                                        on_commit=on_commit)
         self.worker.wake()
         return self.summary(job.id)
 
@@ -63,9 +65,10 @@ class BulkEnrollment:
         self.worker.cancel(job_id)
         return self.summary(job_id)
 
-    def retry(self, job_id: int, *, key_id: int | None) -> EnrollmentJobOut:
-        """A new job over an ended job's failed and cancelled items, and wake the worker for it."""
-        job = self.staging.stage_retry(job_id, key_id=key_id)
+    def retry(self, job_id: int, *, key_id: int | None, on_commit: OnCommit | None = None) -> EnrollmentJobOut:
+        """A new job over an ended job's failed and cancelled items (committed with `on_commit`'s
+        writes), and wake the worker for it."""
+        job = self.staging.stage_retry(job_id, key_id=key_id, on_commit=on_commit)
         self.worker.wake()
         return self.summary(job.id)
 

@@ -16,12 +16,13 @@ import os
 import secrets
 import shutil
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from fastapi import UploadFile
 from sqlalchemy import update
+from sqlalchemy.orm import Session
 
 from app.jobs.bark_id_zip import check_bark_id_zip, extract_member
 from app.jobs.callbacks import new_delivery
@@ -34,6 +35,10 @@ from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.enrollment_jobs import PENDING, find_job, retry_candidates
 from indexer.store.database import Store
 from indexer.store.schema import EnrollmentItem, EnrollmentJob
+
+# What a caller commits with a job, in its transaction once the job and its items are flushed
+# (the request's idempotent answer): `on_commit(session, job)`.
+OnCommit = Callable[[Session, EnrollmentJob], None]
 
 
 @dataclass(frozen=True)
@@ -67,9 +72,11 @@ class JobStaging:
         self.store = store
         self.settings = settings
 
-    def stage_upload(self, upload: BulkUpload, *, key_id: int | None, params: dict[str, object]) -> EnrollmentJob:
-        """Stage every loose photo and every photo of the zip, then commit the job; nothing is left
-        on disk when any photo is refused (413 too large or too many, 400 empty or a bad zip)."""
+    def stage_upload(self, upload: BulkUpload, *, key_id: int | None, params: dict[str, object],
+                     on_commit: OnCommit | None = None) -> EnrollmentJob:
+        """Stage every loose photo and every photo of the zip, then commit the job (and whatever
+        `on_commit(session, job)` writes, in its transaction); nothing is left on disk when any
+        photo is refused (413 too large or too many, 400 empty or a bad zip)."""
         staging = new_staging_dir(self.settings.uploads_dir)
         try:
             photos = self._write_photos(staging, upload)
@@ -80,7 +87,8 @@ class JobStaging:
                                     max_photos=self.settings.max_bulk_files)
             if not photos:
                 raise BadRequest("no photos to enroll")
-            return self._commit(staging, photos, key_id=key_id, params=params, callback_url=upload.callback_url)
+            return self._commit(staging, photos, key_id=key_id, params=params, callback_url=upload.callback_url,
+                                on_commit=on_commit)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
@@ -126,13 +134,14 @@ class JobStaging:
         zip_path.unlink()
         return staged
 
-    def stage_retry(self, job_id: int, *, key_id: int | None) -> EnrollmentJob:
+    def stage_retry(self, job_id: int, *, key_id: int | None, on_commit: OnCommit | None = None) -> EnrollmentJob:
         """A new queued job over the failed and cancelled items of an ended job whose photos are kept.
 
         Each photo is hard-linked into the new job's folder, the job committed, then the old name
         removed (so the original items can be retried only once). The new job has the original's
         targets, descriptor model and callback URL, and `retry_of` = `job_id`. 404 unknown job,
-        409 `job-not-ended` while it is queued or running, 409 `nothing-to-retry`.
+        409 `job-not-ended` while it is queued or running, 409 `nothing-to-retry`. `on_commit` as
+        `stage_upload`'s.
         """
         settings, data_dir = self.settings, self.settings.data_dir
         with self.store.sessionmaker() as session:
@@ -171,7 +180,7 @@ class JobStaging:
                 raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: its photos were just taken "
                                      "by another retry or removed", job_status=status)
             new_job = self._commit(staging, photos, key_id=key_id, params=params, callback_url=callback_url,
-                                   retry_of=job_id, moved=moved)
+                                   retry_of=job_id, moved=moved, on_commit=on_commit)
         except RetryTaken:
             shutil.rmtree(staging, ignore_errors=True)
             raise NothingToRetry(f"enrollment job {job_id} has nothing to retry: its photos were just taken "
@@ -187,7 +196,7 @@ class JobStaging:
 
     def _commit(self, staging: Path, photos: list[StagedPhoto], *, key_id: int | None, params: dict[str, object],
                 callback_url: str | None = None, retry_of: int | None = None,
-                moved: dict[int, str] | None = None) -> EnrollmentJob:
+                moved: dict[int, str] | None = None, on_commit: OnCommit | None = None) -> EnrollmentJob:
         """Commit a queued job with one item per staged photo (after fsyncing the staging folder);
         paths are stored relative to `data_dir`. With `callback_url`, its delivery starts pending.
         `moved` (a retry): the retried items, whose staged path is cleared in the same transaction
@@ -212,6 +221,9 @@ class JobStaging:
                     job_id=job.id, file_name=photo.file_name[:1000], status="queued",
                     staged_path=photo.path.resolve().relative_to(data_dir).as_posix(),
                     tree_ref=photo.tree_ref, surface_label=photo.surface_label, surface_id=photo.surface_id))
+            if on_commit is not None:
+                session.flush()
+                on_commit(session, job)
         return job
 
 

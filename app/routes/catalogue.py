@@ -107,13 +107,14 @@ PHOTOS = File(description=f"One or more bark photos of this surface ({ACCEPTED_F
 @router.post("/trees", status_code=201, response_model=TreeOut, operation_id="createTree",
              responses={201: {"links": TREE_LINKS}, **problems(400, 401, 403, 409, 413, 422, 503, notes={
                  400: "bad-request: only one of latitude and longitude", 409: "already-exists: the external_ref"})})
-def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep, response: Response) -> TreeOut:
+def create_tree(body: TreeCreate, caller: EnrollKey, store: StoreDep, request: Request) -> JSONResponse:
     """Create a tree. `external_ref` must be new; give both latitude and longitude or neither."""
-    tree = create_tree_row(store, body.external_ref, species=body.species, latitude=body.latitude,
-                           longitude=body.longitude, metadata=body.metadata)
-    response.headers["ETag"] = etag_of(tree)
-    response.headers["Location"] = f"/v1/trees/{tree.id}"
-    return tree_out(tree, (0, 0))
+    # The answer commits with the tree: a retry after any crash replays it or creates the tree.
+    answer = AnswerWithWrite(request, 201, lambda session, tree: tree_out(tree, (0, 0)),
+                             headers=lambda tree: {"ETag": etag_of(tree), "Location": f"/v1/trees/{tree.id}"})
+    create_tree_row(store, body.external_ref, species=body.species, latitude=body.latitude,
+                    longitude=body.longitude, metadata=body.metadata, on_commit=answer.record)
+    return answer.response
 
 
 @router.get("/trees", response_model=TreeList, operation_id="listTrees",

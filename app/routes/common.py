@@ -6,6 +6,7 @@ import time
 from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from fastapi import Request, UploadFile
@@ -73,21 +74,27 @@ def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | 
 
 
 class AnswerWithWrite:
-    """A route's answer built inside its write's transaction (`InTransaction`) and, when the request
-    carries an Idempotency-Key, stored there too: a process killed at any instant leaves either no
-    write or the write with its answer, so the retry creates it whole or replays it, never a 409.
+    """A route's answer built inside its write's transaction and, when the request carries an
+    Idempotency-Key, stored there too: a process killed at any instant leaves either no write or
+    the write with its answer, so the retry creates it whole or replays it, never a 409.
 
-    `build(session, image_ids)` makes the answer's model from the flushed rows; `response` is the
-    JSON answer once committed (the same bytes a replay sends)."""
+    `build(session, written)` makes the answer's model from the flushed rows (`written`: what the
+    write passes, e.g. the new image ids or row); `headers(written)` the answer's own headers;
+    `response` is the JSON answer once committed (the same bytes a replay sends). The write calls
+    `record(session, written)` in its transaction (or takes `in_transaction()`, an enrollment's)."""
 
-    def __init__(self, request: Request, status: int, build: Callable[[Session, list[int]], BaseModel]) -> None:
+    def __init__(self, request: Request, status: int, build: Callable[[Session, Any], BaseModel],
+                 headers: Callable[[Any], dict[str, str]] | None = None) -> None:
         self.claim = held_claim(request.scope)
         self.status = status
         self.build = build
+        self.headers = headers
         self.response: JSONResponse | None = None
 
-    def _commit(self, session: Session, image_ids: list[int]) -> None:
-        response = JSONResponse(self.build(session, image_ids).model_dump(mode="json"), status_code=self.status)
+    def record(self, session: Session, written: Any) -> None:
+        """Build the answer from `written` in the write's `session`, and store it under the key."""
+        response = JSONResponse(self.build(session, written).model_dump(mode="json"), status_code=self.status,
+                                headers=self.headers(written) if self.headers is not None else None)
         if self.claim is not None:
             record_answer(session, *self.claim, self.status, stored_headers(response.raw_headers), bytes(response.body))
         self.response = response
@@ -98,7 +105,7 @@ class AnswerWithWrite:
             forget_answer(session, *self.claim)
 
     def in_transaction(self) -> InTransaction:
-        return InTransaction(self._commit, self._undo)
+        return InTransaction(self.record, self._undo)
 
 
 def enroll_all(

@@ -13,6 +13,7 @@ from app.jobs.callbacks import CALLBACK_URL_PATTERN, MAX_CALLBACK_URL, checked_c
 from app.jobs.staging import BulkUpload
 from app.jobs.summary import item_summary, job_summary
 from app.problems import BadRequest, not_found, problems
+from app.routes.common import AnswerWithWrite
 from app.routes.pages import CURSOR, cursor_after, next_link, read_cursor
 from app.schemas import NO_NUL, EnrollmentItemList, EnrollmentJobList, EnrollmentJobOut, RowId
 from indexer.serving.enrollment_jobs import ITEM_STATUSES, JOB_STATUSES, find_job, list_items, list_jobs
@@ -63,14 +64,16 @@ def bulk_upload(
     return BulkUpload(uploads, archive, surface_id=surface_id, tree=tree, surface=surface, callback_url=callback_url)
 
 
-def _accepted(job: EnrollmentJobOut) -> JSONResponse:
-    """202 with the job and its `Location`."""
-    return JSONResponse(job.model_dump(mode="json"), status_code=202, headers={"Location": f"/v1/enrollments/{job.id}"})
+def _accepted(request: Request) -> AnswerWithWrite:
+    """202 with the job and its `Location`, built and stored with the job's commit: a retry after
+    any crash replays it or queues the job, never a second one."""
+    return AnswerWithWrite(request, 202, lambda session, job: job_summary(session, job),
+                           headers=lambda job: {"Location": f"/v1/enrollments/{job.id}"})
 
 
 @router.post("/enrollments", status_code=202, response_model=EnrollmentJobOut, operation_id="createEnrollment",
              responses={202: {"links": JOB_LINKS}, **CREATE_ERRORS})
-def create_enrollment(caller: EnrollKey, bulk: BulkEnrollmentDep, identifier: IdentifierDep,
+def create_enrollment(request: Request, caller: EnrollKey, bulk: BulkEnrollmentDep, identifier: IdentifierDep,
                       upload: Annotated[BulkUpload, Depends(bulk_upload)]) -> JSONResponse:
     """Queue a bulk enrollment and answer 202 with the job; poll `GET /v1/enrollments/{id}`.
 
@@ -86,7 +89,9 @@ def create_enrollment(caller: EnrollKey, bulk: BulkEnrollmentDep, identifier: Id
     With `callback_url` (http or https), the job's summary is POSTed there as JSON once it ends
     (done, failed or cancelled), retried with backoff; the job's `callback` records the delivery.
     """
-    return _accepted(bulk.submit(upload, key_id=caller.key_id, descriptor_model=identifier.descriptor_model))
+    answer = _accepted(request)
+    bulk.submit(upload, key_id=caller.key_id, descriptor_model=identifier.descriptor_model, on_commit=answer.record)
+    return answer.response
 
 
 @router.get("/enrollments/{job_id}", response_model=EnrollmentJobOut, operation_id="getEnrollment",
@@ -171,9 +176,11 @@ def cancel_enrollment(job_id: RowId, caller: EnrollKey, bulk: BulkEnrollmentDep)
 
 @router.post("/enrollments/{job_id}/retry", status_code=202, response_model=EnrollmentJobOut,
              operation_id="retryEnrollment", responses={202: {"links": JOB_LINKS}, **RETRY_ERRORS})
-def retry_enrollment(job_id: RowId, caller: EnrollKey, bulk: BulkEnrollmentDep) -> JSONResponse:
+def retry_enrollment(request: Request, job_id: RowId, caller: EnrollKey, bulk: BulkEnrollmentDep) -> JSONResponse:
     """Enroll an ended job's failed and cancelled items again, as a new job (202, `retry_of` = this
     job, the same targets and callback). Their photos are kept `keep_failed_photos_hours` after the
     job ended, and move to the new job: each item is retried once. 409 `job-not-ended` while the job
     is queued or running, 409 `nothing-to-retry` without such an item."""
-    return _accepted(bulk.retry(job_id, key_id=caller.key_id))
+    answer = _accepted(request)
+    bulk.retry(job_id, key_id=caller.key_id, on_commit=answer.record)
+    return answer.response

@@ -52,9 +52,11 @@ def get_or_create_surface(session: Session, tree: Tree, label: str) -> Surface:
 
 
 def create_tree(store: Store, external_ref: str, *, species: str | None, latitude: float | None,
-                longitude: float | None, metadata: dict[str, Any]) -> Tree:
-    """A new tree, committed; AlreadyExists when `external_ref` is taken (also by a concurrent
-    request), InvalidRequest for a bad location."""
+                longitude: float | None, metadata: dict[str, Any],
+                on_commit: Callable[[Session, Tree], None] | None = None) -> Tree:
+    """A new tree, committed (with what `on_commit(session, tree)` writes once it is flushed, in
+    its transaction); AlreadyExists when `external_ref` is taken (also by a concurrent request),
+    InvalidRequest for a bad location."""
     validate_location(latitude, longitude)
     taken = AlreadyExists(f"a tree with external_ref {external_ref!r} already exists")
     try:
@@ -65,6 +67,8 @@ def create_tree(store: Store, external_ref: str, *, species: str | None, latitud
                         longitude=longitude, metadata_=metadata)
             session.add(tree)
             session.flush()
+            if on_commit is not None:
+                on_commit(session, tree)
     except IntegrityError:
         raise taken from None
     return tree
