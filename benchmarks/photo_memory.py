@@ -3,6 +3,7 @@ set (VmHWM, reset before each request through /proc/<pid>/clear_refs) while it i
 enrolls a photo near the 40 MP cap, per format.
 
     .venv/bin/python benchmarks/photo_memory.py [--work-dir TMPDIR/barkid-photo-memory] [--side 6292]
+        [--descriptor sift+deepbark]
 
 Photos (all `--side`² pixels, 39.6 MP by default): a PNG of 8-bit RGB, a PNG of 16-bit RGBA, a
 JPEG and a WebP of the same picture. Prints per photo and route: the answer's status, the
@@ -57,12 +58,13 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "barkid-photo-memory")
     parser.add_argument("--side", type=int, default=6292)
+    parser.add_argument("--descriptor", help="the served descriptor (BARKID_DESCRIPTOR; default: the service's)")
     args = parser.parse_args()
     cpu = cpu_description()
     print(f"CPU: {cpu['model']}; ISA: {' '.join(cpu['isa'])}")
     args.work_dir.mkdir(parents=True, exist_ok=True)
     prepared, _ = make_forest(args.work_dir)
-    server = Server(prepared.data_dir).start()
+    server = Server(prepared.data_dir, {"BARKID_DESCRIPTOR": args.descriptor} if args.descriptor else None).start()
     rows = []
     try:
         with httpx.Client(base_url=server.url, headers={"X-API-Key": prepared.keys.admin}, timeout=600) as client:

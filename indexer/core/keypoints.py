@@ -20,6 +20,14 @@ differently, because what they have stored depends on it, the choice is a parame
 - ``max_keypoints``: the γ strongest, in a canonical order (signatures), or None: every keypoint
   in the detector's own order (training points, which `barkid align` thins by response itself).
 
+``max_pixels`` bounds the memory of one detection: OpenCV's SIFT holds 11 float images an octave
+at twice the frame (~430 MB at 1600 × 1200), so a frame of more pixels is detected in bands
+across its long side (`detection_bands`), each with `BAND_OVERLAP` pixels of its neighbours'
+image around it and aligned to `BAND_ALIGN` so that every octave samples the frame's own grid; a
+band keeps the keypoints whose centre lies in its own part. 98–100 % of the γ strongest are the
+whole frame's bit for bit; the rest are large keypoints whose support crosses a seam
+(docs/decisions/working-pixels.md). None (training points) detects the whole frame at once.
+
 ``normalise`` (`normalise_illumination`) evens out the light of the downsized grey image before
 the blur, for detection only: the DoG runs on the blurred normalised image (`PreparedImage.detection`),
 while `small` and `blurred`, which the descriptors read, stay the original image's. "none" (the
@@ -41,6 +49,11 @@ NORMALISATIONS = {"none": (), "clahe": ("clip limit", "tiles"), "divide": ("scal
                   "standardise": ("scale",), "log": (), "gradient": ("scale",)}
 
 _LOCAL = threading.local()
+# Band detection (`detection_bands`): the image each band sees beyond its own part, and the grid
+# its limits fall on (a multiple of the coarse octaves' sampling step), in frame pixels.
+BAND_OVERLAP = 256
+BAND_ALIGN = 64
+MIN_BAND_PIXELS = 1 << 18
 
 
 def sift(contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD) -> cv2.SIFT:
@@ -231,23 +244,77 @@ def on_bark(found: Keypoints, border: float, size_margin: float = 0.0) -> np.nda
     return found.border_distance >= needed
 
 
+def check_max_pixels(max_pixels: int | None) -> None:
+    """ValueError unless `max_pixels` (a detection's pixel budget) is None or an integer of at least
+    MIN_BAND_PIXELS."""
+    if max_pixels is not None and (isinstance(max_pixels, bool) or int(max_pixels) != max_pixels
+                                   or max_pixels < MIN_BAND_PIXELS):
+        raise ValueError(f"detect_max_pixels must be an integer >= {MIN_BAND_PIXELS} or None, got {max_pixels!r}")
+
+
+def detection_bands(shape: tuple[int, int], max_pixels: int | None) -> tuple[int, list[tuple[int, int, int, int]]]:
+    """How a frame of `shape` (h, w) is detected within `max_pixels` per detection: (axis, bands),
+    axis 1 = bands of columns (a wide frame), 0 = of rows; each band (lo, hi, own_lo, own_hi): the
+    slice it detects and the part whose keypoints it keeps. One band, the whole frame, when it fits
+    (or max_pixels is None); else the fewest bands that fit, or that come nearest."""
+    h, w = shape
+    axis = 1 if w >= h else 0
+    length, across = (w, h) if axis == 1 else (h, w)
+    whole = [(0, length, 0, length)]
+    if max_pixels is None or length * across <= max_pixels:
+        return axis, whole
+    best, best_extent = whole, length
+    for n in range(2, length // BAND_ALIGN + 1):
+        cuts = [0, *(int(round(length * i / n / BAND_ALIGN)) * BAND_ALIGN for i in range(1, n)), length]
+        if any(b <= a for a, b in zip(cuts, cuts[1:])):
+            break
+        bands = [(max(0, a - BAND_OVERLAP), min(length, b + BAND_OVERLAP), a, b) for a, b in zip(cuts, cuts[1:])]
+        extent = max(hi - lo for lo, hi, _, _ in bands)
+        if extent < best_extent:
+            best, best_extent = bands, extent
+        if extent * across <= max_pixels:
+            return axis, bands
+    return axis, best
+
+
+def _sift_rows(image: np.ndarray, mask: np.ndarray | None, contrast_threshold: float,
+               max_pixels: int | None) -> np.ndarray:
+    """OpenCV's SIFT keypoints of `image` as (N, 5) float64 rows (x, y, size, angle, response) in
+    its frame, detected band by band within `max_pixels` (`detection_bands`)."""
+    axis, bands = detection_bands(image.shape, max_pixels)
+    detector = sift(contrast_threshold)
+    parts = []
+    for lo, hi, own_lo, own_hi in bands:
+        cut = (slice(None), slice(lo, hi)) if axis == 1 else (slice(lo, hi), slice(None))
+        part = image if len(bands) == 1 else np.ascontiguousarray(image[cut])
+        part_mask = None if mask is None else (mask if len(bands) == 1 else np.ascontiguousarray(mask[cut]))
+        # The one per-keypoint step: OpenCV hands back a list of KeyPoint objects.
+        rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response)
+                         for k in detector.detect(part, part_mask)], np.float64).reshape(-1, 5)
+        if len(bands) > 1:
+            position = rows[:, 1 - axis] + lo
+            rows[:, 1 - axis] = position
+            rows = rows[(position >= own_lo) & (position < own_hi)]
+        parts.append(rows)
+        del part, part_mask
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
 def detect_keypoints(prepared: PreparedImage, *, contrast_threshold: float, border: float = 0.0,
                      size_margin: float = 0.0, max_keypoints: int | None = None,
-                     detector_mask: bool = False) -> Keypoints:
+                     detector_mask: bool = False, max_pixels: int | None = None) -> Keypoints:
     """SIFT keypoints of the detection image (`PreparedImage.detector_input`) that lie on bark
     (`on_bark`).
 
     With max_keypoints, the that many strongest in order of decreasing response, ties broken by
     position, size and angle (deterministic whatever order OpenCV found them in); with None,
     every one in OpenCV's order. detector_mask: OpenCV is also given the bark mask (see the
-    module notes)."""
+    module notes). max_pixels: detect in bands above that many pixels (module notes)."""
     mask = (prepared.allowed > 0).astype(np.uint8) if detector_mask else None
-    cv_kps = sift(contrast_threshold).detect(prepared.detector_input, mask)
-    if not cv_kps:
+    rows = _sift_rows(prepared.detector_input, mask, contrast_threshold, max_pixels)
+    if not len(rows):
         empty = np.zeros(0, np.float32)
         return Keypoints(np.zeros((0, 4), np.float32), empty, empty)
-    # The one per-keypoint step: OpenCV hands back a list of KeyPoint objects.
-    rows = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in cv_kps], np.float64)
     h, w = prepared.allowed.shape
     col = np.clip(np.round(rows[:, 0]).astype(int), 0, w - 1)
     row = np.clip(np.round(rows[:, 1]).astype(int), 0, h - 1)

@@ -92,7 +92,7 @@ class Signature:
 # the value every one of them was made with: a stored conf without the field means this value (the
 # field's default), and `SignatureConf.key` leaves the field out while at it.
 FORMAT_1_IMPLICIT_SETTINGS = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD, "max_side": None,
-                              "normalise": "none"}
+                              "normalise": "none", "detect_max_pixels": None}
 
 
 @dataclass(frozen=True)
@@ -110,7 +110,8 @@ class SignatureConf:
     than φ), None = no limit. normalise: the illumination normalisation of the grey image before
     detection (`indexer.core.keypoints.parse_normalisation`: "none", "clahe:C:T", "divide:S",
     "standardise:S", "log", "gradient:S"); it moves the keypoints only, the descriptors read the
-    original image.
+    original image. detect_max_pixels: a frame of more pixels is detected in bands of at most
+    about that many (`indexer.core.keypoints.detection_bands`: SIFT's memory), None = whole.
     """
 
     descriptor: str = "sift"
@@ -123,6 +124,7 @@ class SignatureConf:
     contrast_threshold: float = OPENCV_CONTRAST_THRESHOLD
     max_side: int | None = None
     normalise: str = "none"
+    detect_max_pixels: int | None = None
 
     def __post_init__(self) -> None:
         if self.descriptor not in DESCRIPTORS:
@@ -143,6 +145,7 @@ class SignatureConf:
                                           or self.max_side < 64):
             raise ValueError(f"max_side must be an integer >= 64 or None, got {self.max_side!r}")
         detector.parse_normalisation(self.normalise)
+        detector.check_max_pixels(self.detect_max_pixels)
 
     def key(self) -> str:
         """Short stable hash of every setting (part of the signature cache key). A setting of
@@ -175,11 +178,15 @@ WORKING_MAX_SIDE = 1600
 # near-grazing light it spreads the keypoints over the shadowed bark
 # (docs/decisions/illumination-normalisation.md).
 NORMALISE = "clahe:2:8"
+# The most pixels SIFT's detector sees at once: the query frame (1280 × 960) is detected whole, the
+# enrollment frame (1600 × 1200) in two bands, so that an enrollment's pyramid costs ~300 MB, not
+# ~430 (docs/decisions/working-pixels.md).
+DETECT_MAX_PIXELS = 1_400_000
 
 
 def _preset_conf(descriptor: str) -> SignatureConf:
     return SignatureConf(descriptor, phi=1.0, sigma=3.0, contrast_threshold=CONTRAST_THRESHOLD,
-                         max_side=WORKING_MAX_SIDE, normalise=NORMALISE)
+                         max_side=WORKING_MAX_SIDE, normalise=NORMALISE, detect_max_pixels=DETECT_MAX_PIXELS)
 
 
 _SOURCES = "docs/decisions/contrast-threshold.md; docs/decisions/illumination-normalisation.md"
@@ -434,7 +441,8 @@ def detect_keypoints(prepared: PreparedImage, conf: SignatureConf) -> np.ndarray
     order of decreasing response (ties broken by position, size, angle: deterministic).
     """
     return detector.detect_keypoints(prepared, contrast_threshold=conf.contrast_threshold, border=conf.border,
-                                     size_margin=conf.size_margin, max_keypoints=conf.max_keypoints).keypoints
+                                     size_margin=conf.size_margin, max_keypoints=conf.max_keypoints,
+                                     max_pixels=conf.detect_max_pixels).keypoints
 
 
 def to_input_frame(keypoints: np.ndarray, scale: tuple[float, float]) -> np.ndarray:

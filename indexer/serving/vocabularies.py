@@ -15,7 +15,7 @@ from pathlib import Path
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from indexer.core.signatures import SignatureConf
+from indexer.core.signatures import DETECT_MAX_PIXELS, SignatureConf
 from indexer.core.vocabulary import Vocabulary
 from indexer.serving.errors import NotReady
 from indexer.store.database import SETTING_VOCABULARY, Store
@@ -42,9 +42,16 @@ def save_signature_conf(store: Store, descriptor_model: str, conf: SignatureConf
 
 
 def load_signature_conf(store: Store, descriptor_model: str) -> SignatureConf | None:
-    """The stored SignatureConf of `descriptor_model`, or None."""
+    """The stored SignatureConf of `descriptor_model`, or None. A conf stored before detection had
+    a pixel budget gets today's (`DETECT_MAX_PIXELS`): it bounds the memory of an enrollment and
+    leaves its retrieval as it was (docs/decisions/working-pixels.md); one that names its own
+    budget, or none (null), keeps it."""
     text = store.get_setting(signature_conf_key(descriptor_model))
-    return None if text is None else SignatureConf(**json.loads(text))
+    if text is None:
+        return None
+    fields = json.loads(text)
+    fields.setdefault("detect_max_pixels", DETECT_MAX_PIXELS)
+    return SignatureConf(**fields)
 
 
 def save_vocabulary(store: Store, vocabulary: Vocabulary, *, activate: bool = True,

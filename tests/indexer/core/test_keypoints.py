@@ -3,12 +3,22 @@ query points a signature describes are the same keypoints for the same photo and
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
 
 from indexer.core import signatures
-from indexer.core.keypoints import bark_distance, detect_keypoints, prepare, working_factor
+from indexer.core.keypoints import (
+    BAND_ALIGN,
+    BAND_OVERLAP,
+    bark_distance,
+    detect_keypoints,
+    detection_bands,
+    prepare,
+    working_factor,
+)
 from indexer.pipeline.align_conf import AlignConf
 from indexer.pipeline.bark_aligned import photo_keypoints, training_keypoints
 
@@ -82,3 +92,50 @@ def test_the_working_frame_holds_no_more_pixels_than_a_4_3_frame_of_the_working_
 def test_a_4_3_or_smaller_photo_keeps_the_working_size_of_its_long_side(width, height):
     expected = max(1.0, max(width, height) / 1600)
     assert working_factor(width, height, 1.0, 1600) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("shape", [(1200, 1600), (1600, 1200), (1386, 1386), (1200, 4000)])
+def test_detection_bands_split_the_long_side_on_the_octave_grid_and_fit_the_budget(shape):
+    axis, bands = detection_bands(shape, signatures.DETECT_MAX_PIXELS)
+    length, across = (shape[1], shape[0]) if axis == 1 else shape
+    assert length == max(shape)
+    assert len(bands) >= 2
+    owns = [(own_lo, own_hi) for _, _, own_lo, own_hi in bands]
+    assert owns[0][0] == 0 and owns[-1][1] == length
+    assert all(a[1] == b[0] for a, b in zip(owns, owns[1:]))  # every column (or row) owned once
+    assert all(own_lo % BAND_ALIGN == 0 for own_lo, _ in owns)
+    for lo, hi, own_lo, own_hi in bands:
+        assert lo == max(0, own_lo - BAND_OVERLAP) and hi == min(length, own_hi + BAND_OVERLAP)
+        assert (hi - lo) * across <= signatures.DETECT_MAX_PIXELS
+
+
+def test_a_frame_within_the_budget_is_one_band_and_no_budget_means_the_whole_frame():
+    assert detection_bands((960, 1280), signatures.DETECT_MAX_PIXELS) == (1, [(0, 1280, 0, 1280)])
+    assert detection_bands((1200, 1600), None) == (1, [(0, 1600, 0, 1600)])
+
+
+def test_an_enrollment_frame_detected_in_bands_keeps_nearly_every_keypoint_of_the_whole_frame(synth_small):
+    manifest = json.loads((synth_small / "manifest.json").read_text())
+    backend = signatures.make_backend("sift")
+    banded = signatures.preset("sift")
+    whole = signatures.preset("sift", detect_max_pixels=None)
+    kept = []
+    for surface in manifest["surfaces"][:2]:
+        image = cv2.imread(str(synth_small / surface["images"][0]["file"]))
+        assert image.shape[:2] == (1200, 1600)  # the enrollment frame: two bands
+        ours = signatures.compute_signature(image, None, backend, banded)
+        reference = signatures.compute_signature(image, None, backend, whole)
+        assert len(ours) == len(reference) == banded.max_keypoints
+        same = _rows(np.round(ours.keypoints, 3)) & _rows(np.round(reference.keypoints, 3))
+        kept.append(len(same) / len(reference))
+    assert min(kept) >= 0.95, kept
+
+
+def test_a_query_frame_is_detected_whole_bit_for_bit(crop):
+    image, mask = crop
+    query = cv2.resize(image, (1280, 960), interpolation=cv2.INTER_CUBIC)
+    backend = signatures.make_backend("sift")
+    ours = signatures.compute_signature(query, None, backend, signatures.preset("sift"))
+    reference = signatures.compute_signature(query, None, backend, signatures.preset("sift", detect_max_pixels=None))
+    assert np.array_equal(ours.keypoints, reference.keypoints)
+    assert np.array_equal(ours.descriptors, reference.descriptors)

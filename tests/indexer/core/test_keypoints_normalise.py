@@ -4,6 +4,8 @@ descriptors read the original image whatever it is."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -85,12 +87,15 @@ def test_a_conf_without_the_field_keeps_its_key_and_one_with_it_gets_its_own():
     # A conf stored before the field: no normalisation, keyed as then (the presets now normalise).
     stored = {"descriptor": "sift", "phi": 1.0, "sigma": 3.0, "max_keypoints": 500, "patch_mode": "oriented",
               "border": 16.0, "size_margin": 1.0, "contrast_threshold": 0.02, "max_side": 1600}
-    assert SignatureConf(**stored) == preset("sift", normalise="none") != preset("sift")
-    assert SignatureConf(**stored).key() == preset("sift", normalise="none").key()
+    # (and, then as now, no detection bands: `load_signature_conf` gives a stored conf those)
+    whole = replace(preset("sift"), detect_max_pixels=None)
+    assert SignatureConf(**stored) == replace(whole, normalise="none") != whole
+    assert SignatureConf(**stored).key() == replace(whole, normalise="none").key()
     assert preset("sift").normalise == "clahe:2:8" and preset("disk").normalise == "none"
     keys = {SignatureConf(**stored, normalise=spec).key() for spec in SPECS}
-    assert len(keys) == len(SPECS) and preset("sift", normalise="none").key() not in keys
-    assert preset("sift").key() in keys  # the preset's CLAHE
+    assert len(keys) == len(SPECS) and replace(whole, normalise="none").key() not in keys
+    assert whole.key() in keys  # the preset's CLAHE
+    assert preset("sift").key() not in keys  # the preset's bands are part of its key
 
 
 def test_sift_describes_the_original_blurred_image_at_the_normalised_keypoints(crop):
