@@ -29,7 +29,7 @@ from indexer.serving.housekeeping import sweep
 from indexer.serving.identifier import Identifier
 from indexer.serving.model_switch import model_spec, scoring_model_of, served_model, spec_descriptors
 from indexer.serving.photo_checks import PHOTO_LIMITS
-from indexer.serving.query_scale import parse_factors
+from indexer.serving.query_scale import parse_factors, parse_tilts
 from indexer.store.database import Store, model_index_path
 
 log = logging.getLogger("barkid.app")
@@ -127,6 +127,7 @@ class Service:
             photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model,
             companion_plan=companion_plan_of(self.settings))
         identifier.query_rescale = parse_factors(self.settings.query_rescale)
+        identifier.query_tilts = parse_tilts(self.settings.query_tilts)
         return identifier
 
     def adopt_identifier(self, spec: dict[str, Any], identifier: Identifier) -> None:

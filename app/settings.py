@@ -34,7 +34,7 @@ from indexer.serving.defaults import (
     QUERY_MAX_SIDE,
 )
 from indexer.serving.query_photos import MAX_QUERY_PHOTOS
-from indexer.serving.query_scale import parse_factors
+from indexer.serving.query_scale import parse_factors, parse_tilts
 from indexer.store.database import default_database_url
 
 MEGABYTE = 1024 * 1024
@@ -67,6 +67,13 @@ class Settings(BaseSettings):
     def _check_rescale(cls, value: str) -> str:
         """BARKID_QUERY_RESCALE: off, or factors `query_scale.parse_factors` takes."""
         parse_factors(value)
+        return value
+
+    @field_validator("query_tilts")
+    @classmethod
+    def _check_tilts(cls, value: str) -> str:
+        """BARKID_QUERY_TILTS: off, or tilts `query_scale.parse_tilts` takes."""
+        parse_tilts(value)
         return value
 
     data_dir: Path = Field(Path("data"), description="Directory for the database, the FAISS index and uploads.")
@@ -159,6 +166,12 @@ class Settings(BaseSettings):
         "off", description="When a query is answered novel, search its photos once more detected at these "
         "multiples of the first pass's scale (comma-separated, each in [0.25, 2], e.g. '0.5,2': a photo taken "
         "nearer or farther than the enrolled ones; docs/decisions/query-scale.md); off: one pass only."
+    )
+    query_tilts: str = Field(
+        "off", description="In that second look, also detect each photo through tilted views: for each t "
+        "(comma-separated, each in (1, 2]), stretched by √t along its width and shrunk by √t along its height, "
+        "and the other way round, for bark photographed turned by arccos(1/t) (e.g. '1.22,1.56': 35° and 50°; "
+        "docs/decisions/query-scale.md); off: none."
     )
     photo_checks: bool = Field(
         True, description="Refuse a query photo that cannot be identified (too blurred, dark, bright, too few "

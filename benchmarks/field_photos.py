@@ -6,6 +6,7 @@
                      [--px-scale 1,3.2] [--levers served,rescale-both,enrol-scales,...]
     .venv/bin/python benchmarks/field_photos.py sweep [--work DIR] [--query-enrolled 8] [--query-novel 2]
     .venv/bin/python benchmarks/field_photos.py report RESULT.json [RESULT.json ...] --out docs/eval
+    .venv/bin/python benchmarks/field_photos.py levers RESULT.json [RESULT.json ...] --out FILE.png
 
 One run:
 
@@ -105,6 +106,17 @@ LEVERS: dict[str, dict] = {
     "enrol-scales": {"enrol_scales": (0.5, 2.0)},
     "affine": {"env": {"BARKID_CHECK_MODEL": "affine"}},
     "homography": {"env": {"BARKID_CHECK_MODEL": "homography"}},
+    "tilts": {"env": {"BARKID_QUERY_TILTS": "1.22,1.56"}},
+    "tilts-affine": {"env": {"BARKID_QUERY_TILTS": "1.22,1.56", "BARKID_CHECK_MODEL": "affine"}},
+    "tilts-homography": {"env": {"BARKID_QUERY_TILTS": "1.22,1.56", "BARKID_CHECK_MODEL": "homography"}},
+    "tilts3-affine": {"env": {"BARKID_QUERY_TILTS": "1.22,1.56,2", "BARKID_CHECK_MODEL": "affine"}},
+    "tilt1.4-affine": {"env": {"BARKID_QUERY_TILTS": "1.4", "BARKID_CHECK_MODEL": "affine"}},
+    "tilt1.56-affine": {"env": {"BARKID_QUERY_TILTS": "1.56", "BARKID_CHECK_MODEL": "affine"}},
+    # The threshold and tree margin fitted to the gallery's own impostors after enrollment (served
+    # as fitted: `replace`), instead of the defaults a deployment serves before any calibration.
+    "gallery-threshold": {"env": {"BARKID_RECALIBRATION": "replace"}, "recalibrate": True},
+    "gallery-threshold-tilts": {"env": {"BARKID_RECALIBRATION": "replace", "BARKID_QUERY_TILTS": "1.22,1.56",
+                                        "BARKID_CHECK_MODEL": "affine"}, "recalibrate": True},
 }
 
 
@@ -276,6 +288,21 @@ def scaled_copy(data: bytes, factor: float) -> bytes | None:
     return encode_jpeg(cv2.resize(image, size, interpolation=cv2.INTER_AREA if resize < 1 else cv2.INTER_LINEAR), 95)
 
 
+def recalibrate(api: httpx.Client, timeout_s: float = 1800.0) -> dict:
+    """Recalibrate the threshold from the gallery (`POST /v1/admin/recalibrate`) and wait for it."""
+    started = api.post("/v1/admin/recalibrate")
+    started.raise_for_status()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        state = api.get("/v1/admin/recalibrate").json()
+        if state["status"] in ("done", "failed"):
+            if state["status"] == "failed":
+                raise RuntimeError(f"recalibration failed: {state}")
+            return state
+        time.sleep(1.0)
+    raise TimeoutError("recalibration did not finish")
+
+
 def enroll(api: httpx.Client, photos: Path, manifest: dict, views: bool, scales: tuple = ()) -> dict:
     """One tree and one surface per enrolled surface (with `scales`: each photo also as its
     `scaled_copy` at each factor); image id -> photo file."""
@@ -343,6 +370,8 @@ def run_descriptor(work: Path, manifest: dict, descriptor: str, queries: list[Qu
     try:
         with server.client(key, timeout=300) as api:
             images = enroll(api, photos, manifest, args.enroll_views, LEVERS.get(lever, {}).get("enrol_scales", ()))
+            if LEVERS.get(lever, {}).get("recalibrate"):
+                recalibrate(api)
             index = api.get("/readyz").json()
             rows = identify_all(api, photos, queries, f"identify {descriptor} {tag}")
     finally:
@@ -409,6 +438,12 @@ def write_report(args: argparse.Namespace) -> None:
     write(args.results, args.out)
 
 
+def write_levers(args: argparse.Namespace) -> None:
+    from benchmarks.field_photos_levers import write  # matplotlib only for the chart
+
+    write(args.results, args.out)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -445,6 +480,10 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("results", type=Path, nargs="+")
     report.add_argument("--out", type=Path, default=Path("docs/eval"))
     report.set_defaults(func=write_report)
+    side = commands.add_parser("levers", help="the levers of one run side by side: a table and a bar chart")
+    side.add_argument("results", type=Path, nargs="+")
+    side.add_argument("--out", type=Path, default=Path("docs/eval/field_photos_levers.png"))
+    side.set_defaults(func=write_levers)
     args = parser.parse_args(argv)
     args.func(args)
     return 0

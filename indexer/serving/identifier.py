@@ -140,6 +140,7 @@ class Identifier:
             raise ValueError(f"check_model must be one of {', '.join(CHECK_MODELS)}, got {check_model!r}")
         self.check_model = check_model  # the transform the similarity check fits
         self.query_rescale: tuple[float, ...] = ()  # `query_scale.parse_factors`; (): one pass only
+        self.query_tilts: tuple[float, ...] = ()  # `query_scale.parse_tilts`: tilted views in that pass
         self.companion_plan = companion_plan  # what the companion does per query (`companion`)
         self._companion_executor = ThreadPoolExecutor(1, thread_name_prefix="companion")
 

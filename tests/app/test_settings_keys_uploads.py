@@ -62,6 +62,16 @@ def test_the_second_look_at_other_scales_is_off_by_default_and_bounded(monkeypat
             Settings()
 
 
+def test_the_tilted_views_are_off_by_default_and_bounded(monkeypatch):
+    assert Settings().query_tilts == "off"
+    monkeypatch.setenv("BARKID_QUERY_TILTS", "1.22,1.56")
+    assert Settings().query_tilts == "1.22,1.56"
+    for bad in ("1", "0.7", "3", "steep"):
+        monkeypatch.setenv("BARKID_QUERY_TILTS", bad)
+        with pytest.raises(ValueError):
+            Settings()
+
+
 def test_roles_are_a_ladder():
     assert Role.identify < Role.enroll < Role.admin
     with pytest.raises(ValueError, match="valid roles"):
