@@ -148,7 +148,8 @@ def _copies(store: Store) -> list[tuple[int, int, int]]:
     return sorted(out, key=lambda row: (row[1], row[2]))
 
 
-def build_votes(store: Store, descriptor_model: str, seed: int = 0, **settings) -> vote_index.VoteIndex:
+def build_votes(store: Store, descriptor_model: str, seed: int = 0, nlist: int | None = None,
+                **settings) -> vote_index.VoteIndex:
     """The vote index of a gallery grown by `grow`, as `vote_index.rebuild_from_database` makes it
     (kind, lists, training recipe, ids, generation), but each source photo's descriptors (n, 128)
     are read and assigned to their IVF lists once, then encoded into the lists once per copy
@@ -156,7 +157,7 @@ def build_votes(store: Store, descriptor_model: str, seed: int = 0, **settings) 
     and PQ codes are too. The service's rebuild assigns 10⁵ photos one by one, 4·10⁷
     descriptors against the lists: about 1.5 h of this shared 2-core machine. Photos enrolled
     since the gallery grew are read and added one by one. `settings`: the
-    `VoteIndex`'s (pq_m, flat_max, train_vectors …)."""
+    `VoteIndex`'s (pq_m, flat_max, train_vectors …); `nlist` instead of the rule's lists."""
     grown = plan(store, store.data_dir / PLAN)
     generation = store.index_generation()
     rows = dict(vote_index._rows(store, descriptor_model))  # image id -> descriptors
@@ -169,16 +170,19 @@ def build_votes(store: Store, descriptor_model: str, seed: int = 0, **settings) 
     index = vote_index.VoteIndex(128, **settings)
     rng = np.random.default_rng(seed)
     per_photo = max(1, sum(rows.values()) // len(rows))
-    drawn = rng.choice(sources, size=min(len(sources), index.train_vectors // per_photo + 1), replace=False)
+    drawn = rng.choice(sources, size=min(len(sources), index.train_vectors_for(sum(rows.values())) // per_photo + 1),
+                       replace=False)
     training = np.concatenate(list(vote_index.database_descriptors(store, descriptor_model, drawn.tolist()).values()))
-    index.reset(min(index.nlist_for(sum(rows.values())), max(1, len(training) // vote_index.TRAIN_PER_LIST)), training)
+    lists = nlist or index.nlist_for(sum(rows.values()))
+    index.reset(min(lists, max(1, len(training) // vote_index.TRAIN_PER_LIST)), training)
+    print(json.dumps({"trained": index.nlist, "on": len(training), "quantizer": index.quantizer}), flush=True)
     if index.kind != "ivfpq":
         raise ValueError(f"{sum(rows.values())} descriptors make a {index.kind} index: rebuild it from the database")
     ivf = faiss.extract_index_ivf(index._index)
     for start in tqdm(range(0, len(sources), vote_index.READ_CHUNK), desc="vote index from sources", unit="chunk"):
         chunk = sources[start:start + vote_index.READ_CHUNK]
         found = vote_index.database_descriptors(store, descriptor_model, chunk)
-        vectors = np.ascontiguousarray(np.concatenate([found[i] for i in chunk]), np.float32)
+        vectors = index.mapped(np.concatenate([found[i] for i in chunk]))  # in the index's vote space
         lists = np.ascontiguousarray(ivf.quantizer.assign(vectors, 1).ravel(), np.int64)
         counts = np.array([len(found[i]) for i in chunk])
         for copy in range(1 + max(len(copies[i]) for i in chunk)):

@@ -15,14 +15,20 @@ the first k (the service hands the first 200 to GV). `rootsift` votes with the s
 queries' SIFT descriptors through RootSIFT (no re-enrolment: a transform of what is stored);
 `rootsift-pcaw` then PCA-whitened (fitted on enrolled rows, never a query) and l2-normalised. `fused` sums both descriptors' votes, each
 scaled by its best photo's. Variants: `pq32` (the served IVF-PQ, 32 bytes a descriptor),
-`pq16`, `sq8` (8 bits a dimension), `ivfflat` (no compression: what quantisation costs). One line
-per row: `vote_recall photos=N descriptor=D index=V nprobe=P K=K recall1=.. recall200=..
-standard200=.. harsh200=.. bytes_per_descriptor=B ms_per_query=T`; all rows to --out as JSON.
+`pq16`, `sq8` (8 bits a dimension), `ivfflat` (no compression: what quantisation costs); `rule`
+(PQ32 as a rebuild makes it now: `VoteIndex.nlist_for` lists, TRAIN_PER_LIST training rows a
+list, HNSW quantiser from HNSW_LISTS lists, built by `VoteIndex.reset`) and `l<N>` (the same
+with N lists: at 10⁴ photos the lists and probes of a larger registry). `--query-descriptors`
+lets only each query's strongest N vote (its first N rows: keypoints are stored strongest first).
+One line per row: `vote_recall photos=N descriptor=D index=V nprobe=P K=K query_descriptors=Q
+recall1=.. recall200=.. standard200=.. harsh200=.. bytes_per_descriptor=B ms_per_query=T`; all
+rows to --out as JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -40,7 +46,15 @@ import registry  # noqa: E402  (the registry benchmark's gallery, store and quer
 from indexer.core.imageio import decode_image  # noqa: E402
 from indexer.core.signatures import root_sift  # noqa: E402
 from indexer.store.schema import SignatureRecord  # noqa: E402
-from indexer.store.vote_index import TRAIN_VECTORS, database_descriptors, lnbnn_votes, vote_ids  # noqa: E402
+from indexer.store.vote_index import (  # noqa: E402
+    HNSW_EF_SEARCH,
+    TRAIN_PER_LIST,
+    TRAIN_VECTORS,
+    VoteIndex,
+    database_descriptors,
+    lnbnn_votes,
+    vote_ids,
+)
 
 RANKS = (1, 10, 50, 200)
 MISSING = 10**9
@@ -130,9 +144,26 @@ def transformed(vectors: np.ndarray, transform, chunk: int = 1_000_000) -> np.nd
     return out
 
 
+def lists_index(variant: str, vectors: np.ndarray) -> faiss.Index:
+    """``rule`` / ``l<N>``: an empty PQ32 index trained as `VoteIndex.reset` trains it, on
+    TRAIN_PER_LIST rows a list drawn at random (`train_vectors_for`)."""
+    served = VoteIndex(128)
+    nlist = served.nlist_for(len(vectors)) if variant == "rule" else int(variant[1:])
+    count = served.train_vectors_for(len(vectors)) if variant == "rule" else min(len(vectors), nlist * TRAIN_PER_LIST)
+    rng = np.random.default_rng(0)
+    served.reset(nlist, np.ascontiguousarray(vectors[np.sort(rng.choice(len(vectors), count, replace=False))]))
+    print(f"trained nlist={served.nlist} on={count} quantizer={served.quantizer}", flush=True)
+    return served._index
+
+
 def build(variant: str, vectors: np.ndarray, ids: np.ndarray) -> tuple[faiss.Index, int]:
-    """One IVF index of the variant over every vector (lists as the service picks them, trained on
-    TRAIN_VECTORS drawn at random), and its bytes a descriptor."""
+    """One IVF index of the variant over every vector (lists as the service picked them before
+    `rule`, trained on TRAIN_VECTORS drawn at random), and its bytes a descriptor."""
+    if variant == "rule" or variant.startswith("l"):
+        index = lists_index(variant, vectors)
+        for start in tqdm(range(0, len(vectors), 500_000), desc=f"add {variant}", unit="500k"):
+            index.add_with_ids(np.ascontiguousarray(vectors[start:start + 500_000]), ids[start:start + 500_000])
+        return index, 32 + 8
     rng = np.random.default_rng(0)
     training = np.ascontiguousarray(vectors[np.sort(rng.choice(len(vectors), min(TRAIN_VECTORS, len(vectors)),
                                                                 replace=False))])
@@ -151,6 +182,19 @@ def build(variant: str, vectors: np.ndarray, ids: np.ndarray) -> tuple[faiss.Ind
     for start in tqdm(range(0, len(vectors), 500_000), desc=f"add {variant}", unit="500k"):
         index.add_with_ids(np.ascontiguousarray(vectors[start:start + 500_000]), ids[start:start + 500_000])
     return index, size + 8  # + the 8-byte id
+
+
+def set_nprobe(index: faiss.Index, nprobe: int) -> None:
+    """nprobe lists searched, and the HNSW quantiser's candidates as `VoteIndex` sets them."""
+    ivf = faiss.extract_index_ivf(index)
+    ivf.nprobe = nprobe
+    quantizer = faiss.downcast_index(ivf.quantizer)
+    if isinstance(quantizer, faiss.IndexHNSW):
+        quantizer.hnsw.efSearch = max(HNSW_EF_SEARCH, nprobe)
+
+
+def quantizer_of(index: faiss.Index) -> str:
+    return "hnsw" if isinstance(faiss.downcast_index(faiss.extract_index_ivf(index).quantizer), faiss.IndexHNSW) else "flat"
 
 
 def votes(index: faiss.Index, descriptors: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
@@ -192,11 +236,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--descriptors", default="sift,deepbark")
     parser.add_argument("--nprobes", default="16")
     parser.add_argument("--neighbours", default="5")
+    parser.add_argument("--query-descriptors", default="all", help="the strongest N of each query vote (all, 300)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     print("machine", json.dumps(registry.machine()), flush=True)
     queries = cached_queries(args.work, args.gallery)
     harsh = np.asarray(queries["harsh"], bool)
+    caps = [None if c == "all" else int(c) for c in args.query_descriptors.split(",")]
     rows: list[dict] = []
     for variant in args.variants.split(","):
         found: dict[tuple, dict[str, list]] = {}
@@ -208,24 +254,25 @@ def main(argv: list[str] | None = None) -> int:
                 transform = root_sift if descriptor == "rootsift" else pca_whitening(vectors)
                 vectors, described = transformed(vectors, transform), [transform(d) for d in described]
             index, size = build(variant, vectors, ids)
-            for nprobe in map(int, args.nprobes.split(",")):
-                index.nprobe = nprobe
-                for k in map(int, args.neighbours.split(",")):
-                    started = time.perf_counter()
-                    got = [votes(index, d, k) for d in described]
-                    ms = (time.perf_counter() - started) * 1e3 / len(got)
-                    found.setdefault((nprobe, k), {})[descriptor] = got
-                    ranks = [tree_rank(*v, t, trees) for v, t in zip(got, queries["trees"])]
-                    rows.append(row(ranks, harsh, photos=len(trees), descriptor=descriptor, index=variant,
-                                    nprobe=nprobe, K=k, bytes_per_descriptor=size, ms_per_query=round(ms, 1)))
-                    print_row(rows[-1])
+            for nprobe, k, cap in itertools.product(map(int, args.nprobes.split(",")),
+                                                    map(int, args.neighbours.split(",")), caps):
+                set_nprobe(index, nprobe)
+                started = time.perf_counter()
+                got = [votes(index, d[:cap], k) for d in described]
+                ms = (time.perf_counter() - started) * 1e3 / len(got)
+                found.setdefault((nprobe, k, cap), {})[descriptor] = got
+                ranks = [tree_rank(*v, t, trees) for v, t in zip(got, queries["trees"])]
+                rows.append(row(ranks, harsh, photos=len(trees), descriptor=descriptor, index=variant, nprobe=nprobe,
+                                K=k, query_descriptors=cap or "all", quantizer=quantizer_of(index),
+                                bytes_per_descriptor=size, ms_per_query=round(ms, 1)))
+                print_row(rows[-1])
             del index
-        for (nprobe, k), both in found.items():
+        for (nprobe, k, cap), both in found.items():
             if {"sift", "deepbark"} <= both.keys():
                 ranks = [tree_rank(*fused(a, b), t, trees)
                          for a, b, t in zip(both["sift"], both["deepbark"], queries["trees"])]
                 rows.append(row(ranks, harsh, photos=len(trees), descriptor="fused", index=variant, nprobe=nprobe, K=k,
-                                bytes_per_descriptor=2 * size, ms_per_query=None))
+                                query_descriptors=cap or "all", bytes_per_descriptor=2 * size, ms_per_query=None))
                 print_row(rows[-1])
     if args.out:
         args.out.write_text(json.dumps({"machine": registry.machine(), "command": " ".join(sys.argv),

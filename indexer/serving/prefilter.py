@@ -82,6 +82,9 @@ class VotePrefilter:
                     raise VoteIndexCorrupt(f"dimension {index.dim} != {dim}")
                 if index.space != self.space:
                     raise VoteIndexCorrupt(f"vote space {index.space} != {self.space}")
+                if index.needs_rebuild():  # lists of an older rule (or size) that this one rebuilds
+                    raise VoteIndexCorrupt(f"{index.nlist} lists where {index.ntotal} descriptors want "
+                                           f"{index.nlist_for(index.ntotal)}")
                 return index
             except (FileNotFoundError, VoteIndexCorrupt) as error:
                 log.info("vote index %s: %s", path, error)

@@ -52,20 +52,54 @@ DEFAULT_NEIGHBOURS = 5
 DEFAULT_FLAT_MAX = 100_000
 DEFAULT_PQ_M = 32
 DEFAULT_NPROBE = 16
-TRAIN_VECTORS = 200_000
-TRAIN_PER_LIST = 39  # FAISS wants ≥ 39 training points a list
+TRAIN_VECTORS = 200_000  # the least an IVF-PQ rebuild trains on
+TRAIN_PER_LIST = 39  # FAISS wants ≥ 39 training points a list; a rebuild draws that many a list
+TRAIN_VECTORS_MAX = 32_768 * TRAIN_PER_LIST  # the most (1,277,952: 654 MB of float32 while it trains)
+HNSW_LISTS = 16_384  # from this many lists: HNSW coarse quantizer, two-level k-means
+HNSW_NEIGHBOURS = 32  # links a list centroid keeps in the HNSW graph
+HNSW_EF_SEARCH = 64  # candidates the HNSW quantizer keeps while it finds a descriptor's lists
+PRECOMPUTED_TABLE_MAX_BYTES = 256 << 20  # IVF-PQ's per-list distance tables above: computed per probe
 READ_CHUNK = 256  # photos whose descriptors are read and added at a time
 EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
 NOT_BATCH_MAX = 65_536  # descriptors left out through IDSelectorNot of their batch
 VOTE_SPACES = ("raw", "rootsift")
 ROOTSIFT_ROWS = ("sift:",)  # descriptor models whose rows the ``rootsift`` space maps (SIFT's own)
+# FAISS's global cap (2 GB by default) on IVF-PQ's precomputed tables, nlist·m·256 floats: 1 GB
+# at 32,768 lists of PQ32, so past this an index computes each probed list's table per query.
+faiss.cvar.precomputed_table_max_bytes = PRECOMPUTED_TABLE_MAX_BYTES
 
 
 def vote_space(descriptor_model: str, mapped: bool = True) -> str:
     """The space votes are searched in for a model's rows: ``rootsift`` for SIFT's rows when
     `mapped`, else ``raw`` (learned rows, and RootSIFT's rows, which already are in it)."""
     return "rootsift" if mapped and descriptor_model.startswith(ROOTSIFT_ROWS) else "raw"
+
+
+def two_level_centroids(rows: np.ndarray, nlist: int, seed: int = 1234) -> np.ndarray:
+    """(nlist, d) float32 k-means centroids of rows (t, d) in two levels: FAISS k-means of √nlist
+    groups, then each group's rows into a share of the nlist in proportion to its rows (≥ 1 a
+    non-empty group, largest remainders first) — ≈ nlist / √nlist times the one-level k-means'
+    speed, for lists that only route a search."""
+    groups = max(1, math.isqrt(nlist))
+    coarse = faiss.Kmeans(rows.shape[1], groups, niter=20, seed=seed, max_points_per_centroid=2000,
+                          min_points_per_centroid=1)
+    coarse.train(rows)
+    assigned = coarse.index.search(rows, 1)[1].ravel()
+    sizes = np.bincount(assigned, minlength=groups)
+    share = sizes * (nlist - np.count_nonzero(sizes)) / len(rows)
+    counts = np.floor(share).astype(np.int64) + (sizes > 0)
+    extra = nlist - int(counts.sum())
+    counts[np.argsort(-(share - np.floor(share)) - (sizes == 0) * 2)[:extra]] += 1
+    counts = np.minimum(counts, sizes)  # never more centroids than rows (a tiny group)
+    out = []
+    for group in np.flatnonzero(counts):
+        members = np.ascontiguousarray(rows[assigned == group])
+        fine = faiss.Kmeans(rows.shape[1], int(counts[group]), niter=20, seed=seed + int(group),
+                            min_points_per_centroid=TRAIN_PER_LIST // 2)  # shares round a little under 39
+        fine.train(members)
+        out.append(fine.centroids)
+    return np.ascontiguousarray(np.concatenate(out), np.float32)
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -143,7 +177,8 @@ class VoteIndex:
 
     def __init__(self, dim: int, path: Path | str | None = None, *, neighbours: int = DEFAULT_NEIGHBOURS,
                  flat_max: int = DEFAULT_FLAT_MAX, pq_m: int = DEFAULT_PQ_M, nprobe: int = DEFAULT_NPROBE,
-                 train_vectors: int = TRAIN_VECTORS, space: str = "raw") -> None:
+                 train_vectors: int = TRAIN_VECTORS, train_vectors_max: int = TRAIN_VECTORS_MAX,
+                 query_descriptors: int | None = None, hnsw_lists: int = HNSW_LISTS, space: str = "raw") -> None:
         if neighbours < 1:
             raise ValueError(f"neighbours must be >= 1, got {neighbours}")
         if space not in VOTE_SPACES:
@@ -155,7 +190,10 @@ class VoteIndex:
         self.flat_max = int(flat_max)
         self.pq_m = int(pq_m)
         self.nprobe = int(nprobe)
-        self.train_vectors = int(train_vectors)  # descriptors an IVF-PQ rebuild trains on
+        self.train_vectors = int(train_vectors)  # the least an IVF-PQ rebuild trains on
+        self.train_vectors_max = max(int(train_vectors_max), self.train_vectors)  # and the most
+        self.query_descriptors = query_descriptors  # a query's strongest that vote (None: all)
+        self.hnsw_lists = int(hnsw_lists)  # lists from which the coarse quantizer is HNSW
         self.generation = -1
         self.tag = ""
         self._counts: dict[int, int] = {}
@@ -186,14 +224,27 @@ class VoteIndex:
             return {int(i) for i in image_ids if int(i) in self._counts}
 
     def nlist_for(self, n: int) -> int:
-        """IVF lists for n vectors: 4·√n rounded to a power of two, but no more than the training
-        sample can train (train_vectors / TRAIN_PER_LIST = 5,128, reached at about 2.1M
-        descriptors); 0 below flat_max: flat. `needs_rebuild` compares with the same cap, so an
-        index a rebuild could not improve is not rebuilt again (uncapped, it asked for 32,768
-        lists from 33.5M descriptors, ≥ 4 × 5,128, and every catch-up rebuilt)."""
+        """IVF lists for n vectors: 4·√n rounded to a power of two (8,192 at 4.1M descriptors,
+        about 10⁴ photos; 32,768 at 41M, 10⁵), but no more than its training sample can train
+        (`train_vectors_for` / TRAIN_PER_LIST); 0 below flat_max: flat. `needs_rebuild` compares
+        with the same cap, so an index a rebuild could not improve is not rebuilt again (uncapped,
+        it asked for 32,768 lists from 33.5M descriptors, ≥ 4 × the 5,128 then trainable, and every
+        catch-up rebuilt)."""
         if n < self.flat_max:
             return 0
-        return min(int(2 ** round(math.log2(4 * math.sqrt(n)))), max(1, self.train_vectors // TRAIN_PER_LIST))
+        return min(self._lists_wanted(n), max(1, self.train_vectors_for(n) // TRAIN_PER_LIST))
+
+    @staticmethod
+    def _lists_wanted(n: int) -> int:
+        return int(2 ** round(math.log2(4 * math.sqrt(max(n, 1)))))
+
+    def train_vectors_for(self, n: int) -> int:
+        """Descriptors a rebuild of n trains on: TRAIN_PER_LIST for each list 4·√n asks for,
+        within [train_vectors, train_vectors_max] and no more than n. With 200,000 alone the lists
+        stopped at 5,128 and grew with the registry: ≈ 8,000 codes a list at 10⁵ photos, so 16
+        probes scanned ≈ 129,000 a query descriptor (docs/eval/vote_search_cost.md)."""
+        wanted = self._lists_wanted(n) * TRAIN_PER_LIST
+        return int(min(max(wanted, self.train_vectors), self.train_vectors_max, n))
 
     def needs_rebuild(self) -> bool:
         """True when n has outgrown the kind (flat past flat_max) or the lists (n 4× past the
@@ -204,17 +255,35 @@ class VoteIndex:
         return wanted >= 4 * self.nlist or wanted == 0
 
     def reset(self, nlist: int, training: np.ndarray | None = None) -> None:
-        """Empty the index as flat (nlist 0) or as IVF-PQ of nlist lists trained on `training` (t, d)."""
+        """Empty the index as flat (nlist 0) or as IVF-PQ of nlist lists trained on `training` (t, d).
+        From HNSW_LISTS lists the coarse quantizer is an HNSW graph of the list centroids, trained
+        by FAISS's two-level k-means (√nlist groups, then each split): a flat k-means of 32,768
+        lists over 1.3M descriptors costs ≈ 15 min a core, and a flat assignment ≈ 50 ms a query."""
         with self._lock:
             self._counts = {}
             if nlist <= 0:
                 self._index, self.kind, self.nlist = self._flat(), "flat", 0
                 return
-            quantizer = faiss.IndexFlatL2(self.dim)
+            rows = self.mapped(training)
+            if nlist >= self.hnsw_lists:
+                quantizer = faiss.IndexHNSWFlat(self.dim, HNSW_NEIGHBOURS)
+                quantizer.hnsw.efSearch = max(HNSW_EF_SEARCH, self.nprobe)
+                quantizer.add(two_level_centroids(rows, int(nlist)))
+                nlist = quantizer.ntotal  # fewer only where a group holds fewer rows than its share
+            else:
+                quantizer = faiss.IndexFlatL2(self.dim)
             index = faiss.IndexIVFPQ(quantizer, self.dim, int(nlist), self.pq_m, 8)
-            index.train(self.mapped(training))
+            index.train(rows)  # the lists' k-means unless the quantizer holds them; then PQ on residuals
             index.nprobe = min(self.nprobe, int(nlist))
             self._index, self.kind, self.nlist = index, "ivfpq", int(nlist)
+
+    @property
+    def quantizer(self) -> str:
+        """The coarse quantizer: ``hnsw`` or ``flat`` (also for the flat kind: none)."""
+        if self.kind != "ivfpq":
+            return "flat"
+        return "hnsw" if isinstance(faiss.downcast_index(faiss.extract_index_ivf(self._index).quantizer),
+                                    faiss.IndexHNSW) else "flat"
 
     def add(self, image_id: int, descriptors: np.ndarray) -> None:
         """Add one photo's descriptors (n, d) as stored (replacing any it had)."""
@@ -245,8 +314,10 @@ class VoteIndex:
     def search(self, descriptors: np.ndarray, k: int = 200, allowed_ids: np.ndarray | None = None) -> Votes:
         """The `k` photos with most votes from the query's descriptors (n, d); with `allowed_ids`
         (image ids) the K + 1 neighbours themselves are admissible ones (`selector`), so a photo
-        left out takes no neighbour place and no admissible photo's vote is lowered by it."""
-        query = self.mapped(descriptors)
+        left out takes no neighbour place and no admissible photo's vote is lowered by it. With
+        `query_descriptors` only the first that many rows vote: keypoints are stored strongest
+        first, so these are the query's strongest (the pairs' rows stay the query's own)."""
+        query = self.mapped(descriptors[:self.query_descriptors])
         with self._lock:
             if self.ntotal == 0 or len(query) == 0:
                 return Votes(np.zeros(0, np.int64), np.zeros(0, np.float32))
@@ -324,6 +395,7 @@ class VoteIndex:
             listing = buffer.getvalue()
             meta = {"format": FORMAT, "generation": self.generation, "tag": self.tag, "kind": self.kind,
                     "nlist": self.nlist, "dim": self.dim, "ntotal": self.ntotal, "pq_m": self.pq_m, "space": self.space,
+                    "quantizer": self.quantizer,
                     "sha256": hashlib.sha256(data).hexdigest(), "photos_sha256": hashlib.sha256(listing).hexdigest()}
         write_durable(target, data)
         write_durable(photos, listing)
@@ -360,8 +432,14 @@ class VoteIndex:
         self.kind, self.nlist, self.pq_m = str(meta["kind"]), int(meta["nlist"]), int(meta["pq_m"])
         self.space = str(meta.get("space", "raw"))  # a file from before vote spaces holds the rows as stored
         if self.kind == "ivfpq":
-            faiss.extract_index_ivf(index).nprobe = min(self.nprobe, self.nlist)
+            ivf = faiss.extract_index_ivf(index)
+            ivf.nprobe = min(self.nprobe, self.nlist)
+            quantizer = faiss.downcast_index(ivf.quantizer)
+            if isinstance(quantizer, faiss.IndexHNSW):
+                quantizer.hnsw.efSearch = max(HNSW_EF_SEARCH, self.nprobe)
         self._index, self._counts = index, counts
+        if meta.get("quantizer", "flat") != self.quantizer:
+            raise VoteIndexCorrupt(f"{path}: a {self.quantizer} quantizer, its sidecar says {meta.get('quantizer')}")
         return self
 
 
@@ -397,7 +475,7 @@ def _add_from_database(index: VoteIndex, store: Store, descriptor_model: str, im
 
 def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str, *, seed: int = 0) -> VoteIndex:
     """Empty `index` and fill it with every descriptor of the model, at the database's generation
-    (an IVF-PQ index is trained on `index.train_vectors` descriptors of photos drawn at random)."""
+    (an IVF-PQ index is trained on `index.train_vectors_for(n)` descriptors of photos drawn at random)."""
     generation = store.index_generation()
     rows = _rows(store, descriptor_model)
     total = sum(n for _, n in rows)
@@ -406,7 +484,8 @@ def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str,
     if nlist:
         rng = np.random.default_rng(seed)
         per_photo = max(1, total // max(len(rows), 1))
-        drawn = rng.choice(len(rows), size=min(len(rows), index.train_vectors // per_photo + 1), replace=False)
+        drawn = rng.choice(len(rows), size=min(len(rows), index.train_vectors_for(total) // per_photo + 1),
+                           replace=False)
         sample = database_descriptors(store, descriptor_model, [rows[i][0] for i in drawn])
         training = np.concatenate(list(sample.values())).astype(np.float32)
         nlist = min(nlist, max(1, len(training) // TRAIN_PER_LIST))

@@ -6,6 +6,7 @@ photos from `geo.admissible_image_ids`, and the vote index built from the databa
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +106,25 @@ def test_a_vote_index_saved_in_another_space_is_rebuilt_in_the_space_asked_for(b
     assert mapped.index.space == "rootsift" and mapped.index.image_ids() == {1, 2, 3, 4}
     assert mapped.status()["space"] == "rootsift"
     assert mapped.search(bark["side"][1], 3).ids[0] == 2
+
+
+def test_a_vote_index_file_whose_lists_the_rule_would_not_build_is_rebuilt_when_loaded(bark, tmp_path):
+    """A file of 4 IVF lists (an older rule's, or a gallery since shrunk) where the rule makes this
+    gallery's index exact: rebuilt from the database, not served as it was."""
+    store = Store(None, tmp_path / "data")
+    _near_trees(store, bark)
+    path = tmp_path / "votes.faiss"
+    old = VoteIndex(128, path, flat_max=10, pq_m=8)
+    old.reset(4, np.concatenate(bark["front"]))
+    for tree in (1, 2, 3, 4):
+        old.add(tree, bark["front"][tree - 1])
+    old.generation, old.tag = store.index_generation(), MODEL
+    old.save()
+    assert VoteIndex.load(path).needs_rebuild()
+    loaded = VotePrefilter(store, MODEL, 128, path)
+    assert (loaded.index.kind, loaded.index.nlist) == ("flat", 0) and loaded.index.image_ids() == {1, 2, 3, 4}
+    assert json.loads(path.with_name(path.name + ".json").read_text())["kind"] == "flat"  # saved as rebuilt
+    assert loaded.search(bark["side"][1], 3).ids[0] == 2
 
 
 def test_each_vote_prefilter_has_its_file_and_space():

@@ -21,6 +21,8 @@ from indexer.store.vote_index import (
     BITMAP_MAX_BYTES,
     KEYPOINT_BITS,
     NOT_BATCH_MAX,
+    TRAIN_PER_LIST,
+    TRAIN_VECTORS_MAX,
     VoteIndex,
     VoteIndexCorrupt,
     catch_up,
@@ -203,15 +205,17 @@ def test_held_names_only_the_asked_photos_the_index_holds(bark):
 
 
 def test_an_index_whose_lists_its_training_sample_caps_is_not_rebuilt_at_every_catch_up(bark, tmp_path):
-    """Past 33.5M descriptors (about 81,000 photos) 4·√n asks for four times the lists that
-    TRAIN_VECTORS can train; a rebuild then trains the same capped lists again, so the index
-    must count as fitting. Here the cap is 1,950 / 39 = 50 lists, and 4·√n asks for 256."""
+    """Where 4·√n asks for four times the lists the most a rebuild trains on can train (past
+    134M descriptors, about 3·10⁵ photos, with TRAIN_VECTORS_MAX), a rebuild trains the same
+    capped lists again, so the index must count as fitting. Here the cap is 1,950 / 39 = 50
+    lists, and 4·√n asks for 256."""
     store = Store(None, tmp_path / "data")
     photos = {i: bark[light][s] for i, (light, s) in enumerate(
         ((light, s) for light in ("front", "side") for s in bark[light]), start=1)}
     for image_id in list(photos)[:-1]:
         _enroll(store, image_id, photos[image_id])
-    index = rebuild_from_database(VoteIndex(128, flat_max=1000, pq_m=8, train_vectors=1950), store, "sift:test")
+    index = rebuild_from_database(VoteIndex(128, flat_max=1000, pq_m=8, train_vectors=1950, train_vectors_max=1950),
+                                  store, "sift:test")
     assert index.kind == "ivfpq" and index.nlist <= 50
     assert int(2 ** round(np.log2(4 * np.sqrt(index.ntotal)))) >= 4 * index.nlist  # what 4·√n alone asks for
     assert not index.needs_rebuild()
@@ -225,12 +229,55 @@ def test_an_index_whose_lists_its_training_sample_caps_is_not_rebuilt_at_every_c
 
 
 def test_an_index_with_too_few_lists_for_its_size_still_asks_for_a_rebuild(bark):
-    index = VoteIndex(128, flat_max=1000, pq_m=8, train_vectors=1950)
+    index = VoteIndex(128, flat_max=1000, pq_m=8, train_vectors=1950, train_vectors_max=1950)
     training = np.concatenate(list(bark["front"].values()))
     index.reset(4, training)
     for image_id, descriptors in bark["front"].items():
         index.add(image_id, descriptors)
     assert index.nlist_for(index.ntotal) >= 4 * 4 and index.needs_rebuild()
+
+
+def test_a_rebuild_trains_39_descriptors_for_each_list_four_root_n_asks_for_up_to_its_most():
+    """4·√n lists from a sample that can train them: 10⁴ photos (4.1M descriptors) 8,192 lists,
+    10⁵ (41M) 32,768 — not the 5,128 that 200,000 training descriptors capped every size at."""
+    index = VoteIndex(128)
+    assert (index.nlist_for(4_138_116), index.train_vectors_for(4_138_116)) == (8192, 8192 * TRAIN_PER_LIST)
+    assert (index.nlist_for(41_381_160), index.train_vectors_for(41_381_160)) == (32_768, TRAIN_VECTORS_MAX)
+    assert index.nlist_for(200_000_000) == TRAIN_VECTORS_MAX // TRAIN_PER_LIST  # 4·√n: 65,536, capped
+    assert (index.nlist_for(150_000), index.train_vectors_for(150_000)) == (2048, 150_000)  # at least 200,000, ≤ n
+    assert index.nlist_for(99_999) == 0
+
+
+def test_an_index_of_many_lists_routes_by_an_hnsw_graph_and_keeps_it_through_a_save(bark, tmp_path):
+    index = VoteIndex(128, tmp_path / "votes.faiss", flat_max=10, pq_m=16, hnsw_lists=32)
+    training = np.concatenate(list(bark["front"].values()))
+    index.reset(32, training)
+    for image_id, descriptors in bark["front"].items():
+        index.add(image_id, descriptors)
+    assert (index.kind, index.quantizer, index.nlist) == ("ivfpq", "hnsw", 32)
+    right = sum(index.search(bark["side"][i], 3).ids[0] == i for i in bark["side"])
+    assert right >= SURFACES - 2
+    path = index.save()
+    loaded = VoteIndex.load(path)
+    assert loaded.quantizer == "hnsw" and json.loads(path.with_name(path.name + ".json").read_text())["quantizer"] == "hnsw"
+    assert loaded.search(bark["side"][3], 5).ids.tolist() == index.search(bark["side"][3], 5).ids.tolist()
+    sidecar = path.with_name(path.name + ".json")
+    sidecar.write_text(json.dumps(json.loads(sidecar.read_text()) | {"quantizer": "flat"}))
+    with pytest.raises(VoteIndexCorrupt, match="quantizer"):
+        VoteIndex.load(path)
+
+
+def test_only_the_strongest_query_descriptors_vote_when_capped(bark):
+    """Keypoints are stored strongest first: a cap of N votes with the query's first N rows."""
+    capped, full = VoteIndex(128, query_descriptors=60), VoteIndex(128)
+    for image_id, descriptors in bark["front"].items():
+        capped.add(image_id, descriptors)
+        full.add(image_id, descriptors)
+    query = bark["side"][2]
+    got, want = capped.search(query, 5), full.search(query[:60], 5)
+    assert len(query) > 60 and got.ids.tolist() == want.ids.tolist()
+    np.testing.assert_allclose(got.votes, want.votes)
+    assert all(pairs[:, 0].max() < 60 for pairs in got.pairs.values())
 
 
 def _trees(bark, index: VoteIndex, left_out: int | None = None) -> np.ndarray:
