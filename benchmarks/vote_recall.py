@@ -264,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
                 ranks = [tree_rank(*v, t, trees) for v, t in zip(got, queries["trees"])]
                 rows.append(row(ranks, harsh, photos=len(trees), descriptor=descriptor, index=variant, nprobe=nprobe,
                                 K=k, query_descriptors=cap or "all", quantizer=quantizer_of(index),
+                                nlist=int(faiss.extract_index_ivf(index).nlist),
                                 bytes_per_descriptor=size, ms_per_query=round(ms, 1)))
                 print_row(rows[-1])
             del index

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchmarks.vote_recall import MISSING, fused, row, tree_rank
+from benchmarks.vote_recall import MISSING, build, fused, quantizer_of, row, set_nprobe, tree_rank
+from indexer.store.vote_index import TRAIN_PER_LIST
 
 TREES = {1: "a", 2: "b", 3: "c", 4: "b"}
 
@@ -39,3 +40,14 @@ def test_recall_counts_ranks_below_k_per_light():
     assert out["recall1"] == 0.25 and out["recall200"] == 0.75
     assert out["standard200"] == 1.0 and out["harsh200"] == 0.5
     assert out["descriptor"] == "sift"
+
+
+def test_a_lists_variant_is_the_served_ivfpq_trained_on_39_rows_a_list_holding_every_vector():
+    rng = np.random.default_rng(0)
+    vectors = rng.random((20 * TRAIN_PER_LIST, 128), np.float32)
+    ids = np.arange(len(vectors), dtype=np.int64)
+    index, size = build("l16", vectors, ids)
+    set_nprobe(index, 4)
+    assert size == 40 and index.ntotal == len(vectors) and quantizer_of(index) == "flat"
+    assert index.nlist == 16 and index.nprobe == 4
+    assert index.search(vectors[:1], 1)[1][0, 0] == 0

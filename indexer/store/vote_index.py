@@ -10,7 +10,9 @@ the background), a photo at most once per query descriptor. Photos rank by their
 
 Kinds: ``flat`` (exact L2, `IndexIDMap2(IndexFlatL2)`) while the index holds fewer than
 ``flat_max`` vectors; ``ivfpq`` beyond (FAISS ``IVF{nlist},PQ{m}``: nlist ≈ 4·√n, m bytes a
-vector, trained on a sample of the enrolled descriptors, ``nprobe`` lists searched). The kind
+vector, trained on 39 enrolled descriptors a list, ``nprobe`` lists searched; from HNSW_LISTS
+lists the lists are found through an HNSW graph of their centroids: 32,768 lists at 10⁵ photos
+keep the search at ≈ 20,000 codes a query descriptor, docs/eval/vote_search_cost.md). The kind
 and nlist are chosen by n at each (re)build; `needs_rebuild` says when n has outgrown them.
 
 Vote space: the rows as stored (``raw``) or, for SIFT's rows, through RootSIFT's Hellinger
