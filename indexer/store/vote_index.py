@@ -56,7 +56,7 @@ DEFAULT_PQ_M = 32
 DEFAULT_NPROBE = 16
 TRAIN_VECTORS = 200_000  # the least an IVF-PQ rebuild trains on
 TRAIN_PER_LIST = 39  # FAISS wants ≥ 39 training points a list; a rebuild draws that many a list
-TRAIN_VECTORS_MAX = 32_768 * TRAIN_PER_LIST  # the most (1,277,952: 654 MB of float32 while it trains)
+TRAIN_VECTORS_MAX = 32_768 * TRAIN_PER_LIST  # the most (1,277,952: 654 MB a float32 copy)
 HNSW_LISTS = 16_384  # from this many lists: HNSW coarse quantizer, two-level k-means
 HNSW_NEIGHBOURS = 32  # links a list centroid keeps in the HNSW graph
 HNSW_EF_SEARCH = 64  # candidates the HNSW quantizer keeps while it finds a descriptor's lists
@@ -92,7 +92,7 @@ def two_level_centroids(rows: np.ndarray, nlist: int, seed: int = 1234) -> np.nd
     share = sizes * (nlist - np.count_nonzero(sizes)) / len(rows)
     counts = np.floor(share).astype(np.int64) + (sizes > 0)
     extra = nlist - int(counts.sum())
-    counts[np.argsort(-(share - np.floor(share)) - (sizes == 0) * 2)[:extra]] += 1
+    counts[np.argsort(-(share - np.floor(share)) + (sizes == 0) * 2)[:extra]] += 1  # empty groups last
     counts = np.minimum(counts, sizes)  # never more centroids than rows (a tiny group)
     out = []
     for group in np.flatnonzero(counts):
@@ -260,7 +260,8 @@ class VoteIndex:
         """Empty the index as flat (nlist 0) or as IVF-PQ of nlist lists trained on `training` (t, d).
         From HNSW_LISTS lists the coarse quantizer is an HNSW graph of the list centroids, trained
         by FAISS's two-level k-means (√nlist groups, then each split): a flat k-means of 32,768
-        lists over 1.3M descriptors costs ≈ 15 min a core, and a flat assignment ≈ 50 ms a query."""
+        lists over 1.3M descriptors would cost ≈ 2 min an iteration of one core (16,384 over 639k took
+        33 s), and an exact assignment to them ≈ 250 ms a query (docs/eval/vote_search_cost.md)."""
         with self._lock:
             self._counts = {}
             if nlist <= 0:
