@@ -52,22 +52,17 @@ def test_the_similarity_check_is_on_by_default_and_off_on_request(monkeypatch):
             Settings()
 
 
-def test_the_second_look_at_other_scales_is_off_by_default_and_bounded(monkeypatch):
-    assert Settings().query_rescale == "off"
-    monkeypatch.setenv("BARKID_QUERY_RESCALE", "0.5,2")
-    assert Settings().query_rescale == "0.5,2"
-    for bad in ("1", "4", "0.1", "near"):
-        monkeypatch.setenv("BARKID_QUERY_RESCALE", bad)
-        with pytest.raises(ValueError):
-            Settings()
-
-
-def test_the_tilted_views_are_off_by_default_and_bounded(monkeypatch):
-    assert Settings().query_tilts == "off"
-    monkeypatch.setenv("BARKID_QUERY_TILTS", "1.22,1.56")
-    assert Settings().query_tilts == "1.22,1.56"
-    for bad in ("1", "0.7", "3", "steep"):
-        monkeypatch.setenv("BARKID_QUERY_TILTS", bad)
+@pytest.mark.parametrize(("variable", "field", "good", "bad"), [
+    ("BARKID_QUERY_RESCALE", "query_rescale", "0.5,2", ("1", "4", "0.1", "near")),
+    ("BARKID_QUERY_TILTS", "query_tilts", "1.22,1.56", ("1", "0.7", "3", "steep")),
+])
+def test_the_second_look_at_other_scales_and_tilts_is_off_by_default_and_bounded(monkeypatch, variable, field, good,
+                                                                                  bad):
+    assert getattr(Settings(), field) == "off"
+    monkeypatch.setenv(variable, good)
+    assert getattr(Settings(), field) == good
+    for value in bad:
+        monkeypatch.setenv(variable, value)
         with pytest.raises(ValueError):
             Settings()
 
