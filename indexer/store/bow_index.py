@@ -41,6 +41,7 @@ from sqlalchemy import select
 from indexer.core.files import write_durable
 from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
+from indexer.store.faiss_files import ChecksumMismatch, read_checked_index
 from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureBow, SignatureRecord
 
@@ -350,13 +351,12 @@ class BowIndex:
             meta = json.loads(sidecar.read_text())
             if meta.get("format") != INDEX_FORMAT:
                 raise IndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
-            data = path.read_bytes()
-            if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
-                raise IndexCorrupt(f"{path}: its bytes do not match the checksum in {sidecar.name} "
-                                   "(truncated or damaged)")
-            index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+            index = read_checked_index(path, meta.get("sha256"))
         except IndexCorrupt:
             raise
+        except ChecksumMismatch:
+            raise IndexCorrupt(f"{path}: its bytes do not match the checksum in {sidecar.name} "
+                               "(truncated or damaged)") from None
         except Exception as exc:  # faiss raises RuntimeError, json ValueError
             raise IndexCorrupt(f"cannot read BoW index {path}: {exc}") from exc
         if index.d != int(meta["dim"]) or index.ntotal != int(meta["ntotal"]):

@@ -45,6 +45,7 @@ from indexer.core.files import write_durable
 from indexer.core.signatures import root_sift
 from indexer.store.blobs import decode_descriptors
 from indexer.store.database import Store
+from indexer.store.faiss_files import ChecksumMismatch, read_checked_index
 from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureBow, SignatureRecord
 
@@ -416,17 +417,18 @@ class VoteIndex:
             raise FileNotFoundError(f"no vote index at {path}")
         try:
             meta = json.loads(sidecar.read_text())
-            data, listing = path.read_bytes(), photos.read_bytes()
             if meta.get("format") != FORMAT:
                 raise VoteIndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
-            if (hashlib.sha256(data).hexdigest() != meta.get("sha256")
-                    or hashlib.sha256(listing).hexdigest() != meta.get("photos_sha256")):
-                raise VoteIndexCorrupt(f"{path}: its bytes do not match the checksums in {sidecar.name}")
-            index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+            listing = photos.read_bytes()
+            if hashlib.sha256(listing).hexdigest() != meta.get("photos_sha256"):
+                raise VoteIndexCorrupt(f"{photos}: its bytes do not match the checksum in {sidecar.name}")
+            index = read_checked_index(path, meta.get("sha256"))
             arrays = np.load(io.BytesIO(listing))
             counts = dict(zip(arrays["ids"].tolist(), arrays["counts"].tolist()))
         except VoteIndexCorrupt:
             raise
+        except ChecksumMismatch:
+            raise VoteIndexCorrupt(f"{path}: its bytes do not match the checksums in {sidecar.name}") from None
         except Exception as exc:  # faiss RuntimeError, json / numpy ValueError
             raise VoteIndexCorrupt(f"cannot read vote index {path}: {exc}") from exc
         if index.ntotal != int(meta["ntotal"]) or sum(counts.values()) != index.ntotal:
