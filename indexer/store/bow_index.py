@@ -41,7 +41,7 @@ from sqlalchemy import select
 from indexer.core.files import write_durable
 from indexer.store.blobs import decode_bow
 from indexer.store.database import Store
-from indexer.store.faiss_files import ChecksumMismatch, read_checked_index
+from indexer.store.faiss_files import ChecksumMismatch, read_checked_index, serialized_index
 from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureBow, SignatureRecord
 
@@ -325,11 +325,12 @@ class BowIndex:
             raise ValueError("no path to save the index to")
         target.parent.mkdir(parents=True, exist_ok=True)
         with self._lock:
-            data = np.asarray(faiss.serialize_index(self._index)).tobytes()
+            data = serialized_index(self._index)
             meta = {"format": INDEX_FORMAT, "generation": self.generation, "kind": self.kind,
-                    "tag": self.tag, "sha256": hashlib.sha256(data).hexdigest(),
+                    "tag": self.tag,
                     "dim": self.dim, "ntotal": self.ntotal, "ivf_threshold": self.ivf_threshold,
                     "fast_threshold": self.fast_threshold, **self.parameters()}
+        meta["sha256"] = hashlib.sha256(data).hexdigest()  # of the snapshot, outside the lock
         # The sidecar is written last: a crash in between leaves a sidecar whose checksum no
         # longer matches the file, and ensure_consistent then rebuilds.
         write_durable(target, data)

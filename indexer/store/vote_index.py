@@ -45,7 +45,7 @@ from indexer.core.files import write_durable
 from indexer.core.signatures import root_sift
 from indexer.store.blobs import decode_descriptors
 from indexer.store.database import Store
-from indexer.store.faiss_files import ChecksumMismatch, read_checked_index
+from indexer.store.faiss_files import ChecksumMismatch, read_checked_index, serialized_index
 from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureBow, SignatureRecord
 
@@ -391,7 +391,7 @@ class VoteIndex:
         target.parent.mkdir(parents=True, exist_ok=True)
         sidecar, photos = self._sidecars(target)
         with self._lock:
-            data = np.asarray(faiss.serialize_index(self._index)).tobytes()
+            data = serialized_index(self._index)
             ids = np.fromiter(self._counts, np.int64, len(self._counts))
             counts = np.fromiter(self._counts.values(), np.int64, len(self._counts))
             buffer = io.BytesIO()
@@ -399,8 +399,8 @@ class VoteIndex:
             listing = buffer.getvalue()
             meta = {"format": FORMAT, "generation": self.generation, "tag": self.tag, "kind": self.kind,
                     "nlist": self.nlist, "dim": self.dim, "ntotal": self.ntotal, "pq_m": self.pq_m, "space": self.space,
-                    "quantizer": self.quantizer,
-                    "sha256": hashlib.sha256(data).hexdigest(), "photos_sha256": hashlib.sha256(listing).hexdigest()}
+                    "quantizer": self.quantizer, "photos_sha256": hashlib.sha256(listing).hexdigest()}
+        meta["sha256"] = hashlib.sha256(data).hexdigest()  # of the snapshot, outside the lock
         write_durable(target, data)
         write_durable(photos, listing)
         write_durable(sidecar, json.dumps(meta).encode())

@@ -9,7 +9,8 @@ import faiss
 import numpy as np
 import pytest
 
-from indexer.store.faiss_files import CHUNK, ChecksumMismatch, read_checked_index
+from indexer.core.files import write_durable
+from indexer.store.faiss_files import CHUNK, ChecksumMismatch, read_checked_index, serialized_index
 
 
 def saved_index(tmp_path, rows: int):
@@ -17,7 +18,7 @@ def saved_index(tmp_path, rows: int):
     vectors = np.random.default_rng(0).random((rows, 8), dtype=np.float32)
     index.add_with_ids(vectors, np.arange(rows, dtype=np.int64) + 100)
     path = tmp_path / "index.faiss"
-    path.write_bytes(faiss.serialize_index(index).tobytes())
+    write_durable(path, serialized_index(index))
     return path, vectors
 
 
