@@ -12,6 +12,10 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.figures import save_figure  # noqa: E402
+
 SERIES = {"flat": "flat (exact)", "flat sq8": "SQ8 flat",
           "PQ500x4fs,RFlat k_factor=16": "PQ500x4fs,RFlat k_factor 16 (served)",
           "PQ250x4fs,RFlat k_factor=24": "PQ250x4fs,RFlat k_factor 24", "ivf nprobe=16": "IVF √n lists, nprobe 16"}
@@ -45,10 +49,7 @@ def main(argv: list[str]) -> int:
     recall_ax.set(xscale="log", xlabel="vectors in the index", ylabel="recall@200 against exact",
                   title="BoW pre-filter: recall of the exact top 200", ylim=(0, 1.02))
     time_ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    print(out)
+    print(save_figure(fig, out))
     return 0
 
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figures import save_figure
+
 
 def lever_rows(results: list[Path]) -> list[dict]:
     """Per lever (in the order given): its name and per (condition, strength) (right, known queries)."""
@@ -76,11 +78,7 @@ def chart(levers: list[dict], out: Path) -> Path:
     ax.set_ylabel("right tree")
     ax.set_title("Turned photos through the service, per lever (dashed: 0.95 target at 35°, dotted: 0.90 at 50°)")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def write(results: list[Path], out: Path) -> None:

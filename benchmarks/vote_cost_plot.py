@@ -18,6 +18,10 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.figures import save_figure  # noqa: E402
+
 
 def key(nlist: int, row: dict) -> tuple:
     return round(nlist / 1024), int(row["nprobe"]), str(row["query_descriptors"]), row["quantizer"]
@@ -61,10 +65,7 @@ def main(argv: list[str]) -> int:
            ylabel="recall@200 at 10⁴ distinct photos (240 side-lit queries)",
            title="Vote pre-filter: blue 32k lists (HNSW quantizer), red 5k (today's); star served;\n"
                  "dashed 300 ms, dotted 0.863 − 0.01; labels: query descriptors voting")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    print(out)
+    print(save_figure(fig, out))
     return 0
 
 
