@@ -23,7 +23,7 @@ from tests.app.conftest import (
     split,
 )
 from tests.support.model_upgrade import calibration_folders, enroll_forest, store_vocabulary
-from tests.support.server import wait_until
+from tests.support.server import wait_until, wait_while_progressing
 
 pytestmark = pytest.mark.parametrize("database_engine", ["postgres"], indirect=True, scope="module")
 
@@ -88,7 +88,11 @@ def test_an_upgrade_asked_of_two_processes_runs_once_refuses_a_rollback_and_surv
         assert record["status"] != "failed", record
         return record if record["status"] == "switched" else None
 
-    wait_until(switched, 180, "the other process did not finish the upgrade")
+    def progress():  # the takeover's state: any change in it means the other process is working
+        record = stored_record(database)
+        return record["status"], record.get("done"), record.get("taken_over"), record.get("lease_owner")
+
+    wait_while_progressing(switched, progress, 180, 900, "the other process did not finish the upgrade")
     record = stored_record(database)
     assert [int(c.split(":")[1]) for c in record["claims"]] == [runner.process.pid, other.process.pid]
     assert record["taken_over"] == 1 and record["lease_owner"] is None  # taken over once, its lease given back

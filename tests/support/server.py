@@ -114,3 +114,22 @@ def wait_until(condition, timeout: float, what: str):
             return value
         assert time.monotonic() < deadline, what
         time.sleep(0.1)
+
+
+def wait_while_progressing(condition, progress, stall_s: float, cap_s: float, what: str):
+    """Poll `condition` like `wait_until`, but fail with `what` only when `progress()` (any
+    comparable snapshot of the work's state) has not changed for `stall_s`, or after `cap_s` in
+    all: a slow machine's work that keeps moving is waited for, a stuck one is not."""
+    start = last_change = time.monotonic()
+    seen = progress()
+    while True:
+        value = condition()
+        if value:
+            return value
+        now_state = progress()
+        now = time.monotonic()
+        if now_state != seen:
+            seen, last_change = now_state, now
+        assert now - last_change < stall_s, f"{what} (no progress for {stall_s:.0f} s; last state {seen!r})"
+        assert now - start < cap_s, f"{what} (still moving after {cap_s:.0f} s; last state {seen!r})"
+        time.sleep(0.1)
