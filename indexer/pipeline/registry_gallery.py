@@ -15,7 +15,10 @@ rebuild the gallery byte for byte. Surface indices fall into roles (`GalleryPlan
 - ``novel_validation``: never enrolled, like ``novel``; the calibration's negatives;
 - ``filler``: the look-alike registry, two photos per surface under lights drawn from standard,
   harsh and random (front, left or right), enrolled in index order until the gallery holds the
-  size asked.
+  size asked;
+- ``filler_more``: filler past the first `FIRST_FILLER_PHOTOS` photos (a 10⁵-photo registry),
+  indexed after ``novel_validation`` so that a larger plan keeps every surface of a smaller one
+  where it was: the 10⁴-photo gallery is the first part of the 10⁵-photo one, byte for byte.
 
 Both steps resume: `render` skips surfaces whose ``surface.json`` (written last) exists; `enroll`
 skips surfaces already in the database and can follow a `render` still running (it waits for
@@ -46,6 +49,7 @@ FORMAT = "barkid-registry-gallery/1"
 ENROLLED_SHOTS = (Shot("standard", "front", 0), Shot("standard", "front", 1))
 FILLER_CONDITIONS = ("standard", "harsh", "random")
 FILLER_CONDITION_P = (0.45, 0.35, 0.20)
+FIRST_FILLER_PHOTOS = 10_000  # filler up to this gallery size comes before novel_validation
 
 
 @dataclass(frozen=True)
@@ -71,9 +75,10 @@ class GalleryPlan:
     def role_ranges(self) -> dict[str, range]:
         start = 0
         ranges = {}
+        first = self.filler_surfaces(min(self.photos, FIRST_FILLER_PHOTOS))
         for role, count in (("validation", self.validation), ("test", self.test), ("novel", self.novel),
-                            ("filler", self.filler_surfaces(self.photos)),
-                            ("novel_validation", self.novel_validation)):
+                            ("filler", first), ("novel_validation", self.novel_validation),
+                            ("filler_more", self.filler_surfaces(self.photos) - first)):
             ranges[role] = range(start, start + count)
             start += count
         return ranges
@@ -169,7 +174,7 @@ def photo_path(out: Path, index: int, shot: str) -> Path:
 def enrollment_order(plan: GalleryPlan, photos: int) -> list[int]:
     """Surfaces enrolled for a gallery of `photos`: validation, test, then filler in order."""
     ranges = plan.role_ranges()
-    filler = list(ranges["filler"])[:plan.filler_surfaces(photos)]
+    filler = (list(ranges["filler"]) + list(ranges["filler_more"]))[:plan.filler_surfaces(photos)]
     if len(filler) < plan.filler_surfaces(photos):
         raise ValueError(f"the plan renders {plan.photos} photos at most; {photos} asked")
     return list(ranges["validation"]) + list(ranges["test"]) + filler

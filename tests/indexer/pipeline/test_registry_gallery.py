@@ -38,6 +38,21 @@ def test_test_surfaces_are_enrolled_front_lit_and_queried_under_side_light():
     assert plan.shots(novel)[0] == []  # never enrolled
 
 
+def test_a_registry_of_a_hundred_thousand_photos_keeps_every_surface_of_the_ten_thousand():
+    small, large = GalleryPlan(photos=10_000), GalleryPlan(photos=100_000)
+    before, after = small.role_ranges(), large.role_ranges()
+    for role, indices in before.items():
+        if role != "filler_more":
+            assert after[role] == indices, role  # same indices, so the same renders
+    assert len(before["filler_more"]) == 0 and after["filler_more"].start == after["novel_validation"].stop
+    assert enrollment_order(large, 10_000) == enrollment_order(small, 10_000)
+    order = enrollment_order(large, 100_000)
+    assert len(order) * len(ENROLLED_SHOTS) >= 100_000 and len(set(order)) == len(order)
+    assert not set(order) & (set(after["novel"]) | set(after["novel_validation"]))
+    more = after["filler_more"][0]
+    assert large.shots(more) == GalleryPlan(photos=100_000).shots(more) and len(large.shots(more)[0]) == 2
+
+
 def test_a_larger_gallery_than_rendered_is_refused():
     with pytest.raises(ValueError, match="renders"):
         enrollment_order(GalleryPlan(photos=1000), 5000)
