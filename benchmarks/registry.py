@@ -5,7 +5,7 @@
                      [--novel-queries 220]
     .venv/bin/python benchmarks/registry.py grow --gallery G --work W --size N [--workers 2]
     .venv/bin/python benchmarks/registry.py measure --gallery G --work W --size N --descriptor D [--prefilters votes,bow]
-                     [--recalibration-sample 200]
+                     [--recalibration-sample 200] [--query-tilts 1.4]
     .venv/bin/python benchmarks/registry.py report W/results/*.json --out docs/eval/registry
 
 G is a gallery of `indexer.pipeline.registry_gallery` (render it first: its `render` step, the
@@ -37,6 +37,15 @@ without their tree; the validation record as its base), under each precedence (`
 gallery's own fit; ``raise``: never below the validation one); the same answers decided with
 each, one line per source `registry ... threshold_source=T threshold=X min_margin=M right=...
 novel=... ambiguous=...` and ``threshold_sources`` in the JSON.
+
+The second look (`measure --query-tilts T`, the service's `BARKID_QUERY_TILTS`): every test and
+never-enrolled query that the calibrated threshold answers novel is sent once more through the
+service's whole identification (`Identifier.identify_photos`, the 12 MP JPEG, the calibrated
+threshold as the service's setting, tilted views when the first look is novel, a view's answer
+kept only at a score of at least the threshold and `query_scale.SECOND_LOOK_MIN_SCORE`), and its
+answer decided as the first look's; its time replaces the first look's. One line `registry ...
+second_look=T right=... novel=... ambiguous=... p50_ms=... p95_ms=... novel_p50_ms=...` and
+``second_look`` in the JSON: what the tilted views cost and what they name at registry size.
 """
 
 from __future__ import annotations
@@ -90,6 +99,8 @@ from indexer.pipeline.selection import portable_text  # noqa: E402
 from indexer.serving.backends import resolve_descriptors  # noqa: E402
 from indexer.serving.errors import NotReady  # noqa: E402
 from indexer.serving.identifier import Identifier, StageTimer  # noqa: E402
+from indexer.serving.query_photos import QueryPhoto  # noqa: E402
+from indexer.serving.query_scale import parse_tilts  # noqa: E402
 from indexer.serving.thresholds import decide  # noqa: E402
 from indexer.serving.vocabularies import load_vocabulary, save_vocabulary  # noqa: E402
 from indexer.store.database import Store  # noqa: E402
@@ -280,8 +291,49 @@ def gallery_thresholds(identifier: Identifier, validation: dict, sample: int) ->
             for precedence in PRECEDENCES}
 
 
+def second_looks(identifier: Identifier, got: dict[str, list[Answer]], sets: dict[str, list], threshold: float,
+                 margin: float, tilts: tuple[float, ...]) -> dict[str, list[Answer]]:
+    """`got` with every test and never-enrolled answer that `threshold` and `margin` decide novel
+    replaced by the service's whole identification of that photo with the second look's tilted
+    views (`query_scale`), timed end to end; the candidates stay the first look's."""
+    identifier.threshold_override, identifier.query_tilts = threshold, tilts
+    limits, identifier.photo_limits = identifier.photo_limits, None  # the first look was not checked either
+    out = {kind: list(answers) for kind, answers in got.items()}
+    try:
+        for kind in ("test", "novel"):
+            for number, ((_, path), answer) in enumerate(zip(sets[kind], got[kind])):
+                if not decide(answer.scores, threshold, margin).novel:
+                    continue
+                data = twelve_mp_jpeg(path)
+                tick = time.perf_counter()
+                result = identifier.identify_photos([QueryPhoto(data, name=path.name)], top_k=2, log=False)
+                ms = (time.perf_counter() - tick) * 1e3
+                out[kind][number] = Answer([c.score for c in result.candidates[:2]],
+                                           [c.tree_ref for c in result.candidates[:2]], answer.candidate_trees, ms)
+    finally:
+        identifier.threshold_override, identifier.query_tilts, identifier.photo_limits = None, (), limits
+    return out
+
+
+def second_look_figures(truths: list[str], got: dict[str, list[Answer]], again: dict[str, list[Answer]],
+                        sets: dict[str, list], gallery: Path, threshold: float, margin: float,
+                        tilts: tuple[float, ...]) -> dict:
+    """What the answers with the second look decide, and their times beside the first look's."""
+    decided = outcomes_of(truths, again, sets["test"], gallery, threshold, margin)
+    looked = [b.ms for kind in ("test", "novel") for a, b in zip(got[kind], again[kind]) if a is not b]
+    latencies = [a.ms for a in again["test"] + again["novel"]]
+    return {"tilts": list(tilts), "looked_again": len(looked),
+            **{k: decided[k] for k in ("right", "novel", "ambiguous", "right_by_condition", "outcomes",
+                                       "novel_outcomes", "misses")},
+            "p50_ms": round(percentile(latencies, 50), 1), "p95_ms": round(percentile(latencies, 95), 1),
+            "novel_p50_ms": round(percentile([a.ms for a in again["novel"]], 50), 1),
+            "first_look_novel_p50_ms": round(percentile([a.ms for a in got["novel"]], 50), 1),
+            "looked_again_p50_ms": round(percentile(looked, 50), 1)}
+
+
 def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor: str, prefilters: list[str],
-            test_limit: int | None, novel_limit: int | None, recalibration_sample: int = 0) -> list[dict]:
+            test_limit: int | None, novel_limit: int | None, recalibration_sample: int = 0,
+            query_tilts: tuple[float, ...] = ()) -> list[dict]:
     """One (size, descriptor), every pre-filter on the same query signatures: each calibrated as
     `barkid calibrate` does (its own threshold and tree margin), then every test and
     never-enrolled query decided with them; with `recalibration_sample`, also with the
@@ -321,6 +373,10 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
             for name, fitted in gallery_thresholds(identifiers[prefilter], validation, recalibration_sample).items():
                 chosen = outcomes_of(truths, got, sets["test"], gallery, fitted["threshold"], fitted["min_margin"])
                 sources[name] = fitted | {k: v for k, v in chosen.items() if k != "misses"}
+        second = None
+        if query_tilts:
+            again = second_looks(identifiers[prefilter], got, sets, calibration.threshold, margin, query_tilts)
+            second = second_look_figures(truths, got, again, sets, gallery, calibration.threshold, margin, query_tilts)
         tests = max(1, len(got["test"]))
         latencies = [a.ms for a in got["test"] + got["novel"]]
         identifier = identifiers[prefilter]
@@ -345,12 +401,21 @@ def measure(work: Path, gallery: Path, plan: GalleryPlan, size: int, descriptor:
             "calibration": {"positives": len(pos), "negatives": len(neg),
                             "false_accept_rate": calibration.false_accept_rate,
                             "true_accept_rate": calibration.true_accept_rate},
-            "threshold_sources": sources,
+            "threshold_sources": sources, "second_look": second,
             "votes": identifier.status()["votes"], "misses": decided["misses"], "machine": machine(),
             "gallery_seed": plan.seed, "command": portable_text(" ".join(sys.argv)),
         })
     store.dispose()
     return results
+
+
+def second_look_line(r: dict) -> str:
+    s = r["second_look"]
+    return (f"registry photos={r['photos']} descriptor={r['descriptor']} prefilter={r['prefilter']} "
+            f"second_look={','.join(f'{t:g}' for t in s['tilts'])} looked_again={s['looked_again']} "
+            f"right={s['right']:.3f} novel={s['novel']:.3f} ambiguous={s['ambiguous']:.3f} p50_ms={s['p50_ms']:.0f} "
+            f"p95_ms={s['p95_ms']:.0f} novel_p50_ms={s['novel_p50_ms']:.0f} "
+            f"first_look_novel_p50_ms={s['first_look_novel_p50_ms']:.0f}")
 
 
 def source_lines(r: dict) -> list[str]:
@@ -430,6 +495,7 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--size", type=int, required=True)
     one.add_argument("--descriptor", required=True)
     one.add_argument("--prefilters", default="votes,bow")
+    one.add_argument("--query-tilts", default=None, help="second look's tilted views, as BARKID_QUERY_TILTS")
     one.add_argument("--recalibration-sample", type=int, default=0,
                      help="also decide with the thresholds the gallery's own recalibration picks from this "
                           "many enrolled photos (one per tree) queried as impostors; 0: validation only")
@@ -446,13 +512,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "measure":
         for result in measure(args.work, args.gallery, plan, args.size, args.descriptor, args.prefilters.split(","),
-                              args.test_queries, args.novel_queries, args.recalibration_sample):
-            target = args.work / "results" / f"{args.size}-{args.descriptor}-{result['prefilter']}.json"
+                              args.test_queries, args.novel_queries, args.recalibration_sample,
+                              parse_tilts(args.query_tilts)):
+            looked = f"-tilts{args.query_tilts.replace(',', '_')}" if result["second_look"] else ""
+            target = args.work / "results" / f"{args.size}-{args.descriptor}-{result['prefilter']}{looked}.json"
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_text(json.dumps(result, indent=1))
             print(line(result), flush=True)
             for text in source_lines(result):
                 print(text, flush=True)
+            if result["second_look"]:
+                print(second_look_line(result), flush=True)
         return 0
     print(json.dumps(machine()), flush=True)
     for size in (int(s) for s in args.sizes.split(",")):

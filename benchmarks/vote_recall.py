@@ -19,7 +19,10 @@ scaled by its best photo's. Variants: `pq32` (the served IVF-PQ, 32 bytes a desc
 (PQ32 as a rebuild makes it now: `VoteIndex.nlist_for` lists, TRAIN_PER_LIST training rows a
 list, HNSW quantiser from HNSW_LISTS lists, built by `VoteIndex.reset`) and `l<N>` (the same
 with N lists: at 10⁴ photos the lists and probes of a larger registry). `--query-descriptors`
-lets only each query's strongest N vote (its first N rows: keypoints are stored strongest first).
+lets only each query's strongest N vote (its first N rows: keypoints are stored strongest first);
+`--query-keypoints N` describes the queries with N SIFT keypoints instead of the served 500 (the
+enrolled photos keep theirs), so `--query-keypoints 2000 --query-descriptors 500,1000,all` asks
+whether a query that offers more of its keypoints meets more of an enrolled photo's.
 One line per row: `vote_recall photos=N descriptor=D index=V nprobe=P K=K query_descriptors=Q
 recall1=.. recall200=.. standard200=.. harsh200=.. bytes_per_descriptor=B ms_per_query=T`; all
 rows to --out as JSON.
@@ -32,6 +35,7 @@ import itertools
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import faiss
@@ -60,26 +64,30 @@ RANKS = (1, 10, 50, 200)
 MISSING = 10**9
 
 
-def cached_queries(work: Path, gallery: Path) -> dict:
+def cached_queries(work: Path, gallery: Path, keypoints: int | None = None) -> dict:
     """Test queries' SIFT keypoints' descriptors of both models, their trees and light:
-    {"sift": [(n, 128)], "deepbark": [(n, 128)], "trees": [str], "harsh": (q,) bool}."""
-    cache = work / "recall" / "queries.npz"
+    {"sift": [(n, 128)], "deepbark": [(n, 128)], "trees": [str], "harsh": (q,) bool}. With
+    `keypoints`, SIFT's alone at that many keypoints a query instead of the served γ (strongest
+    first, so the first γ rows are the served signature's), cached apart."""
+    cache = work / "recall" / ("queries.npz" if keypoints is None else f"queries-k{keypoints}.npz")
     if cache.exists():
         data = np.load(cache, allow_pickle=True)
         return {k: list(data[k]) if k != "harsh" else data[k] for k in data.files}
     plan = registry.load_plan(gallery)
     store = registry.open_store(work)
-    identifier = registry.Identifier.open(store, descriptor="auto", prefilter="bow")
+    identifier = registry.Identifier.open(store, descriptor="auto" if keypoints is None else "sift", prefilter="bow")
+    conf = identifier.query_conf if keypoints is None else replace(identifier.query_conf, max_keypoints=keypoints)
     out = {"sift": [], "deepbark": [], "trees": [], "harsh": []}
     for index, path in tqdm(registry.queries(gallery, plan, "test"), desc="describe queries", unit="query"):
         image = decode_image(registry.twelve_mp_jpeg(path), name=path.name, max_side=identifier.query_conf.max_side)
-        signature, companion = identifier.maker.signatures(image, None, conf=identifier.query_conf)
+        signature, companion = identifier.maker.signatures(image, None, conf=conf)
         out["sift"].append(signature.descriptors)
-        out["deepbark"].append(companion.descriptors)
+        out["deepbark"].append(companion.descriptors if companion is not None else np.zeros((0, 128), np.float32))
         out["trees"].append(registry.surface_name(index))
         out["harsh"].append(path.name.startswith("harsh"))
     out["harsh"] = np.array(out["harsh"])
     out["models"] = [identifier.descriptor_model, str(identifier.maker.companion_model)]
+    out["keypoints"] = [conf.max_keypoints]
     store.dispose()
     cache.parent.mkdir(parents=True, exist_ok=True)
     np.savez(cache, **{k: np.array(v, dtype=object) if k in ("sift", "deepbark") else np.array(v) for k, v in out.items()})
@@ -237,10 +245,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nprobes", default="16")
     parser.add_argument("--neighbours", default="5")
     parser.add_argument("--query-descriptors", default="all", help="the strongest N of each query vote (all, 300)")
+    parser.add_argument("--query-keypoints", type=int, default=None,
+                        help="describe each query with this many SIFT keypoints (SIFT-row descriptors only)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     print("machine", json.dumps(registry.machine()), flush=True)
-    queries = cached_queries(args.work, args.gallery)
+    queries = cached_queries(args.work, args.gallery, args.query_keypoints)
     harsh = np.asarray(queries["harsh"], bool)
     caps = [None if c == "all" else int(c) for c in args.query_descriptors.split(",")]
     rows: list[dict] = []
@@ -276,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                                 query_descriptors=cap or "all", bytes_per_descriptor=2 * size, ms_per_query=None))
                 print_row(rows[-1])
     if args.out:
-        args.out.write_text(json.dumps({"machine": registry.machine(), "command": " ".join(sys.argv),
+        args.out.write_text(json.dumps({"machine": registry.machine(), "command": registry.portable_text(" ".join(sys.argv)),
                                         "test_queries": len(queries["trees"]), "rows": rows}, indent=1) + "\n")
     return 0
 
