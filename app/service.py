@@ -125,7 +125,7 @@ class Service:
             query_max_side=self.settings.query_max_side, gv_threads=self.settings.gv_threads,
             similarity_tolerance=self.settings.similarity_tolerance, prefilter=self.settings.prefilter,
             photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model,
-            companion_plan=companion_plan_of(self.settings))
+            companion_plan=companion_plan_of(self.settings), votes_rebuild=self.settings.votes_rebuild)
         identifier.query_rescale = parse_factors(self.settings.query_rescale)
         identifier.query_tilts = parse_tilts(self.settings.query_tilts)
         return identifier

@@ -32,6 +32,7 @@ from indexer.serving.defaults import (
     GV_THREADS,
     PREFILTER,
     QUERY_MAX_SIDE,
+    VOTES_REBUILD_SERVED,
 )
 from indexer.serving.query_photos import MAX_QUERY_PHOTOS
 from indexer.serving.query_scale import parse_factors, parse_tilts
@@ -133,6 +134,13 @@ class Settings(BaseSettings):
         "SIFT's descriptors vote in RootSIFT's space), raw-votes (the same over the descriptors as stored) or "
         "bow (the bag-of-words search; docs/decisions/registry-prefilter.md). A calibrated threshold applies "
         "only to the pre-filter it was calibrated with."
+    )
+    votes_rebuild: Literal["background", "blocking"] = Field(
+        VOTES_REBUILD_SERVED, description="A vote index file that wants a rebuild (lost, damaged, another vote "
+        "space, an older rule's lists): built on a thread while the service answers (background: the older "
+        "file's lists serve meanwhile, or the bag of words where there is none; /readyz's status.votes says "
+        "which, and the build's progress) or before the first answer (blocking). Of the processes sharing a "
+        "data dir one builds; the others take its file when it is saved (docs/decisions/registry-prefilter.md)."
     )
     companion_keypoints: int | None = Field(
         COMPANION_KEYPOINTS, ge=1, le=100_000, description="A fusion's companion (sift+deepbark) describes only "

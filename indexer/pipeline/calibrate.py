@@ -176,10 +176,13 @@ def calibrate(identifier: Identifier, positives: list[Path], negatives: list[Pat
     the threshold and the minimum tree margin.
 
     positives: held-out photos of enrolled surfaces; negatives: photos of surfaces never enrolled.
-    With `store`, the threshold is written to the identifier's database.
+    With `store`, the threshold is written to the identifier's database. A vote index being built
+    is waited for (`VotePrefilter.wait_built`): the record names the votes, so their candidates score it.
     """
     if not positives or not negatives:
         raise ValueError(f"calibration needs positives and negatives, got {len(positives)} and {len(negatives)}")
+    if identifier.votes is not None:
+        identifier.votes.wait_built()
     pos = best_scores(identifier, positives, progress=progress, desc="positives")
     neg = best_scores(identifier, negatives, progress=progress, desc="negatives")
     calibration = threshold_from_scores(pos[:, 0], neg[:, 0], target_far)

@@ -231,8 +231,11 @@ def write_record(store: Store, record: dict[str, Any]) -> None:
 def recalibrate(identifier: Identifier, *, sample: int = DEFAULT_SAMPLE, precedence: str = "raise", seed: int = 0,
                 store_record: bool = True, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Score `sample` gallery photos as impostors, fit the threshold (`fit`), write the record
-    (with `store_record`) and return it (with ``impostor_scores`` (n, 2), not stored)."""
+    (with `store_record`) and return it (with ``impostor_scores`` (n, 2), not stored). A vote index
+    being built is waited for first (`VotePrefilter.wait_built`), so the votes score the record."""
     store = identifier.store
+    if identifier.votes is not None:
+        identifier.votes.wait_built()
     identifier.catch_up()
     ids, trees, photos = gallery_photos(store, identifier.descriptor_model, identifier.vocabulary_version)
     chosen = sample_photos(photos, sample, seed)

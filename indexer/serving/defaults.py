@@ -11,6 +11,12 @@ DEFAULT_CANDIDATES = 200  # pre-filter candidates handed to geometric verificati
 # Which photos GV sees: descriptor votes ("votes") or the bag of words ("bow"); the bag of words
 # ranks by light among thousands of look-alike photos (source: docs/decisions/registry-prefilter.md).
 PREFILTER = "votes"
+# A vote index file that wants a rebuild is built before the first answer ("blocking": the
+# library's default, so benchmarks and evaluations measure the built index) or on a thread while
+# the service answers ("background": what `barkid serve` does, `VOTES_REBUILD_SERVED`; source:
+# docs/decisions/registry-prefilter.md).
+VOTES_REBUILD = "blocking"
+VOTES_REBUILD_SERVED = "background"
 DEFAULT_TOP_K = 5  # trees in an answer
 DEFAULT_RADIUS_KM = 5.0  # with lat/lon, trees farther than this are not searched
 

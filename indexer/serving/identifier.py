@@ -61,6 +61,7 @@ from indexer.serving.defaults import (
     GV_THREADS,
     PREFILTER,
     QUERY_MAX_SIDE,
+    VOTES_REBUILD,
 )
 from indexer.serving.deletion import delete_images, delete_surface, delete_tree
 from indexer.serving.enrollment import InTransaction, PhotoToEnroll, SurfaceTarget, enroll_image, enroll_images
@@ -104,7 +105,8 @@ class Identifier:
                  companion: DescriptorBackend | None = None,
                  similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
                  photo_limits: PhotoLimits | None = None, check_model: str = "similarity",
-                 votes_path: Path | None = None, companion_plan: CompanionPlan = COMPANION_PLAN) -> None:
+                 votes_path: Path | None = None, companion_plan: CompanionPlan = COMPANION_PLAN,
+                 votes_rebuild: str = VOTES_REBUILD) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         if query_max_side is not None and (isinstance(query_max_side, bool) or int(query_max_side) != query_max_side
@@ -122,7 +124,7 @@ class Identifier:
         self.votes = (None if space is None else
                       VotePrefilter(store, self.maker.descriptor_model, vocabulary.dim,
                                     votes_file(votes_path or store.votes_path, prefilter), space,
-                                    also=(votes_path or store.votes_path,)))
+                                    also=(votes_path or store.votes_path,), rebuild=votes_rebuild))
         self.blas = BlasLimit(blas_threads)
         self.candidates = int(candidates)
         self.threshold_override = threshold
@@ -155,7 +157,7 @@ class Identifier:
              gv_threads: int = GV_THREADS, companion: DescriptorBackend | None = None,
              similarity_tolerance: float | None = GV_SIMILARITY_TOLERANCE, prefilter: str = PREFILTER,
              photo_limits: PhotoLimits | None = None, check_model: str = "similarity",
-             companion_plan: CompanionPlan = COMPANION_PLAN) -> Identifier:
+             companion_plan: CompanionPlan = COMPANION_PLAN, votes_rebuild: str = VOTES_REBUILD) -> Identifier:
         """The identifier of a service: backend, signature conf, active vocabulary, consistent index.
 
         The backend is `backend` (with `companion`, a learned descriptor of its keypoints, or
@@ -173,7 +175,7 @@ class Identifier:
 
         Raises NotReady when the database has no vocabulary for the backend's model, and
         `signatures.BackendUnavailable` when a learned model's weights are missing.
-        An `index_path` of its own puts the vote index beside it (``<name>.votes.faiss``).
+        An `index_path` of its own puts the vote index beside it (``<name>.votes.faiss``); `votes_rebuild`: `VotePrefilter`'s.
         Runs `ensure_consistent` (the index is rebuilt from the database when needed); what it
         found is in `last_consistency`. `faiss_threads` sets FAISS's OpenMP threads for the
         process (None: leave them): a one-query search gains nothing from them and, on a shared
@@ -203,7 +205,8 @@ class Identifier:
                          query_max_side=query_max_side, gv_threads=gv_threads, companion=companion,
                          similarity_tolerance=similarity_tolerance, prefilter=prefilter,
                          photo_limits=photo_limits, check_model=check_model,
-                         votes_path=None if index_path is None else votes_beside(path), companion_plan=companion_plan)
+                         votes_path=None if index_path is None else votes_beside(path), companion_plan=companion_plan,
+                         votes_rebuild=votes_rebuild)
         identifier.sync.last_consistency = consistency
         return identifier
 
@@ -473,10 +476,10 @@ class Identifier:
         vote pairs (P, 2) or None). With votes, the `candidates` photos most voted for by the
         query's descriptors, their BoW cosines from the BoW index; else the BoW search's top
         `candidates`."""
-        if self.votes is None:
+        voted = None if self.votes is None else self.votes.search(signature.descriptors, self.candidates, admissible)
+        if voted is None:  # the bag of words: `prefilter=bow`, or while no vote index is built (`VotePrefilter`)
             found = self.sync.index.search(signature.bow, self.candidates, admissible)
             return found.ids, {int(i): float(s) for i, s in zip(found.ids, found.similarities)}, None
-        voted = self.votes.search(signature.descriptors, self.candidates, admissible)
         cosines = self.sync.index.search(signature.bow, len(voted.ids), voted.ids) if len(voted.ids) else None
         similarities = {int(i): 0.0 for i in voted.ids}
         if cosines is not None:

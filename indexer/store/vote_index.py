@@ -29,11 +29,15 @@ the database by the difference of photo sets, reading only the descriptors of ph
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import io
 import json
 import math
+import os
 import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +53,7 @@ from indexer.store.faiss_files import ChecksumMismatch, read_checked_index, seri
 from indexer.store.index_changes import changes_since
 from indexer.store.schema import SignatureBow, SignatureRecord
 
+Progress = Callable[[int, int], None]  # (photos done, photos in all) of a rebuild's adds
 KEYPOINT_BITS = 12  # up to 4,096 descriptors a photo
 FORMAT = "barkid-vote-index/1"
 DEFAULT_NEIGHBOURS = 5
@@ -103,6 +108,19 @@ def two_level_centroids(rows: np.ndarray, nlist: int, seed: int = 1234) -> np.nd
         fine.train(members)
         out.append(fine.centroids)
     return np.ascontiguousarray(np.concatenate(out), np.float32)
+
+
+@contextmanager
+def files_lock(path: Path, shared: bool) -> Iterator[None]:
+    """An advisory ``flock`` on ``<path>.lock``: a save writes the index's three files, and a load
+    reads them, as one, so processes sharing a data dir never pair one save's index with
+    another's sidecar (the checksums would refuse the pair, and the reader rebuild)."""
+    fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
 
 
 class VoteIndexCorrupt(RuntimeError):
@@ -401,9 +419,10 @@ class VoteIndex:
                     "nlist": self.nlist, "dim": self.dim, "ntotal": self.ntotal, "pq_m": self.pq_m, "space": self.space,
                     "quantizer": self.quantizer, "photos_sha256": hashlib.sha256(listing).hexdigest()}
         meta["sha256"] = hashlib.sha256(data).hexdigest()  # of the snapshot, outside the lock
-        write_durable(target, data)
-        write_durable(photos, listing)
-        write_durable(sidecar, json.dumps(meta).encode())
+        with files_lock(target, shared=False):
+            write_durable(target, data)
+            write_durable(photos, listing)
+            write_durable(sidecar, json.dumps(meta).encode())
         self.path = target
         return target
 
@@ -416,13 +435,14 @@ class VoteIndex:
         if not (path.exists() and sidecar.exists() and photos.exists()):
             raise FileNotFoundError(f"no vote index at {path}")
         try:
-            meta = json.loads(sidecar.read_text())
-            if meta.get("format") != FORMAT:
-                raise VoteIndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
-            listing = photos.read_bytes()
-            if hashlib.sha256(listing).hexdigest() != meta.get("photos_sha256"):
-                raise VoteIndexCorrupt(f"{photos}: its bytes do not match the checksum in {sidecar.name}")
-            index = read_checked_index(path, meta.get("sha256"))
+            with files_lock(path, shared=True):
+                meta = json.loads(sidecar.read_text())
+                if meta.get("format") != FORMAT:
+                    raise VoteIndexCorrupt(f"{sidecar}: unknown format {meta.get('format')!r}")
+                listing = photos.read_bytes()
+                if hashlib.sha256(listing).hexdigest() != meta.get("photos_sha256"):
+                    raise VoteIndexCorrupt(f"{photos}: its bytes do not match the checksum in {sidecar.name}")
+                index = read_checked_index(path, meta.get("sha256"))
             arrays = np.load(io.BytesIO(listing))
             counts = dict(zip(arrays["ids"].tolist(), arrays["counts"].tolist()))
         except VoteIndexCorrupt:
@@ -471,16 +491,25 @@ def database_descriptors(store: Store, descriptor_model: str, image_ids: list[in
         return {int(i): decode_descriptors(r, c, t, b) for i, r, c, t, b in session.execute(query).all()}
 
 
-def _add_from_database(index: VoteIndex, store: Store, descriptor_model: str, image_ids: list[int]) -> None:
+def _add_from_database(index: VoteIndex, store: Store, descriptor_model: str, image_ids: list[int],
+                       progress: Progress | None = None) -> None:
+    """Read and add the photos' descriptors READ_CHUNK photos at a time; `progress(done, total)`
+    after each chunk (and once before the first)."""
+    if progress is not None:
+        progress(0, len(image_ids))
     for start in range(0, len(image_ids), READ_CHUNK):
         chunk = image_ids[start:start + READ_CHUNK]
         for image_id, descriptors in database_descriptors(store, descriptor_model, chunk).items():
             index.add(image_id, descriptors)
+        if progress is not None:
+            progress(min(start + READ_CHUNK, len(image_ids)), len(image_ids))
 
 
-def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str, *, seed: int = 0) -> VoteIndex:
+def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str, *, seed: int = 0,
+                          progress: Progress | None = None) -> VoteIndex:
     """Empty `index` and fill it with every descriptor of the model, at the database's generation
-    (an IVF-PQ index is trained on `index.train_vectors_for(n)` descriptors of photos drawn at random)."""
+    (an IVF-PQ index is trained on `index.train_vectors_for(n)` descriptors of photos drawn at
+    random); `progress(photos added, photos)` as the adds go (`_add_from_database`)."""
     generation = store.index_generation()
     rows = _rows(store, descriptor_model)
     total = sum(n for _, n in rows)
@@ -495,15 +524,17 @@ def rebuild_from_database(index: VoteIndex, store: Store, descriptor_model: str,
         training = np.concatenate(list(sample.values())).astype(np.float32)
         nlist = min(nlist, max(1, len(training) // TRAIN_PER_LIST))
     index.reset(nlist, training)
-    _add_from_database(index, store, descriptor_model, [i for i, _ in rows])
+    _add_from_database(index, store, descriptor_model, [i for i, _ in rows], progress)
     index.generation, index.tag = generation, descriptor_model
     return index
 
 
-def catch_up(index: VoteIndex, store: Store, descriptor_model: str) -> tuple[int, int]:
+def catch_up(index: VoteIndex, store: Store, descriptor_model: str, *, rebuild: bool = True) -> tuple[int, int]:
     """Bring the index to the database by the index change log (`index_changes`), else — where
     the log cannot say — by the difference of photo sets: photos added are read and added, photos
-    gone are removed; rebuilt when n outgrows its kind. Returns (added, removed)."""
+    gone are removed; rebuilt when n outgrows its kind, unless not `rebuild` (the caller builds the
+    replacement elsewhere and serves this one meanwhile: `needs_rebuild` stays true). Returns
+    (added, removed)."""
     generation = store.index_generation()
     if generation == index.generation and index.tag == descriptor_model:
         return 0, 0
@@ -523,6 +554,6 @@ def catch_up(index: VoteIndex, store: Store, descriptor_model: str) -> tuple[int
     index.remove(gone)
     _add_from_database(index, store, descriptor_model, added)
     index.generation = generation
-    if index.needs_rebuild():
+    if rebuild and index.needs_rebuild():
         rebuild_from_database(index, store, descriptor_model)
     return len(added), len(gone)

@@ -12,61 +12,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from indexer.core.imageio import decode_image
-from indexer.core.signatures import compute_signature, make_backend, preset
 from indexer.serving.defaults import SURFACE_PHOTOS
 from indexer.serving.geo import admissible_image_ids
 from indexer.serving.prefilter import VotePrefilter, prefilter_space, votes_file
 from indexer.serving.thresholds import calibration_applies
-from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
-from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
 from indexer.store.vote_index import VoteIndex
-from indexer.synth.cropped import Shot, render_cropped_surface
+from tests.support.vote_gallery import MODEL, VOCABULARY, enroll, render_bark
 
-MODEL, VOCABULARY = "sift:test", "vocabulary:test"
 NEAR, FAR = (46.80, 7.15), (47.20, 8.10)  # about 85 km apart
-SURFACES = 5
 
 
 @pytest.fixture(scope="module")
 def bark() -> dict[str, list[np.ndarray]]:
-    """SIFT descriptors (n, 128) of rendered surfaces: 'front' and 'side' (another lamp and pose)."""
-    backend, conf = make_backend("sift"), preset("sift")
-    out: dict[str, list[np.ndarray]] = {"front": [], "side": []}
-    for index in range(SURFACES):
-        _, photos = render_cropped_surface(6, index, [Shot("standard", "front", 0), Shot("standard", "left", 1)])
-        for name, data in zip(("front", "side"), photos):
-            image = decode_image(data, max_side=conf.max_side)
-            out[name].append(compute_signature(image, None, backend, conf).descriptors.astype(np.float32))
-    return out
-
-
-def _enroll(store: Store, tree_id: int, place: tuple[float, float] | None, photos: dict[int, np.ndarray]) -> None:
-    """One tree at `place` (None: no location) with photos image id -> descriptors (n, 128)."""
-    with store.session() as session:
-        lat, lon = place if place is not None else (None, None)
-        session.add(Tree(id=tree_id, external_ref=f"tree-{tree_id}", latitude=lat, longitude=lon))
-        session.flush()
-        session.add(Surface(id=tree_id, tree_id=tree_id, label=f"tree-{tree_id}_frame-1"))
-        session.flush()
-        for image_id, descriptors in photos.items():
-            session.add(ImageRecord(id=image_id, surface_id=tree_id, path=f"{image_id}.jpg", sha256=f"{image_id:064d}",
-                                    width=10, height=10, bytes=1))
-            rows, cols, dtype, blob = encode_descriptors(descriptors)
-            session.add(SignatureRecord(image_id=image_id, descriptor_model=MODEL, vocabulary_version=VOCABULARY,
-                                        n=len(descriptors),
-                                        keypoints=encode_keypoints(np.zeros((len(descriptors), 4), np.float32)),
-                                        descriptor_rows=rows, descriptor_cols=cols, descriptor_dtype=dtype,
-                                        descriptors=blob, bow=encode_bow(np.ones(4, np.float32))))
-        store.bump_index_generation(session)
+    return render_bark()
 
 
 def _near_trees(store: Store, bark) -> None:
     """Trees 1–3 near (photo t: surface t − 1 front-lit); tree 4 without a location."""
     for tree in (1, 2, 3):
-        _enroll(store, tree, NEAR, {tree: bark["front"][tree - 1]})
-    _enroll(store, 4, None, {4: bark["front"][3]})
+        enroll(store, tree, NEAR, {tree: bark["front"][tree - 1]})
+    enroll(store, 4, None, {4: bark["front"][3]})
 
 
 def test_geo_filtered_votes_are_those_of_a_gallery_without_the_far_trees(bark, tmp_path):
@@ -75,7 +41,7 @@ def test_geo_filtered_votes_are_those_of_a_gallery_without_the_far_trees(bark, t
     goes to an admissible photo and the near tree's votes are those of a gallery of near trees."""
     store = Store(None, tmp_path / "all")
     _near_trees(store, bark)
-    _enroll(store, 5, FAR, {50: bark["side"][1], 51: bark["front"][4]})
+    enroll(store, 5, FAR, {50: bark["side"][1], 51: bark["front"][4]})
     store_near = Store(None, tmp_path / "near")
     _near_trees(store_near, bark)
     admissible = admissible_image_ids(store, *NEAR, 10.0, descriptor_model=MODEL, vocabulary_version=VOCABULARY)
