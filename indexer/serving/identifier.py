@@ -441,7 +441,7 @@ class Identifier:
         searched = 0
         for number, q in enumerate(queries):
             found_ids, similarities, vote_pairs = self._candidates(q.signature, admissible)
-            timer.lap("bow_search" if self.votes is None else "votes")
+            timer.lap("bow_search" if vote_pairs is None else "votes")  # what gave the candidates
             verified = self._verify(q.signature, q.companion, q.neighbours, found_ids, similarities, timer,
                                     vote_pairs)
             searched += len(verified)

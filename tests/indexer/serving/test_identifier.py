@@ -555,3 +555,55 @@ def test_a_lost_vote_index_file_is_rebuilt_from_the_database(forest):
     path = forest.identifier.votes.path
     rebuilt = VotePrefilter(forest.store, forest.identifier.descriptor_model, 128, path.with_name("elsewhere.faiss"))
     assert rebuilt.index.image_ids() == forest.identifier.votes.index.image_ids()
+
+
+def test_while_its_vote_index_is_built_the_bag_of_words_gives_the_candidates_under_the_votes_calibration(
+        forest, tmp_path):
+    """The build held back by its lock, held here as by another process building that file: the
+    identifier answers from the bag of words, with the calibration made under the votes (neither
+    stale nor set aside), and serves the votes once the file is built."""
+    from indexer.serving.defaults import SURFACE_PHOTOS
+    from indexer.serving.thresholds import save_threshold
+    from indexer.serving.vote_rebuild import BuildLock, build_lock_path
+    from indexer.store.database import votes_beside
+
+    own = tmp_path / "own.bow.faiss"
+    lock = BuildLock(build_lock_path(votes_beside(own)))
+    assert lock.acquire()
+    served = forest.identifier
+    keys = (SETTING_THRESHOLD, SETTING_THRESHOLD_INFO)
+    before = {key: forest.store.get_setting(key) for key in keys}
+    identifier = None
+    try:
+        save_threshold(forest.store, 17.5, {
+            "gv_alpha": served.gv_alpha, "gv_rho": served.gv_rho, "descriptor_model": served.scoring_model,
+            "surface_photos": SURFACE_PHOTOS, "similarity_tolerance": served.similarity_tolerance,
+            "prefilter": "votes", "vote_space": served.vote_space, "check_model": served.check_model,
+            "query_max_side": served.query_conf.max_side, "gallery_images": served.index.ntotal})
+        identifier = Identifier.open(forest.store, backend=served.backend, index_path=own, votes_rebuild="background")
+        assert identifier.votes.serving == "bow" and identifier.vote_space == served.vote_space
+        item = forest.queries[0]
+        result = identifier.identify(item.path.read_bytes(), log=False)
+        assert result.best.tree_ref == item.tree_ref
+        assert "bow_search" in result.timings_ms and "votes" not in result.timings_ms
+        assert (result.threshold, result.threshold_source) == (17.5, "calibrated")
+        status = identifier.status()
+        assert status["votes"]["serving"] == "bow" and status["votes"]["building"]["waiting"] is True
+        assert status["calibration_stale"] is False and status["threshold_source"] == "calibrated"
+        lock.release()
+        identifier.votes.wait_built(60)
+        assert identifier.status()["votes"]["serving"] == "votes"
+        assert identifier.votes.index.image_ids() == served.votes.index.image_ids()
+        again = identifier.identify(item.path.read_bytes(), log=False)
+        assert "votes" in again.timings_ms and "bow_search" not in again.timings_ms
+        assert again.best.tree_ref == item.tree_ref and (again.threshold, again.threshold_source) == (17.5, "calibrated")
+    finally:
+        lock.release()
+        if identifier is not None:
+            identifier.votes.close()
+        with forest.store.session() as session:
+            for key, value in before.items():
+                if value is None:
+                    session.query(Setting).filter(Setting.key == key).delete()
+                else:
+                    forest.store.set_setting(key, value, session)
