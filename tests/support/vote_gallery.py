@@ -3,6 +3,8 @@ enrolled as signature rows (no photo files) so the vote index can be built from 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from indexer.core.imageio import decode_image
@@ -10,6 +12,7 @@ from indexer.core.signatures import compute_signature, make_backend, preset
 from indexer.store.blobs import encode_bow, encode_descriptors, encode_keypoints
 from indexer.store.database import Store
 from indexer.store.schema import ImageRecord, SignatureRecord, Surface, Tree
+from indexer.store.vote_index import VoteIndex
 from indexer.synth.cropped import Shot, render_cropped_surface
 
 MODEL, VOCABULARY = "sift:test", "vocabulary:test"
@@ -46,3 +49,15 @@ def enroll(store: Store, tree_id: int, place: tuple[float, float] | None, photos
                                         descriptor_rows=rows, descriptor_cols=cols, descriptor_dtype=dtype,
                                         descriptors=blob, bow=encode_bow(np.ones(4, np.float32))))
         store.bump_index_generation(session)
+
+
+def save_older_lists(store: Store, bark: dict[str, list[np.ndarray]], path: Path, trees=(1, 2, 3, 4)) -> None:
+    """A vote index file of 4 IVF lists over the front photos of `trees` (photo t: surface t − 1),
+    at the store's generation, where the rule makes so small a gallery's index exact: a file of an
+    older rule's lists, which `needs_rebuild`."""
+    old = VoteIndex(128, path, flat_max=10, pq_m=8)
+    old.reset(4, np.concatenate(bark["front"]))
+    for tree in trees:
+        old.add(tree, bark["front"][tree - 1])
+    old.generation, old.tag = store.index_generation(), MODEL
+    old.save()

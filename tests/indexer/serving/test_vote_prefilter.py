@@ -18,7 +18,7 @@ from indexer.serving.prefilter import VotePrefilter, prefilter_space, votes_file
 from indexer.serving.thresholds import calibration_applies
 from indexer.store.database import Store
 from indexer.store.vote_index import VoteIndex
-from tests.support.vote_gallery import MODEL, VOCABULARY, enroll, render_bark
+from tests.support.vote_gallery import MODEL, VOCABULARY, enroll, render_bark, save_older_lists
 
 NEAR, FAR = (46.80, 7.15), (47.20, 8.10)  # about 85 km apart
 
@@ -80,12 +80,7 @@ def test_a_vote_index_file_whose_lists_the_rule_would_not_build_is_rebuilt_when_
     store = Store(None, tmp_path / "data")
     _near_trees(store, bark)
     path = tmp_path / "votes.faiss"
-    old = VoteIndex(128, path, flat_max=10, pq_m=8)
-    old.reset(4, np.concatenate(bark["front"]))
-    for tree in (1, 2, 3, 4):
-        old.add(tree, bark["front"][tree - 1])
-    old.generation, old.tag = store.index_generation(), MODEL
-    old.save()
+    save_older_lists(store, bark, path)
     assert VoteIndex.load(path).needs_rebuild()
     loaded = VotePrefilter(store, MODEL, 128, path)
     assert (loaded.index.kind, loaded.index.nlist) == ("flat", 0) and loaded.index.image_ids() == {1, 2, 3, 4}

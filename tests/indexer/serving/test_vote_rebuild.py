@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import json
 import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -17,7 +20,7 @@ from indexer.serving.prefilter import VotePrefilter, VotesNotBuilt
 from indexer.serving.vote_rebuild import BuildLock, build_lock_path
 from indexer.store.database import Store
 from indexer.store.vote_index import VoteIndex
-from tests.support.vote_gallery import MODEL, enroll, render_bark
+from tests.support.vote_gallery import MODEL, enroll, render_bark, save_older_lists
 
 WAIT_S = 60.0  # a bound on waiting for the build thread, never a speed target
 
@@ -58,14 +61,24 @@ def _saved(path) -> dict:
     return json.loads(path.with_name(path.name + ".json").read_text())
 
 
+@contextmanager
+def background(store: Store, path, hook: HeldBuild, **options) -> Iterator[VotePrefilter]:
+    """A pre-filter building in the background, its hook released and its build stopped at the end."""
+    votes = VotePrefilter(store, MODEL, 128, path, rebuild="background", on_progress=hook, **options)
+    try:
+        yield votes
+    finally:
+        hook.release()
+        votes.close()
+
+
 def test_without_a_vote_index_file_the_bag_of_words_serves_until_the_build_is_in_with_photos_enrolled_meanwhile(
         bark, tmp_path):
     store = Store(None, tmp_path / "data")
     _gallery(store, bark)
     path = tmp_path / "barkid.votes.faiss"
     hook = HeldBuild()
-    votes = VotePrefilter(store, MODEL, 128, path, rebuild="background", on_progress=hook, retry_s=0.05)
-    try:
+    with background(store, path, hook) as votes:
         assert hook.held.wait(WAIT_S)
         assert votes.serving == "bow" and votes.index is None
         assert votes.search(bark["side"][1], 3) is None  # the caller searches the bag of words
@@ -84,9 +97,6 @@ def test_without_a_vote_index_file_the_bag_of_words_serves_until_the_build_is_in
         assert on_disk.image_ids() == {1, 2, 3, 4, 5} and on_disk.generation == store.index_generation()
         assert votes.search(bark["side"][1], 3).ids[0] == 2
         assert votes.search(bark["side"][4], 3).ids[0] == 5
-    finally:
-        hook.release()
-        votes.close()
 
 
 def test_a_file_of_an_older_rules_lists_serves_caught_up_until_its_replacement_is_saved(bark, tmp_path):
@@ -94,15 +104,9 @@ def test_a_file_of_an_older_rules_lists_serves_caught_up_until_its_replacement_i
     store = Store(None, tmp_path / "data")
     _gallery(store, bark)
     path = tmp_path / "barkid.votes.faiss"
-    old = VoteIndex(128, path, flat_max=10, pq_m=8)
-    old.reset(4, np.concatenate(bark["front"]))
-    for tree in (1, 2, 3, 4):
-        old.add(tree, bark["front"][tree - 1])
-    old.generation, old.tag = store.index_generation(), MODEL
-    old.save()
+    save_older_lists(store, bark, path)
     hook = HeldBuild()
-    votes = VotePrefilter(store, MODEL, 128, path, rebuild="background", on_progress=hook)
-    try:
+    with background(store, path, hook) as votes:
         assert hook.held.wait(WAIT_S)
         assert votes.serving == "previous-lists" and (votes.index.kind, votes.index.nlist) == ("ivfpq", 4)
         assert votes.search(bark["side"][1], 3).ids[0] == 2  # answered from the older lists
@@ -118,9 +122,6 @@ def test_a_file_of_an_older_rules_lists_serves_caught_up_until_its_replacement_i
         assert votes.serving == "votes" and (votes.index.kind, votes.index.nlist) == ("flat", 0)
         assert votes.index.image_ids() == {1, 2, 3, 4, 5}
         assert _saved(path)["kind"] == "flat" and VoteIndex.load(path).image_ids() == {1, 2, 3, 4, 5}
-    finally:
-        hook.release()
-        votes.close()
 
 
 def test_a_build_that_fails_is_reported_and_tried_again_after_a_back_off(bark, tmp_path):
@@ -128,8 +129,7 @@ def test_a_build_that_fails_is_reported_and_tried_again_after_a_back_off(bark, t
     _gallery(store, bark)
     path = tmp_path / "barkid.votes.faiss"
     hook = HeldBuild(fail=1)
-    votes = VotePrefilter(store, MODEL, 128, path, rebuild="background", on_progress=hook, retry_s=0.05)
-    try:
+    with background(store, path, hook, retry_s=0.05) as votes:
         assert hook.held.wait(WAIT_S)  # the second attempt, held
         building = votes.status()["building"]
         assert building["error"] == "OSError: [Errno 28] No space left on device" and building["attempts"] == 2
@@ -138,23 +138,15 @@ def test_a_build_that_fails_is_reported_and_tried_again_after_a_back_off(bark, t
         votes.wait_built(WAIT_S)
         assert votes.serving == "votes" and VoteIndex.load(path).image_ids() == {1, 2, 3, 4}
         assert len(hook.attempts) == 2
-    finally:
-        hook.release()
-        votes.close()
 
 
 def test_waiting_for_a_build_whose_attempt_fails_raises_instead_of_hanging(bark, tmp_path):
     store = Store(None, tmp_path / "data")
     _gallery(store, bark)
-    hook = HeldBuild(fail=100)
-    votes = VotePrefilter(store, MODEL, 128, tmp_path / "barkid.votes.faiss", rebuild="background",
-                          on_progress=hook, retry_s=0.05)
-    try:
+    with background(store, tmp_path / "barkid.votes.faiss", HeldBuild(fail=100), retry_s=0.05) as votes:
         with pytest.raises(VotesNotBuilt, match="No space left on device"):
             votes.wait_built(WAIT_S)
         assert votes.serving == "bow"
-    finally:
-        votes.close()
 
 
 def test_of_two_pre_filters_on_one_file_one_builds_and_the_other_takes_its_saved_file(bark, tmp_path):
@@ -164,27 +156,20 @@ def test_of_two_pre_filters_on_one_file_one_builds_and_the_other_takes_its_saved
     _gallery(store, bark)
     path = tmp_path / "barkid.votes.faiss"
     first_hook, second_hook = HeldBuild(), HeldBuild()
-    first = VotePrefilter(store, MODEL, 128, path, rebuild="background", on_progress=first_hook, poll_s=0.05)
-    second = None
-    try:
+    with background(store, path, first_hook, poll_s=0.05) as first:
         assert first_hook.held.wait(WAIT_S)
-        second = VotePrefilter(store, MODEL, 128, path, rebuild="background", on_progress=second_hook, poll_s=0.05)
-        deadline = threading.Event()
-        while not (second.status()["building"] or {}).get("waiting") and not deadline.wait(0.05):
-            pass
-        assert second.serving == "bow" and second.status()["building"]["waiting"] is True
-        enroll(store, 5, None, {5: bark["front"][4]})
-        first_hook.release()
-        first.wait_built(WAIT_S)
-        second.wait_built(WAIT_S)
-        assert second.serving == "votes" and second.index.image_ids() == {1, 2, 3, 4, 5}
-        assert second_hook.calls == 0  # it never built: it loaded the saved file
-        assert VoteIndex.load(path).image_ids() == {1, 2, 3, 4, 5}
-    finally:
-        first_hook.release()
-        first.close()
-        if second is not None:
-            second.close()
+        with background(store, path, second_hook, poll_s=0.05) as second:
+            deadline = time.monotonic() + WAIT_S
+            while not (second.status()["building"] or {}).get("waiting") and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert second.serving == "bow" and second.status()["building"]["waiting"] is True
+            enroll(store, 5, None, {5: bark["front"][4]})
+            first_hook.release()
+            first.wait_built(WAIT_S)
+            second.wait_built(WAIT_S)
+            assert second.serving == "votes" and second.index.image_ids() == {1, 2, 3, 4, 5}
+            assert second_hook.calls == 0  # it never built: it loaded the saved file
+            assert VoteIndex.load(path).image_ids() == {1, 2, 3, 4, 5}
 
 
 def test_a_build_lock_held_elsewhere_is_refused_and_free_once_released(tmp_path):
