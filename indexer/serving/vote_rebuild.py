@@ -21,6 +21,8 @@ from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+import faiss
+
 from indexer.store.vote_index import Progress, VoteIndex
 
 log = logging.getLogger("barkid.prefilter")
@@ -100,6 +102,9 @@ class BackgroundBuild:
         self.state: RebuildState | None = None
         self.changed = threading.Condition()  # notified when an attempt ends (served or failed)
         self.failures = 0  # attempts that failed, of this object's life
+        # OpenMP's thread count is a per-thread setting: the build runs with its creator's (one
+        # FAISS thread in the service, `Identifier.open`), not every core of a new thread's default.
+        self.threads = faiss.omp_get_max_threads()
         self._stop = threading.Event()
         self._guard = threading.Lock()  # start and the thread's end
         self._again: str | None = None  # a build asked for while one was under way
@@ -131,6 +136,7 @@ class BackgroundBuild:
         return None if state is None else asdict(state)
 
     def _run(self) -> None:
+        faiss.omp_set_num_threads(self.threads)
         while True:
             self._until_installed()
             with self._guard:
