@@ -88,6 +88,8 @@ class Service:
                 self._identifier.flush()
             except Exception:  # the index is derived data: the next start rebuilds it
                 log.exception("could not save the BoW index on shutdown")
+            if self._identifier.votes is not None:
+                self._identifier.votes.close()  # a vote index build under way stops unsaved
         if self.store is not None:
             self.store.dispose()
 

@@ -13,6 +13,12 @@ built once before the first mode, so both modes open the same files.
 
 Prints one line per mode `vote_rebuild mode=M photos=N descriptors=D open_s=.. first_answer_s=..
 votes_serving_s=.. answered_from=..`, the ratio of the first answers, and the CPU and ISA flags.
+
+With `--gallery G --impostors N` (G: the registry gallery, `$BARKID_DATA_ROOT/registry`), the query
+photos of its first N never-enrolled surfaces (role ``novel``) are identified once through the
+votes (each photo scoring the larger of GV and its vote check) and once through the bag of words'
+candidates with GV alone (what serves while the votes are built): `impostors n=.. bow_higher=..
+max_excess=..` and, per `--thresholds`, how many best-tree scores reach it under each.
 """
 
 from __future__ import annotations
@@ -83,6 +89,29 @@ def measure(store: Store, mode: str, query: bytes) -> dict:
             "votes_serving_s": round(serving, 2), "answered_from": source, "novel": result.novel}
 
 
+def impostors(store: Store, gallery: Path, surfaces: int, thresholds: list[float]) -> dict:
+    """Best-tree scores of never-enrolled photos: votes (built) against the BoW's candidates."""
+    manifest = json.loads((gallery / "manifest.json").read_text())
+    first, last = manifest["roles"]["novel"]
+    photos = []
+    for index in range(first, min(last, first + surfaces)):
+        folder = gallery / "photos" / f"RG-{index:06d}"
+        photos += [folder / f"{shot}.jpg" for shot in json.loads((folder / "surface.json").read_text())["queries"]]
+    votes = Identifier.open(store, backend=make_backend("sift"))
+    bow = Identifier.open(store, backend=make_backend("sift"), prefilter="bow")
+    pairs = []
+    for photo in photos:
+        data = photo.read_bytes()
+        pairs.append([max([c.score for c in i.identify(data, log=False, top_k=1).candidates], default=0.0)
+                      for i in (votes, bow)])
+    scores = [(float(v), float(b)) for v, b in pairs]
+    return {"n": len(scores), "bow_higher": sum(b > v for v, b in scores),
+            "max_excess": max([b - v for v, b in scores], default=0.0),
+            "reaching": {str(t): {"votes": sum(v >= t for v, _ in scores), "bow": sum(b >= t for _, b in scores)}
+                         for t in thresholds},
+            "scores": scores}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--source", type=Path, required=True)
@@ -90,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--photos", type=int, default=400)
     parser.add_argument("--query", type=Path, required=True)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--gallery", type=Path, default=None)
+    parser.add_argument("--impostors", type=int, default=0, help="never-enrolled surfaces whose photos are scored")
+    parser.add_argument("--thresholds", default="9.99,24")
     args = parser.parse_args(argv)
     store = prepare(args.source, args.work / "data", args.photos)
     query = args.query.read_bytes()
@@ -98,10 +130,14 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print("vote_rebuild " + " ".join(f"{k}={v}" for k, v in row.items()))
     print(f"first_answer ratio background/blocking = {rows[1]['first_answer_s'] / rows[0]['first_answer_s']:.3f}")
+    scored = None
+    if args.gallery is not None and args.impostors:
+        scored = impostors(store, args.gallery, args.impostors, [float(t) for t in args.thresholds.split(",")])
+        print("impostors " + " ".join(f"{k}={v}" for k, v in scored.items() if k != "scores"))
     info = machine()
     print(f"cpu: {info}")
     if args.out is not None:
-        args.out.write_text(json.dumps({"rows": rows, "machine": info, "command": " ".join(sys.argv)}, indent=1))
+        args.out.write_text(json.dumps({"rows": rows, "impostors": scored, "machine": info}, indent=1))
     return 0
 
 

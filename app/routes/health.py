@@ -34,7 +34,12 @@ def readyz(service: ServiceDep) -> JSONResponse:
     measured of the served descriptor at the largest registry gallery measured beside SIFT
     (`photos`, `right` and `sift_right`, `p50_ms` against `time_budget_ms`, `within_budget`,
     `target_size_measured`, `targets_met`, `says`; null when not measured); `model_upgrade`
-    the last model upgrade's state (status, target, `done` of `photos`, threshold, error) or null."""
+    the last model upgrade's state (status, target, `done` of `photos`, threshold, error) or null.
+    `votes` (with a vote pre-filter) says what gives the candidates, `serving`: `votes`,
+    `previous-lists` (a file of an older rule's lists while its replacement is built) or `bow` (no
+    usable file yet: the bag of words, under the same threshold), and `building`: null or the
+    replacement's `reason`, `started`, `photos_done` of `photos_total`, the last failed attempt's
+    `error`, `attempts` and `waiting` (another process builds it); the service is ready meanwhile."""
     checks = {"database": False, "model": False, "index": False, "worker": False}
     reasons: list[str] = []
     status = None
