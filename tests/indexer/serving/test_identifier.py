@@ -579,7 +579,7 @@ def test_while_its_vote_index_is_built_the_bag_of_words_gives_the_candidates_und
             "gv_alpha": served.gv_alpha, "gv_rho": served.gv_rho, "descriptor_model": served.scoring_model,
             "surface_photos": SURFACE_PHOTOS, "similarity_tolerance": served.similarity_tolerance,
             "prefilter": "votes", "vote_space": served.vote_space, "check_model": served.check_model,
-            "query_max_side": served.query_conf.max_side, "gallery_images": served.index.ntotal})
+            "query_max_side": served.query_conf.max_side, "gallery_images": count(forest.store, ImageRecord)})
         identifier = Identifier.open(forest.store, backend=served.backend, index_path=own, votes_rebuild="background")
         assert identifier.votes.serving == "bow" and identifier.vote_space == served.vote_space
         item = forest.queries[0]
