@@ -110,10 +110,6 @@ class BackgroundBuild:
         self._again: str | None = None  # a build asked for while one was under way
         self._thread: threading.Thread | None = None
 
-    @property
-    def running(self) -> bool:
-        return self._thread is not None
-
     def start(self, reason: str) -> None:
         """Build a replacement (`reason`: why); one asked for while one is under way follows it."""
         with self._guard:
