@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from indexer.serving.prefilter import VotePrefilter, VotesNotBuilt
-from indexer.serving.vote_rebuild import BuildLock, build_lock_path
+from indexer.serving.vote_rebuild import BackgroundBuild, BuildLock, build_lock_path
 from indexer.store.database import Store
 from indexer.store.vote_index import VoteIndex
 from tests.support.vote_gallery import MODEL, enroll, render_bark, save_older_lists
@@ -190,3 +190,30 @@ def test_the_library_default_builds_before_the_first_answer(bark, tmp_path):
     assert votes.index.image_ids() == {1, 2, 3, 4} and votes.search(bark["side"][1], 3).ids[0] == 2
     with pytest.raises(ValueError, match="rebuild must be one of"):
         VotePrefilter(store, MODEL, 128, tmp_path / "other.faiss", rebuild="later")
+
+
+def test_a_build_asked_for_while_one_is_under_way_follows_it_with_its_own_reason(tmp_path):
+    """`BackgroundBuild` with builds of a real empty vote index: the second reason is built after
+    the first, on the same thread, and the state ends cleared."""
+    hook, reasons, installed = HeldBuild(), [], []
+    builder = None
+
+    def build(progress):
+        reasons.append(builder.status()["reason"])
+        progress(0, 0)
+        return VoteIndex(128)
+
+    builder = BackgroundBuild(build_lock_path(tmp_path / "barkid.votes.faiss"), build=build, found=lambda: None,
+                              install=lambda index, built: installed.append(built), on_progress=hook)
+    builder.start("first")
+    try:
+        assert hook.held.wait(WAIT_S)
+        builder.start("second")  # while the first is held
+        hook.release()
+        deadline = time.monotonic() + WAIT_S
+        while builder.status() is not None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert reasons == ["first", "second"] and installed == [True, True] and builder.status() is None
+    finally:
+        hook.release()
+        builder.stop()
