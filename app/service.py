@@ -88,6 +88,8 @@ class Service:
                 self._identifier.flush()
             except Exception:  # the index is derived data: the next start rebuilds it
                 log.exception("could not save the BoW index on shutdown")
+            if self._identifier.votes is not None:
+                self._identifier.votes.close()  # a vote index build under way stops unsaved
         if self.store is not None:
             self.store.dispose()
 
@@ -125,7 +127,7 @@ class Service:
             query_max_side=self.settings.query_max_side, gv_threads=self.settings.gv_threads,
             similarity_tolerance=self.settings.similarity_tolerance, prefilter=self.settings.prefilter,
             photo_limits=PHOTO_LIMITS if self.settings.photo_checks else None, check_model=self.settings.check_model,
-            companion_plan=companion_plan_of(self.settings))
+            companion_plan=companion_plan_of(self.settings), votes_rebuild=self.settings.votes_rebuild)
         identifier.query_rescale = parse_factors(self.settings.query_rescale)
         identifier.query_tilts = parse_tilts(self.settings.query_tilts)
         return identifier
