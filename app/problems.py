@@ -27,6 +27,7 @@ from starlette.types import Scope
 from app.request_context import REQUEST_ID_HEADER, current_request_id
 from app.stored_text import printable
 from indexer import MAX_IMAGE_PIXELS
+from indexer.core.channels import PhotoWithoutColour
 from indexer.core.imageio import ImageError, TooManyPixels, UnsupportedFormat
 from indexer.serving.admission import Busy
 from indexer.serving.errors import (
@@ -191,6 +192,7 @@ PROBLEMS: dict[type[BaseException], ProblemType] = {
     BadArchive: ProblemType("bad-archive", 400, "The zip cannot be enrolled"),
     ImageError: ProblemType("bad-photo", 400, "The photo cannot be read"),
     PhotoTooSmall: ProblemType("photo-too-small", 400, "The photo is too small for a signature"),
+    PhotoWithoutColour: ProblemType("photo-without-colour", 422, "The photo has no colour"),
     BlurredPhoto: ProblemType("photo-blurred", 400, "The photo is too blurred to identify"),
     DarkPhoto: ProblemType("photo-too-dark", 400, "The photo is too dark to identify"),
     BrightPhoto: ProblemType("photo-too-bright", 400, "The photo is too bright to identify"),
@@ -313,7 +315,8 @@ STATUS_PROBLEMS: dict[int, str] = {
     413: "request-too-large, photo-too-large, photo-too-many-pixels or too-many-photos",
     415: "unsupported-media-type: a photo format that is not accepted",
     422: "validation-error (a parameter or field is missing, malformed or out of range), "
-         "idempotency-key-reused or invalid-cursor",
+         "idempotency-key-reused, invalid-cursor, or photo-without-colour (a grey photo sent to a service "
+         "that describes colour)",
     428: "precondition-required: send If-Match with the resource's ETag",
     503: "busy, model-not-ready or service-starting; send it again after Retry-After",
     507: "insufficient-storage: the disk is full; nothing was saved",

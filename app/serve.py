@@ -26,7 +26,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     parser.add_argument("--data-dir", type=Path, help="data directory (database, index, uploads)")
     parser.add_argument("--database-url", help="SQLAlchemy database URL (default: SQLite in the data dir)")
-    parser.add_argument("--descriptor", help="descriptor backend: auto | sift | rootsift | deepbark | squeezebark | "
+    parser.add_argument("--descriptor", help="descriptor backend: auto | sift | rootsift | sift-chroma | deepbark | squeezebark | "
                                              "sift+deepbark | sift+squeezebark")
     parser.add_argument("--weights-dir", type=Path, help="folder of ONNX weights and selection.json (default: shipped)")
     parser.add_argument(

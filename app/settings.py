@@ -45,7 +45,7 @@ PUBLIC_URL = re.compile(r"https?://([A-Za-z0-9-]+(\.[A-Za-z0-9-]+)*|\[[0-9A-Fa-f
 # Files Starlette's multipart parser takes in one request (`Request.form(max_files=...)`).
 MAX_FORM_FILES: int = inspect.signature(Request.form).parameters["max_files"].default
 
-Descriptor = Literal["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
+Descriptor = Literal["auto", "sift", "rootsift", "sift-chroma", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
 Precision = Literal["int8", "fp32"]
 
 
@@ -85,7 +85,9 @@ class Settings(BaseSettings):
         "auto", description="Descriptor backend; 'auto' = a learned descriptor (or a fusion) only when it leads "
         "SIFT on standard light, harsh light and a held-out bark family, else SIFT (models/weights/MODEL_CARD.md; "
         "/readyz names the choice). A fusion 'sift+deepbark' stores and verifies both descriptors of SIFT's "
-        "keypoints and scores by the sum of both GV counts (docs/decisions/served-fusion.md)."
+        "keypoints and scores by the sum of both GV counts (docs/decisions/served-fusion.md). 'sift-chroma': SIFT of "
+        "the photo's red chromaticity, which cast shadows leave alone (colour photos only; "
+        "docs/decisions/chromaticity-channel.md)."
     )
     precision: Precision = Field("int8", description="Precision of the ONNX descriptor model.")
     weights_dir: Path | None = Field(

@@ -33,6 +33,7 @@ from app.problems import (
     problem_of,
 )
 from app.security import API_KEY_HEADER, Role
+from indexer.core.channels import GREY, needs_colour, require_colour
 from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
 from indexer.core.signatures import MIN_IMAGE_SIDE
 
@@ -188,9 +189,11 @@ def read_photo_bytes(upload: UploadFile, max_bytes: int) -> bytes:
     return data
 
 
-def decode_photo(data: bytes, name: str, max_pixels: int, max_side: int | None = None) -> np.ndarray:
-    """Decode an uploaded photo to the (H, W) uint8 grey its signature and checks read; ImageError
-    for bad bytes or too many pixels.
+def decode_photo(data: bytes, name: str, max_pixels: int, max_side: int | None = None,
+                 channel: str = GREY) -> np.ndarray:
+    """Decode an uploaded photo to the (H, W) uint8 grey its signature and checks read (the (H, W, 3)
+    BGR colour when the signature's `channel` needs colour, `PhotoWithoutColour` for a grey photo
+    then); ImageError for bad bytes or too many pixels.
 
     `indexer.core.imageio` refuses more than `indexer.MAX_IMAGE_PIXELS` before decoding; a lower
     `max_pixels` setting, and the smallest side a signature needs, are checked here, after decoding,
@@ -199,7 +202,10 @@ def decode_photo(data: bytes, name: str, max_pixels: int, max_side: int | None =
     before the request goes on to SIFT's pyramid, and the signature is the same bit for bit
     (docs/decisions/working-pixels.md).
     """
-    image = decode_image(data, name=name, max_side=max_side, grey=True)
+    colour = needs_colour(channel)
+    image = decode_image(data, name=name, max_side=max_side, grey=not colour)
+    if colour:
+        require_colour(image, name)
     width, height = photo_size(image)
     if width * height > max_pixels:
         raise TooManyPixels(

@@ -10,7 +10,8 @@ two images of the same photo:
 - ``grey``: the photo as the service describes it (`compute_signature`, the SIFT preset: CLAHE
   keypoints, 500 strongest);
 - ``chroma``: its red chromaticity R / (R + G + B), stretched to 0–255 between its 1st and 99th
-  percentiles and described by the same code as a grey photo. Under light of one colour, shading
+  percentiles (`indexer.core.channels.photo_channel`), described by the same code as a grey photo
+  (the ``sift-chroma`` descriptor, SIFT's preset on that channel). Under light of one colour, shading
   and cast shadows scale R, G and B alike, so the ratio keeps the bark's colour (moss, lichen,
   plates) where intensity keeps the shadows.
 
@@ -39,25 +40,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import registry  # noqa: E402  (the registry benchmark's machine line)
 
 from indexer.core.matching.similarity import keypoint_extent  # noqa: E402
-from indexer.core.signatures import SiftBackend, compute_signature, preset  # noqa: E402
+from indexer.core.signatures import compute_signature, make_backend, preset  # noqa: E402
 from indexer.pipeline.registry_gallery import load_plan, photo_path, surface_entry  # noqa: E402
 from indexer.pipeline.selection import portable_text  # noqa: E402
 
 KINDS = ("grey", "chroma")
+DESCRIPTORS = {"grey": "sift", "chroma": "sift-chroma"}  # the descriptor of each image kind
 TOLERANCE = 0.027  # of the keypoint extent, as the service's similarity check
 
 
-def red_chromaticity(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) u8 BGR -> (H, W) u8: R / (R + G + B), stretched between its 1st and 99th percentiles."""
-    rgb = image.astype(np.float32) + 1.0
-    ratio = rgb[:, :, 2] / rgb.sum(axis=2)
-    low, high = np.percentile(ratio, (1, 99))
-    return np.clip((ratio - low) / max(high - low, 1e-6) * 255.0, 0, 255).astype(np.uint8)
-
-
 def signature_of(path: Path, kind: str):
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return compute_signature(image if kind == "grey" else red_chromaticity(image), None, SiftBackend(), preset("sift"))
+    """The photo's signature as the service's SIFT (grey) or sift-chroma (red chromaticity) makes it."""
+    descriptor = DESCRIPTORS[kind]
+    return compute_signature(cv2.imread(str(path), cv2.IMREAD_COLOR), None, make_backend(descriptor), preset(descriptor))
 
 
 def explained_matches(query, enrolled) -> int:

@@ -34,6 +34,7 @@ from app.jobs.staging import remove_if_empty, sweep_unnamed_uploads
 from app.problems import JobEnded, not_found
 from app.prometheus import Metrics
 from app.settings import Settings
+from indexer.core.channels import needs_colour, require_colour
 from indexer.core.imageio import ImageError, TooManyPixels, decode_image, photo_size
 from indexer.core.naming import surface_to_tree_ref
 from indexer.serving.admission import SignatureSlots
@@ -392,7 +393,10 @@ class EnrollmentWorker:
                 if len(data) > settings.max_upload_bytes:
                     raise InvalidRequest(f"file is larger than the {settings.max_upload_bytes} bytes allowed")
                 with slots.decoding():
-                    image = decode_image(data, name=name, max_side=identifier.maker.conf.max_side, grey=True)
+                    conf = identifier.maker.conf
+                    image = decode_image(data, name=name, max_side=conf.max_side, grey=not needs_colour(conf.channel))
+                    if needs_colour(conf.channel):
+                        require_colour(image, name)
                 width, height = photo_size(image)
                 if width * height > settings.max_pixels:
                     raise TooManyPixels(f"{name}: too many pixels ({width}x{height})")

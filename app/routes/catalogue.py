@@ -242,7 +242,8 @@ def create_surface(
             raise not_found("tree", tree_id)
         if label is not None and label in {s.label for s in surfaces_of(session, tree_id)}:
             raise AlreadyExists(f"tree {tree_id} already has a surface labelled {label!r}")
-    checked = check_photos(photos, settings, identifier.maker.conf.max_side, slots=slot)
+    checked = check_photos(photos, settings, identifier.maker.conf.max_side, slots=slot,
+                           channel=identifier.maker.conf.channel)
 
     def created(session, image_ids: list[int]) -> SurfaceCreated:
         image_rows = [image_out(i) for i in images_by_id(session, image_ids)]
@@ -297,7 +298,8 @@ def add_images(
     with store.sessionmaker() as session:
         if find_surface(session, surface_id) is None:
             raise not_found("surface", surface_id)
-    checked = check_photos(photos, settings, identifier.maker.conf.max_side, slots=slot)
+    checked = check_photos(photos, settings, identifier.maker.conf.max_side, slots=slot,
+                           channel=identifier.maker.conf.channel)
     answer = AnswerWithWrite(request, 201, lambda session, image_ids: ImagesAdded(
         surface_id=surface_id, images=[image_out(i) for i in images_by_id(session, image_ids)]))
     enroll_all(identifier, surface_id, checked, metrics, allow_duplicate=allow_duplicate or allow_duplicate_query,

@@ -20,6 +20,7 @@ from app.prometheus import Metrics
 from app.schemas import ImageOut, SurfaceOut, TreeOut
 from app.settings import Settings
 from app.uploads import decode_photo, read_photo_bytes
+from indexer.core.channels import GREY
 from indexer.core.files import sha256_bytes
 from indexer.serving.admission import SignatureSlots
 from indexer.serving.enrollment import InTransaction, NewSurface, PhotoToEnroll
@@ -33,8 +34,8 @@ KEEP_DECODED_PIXELS = 100_000_000
 
 @dataclass
 class CheckedPhoto:
-    """An uploaded photo that decoded fine: its bytes, name and (when kept) its grey pixels (H, W)
-    (`app.uploads.decode_photo`)."""
+    """An uploaded photo that decoded fine: its bytes, name and (when kept) its grey pixels (H, W),
+    or colour (H, W, 3) for a colour channel (`app.uploads.decode_photo`)."""
 
     name: str
     data: bytes
@@ -42,14 +43,15 @@ class CheckedPhoto:
 
 
 def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | None = None, *,
-                 max_photos: int | None = None, field: str = "photos",
-                 slots: SignatureSlots | None = None) -> list[CheckedPhoto]:
+                 max_photos: int | None = None, field: str = "photos", slots: SignatureSlots | None = None,
+                 channel: str = GREY) -> list[CheckedPhoto]:
     """Read and decode every photo of a request before anything is written (each decode counted by
     `slots`, the route's held signature slot).
 
     413 / 415 / 400 for the first photo over the limits, in a refused format, empty, truncated or not
     an image; 413 too-many-photos over `max_photos` (default: the setting `max_photos_per_request`);
-    400 repeated-photo when the same photo is sent twice. `field`: the form field, for messages.
+    400 repeated-photo when the same photo is sent twice; 422 photo-without-colour for a grey photo
+    when the signature's `channel` needs colour. `field`: the form field, for messages.
     """
     limit = settings.max_photos_per_request if max_photos is None else max_photos
     if not uploads:
@@ -67,7 +69,7 @@ def check_photos(uploads: list[UploadFile], settings: Settings, max_side: int | 
             raise RepeatedPhoto(f"{name}: same photo as {seen[digest]} in this request")
         seen[digest] = name
         with slots.decoding() if slots is not None else nullcontext():
-            image = decode_photo(data, name, settings.max_pixels, max_side)
+            image = decode_photo(data, name, settings.max_pixels, max_side, channel)
         kept_pixels += image.shape[0] * image.shape[1]
         checked.append(CheckedPhoto(name, data, image if kept_pixels <= KEEP_DECODED_PIXELS else None))
     return checked

@@ -85,7 +85,7 @@ def identify(
     """
     started = time.perf_counter()
     checked = check_photos(photo, settings, identifier.maker.conf.max_side, slots=slot, max_photos=MAX_QUERY_PHOTOS,
-                           field="photo")
+                           field="photo", channel=identifier.maker.conf.channel)
     decode_ms = (time.perf_counter() - started) * 1e3
     result = identifier.identify_photos(
         [QueryPhoto(p.data, p.image, None, p.name) for p in checked], top_k=top_k or settings.top_k, lat=lat,

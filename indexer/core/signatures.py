@@ -43,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from indexer.core import keypoints as detector
+from indexer.core.channels import GREY, RED_CHROMATICITY, check_channel, photo_channel
 from indexer.core.files import write_durable
 from indexer.core.imageio import photo_size, read_image, read_mask
 from indexer.core.keypoints import OPENCV_CONTRAST_THRESHOLD, PreparedImage, sift, sift_octave_codes
@@ -52,7 +53,7 @@ from indexer.core.vocabulary import Vocabulary
 # The pretrained peers, DISK and ALIKED with their own keypoints and at SIFT's, are evaluation
 # descriptors only (torch; `indexer.core.disk_backend`): the service never serves them.
 PEER_DESCRIPTORS = ("disk", "aliked", "disk-sift", "aliked-sift")
-DESCRIPTORS = ("sift", "rootsift", "deepbark", "squeezebark", *PEER_DESCRIPTORS)
+DESCRIPTORS = ("sift", "rootsift", "sift-chroma", "deepbark", "squeezebark", *PEER_DESCRIPTORS)
 LEARNED_DESCRIPTORS = ("deepbark", "squeezebark")
 PRECISIONS = ("int8", "fp32")
 DESCRIPTOR_DIM = 128
@@ -92,7 +93,7 @@ class Signature:
 # the value every one of them was made with: a stored conf without the field means this value (the
 # field's default), and `SignatureConf.key` leaves the field out while at it.
 FORMAT_1_IMPLICIT_SETTINGS = {"contrast_threshold": OPENCV_CONTRAST_THRESHOLD, "max_side": None,
-                              "normalise": "none", "detect_max_pixels": None}
+                              "normalise": "none", "detect_max_pixels": None, "channel": GREY}
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,8 @@ class SignatureConf:
     detection (`indexer.core.keypoints.parse_normalisation`: "none", "clahe:C:T", "divide:S",
     "standardise:S", "log", "gradient:S"); it moves the keypoints only, the descriptors read the
     original image. detect_max_pixels: a frame of more pixels is detected in bands of at most
-    about that many (`indexer.core.keypoints.detection_bands`: SIFT's memory), None = whole.
+    about that many (`indexer.core.keypoints.detection_bands`: SIFT's memory), None = whole. channel:
+    the photo's one channel the detector and descriptor read (`indexer.core.channels.CHANNELS`).
     """
 
     descriptor: str = "sift"
@@ -125,6 +127,7 @@ class SignatureConf:
     max_side: int | None = None
     normalise: str = "none"
     detect_max_pixels: int | None = None
+    channel: str = GREY
 
     def __post_init__(self) -> None:
         if self.descriptor not in DESCRIPTORS:
@@ -146,6 +149,7 @@ class SignatureConf:
             raise ValueError(f"max_side must be an integer >= 64 or None, got {self.max_side!r}")
         detector.parse_normalisation(self.normalise)
         detector.check_max_pixels(self.detect_max_pixels)
+        check_channel(self.channel)
 
     def key(self) -> str:
         """Short stable hash of every setting (part of the signature cache key). A setting of
@@ -197,6 +201,8 @@ _PRESETS: dict[str, Preset] = {
                           f"docs/decisions/signature-presets.md; {_SOURCES}"),
     "sift": Preset(_preset_conf("sift"), f"φ × σ grid search: docs/decisions/signature-presets.md; {_SOURCES}"),
     "rootsift": Preset(_preset_conf("rootsift"), f"φ × σ grid search: docs/decisions/signature-presets.md; {_SOURCES}"),
+    "sift-chroma": Preset(replace(_preset_conf("sift-chroma"), channel=RED_CHROMATICITY), "SIFT's, of the red "
+                          f"chromaticity: docs/decisions/chromaticity-channel.md; {_SOURCES}"),
     # The peers' own detectors on the unblurred photo at full resolution (they were trained so): no σ, no CLAHE;
     # at SIFT's keypoints, SIFT's detection (the network reads the unblurred image).
     **{name: Preset(replace(_preset_conf(name), sigma=0.0, normalise="none"), "the network's own setting: full "
@@ -288,6 +294,15 @@ class RootSiftBackend(SiftBackend):
         return root_sift(self._raw(grey, keypoints))
 
 
+class SiftChromaBackend(SiftBackend):
+    """SIFT of the red chromaticity (its preset's channel), with a model id of its own."""
+    name = "sift-chroma"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.model_id = f"sift-chroma:opencv-{cv2.__version__}"
+
+
 class OnnxBackend:
     """DeepBark / SqueezeBark: 64×64 patches around the keypoints, described by the ONNX model."""
 
@@ -338,7 +353,7 @@ def patch_mismatches(conf: SignatureConf, backend: DescriptorBackend) -> list[st
 
 def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | None = None,
                  patch_mode: str = "oriented") -> DescriptorBackend:
-    """A descriptor backend by name ("sift" | "rootsift" | "deepbark" | "squeezebark", or a
+    """A descriptor backend by name ("sift" | "rootsift" | "sift-chroma" | "deepbark" | "squeezebark", or a
     pretrained peer of PEER_DESCRIPTORS: offline only).
 
     The learned ones load `<name>` at `precision` ("int8" | "fp32") from `weights_dir`
@@ -347,10 +362,8 @@ def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | N
     """
     if name not in DESCRIPTORS:
         raise ValueError(f"unknown descriptor {name!r}; expected one of {DESCRIPTORS}")
-    if name == "sift":
-        return SiftBackend()
-    if name == "rootsift":
-        return RootSiftBackend()
+    if name in ("sift", "rootsift", "sift-chroma"):
+        return {"sift": SiftBackend, "rootsift": RootSiftBackend, "sift-chroma": SiftChromaBackend}[name]()
     if name in PEER_DESCRIPTORS:
         try:  # torch and kornia: the `train` extra
             from indexer.core.disk_backend import make_peer_backend
@@ -381,22 +394,10 @@ def make_backend(name: str, precision: str = "int8", weights_dir: str | Path | N
 # --------------------------------------------------------------------------------------------
 
 
-def _grey(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise ValueError(f"image must be uint8, got {image.dtype}")
-    if image.ndim == 2:
-        return image
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.ndim == 3 and image.shape[2] == 1:
-        return image[:, :, 0]
-    raise ValueError(f"image must be (H, W) grey or (H, W, 3) BGR, got shape {image.shape}")
-
-
 def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> PreparedImage:
-    """Grey, downsize by φ (or to the working size), blur by σ, and the bark-distance map of the
-    downsized frame: the detector's input at the signature's settings
+    """The conf's channel (`indexer.core.channels.photo_channel`: grey by default), downsize by φ
+    (or to the working size), blur by σ, and the bark-distance map of the downsized frame: the
+    detector's input at the signature's settings
     (`indexer.core.keypoints.prepare`, with the approximate distance map every stored signature
     was made with).
 
@@ -406,7 +407,7 @@ def prepare(image: np.ndarray, mask: np.ndarray | None, conf: SignatureConf) -> 
     bark, or None = all bark.
     """
     frame = photo_size(image)
-    grey = _grey(image)
+    grey = photo_channel(image, conf.channel, mask)
     h, w = grey.shape
     if min(frame) < MIN_IMAGE_SIDE:
         raise ValueError(f"image too small for a signature: {frame[0]}×{frame[1]} px")

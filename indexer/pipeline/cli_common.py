@@ -11,7 +11,7 @@ from indexer.serving.defaults import GV_ALPHA, GV_RHO, GV_SIMILARITY_TOLERANCE, 
 from indexer.serving.prefilter import PREFILTERS
 from indexer.store.database import Store
 
-DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
+DESCRIPTOR_CHOICES = ["auto", "sift", "rootsift", "sift-chroma", "deepbark", "squeezebark", "sift+deepbark", "sift+squeezebark"]
 
 
 def open_store(database_url: str | None = None, data_dir: Path | str | None = None) -> Store:

@@ -23,7 +23,7 @@
     barkid index demo [--trees 4]               enroll the synthetic demo forest (`demo`)
 
 Common flags (`cli_common`): --database-url, --data-dir (or BARKID_DATABASE_URL / BARKID_DATA_DIR),
---descriptor auto|sift|rootsift|deepbark|squeezebark|sift+deepbark, --precision int8|fp32, --weights-dir,
+--descriptor auto|sift|rootsift|sift-chroma|deepbark|squeezebark|sift+deepbark, --precision int8|fp32, --weights-dir,
 --gv-alpha, --gv-rho.
 """
 

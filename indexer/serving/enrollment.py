@@ -44,6 +44,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from indexer.core.channels import needs_colour
 from indexer.core.files import sha256_bytes
 from indexer.core.imageio import decode_image, photo_size
 from indexer.serving.catalogue_edits import get_or_create_tree, new_surface_label
@@ -177,7 +178,8 @@ def _describe(store, maker: SignatureMaker, surface_id: SurfaceTarget, photo: Ph
     """Decode, check, describe and durably store one photo, outside any transaction."""
     image = photo.image
     if image is None:
-        image = decode_image(photo.data, name=photo.name, max_side=maker.conf.max_side, grey=True)
+        image = decode_image(photo.data, name=photo.name, max_side=maker.conf.max_side,
+                             grey=not needs_colour(maker.conf.channel))
     digest = sha256_bytes(photo.data)
     with store.sessionmaker() as session:  # fail fast, before the costly signature
         _check_surface(session, surface_id, digest, allow_duplicate)

@@ -30,6 +30,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from indexer.core.channels import needs_colour
 from indexer.core.imageio import decode_image, photo_size
 from indexer.core.matching import batched_geometric_verification, similarity_check, spatial_neighbours
 from indexer.core.matching.similarity import CHECK_MODELS
@@ -392,12 +393,12 @@ class Identifier:
                 radius_km: float) -> IdentifyResult:
         timer = StageTimer()
         conf = self.query_conf
-        images = []
+        images, grey = [], not needs_colour(conf.channel)  # grey: the colour decode freed at once
         for photo in photos:
             if photo.image is None and photo.image_bytes is None:
                 raise InvalidRequest("no photo given")
             images.append(photo.image if photo.image is not None else
-                          decode_image(bytes(photo.image_bytes), name=photo.name, max_side=conf.max_side, grey=True))
+                          decode_image(bytes(photo.image_bytes), name=photo.name, max_side=conf.max_side, grey=grey))
         timer.lap("decode")
         queries = []
         for number, (photo, image) in enumerate(zip(photos, images)):

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from sqlalchemy import select
 from tqdm import tqdm
 
+from indexer.core.channels import needs_colour
 from indexer.core.imageio import read_image, read_mask
 from indexer.serving.index_sync import IndexSync
 from indexer.serving.signature_maker import SignatureMaker
@@ -73,7 +74,7 @@ def reindex(sync: IndexSync, maker: SignatureMaker, *, gv_alpha: int, progress: 
                     counts["missing"] += 1
                     continue
                 mask = read_mask(store.data_dir / record.mask_path) if record.mask_path else None
-                image = read_image(photo, max_side=maker.conf.max_side, grey=True)
+                image = read_image(photo, max_side=maker.conf.max_side, grey=not needs_colour(maker.conf.channel))
                 signature, companion_signature = maker.signatures(image, mask)
                 ours = (maker.descriptor_model, maker.companion_model)
                 for old in record.signatures:

@@ -15,6 +15,7 @@ from pathlib import Path
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from indexer.core.channels import GREY
 from indexer.core.signatures import DETECT_MAX_PIXELS, SignatureConf
 from indexer.core.vocabulary import Vocabulary
 from indexer.serving.errors import NotReady
@@ -45,12 +46,13 @@ def load_signature_conf(store: Store, descriptor_model: str) -> SignatureConf | 
     """The stored SignatureConf of `descriptor_model`, or None. A conf stored before detection had
     a pixel budget gets today's (`DETECT_MAX_PIXELS`): it bounds the memory of an enrollment and
     leaves its retrieval as it was (docs/decisions/working-pixels.md); one that names its own
-    budget, or none (null), keeps it."""
+    budget, or none (null), keeps it. A conf stored before signatures had a channel read grey."""
     text = store.get_setting(signature_conf_key(descriptor_model))
     if text is None:
         return None
     fields = json.loads(text)
     fields.setdefault("detect_max_pixels", DETECT_MAX_PIXELS)
+    fields.setdefault("channel", GREY)
     return SignatureConf(**fields)
 
 

@@ -72,7 +72,9 @@ EMPTY = object()  # `VoteIndex.selector`: no photo of the index is admissible
 BITMAP_MAX_BYTES = 64 << 20  # a selector bitmap of up to 131,072 photo ids
 NOT_BATCH_MAX = 65_536  # descriptors left out through IDSelectorNot of their batch
 VOTE_SPACES = ("raw", "rootsift")
-ROOTSIFT_ROWS = ("sift:",)  # descriptor models whose rows the ``rootsift`` space maps (SIFT's own)
+# Descriptor models whose rows the ``rootsift`` space maps: SIFT's own histograms, of grey or of
+# the red chromaticity (sift-chroma's rows are the same kind of gradient histogram).
+ROOTSIFT_ROWS = ("sift:", "sift-chroma:")
 # FAISS's global cap (2 GB by default) on IVF-PQ's precomputed tables, nlist·m·256 floats: 1 GB
 # at 32,768 lists of PQ32, so past this an index computes each probed list's table per query.
 faiss.cvar.precomputed_table_max_bytes = PRECOMPUTED_TABLE_MAX_BYTES

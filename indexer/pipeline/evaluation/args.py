@@ -58,7 +58,7 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("data", metavar="DATA", type=Path,
                         help="crop folder tree <surface_id>/*.jpg, a `barkid align` output, or a `barkid synth` folder")
     parser.add_argument("--descriptor", default="sift", type=lambda t: _names(t, DESCRIPTORS, "--descriptor"),
-                        help="comma list of sift, rootsift, deepbark, squeezebark (default sift); offline peers "
+                        help="comma list of sift, rootsift, sift-chroma, deepbark, squeezebark (default sift); offline peers "
                              "pretrained on real photos (the `train` extra): disk, aliked (their own keypoints), "
                              "disk-sift, aliked-sift (their descriptors at SIFT's keypoints)")
     parser.add_argument("--scoring", default="bow,lr,gv", type=lambda t: _names(t, SCORINGS, "--scoring"),

@@ -12,7 +12,7 @@ import numpy as np
 from indexer.pipeline.evaluation import plots, retrieval_metrics
 
 REPORT_FORMAT = "barkid-eval/1"
-DESCRIPTOR_LABELS = {"sift": "SIFT", "rootsift": "RootSIFT", "deepbark": "DeepBark", "squeezebark": "SqueezeBark",
+DESCRIPTOR_LABELS = {"sift": "SIFT", "rootsift": "RootSIFT", "sift-chroma": "SIFT-chroma", "deepbark": "DeepBark", "squeezebark": "SqueezeBark",
                      "disk": "DISK", "aliked": "ALIKED", "disk-sift": "DISK@SIFT", "aliked-sift": "ALIKED@SIFT"}
 SCORING_LABELS = {"union_gv": "union GV", "sum_gv": "sum GV", "calibrated_gv": "calibrated GV"}  # else upper case
 CURVE_PLOTTERS = {"os_pr": plots.plot_os_pr, "us_pr": plots.plot_us_pr, "roc": plots.plot_roc}
