@@ -7,9 +7,10 @@ shading and cast shadows scale R, G and B alike, so the ratio keeps the bark's c
 moss, lichen) where intensity keeps the shadows (docs/decisions/chromaticity-channel.md).
 
 The ratio is stretched to 0–255 between the photo's own 1st and 99th percentiles (over its bark
-when a mask is given): the ratio spans 0.03–0.25 from one photo of bark to another, so one fixed
-mapping wide enough for every bark would leave the least coloured ~25 grey levels, and the stretch
-also absorbs most of a shift of the light's colour, which moves every ratio of a photo alike.
+when a mask is given): between those percentiles the ratio spans 0.034 to 0.203 from one photo
+of the registry's bark to another (`benchmarks/chromaticity_spread.py`), so one fixed mapping
+wide enough for every bark would leave the least coloured (lenticel) 35 grey levels; the stretch
+also absorbs much of a change of the light's colour, which moves every ratio of a photo alike.
 A photo has no chromaticity when every pixel has R = G = B (what a grey photo decodes to):
 `PhotoWithoutColour`, raised before any detection.
 """
