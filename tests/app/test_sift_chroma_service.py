@@ -1,9 +1,12 @@
 """sift-chroma served by a real `barkid serve` (BARKID_DESCRIPTOR=sift-chroma, its vocabulary
 trained on the never-enrolled surfaces): readiness names it, enrolled surfaces identify their tree
 from held-out photos, and a grey photo gets the 422 photo-without-colour problem before any
-work, on identify and on enroll, changing nothing."""
+work, on identify and on enroll, changing nothing; a bulk job fails such a photo with the reason."""
 
 from __future__ import annotations
+
+import io
+import zipfile
 
 import cv2
 import numpy as np
@@ -16,6 +19,7 @@ from indexer.pipeline.photos import discover_photos
 from indexer.serving.vocabularies import load_signature_conf, save_vocabulary
 from indexer.store.database import Store, default_database_url
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, VOCABULARY_K, Server, assert_problem, split
+from tests.app.test_recovery import wait_for_job
 from tests.app.test_tree_decision import enroll, identify
 from tests.support.databases import database_snapshot, query_rows
 from tests.support.forest import copy_prepared
@@ -85,3 +89,20 @@ def test_a_grey_photo_is_a_422_problem_on_identify_and_enroll_and_changes_nothin
                              files=[("photos", ("grey.jpg", data, "image/jpeg"))])
         assert_problem(answer, 422, "no colour", type="photo-without-colour")
     assert database_snapshot(server.database) == before
+
+
+def test_a_bulk_job_fails_a_grey_photo_with_the_reason_and_enrolls_the_colour_one(server, keys, trees, synth_crops):
+    label = ENROLLED[1]
+    grey, colour = split(synth_crops, label)[1]
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_STORED) as archive:
+        archive.writestr(f"{label}/grey.jpg", grey_jpeg(grey))
+        archive.write(colour, f"{label}/{colour.name}")
+    with server.client(keys.enroll) as client:
+        accepted = client.post("/v1/enrollments", files={"archive": ("bulk.zip", buffer.getvalue(), "application/zip")})
+        assert accepted.status_code == 202, accepted.text
+        job = wait_for_job(client, accepted.json()["id"], lambda j: j["status"] not in ("queued", "running"))
+    items = {item["file_name"].rsplit("/", 1)[-1]: item for item in job["items"]}
+    assert (job["done"], job["failed"]) == (1, 1), job
+    assert items["grey.jpg"]["status"] == "failed" and "no colour" in items["grey.jpg"]["error"], items
+    assert items[colour.name]["status"] == "done" and items[colour.name]["image_id"] is not None, items
