@@ -177,9 +177,9 @@ class Identifier:
         `signatures.BackendUnavailable` when a learned model's weights are missing.
         An `index_path` of its own puts the vote index beside it (``<name>.votes.faiss``); `votes_rebuild`: `VotePrefilter`'s.
         Runs `ensure_consistent` (the index is rebuilt from the database when needed); what it
-        found is in `last_consistency`. `faiss_threads` sets FAISS's OpenMP threads for the
-        process (None: leave them): a one-query search gains nothing from them and, on a shared
-        CPU, loses a lot (10k BoW search measured 72 ms with 2 threads vs 11 ms with 1 under load).
+        found is in `last_consistency`. `faiss_threads` caps FAISS's OpenMP threads here and in every
+        query (`BlasLimit`; None: leave them): a one-query search gains nothing from them and, on a
+        shared CPU, loses a lot (10k BoW search measured 72 ms with 2 threads vs 11 ms with 1 under load).
         """
         if faiss_threads is not None:
             faiss.omp_set_num_threads(int(faiss_threads))
@@ -207,7 +207,7 @@ class Identifier:
                          photo_limits=photo_limits, check_model=check_model,
                          votes_path=None if index_path is None else votes_beside(path), companion_plan=companion_plan,
                          votes_rebuild=votes_rebuild)
-        identifier.sync.last_consistency = consistency
+        identifier.sync.last_consistency, identifier.blas.openmp_threads = consistency, faiss_threads
         return identifier
 
     @property
