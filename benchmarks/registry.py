@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/registry.py run --gallery G --work W [--sizes 1000,10000]
                      [--descriptors auto,sift] [--prefilters votes,bow] [--test-queries 240]
                      [--novel-queries 220]
-    .venv/bin/python benchmarks/registry.py grow --gallery G --work W --size N [--workers 2]
+    .venv/bin/python benchmarks/registry.py grow --gallery G --work W --size N [--workers 2] [--descriptor auto]
     .venv/bin/python benchmarks/registry.py measure --gallery G --work W --size N --descriptor D [--prefilters votes,bow]
                      [--recalibration-sample 200] [--query-tilts 1.4]
     .venv/bin/python benchmarks/registry.py report W/results/*.json --out docs/eval/registry
@@ -169,14 +169,14 @@ def ensure_vocabulary(store: Store, gallery: Path, plan: GalleryPlan, descriptor
     return vocabulary.version
 
 
-def grow(work: Path, gallery: Path, plan: GalleryPlan, size: int, workers: int = 1) -> int:
-    """Enroll the gallery up to `size` photos with the served descriptor (resumes); photos are
-    described on `workers` processes."""
+def grow(work: Path, gallery: Path, plan: GalleryPlan, size: int, workers: int = 1, descriptor: str = "auto") -> int:
+    """Enroll the gallery up to `size` photos with `descriptor` (the served one by default;
+    resumes); photos are described on `workers` processes."""
     store = open_store(work)
     try:
-        ensure_vocabulary(store, gallery, plan, "auto")
-        identifier = Identifier.open(store, descriptor="auto", prefilter="bow")
-        return enroll(identifier, plan, gallery, size, workers=workers, descriptor="auto")
+        ensure_vocabulary(store, gallery, plan, descriptor)
+        identifier = Identifier.open(store, descriptor=descriptor, prefilter="bow")
+        return enroll(identifier, plan, gallery, size, workers=workers, descriptor=descriptor)
     finally:
         store.dispose()
 
@@ -491,6 +491,7 @@ def main(argv: list[str] | None = None) -> int:
     more = commands.choices["grow"]
     more.add_argument("--size", type=int, required=True)
     more.add_argument("--workers", type=int, default=1)
+    more.add_argument("--descriptor", default="auto", help="the descriptor the photos are enrolled with")
     one = commands.choices["measure"]
     one.add_argument("--size", type=int, required=True)
     one.add_argument("--descriptor", required=True)
@@ -508,7 +509,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     plan = load_plan(args.gallery)
     if args.command == "grow":
-        print(f"registry: {grow(args.work, args.gallery, plan, args.size, args.workers)} photos enrolled", flush=True)
+        enrolled = grow(args.work, args.gallery, plan, args.size, args.workers, args.descriptor)
+        print(f"registry: {enrolled} photos enrolled", flush=True)
         return 0
     if args.command == "measure":
         for result in measure(args.work, args.gallery, plan, args.size, args.descriptor, args.prefilters.split(","),
