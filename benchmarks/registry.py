@@ -301,9 +301,9 @@ def second_looks(identifier: Identifier, got: dict[str, list[Answer]], sets: dic
     out = {kind: list(answers) for kind, answers in got.items()}
     try:
         for kind in ("test", "novel"):
-            for number, ((_, path), answer) in enumerate(zip(sets[kind], got[kind])):
-                if not decide(answer.scores, threshold, margin).novel:
-                    continue
+            novel = [n for n, a in enumerate(got[kind]) if decide(a.scores, threshold, margin).novel]
+            for number in tqdm(novel, desc=f"second look {kind}", unit="query", mininterval=10):
+                (_, path), answer = sets[kind][number], got[kind][number]
                 data = twelve_mp_jpeg(path)
                 tick = time.perf_counter()
                 result = identifier.identify_photos([QueryPhoto(data, name=path.name)], top_k=2, log=False)
