@@ -296,8 +296,9 @@ def second_looks(identifier: Identifier, got: dict[str, list[Answer]], sets: dic
     """`got` with every test and never-enrolled answer that `threshold` and `margin` decide novel
     replaced by the service's whole identification of that photo with the second look's tilted
     views (`query_scale`), timed end to end; the candidates stay the first look's."""
+    kept = identifier.threshold_override, identifier.query_tilts, identifier.photo_limits
     identifier.threshold_override, identifier.query_tilts = threshold, tilts
-    limits, identifier.photo_limits = identifier.photo_limits, None  # the first look was not checked either
+    identifier.photo_limits = None  # the first look was not checked either
     out = {kind: list(answers) for kind, answers in got.items()}
     try:
         for kind in ("test", "novel"):
@@ -311,7 +312,7 @@ def second_looks(identifier: Identifier, got: dict[str, list[Answer]], sets: dic
                 out[kind][number] = Answer([c.score for c in result.candidates[:2]],
                                            [c.tree_ref for c in result.candidates[:2]], answer.candidate_trees, ms)
     finally:
-        identifier.threshold_override, identifier.query_tilts, identifier.photo_limits = None, (), limits
+        identifier.threshold_override, identifier.query_tilts, identifier.photo_limits = kept
     return out
 
 
