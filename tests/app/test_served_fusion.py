@@ -10,7 +10,7 @@ from indexer.pipeline.calibrate import cli as calibrate_cli
 from indexer.serving.backends import load_selection
 from indexer.serving.companion import COMPANION_PLAN
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, Server, database_env, split
-from tests.app.test_tree_decision import enroll, identify
+from tests.app.test_tree_decision import enroll_each, identify
 
 FUSION = "sift+deepbark"
 
@@ -25,8 +25,7 @@ def server(prepared, service_database_url):
 
 @pytest.fixture(scope="module")
 def trees(server, keys, synth_crops) -> dict[str, int]:
-    with server.client(keys.enroll) as client:
-        return {label: enroll(client, label.split("_")[0], label, split(synth_crops, label)[0]) for label in ENROLLED}
+    return enroll_each(server, keys.enroll, synth_crops)
 
 
 def test_readiness_names_the_fusion_and_its_learned_model(server, trees):

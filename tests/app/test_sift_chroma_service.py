@@ -20,7 +20,7 @@ from indexer.serving.vocabularies import load_signature_conf, save_vocabulary
 from indexer.store.database import Store, default_database_url
 from tests.app.conftest import ENROLLED, NEVER_ENROLLED, VOCABULARY_K, Server, assert_problem, split
 from tests.app.test_recovery import wait_for_job
-from tests.app.test_tree_decision import enroll, identify
+from tests.app.test_tree_decision import enroll_each, identify
 from tests.support.databases import database_snapshot, query_rows
 from tests.support.forest import copy_prepared
 
@@ -50,8 +50,7 @@ def server(prepared):
 
 @pytest.fixture(scope="module")
 def trees(server, keys, synth_crops) -> dict[str, int]:
-    with server.client(keys.enroll) as client:
-        return {label: enroll(client, label.split("_")[0], label, split(synth_crops, label)[0]) for label in ENROLLED}
+    return enroll_each(server, keys.enroll, synth_crops)
 
 
 def grey_jpeg(photo) -> bytes:

@@ -32,11 +32,16 @@ def enroll(client, ref: str, label: str, photos: list[Path], **form: str) -> int
     return tree.json()["id"]
 
 
+def enroll_each(server, key: str, synth_crops: Path) -> dict[str, int]:
+    """Each ENROLLED surface on its own tree, with its enrollment photos (surface label -> tree id)."""
+    with server.client(key) as client:
+        return {label: enroll(client, label.split("_")[0], label, split(synth_crops, label)[0]) for label in ENROLLED}
+
+
 @pytest.fixture(scope="module")
 def trees(server, keys, synth_crops) -> dict[str, int]:
     """Each ENROLLED surface on its own tree (surface label -> tree id)."""
-    with server.client(keys.enroll) as client:
-        return {label: enroll(client, label.split("_")[0], label, split(synth_crops, label)[0]) for label in ENROLLED}
+    return enroll_each(server, keys.enroll, synth_crops)
 
 
 def test_readiness_names_the_served_descriptor_and_why(server):
