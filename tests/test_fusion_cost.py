@@ -90,8 +90,12 @@ def test_the_last_line_states_both_p50s_the_ratio_and_the_fusion(synth_small, tm
     assert select_cli(["--fusion-cost", str(out), "--update", str(record)]) == 0
     updated = json.loads(record.read_text())
     assert updated["cost"]["ratio"] == round(summary["ratio"], 3) and updated["cost"]["budget_ratio"] == 1.15
-    words = "within" if updated["cost"]["ratio"] <= 1.15 else "over"
-    assert updated["chosen"]["reason"].endswith(f"× sift's identify time, {words} the 1.15× budget")
+    reason = updated["chosen"]["reason"]
+    if summary["served_p50_ms"] > 500 >= summary["sift_p50_ms"]:  # this machine's times: the rule rules it out
+        assert "sift+deepbark is over the 500 ms time budget" in reason, reason
+    else:
+        words = "within" if updated["cost"]["ratio"] <= 1.15 else "over"
+        assert reason.endswith(f"× sift's identify time, {words} the 1.15× budget"), reason
 
 
 def test_a_database_without_the_companion_s_rows_is_refused(synth_small, tmp_path):
